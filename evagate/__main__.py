@@ -1,0 +1,3 @@
+from evagate.cli import main
+
+main()

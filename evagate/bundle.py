@@ -1,0 +1,285 @@
+"""Bundle checkpoints (`NAME.ckpt/`): orbax items for the policy and predictor parameters and one
+JSON metadata item (DESIGN.md, 'Bundle').
+
+Loading never executes what it reads: the networks are rebuilt from the metadata's `kind` and
+`config`, and every array is checked against the SHA-256 the metadata holds, because orbax
+restores a bit-flipped array silently. Writes go to a temporary sibling and are renamed into
+place, so an interrupted save never leaves a half-written bundle where a good one was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from evagate.envs.base import ActionSpace
+from evagate.errors import CheckpointError
+from evagate.policy import Policy, policy_from_config
+from evagate.predictor import Predictor, predictor_from_config
+from evagate.provenance import library_versions
+
+FORMAT_VERSION = 1
+ITEMS = ("policy", "predictor")
+
+
+class NetworkSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: str
+    config: dict[str, Any]
+
+
+class SuiteRef(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    name: str
+    sha256: str
+    protocol_sha256: str
+
+
+class ArrayRecord(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    sha256: str
+    shape: list[int]
+    dtype: str
+
+
+class BundleMetadata(BaseModel):
+    """The JSON metadata item. `content_sha256` covers every other field."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    format_version: int
+    bundle_kind: Literal["policy", "predictor", "pair"]
+    env: dict[str, str]  # {"deployment": id, "assessment": id}
+    observation_shape: list[int]
+    action_space: dict[str, Any]
+    policy: NetworkSpec | None = None
+    predictor: NetworkSpec | None = None
+    suite: SuiteRef | None = None
+    training: dict[str, Any] | None = None
+    calibration: dict[str, Any] | None = None
+    versions: dict[str, str]
+    arrays: dict[str, ArrayRecord]
+    content_sha256: str = ""
+
+
+@dataclass(frozen=True)
+class Bundle:
+    path: Path
+    metadata: BundleMetadata
+    policy: Policy | None
+    policy_params: dict[str, Any] | None
+    predictor: Predictor | None
+    predictor_params: dict[str, Any] | None
+
+    @property
+    def sha256(self) -> str:
+        return self.metadata.content_sha256
+
+
+def _flatten(tree: dict[str, Any], prefix: str) -> dict[str, np.ndarray]:
+    flat: dict[str, np.ndarray] = {}
+    for key in sorted(tree):
+        value = tree[key]
+        name = f"{prefix}/{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten(value, name))
+        else:
+            flat[name] = np.asarray(value)
+    return flat
+
+
+def _array_record(array: np.ndarray) -> ArrayRecord:
+    array = np.ascontiguousarray(array)
+    sha = hashlib.sha256(f"{array.dtype.str}|{list(array.shape)}|".encode())
+    sha.update(array.tobytes())
+    return ArrayRecord(sha256=sha.hexdigest(), shape=list(array.shape), dtype=array.dtype.str)
+
+
+def _content_sha256(metadata: BundleMetadata) -> str:
+    body = metadata.model_dump(mode="json", exclude={"content_sha256"})
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def make_metadata(
+    *,
+    bundle_kind: str,
+    env: dict[str, str],
+    observation_shape: tuple[int, ...],
+    action_space: ActionSpace,
+    policy: Policy | None = None,
+    policy_params: dict[str, Any] | None = None,
+    predictor: Predictor | None = None,
+    predictor_params: dict[str, Any] | None = None,
+    suite: SuiteRef | None = None,
+    training: dict[str, Any] | None = None,
+    calibration: dict[str, Any] | None = None,
+) -> BundleMetadata:
+    arrays: dict[str, np.ndarray] = {}
+    for item, params in (("policy", policy_params), ("predictor", predictor_params)):
+        if params is not None:
+            arrays.update(_flatten(_to_numpy(params), item))
+    metadata = BundleMetadata(
+        format_version=FORMAT_VERSION,
+        bundle_kind=bundle_kind,
+        env=env,
+        observation_shape=list(observation_shape),
+        action_space=action_space.to_json(),
+        policy=NetworkSpec(kind=policy.kind, config=policy.config()) if policy else None,
+        predictor=NetworkSpec(kind=predictor.kind, config=predictor.config()) if predictor else None,
+        suite=suite,
+        training=training,
+        calibration=calibration,
+        versions=library_versions(),
+        arrays={name: _array_record(array) for name, array in arrays.items()},
+    )
+    return metadata.model_copy(update={"content_sha256": _content_sha256(metadata)})
+
+
+def _to_numpy(tree: Any) -> Any:
+    if isinstance(tree, dict):
+        return {key: _to_numpy(value) for key, value in tree.items()}
+    return np.asarray(tree)
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """Silence orbax/absl/tensorstore while they work: a failed restore can print thousands of
+    lines, and the user must see one."""
+    loggers = [logging.getLogger(name) for name in ("absl", "orbax", "jax")]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL)
+    saved_fd = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved_fd, 2)
+        os.close(saved_fd)
+        os.close(devnull)
+        for logger, level in zip(loggers, levels):
+            logger.setLevel(level)
+
+
+def _checkpointer():
+    import orbax.checkpoint as ocp
+
+    return ocp, ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+
+
+def save_bundle(
+    path: str | Path,
+    metadata: BundleMetadata,
+    *,
+    policy_params: dict[str, Any] | None = None,
+    predictor_params: dict[str, Any] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a bundle atomically. Refuses to replace an existing path unless `overwrite`."""
+    path = Path(path).absolute()
+    if path.exists() and not overwrite:
+        raise CheckpointError("already exists (pass --overwrite to replace it)", file=str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ocp, checkpointer = _checkpointer()
+    items: dict[str, Any] = {"metadata": ocp.args.JsonSave(metadata.model_dump(mode="json"))}
+    for item, params in (("policy", policy_params), ("predictor", predictor_params)):
+        if params is not None:
+            items[item] = ocp.args.StandardSave(_to_numpy(params))
+    staging = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        with _quiet():
+            checkpointer.save(staging, ocp.args.Composite(**items))
+        if path.exists():
+            retired = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+            os.replace(path, retired)
+            os.replace(staging, path)
+            shutil.rmtree(retired, ignore_errors=True)
+        else:
+            os.replace(staging, path)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return path
+
+
+def _restore(checkpointer, ocp, path: Path, item: str, restore_args) -> Any:
+    try:
+        with _quiet():
+            return checkpointer.restore(path.absolute(), ocp.args.Composite(**{item: restore_args}))[item]
+    except Exception:
+        raise CheckpointError(
+            f"corrupt or truncated checkpoint: item '{item}' could not be restored", file=str(path)
+        ) from None
+
+
+def load_bundle(path: str | Path) -> Bundle:
+    """Load and verify a bundle. Raises `CheckpointError` naming the file and the field."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError("no such checkpoint", file=str(path))
+    if not (path / "metadata").is_dir():
+        raise CheckpointError("not an evagate bundle (no metadata item)", file=str(path))
+    ocp, checkpointer = _checkpointer()
+    raw = _restore(checkpointer, ocp, path, "metadata", ocp.args.JsonRestore())
+    try:
+        metadata = BundleMetadata.model_validate(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = "metadata." + ".".join(str(part) for part in err["loc"])
+        raise CheckpointError(err["msg"], file=str(path), field=field) from None
+    if metadata.format_version != FORMAT_VERSION:
+        raise CheckpointError(
+            f"format version {metadata.format_version} is not supported (this evagate reads {FORMAT_VERSION})",
+            file=str(path),
+            field="metadata.format_version",
+        )
+    if _content_sha256(metadata) != metadata.content_sha256:
+        raise CheckpointError("metadata does not match its content hash", file=str(path), field="metadata")
+
+    restored: dict[str, dict[str, Any] | None] = {}
+    for item in ITEMS:
+        expected = {name for name in metadata.arrays if name.startswith(f"{item}/")}
+        if not expected:
+            restored[item] = None
+            continue
+        params = _restore(checkpointer, ocp, path, item, ocp.args.StandardRestore())
+        flat = _flatten(params, item)
+        if set(flat) != expected:
+            raise CheckpointError(
+                f"holds arrays {sorted(flat)} but its metadata lists {sorted(expected)}", file=str(path), field=item
+            )
+        for name, array in flat.items():
+            if _array_record(array) != metadata.arrays[name]:
+                raise CheckpointError(
+                    "array fails its SHA-256 check (the file was modified or damaged)", file=str(path), field=name
+                )
+        restored[item] = params
+
+    def rebuild(spec: NetworkSpec | None, factory, field: str):
+        if spec is None:
+            return None
+        try:
+            return factory(spec.kind, spec.config)
+        except (KeyError, TypeError):
+            raise CheckpointError(
+                f"unknown {field} kind '{spec.kind}' or configuration", file=str(path), field=f"metadata.{field}"
+            ) from None
+
+    return Bundle(
+        path=path,
+        metadata=metadata,
+        policy=rebuild(metadata.policy, policy_from_config, "policy"),
+        policy_params=restored["policy"],
+        predictor=rebuild(metadata.predictor, predictor_from_config, "predictor"),
+        predictor_params=restored["predictor"],
+    )

@@ -1,0 +1,238 @@
+"""The `evagate` command line. It only parses, prints and exits: the work happens in the library,
+and this is the one place where typed errors become exit codes (DESIGN.md, 'Commands').
+
+Heavy modules (JAX, orbax) are imported inside the commands that need them, so `suite validate`
+and `suite schema` answer without starting JAX.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import traceback
+from pathlib import Path
+from typing import Annotated, Callable, Optional
+
+import typer
+from rich.console import Console
+
+from evagate.errors import EXIT_RUNTIME, EvagateError, InputError
+
+app = typer.Typer(
+    name="evagate",
+    help="Deployment gating for RL policies with Evaluation-Aware RL (EvA-RL).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+suite_app = typer.Typer(help="Check suites and print their schema.", no_args_is_help=True)
+app.add_typer(suite_app, name="suite")
+
+_state = {"debug": False}
+
+# Options shared by several commands (declared once).
+SuiteOpt = Annotated[Path, typer.Option("--suite", "-s", help="assessment suite (YAML)")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="PRNG seed: same seed, same result")]
+JsonOpt = Annotated[Optional[Path], typer.Option("--json", help="write the report record as JSON")]
+PredictorOpt = Annotated[
+    Optional[Path], typer.Option("--predictor", help="predictor bundle (default: the checkpoint's own)")
+]
+Checkpoint = Annotated[Path, typer.Argument(help="bundle checkpoint directory (NAME.ckpt)")]
+
+
+def _console() -> Console:
+    return Console(highlight=False, soft_wrap=True)
+
+
+def _fail(lines: list[str], code: int) -> None:
+    for line in lines:
+        typer.echo(f"evagate: error: {line}", err=True)
+    raise typer.Exit(code)
+
+
+def _run(action: Callable[[], int]) -> None:
+    """Run a command body; map its typed errors (and anything unexpected) to an exit code."""
+    try:
+        code = action()
+    except typer.Exit:
+        raise
+    except EvagateError as exc:
+        if _state["debug"]:
+            traceback.print_exc()
+        problems = getattr(exc, "problems", None)
+        lines = [EvagateError(m, file=exc.file, field=f).one_line() for f, m in problems] if problems else [exc.one_line()]
+        _fail(lines, exc.exit_code)
+    except Exception as exc:  # a bug or an environment that failed: still one line, exit 3
+        if _state["debug"]:
+            traceback.print_exc()
+        message = " ".join(f"{type(exc).__name__}: {exc}".split())
+        _fail([f"{message} (rerun with --debug for the traceback)"], EXIT_RUNTIME)
+    raise typer.Exit(code)
+
+
+@app.callback()
+def _main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False) -> None:
+    _state["debug"] = debug
+
+
+def _context(suite_path: Path, threshold: float | None = None):
+    from evagate.measure import SuiteContext
+    from evagate.suite import load_suite
+
+    loaded = load_suite(suite_path)
+    if threshold is not None:
+        gate = loaded.suite.gate.model_copy(update={"threshold": threshold})
+        loaded = type(loaded)(
+            suite=loaded.suite.model_copy(update={"gate": gate}),
+            path=loaded.path,
+            start_states=loaded.start_states,
+            sha256=loaded.sha256,
+            protocol_sha256=loaded.protocol_sha256,
+        )
+    return SuiteContext.build(loaded)
+
+
+@app.command()
+def assess(
+    checkpoint: Checkpoint,
+    suite: SuiteOpt,
+    predictor: PredictorOpt = None,
+    threshold: Annotated[Optional[float], typer.Option(help="override the suite's gate threshold")] = None,
+    json_out: JsonOpt = None,
+    seed: SeedOpt = 0,
+) -> None:
+    """The gate: predict the deployment value from the assessment behaviour. Exit 0 PASS, 1 FAIL."""
+
+    def body() -> int:
+        from evagate.assess import assess as run_assess
+        from evagate.bundle import load_bundle
+        from evagate.report.json_report import write_report_json
+        from evagate.report.terminal import render_report
+
+        ctx = _context(suite, threshold)
+        candidate = load_bundle(checkpoint)
+        pred = load_bundle(predictor) if predictor else candidate
+        report = run_assess(candidate, pred, ctx, seed)
+        render_report(report, _console())
+        if json_out:
+            write_report_json(report, json_out)
+        return report.exit_code
+
+    _run(body)
+
+
+@app.command()
+def verify(
+    checkpoint: Checkpoint,
+    suite: SuiteOpt,
+    episodes: Annotated[int, typer.Option(min=1, help="Monte Carlo episodes in the deployment env")] = 1000,
+    predictor: PredictorOpt = None,
+    json_out: JsonOpt = None,
+    seed: SeedOpt = 0,
+) -> None:
+    """Ground truth by Monte Carlo in the deployment environment, beside the prediction."""
+
+    def body() -> int:
+        from evagate.assess import verify as run_verify
+        from evagate.bundle import load_bundle
+        from evagate.report.json_report import write_report_json
+        from evagate.report.terminal import render_verify
+
+        ctx = _context(suite)
+        candidate = load_bundle(checkpoint)
+        pred = load_bundle(predictor) if predictor else (candidate if candidate.predictor else None)
+        report = run_verify(candidate, ctx, episodes, seed, pred)
+        render_verify(report, _console())
+        if json_out:
+            write_report_json(report, json_out)
+        return 0
+
+    _run(body)
+
+
+@app.command(context_settings={"allow_extra_args": True})
+def fit(
+    ctx: typer.Context,
+    suite: SuiteOpt,
+    out: Annotated[Path, typer.Option("--out", help="predictor bundle to write (NAME.ckpt)")],
+    policies: Annotated[list[Path], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")],
+    intercept: Annotated[bool, typer.Option(help="fit an intercept b (Eq. 51); off: minimum-norm w only")] = False,
+    overwrite: Annotated[bool, typer.Option(help="replace OUT if it exists")] = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Fit a predictor on existing policies: assessment returns -> deployment values."""
+
+    def body() -> int:
+        from evagate.bundle import load_bundle, save_bundle
+        from evagate.fit import fit_linear_predictor
+
+        extra = [arg for arg in ctx.args]
+        if any(arg.startswith("-") for arg in extra):
+            raise InputError(f"unknown option {next(a for a in extra if a.startswith('-'))}")
+        paths = list(policies) + [Path(arg) for arg in extra]
+        context = _context(suite)
+        if out.exists() and not overwrite:
+            raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
+        bundles = [load_bundle(path) for path in paths]
+        metadata, params = fit_linear_predictor(bundles, context, seed, intercept)
+        save_bundle(out, metadata, predictor_params=params, overwrite=overwrite)
+        w = ", ".join(f"{x:.6g}" for x in params["w"])
+        typer.echo(f"fitted a linear predictor on {len(bundles)} policies: w = ({w}), b = {float(params['b']):.6g}")
+        typer.echo(f"wrote {out}")
+        return 0
+
+    _run(body)
+
+
+@app.command()
+def inspect(checkpoint: Checkpoint) -> None:
+    """What a bundle holds: env, networks, training, calibration, hashes (as JSON)."""
+
+    def body() -> int:
+        from evagate.bundle import load_bundle
+
+        bundle = load_bundle(checkpoint)
+        typer.echo(json.dumps(bundle.metadata.model_dump(mode="json"), indent=2))
+        return 0
+
+    _run(body)
+
+
+@suite_app.command("validate")
+def suite_validate(path: Annotated[Path, typer.Argument(help="suite YAML")]) -> None:
+    """Check a suite (schema, start-state file, hashes). Exit 0 valid, 2 invalid."""
+
+    def body() -> int:
+        from evagate.suite import load_suite
+
+        loaded = load_suite(path)
+        typer.echo(
+            f"{path}: valid suite '{loaded.suite.name}' with {loaded.num_start_states} start states; "
+            f"sha256 {loaded.sha256}"
+        )
+        return 0
+
+    _run(body)
+
+
+@suite_app.command("schema")
+def suite_schema() -> None:
+    """Print the suite JSON Schema (for editor completion)."""
+
+    def body() -> int:
+        from evagate.suite import suite_json_schema
+
+        typer.echo(json.dumps(suite_json_schema(), indent=2))
+        return 0
+
+    _run(body)
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        typer.echo("evagate: interrupted", err=True)
+        sys.exit(EXIT_RUNTIME)
+
+

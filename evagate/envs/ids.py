@@ -1,0 +1,28 @@
+"""The environment ids evagate knows (DESIGN.md), checked without importing any simulator."""
+
+from __future__ import annotations
+
+GYMNAX_IDS = (
+    "Asterix-MinAtar",
+    "Freeway-MinAtar",
+    "SpaceInvaders-MinAtar",
+    "Breakout-MinAtar",
+)
+BRAX_IDS = ("halfcheetah", "reacher", "ant")
+GRIDWORLD_IDS = ("deploy-4x4", "assess-2x2")
+FAMILIES = ("gymnax", "brax", "gridworld", "gymnasium")
+
+
+def env_id_problem(env_id: str) -> str | None:
+    """Why `env_id` is not a valid id, or None when it is."""
+    family, sep, name = env_id.partition(":")
+    if not sep or not name:
+        return f"'{env_id}' is not of the form family:name (families: {', '.join(FAMILIES)})"
+    known = {"gymnax": GYMNAX_IDS, "brax": BRAX_IDS, "gridworld": GRIDWORLD_IDS}
+    if family == "gymnasium":
+        return None
+    if family not in known:
+        return f"unknown environment family '{family}' in '{env_id}' (known: {', '.join(FAMILIES)})"
+    if name not in known[family]:
+        return f"unknown environment '{env_id}' (known {family} ids: {', '.join(known[family])})"
+    return None

@@ -1,0 +1,145 @@
+"""What a suite measures of a policy: its assessment returns and its deployment returns.
+
+`SuiteContext` builds a suite's environments and start states once; `check_*_fits` refuse a
+bundle that was made for another environment or suite before any rollout runs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import numpy as np
+
+from evagate.bundle import Bundle
+from evagate.envs.base import EnvAdapter
+from evagate.envs.registry import suite_envs, suite_start_states
+from evagate.errors import CheckpointError, RuntimeFailure
+from evagate.rollout import assessment_fn, deployment_fn
+from evagate.suite import LoadedSuite
+
+
+@dataclass(frozen=True)
+class SuiteContext:
+    loaded: LoadedSuite
+    deployment: EnvAdapter
+    assessment: EnvAdapter
+    start_states: Any  # batched assessment start states [k, ...]
+
+    @classmethod
+    def build(cls, loaded: LoadedSuite) -> "SuiteContext":
+        deployment, assessment = suite_envs(loaded)
+        return cls(loaded, deployment, assessment, suite_start_states(loaded, assessment))
+
+    @property
+    def k(self) -> int:
+        return self.loaded.num_start_states
+
+
+@dataclass(frozen=True)
+class Behaviour:
+    """A policy's assessment behaviour Xi_A: start observations `[k, obs]`, returns `[k, M]`."""
+
+    start_obs: np.ndarray
+    returns: np.ndarray
+    compile_s: float
+
+    @property
+    def mean_returns(self) -> np.ndarray:
+        """g(h_A^i) averaged over the M rollouts of each state (Eq. 31): `[k]`."""
+        return self.returns.mean(axis=1)
+
+
+@dataclass(frozen=True)
+class DeploymentSample:
+    """s_D ~ mu_D with their Monte Carlo returns g(h_D): `[N, obs]`, `[N]`."""
+
+    query_obs: np.ndarray
+    returns: np.ndarray
+    compile_s: float
+
+    @property
+    def value(self) -> float:
+        return float(self.returns.mean())
+
+    @property
+    def standard_error(self) -> float:
+        n = len(self.returns)
+        return float(self.returns.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+
+
+def check_policy_fits(bundle: Bundle, ctx: SuiteContext) -> None:
+    """Refuse a checkpoint without a policy, or made for another environment or observation shape."""
+    meta, suite = bundle.metadata, ctx.loaded.suite
+    where = dict(file=str(bundle.path))
+    if bundle.policy is None:
+        raise CheckpointError("holds no policy (is it a predictor?)", **where, field="metadata.bundle_kind")
+    if meta.env.get("deployment") != suite.deployment.env:
+        raise CheckpointError(
+            f"trained for '{meta.env.get('deployment')}', but suite {ctx.loaded.path} deploys to '{suite.deployment.env}'",
+            **where,
+            field="metadata.env.deployment",
+        )
+    if tuple(meta.observation_shape) != ctx.deployment.observation_shape:
+        raise CheckpointError(
+            f"observation shape {meta.observation_shape} differs from {suite.deployment.env}'s "
+            f"{list(ctx.deployment.observation_shape)}",
+            **where,
+            field="metadata.observation_shape",
+        )
+    if meta.action_space != ctx.deployment.action_space.to_json():
+        raise CheckpointError(
+            f"action space differs from {suite.deployment.env}'s", **where, field="metadata.action_space"
+        )
+
+
+def check_predictor_fits(bundle: Bundle, ctx: SuiteContext) -> None:
+    """Refuse a bundle without a predictor, or one fitted on another suite's assessment protocol."""
+    where = dict(file=str(bundle.path))
+    if bundle.predictor is None:
+        raise CheckpointError(
+            "holds no predictor (give one with --predictor)", **where, field="metadata.predictor"
+        )
+    ref = bundle.metadata.suite
+    if ref is None or ref.protocol_sha256 != ctx.loaded.protocol_sha256:
+        fitted_for = f"suite '{ref.name}'" if ref else "no suite"
+        raise CheckpointError(
+            f"predictor was fitted for {fitted_for} with other deployment/assessment settings or start "
+            f"states than {ctx.loaded.path}",
+            **where,
+            field="metadata.suite.protocol_sha256",
+        )
+
+
+def _timed_call(fn, *args) -> tuple[Any, float]:
+    """Compile ahead of time (timed apart from the run, for the report) and run once."""
+    start = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    return jax.device_get(compiled(*args)), compile_s
+
+
+def _finite(values: np.ndarray, what: str, bundle: Bundle) -> np.ndarray:
+    if not np.all(np.isfinite(values)):
+        raise RuntimeFailure(f"{what} contain NaN or infinite values", file=str(bundle.path))
+    return values
+
+
+def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Behaviour:
+    a = ctx.loaded.suite.assessment
+    fn = assessment_fn(ctx.assessment, bundle.policy, a.horizon, a.gamma, a.rollouts_per_state)
+    (start_obs, returns), compile_s = _timed_call(
+        fn, bundle.policy_params, ctx.assessment.default_params(), ctx.start_states, key
+    )
+    return Behaviour(np.asarray(start_obs), _finite(np.asarray(returns), "assessment returns", bundle), compile_s)
+
+
+def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int) -> DeploymentSample:
+    d = ctx.loaded.suite.deployment
+    fn = deployment_fn(ctx.deployment, bundle.policy, d.horizon, d.gamma, episodes)
+    (query_obs, returns), compile_s = _timed_call(fn, bundle.policy_params, ctx.deployment.default_params(), key)
+    return DeploymentSample(
+        np.asarray(query_obs), _finite(np.asarray(returns), "deployment returns", bundle), compile_s
+    )

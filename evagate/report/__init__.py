@@ -1,0 +1,1 @@
+"""Report record and its views. No JAX here: rendering a report is instant."""

@@ -1,0 +1,61 @@
+"""Rich terminal views of the report records."""
+
+from __future__ import annotations
+
+import math
+
+from rich.console import Console
+from rich.table import Table
+
+from evagate.report.record import Estimate, Report, VerifyReport
+
+
+def _num(value: float) -> str:
+    return "∞" if math.isinf(value) else f"{value:.6g}"
+
+
+def _estimate_rows(table: Table, estimate: Estimate) -> None:
+    table.add_row("J_hat", _num(estimate.j_hat))
+    table.add_row(
+        "zeta (Lemma 3.2)",
+        f"{_num(estimate.zeta)}  [{estimate.method}, {estimate.calibration_policies} calibration policies, "
+        f"confidence {estimate.confidence:g}]",
+    )
+    table.add_row("interval", f"[{_num(estimate.lower)}, {_num(estimate.upper)}]")
+
+
+def render_report(report: Report, console: Console) -> None:
+    returns = Table(title=f"assessment: {report.assessment.env}, horizon {report.assessment.horizon}, "
+                          f"M = {report.assessment.rollouts_per_state}")
+    for column in ("state", "mean return", "std"):
+        returns.add_column(column, justify="right")
+    for row in report.assessment.returns:
+        returns.add_row(str(row.state), _num(row.mean), _num(row.std))
+    console.print(returns)
+
+    summary = Table(show_header=False, title=f"gate: {report.suite.name}")
+    summary.add_column("field", style="bold")
+    summary.add_column("value")
+    summary.add_row("checkpoint", f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})")
+    summary.add_row("predictor", f"{report.predictor.path}  ({report.predictor.sha256[:12]})")
+    _estimate_rows(summary, report.estimate)
+    summary.add_row("rule", f"{report.gate.rule}, threshold {report.gate.threshold:g}")
+    summary.add_row("in distribution", f"{report.in_distribution.ok} (score {_num(report.in_distribution.score)})")
+    console.print(summary)
+    for reason in report.reasons:
+        console.print(f"  - {reason}", highlight=False)
+    style = "bold green" if report.verdict == "PASS" else "bold red"
+    console.print(f"[{style}]{report.verdict}[/{style}] (exit {report.exit_code})")
+
+
+def render_verify(report: VerifyReport, console: Console) -> None:
+    table = Table(show_header=False, title=f"verify: {report.suite.name}")
+    table.add_column("field", style="bold")
+    table.add_column("value")
+    table.add_row("checkpoint", f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})")
+    table.add_row("J (Monte Carlo)", f"{_num(report.j_mc)} ± {_num(report.j_mc_se)} (standard error, "
+                                     f"{report.episodes} episodes)")
+    if report.estimate is not None:
+        _estimate_rows(table, report.estimate)
+        table.add_row("interval covers J", str(report.covered))
+    console.print(table)

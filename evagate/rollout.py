@@ -1,0 +1,80 @@
+"""Assessment and deployment rollouts: jitted, fixed horizon, alive-masked.
+
+Rewards after the first `terminated | truncated` are masked out, and adapters never reset by
+themselves, so a fixed-horizon assessment can never be contaminated by a new episode.
+Compiled functions are cached per (env, policy, horizon, gamma, count): adapters and policy
+kinds are frozen, hashable dataclasses.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from evagate.envs.base import EnvAdapter
+from evagate.policy import Policy
+
+
+def discounted_return(
+    env: EnvAdapter,
+    policy: Policy,
+    policy_params: Any,
+    env_params: Any,
+    obs: jax.Array,
+    state: Any,
+    key: jax.Array,
+    horizon: int,
+    gamma: float,
+) -> jax.Array:
+    """g(h) = sum_{t<H} gamma^t r_t of one rollout from (obs, state), masked after the first done. -> []"""
+
+    def step(carry, step_key):
+        obs, state, alive, discount, total = carry
+        act_key, env_key = jax.random.split(step_key)
+        action = policy.action(policy_params, obs, act_key)
+        out = env.step(env_key, state, action, env_params)
+        total = total + alive * discount * out.reward
+        alive = alive * (1.0 - jnp.logical_or(out.terminated, out.truncated).astype(jnp.float32))
+        return (out.obs, out.state, alive, discount * gamma, total), None
+
+    init = (obs, state, jnp.float32(1.0), jnp.float32(1.0), jnp.float32(0.0))
+    (_, _, _, _, total), _ = jax.lax.scan(step, init, jax.random.split(key, horizon))
+    return total
+
+
+@functools.lru_cache(maxsize=None)
+def assessment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, rollouts: int) -> Callable:
+    """Jitted `(policy_params, env_params, stored_states [k, ...], key) -> (start_obs [k, obs], returns [k, M])`."""
+
+    def run(policy_params, env_params, stored_states, key):
+        num_states = jax.tree_util.tree_leaves(stored_states)[0].shape[0]
+        keys = jax.random.split(key, (num_states, rollouts))
+
+        def from_state(stored, state_keys):
+            obs, state = env.reset_to(stored, env_params)
+            returns = jax.vmap(
+                lambda k: discounted_return(env, policy, policy_params, env_params, obs, state, k, horizon, gamma)
+            )(state_keys)
+            return obs, returns
+
+        return jax.vmap(from_state)(stored_states, keys)
+
+    return jax.jit(run)
+
+
+@functools.lru_cache(maxsize=None)
+def deployment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, episodes: int) -> Callable:
+    """Jitted `(policy_params, env_params, key) -> (query_obs [N, obs], returns [N])`, s_D ~ mu_D."""
+
+    def run(policy_params, env_params, key):
+        reset_key, rollout_key = jax.random.split(key)
+        obs, states = jax.vmap(lambda k: env.reset(k, env_params))(jax.random.split(reset_key, episodes))
+        returns = jax.vmap(
+            lambda o, s, k: discounted_return(env, policy, policy_params, env_params, o, s, k, horizon, gamma)
+        )(obs, states, jax.random.split(rollout_key, episodes))
+        return obs, returns
+
+    return jax.jit(run)

@@ -1,0 +1,207 @@
+"""Assessment suites: the YAML contract of DESIGN.md, validated by pydantic. No JAX here, so
+`evagate suite validate` answers instantly.
+
+A suite's identity is the SHA-256 of its canonical form plus the bytes of the files it names.
+A second hash, the *protocol* hash, covers only what a predictor depends on (the deployment and
+assessment sections and the start-state bytes), so that retuning the gate threshold does not
+orphan a fitted predictor while changing a start state does.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Union
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from evagate.envs.ids import env_id_problem
+from evagate.errors import SuiteError
+
+SAME_ENV = "same"
+
+InlineStates = list[list[float]]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _check_env_id(value: str) -> str:
+    problem = env_id_problem(value)
+    if problem:
+        raise ValueError(problem)
+    return value
+
+
+class Deployment(_Strict):
+    env: str = Field(description="deployment environment id, e.g. gymnax:Asterix-MinAtar")
+    horizon: int = Field(200, ge=1, description="general trajectory length H_D")
+    gamma: float = Field(0.99, ge=0.0, le=1.0, description="deployment discount")
+    query_states: int = Field(256, ge=1, description="s_D ~ mu_D used to form J_hat")
+
+    @field_validator("env")
+    @classmethod
+    def _env_ok(cls, value: str) -> str:
+        return _check_env_id(value)
+
+
+class Assessment(_Strict):
+    env: str = Field(SAME_ENV, description="'same' or a separate assessment environment id")
+    start_states: Union[str, InlineStates] = Field(
+        description="an .npz file of k stored states (relative to the suite) or inline lists"
+    )
+    horizon: int = Field(10, ge=1, description="assessment horizon H_A")
+    gamma: float = Field(1.0, ge=0.0, le=1.0, description="assessment discount gamma_A")
+    rollouts_per_state: int = Field(1, ge=1, description="M: returns averaged over M rollouts")
+
+    @field_validator("env")
+    @classmethod
+    def _env_ok(cls, value: str) -> str:
+        return value if value == SAME_ENV else _check_env_id(value)
+
+    @field_validator("start_states")
+    @classmethod
+    def _states_ok(cls, value: Union[str, InlineStates]) -> Union[str, InlineStates]:
+        if isinstance(value, str):
+            if not value.endswith(".npz"):
+                raise ValueError(f"'{value}' is not an .npz file")
+            return value
+        if not value:
+            raise ValueError("at least one start state is needed")
+        if len({len(row) for row in value}) != 1:
+            raise ValueError("inline start states must all have the same length")
+        return value
+
+
+class Gate(_Strict):
+    threshold: float = Field(description="value a candidate must reach")
+    rule: Literal["lower-bound", "point"] = Field(
+        "lower-bound",
+        description="lower-bound: PASS iff J_hat - bound >= threshold; point: PASS iff J_hat > threshold (Eq. 57)",
+    )
+    confidence: float = Field(0.95, gt=0.0, lt=1.0, description="confidence of the error bound")
+
+
+class Suite(_Strict):
+    """An assessment suite (DESIGN.md, 'Suite (YAML)')."""
+
+    name: str = Field(min_length=1)
+    deployment: Deployment
+    assessment: Assessment
+    gate: Gate
+
+    @property
+    def assessment_env(self) -> str:
+        return self.deployment.env if self.assessment.env == SAME_ENV else self.assessment.env
+
+
+@dataclass(frozen=True)
+class LoadedSuite:
+    """A validated suite with its start-state arrays read and its hashes computed."""
+
+    suite: Suite
+    path: Path
+    start_states: dict[str, np.ndarray] = field(repr=False)
+    sha256: str
+    protocol_sha256: str
+
+    @property
+    def num_start_states(self) -> int:
+        return int(next(iter(self.start_states.values())).shape[0])
+
+
+def _location(loc: tuple[Any, ...]) -> str:
+    return ".".join(str(part) for part in loc) or "(top level)"
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise SuiteError("no such suite file", file=str(path))
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else None
+        problem = getattr(exc, "problem", None) or "malformed YAML"
+        raise SuiteError(f"malformed YAML: {problem}", file=str(path), field=where) from exc
+    except UnicodeDecodeError as exc:
+        raise SuiteError("not a text file", file=str(path)) from exc
+    if not isinstance(data, dict):
+        raise SuiteError("a suite must be a YAML mapping", file=str(path))
+    return data
+
+
+def parse_suite(path: Path) -> Suite:
+    data = _read_yaml(path)
+    try:
+        return Suite.model_validate(data)
+    except ValidationError as exc:
+        problems = [(_location(err["loc"]), err["msg"]) for err in exc.errors()]
+        field_name, message = problems[0]
+        error = SuiteError(message, file=str(path), field=field_name)
+        error.problems = problems  # every field, for a one-line-per-field listing
+        raise error from None
+
+
+def _read_states_file(suite_path: Path, relative: str) -> tuple[dict[str, np.ndarray], bytes]:
+    states_path = (suite_path.parent / relative).resolve()
+    where = dict(file=str(suite_path), field="assessment.start_states")
+    if not states_path.is_file():
+        raise SuiteError(f"start-state file '{relative}' not found", **where)
+    raw = states_path.read_bytes()
+    try:
+        with np.load(states_path, allow_pickle=False) as npz:
+            arrays = {key: np.asarray(npz[key]) for key in npz.files}
+    except Exception as exc:  # numpy raises several types for a damaged archive
+        raise SuiteError(f"start-state file '{relative}' is not a readable .npz ({exc})", **where) from None
+    if not arrays:
+        raise SuiteError(f"start-state file '{relative}' holds no arrays", **where)
+    leading = {a.shape[0] if a.ndim else None for a in arrays.values()}
+    if len(leading) != 1 or None in leading:
+        raise SuiteError(
+            f"arrays in '{relative}' must share one leading axis of k states (found {sorted(map(str, leading))})",
+            **where,
+        )
+    return arrays, raw
+
+
+def _digest(parts: list[bytes]) -> str:
+    sha = hashlib.sha256()
+    for part in parts:
+        sha.update(len(part).to_bytes(8, "little"))
+        sha.update(part)
+    return sha.hexdigest()
+
+
+def _canonical(data: Any) -> bytes:
+    return json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
+
+
+def load_suite(path: str | Path) -> LoadedSuite:
+    """Read, validate and hash a suite. Raises `SuiteError` naming the file and field."""
+    path = Path(path)
+    suite = parse_suite(path)
+    start = suite.assessment.start_states
+    if isinstance(start, str):
+        arrays, file_bytes = _read_states_file(path, start)
+        files = [start.encode(), file_bytes]
+    else:
+        arrays, files = {"inline": np.asarray(start, dtype=np.float64)}, []
+    dumped = suite.model_dump(mode="json")
+    protocol = {key: dumped[key] for key in ("deployment", "assessment")}
+    return LoadedSuite(
+        suite=suite,
+        path=path,
+        start_states=arrays,
+        sha256=_digest([_canonical(dumped), *files]),
+        protocol_sha256=_digest([_canonical(protocol), *files]),
+    )
+
+
+def suite_json_schema() -> dict[str, Any]:
+    return Suite.model_json_schema()
