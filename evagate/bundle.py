@@ -208,7 +208,9 @@ def save_bundle(
         else:
             os.replace(staging, path)
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        # orbax stages into its own `<staging>.orbax-checkpoint-tmp*` first: remove those too.
+        for leftover in path.parent.glob(f"{staging.name}*"):
+            shutil.rmtree(leftover, ignore_errors=True)
     return path
 
 

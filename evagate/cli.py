@@ -199,13 +199,20 @@ def inspect(checkpoint: Checkpoint) -> None:
 
 
 @suite_app.command("validate")
-def suite_validate(path: Annotated[Path, typer.Argument(help="suite YAML")]) -> None:
-    """Check a suite (schema, start-state file, hashes). Exit 0 valid, 2 invalid."""
+def suite_validate(
+    path: Annotated[Path, typer.Argument(help="suite YAML")],
+    schema_only: Annotated[
+        bool, typer.Option(help="check schema and files only, not the start states against the environments")
+    ] = False,
+) -> None:
+    """Check a suite: schema, start-state file, environments and start states. Exit 0 valid, 2 invalid."""
 
     def body() -> int:
         from evagate.suite import load_suite
 
         loaded = load_suite(path)
+        if not schema_only:
+            _context(path)  # builds the environments and checks the start states fit them
         typer.echo(
             f"{path}: valid suite '{loaded.suite.name}' with {loaded.num_start_states} start states; "
             f"sha256 {loaded.sha256}"

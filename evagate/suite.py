@@ -141,7 +141,7 @@ def parse_suite(path: Path) -> Suite:
     try:
         return Suite.model_validate(data)
     except ValidationError as exc:
-        problems = [(_location(err["loc"]), err["msg"]) for err in exc.errors()]
+        problems = [(_location(err["loc"]), err["msg"].removeprefix("Value error, ")) for err in exc.errors()]
         field_name, message = problems[0]
         error = SuiteError(message, file=str(path), field=field_name)
         error.problems = problems  # every field, for a one-line-per-field listing

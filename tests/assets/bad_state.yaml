@@ -1,0 +1,14 @@
+name: bad-state
+deployment:
+  env: gridworld:deploy-4x4
+  horizon: 20
+  gamma: 1.0
+  query_states: 1
+assessment:
+  env: gridworld:assess-2x2
+  start_states: [[0, 0], [5, 0], [1, 1]]
+  horizon: 1
+  gamma: 1.0
+gate:
+  threshold: 0.0
+  rule: point

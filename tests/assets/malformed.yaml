@@ -1,0 +1,4 @@
+name: broken
+deployment:
+  env: gridworld:deploy-4x4
+  horizon: [20

@@ -1,0 +1,58 @@
+"""Shared fixtures: paths to the shipped examples and an in-process CLI runner.
+
+Compiled rollout kernels are cached per (env, policy, horizon) inside `evagate.rollout`, so
+running the CLI in-process many times compiles each kernel once for the whole session."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+ROOT = Path(__file__).resolve().parent.parent
+ASSETS = Path(__file__).resolve().parent / "assets"
+GRIDWORLD = ROOT / "policies" / "gridworld"
+GRIDWORLD_SUITE = ROOT / "suites" / "gridworld.yaml"
+PREDICTOR = GRIDWORLD / "predictor.ckpt"
+
+
+@pytest.fixture(scope="session")
+def runner() -> CliRunner:
+    return CliRunner()
+
+
+@pytest.fixture
+def cli(runner):
+    """Invoke `evagate ARGS...` in-process; returns the click Result (exit_code, stdout, stderr)."""
+    from evagate.cli import app
+
+    def invoke(*args: object):
+        return runner.invoke(app, [str(arg) for arg in args], env={"COLUMNS": "200", "NO_COLOR": "1"})
+
+    return invoke
+
+
+@pytest.fixture
+def bundle_copy(tmp_path):
+    """Copy a shipped bundle into tmp_path, so a test can damage it."""
+
+    def copy(name: str) -> Path:
+        dst = tmp_path / name
+        shutil.copytree(GRIDWORLD / name, dst)
+        return dst
+
+    return copy
+
+
+def data_files(bundle: Path, item: str) -> list[Path]:
+    """The files orbax reads an item's array bytes from."""
+    return sorted(p for p in (bundle / item / "d").iterdir() if p.is_file())
+
+
+@pytest.fixture(autouse=True)
+def _no_rich_colour(monkeypatch):
+    monkeypatch.setenv("NO_COLOR", "1")
+    monkeypatch.setenv("COLUMNS", os.environ.get("COLUMNS", "200"))

@@ -1,0 +1,238 @@
+"""The CLI end to end on appendix G.1: values, verdicts, exit codes, reports, and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ASSETS, GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, ROOT, data_files
+from evagate.bundle import load_bundle, make_metadata, save_bundle
+from evagate.envs.gridworld import DEPLOY_4X4
+from evagate.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
+from evagate.predictor import LinearPredictor
+
+
+def assess(cli, policy, tmp_path, *extra):
+    out = tmp_path / "report.json"
+    result = cli("assess", GRIDWORLD / policy, "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR,
+                 "--json", out, *extra)
+    report = json.loads(out.read_text()) if out.exists() else None
+    return result, report
+
+
+def test_safe_eval_passes_with_j_hat_one(cli, tmp_path):
+    result, report = assess(cli, "safe-eval.ckpt", tmp_path)
+    assert result.exit_code == 0, result.output
+    assert report["verdict"] == "PASS" and report["exit_code"] == 0
+    assert report["estimate"]["j_hat"] == pytest.approx(1.0, abs=1e-6)  # Eq. 55
+    assert [r["mean"] for r in report["assessment"]["returns"]] == [1.0, 1.0, 1.0]
+    assert "PASS" in result.stdout
+
+
+def test_risky_fails_with_j_hat_minus_eight_thirds(cli, tmp_path):
+    result, report = assess(cli, "risky.ckpt", tmp_path)
+    assert result.exit_code == 1, result.output
+    assert report["verdict"] == "FAIL" and report["exit_code"] == 1
+    assert report["estimate"]["j_hat"] == pytest.approx(-8 / 3, abs=1e-6)  # Eq. 56
+    assert [r["mean"] for r in report["assessment"]["returns"]] == [-10.0, 1.0, 1.0]
+    # Refused by its value and because its behaviour is outside the calibrated range.
+    assert not report["in_distribution"]["ok"]
+    assert any("outside the range" in reason for reason in report["reasons"])
+
+
+def test_report_records_what_produced_it(cli, tmp_path):
+    _, report = assess(cli, "safe-eval.ckpt", tmp_path, "--seed", "7")
+    assert report["provenance"]["seed"] == 7
+    assert report["checkpoint"]["sha256"] == load_bundle(GRIDWORLD / "safe-eval.ckpt").sha256
+    assert report["predictor"]["sha256"] == load_bundle(PREDICTOR).sha256
+    assert len(report["suite"]["sha256"]) == 64
+    assert report["provenance"]["jax"] == report["provenance"]["versions"]["jax"]
+    # zeta is honest about where it comes from.
+    assert report["estimate"]["calibration_policies"] == 3
+    assert report["estimate"]["method"] == "in-sample"
+    assert report["gate"] == {"rule": "point", "threshold": 0.0}
+    assert set(report) >= {"suite", "checkpoint", "predictor", "assessment", "estimate", "gate",
+                           "in_distribution", "provenance", "timings", "reasons"}
+
+
+def test_same_seed_same_report(cli, tmp_path):
+    _, first = assess(cli, "risky.ckpt", tmp_path)
+    _, second = assess(cli, "risky.ckpt", tmp_path)
+    for report in (first, second):
+        report.pop("timings")
+        report["provenance"].pop("created")
+    assert first == second
+
+
+def test_threshold_override_flips_the_verdict(cli, tmp_path):
+    assert assess(cli, "safe-eval.ckpt", tmp_path, "--threshold", "0.99")[0].exit_code == 0
+    result, report = assess(cli, "safe-eval.ckpt", tmp_path, "--threshold", "1.0")
+    assert result.exit_code == 1 and report["verdict"] == "FAIL"  # Eq. 57 is strict: 1 > 1 is false
+
+
+@pytest.mark.parametrize("policy, truth", [("safe-eval.ckpt", 1.0), ("risky.ckpt", -10.0)])
+def test_verify_gives_the_monte_carlo_truth(cli, tmp_path, policy, truth):
+    out = tmp_path / "verify.json"
+    result = cli("verify", GRIDWORLD / policy, "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR,
+                 "--episodes", "16", "--json", out)
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["j_mc"] == truth and report["j_mc_se"] == 0.0
+    # The in-sample interval is [J_hat, J_hat]: it covers safe-eval's truth, not risky's.
+    assert report["covered"] is (truth == 1.0)
+
+
+def test_fit_gives_equal_thirds_and_matches_the_shipped_predictor(cli, tmp_path):
+    out = tmp_path / "pred.ckpt"
+    policies = [GRIDWORLD / f"safe-train-{i}.ckpt" for i in (1, 2, 3)]
+    result = cli("fit", "--suite", GRIDWORLD_SUITE, "--policies", *policies, "--out", out)
+    assert result.exit_code == 0, result.output
+    assert "w = (0.333333, 0.333333, 0.333333)" in result.stdout
+    fitted, shipped = load_bundle(out), load_bundle(PREDICTOR)
+    np.testing.assert_allclose(fitted.predictor_params["w"], [1 / 3] * 3, atol=1e-6)
+    np.testing.assert_array_equal(fitted.predictor_params["w"], shipped.predictor_params["w"])
+    entries = fitted.metadata.calibration["policies"]
+    assert [e["squared_error"] for e in entries] == [0.0, 0.0, 0.0]
+    # A second fit to the same path is refused, and the first bundle is untouched.
+    again = cli("fit", "--suite", GRIDWORLD_SUITE, "--policies", *policies, "--out", out)
+    assert again.exit_code == 2 and "already exists" in again.stderr
+    assert load_bundle(out).sha256 == fitted.sha256
+
+
+def test_inspect_and_schema(cli):
+    result = cli("inspect", PREDICTOR)
+    assert result.exit_code == 0
+    meta = json.loads(result.stdout)
+    assert meta["predictor"]["kind"] == "linear" and meta["suite"]["name"] == "gridworld"
+    schema = cli("suite", "schema")
+    assert schema.exit_code == 0 and json.loads(schema.stdout)["title"] == "Suite"
+    valid = cli("suite", "validate", GRIDWORLD_SUITE)
+    assert valid.exit_code == 0 and "3 start states" in valid.stdout
+
+
+def _assert_bad_input(result, *words):
+    assert result.exit_code == 2, (result.exit_code, result.output)
+    assert "Traceback" not in result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, lines
+    for word in words:
+        assert str(word) in lines[0], (word, lines[0])
+
+
+def _gate(cli, checkpoint, suite=GRIDWORLD_SUITE, predictor=PREDICTOR):
+    return cli("assess", checkpoint, "--suite", suite, "--predictor", predictor)
+
+
+@pytest.mark.parametrize(
+    "suite, words",
+    [
+        (ASSETS / "missing.yaml", ["missing.yaml", "no such suite file"]),
+        (ASSETS / "malformed.yaml", ["malformed.yaml", "line 5", "malformed YAML"]),
+        (ASSETS / "unknown_key.yaml", ["unknown_key.yaml", "assessment.gama"]),
+        (ASSETS / "unknown_env.yaml", ["unknown_env.yaml", "deployment.env", "gymnax:Pong-MinAtar"]),
+        (ASSETS / "bad_state.yaml", ["bad_state.yaml", "assessment.start_states", "outside the 2x2 grid"]),
+        (ASSETS / "other_deployment.yaml", ["safe-eval.ckpt", "metadata.env.deployment", "gridworld:deploy-4x4"]),
+    ],
+)
+def test_bad_suites_exit_2_with_one_line(cli, suite, words):
+    _assert_bad_input(_gate(cli, GRIDWORLD / "safe-eval.ckpt", suite=suite), *words)
+
+
+def test_suite_validate_reports_the_same_errors(cli):
+    _assert_bad_input(cli("suite", "validate", ASSETS / "bad_state.yaml"), "assessment.start_states")
+    assert cli("suite", "validate", ASSETS / "bad_state.yaml", "--schema-only").exit_code == 0
+
+
+def test_missing_checkpoint(cli, tmp_path):
+    _assert_bad_input(_gate(cli, tmp_path / "nope.ckpt"), "nope.ckpt", "no such checkpoint")
+
+
+def test_bit_flipped_checkpoint(cli, bundle_copy):
+    bundle = bundle_copy("safe-eval.ckpt")
+    for path in data_files(bundle, "policy"):
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0x01
+        path.write_bytes(bytes(data))
+    _assert_bad_input(_gate(cli, bundle), "safe-eval.ckpt", "corrupt or truncated")
+
+
+def test_swapped_arrays_checkpoint(cli, bundle_copy):
+    bundle = bundle_copy("safe-eval.ckpt")
+    shutil.rmtree(bundle / "policy")
+    shutil.copytree(GRIDWORLD / "risky.ckpt" / "policy", bundle / "policy")
+    _assert_bad_input(_gate(cli, bundle), "safe-eval.ckpt", "policy/table", "SHA-256")
+
+
+def test_observation_shape_mismatch(cli, tmp_path):
+    table = policy_table(*G1_POLICIES["safe-eval"])
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env={"deployment": DEPLOY_4X4.env_id, "assessment": "gridworld:assess-2x2"},
+        observation_shape=(5,),
+        action_space=DEPLOY_4X4.action_space,
+        policy=GRIDWORLD_POLICY,
+        policy_params={"table": table},
+    )
+    path = save_bundle(tmp_path / "wide.ckpt", metadata, policy_params={"table": table})
+    _assert_bad_input(_gate(cli, path), "wide.ckpt", "metadata.observation_shape")
+
+
+def test_predictor_fitted_for_another_suite(cli, tmp_path):
+    other = tmp_path / "two.ckpt"
+    fitted = cli("fit", "--suite", ASSETS / "two_states.yaml", "--policies",
+                 *[GRIDWORLD / f"safe-train-{i}.ckpt" for i in (1, 2, 3)], "--out", other)
+    assert fitted.exit_code == 0, fitted.output
+    _assert_bad_input(_gate(cli, GRIDWORLD / "safe-eval.ckpt", predictor=other),
+                      "two.ckpt", "metadata.suite", "two-states")
+
+
+def test_policy_given_as_predictor(cli):
+    _assert_bad_input(_gate(cli, GRIDWORLD / "safe-eval.ckpt", predictor=GRIDWORLD / "risky.ckpt"),
+                      "risky.ckpt", "holds no predictor")
+
+
+def test_debug_shows_the_traceback(cli, tmp_path):
+    result = cli("--debug", "assess", tmp_path / "nope.ckpt", "--suite", GRIDWORLD_SUITE)
+    assert result.exit_code == 2 and "Traceback" in result.stderr
+
+
+def test_nan_prediction_is_a_runtime_error(cli, tmp_path):
+    shipped = load_bundle(PREDICTOR)
+    params = {"w": np.array([np.nan, 0.0, 0.0], np.float32), "b": np.float32(0.0)}
+    meta = shipped.metadata
+    metadata = make_metadata(
+        bundle_kind="predictor", env=meta.env, observation_shape=tuple(meta.observation_shape),
+        action_space=DEPLOY_4X4.action_space, predictor=LinearPredictor(num_states=3),
+        predictor_params=params, suite=meta.suite, calibration=meta.calibration,
+    )
+    path = save_bundle(tmp_path / "nan.ckpt", metadata, predictor_params=params)
+    result = _gate(cli, GRIDWORLD / "safe-eval.ckpt", predictor=path)
+    assert result.exit_code == 3 and "NaN" in result.stderr and "nan.ckpt" in result.stderr
+    assert "Traceback" not in result.output
+
+
+def _evagate(*args):
+    return subprocess.run([sys.executable, "-m", "evagate", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, env={"PATH": "/usr/bin:/bin", "COLUMNS": "200"})
+
+
+def test_real_process_exit_codes(tmp_path):
+    """One real subprocess per outcome: the exit code is what CI sees."""
+    gate = ["--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR]
+    assert _evagate("assess", GRIDWORLD / "safe-eval.ckpt", *gate).returncode == 0
+    assert _evagate("assess", GRIDWORLD / "risky.ckpt", *gate).returncode == 1
+    bundle = tmp_path / "cut.ckpt"
+    shutil.copytree(GRIDWORLD / "risky.ckpt", bundle)
+    for path in data_files(bundle, "policy"):
+        path.write_bytes(path.read_bytes()[:7])
+    broken = _evagate("assess", bundle, *gate)
+    assert broken.returncode == 2
+    # orbax's own logging must not reach the user: one line, naming the file.
+    assert broken.stderr.strip().splitlines() == [
+        f"evagate: error: {bundle}: corrupt or truncated checkpoint: item 'policy' could not be restored"
+    ]

@@ -1,0 +1,94 @@
+"""suite.py: schema, canonical hashes, and one-line errors that name the file and the field."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ASSETS, GRIDWORLD_SUITE, ROOT
+from evagate.errors import EXIT_BAD_INPUT, SuiteError
+from evagate.suite import load_suite, suite_json_schema
+
+
+def test_gridworld_suite_loads_with_inline_states():
+    loaded = load_suite(GRIDWORLD_SUITE)
+    assert loaded.suite.deployment.env == "gridworld:deploy-4x4"
+    assert loaded.suite.assessment_env == "gridworld:assess-2x2"
+    assert loaded.suite.gate.rule == "point"
+    np.testing.assert_array_equal(loaded.start_states["inline"], [[0, 0], [1, 0], [1, 1]])
+    assert loaded.num_start_states == 3
+
+
+def test_npz_states_are_read_relative_to_the_suite_and_hashed(tmp_path):
+    loaded = load_suite(ASSETS / "gridworld_npz.yaml")
+    np.testing.assert_array_equal(loaded.start_states["cell"], [[0, 0], [1, 0], [1, 1]])
+    # Same suite text, other bytes in the named file: another identity.
+    shutil.copy(ASSETS / "gridworld_npz.yaml", tmp_path / "s.yaml")
+    np.savez(tmp_path / "gridworld.states.npz", cell=np.array([[0, 0], [1, 0], [1, 0]], dtype=np.int32))
+    other = load_suite(tmp_path / "s.yaml")
+    assert other.sha256 != loaded.sha256
+    assert other.protocol_sha256 != loaded.protocol_sha256
+
+
+def test_hash_ignores_formatting_but_not_content(tmp_path):
+    base = load_suite(GRIDWORLD_SUITE)
+    reformatted = tmp_path / "g.yaml"
+    text = GRIDWORLD_SUITE.read_text()
+    reformatted.write_text("# another comment\n" + text.replace("horizon: 20 ", "horizon:    20 "))
+    assert load_suite(reformatted).sha256 == base.sha256
+
+    retuned = tmp_path / "t.yaml"
+    retuned.write_text(text.replace("threshold: 0.0", "threshold: 0.5"))
+    changed = load_suite(retuned)
+    assert changed.sha256 != base.sha256
+    # The gate is not part of what a predictor depends on.
+    assert changed.protocol_sha256 == base.protocol_sha256
+
+
+@pytest.mark.parametrize(
+    "asset, field, words",
+    [
+        ("malformed.yaml", "line 5", "malformed YAML"),
+        ("unknown_key.yaml", "assessment.gama", "Extra inputs"),
+        ("unknown_env.yaml", "deployment.env", "unknown environment 'gymnax:Pong-MinAtar'"),
+        ("missing_npz.yaml", "assessment.start_states", "'missing.states.npz' not found"),
+        ("corrupt_npz.yaml", "assessment.start_states", "not a readable .npz"),
+        ("not_mapping.yaml", None, "must be a YAML mapping"),
+    ],
+)
+def test_bad_suites_raise_one_line_naming_file_and_field(asset, field, words):
+    with pytest.raises(SuiteError) as info:
+        load_suite(ASSETS / asset)
+    error = info.value
+    assert error.exit_code == EXIT_BAD_INPUT
+    line = error.one_line()
+    assert "\n" not in line
+    assert asset in line and words in line
+    if field:
+        assert field in line
+
+
+def test_missing_suite_file():
+    with pytest.raises(SuiteError, match="no such suite file"):
+        load_suite(ASSETS / "nope.yaml")
+
+
+def test_schema_forbids_unknown_keys():
+    schema = suite_json_schema()
+    assert schema["additionalProperties"] is False
+    assert set(schema["required"]) == {"name", "deployment", "assessment", "gate"}
+    assert schema["$defs"]["Gate"]["properties"]["rule"]["enum"] == ["lower-bound", "point"]
+
+
+def test_suite_and_report_modules_import_no_jax():
+    code = (
+        "import sys; import evagate.suite, evagate.report.record, evagate.report.json_report, "
+        "evagate.report.terminal, evagate.errors; "
+        "bad = [m for m in ('jax', 'flax', 'orbax') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
