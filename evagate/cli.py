@@ -76,19 +76,17 @@ def _main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")
 
 
 def _context(suite_path: Path, threshold: float | None = None):
+    """Load a suite and build its environments; `threshold` overrides the gate's (the suite's
+    hashes stay those of the file, and the report shows the threshold that was applied)."""
+    import dataclasses
+
     from evagate.measure import SuiteContext
     from evagate.suite import load_suite
 
     loaded = load_suite(suite_path)
     if threshold is not None:
         gate = loaded.suite.gate.model_copy(update={"threshold": threshold})
-        loaded = type(loaded)(
-            suite=loaded.suite.model_copy(update={"gate": gate}),
-            path=loaded.path,
-            start_states=loaded.start_states,
-            sha256=loaded.sha256,
-            protocol_sha256=loaded.protocol_sha256,
-        )
+        loaded = dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": gate}))
     return SuiteContext.build(loaded)
 
 
@@ -212,7 +210,9 @@ def suite_validate(
 
         loaded = load_suite(path)
         if not schema_only:
-            _context(path)  # builds the environments and checks the start states fit them
+            from evagate.measure import SuiteContext
+
+            SuiteContext.build(loaded)  # builds the environments and checks the start states fit them
         typer.echo(
             f"{path}: valid suite '{loaded.suite.name}' with {loaded.num_start_states} start states; "
             f"sha256 {loaded.sha256}"

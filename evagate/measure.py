@@ -14,9 +14,9 @@ import jax
 import numpy as np
 
 from evagate.bundle import Bundle
-from evagate.envs.base import EnvAdapter
-from evagate.envs.registry import suite_envs, suite_start_states
-from evagate.errors import CheckpointError, RuntimeFailure
+from evagate.envs.base import EnvAdapter, StoredStateError
+from evagate.envs.registry import make_env
+from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
 from evagate.rollout import assessment_fn, deployment_fn
 from evagate.suite import LoadedSuite
 
@@ -30,8 +30,24 @@ class SuiteContext:
 
     @classmethod
     def build(cls, loaded: LoadedSuite) -> "SuiteContext":
-        deployment, assessment = suite_envs(loaded)
-        return cls(loaded, deployment, assessment, suite_start_states(loaded, assessment))
+        """Build the suite's adapters and start states, checking that they fit together."""
+        deployment = _suite_env(loaded, loaded.suite.deployment.env, "deployment.env")
+        assessment = _suite_env(loaded, loaded.suite.assessment_env, "assessment.env")
+        where = dict(file=str(loaded.path), field="assessment.env")
+        # A policy for M_D must run in M_A (section 3): same observation and action spaces.
+        if assessment.observation_shape != deployment.observation_shape:
+            raise EnvironmentSpecError(
+                f"observation shape {list(assessment.observation_shape)} differs from the deployment "
+                f"environment's {list(deployment.observation_shape)}",
+                **where,
+            )
+        if assessment.action_space != deployment.action_space:
+            raise EnvironmentSpecError("action space differs from the deployment environment's", **where)
+        try:
+            start_states = assessment.stored_states(loaded.start_states)
+        except StoredStateError as exc:
+            raise EnvironmentSpecError(str(exc), file=str(loaded.path), field="assessment.start_states") from None
+        return cls(loaded, deployment, assessment, start_states)
 
     @property
     def k(self) -> int:
@@ -68,6 +84,13 @@ class DeploymentSample:
     def standard_error(self) -> float:
         n = len(self.returns)
         return float(self.returns.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+
+
+def _suite_env(loaded: LoadedSuite, env_id: str, field: str) -> EnvAdapter:
+    try:
+        return make_env(env_id)
+    except EnvironmentSpecError as exc:
+        raise EnvironmentSpecError(exc.message, file=str(loaded.path), field=field) from None
 
 
 def check_policy_fits(bundle: Bundle, ctx: SuiteContext) -> None:
