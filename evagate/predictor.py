@@ -5,6 +5,9 @@ and is rebuilt from `kind` + `config` (bundle metadata) alone.
 
 - `linear` (Eq. 51): J_hat = b + sum_i w_i g(h_A^i). It ignores the query state, so it predicts a
   policy's value; `fit_linear` gives the minimum-norm least-squares weights (Eq. 53).
+- `transformer` (appendix B, Fig. 1): tokens for the k assessment start-states, their returns and
+  the query state, with positional embeddings, through pre-norm self-attention blocks; the query
+  token's output is the value.
 """
 
 from __future__ import annotations
@@ -12,8 +15,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 class Predictor(Protocol):
@@ -64,7 +69,85 @@ def fit_linear(assess_returns: jax.Array, values: jax.Array, intercept: bool = F
     return {"b": jnp.zeros((), dtype=solution.dtype), "w": solution}
 
 
-PREDICTOR_KINDS = {"linear": LinearPredictor}
+class PredictabilityTransformer(nn.Module):
+    """Appendix B: `([B, k, obs], [B, k], [B, obs]) -> [B]`.
+
+    `pair_return_positions`: the appendix's code adds the *last* positional embedding to every
+    return token (the query's), so the network cannot tell which return belongs to which start
+    state. By default each return gets its state's embedding instead; False reproduces the
+    appendix literally."""
+
+    num_heads: int
+    hidden_dim: int
+    num_layers: int
+    pair_return_positions: bool = True
+
+    @nn.compact
+    def __call__(self, assess_states: jax.Array, assess_returns: jax.Array, query_state: jax.Array) -> jax.Array:
+        batch, k, _ = assess_states.shape
+        assert assess_returns.shape == (batch, k), assess_returns.shape
+        assert query_state.shape == (batch, assess_states.shape[2]), query_state.shape
+        h = self.hidden_dim
+        state_tokens = nn.Dense(h)(assess_states)  # [B, k, h]
+        return_tokens = nn.Dense(h)(assess_returns[..., None])  # [B, k, h]
+        query_token = nn.Dense(h)(query_state[:, None, :])  # [B, 1, h]
+        positions = nn.Embed(num_embeddings=k + 1, features=h)(jnp.arange(k + 1))  # [k + 1, h]
+        state_tokens = state_tokens + positions[:-1]
+        return_tokens = return_tokens + (positions[:-1] if self.pair_return_positions else positions[-1])
+        query_token = query_token + positions[-1]
+        x = jnp.concatenate([state_tokens, return_tokens, query_token], axis=1)  # [B, 2k + 1, h]
+        for _ in range(self.num_layers):
+            y = nn.MultiHeadAttention(num_heads=self.num_heads, qkv_features=h)(nn.LayerNorm()(x))
+            x = x + y
+            y = nn.Dense(h)(nn.relu(nn.Dense(h)(nn.LayerNorm()(x))))
+            x = x + y
+        return jnp.squeeze(nn.Dense(1)(x[:, -1, :]), -1)  # the query token -> [B]
+
+
+@dataclass(frozen=True)
+class TransformerPredictor:
+    """psi(s_D; Xi_A) of section 3.2 with the sizes of appendix D (4 layers, 4 heads, hidden 16)."""
+
+    num_states: int
+    observation_shape: tuple[int, ...]
+    num_heads: int = 4
+    hidden_dim: int = 16
+    num_layers: int = 4
+    pair_return_positions: bool = True
+    kind: str = "transformer"
+
+    def __post_init__(self):
+        object.__setattr__(self, "observation_shape", tuple(self.observation_shape))  # JSON gives lists
+
+    @property
+    def network(self) -> PredictabilityTransformer:
+        return PredictabilityTransformer(self.num_heads, self.hidden_dim, self.num_layers, self.pair_return_positions)
+
+    def config(self) -> dict[str, Any]:
+        config = asdict(self)
+        config.pop("kind")
+        config["observation_shape"] = list(self.observation_shape)
+        return config
+
+    def init(self, key: jax.Array) -> dict[str, Any]:
+        obs = int(np.prod(self.observation_shape))
+        return self.network.init(key, jnp.zeros((1, self.num_states, obs)), jnp.zeros((1, self.num_states)),
+                                 jnp.zeros((1, obs)))
+
+    def batch_values(self, params, assess_obs, assess_returns, query_obs) -> jax.Array:
+        """`[B, k, *obs]`, `[B, k]`, `[B, *obs]` -> `[B]`: the batched form training regresses (Eq. 44)."""
+        batch = query_obs.shape[0]
+        flat = lambda x, lead: x.reshape((*lead, -1)).astype(jnp.float32)
+        return self.network.apply(
+            params, flat(assess_obs, (batch, self.num_states)), assess_returns, flat(query_obs, (batch,))
+        )
+
+    def value(self, params, assess_obs, assess_returns, query_obs) -> jax.Array:
+        """`[k, *obs]`, `[k]`, `[*obs]` -> scalar."""
+        return self.batch_values(params, assess_obs[None], assess_returns[None], query_obs[None])[0]
+
+
+PREDICTOR_KINDS = {"linear": LinearPredictor, "transformer": TransformerPredictor}
 
 
 def predictor_from_config(kind: str, config: dict[str, Any]) -> Predictor:

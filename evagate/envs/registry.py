@@ -16,5 +16,9 @@ def make_env(env_id: str) -> EnvAdapter:
         from evagate.envs.gridworld import GRIDWORLDS
 
         return GRIDWORLDS[env_id]
+    if family == "gymnax":
+        from evagate.envs.gymnax_env import GymnaxEnv
+
+        return GymnaxEnv(env_id)
     raise EnvironmentSpecError(f"the {family} adapter is not available in this version of evagate", field=env_id)
 

@@ -1,0 +1,88 @@
+"""gymnax MinAtar adapter (`gymnax:<Game>-MinAtar`).
+
+gymnax 1.0's `env.step` returns six values and resets automatically; this adapter calls
+`step_env` instead, so a fixed-horizon rollout never crosses into a new episode (the rollout masks
+rewards after the first done). Stored start states are a flax state dict of the game's `EnvState`
+with a leading axis of k states, written to `.npz` key by key (`flax.serialization.to_state_dict`);
+they round-trip bit-exactly, and `time` is set to 0 at an assessment start so the time limit
+counts from there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from evagate.envs.base import ActionSpace, EnvStep, StoredStateError
+
+
+@dataclass(frozen=True)
+class GymnaxEnv:
+    env_id: str
+
+    @cached_property
+    def _made(self):
+        import gymnax
+
+        return gymnax.make(self.env_id.partition(":")[2])
+
+    @property
+    def _env(self):
+        return self._made[0]
+
+    @cached_property
+    def observation_shape(self) -> tuple[int, ...]:
+        return tuple(self._env.observation_space(self.default_params()).shape)
+
+    @cached_property
+    def action_space(self) -> ActionSpace:
+        return ActionSpace(kind="discrete", n=int(self._env.num_actions))
+
+    def default_params(self) -> Any:
+        return self._made[1]
+
+    def reset(self, key: jax.Array, params: Any) -> tuple[jax.Array, Any]:
+        return self._env.reset_env(key, params)
+
+    def reset_to(self, stored_state: Any, params: Any) -> tuple[jax.Array, Any]:
+        state = stored_state.replace(time=jnp.zeros_like(stored_state.time))
+        return self._env.get_obs(state, params), state
+
+    def step(self, key: jax.Array, state: Any, action: jax.Array, params: Any) -> EnvStep:
+        obs, new_state, reward, terminated, _ = self._env.step_env(key, state, action, params)
+        truncated = self._env.is_truncated(new_state, params)
+        return EnvStep(obs, new_state, reward.astype(jnp.float32), terminated, truncated)
+
+    @cached_property
+    def _template_state(self) -> Any:
+        """An `EnvState` of `ShapeDtypeStruct`s: the shapes and dtypes a jitted reset gives."""
+        return jax.eval_shape(self._env.reset_env, jax.random.PRNGKey(0), self.default_params())[1]
+
+    def stored_states(self, arrays: dict[str, np.ndarray]) -> Any:
+        template = serialization.to_state_dict(self._template_state)
+        missing, extra = sorted(set(template) - set(arrays)), sorted(set(arrays) - set(template))
+        if missing or extra:
+            raise StoredStateError(
+                f"stored states do not fit {self.env_id}: missing fields {missing}, unknown fields {extra}"
+            )
+        k = next(iter(arrays.values())).shape[0]
+        fields = {}
+        for name, spec in template.items():
+            value = np.asarray(arrays[name])
+            if value.shape != (k, *spec.shape):
+                raise StoredStateError(
+                    f"field '{name}' has shape {list(value.shape)}, {self.env_id} needs {[k, *spec.shape]}"
+                )
+            fields[name] = jnp.asarray(value, dtype=spec.dtype)
+        return serialization.from_state_dict(self._template_state, fields)
+
+
+def states_to_arrays(states: Any) -> dict[str, np.ndarray]:
+    """A batched `EnvState` `[k, ...]` as the `.npz` arrays `stored_states` reads back."""
+    return {name: np.asarray(value) for name, value in serialization.to_state_dict(states).items()}
