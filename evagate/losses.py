@@ -1,0 +1,100 @@
+"""Small pure losses on one unbatched trajectory or sample (rlax's habit); callers vmap them.
+
+- `gae_advantages`: generalised advantage estimation, PureJaxRL's backward scan.
+- `a2c_loss`: policy gradient + value regression - entropy bonus (PureJaxRL's coefficients).
+- `predictor_loss`: Eq. 44, regression of deployment Monte Carlo returns.
+- `predictability_penalty`: a surrogate whose gradient is Eq. 7's penalty term,
+  2 beta (g(h_D) - psi(s_D; Xi_A)) (grad g(h_D) - sum_i dpsi/dg(h_A^i) grad g(h_A^i)).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+sg = jax.lax.stop_gradient
+
+
+def gae_advantages(
+    rewards: jax.Array, values: jax.Array, dones: jax.Array, last_value: jax.Array, gamma: float, lam: float
+) -> tuple[jax.Array, jax.Array]:
+    """rewards, values, dones `[T]`, last_value `[]` -> (advantages `[T]`, value targets `[T]`).
+
+    `dones[t]` marks that the episode ended at step t, so nothing bootstraps across it."""
+    assert rewards.shape == values.shape == dones.shape and rewards.ndim == 1, (rewards.shape, values.shape)
+    next_values = jnp.concatenate([values[1:], last_value[None]])
+
+    def backward(gae, inputs):
+        reward, value, next_value, done = inputs
+        not_done = 1.0 - done.astype(jnp.float32)
+        delta = reward + gamma * next_value * not_done - value
+        gae = delta + gamma * lam * not_done * gae
+        return gae, gae
+
+    _, advantages = jax.lax.scan(
+        backward, jnp.zeros_like(last_value), (rewards, values, next_values, dones), reverse=True
+    )
+    return advantages, advantages + values
+
+
+def a2c_loss(
+    logits: jax.Array,
+    actions: jax.Array,
+    values: jax.Array,
+    advantages: jax.Array,
+    targets: jax.Array,
+    vf_coef: float = 0.5,
+    ent_coef: float = 0.01,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """logits `[T, A]`, actions, values, advantages, targets `[T]` -> (loss `[]`, parts)."""
+    assert logits.ndim == 2 and actions.shape == values.shape == advantages.shape == targets.shape == logits.shape[:1]
+    log_probs = jax.nn.log_softmax(logits)
+    chosen = jnp.take_along_axis(log_probs, actions[:, None], axis=1)[:, 0]
+    policy_loss = -jnp.mean(chosen * sg(advantages))
+    value_loss = 0.5 * jnp.mean((values - sg(targets)) ** 2)
+    entropy = -jnp.mean(jnp.sum(jnp.exp(log_probs) * log_probs, axis=1))
+    loss = policy_loss + vf_coef * value_loss - ent_coef * entropy
+    return loss, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy}
+
+
+def predictor_loss(predicted: jax.Array, deployment_returns: jax.Array) -> jax.Array:
+    """Eq. 44: predicted psi(s_D; Xi_A) `[B]`, Monte Carlo targets g(h_D) `[B]` -> mean squared error `[]`."""
+    assert predicted.shape == deployment_returns.shape and predicted.ndim == 1
+    return jnp.mean((deployment_returns - predicted) ** 2)
+
+
+def reward_to_go(rewards: jax.Array, alive: jax.Array, gamma: float) -> jax.Array:
+    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' of one masked trajectory: rewards, alive `[T]` -> `[T]`."""
+    assert rewards.shape == alive.shape and rewards.ndim == 1
+
+    def backward(carry, inputs):
+        reward, live = inputs
+        carry = live * (reward + gamma * carry)
+        return carry, carry
+
+    return jax.lax.scan(backward, jnp.zeros((), rewards.dtype), (rewards, alive), reverse=True)[1]
+
+
+def score_surrogate(log_probs: jax.Array, rewards: jax.Array, alive: jax.Array, gamma: float) -> jax.Array:
+    """REINFORCE surrogate of one trajectory: its gradient estimates grad g(h).
+
+    log_probs (of the actions taken, differentiable), rewards, alive `[T]` -> `[]`. Discounting of
+    the score terms follows the trajectory's gamma (gamma_A = 1 for assessment rollouts)."""
+    assert log_probs.shape == rewards.shape == alive.shape and log_probs.ndim == 1
+    discounts = gamma ** jnp.arange(log_probs.shape[0], dtype=jnp.float32)
+    return jnp.sum(alive * discounts * log_probs * sg(reward_to_go(rewards, alive, gamma)))
+
+
+def predictability_penalty(
+    error: jax.Array, deployment_score: jax.Array, assessment_scores: jax.Array, dpsi_dg: jax.Array, beta: float
+) -> jax.Array:
+    """A surrogate loss whose gradient is Eq. 7's penalty gradient for one query state s_D.
+
+    error: g(h_D) - psi(s_D; Xi_A) `[]`; deployment_score: `score_surrogate` of a deployment
+    rollout from s_D `[]`; assessment_scores: `score_surrogate` of each assessment rollout `[k]`;
+    dpsi_dg: dpsi/dg(h_A^i) `[k]` (jax.grad of the predictor with respect to its return inputs).
+    The error and the chain-rule weights are constants here (stop_gradient). The caller draws the
+    error and the scores from independent rollouts, so their product is not biased by their
+    correlation. -> `[]`, to be added to the loss that is minimised."""
+    assert error.shape == deployment_score.shape == () and assessment_scores.shape == dpsi_dg.shape
+    return 2.0 * beta * sg(error) * (deployment_score - jnp.sum(sg(dpsi_dg) * assessment_scores))
