@@ -164,10 +164,9 @@ def fit(
         from evagate.bundle import load_bundle, save_bundle
         from evagate.fit import fit_linear_predictor
 
-        extra = [arg for arg in ctx.args]
-        if any(arg.startswith("-") for arg in extra):
-            raise InputError(f"unknown option {next(a for a in extra if a.startswith('-'))}")
-        paths = list(policies) + [Path(arg) for arg in extra]
+        # click gives an option one value; the rest of `--policies P1 P2 ...` arrives as extra
+        # arguments (unknown options are still rejected by click, exit 2).
+        paths = list(policies) + [Path(arg) for arg in ctx.args]
         context = _context(suite)
         if out.exists() and not overwrite:
             raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
