@@ -25,7 +25,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-suite_app = typer.Typer(help="Check suites and print their schema.", no_args_is_help=True)
+suite_app = typer.Typer(help="Check suites, print their schema, sample start states.", no_args_is_help=True)
 app.add_typer(suite_app, name="suite")
 
 _state = {"debug": False}
@@ -216,6 +216,58 @@ def suite_validate(
             f"{path}: valid suite '{loaded.suite.name}' with {loaded.num_start_states} start states; "
             f"sha256 {loaded.sha256}"
         )
+        return 0
+
+    _run(body)
+
+
+@suite_app.command("sample")
+def suite_sample(
+    env: Annotated[str, typer.Option("--env", help="environment id to sample states in")],
+    base: Annotated[Path, typer.Option("--from", help="bundle of the base policy that is rolled out")],
+    k: Annotated[int, typer.Option("--k", min=1, help="number of start states")] = 5,
+    out: Annotated[Path, typer.Option("--out", help=".npz file to write (name it NAME.states.npz)")] = Path(
+        "states.npz"
+    ),
+    episodes: Annotated[int, typer.Option(min=1, help="rollouts of the base policy")] = 16,
+    steps: Annotated[int, typer.Option(min=1, help="steps per rollout")] = 100,
+    overwrite: Annotated[bool, typer.Option(help="replace OUT if it exists")] = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Draw assessment start-states from a base policy's rollouts (section 4) into an .npz."""
+
+    def body() -> int:
+        import io
+
+        import jax
+        import numpy as np
+
+        from evagate.bundle import load_bundle
+        from evagate.envs.registry import make_env
+        from evagate.errors import CheckpointError
+        from evagate.report.json_report import write_bytes_atomic
+        from evagate.sample import sample_start_states
+
+        if out.exists() and not overwrite:
+            raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
+        adapter = make_env(env)
+        bundle = load_bundle(base)
+        if bundle.policy is None:
+            raise CheckpointError("holds no policy", file=str(base), field="metadata.bundle_kind")
+        if tuple(bundle.metadata.observation_shape) != adapter.observation_shape:
+            raise CheckpointError(
+                f"observation shape {bundle.metadata.observation_shape} differs from {env}'s "
+                f"{list(adapter.observation_shape)}",
+                file=str(base),
+                field="metadata.observation_shape",
+            )
+        states = sample_start_states(
+            adapter, bundle.policy, bundle.policy_params, jax.random.PRNGKey(seed), k, episodes, steps
+        )
+        buffer = io.BytesIO()
+        np.savez(buffer, **adapter.state_arrays(states))
+        write_bytes_atomic(out, buffer.getvalue())
+        typer.echo(f"wrote {k} start states of {env} to {out}")
         return 0
 
     _run(body)

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from evagate.envs.base import StoredStateError
-from evagate.envs.gymnax_env import states_to_arrays
 from evagate.envs.registry import make_env
 from evagate.policy import CategoricalMLPPolicy
 from evagate.rollout import assessment_fn
@@ -49,7 +48,7 @@ def _states_after(env, steps: int, k: int):
 def test_stored_states_round_trip_bit_exactly_through_npz(tmp_path):
     env = make_env("gymnax:Breakout-MinAtar")
     states = _states_after(env, 15, 4)
-    np.savez(tmp_path / "s.npz", **states_to_arrays(states))
+    np.savez(tmp_path / "s.npz", **env.state_arrays(states))
     with np.load(tmp_path / "s.npz", allow_pickle=False) as npz:
         back = env.stored_states({name: npz[name] for name in npz.files})
     same = jax.tree_util.tree_map(lambda a, b: bool(jnp.array_equal(a, b)) and a.dtype == b.dtype, states, back)
@@ -65,7 +64,7 @@ def test_stored_states_round_trip_bit_exactly_through_npz(tmp_path):
 def test_restarts_from_a_stored_state_reproduce_the_trajectory():
     """Same stored state, same key: the same assessment returns, twice, for each state."""
     env = make_env("gymnax:Asterix-MinAtar")
-    states = env.stored_states(states_to_arrays(_states_after(env, 10, 3)))
+    states = env.stored_states(env.state_arrays(_states_after(env, 10, 3)))
     policy = CategoricalMLPPolicy(observation_shape=env.observation_shape, num_actions=env.action_space.n)
     params = policy.init(jax.random.PRNGKey(0))
     assess = assessment_fn(env, policy, 10, 1.0, 2)
@@ -77,7 +76,7 @@ def test_restarts_from_a_stored_state_reproduce_the_trajectory():
 
 def test_stored_states_that_do_not_fit_are_refused():
     env = make_env("gymnax:Breakout-MinAtar")
-    arrays = states_to_arrays(_states_after(env, 1, 2))
+    arrays = env.state_arrays(_states_after(env, 1, 2))
     with pytest.raises(StoredStateError, match="missing fields \\['ball_x'\\]"):
         env.stored_states({key: value for key, value in arrays.items() if key != "ball_x"})
     wrong = dict(arrays, brick_map=np.zeros((2, 5, 5), np.float32))

@@ -67,3 +67,6 @@ class EnvAdapter(Protocol):
         """Turn a suite's start-state arrays (leading axis k) into a batched state pytree.
 
         Raises `StoredStateError` when the arrays do not fit this environment."""
+
+    def state_arrays(self, states: Any) -> dict[str, np.ndarray]:
+        """The inverse of `stored_states`: a batched state pytree `[k, ...]` as `.npz` arrays."""

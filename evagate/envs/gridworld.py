@@ -106,6 +106,9 @@ class Gridworld:
                 )
         return jnp.asarray(cells, dtype=jnp.int32)
 
+    def state_arrays(self, states: GridState) -> dict[str, np.ndarray]:
+        return {"cell": np.asarray(states.cell, dtype=np.int32)}
+
 
 DEPLOY_4X4 = Gridworld(
     env_id="gridworld:deploy-4x4",

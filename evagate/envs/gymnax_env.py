@@ -82,7 +82,5 @@ class GymnaxEnv:
             fields[name] = jnp.asarray(value, dtype=spec.dtype)
         return serialization.from_state_dict(self._template_state, fields)
 
-
-def states_to_arrays(states: Any) -> dict[str, np.ndarray]:
-    """A batched `EnvState` `[k, ...]` as the `.npz` arrays `stored_states` reads back."""
-    return {name: np.asarray(value) for name, value in serialization.to_state_dict(states).items()}
+    def state_arrays(self, states: Any) -> dict[str, np.ndarray]:
+        return {name: np.asarray(value) for name, value in serialization.to_state_dict(states).items()}

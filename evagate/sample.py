@@ -1,0 +1,47 @@
+"""Assessment start-states drawn from a base policy's rollouts, as the paper does (section 4:
+"sampling 5 states from rollouts of a base RL policy")."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from evagate.envs.base import EnvAdapter
+from evagate.errors import InputError
+from evagate.policy import Policy
+
+
+def sample_start_states(
+    env: EnvAdapter, policy: Policy, policy_params: Any, key: jax.Array, k: int, episodes: int, steps: int
+) -> Any:
+    """k visits drawn without replacement, uniformly among the live steps of `episodes` rollouts
+    of `steps` steps from mu (two episodes can visit the same state, so with a deterministic
+    policy and env, use one). -> a batched state pytree `[k, ...]`."""
+    params = env.default_params()
+    reset_key, rollout_key, choice_key = jax.random.split(key, 3)
+
+    def rollout(policy_params, reset_k, roll_k):
+        obs, state = env.reset(reset_k, params)
+
+        def step(carry, step_key):
+            obs, state, alive = carry
+            act_key, env_key = jax.random.split(step_key)
+            out = env.step(env_key, state, policy.action(policy_params, obs, act_key), params)
+            done = jnp.logical_or(out.terminated, out.truncated)
+            return (out.obs, out.state, alive & ~done), (state, alive)
+
+        return jax.lax.scan(step, (obs, state, jnp.bool_(True)), jax.random.split(roll_k, steps))[1]
+
+    # The parameters are an argument, not a closure: restored arrays are numpy, and a traced
+    # index into a numpy array fails.
+    visited, alive = jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0)))(
+        policy_params, jax.random.split(reset_key, episodes), jax.random.split(rollout_key, episodes)
+    )  # [episodes, steps, ...], [episodes, steps]
+    alive = alive.reshape(-1)
+    live = int(alive.sum())
+    if live < k:
+        raise InputError(f"only {live} live states were visited; ask for fewer than k = {k} or more --steps")
+    index = jax.random.choice(choice_key, alive.shape[0], (k,), replace=False, p=alive / alive.sum())
+    return jax.tree_util.tree_map(lambda leaf: leaf.reshape((-1, *leaf.shape[2:]))[index], visited)
