@@ -3,8 +3,8 @@
 - `gae_advantages`: generalised advantage estimation, PureJaxRL's backward scan.
 - `a2c_loss`: policy gradient + value regression - entropy bonus (PureJaxRL's coefficients).
 - `predictor_loss`: Eq. 44, regression of deployment Monte Carlo returns.
-- `predictability_penalty`: a surrogate whose gradient is Eq. 7's penalty term,
-  2 beta (g(h_D) - psi(s_D; Xi_A)) (grad g(h_D) - sum_i dpsi/dg(h_A^i) grad g(h_A^i)).
+- `deployment_penalty_score` + `predictability_penalty`: a surrogate whose gradient is Eq. 7's
+  penalty term, 2 beta (g(h_D) - psi(s_D; Xi_A)) (grad g(h_D) - sum_i dpsi/dg(h_A^i) grad g(h_A^i)).
 """
 
 from __future__ import annotations
@@ -85,16 +85,30 @@ def score_surrogate(log_probs: jax.Array, rewards: jax.Array, alive: jax.Array, 
     return jnp.sum(alive * discounts * log_probs * sg(reward_to_go(rewards, alive, gamma)))
 
 
-def predictability_penalty(
-    error: jax.Array, deployment_score: jax.Array, assessment_scores: jax.Array, dpsi_dg: jax.Array, beta: float
+def deployment_penalty_score(
+    log_probs: jax.Array, advantages: jax.Array, errors: jax.Array, discounts: jax.Array, mask: jax.Array
 ) -> jax.Array:
-    """A surrogate loss whose gradient is Eq. 7's penalty gradient for one query state s_D.
+    """The deployment half of Eq. 7's penalty gradient, over one batch of timesteps.
 
-    error: g(h_D) - psi(s_D; Xi_A) `[]`; deployment_score: `score_surrogate` of a deployment
-    rollout from s_D `[]`; assessment_scores: `score_surrogate` of each assessment rollout `[k]`;
-    dpsi_dg: dpsi/dg(h_A^i) `[k]` (jax.grad of the predictor with respect to its return inputs).
-    The error and the chain-rule weights are constants here (stop_gradient). The caller draws the
-    error and the scores from independent rollouts, so their product is not biased by their
-    correlation. -> `[]`, to be added to the loss that is minimised."""
-    assert error.shape == deployment_score.shape == () and assessment_scores.shape == dpsi_dg.shape
-    return 2.0 * beta * sg(error) * (deployment_score - jnp.sum(sg(dpsi_dg) * assessment_scores))
+    log_probs (differentiable), advantages, errors e(s_D) = V(s_D) - psi(s_D; Xi_A) of each step's
+    episode start s_D, discounts gamma^(t - t_start), mask (steps whose error is known) `[T]` -> `[]`.
+    Its gradient, mean_t e gamma^age grad log pi A_t, estimates c E_{s_D}[e(s_D) grad V(s_D)], where
+    c is the number of episode starts per batch step (each episode's discounted score sum is counted
+    once per start, in expectation)."""
+    assert log_probs.shape == advantages.shape == errors.shape == discounts.shape == mask.shape
+    return jnp.mean(mask * sg(errors) * discounts * log_probs * sg(advantages))
+
+
+def predictability_penalty(
+    deployment_score: jax.Array, assessment_scores: jax.Array, assessment_weights: jax.Array, beta: float
+) -> jax.Array:
+    """A surrogate loss whose gradient is Eq. 7's penalty gradient,
+    2 beta E_{s_D}[e(s_D) (grad V(s_D) - sum_i dpsi/dg(h_A^i) grad g(h_A^i))].
+
+    deployment_score: `deployment_penalty_score` `[]`; assessment_scores: `score_surrogate` of each
+    assessment start-state's rollouts `[k]`; assessment_weights: c E_{s_D}[e(s_D) dpsi(s_D)/dg(h_A^i)]
+    `[k]` (jax.grad of the predictor with respect to its return inputs). Errors and weights are
+    constants (stop_gradient); the caller draws them from rollouts independent of the scores', so
+    their product is not biased by a correlation. -> `[]`, added to the loss that is minimised."""
+    assert deployment_score.shape == () and assessment_scores.shape == assessment_weights.shape
+    return 2.0 * beta * (deployment_score - jnp.sum(sg(assessment_weights) * assessment_scores))

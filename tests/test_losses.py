@@ -9,6 +9,7 @@ import pytest
 
 from evagate.losses import (
     a2c_loss,
+    deployment_penalty_score,
     gae_advantages,
     predictability_penalty,
     predictor_loss,
@@ -71,15 +72,22 @@ def test_score_surrogate_gradient_is_reinforce():
 
 
 def test_penalty_gradient_is_two_beta_error_times_the_gradient_difference():
-    """grad = 2 beta e (grad g_D - sum_i dpsi/dg_i grad g_A^i); e = 3, beta = 0.1, dpsi/dg = (0.5, 0.25)."""
+    """grad = 2 beta (grad dep - sum_i w_i grad g_A^i); beta = 0.1, w = (0.5, 0.25)."""
 
     def penalty(scores):
-        return predictability_penalty(jnp.float32(3.0), scores[0], scores[1:], jnp.array([0.5, 0.25]), 0.1)
+        return predictability_penalty(scores[0], scores[1:], jnp.array([0.5, 0.25]), 0.1)
 
     grad = jax.grad(penalty)(jnp.zeros(3))
-    np.testing.assert_allclose(grad, [0.6, -0.3, -0.15], rtol=1e-6)
-    # The error is a constant: the surrogate gives it no gradient of its own.
-    grad_error = jax.grad(lambda e: predictability_penalty(e, jnp.float32(1.0), jnp.zeros(2), jnp.ones(2), 0.1))(
-        jnp.float32(3.0)
-    )
-    assert float(grad_error) == 0.0
+    np.testing.assert_allclose(grad, [0.2, -0.1, -0.05], rtol=1e-6)
+    # The weights are constants: the surrogate gives them no gradient of their own.
+    grad_w = jax.grad(lambda w: predictability_penalty(jnp.float32(1.0), jnp.ones(2), w, 0.1))(jnp.ones(2))
+    np.testing.assert_array_equal(grad_w, [0.0, 0.0])
+
+
+def test_deployment_penalty_score_weights_each_step_by_its_episode_error():
+    """d/dlogp_t = e_t gamma^age_t A_t mask_t / T: e = (2, 2, -1), discounts (1, .5, 1), A = (1, 1, 3), mask (1, 1, 0)."""
+    grad = jax.grad(
+        lambda lp: deployment_penalty_score(lp, jnp.array([1.0, 1.0, 3.0]), jnp.array([2.0, 2.0, -1.0]),
+                                            jnp.array([1.0, 0.5, 1.0]), jnp.array([1.0, 1.0, 0.0]))
+    )(jnp.zeros(3))
+    np.testing.assert_allclose(grad, [2 / 3, 1 / 3, 0.0], rtol=1e-6)

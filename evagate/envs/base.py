@@ -54,6 +54,9 @@ class EnvAdapter(Protocol):
     def default_params(self) -> Any:
         """The environment's parameters pytree."""
 
+    def with_time_limit(self, params: Any, horizon: int) -> Any:
+        """Params whose episodes are truncated after `horizon` steps (training's episode length)."""
+
     def reset(self, key: jax.Array, params: Any) -> tuple[jax.Array, Any]:
         """Draw s ~ mu (the environment's own start distribution): (obs, state)."""
 

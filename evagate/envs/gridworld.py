@@ -65,6 +65,10 @@ class Gridworld:
             terminal[self.goal] = True
         return GridParams(jnp.asarray(reward), jnp.asarray(terminal), self.max_steps)
 
+    def with_time_limit(self, params: GridParams, horizon: int) -> GridParams:
+        limit = horizon if params.max_steps == 0 else min(params.max_steps, horizon)
+        return params.replace(max_steps=limit)
+
     def observation(self, state: GridState) -> jax.Array:
         return jnp.concatenate([jnp.array([self.grid_id]), state.cell]).astype(jnp.float32)
 

@@ -47,6 +47,9 @@ class GymnaxEnv:
     def default_params(self) -> Any:
         return self._made[1]
 
+    def with_time_limit(self, params: Any, horizon: int) -> Any:
+        return params.replace(max_steps_in_episode=horizon)
+
     def reset(self, key: jax.Array, params: Any) -> tuple[jax.Array, Any]:
         return self._env.reset_env(key, params)
 

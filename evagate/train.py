@@ -1,0 +1,444 @@
+"""EvA-RL training: A2C with the predictability penalty and a co-learned predictor (section 3.2,
+appendices C and D.1), in PureJaxRL's pattern: `make_train(config, ...)` returns pure functions,
+`train(key)` runs the whole thing and can be jitted and vmapped over seeds; `init` + `update`
+are the same computation in pieces, so a driver can checkpoint between updates and resume.
+
+One update (iteration t of Algorithm 1):
+1. Assessment rollouts of the current policy from the k stored start-states (set 1: Xi_A for the
+   predictor and the errors; set 2, independent, for the chain-rule scores of Eq. 7).
+2. A2C batch: `num_envs x num_steps` steps with automatic resets and the deployment time limit.
+   Each env carries its episode's start state s_D ~ mu_D, its age and its discounted return, so a
+   finished episode yields one Monte Carlo pair (s_D, g(h_D)) for the predictor's buffer.
+3. If the buffer holds enough data: N_pred predictor updates on batches drawn from the data of
+   the m newest policies (Eq. 44), then the policy update with the penalty (Eq. 45); else plain A2C.
+
+The penalty's error e(s_D) = V(s_D) - psi(s_D; Xi_A) uses the critic's V(s_D) for the episode
+start of each step (the Monte Carlo return of an episode is only known when it ends, after its
+earlier steps' log-probabilities are gone); see `losses.deployment_penalty_score`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from evagate.envs.base import EnvAdapter
+from evagate.losses import (
+    a2c_loss,
+    deployment_penalty_score,
+    gae_advantages,
+    predictability_penalty,
+    predictor_loss,
+    score_surrogate,
+)
+from evagate.policy import CategoricalMLPPolicy
+from evagate.predictor import TransformerPredictor
+
+sg = jax.lax.stop_gradient
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters (PureJaxRL A2C defaults, the paper's D.1 sizes). Frozen: never mutated."""
+
+    total_timesteps: int = 10_000_000
+    num_envs: int = 64
+    num_steps: int = 100
+    lr: float = 5e-3
+    anneal_lr: bool = False
+    max_grad_norm: float = 0.5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    hidden: int = 64
+    layers: int = 2
+    deployment_horizon: int = 200  # general trajectory length
+    assessment_horizon: int = 10
+    assessment_gamma: float = 1.0
+    rollouts_per_state: int = 1  # M
+    beta: float = 0.0
+    co_learn: bool = True  # False: the predictor is frozen (given pre-trained parameters)
+    predictor_lr: float = 1e-3
+    predictor_batch: int = 256
+    predictor_updates: int = 5  # N_pred
+    buffer_policies: int = 32  # m: the predictor fits the data of the m newest policies
+    episodes_per_policy: int = 64  # at most this many finished episodes are kept per update
+    warmup_samples: int = 1024  # buffer entries before the predictor (and the penalty) start
+    calibration_every: int = 5  # every n-th policy's data is held out from the fit, for calibration
+    calibration_policies: int = 16
+    predictor_heads: int = 4
+    predictor_hidden: int = 16
+    predictor_layers: int = 4
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, self.total_timesteps // (self.num_envs * self.num_steps))
+
+    @property
+    def max_starts(self) -> int:
+        """Episode starts per batch whose error is evaluated (the rest are masked, and counted)."""
+        return max(self.num_envs, self.num_envs * self.num_steps // 8)
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class Buffer(struct.PyTreeNode):
+    """Ring buffer over policies: per slot, one policy's Xi_A and its finished episodes."""
+
+    query_obs: jax.Array  # [m, Q, *obs] s_D
+    returns: jax.Array  # [m, Q] g(h_D)
+    valid: jax.Array  # [m, Q] bool
+    assess_returns: jax.Array  # [m, k] g(h_A^i) averaged over M
+    policy_index: jax.Array  # [m] update that produced the slot, -1 when empty
+    cursor: jax.Array  # [] next slot to write
+
+    @classmethod
+    def empty(cls, slots: int, per_slot: int, obs_shape: tuple[int, ...], k: int) -> "Buffer":
+        return cls(
+            query_obs=jnp.zeros((slots, per_slot, *obs_shape), jnp.float32),
+            returns=jnp.zeros((slots, per_slot), jnp.float32),
+            valid=jnp.zeros((slots, per_slot), bool),
+            assess_returns=jnp.zeros((slots, k), jnp.float32),
+            policy_index=jnp.full((slots,), -1, jnp.int32),
+            cursor=jnp.int32(0),
+        )
+
+    def add(self, query_obs, returns, valid, assess_returns, policy_index) -> "Buffer":
+        i = self.cursor
+        return self.replace(
+            query_obs=self.query_obs.at[i].set(query_obs),
+            returns=self.returns.at[i].set(returns),
+            valid=self.valid.at[i].set(valid),
+            assess_returns=self.assess_returns.at[i].set(assess_returns),
+            policy_index=self.policy_index.at[i].set(policy_index),
+            cursor=(i + 1) % self.returns.shape[0],
+        )
+
+
+class Episodes(struct.PyTreeNode):
+    """Per-env bookkeeping of the episode in progress."""
+
+    start_obs: jax.Array  # [N, *obs] s_D of the current episode
+    age: jax.Array  # [N] steps since its start
+    discounted: jax.Array  # [N] sum gamma^t r_t so far
+    undiscounted: jax.Array  # [N] sum r_t so far (the episodic return that is reported)
+
+
+class RunnerState(struct.PyTreeNode):
+    policy_params: Any
+    policy_opt: Any
+    predictor_params: Any
+    predictor_opt: Any
+    env_state: Any
+    obs: jax.Array
+    episodes: Episodes
+    buffer: Buffer
+    calibration: Buffer
+    key: jax.Array
+    update: jax.Array  # [] int32
+
+
+class Transition(NamedTuple):
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    value: jax.Array
+    age: jax.Array  # steps since this step's episode started
+    start_step: jax.Array  # batch step at which this episode started, -1 if before the batch
+    finished_return: jax.Array  # g(h_D) so far: the episode's return where `done`
+    finished_undiscounted: jax.Array
+    finished_start: jax.Array  # s_D of this step's episode
+
+
+@dataclass(frozen=True)
+class TrainFns:
+    config: TrainConfig
+    policy: CategoricalMLPPolicy
+    predictor: TransformerPredictor
+    init: Callable[[jax.Array], RunnerState]
+    update: Callable[[RunnerState], tuple[RunnerState, dict[str, jax.Array]]]
+    train: Callable[[jax.Array], tuple[RunnerState, dict[str, jax.Array]]]
+    start_obs: jax.Array = field(repr=False)  # [k, *obs] assessment start observations
+
+
+def make_train(
+    config: TrainConfig,
+    deployment: EnvAdapter,
+    assessment: EnvAdapter,
+    start_states: Any,
+    frozen_predictor_params: Any = None,
+) -> TrainFns:
+    """Build `init(key)`, `update(state)` and `train(key)` for one seed (vmap them for several)."""
+    if not config.co_learn and frozen_predictor_params is None:
+        raise ValueError("a frozen predictor needs its pre-trained parameters")
+    obs_shape = deployment.observation_shape
+    num_actions = deployment.action_space.n
+    k = jax.tree_util.tree_leaves(start_states)[0].shape[0]
+    policy = CategoricalMLPPolicy(observation_shape=obs_shape, num_actions=num_actions, hidden=config.hidden,
+                                  layers=config.layers)
+    predictor = TransformerPredictor(num_states=k, observation_shape=obs_shape, num_heads=config.predictor_heads,
+                                     hidden_dim=config.predictor_hidden, num_layers=config.predictor_layers)
+    env_params = deployment.with_time_limit(deployment.default_params(), config.deployment_horizon)
+    assess_params = assessment.default_params()
+    start_obs = jax.vmap(lambda s: assessment.reset_to(s, assess_params)[0])(start_states).astype(jnp.float32)
+    n, t_steps, m_rollouts, h_a = config.num_envs, config.num_steps, config.rollouts_per_state, config.assessment_horizon
+
+    def schedule(count):
+        if not config.anneal_lr:
+            return config.lr
+        return config.lr * (1.0 - count / config.num_updates)
+
+    policy_tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(schedule, eps=1e-5))
+    predictor_tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.predictor_lr))
+
+    def init(key: jax.Array) -> RunnerState:
+        policy_key, predictor_key, env_key, key = jax.random.split(key, 4)
+        policy_params = policy.init(policy_key)
+        predictor_params = (
+            frozen_predictor_params if frozen_predictor_params is not None else predictor.init(predictor_key)
+        )
+        obs, env_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(env_key, n))
+        obs = obs.astype(jnp.float32)
+        slots = config.buffer_policies
+        return RunnerState(
+            policy_params=policy_params,
+            policy_opt=policy_tx.init(policy_params),
+            predictor_params=predictor_params,
+            predictor_opt=predictor_tx.init(predictor_params),
+            env_state=env_state,
+            obs=obs,
+            episodes=Episodes(obs, jnp.zeros(n, jnp.int32), jnp.zeros(n), jnp.zeros(n)),
+            buffer=Buffer.empty(slots, config.episodes_per_policy, obs_shape, k),
+            calibration=Buffer.empty(config.calibration_policies, config.episodes_per_policy, obs_shape, k),
+            key=key,
+            update=jnp.int32(0),
+        )
+
+    def assessment_rollouts(params, key):
+        """[k, M, H_A] obs, actions, rewards, alive of the current policy from the stored states."""
+
+        def one(stored, rollout_key):
+            obs, state = assessment.reset_to(stored, assess_params)
+
+            def step(carry, step_key):
+                obs, state, alive = carry
+                act_key, env_key = jax.random.split(step_key)
+                obs = obs.astype(jnp.float32)
+                action = policy.action(params, obs, act_key)
+                out = assessment.step(env_key, state, action, assess_params)
+                done = jnp.logical_or(out.terminated, out.truncated)
+                return (out.obs, out.state, alive * (1.0 - done)), (obs, action, out.reward, alive)
+
+            init_carry = (obs, state, jnp.float32(1.0))
+            return jax.lax.scan(step, init_carry, jax.random.split(rollout_key, h_a))[1]
+
+        keys = jax.random.split(key, (k, m_rollouts))
+        return jax.vmap(lambda s, ks: jax.vmap(lambda kk: one(s, kk))(ks))(start_states, keys)
+
+    def mean_assessment_returns(rollouts) -> jax.Array:
+        _, _, rewards, alive = rollouts
+        discounts = config.assessment_gamma ** jnp.arange(h_a)
+        return jnp.sum(rewards * alive * discounts, axis=-1).mean(axis=1)  # [k]
+
+    def env_step(carry, step_key):
+        params, env_state, obs, episodes, start_step, step_index = carry
+        act_key, env_key, reset_key = jax.random.split(step_key, 3)
+        logits, value = policy.logits_and_value(params, obs)
+        action = jax.random.categorical(act_key, logits)
+        out = jax.vmap(lambda kk, s, a: deployment.step(kk, s, a, env_params))(
+            jax.random.split(env_key, n), env_state, action
+        )
+        done = jnp.logical_or(out.terminated, out.truncated)
+        reward = out.reward.astype(jnp.float32)
+        discounted = episodes.discounted + (config.gamma ** episodes.age) * reward
+        undiscounted = episodes.undiscounted + reward
+        reset_obs, reset_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(reset_key, n))
+
+        def pick(reset_leaf, step_leaf):
+            return jnp.where(done.reshape(done.shape + (1,) * (step_leaf.ndim - 1)), reset_leaf, step_leaf)
+
+        next_state = jax.tree_util.tree_map(pick, reset_state, out.state)
+        next_obs = pick(reset_obs.astype(jnp.float32), out.obs.astype(jnp.float32))
+        transition = Transition(
+            obs=obs, action=action, reward=reward, done=done, value=value,
+            age=episodes.age, start_step=start_step,
+            finished_return=discounted, finished_undiscounted=undiscounted, finished_start=episodes.start_obs,
+        )
+        next_episodes = Episodes(
+            start_obs=pick(next_obs, episodes.start_obs),
+            age=jnp.where(done, 0, episodes.age + 1),
+            discounted=jnp.where(done, 0.0, discounted),
+            undiscounted=jnp.where(done, 0.0, undiscounted),
+        )
+        next_start_step = jnp.where(done, step_index + 1, start_step)
+        return (params, next_state, next_obs, next_episodes, next_start_step, step_index + 1), transition
+
+    def psi_and_grad(predictor_params, assess_returns, query_obs):
+        """V_hat and dV_hat/dg(h_A) for each query `[S, *obs]` -> `[S]`, `[S, k]`."""
+        value_and_grad = jax.value_and_grad(lambda g, q: predictor.value(predictor_params, start_obs, g, q))
+        return jax.vmap(value_and_grad, in_axes=(None, 0))(assess_returns, query_obs)
+
+    def update(state: RunnerState) -> tuple[RunnerState, dict[str, jax.Array]]:
+        key, assess_key, score_key, step_key, pred_key = jax.random.split(state.key, 5)
+        params = state.policy_params
+
+        # 1. Assessment behaviour Xi_A (set 1) and, independently, trajectories for the scores (set 2).
+        xi_returns = mean_assessment_returns(assessment_rollouts(params, assess_key))  # [k]
+        score_rollouts = assessment_rollouts(params, score_key) if config.beta > 0 else None
+
+        # 2. The A2C batch.
+        episodes_at_start = state.episodes
+        carry = (params, state.env_state, state.obs, state.episodes, jnp.full((n,), -1, jnp.int32), jnp.int32(0))
+        carry, batch = jax.lax.scan(env_step, carry, jax.random.split(step_key, t_steps))
+        _, env_state, last_obs, episodes, _, _ = carry
+        _, last_value = policy.logits_and_value(params, last_obs)
+        advantages, targets = jax.vmap(
+            lambda r, v, d, lv: gae_advantages(r, v, d, lv, config.gamma, config.gae_lambda), in_axes=(1, 1, 1, 0),
+            out_axes=1,
+        )(batch.reward, batch.value, batch.done, last_value)  # [T, N]
+
+        # Finished episodes: Monte Carlo pairs (s_D, g(h_D)) for the predictor, and the reported return.
+        q = config.episodes_per_policy
+        done_flat = batch.done.reshape(-1)
+        finished = jnp.nonzero(done_flat, size=q, fill_value=0)[0]
+        finished_valid = jnp.arange(q) < done_flat.sum()
+        finished_obs = batch.finished_start.reshape((-1, *obs_shape))[finished]
+        finished_returns = batch.finished_return.reshape(-1)[finished]
+        episodes_done = done_flat.sum()
+        episodic_return = jnp.sum(batch.finished_undiscounted * batch.done) / jnp.maximum(episodes_done, 1)
+
+        predicted_finished, _ = psi_and_grad(state.predictor_params, xi_returns, finished_obs)
+        predictor_mae = jnp.sum(jnp.abs(finished_returns - predicted_finished) * finished_valid) / jnp.maximum(
+            finished_valid.sum(), 1
+        )
+
+        # Every n-th policy's data is held out from the fit: it calibrates the final predictor.
+        held_out = (state.update % config.calibration_every) == config.calibration_every - 1
+        slot_data = (finished_obs, finished_returns, finished_valid, xi_returns, state.update)
+        buffer = jax.lax.cond(held_out, lambda b: b, lambda b: b.add(*slot_data), state.buffer)
+        calibration = jax.lax.cond(held_out, lambda c: c.add(*slot_data), lambda c: c, state.calibration)
+        ready = buffer.valid.sum() >= config.warmup_samples
+
+        # 3a. Predictor updates (Eq. 44) on the m newest policies' data.
+        def predictor_step(carry, step_key):
+            p_params, p_opt = carry
+            weights = buffer.valid.reshape(-1) / jnp.maximum(buffer.valid.sum(), 1)
+            index = jax.random.choice(step_key, weights.shape[0], (config.predictor_batch,), p=weights)
+            slot, _ = jnp.divmod(index, q)
+            query = buffer.query_obs.reshape((-1, *obs_shape))[index]
+            target = buffer.returns.reshape(-1)[index]
+            xi = buffer.assess_returns[slot]
+            loss, grads = jax.value_and_grad(
+                lambda pp: predictor_loss(
+                    predictor.batch_values(pp, jnp.broadcast_to(start_obs, (config.predictor_batch, *start_obs.shape)),
+                                           xi, query), target)
+            )(p_params)
+            updates, p_opt = predictor_tx.update(grads, p_opt, p_params)
+            return (optax.apply_updates(p_params, updates), p_opt), loss
+
+        def fit_predictor(carry):
+            return jax.lax.scan(predictor_step, carry, jax.random.split(pred_key, config.predictor_updates))
+
+        def skip_predictor(carry):
+            return carry, jnp.zeros(config.predictor_updates)
+
+        do_fit = ready & config.co_learn
+        (predictor_params, predictor_opt), pred_losses = jax.lax.cond(
+            do_fit, fit_predictor, skip_predictor, (state.predictor_params, state.predictor_opt)
+        )
+
+        # 3b. The penalty's inputs, with the updated predictor (Eq. 45 uses phi_{t+1}).
+        penalty_on = ready if config.beta > 0 else jnp.bool_(False)
+        if config.beta > 0:
+            errors, discounts, known, weights, starts_known, starts_dropped = penalty_inputs(
+                params, predictor_params, xi_returns, batch, episodes_at_start
+            )
+        # 3c. The policy update.
+        def policy_objective(p):
+            logits, values = policy.logits_and_value(p, batch.obs)
+            flat = lambda x: x.reshape((t_steps * n, *x.shape[2:]))
+            loss, parts = a2c_loss(flat(logits), flat(batch.action), flat(values), flat(advantages), flat(targets),
+                                   config.vf_coef, config.ent_coef)
+            if config.beta > 0:
+                log_probs = jnp.take_along_axis(jax.nn.log_softmax(logits), batch.action[..., None], -1)[..., 0]
+                deploy = deployment_penalty_score(flat(log_probs), flat(advantages), flat(errors), flat(discounts),
+                                                  flat(known))
+                s_obs, s_act, s_rew, s_alive = score_rollouts
+                s_logits, _ = policy.logits_and_value(p, s_obs)
+                s_logp = jnp.take_along_axis(jax.nn.log_softmax(s_logits), s_act[..., None], -1)[..., 0]
+                scores = jax.vmap(jax.vmap(lambda lp, r, a: score_surrogate(lp, r, a, config.assessment_gamma)))(
+                    s_logp, s_rew, s_alive
+                ).mean(axis=1)  # [k]
+                penalty = predictability_penalty(deploy, scores, weights, config.beta)
+                loss = loss + jnp.where(penalty_on, penalty, 0.0)
+                parts = dict(parts, penalty=penalty)
+            return loss, parts
+
+        (loss, parts), grads = jax.value_and_grad(policy_objective, has_aux=True)(params)
+        updates, policy_opt = policy_tx.update(grads, state.policy_opt, params)
+        new_params = optax.apply_updates(params, updates)
+
+        metrics = {
+            "update": state.update,
+            "env_steps": (state.update + 1) * n * t_steps,
+            "episodic_return": episodic_return,
+            "episodes": episodes_done,
+            "predictor_mae": predictor_mae,
+            "predictor_loss": pred_losses.mean(),
+            "predictor_active": do_fit,
+            "penalty_active": penalty_on,
+            "loss": loss,
+            **parts,
+        }
+        if config.beta > 0:
+            metrics.update(starts_known=starts_known, starts_dropped=starts_dropped)
+        new_state = state.replace(
+            policy_params=new_params, policy_opt=policy_opt, predictor_params=predictor_params,
+            predictor_opt=predictor_opt, env_state=env_state, obs=last_obs, episodes=episodes, buffer=buffer,
+            calibration=calibration, key=key, update=state.update + 1,
+        )
+        return new_state, metrics
+
+    def penalty_inputs(params, predictor_params, xi_returns, batch, episodes_at_start):
+        """Per-step errors e(s_D) of each step's episode start, gamma^age, a known-mask, and the
+        chain-rule weights c E_{s_D}[e dpsi/dg(h_A^i)] `[k]` (see `losses.predictability_penalty`)."""
+        # Episodes in progress when the batch began: their start states were carried in.
+        _, carried_value = policy.logits_and_value(params, episodes_at_start.start_obs)
+        carried_psi, _ = psi_and_grad(predictor_params, xi_returns, episodes_at_start.start_obs)
+        carried_error = carried_value - carried_psi  # [N]
+        # Episodes that start inside the batch, at step s >= 1 of an env whose step s - 1 was done.
+        first = jnp.zeros((t_steps, n), bool).at[1:].set(batch.done[:-1]).reshape(-1)
+        cap = config.max_starts
+        starts = jnp.nonzero(first, size=cap, fill_value=0)[0]
+        starts_valid = jnp.arange(cap) < first.sum()
+        start_obs_batch = batch.obs.reshape((-1, *obs_shape))[starts]
+        _, start_value = policy.logits_and_value(params, start_obs_batch)
+        start_psi, start_grad = psi_and_grad(predictor_params, xi_returns, start_obs_batch)
+        start_error = start_value - start_psi  # [cap]
+        rank = jnp.cumsum(first) - 1  # position of each start among the starts
+        env_index = jnp.broadcast_to(jnp.arange(n), (t_steps, n))
+        flat_start = jnp.maximum(batch.start_step, 0) * n + env_index
+        start_rank = rank[flat_start]
+        in_batch = batch.start_step >= 0
+        known = jnp.where(in_batch, start_rank < cap, True)
+        errors = jnp.where(in_batch, start_error[jnp.minimum(start_rank, cap - 1)], carried_error[env_index])
+        discounts = config.gamma ** batch.age.astype(jnp.float32)
+        # Starts during the batch (including those at step 0) per batch step: the rate c.
+        count = first.sum() + jnp.sum(episodes_at_start.age == 0)
+        rate = count / (t_steps * n)
+        weighted = (start_error * starts_valid)[:, None] * start_grad
+        weights = rate * weighted.sum(0) / jnp.maximum(starts_valid.sum(), 1)  # [k]
+        return errors, discounts, known.astype(jnp.float32), sg(weights), starts_valid.sum(), first.sum() - starts_valid.sum()
+
+    def train(key: jax.Array) -> tuple[RunnerState, dict[str, jax.Array]]:
+        return jax.lax.scan(lambda s, _: update(s), init(key), None, length=config.num_updates)
+
+    return TrainFns(config, policy, predictor, init, update, train, start_obs)
