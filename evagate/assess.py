@@ -23,8 +23,9 @@ from evagate.measure import (
     check_predictor_fits,
     measure_behaviour,
     measure_deployment,
+    measure_queries,
 )
-from evagate.predictor import predicted_values
+from evagate.predictor import predicted_values_fn
 from evagate.provenance import library_versions, utc_now
 from evagate.report.record import (
     AssessmentInfo,
@@ -63,18 +64,17 @@ def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int)
     """Behaviour, query sample and J_hat of the candidate. Keys: one for assessment, one for mu_D."""
     behaviour_key, query_key = jax.random.split(jax.random.PRNGKey(seed))
     behaviour = measure_behaviour(candidate, ctx, behaviour_key)
-    queries = measure_deployment(candidate, ctx, query_key, ctx.loaded.suite.deployment.query_states)
-    values = predicted_values(
-        predictor.predictor,
+    query_obs, query_compile_s = measure_queries(ctx, query_key)
+    values = predicted_values_fn(predictor.predictor)(
         predictor.predictor_params,
-        jnp.asarray(behaviour.start_obs),
-        jnp.asarray(behaviour.mean_returns),
-        jnp.asarray(queries.query_obs),
+        jnp.asarray(behaviour.start_obs, jnp.float32),
+        jnp.asarray(behaviour.mean_returns, jnp.float32),
+        jnp.asarray(query_obs, jnp.float32),
     )
     j_hat = float(jnp.mean(values))
     if not math.isfinite(j_hat):
         raise RuntimeFailure("the predicted value is NaN or infinite", file=str(predictor.path))
-    return behaviour, queries, j_hat
+    return behaviour, behaviour.compile_s + query_compile_s, j_hat
 
 
 def _estimate(j_hat: float, bound: ErrorBound, confidence: float, note: str) -> Estimate:
@@ -97,7 +97,7 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
     check_policy_fits(candidate, ctx)
     check_predictor_fits(predictor, ctx)
     suite = ctx.loaded.suite
-    behaviour, queries, j_hat = _predict(candidate, predictor, ctx, seed)
+    behaviour, compile_s, j_hat = _predict(candidate, predictor, ctx, seed)
 
     squared, calibration_returns, method, note = _calibration(predictor)
     bound = error_bound(squared, suite.gate.confidence, method)
@@ -129,9 +129,7 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
         gate=GateInfo(rule=suite.gate.rule, threshold=suite.gate.threshold),
         in_distribution=InDistribution(score=in_range.score, ok=in_range.ok),
         provenance=_provenance(seed),
-        timings=Timings(
-            total_s=time.perf_counter() - started, compile_s=behaviour.compile_s + queries.compile_s
-        ),
+        timings=Timings(total_s=time.perf_counter() - started, compile_s=compile_s),
     )
 
 

@@ -152,7 +152,7 @@ def _to_numpy(tree: Any) -> Any:
 
 
 @contextlib.contextmanager
-def _quiet() -> Iterator[None]:
+def quiet_orbax() -> Iterator[None]:
     """Silence orbax/absl/tensorstore while they work: a failed restore can print thousands of
     lines, and the user must see one."""
     loggers = [logging.getLogger(name) for name in ("absl", "orbax", "jax")]
@@ -198,7 +198,7 @@ def save_bundle(
             items[item] = ocp.args.StandardSave(_to_numpy(params))
     staging = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
-        with _quiet():
+        with quiet_orbax():
             checkpointer.save(staging, ocp.args.Composite(**items))
         if path.exists():
             retired = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
@@ -216,7 +216,7 @@ def save_bundle(
 
 def _restore(checkpointer, ocp, path: Path, item: str, restore_args) -> Any:
     try:
-        with _quiet():
+        with quiet_orbax():
             return checkpointer.restore(path.absolute(), ocp.args.Composite(**{item: restore_args}))[item]
     except Exception:
         raise CheckpointError(

@@ -120,6 +120,65 @@ def assess(
 
 
 @app.command()
+def train(
+    suite: SuiteOpt,
+    out: Annotated[Path, typer.Option("--out", help="run directory: checkpoint, metrics, curves, bundles")],
+    beta: Annotated[float, typer.Option(help="predictability coefficient (paper: 0, 0.01, 0.1); 0 is standard RL")] = 0.01,
+    steps: Annotated[int, typer.Option(min=1, help="environment steps per seed")] = 10_000_000,
+    seeds: Annotated[int, typer.Option(min=1, help="seeds trained together (vmapped)")] = 1,
+    predictor: Annotated[str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")] = "co-learn",
+    lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default 5e-3)")] = None,
+    checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
+    resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Train predictor-policy pairs with EvA-RL (A2C + predictability penalty + co-learned predictor)."""
+
+    def body() -> int:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        from evagate.training import TrainSpec, config_for_suite, run_training
+
+        if predictor != "co-learn" and not predictor.startswith("frozen:"):
+            raise InputError(f"--predictor must be co-learn or frozen:BUNDLE, not '{predictor}'")
+        frozen = Path(predictor.removeprefix("frozen:")) if predictor.startswith("frozen:") else None
+        ctx = _context(suite)
+        overrides = dict(total_timesteps=steps, beta=beta, co_learn=frozen is None)
+        if lr is not None:
+            overrides["lr"] = lr
+        spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, num_seeds=seeds,
+                         checkpoint_every=checkpoint_every, frozen_predictor=frozen)
+        console = _console()
+        columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} updates"),
+                   TextColumn("{task.fields[rate]}"), TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
+                   TimeRemainingColumn()]
+        with Progress(*columns, console=console, transient=False) as bar:
+            task = bar.add_task("train", total=spec.config.num_updates, rate="", stats="")
+            import time as _time
+
+            started = {"t": _time.perf_counter(), "u": None}
+
+            def progress(done: int, total: int, rows: list) -> None:
+                if started["u"] is None:
+                    started["u"] = done
+                    started["t0"] = _time.perf_counter()
+                recent = rows[-seeds:]
+                ret = sum(r["episodic_return"] for r in recent) / len(recent)
+                mae = sum(r["predictor_mae"] for r in recent) / len(recent)
+                elapsed = _time.perf_counter() - started.get("t0", started["t"])
+                steps_done = (done - started["u"]) * spec.config.num_envs * spec.config.num_steps * seeds
+                rate = f"{steps_done / elapsed:,.0f} steps/s" if elapsed > 0 and steps_done else ""
+                bar.update(task, completed=done, rate=rate, stats=f"return {ret:.2f}  predictor MAE {mae:.3f}")
+
+            bundles = run_training(spec, ctx, out, resume=resume, on_progress=progress)
+        for path in bundles:
+            typer.echo(f"wrote {path}")
+        return 0
+
+    _run(body)
+
+
+@app.command()
 def verify(
     checkpoint: Checkpoint,
     suite: SuiteOpt,

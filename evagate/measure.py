@@ -17,7 +17,7 @@ from evagate.bundle import Bundle
 from evagate.envs.base import EnvAdapter, StoredStateError
 from evagate.envs.registry import make_env
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
-from evagate.rollout import assessment_fn, deployment_fn
+from evagate.rollout import assessment_fn, deployment_fn, query_states_fn
 from evagate.suite import LoadedSuite
 
 
@@ -166,3 +166,10 @@ def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episod
     return DeploymentSample(
         np.asarray(query_obs), _finite(np.asarray(returns), "deployment returns", bundle), compile_s
     )
+
+
+def measure_queries(ctx: SuiteContext, key: jax.Array) -> tuple[np.ndarray, float]:
+    """The suite's query states s_D ~ mu_D `[N, obs]` (J_hat is the mean prediction over them)."""
+    fn = query_states_fn(ctx.deployment, ctx.loaded.suite.deployment.query_states)
+    query_obs, compile_s = _timed_call(fn, ctx.deployment.default_params(), key)
+    return np.asarray(query_obs), compile_s

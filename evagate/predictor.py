@@ -12,6 +12,7 @@ and is rebuilt from `kind` + `config` (bundle metadata) alone.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
@@ -158,3 +159,10 @@ def predictor_from_config(kind: str, config: dict[str, Any]) -> Predictor:
 def predicted_values(predictor: Predictor, params, assess_obs, assess_returns, query_obs) -> jax.Array:
     """V_hat for each query state: query_obs `[N, obs]` -> `[N]` (J_hat is their mean)."""
     return jax.vmap(lambda q: predictor.value(params, assess_obs, assess_returns, q))(query_obs)
+
+
+@functools.lru_cache(maxsize=None)
+def predicted_values_fn(predictor: Predictor):
+    """Jitted `predicted_values` for one predictor kind (a transformer is slow op by op)."""
+    return jax.jit(lambda params, assess_obs, assess_returns, query_obs: predicted_values(
+        predictor, params, assess_obs, assess_returns, query_obs))

@@ -78,3 +78,9 @@ def deployment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, e
         return obs, returns
 
     return jax.jit(run)
+
+
+@functools.lru_cache(maxsize=None)
+def query_states_fn(env: EnvAdapter, count: int) -> Callable:
+    """Jitted `(env_params, key) -> query_obs [N, obs]`: s_D ~ mu_D, no rollout."""
+    return jax.jit(lambda env_params, key: jax.vmap(lambda k: env.reset(k, env_params)[0])(jax.random.split(key, count)))

@@ -1,0 +1,296 @@
+"""`evagate train`'s driver: runs `make_train` in chunks of updates over vmapped seeds, checkpoints
+the complete training state atomically after each chunk, resumes from it bit-identically, logs
+metrics, and writes one predictor-policy bundle per seed. No printing: progress goes to a callback.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evagate.bundle import Bundle, SuiteRef, quiet_orbax, make_metadata, save_bundle
+from evagate.errors import CheckpointError, InputError, RuntimeFailure
+from evagate.measure import SuiteContext
+from evagate.report.json_report import write_text_atomic
+from evagate.train import RunnerState, TrainConfig, TrainFns, make_train
+
+CHECKPOINT = "checkpoint"
+METRICS = "metrics.jsonl"
+CURVES = "curves.png"
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """What a training run is: the suite-derived config, seeds, and predictor mode."""
+
+    config: TrainConfig
+    seed: int = 0
+    num_seeds: int = 1
+    checkpoint_every: int = 50  # updates between checkpoints (the chunk size)
+    frozen_predictor: Path | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "config": self.config.to_json(),
+            "seed": self.seed,
+            "num_seeds": self.num_seeds,
+            "checkpoint_every": self.checkpoint_every,
+            "frozen_predictor": str(self.frozen_predictor) if self.frozen_predictor else None,
+        }
+
+
+def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
+    """TrainConfig with the suite's horizons, discounts and M, then the caller's overrides."""
+    suite = ctx.loaded.suite
+    return replace(
+        TrainConfig(
+            gamma=suite.deployment.gamma,
+            deployment_horizon=suite.deployment.horizon,
+            assessment_horizon=suite.assessment.horizon,
+            assessment_gamma=suite.assessment.gamma,
+            rollouts_per_state=suite.assessment.rollouts_per_state,
+        ),
+        **overrides,
+    )
+
+
+# Compiled training functions, shared by every run of one process with the same configuration
+# and suite protocol (so a resumed run, or a test, does not compile again).
+_COMPILED: dict[tuple, tuple[TrainFns, dict[int, Callable]]] = {}
+
+
+def _train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[int, Callable]]:
+    if ctx.deployment.action_space.kind != "discrete":
+        raise InputError("evagate train supports discrete-action environments (MinAtar) so far",
+                         file=str(ctx.loaded.path), field="deployment.env")
+    cache_key = (spec.config, ctx.loaded.protocol_sha256, frozen.sha256 if frozen else None)
+    if cache_key not in _COMPILED:
+        params = frozen.predictor_params if frozen else None
+        _COMPILED[cache_key] = (make_train(spec.config, ctx.deployment, ctx.assessment, ctx.start_states, params), {})
+    return _COMPILED[cache_key]
+
+
+def _seed_keys(spec: TrainSpec) -> jax.Array:
+    return jax.vmap(jax.random.PRNGKey)(spec.seed + jnp.arange(spec.num_seeds))
+
+
+def _save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) -> None:
+    import orbax.checkpoint as ocp
+
+    path = (out / CHECKPOINT).absolute()
+    staging = path.with_name(f".{CHECKPOINT}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        with quiet_orbax():
+            ocp.Checkpointer(ocp.CompositeCheckpointHandler()).save(
+                staging,
+                ocp.args.Composite(state=ocp.args.StandardSave(jax.device_get(state)),
+                                   progress=ocp.args.JsonSave(progress)),
+            )
+        retired = path.with_name(f".{CHECKPOINT}.old-{uuid.uuid4().hex[:8]}")
+        if path.exists():
+            os.replace(path, retired)
+        os.replace(staging, path)
+        shutil.rmtree(retired, ignore_errors=True)
+    finally:
+        for leftover in path.parent.glob(f"{staging.name}*"):
+            shutil.rmtree(leftover, ignore_errors=True)
+
+
+def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dict[str, Any]]:
+    import orbax.checkpoint as ocp
+
+    path = (out / CHECKPOINT).absolute()
+    checkpointer = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), template)
+    try:
+        with quiet_orbax():
+            restored = checkpointer.restore(
+                path, ocp.args.Composite(state=ocp.args.StandardRestore(abstract), progress=ocp.args.JsonRestore())
+            )
+    except Exception:
+        raise CheckpointError("training checkpoint is corrupt or does not match this run", file=str(path)) from None
+    return restored["state"], restored["progress"]
+
+
+def _read_metrics(out: Path, upto: int) -> list[dict[str, Any]]:
+    path = out / METRICS
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [row for row in rows if row["update"] < upto]  # rows after the checkpoint are redone
+
+
+def _metric_rows(metrics: dict[str, np.ndarray], seeds: list[int]) -> list[dict[str, Any]]:
+    """Chunk metrics `[seeds, updates]` -> one JSON row per (seed, update)."""
+    rows = []
+    names = sorted(metrics)
+    num_updates = metrics["update"].shape[1]
+    for s, seed in enumerate(seeds):
+        for u in range(num_updates):
+            row = {name: float(metrics[name][s, u]) for name in names}
+            row["update"] = int(row["update"])
+            row["seed"] = seed
+            rows.append(row)
+    return rows
+
+
+def run_training(
+    spec: TrainSpec,
+    ctx: SuiteContext,
+    out: Path,
+    resume: bool = False,
+    on_progress: Callable[[int, int, list[dict[str, Any]]], None] | None = None,
+    stop_after: int | None = None,
+) -> list[Path]:
+    """Train `spec.num_seeds` seeds together; return the bundle paths (one per seed).
+
+    `stop_after` ends the run after that many updates in total (as a kill would, but cleanly,
+    after a checkpoint): a later call with `resume=True` continues it."""
+    out = Path(out)
+    frozen = None
+    if spec.frozen_predictor is not None:
+        from evagate.bundle import load_bundle
+        from evagate.measure import check_predictor_fits
+
+        frozen = load_bundle(spec.frozen_predictor)
+        check_predictor_fits(frozen, ctx)
+        if frozen.predictor.kind != "transformer":
+            raise CheckpointError("a frozen predictor for training must be a transformer",
+                                  file=str(frozen.path), field="metadata.predictor.kind")
+    fns, chunks = _train_fns(spec, ctx, frozen)
+    seeds = [spec.seed + i for i in range(spec.num_seeds)]
+    run_json = {"spec": spec.to_json(), "suite": {"name": ctx.loaded.suite.name, "sha256": ctx.loaded.sha256,
+                                                 "protocol_sha256": ctx.loaded.protocol_sha256}}
+    init = jax.jit(jax.vmap(fns.init))
+    state = init(_seed_keys(spec))
+    done_updates = 0
+    if (out / CHECKPOINT).exists():
+        if not resume:
+            raise InputError("holds a training run already: pass --resume to continue it, or choose another --out",
+                             file=str(out))
+        state, progress = _load_checkpoint(out, state)
+        if progress["run"] != json.loads(json.dumps(run_json)):
+            raise InputError("was started with another configuration, suite or seeds; it cannot be resumed with these",
+                             file=str(out / CHECKPOINT), field="progress.run")
+        done_updates = int(progress["updates"])
+    out.mkdir(parents=True, exist_ok=True)
+    rows = _read_metrics(out, done_updates)
+    total = spec.config.num_updates
+    last = min(total, stop_after) if stop_after is not None else total
+    def chunk_fn(length: int) -> Callable:
+        # One jitted, seed-vmapped update called `length` times. (A jitted scan over updates of
+        # the vmapped state deadlocked XLA:CPU on this 2-core machine for some batch shapes.)
+        if "update" not in chunks:
+            chunks["update"] = jax.jit(jax.vmap(fns.update))
+        step = chunks["update"]
+
+        def run(state):
+            history = []
+            for _ in range(length):
+                state, metrics = step(state)
+                jax.block_until_ready(state)  # one execution in flight at a time (see above)
+                history.append(metrics)
+            return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
+
+        return run
+
+    while done_updates < last:
+        length = min(spec.checkpoint_every, last - done_updates)
+        state, metrics = chunk_fn(length)(state)
+        metrics = jax.device_get(metrics)
+        if not np.all(np.isfinite(metrics["loss"])):
+            raise RuntimeFailure(f"the training loss became NaN or infinite before update {done_updates + length}",
+                                 file=str(out))
+        done_updates += length
+        rows.extend(_metric_rows(metrics, seeds))
+        _save_checkpoint(out, state, {"run": run_json, "updates": done_updates})
+        write_text_atomic(out / METRICS, "".join(json.dumps(row) + "\n" for row in rows))
+        if on_progress:
+            on_progress(done_updates, total, rows)
+    if done_updates < total:
+        return []
+    write_learning_curves(rows, out / CURVES)
+    return [write_seed_bundle(fns, ctx, jax.tree_util.tree_map(lambda x: x[i], state), seed, out, run_json)
+            for i, seed in enumerate(seeds)]
+
+
+def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[dict[str, Any]]:
+    """Per held-out policy: its Xi_A, its Monte Carlo value, and the final predictor's error on it."""
+    calib = jax.device_get(state.calibration)
+    entries = []
+    for slot in np.argsort(calib.policy_index):
+        if calib.policy_index[slot] < 0 or not calib.valid[slot].any():
+            continue
+        valid = calib.valid[slot]
+        queries = jnp.asarray(calib.query_obs[slot][valid])
+        predicted = np.asarray(jax.vmap(lambda q: fns.predictor.value(
+            state.predictor_params, fns.start_obs, jnp.asarray(calib.assess_returns[slot]), q))(queries))
+        returns = calib.returns[slot][valid]
+        entries.append({
+            "checkpoint": f"{label} update {int(calib.policy_index[slot])} (held out)",
+            "sha256": "",
+            "assessment_returns": calib.assess_returns[slot].tolist(),
+            "value": float(returns.mean()),
+            "predicted": float(predicted.mean()),
+            "squared_error": float(np.mean((returns - predicted) ** 2)),
+            "episodes": int(valid.sum()),
+        })
+    return entries
+
+
+def write_seed_bundle(fns: TrainFns, ctx: SuiteContext, state: RunnerState, seed: int, out: Path,
+                      run_json: dict[str, Any]) -> Path:
+    loaded = ctx.loaded
+    policy_params = jax.device_get(state.policy_params)
+    predictor_params = jax.device_get(state.predictor_params)
+    metadata = make_metadata(
+        bundle_kind="pair",
+        env={"deployment": ctx.deployment.env_id, "assessment": ctx.assessment.env_id},
+        observation_shape=ctx.deployment.observation_shape,
+        action_space=ctx.deployment.action_space,
+        policy=fns.policy,
+        policy_params=policy_params,
+        predictor=fns.predictor,
+        predictor_params=predictor_params,
+        suite=SuiteRef(name=loaded.suite.name, sha256=loaded.sha256, protocol_sha256=loaded.protocol_sha256),
+        training={**run_json["spec"], "seed": seed, "updates": int(state.update)},
+        calibration={
+            "method": "held-out",
+            "note": "every n-th policy of the run was held out from the predictor's fit; these are the newest",
+            "policies": calibration_entries(fns, state, f"seed {seed}"),
+        },
+    )
+    return save_bundle(out / f"seed-{seed}.ckpt", metadata, policy_params=policy_params,
+                       predictor_params=predictor_params, overwrite=True)
+
+
+def write_learning_curves(rows: list[dict[str, Any]], path: Path) -> None:
+    """Episodic return and predictor MAE against environment steps, one line per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for seed in sorted({row["seed"] for row in rows}):
+        mine = [row for row in rows if row["seed"] == seed]
+        steps = [row["env_steps"] for row in mine]
+        axes[0].plot(steps, [row["episodic_return"] for row in mine], label=f"seed {seed}")
+        axes[1].plot(steps, [row["predictor_mae"] for row in mine], label=f"seed {seed}")
+    axes[0].set(xlabel="environment steps", ylabel="episodic return")
+    axes[1].set(xlabel="environment steps", ylabel="predictor MAE (before its update)")
+    axes[0].legend()
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)

@@ -1,0 +1,118 @@
+"""train.py + training.py at tiny budgets on Breakout: learning, co-learning, resume, seeds.
+
+One run (80 updates of 32 envs x 32 steps, about 25 s) is shared by the tests; the compiled
+update is cached, so the interrupted-and-resumed run does not compile again. One seed: with two
+vmapped seeds XLA:CPU deadlocked under pytest on this 2-core machine (see training.chunk_fn)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from evagate.bundle import load_bundle
+from evagate.errors import InputError
+from evagate.measure import SuiteContext
+from evagate.suite import load_suite
+from evagate.training import TrainSpec, calibration_entries, config_for_suite, run_training, _train_fns
+
+SUITE = ROOT / "suites" / "breakout.yaml"
+RANDOM_POLICY_RETURN = 0.45  # measured: a uniform policy scores 0.38-0.50 per Breakout episode
+
+
+@pytest.fixture(scope="session")
+def ctx() -> SuiteContext:
+    return SuiteContext.build(load_suite(SUITE))
+
+
+@pytest.fixture(scope="session")
+def spec(ctx) -> TrainSpec:
+    config = config_for_suite(ctx, num_envs=32, num_steps=32, total_timesteps=32 * 32 * 80, beta=0.01,
+                              warmup_samples=256, predictor_batch=64, buffer_policies=16, episodes_per_policy=32)
+    return TrainSpec(config=config, seed=0, num_seeds=1, checkpoint_every=20)
+
+
+@pytest.fixture(scope="session")
+def run(spec, ctx, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    bundles = run_training(spec, ctx, out)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    return out, bundles, rows
+
+
+def test_return_rises_above_a_random_policy(run):
+    _, _, rows = run
+    for seed in (0,):
+        returns = [r["episodic_return"] for r in rows if r["seed"] == seed]
+        assert len(returns) == 80
+        assert np.mean(returns[:5]) < RANDOM_POLICY_RETURN + 0.15  # starts near uniform
+        assert np.mean(returns[-10:]) > 2 * RANDOM_POLICY_RETURN + 0.5, returns[-10:]
+
+
+def test_penalty_and_predictor_switch_on_after_warm_up(run):
+    _, _, rows = run
+    active = [r for r in rows if r["seed"] == 0]
+    assert active[0]["predictor_active"] == 0.0 and active[0]["penalty_active"] == 0.0
+    assert active[-1]["predictor_active"] == 1.0 and active[-1]["penalty_active"] == 1.0
+    assert all(r["starts_dropped"] == 0.0 for r in active)
+
+
+def test_co_learned_predictor_beats_its_initialisation_on_held_out_policies(run, spec, ctx):
+    """The predictor's error on held-out policies' episodes falls with co-learning."""
+    out, bundles, _ = run
+    fns, _ = _train_fns(spec, ctx, None)
+    bundle = load_bundle(bundles[0])
+    entries = bundle.metadata.calibration["policies"]
+    assert bundle.metadata.calibration["method"] == "held-out" and len(entries) >= 8
+    trained = np.mean([e["squared_error"] for e in entries])
+    # The same held-out data, scored by the predictor as it was initialised.
+    from evagate.training import _load_checkpoint
+
+    template = jax.jit(jax.vmap(fns.init))(jax.vmap(jax.random.PRNGKey)(np.arange(1)))
+    state, _ = _load_checkpoint(out, template)
+    seed0 = jax.tree_util.tree_map(lambda x: x[0], state)
+    initial = seed0.replace(predictor_params=jax.tree_util.tree_map(lambda x: x[0], template.predictor_params))
+    untrained = np.mean([e["squared_error"] for e in calibration_entries(fns, initial, "init")])
+    # Measured 2.35 against 4.42 at this budget; the floor is the returns' own variance.
+    assert trained < 0.75 * untrained, (trained, untrained)
+
+
+def test_resume_reproduces_the_uninterrupted_run_exactly(run, spec, ctx, tmp_path):
+    straight_out, straight_bundles, straight_rows = run
+    out = tmp_path / "resumed"
+    assert run_training(spec, ctx, out, stop_after=40) == []  # "killed" after its second checkpoint
+    with pytest.raises(InputError, match="--resume"):
+        run_training(spec, ctx, out)
+    resumed = run_training(spec, ctx, out, resume=True)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows == straight_rows
+    for mine, theirs in zip(resumed, straight_bundles):
+        a, b = load_bundle(mine), load_bundle(theirs)
+        for x, y in zip(jax.tree_util.tree_leaves((a.policy_params, a.predictor_params)),
+                        jax.tree_util.tree_leaves((b.policy_params, b.predictor_params))):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_resume_with_another_configuration_is_refused(run, spec, ctx, tmp_path):
+    out = tmp_path / "other"
+    run_training(spec, ctx, out, stop_after=20)
+    other = TrainSpec(config=spec.config, seed=5, num_seeds=1, checkpoint_every=20)
+    with pytest.raises(InputError, match="another configuration"):
+        run_training(other, ctx, out, resume=True)
+
+
+def test_trained_pair_gates_with_its_own_predictor(run, cli, tmp_path):
+    """The bundle's own predictor and held-out calibration gate it; the verdict flips with the threshold."""
+    _, bundles, _ = run
+    out = tmp_path / "r.json"
+    low = cli("assess", bundles[0], "--suite", SUITE, "--threshold", "-100", "--json", out)
+    assert low.exit_code == 0, low.output
+    report = json.loads(out.read_text())
+    assert report["estimate"]["method"] == "held-out" and report["estimate"]["calibration_policies"] >= 8
+    assert report["in_distribution"]["ok"]
+    high = cli("assess", bundles[0], "--suite", SUITE, "--threshold", "100")
+    assert high.exit_code == 1, high.output
