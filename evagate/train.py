@@ -356,7 +356,8 @@ def make_train(
         )
 
         # 3b. The penalty's inputs, with the updated predictor (Eq. 45 uses phi_{t+1}).
-        penalty_on = ready if config.beta > 0 else jnp.bool_(False)
+        # A frozen, pre-trained predictor gives evaluation feedback from the first update (Fig. 2).
+        penalty_on = (ready | (not config.co_learn)) if config.beta > 0 else jnp.bool_(False)
         if config.beta > 0:
             errors, discounts, known, weights, starts_known, starts_dropped = penalty_inputs(
                 params, predictor_params, xi_returns, batch, episodes_at_start

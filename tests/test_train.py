@@ -116,3 +116,20 @@ def test_trained_pair_gates_with_its_own_predictor(run, cli, tmp_path):
     assert report["in_distribution"]["ok"]
     high = cli("assess", bundles[0], "--suite", SUITE, "--threshold", "100")
     assert high.exit_code == 1, high.output
+
+
+def test_frozen_predictor_stays_fixed_and_gives_feedback_from_the_start(run, spec, ctx, tmp_path):
+    """--predictor frozen:BUNDLE (the paper's Fig. 2 setting): the pre-trained predictor's
+    parameters come out of training unchanged, and the penalty is active from update 0."""
+    from dataclasses import replace
+
+    _, bundles, _ = run
+    config = replace(spec.config, co_learn=False, total_timesteps=32 * 32 * 20)
+    frozen_spec = TrainSpec(config=config, seed=3, num_seeds=1, checkpoint_every=20, frozen_predictor=bundles[0])
+    out = tmp_path / "frozen"
+    [bundle_path] = run_training(frozen_spec, ctx, out)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows[0]["penalty_active"] == 1.0 and rows[0]["predictor_active"] == 0.0
+    before, after = load_bundle(bundles[0]), load_bundle(bundle_path)
+    for x, y in zip(jax.tree_util.tree_leaves(before.predictor_params), jax.tree_util.tree_leaves(after.predictor_params)):
+        np.testing.assert_array_equal(x, y)
