@@ -178,6 +178,28 @@ def _checkpointer():
     return ocp, ocp.Checkpointer(ocp.CompositeCheckpointHandler())
 
 
+def save_orbax_atomic(path: Path, composite: Any) -> None:
+    """Save orbax Composite items to a temporary sibling of `path`, then rename it into place
+    (replacing what was there only once the new one is complete)."""
+    _, checkpointer = _checkpointer()
+    path = Path(path).absolute()
+    staging = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        with quiet_orbax():
+            checkpointer.save(staging, composite)
+        if path.exists():
+            retired = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+            os.replace(path, retired)
+            os.replace(staging, path)
+            shutil.rmtree(retired, ignore_errors=True)
+        else:
+            os.replace(staging, path)
+    finally:
+        # orbax stages into its own `<staging>.orbax-checkpoint-tmp*` first: remove those too.
+        for leftover in path.parent.glob(f"{staging.name}*"):
+            shutil.rmtree(leftover, ignore_errors=True)
+
+
 def save_bundle(
     path: str | Path,
     metadata: BundleMetadata,
@@ -191,26 +213,12 @@ def save_bundle(
     if path.exists() and not overwrite:
         raise CheckpointError("already exists (pass --overwrite to replace it)", file=str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
-    ocp, checkpointer = _checkpointer()
+    ocp, _ = _checkpointer()
     items: dict[str, Any] = {"metadata": ocp.args.JsonSave(metadata.model_dump(mode="json"))}
     for item, params in (("policy", policy_params), ("predictor", predictor_params)):
         if params is not None:
             items[item] = ocp.args.StandardSave(_to_numpy(params))
-    staging = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        with quiet_orbax():
-            checkpointer.save(staging, ocp.args.Composite(**items))
-        if path.exists():
-            retired = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
-            os.replace(path, retired)
-            os.replace(staging, path)
-            shutil.rmtree(retired, ignore_errors=True)
-        else:
-            os.replace(staging, path)
-    finally:
-        # orbax stages into its own `<staging>.orbax-checkpoint-tmp*` first: remove those too.
-        for leftover in path.parent.glob(f"{staging.name}*"):
-            shutil.rmtree(leftover, ignore_errors=True)
+    save_orbax_atomic(path, ocp.args.Composite(**items))
     return path
 
 

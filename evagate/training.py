@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import uuid
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -17,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.bundle import Bundle, SuiteRef, quiet_orbax, make_metadata, save_bundle
+from evagate.bundle import Bundle, SuiteRef, make_metadata, quiet_orbax, save_bundle, save_orbax_atomic
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.measure import SuiteContext
 from evagate.report.json_report import write_text_atomic
@@ -86,23 +84,8 @@ def _seed_keys(spec: TrainSpec) -> jax.Array:
 def _save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) -> None:
     import orbax.checkpoint as ocp
 
-    path = (out / CHECKPOINT).absolute()
-    staging = path.with_name(f".{CHECKPOINT}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        with quiet_orbax():
-            ocp.Checkpointer(ocp.CompositeCheckpointHandler()).save(
-                staging,
-                ocp.args.Composite(state=ocp.args.StandardSave(jax.device_get(state)),
-                                   progress=ocp.args.JsonSave(progress)),
-            )
-        retired = path.with_name(f".{CHECKPOINT}.old-{uuid.uuid4().hex[:8]}")
-        if path.exists():
-            os.replace(path, retired)
-        os.replace(staging, path)
-        shutil.rmtree(retired, ignore_errors=True)
-    finally:
-        for leftover in path.parent.glob(f"{staging.name}*"):
-            shutil.rmtree(leftover, ignore_errors=True)
+    save_orbax_atomic(out / CHECKPOINT, ocp.args.Composite(state=ocp.args.StandardSave(jax.device_get(state)),
+                                                            progress=ocp.args.JsonSave(progress)))
 
 
 def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dict[str, Any]]:
