@@ -17,7 +17,9 @@ import numpy as np
 
 from evagate.bundle import Bundle, SuiteRef, make_metadata, quiet_orbax, save_bundle, save_orbax_atomic
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
+from evagate.fit import calibration_entry
 from evagate.measure import SuiteContext
+from evagate.predictor import predicted_values_fn
 from evagate.report.json_report import write_text_atomic
 from evagate.train import RunnerState, TrainConfig, TrainFns, make_train
 
@@ -214,19 +216,18 @@ def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[d
         if calib.policy_index[slot] < 0 or not calib.valid[slot].any():
             continue
         valid = calib.valid[slot]
-        queries = jnp.asarray(calib.query_obs[slot][valid])
-        predicted = np.asarray(jax.vmap(lambda q: fns.predictor.value(
-            state.predictor_params, fns.start_obs, jnp.asarray(calib.assess_returns[slot]), q))(queries))
         returns = calib.returns[slot][valid]
-        entries.append({
+        predicted = np.asarray(predicted_values_fn(fns.predictor)(
+            state.predictor_params, fns.start_obs, jnp.asarray(calib.assess_returns[slot]),
+            jnp.asarray(calib.query_obs[slot][valid])))
+        record = {
             "checkpoint": f"{label} update {int(calib.policy_index[slot])} (held out)",
             "sha256": "",
             "assessment_returns": calib.assess_returns[slot].tolist(),
+            "deployment_returns": returns,
             "value": float(returns.mean()),
-            "predicted": float(predicted.mean()),
-            "squared_error": float(np.mean((returns - predicted) ** 2)),
-            "episodes": int(valid.sum()),
-        })
+        }
+        entries.append({**calibration_entry(record, predicted), "episodes": int(valid.sum())})
     return entries
 
 
