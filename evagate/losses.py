@@ -86,17 +86,18 @@ def score_surrogate(log_probs: jax.Array, rewards: jax.Array, alive: jax.Array, 
 
 
 def deployment_penalty_score(
-    log_probs: jax.Array, advantages: jax.Array, errors: jax.Array, discounts: jax.Array, mask: jax.Array
+    log_probs: jax.Array, advantages: jax.Array, errors: jax.Array, discounts: jax.Array, weights: jax.Array
 ) -> jax.Array:
     """The deployment half of Eq. 7's penalty gradient, over one batch of timesteps.
 
     log_probs (differentiable), advantages, errors e(s_D) = V(s_D) - psi(s_D; Xi_A) of each step's
-    episode start s_D, discounts gamma^(t - t_start), mask (steps whose error is known) `[T]` -> `[]`.
+    episode start s_D, discounts gamma^(t - t_start), weights (0 for steps of episodes whose start
+    was not drawn, the inverse drawing rate for the others, so the mean stays unbiased) `[T]` -> `[]`.
     Its gradient, mean_t e gamma^age grad log pi A_t, estimates c E_{s_D}[e(s_D) grad V(s_D)], where
     c is the number of episode starts per batch step (each episode's discounted score sum is counted
     once per start, in expectation)."""
-    assert log_probs.shape == advantages.shape == errors.shape == discounts.shape == mask.shape
-    return jnp.mean(mask * sg(errors) * discounts * log_probs * sg(advantages))
+    assert log_probs.shape == advantages.shape == errors.shape == discounts.shape == weights.shape
+    return jnp.mean(sg(weights) * sg(errors) * discounts * log_probs * sg(advantages))
 
 
 def predictability_penalty(

@@ -75,15 +75,15 @@ class TrainConfig:
     predictor_heads: int = 4
     predictor_hidden: int = 16
     predictor_layers: int = 4
+    # Episode starts per batch whose error e(s_D) enters the penalty, drawn uniformly without
+    # replacement; their steps are up-weighted by starts / drawn, so the estimate stays unbiased
+    # while the predictor runs on a fixed, small number of queries (its cost dominates otherwise).
+    penalty_starts: int = 64
 
     @property
     def num_updates(self) -> int:
         return max(1, self.total_timesteps // (self.num_envs * self.num_steps))
 
-    @property
-    def max_starts(self) -> int:
-        """Episode starts per batch whose error is evaluated (the rest are masked, and counted)."""
-        return max(self.num_envs, self.num_envs * self.num_steps // 8)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -287,7 +287,7 @@ def make_train(
         return jax.vmap(value_and_grad, in_axes=(None, 0))(assess_returns, query_obs)
 
     def update(state: RunnerState) -> tuple[RunnerState, dict[str, jax.Array]]:
-        key, assess_key, score_key, step_key, pred_key = jax.random.split(state.key, 5)
+        key, assess_key, score_key, step_key, pred_key, draw_key = jax.random.split(state.key, 6)
         params = state.policy_params
 
         # 1. Assessment behaviour Xi_A (set 1) and, independently, trajectories for the scores (set 2).
@@ -359,8 +359,8 @@ def make_train(
         # A frozen, pre-trained predictor gives evaluation feedback from the first update (Fig. 2).
         penalty_on = (ready | (not config.co_learn)) if config.beta > 0 else jnp.bool_(False)
         if config.beta > 0:
-            errors, discounts, known, weights, starts_known, starts_dropped = penalty_inputs(
-                params, predictor_params, xi_returns, batch, episodes_at_start
+            errors, discounts, step_weights, weights, starts_drawn, starts_total = penalty_inputs(
+                params, predictor_params, xi_returns, batch, episodes_at_start, draw_key
             )
         # 3c. The policy update.
         def policy_objective(p):
@@ -371,7 +371,7 @@ def make_train(
             if config.beta > 0:
                 log_probs = jnp.take_along_axis(jax.nn.log_softmax(logits), batch.action[..., None], -1)[..., 0]
                 deploy = deployment_penalty_score(flat(log_probs), flat(advantages), flat(errors), flat(discounts),
-                                                  flat(known))
+                                                  flat(step_weights))
                 s_obs, s_act, s_rew, s_alive = score_rollouts
                 s_logits, _ = policy.logits_and_value(p, s_obs)
                 s_logp = jnp.take_along_axis(jax.nn.log_softmax(s_logits), s_act[..., None], -1)[..., 0]
@@ -400,7 +400,7 @@ def make_train(
             **parts,
         }
         if config.beta > 0:
-            metrics.update(starts_known=starts_known, starts_dropped=starts_dropped)
+            metrics.update(penalty_starts=starts_drawn, episode_starts=starts_total)
         new_state = state.replace(
             policy_params=new_params, policy_opt=policy_opt, predictor_params=predictor_params,
             predictor_opt=predictor_opt, env_state=env_state, obs=last_obs, episodes=episodes, buffer=buffer,
@@ -408,36 +408,44 @@ def make_train(
         )
         return new_state, metrics
 
-    def penalty_inputs(params, predictor_params, xi_returns, batch, episodes_at_start):
-        """Per-step errors e(s_D) of each step's episode start, gamma^age, a known-mask, and the
-        chain-rule weights c E_{s_D}[e dpsi/dg(h_A^i)] `[k]` (see `losses.predictability_penalty`)."""
-        # Episodes in progress when the batch began: their start states were carried in.
-        _, carried_value = policy.logits_and_value(params, episodes_at_start.start_obs)
-        carried_psi, _ = psi_and_grad(predictor_params, xi_returns, episodes_at_start.start_obs)
-        carried_error = carried_value - carried_psi  # [N]
-        # Episodes that start inside the batch, at step s >= 1 of an env whose step s - 1 was done.
-        first = jnp.zeros((t_steps, n), bool).at[1:].set(batch.done[:-1]).reshape(-1)
-        cap = config.max_starts
-        starts = jnp.nonzero(first, size=cap, fill_value=0)[0]
-        starts_valid = jnp.arange(cap) < first.sum()
-        start_obs_batch = batch.obs.reshape((-1, *obs_shape))[starts]
-        _, start_value = policy.logits_and_value(params, start_obs_batch)
-        start_psi, start_grad = psi_and_grad(predictor_params, xi_returns, start_obs_batch)
-        start_error = start_value - start_psi  # [cap]
-        rank = jnp.cumsum(first) - 1  # position of each start among the starts
+    def penalty_inputs(params, predictor_params, xi_returns, batch, episodes_at_start, key):
+        """Per-step errors e(s_D) of each step's episode start, gamma^age, a weight per step (0 where
+        the episode's start was not drawn, starts / drawn where it was), and the chain-rule weights
+        c E_{s_D}[e dpsi/dg(h_A^i)] `[k]` (see `losses.predictability_penalty`).
+
+        Candidates are the N episodes in progress when the batch began (their start states were
+        carried in) and the episodes that start inside it, at step s >= 1 of an env whose step s - 1
+        was done. `penalty_starts` of them are drawn uniformly; both estimates are means over them."""
+        first = jnp.zeros((t_steps, n), bool).at[1:].set(batch.done[:-1]).reshape(-1)  # [T * N]
+        valid = jnp.concatenate([jnp.ones(n, bool), first])  # [N + T * N] candidates
+        candidate_obs = lambda i: jnp.where(
+            (i < n).reshape((-1,) + (1,) * len(obs_shape)),
+            episodes_at_start.start_obs[jnp.minimum(i, n - 1)],
+            batch.obs.reshape((-1, *obs_shape))[jnp.maximum(i - n, 0)],
+        )
+        drawn_count = config.penalty_starts
+        priority = jnp.where(valid, jax.random.uniform(key, valid.shape), -1.0)
+        _, drawn = jax.lax.top_k(priority, drawn_count)  # uniform without replacement among valid
+        drawn_valid = valid[drawn]
+        drawn_obs = candidate_obs(drawn)
+        _, drawn_value = policy.logits_and_value(params, drawn_obs)
+        drawn_psi, drawn_grad = psi_and_grad(predictor_params, xi_returns, drawn_obs)
+        drawn_error = jnp.where(drawn_valid, drawn_value - drawn_psi, 0.0)  # [P]
+        num_valid = valid.sum()
+        num_drawn = drawn_valid.sum()
+        # Scatter back to the candidates, then to each step through its episode's candidate.
+        candidate_error = jnp.zeros(valid.shape).at[drawn].set(drawn_error)
+        candidate_drawn = jnp.zeros(valid.shape, bool).at[drawn].set(drawn_valid)
         env_index = jnp.broadcast_to(jnp.arange(n), (t_steps, n))
-        flat_start = jnp.maximum(batch.start_step, 0) * n + env_index
-        start_rank = rank[flat_start]
-        in_batch = batch.start_step >= 0
-        known = jnp.where(in_batch, start_rank < cap, True)
-        errors = jnp.where(in_batch, start_error[jnp.minimum(start_rank, cap - 1)], carried_error[env_index])
+        step_candidate = jnp.where(batch.start_step >= 0, n + batch.start_step * n + env_index, env_index)
+        step_weight = candidate_drawn[step_candidate] * (num_valid / jnp.maximum(num_drawn, 1))
+        errors = candidate_error[step_candidate]
         discounts = config.gamma ** batch.age.astype(jnp.float32)
         # Starts during the batch (including those at step 0) per batch step: the rate c.
         count = first.sum() + jnp.sum(episodes_at_start.age == 0)
         rate = count / (t_steps * n)
-        weighted = (start_error * starts_valid)[:, None] * start_grad
-        weights = rate * weighted.sum(0) / jnp.maximum(starts_valid.sum(), 1)  # [k]
-        return errors, discounts, known.astype(jnp.float32), sg(weights), starts_valid.sum(), first.sum() - starts_valid.sum()
+        weights = rate * jnp.sum(drawn_error[:, None] * drawn_grad, 0) / jnp.maximum(num_drawn, 1)  # [k]
+        return errors, discounts, step_weight.astype(jnp.float32), sg(weights), num_drawn, num_valid
 
     def train(key: jax.Array) -> tuple[RunnerState, dict[str, jax.Array]]:
         return jax.lax.scan(lambda s, _: update(s), init(key), None, length=config.num_updates)

@@ -85,7 +85,7 @@ def test_penalty_gradient_is_two_beta_error_times_the_gradient_difference():
 
 
 def test_deployment_penalty_score_weights_each_step_by_its_episode_error():
-    """d/dlogp_t = e_t gamma^age_t A_t mask_t / T: e = (2, 2, -1), discounts (1, .5, 1), A = (1, 1, 3), mask (1, 1, 0)."""
+    """d/dlogp_t = e_t gamma^age_t A_t w_t / T: e = (2, 2, -1), discounts (1, .5, 1), A = (1, 1, 3), weights (1, 1, 0)."""
     grad = jax.grad(
         lambda lp: deployment_penalty_score(lp, jnp.array([1.0, 1.0, 3.0]), jnp.array([2.0, 2.0, -1.0]),
                                             jnp.array([1.0, 0.5, 1.0]), jnp.array([1.0, 1.0, 0.0]))

@@ -53,12 +53,15 @@ def test_return_rises_above_a_random_policy(run):
         assert np.mean(returns[-10:]) > 2 * RANDOM_POLICY_RETURN + 0.5, returns[-10:]
 
 
-def test_penalty_and_predictor_switch_on_after_warm_up(run):
+def test_penalty_and_predictor_switch_on_after_warm_up(run, spec):
     _, _, rows = run
     active = [r for r in rows if r["seed"] == 0]
     assert active[0]["predictor_active"] == 0.0 and active[0]["penalty_active"] == 0.0
     assert active[-1]["predictor_active"] == 1.0 and active[-1]["penalty_active"] == 1.0
-    assert all(r["starts_dropped"] == 0.0 for r in active)
+    # The penalty evaluates a fixed number of episode starts, all of them when there are fewer.
+    penalized = [r for r in active if r["penalty_active"]]
+    assert all(r["penalty_starts"] == min(spec.config.penalty_starts, r["episode_starts"]) for r in penalized)
+    assert any(r["episode_starts"] > r["penalty_starts"] for r in penalized)
 
 
 def test_co_learned_predictor_beats_its_initialisation_on_held_out_policies(run, spec, ctx):
