@@ -283,7 +283,10 @@ def suite_validate(
 @suite_app.command("sample")
 def suite_sample(
     env: Annotated[str, typer.Option("--env", help="environment id to sample states in")],
-    base: Annotated[Path, typer.Option("--from", help="bundle of the base policy that is rolled out")],
+    base: Annotated[
+        Optional[Path],
+        typer.Option("--from", help="bundle of the base policy that is rolled out (default: uniform random actions)"),
+    ] = None,
     k: Annotated[int, typer.Option("--k", min=1, help="number of start states")] = 5,
     out: Annotated[Path, typer.Option("--out", help=".npz file to write (name it NAME.states.npz)")] = Path(
         "states.npz"
@@ -304,25 +307,30 @@ def suite_sample(
         from evagate.bundle import load_bundle
         from evagate.envs.registry import make_env
         from evagate.errors import CheckpointError
+        from evagate.policy import UniformRandomPolicy
         from evagate.report.json_report import write_bytes_atomic
         from evagate.sample import sample_start_states
 
         if out.exists() and not overwrite:
             raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
         adapter = make_env(env)
-        bundle = load_bundle(base)
-        if bundle.policy is None:
-            raise CheckpointError("holds no policy", file=str(base), field="metadata.bundle_kind")
-        if tuple(bundle.metadata.observation_shape) != adapter.observation_shape:
-            raise CheckpointError(
-                f"observation shape {bundle.metadata.observation_shape} differs from {env}'s "
-                f"{list(adapter.observation_shape)}",
-                file=str(base),
-                field="metadata.observation_shape",
-            )
-        states = sample_start_states(
-            adapter, bundle.policy, bundle.policy_params, jax.random.PRNGKey(seed), k, episodes, steps
-        )
+        if base is None:
+            if adapter.action_space.kind != "discrete":
+                raise InputError("random base policies are discrete; pass --from BUNDLE", field="--env")
+            policy, policy_params = UniformRandomPolicy(adapter.action_space.n), {}
+        else:
+            bundle = load_bundle(base)
+            if bundle.policy is None:
+                raise CheckpointError("holds no policy", file=str(base), field="metadata.bundle_kind")
+            if tuple(bundle.metadata.observation_shape) != adapter.observation_shape:
+                raise CheckpointError(
+                    f"observation shape {bundle.metadata.observation_shape} differs from {env}'s "
+                    f"{list(adapter.observation_shape)}",
+                    file=str(base),
+                    field="metadata.observation_shape",
+                )
+            policy, policy_params = bundle.policy, bundle.policy_params
+        states = sample_start_states(adapter, policy, policy_params, jax.random.PRNGKey(seed), k, episodes, steps)
         buffer = io.BytesIO()
         np.savez(buffer, **adapter.state_arrays(states))
         write_bytes_atomic(out, buffer.getvalue())

@@ -5,6 +5,7 @@ checkpoint never executes code it reads.
 
 - `tabular`: a deterministic action table indexed by a gridworld observation
   `[grid_id, row, col]` (appendix G.1's five policies).
+- `uniform-random`: no parameters; what "above random" is measured against.
 - `categorical-mlp`: PureJaxRL's MinAtar actor-critic (separate actor and critic MLPs, ReLU,
   orthogonal init); the policy samples from the actor's logits, the critic is A2C's baseline.
 """
@@ -116,6 +117,24 @@ class CategoricalMLPPolicy:
     def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
         logits, _ = self.logits_and_value(params, obs)
         return jax.random.categorical(key, logits)
+
+
+@dataclass(frozen=True)
+class UniformRandomPolicy:
+    """Uniform over `num_actions`, no parameters: the reference for "above random" and the base
+    policy of a bootstrap suite (start states visited before any policy was trained)."""
+
+    num_actions: int
+    kind: str = "uniform-random"
+
+    def config(self) -> dict[str, Any]:
+        return _config_of(self)
+
+    def init(self, key: jax.Array) -> dict[str, Any]:
+        return {}
+
+    def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
+        return jax.random.randint(key, (), 0, self.num_actions)
 
 
 POLICY_KINDS = {"tabular": TabularPolicy, "categorical-mlp": CategoricalMLPPolicy}

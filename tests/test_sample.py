@@ -54,3 +54,17 @@ def test_minatar_samples_make_a_valid_suite(cli, tmp_path):
     assert load_suite(suite).num_start_states == 3
     wrong = cli("suite", "sample", "--env", "gymnax:Freeway-MinAtar", "--from", base, "--out", tmp_path / "f.npz")
     assert wrong.exit_code == 2 and "metadata.observation_shape" in wrong.stderr
+
+
+def test_without_a_base_policy_random_actions_visit_distinct_states(cli, tmp_path):
+    """A bootstrap suite's states: no --from, a uniform-random policy is rolled out; same seed, same file."""
+    args = ["suite", "sample", "--env", "gymnax:Breakout-MinAtar", "--k", 4, "--episodes", 4, "--steps", 30]
+    first = cli(*args, "--out", tmp_path / "a.npz")
+    again = cli(*args, "--out", tmp_path / "b.npz")
+    other = cli(*args, "--seed", 1, "--out", tmp_path / "c.npz")
+    assert first.exit_code == again.exit_code == other.exit_code == 0, first.output
+    a, b, c = (np.load(tmp_path / name) for name in ("a.npz", "b.npz", "c.npz"))
+    assert all(np.array_equal(a[key], b[key]) for key in a.files)
+    assert not all(np.array_equal(a[key], c[key]) for key in a.files)
+    # Four different ball positions or times: the states are not all the reset state.
+    assert len({tuple(row) for row in a["time"].reshape(4, -1)}) > 1

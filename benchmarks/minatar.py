@@ -1,0 +1,275 @@
+"""MinAtar at the paper's scale: the A2C learning-rate sweep and the EvA-RL grid (issue 3).
+
+    python benchmarks/minatar.py lr-sweep [--steps 2000000]
+    python benchmarks/minatar.py grid [--steps 10000000] [--seeds 3]
+    python benchmarks/minatar.py report
+
+Every (game, beta, predictor mode, seed) is a cell with its own run directory under
+runs/benchmarks/minatar/ (git-ignored). A cell checkpoints while it trains and writes result.json
+when it is evaluated, so the same command, run again after a kill or in a later session, resumes
+the unfinished cell and skips the finished ones. After each cell the results file is rewritten
+from every result.json: benchmarks/results/minatar.md (grid) or minatar-lr.md (sweep).
+
+A cell's numbers:
+- final return: the mean undiscounted episodic return of the training episodes that ended in the
+  last 20 updates (128k steps), as PureJaxRL reports it; episodes are capped at the suite's
+  deployment horizon (200 steps).
+- predictor MAE: |psi(s_D; Xi_A) - V(s_D)| averaged over 64 start states s_D ~ mu_D, where V(s_D)
+  is the near-exhaustive Monte Carlo value of 256 deployment rollouts from that very state and
+  Xi_A is a fresh assessment of the final policy from the suite's start states; also J_hat, the
+  Monte Carlo J, and steps/s of training.
+Grid order: seed 0 of every game and beta, then the frozen-predictor cells (Fig. 2: the beta = 0
+run's co-learned predictor, pre-trained on a standard A2C run's policies, kept fixed), then the
+other seeds, so that a partial grid is already a complete picture for one seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RUNS = ROOT / "runs" / "benchmarks" / "minatar"
+RESULTS = ROOT / "benchmarks" / "results"
+GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
+BETAS = (0.0, 0.01, 0.1)
+FROZEN_BETAS = (0.01, 0.1)
+LAST_UPDATES = 20
+QUERY_STATES, MC_ROLLOUTS = 64, 256
+REFERENCE = {  # issue 3: absolute returns at 10M steps measured on this CPU
+    "breakout": (5.5, 23.0), "asterix": (9.7, 12.4), "spaceinvaders": (142, 166), "freeway": (47, 59),
+}
+
+
+def cell_name(game: str, beta: float, seed: int, mode: str = "co-learn", lr: float | None = None) -> str:
+    name = f"{game}-beta{beta:g}-{mode}-s{seed}"
+    return name if lr is None else f"lr-{game}-lr{lr:g}-s{seed}"
+
+
+def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str = "co-learn",
+             lr: float | None = None, predictor_updates: int | None = None) -> dict:
+    """Train (or resume) one cell, evaluate it, write result.json; return the result."""
+    import jax
+    import numpy as np
+
+    from evagate.bundle import load_bundle
+    from evagate.measure import SuiteContext, measure_behaviour
+    from evagate.report.json_report import write_text_atomic
+    from evagate.suite import load_suite
+    from evagate.training import TrainSpec, config_for_suite, run_training
+
+    result_path = out / "result.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    suite = ROOT / "suites" / f"{game}.yaml"
+    ctx = SuiteContext.build(load_suite(suite))
+    overrides = dict(total_timesteps=steps, beta=beta, co_learn=mode == "co-learn")
+    if lr is not None:
+        overrides["lr"] = lr
+    if predictor_updates is not None:
+        overrides["predictor_updates"] = predictor_updates
+    frozen = None
+    if mode == "frozen":
+        frozen = RUNS / cell_name(game, 0.0, 0) / "seed-0.ckpt"
+        if not frozen.exists():
+            raise SystemExit(f"{frozen} is missing: the beta = 0 cell of seed 0 must finish first")
+    spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, checkpoint_every=50,
+                     frozen_predictor=frozen)
+    started = time.perf_counter()
+    resumed_at = _updates_done(out)
+    [bundle_path] = run_training(spec, ctx, out, resume=True)
+    elapsed = time.perf_counter() - started
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    tail = rows[-LAST_UPDATES:]
+    finished = sum(r["episodes"] for r in tail)
+    final_return = sum(r["episodic_return"] * r["episodes"] for r in tail) / max(finished, 1)
+
+    bundle = load_bundle(bundle_path)
+    key = jax.random.PRNGKey(10_000 + seed)
+    behaviour = measure_behaviour(bundle, ctx, key)
+    truth, predicted = monte_carlo_truth(bundle, ctx, behaviour, jax.random.fold_in(key, 1))
+    result = {
+        "game": game, "beta": beta, "mode": mode, "seed": seed, "steps": steps, "lr": spec.config.lr,
+        "final_return": final_return,
+        "predictor_mae": float(np.mean(np.abs(predicted - truth))),
+        "j_true": float(truth.mean()), "j_hat": float(predicted.mean()),
+        "steps_per_s": (spec.config.num_updates - resumed_at) * spec.config.num_envs * spec.config.num_steps / elapsed,
+        "bundle": os.path.relpath(bundle_path, ROOT),
+    }
+    write_text_atomic(result_path, json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _updates_done(out: Path) -> int:
+    metrics = out / "metrics.jsonl"
+    if not metrics.exists():
+        return 0
+    return sum(1 for line in metrics.read_text().splitlines() if line.strip())
+
+
+def monte_carlo_truth(bundle, ctx, behaviour, key):
+    """V(s_D) of 64 start states by 256 rollouts each, and psi(s_D; Xi_A) for the same states."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from evagate.predictor import predicted_values_fn
+    from evagate.rollout import assessment_fn
+
+    d = ctx.loaded.suite.deployment
+    env, params = ctx.deployment, ctx.deployment.default_params()
+    reset_key, rollout_key = jax.random.split(key)
+    _, states = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(reset_key, QUERY_STATES))
+    # Rollouts from a given state are what an assessment is; the deployment horizon makes it V(s_D).
+    fn = assessment_fn(env, bundle.policy, d.horizon, d.gamma, MC_ROLLOUTS)
+    query_obs, returns = fn(bundle.policy_params, env.with_time_limit(params, d.horizon), states, rollout_key)
+    xi = jnp.asarray(behaviour.returns.mean(axis=1))
+    predicted = predicted_values_fn(bundle.predictor)(bundle.predictor_params, jnp.asarray(behaviour.start_obs), xi,
+                                                      jnp.asarray(query_obs))
+    return np.asarray(returns).mean(axis=1), np.asarray(predicted)
+
+
+def grid_cells(seeds: int, frozen_seeds: int):
+    for game in GAMES:
+        for beta in BETAS:
+            yield game, beta, 0, "co-learn"
+    for game in GAMES:
+        for beta in FROZEN_BETAS:
+            for seed in range(frozen_seeds):
+                yield game, beta, seed, "frozen"
+    for seed in range(1, seeds):
+        for game in GAMES:
+            for beta in BETAS:
+                yield game, beta, seed, "co-learn"
+
+
+def read_results(prefix: str = "") -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(RUNS.glob(f"{prefix}*/result.json"))]
+
+
+def _mean_std(values: list[float]) -> str:
+    import numpy as np
+
+    if not values:
+        return "-"
+    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
+
+
+def write_grid_report(command: str) -> Path:
+    import numpy as np
+
+    results = [r for game in GAMES for r in read_results(f"{game}-")]  # not the sweep's "lr-" cells
+    lines = [
+        "# EvA-RL on MinAtar: return and predictor error (issue 3)",
+        "",
+        f"Command: `{command}` (2-core CPU, no GPU; resumable: the same command continues the grid).",
+        "A2C (PureJaxRL defaults, 64 envs x 100 steps, one gradient step per batch), deployment horizon 200,",
+        "k = 5 assessment start-states, H_A = 10. Final return: training episodes of the last 20 updates.",
+        "Predictor MAE: |psi(s_D; Xi_A) - V(s_D)| over 64 start states, V by 256 Monte Carlo rollouts each.",
+        "Normalized return: mean return / mean return of beta = 0 (co-learned) for the same game.",
+        "",
+        "| game | predictor | beta | seeds | final return | normalized | predictor MAE | J (MC) | J_hat | steps/s |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for game in GAMES:
+        base = [r["final_return"] for r in results if r["game"] == game and r["beta"] == 0 and r["mode"] == "co-learn"]
+        for mode, betas in (("co-learn", BETAS), ("frozen", FROZEN_BETAS)):
+            for beta in betas:
+                cell = [r for r in results if r["game"] == game and r["beta"] == beta and r["mode"] == mode]
+                if not cell:
+                    continue
+                returns = [r["final_return"] for r in cell]
+                normalized = f"{np.mean(returns) / np.mean(base):.3f}" if base and np.mean(base) != 0 else "-"
+                lines.append(
+                    f"| {game} | {mode} | {beta:g} | {len(cell)} | {_mean_std(returns)} | {normalized} | "
+                    f"{_mean_std([r['predictor_mae'] for r in cell])} | {_mean_std([r['j_true'] for r in cell])} | "
+                    f"{_mean_std([r['j_hat'] for r in cell])} | {np.mean([r['steps_per_s'] for r in cell]):,.0f} |"
+                )
+    lines += ["", "Reference at 10M steps (issue 3, this CPU): PureJaxRL-style A2C / PureJaxRL PPO returns:",
+              ", ".join(f"{g} {a} / {p}" for g, (a, p) in REFERENCE.items()) + ".", ""]
+    path = RESULTS / "minatar.md"
+    _write(path, "\n".join(lines))
+    return path
+
+
+def write_lr_report(command: str) -> Path:
+    import numpy as np
+
+    results = read_results("lr-")
+    lrs = sorted({r["lr"] for r in results})
+    lines = [
+        "# A2C learning-rate sweep on MinAtar (issue 3)",
+        "",
+        f"Command: `{command}` (2-core CPU). beta = 0, no predictor updates (plain A2C), one seed.",
+        "Final return: training episodes of the last 20 updates. Relative: return / the best LR's, per game.",
+        "",
+        "| game | " + " | ".join(f"lr {lr:g}" for lr in lrs) + " |",
+        "| --- | " + " | ".join("---:" for _ in lrs) + " |",
+    ]
+    relative = {lr: [] for lr in lrs}
+    for game in GAMES:
+        row = {r["lr"]: r["final_return"] for r in results if r["game"] == game}
+        if not row:
+            continue
+        best = max(row.values())
+        for lr, value in row.items():
+            relative[lr].append(value / best if best > 0 else 0.0)
+        lines.append(f"| {game} | " + " | ".join(f"{row[lr]:.2f}" if lr in row else "-" for lr in lrs) + " |")
+    lines.append("| mean relative | " + " | ".join(f"{np.mean(relative[lr]):.3f}" if relative[lr] else "-"
+                                                 for lr in lrs) + " |")
+    path = RESULTS / "minatar-lr.md"
+    _write(path, "\n".join(lines) + "\n")
+    return path
+
+
+def _write(path: Path, text: str) -> None:
+    from evagate.report.json_report import write_text_atomic
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, text)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sweep = sub.add_parser("lr-sweep")
+    sweep.add_argument("--steps", type=int, default=2_000_000)
+    sweep.add_argument("--lrs", type=float, nargs="+", default=[2.5e-3, 5e-3, 1e-2])
+    grid = sub.add_parser("grid")
+    grid.add_argument("--steps", type=int, default=10_000_000)
+    grid.add_argument("--seeds", type=int, default=3)
+    grid.add_argument("--frozen-seeds", type=int, default=1)
+    grid.add_argument("--max-cells", type=int, default=None, help="stop after this many cells (resume later)")
+    sub.add_parser("report")
+    args = parser.parse_args()
+
+    if args.command == "lr-sweep":
+        command = f"python benchmarks/minatar.py lr-sweep --steps {args.steps} --lrs " + " ".join(
+            f"{lr:g}" for lr in args.lrs)
+        for game in GAMES:
+            for lr in args.lrs:
+                out = RUNS / cell_name(game, 0.0, 0, lr=lr)
+                result = run_cell(out, game, 0.0, 0, args.steps, lr=lr, predictor_updates=0)
+                print(f"{out.name}: return {result['final_return']:.2f} ({result['steps_per_s']:,.0f} steps/s)",
+                      flush=True)
+                write_lr_report(command)
+    elif args.command == "grid":
+        command = f"python benchmarks/minatar.py grid --steps {args.steps} --seeds {args.seeds} " \
+                  f"--frozen-seeds {args.frozen_seeds}"
+        for index, (game, beta, seed, mode) in enumerate(grid_cells(args.seeds, args.frozen_seeds)):
+            if args.max_cells is not None and index >= args.max_cells:
+                break
+            out = RUNS / cell_name(game, beta, seed, mode)
+            result = run_cell(out, game, beta, seed, args.steps, mode=mode)
+            print(f"{out.name}: return {result['final_return']:.2f}, predictor MAE {result['predictor_mae']:.3f} "
+                  f"({result['steps_per_s']:,.0f} steps/s)", flush=True)
+            write_grid_report(command)
+    else:
+        print(write_grid_report("python benchmarks/minatar.py grid"), write_lr_report("python benchmarks/minatar.py lr-sweep"))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,18 @@
+# SpaceInvaders (gymnax MinAtar), the paper's D.1 setting: general trajectory length 200, five
+# assessment start-states sampled from a base A2C policy's rollouts, assessment horizon 10.
+name: spaceinvaders
+deployment:
+  env: gymnax:SpaceInvaders-MinAtar
+  horizon: 200
+  gamma: 0.99
+  query_states: 256
+assessment:
+  env: same
+  start_states: spaceinvaders.states.npz
+  horizon: 10
+  gamma: 1.0
+  rollouts_per_state: 1
+gate:
+  threshold: 2.0
+  rule: lower-bound
+  confidence: 0.95
