@@ -14,6 +14,8 @@ A cell's numbers:
 - final return: the mean undiscounted episodic return of the training episodes that ended in the
   last 20 updates (128k steps), as PureJaxRL reports it; episodes are capped at the suite's
   deployment horizon (200 steps).
+- full-episode return: the final policy's mean undiscounted return over 64 episodes of the
+  environment's own length (1000 steps, Freeway 2500), comparable to the issue's reference numbers.
 - predictor MAE: |psi(s_D; Xi_A) - V(s_D)| averaged over 64 start states s_D ~ mu_D, where V(s_D)
   is the near-exhaustive Monte Carlo value of 256 deployment rollouts from that very state and
   Xi_A is a fresh assessment of the final policy from the suite's start states; also J_hat, the
@@ -39,6 +41,7 @@ BETAS = (0.0, 0.01, 0.1)
 FROZEN_BETAS = (0.01, 0.1)
 LAST_UPDATES = 20
 QUERY_STATES, MC_ROLLOUTS = 64, 256
+FULL_EPISODES = 64
 REFERENCE = {  # issue 3: absolute returns at 10M steps measured on this CPU
     "breakout": (5.5, 23.0), "asterix": (9.7, 12.4), "spaceinvaders": (142, 166), "freeway": (47, 59),
 }
@@ -91,9 +94,11 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
     key = jax.random.PRNGKey(10_000 + seed)
     behaviour = measure_behaviour(bundle, ctx, key)
     truth, predicted = monte_carlo_truth(bundle, ctx, behaviour, jax.random.fold_in(key, 1))
+    full_episode_return = full_episode_returns(bundle, ctx, jax.random.fold_in(key, 2)).mean()
     result = {
         "game": game, "beta": beta, "mode": mode, "seed": seed, "steps": steps, "lr": spec.config.lr,
         "final_return": final_return,
+        "full_episode_return": float(full_episode_return),
         "predictor_mae": float(np.mean(np.abs(predicted - truth))),
         "j_true": float(truth.mean()), "j_hat": float(predicted.mean()),
         "steps_per_s": (spec.config.num_updates - resumed_at) * spec.config.num_envs * spec.config.num_steps / elapsed,
@@ -130,6 +135,18 @@ def monte_carlo_truth(bundle, ctx, behaviour, key):
     predicted = predicted_values_fn(bundle.predictor)(bundle.predictor_params, jnp.asarray(behaviour.start_obs), xi,
                                                       jnp.asarray(query_obs))
     return np.asarray(returns).mean(axis=1), np.asarray(predicted)
+
+
+def full_episode_returns(bundle, ctx, key):
+    """Undiscounted returns of 64 episodes of the environment's own length (1000 steps; Freeway
+    2500), not the suite's 200-step deployment horizon: the scale PureJaxRL's numbers are on."""
+    import numpy as np
+
+    from evagate.rollout import deployment_fn
+
+    params = ctx.deployment.default_params()
+    fn = deployment_fn(ctx.deployment, bundle.policy, int(params.max_steps_in_episode), 1.0, FULL_EPISODES)
+    return np.asarray(fn(bundle.policy_params, params, key)[1])
 
 
 def grid_cells(seeds: int, frozen_seeds: int):
@@ -171,8 +188,11 @@ def write_grid_report(command: str) -> Path:
         "Predictor MAE: |psi(s_D; Xi_A) - V(s_D)| over 64 start states, V by 256 Monte Carlo rollouts each.",
         "Normalized return: mean return / mean return of beta = 0 (co-learned) for the same game.",
         "",
-        "| game | predictor | beta | seeds | final return | normalized | predictor MAE | J (MC) | J_hat | steps/s |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "Full-episode return: the final policy over 64 episodes of the environment's own length (1000, Freeway 2500).",
+        "",
+        "| game | predictor | beta | seeds | final return (200-step episodes) | normalized | full-episode return "
+        "| predictor MAE | J (MC) | J_hat | steps/s |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for game in GAMES:
         base = [r["final_return"] for r in results if r["game"] == game and r["beta"] == 0 and r["mode"] == "co-learn"]
@@ -185,6 +205,7 @@ def write_grid_report(command: str) -> Path:
                 normalized = f"{np.mean(returns) / np.mean(base):.3f}" if base and np.mean(base) != 0 else "-"
                 lines.append(
                     f"| {game} | {mode} | {beta:g} | {len(cell)} | {_mean_std(returns)} | {normalized} | "
+                    f"{_mean_std([r['full_episode_return'] for r in cell])} | "
                     f"{_mean_std([r['predictor_mae'] for r in cell])} | {_mean_std([r['j_true'] for r in cell])} | "
                     f"{_mean_std([r['j_hat'] for r in cell])} | {np.mean([r['steps_per_s'] for r in cell]):,.0f} |"
                 )
