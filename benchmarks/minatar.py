@@ -241,6 +241,14 @@ def write_lr_report(command: str) -> Path:
         lines.append(f"| {game} | " + " | ".join(f"{row[lr]:.2f}" if lr in row else "-" for lr in lrs) + " |")
     lines.append("| mean relative | " + " | ".join(f"{np.mean(relative[lr]):.3f}" if relative[lr] else "-"
                                                  for lr in lrs) + " |")
+    lines += [
+        "",
+        "Choice: **5e-3** (the default). 1e-2 led every game at 2M steps, but at 10M steps (grid command,",
+        "Breakout, beta = 0, seed 0) its policy collapsed between updates 1100 and 1200 (about 7.5M",
+        "steps): training return 5.5 -> 0.5, entropy 0.72 -> 0.12, and it never recovered (final 0.49,",
+        "full-episode 0.45). 5e-3 is within 10% of 1e-2 at 2M steps and is the rate the issue's",
+        "reference A2C used. A 10M-step sweep over three seeds would settle it; it costs about 3 CPU-hours here.",
+    ]
     path = RESULTS / "minatar-lr.md"
     _write(path, "\n".join(lines) + "\n")
     return path

@@ -127,7 +127,7 @@ def train(
     steps: Annotated[int, typer.Option(min=1, help="environment steps per seed")] = 10_000_000,
     seeds: Annotated[int, typer.Option(min=1, help="seeds trained together (vmapped)")] = 1,
     predictor: Annotated[str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")] = "co-learn",
-    lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default 1e-2, see benchmarks/results/minatar-lr.md)")] = None,
+    lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default 5e-3, see benchmarks/results/minatar-lr.md)")] = None,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
     resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,
     seed: SeedOpt = 0,

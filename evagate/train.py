@@ -49,7 +49,7 @@ class TrainConfig:
     total_timesteps: int = 10_000_000
     num_envs: int = 64
     num_steps: int = 100
-    lr: float = 1e-2  # benchmarks/results/minatar-lr.md: best of 2.5e-3, 5e-3, 1e-2 on all four games
+    lr: float = 5e-3  # benchmarks/results/minatar-lr.md: 1e-2 led at 2M steps but collapsed by 10M
     anneal_lr: bool = False
     max_grad_norm: float = 0.5
     gamma: float = 0.99

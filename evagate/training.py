@@ -83,6 +83,15 @@ def _seed_keys(spec: TrainSpec) -> jax.Array:
     return jax.vmap(jax.random.PRNGKey)(spec.seed + jnp.arange(spec.num_seeds))
 
 
+def _initial_states(fns: TrainFns, keys: jax.Array) -> RunnerState:
+    """One seed at a time, stacked. Under vmap, the orthogonal initializer's QR becomes a batched
+    LAPACK custom call that XLA:CPU spreads over a parallel batch map, and that deadlocked on this
+    2-core machine (gdb: jax::QrFactorization in jax::ParallelBatchMap, all workers idle)."""
+    init = jax.jit(fns.init)
+    states = [init(key) for key in keys]
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
+
+
 def _save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) -> None:
     import orbax.checkpoint as ocp
 
@@ -155,8 +164,7 @@ def run_training(
     seeds = [spec.seed + i for i in range(spec.num_seeds)]
     run_json = {"spec": spec.to_json(), "suite": {"name": ctx.loaded.suite.name, "sha256": ctx.loaded.sha256,
                                                  "protocol_sha256": ctx.loaded.protocol_sha256}}
-    init = jax.jit(jax.vmap(fns.init))
-    state = init(_seed_keys(spec))
+    state = _initial_states(fns, _seed_keys(spec))
     done_updates = 0
     if (out / CHECKPOINT).exists():
         if not resume:
@@ -172,8 +180,9 @@ def run_training(
     total = spec.config.num_updates
     last = min(total, stop_after) if stop_after is not None else total
     def chunk_fn(length: int) -> Callable:
-        # One jitted, seed-vmapped update called `length` times. (A jitted scan over updates of
-        # the vmapped state deadlocked XLA:CPU on this 2-core machine for some batch shapes.)
+        # One jitted, seed-vmapped update called `length` times, so each update's metrics reach
+        # the host and a checkpoint can fall between any two. (The XLA:CPU hangs first blamed on a
+        # scan over updates were the vmapped initializer's QR; see `_initial_states`.)
         if "update" not in chunks:
             chunks["update"] = jax.jit(jax.vmap(fns.update))
         step = chunks["update"]

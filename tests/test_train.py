@@ -1,12 +1,13 @@
 """train.py + training.py at tiny budgets on Breakout: learning, co-learning, resume, seeds.
 
 One run (80 updates of 32 envs x 32 steps, about 25 s) is shared by the tests; the compiled
-update is cached, so the interrupted-and-resumed run does not compile again. One seed: with two
-vmapped seeds XLA:CPU deadlocked under pytest on this 2-core machine (see training.chunk_fn)."""
+update is cached, so the interrupted-and-resumed run does not compile again. Vmapped seeds have
+their own, smaller run."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -136,3 +137,25 @@ def test_frozen_predictor_stays_fixed_and_gives_feedback_from_the_start(run, spe
     before, after = load_bundle(bundles[0]), load_bundle(bundle_path)
     for x, y in zip(jax.tree_util.tree_leaves(before.predictor_params), jax.tree_util.tree_leaves(after.predictor_params)):
         np.testing.assert_array_equal(x, y)
+
+
+def test_vmapped_seeds_each_reproduce_their_lone_run(ctx, tmp_path):
+    """Seeds 0 and 1 trained together (vmapped) against seed 1 alone: the same episodes and losses,
+    past the warm-up into the penalty; and the two vmapped seeds differ from each other."""
+    config = config_for_suite(ctx, num_envs=16, num_steps=32, total_timesteps=16 * 32 * 12, beta=0.01,
+                              warmup_samples=64, predictor_batch=32, buffer_policies=8, episodes_per_policy=16,
+                              penalty_starts=16)
+    together = TrainSpec(config=config, seed=0, num_seeds=2, checkpoint_every=12)
+    alone = replace(together, seed=1, num_seeds=1)
+    rows = {}
+    for name, spec in (("together", together), ("alone", alone)):
+        bundles = run_training(spec, ctx, tmp_path / name)
+        assert [p.name for p in bundles] == [f"seed-{s}.ckpt" for s in range(spec.seed, spec.seed + spec.num_seeds)]
+        rows[name] = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+    second = [r for r in rows["together"] if r["seed"] == 1]
+    first = [r for r in rows["together"] if r["seed"] == 0]
+    assert len(second) == len(rows["alone"]) == 12
+    assert any(r["penalty_active"] for r in second)
+    assert [r["episodic_return"] for r in second] == [r["episodic_return"] for r in rows["alone"]]
+    np.testing.assert_allclose([r["loss"] for r in second], [r["loss"] for r in rows["alone"]], rtol=1e-4, atol=1e-6)
+    assert [r["episodic_return"] for r in first] != [r["episodic_return"] for r in second]
