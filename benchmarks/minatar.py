@@ -47,9 +47,12 @@ REFERENCE = {  # issue 3: absolute returns at 10M steps measured on this CPU
 }
 
 
-def cell_name(game: str, beta: float, seed: int, mode: str = "co-learn", lr: float | None = None) -> str:
-    name = f"{game}-beta{beta:g}-{mode}-s{seed}"
-    return name if lr is None else f"lr-{game}-lr{lr:g}-s{seed}"
+def grid_cell(game: str, beta: float, seed: int, mode: str = "co-learn") -> Path:
+    return RUNS / f"{game}-beta{beta:g}-{mode}-s{seed}"
+
+
+def sweep_cell(game: str, lr: float, seed: int = 0) -> Path:
+    return RUNS / f"lr-{game}-lr{lr:g}-s{seed}"
 
 
 def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str = "co-learn",
@@ -76,7 +79,7 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
         overrides["predictor_updates"] = predictor_updates
     frozen = None
     if mode == "frozen":
-        frozen = RUNS / cell_name(game, 0.0, 0) / "seed-0.ckpt"
+        frozen = grid_cell(game, 0.0, 0) / "seed-0.ckpt"
         if not frozen.exists():
             raise SystemExit(f"{frozen} is missing: the beta = 0 cell of seed 0 must finish first")
     spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, checkpoint_every=50,
@@ -280,7 +283,7 @@ def main() -> None:
             f"{lr:g}" for lr in args.lrs)
         for game in GAMES:
             for lr in args.lrs:
-                out = RUNS / cell_name(game, 0.0, 0, lr=lr)
+                out = sweep_cell(game, lr)
                 result = run_cell(out, game, 0.0, 0, args.steps, lr=lr, predictor_updates=0)
                 print(f"{out.name}: return {result['final_return']:.2f} ({result['steps_per_s']:,.0f} steps/s)",
                       flush=True)
@@ -291,7 +294,7 @@ def main() -> None:
         for index, (game, beta, seed, mode) in enumerate(grid_cells(args.seeds, args.frozen_seeds)):
             if args.max_cells is not None and index >= args.max_cells:
                 break
-            out = RUNS / cell_name(game, beta, seed, mode)
+            out = grid_cell(game, beta, seed, mode)
             result = run_cell(out, game, beta, seed, args.steps, mode=mode)
             print(f"{out.name}: return {result['final_return']:.2f}, predictor MAE {result['predictor_mae']:.3f} "
                   f"({result['steps_per_s']:,.0f} steps/s)", flush=True)

@@ -156,17 +156,17 @@ def train(
             task = bar.add_task("train", total=spec.config.num_updates, rate="", stats="")
             import time as _time
 
-            started = {"t": _time.perf_counter(), "u": None}
+            # The rate counts from the first chunk's end, so it excludes compilation and resumed updates.
+            first: dict[str, float] = {}
 
             def progress(done: int, total: int, rows: list) -> None:
-                if started["u"] is None:
-                    started["u"] = done
-                    started["t0"] = _time.perf_counter()
+                first.setdefault("updates", done)
+                first.setdefault("time", _time.perf_counter())
                 recent = rows[-seeds:]
                 ret = sum(r["episodic_return"] for r in recent) / len(recent)
                 mae = sum(r["predictor_mae"] for r in recent) / len(recent)
-                elapsed = _time.perf_counter() - started.get("t0", started["t"])
-                steps_done = (done - started["u"]) * spec.config.num_envs * spec.config.num_steps * seeds
+                elapsed = _time.perf_counter() - first["time"]
+                steps_done = (done - first["updates"]) * spec.config.num_envs * spec.config.num_steps * seeds
                 rate = f"{steps_done / elapsed:,.0f} steps/s" if elapsed > 0 and steps_done else ""
                 bar.update(task, completed=done, rate=rate, stats=f"return {ret:.2f}  predictor MAE {mae:.3f}")
 
@@ -306,7 +306,7 @@ def suite_sample(
 
         from evagate.bundle import load_bundle
         from evagate.envs.registry import make_env
-        from evagate.errors import CheckpointError
+        from evagate.measure import check_policy_runs_in
         from evagate.policy import UniformRandomPolicy
         from evagate.report.json_report import write_bytes_atomic
         from evagate.sample import sample_start_states
@@ -320,15 +320,7 @@ def suite_sample(
             policy, policy_params = UniformRandomPolicy(adapter.action_space.n), {}
         else:
             bundle = load_bundle(base)
-            if bundle.policy is None:
-                raise CheckpointError("holds no policy", file=str(base), field="metadata.bundle_kind")
-            if tuple(bundle.metadata.observation_shape) != adapter.observation_shape:
-                raise CheckpointError(
-                    f"observation shape {bundle.metadata.observation_shape} differs from {env}'s "
-                    f"{list(adapter.observation_shape)}",
-                    file=str(base),
-                    field="metadata.observation_shape",
-                )
+            check_policy_runs_in(bundle, adapter)
             policy, policy_params = bundle.policy, bundle.policy_params
         states = sample_start_states(adapter, policy, policy_params, jax.random.PRNGKey(seed), k, episodes, steps)
         buffer = io.BytesIO()

@@ -96,26 +96,29 @@ def _suite_env(loaded: LoadedSuite, env_id: str, field: str) -> EnvAdapter:
 def check_policy_fits(bundle: Bundle, ctx: SuiteContext) -> None:
     """Refuse a checkpoint without a policy, or made for another environment or observation shape."""
     meta, suite = bundle.metadata, ctx.loaded.suite
+    if bundle.policy is not None and meta.env.get("deployment") != suite.deployment.env:
+        raise CheckpointError(
+            f"trained for '{meta.env.get('deployment')}', but suite {ctx.loaded.path} deploys to '{suite.deployment.env}'",
+            file=str(bundle.path),
+            field="metadata.env.deployment",
+        )
+    check_policy_runs_in(bundle, ctx.deployment)
+
+
+def check_policy_runs_in(bundle: Bundle, env: EnvAdapter) -> None:
+    """Refuse a checkpoint without a policy, or whose observations or actions are not `env`'s."""
+    meta = bundle.metadata
     where = dict(file=str(bundle.path))
     if bundle.policy is None:
         raise CheckpointError("holds no policy (is it a predictor?)", **where, field="metadata.bundle_kind")
-    if meta.env.get("deployment") != suite.deployment.env:
+    if tuple(meta.observation_shape) != env.observation_shape:
         raise CheckpointError(
-            f"trained for '{meta.env.get('deployment')}', but suite {ctx.loaded.path} deploys to '{suite.deployment.env}'",
-            **where,
-            field="metadata.env.deployment",
-        )
-    if tuple(meta.observation_shape) != ctx.deployment.observation_shape:
-        raise CheckpointError(
-            f"observation shape {meta.observation_shape} differs from {suite.deployment.env}'s "
-            f"{list(ctx.deployment.observation_shape)}",
+            f"observation shape {meta.observation_shape} differs from {env.env_id}'s {list(env.observation_shape)}",
             **where,
             field="metadata.observation_shape",
         )
-    if meta.action_space != ctx.deployment.action_space.to_json():
-        raise CheckpointError(
-            f"action space differs from {suite.deployment.env}'s", **where, field="metadata.action_space"
-        )
+    if meta.action_space != env.action_space.to_json():
+        raise CheckpointError(f"action space differs from {env.env_id}'s", **where, field="metadata.action_space")
 
 
 def check_predictor_fits(bundle: Bundle, ctx: SuiteContext) -> None:

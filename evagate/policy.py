@@ -5,7 +5,7 @@ checkpoint never executes code it reads.
 
 - `tabular`: a deterministic action table indexed by a gridworld observation
   `[grid_id, row, col]` (appendix G.1's five policies).
-- `uniform-random`: no parameters; what "above random" is measured against.
+- `uniform-random`: no parameters; rolled out by `suite sample` without a base bundle.
 - `categorical-mlp`: PureJaxRL's MinAtar actor-critic (separate actor and critic MLPs, ReLU,
   orthogonal init); the policy samples from the actor's logits, the critic is A2C's baseline.
 """
@@ -121,8 +121,8 @@ class CategoricalMLPPolicy:
 
 @dataclass(frozen=True)
 class UniformRandomPolicy:
-    """Uniform over `num_actions`, no parameters: the reference for "above random" and the base
-    policy of a bootstrap suite (start states visited before any policy was trained)."""
+    """Uniform over `num_actions`, no parameters: the base policy of a bootstrap suite (start
+    states visited before any policy was trained). Never saved, so not in POLICY_KINDS."""
 
     num_actions: int
     kind: str = "uniform-random"

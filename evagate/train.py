@@ -1,6 +1,8 @@
 """EvA-RL training: A2C with the predictability penalty and a co-learned predictor (section 3.2,
 appendices C and D.1), in PureJaxRL's pattern: `make_train(config, ...)` returns pure functions,
-`train(key)` runs the whole thing and can be jitted and vmapped over seeds; `init` + `update`
+`train(key)` runs the whole thing and can be jitted and vmapped over seeds (on XLA:CPU that
+batches the orthogonal initializer's QR, which deadlocked on 2 cores: `training` initialises seeds
+one at a time and vmaps `update`); `init` + `update`
 are the same computation in pieces, so a driver can checkpoint between updates and resume.
 
 One update (iteration t of Algorithm 1):
@@ -37,7 +39,7 @@ from evagate.losses import (
     score_surrogate,
 )
 from evagate.policy import CategoricalMLPPolicy
-from evagate.predictor import TransformerPredictor
+from evagate.predictor import TransformerPredictor, predicted_values
 
 sg = jax.lax.stop_gradient
 
@@ -315,7 +317,7 @@ def make_train(
         episodes_done = done_flat.sum()
         episodic_return = jnp.sum(batch.finished_undiscounted * batch.done) / jnp.maximum(episodes_done, 1)
 
-        predicted_finished, _ = psi_and_grad(state.predictor_params, xi_returns, finished_obs)
+        predicted_finished = predicted_values(predictor, state.predictor_params, start_obs, xi_returns, finished_obs)
         predictor_mae = jnp.sum(jnp.abs(finished_returns - predicted_finished) * finished_valid) / jnp.maximum(
             finished_valid.sum(), 1
         )

@@ -13,6 +13,6 @@ assessment:
   gamma: 1.0
   rollouts_per_state: 1
 gate:
-  threshold: 2.0
+  threshold: 2.0  # provisional (copied from breakout): to be set from the 10M-step grid's J values
   rule: lower-bound
   confidence: 0.95
