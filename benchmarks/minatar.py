@@ -170,12 +170,14 @@ def read_results(prefix: str = "") -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(RUNS.glob(f"{prefix}*/result.json"))]
 
 
-def _mean_std(values: list[float]) -> str:
+def _mean_std(values: list[float], digits: int = 2) -> str:
     import numpy as np
 
     if not values:
         return "-"
-    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
 
 
 def write_grid_report(command: str) -> Path:
@@ -209,7 +211,7 @@ def write_grid_report(command: str) -> Path:
                 lines.append(
                     f"| {game} | {mode} | {beta:g} | {len(cell)} | {_mean_std(returns)} | {normalized} | "
                     f"{_mean_std([r['full_episode_return'] for r in cell])} | "
-                    f"{_mean_std([r['predictor_mae'] for r in cell])} | {_mean_std([r['j_true'] for r in cell])} | "
+                    f"{_mean_std([r['predictor_mae'] for r in cell], 3)} | {_mean_std([r['j_true'] for r in cell])} | "
                     f"{_mean_std([r['j_hat'] for r in cell])} | {np.mean([r['steps_per_s'] for r in cell]):,.0f} |"
                 )
     lines += ["", "Reference at 10M steps (issue 3, this CPU): PureJaxRL-style A2C / PureJaxRL PPO returns:",
@@ -300,7 +302,8 @@ def main() -> None:
                   f"({result['steps_per_s']:,.0f} steps/s)", flush=True)
             write_grid_report(command)
     else:
-        print(write_grid_report("python benchmarks/minatar.py grid"), write_lr_report("python benchmarks/minatar.py lr-sweep"))
+        print(write_grid_report("python benchmarks/minatar.py grid --steps 10000000 --seeds 3 --frozen-seeds 1"),
+              write_lr_report("python benchmarks/minatar.py lr-sweep --steps 2000000 --lrs 0.0025 0.005 0.01"))
 
 
 if __name__ == "__main__":
