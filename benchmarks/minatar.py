@@ -3,6 +3,7 @@
     python benchmarks/minatar.py lr-sweep [--steps 2000000]
     python benchmarks/minatar.py grid [--steps 10000000] [--seeds 3]
     python benchmarks/minatar.py report
+    python benchmarks/minatar.py ship        # seed-0 bundles -> policies/minatar/
 
 Every (game, beta, predictor mode, seed) is a cell with its own run directory under
 runs/benchmarks/minatar/ (git-ignored). A cell checkpoints while it trains and writes result.json
@@ -259,6 +260,69 @@ def write_lr_report(command: str) -> Path:
     return path
 
 
+SHIPPED = (("eva", 0.01), ("a2c", 0.0))  # issue 3: EvA-RL (beta 0.01, co-learned) and the beta 0 baseline
+
+
+def ship(games: tuple[str, ...] = GAMES) -> Path:
+    """Copy the seed-0 grid bundles into policies/minatar/ and write its README from result.json.
+
+    A shipped bundle is the grid cell's bundle byte for byte (a directory copied into a temporary
+    sibling, then renamed), so its content hash in the README and in every report is the cell's.
+    """
+    import shutil
+
+    from evagate.bundle import load_bundle
+
+    target = ROOT / "policies" / "minatar"
+    target.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for game in games:
+        for name, beta in SHIPPED:
+            cell = grid_cell(game, beta, 0)
+            result_path = cell / "result.json"
+            if not result_path.exists():
+                continue
+            result = json.loads(result_path.read_text())
+            destination = target / f"{game}-{name}.ckpt"
+            staging = target / f".{destination.name}.tmp"
+            shutil.rmtree(staging, ignore_errors=True)
+            shutil.copytree(ROOT / result["bundle"], staging)
+            if destination.exists():
+                shutil.rmtree(destination)
+            os.replace(staging, destination)
+            sha = load_bundle(destination).sha256  # also checks every array's hash after the copy
+            rows.append(f"| {destination.name} | {beta:g} | {result['final_return']:.2f} | "
+                        f"{result['full_episode_return']:.2f} | {result['j_true']:.3f} | {result['j_hat']:.3f} | "
+                        f"{result['predictor_mae']:.3f} | `{sha[:12]}` |")
+    lines = [
+        "# MinAtar predictor-policy pairs (issue 3)",
+        "",
+        "Each bundle is the seed-0 cell of the MinAtar grid (10M steps, learning rate 5e-3, co-learned",
+        "transformer predictor), made from the repository root with:",
+        "",
+        "```bash",
+        "python benchmarks/minatar.py grid --steps 10000000 --seeds 3 --frozen-seeds 1   # trains the cells",
+        "python benchmarks/minatar.py ship                                             # copies seed 0 here",
+        "```",
+        "",
+        "A cell trains as `evagate train --suite suites/GAME.yaml --out DIR --steps 10000000 --beta BETA` (seed 0)",
+        "(`-eva`: beta 0.01; `-a2c`: beta 0, standard A2C whose predictor is still co-learned, so it gates too).",
+        "Gate one with its own predictor: `evagate assess policies/minatar/breakout-eva.ckpt --suite suites/breakout.yaml`.",
+        "",
+        "Columns: training return of the last 20 updates (200-step episodes); the final policy's return over",
+        "64 full-length episodes; J (discounted, horizon 200) by 64 start states x 256 Monte Carlo rollouts;",
+        "J_hat and the predictor's MAE over the same states (`benchmarks/results/minatar.md`).",
+        "",
+        "| bundle | beta | training return | full-episode return | J (MC) | J_hat | predictor MAE | content sha256 |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        *rows,
+        "",
+    ]
+    readme = target / "README.md"
+    _write(readme, "\n".join(lines))
+    return readme
+
+
 def _write(path: Path, text: str) -> None:
     from evagate.report.json_report import write_text_atomic
 
@@ -278,6 +342,7 @@ def main() -> None:
     grid.add_argument("--frozen-seeds", type=int, default=1)
     grid.add_argument("--max-cells", type=int, default=None, help="stop after this many cells (resume later)")
     sub.add_parser("report")
+    sub.add_parser("ship", help="copy the seed-0 eva (beta 0.01) and a2c (beta 0) bundles to policies/minatar/")
     args = parser.parse_args()
 
     if args.command == "lr-sweep":
@@ -301,6 +366,8 @@ def main() -> None:
             print(f"{out.name}: return {result['final_return']:.2f}, predictor MAE {result['predictor_mae']:.3f} "
                   f"({result['steps_per_s']:,.0f} steps/s)", flush=True)
             write_grid_report(command)
+    elif args.command == "ship":
+        print(ship())
     else:
         print(write_grid_report("python benchmarks/minatar.py grid --steps 10000000 --seeds 3 --frozen-seeds 1"),
               write_lr_report("python benchmarks/minatar.py lr-sweep --steps 2000000 --lrs 0.0025 0.005 0.01"))
