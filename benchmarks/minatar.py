@@ -4,6 +4,7 @@
     python benchmarks/minatar.py grid [--steps 10000000] [--seeds 3]
     python benchmarks/minatar.py report
     python benchmarks/minatar.py ship        # seed-0 bundles -> policies/minatar/
+    python benchmarks/minatar.py reference   # plain A2C on the environments' own episode lengths
 
 Every (game, beta, predictor mode, seed) is a cell with its own run directory under
 runs/benchmarks/minatar/ (git-ignored). A cell checkpoints while it trains and writes result.json
@@ -56,8 +57,13 @@ def sweep_cell(game: str, lr: float, seed: int = 0) -> Path:
     return RUNS / f"lr-{game}-lr{lr:g}-s{seed}"
 
 
+def reference_cell(game: str, seed: int = 0) -> Path:
+    return RUNS / f"ref-{game}-fullepisodes-s{seed}"
+
+
 def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str = "co-learn",
-             lr: float | None = None, predictor_updates: int | None = None) -> dict:
+             lr: float | None = None, predictor_updates: int | None = None,
+             training_horizon: int | None = None) -> dict:
     """Train (or resume) one cell, evaluate it, write result.json; return the result."""
     import jax
     import numpy as np
@@ -78,6 +84,8 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
         overrides["lr"] = lr
     if predictor_updates is not None:
         overrides["predictor_updates"] = predictor_updates
+    if training_horizon is not None:  # episodes longer than the suite's deployment horizon
+        overrides["deployment_horizon"] = training_horizon
     frozen = None
     if mode == "frozen":
         frozen = grid_cell(game, 0.0, 0) / "seed-0.ckpt"
@@ -178,7 +186,8 @@ def _mean_std(values: list[float], digits: int = 2) -> str:
         return "-"
     if len(values) == 1:
         return f"{values[0]:.{digits}f}"
-    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
+    # mean ± standard error over seeds (sample standard deviation / sqrt(n)), as the paper reports
+    return f"{np.mean(values):.{digits}f} ± {np.std(values, ddof=1) / np.sqrt(len(values)):.{digits}f}"
 
 
 def write_grid_report(command: str) -> Path:
@@ -193,6 +202,7 @@ def write_grid_report(command: str) -> Path:
         "k = 5 assessment start-states, H_A = 10. Final return: training episodes of the last 20 updates.",
         "Predictor MAE: |psi(s_D; Xi_A) - V(s_D)| over 64 start states, V by 256 Monte Carlo rollouts each.",
         "Normalized return: mean return / mean return of beta = 0 (co-learned) for the same game.",
+        "Over several seeds a cell shows mean ± standard error.",
         "",
         "Full-episode return: the final policy over 64 episodes of the environment's own length (1000, Freeway 2500).",
         "",
@@ -219,6 +229,33 @@ def write_grid_report(command: str) -> Path:
               ", ".join(f"{g} {a} / {p}" for g, (a, p) in REFERENCE.items()) + ".", ""]
     path = RESULTS / "minatar.md"
     _write(path, "\n".join(lines))
+    return path
+
+
+def write_reference_report(command: str) -> Path:
+    """Plain A2C trained on full-length episodes beside the grid's beta = 0 cell (200-step episodes)."""
+    grid = {r["game"]: r for game in GAMES for r in read_results(f"{game}-beta0-co-learn-s0")}
+    lines = [
+        "# A2C on the environments' own episode lengths (issue 3's reference setting)",
+        "",
+        f"Command: `{command}` (2-core CPU). beta = 0, no predictor updates, seed 0, 10M steps, LR 5e-3.",
+        "The grid trains on the paper's general trajectory length (200-step episodes, D.1); the issue's",
+        "reference returns come from A2C and PPO on full-length episodes (1000 steps, Freeway 2500).",
+        "Both columns are the final policy's return over 64 full-length episodes.",
+        "",
+        "| game | trained on full-length episodes | trained on 200-step episodes (grid, beta 0) | reference A2C / PPO |",
+        "| --- | ---: | ---: | ---: |",
+    ]
+    for game in GAMES:
+        path = reference_cell(game) / "result.json"
+        if not path.exists():
+            continue
+        full = json.loads(path.read_text())["full_episode_return"]
+        short = f"{grid[game]['full_episode_return']:.2f}" if game in grid else "-"
+        a2c, ppo = REFERENCE[game]
+        lines.append(f"| {game} | {full:.2f} | {short} | {a2c} / {ppo} |")
+    path = RESULTS / "minatar-reference.md"
+    _write(path, "\n".join(lines) + "\n")
     return path
 
 
@@ -260,6 +297,7 @@ def write_lr_report(command: str) -> Path:
     return path
 
 
+_GYMNAX_NAMES = {"breakout": "Breakout", "asterix": "Asterix", "freeway": "Freeway", "spaceinvaders": "SpaceInvaders"}
 SHIPPED = (("eva", 0.01), ("a2c", 0.0))  # issue 3: EvA-RL (beta 0.01, co-learned) and the beta 0 baseline
 
 
@@ -342,6 +380,9 @@ def main() -> None:
     grid.add_argument("--frozen-seeds", type=int, default=1)
     grid.add_argument("--max-cells", type=int, default=None, help="stop after this many cells (resume later)")
     sub.add_parser("report")
+    reference = sub.add_parser("reference", help="plain A2C trained on full-length episodes")
+    reference.add_argument("--steps", type=int, default=10_000_000)
+    reference.add_argument("--games", nargs="+", default=list(GAMES))
     sub.add_parser("ship", help="copy the seed-0 eva (beta 0.01) and a2c (beta 0) bundles to policies/minatar/")
     args = parser.parse_args()
 
@@ -366,6 +407,18 @@ def main() -> None:
             print(f"{out.name}: return {result['final_return']:.2f}, predictor MAE {result['predictor_mae']:.3f} "
                   f"({result['steps_per_s']:,.0f} steps/s)", flush=True)
             write_grid_report(command)
+    elif args.command == "reference":
+        command = f"python benchmarks/minatar.py reference --steps {args.steps} --games " + " ".join(args.games)
+        for game in args.games:
+            from evagate.envs.registry import make_env
+
+            env = make_env(f"gymnax:{_GYMNAX_NAMES[game]}-MinAtar")
+            length = int(env.default_params().max_steps_in_episode)
+            result = run_cell(reference_cell(game), game, 0.0, 0, args.steps, predictor_updates=0,
+                              training_horizon=length)
+            print(f"{game}: full-episode return {result['full_episode_return']:.2f} (trained on {length}-step "
+                  f"episodes)", flush=True)
+            write_reference_report(command)
     elif args.command == "ship":
         print(ship())
     else:

@@ -1,0 +1,43 @@
+"""Percentile bootstrap intervals over resampled trajectories (Efron & Tibshirani 1993).
+
+A resample is a vector of multiplicities `[N]` (how often each logged trajectory is drawn), so
+every estimator's `weights` argument takes it and the B resamples run as one vmap. The interval
+narrows as 1/sqrt(N): trajectories are resampled with replacement, N of them each time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Interval:
+    estimate: float
+    low: float
+    high: float
+    confidence: float
+    resamples: int
+
+
+def resample_weights(key: jax.Array, trajectories: int, resamples: int) -> jax.Array:
+    """Multiplicities of N draws with replacement, B times: -> `[B, N]` float32 (each row sums to N)."""
+    draws = jax.random.randint(key, (resamples, trajectories), 0, trajectories)
+    return jax.vmap(lambda d: jnp.bincount(d, length=trajectories))(draws).astype(jnp.float32)
+
+
+def percentile_interval(estimator: Callable[[jax.Array], jax.Array], trajectories: int, key: jax.Array,
+                        resamples: int = 1000, confidence: float = 0.95) -> Interval:
+    """`estimator(weights [N]) -> []` at weights 1, and the central `confidence` interval of its
+    bootstrap distribution. Resamples whose estimate is undefined (a self-normalized estimator
+    whose weights all vanish) are dropped."""
+    estimate = float(estimator(jnp.ones(trajectories, jnp.float32)))
+    values = np.asarray(jax.vmap(estimator)(resample_weights(key, trajectories, resamples)))
+    values = values[np.isfinite(values)]
+    alpha = (1.0 - confidence) / 2.0
+    low, high = (np.quantile(values, [alpha, 1.0 - alpha]) if len(values) else (np.nan, np.nan))
+    return Interval(estimate, float(low), float(high), confidence, int(len(values)))

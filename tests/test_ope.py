@@ -1,0 +1,244 @@
+"""OPE estimators against exact ground truth on random tabular MDPs (issue 4).
+
+J comes from backward recursion (`evagate.tabular_mdp`); each claim below is a property of the
+estimator that a person can state without running it:
+- TIS and PDIS are unbiased: their mean over many datasets is J within its standard error band;
+- DR with the exact Q has zero error when transitions and rewards are deterministic, and far
+  lower error than PDIS when they are not;
+- tabular FQE is the Q of the data's maximum-likelihood MDP, and converges to the exact Q;
+- self-normalized estimators have lower variance than their plain forms;
+- a bootstrap interval narrows as the data grows (about as 1/sqrt(N));
+- trajectories of different lengths give the textbook value (a ragged reference loop).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evagate.ope.bootstrap import percentile_interval
+from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
+from evagate.ope.fqe import fqe_estimate, fqe_tabular, q_at_taken_actions, state_values
+from evagate.ope.importance import (per_decision_is, step_ratios, trajectory_is, weighted_is,
+                                    weighted_per_decision_is)
+from evagate.tabular_mdp import exact_value, finite_horizon_q, random_mdp, sample_episodes
+
+S, A, GAMMA, HORIZON = 5, 3, 0.9, 30
+DATASETS, EPISODES = 2000, 50
+
+
+def policies(key, shift: float = 0.6):
+    """A behaviour softmax policy and a target near it (bounded importance ratios)."""
+    b_key, t_key = jax.random.split(key)
+    logits = jax.random.normal(b_key, (S, A))
+    return jax.nn.softmax(logits), jax.nn.softmax(logits + shift * jax.random.normal(t_key, (S, A)))
+
+
+def prepared(episodes, target):
+    """Logged episodes -> (ratios, rewards, mask, target probs at each logged state [N, T, A])."""
+    probs_all = target[episodes["states"]]
+    taken = jnp.take_along_axis(probs_all, episodes["actions"][..., None], axis=-1)[..., 0]
+    ratios = step_ratios(taken, episodes["behaviour_probs"], episodes["mask"])
+    return ratios, episodes["rewards"], episodes["mask"], probs_all
+
+
+def estimates_over_datasets(mdp, behaviour, target, q_table_by_time=None, datasets=DATASETS, episodes=EPISODES):
+    """Every estimator on `datasets` independent datasets: {name: [datasets]}."""
+
+    def one(key):
+        data = sample_episodes(key, mdp, behaviour, episodes)
+        ratios, rewards, mask, probs_all = prepared(data, target)
+        ones = jnp.ones(episodes)
+        out = {
+            "tis": trajectory_is(ratios, rewards, mdp.gamma, ones),
+            "wis": weighted_is(ratios, rewards, mdp.gamma, ones),
+            "pdis": per_decision_is(ratios, rewards, mdp.gamma, ones),
+            "wpdis": weighted_per_decision_is(ratios, rewards, mdp.gamma, ones),
+        }
+        if q_table_by_time is not None:
+            t_index = jnp.arange(mdp.horizon)[None, :]
+            q_all = q_table_by_time[t_index, data["states"]]  # Q_t(s_t, .) [N, T, A]
+            q_taken = q_at_taken_actions(q_all, data["actions"], mask)
+            values = state_values(q_all, probs_all, mask)
+            out["dr"] = doubly_robust(ratios, rewards, q_taken, values, mdp.gamma, ones)
+            out["wdr"] = weighted_doubly_robust(ratios, rewards, q_taken, values, mdp.gamma, ones)
+        return out
+
+    return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(1), datasets)).items()}
+
+
+@pytest.fixture(scope="module")
+def stochastic():
+    key = jax.random.PRNGKey(3)
+    mdp = random_mdp(key, S, A, termination=0.15, reward_noise=0.2, gamma=GAMMA, horizon=HORIZON, start_state=0)
+    behaviour, target = policies(jax.random.fold_in(key, 1))
+    q_exact = finite_horizon_q(mdp, target)
+    perturbed = q_exact + 0.3 * jax.random.normal(jax.random.fold_in(key, 2), q_exact.shape)
+    return mdp, behaviour, target, float(exact_value(mdp, target)), q_exact, perturbed
+
+
+@pytest.fixture(scope="module")
+def stochastic_estimates(stochastic):
+    mdp, behaviour, target, _, q_exact, _ = stochastic
+    return estimates_over_datasets(mdp, behaviour, target, q_exact)
+
+
+@pytest.mark.parametrize("name", ["tis", "pdis", "dr"])
+def test_unbiased_estimators_average_to_j(stochastic, stochastic_estimates, name):
+    j = stochastic[3]
+    values = stochastic_estimates[name]
+    standard_error = values.std(ddof=1) / np.sqrt(len(values))
+    assert abs(values.mean() - j) <= 3 * standard_error, (values.mean(), j, standard_error)
+    assert standard_error < 0.05  # the band is narrow enough for the check to mean something
+
+
+def test_dr_with_the_exact_q_is_exact_when_dynamics_are_deterministic():
+    key = jax.random.PRNGKey(11)
+    mdp = random_mdp(key, S, A, deterministic=True, gamma=GAMMA, horizon=HORIZON, start_state=0)
+    behaviour, target = policies(jax.random.fold_in(key, 1))
+    j = float(exact_value(mdp, target))
+    estimates = estimates_over_datasets(mdp, behaviour, target, finite_horizon_q(mdp, target), datasets=200,
+                                        episodes=5)
+    np.testing.assert_allclose(estimates["dr"], j, atol=1e-4)  # every dataset, even of five episodes
+    assert np.abs(estimates["pdis"] - j).mean() > 0.1  # the same data without the model is not exact
+
+
+def test_dr_with_the_exact_q_beats_pdis_when_dynamics_are_stochastic(stochastic, stochastic_estimates):
+    j = stochastic[3]
+    mse = {name: np.mean((stochastic_estimates[name] - j) ** 2) for name in ("dr", "pdis")}
+    assert mse["dr"] < 0.35 * mse["pdis"], mse  # measured: 0.010 against 0.041
+
+
+def test_self_normalized_estimators_have_lower_variance(stochastic):
+    mdp, behaviour, target, _, _, perturbed = stochastic
+    estimates = estimates_over_datasets(mdp, behaviour, target, perturbed)
+    for plain, weighted in (("tis", "wis"), ("pdis", "wpdis"), ("dr", "wdr")):
+        assert estimates[weighted].var() < estimates[plain].var(), (plain, estimates[plain].var(),
+                                                                    estimates[weighted].var())
+
+
+def empirical_q(data, target, gamma):
+    """Q of the maximum-likelihood MDP of `data` (a visit's last step is terminal) by a linear solve."""
+    states, actions = np.asarray(data["states"]), np.asarray(data["actions"])
+    rewards, mask = np.asarray(data["rewards"]), np.asarray(data["mask"])
+    counts, reward_sums, moves = np.zeros((S, A)), np.zeros((S, A)), np.zeros((S, A, S))
+    for i in range(states.shape[0]):
+        length = int(mask[i].sum())
+        for t in range(length):
+            s, a = states[i, t], actions[i, t]
+            counts[s, a] += 1
+            reward_sums[s, a] += rewards[i, t]
+            if t + 1 < length:
+                moves[s, a, states[i, t + 1]] += 1
+    visited = np.maximum(counts, 1)
+    r_hat, p_hat = reward_sums / visited, moves / visited[..., None]
+    pi = np.asarray(target)
+    # Q = R + gamma P (pi . Q): solve over the S*A unknowns.
+    operator = np.einsum("sat,tb->satb", p_hat, pi).reshape(S * A, S * A)
+    return np.linalg.solve(np.eye(S * A) - gamma * operator, r_hat.reshape(-1)).reshape(S, A)
+
+
+def fqe_q(data, target, gamma):
+    probs_all = target[data["states"]]
+    return fqe_tabular(data["states"], data["actions"], data["rewards"], data["mask"], probs_all, gamma,
+                       jnp.ones(data["states"].shape[0]), S, iterations=300)
+
+
+def test_tabular_fqe_is_the_q_of_the_empirical_mdp(stochastic):
+    mdp, behaviour, target = stochastic[:3]
+    data = sample_episodes(jax.random.PRNGKey(5), mdp, behaviour, 300)
+    np.testing.assert_allclose(np.asarray(fqe_q(data, target, mdp.gamma)), empirical_q(data, target, mdp.gamma),
+                               atol=1e-4)
+
+
+def test_tabular_fqe_converges_to_the_exact_q():
+    key = jax.random.PRNGKey(4)
+    # Termination 0.3 over 60 steps: the horizon is reached with probability 0.7^60 ~ 5e-10, so the
+    # time-independent Q that FQE fits is Q_0 of the finite-horizon recursion.
+    mdp = random_mdp(key, S, A, termination=0.3, reward_noise=0.5, gamma=GAMMA, horizon=60)
+    behaviour, target = policies(jax.random.fold_in(key, 1))
+    exact = np.asarray(finite_horizon_q(mdp, target)[0])
+    errors = [np.abs(np.asarray(fqe_q(sample_episodes(jax.random.PRNGKey(n), mdp, behaviour, n), target, GAMMA))
+                     - exact).max() for n in (100, 1000, 10000)]
+    assert errors[0] > errors[1] > errors[2], errors
+    assert errors[2] < 0.05, errors
+
+
+def test_bootstrap_interval_narrows_as_data_grows(stochastic):
+    mdp, behaviour, target, j = stochastic[:4]
+    widths = []
+    for n in (50, 200, 800):
+        ratios, rewards, mask, _ = prepared(sample_episodes(jax.random.PRNGKey(n), mdp, behaviour, n), target)
+        estimator = jax.jit(functools.partial(per_decision_is, ratios, rewards, mdp.gamma))
+        interval = percentile_interval(estimator, n, jax.random.PRNGKey(0), resamples=1000)
+        assert interval.low <= interval.estimate <= interval.high
+        widths.append(interval.high - interval.low)
+    assert widths[0] > widths[1] > widths[2], widths
+    assert 2.5 < widths[0] / widths[2] < 6.0, widths  # 1/sqrt(N) predicts 4
+
+
+def ragged_reference(trajectories, gamma):
+    """TIS, PDIS, WPDIS and DR by plain loops over lists of (reward, rho, q, v) of their own lengths."""
+    n = len(trajectories)
+    tis = pdis = dr = 0.0
+    longest = max(len(tr) for tr in trajectories)
+    step_num, step_den = np.zeros(longest), np.zeros(longest)
+    for tr in trajectories:
+        w, ret, trajectory_pdis = 1.0, 0.0, 0.0
+        dr_i = tr[0][3]
+        for t, (r, rho, q, _) in enumerate(tr):
+            w *= rho
+            ret += gamma ** t * r
+            trajectory_pdis += gamma ** t * w * r
+            v_next = tr[t + 1][3] if t + 1 < len(tr) else 0.0
+            dr_i += gamma ** t * w * (r + gamma * v_next - q)
+        for t in range(longest):  # an ended trajectory keeps its last weight in WPDIS's normalizer
+            w_t = np.prod([rho for _, rho, _, _ in tr[: t + 1]])
+            step_num[t] += w_t * (tr[t][0] if t < len(tr) else 0.0)
+            step_den[t] += w_t
+        tis += w * ret / n
+        pdis += trajectory_pdis / n
+        dr += dr_i / n
+    wpdis = sum(gamma ** t * step_num[t] / step_den[t] for t in range(longest))
+    return {"tis": tis, "pdis": pdis, "wpdis": wpdis, "dr": dr}
+
+
+@pytest.mark.parametrize("padding", [0, 7])
+def test_trajectories_of_different_lengths(padding):
+    rng = np.random.default_rng(0)
+    lengths = [1, 4, 9, 2, 6]
+    trajectories = [[(rng.normal(), rng.uniform(0.2, 2.0), rng.normal(), rng.normal()) for _ in range(length)]
+                    for length in lengths]
+    width = max(lengths) + padding
+    arrays = np.zeros((4, len(lengths), width))
+    mask = np.zeros((len(lengths), width), bool)
+    for i, tr in enumerate(trajectories):
+        mask[i, : len(tr)] = True
+        arrays[:, i, : len(tr)] = np.asarray(tr).T
+    rewards, rho, q, v = (jnp.asarray(a, jnp.float32) for a in arrays)
+    ratios = step_ratios(rho, jnp.ones_like(rho), jnp.asarray(mask))  # rho given directly as pi / 1
+    ones = jnp.ones(len(lengths))
+    got = {
+        "tis": trajectory_is(ratios, rewards, 0.95, ones),
+        "pdis": per_decision_is(ratios, rewards, 0.95, ones),
+        "wpdis": weighted_per_decision_is(ratios, rewards, 0.95, ones),
+        "dr": doubly_robust(ratios, rewards, q, v, 0.95, ones),
+    }
+    expected = ragged_reference(trajectories, 0.95)
+    for name, value in got.items():
+        np.testing.assert_allclose(float(value), expected[name], rtol=1e-5, err_msg=name)
+
+
+def test_fqe_estimate_matches_the_exact_value_with_plenty_of_data():
+    key = jax.random.PRNGKey(8)
+    mdp = random_mdp(key, S, A, termination=0.3, gamma=GAMMA, horizon=60)
+    behaviour, target = policies(jax.random.fold_in(key, 1))
+    data = sample_episodes(jax.random.PRNGKey(9), mdp, behaviour, 20000)
+    q = fqe_q(data, target, GAMMA)
+    probs_all = target[data["states"]]
+    estimate = fqe_estimate(q[data["states"]], probs_all, data["mask"], jnp.ones(20000))
+    assert abs(float(estimate) - float(exact_value(mdp, target))) < 0.03
