@@ -70,7 +70,7 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
 
     from evagate.bundle import load_bundle
     from evagate.measure import SuiteContext, measure_behaviour
-    from evagate.report.json_report import write_text_atomic
+    from evagate.atomic import write_text_atomic
     from evagate.suite import load_suite
     from evagate.training import TrainSpec, config_for_suite, run_training
 
@@ -362,7 +362,7 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
 
 
 def _write(path: Path, text: str) -> None:
-    from evagate.report.json_report import write_text_atomic
+    from evagate.atomic import write_text_atomic
 
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, text)

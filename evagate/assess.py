@@ -13,7 +13,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate import __version__
 from evagate.bundle import Bundle
 from evagate.certify import ErrorBound, decide, error_bound, range_check
 from evagate.errors import EXIT_FAIL, EXIT_PASS, RuntimeFailure
@@ -26,19 +25,18 @@ from evagate.measure import (
     measure_queries,
 )
 from evagate.predictor import predicted_values_fn
-from evagate.provenance import library_versions, utc_now
 from evagate.report.record import (
     AssessmentInfo,
     Estimate,
     FileRef,
     GateInfo,
     InDistribution,
-    Provenance,
     Report,
     StateReturns,
-    SuiteInfo,
     Timings,
     VerifyReport,
+    provenance,
+    suite_info,
 )
 
 
@@ -49,15 +47,6 @@ def _calibration(predictor: Bundle) -> tuple[np.ndarray, np.ndarray, str, str]:
     squared = np.asarray([entry["squared_error"] for entry in entries], dtype=np.float64)
     returns = np.asarray([entry["assessment_returns"] for entry in entries], dtype=np.float64)
     return squared, returns.reshape(len(entries), -1), calibration.get("method", "none"), calibration.get("note", "")
-
-
-def _provenance(seed: int) -> Provenance:
-    versions = library_versions()
-    return Provenance(evagate=__version__, jax=versions["jax"], seed=seed, created=utc_now(), versions=versions)
-
-
-def _suite_info(ctx: SuiteContext) -> SuiteInfo:
-    return SuiteInfo(name=ctx.loaded.suite.name, path=str(ctx.loaded.path), sha256=ctx.loaded.sha256)
 
 
 def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int):
@@ -112,7 +101,7 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
         verdict="PASS" if decision.passed else "FAIL",
         exit_code=EXIT_PASS if decision.passed else EXIT_FAIL,
         reasons=reasons,
-        suite=_suite_info(ctx),
+        suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),
         predictor=FileRef(path=str(predictor.path), sha256=predictor.sha256),
         assessment=AssessmentInfo(
@@ -128,9 +117,19 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
         estimate=_estimate(j_hat, bound, suite.gate.confidence, note),
         gate=GateInfo(rule=suite.gate.rule, threshold=suite.gate.threshold),
         in_distribution=InDistribution(score=in_range.score, ok=in_range.ok),
-        provenance=_provenance(seed),
+        provenance=provenance(seed),
         timings=Timings(total_s=time.perf_counter() - started, compile_s=compile_s),
     )
+
+
+def predicted_estimate(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 0) -> Estimate:
+    """J_hat from the candidate's assessment behaviour and its Lemma 3.2 interval, without a verdict."""
+    check_policy_fits(candidate, ctx)
+    check_predictor_fits(predictor, ctx)
+    _, _, j_hat = _predict(candidate, predictor, ctx, seed)
+    squared, _, method, note = _calibration(predictor)
+    confidence = ctx.loaded.suite.gate.confidence
+    return _estimate(j_hat, error_bound(squared, confidence, method), confidence, note)
 
 
 def verify(
@@ -143,14 +142,10 @@ def verify(
     truth = measure_deployment(candidate, ctx, truth_key, episodes)
     estimate, covered = None, None
     if predictor is not None:
-        check_predictor_fits(predictor, ctx)
-        _, _, j_hat = _predict(candidate, predictor, ctx, seed)
-        squared, _, method, note = _calibration(predictor)
-        estimate = _estimate(j_hat, error_bound(squared, ctx.loaded.suite.gate.confidence, method),
-                             ctx.loaded.suite.gate.confidence, note)
+        estimate = predicted_estimate(candidate, predictor, ctx, seed)
         covered = estimate.lower <= truth.value <= estimate.upper
     return VerifyReport(
-        suite=_suite_info(ctx),
+        suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),
         episodes=episodes,
         j_mc=truth.value,
@@ -158,5 +153,5 @@ def verify(
         estimate=estimate,
         predictor=FileRef(path=str(predictor.path), sha256=predictor.sha256) if predictor else None,
         covered=covered,
-        provenance=_provenance(seed),
+        provenance=provenance(seed),
     )

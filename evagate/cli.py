@@ -38,6 +38,13 @@ PredictorOpt = Annotated[
     Optional[Path], typer.Option("--predictor", help="predictor bundle (default: the checkpoint's own)")
 ]
 Checkpoint = Annotated[Path, typer.Argument(help="bundle checkpoint directory (NAME.ckpt)")]
+OverwriteOpt = Annotated[bool, typer.Option(help="replace OUT if it exists")]
+
+
+def _refuse_existing(out: Path, overwrite: bool) -> None:
+    """Nothing the user had is overwritten unless they ask."""
+    if out.exists() and not overwrite:
+        raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
 
 
 def _console() -> Console:
@@ -214,7 +221,7 @@ def fit(
     out: Annotated[Path, typer.Option("--out", help="predictor bundle to write (NAME.ckpt)")],
     policies: Annotated[list[Path], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")],
     intercept: Annotated[bool, typer.Option(help="fit an intercept b (Eq. 51); off: minimum-norm w only")] = False,
-    overwrite: Annotated[bool, typer.Option(help="replace OUT if it exists")] = False,
+    overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
 ) -> None:
     """Fit a predictor on existing policies: assessment returns -> deployment values."""
@@ -227,14 +234,122 @@ def fit(
         # arguments (unknown options are still rejected by click, exit 2).
         paths = list(policies) + [Path(arg) for arg in ctx.args]
         context = _context(suite)
-        if out.exists() and not overwrite:
-            raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
+        _refuse_existing(out, overwrite)
         bundles = [load_bundle(path) for path in paths]
         metadata, params = fit_linear_predictor(bundles, context, seed, intercept)
         save_bundle(out, metadata, predictor_params=params, overwrite=overwrite)
         w = ", ".join(f"{x:.6g}" for x in params["w"])
         typer.echo(f"fitted a linear predictor on {len(bundles)} policies: w = ({w}), b = {float(params['b']):.6g}")
         typer.echo(f"wrote {out}")
+        return 0
+
+    _run(body)
+
+
+@app.command("log")
+def log_behaviour(
+    checkpoint: Checkpoint,
+    suite: SuiteOpt,
+    out: Annotated[Path, typer.Option("--out", help="logged-data .npz to write (format: README, 'Logged data')")],
+    episodes: Annotated[int, typer.Option(min=1, help="trajectories to log from mu_D")] = 100,
+    epsilon: Annotated[float, typer.Option(min=0.0, max=1.0, help="mix uniform actions into the policy: "
+                                                                  "pi_b = (1 - eps) pi + eps / A")] = 0.0,
+    overwrite: OverwriteOpt = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Record behaviour data for OPE: the checkpoint's policy in the deployment environment."""
+
+    def body() -> int:
+        import jax
+
+        from evagate.bundle import load_bundle
+        from evagate.measure import check_policy_runs_in
+        from evagate.ope.collect import log_behaviour as collect
+        from evagate.ope.data import save_logged
+
+        _refuse_existing(out, overwrite)
+        ctx = _context(suite)
+        bundle = load_bundle(checkpoint)
+        check_policy_runs_in(bundle, ctx.deployment)
+        data = collect(ctx.deployment, bundle.policy, bundle.policy_params, jax.random.PRNGKey(seed), episodes,
+                       ctx.loaded.suite.deployment.horizon, epsilon)
+        save_logged(out, data)
+        typer.echo(f"wrote {data.trajectories} trajectories ({data.steps} steps) of {data.env} to {out}")
+        return 0
+
+    _run(body)
+
+
+@app.command()
+def ope(
+    checkpoint: Checkpoint,
+    suite: SuiteOpt,
+    data: Annotated[Path, typer.Option("--data", help="logged behaviour data (.npz, from evagate log)")],
+    estimators: Annotated[str, typer.Option(help="comma-separated: fqe, tis, wis, pdis, wpdis, dr, wdr")] = "fqe,tis,pdis,dr",
+    resamples: Annotated[int, typer.Option(min=2, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")] = 1000,
+    model_resamples: Annotated[int, typer.Option(min=2, help="bootstrap refits of FQE (serving FQE, DR, WDR)")] = 20,
+    json_out: JsonOpt = None,
+    seed: SeedOpt = 0,
+) -> None:
+    """Off-policy estimates of the checkpoint's J from logged data, each with a bootstrap interval."""
+
+    def body() -> int:
+        from evagate.bundle import load_bundle
+        from evagate.ope.data import load_logged
+        from evagate.ope.evaluate import ope_report, parse_estimators
+        from evagate.report.json_report import write_report_json
+        from evagate.report.terminal import render_ope
+
+        names = parse_estimators(estimators)
+        ctx = _context(suite)
+        candidate = load_bundle(checkpoint)
+        logged = load_logged(data)
+        report = ope_report(candidate, ctx, logged, str(data), names, seed, resamples, model_resamples)
+        render_ope(report, _console())
+        if json_out:
+            write_report_json(report, json_out)
+        return 0
+
+    _run(body)
+
+
+@app.command()
+def compare(
+    checkpoint: Checkpoint,
+    suite: SuiteOpt,
+    data: Annotated[Optional[Path], typer.Option("--data", help="logged behaviour data for OPE (.npz)")] = None,
+    estimators: Annotated[str, typer.Option(help="OPE estimators, comma-separated")] = "fqe,tis,pdis,dr",
+    episodes: Annotated[int, typer.Option(min=0, help="Monte Carlo episodes for the truth (0: skip)")] = 1000,
+    predictor: PredictorOpt = None,
+    resamples: Annotated[int, typer.Option(min=2, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")] = 1000,
+    model_resamples: Annotated[int, typer.Option(min=2, help="bootstrap refits of FQE (serving FQE, DR, WDR)")] = 20,
+    json_out: JsonOpt = None,
+    seed: SeedOpt = 0,
+) -> None:
+    """The predictor's J beside OPE estimates and the Monte Carlo truth, for one candidate."""
+
+    def body() -> int:
+        from evagate.bundle import load_bundle
+        from evagate.compare import compare as run_compare
+        from evagate.ope.data import load_logged
+        from evagate.ope.evaluate import parse_estimators
+        from evagate.report.json_report import write_report_json
+        from evagate.report.terminal import render_compare
+
+        names = parse_estimators(estimators) if data else ()
+        ctx = _context(suite)
+        candidate = load_bundle(checkpoint)
+        pred = load_bundle(predictor) if predictor else (candidate if candidate.predictor else None)
+        logged = load_logged(data) if data else None
+        if pred is None and logged is None:
+            raise InputError("nothing to compare: the checkpoint holds no predictor; give --predictor or --data",
+                             file=str(checkpoint))
+        report = run_compare(candidate, ctx, predictor=pred, data=logged, data_path=str(data) if data else None,
+                             estimators=names, episodes=episodes, seed=seed, resamples=resamples,
+                             model_resamples=model_resamples)
+        render_compare(report, _console())
+        if json_out:
+            write_report_json(report, json_out)
         return 0
 
     _run(body)
@@ -293,7 +408,7 @@ def suite_sample(
     ),
     episodes: Annotated[int, typer.Option(min=1, help="rollouts of the base policy")] = 16,
     steps: Annotated[int, typer.Option(min=1, help="steps per rollout")] = 100,
-    overwrite: Annotated[bool, typer.Option(help="replace OUT if it exists")] = False,
+    overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
 ) -> None:
     """Draw assessment start-states from a base policy's rollouts (section 4) into an .npz."""
@@ -304,15 +419,14 @@ def suite_sample(
         import jax
         import numpy as np
 
+        from evagate.atomic import write_bytes_atomic
         from evagate.bundle import load_bundle
         from evagate.envs.registry import make_env
         from evagate.measure import check_policy_runs_in
         from evagate.policy import UniformRandomPolicy
-        from evagate.report.json_report import write_bytes_atomic
         from evagate.sample import sample_start_states
 
-        if out.exists() and not overwrite:
-            raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
+        _refuse_existing(out, overwrite)
         adapter = make_env(env)
         if base is None:
             if adapter.action_space.kind != "discrete":

@@ -34,6 +34,9 @@ class Policy(Protocol):
     def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
         """An action for one observation `[*obs_shape]` (sampled for stochastic kinds)."""
 
+    def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        """pi(. | s) for one observation `[*obs_shape]` -> `[A]` (what OPE reweights by)."""
+
 
 def _config_of(policy: Any) -> dict[str, Any]:
     config = asdict(policy)
@@ -61,6 +64,9 @@ class TabularPolicy:
     def action(self, params: dict[str, jax.Array], obs: jax.Array, key: jax.Array) -> jax.Array:
         grid, row, col = (obs.astype(jnp.int32)[i] for i in range(3))
         return params["table"][grid, row, col]
+
+    def action_probs(self, params: dict[str, jax.Array], obs: jax.Array) -> jax.Array:
+        return jax.nn.one_hot(self.action(params, obs, jax.random.PRNGKey(0)), self.num_actions)
 
 
 class ActorCriticMLP(nn.Module):
@@ -118,6 +124,9 @@ class CategoricalMLPPolicy:
         logits, _ = self.logits_and_value(params, obs)
         return jax.random.categorical(key, logits)
 
+    def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        return jax.nn.softmax(self.logits_and_value(params, obs)[0])
+
 
 @dataclass(frozen=True)
 class UniformRandomPolicy:
@@ -135,6 +144,9 @@ class UniformRandomPolicy:
 
     def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
         return jax.random.randint(key, (), 0, self.num_actions)
+
+    def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        return jnp.full((self.num_actions,), 1.0 / self.num_actions)
 
 
 POLICY_KINDS = {"tabular": TabularPolicy, "categorical-mlp": CategoricalMLPPolicy}

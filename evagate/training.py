@@ -20,7 +20,7 @@ from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.fit import calibration_entry
 from evagate.measure import SuiteContext
 from evagate.predictor import predicted_values_fn
-from evagate.report.json_report import write_text_atomic
+from evagate.atomic import write_text_atomic
 from evagate.train import RunnerState, TrainConfig, TrainFns, make_train
 
 CHECKPOINT = "checkpoint"

@@ -37,7 +37,13 @@ def percentile_interval(estimator: Callable[[jax.Array], jax.Array], trajectorie
     whose weights all vanish) are dropped."""
     estimate = float(estimator(jnp.ones(trajectories, jnp.float32)))
     values = np.asarray(jax.vmap(estimator)(resample_weights(key, trajectories, resamples)))
+    return interval_from_resamples(estimate, values, confidence)
+
+
+def interval_from_resamples(estimate: float, values: np.ndarray, confidence: float) -> Interval:
+    """The central `confidence` interval of bootstrap `values [B]`, dropping undefined ones."""
+    values = np.asarray(values, np.float64)
     values = values[np.isfinite(values)]
     alpha = (1.0 - confidence) / 2.0
-    low, high = (np.quantile(values, [alpha, 1.0 - alpha]) if len(values) else (np.nan, np.nan))
-    return Interval(estimate, float(low), float(high), confidence, int(len(values)))
+    low, high = np.quantile(values, [alpha, 1.0 - alpha]) if len(values) else (np.nan, np.nan)
+    return Interval(float(estimate), float(low), float(high), confidence, int(len(values)))

@@ -25,11 +25,11 @@ import optax
 
 @dataclass(frozen=True)
 class FQEConfig:
-    iterations: int = 100
-    # mlp regressor only
+    iterations: int = 100  # Bellman backups: enough to reach about 1 / (1 - gamma) steps ahead
+    # mlp regressor only: Adam steps on minibatches per backup
     hidden: int = 64
-    fit_steps: int = 50
-    minibatch: int = 1024
+    fit_steps: int = 20
+    minibatch: int = 512
     lr: float = 1e-3
 
 
@@ -114,7 +114,9 @@ def fqe_mlp(obs, actions, rewards, mask, policy_probs, gamma: float, weights: ja
 
     def fit(params, targets, sample_weights, fit_key):
         flat_targets, flat_weights = targets.reshape(-1), sample_weights.reshape(-1)
-        probabilities = flat_weights / jnp.sum(flat_weights)
+        # Minibatches drawn in proportion to the sample weights (padding never, a trajectory the
+        # bootstrap drew twice twice as often), by inverting the CDF, computed once per fit.
+        cdf = jnp.cumsum(flat_weights) / jnp.sum(flat_weights)
 
         def loss(p, index):
             q = network.apply(p, flat_obs[index])[jnp.arange(index.shape[0]), flat_actions[index]]
@@ -122,9 +124,8 @@ def fqe_mlp(obs, actions, rewards, mask, policy_probs, gamma: float, weights: ja
 
         def step(carry, step_key):
             p, opt_state = carry
-            # Minibatches drawn in proportion to the sample weights: padding never, a trajectory
-            # resampled twice by the bootstrap twice as often.
-            index = jax.random.choice(step_key, n * t, (config.minibatch,), p=probabilities)
+            index = jnp.minimum(jnp.searchsorted(cdf, jax.random.uniform(step_key, (config.minibatch,)), side="right"),
+                                n * t - 1)
             grads = jax.grad(loss)(p, index)
             updates, opt_state = optimizer.update(grads, opt_state, p)
             return (optax.apply_updates(p, updates), opt_state), None

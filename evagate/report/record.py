@@ -7,6 +7,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict
 
+from evagate import __version__
+from evagate.provenance import library_versions, utc_now
+
 
 class _Record(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -99,3 +102,61 @@ class VerifyReport(_Record):
     predictor: FileRef | None
     covered: bool | None
     provenance: Provenance
+
+
+class OPEEstimate(_Record):
+    estimator: str
+    estimate: float
+    low: float
+    high: float
+    resamples: int  # bootstrap resamples behind [low, high]
+
+
+class OPEReport(_Record):
+    """`evagate ope`: off-policy estimates of the suite's J from logged behaviour data."""
+
+    suite: SuiteInfo
+    checkpoint: FileRef
+    data: FileRef
+    trajectories: int
+    steps: int
+    horizon: int
+    gamma: float
+    confidence: float
+    effective_sample_size: float  # of the trajectory-wise importance weights: (sum w)^2 / sum w^2
+    estimates: list[OPEEstimate]
+    provenance: Provenance
+
+
+class CompareRow(_Record):
+    method: str  # "predictor" or an OPE estimator
+    estimate: float
+    low: float
+    high: float
+    interval: str  # what [low, high] is
+    abs_error: float | None  # |estimate - J (Monte Carlo)| when the truth was measured
+    covered: bool | None
+
+
+class CompareReport(_Record):
+    """`evagate compare`: the predictor beside OPE on the same candidate, and the Monte Carlo truth."""
+
+    suite: SuiteInfo
+    checkpoint: FileRef
+    predictor: FileRef | None
+    data: FileRef | None
+    episodes: int  # Monte Carlo episodes behind j_mc (0: not measured)
+    j_mc: float | None
+    j_mc_se: float | None
+    rows: list[CompareRow]
+    provenance: Provenance
+
+
+def provenance(seed: int) -> Provenance:
+    versions = library_versions()
+    return Provenance(evagate=__version__, jax=versions["jax"], seed=seed, created=utc_now(), versions=versions)
+
+
+def suite_info(loaded) -> SuiteInfo:
+    """From a `suite.LoadedSuite`."""
+    return SuiteInfo(name=loaded.suite.name, path=str(loaded.path), sha256=loaded.sha256)

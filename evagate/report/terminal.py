@@ -7,7 +7,7 @@ import math
 from rich.console import Console
 from rich.table import Table
 
-from evagate.report.record import Estimate, Report, VerifyReport
+from evagate.report.record import CompareReport, Estimate, OPEReport, Report, VerifyReport
 
 
 def _num(value: float) -> str:
@@ -58,4 +58,43 @@ def render_verify(report: VerifyReport, console: Console) -> None:
     if report.estimate is not None:
         _estimate_rows(table, report.estimate)
         table.add_row("interval covers J", str(report.covered))
+    console.print(table)
+
+
+def render_ope(report: OPEReport, console: Console) -> None:
+    table = Table(title=f"off-policy evaluation: {report.suite.name}, {report.trajectories} logged trajectories "
+                        f"({report.steps} steps), horizon {report.horizon}, gamma {report.gamma:g}")
+    for column in ("estimator", "J estimate", f"{report.confidence:.0%} bootstrap interval", "resamples"):
+        table.add_column(column, justify="right")
+    for row in report.estimates:
+        if not math.isfinite(row.estimate):  # a self-normalized estimator whose weights all vanish
+            table.add_row(row.estimator.upper(), "undefined", "no logged trajectory has weight > 0", "-")
+            continue
+        table.add_row(row.estimator.upper(), _num(row.estimate), f"[{_num(row.low)}, {_num(row.high)}]",
+                      str(row.resamples))
+    console.print(table)
+    console.print(f"checkpoint {report.checkpoint.path} ({report.checkpoint.sha256[:12]}), data {report.data.path} "
+                  f"({report.data.sha256[:12]}); importance-weight effective sample size "
+                  f"{_num(report.effective_sample_size)} of {report.trajectories}", highlight=False)
+
+
+def render_compare(report: CompareReport, console: Console) -> None:
+    truth = (f", J (Monte Carlo) = {_num(report.j_mc)} ± {_num(report.j_mc_se)} over {report.episodes} episodes"
+             if report.j_mc is not None else "")
+    table = Table(title=f"compare: {report.suite.name}, {report.checkpoint.path}{truth}")
+    columns = ["method", "J estimate", "interval", "kind of interval"]
+    if report.j_mc is not None:
+        columns += ["|error|", "covers J"]
+    for column in columns:
+        table.add_column(column, justify="right")
+    for row in report.rows:
+        if not math.isfinite(row.estimate):
+            table.add_row(row.method.upper() if row.method != "predictor" else row.method, "undefined",
+                          "no logged trajectory has weight > 0", row.interval, *(["-", "-"] if report.j_mc is not None else []))
+            continue
+        cells = [row.method.upper() if row.method != "predictor" else row.method, _num(row.estimate),
+                 f"[{_num(row.low)}, {_num(row.high)}]", row.interval]
+        if report.j_mc is not None:
+            cells += [_num(row.abs_error), str(row.covered)]
+        table.add_row(*cells)
     console.print(table)

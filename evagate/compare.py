@@ -1,0 +1,55 @@
+"""`compare(candidate, ...) -> CompareReport`: the predictor's estimate of J beside the OPE
+estimates from logged data and, where the deployment environment can be rolled out, the Monte
+Carlo truth, each with its interval and absolute error (issue 4's product claim, per candidate)."""
+
+from __future__ import annotations
+
+import jax
+
+from evagate.assess import predicted_estimate
+from evagate.bundle import Bundle
+from evagate.measure import SuiteContext, check_policy_fits, measure_deployment
+from evagate.ope.data import LoggedData
+from evagate.ope.evaluate import ope_report
+from evagate.report.record import CompareReport, CompareRow, FileRef, provenance, suite_info
+
+
+def compare(candidate: Bundle, ctx: SuiteContext, *, predictor: Bundle | None = None, data: LoggedData | None = None,
+            data_path: str | None = None, estimators: tuple[str, ...] = (), episodes: int = 0, seed: int = 0,
+            resamples: int = 1000, model_resamples: int = 20) -> CompareReport:
+    check_policy_fits(candidate, ctx)
+    truth = None
+    if episodes > 0:
+        # The same stream as verify's, so compare and verify report the same truth for one seed.
+        truth = measure_deployment(candidate, ctx, jax.random.fold_in(jax.random.PRNGKey(seed), 1), episodes)
+
+    def row(method: str, estimate: float, low: float, high: float, interval: str) -> CompareRow:
+        if truth is None:
+            return CompareRow(method=method, estimate=estimate, low=low, high=high, interval=interval,
+                              abs_error=None, covered=None)
+        return CompareRow(method=method, estimate=estimate, low=low, high=high, interval=interval,
+                          abs_error=abs(estimate - truth.value), covered=bool(low <= truth.value <= high))
+
+    rows = []
+    if predictor is not None:
+        estimate = predicted_estimate(candidate, predictor, ctx, seed)
+        rows.append(row("predictor", estimate.j_hat, estimate.lower, estimate.upper,
+                        f"Lemma 3.2, zeta_hat ({estimate.method}, {estimate.calibration_policies} policies)"))
+    data_ref = None
+    if data is not None:
+        ope = ope_report(candidate, ctx, data, data_path or "", estimators, seed, resamples, model_resamples)
+        data_ref = ope.data
+        for item in ope.estimates:
+            rows.append(row(item.estimator, item.estimate, item.low, item.high,
+                            f"bootstrap {ope.confidence:.0%}, {item.resamples} resamples"))
+    return CompareReport(
+        suite=suite_info(ctx.loaded),
+        checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),
+        predictor=FileRef(path=str(predictor.path), sha256=predictor.sha256) if predictor else None,
+        data=data_ref,
+        episodes=episodes,
+        j_mc=truth.value if truth else None,
+        j_mc_se=truth.standard_error if truth else None,
+        rows=rows,
+        provenance=provenance(seed),
+    )

@@ -1,0 +1,112 @@
+"""Logged behaviour data: the `.npz` format that `evagate log` writes and `evagate ope` reads.
+
+One file holds N trajectories padded to a common T (README, 'Logged data'):
+
+| key | shape, dtype | meaning |
+| --- | --- | --- |
+| `obs` | `[N, T, *obs]`, the env's dtype | s_t (zeros past a trajectory's end) |
+| `actions` | `[N, T]` int32 | a_t |
+| `rewards` | `[N, T]` float32 | r_t |
+| `behaviour_probs` | `[N, T]` float32 | pi_b(a_t | s_t), in (0, 1] on every step taken |
+| `lengths` | `[N]` int32 | steps taken, 1..T; a trajectory ends by termination or at `horizon` |
+| `env` | `[]` str | the environment id the data come from |
+| `horizon` | `[]` int | the cap on a trajectory's length |
+| `format_version` | `[]` int | 1 |
+
+Files are read with `allow_pickle=False`: an `.npz` holding objects is refused, never unpickled.
+"""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from evagate.atomic import write_bytes_atomic
+from evagate.errors import InputError
+
+FORMAT_VERSION = 1
+ARRAYS = ("obs", "actions", "rewards", "behaviour_probs", "lengths")
+
+
+@dataclass(frozen=True)
+class LoggedData:
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    behaviour_probs: np.ndarray
+    lengths: np.ndarray
+    env: str
+    horizon: int
+
+    @property
+    def trajectories(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def mask(self) -> np.ndarray:
+        """`[N, T]` bool: the steps taken."""
+        return np.arange(self.actions.shape[1])[None, :] < self.lengths[:, None]
+
+    @property
+    def steps(self) -> int:
+        return int(self.lengths.sum())
+
+
+def save_logged(path: str | Path, data: LoggedData) -> Path:
+    """Write atomically: a temporary sibling, renamed into place."""
+    buffer = io.BytesIO()
+    np.savez_compressed(
+        buffer, obs=data.obs, actions=data.actions.astype(np.int32), rewards=data.rewards.astype(np.float32),
+        behaviour_probs=data.behaviour_probs.astype(np.float32), lengths=data.lengths.astype(np.int32),
+        env=np.asarray(data.env), horizon=np.asarray(data.horizon), format_version=np.asarray(FORMAT_VERSION),
+    )
+    write_bytes_atomic(path, buffer.getvalue())
+    return Path(path)
+
+
+def load_logged(path: str | Path) -> LoggedData:
+    """Read and check a logged-data file. Raises `InputError` naming the file and the field."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such logged-data file", file=str(path))
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            raw = {key: npz[key] for key in npz.files}
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise InputError(f"not a readable .npz file ({type(exc).__name__})", file=str(path)) from None
+    where = lambda field: dict(file=str(path), field=field)
+    for key in (*ARRAYS, "env", "horizon", "format_version"):
+        if key not in raw:
+            raise InputError("missing from the logged data (see the README's 'Logged data')", **where(key))
+    if int(raw["format_version"]) != FORMAT_VERSION:
+        raise InputError(f"format version {int(raw['format_version'])} is not {FORMAT_VERSION}", **where("format_version"))
+    actions, rewards, probs, lengths = raw["actions"], raw["rewards"], raw["behaviour_probs"], raw["lengths"]
+    if actions.ndim != 2:
+        raise InputError(f"must be [N, T], not shape {list(actions.shape)}", **where("actions"))
+    n, t = actions.shape
+    for key in ("rewards", "behaviour_probs"):
+        if raw[key].shape != (n, t):
+            raise InputError(f"shape {list(raw[key].shape)} differs from actions' {[n, t]}", **where(key))
+    if raw["obs"].shape[:2] != (n, t):
+        raise InputError(f"shape {list(raw['obs'].shape)} does not start with actions' {[n, t]}", **where("obs"))
+    if lengths.shape != (n,) or not np.issubdtype(lengths.dtype, np.integer):
+        raise InputError(f"must be [N] integers, not shape {list(lengths.shape)} {lengths.dtype}", **where("lengths"))
+    if n == 0 or lengths.min() < 1 or lengths.max() > t:
+        raise InputError(f"every length must lie in 1..{t} (and N >= 1)", **where("lengths"))
+    if not np.issubdtype(actions.dtype, np.integer):
+        raise InputError(f"must be integers, not {actions.dtype}", **where("actions"))
+    mask = np.arange(t)[None, :] < lengths[:, None]
+    if not np.all(np.isfinite(rewards[mask])):
+        raise InputError("holds NaN or infinite rewards on steps taken", **where("rewards"))
+    taken = probs[mask]
+    if not np.all((taken > 0) & (taken <= 1)):
+        raise InputError("must lie in (0, 1] on every step taken (pi_b of the logged action)", **where("behaviour_probs"))
+    horizon = int(raw["horizon"])
+    if lengths.max() > horizon:
+        raise InputError(f"a trajectory is longer than the horizon {horizon}", **where("lengths"))
+    return LoggedData(raw["obs"], actions.astype(np.int32), rewards.astype(np.float32), probs.astype(np.float32),
+                      lengths.astype(np.int32), str(raw["env"]), horizon)

@@ -1,0 +1,181 @@
+"""OPE of a bundle's policy on logged data: every estimator with a bootstrap interval.
+
+The estimand is the suite's J: discounted by the deployment gamma over the deployment horizon,
+from mu_D. Data logged with a longer horizon are cut to the suite's; shorter data cannot estimate
+it and are refused.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+from pathlib import Path
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evagate.bundle import Bundle
+from evagate.errors import InputError
+from evagate.measure import SuiteContext, check_policy_runs_in
+from evagate.ope.bootstrap import Interval, interval_from_resamples, percentile_interval, resample_weights
+from evagate.ope.data import LoggedData
+from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
+from evagate.ope.fqe import FQEConfig, fqe_estimate, fqe_mlp, q_at_taken_actions, state_values
+from evagate.ope.importance import (per_decision_is, step_ratios, trajectory_is, weighted_is,
+                                    weighted_per_decision_is)
+from evagate.report.record import FileRef, OPEEstimate, OPEReport, provenance, suite_info
+
+IMPORTANCE = {"tis": trajectory_is, "wis": weighted_is, "pdis": per_decision_is, "wpdis": weighted_per_decision_is}
+MODEL_BASED = ("fqe", "dr", "wdr")
+ESTIMATORS = (*IMPORTANCE, *MODEL_BASED)
+
+
+@flax.struct.dataclass
+class OPEInputs:
+    """The logged data as the estimators take it, `[N, T]` (padded by the package's convention).
+    A pytree passed to jitted functions as an argument: closed over, its arrays would become
+    constants that XLA spends seconds folding."""
+
+    obs: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    mask: jax.Array
+    ratios: jax.Array
+    policy_probs: jax.Array  # [N, T, A] pi(. | s_t) of the evaluated policy
+    gamma: float = flax.struct.field(pytree_node=False)
+
+
+def parse_estimators(text: str) -> tuple[str, ...]:
+    names = tuple(name.strip().lower() for name in text.split(",") if name.strip())
+    unknown = [name for name in names if name not in ESTIMATORS]
+    if unknown or not names:
+        raise InputError(f"unknown estimator(s) {unknown or text!r}; choose from {', '.join(ESTIMATORS)}",
+                         field="--estimators")
+    return names
+
+
+def check_data_fits(data: LoggedData, ctx: SuiteContext, data_path: str) -> None:
+    env = ctx.deployment
+    where = dict(file=data_path)
+    if data.env != env.env_id:
+        raise InputError(f"was logged in {data.env}, the suite deploys in {env.env_id}", **where, field="env")
+    if tuple(data.obs.shape[2:]) != env.observation_shape:
+        raise InputError(f"observation shape {list(data.obs.shape[2:])} differs from {env.env_id}'s "
+                         f"{list(env.observation_shape)}", **where, field="obs")
+    if data.actions.min() < 0 or data.actions.max() >= env.action_space.n:
+        raise InputError(f"actions must lie in 0..{env.action_space.n - 1}", **where, field="actions")
+    horizon = ctx.loaded.suite.deployment.horizon
+    if data.horizon < horizon:
+        raise InputError(f"horizon {data.horizon} is shorter than the suite's deployment horizon {horizon}: "
+                         "J over the suite's horizon cannot be estimated", **where, field="horizon")
+
+
+def prepare(bundle: Bundle, ctx: SuiteContext, data: LoggedData) -> OPEInputs:
+    """pi(. | s_t) at every logged state and the ratios, on the suite's horizon."""
+    check_policy_runs_in(bundle, ctx.deployment)
+    horizon = ctx.loaded.suite.deployment.horizon
+    lengths = np.minimum(data.lengths, horizon)
+    t = min(data.actions.shape[1], horizon)
+    mask = jnp.asarray(np.arange(t)[None, :] < lengths[:, None])
+    obs = jnp.asarray(data.obs[:, :t], jnp.float32)
+    # The parameters are an argument, not a closure: restored arrays are numpy, and a traced index
+    # into a numpy array (a tabular policy's lookup) fails.
+    per_step = jax.vmap(jax.vmap(bundle.policy.action_probs, in_axes=(None, 0)), in_axes=(None, 0))
+    policy_probs = jax.jit(per_step)(bundle.policy_params, obs)
+    actions = jnp.asarray(data.actions[:, :t])
+    taken = jnp.take_along_axis(policy_probs, actions[..., None], axis=-1)[..., 0]
+    ratios = step_ratios(taken, jnp.asarray(data.behaviour_probs[:, :t]), mask)
+    rewards = jnp.where(mask, jnp.asarray(data.rewards[:, :t]), 0.0)
+    return OPEInputs(obs, actions, rewards, mask, ratios, policy_probs, ctx.loaded.suite.deployment.gamma)
+
+
+def model_based_estimates(inputs: OPEInputs, weights: jax.Array, key: jax.Array, config: FQEConfig) -> dict[str, jax.Array]:
+    """FQE, and DR / WDR on FQE's Q, fitted on the trajectories as weighted by `weights [N]`."""
+    network, params = fqe_mlp(inputs.obs, inputs.actions, inputs.rewards, inputs.mask, inputs.policy_probs,
+                              inputs.gamma, weights, key, config)
+    q_all = jnp.where(inputs.mask[..., None], network.apply(params, inputs.obs), 0.0)
+    q_taken = q_at_taken_actions(q_all, inputs.actions, inputs.mask)
+    values = state_values(q_all, inputs.policy_probs, inputs.mask)
+    return {
+        "fqe": fqe_estimate(q_all, inputs.policy_probs, inputs.mask, weights),
+        "dr": doubly_robust(inputs.ratios, inputs.rewards, q_taken, values, inputs.gamma, weights),
+        "wdr": weighted_doubly_robust(inputs.ratios, inputs.rewards, q_taken, values, inputs.gamma, weights),
+    }
+
+
+@functools.lru_cache(maxsize=None)
+def _importance_fn(name: str):
+    """`(inputs, weights [N]) -> []`, jitted once per estimator (vmapped over resamples by the caller)."""
+    return jax.jit(lambda inputs, weights: IMPORTANCE[name](inputs.ratios, inputs.rewards, inputs.gamma, weights))
+
+
+@functools.lru_cache(maxsize=None)
+def _model_fn(config: FQEConfig):
+    return jax.jit(lambda inputs, weights, key: model_based_estimates(inputs, weights, key, config))
+
+
+@functools.lru_cache(maxsize=None)
+def _model_resamples_fn(config: FQEConfig):
+    """One FQE refit per resample serves FQE, DR and WDR; lax.map keeps one fit in memory at a time."""
+    return jax.jit(lambda inputs, weights, key: jax.lax.map(
+        lambda w: model_based_estimates(inputs, w, key, config), weights))
+
+
+def off_policy_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, confidence: float,
+                         resamples: int = 1000, model_resamples: int = 20,
+                         fqe: FQEConfig = FQEConfig()) -> dict[str, Interval]:
+    """Each estimator's value and percentile-bootstrap interval. The importance-sampling family
+    resamples trajectories `resamples` times; FQE, DR and WDR refit FQE on each of
+    `model_resamples` resamples (the same fits serve all three), so their interval includes the
+    model's own variance."""
+    n = inputs.actions.shape[0]
+    is_key, model_key = jax.random.split(key)
+    results: dict[str, Interval] = {}
+    for name in estimators:
+        if name in IMPORTANCE:
+            compiled = _importance_fn(name)
+            results[name] = percentile_interval(lambda w, f=compiled: f(inputs, w), n, is_key, resamples, confidence)
+    wanted = [name for name in estimators if name in MODEL_BASED]
+    if wanted:
+        fit_key, resample_key = jax.random.split(model_key)
+        point = jax.device_get(_model_fn(fqe)(inputs, jnp.ones(n, jnp.float32), fit_key))
+        spread = jax.device_get(_model_resamples_fn(fqe)(inputs, resample_weights(resample_key, n, model_resamples),
+                                                         fit_key))
+        for name in wanted:
+            results[name] = interval_from_resamples(float(point[name]), spread[name], confidence)
+    return {name: results[name] for name in estimators}
+
+
+def effective_sample_size(ratios: jax.Array) -> float:
+    """(sum_i W_i)^2 / sum_i W_i^2 of the trajectory-wise weights W_i = prod_t rho_t: how many
+    on-policy trajectories the logged ones are worth to TIS (N when pi = pi_b)."""
+    w = np.asarray(jnp.prod(ratios, axis=1), np.float64)
+    total = float((w ** 2).sum())
+    return float(w.sum() ** 2 / total) if total > 0 else 0.0
+
+
+def ope_report(candidate: Bundle, ctx: SuiteContext, data: LoggedData, data_path: str, estimators: tuple[str, ...],
+               seed: int = 0, resamples: int = 1000, model_resamples: int = 20) -> OPEReport:
+    """Every requested estimator of the candidate's J from `data`, with provenance."""
+    check_data_fits(data, ctx, data_path)
+    inputs = prepare(candidate, ctx, data)
+    confidence = ctx.loaded.suite.gate.confidence
+    intervals = off_policy_estimates(inputs, estimators, jax.random.PRNGKey(seed), confidence, resamples,
+                                     model_resamples)
+    digest = hashlib.sha256(Path(data_path).read_bytes()).hexdigest()
+    return OPEReport(
+        suite=suite_info(ctx.loaded),
+        checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),
+        data=FileRef(path=data_path, sha256=digest),
+        trajectories=data.trajectories,
+        steps=int(np.asarray(inputs.mask).sum()),
+        horizon=ctx.loaded.suite.deployment.horizon,
+        gamma=inputs.gamma,
+        confidence=confidence,
+        effective_sample_size=effective_sample_size(inputs.ratios),
+        estimates=[OPEEstimate(estimator=name, estimate=i.estimate, low=i.low, high=i.high, resamples=i.resamples)
+                   for name, i in intervals.items()],
+        provenance=provenance(seed),
+    )

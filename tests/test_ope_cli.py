@@ -1,0 +1,149 @@
+"""`evagate log` and `evagate ope` on the appendix-G.1 gridworld, where every number is known.
+
+Behaviour: safe-train-1 mixed with uniform actions, eps = 0.5 over 4 actions, so the logged
+action's probability is 0.5 + 0.125 = 0.625 where it is the policy's and 0.125 where it is not.
+The risky policy's J is -10 exactly (one deterministic path into lava), and every logged
+trajectory that matches that path has return -10, so the self-normalized estimators give -10
+exactly and the unbiased ones cover it.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import GRIDWORLD, GRIDWORLD_SUITE
+
+EPISODES = 1000
+
+
+@pytest.fixture(scope="module")
+def logged(tmp_path_factory, runner):
+    from evagate.cli import app
+
+    out = tmp_path_factory.mktemp("ope") / "safe-train-1.npz"
+    result = runner.invoke(app, ["log", str(GRIDWORLD / "safe-train-1.ckpt"), "--suite", str(GRIDWORLD_SUITE),
+                                 "--out", str(out), "--episodes", str(EPISODES), "--epsilon", "0.5"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_log_writes_the_documented_format(logged):
+    with np.load(logged, allow_pickle=False) as npz:
+        data = {key: npz[key] for key in npz.files}
+    assert set(data) == {"obs", "actions", "rewards", "behaviour_probs", "lengths", "env", "horizon", "format_version"}
+    assert str(data["env"]) == "gridworld:deploy-4x4" and int(data["horizon"]) == 20
+    n, t = data["actions"].shape
+    assert (n, t) == (EPISODES, 20) and data["obs"].shape == (n, t, 3)
+    mask = np.arange(t)[None, :] < data["lengths"][:, None]
+    assert data["lengths"].min() >= 1 and data["lengths"].max() <= 20
+    np.testing.assert_allclose(np.unique(data["behaviour_probs"][mask]), [0.125, 0.625], rtol=1e-6)
+    assert np.all(data["rewards"][~mask] == 0) and np.all(data["obs"][~mask] == 0)  # the padding convention
+
+
+def test_ope_estimates_the_risky_policys_value(cli, logged, tmp_path):
+    out = tmp_path / "ope.json"
+    result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", logged,
+                 "--estimators", "tis,wis,pdis,wpdis,fqe,dr,wdr", "--model-resamples", "4", "--json", out)
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    estimates = {row["estimator"]: row for row in report["estimates"]}
+    assert list(estimates) == ["tis", "wis", "pdis", "wpdis", "fqe", "dr", "wdr"]  # the order asked for
+    for name in ("wis", "wpdis", "wdr"):
+        assert estimates[name]["estimate"] == pytest.approx(-10.0, abs=1e-4), name
+    for name in ("tis", "pdis"):
+        row = estimates[name]
+        assert row["low"] <= -10.0 <= row["high"] and row["high"] - row["low"] < 15, (name, row)
+    assert estimates["dr"]["estimate"] == pytest.approx(-10.0, abs=0.3)
+    assert estimates["fqe"]["estimate"] == pytest.approx(-10.0, abs=0.5)
+    assert 1 <= report["effective_sample_size"] < EPISODES
+    assert report["data"]["sha256"] and report["checkpoint"]["sha256"] and report["provenance"]["seed"] == 0
+
+
+def test_same_seed_same_ope_report(cli, logged, tmp_path):
+    reports = []
+    for name in ("a.json", "b.json"):
+        out = tmp_path / name
+        assert cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", logged,
+                   "--estimators", "tis,pdis", "--json", out).exit_code == 0
+        report = json.loads(out.read_text())
+        report["provenance"].pop("created")
+        reports.append(report)
+    assert reports[0] == reports[1]
+
+
+def rewrite(source, target, **changes):
+    with np.load(source, allow_pickle=False) as npz:
+        data = {key: npz[key] for key in npz.files}
+    for key, value in changes.items():
+        if value is None:
+            data.pop(key)
+        else:
+            data[key] = value(data[key]) if callable(value) else value
+    np.savez(target, **data)
+    return target
+
+
+def zero_first_prob(probs):
+    probs = probs.copy()
+    probs[0, 0] = 0.0
+    return probs
+
+
+@pytest.mark.parametrize("changes, words", [
+    (dict(env=np.asarray("gymnax:Breakout-MinAtar")), ["env", "gymnax:Breakout-MinAtar", "gridworld:deploy-4x4"]),
+    (dict(behaviour_probs=zero_first_prob), ["behaviour_probs", "(0, 1]"]),
+    (dict(horizon=np.asarray(5), lengths=lambda x: np.minimum(x, 5)), ["horizon", "shorter"]),
+    (dict(rewards=None), ["rewards", "missing"]),
+    (dict(lengths=lambda x: x * 0), ["lengths"]),
+])
+def test_bad_logged_data_exit_2_with_one_line(cli, logged, tmp_path, changes, words):
+    bad = rewrite(logged, tmp_path / "bad.npz", **changes)
+    result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", bad, "--estimators", "tis")
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "bad.npz" in lines[0] and "Traceback" not in result.output
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+
+
+def test_unreadable_data_files_exit_2(cli, tmp_path):
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not a zip file at all")
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, obs=np.asarray([{"a": 1}], dtype=object))  # loading it would need pickle
+    for path, words in ((tmp_path / "missing.npz", "no such"), (garbage, "not a readable"), (pickled, "not a readable")):
+        result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", path)
+        assert result.exit_code == 2 and words in result.stderr and path.name in result.stderr, result.output
+
+
+def test_unknown_estimator_and_existing_output(cli, logged):
+    result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", logged, "--estimators", "mis")
+    assert result.exit_code == 2 and "mis" in result.stderr and "fqe" in result.stderr
+    again = cli("log", GRIDWORLD / "safe-train-1.ckpt", "--suite", GRIDWORLD_SUITE, "--out", logged)
+    assert again.exit_code == 2 and "already exists" in again.stderr
+
+
+def test_compare_puts_the_predictor_beside_ope_and_the_truth(cli, logged, tmp_path):
+    """Risky: J = -10 by Monte Carlo (deterministic), the G.1 predictor says -8/3 (error 22/3, and its
+    in-sample zeta of 0 does not cover the truth), WIS recovers -10 exactly."""
+    out = tmp_path / "compare.json"
+    result = cli("compare", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor",
+                 GRIDWORLD / "predictor.ckpt", "--data", logged, "--estimators", "tis,wis", "--episodes", "50",
+                 "--json", out)
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["j_mc"] == pytest.approx(-10.0) and report["episodes"] == 50
+    rows = {row["method"]: row for row in report["rows"]}
+    assert list(rows) == ["predictor", "tis", "wis"]
+    assert rows["predictor"]["estimate"] == pytest.approx(-8 / 3, abs=1e-5)
+    assert rows["predictor"]["abs_error"] == pytest.approx(22 / 3, abs=1e-5) and rows["predictor"]["covered"] is False
+    assert rows["wis"]["abs_error"] == pytest.approx(0.0, abs=1e-4) and rows["wis"]["covered"] is True
+    assert rows["tis"]["covered"] is True
+
+
+def test_compare_needs_something_to_compare(cli):
+    result = cli("compare", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--episodes", "0")
+    assert result.exit_code == 2 and "nothing to compare" in result.stderr
