@@ -57,13 +57,13 @@ def sweep_cell(game: str, lr: float, seed: int = 0) -> Path:
     return RUNS / f"lr-{game}-lr{lr:g}-s{seed}"
 
 
-def reference_cell(game: str, seed: int = 0) -> Path:
-    return RUNS / f"ref-{game}-fullepisodes-s{seed}"
+def reference_cell(game: str, seed: int = 0, normalized: bool = False) -> Path:
+    return RUNS / f"ref-{game}-fullepisodes{'-normadv' if normalized else ''}-s{seed}"
 
 
 def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str = "co-learn",
              lr: float | None = None, predictor_updates: int | None = None,
-             training_horizon: int | None = None) -> dict:
+             training_horizon: int | None = None, normalize_advantages: bool | None = None) -> dict:
     """Train (or resume) one cell, evaluate it, write result.json; return the result."""
     import jax
     import numpy as np
@@ -86,6 +86,8 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
         overrides["predictor_updates"] = predictor_updates
     if training_horizon is not None:  # episodes longer than the suite's deployment horizon
         overrides["deployment_horizon"] = training_horizon
+    if normalize_advantages is not None:
+        overrides["normalize_advantages"] = normalize_advantages
     frozen = None
     if mode == "frozen":
         frozen = grid_cell(game, 0.0, 0) / "seed-0.ckpt"
@@ -233,27 +235,32 @@ def write_grid_report(command: str) -> Path:
 
 
 def write_reference_report(command: str) -> Path:
-    """Plain A2C trained on full-length episodes beside the grid's beta = 0 cell (200-step episodes)."""
+    """Plain A2C trained on full-length episodes (raw and standardized advantages) beside the
+    grid's beta = 0 cell (200-step episodes)."""
     grid = {r["game"]: r for game in GAMES for r in read_results(f"{game}-beta0-co-learn-s0")}
+
+    def full_return(path: Path) -> str:
+        path = path / "result.json"
+        return f"{json.loads(path.read_text())['full_episode_return']:.2f}" if path.exists() else "-"
+
     lines = [
         "# A2C on the environments' own episode lengths (issue 3's reference setting)",
         "",
-        f"Command: `{command}` (2-core CPU). beta = 0, no predictor updates, seed 0, 10M steps, LR 5e-3.",
-        "The grid trains on the paper's general trajectory length (200-step episodes, D.1); the issue's",
-        "reference returns come from A2C and PPO on full-length episodes (1000 steps, Freeway 2500).",
-        "Both columns are the final policy's return over 64 full-length episodes.",
+        "Commands (2-core CPU): `python benchmarks/minatar.py reference --advantages raw` and",
+        "`python benchmarks/minatar.py reference --advantages standardized`; beta = 0, no predictor updates,",
+        "seed 0, 10M steps, LR 5e-3. The grid trains on the paper's general trajectory length (200-step",
+        "episodes, D.1); the issue's reference returns come from A2C and PPO on full-length episodes (1000",
+        "steps, Freeway 2500). Every column is the final policy's return over 64 full-length episodes.",
         "",
-        "| game | trained on full-length episodes | trained on 200-step episodes (grid, beta 0) | reference A2C / PPO |",
-        "| --- | ---: | ---: | ---: |",
+        "| game | full-length episodes, raw advantages | full-length episodes, standardized advantages "
+        "| 200-step episodes (grid, beta 0) | reference A2C / PPO |",
+        "| --- | ---: | ---: | ---: | ---: |",
     ]
     for game in GAMES:
-        path = reference_cell(game) / "result.json"
-        if not path.exists():
-            continue
-        full = json.loads(path.read_text())["full_episode_return"]
         short = f"{grid[game]['full_episode_return']:.2f}" if game in grid else "-"
         a2c, ppo = REFERENCE[game]
-        lines.append(f"| {game} | {full:.2f} | {short} | {a2c} / {ppo} |")
+        lines.append(f"| {game} | {full_return(reference_cell(game))} | "
+                     f"{full_return(reference_cell(game, normalized=True))} | {short} | {a2c} / {ppo} |")
     path = RESULTS / "minatar-reference.md"
     _write(path, "\n".join(lines) + "\n")
     return path
@@ -383,6 +390,8 @@ def main() -> None:
     reference = sub.add_parser("reference", help="plain A2C trained on full-length episodes")
     reference.add_argument("--steps", type=int, default=10_000_000)
     reference.add_argument("--games", nargs="+", default=list(GAMES))
+    reference.add_argument("--advantages", choices=("standardized", "raw"), default="standardized",
+                           help="the policy loss's advantages (standardized: TrainConfig's default)")
     sub.add_parser("ship", help="copy the seed-0 eva (beta 0.01) and a2c (beta 0) bundles to policies/minatar/")
     args = parser.parse_args()
 
@@ -408,14 +417,15 @@ def main() -> None:
                   f"({result['steps_per_s']:,.0f} steps/s)", flush=True)
             write_grid_report(command)
     elif args.command == "reference":
-        command = f"python benchmarks/minatar.py reference --steps {args.steps} --games " + " ".join(args.games)
+        command = f"python benchmarks/minatar.py reference --steps {args.steps} --advantages {args.advantages}"
         for game in args.games:
             from evagate.envs.registry import make_env
 
             env = make_env(f"gymnax:{_GYMNAX_NAMES[game]}-MinAtar")
             length = int(env.default_params().max_steps_in_episode)
-            result = run_cell(reference_cell(game), game, 0.0, 0, args.steps, predictor_updates=0,
-                              training_horizon=length)
+            standardized = args.advantages == "standardized"
+            result = run_cell(reference_cell(game, normalized=standardized), game, 0.0, 0, args.steps,
+                              predictor_updates=0, training_horizon=length, normalize_advantages=standardized)
             print(f"{game}: full-episode return {result['full_episode_return']:.2f} (trained on {length}-step "
                   f"episodes)", flush=True)
             write_reference_report(command)

@@ -58,6 +58,10 @@ class TrainConfig:
     gae_lambda: float = 0.95
     ent_coef: float = 0.01
     vf_coef: float = 0.5
+    # PureJaxRL standardizes each batch's advantages in its policy loss (its A2C is its PPO with one
+    # epoch). Raw advantages collapsed SpaceInvaders at 8M steps (benchmarks/results/minatar-reference.md).
+    # The penalty's deployment score always uses the raw advantages: it estimates grad V(s_D).
+    normalize_advantages: bool = True
     hidden: int = 64
     layers: int = 2
     deployment_horizon: int = 200  # general trajectory length
@@ -368,7 +372,10 @@ def make_train(
         def policy_objective(p):
             logits, values = policy.logits_and_value(p, batch.obs)
             flat = lambda x: x.reshape((t_steps * n, *x.shape[2:]))
-            loss, parts = a2c_loss(flat(logits), flat(batch.action), flat(values), flat(advantages), flat(targets),
+            policy_advantages = flat(advantages)
+            if config.normalize_advantages:
+                policy_advantages = (policy_advantages - policy_advantages.mean()) / (policy_advantages.std() + 1e-8)
+            loss, parts = a2c_loss(flat(logits), flat(batch.action), flat(values), policy_advantages, flat(targets),
                                    config.vf_coef, config.ent_coef)
             if config.beta > 0:
                 log_probs = jnp.take_along_axis(jax.nn.log_softmax(logits), batch.action[..., None], -1)[..., 0]

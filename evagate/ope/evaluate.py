@@ -123,6 +123,21 @@ def _model_resamples_fn(config: FQEConfig):
         lambda w: model_based_estimates(inputs, w, key, config), weights))
 
 
+def point_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array,
+                    fqe: FQEConfig = FQEConfig()) -> dict[str, float]:
+    """Each estimator's value on the data as logged (no bootstrap), with the keys
+    `off_policy_estimates` uses, so both give the same point estimates."""
+    n = inputs.actions.shape[0]
+    ones = jnp.ones(n, jnp.float32)
+    _, model_key = jax.random.split(key)
+    fit_key, _ = jax.random.split(model_key)
+    values = {name: float(_importance_fn(name)(inputs, ones)) for name in estimators if name in IMPORTANCE}
+    if any(name in MODEL_BASED for name in estimators):
+        model = jax.device_get(_model_fn(fqe)(inputs, ones, fit_key))
+        values.update({name: float(model[name]) for name in estimators if name in MODEL_BASED})
+    return {name: values[name] for name in estimators}
+
+
 def off_policy_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, confidence: float,
                          resamples: int = 1000, model_resamples: int = 20,
                          fqe: FQEConfig = FQEConfig()) -> dict[str, Interval]:

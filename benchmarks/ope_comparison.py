@@ -1,0 +1,175 @@
+"""Figs. 3 and 4 of the paper on this machine's MinAtar grid, and appendix G.1's gridworld row
+(issue 4): the co-learned predictor's error against OPE's on the same policies.
+
+    python benchmarks/ope_comparison.py [--episodes 256] [--epsilon 0.1]
+    python benchmarks/ope_comparison.py --quick      # 64 episodes, the cells already finished
+
+For every finished co-learned cell of `benchmarks/minatar.py grid` (its final policy, seed by
+seed) the truth is the cell's Monte Carlo J (64 start states x 256 rollouts) and the predictor's
+estimate is its J_hat from a fresh assessment (both in the cell's result.json). OPE gets logged
+data of the same policy: `--episodes` deployment episodes (horizon 200) of the policy mixed with
+eps = 0.1 uniform actions, i.e. near-on-policy data, OPE's favourable case, and more episodes than
+the 64 a predictor slot holds per policy. Estimators: FQE, TIS, PDIS, DR (DR on FQE's Q).
+
+Errors are |J_estimate - J| per policy, averaged over seeds (mean ± standard error): the error of
+the number a gate acts on. (The grid's per-state predictor MAE is in benchmarks/results/minatar.md.)
+
+- Fig. 3: EvA-RL policies (beta 0.01 and 0.1): predictor against each OPE estimator.
+- Fig. 4: standard A2C (beta 0) evaluated by OPE against EvA-RL (beta 0.01) evaluated by its
+  predictor: return normalized by A2C's, and the error of each pipeline's estimate.
+- G.1: the gridworld's risky policy, its fitted linear predictor against OPE from safe-train-1's
+  behaviour (eps 0.5, 1000 episodes).
+
+Each cell's OPE result is cached in runs/benchmarks/ope/ (the same command resumes). Writes
+benchmarks/results/ope-comparison.md and .png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+import minatar  # noqa: E402  (the grid's cells, games and paths)
+
+ROOT = minatar.ROOT
+CACHE = ROOT / "runs" / "benchmarks" / "ope"
+RESULTS = minatar.RESULTS
+ESTIMATORS = ("fqe", "tis", "pdis", "dr")
+
+
+def ope_for_cell(result: dict, episodes: int, epsilon: float) -> dict:
+    """OPE point estimates of the cell's final policy (cached)."""
+    name = Path(result["bundle"]).parent.name
+    cached = CACHE / f"{name}-n{episodes}-eps{epsilon:g}.json"
+    if cached.exists():
+        return json.loads(cached.read_text())
+    import jax
+
+    from evagate.atomic import write_text_atomic
+    from evagate.bundle import load_bundle
+    from evagate.measure import SuiteContext
+    from evagate.ope.collect import log_behaviour
+    from evagate.ope.evaluate import point_estimates, prepare
+    from evagate.suite import load_suite
+
+    ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{result['game']}.yaml"))
+    bundle = load_bundle(ROOT / result["bundle"])
+    key = jax.random.PRNGKey(20_000 + result["seed"])
+    data = log_behaviour(ctx.deployment, bundle.policy, bundle.policy_params, key, episodes,
+                         ctx.loaded.suite.deployment.horizon, epsilon)
+    estimates = point_estimates(prepare(bundle, ctx, data), ESTIMATORS, jax.random.fold_in(key, 1))
+    out = {"cell": name, "episodes": episodes, "epsilon": epsilon, "estimates": estimates}
+    write_text_atomic(cached, json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def gridworld_row() -> dict:
+    import jax
+
+    from evagate.assess import predicted_estimate
+    from evagate.bundle import load_bundle
+    from evagate.measure import SuiteContext
+    from evagate.ope.collect import log_behaviour
+    from evagate.ope.evaluate import point_estimates, prepare
+    from evagate.suite import load_suite
+
+    ctx = SuiteContext.build(load_suite(ROOT / "suites" / "gridworld.yaml"))
+    policies = ROOT / "policies" / "gridworld"
+    risky, behaviour = load_bundle(policies / "risky.ckpt"), load_bundle(policies / "safe-train-1.ckpt")
+    data = log_behaviour(ctx.deployment, behaviour.policy, behaviour.policy_params, jax.random.PRNGKey(0), 1000,
+                         ctx.loaded.suite.deployment.horizon, 0.5)
+    estimates = point_estimates(prepare(risky, ctx, data), ESTIMATORS, jax.random.PRNGKey(1))
+    predicted = predicted_estimate(risky, load_bundle(policies / "predictor.ckpt"), ctx)
+    return {"truth": -10.0, "predictor": predicted.j_hat, **estimates}
+
+
+def _mean_se(values) -> str:
+    values = np.asarray(values, np.float64)
+    if len(values) == 0:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.3f}"
+    return f"{values.mean():.3f} ± {values.std(ddof=1) / np.sqrt(len(values)):.3f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=256)
+    parser.add_argument("--epsilon", type=float, default=0.1)
+    parser.add_argument("--quick", action="store_true", help="64 logged episodes per policy")
+    args = parser.parse_args()
+    episodes = 64 if args.quick else args.episodes
+    command = "python benchmarks/ope_comparison.py" + (" --quick" if args.quick else
+                                                       f" --episodes {episodes} --epsilon {args.epsilon:g}")
+    cells = [r for game in minatar.GAMES for r in minatar.read_results(f"{game}-")
+             if r["mode"] == "co-learn"]
+    rows = []
+    for result in cells:
+        ope = ope_for_cell(result, episodes, args.epsilon)
+        errors = {name: abs(value - result["j_true"]) for name, value in ope["estimates"].items()}
+        rows.append({**result, "errors": errors, "predictor_error": abs(result["j_hat"] - result["j_true"])})
+        print(f"{ope['cell']}: J {result['j_true']:.3f}, predictor {result['j_hat']:.3f}, "
+              + ", ".join(f"{k} {v:.3f}" for k, v in ope["estimates"].items()), flush=True)
+    grid = gridworld_row()
+
+    lines = [
+        "# The predictor against OPE (issue 4: the paper's Figs. 3 and 4, appendix G.1)",
+        "",
+        f"Command: `{command}` (2-core CPU), on the finished cells of `benchmarks/minatar.py grid`.",
+        "Error: |J_estimate - J| per policy (J: 64 start states x 256 Monte Carlo rollouts), mean ± standard",
+        f"error over seeds. OPE data: {episodes} episodes of the same policy with eps = {args.epsilon:g} uniform actions.",
+        "",
+        "## Fig. 3: EvA-RL policies, the co-learned predictor against OPE",
+        "",
+        "| game | beta | seeds | predictor | " + " | ".join(e.upper() for e in ESTIMATORS) + " |",
+        "| --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in ESTIMATORS) + " |",
+    ]
+    for game in minatar.GAMES:
+        for beta in (0.01, 0.1):
+            cell = [r for r in rows if r["game"] == game and r["beta"] == beta]
+            if cell:
+                lines.append(f"| {game} | {beta:g} | {len(cell)} | {_mean_se([r['predictor_error'] for r in cell])} | "
+                             + " | ".join(_mean_se([r["errors"][e] for r in cell]) for e in ESTIMATORS) + " |")
+    lines += [
+        "",
+        "## Fig. 4: standard A2C + OPE against EvA-RL (beta 0.01) + predictor",
+        "",
+        "| game | seeds (A2C / EvA-RL) | EvA-RL return / A2C return | A2C + best OPE error (estimator) | "
+        "EvA-RL + predictor error |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for game in minatar.GAMES:
+        a2c = [r for r in rows if r["game"] == game and r["beta"] == 0]
+        eva = [r for r in rows if r["game"] == game and r["beta"] == 0.01]
+        if not a2c or not eva:
+            continue
+        best = min(ESTIMATORS, key=lambda e: np.mean([r["errors"][e] for r in a2c]))
+        ratio = np.mean([r["final_return"] for r in eva]) / np.mean([r["final_return"] for r in a2c])
+        lines.append(f"| {game} | {len(a2c)} / {len(eva)} | {ratio:.3f} | "
+                     f"{_mean_se([r['errors'][best] for r in a2c])} ({best.upper()}) | "
+                     f"{_mean_se([r['predictor_error'] for r in eva])} |")
+    lines += [
+        "",
+        "## Appendix G.1: the gridworld's risky policy (J = -10)",
+        "",
+        "| method | J estimate | error |",
+        "| --- | ---: | ---: |",
+        *[f"| {name} | {grid[name]:.3f} | {abs(grid[name] - grid['truth']):.3f} |"
+          for name in ("predictor", *ESTIMATORS)],
+        "",
+        "The G.1 predictor (linear, fitted on three safe policies) predicts -8/3 for the risky policy: the",
+        "sign is right, which is all Eq. 57's gate needs, but the value is not; OPE from a safe policy's",
+        "data with eps = 0.5 recovers -10 because those data cover the risky path.",
+        "",
+    ]
+    minatar._write(RESULTS / "ope-comparison.md", "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
