@@ -38,6 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "runs" / "benchmarks" / "minatar"
 RESULTS = ROOT / "benchmarks" / "results"
+RESULTS_PREFIX = ""  # "quick-" for a --quick grid, whose cells live apart from the paper-scale ones
 GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
 BETAS = (0.0, 0.01, 0.1)
 FROZEN_BETAS = (0.01, 0.1)
@@ -228,10 +229,58 @@ def write_grid_report(command: str) -> Path:
                     f"{_mean_std([r['j_hat'] for r in cell])} | {np.mean([r['steps_per_s'] for r in cell]):,.0f} |"
                 )
     lines += ["", "Reference at 10M steps (issue 3, this CPU): PureJaxRL-style A2C / PureJaxRL PPO returns:",
-              ", ".join(f"{g} {a} / {p}" for g, (a, p) in REFERENCE.items()) + ".", ""]
-    path = RESULTS / "minatar.md"
+              ", ".join(f"{g} {a} / {p}" for g, (a, p) in REFERENCE.items()) + ".", "",
+              f"![Fig. 2: normalized return and predictor MAE against beta]({RESULTS_PREFIX}minatar.png)", ""]
+    path = RESULTS / f"{RESULTS_PREFIX}minatar.md"
     _write(path, "\n".join(lines))
+    plot_grid(results, RESULTS / f"{RESULTS_PREFIX}minatar.png")
     return path
+
+
+def plot_grid(results: list[dict], path: Path) -> None:
+    """The paper's Fig. 2 per game: normalized return and predictor MAE against beta, co-learned
+    beside frozen, mean ± standard error over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    games = [g for g in GAMES if any(r["game"] == g for r in results)]
+    if not games:
+        return
+    fig, axes = plt.subplots(2, len(games), figsize=(3.4 * len(games), 5.6), squeeze=False)
+    for column, game in enumerate(games):
+        base = [r["final_return"] for r in results if r["game"] == game and r["beta"] == 0 and r["mode"] == "co-learn"]
+        for mode, betas, style in (("co-learn", BETAS, "o-"), ("frozen", (0.0, *FROZEN_BETAS), "s--")):
+            xs, ret, ret_se, mae, mae_se = [], [], [], [], []
+            for i, beta in enumerate(betas):
+                # beta 0 is standard RL for both panels: the frozen curve starts from the same point
+                cell_mode = "co-learn" if beta == 0 else mode
+                cell = [r for r in results if r["game"] == game and r["beta"] == beta and r["mode"] == cell_mode]
+                if not cell or not base:
+                    continue
+                values = np.asarray([r["final_return"] for r in cell]) / np.mean(base)
+                errors = np.asarray([r["predictor_mae"] for r in cell])
+                se = lambda v: v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0
+                xs.append(i)
+                ret.append(values.mean()); ret_se.append(se(values))
+                mae.append(errors.mean()); mae_se.append(se(errors))
+            if xs:
+                axes[0, column].errorbar(xs, ret, yerr=ret_se, fmt=style, capsize=3, label=mode)
+                axes[1, column].errorbar(xs, mae, yerr=mae_se, fmt=style, capsize=3, label=mode)
+        axes[0, column].set_title(game)
+        for row in (0, 1):
+            axes[row, column].set_xticks(range(len(BETAS)), [f"{b:g}" for b in BETAS])
+        axes[1, column].set_xlabel("beta")
+    axes[0, 0].set_ylabel("normalized return")
+    axes[1, 0].set_ylabel("predictor MAE")
+    axes[0, 0].legend()
+    fig.tight_layout()
+    temporary = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(temporary, dpi=100)
+    plt.close(fig)
+    temporary.replace(path)
 
 
 def write_reference_report(command: str) -> Path:
@@ -375,6 +424,12 @@ def _write(path: Path, text: str) -> None:
     write_text_atomic(path, text)
 
 
+def _use_quick_layout() -> None:
+    """A --quick grid: its own run folder and results files, so it never meets a 10M-step cell."""
+    global RUNS, RESULTS_PREFIX, GAMES
+    RUNS, RESULTS_PREFIX, GAMES = RUNS.with_name("minatar-quick"), "quick-", ("breakout",)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -386,6 +441,8 @@ def main() -> None:
     grid.add_argument("--seeds", type=int, default=3)
     grid.add_argument("--frozen-seeds", type=int, default=1)
     grid.add_argument("--max-cells", type=int, default=None, help="stop after this many cells (resume later)")
+    grid.add_argument("--quick", action="store_true",
+                      help="500k steps, one seed, Breakout only, in runs/benchmarks/minatar-quick/ (minutes)")
     sub.add_parser("report")
     reference = sub.add_parser("reference", help="plain A2C trained on full-length episodes")
     reference.add_argument("--steps", type=int, default=10_000_000)
@@ -408,6 +465,10 @@ def main() -> None:
     elif args.command == "grid":
         command = f"python benchmarks/minatar.py grid --steps {args.steps} --seeds {args.seeds} " \
                   f"--frozen-seeds {args.frozen_seeds}"
+        if args.quick:
+            _use_quick_layout()
+            args.steps, args.seeds, args.frozen_seeds = 500_000, 1, 1
+            command = "python benchmarks/minatar.py grid --quick"
         for index, (game, beta, seed, mode) in enumerate(grid_cells(args.seeds, args.frozen_seeds)):
             if args.max_cells is not None and index >= args.max_cells:
                 break
