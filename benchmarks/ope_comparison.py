@@ -2,7 +2,7 @@
 (issue 4): the co-learned predictor's error against OPE's on the same policies.
 
     python benchmarks/ope_comparison.py [--episodes 256] [--epsilon 0.1]
-    python benchmarks/ope_comparison.py --quick      # 64 episodes, the cells already finished
+    python benchmarks/ope_comparison.py --quick      # on `minatar.py grid --quick`'s cells, 64 episodes
 
 For every finished co-learned cell of `benchmarks/minatar.py grid` (its final policy, seed by
 seed) the truth is the cell's Monte Carlo J (64 start states x 256 rollouts) and the predictor's
@@ -42,10 +42,10 @@ RESULTS = minatar.RESULTS
 ESTIMATORS = ("fqe", "tis", "pdis", "dr")
 
 
-def ope_for_cell(result: dict, episodes: int, epsilon: float) -> dict:
+def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACHE) -> dict:
     """OPE point estimates of the cell's final policy (cached)."""
     name = Path(result["bundle"]).parent.name
-    cached = CACHE / f"{name}-n{episodes}-eps{epsilon:g}.json"
+    cached = cache / f"{name}-n{episodes}-eps{epsilon:g}.json"
     if cached.exists():
         return json.loads(cached.read_text())
     import jax
@@ -97,20 +97,59 @@ def _mean_se(values) -> str:
     return f"{values.mean():.3f} ± {values.std(ddof=1) / np.sqrt(len(values)):.3f}"
 
 
+def plot(rows: list[dict], path: Path) -> None:
+    """Fig. 3: per game, the error of the predictor and of each OPE estimator on EvA-RL policies
+    (beta 0.01 and 0.1 pooled), mean ± standard error, on a log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    games = [g for g in minatar.GAMES if any(r["game"] == g and r["beta"] > 0 for r in rows)]
+    if not games:
+        return
+    methods = ("predictor", *ESTIMATORS)
+    fig, ax = plt.subplots(figsize=(2.2 + 1.8 * len(games), 3.6))
+    width = 0.8 / len(methods)
+    for j, method in enumerate(methods):
+        means, errors = [], []
+        for game in games:
+            cell = [r for r in rows if r["game"] == game and r["beta"] > 0]
+            values = np.asarray([r["predictor_error"] if method == "predictor" else r["errors"][method] for r in cell])
+            means.append(values.mean())
+            errors.append(values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0)
+        ax.bar(np.arange(len(games)) + j * width, means, width, yerr=errors, capsize=2,
+               label=method if method == "predictor" else method.upper())
+    ax.set_xticks(np.arange(len(games)) + 0.4 - width / 2, games)
+    ax.set_yscale("log")
+    ax.set_ylabel("|J estimate - J|")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    temporary = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(temporary, dpi=100)
+    plt.close(fig)
+    temporary.replace(path)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=256)
     parser.add_argument("--epsilon", type=float, default=0.1)
-    parser.add_argument("--quick", action="store_true", help="64 logged episodes per policy")
+    parser.add_argument("--quick", action="store_true",
+                        help="the cells of `minatar.py grid --quick`, 64 logged episodes per policy")
     args = parser.parse_args()
     episodes = 64 if args.quick else args.episodes
+    cache = CACHE
+    if args.quick:
+        minatar._use_quick_layout()
+        cache = CACHE.with_name("ope-quick")
     command = "python benchmarks/ope_comparison.py" + (" --quick" if args.quick else
                                                        f" --episodes {episodes} --epsilon {args.epsilon:g}")
     cells = [r for game in minatar.GAMES for r in minatar.read_results(f"{game}-")
              if r["mode"] == "co-learn"]
     rows = []
     for result in cells:
-        ope = ope_for_cell(result, episodes, args.epsilon)
+        ope = ope_for_cell(result, episodes, args.epsilon, cache)
         errors = {name: abs(value - result["j_true"]) for name, value in ope["estimates"].items()}
         rows.append({**result, "errors": errors, "predictor_error": abs(result["j_hat"] - result["j_true"])})
         print(f"{ope['cell']}: J {result['j_true']:.3f}, predictor {result['j_hat']:.3f}, "
@@ -167,7 +206,10 @@ def main() -> None:
         "data with eps = 0.5 recovers -10 because those data cover the risky path.",
         "",
     ]
-    minatar._write(RESULTS / "ope-comparison.md", "\n".join(lines))
+    prefix = minatar.RESULTS_PREFIX
+    lines += [f"![Fig. 3: |J estimate - J| of the predictor and of OPE, EvA-RL policies]({prefix}ope-comparison.png)", ""]
+    plot(rows, RESULTS / f"{prefix}ope-comparison.png")
+    minatar._write(RESULTS / f"{prefix}ope-comparison.md", "\n".join(lines))
     print("\n".join(lines))
 
 
