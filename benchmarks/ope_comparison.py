@@ -42,10 +42,19 @@ RESULTS = minatar.RESULTS
 ESTIMATORS = ("fqe", "tis", "pdis", "dr")
 
 
-def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACHE) -> dict:
+def behaviour_bundle(result: dict, behaviour: str) -> Path:
+    """`self`: the evaluated policy itself; `a2c`: the beta = 0 policy of the same game and seed."""
+    if behaviour == "self" or result["beta"] == 0:
+        return ROOT / result["bundle"]
+    base = json.loads((minatar.grid_cell(result["game"], 0.0, result["seed"]) / "result.json").read_text())
+    return ROOT / base["bundle"]
+
+
+def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACHE, behaviour: str = "self") -> dict:
     """OPE point estimates of the cell's final policy (cached)."""
     name = Path(result["bundle"]).parent.name
-    cached = cache / f"{name}-n{episodes}-eps{epsilon:g}.json"
+    suffix = "" if behaviour == "self" else f"-from-{behaviour}"
+    cached = cache / f"{name}-n{episodes}-eps{epsilon:g}{suffix}.json"
     if cached.exists():
         return json.loads(cached.read_text())
     import jax
@@ -59,8 +68,9 @@ def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACH
 
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{result['game']}.yaml"))
     bundle = load_bundle(ROOT / result["bundle"])
+    logger = load_bundle(behaviour_bundle(result, behaviour))
     key = jax.random.PRNGKey(20_000 + result["seed"])
-    data = log_behaviour(ctx.deployment, bundle.policy, bundle.policy_params, key, episodes,
+    data = log_behaviour(ctx.deployment, logger.policy, logger.policy_params, key, episodes,
                          ctx.loaded.suite.deployment.horizon, epsilon)
     estimates = point_estimates(prepare(bundle, ctx, data), ESTIMATORS, jax.random.fold_in(key, 1))
     out = {"cell": name, "episodes": episodes, "epsilon": epsilon, "estimates": estimates}
@@ -135,6 +145,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=256)
     parser.add_argument("--epsilon", type=float, default=0.1)
+    parser.add_argument("--behaviour", choices=("self", "a2c"), default="self",
+                        help="who logs the OPE data: the evaluated policy itself, or the beta = 0 policy "
+                             "of the same game and seed (the usual OPE setting: another policy's data)")
     parser.add_argument("--quick", action="store_true",
                         help="the cells of `minatar.py grid --quick`, 64 logged episodes per policy")
     args = parser.parse_args()
@@ -145,11 +158,12 @@ def main() -> None:
         cache = CACHE.with_name("ope-quick")
     command = "python benchmarks/ope_comparison.py" + (" --quick" if args.quick else
                                                        f" --episodes {episodes} --epsilon {args.epsilon:g}")
+    command += f" --behaviour {args.behaviour}" if args.behaviour != "self" else ""
     cells = [r for game in minatar.GAMES for r in minatar.read_results(f"{game}-")
              if r["mode"] == "co-learn"]
     rows = []
     for result in cells:
-        ope = ope_for_cell(result, episodes, args.epsilon, cache)
+        ope = ope_for_cell(result, episodes, args.epsilon, cache, args.behaviour)
         errors = {name: abs(value - result["j_true"]) for name, value in ope["estimates"].items()}
         rows.append({**result, "errors": errors, "predictor_error": abs(result["j_hat"] - result["j_true"])})
         print(f"{ope['cell']}: J {result['j_true']:.3f}, predictor {result['j_hat']:.3f}, "
@@ -161,7 +175,9 @@ def main() -> None:
         "",
         f"Command: `{command}` (2-core CPU), on the finished cells of `benchmarks/minatar.py grid`.",
         "Error: |J_estimate - J| per policy (J: 64 start states x 256 Monte Carlo rollouts), mean ± standard",
-        f"error over seeds. OPE data: {episodes} episodes of the same policy with eps = {args.epsilon:g} uniform actions.",
+        f"error over seeds. OPE data: {episodes} episodes of "
+        + ("the same policy" if args.behaviour == "self" else "the beta = 0 policy of the same game and seed")
+        + f" with eps = {args.epsilon:g} uniform actions.",
         "",
         "## Fig. 3: EvA-RL policies, the co-learned predictor against OPE",
         "",
@@ -206,7 +222,7 @@ def main() -> None:
         "data with eps = 0.5 recovers -10 because those data cover the risky path.",
         "",
     ]
-    prefix = minatar.RESULTS_PREFIX
+    prefix = minatar.RESULTS_PREFIX + ("" if args.behaviour == "self" else f"{args.behaviour}-")
     lines += [f"![Fig. 3: |J estimate - J| of the predictor and of OPE, EvA-RL policies]({prefix}ope-comparison.png)", ""]
     plot(rows, RESULTS / f"{prefix}ope-comparison.png")
     minatar._write(RESULTS / f"{prefix}ope-comparison.md", "\n".join(lines))
