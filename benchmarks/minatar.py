@@ -58,13 +58,14 @@ def sweep_cell(game: str, lr: float, seed: int = 0) -> Path:
     return RUNS / f"lr-{game}-lr{lr:g}-s{seed}"
 
 
-def reference_cell(game: str, seed: int = 0, normalized: bool = False) -> Path:
-    return RUNS / f"ref-{game}-fullepisodes{'-normadv' if normalized else ''}-s{seed}"
+def reference_cell(game: str, seed: int = 0, normalized: bool = False, anneal: bool = False) -> Path:
+    return RUNS / f"ref-{game}-fullepisodes{'-normadv' if normalized else ''}{'-anneal' if anneal else ''}-s{seed}"
 
 
 def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str = "co-learn",
              lr: float | None = None, predictor_updates: int | None = None,
-             training_horizon: int | None = None, normalize_advantages: bool | None = None) -> dict:
+             training_horizon: int | None = None, normalize_advantages: bool | None = None,
+             anneal_lr: bool | None = None) -> dict:
     """Train (or resume) one cell, evaluate it, write result.json; return the result."""
     import jax
     import numpy as np
@@ -89,6 +90,8 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
         overrides["deployment_horizon"] = training_horizon
     if normalize_advantages is not None:
         overrides["normalize_advantages"] = normalize_advantages
+    if anneal_lr is not None:
+        overrides["anneal_lr"] = anneal_lr
     frozen = None
     if mode == "frozen":
         frozen = grid_cell(game, 0.0, 0) / "seed-0.ckpt"
@@ -295,21 +298,21 @@ def write_reference_report(command: str) -> Path:
     lines = [
         "# A2C on the environments' own episode lengths (issue 3's reference setting)",
         "",
-        "Commands (2-core CPU): `python benchmarks/minatar.py reference --advantages raw` and",
-        "`python benchmarks/minatar.py reference --advantages standardized`; beta = 0, no predictor updates,",
-        "seed 0, 10M steps, LR 5e-3. The grid trains on the paper's general trajectory length (200-step",
-        "episodes, D.1); the issue's reference returns come from A2C and PPO on full-length episodes (1000",
+        "Commands (2-core CPU): `python benchmarks/minatar.py reference --advantages {raw,standardized}",
+        "--lr-schedule {constant,anneal}`; beta = 0, no predictor updates, seed 0, 10M steps, LR 5e-3.",
+        "The grid trains on the paper's general trajectory length (200-step episodes, D.1); the issue's reference returns come from A2C and PPO on full-length episodes (1000",
         "steps, Freeway 2500). Every column is the final policy's return over 64 full-length episodes.",
         "",
-        "| game | full-length episodes, raw advantages | full-length episodes, standardized advantages "
+        "| game | raw advantages, constant LR | standardized, constant LR | standardized, annealed LR "
         "| 200-step episodes (grid, beta 0) | reference A2C / PPO |",
-        "| --- | ---: | ---: | ---: | ---: |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for game in GAMES:
         short = f"{grid[game]['full_episode_return']:.2f}" if game in grid else "-"
         a2c, ppo = REFERENCE[game]
         lines.append(f"| {game} | {full_return(reference_cell(game))} | "
-                     f"{full_return(reference_cell(game, normalized=True))} | {short} | {a2c} / {ppo} |")
+                     f"{full_return(reference_cell(game, normalized=True))} | "
+                     f"{full_return(reference_cell(game, normalized=True, anneal=True))} | {short} | {a2c} / {ppo} |")
     path = RESULTS / "minatar-reference.md"
     _write(path, "\n".join(lines) + "\n")
     return path
@@ -449,6 +452,8 @@ def main() -> None:
     reference.add_argument("--games", nargs="+", default=list(GAMES))
     reference.add_argument("--advantages", choices=("standardized", "raw"), default="standardized",
                            help="the policy loss's advantages (standardized: TrainConfig's default)")
+    reference.add_argument("--lr-schedule", choices=("constant", "anneal"), default="constant",
+                           help="anneal: linear decay to 0 over the run (PureJaxRL's ANNEAL_LR)")
     sub.add_parser("ship", help="copy the seed-0 eva (beta 0.01) and a2c (beta 0) bundles to policies/minatar/")
     args = parser.parse_args()
 
@@ -478,15 +483,18 @@ def main() -> None:
                   f"({result['steps_per_s']:,.0f} steps/s)", flush=True)
             write_grid_report(command)
     elif args.command == "reference":
-        command = f"python benchmarks/minatar.py reference --steps {args.steps} --advantages {args.advantages}"
+        command = (f"python benchmarks/minatar.py reference --steps {args.steps} --advantages {args.advantages} "
+                   f"--lr-schedule {args.lr_schedule}")
         for game in args.games:
             from evagate.envs.registry import make_env
 
             env = make_env(f"gymnax:{_GYMNAX_NAMES[game]}-MinAtar")
             length = int(env.default_params().max_steps_in_episode)
             standardized = args.advantages == "standardized"
-            result = run_cell(reference_cell(game, normalized=standardized), game, 0.0, 0, args.steps,
-                              predictor_updates=0, training_horizon=length, normalize_advantages=standardized)
+            anneal = args.lr_schedule == "anneal"
+            result = run_cell(reference_cell(game, normalized=standardized, anneal=anneal), game, 0.0, 0, args.steps,
+                              predictor_updates=0, training_horizon=length, normalize_advantages=standardized,
+                              anneal_lr=anneal)
             print(f"{game}: full-episode return {result['full_episode_return']:.2f} (trained on {length}-step "
                   f"episodes)", flush=True)
             write_reference_report(command)

@@ -52,7 +52,7 @@ class TrainConfig:
     num_envs: int = 64
     num_steps: int = 100
     lr: float = 5e-3  # benchmarks/results/minatar-lr.md: 1e-2 led at 2M steps but collapsed by 10M
-    anneal_lr: bool = False
+    anneal_lr: bool = True  # PureJaxRL's ANNEAL_LR: linear decay to 0 (benchmarks/results/minatar-reference.md)
     max_grad_norm: float = 0.5
     gamma: float = 0.99
     gae_lambda: float = 0.95
