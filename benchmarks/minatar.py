@@ -327,6 +327,8 @@ def write_lr_report(command: str) -> Path:
         "# A2C learning-rate sweep on MinAtar (issue 3)",
         "",
         f"Command: `{command}` (2-core CPU). beta = 0, no predictor updates (plain A2C), one seed.",
+        "Run with raw advantages and a constant rate, before A2C took PureJaxRL's standardized advantages",
+        "and annealed rate (benchmarks/results/minatar-reference.md); the sweep's cells are from that code.",
         "Final return: training episodes of the last 20 updates. Relative: return / the best LR's, per game.",
         "",
         "| game | " + " | ".join(f"lr {lr:g}" for lr in lrs) + " |",
