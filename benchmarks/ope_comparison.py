@@ -7,9 +7,13 @@
 For every finished co-learned cell of `benchmarks/minatar.py grid` (its final policy, seed by
 seed) the truth is the cell's Monte Carlo J (64 start states x 256 rollouts) and the predictor's
 estimate is its J_hat from a fresh assessment (both in the cell's result.json). OPE gets logged
-data of the same policy: `--episodes` deployment episodes (horizon 200) of the policy mixed with
-eps = 0.1 uniform actions, i.e. near-on-policy data, OPE's favourable case, and more episodes than
-the 64 a predictor slot holds per policy. Estimators: FQE, TIS, PDIS, DR (DR on FQE's Q).
+data of as many deployment episodes (horizon 200) as the predictor's buffer held at the end of
+training ("the same amount of data observed by the predictor", section 4.1 (2)): the finished
+episodes, at most 64 per policy, of the 32 newest policies that were not held out (about 1000 to
+2000). The predictor saw each of those as a start state and a return; OPE sees whole trajectories.
+They are logged by the evaluated policy itself (`--behaviour self`) or by the beta = 0 policy of the
+same game and seed (`--behaviour a2c`, another policy's data), mixed with eps = 0.1 uniform actions.
+Estimators: FQE, TIS, PDIS, DR (DR on FQE's Q).
 
 Errors are |J_estimate - J| per policy, averaged over seeds (mean ± standard error): the error of
 the number a gate acts on. (The grid's per-state predictor MAE is in benchmarks/results/minatar.md.)
@@ -40,6 +44,18 @@ ROOT = minatar.ROOT
 CACHE = ROOT / "runs" / "benchmarks" / "ope"
 RESULTS = minatar.RESULTS
 ESTIMATORS = ("fqe", "tis", "pdis", "dr")
+
+
+def buffer_episodes(result: dict) -> int:
+    """Finished episodes in the predictor's buffer at the end of the cell's run: min(episodes, 64)
+    over the last 32 updates whose data were not held out (every 5th update's were)."""
+    from evagate.train import TrainConfig
+
+    config = TrainConfig()
+    rows = [json.loads(line) for line in (ROOT / result["bundle"]).parent.joinpath("metrics.jsonl").read_text().splitlines()
+            if line.strip()]
+    fitted = [r for r in rows if r["update"] % config.calibration_every != config.calibration_every - 1]
+    return int(sum(min(r["episodes"], config.episodes_per_policy) for r in fitted[-config.buffer_policies:]))
 
 
 def behaviour_bundle(result: dict, behaviour: str) -> Path:
@@ -143,7 +159,8 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=256)
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="logged episodes per policy (default: as many as the predictor's buffer held)")
     parser.add_argument("--epsilon", type=float, default=0.1)
     parser.add_argument("--behaviour", choices=("self", "a2c"), default="self",
                         help="who logs the OPE data: the evaluated policy itself, or the beta = 0 policy "
@@ -157,13 +174,14 @@ def main() -> None:
         minatar._use_quick_layout()
         cache = CACHE.with_name("ope-quick")
     command = "python benchmarks/ope_comparison.py" + (" --quick" if args.quick else
-                                                       f" --episodes {episodes} --epsilon {args.epsilon:g}")
+                                                       (f" --episodes {episodes}" if episodes else "")
+                                                       + f" --epsilon {args.epsilon:g}")
     command += f" --behaviour {args.behaviour}" if args.behaviour != "self" else ""
     cells = [r for game in minatar.GAMES for r in minatar.read_results(f"{game}-")
              if r["mode"] == "co-learn"]
     rows = []
     for result in cells:
-        ope = ope_for_cell(result, episodes, args.epsilon, cache, args.behaviour)
+        ope = ope_for_cell(result, episodes or buffer_episodes(result), args.epsilon, cache, args.behaviour)
         errors = {name: abs(value - result["j_true"]) for name, value in ope["estimates"].items()}
         rows.append({**result, "errors": errors, "predictor_error": abs(result["j_hat"] - result["j_true"])})
         print(f"{ope['cell']}: J {result['j_true']:.3f}, predictor {result['j_hat']:.3f}, "
@@ -175,7 +193,8 @@ def main() -> None:
         "",
         f"Command: `{command}` (2-core CPU), on the finished cells of `benchmarks/minatar.py grid`.",
         "Error: |J_estimate - J| per policy (J: 64 start states x 256 Monte Carlo rollouts), mean ± standard",
-        f"error over seeds. OPE data: {episodes} episodes of "
+        "error over seeds. OPE data: "
+        + (f"{episodes} episodes" if episodes else "as many episodes as the predictor's buffer held") + " of "
         + ("the same policy" if args.behaviour == "self" else "the beta = 0 policy of the same game and seed")
         + f" with eps = {args.epsilon:g} uniform actions.",
         "",
