@@ -374,6 +374,11 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
 
     target = ROOT / "policies" / "minatar"
     target.mkdir(parents=True, exist_ok=True)
+    shipped = {f"{game}-{name}.ckpt" for game in games for name, beta in SHIPPED
+               if (grid_cell(game, beta, 0) / "result.json").exists()}
+    for stale in target.glob("*.ckpt"):  # a bundle from an earlier grid that this one has not remade
+        if stale.name not in shipped:
+            shutil.rmtree(stale)
     rows = []
     for game in games:
         for name, beta in SHIPPED:
@@ -396,8 +401,9 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
     lines = [
         "# MinAtar predictor-policy pairs (issue 3)",
         "",
-        "Each bundle is the seed-0 cell of the MinAtar grid (10M steps, learning rate 5e-3, co-learned",
-        "transformer predictor), made from the repository root with:",
+        "Each bundle is the seed-0 cell of the MinAtar grid (10M steps, A2C with PureJaxRL's defaults: learning",
+        "rate 5e-3 annealed to 0, standardized advantages; co-learned transformer predictor), made from the",
+        "repository root with:",
         "",
         "```bash",
         "python benchmarks/minatar.py grid --steps 10000000 --seeds 3 --frozen-seeds 1   # trains the cells",
