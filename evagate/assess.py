@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import Bundle
-from evagate.certify import ErrorBound, decide, error_bound, range_check
+from evagate.certify import ErrorBound, decide, error_bound, query_margin, range_check
 from evagate.errors import EXIT_FAIL, EXIT_PASS, RuntimeFailure
 from evagate.measure import (
     SuiteContext,
@@ -60,22 +60,27 @@ def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int)
         jnp.asarray(behaviour.mean_returns, jnp.float32),
         jnp.asarray(query_obs, jnp.float32),
     )
-    j_hat = float(jnp.mean(values))
+    values = np.asarray(values, dtype=np.float64)
+    j_hat = float(values.mean())
     if not math.isfinite(j_hat):
         raise RuntimeFailure("the predicted value is NaN or infinite", file=str(predictor.path))
-    return behaviour, behaviour.compile_s + query_compile_s, j_hat
+    return behaviour, behaviour.compile_s + query_compile_s, j_hat, values
 
 
-def _estimate(j_hat: float, bound: ErrorBound, confidence: float, note: str) -> Estimate:
+def _estimate(j_hat: float, values: np.ndarray, bound: ErrorBound, confidence: float, note: str) -> Estimate:
+    se, margin = query_margin(values, confidence)
     return Estimate(
         j_hat=j_hat,
         zeta=bound.zeta,
-        lower=j_hat - bound.zeta,
-        upper=j_hat + bound.zeta,
+        lower=j_hat - bound.zeta - margin,
+        upper=j_hat + bound.zeta + margin,
         confidence=confidence,
         calibration_policies=bound.calibration_policies,
         method=bound.method,
         note=note,
+        query_states=len(values),
+        query_se=se,
+        query_margin=margin,
     )
 
 
@@ -86,12 +91,13 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
     check_policy_fits(candidate, ctx)
     check_predictor_fits(predictor, ctx)
     suite = ctx.loaded.suite
-    behaviour, compile_s, j_hat = _predict(candidate, predictor, ctx, seed)
+    behaviour, compile_s, j_hat, values = _predict(candidate, predictor, ctx, seed)
 
     squared, calibration_returns, method, note = _calibration(predictor)
     bound = error_bound(squared, suite.gate.confidence, method)
     in_range = range_check(behaviour.mean_returns, calibration_returns)
-    decision = decide(j_hat, bound, in_range, suite.gate.rule, suite.gate.threshold)
+    estimate = _estimate(j_hat, values, bound, suite.gate.confidence, note)
+    decision = decide(j_hat, bound, in_range, suite.gate.rule, suite.gate.threshold, estimate.query_margin)
     reasons = list(decision.reasons)
     if method == "in-sample":
         reasons.append(f"note: zeta is measured on the {bound.calibration_policies} fitting policies, not held-out ones")
@@ -114,7 +120,7 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
                 StateReturns(state=i, mean=float(row.mean()), std=float(row.std())) for i, row in enumerate(returns)
             ],
         ),
-        estimate=_estimate(j_hat, bound, suite.gate.confidence, note),
+        estimate=estimate,
         gate=GateInfo(rule=suite.gate.rule, threshold=suite.gate.threshold),
         in_distribution=InDistribution(score=in_range.score, ok=in_range.ok),
         provenance=provenance(seed),
@@ -126,10 +132,10 @@ def predicted_estimate(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, 
     """J_hat from the candidate's assessment behaviour and its Lemma 3.2 interval, without a verdict."""
     check_policy_fits(candidate, ctx)
     check_predictor_fits(predictor, ctx)
-    _, _, j_hat = _predict(candidate, predictor, ctx, seed)
+    _, _, j_hat, values = _predict(candidate, predictor, ctx, seed)
     squared, _, method, note = _calibration(predictor)
     confidence = ctx.loaded.suite.gate.confidence
-    return _estimate(j_hat, error_bound(squared, confidence, method), confidence, note)
+    return _estimate(j_hat, values, error_bound(squared, confidence, method), confidence, note)
 
 
 def verify(

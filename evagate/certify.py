@@ -63,19 +63,34 @@ def range_check(candidate_returns: np.ndarray, calibration_returns: np.ndarray) 
     return RangeCheck(score=score, ok=score <= RANGE_TOLERANCE)
 
 
-def decide(j_hat: float, bound: ErrorBound, in_range: RangeCheck, rule: str, threshold: float) -> Decision:
+def query_margin(values: np.ndarray, confidence: float) -> tuple[float, float]:
+    """J_hat averages V_hat over N sampled query states s_D ~ mu_D, while Lemma 3.2 bounds
+    |J - E_mu V_hat|: the sample mean's own error is added to the interval. -> (standard error,
+    one-sided Student-t margin at `confidence`). One query state (a deterministic start, as in
+    the gridworld) has no spread to estimate: both are 0."""
+    values = np.asarray(values, dtype=np.float64)
+    n = len(values)
+    if n < 2:
+        return 0.0, 0.0
+    se = float(values.std(ddof=1) / math.sqrt(n))
+    return se, float(stats.t.ppf(confidence, df=n - 1) * se)
+
+
+def decide(j_hat: float, bound: ErrorBound, in_range: RangeCheck, rule: str, threshold: float,
+           margin: float = 0.0) -> Decision:
     """Gate rules: `point` PASS iff J_hat > threshold (Eq. 57); `lower-bound` PASS iff
-    J_hat - zeta_hat >= threshold. Either FAILS when the behaviour is outside the calibrated range,
-    where the bound does not hold."""
+    J_hat - zeta_hat - margin >= threshold (`margin`: the query sample's, see `query_margin`).
+    Either FAILS when the behaviour is outside the calibrated range, where the bound does not hold."""
     reasons = []
     if rule == "point":
         passed = j_hat > threshold
         reasons.append(f"J_hat = {j_hat:.6g} {'>' if passed else '<='} threshold {threshold:g} (point rule)")
     else:
-        lower = j_hat - bound.zeta
+        lower = j_hat - bound.zeta - margin
         passed = lower >= threshold
+        what = "J_hat - zeta - query-sampling margin" if margin > 0 else "J_hat - zeta"
         reasons.append(
-            f"lower bound J_hat - zeta = {lower:.6g} {'>=' if passed else '<'} threshold {threshold:g} (lower-bound rule)"
+            f"lower bound {what} = {lower:.6g} {'>=' if passed else '<'} threshold {threshold:g} (lower-bound rule)"
         )
         if math.isinf(bound.zeta):
             reasons.append(f"zeta cannot be estimated from {bound.calibration_policies} calibration policy(ies)")

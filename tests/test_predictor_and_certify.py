@@ -79,3 +79,21 @@ def test_out_of_range_behaviour_fails_even_when_the_value_passes():
     decision = decide(5.0, ErrorBound(0.0, 3, "test"), RangeCheck(11.0, False), "point", 0.0)
     assert not decision.passed
     assert any("outside the range" in reason for reason in decision.reasons)
+
+
+def test_query_margin_is_the_student_t_margin_of_the_mean():
+    """values (1, 2, 3): sd 1, se 1/sqrt(3), t(0.95, 2) = 2.919986; one value: no spread, no margin."""
+    from evagate.certify import query_margin
+
+    se, margin = query_margin(np.array([1.0, 2.0, 3.0]), 0.95)
+    np.testing.assert_allclose(se, 1 / math.sqrt(3), rtol=1e-9)
+    np.testing.assert_allclose(margin, 2.919986 / math.sqrt(3), rtol=1e-6)
+    assert query_margin(np.array([5.0]), 0.95) == (0.0, 0.0)
+
+
+def test_lower_bound_rule_counts_the_query_margin():
+    from evagate.certify import ErrorBound, RangeCheck, decide
+
+    bound, inside = ErrorBound(0.5, 10, "held-out"), RangeCheck(0.0, True)
+    assert decide(1.0, bound, inside, "lower-bound", 0.45).passed
+    assert not decide(1.0, bound, inside, "lower-bound", 0.45, margin=0.1).passed

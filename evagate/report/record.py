@@ -44,8 +44,11 @@ class AssessmentInfo(_Record):
 class Estimate(_Record):
     j_hat: float
     zeta: float  # +inf when it cannot be estimated (serialised as null in JSON)
-    lower: float
+    lower: float  # j_hat - zeta - query_margin
     upper: float
+    query_states: int = 1  # N query states J_hat averages over
+    query_se: float = 0.0  # standard error of that mean
+    query_margin: float = 0.0  # one-sided Student-t margin for it at the confidence
     confidence: float
     calibration_policies: int
     method: str

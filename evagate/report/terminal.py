@@ -21,6 +21,9 @@ def _estimate_rows(table: Table, estimate: Estimate) -> None:
         f"{_num(estimate.zeta)}  [{estimate.method}, {estimate.calibration_policies} calibration policies, "
         f"confidence {estimate.confidence:g}]",
     )
+    if estimate.query_states > 1:
+        table.add_row("query sampling", f"± {_num(estimate.query_margin)}  [standard error {_num(estimate.query_se)} "
+                                        f"of the mean over {estimate.query_states} query states]")
     table.add_row("interval", f"[{_num(estimate.lower)}, {_num(estimate.upper)}]")
 
 
