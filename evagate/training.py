@@ -115,6 +115,13 @@ def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dic
     return restored["state"], restored["progress"]
 
 
+def _resume_identity(run: dict[str, Any]) -> dict[str, Any]:
+    """What a resumed run must share with the one it continues: the spec and the suite's protocol
+    (deployment, assessment, start states). The gate section is not training's business, so a
+    retuned threshold does not orphan a run, as it does not orphan a predictor."""
+    return {"spec": run["spec"], "protocol_sha256": run["suite"]["protocol_sha256"]}
+
+
 def _read_metrics(out: Path, upto: int) -> list[dict[str, Any]]:
     path = out / METRICS
     if not path.exists():
@@ -171,7 +178,7 @@ def run_training(
             raise InputError("holds a training run already: pass --resume to continue it, or choose another --out",
                              file=str(out))
         state, progress = _load_checkpoint(out, state)
-        if progress["run"] != json.loads(json.dumps(run_json)):
+        if _resume_identity(progress["run"]) != _resume_identity(json.loads(json.dumps(run_json))):
             raise InputError("was started with another configuration, suite or seeds; it cannot be resumed with these",
                              file=str(out / CHECKPOINT), field="progress.run")
         done_updates = int(progress["updates"])

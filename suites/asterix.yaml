@@ -13,6 +13,6 @@ assessment:
   gamma: 1.0
   rollouts_per_state: 1
 gate:
-  threshold: 2.0  # provisional (copied from breakout): to be set from the 10M-step grid's J values
+  threshold: 0.54  # twice the uniform-random policy's J (0.269; benchmarks/results/random-policy.md)
   rule: lower-bound
   confidence: 0.95

@@ -13,6 +13,6 @@ assessment:
   gamma: 1.0
   rollouts_per_state: 1
 gate:
-  threshold: 2.0
+  threshold: 0.71  # twice the uniform-random policy's J (0.356; benchmarks/results/random-policy.md)
   rule: lower-bound
   confidence: 0.95

@@ -109,6 +109,23 @@ def test_resume_with_another_configuration_is_refused(run, spec, ctx, tmp_path):
         run_training(other, ctx, out, resume=True)
 
 
+def test_resume_after_the_gate_was_retuned(run, spec, ctx, tmp_path):
+    """The same suite with another threshold (another suite hash, the same protocol) resumes."""
+    import shutil
+
+    suite_dir = tmp_path / "suite"
+    suite_dir.mkdir()
+    shutil.copy(ROOT / "suites" / "breakout.states.npz", suite_dir)
+    text = SUITE.read_text()
+    (suite_dir / "breakout.yaml").write_text(text.replace("threshold: 0.71", "threshold: 1.5"))
+    retuned = SuiteContext.build(load_suite(suite_dir / "breakout.yaml"))
+    assert retuned.loaded.sha256 != ctx.loaded.sha256 and retuned.loaded.protocol_sha256 == ctx.loaded.protocol_sha256
+    out = tmp_path / "retuned"
+    run_training(spec, ctx, out, stop_after=20)
+    [bundle] = run_training(spec, retuned, out, resume=True)
+    assert load_bundle(bundle).metadata.suite.sha256 == retuned.loaded.sha256  # the bundle names the suite it ended on
+
+
 def test_trained_pair_gates_with_its_own_predictor(run, cli, tmp_path):
     """The bundle's own predictor and held-out calibration gate it; the verdict flips with the threshold."""
     _, bundles, _ = run

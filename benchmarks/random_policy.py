@@ -1,0 +1,54 @@
+"""J of the uniform-random policy in each MinAtar suite: the floor the gate thresholds stand on.
+
+    python benchmarks/random_policy.py [--episodes 2000]
+
+J is the suite's: discounted by the deployment gamma over the deployment horizon, from mu_D,
+by Monte Carlo. Writes benchmarks/results/random-policy.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from evagate.atomic import write_text_atomic
+from evagate.measure import SuiteContext
+from evagate.policy import UniformRandomPolicy
+from evagate.rollout import deployment_fn
+from evagate.suite import load_suite
+
+ROOT = Path(__file__).resolve().parents[1]
+GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=2000)
+    args = parser.parse_args()
+    lines = [
+        "# The uniform-random policy's J in each MinAtar suite",
+        "",
+        f"Command: `python benchmarks/random_policy.py --episodes {args.episodes}`. J: the suite's deployment",
+        "return (gamma 0.99, horizon 200, from mu_D), mean ± standard error. The suites' gate thresholds are",
+        "twice this J (rounded), a policy clearly better than acting at random.",
+        "",
+        "| suite | J of the uniform-random policy | 2 x J |",
+        "| --- | ---: | ---: |",
+    ]
+    for game in GAMES:
+        ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{game}.yaml"))
+        d = ctx.loaded.suite.deployment
+        env = ctx.deployment
+        fn = deployment_fn(env, UniformRandomPolicy(env.action_space.n), d.horizon, d.gamma, args.episodes)
+        returns = np.asarray(fn({}, env.with_time_limit(env.default_params(), d.horizon), jax.random.PRNGKey(0))[1])
+        j, se = returns.mean(), returns.std(ddof=1) / np.sqrt(len(returns))
+        lines.append(f"| {game} | {j:.3f} ± {se:.3f} | {2 * j:.3f} |")
+        print(lines[-1], flush=True)
+    write_text_atomic(ROOT / "benchmarks" / "results" / "random-policy.md", "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
