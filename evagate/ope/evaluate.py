@@ -19,7 +19,7 @@ import numpy as np
 from evagate.bundle import Bundle
 from evagate.errors import InputError
 from evagate.measure import SuiteContext, check_policy_runs_in
-from evagate.ope.bootstrap import Interval, interval_from_resamples, percentile_interval, resample_weights
+from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_weights
 from evagate.ope.data import LoggedData
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
 from evagate.ope.fqe import FQEConfig, fqe_estimate, fqe_mlp, q_at_taken_actions, state_values
@@ -123,14 +123,19 @@ def _model_resamples_fn(config: FQEConfig):
         lambda w: model_based_estimates(inputs, w, key, config), weights))
 
 
+def _keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(importance resamples, FQE fit, model resamples): one derivation, so point estimates and
+    intervals use the same fit."""
+    is_key, model_key = jax.random.split(key)
+    fit_key, resample_key = jax.random.split(model_key)
+    return is_key, fit_key, resample_key
+
+
 def point_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array,
                     fqe: FQEConfig = FQEConfig()) -> dict[str, float]:
-    """Each estimator's value on the data as logged (no bootstrap), with the keys
-    `off_policy_estimates` uses, so both give the same point estimates."""
-    n = inputs.actions.shape[0]
-    ones = jnp.ones(n, jnp.float32)
-    _, model_key = jax.random.split(key)
-    fit_key, _ = jax.random.split(model_key)
+    """Each estimator's value on the data as logged (no bootstrap)."""
+    ones = jnp.ones(inputs.actions.shape[0], jnp.float32)
+    _, fit_key, _ = _keys(key)
     values = {name: float(_importance_fn(name)(inputs, ones)) for name in estimators if name in IMPORTANCE}
     if any(name in MODEL_BASED for name in estimators):
         model = jax.device_get(_model_fn(fqe)(inputs, ones, fit_key))
@@ -141,26 +146,23 @@ def point_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Arr
 def off_policy_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, confidence: float,
                          resamples: int = 1000, model_resamples: int = 20,
                          fqe: FQEConfig = FQEConfig()) -> dict[str, Interval]:
-    """Each estimator's value and percentile-bootstrap interval. The importance-sampling family
-    resamples trajectories `resamples` times; FQE, DR and WDR refit FQE on each of
+    """Each estimator's point estimate and percentile-bootstrap interval. The importance-sampling
+    family resamples trajectories `resamples` times; FQE, DR and WDR refit FQE on each of
     `model_resamples` resamples (the same fits serve all three), so their interval includes the
     model's own variance."""
     n = inputs.actions.shape[0]
-    is_key, model_key = jax.random.split(key)
-    results: dict[str, Interval] = {}
+    is_key, fit_key, resample_key = _keys(key)
+    points = point_estimates(inputs, estimators, key, fqe)
+    spread: dict[str, np.ndarray] = {}
+    importance_weights = resample_weights(is_key, n, resamples)
     for name in estimators:
         if name in IMPORTANCE:
-            compiled = _importance_fn(name)
-            results[name] = percentile_interval(lambda w, f=compiled: f(inputs, w), n, is_key, resamples, confidence)
-    wanted = [name for name in estimators if name in MODEL_BASED]
-    if wanted:
-        fit_key, resample_key = jax.random.split(model_key)
-        point = jax.device_get(_model_fn(fqe)(inputs, jnp.ones(n, jnp.float32), fit_key))
-        spread = jax.device_get(_model_resamples_fn(fqe)(inputs, resample_weights(resample_key, n, model_resamples),
+            spread[name] = np.asarray(jax.vmap(_importance_fn(name), in_axes=(None, 0))(inputs, importance_weights))
+    if any(name in MODEL_BASED for name in estimators):
+        refits = jax.device_get(_model_resamples_fn(fqe)(inputs, resample_weights(resample_key, n, model_resamples),
                                                          fit_key))
-        for name in wanted:
-            results[name] = interval_from_resamples(float(point[name]), spread[name], confidence)
-    return {name: results[name] for name in estimators}
+        spread.update({name: np.asarray(refits[name]) for name in estimators if name in MODEL_BASED})
+    return {name: interval_from_resamples(points[name], spread[name], confidence) for name in estimators}
 
 
 def effective_sample_size(ratios: jax.Array) -> float:
