@@ -1,7 +1,7 @@
 """The gate: `assess(candidate, predictor, suite, seed) -> Report`, and `verify`. No printing.
 
 J_hat is the mean over query states s_D ~ mu_D of V_hat(s_D; Xi_A), where Xi_A is the candidate's
-assessment behaviour; the bound and the verdict come from `certify`.
+assessment behaviour; the intervals, criteria and verdict come from `certify`.
 """
 
 from __future__ import annotations
@@ -14,7 +14,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import Bundle
-from evagate.certify import ErrorBound, decide, error_bound, query_margin, range_check
+from evagate.certify import (
+    CONFORMAL,
+    LEMMA,
+    Calibration,
+    Interval,
+    conformal_interval,
+    decide,
+    error_bound,
+    lemma_interval,
+    query_margin,
+    range_check,
+)
 from evagate.errors import EXIT_FAIL, EXIT_PASS, RuntimeFailure
 from evagate.measure import (
     SuiteContext,
@@ -27,10 +38,13 @@ from evagate.measure import (
 from evagate.predictor import predicted_values_fn
 from evagate.report.record import (
     AssessmentInfo,
+    BaselineInfo,
+    CriterionInfo,
     Estimate,
     FileRef,
     GateInfo,
     InDistribution,
+    IntervalInfo,
     Report,
     StateReturns,
     Timings,
@@ -38,15 +52,6 @@ from evagate.report.record import (
     provenance,
     suite_info,
 )
-
-
-def _calibration(predictor: Bundle) -> tuple[np.ndarray, np.ndarray, str, str]:
-    """Calibration policies' squared errors `[n]` and assessment returns `[n, k]`, method, note."""
-    calibration = predictor.metadata.calibration or {}
-    entries = calibration.get("policies", [])
-    squared = np.asarray([entry["squared_error"] for entry in entries], dtype=np.float64)
-    returns = np.asarray([entry["assessment_returns"] for entry in entries], dtype=np.float64)
-    return squared, returns.reshape(len(entries), -1), calibration.get("method", "none"), calibration.get("note", "")
 
 
 def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int):
@@ -67,46 +72,85 @@ def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int)
     return behaviour, behaviour.compile_s + query_compile_s, j_hat, values
 
 
-def _estimate(j_hat: float, values: np.ndarray, bound: ErrorBound, confidence: float, note: str) -> Estimate:
+def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_gate) -> Estimate:
+    """Both intervals around J_hat; `lower`/`upper` are those of the one the suite chose."""
+    confidence = suite_gate.confidence
     se, margin = query_margin(values, confidence)
+    bound = error_bound(calibration.squared_errors, confidence, calibration.method)
+    intervals = {
+        LEMMA: lemma_interval(j_hat, bound, margin),
+        CONFORMAL: conformal_interval(j_hat, calibration.abs_errors, confidence),
+    }
+    chosen = intervals[suite_gate.interval]
+
+    def info(interval):
+        return IntervalInfo(half_width=interval.half_width, lower=interval.lower, upper=interval.upper)
+
     return Estimate(
         j_hat=j_hat,
         zeta=bound.zeta,
-        lower=j_hat - bound.zeta - margin,
-        upper=j_hat + bound.zeta + margin,
+        lower=chosen.lower,
+        upper=chosen.upper,
         confidence=confidence,
-        calibration_policies=bound.calibration_policies,
-        method=bound.method,
-        note=note,
+        calibration_policies=calibration.policies,
+        method=calibration.method,
+        note=calibration.note,
         query_states=len(values),
         query_se=se,
         query_margin=margin,
+        interval=chosen.kind,
+        lemma=info(intervals[LEMMA]),
+        conformal=info(intervals[CONFORMAL]),
     )
 
 
-def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 0) -> Report:
+def calibration_intervals(calibration: dict, confidence: float) -> tuple[dict[str, float], float]:
+    """Half-widths of both intervals (without the query margin) that a calibration record supports,
+    and zeta_hat."""
+    record = Calibration.from_metadata(calibration)
+    bound = error_bound(record.squared_errors, confidence, record.method)
+    return {LEMMA: bound.zeta, CONFORMAL: conformal_interval(0.0, record.abs_errors, confidence).half_width}, bound.zeta
+
+
+def _chosen_interval(estimate: Estimate) -> Interval:
+    return Interval(estimate.interval, (estimate.upper - estimate.lower) / 2, estimate.lower, estimate.upper)
+
+
+def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 0,
+           baseline: Bundle | None = None) -> Report:
     """Run the suite's assessment on `candidate`, predict its deployment value with `predictor`,
-    bound the error (Lemma 3.2) and apply the gate rule."""
+    bound the error (Lemma 3.2 or split conformal) and apply the gate's criteria. With `baseline`
+    (the deployed policy), the same predictor, seed and query states also estimate the baseline,
+    and the candidate must not be worse than it by more than the suite's `gate.baseline_margin`."""
     started = time.perf_counter()
     check_policy_fits(candidate, ctx)
     check_predictor_fits(predictor, ctx)
     suite = ctx.loaded.suite
     behaviour, compile_s, j_hat, values = _predict(candidate, predictor, ctx, seed)
 
-    squared, calibration_returns, method, note = _calibration(predictor)
-    bound = error_bound(squared, suite.gate.confidence, method)
-    in_range = range_check(behaviour.mean_returns, calibration_returns)
-    estimate = _estimate(j_hat, values, bound, suite.gate.confidence, note)
-    decision = decide(j_hat, bound, in_range, suite.gate.rule, suite.gate.threshold, estimate.query_margin)
+    calibration = Calibration.from_metadata(predictor.metadata.calibration)
+    in_range = range_check(behaviour.mean_returns, calibration.assessment_returns)
+    estimate = _estimate(j_hat, values, calibration, suite.gate)
+    baseline_info = None
+    if baseline is not None:
+        check_policy_fits(baseline, ctx)
+        _, _, baseline_j_hat, baseline_values = _predict(baseline, predictor, ctx, seed)
+        baseline_estimate = _estimate(baseline_j_hat, baseline_values, calibration, suite.gate)
+        baseline_info = BaselineInfo(path=str(baseline.path), sha256=baseline.sha256, j_hat=baseline_j_hat,
+                                     lower=baseline_estimate.lower, upper=baseline_estimate.upper)
+    decision = decide(j_hat, _chosen_interval(estimate), in_range, suite.gate.rule, suite.gate.threshold,
+                      calibration.policies, suite.gate.confidence,
+                      baseline_j_hat=baseline_info.j_hat if baseline_info else None, margin=suite.gate.baseline_margin)
     reasons = list(decision.reasons)
-    if method == "in-sample":
-        reasons.append(f"note: zeta is measured on the {bound.calibration_policies} fitting policies, not held-out ones")
+    if calibration.method == "in-sample":
+        reasons.append(f"note: zeta is measured on the {calibration.policies} fitting policies, not held-out ones")
 
     returns = behaviour.returns
     return Report(
         verdict="PASS" if decision.passed else "FAIL",
         exit_code=EXIT_PASS if decision.passed else EXIT_FAIL,
         reasons=reasons,
+        criteria=[CriterionInfo(name=c.name, passed=c.passed, message=c.message) for c in decision.criteria],
         suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),
         predictor=FileRef(path=str(predictor.path), sha256=predictor.sha256),
@@ -121,7 +165,8 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
             ],
         ),
         estimate=estimate,
-        gate=GateInfo(rule=suite.gate.rule, threshold=suite.gate.threshold),
+        gate=GateInfo(rule=suite.gate.rule, threshold=suite.gate.threshold, interval=suite.gate.interval,
+                      baseline_margin=suite.gate.baseline_margin, baseline=baseline_info),
         in_distribution=InDistribution(score=in_range.score, ok=in_range.ok),
         provenance=provenance(seed),
         timings=Timings(total_s=time.perf_counter() - started, compile_s=compile_s),
@@ -129,13 +174,12 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
 
 
 def predicted_estimate(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 0) -> Estimate:
-    """J_hat from the candidate's assessment behaviour and its Lemma 3.2 interval, without a verdict."""
+    """J_hat from the candidate's assessment behaviour and its intervals, without a verdict."""
     check_policy_fits(candidate, ctx)
     check_predictor_fits(predictor, ctx)
     _, _, j_hat, values = _predict(candidate, predictor, ctx, seed)
-    squared, _, method, note = _calibration(predictor)
-    confidence = ctx.loaded.suite.gate.confidence
-    return _estimate(j_hat, values, error_bound(squared, confidence, method), confidence, note)
+    calibration = Calibration.from_metadata(predictor.metadata.calibration)
+    return _estimate(j_hat, values, calibration, ctx.loaded.suite.gate)
 
 
 def verify(
@@ -146,10 +190,12 @@ def verify(
     # Another stream than assess's, so the truth is not measured on the prediction's query states.
     truth_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     truth = measure_deployment(candidate, ctx, truth_key, episodes)
-    estimate, covered = None, None
+    estimate, covered, covered_by = None, None, {}
     if predictor is not None:
         estimate = predicted_estimate(candidate, predictor, ctx, seed)
         covered = estimate.lower <= truth.value <= estimate.upper
+        covered_by = {kind: info.lower <= truth.value <= info.upper
+                      for kind, info in ((LEMMA, estimate.lemma), (CONFORMAL, estimate.conformal))}
     return VerifyReport(
         suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),
@@ -159,5 +205,6 @@ def verify(
         estimate=estimate,
         predictor=FileRef(path=str(predictor.path), sha256=predictor.sha256) if predictor else None,
         covered=covered,
+        covered_by=covered_by,
         provenance=provenance(seed),
     )

@@ -145,6 +145,12 @@ def make_metadata(
     return metadata.model_copy(update={"content_sha256": _content_sha256(metadata)})
 
 
+def with_calibration(metadata: BundleMetadata, calibration: dict[str, Any]) -> BundleMetadata:
+    """The same bundle metadata with another calibration record (and its content hash recomputed)."""
+    updated = metadata.model_copy(update={"calibration": calibration, "content_sha256": ""})
+    return updated.model_copy(update={"content_sha256": _content_sha256(updated)})
+
+
 def _to_numpy(tree: Any) -> Any:
     if isinstance(tree, dict):
         return {key: _to_numpy(value) for key, value in tree.items()}

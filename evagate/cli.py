@@ -103,7 +103,15 @@ def assess(
     suite: SuiteOpt,
     predictor: PredictorOpt = None,
     threshold: Annotated[Optional[float], typer.Option(help="override the suite's gate threshold")] = None,
+    baseline: Annotated[
+        Optional[Path],
+        typer.Option(help="deployed policy's bundle: FAIL if the candidate is worse than it by more than gate.baseline_margin"),
+    ] = None,
     json_out: JsonOpt = None,
+    junit: Annotated[Optional[Path], typer.Option("--junit", help="write a JUnit XML file (a test case per criterion)")] = None,
+    markdown: Annotated[
+        Optional[Path], typer.Option("--markdown", help="write a Markdown summary (also appended to $GITHUB_STEP_SUMMARY)")
+    ] = None,
     seed: SeedOpt = 0,
 ) -> None:
     """The gate: predict the deployment value from the assessment behaviour. Exit 0 PASS, 1 FAIL."""
@@ -111,17 +119,76 @@ def assess(
     def body() -> int:
         from evagate.assess import assess as run_assess
         from evagate.bundle import load_bundle
+        from evagate.report.ci import write_junit, write_markdown
         from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_report
 
         ctx = _context(suite, threshold)
         candidate = load_bundle(checkpoint)
         pred = load_bundle(predictor) if predictor else candidate
-        report = run_assess(candidate, pred, ctx, seed)
+        base = load_bundle(baseline) if baseline else None
+        report = run_assess(candidate, pred, ctx, seed, baseline=base)
         render_report(report, _console())
+        # Every view renders the same record; the verdict is decided before any of them is written.
         if json_out:
             write_report_json(report, json_out)
+        if junit:
+            write_junit(report, junit)
+        write_markdown(report, markdown)
         return report.exit_code
+
+    _run(body)
+
+
+@app.command(context_settings={"allow_extra_args": True})
+def calibrate(
+    ctx: typer.Context,
+    checkpoint: Checkpoint,
+    suite: SuiteOpt,
+    policies: Annotated[list[Path], typer.Option("--policies", help="held-out policy bundles: --policies P1 P2 ...")],
+    episodes: Annotated[
+        Optional[int], typer.Option(min=2, help="deployment episodes per policy (default: the suite's query_states)")
+    ] = None,
+    append: Annotated[bool, typer.Option(help="keep the bundle's held-out policies and add these")] = False,
+    out: Annotated[Optional[Path], typer.Option("--out", help="write the refreshed bundle here (default: in place)")] = None,
+    plot: Annotated[
+        Optional[Path], typer.Option("--plot", help="PNG of J_hat against J (default: CHECKPOINT's name + .calibration.png)")
+    ] = None,
+    overwrite: OverwriteOpt = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Refresh a predictor's calibration from fresh deployment rollouts of held-out policies."""
+
+    def body() -> int:
+        from evagate.assess import calibration_intervals
+        from evagate.bundle import load_bundle, save_bundle
+        from evagate.calibrate import calibration_record, refreshed_metadata
+        from evagate.report.plot import calibration_plot
+
+        paths = list(policies) + [Path(arg) for arg in ctx.args]
+        context = _context(suite)
+        target = out or checkpoint
+        if out is not None:
+            _refuse_existing(out, overwrite)
+        predictor = load_bundle(checkpoint)
+        bundles = [load_bundle(path) for path in paths]
+        entries = calibration_record(predictor, bundles, context, seed, episodes)
+        metadata = refreshed_metadata(predictor, entries, context, seed, append)
+        # Atomic: the old bundle stays whole until the refreshed one is complete.
+        save_bundle(target, metadata, policy_params=predictor.policy_params,
+                    predictor_params=predictor.predictor_params, overwrite=True)
+        all_entries = metadata.calibration["policies"]
+        half_widths, zeta = calibration_intervals(metadata.calibration, context.loaded.suite.gate.confidence)
+        gate = context.loaded.suite.gate
+        png = plot or target.with_name(target.name.removesuffix(".ckpt") + ".calibration.png")
+        calibration_plot(all_entries, half_widths, gate.threshold, png,
+                         f"{context.loaded.suite.name}: {len(all_entries)} calibration policies")
+        errors = [abs(e["value"] - e["predicted"]) for e in all_entries]
+        typer.echo(f"calibrated {target} on {len(all_entries)} held-out policies: mean |J - J_hat| "
+                   f"{sum(errors) / len(errors):.4g}, zeta_hat {zeta:.4g}, conformal half-width "
+                   f"{half_widths['conformal']:.4g} at confidence {gate.confidence:g}")
+        typer.echo(f"wrote {target} and {png}")
+        return 0
 
     _run(body)
 

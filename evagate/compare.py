@@ -33,8 +33,12 @@ def compare(candidate: Bundle, ctx: SuiteContext, *, predictor: Bundle | None = 
     rows = []
     if predictor is not None:
         estimate = predicted_estimate(candidate, predictor, ctx, seed)
-        rows.append(row("predictor", estimate.j_hat, estimate.lower, estimate.upper,
-                        f"Lemma 3.2, zeta_hat ({estimate.method}, {estimate.calibration_policies} policies)"))
+        # The suite's chosen interval is the "predictor" row; the other kind follows as "predictor/KIND".
+        infos = {"lemma-3.2": estimate.lemma, "conformal": estimate.conformal}
+        for kind in sorted(infos, key=lambda kind: kind != estimate.interval):
+            method = "predictor" if kind == estimate.interval else f"predictor/{kind}"
+            rows.append(row(method, estimate.j_hat, infos[kind].lower, infos[kind].upper,
+                            f"{kind} ({estimate.method}, {estimate.calibration_policies} policies)"))
     data_ref = None
     if data is not None:
         ope = ope_report(candidate, ctx, data, data_path or "", estimators, seed, resamples, model_resamples)

@@ -20,11 +20,12 @@ IN_SAMPLE_NOTE = (
 )
 
 
-def policy_record(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> dict[str, Any]:
-    """One policy's assessment returns `[k]` and deployment sample, for fitting or calibration."""
+def policy_record(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int | None = None) -> dict[str, Any]:
+    """One policy's assessment returns `[k]` and deployment sample of `episodes` rollouts (default:
+    the suite's query_states), for fitting or calibration."""
     behaviour_key, deploy_key = jax.random.split(key)
     behaviour = measure_behaviour(bundle, ctx, behaviour_key)
-    sample = measure_deployment(bundle, ctx, deploy_key, ctx.loaded.suite.deployment.query_states)
+    sample = measure_deployment(bundle, ctx, deploy_key, episodes or ctx.loaded.suite.deployment.query_states)
     return {
         "checkpoint": str(bundle.path),
         "sha256": bundle.sha256,

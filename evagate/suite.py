@@ -85,6 +85,16 @@ class Gate(_Strict):
         description="lower-bound: PASS iff J_hat - bound >= threshold; point: PASS iff J_hat > threshold (Eq. 57)",
     )
     confidence: float = Field(0.95, gt=0.0, lt=1.0, description="confidence of the error bound")
+    interval: Literal["lemma-3.2", "conformal"] = Field(
+        "lemma-3.2",
+        description="lemma-3.2: J_hat ± (zeta_hat + query margin); conformal: J_hat ± the split-conformal quantile "
+        "of the calibration policies' |J - J_hat| (needs >= confidence / (1 - confidence) of them). "
+        "The report shows both; this one decides.",
+    )
+    baseline_margin: float = Field(
+        0.0, ge=0.0,
+        description="with assess --baseline: PASS only if not worse than the baseline's J_hat by more than this",
+    )
 
 
 class Suite(_Strict):

@@ -55,7 +55,7 @@ def test_report_records_what_produced_it(cli, tmp_path):
     # zeta is honest about where it comes from.
     assert report["estimate"]["calibration_policies"] == 3
     assert report["estimate"]["method"] == "in-sample"
-    assert report["gate"] == {"rule": "point", "threshold": 0.0}
+    assert report["gate"] == {"rule": "point", "threshold": 0.0, "interval": "lemma-3.2", "baseline_margin": 0.0, "baseline": None}
     assert set(report) >= {"suite", "checkpoint", "predictor", "assessment", "estimate", "gate",
                            "in_distribution", "provenance", "timings", "reasons"}
 

@@ -1,5 +1,5 @@
-"""The gate's report record (DESIGN.md, 'Report'). Terminal, JSON (and later JUnit and
-Markdown) views all render this one record."""
+"""The gate's report record (DESIGN.md, 'Report'). Terminal, JSON, JUnit and Markdown views all
+render this one record."""
 
 from __future__ import annotations
 
@@ -41,10 +41,16 @@ class AssessmentInfo(_Record):
     returns: list[StateReturns]
 
 
+class IntervalInfo(_Record):
+    half_width: float  # +inf when the calibration set cannot support it (null in JSON)
+    lower: float
+    upper: float
+
+
 class Estimate(_Record):
     j_hat: float
     zeta: float  # +inf when it cannot be estimated (serialised as null in JSON)
-    lower: float  # j_hat - zeta - query_margin
+    lower: float  # of the interval the suite chose (`interval`)
     upper: float
     query_states: int = 1  # N query states J_hat averages over
     query_se: float = 0.0  # standard error of that mean
@@ -53,11 +59,33 @@ class Estimate(_Record):
     calibration_policies: int
     method: str
     note: str = ""
+    interval: str = "lemma-3.2"  # which interval lower/upper are: "lemma-3.2" or "conformal"
+    lemma: IntervalInfo | None = None  # J_hat ± (zeta + query_margin)
+    conformal: IntervalInfo | None = None  # J_hat ± split-conformal quantile of calibration |J - J_hat|
+
+
+class BaselineInfo(_Record):
+    """The deployed policy a candidate is compared with (assess --baseline), by the same predictor."""
+
+    path: str
+    sha256: str
+    j_hat: float
+    lower: float
+    upper: float
 
 
 class GateInfo(_Record):
     rule: str
     threshold: float
+    interval: str = "lemma-3.2"
+    baseline_margin: float = 0.0  # for the baseline criterion
+    baseline: BaselineInfo | None = None
+
+
+class CriterionInfo(_Record):
+    name: str  # threshold, in-distribution, baseline
+    passed: bool
+    message: str
 
 
 class InDistribution(_Record):
@@ -82,6 +110,7 @@ class Report(_Record):
     verdict: Literal["PASS", "FAIL"]
     exit_code: int
     reasons: list[str]
+    criteria: list[CriterionInfo] = []
     suite: SuiteInfo
     checkpoint: FileRef
     predictor: FileRef
@@ -103,7 +132,8 @@ class VerifyReport(_Record):
     j_mc_se: float
     estimate: Estimate | None
     predictor: FileRef | None
-    covered: bool | None
+    covered: bool | None  # by the suite's chosen interval
+    covered_by: dict[str, bool] = {}  # per interval kind
     provenance: Provenance
 
 

@@ -5,26 +5,35 @@ from __future__ import annotations
 import math
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from evagate.report.record import CompareReport, Estimate, OPEReport, Report, VerifyReport
 
 
 def _num(value: float) -> str:
-    return "∞" if math.isinf(value) else f"{value:.6g}"
+    if math.isinf(value):
+        return "∞" if value > 0 else "-∞"
+    return f"{value:.6g}"
 
 
 def _estimate_rows(table: Table, estimate: Estimate) -> None:
     table.add_row("J_hat", _num(estimate.j_hat))
     table.add_row(
         "zeta (Lemma 3.2)",
-        f"{_num(estimate.zeta)}  [{estimate.method}, {estimate.calibration_policies} calibration policies, "
-        f"confidence {estimate.confidence:g}]",
+        escape(f"{_num(estimate.zeta)}  [{estimate.method}, {estimate.calibration_policies} calibration policies, "
+               f"confidence {estimate.confidence:g}]"),
     )
     if estimate.query_states > 1:
-        table.add_row("query sampling", f"± {_num(estimate.query_margin)}  [standard error {_num(estimate.query_se)} "
-                                        f"of the mean over {estimate.query_states} query states]")
-    table.add_row("interval", f"[{_num(estimate.lower)}, {_num(estimate.upper)}]")
+        table.add_row("query sampling", escape(f"± {_num(estimate.query_margin)}  [standard error "
+                                               f"{_num(estimate.query_se)} of the mean over {estimate.query_states} query states]"))
+    for kind, info in (("lemma-3.2", estimate.lemma), ("conformal", estimate.conformal)):
+        if info is None:
+            continue
+        chosen = "  (decides)" if kind == estimate.interval else ""
+        table.add_row(f"{kind} interval", escape(f"[{_num(info.lower)}, {_num(info.upper)}]  ± {_num(info.half_width)}{chosen}"))
+    if estimate.lemma is None:
+        table.add_row("interval", escape(f"[{_num(estimate.lower)}, {_num(estimate.upper)}]"))
 
 
 def render_report(report: Report, console: Console) -> None:
@@ -42,11 +51,20 @@ def render_report(report: Report, console: Console) -> None:
     summary.add_row("checkpoint", f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})")
     summary.add_row("predictor", f"{report.predictor.path}  ({report.predictor.sha256[:12]})")
     _estimate_rows(summary, report.estimate)
-    summary.add_row("rule", f"{report.gate.rule}, threshold {report.gate.threshold:g}")
+    summary.add_row("rule", f"{report.gate.rule}, threshold {report.gate.threshold:g}, {report.gate.interval} interval")
+    if report.gate.baseline is not None:
+        base = report.gate.baseline
+        summary.add_row("baseline", f"{base.path}  ({base.sha256[:12]}): J_hat {_num(base.j_hat)}, margin {report.gate.baseline_margin:g}")
     summary.add_row("in distribution", f"{report.in_distribution.ok} (score {_num(report.in_distribution.score)})")
     console.print(summary)
+    shown = set()
+    for criterion in report.criteria:
+        mark = "[green]pass[/green]" if criterion.passed else "[red]FAIL[/red]"
+        console.print(f"  {mark} {criterion.name}: {escape(criterion.message)}", highlight=False)
+        shown.add(criterion.message)
     for reason in report.reasons:
-        console.print(f"  - {reason}", highlight=False)
+        if reason not in shown:
+            console.print(f"  - {escape(reason)}", highlight=False)
     style = "bold green" if report.verdict == "PASS" else "bold red"
     console.print(f"[{style}]{report.verdict}[/{style}] (exit {report.exit_code})")
 
@@ -60,7 +78,8 @@ def render_verify(report: VerifyReport, console: Console) -> None:
                                      f"{report.episodes} episodes)")
     if report.estimate is not None:
         _estimate_rows(table, report.estimate)
-        table.add_row("interval covers J", str(report.covered))
+        table.add_row("interval covers J", escape(str(report.covered) + "".join(
+            f"  [{kind}: {covered}]" for kind, covered in report.covered_by.items())))
     console.print(table)
 
 
@@ -92,10 +111,10 @@ def render_compare(report: CompareReport, console: Console) -> None:
         table.add_column(column, justify="right")
     for row in report.rows:
         if not math.isfinite(row.estimate):
-            table.add_row(row.method.upper() if row.method != "predictor" else row.method, "undefined",
+            table.add_row(row.method if row.method.startswith("predictor") else row.method.upper(), "undefined",
                           "no logged trajectory has weight > 0", row.interval, *(["-", "-"] if report.j_mc is not None else []))
             continue
-        cells = [row.method.upper() if row.method != "predictor" else row.method, _num(row.estimate),
+        cells = [row.method if row.method.startswith("predictor") else row.method.upper(), _num(row.estimate),
                  f"[{_num(row.low)}, {_num(row.high)}]", row.interval]
         if report.j_mc is not None:
             cells += [_num(row.abs_error), str(row.covered)]

@@ -1,0 +1,109 @@
+"""CI views of a gate report: JUnit XML (one test case per gate criterion, which CI systems show
+natively) and a Markdown summary (GitHub's `$GITHUB_STEP_SUMMARY`). Both render the one record."""
+
+from __future__ import annotations
+
+import math
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+from evagate.atomic import write_text_atomic
+from evagate.report.record import Report
+
+STEP_SUMMARY = "GITHUB_STEP_SUMMARY"
+
+
+def _num(value: float) -> str:
+    if math.isinf(value):
+        return "∞" if value > 0 else "-∞"
+    return f"{value:.6g}"
+
+
+def junit_xml(report: Report) -> str:
+    """`<testsuites><testsuite name="evagate: SUITE">` with one `<testcase>` per criterion; a failed
+    criterion carries a `<failure>` whose message is the criterion's reason."""
+    failures = sum(not criterion.passed for criterion in report.criteria)
+    root = ET.Element("testsuites", name="evagate", tests=str(len(report.criteria)), failures=str(failures),
+                      time=f"{report.timings.total_s:.3f}")
+    suite = ET.SubElement(root, "testsuite", name=f"evagate: {report.suite.name}", tests=str(len(report.criteria)),
+                          failures=str(failures), errors="0", time=f"{report.timings.total_s:.3f}",
+                          timestamp=report.provenance.created)
+    properties = ET.SubElement(suite, "properties")
+    for name, value in (
+        ("verdict", report.verdict),
+        ("checkpoint", report.checkpoint.path), ("checkpoint.sha256", report.checkpoint.sha256),
+        ("predictor", report.predictor.path), ("predictor.sha256", report.predictor.sha256),
+        ("suite", report.suite.path), ("suite.sha256", report.suite.sha256),
+        ("j_hat", _num(report.estimate.j_hat)), ("lower", _num(report.estimate.lower)),
+        ("upper", _num(report.estimate.upper)), ("interval", report.estimate.interval),
+        ("seed", str(report.provenance.seed)), ("evagate", report.provenance.evagate), ("jax", report.provenance.jax),
+    ):
+        ET.SubElement(properties, "property", name=name, value=value)
+    for criterion in report.criteria:
+        case = ET.SubElement(suite, "testcase", classname=f"evagate.{report.suite.name}", name=criterion.name,
+                             time="0")
+        if not criterion.passed:
+            failure = ET.SubElement(case, "failure", message=criterion.message, type="GateCriterionFailed")
+            failure.text = criterion.message
+        else:
+            ET.SubElement(case, "system-out").text = criterion.message
+    ET.indent(root)
+    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def markdown_summary(report: Report) -> str:
+    est = report.estimate
+    icon = "✅" if report.verdict == "PASS" else "❌"
+    lines = [
+        f"### {icon} evagate gate `{report.suite.name}`: **{report.verdict}** (exit {report.exit_code})",
+        "",
+        f"Candidate `{report.checkpoint.path}` (`{report.checkpoint.sha256[:12]}`), predictor "
+        f"`{report.predictor.path}` (`{report.predictor.sha256[:12]}`), suite `{report.suite.path}` "
+        f"(`{report.suite.sha256[:12]}`), seed {report.provenance.seed}, evagate {report.provenance.evagate}.",
+        "",
+        "| criterion | result | detail |",
+        "| --- | --- | --- |",
+    ]
+    lines += [f"| {c.name} | {'pass' if c.passed else '**FAIL**'} | {_cell(c.message)} |" for c in report.criteria]
+    lines += [
+        "",
+        "| estimate | value |",
+        "| --- | --- |",
+        f"| J_hat | {_num(est.j_hat)} |",
+    ]
+    for kind, info in (("lemma-3.2", est.lemma), ("conformal", est.conformal)):
+        if info is not None:
+            chosen = " (decides)" if kind == est.interval else ""
+            lines.append(f"| {kind} interval{chosen} | [{_num(info.lower)}, {_num(info.upper)}] |")
+    lines += [
+        f"| zeta_hat | {_num(est.zeta)} ({est.method}, {est.calibration_policies} calibration policies, "
+        f"confidence {est.confidence:g}) |",
+        f"| rule | {report.gate.rule}, threshold {report.gate.threshold:g} |",
+        f"| in distribution | {report.in_distribution.ok} (score {_num(report.in_distribution.score)}) |",
+        "",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def write_junit(report: Report, path: str | Path) -> None:
+    write_text_atomic(path, junit_xml(report))
+
+
+def write_markdown(report: Report, path: str | Path | None) -> Path | None:
+    """Write the summary to `path` (if given) and append it to `$GITHUB_STEP_SUMMARY` when that is set.
+    Returns the step-summary path it appended to, if any."""
+    text = markdown_summary(report)
+    if path is not None:
+        write_text_atomic(path, text)
+    summary = os.environ.get(STEP_SUMMARY)
+    if summary:
+        # GitHub gives each step its own file and reads it after the step: appending is the protocol.
+        with open(summary, "a", encoding="utf-8") as handle:
+            handle.write(text)
+        return Path(summary)
+    return None
