@@ -39,6 +39,13 @@ PredictorOpt = Annotated[
 ]
 Checkpoint = Annotated[Path, typer.Argument(help="bundle checkpoint directory (NAME.ckpt)")]
 OverwriteOpt = Annotated[bool, typer.Option(help="replace OUT if it exists")]
+PoliciesOpt = Annotated[list[Path], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")]
+
+
+def _policy_paths(policies: list[Path], ctx: typer.Context) -> list[Path]:
+    """click gives an option one value; the rest of `--policies P1 P2 ...` arrives as extra
+    arguments (unknown options are still rejected by click, exit 2)."""
+    return list(policies) + [Path(arg) for arg in ctx.args]
 
 
 def _refuse_existing(out: Path, overwrite: bool) -> None:
@@ -145,7 +152,7 @@ def calibrate(
     ctx: typer.Context,
     checkpoint: Checkpoint,
     suite: SuiteOpt,
-    policies: Annotated[list[Path], typer.Option("--policies", help="held-out policy bundles: --policies P1 P2 ...")],
+    policies: PoliciesOpt,
     episodes: Annotated[
         Optional[int], typer.Option(min=2, help="deployment episodes per policy (default: the suite's query_states)")
     ] = None,
@@ -165,7 +172,7 @@ def calibrate(
         from evagate.calibrate import calibration_record, refreshed_metadata
         from evagate.report.plot import calibration_plot
 
-        paths = list(policies) + [Path(arg) for arg in ctx.args]
+        paths = _policy_paths(policies, ctx)
         context = _context(suite)
         target = out or checkpoint
         if out is not None:
@@ -286,7 +293,7 @@ def fit(
     ctx: typer.Context,
     suite: SuiteOpt,
     out: Annotated[Path, typer.Option("--out", help="predictor bundle to write (NAME.ckpt)")],
-    policies: Annotated[list[Path], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")],
+    policies: PoliciesOpt,
     intercept: Annotated[bool, typer.Option(help="fit an intercept b (Eq. 51); off: minimum-norm w only")] = False,
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
@@ -297,9 +304,7 @@ def fit(
         from evagate.bundle import load_bundle, save_bundle
         from evagate.fit import fit_linear_predictor
 
-        # click gives an option one value; the rest of `--policies P1 P2 ...` arrives as extra
-        # arguments (unknown options are still rejected by click, exit 2).
-        paths = list(policies) + [Path(arg) for arg in ctx.args]
+        paths = _policy_paths(policies, ctx)
         context = _context(suite)
         _refuse_existing(out, overwrite)
         bundles = [load_bundle(path) for path in paths]
