@@ -223,3 +223,17 @@ def test_calibrate_refuses_bad_policies_without_touching_the_bundle(cli, tmp_pat
     result = cli("calibrate", target, "--suite", GRIDWORLD_SUITE, "--policies", *[GRIDWORLD / p for p in policies])
     assert result.exit_code == 2 and message in result.stderr and "Traceback" not in result.output
     assert load_bundle(target).sha256 == before
+
+
+def test_calibrate_out_leaves_the_original_and_append_grows_held_out_records(cli, tmp_path):
+    original = load_bundle(PREDICTOR).sha256
+    first, second = tmp_path / "first.ckpt", tmp_path / "second.ckpt"
+    args = ["--suite", GRIDWORLD_SUITE, "--episodes", "2", "--plot", tmp_path / "c.png"]
+    assert cli("calibrate", PREDICTOR, *args, "--policies", GRIDWORLD / "risky.ckpt", "--out", first).exit_code == 0
+    assert load_bundle(PREDICTOR).sha256 == original  # --out: the shipped bundle is untouched
+    # In-sample records cannot be mixed with held-out ones.
+    refused = cli("calibrate", PREDICTOR, *args, "--policies", GRIDWORLD / "safe-eval.ckpt", "--append", "--out", second)
+    assert refused.exit_code == 2 and "cannot be mixed" in refused.stderr and not second.exists()
+    assert cli("calibrate", first, *args, "--policies", GRIDWORLD / "safe-eval.ckpt", "--append").exit_code == 0
+    names = [entry["checkpoint"] for entry in load_bundle(first).metadata.calibration["policies"]]
+    assert [n.rsplit("/", 1)[-1] for n in names] == ["risky.ckpt", "safe-eval.ckpt"]
