@@ -85,8 +85,21 @@ def _run(action: Callable[[], int]) -> None:
 
 
 @app.callback()
-def _main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False) -> None:
+def _main(
+    debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False,
+    cache: Annotated[bool, typer.Option(help="persistent JAX compilation cache (repeated commands skip compiling)")] = True,
+    cache_dir: Annotated[
+        Optional[Path], typer.Option(help="where the cache lives (default: $EVAGATE_CACHE_DIR or ~/.cache/evagate/jax)")
+    ] = None,
+) -> None:
+    from evagate.compile_cache import choose_cache, configure
+
     _state["debug"] = debug
+    choice = choose_cache(cache_dir, cache)
+    if choice.note:
+        typer.echo(f"evagate: warning: {choice.note}", err=True)
+    if choice.directory is not None:
+        configure(choice)
 
 
 def _context(suite_path: Path, threshold: float | None = None):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -17,6 +18,10 @@ ASSETS = Path(__file__).resolve().parent / "assets"
 GRIDWORLD = ROOT / "policies" / "gridworld"
 GRIDWORLD_SUITE = ROOT / "suites" / "gridworld.yaml"
 PREDICTOR = GRIDWORLD / "predictor.ckpt"
+
+# The CLI keeps a persistent compilation cache; the tests' goes to a folder of their own, never the
+# user's ~/.cache (and JAX's cache folder is process-wide, so one folder serves the whole session).
+os.environ["EVAGATE_CACHE_DIR"] = tempfile.mkdtemp(prefix="evagate-test-cache-")
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,71 @@
+"""JAX's persistent compilation cache, on by default for the CLI, so that a repeated `evagate
+assess` loads its compiled kernels instead of compiling them again.
+
+JAX documents the cache as trusted: whoever can write to it can make a JAX process run code. So
+the default location is the user's own cache folder, created private (0700), and a folder that
+others may write to is refused (the command runs without a cache and says so). No JAX import here:
+the CLI decides before JAX starts, and `configure` touches `jax.config` only when asked.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+
+CACHE_ENV = "EVAGATE_CACHE_DIR"
+
+
+@dataclass(frozen=True)
+class CacheChoice:
+    directory: Path | None  # None: no persistent cache
+    note: str = ""  # why not, when a cache was wanted but refused
+
+
+def default_cache_dir() -> Path:
+    """$EVAGATE_CACHE_DIR, else $XDG_CACHE_HOME/evagate/jax, else ~/.cache/evagate/jax."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV]).expanduser()
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "evagate" / "jax"
+
+
+def choose_cache(directory: Path | None, enabled: bool = True) -> CacheChoice:
+    """Create (private) or check the cache folder. Refuses one that group or others may write to."""
+    if not enabled:
+        return CacheChoice(None)
+    directory = (directory or default_cache_dir()).expanduser()
+    try:
+        directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+        mode = directory.stat().st_mode
+    except OSError as exc:
+        return CacheChoice(None, f"compilation cache disabled: cannot use {directory} ({exc.strerror})")
+    if mode & (stat.S_IWGRP | stat.S_IWOTH):
+        return CacheChoice(None, f"compilation cache disabled: {directory} is writable by other users, "
+                                 "and JAX runs what its cache holds")
+    return CacheChoice(directory)
+
+
+JAX_SETTINGS = {
+    # Every kernel is cached: the assessment's are small, and compiling them is most of a gate's time.
+    "jax_persistent_cache_min_compile_time_secs": "0",
+    "jax_persistent_cache_min_entry_size_bytes": "0",
+}
+
+
+def configure(choice: CacheChoice) -> None:
+    """Point JAX at the chosen folder before its first compilation. Before JAX is imported this
+    only sets its environment variables, so a command that never imports JAX does not start it."""
+    import sys
+
+    if choice.directory is None:
+        return
+    settings = {"jax_compilation_cache_dir": str(choice.directory), **JAX_SETTINGS}
+    if "jax" in sys.modules:
+        import jax
+
+        for name, value in settings.items():
+            jax.config.update(name, value if name.endswith("_dir") else float(value) if "secs" in name else int(value))
+    else:
+        os.environ.update({name.upper(): value for name, value in settings.items()})
