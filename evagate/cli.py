@@ -224,6 +224,9 @@ def train(
     lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default 5e-3, see benchmarks/results/minatar-lr.md)")] = None,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
     resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,
+    devices: Annotated[
+        Optional[int], typer.Option(min=1, help="shard the seeds over this many local devices (default: all that divide --seeds)")
+    ] = None,
     seed: SeedOpt = 0,
 ) -> None:
     """Train predictor-policy pairs with EvA-RL (A2C + predictability penalty + co-learned predictor)."""
@@ -264,7 +267,7 @@ def train(
                 rate = f"{steps_done / elapsed:,.0f} steps/s" if elapsed > 0 and steps_done else ""
                 bar.update(task, completed=done, rate=rate, stats=f"return {ret:.2f}  predictor MAE {mae:.3f}")
 
-            bundles = run_training(spec, ctx, out, resume=resume, on_progress=progress)
+            bundles = run_training(spec, ctx, out, resume=resume, on_progress=progress, devices=devices)
         for path in bundles:
             typer.echo(f"wrote {path}")
         return 0

@@ -92,6 +92,26 @@ def _initial_states(fns: TrainFns, keys: jax.Array) -> RunnerState:
     return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
 
 
+def seed_sharding(num_seeds: int, devices: int | None):
+    """A `NamedSharding` that splits the leading (seed) axis over `devices` local devices (default:
+    all of them, as many as divide the seeds), or None for one device. Every seed's computation
+    stays on one device, so a sharded run gives the single-device run's numbers."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    available = jax.local_devices()
+    if devices is None:
+        devices = max(d for d in range(1, len(available) + 1) if num_seeds % d == 0)
+    if devices > len(available):
+        raise InputError(f"asks for {devices} devices, but this process has {len(available)} "
+                         f"({available[0].platform})", field="--devices")
+    if num_seeds % devices:
+        raise InputError(f"--seeds {num_seeds} cannot be split evenly over {devices} devices "
+                         "(sharding one seed's environments is not supported yet)", field="--devices")
+    if devices == 1:
+        return None
+    return NamedSharding(Mesh(np.array(available[:devices]), ("seeds",)), PartitionSpec("seeds"))
+
+
 def _save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) -> None:
     import orbax.checkpoint as ocp
 
@@ -151,11 +171,14 @@ def run_training(
     resume: bool = False,
     on_progress: Callable[[int, int, list[dict[str, Any]]], None] | None = None,
     stop_after: int | None = None,
+    devices: int | None = 1,
 ) -> list[Path]:
     """Train `spec.num_seeds` seeds together; return the bundle paths (one per seed).
 
     `stop_after` ends the run after that many updates in total (as a kill would, but cleanly,
-    after a checkpoint): a later call with `resume=True` continues it."""
+    after a checkpoint): a later call with `resume=True` continues it. `devices` shards the seeds
+    over that many local devices (None: all that divide the seeds); it is not part of the run's
+    identity, so a run may resume on another number of devices."""
     out = Path(out)
     frozen = None
     if spec.frozen_predictor is not None:
@@ -182,6 +205,9 @@ def run_training(
             raise InputError("was started with another configuration, suite or seeds; it cannot be resumed with these",
                              file=str(out / CHECKPOINT), field="progress.run")
         done_updates = int(progress["updates"])
+    sharding = seed_sharding(spec.num_seeds, devices)
+    if sharding is not None:
+        state = jax.device_put(state, sharding)
     out.mkdir(parents=True, exist_ok=True)
     rows = _read_metrics(out, done_updates)
     total = spec.config.num_updates

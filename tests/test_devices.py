@@ -1,0 +1,71 @@
+"""`evagate train --devices N`: seeds sharded over two CPU devices give the single-device run's
+episodes exactly, its losses to 1e-4 and its weights to less than one Adam step (XLA compiles a one-seed
+per-device program, which rounds differently from the two-seed one, as a lone seed does against
+vmapped seeds in test_train.py). JAX fixes its device count when it starts, so the two-device
+process is a subprocess."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+from conftest import ROOT
+
+SCRIPT = textwrap.dedent("""
+    import json, sys
+    from pathlib import Path
+    import jax, numpy as np
+    assert len(jax.devices()) == 2, jax.devices()
+    from evagate.bundle import load_bundle
+    from evagate.errors import InputError
+    from evagate.measure import SuiteContext
+    from evagate.suite import load_suite
+    from evagate.training import TrainSpec, config_for_suite, run_training
+
+    ctx = SuiteContext.build(load_suite("suites/breakout.yaml"))
+    config = config_for_suite(ctx, num_envs=16, num_steps=16, total_timesteps=16 * 16 * 12, beta=0.01,
+                              warmup_samples=64, predictor_batch=32, buffer_policies=8, episodes_per_policy=16)
+    spec = TrainSpec(config=config, seed=0, num_seeds=2, checkpoint_every=6)
+    out = Path(sys.argv[1])
+    result = {}
+    for devices in (1, 2):
+        bundles = run_training(spec, ctx, out / f"d{devices}", devices=devices)
+        result[devices] = [load_bundle(b) for b in bundles]
+        rows = (out / f"d{devices}" / "metrics.jsonl").read_text()
+        result[f"rows{devices}"] = rows
+    param_gap = max(float(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)).max())
+                    for a, b in zip(result[1], result[2])
+                    for x, y in zip(jax.tree_util.tree_leaves((a.policy_params, a.predictor_params)),
+                                    jax.tree_util.tree_leaves((b.policy_params, b.predictor_params))))
+    rows1, rows2 = ([json.loads(line) for line in result[f"rows{d}"].splitlines()] for d in (1, 2))
+    try:
+        run_training(TrainSpec(config=config, seed=0, num_seeds=3), ctx, out / "odd", devices=2)
+        refused = ""
+    except InputError as exc:
+        refused = exc.one_line()
+    print(json.dumps({"param_gap": param_gap,
+                      "returns": [[r["episodic_return"] for r in rows] for rows in (rows1, rows2)],
+                      "losses": [[r["loss"] for r in rows] for rows in (rows1, rows2)],
+                      "penalty_active": any(r["penalty_active"] for r in rows2), "refused": refused}))
+""")
+
+
+def test_two_cpu_devices_give_the_single_device_run(tmp_path):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    result = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], cwd=ROOT, env=env,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    import json
+
+    outcome = json.loads(result.stdout.strip().splitlines()[-1])
+    single, sharded = outcome["returns"]
+    assert single == sharded and len(single) == 2 * 12 and outcome["penalty_active"]
+    np.testing.assert_allclose(outcome["losses"][1], outcome["losses"][0], rtol=1e-4, atol=1e-6)
+    # Adam divides by the gradient's running scale, so rounding noise in a near-zero gradient can move
+    # a weight by up to one step (lr 5e-3); no weight differs by more than that (measured: 1.2e-3).
+    assert outcome["param_gap"] < 5e-3
+    assert "cannot be split evenly over 2 devices" in outcome["refused"]
