@@ -179,9 +179,16 @@ def quiet_orbax() -> Iterator[None]:
 
 
 def _checkpointer():
+    """An orbax checkpointer that acts for this process alone. In a multi-process run
+    (evagate.distributed) orbax would otherwise wait at barriers for every process, while evagate
+    decides itself who writes (process 0) and every process reads on its own."""
+    import jax
     import orbax.checkpoint as ocp
 
-    return ocp, ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    me = jax.process_index()
+    alone = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
+    handler = ocp.CompositeCheckpointHandler(composite_options=ocp.CompositeOptions(multiprocessing_options=alone))
+    return ocp, ocp.Checkpointer(handler, multiprocessing_options=alone)
 
 
 def save_orbax_atomic(path: Path, composite: Any) -> None:

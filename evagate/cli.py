@@ -225,8 +225,13 @@ def train(
     checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
     resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,
     devices: Annotated[
-        Optional[int], typer.Option(min=1, help="shard the seeds over this many local devices (default: all that divide --seeds)")
+        Optional[int], typer.Option(min=1, help="shard the seeds over this many devices (default: all that divide --seeds)")
     ] = None,
+    coordinator: Annotated[
+        Optional[str], typer.Option(help="multi-host: ADDR:PORT of process 0's coordinator, or auto (Slurm, MPI, TPU)")
+    ] = None,
+    num_processes: Annotated[Optional[int], typer.Option(min=1, help="multi-host: processes in the run")] = None,
+    process_id: Annotated[Optional[int], typer.Option(min=0, help="multi-host: this process's index (0 writes)")] = None,
     seed: SeedOpt = 0,
 ) -> None:
     """Train predictor-policy pairs with EvA-RL (A2C + predictability penalty + co-learned predictor)."""
@@ -234,8 +239,11 @@ def train(
     def body() -> int:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+        from evagate.distributed import initialize, is_writer
         from evagate.training import TrainSpec, config_for_suite, run_training
 
+        # Before anything computes: JAX joins the cluster first or not at all.
+        initialize(coordinator, num_processes, process_id)
         if predictor != "co-learn" and not predictor.startswith("frozen:"):
             raise InputError(f"--predictor must be co-learn or frozen:BUNDLE, not '{predictor}'")
         frozen = Path(predictor.removeprefix("frozen:")) if predictor.startswith("frozen:") else None
@@ -245,7 +253,7 @@ def train(
             overrides["lr"] = lr
         spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, num_seeds=seeds,
                          checkpoint_every=checkpoint_every, frozen_predictor=frozen)
-        console = _console()
+        console = _console() if is_writer() else Console(quiet=True)  # one progress bar per run, not per process
         columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} updates"),
                    TextColumn("{task.fields[rate]}"), TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
                    TimeRemainingColumn()]
@@ -268,8 +276,9 @@ def train(
                 bar.update(task, completed=done, rate=rate, stats=f"return {ret:.2f}  predictor MAE {mae:.3f}")
 
             bundles = run_training(spec, ctx, out, resume=resume, on_progress=progress, devices=devices)
-        for path in bundles:
-            typer.echo(f"wrote {path}")
+        if is_writer():
+            for path in bundles:
+                typer.echo(f"wrote {path}")
         return 0
 
     _run(body)

@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.bundle import Bundle, SuiteRef, make_metadata, quiet_orbax, save_bundle, save_orbax_atomic
+from evagate.bundle import Bundle, SuiteRef, _checkpointer, make_metadata, quiet_orbax, save_bundle, save_orbax_atomic
+from evagate.distributed import is_writer, to_devices, to_host
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.fit import calibration_entry
 from evagate.measure import SuiteContext
@@ -98,17 +99,21 @@ def seed_sharding(num_seeds: int, devices: int | None):
     stays on one device, so a sharded run gives the single-device run's numbers."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    available = jax.local_devices()
+    # All processes' devices: in a multi-process run (evagate.distributed) the mesh spans them.
+    available = jax.devices()
     if devices is None:
         devices = max(d for d in range(1, len(available) + 1) if num_seeds % d == 0)
     if devices > len(available):
-        raise InputError(f"asks for {devices} devices, but this process has {len(available)} "
+        raise InputError(f"asks for {devices} devices, but this run has {len(available)} "
                          f"({available[0].platform})", field="--devices")
     if num_seeds % devices:
         raise InputError(f"--seeds {num_seeds} cannot be split evenly over {devices} devices "
                          "(sharding one seed's environments is not supported yet)", field="--devices")
-    if devices == 1:
+    if devices == 1 and jax.process_count() == 1:
         return None
+    if jax.process_count() > 1 and devices != len(available):
+        raise InputError(f"a multi-process run shards over all {len(available)} devices, not {devices}",
+                         field="--devices")
     return NamedSharding(Mesh(np.array(available[:devices]), ("seeds",)), PartitionSpec("seeds"))
 
 
@@ -123,7 +128,7 @@ def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dic
     import orbax.checkpoint as ocp
 
     path = (out / CHECKPOINT).absolute()
-    checkpointer = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    _, checkpointer = _checkpointer()
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), template)
     try:
         with quiet_orbax():
@@ -207,7 +212,8 @@ def run_training(
         done_updates = int(progress["updates"])
     sharding = seed_sharding(spec.num_seeds, devices)
     if sharding is not None:
-        state = jax.device_put(state, sharding)
+        state = to_devices(jax.device_get(state), sharding)
+    writer = is_writer()
     out.mkdir(parents=True, exist_ok=True)
     rows = _read_metrics(out, done_updates)
     total = spec.config.num_updates
@@ -230,23 +236,30 @@ def run_training(
 
         return run
 
+    host_state = None
     while done_updates < last:
         length = min(spec.checkpoint_every, last - done_updates)
         state, metrics = chunk_fn(length)(state)
-        metrics = jax.device_get(metrics)
+        metrics = to_host(metrics)
         if not np.all(np.isfinite(metrics["loss"])):
             raise RuntimeFailure(f"the training loss became NaN or infinite before update {done_updates + length}",
                                  file=str(out))
         done_updates += length
         rows.extend(_metric_rows(metrics, seeds))
-        _save_checkpoint(out, state, {"run": run_json, "updates": done_updates})
-        write_text_atomic(out / METRICS, "".join(json.dumps(row) + "\n" for row in rows))
+        host_state = to_host(state)  # every process takes part in the gather; one writes
+        if writer:
+            _save_checkpoint(out, host_state, {"run": run_json, "updates": done_updates})
+            write_text_atomic(out / METRICS, "".join(json.dumps(row) + "\n" for row in rows))
         if on_progress:
             on_progress(done_updates, total, rows)
     if done_updates < total:
         return []
+    if host_state is None:  # nothing left to train (a finished run, resumed): every process gathers
+        host_state = to_host(state)
+    if not writer:
+        return [out / f"seed-{seed}.ckpt" for seed in seeds]
     write_learning_curves(rows, out / CURVES)
-    return [write_seed_bundle(fns, ctx, jax.tree_util.tree_map(lambda x: x[i], state), seed, out, run_json)
+    return [write_seed_bundle(fns, ctx, jax.tree_util.tree_map(lambda x: x[i], host_state), seed, out, run_json)
             for i, seed in enumerate(seeds)]
 
 

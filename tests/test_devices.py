@@ -69,3 +69,43 @@ def test_two_cpu_devices_give_the_single_device_run(tmp_path):
     # a weight by up to one step (lr 5e-3); no weight differs by more than that (measured: 1.2e-3).
     assert outcome["param_gap"] < 5e-3
     assert "cannot be split evenly over 2 devices" in outcome["refused"]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_two_processes_train_one_sharded_run_together(tmp_path):
+    """`evagate train --coordinator ... --num-processes 2 --process-id I`, two local processes on
+    loopback, one CPU device each: one run of two seeds, written by process 0, with the episodes of
+    the same run trained by one process."""
+    import json
+
+    common = ["-m", "evagate", "--no-cache", "train", "--suite", "suites/breakout.yaml", "--steps", "19200",
+              "--seeds", "2", "--beta", "0.01", "--checkpoint-every", "3"]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    port = _free_port()
+    workers = [subprocess.Popen([sys.executable, *common, "--out", str(tmp_path / "multi"),
+                                 "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
+                                cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+               for i in range(2)]
+    outputs = [worker.communicate(timeout=600) for worker in workers]
+    for worker, (_, err) in zip(workers, outputs):
+        assert worker.returncode == 0, err[-3000:]
+    assert "wrote" in outputs[0][0] and "wrote" not in outputs[1][0]  # process 0 writes, 1 stays quiet
+    alone = subprocess.run([sys.executable, *common, "--out", str(tmp_path / "alone")], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=600)
+    assert alone.returncode == 0, alone.stderr[-3000:]
+
+    def rows(name):
+        return [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+
+    multi, single = rows("multi"), rows("alone")
+    assert len(multi) == len(single) == 2 * 3 and {r["seed"] for r in multi} == {0, 1}
+    assert [r["episodic_return"] for r in multi] == [r["episodic_return"] for r in single]
+    np.testing.assert_allclose([r["loss"] for r in multi], [r["loss"] for r in single], rtol=1e-4, atol=1e-6)
+    assert (tmp_path / "multi" / "seed-0.ckpt").is_dir() and (tmp_path / "multi" / "seed-1.ckpt").is_dir()
