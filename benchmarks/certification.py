@@ -20,8 +20,10 @@ Two predictor gates judge each candidate:
 - zoo: a linear predictor (Eq. 51 with intercept, `evagate fit`) fitted on the fit split, on
   `suites/GAME-h30.yaml` (the same start states, H_A 30, M 4).
 Each candidate's truth is the Monte Carlo J of `--episodes` deployment rollouts from mu_D; gate
-decisions follow `rule: lower-bound` with the suite's threshold (twice the uniform policy's J) and
-confidence (0.95), under both intervals, and the range check. The DR + bootstrap gate sees
+decisions follow `rule: lower-bound` at the suite's confidence (0.95), under both intervals, with the
+range check, at two thresholds: the suite's (twice the uniform policy's J), which few candidates
+fail, and a strict one, 90% of the shipped pair's own J (a candidate must not fall 10% below the
+current release), which splits the pool. The DR + bootstrap gate sees
 `--logged` episodes of the game's beta = 0 pair (eps = 0.1 uniform actions: the deployed policy's
 logs) and PASSES iff the lower end of DR's percentile-bootstrap interval over `--model-resamples`
 FQE refits reaches the threshold.
@@ -312,19 +314,22 @@ def run_game(game: str, args) -> dict:
         print(f"  {row['candidate']}: J {row['j']:.3f}, pair J_hat {row[PAIR_GATE]['j_hat']:.3f}, "
               f"zoo J_hat {row[ZOO_GATE]['j_hat']:.3f}, DR {row['dr']:.3f}", flush=True)
 
-    def lower_passes(name, kind):
-        return lambda r: bool(r[name]["in_distribution"] and r[name][kind][0] >= gate.threshold)
-
+    # Two release bars: the suite's (twice the uniform policy's J), which few candidates fail, and a
+    # strict one, 90% of the current release's J (the shipped pair's), which splits the pool.
+    pair_j, _ = _truth(gate_pair, ctx, jax.random.PRNGKey(50_000), args.episodes)
+    thresholds = {"suite": gate.threshold, "90% of the release": round(0.9 * pair_j, 3)}
     metrics = {}
-    for name in (PAIR_GATE, ZOO_GATE):
-        for kind in ("lemma", "conformal"):
-            metrics[f"{GATE_NAMES[name]}, {'lemma-3.2' if kind == 'lemma' else kind} interval"] = gate_metrics(
-                rows, gate.threshold, lambda r, n=name, k=kind: r[n][k], lower_passes(name, kind))
-    metrics["DR + bootstrap"] = gate_metrics(rows, gate.threshold, lambda r: r["dr_interval"],
-                                             lambda r: bool(r["dr_interval"][0] >= gate.threshold))
+    for bar, threshold in thresholds.items():
+        for name in (PAIR_GATE, ZOO_GATE):
+            for kind in ("lemma", "conformal"):
+                metrics[(bar, f"{GATE_NAMES[name]}, {'lemma-3.2' if kind == 'lemma' else kind} interval")] = gate_metrics(
+                    rows, threshold, lambda r, n=name, k=kind: r[n][k],
+                    lambda r, n=name, k=kind, t=threshold: bool(r[n]["in_distribution"] and r[n][k][0] >= t))
+        metrics[(bar, "DR + bootstrap")] = gate_metrics(rows, threshold, lambda r: r["dr_interval"],
+                                                        lambda r, t=threshold: bool(r["dr_interval"][0] >= t))
     plot_candidates(rows, gate.threshold, RESULTS / f"certification-{game}.png",
                     f"{game}: {len(rows)} held-out candidates")
-    return {"game": game, "threshold": gate.threshold, "confidence": gate.confidence, "pool": len(pool),
+    return {"game": game, "thresholds": thresholds, "release_j": pair_j, "confidence": gate.confidence, "pool": len(pool),
             "fit": len(fit), "calibration": len(calibration), "candidates": len(rows), "gates": metrics, "rows": rows,
             "out_of_distribution": {name: int(sum(not r[name]["in_distribution"] for r in rows))
                                     for name in (PAIR_GATE, ZOO_GATE)},
@@ -339,19 +344,20 @@ def write_report(results: list[dict], command: str, args) -> Path:
         "described in `benchmarks/certification.py` (grid policies, training stages, degraded copies, uniform),",
         f"shuffled (seed {args.seed}) and split into {args.fit} policies to fit the zoo predictor, {args.calibration}",
         "calibration policies (both predictors are calibrated on them with `evagate calibrate`) and the held-out",
-        f"candidates. Truth: Monte Carlo J of {args.episodes} deployment episodes. Gates use the suite's threshold",
-        f"and confidence. DR + bootstrap: {args.logged} logged episodes of the beta = 0 pair (eps 0.1), the",
+        f"candidates. Truth: Monte Carlo J of {args.episodes} deployment episodes. Gates use the suite's confidence",
+        f"at two thresholds (the suite's, and 90% of the release pair's own J). DR + bootstrap: {args.logged} logged episodes of the beta = 0 pair (eps 0.1), the",
         f"percentile interval over {args.model_resamples} FQE refits. False-accept rate: PASS among candidates with",
         "J < threshold; false-reject rate: FAIL among the others. Targets: coverage >= confidence, false-accept",
         "<= 1 - confidence, narrower median width than DR + bootstrap.",
         "",
-        "| game | gate | coverage | false-accept rate | false-reject rate | median width |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| game | threshold | gate | coverage | false-accept rate | false-reject rate | median width |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for result in results:
-        for name, m in result["gates"].items():
-            lines.append(f"| {result['game']} | {name} | {m['coverage']:.2f} | {_rate(m['false_accepts'], m['bad'])} | "
-                         f"{_rate(m['false_rejects'], m['good'])} | {m['median_width']:.3g} |")
+        for (bar, name), m in result["gates"].items():
+            lines.append(f"| {result['game']} | {bar} ({result['thresholds'][bar]:g}) | {name} | {m['coverage']:.2f} | "
+                         f"{_rate(m['false_accepts'], m['bad'])} | {_rate(m['false_rejects'], m['good'])} | "
+                         f"{m['median_width']:.3g} |")
     pooled = {}
     for result in results:
         for name, m in result["gates"].items():
@@ -364,14 +370,15 @@ def write_report(results: list[dict], command: str, args) -> Path:
             acc["fr"] += m["false_rejects"]
             acc["good"] += m["good"]
     if len(results) > 1:
-        for name, acc in pooled.items():
-            lines.append(f"| all | {name} | {acc['covered'] / acc['n']:.2f} | {_rate(acc['fa'], acc['bad'])} | "
+        for (bar, name), acc in pooled.items():
+            lines.append(f"| all | {bar} | {name} | {acc['covered'] / acc['n']:.2f} | {_rate(acc['fa'], acc['bad'])} | "
                          f"{_rate(acc['fr'], acc['good'])} | - |")
-    lines += ["", "| game | threshold | confidence | pool | fit | calibration | candidates | out of distribution (pair, zoo) | "
-              "median DR time per candidate (s) |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "| game | release J (the pair's) | confidence | pool | fit | calibration | candidates | "
+              "out of distribution (pair, zoo) | median DR time per candidate (s) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         ood = r["out_of_distribution"]
-        lines.append(f"| {r['game']} | {r['threshold']:g} | {r['confidence']:g} | {r['pool']} | {r['fit']} | "
+        lines.append(f"| {r['game']} | {r['release_j']:.3f} | {r['confidence']:g} | {r['pool']} | {r['fit']} | "
                      f"{r['calibration']} | {r['candidates']} | {ood[PAIR_GATE]}, {ood[ZOO_GATE]} | {r['dr_seconds']:.1f} |")
     lines += ["", "Per candidate (J ± standard error; J_hat and conformal interval of each predictor, * = refused as out",
               "of distribution; DR and its interval):", "",
