@@ -17,6 +17,7 @@ from evagate.bundle import Bundle
 from evagate.envs.base import EnvAdapter, StoredStateError
 from evagate.envs.registry import make_env
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
+from evagate.exported import exported_call
 from evagate.rollout import assessment_fn, deployment_fn, query_states_fn
 from evagate.suite import LoadedSuite
 
@@ -139,9 +140,16 @@ def check_predictor_fits(bundle: Bundle, ctx: SuiteContext) -> None:
         )
 
 
-def _timed_call(fn, *args) -> tuple[Any, float]:
-    """Compile ahead of time (timed apart from the run, for the report) and run once."""
+def _timed_call(fn, *args, export_as: dict[str, Any] | None = None) -> tuple[Any, float]:
+    """Compile ahead of time (timed apart from the run, for the report) and run once. With
+    `export_as` (and exports on, see `evagate.exported`) a stored export replaces tracing; then the
+    reported compile time is that of loading, compiling and running it."""
     start = time.perf_counter()
+    if export_as is not None:
+        call = exported_call(fn, args, export_as)
+        if call is not None:
+            out = jax.device_get(call())
+            return out, time.perf_counter() - start
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - start
     return jax.device_get(compiled(*args)), compile_s
@@ -157,7 +165,9 @@ def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Beha
     a = ctx.loaded.suite.assessment
     fn = assessment_fn(ctx.assessment, bundle.policy, a.horizon, a.gamma, a.rollouts_per_state)
     (start_obs, returns), compile_s = _timed_call(
-        fn, bundle.policy_params, ctx.assessment.default_params(), ctx.start_states, key
+        fn, bundle.policy_params, ctx.assessment.default_params(), ctx.start_states, key,
+        export_as={"kernel": "assessment", "env": ctx.assessment.env_id, "policy": [bundle.policy.kind, bundle.policy.config()],
+                   "horizon": a.horizon, "gamma": a.gamma, "rollouts": a.rollouts_per_state},
     )
     return Behaviour(np.asarray(start_obs), _finite(np.asarray(returns), "assessment returns", bundle), compile_s)
 
@@ -173,6 +183,8 @@ def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episod
 
 def measure_queries(ctx: SuiteContext, key: jax.Array) -> tuple[np.ndarray, float]:
     """The suite's query states s_D ~ mu_D `[N, obs]` (J_hat is the mean prediction over them)."""
-    fn = query_states_fn(ctx.deployment, ctx.loaded.suite.deployment.query_states)
-    query_obs, compile_s = _timed_call(fn, ctx.deployment.default_params(), key)
+    n = ctx.loaded.suite.deployment.query_states
+    fn = query_states_fn(ctx.deployment, n)
+    query_obs, compile_s = _timed_call(fn, ctx.deployment.default_params(), key,
+                                       export_as={"kernel": "query-states", "env": ctx.deployment.env_id, "n": n})
     return np.asarray(query_obs), compile_s

@@ -1,5 +1,6 @@
-"""The CLI's persistent compilation cache: a repeated command loads what the first compiled, the
-report does not change, `--no-cache` writes nothing, and a folder others may write to is refused."""
+"""The CLI's persistent compilation cache and exported kernels: a repeated command loads what the
+first compiled and traced, the report does not change, a damaged export is traced again,
+`--no-cache` writes nothing, and a folder others may write to is refused."""
 
 from __future__ import annotations
 
@@ -30,9 +31,15 @@ def test_second_run_hits_the_cache_and_gives_the_same_report(tmp_path):
     first = _assess(cache, tmp_path / "a.json")
     entries = sorted(os.listdir(cache))
     assert entries, "the first run wrote no compiled kernels"
+    exports = sorted((cache / "exported").iterdir())
+    assert exports, "the first run stored no exported kernel"
     second = _assess(cache, tmp_path / "b.json")
     assert sorted(os.listdir(cache)) == entries  # every kernel came from the cache
+    assert sorted((cache / "exported").iterdir()) == exports
     assert first == second
+    # A damaged export is dropped and traced again, never an error.
+    exports[0].write_bytes(b"not an export")
+    assert _assess(cache, tmp_path / "c.json") == first
 
 
 def test_no_cache_writes_nothing(tmp_path):
