@@ -51,8 +51,8 @@ def exported_call(fn: Callable, args: tuple, name: dict[str, Any]) -> Callable[[
     from jax import export
 
     leaves, treedef = jax.tree_util.tree_flatten(args)
-    signature = [[list(np.shape(leaf)), str(np.asarray(leaf).dtype) if not hasattr(leaf, "dtype") else str(leaf.dtype)]
-                 for leaf in leaves]
+    arrays = [leaf if hasattr(leaf, "dtype") else np.asarray(leaf) for leaf in leaves]  # Python scalars too
+    signature = [[list(array.shape), str(array.dtype)] for array in arrays]
     key = hashlib.sha256(json.dumps([name, str(treedef), signature, _code_identity()], sort_keys=True,
                                     default=str).encode()).hexdigest()
     path = Path(directory) / f"{key[:32]}.jaxexport"
