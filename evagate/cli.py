@@ -204,7 +204,8 @@ def calibrate(
         calibration_plot(all_entries, half_widths, gate.threshold, png,
                          f"{context.loaded.suite.name}: {len(all_entries)} calibration policies")
         errors = [abs(e["value"] - e["predicted"]) for e in all_entries]
-        typer.echo(f"calibrated {target} on {len(all_entries)} held-out policies: mean |J - J_hat| "
+        count = f"{len(all_entries)} held-out polic{'y' if len(all_entries) == 1 else 'ies'}"
+        typer.echo(f"calibrated {target} on {count}: mean |J - J_hat| "
                    f"{sum(errors) / len(errors):.4g}, zeta_hat {zeta:.4g}, conformal half-width "
                    f"{half_widths['conformal']:.4g} at confidence {gate.confidence:g}")
         typer.echo(f"wrote {target} and {png}")
