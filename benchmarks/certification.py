@@ -30,7 +30,8 @@ FQE refits reaches the threshold.
 
 False-accept rate: PASS among candidates whose J is below the threshold; false-reject rate: FAIL
 among those at or above it. Per-candidate rows are cached under runs/benchmarks/certification/ (the
-same command resumes). Writes benchmarks/results/certification.md and certification-GAME.png.
+same command resumes). Writes benchmarks/results/certification.md, certification-GAME.png (the
+candidates) and certification-GAME-{pair,zoo}-calibration.png (the calibration policies).
 """
 
 from __future__ import annotations
@@ -272,6 +273,20 @@ def zoo_predictor(fit: list[Path], ctx, args):
     return load_bundle(path)
 
 
+def draw_calibration(game: str, gates: dict) -> None:
+    """`evagate calibrate`'s picture for each gate: its calibration policies' J_hat against J, with
+    the intervals they support and the suite's threshold."""
+    from evagate.assess import calibration_intervals
+    from evagate.report.plot import calibration_plot
+
+    for name, (predictor, ctx) in gates.items():
+        calibration = predictor.metadata.calibration
+        half_widths, _ = calibration_intervals(calibration, ctx.loaded.suite.gate.confidence)
+        calibration_plot(calibration["policies"], half_widths, ctx.loaded.suite.gate.threshold,
+                         RESULTS / f"certification-{game}-{name}-calibration.png",
+                         f"{game}, {name} predictor: {len(calibration['policies'])} calibration policies")
+
+
 PAIR_GATE, ZOO_GATE = "pair", "zoo"
 GATE_NAMES = {
     PAIR_GATE: "co-learned pair predictor, paper's suite (H_A 10, M 1)",
@@ -304,6 +319,7 @@ def run_game(game: str, args) -> dict:
                    long_ctx),
     }
 
+    draw_calibration(game, gates)
     logger = load_bundle(ROOT / "policies" / "minatar" / f"{game}-a2c.ckpt")
     data = log_behaviour(ctx.deployment, logger.policy, logger.policy_params, jax.random.PRNGKey(40_000),
                          args.logged, ctx.loaded.suite.deployment.horizon, 0.1)
@@ -394,7 +410,10 @@ def write_report(results: list[dict], command: str, args) -> Path:
             lines.append(f"| {result['game']} | {r['candidate']} | {r['j']:.3f} ± {r['j_se']:.3f} | "
                          + " | ".join(" | ".join(cell(r[name])) for name in (PAIR_GATE, ZOO_GATE))
                          + f" | {r['dr']:.3f} | [{r['dr_interval'][0]:.3f}, {r['dr_interval'][1]:.3f}] |")
-    lines += [""] + [f"![{r['game']}](certification-{r['game']}.png)" for r in results] + [""]
+    lines += [""] + [f"![{r['game']}](certification-{r['game']}.png)" for r in results]
+    lines += ["", "The calibration policies behind each gate (J_hat against J, the intervals they support, the threshold):", ""]
+    lines += [f"![{r['game']} {name}](certification-{r['game']}-{name}-calibration.png)" for r in results
+              for name in (PAIR_GATE, ZOO_GATE)] + [""]
     path = RESULTS / ("certification-quick.md" if args.quick else "certification.md")
     minatar._write(path, "\n".join(lines))
     return path
