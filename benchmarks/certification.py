@@ -276,12 +276,12 @@ def zoo_predictor(fit: list[Path], ctx, args):
 def draw_calibration(game: str, gates: dict) -> None:
     """`evagate calibrate`'s picture for each gate: its calibration policies' J_hat against J, with
     the intervals they support and the suite's threshold."""
-    from evagate.assess import calibration_intervals
+    from evagate.certify import Calibration
     from evagate.report.plot import calibration_plot
 
     for name, (predictor, ctx) in gates.items():
         calibration = predictor.metadata.calibration
-        half_widths, _ = calibration_intervals(calibration, ctx.loaded.suite.gate.confidence)
+        half_widths = Calibration.from_metadata(calibration).half_widths(ctx.loaded.suite.gate.confidence)
         calibration_plot(calibration["policies"], half_widths, ctx.loaded.suite.gate.threshold,
                          RESULTS / f"certification-{game}-{name}-calibration.png",
                          f"{game}, {name} predictor: {len(calibration['policies'])} calibration policies")

@@ -72,8 +72,8 @@ def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int)
     return behaviour, behaviour.compile_s + query_compile_s, j_hat, values
 
 
-def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_gate) -> Estimate:
-    """Both intervals around J_hat; `lower`/`upper` are those of the one the suite chose."""
+def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_gate) -> tuple[Estimate, Interval]:
+    """Both intervals around J_hat, and the one the suite chose (`lower`/`upper` are its ends)."""
     confidence = suite_gate.confidence
     se, margin = query_margin(values, confidence)
     bound = error_bound(calibration.squared_errors, confidence, calibration.method)
@@ -86,7 +86,7 @@ def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_
     def info(interval):
         return IntervalInfo(half_width=interval.half_width, lower=interval.lower, upper=interval.upper)
 
-    return Estimate(
+    estimate = Estimate(
         j_hat=j_hat,
         zeta=bound.zeta,
         lower=chosen.lower,
@@ -102,18 +102,7 @@ def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_
         lemma=info(intervals[LEMMA]),
         conformal=info(intervals[CONFORMAL]),
     )
-
-
-def calibration_intervals(calibration: dict, confidence: float) -> tuple[dict[str, float], float]:
-    """Half-widths of both intervals (without the query margin) that a calibration record supports,
-    and zeta_hat."""
-    record = Calibration.from_metadata(calibration)
-    bound = error_bound(record.squared_errors, confidence, record.method)
-    return {LEMMA: bound.zeta, CONFORMAL: conformal_interval(0.0, record.abs_errors, confidence).half_width}, bound.zeta
-
-
-def _chosen_interval(estimate: Estimate) -> Interval:
-    return Interval(estimate.interval, (estimate.upper - estimate.lower) / 2, estimate.lower, estimate.upper)
+    return estimate, chosen
 
 
 def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 0,
@@ -130,15 +119,15 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
 
     calibration = Calibration.from_metadata(predictor.metadata.calibration)
     in_range = range_check(behaviour.mean_returns, calibration.assessment_returns)
-    estimate = _estimate(j_hat, values, calibration, suite.gate)
+    estimate, chosen = _estimate(j_hat, values, calibration, suite.gate)
     baseline_info = None
     if baseline is not None:
         check_policy_fits(baseline, ctx)
         _, _, baseline_j_hat, baseline_values = _predict(baseline, predictor, ctx, seed)
-        baseline_estimate = _estimate(baseline_j_hat, baseline_values, calibration, suite.gate)
+        baseline_estimate, _ = _estimate(baseline_j_hat, baseline_values, calibration, suite.gate)
         baseline_info = BaselineInfo(path=str(baseline.path), sha256=baseline.sha256, j_hat=baseline_j_hat,
                                      lower=baseline_estimate.lower, upper=baseline_estimate.upper)
-    decision = decide(j_hat, _chosen_interval(estimate), in_range, suite.gate.rule, suite.gate.threshold,
+    decision = decide(j_hat, chosen, in_range, suite.gate.rule, suite.gate.threshold,
                       calibration.policies, suite.gate.confidence,
                       baseline_j_hat=baseline_info.j_hat if baseline_info else None, margin=suite.gate.baseline_margin)
     reasons = list(decision.reasons)
@@ -179,7 +168,7 @@ def predicted_estimate(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, 
     check_predictor_fits(predictor, ctx)
     _, _, j_hat, values = _predict(candidate, predictor, ctx, seed)
     calibration = Calibration.from_metadata(predictor.metadata.calibration)
-    return _estimate(j_hat, values, calibration, ctx.loaded.suite.gate)
+    return _estimate(j_hat, values, calibration, ctx.loaded.suite.gate)[0]
 
 
 def verify(

@@ -178,7 +178,7 @@ def quiet_orbax() -> Iterator[None]:
             logger.setLevel(level)
 
 
-def _checkpointer():
+def orbax_checkpointer():
     """An orbax checkpointer that acts for this process alone. In a multi-process run
     (evagate.distributed) orbax would otherwise wait at barriers for every process, while evagate
     decides itself who writes (process 0) and every process reads on its own."""
@@ -194,7 +194,7 @@ def _checkpointer():
 def save_orbax_atomic(path: Path, composite: Any) -> None:
     """Save orbax Composite items to a temporary sibling of `path`, then rename it into place
     (replacing what was there only once the new one is complete)."""
-    _, checkpointer = _checkpointer()
+    _, checkpointer = orbax_checkpointer()
     path = Path(path).absolute()
     staging = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
@@ -226,7 +226,7 @@ def save_bundle(
     if path.exists() and not overwrite:
         raise CheckpointError("already exists (pass --overwrite to replace it)", file=str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
-    ocp, _ = _checkpointer()
+    ocp, _ = orbax_checkpointer()
     items: dict[str, Any] = {"metadata": ocp.args.JsonSave(metadata.model_dump(mode="json"))}
     for item, params in (("policy", policy_params), ("predictor", predictor_params)):
         if params is not None:
@@ -252,7 +252,7 @@ def load_bundle(path: str | Path) -> Bundle:
         raise CheckpointError("no such checkpoint", file=str(path))
     if not (path / "metadata").is_dir():
         raise CheckpointError("not an evagate bundle (no metadata item)", file=str(path))
-    ocp, checkpointer = _checkpointer()
+    ocp, checkpointer = orbax_checkpointer()
     raw = _restore(checkpointer, ocp, path, "metadata", ocp.args.JsonRestore())
     try:
         metadata = BundleMetadata.model_validate(raw)

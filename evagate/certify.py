@@ -56,6 +56,12 @@ class Calibration:
     def policies(self) -> int:
         return len(self.squared_errors)
 
+    def half_widths(self, confidence: float) -> dict[str, float]:
+        """The half-width of each interval this record supports, before the query margin: zeta_hat
+        for Lemma 3.2, the conformal quantile for the conformal interval."""
+        return {LEMMA: error_bound(self.squared_errors, confidence, self.method).zeta,
+                CONFORMAL: conformal_half_width(self.abs_errors, confidence)}
+
 
 @dataclass(frozen=True)
 class ErrorBound:

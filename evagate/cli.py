@@ -42,10 +42,12 @@ OverwriteOpt = Annotated[bool, typer.Option(help="replace OUT if it exists")]
 PoliciesOpt = Annotated[list[Path], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")]
 
 
-def _policy_paths(policies: list[Path], ctx: typer.Context) -> list[Path]:
-    """click gives an option one value; the rest of `--policies P1 P2 ...` arrives as extra
-    arguments (unknown options are still rejected by click, exit 2)."""
-    return list(policies) + [Path(arg) for arg in ctx.args]
+def _load_policies(policies: list[Path], ctx: typer.Context) -> list:
+    """The bundles of `--policies P1 P2 ...`: click gives an option one value, and the rest arrive as
+    extra arguments (unknown options are still rejected by click, exit 2)."""
+    from evagate.bundle import load_bundle
+
+    return [load_bundle(path) for path in [*policies, *map(Path, ctx.args)]]
 
 
 def _refuse_existing(out: Path, overwrite: bool) -> None:
@@ -180,34 +182,33 @@ def calibrate(
     """Refresh a predictor's calibration from fresh deployment rollouts of held-out policies."""
 
     def body() -> int:
-        from evagate.assess import calibration_intervals
         from evagate.bundle import load_bundle, save_bundle
+        from evagate.certify import CONFORMAL, LEMMA, Calibration
         from evagate.calibrate import calibration_record, refreshed_metadata
         from evagate.report.plot import calibration_plot
 
-        paths = _policy_paths(policies, ctx)
         context = _context(suite)
         target = out or checkpoint
         if out is not None:
             _refuse_existing(out, overwrite)
         predictor = load_bundle(checkpoint)
-        bundles = [load_bundle(path) for path in paths]
+        bundles = _load_policies(policies, ctx)
         entries = calibration_record(predictor, bundles, context, seed, episodes)
         metadata = refreshed_metadata(predictor, entries, context, seed, append)
         # Atomic: the old bundle stays whole until the refreshed one is complete.
         save_bundle(target, metadata, policy_params=predictor.policy_params,
                     predictor_params=predictor.predictor_params, overwrite=True)
         all_entries = metadata.calibration["policies"]
-        half_widths, zeta = calibration_intervals(metadata.calibration, context.loaded.suite.gate.confidence)
         gate = context.loaded.suite.gate
+        half_widths = Calibration.from_metadata(metadata.calibration).half_widths(gate.confidence)
         png = plot or target.with_name(target.name.removesuffix(".ckpt") + ".calibration.png")
         calibration_plot(all_entries, half_widths, gate.threshold, png,
                          f"{context.loaded.suite.name}: {len(all_entries)} calibration policies")
         errors = [abs(e["value"] - e["predicted"]) for e in all_entries]
         count = f"{len(all_entries)} held-out polic{'y' if len(all_entries) == 1 else 'ies'}"
         typer.echo(f"calibrated {target} on {count}: mean |J - J_hat| "
-                   f"{sum(errors) / len(errors):.4g}, zeta_hat {zeta:.4g}, conformal half-width "
-                   f"{half_widths['conformal']:.4g} at confidence {gate.confidence:g}")
+                   f"{sum(errors) / len(errors):.4g}, zeta_hat {half_widths[LEMMA]:.4g}, conformal half-width "
+                   f"{half_widths[CONFORMAL]:.4g} at confidence {gate.confidence:g}")
         typer.echo(f"wrote {target} and {png}")
         return 0
 
@@ -327,13 +328,12 @@ def fit(
     """Fit a predictor on existing policies: assessment returns -> deployment values."""
 
     def body() -> int:
-        from evagate.bundle import load_bundle, save_bundle
+        from evagate.bundle import save_bundle
         from evagate.fit import fit_linear_predictor
 
-        paths = _policy_paths(policies, ctx)
         context = _context(suite)
         _refuse_existing(out, overwrite)
-        bundles = [load_bundle(path) for path in paths]
+        bundles = _load_policies(policies, ctx)
         metadata, params = fit_linear_predictor(bundles, context, seed, intercept)
         save_bundle(out, metadata, predictor_params=params, overwrite=overwrite)
         w = ", ".join(f"{x:.6g}" for x in params["w"])

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.bundle import Bundle, SuiteRef, _checkpointer, make_metadata, quiet_orbax, save_bundle, save_orbax_atomic
+from evagate.bundle import Bundle, SuiteRef, orbax_checkpointer, make_metadata, quiet_orbax, save_bundle, save_orbax_atomic
 from evagate.distributed import is_writer, to_devices, to_host
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.fit import calibration_entry
@@ -125,10 +125,8 @@ def _save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) ->
 
 
 def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dict[str, Any]]:
-    import orbax.checkpoint as ocp
-
     path = (out / CHECKPOINT).absolute()
-    _, checkpointer = _checkpointer()
+    ocp, checkpointer = orbax_checkpointer()
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), template)
     try:
         with quiet_orbax():
@@ -212,7 +210,7 @@ def run_training(
         done_updates = int(progress["updates"])
     sharding = seed_sharding(spec.num_seeds, devices)
     if sharding is not None:
-        state = to_devices(jax.device_get(state), sharding)
+        state = to_devices(state, sharding)
     writer = is_writer()
     out.mkdir(parents=True, exist_ok=True)
     rows = _read_metrics(out, done_updates)

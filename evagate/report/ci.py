@@ -3,21 +3,15 @@ natively) and a Markdown summary (GitHub's `$GITHUB_STEP_SUMMARY`). Both render 
 
 from __future__ import annotations
 
-import math
 import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from evagate.atomic import write_text_atomic
+from evagate.report.format import number as _num
 from evagate.report.record import Report
 
 STEP_SUMMARY = "GITHUB_STEP_SUMMARY"
-
-
-def _num(value: float) -> str:
-    if math.isinf(value):
-        return "∞" if value > 0 else "-∞"
-    return f"{value:.6g}"
 
 
 def junit_xml(report: Report) -> str:

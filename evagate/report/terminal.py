@@ -8,13 +8,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from evagate.report.format import number as _num
 from evagate.report.record import CompareReport, Estimate, OPEReport, Report, VerifyReport
-
-
-def _num(value: float) -> str:
-    if math.isinf(value):
-        return "∞" if value > 0 else "-∞"
-    return f"{value:.6g}"
 
 
 def _estimate_rows(table: Table, estimate: Estimate) -> None:
