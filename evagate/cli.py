@@ -7,11 +7,12 @@ and `suite schema` answer without starting JAX.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import traceback
 from pathlib import Path
-from typing import Annotated, Callable, Optional
+from typing import Annotated, Callable, Iterator, Optional
 
 import typer
 from rich.console import Console
@@ -66,10 +67,41 @@ def _fail(lines: list[str], code: int) -> None:
     raise typer.Exit(code)
 
 
+@contextlib.contextmanager
+def _host_progress() -> Iterator[None]:
+    """A progress bar on stderr for the library's host-side loops (gymnasium rollouts); it appears
+    only when such a loop reports, and is gone once the command ends."""
+    from evagate.progress import reporting
+
+    state: dict = {}
+
+    def listen(description: str, completed: int, total: int) -> None:
+        if "bar" not in state:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            state["bar"] = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                                    TimeElapsedColumn(), TimeRemainingColumn(),
+                                    console=Console(stderr=True), transient=True)
+            state["bar"].start()
+            state["tasks"] = {}
+        bar, tasks = state["bar"], state["tasks"]
+        if description not in tasks:
+            tasks[description] = bar.add_task(description, total=total)
+        bar.update(tasks[description], completed=completed, total=total)
+
+    try:
+        with reporting(listen):
+            yield
+    finally:
+        if "bar" in state:
+            state["bar"].stop()
+
+
 def _run(action: Callable[[], int]) -> None:
     """Run a command body; map its typed errors (and anything unexpected) to an exit code."""
     try:
-        code = action()
+        with _host_progress():
+            code = action()
     except typer.Exit:
         raise
     except EvagateError as exc:
@@ -176,6 +208,11 @@ def calibrate(
     plot: Annotated[
         Optional[Path], typer.Option("--plot", help="PNG of J_hat against J (default: CHECKPOINT's name + .calibration.png)")
     ] = None,
+    transfer_from: Annotated[
+        Optional[Path],
+        typer.Option(help="the suite the predictor was fitted on, when SUITE deploys elsewhere (sim-to-real): "
+                          "calibrate the predictor for SUITE's deployment environment and tie it to SUITE"),
+    ] = None,
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
 ) -> None:
@@ -186,15 +223,17 @@ def calibrate(
         from evagate.certify import CONFORMAL, LEMMA, Calibration
         from evagate.calibrate import calibration_record, refreshed_metadata
         from evagate.report.plot import calibration_plot
+        from evagate.suite import load_suite
 
         context = _context(suite)
+        source = load_suite(transfer_from) if transfer_from else None
         target = out or checkpoint
         if out is not None:
             _refuse_existing(out, overwrite)
         predictor = load_bundle(checkpoint)
         bundles = _load_policies(policies, ctx)
-        entries = calibration_record(predictor, bundles, context, seed, episodes)
-        metadata = refreshed_metadata(predictor, entries, context, seed, append)
+        entries = calibration_record(predictor, bundles, context, seed, episodes, transfer_from=source)
+        metadata = refreshed_metadata(predictor, entries, context, seed, append, transfer_from=source)
         # Atomic: the old bundle stays whole until the refreshed one is complete.
         save_bundle(target, metadata, policy_params=predictor.policy_params,
                     predictor_params=predictor.predictor_params, overwrite=True)
@@ -300,12 +339,13 @@ def verify(
     def body() -> int:
         from evagate.assess import verify as run_verify
         from evagate.bundle import load_bundle
+        from evagate.measure import own_predictor
         from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_verify
 
         ctx = _context(suite)
         candidate = load_bundle(checkpoint)
-        pred = load_bundle(predictor) if predictor else (candidate if candidate.predictor else None)
+        pred = load_bundle(predictor) if predictor else own_predictor(candidate, ctx)
         report = run_verify(candidate, ctx, episodes, seed, pred)
         render_verify(report, _console())
         if json_out:
@@ -361,12 +401,13 @@ def log_behaviour(
         import jax
 
         from evagate.bundle import load_bundle
-        from evagate.measure import check_policy_runs_in
+        from evagate.measure import check_policy_runs_in, require_jittable
         from evagate.ope.collect import log_behaviour as collect
         from evagate.ope.data import save_logged
 
         _refuse_existing(out, overwrite)
         ctx = _context(suite)
+        require_jittable(ctx.deployment, "evagate log", str(suite), "deployment.env")
         bundle = load_bundle(checkpoint)
         check_policy_runs_in(bundle, ctx.deployment)
         data = collect(ctx.deployment, bundle.policy, bundle.policy_params, jax.random.PRNGKey(seed), episodes,
@@ -429,6 +470,7 @@ def compare(
     def body() -> int:
         from evagate.bundle import load_bundle
         from evagate.compare import compare as run_compare
+        from evagate.measure import own_predictor
         from evagate.ope.data import load_logged
         from evagate.ope.evaluate import parse_estimators
         from evagate.report.json_report import write_report_json
@@ -437,7 +479,7 @@ def compare(
         names = parse_estimators(estimators) if data else ()
         ctx = _context(suite)
         candidate = load_bundle(checkpoint)
-        pred = load_bundle(predictor) if predictor else (candidate if candidate.predictor else None)
+        pred = load_bundle(predictor) if predictor else own_predictor(candidate, ctx)
         logged = load_logged(data) if data else None
         if pred is None and logged is None:
             raise InputError("nothing to compare: the checkpoint holds no predictor; give --predictor or --data",
@@ -519,7 +561,9 @@ def suite_sample(
 
         from evagate.atomic import write_bytes_atomic
         from evagate.bundle import load_bundle
+        from evagate.envs.gymnasium_env import is_host_side
         from evagate.envs.registry import make_env
+        from evagate.host_rollout import sample_states
         from evagate.measure import check_policy_runs_in
         from evagate.policy import UniformRandomPolicy
         from evagate.sample import sample_start_states
@@ -534,7 +578,8 @@ def suite_sample(
             bundle = load_bundle(base)
             check_policy_runs_in(bundle, adapter)
             policy, policy_params = bundle.policy, bundle.policy_params
-        states = sample_start_states(adapter, policy, policy_params, jax.random.PRNGKey(seed), k, episodes, steps)
+        sample = sample_states if is_host_side(adapter) else sample_start_states
+        states = sample(adapter, policy, policy_params, jax.random.PRNGKey(seed), k, episodes, steps)
         buffer = io.BytesIO()
         np.savez(buffer, **adapter.state_arrays(states))
         write_bytes_atomic(out, buffer.getvalue())

@@ -14,7 +14,9 @@ import jax
 import numpy as np
 
 from evagate.bundle import Bundle
+from evagate import host_rollout
 from evagate.envs.base import EnvAdapter, StoredStateError
+from evagate.envs.gymnasium_env import is_host_side
 from evagate.envs.registry import make_env
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
 from evagate.exported import exported_call
@@ -94,12 +96,23 @@ def _suite_env(loaded: LoadedSuite, env_id: str, field: str) -> EnvAdapter:
         raise EnvironmentSpecError(exc.message, file=str(loaded.path), field=field) from None
 
 
+def require_jittable(env: EnvAdapter, what: str, file: str | None, field: str) -> None:
+    """Refuse a host-side (gymnasium) environment where `what` needs a jittable one."""
+    if is_host_side(env):
+        raise EnvironmentSpecError(
+            f"{what} needs a jittable environment (gymnax, brax, gridworld); {env.env_id} runs host-side, so it "
+            "can deploy or assess a policy but not train or log one", file=file, field=field)
+
+
 def check_policy_fits(bundle: Bundle, ctx: SuiteContext) -> None:
-    """Refuse a checkpoint without a policy, or made for another environment or observation shape."""
+    """Refuse a checkpoint without a policy, or made for another environment or observation shape.
+    A policy trained in the suite's assessment environment fits too: trained and assessed in a
+    simulator, deployed on the real system, is the sim-to-real case the gate exists for."""
     meta, suite = bundle.metadata, ctx.loaded.suite
-    if bundle.policy is not None and meta.env.get("deployment") != suite.deployment.env:
+    trained_for = meta.env.get("deployment")
+    if bundle.policy is not None and trained_for not in (suite.deployment.env, suite.assessment_env):
         raise CheckpointError(
-            f"trained for '{meta.env.get('deployment')}', but suite {ctx.loaded.path} deploys to '{suite.deployment.env}'",
+            f"trained for '{trained_for}', but suite {ctx.loaded.path} deploys to '{suite.deployment.env}'",
             file=str(bundle.path),
             field="metadata.env.deployment",
         )
@@ -134,10 +147,23 @@ def check_predictor_fits(bundle: Bundle, ctx: SuiteContext) -> None:
         fitted_for = f"suite '{ref.name}'" if ref else "no suite"
         raise CheckpointError(
             f"predictor was fitted for {fitted_for} with other deployment/assessment settings or start "
-            f"states than {ctx.loaded.path}",
+            f"states than {ctx.loaded.path} (if only the deployment environment differs, calibrate it for this suite "
+            "with evagate calibrate --transfer-from FITTED_SUITE)",
             **where,
             field="metadata.suite.protocol_sha256",
         )
+
+
+def own_predictor(bundle: Bundle, ctx: SuiteContext) -> Bundle | None:
+    """The bundle itself as its predictor where it holds one fitted for this suite, else None (a
+    pair trained on a simulator's suite can still be verified on the real system's)."""
+    if bundle.predictor is None:
+        return None
+    try:
+        check_predictor_fits(bundle, ctx)
+    except CheckpointError:
+        return None
+    return bundle
 
 
 def _timed_call(fn, *args, export_as: dict[str, Any] | None = None) -> tuple[Any, float]:
@@ -161,8 +187,21 @@ def _finite(values: np.ndarray, what: str, bundle: Bundle) -> np.ndarray:
     return values
 
 
+def _host_call(ctx: SuiteContext, field: str, fn, *args):
+    """Run a host-side rollout; a failure of the user's environment names the suite's field."""
+    try:
+        return fn(*args)
+    except host_rollout.EnvironmentFailure as exc:
+        raise host_rollout.EnvironmentFailure(exc.message, file=str(ctx.loaded.path), field=field) from None
+
+
 def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Behaviour:
     a = ctx.loaded.suite.assessment
+    if is_host_side(ctx.assessment):
+        start_obs, returns, compile_s = _host_call(
+            ctx, "assessment.env", host_rollout.assessment_returns, ctx.assessment, bundle.policy,
+            bundle.policy_params, ctx.start_states, key, a.horizon, a.gamma, a.rollouts_per_state)
+        return Behaviour(start_obs, _finite(returns, "assessment returns", bundle), compile_s)
     fn = assessment_fn(ctx.assessment, bundle.policy, a.horizon, a.gamma, a.rollouts_per_state)
     (start_obs, returns), compile_s = _timed_call(
         fn, bundle.policy_params, ctx.assessment.default_params(), ctx.start_states, key,
@@ -174,6 +213,11 @@ def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Beha
 
 def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int) -> DeploymentSample:
     d = ctx.loaded.suite.deployment
+    if is_host_side(ctx.deployment):
+        query_obs, returns, compile_s = _host_call(
+            ctx, "deployment.env", host_rollout.deployment_returns, ctx.deployment, bundle.policy,
+            bundle.policy_params, key, d.horizon, d.gamma, episodes)
+        return DeploymentSample(query_obs, _finite(returns, "deployment returns", bundle), compile_s)
     fn = deployment_fn(ctx.deployment, bundle.policy, d.horizon, d.gamma, episodes)
     (query_obs, returns), compile_s = _timed_call(fn, bundle.policy_params, ctx.deployment.default_params(), key)
     return DeploymentSample(
@@ -184,6 +228,8 @@ def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episod
 def measure_queries(ctx: SuiteContext, key: jax.Array) -> tuple[np.ndarray, float]:
     """The suite's query states s_D ~ mu_D `[N, obs]` (J_hat is the mean prediction over them)."""
     n = ctx.loaded.suite.deployment.query_states
+    if is_host_side(ctx.deployment):
+        return _host_call(ctx, "deployment.env", host_rollout.query_states, ctx.deployment, key, n), 0.0
     fn = query_states_fn(ctx.deployment, n)
     query_obs, compile_s = _timed_call(fn, ctx.deployment.default_params(), key,
                                        export_as={"kernel": "query-states", "env": ctx.deployment.env_id, "n": n})

@@ -19,7 +19,7 @@ from evagate.bundle import Bundle, SuiteRef, orbax_checkpointer, make_metadata, 
 from evagate.distributed import is_writer, to_devices, to_host
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.fit import calibration_entry
-from evagate.measure import SuiteContext
+from evagate.measure import SuiteContext, require_jittable
 from evagate.predictor import predicted_values_fn
 from evagate.atomic import write_text_atomic
 from evagate.train import RunnerState, TrainConfig, TrainFns, make_train
@@ -70,6 +70,8 @@ _COMPILED: dict[tuple, tuple[TrainFns, dict[int, Callable]]] = {}
 
 
 def _train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[int, Callable]]:
+    require_jittable(ctx.deployment, "evagate train", str(ctx.loaded.path), "deployment.env")
+    require_jittable(ctx.assessment, "evagate train", str(ctx.loaded.path), "assessment.env")
     if ctx.deployment.action_space.kind != "discrete":
         raise InputError("evagate train supports discrete-action environments (MinAtar) so far",
                          file=str(ctx.loaded.path), field="deployment.env")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 GYMNAX_IDS = (
+    "CartPole-v1",  # the simulator of the sim-to-real example (README)
     "Asterix-MinAtar",
     "Freeway-MinAtar",
     "SpaceInvaders-MinAtar",
@@ -20,6 +21,10 @@ def env_id_problem(env_id: str) -> str | None:
         return f"'{env_id}' is not of the form family:name (families: {', '.join(FAMILIES)})"
     known = {"gymnax": GYMNAX_IDS, "brax": BRAX_IDS, "gridworld": GRIDWORLD_IDS}
     if family == "gymnasium":
+        # gymnasium reads "module:Env-v0" as "import module first": a suite must not name code to run.
+        if ":" in name:
+            return (f"'{env_id}' names a module to import; install a package that registers the environment "
+                    "and declares it in the evagate.state_hooks entry points instead (README, 'Gymnasium environments')")
         return None
     if family not in known:
         return f"unknown environment family '{family}' in '{env_id}' (known: {', '.join(FAMILIES)})"

@@ -20,5 +20,11 @@ def make_env(env_id: str) -> EnvAdapter:
         from evagate.envs.gymnax_env import GymnaxEnv
 
         return GymnaxEnv(env_id)
+    if family == "gymnasium":
+        from evagate.envs.gymnasium_env import GymnasiumEnv
+
+        env = GymnasiumEnv(env_id)
+        env.observation_shape  # makes one instance now, so an unknown id fails here (exit 2)
+        return env
     raise EnvironmentSpecError(f"the {family} adapter is not available in this version of evagate", field=env_id)
 

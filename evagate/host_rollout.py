@@ -1,0 +1,151 @@
+"""Rollouts in host-side (gymnasium) environments: the same quantities as `evagate.rollout`'s
+jitted kernels, from a Python loop over a pool of environments.
+
+Only the policy's forward pass is jitted, batched over the pool. Each episode has its own reset
+seed and action-key stream, both drawn from the caller's JAX key, so the result does not depend
+on the pool size and the same seed gives the same returns. Rewards after the first
+`terminated | truncated` are not collected (the environment is not stepped again), matching the
+alive mask of the jitted rollouts.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from evagate.envs.base import StoredStateError
+from evagate.envs.gymnasium_env import GymnasiumEnv
+from evagate.errors import EnvironmentSpecError, InputError, RuntimeFailure
+from evagate.policy import Policy
+from evagate.progress import advance
+
+POOL_SIZE = 32  # environments stepped together: one batched forward pass per step
+
+
+class EnvironmentFailure(RuntimeFailure):
+    """The user's environment raised during a rollout (exit 3; the caller adds the suite field)."""
+
+
+@functools.lru_cache(maxsize=None)
+def _batched_action_fn(policy: Policy) -> Callable:
+    """Jitted `(params, obs [B, obs], keys [B], t) -> actions [B, ...]`: each episode's action at
+    step t is drawn with `fold_in(its key, t)`."""
+
+    def act(params, obs, keys, t):
+        return jax.vmap(lambda o, k: policy.action(params, o, jax.random.fold_in(k, t)))(obs, keys)
+
+    return jax.jit(act)
+
+
+def _guarded(env: GymnasiumEnv, what: str, fn: Callable, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except Exception as exc:  # anything the user's environment raises
+        message = " ".join(str(exc).split()) or "(no message)"
+        raise EnvironmentFailure(f"{env.env_id} raised {type(exc).__name__} in {what}: {message}") from exc
+
+
+def _seeds(key: jax.Array, count: int) -> np.ndarray:
+    return np.asarray(jax.random.randint(key, (count,), 0, np.iinfo(np.int32).max))
+
+
+def run_episodes(env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax.Array, horizon: int, gamma: float,
+                 starts: list[dict[str, np.ndarray]] | int, label: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """Discounted returns of episodes from `starts` (stored states, one per episode) or from
+    `starts` fresh resets (s ~ mu). -> (first observations `[n, obs]`, returns `[n]`, compile_s)."""
+    n = starts if isinstance(starts, int) else len(starts)
+    seed_key, action_key = jax.random.split(key)
+    seeds, episode_keys = _seeds(seed_key, n), jax.random.split(action_key, n)
+    act = _batched_action_fn(policy)
+    pool = [env.make() for _ in range(min(n, POOL_SIZE))]
+    hook = None if isinstance(starts, int) else env.require_hook()
+    first_obs = np.zeros((n, *env.observation_shape), np.float32)
+    returns = np.zeros(n, np.float64)
+    compile_s = 0.0
+    for begin in range(0, n, len(pool)):
+        index = np.arange(begin, min(begin + len(pool), n))
+        envs = pool[: len(index)]
+        obs = []
+        for e, i in zip(envs, index):
+            o, _ = _guarded(env, "reset", e.reset, seed=int(seeds[i]))
+            if hook is not None:
+                o = _guarded(env, "its state hook's restore", hook.restore, e, starts[i])
+            obs.append(np.asarray(o, np.float32))
+        obs = np.stack(obs)
+        first_obs[index] = obs
+        alive = np.ones(len(index), bool)
+        discount = 1.0
+        for t in range(horizon):
+            if not alive.any():
+                break
+            started = time.perf_counter()
+            actions = np.asarray(act(policy_params, obs, episode_keys[index], t))
+            if begin == 0 and t == 0:
+                compile_s = time.perf_counter() - started  # the first call compiles the forward pass
+            for j in np.flatnonzero(alive):
+                o, reward, terminated, truncated, _ = _guarded(env, "step", envs[j].step, env.action_to_env(actions[j]))
+                returns[index[j]] += discount * float(reward)
+                obs[j] = np.asarray(o, np.float32)
+                alive[j] = not (terminated or truncated)
+            discount *= gamma
+            advance(label, begin * horizon + (t + 1) * len(index), n * horizon)
+        advance(label, (begin + len(index)) * horizon, n * horizon)
+    if not np.all(np.isfinite(returns)):
+        raise RuntimeFailure(f"{env.env_id} gave NaN or infinite rewards")
+    return first_obs, returns, compile_s
+
+
+def assessment_returns(env: GymnasiumEnv, policy: Policy, policy_params: Any, stored_states: dict[str, np.ndarray],
+                       key: jax.Array, horizon: int, gamma: float, rollouts: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """M rollouts from each of k stored states. -> (start obs `[k, obs]`, returns `[k, M]`, compile_s)."""
+    k = next(iter(stored_states.values())).shape[0]
+    starts = [{name: value[i] for name, value in stored_states.items()} for i in range(k) for _ in range(rollouts)]
+    obs, returns, compile_s = run_episodes(env, policy, policy_params, key, horizon, gamma, starts,
+                                           f"assessment rollouts in {env.env_id}")
+    return obs[::rollouts], returns.reshape(k, rollouts), compile_s
+
+
+def deployment_returns(env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax.Array, horizon: int,
+                       gamma: float, episodes: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """s_D ~ mu_D (the environment's reset) and their returns. -> (`[N, obs]`, `[N]`, compile_s)."""
+    return run_episodes(env, policy, policy_params, key, horizon, gamma, episodes,
+                        f"deployment rollouts in {env.env_id}")
+
+
+def query_states(env: GymnasiumEnv, key: jax.Array, count: int) -> np.ndarray:
+    """s_D ~ mu_D without a rollout: `[N, obs]` first observations of `count` seeded resets."""
+    e = env.make()
+    return np.stack([np.asarray(_guarded(env, "reset", e.reset, seed=int(s))[0], np.float32)
+                     for s in _seeds(key, count)])
+
+
+def sample_states(env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax.Array, k: int, episodes: int,
+                  steps: int) -> dict[str, np.ndarray]:
+    """k states drawn uniformly among the live steps of `episodes` rollouts (as `evagate.sample`
+    does for jittable environments), captured with the environment's state hook. -> `[k, ...]`."""
+    try:
+        hook = env.require_hook()
+    except StoredStateError as exc:
+        raise EnvironmentSpecError(str(exc), field="--env") from None
+    seed_key, action_key, choice_key = jax.random.split(key, 3)
+    seeds, episode_keys = _seeds(seed_key, episodes), jax.random.split(action_key, episodes)
+    act = _batched_action_fn(policy)
+    visited: list[dict[str, np.ndarray]] = []
+    e = env.make()
+    for i in range(episodes):
+        obs, _ = _guarded(env, "reset", e.reset, seed=int(seeds[i]))
+        for t in range(steps):
+            visited.append(_guarded(env, "its state hook's capture", hook.capture, e))
+            action = np.asarray(act(policy_params, np.asarray(obs, np.float32)[None], episode_keys[i][None], t))[0]
+            obs, _, terminated, truncated, _ = _guarded(env, "step", e.step, env.action_to_env(action))
+            if terminated or truncated:
+                break
+        advance(f"sampling states in {env.env_id}", i + 1, episodes)
+    if len(visited) < k:
+        raise InputError(f"only {len(visited)} live states were visited; ask for fewer than k = {k} or more --steps")
+    chosen = np.asarray(jax.random.choice(choice_key, len(visited), (k,), replace=False))
+    return {name: np.stack([visited[i][name] for i in chosen]) for name in visited[0]}

@@ -1,0 +1,21 @@
+# Sim-to-real (README, 'Gymnasium environments'): the policy is assessed in the gymnax CartPole
+# simulator from the same five start states as suites/cartpole.yaml, and deployed on gymnasium's
+# CartPole-v1, the "real" system. A predictor fitted on suites/cartpole.yaml is tied to this suite
+# by `evagate calibrate --transfer-from suites/cartpole.yaml`, which measures its error on the real
+# system with held-out policies.
+name: cartpole-real
+deployment:
+  env: gymnasium:CartPole-v1
+  horizon: 500
+  gamma: 0.99
+  query_states: 256
+assessment:
+  env: gymnax:CartPole-v1
+  start_states: cartpole.states.npz
+  horizon: 25
+  gamma: 1.0
+  rollouts_per_state: 1
+gate:
+  threshold: 80.0  # a policy that balances for ~160 steps on average; the uniform-random policy's J is ~20
+  rule: lower-bound
+  confidence: 0.95
