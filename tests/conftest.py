@@ -61,3 +61,24 @@ def data_files(bundle: Path, item: str) -> list[Path]:
 def _no_rich_colour(monkeypatch):
     monkeypatch.setenv("NO_COLOR", "1")
     monkeypatch.setenv("COLUMNS", os.environ.get("COLUMNS", "200"))
+
+
+def register_failing_cartpole(name: str, steps_before_failure: int, message: str) -> str:
+    """Register `gymnasium:<name>`: gymnasium's CartPole whose `step` raises ConnectionError(message)
+    after `steps_before_failure` steps (a real system that fails mid-rollout), with CartPole's
+    state hook. -> the evagate env id."""
+    import gymnasium
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    from evagate.envs.gymnasium_env import _BUILTIN_HOOKS, register_state_hook
+
+    class FailingCartPole(CartPoleEnv):
+        def step(self, action):
+            self.calls = getattr(self, "calls", 0) + 1
+            if self.calls > steps_before_failure:
+                raise ConnectionError(message)
+            return super().step(action)
+
+    gymnasium.register(name, entry_point=FailingCartPole, max_episode_steps=500)
+    register_state_hook(name, _BUILTIN_HOOKS["CartPole-v1"])
+    return f"gymnasium:{name}"

@@ -14,6 +14,7 @@ from evagate.errors import EnvironmentSpecError
 from evagate.host_rollout import EnvironmentFailure, assessment_returns, deployment_returns, sample_states
 from evagate.policy import UniformRandomPolicy
 from evagate.progress import reporting
+from tests.conftest import register_failing_cartpole
 
 
 def _replay(env: GymnasiumEnv, restart_at: int, steps: int, seed: int):
@@ -157,18 +158,7 @@ def test_states_that_do_not_fit_and_environments_without_a_hook_are_refused():
 
 
 def test_an_exception_inside_the_environment_is_a_runtime_failure_with_its_message():
-    import gymnasium
-    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
-
-    class Flaky(CartPoleEnv):
-        def step(self, action):
-            self.calls = getattr(self, "calls", 0) + 1
-            if self.calls > 5:
-                raise ConnectionError("lost the robot's encoder")
-            return super().step(action)
-
-    gymnasium.register("FlakyCartPole-v0", entry_point=Flaky, max_episode_steps=500)
-    env = make_env("gymnasium:FlakyCartPole-v0")
+    env = make_env(register_failing_cartpole("FlakyCartPole-v0", 5, "lost the robot's encoder"))
     with pytest.raises(EnvironmentFailure, match="raised ConnectionError in step: lost the robot's encoder") as err:
         deployment_returns(env, UniformRandomPolicy(2), {}, jax.random.PRNGKey(0), 50, 0.99, 4)
     assert err.value.exit_code == 3

@@ -1,0 +1,128 @@
+"""gymnasium environments from the command line: a user's own environment and state hook from an
+installed plugin, the refusals, and the sim-to-real example (suites/cartpole-real.yaml) gating end
+to end with its exit codes."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import ASSETS, ROOT, register_failing_cartpole
+
+PLUGIN = ASSETS / "drift_plugin"
+SIM, REAL = ROOT / "suites" / "cartpole.yaml", ROOT / "suites" / "cartpole-real.yaml"
+CARTPOLE = ROOT / "policies" / "cartpole"
+PAIR, WEAK = CARTPOLE / "cartpole-eva.ckpt", CARTPOLE / "cartpole-weak.ckpt"
+
+
+def _suite(path: Path, deployment: str, assessment: str, states: str, threshold: float = 80.0, **extra) -> Path:
+    lines = [f"name: {path.stem}", "deployment:", f"  env: {deployment}", f"  horizon: {extra.get('horizon', 500)}",
+             "  gamma: 0.99", f"  query_states: {extra.get('query_states', 256)}", "assessment:", f"  env: {assessment}",
+             f"  start_states: {states}", f"  horizon: {extra.get('assessment_horizon', 25)}", "  gamma: 1.0",
+             "gate:", f"  threshold: {threshold}"]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _tree_digest(path: Path) -> str:
+    sha = hashlib.sha256()
+    for file in sorted(p for p in path.rglob("*") if p.is_file()):
+        sha.update(str(file.relative_to(path)).encode() + file.read_bytes())
+    return sha.hexdigest()
+
+
+def test_a_users_environment_and_hook_come_from_an_installed_plugin(cli, tmp_path, monkeypatch):
+    states = tmp_path / "drift.states.npz"
+    missing = cli("suite", "sample", "--env", "gymnasium:Drift-v0", "--k", "3", "--out", states)
+    assert missing.exit_code == 2 and "gymnasium cannot make 'Drift-v0'" in missing.stderr
+    monkeypatch.syspath_prepend(str(PLUGIN))  # as if `pip install demo-drift-plugin`
+    sampled = cli("suite", "sample", "--env", "gymnasium:Drift-v0", "--k", "3", "--episodes", "2", "--steps", "20",
+                  "--out", states)
+    assert sampled.exit_code == 0, sampled.stderr
+    with np.load(states) as npz:
+        assert sorted(npz.files) == ["position", "velocity"] and npz["position"].shape == (3,)
+        assert np.all(np.abs(npz["position"]) <= 5.0)
+    suite = _suite(tmp_path / "drift.yaml", "gymnasium:Drift-v0", "same", states.name, threshold=-10.0, horizon=100)
+    valid = cli("suite", "validate", suite)
+    assert valid.exit_code == 0 and "valid suite 'drift' with 3 start states" in valid.stdout
+
+
+def test_environments_evagate_cannot_use_are_refused_with_what_is_missing(cli, tmp_path):
+    states = tmp_path / "acrobot.npz"
+    np.savez(states, state=np.zeros((2, 4)))
+    no_hook = cli("suite", "validate", _suite(tmp_path / "acrobot.yaml", "gymnasium:Acrobot-v1", "same", states.name))
+    assert no_hook.exit_code == 2
+    assert "assessment.start_states: gymnasium:Acrobot-v1 has no state hook" in no_hook.stderr
+    module = cli("suite", "validate", _suite(tmp_path / "m.yaml", "gymnasium:os:Foo-v0", "same", states.name))
+    assert module.exit_code == 2 and "names a module to import" in module.stderr
+    train = cli("train", "--suite", REAL, "--out", tmp_path / "run", "--steps", "6400")
+    assert train.exit_code == 2
+    assert "deployment.env: evagate train needs a jittable environment" in train.stderr
+    log = cli("log", PAIR, "--suite", REAL, "--out", tmp_path / "logged.npz")
+    assert log.exit_code == 2 and "evagate log needs a jittable environment" in log.stderr
+
+
+def test_the_sim_to_real_gate_passes_the_pair_and_fails_the_weak_policy(cli, tmp_path):
+    """The shipped pair was trained in gymnax and calibrated on gymnasium's CartPole (the real
+    system) with held-out policies (benchmarks/sim_to_real.py): its gate decides on the real suite."""
+    passed = cli("assess", PAIR, "--suite", REAL, "--json", tmp_path / "pass.json")
+    assert passed.exit_code == 0, passed.stdout + passed.stderr
+    report = json.loads((tmp_path / "pass.json").read_text())
+    assert report["verdict"] == "PASS" and report["estimate"]["method"] == "held-out"
+    assert report["assessment"]["env"] == "gymnax:CartPole-v1"
+    failed = cli("assess", WEAK, "--suite", REAL, "--predictor", PAIR, "--json", tmp_path / "fail.json")
+    assert failed.exit_code == 1
+    weak = json.loads((tmp_path / "fail.json").read_text())
+    assert weak["estimate"]["j_hat"] < report["estimate"]["lower"]
+    # The real system's Monte Carlo truth lies in the pair's interval.
+    truth = cli("verify", PAIR, "--suite", REAL, "--episodes", "64", "--json", tmp_path / "verify.json")
+    assert truth.exit_code == 0
+    verified = json.loads((tmp_path / "verify.json").read_text())
+    assert verified["covered"] is True and verified["j_mc"] >= 80.0
+    # Tied to the real suite now: on the simulator's suite its predictor does not fit.
+    sim = cli("assess", PAIR, "--suite", SIM)
+    assert sim.exit_code == 2 and "--transfer-from" in sim.stderr
+
+
+def test_calibrate_transfers_a_predictor_only_between_suites_that_differ_in_deployment(cli, tmp_path):
+    pair = tmp_path / "pair.ckpt"
+    shutil.copytree(PAIR, pair)
+    before = _tree_digest(pair)
+    # Back to the simulator: the same assessment protocol, another deployment environment.
+    refused = cli("calibrate", pair, "--suite", SIM, "--policies", WEAK, "--episodes", "8")
+    assert refused.exit_code == 2 and "metadata.suite.protocol_sha256" in refused.stderr
+    other = _suite(tmp_path / "other.yaml", "gymnax:CartPole-v1", "same", str(ROOT / "suites" / "cartpole.states.npz"),
+                   assessment_horizon=10)
+    mismatch = cli("calibrate", pair, "--suite", other, "--transfer-from", REAL, "--policies", WEAK)
+    assert mismatch.exit_code == 2 and "assessment.horizon: differs from" in mismatch.stderr
+    appended = cli("calibrate", pair, "--suite", SIM, "--transfer-from", REAL, "--policies", WEAK, "--append")
+    assert appended.exit_code == 2 and "--append" in appended.stderr
+    assert _tree_digest(pair) == before  # refusals change nothing
+
+    moved = tmp_path / "sim.ckpt"
+    done = cli("calibrate", pair, "--suite", SIM, "--transfer-from", REAL, "--policies", WEAK, "--episodes", "8",
+               "--out", moved)
+    assert done.exit_code == 0, done.stderr
+    meta = json.loads(cli("inspect", moved).stdout)
+    assert meta["suite"]["name"] == "cartpole" and meta["calibration"]["policies"][0]["episodes"] == 8
+    assert meta["calibration"]["history"][-1]["from_deployment"] == "gymnasium:CartPole-v1"
+    assert cli("assess", WEAK, "--suite", SIM, "--predictor", moved).exit_code in (0, 1)
+
+
+def test_a_failing_real_system_gives_exit_3_and_leaves_no_output(cli, tmp_path):
+    deployment = register_failing_cartpole("DisconnectingCartPole-v0", 20, "robot link lost")
+    flaky = _suite(tmp_path / "flaky.yaml", deployment, "gymnax:CartPole-v1",
+                   str(ROOT / "suites" / "cartpole.states.npz"))
+    pair = tmp_path / "pair.ckpt"
+    shutil.copytree(PAIR, pair)
+    before = _tree_digest(pair)
+    result = cli("calibrate", pair, "--suite", flaky, "--transfer-from", REAL, "--policies", WEAK, "--episodes", "8")
+    assert result.exit_code == 3
+    assert "deployment.env: gymnasium:DisconnectingCartPole-v0 raised ConnectionError in step: robot link lost" in result.stderr
+    assert _tree_digest(pair) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["flaky.yaml", "pair.ckpt"]  # no plot, no temporary
