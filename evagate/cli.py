@@ -523,9 +523,14 @@ def suite_validate(
 
         loaded = load_suite(path)
         if not schema_only:
-            from evagate.measure import SuiteContext
+            from evagate.envs.static import validate_statically
 
-            SuiteContext.build(loaded)  # builds the environments and checks the start states fit them
+            # gymnax and gridworld suites are checked from recorded specs, without starting JAX;
+            # other environments are built (gymnasium's own code decides their spaces).
+            if not validate_statically(loaded):
+                from evagate.measure import SuiteContext
+
+                SuiteContext.build(loaded)
         typer.echo(
             f"{path}: valid suite '{loaded.suite.name}' with {loaded.num_start_states} start states; "
             f"sha256 {loaded.sha256}"

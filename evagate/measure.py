@@ -17,6 +17,7 @@ from evagate.bundle import Bundle
 from evagate import host_rollout
 from evagate.envs.base import EnvAdapter, StoredStateError
 from evagate.envs.gymnasium_env import is_host_side
+from evagate.envs.static import check_compatible, spaces_of
 from evagate.envs.registry import make_env
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
 from evagate.exported import exported_call
@@ -36,16 +37,7 @@ class SuiteContext:
         """Build the suite's adapters and start states, checking that they fit together."""
         deployment = _suite_env(loaded, loaded.suite.deployment.env, "deployment.env")
         assessment = _suite_env(loaded, loaded.suite.assessment_env, "assessment.env")
-        where = dict(file=str(loaded.path), field="assessment.env")
-        # A policy for M_D must run in M_A (section 3): same observation and action spaces.
-        if assessment.observation_shape != deployment.observation_shape:
-            raise EnvironmentSpecError(
-                f"observation shape {list(assessment.observation_shape)} differs from the deployment "
-                f"environment's {list(deployment.observation_shape)}",
-                **where,
-            )
-        if assessment.action_space != deployment.action_space:
-            raise EnvironmentSpecError("action space differs from the deployment environment's", **where)
+        check_compatible(str(loaded.path), spaces_of(deployment), spaces_of(assessment))
         try:
             start_states = assessment.stored_states(loaded.start_states)
         except StoredStateError as exc:

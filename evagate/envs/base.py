@@ -10,10 +10,12 @@ them explicitly with `reset`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
-import jax
 import numpy as np
+
+if TYPE_CHECKING:  # annotations only: `suite validate` imports this module without starting JAX
+    import jax
 
 
 @dataclass(frozen=True)

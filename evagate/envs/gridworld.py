@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from evagate.envs.base import ActionSpace, EnvStep, StoredStateError
+from evagate.envs.base import ActionSpace, EnvStep
+from evagate.envs.static import check_grid_cells
 
 # (d_row, d_col) for up, down, left, right.
 MOVES = jnp.array([[-1, 0], [1, 0], [0, -1], [0, 1]], dtype=jnp.int32)
@@ -95,20 +96,7 @@ class Gridworld:
 
     def stored_states(self, arrays: dict[str, np.ndarray]) -> jax.Array:
         """Cells `[k, 2]` from inline `[[row, col], ...]` lists or an .npz key `cell`."""
-        cells = arrays.get("cell", arrays.get("inline"))
-        if cells is None:
-            raise StoredStateError(f"needs an array 'cell' of [row, col] pairs (found {sorted(arrays)})")
-        cells = np.asarray(cells)
-        if cells.ndim != 2 or cells.shape[1] != 2:
-            raise StoredStateError(f"a {self.env_id} state is [row, col]; got shape {list(cells.shape[1:])}")
-        if not np.all(np.equal(np.round(cells), cells)):
-            raise StoredStateError("grid cells must be whole numbers")
-        for index, (row, col) in enumerate(cells.astype(int)):
-            if not (0 <= row < self.size and 0 <= col < self.size):
-                raise StoredStateError(
-                    f"state {index} ({row}, {col}) is outside the {self.size}x{self.size} grid of {self.env_id}"
-                )
-        return jnp.asarray(cells, dtype=jnp.int32)
+        return jnp.asarray(check_grid_cells(self.env_id, self.size, arrays), dtype=jnp.int32)
 
     def state_arrays(self, states: GridState) -> dict[str, np.ndarray]:
         return {"cell": np.asarray(states.cell, dtype=np.int32)}

@@ -25,6 +25,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from evagate.envs.base import ActionSpace, StoredStateError
+from evagate.envs.static import check_state_fields
 from evagate.errors import EnvironmentSpecError
 
 HOOK_ENTRY_POINTS = "evagate.state_hooks"
@@ -226,21 +227,11 @@ class GymnasiumEnv:
         fields = hook.fields(self._probe)
         if set(arrays) == {"inline"} and len(fields) == 1:  # inline lists in the suite: the one field
             arrays = {next(iter(fields)): arrays["inline"]}
-        missing, extra = sorted(set(fields) - set(arrays)), sorted(set(arrays) - set(fields))
-        if missing or extra:
-            raise StoredStateError(
-                f"stored states do not fit {self.env_id}: missing fields {missing}, unknown fields {extra}"
-            )
-        k = next(iter(arrays.values())).shape[0]
-        states = {}
-        for name, shape in fields.items():
-            value = np.asarray(arrays[name])
-            if value.shape != (k, *shape):
-                raise StoredStateError(f"field '{name}' has shape {list(value.shape)}, {self.env_id} needs {[k, *shape]}")
-            if not np.all(np.isfinite(value)):
+        check_state_fields(self.env_id, arrays, fields)
+        for name in fields:
+            if not np.all(np.isfinite(arrays[name])):
                 raise StoredStateError(f"field '{name}' holds NaN or infinite values")
-            states[name] = value
-        return states
+        return {name: np.asarray(arrays[name]) for name in fields}
 
     def state_arrays(self, states: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {name: np.asarray(value) for name, value in states.items()}

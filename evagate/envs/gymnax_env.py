@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from evagate.envs.base import ActionSpace, EnvStep, StoredStateError
+from evagate.envs.base import ActionSpace, EnvStep
+from evagate.envs.static import check_state_fields
 
 
 @dataclass(frozen=True)
@@ -69,20 +70,8 @@ class GymnaxEnv:
 
     def stored_states(self, arrays: dict[str, np.ndarray]) -> Any:
         template = serialization.to_state_dict(self._template_state)
-        missing, extra = sorted(set(template) - set(arrays)), sorted(set(arrays) - set(template))
-        if missing or extra:
-            raise StoredStateError(
-                f"stored states do not fit {self.env_id}: missing fields {missing}, unknown fields {extra}"
-            )
-        k = next(iter(arrays.values())).shape[0]
-        fields = {}
-        for name, spec in template.items():
-            value = np.asarray(arrays[name])
-            if value.shape != (k, *spec.shape):
-                raise StoredStateError(
-                    f"field '{name}' has shape {list(value.shape)}, {self.env_id} needs {[k, *spec.shape]}"
-                )
-            fields[name] = jnp.asarray(value, dtype=spec.dtype)
+        check_state_fields(self.env_id, arrays, {name: tuple(spec.shape) for name, spec in template.items()})
+        fields = {name: jnp.asarray(np.asarray(arrays[name]), dtype=spec.dtype) for name, spec in template.items()}
         return serialization.from_state_dict(self._template_state, fields)
 
     def state_arrays(self, states: Any) -> dict[str, np.ndarray]:
