@@ -254,11 +254,25 @@ def calibrate(
     _run(body)
 
 
+def _parse_betas(text: str) -> tuple[float, ...]:
+    """`--beta 0.01` or a sweep `--beta 0,0.01,0.1` -> the distinct values, in the order given."""
+    try:
+        values = tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise InputError(f"'{text}' is not a number or a comma-separated list of numbers", field="--beta") from None
+    if not values or any(not (v >= 0) for v in values):  # also refuses NaN
+        raise InputError(f"'{text}': each beta must be a number >= 0", field="--beta")
+    if len(set(values)) != len(values):
+        raise InputError(f"'{text}' repeats a value", field="--beta")
+    return values
+
+
 @app.command()
 def train(
     suite: SuiteOpt,
     out: Annotated[Path, typer.Option("--out", help="run directory: checkpoint, metrics, curves, bundles")],
-    beta: Annotated[float, typer.Option(help="predictability coefficient (paper: 0, 0.01, 0.1); 0 is standard RL")] = 0.01,
+    beta: Annotated[str, typer.Option(help="predictability coefficient (paper: 0, 0.01, 0.1; 0 is standard RL), or a "
+                                           "comma-separated sweep, e.g. 0,0.01,0.1: one vmapped job, a bundle per cell")] = "0.01",
     steps: Annotated[int, typer.Option(min=1, help="environment steps per seed")] = 10_000_000,
     seeds: Annotated[int, typer.Option(min=1, help="seeds trained together (vmapped)")] = 1,
     predictor: Annotated[str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")] = "co-learn",
@@ -288,12 +302,15 @@ def train(
         if predictor != "co-learn" and not predictor.startswith("frozen:"):
             raise InputError(f"--predictor must be co-learn or frozen:BUNDLE, not '{predictor}'")
         frozen = Path(predictor.removeprefix("frozen:")) if predictor.startswith("frozen:") else None
+        betas = _parse_betas(beta)
         ctx = _context(suite)
-        overrides = dict(total_timesteps=steps, beta=beta, co_learn=frozen is None)
+        overrides = dict(total_timesteps=steps, beta=max(betas), co_learn=frozen is None)
         if lr is not None:
             overrides["lr"] = lr
         spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, num_seeds=seeds,
-                         checkpoint_every=checkpoint_every, frozen_predictor=frozen)
+                         checkpoint_every=checkpoint_every, frozen_predictor=frozen,
+                         betas=betas if len(betas) > 1 else ())
+        runs = len(spec.cells)
         console = _console() if is_writer() else Console(quiet=True)  # one progress bar per run, not per process
         columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} updates"),
                    TextColumn("{task.fields[rate]}"), TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
@@ -308,11 +325,11 @@ def train(
             def progress(done: int, total: int, rows: list) -> None:
                 first.setdefault("updates", done)
                 first.setdefault("time", _time.perf_counter())
-                recent = rows[-seeds:]
+                recent = rows[-runs:]
                 ret = sum(r["episodic_return"] for r in recent) / len(recent)
                 mae = sum(r["predictor_mae"] for r in recent) / len(recent)
                 elapsed = _time.perf_counter() - first["time"]
-                steps_done = (done - first["updates"]) * spec.config.num_envs * spec.config.num_steps * seeds
+                steps_done = (done - first["updates"]) * spec.config.num_envs * spec.config.num_steps * runs
                 rate = f"{steps_done / elapsed:,.0f} steps/s" if elapsed > 0 and steps_done else ""
                 bar.update(task, completed=done, rate=rate, stats=f"return {ret:.2f}  predictor MAE {mae:.3f}")
 
@@ -320,6 +337,8 @@ def train(
         if is_writer():
             for path in bundles:
                 typer.echo(f"wrote {path}")
+            if spec.betas:
+                typer.echo(f"wrote {out / 'summary.md'}")
         return 0
 
     _run(body)

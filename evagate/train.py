@@ -170,7 +170,7 @@ class TrainFns:
     policy: CategoricalMLPPolicy
     predictor: TransformerPredictor
     init: Callable[[jax.Array], RunnerState]
-    update: Callable[[RunnerState], tuple[RunnerState, dict[str, jax.Array]]]
+    update: Callable[..., tuple[RunnerState, dict[str, jax.Array]]]  # (state[, beta]) -> (state, metrics)
     train: Callable[[jax.Array], tuple[RunnerState, dict[str, jax.Array]]]
     start_obs: jax.Array = field(repr=False)  # [k, *obs] assessment start observations
 
@@ -292,7 +292,11 @@ def make_train(
         value_and_grad = jax.value_and_grad(lambda g, q: predictor.value(predictor_params, start_obs, g, q))
         return jax.vmap(value_and_grad, in_axes=(None, 0))(assess_returns, query_obs)
 
-    def update(state: RunnerState) -> tuple[RunnerState, dict[str, jax.Array]]:
+    def update(state: RunnerState, beta: jax.Array | float | None = None) -> tuple[RunnerState, dict[str, jax.Array]]:
+        """One update. `beta` (traced, for a sweep vmapped over beta) replaces `config.beta`; the
+        penalty's computation is compiled in when `config.beta > 0`, so a sweep sets it to its largest
+        beta, and a cell with beta 0 adds a penalty of exactly 0."""
+        beta_value = config.beta if beta is None else beta
         key, assess_key, score_key, step_key, pred_key, draw_key = jax.random.split(state.key, 6)
         params = state.policy_params
 
@@ -364,6 +368,8 @@ def make_train(
         # 3b. The penalty's inputs, with the updated predictor (Eq. 45 uses phi_{t+1}).
         # A frozen, pre-trained predictor gives evaluation feedback from the first update (Fig. 2).
         penalty_on = (ready | (not config.co_learn)) if config.beta > 0 else jnp.bool_(False)
+        if beta is not None:
+            penalty_on = penalty_on & (beta > 0)
         if config.beta > 0:
             errors, discounts, step_weights, weights, starts_drawn, starts_total = penalty_inputs(
                 params, predictor_params, xi_returns, batch, episodes_at_start, draw_key
@@ -387,7 +393,7 @@ def make_train(
                 scores = jax.vmap(jax.vmap(lambda lp, r, a: score_surrogate(lp, r, a, config.assessment_gamma)))(
                     s_logp, s_rew, s_alive
                 ).mean(axis=1)  # [k]
-                penalty = predictability_penalty(deploy, scores, weights, config.beta)
+                penalty = predictability_penalty(deploy, scores, weights, beta_value)
                 loss = loss + jnp.where(penalty_on, penalty, 0.0)
                 parts = dict(parts, penalty=penalty)
             return loss, parts

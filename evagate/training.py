@@ -27,6 +27,7 @@ from evagate.train import RunnerState, TrainConfig, TrainFns, make_train
 CHECKPOINT = "checkpoint"
 METRICS = "metrics.jsonl"
 CURVES = "curves.png"
+SUMMARY = "summary.md"
 
 
 @dataclass(frozen=True)
@@ -38,15 +39,37 @@ class TrainSpec:
     num_seeds: int = 1
     checkpoint_every: int = 50  # updates between checkpoints (the chunk size)
     frozen_predictor: Path | None = None
+    # A sweep: one cell per (beta, seed), all vmapped together. `config.beta` must then be the
+    # largest of them (the penalty's computation is compiled in once, and scaled per cell).
+    betas: tuple[float, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        data = {
             "config": self.config.to_json(),
             "seed": self.seed,
             "num_seeds": self.num_seeds,
             "checkpoint_every": self.checkpoint_every,
             "frozen_predictor": str(self.frozen_predictor) if self.frozen_predictor else None,
         }
+        if self.betas:  # absent for one beta, so runs from before sweeps existed still resume
+            data["betas"] = list(self.betas)
+        return data
+
+    @property
+    def seeds(self) -> list[int]:
+        return [self.seed + i for i in range(self.num_seeds)]
+
+    @property
+    def cells(self) -> list[dict[str, Any]]:
+        """What each vmapped run is: `{"seed": s}`, or `{"beta": b, "seed": s}` in a sweep."""
+        if not self.betas:
+            return [{"seed": seed} for seed in self.seeds]
+        return [{"beta": beta, "seed": seed} for beta in self.betas for seed in self.seeds]
+
+    def cell_bundle(self, out: Path, cell: dict[str, Any]) -> Path:
+        if "beta" in cell:
+            return out / f"beta{cell['beta']:g}" / f"seed-{cell['seed']}.ckpt"
+        return out / f"seed-{cell['seed']}.ckpt"
 
 
 def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
@@ -83,7 +106,9 @@ def _train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tup
 
 
 def _seed_keys(spec: TrainSpec) -> jax.Array:
-    return jax.vmap(jax.random.PRNGKey)(spec.seed + jnp.arange(spec.num_seeds))
+    """One key per cell; a sweep's betas share each seed's key (common random numbers, as if
+    each cell were a run of its own)."""
+    return jax.vmap(jax.random.PRNGKey)(jnp.asarray([cell["seed"] for cell in spec.cells]))
 
 
 def _initial_states(fns: TrainFns, keys: jax.Array) -> RunnerState:
@@ -109,7 +134,7 @@ def seed_sharding(num_seeds: int, devices: int | None):
         raise InputError(f"asks for {devices} devices, but this run has {len(available)} "
                          f"({available[0].platform})", field="--devices")
     if num_seeds % devices:
-        raise InputError(f"--seeds {num_seeds} cannot be split evenly over {devices} devices "
+        raise InputError(f"{num_seeds} runs (--seeds times the --beta values) cannot be split evenly over {devices} devices "
                          "(sharding one seed's environments is not supported yet)", field="--devices")
     if devices == 1 and jax.process_count() == 1:
         return None
@@ -155,17 +180,16 @@ def _read_metrics(out: Path, upto: int) -> list[dict[str, Any]]:
     return [row for row in rows if row["update"] < upto]  # rows after the checkpoint are redone
 
 
-def _metric_rows(metrics: dict[str, np.ndarray], seeds: list[int]) -> list[dict[str, Any]]:
-    """Chunk metrics `[seeds, updates]` -> one JSON row per (seed, update)."""
+def _metric_rows(metrics: dict[str, np.ndarray], cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Chunk metrics `[cells, updates]` -> one JSON row per (cell, update)."""
     rows = []
     names = sorted(metrics)
     num_updates = metrics["update"].shape[1]
-    for s, seed in enumerate(seeds):
+    for c, cell in enumerate(cells):
         for u in range(num_updates):
-            row = {name: float(metrics[name][s, u]) for name in names}
+            row = {name: float(metrics[name][c, u]) for name in names}
             row["update"] = int(row["update"])
-            row["seed"] = seed
-            rows.append(row)
+            rows.append({**row, **cell})
     return rows
 
 
@@ -195,8 +219,10 @@ def run_training(
         if frozen.predictor.kind != "transformer":
             raise CheckpointError("a frozen predictor for training must be a transformer",
                                   file=str(frozen.path), field="metadata.predictor.kind")
+    if spec.betas and spec.config.beta != max(spec.betas):
+        raise ValueError("a sweep's config.beta must be its largest beta")
     fns, chunks = _train_fns(spec, ctx, frozen)
-    seeds = [spec.seed + i for i in range(spec.num_seeds)]
+    cells = spec.cells
     run_json = {"spec": spec.to_json(), "suite": {"name": ctx.loaded.suite.name, "sha256": ctx.loaded.sha256,
                                                  "protocol_sha256": ctx.loaded.protocol_sha256}}
     state = _initial_states(fns, _seed_keys(spec))
@@ -210,9 +236,11 @@ def run_training(
             raise InputError("was started with another configuration, suite or seeds; it cannot be resumed with these",
                              file=str(out / CHECKPOINT), field="progress.run")
         done_updates = int(progress["updates"])
-    sharding = seed_sharding(spec.num_seeds, devices)
+    sharding = seed_sharding(len(cells), devices)
+    betas = jnp.asarray([cell["beta"] for cell in cells], jnp.float32) if spec.betas else None
     if sharding is not None:
         state = to_devices(state, sharding)
+        betas = to_devices(betas, sharding) if betas is not None else None
     writer = is_writer()
     out.mkdir(parents=True, exist_ok=True)
     rows = _read_metrics(out, done_updates)
@@ -222,14 +250,15 @@ def run_training(
         # One jitted, seed-vmapped update called `length` times, so each update's metrics reach
         # the host and a checkpoint can fall between any two. (The XLA:CPU hangs first blamed on a
         # scan over updates were the vmapped initializer's QR; see `_initial_states`.)
-        if "update" not in chunks:
-            chunks["update"] = jax.jit(jax.vmap(fns.update))
-        step = chunks["update"]
+        name = "update" if betas is None else "update-sweep"
+        if name not in chunks:
+            chunks[name] = jax.jit(jax.vmap(fns.update))  # a sweep's betas are vmapped beside the states
+        step = chunks[name]
 
         def run(state):
             history = []
             for _ in range(length):
-                state, metrics = step(state)
+                state, metrics = step(state) if betas is None else step(state, betas)
                 jax.block_until_ready(state)  # one execution in flight at a time (see above)
                 history.append(metrics)
             return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
@@ -245,7 +274,7 @@ def run_training(
             raise RuntimeFailure(f"the training loss became NaN or infinite before update {done_updates + length}",
                                  file=str(out))
         done_updates += length
-        rows.extend(_metric_rows(metrics, seeds))
+        rows.extend(_metric_rows(metrics, cells))
         host_state = to_host(state)  # every process takes part in the gather; one writes
         if writer:
             _save_checkpoint(out, host_state, {"run": run_json, "updates": done_updates})
@@ -256,11 +285,38 @@ def run_training(
         return []
     if host_state is None:  # nothing left to train (a finished run, resumed): every process gathers
         host_state = to_host(state)
+    paths = [spec.cell_bundle(out, cell) for cell in cells]
     if not writer:
-        return [out / f"seed-{seed}.ckpt" for seed in seeds]
+        return paths
     write_learning_curves(rows, out / CURVES)
-    return [write_seed_bundle(fns, ctx, jax.tree_util.tree_map(lambda x: x[i], host_state), seed, out, run_json)
-            for i, seed in enumerate(seeds)]
+    for i, (cell, path) in enumerate(zip(cells, paths)):
+        training = json.loads(json.dumps(run_json["spec"]))
+        if "beta" in cell:  # the cell's own beta, and the sweep it came from
+            training["config"]["beta"] = cell["beta"]
+        write_seed_bundle(fns, ctx, jax.tree_util.tree_map(lambda x: x[i], host_state), cell["seed"], path, training)
+    if spec.betas:
+        write_text_atomic(out / SUMMARY, sweep_summary(rows, spec, ctx.loaded.suite.name))
+    return paths
+
+
+def sweep_summary(rows: list[dict[str, Any]], spec: TrainSpec, suite_name: str, last: int = 20) -> str:
+    """A Markdown table of a sweep: per beta, the final return and predictor MAE (each seed's mean
+    over its last `last` updates), mean ± standard error over seeds."""
+    def stat(values: list[float]) -> str:
+        mean = float(np.mean(values))
+        se = float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
+        return f"{mean:.3f} ± {se:.3f}" if np.isfinite(se) else f"{mean:.3f}"
+
+    lines = [f"# Sweep on suite '{suite_name}': {spec.config.total_timesteps:,} steps per cell, seeds "
+             f"{spec.seeds[0]}..{spec.seeds[-1]}", "",
+             f"Final return and predictor MAE: each seed's mean over its last {last} updates, then mean ± standard "
+             "error over seeds.", "", "| beta | seeds | final return | predictor MAE | bundles |", "| --- | --- | --- | --- | --- |"]
+    for beta in spec.betas:
+        per_seed = {seed: [r for r in rows if r.get("beta") == beta and r["seed"] == seed] for seed in spec.seeds}
+        returns = [float(np.mean([r["episodic_return"] for r in mine[-last:]])) for mine in per_seed.values()]
+        maes = [float(np.mean([r["predictor_mae"] for r in mine[-last:]])) for mine in per_seed.values()]
+        lines.append(f"| {beta:g} | {len(per_seed)} | {stat(returns)} | {stat(maes)} | `beta{beta:g}/seed-*.ckpt` |")
+    return "\n".join(lines) + "\n"
 
 
 def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[dict[str, Any]]:
@@ -286,8 +342,8 @@ def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[d
     return entries
 
 
-def write_seed_bundle(fns: TrainFns, ctx: SuiteContext, state: RunnerState, seed: int, out: Path,
-                      run_json: dict[str, Any]) -> Path:
+def write_seed_bundle(fns: TrainFns, ctx: SuiteContext, state: RunnerState, seed: int, path: Path,
+                      training: dict[str, Any]) -> Path:
     loaded = ctx.loaded
     policy_params = jax.device_get(state.policy_params)
     predictor_params = jax.device_get(state.predictor_params)
@@ -301,15 +357,15 @@ def write_seed_bundle(fns: TrainFns, ctx: SuiteContext, state: RunnerState, seed
         predictor=fns.predictor,
         predictor_params=predictor_params,
         suite=SuiteRef(name=loaded.suite.name, sha256=loaded.sha256, protocol_sha256=loaded.protocol_sha256),
-        training={**run_json["spec"], "seed": seed, "updates": int(state.update)},
+        training={**training, "seed": seed, "updates": int(state.update)},
         calibration={
             "method": "held-out",
             "note": "every n-th policy of the run was held out from the predictor's fit; these are the newest",
             "policies": calibration_entries(fns, state, f"seed {seed}"),
         },
     )
-    return save_bundle(out / f"seed-{seed}.ckpt", metadata, policy_params=policy_params,
-                       predictor_params=predictor_params, overwrite=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return save_bundle(path, metadata, policy_params=policy_params, predictor_params=predictor_params, overwrite=True)
 
 
 def write_learning_curves(rows: list[dict[str, Any]], path: Path) -> None:
@@ -320,11 +376,12 @@ def write_learning_curves(rows: list[dict[str, Any]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
-    for seed in sorted({row["seed"] for row in rows}):
-        mine = [row for row in rows if row["seed"] == seed]
+    for cell in sorted({(row.get("beta", -1.0), row["seed"]) for row in rows}):
+        mine = [row for row in rows if (row.get("beta", -1.0), row["seed"]) == cell]
+        label = f"seed {cell[1]}" if cell[0] < 0 else f"beta {cell[0]:g}, seed {cell[1]}"
         steps = [row["env_steps"] for row in mine]
-        axes[0].plot(steps, [row["episodic_return"] for row in mine], label=f"seed {seed}")
-        axes[1].plot(steps, [row["predictor_mae"] for row in mine], label=f"seed {seed}")
+        axes[0].plot(steps, [row["episodic_return"] for row in mine], label=label)
+        axes[1].plot(steps, [row["predictor_mae"] for row in mine], label=label)
     axes[0].set(xlabel="environment steps", ylabel="episodic return")
     axes[1].set(xlabel="environment steps", ylabel="predictor MAE (before its update)")
     axes[0].legend()

@@ -236,3 +236,10 @@ def test_real_process_exit_codes(tmp_path):
     assert broken.stderr.strip().splitlines() == [
         f"evagate: error: {bundle}: corrupt or truncated checkpoint: item 'policy' could not be restored"
     ]
+
+
+def test_train_refuses_a_malformed_beta_sweep(cli, tmp_path):
+    for bad, message in (("0,x", "is not a number"), ("0,0.1,0", "repeats a value"), ("-0.1", "must be a number >= 0")):
+        result = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run", "--beta", bad)
+        assert result.exit_code == 2 and "--beta" in result.stderr and message in result.stderr
+    assert not (tmp_path / "run").exists()

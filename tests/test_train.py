@@ -176,3 +176,32 @@ def test_vmapped_seeds_each_reproduce_their_lone_run(ctx, tmp_path):
     assert [r["episodic_return"] for r in second] == [r["episodic_return"] for r in rows["alone"]]
     np.testing.assert_allclose([r["loss"] for r in second], [r["loss"] for r in rows["alone"]], rtol=1e-4, atol=1e-6)
     assert [r["episodic_return"] for r in first] != [r["episodic_return"] for r in second]
+
+
+def test_a_beta_sweep_is_one_vmapped_job_whose_cells_are_their_lone_runs(ctx, tmp_path):
+    """`--beta 0,0.01` with seed 1: the beta = 0.01 cell reproduces seed 1 trained alone at 0.01,
+    the beta = 0 cell never applies the penalty (standard A2C), and each cell gets its own bundle
+    (with its own beta in the metadata) and a row of the summary table."""
+    config = config_for_suite(ctx, num_envs=16, num_steps=32, total_timesteps=16 * 32 * 12, beta=0.01,
+                              warmup_samples=64, predictor_batch=32, buffer_policies=8, episodes_per_policy=16,
+                              penalty_starts=16)  # the config of the vmapped-seeds test: its compiled update is shared
+    alone = TrainSpec(config=config, seed=1, num_seeds=1, checkpoint_every=12)
+    sweep = replace(alone, betas=(0.0, 0.01))
+    run_training(alone, ctx, tmp_path / "alone")
+    bundles = run_training(sweep, ctx, tmp_path / "sweep")
+    assert [str(p.relative_to(tmp_path / "sweep")) for p in bundles] == ["beta0/seed-1.ckpt", "beta0.01/seed-1.ckpt"]
+    rows = [json.loads(line) for line in (tmp_path / "sweep" / "metrics.jsonl").read_text().splitlines()]
+    lone = [json.loads(line) for line in (tmp_path / "alone" / "metrics.jsonl").read_text().splitlines()]
+    cell = {beta: [r for r in rows if r["beta"] == beta] for beta in (0.0, 0.01)}
+    assert [r["episodic_return"] for r in cell[0.01]] == [r["episodic_return"] for r in lone]
+    np.testing.assert_allclose([r["loss"] for r in cell[0.01]], [r["loss"] for r in lone], rtol=1e-4, atol=1e-6)
+    assert any(r["penalty_active"] for r in cell[0.01])
+    assert not any(r["penalty_active"] for r in cell[0.0]) and all(r["penalty"] == 0.0 for r in cell[0.0])
+    assert [r["episodic_return"] for r in cell[0.0]] != [r["episodic_return"] for r in cell[0.01]]
+    from evagate.bundle import load_bundle
+
+    assert [load_bundle(p).metadata.training["config"]["beta"] for p in bundles] == [0.0, 0.01]
+    summary = (tmp_path / "sweep" / "summary.md").read_text()
+    assert "| 0 | 1 |" in summary and "| 0.01 | 1 |" in summary
+    with pytest.raises(ValueError, match="largest beta"):
+        run_training(replace(sweep, betas=(0.0, 0.1)), ctx, tmp_path / "inconsistent")
