@@ -60,12 +60,15 @@ def to_host(tree: Any) -> Any:
 
 
 def to_devices(tree: Any, sharding) -> Any:
-    """A host pytree, identical on every process, as global arrays laid out by `sharding`."""
+    """A host pytree, identical on every process, as global arrays laid out by `sharding` (one
+    sharding for every leaf, or a pytree of them with `tree`'s structure)."""
     import jax
     import numpy as np
 
-    def place(leaf):
+    def place(leaf, leaf_sharding):
         leaf = np.asarray(leaf)
-        return jax.make_array_from_callback(leaf.shape, sharding, lambda index: leaf[index])
+        return jax.make_array_from_callback(leaf.shape, leaf_sharding, lambda index: leaf[index])
 
-    return jax.tree_util.tree_map(place, tree)
+    if isinstance(sharding, jax.sharding.Sharding):
+        return jax.tree_util.tree_map(lambda leaf: place(leaf, sharding), tree)
+    return jax.tree_util.tree_map(place, tree, sharding)

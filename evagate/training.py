@@ -120,28 +120,52 @@ def _initial_states(fns: TrainFns, keys: jax.Array) -> RunnerState:
     return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
 
 
-def seed_sharding(num_seeds: int, devices: int | None):
-    """A `NamedSharding` that splits the leading (seed) axis over `devices` local devices (default:
-    all of them, as many as divide the seeds), or None for one device. Every seed's computation
-    stays on one device, so a sharded run gives the single-device run's numbers."""
+@dataclass(frozen=True)
+class Layout:
+    """How a run's arrays lie on a mesh of devices `("seeds", "envs")`: every run (cell) on its own
+    devices, and, where runs are fewer than devices, each run's environments split over several.
+    `cells` lays out arrays with a leading cell axis, `envs` those with a cell and an env axis."""
+
+    cells: Any  # NamedSharding, PartitionSpec("seeds")
+    envs: Any  # NamedSharding, PartitionSpec("seeds", "envs")
+
+    def of_state(self, state: RunnerState) -> RunnerState:
+        """A sharding per leaf: the environments' arrays split on "envs", the rest on "seeds"."""
+        on_cells = jax.tree_util.tree_map(lambda _: self.cells, state)
+        on_envs = lambda tree: jax.tree_util.tree_map(lambda _: self.envs, tree)  # noqa: E731
+        return on_cells.replace(env_state=on_envs(state.env_state), obs=self.envs, episodes=on_envs(state.episodes))
+
+
+def run_layout(num_cells: int, num_envs: int, devices: int | None) -> Layout | None:
+    """The layout of `num_cells` runs over `devices` devices (default: as many as divide the runs),
+    or None for one device. Runs are split over devices first: each run's computation then stays on
+    its devices, so a sharded run gives the single-device run's numbers. With fewer runs than
+    devices, each run's `num_envs` environments are split too (XLA partitions the update and sums
+    the gradients across devices, which rounds differently, to about 1e-6)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     # All processes' devices: in a multi-process run (evagate.distributed) the mesh spans them.
     available = jax.devices()
     if devices is None:
-        devices = max(d for d in range(1, len(available) + 1) if num_seeds % d == 0)
+        devices = max(d for d in range(1, len(available) + 1) if num_cells % d == 0)
     if devices > len(available):
         raise InputError(f"asks for {devices} devices, but this run has {len(available)} "
                          f"({available[0].platform})", field="--devices")
-    if num_seeds % devices:
-        raise InputError(f"{num_seeds} runs (--seeds times the --beta values) cannot be split evenly over {devices} devices "
-                         "(sharding one seed's environments is not supported yet)", field="--devices")
+    if num_cells % devices == 0:
+        shape = (devices, 1)
+    elif devices % num_cells == 0 and num_envs % (devices // num_cells) == 0:
+        shape = (num_cells, devices // num_cells)
+    else:
+        raise InputError(f"{num_cells} runs (--seeds times the --beta values) of {num_envs} environments cannot be "
+                         f"split evenly over {devices} devices: the runs must divide the devices or the devices the "
+                         "runs, and then the environments too", field="--devices")
     if devices == 1 and jax.process_count() == 1:
         return None
     if jax.process_count() > 1 and devices != len(available):
         raise InputError(f"a multi-process run shards over all {len(available)} devices, not {devices}",
                          field="--devices")
-    return NamedSharding(Mesh(np.array(available[:devices]), ("seeds",)), PartitionSpec("seeds"))
+    mesh = Mesh(np.array(available[:devices]).reshape(shape), ("seeds", "envs"))
+    return Layout(NamedSharding(mesh, PartitionSpec("seeds")), NamedSharding(mesh, PartitionSpec("seeds", "envs")))
 
 
 def _save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) -> None:
@@ -236,11 +260,11 @@ def run_training(
             raise InputError("was started with another configuration, suite or seeds; it cannot be resumed with these",
                              file=str(out / CHECKPOINT), field="progress.run")
         done_updates = int(progress["updates"])
-    sharding = seed_sharding(len(cells), devices)
+    layout = run_layout(len(cells), spec.config.num_envs, devices)
     betas = jnp.asarray([cell["beta"] for cell in cells], jnp.float32) if spec.betas else None
-    if sharding is not None:
-        state = to_devices(state, sharding)
-        betas = to_devices(betas, sharding) if betas is not None else None
+    if layout is not None:
+        state = to_devices(state, layout.of_state(state))
+        betas = to_devices(betas, layout.cells) if betas is not None else None
     writer = is_writer()
     out.mkdir(parents=True, exist_ok=True)
     rows = _read_metrics(out, done_updates)

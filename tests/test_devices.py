@@ -1,4 +1,5 @@
-"""`evagate train --devices N`: seeds sharded over two CPU devices give the single-device run's
+"""`evagate train --devices N`: seeds (or, for one seed, its environments) sharded over two CPU
+devices give the single-device run's
 episodes exactly, its losses to 1e-4 and its weights to less than one Adam step (XLA compiles a one-seed
 per-device program, which rounds differently from the two-seed one, as a lone seed does against
 vmapped seeds in test_train.py). JAX fixes its device count when it starts, so the two-device
@@ -42,6 +43,12 @@ SCRIPT = textwrap.dedent("""
                     for x, y in zip(jax.tree_util.tree_leaves((a.policy_params, a.predictor_params)),
                                     jax.tree_util.tree_leaves((b.policy_params, b.predictor_params))))
     rows1, rows2 = ([json.loads(line) for line in result[f"rows{d}"].splitlines()] for d in (1, 2))
+    # One seed on two devices: its 16 environments are split, 8 per device.
+    one = TrainSpec(config=config, seed=0, num_seeds=1, checkpoint_every=6)
+    env_rows = {}
+    for devices in (1, 2):
+        run_training(one, ctx, out / f"one-d{devices}", devices=devices)
+        env_rows[devices] = [json.loads(line) for line in (out / f"one-d{devices}" / "metrics.jsonl").read_text().splitlines()]
     try:
         run_training(TrainSpec(config=config, seed=0, num_seeds=3), ctx, out / "odd", devices=2)
         refused = ""
@@ -50,7 +57,9 @@ SCRIPT = textwrap.dedent("""
     print(json.dumps({"param_gap": param_gap,
                       "returns": [[r["episodic_return"] for r in rows] for rows in (rows1, rows2)],
                       "losses": [[r["loss"] for r in rows] for rows in (rows1, rows2)],
-                      "penalty_active": any(r["penalty_active"] for r in rows2), "refused": refused}))
+                      "penalty_active": any(r["penalty_active"] for r in rows2), "refused": refused,
+                      "env_returns": [[r["episodic_return"] for r in env_rows[d]] for d in (1, 2)],
+                      "env_losses": [[r["loss"] for r in env_rows[d]] for d in (1, 2)]}))
 """)
 
 
@@ -69,6 +78,10 @@ def test_two_cpu_devices_give_the_single_device_run(tmp_path):
     # a weight by up to one step (lr 5e-3); no weight differs by more than that (measured: 1.2e-3).
     assert outcome["param_gap"] < 5e-3
     assert "cannot be split evenly over 2 devices" in outcome["refused"]
+    # Environments split over the devices: XLA partitions the update, and the losses agree to 1e-4.
+    env_single, env_sharded = outcome["env_returns"]
+    assert env_single == env_sharded and len(env_single) == 12
+    np.testing.assert_allclose(outcome["env_losses"][1], outcome["env_losses"][0], rtol=1e-4, atol=1e-6)
 
 
 def _free_port() -> int:
