@@ -9,8 +9,8 @@ the script resumes after a kill and its log is the recipe (README, 'Gymnasium en
 1. start states: a bootstrap set from uniform-random rollouts in the simulator, a base A2C policy
    (500k steps) trained on it, then the suite's five states from the base policy's rollouts;
 2. the EvA-RL pair (beta 0.01) and a standard A2C policy (beta 0), trained in the simulator;
-3. a pool of held-out policies (standard A2C, several seeds and budgets), never seen by the
-   predictor: the calibration policies;
+3. a pool of held-out policies (EvA-RL retrains: five other seeds at four budgets), never seen
+   by the predictor: the calibration policies; and a weak and a middling standard A2C candidate;
 4. `evagate calibrate --transfer-from suites/cartpole.yaml --suite suites/cartpole-real.yaml`:
    the predictor is calibrated on fresh rollouts of the held-out policies *in gymnasium*, so its
    error bound covers the simulator-to-real gap, and the bundle is tied to the real suite;
@@ -32,8 +32,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 SIM, REAL = "suites/cartpole.yaml", "suites/cartpole-real.yaml"
-POOL_SEEDS = 5
-POOL_BUDGETS = (100_000, 200_000, 400_000, 800_000)
+POOL_SEEDS, POOL_SEED = 5, 200
+POOL_BUDGETS = (300_000, 600_000, 1_000_000, 1_500_000)
 
 
 def run(args: list[str], creates: Path | None = None, log: list[str] | None = None, check: bool = True) -> int:
@@ -86,19 +86,27 @@ def main() -> None:
         recipe += (ROOT / sampled).read_text().splitlines()  # the commands that made the states, from the first run
 
     # 2. The pair and a standard A2C policy, in the simulator.
-    eva, a2c = runs / "eva" / "seed-0.ckpt", runs / "a2c" / "seed-0.ckpt"
+    eva, a2c = runs / "eva" / "seed-0.ckpt", runs / "a2c" / "seed-1.ckpt"
     run(["train", "--suite", SIM, "--out", str(runs / "eva"), "--beta", "0.01", "--steps", steps(1_500_000)],
         creates=eva, log=recipe)
     run(["train", "--suite", SIM, "--out", str(runs / "a2c"), "--beta", "0", "--steps", steps(1_500_000),
          "--seed", "1"], creates=a2c, log=recipe)
 
-    # 3. Held-out policies: other seeds and budgets of standard A2C.
+    # 3. Held-out policies like the candidates this gate is for: EvA-RL retrains (other seeds,
+    #    several budgets). The pair's predictor only ever saw its own run's policies; calibrated on
+    #    standard-A2C policies of all budgets instead, it was far off (benchmarks/results/sim-to-real.md).
     pool: list[Path] = []
     for budget in POOL_BUDGETS:
-        out = runs / f"pool-{budget // 1000}k"
-        run(["train", "--suite", SIM, "--out", str(out), "--beta", "0", "--steps", steps(budget),
-             "--seeds", str(POOL_SEEDS), "--seed", "100"], creates=out / f"seed-{100 + POOL_SEEDS - 1}.ckpt", log=recipe)
-        pool += [out / f"seed-{100 + i}.ckpt" for i in range(POOL_SEEDS)]
+        out = runs / f"eva-pool-{budget // 1000}k"
+        run(["train", "--suite", SIM, "--out", str(out), "--beta", "0.01", "--steps", steps(budget),
+             "--seeds", str(POOL_SEEDS), "--seed", str(POOL_SEED)], creates=out / f"seed-{POOL_SEED + POOL_SEEDS - 1}.ckpt",
+            log=recipe)
+        pool += [out / f"seed-{POOL_SEED + i}.ckpt" for i in range(POOL_SEEDS)]
+    # A weak and a middling candidate: standard A2C at 100k and 400k steps.
+    weak, middling = runs / "a2c-100k" / "seed-100.ckpt", runs / "a2c-400k" / "seed-100.ckpt"
+    for budget, path in ((100_000, weak), (400_000, middling)):
+        run(["train", "--suite", SIM, "--out", str(path.parent), "--beta", "0", "--steps", steps(budget),
+             "--seed", "100"], creates=path, log=recipe)
 
     # 4. Calibrate the pair's predictor on the real system.
     calibrated = runs / "cartpole-eva.ckpt"
@@ -107,7 +115,7 @@ def main() -> None:
 
     # 5. Gate, verify in both worlds, report.
     candidates = {"EvA-RL pair (beta 0.01, 1.5M)": eva, "standard A2C (beta 0, 1.5M)": a2c,
-                  "weak: A2C 100k, seed 100": pool[0], "A2C 400k, seed 100": pool[2 * POOL_SEEDS]}
+                  "weak: A2C 100k": weak, "middling: A2C 400k": middling}
     rows = []
     for label, path in candidates.items():
         tag = path.parent.name + "-" + path.stem
@@ -157,7 +165,7 @@ def main() -> None:
     if not args.quick:
         shipped = ROOT / "policies" / "cartpole"
         shipped.mkdir(exist_ok=True)
-        for src, name in ((calibrated, "cartpole-eva.ckpt"), (pool[0], "cartpole-weak.ckpt")):
+        for src, name in ((calibrated, "cartpole-eva.ckpt"), (weak, "cartpole-weak.ckpt")):
             if (shipped / name).exists():
                 shutil.rmtree(shipped / name)
             shutil.copytree(ROOT / src, shipped / name)

@@ -1,8 +1,7 @@
 """`evagate train --devices N`: seeds (or, for one seed, its environments) sharded over two CPU
-devices give the single-device run's
-episodes exactly, its losses to 1e-4 and its weights to less than one Adam step (XLA compiles a one-seed
-per-device program, which rounds differently from the two-seed one, as a lone seed does against
-vmapped seeds in test_train.py). JAX fixes its device count when it starts, so the two-device
+devices give the single-device run's episodes exactly, its losses to 1e-4 and its weights to less
+than one Adam step (XLA compiles a one-seed per-device program, which rounds differently from the
+two-seed one, as a lone seed does against vmapped seeds in test_train.py). JAX fixes its device count when it starts, so the two-device
 process is a subprocess."""
 
 from __future__ import annotations
