@@ -7,12 +7,13 @@ import json
 import subprocess
 import sys
 
-from evagate.envs.static import SPECS_PATH, live_specs
+from evagate.envs.record_specs import live_specs
+from evagate.envs.static import SPECS_PATH
 from tests.conftest import ASSETS, ROOT
 
 
 def test_the_recorded_specs_are_the_live_adapters():
-    assert json.loads(SPECS_PATH.read_text()) == live_specs(), "rerun: python -m evagate.envs.static --write"
+    assert json.loads(SPECS_PATH.read_text()) == live_specs(), "rerun: python -m evagate.envs.record_specs"
 
 
 def _validate_without_jax(suite) -> tuple[int, bool, str]:

@@ -3,7 +3,7 @@ validate` answers without starting JAX.
 
 `specs.json` (beside this file) records, for every gymnax and gridworld id, the observation shape,
 the action space and the fields of one stored state, as the live adapters give them. It is
-written by `python -m evagate.envs.static --write`, and a test compares it with the live adapters
+written by `python -m evagate.envs.record_specs`, and a test compares it with the live adapters
 so the two cannot drift apart. The checks on stored states live here too, and the adapters call
 them. Validating without JAX and running a suite therefore apply one rule. Ids without a static
 spec (gymnasium, brax) are checked by building their adapters.
@@ -73,27 +73,6 @@ def check_stored_states(env_id: str, arrays: dict[str, np.ndarray]) -> None:
         check_state_fields(env_id, arrays, {name: tuple(shape) for name, shape in spec["state_fields"].items()})
 
 
-def describe(env: Any) -> dict[str, Any]:
-    """A live adapter's static spec (what `--write` records)."""
-    spec: dict[str, Any] = {"observation_shape": list(env.observation_shape), "action_space": env.action_space.to_json()}
-    if hasattr(env, "size"):  # a gridworld
-        spec["grid_size"] = env.size
-    else:
-        import jax
-
-        template = env.state_arrays(jax.tree_util.tree_map(lambda s: np.zeros((1, *s.shape), s.dtype), env._template_state))
-        spec["state_fields"] = {name: list(value.shape[1:]) for name, value in sorted(template.items())}
-    return spec
-
-
-def live_specs() -> dict[str, Any]:
-    from evagate.envs.ids import GRIDWORLD_IDS, GYMNAX_IDS
-    from evagate.envs.registry import make_env
-
-    ids = [f"gridworld:{n}" for n in GRIDWORLD_IDS] + [f"gymnax:{n}" for n in GYMNAX_IDS]
-    return {env_id: describe(make_env(env_id)) for env_id in ids}
-
-
 def spaces_of(env: Any) -> dict[str, Any]:
     """A live adapter's spaces, in the form of a static spec."""
     return {"observation_shape": list(env.observation_shape), "action_space": env.action_space.to_json()}
@@ -123,12 +102,3 @@ def validate_statically(loaded: Any) -> bool:
     except StoredStateError as exc:
         raise EnvironmentSpecError(str(exc), file=str(loaded.path), field="assessment.start_states") from None
     return True
-
-
-if __name__ == "__main__":
-    import sys
-
-    if sys.argv[1:] != ["--write"]:
-        raise SystemExit("usage: python -m evagate.envs.static --write")
-    SPECS_PATH.write_text(json.dumps(live_specs(), indent=1, sort_keys=True) + "\n")
-    print(f"wrote {SPECS_PATH}")
