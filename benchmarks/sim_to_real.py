@@ -15,8 +15,8 @@ the script resumes after a kill and its log is the recipe (README, 'Gymnasium en
    the predictor is calibrated on fresh rollouts of the held-out policies *in gymnasium*, so its
    error bound covers the simulator-to-real gap, and the bundle is tied to the real suite;
 5. each candidate is gated on the real suite, verified there (Monte Carlo in gymnasium) and in the
-   simulator, and the table goes to benchmarks/results/sim-to-real.md; the calibrated pair and a
-   weak candidate are copied to policies/cartpole/.
+   simulator, and the table goes to benchmarks/results/sim-to-real.md; the calibrated pair, the
+   standard A2C candidate and the weak one are copied to policies/cartpole/.
 """
 
 from __future__ import annotations
@@ -144,9 +144,9 @@ def main() -> None:
         f"Calibration on the real system: {len(errors)} held-out policies, mean |J - J_hat| "
         f"{sum(errors) / len(errors):.3f}, max {max(errors):.3f}.",
         "",
-        "| candidate | J_hat | lemma-3.2 interval | conformal interval | verdict (exit) | J real (gymnasium) | "
-        "J sim (gymnax) | real covered |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| candidate | J_hat | lemma-3.2 interval | conformal interval | verdict (exit) | failed criteria | "
+        "J real (gymnasium) | J sim (gymnax) | real covered |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for label, gate, real, sim in rows:
         e = gate["estimate"]
@@ -154,6 +154,7 @@ def main() -> None:
         lines.append(
             f"| {label} | {e['j_hat']:.2f} | [{lemma['lower']:.2f}, {lemma['upper']:.2f}] | "
             f"[{conformal['lower']:.2f}, {conformal['upper']:.2f}] | {gate['verdict']} ({gate['exit_code']}) | "
+            f"{', '.join(c['name'] for c in gate['criteria'] if not c['passed']) or '-'} | "
             f"{real['j_mc']:.2f} ± {real['j_mc_se']:.2f} | {sim['j_mc']:.2f} ± {sim['j_mc_se']:.2f} | "
             f"{real['covered']} |")
     lines += ["", f"Gate: suite `{REAL}`, threshold {rows[0][1]['gate']['threshold']}, rule "
@@ -165,11 +166,11 @@ def main() -> None:
     if not args.quick:
         shipped = ROOT / "policies" / "cartpole"
         shipped.mkdir(exist_ok=True)
-        for src, name in ((calibrated, "cartpole-eva.ckpt"), (weak, "cartpole-weak.ckpt")):
+        for src, name in ((calibrated, "cartpole-eva.ckpt"), (a2c, "cartpole-a2c.ckpt"), (weak, "cartpole-weak.ckpt")):
             if (shipped / name).exists():
                 shutil.rmtree(shipped / name)
             shutil.copytree(ROOT / src, shipped / name)
-        print(f"copied the calibrated pair and the weak candidate to {shipped.relative_to(ROOT)}/")
+        print(f"copied the calibrated pair and two candidates to {shipped.relative_to(ROOT)}/")
 
 
 if __name__ == "__main__":

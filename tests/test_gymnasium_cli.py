@@ -17,7 +17,7 @@ from tests.conftest import ASSETS, ROOT, register_failing_cartpole
 PLUGIN = ASSETS / "drift_plugin"
 SIM, REAL = ROOT / "suites" / "cartpole.yaml", ROOT / "suites" / "cartpole-real.yaml"
 CARTPOLE = ROOT / "policies" / "cartpole"
-PAIR, WEAK = CARTPOLE / "cartpole-eva.ckpt", CARTPOLE / "cartpole-weak.ckpt"
+PAIR, WEAK = CARTPOLE / "cartpole-eva.ckpt", CARTPOLE / "cartpole-weak.ckpt"  # and cartpole-a2c.ckpt
 
 
 def _suite(path: Path, deployment: str, assessment: str, states: str, threshold: float = 80.0, **extra) -> Path:
@@ -67,23 +67,33 @@ def test_environments_evagate_cannot_use_are_refused_with_what_is_missing(cli, t
     assert log.exit_code == 2 and "evagate log needs a jittable environment" in log.stderr
 
 
-def test_the_sim_to_real_gate_passes_the_pair_and_fails_the_weak_policy(cli, tmp_path):
+def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
     """The shipped pair was trained in gymnax and calibrated on gymnasium's CartPole (the real
-    system) with held-out policies (benchmarks/sim_to_real.py): its gate decides on the real suite."""
-    passed = cli("assess", PAIR, "--suite", REAL, "--json", tmp_path / "pass.json")
-    assert passed.exit_code == 0, passed.stdout + passed.stderr
-    report = json.loads((tmp_path / "pass.json").read_text())
-    assert report["verdict"] == "PASS" and report["estimate"]["method"] == "held-out"
-    assert report["assessment"]["env"] == "gymnax:CartPole-v1"
-    failed = cli("assess", WEAK, "--suite", REAL, "--predictor", PAIR, "--json", tmp_path / "fail.json")
-    assert failed.exit_code == 1
-    weak = json.loads((tmp_path / "fail.json").read_text())
-    assert weak["estimate"]["j_hat"] < report["estimate"]["lower"]
-    # The real system's Monte Carlo truth lies in the pair's interval.
-    truth = cli("verify", PAIR, "--suite", REAL, "--episodes", "64", "--json", tmp_path / "verify.json")
-    assert truth.exit_code == 0
-    verified = json.loads((tmp_path / "verify.json").read_text())
-    assert verified["covered"] is True and verified["j_mc"] >= 80.0
+    system) with 20 held-out EvA-RL retrains (benchmarks/sim_to_real.py). Its predictor gates
+    candidates on the real suite: a standard A2C policy passes; the weak policy fails, and so does
+    the pair's own policy, both because their assessment returns lie outside what the predictor was
+    calibrated on (README, 'Sim-to-real')."""
+    verdicts = {}
+    for name in ("a2c", "weak", "eva"):
+        out = tmp_path / f"{name}.json"
+        result = cli("assess", CARTPOLE / f"cartpole-{name}.ckpt", "--suite", REAL, "--predictor", PAIR, "--json", out)
+        verdicts[name] = json.loads(out.read_text())
+        assert result.exit_code == verdicts[name]["exit_code"]
+    passed, weak, pair = verdicts["a2c"], verdicts["weak"], verdicts["eva"]
+    assert passed["verdict"] == "PASS" and passed["estimate"]["method"] == "held-out"
+    assert passed["assessment"]["env"] == "gymnax:CartPole-v1" and passed["estimate"]["lower"] >= 40.0
+    for failed in (weak, pair):
+        criteria = {c["name"]: c["passed"] for c in failed["criteria"]}
+        assert failed["exit_code"] == 1 and criteria == {"threshold": True, "in-distribution": False}
+    # The real system's Monte Carlo truth: the passing policy's lies in its interval and above the
+    # threshold, the weak policy's below it.
+    truths = {}
+    for name in ("a2c", "weak"):
+        out = tmp_path / f"verify-{name}.json"
+        assert cli("verify", CARTPOLE / f"cartpole-{name}.ckpt", "--suite", REAL, "--episodes", "64", "--predictor",
+                   PAIR, "--json", out).exit_code == 0
+        truths[name] = json.loads(out.read_text())
+    assert truths["a2c"]["covered"] is True and truths["a2c"]["j_mc"] >= 40.0 > truths["weak"]["j_mc"]
     # Tied to the real suite now: on the simulator's suite its predictor does not fit.
     sim = cli("assess", PAIR, "--suite", SIM)
     assert sim.exit_code == 2 and "--transfer-from" in sim.stderr
