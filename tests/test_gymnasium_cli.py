@@ -136,3 +136,26 @@ def test_a_failing_real_system_gives_exit_3_and_leaves_no_output(cli, tmp_path):
     assert "deployment.env: gymnasium:DisconnectingCartPole-v0 raised ConnectionError in step: robot link lost" in result.stderr
     assert _tree_digest(pair) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["flaky.yaml", "pair.ckpt"]  # no plot, no temporary
+
+
+def test_gymnasium_as_the_assessment_environment(cli, tmp_path):
+    """The other direction: assess in gymnasium (from inline start states, filled by CartPole's
+    hook), deploy in gymnax. `fit` learns a linear predictor from three policies, and `assess`
+    gates with it; the report names gymnasium as the assessment environment."""
+    with np.load(ROOT / "suites" / "cartpole.states.npz") as npz:
+        rows = np.stack([npz["x"], npz["x_dot"], npz["theta"], npz["theta_dot"]], axis=1).tolist()
+    suite = tmp_path / "assess-in-gymnasium.yaml"
+    suite.write_text("\n".join([
+        "name: assess-in-gymnasium", "deployment:", "  env: gymnax:CartPole-v1", "  horizon: 500", "  gamma: 0.99",
+        "  query_states: 64", "assessment:", "  env: gymnasium:CartPole-v1", f"  start_states: {json.dumps(rows)}",
+        "  horizon: 25", "  gamma: 1.0", "gate:", "  threshold: 40.0", "  rule: point"]) + "\n")
+    policies = [CARTPOLE / f"cartpole-{name}.ckpt" for name in ("a2c", "weak", "eva")]
+    fitted = cli("fit", "--suite", suite, "--policies", *policies, "--out", tmp_path / "linear.ckpt")
+    assert fitted.exit_code == 0, fitted.stderr
+    for name, expected in (("a2c", 0), ("weak", 1)):
+        out = tmp_path / f"{name}.json"
+        result = cli("assess", CARTPOLE / f"cartpole-{name}.ckpt", "--suite", suite, "--predictor",
+                     tmp_path / "linear.ckpt", "--json", out)
+        report = json.loads(out.read_text())
+        assert result.exit_code == expected and report["assessment"]["env"] == "gymnasium:CartPole-v1"
+        assert len(report["assessment"]["returns"]) == 5
