@@ -542,11 +542,11 @@ def suite_validate(
 
         loaded = load_suite(path)
         if not schema_only:
-            from evagate.envs.static import validate_statically
+            from evagate.envs.validate import validate_without_jax
 
-            # gymnax and gridworld suites are checked from recorded specs, without starting JAX;
-            # other environments are built (gymnasium's own code decides their spaces).
-            if not validate_statically(loaded):
+            # Without starting JAX: gymnax and gridworld from recorded specs, gymnasium from its
+            # host-side adapter; anything else builds the suite's context.
+            if not validate_without_jax(loaded):
                 from evagate.measure import SuiteContext
 
                 SuiteContext.build(loaded)

@@ -29,5 +29,6 @@ def _validate_without_jax(suite) -> tuple[int, bool, str]:
 def test_suite_validate_answers_without_jax_and_still_checks_the_start_states():
     assert _validate_without_jax(ROOT / "suites" / "breakout.yaml")[:2] == (0, False)
     assert _validate_without_jax(ROOT / "suites" / "gridworld.yaml")[:2] == (0, False)
+    assert _validate_without_jax(ROOT / "suites" / "cartpole-real.yaml")[:2] == (0, False)  # gymnax + gymnasium
     code, imported, stderr = _validate_without_jax(ASSETS / "bad_state.yaml")  # a cell outside the grid
     assert (code, imported) == (2, False) and "assessment.start_states: state 1 (5, 0) is outside" in stderr

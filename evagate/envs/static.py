@@ -87,18 +87,3 @@ def check_compatible(suite_path: str, deployment: dict[str, Any], assessment: di
             f"environment's {list(deployment['observation_shape'])}", **where)
     if ActionSpace.from_json(assessment["action_space"]) != ActionSpace.from_json(deployment["action_space"]):
         raise EnvironmentSpecError("action space differs from the deployment environment's", **where)
-
-
-def validate_statically(loaded: Any) -> bool:
-    """Check a loaded suite's environments and start states from the static specs alone. -> False
-    (nothing checked) when an environment has none; the caller then builds the adapters."""
-    suite = loaded.suite
-    deployment, assessment = static_spec(suite.deployment.env), static_spec(suite.assessment_env)
-    if deployment is None or assessment is None:
-        return False
-    check_compatible(str(loaded.path), deployment, assessment)
-    try:
-        check_stored_states(suite.assessment_env, loaded.start_states)
-    except StoredStateError as exc:
-        raise EnvironmentSpecError(str(exc), file=str(loaded.path), field="assessment.start_states") from None
-    return True
