@@ -141,7 +141,8 @@ def run_layout(num_cells: int, num_envs: int, devices: int | None) -> Layout | N
     or None for one device. Runs are split over devices first: each run's computation then stays on
     its devices, so a sharded run gives the single-device run's numbers. With fewer runs than
     devices, each run's `num_envs` environments are split too (XLA partitions the update and sums
-    the gradients across devices, which rounds differently, to about 1e-6)."""
+    the gradients across devices, which rounds differently: tests/test_devices.py finds the same
+    episodes and losses within 1e-4)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     # All processes' devices: in a multi-process run (evagate.distributed) the mesh spans them.
