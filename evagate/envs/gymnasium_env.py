@@ -137,8 +137,12 @@ def _entry_point_hook(name: str) -> StateHook | None:
     is imported before `gymnasium.make`, so it may also register the environment itself."""
     for entry in importlib.metadata.entry_points(group=HOOK_ENTRY_POINTS):
         if entry.name == name:
-            loaded = entry.load()
-            return loaded() if isinstance(loaded, type) else loaded
+            try:
+                loaded = entry.load()
+                return loaded() if isinstance(loaded, type) else loaded
+            except Exception as exc:  # the plugin's own code failed on import
+                raise EnvironmentSpecError(f"the {HOOK_ENTRY_POINTS} entry point '{entry.value}' failed to load: "
+                                           f"{type(exc).__name__}: {exc}", field=f"gymnasium:{name}") from None
     return None
 
 
