@@ -159,3 +159,16 @@ def test_gymnasium_as_the_assessment_environment(cli, tmp_path):
         report = json.loads(out.read_text())
         assert result.exit_code == expected and report["assessment"]["env"] == "gymnasium:CartPole-v1"
         assert len(report["assessment"]["returns"]) == 5
+
+
+def test_a_plugin_that_fails_to_import_is_one_line_naming_its_entry_point(cli, tmp_path, monkeypatch):
+    (tmp_path / "broken_plugin.py").write_text("raise RuntimeError('boom')\n")
+    info = tmp_path / "broken_plugin-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-plugin\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[evagate.state_hooks]\nBroken-v0 = broken_plugin:hook\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    result = cli("suite", "sample", "--env", "gymnasium:Broken-v0", "--out", tmp_path / "s.npz")
+    assert result.exit_code == 2
+    assert "entry point 'broken_plugin:hook' failed to load: RuntimeError: boom" in result.stderr
+    assert not (tmp_path / "s.npz").exists()
