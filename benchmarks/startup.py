@@ -1,6 +1,7 @@
 """How fast the gate answers (issue 7): wall time of `evagate assess` on a shipped MinAtar pair with
 an empty compilation cache (cold) and with the cache the cold run filled (warm), beside the bare
-`python -c "import jax, gymnax"` that any JAX gate pays, all in one run, as separate processes.
+`python -c "import jax, gymnax"` that any JAX gate pays, and `evagate suite validate` (which starts
+no JAX), all in one run, as separate processes.
 
     python benchmarks/startup.py [--game asterix] [--repeats 3]
 
@@ -39,8 +40,9 @@ def main() -> None:
     assess = [sys.executable, "-m", "evagate", "assess", f"policies/minatar/{args.game}-eva.ckpt",
               "--suite", f"suites/{args.game}.yaml"]
     bare = [sys.executable, "-c", "import jax, gymnax"]
+    validate = [sys.executable, "-m", "evagate", "suite", "validate", f"suites/{args.game}.yaml"]
     times: dict[str, list[float]] = {"bare import": [], "assess, cold cache": [], "assess, warm cache": [],
-                                     "assess --no-cache": []}
+                                     "assess --no-cache": [], "suite validate": []}
     for _ in range(args.repeats):
         with tempfile.TemporaryDirectory() as cache:
             env = {**os.environ, "EVAGATE_CACHE_DIR": cache}
@@ -48,13 +50,15 @@ def main() -> None:
             times["assess, cold cache"].append(timed(assess, env))
             times["assess, warm cache"].append(timed(assess, env))
             times["assess --no-cache"].append(timed([*assess[:3], "--no-cache", *assess[3:]], env))
+            times["suite validate"].append(timed(validate, env))
     bare_s = statistics.median(times["bare import"])
     lines = [
         "# Start-up: how fast the gate answers (issue 7)",
         "",
         f"Command: `python benchmarks/startup.py --game {args.game} --repeats {args.repeats}` (2-core CPU, nothing else",
         f"running). Each is a fresh process; the cache is a new empty folder per repeat, filled by its cold run.",
-        f"`evagate assess policies/minatar/{args.game}-eva.ckpt --suite suites/{args.game}.yaml`.",
+        f"`evagate assess policies/minatar/{args.game}-eva.ckpt --suite suites/{args.game}.yaml`; "
+        f"`evagate suite validate suites/{args.game}.yaml`.",
         "",
         "| what | median wall time (s) | runs | / bare import |",
         "| --- | --- | --- | --- |",

@@ -27,6 +27,7 @@ from evagate.certify import (
     range_check,
 )
 from evagate.errors import EXIT_FAIL, EXIT_PASS, RuntimeFailure
+from evagate.exported import exported_call
 from evagate.measure import (
     SuiteContext,
     check_policy_fits,
@@ -59,12 +60,14 @@ def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int)
     behaviour_key, query_key = jax.random.split(jax.random.PRNGKey(seed))
     behaviour = measure_behaviour(candidate, ctx, behaviour_key)
     query_obs, query_compile_s = measure_queries(ctx, query_key)
-    values = predicted_values_fn(predictor.predictor)(
-        predictor.predictor_params,
-        jnp.asarray(behaviour.start_obs, jnp.float32),
-        jnp.asarray(behaviour.mean_returns, jnp.float32),
-        jnp.asarray(query_obs, jnp.float32),
-    )
+    args = (predictor.predictor_params, jnp.asarray(behaviour.start_obs, jnp.float32),
+            jnp.asarray(behaviour.mean_returns, jnp.float32), jnp.asarray(query_obs, jnp.float32))
+    predict = predicted_values_fn(predictor.predictor)
+    # A stored export spares tracing the transformer again (the parameters are arguments, so one
+    # export serves every predictor of this kind, configuration and shape).
+    call = exported_call(predict, args, {"kernel": "predictor", "kind": predictor.predictor.kind,
+                                         "config": predictor.predictor.config()})
+    values = call() if call is not None else predict(*args)
     values = np.asarray(values, dtype=np.float64)
     j_hat = float(values.mean())
     if not math.isfinite(j_hat):

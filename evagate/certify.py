@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import stats
+from scipy.special import stdtrit  # Student-t quantiles; scipy.stats would add 0.3 s to every gate's start
 
 # Assessment returns may differ from the calibrated range by float noise and still be inside it.
 RANGE_TOLERANCE = 1e-6
@@ -120,7 +120,7 @@ def error_bound(squared_errors: np.ndarray, confidence: float, method: str) -> E
     if n < 2:
         return ErrorBound(math.inf, n, method)
     spread = errors.std(ddof=1) * math.sqrt(1.0 + 1.0 / n)
-    upper = errors.mean() + stats.t.ppf(confidence, df=n - 1) * spread
+    upper = errors.mean() + stdtrit(n - 1, confidence) * spread
     return ErrorBound(math.sqrt(max(upper, 0.0)), n, method)
 
 
@@ -170,7 +170,7 @@ def query_margin(values: np.ndarray, confidence: float) -> tuple[float, float]:
     if n < 2:
         return 0.0, 0.0
     se = float(values.std(ddof=1) / math.sqrt(n))
-    return se, float(stats.t.ppf(confidence, df=n - 1) * se)
+    return se, float(stdtrit(n - 1, confidence) * se)
 
 
 def _unbounded_reason(interval: Interval, calibration_policies: int, confidence: float) -> str:
