@@ -212,7 +212,8 @@ def write_grid_report(command: str) -> Path:
         "",
         "Full-episode return: the final policy over 64 episodes of the environment's own length (1000, Freeway 2500).",
         "steps/s: the cell's training steps over its wall time. It is not a clean speed for cells that shared the CPU",
-        "with other work or were paused (session 4: freeway and spaceinvaders frozen cells, breakout seed 1); the",
+        "with other work or were paused (session 4: freeway and spaceinvaders frozen cells, breakout seed 1; "
+        "session 5: every cell after asterix seed 1); the",
         "clean speed comparison is `benchmarks/throughput.py`.",
         "",
         "| game | predictor | beta | seeds | final return (200-step episodes) | normalized | full-episode return "
