@@ -15,9 +15,9 @@ import numpy as np
 
 from evagate.bundle import Bundle
 from evagate import host_rollout
-from evagate.envs.base import EnvAdapter, StoredStateError
+from evagate.envs.base import EnvAdapter
 from evagate.envs.gymnasium_env import is_host_side
-from evagate.envs.static import check_compatible, spaces_of
+from evagate.envs.static import check_suite_environments, spaces_of
 from evagate.envs.registry import make_env
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
 from evagate.exported import exported_call
@@ -37,11 +37,8 @@ class SuiteContext:
         """Build the suite's adapters and start states, checking that they fit together."""
         deployment = _suite_env(loaded, loaded.suite.deployment.env, "deployment.env")
         assessment = _suite_env(loaded, loaded.suite.assessment_env, "assessment.env")
-        check_compatible(str(loaded.path), spaces_of(deployment), spaces_of(assessment))
-        try:
-            start_states = assessment.stored_states(loaded.start_states)
-        except StoredStateError as exc:
-            raise EnvironmentSpecError(str(exc), file=str(loaded.path), field="assessment.start_states") from None
+        start_states = check_suite_environments(str(loaded.path), spaces_of(deployment), spaces_of(assessment),
+                                                assessment.stored_states, loaded.start_states)
         return cls(loaded, deployment, assessment, start_states)
 
     @property

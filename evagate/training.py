@@ -275,10 +275,9 @@ def run_training(
         # One jitted, seed-vmapped update called `length` times, so each update's metrics reach
         # the host and a checkpoint can fall between any two. (The XLA:CPU hangs first blamed on a
         # scan over updates were the vmapped initializer's QR; see `_initial_states`.)
-        name = "update" if betas is None else "update-sweep"
-        if name not in chunks:
-            chunks[name] = jax.jit(jax.vmap(fns.update))  # a sweep's betas are vmapped beside the states
-        step = chunks[name]
+        if "update" not in chunks:  # one jit: a sweep's call (with betas) traces its own program
+            chunks["update"] = jax.jit(jax.vmap(fns.update))
+        step = chunks["update"]
 
         def run(state):
             history = []

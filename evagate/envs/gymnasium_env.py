@@ -147,7 +147,8 @@ def _entry_point_hook(name: str) -> StateHook | None:
 
 
 def find_state_hook(name: str, env: Any) -> StateHook | None:
-    """The hook for `gymnasium:<name>`: registered in-process, installed, shipped, or MuJoCo's."""
+    """The hook for `gymnasium:<name>` registered in-process, shipped, or MuJoCo's (an installed
+    plugin's comes first: `GymnasiumEnv.hook`)."""
     if name in _registered:
         return _registered[name]
     if name in _BUILTIN_HOOKS:

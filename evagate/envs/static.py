@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -87,3 +87,15 @@ def check_compatible(suite_path: str, deployment: dict[str, Any], assessment: di
             f"environment's {list(deployment['observation_shape'])}", **where)
     if ActionSpace.from_json(assessment["action_space"]) != ActionSpace.from_json(deployment["action_space"]):
         raise EnvironmentSpecError("action space differs from the deployment environment's", **where)
+
+
+def check_suite_environments(suite_path: str, deployment: dict[str, Any], assessment: dict[str, Any],
+                             stored_states: Callable[[dict[str, np.ndarray]], Any], arrays: dict[str, np.ndarray]) -> Any:
+    """A suite's environments fit together (`check_compatible`) and its start-state arrays fit the
+    assessment environment: `stored_states(arrays)`, whose `StoredStateError` names the suite's
+    field. The one check of a suite's environments, with adapters built or from the specs alone."""
+    check_compatible(suite_path, deployment, assessment)
+    try:
+        return stored_states(arrays)
+    except StoredStateError as exc:
+        raise EnvironmentSpecError(str(exc), file=suite_path, field="assessment.start_states") from None

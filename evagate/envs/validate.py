@@ -8,8 +8,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from evagate.envs.base import StoredStateError
-from evagate.envs.static import check_compatible, check_stored_states, spaces_of, static_spec
+from evagate.envs.static import check_stored_states, check_suite_environments, spaces_of, static_spec
 from evagate.errors import EnvironmentSpecError
 
 
@@ -37,9 +36,5 @@ def validate_without_jax(loaded: Any) -> bool:
     assessment = _checks(suite.assessment_env, "assessment.env", path)
     if deployment is None or assessment is None:
         return False
-    check_compatible(path, deployment[0], assessment[0])
-    try:
-        assessment[1](loaded.start_states)
-    except StoredStateError as exc:
-        raise EnvironmentSpecError(str(exc), file=path, field="assessment.start_states") from None
+    check_suite_environments(path, deployment[0], assessment[0], assessment[1], loaded.start_states)
     return True
