@@ -276,7 +276,8 @@ def train(
     steps: Annotated[int, typer.Option(min=1, help="environment steps per seed")] = 10_000_000,
     seeds: Annotated[int, typer.Option(min=1, help="seeds trained together (vmapped)")] = 1,
     predictor: Annotated[str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")] = "co-learn",
-    lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default 5e-3, see benchmarks/results/minatar-lr.md)")] = None,
+    lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default: MinAtar 5e-3, benchmarks/results/minatar-lr.md; Brax 3e-4)")] = None,
+    envs: Annotated[Optional[int], typer.Option(min=1, help="parallel environments (default: MinAtar 64, Brax 256; the paper's Brax runs used 2048)")] = None,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
     resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,
     devices: Annotated[
@@ -307,6 +308,8 @@ def train(
         overrides = dict(total_timesteps=steps, beta=max(betas), co_learn=frozen is None)
         if lr is not None:
             overrides["lr"] = lr
+        if envs is not None:
+            overrides["num_envs"] = envs
         spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, num_seeds=seeds,
                          checkpoint_every=checkpoint_every, frozen_predictor=frozen,
                          betas=betas if len(betas) > 1 else ())
@@ -410,7 +413,8 @@ def log_behaviour(
     out: Annotated[Path, typer.Option("--out", help="logged-data .npz to write (format: README, 'Logged data')")],
     episodes: Annotated[int, typer.Option(min=1, help="trajectories to log from mu_D")] = 100,
     epsilon: Annotated[float, typer.Option(min=0.0, max=1.0, help="mix uniform actions into the policy: "
-                                                                  "pi_b = (1 - eps) pi + eps / A")] = 0.0,
+                                                                  "pi_b = (1 - eps) pi + eps / A (continuous: "
+                                                                  "eps times the uniform density on [-1, 1]^A)")] = 0.0,
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
 ) -> None:
@@ -589,15 +593,13 @@ def suite_sample(
         from evagate.envs.registry import make_env
         from evagate.host_rollout import sample_states
         from evagate.measure import check_policy_runs_in
-        from evagate.policy import UniformRandomPolicy
+        from evagate.policy import uniform_policy_for
         from evagate.sample import sample_start_states
 
         _refuse_existing(out, overwrite)
         adapter = make_env(env)
         if base is None:
-            if adapter.action_space.kind != "discrete":
-                raise InputError("random base policies are discrete; pass --from BUNDLE", field="--env")
-            policy, policy_params = UniformRandomPolicy(adapter.action_space.n), {}
+            policy, policy_params = uniform_policy_for(adapter.action_space), {}
         else:
             bundle = load_bundle(base)
             check_policy_runs_in(bundle, adapter)

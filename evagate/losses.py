@@ -38,21 +38,21 @@ def gae_advantages(
 
 
 def a2c_loss(
-    logits: jax.Array,
-    actions: jax.Array,
+    log_probs: jax.Array,
+    entropies: jax.Array,
     values: jax.Array,
     advantages: jax.Array,
     targets: jax.Array,
     vf_coef: float = 0.5,
     ent_coef: float = 0.01,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """logits `[T, A]`, actions, values, advantages, targets `[T]` -> (loss `[]`, parts)."""
-    assert logits.ndim == 2 and actions.shape == values.shape == advantages.shape == targets.shape == logits.shape[:1]
-    log_probs = jax.nn.log_softmax(logits)
-    chosen = jnp.take_along_axis(log_probs, actions[:, None], axis=1)[:, 0]
-    policy_loss = -jnp.mean(chosen * sg(advantages))
+    """log pi(a_t|s_t), policy entropies, values, advantages, targets, all `[T]` -> (loss `[]`, parts).
+
+    Any action distribution: the policy kind computes the log-probabilities and entropies."""
+    assert log_probs.ndim == 1 and log_probs.shape == entropies.shape == values.shape == advantages.shape == targets.shape
+    policy_loss = -jnp.mean(log_probs * sg(advantages))
     value_loss = 0.5 * jnp.mean((values - sg(targets)) ** 2)
-    entropy = -jnp.mean(jnp.sum(jnp.exp(log_probs) * log_probs, axis=1))
+    entropy = jnp.mean(entropies)
     loss = policy_loss + vf_coef * value_loss - ent_coef * entropy
     return loss, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy}
 

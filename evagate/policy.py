@@ -8,6 +8,13 @@ checkpoint never executes code it reads.
 - `uniform-random`: no parameters; rolled out by `suite sample` without a base bundle.
 - `categorical-mlp`: PureJaxRL's MinAtar actor-critic (separate actor and critic MLPs, ReLU,
   orthogonal init); the policy samples from the actor's logits, the critic is A2C's baseline.
+- `gaussian-mlp`: PureJaxRL's continuous actor-critic (2x256 tanh, a state-independent log-std)
+  behind a running observation normalizer whose statistics are part of the parameters, so a
+  bundle acts exactly as it did in training.
+
+The trainer sees the two actor-critic kinds through one interface: `sample` (action and value),
+`evaluate` (log-probability, entropy and value of given actions), `value`, and `observe` (update
+the normalizer with a batch of observations; the identity for kinds without one).
 """
 
 from __future__ import annotations
@@ -127,6 +134,131 @@ class CategoricalMLPPolicy:
     def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         return jax.nn.softmax(self.logits_and_value(params, obs)[0])
 
+    def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """obs `[..., *obs_shape]` -> (actions `[...]`, values `[...]`)."""
+        logits, value = self.logits_and_value(params, obs)
+        return jax.random.categorical(key, logits), value
+
+    def evaluate(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """obs `[..., *obs_shape]`, actions `[...]` -> (log pi(a|s), entropy, value), each `[...]`."""
+        logits, value = self.logits_and_value(params, obs)
+        log_probs = jax.nn.log_softmax(logits)
+        chosen = jnp.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+        entropy = -jnp.sum(jnp.exp(log_probs) * log_probs, axis=-1)
+        return chosen, entropy, value
+
+    def value(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        return self.logits_and_value(params, obs)[1]
+
+    def observe(self, params: dict[str, Any], obs: jax.Array) -> dict[str, Any]:
+        return params
+
+
+class GaussianActorCritic(nn.Module):
+    """PureJaxRL's continuous actor-critic: obs `[..., D]` -> (mean `[..., A]`, log_std `[A]`, value `[...]`)."""
+
+    action_dim: int
+    hidden: int
+    layers: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        actor, critic = obs, obs
+        for _ in range(self.layers):
+            dense = dict(kernel_init=orthogonal(np.sqrt(2)), bias_init=constant(0.0))
+            actor = nn.tanh(nn.Dense(self.hidden, **dense)(actor))
+            critic = nn.tanh(nn.Dense(self.hidden, **dense)(critic))
+        mean = nn.Dense(self.action_dim, kernel_init=orthogonal(0.01), bias_init=constant(0.0))(actor)
+        log_std = self.param("log_std", nn.initializers.zeros, (self.action_dim,))
+        value = nn.Dense(1, kernel_init=orthogonal(1.0), bias_init=constant(0.0))(critic)
+        return mean, log_std, jnp.squeeze(value, -1)
+
+
+OBS_CLIP = 10.0  # normalized observations are clipped, so an unseen state cannot blow up the network
+
+
+def normalize_observations(stats: dict[str, jax.Array], obs: jax.Array) -> jax.Array:
+    """(obs - mean) / sqrt(var + 1e-8), clipped to +-OBS_CLIP; the statistics carry no gradient."""
+    stats = jax.lax.stop_gradient(stats)
+    return jnp.clip((obs - stats["mean"]) / jnp.sqrt(stats["var"] + 1e-8), -OBS_CLIP, OBS_CLIP)
+
+
+def update_observation_stats(stats: dict[str, jax.Array], obs: jax.Array) -> dict[str, jax.Array]:
+    """Merge a batch `[B, D]` into running mean / variance / count (Chan et al.'s parallel update,
+    as PureJaxRL's `NormalizeVecObservation`)."""
+    batch_mean, batch_var, batch_count = obs.mean(0), obs.var(0), obs.shape[0]
+    delta = batch_mean - stats["mean"]
+    total = stats["count"] + batch_count
+    mean = stats["mean"] + delta * batch_count / total
+    m2 = stats["var"] * stats["count"] + batch_var * batch_count + delta**2 * stats["count"] * batch_count / total
+    return {"mean": mean, "var": m2 / total, "count": total}
+
+
+@dataclass(frozen=True)
+class GaussianMLPPolicy:
+    """A diagonal Gaussian policy with a critic head, for A2C on Brax. Actions are unbounded
+    samples; the environment clips them to its control range (`envs/brax_env.py`)."""
+
+    observation_shape: tuple[int, ...]
+    action_dim: int
+    hidden: int = 256
+    layers: int = 2
+    kind: str = "gaussian-mlp"
+
+    def __post_init__(self):
+        object.__setattr__(self, "observation_shape", tuple(self.observation_shape))
+
+    @property
+    def network(self) -> GaussianActorCritic:
+        return GaussianActorCritic(self.action_dim, self.hidden, self.layers)
+
+    def config(self) -> dict[str, Any]:
+        config = _config_of(self)
+        config["observation_shape"] = list(self.observation_shape)
+        return config
+
+    def init(self, key: jax.Array) -> dict[str, Any]:
+        (size,) = self.observation_shape
+        stats = {"mean": jnp.zeros(size), "var": jnp.ones(size), "count": jnp.float32(1e-4)}
+        return {"network": self.network.init(key, jnp.zeros(size)), "obs_norm": stats}
+
+    def distribution_and_value(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """obs `[..., D]` -> (mean `[..., A]`, log_std `[A]`, value `[...]`)."""
+        return self.network.apply(params["network"], normalize_observations(params["obs_norm"], obs.astype(jnp.float32)))
+
+    def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """obs `[..., D]` -> (actions `[..., A]`, values `[...]`)."""
+        mean, log_std, value = self.distribution_and_value(params, obs)
+        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), value
+
+    def evaluate(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """obs `[..., D]`, actions `[..., A]` -> (log pi(a|s), entropy, value), each `[...]`."""
+        mean, log_std, value = self.distribution_and_value(params, obs)
+        log_prob = gaussian_log_prob(mean, log_std, actions)
+        entropy = jnp.broadcast_to(jnp.sum(log_std + 0.5 * np.log(2 * np.pi * np.e)), log_prob.shape)
+        return log_prob, entropy, value
+
+    def value(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        return self.distribution_and_value(params, obs)[2]
+
+    def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
+        return self.sample(params, obs, key)[0]
+
+    def log_prob(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> jax.Array:
+        """log pi(a|s) `[...]`: the density OPE reweights by."""
+        return self.evaluate(params, obs, actions)[0]
+
+    def observe(self, params: dict[str, Any], obs: jax.Array) -> dict[str, Any]:
+        """Params with the normalizer updated by a batch of observations `[..., D]`."""
+        flat = obs.reshape((-1, obs.shape[-1])).astype(jnp.float32)
+        return {**params, "obs_norm": update_observation_stats(params["obs_norm"], flat)}
+
+
+def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, actions: jax.Array) -> jax.Array:
+    """Diagonal Gaussian log-density: mean, actions `[..., A]`, log_std `[A]` -> `[...]`."""
+    z = (actions - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * np.log(2 * np.pi), axis=-1)
+
 
 @dataclass(frozen=True)
 class UniformRandomPolicy:
@@ -149,7 +281,32 @@ class UniformRandomPolicy:
         return jnp.full((self.num_actions,), 1.0 / self.num_actions)
 
 
-POLICY_KINDS = {"tabular": TabularPolicy, "categorical-mlp": CategoricalMLPPolicy}
+@dataclass(frozen=True)
+class UniformBoxPolicy:
+    """Uniform over the control range [-1, 1]^action_dim: the continuous bootstrap base policy."""
+
+    action_dim: int
+    kind: str = "uniform-box"
+
+    def config(self) -> dict[str, Any]:
+        return _config_of(self)
+
+    def init(self, key: jax.Array) -> dict[str, Any]:
+        return {}
+
+    def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
+        return jax.random.uniform(key, (self.action_dim,), minval=-1.0, maxval=1.0)
+
+
+def uniform_policy_for(action_space: Any) -> UniformRandomPolicy | UniformBoxPolicy:
+    """The parameter-free random policy of an action space (a bootstrap suite's base)."""
+    if action_space.kind == "discrete":
+        return UniformRandomPolicy(action_space.n)
+    (action_dim,) = action_space.shape
+    return UniformBoxPolicy(action_dim)
+
+
+POLICY_KINDS = {"tabular": TabularPolicy, "categorical-mlp": CategoricalMLPPolicy, "gaussian-mlp": GaussianMLPPolicy}
 
 
 def policy_from_config(kind: str, config: dict[str, Any]) -> Policy:

@@ -38,7 +38,8 @@ from evagate.losses import (
     predictor_loss,
     score_surrogate,
 )
-from evagate.policy import CategoricalMLPPolicy
+from evagate.envs.base import ActionSpace
+from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy
 from evagate.predictor import TransformerPredictor, predicted_values
 
 sg = jax.lax.stop_gradient
@@ -85,14 +86,36 @@ class TrainConfig:
     # replacement; their steps are up-weighted by starts / drawn, so the estimate stays unbiased
     # while the predictor runs on a fixed, small number of queries (its cost dominates otherwise).
     penalty_starts: int = 64
+    # Long episodes (Brax's 1000 steps) would all end in the same update, and the buffer of the m
+    # newest policies would hold their Monte Carlo returns only for m updates after each burst.
+    # Staggering truncates each env's first episode after a uniform fraction of the horizon, so
+    # episodes then end at an even rate; those first, shortened episodes train A2C but give no
+    # (s_D, g(h_D)) pair and no penalty term, and are not in the reported return.
+    stagger_episodes: bool = False
 
     @property
     def num_updates(self) -> int:
         return max(1, self.total_timesteps // (self.num_envs * self.num_steps))
 
-
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        data = asdict(self)
+        for name, default in _LATER_FIELDS.items():  # absent at their default: older runs still resume
+            if data[name] == default:
+                data.pop(name)
+        return data
+
+
+_LATER_FIELDS = {"stagger_episodes": False}  # fields added after runs were checkpointed with this config
+
+
+def policy_for(action_space: ActionSpace, obs_shape: tuple[int, ...], config: TrainConfig):
+    """The actor-critic kind for an action space: categorical (MinAtar) or Gaussian (Brax)."""
+    if action_space.kind == "discrete":
+        return CategoricalMLPPolicy(observation_shape=obs_shape, num_actions=action_space.n, hidden=config.hidden,
+                                    layers=config.layers)
+    (action_dim,) = action_space.shape
+    return GaussianMLPPolicy(observation_shape=obs_shape, action_dim=action_dim, hidden=config.hidden,
+                             layers=config.layers)
 
 
 class Buffer(struct.PyTreeNode):
@@ -135,6 +158,7 @@ class Episodes(struct.PyTreeNode):
     age: jax.Array  # [N] steps since its start
     discounted: jax.Array  # [N] sum gamma^t r_t so far
     undiscounted: jax.Array  # [N] sum r_t so far (the episodic return that is reported)
+    counted: jax.Array  # [N] bool: a whole episode from s_D (False for a staggered first episode)
 
 
 class RunnerState(struct.PyTreeNode):
@@ -162,12 +186,13 @@ class Transition(NamedTuple):
     finished_return: jax.Array  # g(h_D) so far: the episode's return where `done`
     finished_undiscounted: jax.Array
     finished_start: jax.Array  # s_D of this step's episode
+    counted: jax.Array  # this step's episode runs from s_D for the whole horizon (see stagger_episodes)
 
 
 @dataclass(frozen=True)
 class TrainFns:
     config: TrainConfig
-    policy: CategoricalMLPPolicy
+    policy: CategoricalMLPPolicy | GaussianMLPPolicy
     predictor: TransformerPredictor
     init: Callable[[jax.Array], RunnerState]
     update: Callable[..., tuple[RunnerState, dict[str, jax.Array]]]  # (state[, beta]) -> (state, metrics)
@@ -186,10 +211,8 @@ def make_train(
     if not config.co_learn and frozen_predictor_params is None:
         raise ValueError("a frozen predictor needs its pre-trained parameters")
     obs_shape = deployment.observation_shape
-    num_actions = deployment.action_space.n
     k = jax.tree_util.tree_leaves(start_states)[0].shape[0]
-    policy = CategoricalMLPPolicy(observation_shape=obs_shape, num_actions=num_actions, hidden=config.hidden,
-                                  layers=config.layers)
+    policy = policy_for(deployment.action_space, obs_shape, config)
     predictor = TransformerPredictor(num_states=k, observation_shape=obs_shape, num_heads=config.predictor_heads,
                                      hidden_dim=config.predictor_hidden, num_layers=config.predictor_layers)
     env_params = deployment.with_time_limit(deployment.default_params(), config.deployment_horizon)
@@ -213,7 +236,13 @@ def make_train(
         )
         obs, env_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(env_key, n))
         obs = obs.astype(jnp.float32)
+        policy_params = policy.observe(policy_params, obs)  # the normalizer starts from the first states
         slots = config.buffer_policies
+        if config.stagger_episodes:  # the first episode is cut after horizon - age steps
+            age = jax.random.randint(jax.random.fold_in(env_key, 1), (n,), 0, config.deployment_horizon)
+            counted = age == 0
+        else:
+            age, counted = jnp.zeros(n, jnp.int32), jnp.ones(n, bool)
         return RunnerState(
             policy_params=policy_params,
             policy_opt=policy_tx.init(policy_params),
@@ -221,7 +250,7 @@ def make_train(
             predictor_opt=predictor_tx.init(predictor_params),
             env_state=env_state,
             obs=obs,
-            episodes=Episodes(obs, jnp.zeros(n, jnp.int32), jnp.zeros(n), jnp.zeros(n)),
+            episodes=Episodes(obs, age, jnp.zeros(n), jnp.zeros(n), counted),
             buffer=Buffer.empty(slots, config.episodes_per_policy, obs_shape, k),
             calibration=Buffer.empty(config.calibration_policies, config.episodes_per_policy, obs_shape, k),
             key=key,
@@ -257,12 +286,13 @@ def make_train(
     def env_step(carry, step_key):
         params, env_state, obs, episodes, start_step, step_index = carry
         act_key, env_key, reset_key = jax.random.split(step_key, 3)
-        logits, value = policy.logits_and_value(params, obs)
-        action = jax.random.categorical(act_key, logits)
+        action, value = policy.sample(params, obs, act_key)
         out = jax.vmap(lambda kk, s, a: deployment.step(kk, s, a, env_params))(
             jax.random.split(env_key, n), env_state, action
         )
         done = jnp.logical_or(out.terminated, out.truncated)
+        if config.stagger_episodes:  # a staggered first episode ends at the horizon of its age
+            done = done | (episodes.age + 1 >= config.deployment_horizon)
         reward = out.reward.astype(jnp.float32)
         discounted = episodes.discounted + (config.gamma ** episodes.age) * reward
         undiscounted = episodes.undiscounted + reward
@@ -277,12 +307,14 @@ def make_train(
             obs=obs, action=action, reward=reward, done=done, value=value,
             age=episodes.age, start_step=start_step,
             finished_return=discounted, finished_undiscounted=undiscounted, finished_start=episodes.start_obs,
+            counted=episodes.counted,
         )
         next_episodes = Episodes(
             start_obs=pick(next_obs, episodes.start_obs),
             age=jnp.where(done, 0, episodes.age + 1),
             discounted=jnp.where(done, 0.0, discounted),
             undiscounted=jnp.where(done, 0.0, undiscounted),
+            counted=episodes.counted | done,
         )
         next_start_step = jnp.where(done, step_index + 1, start_step)
         return (params, next_state, next_obs, next_episodes, next_start_step, step_index + 1), transition
@@ -309,7 +341,7 @@ def make_train(
         carry = (params, state.env_state, state.obs, state.episodes, jnp.full((n,), -1, jnp.int32), jnp.int32(0))
         carry, batch = jax.lax.scan(env_step, carry, jax.random.split(step_key, t_steps))
         _, env_state, last_obs, episodes, _, _ = carry
-        _, last_value = policy.logits_and_value(params, last_obs)
+        last_value = policy.value(params, last_obs)
         advantages, targets = jax.vmap(
             lambda r, v, d, lv: gae_advantages(r, v, d, lv, config.gamma, config.gae_lambda), in_axes=(1, 1, 1, 0),
             out_axes=1,
@@ -317,13 +349,14 @@ def make_train(
 
         # Finished episodes: Monte Carlo pairs (s_D, g(h_D)) for the predictor, and the reported return.
         q = config.episodes_per_policy
-        done_flat = batch.done.reshape(-1)
+        done_flat = (batch.done & batch.counted).reshape(-1)
         finished = jnp.nonzero(done_flat, size=q, fill_value=0)[0]
         finished_valid = jnp.arange(q) < done_flat.sum()
         finished_obs = batch.finished_start.reshape((-1, *obs_shape))[finished]
         finished_returns = batch.finished_return.reshape(-1)[finished]
         episodes_done = done_flat.sum()
-        episodic_return = jnp.sum(batch.finished_undiscounted * batch.done) / jnp.maximum(episodes_done, 1)
+        episodic_return = jnp.sum(batch.finished_undiscounted * done_flat.reshape(batch.done.shape)) / jnp.maximum(
+            episodes_done, 1)
 
         predicted_finished = predicted_values(predictor, state.predictor_params, start_obs, xi_returns, finished_obs)
         predictor_mae = jnp.sum(jnp.abs(finished_returns - predicted_finished) * finished_valid) / jnp.maximum(
@@ -376,20 +409,18 @@ def make_train(
             )
         # 3c. The policy update.
         def policy_objective(p):
-            logits, values = policy.logits_and_value(p, batch.obs)
+            log_probs, entropies, values = policy.evaluate(p, batch.obs, batch.action)  # [T, N] each
             flat = lambda x: x.reshape((t_steps * n, *x.shape[2:]))
             policy_advantages = flat(advantages)
             if config.normalize_advantages:
                 policy_advantages = (policy_advantages - policy_advantages.mean()) / (policy_advantages.std() + 1e-8)
-            loss, parts = a2c_loss(flat(logits), flat(batch.action), flat(values), policy_advantages, flat(targets),
+            loss, parts = a2c_loss(flat(log_probs), flat(entropies), flat(values), policy_advantages, flat(targets),
                                    config.vf_coef, config.ent_coef)
             if config.beta > 0:
-                log_probs = jnp.take_along_axis(jax.nn.log_softmax(logits), batch.action[..., None], -1)[..., 0]
                 deploy = deployment_penalty_score(flat(log_probs), flat(advantages), flat(errors), flat(discounts),
                                                   flat(step_weights))
                 s_obs, s_act, s_rew, s_alive = score_rollouts
-                s_logits, _ = policy.logits_and_value(p, s_obs)
-                s_logp = jnp.take_along_axis(jax.nn.log_softmax(s_logits), s_act[..., None], -1)[..., 0]
+                s_logp = policy.evaluate(p, s_obs, s_act)[0]
                 scores = jax.vmap(jax.vmap(lambda lp, r, a: score_surrogate(lp, r, a, config.assessment_gamma)))(
                     s_logp, s_rew, s_alive
                 ).mean(axis=1)  # [k]
@@ -400,7 +431,8 @@ def make_train(
 
         (loss, parts), grads = jax.value_and_grad(policy_objective, has_aux=True)(params)
         updates, policy_opt = policy_tx.update(grads, state.policy_opt, params)
-        new_params = optax.apply_updates(params, updates)
+        # The normalizer carries no gradient (its Adam update is 0); it moves by the batch instead.
+        new_params = policy.observe(optax.apply_updates(params, updates), batch.obs)
 
         metrics = {
             "update": state.update,
@@ -432,7 +464,7 @@ def make_train(
         carried in) and the episodes that start inside it, at step s >= 1 of an env whose step s - 1
         was done. `penalty_starts` of them are drawn uniformly; both estimates are means over them."""
         first = jnp.zeros((t_steps, n), bool).at[1:].set(batch.done[:-1]).reshape(-1)  # [T * N]
-        valid = jnp.concatenate([jnp.ones(n, bool), first])  # [N + T * N] candidates
+        valid = jnp.concatenate([episodes_at_start.counted, first])  # [N + T * N] candidates
         candidate_obs = lambda i: jnp.where(
             (i < n).reshape((-1,) + (1,) * len(obs_shape)),
             episodes_at_start.start_obs[jnp.minimum(i, n - 1)],
@@ -443,7 +475,7 @@ def make_train(
         _, drawn = jax.lax.top_k(priority, drawn_count)  # uniform without replacement among valid
         drawn_valid = valid[drawn]
         drawn_obs = candidate_obs(drawn)
-        _, drawn_value = policy.logits_and_value(params, drawn_obs)
+        drawn_value = policy.value(params, drawn_obs)
         drawn_psi, drawn_grad = psi_and_grad(predictor_params, xi_returns, drawn_obs)
         drawn_error = jnp.where(drawn_valid, drawn_value - drawn_psi, 0.0)  # [P]
         num_valid = valid.sum()

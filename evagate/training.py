@@ -72,9 +72,21 @@ class TrainSpec:
         return out / f"seed-{cell['seed']}.ckpt"
 
 
+# Continuous control (Brax): PureJaxRL's continuous network (2x256 tanh) and its Brax entropy
+# coefficient (0), the paper's D.2 rollout length (10 steps), and a CPU-sized batch: D.2's 2048
+# envs are `--envs 2048`. With 1000-step episodes, (s_D, g(h_D)) pairs arrive at N * T / H_D per
+# update (2.6 at 256 x 10), so the buffer spans more policies and the predictor starts earlier
+# than on MinAtar, and episodes are staggered (TrainConfig.stagger_episodes). The learning rate
+# is chosen in benchmarks/results/brax.md.
+CONTINUOUS_DEFAULTS = dict(num_envs=256, num_steps=10, hidden=256, lr=3e-4, ent_coef=0.0, stagger_episodes=True,
+                           buffer_policies=128, warmup_samples=256)
+
+
 def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
-    """TrainConfig with the suite's horizons, discounts and M, then the caller's overrides."""
+    """TrainConfig with the suite's horizons, discounts and M, the action space's defaults, then
+    the caller's overrides."""
     suite = ctx.loaded.suite
+    family = CONTINUOUS_DEFAULTS if ctx.deployment.action_space.kind == "continuous" else {}
     return replace(
         TrainConfig(
             gamma=suite.deployment.gamma,
@@ -82,6 +94,7 @@ def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
             assessment_horizon=suite.assessment.horizon,
             assessment_gamma=suite.assessment.gamma,
             rollouts_per_state=suite.assessment.rollouts_per_state,
+            **family,
         ),
         **overrides,
     )
@@ -95,9 +108,6 @@ _COMPILED: dict[tuple, tuple[TrainFns, dict[int, Callable]]] = {}
 def _train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[int, Callable]]:
     require_jittable(ctx.deployment, "evagate train", str(ctx.loaded.path), "deployment.env")
     require_jittable(ctx.assessment, "evagate train", str(ctx.loaded.path), "assessment.env")
-    if ctx.deployment.action_space.kind != "discrete":
-        raise InputError("evagate train supports discrete-action environments (MinAtar) so far",
-                         file=str(ctx.loaded.path), field="deployment.env")
     cache_key = (spec.config, ctx.loaded.protocol_sha256, frozen.sha256 if frozen else None)
     if cache_key not in _COMPILED:
         params = frozen.predictor_params if frozen else None

@@ -41,11 +41,12 @@ def test_gae_does_not_bootstrap_across_a_done(wrap):
 
 @both
 def test_a2c_loss_parts(wrap):
-    logits = jnp.log(jnp.array([[0.25, 0.75], [0.5, 0.5]]))
-    actions = jnp.array([1, 0])
+    # pi = (0.25, 0.75) took action 1, pi = (0.5, 0.5) took action 0
+    log_probs = jnp.log(jnp.array([0.75, 0.5]))
+    entropies = jnp.array([-(0.25 * np.log(0.25) + 0.75 * np.log(0.75)), np.log(2)])
     values, targets = jnp.array([1.0, 2.0]), jnp.array([2.0, 2.0])
     advantages = jnp.array([1.0, -2.0])
-    loss, parts = wrap(a2c_loss)(logits, actions, values, advantages, targets)
+    loss, parts = wrap(a2c_loss)(log_probs, entropies, values, advantages, targets)
     policy = -(np.log(0.75) * 1.0 + np.log(0.5) * -2.0) / 2
     value = 0.5 * (1.0 + 0.0) / 2
     entropy = (-(0.25 * np.log(0.25) + 0.75 * np.log(0.75)) + np.log(2)) / 2

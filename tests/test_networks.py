@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.policy import CategoricalMLPPolicy, policy_from_config
+from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy, policy_from_config
 from evagate.predictor import TransformerPredictor, predictor_from_config
 
 OBS = (10, 10, 4)
@@ -30,6 +30,49 @@ def test_categorical_policy_samples_its_distribution():
     params["params"]["Dense_4"] = {"kernel": jnp.zeros_like(head["kernel"]), "bias": jnp.array([0.0, jnp.log(3.0)])}
     actions = jax.vmap(lambda k: policy.action(params, jnp.zeros(2), k))(jax.random.split(jax.random.PRNGKey(1), 4000))
     assert abs(float(actions.mean()) - 0.75) < 0.03  # P(a = 1) = 3 / (1 + 3)
+
+
+def test_categorical_evaluate_matches_its_distribution():
+    policy = CategoricalMLPPolicy(observation_shape=(2,), num_actions=3, hidden=4)
+    params = policy.init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, 2))
+    actions = jnp.array([0, 1, 2, 1, 0])
+    log_prob, entropy, value = policy.evaluate(params, obs, actions)
+    probs = np.asarray(jax.vmap(lambda o: policy.action_probs(params, o))(obs))
+    np.testing.assert_allclose(log_prob, np.log(probs[np.arange(5), actions]), rtol=1e-5)
+    np.testing.assert_allclose(entropy, -(probs * np.log(probs)).sum(1), rtol=1e-5)
+    assert value.shape == (5,)
+
+
+def test_gaussian_policy_log_prob_entropy_and_rebuild():
+    policy = GaussianMLPPolicy(observation_shape=(3,), action_dim=2, hidden=8)
+    params = policy.init(jax.random.PRNGKey(0))
+    params["network"]["params"]["log_std"] = jnp.log(jnp.array([0.5, 2.0]))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (4, 3))
+    mean, log_std, value = policy.distribution_and_value(params, obs)
+    assert mean.shape == (4, 2) and value.shape == (4,)
+    actions = mean + jnp.array([0.5, -2.0])  # one standard deviation from the mean on each axis
+    log_prob, entropy, _ = policy.evaluate(params, obs, actions)
+    sigma = np.array([0.5, 2.0])
+    expected = np.sum(-0.5 - np.log(sigma) - 0.5 * np.log(2 * np.pi))
+    np.testing.assert_allclose(log_prob, np.full(4, expected), rtol=1e-5)
+    np.testing.assert_allclose(entropy, np.full(4, np.sum(0.5 * np.log(2 * np.pi * np.e * sigma**2))), rtol=1e-5)
+    # Samples have the policy's spread.
+    samples = jax.vmap(lambda k: policy.action(params, obs[0], k))(jax.random.split(jax.random.PRNGKey(2), 4000))
+    np.testing.assert_allclose(np.std(np.asarray(samples), 0), sigma, rtol=0.06)
+    assert policy_from_config(policy.kind, policy.config()) == policy
+
+
+def test_observation_normalizer_tracks_the_data_and_carries_no_gradient():
+    policy = GaussianMLPPolicy(observation_shape=(2,), action_dim=1, hidden=8)
+    params = policy.init(jax.random.PRNGKey(0))
+    data = jnp.array([3.0, -5.0]) + jnp.array([2.0, 0.1]) * jax.random.normal(jax.random.PRNGKey(1), (6000, 2))
+    for chunk in jnp.split(data, 3):  # three batches merge into the statistics of all the data
+        params = policy.observe(params, chunk)
+    np.testing.assert_allclose(params["obs_norm"]["mean"], data.mean(0), rtol=1e-3)
+    np.testing.assert_allclose(params["obs_norm"]["var"], data.var(0), rtol=1e-3)
+    grads = jax.grad(lambda p: policy.evaluate(p, data[:8], jnp.zeros((8, 1)))[0].sum())(params)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree_util.tree_leaves(grads["obs_norm"]))
 
 
 def test_transformer_predictor_of_appendix_b():

@@ -10,6 +10,8 @@ GYMNAX_IDS = (
     "Breakout-MinAtar",
 )
 BRAX_IDS = ("halfcheetah", "reacher", "ant")
+# `brax:ant` runs on spring; `brax:ant@generalized` names another pipeline (envs/brax_env.py).
+BRAX_BACKENDS = ("spring", "generalized", "positional")
 GRIDWORLD_IDS = ("deploy-4x4", "assess-2x2")
 FAMILIES = ("gymnax", "brax", "gridworld", "gymnasium")
 
@@ -26,6 +28,12 @@ def env_id_problem(env_id: str) -> str | None:
             return (f"'{env_id}' names a module to import; install a package that registers the environment "
                     "and declares it in the evagate.state_hooks entry points instead (README, 'Gymnasium environments')")
         return None
+    if family == "brax" and "@" in name:
+        name, _, backend = name.partition("@")
+        if backend == BRAX_BACKENDS[0]:
+            return f"'{env_id}': spring is the default backend; write brax:{name} (one spelling per environment)"
+        if backend not in BRAX_BACKENDS:
+            return f"unknown brax backend '{backend}' in '{env_id}' (known: {', '.join(BRAX_BACKENDS)})"
     if family not in known:
         return f"unknown environment family '{family}' in '{env_id}' (known: {', '.join(FAMILIES)})"
     if name not in known[family]:

@@ -29,10 +29,11 @@ def describe(env: Any) -> dict[str, Any]:
 
 
 def live_specs() -> dict[str, Any]:
-    from evagate.envs.ids import GRIDWORLD_IDS, GYMNAX_IDS
+    from evagate.envs.ids import BRAX_IDS, GRIDWORLD_IDS, GYMNAX_IDS
     from evagate.envs.registry import make_env
 
-    ids = [f"gridworld:{n}" for n in GRIDWORLD_IDS] + [f"gymnax:{n}" for n in GYMNAX_IDS]
+    # Brax ids on their default backend (spring); `brax:<name>@<backend>` is checked by building it.
+    ids = [f"gridworld:{n}" for n in GRIDWORLD_IDS] + [f"gymnax:{n}" for n in GYMNAX_IDS] + [f"brax:{n}" for n in BRAX_IDS]
     return {env_id: describe(make_env(env_id)) for env_id in ids}
 
 

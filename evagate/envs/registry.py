@@ -26,5 +26,10 @@ def make_env(env_id: str) -> EnvAdapter:
         env = GymnasiumEnv(env_id)
         env.observation_shape  # makes one instance now, so an unknown id fails here (exit 2)
         return env
+    if family == "brax":
+        from evagate.envs.brax_env import BraxEnv, import_brax_envs
+
+        import_brax_envs()  # without the [brax] extra: one line saying how to install it (exit 2)
+        return BraxEnv(env_id)
     raise EnvironmentSpecError(f"the {family} adapter is not available in this version of evagate", field=env_id)
 

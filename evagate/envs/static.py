@@ -1,12 +1,13 @@
 """What can be checked about a suite's environments without building them, so `evagate suite
 validate` answers without starting JAX.
 
-`specs.json` (beside this file) records, for every gymnax and gridworld id, the observation shape,
+`specs.json` (beside this file) records, for every gymnax and gridworld id and each Brax id on its
+default backend, the observation shape,
 the action space and the fields of one stored state, as the live adapters give them. It is
 written by `python -m evagate.envs.record_specs`, and a test compares it with the live adapters
 so the two cannot drift apart. The checks on stored states live here too, and the adapters call
 them. Validating without JAX and running a suite therefore apply one rule. Ids without a static
-spec (gymnasium, brax) are checked by building their adapters.
+spec (gymnasium, Brax on another backend) are checked by building their adapters.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """`evagate suite validate` without JAX: a suite's environments and start states checked from the
-recorded specs of `static` (gymnax, gridworld) or, for gymnasium ids, from the gymnasium adapter,
-which is host-side and imports no JAX either. Brax ids (no adapter yet) are left to the caller."""
+recorded specs of `static` (gymnax, gridworld, Brax on spring) or, for gymnasium ids, from the
+gymnasium adapter, which is host-side and imports no JAX either. Brax on another backend is left to
+the caller."""
 
 from __future__ import annotations
 

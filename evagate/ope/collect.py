@@ -2,7 +2,9 @@
 
 The behaviour is the bundle's policy mixed with uniform actions, pi_b = (1 - eps) pi + eps / A:
 eps > 0 gives every action support, which importance sampling needs when the evaluated policy is
-another one (section 2's coverage assumption).
+another one (section 2's coverage assumption). For continuous actions the mixture is with the
+uniform density on the control range [-1, 1]^A, pi_b = (1 - eps) pi + eps 2^-A on the box, and the
+data record log pi_b: an 8-dimensional Gaussian's density under- or overflows a float.
 """
 
 from __future__ import annotations
@@ -22,7 +24,25 @@ from evagate.policy import Policy
 @functools.lru_cache(maxsize=None)
 def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: int, epsilon: float) -> Callable:
     """Jitted `(policy_params, env_params, key) -> dict of [N, T] arrays` from s_0 ~ mu_D."""
-    num_actions = env.action_space.n
+    continuous = env.action_space.kind == "continuous"
+    num_actions = None if continuous else env.action_space.n
+
+    def behaviour_action(policy_params, obs, key):
+        """(a ~ pi_b, pi_b(a) for discrete or log pi_b(a) for continuous actions)."""
+        if not continuous:
+            probs = (1.0 - epsilon) * policy.action_probs(policy_params, obs) + epsilon / num_actions
+            action = jax.random.categorical(key, jnp.log(probs))
+            return action, probs[action]
+        (dim,) = env.action_space.shape
+        policy_key, uniform_key, choice_key = jax.random.split(key, 3)
+        uniform = jax.random.uniform(uniform_key, (dim,), minval=-1.0, maxval=1.0)
+        action = jnp.where(jax.random.uniform(choice_key) < epsilon, uniform, policy.action(policy_params, obs, policy_key))
+        inside = jnp.all(jnp.abs(action) <= 1.0)
+        log_uniform = jnp.where(inside, -dim * jnp.log(2.0), -jnp.inf)
+        log_policy = policy.log_prob(policy_params, obs, action)
+        if epsilon == 0.0:
+            return action, log_policy
+        return action, jnp.logaddexp(jnp.log1p(-epsilon) + log_policy, jnp.log(epsilon) + log_uniform)
 
     def episode(policy_params, env_params, key):
         reset_key, rollout_key = jax.random.split(key)
@@ -31,18 +51,16 @@ def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: 
         def step(carry, step_key):
             obs, state, alive = carry
             act_key, env_key = jax.random.split(step_key)
-            probs = (1.0 - epsilon) * policy.action_probs(policy_params, obs) + epsilon / num_actions
-            action = jax.random.categorical(act_key, jnp.log(probs))
+            action, behaviour = behaviour_action(policy_params, obs, act_key)
             out = env.step(env_key, state, action, env_params)
-            record = (jnp.where(alive, obs, jnp.zeros_like(obs)), jnp.where(alive, action, 0),
-                      jnp.where(alive, out.reward, 0.0), jnp.where(alive, probs[action], 1.0), alive)
+            record = (jnp.where(alive, obs, jnp.zeros_like(obs)), jnp.where(alive, action, jnp.zeros_like(action)),
+                      jnp.where(alive, out.reward, 0.0), jnp.where(alive, behaviour, 0.0 if continuous else 1.0), alive)
             alive = alive & ~jnp.logical_or(out.terminated, out.truncated)
             return (out.obs, out.state, alive), record
 
         _, (obs, actions, rewards, probs, alive) = jax.lax.scan(
             step, (obs, state, jnp.bool_(True)), jax.random.split(rollout_key, horizon))
-        return {"obs": obs, "actions": actions, "rewards": rewards, "behaviour_probs": probs,
-                "lengths": alive.sum()}
+        return {"obs": obs, "actions": actions, "rewards": rewards, "behaviour": probs, "lengths": alive.sum()}
 
     return jax.jit(lambda params, env_params, key: jax.vmap(lambda k: episode(params, env_params, k))(
         jax.random.split(key, episodes)))
@@ -53,7 +71,11 @@ def log_behaviour(env: EnvAdapter, policy: Policy, policy_params: Any, key: jax.
     """`episodes` trajectories of at most `horizon` steps of pi_b from the deployment start states."""
     env_params = env.with_time_limit(env.default_params(), horizon)
     out = jax.device_get(logged_episodes_fn(env, policy, horizon, episodes, float(epsilon))(policy_params, env_params, key))
-    return LoggedData(obs=np.asarray(out["obs"]), actions=np.asarray(out["actions"], np.int32),
+    behaviour = np.asarray(out["behaviour"], np.float32)
+    continuous = env.action_space.kind == "continuous"
+    return LoggedData(obs=np.asarray(out["obs"]),
+                      actions=np.asarray(out["actions"], np.float32 if continuous else np.int32),
                       rewards=np.asarray(out["rewards"], np.float32),
-                      behaviour_probs=np.asarray(out["behaviour_probs"], np.float32),
-                      lengths=np.asarray(out["lengths"], np.int32), env=env.env_id, horizon=horizon)
+                      behaviour_probs=None if continuous else behaviour,
+                      lengths=np.asarray(out["lengths"], np.int32), env=env.env_id, horizon=horizon,
+                      behaviour_log_probs=behaviour if continuous else None)

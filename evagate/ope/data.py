@@ -5,14 +5,16 @@ One file holds N trajectories padded to a common T (README, 'Logged data'):
 | key | shape, dtype | meaning |
 | --- | --- | --- |
 | `obs` | `[N, T, *obs]`, the env's dtype | s_t (zeros past a trajectory's end) |
-| `actions` | `[N, T]` int32 | a_t |
+| `actions` | `[N, T]` int32 (discrete) or `[N, T, A]` float32 (continuous) | a_t |
 | `rewards` | `[N, T]` float32 | r_t |
-| `behaviour_probs` | `[N, T]` float32 | pi_b(a_t | s_t), in (0, 1] on every step taken |
+| `behaviour_probs` | `[N, T]` float32, discrete actions | pi_b(a_t | s_t), in (0, 1] on every step taken |
+| `behaviour_log_probs` | `[N, T]` float32, continuous actions | log pi_b(a_t | s_t), the log-density, finite on every step taken |
 | `lengths` | `[N]` int32 | steps taken, 1..T; a trajectory ends by termination or at `horizon` |
 | `env` | `[]` str | the environment id the data come from |
 | `horizon` | `[]` int | the cap on a trajectory's length |
 | `format_version` | `[]` int | 1 |
 
+A file holds `behaviour_probs` or `behaviour_log_probs`, as its actions are discrete or continuous.
 Files are read with `allow_pickle=False`: an `.npz` holding objects is refused, never unpickled.
 """
 
@@ -29,7 +31,7 @@ from evagate.atomic import write_bytes_atomic
 from evagate.errors import InputError
 
 FORMAT_VERSION = 1
-ARRAYS = ("obs", "actions", "rewards", "behaviour_probs", "lengths")
+ARRAYS = ("obs", "actions", "rewards", "lengths")
 
 
 @dataclass(frozen=True)
@@ -37,10 +39,15 @@ class LoggedData:
     obs: np.ndarray
     actions: np.ndarray
     rewards: np.ndarray
-    behaviour_probs: np.ndarray
+    behaviour_probs: np.ndarray | None  # [N, T] discrete actions
     lengths: np.ndarray
     env: str
     horizon: int
+    behaviour_log_probs: np.ndarray | None = None  # [N, T] continuous actions
+
+    @property
+    def continuous(self) -> bool:
+        return self.actions.ndim == 3
 
     @property
     def trajectories(self) -> int:
@@ -59,10 +66,15 @@ class LoggedData:
 def save_logged(path: str | Path, data: LoggedData) -> Path:
     """Write atomically: a temporary sibling, renamed into place."""
     buffer = io.BytesIO()
+    if data.continuous:
+        behaviour = dict(actions=data.actions.astype(np.float32),
+                         behaviour_log_probs=data.behaviour_log_probs.astype(np.float32))
+    else:
+        behaviour = dict(actions=data.actions.astype(np.int32), behaviour_probs=data.behaviour_probs.astype(np.float32))
     np.savez_compressed(
-        buffer, obs=data.obs, actions=data.actions.astype(np.int32), rewards=data.rewards.astype(np.float32),
-        behaviour_probs=data.behaviour_probs.astype(np.float32), lengths=data.lengths.astype(np.int32),
+        buffer, obs=data.obs, rewards=data.rewards.astype(np.float32), lengths=data.lengths.astype(np.int32),
         env=np.asarray(data.env), horizon=np.asarray(data.horizon), format_version=np.asarray(FORMAT_VERSION),
+        **behaviour,
     )
     write_bytes_atomic(path, buffer.getvalue())
     return Path(path)
@@ -84,11 +96,16 @@ def load_logged(path: str | Path) -> LoggedData:
             raise InputError("missing from the logged data (see the README's 'Logged data')", **where(key))
     if int(raw["format_version"]) != FORMAT_VERSION:
         raise InputError(f"format version {int(raw['format_version'])} is not {FORMAT_VERSION}", **where("format_version"))
-    actions, rewards, probs, lengths = raw["actions"], raw["rewards"], raw["behaviour_probs"], raw["lengths"]
-    if actions.ndim != 2:
-        raise InputError(f"must be [N, T], not shape {list(actions.shape)}", **where("actions"))
-    n, t = actions.shape
-    for key in ("rewards", "behaviour_probs"):
+    actions, rewards, lengths = raw["actions"], raw["rewards"], raw["lengths"]
+    continuous = actions.ndim == 3
+    behaviour_key = "behaviour_log_probs" if continuous else "behaviour_probs"
+    if behaviour_key not in raw:
+        kind = "continuous" if continuous else "discrete"
+        raise InputError(f"missing: {kind} actions need it (see the README's 'Logged data')", **where(behaviour_key))
+    if actions.ndim not in (2, 3):
+        raise InputError(f"must be [N, T] or [N, T, A], not shape {list(actions.shape)}", **where("actions"))
+    n, t = actions.shape[:2]
+    for key in ("rewards", behaviour_key):
         if raw[key].shape != (n, t):
             raise InputError(f"shape {list(raw[key].shape)} differs from actions' {[n, t]}", **where(key))
     if raw["obs"].shape[:2] != (n, t):
@@ -97,16 +114,25 @@ def load_logged(path: str | Path) -> LoggedData:
         raise InputError(f"must be [N] integers, not shape {list(lengths.shape)} {lengths.dtype}", **where("lengths"))
     if n == 0 or lengths.min() < 1 or lengths.max() > t:
         raise InputError(f"every length must lie in 1..{t} (and N >= 1)", **where("lengths"))
-    if not np.issubdtype(actions.dtype, np.integer):
-        raise InputError(f"must be integers, not {actions.dtype}", **where("actions"))
     mask = np.arange(t)[None, :] < lengths[:, None]
+    if continuous:
+        if not np.issubdtype(actions.dtype, np.floating) or not np.all(np.isfinite(actions[mask])):
+            raise InputError(f"continuous actions must be finite floats ({actions.dtype})", **where("actions"))
+    elif not np.issubdtype(actions.dtype, np.integer):
+        raise InputError(f"must be integers, not {actions.dtype}", **where("actions"))
     if not np.all(np.isfinite(rewards[mask])):
         raise InputError("holds NaN or infinite rewards on steps taken", **where("rewards"))
-    taken = probs[mask]
-    if not np.all((taken > 0) & (taken <= 1)):
+    taken = raw[behaviour_key][mask]
+    if continuous and not np.all(np.isfinite(taken)):
+        raise InputError("must be finite on every step taken (log pi_b of the logged action)", **where(behaviour_key))
+    if not continuous and not np.all((taken > 0) & (taken <= 1)):
         raise InputError("must lie in (0, 1] on every step taken (pi_b of the logged action)", **where("behaviour_probs"))
     horizon = int(raw["horizon"])
     if lengths.max() > horizon:
         raise InputError(f"a trajectory is longer than the horizon {horizon}", **where("lengths"))
-    return LoggedData(raw["obs"], actions.astype(np.int32), rewards.astype(np.float32), probs.astype(np.float32),
-                      lengths.astype(np.int32), str(raw["env"]), horizon)
+    if continuous:
+        return LoggedData(raw["obs"], actions.astype(np.float32), rewards.astype(np.float32), None,
+                          lengths.astype(np.int32), str(raw["env"]), horizon,
+                          behaviour_log_probs=raw[behaviour_key].astype(np.float32))
+    return LoggedData(raw["obs"], actions.astype(np.int32), rewards.astype(np.float32),
+                      raw[behaviour_key].astype(np.float32), lengths.astype(np.int32), str(raw["env"]), horizon)

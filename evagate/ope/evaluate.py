@@ -22,7 +22,7 @@ from evagate.measure import SuiteContext, check_policy_runs_in
 from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_weights
 from evagate.ope.data import LoggedData
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
-from evagate.ope.fqe import FQEConfig, fqe_estimate, fqe_mlp, q_at_taken_actions, state_values
+from evagate.ope.fqe import FQEConfig, fqe_estimate, fqe_mlp, state_values
 from evagate.ope.importance import (per_decision_is, step_ratios, trajectory_is, weighted_is,
                                     weighted_per_decision_is)
 from evagate.report.record import FileRef, OPEEstimate, OPEReport, provenance, suite_info
@@ -43,8 +43,13 @@ class OPEInputs:
     rewards: jax.Array
     mask: jax.Array
     ratios: jax.Array
-    policy_probs: jax.Array  # [N, T, A] pi(. | s_t) of the evaluated policy
+    policy_probs: jax.Array  # [N, T, C] weights of the candidate actions: pi(. | s_t), or 1 / C
+    candidate_actions: jax.Array | None  # [N, T, C, A] samples of pi(. | s_t) (continuous actions)
     gamma: float = flax.struct.field(pytree_node=False)
+
+
+# Continuous actions: V(s) = E_{a ~ pi} Q(s, a) by this many samples per logged state, drawn once.
+CANDIDATE_ACTIONS = 4
 
 
 def parse_estimators(text: str) -> tuple[str, ...]:
@@ -64,7 +69,13 @@ def check_data_fits(data: LoggedData, ctx: SuiteContext, data_path: str) -> None
     if tuple(data.obs.shape[2:]) != env.observation_shape:
         raise InputError(f"observation shape {list(data.obs.shape[2:])} differs from {env.env_id}'s "
                          f"{list(env.observation_shape)}", **where, field="obs")
-    if data.actions.min() < 0 or data.actions.max() >= env.action_space.n:
+    if env.action_space.kind == "continuous":
+        if not data.continuous or tuple(data.actions.shape[2:]) != env.action_space.shape:
+            raise InputError(f"actions of shape {list(data.actions.shape[2:])} do not fit {env.env_id}'s continuous "
+                             f"actions {list(env.action_space.shape)}", **where, field="actions")
+    elif data.continuous:
+        raise InputError(f"continuous actions, but {env.env_id}'s are discrete", **where, field="actions")
+    elif data.actions.min() < 0 or data.actions.max() >= env.action_space.n:
         raise InputError(f"actions must lie in 0..{env.action_space.n - 1}", **where, field="actions")
     horizon = ctx.loaded.suite.deployment.horizon
     if data.horizon < horizon:
@@ -80,6 +91,10 @@ def prepare(bundle: Bundle, ctx: SuiteContext, data: LoggedData) -> OPEInputs:
     t = min(data.actions.shape[1], horizon)
     mask = jnp.asarray(np.arange(t)[None, :] < lengths[:, None])
     obs = jnp.asarray(data.obs[:, :t], jnp.float32)
+    rewards = jnp.where(mask, jnp.asarray(data.rewards[:, :t]), 0.0)
+    gamma = ctx.loaded.suite.deployment.gamma
+    if data.continuous:
+        return _prepare_continuous(bundle, data, obs, mask, rewards, t, gamma)
     # The parameters are an argument, not a closure: restored arrays are numpy, and a traced index
     # into a numpy array (a tabular policy's lookup) fails.
     per_step = jax.vmap(jax.vmap(bundle.policy.action_probs, in_axes=(None, 0)), in_axes=(None, 0))
@@ -87,16 +102,35 @@ def prepare(bundle: Bundle, ctx: SuiteContext, data: LoggedData) -> OPEInputs:
     actions = jnp.asarray(data.actions[:, :t])
     taken = jnp.take_along_axis(policy_probs, actions[..., None], axis=-1)[..., 0]
     ratios = step_ratios(taken, jnp.asarray(data.behaviour_probs[:, :t]), mask)
-    rewards = jnp.where(mask, jnp.asarray(data.rewards[:, :t]), 0.0)
-    return OPEInputs(obs, actions, rewards, mask, ratios, policy_probs, ctx.loaded.suite.deployment.gamma)
+    return OPEInputs(obs, actions, rewards, mask, ratios, policy_probs, None, gamma)
+
+
+def _prepare_continuous(bundle: Bundle, data: LoggedData, obs, mask, rewards, t: int, gamma: float) -> OPEInputs:
+    """Ratios exp(log pi - log pi_b) and, for FQE's V, C actions sampled from pi at every state
+    (a fixed key: the same data give the same estimate)."""
+    policy = bundle.policy
+    actions = jnp.asarray(data.actions[:, :t])
+
+    @jax.jit
+    def evaluated(params, obs, actions, key):
+        log_pi = policy.log_prob(params, obs, actions)  # [N, T]
+        keys = jax.random.split(key, CANDIDATE_ACTIONS)
+        candidates = jax.vmap(lambda k: policy.sample(params, obs, k)[0], out_axes=2)(keys)  # [N, T, C, A]
+        return log_pi, candidates
+
+    log_pi, candidates = evaluated(bundle.policy_params, obs, actions, jax.random.PRNGKey(0))
+    log_behaviour = jnp.asarray(data.behaviour_log_probs[:, :t])
+    ratios = jnp.where(mask, jnp.exp(log_pi - jnp.where(mask, log_behaviour, 0.0)), 1.0)
+    weights = jnp.full(candidates.shape[:3], 1.0 / CANDIDATE_ACTIONS, jnp.float32)
+    return OPEInputs(obs, actions, rewards, mask, ratios, weights, candidates, gamma)
 
 
 def model_based_estimates(inputs: OPEInputs, weights: jax.Array, key: jax.Array, config: FQEConfig) -> dict[str, jax.Array]:
     """FQE, and DR / WDR on FQE's Q, fitted on the trajectories as weighted by `weights [N]`."""
-    network, params = fqe_mlp(inputs.obs, inputs.actions, inputs.rewards, inputs.mask, inputs.policy_probs,
-                              inputs.gamma, weights, key, config)
-    q_all = jnp.where(inputs.mask[..., None], network.apply(params, inputs.obs), 0.0)
-    q_taken = q_at_taken_actions(q_all, inputs.actions, inputs.mask)
+    fitted = fqe_mlp(inputs.obs, inputs.actions, inputs.rewards, inputs.mask, inputs.policy_probs,
+                     inputs.gamma, weights, key, config, inputs.candidate_actions)
+    q_all = jnp.where(inputs.mask[..., None], fitted.at_candidates(inputs.obs), 0.0)
+    q_taken = jnp.where(inputs.mask, fitted.at_actions(inputs.obs, inputs.actions), 0.0)
     values = state_values(q_all, inputs.policy_probs, inputs.mask)
     return {
         "fqe": fqe_estimate(q_all, inputs.policy_probs, inputs.mask, weights),

@@ -6,6 +6,12 @@ weighted mean target of each visited (s, a), i.e. least squares on one-hot featu
 converges to the Q of the data's maximum-likelihood MDP) and `mlp` (a 2 x 64 ReLU network on
 the observation, fitted by Adam on minibatches, for MinAtar and Brax).
 
+Discrete actions: the network gives Q(s, .) over all actions and V(s) = sum_a pi(a|s) Q(s, a).
+Continuous actions: the network takes (s, a) and V(s) is the mean of Q(s, a_c) over C actions
+sampled from pi(.|s) once per logged state (`candidate_actions`); one code path serves both, as
+"Q at C candidate actions with weights pi(a_c|s)" (C = A with pi's probabilities, or C samples
+with weights 1 / C).
+
 The target after a trajectory's last step is its reward alone: the data's episodes end by
 termination or at the suite's horizon, and J counts neither what follows termination nor what
 follows the horizon. A time-independent Q is therefore biased near the horizon when episodes are
@@ -86,6 +92,50 @@ def fqe_tabular(state_ids, actions, rewards, mask, policy_probs, gamma: float, w
                    iterations, jax.random.PRNGKey(0))
 
 
+class StateActionQNetwork(nn.Module):
+    """Q(s, a) of FQE for continuous actions: [observation, action] through ReLU layers -> `[...]`."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, actions: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs.astype(jnp.float32), actions.astype(jnp.float32)], axis=-1)
+        for _ in range(2):
+            x = nn.relu(nn.Dense(self.hidden)(x))
+        return nn.Dense(1)(x)[..., 0]
+
+
+@dataclass(frozen=True)
+class FittedQ:
+    """A fitted Q with the two evaluations the estimators need (discrete or continuous actions)."""
+
+    network: nn.Module
+    params: Any
+    candidate_actions: Any = None  # [N, T, C, A] for continuous actions
+
+    def at_candidates(self, obs: jax.Array) -> jax.Array:
+        """Q at each logged state's candidate actions `[N, T, C]` (all actions, when discrete)."""
+        return _q_candidates(self.network, self.params, obs, self.candidate_actions)
+
+    def at_actions(self, obs: jax.Array, actions: jax.Array) -> jax.Array:
+        """Q(s_t, a_t) `[N, T]`."""
+        return _q_taken(self.network, self.params, obs, actions, self.candidate_actions is not None)
+
+
+def _q_candidates(network, params, obs, candidate_actions):
+    if candidate_actions is None:
+        return network.apply(params, obs)
+    count = candidate_actions.shape[-2]
+    tiled = jnp.broadcast_to(obs[..., None, :], (*obs.shape[:-1], count, obs.shape[-1]))
+    return network.apply(params, tiled, candidate_actions)
+
+
+def _q_taken(network, params, obs, actions, continuous: bool):
+    if continuous:
+        return network.apply(params, obs, actions)
+    return jnp.take_along_axis(network.apply(params, obs), actions[..., None], axis=-1)[..., 0]
+
+
 class QNetwork(nn.Module):
     """Q(s, .) of FQE: the flattened observation through ReLU layers -> `[..., A]`."""
 
@@ -102,15 +152,22 @@ class QNetwork(nn.Module):
 
 
 def fqe_mlp(obs, actions, rewards, mask, policy_probs, gamma: float, weights: jax.Array, key: jax.Array,
-            config: FQEConfig = FQEConfig()) -> tuple[QNetwork, Any]:
-    """Neural FQE on observations `[N, T, *obs]` -> (network, params)."""
-    n, t = actions.shape
-    network = QNetwork(policy_probs.shape[-1], config.hidden, obs.ndim - 2)
+            config: FQEConfig = FQEConfig(), candidate_actions: jax.Array | None = None) -> FittedQ:
+    """Neural FQE on observations `[N, T, *obs]` and actions `[N, T]` (discrete) or `[N, T, A]`
+    with `candidate_actions [N, T, C, A]` sampled from the evaluated policy (continuous);
+    `policy_probs [N, T, C]` weighs the candidates. -> the fitted Q."""
+    n, t = actions.shape[:2]
+    continuous = candidate_actions is not None
     init_key, loop_key = jax.random.split(key)
-    params = network.init(init_key, obs[0, 0])
+    if continuous:
+        network = StateActionQNetwork(config.hidden)
+        params = network.init(init_key, obs[0, 0], actions[0, 0])
+    else:
+        network = QNetwork(policy_probs.shape[-1], config.hidden, obs.ndim - 2)
+        params = network.init(init_key, obs[0, 0])
     optimizer = optax.adam(config.lr)
     flat_obs = obs.reshape((n * t, *obs.shape[2:]))
-    flat_actions = actions.reshape(-1)
+    flat_actions = actions.reshape((n * t, *actions.shape[2:]))
 
     def fit(params, targets, sample_weights, fit_key):
         flat_targets, flat_weights = targets.reshape(-1), sample_weights.reshape(-1)
@@ -119,7 +176,7 @@ def fqe_mlp(obs, actions, rewards, mask, policy_probs, gamma: float, weights: ja
         cdf = jnp.cumsum(flat_weights) / jnp.sum(flat_weights)
 
         def loss(p, index):
-            q = network.apply(p, flat_obs[index])[jnp.arange(index.shape[0]), flat_actions[index]]
+            q = _q_taken(network, p, flat_obs[index], flat_actions[index], continuous)
             return jnp.mean((q - flat_targets[index]) ** 2)
 
         def step(carry, step_key):
@@ -133,9 +190,10 @@ def fqe_mlp(obs, actions, rewards, mask, policy_probs, gamma: float, weights: ja
         (params, _), _ = jax.lax.scan(step, (params, optimizer.init(params)), jax.random.split(fit_key, config.fit_steps))
         return params
 
-    params = run_fqe(network.apply, fit, params, obs, actions, rewards, mask, policy_probs, gamma, weights,
+    q_apply = lambda p, o: _q_candidates(network, p, o, candidate_actions)
+    params = run_fqe(q_apply, fit, params, obs, actions, rewards, mask, policy_probs, gamma, weights,
                      config.iterations, loop_key)
-    return network, params
+    return FittedQ(network, params, candidate_actions)
 
 
 def fqe_estimate(q_all: jax.Array, policy_probs: jax.Array, mask: jax.Array, weights: jax.Array) -> jax.Array:
