@@ -1,0 +1,275 @@
+"""Continuous control at a CPU budget: the paper's Tables 1 and 2 on Brax (issue 6).
+
+    python benchmarks/brax.py grid [--steps 1000000] [--seeds 3] [--envs reacher,ant,halfcheetah]
+    python benchmarks/brax.py report
+    python benchmarks/brax.py ship          # seed-0 EvA-RL bundles -> policies/brax/
+    python benchmarks/brax.py grid --quick  # 60k steps, 1 seed: the whole pipeline in minutes
+
+A cell is one (env, seed) run of `evagate train`'s beta sweep, beta in {0, 5e-4} vmapped together
+(the paper's D.2 coefficients; common random numbers: both betas share the seed's key), on the
+CPU defaults of `evagate train` for Brax (256 envs x 10 steps, LR 3e-3; README). It checkpoints
+while it trains and writes result.json when evaluated, so the same command resumes after a kill
+or in a later session. Order: seed 0 of every env first (the shipped bundles), then the others.
+
+Each policy of a cell is evaluated against the Monte Carlo truth:
+- J: the mean discounted return (gamma 0.99, 1000 steps) of 512 deployment episodes from mu_D
+  (32 start states x 16 rollouts); V(s_D) of each of the 32 states is the mean of its 16.
+- predictor (EvA-RL, beta 5e-4, and beta 0's own co-learned predictor): J_hat from a fresh
+  assessment of the final policy, |J_hat - J|, and the per-state MAE |psi(s_D) - V(s_D)|.
+- OPE (FQE, PDIS, DR; TIS is excluded at T = 1000, as in the paper): on as many logged episodes as
+  the predictor's buffer held at the end of training (section 4.1 (2): "the same amount of data"),
+  logged by the evaluated policy mixed with eps = 0.1 uniform actions on [-1, 1]^A.
+Table 1: |J_est - J| of OPE on the standard-RL (beta 0) policies against the EvA-RL predictor's
+on the EvA-RL policies, mean ± standard error over seeds, and their ratio. Table 2: EvA-RL's final
+return normalized by standard A2C's (the last 20 updates' training episodes, as MinAtar's report).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+import minatar  # noqa: E402  (shared reporting helpers)
+
+ROOT = Path(__file__).resolve().parents[1]
+RUNS = ROOT / "runs" / "benchmarks" / "brax"
+RESULTS = ROOT / "benchmarks" / "results"
+ENVS = ("reacher", "ant", "halfcheetah")
+BETAS = (0.0, 5e-4)
+QUERY_STATES, MC_ROLLOUTS = 32, 16
+OPE_ESTIMATORS = ("fqe", "pdis", "dr")
+EPSILON = 0.1
+LAST_UPDATES = 20
+PAPER_RATIOS = {"halfcheetah": 0.56, "reacher": 0.40, "ant": 0.27}  # predictor MAE / best OPE MAE (Table 1)
+QUICK = {"steps": 60_000, "seeds": 1}
+
+
+def cell_dir(env: str, seed: int, quick: bool = False) -> Path:
+    return RUNS / f"{'quick-' if quick else ''}{env}-s{seed}"
+
+
+def _final_return(rows: list[dict], beta: float) -> float:
+    tail = [r for r in rows if r["beta"] == beta][-LAST_UPDATES:]
+    finished = sum(r["episodes"] for r in tail)
+    return sum(r["episodic_return"] * r["episodes"] for r in tail) / max(finished, 1)
+
+
+def buffer_episodes(rows: list[dict], beta: float, config) -> int:
+    """Finished episodes in the predictor's buffer at the end of training (held-out updates excluded)."""
+    mine = [r for r in rows if r["beta"] == beta]
+    fitted = [r for r in mine if r["update"] % config.calibration_every != config.calibration_every - 1]
+    return int(sum(min(r["episodes"], config.episodes_per_policy) for r in fitted[-config.buffer_policies:]))
+
+
+def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
+    """Monte Carlo truth, the bundle's own predictor and OPE for one final policy."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from evagate.measure import measure_behaviour
+    from evagate.ope.collect import log_behaviour
+    from evagate.ope.evaluate import point_estimates, prepare
+    from evagate.predictor import predicted_values_fn
+    from evagate.rollout import assessment_fn
+
+    d = ctx.loaded.suite.deployment
+    env, params = ctx.deployment, ctx.deployment.default_params()
+    behaviour = measure_behaviour(bundle, ctx, key)
+    reset_key, rollout_key, log_key = jax.random.split(jax.random.fold_in(key, 1), 3)
+    _, states = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(reset_key, QUERY_STATES))
+    fn = assessment_fn(env, bundle.policy, d.horizon, d.gamma, MC_ROLLOUTS)
+    query_obs, returns = fn(bundle.policy_params, env.with_time_limit(params, d.horizon), states, rollout_key)
+    truth = np.asarray(returns).mean(axis=1)
+    predicted = np.asarray(predicted_values_fn(bundle.predictor)(
+        bundle.predictor_params, jnp.asarray(behaviour.start_obs), jnp.asarray(behaviour.returns.mean(axis=1)),
+        jnp.asarray(query_obs)))
+    started = time.perf_counter()
+    data = log_behaviour(env, bundle.policy, bundle.policy_params, log_key, logged_episodes, d.horizon, EPSILON)
+    estimates = point_estimates(prepare(bundle, ctx, data), OPE_ESTIMATORS, jax.random.fold_in(log_key, 1))
+    j_true = float(truth.mean())
+    return {
+        "j_true": j_true, "j_true_se": float(np.asarray(returns).std() / np.sqrt(np.asarray(returns).size)),
+        "j_hat": float(predicted.mean()), "predictor_error": abs(float(predicted.mean()) - j_true),
+        "predictor_mae": float(np.mean(np.abs(predicted - truth))),
+        "ope": estimates, "ope_errors": {name: abs(value - j_true) for name, value in estimates.items()},
+        "ope_episodes": logged_episodes, "ope_s": time.perf_counter() - started,
+        "assessment_returns": np.asarray(behaviour.returns).mean(axis=1).tolist(),
+    }
+
+
+def run_cell(env_name: str, seed: int, steps: int, quick: bool = False) -> dict:
+    """Train (or resume) one (env, seed) beta sweep, evaluate both policies, write result.json."""
+    import jax
+
+    from evagate.atomic import write_text_atomic
+    from evagate.bundle import load_bundle
+    from evagate.measure import SuiteContext
+    from evagate.suite import load_suite
+    from evagate.training import TrainSpec, config_for_suite, run_training
+
+    out = cell_dir(env_name, seed, quick)
+    result_path = out / "result.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{env_name}.yaml"))
+    spec = TrainSpec(config=config_for_suite(ctx, total_timesteps=steps, beta=max(BETAS)), seed=seed,
+                     checkpoint_every=25, betas=BETAS)
+    started = time.perf_counter()
+    resumed_at = minatar._updates_done(out)
+    bundles = run_training(spec, ctx, out, resume=True)
+    elapsed = time.perf_counter() - started
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    cells = {}
+    for cell, bundle_path in zip(spec.cells, bundles):
+        beta = cell["beta"]
+        bundle = load_bundle(bundle_path)
+        evaluation = evaluate_policy(bundle, ctx, jax.random.PRNGKey(30_000 + seed),
+                                     max(buffer_episodes(rows, beta, spec.config), 16))
+        cells[f"{beta:g}"] = {"beta": beta, "final_return": _final_return(rows, beta),
+                              "bundle": os.path.relpath(bundle_path, ROOT), **evaluation}
+    result = {"env": env_name, "seed": seed, "steps": steps, "config": spec.config.to_json(),
+              "steps_per_s": (spec.config.num_updates - resumed_at / len(spec.cells)) * spec.config.num_envs
+              * spec.config.num_steps * len(spec.cells) / elapsed,
+              "cells": cells}
+    write_text_atomic(result_path, json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def read_results(quick: bool = False) -> list[dict]:
+    prefix = "quick-" if quick else ""
+    return [json.loads(p.read_text()) for env in ENVS for p in sorted(RUNS.glob(f"{prefix}{env}-s*/result.json"))]
+
+
+def write_report(command: str, quick: bool = False) -> Path:
+    import numpy as np
+
+    results = read_results(quick)
+    fmt = minatar._mean_std
+    lines = [
+        "# EvA-RL on Brax at a CPU budget (issue 6: the paper's Tables 1 and 2)",
+        "",
+        f"Command: `{command}` (2-core CPU). Cells: `benchmarks/brax.py`'s docstring. Budget per policy: "
+        + ", ".join(sorted({f"{r['steps']:,} steps" for r in results})) + " (the paper: 2e7 steps, 2048 envs).",
+        "Mean ± standard error over seeds. Errors are |J_est - J| against the Monte Carlo J of 512 episodes.",
+        "",
+        "## Table 1: evaluation error",
+        "",
+        "| env | seeds | J (A2C) | FQE | PDIS | DR | J (EvA-RL) | EvA-RL predictor | ratio to best OPE | paper |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for env in ENVS:
+        rows = [r for r in results if r["env"] == env]
+        if not rows:
+            continue
+        base = [r["cells"]["0"] for r in rows]
+        eva = [r["cells"]["0.0005"] for r in rows]
+        ope = {name: [c["ope_errors"][name] for c in base] for name in OPE_ESTIMATORS}
+        best = min(OPE_ESTIMATORS, key=lambda name: np.mean(ope[name]))
+        predictor = [c["predictor_error"] for c in eva]
+        ratio = np.mean(predictor) / np.mean(ope[best])
+        lines.append(f"| {env} | {len(rows)} | {fmt([c['j_true'] for c in base])} | "
+                     + " | ".join(fmt(ope[name]) for name in OPE_ESTIMATORS)
+                     + f" | {fmt([c['j_true'] for c in eva])} | {fmt(predictor)} | {ratio:.2f} ({best.upper()}) | "
+                     f"{PAPER_RATIOS[env]:.2f} |")
+    lines += [
+        "",
+        "The same OPE estimators on the EvA-RL policies, and each predictor's per-state MAE |psi(s_D) - V(s_D)|:",
+        "",
+        "| env | policy | FQE | PDIS | DR | predictor |J_hat - J| | predictor per-state MAE | logged episodes |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for env in ENVS:
+        rows = [r for r in results if r["env"] == env]
+        for key, label in (("0", "A2C (beta 0)"), ("0.0005", "EvA-RL (beta 5e-4)")):
+            cells = [r["cells"][key] for r in rows]
+            if not cells:
+                continue
+            lines.append(f"| {env} | {label} | " + " | ".join(fmt([c['ope_errors'][n] for c in cells]) for n in OPE_ESTIMATORS)
+                         + f" | {fmt([c['predictor_error'] for c in cells])} | {fmt([c['predictor_mae'] for c in cells])}"
+                         f" | {int(np.mean([c['ope_episodes'] for c in cells]))} |")
+    lines += [
+        "",
+        "## Table 2: return",
+        "",
+        "| env | A2C final return | EvA-RL final return | normalized (EvA-RL / A2C) | training steps/s |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for env in ENVS:
+        rows = [r for r in results if r["env"] == env]
+        if not rows:
+            continue
+        base = [r["cells"]["0"]["final_return"] for r in rows]
+        eva = [r["cells"]["0.0005"]["final_return"] for r in rows]
+        # Normalized per seed (common random numbers), then averaged. Brax returns can be negative
+        # (Reacher's are): the ratio is then > 1 when EvA-RL does worse, so the sign is spelled out.
+        normalized = [e / b for e, b in zip(eva, base)]
+        note = " (negative returns: < 1 is better)" if np.mean(base) < 0 else ""
+        lines.append(f"| {env} | {fmt(base, 1)} | {fmt(eva, 1)} | {fmt(normalized)}{note} | "
+                     f"{np.mean([r['steps_per_s'] for r in rows]):,.0f} |")
+    path = RESULTS / f"{'quick-' if quick else ''}brax.md"
+    minatar._write(path, "\n".join(lines) + "\n")
+    return path
+
+
+def ship() -> Path:
+    """Copy each env's seed-0 EvA-RL bundle to policies/brax/<env>-eva.ckpt and the A2C one to
+    <env>-a2c.ckpt, with a README naming the command that made them."""
+    import shutil
+
+    target = ROOT / "policies" / "brax"
+    target.mkdir(parents=True, exist_ok=True)
+    lines = ["# Shipped Brax bundles", "", "Made by `python benchmarks/brax.py grid` then `python benchmarks/brax.py ship`",
+             "(seed 0 of each env; numbers: benchmarks/results/brax.md).", "",
+             "| bundle | env | steps | final training return | J (Monte Carlo) | J_hat |", "| --- | --- | --- | --- | --- | --- |"]
+    for result in read_results():
+        if result["seed"] != 0:
+            continue
+        for key, suffix in (("0.0005", "eva"), ("0", "a2c")):
+            cell = result["cells"][key]
+            destination = target / f"{result['env']}-{suffix}.ckpt"
+            temporary = destination.with_name(f".{destination.name}.tmp")
+            shutil.rmtree(temporary, ignore_errors=True)
+            shutil.copytree(ROOT / cell["bundle"], temporary)
+            shutil.rmtree(destination, ignore_errors=True)
+            temporary.rename(destination)
+            lines.append(f"| `{destination.name}` | brax:{result['env']} | {result['steps']:,} | "
+                         f"{cell['final_return']:.1f} | {cell['j_true']:.2f} | {cell['j_hat']:.2f} |")
+    minatar._write(target / "README.md", "\n".join(lines) + "\n")
+    return target
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("command", choices=("grid", "report", "ship"))
+    parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--envs", default=",".join(ENVS))
+    parser.add_argument("--quick", action="store_true", help=f"{QUICK['steps']:,} steps, {QUICK['seeds']} seed")
+    args = parser.parse_args()
+    steps, seeds = (QUICK["steps"], QUICK["seeds"]) if args.quick else (args.steps, args.seeds)
+    command = f"python benchmarks/brax.py grid " + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")
+    if args.command == "grid":
+        envs = [e for e in args.envs.split(",") if e]
+        for seed in range(seeds):
+            for env in envs:
+                result = run_cell(env, seed, steps, args.quick)
+                summary = ", ".join(f"beta {k}: return {c['final_return']:.1f}, J {c['j_true']:.2f}, "
+                                    f"predictor err {c['predictor_error']:.2f}, "
+                                    + ", ".join(f"{n} {v:.2f}" for n, v in c["ope_errors"].items())
+                                    for k, c in result["cells"].items())
+                print(f"{env} seed {seed}: {summary}", flush=True)
+                write_report(command, args.quick)
+    elif args.command == "report":
+        print(write_report(command, args.quick))
+    else:
+        print(ship())
+
+
+if __name__ == "__main__":
+    main()
