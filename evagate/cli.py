@@ -276,7 +276,7 @@ def train(
     steps: Annotated[int, typer.Option(min=1, help="environment steps per seed")] = 10_000_000,
     seeds: Annotated[int, typer.Option(min=1, help="seeds trained together (vmapped)")] = 1,
     predictor: Annotated[str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")] = "co-learn",
-    lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default: MinAtar 5e-3, benchmarks/results/minatar-lr.md; Brax 3e-4)")] = None,
+    lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default: MinAtar 5e-3, benchmarks/results/minatar-lr.md; Brax 3e-3, benchmarks/results/brax.md)")] = None,
     envs: Annotated[Optional[int], typer.Option(min=1, help="parallel environments (default: MinAtar 64, Brax 256; the paper's Brax runs used 2048)")] = None,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
     resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,

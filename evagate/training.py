@@ -78,7 +78,7 @@ class TrainSpec:
 # update (2.6 at 256 x 10), so the buffer spans more policies and the predictor starts earlier
 # than on MinAtar, and episodes are staggered (TrainConfig.stagger_episodes). The learning rate
 # is chosen in benchmarks/results/brax.md.
-CONTINUOUS_DEFAULTS = dict(num_envs=256, num_steps=10, hidden=256, lr=3e-4, ent_coef=0.0, stagger_episodes=True,
+CONTINUOUS_DEFAULTS = dict(num_envs=256, num_steps=10, hidden=256, lr=3e-3, ent_coef=0.0, stagger_episodes=True,
                            buffer_policies=128, warmup_samples=256)
 
 
