@@ -1,9 +1,9 @@
 """Continuous control at a CPU budget: the paper's Tables 1 and 2 on Brax (issue 6).
 
-    python benchmarks/brax.py grid [--steps 1000000] [--seeds 3] [--envs reacher,ant,halfcheetah]
-    python benchmarks/brax.py report
-    python benchmarks/brax.py ship          # seed-0 EvA-RL bundles -> policies/brax/
-    python benchmarks/brax.py grid --quick  # 60k steps, 1 seed: the whole pipeline in minutes
+    python benchmarks/continuous_control.py grid [--steps 1000000] [--seeds 3] [--envs reacher,ant,halfcheetah]
+    python benchmarks/continuous_control.py report
+    python benchmarks/continuous_control.py ship          # seed-0 EvA-RL bundles -> policies/brax/
+    python benchmarks/continuous_control.py grid --quick  # 60k steps, 1 seed: the whole pipeline in minutes
 
 A cell is one (env, seed) run of `evagate train`'s beta sweep, beta in {0, 5e-4} vmapped together
 (the paper's D.2 coefficients; common random numbers: both betas share the seed's key), on the
@@ -154,7 +154,7 @@ def write_report(command: str, quick: bool = False) -> Path:
     lines = [
         "# EvA-RL on Brax at a CPU budget (issue 6: the paper's Tables 1 and 2)",
         "",
-        f"Command: `{command}` (2-core CPU). Cells: `benchmarks/brax.py`'s docstring. Budget per policy: "
+        f"Command: `{command}` (2-core CPU). Cells: `benchmarks/continuous_control.py`'s docstring. Budget per policy: "
         + ", ".join(sorted({f"{r['steps']:,} steps" for r in results})) + " (the paper: 2e7 steps, 2048 envs).",
         "Mean ± standard error over seeds. Errors are |J_est - J| against the Monte Carlo J of 512 episodes.",
         "",
@@ -224,7 +224,7 @@ def ship() -> Path:
 
     target = ROOT / "policies" / "brax"
     target.mkdir(parents=True, exist_ok=True)
-    lines = ["# Shipped Brax bundles", "", "Made by `python benchmarks/brax.py grid` then `python benchmarks/brax.py ship`",
+    lines = ["# Shipped Brax bundles", "", "Made by `python benchmarks/continuous_control.py grid` then `python benchmarks/continuous_control.py ship`",
              "(seed 0 of each env; numbers: benchmarks/results/brax.md).", "",
              "| bundle | env | steps | final training return | J (Monte Carlo) | J_hat |", "| --- | --- | --- | --- | --- | --- |"]
     for result in read_results():
@@ -253,7 +253,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help=f"{QUICK['steps']:,} steps, {QUICK['seeds']} seed")
     args = parser.parse_args()
     steps, seeds = (QUICK["steps"], QUICK["seeds"]) if args.quick else (args.steps, args.seeds)
-    command = f"python benchmarks/brax.py grid " + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")
+    command = f"python benchmarks/continuous_control.py grid " + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")
     if args.command == "grid":
         envs = [e for e in args.envs.split(",") if e]
         for seed in range(seeds):
