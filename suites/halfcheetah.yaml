@@ -1,0 +1,19 @@
+# halfcheetah (Brax, spring backend), the paper's D.2 setting: general trajectory length 1000, five
+# assessment start-states sampled from a base A2C policy's rollouts, assessment horizon 25.
+name: halfcheetah
+deployment:
+  env: brax:halfcheetah
+  horizon: 1000
+  gamma: 0.99
+  query_states: 256
+assessment:
+  env: same
+  start_states: halfcheetah.states.npz
+  horizon: 25
+  gamma: 1.0
+  rollouts_per_state: 1
+gate:
+  threshold: 0.0  # above the uniform-random policy's J (-4.2, benchmarks/results/random-policy.md):
+  # a policy that runs forward earns more than 0
+  rule: lower-bound
+  confidence: 0.95
