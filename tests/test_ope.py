@@ -242,3 +242,25 @@ def test_fqe_estimate_matches_the_exact_value_with_plenty_of_data():
     probs_all = target[data["states"]]
     estimate = fqe_estimate(q[data["states"]], probs_all, data["mask"], jnp.ones(20000))
     assert abs(float(estimate) - float(exact_value(mdp, target))) < 0.03
+
+
+def test_fqe_with_continuous_actions_learns_q_of_s_and_a():
+    """One-step episodes, r = -a^2, behaviour uniform on [-1, 1]; the evaluated policy is
+    N(0.5, 0.1^2), so J = -(0.5^2 + 0.1^2) = -0.26. FQE's Q(s, a) network must learn the reward's
+    dependence on the action, and V(s) averages it over actions drawn from the evaluated policy."""
+    from evagate.ope.fqe import FQEConfig, fqe_mlp
+
+    n = 1024
+    key_b, key_pi, key_fit = jax.random.split(jax.random.PRNGKey(0), 3)
+    actions = jax.random.uniform(key_b, (n, 1, 1), minval=-1.0, maxval=1.0)
+    obs = jnp.zeros((n, 1, 2))
+    rewards = -actions[..., 0] ** 2
+    mask = jnp.ones((n, 1), bool)
+    candidates = 0.5 + 0.1 * jax.random.normal(key_pi, (n, 1, 4, 1))
+    weights = jnp.full((n, 1, 4), 0.25)
+    fitted = fqe_mlp(obs, actions, rewards, mask, weights, 0.99, jnp.ones(n), key_fit,
+                     FQEConfig(iterations=2, fit_steps=400, minibatch=256, lr=3e-3), candidates)
+    estimate = fqe_estimate(fitted.at_candidates(obs), weights, mask, jnp.ones(n))
+    assert abs(float(estimate) + 0.26) < 0.03, float(estimate)
+    # Q at the logged actions follows the reward.
+    np.testing.assert_allclose(fitted.at_actions(obs, actions), rewards, atol=0.06)
