@@ -18,7 +18,7 @@ Each policy of a cell is evaluated against the Monte Carlo truth:
   assessment of the final policy, |J_hat - J|, and the per-state MAE |psi(s_D) - V(s_D)|.
 - OPE (FQE, PDIS, DR; TIS is excluded at T = 1000, as in the paper): on as many logged episodes as
   the predictor's buffer held at the end of training (section 4.1 (2): "the same amount of data"),
-  logged by the evaluated policy mixed with eps = 0.1 uniform actions on [-1, 1]^A.
+  at most 512, logged by the evaluated policy mixed with eps = 0.1 uniform actions on [-1, 1]^A.
 Table 1: |J_est - J| of OPE on the standard-RL (beta 0) policies against the EvA-RL predictor's
 on the EvA-RL policies, mean ± standard error over seeds, and their ratio. Table 2: EvA-RL's final
 return normalized by standard A2C's (the last 20 updates' training episodes, as MinAtar's report).
@@ -47,6 +47,10 @@ EPSILON = 0.1
 LAST_UPDATES = 20
 PAPER_RATIOS = {"halfcheetah": 0.56, "reacher": 0.40, "ant": 0.27}  # predictor MAE / best OPE MAE (Table 1)
 QUICK = {"steps": 60_000, "seeds": 1}
+# Ant falls often, so its buffer holds up to 128 policies x 64 episodes; 8192 logged episodes padded
+# to 1000 steps (and FQE's 4 candidate actions per step) do not fit this machine. OPE gets at most
+# this many whole trajectories, still far more transitions than the predictor's pairs.
+MAX_LOGGED_EPISODES = 512
 
 
 def cell_dir(env: str, seed: int, quick: bool = False) -> Path:
@@ -129,8 +133,8 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False) -> dict:
     for cell, bundle_path in zip(spec.cells, bundles):
         beta = cell["beta"]
         bundle = load_bundle(bundle_path)
-        evaluation = evaluate_policy(bundle, ctx, jax.random.PRNGKey(30_000 + seed),
-                                     max(buffer_episodes(rows, beta, spec.config), 16))
+        logged = min(max(buffer_episodes(rows, beta, spec.config), 16), MAX_LOGGED_EPISODES)
+        evaluation = evaluate_policy(bundle, ctx, jax.random.PRNGKey(30_000 + seed), logged)
         cells[f"{beta:g}"] = {"beta": beta, "final_return": _final_return(rows, beta),
                               "bundle": os.path.relpath(bundle_path, ROOT), **evaluation}
     result = {"env": env_name, "seed": seed, "steps": steps, "config": spec.config.to_json(),
