@@ -185,7 +185,7 @@ def write_report(command: str, quick: bool = False) -> Path:
         "",
         "The same OPE estimators on the EvA-RL policies, and each predictor's per-state MAE |psi(s_D) - V(s_D)|:",
         "",
-        "| env | policy | FQE | PDIS | DR | predictor |J_hat - J| | predictor per-state MAE | logged episodes |",
+        "| env | policy | FQE | PDIS | DR | predictor (J_hat's error) | predictor per-state MAE | logged episodes |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for env in ENVS:
@@ -201,7 +201,7 @@ def write_report(command: str, quick: bool = False) -> Path:
         "",
         "## Table 2: return",
         "",
-        "| env | A2C final return | EvA-RL final return | normalized (EvA-RL / A2C) | training steps/s |",
+        "| env | A2C final return | EvA-RL final return | normalized (EvA-RL / A2C) | training steps/s (both cells) |",
         "| --- | --- | --- | --- | --- |",
     ]
     for env in ENVS:
@@ -214,8 +214,16 @@ def write_report(command: str, quick: bool = False) -> Path:
         # (Reacher's are): the ratio is then > 1 when EvA-RL does worse, so the sign is spelled out.
         normalized = [e / b for e, b in zip(eva, base)]
         note = " (negative returns: < 1 is better)" if np.mean(base) < 0 else ""
+        speeds = [r["steps_per_s"] for r in rows if r["steps_per_s"] > 0]  # 0: evaluated after training ended
         lines.append(f"| {env} | {fmt(base, 1)} | {fmt(eva, 1)} | {fmt(normalized)}{note} | "
-                     f"{np.mean([r['steps_per_s'] for r in rows]):,.0f} |")
+                     + (f"{np.mean(speeds):,.0f} |" if speeds else "- |"))
+    lines += [
+        "",
+        "Final return: the undiscounted return of the training episodes that ended in the last 20 updates",
+        "(1000-step episodes). A ratio to an A2C return near 0 (Ant's) says little; read the returns beside it.",
+        "steps/s: both cells' steps over the wall time of the process that trained them; it is not a clean",
+        "speed when the CPU was shared (this session's cells shared it with the MinAtar OPE runs).",
+    ]
     path = RESULTS / f"{'quick-' if quick else ''}brax.md"
     minatar._write(path, "\n".join(lines) + "\n")
     return path
