@@ -19,11 +19,11 @@ _STEPS: dict = {}
 
 
 def _step(env, params):
-    """One jitted step per (env, time limit), shared by the tests (each compile costs seconds)."""
-    key = (env.env_id, params.max_steps_in_episode)
-    if key not in _STEPS:
-        _STEPS[key] = jax.jit(lambda k, s, a: env.step(k, s, a, params))
-    return _STEPS[key]
+    """One jitted step per env, shared by the tests (each compile costs seconds); the time limit is
+    an argument (a leaf of the params), so another horizon does not compile again."""
+    if env.env_id not in _STEPS:
+        _STEPS[env.env_id] = jax.jit(env.step)
+    return lambda k, s, a: _STEPS[env.env_id](k, s, a, params)
 
 
 def _run(env, state, key, steps, params):

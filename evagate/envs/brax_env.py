@@ -64,7 +64,8 @@ def import_brax_envs():
 
 @struct.dataclass
 class BraxParams:
-    max_steps_in_episode: int = struct.field(pytree_node=False, default=DEFAULT_EPISODE_LENGTH)
+    # A pytree leaf, as in gymnax's params: one compiled step serves every horizon.
+    max_steps_in_episode: Any = DEFAULT_EPISODE_LENGTH
 
 
 @struct.dataclass
@@ -98,7 +99,7 @@ class BraxEnv:
         return BraxParams()
 
     def with_time_limit(self, params: BraxParams, horizon: int) -> BraxParams:
-        return params.replace(max_steps_in_episode=int(horizon))
+        return params.replace(max_steps_in_episode=jnp.int32(horizon))
 
     def reset(self, key: jax.Array, params: BraxParams) -> tuple[jax.Array, BraxState]:
         state = self._env.reset(key)
