@@ -328,13 +328,18 @@ def train(
             def progress(done: int, total: int, rows: list) -> None:
                 first.setdefault("updates", done)
                 first.setdefault("time", _time.perf_counter())
-                recent = rows[-runs:]
-                ret = sum(r["episodic_return"] for r in recent) / len(recent)
-                mae = sum(r["predictor_mae"] for r in recent) / len(recent)
+                # Episodes finished in the last 20 updates: with 1000-step Brax episodes most
+                # updates finish none, and a staggered start finishes none for 1000 steps per env.
+                recent = [r for r in rows[-runs * 20:] if r["episodes"] > 0]
+                finished = sum(r["episodes"] for r in recent)
+                ret = sum(r["episodic_return"] * r["episodes"] for r in recent) / finished if finished else None
+                mae = sum(r["predictor_mae"] for r in recent) / len(recent) if recent else None
                 elapsed = _time.perf_counter() - first["time"]
                 steps_done = (done - first["updates"]) * spec.config.num_envs * spec.config.num_steps * runs
                 rate = f"{steps_done / elapsed:,.0f} steps/s" if elapsed > 0 and steps_done else ""
-                bar.update(task, completed=done, rate=rate, stats=f"return {ret:.2f}  predictor MAE {mae:.3f}")
+                stats = (f"return {ret:.2f}  predictor MAE {mae:.3f}" if finished
+                         else "return -  (no episode has finished yet)")
+                bar.update(task, completed=done, rate=rate, stats=stats)
 
             bundles = run_training(spec, ctx, out, resume=resume, on_progress=progress, devices=devices)
         if is_writer():
