@@ -73,32 +73,25 @@ def buffer_episodes(rows: list[dict], beta: float, config) -> int:
 def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
     """Monte Carlo truth, the bundle's own predictor and OPE for one final policy."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from evagate.measure import measure_behaviour
     from evagate.ope.collect import log_behaviour
     from evagate.ope.evaluate import point_estimates, prepare
-    from evagate.predictor import predicted_values_fn
-    from evagate.rollout import assessment_fn
 
     d = ctx.loaded.suite.deployment
-    env, params = ctx.deployment, ctx.deployment.default_params()
     behaviour = measure_behaviour(bundle, ctx, key)
     reset_key, rollout_key, log_key = jax.random.split(jax.random.fold_in(key, 1), 3)
-    _, states = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(reset_key, QUERY_STATES))
-    fn = assessment_fn(env, bundle.policy, d.horizon, d.gamma, MC_ROLLOUTS)
-    query_obs, returns = fn(bundle.policy_params, env.with_time_limit(params, d.horizon), states, rollout_key)
-    truth = np.asarray(returns).mean(axis=1)
-    predicted = np.asarray(predicted_values_fn(bundle.predictor)(
-        bundle.predictor_params, jnp.asarray(behaviour.start_obs), jnp.asarray(behaviour.returns.mean(axis=1)),
-        jnp.asarray(query_obs)))
+    returns, predicted = minatar.rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key,
+                                                          QUERY_STATES, MC_ROLLOUTS)
+    truth = returns.mean(axis=1)
+    env = ctx.deployment
     started = time.perf_counter()
     data = log_behaviour(env, bundle.policy, bundle.policy_params, log_key, logged_episodes, d.horizon, EPSILON)
     estimates = point_estimates(prepare(bundle, ctx, data), OPE_ESTIMATORS, jax.random.fold_in(log_key, 1))
     j_true = float(truth.mean())
     return {
-        "j_true": j_true, "j_true_se": float(np.asarray(returns).std() / np.sqrt(np.asarray(returns).size)),
+        "j_true": j_true, "j_true_se": float(returns.std() / np.sqrt(returns.size)),
         "j_hat": float(predicted.mean()), "predictor_error": abs(float(predicted.mean()) - j_true),
         "predictor_mae": float(np.mean(np.abs(predicted - truth))),
         "ope": estimates, "ope_errors": {name: abs(value - j_true) for name, value in estimates.items()},
@@ -154,6 +147,8 @@ def write_report(command: str, quick: bool = False) -> Path:
     import numpy as np
 
     results = read_results(quick)
+    by_env = {env: [r for r in results if r["env"] == env] for env in ENVS}
+    by_env = {env: rows for env, rows in by_env.items() if rows}
     fmt = minatar._mean_std
     lines = [
         "# EvA-RL on Brax at a CPU budget (issue 6: the paper's Tables 1 and 2)",
@@ -167,10 +162,7 @@ def write_report(command: str, quick: bool = False) -> Path:
         "| env | seeds | J (A2C) | FQE | PDIS | DR | J (EvA-RL) | EvA-RL predictor | ratio to best OPE | paper |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for env in ENVS:
-        rows = [r for r in results if r["env"] == env]
-        if not rows:
-            continue
+    for env, rows in by_env.items():
         base = [r["cells"]["0"] for r in rows]
         eva = [r["cells"]["0.0005"] for r in rows]
         ope = {name: [c["ope_errors"][name] for c in base] for name in OPE_ESTIMATORS}
@@ -188,12 +180,9 @@ def write_report(command: str, quick: bool = False) -> Path:
         "| env | policy | FQE | PDIS | DR | predictor (J_hat's error) | predictor per-state MAE | logged episodes |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for env in ENVS:
-        rows = [r for r in results if r["env"] == env]
+    for env, rows in by_env.items():
         for key, label in (("0", "A2C (beta 0)"), ("0.0005", "EvA-RL (beta 5e-4)")):
             cells = [r["cells"][key] for r in rows]
-            if not cells:
-                continue
             lines.append(f"| {env} | {label} | " + " | ".join(fmt([c['ope_errors'][n] for c in cells]) for n in OPE_ESTIMATORS)
                          + f" | {fmt([c['predictor_error'] for c in cells])} | {fmt([c['predictor_mae'] for c in cells])}"
                          f" | {int(np.mean([c['ope_episodes'] for c in cells]))} |")
@@ -204,10 +193,7 @@ def write_report(command: str, quick: bool = False) -> Path:
         "| env | A2C final return | EvA-RL final return | normalized (EvA-RL / A2C) | training steps/s (both cells) |",
         "| --- | --- | --- | --- | --- |",
     ]
-    for env in ENVS:
-        rows = [r for r in results if r["env"] == env]
-        if not rows:
-            continue
+    for env, rows in by_env.items():
         base = [r["cells"]["0"]["final_return"] for r in rows]
         eva = [r["cells"]["0.0005"]["final_return"] for r in rows]
         # Normalized per seed (common random numbers), then averaged. Brax returns can be negative

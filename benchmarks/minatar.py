@@ -136,6 +136,18 @@ def _updates_done(out: Path) -> int:
 def monte_carlo_truth(bundle, ctx, behaviour, key):
     """V(s_D) of 64 start states by 256 rollouts each, and psi(s_D; Xi_A) for the same states."""
     import jax
+    import numpy as np
+
+    reset_key, rollout_key = jax.random.split(key)
+    returns, predicted = rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key, QUERY_STATES,
+                                                  MC_ROLLOUTS)
+    return returns.mean(axis=1), predicted
+
+
+def rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key, states: int, rollouts: int):
+    """Discounted deployment returns `[states, rollouts]` from `states` start states s_D ~ mu_D, and
+    psi(s_D; Xi_A) `[states]` for them (Xi_A: `behaviour`'s assessment returns)."""
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -144,15 +156,14 @@ def monte_carlo_truth(bundle, ctx, behaviour, key):
 
     d = ctx.loaded.suite.deployment
     env, params = ctx.deployment, ctx.deployment.default_params()
-    reset_key, rollout_key = jax.random.split(key)
-    _, states = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(reset_key, QUERY_STATES))
+    _, start_states = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(reset_key, states))
     # Rollouts from a given state are what an assessment is; the deployment horizon makes it V(s_D).
-    fn = assessment_fn(env, bundle.policy, d.horizon, d.gamma, MC_ROLLOUTS)
-    query_obs, returns = fn(bundle.policy_params, env.with_time_limit(params, d.horizon), states, rollout_key)
+    fn = assessment_fn(env, bundle.policy, d.horizon, d.gamma, rollouts)
+    query_obs, returns = fn(bundle.policy_params, env.with_time_limit(params, d.horizon), start_states, rollout_key)
     xi = jnp.asarray(behaviour.returns.mean(axis=1))
     predicted = predicted_values_fn(bundle.predictor)(bundle.predictor_params, jnp.asarray(behaviour.start_obs), xi,
                                                       jnp.asarray(query_obs))
-    return np.asarray(returns).mean(axis=1), np.asarray(predicted)
+    return np.asarray(returns), np.asarray(predicted)
 
 
 def full_episode_returns(bundle, ctx, key):

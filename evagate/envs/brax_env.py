@@ -47,13 +47,19 @@ def split_brax_id(env_id: str) -> tuple[str, str]:
     return name, backend or BRAX_BACKENDS[0]
 
 
+@contextlib.contextmanager
+def _quiet():
+    """Brax on import and load: mujoco's MJX prints a line about `warp` to stdout, which would
+    corrupt `--json -`, and Brax warns that it is no longer maintained."""
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
 def import_brax_envs():
-    """`brax.envs`, imported quietly (mujoco's MJX prints a line about `warp` to stdout on import,
-    which would corrupt `--json -`; Brax warns that it is no longer maintained), or a one-line
-    error saying how to install it."""
+    """`brax.envs`, imported quietly, or a one-line error saying how to install it."""
     try:
-        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with _quiet():
             from brax import envs
     except ImportError as exc:
         raise EnvironmentSpecError(
@@ -83,8 +89,7 @@ class BraxEnv:
     def _env(self):
         name, backend = split_brax_id(self.env_id)
         envs = import_brax_envs()
-        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with _quiet():
             return envs.get_environment(BRAX_NAMES[name], backend=backend)
 
     @cached_property
@@ -113,8 +118,8 @@ class BraxEnv:
         from brax.envs.base import State
 
         zero = jnp.zeros((), jnp.float32)
-        metrics = jax.tree_util.tree_map(jnp.zeros_like, self._metrics_template)
-        brax_state = State(state.pipeline_state, state.obs, zero, zero, metrics)
+        # A fresh dict: Brax's step updates the metrics dict in place.
+        brax_state = State(state.pipeline_state, state.obs, zero, zero, dict(self._metrics_template))
         out = self._env.step(brax_state, jnp.clip(action, -1.0, 1.0))
         time = state.time + 1
         terminated = out.done > 0.5

@@ -108,21 +108,26 @@ def prepare(bundle: Bundle, ctx: SuiteContext, data: LoggedData) -> OPEInputs:
 def _prepare_continuous(bundle: Bundle, data: LoggedData, obs, mask, rewards, t: int, gamma: float) -> OPEInputs:
     """Ratios exp(log pi - log pi_b) and, for FQE's V, C actions sampled from pi at every state
     (a fixed key: the same data give the same estimate)."""
-    policy = bundle.policy
     actions = jnp.asarray(data.actions[:, :t])
-
-    @jax.jit
-    def evaluated(params, obs, actions, key):
-        log_pi = policy.log_prob(params, obs, actions)  # [N, T]
-        keys = jax.random.split(key, CANDIDATE_ACTIONS)
-        candidates = jax.vmap(lambda k: policy.sample(params, obs, k)[0], out_axes=2)(keys)  # [N, T, C, A]
-        return log_pi, candidates
-
-    log_pi, candidates = evaluated(bundle.policy_params, obs, actions, jax.random.PRNGKey(0))
+    log_pi, candidates = _continuous_policy_fn(bundle.policy)(bundle.policy_params, obs, actions, jax.random.PRNGKey(0))
     log_behaviour = jnp.asarray(data.behaviour_log_probs[:, :t])
     ratios = jnp.where(mask, jnp.exp(log_pi - jnp.where(mask, log_behaviour, 0.0)), 1.0)
     weights = jnp.full(candidates.shape[:3], 1.0 / CANDIDATE_ACTIONS, jnp.float32)
     return OPEInputs(obs, actions, rewards, mask, ratios, weights, candidates, gamma)
+
+
+@functools.lru_cache(maxsize=None)
+def _continuous_policy_fn(policy):
+    """Jitted once per policy kind: `(params, obs [N, T, D], actions [N, T, A], key) -> (log pi [N, T],
+    candidate actions [N, T, C, A])`."""
+
+    def evaluated(params, obs, actions, key):
+        log_pi = policy.log_prob(params, obs, actions)
+        keys = jax.random.split(key, CANDIDATE_ACTIONS)
+        candidates = jax.vmap(lambda k: policy.sample(params, obs, k)[0], out_axes=2)(keys)
+        return log_pi, candidates
+
+    return jax.jit(evaluated)
 
 
 def model_based_estimates(inputs: OPEInputs, weights: jax.Array, key: jax.Array, config: FQEConfig) -> dict[str, jax.Array]:
