@@ -48,7 +48,7 @@ LAST_UPDATES = 20
 PAPER_RATIOS = {"halfcheetah": 0.56, "reacher": 0.40, "ant": 0.27}  # predictor MAE / best OPE MAE (Table 1)
 QUICK = {"steps": 60_000, "seeds": 1}
 # Ant falls often, so its buffer holds up to 128 policies x 64 episodes; 8192 logged episodes padded
-# to 1000 steps (and FQE's 4 candidate actions per step) do not fit this machine. OPE gets at most
+# to 1000 steps (and FQE's 4 candidate actions per step) held 21% of memory for minutes. OPE gets at most
 # this many whole trajectories, still far more transitions than the predictor's pairs.
 MAX_LOGGED_EPISODES = 512
 
