@@ -40,7 +40,7 @@ from evagate.losses import (
 )
 from evagate.envs.base import ActionSpace
 from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy
-from evagate.predictor import TransformerPredictor, predicted_values
+from evagate.predictor import TransformerPredictor
 
 sg = jax.lax.stop_gradient
 
@@ -92,6 +92,15 @@ class TrainConfig:
     # episodes then end at an even rate; those first, shortened episodes train A2C but give no
     # (s_D, g(h_D)) pair and no penalty term, and are not in the reported return.
     stagger_episodes: bool = False
+    # Which policy's Xi_A a finished episode's Monte Carlo return g(h_D) is paired with in the
+    # predictor's buffer. "end": the policy of the update in which the episode ended (Algorithm 1,
+    # exact when an episode lies within one update, as on MinAtar). "centre": the policy that acted
+    # at the centre of the episode's discount weights (step sum_t t gamma^t / sum_t gamma^t: 99 of
+    # Brax's 1000 at gamma 0.99). A 1000-step episode spans 100 updates of 10 steps, and its discounted return
+    # was earned mostly by the policies of its first 100-200 steps: paired at the end, the predictor
+    # learnt the returns of policies ~90 updates older than the Xi_A it was given, and lagged an
+    # improving policy (benchmarks/results/brax-end-pairing.md: Reacher's J_hat 9 below J).
+    assessment_pairing: str = "end"
 
     @property
     def num_updates(self) -> int:
@@ -105,7 +114,20 @@ class TrainConfig:
         return data
 
 
-_LATER_FIELDS = {"stagger_episodes": False}  # fields added after runs were checkpointed with this config
+_LATER_FIELDS = {"stagger_episodes": False, "assessment_pairing": "end"}  # fields added after runs were checkpointed with this config
+PAIRINGS = ("end", "centre")
+
+
+def pairing_age(config: TrainConfig) -> int:
+    """The episode age up to which an episode takes the acting policy's Xi_A as its pair (see
+    `TrainConfig.assessment_pairing`): the last step for "end", the discount weights' centre for "centre"."""
+    if config.assessment_pairing not in PAIRINGS:
+        raise ValueError(f"assessment_pairing must be one of {PAIRINGS}, not {config.assessment_pairing!r}")
+    horizon = config.deployment_horizon
+    if config.assessment_pairing == "end":
+        return horizon
+    weights = [config.gamma**t for t in range(horizon)]
+    return round(sum(t * w for t, w in enumerate(weights)) / sum(weights))
 
 
 def policy_for(action_space: ActionSpace, obs_shape: tuple[int, ...], config: TrainConfig):
@@ -119,13 +141,14 @@ def policy_for(action_space: ActionSpace, obs_shape: tuple[int, ...], config: Tr
 
 
 class Buffer(struct.PyTreeNode):
-    """Ring buffer over policies: per slot, one policy's Xi_A and its finished episodes."""
+    """Ring buffer over updates: per slot, the episodes that finished in one update, each with the
+    Xi_A of the policy it is paired with (`TrainConfig.assessment_pairing`)."""
 
     query_obs: jax.Array  # [m, Q, *obs] s_D
     returns: jax.Array  # [m, Q] g(h_D)
     valid: jax.Array  # [m, Q] bool
-    assess_returns: jax.Array  # [m, k] g(h_A^i) averaged over M
-    policy_index: jax.Array  # [m] update that produced the slot, -1 when empty
+    assess_returns: jax.Array  # [m, Q, k] the paired policy's g(h_A^i), averaged over M
+    policy_index: jax.Array  # [m, Q] update of the paired policy, -1 when empty
     cursor: jax.Array  # [] next slot to write
 
     @classmethod
@@ -134,8 +157,8 @@ class Buffer(struct.PyTreeNode):
             query_obs=jnp.zeros((slots, per_slot, *obs_shape), jnp.float32),
             returns=jnp.zeros((slots, per_slot), jnp.float32),
             valid=jnp.zeros((slots, per_slot), bool),
-            assess_returns=jnp.zeros((slots, k), jnp.float32),
-            policy_index=jnp.full((slots,), -1, jnp.int32),
+            assess_returns=jnp.zeros((slots, per_slot, k), jnp.float32),
+            policy_index=jnp.full((slots, per_slot), -1, jnp.int32),
             cursor=jnp.int32(0),
         )
 
@@ -146,7 +169,7 @@ class Buffer(struct.PyTreeNode):
             returns=self.returns.at[i].set(returns),
             valid=self.valid.at[i].set(valid),
             assess_returns=self.assess_returns.at[i].set(assess_returns),
-            policy_index=self.policy_index.at[i].set(policy_index),
+            policy_index=self.policy_index.at[i].set(jnp.where(valid, policy_index, -1)),
             cursor=(i + 1) % self.returns.shape[0],
         )
 
@@ -159,6 +182,8 @@ class Episodes(struct.PyTreeNode):
     discounted: jax.Array  # [N] sum gamma^t r_t so far
     undiscounted: jax.Array  # [N] sum r_t so far (the episodic return that is reported)
     counted: jax.Array  # [N] bool: a whole episode from s_D (False for a staggered first episode)
+    pair_xi: jax.Array  # [N, k] Xi_A of the policy this episode's return is paired with
+    pair_policy: jax.Array  # [N] that policy's update
 
 
 class RunnerState(struct.PyTreeNode):
@@ -187,6 +212,8 @@ class Transition(NamedTuple):
     finished_undiscounted: jax.Array
     finished_start: jax.Array  # s_D of this step's episode
     counted: jax.Array  # this step's episode runs from s_D for the whole horizon (see stagger_episodes)
+    pair_xi: jax.Array  # [k] Xi_A paired with this step's episode (see assessment_pairing)
+    pair_policy: jax.Array
 
 
 @dataclass(frozen=True)
@@ -219,6 +246,7 @@ def make_train(
     assess_params = assessment.default_params()
     start_obs = jax.vmap(lambda s: assessment.reset_to(s, assess_params)[0])(start_states).astype(jnp.float32)
     n, t_steps, m_rollouts, h_a = config.num_envs, config.num_steps, config.rollouts_per_state, config.assessment_horizon
+    pair_until = pairing_age(config)
 
     def schedule(count):
         if not config.anneal_lr:
@@ -250,7 +278,8 @@ def make_train(
             predictor_opt=predictor_tx.init(predictor_params),
             env_state=env_state,
             obs=obs,
-            episodes=Episodes(obs, age, jnp.zeros(n), jnp.zeros(n), counted),
+            episodes=Episodes(obs, age, jnp.zeros(n), jnp.zeros(n), counted, jnp.zeros((n, k)),
+                              jnp.full((n,), -1, jnp.int32)),
             buffer=Buffer.empty(slots, config.episodes_per_policy, obs_shape, k),
             calibration=Buffer.empty(config.calibration_policies, config.episodes_per_policy, obs_shape, k),
             key=key,
@@ -284,7 +313,7 @@ def make_train(
         return jnp.sum(rewards * alive * discounts, axis=-1).mean(axis=1)  # [k]
 
     def env_step(carry, step_key):
-        params, env_state, obs, episodes, start_step, step_index = carry
+        params, xi_returns, update_index, env_state, obs, episodes, start_step, step_index = carry
         act_key, env_key, reset_key = jax.random.split(step_key, 3)
         action, value = policy.sample(params, obs, act_key)
         out = jax.vmap(lambda kk, s, a: deployment.step(kk, s, a, env_params))(
@@ -294,6 +323,9 @@ def make_train(
         if config.stagger_episodes:  # a staggered first episode ends at the horizon of its age
             done = done | (episodes.age + 1 >= config.deployment_horizon)
         reward = out.reward.astype(jnp.float32)
+        pairs_now = episodes.age <= pair_until  # this step's policy becomes the episode's pair
+        pair_xi = jnp.where(pairs_now[:, None], xi_returns, episodes.pair_xi)
+        pair_policy = jnp.where(pairs_now, update_index, episodes.pair_policy)
         discounted = episodes.discounted + (config.gamma ** episodes.age) * reward
         undiscounted = episodes.undiscounted + reward
         reset_obs, reset_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(reset_key, n))
@@ -307,7 +339,7 @@ def make_train(
             obs=obs, action=action, reward=reward, done=done, value=value,
             age=episodes.age, start_step=start_step,
             finished_return=discounted, finished_undiscounted=undiscounted, finished_start=episodes.start_obs,
-            counted=episodes.counted,
+            counted=episodes.counted, pair_xi=pair_xi, pair_policy=pair_policy,
         )
         next_episodes = Episodes(
             start_obs=pick(next_obs, episodes.start_obs),
@@ -315,9 +347,11 @@ def make_train(
             discounted=jnp.where(done, 0.0, discounted),
             undiscounted=jnp.where(done, 0.0, undiscounted),
             counted=episodes.counted | done,
+            pair_xi=pair_xi,  # a new episode takes its pair at its first step
+            pair_policy=pair_policy,
         )
         next_start_step = jnp.where(done, step_index + 1, start_step)
-        return (params, next_state, next_obs, next_episodes, next_start_step, step_index + 1), transition
+        return (params, xi_returns, update_index, next_state, next_obs, next_episodes, next_start_step, step_index + 1), transition
 
     def psi_and_grad(predictor_params, assess_returns, query_obs):
         """V_hat and dV_hat/dg(h_A) for each query `[S, *obs]` -> `[S]`, `[S, k]`."""
@@ -338,9 +372,10 @@ def make_train(
 
         # 2. The A2C batch.
         episodes_at_start = state.episodes
-        carry = (params, state.env_state, state.obs, state.episodes, jnp.full((n,), -1, jnp.int32), jnp.int32(0))
+        carry = (params, xi_returns, state.update, state.env_state, state.obs, state.episodes,
+                 jnp.full((n,), -1, jnp.int32), jnp.int32(0))
         carry, batch = jax.lax.scan(env_step, carry, jax.random.split(step_key, t_steps))
-        _, env_state, last_obs, episodes, _, _ = carry
+        _, _, _, env_state, last_obs, episodes, _, _ = carry
         last_value = policy.value(params, last_obs)
         advantages, targets = jax.vmap(
             lambda r, v, d, lv: gae_advantages(r, v, d, lv, config.gamma, config.gae_lambda), in_axes=(1, 1, 1, 0),
@@ -354,20 +389,29 @@ def make_train(
         finished_valid = jnp.arange(q) < done_flat.sum()
         finished_obs = batch.finished_start.reshape((-1, *obs_shape))[finished]
         finished_returns = batch.finished_return.reshape(-1)[finished]
+        finished_xi = batch.pair_xi.reshape((-1, k))[finished]  # [Q, k]
+        finished_policy = batch.pair_policy.reshape(-1)[finished]  # [Q]
         episodes_done = done_flat.sum()
         episodic_return = jnp.sum(batch.finished_undiscounted * done_flat.reshape(batch.done.shape)) / jnp.maximum(
             episodes_done, 1)
 
-        predicted_finished = predicted_values(predictor, state.predictor_params, start_obs, xi_returns, finished_obs)
+        predicted_finished = predictor.batch_values(
+            state.predictor_params, jnp.broadcast_to(start_obs, (q, *start_obs.shape)), finished_xi, finished_obs)
         predictor_mae = jnp.sum(jnp.abs(finished_returns - predicted_finished) * finished_valid) / jnp.maximum(
             finished_valid.sum(), 1
         )
 
-        # Every n-th policy's data is held out from the fit: it calibrates the final predictor.
-        held_out = (state.update % config.calibration_every) == config.calibration_every - 1
-        slot_data = (finished_obs, finished_returns, finished_valid, xi_returns, state.update)
-        buffer = jax.lax.cond(held_out, lambda b: b, lambda b: b.add(*slot_data), state.buffer)
-        calibration = jax.lax.cond(held_out, lambda c: c.add(*slot_data), lambda c: c, state.calibration)
+        # Every n-th policy's data is held out from the fit: it calibrates the final predictor. A ring
+        # advances in an update that holds its kind of entry, and the fit's also in any update that is
+        # not held out (so with "end" pairing, the m slots are the m newest fitted policies).
+        is_held = lambda policy: (policy % config.calibration_every) == config.calibration_every - 1
+        held_entry = is_held(finished_policy)
+        fit_valid, held_valid = finished_valid & ~held_entry, finished_valid & held_entry
+        entries = lambda valid: (finished_obs, finished_returns, valid, finished_xi, finished_policy)
+        buffer = jax.lax.cond(fit_valid.any() | ~is_held(state.update), lambda b: b.add(*entries(fit_valid)),
+                              lambda b: b, state.buffer)
+        calibration = jax.lax.cond(held_valid.any(), lambda c: c.add(*entries(held_valid)), lambda c: c,
+                                   state.calibration)
         ready = buffer.valid.sum() >= config.warmup_samples
 
         # 3a. Predictor updates (Eq. 44) on the m newest policies' data.
@@ -375,10 +419,9 @@ def make_train(
             p_params, p_opt = carry
             weights = buffer.valid.reshape(-1) / jnp.maximum(buffer.valid.sum(), 1)
             index = jax.random.choice(step_key, weights.shape[0], (config.predictor_batch,), p=weights)
-            slot, _ = jnp.divmod(index, q)
             query = buffer.query_obs.reshape((-1, *obs_shape))[index]
             target = buffer.returns.reshape(-1)[index]
-            xi = buffer.assess_returns[slot]
+            xi = buffer.assess_returns.reshape((-1, k))[index]
             loss, grads = jax.value_and_grad(
                 lambda pp: predictor_loss(
                     predictor.batch_values(pp, jnp.broadcast_to(start_obs, (config.predictor_batch, *start_obs.shape)),

@@ -76,10 +76,11 @@ class TrainSpec:
 # coefficient (0), the paper's D.2 rollout length (10 steps), and a CPU-sized batch: D.2's 2048
 # envs are `--envs 2048`. With 1000-step episodes, (s_D, g(h_D)) pairs arrive at N * T / H_D per
 # update (2.6 at 256 x 10), so the buffer spans more policies and the predictor starts earlier
-# than on MinAtar, and episodes are staggered (TrainConfig.stagger_episodes). The learning rate
+# than on MinAtar, episodes are staggered (TrainConfig.stagger_episodes), and a return is paired
+# with the Xi_A of the policy at its discount centre (TrainConfig.assessment_pairing). The learning rate
 # is chosen in benchmarks/results/brax.md.
 CONTINUOUS_DEFAULTS = dict(num_envs=256, num_steps=10, hidden=256, lr=3e-3, ent_coef=0.0, stagger_episodes=True,
-                           buffer_policies=128, warmup_samples=256)
+                           buffer_policies=128, warmup_samples=256, assessment_pairing="centre")
 
 
 def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
@@ -354,25 +355,31 @@ def sweep_summary(rows: list[dict[str, Any]], spec: TrainSpec, suite_name: str, 
 
 
 def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[dict[str, Any]]:
-    """Per held-out policy: its Xi_A, its Monte Carlo value, and the final predictor's error on it."""
+    """Per held-out policy: its Xi_A, its Monte Carlo value, and the final predictor's error on it.
+
+    The calibration buffer holds episodes, each paired with one held-out policy; a policy's record
+    gathers its episodes from every slot."""
     calib = jax.device_get(state.calibration)
+    k = calib.assess_returns.shape[-1]
+    policy = calib.policy_index.reshape(-1)
+    valid = calib.valid.reshape(-1) & (policy >= 0)
+    query_obs = calib.query_obs.reshape((policy.shape[0], *calib.query_obs.shape[2:]))
+    returns_all, xi_all = calib.returns.reshape(-1), calib.assess_returns.reshape((-1, k))
     entries = []
-    for slot in np.argsort(calib.policy_index):
-        if calib.policy_index[slot] < 0 or not calib.valid[slot].any():
-            continue
-        valid = calib.valid[slot]
-        returns = calib.returns[slot][valid]
+    for index in np.unique(policy[valid]):
+        mine = valid & (policy == index)
+        returns = returns_all[mine]
+        xi = xi_all[mine][0]  # one policy, one Xi_A
         predicted = np.asarray(predicted_values_fn(fns.predictor)(
-            state.predictor_params, fns.start_obs, jnp.asarray(calib.assess_returns[slot]),
-            jnp.asarray(calib.query_obs[slot][valid])))
+            state.predictor_params, fns.start_obs, jnp.asarray(xi), jnp.asarray(query_obs[mine])))
         record = {
-            "checkpoint": f"{label} update {int(calib.policy_index[slot])} (held out)",
+            "checkpoint": f"{label} update {int(index)} (held out)",
             "sha256": "",
-            "assessment_returns": calib.assess_returns[slot].tolist(),
+            "assessment_returns": xi.tolist(),
             "deployment_returns": returns,
             "value": float(returns.mean()),
         }
-        entries.append({**calibration_entry(record, predicted), "episodes": int(valid.sum())})
+        entries.append({**calibration_entry(record, predicted), "episodes": int(mine.sum())})
     return entries
 
 

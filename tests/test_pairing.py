@@ -1,0 +1,80 @@
+"""TrainConfig.assessment_pairing: which policy's Xi_A a Monte Carlo return is paired with.
+
+On the 4x4 gridworld (20-step episodes, gamma 1: the discount centre is step 10) with 4 steps per
+update, an episode spans several updates, so the two pairings name different policies."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from evagate.measure import SuiteContext
+from evagate.suite import load_suite
+from evagate.train import make_train, pairing_age
+from evagate.training import config_for_suite
+
+SUITE = ROOT / "tests" / "assets" / "gridworld_npz.yaml"
+STEPS_PER_UPDATE, UPDATES = 4, 20
+
+
+@functools.lru_cache(maxsize=None)  # each pairing's run serves every test
+def run_updates(pairing: str):
+    ctx = SuiteContext.build(load_suite(SUITE))
+    config = config_for_suite(ctx, num_envs=32, num_steps=STEPS_PER_UPDATE, assessment_pairing=pairing,
+                              warmup_samples=10**6, buffer_policies=UPDATES, episodes_per_policy=16)
+    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
+    state = fns.init(jax.random.PRNGKey(0))
+    update = jax.jit(fns.update)
+    for _ in range(UPDATES):
+        state, _ = update(state)
+    return config, jax.device_get(state)
+
+
+def test_the_centre_of_the_discount_weights():
+    ctx = SuiteContext.build(load_suite(SUITE))
+    assert pairing_age(config_for_suite(ctx, assessment_pairing="centre")) == 10  # (0 + ... + 19) / 20 = 9.5
+    assert pairing_age(config_for_suite(ctx, assessment_pairing="centre", gamma=0.99, deployment_horizon=1000)) == 99
+    assert pairing_age(config_for_suite(ctx)) == 20  # "end": every step re-pairs
+    with pytest.raises(ValueError, match="assessment_pairing"):
+        pairing_age(config_for_suite(ctx, assessment_pairing="start"))
+
+
+@pytest.mark.parametrize("pairing", ["end", "centre"])
+def test_episodes_in_progress_carry_the_policy_of_their_pairing_step(pairing):
+    """An episode of age a after U updates took its step of age min(a - 1, centre) in update
+    floor((U T - a + that age) / T): the policy that acted then is its pair."""
+    config, state = run_updates(pairing)
+    age, policy = state.episodes.age, state.episodes.pair_policy
+    started = age >= 1  # reset episodes (age 0) have not acted yet
+    pair_step_age = np.minimum(age - 1, pairing_age(config))
+    expected = (UPDATES * STEPS_PER_UPDATE - age + pair_step_age) // STEPS_PER_UPDATE
+    assert started.sum() >= 16
+    np.testing.assert_array_equal(policy[started], expected[started])
+    if pairing == "centre":
+        assert (policy[age > pairing_age(config) + STEPS_PER_UPDATE] < UPDATES - 1).any()
+
+
+def test_buffer_entries_hold_their_pair_policy_and_its_xi():
+    """"end" pairs each finished episode with the update it ended in (Algorithm 1); "centre" with an
+    earlier one for episodes that ran past their centre. Held-out policies' episodes never enter the fit."""
+    for pairing in ("end", "centre"):
+        config, state = run_updates(pairing)
+        fit, held = state.buffer, state.calibration
+        assert fit.valid.sum() >= 20 and held.valid.sum() >= 3
+        fit_policy, held_policy = fit.policy_index[fit.valid], held.policy_index[held.valid]
+        assert np.all(fit_policy % config.calibration_every != config.calibration_every - 1)
+        assert np.all(held_policy % config.calibration_every == config.calibration_every - 1)
+        # One Xi_A per policy, whichever slot holds its episodes.
+        for index in np.unique(fit_policy):
+            xis = fit.assess_returns[fit.valid & (fit.policy_index == index)]
+            np.testing.assert_array_equal(xis, np.broadcast_to(xis[0], xis.shape))
+        if pairing == "end":  # one slot per fitted update: every episode in a slot names that update
+            for slot in range(fit.valid.shape[0]):
+                assert len(np.unique(fit.policy_index[slot][fit.valid[slot]])) <= 1
+        else:  # some slot holds episodes paired with different, earlier policies
+            assert any(len(np.unique(fit.policy_index[slot][fit.valid[slot]])) > 1
+                       for slot in range(fit.valid.shape[0]))
