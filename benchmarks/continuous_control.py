@@ -4,10 +4,13 @@
     python benchmarks/continuous_control.py report
     python benchmarks/continuous_control.py ship          # seed-0 EvA-RL bundles -> policies/brax/
     python benchmarks/continuous_control.py grid --quick  # 60k steps, 1 seed: the whole pipeline in minutes
+    python benchmarks/continuous_control.py grid --envs reacher --seeds 1 --set buffer_policies=32  # an ablation
 
 A cell is one (env, seed) run of `evagate train`'s beta sweep, beta in {0, 5e-4} vmapped together
 (the paper's D.2 coefficients; common random numbers: both betas share the seed's key), on the
-CPU defaults of `evagate train` for Brax (256 envs x 10 steps, LR 3e-3; README). It checkpoints
+CPU defaults of `evagate train` for Brax (256 envs x 10 steps, LR 3e-3, returns paired with the
+Xi_A of the policy at their discount centre; README). The first grid, with returns paired at the
+episode's end, is kept in `benchmarks/results/brax-end-pairing.md`. It checkpoints
 while it trains and writes result.json when evaluated, so the same command resumes after a kill
 or in a later session. Order: seed 0 of every env first (the shipped bundles), then the others.
 
@@ -53,8 +56,27 @@ QUICK = {"steps": 60_000, "seeds": 1}
 MAX_LOGGED_EPISODES = 512
 
 
-def cell_dir(env: str, seed: int, quick: bool = False) -> Path:
-    return RUNS / f"{'quick-' if quick else ''}{env}-s{seed}"
+def cell_dir(env: str, seed: int, quick: bool = False, overrides: dict | None = None) -> Path:
+    runs = RUNS.with_name("brax-" + ",".join(f"{k}={v}" for k, v in sorted(overrides.items()))) if overrides else RUNS
+    return runs / f"{'quick-' if quick else ''}{env}-s{seed}"
+
+
+def parse_overrides(pairs: list[str]) -> dict:
+    """`--set buffer_policies=32` -> {"buffer_policies": 32}: an ablation of one TrainConfig field,
+    typed as the field's default, in its own directory of cells (not in brax.md)."""
+    from dataclasses import fields
+
+    from evagate.train import TrainConfig
+
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    overrides = {}
+    for pair in pairs:
+        name, _, text = pair.partition("=")
+        if name not in defaults or not text:
+            raise SystemExit(f"--set {pair}: expected FIELD=VALUE with a TrainConfig field")
+        kind = type(defaults[name])
+        overrides[name] = (text.lower() in ("1", "true")) if kind is bool else kind(text)
+    return overrides
 
 
 def _final_return(rows: list[dict], beta: float) -> float:
@@ -100,7 +122,7 @@ def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
     }
 
 
-def run_cell(env_name: str, seed: int, steps: int, quick: bool = False) -> dict:
+def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, overrides: dict | None = None) -> dict:
     """Train (or resume) one (env, seed) beta sweep, evaluate both policies, write result.json."""
     import jax
 
@@ -110,12 +132,12 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False) -> dict:
     from evagate.suite import load_suite
     from evagate.training import TrainSpec, config_for_suite, run_training
 
-    out = cell_dir(env_name, seed, quick)
+    out = cell_dir(env_name, seed, quick, overrides)
     result_path = out / "result.json"
     if result_path.exists():
         return json.loads(result_path.read_text())
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{env_name}.yaml"))
-    spec = TrainSpec(config=config_for_suite(ctx, total_timesteps=steps, beta=max(BETAS)), seed=seed,
+    spec = TrainSpec(config=config_for_suite(ctx, total_timesteps=steps, beta=max(BETAS), **(overrides or {})), seed=seed,
                      checkpoint_every=25, betas=BETAS)
     started = time.perf_counter()
     resumed_at = minatar._updates_done(out)
@@ -249,20 +271,24 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--quick", action="store_true", help=f"{QUICK['steps']:,} steps, {QUICK['seeds']} seed")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="ablation: a TrainConfig field's value; cells go to runs/benchmarks/brax-FIELD=VALUE")
     args = parser.parse_args()
     steps, seeds = (QUICK["steps"], QUICK["seeds"]) if args.quick else (args.steps, args.seeds)
     command = f"python benchmarks/continuous_control.py grid " + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")
+    overrides = parse_overrides(args.set)
     if args.command == "grid":
         envs = [e for e in args.envs.split(",") if e]
         for seed in range(seeds):
             for env in envs:
-                result = run_cell(env, seed, steps, args.quick)
+                result = run_cell(env, seed, steps, args.quick, overrides)
                 summary = ", ".join(f"beta {k}: return {c['final_return']:.1f}, J {c['j_true']:.2f}, "
                                     f"predictor err {c['predictor_error']:.2f}, "
                                     + ", ".join(f"{n} {v:.2f}" for n, v in c["ope_errors"].items())
                                     for k, c in result["cells"].items())
                 print(f"{env} seed {seed}: {summary}", flush=True)
-                write_report(command, args.quick)
+                if not overrides:
+                    write_report(command, args.quick)
     elif args.command == "report":
         print(write_report(command, args.quick))
     else:

@@ -296,7 +296,7 @@ def train(
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from evagate.distributed import initialize, is_writer
-        from evagate.training import TrainSpec, config_for_suite, run_training
+        from evagate.training import TrainSpec, config_for_suite, predictor_never_started, run_training
 
         # Before anything computes: JAX joins the cluster first or not at all.
         initialize(coordinator, num_processes, process_id)
@@ -345,6 +345,8 @@ def train(
         if is_writer():
             for path in bundles:
                 typer.echo(f"wrote {path}")
+            for line in predictor_never_started(out, spec):
+                typer.echo(f"warning: {line}", err=True)
             if spec.betas:
                 typer.echo(f"wrote {out / 'summary.md'}")
         return 0

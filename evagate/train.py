@@ -485,6 +485,7 @@ def make_train(
             "predictor_mae": predictor_mae,
             "predictor_loss": pred_losses.mean(),
             "predictor_active": do_fit,
+            "buffer_pairs": buffer.valid.sum(),  # against warmup_samples: why a predictor has not started
             "penalty_active": penalty_on,
             "loss": loss,
             **parts,

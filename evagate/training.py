@@ -208,6 +208,27 @@ def _resume_identity(run: dict[str, Any]) -> dict[str, Any]:
     return {"spec": run["spec"], "protocol_sha256": run["suite"]["protocol_sha256"]}
 
 
+def predictor_never_started(out: Path, spec: TrainSpec) -> list[str]:
+    """One line per run whose co-learned predictor (and so its penalty) never started: its buffer
+    never held `warmup_samples` Monte Carlo pairs. With long episodes and few envs the m newest
+    updates can hold fewer pairs than that, whatever the budget (see the README's Brax defaults)."""
+    config = spec.config
+    if not config.co_learn:
+        return []
+    rows = _read_metrics(Path(out), config.num_updates)
+    lines = []
+    for cell in spec.cells:
+        mine = [r for r in rows if all(r.get(name) == value for name, value in cell.items())]
+        if mine and not any(r["predictor_active"] for r in mine):
+            held = max(int(r.get("buffer_pairs", 0)) for r in mine)
+            label = ", ".join(f"{name} {value:g}" for name, value in cell.items())
+            lines.append(f"the predictor never started ({label}): its buffer held at most {held} of the "
+                         f"{config.warmup_samples} Monte Carlo pairs it waits for (each update adds one per finished "
+                         "episode; the newest buffer_policies updates count): use more --envs, or more steps if "
+                         "it was still filling")
+    return lines
+
+
 def _read_metrics(out: Path, upto: int) -> list[dict[str, Any]]:
     path = out / METRICS
     if not path.exists():
