@@ -2,7 +2,7 @@
 
     python benchmarks/continuous_control.py grid [--steps 1000000] [--seeds 3] [--envs reacher,ant,halfcheetah]
     python benchmarks/continuous_control.py report
-    python benchmarks/continuous_control.py ship          # seed-0 EvA-RL bundles -> policies/brax/
+    python benchmarks/continuous_control.py ship          # seed 0 of reacher and ant, retrained -> policies/brax/
     python benchmarks/continuous_control.py grid --quick  # 60k steps, 1 seed: the whole pipeline in minutes
     python benchmarks/continuous_control.py grid --envs reacher --seeds 1 --set buffer_policies=32  # an ablation
 
@@ -92,21 +92,32 @@ def buffer_episodes(rows: list[dict], beta: float, config) -> int:
     return int(sum(min(r["episodes"], config.episodes_per_policy) for r in fitted[-config.buffer_policies:]))
 
 
+def truth_and_prediction(bundle, ctx, key):
+    """A fresh assessment of the bundle's policy, its Monte Carlo returns `[states, rollouts]` and its
+    own predictor's V_hat of those states `[states]`."""
+    import jax
+
+    from evagate.measure import measure_behaviour
+
+    behaviour = measure_behaviour(bundle, ctx, key)
+    reset_key, rollout_key, _ = jax.random.split(jax.random.fold_in(key, 1), 3)
+    returns, predicted = minatar.rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key,
+                                                          QUERY_STATES, MC_ROLLOUTS)
+    return behaviour, returns, predicted
+
+
 def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
     """Monte Carlo truth, the bundle's own predictor and OPE for one final policy."""
     import jax
     import numpy as np
 
-    from evagate.measure import measure_behaviour
     from evagate.ope.collect import log_behaviour
     from evagate.ope.evaluate import point_estimates, prepare
 
     d = ctx.loaded.suite.deployment
-    behaviour = measure_behaviour(bundle, ctx, key)
-    reset_key, rollout_key, log_key = jax.random.split(jax.random.fold_in(key, 1), 3)
-    returns, predicted = minatar.rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key,
-                                                          QUERY_STATES, MC_ROLLOUTS)
+    behaviour, returns, predicted = truth_and_prediction(bundle, ctx, key)
     truth = returns.mean(axis=1)
+    log_key = jax.random.split(jax.random.fold_in(key, 1), 3)[2]
     env = ctx.deployment
     started = time.perf_counter()
     data = log_behaviour(env, bundle.policy, bundle.policy_params, log_key, logged_episodes, d.horizon, EPSILON)
@@ -122,20 +133,12 @@ def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
     }
 
 
-def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, overrides: dict | None = None) -> dict:
-    """Train (or resume) one (env, seed) beta sweep, evaluate both policies, write result.json."""
-    import jax
-
-    from evagate.atomic import write_text_atomic
-    from evagate.bundle import load_bundle
+def train_cell(env_name: str, seed: int, steps: int, out: Path, overrides: dict | None = None):
+    """Train (or resume) one (env, seed) beta sweep in `out` -> (spec, ctx, bundles, rows, steps/s)."""
     from evagate.measure import SuiteContext
     from evagate.suite import load_suite
     from evagate.training import TrainSpec, config_for_suite, run_training
 
-    out = cell_dir(env_name, seed, quick, overrides)
-    result_path = out / "result.json"
-    if result_path.exists():
-        return json.loads(result_path.read_text())
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{env_name}.yaml"))
     spec = TrainSpec(config=config_for_suite(ctx, total_timesteps=steps, beta=max(BETAS), **(overrides or {})), seed=seed,
                      checkpoint_every=25, betas=BETAS)
@@ -144,6 +147,24 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
     bundles = run_training(spec, ctx, out, resume=True)
     elapsed = time.perf_counter() - started
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    config = spec.config
+    steps_per_s = ((config.num_updates - resumed_at / len(spec.cells)) * config.num_envs * config.num_steps
+                   * len(spec.cells) / elapsed)
+    return spec, ctx, bundles, rows, steps_per_s
+
+
+def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, overrides: dict | None = None) -> dict:
+    """Train (or resume) one (env, seed) beta sweep, evaluate both policies, write result.json."""
+    import jax
+
+    from evagate.atomic import write_text_atomic
+    from evagate.bundle import load_bundle
+
+    out = cell_dir(env_name, seed, quick, overrides)
+    result_path = out / "result.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    spec, ctx, bundles, rows, steps_per_s = train_cell(env_name, seed, steps, out, overrides)
     cells = {}
     for cell, bundle_path in zip(spec.cells, bundles):
         beta = cell["beta"]
@@ -153,9 +174,7 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
         cells[f"{beta:g}"] = {"beta": beta, "final_return": _final_return(rows, beta),
                               "bundle": os.path.relpath(bundle_path, ROOT), **evaluation}
     result = {"env": env_name, "seed": seed, "steps": steps, "config": spec.config.to_json(),
-              "steps_per_s": (spec.config.num_updates - resumed_at / len(spec.cells)) * spec.config.num_envs
-              * spec.config.num_steps * len(spec.cells) / elapsed,
-              "cells": cells}
+              "steps_per_s": steps_per_s, "cells": cells}
     write_text_atomic(result_path, json.dumps(result, indent=2) + "\n")
     return result
 
@@ -237,29 +256,43 @@ def write_report(command: str, quick: bool = False) -> Path:
     return path
 
 
-def ship() -> Path:
-    """Copy each env's seed-0 EvA-RL bundle to policies/brax/<env>-eva.ckpt and the A2C one to
-    <env>-a2c.ckpt, with a README naming the command that made them."""
+SHIP_ENVS = ("reacher", "ant")  # the issue's bundles; HalfCheetah's are in its grid cells
+
+
+def ship(steps: int) -> Path:
+    """Train seed 0's beta sweep of each SHIP_ENVS env with the current code (the grid's cell
+    again, in runs/benchmarks/brax-ship/, resumable), and copy its EvA-RL bundle to
+    policies/brax/<env>-eva.ckpt and its A2C bundle to <env>-a2c.ckpt, with a README of their
+    Monte Carlo J, J_hat and calibration. Retrained rather than copied so that the bundles'
+    held-out calibration is the current trainer's."""
     import shutil
+
+    import jax
+
+    from evagate.bundle import load_bundle
 
     target = ROOT / "policies" / "brax"
     target.mkdir(parents=True, exist_ok=True)
-    lines = ["# Shipped Brax bundles", "", "Made by `python benchmarks/continuous_control.py grid` then `python benchmarks/continuous_control.py ship`",
-             "(seed 0 of each env; numbers: benchmarks/results/brax.md).", "",
-             "| bundle | env | steps | final training return | J (Monte Carlo) | J_hat |", "| --- | --- | --- | --- | --- | --- |"]
-    for result in read_results():
-        if result["seed"] != 0:
-            continue
-        for key, suffix in (("0.0005", "eva"), ("0", "a2c")):
-            cell = result["cells"][key]
-            destination = target / f"{result['env']}-{suffix}.ckpt"
+    lines = ["# Shipped Brax bundles", "", f"Made by `python benchmarks/continuous_control.py ship --steps {steps}` "
+             "(seed 0's beta sweep of each env, the grid's cells retrained; the grid's numbers: benchmarks/results/brax.md).",
+             "J: Monte Carlo, 32 start states x 16 rollouts; J_hat: the bundle's own predictor on a fresh assessment.", "",
+             "| bundle | env | steps | final training return | J (Monte Carlo) | J_hat | held-out calibration policies |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for env in SHIP_ENVS:
+        spec, ctx, bundles, rows, _ = train_cell(env, 0, steps, RUNS.with_name("brax-ship") / f"{env}-s0")
+        for cell, bundle_path in zip(spec.cells, bundles):
+            suffix = "eva" if cell["beta"] > 0 else "a2c"
+            bundle = load_bundle(bundle_path)
+            _, returns, predicted = truth_and_prediction(bundle, ctx, jax.random.PRNGKey(30_000))
+            destination = target / f"{env}-{suffix}.ckpt"
             temporary = destination.with_name(f".{destination.name}.tmp")
             shutil.rmtree(temporary, ignore_errors=True)
-            shutil.copytree(ROOT / cell["bundle"], temporary)
+            shutil.copytree(bundle_path, temporary)
             shutil.rmtree(destination, ignore_errors=True)
             temporary.rename(destination)
-            lines.append(f"| `{destination.name}` | brax:{result['env']} | {result['steps']:,} | "
-                         f"{cell['final_return']:.1f} | {cell['j_true']:.2f} | {cell['j_hat']:.2f} |")
+            lines.append(f"| `{destination.name}` | brax:{env} | {steps:,} | {_final_return(rows, cell['beta']):.1f} | "
+                         f"{float(returns.mean()):.2f} | {float(predicted.mean()):.2f} | "
+                         f"{len(bundle.metadata.calibration['policies'])} |")
     minatar._write(target / "README.md", "\n".join(lines) + "\n")
     return target
 
@@ -292,7 +325,7 @@ def main() -> None:
     elif args.command == "report":
         print(write_report(command, args.quick))
     else:
-        print(ship())
+        print(ship(steps))
 
 
 if __name__ == "__main__":

@@ -130,6 +130,24 @@ def pairing_age(config: TrainConfig) -> int:
     return round(sum(t * w for t, w in enumerate(weights)) / sum(weights))
 
 
+def pairing_lag_updates(config: TrainConfig) -> int:
+    """Updates after a policy's own by which every episode paired with it has ended: 0 for "end";
+    for "centre", an episode paired at age `pairing_age` runs at most `horizon - 1 - pairing_age` more steps."""
+    remaining = max(0, config.deployment_horizon - 1 - pairing_age(config))
+    return 0 if config.assessment_pairing == "end" else -(-remaining // config.num_steps)
+
+
+def calibration_slots(config: TrainConfig) -> int:
+    """The calibration ring's slots (updates in which held-out episodes ended). With "end" pairing a
+    held-out policy's episodes all end in its own update: one slot each. With "centre" they end over
+    the next `pairing_lag_updates`; the ring (advancing only in updates where a held-out episode
+    ended) spans at least the updates of `calibration_policies` held-out policies plus that lag, so
+    it holds the newest `calibration_policies` policies whose episodes have all ended, whole."""
+    if config.assessment_pairing == "end":
+        return config.calibration_policies
+    return config.calibration_policies * config.calibration_every + pairing_lag_updates(config) + 1
+
+
 def policy_for(action_space: ActionSpace, obs_shape: tuple[int, ...], config: TrainConfig):
     """The actor-critic kind for an action space: categorical (MinAtar) or Gaussian (Brax)."""
     if action_space.kind == "discrete":
@@ -281,7 +299,7 @@ def make_train(
             episodes=Episodes(obs, age, jnp.zeros(n), jnp.zeros(n), counted, jnp.zeros((n, k)),
                               jnp.full((n,), -1, jnp.int32)),
             buffer=Buffer.empty(slots, config.episodes_per_policy, obs_shape, k),
-            calibration=Buffer.empty(config.calibration_policies, config.episodes_per_policy, obs_shape, k),
+            calibration=Buffer.empty(calibration_slots(config), config.episodes_per_policy, obs_shape, k),
             key=key,
             update=jnp.int32(0),
         )

@@ -22,7 +22,7 @@ from evagate.fit import calibration_entry
 from evagate.measure import SuiteContext, require_jittable
 from evagate.predictor import predicted_values_fn
 from evagate.atomic import write_text_atomic
-from evagate.train import RunnerState, TrainConfig, TrainFns, make_train
+from evagate.train import RunnerState, TrainConfig, TrainFns, make_train, pairing_lag_updates
 
 CHECKPOINT = "checkpoint"
 METRICS = "metrics.jsonl"
@@ -379,15 +379,19 @@ def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[d
     """Per held-out policy: its Xi_A, its Monte Carlo value, and the final predictor's error on it.
 
     The calibration buffer holds episodes, each paired with one held-out policy; a policy's record
-    gathers its episodes from every slot."""
+    gathers its episodes from every slot. Only policies whose paired episodes have all ended count
+    (with "centre" pairing, the newest ones' are still running), the newest `calibration_policies`."""
     calib = jax.device_get(state.calibration)
+    config = fns.config
+    last_complete = int(state.update) - 1 - pairing_lag_updates(config)
     k = calib.assess_returns.shape[-1]
     policy = calib.policy_index.reshape(-1)
     valid = calib.valid.reshape(-1) & (policy >= 0)
     query_obs = calib.query_obs.reshape((policy.shape[0], *calib.query_obs.shape[2:]))
     returns_all, xi_all = calib.returns.reshape(-1), calib.assess_returns.reshape((-1, k))
     entries = []
-    for index in np.unique(policy[valid]):
+    complete = np.unique(policy[valid & (policy <= last_complete)])[-config.calibration_policies:]
+    for index in complete:
         mine = valid & (policy == index)
         returns = returns_all[mine]
         xi = xi_all[mine][0]  # one policy, one Xi_A

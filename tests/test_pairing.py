@@ -14,8 +14,8 @@ import pytest
 from conftest import ROOT
 from evagate.measure import SuiteContext
 from evagate.suite import load_suite
-from evagate.train import make_train, pairing_age
-from evagate.training import config_for_suite
+from evagate.train import calibration_slots, make_train, pairing_age, pairing_lag_updates
+from evagate.training import calibration_entries, config_for_suite
 
 SUITE = ROOT / "tests" / "assets" / "gridworld_npz.yaml"
 STEPS_PER_UPDATE, UPDATES = 4, 20
@@ -31,7 +31,7 @@ def run_updates(pairing: str):
     update = jax.jit(fns.update)
     for _ in range(UPDATES):
         state, _ = update(state)
-    return config, jax.device_get(state)
+    return config, jax.device_get(state), fns
 
 
 def test_the_centre_of_the_discount_weights():
@@ -47,7 +47,7 @@ def test_the_centre_of_the_discount_weights():
 def test_episodes_in_progress_carry_the_policy_of_their_pairing_step(pairing):
     """An episode of age a after U updates took its step of age min(a - 1, centre) in update
     floor((U T - a + that age) / T): the policy that acted then is its pair."""
-    config, state = run_updates(pairing)
+    config, state, _ = run_updates(pairing)
     age, policy = state.episodes.age, state.episodes.pair_policy
     started = age >= 1  # reset episodes (age 0) have not acted yet
     pair_step_age = np.minimum(age - 1, pairing_age(config))
@@ -62,7 +62,7 @@ def test_buffer_entries_hold_their_pair_policy_and_its_xi():
     """"end" pairs each finished episode with the update it ended in (Algorithm 1); "centre" with an
     earlier one for episodes that ran past their centre. Held-out policies' episodes never enter the fit."""
     for pairing in ("end", "centre"):
-        config, state = run_updates(pairing)
+        config, state, _ = run_updates(pairing)
         fit, held = state.buffer, state.calibration
         assert fit.valid.sum() >= 20 and held.valid.sum() >= 3
         fit_policy, held_policy = fit.policy_index[fit.valid], held.policy_index[held.valid]
@@ -78,3 +78,19 @@ def test_buffer_entries_hold_their_pair_policy_and_its_xi():
         else:  # some slot holds episodes paired with different, earlier policies
             assert any(len(np.unique(fit.policy_index[slot][fit.valid[slot]])) > 1
                        for slot in range(fit.valid.shape[0]))
+
+
+def test_calibration_keeps_the_held_out_policies_whose_episodes_have_all_ended():
+    """Held out: updates 4, 9, 14, 19 of 20. "end": each policy's episodes end in its own update, so
+    all four count. "centre": an episode paired at age 10 may run 9 more steps (3 updates of 4), so
+    policy 19's are still running and it is left out; the ring is sized to hold the others whole."""
+    for pairing, expected in (("end", [4, 9, 14, 19]), ("centre", [4, 9, 14])):
+        config, state, fns = run_updates(pairing)
+        assert pairing_lag_updates(config) == (0 if pairing == "end" else 3)
+        assert state.calibration.valid.shape[0] == calibration_slots(config)
+        entries = calibration_entries(fns, state, "test")
+        assert [int(e["checkpoint"].split("update ")[1].split()[0]) for e in entries] == expected
+        held = state.calibration
+        for entry, index in zip(entries, expected):
+            mine = held.valid & (held.policy_index == index)
+            assert entry["episodes"] == mine.sum() and entry["value"] == pytest.approx(held.returns[mine].mean())
