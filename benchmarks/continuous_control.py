@@ -249,7 +249,12 @@ def write_report(command: str, quick: bool = False) -> Path:
         "Final return: the undiscounted return of the training episodes that ended in the last 20 updates",
         "(1000-step episodes). A ratio to an A2C return near 0 (Ant's) says little; read the returns beside it.",
         "steps/s: both cells' steps over the wall time of the process that trained them; it is not a clean",
-        "speed when the CPU was shared (this session's cells shared it with the MinAtar OPE runs).",
+        "speed when the CPU was shared: the 2-core machine also ran `--set` ablations and `ship` while",
+        "seed 0's and seed 1's cells trained.",
+        "",
+        "The cells were trained by the grid process of commit 1a8e833. Its training is the current code's,",
+        "except that the calibration ring (held-out data, which never enters the fit) had 16 slots, and one",
+        "metric (`buffer_pairs`) was not yet logged; this table does not use the calibration.",
     ]
     path = RESULTS / f"{'quick-' if quick else ''}brax.md"
     minatar._write(path, "\n".join(lines) + "\n")

@@ -1,5 +1,6 @@
 """The README's continuous-control example: `evagate assess policies/brax/ant-eva.ckpt --suite
-suites/ant.yaml`, a verdict and its exit code, flipping with the threshold."""
+suites/ant.yaml`, a verdict and its exit code, flipping with the threshold; a Brax pair refused on
+another env's suite; `log` and `ope` on continuous actions."""
 
 from __future__ import annotations
 
@@ -16,23 +17,22 @@ ANT_SUITE = ROOT / "suites" / "ant.yaml"
 
 
 def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_path):
+    """The shipped pair's own policy lies inside its 16 held-out calibration policies' range, and
+    its interval's lower end lies below the suite's threshold 0 (README, "Training (Brax)"): FAIL,
+    exit 1, on the threshold alone. A threshold under the lower end flips it to PASS, exit 0."""
     report_path = tmp_path / "report.json"
     result = cli("assess", ANT, "--suite", ANT_SUITE, "--json", report_path)
     report = json.loads(report_path.read_text())
-    assert result.exit_code == report["exit_code"] == (0 if report["verdict"] == "PASS" else 1), result.output
     assert report["assessment"]["k"] == 5 and report["assessment"]["horizon"] == 25
-    # The shipped pair fails, and says why: its own policy's assessment returns lie outside the range
-    # of the 16 held-out calibration policies (a 1M-step run whose policies were still changing), and
-    # the lower bound is below the threshold (README, "Training (Brax)").
-    assert report["verdict"] == "FAIL" and result.exit_code == 1
-    assert not report["in_distribution"]["ok"]
-    assert any("outside the range the predictor was calibrated on" in reason for reason in report["reasons"])
-    # A threshold far above the interval fails on the bound too; the verdict and the exit code agree.
-    j_hat = report["estimate"]["j_hat"]
-    failed = cli("assess", ANT, "--suite", ANT_SUITE, "--threshold", j_hat + 1e3, "--json", tmp_path / "high.json")
-    high = json.loads((tmp_path / "high.json").read_text())
-    assert failed.exit_code == 1 and high["verdict"] == "FAIL"
-    assert any("< threshold" in reason for reason in high["reasons"])
+    assert report["estimate"]["method"] == "held-out" and report["estimate"]["calibration_policies"] == 16
+    assert report["in_distribution"]["ok"]
+    lower = report["estimate"]["lower"]
+    assert report["verdict"] == "FAIL" and result.exit_code == report["exit_code"] == 1, result.output
+    assert lower < 0.0 and any("< threshold" in reason for reason in report["reasons"])
+    passed = cli("assess", ANT, "--suite", ANT_SUITE, "--threshold", lower - 1.0, "--json", tmp_path / "low.json")
+    low = json.loads((tmp_path / "low.json").read_text())
+    assert passed.exit_code == low["exit_code"] == 0 and low["verdict"] == "PASS", passed.output
+    assert low["estimate"]["lower"] == lower  # the same seed measures the same behaviour
 
 
 def test_assess_refuses_an_ant_pair_on_a_reacher_suite(cli):
