@@ -244,15 +244,3 @@ def test_train_refuses_a_malformed_beta_sweep(cli, tmp_path):
         assert result.exit_code == 2 and "--beta" in result.stderr and message in result.stderr
     assert not (tmp_path / "run").exists()
 
-
-def test_train_warns_when_the_predictor_never_started(cli, tmp_path):
-    """Two updates hold at most 2 x 64 Monte Carlo pairs (episodes_per_policy caps an update's),
-    fewer than the 1024 the predictor waits for: the run succeeds, and says so."""
-    result = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run", "--steps", 2 * 16 * 100,
-                 "--envs", 16, "--beta", "0.01")
-    assert result.exit_code == 0, result.output
-    [warning] = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
-    held = int(warning.split("held at most ")[1].split()[0])
-    assert 0 < held <= 2 * 64 and "of the 1024 Monte Carlo pairs" in warning and "seed 0" in warning
-    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["buffer_pairs"] for r in rows][-1] == held and not any(r["predictor_active"] for r in rows)

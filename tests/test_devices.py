@@ -99,8 +99,10 @@ def test_two_processes_train_one_sharded_run_together(tmp_path):
     the same run trained by one process."""
     import json
 
+    # Three updates of 64 envs never reach the predictor's warm-up, so the penalty could not act:
+    # beta 0 leaves it out of the program, which compiles faster (the sharded penalty is the test above's).
     common = ["-m", "evagate", "--no-cache", "train", "--suite", "suites/breakout.yaml", "--steps", "19200",
-              "--seeds", "2", "--beta", "0.01", "--checkpoint-every", "3"]
+              "--seeds", "2", "--beta", "0", "--checkpoint-every", "3"]
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     port = _free_port()
     workers = [subprocess.Popen([sys.executable, *common, "--out", str(tmp_path / "multi"),

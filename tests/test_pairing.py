@@ -25,7 +25,8 @@ STEPS_PER_UPDATE, UPDATES = 4, 20
 def run_updates(pairing: str):
     ctx = SuiteContext.build(load_suite(SUITE))
     config = config_for_suite(ctx, num_envs=32, num_steps=STEPS_PER_UPDATE, assessment_pairing=pairing,
-                              warmup_samples=10**6, buffer_policies=UPDATES, episodes_per_policy=16)
+                              warmup_samples=10**6, buffer_policies=UPDATES, episodes_per_policy=16,
+                              predictor_layers=1)  # the predictor never runs: a small one compiles faster
     fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
     state = fns.init(jax.random.PRNGKey(0))
     update = jax.jit(fns.update)

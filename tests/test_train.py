@@ -19,7 +19,8 @@ from evagate.bundle import load_bundle
 from evagate.errors import InputError
 from evagate.measure import SuiteContext
 from evagate.suite import load_suite
-from evagate.training import TrainSpec, calibration_entries, config_for_suite, run_training, _train_fns
+from evagate.training import (TrainSpec, calibration_entries, config_for_suite, predictor_never_started, run_training,
+                              _train_fns)
 
 SUITE = ROOT / "suites" / "breakout.yaml"
 RANDOM_POLICY_RETURN = 0.45  # measured: a uniform policy scores 0.38-0.50 per Breakout episode
@@ -103,7 +104,14 @@ def test_resume_reproduces_the_uninterrupted_run_exactly(run, spec, ctx, tmp_pat
 
 def test_resume_with_another_configuration_is_refused(run, spec, ctx, tmp_path):
     out = tmp_path / "other"
-    run_training(spec, ctx, out, stop_after=20)
+    run_training(spec, ctx, out, stop_after=4)
+    # Stopped before the warm-up's 256 pairs (4 updates keep at most 4 x 32): `evagate train` would
+    # warn that the predictor never started, with what the buffer held; the whole run's did start.
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    [warning] = predictor_never_started(out, spec)
+    assert f"held at most {max(int(r['buffer_pairs']) for r in rows)} of the 256 Monte Carlo pairs" in warning
+    assert 0 < rows[-1]["buffer_pairs"] < 256 and "(seed 0)" in warning
+    assert predictor_never_started(run[0], spec) == []
     other = TrainSpec(config=spec.config, seed=5, num_seeds=1, checkpoint_every=20)
     with pytest.raises(InputError, match="another configuration"):
         run_training(other, ctx, out, resume=True)
