@@ -197,7 +197,11 @@ def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dic
                 path, ocp.args.Composite(state=ocp.args.StandardRestore(abstract), progress=ocp.args.JsonRestore())
             )
     except Exception:
-        raise CheckpointError("training checkpoint is corrupt or does not match this run", file=str(path)) from None
+        # Also the message for a run checkpointed by an evagate whose training state had other
+        # shapes (session 7's per-episode Xi_A in the buffer): such a run restarts, it cannot resume.
+        raise CheckpointError("training checkpoint is corrupt or does not match this run (a run checkpointed by "
+                              "another evagate version cannot resume: start it again in a new --out)",
+                              file=str(path)) from None
     return restored["state"], restored["progress"]
 
 

@@ -117,6 +117,23 @@ def test_resume_with_another_configuration_is_refused(run, spec, ctx, tmp_path):
         run_training(other, ctx, out, resume=True)
 
 
+def test_a_damaged_training_checkpoint_is_one_error_not_a_traceback(run, spec, ctx, tmp_path):
+    """A training state that cannot be restored into this trainer's shapes (cut files, or a run of
+    an older evagate) is a CheckpointError naming the checkpoint, and nothing is overwritten."""
+    from evagate.errors import CheckpointError
+
+    out = tmp_path / "damaged"
+    run_training(spec, ctx, out, stop_after=2)
+    files = [path for path in (out / "checkpoint" / "state").rglob("*") if path.is_file() and path.stat().st_size > 64]
+    for path in files:
+        path.write_bytes(path.read_bytes()[:16])
+    before = {path: path.read_bytes() for path in (out / "checkpoint").rglob("*") if path.is_file()}
+    with pytest.raises(CheckpointError, match="cannot resume") as error:
+        run_training(spec, ctx, out, resume=True)
+    assert str(out / "checkpoint") in error.value.one_line()
+    assert {path: path.read_bytes() for path in (out / "checkpoint").rglob("*") if path.is_file()} == before
+
+
 def test_resume_after_the_gate_was_retuned(run, spec, ctx, tmp_path):
     """The same suite with another threshold (another suite hash, the same protocol) resumes."""
     import shutil
