@@ -10,7 +10,8 @@ One update (iteration t of Algorithm 1):
    predictor and the errors; set 2, independent, for the chain-rule scores of Eq. 7).
 2. A2C batch: `num_envs x num_steps` steps with automatic resets and the deployment time limit.
    Each env carries its episode's start state s_D ~ mu_D, its age and its discounted return, so a
-   finished episode yields one Monte Carlo pair (s_D, g(h_D)) for the predictor's buffer.
+   finished episode yields one Monte Carlo pair (s_D, g(h_D)) for the predictor's buffer, with the
+   Xi_A of the policy it is paired with (`TrainConfig.assessment_pairing`).
 3. If the buffer holds enough data: N_pred predictor updates on batches drawn from the data of
    the m newest policies (Eq. 44), then the policy update with the penalty (Eq. 45); else plain A2C.
 
@@ -96,10 +97,11 @@ class TrainConfig:
     # predictor's buffer. "end": the policy of the update in which the episode ended (Algorithm 1,
     # exact when an episode lies within one update, as on MinAtar). "centre": the policy that acted
     # at the centre of the episode's discount weights (step sum_t t gamma^t / sum_t gamma^t: 99 of
-    # Brax's 1000 at gamma 0.99). A 1000-step episode spans 100 updates of 10 steps, and its discounted return
-    # was earned mostly by the policies of its first 100-200 steps: paired at the end, the predictor
-    # learnt the returns of policies ~90 updates older than the Xi_A it was given, and lagged an
-    # improving policy (benchmarks/results/brax-end-pairing.md: Reacher's J_hat 9 below J).
+    # Brax's 1000 at gamma 0.99). A 1000-step episode spans 100 updates of 10 steps, and its
+    # discounted return was earned mostly by the policies of its first 100-200 steps: paired at the
+    # end, the predictor learnt the returns of policies ~90 updates older than the Xi_A it was
+    # given, and lagged an improving policy (benchmarks/results/brax-ablations.md: on Reacher,
+    # |J_hat - J| 9.2 with "end", 4.0 with "centre").
     assessment_pairing: str = "end"
 
     @property
@@ -114,7 +116,8 @@ class TrainConfig:
         return data
 
 
-_LATER_FIELDS = {"stagger_episodes": False, "assessment_pairing": "end"}  # fields added after runs were checkpointed with this config
+# Fields added after runs were checkpointed with this config: absent from its JSON at their defaults.
+_LATER_FIELDS = {"stagger_episodes": False, "assessment_pairing": "end"}
 PAIRINGS = ("end", "centre")
 
 
@@ -369,7 +372,9 @@ def make_train(
             pair_policy=pair_policy,
         )
         next_start_step = jnp.where(done, step_index + 1, start_step)
-        return (params, xi_returns, update_index, next_state, next_obs, next_episodes, next_start_step, step_index + 1), transition
+        next_carry = (params, xi_returns, update_index, next_state, next_obs, next_episodes, next_start_step,
+                      step_index + 1)
+        return next_carry, transition
 
     def psi_and_grad(predictor_params, assess_returns, query_obs):
         """V_hat and dV_hat/dg(h_A) for each query `[S, *obs]` -> `[S]`, `[S, k]`."""
