@@ -56,8 +56,16 @@ QUICK = {"steps": 60_000, "seeds": 1}
 MAX_LOGGED_EPISODES = 512
 
 
-def cell_dir(env: str, seed: int, quick: bool = False, overrides: dict | None = None) -> Path:
-    runs = RUNS.with_name("brax-" + ",".join(f"{k}={v}" for k, v in sorted(overrides.items()))) if overrides else RUNS
+GRID_STEPS = 1_000_000  # the grid of brax.md; another --steps is an ablation with its own cells
+
+
+def ablation_tags(steps: int, overrides: dict | None, quick: bool = False) -> dict:
+    """What sets an ablation's cells apart from the grid's: its TrainConfig overrides and its budget."""
+    return {**(overrides or {}), **({"steps": steps} if steps != GRID_STEPS and not quick else {})}
+
+
+def cell_dir(env: str, seed: int, quick: bool = False, tags: dict | None = None) -> Path:
+    runs = RUNS.with_name("brax-" + ",".join(f"{k}={v}" for k, v in sorted(tags.items()))) if tags else RUNS
     return runs / f"{'quick-' if quick else ''}{env}-s{seed}"
 
 
@@ -160,7 +168,7 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
     from evagate.atomic import write_text_atomic
     from evagate.bundle import load_bundle
 
-    out = cell_dir(env_name, seed, quick, overrides)
+    out = cell_dir(env_name, seed, quick, ablation_tags(steps, overrides, quick))
     result_path = out / "result.json"
     if result_path.exists():
         return json.loads(result_path.read_text())
@@ -305,12 +313,13 @@ def ship(steps: int) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("command", choices=("grid", "report", "ship"))
-    parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("--steps", type=int, default=GRID_STEPS, help=f"other than {GRID_STEPS:,}: an ablation")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--quick", action="store_true", help=f"{QUICK['steps']:,} steps, {QUICK['seeds']} seed")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="ablation: a TrainConfig field's value; cells go to runs/benchmarks/brax-FIELD=VALUE")
+                        help="ablation: a TrainConfig field's value; cells go to runs/benchmarks/brax-FIELD=VALUE "
+                             "(and, with another --steps, brax-steps=N)")
     args = parser.parse_args()
     steps, seeds = (QUICK["steps"], QUICK["seeds"]) if args.quick else (args.steps, args.seeds)
     command = f"python benchmarks/continuous_control.py grid " + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")
@@ -325,7 +334,7 @@ def main() -> None:
                                     + ", ".join(f"{n} {v:.2f}" for n, v in c["ope_errors"].items())
                                     for k, c in result["cells"].items())
                 print(f"{env} seed {seed}: {summary}", flush=True)
-                if not overrides:
+                if not ablation_tags(steps, overrides, args.quick):
                     write_report(command, args.quick)
     elif args.command == "report":
         print(write_report(command, args.quick))
