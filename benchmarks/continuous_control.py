@@ -93,22 +93,20 @@ def _final_return(rows: list[dict], beta: float) -> float:
     return sum(r["episodic_return"] * r["episodes"] for r in tail) / max(finished, 1)
 
 
-def buffer_episodes(rows: list[dict], beta: float, config) -> int:
-    """Finished episodes in the predictor's buffer at the end of training (held-out updates excluded)."""
-    mine = [r for r in rows if r["beta"] == beta]
-    fitted = [r for r in mine if r["update"] % config.calibration_every != config.calibration_every - 1]
-    return int(sum(min(r["episodes"], config.episodes_per_policy) for r in fitted[-config.buffer_policies:]))
+def _evaluation_keys(key):
+    """(reset, rollout, logging) keys of one policy's evaluation; `key` itself drives its assessment."""
+    import jax
+
+    return jax.random.split(jax.random.fold_in(key, 1), 3)
 
 
 def truth_and_prediction(bundle, ctx, key):
     """A fresh assessment of the bundle's policy, its Monte Carlo returns `[states, rollouts]` and its
     own predictor's V_hat of those states `[states]`."""
-    import jax
-
     from evagate.measure import measure_behaviour
 
     behaviour = measure_behaviour(bundle, ctx, key)
-    reset_key, rollout_key, _ = jax.random.split(jax.random.fold_in(key, 1), 3)
+    reset_key, rollout_key, _ = _evaluation_keys(key)
     returns, predicted = minatar.rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key,
                                                           QUERY_STATES, MC_ROLLOUTS)
     return behaviour, returns, predicted
@@ -125,7 +123,7 @@ def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
     d = ctx.loaded.suite.deployment
     behaviour, returns, predicted = truth_and_prediction(bundle, ctx, key)
     truth = returns.mean(axis=1)
-    log_key = jax.random.split(jax.random.fold_in(key, 1), 3)[2]
+    log_key = _evaluation_keys(key)[2]
     env = ctx.deployment
     started = time.perf_counter()
     data = log_behaviour(env, bundle.policy, bundle.policy_params, log_key, logged_episodes, d.horizon, EPSILON)
@@ -177,7 +175,7 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
     for cell, bundle_path in zip(spec.cells, bundles):
         beta = cell["beta"]
         bundle = load_bundle(bundle_path)
-        logged = min(max(buffer_episodes(rows, beta, spec.config), 16), MAX_LOGGED_EPISODES)
+        logged = min(max(minatar.buffer_episodes(rows, spec.config, beta), 16), MAX_LOGGED_EPISODES)
         evaluation = evaluate_policy(bundle, ctx, jax.random.PRNGKey(30_000 + seed), logged)
         cells[f"{beta:g}"] = {"beta": beta, "final_return": _final_return(rows, beta),
                               "bundle": os.path.relpath(bundle_path, ROOT), **evaluation}
@@ -278,8 +276,6 @@ def ship(steps: int) -> Path:
     policies/brax/<env>-eva.ckpt and its A2C bundle to <env>-a2c.ckpt, with a README of their
     Monte Carlo J, J_hat and calibration. Retrained rather than copied so that the bundles'
     held-out calibration is the current trainer's."""
-    import shutil
-
     import jax
 
     from evagate.bundle import load_bundle
@@ -298,11 +294,7 @@ def ship(steps: int) -> Path:
             bundle = load_bundle(bundle_path)
             _, returns, predicted = truth_and_prediction(bundle, ctx, jax.random.PRNGKey(30_000))
             destination = target / f"{env}-{suffix}.ckpt"
-            temporary = destination.with_name(f".{destination.name}.tmp")
-            shutil.rmtree(temporary, ignore_errors=True)
-            shutil.copytree(bundle_path, temporary)
-            shutil.rmtree(destination, ignore_errors=True)
-            temporary.rename(destination)
+            minatar.ship_bundle(bundle_path, destination)
             lines.append(f"| `{destination.name}` | brax:{env} | {steps:,} | {_final_return(rows, cell['beta']):.1f} | "
                          f"{float(returns.mean()):.2f} | {float(predicted.mean()):.2f} | "
                          f"{len(bundle.metadata.calibration['policies'])} |")

@@ -403,12 +403,7 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
                 continue
             result = json.loads(result_path.read_text())
             destination = target / f"{game}-{name}.ckpt"
-            staging = target / f".{destination.name}.tmp"
-            shutil.rmtree(staging, ignore_errors=True)
-            shutil.copytree(ROOT / result["bundle"], staging)
-            if destination.exists():
-                shutil.rmtree(destination)
-            os.replace(staging, destination)
+            ship_bundle(ROOT / result["bundle"], destination)
             sha = load_bundle(destination).sha256  # also checks every array's hash after the copy
             rows.append(f"| {destination.name} | {beta:g} | {result['final_return']:.2f} | "
                         f"{result['full_episode_return']:.2f} | {result['j_true']:.3f} | {result['j_hat']:.3f} | "
@@ -441,6 +436,30 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
     readme = target / "README.md"
     _write(readme, "\n".join(lines))
     return readme
+
+
+def ship_bundle(source: Path, destination: Path) -> None:
+    """Copy a bundle directory into place by staging it beside the destination and renaming, so a
+    failed copy never leaves a half-written shipped bundle."""
+    import shutil
+
+    staging = destination.with_name(f".{destination.name}.tmp")
+    shutil.rmtree(staging, ignore_errors=True)
+    shutil.copytree(source, staging)
+    if destination.exists():
+        shutil.rmtree(destination)
+    os.replace(staging, destination)
+
+
+def buffer_episodes(rows: list[dict], config, beta: float | None = None) -> int:
+    """Monte Carlo pairs in the predictor's buffer at the end of a run (beta: one cell of a sweep):
+    its last `buffer_pairs` metric, or, for runs logged before that metric, min(episodes, Q) over
+    the last m updates whose data were not held out (the buffer exactly, with "end" pairing)."""
+    mine = [r for r in rows if beta is None or r["beta"] == beta]
+    if "buffer_pairs" in mine[-1]:
+        return int(mine[-1]["buffer_pairs"])
+    fitted = [r for r in mine if r["update"] % config.calibration_every != config.calibration_every - 1]
+    return int(sum(min(r["episodes"], config.episodes_per_policy) for r in fitted[-config.buffer_policies:]))
 
 
 def _write(path: Path, text: str) -> None:

@@ -47,15 +47,12 @@ ESTIMATORS = ("fqe", "tis", "pdis", "dr")
 
 
 def buffer_episodes(result: dict) -> int:
-    """Finished episodes in the predictor's buffer at the end of the cell's run: min(episodes, 64)
-    over the last 32 updates whose data were not held out (every 5th update's were)."""
+    """Finished episodes in the predictor's buffer at the end of the cell's run (MinAtar's defaults)."""
     from evagate.train import TrainConfig
 
-    config = TrainConfig()
     rows = [json.loads(line) for line in (ROOT / result["bundle"]).parent.joinpath("metrics.jsonl").read_text().splitlines()
             if line.strip()]
-    fitted = [r for r in rows if r["update"] % config.calibration_every != config.calibration_every - 1]
-    return int(sum(min(r["episodes"], config.episodes_per_policy) for r in fitted[-config.buffer_policies:]))
+    return minatar.buffer_episodes(rows, TrainConfig())
 
 
 def behaviour_bundle(result: dict, behaviour: str) -> Path:

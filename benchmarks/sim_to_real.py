@@ -24,10 +24,12 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+import minatar  # noqa: E402  (the shared bundle copy)
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -167,9 +169,7 @@ def main() -> None:
         shipped = ROOT / "policies" / "cartpole"
         shipped.mkdir(exist_ok=True)
         for src, name in ((calibrated, "cartpole-eva.ckpt"), (a2c, "cartpole-a2c.ckpt"), (weak, "cartpole-weak.ckpt")):
-            if (shipped / name).exists():
-                shutil.rmtree(shipped / name)
-            shutil.copytree(ROOT / src, shipped / name)
+            minatar.ship_bundle(ROOT / src, shipped / name)
         print(f"copied the calibrated pair and two candidates to {shipped.relative_to(ROOT)}/")
 
 

@@ -136,8 +136,8 @@ def pairing_age(config: TrainConfig) -> int:
 def pairing_lag_updates(config: TrainConfig) -> int:
     """Updates after a policy's own by which every episode paired with it has ended: 0 for "end";
     for "centre", an episode paired at age `pairing_age` runs at most `horizon - 1 - pairing_age` more steps."""
-    remaining = max(0, config.deployment_horizon - 1 - pairing_age(config))
-    return 0 if config.assessment_pairing == "end" else -(-remaining // config.num_steps)
+    remaining = max(0, config.deployment_horizon - 1 - pairing_age(config))  # 0 for "end"
+    return -(-remaining // config.num_steps)
 
 
 def calibration_slots(config: TrainConfig) -> int:

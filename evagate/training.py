@@ -390,7 +390,7 @@ def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[d
     last_complete = int(state.update) - 1 - pairing_lag_updates(config)
     k = calib.assess_returns.shape[-1]
     policy = calib.policy_index.reshape(-1)
-    valid = calib.valid.reshape(-1) & (policy >= 0)
+    valid = calib.valid.reshape(-1)
     query_obs = calib.query_obs.reshape((policy.shape[0], *calib.query_obs.shape[2:]))
     returns_all, xi_all = calib.returns.reshape(-1), calib.assess_returns.reshape((-1, k))
     entries = []
