@@ -17,16 +17,18 @@ from evagate.bundle import Bundle
 from evagate.certify import (
     CONFORMAL,
     LEMMA,
+    PROVENANCE_TEXT,
     Calibration,
     Interval,
+    behaviour_novelty,
     conformal_interval,
     decide,
-    error_bound,
     lemma_interval,
+    query_level,
     query_margin,
-    range_check,
+    zeta_level,
 )
-from evagate.errors import EXIT_FAIL, EXIT_PASS, RuntimeFailure
+from evagate.errors import EXIT_FAIL, EXIT_PASS, CheckpointError, RuntimeFailure
 from evagate.exported import exported_call
 from evagate.measure import (
     SuiteContext,
@@ -34,9 +36,10 @@ from evagate.measure import (
     check_predictor_fits,
     measure_behaviour,
     measure_deployment,
+    measure_fingerprint,
     measure_queries,
 )
-from evagate.predictor import predicted_values_fn
+from evagate.predictor import predicted_values_fn, uses_fingerprint
 from evagate.report.record import (
     AssessmentInfo,
     BaselineInfo,
@@ -59,9 +62,15 @@ def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int)
     """Behaviour, query sample and J_hat of the candidate. Keys: one for assessment, one for mu_D."""
     behaviour_key, query_key = jax.random.split(jax.random.PRNGKey(seed))
     behaviour = measure_behaviour(candidate, ctx, behaviour_key)
+    fingerprint = measure_fingerprint(candidate, behaviour.start_obs)
     query_obs, query_compile_s = measure_queries(ctx, query_key)
     args = (predictor.predictor_params, jnp.asarray(behaviour.start_obs, jnp.float32),
             jnp.asarray(behaviour.mean_returns, jnp.float32), jnp.asarray(query_obs, jnp.float32))
+    if uses_fingerprint(predictor.predictor):
+        if fingerprint is None:
+            raise CheckpointError(f"policy kind '{candidate.policy.kind}' exposes no action distribution, which "
+                                  "this white-box predictor reads", file=str(candidate.path), field="metadata.policy.kind")
+        args = (*args, jnp.asarray(fingerprint, jnp.float32))
     predict = predicted_values_fn(predictor.predictor)
     # A stored export spares tracing the transformer again (the parameters are arguments, so one
     # export serves every predictor of this kind, configuration and shape).
@@ -72,17 +81,18 @@ def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int)
     j_hat = float(values.mean())
     if not math.isfinite(j_hat):
         raise RuntimeFailure("the predicted value is NaN or infinite", file=str(predictor.path))
-    return behaviour, behaviour.compile_s + query_compile_s, j_hat, values
+    return behaviour, behaviour.compile_s + query_compile_s, j_hat, values, fingerprint
 
 
 def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_gate) -> tuple[Estimate, Interval]:
     """Both intervals around J_hat, and the one the suite chose (`lower`/`upper` are its ends)."""
     confidence = suite_gate.confidence
-    se, margin = query_margin(values, confidence)
-    bound = error_bound(calibration.squared_errors, confidence, calibration.method)
+    se, margin = query_margin(values, query_level(confidence))
+    zetas = calibration.zeta_bounds(confidence)
+    zeta = zetas[suite_gate.zeta_bound]
     intervals = {
-        LEMMA: lemma_interval(j_hat, bound, margin),
-        CONFORMAL: conformal_interval(j_hat, calibration.abs_errors, confidence),
+        LEMMA: lemma_interval(j_hat, zeta, margin),
+        CONFORMAL: conformal_interval(j_hat, calibration, confidence, values),
     }
     chosen = intervals[suite_gate.interval]
 
@@ -91,16 +101,24 @@ def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_
 
     estimate = Estimate(
         j_hat=j_hat,
-        zeta=bound.zeta,
+        zeta=zeta,
+        zeta_bound=suite_gate.zeta_bound,
+        zeta_bounds=zetas,
+        zeta_level=zeta_level(confidence),
         lower=chosen.lower,
         upper=chosen.upper,
         confidence=confidence,
         calibration_policies=calibration.policies,
         method=calibration.method,
+        provenance=calibration.provenance,
+        provenance_text=PROVENANCE_TEXT[calibration.provenance],
+        debiased=calibration.debiased,
+        independent_queries=calibration.independent_queries,
         note=calibration.note,
         query_states=len(values),
         query_se=se,
         query_margin=margin,
+        query_level=query_level(confidence),
         interval=chosen.kind,
         lemma=info(intervals[LEMMA]),
         conformal=info(intervals[CONFORMAL]),
@@ -118,24 +136,30 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
     check_policy_fits(candidate, ctx)
     check_predictor_fits(predictor, ctx)
     suite = ctx.loaded.suite
-    behaviour, compile_s, j_hat, values = _predict(candidate, predictor, ctx, seed)
+    behaviour, compile_s, j_hat, values, fingerprint = _predict(candidate, predictor, ctx, seed)
 
-    calibration = Calibration.from_metadata(predictor.metadata.calibration)
-    in_range = range_check(behaviour.mean_returns, calibration.assessment_returns)
+    calibration = Calibration.from_metadata(predictor.metadata.calibration, str(predictor.path))
+    if calibration.policies and calibration.assessment_returns.shape[1] != ctx.k:
+        raise CheckpointError(f"calibration entries hold {calibration.assessment_returns.shape[1]} assessment returns; "
+                              f"the suite has {ctx.k} start states", file=str(predictor.path),
+                              field="metadata.calibration.policies")
+    novelty = behaviour_novelty(behaviour.mean_returns, fingerprint, calibration, suite.gate.novelty_level)
     estimate, chosen = _estimate(j_hat, values, calibration, suite.gate)
     baseline_info = None
     if baseline is not None:
         check_policy_fits(baseline, ctx)
-        _, _, baseline_j_hat, baseline_values = _predict(baseline, predictor, ctx, seed)
+        _, _, baseline_j_hat, baseline_values, _ = _predict(baseline, predictor, ctx, seed)
         baseline_estimate, _ = _estimate(baseline_j_hat, baseline_values, calibration, suite.gate)
         baseline_info = BaselineInfo(path=str(baseline.path), sha256=baseline.sha256, j_hat=baseline_j_hat,
                                      lower=baseline_estimate.lower, upper=baseline_estimate.upper)
-    decision = decide(j_hat, chosen, in_range, suite.gate.rule, suite.gate.threshold,
-                      calibration.policies, suite.gate.confidence,
+    decision = decide(j_hat, chosen, novelty, suite.gate.rule, suite.gate.threshold, calibration,
+                      suite.gate.confidence, zeta_bound=suite.gate.zeta_bound,
+                      accepted_provenance=tuple(suite.gate.accept_calibration),
                       baseline_j_hat=baseline_info.j_hat if baseline_info else None, margin=suite.gate.baseline_margin)
     reasons = list(decision.reasons)
-    if calibration.method == "in-sample":
-        reasons.append(f"note: zeta is measured on the {calibration.policies} fitting policies, not held-out ones")
+    if calibration.policies and not calibration.independent_queries:
+        reasons.append("note: the calibration record predates independent query draws; its conformal interval adds "
+                       "the query margin (refresh it with evagate calibrate)")
 
     returns = behaviour.returns
     return Report(
@@ -159,7 +183,9 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
         estimate=estimate,
         gate=GateInfo(rule=suite.gate.rule, threshold=suite.gate.threshold, interval=suite.gate.interval,
                       baseline_margin=suite.gate.baseline_margin, baseline=baseline_info),
-        in_distribution=InDistribution(score=in_range.score, ok=in_range.ok),
+        in_distribution=InDistribution(score=novelty.score, ok=novelty.ok, p_value=novelty.p_value,
+                                       level=novelty.level, features=novelty.features,
+                                       calibration_policies=novelty.policies),
         provenance=provenance(seed),
         timings=Timings(total_s=time.perf_counter() - started, compile_s=compile_s),
     )
@@ -169,8 +195,8 @@ def predicted_estimate(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, 
     """J_hat from the candidate's assessment behaviour and its intervals, without a verdict."""
     check_policy_fits(candidate, ctx)
     check_predictor_fits(predictor, ctx)
-    _, _, j_hat, values = _predict(candidate, predictor, ctx, seed)
-    calibration = Calibration.from_metadata(predictor.metadata.calibration)
+    _, _, j_hat, values, _ = _predict(candidate, predictor, ctx, seed)
+    calibration = Calibration.from_metadata(predictor.metadata.calibration, str(predictor.path))
     return _estimate(j_hat, values, calibration, ctx.loaded.suite.gate)[0]
 
 

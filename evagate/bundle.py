@@ -233,7 +233,7 @@ def save_bundle(
     ocp, _ = orbax_checkpointer()
     items: dict[str, Any] = {"metadata": ocp.args.JsonSave(metadata.model_dump(mode="json"))}
     for item, params in (("policy", policy_params), ("predictor", predictor_params)):
-        if params is not None:
+        if params:  # a parameter-free network (the uniform policy) has no item: orbax cannot save an empty one
             items[item] = ocp.args.StandardSave(_to_numpy(params))
     save_orbax_atomic(path, ocp.args.Composite(**items))
     return path
@@ -277,7 +277,7 @@ def load_bundle(path: str | Path) -> Bundle:
     for item in ITEMS:
         expected = {name for name in metadata.arrays if name.startswith(f"{item}/")}
         if not expected:
-            restored[item] = None
+            restored[item] = {} if getattr(metadata, item) is not None else None  # parameter-free network
             continue
         params = _restore(checkpointer, ocp, path, item, ocp.args.StandardRestore())
         flat = _flatten(params, item)

@@ -8,22 +8,23 @@ says what it was calibrated on before.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import Bundle, BundleMetadata, SuiteRef, with_calibration
-from evagate.certify import Calibration, error_bound
+from evagate.certify import HELD_OUT, PROVENANCES, Calibration, zeta_level
 from evagate.errors import CheckpointError, InputError, SuiteError
-from evagate.fit import calibration_entry, policy_record
+from evagate.fit import calibration_entry, policy_record, predict_record
 from evagate.measure import SuiteContext, check_policy_fits, check_predictor_fits
-from evagate.predictor import predicted_values_fn
 from evagate.provenance import utc_now
 from evagate.suite import LoadedSuite
 
-HELD_OUT = "held-out"
+# Two rollouts per sampled deployment state are the fewest that let the return variance be
+# subtracted from a squared error (evagate.certify).
+DEFAULT_ROLLOUTS_PER_STATE = 2
 
 
 def _protocol_without_deployment_env(loaded: LoadedSuite) -> dict[str, Any]:
@@ -58,9 +59,12 @@ def check_transfer(predictor: Bundle, source: LoadedSuite, target: LoadedSuite) 
 
 
 def calibration_record(predictor: Bundle, policies: list[Bundle], ctx: SuiteContext, seed: int,
-                       episodes: int | None = None, transfer_from: LoadedSuite | None = None) -> list[dict[str, Any]]:
-    """One calibration entry per policy: `episodes` deployment rollouts (default: the suite's
-    query_states) give both its Monte Carlo J and the query states its J_hat averages over. With
+                       episodes: int | None = None, transfer_from: LoadedSuite | None = None,
+                       rollouts_per_state: int = DEFAULT_ROLLOUTS_PER_STATE) -> list[dict[str, Any]]:
+    """One calibration entry per policy (`evagate.fit.calibration_entry`): `episodes` deployment
+    start states (default: the suite's query_states), each rolled out `rollouts_per_state` times,
+    give its Monte Carlo J and its de-biased squared error; J_hat is computed as the gate computes
+    it, on an independent draw of query states. With
     `transfer_from` (the suite the predictor was fitted on), the predictor is calibrated for this
     suite's deployment environment instead (`check_transfer`)."""
     if transfer_from is None:
@@ -68,7 +72,11 @@ def calibration_record(predictor: Bundle, policies: list[Bundle], ctx: SuiteCont
     else:
         check_transfer(predictor, transfer_from, ctx.loaded)
     seen: dict[str, str] = {}
+    in_fit = fitted_on(predictor)
     for bundle in policies:
+        if bundle.sha256 in in_fit:
+            raise InputError("was one of the policies the predictor was fitted on: it is not held out",
+                             file=str(bundle.path), field="--policies")
         check_policy_fits(bundle, ctx)
         if bundle.sha256 == predictor.sha256:
             raise InputError("is the predictor's own pair: its policy is not held out from the predictor's fit",
@@ -77,36 +85,76 @@ def calibration_record(predictor: Bundle, policies: list[Bundle], ctx: SuiteCont
             raise InputError(f"is the same policy as {seen[bundle.sha256]} (each policy counts once)",
                              file=str(bundle.path), field="--policies")
         seen[bundle.sha256] = str(bundle.path)
-    predict = predicted_values_fn(predictor.predictor)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(policies))
     entries = []
     for bundle, key in zip(policies, keys):
-        record = policy_record(bundle, ctx, key, episodes)
-        predicted = np.asarray(predict(predictor.predictor_params, jnp.asarray(record["start_obs"], jnp.float32),
-                                       jnp.asarray(record["assessment_returns"], jnp.float32),
-                                       jnp.asarray(record["query_obs"], jnp.float32)), dtype=np.float64)
-        entries.append({**calibration_entry(record, predicted), "episodes": int(len(record["deployment_returns"]))})
+        record = policy_record(bundle, ctx, key, episodes, rollouts_per_state)
+        predicted, gate_predicted = predict_record(predictor.predictor, predictor.predictor_params, record)
+        entries.append({**calibration_entry(record, predicted, gate_predicted),
+                        "episodes": int(np.size(record["deployment_returns"]))})
+    return entries
+
+
+def fitted_on(predictor: Bundle) -> set[str]:
+    """Hashes of the policies a predictor was fitted on (recorded by evagate fit)."""
+    training = predictor.metadata.training or {}
+    return {sha for sha in training.get("fitted_on", []) if isinstance(sha, str) and sha}
+
+
+def zoo_calibration_record(predictor: Bundle, folder: Path, ctx: SuiteContext) -> list[dict[str, Any]]:
+    """One calibration entry per member of the zoo's calibration split, from its stored
+    measurement (no rollouts). Refuses a zoo measured with another suite protocol, and members the
+    predictor was fitted on."""
+    from evagate.zoo import check_zoo_fits, member_names, member_record, read_manifest
+
+    check_predictor_fits(predictor, ctx)
+    manifest = read_manifest(folder)
+    check_zoo_fits(manifest, ctx, folder)
+    names = member_names(manifest, "calibration")
+    if not names:
+        raise InputError("has no calibration members", file=str(folder), field="members")
+    seen = fitted_on(predictor)
+    entries = []
+    for name in names:
+        record = member_record(folder, manifest, name)
+        if record["sha256"] in seen:
+            raise InputError("was in the predictor's fit: it cannot calibrate it", file=record["checkpoint"],
+                             field="split")
+        predicted, gate_predicted = predict_record(predictor.predictor, predictor.predictor_params, record)
+        entries.append({**calibration_entry(record, predicted, gate_predicted),
+                        "episodes": int(np.size(record["deployment_returns"]))})
     return entries
 
 
 def refreshed_metadata(predictor: Bundle, entries: list[dict[str, Any]], ctx: SuiteContext, seed: int,
-                       append: bool = False, transfer_from: LoadedSuite | None = None) -> BundleMetadata:
-    """The predictor's metadata with `entries` as its calibration (after the old ones if `append`).
-    After a transfer, the bundle is tied to this suite, and its history says where it came from."""
+                       append: bool = False, transfer_from: LoadedSuite | None = None,
+                       provenance: str = HELD_OUT, source: str = "") -> BundleMetadata:
+    """The predictor's metadata with `entries` as its calibration (after the old ones if `append`),
+    of `provenance` (certify.PROVENANCES; `source` says where the policies came from, e.g. a zoo
+    file). After a transfer, the bundle is tied to this suite, and its history says where it came from."""
+    if provenance not in PROVENANCES:
+        raise InputError(f"unknown provenance {provenance!r}", field="provenance")
     old = predictor.metadata.calibration or {}
     old_entries = old.get("policies", [])
     if append and transfer_from is not None:
         raise InputError("cannot keep calibration measured on another deployment environment (drop --append)",
                          field="--append")
-    if append and old_entries and old.get("method") != HELD_OUT:
-        raise InputError(f"holds '{old.get('method')}' calibration, which cannot be mixed with held-out policies "
-                         "(refresh without --append)", file=str(predictor.path), field="metadata.calibration.method")
+    previous = Calibration.from_metadata(old, str(predictor.path)) if old_entries else None
+    if append and previous is not None and (old.get("method") != HELD_OUT or previous.provenance != provenance):
+        raise InputError(f"holds '{previous.provenance}' calibration, which cannot be mixed with {provenance} policies "
+                         "(refresh without --append)", file=str(predictor.path), field="metadata.calibration.provenance")
+    if append:
+        known = {entry.get("sha256") for entry in old_entries if entry.get("sha256")}
+        for entry in entries:
+            if entry["sha256"] in known:
+                raise InputError("is already in the predictor's calibration record (each policy counts once)",
+                                 file=entry["checkpoint"], field="--policies")
     history = list(old.get("history", []))
-    if old_entries and not append:
-        summary = Calibration.from_metadata(old)
-        bound = error_bound(summary.squared_errors, ctx.loaded.suite.gate.confidence, summary.method)
-        history.append({"replaced": utc_now(), "method": summary.method, "policies": summary.policies,
-                        "zeta": bound.zeta if np.isfinite(bound.zeta) else None, "note": old.get("note", "")})
+    if previous is not None and not append:
+        zeta = previous.zeta_bounds(ctx.loaded.suite.gate.confidence)[ctx.loaded.suite.gate.zeta_bound]
+        history.append({"replaced": utc_now(), "method": previous.method, "provenance": previous.provenance,
+                        "policies": previous.policies, "zeta": zeta if np.isfinite(zeta) else None,
+                        "zeta_level": zeta_level(ctx.loaded.suite.gate.confidence), "note": old.get("note", "")})
     suite = None
     if transfer_from is not None:
         loaded = ctx.loaded
@@ -116,10 +164,12 @@ def refreshed_metadata(predictor: Bundle, entries: list[dict[str, Any]], ctx: Su
         suite = SuiteRef(name=loaded.suite.name, sha256=loaded.sha256, protocol_sha256=loaded.protocol_sha256)
     policies = (old_entries if append else []) + entries
     where = f" in {ctx.deployment.env_id}" if transfer_from is not None else ""
+    what = f"{len(entries)} {provenance} policies" + (f" from {source}" if source else "")
     calibration = {
         "method": HELD_OUT,
-        "note": (f"refreshed by evagate calibrate (seed {seed}): {len(entries)} held-out policies, fresh deployment "
-                 f"rollouts of each{where}" + (f", after {len(old_entries)} earlier ones" if append and old_entries else "")),
+        "provenance": provenance,
+        "note": (f"refreshed by evagate calibrate (seed {seed}): {what}, fresh deployment rollouts of each{where}"
+                 + (f", after {len(old_entries)} earlier ones" if append and old_entries else "")),
         "policies": policies,
         "history": history,
     }

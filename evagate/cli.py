@@ -17,7 +17,7 @@ from typing import Annotated, Callable, Iterator, Optional
 import typer
 from rich.console import Console
 
-from evagate.errors import EXIT_RUNTIME, EvagateError, InputError
+from evagate.errors import EXIT_FAIL, EXIT_RUNTIME, EvagateError, InputError
 
 app = typer.Typer(
     name="evagate",
@@ -28,6 +28,8 @@ app = typer.Typer(
 )
 suite_app = typer.Typer(help="Check suites, print their schema, sample start states.", no_args_is_help=True)
 app.add_typer(suite_app, name="suite")
+zoo_app = typer.Typer(help="Build and read reference populations of policies (zoos).", no_args_is_help=True)
+app.add_typer(zoo_app, name="zoo")
 
 _state = {"debug": False}
 
@@ -199,7 +201,9 @@ def calibrate(
     ctx: typer.Context,
     checkpoint: Checkpoint,
     suite: SuiteOpt,
-    policies: PoliciesOpt,
+    policies: Annotated[Optional[list[Path]], typer.Option("--policies", help="held-out policy bundles: --policies P1 P2 ...")] = None,
+    zoo: Annotated[Optional[Path], typer.Option("--zoo", help="calibrate on this zoo's calibration members (instead of --policies)")] = None,
+    rollouts_per_state: Annotated[int, typer.Option(min=1, help="rollouts from each deployment start state (>= 2 de-biases the squared errors)")] = 2,
     episodes: Annotated[
         Optional[int], typer.Option(min=2, help="deployment episodes per policy (default: the suite's query_states)")
     ] = None,
@@ -221,7 +225,8 @@ def calibrate(
     def body() -> int:
         from evagate.bundle import load_bundle, save_bundle
         from evagate.certify import CONFORMAL, LEMMA, Calibration
-        from evagate.calibrate import calibration_record, refreshed_metadata
+        from evagate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
+        from evagate.certify import ZOO
         from evagate.report.plot import calibration_plot
         from evagate.suite import load_suite
 
@@ -231,23 +236,32 @@ def calibrate(
         if out is not None:
             _refuse_existing(out, overwrite)
         predictor = load_bundle(checkpoint)
-        bundles = _load_policies(policies, ctx)
-        entries = calibration_record(predictor, bundles, context, seed, episodes, transfer_from=source)
-        metadata = refreshed_metadata(predictor, entries, context, seed, append, transfer_from=source)
+        if (zoo is None) == (not policies and not ctx.args):
+            raise InputError("give either --policies or --zoo", field="--policies")
+        if zoo is not None:
+            if transfer_from is not None:
+                raise InputError("a zoo was measured on its own suite; it cannot calibrate a transfer", field="--zoo")
+            entries = zoo_calibration_record(predictor, zoo, context)
+            metadata = refreshed_metadata(predictor, entries, context, seed, append, provenance=ZOO, source=zoo.name)
+        else:
+            bundles = _load_policies(policies or [], ctx)
+            entries = calibration_record(predictor, bundles, context, seed, episodes, transfer_from=source,
+                                         rollouts_per_state=rollouts_per_state)
+            metadata = refreshed_metadata(predictor, entries, context, seed, append, transfer_from=source)
         # Atomic: the old bundle stays whole until the refreshed one is complete.
         save_bundle(target, metadata, policy_params=predictor.policy_params,
                     predictor_params=predictor.predictor_params, overwrite=True)
         all_entries = metadata.calibration["policies"]
         gate = context.loaded.suite.gate
-        half_widths = Calibration.from_metadata(metadata.calibration).half_widths(gate.confidence)
+        record = Calibration.from_metadata(metadata.calibration, str(target))
+        half_widths = record.half_widths(gate.confidence, gate.zeta_bound)
         png = plot or target.with_name(target.name.removesuffix(".ckpt") + ".calibration.png")
         calibration_plot(all_entries, half_widths, gate.threshold, png,
                          f"{context.loaded.suite.name}: {len(all_entries)} calibration policies")
-        errors = [abs(e["value"] - e["predicted"]) for e in all_entries]
-        count = f"{len(all_entries)} held-out polic{'y' if len(all_entries) == 1 else 'ies'}"
+        count = f"{len(all_entries)} {record.provenance} polic{'y' if len(all_entries) == 1 else 'ies'}"
         typer.echo(f"calibrated {target} on {count}: mean |J - J_hat| "
-                   f"{sum(errors) / len(errors):.4g}, zeta_hat {half_widths[LEMMA]:.4g}, conformal half-width "
-                   f"{half_widths[CONFORMAL]:.4g} at confidence {gate.confidence:g}")
+                   f"{record.abs_errors.mean():.4g}, zeta_hat {half_widths[LEMMA]:.4g} ({gate.zeta_bound}), conformal "
+                   f"half-width {half_widths[CONFORMAL]:.4g} at confidence {gate.confidence:g}")
         typer.echo(f"wrote {target} and {png}")
         return 0
 
@@ -362,6 +376,8 @@ def verify(
     predictor: PredictorOpt = None,
     json_out: JsonOpt = None,
     seed: SeedOpt = 0,
+    fail_on_miss: Annotated[bool, typer.Option(
+        "--fail-on-miss", help="exit 1 when the interval misses the Monte Carlo J (a scheduled spot-check of the gate)")] = False,
 ) -> None:
     """Ground truth by Monte Carlo in the deployment environment, beside the prediction."""
 
@@ -375,10 +391,16 @@ def verify(
         ctx = _context(suite)
         candidate = load_bundle(checkpoint)
         pred = load_bundle(predictor) if predictor else own_predictor(candidate, ctx)
+        if fail_on_miss and pred is None:
+            raise InputError("has no interval to check: give a predictor with --predictor", file=str(checkpoint),
+                             field="--fail-on-miss")
         report = run_verify(candidate, ctx, episodes, seed, pred)
         render_verify(report, _console())
         if json_out:
             write_report_json(report, json_out)
+        if fail_on_miss and report.covered is False:
+            _console().print("[bold red]MISS[/bold red]: the interval does not cover the Monte Carlo J (exit 1)")
+            return EXIT_FAIL
         return 0
 
     _run(body)
@@ -389,24 +411,44 @@ def fit(
     ctx: typer.Context,
     suite: SuiteOpt,
     out: Annotated[Path, typer.Option("--out", help="predictor bundle to write (NAME.ckpt)")],
-    policies: PoliciesOpt,
+    policies: Annotated[Optional[list[Path]], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")] = None,
+    zoo: Annotated[Optional[Path], typer.Option("--zoo", help="fit on this zoo's fit members (instead of --policies)")] = None,
+    fingerprint: Annotated[bool, typer.Option(
+        help="with --zoo: also read the policy's action distribution at the assessment start states (white-box)")] = True,
     intercept: Annotated[bool, typer.Option(help="fit an intercept b (Eq. 51); off: minimum-norm w only")] = False,
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
 ) -> None:
-    """Fit a predictor on existing policies: assessment returns -> deployment values."""
+    """Fit a linear predictor on existing policies: assessment behaviour -> deployment values."""
 
     def body() -> int:
         from evagate.bundle import save_bundle
-        from evagate.fit import fit_linear_predictor
+        from evagate.fit import fit_linear_predictor, fit_zoo_predictor
 
         context = _context(suite)
         _refuse_existing(out, overwrite)
-        bundles = _load_policies(policies, ctx)
-        metadata, params = fit_linear_predictor(bundles, context, seed, intercept)
+        if (zoo is None) == (not policies and not ctx.args):
+            raise InputError("give either --policies or --zoo", field="--policies")
+        if zoo is not None:
+            from evagate.zoo import check_zoo_fits, member_names, member_record, read_manifest
+
+            manifest = read_manifest(zoo)
+            check_zoo_fits(manifest, context, zoo)
+            names = member_names(manifest, "fit")
+            if len(names) < 2:
+                raise InputError(f"has {len(names)} fit members; a fit needs at least 2", file=str(zoo), field="members")
+            records = [member_record(zoo, manifest, name) for name in names]
+            groups = [manifest["members"][name]["group"] for name in names]
+            metadata, params = fit_zoo_predictor(records, groups, context, fingerprint, zoo.name)
+            count = len(records)
+        else:
+            bundles = _load_policies(policies or [], ctx)
+            metadata, params = fit_linear_predictor(bundles, context, seed, intercept)
+            count = len(bundles)
         save_bundle(out, metadata, predictor_params=params, overwrite=overwrite)
         w = ", ".join(f"{x:.6g}" for x in params["w"])
-        typer.echo(f"fitted a linear predictor on {len(bundles)} policies: w = ({w}), b = {float(params['b']):.6g}")
+        extra = f" and {len(params['v'])} fingerprint weights" if "v" in params else ""
+        typer.echo(f"fitted a linear predictor on {count} policies: w = ({w}){extra}, b = {float(params['b']):.6g}")
         typer.echo(f"wrote {out}")
         return 0
 
@@ -643,3 +685,71 @@ def main() -> None:
         sys.exit(EXIT_RUNTIME)
 
 
+
+
+def _floats(text: str, field: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise InputError(f"'{text}' is not a comma-separated list of numbers", field=field) from None
+
+
+@zoo_app.command("build")
+def zoo_build(
+    suite: SuiteOpt,
+    out: Annotated[Path, typer.Option("--out", help="zoo folder to build or resume (NAME.zoo)")],
+    runs: Annotated[int, typer.Option(min=1, help="independent A2C training runs")] = 12,
+    first_run_seed: Annotated[int, typer.Option(help="seed of the first training run (the others follow)")] = 7000,
+    steps: Annotated[int, typer.Option(min=1, help="environment steps per training run")] = 2_000_000,
+    stages: Annotated[int, typer.Option(min=1, help="snapshots per run, equally spaced")] = 4,
+    temperatures: Annotated[str, typer.Option(help="logit temperatures of perturbed copies (comma-separated)")] = "3",
+    noise: Annotated[str, typer.Option(help="parameter-noise scales of perturbed copies")] = "0.5",
+    epsilons: Annotated[str, typer.Option(help="uniform-mixing weights of perturbed copies")] = "0.5",
+    favour: Annotated[str, typer.Option(help="weights moved onto one favoured action")] = "0.5",
+    fresh: Annotated[int, typer.Option(min=0, help="fresh random initialisations")] = 12,
+    states: Annotated[int, typer.Option(min=2, help="deployment start states per member")] = 512,
+    rollouts_per_state: Annotated[int, typer.Option(min=1, help="rollouts from each deployment start state")] = 2,
+    split_seed: Annotated[int, typer.Option(help="seed of the fit / calibration / test split of groups")] = 0,
+    seed: SeedOpt = 0,
+) -> None:
+    """Build (or resume) a zoo: training-run snapshots, perturbed copies, fresh initialisations and
+    the uniform policy, each with its assessment behaviour and Monte Carlo J."""
+
+    def body() -> int:
+        from evagate.zoo import ZooRecipe, build_zoo
+
+        context = _context(suite)
+        recipe = ZooRecipe(seeds=tuple(range(first_run_seed, first_run_seed + runs)), steps=steps, stages=stages,
+                           temperatures=_floats(temperatures, "--temperatures"), noise=_floats(noise, "--noise"),
+                           epsilons=_floats(epsilons, "--epsilons"), favour=_floats(favour, "--favour"),
+                           fresh=fresh, states=states, rollouts_per_state=rollouts_per_state, split_seed=split_seed)
+        manifest = build_zoo(out, context, recipe, seed, progress=lambda message: typer.echo(message, err=True))
+        _echo_zoo(out, manifest)
+        return 0
+
+    _run(body)
+
+
+def _echo_zoo(folder: Path, manifest: dict) -> None:
+    from evagate.zoo import SPLITS, member_names
+
+    counts = ", ".join(f"{len(member_names(manifest, split))} {split}" for split in SPLITS)
+    values = [member["value"] for member in manifest["members"].values()]
+    typer.echo(f"{folder}: {len(values)} members for suite '{manifest['suite']}' ({counts}); "
+               f"J from {min(values):.4g} to {max(values):.4g}")
+
+
+@zoo_app.command("show")
+def zoo_show(zoo: Annotated[Path, typer.Argument(help="zoo folder (NAME.zoo)")]) -> None:
+    """List a zoo's members: split, group, origin and Monte Carlo J."""
+
+    def body() -> int:
+        from evagate.zoo import read_manifest
+
+        manifest = read_manifest(zoo)
+        for name, member in sorted(manifest["members"].items()):
+            typer.echo(f"{member['split']:<12} {name:<32} J = {member['value']:.4g} ± {member['value_se']:.2g}")
+        _echo_zoo(zoo, manifest)
+        return 0
+
+    _run(body)

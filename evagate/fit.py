@@ -10,8 +10,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import Bundle, BundleMetadata, SuiteRef, make_metadata
-from evagate.measure import SuiteContext, check_policy_fits, measure_behaviour, measure_deployment
-from evagate.predictor import LinearPredictor, fit_linear, predicted_values
+from evagate.measure import (
+    SuiteContext,
+    check_policy_fits,
+    measure_behaviour,
+    measure_deployment_repeats,
+    measure_fingerprint,
+    measure_queries,
+)
+from evagate.errors import InputError
+from evagate.predictor import LinearPredictor, fit_linear, predicted_values_fn, uses_fingerprint
 
 IN_SAMPLE = "in-sample"
 IN_SAMPLE_NOTE = (
@@ -20,36 +28,81 @@ IN_SAMPLE_NOTE = (
 )
 
 
-def policy_record(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int | None = None) -> dict[str, Any]:
-    """One policy's assessment returns `[k]` and deployment sample of `episodes` rollouts (default:
-    the suite's query_states), for fitting or calibration."""
-    behaviour_key, deploy_key = jax.random.split(key)
+def policy_record(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int | None = None,
+                  rollouts_per_state: int = 1) -> dict[str, Any]:
+    """One policy's assessment behaviour, action fingerprint, and deployment sample: `episodes`
+    start states s_D ~ mu_D (default: the suite's query_states), each rolled out
+    `rollouts_per_state` times (`deployment_returns` `[S, R]`), for fitting or calibration; and an
+    independent draw of the suite's query states, on which J_hat is computed as `assess` computes it."""
+    behaviour_key, deploy_key, query_key = jax.random.split(key, 3)
     behaviour = measure_behaviour(bundle, ctx, behaviour_key)
-    sample = measure_deployment(bundle, ctx, deploy_key, episodes or ctx.loaded.suite.deployment.query_states)
+    states = episodes or ctx.loaded.suite.deployment.query_states
+    sample = measure_deployment_repeats(bundle, ctx, deploy_key, states, rollouts_per_state)
+    gate_query_obs, _ = measure_queries(ctx, query_key)
+    fingerprint = measure_fingerprint(bundle, behaviour.start_obs)
     return {
         "checkpoint": str(bundle.path),
         "sha256": bundle.sha256,
         "assessment_returns": behaviour.mean_returns.tolist(),
+        "fingerprint": None if fingerprint is None else fingerprint.tolist(),
         "start_obs": behaviour.start_obs,
         "query_obs": sample.query_obs,
+        "gate_query_obs": gate_query_obs,
         "deployment_returns": sample.returns,
         "value": sample.value,
     }
 
 
-def calibration_entry(record: dict[str, Any], predicted: np.ndarray) -> dict[str, Any]:
-    """The JSON calibration entry of one policy. Its squared error is the Monte Carlo version of
-    zeta^2 (Definition 1): mean over s_D of (g(h_D) - V_hat(s_D))^2, which includes the return
-    variance and so errs on the conservative side."""
-    squared = float(np.mean((record["deployment_returns"] - predicted) ** 2))
-    return {
+def calibration_entry(record: dict[str, Any], predicted: np.ndarray, gate_predicted: np.ndarray | None = None
+                      ) -> dict[str, Any]:
+    """The JSON calibration entry of one policy, from its deployment returns `[S, R]` (or `[S]`)
+    and the predictions V_hat at their start states `[S]`.
+
+    - squared_error: mean over rollouts of (g(h_D) - V_hat(s_D))^2, the Monte Carlo version of
+      zeta^2 (Definition 1) plus the return variance.
+    - debiased_squared_error (R >= 2): mean over states of (mean g - V_hat)^2 - S_s^2 / R, which
+      estimates zeta^2 itself without bias; it may be negative for a near-exact predictor.
+    - gate_j_hat: the mean of `gate_predicted`, V_hat on an independent draw of query states, as
+      the gate computes J_hat."""
+    returns = np.asarray(record["deployment_returns"], dtype=np.float64)
+    returns = returns[:, None] if returns.ndim == 1 else returns
+    predicted = np.asarray(predicted, dtype=np.float64).reshape(-1)
+    states, repeats = returns.shape
+    per_state = returns.mean(axis=1)
+    entry = {
         "checkpoint": record["checkpoint"],
         "sha256": record["sha256"],
-        "assessment_returns": record["assessment_returns"],
-        "value": record["value"],
+        "assessment_returns": [float(x) for x in record["assessment_returns"]],
+        "value": float(per_state.mean()),
+        "value_se": float(per_state.std(ddof=1) / np.sqrt(states)) if states > 1 else 0.0,
         "predicted": float(np.mean(predicted)),
-        "squared_error": squared,
+        "squared_error": float(np.mean((returns - predicted[:, None]) ** 2)),
+        "rollouts_per_state": int(repeats),
     }
+    if repeats >= 2:
+        variance = returns.var(axis=1, ddof=1)
+        entry["debiased_squared_error"] = float(np.mean((per_state - predicted) ** 2 - variance / repeats))
+    if gate_predicted is not None:
+        entry["gate_j_hat"] = float(np.mean(gate_predicted))
+    if record.get("fingerprint") is not None:
+        entry["fingerprint"] = record["fingerprint"]
+    return entry
+
+
+def predict_record(predictor: Any, params: Any, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """V_hat of one policy record at its deployment states `[S]` and at its gate query states `[N]`."""
+    predict = predicted_values_fn(predictor)
+    start_obs = jnp.asarray(record["start_obs"], jnp.float32)
+    xi = jnp.asarray(record["assessment_returns"], jnp.float32)
+    extra = ()
+    if uses_fingerprint(predictor):
+        if record.get("fingerprint") is None:
+            raise InputError("has no action fingerprint, which this white-box predictor reads",
+                             file=record["checkpoint"], field="fingerprint")
+        extra = (jnp.asarray(record["fingerprint"], jnp.float32),)
+    on_deployment = predict(params, start_obs, xi, jnp.asarray(record["query_obs"], jnp.float32), *extra)
+    on_queries = predict(params, start_obs, xi, jnp.asarray(record["gate_query_obs"], jnp.float32), *extra)
+    return np.asarray(on_deployment, np.float64), np.asarray(on_queries, np.float64)
 
 
 def fit_linear_predictor(
@@ -64,17 +117,16 @@ def fit_linear_predictor(
     values = jnp.asarray([r["value"] for r in records])
     predictor = LinearPredictor(num_states=ctx.k, intercept=intercept)
     params = jax.device_get(fit_linear(returns, values, intercept))
-    entries = [
-        calibration_entry(
-            r,
-            np.asarray(
-                predicted_values(predictor, params, r["start_obs"], jnp.asarray(r["assessment_returns"]), r["query_obs"])
-            ),
-        )
-        for r in records
-    ]
+    training = {"method": "minimum-norm least squares (Eq. 51)", "intercept": intercept, "seed": seed,
+                "fitted_on": [r["sha256"] for r in records]}
+    return _predictor_metadata(predictor, params, records, ctx, training), params
+
+
+def _predictor_metadata(predictor: Any, params: Any, records: list[dict[str, Any]], ctx: SuiteContext,
+                        training: dict[str, Any]) -> BundleMetadata:
+    entries = [calibration_entry(r, *predict_record(predictor, params, r)) for r in records]
     loaded = ctx.loaded
-    metadata = make_metadata(
+    return make_metadata(
         bundle_kind="predictor",
         env={"deployment": ctx.deployment.env_id, "assessment": ctx.assessment.env_id},
         observation_shape=ctx.deployment.observation_shape,
@@ -82,7 +134,77 @@ def fit_linear_predictor(
         predictor=predictor,
         predictor_params=params,
         suite=SuiteRef(name=loaded.suite.name, sha256=loaded.sha256, protocol_sha256=loaded.protocol_sha256),
-        training={"method": "minimum-norm least squares (Eq. 51)", "intercept": intercept, "seed": seed},
-        calibration={"method": IN_SAMPLE, "note": IN_SAMPLE_NOTE, "policies": entries},
+        training=training,
+        calibration={"method": IN_SAMPLE, "provenance": IN_SAMPLE, "note": IN_SAMPLE_NOTE, "policies": entries},
     )
-    return metadata, params
+
+
+RIDGE_GRID = (0.0, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
+
+
+def ridge_fit(features: np.ndarray, values: np.ndarray, ridge: float) -> tuple[float, np.ndarray]:
+    """b, w minimising sum (y - b - w.x)^2 + ridge n |w * scale|^2 on features `[n, d]`: the penalty
+    acts on standardized features, and b is not penalized. A constant feature gets weight 0."""
+    x, y = np.asarray(features, np.float64), np.asarray(values, np.float64)
+    mean, scale = x.mean(axis=0), x.std(axis=0)
+    live = scale > 1e-12
+    z = np.zeros_like(x)
+    z[:, live] = (x[:, live] - mean[live]) / scale[live]
+    n, d = z.shape
+    gram = z.T @ z + ridge * n * np.eye(d)
+    theta = np.linalg.lstsq(gram, z.T @ (y - y.mean()), rcond=None)[0]  # minimum norm where gram is singular
+    w = np.where(live, theta / np.where(live, scale, 1.0), 0.0)
+    return float(y.mean() - w @ mean), w
+
+
+def grouped_cv_ridge(features: np.ndarray, values: np.ndarray, groups: list[str], folds: int = 5) -> tuple[float, float]:
+    """The ridge of RIDGE_GRID with the least squared error over group folds (no group in both a
+    fold's fit and its test). -> (ridge, its cross-validated mean squared error)."""
+    names = sorted(set(groups))
+    fold_of = {g: i % min(folds, len(names)) for i, g in enumerate(names)}
+    labels = np.asarray([fold_of[g] for g in groups])
+    best = (RIDGE_GRID[-1], np.inf)
+    for ridge in RIDGE_GRID:
+        errors = []
+        for fold in np.unique(labels):
+            train, test = labels != fold, labels == fold
+            if train.sum() < 2:
+                continue
+            b, w = ridge_fit(features[train], values[train], ridge)
+            errors.extend((values[test] - b - features[test] @ w) ** 2)
+        mse = float(np.mean(errors)) if errors else np.inf
+        if mse < best[1] - 1e-12:
+            best = (ridge, mse)
+    return best
+
+
+def record_features(record: dict[str, Any], fingerprint: bool) -> np.ndarray:
+    returns = np.asarray(record["assessment_returns"], np.float64)
+    if not fingerprint:
+        return returns
+    if record.get("fingerprint") is None:
+        raise InputError("has no action fingerprint (its policy kind exposes no action distribution)",
+                         file=record["checkpoint"], field="fingerprint")
+    return np.concatenate([returns, np.asarray(record["fingerprint"], np.float64).reshape(-1)])
+
+
+def fit_zoo_predictor(records: list[dict[str, Any]], groups: list[str], ctx: SuiteContext, fingerprint: bool,
+                      source: str) -> tuple[BundleMetadata, dict[str, Any]]:
+    """A linear predictor (with the action fingerprint as a white-box input if `fingerprint`) fitted
+    on a zoo's fit members by ridge regression of their Monte Carlo J, the ridge chosen by
+    cross-validation over their groups (training runs)."""
+    features = np.stack([record_features(r, fingerprint) for r in records])
+    values = np.asarray([r["value"] for r in records], np.float64)
+    ridge, cv_mse = grouped_cv_ridge(features, values, groups)
+    b, w = ridge_fit(features, values, ridge)
+    k = ctx.k
+    size = features.shape[1] - k
+    predictor = LinearPredictor(num_states=k, intercept=True, fingerprint_size=size)
+    params = {"b": np.float32(b), "w": w[:k].astype(np.float32)}
+    if size:
+        params["v"] = w[k:].astype(np.float32)
+    training = {"method": "ridge regression of Monte Carlo J on " + (
+        "assessment returns and action fingerprints" if fingerprint else "assessment returns"),
+        "ridge": ridge, "cv_mse": cv_mse, "cv": "5 folds over training-run groups", "zoo": source,
+        "fit_policies": len(records), "fitted_on": [r["sha256"] for r in records]}
+    return _predictor_metadata(predictor, params, records, ctx, training), params

@@ -21,7 +21,8 @@ from evagate.envs.static import check_suite_environments, spaces_of
 from evagate.envs.registry import make_env
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
 from evagate.exported import exported_call
-from evagate.rollout import assessment_fn, deployment_fn, query_states_fn
+from evagate.policy import action_fingerprint
+from evagate.rollout import assessment_fn, deployment_fn, deployment_repeats_fn, query_states_fn
 from evagate.suite import LoadedSuite
 
 
@@ -212,6 +213,30 @@ def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episod
     return DeploymentSample(
         np.asarray(query_obs), _finite(np.asarray(returns), "deployment returns", bundle), compile_s
     )
+
+
+def measure_deployment_repeats(bundle: Bundle, ctx: SuiteContext, key: jax.Array, states: int,
+                               repeats: int) -> DeploymentSample:
+    """`states` start states s_D ~ mu_D, each rolled out `repeats` times: returns `[S, R]`. A
+    host-side environment cannot restart a state, so there each state is rolled out once (`[S, 1]`)."""
+    d = ctx.loaded.suite.deployment
+    if repeats <= 1 or is_host_side(ctx.deployment):
+        sample = measure_deployment(bundle, ctx, key, states)
+        return DeploymentSample(sample.query_obs, sample.returns[:, None], sample.compile_s)
+    fn = deployment_repeats_fn(ctx.deployment, bundle.policy, d.horizon, d.gamma, states, repeats)
+    (query_obs, returns), compile_s = _timed_call(fn, bundle.policy_params, ctx.deployment.default_params(), key)
+    return DeploymentSample(np.asarray(query_obs), _finite(np.asarray(returns), "deployment returns", bundle),
+                            compile_s)
+
+
+def measure_fingerprint(bundle: Bundle, start_obs: np.ndarray) -> np.ndarray | None:
+    """The policy's action distribution at the assessment start observations `[k, F]`, or None
+    (`evagate.policy.action_fingerprint`). Zero environment steps."""
+    params = jax.tree_util.tree_map(jax.numpy.asarray, bundle.policy_params)
+    fingerprint = action_fingerprint(bundle.policy, params, jax.numpy.asarray(start_obs))
+    if fingerprint is None:
+        return None
+    return _finite(np.asarray(fingerprint, dtype=np.float64), "action fingerprints", bundle)
 
 
 def measure_queries(ctx: SuiteContext, key: jax.Array) -> tuple[np.ndarray, float]:

@@ -154,6 +154,42 @@ class CategoricalMLPPolicy:
         return params
 
 
+@dataclass(frozen=True)
+class MixedCategoricalPolicy(CategoricalMLPPolicy):
+    """A categorical MLP policy mixed with the uniform policy (epsilon) and with one favoured
+    action (favour): pi = (1 - epsilon - favour) softmax(logits) + epsilon / A + favour onehot(a*).
+    The degraded candidates a reference population holds (`evagate.zoo`); same parameters as its base."""
+
+    epsilon: float = 0.0
+    favoured_action: int = 0
+    favour: float = 0.0
+    kind: str = "categorical-mlp-mix"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not (0.0 <= self.epsilon and 0.0 <= self.favour and self.epsilon + self.favour <= 1.0):
+            raise TypeError("epsilon and favour must be >= 0 with a sum <= 1")
+        if not 0 <= self.favoured_action < self.num_actions:
+            raise TypeError("favoured_action must be an action")
+
+    def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        learnt = jax.nn.softmax(self.logits_and_value(params, obs)[0])
+        favoured = jax.nn.one_hot(self.favoured_action, self.num_actions)
+        return (1.0 - self.epsilon - self.favour) * learnt + self.epsilon / self.num_actions + self.favour * favoured
+
+    def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
+        return jax.random.categorical(key, jnp.log(self.action_probs(params, obs)))
+
+    def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return self.action(params, obs, key), self.value(params, obs)
+
+    def evaluate(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        log_probs = jnp.log(self.action_probs(params, obs))
+        chosen = jnp.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+        entropy = -jnp.sum(jnp.exp(log_probs) * log_probs, axis=-1)
+        return chosen, entropy, self.value(params, obs)
+
+
 class GaussianActorCritic(nn.Module):
     """PureJaxRL's continuous actor-critic: obs `[..., D]` -> (mean `[..., A]`, log_std `[A]`, value `[...]`)."""
 
@@ -263,7 +299,7 @@ def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, actions: jax.Array) -
 @dataclass(frozen=True)
 class UniformRandomPolicy:
     """Uniform over `num_actions`, no parameters: the base policy of a bootstrap suite (start
-    states visited before any policy was trained). Never saved, so not in POLICY_KINDS."""
+    states visited before any policy was trained), and the floor a gate must refuse."""
 
     num_actions: int
     kind: str = "uniform-random"
@@ -306,7 +342,27 @@ def uniform_policy_for(action_space: Any) -> UniformRandomPolicy | UniformBoxPol
     return UniformBoxPolicy(action_dim)
 
 
-POLICY_KINDS = {"tabular": TabularPolicy, "categorical-mlp": CategoricalMLPPolicy, "gaussian-mlp": GaussianMLPPolicy}
+def action_fingerprint(policy: Any, params: Any, obs: jax.Array) -> jax.Array | None:
+    """What a white-box policy would do at observations `[k, obs]`, without acting: its action
+    probabilities `[k, A]` (discrete), or its action mean and standard deviation `[k, 2A]`
+    (Gaussian; the uniform box policy's are those of U[-1, 1]). None where the kind exposes no
+    action distribution. Zero environment steps."""
+    if hasattr(policy, "action_probs"):
+        return jax.vmap(lambda o: policy.action_probs(params, o))(obs)
+    if hasattr(policy, "distribution_and_value"):
+        mean, log_std, _ = policy.distribution_and_value(params, obs)
+        return jnp.concatenate([mean, jnp.broadcast_to(jnp.exp(log_std), mean.shape)], axis=-1)
+    if isinstance(policy, UniformBoxPolicy):
+        k = obs.shape[0]
+        return jnp.concatenate([jnp.zeros((k, policy.action_dim)),
+                                jnp.full((k, policy.action_dim), 1.0 / np.sqrt(3.0))], axis=-1)
+    return None
+
+
+# The uniform policies hold no parameters; saved as bundles they are the floor every gate must refuse.
+POLICY_KINDS = {"tabular": TabularPolicy, "categorical-mlp": CategoricalMLPPolicy, "gaussian-mlp": GaussianMLPPolicy,
+                "categorical-mlp-mix": MixedCategoricalPolicy,
+                "uniform-random": UniformRandomPolicy, "uniform-box": UniformBoxPolicy}
 
 
 def policy_from_config(kind: str, config: dict[str, Any]) -> Policy:

@@ -38,21 +38,31 @@ class Predictor(Protocol):
 
 @dataclass(frozen=True)
 class LinearPredictor:
-    """Eq. 51: V_hat = b + w . g(h_A), the same for every query state."""
+    """Eq. 51: V_hat = b + w . g(h_A), the same for every query state. With `fingerprint_size` F > 0
+    (a white-box policy's action distribution at the assessment start states, flattened), also
+    + v . fingerprint: what the policy would do there, beside what its rollouts returned."""
 
     num_states: int
     intercept: bool = False
+    fingerprint_size: int = 0
     kind: str = "linear"
 
     def config(self) -> dict[str, Any]:
         config = asdict(self)
         config.pop("kind")
+        if not self.fingerprint_size:  # absent at 0: bundles fitted before it existed keep their hash
+            config.pop("fingerprint_size")
         return config
 
-    def value(self, params, assess_obs, assess_returns, query_obs) -> jax.Array:
-        """assess_returns `[k]` -> scalar."""
+    def value(self, params, assess_obs, assess_returns, query_obs, fingerprint=None) -> jax.Array:
+        """assess_returns `[k]` (and fingerprint `[k, ...]`) -> scalar."""
         assert assess_returns.shape == (self.num_states,), assess_returns.shape
-        return params["b"] + params["w"] @ assess_returns
+        value = params["b"] + params["w"] @ assess_returns
+        if self.fingerprint_size:
+            flat = jnp.reshape(fingerprint, (-1,))
+            assert flat.shape == (self.fingerprint_size,), flat.shape
+            value = value + params["v"] @ flat
+        return value
 
 
 def fit_linear(assess_returns: jax.Array, values: jax.Array, intercept: bool = False) -> dict[str, jax.Array]:
@@ -143,8 +153,8 @@ class TransformerPredictor:
             params, flat(assess_obs, (batch, self.num_states)), assess_returns, flat(query_obs, (batch,))
         )
 
-    def value(self, params, assess_obs, assess_returns, query_obs) -> jax.Array:
-        """`[k, *obs]`, `[k]`, `[*obs]` -> scalar."""
+    def value(self, params, assess_obs, assess_returns, query_obs, fingerprint=None) -> jax.Array:
+        """`[k, *obs]`, `[k]`, `[*obs]` -> scalar (a black-box predictor: the fingerprint is unused)."""
         return self.batch_values(params, assess_obs[None], assess_returns[None], query_obs[None])[0]
 
 
@@ -156,13 +166,18 @@ def predictor_from_config(kind: str, config: dict[str, Any]) -> Predictor:
     return PREDICTOR_KINDS[kind](**config)
 
 
-def predicted_values(predictor: Predictor, params, assess_obs, assess_returns, query_obs) -> jax.Array:
+def uses_fingerprint(predictor: Predictor) -> bool:
+    """Whether the predictor reads the policy's action fingerprint (a white-box input)."""
+    return bool(getattr(predictor, "fingerprint_size", 0))
+
+
+def predicted_values(predictor: Predictor, params, assess_obs, assess_returns, query_obs, fingerprint=None) -> jax.Array:
     """V_hat for each query state: query_obs `[N, obs]` -> `[N]` (J_hat is their mean)."""
-    return jax.vmap(lambda q: predictor.value(params, assess_obs, assess_returns, q))(query_obs)
+    return jax.vmap(lambda q: predictor.value(params, assess_obs, assess_returns, q, fingerprint))(query_obs)
 
 
 @functools.lru_cache(maxsize=None)
 def predicted_values_fn(predictor: Predictor):
     """Jitted `predicted_values` for one predictor kind (a transformer is slow op by op)."""
-    return jax.jit(lambda params, assess_obs, assess_returns, query_obs: predicted_values(
-        predictor, params, assess_obs, assess_returns, query_obs))
+    return jax.jit(lambda params, assess_obs, assess_returns, query_obs, fingerprint=None: predicted_values(
+        predictor, params, assess_obs, assess_returns, query_obs, fingerprint))

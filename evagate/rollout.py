@@ -84,3 +84,25 @@ def deployment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, e
 def query_states_fn(env: EnvAdapter, count: int) -> Callable:
     """Jitted `(env_params, key) -> query_obs [N, obs]`: s_D ~ mu_D, no rollout."""
     return jax.jit(lambda env_params, key: jax.vmap(lambda k: env.reset(k, env_params)[0])(jax.random.split(key, count)))
+
+
+@functools.lru_cache(maxsize=None)
+def deployment_repeats_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, states: int,
+                          repeats: int) -> Callable:
+    """Jitted `(policy_params, env_params, key) -> (query_obs [S, obs], returns [S, R])`: S start
+    states s_D ~ mu_D, each rolled out R times. R >= 2 lets calibration subtract the return
+    variance from a squared error (`evagate.certify`)."""
+
+    def run(policy_params, env_params, key):
+        reset_key, rollout_key = jax.random.split(key)
+        obs, env_states = jax.vmap(lambda k: env.reset(k, env_params))(jax.random.split(reset_key, states))
+
+        def from_state(o, s, state_key):
+            return jax.vmap(
+                lambda k: discounted_return(env, policy, policy_params, env_params, o, s, k, horizon, gamma)
+            )(jax.random.split(state_key, repeats))
+
+        returns = jax.vmap(from_state)(obs, env_states, jax.random.split(rollout_key, states))
+        return obs, returns
+
+    return jax.jit(run)

@@ -95,6 +95,22 @@ class Gate(_Strict):
         0.0, ge=0.0,
         description="with assess --baseline: PASS only if not worse than the baseline's J_hat by more than this",
     )
+    zeta_bound: Literal["order-statistic", "student-t"] = Field(
+        "order-statistic",
+        description="how zeta_hat bounds the candidate's zeta^2 from the calibration policies' squared errors: "
+        "their order statistic (distribution-free) or a Student-t prediction bound (assumes normal errors)",
+    )
+    novelty_level: float = Field(
+        0.05, gt=0.0, lt=1.0,
+        description="the novelty test refuses a candidate whose behaviour's conformal p-value against the "
+        "calibration policies is at most this: the rate at which it refuses a candidate exchangeable with them",
+    )
+    accept_calibration: list[Literal["zoo", "held-out", "in-run", "in-sample"]] = Field(
+        ["zoo", "held-out"], min_length=1,
+        description="under lower-bound, the calibration provenances that may certify a candidate: zoo (a "
+        "reference population), held-out (policies given to evagate calibrate), in-run (snapshots of the "
+        "predictor's own training run), in-sample (the policies it was fitted on)",
+    )
 
 
 class Suite(_Strict):

@@ -75,10 +75,12 @@ def markdown_summary(report: Report) -> str:
             chosen = " (decides)" if kind == est.interval else ""
             lines.append(f"| {kind} interval{chosen} | [{_num(info.lower)}, {_num(info.upper)}] |")
     lines += [
-        f"| zeta_hat | {_num(est.zeta)} ({est.method}, {est.calibration_policies} calibration policies, "
-        f"confidence {est.confidence:g}) |",
+        f"| zeta_hat | {_num(est.zeta)} ({est.zeta_bound} bound at level {est.zeta_level:g}, "
+        f"{est.calibration_policies} calibration policies, confidence {est.confidence:g}) |",
         f"| rule | {report.gate.rule}, threshold {report.gate.threshold:g} |",
-        f"| in distribution | {report.in_distribution.ok} (score {_num(report.in_distribution.score)}) |",
+        f"| in distribution | {'yes' if report.in_distribution.ok else 'no'} (p = {_num(report.in_distribution.p_value)}, "
+        f"refused at <= {_num(report.in_distribution.level)}) |",
+        f"| calibration | {report.estimate.calibration_policies} policies, {report.estimate.provenance} |",
         "",
     ]
     return "\n".join(lines) + "\n"

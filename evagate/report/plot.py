@@ -15,7 +15,7 @@ from evagate.certify import CONFORMAL, LEMMA
 
 def calibration_plot(entries: list[dict[str, Any]], half_widths: dict[str, float], threshold: float,
                      path: str | Path, title: str) -> Path:
-    """entries: calibration entries ({"value": J, "predicted": J_hat}); half_widths: per interval kind.
+    """entries: calibration entries ({"value": J, "gate_j_hat" or "predicted": J_hat}); half_widths: per interval kind.
     A policy whose interval misses its J is drawn in red."""
     import matplotlib
 
@@ -23,7 +23,7 @@ def calibration_plot(entries: list[dict[str, Any]], half_widths: dict[str, float
     import matplotlib.pyplot as plt
 
     truth = [entry["value"] for entry in entries]
-    predicted = [entry["predicted"] for entry in entries]
+    predicted = [entry.get("gate_j_hat", entry["predicted"]) for entry in entries]  # J_hat as the gate computes it
     fig, ax = plt.subplots(figsize=(5.5, 5))
     offsets = {LEMMA: -0.12, CONFORMAL: 0.12}
     colours = {LEMMA: "tab:blue", CONFORMAL: "tab:orange"}

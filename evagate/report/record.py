@@ -50,14 +50,22 @@ class IntervalInfo(_Record):
 class Estimate(_Record):
     j_hat: float
     zeta: float  # +inf when it cannot be estimated (serialised as null in JSON)
+    zeta_bound: str = "order-statistic"  # which bound `zeta` is
+    zeta_bounds: dict[str, float] = {}  # zeta_hat by every bound, at `zeta_level`
+    zeta_level: float = 0.96  # the level zeta_hat holds at: its share of the error budget
     lower: float  # of the interval the suite chose (`interval`)
     upper: float
     query_states: int = 1  # N query states J_hat averages over
     query_se: float = 0.0  # standard error of that mean
-    query_margin: float = 0.0  # one-sided Student-t margin for it at the confidence
+    query_margin: float = 0.0  # one-sided Student-t margin for it at `query_level`
+    query_level: float = 0.99
     confidence: float
     calibration_policies: int
     method: str
+    provenance: str = "held-out"  # where the calibration policies came from (certify.PROVENANCES)
+    provenance_text: str = ""
+    debiased: bool = False  # squared errors with the return variance subtracted
+    independent_queries: bool = False  # calibration J_hat on independent query draws, as the gate's
     note: str = ""
     interval: str = "lemma-3.2"  # which interval lower/upper are: "lemma-3.2" or "conformal"
     lemma: IntervalInfo | None = None  # J_hat ± (zeta + query_margin)
@@ -89,8 +97,14 @@ class CriterionInfo(_Record):
 
 
 class InDistribution(_Record):
-    score: float
+    """The conformal novelty test of the candidate's behaviour against the calibration policies'."""
+
+    score: float  # nearest-neighbour distance in scaled behaviour features
     ok: bool
+    p_value: float = 1.0
+    level: float = 0.05  # refused iff p_value <= level
+    features: str = "assessment returns"
+    calibration_policies: int = 0
 
 
 class Provenance(_Record):

@@ -14,14 +14,20 @@ from evagate.report.record import CompareReport, Estimate, OPEReport, Report, Ve
 
 def _estimate_rows(table: Table, estimate: Estimate) -> None:
     table.add_row("J_hat", _num(estimate.j_hat))
+    table.add_row("calibration", escape(
+        f"{estimate.calibration_policies} policies: {estimate.provenance_text or estimate.method} ({estimate.provenance})"
+        + ("" if estimate.independent_queries else "; J_hat on the deployment sample's own states")))
     table.add_row(
         "zeta (Lemma 3.2)",
-        escape(f"{_num(estimate.zeta)}  [{estimate.method}, {estimate.calibration_policies} calibration policies, "
-               f"confidence {estimate.confidence:g}]"),
+        escape(f"{_num(estimate.zeta)}  [{estimate.zeta_bound} bound at level {estimate.zeta_level:g}"
+               + (", de-biased squared errors" if estimate.debiased else "")
+               + "".join(f"; {kind} {_num(value)}" for kind, value in estimate.zeta_bounds.items()
+                         if kind != estimate.zeta_bound) + "]"),
     )
     if estimate.query_states > 1:
-        table.add_row("query sampling", escape(f"± {_num(estimate.query_margin)}  [standard error "
-                                               f"{_num(estimate.query_se)} of the mean over {estimate.query_states} query states]"))
+        table.add_row("query sampling", escape(f"± {_num(estimate.query_margin)}  [level {estimate.query_level:g}, "
+                                               f"standard error {_num(estimate.query_se)} of the mean over "
+                                               f"{estimate.query_states} query states]"))
     for kind, info in (("lemma-3.2", estimate.lemma), ("conformal", estimate.conformal)):
         if info is None:
             continue
@@ -50,7 +56,10 @@ def render_report(report: Report, console: Console) -> None:
     if report.gate.baseline is not None:
         base = report.gate.baseline
         summary.add_row("baseline", f"{base.path}  ({base.sha256[:12]}): J_hat {_num(base.j_hat)}, margin {report.gate.baseline_margin:g}")
-    summary.add_row("in distribution", f"{report.in_distribution.ok} (score {_num(report.in_distribution.score)})")
+    novelty = report.in_distribution
+    summary.add_row("in distribution", escape(
+        f"{'yes' if novelty.ok else 'no'}: p = {_num(novelty.p_value)} (refused at <= {_num(novelty.level)}; "
+        f"{novelty.features}, nearest-neighbour score {_num(novelty.score)})"))
     console.print(summary)
     shown = set()
     for criterion in report.criteria:

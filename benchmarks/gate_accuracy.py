@@ -1,0 +1,303 @@
+"""What the shipped gates do with held-out candidates: coverage, false accepts, false rejects,
+rank correlation and interval width, per game, on the test split of each game's zoo.
+
+    python benchmarks/gate_accuracy.py [--games breakout asterix ...] [--dr] [--fresh 20]
+
+Per game, from `runs/zoo/GAME.zoo` (`evagate zoo build`; the commands are in the report):
+- the zoo gate: a linear predictor on assessment returns and action fingerprints fitted on the
+  zoo's fit split (`evagate fit --zoo`), calibrated on its calibration split (`evagate calibrate
+  --zoo`), on the paper's suite `suites/GAME.yaml`;
+- beside it, the game's shipped EvA-RL pair predictor (`policies/minatar/GAME-eva.ckpt`, its own
+  in-run calibration, accepted here only to measure it) on the same suite;
+- optionally (`--dr`), DR with a percentile bootstrap over FQE refits on the beta-0 pair's logged
+  episodes (eps 0.1), the OPE yardstick.
+Truth: each candidate's Monte Carlo J from the zoo (states x R episodes, >= 1024). Every candidate
+is gated with its own seed. Thresholds: the suite's, and 90% of the release's J (the shipped
+EvA-RL pair's, by Monte Carlo). Also: `--fresh` freshly initialised policies (seeds used nowhere
+else) and the uniform policy against every shipped gate of the game.
+
+Results are cached per candidate under runs/benchmarks/gate-accuracy/ (the same command resumes);
+writes benchmarks/results/gate-accuracy.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RUNS = ROOT / "runs" / "benchmarks" / "gate-accuracy"
+ZOOS = ROOT / "runs" / "zoo"
+RESULTS = ROOT / "benchmarks" / "results"
+GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
+FRESH_SEED = 31_000_000  # fresh initialisations' seeds start here: no other seed in the repository is this large
+
+
+def _cached(path: Path, make):
+    from evagate.atomic import write_text_atomic
+
+    if path.exists():
+        return json.loads(path.read_text())
+    value = make()
+    write_text_atomic(path, json.dumps(value, indent=1) + "\n")
+    return value
+
+
+def gate_row(candidate, predictor, ctx, seed: int) -> dict:
+    from evagate.assess import assess
+
+    report = assess(candidate, predictor, ctx, seed=seed)
+    est = report.estimate
+    return {"j_hat": est.j_hat, "lemma": [est.lemma.lower, est.lemma.upper],
+            "conformal": [est.conformal.lower, est.conformal.upper], "verdict": report.verdict,
+            "in_distribution": report.in_distribution.ok, "p_value": report.in_distribution.p_value,
+            "failed": [c.name for c in report.criteria if not c.passed]}
+
+
+def with_gate(ctx, **gate):
+    """The suite with gate settings replaced (its hashes stay the file's)."""
+    import dataclasses
+
+    from evagate.measure import SuiteContext
+
+    loaded = ctx.loaded
+    new_gate = loaded.suite.gate.model_copy(update=gate)
+    return SuiteContext(dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": new_gate})),
+                        ctx.deployment, ctx.assessment, ctx.start_states)
+
+
+def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
+    from evagate.bundle import load_bundle, save_bundle
+    from evagate.calibrate import refreshed_metadata, zoo_calibration_record
+    from evagate.fit import fit_zoo_predictor
+    from evagate.zoo import member_names, member_record, read_manifest
+
+    path = RUNS / game / "zoo-predictor.ckpt"
+    if path.exists():
+        return path
+    manifest = read_manifest(zoo)
+    names = member_names(manifest, "fit")
+    records = [member_record(zoo, manifest, name) for name in names]
+    metadata, params = fit_zoo_predictor(records, [manifest["members"][n]["group"] for n in names], ctx, True, zoo.name)
+    fitted = load_bundle(save_bundle(RUNS / game / "fitted.ckpt", metadata, predictor_params=params, overwrite=True))
+    entries = zoo_calibration_record(fitted, zoo, ctx)
+    save_bundle(path, refreshed_metadata(fitted, entries, ctx, 0, provenance="zoo", source=zoo.name),
+                predictor_params=params, overwrite=True)
+    return path
+
+
+def truth_of(bundle, ctx, seed: int, episodes: int = 1024) -> tuple[float, float]:
+    import jax
+
+    from evagate.measure import measure_deployment
+
+    sample = measure_deployment(bundle, ctx, jax.random.PRNGKey(seed), episodes)
+    return sample.value, sample.standard_error
+
+
+def dr_row(candidate, ctx, data, seed: int, resamples: int) -> dict:
+    import jax
+
+    from evagate.ope.evaluate import off_policy_estimates, prepare
+
+    started = time.perf_counter()
+    [dr] = off_policy_estimates(prepare(candidate, ctx, data), ("dr",), jax.random.PRNGKey(seed),
+                                ctx.loaded.suite.gate.confidence, 2, resamples).values()
+    return {"j_hat": dr.estimate, "interval": [dr.low, dr.high], "seconds": time.perf_counter() - started}
+
+
+def fresh_bundle(ctx, seed: int, folder: Path):
+    import jax
+
+    from evagate.bundle import load_bundle
+    from evagate.zoo import ZooRecipe, _policy_bundle, policy_of
+
+    path = folder / f"fresh-{seed}.ckpt"
+    if path.exists():
+        return load_bundle(path)
+    policy = policy_of(ctx)
+    return _policy_bundle(path, ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(seed))),
+                          {"kind": "fresh", "seed": seed}, ZooRecipe())
+
+
+def uniform_bundle(ctx, folder: Path):
+    from evagate.bundle import load_bundle
+    from evagate.policy import uniform_policy_for
+    from evagate.zoo import ZooRecipe, _policy_bundle
+
+    path = folder / "uniform.ckpt"
+    if path.exists():
+        return load_bundle(path)
+    return _policy_bundle(path, ctx, uniform_policy_for(ctx.deployment.action_space), {}, {"kind": "uniform"},
+                          ZooRecipe())
+
+
+def metrics(rows: list[dict], key: str, threshold: float, interval: str, release_j: float) -> dict:
+    truth = np.array([r["j"] for r in rows])
+    j_hat = np.array([r[key]["j_hat"] for r in rows])
+    bounds = np.array([r[key][interval] for r in rows], dtype=np.float64)
+    lower = bounds[:, 0]
+    # The gate at this threshold and interval: the lower end reaches it and the novelty test passes.
+    in_distribution = np.array([r[key].get("in_distribution", True) for r in rows])
+    passed = (lower >= threshold) & in_distribution
+    bad = truth < threshold
+    good = truth >= 1.1 * threshold if threshold > 0 else truth >= threshold + 0.1 * abs(threshold)
+    from scipy.stats import spearmanr
+
+    half = (bounds[:, 1] - bounds[:, 0]) / 2
+    return {
+        "coverage": float(np.mean((bounds[:, 0] <= truth) & (truth <= bounds[:, 1]))),
+        "false_accept": (int(np.sum(passed & bad)), int(np.sum(bad))),
+        "false_reject": (int(np.sum(~passed & good)), int(np.sum(good))),
+        "spearman": float(spearmanr(j_hat, truth).statistic) if len(rows) > 2 else float("nan"),
+        "median_half_width": float(np.median(half)),
+        "half_width_share": float(np.median(half) / abs(release_j)),
+    }
+
+
+def run_game(game: str, args) -> dict | None:
+    from evagate.bundle import load_bundle
+    from evagate.measure import SuiteContext
+    from evagate.suite import load_suite
+    from evagate.zoo import member_names, read_manifest
+
+    zoo = ZOOS / f"{game}.zoo"
+    if not (zoo / "zoo.json").exists():
+        print(f"{game}: no zoo at {zoo}; skipped", flush=True)
+        return None
+    ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{game}.yaml"))
+    manifest = read_manifest(zoo)
+    predictor = load_bundle(zoo_predictor(game, ctx, zoo))
+    pair = load_bundle(ROOT / "policies" / "minatar" / f"{game}-eva.ckpt")
+    pair_ctx = with_gate(ctx, accept_calibration=["in-run"])  # measured, not shipped: in-run certifies nothing
+    release_j, release_se = _cached(RUNS / game / "release.json", lambda: list(truth_of(pair, ctx, 50_000)))
+    data = None
+    if args.dr:
+        import jax
+
+        from evagate.ope.collect import log_behaviour
+
+        logger = load_bundle(ROOT / "policies" / "minatar" / f"{game}-a2c.ckpt")
+        data = log_behaviour(ctx.deployment, logger.policy, logger.policy_params, jax.random.PRNGKey(40_000),
+                             args.logged, ctx.loaded.suite.deployment.horizon, 0.1)
+    rows = []
+    names = member_names(manifest, "test")
+    for index, name in enumerate(names):
+        member = manifest["members"][name]
+
+        def make(name=name, member=member, index=index):
+            candidate = load_bundle(zoo / member["bundle"])
+            row = {"candidate": name, "j": member["value"], "j_se": member["value_se"], "episodes": member["episodes"],
+                   "zoo": gate_row(candidate, predictor, ctx, 1000 + index),
+                   "pair": gate_row(candidate, pair, pair_ctx, 1000 + index)}
+            return row
+
+        row = _cached(RUNS / game / "rows" / f"{name}.json", make)
+        if args.dr and "dr" not in row:
+            from evagate.atomic import write_text_atomic
+
+            row["dr"] = dr_row(load_bundle(zoo / member["bundle"]), ctx, data, 2000 + index, args.model_resamples)
+            write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
+        rows.append(row)
+        print(f"  {game} {name}: J {row['j']:.3f}, zoo J_hat {row['zoo']['j_hat']:.3f} {row['zoo']['verdict']}, "
+              f"pair J_hat {row['pair']['j_hat']:.3f}", flush=True)
+
+    floor = []
+    folder = RUNS / game / "floor"
+    gates = [("zoo gate", predictor, ctx), ("pair gate", pair, ctx)]
+    for i in range(args.fresh):
+        candidate = fresh_bundle(ctx, FRESH_SEED + i, folder)
+        floor.append({"candidate": f"fresh seed {FRESH_SEED + i}",
+                      **{label: gate_row(candidate, p, c, 3000 + i) for label, p, c in gates}})
+    candidate = uniform_bundle(ctx, folder)
+    floor.append({"candidate": "uniform", **{label: gate_row(candidate, p, c, 3999) for label, p, c in gates}})
+
+    thresholds = {"suite": ctx.loaded.suite.gate.threshold, "90% of the release": round(0.9 * release_j, 3)}
+    keys = [("zoo", "lemma-3.2"), ("zoo", "conformal"), ("pair", "lemma-3.2"), ("pair", "conformal")]
+    if args.dr:
+        keys.append(("dr", "interval"))
+    table = {bar: {f"{k}:{i}": metrics(rows, k, t, i.replace("lemma-3.2", "lemma"), release_j) for k, i in keys}
+             for bar, t in thresholds.items()}
+    assessment_steps = ctx.k * ctx.loaded.suite.assessment.rollouts_per_state * ctx.loaded.suite.assessment.horizon
+    mc_steps = int(np.median([r["episodes"] for r in rows])) * ctx.loaded.suite.deployment.horizon if rows else 1
+    return {"game": game, "release_j": release_j, "release_se": release_se, "thresholds": thresholds, "table": table,
+            "rows": rows, "floor": floor, "test": len(rows),
+            "calibration": len(member_names(manifest, "calibration")), "fit": len(member_names(manifest, "fit")),
+            "recipe": manifest["recipe"], "cost": assessment_steps / mc_steps,
+            "predictor_sha": predictor.sha256}
+
+
+NAMES = {"zoo:lemma-3.2": "zoo gate, lemma-3.2", "zoo:conformal": "zoo gate, conformal",
+         "pair:lemma-3.2": "pair predictor (in-run calibration), lemma-3.2",
+         "pair:conformal": "pair predictor (in-run calibration), conformal", "dr:interval": "DR + bootstrap"}
+
+
+def _rate(pair) -> str:
+    bad, total = pair
+    return f"{bad / total:.2f} ({bad}/{total})" if total else "- (0/0)"
+
+
+def write_report(results: list[dict], command: str) -> Path:
+    from evagate.atomic import write_text_atomic
+
+    lines = ["# Gate accuracy on held-out candidates", "", f"Command: `{command}`", "",
+             "Each game's zoo was built with `evagate zoo build --suite suites/GAME.yaml --out runs/zoo/GAME.zoo "
+             "--runs 12 --steps 5000000 --stages 5` (recipe below). Candidates: the zoo's test split, whose "
+             "training runs neither fitted nor calibrated the zoo gate. Truth: the zoo's Monte Carlo J "
+             "(512 states x 2 rollouts). A gate PASSES a candidate when the interval's lower end reaches the "
+             "threshold and the novelty test does not refuse it. False-accept rate: PASS among J < threshold; "
+             "false-reject rate: FAIL among J >= 1.1 x threshold. Targets: coverage >= 0.95, false accepts "
+             "<= 5%, Spearman >= 0.9, median half-width <= 10% of the release J, false rejects <= 20%, "
+             "assessment cost <= 2% of the Monte Carlo steps.", ""]
+    for res in results:
+        g = res["game"]
+        lines += [f"## {g}", "",
+                  f"Release (shipped EvA-RL pair) J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
+                  f"{res['fit']} fit, {res['calibration']} calibration, {res['test']} test members; assessment cost "
+                  f"{res['cost']:.2%} of a Monte Carlo evaluation's steps.", "",
+                  "| threshold | gate | coverage | false accepts | false rejects | Spearman | median half-width "
+                  "| / release J |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for bar, cells in res["table"].items():
+            for key, m in cells.items():
+                lines.append(f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
+                             f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
+                             f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |")
+        verdicts = {label: sum(r[label]["verdict"] == "FAIL" for r in res["floor"]) for label in ("zoo gate", "pair gate")}
+        lines += ["", f"Floor: {len(res['floor'])} policies (fresh initialisations and the uniform policy); FAIL: "
+                  + ", ".join(f"{label} {n}/{len(res['floor'])}" for label, n in verdicts.items()), "",
+                  "| floor policy | zoo gate | failed on | pair gate | failed on |", "| --- | --- | --- | --- | --- |"]
+        for r in res["floor"]:
+            lines.append(f"| {r['candidate']} | {r['zoo gate']['verdict']} (J_hat {r['zoo gate']['j_hat']:.3f}) | "
+                         f"{', '.join(r['zoo gate']['failed'])} | {r['pair gate']['verdict']} | "
+                         f"{', '.join(r['pair gate']['failed'])} |")
+        lines += ["", "| candidate | J | zoo J_hat | zoo conformal | verdict | pair J_hat |", "| --- | --- | --- | --- | --- | --- |"]
+        for r in res["rows"]:
+            z = r["zoo"]
+            lines.append(f"| {r['candidate']} | {r['j']:.3f} ± {r['j_se']:.3f} | {z['j_hat']:.3f} | "
+                         f"[{z['conformal'][0]:.3f}, {z['conformal'][1]:.3f}] | {z['verdict']} | {r['pair']['j_hat']:.3f} |")
+        lines += ["", f"Recipe: `{json.dumps(res['recipe'], sort_keys=True)}`", ""]
+    path = RESULTS / "gate-accuracy.md"
+    write_text_atomic(path, "\n".join(lines) + "\n")
+    return path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--games", nargs="+", default=list(GAMES))
+    parser.add_argument("--fresh", type=int, default=20)
+    parser.add_argument("--dr", action="store_true", help="also DR + bootstrap (about a minute per candidate)")
+    parser.add_argument("--logged", type=int, default=256)
+    parser.add_argument("--model-resamples", type=int, default=10)
+    args = parser.parse_args()
+    results = [res for game in args.games if (res := run_game(game, args)) is not None]
+    command = "python benchmarks/gate_accuracy.py " + " ".join(sys.argv[1:])
+    print(f"wrote {write_report(results, command.strip())}")
+
+
+if __name__ == "__main__":
+    main()

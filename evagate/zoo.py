@@ -1,0 +1,403 @@
+"""A reference population of policies (`evagate zoo`): what a gate's candidates look like.
+
+A zoo is a folder `NAME.zoo/` built for one suite:
+- `zoo.json`: the recipe, the suite it was measured on, and one record per member (its origin,
+  group, split, bundle hash, Monte Carlo J and assessment returns);
+- `policies/MEMBER.ckpt`: each member as an evagate policy bundle;
+- `measurements/MEMBER.npz`: what `fit` and `calibrate` need of it: assessment start observations
+  and returns, its action fingerprint, S deployment start states with R rollouts each, and an
+  independent draw of query states (`evagate.fit.policy_record`).
+
+Members: snapshots of independent A2C training runs at equally spaced stages; perturbations of
+their middle and final snapshots (logit temperature, parameter noise, epsilon-mixing with the
+uniform policy, a favoured action); fresh random initialisations; the uniform policy. Every
+member belongs to a group (its training run; a fresh initialisation or the uniform policy is a
+group of its own), and groups are split, deterministically from the recipe's split seed, into
+fit / calibration / test: a test candidate comes from a training run that neither fitted nor
+calibrated the predictor.
+
+Building is resumable: a member's bundle and measurement are written atomically as soon as they
+exist, and the manifest after each member; a rerun skips what is there. One builder at a time
+(a lock file).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evagate.atomic import write_bytes_atomic, write_text_atomic
+from evagate.bundle import Bundle, load_bundle, make_metadata, save_bundle
+from evagate.errors import CheckpointError, InputError
+from evagate.fit import policy_record
+from evagate.measure import SuiteContext, require_jittable
+from evagate.policy import CategoricalMLPPolicy, MixedCategoricalPolicy, uniform_policy_for
+
+ZOO_FORMAT = 1
+MANIFEST = "zoo.json"
+SPLITS = ("fit", "calibration", "test")
+# A zoo file is read by every fit and calibrate: the most members and the largest measurement it may claim.
+MAX_MEMBERS = 10_000
+MAX_MEASUREMENT_BYTES = 256 * 1024 * 1024
+RUNS_PER_BATCH = 4
+
+
+@dataclass(frozen=True)
+class ZooRecipe:
+    """What a zoo holds. Seeds of training runs are the zoo's own (not those of shipped policies)."""
+
+    seeds: tuple[int, ...] = tuple(range(7000, 7012))
+    steps: int = 2_000_000  # per training run (A2C, beta 0; the learning rate anneals over this budget)
+    stages: int = 4  # snapshots per run, equally spaced in updates (the last is the run's end)
+    temperatures: tuple[float, ...] = (3.0,)  # logit temperature of perturbed copies
+    noise: tuple[float, ...] = (0.5,)  # parameter noise, in units of each array's own standard deviation
+    epsilons: tuple[float, ...] = (0.5,)  # mixed with the uniform policy
+    favour: tuple[float, ...] = (0.5,)  # probability moved onto one action (the run's seed picks it)
+    fresh: int = 12  # fresh random initialisations
+    uniform: bool = True
+    states: int = 512  # deployment start states per member
+    rollouts_per_state: int = 2  # R: truth from states x R episodes, and de-biased squared errors
+    split: tuple[float, float, float] = (0.4, 0.25, 0.35)  # of groups: fit, calibration, test
+    split_seed: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "ZooRecipe":
+        fields = {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()}
+        return cls(**fields)
+
+
+@dataclass(frozen=True)
+class MemberSpec:
+    name: str
+    group: str
+    origin: dict[str, Any] = field(default_factory=dict)
+
+
+def member_specs(recipe: ZooRecipe) -> list[MemberSpec]:
+    """Every member the recipe makes, in build order."""
+    specs = []
+    bases = sorted({recipe.stages // 2, recipe.stages}) if recipe.stages > 1 else [recipe.stages]
+    for seed in recipe.seeds:
+        group = f"run{seed}"
+        for stage in range(1, recipe.stages + 1):
+            stage_name = f"{group}-stage{stage}"
+            specs.append(MemberSpec(stage_name, group, {"kind": "stage", "seed": seed, "stage": stage}))
+            if stage not in bases:
+                continue
+            for t in recipe.temperatures:
+                specs.append(MemberSpec(f"{stage_name}-temp{t:g}", group, {"kind": "temperature", "base": stage_name, "value": t}))
+            for sigma in recipe.noise:
+                specs.append(MemberSpec(f"{stage_name}-noise{sigma:g}", group, {"kind": "noise", "base": stage_name, "value": sigma}))
+            for eps in recipe.epsilons:
+                specs.append(MemberSpec(f"{stage_name}-eps{eps:g}", group, {"kind": "epsilon", "base": stage_name, "value": eps}))
+            for fav in recipe.favour:
+                specs.append(MemberSpec(f"{stage_name}-favour{fav:g}", group, {"kind": "favour", "base": stage_name, "value": fav}))
+    for i in range(recipe.fresh):
+        specs.append(MemberSpec(f"fresh-{i}", f"fresh-{i}", {"kind": "fresh", "seed": 9_000_000 + i}))
+    if recipe.uniform:
+        specs.append(MemberSpec("uniform", "uniform", {"kind": "uniform"}))
+    return specs
+
+
+def group_splits(groups: list[str], recipe: ZooRecipe) -> dict[str, str]:
+    """fit / calibration / test per group: a seeded shuffle of the sorted groups, cut at the
+    recipe's fractions (every split gets at least one group when there are three or more)."""
+    ordered = sorted(set(groups))
+    rng = np.random.default_rng(recipe.split_seed)
+    order = [ordered[i] for i in rng.permutation(len(ordered))]
+    n = len(order)
+    cut_fit = max(1, round(recipe.split[0] * n)) if n >= 3 else n
+    cut_cal = min(n - 1, cut_fit + max(1, round(recipe.split[1] * n))) if n >= 3 else n
+    return {g: ("fit" if i < cut_fit else "calibration" if i < cut_cal else "test") for i, g in enumerate(order)}
+
+
+# --- making members -------------------------------------------------------------------------
+
+
+def _policy_bundle(path: Path, ctx: SuiteContext, policy: Any, params: dict[str, Any], origin: dict[str, Any],
+                   recipe: ZooRecipe) -> Bundle:
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env={"deployment": ctx.deployment.env_id, "assessment": ctx.assessment.env_id},
+        observation_shape=ctx.deployment.observation_shape,
+        action_space=ctx.deployment.action_space,
+        policy=policy,
+        policy_params=params,
+        training={"source": "evagate zoo", "origin": origin, "zoo_steps": recipe.steps},
+    )
+    return load_bundle(save_bundle(path, metadata, policy_params=params, overwrite=True))
+
+
+def _actor_head(policy: CategoricalMLPPolicy) -> str:
+    """flax names the MLP's Dense layers in creation order: actor and critic interleave, then the
+    logits (Dense_{2 layers}) and the value head."""
+    return f"Dense_{2 * policy.layers}"
+
+
+def with_temperature(policy: CategoricalMLPPolicy, params: dict[str, Any], temperature: float) -> dict[str, Any]:
+    """The same network with its logits divided by `temperature` (the actor head scaled)."""
+    head = _actor_head(policy)
+    inner = dict(params["params"])
+    inner[head] = {name: np.asarray(value) / temperature for name, value in inner[head].items()}
+    return {**params, "params": inner}
+
+
+def with_noise(params: dict[str, Any], sigma: float, key: jax.Array) -> dict[str, Any]:
+    """Each array plus Gaussian noise of `sigma` times that array's standard deviation."""
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(key, len(leaves))
+    noisy = [np.asarray(leaf) + sigma * (float(np.std(leaf)) or 1e-2) * np.asarray(jax.random.normal(k, np.shape(leaf)))
+             for leaf, k in zip(leaves, keys)]
+    return jax.tree_util.tree_unflatten(tree, noisy)
+
+
+def _stage_updates(recipe: ZooRecipe, num_updates: int) -> list[int]:
+    return [max(1, round(num_updates * stage / recipe.stages)) for stage in range(1, recipe.stages + 1)]
+
+
+def train_runs(ctx: SuiteContext, recipe: ZooRecipe, seeds: list[int], progress: Callable[[str], None]
+               ) -> dict[int, list[dict[str, Any]]]:
+    """A2C (beta 0, no predictor training) for `seeds`, vmapped together: per seed, the policy
+    parameters at each stage."""
+    from evagate.training import config_for_suite
+    from evagate.train import make_train
+
+    require_jittable(ctx.deployment, "evagate zoo", str(ctx.loaded.path), "deployment.env")
+    from evagate.predictor import TransformerPredictor
+
+    config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False)
+    predictor = TransformerPredictor(num_states=ctx.k, observation_shape=ctx.deployment.observation_shape,
+                                     num_heads=config.predictor_heads, hidden_dim=config.predictor_hidden,
+                                     num_layers=config.predictor_layers)
+    frozen = predictor.init(jax.random.PRNGKey(0))  # never trained, and unused at beta 0
+    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states, frozen)
+    init = jax.jit(fns.init)
+    # One seed at a time, stacked: a vmapped orthogonal initializer deadlocked XLA:CPU on 2 cores
+    # (see evagate.training._initial_states).
+    states = [init(jax.random.PRNGKey(seed)) for seed in seeds]
+    state = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
+    update = jax.jit(jax.vmap(lambda s: fns.update(s)[0]))
+    stages = _stage_updates(recipe, config.num_updates)
+    snapshots: dict[int, list[dict[str, Any]]] = {seed: [] for seed in seeds}
+    for done in range(1, config.num_updates + 1):
+        state = update(state)
+        jax.block_until_ready(state)
+        if done in stages:
+            params = jax.device_get(state.policy_params)
+            for i, seed in enumerate(seeds):
+                snapshots[seed].append(jax.tree_util.tree_map(lambda x: np.asarray(x[i]), params))
+            progress(f"trained runs {seeds[0]}..{seeds[-1]}: stage {stages.index(done) + 1} of {len(stages)} "
+                     f"({done * config.num_envs * config.num_steps:,} steps)")
+    return snapshots
+
+
+# --- the zoo on disk ------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError("is being built by another process", file=str(folder)) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    write_text_atomic(folder / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+
+
+def _save_measurement(path: Path, record: dict[str, Any]) -> None:
+    import io
+
+    arrays = {
+        "start_obs": np.asarray(record["start_obs"], np.float32),
+        "assessment_returns": np.asarray(record["assessment_returns"], np.float64),
+        "query_obs": np.asarray(record["query_obs"], np.float32),
+        "deployment_returns": np.asarray(record["deployment_returns"], np.float64),
+        "gate_query_obs": np.asarray(record["gate_query_obs"], np.float32),
+    }
+    if record.get("fingerprint") is not None:
+        arrays["fingerprint"] = np.asarray(record["fingerprint"], np.float64)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    write_bytes_atomic(path, buffer.getvalue())
+
+
+def build_zoo(folder: Path, ctx: SuiteContext, recipe: ZooRecipe, seed: int = 0,
+              progress: Callable[[str], None] = lambda message: None) -> dict[str, Any]:
+    """Build (or resume building) the zoo in `folder` for the suite of `ctx`. -> the manifest."""
+    folder = Path(folder)
+    with _locked(folder):
+        manifest_path = folder / MANIFEST
+        loaded = ctx.loaded
+        identity = {"suite": loaded.suite.name, "protocol_sha256": loaded.protocol_sha256, "recipe": recipe.to_json()}
+        if manifest_path.exists():
+            manifest = read_manifest(folder)
+            if {key: manifest.get(key) for key in identity} != identity:
+                raise InputError("was built with another suite protocol or recipe; choose another folder",
+                                 file=str(manifest_path), field="recipe")
+        else:
+            manifest = {"format": ZOO_FORMAT, **identity, "seed": seed, "members": {}}
+        if manifest.get("seed") != seed:
+            raise InputError(f"was built with --seed {manifest.get('seed')}", file=str(manifest_path), field="seed")
+        specs = member_specs(recipe)
+        splits = group_splits([spec.group for spec in specs], recipe)
+        policies, measurements = folder / "policies", folder / "measurements"
+        pending_runs = [s for s in recipe.seeds
+                        if not all((policies / f"run{s}-stage{j}.ckpt").exists() for j in range(1, recipe.stages + 1))]
+        base_policy = policy_of(ctx)
+        # A few runs vmapped at a time: wider batches ran several times slower per step on 2 cores.
+        for start in range(0, len(pending_runs), RUNS_PER_BATCH):
+            batch = pending_runs[start:start + RUNS_PER_BATCH]
+            for run_seed, params_list in train_runs(ctx, recipe, batch, progress).items():
+                for stage, params in enumerate(params_list, start=1):
+                    name = f"run{run_seed}-stage{stage}"
+                    _policy_bundle(policies / f"{name}.ckpt", ctx, base_policy, params,
+                                   {"kind": "stage", "seed": run_seed, "stage": stage}, recipe)
+        key = jax.random.PRNGKey(seed)
+        for index, spec in enumerate(specs):
+            if spec.name in manifest["members"]:
+                continue
+            path = policies / f"{spec.name}.ckpt"
+            bundle = load_bundle(path) if path.exists() else _make_member(path, ctx, spec, recipe)
+            record = policy_record(bundle, ctx, jax.random.fold_in(key, index), recipe.states,
+                                   recipe.rollouts_per_state)
+            measurement = measurements / f"{spec.name}.npz"
+            _save_measurement(measurement, record)
+            returns = np.asarray(record["deployment_returns"], np.float64)
+            per_state = returns.mean(axis=1)
+            manifest["members"][spec.name] = {
+                "group": spec.group,
+                "split": splits[spec.group],
+                "origin": spec.origin,
+                "bundle": f"policies/{spec.name}.ckpt",
+                "sha256": bundle.sha256,
+                "measurement": f"measurements/{spec.name}.npz",
+                "measurement_sha256": _file_sha256(measurement),
+                "value": float(per_state.mean()),
+                "value_se": float(per_state.std(ddof=1) / np.sqrt(len(per_state))),
+                "episodes": int(returns.size),
+                "assessment_returns": [float(x) for x in record["assessment_returns"]],
+            }
+            _write_manifest(folder, manifest)
+            progress(f"measured {len(manifest['members'])} of {len(specs)}: {spec.name} "
+                     f"J = {manifest['members'][spec.name]['value']:.3f} ({splits[spec.group]})")
+        return manifest
+
+
+def policy_of(ctx: SuiteContext) -> CategoricalMLPPolicy:
+    from evagate.training import config_for_suite
+    from evagate.train import policy_for
+
+    config = config_for_suite(ctx)
+    return policy_for(ctx.deployment.action_space, ctx.deployment.observation_shape, config)
+
+
+def _make_member(path: Path, ctx: SuiteContext, spec: MemberSpec, recipe: ZooRecipe) -> Bundle:
+    origin = spec.origin
+    kind = origin["kind"]
+    if kind == "uniform":
+        return _policy_bundle(path, ctx, uniform_policy_for(ctx.deployment.action_space), {}, origin, recipe)
+    base_policy = policy_of(ctx)
+    if kind == "fresh":
+        params = jax.device_get(base_policy.init(jax.random.PRNGKey(origin["seed"])))
+        return _policy_bundle(path, ctx, base_policy, params, origin, recipe)
+    base = load_bundle(path.parent / f"{origin['base']}.ckpt")
+    params = base.policy_params
+    seed = int(hashlib.sha256(spec.name.encode()).hexdigest()[:8], 16)
+    if kind == "temperature":
+        return _policy_bundle(path, ctx, base_policy, with_temperature(base_policy, params, origin["value"]), origin, recipe)
+    if kind == "noise":
+        return _policy_bundle(path, ctx, base_policy, with_noise(params, origin["value"], jax.random.PRNGKey(seed)),
+                              origin, recipe)
+    if not isinstance(base_policy, CategoricalMLPPolicy):
+        raise InputError(f"the {kind} perturbation needs discrete actions", field="recipe")
+    config = base_policy.config()
+    if kind == "epsilon":
+        mixed = MixedCategoricalPolicy(**config, epsilon=origin["value"])
+    else:  # favour: one action, picked from the member's name
+        mixed = MixedCategoricalPolicy(**config, favoured_action=seed % base_policy.num_actions, favour=origin["value"])
+    return _policy_bundle(path, ctx, mixed, params, origin, recipe)
+
+
+# --- reading a zoo --------------------------------------------------------------------------
+
+
+def read_manifest(folder: Path) -> dict[str, Any]:
+    path = Path(folder) / MANIFEST
+    if not path.is_file():
+        raise InputError("is not a zoo (no zoo.json)", file=str(folder))
+    if path.stat().st_size > 64 * 1024 * 1024:
+        raise InputError("is larger than 64 MiB", file=str(path))
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"is not valid JSON ({exc})", file=str(path)) from None
+    if not isinstance(manifest, dict) or manifest.get("format") != ZOO_FORMAT:
+        raise InputError(f"is not a format-{ZOO_FORMAT} zoo manifest", file=str(path), field="format")
+    members = manifest.get("members")
+    if not isinstance(members, dict) or len(members) > MAX_MEMBERS:
+        raise InputError(f"must map at most {MAX_MEMBERS} member names to records", file=str(path), field="members")
+    for name, member in members.items():
+        if not isinstance(member, dict) or member.get("split") not in SPLITS:
+            raise InputError(f"needs a split, one of {', '.join(SPLITS)}", file=str(path), field=f"members.{name}.split")
+    return manifest
+
+
+def check_zoo_fits(manifest: dict[str, Any], ctx: SuiteContext, folder: Path) -> None:
+    if manifest.get("protocol_sha256") != ctx.loaded.protocol_sha256:
+        raise InputError(f"was measured on suite '{manifest.get('suite')}' with another deployment/assessment protocol "
+                         f"than {ctx.loaded.path}", file=str(Path(folder) / MANIFEST), field="protocol_sha256")
+
+
+def member_names(manifest: dict[str, Any], split: str) -> list[str]:
+    return sorted(name for name, member in manifest["members"].items() if member["split"] == split)
+
+
+def member_record(folder: Path, manifest: dict[str, Any], name: str) -> dict[str, Any]:
+    """A member's measurement, checked against the manifest's hash, as `evagate.fit.policy_record` gives it."""
+    member = manifest["members"][name]
+    path = Path(folder) / member["measurement"]
+    where = dict(file=str(path))
+    if not path.is_file():
+        raise InputError("is missing", **where)
+    if path.stat().st_size > MAX_MEASUREMENT_BYTES:
+        raise InputError("is larger than the zoo's limit", **where)
+    if _file_sha256(path) != member["measurement_sha256"]:
+        raise CheckpointError("fails its SHA-256 check (the file was modified or damaged)", **where)
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {key: np.asarray(npz[key]) for key in npz.files}
+    returns = arrays["deployment_returns"]
+    return {
+        "checkpoint": f"{Path(folder).name}/{member['bundle']}",
+        "sha256": member["sha256"],
+        "assessment_returns": arrays["assessment_returns"].tolist(),
+        "fingerprint": arrays["fingerprint"].tolist() if "fingerprint" in arrays else None,
+        "start_obs": arrays["start_obs"],
+        "query_obs": arrays["query_obs"],
+        "gate_query_obs": arrays["gate_query_obs"],
+        "deployment_returns": returns,
+        "value": float(returns.mean()),
+    }
