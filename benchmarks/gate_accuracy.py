@@ -4,8 +4,8 @@ rank correlation and interval width, per game, on the test split of each game's 
     python benchmarks/gate_accuracy.py [--games breakout asterix ...] [--dr] [--fresh 20]
 
 Per game, from `runs/zoo/GAME.zoo` (`evagate zoo build`; the commands are in the report):
-- the zoo gate: a linear predictor on assessment returns and action fingerprints fitted on the
-  zoo's fit split (`evagate fit --zoo`), calibrated on its calibration split (`evagate calibrate
+- the zoo gate (`policies/minatar/GAME-gate.ckpt` where shipped, else made the same way): the neighbours predictor on assessment returns and action-fingerprint statistics
+  fitted on the zoo's fit split (`evagate fit --zoo`), calibrated on its calibration split (`evagate calibrate
   --zoo`), on the paper's suite `suites/GAME.yaml`;
 - beside it, the game's shipped EvA-RL pair predictor (`policies/minatar/GAME-eva.ckpt`, its own
   in-run calibration, accepted here only to measure it) on the same suite;
@@ -74,16 +74,19 @@ def with_gate(ctx, **gate):
 def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
     from evagate.bundle import load_bundle, save_bundle
     from evagate.calibrate import refreshed_metadata, zoo_calibration_record
-    from evagate.fit import fit_zoo_predictor
+    from evagate.fit import fit_zoo_neighbours
     from evagate.zoo import member_names, member_record, read_manifest
 
+    shipped = ROOT / "policies" / "minatar" / f"{game}-gate.ckpt"
+    if shipped.exists():  # the shipped gate, made by the commands in policies/minatar/README.md
+        return shipped
     path = RUNS / game / "zoo-predictor.ckpt"
     if path.exists():
         return path
     manifest = read_manifest(zoo)
     names = member_names(manifest, "fit")
     records = [member_record(zoo, manifest, name) for name in names]
-    metadata, params = fit_zoo_predictor(records, [manifest["members"][n]["group"] for n in names], ctx, True, zoo.name)
+    metadata, params = fit_zoo_neighbours(records, [manifest["members"][n]["group"] for n in names], ctx, True, zoo.name)
     fitted = load_bundle(save_bundle(RUNS / game / "fitted.ckpt", metadata, predictor_params=params, overwrite=True))
     entries = zoo_calibration_record(fitted, zoo, ctx)
     save_bundle(path, refreshed_metadata(fitted, entries, ctx, 0, provenance="zoo", source=zoo.name),
@@ -256,7 +259,7 @@ def write_report(results: list[dict], command: str) -> Path:
              "assessment cost <= 2% of the Monte Carlo steps.", ""]
     for res in results:
         g = res["game"]
-        lines += [f"## {g}", "",
+        lines += [f"## {g}", "", f"Zoo gate predictor: content sha256 `{res['predictor_sha'][:12]}`.", "",
                   f"Release (shipped EvA-RL pair) J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
                   f"{res['fit']} fit, {res['calibration']} calibration, {res['test']} test members; assessment cost "
                   f"{res['cost']:.2%} of a Monte Carlo evaluation's steps.", "",

@@ -205,7 +205,8 @@ def calibrate(
     zoo: Annotated[Optional[Path], typer.Option("--zoo", help="calibrate on this zoo's calibration members (instead of --policies)")] = None,
     rollouts_per_state: Annotated[int, typer.Option(min=1, help="rollouts from each deployment start state (>= 2 de-biases the squared errors)")] = 2,
     episodes: Annotated[
-        Optional[int], typer.Option(min=2, help="deployment episodes per policy (default: the suite's query_states)")
+        Optional[int], typer.Option(min=2, help="deployment start states per policy, each rolled out "
+                                    "--rollouts-per-state times (default: the suite's query_states)")
     ] = None,
     append: Annotated[bool, typer.Option(help="keep the bundle's held-out policies and add these")] = False,
     out: Annotated[Optional[Path], typer.Option("--out", help="write the refreshed bundle here (default: in place)")] = None,
@@ -413,8 +414,13 @@ def fit(
     out: Annotated[Path, typer.Option("--out", help="predictor bundle to write (NAME.ckpt)")],
     policies: Annotated[Optional[list[Path]], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")] = None,
     zoo: Annotated[Optional[Path], typer.Option("--zoo", help="fit on this zoo's fit members (instead of --policies)")] = None,
+    kind: Annotated[str, typer.Option(
+        help="with --zoo: neighbours (the nearest fitted policies' mean J), linear (Eq. 51, ridge) or transformer "
+             "(appendix B)")] = "neighbours",
     fingerprint: Annotated[bool, typer.Option(
-        help="with --zoo: also read the policy's action distribution at the assessment start states (white-box)")] = True,
+        help="with --zoo and the linear kind: also read the policy's action distribution at the assessment start "
+             "states (white-box)")] = True,
+    steps: Annotated[int, typer.Option(min=1, help="with --kind transformer: Adam steps")] = 3000,
     intercept: Annotated[bool, typer.Option(help="fit an intercept b (Eq. 51); off: minimum-norm w only")] = False,
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
@@ -423,7 +429,7 @@ def fit(
 
     def body() -> int:
         from evagate.bundle import save_bundle
-        from evagate.fit import fit_linear_predictor, fit_zoo_predictor
+        from evagate.fit import fit_linear_predictor, fit_zoo_neighbours, fit_zoo_predictor, fit_zoo_transformer
 
         context = _context(suite)
         _refuse_existing(out, overwrite)
@@ -439,16 +445,30 @@ def fit(
                 raise InputError(f"has {len(names)} fit members; a fit needs at least 2", file=str(zoo), field="members")
             records = [member_record(zoo, manifest, name) for name in names]
             groups = [manifest["members"][name]["group"] for name in names]
-            metadata, params = fit_zoo_predictor(records, groups, context, fingerprint, zoo.name)
+            if kind == "neighbours":
+                metadata, params = fit_zoo_neighbours(records, groups, context, fingerprint, zoo.name)
+            elif kind == "linear":
+                metadata, params = fit_zoo_predictor(records, groups, context, fingerprint, zoo.name)
+            elif kind == "transformer":
+                metadata, params = fit_zoo_transformer(records, context, seed, steps, source=zoo.name)
+            else:
+                raise InputError(f"'{kind}' is not a predictor kind (neighbours, linear, transformer)", field="--kind")
             count = len(records)
         else:
             bundles = _load_policies(policies or [], ctx)
             metadata, params = fit_linear_predictor(bundles, context, seed, intercept)
             count = len(bundles)
         save_bundle(out, metadata, predictor_params=params, overwrite=overwrite)
-        w = ", ".join(f"{x:.6g}" for x in params["w"])
-        extra = f" and {len(params['v'])} fingerprint weights" if "v" in params else ""
-        typer.echo(f"fitted a linear predictor on {count} policies: w = ({w}){extra}, b = {float(params['b']):.6g}")
+        if metadata.predictor.kind == "transformer":
+            typer.echo(f"fitted a transformer predictor on {count} policies: final training MSE "
+                       f"{metadata.training['final_loss']:.4g}")
+        elif metadata.predictor.kind == "neighbours":
+            typer.echo(f"fitted a neighbours predictor on {count} policies: {metadata.predictor.config['neighbours']} "
+                       f"neighbours (cross-validated squared error {min(metadata.training['cv_mse'].values()):.4g})")
+        else:
+            w = ", ".join(f"{x:.6g}" for x in params["w"])
+            extra = f" and {len(params['v'])} fingerprint weights" if "v" in params else ""
+            typer.echo(f"fitted a linear predictor on {count} policies: w = ({w}){extra}, b = {float(params['b']):.6g}")
         typer.echo(f"wrote {out}")
         return 0
 

@@ -208,3 +208,109 @@ def fit_zoo_predictor(records: list[dict[str, Any]], groups: list[str], ctx: Sui
         "ridge": ridge, "cv_mse": cv_mse, "cv": "5 folds over training-run groups", "zoo": source,
         "fit_policies": len(records), "fitted_on": [r["sha256"] for r in records]}
     return _predictor_metadata(predictor, params, records, ctx, training), params
+
+
+def fit_zoo_transformer(records: list[dict[str, Any]], ctx: SuiteContext, seed: int, steps: int = 3000,
+                        batch: int = 256, lr: float = 1e-3, source: str = "") -> tuple[BundleMetadata, dict[str, Any]]:
+    """The appendix-B transformer (black-box: returns only) fitted on a zoo's (Xi_A, s_D, g(h_D))
+    triples: `steps` Adam steps on batches of (member, deployment state) pairs drawn uniformly, the
+    target being the state's mean return over its R rollouts (Eq. 44's regression)."""
+    import optax
+
+    from evagate.predictor import TransformerPredictor
+
+    predictor = TransformerPredictor(num_states=ctx.k, observation_shape=ctx.deployment.observation_shape)
+    start_obs = jnp.asarray(np.stack([r["start_obs"] for r in records]), jnp.float32)  # [P, k, obs]
+    xi = jnp.asarray(np.stack([r["assessment_returns"] for r in records]), jnp.float32)  # [P, k]
+    query = jnp.asarray(np.stack([r["query_obs"] for r in records]), jnp.float32)  # [P, S, obs]
+    targets = np.stack([np.asarray(r["deployment_returns"], np.float64).reshape(len(r["query_obs"]), -1).mean(axis=1)
+                        for r in records])
+    targets = jnp.asarray(targets, jnp.float32)  # [P, S]
+    members, states = targets.shape
+    init_key, key = jax.random.split(jax.random.PRNGKey(seed))
+    params = predictor.init(init_key)
+    tx = optax.adam(lr)
+
+    def loss_fn(p, i, s):
+        values = predictor.batch_values(p, start_obs[i], xi[i], query[i, s])
+        return jnp.mean((values - targets[i, s]) ** 2)
+
+    @jax.jit
+    def run(carry, keys):
+        def step(carry, step_key):
+            p, opt = carry
+            ik, sk = jax.random.split(step_key)
+            i = jax.random.randint(ik, (batch,), 0, members)
+            s = jax.random.randint(sk, (batch,), 0, states)
+            loss, grads = jax.value_and_grad(loss_fn)(p, i, s)
+            updates, opt = tx.update(grads, opt, p)
+            return (optax.apply_updates(p, updates), opt), loss
+
+        return jax.lax.scan(step, carry, keys)
+
+    (params, _), losses = run((params, tx.init(params)), jax.random.split(key, steps))
+    params = jax.device_get(params)
+    training = {"method": "appendix-B transformer regressed on zoo members' (Xi_A, s_D, mean g) triples",
+                "steps": steps, "batch": batch, "lr": lr, "seed": seed, "zoo": source,
+                "final_loss": float(np.mean(np.asarray(losses)[-100:])), "fit_policies": len(records),
+                "fitted_on": [r["sha256"] for r in records]}
+    return _predictor_metadata(predictor, params, records, ctx, training), params
+
+
+NEIGHBOUR_GRID = (1, 3, 5, 8, 12)
+
+
+def neighbour_params(features: np.ndarray, values: np.ndarray) -> dict[str, np.ndarray]:
+    scale = features.std(axis=0)
+    return {"features": features.astype(np.float32), "values": values.astype(np.float32),
+            "mean": features.mean(axis=0).astype(np.float32),
+            "scale": np.where(scale > 1e-9, scale, 1.0).astype(np.float32)}
+
+
+def _neighbour_predictions(fitted: np.ndarray, values: np.ndarray, queries: np.ndarray, neighbours: int) -> np.ndarray:
+    params = neighbour_params(fitted, values)
+    z = (fitted - params["mean"]) / params["scale"]
+    q = (queries - params["mean"]) / params["scale"]
+    distances = ((q[:, None, :] - z[None]) ** 2).mean(axis=-1)
+    nearest = np.argsort(distances, axis=1, kind="stable")[:, :neighbours]
+    return values[nearest].mean(axis=1)
+
+
+def fit_zoo_neighbours(records: list[dict[str, Any]], groups: list[str], ctx: SuiteContext, fingerprint: bool,
+                       source: str) -> tuple[BundleMetadata, dict[str, Any]]:
+    """The neighbours predictor on a zoo's fit members, the number of neighbours chosen by
+    cross-validation over their groups (training runs)."""
+    from evagate.predictor import NeighboursPredictor
+
+    k = ctx.k
+    size = int(np.size(records[0]["fingerprint"])) if fingerprint and records[0].get("fingerprint") is not None else 0
+    if fingerprint and not size:
+        raise InputError("has no action fingerprint (its policy kind exposes no action distribution)",
+                         file=records[0]["checkpoint"], field="fingerprint")
+    template = NeighboursPredictor(num_states=k, fingerprint_size=size)
+    features = np.stack([np.asarray(template.features(jnp.asarray(r["assessment_returns"], jnp.float32),
+                                                      None if not size else jnp.asarray(r["fingerprint"], jnp.float32)))
+                         for r in records]).astype(np.float64)
+    values = np.asarray([r["value"] for r in records], np.float64)
+    names = sorted(set(groups))
+    fold_of = {g: i % min(5, len(names)) for i, g in enumerate(names)}
+    labels = np.asarray([fold_of[g] for g in groups])
+    scores = {}
+    for neighbours in NEIGHBOUR_GRID:
+        errors = []
+        for fold in np.unique(labels):
+            train, test = labels != fold, labels == fold
+            if train.sum() < neighbours:
+                continue
+            errors.extend((_neighbour_predictions(features[train], values[train], features[test], neighbours)
+                           - values[test]) ** 2)
+        if errors:
+            scores[str(neighbours)] = float(np.mean(errors))  # JSON keys are strings
+    neighbours = int(min(scores, key=lambda n: (scores[n], int(n)))) if scores else 1
+    predictor = NeighboursPredictor(num_states=k, neighbours=min(neighbours, len(records)), fingerprint_size=size)
+    params = neighbour_params(features, values)
+    training = {"method": "mean J of the nearest fitted policies in standardized behaviour features ("
+                + ("assessment returns and action-fingerprint statistics" if size else "assessment returns") + ")",
+                "neighbours": predictor.neighbours, "cv_mse": scores, "cv": "5 folds over training-run groups",
+                "zoo": source, "fit_policies": len(records), "fitted_on": [r["sha256"] for r in records]}
+    return _predictor_metadata(predictor, params, records, ctx, training), params

@@ -158,7 +158,53 @@ class TransformerPredictor:
         return self.batch_values(params, assess_obs[None], assess_returns[None], query_obs[None])[0]
 
 
-PREDICTOR_KINDS = {"linear": LinearPredictor, "transformer": TransformerPredictor}
+def fingerprint_summary(fingerprint: jax.Array) -> jax.Array:
+    """Statistics of a discrete policy's action probabilities at the k assessment start states
+    `[k, A]` that do not depend on which action is which (so they carry over between training
+    runs that learnt different but equally good actions): per state its entropy, largest and
+    smallest probability, and over all states the largest mean probability of one action (a
+    favoured action) and the mean entropy. -> `[3k + 2]`"""
+    p = jnp.clip(fingerprint, 1e-8, 1.0)
+    entropy = -jnp.sum(p * jnp.log(p), axis=-1)
+    return jnp.concatenate([entropy, p.max(axis=-1), p.min(axis=-1),
+                            jnp.stack([p.mean(axis=0).max(), entropy.mean()])])
+
+
+@dataclass(frozen=True)
+class NeighboursPredictor:
+    """A nonparametric predictor: V_hat = the mean Monte Carlo J of the `neighbours` fitted
+    policies nearest to the candidate in standardized behaviour features (its assessment returns
+    and, with `fingerprint_size` > 0, the `fingerprint_summary` of its action probabilities). It
+    predicts a policy's value, the same for every query state. Parameters: the fitted policies'
+    features `[n, d]` and values `[n]`, and the features' mean and scale `[d]`."""
+
+    num_states: int
+    neighbours: int = 5
+    fingerprint_size: int = 0
+    kind: str = "neighbours"
+
+    def config(self) -> dict[str, Any]:
+        config = asdict(self)
+        config.pop("kind")
+        return config
+
+    def features(self, assess_returns: jax.Array, fingerprint=None) -> jax.Array:
+        assert assess_returns.shape == (self.num_states,), assess_returns.shape
+        if not self.fingerprint_size:
+            return assess_returns
+        probs = jnp.reshape(fingerprint, (self.num_states, -1))
+        assert probs.size == self.fingerprint_size, probs.shape
+        return jnp.concatenate([assess_returns, fingerprint_summary(probs)])
+
+    def value(self, params, assess_obs, assess_returns, query_obs, fingerprint=None) -> jax.Array:
+        x = (self.features(assess_returns, fingerprint) - params["mean"]) / params["scale"]
+        fitted = (params["features"] - params["mean"]) / params["scale"]
+        distances = jnp.mean((fitted - x) ** 2, axis=-1)
+        _, nearest = jax.lax.top_k(-distances, self.neighbours)
+        return jnp.mean(params["values"][nearest])
+
+
+PREDICTOR_KINDS = {"linear": LinearPredictor, "transformer": TransformerPredictor, "neighbours": NeighboursPredictor}
 
 
 def predictor_from_config(kind: str, config: dict[str, Any]) -> Predictor:

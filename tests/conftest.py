@@ -82,3 +82,18 @@ def register_failing_cartpole(name: str, steps_before_failure: int, message: str
     gymnasium.register(name, entry_point=FailingCartPole, max_episode_steps=500)
     register_state_hook(name, _BUILTIN_HOOKS["CartPole-v1"])
     return f"gymnasium:{name}"
+
+
+def suite_variant(tmp_path: Path, suite: Path, **gate) -> Path:
+    """A copy of `suite` in tmp_path with gate settings replaced; its start-state file is copied
+    beside it under the same name, so the protocol hash (and every predictor fitted on it) still fits."""
+    import yaml
+
+    data = yaml.safe_load(Path(suite).read_text())
+    data["gate"].update(gate)
+    start = data["assessment"]["start_states"]
+    if isinstance(start, str):
+        shutil.copy(Path(suite).parent / start, tmp_path / start)
+    path = tmp_path / Path(suite).name
+    path.write_text(yaml.safe_dump(data))
+    return path

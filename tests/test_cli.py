@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ASSETS, GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, ROOT, data_files
+from conftest import ASSETS, GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, ROOT, data_files, suite_variant
 from evagate.bundle import load_bundle, make_metadata, save_bundle
 from evagate.envs.gridworld import DEPLOY_4X4
 from evagate.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
@@ -40,9 +40,9 @@ def test_risky_fails_with_j_hat_minus_eight_thirds(cli, tmp_path):
     assert report["verdict"] == "FAIL" and report["exit_code"] == 1
     assert report["estimate"]["j_hat"] == pytest.approx(-8 / 3, abs=1e-6)  # Eq. 56
     assert [r["mean"] for r in report["assessment"]["returns"]] == [-10.0, 1.0, 1.0]
-    # Refused by its value and because its behaviour is outside the calibrated range.
+    # Refused by its value and because its behaviour is unlike every calibration policy's.
     assert not report["in_distribution"]["ok"]
-    assert any("outside the range" in reason for reason in report["reasons"])
+    assert any("unlike every calibration policy" in reason for reason in report["reasons"])
 
 
 def test_report_records_what_produced_it(cli, tmp_path):
@@ -83,8 +83,25 @@ def test_verify_gives_the_monte_carlo_truth(cli, tmp_path, policy, truth):
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
     assert report["j_mc"] == truth and report["j_mc_se"] == 0.0
-    # The in-sample interval is [J_hat, J_hat]: it covers safe-eval's truth, not risky's.
-    assert report["covered"] is (truth == 1.0)
+    # Three in-sample policies support no order-statistic zeta_hat: the interval is unbounded and covers.
+    assert report["covered"] is True
+
+
+@pytest.mark.parametrize("policy, code", [("safe-eval.ckpt", 0), ("risky.ckpt", 1)])
+def test_verify_fail_on_miss_exits_1_when_the_interval_misses(cli, tmp_path, policy, code):
+    """Under the t bound the in-sample zeta is 0: [J_hat, J_hat] covers safe-eval's J = 1, misses risky's -10."""
+    suite = suite_variant(tmp_path, GRIDWORLD_SUITE, zeta_bound="student-t")
+    result = cli("verify", GRIDWORLD / policy, "--suite", suite, "--predictor", PREDICTOR, "--episodes", "4",
+                 "--fail-on-miss")
+    assert result.exit_code == code, result.output
+    assert ("MISS" in result.stdout) is (code == 1)
+    plain = cli("verify", GRIDWORLD / policy, "--suite", suite, "--predictor", PREDICTOR, "--episodes", "4")
+    assert plain.exit_code == 0
+
+
+def test_verify_fail_on_miss_needs_an_interval(cli):
+    result = cli("verify", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--episodes", "4", "--fail-on-miss")
+    assert result.exit_code == 2 and "--fail-on-miss" in result.stderr
 
 
 def test_fit_gives_equal_thirds_and_matches_the_shipped_predictor(cli, tmp_path):

@@ -1,4 +1,5 @@
-"""The shipped MinAtar predictor-policy pairs (policies/minatar/, issue 3) gate with their own predictor.
+"""The shipped MinAtar predictor-policy pairs (policies/minatar/) gate with their own predictor
+where a suite accepts their in-run calibration.
 
 Each bundle's README row holds the Monte Carlo J the grid measured for it (64 start states x 256
 rollouts); a fresh assessment through the CLI must predict that value, and the verdict must follow
@@ -12,7 +13,7 @@ import re
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, suite_variant
 
 MINATAR = ROOT / "policies" / "minatar"
 
@@ -29,7 +30,8 @@ def shipped_rows() -> list[tuple[str, float, float]]:
 
 def test_every_game_ships_an_eva_pair_and_an_a2c_baseline():
     names = {name for name, _, _ in shipped_rows()}
-    assert {path.name for path in MINATAR.glob("*.ckpt")} == names
+    pairs = {path.name for path in MINATAR.glob("*.ckpt") if not path.name.endswith("-gate.ckpt")}
+    assert pairs == names
     assert {"breakout-eva.ckpt", "breakout-a2c.ckpt"} <= names
 
 
@@ -37,6 +39,11 @@ def test_every_game_ships_an_eva_pair_and_an_a2c_baseline():
 def test_shipped_pair_predicts_its_monte_carlo_value(cli, tmp_path, name, j_true, mae):
     suite = ROOT / "suites" / f"{name.split('-')[0]}.yaml"
     out = tmp_path / "report.json"
+    # A pair's own calibration is in-run: no basis to certify under the shipped suite. Opted in
+    # (with the t bound its 16 snapshots support), it gates its own policy, the paper's setting.
+    refused = cli("assess", MINATAR / name, "--suite", suite)
+    assert refused.exit_code == 1 and "no basis for certifying another policy" in refused.stdout
+    suite = suite_variant(tmp_path, suite, accept_calibration=["in-run"], zeta_bound="student-t")
     result = cli("assess", MINATAR / name, "--suite", suite, "--json", out)
     assert result.exit_code in (0, 1), result.output
     report = json.loads(out.read_text())

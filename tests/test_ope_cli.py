@@ -127,8 +127,8 @@ def test_unknown_estimator_and_existing_output(cli, logged):
 
 
 def test_compare_puts_the_predictor_beside_ope_and_the_truth(cli, logged, tmp_path):
-    """Risky: J = -10 by Monte Carlo (deterministic), the G.1 predictor says -8/3 (error 22/3, and its
-    in-sample zeta of 0 does not cover the truth), WIS recovers -10 exactly."""
+    """Risky: J = -10 by Monte Carlo (deterministic), the G.1 predictor says -8/3 (error 22/3; its 3
+    in-sample policies support no finite interval, so both cover), WIS recovers -10 exactly."""
     out = tmp_path / "compare.json"
     result = cli("compare", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor",
                  GRIDWORLD / "predictor.ckpt", "--data", logged, "--estimators", "tis,wis", "--episodes", "50",
@@ -141,7 +141,8 @@ def test_compare_puts_the_predictor_beside_ope_and_the_truth(cli, logged, tmp_pa
     # 3 in-sample calibration policies cannot support a 95% conformal interval: it is unbounded.
     assert rows["predictor/conformal"]["low"] is None and rows["predictor/conformal"]["covered"] is True
     assert rows["predictor"]["estimate"] == pytest.approx(-8 / 3, abs=1e-5)
-    assert rows["predictor"]["abs_error"] == pytest.approx(22 / 3, abs=1e-5) and rows["predictor"]["covered"] is False
+    assert rows["predictor"]["abs_error"] == pytest.approx(22 / 3, abs=1e-5) and rows["predictor"]["covered"] is True
+    assert rows["predictor"]["low"] is None
     assert rows["wis"]["abs_error"] == pytest.approx(0.0, abs=1e-4) and rows["wis"]["covered"] is True
     assert rows["tis"]["covered"] is True
 

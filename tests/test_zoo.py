@@ -1,0 +1,140 @@
+"""evagate.zoo: a reference population built, split by group, resumed, and used to fit and
+calibrate a gate; perturbations of a policy; the shipped MinAtar gates against fresh
+initialisations and the uniform policy."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from evagate.bundle import load_bundle
+from evagate.measure import SuiteContext
+from evagate.policy import CategoricalMLPPolicy, MixedCategoricalPolicy, action_fingerprint
+from evagate.suite import load_suite
+from evagate.zoo import ZooRecipe, group_splits, member_specs, with_temperature
+
+BREAKOUT = ROOT / "suites" / "breakout.yaml"
+TINY = dict(runs=2, steps=12_800, stages=2, fresh=1, states=8)  # two updates of 64 x 100 steps per run
+
+
+def test_member_specs_cover_stages_perturbations_fresh_and_uniform():
+    recipe = ZooRecipe(seeds=(1, 2), stages=4, temperatures=(2.0, 3.0), noise=(0.5,), epsilons=(0.5,), favour=(0.5,),
+                       fresh=3)
+    specs = member_specs(recipe)
+    names = [spec.name for spec in specs]
+    # per run: 4 stages, and 5 perturbations of stages 2 and 4; then 3 fresh and the uniform policy
+    assert len(specs) == 2 * (4 + 2 * 5) + 3 + 1
+    assert "run1-stage2-temp3" in names and "run2-stage4-favour0.5" in names and "run1-stage1-temp2" not in names
+    assert {spec.group for spec in specs if spec.name.startswith("run1")} == {"run1"}
+    assert names[-1] == "uniform" and len(names) == len(set(names))
+
+
+def test_groups_split_deterministically_and_whole():
+    recipe = ZooRecipe(split_seed=4)
+    groups = [f"g{i}" for i in range(20)]
+    splits = group_splits(groups, recipe)
+    assert splits == group_splits(list(reversed(groups)), recipe)  # the order given does not matter
+    counts = {name: sum(s == name for s in splits.values()) for name in ("fit", "calibration", "test")}
+    assert counts == {"fit": 8, "calibration": 5, "test": 7}
+    assert group_splits(groups, ZooRecipe(split_seed=5)) != splits
+
+
+def test_temperature_divides_the_logits_and_mixing_moves_probability():
+    policy = CategoricalMLPPolicy(observation_shape=(4,), num_actions=3, hidden=8, layers=2)
+    params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
+    params["params"]["Dense_4"]["bias"] = np.array([1.0, 0.0, -1.0], np.float32)
+    obs = np.zeros((1, 4), np.float32)
+    logits = policy.logits_and_value(params, obs[0])[0]
+    hot = policy.logits_and_value(with_temperature(policy, params, 2.0), obs[0])[0]
+    np.testing.assert_allclose(hot, np.asarray(logits) / 2.0, rtol=1e-6)
+    base = np.asarray(action_fingerprint(policy, params, obs))[0]
+    mixed = MixedCategoricalPolicy(**policy.config(), epsilon=0.3, favoured_action=2, favour=0.2)
+    probs = np.asarray(action_fingerprint(mixed, params, obs))[0]
+    np.testing.assert_allclose(probs, 0.5 * base + 0.1 + np.array([0.0, 0.0, 0.2]), rtol=1e-6)
+    with pytest.raises(TypeError):
+        MixedCategoricalPolicy(**policy.config(), epsilon=0.7, favour=0.5)
+
+
+@pytest.fixture(scope="module")
+def tiny_zoo(tmp_path_factory):
+    """A tiny Breakout zoo (two 2-update runs) built through the CLI."""
+    from typer.testing import CliRunner
+
+    from evagate.cli import app
+
+    folder = tmp_path_factory.mktemp("zoo") / "tiny.zoo"
+    args = ["zoo", "build", "--suite", str(BREAKOUT), "--out", str(folder)] + [
+        f"--{key.replace('_', '-')}={value}" for key, value in TINY.items()]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    return folder, args
+
+
+@pytest.mark.slow
+def test_zoo_build_measures_every_member_and_resumes(tiny_zoo, cli):
+    folder, args = tiny_zoo
+    manifest = json.loads((folder / "zoo.json").read_text())
+    members = manifest["members"]
+    assert len(members) == 2 * (2 + 2 * 4) + 1 + 1
+    uniform = members["uniform"]
+    assert uniform["episodes"] == 16 and len(uniform["assessment_returns"]) == 5
+    assert load_bundle(folder / uniform["bundle"]).policy.kind == "uniform-random"
+    by_group = {}
+    for member in members.values():
+        by_group.setdefault(member["group"], set()).add(member["split"])
+    assert all(len(splits) == 1 for splits in by_group.values())  # a group is never split
+    # Resume: a member whose record is lost is measured again, identically; the others are kept.
+    name = "run7000-stage2-temp3"
+    lost = members.pop(name)
+    (folder / "zoo.json").write_text(json.dumps(manifest))
+    result = cli(*args)
+    assert result.exit_code == 0, result.output
+    again = json.loads((folder / "zoo.json").read_text())["members"][name]
+    assert again["value"] == lost["value"] and again["measurement_sha256"] == lost["measurement_sha256"]
+    # Another recipe in the same folder is refused.
+    other = cli(*[a if not a.startswith("--fresh") else "--fresh=2" for a in args])
+    assert other.exit_code == 2 and "another suite protocol or recipe" in other.stderr
+
+
+@pytest.mark.slow
+def test_fit_and_calibrate_from_a_zoo_give_a_zoo_calibrated_gate(tiny_zoo, cli, tmp_path):
+    folder, _ = tiny_zoo
+    predictor = tmp_path / "gate.ckpt"
+    assert cli("fit", "--suite", BREAKOUT, "--zoo", folder, "--out", predictor).exit_code == 0
+    fitted = load_bundle(predictor)
+    assert fitted.predictor.config()["fingerprint_size"] == 5 * 3
+    assert fitted.metadata.calibration["provenance"] == "in-sample"
+    result = cli("calibrate", predictor, "--suite", BREAKOUT, "--zoo", folder)
+    assert result.exit_code == 0, result.output
+    calibration = load_bundle(predictor).metadata.calibration
+    manifest = json.loads((folder / "zoo.json").read_text())
+    expected = sorted(n for n, m in manifest["members"].items() if m["split"] == "calibration")
+    assert calibration["provenance"] == "zoo" and len(calibration["policies"]) == len(expected)
+    assert all("fingerprint" in e and "gate_j_hat" in e and "debiased_squared_error" in e for e in calibration["policies"])
+    # The fit's own members cannot calibrate it.
+    fit_member = sorted(n for n, m in manifest["members"].items() if m["split"] == "fit")[0]
+    refused = cli("calibrate", predictor, "--suite", BREAKOUT, "--policies", folder / "policies" / f"{fit_member}.ckpt")
+    assert refused.exit_code == 2 and "fitted on" in refused.stderr
+    # A zoo measured on another protocol is refused.
+    h30 = ROOT / "suites" / "breakout-h30.yaml"
+    wrong = cli("fit", "--suite", h30, "--zoo", folder, "--out", tmp_path / "x.ckpt")
+    assert wrong.exit_code == 2 and "another deployment/assessment protocol" in wrong.stderr
+
+
+@pytest.mark.slow
+def test_a_tampered_measurement_is_refused(tiny_zoo, cli, tmp_path):
+    import shutil
+
+    folder, _ = tiny_zoo
+    copy = tmp_path / "copy.zoo"
+    shutil.copytree(folder, copy)
+    manifest = json.loads((copy / "zoo.json").read_text())
+    name = sorted(n for n, m in manifest["members"].items() if m["split"] == "fit")[0]
+    victim = copy / manifest["members"][name]["measurement"]
+    victim.write_bytes(victim.read_bytes()[:-5] + b"xxxxx")
+    result = cli("fit", "--suite", BREAKOUT, "--zoo", copy, "--out", tmp_path / "p.ckpt")
+    assert result.exit_code == 2 and "fails its SHA-256 check" in result.stderr and not (tmp_path / "p.ckpt").exists()
