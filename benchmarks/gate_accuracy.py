@@ -177,6 +177,11 @@ def run_game(game: str, args) -> dict | None:
     manifest = read_manifest(zoo)
     predictor = load_bundle(zoo_predictor(game, ctx, zoo))
     pair = load_bundle(ROOT / "policies" / "minatar" / f"{game}-eva.ckpt")
+    designed = None
+    designed_suite = ROOT / "suites" / f"{game}-designed.yaml"
+    designed_gate = ROOT / "policies" / "minatar" / f"{game}-designed-gate.ckpt"
+    if designed_suite.exists() and designed_gate.exists():
+        designed = (load_bundle(designed_gate), SuiteContext.build(load_suite(designed_suite)))
     pair_ctx = with_gate(ctx, accept_calibration=["in-run"])  # measured, not shipped: in-run certifies nothing
     release_j, release_se = _cached(RUNS / game / "release.json", lambda: list(truth_of(pair, ctx, 50_000)))
     data = None
@@ -198,9 +203,16 @@ def run_game(game: str, args) -> dict | None:
             row = {"candidate": name, "j": member["value"], "j_se": member["value_se"], "episodes": member["episodes"],
                    "zoo": gate_row(candidate, predictor, ctx, 1000 + index),
                    "pair": gate_row(candidate, pair, pair_ctx, 1000 + index)}
+            if designed is not None:
+                row["designed"] = gate_row(candidate, designed[0], designed[1], 1000 + index)
             return row
 
         row = _cached(RUNS / game / "rows" / f"{name}.json", make)
+        if designed is not None and "designed" not in row:  # a designed gate shipped after this row was cached
+            from evagate.atomic import write_text_atomic
+
+            row["designed"] = gate_row(load_bundle(zoo / member["bundle"]), designed[0], designed[1], 1000 + index)
+            write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         if args.dr and "dr" not in row:
             from evagate.atomic import write_text_atomic
 
@@ -213,6 +225,8 @@ def run_game(game: str, args) -> dict | None:
     floor = []
     folder = RUNS / game / "floor"
     gates = [("zoo gate", predictor, ctx), ("pair gate", pair, ctx)]
+    if designed is not None:
+        gates.append(("designed gate", designed[0], designed[1]))
     for i in range(args.fresh):
         candidate = fresh_bundle(ctx, FRESH_SEED + i, folder)
         floor.append({"candidate": f"fresh seed {FRESH_SEED + i}",
@@ -222,20 +236,31 @@ def run_game(game: str, args) -> dict | None:
 
     thresholds = {"suite": ctx.loaded.suite.gate.threshold, "90% of the release": round(0.9 * release_j, 3)}
     keys = [("zoo", "lemma-3.2"), ("zoo", "conformal"), ("pair", "lemma-3.2"), ("pair", "conformal")]
+    if designed is not None:
+        keys = [("designed", "lemma-3.2"), ("designed", "conformal")] + keys
     if args.dr:
         keys.append(("dr", "interval"))
     table = {bar: {f"{k}:{i}": metrics(rows, k, t, i.replace("lemma-3.2", "lemma"), release_j) for k, i in keys}
              for bar, t in thresholds.items()}
     assessment_steps = ctx.k * ctx.loaded.suite.assessment.rollouts_per_state * ctx.loaded.suite.assessment.horizon
     mc_steps = int(np.median([r["episodes"] for r in rows])) * ctx.loaded.suite.deployment.horizon if rows else 1
+    designed_cost = None
+    if designed is not None:
+        a = designed[1].loaded.suite.assessment
+        designed_cost = designed[1].k * a.rollouts_per_state * a.horizon / mc_steps
     return {"game": game, "release_j": release_j, "release_se": release_se, "thresholds": thresholds, "table": table,
             "rows": rows, "floor": floor, "test": len(rows),
             "calibration": len(member_names(manifest, "calibration")), "fit": len(member_names(manifest, "fit")),
-            "recipe": manifest["recipe"], "cost": assessment_steps / mc_steps,
-            "predictor_sha": predictor.sha256}
+            "recipe": manifest["recipe"], "cost": assessment_steps / mc_steps, "designed_cost": designed_cost,
+            "predictor_sha": predictor.sha256,
+            "designed_sha": designed[0].sha256 if designed is not None else None,
+            "designed_suite": (designed[1].loaded.suite.assessment.model_dump(mode="json") | {"k": designed[1].k})
+            if designed is not None else None}
 
 
-NAMES = {"zoo:lemma-3.2": "zoo gate, lemma-3.2", "zoo:conformal": "zoo gate, conformal",
+NAMES = {"designed:lemma-3.2": "designed suite + its zoo gate, lemma-3.2",
+         "designed:conformal": "designed suite + its zoo gate, conformal",
+         "zoo:lemma-3.2": "paper's suite + zoo gate, lemma-3.2", "zoo:conformal": "paper's suite + zoo gate, conformal",
          "pair:lemma-3.2": "pair predictor (in-run calibration), lemma-3.2",
          "pair:conformal": "pair predictor (in-run calibration), conformal", "dr:interval": "DR + bootstrap"}
 
@@ -259,7 +284,14 @@ def write_report(results: list[dict], command: str) -> Path:
              "assessment cost <= 2% of the Monte Carlo steps.", ""]
     for res in results:
         g = res["game"]
-        lines += [f"## {g}", "", f"Zoo gate predictor: content sha256 `{res['predictor_sha'][:12]}`.", "",
+        design = ""
+        if res.get("designed_suite"):
+            d = res["designed_suite"]
+            design = (f" Designed suite `suites/{g}-designed.yaml`: k {d['k']}, H_A {d['horizon']}, M "
+                      f"{d['rollouts_per_state']} (assessment cost {res['designed_cost']:.2%}); its gate "
+                      f"`{res['designed_sha'][:12]}`.")
+        lines += [f"## {g}", "", f"Zoo gate predictor on the paper's suite: content sha256 "
+                  f"`{res['predictor_sha'][:12]}`.{design}", "",
                   f"Release (shipped EvA-RL pair) J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
                   f"{res['fit']} fit, {res['calibration']} calibration, {res['test']} test members; assessment cost "
                   f"{res['cost']:.2%} of a Monte Carlo evaluation's steps.", "",
@@ -270,17 +302,21 @@ def write_report(results: list[dict], command: str) -> Path:
                 lines.append(f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
                              f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
                              f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |")
-        verdicts = {label: sum(r[label]["verdict"] == "FAIL" for r in res["floor"]) for label in ("zoo gate", "pair gate")}
+        labels = [label for label in ("designed gate", "zoo gate", "pair gate") if label in res["floor"][0]]
+        verdicts = {label: sum(r[label]["verdict"] == "FAIL" for r in res["floor"]) for label in labels}
         lines += ["", f"Floor: {len(res['floor'])} policies (fresh initialisations and the uniform policy); FAIL: "
                   + ", ".join(f"{label} {n}/{len(res['floor'])}" for label, n in verdicts.items()), "",
-                  "| floor policy | zoo gate | failed on | pair gate | failed on |", "| --- | --- | --- | --- | --- |"]
+                  "| floor policy | " + " | ".join(f"{label} | failed on" for label in labels) + " |",
+                  "| --- |" + " --- | --- |" * len(labels)]
         for r in res["floor"]:
-            lines.append(f"| {r['candidate']} | {r['zoo gate']['verdict']} (J_hat {r['zoo gate']['j_hat']:.3f}) | "
-                         f"{', '.join(r['zoo gate']['failed'])} | {r['pair gate']['verdict']} | "
-                         f"{', '.join(r['pair gate']['failed'])} |")
-        lines += ["", "| candidate | J | zoo J_hat | zoo conformal | verdict | pair J_hat |", "| --- | --- | --- | --- | --- | --- |"]
+            lines.append(f"| {r['candidate']} | " + " | ".join(
+                f"{r[label]['verdict']} (J_hat {r[label]['j_hat']:.3f}) | {', '.join(r[label]['failed'])}"
+                for label in labels) + " |")
+        main = "designed" if res.get("designed_suite") else "zoo"
+        lines += ["", f"Per candidate ({main} gate; pair J_hat beside it):", "",
+                  "| candidate | J | J_hat | conformal interval | verdict | pair J_hat |", "| --- | --- | --- | --- | --- | --- |"]
         for r in res["rows"]:
-            z = r["zoo"]
+            z = r[main]
             lines.append(f"| {r['candidate']} | {r['j']:.3f} ± {r['j_se']:.3f} | {z['j_hat']:.3f} | "
                          f"[{z['conformal'][0]:.3f}, {z['conformal'][1]:.3f}] | {z['verdict']} | {r['pair']['j_hat']:.3f} |")
         lines += ["", f"Recipe: `{json.dumps(res['recipe'], sort_keys=True)}`", ""]

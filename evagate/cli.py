@@ -773,3 +773,92 @@ def zoo_show(zoo: Annotated[Path, typer.Argument(help="zoo folder (NAME.zoo)")])
         return 0
 
     _run(body)
+
+
+@zoo_app.command("remeasure")
+def zoo_remeasure(
+    zoo: Annotated[Path, typer.Argument(help="zoo folder to copy (NAME.zoo)")],
+    base: Annotated[Path, typer.Option("--base-suite", help="the suite the zoo was measured on")],
+    suite: SuiteOpt,
+    out: Annotated[Path, typer.Option("--out", help="zoo folder to write")],
+    seed: SeedOpt = 0,
+) -> None:
+    """Measure a zoo's members again for another suite that differs only in its assessment (a
+    designed suite): assessment behaviour anew, deployment samples and splits kept."""
+
+    def body() -> int:
+        from evagate.zoo import remeasure_zoo
+
+        manifest = remeasure_zoo(zoo, _context(base), _context(suite), out, seed,
+                                 progress=lambda message: typer.echo(message, err=True))
+        _echo_zoo(out, manifest)
+        return 0
+
+    _run(body)
+
+
+@suite_app.command("design")
+def suite_design(
+    suite: SuiteOpt,
+    zoo: Annotated[Path, typer.Option("--zoo", help="zoo measured on SUITE (its fit split is used)")],
+    out: Annotated[Path, typer.Option("--out", help="designed suite to write (NAME.yaml; NAME.states.npz beside it)")],
+    budgets: Annotated[str, typer.Option(help="environment steps per assessment (k x M x H_A), comma-separated")] = "50,200,800,3200",
+    horizons: Annotated[str, typer.Option(help="assessment horizons H_A to try")] = "10,30,100",
+    rollouts: Annotated[str, typer.Option(help="rollouts per state M to try")] = "1,4",
+    pool: Annotated[int, typer.Option(min=2, help="candidate start states (half from the zoo's best fit policy, half uniform)")] = 24,
+    max_states: Annotated[int, typer.Option(min=1, help="at most this many start states k")] = 8,
+    choose: Annotated[Optional[int], typer.Option(help="the budget whose design is written (default: the largest)")] = None,
+    overwrite: OverwriteOpt = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Choose start states, H_A and M that minimise the cross-validated error of J_hat across a zoo,
+    per budget; write the chosen design as a suite and a PNG of error against budget."""
+
+    def body() -> int:
+        import io
+
+        import numpy as np
+        import yaml
+
+        from evagate.atomic import write_bytes_atomic, write_text_atomic
+        from evagate.design import design, design_plot
+
+        context = _context(suite)
+        _refuse_existing(out, overwrite)
+        budget_list = tuple(int(b) for b in _floats(budgets, "--budgets"))
+        result = design(context, zoo, budget_list, tuple(int(h) for h in _floats(horizons, "--horizons")),
+                        tuple(int(m) for m in _floats(rollouts, "--rollouts")), pool, max_states, seed=seed,
+                        progress=lambda message: typer.echo(message, err=True))
+        if not result.by_budget:
+            raise InputError("no design fits these budgets (a budget must allow at least one state of the "
+                             "shortest horizon)", field="--budgets")
+        budget = choose if choose is not None else max(result.by_budget)
+        if budget not in result.by_budget:
+            raise InputError(f"is not one of the designed budgets {sorted(result.by_budget)}", field="--choose")
+        chosen = result.by_budget[budget]
+        name = out.name.removesuffix(".yaml")
+        states_name = f"{name}.states.npz"
+        import jax
+
+        picked = jax.tree_util.tree_map(lambda leaf: np.asarray(leaf)[list(chosen.states)], result.pool_states)
+        buffer = io.BytesIO()
+        np.savez(buffer, **context.assessment.state_arrays(picked))
+        write_bytes_atomic(out.with_name(states_name), buffer.getvalue())
+        data = yaml.safe_load(suite.read_text())
+        data["name"] = name
+        data["assessment"].update(start_states=states_name, horizon=chosen.horizon, rollouts_per_state=chosen.rollouts)
+        header = (f"# Designed by `evagate suite design --suite {suite} --zoo {zoo} --budgets {budgets} --horizons "
+                  f"{horizons} --rollouts {rollouts} --pool {pool} --max-states {max_states} --seed {seed}`: "
+                  f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts} "
+                  f"({chosen.steps} steps per assessment); cross-validated RMSE of J_hat {chosen.cv_rmse:.4g} "
+                  f"over the zoo's fit split (no assessment: {result.baseline_rmse:.4g}).\n")
+        write_text_atomic(out, header + yaml.safe_dump(data, sort_keys=False))
+        png = out.with_name(f"{name}.design.png")
+        design_plot(result, png, f"{name}: design over the zoo's fit split")
+        for b, d in sorted(result.by_budget.items()):
+            typer.echo(f"budget {b}: k {len(d.states)}, H_A {d.horizon}, M {d.rollouts} ({d.steps} steps), "
+                       f"cross-validated RMSE {d.cv_rmse:.4g}")
+        typer.echo(f"wrote {out}, {out.with_name(states_name)} and {png}")
+        return 0
+
+    _run(body)

@@ -379,8 +379,11 @@ def sweep_summary(rows: list[dict[str, Any]], spec: TrainSpec, suite_name: str, 
     return "\n".join(lines) + "\n"
 
 
-def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[dict[str, Any]]:
-    """Per held-out policy: its Xi_A, its Monte Carlo value, and the final predictor's error on it.
+def calibration_entries(fns: TrainFns, state: RunnerState, label: str,
+                        gate_queries: Callable[[int], np.ndarray] | None = None) -> list[dict[str, Any]]:
+    """Per held-out policy: its Xi_A, its Monte Carlo value, and the final predictor's error on it;
+    with `gate_queries(policy index) -> query_obs [N, obs]`, also J_hat as the gate computes it, on
+    an independent draw of query states per policy.
 
     The calibration buffer holds episodes, each paired with one held-out policy; a policy's record
     gathers its episodes from every slot. Only policies whose paired episodes have all ended count
@@ -399,8 +402,12 @@ def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[d
         mine = valid & (policy == index)
         returns = returns_all[mine]
         xi = xi_all[mine][0]  # one policy, one Xi_A
-        predicted = np.asarray(predicted_values_fn(fns.predictor)(
-            state.predictor_params, fns.start_obs, jnp.asarray(xi), jnp.asarray(query_obs[mine])))
+        predict = predicted_values_fn(fns.predictor)
+        predicted = np.asarray(predict(state.predictor_params, fns.start_obs, jnp.asarray(xi), jnp.asarray(query_obs[mine])))
+        gate_predicted = None
+        if gate_queries is not None:
+            gate_predicted = np.asarray(predict(state.predictor_params, fns.start_obs, jnp.asarray(xi),
+                                                jnp.asarray(gate_queries(int(index)), jnp.float32)))
         record = {
             "checkpoint": f"{label} update {int(index)} (held out)",
             "sha256": "",
@@ -408,8 +415,17 @@ def calibration_entries(fns: TrainFns, state: RunnerState, label: str) -> list[d
             "deployment_returns": returns,
             "value": float(returns.mean()),
         }
-        entries.append({**calibration_entry(record, predicted), "episodes": int(mine.sum())})
+        entries.append({**calibration_entry(record, predicted, gate_predicted), "episodes": int(mine.sum())})
     return entries
+
+
+def _gate_queries(ctx: SuiteContext, seed: int) -> Callable[[int], np.ndarray]:
+    """The suite's query states s_D ~ mu_D, a fresh draw for each held-out policy index."""
+    from evagate.rollout import query_states_fn
+
+    draw = query_states_fn(ctx.deployment, ctx.loaded.suite.deployment.query_states)
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), 0x9A7E)  # a stream training's own keys never use
+    return lambda index: np.asarray(draw(ctx.deployment.default_params(), jax.random.fold_in(base, index)))
 
 
 def write_seed_bundle(fns: TrainFns, ctx: SuiteContext, state: RunnerState, seed: int, path: Path,
@@ -431,7 +447,8 @@ def write_seed_bundle(fns: TrainFns, ctx: SuiteContext, state: RunnerState, seed
         calibration={
             "method": "held-out",
             "note": "every n-th policy of the run was held out from the predictor's fit; these are the newest",
-            "policies": calibration_entries(fns, state, f"seed {seed}"),
+            "provenance": "in-run",
+            "policies": calibration_entries(fns, state, f"seed {seed}", _gate_queries(ctx, seed)),
         },
     )
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -401,3 +401,49 @@ def member_record(folder: Path, manifest: dict[str, Any], name: str) -> dict[str
         "deployment_returns": returns,
         "value": float(returns.mean()),
     }
+
+
+def remeasure_zoo(source: Path, base: SuiteContext, ctx: SuiteContext, out: Path, seed: int = 0,
+                  progress: Callable[[str], None] = lambda message: None) -> dict[str, Any]:
+    """A copy of the zoo in `source` (measured on suite `base`) for suite `ctx`, which differs
+    only in its assessment: every member's assessment behaviour and fingerprint are measured
+    anew; its deployment sample, Monte Carlo J and split are kept. Resumable like a build."""
+    import shutil
+
+    source, out = Path(source), Path(out)
+    manifest = read_manifest(source)
+    check_zoo_fits(manifest, base, source)
+    if base.loaded.suite.deployment != ctx.loaded.suite.deployment:
+        raise InputError(f"deploys differently from {base.loaded.path}: a zoo's Monte Carlo J carries over only "
+                         "between suites that differ in their assessment", file=str(ctx.loaded.path), field="deployment")
+    with _locked(out):
+        path = out / MANIFEST
+        identity = {"suite": ctx.loaded.suite.name, "protocol_sha256": ctx.loaded.protocol_sha256,
+                    "recipe": manifest["recipe"], "remeasured_from": source.name}
+        if path.exists():
+            new = read_manifest(out)
+            if {key: new.get(key) for key in identity} != identity:
+                raise InputError("holds another zoo; choose another folder", file=str(path), field="protocol_sha256")
+        else:
+            new = {"format": ZOO_FORMAT, **identity, "seed": seed, "members": {}}
+        if not (out / "policies").exists():
+            shutil.copytree(source / "policies", out / "policies")
+        key = jax.random.PRNGKey(seed)
+        for index, (name, member) in enumerate(sorted(manifest["members"].items())):
+            if name in new["members"]:
+                continue
+            record = member_record(source, manifest, name)
+            bundle = load_bundle(out / member["bundle"])
+            from evagate.measure import measure_behaviour, measure_fingerprint
+
+            behaviour = measure_behaviour(bundle, ctx, jax.random.fold_in(key, index))
+            fingerprint = measure_fingerprint(bundle, behaviour.start_obs)
+            record.update(start_obs=behaviour.start_obs, assessment_returns=behaviour.mean_returns.tolist(),
+                          fingerprint=None if fingerprint is None else fingerprint.tolist())
+            measurement = out / "measurements" / f"{name}.npz"
+            _save_measurement(measurement, record)
+            new["members"][name] = {**member, "measurement_sha256": _file_sha256(measurement),
+                                    "assessment_returns": record["assessment_returns"]}
+            _write_manifest(out, new)
+            progress(f"remeasured {len(new['members'])} of {len(manifest['members'])}: {name}")
+        return new

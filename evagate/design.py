@@ -1,0 +1,170 @@
+"""Assessment design (`evagate suite design`): which start states, assessment horizon H_A and
+rollouts per state M make a suite's assessment tell a population of policies apart, for a budget
+of environment steps per assessment (k x M x H_A).
+
+The paper draws its start states at random from a base policy's rollouts and names that as a
+limitation. Here a pool of candidate states is drawn from the rollouts of the zoo's best fit
+policy and of the uniform policy; for each (H_A, M) every fit member of the zoo is assessed from
+every pool state once; then, per budget, states are added greedily while they lower the
+cross-validated error of the neighbours predictor (`evagate.fit`) over the fit members' groups.
+Only the zoo's fit split is used, so its calibration and test splits stay untouched by the design.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evagate.bundle import load_bundle
+from evagate.errors import InputError
+from evagate.measure import SuiteContext, require_jittable
+from evagate.policy import action_fingerprint, uniform_policy_for
+from evagate.predictor import fingerprint_summary
+from evagate.rollout import assessment_fn
+from evagate.sample import sample_start_states
+from evagate.zoo import check_zoo_fits, member_names, read_manifest
+
+
+@dataclass(frozen=True)
+class Design:
+    horizon: int
+    rollouts: int
+    states: tuple[int, ...]  # indices into the pool
+    cv_rmse: float
+
+    @property
+    def steps(self) -> int:
+        return len(self.states) * self.rollouts * self.horizon
+
+
+@dataclass
+class DesignResult:
+    pool_states: Any  # batched env states [pool, ...]
+    by_budget: dict[int, Design] = field(default_factory=dict)
+    curves: dict[tuple[int, int], list[tuple[int, float]]] = field(default_factory=dict)  # (H, M) -> [(steps, rmse)]
+    baseline_rmse: float = float("nan")  # predicting every policy's J by the fit members' mean
+
+
+def _cv_rmse(features: np.ndarray, values: np.ndarray, labels: np.ndarray, neighbours: int = 3) -> float:
+    from evagate.fit import _neighbour_predictions
+
+    errors = []
+    for fold in np.unique(labels):
+        train, test = labels != fold, labels == fold
+        errors.extend((_neighbour_predictions(features[train], values[train], features[test], neighbours)
+                       - values[test]) ** 2)
+    return float(np.sqrt(np.mean(errors)))
+
+
+def _features(returns: np.ndarray, summaries: np.ndarray | None, chosen: list[int]) -> np.ndarray:
+    """returns `[P, pool]`, fingerprints `[P, pool, A]` -> `[P, d]` for the chosen pool states."""
+    parts = [returns[:, chosen]]
+    if summaries is not None:
+        parts.append(np.stack([np.asarray(fingerprint_summary(jnp.asarray(s[chosen]))) for s in summaries]))
+    return np.concatenate(parts, axis=1)
+
+
+def greedy_states(returns: np.ndarray, fingerprints: np.ndarray | None, values: np.ndarray, labels: np.ndarray,
+                  max_states: int) -> tuple[list[int], float]:
+    """Forward selection of up to `max_states` pool states by cross-validated RMSE. -> (states, rmse)"""
+    chosen: list[int] = []
+    best: tuple[list[int], float] = ([], float("inf"))
+    remaining = list(range(returns.shape[1]))
+    while remaining and len(chosen) < max_states:
+        scores = [(_cv_rmse(_features(returns, fingerprints, chosen + [i]), values, labels), i) for i in remaining]
+        rmse, pick = min(scores)
+        chosen.append(pick)
+        remaining.remove(pick)
+        if rmse < best[1] - 1e-12:
+            best = (list(chosen), rmse)
+    return best
+
+
+def design(ctx: SuiteContext, folder: Path, budgets: tuple[int, ...], horizons: tuple[int, ...],
+           rollouts: tuple[int, ...], pool: int = 24, max_states: int = 8, fingerprint: bool = True, seed: int = 0,
+           progress: Callable[[str], None] = lambda message: None) -> DesignResult:
+    require_jittable(ctx.assessment, "evagate suite design", str(ctx.loaded.path), "assessment.env")
+    manifest = read_manifest(folder)
+    check_zoo_fits(manifest, ctx, folder)
+    names = member_names(manifest, "fit")
+    if len(names) < 6:
+        raise InputError(f"has {len(names)} fit members; a design needs at least 6", file=str(folder), field="members")
+    members = [manifest["members"][name] for name in names]
+    groups = sorted({m["group"] for m in members})
+    fold_of = {g: i % min(5, len(groups)) for i, g in enumerate(groups)}
+    labels = np.asarray([fold_of[m["group"]] for m in members])
+    values = np.asarray([m["value"] for m in members])
+    bundles = [load_bundle(Path(folder) / m["bundle"]) for m in members]
+    env, params = ctx.assessment, ctx.assessment.default_params()
+    pool_key, assess_key = jax.random.split(jax.random.PRNGKey(seed))
+    best = bundles[int(np.argmax(values))]
+    uniform = uniform_policy_for(env.action_space)
+    halves = [sample_start_states(env, best.policy, best.policy_params, jax.random.fold_in(pool_key, 0), pool - pool // 2,
+                                  16, 100),
+              sample_start_states(env, uniform, {}, jax.random.fold_in(pool_key, 1), pool // 2, 16, 100)]
+    pool_states = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), *halves)
+    pool_obs = jax.vmap(lambda s: env.reset_to(s, params)[0])(pool_states)
+    fingerprints = None
+    if fingerprint:
+        prints = [action_fingerprint(b.policy, jax.tree_util.tree_map(jnp.asarray, b.policy_params), pool_obs)
+                  for b in bundles]
+        if all(p is not None for p in prints) and ctx.deployment.action_space.kind == "discrete":
+            fingerprints = np.stack([np.asarray(p) for p in prints])
+    result = DesignResult(pool_states=pool_states,
+                          baseline_rmse=_cv_rmse(np.zeros((len(values), 1)), values, labels, len(values)))
+    gamma = ctx.loaded.suite.assessment.gamma
+    for horizon in horizons:
+        for m in rollouts:
+            returns = np.stack([np.asarray(assessment_fn(env, b.policy, horizon, gamma, m)(
+                b.policy_params, params, pool_states, jax.random.fold_in(assess_key, i))[1]).mean(axis=1)
+                for i, b in enumerate(bundles)])  # [P, pool]
+            curve = []
+            for budget in budgets:
+                cap = min(max_states, budget // (horizon * m))
+                if cap < 1:
+                    continue
+                states, rmse = greedy_states(returns, fingerprints, values, labels, cap)
+                candidate = Design(horizon, m, tuple(states), rmse)
+                curve.append((candidate.steps, rmse))
+                current = result.by_budget.get(budget)
+                if current is None or rmse < current.cv_rmse - 1e-12:
+                    result.by_budget[budget] = candidate
+            result.curves[(horizon, m)] = curve
+            progress(f"H_A {horizon}, M {m}: cross-validated RMSE "
+                     + ", ".join(f"{rmse:.3g} at {steps} steps" for steps, rmse in curve))
+    return result
+
+
+def design_plot(result: DesignResult, path: Path, title: str) -> None:
+    import os
+    import uuid
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for (horizon, m), curve in sorted(result.curves.items()):
+        if curve:
+            ax.plot([c[0] for c in curve], [c[1] for c in curve], marker="o", lw=0.8, alpha=0.6,
+                    label=f"H_A {horizon}, M {m}")
+    best = sorted(result.by_budget.items())
+    ax.plot([b for b, _ in best], [d.cv_rmse for _, d in best], color="black", lw=2, label="best design per budget")
+    ax.axhline(result.baseline_rmse, color="grey", ls=":", label="no assessment (the mean J)")
+    ax.set(xscale="log", xlabel="environment steps per assessment (k x M x H_A)",
+           ylabel="cross-validated RMSE of J_hat", title=title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}.png")
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
