@@ -311,17 +311,41 @@ def novelty_test(candidate: np.ndarray, calibration: np.ndarray, groups: tuple[s
     return Novelty(float(scores[-1]), p_value, used, p_value > used, features, n)
 
 
+def _are_probabilities(prints: np.ndarray) -> bool:
+    return bool(np.all(prints >= -1e-6) and np.allclose(prints.sum(axis=-1), 1.0, atol=1e-4))
+
+
+def probability_summary(probs: np.ndarray) -> np.ndarray:
+    """`[n, k, A]` action probabilities -> `[n, 3k + 2]`: per state entropy, largest and smallest
+    probability; the largest mean probability of one action; the mean entropy (the numpy twin of
+    `evagate.predictor.fingerprint_summary`, which certify must not import: it needs no JAX)."""
+    p = np.clip(probs, 1e-8, 1.0)
+    entropy = -np.sum(p * np.log(p), axis=-1)
+    return np.concatenate([entropy, p.max(axis=-1), p.min(axis=-1), p.mean(axis=1).max(axis=-1)[:, None],
+                           entropy.mean(axis=1)[:, None]], axis=1)
+
+
 def behaviour_novelty(returns: np.ndarray, fingerprint: np.ndarray | None, calibration: Calibration,
                       level: float) -> Novelty:
     """The candidate's assessment returns `[k]`, and its action fingerprint `[k, ...]` where the
-    calibration record holds fingerprints too, against the calibration policies'."""
+    calibration record holds fingerprints too, against the calibration policies'. Discrete
+    fingerprints enter as `probability_summary` statistics, others as they are."""
     if calibration.fingerprints is not None and fingerprint is not None:
         fp = np.asarray(fingerprint, np.float64).reshape(-1)
-        if fp.shape[0] == calibration.fingerprints.shape[1]:
-            k = returns.shape[0]
-            return novelty_test(np.concatenate([returns, fp]),
-                                np.hstack([calibration.assessment_returns, calibration.fingerprints]),
-                                (slice(0, k), slice(k, k + fp.shape[0])), level,
+        k = returns.shape[0]
+        if fp.shape[0] == calibration.fingerprints.shape[1] and fp.shape[0] % k == 0:
+            ours = fp.reshape(1, k, -1)
+            theirs = calibration.fingerprints.reshape(len(calibration.fingerprints), k, -1)
+            if _are_probabilities(ours) and _are_probabilities(theirs):
+                # Which action a policy prefers differs between equally good training runs; how
+                # decided it is, and whether one action dominates everywhere, does not.
+                ours, theirs = probability_summary(ours), probability_summary(theirs)
+            else:
+                ours, theirs = ours.reshape(1, -1), theirs.reshape(len(theirs), -1)
+            width = ours.shape[1]
+            return novelty_test(np.concatenate([returns, ours[0]]),
+                                np.hstack([calibration.assessment_returns, theirs]),
+                                (slice(0, k), slice(k, k + width)), level,
                                 "assessment returns + action fingerprint")
     return novelty_test(np.asarray(returns, np.float64), calibration.assessment_returns,
                         (slice(0, returns.shape[0]),), level, "assessment returns")

@@ -314,3 +314,51 @@ def test_lower_bound_rule_counts_the_query_margin():
                       0.45, calibration, 0.95)
 
     assert passes(0.0) and not passes(0.1)
+
+
+def test_neighbours_predictor_averages_the_nearest_fitted_values():
+    """Fitted returns (0), (1), (10) with J 0, 1, 10; 2 neighbours: a candidate at 0.9 is nearest to
+    1 and 0 -> 0.5; at 8 nearest to 10 and 1 -> 5.5 (standardized by the fitted spread, which
+    keeps the order of distances)."""
+    from evagate.fit import neighbour_params
+    from evagate.predictor import NeighboursPredictor
+
+    predictor = NeighboursPredictor(num_states=1, neighbours=2)
+    params = neighbour_params(np.array([[0.0], [1.0], [10.0]]), np.array([0.0, 1.0, 10.0]))
+    value = lambda r: float(predictor.value(params, None, jnp.asarray([r]), jnp.zeros(1)))
+    assert value(0.9) == pytest.approx(0.5) and value(8.0) == pytest.approx(5.5)
+
+
+def test_fingerprint_summary_ignores_which_action_is_which():
+    """Per state entropy, max and min probability, then the largest mean action probability and the
+    mean entropy: a deterministic and a uniform state over 2 actions."""
+    from evagate.predictor import fingerprint_summary
+
+    probs = jnp.asarray([[1.0, 0.0], [0.5, 0.5]])
+    summary = np.asarray(fingerprint_summary(probs))
+    np.testing.assert_allclose(summary, [0.0, np.log(2), 1.0, 0.5, 0.0, 0.5, 0.75, np.log(2) / 2], atol=1e-6)
+    swapped = np.asarray(fingerprint_summary(probs[:, ::-1]))
+    np.testing.assert_allclose(swapped, summary, atol=1e-6)
+
+
+def test_greedy_design_picks_the_informative_state_first():
+    """Pool of 4 states; only state 2's returns carry the policies' values: it is chosen, and the
+    cross-validated error falls below that of predicting without it."""
+    from evagate.design import _cv_rmse, greedy_states
+
+    rng = np.random.default_rng(0)
+    values = rng.uniform(0, 10, size=40)
+    returns = rng.normal(size=(40, 4))
+    returns[:, 2] = values + rng.normal(0, 0.1, size=40)
+    labels = np.arange(40) % 5
+    states, rmse = greedy_states(returns, None, values, labels, max_states=2)
+    assert states[0] == 2 and rmse < 0.5 * _cv_rmse(returns[:, [0]], values, labels)
+
+
+def test_probability_summary_matches_the_predictors_fingerprint_summary():
+    from evagate.certify import probability_summary
+    from evagate.predictor import fingerprint_summary
+
+    probs = np.random.default_rng(0).dirichlet(np.ones(4), size=(3, 5))
+    np.testing.assert_allclose(probability_summary(probs),
+                               np.stack([np.asarray(fingerprint_summary(jnp.asarray(p))) for p in probs]), atol=1e-5)

@@ -138,3 +138,50 @@ def test_a_tampered_measurement_is_refused(tiny_zoo, cli, tmp_path):
     victim.write_bytes(victim.read_bytes()[:-5] + b"xxxxx")
     result = cli("fit", "--suite", BREAKOUT, "--zoo", copy, "--out", tmp_path / "p.ckpt")
     assert result.exit_code == 2 and "fails its SHA-256 check" in result.stderr and not (tmp_path / "p.ckpt").exists()
+
+
+@pytest.mark.slow
+def test_design_and_remeasure_give_a_suite_the_zoo_can_gate(tiny_zoo, cli, tmp_path):
+    """A design within a 40-step budget on the tiny zoo: the suite it writes validates and spends at
+    most the budget; the zoo remeasured for it keeps every member's J and split; a suite that
+    deploys differently is refused."""
+    import yaml
+
+    folder, _ = tiny_zoo
+    out = tmp_path / "designed.yaml"
+    # More fit members for the search: everything but the test split counts as fit in this copy.
+    manifest = json.loads((folder / "zoo.json").read_text())
+    bigger = tmp_path / "bigger.zoo"
+    import shutil
+
+    shutil.copytree(folder, bigger)
+    for member in manifest["members"].values():
+        member["split"] = "fit" if member["split"] != "test" else "test"
+    (bigger / "zoo.json").write_text(json.dumps(manifest))
+    result = cli("suite", "design", "--suite", BREAKOUT, "--zoo", bigger, "--out", out, "--budgets", "20,40",
+                 "--horizons", "10", "--rollouts", "1,2", "--pool", "6", "--max-states", "3")
+    assert result.exit_code == 0, result.output
+    suite = yaml.safe_load(out.read_text())
+    a = suite["assessment"]
+    assert a["start_states"] == "designed.states.npz" and (tmp_path / "designed.design.png").exists()
+    with np.load(tmp_path / "designed.states.npz") as npz:
+        k = len(next(iter(npz.values())))
+    assert 1 <= k <= 3 and k * a["horizon"] * a["rollouts_per_state"] <= 40
+    assert cli("suite", "validate", out).exit_code == 0
+    again = tmp_path / "designed.zoo"
+    result = cli("zoo", "remeasure", folder, "--base-suite", BREAKOUT, "--suite", out, "--out", again)
+    assert result.exit_code == 0, result.output
+    new = json.loads((again / "zoo.json").read_text())
+    old = json.loads((folder / "zoo.json").read_text())
+    assert new["protocol_sha256"] == load_suite(out).protocol_sha256 != old["protocol_sha256"]
+    for name, member in old["members"].items():
+        assert new["members"][name]["value"] == member["value"] and new["members"][name]["split"] == member["split"]
+        assert len(new["members"][name]["assessment_returns"]) == k
+    other = yaml.safe_load(out.read_text())
+    other["deployment"]["horizon"] = 100
+    elsewhere = tmp_path / "elsewhere" / "designed.yaml"
+    elsewhere.parent.mkdir()
+    shutil.copy(tmp_path / "designed.states.npz", elsewhere.parent)
+    elsewhere.write_text(yaml.safe_dump(other))
+    refused = cli("zoo", "remeasure", folder, "--base-suite", BREAKOUT, "--suite", elsewhere, "--out", tmp_path / "x.zoo")
+    assert refused.exit_code == 2 and "deploys differently" in refused.stderr
