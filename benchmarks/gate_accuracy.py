@@ -302,6 +302,10 @@ def write_report(results: list[dict], command: str) -> Path:
                 lines.append(f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
                              f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
                              f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |")
+        refusals = [f"{name} gate {sum(not r[name]['in_distribution'] for r in res['rows'])}/{len(res['rows'])}"
+                    for name in ("designed", "zoo", "pair") if res["rows"] and name in res["rows"][0]]
+        lines += ["", "Novelty-test refusals among the test candidates (held-out training runs, so not exchangeable "
+                  "member by member with the calibration split; the test's level is 0.05): " + ", ".join(refusals) + "."]
         labels = [label for label in ("designed gate", "zoo gate", "pair gate") if label in res["floor"][0]]
         verdicts = {label: sum(r[label]["verdict"] == "FAIL" for r in res["floor"]) for label in labels}
         lines += ["", f"Floor: {len(res['floor'])} policies (fresh initialisations and the uniform policy); FAIL: "
