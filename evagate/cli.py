@@ -821,7 +821,8 @@ def suite_design(
         import yaml
 
         from evagate.atomic import write_bytes_atomic, write_text_atomic
-        from evagate.design import design, design_plot
+        from evagate.design import design
+        from evagate.report.plot import design_plot
 
         context = _context(suite)
         _refuse_existing(out, overwrite)

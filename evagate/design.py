@@ -138,33 +138,3 @@ def design(ctx: SuiteContext, folder: Path, budgets: tuple[int, ...], horizons: 
             progress(f"H_A {horizon}, M {m}: cross-validated RMSE "
                      + ", ".join(f"{rmse:.3g} at {steps} steps" for steps, rmse in curve))
     return result
-
-
-def design_plot(result: DesignResult, path: Path, title: str) -> None:
-    import os
-    import uuid
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for (horizon, m), curve in sorted(result.curves.items()):
-        if curve:
-            ax.plot([c[0] for c in curve], [c[1] for c in curve], marker="o", lw=0.8, alpha=0.6,
-                    label=f"H_A {horizon}, M {m}")
-    best = sorted(result.by_budget.items())
-    ax.plot([b for b, _ in best], [d.cv_rmse for _, d in best], color="black", lw=2, label="best design per budget")
-    ax.axhline(result.baseline_rmse, color="grey", ls=":", label="no assessment (the mean J)")
-    ax.set(xscale="log", xlabel="environment steps per assessment (k x M x H_A)",
-           ylabel="cross-validated RMSE of J_hat", title=title)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}.png")
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        tmp.unlink(missing_ok=True)

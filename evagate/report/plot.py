@@ -46,6 +46,13 @@ def calibration_plot(entries: list[dict[str, Any]], half_widths: dict[str, float
     ax.axvline(threshold, color="tab:green", lw=0.8, ls="--")
     ax.set(xlabel="J (Monte Carlo)", ylabel="J_hat (predicted from the assessment)", title=title)
     ax.legend(fontsize=7, loc="best")
+    return save_figure(fig, path)
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Write a matplotlib figure as PNG to a temporary sibling, rename it into place, close it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -57,3 +64,26 @@ def calibration_plot(entries: list[dict[str, Any]], half_widths: dict[str, float
         plt.close(fig)
         tmp.unlink(missing_ok=True)
     return path
+
+
+def design_plot(result: Any, path: str | Path, title: str) -> Path:
+    """PNG of an assessment design (`evagate.design.DesignResult`): cross-validated error of J_hat
+    against the environment steps per assessment, one line per (H_A, M), the best design per
+    budget, and the error with no assessment at all."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for (horizon, m), curve in sorted(result.curves.items()):
+        if curve:
+            ax.plot([c[0] for c in curve], [c[1] for c in curve], marker="o", lw=0.8, alpha=0.6,
+                    label=f"H_A {horizon}, M {m}")
+    best = sorted(result.by_budget.items())
+    ax.plot([b for b, _ in best], [d.cv_rmse for _, d in best], color="black", lw=2, label="best design per budget")
+    ax.axhline(result.baseline_rmse, color="grey", ls=":", label="no assessment (the mean J)")
+    ax.set(xscale="log", xlabel="environment steps per assessment (k x M x H_A)",
+           ylabel="cross-validated RMSE of J_hat", title=title)
+    ax.legend(fontsize=7)
+    return save_figure(fig, path)
