@@ -95,6 +95,9 @@ def test_zoo_build_measures_every_member_and_resumes(tiny_zoo, cli):
     assert result.exit_code == 0, result.output
     again = json.loads((folder / "zoo.json").read_text())["members"][name]
     assert again["value"] == lost["value"] and again["measurement_sha256"] == lost["measurement_sha256"]
+    shown = cli("zoo", "show", folder)
+    assert shown.exit_code == 0 and f"{len(members) + 1} members for suite 'breakout'" in shown.stdout
+    assert cli("zoo", "show", folder / "policies").exit_code == 2  # not a zoo
     # Another recipe in the same folder is refused.
     other = cli(*[a if not a.startswith("--fresh") else "--fresh=2" for a in args])
     assert other.exit_code == 2 and "another suite protocol or recipe" in other.stderr
