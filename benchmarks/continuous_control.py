@@ -1,4 +1,4 @@
-"""Continuous control at a CPU budget: the paper's Tables 1 and 2 on Brax (issue 6).
+"""Continuous control at a CPU budget: the paper's Tables 1 and 2 on Brax.
 
     python benchmarks/continuous_control.py grid [--steps 1000000] [--seeds 3] [--envs reacher,ant,halfcheetah]
     python benchmarks/continuous_control.py report
@@ -198,7 +198,7 @@ def write_report(command: str, quick: bool = False) -> Path:
     by_env = {env: rows for env, rows in by_env.items() if rows}
     fmt = minatar._mean_std
     lines = [
-        "# EvA-RL on Brax at a CPU budget (issue 6: the paper's Tables 1 and 2)",
+        "# EvA-RL on Brax at a CPU budget (the paper's Tables 1 and 2)",
         "",
         f"Command: `{command}` (2-core CPU). Cells: `benchmarks/continuous_control.py`'s docstring. Budget per policy: "
         + ", ".join(sorted({f"{r['steps']:,} steps" for r in results})) + " (the paper: 2e7 steps, 2048 envs).",
@@ -267,7 +267,7 @@ def write_report(command: str, quick: bool = False) -> Path:
     return path
 
 
-SHIP_ENVS = ("reacher", "ant")  # the issue's bundles; HalfCheetah's are in its grid cells
+SHIP_ENVS = ("reacher", "ant")  # the shipped bundles; HalfCheetah's are in its grid cells
 
 
 def ship(steps: int) -> Path:

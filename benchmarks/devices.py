@@ -1,4 +1,4 @@
-"""Training throughput on 1 and 2 devices, and peak memory (issue 7), measured side by side in one run.
+"""Training throughput on 1 and 2 devices, and peak memory, measured side by side in one run.
 
     python benchmarks/devices.py [--game asterix] [--seeds 2] [--updates 60] [--five-seeds]
 
@@ -6,7 +6,7 @@ Each configuration trains in its own process (JAX fixes its device count at star
 CPU is split into two XLA host devices with `--xla_force_host_platform_device_count=2`): EvA-RL
 (beta 0.01, co-learned, the paper's 64 envs x 100 steps) for `--updates` updates after one warm-up
 chunk that absorbs compilation. It reports env-steps/s over all seeds and the process's peak RSS.
-`--five-seeds` adds the issue's target run, 5 vmapped seeds on one device, and extrapolates it to
+`--five-seeds` adds the target run, 5 vmapped seeds on one device, and extrapolates it to
 5 x 10M steps (target: <= 20 minutes within 2 GB). Writes benchmarks/results/devices.md.
 """
 
@@ -69,7 +69,7 @@ def main() -> None:
         rows.append(("5 seeds, 1 device", measure(args.game, 5, 1, args.updates)))
     base = rows[0][1]["steps_per_s"]
     lines = [
-        "# Training throughput on 1 and 2 devices, and peak memory (issue 7)",
+        "# Training throughput on 1 and 2 devices, and peak memory",
         "",
         f"Command: `python benchmarks/devices.py --game {args.game} --seeds {args.seeds} --updates {args.updates}"
         f"{' --five-seeds' if args.five_seeds else ''}` (2-core CPU split into two XLA host devices).",

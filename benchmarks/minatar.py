@@ -1,4 +1,4 @@
-"""MinAtar at the paper's scale: the A2C learning-rate sweep and the EvA-RL grid (issue 3).
+"""MinAtar at the paper's scale: the A2C learning-rate sweep and the EvA-RL grid.
 
     python benchmarks/minatar.py lr-sweep [--steps 2000000]
     python benchmarks/minatar.py grid [--steps 10000000] [--seeds 3]
@@ -17,7 +17,7 @@ A cell's numbers:
   last 20 updates (128k steps), as PureJaxRL reports it; episodes are capped at the suite's
   deployment horizon (200 steps).
 - full-episode return: the final policy's mean undiscounted return over 64 episodes of the
-  environment's own length (1000 steps, Freeway 2500), comparable to the issue's reference numbers.
+  environment's own length (1000 steps, Freeway 2500), comparable to the reference numbers.
 - predictor MAE: |psi(s_D; Xi_A) - V(s_D)| averaged over 64 start states s_D ~ mu_D, where V(s_D)
   is the near-exhaustive Monte Carlo value of 256 deployment rollouts from that very state and
   Xi_A is a fresh assessment of the final policy from the suite's start states; also J_hat, the
@@ -45,7 +45,7 @@ FROZEN_BETAS = (0.01, 0.1)
 LAST_UPDATES = 20
 QUERY_STATES, MC_ROLLOUTS = 64, 256
 FULL_EPISODES = 64
-REFERENCE = {  # issue 3: absolute returns at 10M steps measured on this CPU
+REFERENCE = {  # absolute returns at 10M steps measured on this CPU
     "breakout": (5.5, 23.0), "asterix": (9.7, 12.4), "spaceinvaders": (142, 166), "freeway": (47, 59),
 }
 
@@ -212,7 +212,7 @@ def write_grid_report(command: str) -> Path:
 
     results = [r for game in GAMES for r in read_results(f"{game}-")]  # not the sweep's "lr-" cells
     lines = [
-        "# EvA-RL on MinAtar: return and predictor error (issue 3)",
+        "# EvA-RL on MinAtar: return and predictor error",
         "",
         f"Command: `{command}` (2-core CPU, no GPU; resumable: the same command continues the grid).",
         "A2C (PureJaxRL defaults, 64 envs x 100 steps, one gradient step per batch), deployment horizon 200,",
@@ -223,8 +223,8 @@ def write_grid_report(command: str) -> Path:
         "",
         "Full-episode return: the final policy over 64 episodes of the environment's own length (1000, Freeway 2500).",
         "steps/s: the cell's training steps over its wall time. It is not a clean speed for cells that shared the CPU",
-        "with other work or were paused (session 4: freeway and spaceinvaders frozen cells, breakout seed 1; "
-        "session 5: every cell after asterix seed 1); the",
+        "with other work or were paused (the freeway and spaceinvaders frozen cells, breakout seed 1, "
+        "and every cell after asterix seed 1); the",
         "clean speed comparison is `benchmarks/throughput.py`.",
         "",
         "| game | predictor | beta | seeds | final return (200-step episodes) | normalized | full-episode return "
@@ -246,7 +246,7 @@ def write_grid_report(command: str) -> Path:
                     f"{_mean_std([r['predictor_mae'] for r in cell], 3)} | {_mean_std([r['j_true'] for r in cell])} | "
                     f"{_mean_std([r['j_hat'] for r in cell])} | {np.mean([r['steps_per_s'] for r in cell]):,.0f} |"
                 )
-    lines += ["", "Reference at 10M steps (issue 3, this CPU): PureJaxRL-style A2C / PureJaxRL PPO returns:",
+    lines += ["", "Reference at 10M steps (this CPU): PureJaxRL-style A2C / PureJaxRL PPO returns:",
               ", ".join(f"{g} {a} / {p}" for g, (a, p) in REFERENCE.items()) + ".", "",
               f"![Fig. 2: normalized return and predictor MAE against beta]({RESULTS_PREFIX}minatar.png)", ""]
     path = RESULTS / f"{RESULTS_PREFIX}minatar.md"
@@ -311,11 +311,11 @@ def write_reference_report(command: str) -> Path:
         return f"{json.loads(path.read_text())['full_episode_return']:.2f}" if path.exists() else "-"
 
     lines = [
-        "# A2C on the environments' own episode lengths (issue 3's reference setting)",
+        "# A2C on the environments' own episode lengths (the reference setting)",
         "",
         "Commands (2-core CPU): `python benchmarks/minatar.py reference --advantages {raw,standardized}",
         "--lr-schedule {constant,anneal}`; beta = 0, no predictor updates, seed 0, 10M steps, LR 5e-3.",
-        "The grid trains on the paper's general trajectory length (200-step episodes, D.1); the issue's reference returns come from A2C and PPO on full-length episodes (1000",
+        "The grid trains on the paper's general trajectory length (200-step episodes, D.1); the reference returns come from A2C and PPO on full-length episodes (1000",
         "steps, Freeway 2500). Every column is the final policy's return over 64 full-length episodes.",
         "",
         "| game | raw advantages, constant LR | standardized, constant LR | standardized, annealed LR "
@@ -339,7 +339,7 @@ def write_lr_report(command: str) -> Path:
     results = read_results("lr-")
     lrs = sorted({r["lr"] for r in results})
     lines = [
-        "# A2C learning-rate sweep on MinAtar (issue 3)",
+        "# A2C learning-rate sweep on MinAtar",
         "",
         f"Command: `{command}` (2-core CPU). beta = 0, no predictor updates (plain A2C), one seed.",
         "Run with raw advantages and a constant rate, before A2C took PureJaxRL's standardized advantages",
@@ -365,7 +365,7 @@ def write_lr_report(command: str) -> Path:
         "Choice: **5e-3** (the default). 1e-2 led every game at 2M steps, but at 10M steps (grid command,",
         "Breakout, beta = 0, seed 0) its policy collapsed between updates 1100 and 1200 (about 7.5M",
         "steps): training return 5.5 -> 0.5, entropy 0.72 -> 0.12, and it never recovered (final 0.49,",
-        "full-episode 0.45). 5e-3 is within 10% of 1e-2 at 2M steps and is the rate the issue's",
+        "full-episode 0.45). 5e-3 is within 10% of 1e-2 at 2M steps and is the rate the",
         "reference A2C used. A 10M-step sweep over three seeds would settle it; it costs about 3 CPU-hours here.",
     ]
     path = RESULTS / "minatar-lr.md"
@@ -374,7 +374,7 @@ def write_lr_report(command: str) -> Path:
 
 
 _GYMNAX_NAMES = {"breakout": "Breakout", "asterix": "Asterix", "freeway": "Freeway", "spaceinvaders": "SpaceInvaders"}
-SHIPPED = (("eva", 0.01), ("a2c", 0.0))  # issue 3: EvA-RL (beta 0.01, co-learned) and the beta 0 baseline
+SHIPPED = (("eva", 0.01), ("a2c", 0.0))  # EvA-RL (beta 0.01, co-learned) and the beta 0 baseline
 
 
 def ship(games: tuple[str, ...] = GAMES) -> Path:
@@ -409,7 +409,7 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
                         f"{result['full_episode_return']:.2f} | {result['j_true']:.3f} | {result['j_hat']:.3f} | "
                         f"{result['predictor_mae']:.3f} | `{sha[:12]}` |")
     lines = [
-        "# MinAtar predictor-policy pairs (issue 3)",
+        "# MinAtar predictor-policy pairs",
         "",
         "Each bundle is the seed-0 cell of the MinAtar grid (10M steps, A2C with PureJaxRL's defaults: learning",
         "rate 5e-3 annealed to 0, standardized advantages; co-learned transformer predictor), made from the",

@@ -1,5 +1,5 @@
-"""Figs. 3 and 4 of the paper on this machine's MinAtar grid, and appendix G.1's gridworld row
-(issue 4): the co-learned predictor's error against OPE's on the same policies.
+"""Figs. 3 and 4 of the paper on this machine's MinAtar grid, and appendix G.1's gridworld row:
+the co-learned predictor's error against OPE's on the same policies.
 
     python benchmarks/ope_comparison.py [--episodes 256] [--epsilon 0.1]
     python benchmarks/ope_comparison.py --quick      # on `minatar.py grid --quick`'s cells, 64 episodes
@@ -186,7 +186,7 @@ def main() -> None:
     grid = gridworld_row()
 
     lines = [
-        "# The predictor against OPE (issue 4: the paper's Figs. 3 and 4, appendix G.1)",
+        "# The predictor against OPE (the paper's Figs. 3 and 4, appendix G.1)",
         "",
         f"Command: `{command}` (2-core CPU), on the finished cells of `benchmarks/minatar.py grid`.",
         "Error: |J_estimate - J| per policy (J: 64 start states x 256 Monte Carlo rollouts), mean ± standard",

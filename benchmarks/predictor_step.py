@@ -2,7 +2,7 @@
 
     python benchmarks/predictor_step.py
 
-Issue 3 targets EvA-RL >= 0.85x A2C's env-steps/s. An A2C update (64 envs x 100 steps) is a
+The target is EvA-RL >= 0.85x A2C's env-steps/s. An A2C update (64 envs x 100 steps) is a
 fixed cost; EvA-RL adds N_pred = 5 predictor steps of batch 256 (appendix D.1) and the penalty.
 This script times, in one process: one A2C update (no predictor), and one predictor step of the
 appendix-B transformer (4 layers, 4 heads, hidden 16, 2k + 1 = 11 tokens, MinAtar observations
@@ -109,7 +109,7 @@ def main() -> None:
     names = {"flax": "appendix B as written (flax MultiHeadAttention)", "fused": "fused QKV attention (einsum)",
              "none": "attention removed (floor)"}
     lines = [
-        "# Where EvA-RL's time goes (issue 3's throughput target)",
+        "# Where EvA-RL's time goes (the throughput target)",
         "",
         "Command: `python benchmarks/predictor_step.py` (2-core CPU, one process).",
         f"One A2C update (Asterix, 64 envs x 100 steps, no predictor): **{a2c_ms:.1f} ms**.",

@@ -1,4 +1,4 @@
-"""The sim-to-real example (issue 8): train in the gymnax CartPole simulator, gate a policy whose
+"""The sim-to-real example: train in the gymnax CartPole simulator, gate a policy whose
 deployment is gymnasium's CartPole-v1 (the "real" system).
 
     python benchmarks/sim_to_real.py [--quick]

@@ -1,4 +1,4 @@
-"""How fast the gate answers (issue 7): wall time of `evagate assess` on a shipped MinAtar pair with
+"""How fast the gate answers: wall time of `evagate assess` on a shipped MinAtar pair with
 an empty compilation cache (cold) and with the cache the cold run filled (warm), beside the bare
 `python -c "import jax, gymnax"` that any JAX gate pays, and `evagate suite validate` (which starts
 no JAX), all in one run, as separate processes.
@@ -53,7 +53,7 @@ def main() -> None:
             times["suite validate"].append(timed(validate, env))
     bare_s = statistics.median(times["bare import"])
     lines = [
-        "# Start-up: how fast the gate answers (issue 7)",
+        "# Start-up: how fast the gate answers",
         "",
         f"Command: `python benchmarks/startup.py --game {args.game} --repeats {args.repeats}` (2-core CPU, nothing else",
         f"running). Each is a fresh process; the cache is a new empty folder per repeat, filled by its cold run.",

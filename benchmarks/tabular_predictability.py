@@ -1,4 +1,4 @@
-"""Figs. 6 and 7 of the paper, exactly: soft EvA-RL on random 5-state, 2-action MDPs (issue 4).
+"""Figs. 6 and 7 of the paper, exactly: soft EvA-RL on random 5-state, 2-action MDPs.
 
     python benchmarks/tabular_predictability.py            # the paper's 1000 trials
     python benchmarks/tabular_predictability.py --quick    # 100 trials, seconds
@@ -127,7 +127,7 @@ def report(summary: dict, betas: tuple[float, ...], command: str) -> str:
         rows.append(f"| {beta:g} | {z:.5f} ± {zs:.5f} | {j:.4f} ± {js:.4f} | {g:.6f} ± {gs:.6f} | "
                     f"{summary['a3_holds'][i]:.2f} |")
     return "\n".join([
-        "# Soft EvA-RL on tabular MDPs: the paper's Figs. 6 and 7 (issue 4)",
+        "# Soft EvA-RL on tabular MDPs: the paper's Figs. 6 and 7",
         "",
         f"Command: `{command}`. Setting in the script's docstring (5 states, 2 actions, gamma 0.9, uniform mu,",
         "assessment states s_0 and s_2, a fixed similarity; exact gradient ascent on Eq. 13).",

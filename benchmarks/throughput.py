@@ -1,4 +1,4 @@
-"""Training throughput on one config, measured side by side in one run (issue 3's benchmark).
+"""Training throughput on one config, measured side by side in one run (the benchmark).
 
     python benchmarks/throughput.py [--env gymnax:Asterix-MinAtar] [--updates 20]
 

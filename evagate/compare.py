@@ -1,6 +1,6 @@
 """`compare(candidate, ...) -> CompareReport`: the predictor's estimate of J beside the OPE
 estimates from logged data and, where the deployment environment can be rolled out, the Monte
-Carlo truth, each with its interval and absolute error (issue 4's product claim, per candidate)."""
+Carlo truth, each with its interval and absolute error (the product claim, per candidate)."""
 
 from __future__ import annotations
 

@@ -198,7 +198,7 @@ def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dic
             )
     except Exception:
         # Also the message for a run checkpointed by an evagate whose training state had other
-        # shapes (session 7's per-episode Xi_A in the buffer): such a run restarts, it cannot resume.
+        # shapes (the per-episode Xi_A in the buffer): such a run restarts, it cannot resume.
         raise CheckpointError("training checkpoint is corrupt or does not match this run (a run checkpointed by "
                               "another evagate version cannot resume: start it again in a new --out)",
                               file=str(path)) from None

@@ -1,4 +1,4 @@
-"""Certification (issue 5): calibrated intervals that cover held-out policies, the refusal of
+"""Certification: calibrated intervals that cover held-out policies, the refusal of
 out-of-distribution behaviour, the attack the gate cannot see, the baseline rule, and the CI
 views (JUnit, Markdown) of one report record."""
 

@@ -1,4 +1,4 @@
-"""OPE estimators against exact ground truth on random tabular MDPs (issue 4).
+"""OPE estimators against exact ground truth on random tabular MDPs.
 
 J comes from backward recursion (`evagate.tabular_mdp`); each claim below is a property of the
 estimator that a person can state without running it:
