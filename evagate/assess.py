@@ -6,6 +6,7 @@ assessment behaviour; the intervals, criteria and verdict come from `certify`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -17,6 +18,7 @@ from evagate.bundle import Bundle
 from evagate.certify import (
     CONFORMAL,
     LEMMA,
+    IN_RUN,
     PROVENANCE_TEXT,
     Calibration,
     Interval,
@@ -139,6 +141,10 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
     behaviour, compile_s, j_hat, values, fingerprint = _predict(candidate, predictor, ctx, seed)
 
     calibration = Calibration.from_metadata(predictor.metadata.calibration, str(predictor.path))
+    if predictor.sha256 == candidate.sha256:
+        # The candidate's own bundle cannot vouch for it: whatever its record claims, it is at most
+        # its own run's (in-run), which certifies only where the suite opts in.
+        calibration = dataclasses.replace(calibration, provenance=IN_RUN)
     if calibration.policies and calibration.assessment_returns.shape[1] != ctx.k:
         raise CheckpointError(f"calibration entries hold {calibration.assessment_returns.shape[1]} assessment returns; "
                               f"the suite has {ctx.k} start states", file=str(predictor.path),

@@ -257,3 +257,20 @@ def test_calibrate_append_refuses_a_policy_already_in_the_record(cli, tmp_path):
     again = cli("calibrate", first, *args, "--policies", GRIDWORLD / "risky.ckpt", "--append")
     assert again.exit_code == 2 and "already in the predictor's calibration record" in again.stderr
     assert load_bundle(first).sha256 == before
+
+
+def test_a_candidate_bundle_cannot_vouch_for_itself(tmp_path):
+    """A pair whose record claims a zoo calibration gates as in-run when it is its own predictor, so
+    the lower-bound rule gives it no basis; another candidate gated by that predictor keeps the claim."""
+    from conftest import ROOT
+    from evagate.bundle import with_calibration
+
+    pair = load_bundle(ROOT / "policies" / "minatar" / "breakout-eva.ckpt")
+    claimed = with_calibration(pair.metadata, {**pair.metadata.calibration, "provenance": "zoo"})
+    forged = load_bundle(save_bundle(tmp_path / "forged.ckpt", claimed, policy_params=pair.policy_params,
+                                     predictor_params=pair.predictor_params))
+    ctx = SuiteContext.build(load_suite(ROOT / "suites" / "breakout.yaml"))
+    own = {c.name: c for c in assess(forged, forged, ctx).criteria}
+    assert not own["calibration"].passed and "(in-run)" in own["calibration"].message
+    other = {c.name: c for c in assess(pair, forged, ctx).criteria}
+    assert other["calibration"].passed and "(zoo)" in other["calibration"].message
