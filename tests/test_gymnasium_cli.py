@@ -86,10 +86,10 @@ def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
     passed, weak, pair = verdicts["a2c"], verdicts["weak"], verdicts["eva"]
     assert passed["verdict"] == "PASS" and passed["estimate"]["method"] == "held-out"
     assert passed["assessment"]["env"] == "gymnax:CartPole-v1" and passed["estimate"]["lower"] >= 40.0
-    for failed in (weak, pair):
+    for failed, vouched in ((weak, True), (pair, False)):  # the pair's own bundle cannot vouch for its policy
         criteria = {c["name"]: c["passed"] for c in failed["criteria"]}
         assert failed["exit_code"] == 1
-        assert criteria == {"threshold": True, "in-distribution": False, "calibration": True}, failed["reasons"]
+        assert criteria == {"threshold": True, "in-distribution": False, "calibration": vouched}, failed["reasons"]
     # The real system's Monte Carlo truth: the passing policy's lies in its interval and above the
     # threshold, the weak policy's below it.
     truths = {}
