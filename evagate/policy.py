@@ -284,10 +284,81 @@ class GaussianMLPPolicy:
         """log pi(a|s) `[...]`: the density OPE reweights by."""
         return self.evaluate(params, obs, actions)[0]
 
+    def action_moments(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Per-dimension action mean and standard deviation, `[..., A]` each."""
+        mean, log_std, _ = self.distribution_and_value(params, obs)
+        return mean, jnp.broadcast_to(jnp.exp(log_std), mean.shape)
+
     def observe(self, params: dict[str, Any], obs: jax.Array) -> dict[str, Any]:
         """Params with the normalizer updated by a batch of observations `[..., D]`."""
         flat = obs.reshape((-1, obs.shape[-1])).astype(jnp.float32)
         return {**params, "obs_norm": update_observation_stats(params["obs_norm"], flat)}
+
+
+@dataclass(frozen=True)
+class MixedGaussianPolicy(GaussianMLPPolicy):
+    """A Gaussian MLP policy pulled towards one favoured action and mixed with the uniform box
+    policy: with probability epsilon the action is uniform on [-1, 1]^A, otherwise Gaussian with
+    mean (1 - favour) mu(s) + favour a*. The continuous counterpart of `MixedCategoricalPolicy`
+    (degraded candidates in `evagate.zoo`); same parameters as its base."""
+
+    epsilon: float = 0.0
+    favoured_action: tuple[float, ...] = ()
+    favour: float = 0.0
+    kind: str = "gaussian-mlp-mix"
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "favoured_action", tuple(float(x) for x in self.favoured_action))
+        if not (0.0 <= self.epsilon <= 1.0 and 0.0 <= self.favour <= 1.0):
+            raise TypeError("epsilon and favour must lie in [0, 1]")
+        if self.favour > 0.0 and len(self.favoured_action) != self.action_dim:
+            raise TypeError("favoured_action must have one entry per action dimension")
+        if not all(np.isfinite(self.favoured_action)) or any(abs(x) > 1.0 for x in self.favoured_action):
+            raise TypeError("favoured_action must lie in the control range [-1, 1]")
+
+    def config(self) -> dict[str, Any]:
+        config = super().config()
+        config["favoured_action"] = list(self.favoured_action)
+        return config
+
+    def _pulled_mean(self, mean: jax.Array) -> jax.Array:
+        if self.favour == 0.0:
+            return mean
+        return (1.0 - self.favour) * mean + self.favour * jnp.asarray(self.favoured_action, jnp.float32)
+
+    def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        mean, log_std, value = self.distribution_and_value(params, obs)
+        gauss_key, uniform_key, pick_key = jax.random.split(key, 3)
+        gaussian = self._pulled_mean(mean) + jnp.exp(log_std) * jax.random.normal(gauss_key, mean.shape)
+        uniform = jax.random.uniform(uniform_key, mean.shape, minval=-1.0, maxval=1.0)
+        pick_uniform = jax.random.bernoulli(pick_key, self.epsilon, mean.shape[:-1])[..., None]
+        return jnp.where(pick_uniform, uniform, gaussian), value
+
+    def log_prob(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> jax.Array:
+        """The mixture's density: (1 - epsilon) N(a; mean', std) + epsilon 2^-A on the box."""
+        mean, log_std, _ = self.distribution_and_value(params, obs)
+        gaussian = gaussian_log_prob(self._pulled_mean(mean), log_std, actions)
+        inside = jnp.all(jnp.abs(actions) <= 1.0, axis=-1)
+        uniform = jnp.where(inside, -self.action_dim * np.log(2.0), -jnp.inf)
+        if self.epsilon == 0.0:
+            return gaussian
+        return jnp.logaddexp(np.log1p(-self.epsilon) + gaussian if self.epsilon < 1.0 else -jnp.inf,
+                             np.log(self.epsilon) + uniform)
+
+    def evaluate(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        # Entropy of the Gaussian component only: a mixture's has no closed form, and nothing trains this kind.
+        _, entropy, value = super().evaluate(params, obs, actions)
+        return self.log_prob(params, obs, actions), entropy, value
+
+    def action_moments(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The mixture's per-dimension action mean and standard deviation `[..., A]` each."""
+        mean, log_std, _ = self.distribution_and_value(params, obs)
+        pulled, var = self._pulled_mean(mean), jnp.exp(2.0 * log_std)
+        w = self.epsilon
+        mix_mean = (1.0 - w) * pulled
+        second = (1.0 - w) * (var + pulled**2) + w / 3.0
+        return mix_mean, jnp.sqrt(jnp.maximum(second - mix_mean**2, 0.0))
 
 
 def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, actions: jax.Array) -> jax.Array:
@@ -349,9 +420,8 @@ def action_fingerprint(policy: Any, params: Any, obs: jax.Array) -> jax.Array | 
     action distribution. Zero environment steps."""
     if hasattr(policy, "action_probs"):
         return jax.vmap(lambda o: policy.action_probs(params, o))(obs)
-    if hasattr(policy, "distribution_and_value"):
-        mean, log_std, _ = policy.distribution_and_value(params, obs)
-        return jnp.concatenate([mean, jnp.broadcast_to(jnp.exp(log_std), mean.shape)], axis=-1)
+    if hasattr(policy, "action_moments"):
+        return jnp.concatenate(policy.action_moments(params, obs), axis=-1)
     if isinstance(policy, UniformBoxPolicy):
         k = obs.shape[0]
         return jnp.concatenate([jnp.zeros((k, policy.action_dim)),
@@ -361,7 +431,7 @@ def action_fingerprint(policy: Any, params: Any, obs: jax.Array) -> jax.Array | 
 
 # The uniform policies hold no parameters; saved as bundles they are the floor every gate must refuse.
 POLICY_KINDS = {"tabular": TabularPolicy, "categorical-mlp": CategoricalMLPPolicy, "gaussian-mlp": GaussianMLPPolicy,
-                "categorical-mlp-mix": MixedCategoricalPolicy,
+                "categorical-mlp-mix": MixedCategoricalPolicy, "gaussian-mlp-mix": MixedGaussianPolicy,
                 "uniform-random": UniformRandomPolicy, "uniform-box": UniformBoxPolicy}
 
 

@@ -40,7 +40,8 @@ from evagate.bundle import Bundle, load_bundle, make_metadata, save_bundle
 from evagate.errors import CheckpointError, InputError
 from evagate.fit import policy_record
 from evagate.measure import SuiteContext, require_jittable
-from evagate.policy import CategoricalMLPPolicy, MixedCategoricalPolicy, uniform_policy_for
+from evagate.policy import (CategoricalMLPPolicy, GaussianMLPPolicy, MixedCategoricalPolicy, MixedGaussianPolicy,
+                            uniform_policy_for)
 
 ZOO_FORMAT = 1
 MANIFEST = "zoo.json"
@@ -146,8 +147,14 @@ def _actor_head(policy: CategoricalMLPPolicy) -> str:
     return f"Dense_{2 * policy.layers}"
 
 
-def with_temperature(policy: CategoricalMLPPolicy, params: dict[str, Any], temperature: float) -> dict[str, Any]:
-    """The same network with its logits divided by `temperature` (the actor head scaled)."""
+def with_temperature(policy: Any, params: dict[str, Any], temperature: float) -> dict[str, Any]:
+    """The same network made `temperature` times more random: its logits divided by it (the actor
+    head scaled), or, for a Gaussian policy, its action standard deviation multiplied by it."""
+    if isinstance(policy, GaussianMLPPolicy):
+        network = dict(params["network"])
+        inner = dict(network["params"])
+        inner["log_std"] = np.asarray(inner["log_std"]) + np.float32(np.log(temperature))
+        return {**params, "network": {**network, "params": inner}}
     head = _actor_head(policy)
     inner = dict(params["params"])
     inner[head] = {name: np.asarray(value) / temperature for name, value in inner[head].items()}
@@ -307,7 +314,7 @@ def build_zoo(folder: Path, ctx: SuiteContext, recipe: ZooRecipe, seed: int = 0,
         return manifest
 
 
-def policy_of(ctx: SuiteContext) -> CategoricalMLPPolicy:
+def policy_of(ctx: SuiteContext) -> CategoricalMLPPolicy | GaussianMLPPolicy:
     from evagate.training import config_for_suite
     from evagate.train import policy_for
 
@@ -330,11 +337,22 @@ def _make_member(path: Path, ctx: SuiteContext, spec: MemberSpec, recipe: ZooRec
     if kind == "temperature":
         return _policy_bundle(path, ctx, base_policy, with_temperature(base_policy, params, origin["value"]), origin, recipe)
     if kind == "noise":
-        return _policy_bundle(path, ctx, base_policy, with_noise(params, origin["value"], jax.random.PRNGKey(seed)),
-                              origin, recipe)
-    if not isinstance(base_policy, CategoricalMLPPolicy):
-        raise InputError(f"the {kind} perturbation needs discrete actions", field="recipe")
+        noise_key = jax.random.PRNGKey(seed)
+        if isinstance(base_policy, GaussianMLPPolicy):  # the observation normaliser's statistics stay as they are
+            noisy = {**params, "network": with_noise(params["network"], origin["value"], noise_key)}
+        else:
+            noisy = with_noise(params, origin["value"], noise_key)
+        return _policy_bundle(path, ctx, base_policy, noisy, origin, recipe)
     config = base_policy.config()
+    if isinstance(base_policy, GaussianMLPPolicy):
+        if kind == "epsilon":
+            mixed = MixedGaussianPolicy(**config, epsilon=origin["value"])
+        else:  # favour: the mean pulled towards one corner of the control box, picked from the member's name
+            corner = tuple(float(1 - 2 * ((seed >> bit) & 1)) for bit in range(base_policy.action_dim))
+            mixed = MixedGaussianPolicy(**config, favoured_action=corner, favour=origin["value"])
+        return _policy_bundle(path, ctx, mixed, params, origin, recipe)
+    if not isinstance(base_policy, CategoricalMLPPolicy):
+        raise InputError(f"the {kind} perturbation needs discrete or Gaussian actions", field="recipe")
     if kind == "epsilon":
         mixed = MixedCategoricalPolicy(**config, epsilon=origin["value"])
     else:  # favour: one action, picked from the member's name

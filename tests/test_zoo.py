@@ -13,7 +13,8 @@ import pytest
 from conftest import ROOT
 from evagate.bundle import load_bundle
 from evagate.measure import SuiteContext
-from evagate.policy import CategoricalMLPPolicy, MixedCategoricalPolicy, action_fingerprint
+from evagate.policy import (CategoricalMLPPolicy, GaussianMLPPolicy, MixedCategoricalPolicy, MixedGaussianPolicy,
+                            action_fingerprint, gaussian_log_prob)
 from evagate.suite import load_suite
 from evagate.zoo import ZooRecipe, group_splits, member_specs, with_temperature
 
@@ -57,6 +58,37 @@ def test_temperature_divides_the_logits_and_mixing_moves_probability():
     np.testing.assert_allclose(probs, 0.5 * base + 0.1 + np.array([0.0, 0.0, 0.2]), rtol=1e-6)
     with pytest.raises(TypeError):
         MixedCategoricalPolicy(**policy.config(), epsilon=0.7, favour=0.5)
+
+
+def test_gaussian_perturbations_scale_the_std_and_mix_with_the_box():
+    policy = GaussianMLPPolicy(observation_shape=(3,), action_dim=2, hidden=8, layers=1)
+    params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
+    obs = np.array([[0.3, -1.0, 2.0]], np.float32)
+    mean, std = (np.asarray(x)[0] for x in policy.action_moments(params, obs))
+    hot_mean, hot_std = (np.asarray(x)[0] for x in policy.action_moments(with_temperature(policy, params, 3.0), obs))
+    np.testing.assert_allclose(hot_std, 3.0 * std, rtol=1e-5)
+    np.testing.assert_allclose(hot_mean, mean, rtol=1e-6)
+
+    corner = (1.0, -1.0)
+    mixed = MixedGaussianPolicy(**policy.config(), epsilon=0.4, favoured_action=corner, favour=0.5)
+    # Samples: 40% uniform on the box, 60% Gaussian around the mean pulled half-way to the corner.
+    keys = jax.random.split(jax.random.PRNGKey(1), 40_000)
+    actions = np.asarray(jax.vmap(lambda k: mixed.action(params, obs[0], k))(keys))
+    pulled = 0.5 * mean + 0.5 * np.array(corner)
+    expected_mean = 0.6 * pulled
+    expected_var = 0.6 * (std**2 + pulled**2) + 0.4 / 3.0 - expected_mean**2
+    np.testing.assert_allclose(actions.mean(0), expected_mean, atol=0.02)
+    np.testing.assert_allclose(actions.var(0), expected_var, rtol=0.03)
+    fingerprint = np.asarray(action_fingerprint(mixed, params, obs))[0]
+    np.testing.assert_allclose(fingerprint, np.concatenate([expected_mean, np.sqrt(expected_var)]), rtol=1e-5)
+    # The density: the mixture of the two components, and the Gaussian's alone outside the box.
+    inside, outside = np.array([0.2, -0.5], np.float32), np.array([1.5, 0.0], np.float32)
+    gauss = lambda a: float(np.exp(gaussian_log_prob(pulled, np.log(std), a)))
+    np.testing.assert_allclose(float(np.exp(mixed.log_prob(params, obs[0], inside))), 0.6 * gauss(inside) + 0.4 / 4.0,
+                               rtol=1e-5)
+    np.testing.assert_allclose(float(np.exp(mixed.log_prob(params, obs[0], outside))), 0.6 * gauss(outside), rtol=1e-5)
+    with pytest.raises(TypeError):
+        MixedGaussianPolicy(**policy.config(), favoured_action=(2.0, 0.0), favour=0.5)
 
 
 @pytest.fixture(scope="module")
