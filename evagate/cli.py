@@ -293,6 +293,11 @@ def train(
     predictor: Annotated[str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")] = "co-learn",
     lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default: MinAtar 5e-3, benchmarks/results/minatar-lr.md; Brax 3e-3, benchmarks/results/brax.md)")] = None,
     envs: Annotated[Optional[int], typer.Option(min=1, help="parallel environments (default: MinAtar 64, Brax 256; the paper's Brax runs used 2048)")] = None,
+    population_copies: Annotated[int, typer.Option(min=0, help="population co-learning: perturbed copies of the policy "
+                                                              "(or of older snapshots) whose behaviour and returns the "
+                                                              "predictor also fits, per round; 0 is off (the paper's "
+                                                              "Algorithm 1)")] = 0,
+    population_every: Annotated[int, typer.Option(min=1, help="updates between rounds of copies")] = 5,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
     resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,
     devices: Annotated[
@@ -325,6 +330,11 @@ def train(
             overrides["lr"] = lr
         if envs is not None:
             overrides["num_envs"] = envs
+        if population_copies:
+            if frozen is not None:
+                raise InputError("--population-copies feeds a co-learned predictor; a frozen one learns nothing from it",
+                                 field="--population-copies")
+            overrides.update(population_copies=population_copies, population_every=population_every)
         spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, num_seeds=seeds,
                          checkpoint_every=checkpoint_every, frozen_predictor=frozen,
                          betas=betas if len(betas) > 1 else ())

@@ -15,6 +15,14 @@ One update (iteration t of Algorithm 1):
 3. If the buffer holds enough data: N_pred predictor updates on batches drawn from the data of
    the m newest policies (Eq. 44), then the policy update with the penalty (Eq. 45); else plain A2C.
 
+Population co-learning (`TrainConfig.population_copies` > 0): the m newest policies of one run are
+near-copies of each other, so a predictor fitted on them learns little about how assessment returns
+move J across policies, and gives every candidate the run's J. Every `population_every` updates,
+`population_copies` perturbed copies of the current policy or of an older snapshot (logit/std
+temperature, epsilon-mixing with the uniform policy, parameter noise) are assessed and rolled out
+for whole deployment episodes; their (Xi_A, s_D, g(h_D)) triples join the predictor's fit in a
+buffer of their own. They never enter the policy gradient, the penalty or the in-run calibration.
+
 The penalty's error e(s_D) = V(s_D) - psi(s_D; Xi_A) uses the critic's V(s_D) for the episode
 start of each step (the Monte Carlo return of an episode is only known when it ends, after its
 earlier steps' log-probabilities are gone); see `losses.deployment_penalty_score`.
@@ -103,6 +111,15 @@ class TrainConfig:
     # given, and lagged an improving policy (benchmarks/results/brax-ablations.md: on Reacher,
     # |J_hat - J| 9.2 with "end", 4.0 with "centre").
     assessment_pairing: str = "end"
+    # Population co-learning (see the module docstring). 0 copies: off, the paper's Algorithm 1.
+    population_copies: int = 0
+    population_every: int = 5  # updates between rounds of copies
+    population_episodes: int = 16  # whole deployment episodes per copy and round
+    population_slots: int = 64  # copies whose data the predictor keeps (a ring)
+    population_snapshots: int = 16  # older policies a copy may start from (one pushed per round)
+    max_temperature: float = 4.0  # a copy's temperature is log-uniform on [1, max_temperature]
+    max_epsilon: float = 0.8  # its uniform-mixing weight uniform on [0, max_epsilon]
+    max_noise: float = 0.5  # its parameter noise uniform on [0, max_noise] leaf standard deviations
 
     @property
     def num_updates(self) -> int:
@@ -117,7 +134,9 @@ class TrainConfig:
 
 
 # Fields added after runs were checkpointed with this config: absent from its JSON at their defaults.
-_LATER_FIELDS = {"stagger_episodes": False, "assessment_pairing": "end"}
+_LATER_FIELDS = {"stagger_episodes": False, "assessment_pairing": "end", "population_copies": 0,
+                 "population_every": 5, "population_episodes": 16, "population_slots": 64,
+                 "population_snapshots": 16, "max_temperature": 4.0, "max_epsilon": 0.8, "max_noise": 0.5}
 PAIRINGS = ("end", "centre")
 
 
@@ -159,6 +178,64 @@ def policy_for(action_space: ActionSpace, obs_shape: tuple[int, ...], config: Tr
     (action_dim,) = action_space.shape
     return GaussianMLPPolicy(observation_shape=obs_shape, action_dim=action_dim, hidden=config.hidden,
                              layers=config.layers)
+
+
+# --- population co-learning: perturbed copies of a policy ----------------------------------
+
+
+class Perturbation(NamedTuple):
+    """How a copy departs from its base policy (all scalars `[]`)."""
+
+    snapshot: jax.Array  # int32: -1 the current policy, else the snapshot slot
+    temperature: jax.Array  # logits divided by it, or the Gaussian's std multiplied by it
+    epsilon: jax.Array  # probability of acting uniformly at random
+    noise: jax.Array  # parameter noise, in leaf standard deviations
+
+
+def draw_perturbation(key: jax.Array, config: TrainConfig, snapshot_count: jax.Array) -> Perturbation:
+    """The current policy or (half the time, once there are snapshots) a uniformly chosen older
+    one, with one of: nothing, a temperature, epsilon-mixing or parameter noise."""
+    base_key, slot_key, kind_key, size_key = jax.random.split(key, 4)
+    filled = jnp.minimum(snapshot_count, config.population_snapshots - 1)  # the newest slot holds the current policy
+    older = jax.random.bernoulli(base_key, 0.5) & (filled > 0)
+    slot = jnp.where(older, jax.random.randint(slot_key, (), 0, jnp.maximum(filled, 1)), -1)
+    kind = jax.random.randint(kind_key, (), 0, 4)  # 0 none, 1 temperature, 2 epsilon, 3 noise
+    u = jax.random.uniform(size_key)
+    temperature = jnp.where(kind == 1, jnp.exp(u * jnp.log(config.max_temperature)), 1.0)
+    epsilon = jnp.where(kind == 2, u * config.max_epsilon, 0.0)
+    noise = jnp.where(kind == 3, u * config.max_noise, 0.0)
+    return Perturbation(slot.astype(jnp.int32), temperature, epsilon, noise)
+
+
+def noisy_params(params: Any, sigma: jax.Array, key: jax.Array) -> Any:
+    """Each array plus Gaussian noise of `sigma` times its own standard deviation; an observation
+    normaliser's statistics (`obs_norm`) are left as they are."""
+
+    def add(path, leaf, leaf_key):
+        if any(getattr(entry, "key", None) == "obs_norm" for entry in path):
+            return leaf
+        scale = jnp.where(jnp.std(leaf) > 0, jnp.std(leaf), 1e-2)
+        return leaf + sigma * scale * jax.random.normal(leaf_key, leaf.shape, leaf.dtype)
+
+    leaves, tree = jax.tree_util.tree_flatten_with_path(params)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(tree, [add(path, leaf, k) for (path, leaf), k in zip(leaves, keys)])
+
+
+def perturbed_action(policy: Any, params: Any, obs: jax.Array, key: jax.Array, temperature: jax.Array,
+                     epsilon: jax.Array) -> jax.Array:
+    """One action `obs [*obs]` of the policy made `temperature` times more random and mixed with
+    the uniform policy by `epsilon`."""
+    pick_key, act_key = jax.random.split(key)
+    if isinstance(policy, CategoricalMLPPolicy):
+        logits = policy.logits_and_value(params, obs)[0]
+        probs = (1.0 - epsilon) * jax.nn.softmax(logits / temperature) + epsilon / policy.num_actions
+        return jax.random.categorical(act_key, jnp.log(probs))
+    mean, log_std, _ = policy.distribution_and_value(params, obs)
+    gauss_key, uniform_key = jax.random.split(act_key)
+    gaussian = mean + temperature * jnp.exp(log_std) * jax.random.normal(gauss_key, mean.shape)
+    uniform = jax.random.uniform(uniform_key, mean.shape, minval=-1.0, maxval=1.0)
+    return jnp.where(jax.random.bernoulli(pick_key, epsilon), uniform, gaussian)
 
 
 class Buffer(struct.PyTreeNode):
@@ -219,6 +296,10 @@ class RunnerState(struct.PyTreeNode):
     calibration: Buffer
     key: jax.Array
     update: jax.Array  # [] int32
+    # Population co-learning only (None otherwise, so a run without it checkpoints as before):
+    population: Buffer | None = None  # [slots, episodes] the copies' triples
+    snapshots: Any = None  # policy params stacked [population_snapshots, ...]
+    snapshot_count: jax.Array | None = None  # [] int32 snapshots pushed so far
 
 
 class Transition(NamedTuple):
@@ -246,6 +327,27 @@ class TrainFns:
     update: Callable[..., tuple[RunnerState, dict[str, jax.Array]]]  # (state[, beta]) -> (state, metrics)
     train: Callable[[jax.Array], tuple[RunnerState, dict[str, jax.Array]]]
     start_obs: jax.Array = field(repr=False)  # [k, *obs] assessment start observations
+    # Population co-learning: state -> state, before each update where `is_population_update`.
+    population_round: Callable[[RunnerState], RunnerState] | None = None
+
+
+POPULATION_STREAM = 0x50C0  # folded into the update's key for the population round's randomness
+
+
+def is_population_update(config: TrainConfig, update_index: Any) -> Any:
+    """Whether a population round precedes the update with this index."""
+    return (update_index % config.population_every) == 0
+
+
+def fit_pool(buffer: Buffer, population: Buffer | None) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The predictor's fit data, flattened: query observations, returns, validity and Xi_A of the
+    buffer's entries, then of the population's when there is one."""
+    obs_shape, k = buffer.query_obs.shape[2:], buffer.assess_returns.shape[-1]
+    parts = [buffer] if population is None else [buffer, population]
+    return (jnp.concatenate([b.query_obs.reshape((-1, *obs_shape)) for b in parts]),
+            jnp.concatenate([b.returns.reshape(-1) for b in parts]),
+            jnp.concatenate([b.valid.reshape(-1) for b in parts]),
+            jnp.concatenate([b.assess_returns.reshape((-1, k)) for b in parts]))
 
 
 def make_train(
@@ -305,10 +407,23 @@ def make_train(
             calibration=Buffer.empty(calibration_slots(config), config.episodes_per_policy, obs_shape, k),
             key=key,
             update=jnp.int32(0),
+            **population_fields(policy_params),
         )
 
-    def assessment_rollouts(params, key):
-        """[k, M, H_A] obs, actions, rewards, alive of the current policy from the stored states."""
+    def population_fields(policy_params) -> dict[str, Any]:
+        if not config.population_copies:
+            return {}
+        return dict(
+            population=Buffer.empty(config.population_slots, config.population_episodes, obs_shape, k),
+            snapshots=jax.tree_util.tree_map(
+                lambda leaf: jnp.zeros((config.population_snapshots, *leaf.shape), leaf.dtype), policy_params),
+            snapshot_count=jnp.int32(0),
+        )
+
+    def assessment_rollouts(params, key, act=None):
+        """[k, M, H_A] obs, actions, rewards, alive of the current policy (or of `act(obs, key)`)
+        from the stored states."""
+        act = act or (lambda obs, act_key: policy.action(params, obs, act_key))
 
         def one(stored, rollout_key):
             obs, state = assessment.reset_to(stored, assess_params)
@@ -317,7 +432,7 @@ def make_train(
                 obs, state, alive = carry
                 act_key, env_key = jax.random.split(step_key)
                 obs = obs.astype(jnp.float32)
-                action = policy.action(params, obs, act_key)
+                action = act(obs, act_key)
                 out = assessment.step(env_key, state, action, assess_params)
                 done = jnp.logical_or(out.terminated, out.truncated)
                 return (out.obs, out.state, alive * (1.0 - done)), (obs, action, out.reward, alive)
@@ -375,6 +490,56 @@ def make_train(
         next_carry = (params, xi_returns, update_index, next_state, next_obs, next_episodes, next_start_step,
                       step_index + 1)
         return next_carry, transition
+
+    def deployment_episodes(act, key):
+        """Whole episodes of `act(obs, key)` from mu_D, `population_episodes` of them side by side:
+        -> start observations `[E, *obs]` and discounted returns `[E]` (the time limit ends each)."""
+        e = config.population_episodes
+        reset_key, key = jax.random.split(key)
+        obs, env_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(reset_key, e))
+        obs = obs.astype(jnp.float32)
+
+        def step(carry, step_key):
+            obs, env_state, alive, discount, total = carry
+            act_key, env_key = jax.random.split(step_key)
+            action = jax.vmap(act)(obs, jax.random.split(act_key, e))
+            out = jax.vmap(lambda kk, st, a: deployment.step(kk, st, a, env_params))(
+                jax.random.split(env_key, e), env_state, action)
+            total = total + alive * discount * out.reward.astype(jnp.float32)
+            alive = alive * (1.0 - jnp.logical_or(out.terminated, out.truncated))
+            return (out.obs.astype(jnp.float32), out.state, alive, discount * config.gamma, total), None
+
+        init_carry = (obs, env_state, jnp.ones(e), jnp.float32(1.0), jnp.zeros(e))
+        (_, _, _, _, total), _ = jax.lax.scan(step, init_carry, jax.random.split(key, config.deployment_horizon))
+        return obs, total
+
+    def population_round(state: RunnerState) -> RunnerState:
+        """Push the current policy as a snapshot, then assess and roll out the round's copies
+        into the population buffer (see the module docstring). Run before the update of every
+        `population_every`-th update index (`is_population_update`); the index is the caller's,
+        so that under a vmap over seeds the round stays a branch taken, not a select computed always."""
+        key = jax.random.fold_in(state.key, POPULATION_STREAM)
+        slot = state.snapshot_count % config.population_snapshots
+        snapshots = jax.tree_util.tree_map(lambda ring, leaf: ring.at[slot].set(leaf), state.snapshots,
+                                           state.policy_params)
+        population = state.population
+        for copy_key in jax.random.split(key, config.population_copies):
+            draw_key, noise_key, assess_key, episode_key = jax.random.split(copy_key, 4)
+            # The snapshot pushed this round is the current policy: draw among the older ones.
+            perturbation = draw_perturbation(draw_key, config, state.snapshot_count)
+            older = jax.tree_util.tree_map(lambda ring: ring[(slot - 1 - perturbation.snapshot)
+                                                             % config.population_snapshots], snapshots)
+            base = jax.tree_util.tree_map(lambda current, old: jnp.where(perturbation.snapshot < 0, current, old),
+                                          state.policy_params, older)
+            copy_params = noisy_params(base, perturbation.noise, noise_key)
+            act = lambda obs, act_key: perturbed_action(policy, copy_params, obs, act_key, perturbation.temperature,
+                                                        perturbation.epsilon)
+            xi = mean_assessment_returns(assessment_rollouts(copy_params, assess_key, act))  # [k]
+            query_obs, returns = deployment_episodes(act, episode_key)
+            e = config.population_episodes
+            population = population.add(query_obs, returns, jnp.ones(e, bool), jnp.broadcast_to(xi, (e, k)),
+                                        jnp.full((e,), state.update, jnp.int32))
+        return state.replace(population=population, snapshots=snapshots, snapshot_count=state.snapshot_count + 1)
 
     def psi_and_grad(predictor_params, assess_returns, query_obs):
         """V_hat and dV_hat/dg(h_A) for each query `[S, *obs]` -> `[S]`, `[S, k]`."""
@@ -436,15 +601,17 @@ def make_train(
         calibration = jax.lax.cond(held_valid.any(), lambda c: c.add(*entries(held_valid)), lambda c: c,
                                    state.calibration)
         ready = buffer.valid.sum() >= config.warmup_samples
+        population = state.population
 
-        # 3a. Predictor updates (Eq. 44) on the m newest policies' data.
+        # 3a. Predictor updates (Eq. 44) on the m newest policies' data (and the copies').
+        fit_data = fit_pool(buffer, population)
+
         def predictor_step(carry, step_key):
             p_params, p_opt = carry
-            weights = buffer.valid.reshape(-1) / jnp.maximum(buffer.valid.sum(), 1)
+            pool_query, pool_returns, pool_valid, pool_xi = fit_data
+            weights = pool_valid / jnp.maximum(pool_valid.sum(), 1)
             index = jax.random.choice(step_key, weights.shape[0], (config.predictor_batch,), p=weights)
-            query = buffer.query_obs.reshape((-1, *obs_shape))[index]
-            target = buffer.returns.reshape(-1)[index]
-            xi = buffer.assess_returns.reshape((-1, k))[index]
+            query, target, xi = pool_query[index], pool_returns[index], pool_xi[index]
             loss, grads = jax.value_and_grad(
                 lambda pp: predictor_loss(
                     predictor.batch_values(pp, jnp.broadcast_to(start_obs, (config.predictor_batch, *start_obs.shape)),
@@ -562,6 +729,12 @@ def make_train(
         return errors, discounts, step_weight.astype(jnp.float32), sg(weights), num_drawn, num_valid
 
     def train(key: jax.Array) -> tuple[RunnerState, dict[str, jax.Array]]:
-        return jax.lax.scan(lambda s, _: update(s), init(key), None, length=config.num_updates)
+        def one(state, index):
+            if config.population_copies:
+                state = jax.lax.cond(is_population_update(config, index), population_round, lambda st: st, state)
+            return update(state)
 
-    return TrainFns(config, policy, predictor, init, update, train, start_obs)
+        return jax.lax.scan(one, init(key), jnp.arange(config.num_updates))
+
+    return TrainFns(config, policy, predictor, init, update, train, start_obs,
+                    population_round if config.population_copies else None)

@@ -22,7 +22,7 @@ from evagate.fit import calibration_entry
 from evagate.measure import SuiteContext, require_jittable
 from evagate.predictor import predicted_values_fn
 from evagate.atomic import write_text_atomic
-from evagate.train import RunnerState, TrainConfig, TrainFns, make_train, pairing_lag_updates
+from evagate.train import RunnerState, TrainConfig, TrainFns, is_population_update, make_train, pairing_lag_updates
 
 CHECKPOINT = "checkpoint"
 METRICS = "metrics.jsonl"
@@ -313,11 +313,15 @@ def run_training(
         # scan over updates were the vmapped initializer's QR; see `_initial_states`.)
         if "update" not in chunks:  # one jit: a sweep's call (with betas) traces its own program
             chunks["update"] = jax.jit(jax.vmap(fns.update))
+            if fns.population_round is not None:
+                chunks["population"] = jax.jit(jax.vmap(fns.population_round))
         step = chunks["update"]
 
-        def run(state):
+        def run(state, first_update):
             history = []
-            for _ in range(length):
+            for index in range(first_update, first_update + length):
+                if fns.population_round is not None and is_population_update(spec.config, index):
+                    state = chunks["population"](state)
                 state, metrics = step(state) if betas is None else step(state, betas)
                 jax.block_until_ready(state)  # one execution in flight at a time (see above)
                 history.append(metrics)
@@ -328,7 +332,7 @@ def run_training(
     host_state = None
     while done_updates < last:
         length = min(spec.checkpoint_every, last - done_updates)
-        state, metrics = chunk_fn(length)(state)
+        state, metrics = chunk_fn(length)(state, done_updates)
         metrics = to_host(metrics)
         if not np.all(np.isfinite(metrics["loss"])):
             raise RuntimeFailure(f"the training loss became NaN or infinite before update {done_updates + length}",
