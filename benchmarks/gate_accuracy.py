@@ -1,20 +1,24 @@
 """What the shipped gates do with held-out candidates: coverage, false accepts, false rejects,
-rank correlation and interval width, per game, on the test split of each game's zoo.
+rank correlation and interval width, per environment, on the test split of each environment's zoo.
 
-    python benchmarks/gate_accuracy.py [--games breakout asterix ...] [--dr] [--fresh 20]
+    python benchmarks/gate_accuracy.py [--games breakout asterix ... reacher cartpole] [--dr] [--fresh 20]
 
-Per game, from `runs/zoo/GAME.zoo` (`evagate zoo build`; the commands are in the report):
-- the zoo gate (`policies/minatar/GAME-gate.ckpt` where shipped, else made the same way): the neighbours predictor on assessment returns and action-fingerprint statistics
-  fitted on the zoo's fit split (`evagate fit --zoo`), calibrated on its calibration split (`evagate calibrate
-  --zoo`), on the paper's suite `suites/GAME.yaml`;
-- beside it, the game's shipped EvA-RL pair predictor (`policies/minatar/GAME-eva.ckpt`, its own
-  in-run calibration, accepted here only to measure it) on the same suite;
+Per environment ENV (MinAtar games, Brax reacher, gymnax CartPole; bundles in `policies/FOLDER/`,
+FOLDER from `ENVS`), from `runs/zoo/ENV.zoo` (`evagate zoo build`; the commands are in the report):
+- the zoo gate (`policies/FOLDER/ENV-gate.ckpt` where shipped, else made the same way): the
+  neighbours predictor on assessment returns and action-fingerprint statistics fitted on the zoo's
+  fit split (`evagate fit --zoo`), calibrated on its calibration split (`evagate calibrate --zoo`),
+  on the paper's suite `suites/ENV.yaml`; and the designed suite's (`suites/ENV-designed.yaml`,
+  `ENV-designed-gate.ckpt`) where shipped;
+- beside it, the shipped EvA-RL pair predictor (`policies/FOLDER/ENV-eva.ckpt`, its own in-run
+  calibration, accepted here only to measure it) on the same suite, where the pair is tied to it;
 - optionally (`--dr`), DR with a percentile bootstrap over FQE refits on the beta-0 pair's logged
   episodes (eps 0.1), the OPE yardstick.
 Truth: each candidate's Monte Carlo J from the zoo (states x R episodes, >= 1024). Every candidate
-is gated with its own seed. Thresholds: the suite's, and 90% of the release's J (the shipped
-EvA-RL pair's, by Monte Carlo). Also: `--fresh` freshly initialised policies (seeds used nowhere
-else) and the uniform policy against every shipped gate of the game.
+is gated with its own seed. Thresholds: the suite's, and 90% of the release's J (10% of |J| below
+the shipped EvA-RL pair's, or the A2C policy's where there is no pair, by Monte Carlo). Also:
+`--fresh` freshly initialised policies (seeds used nowhere else) and the uniform policy against
+every shipped gate of the environment.
 
 Results are cached per candidate under runs/benchmarks/gate-accuracy/ (the same command resumes);
 writes benchmarks/results/gate-accuracy.md.
@@ -34,7 +38,10 @@ ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "runs" / "benchmarks" / "gate-accuracy"
 ZOOS = ROOT / "runs" / "zoo"
 RESULTS = ROOT / "benchmarks" / "results"
-GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
+# Environment -> the folder of its shipped bundles (policies/FOLDER/ENV-eva.ckpt, ENV-gate.ckpt, ...).
+ENVS = {"breakout": "minatar", "asterix": "minatar", "freeway": "minatar", "spaceinvaders": "minatar",
+        "reacher": "brax", "cartpole": "cartpole"}
+GAMES = tuple(ENVS)
 FRESH_SEED = 31_000_000  # fresh initialisations' seeds start here: no other seed in the repository is this large
 
 
@@ -77,7 +84,7 @@ def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
     from evagate.fit import fit_zoo_neighbours
     from evagate.zoo import member_names, member_record, read_manifest
 
-    shipped = ROOT / "policies" / "minatar" / f"{game}-gate.ckpt"
+    shipped = ROOT / "policies" / ENVS[game] / f"{game}-gate.ckpt"
     if shipped.exists():  # the shipped gate, made by the commands in policies/minatar/README.md
         return shipped
     path = RUNS / game / "zoo-predictor.ckpt"
@@ -176,21 +183,30 @@ def run_game(game: str, args) -> dict | None:
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{game}.yaml"))
     manifest = read_manifest(zoo)
     predictor = load_bundle(zoo_predictor(game, ctx, zoo))
-    pair = load_bundle(ROOT / "policies" / "minatar" / f"{game}-eva.ckpt")
+    shipped = ROOT / "policies" / ENVS[game]
+    pair = load_bundle(shipped / f"{game}-eva.ckpt")
+    if pair.metadata.suite.protocol_sha256 != ctx.loaded.protocol_sha256:
+        # CartPole's shipped pair is calibrated for, and tied to, the sim-to-real suite: no pair rows.
+        print(f"{game}: the shipped pair is tied to suite '{pair.metadata.suite.name}'; no pair rows", flush=True)
+        pair = None
     designed = None
     designed_suite = ROOT / "suites" / f"{game}-designed.yaml"
-    designed_gate = ROOT / "policies" / "minatar" / f"{game}-designed-gate.ckpt"
+    designed_gate = shipped / f"{game}-designed-gate.ckpt"
     if designed_suite.exists() and designed_gate.exists():
         designed = (load_bundle(designed_gate), SuiteContext.build(load_suite(designed_suite)))
     pair_ctx = with_gate(ctx, accept_calibration=["in-run"])  # measured, not shipped: in-run certifies nothing
-    release_j, release_se = _cached(RUNS / game / "release.json", lambda: list(truth_of(pair, ctx, 50_000)))
+    # About 10M environment steps (MinAtar: 50,000 episodes; Brax's 1000-step episodes: 10,000).
+    release_episodes = min(50_000, max(1024, 10_000_000 // ctx.loaded.suite.deployment.horizon))
+    release = pair if pair is not None else load_bundle(shipped / f"{game}-a2c.ckpt")
+    release_j, release_se = _cached(RUNS / game / "release.json",
+                                    lambda: list(truth_of(release, ctx, release_episodes)))
     data = None
     if args.dr:
         import jax
 
         from evagate.ope.collect import log_behaviour
 
-        logger = load_bundle(ROOT / "policies" / "minatar" / f"{game}-a2c.ckpt")
+        logger = load_bundle(shipped / f"{game}-a2c.ckpt")
         data = log_behaviour(ctx.deployment, logger.policy, logger.policy_params, jax.random.PRNGKey(40_000),
                              args.logged, ctx.loaded.suite.deployment.horizon, 0.1)
     rows = []
@@ -201,8 +217,9 @@ def run_game(game: str, args) -> dict | None:
         def make(name=name, member=member, index=index):
             candidate = load_bundle(zoo / member["bundle"])
             row = {"candidate": name, "j": member["value"], "j_se": member["value_se"], "episodes": member["episodes"],
-                   "zoo": gate_row(candidate, predictor, ctx, 1000 + index),
-                   "pair": gate_row(candidate, pair, pair_ctx, 1000 + index)}
+                   "zoo": gate_row(candidate, predictor, ctx, 1000 + index)}
+            if pair is not None:
+                row["pair"] = gate_row(candidate, pair, pair_ctx, 1000 + index)
             if designed is not None:
                 row["designed"] = gate_row(candidate, designed[0], designed[1], 1000 + index)
             return row
@@ -220,11 +237,11 @@ def run_game(game: str, args) -> dict | None:
             write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         rows.append(row)
         print(f"  {game} {name}: J {row['j']:.3f}, zoo J_hat {row['zoo']['j_hat']:.3f} {row['zoo']['verdict']}, "
-              f"pair J_hat {row['pair']['j_hat']:.3f}", flush=True)
+              f"pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else "", flush=True)
 
     floor = []
     folder = RUNS / game / "floor"
-    gates = [("zoo gate", predictor, ctx), ("pair gate", pair, ctx)]
+    gates = [("zoo gate", predictor, ctx)] + ([("pair gate", pair, ctx)] if pair is not None else [])
     if designed is not None:
         gates.append(("designed gate", designed[0], designed[1]))
     for i in range(args.fresh):
@@ -234,8 +251,12 @@ def run_game(game: str, args) -> dict | None:
     candidate = uniform_bundle(ctx, folder)
     floor.append({"candidate": "uniform", **{label: gate_row(candidate, p, c, 3999) for label, p, c in gates}})
 
-    thresholds = {"suite": ctx.loaded.suite.gate.threshold, "90% of the release": round(0.9 * release_j, 3)}
-    keys = [("zoo", "lemma-3.2"), ("zoo", "conformal"), ("pair", "lemma-3.2"), ("pair", "conformal")]
+    # "90% of the release": 10% of |J| below the release's J (0.9 J for positive returns).
+    thresholds = {"suite": ctx.loaded.suite.gate.threshold,
+                  "90% of the release": round(release_j - 0.1 * abs(release_j), 3)}
+    keys = [("zoo", "lemma-3.2"), ("zoo", "conformal")]
+    if pair is not None:
+        keys += [("pair", "lemma-3.2"), ("pair", "conformal")]
     if designed is not None:
         keys = [("designed", "lemma-3.2"), ("designed", "conformal")] + keys
     if args.dr:
@@ -251,7 +272,8 @@ def run_game(game: str, args) -> dict | None:
     return {"game": game, "release_j": release_j, "release_se": release_se, "thresholds": thresholds, "table": table,
             "rows": rows, "floor": floor, "test": len(rows),
             "calibration": len(member_names(manifest, "calibration")), "fit": len(member_names(manifest, "fit")),
-            "recipe": manifest["recipe"], "cost": assessment_steps / mc_steps, "designed_cost": designed_cost,
+            "recipe": manifest["recipe"], "zoo_suite": manifest["suite"], "cost": assessment_steps / mc_steps,
+            "folder": ENVS[game], "designed_cost": designed_cost,
             "predictor_sha": predictor.sha256,
             "designed_sha": designed[0].sha256 if designed is not None else None,
             "designed_suite": (designed[1].loaded.suite.assessment.model_dump(mode="json") | {"k": designed[1].k})
@@ -274,8 +296,8 @@ def write_report(results: list[dict], command: str) -> Path:
     from evagate.atomic import write_text_atomic
 
     lines = ["# Gate accuracy on held-out candidates", "", f"Command: `{command}`", "",
-             "Each game's zoo was built with `evagate zoo build --suite suites/GAME.yaml --out runs/zoo/GAME.zoo "
-             "--runs 12 --steps 5000000 --stages 5` (recipe below). Candidates: the zoo's test split, whose "
+             "Each environment's zoo was built with `evagate zoo build --suite suites/ENV.yaml --out runs/zoo/ENV.zoo "
+             "--runs R --steps N --stages S` (the command and recipe are under each environment). Candidates: the zoo's test split, whose "
              "training runs neither fitted nor calibrated the zoo gate. Truth: the zoo's Monte Carlo J "
              "(512 states x 2 rollouts). A gate PASSES a candidate when the interval's lower end reaches the "
              "threshold and the novelty test does not refuse it. False-accept rate: PASS among J < threshold; "
@@ -290,7 +312,11 @@ def write_report(results: list[dict], command: str) -> Path:
             design = (f" Designed suite `suites/{g}-designed.yaml`: k {d['k']}, H_A {d['horizon']}, M "
                       f"{d['rollouts_per_state']} (assessment cost {res['designed_cost']:.2%}); its gate "
                       f"`{res['designed_sha'][:12]}`.")
-        lines += [f"## {g}", "", f"Zoo gate predictor on the paper's suite: content sha256 "
+        recipe = res["recipe"]
+        build = (f"evagate zoo build --suite suites/{g}.yaml --out runs/zoo/{g}.zoo --runs {len(recipe['seeds'])} "
+                 f"--steps {recipe['steps']} --stages {recipe['stages']}")
+        lines += [f"## {g}", "", f"Zoo: `{build}`. Shipped bundles: `policies/{res['folder']}/`.", "",
+                  f"Zoo gate predictor on the paper's suite: content sha256 "
                   f"`{res['predictor_sha'][:12]}`.{design}", "",
                   f"Release (shipped EvA-RL pair) J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
                   f"{res['fit']} fit, {res['calibration']} calibration, {res['test']} test members; assessment cost "
@@ -322,7 +348,8 @@ def write_report(results: list[dict], command: str) -> Path:
         for r in res["rows"]:
             z = r[main]
             lines.append(f"| {r['candidate']} | {r['j']:.3f} ± {r['j_se']:.3f} | {z['j_hat']:.3f} | "
-                         f"[{z['conformal'][0]:.3f}, {z['conformal'][1]:.3f}] | {z['verdict']} | {r['pair']['j_hat']:.3f} |")
+                         f"[{z['conformal'][0]:.3f}, {z['conformal'][1]:.3f}] | {z['verdict']} | "
+                         + (f"{r['pair']['j_hat']:.3f} |" if "pair" in r else "- |"))
         lines += ["", f"Recipe: `{json.dumps(res['recipe'], sort_keys=True)}`", ""]
     path = RESULTS / "gate-accuracy.md"
     write_text_atomic(path, "\n".join(lines) + "\n")

@@ -22,6 +22,7 @@ import numpy as np
 
 from evagate.bundle import load_bundle
 from evagate.errors import InputError
+from evagate.fit import group_folds
 from evagate.measure import SuiteContext, require_jittable
 from evagate.policy import action_fingerprint, uniform_policy_for
 from evagate.predictor import fingerprint_summary
@@ -95,9 +96,7 @@ def design(ctx: SuiteContext, folder: Path, budgets: tuple[int, ...], horizons: 
     if len(names) < 6:
         raise InputError(f"has {len(names)} fit members; a design needs at least 6", file=str(folder), field="members")
     members = [manifest["members"][name] for name in names]
-    groups = sorted({m["group"] for m in members})
-    fold_of = {g: i % min(5, len(groups)) for i, g in enumerate(groups)}
-    labels = np.asarray([fold_of[m["group"]] for m in members])
+    labels = group_folds([m["group"] for m in members])
     values = np.asarray([m["value"] for m in members])
     bundles = [load_bundle(Path(folder) / m["bundle"]) for m in members]
     env, params = ctx.assessment, ctx.assessment.default_params()

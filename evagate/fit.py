@@ -157,12 +157,18 @@ def ridge_fit(features: np.ndarray, values: np.ndarray, ridge: float) -> tuple[f
     return float(y.mean() - w @ mean), w
 
 
+def group_folds(groups: list[str], folds: int = 5) -> np.ndarray:
+    """A cross-validation fold per member `[n]`: whole groups (training runs) to a fold, dealt
+    round-robin over the sorted group names, so no group is in both a fold's fit and its test."""
+    names = sorted(set(groups))
+    fold_of = {g: i % min(folds, len(names)) for i, g in enumerate(names)}
+    return np.asarray([fold_of[g] for g in groups])
+
+
 def grouped_cv_ridge(features: np.ndarray, values: np.ndarray, groups: list[str], folds: int = 5) -> tuple[float, float]:
     """The ridge of RIDGE_GRID with the least squared error over group folds (no group in both a
     fold's fit and its test). -> (ridge, its cross-validated mean squared error)."""
-    names = sorted(set(groups))
-    fold_of = {g: i % min(folds, len(names)) for i, g in enumerate(names)}
-    labels = np.asarray([fold_of[g] for g in groups])
+    labels = group_folds(groups, folds)
     best = (RIDGE_GRID[-1], np.inf)
     for ridge in RIDGE_GRID:
         errors = []
@@ -292,9 +298,7 @@ def fit_zoo_neighbours(records: list[dict[str, Any]], groups: list[str], ctx: Su
                                                       None if not size else jnp.asarray(r["fingerprint"], jnp.float32)))
                          for r in records]).astype(np.float64)
     values = np.asarray([r["value"] for r in records], np.float64)
-    names = sorted(set(groups))
-    fold_of = {g: i % min(5, len(names)) for i, g in enumerate(names)}
-    labels = np.asarray([fold_of[g] for g in groups])
+    labels = group_folds(groups)
     scores = {}
     for neighbours in NEIGHBOUR_GRID:
         errors = []
