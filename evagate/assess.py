@@ -149,7 +149,8 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
         raise CheckpointError(f"calibration entries hold {calibration.assessment_returns.shape[1]} assessment returns; "
                               f"the suite has {ctx.k} start states", file=str(predictor.path),
                               field="metadata.calibration.policies")
-    novelty = behaviour_novelty(behaviour.mean_returns, fingerprint, calibration, suite.gate.novelty_level)
+    novelty = behaviour_novelty(behaviour.mean_returns, fingerprint, calibration, suite.gate.novelty_level,
+                                continuous=ctx.assessment.action_space.kind == "continuous")
     estimate, chosen = _estimate(j_hat, values, calibration, suite.gate)
     baseline_info = None
     if baseline is not None:

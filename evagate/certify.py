@@ -325,11 +325,21 @@ def probability_summary(probs: np.ndarray) -> np.ndarray:
                            entropy.mean(axis=1)[:, None]], axis=1)
 
 
+def moments_summary(moments: np.ndarray) -> np.ndarray:
+    """`[n, k, 2A]` Gaussian action means and standard deviations -> `[n, 2k + 2]` (the numpy twin
+    of `evagate.predictor.moments_summary`)."""
+    mean, std = np.split(moments, 2, axis=-1)
+    magnitude = np.sqrt(np.mean(mean**2, axis=-1))
+    log_std = np.mean(np.log(np.clip(std, 1e-8, None)), axis=-1)
+    return np.concatenate([magnitude, log_std, magnitude.mean(axis=1)[:, None], log_std.mean(axis=1)[:, None]], axis=1)
+
+
 def behaviour_novelty(returns: np.ndarray, fingerprint: np.ndarray | None, calibration: Calibration,
-                      level: float) -> Novelty:
+                      level: float, continuous: bool = False) -> Novelty:
     """The candidate's assessment returns `[k]`, and its action fingerprint `[k, ...]` where the
     calibration record holds fingerprints too, against the calibration policies'. Discrete
-    fingerprints enter as `probability_summary` statistics, others as they are."""
+    fingerprints enter as `probability_summary` statistics, Gaussian ones (`continuous`) as
+    `moments_summary` statistics."""
     if calibration.fingerprints is not None and fingerprint is not None:
         fp = np.asarray(fingerprint, np.float64).reshape(-1)
         k = returns.shape[0]
@@ -340,6 +350,8 @@ def behaviour_novelty(returns: np.ndarray, fingerprint: np.ndarray | None, calib
                 # Which action a policy prefers differs between equally good training runs; how
                 # decided it is, and whether one action dominates everywhere, does not.
                 ours, theirs = probability_summary(ours), probability_summary(theirs)
+            elif continuous:  # Gaussian (mean, std) pairs: how large and how decided the actions are
+                ours, theirs = moments_summary(ours), moments_summary(theirs)
             else:
                 ours, theirs = ours.reshape(1, -1), theirs.reshape(len(theirs), -1)
             width = ours.shape[1]

@@ -293,7 +293,8 @@ def fit_zoo_neighbours(records: list[dict[str, Any]], groups: list[str], ctx: Su
     if fingerprint and not size:
         raise InputError("has no action fingerprint (its policy kind exposes no action distribution)",
                          file=records[0]["checkpoint"], field="fingerprint")
-    template = NeighboursPredictor(num_states=k, fingerprint_size=size)
+    kind = "moments" if ctx.deployment.action_space.kind == "continuous" else "probabilities"
+    template = NeighboursPredictor(num_states=k, fingerprint_size=size, fingerprint_kind=kind)
     features = np.stack([np.asarray(template.features(jnp.asarray(r["assessment_returns"], jnp.float32),
                                                       None if not size else jnp.asarray(r["fingerprint"], jnp.float32)))
                          for r in records]).astype(np.float64)
@@ -311,7 +312,8 @@ def fit_zoo_neighbours(records: list[dict[str, Any]], groups: list[str], ctx: Su
         if errors:
             scores[str(neighbours)] = float(np.mean(errors))  # JSON keys are strings
     neighbours = int(min(scores, key=lambda n: (scores[n], int(n)))) if scores else 1
-    predictor = NeighboursPredictor(num_states=k, neighbours=min(neighbours, len(records)), fingerprint_size=size)
+    predictor = NeighboursPredictor(num_states=k, neighbours=min(neighbours, len(records)), fingerprint_size=size,
+                                    fingerprint_kind=kind)
     params = neighbour_params(features, values)
     training = {"method": "mean J of the nearest fitted policies in standardized behaviour features ("
                 + ("assessment returns and action-fingerprint statistics" if size else "assessment returns") + ")",

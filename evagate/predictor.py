@@ -158,7 +158,26 @@ class TransformerPredictor:
         return self.batch_values(params, assess_obs[None], assess_returns[None], query_obs[None])[0]
 
 
-def fingerprint_summary(fingerprint: jax.Array) -> jax.Array:
+FINGERPRINT_KINDS = ("probabilities", "moments")
+
+
+def moments_summary(fingerprint: jax.Array) -> jax.Array:
+    """Statistics of a Gaussian policy's action mean and standard deviation at the k assessment
+    start states `[k, 2A]` (`evagate.policy.action_fingerprint`): per state the root-mean-square
+    action mean and the mean log standard deviation, and over all states their means. -> `[2k + 2]`"""
+    mean, std = jnp.split(fingerprint, 2, axis=-1)
+    magnitude = jnp.sqrt(jnp.mean(mean**2, axis=-1))
+    log_std = jnp.mean(jnp.log(jnp.clip(std, 1e-8, None)), axis=-1)
+    return jnp.concatenate([magnitude, log_std, jnp.stack([magnitude.mean(), log_std.mean()])])
+
+
+def fingerprint_summary(fingerprint: jax.Array, kind: str = "probabilities") -> jax.Array:
+    if kind == "moments":
+        return moments_summary(fingerprint)
+    return probability_fingerprint_summary(fingerprint)
+
+
+def probability_fingerprint_summary(fingerprint: jax.Array) -> jax.Array:
     """Statistics of a discrete policy's action probabilities at the k assessment start states
     `[k, A]` that do not depend on which action is which (so they carry over between training
     runs that learnt different but equally good actions): per state its entropy, largest and
@@ -181,11 +200,18 @@ class NeighboursPredictor:
     num_states: int
     neighbours: int = 5
     fingerprint_size: int = 0
+    fingerprint_kind: str = "probabilities"  # or "moments": a Gaussian policy's action mean and std
     kind: str = "neighbours"
+
+    def __post_init__(self):
+        if self.fingerprint_kind not in FINGERPRINT_KINDS:
+            raise TypeError(f"fingerprint_kind must be one of {FINGERPRINT_KINDS}")
 
     def config(self) -> dict[str, Any]:
         config = asdict(self)
         config.pop("kind")
+        if self.fingerprint_kind == "probabilities":  # absent at its default: earlier bundles keep their hash
+            config.pop("fingerprint_kind")
         return config
 
     def features(self, assess_returns: jax.Array, fingerprint=None) -> jax.Array:
@@ -194,7 +220,7 @@ class NeighboursPredictor:
             return assess_returns
         probs = jnp.reshape(fingerprint, (self.num_states, -1))
         assert probs.size == self.fingerprint_size, probs.shape
-        return jnp.concatenate([assess_returns, fingerprint_summary(probs)])
+        return jnp.concatenate([assess_returns, fingerprint_summary(probs, self.fingerprint_kind)])
 
     def value(self, params, assess_obs, assess_returns, query_obs, fingerprint=None) -> jax.Array:
         x = (self.features(assess_returns, fingerprint) - params["mean"]) / params["scale"]

@@ -362,3 +362,20 @@ def test_probability_summary_matches_the_predictors_fingerprint_summary():
     probs = np.random.default_rng(0).dirichlet(np.ones(4), size=(3, 5))
     np.testing.assert_allclose(probability_summary(probs),
                                np.stack([np.asarray(fingerprint_summary(jnp.asarray(p))) for p in probs]), atol=1e-5)
+
+
+def test_gaussian_fingerprints_summarise_action_size_and_spread():
+    """[k, 2A] means and stds: per state the RMS mean and mean log std, then their means; the numpy
+    twin agrees, and a neighbours predictor on Gaussian fingerprints uses it."""
+    from evagate.certify import moments_summary as numpy_summary
+    from evagate.predictor import NeighboursPredictor, fingerprint_summary
+
+    moments = jnp.asarray([[3.0, 4.0, 1.0, 1.0], [0.0, 0.0, 2.0, 0.5]])  # state 1: mean (3, 4); state 2: mean 0
+    expected = [np.sqrt(12.5), 0.0, 0.0, 0.0, np.sqrt(12.5) / 2, 0.0]  # log 2 + log 0.5 = 0
+    np.testing.assert_allclose(np.asarray(fingerprint_summary(moments, "moments")), expected, atol=1e-6)
+    np.testing.assert_allclose(numpy_summary(np.asarray(moments)[None])[0], expected, atol=1e-6)
+    predictor = NeighboursPredictor(num_states=2, fingerprint_size=8, fingerprint_kind="moments")
+    np.testing.assert_allclose(np.asarray(predictor.features(jnp.asarray([1.0, 2.0]), moments))[2:], expected, atol=1e-6)
+    assert "fingerprint_kind" not in NeighboursPredictor(num_states=2, fingerprint_size=8).config()  # old hashes hold
+    with pytest.raises(TypeError):
+        NeighboursPredictor(num_states=2, fingerprint_kind="raw")
