@@ -220,3 +220,34 @@ def test_design_and_remeasure_give_a_suite_the_zoo_can_gate(tiny_zoo, cli, tmp_p
     elsewhere.write_text(yaml.safe_dump(other))
     refused = cli("zoo", "remeasure", folder, "--base-suite", BREAKOUT, "--suite", elsewhere, "--out", tmp_path / "x.zoo")
     assert refused.exit_code == 2 and "deploys differently" in refused.stderr
+
+
+@pytest.mark.slow
+def test_a_brax_zoo_perturbs_gaussian_policies_and_fits_a_moments_gate(cli, tmp_path):
+    """Reacher, one 2-update run: its copies are Gaussian kinds (the temperature scales the std,
+    the mixtures are gaussian-mlp-mix), every member is measured, and the neighbours fit reads
+    their fingerprints as action moments; a candidate is then gated without error."""
+    reacher = ROOT / "suites" / "reacher.yaml"
+    folder = tmp_path / "reacher.zoo"
+    built = cli("zoo", "build", "--suite", reacher, "--out", folder, "--runs", "1", "--steps", "5120", "--stages", "1",
+                "--fresh", "1", "--states", "2", "--rollouts-per-state", "2")
+    assert built.exit_code == 0, built.output
+    manifest = json.loads((folder / "zoo.json").read_text())
+    assert len(manifest["members"]) == 1 + 4 + 1 + 1
+    base = load_bundle(folder / "policies" / "run7000-stage1.ckpt")
+    hot = load_bundle(folder / "policies" / "run7000-stage1-temp3.ckpt")
+    np.testing.assert_allclose(np.asarray(hot.policy_params["network"]["params"]["log_std"]),
+                               np.asarray(base.policy_params["network"]["params"]["log_std"]) + np.log(3.0), rtol=1e-5)
+    favoured = load_bundle(folder / "policies" / "run7000-stage1-favour0.5.ckpt").policy
+    assert favoured.kind == "gaussian-mlp-mix" and set(np.abs(favoured.favoured_action)) == {1.0}
+    assert load_bundle(folder / "policies" / "run7000-stage1-eps0.5.ckpt").policy.epsilon == 0.5
+    assert all(np.isfinite(m["value"]) for m in manifest["members"].values())
+    for member in manifest["members"].values():  # every member fits, whatever its split
+        member["split"] = "fit"
+    (folder / "zoo.json").write_text(json.dumps(manifest))
+    gate = tmp_path / "gate.ckpt"
+    fitted = cli("fit", "--suite", reacher, "--zoo", folder, "--out", gate)
+    assert fitted.exit_code == 0, fitted.output
+    assert load_bundle(gate).predictor.config()["fingerprint_kind"] == "moments"
+    gated = cli("assess", folder / "policies" / "run7000-stage1-favour0.5.ckpt", "--suite", reacher, "--predictor", gate)
+    assert gated.exit_code == 1 and "FAIL" in gated.stdout  # an in-sample calibration certifies nothing
