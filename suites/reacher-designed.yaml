@@ -1,0 +1,17 @@
+# Designed by `evagate suite design --suite suites/reacher.yaml --zoo runs/zoo/reacher.zoo --budgets 125,500,2000,8000 --horizons 25,50,100 --rollouts 1,4 --pool 24 --max-states 8 --seed 0`: 8 states, H_A 100, M 4 (3200 steps per assessment); cross-validated RMSE of J_hat 0.8407 over the zoo's fit split (no assessment: 29.28).
+name: reacher-designed
+deployment:
+  env: brax:reacher
+  horizon: 1000
+  gamma: 0.99
+  query_states: 256
+assessment:
+  env: same
+  start_states: reacher-designed.states.npz
+  horizon: 100
+  gamma: 1.0
+  rollouts_per_state: 4
+gate:
+  threshold: -75.0
+  rule: lower-bound
+  confidence: 0.95
