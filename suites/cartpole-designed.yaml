@@ -1,0 +1,17 @@
+# Designed by `evagate suite design --suite suites/cartpole.yaml --zoo runs/zoo/cartpole.zoo --budgets 125,500,2000,8000 --horizons 25,50,100 --rollouts 1,4 --pool 24 --max-states 8 --seed 0`: 8 states, H_A 100, M 1 (800 steps per assessment); cross-validated RMSE of J_hat 5.136 over the zoo's fit split (no assessment: 23.66).
+name: cartpole-designed
+deployment:
+  env: gymnax:CartPole-v1
+  horizon: 500
+  gamma: 0.99
+  query_states: 256
+assessment:
+  env: same
+  start_states: cartpole-designed.states.npz
+  horizon: 100
+  gamma: 1.0
+  rollouts_per_state: 1
+gate:
+  threshold: 40.0
+  rule: lower-bound
+  confidence: 0.95
