@@ -75,19 +75,21 @@ def test_an_untrained_breakout_policy_fails_the_shipped_gate_in_the_terminal(cli
                                                           "no basis for certifying"))
 
 
+ZOO_GATES = [("brax", "reacher", "reacher-gate.ckpt"), ("brax", "reacher-designed", "reacher-designed-gate.ckpt"),
+             ("cartpole", "cartpole", "cartpole-gate.ckpt"), ("cartpole", "cartpole-designed", "cartpole-designed-gate.ckpt")]
+
+
 @pytest.mark.slow
-def test_untrained_and_uniform_policies_fail_the_shipped_reacher_gates(tmp_path):
-    """Brax: fresh Gaussian networks and the uniform box policy against the Reacher zoo gates, on the
-    paper's suite and on the designed one."""
-    brax = ROOT / "policies" / "brax"
-    for suite_name, gate in (("reacher", "reacher-gate.ckpt"), ("reacher-designed", "reacher-designed-gate.ckpt")):
-        ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{suite_name}.yaml"))
-        policy = policy_of(ctx)
-        candidates = [_bundle(tmp_path / f"{suite_name}-fresh-{seed}.ckpt", ctx, policy,
-                              jax.device_get(policy.init(jax.random.PRNGKey(seed)))) for seed in FRESH_SEEDS[:2]]
-        candidates.append(_bundle(tmp_path / f"{suite_name}-uniform.ckpt", ctx,
-                                  uniform_policy_for(ctx.deployment.action_space), {}))
-        predictor = load_bundle(brax / gate)
-        for seed, candidate in enumerate(candidates):
-            report = assess(candidate, predictor, ctx, seed=seed)
-            assert report.verdict == "FAIL" and report.exit_code == 1, (gate, candidate.path.name, report.reasons)
+@pytest.mark.parametrize("folder, suite_name, gate", ZOO_GATES)
+def test_untrained_and_uniform_policies_fail_the_shipped_brax_and_cartpole_gates(folder, suite_name, gate, tmp_path):
+    """Fresh networks (Gaussian on Reacher, categorical on CartPole) and the uniform policy against
+    the zoo gates, on the paper-style suites and on the designed ones."""
+    ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{suite_name}.yaml"))
+    policy = policy_of(ctx)
+    candidates = [_bundle(tmp_path / f"fresh-{seed}.ckpt", ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(seed))))
+                  for seed in FRESH_SEEDS[:2]]
+    candidates.append(_bundle(tmp_path / "uniform.ckpt", ctx, uniform_policy_for(ctx.deployment.action_space), {}))
+    predictor = load_bundle(ROOT / "policies" / folder / gate)
+    for seed, candidate in enumerate(candidates):
+        report = assess(candidate, predictor, ctx, seed=seed)
+        assert report.verdict == "FAIL" and report.exit_code == 1, (gate, candidate.path.name, report.reasons)
