@@ -273,7 +273,9 @@ def run_game(game: str, args) -> dict | None:
             "rows": rows, "floor": floor, "test": len(rows),
             "calibration": len(member_names(manifest, "calibration")), "fit": len(member_names(manifest, "fit")),
             "recipe": manifest["recipe"], "zoo_suite": manifest["suite"], "cost": assessment_steps / mc_steps,
-            "folder": ENVS[game], "designed_cost": designed_cost,
+            "folder": ENVS[game],
+            "release": f"`policies/{ENVS[game]}/{Path(release.path).name}`" + (" (the shipped EvA-RL pair)" if pair is not None
+                        else " (standard A2C: the shipped pair is tied to the sim-to-real suite)"), "designed_cost": designed_cost,
             "predictor_sha": predictor.sha256,
             "designed_sha": designed[0].sha256 if designed is not None else None,
             "designed_suite": (designed[1].loaded.suite.assessment.model_dump(mode="json") | {"k": designed[1].k})
@@ -318,7 +320,7 @@ def write_report(results: list[dict], command: str) -> Path:
         lines += [f"## {g}", "", f"Zoo: `{build}`. Shipped bundles: `policies/{res['folder']}/`.", "",
                   f"Zoo gate predictor on the paper's suite: content sha256 "
                   f"`{res['predictor_sha'][:12]}`.{design}", "",
-                  f"Release (shipped EvA-RL pair) J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
+                  f"Release {res['release']}: J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
                   f"{res['fit']} fit, {res['calibration']} calibration, {res['test']} test members; assessment cost "
                   f"{res['cost']:.2%} of a Monte Carlo evaluation's steps.", "",
                   "| threshold | gate | coverage | false accepts | false rejects | Spearman | median half-width "
