@@ -303,7 +303,7 @@ def write_report(results: list[dict], command: str) -> Path:
              "training runs neither fitted nor calibrated the zoo gate. Truth: the zoo's Monte Carlo J "
              "(512 states x 2 rollouts). A gate PASSES a candidate when the interval's lower end reaches the "
              "threshold and the novelty test does not refuse it. False-accept rate: PASS among J < threshold; "
-             "false-reject rate: FAIL among J >= 1.1 x threshold. Targets: coverage >= 0.95, false accepts "
+             "false-reject rate: FAIL among J >= threshold + 10% of |threshold|. Targets: coverage >= 0.95, false accepts "
              "<= 5%, Spearman >= 0.9, median half-width <= 10% of the release J, false rejects <= 20%, "
              "assessment cost <= 2% of the Monte Carlo steps.", ""]
     for res in results:
