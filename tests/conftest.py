@@ -35,7 +35,10 @@ def cli(runner):
     from evagate.cli import app
 
     def invoke(*args: object):
-        return runner.invoke(app, [str(arg) for arg in args], env={"COLUMNS": "200", "NO_COLOR": "1"})
+        # In-process commands run without the persistent compilation cache: one pytest process
+        # compiles thousands of kernels, and XLA:CPU aborted serialising one of them into the cache
+        # late in the session. tests/test_compile_cache.py exercises the cache in subprocesses.
+        return runner.invoke(app, ["--no-cache", *(str(arg) for arg in args)], env={"COLUMNS": "200", "NO_COLOR": "1"})
 
     return invoke
 
