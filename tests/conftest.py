@@ -35,10 +35,7 @@ def cli(runner):
     from evagate.cli import app
 
     def invoke(*args: object):
-        # In-process commands run without the persistent compilation cache: one pytest process
-        # compiles thousands of kernels, and XLA:CPU aborted serialising one of them into the cache
-        # late in the session. tests/test_compile_cache.py exercises the cache in subprocesses.
-        return runner.invoke(app, ["--no-cache", *(str(arg) for arg in args)], env={"COLUMNS": "200", "NO_COLOR": "1"})
+        return runner.invoke(app, [str(arg) for arg in args], env={"COLUMNS": "200", "NO_COLOR": "1"})
 
     return invoke
 
