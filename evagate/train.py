@@ -48,7 +48,7 @@ from evagate.losses import (
     score_surrogate,
 )
 from evagate.envs.base import ActionSpace
-from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy
+from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
 from evagate.predictor import TransformerPredictor
 
 sg = jax.lax.stop_gradient
@@ -205,37 +205,6 @@ def draw_perturbation(key: jax.Array, config: TrainConfig, snapshot_count: jax.A
     epsilon = jnp.where(kind == 2, u * config.max_epsilon, 0.0)
     noise = jnp.where(kind == 3, u * config.max_noise, 0.0)
     return Perturbation(slot.astype(jnp.int32), temperature, epsilon, noise)
-
-
-def noisy_params(params: Any, sigma: jax.Array, key: jax.Array) -> Any:
-    """Each array plus Gaussian noise of `sigma` times its own standard deviation; an observation
-    normaliser's statistics (`obs_norm`) are left as they are."""
-
-    def add(path, leaf, leaf_key):
-        if any(getattr(entry, "key", None) == "obs_norm" for entry in path):
-            return leaf
-        scale = jnp.where(jnp.std(leaf) > 0, jnp.std(leaf), 1e-2)
-        return leaf + sigma * scale * jax.random.normal(leaf_key, leaf.shape, leaf.dtype)
-
-    leaves, tree = jax.tree_util.tree_flatten_with_path(params)
-    keys = jax.random.split(key, len(leaves))
-    return jax.tree_util.tree_unflatten(tree, [add(path, leaf, k) for (path, leaf), k in zip(leaves, keys)])
-
-
-def perturbed_action(policy: Any, params: Any, obs: jax.Array, key: jax.Array, temperature: jax.Array,
-                     epsilon: jax.Array) -> jax.Array:
-    """One action `obs [*obs]` of the policy made `temperature` times more random and mixed with
-    the uniform policy by `epsilon`."""
-    pick_key, act_key = jax.random.split(key)
-    if isinstance(policy, CategoricalMLPPolicy):
-        logits = policy.logits_and_value(params, obs)[0]
-        probs = (1.0 - epsilon) * jax.nn.softmax(logits / temperature) + epsilon / policy.num_actions
-        return jax.random.categorical(act_key, jnp.log(probs))
-    mean, log_std, _ = policy.distribution_and_value(params, obs)
-    gauss_key, uniform_key = jax.random.split(act_key)
-    gaussian = mean + temperature * jnp.exp(log_std) * jax.random.normal(gauss_key, mean.shape)
-    uniform = jax.random.uniform(uniform_key, mean.shape, minval=-1.0, maxval=1.0)
-    return jnp.where(jax.random.bernoulli(pick_key, epsilon), uniform, gaussian)
 
 
 class Buffer(struct.PyTreeNode):

@@ -41,7 +41,7 @@ from evagate.errors import CheckpointError, InputError
 from evagate.fit import policy_record
 from evagate.measure import SuiteContext, require_jittable
 from evagate.policy import (CategoricalMLPPolicy, GaussianMLPPolicy, MixedCategoricalPolicy, MixedGaussianPolicy,
-                            uniform_policy_for)
+                            noisy_params, uniform_policy_for)
 
 ZOO_FORMAT = 1
 MANIFEST = "zoo.json"
@@ -159,15 +159,6 @@ def with_temperature(policy: Any, params: dict[str, Any], temperature: float) ->
     inner = dict(params["params"])
     inner[head] = {name: np.asarray(value) / temperature for name, value in inner[head].items()}
     return {**params, "params": inner}
-
-
-def with_noise(params: dict[str, Any], sigma: float, key: jax.Array) -> dict[str, Any]:
-    """Each array plus Gaussian noise of `sigma` times that array's standard deviation."""
-    leaves, tree = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(key, len(leaves))
-    noisy = [np.asarray(leaf) + sigma * (float(np.std(leaf)) or 1e-2) * np.asarray(jax.random.normal(k, np.shape(leaf)))
-             for leaf, k in zip(leaves, keys)]
-    return jax.tree_util.tree_unflatten(tree, noisy)
 
 
 def _stage_updates(recipe: ZooRecipe, num_updates: int) -> list[int]:
@@ -337,11 +328,8 @@ def _make_member(path: Path, ctx: SuiteContext, spec: MemberSpec, recipe: ZooRec
     if kind == "temperature":
         return _policy_bundle(path, ctx, base_policy, with_temperature(base_policy, params, origin["value"]), origin, recipe)
     if kind == "noise":
-        noise_key = jax.random.PRNGKey(seed)
-        if isinstance(base_policy, GaussianMLPPolicy):  # the observation normaliser's statistics stay as they are
-            noisy = {**params, "network": with_noise(params["network"], origin["value"], noise_key)}
-        else:
-            noisy = with_noise(params, origin["value"], noise_key)
+        noisy = jax.device_get(noisy_params(jax.tree_util.tree_map(jnp.asarray, params), origin["value"],
+                                            jax.random.PRNGKey(seed)))
         return _policy_bundle(path, ctx, base_policy, noisy, origin, recipe)
     config = base_policy.config()
     if isinstance(base_policy, GaussianMLPPolicy):

@@ -12,9 +12,9 @@ import pytest
 
 from conftest import ROOT
 from evagate.measure import SuiteContext
-from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy
+from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
 from evagate.suite import load_suite
-from evagate.train import TrainConfig, draw_perturbation, noisy_params, perturbed_action
+from evagate.train import TrainConfig, draw_perturbation
 from evagate.training import TrainSpec, _load_checkpoint, _train_fns, config_for_suite, run_training
 
 SUITE = ROOT / "suites" / "breakout.yaml"
