@@ -24,6 +24,35 @@ PREDICTOR = GRIDWORLD / "predictor.ckpt"
 os.environ["EVAGATE_CACHE_DIR"] = tempfile.mkdtemp(prefix="evagate-test-cache-")
 
 
+def release_compiled_kernels() -> None:
+    """Drop every compiled kernel JAX and evagate hold. Each XLA:CPU executable keeps memory
+    mappings of its own, and one process compiling the whole suite's kernels ran into the kernel's
+    limit on mappings (vm.max_map_count) and aborted inside a compilation."""
+    import gc
+    import sys
+
+    import jax
+
+    jax.clear_caches()
+    for name, module in list(sys.modules.items()):
+        if name == "evagate" or name.startswith("evagate."):
+            for value in list(vars(module).values()):
+                if callable(getattr(value, "cache_clear", None)) and hasattr(value, "cache_info"):
+                    value.cache_clear()  # functools caches of compiled functions
+    training = sys.modules.get("evagate.training")
+    if training is not None:
+        training._COMPILED.clear()
+    gc.collect()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_kernels_after_each_module():
+    """A module's compiled kernels are shared by its tests (module and session fixtures) and
+    released when it ends, so the mappings the process holds stay bounded."""
+    yield
+    release_compiled_kernels()
+
+
 @pytest.fixture(scope="session")
 def runner() -> CliRunner:
     return CliRunner()
