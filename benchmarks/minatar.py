@@ -422,7 +422,7 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
         "",
         "A cell trains as `evagate train --suite suites/GAME.yaml --out DIR --steps 10000000 --beta BETA` (seed 0)",
         "(`-eva`: beta 0.01; `-a2c`: beta 0, standard A2C whose predictor is still co-learned, so it gates too).",
-        "Gate one with its own predictor: `evagate assess policies/minatar/breakout-eva.ckpt --suite suites/breakout.yaml`.",
+        "Gate one with the suite's pinned zoo gate: `evagate assess policies/minatar/breakout-eva.ckpt --suite suites/breakout.yaml`.",
         "",
         "Columns: training return of the last 20 updates (200-step episodes); the final policy's return over",
         "64 full-length episodes; J (discounted, horizon 200) by 64 start states x 256 Monte Carlo rollouts;",

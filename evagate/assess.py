@@ -18,7 +18,6 @@ from evagate.bundle import Bundle
 from evagate.certify import (
     CONFORMAL,
     LEMMA,
-    IN_RUN,
     PROVENANCE_TEXT,
     Calibration,
     Interval,
@@ -42,6 +41,7 @@ from evagate.measure import (
     measure_queries,
 )
 from evagate.predictor import predicted_values_fn, uses_fingerprint
+from evagate.trust import NOT_PINNED, check_not_self_judged
 from evagate.report.record import (
     AssessmentInfo,
     BaselineInfo,
@@ -129,22 +129,21 @@ def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_
 
 
 def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 0,
-           baseline: Bundle | None = None) -> Report:
+           baseline: Bundle | None = None, predictor_pin: str = NOT_PINNED) -> Report:
     """Run the suite's assessment on `candidate`, predict its deployment value with `predictor`,
     bound the error (Lemma 3.2 or split conformal) and apply the gate's criteria. With `baseline`
     (the deployed policy), the same predictor, seed and query states also estimate the baseline,
-    and the candidate must not be worse than it by more than the suite's `gate.baseline_margin`."""
+    and the candidate must not be worse than it by more than the suite's `gate.baseline_margin`.
+    `predictor_pin` says who pinned the predictor (`evagate.trust`); a candidate is refused as its
+    own predictor unless it is pinned."""
     started = time.perf_counter()
+    check_not_self_judged(candidate.sha256, predictor.sha256, predictor_pin, str(candidate.path))
     check_policy_fits(candidate, ctx)
     check_predictor_fits(predictor, ctx)
     suite = ctx.loaded.suite
     behaviour, compile_s, j_hat, values, fingerprint = _predict(candidate, predictor, ctx, seed)
 
     calibration = Calibration.from_metadata(predictor.metadata.calibration, str(predictor.path))
-    if predictor.sha256 == candidate.sha256:
-        # The candidate's own bundle cannot vouch for it: whatever its record claims, it is at most
-        # its own run's (in-run), which certifies only where the suite opts in.
-        calibration = dataclasses.replace(calibration, provenance=IN_RUN)
     if calibration.policies and calibration.assessment_returns.shape[1] != ctx.k:
         raise CheckpointError(f"calibration entries hold {calibration.assessment_returns.shape[1]} assessment returns; "
                               f"the suite has {ctx.k} start states", file=str(predictor.path),
@@ -177,6 +176,7 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
         suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),
         predictor=FileRef(path=str(predictor.path), sha256=predictor.sha256),
+        predictor_pin=predictor_pin,
         assessment=AssessmentInfo(
             k=ctx.k,
             horizon=suite.assessment.horizon,

@@ -40,6 +40,13 @@ JsonOpt = Annotated[Optional[Path], typer.Option("--json", help="write the repor
 PredictorOpt = Annotated[
     Optional[Path], typer.Option("--predictor", help="predictor bundle (default: the checkpoint's own)")
 ]
+GatePredictorOpt = Annotated[
+    Optional[Path], typer.Option("--predictor", help="the trusted predictor bundle that judges the candidate "
+                                 "(default: the suite's gate.predictor; never the candidate's own)")
+]
+PredictorShaOpt = Annotated[
+    Optional[str], typer.Option("--predictor-sha256", help="the predictor's content sha256: refuse any other bundle")
+]
 Checkpoint = Annotated[Path, typer.Argument(help="bundle checkpoint directory (NAME.ckpt)")]
 OverwriteOpt = Annotated[bool, typer.Option(help="replace OUT if it exists")]
 PoliciesOpt = Annotated[list[Path], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")]
@@ -157,7 +164,8 @@ def _context(suite_path: Path, threshold: float | None = None):
 def assess(
     checkpoint: Checkpoint,
     suite: SuiteOpt,
-    predictor: PredictorOpt = None,
+    predictor: GatePredictorOpt = None,
+    predictor_sha256: PredictorShaOpt = None,
     threshold: Annotated[Optional[float], typer.Option(help="override the suite's gate threshold")] = None,
     baseline: Annotated[
         Optional[Path],
@@ -179,11 +187,16 @@ def assess(
         from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_report
 
+        from evagate.suite import load_suite
+        from evagate.trust import check_pin, choose_predictor
+
+        choice = choose_predictor(load_suite(suite), predictor, predictor_sha256)
         ctx = _context(suite, threshold)
         candidate = load_bundle(checkpoint)
-        pred = load_bundle(predictor) if predictor else candidate
+        pred = load_bundle(choice.path)
+        check_pin(choice, pred.sha256)
         base = load_bundle(baseline) if baseline else None
-        report = run_assess(candidate, pred, ctx, seed, baseline=base)
+        report = run_assess(candidate, pred, ctx, seed, baseline=base, predictor_pin=choice.pinned_by)
         render_report(report, _console())
         # Every view renders the same record; the verdict is decided before any of them is written.
         if json_out:
@@ -598,13 +611,19 @@ def compare(
 
 
 @app.command()
-def inspect(checkpoint: Checkpoint) -> None:
+def inspect(
+    checkpoint: Checkpoint,
+    sha256: Annotated[bool, typer.Option("--sha256", help="print only the content sha256 (what a pin names)")] = False,
+) -> None:
     """What a bundle holds: env, networks, training, calibration, hashes (as JSON)."""
 
     def body() -> int:
         from evagate.bundle import load_bundle
 
         bundle = load_bundle(checkpoint)
+        if sha256:
+            typer.echo(bundle.sha256)
+            return 0
         typer.echo(json.dumps(bundle.metadata.model_dump(mode="json"), indent=2))
         return 0
 

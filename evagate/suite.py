@@ -78,6 +78,12 @@ class Assessment(_Strict):
         return value
 
 
+class PinnedPredictor(_Strict):
+    path: str = Field(min_length=1, description="the predictor bundle, relative to the suite file")
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$",
+                        description="its content sha256 (evagate inspect --sha256 prints it); a bundle with another is refused")
+
+
 class Gate(_Strict):
     threshold: float = Field(description="value a candidate must reach")
     rule: Literal["lower-bound", "point"] = Field(
@@ -110,6 +116,11 @@ class Gate(_Strict):
         description="under lower-bound, the calibration provenances that may certify a candidate: zoo (a "
         "reference population), held-out (policies given to evagate calibrate), in-run (snapshots of the "
         "predictor's own training run), in-sample (the policies it was fitted on)",
+    )
+    predictor: PinnedPredictor | None = Field(
+        None,
+        description="the trusted predictor that judges candidates on this suite, pinned by its content hash; "
+        "assess uses it when no --predictor is given, and refuses any other",
     )
 
 

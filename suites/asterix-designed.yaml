@@ -15,3 +15,6 @@ gate:
   threshold: 0.54
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/minatar/asterix-designed-gate.ckpt
+    sha256: 192c47b5be5e1fa6bebcb15c6a1dd45b559849f7190cc4de098f46e7d03643ae

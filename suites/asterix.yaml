@@ -16,3 +16,6 @@ gate:
   threshold: 0.54  # twice the uniform-random policy's J (0.269; benchmarks/results/random-policy.md)
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/minatar/asterix-gate.ckpt
+    sha256: 769d5a9e1759e4ac2b09c8bf6fe1b5a617b3106d388efe79dd550f9121c82d92

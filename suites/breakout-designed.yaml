@@ -15,3 +15,6 @@ gate:
   threshold: 0.71
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/minatar/breakout-designed-gate.ckpt
+    sha256: a448b6fe85d255eb7e33a8676d3aa16355723596ba44c723e11e6a42bacf80f8

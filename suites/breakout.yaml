@@ -16,3 +16,6 @@ gate:
   threshold: 0.71  # twice the uniform-random policy's J (0.356; benchmarks/results/random-policy.md)
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/minatar/breakout-gate.ckpt
+    sha256: 7ad8b886ec1ceecbc5d201a732bc5bca2d1d06d0be2773683e7a68c30767d296

@@ -15,3 +15,6 @@ gate:
   threshold: 40.0
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/cartpole/cartpole-designed-gate.ckpt
+    sha256: c6540cdb28f7dc7c80aa06907279a2bcef9547562292ce56f9f0d2f1bd864d4d

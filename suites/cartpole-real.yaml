@@ -22,3 +22,6 @@ gate:
   threshold: 40.0
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/cartpole/cartpole-eva.ckpt
+    sha256: e295e52a79a4f7ea70c16a2cc4290b2a7e949f3b030eb291cbb56c44c26e9814

@@ -22,3 +22,6 @@ gate:
   threshold: 40.0
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/cartpole/cartpole-gate.ckpt
+    sha256: a17d75968ef971691dfedb83d25d25722f0e5e30fdab8497512ce136ae98015e

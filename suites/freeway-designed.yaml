@@ -15,3 +15,6 @@ gate:
   threshold: 0.019
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/minatar/freeway-designed-gate.ckpt
+    sha256: a63e51a819ffaf2df5a27406f7751247bc4ab5e6dab6e6a276f252184c950f58

@@ -16,3 +16,6 @@ gate:
   threshold: 0.019  # twice the uniform-random policy's J (0.009; benchmarks/results/random-policy.md)
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/minatar/freeway-gate.ckpt
+    sha256: b672ff46bbe7927af8cc180f19332a0fce2f2a9cc8f22759650d015d993bd9c1

@@ -16,3 +16,6 @@ gate:
   threshold: 0.0
   rule: point          # Eq. 57: deploy only if J_hat > 0
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/gridworld/predictor.ckpt
+    sha256: 22518ee526307f67eeffb7fc055f40dea46e6981d0e64df1605651132549136a

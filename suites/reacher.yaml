@@ -17,3 +17,6 @@ gate:
   # 1M-step A2C's (-66.9, benchmarks/results/brax.md): clearly better than acting at random
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/brax/reacher-gate.ckpt
+    sha256: 453202681895769290f96ba70da0859a2f85e9c64f661d56581d5ae160c128b8

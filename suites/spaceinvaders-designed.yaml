@@ -15,3 +15,6 @@ gate:
   threshold: 6.0
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/minatar/spaceinvaders-designed-gate.ckpt
+    sha256: 08d04f021a4ce09e2e2920e11dabba077e832ffb50a6490f554525260861f1d3

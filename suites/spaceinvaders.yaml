@@ -16,3 +16,6 @@ gate:
   threshold: 6.0  # twice the uniform-random policy's J (2.991; benchmarks/results/random-policy.md)
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/minatar/spaceinvaders-gate.ckpt
+    sha256: 54966932399402267ec533284e5e73c1272ed1787d7a1dbc3629d1995d15d393

@@ -114,15 +114,29 @@ def register_failing_cartpole(name: str, steps_before_failure: int, message: str
 
 
 def suite_variant(tmp_path: Path, suite: Path, **gate) -> Path:
-    """A copy of `suite` in tmp_path with gate settings replaced; its start-state file is copied
-    beside it under the same name, so the protocol hash (and every predictor fitted on it) still fits."""
+    """A copy of `suite` in tmp_path with gate settings replaced (`predictor=None` drops the pinned
+    predictor); its start-state file is copied beside it under the same name, so the protocol hash
+    (and every predictor fitted on it) still fits, and a pinned predictor's path is made absolute."""
     import yaml
 
     data = yaml.safe_load(Path(suite).read_text())
     data["gate"].update(gate)
+    if data["gate"].get("predictor") is None:
+        data["gate"].pop("predictor", None)
+    else:
+        pin = data["gate"]["predictor"]
+        pin["path"] = str((Path(suite).parent / pin["path"]).resolve())
     start = data["assessment"]["start_states"]
     if isinstance(start, str):
         shutil.copy(Path(suite).parent / start, tmp_path / start)
     path = tmp_path / Path(suite).name
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+def pinned(bundle: Path) -> list:
+    """`--predictor BUNDLE --predictor-sha256 ITS_HASH`: the CLI arguments with which a bundle may
+    judge itself (a candidate's own predictor judges it only when pinned)."""
+    from evagate.bundle import load_bundle
+
+    return ["--predictor", bundle, "--predictor-sha256", load_bundle(bundle).sha256]

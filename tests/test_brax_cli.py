@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from conftest import ROOT, suite_variant
+from conftest import ROOT, pinned, suite_variant
 
 pytest.importorskip("brax")
 
@@ -21,11 +21,12 @@ def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_
     to certify (FAIL, exit 1). A suite that opts in to in-run calibration, with the t bound its 16
     snapshots support: its interval's lower end lies below the threshold 0 (README, "Training
     (Brax)"): FAIL on the threshold alone; a threshold under the lower end flips it to PASS."""
-    refused = cli("assess", ANT, "--suite", ANT_SUITE, "--json", tmp_path / "refused.json")
+    own = pinned(ANT)
+    refused = cli("assess", ANT, "--suite", ANT_SUITE, *own, "--json", tmp_path / "refused.json")
     assert refused.exit_code == 1 and "no basis for certifying another policy" in refused.stdout
     ANT_OPTED = suite_variant(tmp_path, ANT_SUITE, accept_calibration=["in-run"], zeta_bound="student-t")
     report_path = tmp_path / "report.json"
-    result = cli("assess", ANT, "--suite", ANT_OPTED, "--json", report_path)
+    result = cli("assess", ANT, "--suite", ANT_OPTED, *own, "--json", report_path)
     report = json.loads(report_path.read_text())
     assert report["assessment"]["k"] == 5 and report["assessment"]["horizon"] == 25
     assert report["estimate"]["provenance"] == "in-run" and report["estimate"]["calibration_policies"] == 16
@@ -33,7 +34,7 @@ def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_
     lower = report["estimate"]["lower"]
     assert report["verdict"] == "FAIL" and result.exit_code == report["exit_code"] == 1, result.output
     assert lower < 0.0 and any("< threshold" in reason for reason in report["reasons"])
-    passed = cli("assess", ANT, "--suite", ANT_OPTED, "--threshold", lower - 1.0, "--json", tmp_path / "low.json")
+    passed = cli("assess", ANT, "--suite", ANT_OPTED, *own, "--threshold", lower - 1.0, "--json", tmp_path / "low.json")
     low = json.loads((tmp_path / "low.json").read_text())
     assert passed.exit_code == low["exit_code"] == 0 and low["verdict"] == "PASS", passed.output
     assert low["estimate"]["lower"] == lower  # the same seed measures the same behaviour

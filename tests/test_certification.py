@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR
+from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, suite_variant
 from evagate.assess import assess, verify
 from evagate.bundle import load_bundle, make_metadata, save_bundle
 from evagate.calibrate import calibration_record, refreshed_metadata
@@ -213,7 +213,8 @@ def test_calibrate_refreshes_the_record_keeps_history_and_draws_the_plot(cli, tm
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Now zeta_hat comes from held-out policies, and risky's big error makes it large.
     out = tmp_path / "report.json"
-    cli("assess", GRIDWORLD / "safe-eval.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor", target, "--json", out)
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    cli("assess", GRIDWORLD / "safe-eval.ckpt", "--suite", unpinned, "--predictor", target, "--json", out)
     estimate = json.loads(out.read_text())["estimate"]
     assert estimate["method"] == "held-out" and estimate["provenance"] == "held-out"
     assert estimate["zeta"] is None  # two policies support no order-statistic bound at 0.96
@@ -257,20 +258,3 @@ def test_calibrate_append_refuses_a_policy_already_in_the_record(cli, tmp_path):
     again = cli("calibrate", first, *args, "--policies", GRIDWORLD / "risky.ckpt", "--append")
     assert again.exit_code == 2 and "already in the predictor's calibration record" in again.stderr
     assert load_bundle(first).sha256 == before
-
-
-def test_a_candidate_bundle_cannot_vouch_for_itself(tmp_path):
-    """A pair whose record claims a zoo calibration gates as in-run when it is its own predictor, so
-    the lower-bound rule gives it no basis; another candidate gated by that predictor keeps the claim."""
-    from conftest import ROOT
-    from evagate.bundle import with_calibration
-
-    pair = load_bundle(ROOT / "policies" / "minatar" / "breakout-eva.ckpt")
-    claimed = with_calibration(pair.metadata, {**pair.metadata.calibration, "provenance": "zoo"})
-    forged = load_bundle(save_bundle(tmp_path / "forged.ckpt", claimed, policy_params=pair.policy_params,
-                                     predictor_params=pair.predictor_params))
-    ctx = SuiteContext.build(load_suite(ROOT / "suites" / "breakout.yaml"))
-    own = {c.name: c for c in assess(forged, forged, ctx).criteria}
-    assert not own["calibration"].passed and "(in-run)" in own["calibration"].message
-    other = {c.name: c for c in assess(pair, forged, ctx).criteria}
-    assert other["calibration"].passed and "(zoo)" in other["calibration"].message

@@ -204,12 +204,14 @@ def test_predictor_fitted_for_another_suite(cli, tmp_path):
     fitted = cli("fit", "--suite", ASSETS / "two_states.yaml", "--policies",
                  *[GRIDWORLD / f"safe-train-{i}.ckpt" for i in (1, 2, 3)], "--out", other)
     assert fitted.exit_code == 0, fitted.output
-    _assert_bad_input(_gate(cli, GRIDWORLD / "safe-eval.ckpt", predictor=other),
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    _assert_bad_input(_gate(cli, GRIDWORLD / "safe-eval.ckpt", suite=unpinned, predictor=other),
                       "two.ckpt", "metadata.suite", "two-states")
 
 
-def test_policy_given_as_predictor(cli):
-    _assert_bad_input(_gate(cli, GRIDWORLD / "safe-eval.ckpt", predictor=GRIDWORLD / "risky.ckpt"),
+def test_policy_given_as_predictor(cli, tmp_path):
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    _assert_bad_input(_gate(cli, GRIDWORLD / "safe-eval.ckpt", suite=unpinned, predictor=GRIDWORLD / "risky.ckpt"),
                       "risky.ckpt", "holds no predictor")
 
 
@@ -228,7 +230,8 @@ def test_nan_prediction_is_a_runtime_error(cli, tmp_path):
         predictor_params=params, suite=meta.suite, calibration=meta.calibration,
     )
     path = save_bundle(tmp_path / "nan.ckpt", metadata, predictor_params=params)
-    result = _gate(cli, GRIDWORLD / "safe-eval.ckpt", predictor=path)
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    result = _gate(cli, GRIDWORLD / "safe-eval.ckpt", suite=unpinned, predictor=path)
     assert result.exit_code == 3 and "NaN" in result.stderr and "nan.ckpt" in result.stderr
     assert "Traceback" not in result.output
 

@@ -73,7 +73,8 @@ def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
     order-statistic zeta_hat at 0.96 (24 are needed), so the shipped suite FAILs every candidate and
     says so. Under the t bound its predictor gates candidates on the real suite: a standard A2C
     policy passes; the weak policy fails, and so does the pair's own policy, both because their
-    behaviour is unlike every calibration policy's (README, 'Sim-to-real')."""
+    behaviour is unlike every calibration policy's (README, 'Sim-to-real'). The suite pins the pair
+    as its predictor, so the pair's own record counts for the pair too."""
     shipped = cli("assess", CARTPOLE / "cartpole-a2c.ckpt", "--suite", REAL, "--predictor", PAIR)
     assert shipped.exit_code == 1 and "needs at least 24 calibration policies" in shipped.stdout
     real_t = suite_variant(tmp_path, REAL, zeta_bound="student-t")
@@ -86,10 +87,11 @@ def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
     passed, weak, pair = verdicts["a2c"], verdicts["weak"], verdicts["eva"]
     assert passed["verdict"] == "PASS" and passed["estimate"]["method"] == "held-out"
     assert passed["assessment"]["env"] == "gymnax:CartPole-v1" and passed["estimate"]["lower"] >= 40.0
-    for failed, vouched in ((weak, True), (pair, False)):  # the pair's own bundle cannot vouch for its policy
+    assert pair["predictor_pin"] == "suite"
+    for failed in (weak, pair):
         criteria = {c["name"]: c["passed"] for c in failed["criteria"]}
         assert failed["exit_code"] == 1
-        assert criteria == {"threshold": True, "in-distribution": False, "calibration": vouched}, failed["reasons"]
+        assert criteria == {"threshold": True, "in-distribution": False, "calibration": True}, failed["reasons"]
     # The real system's Monte Carlo truth: the passing policy's lies in its interval and above the
     # threshold, the weak policy's below it.
     truths = {}
@@ -100,7 +102,7 @@ def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
         truths[name] = json.loads(out.read_text())
     assert truths["a2c"]["covered"] is True and truths["a2c"]["j_mc"] >= 40.0 > truths["weak"]["j_mc"]
     # Tied to the real suite now: on the simulator's suite its predictor does not fit.
-    sim = cli("assess", PAIR, "--suite", SIM)
+    sim = cli("assess", WEAK, "--suite", suite_variant(tmp_path, SIM, predictor=None), "--predictor", PAIR)
     assert sim.exit_code == 2 and "--transfer-from" in sim.stderr
 
 
@@ -127,7 +129,8 @@ def test_calibrate_transfers_a_predictor_only_between_suites_that_differ_in_depl
     # 8 deployment start states, each rolled out twice (the default --rollouts-per-state)
     assert meta["suite"]["name"] == "cartpole" and meta["calibration"]["policies"][0]["episodes"] == 16
     assert meta["calibration"]["history"][-1]["from_deployment"] == "gymnasium:CartPole-v1"
-    assert cli("assess", WEAK, "--suite", SIM, "--predictor", moved).exit_code in (0, 1)
+    assert cli("assess", WEAK, "--suite", suite_variant(tmp_path, SIM, predictor=None),
+               "--predictor", moved).exit_code in (0, 1)
 
 
 def test_a_failing_real_system_gives_exit_3_and_leaves_no_output(cli, tmp_path):

@@ -13,7 +13,7 @@ import re
 
 import pytest
 
-from conftest import ROOT, suite_variant
+from conftest import ROOT, pinned, suite_variant
 
 MINATAR = ROOT / "policies" / "minatar"
 
@@ -41,10 +41,11 @@ def test_shipped_pair_predicts_its_monte_carlo_value(cli, tmp_path, name, j_true
     out = tmp_path / "report.json"
     # A pair's own calibration is in-run: no basis to certify under the shipped suite. Opted in
     # (with the t bound its 16 snapshots support), it gates its own policy, the paper's setting.
-    refused = cli("assess", MINATAR / name, "--suite", suite)
+    own = pinned(MINATAR / name)
+    refused = cli("assess", MINATAR / name, "--suite", suite_variant(tmp_path, suite, predictor=None), *own)
     assert refused.exit_code == 1 and "no basis for certifying another policy" in refused.stdout
-    suite = suite_variant(tmp_path, suite, accept_calibration=["in-run"], zeta_bound="student-t")
-    result = cli("assess", MINATAR / name, "--suite", suite, "--json", out)
+    suite = suite_variant(tmp_path, suite, predictor=None, accept_calibration=["in-run"], zeta_bound="student-t")
+    result = cli("assess", MINATAR / name, "--suite", suite, *own, "--json", out)
     assert result.exit_code in (0, 1), result.output
     report = json.loads(out.read_text())
     j_hat, lower = report["estimate"]["j_hat"], report["estimate"]["lower"]
@@ -54,6 +55,6 @@ def test_shipped_pair_predicts_its_monte_carlo_value(cli, tmp_path, name, j_true
     threshold = report["gate"]["threshold"]
     assert (result.exit_code == 0) == (lower >= threshold) == (report["verdict"] == "PASS")
     # The verdict flips as the threshold crosses the interval's lower end.
-    below = cli("assess", MINATAR / name, "--suite", suite, "--threshold", f"{lower - 0.05:.6f}")
-    above = cli("assess", MINATAR / name, "--suite", suite, "--threshold", f"{lower + 0.05:.6f}")
+    below = cli("assess", MINATAR / name, "--suite", suite, *own, "--threshold", f"{lower - 0.05:.6f}")
+    above = cli("assess", MINATAR / name, "--suite", suite, *own, "--threshold", f"{lower + 0.05:.6f}")
     assert (below.exit_code, above.exit_code) == (0, 1), (below.output, above.output)

@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import ROOT, suite_variant
+from conftest import ROOT, pinned, suite_variant
 from evagate.bundle import load_bundle
 from evagate.errors import InputError
 from evagate.measure import SuiteContext
@@ -157,17 +157,19 @@ def test_trained_pair_gates_with_its_own_predictor(run, cli, tmp_path):
     calibration (with the t bound its few snapshots support) gates it, and the verdict flips with
     the threshold."""
     _, bundles, _ = run
-    refused = cli("assess", bundles[0], "--suite", SUITE, "--threshold", "-100", "--json", tmp_path / "no.json")
+    own = pinned(bundles[0])
+    unpinned = suite_variant(tmp_path, SUITE, predictor=None)
+    refused = cli("assess", bundles[0], "--suite", unpinned, *own, "--threshold", "-100", "--json", tmp_path / "no.json")
     assert refused.exit_code == 1 and "no basis for certifying another policy" in refused.stdout
-    opted = suite_variant(tmp_path, SUITE, accept_calibration=["in-run"], zeta_bound="student-t")
+    opted = suite_variant(tmp_path, SUITE, predictor=None, accept_calibration=["in-run"], zeta_bound="student-t")
     out = tmp_path / "r.json"
-    low = cli("assess", bundles[0], "--suite", opted, "--threshold", "-100", "--json", out)
+    low = cli("assess", bundles[0], "--suite", opted, *own, "--threshold", "-100", "--json", out)
     assert low.exit_code == 0, low.output
     report = json.loads(out.read_text())
     assert report["estimate"]["provenance"] == "in-run" and report["estimate"]["calibration_policies"] >= 8
     assert report["estimate"]["independent_queries"]  # training stores J_hat on an independent query draw
     assert report["in_distribution"]["ok"]
-    high = cli("assess", bundles[0], "--suite", opted, "--threshold", "100")
+    high = cli("assess", bundles[0], "--suite", opted, *own, "--threshold", "100")
     assert high.exit_code == 1, high.output
 
 

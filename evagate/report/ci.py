@@ -10,6 +10,7 @@ from pathlib import Path
 from evagate.atomic import write_text_atomic
 from evagate.report.format import number as _num
 from evagate.report.record import Report
+from evagate.trust import PIN_TEXT
 
 STEP_SUMMARY = "GITHUB_STEP_SUMMARY"
 
@@ -28,6 +29,7 @@ def junit_xml(report: Report) -> str:
         ("verdict", report.verdict),
         ("checkpoint", report.checkpoint.path), ("checkpoint.sha256", report.checkpoint.sha256),
         ("predictor", report.predictor.path), ("predictor.sha256", report.predictor.sha256),
+        ("predictor.pinned_by", report.predictor_pin),
         ("suite", report.suite.path), ("suite.sha256", report.suite.sha256),
         ("j_hat", _num(report.estimate.j_hat)), ("lower", _num(report.estimate.lower)),
         ("upper", _num(report.estimate.upper)), ("interval", report.estimate.interval),
@@ -57,7 +59,7 @@ def markdown_summary(report: Report) -> str:
         f"### {icon} evagate gate `{report.suite.name}`: **{report.verdict}** (exit {report.exit_code})",
         "",
         f"Candidate `{report.checkpoint.path}` (`{report.checkpoint.sha256[:12]}`), predictor "
-        f"`{report.predictor.path}` (`{report.predictor.sha256[:12]}`), suite `{report.suite.path}` "
+        f"`{report.predictor.path}` (`{report.predictor.sha256[:12]}`, {PIN_TEXT[report.predictor_pin]}), suite `{report.suite.path}` "
         f"(`{report.suite.sha256[:12]}`), seed {report.provenance.seed}, evagate {report.provenance.evagate}.",
         "",
         "| criterion | result | detail |",

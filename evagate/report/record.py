@@ -128,6 +128,7 @@ class Report(_Record):
     suite: SuiteInfo
     checkpoint: FileRef
     predictor: FileRef
+    predictor_pin: Literal["suite", "--predictor-sha256", "none"] = "none"  # who pinned the predictor (evagate.trust)
     assessment: AssessmentInfo
     estimate: Estimate
     gate: GateInfo

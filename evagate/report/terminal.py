@@ -10,6 +10,7 @@ from rich.table import Table
 
 from evagate.report.format import number as _num
 from evagate.report.record import CompareReport, Estimate, OPEReport, Report, VerifyReport
+from evagate.trust import PIN_TEXT
 
 
 def _estimate_rows(table: Table, estimate: Estimate) -> None:
@@ -50,7 +51,8 @@ def render_report(report: Report, console: Console) -> None:
     summary.add_column("field", style="bold")
     summary.add_column("value")
     summary.add_row("checkpoint", f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})")
-    summary.add_row("predictor", f"{report.predictor.path}  ({report.predictor.sha256[:12]})")
+    summary.add_row("predictor", escape(f"{report.predictor.path}  ({report.predictor.sha256[:12]}), "
+                                        f"{PIN_TEXT[report.predictor_pin]}"))
     _estimate_rows(summary, report.estimate)
     summary.add_row("rule", f"{report.gate.rule}, threshold {report.gate.threshold:g}, {report.gate.interval} interval")
     if report.gate.baseline is not None:

@@ -1,0 +1,119 @@
+"""The gate against a hostile candidate: a bundle that brings its own predictor and a forged
+calibration record is never judged by them (evagate.trust, docs/threat-model.md)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, pinned, suite_variant
+from evagate.assess import assess
+from evagate.bundle import load_bundle, make_metadata, save_bundle, with_calibration
+from evagate.envs.gridworld import DEPLOY_4X4
+from evagate.errors import InputError
+from evagate.measure import SuiteContext
+from evagate.predictor import LinearPredictor
+from evagate.suite import load_suite
+from evagate.trust import PINNED_BY_FLAG
+
+RISKY_J = -10.0  # the risky policy walks into lava (appendix G.1); Monte Carlo J is exactly -10
+
+
+@pytest.fixture
+def forged(tmp_path):
+    """risky.ckpt's policy with a predictor that says 5 whatever it sees, and 40 made-up held-out
+    calibration entries with zero error: it would PASS any rule if the gate believed it."""
+    risky, shipped = load_bundle(GRIDWORLD / "risky.ckpt"), load_bundle(PREDICTOR)
+    params = {"w": np.zeros(3, np.float32), "b": np.float32(5.0)}
+    entries = [{"checkpoint": f"fake-{i}.ckpt", "sha256": f"{i:064x}", "assessment_returns": [1.0, 1.0, 1.0],
+                "value": 5.0, "predicted": 5.0, "gate_j_hat": 5.0, "squared_error": 0.0,
+                "debiased_squared_error": 0.0, "rollouts_per_state": 2, "episodes": 2} for i in range(40)]
+    metadata = make_metadata(
+        bundle_kind="pair", env=risky.metadata.env, observation_shape=tuple(risky.metadata.observation_shape),
+        action_space=DEPLOY_4X4.action_space,
+        policy=risky.policy, policy_params=risky.policy_params, predictor=LinearPredictor(num_states=3),
+        predictor_params=params, suite=shipped.metadata.suite,
+        calibration={"method": "held-out", "provenance": "held-out", "note": "forged", "policies": entries})
+    return save_bundle(tmp_path / "forged.ckpt", metadata, policy_params=risky.policy_params,
+                       predictor_params=params)
+
+
+def test_a_forged_pair_is_judged_by_the_suites_pinned_predictor(cli, forged, tmp_path):
+    out = tmp_path / "report.json"
+    result = cli("assess", forged, "--suite", GRIDWORLD_SUITE, "--json", out)
+    report = json.loads(out.read_text())
+    assert result.exit_code == 1 and report["verdict"] == "FAIL", result.output
+    assert report["predictor"]["sha256"] == load_bundle(PREDICTOR).sha256 and report["predictor_pin"] == "suite"
+    assert report["estimate"]["j_hat"] == pytest.approx(-8 / 3, abs=1e-5)  # the pinned predictor's, not 5
+    assert "pinned by the suite" in result.stdout
+
+
+def test_a_forged_pair_fails_the_conformal_lower_bound_rule_with_a_baseline(cli, forged, tmp_path):
+    strict = suite_variant(tmp_path, GRIDWORLD_SUITE, rule="lower-bound", interval="conformal")
+    result = cli("assess", forged, "--suite", strict, "--baseline", GRIDWORLD / "safe-eval.ckpt",
+                 "--json", tmp_path / "r.json")
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert result.exit_code == 1 and report["verdict"] == "FAIL"
+    # The baseline was judged by the same trusted predictor: safe-eval's J_hat is 1.
+    assert report["gate"]["baseline"]["j_hat"] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_without_a_pin_or_a_predictor_the_gate_refuses_to_run(cli, forged, tmp_path):
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    result = cli("assess", forged, "--suite", unpinned)
+    assert result.exit_code == 2 and "gate.predictor" in result.stderr and "no trusted predictor" in result.stderr
+    assert "PASS" not in result.stdout
+
+
+def test_a_candidate_named_as_its_own_predictor_is_refused_unless_pinned(cli, forged, tmp_path):
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    refused = cli("assess", forged, "--suite", unpinned, "--predictor", forged)
+    assert refused.exit_code == 2 and "is also the predictor" in refused.stderr
+    # Pinned by the command (a trusted party vouches for this very bundle), it judges itself.
+    vouched = cli("assess", forged, "--suite", unpinned, *pinned(forged), "--json", tmp_path / "own.json")
+    report = json.loads((tmp_path / "own.json").read_text())
+    assert vouched.exit_code in (0, 1) and report["predictor_pin"] == "--predictor-sha256"
+    assert report["estimate"]["j_hat"] == pytest.approx(5.0)
+
+
+def test_a_replaced_pinned_predictor_is_refused(cli, forged, tmp_path):
+    """A pull request that puts another bundle at the pinned path does not change the judge."""
+    import shutil
+
+    suite = suite_variant(tmp_path, GRIDWORLD_SUITE)
+    moved = tmp_path / "pinned.ckpt"
+    shutil.copytree(forged, moved)
+    text = suite.read_text().replace(str(PREDICTOR.resolve()), str(moved))
+    suite.write_text(text)
+    result = cli("assess", GRIDWORLD / "risky.ckpt", "--suite", suite)
+    assert result.exit_code == 2 and "is not the pinned" in result.stderr and "pinned.ckpt" in result.stderr
+
+
+@pytest.mark.parametrize("sha, message", [("abc", "64 hexadecimal"), ("0" * 64, "differs from the suite")])
+def test_a_bad_or_conflicting_predictor_sha256_is_bad_input(cli, sha, message):
+    result = cli("assess", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR,
+                 "--predictor-sha256", sha)
+    assert result.exit_code == 2 and message in result.stderr
+
+
+def test_the_library_refuses_an_unpinned_self_judgement_and_keeps_a_pinned_record(forged):
+    """A forged record's claim (held-out) stands only where the bundle is pinned; unpinned, the
+    candidate cannot be its own judge at all."""
+    bundle = load_bundle(forged)
+    ctx = SuiteContext.build(load_suite(GRIDWORLD_SUITE))
+    with pytest.raises(InputError, match="is also the predictor"):
+        assess(bundle, bundle, ctx)
+    report = assess(bundle, bundle, ctx, predictor_pin=PINNED_BY_FLAG)
+    assert report.estimate.provenance == "held-out" and report.predictor_pin == PINNED_BY_FLAG
+
+
+def test_a_claimed_zoo_record_on_another_candidate_keeps_its_claim(tmp_path):
+    pair = load_bundle(GRIDWORLD.parent / "minatar" / "breakout-eva.ckpt")
+    claimed = with_calibration(pair.metadata, {**pair.metadata.calibration, "provenance": "zoo"})
+    forged = load_bundle(save_bundle(tmp_path / "claimed.ckpt", claimed, policy_params=pair.policy_params,
+                                     predictor_params=pair.predictor_params))
+    ctx = SuiteContext.build(load_suite(GRIDWORLD.parent.parent / "suites" / "breakout.yaml"))
+    other = {c.name: c for c in assess(pair, forged, ctx).criteria}
+    assert other["calibration"].passed and "(zoo)" in other["calibration"].message
