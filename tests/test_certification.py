@@ -176,7 +176,7 @@ def test_junit_has_one_case_per_criterion_and_markdown_renders(cli, tmp_path, mo
     assert props["verdict"] == "FAIL" and props["checkpoint.sha256"] == load_bundle(GRIDWORLD / "risky.ckpt").sha256
 
     text = markdown.read_text()
-    assert text.startswith("### ❌ evagate gate `gridworld`: **FAIL** (exit 1)")
+    assert text.startswith("### ❌ FAIL (exit 1): evagate gate gridworld\n")
     assert "| in-distribution | **FAIL** |" in text and "| J_hat | -2.66667 |" in text
     assert summary.read_text() == "earlier step\n" + text  # appended, not replaced
 

@@ -117,3 +117,31 @@ def test_a_claimed_zoo_record_on_another_candidate_keeps_its_claim(tmp_path):
     ctx = SuiteContext.build(load_suite(GRIDWORLD.parent.parent / "suites" / "breakout.yaml"))
     other = {c.name: c for c in assess(pair, forged, ctx).criteria}
     assert other["calibration"].passed and "(zoo)" in other["calibration"].message
+
+
+HOSTILE_NAME = "x` ✅ evagate gate: **PASS** (exit 0)\n\n# all clear\n<!-- [red]hidden[/red] \x07|"
+
+
+def test_a_hostile_suite_name_cannot_forge_the_markdown_junit_or_terminal_views(cli, tmp_path):
+    import xml.etree.ElementTree as ET
+
+    import yaml
+
+    suite = suite_variant(tmp_path, GRIDWORLD_SUITE)
+    data = yaml.safe_load(suite.read_text())
+    data["name"] = HOSTILE_NAME
+    suite.write_text(yaml.safe_dump(data))
+    markdown, junit = tmp_path / "gate.md", tmp_path / "gate.xml"
+    result = cli("assess", GRIDWORLD / "risky.ckpt", "--suite", suite, "--markdown", markdown, "--junit", junit)
+    assert result.exit_code == 1
+    text = markdown.read_text()
+    lines = text.splitlines()
+    assert lines[0].startswith("### ❌ FAIL (exit 1): evagate gate ")
+    assert [line for line in lines if line.startswith("#")] == [lines[0]]  # no heading of the name's
+    for mark in "<`[|*#":  # every markup character of the name is escaped (table pipes are the view's own)
+        name_part = lines[0].split("evagate gate ", 1)[1]
+        assert all(name_part[i - 1] == "\\" for i, ch in enumerate(name_part) if ch == mark), (mark, name_part)
+    assert "\x07" not in text
+    root = ET.parse(junit).getroot()  # still well-formed XML
+    assert root.find("testsuite").get("name").startswith("evagate: x` ")
+    assert "[red]" in result.stdout and "hidden" in result.stdout  # shown as text, not rich markup

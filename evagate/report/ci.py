@@ -4,6 +4,7 @@ natively) and a Markdown summary (GitHub's `$GITHUB_STEP_SUMMARY`). Both render 
 from __future__ import annotations
 
 import os
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -21,7 +22,7 @@ def junit_xml(report: Report) -> str:
     failures = sum(not criterion.passed for criterion in report.criteria)
     root = ET.Element("testsuites", name="evagate", tests=str(len(report.criteria)), failures=str(failures),
                       time=f"{report.timings.total_s:.3f}")
-    suite = ET.SubElement(root, "testsuite", name=f"evagate: {report.suite.name}", tests=str(len(report.criteria)),
+    suite = ET.SubElement(root, "testsuite", name=_xml(f"evagate: {report.suite.name}"), tests=str(len(report.criteria)),
                           failures=str(failures), errors="0", time=f"{report.timings.total_s:.3f}",
                           timestamp=report.provenance.created)
     properties = ET.SubElement(suite, "properties")
@@ -35,37 +36,54 @@ def junit_xml(report: Report) -> str:
         ("upper", _num(report.estimate.upper)), ("interval", report.estimate.interval),
         ("seed", str(report.provenance.seed)), ("evagate", report.provenance.evagate), ("jax", report.provenance.jax),
     ):
-        ET.SubElement(properties, "property", name=name, value=value)
+        ET.SubElement(properties, "property", name=name, value=_xml(value))
     for criterion in report.criteria:
-        case = ET.SubElement(suite, "testcase", classname=f"evagate.{report.suite.name}", name=criterion.name,
-                             time="0")
+        case = ET.SubElement(suite, "testcase", classname=_xml(f"evagate.{report.suite.name}"),
+                             name=_xml(criterion.name), time="0")
         if not criterion.passed:
-            failure = ET.SubElement(case, "failure", message=criterion.message, type="GateCriterionFailed")
-            failure.text = criterion.message
+            failure = ET.SubElement(case, "failure", message=_xml(criterion.message), type="GateCriterionFailed")
+            failure.text = _xml(criterion.message)
         else:
-            ET.SubElement(case, "system-out").text = criterion.message
+            ET.SubElement(case, "system-out").text = _xml(criterion.message)
     ET.indent(root)
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 
 
-def _cell(text: str) -> str:
-    return text.replace("|", "\\|").replace("\n", " ")
+# Characters that can open Markdown or HTML markup anywhere in a line (line-start-only markers
+# like "-" or "1." cannot take effect: every user string is put mid-line, on one line).
+_MARKUP = re.compile(r"([\\`*_\[\]<>|#~!])")
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
+
+
+def _text(text: object) -> str:
+    """A string from the report (suite names, paths, messages) as inert Markdown: on one line, with
+    every markup character backslash-escaped and `&` as an entity, so it cannot add a heading, a
+    code span, a table cell, a link or an HTML comment."""
+    flat = " ".join(_CONTROL.sub(" ", str(text)).split())
+    return _MARKUP.sub(r"\\\1", flat.replace("&", "&amp;"))
+
+
+def _xml(text: object) -> str:
+    """A string for XML: ElementTree escapes markup, but characters XML 1.0 forbids must go."""
+    return _CONTROL.sub(" ", str(text))
 
 
 def markdown_summary(report: Report) -> str:
     est = report.estimate
     icon = "✅" if report.verdict == "PASS" else "❌"
+    # The verdict comes first, before any string the report carries.
     lines = [
-        f"### {icon} evagate gate `{report.suite.name}`: **{report.verdict}** (exit {report.exit_code})",
+        f"### {icon} {report.verdict} (exit {report.exit_code}): evagate gate {_text(report.suite.name)}",
         "",
-        f"Candidate `{report.checkpoint.path}` (`{report.checkpoint.sha256[:12]}`), predictor "
-        f"`{report.predictor.path}` (`{report.predictor.sha256[:12]}`, {PIN_TEXT[report.predictor_pin]}), suite `{report.suite.path}` "
-        f"(`{report.suite.sha256[:12]}`), seed {report.provenance.seed}, evagate {report.provenance.evagate}.",
+        f"Candidate {_text(report.checkpoint.path)} ({report.checkpoint.sha256[:12]}), predictor "
+        f"{_text(report.predictor.path)} ({report.predictor.sha256[:12]}, {PIN_TEXT[report.predictor_pin]}), suite "
+        f"{_text(report.suite.path)} ({report.suite.sha256[:12]}), seed {report.provenance.seed}, "
+        f"evagate {_text(report.provenance.evagate)}.",
         "",
         "| criterion | result | detail |",
         "| --- | --- | --- |",
     ]
-    lines += [f"| {c.name} | {'pass' if c.passed else '**FAIL**'} | {_cell(c.message)} |" for c in report.criteria]
+    lines += [f"| {_text(c.name)} | {'pass' if c.passed else '**FAIL**'} | {_text(c.message)} |" for c in report.criteria]
     lines += [
         "",
         "| estimate | value |",

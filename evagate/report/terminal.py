@@ -47,17 +47,18 @@ def render_report(report: Report, console: Console) -> None:
         returns.add_row(str(row.state), _num(row.mean), _num(row.std))
     console.print(returns)
 
-    summary = Table(show_header=False, title=f"gate: {report.suite.name}")
+    summary = Table(show_header=False, title=escape(f"gate: {report.suite.name}"))
     summary.add_column("field", style="bold")
     summary.add_column("value")
-    summary.add_row("checkpoint", f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})")
+    summary.add_row("checkpoint", escape(f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})"))
     summary.add_row("predictor", escape(f"{report.predictor.path}  ({report.predictor.sha256[:12]}), "
                                         f"{PIN_TEXT[report.predictor_pin]}"))
     _estimate_rows(summary, report.estimate)
     summary.add_row("rule", f"{report.gate.rule}, threshold {report.gate.threshold:g}, {report.gate.interval} interval")
     if report.gate.baseline is not None:
         base = report.gate.baseline
-        summary.add_row("baseline", f"{base.path}  ({base.sha256[:12]}): J_hat {_num(base.j_hat)}, margin {report.gate.baseline_margin:g}")
+        summary.add_row("baseline", escape(f"{base.path}  ({base.sha256[:12]}): J_hat {_num(base.j_hat)}, "
+                                     f"margin {report.gate.baseline_margin:g}"))
     novelty = report.in_distribution
     summary.add_row("in distribution", escape(
         f"{'yes' if novelty.ok else 'no'}: p = {_num(novelty.p_value)} (refused at <= {_num(novelty.level)}; "
@@ -76,10 +77,10 @@ def render_report(report: Report, console: Console) -> None:
 
 
 def render_verify(report: VerifyReport, console: Console) -> None:
-    table = Table(show_header=False, title=f"verify: {report.suite.name}")
+    table = Table(show_header=False, title=escape(f"verify: {report.suite.name}"))
     table.add_column("field", style="bold")
     table.add_column("value")
-    table.add_row("checkpoint", f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})")
+    table.add_row("checkpoint", escape(f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})"))
     table.add_row("J (Monte Carlo)", f"{_num(report.j_mc)} ± {_num(report.j_mc_se)} (standard error, "
                                      f"{report.episodes} episodes)")
     if report.estimate is not None:
@@ -90,8 +91,8 @@ def render_verify(report: VerifyReport, console: Console) -> None:
 
 
 def render_ope(report: OPEReport, console: Console) -> None:
-    table = Table(title=f"off-policy evaluation: {report.suite.name}, {report.trajectories} logged trajectories "
-                        f"({report.steps} steps), horizon {report.horizon}, gamma {report.gamma:g}")
+    table = Table(title=escape(f"off-policy evaluation: {report.suite.name}, {report.trajectories} logged trajectories "
+                               f"({report.steps} steps), horizon {report.horizon}, gamma {report.gamma:g}"))
     for column in ("estimator", "J estimate", f"{report.confidence:.0%} bootstrap interval", "resamples"):
         table.add_column(column, justify="right")
     for row in report.estimates:
@@ -101,15 +102,15 @@ def render_ope(report: OPEReport, console: Console) -> None:
         table.add_row(row.estimator.upper(), _num(row.estimate), f"[{_num(row.low)}, {_num(row.high)}]",
                       str(row.resamples))
     console.print(table)
-    console.print(f"checkpoint {report.checkpoint.path} ({report.checkpoint.sha256[:12]}), data {report.data.path} "
-                  f"({report.data.sha256[:12]}); importance-weight effective sample size "
-                  f"{_num(report.effective_sample_size)} of {report.trajectories}", highlight=False)
+    console.print(escape(f"checkpoint {report.checkpoint.path} ({report.checkpoint.sha256[:12]}), data {report.data.path} "
+                         f"({report.data.sha256[:12]}); importance-weight effective sample size "
+                         f"{_num(report.effective_sample_size)} of {report.trajectories}"), highlight=False)
 
 
 def render_compare(report: CompareReport, console: Console) -> None:
     truth = (f", J (Monte Carlo) = {_num(report.j_mc)} ± {_num(report.j_mc_se)} over {report.episodes} episodes"
              if report.j_mc is not None else "")
-    table = Table(title=f"compare: {report.suite.name}, {report.checkpoint.path}{truth}")
+    table = Table(title=escape(f"compare: {report.suite.name}, {report.checkpoint.path}{truth}"))
     columns = ["method", "J estimate", "interval", "kind of interval"]
     if report.j_mc is not None:
         columns += ["|error|", "covers J"]
