@@ -32,6 +32,7 @@ from evagate.certify import (
 from evagate.errors import EXIT_FAIL, EXIT_PASS, CheckpointError, RuntimeFailure
 from evagate.exported import exported_call
 from evagate.measure import (
+    LAYOUT_ERRORS,
     SuiteContext,
     check_policy_fits,
     check_predictor_fits,
@@ -78,7 +79,11 @@ def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int)
     # export serves every predictor of this kind, configuration and shape).
     call = exported_call(predict, args, {"kernel": "predictor", "kind": predictor.predictor.kind,
                                          "config": predictor.predictor.config()})
-    values = call() if call is not None else predict(*args)
+    try:
+        values = call() if call is not None else predict(*args)
+    except LAYOUT_ERRORS as exc:  # raised while tracing: parameters of another layout or shape
+        raise CheckpointError(f"its parameters do not fit predictor kind '{predictor.predictor.kind}' "
+                              f"({type(exc).__name__})", file=str(predictor.path), field="predictor") from None
     values = np.asarray(values, dtype=np.float64)
     j_hat = float(values.mean())
     if not math.isfinite(j_hat):

@@ -24,12 +24,14 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from evagate.envs.base import ActionSpace
-from evagate.errors import CheckpointError
+from evagate.errors import CheckpointError, InputError
 from evagate.policy import Policy, policy_from_config
 from evagate.predictor import Predictor, predictor_from_config
 from evagate.provenance import library_versions
+from evagate.safe_files import check_tree
 
 FORMAT_VERSION = 1
+MAX_METADATA_BYTES = 64 * 1024 * 1024  # the JSON item is parsed whole
 ITEMS = ("policy", "predictor")
 
 
@@ -252,10 +254,15 @@ def _restore(checkpointer, ocp, path: Path, item: str, restore_args) -> Any:
 def load_bundle(path: str | Path) -> Bundle:
     """Load and verify a bundle. Raises `CheckpointError` naming the file and the field."""
     path = Path(path)
-    if not path.exists():
+    if not os.path.lexists(path):
         raise CheckpointError("no such checkpoint", file=str(path))
-    if not (path / "metadata").is_dir():
-        raise CheckpointError("not an evagate bundle (no metadata item)", file=str(path))
+    try:
+        check_tree(path)
+        if not (path / "metadata").is_dir():
+            raise CheckpointError("not an evagate bundle (no metadata item)", file=str(path))
+        check_tree(path / "metadata", max_bytes=MAX_METADATA_BYTES, what="bundle's metadata item")
+    except InputError as exc:
+        raise CheckpointError(exc.message, file=exc.file, field=exc.field) from None
     ocp, checkpointer = orbax_checkpointer()
     raw = _restore(checkpointer, ocp, path, "metadata", ocp.args.JsonRestore())
     try:

@@ -124,7 +124,7 @@ class Calibration:
         independent = n > 0 and all(e.gate_j_hat is not None for e in entries)
         absolute = np.asarray([abs(e.value - (e.gate_j_hat if independent else e.predicted)) for e in entries],
                               np.float64)
-        returns = np.asarray([e.assessment_returns for e in entries], np.float64).reshape(n, -1)
+        returns = np.asarray([e.assessment_returns for e in entries], np.float64).reshape(n, -1 if n else 0)
         fingerprints = None
         if n and all(e.fingerprint is not None for e in entries):
             shapes = {np.shape(e.fingerprint) for e in entries}

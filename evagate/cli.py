@@ -66,6 +66,34 @@ def _refuse_existing(out: Path, overwrite: bool) -> None:
         raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
 
 
+def _check_outputs(outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]]) -> None:
+    """Every output path is checked before any work, so a run never writes one report and then fails
+    on the next: not a folder, in a folder that exists and can be written, and not one of the inputs."""
+    import os
+
+    given = {Path(path).resolve() for path in inputs if path is not None}
+    for option, path in outputs.items():
+        if path is None:
+            continue
+        if path.resolve() in given:
+            raise InputError("is one of the command's inputs; a report never replaces one", file=str(path), field=option)
+        if path.is_dir():
+            raise InputError("is a folder; give a file path", file=str(path), field=option)
+        parent = path.absolute().parent
+        if not parent.is_dir():
+            raise InputError(f"folder {parent} does not exist", file=str(path), field=option)
+        if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+            raise InputError("cannot be written here (permissions)", file=str(path), field=option)
+
+
+def _suite_inputs(suite: Path) -> list[Path]:
+    """The suite file and the start-state file it names (a report must not replace either)."""
+    from evagate.suite import parse_suite
+
+    start = parse_suite(suite).assessment.start_states
+    return [suite] + ([suite.parent / start] if isinstance(start, str) else [])
+
+
 def _console() -> Console:
     return Console(highlight=False, soft_wrap=True)
 
@@ -191,6 +219,8 @@ def assess(
         from evagate.trust import check_pin, choose_predictor
 
         choice = choose_predictor(load_suite(suite), predictor, predictor_sha256)
+        _check_outputs({"--json": json_out, "--junit": junit, "--markdown": markdown},
+                       [checkpoint, choice.path, baseline, *_suite_inputs(suite)])
         ctx = _context(suite, threshold)
         candidate = load_bundle(checkpoint)
         pred = load_bundle(choice.path)
@@ -218,7 +248,7 @@ def calibrate(
     zoo: Annotated[Optional[Path], typer.Option("--zoo", help="calibrate on this zoo's calibration members (instead of --policies)")] = None,
     rollouts_per_state: Annotated[int, typer.Option(min=1, help="rollouts from each deployment start state (>= 2 de-biases the squared errors)")] = 2,
     episodes: Annotated[
-        Optional[int], typer.Option(min=2, help="deployment start states per policy, each rolled out "
+        Optional[int], typer.Option(min=2, max=1_000_000, help="deployment start states per policy, each rolled out "
                                     "--rollouts-per-state times (default: the suite's query_states)")
     ] = None,
     append: Annotated[bool, typer.Option(help="keep the bundle's held-out policies and add these")] = False,
@@ -396,7 +426,7 @@ def train(
 def verify(
     checkpoint: Checkpoint,
     suite: SuiteOpt,
-    episodes: Annotated[int, typer.Option(min=1, help="Monte Carlo episodes in the deployment env")] = 1000,
+    episodes: Annotated[int, typer.Option(min=1, max=1_000_000, help="Monte Carlo episodes in the deployment env")] = 1000,
     predictor: PredictorOpt = None,
     json_out: JsonOpt = None,
     seed: SeedOpt = 0,
@@ -412,6 +442,7 @@ def verify(
         from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_verify
 
+        _check_outputs({"--json": json_out}, [checkpoint, predictor, *_suite_inputs(suite)])
         ctx = _context(suite)
         candidate = load_bundle(checkpoint)
         pred = load_bundle(predictor) if predictor else own_predictor(candidate, ctx)
@@ -503,7 +534,7 @@ def log_behaviour(
     checkpoint: Checkpoint,
     suite: SuiteOpt,
     out: Annotated[Path, typer.Option("--out", help="logged-data .npz to write (format: README, 'Logged data')")],
-    episodes: Annotated[int, typer.Option(min=1, help="trajectories to log from mu_D")] = 100,
+    episodes: Annotated[int, typer.Option(min=1, max=1_000_000, help="trajectories to log from mu_D")] = 100,
     epsilon: Annotated[float, typer.Option(min=0.0, max=1.0, help="mix uniform actions into the policy: "
                                                                   "pi_b = (1 - eps) pi + eps / A (continuous: "
                                                                   "eps times the uniform density on [-1, 1]^A)")] = 0.0,
@@ -555,6 +586,7 @@ def ope(
         from evagate.report.terminal import render_ope
 
         names = parse_estimators(estimators)
+        _check_outputs({"--json": json_out}, [checkpoint, data, *_suite_inputs(suite)])
         ctx = _context(suite)
         candidate = load_bundle(checkpoint)
         logged = load_logged(data)
@@ -573,7 +605,7 @@ def compare(
     suite: SuiteOpt,
     data: Annotated[Optional[Path], typer.Option("--data", help="logged behaviour data for OPE (.npz)")] = None,
     estimators: Annotated[str, typer.Option(help="OPE estimators, comma-separated")] = "fqe,tis,pdis,dr",
-    episodes: Annotated[int, typer.Option(min=0, help="Monte Carlo episodes for the truth (0: skip)")] = 1000,
+    episodes: Annotated[int, typer.Option(min=0, max=1_000_000, help="Monte Carlo episodes for the truth (0: skip)")] = 1000,
     predictor: PredictorOpt = None,
     resamples: Annotated[int, typer.Option(min=2, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")] = 1000,
     model_resamples: Annotated[int, typer.Option(min=2, help="bootstrap refits of FQE (serving FQE, DR, WDR)")] = 20,
@@ -592,6 +624,7 @@ def compare(
         from evagate.report.terminal import render_compare
 
         names = parse_estimators(estimators) if data else ()
+        _check_outputs({"--json": json_out}, [checkpoint, predictor, data, *_suite_inputs(suite)])
         ctx = _context(suite)
         candidate = load_bundle(checkpoint)
         pred = load_bundle(predictor) if predictor else own_predictor(candidate, ctx)
@@ -877,6 +910,7 @@ def suite_design(
         data = yaml.safe_load(suite.read_text())
         data["name"] = name
         data["assessment"].update(start_states=states_name, horizon=chosen.horizon, rollouts_per_state=chosen.rollouts)
+        data["gate"].pop("predictor", None)  # the base suite's predictor does not fit the designed protocol
         header = (f"# Designed by `evagate suite design --suite {suite} --zoo {zoo} --budgets {budgets} --horizons "
                   f"{horizons} --rollouts {rollouts} --pool {pool} --max-states {max_states} --seed {seed}`: "
                   f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts} "

@@ -123,6 +123,21 @@ def check_policy_runs_in(bundle: Bundle, env: EnvAdapter) -> None:
         )
     if meta.action_space != env.action_space.to_json():
         raise CheckpointError(f"action space differs from {env.env_id}'s", **where, field="metadata.action_space")
+    check_policy_params(bundle)
+
+
+# What a network's code raises, while it is traced, on parameters of another layout or shape.
+LAYOUT_ERRORS = (KeyError, TypeError, ValueError, IndexError, AssertionError, AttributeError)
+
+
+def check_policy_params(bundle: Bundle) -> None:
+    """The policy's parameters fit its kind: one abstract evaluation (no computation) of an action."""
+    obs = jax.ShapeDtypeStruct(tuple(bundle.metadata.observation_shape), np.float32)
+    try:
+        jax.eval_shape(bundle.policy.action, bundle.policy_params, obs, jax.random.PRNGKey(0))
+    except LAYOUT_ERRORS as exc:
+        raise CheckpointError(f"its parameters do not fit policy kind '{bundle.policy.kind}' ({type(exc).__name__}: "
+                              f"{' '.join(str(exc).split())[:120]})", file=str(bundle.path), field="policy") from None
 
 
 def check_predictor_fits(bundle: Bundle, ctx: SuiteContext) -> None:
@@ -142,6 +157,10 @@ def check_predictor_fits(bundle: Bundle, ctx: SuiteContext) -> None:
             **where,
             field="metadata.suite.protocol_sha256",
         )
+    num_states = getattr(bundle.predictor, "num_states", ctx.k)
+    if num_states != ctx.k:
+        raise CheckpointError(f"predictor reads {num_states} assessment returns; the suite has {ctx.k} start states",
+                              **where, field="metadata.predictor.config.num_states")
 
 
 def own_predictor(bundle: Bundle, ctx: SuiteContext) -> Bundle | None:

@@ -11,20 +11,33 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Union
+from typing import Annotated, Any, Literal, Union
 
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from evagate.envs.ids import env_id_problem
-from evagate.errors import SuiteError
+from evagate.errors import InputError, SuiteError
+from evagate.safe_files import load_npz, regular_file
 
 SAME_ENV = "same"
 
-InlineStates = list[list[float]]
+# Limits on every size a suite can claim, checked before any JAX work (a suite is trusted, but a
+# typo of 10**9 should be a one-line error, not an hour of rollouts or a memory blow-up).
+MAX_SUITE_BYTES = 1024 * 1024
+MAX_HORIZON = 100_000
+MAX_ROLLOUTS_PER_STATE = 1024
+MAX_QUERY_STATES = 65_536
+MAX_START_STATES = 1024
+MAX_STATE_VALUES = 4096  # per inline start state
+MAX_PARALLEL_ROLLOUTS = 65_536  # k x M assessment rollouts run side by side
+MAX_ASSESSMENT_STEPS = 10_000_000  # k x M x H_A environment steps per assessment
+
+InlineStates = list[Annotated[list[float], Field(max_length=MAX_STATE_VALUES)]]
 
 
 class _Strict(BaseModel):
@@ -40,9 +53,9 @@ def _check_env_id(value: str) -> str:
 
 class Deployment(_Strict):
     env: str = Field(description="deployment environment id, e.g. gymnax:Asterix-MinAtar")
-    horizon: int = Field(200, ge=1, description="general trajectory length H_D")
+    horizon: int = Field(200, ge=1, le=MAX_HORIZON, description="general trajectory length H_D")
     gamma: float = Field(0.99, ge=0.0, le=1.0, description="deployment discount")
-    query_states: int = Field(256, ge=1, description="s_D ~ mu_D used to form J_hat")
+    query_states: int = Field(256, ge=1, le=MAX_QUERY_STATES, description="s_D ~ mu_D used to form J_hat")
 
     @field_validator("env")
     @classmethod
@@ -55,9 +68,9 @@ class Assessment(_Strict):
     start_states: Union[str, InlineStates] = Field(
         description="an .npz file of k stored states (relative to the suite) or inline lists"
     )
-    horizon: int = Field(10, ge=1, description="assessment horizon H_A")
+    horizon: int = Field(10, ge=1, le=MAX_HORIZON, description="assessment horizon H_A")
     gamma: float = Field(1.0, ge=0.0, le=1.0, description="assessment discount gamma_A")
-    rollouts_per_state: int = Field(1, ge=1, description="M: returns averaged over M rollouts")
+    rollouts_per_state: int = Field(1, ge=1, le=MAX_ROLLOUTS_PER_STATE, description="M: returns averaged over M rollouts")
 
     @field_validator("env")
     @classmethod
@@ -73,6 +86,8 @@ class Assessment(_Strict):
             return value
         if not value:
             raise ValueError("at least one start state is needed")
+        if len(value) > MAX_START_STATES:
+            raise ValueError(f"{len(value)} start states (at most {MAX_START_STATES})")
         if len({len(row) for row in value}) != 1:
             raise ValueError("inline start states must all have the same length")
         return value
@@ -156,11 +171,25 @@ def _location(loc: tuple[Any, ...]) -> str:
     return ".".join(str(part) for part in loc) or "(top level)"
 
 
+class _SuiteLoader(yaml.SafeLoader):
+    """yaml's safe loader without aliases: `*name` lets a few lines expand to a huge document."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.events.AliasEvent):
+            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a suite",
+                                              self.peek_event().start_mark)
+        return super().compose_node(parent, index)
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise SuiteError("no such suite file", file=str(path))
     try:
-        data = yaml.safe_load(path.read_text())
+        regular_file(path, MAX_SUITE_BYTES, what="suite file")
+    except InputError as exc:
+        raise SuiteError(exc.message, file=str(path)) from None
+    try:
+        data = yaml.load(path.read_text(), Loader=_SuiteLoader)  # noqa: S506 (a safe loader)
+    except RecursionError:
+        raise SuiteError("nested too deeply", file=str(path)) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else None
@@ -186,18 +215,21 @@ def parse_suite(path: Path) -> Suite:
 
 
 def _read_states_file(suite_path: Path, relative: str) -> tuple[dict[str, np.ndarray], bytes]:
-    states_path = (suite_path.parent / relative).resolve()
+    states_path = Path(os.path.normpath(suite_path.parent / relative))  # not resolved: a link is refused
     where = dict(file=str(suite_path), field="assessment.start_states")
-    if not states_path.is_file():
+    if not os.path.lexists(states_path):
         raise SuiteError(f"start-state file '{relative}' not found", **where)
-    raw = states_path.read_bytes()
     try:
-        with np.load(states_path, allow_pickle=False) as npz:
-            arrays = {key: np.asarray(npz[key]) for key in npz.files}
-    except Exception as exc:  # numpy raises several types for a damaged archive
-        raise SuiteError(f"start-state file '{relative}' is not a readable .npz ({exc})", **where) from None
+        arrays = load_npz(states_path, "assessment.start_states")
+    except InputError as exc:
+        raise SuiteError(f"start-state file '{relative}': {exc.message}", **where) from None
+    raw = states_path.read_bytes()
     if not arrays:
         raise SuiteError(f"start-state file '{relative}' holds no arrays", **where)
+    for key, array in arrays.items():
+        if array.dtype.kind not in "biuf":
+            raise SuiteError(f"array '{key}' of '{relative}' holds {array.dtype} values; start states are numbers",
+                             **where)
     leading = {a.shape[0] if a.ndim else None for a in arrays.values()}
     if len(leading) != 1 or None in leading:
         raise SuiteError(
@@ -205,6 +237,21 @@ def _read_states_file(suite_path: Path, relative: str) -> tuple[dict[str, np.nda
             **where,
         )
     return arrays, raw
+
+
+def check_costs(suite: Suite, path: Path, k: int) -> None:
+    """Refuse an assessment whose size is over the limits, naming the field and the limit."""
+    a = suite.assessment
+    where = dict(file=str(path))
+    if k > MAX_START_STATES:
+        raise SuiteError(f"{k} start states (at most {MAX_START_STATES})", **where, field="assessment.start_states")
+    if k * a.rollouts_per_state > MAX_PARALLEL_ROLLOUTS:
+        raise SuiteError(f"k x M = {k} x {a.rollouts_per_state} rollouts side by side (at most "
+                         f"{MAX_PARALLEL_ROLLOUTS:,})", **where, field="assessment.rollouts_per_state")
+    steps = k * a.rollouts_per_state * a.horizon
+    if steps > MAX_ASSESSMENT_STEPS:
+        raise SuiteError(f"k x M x H_A = {steps:,} environment steps per assessment (at most "
+                         f"{MAX_ASSESSMENT_STEPS:,})", **where, field="assessment.horizon")
 
 
 def _digest(parts: list[bytes]) -> str:
@@ -229,6 +276,7 @@ def load_suite(path: str | Path) -> LoadedSuite:
         files = [start.encode(), file_bytes]
     else:
         arrays, files = {"inline": np.asarray(start, dtype=np.float64)}, []
+    check_costs(suite, path, int(next(iter(arrays.values())).shape[0]))
     dumped = suite.model_dump(mode="json")
     protocol = {key: dumped[key] for key in ("deployment", "assessment")}
     return LoadedSuite(

@@ -38,6 +38,7 @@ import numpy as np
 from evagate.atomic import write_bytes_atomic, write_text_atomic
 from evagate.bundle import Bundle, load_bundle, make_metadata, save_bundle
 from evagate.errors import CheckpointError, InputError
+from evagate.safe_files import load_npz
 from evagate.fit import policy_record
 from evagate.measure import SuiteContext, require_jittable
 from evagate.policy import (CategoricalMLPPolicy, GaussianMLPPolicy, MixedCategoricalPolicy, MixedGaussianPolicy,
@@ -393,8 +394,10 @@ def member_record(folder: Path, manifest: dict[str, Any], name: str) -> dict[str
         raise InputError("is larger than the zoo's limit", **where)
     if _file_sha256(path) != member["measurement_sha256"]:
         raise CheckpointError("fails its SHA-256 check (the file was modified or damaged)", **where)
-    with np.load(path, allow_pickle=False) as npz:
-        arrays = {key: np.asarray(npz[key]) for key in npz.files}
+    arrays = load_npz(path, max_bytes=MAX_MEASUREMENT_BYTES)
+    missing = {"deployment_returns", "assessment_returns", "start_obs", "query_obs", "gate_query_obs"} - set(arrays)
+    if missing:
+        raise InputError(f"lacks arrays {sorted(missing)}", **where)
     returns = arrays["deployment_returns"]
     return {
         "checkpoint": f"{Path(folder).name}/{member['bundle']}",

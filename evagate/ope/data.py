@@ -21,7 +21,7 @@ Files are read with `allow_pickle=False`: an `.npz` holding objects is refused, 
 from __future__ import annotations
 
 import io
-import zipfile
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,9 +29,11 @@ import numpy as np
 
 from evagate.atomic import write_bytes_atomic
 from evagate.errors import InputError
+from evagate.safe_files import load_npz
 
 FORMAT_VERSION = 1
 ARRAYS = ("obs", "actions", "rewards", "lengths")
+MAX_LOGGED_BYTES = 4096 * 1024 * 1024  # all arrays of a logged-data file, decompressed
 
 
 @dataclass(frozen=True)
@@ -83,13 +85,9 @@ def save_logged(path: str | Path, data: LoggedData) -> Path:
 def load_logged(path: str | Path) -> LoggedData:
     """Read and check a logged-data file. Raises `InputError` naming the file and the field."""
     path = Path(path)
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise InputError("no such logged-data file", file=str(path))
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            raw = {key: npz[key] for key in npz.files}
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-        raise InputError(f"not a readable .npz file ({type(exc).__name__})", file=str(path)) from None
+    raw = load_npz(path, max_bytes=MAX_LOGGED_BYTES)
     where = lambda field: dict(file=str(path), field=field)
     for key in (*ARRAYS, "env", "horizon", "format_version"):
         if key not in raw:

@@ -1,0 +1,97 @@
+"""Malformed records in a predictor bundle and bad output paths: each is a one-line exit 2 naming
+the file and field (or the FAIL the contract names), never a traceback or exit 3."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, suite_variant
+from evagate.bundle import load_bundle, make_metadata, save_bundle, with_calibration
+from evagate.envs.gridworld import DEPLOY_4X4
+from evagate.predictor import LinearPredictor
+
+SAFE = GRIDWORLD / "safe-eval.ckpt"
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_bundle(PREDICTOR)
+
+
+def _with_entries(shipped, tmp_path, change):
+    entries = [change(dict(entry)) for entry in shipped.metadata.calibration["policies"]]
+    metadata = with_calibration(shipped.metadata, {**shipped.metadata.calibration, "policies": entries})
+    return save_bundle(tmp_path / "edited.ckpt", metadata, predictor_params=shipped.predictor_params)
+
+
+def _gate(cli, tmp_path, predictor, *extra):
+    return cli("assess", SAFE, "--suite", suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None),
+               "--predictor", predictor, *extra)
+
+
+@pytest.mark.parametrize("change, field, words", [
+    (lambda e: {**e, "assessment_returns": [float("inf"), 1.0, 1.0]}, "assessment_returns.0", "number"),
+    (lambda e: {**e, "squared_error": -1.0}, "squared_error", "greater than or equal"),
+    (lambda e: {**e, "squared_error": "0.5"}, "squared_error", "valid number"),
+    (lambda e: {k: v for k, v in e.items() if k != "squared_error"}, "squared_error", "Field required"),
+    (lambda e: {**e, "assessment_returns": [1.0]}, "metadata.calibration.policies", "1 assessment returns"),
+])
+def test_a_malformed_calibration_entry_is_bad_input(cli, tmp_path, shipped, change, field, words):
+    result = _gate(cli, tmp_path, _with_entries(shipped, tmp_path, change))
+    assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+    assert "edited.ckpt" in result.stderr and field in result.stderr and words in result.stderr, result.stderr
+
+
+@pytest.mark.parametrize("calibration", [None, "empty"])
+def test_no_calibration_policies_fails_with_that_reason(cli, tmp_path, shipped, calibration):
+    record = None if calibration is None else {**shipped.metadata.calibration, "policies": []}
+    bundle = save_bundle(tmp_path / "bare.ckpt", with_calibration(shipped.metadata, record),
+                         predictor_params=shipped.predictor_params)
+    result = _gate(cli, tmp_path, bundle)
+    assert result.exit_code == 1 and "holds no calibration policies" in result.stdout, result.output
+
+
+def test_a_predictor_for_another_number_of_start_states_is_bad_input(cli, tmp_path, shipped):
+    params = {"w": np.zeros(5, np.float32), "b": np.float32(1.0)}
+    meta = shipped.metadata
+    metadata = make_metadata(bundle_kind="predictor", env=meta.env, observation_shape=tuple(meta.observation_shape),
+                             action_space=DEPLOY_4X4.action_space, predictor=LinearPredictor(num_states=5),
+                             predictor_params=params, suite=meta.suite, calibration=meta.calibration)
+    result = _gate(cli, tmp_path, save_bundle(tmp_path / "k5.ckpt", metadata, predictor_params=params))
+    assert result.exit_code == 2 and "num_states" in result.stderr and "3 start states" in result.stderr
+
+
+def test_a_predictor_with_another_layout_is_bad_input(cli, tmp_path, shipped):
+    params = {"weights": np.zeros(3, np.float32), "b": np.float32(1.0)}
+    meta = shipped.metadata
+    metadata = make_metadata(bundle_kind="predictor", env=meta.env, observation_shape=tuple(meta.observation_shape),
+                             action_space=DEPLOY_4X4.action_space, predictor=LinearPredictor(num_states=3),
+                             predictor_params=params, suite=meta.suite, calibration=meta.calibration)
+    result = _gate(cli, tmp_path, save_bundle(tmp_path / "layout.ckpt", metadata, predictor_params=params))
+    assert result.exit_code == 2 and "do not fit predictor kind 'linear'" in result.stderr, result.output
+
+
+@pytest.mark.parametrize("params", [{}, {"w": np.zeros((3, 4), np.float32)}])
+def test_a_policy_with_another_kinds_parameters_is_bad_input(cli, tmp_path, params):
+    risky = load_bundle(GRIDWORLD / "risky.ckpt")
+    metadata = make_metadata(bundle_kind="policy", env=risky.metadata.env,
+                             observation_shape=tuple(risky.metadata.observation_shape),
+                             action_space=DEPLOY_4X4.action_space, policy=risky.policy, policy_params=params)
+    bundle = save_bundle(tmp_path / "odd.ckpt", metadata, policy_params=params)
+    result = cli("assess", bundle, "--suite", GRIDWORLD_SUITE)
+    assert result.exit_code == 2 and "do not fit policy kind 'tabular'" in result.stderr, result.output
+
+
+def test_outputs_are_checked_before_any_work(cli, tmp_path):
+    suite = suite_variant(tmp_path, GRIDWORLD_SUITE)
+    before = suite.read_bytes()
+    replaced = cli("assess", SAFE, "--suite", suite, "--json", suite)
+    assert replaced.exit_code == 2 and "one of the command's inputs" in replaced.stderr
+    assert suite.read_bytes() == before
+    folder = cli("assess", SAFE, "--suite", suite, "--json", tmp_path)
+    assert folder.exit_code == 2 and "is a folder" in folder.stderr and "PASS" not in folder.stdout
+    report = tmp_path / "gate.json"
+    unwritable = cli("assess", SAFE, "--suite", suite, "--json", report, "--junit", tmp_path / "missing" / "gate.xml")
+    assert unwritable.exit_code == 2 and "does not exist" in unwritable.stderr
+    assert not report.exists()  # nothing written when any output cannot be
