@@ -1,7 +1,7 @@
 """What the shipped gates do with held-out candidates: coverage, false accepts, false rejects,
 rank correlation and interval width, per environment, on the test split of each environment's zoo.
 
-    python benchmarks/gate_accuracy.py [--games breakout asterix ... reacher cartpole] [--dr] [--fresh 20]
+    python benchmarks/gate_accuracy.py [--games breakout asterix ... reacher cartpole cartpole-real] [--dr] [--fresh 20]
 
 Per environment ENV (MinAtar games, Brax reacher, gymnax CartPole; bundles in `policies/FOLDER/`,
 FOLDER from `ENVS`), from `runs/zoo/ENV.zoo` (`evagate zoo build`; the commands are in the report):
@@ -18,7 +18,8 @@ Truth: each candidate's Monte Carlo J from the zoo (states x R episodes, >= 1024
 is gated with its own seed. Thresholds: the suite's, and 90% of the release's J (10% of |J| below
 the shipped EvA-RL pair's, or the A2C policy's where there is no pair, by Monte Carlo). Also:
 `--fresh` freshly initialised policies (seeds used nowhere else) and the uniform policy against
-every shipped gate of the environment.
+every shipped gate of the environment. `cartpole-real`: CartPole's sim-to-real gate, judged against
+each candidate's J on the real system (`run_sim_to_real`).
 
 Results are cached per candidate under runs/benchmarks/gate-accuracy/ (the same command resumes);
 writes benchmarks/results/gate-accuracy.md.
@@ -41,7 +42,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 # Environment -> the folder of its shipped bundles (policies/FOLDER/ENV-eva.ckpt, ENV-gate.ckpt, ...).
 ENVS = {"breakout": "minatar", "asterix": "minatar", "freeway": "minatar", "spaceinvaders": "minatar",
         "reacher": "brax", "cartpole": "cartpole"}
-GAMES = tuple(ENVS)
+GAMES = (*ENVS, "cartpole-real")  # cartpole-real: CartPole's sim-to-real gate (run_sim_to_real)
 FRESH_SEED = 31_000_000  # fresh initialisations' seeds start here: no other seed in the repository is this large
 
 
@@ -147,8 +148,8 @@ def uniform_bundle(ctx, folder: Path):
                           ZooRecipe())
 
 
-def metrics(rows: list[dict], key: str, threshold: float, interval: str, release_j: float) -> dict:
-    truth = np.array([r["j"] for r in rows])
+def metrics(rows: list[dict], key: str, threshold: float, interval: str, release_j: float, truth_key: str = "j") -> dict:
+    truth = np.array([r[truth_key] for r in rows])
     j_hat = np.array([r[key]["j_hat"] for r in rows])
     bounds = np.array([r[key][interval] for r in rows], dtype=np.float64)
     lower = bounds[:, 0]
@@ -236,8 +237,9 @@ def run_game(game: str, args) -> dict | None:
             row["dr"] = dr_row(load_bundle(zoo / member["bundle"]), ctx, data, 2000 + index, args.model_resamples)
             write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         rows.append(row)
-        print(f"  {game} {name}: J {row['j']:.3f}, zoo J_hat {row['zoo']['j_hat']:.3f} {row['zoo']['verdict']}, "
-              f"pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else "", flush=True)
+        pair_text = f", pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else ""
+        print(f"  {game} {name}: J {row['j']:.3f}, zoo J_hat {row['zoo']['j_hat']:.3f} {row['zoo']['verdict']}{pair_text}",
+              flush=True)
 
     floor = []
     folder = RUNS / game / "floor"
@@ -282,7 +284,98 @@ def run_game(game: str, args) -> dict | None:
             if designed is not None else None}
 
 
-NAMES = {"designed:lemma-3.2": "designed suite + its zoo gate, lemma-3.2",
+def run_sim_to_real(args) -> dict | None:
+    """CartPole's real-system gate: the designed suite's predictor calibrated on gymnasium's CartPole-v1
+    (`policies/cartpole/cartpole-real-gate.ckpt`, `suites/cartpole-designed-real.yaml`), on the zoo's
+    test split; truth: each candidate's Monte Carlo J on the real system (1024 episodes, host rollouts)."""
+    from evagate.bundle import load_bundle
+    from evagate.measure import SuiteContext
+    from evagate.suite import load_suite
+    from evagate.zoo import member_names, read_manifest
+
+    zoo = ZOOS / "cartpole-designed.zoo"
+    gate_path = ROOT / "policies" / "cartpole" / "cartpole-real-gate.ckpt"
+    if not (zoo / "zoo.json").exists() or not gate_path.exists():
+        print(f"cartpole sim-to-real: no zoo at {zoo} or no {gate_path.name}; skipped", flush=True)
+        return None
+    ctx = SuiteContext.build(load_suite(ROOT / "suites" / "cartpole-designed-real.yaml"))
+    gate = load_bundle(gate_path)
+    manifest = read_manifest(zoo)
+    folder = RUNS / "cartpole-real"
+    release = load_bundle(ROOT / "policies" / "cartpole" / "cartpole-a2c.ckpt")
+    release_j, release_se = _cached(folder / "release.json", lambda: list(truth_of(release, ctx, 40_000, 4096)))
+    rows = []
+    for index, name in enumerate(member_names(manifest, "test")):
+        member = manifest["members"][name]
+
+        def make(member=member, name=name, index=index):
+            candidate = load_bundle(zoo / member["bundle"])
+            j, se = truth_of(candidate, ctx, 5000 + index)
+            return {"candidate": name, "j": j, "j_se": se, "episodes": 1024, "j_sim": member["value"],
+                    "real": gate_row(candidate, gate, ctx, 1000 + index)}
+
+        rows.append(_cached(folder / "rows" / f"{name}.json", make))
+        print(f"  cartpole-real {name}: J {rows[-1]['j']:.3f}, J_hat {rows[-1]['real']['j_hat']:.3f} "
+              f"{rows[-1]['real']['verdict']}", flush=True)
+    floor = []
+    sim_ctx = SuiteContext.build(load_suite(ROOT / "suites" / "cartpole.yaml"))
+    for i in range(args.fresh):
+        candidate = fresh_bundle(sim_ctx, FRESH_SEED + i, RUNS / "cartpole" / "floor")
+        floor.append({"candidate": f"fresh seed {FRESH_SEED + i}", "real gate": gate_row(candidate, gate, ctx, 3000 + i)})
+    floor.append({"candidate": "uniform", "real gate": gate_row(uniform_bundle(sim_ctx, RUNS / "cartpole" / "floor"),
+                                                                gate, ctx, 3999)})
+    thresholds = {"suite": ctx.loaded.suite.gate.threshold,
+                  "90% of the release": round(release_j - 0.1 * abs(release_j), 3)}
+    table = {bar: {f"real:{i}": metrics(rows, "real", t, i.replace("lemma-3.2", "lemma"), release_j)
+                   for i in ("lemma-3.2", "conformal")} for bar, t in thresholds.items()}
+    sim = np.array([r["j_sim"] for r in rows])
+    real = np.array([r["j"] for r in rows])
+    a = ctx.loaded.suite.assessment
+    return {"game": "cartpole-real", "release_j": release_j, "release_se": release_se, "thresholds": thresholds,
+            "table": table, "rows": rows, "floor": floor, "test": len(rows),
+            "calibration": len(gate.metadata.calibration["policies"]), "fit": len(member_names(manifest, "fit")),
+            "cost": ctx.k * a.rollouts_per_state * a.horizon / (1024 * ctx.loaded.suite.deployment.horizon),
+            "predictor_sha": gate.sha256, "sim_real_gap": float(np.mean(real - sim)),
+            "sim_real_gap_max": float(np.max(np.abs(real - sim)))}
+
+
+def write_sim_to_real(res: dict) -> list[str]:
+    lines = ["## cartpole, sim-to-real", "",
+             "Suite `suites/cartpole-designed-real.yaml`: assessed in the gymnax simulator from the designed suite's "
+             "start states, deployed on gymnasium's CartPole-v1. Gate `policies/cartpole/cartpole-real-gate.ckpt` "
+             f"(content sha256 `{res['predictor_sha'][:12]}`): the designed gate's predictor, calibrated on the real "
+             f"system with the CartPole zoo's {res['calibration']} calibration members "
+             "(`evagate calibrate --transfer-from suites/cartpole-designed.yaml`). Candidates: the zoo's "
+             f"{res['test']} test members; truth: 1024 real-system episodes each. Real minus simulated J over the "
+             f"candidates: mean {res['sim_real_gap']:.3f}, largest |gap| {res['sim_real_gap_max']:.3f}.", "",
+             f"Release `policies/cartpole/cartpole-a2c.ckpt` on the real system: J = {res['release_j']:.3f} ± "
+             f"{res['release_se']:.3f}; assessment cost {res['cost']:.2%} of a Monte Carlo evaluation's steps.", "",
+             "| threshold | gate | coverage | false accepts | false rejects | Spearman | median half-width "
+             "| / release J |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for bar, cells in res["table"].items():
+        for key, m in cells.items():
+            lines.append(f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
+                         f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
+                         f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |")
+    refused = sum(not r["real"]["in_distribution"] for r in res["rows"])
+    failed = sum(r["real gate"]["verdict"] == "FAIL" for r in res["floor"])
+    lines += ["", f"Novelty-test refusals among the test candidates: {refused}/{len(res['rows'])}.", "",
+              f"Floor: {len(res['floor'])} policies (fresh initialisations and the uniform policy); FAIL: real gate "
+              f"{failed}/{len(res['floor'])}", "", "| floor policy | real gate | failed on |", "| --- | --- | --- |"]
+    for r in res["floor"]:
+        g = r["real gate"]
+        lines.append(f"| {r['candidate']} | {g['verdict']} (J_hat {g['j_hat']:.3f}) | {', '.join(g['failed'])} |")
+    lines += ["", "| candidate | J (real) | J (simulator) | J_hat | conformal interval | verdict |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for r in res["rows"]:
+        z = r["real"]
+        lines.append(f"| {r['candidate']} | {r['j']:.3f} ± {r['j_se']:.3f} | {r['j_sim']:.3f} | {z['j_hat']:.3f} | "
+                     f"[{z['conformal'][0]:.3f}, {z['conformal'][1]:.3f}] | {z['verdict']} |")
+    return lines + [""]
+
+
+NAMES = {"real:lemma-3.2": "real-system gate, lemma-3.2", "real:conformal": "real-system gate, conformal",
+         "designed:lemma-3.2": "designed suite + its zoo gate, lemma-3.2",
          "designed:conformal": "designed suite + its zoo gate, conformal",
          "zoo:lemma-3.2": "paper's suite + zoo gate, lemma-3.2", "zoo:conformal": "paper's suite + zoo gate, conformal",
          "pair:lemma-3.2": "pair predictor (in-run calibration), lemma-3.2",
@@ -308,6 +401,9 @@ def write_report(results: list[dict], command: str) -> Path:
              "assessment cost <= 2% of the Monte Carlo steps.", ""]
     for res in results:
         g = res["game"]
+        if g == "cartpole-real":
+            lines += write_sim_to_real(res)
+            continue
         design = ""
         if res.get("designed_suite"):
             d = res["designed_suite"]
@@ -366,7 +462,9 @@ def main() -> None:
     parser.add_argument("--logged", type=int, default=256)
     parser.add_argument("--model-resamples", type=int, default=10)
     args = parser.parse_args()
-    results = [res for game in args.games if (res := run_game(game, args)) is not None]
+    results = [res for game in args.games if game != "cartpole-real" and (res := run_game(game, args)) is not None]
+    if "cartpole-real" in args.games and (res := run_sim_to_real(args)) is not None:
+        results.append(res)
     command = "python benchmarks/gate_accuracy.py " + " ".join(sys.argv[1:])
     print(f"wrote {write_report(results, command.strip())}")
 

@@ -76,14 +76,15 @@ def test_an_untrained_breakout_policy_fails_the_shipped_gate_in_the_terminal(cli
 
 
 ZOO_GATES = [("brax", "reacher", "reacher-gate.ckpt"), ("brax", "reacher-designed", "reacher-designed-gate.ckpt"),
-             ("cartpole", "cartpole", "cartpole-gate.ckpt"), ("cartpole", "cartpole-designed", "cartpole-designed-gate.ckpt")]
+             ("cartpole", "cartpole", "cartpole-gate.ckpt"), ("cartpole", "cartpole-designed", "cartpole-designed-gate.ckpt"),
+             ("cartpole", "cartpole-designed-real", "cartpole-real-gate.ckpt")]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("folder, suite_name, gate", ZOO_GATES)
 def test_untrained_and_uniform_policies_fail_the_shipped_brax_and_cartpole_gates(folder, suite_name, gate, tmp_path):
     """Fresh networks (Gaussian on Reacher, categorical on CartPole) and the uniform policy against
-    the zoo gates, on the paper-style suites and on the designed ones."""
+    the zoo gates, on the paper-style suites, the designed ones and CartPole's real system."""
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{suite_name}.yaml"))
     policy = policy_of(ctx)
     candidates = [_bundle(tmp_path / f"fresh-{seed}.ckpt", ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(seed))))
