@@ -1,11 +1,22 @@
 """Atomic file writes: a temporary sibling, renamed into place, so a reader (or a user whose file
-is being replaced) never sees half a file, and an interrupted write leaves the old one intact."""
+is being replaced) never sees half a file, and an interrupted write leaves the old one intact.
+`exchange` swaps two paths in one step where the kernel can; `exclusive_lock` keeps a second
+writer out."""
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import ctypes.util
+import errno
+import fcntl
+import functools
 import os
 import tempfile
 from pathlib import Path
+from typing import Iterator
+
+from evagate.errors import InputError
 
 
 def _default_mode() -> int:
@@ -32,3 +43,46 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
 
 def write_text_atomic(path: str | Path, text: str) -> None:
     write_bytes_atomic(path, text.encode())
+
+
+_RENAME_EXCHANGE = 2  # linux/fs.h
+_AT_FDCWD = -100
+
+
+@functools.lru_cache(maxsize=1)
+def _libc():
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
+def exchange(a: Path, b: Path) -> bool:
+    """Swap the paths `a` and `b` (both exist) in one atomic step: renameat2(RENAME_EXCHANGE), so
+    a reader of either path sees one whole entry or the other, never none. False where the kernel,
+    the file system or the C library cannot (the caller then falls back)."""
+    try:
+        renameat2 = _libc().renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EPERM):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+@contextlib.contextmanager
+def exclusive_lock(lock_file: Path, what: str, target: str | None = None) -> Iterator[None]:
+    """Hold an exclusive lock on `lock_file` for the block; a second holder gets an `InputError`
+    (exit 2) at once rather than racing the first. The lock goes with the process, even on a kill."""
+    lock_file.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_file, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError(f"is being {what} by another evagate process; try again when it is done",
+                             file=target or str(lock_file)) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)

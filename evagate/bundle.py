@@ -23,6 +23,7 @@ from typing import Any, Iterator, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
+from evagate.atomic import exchange, exclusive_lock
 from evagate.envs.base import ActionSpace
 from evagate.errors import CheckpointError, InputError
 from evagate.policy import Policy, policy_from_config
@@ -206,17 +207,30 @@ def save_orbax_atomic(path: Path, composite: Any) -> None:
     try:
         with quiet_orbax():
             checkpointer.save(staging, composite)
-        if path.exists():
+        if not path.exists():
+            os.replace(staging, path)
+        elif exchange(staging, path):
+            # One step: at every instant `path` is the old bundle or the new one; the old one now
+            # sits at `staging` and goes with it below.
+            shutil.rmtree(staging, ignore_errors=True)
+        else:  # no renameat2 here: two renames, with a moment between them without a bundle at `path`
             retired = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
             os.replace(path, retired)
             os.replace(staging, path)
             shutil.rmtree(retired, ignore_errors=True)
-        else:
-            os.replace(staging, path)
     finally:
         # orbax stages into its own `<staging>.orbax-checkpoint-tmp*` first: remove those too.
         for leftover in path.parent.glob(f"{staging.name}*"):
             shutil.rmtree(leftover, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def bundle_write_lock(path: str | Path) -> Iterator[None]:
+    """Keep other evagate processes from writing the bundle at `path` for the block (a read, a
+    change and a write back, as in-place `calibrate` does, then loses no one's record)."""
+    path = Path(path).absolute()
+    with exclusive_lock(path.with_name(f".{path.name}.lock"), "written", str(path)):
+        yield
 
 
 def save_bundle(

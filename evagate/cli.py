@@ -267,7 +267,7 @@ def calibrate(
     """Refresh a predictor's calibration from fresh deployment rollouts of held-out policies."""
 
     def body() -> int:
-        from evagate.bundle import load_bundle, save_bundle
+        from evagate.bundle import bundle_write_lock, load_bundle, save_bundle
         from evagate.certify import CONFORMAL, LEMMA, Calibration
         from evagate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
         from evagate.certify import ZOO
@@ -279,22 +279,25 @@ def calibrate(
         target = out or checkpoint
         if out is not None:
             _refuse_existing(out, overwrite)
-        predictor = load_bundle(checkpoint)
         if (zoo is None) == (not policies and not ctx.args):
             raise InputError("give either --policies or --zoo", field="--policies")
-        if zoo is not None:
-            if transfer_from is not None:
-                raise InputError("a zoo was measured on its own suite; it cannot calibrate a transfer", field="--zoo")
-            entries = zoo_calibration_record(predictor, zoo, context)
-            metadata = refreshed_metadata(predictor, entries, context, seed, append, provenance=ZOO, source=zoo.name)
-        else:
-            bundles = _load_policies(policies or [], ctx)
-            entries = calibration_record(predictor, bundles, context, seed, episodes, transfer_from=source,
-                                         rollouts_per_state=rollouts_per_state)
-            metadata = refreshed_metadata(predictor, entries, context, seed, append, transfer_from=source)
-        # Atomic: the old bundle stays whole until the refreshed one is complete.
-        save_bundle(target, metadata, policy_params=predictor.policy_params,
-                    predictor_params=predictor.predictor_params, overwrite=True)
+        # Locked from the read to the write: a second calibrate of the same bundle is refused, so
+        # neither one's record is lost.
+        with bundle_write_lock(target):
+            predictor = load_bundle(checkpoint)
+            if zoo is not None:
+                if transfer_from is not None:
+                    raise InputError("a zoo was measured on its own suite; it cannot calibrate a transfer", field="--zoo")
+                entries = zoo_calibration_record(predictor, zoo, context)
+                metadata = refreshed_metadata(predictor, entries, context, seed, append, provenance=ZOO, source=zoo.name)
+            else:
+                bundles = _load_policies(policies or [], ctx)
+                entries = calibration_record(predictor, bundles, context, seed, episodes, transfer_from=source,
+                                             rollouts_per_state=rollouts_per_state)
+                metadata = refreshed_metadata(predictor, entries, context, seed, append, transfer_from=source)
+            # Atomic: the path holds the old bundle or the refreshed one at every instant.
+            save_bundle(target, metadata, policy_params=predictor.policy_params,
+                        predictor_params=predictor.predictor_params, overwrite=True)
         all_entries = metadata.calibration["policies"]
         gate = context.loaded.suite.gate
         record = Calibration.from_metadata(metadata.calibration, str(target))

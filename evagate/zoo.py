@@ -24,7 +24,6 @@ exist, and the manifest after each member; a rerun skips what is there. One buil
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import json
 from dataclasses import asdict, dataclass, field
@@ -35,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.atomic import write_bytes_atomic, write_text_atomic
+from evagate.atomic import exclusive_lock, write_bytes_atomic, write_text_atomic
 from evagate.bundle import Bundle, load_bundle, make_metadata, save_bundle
 from evagate.errors import CheckpointError, InputError
 from evagate.safe_files import load_npz
@@ -208,15 +207,8 @@ def train_runs(ctx: SuiteContext, recipe: ZooRecipe, seeds: list[int], progress:
 @contextlib.contextmanager
 def _locked(folder: Path) -> Iterator[None]:
     folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / ".lock", "w") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise InputError("is being built by another process", file=str(folder)) from None
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    with exclusive_lock(folder / ".lock", "built", str(folder)):
+        yield
 
 
 def _file_sha256(path: Path) -> str:

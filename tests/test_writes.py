@@ -1,0 +1,78 @@
+"""Writes that cannot lose data: a bundle replaced in place is whole at every step of the swap,
+and a second writer of the same bundle is refused while the first holds it."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+import evagate.bundle as bundle_module
+from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, suite_variant
+from evagate.bundle import bundle_write_lock, load_bundle, save_bundle, with_calibration
+
+
+class Killed(BaseException):
+    """Stands for the process dying at that point (not an Exception: nothing may catch it)."""
+
+
+def _refreshed(bundle):
+    record = {**bundle.metadata.calibration, "note": "refreshed"}
+    return with_calibration(bundle.metadata, record)
+
+
+@pytest.mark.parametrize("step", ["before the swap", "after the swap", "while removing the old bundle"])
+def test_a_save_killed_at_any_step_leaves_a_whole_bundle_at_the_path(tmp_path, monkeypatch, step):
+    path = tmp_path / "predictor.ckpt"
+    shutil.copytree(PREDICTOR, path)
+    old = load_bundle(path)
+    real_exchange, real_rmtree = bundle_module.exchange, shutil.rmtree
+
+    def exchange(a, b):
+        if step == "before the swap":
+            raise Killed
+        swapped = real_exchange(a, b)
+        assert swapped, "renameat2(RENAME_EXCHANGE) is available on this Linux"
+        if step == "after the swap":
+            raise Killed
+        return swapped
+
+    def rmtree(target, *args, **kwargs):
+        if step == "while removing the old bundle" and ".tmp-" in str(target) and "orbax" not in str(target):
+            raise Killed
+        return real_rmtree(target, *args, **kwargs)
+
+    monkeypatch.setattr(bundle_module, "exchange", exchange)
+    monkeypatch.setattr(bundle_module.shutil, "rmtree", rmtree)
+    with pytest.raises(Killed):
+        save_bundle(path, _refreshed(old), predictor_params=old.predictor_params, overwrite=True)
+    monkeypatch.undo()
+    after = load_bundle(path)  # whole, and verified against its hashes
+    expected_note = old.metadata.calibration["note"] if step == "before the swap" else "refreshed"
+    assert after.metadata.calibration["note"] == expected_note
+
+
+def test_a_second_writer_of_a_bundle_is_refused_and_changes_nothing(cli, tmp_path):
+    path = tmp_path / "predictor.ckpt"
+    shutil.copytree(PREDICTOR, path)
+    before = load_bundle(path).sha256
+    suite = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    with bundle_write_lock(path):  # another calibrate holds it
+        result = cli("calibrate", path, "--suite", suite, "--policies", GRIDWORLD / "safe-eval.ckpt",
+                     GRIDWORLD / "risky.ckpt", "--episodes", "2", "--plot", tmp_path / "p.png")
+    assert result.exit_code == 2 and "being written by another evagate process" in result.stderr, result.output
+    assert load_bundle(path).sha256 == before
+    # Once it is released, the same command goes through.
+    done = cli("calibrate", path, "--suite", suite, "--policies", GRIDWORLD / "safe-eval.ckpt",
+               GRIDWORLD / "risky.ckpt", "--episodes", "2", "--plot", tmp_path / "p.png")
+    assert done.exit_code == 0, done.output
+    assert load_bundle(path).sha256 != before
+
+
+def test_save_bundle_still_refuses_to_replace_without_overwrite(tmp_path):
+    old = load_bundle(PREDICTOR)
+    path = save_bundle(tmp_path / "p.ckpt", old.metadata, predictor_params=old.predictor_params)
+    from evagate.errors import CheckpointError
+
+    with pytest.raises(CheckpointError, match="already exists"):
+        save_bundle(path, old.metadata, predictor_params=old.predictor_params)
