@@ -2,8 +2,9 @@
 assess` loads its compiled kernels instead of compiling them again.
 
 JAX documents the cache as trusted: whoever can write to it can make a JAX process run code. So
-the default location is the user's own cache folder, created private (0700), and a folder that
-others may write to is refused (the command runs without a cache and says so). No JAX import here:
+the default location is the user's own cache folder, created private (0700), and a folder that is
+not wholly the user's (it, or anything in it, belongs to another user, is writable by others or is
+a link) is refused: the command runs without a cache and says so. No JAX import here:
 the CLI decides before JAX starts, and `configure` touches `jax.config` only when asked.
 """
 
@@ -44,7 +45,34 @@ def choose_cache(directory: Path | None, enabled: bool = True) -> CacheChoice:
     if mode & (stat.S_IWGRP | stat.S_IWOTH):
         return CacheChoice(None, f"compilation cache disabled: {directory} is writable by other users, "
                                  "and JAX runs what its cache holds")
+    problem = _untrusted_entry(directory)
+    if problem:
+        return CacheChoice(None, f"compilation cache disabled: {problem}, and JAX runs what its cache holds")
     return CacheChoice(directory)
+
+
+MAX_CHECKED_ENTRIES = 100_000  # a cache larger than this is not walked entry by entry: refused
+
+
+def _untrusted_entry(directory: Path) -> str:
+    """Why the cache folder cannot be trusted, or "": the folder and everything in it must belong
+    to this user, be writable by nobody else, and hold no links (a link could point anywhere)."""
+    me = os.getuid()
+    count = 0
+    for folder, dirs, files in os.walk(directory, followlinks=False):
+        for name in ("", *dirs, *files):
+            path = os.path.join(folder, name) if name else folder
+            count += 1
+            if count > MAX_CHECKED_ENTRIES:
+                return f"{directory} holds more than {MAX_CHECKED_ENTRIES:,} entries"
+            info = os.lstat(path)
+            if stat.S_ISLNK(info.st_mode):
+                return f"{path} is a symbolic link"
+            if info.st_uid != me:
+                return f"{path} belongs to another user"
+            if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+                return f"{path} is writable by other users"
+    return ""
 
 
 JAX_SETTINGS = {

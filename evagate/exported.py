@@ -3,10 +3,13 @@ the environment and policy again, which is most of a warm `evagate assess` once 
 comes from the compilation cache.
 
 A kernel is stored under a key that covers what it computes: its name and settings, the tree
-structure, shapes and dtypes of its arguments, the JAX, jaxlib and gymnax versions, and a hash of
-evagate's own source, so an edited evagate never loads a stale kernel. Exports live beside the
-compilation cache (`compile_cache.configure` names the folder) and share its trust: only the CLI
-turns them on.
+structure, shapes and dtypes of its arguments, the versions of every package whose code is traced
+(`TRACED_PACKAGES`) and a hash of evagate's own source, so an edited evagate never loads a stale
+kernel. The file is named by that key and by the SHA-256 of its own bytes, checked before it is
+used: a file that was replaced or damaged is removed and the kernel traced again and stored anew,
+as is one that deserializes but fails when called. Exports live beside the compilation cache
+(`compile_cache.configure` names the folder) and share its trust: only the CLI turns them on, and
+only in a folder that the user owns and nobody else can write (`compile_cache.choose_cache`).
 """
 
 from __future__ import annotations
@@ -22,6 +25,10 @@ from typing import Any, Callable
 EXPORT_ENV = "EVAGATE_EXPORT_DIR"
 
 
+# Packages whose Python code runs while a kernel is traced (environments, networks, optimizers).
+TRACED_PACKAGES = ("jax", "jaxlib", "gymnax", "flax", "optax", "chex", "brax", "mujoco", "mujoco-mjx", "numpy")
+
+
 @functools.lru_cache(maxsize=1)
 def _code_identity() -> str:
     import importlib.metadata
@@ -31,7 +38,7 @@ def _code_identity() -> str:
     for path in sorted(package.rglob("*.py")):
         sha.update(str(path.relative_to(package)).encode())
         sha.update(path.read_bytes())
-    for name in ("jax", "jaxlib", "gymnax"):
+    for name in TRACED_PACKAGES:
         try:
             sha.update(f"{name}={importlib.metadata.version(name)}".encode())
         except importlib.metadata.PackageNotFoundError:
@@ -39,10 +46,41 @@ def _code_identity() -> str:
     return sha.hexdigest()
 
 
+def _stored(directory: Path, key: str):
+    """The export stored for `key` whose bytes match the hash in its name, or None (any other
+    file for the key is removed)."""
+    from jax import export
+
+    for path in sorted(directory.glob(f"{key}-*.jaxexport")):
+        data = path.read_bytes()
+        if path.name == f"{key}-{hashlib.sha256(data).hexdigest()[:32]}.jaxexport":
+            try:
+                return export.deserialize(bytearray(data))
+            except Exception:  # damaged inside a matching name: traced again below
+                pass
+        path.unlink(missing_ok=True)
+    return None
+
+
+def _store(directory: Path, key: str, exported) -> None:
+    data = exported.serialize()
+    directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    path = directory / f"{key}-{hashlib.sha256(data).hexdigest()[:32]}.jaxexport"
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _drop(directory: Path, key: str) -> None:
+    for path in directory.glob(f"{key}-*.jaxexport"):
+        path.unlink(missing_ok=True)
+
+
 def exported_call(fn: Callable, args: tuple, name: dict[str, Any]) -> Callable[[], Any] | None:
     """A thunk that runs `fn(*args)` through a stored export (made and stored on first use), or None
     when exports are off. `name`: JSON-able settings that, with the arguments' structure, fix the
-    computation."""
+    computation. An export that cannot be made, loaded or called never fails the command: the thunk
+    traces `fn` again (and stores the new export) instead."""
     directory = os.environ.get(EXPORT_ENV)
     if not directory:
         return None
@@ -50,23 +88,34 @@ def exported_call(fn: Callable, args: tuple, name: dict[str, Any]) -> Callable[[
     import numpy as np
     from jax import export
 
+    folder = Path(directory)
     leaves, treedef = jax.tree_util.tree_flatten(args)
     arrays = [leaf if hasattr(leaf, "dtype") else np.asarray(leaf) for leaf in leaves]  # Python scalars too
     signature = [[list(array.shape), str(array.dtype)] for array in arrays]
     key = hashlib.sha256(json.dumps([name, str(treedef), signature, _code_identity()], sort_keys=True,
-                                    default=str).encode()).hexdigest()
-    path = Path(directory) / f"{key[:32]}.jaxexport"
-    try:
-        if path.exists():
-            exported = export.deserialize(bytearray(path.read_bytes()))
-        else:
-            flat = jax.jit(lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs)))
-            exported = export.export(flat)(*leaves)
-            path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-            tmp.write_bytes(exported.serialize())
-            os.replace(tmp, path)
-    except Exception:  # a damaged file or an export JAX cannot make: trace as usual, never fail the command
-        path.unlink(missing_ok=True)
-        return None
-    return lambda: exported.call(*leaves)
+                                    default=str).encode()).hexdigest()[:32]
+
+    def fresh():
+        flat = jax.jit(lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs)))
+        made = export.export(flat)(*leaves)
+        _store(folder, key, made)
+        return made
+
+    def run():
+        try:
+            stored = _stored(folder, key)
+        except OSError:
+            stored = None
+        if stored is not None:
+            try:
+                return stored.call(*leaves)
+            except Exception:  # deserializes but does not run: traced again below
+                _drop(folder, key)
+        try:
+            made = fresh()
+        except Exception:  # an export JAX cannot make or store: trace as usual
+            _drop(folder, key)
+            return fn(*args)
+        return made.call(*leaves)
+
+    return run

@@ -42,6 +42,55 @@ def test_second_run_hits_the_cache_and_gives_the_same_report(tmp_path):
     assert _assess(cache, tmp_path / "c.json") == first
 
 
+def _key(path):
+    return path.name.split("-")[0]
+
+
+def _named_by_content(path):
+    import hashlib
+
+    return path.name == f"{_key(path)}-{hashlib.sha256(path.read_bytes()).hexdigest()[:32]}.jaxexport"
+
+
+def test_a_replaced_or_foreign_export_is_traced_again_and_cannot_change_the_verdict(tmp_path):
+    """Another kernel's bytes under a kernel's name fail the name's hash; under a name whose hash
+    they match, they deserialize but do not run with this kernel's arguments. Both are traced
+    again, stored anew, and the report is unchanged."""
+    cache = tmp_path / "cache"
+    first = _assess(cache, tmp_path / "a.json")
+    exports = sorted((cache / "exported").iterdir())
+    assert len(exports) >= 2 and all(_named_by_content(path) for path in exports)
+    target, other = exports[0], exports[1]
+    target.write_bytes(other.read_bytes())  # replaced in place: the name's hash no longer matches
+    assert _assess(cache, tmp_path / "b.json") == first
+    import hashlib
+
+    forged = target.with_name(f"{_key(target)}-{hashlib.sha256(other.read_bytes()).hexdigest()[:32]}.jaxexport")
+    for path in (cache / "exported").glob(f"{_key(target)}-*"):
+        path.unlink()
+    forged.write_bytes(other.read_bytes())  # a matching name, but the wrong kernel
+    assert _assess(cache, tmp_path / "c.json") == first
+    restored = sorted((cache / "exported").glob(f"{_key(target)}-*"))
+    assert len(restored) == 1 and _named_by_content(restored[0]) and restored[0].read_bytes() != other.read_bytes()
+
+
+def test_a_cache_with_anything_others_may_write_or_own_is_refused(tmp_path):
+    cache = tmp_path / "cache"
+    assert choose_cache(cache).directory == cache
+    (cache / "exported").mkdir(mode=0o700)
+    (cache / "exported").chmod(0o777)
+    refused = choose_cache(cache)
+    assert refused.directory is None and "exported is writable by other users" in refused.note
+    (cache / "exported").chmod(0o700)
+    os.symlink("/tmp", cache / "exported" / "elsewhere")
+    assert "symbolic link" in choose_cache(cache).note
+    (cache / "exported" / "elsewhere").unlink()
+    if os.getuid() == 0:  # only root can give a file to another user
+        (cache / "foreign").write_text("")
+        os.chown(cache / "foreign", 12345, 12345)
+        assert "belongs to another user" in choose_cache(cache).note
+
+
 def test_no_cache_writes_nothing(tmp_path):
     cache = tmp_path / "cache"
     _assess(cache, tmp_path / "a.json", "--no-cache")
@@ -59,3 +108,20 @@ def test_cache_folder_is_private_and_a_shared_one_is_refused(tmp_path, monkeypat
     monkeypatch.delenv("EVAGATE_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert default_cache_dir() == tmp_path / "xdg" / "evagate" / "jax"
+
+
+def test_the_export_key_changes_with_any_traced_package(monkeypatch):
+    import importlib.metadata
+
+    from evagate import exported
+
+    real_version = importlib.metadata.version
+    exported._code_identity.cache_clear()
+    before = exported._code_identity()
+    for package in ("flax", "brax", "mujoco", "optax"):
+        monkeypatch.setattr(importlib.metadata, "version",
+                            lambda name, package=package: "0.0.0+other" if name == package else real_version(name))
+        exported._code_identity.cache_clear()
+        assert exported._code_identity() != before, package
+    monkeypatch.undo()
+    exported._code_identity.cache_clear()
