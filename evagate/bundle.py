@@ -18,10 +18,10 @@ import shutil
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Literal
+from typing import Annotated, Any, Iterator, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError, field_validator
 
 from evagate.atomic import exchange, exclusive_lock
 from evagate.envs.base import ActionSpace
@@ -56,6 +56,17 @@ class ArrayRecord(BaseModel):
     dtype: str
 
 
+Sha256 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
+
+
+class TrainingRecord(BaseModel):
+    """What made the bundle. Free-form, except `fitted_on`: the policies a fitted predictor may not
+    be calibrated on (each counts as in its fit), read by `evagate calibrate`."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    fitted_on: list[Sha256] = Field(default_factory=list, max_length=1_000_000)
+
+
 class BundleMetadata(BaseModel):
     """The JSON metadata item. `content_sha256` covers every other field."""
 
@@ -71,6 +82,13 @@ class BundleMetadata(BaseModel):
     training: dict[str, Any] | None = None
     calibration: dict[str, Any] | None = None
     versions: dict[str, str]
+
+    @field_validator("training")
+    @classmethod
+    def _training_ok(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
+        if value is not None:
+            TrainingRecord.model_validate(value)  # checked, kept as stored (its hash covers the dict)
+        return value
     arrays: dict[str, ArrayRecord]
     content_sha256: str = ""
 

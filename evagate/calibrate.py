@@ -98,7 +98,7 @@ def calibration_record(predictor: Bundle, policies: list[Bundle], ctx: SuiteCont
 def fitted_on(predictor: Bundle) -> set[str]:
     """Hashes of the policies a predictor was fitted on (recorded by evagate fit)."""
     training = predictor.metadata.training or {}
-    return {sha for sha in training.get("fitted_on", []) if isinstance(sha, str) and sha}
+    return set(training.get("fitted_on", []))  # validated on load (bundle.TrainingRecord)
 
 
 def zoo_calibration_record(predictor: Bundle, folder: Path, ctx: SuiteContext) -> list[dict[str, Any]]:
