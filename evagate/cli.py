@@ -94,6 +94,21 @@ def _suite_inputs(suite: Path) -> list[Path]:
     return [suite] + ([suite.parent / start] if isinstance(start, str) else [])
 
 
+def _trusted_predictor(ctx, given: Optional[Path]):
+    """`--predictor`, else the suite's pinned predictor (checked against its pin), else None."""
+    from evagate.bundle import load_bundle
+    from evagate.trust import check_pin, suite_pin
+
+    if given is not None:
+        return load_bundle(given)
+    pinned = suite_pin(ctx.loaded)
+    if pinned is None:
+        return None
+    bundle = load_bundle(pinned.path)
+    check_pin(pinned, bundle.sha256)
+    return bundle
+
+
 def _console() -> Console:
     return Console(highlight=False, soft_wrap=True)
 
@@ -448,10 +463,12 @@ def verify(
         _check_outputs({"--json": json_out}, [checkpoint, predictor, *_suite_inputs(suite)])
         ctx = _context(suite)
         candidate = load_bundle(checkpoint)
-        pred = load_bundle(predictor) if predictor else own_predictor(candidate, ctx)
-        if fail_on_miss and pred is None:
-            raise InputError("has no interval to check: give a predictor with --predictor", file=str(checkpoint),
-                             field="--fail-on-miss")
+        pred = _trusted_predictor(ctx, predictor)
+        if pred is None and fail_on_miss:
+            # A spot-check of the gate checks the gate's predictor, never the candidate's own.
+            raise InputError("has no trusted interval to check: give --predictor or pin gate.predictor in the suite",
+                             file=str(checkpoint), field="--fail-on-miss")
+        pred = pred or own_predictor(candidate, ctx)
         report = run_verify(candidate, ctx, episodes, seed, pred)
         render_verify(report, _console())
         if json_out:
@@ -630,10 +647,11 @@ def compare(
         _check_outputs({"--json": json_out}, [checkpoint, predictor, data, *_suite_inputs(suite)])
         ctx = _context(suite)
         candidate = load_bundle(checkpoint)
-        pred = load_bundle(predictor) if predictor else own_predictor(candidate, ctx)
+        pred = _trusted_predictor(ctx, predictor) or own_predictor(candidate, ctx)
         logged = load_logged(data) if data else None
         if pred is None and logged is None:
-            raise InputError("nothing to compare: the checkpoint holds no predictor; give --predictor or --data",
+            raise InputError("nothing to compare: no predictor (give --predictor or pin gate.predictor in the suite) "
+                             "and no --data",
                              file=str(checkpoint))
         report = run_compare(candidate, ctx, predictor=pred, data=logged, data_path=str(data) if data else None,
                              estimators=names, episodes=episodes, seed=seed, resamples=resamples,

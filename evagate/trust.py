@@ -48,16 +48,23 @@ def choose_predictor(loaded: LoadedSuite, given: Path | None, given_sha256: str 
             raise InputError(f"differs from the suite's gate.predictor.sha256 ({pin.sha256[:12]}...)",
                              file=str(loaded.path), field="--predictor-sha256")
     if given is None:
-        if pin is None:
+        pinned = suite_pin(loaded)
+        if pinned is None:
             raise InputError("no trusted predictor: a candidate's own predictor and calibration never judge it; "
                              "give --predictor BUNDLE (and --predictor-sha256) or pin gate.predictor in the suite",
                              file=str(loaded.path), field="gate.predictor")
-        return PredictorChoice((loaded.path.parent / pin.path), pin.sha256, PINNED_BY_SUITE)
+        return pinned
     if given_sha256 is not None:
         return PredictorChoice(given, given_sha256, PINNED_BY_FLAG if pin is None else PINNED_BY_SUITE)
     if pin is not None:
         return PredictorChoice(given, pin.sha256, PINNED_BY_SUITE)
     return PredictorChoice(given, None, NOT_PINNED)
+
+
+def suite_pin(loaded: LoadedSuite) -> PredictorChoice | None:
+    """The suite's pinned predictor (its path relative to the suite file), or None."""
+    pin = loaded.suite.gate.predictor
+    return None if pin is None else PredictorChoice(loaded.path.parent / pin.path, pin.sha256, PINNED_BY_SUITE)
 
 
 def check_pin(choice: PredictorChoice, predictor_sha256: str) -> None:

@@ -99,8 +99,9 @@ def test_verify_fail_on_miss_exits_1_when_the_interval_misses(cli, tmp_path, pol
     assert plain.exit_code == 0
 
 
-def test_verify_fail_on_miss_needs_an_interval(cli):
-    result = cli("verify", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--episodes", "4", "--fail-on-miss")
+def test_verify_fail_on_miss_needs_an_interval(cli, tmp_path):
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    result = cli("verify", GRIDWORLD / "risky.ckpt", "--suite", unpinned, "--episodes", "4", "--fail-on-miss")
     assert result.exit_code == 2 and "--fail-on-miss" in result.stderr
 
 

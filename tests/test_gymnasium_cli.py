@@ -144,7 +144,9 @@ def test_a_failing_real_system_gives_exit_3_and_leaves_no_output(cli, tmp_path):
     assert result.exit_code == 3
     assert "deployment.env: gymnasium:DisconnectingCartPole-v0 raised ConnectionError in step: robot link lost" in result.stderr
     assert _tree_digest(pair) == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["flaky.yaml", "pair.ckpt"]  # no plot, no temporary
+    # No plot, no temporary; only the empty lock file that in-place calibrate keeps beside a bundle.
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".pair.ckpt.lock", "flaky.yaml", "pair.ckpt"]
+    assert (tmp_path / ".pair.ckpt.lock").stat().st_size == 0
 
 
 def test_gymnasium_as_the_assessment_environment(cli, tmp_path):

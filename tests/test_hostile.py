@@ -145,3 +145,15 @@ def test_a_hostile_suite_name_cannot_forge_the_markdown_junit_or_terminal_views(
     root = ET.parse(junit).getroot()  # still well-formed XML
     assert root.find("testsuite").get("name").startswith("evagate: x` ")
     assert "[red]" in result.stdout and "hidden" in result.stdout  # shown as text, not rich markup
+
+
+def test_a_spot_check_never_checks_the_candidates_own_interval(cli, forged, tmp_path):
+    """verify --fail-on-miss checks the gate's predictor: the suite's pin, or --predictor."""
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    refused = cli("verify", forged, "--suite", unpinned, "--episodes", "4", "--fail-on-miss")
+    assert refused.exit_code == 2 and "no trusted interval" in refused.stderr
+    checked = cli("verify", forged, "--suite", GRIDWORLD_SUITE, "--episodes", "4", "--fail-on-miss",
+                  "--json", tmp_path / "v.json")
+    report = json.loads((tmp_path / "v.json").read_text())
+    assert report["predictor"]["sha256"] == load_bundle(PREDICTOR).sha256 and report["j_mc"] == pytest.approx(RISKY_J)
+    assert checked.exit_code in (0, 1)

@@ -14,7 +14,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import GRIDWORLD, GRIDWORLD_SUITE
+from conftest import GRIDWORLD, GRIDWORLD_SUITE, suite_variant
 
 EPISODES = 1000
 
@@ -114,7 +114,7 @@ def test_unreadable_data_files_exit_2(cli, tmp_path):
     garbage.write_bytes(b"not a zip file at all")
     pickled = tmp_path / "pickled.npz"
     np.savez(pickled, obs=np.asarray([{"a": 1}], dtype=object))  # loading it would need pickle
-    for path, words in ((tmp_path / "missing.npz", "no such"), (garbage, "not a readable"), (pickled, "not a readable")):
+    for path, words in ((tmp_path / "missing.npz", "no such"), (garbage, "not a readable"), (pickled, "holds Python objects")):
         result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", path)
         assert result.exit_code == 2 and words in result.stderr and path.name in result.stderr, result.output
 
@@ -147,6 +147,7 @@ def test_compare_puts_the_predictor_beside_ope_and_the_truth(cli, logged, tmp_pa
     assert rows["tis"]["covered"] is True
 
 
-def test_compare_needs_something_to_compare(cli):
-    result = cli("compare", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--episodes", "0")
+def test_compare_needs_something_to_compare(cli, tmp_path):
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    result = cli("compare", GRIDWORLD / "risky.ckpt", "--suite", unpinned, "--episodes", "0")
     assert result.exit_code == 2 and "nothing to compare" in result.stderr
