@@ -202,7 +202,8 @@ def run_game(game: str, args) -> dict | None:
     release_j, release_se = _cached(RUNS / game / "release.json",
                                     lambda: list(truth_of(release, ctx, release_episodes)))
     data = None
-    if args.dr:
+    with_dr = args.dr is not None and (not args.dr or game in args.dr)
+    if with_dr:
         import jax
 
         from evagate.ope.collect import log_behaviour
@@ -231,7 +232,7 @@ def run_game(game: str, args) -> dict | None:
 
             row["designed"] = gate_row(load_bundle(zoo / member["bundle"]), designed[0], designed[1], 1000 + index)
             write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
-        if args.dr and "dr" not in row:
+        if with_dr and "dr" not in row:
             from evagate.atomic import write_text_atomic
 
             row["dr"] = dr_row(load_bundle(zoo / member["bundle"]), ctx, data, 2000 + index, args.model_resamples)
@@ -261,7 +262,8 @@ def run_game(game: str, args) -> dict | None:
         keys += [("pair", "lemma-3.2"), ("pair", "conformal")]
     if designed is not None:
         keys = [("designed", "lemma-3.2"), ("designed", "conformal")] + keys
-    if args.dr:
+    dr_rows = sum("dr" in row for row in rows)
+    if rows and dr_rows == len(rows):  # cached DR rows count from an earlier run too
         keys.append(("dr", "interval"))
     table = {bar: {f"{k}:{i}": metrics(rows, k, t, i.replace("lemma-3.2", "lemma"), release_j) for k, i in keys}
              for bar, t in thresholds.items()}
@@ -272,7 +274,8 @@ def run_game(game: str, args) -> dict | None:
         a = designed[1].loaded.suite.assessment
         designed_cost = designed[1].k * a.rollouts_per_state * a.horizon / mc_steps
     return {"game": game, "release_j": release_j, "release_se": release_se, "thresholds": thresholds, "table": table,
-            "rows": rows, "floor": floor, "test": len(rows),
+            "rows": rows, "floor": floor, "test": len(rows), "dr_rows": dr_rows,
+            "dr_setup": {"logged": args.logged, "model_resamples": args.model_resamples},
             "calibration": len(member_names(manifest, "calibration")), "fit": len(member_names(manifest, "fit")),
             "recipe": manifest["recipe"], "zoo_suite": manifest["suite"], "cost": assessment_steps / mc_steps,
             "folder": ENVS[game],
@@ -426,6 +429,14 @@ def write_report(results: list[dict], command: str) -> Path:
                 lines.append(f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
                              f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
                              f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |")
+        if 0 < res.get("dr_rows", 0) < res["test"]:
+            lines += ["", f"DR + bootstrap: {res['dr_rows']} of {res['test']} candidates measured so far (the "
+                      "command resumes); its row appears once every candidate has one."]
+        elif res.get("dr_rows"):
+            lines += ["", "DR + bootstrap: FQE (a 2 x 64 ReLU Q-network, 100 Bellman backups of 20 Adam steps) on "
+                      f"{res['dr_setup']['logged']} episodes logged by the A2C policy mixed with 10% uniform actions, "
+                      f"refitted on {res['dr_setup']['model_resamples']} bootstrap resamples; the interval is their "
+                      "percentile interval."]
         refusals = [f"{name} gate {sum(not r[name]['in_distribution'] for r in res['rows'])}/{len(res['rows'])}"
                     for name in ("designed", "zoo", "pair") if res["rows"] and name in res["rows"][0]]
         lines += ["", "Novelty-test refusals among the test candidates (held-out training runs, so not exchangeable "
@@ -458,7 +469,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--games", nargs="+", default=list(GAMES))
     parser.add_argument("--fresh", type=int, default=20)
-    parser.add_argument("--dr", action="store_true", help="also DR + bootstrap (about a minute per candidate)")
+    parser.add_argument("--dr", nargs="*", default=None, metavar="GAME",
+                        help="also DR + bootstrap (about a minute per candidate), for every game or the ones named")
     parser.add_argument("--logged", type=int, default=256)
     parser.add_argument("--model-resamples", type=int, default=10)
     args = parser.parse_args()
