@@ -342,6 +342,17 @@ def run_sim_to_real(args) -> dict | None:
             "sim_real_gap_max": float(np.max(np.abs(real - sim)))}
 
 
+def _metrics_table(res: dict) -> list[str]:
+    lines = ["| threshold | gate | coverage | false accepts | false rejects | Spearman | median half-width "
+             "| / release J |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for bar, cells in res["table"].items():
+        for key, m in cells.items():
+            lines.append(f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
+                         f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
+                         f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |")
+    return lines
+
+
 def write_sim_to_real(res: dict) -> list[str]:
     lines = ["## cartpole, sim-to-real", "",
              "Suite `suites/cartpole-designed-real.yaml`: assessed in the gymnax simulator from the designed suite's "
@@ -353,13 +364,7 @@ def write_sim_to_real(res: dict) -> list[str]:
              f"candidates: mean {res['sim_real_gap']:.3f}, largest |gap| {res['sim_real_gap_max']:.3f}.", "",
              f"Release `policies/cartpole/cartpole-a2c.ckpt` on the real system: J = {res['release_j']:.3f} ± "
              f"{res['release_se']:.3f}; assessment cost {res['cost']:.2%} of a Monte Carlo evaluation's steps.", "",
-             "| threshold | gate | coverage | false accepts | false rejects | Spearman | median half-width "
-             "| / release J |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for bar, cells in res["table"].items():
-        for key, m in cells.items():
-            lines.append(f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
-                         f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
-                         f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |")
+             *_metrics_table(res)]
     refused = sum(not r["real"]["in_distribution"] for r in res["rows"])
     failed = sum(r["real gate"]["verdict"] == "FAIL" for r in res["floor"])
     lines += ["", f"Novelty-test refusals among the test candidates: {refused}/{len(res['rows'])}.", "",
@@ -422,13 +427,7 @@ def write_report(results: list[dict], command: str) -> Path:
                   f"Release {res['release']}: J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
                   f"{res['fit']} fit, {res['calibration']} calibration, {res['test']} test members; assessment cost "
                   f"{res['cost']:.2%} of a Monte Carlo evaluation's steps.", "",
-                  "| threshold | gate | coverage | false accepts | false rejects | Spearman | median half-width "
-                  "| / release J |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-        for bar, cells in res["table"].items():
-            for key, m in cells.items():
-                lines.append(f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
-                             f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
-                             f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |")
+                  *_metrics_table(res)]
         if 0 < res.get("dr_rows", 0) < res["test"]:
             lines += ["", f"DR + bootstrap: {res['dr_rows']} of {res['test']} candidates measured so far (the "
                       "command resumes); its row appears once every candidate has one."]

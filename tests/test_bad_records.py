@@ -52,23 +52,24 @@ def test_no_calibration_policies_fails_with_that_reason(cli, tmp_path, shipped, 
     assert result.exit_code == 1 and "holds no calibration policies" in result.stdout, result.output
 
 
-def test_a_predictor_for_another_number_of_start_states_is_bad_input(cli, tmp_path, shipped):
-    params = {"w": np.zeros(5, np.float32), "b": np.float32(1.0)}
+def _linear_predictor(shipped, tmp_path, name, num_states, params):
     meta = shipped.metadata
     metadata = make_metadata(bundle_kind="predictor", env=meta.env, observation_shape=tuple(meta.observation_shape),
-                             action_space=DEPLOY_4X4.action_space, predictor=LinearPredictor(num_states=5),
+                             action_space=DEPLOY_4X4.action_space, predictor=LinearPredictor(num_states=num_states),
                              predictor_params=params, suite=meta.suite, calibration=meta.calibration)
-    result = _gate(cli, tmp_path, save_bundle(tmp_path / "k5.ckpt", metadata, predictor_params=params))
+    return save_bundle(tmp_path / name, metadata, predictor_params=params)
+
+
+def test_a_predictor_for_another_number_of_start_states_is_bad_input(cli, tmp_path, shipped):
+    bundle = _linear_predictor(shipped, tmp_path, "k5.ckpt", 5, {"w": np.zeros(5, np.float32), "b": np.float32(1.0)})
+    result = _gate(cli, tmp_path, bundle)
     assert result.exit_code == 2 and "num_states" in result.stderr and "3 start states" in result.stderr
 
 
 def test_a_predictor_with_another_layout_is_bad_input(cli, tmp_path, shipped):
-    params = {"weights": np.zeros(3, np.float32), "b": np.float32(1.0)}
-    meta = shipped.metadata
-    metadata = make_metadata(bundle_kind="predictor", env=meta.env, observation_shape=tuple(meta.observation_shape),
-                             action_space=DEPLOY_4X4.action_space, predictor=LinearPredictor(num_states=3),
-                             predictor_params=params, suite=meta.suite, calibration=meta.calibration)
-    result = _gate(cli, tmp_path, save_bundle(tmp_path / "layout.ckpt", metadata, predictor_params=params))
+    bundle = _linear_predictor(shipped, tmp_path, "layout.ckpt", 3,
+                               {"weights": np.zeros(3, np.float32), "b": np.float32(1.0)})
+    result = _gate(cli, tmp_path, bundle)
     assert result.exit_code == 2 and "do not fit predictor kind 'linear'" in result.stderr, result.output
 
 
