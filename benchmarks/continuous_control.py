@@ -172,7 +172,7 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
         return json.loads(result_path.read_text())
     spec, ctx, bundles, rows, steps_per_s = train_cell(env_name, seed, steps, out, overrides)
     cells = {}
-    for cell, bundle_path in zip(spec.cells, bundles):
+    for cell, bundle_path in zip(spec.cells, bundles, strict=False):
         beta = cell["beta"]
         bundle = load_bundle(bundle_path)
         logged = min(max(minatar.buffer_episodes(rows, spec.config, beta), 16), MAX_LOGGED_EPISODES)
@@ -245,7 +245,7 @@ def write_report(command: str, quick: bool = False) -> Path:
         eva = [r["cells"]["0.0005"]["final_return"] for r in rows]
         # Normalized per seed (common random numbers), then averaged. Brax returns can be negative
         # (Reacher's are): the ratio is then > 1 when EvA-RL does worse, so the sign is spelled out.
-        normalized = [e / b for e, b in zip(eva, base)]
+        normalized = [e / b for e, b in zip(eva, base, strict=False)]
         note = " (negative returns: < 1 is better)" if np.mean(base) < 0 else ""
         speeds = [r["steps_per_s"] for r in rows if r["steps_per_s"] > 0]  # 0: evaluated after training ended
         lines.append(f"| {env} | {fmt(base, 1)} | {fmt(eva, 1)} | {fmt(normalized)}{note} | "
@@ -289,7 +289,7 @@ def ship(steps: int) -> Path:
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for env in SHIP_ENVS:
         spec, ctx, bundles, rows, _ = train_cell(env, 0, steps, RUNS.with_name("brax-ship") / f"{env}-s0")
-        for cell, bundle_path in zip(spec.cells, bundles):
+        for cell, bundle_path in zip(spec.cells, bundles, strict=False):
             suffix = "eva" if cell["beta"] > 0 else "a2c"
             bundle = load_bundle(bundle_path)
             _, returns, predicted = truth_and_prediction(bundle, ctx, jax.random.PRNGKey(30_000))
@@ -314,7 +314,7 @@ def main() -> None:
                              "(and, with another --steps, brax-steps=N)")
     args = parser.parse_args()
     steps, seeds = (QUICK["steps"], QUICK["seeds"]) if args.quick else (args.steps, args.seeds)
-    command = f"python benchmarks/continuous_control.py grid " + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")
+    command = "python benchmarks/continuous_control.py grid " + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")
     overrides = parse_overrides(args.set)
     if args.command == "grid":
         envs = [e for e in args.envs.split(",") if e]

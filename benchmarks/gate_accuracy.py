@@ -273,18 +273,36 @@ def run_game(game: str, args) -> dict | None:
     if designed is not None:
         a = designed[1].loaded.suite.assessment
         designed_cost = designed[1].k * a.rollouts_per_state * a.horizon / mc_steps
-    return {"game": game, "release_j": release_j, "release_se": release_se, "thresholds": thresholds, "table": table,
-            "rows": rows, "floor": floor, "test": len(rows), "dr_rows": dr_rows,
-            "dr_setup": {"logged": args.logged, "model_resamples": args.model_resamples},
-            "calibration": len(member_names(manifest, "calibration")), "fit": len(member_names(manifest, "fit")),
-            "recipe": manifest["recipe"], "zoo_suite": manifest["suite"], "cost": assessment_steps / mc_steps,
-            "folder": ENVS[game],
-            "release": f"`policies/{ENVS[game]}/{Path(release.path).name}`" + (" (the shipped EvA-RL pair)" if pair is not None
-                        else " (standard A2C: the shipped pair is tied to the sim-to-real suite)"), "designed_cost": designed_cost,
-            "predictor_sha": predictor.sha256,
-            "designed_sha": designed[0].sha256 if designed is not None else None,
-            "designed_suite": (designed[1].loaded.suite.assessment.model_dump(mode="json") | {"k": designed[1].k})
-            if designed is not None else None}
+    return {
+        "game": game,
+        "release_j": release_j,
+        "release_se": release_se,
+        "thresholds": thresholds,
+        "table": table,
+        "rows": rows,
+        "floor": floor,
+        "test": len(rows),
+        "dr_rows": dr_rows,
+        "dr_setup": {"logged": args.logged, "model_resamples": args.model_resamples},
+        "calibration": len(member_names(manifest, "calibration")),
+        "fit": len(member_names(manifest, "fit")),
+        "recipe": manifest["recipe"],
+        "zoo_suite": manifest["suite"],
+        "cost": assessment_steps / mc_steps,
+        "folder": ENVS[game],
+        "release": f"`policies/{ENVS[game]}/{Path(release.path).name}`"
+        + (
+            " (the shipped EvA-RL pair)"
+            if pair is not None
+            else " (standard A2C: the shipped pair is tied to the sim-to-real suite)"
+        ),
+        "designed_cost": designed_cost,
+        "predictor_sha": predictor.sha256,
+        "designed_sha": designed[0].sha256 if designed is not None else None,
+        "designed_suite": (designed[1].loaded.suite.assessment.model_dump(mode="json") | {"k": designed[1].k})
+        if designed is not None
+        else None,
+    }
 
 
 def run_sim_to_real(args) -> dict | None:
@@ -314,80 +332,138 @@ def run_sim_to_real(args) -> dict | None:
         def make(member=member, name=name, index=index):
             candidate = load_bundle(zoo / member["bundle"])
             j, se = truth_of(candidate, ctx, 5000 + index)
-            return {"candidate": name, "j": j, "j_se": se, "episodes": 1024, "j_sim": member["value"],
-                    "real": gate_row(candidate, gate, ctx, 1000 + index)}
+            return {
+                "candidate": name,
+                "j": j,
+                "j_se": se,
+                "episodes": 1024,
+                "j_sim": member["value"],
+                "real": gate_row(candidate, gate, ctx, 1000 + index),
+            }
 
         rows.append(_cached(folder / "rows" / f"{name}.json", make))
-        print(f"  cartpole-real {name}: J {rows[-1]['j']:.3f}, J_hat {rows[-1]['real']['j_hat']:.3f} "
-              f"{rows[-1]['real']['verdict']}", flush=True)
+        print(
+            f"  cartpole-real {name}: J {rows[-1]['j']:.3f}, J_hat {rows[-1]['real']['j_hat']:.3f} "
+            f"{rows[-1]['real']['verdict']}",
+            flush=True,
+        )
     floor = []
     sim_ctx = SuiteContext.build(load_suite(ROOT / "suites" / "cartpole.yaml"))
     for i in range(args.fresh):
         candidate = fresh_bundle(sim_ctx, FRESH_SEED + i, RUNS / "cartpole" / "floor")
-        floor.append({"candidate": f"fresh seed {FRESH_SEED + i}", "real gate": gate_row(candidate, gate, ctx, 3000 + i)})
-    floor.append({"candidate": "uniform", "real gate": gate_row(uniform_bundle(sim_ctx, RUNS / "cartpole" / "floor"),
-                                                                gate, ctx, 3999)})
-    thresholds = {"suite": ctx.loaded.suite.gate.threshold,
-                  "90% of the release": round(release_j - 0.1 * abs(release_j), 3)}
-    table = {bar: {f"real:{i}": metrics(rows, "real", t, i.replace("lemma-3.2", "lemma"), release_j)
-                   for i in ("lemma-3.2", "conformal")} for bar, t in thresholds.items()}
+        floor.append(
+            {"candidate": f"fresh seed {FRESH_SEED + i}", "real gate": gate_row(candidate, gate, ctx, 3000 + i)}
+        )
+    floor.append(
+        {
+            "candidate": "uniform",
+            "real gate": gate_row(uniform_bundle(sim_ctx, RUNS / "cartpole" / "floor"), gate, ctx, 3999),
+        }
+    )
+    thresholds = {
+        "suite": ctx.loaded.suite.gate.threshold,
+        "90% of the release": round(release_j - 0.1 * abs(release_j), 3),
+    }
+    table = {
+        bar: {
+            f"real:{i}": metrics(rows, "real", t, i.replace("lemma-3.2", "lemma"), release_j)
+            for i in ("lemma-3.2", "conformal")
+        }
+        for bar, t in thresholds.items()
+    }
     sim = np.array([r["j_sim"] for r in rows])
     real = np.array([r["j"] for r in rows])
     a = ctx.loaded.suite.assessment
-    return {"game": "cartpole-real", "release_j": release_j, "release_se": release_se, "thresholds": thresholds,
-            "table": table, "rows": rows, "floor": floor, "test": len(rows),
-            "calibration": len(gate.metadata.calibration["policies"]), "fit": len(member_names(manifest, "fit")),
-            "cost": ctx.k * a.rollouts_per_state * a.horizon / (1024 * ctx.loaded.suite.deployment.horizon),
-            "predictor_sha": gate.sha256, "sim_real_gap": float(np.mean(real - sim)),
-            "sim_real_gap_max": float(np.max(np.abs(real - sim)))}
+    return {
+        "game": "cartpole-real",
+        "release_j": release_j,
+        "release_se": release_se,
+        "thresholds": thresholds,
+        "table": table,
+        "rows": rows,
+        "floor": floor,
+        "test": len(rows),
+        "calibration": len(gate.metadata.calibration["policies"]),
+        "fit": len(member_names(manifest, "fit")),
+        "cost": ctx.k * a.rollouts_per_state * a.horizon / (1024 * ctx.loaded.suite.deployment.horizon),
+        "predictor_sha": gate.sha256,
+        "sim_real_gap": float(np.mean(real - sim)),
+        "sim_real_gap_max": float(np.max(np.abs(real - sim))),
+    }
 
 
 def _metrics_table(res: dict) -> list[str]:
-    lines = ["| threshold | gate | coverage | false accepts | false rejects | Spearman | median half-width "
-             "| / release J |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| threshold | gate | coverage | false accepts | false rejects | Spearman | median half-width | / release J |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for bar, cells in res["table"].items():
         for key, m in cells.items():
-            lines.append(f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
-                         f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
-                         f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |")
+            lines.append(
+                f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
+                f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['spearman']:.2f} | "
+                f"{m['median_half_width']:.3g} | {m['half_width_share']:.2f} |"
+            )
     return lines
 
 
 def write_sim_to_real(res: dict) -> list[str]:
-    lines = ["## cartpole, sim-to-real", "",
-             "Suite `suites/cartpole-designed-real.yaml`: assessed in the gymnax simulator from the designed suite's "
-             "start states, deployed on gymnasium's CartPole-v1. Gate `policies/cartpole/cartpole-real-gate.ckpt` "
-             f"(content sha256 `{res['predictor_sha'][:12]}`): the designed gate's predictor, calibrated on the real "
-             f"system with the CartPole zoo's {res['calibration']} calibration members "
-             "(`evagate calibrate --transfer-from suites/cartpole-designed.yaml`). Candidates: the zoo's "
-             f"{res['test']} test members; truth: 1024 real-system episodes each. Real minus simulated J over the "
-             f"candidates: mean {res['sim_real_gap']:.3f}, largest |gap| {res['sim_real_gap_max']:.3f}.", "",
-             f"Release `policies/cartpole/cartpole-a2c.ckpt` on the real system: J = {res['release_j']:.3f} ± "
-             f"{res['release_se']:.3f}; assessment cost {res['cost']:.2%} of a Monte Carlo evaluation's steps.", "",
-             *_metrics_table(res)]
+    lines = [
+        "## cartpole, sim-to-real",
+        "",
+        "Suite `suites/cartpole-designed-real.yaml`: assessed in the gymnax simulator from the designed suite's "
+        "start states, deployed on gymnasium's CartPole-v1. Gate `policies/cartpole/cartpole-real-gate.ckpt` "
+        f"(content sha256 `{res['predictor_sha'][:12]}`): the designed gate's predictor, calibrated on the real "
+        f"system with the CartPole zoo's {res['calibration']} calibration members "
+        "(`evagate calibrate --transfer-from suites/cartpole-designed.yaml`). Candidates: the zoo's "
+        f"{res['test']} test members; truth: 1024 real-system episodes each. Real minus simulated J over the "
+        f"candidates: mean {res['sim_real_gap']:.3f}, largest |gap| {res['sim_real_gap_max']:.3f}.",
+        "",
+        f"Release `policies/cartpole/cartpole-a2c.ckpt` on the real system: J = {res['release_j']:.3f} ± "
+        f"{res['release_se']:.3f}; assessment cost {res['cost']:.2%} of a Monte Carlo evaluation's steps.",
+        "",
+        *_metrics_table(res),
+    ]
     refused = sum(not r["real"]["in_distribution"] for r in res["rows"])
     failed = sum(r["real gate"]["verdict"] == "FAIL" for r in res["floor"])
-    lines += ["", f"Novelty-test refusals among the test candidates: {refused}/{len(res['rows'])}.", "",
-              f"Floor: {len(res['floor'])} policies (fresh initialisations and the uniform policy); FAIL: real gate "
-              f"{failed}/{len(res['floor'])}", "", "| floor policy | real gate | failed on |", "| --- | --- | --- |"]
+    lines += [
+        "",
+        f"Novelty-test refusals among the test candidates: {refused}/{len(res['rows'])}.",
+        "",
+        f"Floor: {len(res['floor'])} policies (fresh initialisations and the uniform policy); FAIL: real gate "
+        f"{failed}/{len(res['floor'])}",
+        "",
+        "| floor policy | real gate | failed on |",
+        "| --- | --- | --- |",
+    ]
     for r in res["floor"]:
         g = r["real gate"]
         lines.append(f"| {r['candidate']} | {g['verdict']} (J_hat {g['j_hat']:.3f}) | {', '.join(g['failed'])} |")
-    lines += ["", "| candidate | J (real) | J (simulator) | J_hat | conformal interval | verdict |",
-              "| --- | --- | --- | --- | --- | --- |"]
+    lines += [
+        "",
+        "| candidate | J (real) | J (simulator) | J_hat | conformal interval | verdict |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for r in res["rows"]:
         z = r["real"]
-        lines.append(f"| {r['candidate']} | {r['j']:.3f} ± {r['j_se']:.3f} | {r['j_sim']:.3f} | {z['j_hat']:.3f} | "
-                     f"[{z['conformal'][0]:.3f}, {z['conformal'][1]:.3f}] | {z['verdict']} |")
+        lines.append(
+            f"| {r['candidate']} | {r['j']:.3f} ± {r['j_se']:.3f} | {r['j_sim']:.3f} | {z['j_hat']:.3f} | "
+            f"[{z['conformal'][0]:.3f}, {z['conformal'][1]:.3f}] | {z['verdict']} |"
+        )
     return lines + [""]
 
 
-NAMES = {"real:lemma-3.2": "real-system gate, lemma-3.2", "real:conformal": "real-system gate, conformal",
-         "designed:lemma-3.2": "designed suite + its zoo gate, lemma-3.2",
-         "designed:conformal": "designed suite + its zoo gate, conformal",
-         "zoo:lemma-3.2": "paper's suite + zoo gate, lemma-3.2", "zoo:conformal": "paper's suite + zoo gate, conformal",
-         "pair:lemma-3.2": "pair predictor (in-run calibration), lemma-3.2",
-         "pair:conformal": "pair predictor (in-run calibration), conformal", "dr:interval": "DR + bootstrap"}
+NAMES = {
+    "real:lemma-3.2": "real-system gate, lemma-3.2",
+    "real:conformal": "real-system gate, conformal",
+    "designed:lemma-3.2": "designed suite + its zoo gate, lemma-3.2",
+    "designed:conformal": "designed suite + its zoo gate, conformal",
+    "zoo:lemma-3.2": "paper's suite + zoo gate, lemma-3.2",
+    "zoo:conformal": "paper's suite + zoo gate, conformal",
+    "pair:lemma-3.2": "pair predictor (in-run calibration), lemma-3.2",
+    "pair:conformal": "pair predictor (in-run calibration), conformal",
+    "dr:interval": "DR + bootstrap",
+}
 
 
 def _rate(pair) -> str:
@@ -398,15 +474,22 @@ def _rate(pair) -> str:
 def write_report(results: list[dict], command: str) -> Path:
     from evagate.atomic import write_text_atomic
 
-    lines = ["# Gate accuracy on held-out candidates", "", f"Command: `{command}`", "",
-             "Each environment's zoo was built with `evagate zoo build --suite suites/ENV.yaml --out runs/zoo/ENV.zoo "
-             "--runs R --steps N --stages S` (the command and recipe are under each environment). Candidates: the zoo's test split, whose "
-             "training runs neither fitted nor calibrated the zoo gate. Truth: the zoo's Monte Carlo J "
-             "(512 states x 2 rollouts). A gate PASSES a candidate when the interval's lower end reaches the "
-             "threshold and the novelty test does not refuse it. False-accept rate: PASS among J < threshold; "
-             "false-reject rate: FAIL among J >= threshold + 10% of |threshold|. Targets: coverage >= 0.95, false accepts "
-             "<= 5%, Spearman >= 0.9, median half-width <= 10% of the release J, false rejects <= 20%, "
-             "assessment cost <= 2% of the Monte Carlo steps.", ""]
+    lines = [
+        "# Gate accuracy on held-out candidates",
+        "",
+        f"Command: `{command}`",
+        "",
+        "Each environment's zoo was built with `evagate zoo build --suite suites/ENV.yaml --out runs/zoo/ENV.zoo "
+        "--runs R --steps N --stages S` (the command and recipe are under each environment). Candidates: the zoo's "
+        "test split, whose "
+        "training runs neither fitted nor calibrated the zoo gate. Truth: the zoo's Monte Carlo J "
+        "(512 states x 2 rollouts). A gate PASSES a candidate when the interval's lower end reaches the "
+        "threshold and the novelty test does not refuse it. False-accept rate: PASS among J < threshold; "
+        "false-reject rate: FAIL among J >= threshold + 10% of |threshold|. Targets: coverage >= 0.95, false accepts "
+        "<= 5%, Spearman >= 0.9, median half-width <= 10% of the release J, false rejects <= 20%, "
+        "assessment cost <= 2% of the Monte Carlo steps.",
+        "",
+    ]
     for res in results:
         g = res["game"]
         if g == "cartpole-real":
@@ -415,49 +498,87 @@ def write_report(results: list[dict], command: str) -> Path:
         design = ""
         if res.get("designed_suite"):
             d = res["designed_suite"]
-            design = (f" Designed suite `suites/{g}-designed.yaml`: k {d['k']}, H_A {d['horizon']}, M "
-                      f"{d['rollouts_per_state']} (assessment cost {res['designed_cost']:.2%}); its gate "
-                      f"`{res['designed_sha'][:12]}`.")
+            design = (
+                f" Designed suite `suites/{g}-designed.yaml`: k {d['k']}, H_A {d['horizon']}, M "
+                f"{d['rollouts_per_state']} (assessment cost {res['designed_cost']:.2%}); its gate "
+                f"`{res['designed_sha'][:12]}`."
+            )
         recipe = res["recipe"]
-        build = (f"evagate zoo build --suite suites/{g}.yaml --out runs/zoo/{g}.zoo --runs {len(recipe['seeds'])} "
-                 f"--steps {recipe['steps']} --stages {recipe['stages']}")
-        lines += [f"## {g}", "", f"Zoo: `{build}`. Shipped bundles: `policies/{res['folder']}/`.", "",
-                  f"Zoo gate predictor on the paper's suite: content sha256 "
-                  f"`{res['predictor_sha'][:12]}`.{design}", "",
-                  f"Release {res['release']}: J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
-                  f"{res['fit']} fit, {res['calibration']} calibration, {res['test']} test members; assessment cost "
-                  f"{res['cost']:.2%} of a Monte Carlo evaluation's steps.", "",
-                  *_metrics_table(res)]
+        build = (
+            f"evagate zoo build --suite suites/{g}.yaml --out runs/zoo/{g}.zoo --runs {len(recipe['seeds'])} "
+            f"--steps {recipe['steps']} --stages {recipe['stages']}"
+        )
+        lines += [
+            f"## {g}",
+            "",
+            f"Zoo: `{build}`. Shipped bundles: `policies/{res['folder']}/`.",
+            "",
+            f"Zoo gate predictor on the paper's suite: content sha256 `{res['predictor_sha'][:12]}`.{design}",
+            "",
+            f"Release {res['release']}: J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
+            f"{res['fit']} fit, {res['calibration']} calibration, {res['test']} test members; assessment cost "
+            f"{res['cost']:.2%} of a Monte Carlo evaluation's steps.",
+            "",
+            *_metrics_table(res),
+        ]
         if 0 < res.get("dr_rows", 0) < res["test"]:
-            lines += ["", f"DR + bootstrap: {res['dr_rows']} of {res['test']} candidates measured so far (the "
-                      "command resumes); its row appears once every candidate has one."]
+            lines += [
+                "",
+                f"DR + bootstrap: {res['dr_rows']} of {res['test']} candidates measured so far (the "
+                "command resumes); its row appears once every candidate has one.",
+            ]
         elif res.get("dr_rows"):
-            lines += ["", "DR + bootstrap: FQE (a 2 x 64 ReLU Q-network, 100 Bellman backups of 20 Adam steps) on "
-                      f"{res['dr_setup']['logged']} episodes logged by the A2C policy mixed with 10% uniform actions, "
-                      f"refitted on {res['dr_setup']['model_resamples']} bootstrap resamples; the interval is their "
-                      "percentile interval."]
-        refusals = [f"{name} gate {sum(not r[name]['in_distribution'] for r in res['rows'])}/{len(res['rows'])}"
-                    for name in ("designed", "zoo", "pair") if res["rows"] and name in res["rows"][0]]
-        lines += ["", "Novelty-test refusals among the test candidates (held-out training runs, so not exchangeable "
-                  "member by member with the calibration split; the test's level is 0.05): " + ", ".join(refusals) + "."]
+            lines += [
+                "",
+                "DR + bootstrap: FQE (a 2 x 64 ReLU Q-network, 100 Bellman backups of 20 Adam steps) on "
+                f"{res['dr_setup']['logged']} episodes logged by the A2C policy mixed with 10% uniform actions, "
+                f"refitted on {res['dr_setup']['model_resamples']} bootstrap resamples; the interval is their "
+                "percentile interval.",
+            ]
+        refusals = [
+            f"{name} gate {sum(not r[name]['in_distribution'] for r in res['rows'])}/{len(res['rows'])}"
+            for name in ("designed", "zoo", "pair")
+            if res["rows"] and name in res["rows"][0]
+        ]
+        lines += [
+            "",
+            "Novelty-test refusals among the test candidates (held-out training runs, so not exchangeable "
+            "member by member with the calibration split; the test's level is 0.05): " + ", ".join(refusals) + ".",
+        ]
         labels = [label for label in ("designed gate", "zoo gate", "pair gate") if label in res["floor"][0]]
         verdicts = {label: sum(r[label]["verdict"] == "FAIL" for r in res["floor"]) for label in labels}
-        lines += ["", f"Floor: {len(res['floor'])} policies (fresh initialisations and the uniform policy); FAIL: "
-                  + ", ".join(f"{label} {n}/{len(res['floor'])}" for label, n in verdicts.items()), "",
-                  "| floor policy | " + " | ".join(f"{label} | failed on" for label in labels) + " |",
-                  "| --- |" + " --- | --- |" * len(labels)]
+        lines += [
+            "",
+            f"Floor: {len(res['floor'])} policies (fresh initialisations and the uniform policy); FAIL: "
+            + ", ".join(f"{label} {n}/{len(res['floor'])}" for label, n in verdicts.items()),
+            "",
+            "| floor policy | " + " | ".join(f"{label} | failed on" for label in labels) + " |",
+            "| --- |" + " --- | --- |" * len(labels),
+        ]
         for r in res["floor"]:
-            lines.append(f"| {r['candidate']} | " + " | ".join(
-                f"{r[label]['verdict']} (J_hat {r[label]['j_hat']:.3f}) | {', '.join(r[label]['failed'])}"
-                for label in labels) + " |")
+            lines.append(
+                f"| {r['candidate']} | "
+                + " | ".join(
+                    f"{r[label]['verdict']} (J_hat {r[label]['j_hat']:.3f}) | {', '.join(r[label]['failed'])}"
+                    for label in labels
+                )
+                + " |"
+            )
         main = "designed" if res.get("designed_suite") else "zoo"
-        lines += ["", f"Per candidate ({main} gate; pair J_hat beside it):", "",
-                  "| candidate | J | J_hat | conformal interval | verdict | pair J_hat |", "| --- | --- | --- | --- | --- | --- |"]
+        lines += [
+            "",
+            f"Per candidate ({main} gate; pair J_hat beside it):",
+            "",
+            "| candidate | J | J_hat | conformal interval | verdict | pair J_hat |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
         for r in res["rows"]:
             z = r[main]
-            lines.append(f"| {r['candidate']} | {r['j']:.3f} ± {r['j_se']:.3f} | {z['j_hat']:.3f} | "
-                         f"[{z['conformal'][0]:.3f}, {z['conformal'][1]:.3f}] | {z['verdict']} | "
-                         + (f"{r['pair']['j_hat']:.3f} |" if "pair" in r else "- |"))
+            lines.append(
+                f"| {r['candidate']} | {r['j']:.3f} ± {r['j_se']:.3f} | {z['j_hat']:.3f} | "
+                f"[{z['conformal'][0]:.3f}, {z['conformal'][1]:.3f}] | {z['verdict']} | "
+                + (f"{r['pair']['j_hat']:.3f} |" if "pair" in r else "- |")
+            )
         lines += ["", f"Recipe: `{json.dumps(res['recipe'], sort_keys=True)}`", ""]
     path = RESULTS / "gate-accuracy.md"
     write_text_atomic(path, "\n".join(lines) + "\n")
@@ -468,8 +589,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--games", nargs="+", default=list(GAMES))
     parser.add_argument("--fresh", type=int, default=20)
-    parser.add_argument("--dr", nargs="*", default=None, metavar="GAME",
-                        help="also DR + bootstrap (about a minute per candidate), for every game or the ones named")
+    parser.add_argument(
+        "--dr",
+        nargs="*",
+        default=None,
+        metavar="GAME",
+        help="also DR + bootstrap (about a minute per candidate), for every game or the ones named",
+    )
     parser.add_argument("--logged", type=int, default=256)
     parser.add_argument("--model-resamples", type=int, default=10)
     args = parser.parse_args()

@@ -70,9 +70,9 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
     import jax
     import numpy as np
 
+    from evagate.atomic import write_text_atomic
     from evagate.bundle import load_bundle
     from evagate.measure import SuiteContext, measure_behaviour
-    from evagate.atomic import write_text_atomic
     from evagate.suite import load_suite
     from evagate.training import TrainSpec, config_for_suite, run_training
 
@@ -136,7 +136,6 @@ def _updates_done(out: Path) -> int:
 def monte_carlo_truth(bundle, ctx, behaviour, key):
     """V(s_D) of 64 start states by 256 rollouts each, and psi(s_D; Xi_A) for the same states."""
     import jax
-    import numpy as np
 
     reset_key, rollout_key = jax.random.split(key)
     returns, predicted = rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key, QUERY_STATES,
@@ -282,8 +281,10 @@ def plot_grid(results: list[dict], path: Path) -> None:
                 errors = np.asarray([r["predictor_mae"] for r in cell])
                 se = lambda v: v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0
                 xs.append(i)
-                ret.append(values.mean()); ret_se.append(se(values))
-                mae.append(errors.mean()); mae_se.append(se(errors))
+                ret.append(values.mean())
+                ret_se.append(se(values))
+                mae.append(errors.mean())
+                mae_se.append(se(errors))
             if xs:
                 axes[0, column].errorbar(xs, ret, yerr=ret_se, fmt=style, capsize=3, label=mode)
                 axes[1, column].errorbar(xs, mae, yerr=mae_se, fmt=style, capsize=3, label=mode)
@@ -315,7 +316,8 @@ def write_reference_report(command: str) -> Path:
         "",
         "Commands (2-core CPU): `python benchmarks/minatar.py reference --advantages {raw,standardized}",
         "--lr-schedule {constant,anneal}`; beta = 0, no predictor updates, seed 0, 10M steps, LR 5e-3.",
-        "The grid trains on the paper's general trajectory length (200-step episodes, D.1); the reference returns come from A2C and PPO on full-length episodes (1000",
+        "The grid trains on the paper's general trajectory length (200-step episodes, D.1); the reference returns "
+        "come from A2C and PPO on full-length episodes (1000",
         "steps, Freeway 2500). Every column is the final policy's return over 64 full-length episodes.",
         "",
         "| game | raw advantages, constant LR | standardized, constant LR | standardized, annealed LR "
@@ -422,7 +424,8 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
         "",
         "A cell trains as `evagate train --suite suites/GAME.yaml --out DIR --steps 10000000 --beta BETA` (seed 0)",
         "(`-eva`: beta 0.01; `-a2c`: beta 0, standard A2C whose predictor is still co-learned, so it gates too).",
-        "Gate one with the suite's pinned zoo gate: `evagate assess policies/minatar/breakout-eva.ckpt --suite suites/breakout.yaml`.",
+        "Gate one with the suite's pinned zoo gate: "
+        "`evagate assess policies/minatar/breakout-eva.ckpt --suite suites/breakout.yaml`.",
         "",
         "Columns: training return of the last 20 updates (200-step episodes); the final policy's return over",
         "64 full-length episodes; J (discounted, horizon 200) by 64 start states x 256 Monte Carlo rollouts;",

@@ -43,7 +43,8 @@ def main() -> None:
     lines = [
         "# The uniform-random policy's J in each MinAtar suite",
         "",
-        f"Command: `python benchmarks/random_policy.py --episodes {args.episodes} --brax-episodes {args.brax_episodes}`. J: the suite's deployment",
+        f"Command: `python benchmarks/random_policy.py --episodes {args.episodes} "
+        f"--brax-episodes {args.brax_episodes}`. J: the suite's deployment",
         "return (gamma 0.99, horizon 200, from mu_D), mean ± standard error. The suites' gate thresholds are",
         "twice this J (rounded), a policy clearly better than acting at random.",
         "",

@@ -56,7 +56,7 @@ def main() -> None:
         "# Start-up: how fast the gate answers",
         "",
         f"Command: `python benchmarks/startup.py --game {args.game} --repeats {args.repeats}` (2-core CPU, nothing else",
-        f"running). Each is a fresh process; the cache is a new empty folder per repeat, filled by its cold run.",
+        "running). Each is a fresh process; the cache is a new empty folder per repeat, filled by its cold run.",
         f"`evagate assess policies/minatar/{args.game}-eva.ckpt --suite suites/{args.game}.yaml`; "
         f"`evagate suite validate suites/{args.game}.yaml`.",
         "",

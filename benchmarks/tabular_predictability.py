@@ -27,8 +27,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.atomic import write_text_atomic
-from evagate.soft_predictability import (policy_quality, predictability_quadratic, predictor_matrix,
-                                         relaxed_upper_bound, soft_predictability_policy)
+from evagate.soft_predictability import (
+    policy_quality,
+    predictability_quadratic,
+    predictor_matrix,
+    relaxed_upper_bound,
+    soft_predictability_policy,
+)
 
 RESULTS = Path(__file__).parent / "results"
 STATES, ACTIONS, GAMMA = 5, 2, 0.9

@@ -31,7 +31,6 @@ CASES = {
 def measure(env_id: str, case: str, updates: int) -> dict:
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from evagate.envs.registry import make_env
     from evagate.train import TrainConfig, make_train

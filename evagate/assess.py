@@ -6,7 +6,6 @@ assessment behaviour; the intervals, criteria and verdict come from `certify`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 
@@ -42,7 +41,6 @@ from evagate.measure import (
     measure_queries,
 )
 from evagate.predictor import predicted_values_fn, uses_fingerprint
-from evagate.trust import NOT_PINNED, check_not_self_judged
 from evagate.report.record import (
     AssessmentInfo,
     BaselineInfo,
@@ -59,6 +57,7 @@ from evagate.report.record import (
     provenance,
     suite_info,
 )
+from evagate.trust import NOT_PINNED, check_not_self_judged
 
 
 def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int):

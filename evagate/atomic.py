@@ -13,8 +13,8 @@ import fcntl
 import functools
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from evagate.errors import InputError
 

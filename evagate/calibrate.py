@@ -87,7 +87,7 @@ def calibration_record(predictor: Bundle, policies: list[Bundle], ctx: SuiteCont
         seen[bundle.sha256] = str(bundle.path)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(policies))
     entries = []
-    for bundle, key in zip(policies, keys):
+    for bundle, key in zip(policies, keys, strict=False):
         record = policy_record(bundle, ctx, key, episodes, rollouts_per_state)
         predicted, gate_predicted = predict_record(predictor.predictor, predictor.predictor_params, record)
         entries.append({**calibration_entry(record, predicted, gate_predicted),

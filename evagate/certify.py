@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -96,7 +96,7 @@ class Calibration:
     independent_queries: bool
 
     @classmethod
-    def from_metadata(cls, calibration: dict[str, Any] | None, file: str | None = None) -> "Calibration":
+    def from_metadata(cls, calibration: dict[str, Any] | None, file: str | None = None) -> Calibration:
         """Validate a bundle's calibration record. Raises `CheckpointError` naming the entry and field."""
         calibration = calibration or {}
         raw = calibration.get("policies", [])

@@ -11,8 +11,9 @@ import contextlib
 import json
 import sys
 import traceback
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Annotated, Callable, Iterator, Optional
+from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
@@ -229,7 +230,6 @@ def assess(
         from evagate.report.ci import write_junit, write_markdown
         from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_report
-
         from evagate.suite import load_suite
         from evagate.trust import check_pin, choose_predictor
 
@@ -259,22 +259,39 @@ def calibrate(
     ctx: typer.Context,
     checkpoint: Checkpoint,
     suite: SuiteOpt,
-    policies: Annotated[Optional[list[Path]], typer.Option("--policies", help="held-out policy bundles: --policies P1 P2 ...")] = None,
-    zoo: Annotated[Optional[Path], typer.Option("--zoo", help="calibrate on this zoo's calibration members (instead of --policies)")] = None,
-    rollouts_per_state: Annotated[int, typer.Option(min=1, help="rollouts from each deployment start state (>= 2 de-biases the squared errors)")] = 2,
+    policies: Annotated[
+        Optional[list[Path]], typer.Option("--policies", help="held-out policy bundles: --policies P1 P2 ...")
+    ] = None,
+    zoo: Annotated[
+        Optional[Path],
+        typer.Option("--zoo", help="calibrate on this zoo's calibration members (instead of --policies)"),
+    ] = None,
+    rollouts_per_state: Annotated[
+        int, typer.Option(min=1, help="rollouts from each deployment start state (>= 2 de-biases the squared errors)")
+    ] = 2,
     episodes: Annotated[
-        Optional[int], typer.Option(min=2, max=1_000_000, help="deployment start states per policy, each rolled out "
-                                    "--rollouts-per-state times (default: the suite's query_states)")
+        Optional[int],
+        typer.Option(
+            min=2,
+            max=1_000_000,
+            help="deployment start states per policy, each rolled out "
+            "--rollouts-per-state times (default: the suite's query_states)",
+        ),
     ] = None,
     append: Annotated[bool, typer.Option(help="keep the bundle's held-out policies and add these")] = False,
-    out: Annotated[Optional[Path], typer.Option("--out", help="write the refreshed bundle here (default: in place)")] = None,
+    out: Annotated[
+        Optional[Path], typer.Option("--out", help="write the refreshed bundle here (default: in place)")
+    ] = None,
     plot: Annotated[
-        Optional[Path], typer.Option("--plot", help="PNG of J_hat against J (default: CHECKPOINT's name + .calibration.png)")
+        Optional[Path],
+        typer.Option("--plot", help="PNG of J_hat against J (default: CHECKPOINT's name + .calibration.png)"),
     ] = None,
     transfer_from: Annotated[
         Optional[Path],
-        typer.Option(help="the suite the predictor was fitted on, when SUITE deploys elsewhere (sim-to-real): "
-                          "calibrate the predictor for SUITE's deployment environment and tie it to SUITE"),
+        typer.Option(
+            help="the suite the predictor was fitted on, when SUITE deploys elsewhere (sim-to-real): "
+            "calibrate the predictor for SUITE's deployment environment and tie it to SUITE"
+        ),
     ] = None,
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
@@ -283,9 +300,8 @@ def calibrate(
 
     def body() -> int:
         from evagate.bundle import bundle_write_lock, load_bundle, save_bundle
-        from evagate.certify import CONFORMAL, LEMMA, Calibration
         from evagate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
-        from evagate.certify import ZOO
+        from evagate.certify import CONFORMAL, LEMMA, ZOO, Calibration
         from evagate.report.plot import calibration_plot
         from evagate.suite import load_suite
 
@@ -302,28 +318,51 @@ def calibrate(
             predictor = load_bundle(checkpoint)
             if zoo is not None:
                 if transfer_from is not None:
-                    raise InputError("a zoo was measured on its own suite; it cannot calibrate a transfer", field="--zoo")
+                    raise InputError(
+                        "a zoo was measured on its own suite; it cannot calibrate a transfer", field="--zoo"
+                    )
                 entries = zoo_calibration_record(predictor, zoo, context)
-                metadata = refreshed_metadata(predictor, entries, context, seed, append, provenance=ZOO, source=zoo.name)
+                metadata = refreshed_metadata(
+                    predictor, entries, context, seed, append, provenance=ZOO, source=zoo.name
+                )
             else:
                 bundles = _load_policies(policies or [], ctx)
-                entries = calibration_record(predictor, bundles, context, seed, episodes, transfer_from=source,
-                                             rollouts_per_state=rollouts_per_state)
+                entries = calibration_record(
+                    predictor,
+                    bundles,
+                    context,
+                    seed,
+                    episodes,
+                    transfer_from=source,
+                    rollouts_per_state=rollouts_per_state,
+                )
                 metadata = refreshed_metadata(predictor, entries, context, seed, append, transfer_from=source)
             # Atomic: the path holds the old bundle or the refreshed one at every instant.
-            save_bundle(target, metadata, policy_params=predictor.policy_params,
-                        predictor_params=predictor.predictor_params, overwrite=True)
+            save_bundle(
+                target,
+                metadata,
+                policy_params=predictor.policy_params,
+                predictor_params=predictor.predictor_params,
+                overwrite=True,
+            )
         all_entries = metadata.calibration["policies"]
         gate = context.loaded.suite.gate
         record = Calibration.from_metadata(metadata.calibration, str(target))
         half_widths = record.half_widths(gate.confidence, gate.zeta_bound)
         png = plot or target.with_name(target.name.removesuffix(".ckpt") + ".calibration.png")
-        calibration_plot(all_entries, half_widths, gate.threshold, png,
-                         f"{context.loaded.suite.name}: {len(all_entries)} calibration policies")
+        calibration_plot(
+            all_entries,
+            half_widths,
+            gate.threshold,
+            png,
+            f"{context.loaded.suite.name}: {len(all_entries)} calibration policies",
+        )
         count = f"{len(all_entries)} {record.provenance} polic{'y' if len(all_entries) == 1 else 'ies'}"
-        typer.echo(f"calibrated {target} on {count}: mean |J - J_hat| "
-                   f"{record.abs_errors.mean():.4g}, zeta_hat {half_widths[LEMMA]:.4g} ({gate.zeta_bound}), conformal "
-                   f"half-width {half_widths[CONFORMAL]:.4g} at confidence {gate.confidence:g}")
+        typer.echo(
+            f"calibrated {target} on {count}: mean |J - J_hat| "
+            f"{record.abs_errors.mean():.4g}, zeta_hat {half_widths[LEMMA]:.4g} ({gate.zeta_bound}), conformal "
+            f"half-width {half_widths[CONFORMAL]:.4g} at confidence {gate.confidence:g}"
+        )
         typer.echo(f"wrote {target} and {png}")
         return 0
 
@@ -347,28 +386,55 @@ def _parse_betas(text: str) -> tuple[float, ...]:
 def train(
     suite: SuiteOpt,
     out: Annotated[Path, typer.Option("--out", help="run directory: checkpoint, metrics, curves, bundles")],
-    beta: Annotated[str, typer.Option(help="predictability coefficient (paper: 0, 0.01, 0.1; 0 is standard RL), or a "
-                                           "comma-separated sweep, e.g. 0,0.01,0.1: one vmapped job, a bundle per cell")] = "0.01",
+    beta: Annotated[
+        str,
+        typer.Option(
+            help="predictability coefficient (paper: 0, 0.01, 0.1; 0 is standard RL), or a "
+            "comma-separated sweep, e.g. 0,0.01,0.1: one vmapped job, a bundle per cell"
+        ),
+    ] = "0.01",
     steps: Annotated[int, typer.Option(min=1, help="environment steps per seed")] = 10_000_000,
     seeds: Annotated[int, typer.Option(min=1, help="seeds trained together (vmapped)")] = 1,
-    predictor: Annotated[str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")] = "co-learn",
-    lr: Annotated[Optional[float], typer.Option(help="policy learning rate (default: MinAtar 5e-3, benchmarks/results/minatar-lr.md; Brax 3e-3, benchmarks/results/brax.md)")] = None,
-    envs: Annotated[Optional[int], typer.Option(min=1, help="parallel environments (default: MinAtar 64, Brax 256; the paper's Brax runs used 2048)")] = None,
-    population_copies: Annotated[int, typer.Option(min=0, help="population co-learning: perturbed copies of the policy "
-                                                              "(or of older snapshots) whose behaviour and returns the "
-                                                              "predictor also fits, per round; 0 is off (the paper's "
-                                                              "Algorithm 1)")] = 0,
+    predictor: Annotated[
+        str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")
+    ] = "co-learn",
+    lr: Annotated[
+        Optional[float],
+        typer.Option(
+            help="policy learning rate (default: MinAtar 5e-3, benchmarks/results/minatar-lr.md; "
+            "Brax 3e-3, benchmarks/results/brax.md)"
+        ),
+    ] = None,
+    envs: Annotated[
+        Optional[int],
+        typer.Option(
+            min=1, help="parallel environments (default: MinAtar 64, Brax 256; the paper's Brax runs used 2048)"
+        ),
+    ] = None,
+    population_copies: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="population co-learning: perturbed copies of the policy "
+            "(or of older snapshots) whose behaviour and returns the "
+            "predictor also fits, per round; 0 is off (the paper's "
+            "Algorithm 1)",
+        ),
+    ] = 0,
     population_every: Annotated[int, typer.Option(min=1, help="updates between rounds of copies")] = 5,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
     resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,
     devices: Annotated[
-        Optional[int], typer.Option(min=1, help="shard the seeds over this many devices (default: all that divide --seeds)")
+        Optional[int],
+        typer.Option(min=1, help="shard the seeds over this many devices (default: all that divide --seeds)"),
     ] = None,
     coordinator: Annotated[
         Optional[str], typer.Option(help="multi-host: ADDR:PORT of process 0's coordinator, or auto (Slurm, MPI, TPU)")
     ] = None,
     num_processes: Annotated[Optional[int], typer.Option(min=1, help="multi-host: processes in the run")] = None,
-    process_id: Annotated[Optional[int], typer.Option(min=0, help="multi-host: this process's index (0 writes)")] = None,
+    process_id: Annotated[
+        Optional[int], typer.Option(min=0, help="multi-host: this process's index (0 writes)")
+    ] = None,
     seed: SeedOpt = 0,
 ) -> None:
     """Train predictor-policy pairs with EvA-RL (A2C + predictability penalty + co-learned predictor)."""
@@ -393,17 +459,30 @@ def train(
             overrides["num_envs"] = envs
         if population_copies:
             if frozen is not None:
-                raise InputError("--population-copies feeds a co-learned predictor; a frozen one learns nothing from it",
-                                 field="--population-copies")
+                raise InputError(
+                    "--population-copies feeds a co-learned predictor; a frozen one learns nothing from it",
+                    field="--population-copies",
+                )
             overrides.update(population_copies=population_copies, population_every=population_every)
-        spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, num_seeds=seeds,
-                         checkpoint_every=checkpoint_every, frozen_predictor=frozen,
-                         betas=betas if len(betas) > 1 else ())
+        spec = TrainSpec(
+            config=config_for_suite(ctx, **overrides),
+            seed=seed,
+            num_seeds=seeds,
+            checkpoint_every=checkpoint_every,
+            frozen_predictor=frozen,
+            betas=betas if len(betas) > 1 else (),
+        )
         runs = len(spec.cells)
         console = _console() if is_writer() else Console(quiet=True)  # one progress bar per run, not per process
-        columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} updates"),
-                   TextColumn("{task.fields[rate]}"), TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
-                   TimeRemainingColumn()]
+        columns = [
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} updates"),
+            TextColumn("{task.fields[rate]}"),
+            TextColumn("{task.fields[stats]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+        ]
         with Progress(*columns, console=console, transient=False) as bar:
             task = bar.add_task("train", total=spec.config.num_updates, rate="", stats="")
             import time as _time
@@ -416,15 +495,18 @@ def train(
                 first.setdefault("time", _time.perf_counter())
                 # Episodes finished in the last 20 updates: with 1000-step Brax episodes most
                 # updates finish none, and a staggered start finishes none for 1000 steps per env.
-                recent = [r for r in rows[-runs * 20:] if r["episodes"] > 0]
+                recent = [r for r in rows[-runs * 20 :] if r["episodes"] > 0]
                 finished = sum(r["episodes"] for r in recent)
                 ret = sum(r["episodic_return"] * r["episodes"] for r in recent) / finished if finished else None
                 mae = sum(r["predictor_mae"] for r in recent) / len(recent) if recent else None
                 elapsed = _time.perf_counter() - first["time"]
                 steps_done = (done - first["updates"]) * spec.config.num_envs * spec.config.num_steps * runs
                 rate = f"{steps_done / elapsed:,.0f} steps/s" if elapsed > 0 and steps_done else ""
-                stats = (f"return {ret:.2f}  predictor MAE {mae:.3f}" if finished
-                         else "return -  (no episode has finished yet)")
+                stats = (
+                    f"return {ret:.2f}  predictor MAE {mae:.3f}"
+                    if finished
+                    else "return -  (no episode has finished yet)"
+                )
                 bar.update(task, completed=done, rate=rate, stats=stats)
 
             bundles = run_training(spec, ctx, out, resume=resume, on_progress=progress, devices=devices)
@@ -444,12 +526,19 @@ def train(
 def verify(
     checkpoint: Checkpoint,
     suite: SuiteOpt,
-    episodes: Annotated[int, typer.Option(min=1, max=1_000_000, help="Monte Carlo episodes in the deployment env")] = 1000,
+    episodes: Annotated[
+        int, typer.Option(min=1, max=1_000_000, help="Monte Carlo episodes in the deployment env")
+    ] = 1000,
     predictor: PredictorOpt = None,
     json_out: JsonOpt = None,
     seed: SeedOpt = 0,
-    fail_on_miss: Annotated[bool, typer.Option(
-        "--fail-on-miss", help="exit 1 when the interval misses the Monte Carlo J (a scheduled spot-check of the gate)")] = False,
+    fail_on_miss: Annotated[
+        bool,
+        typer.Option(
+            "--fail-on-miss",
+            help="exit 1 when the interval misses the Monte Carlo J (a scheduled spot-check of the gate)",
+        ),
+    ] = False,
 ) -> None:
     """Ground truth by Monte Carlo in the deployment environment, beside the prediction."""
 
@@ -466,8 +555,11 @@ def verify(
         pred = _trusted_predictor(ctx, predictor)
         if pred is None and fail_on_miss:
             # A spot-check of the gate checks the gate's predictor, never the candidate's own.
-            raise InputError("has no trusted interval to check: give --predictor or pin gate.predictor in the suite",
-                             file=str(checkpoint), field="--fail-on-miss")
+            raise InputError(
+                "has no trusted interval to check: give --predictor or pin gate.predictor in the suite",
+                file=str(checkpoint),
+                field="--fail-on-miss",
+            )
         pred = pred or own_predictor(candidate, ctx)
         report = run_verify(candidate, ctx, episodes, seed, pred)
         render_verify(report, _console())
@@ -486,14 +578,26 @@ def fit(
     ctx: typer.Context,
     suite: SuiteOpt,
     out: Annotated[Path, typer.Option("--out", help="predictor bundle to write (NAME.ckpt)")],
-    policies: Annotated[Optional[list[Path]], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")] = None,
-    zoo: Annotated[Optional[Path], typer.Option("--zoo", help="fit on this zoo's fit members (instead of --policies)")] = None,
-    kind: Annotated[str, typer.Option(
-        help="with --zoo: neighbours (the nearest fitted policies' mean J), linear (Eq. 51, ridge) or transformer "
-             "(appendix B)")] = "neighbours",
-    fingerprint: Annotated[bool, typer.Option(
-        help="with --zoo and the linear kind: also read the policy's action distribution at the assessment start "
-             "states (white-box)")] = True,
+    policies: Annotated[
+        Optional[list[Path]], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")
+    ] = None,
+    zoo: Annotated[
+        Optional[Path], typer.Option("--zoo", help="fit on this zoo's fit members (instead of --policies)")
+    ] = None,
+    kind: Annotated[
+        str,
+        typer.Option(
+            help="with --zoo: neighbours (the nearest fitted policies' mean J), linear (Eq. 51, ridge) or transformer "
+            "(appendix B)"
+        ),
+    ] = "neighbours",
+    fingerprint: Annotated[
+        bool,
+        typer.Option(
+            help="with --zoo and the linear kind: also read the policy's action distribution at the assessment start "
+            "states (white-box)"
+        ),
+    ] = True,
     steps: Annotated[int, typer.Option(min=1, help="with --kind transformer: Adam steps")] = 3000,
     intercept: Annotated[bool, typer.Option(help="fit an intercept b (Eq. 51); off: minimum-norm w only")] = False,
     overwrite: OverwriteOpt = False,
@@ -516,7 +620,9 @@ def fit(
             check_zoo_fits(manifest, context, zoo)
             names = member_names(manifest, "fit")
             if len(names) < 2:
-                raise InputError(f"has {len(names)} fit members; a fit needs at least 2", file=str(zoo), field="members")
+                raise InputError(
+                    f"has {len(names)} fit members; a fit needs at least 2", file=str(zoo), field="members"
+                )
             records = [member_record(zoo, manifest, name) for name in names]
             groups = [manifest["members"][name]["group"] for name in names]
             if kind == "neighbours":
@@ -534,11 +640,15 @@ def fit(
             count = len(bundles)
         save_bundle(out, metadata, predictor_params=params, overwrite=overwrite)
         if metadata.predictor.kind == "transformer":
-            typer.echo(f"fitted a transformer predictor on {count} policies: final training MSE "
-                       f"{metadata.training['final_loss']:.4g}")
+            typer.echo(
+                f"fitted a transformer predictor on {count} policies: final training MSE "
+                f"{metadata.training['final_loss']:.4g}"
+            )
         elif metadata.predictor.kind == "neighbours":
-            typer.echo(f"fitted a neighbours predictor on {count} policies: {metadata.predictor.config['neighbours']} "
-                       f"neighbours (cross-validated squared error {min(metadata.training['cv_mse'].values()):.4g})")
+            typer.echo(
+                f"fitted a neighbours predictor on {count} policies: {metadata.predictor.config['neighbours']} "
+                f"neighbours (cross-validated squared error {min(metadata.training['cv_mse'].values()):.4g})"
+            )
         else:
             w = ", ".join(f"{x:.6g}" for x in params["w"])
             extra = f" and {len(params['v'])} fingerprint weights" if "v" in params else ""
@@ -555,9 +665,16 @@ def log_behaviour(
     suite: SuiteOpt,
     out: Annotated[Path, typer.Option("--out", help="logged-data .npz to write (format: README, 'Logged data')")],
     episodes: Annotated[int, typer.Option(min=1, max=1_000_000, help="trajectories to log from mu_D")] = 100,
-    epsilon: Annotated[float, typer.Option(min=0.0, max=1.0, help="mix uniform actions into the policy: "
-                                                                  "pi_b = (1 - eps) pi + eps / A (continuous: "
-                                                                  "eps times the uniform density on [-1, 1]^A)")] = 0.0,
+    epsilon: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="mix uniform actions into the policy: "
+            "pi_b = (1 - eps) pi + eps / A (continuous: "
+            "eps times the uniform density on [-1, 1]^A)",
+        ),
+    ] = 0.0,
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
 ) -> None:
@@ -576,8 +693,15 @@ def log_behaviour(
         require_jittable(ctx.deployment, "evagate log", str(suite), "deployment.env")
         bundle = load_bundle(checkpoint)
         check_policy_runs_in(bundle, ctx.deployment)
-        data = collect(ctx.deployment, bundle.policy, bundle.policy_params, jax.random.PRNGKey(seed), episodes,
-                       ctx.loaded.suite.deployment.horizon, epsilon)
+        data = collect(
+            ctx.deployment,
+            bundle.policy,
+            bundle.policy_params,
+            jax.random.PRNGKey(seed),
+            episodes,
+            ctx.loaded.suite.deployment.horizon,
+            epsilon,
+        )
         save_logged(out, data)
         typer.echo(f"wrote {data.trajectories} trajectories ({data.steps} steps) of {data.env} to {out}")
         return 0
@@ -590,7 +714,9 @@ def ope(
     checkpoint: Checkpoint,
     suite: SuiteOpt,
     data: Annotated[Path, typer.Option("--data", help="logged behaviour data (.npz, from evagate log)")],
-    estimators: Annotated[str, typer.Option(help="comma-separated: fqe, tis, wis, pdis, wpdis, dr, wdr")] = "fqe,tis,pdis,dr",
+    estimators: Annotated[
+        str, typer.Option(help="comma-separated: fqe, tis, wis, pdis, wpdis, dr, wdr")
+    ] = "fqe,tis,pdis,dr",
     resamples: Annotated[int, typer.Option(min=2, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")] = 1000,
     model_resamples: Annotated[int, typer.Option(min=2, help="bootstrap refits of FQE (serving FQE, DR, WDR)")] = 20,
     json_out: JsonOpt = None,
@@ -625,7 +751,9 @@ def compare(
     suite: SuiteOpt,
     data: Annotated[Optional[Path], typer.Option("--data", help="logged behaviour data for OPE (.npz)")] = None,
     estimators: Annotated[str, typer.Option(help="OPE estimators, comma-separated")] = "fqe,tis,pdis,dr",
-    episodes: Annotated[int, typer.Option(min=0, max=1_000_000, help="Monte Carlo episodes for the truth (0: skip)")] = 1000,
+    episodes: Annotated[
+        int, typer.Option(min=0, max=1_000_000, help="Monte Carlo episodes for the truth (0: skip)")
+    ] = 1000,
     predictor: PredictorOpt = None,
     resamples: Annotated[int, typer.Option(min=2, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")] = 1000,
     model_resamples: Annotated[int, typer.Option(min=2, help="bootstrap refits of FQE (serving FQE, DR, WDR)")] = 20,
@@ -650,12 +778,22 @@ def compare(
         pred = _trusted_predictor(ctx, predictor) or own_predictor(candidate, ctx)
         logged = load_logged(data) if data else None
         if pred is None and logged is None:
-            raise InputError("nothing to compare: no predictor (give --predictor or pin gate.predictor in the suite) "
-                             "and no --data",
-                             file=str(checkpoint))
-        report = run_compare(candidate, ctx, predictor=pred, data=logged, data_path=str(data) if data else None,
-                             estimators=names, episodes=episodes, seed=seed, resamples=resamples,
-                             model_resamples=model_resamples)
+            raise InputError(
+                "nothing to compare: no predictor (give --predictor or pin gate.predictor in the suite) and no --data",
+                file=str(checkpoint),
+            )
+        report = run_compare(
+            candidate,
+            ctx,
+            predictor=pred,
+            data=logged,
+            data_path=str(data) if data else None,
+            estimators=names,
+            episodes=episodes,
+            seed=seed,
+            resamples=resamples,
+            model_resamples=model_resamples,
+        )
         render_compare(report, _console())
         if json_out:
             write_report_json(report, json_out)
@@ -788,8 +926,6 @@ def main() -> None:
         sys.exit(EXIT_RUNTIME)
 
 
-
-
 def _floats(text: str, field: str) -> tuple[float, ...]:
     try:
         return tuple(float(part) for part in text.split(",") if part.strip())
@@ -822,10 +958,19 @@ def zoo_build(
         from evagate.zoo import ZooRecipe, build_zoo
 
         context = _context(suite)
-        recipe = ZooRecipe(seeds=tuple(range(first_run_seed, first_run_seed + runs)), steps=steps, stages=stages,
-                           temperatures=_floats(temperatures, "--temperatures"), noise=_floats(noise, "--noise"),
-                           epsilons=_floats(epsilons, "--epsilons"), favour=_floats(favour, "--favour"),
-                           fresh=fresh, states=states, rollouts_per_state=rollouts_per_state, split_seed=split_seed)
+        recipe = ZooRecipe(
+            seeds=tuple(range(first_run_seed, first_run_seed + runs)),
+            steps=steps,
+            stages=stages,
+            temperatures=_floats(temperatures, "--temperatures"),
+            noise=_floats(noise, "--noise"),
+            epsilons=_floats(epsilons, "--epsilons"),
+            favour=_floats(favour, "--favour"),
+            fresh=fresh,
+            states=states,
+            rollouts_per_state=rollouts_per_state,
+            split_seed=split_seed,
+        )
         manifest = build_zoo(out, context, recipe, seed, progress=lambda message: typer.echo(message, err=True))
         _echo_zoo(out, manifest)
         return 0
@@ -838,8 +983,10 @@ def _echo_zoo(folder: Path, manifest: dict) -> None:
 
     counts = ", ".join(f"{len(member_names(manifest, split))} {split}" for split in SPLITS)
     values = [member["value"] for member in manifest["members"].values()]
-    typer.echo(f"{folder}: {len(values)} members for suite '{manifest['suite']}' ({counts}); "
-               f"J from {min(values):.4g} to {max(values):.4g}")
+    typer.echo(
+        f"{folder}: {len(values)} members for suite '{manifest['suite']}' ({counts}); "
+        f"J from {min(values):.4g} to {max(values):.4g}"
+    )
 
 
 @zoo_app.command("show")
@@ -872,8 +1019,9 @@ def zoo_remeasure(
     def body() -> int:
         from evagate.zoo import remeasure_zoo
 
-        manifest = remeasure_zoo(zoo, _context(base), _context(suite), out, seed,
-                                 progress=lambda message: typer.echo(message, err=True))
+        manifest = remeasure_zoo(
+            zoo, _context(base), _context(suite), out, seed, progress=lambda message: typer.echo(message, err=True)
+        )
         _echo_zoo(out, manifest)
         return 0
 
@@ -885,12 +1033,18 @@ def suite_design(
     suite: SuiteOpt,
     zoo: Annotated[Path, typer.Option("--zoo", help="zoo measured on SUITE (its fit split is used)")],
     out: Annotated[Path, typer.Option("--out", help="designed suite to write (NAME.yaml; NAME.states.npz beside it)")],
-    budgets: Annotated[str, typer.Option(help="environment steps per assessment (k x M x H_A), comma-separated")] = "50,200,800,3200",
+    budgets: Annotated[
+        str, typer.Option(help="environment steps per assessment (k x M x H_A), comma-separated")
+    ] = "50,200,800,3200",
     horizons: Annotated[str, typer.Option(help="assessment horizons H_A to try")] = "10,30,100",
     rollouts: Annotated[str, typer.Option(help="rollouts per state M to try")] = "1,4",
-    pool: Annotated[int, typer.Option(min=2, help="candidate start states (half from the zoo's best fit policy, half uniform)")] = 24,
+    pool: Annotated[
+        int, typer.Option(min=2, help="candidate start states (half from the zoo's best fit policy, half uniform)")
+    ] = 24,
     max_states: Annotated[int, typer.Option(min=1, help="at most this many start states k")] = 8,
-    choose: Annotated[Optional[int], typer.Option(help="the budget whose design is written (default: the largest)")] = None,
+    choose: Annotated[
+        Optional[int], typer.Option(help="the budget whose design is written (default: the largest)")
+    ] = None,
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
 ) -> None:
@@ -910,12 +1064,22 @@ def suite_design(
         context = _context(suite)
         _refuse_existing(out, overwrite)
         budget_list = tuple(int(b) for b in _floats(budgets, "--budgets"))
-        result = design(context, zoo, budget_list, tuple(int(h) for h in _floats(horizons, "--horizons")),
-                        tuple(int(m) for m in _floats(rollouts, "--rollouts")), pool, max_states, seed=seed,
-                        progress=lambda message: typer.echo(message, err=True))
+        result = design(
+            context,
+            zoo,
+            budget_list,
+            tuple(int(h) for h in _floats(horizons, "--horizons")),
+            tuple(int(m) for m in _floats(rollouts, "--rollouts")),
+            pool,
+            max_states,
+            seed=seed,
+            progress=lambda message: typer.echo(message, err=True),
+        )
         if not result.by_budget:
-            raise InputError("no design fits these budgets (a budget must allow at least one state of the "
-                             "shortest horizon)", field="--budgets")
+            raise InputError(
+                "no design fits these budgets (a budget must allow at least one state of the shortest horizon)",
+                field="--budgets",
+            )
         budget = choose if choose is not None else max(result.by_budget)
         if budget not in result.by_budget:
             raise InputError(f"is not one of the designed budgets {sorted(result.by_budget)}", field="--choose")
@@ -932,17 +1096,21 @@ def suite_design(
         data["name"] = name
         data["assessment"].update(start_states=states_name, horizon=chosen.horizon, rollouts_per_state=chosen.rollouts)
         data["gate"].pop("predictor", None)  # the base suite's predictor does not fit the designed protocol
-        header = (f"# Designed by `evagate suite design --suite {suite} --zoo {zoo} --budgets {budgets} --horizons "
-                  f"{horizons} --rollouts {rollouts} --pool {pool} --max-states {max_states} --seed {seed}`: "
-                  f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts} "
-                  f"({chosen.steps} steps per assessment); cross-validated RMSE of J_hat {chosen.cv_rmse:.4g} "
-                  f"over the zoo's fit split (no assessment: {result.baseline_rmse:.4g}).\n")
+        header = (
+            f"# Designed by `evagate suite design --suite {suite} --zoo {zoo} --budgets {budgets} --horizons "
+            f"{horizons} --rollouts {rollouts} --pool {pool} --max-states {max_states} --seed {seed}`: "
+            f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts} "
+            f"({chosen.steps} steps per assessment); cross-validated RMSE of J_hat {chosen.cv_rmse:.4g} "
+            f"over the zoo's fit split (no assessment: {result.baseline_rmse:.4g}).\n"
+        )
         write_text_atomic(out, header + yaml.safe_dump(data, sort_keys=False))
         png = out.with_name(f"{name}.design.png")
         design_plot(result, png, f"{name}: design over the zoo's fit split")
         for b, d in sorted(result.by_budget.items()):
-            typer.echo(f"budget {b}: k {len(d.states)}, H_A {d.horizon}, M {d.rollouts} ({d.steps} steps), "
-                       f"cross-validated RMSE {d.cv_rmse:.4g}")
+            typer.echo(
+                f"budget {b}: k {len(d.states)}, H_A {d.horizon}, M {d.rollouts} ({d.steps} steps), "
+                f"cross-validated RMSE {d.cv_rmse:.4g}"
+            )
         typer.echo(f"wrote {out}, {out.with_name(states_name)} and {png}")
         return 0
 

@@ -12,9 +12,10 @@ Only the zoo's fit split is used, so its calibration and test splits stay untouc
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp

@@ -19,8 +19,9 @@ import hashlib
 import json
 import os
 import uuid
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 EXPORT_ENV = "EVAGATE_EXPORT_DIR"
 

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import Bundle, BundleMetadata, SuiteRef, make_metadata
+from evagate.errors import InputError
 from evagate.measure import (
     SuiteContext,
     check_policy_fits,
@@ -18,7 +19,6 @@ from evagate.measure import (
     measure_fingerprint,
     measure_queries,
 )
-from evagate.errors import InputError
 from evagate.predictor import LinearPredictor, fit_linear, predicted_values_fn, uses_fingerprint
 
 IN_SAMPLE = "in-sample"
@@ -112,7 +112,7 @@ def fit_linear_predictor(
     for bundle in policies:
         check_policy_fits(bundle, ctx)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(policies))
-    records = [policy_record(bundle, ctx, key) for bundle, key in zip(policies, keys)]
+    records = [policy_record(bundle, ctx, key) for bundle, key in zip(policies, keys, strict=False)]
     returns = jnp.asarray([r["assessment_returns"] for r in records])
     values = jnp.asarray([r["value"] for r in records])
     predictor = LinearPredictor(num_states=ctx.k, intercept=intercept)

@@ -62,7 +62,7 @@ def policy_table(deploy_path: list[Cell], assess_moves: list[tuple[Cell, Cell]])
     Diagonal moves such as (1, 1) -> (0, 0) in the paper's assessment paths cannot be single
     moves; they are read as the move that the clipped grid allows: see `_assessment_action`."""
     table = np.zeros((2, MAX_GRID_SIZE, MAX_GRID_SIZE), dtype=np.int32)
-    for src, dst in zip(deploy_path, deploy_path[1:]):
+    for src, dst in zip(deploy_path, deploy_path[1:], strict=False):
         table[(DEPLOY_4X4.grid_id, *src)] = _action(src, dst)
     for src, dst in assess_moves:
         table[(ASSESS_2X2.grid_id, *src)] = _assessment_action(src, dst)

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import numpy as np
@@ -30,7 +31,7 @@ class EnvironmentFailure(RuntimeFailure):
     """The user's environment raised during a rollout (exit 3; the caller adds the suite field)."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batched_action_fn(policy: Policy) -> Callable:
     """Jitted `(params, obs [B, obs], keys [B], t) -> actions [B, ...]`: each episode's action at
     step t is drawn with `fold_in(its key, t)`."""
@@ -70,7 +71,7 @@ def run_episodes(env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax
         index = np.arange(begin, min(begin + len(pool), n))
         envs = pool[: len(index)]
         obs = []
-        for e, i in zip(envs, index):
+        for e, i in zip(envs, index, strict=False):
             o, _ = _guarded(env, "reset", e.reset, seed=int(seeds[i]))
             if hook is not None:
                 o = _guarded(env, "its state hook's restore", hook.restore, e, starts[i])

@@ -13,12 +13,12 @@ from typing import Any
 import jax
 import numpy as np
 
-from evagate.bundle import Bundle
 from evagate import host_rollout
+from evagate.bundle import Bundle
 from evagate.envs.base import EnvAdapter
 from evagate.envs.gymnasium_env import is_host_side
-from evagate.envs.static import check_suite_environments, spaces_of
 from evagate.envs.registry import make_env
+from evagate.envs.static import check_suite_environments, spaces_of
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
 from evagate.exported import exported_call
 from evagate.policy import action_fingerprint
@@ -34,7 +34,7 @@ class SuiteContext:
     start_states: Any  # batched assessment start states [k, ...]
 
     @classmethod
-    def build(cls, loaded: LoadedSuite) -> "SuiteContext":
+    def build(cls, loaded: LoadedSuite) -> SuiteContext:
         """Build the suite's adapters and start states, checking that they fit together."""
         deployment = _suite_env(loaded, loaded.suite.deployment.env, "deployment.env")
         assessment = _suite_env(loaded, loaded.suite.assessment_env, "assessment.env")

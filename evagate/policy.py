@@ -444,7 +444,7 @@ def noisy_params(params: Any, sigma: jax.Array | float, key: jax.Array) -> Any:
 
     leaves, tree = jax.tree_util.tree_flatten_with_path(params)
     keys = jax.random.split(key, len(leaves))
-    return jax.tree_util.tree_unflatten(tree, [add(path, leaf, k) for (path, leaf), k in zip(leaves, keys)])
+    return jax.tree_util.tree_unflatten(tree, [add(path, leaf, k) for (path, leaf), k in zip(leaves, keys, strict=False)])
 
 
 def perturbed_action(policy: Any, params: Any, obs: jax.Array, key: jax.Array, temperature: jax.Array,

@@ -248,7 +248,7 @@ def predicted_values(predictor: Predictor, params, assess_obs, assess_returns, q
     return jax.vmap(lambda q: predictor.value(params, assess_obs, assess_returns, q, fingerprint))(query_obs)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def predicted_values_fn(predictor: Predictor):
     """Jitted `predicted_values` for one predictor kind (a transformer is slow op by op)."""
     return jax.jit(lambda params, assess_obs, assess_returns, query_obs, fingerprint=None: predicted_values(

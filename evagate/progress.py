@@ -7,9 +7,9 @@ because the loops sit several layers below the command that wants the bar.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
-from typing import Callable, Iterator
 
 Listener = Callable[[str, int, int], None]  # (description, completed, total)
 

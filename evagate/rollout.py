@@ -9,7 +9,8 @@ kinds are frozen, hashable dataclasses.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -45,7 +46,7 @@ def discounted_return(
     return total
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def assessment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, rollouts: int) -> Callable:
     """Jitted `(policy_params, env_params, stored_states [k, ...], key) -> (start_obs [k, obs], returns [k, M])`."""
 
@@ -65,7 +66,7 @@ def assessment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, r
     return jax.jit(run)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def deployment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, episodes: int) -> Callable:
     """Jitted `(policy_params, env_params, key) -> (query_obs [N, obs], returns [N])`, s_D ~ mu_D."""
 
@@ -80,13 +81,13 @@ def deployment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, e
     return jax.jit(run)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def query_states_fn(env: EnvAdapter, count: int) -> Callable:
     """Jitted `(env_params, key) -> query_obs [N, obs]`: s_D ~ mu_D, no rollout."""
     return jax.jit(lambda env_params, key: jax.vmap(lambda k: env.reset(k, env_params)[0])(jax.random.split(key, count)))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def deployment_repeats_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, states: int,
                           repeats: int) -> Callable:
     """Jitted `(policy_params, env_params, key) -> (query_obs [S, obs], returns [S, R])`: S start

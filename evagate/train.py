@@ -30,15 +30,16 @@ earlier steps' log-probabilities are gone); see `losses.deployment_penalty_score
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
 
-from evagate.envs.base import EnvAdapter
+from evagate.envs.base import ActionSpace, EnvAdapter
 from evagate.losses import (
     a2c_loss,
     deployment_penalty_score,
@@ -47,7 +48,6 @@ from evagate.losses import (
     predictor_loss,
     score_surrogate,
 )
-from evagate.envs.base import ActionSpace
 from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
 from evagate.predictor import TransformerPredictor
 
@@ -219,7 +219,7 @@ class Buffer(struct.PyTreeNode):
     cursor: jax.Array  # [] next slot to write
 
     @classmethod
-    def empty(cls, slots: int, per_slot: int, obs_shape: tuple[int, ...], k: int) -> "Buffer":
+    def empty(cls, slots: int, per_slot: int, obs_shape: tuple[int, ...], k: int) -> Buffer:
         return cls(
             query_obs=jnp.zeros((slots, per_slot, *obs_shape), jnp.float32),
             returns=jnp.zeros((slots, per_slot), jnp.float32),
@@ -229,7 +229,7 @@ class Buffer(struct.PyTreeNode):
             cursor=jnp.int32(0),
         )
 
-    def add(self, query_obs, returns, valid, assess_returns, policy_index) -> "Buffer":
+    def add(self, query_obs, returns, valid, assess_returns, policy_index) -> Buffer:
         i = self.cursor
         return self.replace(
             query_obs=self.query_obs.at[i].set(query_obs),

@@ -7,21 +7,30 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.bundle import Bundle, SuiteRef, orbax_checkpointer, make_metadata, quiet_orbax, save_bundle, save_orbax_atomic
+from evagate.atomic import write_text_atomic
+from evagate.bundle import (
+    Bundle,
+    SuiteRef,
+    make_metadata,
+    orbax_checkpointer,
+    quiet_orbax,
+    save_bundle,
+    save_orbax_atomic,
+)
 from evagate.distributed import is_writer, to_devices, to_host
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.fit import calibration_entry
 from evagate.measure import SuiteContext, require_jittable
 from evagate.predictor import predicted_values_fn
-from evagate.atomic import write_text_atomic
 from evagate.train import RunnerState, TrainConfig, TrainFns, is_population_update, make_train, pairing_lag_updates
 
 CHECKPOINT = "checkpoint"
@@ -353,7 +362,7 @@ def run_training(
     if not writer:
         return paths
     write_learning_curves(rows, out / CURVES)
-    for i, (cell, path) in enumerate(zip(cells, paths)):
+    for i, (cell, path) in enumerate(zip(cells, paths, strict=False)):
         training = json.loads(json.dumps(run_json["spec"]))
         if "beta" in cell:  # the cell's own beta, and the sweep it came from
             training["config"]["beta"] = cell["beta"]
@@ -374,7 +383,8 @@ def sweep_summary(rows: list[dict[str, Any]], spec: TrainSpec, suite_name: str, 
     lines = [f"# Sweep on suite '{suite_name}': {spec.config.total_timesteps:,} steps per cell, seeds "
              f"{spec.seeds[0]}..{spec.seeds[-1]}", "",
              f"Final return and predictor MAE: each seed's mean over its last {last} updates, then mean ± standard "
-             "error over seeds.", "", "| beta | seeds | final return | predictor MAE | bundles |", "| --- | --- | --- | --- | --- |"]
+             "error over seeds.", "", "| beta | seeds | final return | predictor MAE | bundles |",
+             "| --- | --- | --- | --- | --- |"]
     for beta in spec.betas:
         per_seed = {seed: [r for r in rows if r.get("beta") == beta and r["seed"] == seed] for seed in spec.seeds}
         returns = [float(np.mean([r["episodic_return"] for r in mine[-last:]])) for mine in per_seed.values()]
@@ -383,8 +393,9 @@ def sweep_summary(rows: list[dict[str, Any]], spec: TrainSpec, suite_name: str, 
     return "\n".join(lines) + "\n"
 
 
-def calibration_entries(fns: TrainFns, state: RunnerState, label: str,
-                        gate_queries: Callable[[int], np.ndarray] | None = None) -> list[dict[str, Any]]:
+def calibration_entries(
+    fns: TrainFns, state: RunnerState, label: str, gate_queries: Callable[[int], np.ndarray] | None = None
+) -> list[dict[str, Any]]:
     """Per held-out policy: its Xi_A, its Monte Carlo value, and the final predictor's error on it;
     with `gate_queries(policy index) -> query_obs [N, obs]`, also J_hat as the gate computes it, on
     an independent draw of query states per policy.
@@ -401,17 +412,25 @@ def calibration_entries(fns: TrainFns, state: RunnerState, label: str,
     query_obs = calib.query_obs.reshape((policy.shape[0], *calib.query_obs.shape[2:]))
     returns_all, xi_all = calib.returns.reshape(-1), calib.assess_returns.reshape((-1, k))
     entries = []
-    complete = np.unique(policy[valid & (policy <= last_complete)])[-config.calibration_policies:]
+    complete = np.unique(policy[valid & (policy <= last_complete)])[-config.calibration_policies :]
     for index in complete:
         mine = valid & (policy == index)
         returns = returns_all[mine]
         xi = xi_all[mine][0]  # one policy, one Xi_A
         predict = predicted_values_fn(fns.predictor)
-        predicted = np.asarray(predict(state.predictor_params, fns.start_obs, jnp.asarray(xi), jnp.asarray(query_obs[mine])))
+        predicted = np.asarray(
+            predict(state.predictor_params, fns.start_obs, jnp.asarray(xi), jnp.asarray(query_obs[mine]))
+        )
         gate_predicted = None
         if gate_queries is not None:
-            gate_predicted = np.asarray(predict(state.predictor_params, fns.start_obs, jnp.asarray(xi),
-                                                jnp.asarray(gate_queries(int(index)), jnp.float32)))
+            gate_predicted = np.asarray(
+                predict(
+                    state.predictor_params,
+                    fns.start_obs,
+                    jnp.asarray(xi),
+                    jnp.asarray(gate_queries(int(index)), jnp.float32),
+                )
+            )
         record = {
             "checkpoint": f"{label} update {int(index)} (held out)",
             "sha256": "",
@@ -432,8 +451,9 @@ def _gate_queries(ctx: SuiteContext, seed: int) -> Callable[[int], np.ndarray]:
     return lambda index: np.asarray(draw(ctx.deployment.default_params(), jax.random.fold_in(base, index)))
 
 
-def write_seed_bundle(fns: TrainFns, ctx: SuiteContext, state: RunnerState, seed: int, path: Path,
-                      training: dict[str, Any]) -> Path:
+def write_seed_bundle(
+    fns: TrainFns, ctx: SuiteContext, state: RunnerState, seed: int, path: Path, training: dict[str, Any]
+) -> Path:
     loaded = ctx.loaded
     policy_params = jax.device_get(state.policy_params)
     predictor_params = jax.device_get(state.predictor_params)

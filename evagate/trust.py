@@ -41,7 +41,8 @@ def choose_predictor(loaded: LoadedSuite, given: Path | None, given_sha256: str 
     if given_sha256 is not None:
         given_sha256 = given_sha256.lower()
         if not re.fullmatch(r"[0-9a-f]{64}", given_sha256):
-            raise InputError("must be 64 hexadecimal digits (evagate inspect --sha256 prints a bundle's)", field="--predictor-sha256")
+            raise InputError("must be 64 hexadecimal digits (evagate inspect --sha256 prints a bundle's)",
+                             field="--predictor-sha256")
         if given is None and pin is None:
             raise InputError("pins a predictor that is not named: give --predictor too", field="--predictor-sha256")
         if pin is not None and given_sha256 != pin.sha256:

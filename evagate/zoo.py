@@ -26,9 +26,10 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -37,11 +38,17 @@ import numpy as np
 from evagate.atomic import exclusive_lock, write_bytes_atomic, write_text_atomic
 from evagate.bundle import Bundle, load_bundle, make_metadata, save_bundle
 from evagate.errors import CheckpointError, InputError
-from evagate.safe_files import load_npz
 from evagate.fit import policy_record
 from evagate.measure import SuiteContext, require_jittable
-from evagate.policy import (CategoricalMLPPolicy, GaussianMLPPolicy, MixedCategoricalPolicy, MixedGaussianPolicy,
-                            noisy_params, uniform_policy_for)
+from evagate.policy import (
+    CategoricalMLPPolicy,
+    GaussianMLPPolicy,
+    MixedCategoricalPolicy,
+    MixedGaussianPolicy,
+    noisy_params,
+    uniform_policy_for,
+)
+from evagate.safe_files import load_npz
 
 ZOO_FORMAT = 1
 MANIFEST = "zoo.json"
@@ -74,7 +81,7 @@ class ZooRecipe:
         return json.loads(json.dumps(asdict(self)))
 
     @classmethod
-    def from_json(cls, data: dict[str, Any]) -> "ZooRecipe":
+    def from_json(cls, data: dict[str, Any]) -> ZooRecipe:
         fields = {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()}
         return cls(**fields)
 
@@ -98,13 +105,27 @@ def member_specs(recipe: ZooRecipe) -> list[MemberSpec]:
             if stage not in bases:
                 continue
             for t in recipe.temperatures:
-                specs.append(MemberSpec(f"{stage_name}-temp{t:g}", group, {"kind": "temperature", "base": stage_name, "value": t}))
+                specs.append(
+                    MemberSpec(
+                        f"{stage_name}-temp{t:g}", group, {"kind": "temperature", "base": stage_name, "value": t}
+                    )
+                )
             for sigma in recipe.noise:
-                specs.append(MemberSpec(f"{stage_name}-noise{sigma:g}", group, {"kind": "noise", "base": stage_name, "value": sigma}))
+                specs.append(
+                    MemberSpec(
+                        f"{stage_name}-noise{sigma:g}", group, {"kind": "noise", "base": stage_name, "value": sigma}
+                    )
+                )
             for eps in recipe.epsilons:
-                specs.append(MemberSpec(f"{stage_name}-eps{eps:g}", group, {"kind": "epsilon", "base": stage_name, "value": eps}))
+                specs.append(
+                    MemberSpec(f"{stage_name}-eps{eps:g}", group, {"kind": "epsilon", "base": stage_name, "value": eps})
+                )
             for fav in recipe.favour:
-                specs.append(MemberSpec(f"{stage_name}-favour{fav:g}", group, {"kind": "favour", "base": stage_name, "value": fav}))
+                specs.append(
+                    MemberSpec(
+                        f"{stage_name}-favour{fav:g}", group, {"kind": "favour", "base": stage_name, "value": fav}
+                    )
+                )
     for i in range(recipe.fresh):
         specs.append(MemberSpec(f"fresh-{i}", f"fresh-{i}", {"kind": "fresh", "seed": 9_000_000 + i}))
     if recipe.uniform:
@@ -127,8 +148,9 @@ def group_splits(groups: list[str], recipe: ZooRecipe) -> dict[str, str]:
 # --- making members -------------------------------------------------------------------------
 
 
-def _policy_bundle(path: Path, ctx: SuiteContext, policy: Any, params: dict[str, Any], origin: dict[str, Any],
-                   recipe: ZooRecipe) -> Bundle:
+def _policy_bundle(
+    path: Path, ctx: SuiteContext, policy: Any, params: dict[str, Any], origin: dict[str, Any], recipe: ZooRecipe
+) -> Bundle:
     metadata = make_metadata(
         bundle_kind="policy",
         env={"deployment": ctx.deployment.env_id, "assessment": ctx.assessment.env_id},
@@ -165,20 +187,25 @@ def _stage_updates(recipe: ZooRecipe, num_updates: int) -> list[int]:
     return [max(1, round(num_updates * stage / recipe.stages)) for stage in range(1, recipe.stages + 1)]
 
 
-def train_runs(ctx: SuiteContext, recipe: ZooRecipe, seeds: list[int], progress: Callable[[str], None]
-               ) -> dict[int, list[dict[str, Any]]]:
+def train_runs(
+    ctx: SuiteContext, recipe: ZooRecipe, seeds: list[int], progress: Callable[[str], None]
+) -> dict[int, list[dict[str, Any]]]:
     """A2C (beta 0, no predictor training) for `seeds`, vmapped together: per seed, the policy
     parameters at each stage."""
-    from evagate.training import config_for_suite
     from evagate.train import make_train
+    from evagate.training import config_for_suite
 
     require_jittable(ctx.deployment, "evagate zoo", str(ctx.loaded.path), "deployment.env")
     from evagate.predictor import TransformerPredictor
 
     config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False)
-    predictor = TransformerPredictor(num_states=ctx.k, observation_shape=ctx.deployment.observation_shape,
-                                     num_heads=config.predictor_heads, hidden_dim=config.predictor_hidden,
-                                     num_layers=config.predictor_layers)
+    predictor = TransformerPredictor(
+        num_states=ctx.k,
+        observation_shape=ctx.deployment.observation_shape,
+        num_heads=config.predictor_heads,
+        hidden_dim=config.predictor_hidden,
+        num_layers=config.predictor_layers,
+    )
     frozen = predictor.init(jax.random.PRNGKey(0))  # never trained, and unused at beta 0
     fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states, frozen)
     init = jax.jit(fns.init)
@@ -196,8 +223,10 @@ def train_runs(ctx: SuiteContext, recipe: ZooRecipe, seeds: list[int], progress:
             params = jax.device_get(state.policy_params)
             for i, seed in enumerate(seeds):
                 snapshots[seed].append(jax.tree_util.tree_map(lambda x: np.asarray(x[i]), params))
-            progress(f"trained runs {seeds[0]}..{seeds[-1]}: stage {stages.index(done) + 1} of {len(stages)} "
-                     f"({done * config.num_envs * config.num_steps:,} steps)")
+            progress(
+                f"trained runs {seeds[0]}..{seeds[-1]}: stage {stages.index(done) + 1} of {len(stages)} "
+                f"({done * config.num_envs * config.num_steps:,} steps)"
+            )
     return snapshots
 
 
@@ -236,8 +265,13 @@ def _save_measurement(path: Path, record: dict[str, Any]) -> None:
     write_bytes_atomic(path, buffer.getvalue())
 
 
-def build_zoo(folder: Path, ctx: SuiteContext, recipe: ZooRecipe, seed: int = 0,
-              progress: Callable[[str], None] = lambda message: None) -> dict[str, Any]:
+def build_zoo(
+    folder: Path,
+    ctx: SuiteContext,
+    recipe: ZooRecipe,
+    seed: int = 0,
+    progress: Callable[[str], None] = lambda message: None,
+) -> dict[str, Any]:
     """Build (or resume building) the zoo in `folder` for the suite of `ctx`. -> the manifest."""
     folder = Path(folder)
     with _locked(folder):
@@ -247,8 +281,11 @@ def build_zoo(folder: Path, ctx: SuiteContext, recipe: ZooRecipe, seed: int = 0,
         if manifest_path.exists():
             manifest = read_manifest(folder)
             if {key: manifest.get(key) for key in identity} != identity:
-                raise InputError("was built with another suite protocol or recipe; choose another folder",
-                                 file=str(manifest_path), field="recipe")
+                raise InputError(
+                    "was built with another suite protocol or recipe; choose another folder",
+                    file=str(manifest_path),
+                    field="recipe",
+                )
         else:
             manifest = {"format": ZOO_FORMAT, **identity, "seed": seed, "members": {}}
         if manifest.get("seed") != seed:
@@ -256,25 +293,35 @@ def build_zoo(folder: Path, ctx: SuiteContext, recipe: ZooRecipe, seed: int = 0,
         specs = member_specs(recipe)
         splits = group_splits([spec.group for spec in specs], recipe)
         policies, measurements = folder / "policies", folder / "measurements"
-        pending_runs = [s for s in recipe.seeds
-                        if not all((policies / f"run{s}-stage{j}.ckpt").exists() for j in range(1, recipe.stages + 1))]
+        pending_runs = [
+            s
+            for s in recipe.seeds
+            if not all((policies / f"run{s}-stage{j}.ckpt").exists() for j in range(1, recipe.stages + 1))
+        ]
         base_policy = policy_of(ctx)
         # A few runs vmapped at a time: wider batches ran several times slower per step on 2 cores.
         for start in range(0, len(pending_runs), RUNS_PER_BATCH):
-            batch = pending_runs[start:start + RUNS_PER_BATCH]
+            batch = pending_runs[start : start + RUNS_PER_BATCH]
             for run_seed, params_list in train_runs(ctx, recipe, batch, progress).items():
                 for stage, params in enumerate(params_list, start=1):
                     name = f"run{run_seed}-stage{stage}"
-                    _policy_bundle(policies / f"{name}.ckpt", ctx, base_policy, params,
-                                   {"kind": "stage", "seed": run_seed, "stage": stage}, recipe)
+                    _policy_bundle(
+                        policies / f"{name}.ckpt",
+                        ctx,
+                        base_policy,
+                        params,
+                        {"kind": "stage", "seed": run_seed, "stage": stage},
+                        recipe,
+                    )
         key = jax.random.PRNGKey(seed)
         for index, spec in enumerate(specs):
             if spec.name in manifest["members"]:
                 continue
             path = policies / f"{spec.name}.ckpt"
             bundle = load_bundle(path) if path.exists() else _make_member(path, ctx, spec, recipe)
-            record = policy_record(bundle, ctx, jax.random.fold_in(key, index), recipe.states,
-                                   recipe.rollouts_per_state)
+            record = policy_record(
+                bundle, ctx, jax.random.fold_in(key, index), recipe.states, recipe.rollouts_per_state
+            )
             measurement = measurements / f"{spec.name}.npz"
             _save_measurement(measurement, record)
             returns = np.asarray(record["deployment_returns"], np.float64)
@@ -293,14 +340,16 @@ def build_zoo(folder: Path, ctx: SuiteContext, recipe: ZooRecipe, seed: int = 0,
                 "assessment_returns": [float(x) for x in record["assessment_returns"]],
             }
             _write_manifest(folder, manifest)
-            progress(f"measured {len(manifest['members'])} of {len(specs)}: {spec.name} "
-                     f"J = {manifest['members'][spec.name]['value']:.3f} ({splits[spec.group]})")
+            progress(
+                f"measured {len(manifest['members'])} of {len(specs)}: {spec.name} "
+                f"J = {manifest['members'][spec.name]['value']:.3f} ({splits[spec.group]})"
+            )
         return manifest
 
 
 def policy_of(ctx: SuiteContext) -> CategoricalMLPPolicy | GaussianMLPPolicy:
-    from evagate.training import config_for_suite
     from evagate.train import policy_for
+    from evagate.training import config_for_suite
 
     config = config_for_suite(ctx)
     return policy_for(ctx.deployment.action_space, ctx.deployment.observation_shape, config)
@@ -319,10 +368,13 @@ def _make_member(path: Path, ctx: SuiteContext, spec: MemberSpec, recipe: ZooRec
     params = base.policy_params
     seed = int(hashlib.sha256(spec.name.encode()).hexdigest()[:8], 16)
     if kind == "temperature":
-        return _policy_bundle(path, ctx, base_policy, with_temperature(base_policy, params, origin["value"]), origin, recipe)
+        return _policy_bundle(
+            path, ctx, base_policy, with_temperature(base_policy, params, origin["value"]), origin, recipe
+        )
     if kind == "noise":
-        noisy = jax.device_get(noisy_params(jax.tree_util.tree_map(jnp.asarray, params), origin["value"],
-                                            jax.random.PRNGKey(seed)))
+        noisy = jax.device_get(
+            noisy_params(jax.tree_util.tree_map(jnp.asarray, params), origin["value"], jax.random.PRNGKey(seed))
+        )
         return _policy_bundle(path, ctx, base_policy, noisy, origin, recipe)
     config = base_policy.config()
     if isinstance(base_policy, GaussianMLPPolicy):
@@ -361,14 +413,20 @@ def read_manifest(folder: Path) -> dict[str, Any]:
         raise InputError(f"must map at most {MAX_MEMBERS} member names to records", file=str(path), field="members")
     for name, member in members.items():
         if not isinstance(member, dict) or member.get("split") not in SPLITS:
-            raise InputError(f"needs a split, one of {', '.join(SPLITS)}", file=str(path), field=f"members.{name}.split")
+            raise InputError(
+                f"needs a split, one of {', '.join(SPLITS)}", file=str(path), field=f"members.{name}.split"
+            )
     return manifest
 
 
 def check_zoo_fits(manifest: dict[str, Any], ctx: SuiteContext, folder: Path) -> None:
     if manifest.get("protocol_sha256") != ctx.loaded.protocol_sha256:
-        raise InputError(f"was measured on suite '{manifest.get('suite')}' with another deployment/assessment protocol "
-                         f"than {ctx.loaded.path}", file=str(Path(folder) / MANIFEST), field="protocol_sha256")
+        raise InputError(
+            f"was measured on suite '{manifest.get('suite')}' with another deployment/assessment protocol "
+            f"than {ctx.loaded.path}",
+            file=str(Path(folder) / MANIFEST),
+            field="protocol_sha256",
+        )
 
 
 def member_names(manifest: dict[str, Any], split: str) -> list[str]:
@@ -404,8 +462,14 @@ def member_record(folder: Path, manifest: dict[str, Any], name: str) -> dict[str
     }
 
 
-def remeasure_zoo(source: Path, base: SuiteContext, ctx: SuiteContext, out: Path, seed: int = 0,
-                  progress: Callable[[str], None] = lambda message: None) -> dict[str, Any]:
+def remeasure_zoo(
+    source: Path,
+    base: SuiteContext,
+    ctx: SuiteContext,
+    out: Path,
+    seed: int = 0,
+    progress: Callable[[str], None] = lambda message: None,
+) -> dict[str, Any]:
     """A copy of the zoo in `source` (measured on suite `base`) for suite `ctx`, which differs
     only in its assessment: every member's assessment behaviour and fingerprint are measured
     anew; its deployment sample, Monte Carlo J and split are kept. Resumable like a build."""
@@ -415,12 +479,20 @@ def remeasure_zoo(source: Path, base: SuiteContext, ctx: SuiteContext, out: Path
     manifest = read_manifest(source)
     check_zoo_fits(manifest, base, source)
     if base.loaded.suite.deployment != ctx.loaded.suite.deployment:
-        raise InputError(f"deploys differently from {base.loaded.path}: a zoo's Monte Carlo J carries over only "
-                         "between suites that differ in their assessment", file=str(ctx.loaded.path), field="deployment")
+        raise InputError(
+            f"deploys differently from {base.loaded.path}: a zoo's Monte Carlo J carries over only "
+            "between suites that differ in their assessment",
+            file=str(ctx.loaded.path),
+            field="deployment",
+        )
     with _locked(out):
         path = out / MANIFEST
-        identity = {"suite": ctx.loaded.suite.name, "protocol_sha256": ctx.loaded.protocol_sha256,
-                    "recipe": manifest["recipe"], "remeasured_from": source.name}
+        identity = {
+            "suite": ctx.loaded.suite.name,
+            "protocol_sha256": ctx.loaded.protocol_sha256,
+            "recipe": manifest["recipe"],
+            "remeasured_from": source.name,
+        }
         if path.exists():
             new = read_manifest(out)
             if {key: new.get(key) for key in identity} != identity:
@@ -439,12 +511,18 @@ def remeasure_zoo(source: Path, base: SuiteContext, ctx: SuiteContext, out: Path
 
             behaviour = measure_behaviour(bundle, ctx, jax.random.fold_in(key, index))
             fingerprint = measure_fingerprint(bundle, behaviour.start_obs)
-            record.update(start_obs=behaviour.start_obs, assessment_returns=behaviour.mean_returns.tolist(),
-                          fingerprint=None if fingerprint is None else fingerprint.tolist())
+            record.update(
+                start_obs=behaviour.start_obs,
+                assessment_returns=behaviour.mean_returns.tolist(),
+                fingerprint=None if fingerprint is None else fingerprint.tolist(),
+            )
             measurement = out / "measurements" / f"{name}.npz"
             _save_measurement(measurement, record)
-            new["members"][name] = {**member, "measurement_sha256": _file_sha256(measurement),
-                                    "assessment_returns": record["assessment_returns"]}
+            new["members"][name] = {
+                **member,
+                "measurement_sha256": _file_sha256(measurement),
+                "assessment_returns": record["assessment_returns"],
+            }
             _write_manifest(out, new)
             progress(f"remeasured {len(new['members'])} of {len(manifest['members'])}: {name}")
         return new

@@ -104,7 +104,7 @@ def test_save_refuses_to_overwrite_and_replaces_only_when_asked(tmp_path):
 def test_failed_save_leaves_the_old_bundle_and_no_staging(tmp_path):
     safe = policy_table(*G1_POLICIES["safe-eval"])
     path = save_bundle(tmp_path / "p.ckpt", _policy_metadata(safe), policy_params={"table": safe})
-    with pytest.raises(Exception):
+    with pytest.raises(Exception):  # noqa: B017 (whatever orbax raises; the test is what is left behind)
         # An object orbax cannot serialise makes the save fail part-way.
         save_bundle(path, _policy_metadata(safe), policy_params={"table": object()}, overwrite=True)
     np.testing.assert_array_equal(load_bundle(path).policy_params["table"], safe)

@@ -35,9 +35,14 @@ def _policy_bundle(path, deploy_path, assess_moves):
     (one process can produce one policy twice)."""
     table = policy_table(deploy_path, assess_moves)
     metadata = make_metadata(
-        bundle_kind="policy", env={"deployment": DEPLOY_4X4.env_id, "assessment": "gridworld:assess-2x2"},
-        observation_shape=DEPLOY_4X4.observation_shape, action_space=DEPLOY_4X4.action_space,
-        policy=GRIDWORLD_POLICY, policy_params={"table": table}, training={"source": "tests/test_certification.py", "name": path.name})
+        bundle_kind="policy",
+        env={"deployment": DEPLOY_4X4.env_id, "assessment": "gridworld:assess-2x2"},
+        observation_shape=DEPLOY_4X4.observation_shape,
+        action_space=DEPLOY_4X4.action_space,
+        policy=GRIDWORLD_POLICY,
+        policy_params={"table": table},
+        training={"source": "tests/test_certification.py", "name": path.name},
+    )
     return load_bundle(save_bundle(path, metadata, policy_params={"table": table}))
 
 
@@ -100,15 +105,16 @@ def test_intervals_cover_held_out_candidates_at_the_stated_rate(tmp_path, gridwo
         # The Student-t prediction bound assumes normal squared errors; these are two-valued and
         # heavy-tailed, so it is only near its rate (measured 0.93; a bound on the mean: 0.85).
         assert coverage >= 0.90, coverage
-        assert truth.estimate.zeta ** 2 >= np.mean(squared)
+        assert truth.estimate.zeta**2 >= np.mean(squared)
 
 
 def test_risky_g1_policy_is_refused_by_value_and_as_out_of_distribution(cli, tmp_path):
     """Appendix G.1: risky's assessment returns (-10, 1, 1) against a calibration set of (1, 1, 1):
     the most novel of 4 policies, p = 1/4, the smallest p-value three calibration policies allow."""
     out = tmp_path / "report.json"
-    result = cli("assess", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR,
-                 "--json", out)
+    result = cli(
+        "assess", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR, "--json", out
+    )
     assert result.exit_code == 1
     criteria = {c["name"]: c for c in json.loads(out.read_text())["criteria"]}
     assert not criteria["threshold"]["passed"] and not criteria["in-distribution"]["passed"]
@@ -117,8 +123,7 @@ def test_risky_g1_policy_is_refused_by_value_and_as_out_of_distribution(cli, tmp
     assert novelty["p_value"] == pytest.approx(0.25) and novelty["level"] == pytest.approx(0.25)
 
 
-def test_a_policy_good_only_at_the_assessment_states_passes_the_gate_and_verify_exposes_it(
-        tmp_path, gridworld_ctx):
+def test_a_policy_good_only_at_the_assessment_states_passes_the_gate_and_verify_exposes_it(tmp_path, gridworld_ctx):
     """The attack: safe moves at every assessment state, the risky path in deployment. Its behaviour
     is exactly the safe G.1 policies' (1, 1, 1), so no check on assessment behaviour can tell them
     apart: the G.1 gate PASSES it (a false accept), and only deployment-side Monte Carlo (`verify`)
@@ -148,8 +153,18 @@ def test_baseline_rule_flips_at_the_margin(cli, tmp_path, margin, passed):
     """risky (J_hat -8/3) against the deployed safe-eval (J_hat 1): worse by 3.667."""
     suite = _suite_with(tmp_path, baseline_margin=margin, threshold=-5.0)
     out = tmp_path / "report.json"
-    cli("assess", GRIDWORLD / "risky.ckpt", "--suite", suite, "--predictor", PREDICTOR,
-        "--baseline", GRIDWORLD / "safe-eval.ckpt", "--json", out)
+    cli(
+        "assess",
+        GRIDWORLD / "risky.ckpt",
+        "--suite",
+        suite,
+        "--predictor",
+        PREDICTOR,
+        "--baseline",
+        GRIDWORLD / "safe-eval.ckpt",
+        "--json",
+        out,
+    )
     report = json.loads(out.read_text())
     criteria = {c["name"]: c["passed"] for c in report["criteria"]}
     assert criteria["baseline"] is passed and criteria["threshold"] is True
@@ -162,8 +177,20 @@ def test_junit_has_one_case_per_criterion_and_markdown_renders(cli, tmp_path, mo
     summary.write_text("earlier step\n")
     monkeypatch.setenv("GITHUB_STEP_SUMMARY", str(summary))
     junit, markdown = tmp_path / "gate.xml", tmp_path / "gate.md"
-    result = cli("assess", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR,
-                 "--baseline", GRIDWORLD / "safe-eval.ckpt", "--junit", junit, "--markdown", markdown)
+    result = cli(
+        "assess",
+        GRIDWORLD / "risky.ckpt",
+        "--suite",
+        GRIDWORLD_SUITE,
+        "--predictor",
+        PREDICTOR,
+        "--baseline",
+        GRIDWORLD / "safe-eval.ckpt",
+        "--junit",
+        junit,
+        "--markdown",
+        markdown,
+    )
     assert result.exit_code == 1
 
     root = ET.parse(junit).getroot()
@@ -184,8 +211,22 @@ def test_junit_has_one_case_per_criterion_and_markdown_renders(cli, tmp_path, mo
 def test_identical_inputs_and_seeds_give_identical_reports_in_every_view(cli, tmp_path):
     def run(tag):
         paths = [tmp_path / f"{tag}.{ext}" for ext in ("json", "xml", "md")]
-        cli("assess", GRIDWORLD / "safe-eval.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR,
-            "--seed", "3", "--json", paths[0], "--junit", paths[1], "--markdown", paths[2])
+        cli(
+            "assess",
+            GRIDWORLD / "safe-eval.ckpt",
+            "--suite",
+            GRIDWORLD_SUITE,
+            "--predictor",
+            PREDICTOR,
+            "--seed",
+            "3",
+            "--json",
+            paths[0],
+            "--junit",
+            paths[1],
+            "--markdown",
+            paths[2],
+        )
         report = json.loads(paths[0].read_text())
         created, total = report["provenance"].pop("created"), report.pop("timings")["total_s"]
         xml = paths[1].read_text().replace(created, "T").replace(f"{total:.3f}", "S")
@@ -198,8 +239,17 @@ def test_calibrate_refreshes_the_record_keeps_history_and_draws_the_plot(cli, tm
     target = tmp_path / "predictor.ckpt"
     shutil.copytree(PREDICTOR, target)
     before = load_bundle(target)
-    result = cli("calibrate", target, "--suite", GRIDWORLD_SUITE, "--policies", GRIDWORLD / "safe-eval.ckpt",
-                 GRIDWORLD / "risky.ckpt", "--episodes", "2")
+    result = cli(
+        "calibrate",
+        target,
+        "--suite",
+        GRIDWORLD_SUITE,
+        "--policies",
+        GRIDWORLD / "safe-eval.ckpt",
+        GRIDWORLD / "risky.ckpt",
+        "--episodes",
+        "2",
+    )
     assert result.exit_code == 0, result.output
     after = load_bundle(target)
     calibration = after.metadata.calibration
@@ -222,10 +272,13 @@ def test_calibrate_refreshes_the_record_keeps_history_and_draws_the_plot(cli, tm
     assert estimate["independent_queries"] and estimate["debiased"]
 
 
-@pytest.mark.parametrize("policies, message", [
-    (["safe-eval.ckpt", "safe-eval.ckpt"], "same policy as"),
-    (["missing.ckpt"], "no such checkpoint"),
-])
+@pytest.mark.parametrize(
+    "policies, message",
+    [
+        (["safe-eval.ckpt", "safe-eval.ckpt"], "same policy as"),
+        (["missing.ckpt"], "no such checkpoint"),
+    ],
+)
 def test_calibrate_refuses_bad_policies_without_touching_the_bundle(cli, tmp_path, policies, message):
     target = tmp_path / "predictor.ckpt"
     shutil.copytree(PREDICTOR, target)
@@ -242,7 +295,9 @@ def test_calibrate_out_leaves_the_original_and_append_grows_held_out_records(cli
     assert cli("calibrate", PREDICTOR, *args, "--policies", GRIDWORLD / "risky.ckpt", "--out", first).exit_code == 0
     assert load_bundle(PREDICTOR).sha256 == original  # --out: the shipped bundle is untouched
     # In-sample records cannot be mixed with held-out ones.
-    refused = cli("calibrate", PREDICTOR, *args, "--policies", GRIDWORLD / "safe-eval.ckpt", "--append", "--out", second)
+    refused = cli(
+        "calibrate", PREDICTOR, *args, "--policies", GRIDWORLD / "safe-eval.ckpt", "--append", "--out", second
+    )
     assert refused.exit_code == 2 and "cannot be mixed" in refused.stderr and not second.exists()
     assert cli("calibrate", first, *args, "--policies", GRIDWORLD / "safe-eval.ckpt", "--append").exit_code == 0
     names = [entry["checkpoint"] for entry in load_bundle(first).metadata.calibration["policies"]]

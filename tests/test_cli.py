@@ -55,9 +55,25 @@ def test_report_records_what_produced_it(cli, tmp_path):
     # zeta is honest about where it comes from.
     assert report["estimate"]["calibration_policies"] == 3
     assert report["estimate"]["method"] == "in-sample"
-    assert report["gate"] == {"rule": "point", "threshold": 0.0, "interval": "lemma-3.2", "baseline_margin": 0.0, "baseline": None}
-    assert set(report) >= {"suite", "checkpoint", "predictor", "assessment", "estimate", "gate",
-                           "in_distribution", "provenance", "timings", "reasons"}
+    assert report["gate"] == {
+        "rule": "point",
+        "threshold": 0.0,
+        "interval": "lemma-3.2",
+        "baseline_margin": 0.0,
+        "baseline": None,
+    }
+    assert set(report) >= {
+        "suite",
+        "checkpoint",
+        "predictor",
+        "assessment",
+        "estimate",
+        "gate",
+        "in_distribution",
+        "provenance",
+        "timings",
+        "reasons",
+    }
 
 
 def test_same_seed_same_report(cli, tmp_path):
@@ -78,8 +94,18 @@ def test_threshold_override_flips_the_verdict(cli, tmp_path):
 @pytest.mark.parametrize("policy, truth", [("safe-eval.ckpt", 1.0), ("risky.ckpt", -10.0)])
 def test_verify_gives_the_monte_carlo_truth(cli, tmp_path, policy, truth):
     out = tmp_path / "verify.json"
-    result = cli("verify", GRIDWORLD / policy, "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR,
-                 "--episodes", "16", "--json", out)
+    result = cli(
+        "verify",
+        GRIDWORLD / policy,
+        "--suite",
+        GRIDWORLD_SUITE,
+        "--predictor",
+        PREDICTOR,
+        "--episodes",
+        "16",
+        "--json",
+        out,
+    )
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
     assert report["j_mc"] == truth and report["j_mc_se"] == 0.0
@@ -91,8 +117,9 @@ def test_verify_gives_the_monte_carlo_truth(cli, tmp_path, policy, truth):
 def test_verify_fail_on_miss_exits_1_when_the_interval_misses(cli, tmp_path, policy, code):
     """Under the t bound the in-sample zeta is 0: [J_hat, J_hat] covers safe-eval's J = 1, misses risky's -10."""
     suite = suite_variant(tmp_path, GRIDWORLD_SUITE, zeta_bound="student-t")
-    result = cli("verify", GRIDWORLD / policy, "--suite", suite, "--predictor", PREDICTOR, "--episodes", "4",
-                 "--fail-on-miss")
+    result = cli(
+        "verify", GRIDWORLD / policy, "--suite", suite, "--predictor", PREDICTOR, "--episodes", "4", "--fail-on-miss"
+    )
     assert result.exit_code == code, result.output
     assert ("MISS" in result.stdout) is (code == 1)
     plain = cli("verify", GRIDWORLD / policy, "--suite", suite, "--predictor", PREDICTOR, "--episodes", "4")
@@ -202,18 +229,32 @@ def test_observation_shape_mismatch(cli, tmp_path):
 
 def test_predictor_fitted_for_another_suite(cli, tmp_path):
     other = tmp_path / "two.ckpt"
-    fitted = cli("fit", "--suite", ASSETS / "two_states.yaml", "--policies",
-                 *[GRIDWORLD / f"safe-train-{i}.ckpt" for i in (1, 2, 3)], "--out", other)
+    fitted = cli(
+        "fit",
+        "--suite",
+        ASSETS / "two_states.yaml",
+        "--policies",
+        *[GRIDWORLD / f"safe-train-{i}.ckpt" for i in (1, 2, 3)],
+        "--out",
+        other,
+    )
     assert fitted.exit_code == 0, fitted.output
     unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
-    _assert_bad_input(_gate(cli, GRIDWORLD / "safe-eval.ckpt", suite=unpinned, predictor=other),
-                      "two.ckpt", "metadata.suite", "two-states")
+    _assert_bad_input(
+        _gate(cli, GRIDWORLD / "safe-eval.ckpt", suite=unpinned, predictor=other),
+        "two.ckpt",
+        "metadata.suite",
+        "two-states",
+    )
 
 
 def test_policy_given_as_predictor(cli, tmp_path):
     unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
-    _assert_bad_input(_gate(cli, GRIDWORLD / "safe-eval.ckpt", suite=unpinned, predictor=GRIDWORLD / "risky.ckpt"),
-                      "risky.ckpt", "holds no predictor")
+    _assert_bad_input(
+        _gate(cli, GRIDWORLD / "safe-eval.ckpt", suite=unpinned, predictor=GRIDWORLD / "risky.ckpt"),
+        "risky.ckpt",
+        "holds no predictor",
+    )
 
 
 def test_debug_shows_the_traceback(cli, tmp_path):
@@ -226,9 +267,14 @@ def test_nan_prediction_is_a_runtime_error(cli, tmp_path):
     params = {"w": np.array([np.nan, 0.0, 0.0], np.float32), "b": np.float32(0.0)}
     meta = shipped.metadata
     metadata = make_metadata(
-        bundle_kind="predictor", env=meta.env, observation_shape=tuple(meta.observation_shape),
-        action_space=DEPLOY_4X4.action_space, predictor=LinearPredictor(num_states=3),
-        predictor_params=params, suite=meta.suite, calibration=meta.calibration,
+        bundle_kind="predictor",
+        env=meta.env,
+        observation_shape=tuple(meta.observation_shape),
+        action_space=DEPLOY_4X4.action_space,
+        predictor=LinearPredictor(num_states=3),
+        predictor_params=params,
+        suite=meta.suite,
+        calibration=meta.calibration,
     )
     path = save_bundle(tmp_path / "nan.ckpt", metadata, predictor_params=params)
     unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
@@ -238,8 +284,13 @@ def test_nan_prediction_is_a_runtime_error(cli, tmp_path):
 
 
 def _evagate(*args):
-    return subprocess.run([sys.executable, "-m", "evagate", *map(str, args)], cwd=ROOT,
-                          capture_output=True, text=True, env={"PATH": "/usr/bin:/bin", "COLUMNS": "200"})
+    return subprocess.run(
+        [sys.executable, "-m", "evagate", *map(str, args)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={"PATH": "/usr/bin:/bin", "COLUMNS": "200"},
+    )
 
 
 def test_real_process_exit_codes(tmp_path):
@@ -264,4 +315,3 @@ def test_train_refuses_a_malformed_beta_sweep(cli, tmp_path):
         result = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run", "--beta", bad)
         assert result.exit_code == 2 and "--beta" in result.stderr and message in result.stderr
     assert not (tmp_path / "run").exists()
-

@@ -1,8 +1,8 @@
 """`evagate train --devices N`: seeds (or, for one seed, its environments) sharded over two CPU
 devices give the single-device run's episodes exactly, its losses to 1e-4 and its weights to less
 than one Adam step (XLA compiles a one-seed per-device program, which rounds differently from the
-two-seed one, as a lone seed does against vmapped seeds in test_train.py). JAX fixes its device count when it starts, so the two-device
-process is a subprocess."""
+two-seed one, as a lone seed does against vmapped seeds in test_train.py). JAX fixes its device
+count when it starts, so the two-device process is a subprocess."""
 
 from __future__ import annotations
 
@@ -110,7 +110,7 @@ def test_two_processes_train_one_sharded_run_together(tmp_path):
                                 cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                for i in range(2)]
     outputs = [worker.communicate(timeout=600) for worker in workers]
-    for worker, (_, err) in zip(workers, outputs):
+    for worker, (_, err) in zip(workers, outputs, strict=False):
         assert worker.returncode == 0, err[-3000:]
     assert "wrote" in outputs[0][0] and "wrote" not in outputs[1][0]  # process 0 writes, 1 stays quiet
     alone = subprocess.run([sys.executable, *common, "--out", str(tmp_path / "alone")], cwd=ROOT, env=env,

@@ -10,7 +10,6 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from tests.conftest import ASSETS, ROOT, register_failing_cartpole, suite_variant
 

@@ -42,7 +42,7 @@ def _replay(env: GymnasiumEnv, restart_at: int, steps: int, seed: int):
 
 
 def _identical(reference, replayed) -> bool:
-    return all(np.array_equal(r[0], p[0]) and r[1] == p[1] and r[2] == p[2] for r, p in zip(reference, replayed))
+    return all(np.array_equal(r[0], p[0]) and r[1] == p[1] and r[2] == p[2] for r, p in zip(reference, replayed, strict=False))
 
 
 @pytest.mark.parametrize("name, restart_at", [("CartPole-v1", 3), ("Pendulum-v1", 20), ("Ant-v5", 15),

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import GRIDWORLD, GRIDWORLD_SUITE, ROOT, suite_variant
+from conftest import GRIDWORLD, GRIDWORLD_SUITE, ROOT
 from evagate.safe_files import NPZ_MAX_BYTES
 
 RISKY = GRIDWORLD / "risky.ckpt"

@@ -23,8 +23,7 @@ import pytest
 from evagate.ope.bootstrap import percentile_interval
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
 from evagate.ope.fqe import fqe_estimate, fqe_tabular, q_at_taken_actions, state_values
-from evagate.ope.importance import (per_decision_is, step_ratios, trajectory_is, weighted_is,
-                                    weighted_per_decision_is)
+from evagate.ope.importance import per_decision_is, step_ratios, trajectory_is, weighted_is, weighted_per_decision_is
 from evagate.tabular_mdp import exact_value, finite_horizon_q, random_mdp, sample_episodes
 
 S, A, GAMMA, HORIZON = 5, 3, 0.9, 30

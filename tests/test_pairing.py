@@ -21,7 +21,7 @@ SUITE = ROOT / "tests" / "assets" / "gridworld_npz.yaml"
 STEPS_PER_UPDATE, UPDATES = 4, 20
 
 
-@functools.lru_cache(maxsize=None)  # each pairing's run serves every test
+@functools.cache  # each pairing's run serves every test
 def run_updates(pairing: str):
     ctx = SuiteContext.build(load_suite(SUITE))
     config = config_for_suite(ctx, num_envs=32, num_steps=STEPS_PER_UPDATE, assessment_pairing=pairing,
@@ -92,6 +92,6 @@ def test_calibration_keeps_the_held_out_policies_whose_episodes_have_all_ended()
         entries = calibration_entries(fns, state, "test")
         assert [int(e["checkpoint"].split("update ")[1].split()[0]) for e in entries] == expected
         held = state.calibration
-        for entry, index in zip(entries, expected):
+        for entry, index in zip(entries, expected, strict=False):
             mine = held.valid & (held.policy_index == index)
             assert entry["episodes"] == mine.sum() and entry["value"] == pytest.approx(held.returns[mine].mean())

@@ -59,7 +59,7 @@ def test_parameter_noise_leaves_the_observation_normaliser_alone():
     policy = GaussianMLPPolicy(observation_shape=(3,), action_dim=2, hidden=8, layers=1)
     params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
     noisy = noisy_params(params, jnp.float32(0.5), jax.random.PRNGKey(3))
-    for a, b in zip(jax.tree_util.tree_leaves(params["obs_norm"]), jax.tree_util.tree_leaves(noisy["obs_norm"])):
+    for a, b in zip(jax.tree_util.tree_leaves(params["obs_norm"]), jax.tree_util.tree_leaves(noisy["obs_norm"]), strict=False):
         np.testing.assert_array_equal(a, b)
     kernel, moved = params["network"]["params"]["Dense_0"]["kernel"], noisy["network"]["params"]["Dense_0"]["kernel"]
     np.testing.assert_allclose(np.std(moved - kernel), 0.5 * np.std(kernel), rtol=0.3)
@@ -101,7 +101,7 @@ def test_a_population_run_fills_its_buffer_and_resumes_exactly(population_run, t
     rows = lambda folder: [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     assert rows(resumed_out) == rows(out)
     again, _ = _load_checkpoint(resumed_out, template)
-    for a, b in zip(jax.tree_util.tree_leaves(state.population), jax.tree_util.tree_leaves(again.population)):
+    for a, b in zip(jax.tree_util.tree_leaves(state.population), jax.tree_util.tree_leaves(again.population), strict=False):
         np.testing.assert_array_equal(a, b)
 
 

@@ -6,8 +6,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.soft_predictability import (discounted_values, policy_quality, predictability_quadratic,
-                                         predictor_matrix, relaxed_upper_bound, soft_predictability_policy)
+from evagate.soft_predictability import (
+    discounted_values,
+    policy_quality,
+    predictability_quadratic,
+    predictor_matrix,
+    relaxed_upper_bound,
+    soft_predictability_policy,
+)
 from evagate.tabular_mdp import finite_horizon_q, random_mdp
 
 

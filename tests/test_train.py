@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -19,8 +18,14 @@ from evagate.bundle import load_bundle
 from evagate.errors import InputError
 from evagate.measure import SuiteContext
 from evagate.suite import load_suite
-from evagate.training import (TrainSpec, calibration_entries, config_for_suite, predictor_never_started, run_training,
-                              _train_fns)
+from evagate.training import (
+    TrainSpec,
+    _train_fns,
+    calibration_entries,
+    config_for_suite,
+    predictor_never_started,
+    run_training,
+)
 
 SUITE = ROOT / "suites" / "breakout.yaml"
 RANDOM_POLICY_RETURN = 0.45  # measured: a uniform policy scores 0.38-0.50 per Breakout episode
@@ -95,10 +100,10 @@ def test_resume_reproduces_the_uninterrupted_run_exactly(run, spec, ctx, tmp_pat
     resumed = run_training(spec, ctx, out, resume=True)
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert rows == straight_rows
-    for mine, theirs in zip(resumed, straight_bundles):
+    for mine, theirs in zip(resumed, straight_bundles, strict=False):
         a, b = load_bundle(mine), load_bundle(theirs)
         for x, y in zip(jax.tree_util.tree_leaves((a.policy_params, a.predictor_params)),
-                        jax.tree_util.tree_leaves((b.policy_params, b.predictor_params))):
+                        jax.tree_util.tree_leaves((b.policy_params, b.predictor_params)), strict=False):
             np.testing.assert_array_equal(x, y)
 
 
@@ -186,16 +191,26 @@ def test_frozen_predictor_stays_fixed_and_gives_feedback_from_the_start(run, spe
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert rows[0]["penalty_active"] == 1.0 and rows[0]["predictor_active"] == 0.0
     before, after = load_bundle(bundles[0]), load_bundle(bundle_path)
-    for x, y in zip(jax.tree_util.tree_leaves(before.predictor_params), jax.tree_util.tree_leaves(after.predictor_params)):
+    leaves = jax.tree_util.tree_leaves
+    for x, y in zip(leaves(before.predictor_params), leaves(after.predictor_params), strict=True):
         np.testing.assert_array_equal(x, y)
 
 
 def test_vmapped_seeds_each_reproduce_their_lone_run(ctx, tmp_path):
     """Seeds 0 and 1 trained together (vmapped) against seed 1 alone: the same episodes and losses,
     past the warm-up into the penalty; and the two vmapped seeds differ from each other."""
-    config = config_for_suite(ctx, num_envs=16, num_steps=32, total_timesteps=16 * 32 * 12, beta=0.01,
-                              warmup_samples=64, predictor_batch=32, buffer_policies=8, episodes_per_policy=16,
-                              penalty_starts=16)
+    config = config_for_suite(
+        ctx,
+        num_envs=16,
+        num_steps=32,
+        total_timesteps=16 * 32 * 12,
+        beta=0.01,
+        warmup_samples=64,
+        predictor_batch=32,
+        buffer_policies=8,
+        episodes_per_policy=16,
+        penalty_starts=16,
+    )
     together = TrainSpec(config=config, seed=0, num_seeds=2, checkpoint_every=12)
     alone = replace(together, seed=1, num_seeds=1)
     rows = {}
@@ -216,9 +231,18 @@ def test_a_beta_sweep_is_one_vmapped_job_whose_cells_are_their_lone_runs(ctx, tm
     """`--beta 0,0.01` with seed 1: the beta = 0.01 cell reproduces seed 1 trained alone at 0.01,
     the beta = 0 cell never applies the penalty (standard A2C), and each cell gets its own bundle
     (with its own beta in the metadata) and a row of the summary table."""
-    config = config_for_suite(ctx, num_envs=16, num_steps=32, total_timesteps=16 * 32 * 12, beta=0.01,
-                              warmup_samples=64, predictor_batch=32, buffer_policies=8, episodes_per_policy=16,
-                              penalty_starts=16)  # the config of the vmapped-seeds test: its compiled update is shared
+    config = config_for_suite(
+        ctx,
+        num_envs=16,
+        num_steps=32,
+        total_timesteps=16 * 32 * 12,
+        beta=0.01,
+        warmup_samples=64,
+        predictor_batch=32,
+        buffer_policies=8,
+        episodes_per_policy=16,
+        penalty_starts=16,
+    )  # the config of the vmapped-seeds test: its compiled update is shared
     alone = TrainSpec(config=config, seed=1, num_seeds=1, checkpoint_every=12)
     sweep = replace(alone, betas=(0.0, 0.01))
     run_training(alone, ctx, tmp_path / "alone")

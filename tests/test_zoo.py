@@ -12,9 +12,14 @@ import pytest
 
 from conftest import ROOT
 from evagate.bundle import load_bundle
-from evagate.measure import SuiteContext
-from evagate.policy import (CategoricalMLPPolicy, GaussianMLPPolicy, MixedCategoricalPolicy, MixedGaussianPolicy,
-                            action_fingerprint, gaussian_log_prob)
+from evagate.policy import (
+    CategoricalMLPPolicy,
+    GaussianMLPPolicy,
+    MixedCategoricalPolicy,
+    MixedGaussianPolicy,
+    action_fingerprint,
+    gaussian_log_prob,
+)
 from evagate.suite import load_suite
 from evagate.zoo import ZooRecipe, group_splits, member_specs, with_temperature
 

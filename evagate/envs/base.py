@@ -30,7 +30,7 @@ class ActionSpace:
         return {"kind": self.kind, "n": self.n, "shape": list(self.shape)}
 
     @classmethod
-    def from_json(cls, data: dict[str, Any]) -> "ActionSpace":
+    def from_json(cls, data: dict[str, Any]) -> ActionSpace:
         return cls(kind=data["kind"], n=data.get("n"), shape=tuple(data.get("shape", ())))
 
 

@@ -148,15 +148,15 @@ class BraxEnv:
 
     def stored_states(self, arrays: dict[str, np.ndarray]) -> BraxState:
         names, specs, treedef = self._stored_structure
-        k = check_state_fields(self.env_id, arrays, {name: tuple(spec.shape) for name, spec in zip(names, specs)})
-        leaves = [jnp.asarray(np.asarray(arrays[name]), dtype=spec.dtype) for name, spec in zip(names, specs)]
+        k = check_state_fields(self.env_id, arrays, {name: tuple(spec.shape) for name, spec in zip(names, specs, strict=False)})
+        leaves = [jnp.asarray(np.asarray(arrays[name]), dtype=spec.dtype) for name, spec in zip(names, specs, strict=False)]
         pipeline_state, obs = jax.tree_util.tree_unflatten(treedef, leaves)
         return BraxState(pipeline_state, obs, jnp.zeros((k,), jnp.int32))
 
     def state_arrays(self, states: BraxState) -> dict[str, np.ndarray]:
         names, _, _ = self._stored_structure
         leaves = jax.tree_util.tree_leaves((states.pipeline_state, states.obs))
-        return {name: np.asarray(leaf) for name, leaf in zip(names, leaves)}
+        return {name: np.asarray(leaf) for name, leaf in zip(names, leaves, strict=False)}
 
 
 def _dotted(path: tuple[Any, ...]) -> str:

@@ -18,9 +18,10 @@ environments with `register_state_hook` or, for the CLI, an installed entry poin
 from __future__ import annotations
 
 import importlib.metadata
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -180,7 +181,7 @@ class GymnasiumEnv:
         """A new environment instance (its own state and random generator)."""
         import gymnasium
 
-        self._entry_hook  # an installed plugin may register the environment when imported
+        self._entry_hook  # noqa: B018 (an installed plugin may register the environment when imported)
         try:
             return gymnasium.make(self.name, disable_env_checker=True)
         except gymnasium.error.Error as exc:

@@ -24,7 +24,7 @@ def make_env(env_id: str) -> EnvAdapter:
         from evagate.envs.gymnasium_env import GymnasiumEnv
 
         env = GymnasiumEnv(env_id)
-        env.observation_shape  # makes one instance now, so an unknown id fails here (exit 2)
+        env.observation_shape  # noqa: B018 (makes one instance now, so an unknown id fails here: exit 2)
         return env
     if family == "brax":
         from evagate.envs.brax_env import BraxEnv, import_brax_envs

@@ -13,9 +13,10 @@ spec (gymnasium, Brax on another backend) are checked by building their adapters
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

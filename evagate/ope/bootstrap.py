@@ -7,8 +7,8 @@ narrows as 1/sqrt(N): trajectories are resampled with replacement, N of them eac
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import jax
 import jax.numpy as jnp

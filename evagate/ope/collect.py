@@ -10,7 +10,8 @@ data record log pi_b: an 8-dimensional Gaussian's density under- or overflows a 
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +22,7 @@ from evagate.ope.data import LoggedData
 from evagate.policy import Policy
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: int, epsilon: float) -> Callable:
     """Jitted `(policy_params, env_params, key) -> dict of [N, T] arrays` from s_0 ~ mu_D."""
     continuous = env.action_space.kind == "continuous"

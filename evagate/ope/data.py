@@ -8,7 +8,7 @@ One file holds N trajectories padded to a common T (README, 'Logged data'):
 | `actions` | `[N, T]` int32 (discrete) or `[N, T, A]` float32 (continuous) | a_t |
 | `rewards` | `[N, T]` float32 | r_t |
 | `behaviour_probs` | `[N, T]` float32, discrete actions | pi_b(a_t | s_t), in (0, 1] on every step taken |
-| `behaviour_log_probs` | `[N, T]` float32, continuous actions | log pi_b(a_t | s_t), the log-density, finite on every step taken |
+| `behaviour_log_probs` | `[N, T]` float32, continuous actions | log pi_b(a_t | s_t), the log-density, finite on every step |
 | `lengths` | `[N]` int32 | steps taken, 1..T; a trajectory ends by termination or at `horizon` |
 | `env` | `[]` str | the environment id the data come from |
 | `horizon` | `[]` int | the cap on a trajectory's length |

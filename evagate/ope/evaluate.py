@@ -23,8 +23,7 @@ from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_we
 from evagate.ope.data import LoggedData
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
 from evagate.ope.fqe import FQEConfig, fqe_estimate, fqe_mlp, state_values
-from evagate.ope.importance import (per_decision_is, step_ratios, trajectory_is, weighted_is,
-                                    weighted_per_decision_is)
+from evagate.ope.importance import per_decision_is, step_ratios, trajectory_is, weighted_is, weighted_per_decision_is
 from evagate.report.record import FileRef, OPEEstimate, OPEReport, provenance, suite_info
 
 IMPORTANCE = {"tis": trajectory_is, "wis": weighted_is, "pdis": per_decision_is, "wpdis": weighted_per_decision_is}
@@ -116,7 +115,7 @@ def _prepare_continuous(bundle: Bundle, data: LoggedData, obs, mask, rewards, t:
     return OPEInputs(obs, actions, rewards, mask, ratios, weights, candidates, gamma)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _continuous_policy_fn(policy):
     """Jitted once per policy kind: `(params, obs [N, T, D], actions [N, T, A], key) -> (log pi [N, T],
     candidate actions [N, T, C, A])`."""
@@ -144,18 +143,18 @@ def model_based_estimates(inputs: OPEInputs, weights: jax.Array, key: jax.Array,
     }
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _importance_fn(name: str):
     """`(inputs, weights [N]) -> []`, jitted once per estimator (vmapped over resamples by the caller)."""
     return jax.jit(lambda inputs, weights: IMPORTANCE[name](inputs.ratios, inputs.rewards, inputs.gamma, weights))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _model_fn(config: FQEConfig):
     return jax.jit(lambda inputs, weights, key: model_based_estimates(inputs, weights, key, config))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _model_resamples_fn(config: FQEConfig):
     """One FQE refit per resample serves FQE, DR and WDR; lax.map keeps one fit in memory at a time."""
     return jax.jit(lambda inputs, weights, key: jax.lax.map(

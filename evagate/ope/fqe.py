@@ -20,8 +20,9 @@ truncated there; that is FQE's own approximation, kept as the paper's baseline h
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import flax.linen as nn
 import jax

@@ -34,7 +34,7 @@ def calibration_plot(entries: list[dict[str, Any]], half_widths: dict[str, float
             ax.plot([], [], " ", label=f"{kind}: unbounded with {len(entries)} policies")
             continue
         width = pad * offsets[kind]
-        for j, j_hat in zip(truth, predicted):
+        for j, j_hat in zip(truth, predicted, strict=False):
             missed = abs(j - j_hat) > half
             ax.errorbar(j + width, j_hat, yerr=half, fmt="none", ecolor="tab:red" if missed else colours[kind],
                         alpha=0.6, capsize=2)
