@@ -16,6 +16,7 @@ ANT = ROOT / "policies" / "brax" / "ant-eva.ckpt"
 ANT_SUITE = ROOT / "suites" / "ant.yaml"
 
 
+@pytest.mark.slow
 def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_path):
     """The shipped pair's own calibration is in-run: the suite's lower-bound rule gives it no basis
     to certify (FAIL, exit 1). A suite that opts in to in-run calibration, with the t bound its 16
@@ -40,12 +41,14 @@ def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_
     assert low["estimate"]["lower"] == lower  # the same seed measures the same behaviour
 
 
+@pytest.mark.slow
 def test_assess_refuses_an_ant_pair_on_a_reacher_suite(cli):
     result = cli("assess", ANT, "--suite", ROOT / "suites" / "reacher.yaml")
     assert result.exit_code == 2
     assert "ant" in result.output and "Traceback" not in result.output
 
 
+@pytest.mark.slow
 def test_log_and_ope_on_continuous_actions(cli, tmp_path):
     """`evagate log` records log-densities for Gaussian actions; logged on-policy (eps 0) every
     importance ratio is 1, so PDIS is the logged episodes' mean discounted return."""

@@ -41,6 +41,7 @@ def _run(env, state, key, steps, params):
 
 
 @pytest.mark.parametrize("env_id", ["brax:reacher", "brax:ant"])
+@pytest.mark.slow
 def test_stored_states_restart_bit_exactly(env_id, tmp_path):
     env = make_env(env_id)
     params = env.with_time_limit(env.default_params(), 1000)
@@ -62,6 +63,7 @@ def test_stored_states_restart_bit_exactly(env_id, tmp_path):
     assert original[2] == again[2]
 
 
+@pytest.mark.slow
 def test_a_restart_from_q_and_qd_alone_is_not_exact_on_spring():
     """Why the whole pipeline state is stored: `pipeline_init(q, qd)` loses spring's velocity
     state, and Ant's rewards differ from the first step."""
@@ -77,6 +79,7 @@ def test_a_restart_from_q_and_qd_alone_is_not_exact_on_spring():
     assert np.abs(original[0] - from_q[0]).max() > 1e-4
 
 
+@pytest.mark.slow
 def test_the_time_limit_truncates_and_ant_terminates_when_it_falls():
     env = make_env("brax:reacher")
     params = env.with_time_limit(env.default_params(), 5)
@@ -91,6 +94,7 @@ def test_the_time_limit_truncates_and_ant_terminates_when_it_falls():
     assert bool(_step(ant, params)(jax.random.PRNGKey(1), fallen, jnp.zeros(8)).terminated)
 
 
+@pytest.mark.slow
 def test_backends_are_part_of_the_id():
     assert env_id_problem("brax:ant") is None
     assert env_id_problem("brax:ant@generalized") is None

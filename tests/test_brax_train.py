@@ -36,6 +36,7 @@ def reacher_run(tmp_path_factory):
     return config, rows, bundle
 
 
+@pytest.mark.slow
 def test_reacher_return_improves(reacher_run):
     """The trained policy's J (256 episodes of the 50-step suite, common random numbers) against
     the same network's at initialisation; training episodes alone are too noisy at this budget."""
@@ -57,6 +58,7 @@ def test_reacher_return_improves(reacher_run):
     assert rows[-1]["entropy"] < rows[0]["entropy"] - 0.2  # the policy's spread shrinks: less control cost
 
 
+@pytest.mark.slow
 def test_predictor_and_penalty_run_and_the_bundle_holds_the_normalizer(reacher_run):
     _, rows, bundle_path = reacher_run
     assert rows[-1]["predictor_active"] == 1.0 and rows[-1]["penalty_active"] == 1.0

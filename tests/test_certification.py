@@ -81,6 +81,7 @@ def calibrated(tmp_path_factory, gridworld_ctx):
 
 
 @pytest.mark.parametrize("interval", ["lemma-3.2", "conformal"])
+@pytest.mark.slow
 def test_intervals_cover_held_out_candidates_at_the_stated_rate(tmp_path, gridworld_ctx, calibrated, interval):
     """95% intervals over 100 held-out candidates of the calibration policies' process. The
     conformal one carries a distribution-free guarantee; zeta_hat bounds the mean squared error."""

@@ -293,6 +293,7 @@ def _evagate(*args):
     )
 
 
+@pytest.mark.slow
 def test_real_process_exit_codes(tmp_path):
     """One real subprocess per outcome: the exit code is what CI sees."""
     gate = ["--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR]

@@ -9,6 +9,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, ROOT
 from evagate.compile_cache import choose_cache, default_cache_dir
 
@@ -26,6 +28,7 @@ def _assess(cache_dir, out, *flags):
     return report
 
 
+@pytest.mark.slow
 def test_second_run_hits_the_cache_and_gives_the_same_report(tmp_path):
     cache = tmp_path / "cache"
     first = _assess(cache, tmp_path / "a.json")
@@ -52,6 +55,7 @@ def _named_by_content(path):
     return path.name == f"{_key(path)}-{hashlib.sha256(path.read_bytes()).hexdigest()[:32]}.jaxexport"
 
 
+@pytest.mark.slow
 def test_a_replaced_or_foreign_export_is_traced_again_and_cannot_change_the_verdict(tmp_path):
     """Another kernel's bytes under a kernel's name fail the name's hash; under a name whose hash
     they match, they deserialize but do not run with this kernel's arguments. Both are traced
@@ -91,6 +95,7 @@ def test_a_cache_with_anything_others_may_write_or_own_is_refused(tmp_path):
         assert "belongs to another user" in choose_cache(cache).note
 
 
+@pytest.mark.slow
 def test_no_cache_writes_nothing(tmp_path):
     cache = tmp_path / "cache"
     _assess(cache, tmp_path / "a.json", "--no-cache")

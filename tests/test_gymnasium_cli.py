@@ -10,6 +10,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tests.conftest import ASSETS, ROOT, register_failing_cartpole, suite_variant
 
@@ -66,6 +67,7 @@ def test_environments_evagate_cannot_use_are_refused_with_what_is_missing(cli, t
     assert log.exit_code == 2 and "evagate log needs a jittable environment" in log.stderr
 
 
+@pytest.mark.slow
 def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
     """The shipped pair was trained in gymnax and calibrated on gymnasium's CartPole (the real
     system) with 20 held-out EvA-RL retrains (benchmarks/sim_to_real.py). 20 support no
@@ -105,6 +107,7 @@ def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
     assert sim.exit_code == 2 and "--transfer-from" in sim.stderr
 
 
+@pytest.mark.slow
 def test_calibrate_transfers_a_predictor_only_between_suites_that_differ_in_deployment(cli, tmp_path):
     pair = tmp_path / "pair.ckpt"
     shutil.copytree(PAIR, pair)
@@ -148,6 +151,7 @@ def test_a_failing_real_system_gives_exit_3_and_leaves_no_output(cli, tmp_path):
     assert (tmp_path / ".pair.ckpt.lock").stat().st_size == 0
 
 
+@pytest.mark.slow
 def test_gymnasium_as_the_assessment_environment(cli, tmp_path):
     """The other direction: assess in gymnasium (from inline start states, filled by CartPole's
     hook), deploy in gymnax. `fit` learns a linear predictor from three policies, and `assess`

@@ -45,6 +45,7 @@ def _states_after(env, steps: int, k: int):
     return jax.vmap(play)(jax.random.split(jax.random.PRNGKey(3), k))
 
 
+@pytest.mark.slow
 def test_stored_states_round_trip_bit_exactly_through_npz(tmp_path):
     env = make_env("gymnax:Breakout-MinAtar")
     states = _states_after(env, 15, 4)
@@ -61,6 +62,7 @@ def test_stored_states_round_trip_bit_exactly_through_npz(tmp_path):
     np.testing.assert_array_equal(obs, expected)
 
 
+@pytest.mark.slow
 def test_restarts_from_a_stored_state_reproduce_the_trajectory():
     """Same stored state, same key: the same assessment returns, twice, for each state."""
     env = make_env("gymnax:Asterix-MinAtar")
@@ -74,6 +76,7 @@ def test_restarts_from_a_stored_state_reproduce_the_trajectory():
     np.testing.assert_array_equal(first, second)
 
 
+@pytest.mark.slow
 def test_stored_states_that_do_not_fit_are_refused():
     env = make_env("gymnax:Breakout-MinAtar")
     arrays = env.state_arrays(_states_after(env, 1, 2))

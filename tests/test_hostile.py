@@ -109,6 +109,7 @@ def test_the_library_refuses_an_unpinned_self_judgement_and_keeps_a_pinned_recor
     assert report.estimate.provenance == "held-out" and report.predictor_pin == PINNED_BY_FLAG
 
 
+@pytest.mark.slow
 def test_a_claimed_zoo_record_on_another_candidate_keeps_its_claim(tmp_path):
     pair = load_bundle(GRIDWORLD.parent / "minatar" / "breakout-eva.ckpt")
     claimed = with_calibration(pair.metadata, {**pair.metadata.calibration, "provenance": "zoo"})

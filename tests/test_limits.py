@@ -59,6 +59,7 @@ def _npy_header(shape, dtype="<f4") -> bytes:
     return buffer.getvalue()  # magic string and header
 
 
+@pytest.mark.slow
 def test_a_start_state_zip_bomb_is_refused_from_its_header(cli, tmp_path):
     """A few MB that inflate past the limit: refused from the .npy header, before numpy allocates."""
     count = NPZ_MAX_BYTES // 4 + 1024

@@ -36,6 +36,7 @@ def test_every_game_ships_an_eva_pair_and_an_a2c_baseline():
 
 
 @pytest.mark.parametrize("name, j_true, mae", shipped_rows())
+@pytest.mark.slow
 def test_shipped_pair_predicts_its_monte_carlo_value(cli, tmp_path, name, j_true, mae):
     suite = ROOT / "suites" / f"{name.split('-')[0]}.yaml"
     out = tmp_path / "report.json"

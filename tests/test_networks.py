@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy, policy_from_config
 from evagate.predictor import TransformerPredictor, predictor_from_config
@@ -23,6 +24,7 @@ def test_categorical_policy_shapes_and_rebuild():
     assert policy_from_config(policy.kind, policy.config()) == policy
 
 
+@pytest.mark.slow
 def test_categorical_policy_samples_its_distribution():
     policy = CategoricalMLPPolicy(observation_shape=(2,), num_actions=2, hidden=4)
     params = policy.init(jax.random.PRNGKey(0))
@@ -44,6 +46,7 @@ def test_categorical_evaluate_matches_its_distribution():
     assert value.shape == (5,)
 
 
+@pytest.mark.slow
 def test_gaussian_policy_log_prob_entropy_and_rebuild():
     policy = GaussianMLPPolicy(observation_shape=(3,), action_dim=2, hidden=8)
     params = policy.init(jax.random.PRNGKey(0))
@@ -63,6 +66,7 @@ def test_gaussian_policy_log_prob_entropy_and_rebuild():
     assert policy_from_config(policy.kind, policy.config()) == policy
 
 
+@pytest.mark.slow
 def test_observation_normalizer_tracks_the_data_and_carries_no_gradient():
     policy = GaussianMLPPolicy(observation_shape=(2,), action_dim=1, hidden=8)
     params = policy.init(jax.random.PRNGKey(0))
@@ -75,6 +79,7 @@ def test_observation_normalizer_tracks_the_data_and_carries_no_gradient():
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree_util.tree_leaves(grads["obs_norm"]))
 
 
+@pytest.mark.slow
 def test_transformer_predictor_of_appendix_b():
     predictor = TransformerPredictor(num_states=5, observation_shape=OBS)
     params = predictor.init(jax.random.PRNGKey(0))
@@ -91,6 +96,7 @@ def test_transformer_predictor_of_appendix_b():
     assert predictor_from_config(predictor.kind, predictor.config()) == predictor
 
 
+@pytest.mark.slow
 def test_return_tokens_are_paired_with_their_states():
     """With paired positions, swapping two returns changes the prediction; with the appendix's
     literal code (every return gets the query's position) the states cannot be told apart."""

@@ -87,6 +87,7 @@ def stochastic_estimates(stochastic):
 
 
 @pytest.mark.parametrize("name", ["tis", "pdis", "dr"])
+@pytest.mark.slow
 def test_unbiased_estimators_average_to_j(stochastic, stochastic_estimates, name):
     j = stochastic[3]
     values = stochastic_estimates[name]
@@ -95,6 +96,7 @@ def test_unbiased_estimators_average_to_j(stochastic, stochastic_estimates, name
     assert standard_error < 0.05  # the band is narrow enough for the check to mean something
 
 
+@pytest.mark.slow
 def test_dr_with_the_exact_q_is_exact_when_dynamics_are_deterministic():
     key = jax.random.PRNGKey(11)
     mdp = random_mdp(key, S, A, deterministic=True, gamma=GAMMA, horizon=HORIZON, start_state=0)
@@ -106,12 +108,14 @@ def test_dr_with_the_exact_q_is_exact_when_dynamics_are_deterministic():
     assert np.abs(estimates["pdis"] - j).mean() > 0.1  # the same data without the model is not exact
 
 
+@pytest.mark.slow
 def test_dr_with_the_exact_q_beats_pdis_when_dynamics_are_stochastic(stochastic, stochastic_estimates):
     j = stochastic[3]
     mse = {name: np.mean((stochastic_estimates[name] - j) ** 2) for name in ("dr", "pdis")}
     assert mse["dr"] < 0.35 * mse["pdis"], mse  # measured: 0.010 against 0.041
 
 
+@pytest.mark.slow
 def test_self_normalized_estimators_have_lower_variance(stochastic):
     mdp, behaviour, target, _, _, perturbed = stochastic
     estimates = estimates_over_datasets(mdp, behaviour, target, perturbed)
@@ -147,6 +151,7 @@ def fqe_q(data, target, gamma):
                        jnp.ones(data["states"].shape[0]), S, iterations=300)
 
 
+@pytest.mark.slow
 def test_tabular_fqe_is_the_q_of_the_empirical_mdp(stochastic):
     mdp, behaviour, target = stochastic[:3]
     data = sample_episodes(jax.random.PRNGKey(5), mdp, behaviour, 300)
@@ -154,6 +159,7 @@ def test_tabular_fqe_is_the_q_of_the_empirical_mdp(stochastic):
                                atol=1e-4)
 
 
+@pytest.mark.slow
 def test_tabular_fqe_converges_to_the_exact_q():
     key = jax.random.PRNGKey(4)
     # Termination 0.3 over 60 steps: the horizon is reached with probability 0.7^60 ~ 5e-10, so the
@@ -167,6 +173,7 @@ def test_tabular_fqe_converges_to_the_exact_q():
     assert errors[2] < 0.05, errors
 
 
+@pytest.mark.slow
 def test_bootstrap_interval_narrows_as_data_grows(stochastic):
     mdp, behaviour, target, j = stochastic[:4]
     widths = []
@@ -232,6 +239,7 @@ def test_trajectories_of_different_lengths(padding):
         np.testing.assert_allclose(float(value), expected[name], rtol=1e-5, err_msg=name)
 
 
+@pytest.mark.slow
 def test_fqe_estimate_matches_the_exact_value_with_plenty_of_data():
     key = jax.random.PRNGKey(8)
     mdp = random_mdp(key, S, A, termination=0.3, gamma=GAMMA, horizon=60)
@@ -243,6 +251,7 @@ def test_fqe_estimate_matches_the_exact_value_with_plenty_of_data():
     assert abs(float(estimate) - float(exact_value(mdp, target))) < 0.03
 
 
+@pytest.mark.slow
 def test_fqe_with_continuous_actions_learns_q_of_s_and_a():
     """One-step episodes, r = -a^2, behaviour uniform on [-1, 1]; the evaluated policy is
     N(0.5, 0.1^2), so J = -(0.5^2 + 0.1^2) = -0.26. FQE's Q(s, a) network must learn the reward's

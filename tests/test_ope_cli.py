@@ -43,6 +43,7 @@ def test_log_writes_the_documented_format(logged):
     assert np.all(data["rewards"][~mask] == 0) and np.all(data["obs"][~mask] == 0)  # the padding convention
 
 
+@pytest.mark.slow
 def test_ope_estimates_the_risky_policys_value(cli, logged, tmp_path):
     out = tmp_path / "ope.json"
     result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", logged,

@@ -45,6 +45,7 @@ def test_the_centre_of_the_discount_weights():
 
 
 @pytest.mark.parametrize("pairing", ["end", "centre"])
+@pytest.mark.slow
 def test_episodes_in_progress_carry_the_policy_of_their_pairing_step(pairing):
     """An episode of age a after U updates took its step of age min(a - 1, centre) in update
     floor((U T - a + that age) / T): the policy that acted then is its pair."""
@@ -59,6 +60,7 @@ def test_episodes_in_progress_carry_the_policy_of_their_pairing_step(pairing):
         assert (policy[age > pairing_age(config) + STEPS_PER_UPDATE] < UPDATES - 1).any()
 
 
+@pytest.mark.slow
 def test_buffer_entries_hold_their_pair_policy_and_its_xi():
     """"end" pairs each finished episode with the update it ended in (Algorithm 1); "centre" with an
     earlier one for episodes that ran past their centre. Held-out policies' episodes never enter the fit."""
@@ -81,6 +83,7 @@ def test_buffer_entries_hold_their_pair_policy_and_its_xi():
                        for slot in range(fit.valid.shape[0]))
 
 
+@pytest.mark.slow
 def test_calibration_keeps_the_held_out_policies_whose_episodes_have_all_ended():
     """Held out: updates 4, 9, 14, 19 of 20. "end": each policy's episodes end in its own update, so
     all four count. "centre": an episode paired at age 10 may run 9 more steps (3 updates of 4), so

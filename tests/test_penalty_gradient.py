@@ -27,6 +27,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from evagate.losses import deployment_penalty_score, predictability_penalty, reward_to_go, score_surrogate
 
@@ -146,6 +147,7 @@ def cosine(a, b):
     return float(np.sum(a * b) / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
+@pytest.mark.slow
 def test_exact_gradient_of_eq_13_is_what_the_linear_solve_says():
     """The exact side, checked by central differences on the closed form."""
     transitions, rewards, phi, mu, theta = make_mdp(jax.random.PRNGKey(7))
@@ -158,6 +160,7 @@ def test_exact_gradient_of_eq_13_is_what_the_linear_solve_says():
     assert np.linalg.norm(exact) > 1e-2  # a gradient worth matching
 
 
+@pytest.mark.slow
 def test_mean_penalty_gradient_estimate_matches_eq_13():
     estimates, exact = batch_estimates()
     mean = estimates.mean(axis=0)

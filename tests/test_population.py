@@ -20,6 +20,7 @@ from evagate.training import TrainSpec, _load_checkpoint, _train_fns, config_for
 SUITE = ROOT / "suites" / "breakout.yaml"
 
 
+@pytest.mark.slow
 def test_a_copy_acts_at_its_temperature_and_mixing():
     policy = CategoricalMLPPolicy(observation_shape=(4,), num_actions=3, hidden=8, layers=1)
     params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
@@ -55,6 +56,7 @@ def test_perturbations_are_drawn_evenly_and_from_older_snapshots_only():
     assert temperature.max() <= 4.0 and epsilon.max() <= 0.8 and noise.max() <= 0.5
 
 
+@pytest.mark.slow
 def test_parameter_noise_leaves_the_observation_normaliser_alone():
     policy = GaussianMLPPolicy(observation_shape=(3,), action_dim=2, hidden=8, layers=1)
     params = jax.device_get(policy.init(jax.random.PRNGKey(0)))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import pytest
 
 from conftest import GRIDWORLD
 from evagate.bundle import make_metadata, save_bundle
@@ -33,6 +34,7 @@ def test_too_few_live_states_is_bad_input(cli, tmp_path):
     assert result.exit_code == 2 and "only 4 live states" in result.stderr  # risky dies on its 4th move
 
 
+@pytest.mark.slow
 def test_minatar_samples_make_a_valid_suite(cli, tmp_path):
     env = make_env("gymnax:Breakout-MinAtar")
     policy = CategoricalMLPPolicy(observation_shape=env.observation_shape, num_actions=env.action_space.n)
@@ -56,6 +58,7 @@ def test_minatar_samples_make_a_valid_suite(cli, tmp_path):
     assert wrong.exit_code == 2 and "metadata.observation_shape" in wrong.stderr
 
 
+@pytest.mark.slow
 def test_without_a_base_policy_random_actions_visit_distinct_states(cli, tmp_path):
     """A bootstrap suite's states: no --from, a uniform-random policy is rolled out; same seed, same file."""
     args = ["suite", "sample", "--env", "gymnax:Breakout-MinAtar", "--k", 4, "--episodes", 4, "--steps", 30]

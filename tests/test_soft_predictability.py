@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from evagate.soft_predictability import (
     discounted_values,
@@ -30,6 +31,7 @@ def test_predictor_matrix_is_eq_9_by_hand():
     np.testing.assert_allclose(values @ predictability_quadratic(m, mu) @ values, 24.5, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_discounted_values_match_the_finite_horizon_recursion():
     mdp = random_mdp(jax.random.PRNGKey(0), 5, 2, termination=0.2, gamma=0.9, horizon=200)
     policy = jax.nn.softmax(jax.random.normal(jax.random.PRNGKey(1), (5, 2)))
@@ -59,6 +61,7 @@ def trials(count=24, betas=(0.0, 10.0, 100.0)):
     return np.asarray(j), np.asarray(j_hat), np.asarray(zeta2), m, mu
 
 
+@pytest.mark.slow
 def test_lemma_3_2_on_every_trial_and_the_trade_off_of_proposition_3_1():
     j, j_hat, zeta2, _, _ = trials()
     assert np.all((j - j_hat) ** 2 <= zeta2 + 1e-7)  # Lemma 3.2, trial by trial
@@ -68,6 +71,7 @@ def test_lemma_3_2_on_every_trial_and_the_trade_off_of_proposition_3_1():
     assert mean_zeta2[2] < 0.5 * mean_zeta2[0]
 
 
+@pytest.mark.slow
 def test_beta_zero_finds_the_optimal_policy():
     """With beta = 0, gradient ascent from uniform logits reaches the value of policy iteration."""
     mdp = random_mdp(jax.random.PRNGKey(5), 5, 2, termination=0.0, gamma=0.9)

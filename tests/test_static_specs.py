@@ -7,11 +7,14 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from evagate.envs.record_specs import live_specs
 from evagate.envs.static import SPECS_PATH
 from tests.conftest import ASSETS, ROOT
 
 
+@pytest.mark.slow
 def test_the_recorded_specs_are_the_live_adapters():
     assert json.loads(SPECS_PATH.read_text()) == live_specs(), "rerun: python -m evagate.envs.record_specs"
 
@@ -26,6 +29,7 @@ def _validate_without_jax(suite) -> tuple[int, bool, str]:
     return int(code), imported == "True", done.stderr
 
 
+@pytest.mark.slow
 def test_suite_validate_answers_without_jax_and_still_checks_the_start_states():
     assert _validate_without_jax(ROOT / "suites" / "breakout.yaml")[:2] == (0, False)
     assert _validate_without_jax(ROOT / "suites" / "gridworld.yaml")[:2] == (0, False)

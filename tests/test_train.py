@@ -31,6 +31,9 @@ SUITE = ROOT / "suites" / "breakout.yaml"
 RANDOM_POLICY_RETURN = 0.45  # measured: a uniform policy scores 0.38-0.50 per Breakout episode
 
 
+# Every test here trains (a shared run, or its own): the module is in the slow tier.
+pytestmark = pytest.mark.slow
+
 @pytest.fixture(scope="session")
 def ctx() -> SuiteContext:
     return SuiteContext.build(load_suite(SUITE))

@@ -65,6 +65,7 @@ def test_temperature_divides_the_logits_and_mixing_moves_probability():
         MixedCategoricalPolicy(**policy.config(), epsilon=0.7, favour=0.5)
 
 
+@pytest.mark.slow
 def test_gaussian_perturbations_scale_the_std_and_mix_with_the_box():
     policy = GaussianMLPPolicy(observation_shape=(3,), action_dim=2, hidden=8, layers=1)
     params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
