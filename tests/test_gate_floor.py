@@ -7,7 +7,7 @@ from __future__ import annotations
 import jax
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, suite_variant
 from evagate.assess import assess
 from evagate.bundle import load_bundle, make_metadata, save_bundle
 from evagate.measure import SuiteContext
@@ -61,13 +61,18 @@ def test_untrained_and_uniform_policies_fail_every_shipped_minatar_gate(floor):
 
 @pytest.mark.slow
 def test_an_untrained_breakout_policy_fails_the_shipped_gate_in_the_terminal(cli, tmp_path):
-    """The case that used to PASS: a Breakout network with fresh weights, gated as the README shows."""
-    ctx = SuiteContext.build(load_suite(ROOT / "suites" / "breakout.yaml"))
+    """The case that used to PASS: a Breakout network with fresh weights, gated as the README shows
+    (the suite's pinned gate, no --predictor), and by the shipped pair's predictor."""
+    suite = ROOT / "suites" / "breakout.yaml"
+    ctx = SuiteContext.build(load_suite(suite))
     policy = policy_of(ctx)
     candidate = _bundle(tmp_path / "untrained.ckpt", ctx, policy,
                         jax.device_get(policy.init(jax.random.PRNGKey(41_000_999))))
-    for gate in _shipped("breakout"):
-        result = cli("assess", candidate.path, "--suite", ROOT / "suites" / "breakout.yaml", "--predictor", MINATAR / gate)
+    unpinned = suite_variant(tmp_path, suite, predictor=None)
+    runs = [("assess", candidate.path, "--suite", suite)]
+    runs += [("assess", candidate.path, "--suite", unpinned, "--predictor", MINATAR / gate) for gate in _shipped("breakout")]
+    for args in runs:
+        result = cli(*args)
         assert result.exit_code == 1, result.output
         assert "FAIL" in result.stdout and "Traceback" not in result.output
         # the reason is shown: below the threshold, unlike the calibration policies, or no basis to certify

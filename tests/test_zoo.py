@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, suite_variant
 from evagate.bundle import load_bundle
 from evagate.policy import (
     CategoricalMLPPolicy,
@@ -255,5 +255,6 @@ def test_a_brax_zoo_perturbs_gaussian_policies_and_fits_a_moments_gate(cli, tmp_
     fitted = cli("fit", "--suite", reacher, "--zoo", folder, "--out", gate)
     assert fitted.exit_code == 0, fitted.output
     assert load_bundle(gate).predictor.config()["fingerprint_kind"] == "moments"
-    gated = cli("assess", folder / "policies" / "run7000-stage1-favour0.5.ckpt", "--suite", reacher, "--predictor", gate)
+    gated = cli("assess", folder / "policies" / "run7000-stage1-favour0.5.ckpt", "--suite",
+                suite_variant(tmp_path, reacher, predictor=None), "--predictor", gate)
     assert gated.exit_code == 1 and "FAIL" in gated.stdout  # an in-sample calibration certifies nothing
