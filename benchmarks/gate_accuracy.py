@@ -274,14 +274,7 @@ def run_game(game: str, args) -> dict | None:
         a = designed[1].loaded.suite.assessment
         designed_cost = designed[1].k * a.rollouts_per_state * a.horizon / mc_steps
     return {
-        "game": game,
-        "release_j": release_j,
-        "release_se": release_se,
-        "thresholds": thresholds,
-        "table": table,
-        "rows": rows,
-        "floor": floor,
-        "test": len(rows),
+        **_result(game, release_j, release_se, thresholds, table, rows, floor),
         "dr_rows": dr_rows,
         "dr_setup": {"logged": args.logged, "model_resamples": args.model_resamples},
         "calibration": len(member_names(manifest, "calibration")),
@@ -303,6 +296,13 @@ def run_game(game: str, args) -> dict | None:
         if designed is not None
         else None,
     }
+
+
+def _result(game: str, release_j: float, release_se: float, thresholds: dict, table: dict, rows: list,
+            floor: list) -> dict:
+    """The fields every environment's result has (the report reads them)."""
+    return {"game": game, "release_j": release_j, "release_se": release_se, "thresholds": thresholds,
+            "table": table, "rows": rows, "floor": floor, "test": len(rows)}
 
 
 def run_sim_to_real(args) -> dict | None:
@@ -375,14 +375,7 @@ def run_sim_to_real(args) -> dict | None:
     real = np.array([r["j"] for r in rows])
     a = ctx.loaded.suite.assessment
     return {
-        "game": "cartpole-real",
-        "release_j": release_j,
-        "release_se": release_se,
-        "thresholds": thresholds,
-        "table": table,
-        "rows": rows,
-        "floor": floor,
-        "test": len(rows),
+        **_result("cartpole-real", release_j, release_se, thresholds, table, rows, floor),
         "calibration": len(gate.metadata.calibration["policies"]),
         "fit": len(member_names(manifest, "fit")),
         "cost": ctx.k * a.rollouts_per_state * a.horizon / (1024 * ctx.loaded.suite.deployment.horizon),

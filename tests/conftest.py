@@ -140,3 +140,14 @@ def pinned(bundle: Path) -> list:
     from evagate.bundle import load_bundle
 
     return ["--predictor", bundle, "--predictor-sha256", load_bundle(bundle).sha256]
+
+
+def gridworld_policy_metadata(table, training=None):
+    """Metadata of a tabular G.1 policy bundle (deployment 4x4, assessment 2x2)."""
+    from evagate.bundle import make_metadata
+    from evagate.envs.gridworld import DEPLOY_4X4
+    from evagate.gridworld_policies import GRIDWORLD_POLICY
+
+    return make_metadata(bundle_kind="policy", env={"deployment": DEPLOY_4X4.env_id, "assessment": "gridworld:assess-2x2"},
+                         observation_shape=DEPLOY_4X4.observation_shape, action_space=DEPLOY_4X4.action_space,
+                         policy=GRIDWORLD_POLICY, policy_params={"table": table}, training=training)

@@ -8,22 +8,14 @@ import shutil
 import numpy as np
 import pytest
 
-from conftest import GRIDWORLD, data_files
-from evagate.bundle import load_bundle, make_metadata, save_bundle
-from evagate.envs.gridworld import DEPLOY_4X4
+from conftest import GRIDWORLD, data_files, gridworld_policy_metadata
+from evagate.bundle import load_bundle, save_bundle
 from evagate.errors import CheckpointError
 from evagate.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
 
 
 def _policy_metadata(table: np.ndarray):
-    return make_metadata(
-        bundle_kind="policy",
-        env={"deployment": DEPLOY_4X4.env_id, "assessment": "gridworld:assess-2x2"},
-        observation_shape=DEPLOY_4X4.observation_shape,
-        action_space=DEPLOY_4X4.action_space,
-        policy=GRIDWORLD_POLICY,
-        policy_params={"table": table},
-    )
+    return gridworld_policy_metadata(table)
 
 
 def test_shipped_bundle_round_trips_and_rebuilds_its_policy():

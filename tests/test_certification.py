@@ -12,13 +12,12 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, suite_variant
+from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, gridworld_policy_metadata, suite_variant
 from evagate.assess import assess, verify
-from evagate.bundle import load_bundle, make_metadata, save_bundle
+from evagate.bundle import load_bundle, save_bundle
 from evagate.calibrate import calibration_record, refreshed_metadata
-from evagate.envs.gridworld import DEPLOY_4X4
 from evagate.fit import fit_linear_predictor
-from evagate.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
+from evagate.gridworld_policies import G1_POLICIES, policy_table
 from evagate.measure import SuiteContext
 from evagate.suite import load_suite
 
@@ -34,15 +33,7 @@ def _policy_bundle(path, deploy_path, assess_moves):
     """A G.1-style tabular policy; its path is in the metadata, so equal tables are distinct bundles
     (one process can produce one policy twice)."""
     table = policy_table(deploy_path, assess_moves)
-    metadata = make_metadata(
-        bundle_kind="policy",
-        env={"deployment": DEPLOY_4X4.env_id, "assessment": "gridworld:assess-2x2"},
-        observation_shape=DEPLOY_4X4.observation_shape,
-        action_space=DEPLOY_4X4.action_space,
-        policy=GRIDWORLD_POLICY,
-        policy_params={"table": table},
-        training={"source": "tests/test_certification.py", "name": path.name},
-    )
+    metadata = gridworld_policy_metadata(table, {"source": "tests/test_certification.py", "name": path.name})
     return load_bundle(save_bundle(path, metadata, policy_params={"table": table}))
 
 

@@ -31,6 +31,10 @@ SUITE = ROOT / "suites" / "breakout.yaml"
 RANDOM_POLICY_RETURN = 0.45  # measured: a uniform policy scores 0.38-0.50 per Breakout episode
 
 
+# The small run of the vmapped-seed and beta-sweep tests (one configuration, so one compiled update).
+SEEDS_CONFIG = dict(num_envs=16, num_steps=32, total_timesteps=16 * 32 * 12, beta=0.01, warmup_samples=64,
+                    predictor_batch=32, buffer_policies=8, episodes_per_policy=16, penalty_starts=16)
+
 # Every test here trains (a shared run, or its own): the module is in the slow tier.
 pytestmark = pytest.mark.slow
 
@@ -202,18 +206,7 @@ def test_frozen_predictor_stays_fixed_and_gives_feedback_from_the_start(run, spe
 def test_vmapped_seeds_each_reproduce_their_lone_run(ctx, tmp_path):
     """Seeds 0 and 1 trained together (vmapped) against seed 1 alone: the same episodes and losses,
     past the warm-up into the penalty; and the two vmapped seeds differ from each other."""
-    config = config_for_suite(
-        ctx,
-        num_envs=16,
-        num_steps=32,
-        total_timesteps=16 * 32 * 12,
-        beta=0.01,
-        warmup_samples=64,
-        predictor_batch=32,
-        buffer_policies=8,
-        episodes_per_policy=16,
-        penalty_starts=16,
-    )
+    config = config_for_suite(ctx, **SEEDS_CONFIG)
     together = TrainSpec(config=config, seed=0, num_seeds=2, checkpoint_every=12)
     alone = replace(together, seed=1, num_seeds=1)
     rows = {}
@@ -234,18 +227,7 @@ def test_a_beta_sweep_is_one_vmapped_job_whose_cells_are_their_lone_runs(ctx, tm
     """`--beta 0,0.01` with seed 1: the beta = 0.01 cell reproduces seed 1 trained alone at 0.01,
     the beta = 0 cell never applies the penalty (standard A2C), and each cell gets its own bundle
     (with its own beta in the metadata) and a row of the summary table."""
-    config = config_for_suite(
-        ctx,
-        num_envs=16,
-        num_steps=32,
-        total_timesteps=16 * 32 * 12,
-        beta=0.01,
-        warmup_samples=64,
-        predictor_batch=32,
-        buffer_policies=8,
-        episodes_per_policy=16,
-        penalty_starts=16,
-    )  # the config of the vmapped-seeds test: its compiled update is shared
+    config = config_for_suite(ctx, **SEEDS_CONFIG)  # the vmapped-seeds test's: its compiled update is shared
     alone = TrainSpec(config=config, seed=1, num_seeds=1, checkpoint_every=12)
     sweep = replace(alone, betas=(0.0, 0.01))
     run_training(alone, ctx, tmp_path / "alone")
