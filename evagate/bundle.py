@@ -1,5 +1,5 @@
 """Bundle checkpoints (`NAME.ckpt/`): orbax items for the policy and predictor parameters and one
-JSON metadata item (DESIGN.md, 'Bundle').
+JSON metadata item (docs/contracts.md, 'Bundle').
 
 Loading never executes what it reads: the networks are rebuilt from the metadata's `kind` and
 `config`, and every array is checked against the SHA-256 the metadata holds, because orbax

@@ -1,5 +1,5 @@
 """The `evagate` command line. It only parses, prints and exits: the work happens in the library,
-and this is the one place where typed errors become exit codes (DESIGN.md, 'Commands').
+and this is the one place where typed errors become exit codes (docs/contracts.md, 'Exit codes').
 
 Heavy modules (JAX, orbax) are imported inside the commands that need them, so `suite validate`
 and `suite schema` answer without starting JAX.

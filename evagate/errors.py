@@ -1,6 +1,6 @@
 """Typed errors. Each carries its exit code; only `cli.py` turns them into an exit.
 
-Exit codes (DESIGN.md): 0 PASS / done, 1 FAIL, 2 bad input, 3 runtime error.
+Exit codes (docs/contracts.md): 0 PASS / done, 1 FAIL, 2 bad input, 3 runtime error.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Assessment suites: the YAML contract of DESIGN.md, validated by pydantic. No JAX here, so
+"""Assessment suites: the YAML contract of docs/contracts.md, validated by pydantic. No JAX here, so
 `evagate suite validate` answers instantly.
 
 A suite's identity is the SHA-256 of its canonical form plus the bytes of the files it names.
@@ -140,7 +140,7 @@ class Gate(_Strict):
 
 
 class Suite(_Strict):
-    """An assessment suite (DESIGN.md, 'Suite (YAML)')."""
+    """An assessment suite (docs/contracts.md, 'Suite (YAML)')."""
 
     name: str = Field(min_length=1)
     deployment: Deployment

@@ -1,4 +1,4 @@
-"""The environment ids evagate knows (DESIGN.md), checked without importing any simulator."""
+"""The environment ids evagate knows (docs/contracts.md, 'Environment ids'), checked without importing any simulator."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The gate's report record (DESIGN.md, 'Report'). Terminal, JSON, JUnit and Markdown views all
+"""The gate's report record (docs/contracts.md, 'Report'). Terminal, JSON, JUnit and Markdown views all
 render this one record."""
 
 from __future__ import annotations
