@@ -11,8 +11,8 @@ A cell is one (env, seed) run of `evagate train`'s beta sweep, beta in {0, 5e-4}
 CPU defaults of `evagate train` for Brax (256 envs x 10 steps, LR 3e-3, returns paired with the
 Xi_A of the policy at their discount centre; README). The first grid, with returns paired at the
 episode's end, is kept in `benchmarks/results/brax-end-pairing.md`. It checkpoints
-while it trains and writes result.json when evaluated, so the same command resumes after a kill
-or in a later session. Order: seed 0 of every env first (the shipped bundles), then the others.
+while it trains and writes result.json when evaluated, so the same command resumes after a kill.
+Order: seed 0 of every env first (the shipped bundles), then the others.
 
 Each policy of a cell is evaluated against the Monte Carlo truth:
 - J: the mean discounted return (gamma 0.99, 1000 steps) of 512 deployment episodes from mu_D

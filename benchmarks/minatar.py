@@ -8,7 +8,7 @@
 
 Every (game, beta, predictor mode, seed) is a cell with its own run directory under
 runs/benchmarks/minatar/ (git-ignored). A cell checkpoints while it trains and writes result.json
-when it is evaluated, so the same command, run again after a kill or in a later session, resumes
+when it is evaluated, so the same command, run again after a kill, resumes
 the unfinished cell and skips the finished ones. After each cell the results file is rewritten
 from every result.json: benchmarks/results/minatar.md (grid) or minatar-lr.md (sweep).
 
