@@ -171,14 +171,12 @@ def _location(loc: tuple[Any, ...]) -> str:
     return ".".join(str(part) for part in loc) or "(top level)"
 
 
-class _SuiteLoader(yaml.SafeLoader):
-    """yaml's safe loader without aliases: `*name` lets a few lines expand to a huge document."""
-
-    def compose_node(self, parent, index):
-        if self.check_event(yaml.events.AliasEvent):
-            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a suite",
-                                              self.peek_event().start_mark)
-        return super().compose_node(parent, index)
+def _refuse_aliases(text: str) -> None:
+    """An alias (`*name`) lets a few lines expand to a huge document: refuse any. Parsing yields
+    events only; nothing is constructed."""
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, yaml.AliasEvent):
+            raise yaml.parser.ParserError(None, None, "aliases (*name) are not allowed in a suite", event.start_mark)
 
 
 def _read_yaml(path: Path) -> dict[str, Any]:
@@ -187,7 +185,9 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     except InputError as exc:
         raise SuiteError(exc.message, file=str(path)) from None
     try:
-        data = yaml.load(path.read_text(), Loader=_SuiteLoader)  # noqa: S506 (a safe loader)
+        text = path.read_text()
+        _refuse_aliases(text)
+        data = yaml.safe_load(text)
     except RecursionError:
         raise SuiteError("nested too deeply", file=str(path)) from None
     except yaml.YAMLError as exc:
