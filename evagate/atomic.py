@@ -50,19 +50,23 @@ _AT_FDCWD = -100
 
 
 @functools.lru_cache(maxsize=1)
-def _libc():
-    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+def _renameat2():
+    """The C library's renameat2, or None where there is none."""
+    try:
+        function = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return None
+    function.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    return function
 
 
 def exchange(a: Path, b: Path) -> bool:
     """Swap the paths `a` and `b` (both exist) in one atomic step: renameat2(RENAME_EXCHANGE), so
     a reader of either path sees one whole entry or the other, never none. False where the kernel,
     the file system or the C library cannot (the caller then falls back)."""
-    try:
-        renameat2 = _libc().renameat2
-    except (OSError, AttributeError):
+    renameat2 = _renameat2()
+    if renameat2 is None:
         return False
-    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
     if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
         return True
     code = ctypes.get_errno()

@@ -83,6 +83,8 @@ class BundleMetadata(BaseModel):
     training: dict[str, Any] | None = None
     calibration: dict[str, Any] | None = None
     versions: dict[str, str]
+    arrays: dict[str, ArrayRecord]
+    content_sha256: str = ""
 
     @field_validator("training")
     @classmethod
@@ -90,8 +92,6 @@ class BundleMetadata(BaseModel):
         if value is not None:
             TrainingRecord.model_validate(value)  # checked, kept as stored (its hash covers the dict)
         return value
-    arrays: dict[str, ArrayRecord]
-    content_sha256: str = ""
 
 
 @dataclass(frozen=True)

@@ -87,27 +87,27 @@ def _check_outputs(outputs: dict[str, Optional[Path]], inputs: list[Optional[Pat
             raise InputError("cannot be written here (permissions)", file=str(path), field=option)
 
 
-def _suite_inputs(suite: Path) -> list[Path]:
-    """The suite file and the start-state file it names (a report must not replace either)."""
-    from evagate.suite import parse_suite
+def _load_suite(path: Path):
+    from evagate.suite import load_suite
 
-    start = parse_suite(suite).assessment.start_states
-    return [suite] + ([suite.parent / start] if isinstance(start, str) else [])
+    return load_suite(path)
+
+
+def _suite_inputs(loaded) -> list[Path]:
+    """The suite file and the start-state file it names (a report must not replace either)."""
+    start = loaded.suite.assessment.start_states
+    return [loaded.path] + ([loaded.path.parent / start] if isinstance(start, str) else [])
 
 
 def _trusted_predictor(ctx, given: Optional[Path]):
     """`--predictor`, else the suite's pinned predictor (checked against its pin), else None."""
     from evagate.bundle import load_bundle
-    from evagate.trust import check_pin, suite_pin
+    from evagate.trust import load_predictor, suite_pin
 
     if given is not None:
         return load_bundle(given)
     pinned = suite_pin(ctx.loaded)
-    if pinned is None:
-        return None
-    bundle = load_bundle(pinned.path)
-    check_pin(pinned, bundle.sha256)
-    return bundle
+    return None if pinned is None else load_predictor(pinned)
 
 
 def _console() -> Console:
@@ -189,15 +189,16 @@ def _main(
         configure(choice)
 
 
-def _context(suite_path: Path, threshold: float | None = None):
-    """Load a suite and build its environments; `threshold` overrides the gate's (the suite's
-    hashes stay those of the file, and the report shows the threshold that was applied)."""
+def _context(suite, threshold: float | None = None):
+    """Build a suite's environments (`suite`: its path, or the suite already loaded); `threshold`
+    overrides the gate's (the suite's hashes stay those of the file, and the report shows the
+    threshold that was applied)."""
     import dataclasses
 
     from evagate.measure import SuiteContext
-    from evagate.suite import load_suite
+    from evagate.suite import LoadedSuite, load_suite
 
-    loaded = load_suite(suite_path)
+    loaded = suite if isinstance(suite, LoadedSuite) else load_suite(suite)
     if threshold is not None:
         gate = loaded.suite.gate.model_copy(update={"threshold": threshold})
         loaded = dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": gate}))
@@ -231,15 +232,15 @@ def assess(
         from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_report
         from evagate.suite import load_suite
-        from evagate.trust import check_pin, choose_predictor
+        from evagate.trust import choose_predictor, load_predictor
 
-        choice = choose_predictor(load_suite(suite), predictor, predictor_sha256)
+        loaded = load_suite(suite)
+        choice = choose_predictor(loaded, predictor, predictor_sha256)
         _check_outputs({"--json": json_out, "--junit": junit, "--markdown": markdown},
-                       [checkpoint, choice.path, baseline, *_suite_inputs(suite)])
-        ctx = _context(suite, threshold)
+                       [checkpoint, choice.path, baseline, *_suite_inputs(loaded)])
+        ctx = _context(loaded, threshold)
         candidate = load_bundle(checkpoint)
-        pred = load_bundle(choice.path)
-        check_pin(choice, pred.sha256)
+        pred = load_predictor(choice)
         base = load_bundle(baseline) if baseline else None
         report = run_assess(candidate, pred, ctx, seed, baseline=base, predictor_pin=choice.pinned_by)
         render_report(report, _console())
@@ -549,8 +550,9 @@ def verify(
         from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_verify
 
-        _check_outputs({"--json": json_out}, [checkpoint, predictor, *_suite_inputs(suite)])
-        ctx = _context(suite)
+        loaded = _load_suite(suite)
+        _check_outputs({"--json": json_out}, [checkpoint, predictor, *_suite_inputs(loaded)])
+        ctx = _context(loaded)
         candidate = load_bundle(checkpoint)
         pred = _trusted_predictor(ctx, predictor)
         if pred is None and fail_on_miss:
@@ -732,8 +734,9 @@ def ope(
         from evagate.report.terminal import render_ope
 
         names = parse_estimators(estimators)
-        _check_outputs({"--json": json_out}, [checkpoint, data, *_suite_inputs(suite)])
-        ctx = _context(suite)
+        loaded = _load_suite(suite)
+        _check_outputs({"--json": json_out}, [checkpoint, data, *_suite_inputs(loaded)])
+        ctx = _context(loaded)
         candidate = load_bundle(checkpoint)
         logged = load_logged(data)
         report = ope_report(candidate, ctx, logged, str(data), names, seed, resamples, model_resamples)
@@ -772,8 +775,9 @@ def compare(
         from evagate.report.terminal import render_compare
 
         names = parse_estimators(estimators) if data else ()
-        _check_outputs({"--json": json_out}, [checkpoint, predictor, data, *_suite_inputs(suite)])
-        ctx = _context(suite)
+        loaded = _load_suite(suite)
+        _check_outputs({"--json": json_out}, [checkpoint, predictor, data, *_suite_inputs(loaded)])
+        ctx = _context(loaded)
         candidate = load_bundle(checkpoint)
         pred = _trusted_predictor(ctx, predictor) or own_predictor(candidate, ctx)
         logged = load_logged(data) if data else None

@@ -28,6 +28,7 @@ NPZ_MAX_ARRAYS = 256
 NPZ_MAX_BYTES = 1024 * MIB  # all arrays of one archive, decompressed
 BUNDLE_MAX_BYTES = 4096 * MIB
 BUNDLE_MAX_ENTRIES = 10_000
+NPY_HEADERS = {(1, 0): npy_format.read_array_header_1_0, (2, 0): npy_format.read_array_header_2_0}
 
 
 def regular_file(path: Path, max_bytes: int, field: str | None = None, what: str = "file") -> Path:
@@ -98,10 +99,9 @@ def load_npz(path: Path, field: str | None = None, max_bytes: int = NPZ_MAX_BYTE
             try:
                 with archive.open(member) as stream:
                     version = npy_format.read_magic(stream)
-                    headers = {(1, 0): npy_format.read_array_header_1_0, (2, 0): npy_format.read_array_header_2_0}
-                    if version not in headers:
+                    if version not in NPY_HEADERS:
                         raise InputError(f"array '{name}' has .npy format {version}, which is not read", **where)
-                    shape, fortran, dtype = headers[version](stream)
+                    shape, fortran, dtype = NPY_HEADERS[version](stream)
                     if dtype.hasobject:
                         raise InputError(f"array '{name}' holds Python objects (only numeric arrays are read)", **where)
                     size = int(np.prod(shape, dtype=object)) * dtype.itemsize

@@ -86,8 +86,6 @@ class Assessment(_Strict):
             return value
         if not value:
             raise ValueError("at least one start state is needed")
-        if len(value) > MAX_START_STATES:
-            raise ValueError(f"{len(value)} start states (at most {MAX_START_STATES})")
         if len({len(row) for row in value}) != 1:
             raise ValueError("inline start states must all have the same length")
         return value

@@ -68,6 +68,15 @@ def suite_pin(loaded: LoadedSuite) -> PredictorChoice | None:
     return None if pin is None else PredictorChoice(loaded.path.parent / pin.path, pin.sha256, PINNED_BY_SUITE)
 
 
+def load_predictor(choice: PredictorChoice):
+    """Load the chosen predictor bundle, refusing it unless its content hash is the pinned one."""
+    from evagate.bundle import load_bundle  # orbax and JAX: not for the report views that read PIN_TEXT
+
+    bundle = load_bundle(choice.path)
+    check_pin(choice, bundle.sha256)
+    return bundle
+
+
 def check_pin(choice: PredictorChoice, predictor_sha256: str) -> None:
     """Refuse a predictor whose content hash is not the pinned one."""
     if choice.sha256 is not None and predictor_sha256 != choice.sha256:
