@@ -74,7 +74,7 @@ def parse_overrides(pairs: list[str]) -> dict:
     typed as the field's default, in its own directory of cells (not in brax.md)."""
     from dataclasses import fields
 
-    from evagate.train import TrainConfig
+    from evagate.train.eva_a2c import TrainConfig
 
     defaults = {f.name: f.default for f in fields(TrainConfig)}
     overrides = {}
@@ -103,7 +103,7 @@ def _evaluation_keys(key):
 def truth_and_prediction(bundle, ctx, key):
     """A fresh assessment of the bundle's policy, its Monte Carlo returns `[states, rollouts]` and its
     own predictor's V_hat of those states `[states]`."""
-    from evagate.measure import measure_behaviour
+    from evagate.evaluation.measure import measure_behaviour
 
     behaviour = measure_behaviour(bundle, ctx, key)
     reset_key, rollout_key, _ = _evaluation_keys(key)
@@ -141,9 +141,9 @@ def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
 
 def train_cell(env_name: str, seed: int, steps: int, out: Path, overrides: dict | None = None):
     """Train (or resume) one (env, seed) beta sweep in `out` -> (spec, ctx, bundles, rows, steps/s)."""
-    from evagate.measure import SuiteContext
+    from evagate.evaluation.measure import SuiteContext
     from evagate.suite import load_suite
-    from evagate.training import TrainSpec, config_for_suite, run_training
+    from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{env_name}.yaml"))
     spec = TrainSpec(config=config_for_suite(ctx, total_timesteps=steps, beta=max(BETAS), **(overrides or {})), seed=seed,
@@ -163,8 +163,8 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
     """Train (or resume) one (env, seed) beta sweep, evaluate both policies, write result.json."""
     import jax
 
-    from evagate.atomic import write_text_atomic
     from evagate.bundle import load_bundle
+    from evagate.runtime.atomic import write_text_atomic
 
     out = cell_dir(env_name, seed, quick, ablation_tags(steps, overrides, quick))
     result_path = out / "result.json"

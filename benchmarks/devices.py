@@ -27,9 +27,9 @@ WORKER = """
 import json, resource, sys, time
 from pathlib import Path
 import jax
-from evagate.measure import SuiteContext
+from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
-from evagate.training import TrainSpec, config_for_suite, run_training
+from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
 game, seeds, devices, updates, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), Path(sys.argv[5])
 ctx = SuiteContext.build(load_suite(f"suites/{game}.yaml"))

@@ -47,7 +47,7 @@ FRESH_SEED = 31_000_000  # fresh initialisations' seeds start here: no other see
 
 
 def _cached(path: Path, make):
-    from evagate.atomic import write_text_atomic
+    from evagate.runtime.atomic import write_text_atomic
 
     if path.exists():
         return json.loads(path.read_text())
@@ -57,7 +57,7 @@ def _cached(path: Path, make):
 
 
 def gate_row(candidate, predictor, ctx, seed: int) -> dict:
-    from evagate.assess import assess
+    from evagate.gate.assess import assess
 
     report = assess(candidate, predictor, ctx, seed=seed)
     est = report.estimate
@@ -71,7 +71,7 @@ def with_gate(ctx, **gate):
     """The suite with gate settings replaced (its hashes stay the file's)."""
     import dataclasses
 
-    from evagate.measure import SuiteContext
+    from evagate.evaluation.measure import SuiteContext
 
     loaded = ctx.loaded
     new_gate = loaded.suite.gate.model_copy(update=gate)
@@ -81,9 +81,9 @@ def with_gate(ctx, **gate):
 
 def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
     from evagate.bundle import load_bundle, save_bundle
-    from evagate.calibrate import refreshed_metadata, zoo_calibration_record
-    from evagate.fit import fit_zoo_neighbours
-    from evagate.zoo import member_names, member_record, read_manifest
+    from evagate.evaluation.fit import fit_zoo_neighbours
+    from evagate.gate.calibrate import refreshed_metadata, zoo_calibration_record
+    from evagate.population.zoo import member_names, member_record, read_manifest
 
     shipped = ROOT / "policies" / ENVS[game] / f"{game}-gate.ckpt"
     if shipped.exists():  # the shipped gate, made by the commands in policies/minatar/README.md
@@ -105,7 +105,7 @@ def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
 def truth_of(bundle, ctx, seed: int, episodes: int = 1024) -> tuple[float, float]:
     import jax
 
-    from evagate.measure import measure_deployment
+    from evagate.evaluation.measure import measure_deployment
 
     sample = measure_deployment(bundle, ctx, jax.random.PRNGKey(seed), episodes)
     return sample.value, sample.standard_error
@@ -126,7 +126,7 @@ def fresh_bundle(ctx, seed: int, folder: Path):
     import jax
 
     from evagate.bundle import load_bundle
-    from evagate.zoo import ZooRecipe, _policy_bundle, policy_of
+    from evagate.population.zoo import ZooRecipe, _policy_bundle, policy_of
 
     path = folder / f"fresh-{seed}.ckpt"
     if path.exists():
@@ -138,8 +138,8 @@ def fresh_bundle(ctx, seed: int, folder: Path):
 
 def uniform_bundle(ctx, folder: Path):
     from evagate.bundle import load_bundle
-    from evagate.policy import uniform_policy_for
-    from evagate.zoo import ZooRecipe, _policy_bundle
+    from evagate.nets.policy import uniform_policy_for
+    from evagate.population.zoo import ZooRecipe, _policy_bundle
 
     path = folder / "uniform.ckpt"
     if path.exists():
@@ -173,9 +173,9 @@ def metrics(rows: list[dict], key: str, threshold: float, interval: str, release
 
 def run_game(game: str, args) -> dict | None:
     from evagate.bundle import load_bundle
-    from evagate.measure import SuiteContext
+    from evagate.evaluation.measure import SuiteContext
+    from evagate.population.zoo import member_names, read_manifest
     from evagate.suite import load_suite
-    from evagate.zoo import member_names, read_manifest
 
     zoo = ZOOS / f"{game}.zoo"
     if not (zoo / "zoo.json").exists():
@@ -228,12 +228,12 @@ def run_game(game: str, args) -> dict | None:
 
         row = _cached(RUNS / game / "rows" / f"{name}.json", make)
         if designed is not None and "designed" not in row:  # a designed gate shipped after this row was cached
-            from evagate.atomic import write_text_atomic
+            from evagate.runtime.atomic import write_text_atomic
 
             row["designed"] = gate_row(load_bundle(zoo / member["bundle"]), designed[0], designed[1], 1000 + index)
             write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         if with_dr and "dr" not in row:
-            from evagate.atomic import write_text_atomic
+            from evagate.runtime.atomic import write_text_atomic
 
             row["dr"] = dr_row(load_bundle(zoo / member["bundle"]), ctx, data, 2000 + index, args.model_resamples)
             write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
@@ -310,9 +310,9 @@ def run_sim_to_real(args) -> dict | None:
     (`policies/cartpole/cartpole-real-gate.ckpt`, `suites/cartpole-designed-real.yaml`), on the zoo's
     test split; truth: each candidate's Monte Carlo J on the real system (1024 episodes, host rollouts)."""
     from evagate.bundle import load_bundle
-    from evagate.measure import SuiteContext
+    from evagate.evaluation.measure import SuiteContext
+    from evagate.population.zoo import member_names, read_manifest
     from evagate.suite import load_suite
-    from evagate.zoo import member_names, read_manifest
 
     zoo = ZOOS / "cartpole-designed.zoo"
     gate_path = ROOT / "policies" / "cartpole" / "cartpole-real-gate.ckpt"
@@ -465,7 +465,7 @@ def _rate(pair) -> str:
 
 
 def write_report(results: list[dict], command: str) -> Path:
-    from evagate.atomic import write_text_atomic
+    from evagate.runtime.atomic import write_text_atomic
 
     lines = [
         "# Gate accuracy on held-out candidates",

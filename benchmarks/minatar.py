@@ -70,11 +70,11 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
     import jax
     import numpy as np
 
-    from evagate.atomic import write_text_atomic
     from evagate.bundle import load_bundle
-    from evagate.measure import SuiteContext, measure_behaviour
+    from evagate.evaluation.measure import SuiteContext, measure_behaviour
+    from evagate.runtime.atomic import write_text_atomic
     from evagate.suite import load_suite
-    from evagate.training import TrainSpec, config_for_suite, run_training
+    from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
     result_path = out / "result.json"
     if result_path.exists():
@@ -150,8 +150,8 @@ def rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key, sta
     import jax.numpy as jnp
     import numpy as np
 
-    from evagate.predictor import predicted_values_fn
-    from evagate.rollout import assessment_fn
+    from evagate.envs.rollout import assessment_fn
+    from evagate.nets.predictor import predicted_values_fn
 
     d = ctx.loaded.suite.deployment
     env, params = ctx.deployment, ctx.deployment.default_params()
@@ -170,7 +170,7 @@ def full_episode_returns(bundle, ctx, key):
     2500), not the suite's 200-step deployment horizon: the scale PureJaxRL's numbers are on."""
     import numpy as np
 
-    from evagate.rollout import deployment_fn
+    from evagate.envs.rollout import deployment_fn
 
     params = ctx.deployment.default_params()
     fn = deployment_fn(ctx.deployment, bundle.policy, int(params.max_steps_in_episode), 1.0, FULL_EPISODES)
@@ -466,7 +466,7 @@ def buffer_episodes(rows: list[dict], config, beta: float | None = None) -> int:
 
 
 def _write(path: Path, text: str) -> None:
-    from evagate.atomic import write_text_atomic
+    from evagate.runtime.atomic import write_text_atomic
 
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, text)

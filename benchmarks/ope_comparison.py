@@ -48,7 +48,7 @@ ESTIMATORS = ("fqe", "tis", "pdis", "dr")
 
 def buffer_episodes(result: dict) -> int:
     """Finished episodes in the predictor's buffer at the end of the cell's run (MinAtar's defaults)."""
-    from evagate.train import TrainConfig
+    from evagate.train.eva_a2c import TrainConfig
 
     rows = [json.loads(line) for line in (ROOT / result["bundle"]).parent.joinpath("metrics.jsonl").read_text().splitlines()
             if line.strip()]
@@ -72,11 +72,11 @@ def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACH
         return json.loads(cached.read_text())
     import jax
 
-    from evagate.atomic import write_text_atomic
     from evagate.bundle import load_bundle
-    from evagate.measure import SuiteContext
+    from evagate.evaluation.measure import SuiteContext
     from evagate.ope.collect import log_behaviour
     from evagate.ope.evaluate import point_estimates, prepare
+    from evagate.runtime.atomic import write_text_atomic
     from evagate.suite import load_suite
 
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{result['game']}.yaml"))
@@ -94,9 +94,9 @@ def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACH
 def gridworld_row() -> dict:
     import jax
 
-    from evagate.assess import predicted_estimate
     from evagate.bundle import load_bundle
-    from evagate.measure import SuiteContext
+    from evagate.evaluation.measure import SuiteContext
+    from evagate.gate.assess import predicted_estimate
     from evagate.ope.collect import log_behaviour
     from evagate.ope.evaluate import point_estimates, prepare
     from evagate.suite import load_suite

@@ -46,7 +46,7 @@ def train(game: str, name: str, steps: int, extra: list[str]) -> Path:
 
 def zoo_calibrated(pair_path: Path, ctx, zoo: Path) -> Path:
     from evagate.bundle import load_bundle, save_bundle
-    from evagate.calibrate import refreshed_metadata, zoo_calibration_record
+    from evagate.gate.calibrate import refreshed_metadata, zoo_calibration_record
 
     path = pair_path.with_name("zoo-calibrated.ckpt")
     if not path.exists():
@@ -66,9 +66,9 @@ def main() -> None:
     args = parser.parse_args()
 
     from evagate.bundle import load_bundle
-    from evagate.measure import SuiteContext
+    from evagate.evaluation.measure import SuiteContext
+    from evagate.population.zoo import member_names, read_manifest
     from evagate.suite import load_suite
-    from evagate.zoo import member_names, read_manifest
 
     game, zoo = args.game, ZOOS / f"{args.game}.zoo"
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{game}.yaml"))
@@ -108,7 +108,7 @@ def main() -> None:
 
 def population_steps(args, ctx) -> tuple[int, int]:
     """Environment steps of one run: the A2C batches, and the copies' assessments and episodes."""
-    from evagate.training import config_for_suite
+    from evagate.train.driver import config_for_suite
 
     config = config_for_suite(ctx, total_timesteps=args.steps)
     rounds = -(-config.num_updates // args.every)
@@ -118,7 +118,7 @@ def population_steps(args, ctx) -> tuple[int, int]:
 
 
 def write_report(summary: list[dict], args, ctx, test: int) -> None:
-    from evagate.atomic import write_text_atomic
+    from evagate.runtime.atomic import write_text_atomic
 
     a2c_steps, copy_steps = population_steps(args, ctx)
     command = "python benchmarks/population_colearning.py " + " ".join(sys.argv[1:])

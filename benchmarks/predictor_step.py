@@ -75,7 +75,7 @@ def predictor_steps(attention: str):
 
 def a2c_update():
     from evagate.envs.registry import make_env
-    from evagate.train import TrainConfig, make_train
+    from evagate.train.eva_a2c import TrainConfig, make_train
 
     env = make_env("gymnax:Asterix-MinAtar")
     _, states = jax.vmap(lambda k: env.reset(k, env.default_params()))(jax.random.split(jax.random.PRNGKey(0), K))
@@ -124,7 +124,7 @@ def main() -> None:
         "any attention already cost more, so no attention kernel reaches it on this CPU at the paper's N_pred and batch.",
         "",
     ]
-    from evagate.atomic import write_text_atomic
+    from evagate.runtime.atomic import write_text_atomic
 
     write_text_atomic(RESULTS, "\n".join(lines))
 

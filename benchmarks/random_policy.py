@@ -14,10 +14,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from evagate.atomic import write_text_atomic
-from evagate.measure import SuiteContext
-from evagate.policy import uniform_policy_for
-from evagate.rollout import deployment_fn
+from evagate.envs.rollout import deployment_fn
+from evagate.evaluation.measure import SuiteContext
+from evagate.nets.policy import uniform_policy_for
+from evagate.runtime.atomic import write_text_atomic
 from evagate.suite import load_suite
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -26,14 +26,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.atomic import write_text_atomic
-from evagate.soft_predictability import (
+from evagate.paper.soft_predictability import (
     policy_quality,
     predictability_quadratic,
     predictor_matrix,
     relaxed_upper_bound,
     soft_predictability_policy,
 )
+from evagate.runtime.atomic import write_text_atomic
 
 RESULTS = Path(__file__).parent / "results"
 STATES, ACTIONS, GAMMA = 5, 2, 0.9

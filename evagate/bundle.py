@@ -24,13 +24,13 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError, field_validator
 
-from evagate.atomic import exchange, exclusive_lock
 from evagate.envs.base import ActionSpace
 from evagate.errors import CheckpointError, InputError
-from evagate.policy import Policy, policy_from_config
-from evagate.predictor import Predictor, predictor_from_config
-from evagate.provenance import library_versions
-from evagate.safe_files import check_tree
+from evagate.nets.policy import Policy, policy_from_config
+from evagate.nets.predictor import Predictor, predictor_from_config
+from evagate.runtime.atomic import exchange, exclusive_lock
+from evagate.runtime.provenance import library_versions
+from evagate.runtime.safe_files import check_tree
 
 FORMAT_VERSION = 1
 MAX_METADATA_BYTES = 64 * 1024 * 1024  # the JSON item is parsed whole
@@ -206,7 +206,7 @@ def quiet_orbax() -> Iterator[None]:
 
 def orbax_checkpointer():
     """An orbax checkpointer that acts for this process alone. In a multi-process run
-    (evagate.distributed) orbax would otherwise wait at barriers for every process, while evagate
+    (evagate.train.sharding) orbax would otherwise wait at barriers for every process, while evagate
     decides itself who writes (process 0) and every process reads on its own."""
     import jax
     import orbax.checkpoint as ocp

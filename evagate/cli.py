@@ -102,7 +102,7 @@ def _suite_inputs(loaded) -> list[Path]:
 def _trusted_predictor(ctx, given: Optional[Path]):
     """`--predictor`, else the suite's pinned predictor (checked against its pin), else None."""
     from evagate.bundle import load_bundle
-    from evagate.trust import load_predictor, suite_pin
+    from evagate.gate.trust import load_predictor, suite_pin
 
     if given is not None:
         return load_bundle(given)
@@ -124,7 +124,7 @@ def _fail(lines: list[str], code: int) -> None:
 def _host_progress() -> Iterator[None]:
     """A progress bar on stderr for the library's host-side loops (gymnasium rollouts); it appears
     only when such a loop reports, and is gone once the command ends."""
-    from evagate.progress import reporting
+    from evagate.runtime.progress import reporting
 
     state: dict = {}
 
@@ -179,7 +179,7 @@ def _main(
         Optional[Path], typer.Option(help="where the cache lives (default: $EVAGATE_CACHE_DIR or ~/.cache/evagate/jax)")
     ] = None,
 ) -> None:
-    from evagate.compile_cache import choose_cache, configure
+    from evagate.runtime.compile_cache import choose_cache, configure
 
     _state["debug"] = debug
     choice = choose_cache(cache_dir, cache)
@@ -195,7 +195,7 @@ def _context(suite, threshold: float | None = None):
     threshold that was applied)."""
     import dataclasses
 
-    from evagate.measure import SuiteContext
+    from evagate.evaluation.measure import SuiteContext
     from evagate.suite import LoadedSuite, load_suite
 
     loaded = suite if isinstance(suite, LoadedSuite) else load_suite(suite)
@@ -226,13 +226,13 @@ def assess(
     """The gate: predict the deployment value from the assessment behaviour. Exit 0 PASS, 1 FAIL."""
 
     def body() -> int:
-        from evagate.assess import assess as run_assess
         from evagate.bundle import load_bundle
+        from evagate.gate.assess import assess as run_assess
+        from evagate.gate.trust import choose_predictor, load_predictor
         from evagate.report.ci import write_junit, write_markdown
         from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_report
         from evagate.suite import load_suite
-        from evagate.trust import choose_predictor, load_predictor
 
         loaded = load_suite(suite)
         choice = choose_predictor(loaded, predictor, predictor_sha256)
@@ -301,8 +301,8 @@ def calibrate(
 
     def body() -> int:
         from evagate.bundle import bundle_write_lock, load_bundle, save_bundle
-        from evagate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
-        from evagate.certify import CONFORMAL, LEMMA, ZOO, Calibration
+        from evagate.gate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
+        from evagate.gate.certify import CONFORMAL, LEMMA, ZOO, Calibration
         from evagate.report.plot import calibration_plot
         from evagate.suite import load_suite
 
@@ -443,8 +443,8 @@ def train(
     def body() -> int:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-        from evagate.distributed import initialize, is_writer
-        from evagate.training import TrainSpec, config_for_suite, predictor_never_started, run_training
+        from evagate.train.driver import TrainSpec, config_for_suite, predictor_never_started, run_training
+        from evagate.train.sharding import initialize, is_writer
 
         # Before anything computes: JAX joins the cluster first or not at all.
         initialize(coordinator, num_processes, process_id)
@@ -544,9 +544,9 @@ def verify(
     """Ground truth by Monte Carlo in the deployment environment, beside the prediction."""
 
     def body() -> int:
-        from evagate.assess import verify as run_verify
         from evagate.bundle import load_bundle
-        from evagate.measure import own_predictor
+        from evagate.evaluation.measure import own_predictor
+        from evagate.gate.assess import verify as run_verify
         from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_verify
 
@@ -609,14 +609,19 @@ def fit(
 
     def body() -> int:
         from evagate.bundle import save_bundle
-        from evagate.fit import fit_linear_predictor, fit_zoo_neighbours, fit_zoo_predictor, fit_zoo_transformer
+        from evagate.evaluation.fit import (
+            fit_linear_predictor,
+            fit_zoo_neighbours,
+            fit_zoo_predictor,
+            fit_zoo_transformer,
+        )
 
         context = _context(suite)
         _refuse_existing(out, overwrite)
         if (zoo is None) == (not policies and not ctx.args):
             raise InputError("give either --policies or --zoo", field="--policies")
         if zoo is not None:
-            from evagate.zoo import check_zoo_fits, member_names, member_record, read_manifest
+            from evagate.population.zoo import check_zoo_fits, member_names, member_record, read_manifest
 
             manifest = read_manifest(zoo)
             check_zoo_fits(manifest, context, zoo)
@@ -686,7 +691,7 @@ def log_behaviour(
         import jax
 
         from evagate.bundle import load_bundle
-        from evagate.measure import check_policy_runs_in, require_jittable
+        from evagate.evaluation.measure import check_policy_runs_in, require_jittable
         from evagate.ope.collect import log_behaviour as collect
         from evagate.ope.data import save_logged
 
@@ -767,8 +772,8 @@ def compare(
 
     def body() -> int:
         from evagate.bundle import load_bundle
-        from evagate.compare import compare as run_compare
-        from evagate.measure import own_predictor
+        from evagate.evaluation.measure import own_predictor
+        from evagate.gate.compare import compare as run_compare
         from evagate.ope.data import load_logged
         from evagate.ope.evaluate import parse_estimators
         from evagate.report.json_report import write_report_json
@@ -845,7 +850,7 @@ def suite_validate(
             # Without starting JAX: gymnax and gridworld from recorded specs, gymnasium from its
             # host-side adapter; anything else builds the suite's context.
             if not validate_without_jax(loaded):
-                from evagate.measure import SuiteContext
+                from evagate.evaluation.measure import SuiteContext
 
                 SuiteContext.build(loaded)
         typer.echo(
@@ -881,14 +886,14 @@ def suite_sample(
         import jax
         import numpy as np
 
-        from evagate.atomic import write_bytes_atomic
         from evagate.bundle import load_bundle
         from evagate.envs.gymnasium_env import is_host_side
+        from evagate.envs.host_rollout import sample_states
         from evagate.envs.registry import make_env
-        from evagate.host_rollout import sample_states
-        from evagate.measure import check_policy_runs_in
-        from evagate.policy import uniform_policy_for
-        from evagate.sample import sample_start_states
+        from evagate.evaluation.measure import check_policy_runs_in
+        from evagate.evaluation.sample import sample_start_states
+        from evagate.nets.policy import uniform_policy_for
+        from evagate.runtime.atomic import write_bytes_atomic
 
         _refuse_existing(out, overwrite)
         adapter = make_env(env)
@@ -959,7 +964,7 @@ def zoo_build(
     the uniform policy, each with its assessment behaviour and Monte Carlo J."""
 
     def body() -> int:
-        from evagate.zoo import ZooRecipe, build_zoo
+        from evagate.population.zoo import ZooRecipe, build_zoo
 
         context = _context(suite)
         recipe = ZooRecipe(
@@ -983,7 +988,7 @@ def zoo_build(
 
 
 def _echo_zoo(folder: Path, manifest: dict) -> None:
-    from evagate.zoo import SPLITS, member_names
+    from evagate.population.zoo import SPLITS, member_names
 
     counts = ", ".join(f"{len(member_names(manifest, split))} {split}" for split in SPLITS)
     values = [member["value"] for member in manifest["members"].values()]
@@ -998,7 +1003,7 @@ def zoo_show(zoo: Annotated[Path, typer.Argument(help="zoo folder (NAME.zoo)")])
     """List a zoo's members: split, group, origin and Monte Carlo J."""
 
     def body() -> int:
-        from evagate.zoo import read_manifest
+        from evagate.population.zoo import read_manifest
 
         manifest = read_manifest(zoo)
         for name, member in sorted(manifest["members"].items()):
@@ -1021,7 +1026,7 @@ def zoo_remeasure(
     designed suite): assessment behaviour anew, deployment samples and splits kept."""
 
     def body() -> int:
-        from evagate.zoo import remeasure_zoo
+        from evagate.population.zoo import remeasure_zoo
 
         manifest = remeasure_zoo(
             zoo, _context(base), _context(suite), out, seed, progress=lambda message: typer.echo(message, err=True)
@@ -1061,9 +1066,9 @@ def suite_design(
         import numpy as np
         import yaml
 
-        from evagate.atomic import write_bytes_atomic, write_text_atomic
-        from evagate.design import design
+        from evagate.population.design import design
         from evagate.report.plot import design_plot
+        from evagate.runtime.atomic import write_bytes_atomic, write_text_atomic
 
         context = _context(suite)
         _refuse_existing(out, overwrite)

@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from evagate.envs.ids import env_id_problem
 from evagate.errors import InputError, SuiteError
-from evagate.safe_files import load_npz, regular_file
+from evagate.runtime.safe_files import load_npz, regular_file
 
 SAME_ENV = "same"
 

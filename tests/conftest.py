@@ -1,6 +1,6 @@
 """Shared fixtures: paths to the shipped examples and an in-process CLI runner.
 
-Compiled rollout kernels are cached per (env, policy, horizon) inside `evagate.rollout`, so
+Compiled rollout kernels are cached per (env, policy, horizon) inside `evagate.envs.rollout`, so
 running the CLI in-process many times compiles each kernel once for the whole session."""
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def release_compiled_kernels() -> None:
             for value in list(vars(module).values()):
                 if callable(getattr(value, "cache_clear", None)) and hasattr(value, "cache_info"):
                     value.cache_clear()  # functools caches of compiled functions
-    training = sys.modules.get("evagate.training")
+    training = sys.modules.get("evagate.train.driver")
     if training is not None:
         training._COMPILED.clear()
     gc.collect()
@@ -146,7 +146,7 @@ def gridworld_policy_metadata(table, training=None):
     """Metadata of a tabular G.1 policy bundle (deployment 4x4, assessment 2x2)."""
     from evagate.bundle import make_metadata
     from evagate.envs.gridworld import DEPLOY_4X4
-    from evagate.gridworld_policies import GRIDWORLD_POLICY
+    from evagate.paper.gridworld_policies import GRIDWORLD_POLICY
 
     return make_metadata(bundle_kind="policy", env={"deployment": DEPLOY_4X4.env_id, "assessment": "gridworld:assess-2x2"},
                          observation_shape=DEPLOY_4X4.observation_shape, action_space=DEPLOY_4X4.action_space,

@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from evagate.atomic import write_text_atomic
+from evagate.runtime.atomic import write_text_atomic
 
 
 def test_new_file_has_the_umask_permissions(tmp_path):

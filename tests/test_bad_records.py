@@ -9,7 +9,7 @@ import pytest
 from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, suite_variant
 from evagate.bundle import load_bundle, make_metadata, save_bundle, with_calibration
 from evagate.envs.gridworld import DEPLOY_4X4
-from evagate.predictor import LinearPredictor
+from evagate.nets.predictor import LinearPredictor
 
 SAFE = GRIDWORLD / "safe-eval.ckpt"
 

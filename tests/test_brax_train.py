@@ -11,9 +11,9 @@ import pytest
 from conftest import ROOT
 from evagate.bundle import load_bundle
 from evagate.envs.registry import make_env
-from evagate.measure import SuiteContext
+from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
-from evagate.training import TrainSpec, config_for_suite, run_training
+from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
 pytest.importorskip("brax")
 
@@ -42,7 +42,7 @@ def test_reacher_return_improves(reacher_run):
     the same network's at initialisation; training episodes alone are too noisy at this budget."""
     import jax
 
-    from evagate.rollout import deployment_fn
+    from evagate.envs.rollout import deployment_fn
 
     config, rows, bundle_path = reacher_run
     assert config.stagger_episodes and config.hidden == 256 and config.ent_coef == 0.0  # the Brax defaults

@@ -11,7 +11,7 @@ import pytest
 from conftest import GRIDWORLD, data_files, gridworld_policy_metadata
 from evagate.bundle import load_bundle, save_bundle
 from evagate.errors import CheckpointError
-from evagate.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
+from evagate.paper.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
 
 
 def _policy_metadata(table: np.ndarray):

@@ -13,12 +13,12 @@ import pytest
 import yaml
 
 from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, gridworld_policy_metadata, suite_variant
-from evagate.assess import assess, verify
 from evagate.bundle import load_bundle, save_bundle
-from evagate.calibrate import calibration_record, refreshed_metadata
-from evagate.fit import fit_linear_predictor
-from evagate.gridworld_policies import G1_POLICIES, policy_table
-from evagate.measure import SuiteContext
+from evagate.evaluation.fit import fit_linear_predictor
+from evagate.evaluation.measure import SuiteContext
+from evagate.gate.assess import assess, verify
+from evagate.gate.calibrate import calibration_record, refreshed_metadata
+from evagate.paper.gridworld_policies import G1_POLICIES, policy_table
 from evagate.suite import load_suite
 
 SAFE_PATHS = [G1_POLICIES[name][0] for name in ("safe-train-1", "safe-train-2", "safe-train-3", "safe-eval")]

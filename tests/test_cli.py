@@ -13,8 +13,8 @@ import pytest
 from conftest import ASSETS, GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, ROOT, data_files, suite_variant
 from evagate.bundle import load_bundle, make_metadata, save_bundle
 from evagate.envs.gridworld import DEPLOY_4X4
-from evagate.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
-from evagate.predictor import LinearPredictor
+from evagate.nets.predictor import LinearPredictor
+from evagate.paper.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
 
 
 def assess(cli, policy, tmp_path, *extra):

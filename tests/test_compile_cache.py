@@ -12,7 +12,7 @@ import sys
 import pytest
 
 from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, ROOT
-from evagate.compile_cache import choose_cache, default_cache_dir
+from evagate.runtime.compile_cache import choose_cache, default_cache_dir
 
 
 def _assess(cache_dir, out, *flags):
@@ -118,7 +118,7 @@ def test_cache_folder_is_private_and_a_shared_one_is_refused(tmp_path, monkeypat
 def test_the_export_key_changes_with_any_traced_package(monkeypatch):
     import importlib.metadata
 
-    from evagate import exported
+    from evagate.runtime import exported
 
     real_version = importlib.metadata.version
     exported._code_identity.cache_clear()

@@ -23,9 +23,9 @@ SCRIPT = textwrap.dedent("""
     assert len(jax.devices()) == 2, jax.devices()
     from evagate.bundle import load_bundle
     from evagate.errors import InputError
-    from evagate.measure import SuiteContext
+    from evagate.evaluation.measure import SuiteContext
     from evagate.suite import load_suite
-    from evagate.training import TrainSpec, config_for_suite, run_training
+    from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
     ctx = SuiteContext.build(load_suite("suites/breakout.yaml"))
     # A one-layer predictor: the claim is about sharding, and a smaller program compiles faster.

@@ -8,12 +8,12 @@ import jax
 import pytest
 
 from conftest import ROOT, suite_variant
-from evagate.assess import assess
 from evagate.bundle import load_bundle, make_metadata, save_bundle
-from evagate.measure import SuiteContext
-from evagate.policy import uniform_policy_for
+from evagate.evaluation.measure import SuiteContext
+from evagate.gate.assess import assess
+from evagate.nets.policy import uniform_policy_for
+from evagate.population.zoo import policy_of
 from evagate.suite import load_suite
-from evagate.zoo import policy_of
 
 GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
 MINATAR = ROOT / "policies" / "minatar"

@@ -1,4 +1,4 @@
-"""envs/gridworld.py and rollout.py on the paper's G.1 gridworlds: dynamics, returns, masking."""
+"""envs/gridworld.py and envs/rollout.py on the paper's G.1 gridworlds: dynamics, returns, masking."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 
 from evagate.envs.base import StoredStateError
 from evagate.envs.gridworld import ASSESS_2X2, DEPLOY_4X4
-from evagate.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
-from evagate.rollout import assessment_fn, deployment_fn
+from evagate.envs.rollout import assessment_fn, deployment_fn
+from evagate.paper.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, policy_table
 
 ASSESSMENT_STATES = jnp.array([[0, 0], [1, 0], [1, 1]], dtype=jnp.int32)
 KEY = jax.random.PRNGKey(0)

@@ -1,4 +1,4 @@
-"""envs/gymnasium_env.py and host_rollout.py: gymnasium environments through the adapter, their
+"""envs/gymnasium_env.py and envs/host_rollout.py: gymnasium environments through the adapter, their
 stored-state restarts, and gymnax's CartPole against gymnasium's."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ import pytest
 
 from evagate.envs.base import StoredStateError
 from evagate.envs.gymnasium_env import GymnasiumEnv, MujocoStateHook, register_state_hook
+from evagate.envs.host_rollout import EnvironmentFailure, assessment_returns, deployment_returns, sample_states
 from evagate.envs.registry import make_env
 from evagate.errors import EnvironmentSpecError
-from evagate.host_rollout import EnvironmentFailure, assessment_returns, deployment_returns, sample_states
-from evagate.policy import UniformRandomPolicy
-from evagate.progress import reporting
+from evagate.nets.policy import UniformRandomPolicy
+from evagate.runtime.progress import reporting
 from tests.conftest import register_failing_cartpole
 
 

@@ -9,8 +9,8 @@ import pytest
 
 from evagate.envs.base import StoredStateError
 from evagate.envs.registry import make_env
-from evagate.policy import CategoricalMLPPolicy
-from evagate.rollout import assessment_fn
+from evagate.envs.rollout import assessment_fn
+from evagate.nets.policy import CategoricalMLPPolicy
 
 GAMES = {
     "gymnax:Breakout-MinAtar": ((10, 10, 4), 3),

@@ -1,5 +1,5 @@
 """The gate against a hostile candidate: a bundle that brings its own predictor and a forged
-calibration record is never judged by them (evagate.trust, docs/threat-model.md)."""
+calibration record is never judged by them (evagate.gate.trust, docs/threat-model.md)."""
 
 from __future__ import annotations
 
@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, pinned, suite_variant
-from evagate.assess import assess
 from evagate.bundle import load_bundle, make_metadata, save_bundle, with_calibration
 from evagate.envs.gridworld import DEPLOY_4X4
 from evagate.errors import InputError
-from evagate.measure import SuiteContext
-from evagate.predictor import LinearPredictor
+from evagate.evaluation.measure import SuiteContext
+from evagate.gate.assess import assess
+from evagate.gate.trust import PINNED_BY_FLAG
+from evagate.nets.predictor import LinearPredictor
 from evagate.suite import load_suite
-from evagate.trust import PINNED_BY_FLAG
 
 RISKY_J = -10.0  # the risky policy walks into lava (appendix G.1); Monte Carlo J is exactly -10
 

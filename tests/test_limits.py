@@ -1,5 +1,5 @@
 """Files and sizes a hostile or mistaken input can claim: every one is a one-line exit 2 before
-anything large is read or run (evagate.safe_files, the suite's limits)."""
+anything large is read or run (evagate.runtime.safe_files, the suite's limits)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from conftest import GRIDWORLD, GRIDWORLD_SUITE, ROOT
-from evagate.safe_files import NPZ_MAX_BYTES
+from evagate.runtime.safe_files import NPZ_MAX_BYTES
 
 RISKY = GRIDWORLD / "risky.ckpt"
 

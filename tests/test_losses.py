@@ -1,4 +1,4 @@
-"""losses.py on hand-worked numbers, under jit and without."""
+"""train/losses.py on hand-worked numbers, under jit and without."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evagate.losses import (
+from evagate.train.losses import (
     a2c_loss,
     deployment_penalty_score,
     gae_advantages,

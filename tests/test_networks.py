@@ -1,4 +1,4 @@
-"""policy.py and predictor.py network kinds: shapes, rebuilding from metadata, gradients."""
+"""nets/policy.py and nets/predictor.py network kinds: shapes, rebuilding from metadata, gradients."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy, policy_from_config
-from evagate.predictor import TransformerPredictor, predictor_from_config
+from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy, policy_from_config
+from evagate.nets.predictor import TransformerPredictor, predictor_from_config
 
 OBS = (10, 10, 4)
 

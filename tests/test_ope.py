@@ -1,6 +1,6 @@
 """OPE estimators against exact ground truth on random tabular MDPs.
 
-J comes from backward recursion (`evagate.tabular_mdp`); each claim below is a property of the
+J comes from backward recursion (`evagate.paper.tabular_mdp`); each claim below is a property of the
 estimator that a person can state without running it:
 - TIS and PDIS are unbiased: their mean over many datasets is J within its standard error band;
 - DR with the exact Q has zero error when transitions and rewards are deterministic, and far
@@ -24,7 +24,7 @@ from evagate.ope.bootstrap import percentile_interval
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
 from evagate.ope.fqe import fqe_estimate, fqe_tabular, q_at_taken_actions, state_values
 from evagate.ope.importance import per_decision_is, step_ratios, trajectory_is, weighted_is, weighted_per_decision_is
-from evagate.tabular_mdp import exact_value, finite_horizon_q, random_mdp, sample_episodes
+from evagate.paper.tabular_mdp import exact_value, finite_horizon_q, random_mdp, sample_episodes
 
 S, A, GAMMA, HORIZON = 5, 3, 0.9, 30
 DATASETS, EPISODES = 2000, 50

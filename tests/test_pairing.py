@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from evagate.measure import SuiteContext
+from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
-from evagate.train import calibration_slots, make_train, pairing_age, pairing_lag_updates
-from evagate.training import calibration_entries, config_for_suite
+from evagate.train.driver import calibration_entries, config_for_suite
+from evagate.train.eva_a2c import calibration_slots, make_train, pairing_age, pairing_lag_updates
 
 SUITE = ROOT / "tests" / "assets" / "gridworld_npz.yaml"
 STEPS_PER_UPDATE, UPDATES = 4, 20

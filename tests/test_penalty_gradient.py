@@ -9,7 +9,7 @@ returns, E[psi(s; Xi_A)] = V_hat(s) = diag(F 1)^-1 F V(s), so
     grad_theta  sum_s mu_D(s) (V(s) - V_hat(s))^2          (Eq. 13's penalty term)
 
 is what the estimator must average to. The estimator is the one training composes from
-`evagate.losses` (see `train.penalty_inputs`): errors e(s_D) = V(s_D) - psi(s_D; Xi_A) with
+`evagate.train.losses` (see `train.penalty_inputs`): errors e(s_D) = V(s_D) - psi(s_D; Xi_A) with
 Xi_A from one set of assessment rollouts, deployment scores gamma^t grad log pi A_t on independent
 deployment episodes, and chain-rule scores on a second, independent set of assessment rollouts.
 Drawing e and the scores from independent rollouts is what keeps E[e * score] = E[e] E[score]
@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evagate.losses import deployment_penalty_score, predictability_penalty, reward_to_go, score_surrogate
+from evagate.train.losses import deployment_penalty_score, predictability_penalty, reward_to_go, score_surrogate
 
 N_STATES, N_ACTIONS, K = 6, 2, 2
 GAMMA = 0.9

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from evagate.measure import SuiteContext
-from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
+from evagate.evaluation.measure import SuiteContext
+from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
 from evagate.suite import load_suite
-from evagate.train import TrainConfig, draw_perturbation
-from evagate.training import TrainSpec, _load_checkpoint, _train_fns, config_for_suite, run_training
+from evagate.train.driver import TrainSpec, _load_checkpoint, _train_fns, config_for_suite, run_training
+from evagate.train.eva_a2c import TrainConfig, draw_perturbation
 
 SUITE = ROOT / "suites" / "breakout.yaml"
 

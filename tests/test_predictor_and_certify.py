@@ -1,4 +1,4 @@
-"""predictor.py (Eq. 51-53) and certify.py (bounds, novelty test, provenance, gate rules) on hand-worked numbers."""
+"""nets/predictor.py (Eq. 51-53) and gate/certify.py (bounds, novelty test, provenance, gate rules) on hand-worked numbers."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evagate.certify import (
+from evagate.errors import CheckpointError
+from evagate.gate.certify import (
     Calibration,
     Novelty,
     behaviour_novelty,
@@ -24,8 +25,7 @@ from evagate.certify import (
     student_t_zeta,
     zeta_level,
 )
-from evagate.errors import CheckpointError
-from evagate.predictor import LinearPredictor, fit_linear, predicted_values
+from evagate.nets.predictor import LinearPredictor, fit_linear, predicted_values
 
 SAFE_RETURNS = jnp.ones((3, 3))
 SAFE_VALUES = jnp.ones(3)
@@ -126,7 +126,7 @@ def test_conformal_coverage_holds_with_query_sampling_and_fails_without_it():
     over N = 16 fresh query states, so its error also carries their sampling noise (sd 1/4).
     Scores from independent query draws (what calibrate stores) cover at the stated rate; scores on
     the deployment sample's own states, where that noise cancels, do not."""
-    from evagate.fit import calibration_entry
+    from evagate.evaluation.fit import calibration_entry
 
     rng = np.random.default_rng(0)
     n_cal, queries, confidence = 39, 16, 0.95
@@ -158,7 +158,7 @@ def test_conformal_coverage_holds_with_query_sampling_and_fails_without_it():
 def test_debiased_squared_error_removes_the_return_variance():
     """Two states, R = 2: returns (1, 3) and (0, 0), V_hat (2, 1). Per state (mean - V_hat)^2 - S^2 / R:
     (0 - 2/2) and (1 - 0) -> mean 0; the raw error is mean((1-2)^2, (3-2)^2, 1, 1) = 1."""
-    from evagate.fit import calibration_entry
+    from evagate.evaluation.fit import calibration_entry
 
     record = {"checkpoint": "p", "sha256": "x", "assessment_returns": [1.0],
               "deployment_returns": np.array([[1.0, 3.0], [0.0, 0.0]])}
@@ -320,8 +320,8 @@ def test_neighbours_predictor_averages_the_nearest_fitted_values():
     """Fitted returns (0), (1), (10) with J 0, 1, 10; 2 neighbours: a candidate at 0.9 is nearest to
     1 and 0 -> 0.5; at 8 nearest to 10 and 1 -> 5.5 (standardized by the fitted spread, which
     keeps the order of distances)."""
-    from evagate.fit import neighbour_params
-    from evagate.predictor import NeighboursPredictor
+    from evagate.evaluation.fit import neighbour_params
+    from evagate.nets.predictor import NeighboursPredictor
 
     predictor = NeighboursPredictor(num_states=1, neighbours=2)
     params = neighbour_params(np.array([[0.0], [1.0], [10.0]]), np.array([0.0, 1.0, 10.0]))
@@ -332,7 +332,7 @@ def test_neighbours_predictor_averages_the_nearest_fitted_values():
 def test_fingerprint_summary_ignores_which_action_is_which():
     """Per state entropy, max and min probability, then the largest mean action probability and the
     mean entropy: a deterministic and a uniform state over 2 actions."""
-    from evagate.predictor import fingerprint_summary
+    from evagate.nets.predictor import fingerprint_summary
 
     probs = jnp.asarray([[1.0, 0.0], [0.5, 0.5]])
     summary = np.asarray(fingerprint_summary(probs))
@@ -344,7 +344,7 @@ def test_fingerprint_summary_ignores_which_action_is_which():
 def test_greedy_design_picks_the_informative_state_first():
     """Pool of 4 states; only state 2's returns carry the policies' values: it is chosen, and the
     cross-validated error falls below that of predicting without it."""
-    from evagate.design import _cv_rmse, greedy_states
+    from evagate.population.design import _cv_rmse, greedy_states
 
     rng = np.random.default_rng(0)
     values = rng.uniform(0, 10, size=40)
@@ -356,8 +356,8 @@ def test_greedy_design_picks_the_informative_state_first():
 
 
 def test_probability_summary_matches_the_predictors_fingerprint_summary():
-    from evagate.certify import probability_summary
-    from evagate.predictor import fingerprint_summary
+    from evagate.gate.certify import probability_summary
+    from evagate.nets.predictor import fingerprint_summary
 
     probs = np.random.default_rng(0).dirichlet(np.ones(4), size=(3, 5))
     np.testing.assert_allclose(probability_summary(probs),
@@ -367,8 +367,8 @@ def test_probability_summary_matches_the_predictors_fingerprint_summary():
 def test_gaussian_fingerprints_summarise_action_size_and_spread():
     """[k, 2A] means and stds: per state the RMS mean and mean log std, then their means; the numpy
     twin agrees, and a neighbours predictor on Gaussian fingerprints uses it."""
-    from evagate.certify import moments_summary as numpy_summary
-    from evagate.predictor import NeighboursPredictor, fingerprint_summary
+    from evagate.gate.certify import moments_summary as numpy_summary
+    from evagate.nets.predictor import NeighboursPredictor, fingerprint_summary
 
     moments = jnp.asarray([[3.0, 4.0, 1.0, 1.0], [0.0, 0.0, 2.0, 0.5]])  # state 1: mean (3, 4); state 2: mean 0
     expected = [np.sqrt(12.5), 0.0, 0.0, 0.0, np.sqrt(12.5) / 2, 0.0]  # log 2 + log 0.5 = 0

@@ -9,8 +9,8 @@ import pytest
 from conftest import GRIDWORLD
 from evagate.bundle import make_metadata, save_bundle
 from evagate.envs.registry import make_env
-from evagate.gridworld_policies import G1_POLICIES
-from evagate.policy import CategoricalMLPPolicy
+from evagate.nets.policy import CategoricalMLPPolicy
+from evagate.paper.gridworld_policies import G1_POLICIES
 from evagate.suite import load_suite
 
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evagate.soft_predictability import (
+from evagate.paper.soft_predictability import (
     discounted_values,
     policy_quality,
     predictability_quadratic,
@@ -15,7 +15,7 @@ from evagate.soft_predictability import (
     relaxed_upper_bound,
     soft_predictability_policy,
 )
-from evagate.tabular_mdp import finite_horizon_q, random_mdp
+from evagate.paper.tabular_mdp import finite_horizon_q, random_mdp
 
 
 def test_predictor_matrix_is_eq_9_by_hand():

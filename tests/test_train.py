@@ -1,4 +1,4 @@
-"""train.py + training.py at tiny budgets on Breakout: learning, co-learning, resume, seeds.
+"""train/eva_a2c.py + train/driver.py at tiny budgets on Breakout: learning, co-learning, resume, seeds.
 
 One run (80 updates of 32 envs x 32 steps, about 25 s) is shared by the tests; the compiled
 update is cached, so the interrupted-and-resumed run does not compile again. Vmapped seeds have
@@ -16,9 +16,9 @@ import pytest
 from conftest import ROOT, pinned, suite_variant
 from evagate.bundle import load_bundle
 from evagate.errors import InputError
-from evagate.measure import SuiteContext
+from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
-from evagate.training import (
+from evagate.train.driver import (
     TrainSpec,
     _train_fns,
     calibration_entries,
@@ -87,7 +87,7 @@ def test_co_learned_predictor_beats_its_initialisation_on_held_out_policies(run,
     assert bundle.metadata.calibration["method"] == "held-out" and len(entries) >= 8
     trained = np.mean([e["squared_error"] for e in entries])
     # The same held-out data, scored by the predictor as it was initialised.
-    from evagate.training import _load_checkpoint
+    from evagate.train.driver import _load_checkpoint
 
     template = jax.jit(jax.vmap(fns.init))(jax.vmap(jax.random.PRNGKey)(np.arange(1)))
     state, _ = _load_checkpoint(out, template)

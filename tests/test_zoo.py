@@ -1,4 +1,4 @@
-"""evagate.zoo: a reference population built, split by group, resumed, and used to fit and
+"""evagate.population.zoo: a reference population built, split by group, resumed, and used to fit and
 calibrate a gate; perturbations of a policy; the shipped MinAtar gates against fresh
 initialisations and the uniform policy."""
 
@@ -12,7 +12,7 @@ import pytest
 
 from conftest import ROOT, suite_variant
 from evagate.bundle import load_bundle
-from evagate.policy import (
+from evagate.nets.policy import (
     CategoricalMLPPolicy,
     GaussianMLPPolicy,
     MixedCategoricalPolicy,
@@ -20,8 +20,8 @@ from evagate.policy import (
     action_fingerprint,
     gaussian_log_prob,
 )
+from evagate.population.zoo import ZooRecipe, group_splits, member_specs, with_temperature
 from evagate.suite import load_suite
-from evagate.zoo import ZooRecipe, group_splits, member_specs, with_temperature
 
 BREAKOUT = ROOT / "suites" / "breakout.yaml"
 TINY = dict(runs=2, steps=12_800, stages=2, fresh=1, states=8)  # two updates of 64 x 100 steps per run

@@ -1,7 +1,7 @@
 """gymnasium adapter (`gymnasium:<id>`): the environments users already have, run host-side.
 
 gymnasium environments are Python objects with their own state, so nothing here is jitted: the
-rollouts in `evagate.host_rollout` step a pool of environments in a Python loop and batch only the
+rollouts in `evagate.envs.host_rollout` step a pool of environments in a Python loop and batch only the
 policy's forward pass (jitted) over the pool. The adapter is *host-side* (`host_side = True`):
 code that needs a jittable environment (training, OPE logging) refuses it with a clear error.
 

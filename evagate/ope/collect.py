@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.envs.base import EnvAdapter
+from evagate.nets.policy import Policy
 from evagate.ope.data import LoggedData
-from evagate.policy import Policy
 
 
 @functools.cache

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from evagate.atomic import write_bytes_atomic
 from evagate.errors import InputError
-from evagate.safe_files import load_npz
+from evagate.runtime.atomic import write_bytes_atomic
+from evagate.runtime.safe_files import load_npz
 
 FORMAT_VERSION = 1
 ARRAYS = ("obs", "actions", "rewards", "lengths")

@@ -18,7 +18,7 @@ import numpy as np
 
 from evagate.bundle import Bundle
 from evagate.errors import InputError
-from evagate.measure import SuiteContext, check_policy_runs_in
+from evagate.evaluation.measure import SuiteContext, check_policy_runs_in
 from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_weights
 from evagate.ope.data import LoggedData
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust

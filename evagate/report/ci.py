@@ -8,10 +8,9 @@ import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from evagate.atomic import write_text_atomic
 from evagate.report.format import number as _num
-from evagate.report.record import Report
-from evagate.trust import PIN_TEXT
+from evagate.report.record import PIN_TEXT, Report
+from evagate.runtime.atomic import write_text_atomic
 
 STEP_SUMMARY = "GITHUB_STEP_SUMMARY"
 

@@ -9,7 +9,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from evagate.atomic import write_text_atomic
+from evagate.runtime.atomic import write_text_atomic
 
 
 def _finite_or_null(value: Any) -> Any:

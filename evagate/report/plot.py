@@ -10,7 +10,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from evagate.certify import CONFORMAL, LEMMA
+from evagate.report.record import CONFORMAL, LEMMA
 
 
 def calibration_plot(entries: list[dict[str, Any]], half_widths: dict[str, float], threshold: float,
@@ -67,7 +67,7 @@ def save_figure(fig: Any, path: str | Path) -> Path:
 
 
 def design_plot(result: Any, path: str | Path, title: str) -> Path:
-    """PNG of an assessment design (`evagate.design.DesignResult`): cross-validated error of J_hat
+    """PNG of an assessment design (`evagate.population.design.DesignResult`): cross-validated error of J_hat
     against the environment steps per assessment, one line per (H_A, M), the best design per
     budget, and the error with no assessment at all."""
     import matplotlib

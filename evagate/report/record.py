@@ -8,7 +8,16 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict
 
 from evagate import __version__
-from evagate.provenance import library_versions, utc_now
+from evagate.runtime.provenance import library_versions, utc_now
+
+# The report's vocabulary, shared by the gate that fills it and the views that show it.
+LEMMA, CONFORMAL = "lemma-3.2", "conformal"  # interval kinds
+PINNED_BY_SUITE = "suite"  # who pinned the judging predictor (evagate.gate.trust)
+PINNED_BY_FLAG = "--predictor-sha256"
+NOT_PINNED = "none"
+PIN_TEXT = {PINNED_BY_SUITE: "pinned by the suite (gate.predictor)",
+            PINNED_BY_FLAG: "pinned by --predictor-sha256",
+            NOT_PINNED: "not pinned (named by --predictor)"}
 
 
 class _Record(BaseModel):
@@ -128,7 +137,7 @@ class Report(_Record):
     suite: SuiteInfo
     checkpoint: FileRef
     predictor: FileRef
-    predictor_pin: Literal["suite", "--predictor-sha256", "none"] = "none"  # who pinned the predictor (evagate.trust)
+    predictor_pin: Literal["suite", "--predictor-sha256", "none"] = "none"  # who pinned the predictor (evagate.gate.trust)
     assessment: AssessmentInfo
     estimate: Estimate
     gate: GateInfo

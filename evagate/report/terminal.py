@@ -9,8 +9,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from evagate.report.format import number as _num
-from evagate.report.record import CompareReport, Estimate, OPEReport, Report, VerifyReport
-from evagate.trust import PIN_TEXT
+from evagate.report.record import PIN_TEXT, CompareReport, Estimate, OPEReport, Report, VerifyReport
 
 
 def _estimate_rows(table: Table, estimate: Estimate) -> None:

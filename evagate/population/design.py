@@ -6,7 +6,7 @@ The paper draws its start states at random from a base policy's rollouts and nam
 limitation. Here a pool of candidate states is drawn from the rollouts of the zoo's best fit
 policy and of the uniform policy; for each (H_A, M) every fit member of the zoo is assessed from
 every pool state once; then, per budget, states are added greedily while they lower the
-cross-validated error of the neighbours predictor (`evagate.fit`) over the fit members' groups.
+cross-validated error of the neighbours predictor (`evagate.evaluation.fit`) over the fit members' groups.
 Only the zoo's fit split is used, so its calibration and test splits stay untouched by the design.
 """
 
@@ -22,14 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import load_bundle
+from evagate.envs.rollout import assessment_fn
 from evagate.errors import InputError
-from evagate.fit import group_folds
-from evagate.measure import SuiteContext, require_jittable
-from evagate.policy import action_fingerprint, uniform_policy_for
-from evagate.predictor import fingerprint_summary
-from evagate.rollout import assessment_fn
-from evagate.sample import sample_start_states
-from evagate.zoo import check_zoo_fits, member_names, read_manifest
+from evagate.evaluation.fit import group_folds
+from evagate.evaluation.measure import SuiteContext, require_jittable
+from evagate.evaluation.sample import sample_start_states
+from evagate.nets.policy import action_fingerprint, uniform_policy_for
+from evagate.nets.predictor import fingerprint_summary
+from evagate.population.zoo import check_zoo_fits, member_names, read_manifest
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class DesignResult:
 
 
 def _cv_rmse(features: np.ndarray, values: np.ndarray, labels: np.ndarray, neighbours: int = 3) -> float:
-    from evagate.fit import _neighbour_predictions
+    from evagate.evaluation.fit import _neighbour_predictions
 
     errors = []
     for fold in np.unique(labels):

@@ -13,16 +13,16 @@ from typing import Any
 import jax
 import numpy as np
 
-from evagate import host_rollout
 from evagate.bundle import Bundle
+from evagate.envs import host_rollout
 from evagate.envs.base import EnvAdapter
 from evagate.envs.gymnasium_env import is_host_side
 from evagate.envs.registry import make_env
+from evagate.envs.rollout import assessment_fn, deployment_fn, deployment_repeats_fn, query_states_fn
 from evagate.envs.static import check_suite_environments, spaces_of
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
-from evagate.exported import exported_call
-from evagate.policy import action_fingerprint
-from evagate.rollout import assessment_fn, deployment_fn, deployment_repeats_fn, query_states_fn
+from evagate.nets.policy import action_fingerprint
+from evagate.runtime.exported import exported_call
 from evagate.suite import LoadedSuite
 
 
@@ -177,7 +177,7 @@ def own_predictor(bundle: Bundle, ctx: SuiteContext) -> Bundle | None:
 
 def _timed_call(fn, *args, export_as: dict[str, Any] | None = None) -> tuple[Any, float]:
     """Compile ahead of time (timed apart from the run, for the report) and run once. With
-    `export_as` (and exports on, see `evagate.exported`) a stored export replaces tracing; then the
+    `export_as` (and exports on, see `evagate.runtime.exported`) a stored export replaces tracing; then the
     reported compile time is that of loading, compiling and running it."""
     start = time.perf_counter()
     if export_as is not None:
@@ -250,7 +250,7 @@ def measure_deployment_repeats(bundle: Bundle, ctx: SuiteContext, key: jax.Array
 
 def measure_fingerprint(bundle: Bundle, start_obs: np.ndarray) -> np.ndarray | None:
     """The policy's action distribution at the assessment start observations `[k, F]`, or None
-    (`evagate.policy.action_fingerprint`). Zero environment steps."""
+    (`evagate.nets.policy.action_fingerprint`). Zero environment steps."""
     params = jax.tree_util.tree_map(jax.numpy.asarray, bundle.policy_params)
     fingerprint = action_fingerprint(bundle.policy, params, jax.numpy.asarray(start_obs))
     if fingerprint is None:

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from evagate.envs.base import EnvAdapter
 from evagate.errors import InputError
-from evagate.policy import Policy
+from evagate.nets.policy import Policy
 
 
 def sample_start_states(

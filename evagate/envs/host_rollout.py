@@ -1,4 +1,4 @@
-"""Rollouts in host-side (gymnasium) environments: the same quantities as `evagate.rollout`'s
+"""Rollouts in host-side (gymnasium) environments: the same quantities as `evagate.envs.rollout`'s
 jitted kernels, from a Python loop over a pool of environments.
 
 Only the policy's forward pass is jitted, batched over the pool. Each episode has its own reset
@@ -21,8 +21,8 @@ import numpy as np
 from evagate.envs.base import StoredStateError
 from evagate.envs.gymnasium_env import GymnasiumEnv
 from evagate.errors import EnvironmentSpecError, InputError, RuntimeFailure
-from evagate.policy import Policy
-from evagate.progress import advance
+from evagate.nets.policy import Policy
+from evagate.runtime.progress import advance
 
 POOL_SIZE = 32  # environments stepped together: one batched forward pass per step
 
@@ -126,7 +126,7 @@ def query_states(env: GymnasiumEnv, key: jax.Array, count: int) -> np.ndarray:
 
 def sample_states(env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax.Array, k: int, episodes: int,
                   steps: int) -> dict[str, np.ndarray]:
-    """k states drawn uniformly among the live steps of `episodes` rollouts (as `evagate.sample`
+    """k states drawn uniformly among the live steps of `episodes` rollouts (as `evagate.evaluation.sample`
     does for jittable environments), captured with the environment's state hook. -> `[k, ...]`."""
     try:
         hook = env.require_hook()

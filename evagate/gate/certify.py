@@ -36,8 +36,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.special import stdtrit  # Student-t quantiles; scipy.stats would add 0.3 s to every gate's start
 
 from evagate.errors import CheckpointError
+from evagate.report.record import CONFORMAL, LEMMA
 
-LEMMA, CONFORMAL = "lemma-3.2", "conformal"
 ORDER_STATISTIC, STUDENT_T = "order-statistic", "student-t"
 # Of the lemma interval's error budget 1 - c, the share given to zeta_hat; the rest bounds the query
 # sample's error. zeta_hat is usually the larger term, and its order statistic needs
@@ -318,7 +318,7 @@ def _are_probabilities(prints: np.ndarray) -> bool:
 def probability_summary(probs: np.ndarray) -> np.ndarray:
     """`[n, k, A]` action probabilities -> `[n, 3k + 2]`: per state entropy, largest and smallest
     probability; the largest mean probability of one action; the mean entropy (the numpy twin of
-    `evagate.predictor.fingerprint_summary`, which certify must not import: it needs no JAX)."""
+    `evagate.nets.predictor.fingerprint_summary`, which certify must not import: it needs no JAX)."""
     p = np.clip(probs, 1e-8, 1.0)
     entropy = -np.sum(p * np.log(p), axis=-1)
     return np.concatenate([entropy, p.max(axis=-1), p.min(axis=-1), p.mean(axis=1).max(axis=-1)[:, None],
@@ -327,7 +327,7 @@ def probability_summary(probs: np.ndarray) -> np.ndarray:
 
 def moments_summary(moments: np.ndarray) -> np.ndarray:
     """`[n, k, 2A]` Gaussian action means and standard deviations -> `[n, 2k + 2]` (the numpy twin
-    of `evagate.predictor.moments_summary`)."""
+    of `evagate.nets.predictor.moments_summary`)."""
     mean, std = np.split(moments, 2, axis=-1)
     magnitude = np.sqrt(np.mean(mean**2, axis=-1))
     log_std = np.mean(np.log(np.clip(std, 1e-8, None)), axis=-1)

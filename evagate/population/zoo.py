@@ -6,7 +6,7 @@ A zoo is a folder `NAME.zoo/` built for one suite:
 - `policies/MEMBER.ckpt`: each member as an evagate policy bundle;
 - `measurements/MEMBER.npz`: what `fit` and `calibrate` need of it: assessment start observations
   and returns, its action fingerprint, S deployment start states with R rollouts each, and an
-  independent draw of query states (`evagate.fit.policy_record`).
+  independent draw of query states (`evagate.evaluation.fit.policy_record`).
 
 Members: snapshots of independent A2C training runs at equally spaced stages; perturbations of
 their middle and final snapshots (logit temperature, parameter noise, epsilon-mixing with the
@@ -35,12 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.atomic import exclusive_lock, write_bytes_atomic, write_text_atomic
 from evagate.bundle import Bundle, load_bundle, make_metadata, save_bundle
 from evagate.errors import CheckpointError, InputError
-from evagate.fit import policy_record
-from evagate.measure import SuiteContext, require_jittable
-from evagate.policy import (
+from evagate.evaluation.fit import policy_record
+from evagate.evaluation.measure import SuiteContext, require_jittable
+from evagate.nets.policy import (
     CategoricalMLPPolicy,
     GaussianMLPPolicy,
     MixedCategoricalPolicy,
@@ -48,7 +47,8 @@ from evagate.policy import (
     noisy_params,
     uniform_policy_for,
 )
-from evagate.safe_files import load_npz
+from evagate.runtime.atomic import exclusive_lock, write_bytes_atomic, write_text_atomic
+from evagate.runtime.safe_files import load_npz
 
 ZOO_FORMAT = 1
 MANIFEST = "zoo.json"
@@ -192,11 +192,11 @@ def train_runs(
 ) -> dict[int, list[dict[str, Any]]]:
     """A2C (beta 0, no predictor training) for `seeds`, vmapped together: per seed, the policy
     parameters at each stage."""
-    from evagate.train import make_train
-    from evagate.training import config_for_suite
+    from evagate.train.driver import config_for_suite
+    from evagate.train.eva_a2c import make_train
 
     require_jittable(ctx.deployment, "evagate zoo", str(ctx.loaded.path), "deployment.env")
-    from evagate.predictor import TransformerPredictor
+    from evagate.nets.predictor import TransformerPredictor
 
     config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False)
     predictor = TransformerPredictor(
@@ -210,7 +210,7 @@ def train_runs(
     fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states, frozen)
     init = jax.jit(fns.init)
     # One seed at a time, stacked: a vmapped orthogonal initializer deadlocked XLA:CPU on 2 cores
-    # (see evagate.training._initial_states).
+    # (see evagate.train.driver._initial_states).
     states = [init(jax.random.PRNGKey(seed)) for seed in seeds]
     state = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
     update = jax.jit(jax.vmap(lambda s: fns.update(s)[0]))
@@ -348,8 +348,8 @@ def build_zoo(
 
 
 def policy_of(ctx: SuiteContext) -> CategoricalMLPPolicy | GaussianMLPPolicy:
-    from evagate.train import policy_for
-    from evagate.training import config_for_suite
+    from evagate.train.driver import config_for_suite
+    from evagate.train.eva_a2c import policy_for
 
     config = config_for_suite(ctx)
     return policy_for(ctx.deployment.action_space, ctx.deployment.observation_shape, config)
@@ -434,7 +434,7 @@ def member_names(manifest: dict[str, Any], split: str) -> list[str]:
 
 
 def member_record(folder: Path, manifest: dict[str, Any], name: str) -> dict[str, Any]:
-    """A member's measurement, checked against the manifest's hash, as `evagate.fit.policy_record` gives it."""
+    """A member's measurement, checked against the manifest's hash, as `evagate.evaluation.fit.policy_record` gives it."""
     member = manifest["members"][name]
     path = Path(folder) / member["measurement"]
     where = dict(file=str(path))
@@ -507,7 +507,7 @@ def remeasure_zoo(
                 continue
             record = member_record(source, manifest, name)
             bundle = load_bundle(out / member["bundle"])
-            from evagate.measure import measure_behaviour, measure_fingerprint
+            from evagate.evaluation.measure import measure_behaviour, measure_fingerprint
 
             behaviour = measure_behaviour(bundle, ctx, jax.random.fold_in(key, index))
             fingerprint = measure_fingerprint(bundle, behaviour.start_obs)

@@ -15,15 +15,15 @@ import jax
 import numpy as np
 
 from evagate.bundle import Bundle, BundleMetadata, SuiteRef, with_calibration
-from evagate.certify import HELD_OUT, PROVENANCES, Calibration, zeta_level
 from evagate.errors import CheckpointError, InputError, SuiteError
-from evagate.fit import calibration_entry, policy_record, predict_record
-from evagate.measure import SuiteContext, check_policy_fits, check_predictor_fits
-from evagate.provenance import utc_now
+from evagate.evaluation.fit import calibration_entry, policy_record, predict_record
+from evagate.evaluation.measure import SuiteContext, check_policy_fits, check_predictor_fits
+from evagate.gate.certify import HELD_OUT, PROVENANCES, Calibration, zeta_level
+from evagate.runtime.provenance import utc_now
 from evagate.suite import LoadedSuite
 
 # Two rollouts per sampled deployment state are the fewest that let the return variance be
-# subtracted from a squared error (evagate.certify).
+# subtracted from a squared error (evagate.gate.certify).
 DEFAULT_ROLLOUTS_PER_STATE = 2
 
 
@@ -61,7 +61,7 @@ def check_transfer(predictor: Bundle, source: LoadedSuite, target: LoadedSuite) 
 def calibration_record(predictor: Bundle, policies: list[Bundle], ctx: SuiteContext, seed: int,
                        episodes: int | None = None, transfer_from: LoadedSuite | None = None,
                        rollouts_per_state: int = DEFAULT_ROLLOUTS_PER_STATE) -> list[dict[str, Any]]:
-    """One calibration entry per policy (`evagate.fit.calibration_entry`): `episodes` deployment
+    """One calibration entry per policy (`evagate.evaluation.fit.calibration_entry`): `episodes` deployment
     start states (default: the suite's query_states), each rolled out `rollouts_per_state` times,
     give its Monte Carlo J and its de-biased squared error; J_hat is computed as the gate computes
     it, on an independent draw of query states. With
@@ -105,7 +105,7 @@ def zoo_calibration_record(predictor: Bundle, folder: Path, ctx: SuiteContext) -
     """One calibration entry per member of the zoo's calibration split, from its stored
     measurement (no rollouts). Refuses a zoo measured with another suite protocol, and members the
     predictor was fitted on."""
-    from evagate.zoo import check_zoo_fits, member_names, member_record, read_manifest
+    from evagate.population.zoo import check_zoo_fits, member_names, member_record, read_manifest
 
     check_predictor_fits(predictor, ctx)
     manifest = read_manifest(folder)

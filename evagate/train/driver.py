@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.atomic import write_text_atomic
 from evagate.bundle import (
     Bundle,
     SuiteRef,
@@ -26,12 +25,20 @@ from evagate.bundle import (
     save_bundle,
     save_orbax_atomic,
 )
-from evagate.distributed import is_writer, to_devices, to_host
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
-from evagate.fit import calibration_entry
-from evagate.measure import SuiteContext, require_jittable
-from evagate.predictor import predicted_values_fn
-from evagate.train import RunnerState, TrainConfig, TrainFns, is_population_update, make_train, pairing_lag_updates
+from evagate.evaluation.fit import calibration_entry
+from evagate.evaluation.measure import SuiteContext, require_jittable
+from evagate.nets.predictor import predicted_values_fn
+from evagate.runtime.atomic import write_text_atomic
+from evagate.train.eva_a2c import (
+    RunnerState,
+    TrainConfig,
+    TrainFns,
+    is_population_update,
+    make_train,
+    pairing_lag_updates,
+)
+from evagate.train.sharding import is_writer, to_devices, to_host
 
 CHECKPOINT = "checkpoint"
 METRICS = "metrics.jsonl"
@@ -165,7 +172,7 @@ def run_layout(num_cells: int, num_envs: int, devices: int | None) -> Layout | N
     episodes and losses within 1e-4)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    # All processes' devices: in a multi-process run (evagate.distributed) the mesh spans them.
+    # All processes' devices: in a multi-process run (evagate.train.sharding) the mesh spans them.
     available = jax.devices()
     if devices is None:
         devices = max(d for d in range(1, len(available) + 1) if num_cells % d == 0)
@@ -282,7 +289,7 @@ def run_training(
     frozen = None
     if spec.frozen_predictor is not None:
         from evagate.bundle import load_bundle
-        from evagate.measure import check_predictor_fits
+        from evagate.evaluation.measure import check_predictor_fits
 
         frozen = load_bundle(spec.frozen_predictor)
         check_predictor_fits(frozen, ctx)
@@ -444,7 +451,7 @@ def calibration_entries(
 
 def _gate_queries(ctx: SuiteContext, seed: int) -> Callable[[int], np.ndarray]:
     """The suite's query states s_D ~ mu_D, a fresh draw for each held-out policy index."""
-    from evagate.rollout import query_states_fn
+    from evagate.envs.rollout import query_states_fn
 
     draw = query_states_fn(ctx.deployment, ctx.loaded.suite.deployment.query_states)
     base = jax.random.fold_in(jax.random.PRNGKey(seed), 0x9A7E)  # a stream training's own keys never use

@@ -40,7 +40,9 @@ import optax
 from flax import struct
 
 from evagate.envs.base import ActionSpace, EnvAdapter
-from evagate.losses import (
+from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
+from evagate.nets.predictor import TransformerPredictor
+from evagate.train.losses import (
     a2c_loss,
     deployment_penalty_score,
     gae_advantages,
@@ -48,8 +50,6 @@ from evagate.losses import (
     predictor_loss,
     score_surrogate,
 )
-from evagate.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
-from evagate.predictor import TransformerPredictor
 
 sg = jax.lax.stop_gradient
 

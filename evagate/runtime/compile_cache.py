@@ -89,9 +89,9 @@ def configure(choice: CacheChoice) -> None:
 
     if choice.directory is None:
         return
-    from evagate.exported import EXPORT_ENV
+    from evagate.runtime.exported import EXPORT_ENV
 
-    # Exported kernels (evagate.exported) live beside XLA's cache and are on exactly when it is.
+    # Exported kernels (evagate.runtime.exported) live beside XLA's cache and are on exactly when it is.
     os.environ[EXPORT_ENV] = str(choice.directory / "exported")
     settings = {"jax_compilation_cache_dir": str(choice.directory), **JAX_SETTINGS}
     if "jax" in sys.modules:

@@ -158,7 +158,7 @@ class CategoricalMLPPolicy:
 class MixedCategoricalPolicy(CategoricalMLPPolicy):
     """A categorical MLP policy mixed with the uniform policy (epsilon) and with one favoured
     action (favour): pi = (1 - epsilon - favour) softmax(logits) + epsilon / A + favour onehot(a*).
-    The degraded candidates a reference population holds (`evagate.zoo`); same parameters as its base."""
+    The degraded candidates a reference population holds (`evagate.population.zoo`); same parameters as its base."""
 
     epsilon: float = 0.0
     favoured_action: int = 0
@@ -300,7 +300,7 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
     """A Gaussian MLP policy pulled towards one favoured action and mixed with the uniform box
     policy: with probability epsilon the action is uniform on [-1, 1]^A, otherwise Gaussian with
     mean (1 - favour) mu(s) + favour a*. The continuous counterpart of `MixedCategoricalPolicy`
-    (degraded candidates in `evagate.zoo`); same parameters as its base."""
+    (degraded candidates in `evagate.population.zoo`); same parameters as its base."""
 
     epsilon: float = 0.0
     favoured_action: tuple[float, ...] = ()

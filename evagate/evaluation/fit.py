@@ -11,7 +11,7 @@ import numpy as np
 
 from evagate.bundle import Bundle, BundleMetadata, SuiteRef, make_metadata
 from evagate.errors import InputError
-from evagate.measure import (
+from evagate.evaluation.measure import (
     SuiteContext,
     check_policy_fits,
     measure_behaviour,
@@ -19,7 +19,7 @@ from evagate.measure import (
     measure_fingerprint,
     measure_queries,
 )
-from evagate.predictor import LinearPredictor, fit_linear, predicted_values_fn, uses_fingerprint
+from evagate.nets.predictor import LinearPredictor, fit_linear, predicted_values_fn, uses_fingerprint
 
 IN_SAMPLE = "in-sample"
 IN_SAMPLE_NOTE = (
@@ -223,7 +223,7 @@ def fit_zoo_transformer(records: list[dict[str, Any]], ctx: SuiteContext, seed: 
     target being the state's mean return over its R rollouts (Eq. 44's regression)."""
     import optax
 
-    from evagate.predictor import TransformerPredictor
+    from evagate.nets.predictor import TransformerPredictor
 
     predictor = TransformerPredictor(num_states=ctx.k, observation_shape=ctx.deployment.observation_shape)
     start_obs = jnp.asarray(np.stack([r["start_obs"] for r in records]), jnp.float32)  # [P, k, obs]
@@ -286,7 +286,7 @@ def fit_zoo_neighbours(records: list[dict[str, Any]], groups: list[str], ctx: Su
                        source: str) -> tuple[BundleMetadata, dict[str, Any]]:
     """The neighbours predictor on a zoo's fit members, the number of neighbours chosen by
     cross-validation over their groups (training runs)."""
-    from evagate.predictor import NeighboursPredictor
+    from evagate.nets.predictor import NeighboursPredictor
 
     k = ctx.k
     size = int(np.size(records[0]["fingerprint"])) if fingerprint and records[0].get("fingerprint") is not None else 0

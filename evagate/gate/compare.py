@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import jax
 
-from evagate.assess import predicted_estimate
 from evagate.bundle import Bundle
-from evagate.measure import SuiteContext, check_policy_fits, measure_deployment
+from evagate.evaluation.measure import SuiteContext, check_policy_fits, measure_deployment
+from evagate.gate.assess import predicted_estimate
 from evagate.ope.data import LoggedData
 from evagate.ope.evaluate import ope_report
 from evagate.report.record import CompareReport, CompareRow, FileRef, provenance, suite_info

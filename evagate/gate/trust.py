@@ -15,14 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from evagate.errors import CheckpointError, InputError
+from evagate.report.record import NOT_PINNED, PIN_TEXT, PINNED_BY_FLAG, PINNED_BY_SUITE
 from evagate.suite import LoadedSuite
-
-PINNED_BY_SUITE = "suite"
-PINNED_BY_FLAG = "--predictor-sha256"
-NOT_PINNED = "none"
-PIN_TEXT = {PINNED_BY_SUITE: "pinned by the suite (gate.predictor)",
-            PINNED_BY_FLAG: "pinned by --predictor-sha256",
-            NOT_PINNED: "not pinned (named by --predictor)"}
 
 
 @dataclass(frozen=True)
@@ -70,7 +64,7 @@ def suite_pin(loaded: LoadedSuite) -> PredictorChoice | None:
 
 def load_predictor(choice: PredictorChoice):
     """Load the chosen predictor bundle, refusing it unless its content hash is the pinned one."""
-    from evagate.bundle import load_bundle  # orbax and JAX: not for the report views that read PIN_TEXT
+    from evagate.bundle import load_bundle  # orbax and JAX load only when a predictor does
 
     bundle = load_bundle(choice.path)
     check_pin(choice, bundle.sha256)

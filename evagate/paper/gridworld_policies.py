@@ -1,6 +1,6 @@
 """The five deterministic policies of appendix G.1, built from the paths the paper lists.
 
-    python -m evagate.gridworld_policies --out policies/gridworld
+    python -m evagate.paper.gridworld_policies --out policies/gridworld
 
 writes `{safe-train-1,safe-train-2,safe-train-3,safe-eval,risky}.ckpt`. A policy's table holds
 the move between consecutive cells of its deployment path (grid 0, 4x4) and its one-step move
@@ -17,7 +17,7 @@ import numpy as np
 
 from evagate.bundle import make_metadata, save_bundle
 from evagate.envs.gridworld import ASSESS_2X2, DEPLOY_4X4, MAX_GRID_SIZE
-from evagate.policy import TabularPolicy
+from evagate.nets.policy import TabularPolicy
 
 Cell = tuple[int, int]
 MOVE_TO_ACTION = {(-1, 0): 0, (1, 0): 1, (0, -1): 2, (0, 1): 3}
@@ -88,7 +88,7 @@ def write_g1_policies(out_dir: Path, overwrite: bool = False) -> list[Path]:
             action_space=DEPLOY_4X4.action_space,
             policy=GRIDWORLD_POLICY,
             policy_params={"table": table},
-            training={"source": "appendix G.1", "name": name, "command": "python -m evagate.gridworld_policies"},
+            training={"source": "appendix G.1", "name": name, "command": "python -m evagate.paper.gridworld_policies"},
         )
         written.append(save_bundle(out_dir / f"{name}.ckpt", metadata, policy_params={"table": table}, overwrite=overwrite))
     return written

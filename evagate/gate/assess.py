@@ -14,7 +14,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import Bundle
-from evagate.certify import (
+from evagate.errors import EXIT_FAIL, EXIT_PASS, CheckpointError, RuntimeFailure
+from evagate.evaluation.measure import (
+    LAYOUT_ERRORS,
+    SuiteContext,
+    check_policy_fits,
+    check_predictor_fits,
+    measure_behaviour,
+    measure_deployment,
+    measure_fingerprint,
+    measure_queries,
+)
+from evagate.gate.certify import (
     CONFORMAL,
     LEMMA,
     PROVENANCE_TEXT,
@@ -28,19 +39,8 @@ from evagate.certify import (
     query_margin,
     zeta_level,
 )
-from evagate.errors import EXIT_FAIL, EXIT_PASS, CheckpointError, RuntimeFailure
-from evagate.exported import exported_call
-from evagate.measure import (
-    LAYOUT_ERRORS,
-    SuiteContext,
-    check_policy_fits,
-    check_predictor_fits,
-    measure_behaviour,
-    measure_deployment,
-    measure_fingerprint,
-    measure_queries,
-)
-from evagate.predictor import predicted_values_fn, uses_fingerprint
+from evagate.gate.trust import NOT_PINNED, check_not_self_judged
+from evagate.nets.predictor import predicted_values_fn, uses_fingerprint
 from evagate.report.record import (
     AssessmentInfo,
     BaselineInfo,
@@ -57,7 +57,7 @@ from evagate.report.record import (
     provenance,
     suite_info,
 )
-from evagate.trust import NOT_PINNED, check_not_self_judged
+from evagate.runtime.exported import exported_call
 
 
 def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int):
@@ -138,7 +138,7 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
     bound the error (Lemma 3.2 or split conformal) and apply the gate's criteria. With `baseline`
     (the deployed policy), the same predictor, seed and query states also estimate the baseline,
     and the candidate must not be worse than it by more than the suite's `gate.baseline_margin`.
-    `predictor_pin` says who pinned the predictor (`evagate.trust`); a candidate is refused as its
+    `predictor_pin` says who pinned the predictor (`evagate.gate.trust`); a candidate is refused as its
     own predictor unless it is pinned."""
     started = time.perf_counter()
     check_not_self_judged(candidate.sha256, predictor.sha256, predictor_pin, str(candidate.path))

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from evagate.envs.base import EnvAdapter
-from evagate.policy import Policy
+from evagate.nets.policy import Policy
 
 
 def discounted_return(
@@ -92,7 +92,7 @@ def deployment_repeats_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: 
                           repeats: int) -> Callable:
     """Jitted `(policy_params, env_params, key) -> (query_obs [S, obs], returns [S, R])`: S start
     states s_D ~ mu_D, each rolled out R times. R >= 2 lets calibration subtract the return
-    variance from a squared error (`evagate.certify`)."""
+    variance from a squared error (`evagate.gate.certify`)."""
 
     def run(policy_params, env_params, key):
         reset_key, rollout_key = jax.random.split(key)

@@ -1,0 +1,1 @@
+"""The networks: policy kinds and the value predictor (appendix B)."""

@@ -1,0 +1,1 @@
+"""The paper's small worked examples: gridworld policies, soft predictability, tabular MDPs."""

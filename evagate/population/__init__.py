@@ -1,0 +1,1 @@
+"""Reference populations of policies (the zoo) and suites designed against them."""

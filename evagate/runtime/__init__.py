@@ -1,0 +1,1 @@
+"""Plumbing every command shares: atomic writes and locks, safe file reads, compiled-function caches, progress, provenance."""
