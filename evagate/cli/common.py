@@ -1,0 +1,241 @@
+"""What every command shares: the typer apps, shared options, and the one place where typed errors
+become exit codes (docs/contracts.md, "Exit codes")."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import traceback
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from evagate.errors import EXIT_RUNTIME, EvagateError, InputError
+
+app = typer.Typer(
+    name="evagate",
+    help="Deployment gating for RL policies with Evaluation-Aware RL (EvA-RL).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+suite_app = typer.Typer(help="Check suites, print their schema, sample start states.", no_args_is_help=True)
+
+
+app.add_typer(suite_app, name="suite")
+
+
+zoo_app = typer.Typer(help="Build and read reference populations of policies (zoos).", no_args_is_help=True)
+
+
+app.add_typer(zoo_app, name="zoo")
+
+
+cli_state = {"debug": False}
+
+
+# Options shared by several commands (declared once).
+SuiteOpt = Annotated[Path, typer.Option("--suite", "-s", help="assessment suite (YAML)")]
+
+
+SeedOpt = Annotated[int, typer.Option("--seed", help="PRNG seed: same seed, same result")]
+
+
+JsonOpt = Annotated[Optional[Path], typer.Option("--json", help="write the report record as JSON")]
+
+
+PredictorOpt = Annotated[
+    Optional[Path], typer.Option("--predictor", help="predictor bundle (default: the checkpoint's own)")
+]
+
+
+GatePredictorOpt = Annotated[
+    Optional[Path], typer.Option("--predictor", help="the trusted predictor bundle that judges the candidate "
+                                 "(default: the suite's gate.predictor; never the candidate's own)")
+]
+
+
+PredictorShaOpt = Annotated[
+    Optional[str], typer.Option("--predictor-sha256", help="the predictor's content sha256: refuse any other bundle")
+]
+
+
+Checkpoint = Annotated[Path, typer.Argument(help="bundle checkpoint directory (NAME.ckpt)")]
+
+
+OverwriteOpt = Annotated[bool, typer.Option(help="replace OUT if it exists")]
+
+
+PoliciesOpt = Annotated[list[Path], typer.Option("--policies", help="policy bundles: --policies P1 P2 ...")]
+
+
+def load_policy_bundles(policies: list[Path], ctx: typer.Context) -> list:
+    """The bundles of `--policies P1 P2 ...`: click gives an option one value, and the rest arrive as
+    extra arguments (unknown options are still rejected by click, exit 2)."""
+    from evagate.bundle import load_bundle
+
+    return [load_bundle(path) for path in [*policies, *map(Path, ctx.args)]]
+
+
+def refuse_existing_output(out: Path, overwrite: bool) -> None:
+    """Nothing the user had is overwritten unless they ask."""
+    if out.exists() and not overwrite:
+        raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
+
+
+def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]]) -> None:
+    """Every output path is checked before any work, so a run never writes one report and then fails
+    on the next: not a folder, in a folder that exists and can be written, and not one of the inputs."""
+    import os
+
+    given = {Path(path).resolve() for path in inputs if path is not None}
+    for option, path in outputs.items():
+        if path is None:
+            continue
+        if path.resolve() in given:
+            raise InputError("is one of the command's inputs; a report never replaces one", file=str(path), field=option)
+        if path.is_dir():
+            raise InputError("is a folder; give a file path", file=str(path), field=option)
+        parent = path.absolute().parent
+        if not parent.is_dir():
+            raise InputError(f"folder {parent} does not exist", file=str(path), field=option)
+        if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+            raise InputError("cannot be written here (permissions)", file=str(path), field=option)
+
+
+def load_suite_file(path: Path):
+    from evagate.suite import load_suite
+
+    return load_suite(path)
+
+
+def suite_input_paths(loaded) -> list[Path]:
+    """The suite file and the start-state file it names (a report must not replace either)."""
+    start = loaded.suite.assessment.start_states
+    return [loaded.path] + ([loaded.path.parent / start] if isinstance(start, str) else [])
+
+
+def trusted_predictor_choice(ctx, given: Optional[Path]):
+    """`--predictor`, else the suite's pinned predictor (checked against its pin), else None."""
+    from evagate.bundle import load_bundle
+    from evagate.gate.trust import load_predictor, suite_pin
+
+    if given is not None:
+        return load_bundle(given)
+    pinned = suite_pin(ctx.loaded)
+    return None if pinned is None else load_predictor(pinned)
+
+
+def new_console() -> Console:
+    return Console(highlight=False, soft_wrap=True)
+
+
+def exit_with(lines: list[str], code: int) -> None:
+    for line in lines:
+        typer.echo(f"evagate: error: {line}", err=True)
+    raise typer.Exit(code)
+
+
+@contextlib.contextmanager
+def host_progress() -> Iterator[None]:
+    """A progress bar on stderr for the library's host-side loops (gymnasium rollouts); it appears
+    only when such a loop reports, and is gone once the command ends."""
+    from evagate.runtime.progress import reporting
+
+    state: dict = {}
+
+    def listen(description: str, completed: int, total: int) -> None:
+        if "bar" not in state:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            state["bar"] = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                                    TimeElapsedColumn(), TimeRemainingColumn(),
+                                    console=Console(stderr=True), transient=True)
+            state["bar"].start()
+            state["tasks"] = {}
+        bar, tasks = state["bar"], state["tasks"]
+        if description not in tasks:
+            tasks[description] = bar.add_task(description, total=total)
+        bar.update(tasks[description], completed=completed, total=total)
+
+    try:
+        with reporting(listen):
+            yield
+    finally:
+        if "bar" in state:
+            state["bar"].stop()
+
+
+def run_command(action: Callable[[], int]) -> None:
+    """Run a command body; map its typed errors (and anything unexpected) to an exit code."""
+    try:
+        with host_progress():
+            code = action()
+    except typer.Exit:
+        raise
+    except EvagateError as exc:
+        if cli_state["debug"]:
+            traceback.print_exc()
+        problems = getattr(exc, "problems", None)
+        lines = [EvagateError(m, file=exc.file, field=f).one_line() for f, m in problems] if problems else [exc.one_line()]
+        exit_with(lines, exc.exit_code)
+    except Exception as exc:  # a bug or an environment that failed: still one line, exit 3
+        if cli_state["debug"]:
+            traceback.print_exc()
+        message = " ".join(f"{type(exc).__name__}: {exc}".split())
+        exit_with([f"{message} (rerun with --debug for the traceback)"], EXIT_RUNTIME)
+    raise typer.Exit(code)
+
+
+@app.callback()
+def _main(
+    debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False,
+    cache: Annotated[bool, typer.Option(help="persistent JAX compilation cache (repeated commands skip compiling)")] = True,
+    cache_dir: Annotated[
+        Optional[Path], typer.Option(help="where the cache lives (default: $EVAGATE_CACHE_DIR or ~/.cache/evagate/jax)")
+    ] = None,
+) -> None:
+    from evagate.runtime.compile_cache import choose_cache, configure
+
+    cli_state["debug"] = debug
+    choice = choose_cache(cache_dir, cache)
+    if choice.note:
+        typer.echo(f"evagate: warning: {choice.note}", err=True)
+    if choice.directory is not None:
+        configure(choice)
+
+
+def gate_context(suite, threshold: float | None = None):
+    """Build a suite's environments (`suite`: its path, or the suite already loaded); `threshold`
+    overrides the gate's (the suite's hashes stay those of the file, and the report shows the
+    threshold that was applied)."""
+    import dataclasses
+
+    from evagate.evaluation.measure import SuiteContext
+    from evagate.suite import LoadedSuite, load_suite
+
+    loaded = suite if isinstance(suite, LoadedSuite) else load_suite(suite)
+    if threshold is not None:
+        gate = loaded.suite.gate.model_copy(update={"threshold": threshold})
+        loaded = dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": gate}))
+    return SuiteContext.build(loaded)
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        typer.echo("evagate: interrupted", err=True)
+        sys.exit(EXIT_RUNTIME)
+
+
+def parse_floats(text: str, field: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise InputError(f"'{text}' is not a comma-separated list of numbers", field=field) from None

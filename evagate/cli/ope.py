@@ -1,0 +1,172 @@
+"""Off-policy evaluation commands: log, ope, compare."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from evagate.cli.common import (
+    Checkpoint,
+    JsonOpt,
+    OverwriteOpt,
+    PredictorOpt,
+    SeedOpt,
+    SuiteOpt,
+    app,
+    check_output_paths,
+    gate_context,
+    load_suite_file,
+    new_console,
+    refuse_existing_output,
+    run_command,
+    suite_input_paths,
+    trusted_predictor_choice,
+)
+from evagate.errors import InputError
+
+
+@app.command("log")
+def log_behaviour(
+    checkpoint: Checkpoint,
+    suite: SuiteOpt,
+    out: Annotated[Path, typer.Option("--out", help="logged-data .npz to write (format: README, 'Logged data')")],
+    episodes: Annotated[int, typer.Option(min=1, max=1_000_000, help="trajectories to log from mu_D")] = 100,
+    epsilon: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="mix uniform actions into the policy: "
+            "pi_b = (1 - eps) pi + eps / A (continuous: "
+            "eps times the uniform density on [-1, 1]^A)",
+        ),
+    ] = 0.0,
+    overwrite: OverwriteOpt = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Record behaviour data for OPE: the checkpoint's policy in the deployment environment."""
+
+    def body() -> int:
+        import jax
+
+        from evagate.bundle import load_bundle
+        from evagate.evaluation.measure import check_policy_runs_in, require_jittable
+        from evagate.ope.collect import log_behaviour as collect
+        from evagate.ope.data import save_logged
+
+        refuse_existing_output(out, overwrite)
+        ctx = gate_context(suite)
+        require_jittable(ctx.deployment, "evagate log", str(suite), "deployment.env")
+        bundle = load_bundle(checkpoint)
+        check_policy_runs_in(bundle, ctx.deployment)
+        data = collect(
+            ctx.deployment,
+            bundle.policy,
+            bundle.policy_params,
+            jax.random.PRNGKey(seed),
+            episodes,
+            ctx.loaded.suite.deployment.horizon,
+            epsilon,
+        )
+        save_logged(out, data)
+        typer.echo(f"wrote {data.trajectories} trajectories ({data.steps} steps) of {data.env} to {out}")
+        return 0
+
+    run_command(body)
+
+
+@app.command()
+def ope(
+    checkpoint: Checkpoint,
+    suite: SuiteOpt,
+    data: Annotated[Path, typer.Option("--data", help="logged behaviour data (.npz, from evagate log)")],
+    estimators: Annotated[
+        str, typer.Option(help="comma-separated: fqe, tis, wis, pdis, wpdis, dr, wdr")
+    ] = "fqe,tis,pdis,dr",
+    resamples: Annotated[int, typer.Option(min=2, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")] = 1000,
+    model_resamples: Annotated[int, typer.Option(min=2, help="bootstrap refits of FQE (serving FQE, DR, WDR)")] = 20,
+    json_out: JsonOpt = None,
+    seed: SeedOpt = 0,
+) -> None:
+    """Off-policy estimates of the checkpoint's J from logged data, each with a bootstrap interval."""
+
+    def body() -> int:
+        from evagate.bundle import load_bundle
+        from evagate.ope.data import load_logged
+        from evagate.ope.evaluate import ope_report, parse_estimators
+        from evagate.report.json_report import write_report_json
+        from evagate.report.terminal import render_ope
+
+        names = parse_estimators(estimators)
+        loaded = load_suite_file(suite)
+        check_output_paths({"--json": json_out}, [checkpoint, data, *suite_input_paths(loaded)])
+        ctx = gate_context(loaded)
+        candidate = load_bundle(checkpoint)
+        logged = load_logged(data)
+        report = ope_report(candidate, ctx, logged, str(data), names, seed, resamples, model_resamples)
+        render_ope(report, new_console())
+        if json_out:
+            write_report_json(report, json_out)
+        return 0
+
+    run_command(body)
+
+
+@app.command()
+def compare(
+    checkpoint: Checkpoint,
+    suite: SuiteOpt,
+    data: Annotated[Optional[Path], typer.Option("--data", help="logged behaviour data for OPE (.npz)")] = None,
+    estimators: Annotated[str, typer.Option(help="OPE estimators, comma-separated")] = "fqe,tis,pdis,dr",
+    episodes: Annotated[
+        int, typer.Option(min=0, max=1_000_000, help="Monte Carlo episodes for the truth (0: skip)")
+    ] = 1000,
+    predictor: PredictorOpt = None,
+    resamples: Annotated[int, typer.Option(min=2, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")] = 1000,
+    model_resamples: Annotated[int, typer.Option(min=2, help="bootstrap refits of FQE (serving FQE, DR, WDR)")] = 20,
+    json_out: JsonOpt = None,
+    seed: SeedOpt = 0,
+) -> None:
+    """The predictor's J beside OPE estimates and the Monte Carlo truth, for one candidate."""
+
+    def body() -> int:
+        from evagate.bundle import load_bundle
+        from evagate.evaluation.measure import own_predictor
+        from evagate.gate.compare import compare as run_compare
+        from evagate.ope.data import load_logged
+        from evagate.ope.evaluate import parse_estimators
+        from evagate.report.json_report import write_report_json
+        from evagate.report.terminal import render_compare
+
+        names = parse_estimators(estimators) if data else ()
+        loaded = load_suite_file(suite)
+        check_output_paths({"--json": json_out}, [checkpoint, predictor, data, *suite_input_paths(loaded)])
+        ctx = gate_context(loaded)
+        candidate = load_bundle(checkpoint)
+        pred = trusted_predictor_choice(ctx, predictor) or own_predictor(candidate, ctx)
+        logged = load_logged(data) if data else None
+        if pred is None and logged is None:
+            raise InputError(
+                "nothing to compare: no predictor (give --predictor or pin gate.predictor in the suite) and no --data",
+                file=str(checkpoint),
+            )
+        report = run_compare(
+            candidate,
+            ctx,
+            predictor=pred,
+            data=logged,
+            data_path=str(data) if data else None,
+            estimators=names,
+            episodes=episodes,
+            seed=seed,
+            resamples=resamples,
+            model_resamples=model_resamples,
+        )
+        render_compare(report, new_console())
+        if json_out:
+            write_report_json(report, json_out)
+        return 0
+
+    run_command(body)

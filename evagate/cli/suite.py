@@ -1,0 +1,206 @@
+"""Suite commands: validate, schema, sample, design."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from evagate.cli.common import (
+    OverwriteOpt,
+    SeedOpt,
+    SuiteOpt,
+    gate_context,
+    parse_floats,
+    refuse_existing_output,
+    run_command,
+    suite_app,
+)
+from evagate.errors import InputError
+
+
+@suite_app.command("validate")
+def suite_validate(
+    path: Annotated[Path, typer.Argument(help="suite YAML")],
+    schema_only: Annotated[
+        bool, typer.Option(help="check schema and files only, not the start states against the environments")
+    ] = False,
+) -> None:
+    """Check a suite: schema, start-state file, environments and start states. Exit 0 valid, 2 invalid."""
+
+    def body() -> int:
+        from evagate.suite import load_suite
+
+        loaded = load_suite(path)
+        if not schema_only:
+            from evagate.envs.validate import validate_without_jax
+
+            # Without starting JAX: gymnax and gridworld from recorded specs, gymnasium from its
+            # host-side adapter; anything else builds the suite's context.
+            if not validate_without_jax(loaded):
+                from evagate.evaluation.measure import SuiteContext
+
+                SuiteContext.build(loaded)
+        typer.echo(
+            f"{path}: valid suite '{loaded.suite.name}' with {loaded.num_start_states} start states; "
+            f"sha256 {loaded.sha256}"
+        )
+        return 0
+
+    run_command(body)
+
+
+@suite_app.command("sample")
+def suite_sample(
+    env: Annotated[str, typer.Option("--env", help="environment id to sample states in")],
+    base: Annotated[
+        Optional[Path],
+        typer.Option("--from", help="bundle of the base policy that is rolled out (default: uniform random actions)"),
+    ] = None,
+    k: Annotated[int, typer.Option("--k", min=1, help="number of start states")] = 5,
+    out: Annotated[Path, typer.Option("--out", help=".npz file to write (name it NAME.states.npz)")] = Path(
+        "states.npz"
+    ),
+    episodes: Annotated[int, typer.Option(min=1, help="rollouts of the base policy")] = 16,
+    steps: Annotated[int, typer.Option(min=1, help="steps per rollout")] = 100,
+    overwrite: OverwriteOpt = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Draw assessment start-states from a base policy's rollouts (section 4) into an .npz."""
+
+    def body() -> int:
+        import io
+
+        import jax
+        import numpy as np
+
+        from evagate.bundle import load_bundle
+        from evagate.envs.gymnasium_env import is_host_side
+        from evagate.envs.host_rollout import sample_states
+        from evagate.envs.registry import make_env
+        from evagate.evaluation.measure import check_policy_runs_in
+        from evagate.evaluation.sample import sample_start_states
+        from evagate.nets.policy import uniform_policy_for
+        from evagate.runtime.atomic import write_bytes_atomic
+
+        refuse_existing_output(out, overwrite)
+        adapter = make_env(env)
+        if base is None:
+            policy, policy_params = uniform_policy_for(adapter.action_space), {}
+        else:
+            bundle = load_bundle(base)
+            check_policy_runs_in(bundle, adapter)
+            policy, policy_params = bundle.policy, bundle.policy_params
+        sample = sample_states if is_host_side(adapter) else sample_start_states
+        states = sample(adapter, policy, policy_params, jax.random.PRNGKey(seed), k, episodes, steps)
+        buffer = io.BytesIO()
+        np.savez(buffer, **adapter.state_arrays(states))
+        write_bytes_atomic(out, buffer.getvalue())
+        typer.echo(f"wrote {k} start states of {env} to {out}")
+        return 0
+
+    run_command(body)
+
+
+@suite_app.command("schema")
+def suite_schema() -> None:
+    """Print the suite JSON Schema (for editor completion)."""
+
+    def body() -> int:
+        from evagate.suite import suite_json_schema
+
+        typer.echo(json.dumps(suite_json_schema(), indent=2))
+        return 0
+
+    run_command(body)
+
+
+@suite_app.command("design")
+def suite_design(
+    suite: SuiteOpt,
+    zoo: Annotated[Path, typer.Option("--zoo", help="zoo measured on SUITE (its fit split is used)")],
+    out: Annotated[Path, typer.Option("--out", help="designed suite to write (NAME.yaml; NAME.states.npz beside it)")],
+    budgets: Annotated[
+        str, typer.Option(help="environment steps per assessment (k x M x H_A), comma-separated")
+    ] = "50,200,800,3200",
+    horizons: Annotated[str, typer.Option(help="assessment horizons H_A to try")] = "10,30,100",
+    rollouts: Annotated[str, typer.Option(help="rollouts per state M to try")] = "1,4",
+    pool: Annotated[
+        int, typer.Option(min=2, help="candidate start states (half from the zoo's best fit policy, half uniform)")
+    ] = 24,
+    max_states: Annotated[int, typer.Option(min=1, help="at most this many start states k")] = 8,
+    choose: Annotated[
+        Optional[int], typer.Option(help="the budget whose design is written (default: the largest)")
+    ] = None,
+    overwrite: OverwriteOpt = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Choose start states, H_A and M that minimise the cross-validated error of J_hat across a zoo,
+    per budget; write the chosen design as a suite and a PNG of error against budget."""
+
+    def body() -> int:
+        import io
+
+        import numpy as np
+        import yaml
+
+        from evagate.population.design import design
+        from evagate.report.plot import design_plot
+        from evagate.runtime.atomic import write_bytes_atomic, write_text_atomic
+
+        context = gate_context(suite)
+        refuse_existing_output(out, overwrite)
+        budget_list = tuple(int(b) for b in parse_floats(budgets, "--budgets"))
+        result = design(
+            context,
+            zoo,
+            budget_list,
+            tuple(int(h) for h in parse_floats(horizons, "--horizons")),
+            tuple(int(m) for m in parse_floats(rollouts, "--rollouts")),
+            pool,
+            max_states,
+            seed=seed,
+            progress=lambda message: typer.echo(message, err=True),
+        )
+        if not result.by_budget:
+            raise InputError(
+                "no design fits these budgets (a budget must allow at least one state of the shortest horizon)",
+                field="--budgets",
+            )
+        budget = choose if choose is not None else max(result.by_budget)
+        if budget not in result.by_budget:
+            raise InputError(f"is not one of the designed budgets {sorted(result.by_budget)}", field="--choose")
+        chosen = result.by_budget[budget]
+        name = out.name.removesuffix(".yaml")
+        states_name = f"{name}.states.npz"
+        import jax
+
+        picked = jax.tree_util.tree_map(lambda leaf: np.asarray(leaf)[list(chosen.states)], result.pool_states)
+        buffer = io.BytesIO()
+        np.savez(buffer, **context.assessment.state_arrays(picked))
+        write_bytes_atomic(out.with_name(states_name), buffer.getvalue())
+        data = yaml.safe_load(suite.read_text())
+        data["name"] = name
+        data["assessment"].update(start_states=states_name, horizon=chosen.horizon, rollouts_per_state=chosen.rollouts)
+        data["gate"].pop("predictor", None)  # the base suite's predictor does not fit the designed protocol
+        header = (
+            f"# Designed by `evagate suite design --suite {suite} --zoo {zoo} --budgets {budgets} --horizons "
+            f"{horizons} --rollouts {rollouts} --pool {pool} --max-states {max_states} --seed {seed}`: "
+            f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts} "
+            f"({chosen.steps} steps per assessment); cross-validated RMSE of J_hat {chosen.cv_rmse:.4g} "
+            f"over the zoo's fit split (no assessment: {result.baseline_rmse:.4g}).\n"
+        )
+        write_text_atomic(out, header + yaml.safe_dump(data, sort_keys=False))
+        png = out.with_name(f"{name}.design.png")
+        design_plot(result, png, f"{name}: design over the zoo's fit split")
+        for b, d in sorted(result.by_budget.items()):
+            typer.echo(
+                f"budget {b}: k {len(d.states)}, H_A {d.horizon}, M {d.rollouts} ({d.steps} steps), "
+                f"cross-validated RMSE {d.cv_rmse:.4g}"
+            )
+        typer.echo(f"wrote {out}, {out.with_name(states_name)} and {png}")
+        return 0
+
+    run_command(body)

@@ -1,0 +1,172 @@
+"""The train command: EvA-RL runs with a progress bar, resumable."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from evagate.cli.common import (
+    SeedOpt,
+    SuiteOpt,
+    app,
+    gate_context,
+    new_console,
+    run_command,
+)
+from evagate.errors import InputError
+
+
+def parse_betas(text: str) -> tuple[float, ...]:
+    """`--beta 0.01` or a sweep `--beta 0,0.01,0.1` -> the distinct values, in the order given."""
+    try:
+        values = tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise InputError(f"'{text}' is not a number or a comma-separated list of numbers", field="--beta") from None
+    if not values or any(not (v >= 0) for v in values):  # also refuses NaN
+        raise InputError(f"'{text}': each beta must be a number >= 0", field="--beta")
+    if len(set(values)) != len(values):
+        raise InputError(f"'{text}' repeats a value", field="--beta")
+    return values
+
+
+@app.command()
+def train(
+    suite: SuiteOpt,
+    out: Annotated[Path, typer.Option("--out", help="run directory: checkpoint, metrics, curves, bundles")],
+    beta: Annotated[
+        str,
+        typer.Option(
+            help="predictability coefficient (paper: 0, 0.01, 0.1; 0 is standard RL), or a "
+            "comma-separated sweep, e.g. 0,0.01,0.1: one vmapped job, a bundle per cell"
+        ),
+    ] = "0.01",
+    steps: Annotated[int, typer.Option(min=1, help="environment steps per seed")] = 10_000_000,
+    seeds: Annotated[int, typer.Option(min=1, help="seeds trained together (vmapped)")] = 1,
+    predictor: Annotated[
+        str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")
+    ] = "co-learn",
+    lr: Annotated[
+        Optional[float],
+        typer.Option(
+            help="policy learning rate (default: MinAtar 5e-3, benchmarks/results/minatar-lr.md; "
+            "Brax 3e-3, benchmarks/results/brax.md)"
+        ),
+    ] = None,
+    envs: Annotated[
+        Optional[int],
+        typer.Option(
+            min=1, help="parallel environments (default: MinAtar 64, Brax 256; the paper's Brax runs used 2048)"
+        ),
+    ] = None,
+    population_copies: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="population co-learning: perturbed copies of the policy "
+            "(or of older snapshots) whose behaviour and returns the "
+            "predictor also fits, per round; 0 is off (the paper's "
+            "Algorithm 1)",
+        ),
+    ] = 0,
+    population_every: Annotated[int, typer.Option(min=1, help="updates between rounds of copies")] = 5,
+    checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
+    resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,
+    devices: Annotated[
+        Optional[int],
+        typer.Option(min=1, help="shard the seeds over this many devices (default: all that divide --seeds)"),
+    ] = None,
+    coordinator: Annotated[
+        Optional[str], typer.Option(help="multi-host: ADDR:PORT of process 0's coordinator, or auto (Slurm, MPI, TPU)")
+    ] = None,
+    num_processes: Annotated[Optional[int], typer.Option(min=1, help="multi-host: processes in the run")] = None,
+    process_id: Annotated[
+        Optional[int], typer.Option(min=0, help="multi-host: this process's index (0 writes)")
+    ] = None,
+    seed: SeedOpt = 0,
+) -> None:
+    """Train predictor-policy pairs with EvA-RL (A2C + predictability penalty + co-learned predictor)."""
+
+    def body() -> int:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        from evagate.train.driver import TrainSpec, config_for_suite, predictor_never_started, run_training
+        from evagate.train.sharding import initialize, is_writer
+
+        # Before anything computes: JAX joins the cluster first or not at all.
+        initialize(coordinator, num_processes, process_id)
+        if predictor != "co-learn" and not predictor.startswith("frozen:"):
+            raise InputError(f"--predictor must be co-learn or frozen:BUNDLE, not '{predictor}'")
+        frozen = Path(predictor.removeprefix("frozen:")) if predictor.startswith("frozen:") else None
+        betas = parse_betas(beta)
+        ctx = gate_context(suite)
+        overrides = dict(total_timesteps=steps, beta=max(betas), co_learn=frozen is None)
+        if lr is not None:
+            overrides["lr"] = lr
+        if envs is not None:
+            overrides["num_envs"] = envs
+        if population_copies:
+            if frozen is not None:
+                raise InputError(
+                    "--population-copies feeds a co-learned predictor; a frozen one learns nothing from it",
+                    field="--population-copies",
+                )
+            overrides.update(population_copies=population_copies, population_every=population_every)
+        spec = TrainSpec(
+            config=config_for_suite(ctx, **overrides),
+            seed=seed,
+            num_seeds=seeds,
+            checkpoint_every=checkpoint_every,
+            frozen_predictor=frozen,
+            betas=betas if len(betas) > 1 else (),
+        )
+        runs = len(spec.cells)
+        console = new_console() if is_writer() else Console(quiet=True)  # one progress bar per run, not per process
+        columns = [
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} updates"),
+            TextColumn("{task.fields[rate]}"),
+            TextColumn("{task.fields[stats]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+        ]
+        with Progress(*columns, console=console, transient=False) as bar:
+            task = bar.add_task("train", total=spec.config.num_updates, rate="", stats="")
+            import time as _time
+
+            # The rate counts from the first chunk's end, so it excludes compilation and resumed updates.
+            first: dict[str, float] = {}
+
+            def progress(done: int, total: int, rows: list) -> None:
+                first.setdefault("updates", done)
+                first.setdefault("time", _time.perf_counter())
+                # Episodes finished in the last 20 updates: with 1000-step Brax episodes most
+                # updates finish none, and a staggered start finishes none for 1000 steps per env.
+                recent = [r for r in rows[-runs * 20 :] if r["episodes"] > 0]
+                finished = sum(r["episodes"] for r in recent)
+                ret = sum(r["episodic_return"] * r["episodes"] for r in recent) / finished if finished else None
+                mae = sum(r["predictor_mae"] for r in recent) / len(recent) if recent else None
+                elapsed = _time.perf_counter() - first["time"]
+                steps_done = (done - first["updates"]) * spec.config.num_envs * spec.config.num_steps * runs
+                rate = f"{steps_done / elapsed:,.0f} steps/s" if elapsed > 0 and steps_done else ""
+                stats = (
+                    f"return {ret:.2f}  predictor MAE {mae:.3f}"
+                    if finished
+                    else "return -  (no episode has finished yet)"
+                )
+                bar.update(task, completed=done, rate=rate, stats=stats)
+
+            bundles = run_training(spec, ctx, out, resume=resume, on_progress=progress, devices=devices)
+        if is_writer():
+            for path in bundles:
+                typer.echo(f"wrote {path}")
+            for line in predictor_never_started(out, spec):
+                typer.echo(f"warning: {line}", err=True)
+            if spec.betas:
+                typer.echo(f"wrote {out / 'summary.md'}")
+        return 0
+
+    run_command(body)

@@ -1,0 +1,112 @@
+"""Reference-population commands: zoo build, show, remeasure."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from evagate.cli.common import (
+    SeedOpt,
+    SuiteOpt,
+    gate_context,
+    parse_floats,
+    run_command,
+    zoo_app,
+)
+
+
+@zoo_app.command("build")
+def zoo_build(
+    suite: SuiteOpt,
+    out: Annotated[Path, typer.Option("--out", help="zoo folder to build or resume (NAME.zoo)")],
+    runs: Annotated[int, typer.Option(min=1, help="independent A2C training runs")] = 12,
+    first_run_seed: Annotated[int, typer.Option(help="seed of the first training run (the others follow)")] = 7000,
+    steps: Annotated[int, typer.Option(min=1, help="environment steps per training run")] = 2_000_000,
+    stages: Annotated[int, typer.Option(min=1, help="snapshots per run, equally spaced")] = 4,
+    temperatures: Annotated[str, typer.Option(help="logit temperatures of perturbed copies (comma-separated)")] = "3",
+    noise: Annotated[str, typer.Option(help="parameter-noise scales of perturbed copies")] = "0.5",
+    epsilons: Annotated[str, typer.Option(help="uniform-mixing weights of perturbed copies")] = "0.5",
+    favour: Annotated[str, typer.Option(help="weights moved onto one favoured action")] = "0.5",
+    fresh: Annotated[int, typer.Option(min=0, help="fresh random initialisations")] = 12,
+    states: Annotated[int, typer.Option(min=2, help="deployment start states per member")] = 512,
+    rollouts_per_state: Annotated[int, typer.Option(min=1, help="rollouts from each deployment start state")] = 2,
+    split_seed: Annotated[int, typer.Option(help="seed of the fit / calibration / test split of groups")] = 0,
+    seed: SeedOpt = 0,
+) -> None:
+    """Build (or resume) a zoo: training-run snapshots, perturbed copies, fresh initialisations and
+    the uniform policy, each with its assessment behaviour and Monte Carlo J."""
+
+    def body() -> int:
+        from evagate.population.zoo import ZooRecipe, build_zoo
+
+        context = gate_context(suite)
+        recipe = ZooRecipe(
+            seeds=tuple(range(first_run_seed, first_run_seed + runs)),
+            steps=steps,
+            stages=stages,
+            temperatures=parse_floats(temperatures, "--temperatures"),
+            noise=parse_floats(noise, "--noise"),
+            epsilons=parse_floats(epsilons, "--epsilons"),
+            favour=parse_floats(favour, "--favour"),
+            fresh=fresh,
+            states=states,
+            rollouts_per_state=rollouts_per_state,
+            split_seed=split_seed,
+        )
+        manifest = build_zoo(out, context, recipe, seed, progress=lambda message: typer.echo(message, err=True))
+        echo_zoo(out, manifest)
+        return 0
+
+    run_command(body)
+
+
+def echo_zoo(folder: Path, manifest: dict) -> None:
+    from evagate.population.zoo import SPLITS, member_names
+
+    counts = ", ".join(f"{len(member_names(manifest, split))} {split}" for split in SPLITS)
+    values = [member["value"] for member in manifest["members"].values()]
+    typer.echo(
+        f"{folder}: {len(values)} members for suite '{manifest['suite']}' ({counts}); "
+        f"J from {min(values):.4g} to {max(values):.4g}"
+    )
+
+
+@zoo_app.command("show")
+def zoo_show(zoo: Annotated[Path, typer.Argument(help="zoo folder (NAME.zoo)")]) -> None:
+    """List a zoo's members: split, group, origin and Monte Carlo J."""
+
+    def body() -> int:
+        from evagate.population.zoo import read_manifest
+
+        manifest = read_manifest(zoo)
+        for name, member in sorted(manifest["members"].items()):
+            typer.echo(f"{member['split']:<12} {name:<32} J = {member['value']:.4g} ± {member['value_se']:.2g}")
+        echo_zoo(zoo, manifest)
+        return 0
+
+    run_command(body)
+
+
+@zoo_app.command("remeasure")
+def zoo_remeasure(
+    zoo: Annotated[Path, typer.Argument(help="zoo folder to copy (NAME.zoo)")],
+    base: Annotated[Path, typer.Option("--base-suite", help="the suite the zoo was measured on")],
+    suite: SuiteOpt,
+    out: Annotated[Path, typer.Option("--out", help="zoo folder to write")],
+    seed: SeedOpt = 0,
+) -> None:
+    """Measure a zoo's members again for another suite that differs only in its assessment (a
+    designed suite): assessment behaviour anew, deployment samples and splits kept."""
+
+    def body() -> int:
+        from evagate.population.zoo import remeasure_zoo
+
+        manifest = remeasure_zoo(
+            zoo, gate_context(base), gate_context(suite), out, seed, progress=lambda message: typer.echo(message, err=True)
+        )
+        echo_zoo(out, manifest)
+        return 0
+
+    run_command(body)
