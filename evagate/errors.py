@@ -1,4 +1,4 @@
-"""Typed errors. Each carries its exit code; only `cli.py` turns them into an exit.
+"""Typed errors. Each carries its exit code; only the CLI (`evagate.cli.common.run_command`) turns them into an exit.
 
 Exit codes (docs/contracts.md): 0 PASS / done, 1 FAIL, 2 bad input, 3 runtime error.
 """
