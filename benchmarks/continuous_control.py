@@ -74,7 +74,7 @@ def parse_overrides(pairs: list[str]) -> dict:
     typed as the field's default, in its own directory of cells (not in brax.md)."""
     from dataclasses import fields
 
-    from evagate.train.eva_a2c import TrainConfig
+    from evagate.train.config import TrainConfig
 
     defaults = {f.name: f.default for f in fields(TrainConfig)}
     overrides = {}

@@ -48,7 +48,7 @@ ESTIMATORS = ("fqe", "tis", "pdis", "dr")
 
 def buffer_episodes(result: dict) -> int:
     """Finished episodes in the predictor's buffer at the end of the cell's run (MinAtar's defaults)."""
-    from evagate.train.eva_a2c import TrainConfig
+    from evagate.train.config import TrainConfig
 
     rows = [json.loads(line) for line in (ROOT / result["bundle"]).parent.joinpath("metrics.jsonl").read_text().splitlines()
             if line.strip()]

@@ -75,7 +75,8 @@ def predictor_steps(attention: str):
 
 def a2c_update():
     from evagate.envs.registry import make_env
-    from evagate.train.eva_a2c import TrainConfig, make_train
+    from evagate.train.config import TrainConfig
+    from evagate.train.eva_a2c import make_train
 
     env = make_env("gymnax:Asterix-MinAtar")
     _, states = jax.vmap(lambda k: env.reset(k, env.default_params()))(jax.random.split(jax.random.PRNGKey(0), K))

@@ -33,7 +33,8 @@ def measure(env_id: str, case: str, updates: int) -> dict:
     import jax.numpy as jnp
 
     from evagate.envs.registry import make_env
-    from evagate.train.eva_a2c import TrainConfig, make_train
+    from evagate.train.config import TrainConfig
+    from evagate.train.eva_a2c import make_train
 
     env = make_env(env_id)
     params = env.default_params()

@@ -14,8 +14,9 @@ from conftest import ROOT
 from evagate.evaluation.measure import SuiteContext
 from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
 from evagate.suite import load_suite
+from evagate.train.config import TrainConfig
 from evagate.train.driver import TrainSpec, _load_checkpoint, _train_fns, config_for_suite, run_training
-from evagate.train.eva_a2c import TrainConfig, draw_perturbation
+from evagate.train.population import draw_perturbation
 
 SUITE = ROOT / "suites" / "breakout.yaml"
 

@@ -348,8 +348,8 @@ def build_zoo(
 
 
 def policy_of(ctx: SuiteContext) -> CategoricalMLPPolicy | GaussianMLPPolicy:
+    from evagate.train.config import policy_for
     from evagate.train.driver import config_for_suite
-    from evagate.train.eva_a2c import policy_for
 
     config = config_for_suite(ctx)
     return policy_for(ctx.deployment.action_space, ctx.deployment.observation_shape, config)

@@ -30,15 +30,11 @@ from evagate.evaluation.fit import calibration_entry
 from evagate.evaluation.measure import SuiteContext, require_jittable
 from evagate.nets.predictor import predicted_values_fn
 from evagate.runtime.atomic import write_text_atomic
-from evagate.train.eva_a2c import (
-    RunnerState,
-    TrainConfig,
-    TrainFns,
-    is_population_update,
-    make_train,
-    pairing_lag_updates,
-)
+from evagate.train.config import TrainConfig, pairing_lag_updates
+from evagate.train.eva_a2c import TrainFns, make_train
+from evagate.train.population import is_population_update
 from evagate.train.sharding import is_writer, to_devices, to_host
+from evagate.train.state import RunnerState
 
 CHECKPOINT = "checkpoint"
 METRICS = "metrics.jsonl"

@@ -1,0 +1,136 @@
+"""Training hyper-parameters (`TrainConfig`) and what follows from them alone: which policy's Xi_A an
+episode's return is paired with, and the calibration ring's size."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from evagate.envs.base import ActionSpace
+from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters (PureJaxRL A2C defaults, the paper's D.1 sizes). Frozen: never mutated."""
+
+    total_timesteps: int = 10_000_000
+    num_envs: int = 64
+    num_steps: int = 100
+    lr: float = 5e-3  # benchmarks/results/minatar-lr.md: 1e-2 led at 2M steps but collapsed by 10M
+    anneal_lr: bool = True  # PureJaxRL's ANNEAL_LR: linear decay to 0 (benchmarks/results/minatar-reference.md)
+    max_grad_norm: float = 0.5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    # PureJaxRL standardizes each batch's advantages in its policy loss (its A2C is its PPO with one
+    # epoch). Raw advantages collapsed SpaceInvaders at 8M steps (benchmarks/results/minatar-reference.md).
+    # The penalty's deployment score always uses the raw advantages: it estimates grad V(s_D).
+    normalize_advantages: bool = True
+    hidden: int = 64
+    layers: int = 2
+    deployment_horizon: int = 200  # general trajectory length
+    assessment_horizon: int = 10
+    assessment_gamma: float = 1.0
+    rollouts_per_state: int = 1  # M
+    beta: float = 0.0
+    co_learn: bool = True  # False: the predictor is frozen (given pre-trained parameters)
+    predictor_lr: float = 1e-3
+    predictor_batch: int = 256
+    predictor_updates: int = 5  # N_pred
+    buffer_policies: int = 32  # m: the predictor fits the data of the m newest policies
+    episodes_per_policy: int = 64  # at most this many finished episodes are kept per update
+    warmup_samples: int = 1024  # buffer entries before the predictor (and the penalty) start
+    calibration_every: int = 5  # every n-th policy's data is held out from the fit, for calibration
+    calibration_policies: int = 16
+    predictor_heads: int = 4
+    predictor_hidden: int = 16
+    predictor_layers: int = 4
+    # Episode starts per batch whose error e(s_D) enters the penalty, drawn uniformly without
+    # replacement; their steps are up-weighted by starts / drawn, so the estimate stays unbiased
+    # while the predictor runs on a fixed, small number of queries (its cost dominates otherwise).
+    penalty_starts: int = 64
+    # Long episodes (Brax's 1000 steps) would all end in the same update, and the buffer of the m
+    # newest policies would hold their Monte Carlo returns only for m updates after each burst.
+    # Staggering truncates each env's first episode after a uniform fraction of the horizon, so
+    # episodes then end at an even rate; those first, shortened episodes train A2C but give no
+    # (s_D, g(h_D)) pair and no penalty term, and are not in the reported return.
+    stagger_episodes: bool = False
+    # Which policy's Xi_A a finished episode's Monte Carlo return g(h_D) is paired with in the
+    # predictor's buffer. "end": the policy of the update in which the episode ended (Algorithm 1,
+    # exact when an episode lies within one update, as on MinAtar). "centre": the policy that acted
+    # at the centre of the episode's discount weights (step sum_t t gamma^t / sum_t gamma^t: 99 of
+    # Brax's 1000 at gamma 0.99). A 1000-step episode spans 100 updates of 10 steps, and its
+    # discounted return was earned mostly by the policies of its first 100-200 steps: paired at the
+    # end, the predictor learnt the returns of policies ~90 updates older than the Xi_A it was
+    # given, and lagged an improving policy (benchmarks/results/brax-ablations.md: on Reacher,
+    # |J_hat - J| 9.2 with "end", 4.0 with "centre").
+    assessment_pairing: str = "end"
+    # Population co-learning (see the module docstring). 0 copies: off, the paper's Algorithm 1.
+    population_copies: int = 0
+    population_every: int = 5  # updates between rounds of copies
+    population_episodes: int = 16  # whole deployment episodes per copy and round
+    population_slots: int = 64  # copies whose data the predictor keeps (a ring)
+    population_snapshots: int = 16  # older policies a copy may start from (one pushed per round)
+    max_temperature: float = 4.0  # a copy's temperature is log-uniform on [1, max_temperature]
+    max_epsilon: float = 0.8  # its uniform-mixing weight uniform on [0, max_epsilon]
+    max_noise: float = 0.5  # its parameter noise uniform on [0, max_noise] leaf standard deviations
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, self.total_timesteps // (self.num_envs * self.num_steps))
+
+    def to_json(self) -> dict[str, Any]:
+        data = asdict(self)
+        for name, default in _LATER_FIELDS.items():  # absent at their default: older runs still resume
+            if data[name] == default:
+                data.pop(name)
+        return data
+
+
+# Fields added after runs were checkpointed with this config: absent from its JSON at their defaults.
+_LATER_FIELDS = {"stagger_episodes": False, "assessment_pairing": "end", "population_copies": 0,
+                 "population_every": 5, "population_episodes": 16, "population_slots": 64,
+                 "population_snapshots": 16, "max_temperature": 4.0, "max_epsilon": 0.8, "max_noise": 0.5}
+PAIRINGS = ("end", "centre")
+
+
+def pairing_age(config: TrainConfig) -> int:
+    """The episode age up to which an episode takes the acting policy's Xi_A as its pair (see
+    `TrainConfig.assessment_pairing`): the last step for "end", the discount weights' centre for "centre"."""
+    if config.assessment_pairing not in PAIRINGS:
+        raise ValueError(f"assessment_pairing must be one of {PAIRINGS}, not {config.assessment_pairing!r}")
+    horizon = config.deployment_horizon
+    if config.assessment_pairing == "end":
+        return horizon
+    weights = [config.gamma**t for t in range(horizon)]
+    return round(sum(t * w for t, w in enumerate(weights)) / sum(weights))
+
+
+def pairing_lag_updates(config: TrainConfig) -> int:
+    """Updates after a policy's own by which every episode paired with it has ended: 0 for "end";
+    for "centre", an episode paired at age `pairing_age` runs at most `horizon - 1 - pairing_age` more steps."""
+    remaining = max(0, config.deployment_horizon - 1 - pairing_age(config))  # 0 for "end"
+    return -(-remaining // config.num_steps)
+
+
+def calibration_slots(config: TrainConfig) -> int:
+    """The calibration ring's slots (updates in which held-out episodes ended). With "end" pairing a
+    held-out policy's episodes all end in its own update: one slot each. With "centre" they end over
+    the next `pairing_lag_updates`; the ring (advancing only in updates where a held-out episode
+    ended) spans at least the updates of `calibration_policies` held-out policies plus that lag, so
+    it holds the newest `calibration_policies` policies whose episodes have all ended, whole."""
+    if config.assessment_pairing == "end":
+        return config.calibration_policies
+    return config.calibration_policies * config.calibration_every + pairing_lag_updates(config) + 1
+
+
+def policy_for(action_space: ActionSpace, obs_shape: tuple[int, ...], config: TrainConfig):
+    """The actor-critic kind for an action space: categorical (MinAtar) or Gaussian (Brax)."""
+    if action_space.kind == "discrete":
+        return CategoricalMLPPolicy(observation_shape=obs_shape, num_actions=action_space.n, hidden=config.hidden,
+                                    layers=config.layers)
+    (action_dim,) = action_space.shape
+    return GaussianMLPPolicy(observation_shape=obs_shape, action_dim=action_dim, hidden=config.hidden,
+                             layers=config.layers)

@@ -1,0 +1,153 @@
+"""Training's policy-in-environment scans: assessment rollouts from the stored start states, the
+A2C batch with automatic resets and per-episode bookkeeping, and whole deployment episodes."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from evagate.train.parts import TrainParts
+from evagate.train.state import Episodes, RunnerState, Transition
+
+Act = Callable[[jax.Array, jax.Array], jax.Array]  # (obs, key) -> action
+
+
+class AssessmentRollouts(NamedTuple):
+    """`[k, M, H_A, ...]` each: what the policy saw and did from each stored start state."""
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    alive: jax.Array  # 1 until the step after the episode ended
+
+
+def assessment_rollouts(parts: TrainParts, params: Any, key: jax.Array, act: Act | None = None) -> AssessmentRollouts:
+    """M rollouts of H_A steps of the current policy (or of `act(obs, key)`) from each of the k stored states."""
+    config, assessment, assess_params = parts.config, parts.assessment, parts.assess_params
+    act = act or (lambda obs, act_key: parts.policy.action(params, obs, act_key))
+
+    def one(stored, rollout_key):
+        obs, state = assessment.reset_to(stored, assess_params)
+
+        def step(carry, step_key):
+            obs, state, alive = carry
+            act_key, env_key = jax.random.split(step_key)
+            obs = obs.astype(jnp.float32)
+            action = act(obs, act_key)
+            out = assessment.step(env_key, state, action, assess_params)
+            done = jnp.logical_or(out.terminated, out.truncated)
+            return (out.obs, out.state, alive * (1.0 - done)), (obs, action, out.reward, alive)
+
+        init_carry = (obs, state, jnp.float32(1.0))
+        return jax.lax.scan(step, init_carry, jax.random.split(rollout_key, config.assessment_horizon))[1]
+
+    keys = jax.random.split(key, (parts.k, config.rollouts_per_state))
+    return AssessmentRollouts(*jax.vmap(lambda s, ks: jax.vmap(lambda kk: one(s, kk))(ks))(parts.start_states, keys))
+
+
+def assessment_returns(rollouts: AssessmentRollouts, gamma: float) -> jax.Array:
+    """Xi_A `[k]`: each start state's discounted assessment return, averaged over its M rollouts."""
+    assert rollouts.reward.ndim == 3, f"rewards [k, M, H_A], not {rollouts.reward.shape}"
+    discounts = gamma ** jnp.arange(rollouts.reward.shape[-1])
+    return jnp.sum(rollouts.reward * rollouts.alive * discounts, axis=-1).mean(axis=1)
+
+
+class StepCarry(NamedTuple):
+    """What one A2C batch step hands the next."""
+
+    params: Any  # the acting policy (fixed through the batch)
+    xi_returns: jax.Array  # [k] its Xi_A
+    update_index: jax.Array  # [] the update the batch belongs to
+    env_state: Any  # [N, ...]
+    obs: jax.Array  # [N, *obs]
+    episodes: Episodes
+    start_step: jax.Array  # [N] batch step at which each env's episode started, -1 if before the batch
+    step_index: jax.Array  # [] this step's index in the batch
+
+
+def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepCarry, Transition]:
+    """One step of the N envs: act, step, reset the envs that are done, and keep each episode's s_D,
+    age, returns and pair (`TrainConfig.assessment_pairing`)."""
+    config, deployment, env_params = parts.config, parts.deployment, parts.env_params
+    n = config.num_envs
+    episodes = carry.episodes
+    act_key, env_key, reset_key = jax.random.split(key, 3)
+    action, value = parts.policy.sample(carry.params, carry.obs, act_key)
+    out = jax.vmap(lambda kk, s, a: deployment.step(kk, s, a, env_params))(
+        jax.random.split(env_key, n), carry.env_state, action
+    )
+    done = jnp.logical_or(out.terminated, out.truncated)
+    if config.stagger_episodes:  # a staggered first episode ends at the horizon of its age
+        done = done | (episodes.age + 1 >= config.deployment_horizon)
+    reward = out.reward.astype(jnp.float32)
+    pairs_now = episodes.age <= parts.pair_until  # this step's policy becomes the episode's pair
+    pair_xi = jnp.where(pairs_now[:, None], carry.xi_returns, episodes.pair_xi)
+    pair_policy = jnp.where(pairs_now, carry.update_index, episodes.pair_policy)
+    discounted = episodes.discounted + (config.gamma ** episodes.age) * reward
+    undiscounted = episodes.undiscounted + reward
+    reset_obs, reset_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(reset_key, n))
+
+    def pick(reset_leaf, step_leaf):
+        return jnp.where(done.reshape(done.shape + (1,) * (step_leaf.ndim - 1)), reset_leaf, step_leaf)
+
+    next_state = jax.tree_util.tree_map(pick, reset_state, out.state)
+    next_obs = pick(reset_obs.astype(jnp.float32), out.obs.astype(jnp.float32))
+    transition = Transition(
+        obs=carry.obs, action=action, reward=reward, done=done, value=value,
+        age=episodes.age, start_step=carry.start_step,
+        finished_return=discounted, finished_undiscounted=undiscounted, finished_start=episodes.start_obs,
+        counted=episodes.counted, pair_xi=pair_xi, pair_policy=pair_policy,
+    )
+    next_episodes = Episodes(
+        start_obs=pick(next_obs, episodes.start_obs),
+        age=jnp.where(done, 0, episodes.age + 1),
+        discounted=jnp.where(done, 0.0, discounted),
+        undiscounted=jnp.where(done, 0.0, undiscounted),
+        counted=episodes.counted | done,
+        pair_xi=pair_xi,  # a new episode takes its pair at its first step
+        pair_policy=pair_policy,
+    )
+    next_carry = StepCarry(
+        params=carry.params, xi_returns=carry.xi_returns, update_index=carry.update_index, env_state=next_state,
+        obs=next_obs, episodes=next_episodes, start_step=jnp.where(done, carry.step_index + 1, carry.start_step),
+        step_index=carry.step_index + 1,
+    )
+    return next_carry, transition
+
+
+def collect_batch(parts: TrainParts, state: RunnerState, xi_returns: jax.Array, key: jax.Array
+                  ) -> tuple[StepCarry, Transition]:
+    """The A2C batch: `num_steps` env steps of the current policy -> the last carry and the
+    transitions `[T, N, ...]`."""
+    config = parts.config
+    carry = StepCarry(params=state.policy_params, xi_returns=xi_returns, update_index=state.update,
+                      env_state=state.env_state, obs=state.obs, episodes=state.episodes,
+                      start_step=jnp.full((config.num_envs,), -1, jnp.int32), step_index=jnp.int32(0))
+    return jax.lax.scan(lambda c, k: env_step(parts, c, k), carry, jax.random.split(key, config.num_steps))
+
+
+def deployment_episodes(parts: TrainParts, act: Act, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Whole episodes of `act(obs, key)` from mu_D, `population_episodes` of them side by side:
+    -> start observations `[E, *obs]` and discounted returns `[E]` (the time limit ends each)."""
+    config, deployment, env_params = parts.config, parts.deployment, parts.env_params
+    e = config.population_episodes
+    reset_key, key = jax.random.split(key)
+    obs, env_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(reset_key, e))
+    obs = obs.astype(jnp.float32)
+
+    def step(carry, step_key):
+        obs, env_state, alive, discount, total = carry
+        act_key, env_key = jax.random.split(step_key)
+        action = jax.vmap(act)(obs, jax.random.split(act_key, e))
+        out = jax.vmap(lambda kk, st, a: deployment.step(kk, st, a, env_params))(
+            jax.random.split(env_key, e), env_state, action)
+        total = total + alive * discount * out.reward.astype(jnp.float32)
+        alive = alive * (1.0 - jnp.logical_or(out.terminated, out.truncated))
+        return (out.obs.astype(jnp.float32), out.state, alive, discount * config.gamma, total), None
+
+    init_carry = (obs, env_state, jnp.ones(e), jnp.float32(1.0), jnp.zeros(e))
+    (_, _, _, _, total), _ = jax.lax.scan(step, init_carry, jax.random.split(key, config.deployment_horizon))
+    return obs, total
