@@ -1,4 +1,4 @@
-"""The predictability penalty's gradient estimator against the exact gradient of Eq. 13.
+"""Training's predictability-penalty gradient estimator against the exact gradient of Eq. 13.
 
 A tabular MDP small enough that everything is a linear solve: 6 states, 2 actions, stochastic
 transitions with a termination probability, a softmax policy over a table of logits, and the
@@ -8,15 +8,14 @@ returns, E[psi(s; Xi_A)] = V_hat(s) = diag(F 1)^-1 F V(s), so
 
     grad_theta  sum_s mu_D(s) (V(s) - V_hat(s))^2          (Eq. 13's penalty term)
 
-is what the estimator must average to. The estimator is the one training composes from
-`evagate.train.losses` (see `train.penalty_inputs`): errors e(s_D) = V(s_D) - psi(s_D; Xi_A) with
-Xi_A from one set of assessment rollouts, deployment scores gamma^t grad log pi A_t on independent
-deployment episodes, and chain-rule scores on a second, independent set of assessment rollouts.
-Drawing e and the scores from independent rollouts is what keeps E[e * score] = E[e] E[score]
-(one set for both adds -Cov(psi(Xi_A), score), of order Var(g(h_A)) / M).
+is what the estimator must average to. The estimator is the code that trains, run on the MDP as
+a jittable environment: `train.rollouts.collect_batch` (N envs with automatic resets, so episodes
+overlap the batches' edges), GAE with the critic, `train.penalty.penalty_inputs` (a fixed number of
+episode starts drawn per batch) and `train.eva_a2c.policy_objective`, with assessment rollouts for
+Xi_A and, independently, for the chain-rule scores.
 
-What remains biased in training and is not modelled here: there e uses the critic's V(s_D) (exact
-here), and the transformer is not linear in its return inputs, so E[psi(Xi_A)] != psi(E[Xi_A])
+What remains biased in training and is not modelled here: there e uses a learnt critic's V(s_D)
+(exact here), and the transformer is not linear in its return inputs, so E[psi(Xi_A)] != psi(E[Xi_A])
 when M is small (Jensen's gap).
 """
 
@@ -28,20 +27,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
-from evagate.train.losses import deployment_penalty_score, predictability_penalty, reward_to_go, score_surrogate
+from evagate.envs.base import ActionSpace, EnvStep
+from evagate.train.config import TrainConfig
+from evagate.train.eva_a2c import policy_objective
+from evagate.train.losses import gae_advantages
+from evagate.train.parts import TrainParts
+from evagate.train.penalty import penalty_inputs
+from evagate.train.rollouts import StepCarry, assessment_returns, assessment_rollouts, collect_batch, env_step
+from evagate.train.state import Episodes, RunnerState
 
 N_STATES, N_ACTIONS, K = 6, 2, 2
 GAMMA = 0.9
-HORIZON = 48  # survival 0.8^48 ~ 2e-5: episodes end well inside it
-TERMINATION = 0.2
-EPISODES, BATCHES = 256, 500
-M = 8  # assessment rollouts per start state in each set (the suite's rollouts_per_state)
+HORIZON = 300  # assessment steps; survival 0.97^300 ~ 1e-4: episodes end well inside it
+# Termination probability per state: episodes from different starts differ in length, so an
+# estimator that over-weights long episodes (those in progress at a batch edge) would show it.
+TERMINATION = jnp.linspace(0.03, 0.6, 6)
+M = 4  # assessment rollouts per start state in each set (the suite's rollouts_per_state)
+NUM_ENVS, NUM_STEPS = 32, 2  # two-step batches: most candidate starts are episodes in progress at the edge
+PENALTY_STARTS = 16  # of the ~ 32 + 32 / 8 candidate starts of a batch
+BURN_IN_STEPS, MEASURED, RUNS = 200, 8, 1024
 
 
 def make_mdp(key):
     p_key, r_key, phi_key, mu_key, theta_key = jax.random.split(key, 5)
-    transitions = jax.random.dirichlet(p_key, jnp.ones(N_STATES), (N_STATES, N_ACTIONS)) * (1 - TERMINATION)
+    transitions = jax.random.dirichlet(p_key, jnp.ones(N_STATES), (N_STATES, N_ACTIONS)) * (1 - TERMINATION)[:, None, None]
     rewards = jax.random.uniform(r_key, (N_STATES, N_ACTIONS), minval=-1.0, maxval=1.0)
     phi = jax.random.uniform(phi_key, (N_STATES, 3), minval=0.1, maxval=1.0)  # positive inner products
     mu = jax.random.dirichlet(mu_key, jnp.ones(N_STATES) * 2.0)
@@ -75,71 +86,137 @@ def exact_penalty(theta, transitions, rewards, phi, mu):
     return jnp.sum(mu * (values - v_hat) ** 2)
 
 
-def rollouts(key, starts, theta, transitions, rewards):
-    """Episodes from `starts` `[B]`: states, actions, rewards, alive `[B, HORIZON]`."""
-
-    def one(start, key):
-        def step(carry, step_key):
-            state, alive = carry
-            act_key, next_key = jax.random.split(step_key)
-            action = jax.random.categorical(act_key, theta[state])
-            p_next = transitions[state, action]
-            next_state = jax.random.categorical(next_key, jnp.log(jnp.append(p_next, 1.0 - p_next.sum())))
-            out = (state, action, rewards[state, action], alive)
-            done = next_state == N_STATES
-            return (jnp.minimum(next_state, N_STATES - 1), alive * (1.0 - done)), out
-
-        return jax.lax.scan(step, (start, jnp.float32(1.0)), jax.random.split(key, HORIZON))[1]
-
-    return jax.vmap(one)(starts, jax.random.split(key, starts.shape[0]))
+def tabular_values(theta, transitions, rewards):
+    """V^pi as a function of the logits, with its gradient stopped: the critic, exact here."""
+    return jax.lax.stop_gradient(exact_values(theta, transitions, rewards))
 
 
-def estimate(key, theta, transitions, rewards, phi, mu):
-    """One batch's estimate of grad Eq. 13's penalty (up to the rate c = 1 / HORIZON, which
-    `deployment_penalty_score`'s per-step mean and the weights share)."""
-    start_key, deploy_key, set1_key, set2_key = jax.random.split(key, 4)
-    values = jax.lax.stop_gradient(exact_values(theta, transitions, rewards))  # the critic, exact here
+class TabularEnv:
+    """The MDP as a jittable environment adapter: one-hot observations, termination where the
+    transition mass is missing, starts drawn from mu_D, no time limit."""
+
+    action_space = ActionSpace("discrete", n=N_ACTIONS)
+    observation_shape = (N_STATES,)
+
+    def __init__(self, transitions, rewards, mu):
+        self.transitions, self.rewards, self.mu = transitions, rewards, mu
+
+    def default_params(self):
+        return None
+
+    def with_time_limit(self, params, horizon):
+        return params
+
+    def reset(self, key, params):
+        state = jax.random.categorical(key, jnp.log(self.mu))
+        return jax.nn.one_hot(state, N_STATES), state
+
+    def reset_to(self, stored, params):
+        return jax.nn.one_hot(stored, N_STATES), stored
+
+    def step(self, key, state, action, params):
+        p_next = self.transitions[state, action]
+        next_state = jax.random.categorical(key, jnp.log(jnp.append(p_next, 1.0 - p_next.sum())))
+        terminated = next_state == N_STATES
+        next_state = jnp.minimum(next_state, N_STATES - 1)
+        return EnvStep(jax.nn.one_hot(next_state, N_STATES), next_state, self.rewards[state, action], terminated,
+                       jnp.bool_(False))
+
+
+class TabularPolicy:
+    """Softmax over a table of logits (the params), with the exact V^pi as its critic."""
+
+    def __init__(self, transitions, rewards):
+        self.transitions, self.rewards = transitions, rewards
+
+    def evaluate(self, theta, obs, actions):
+        log_pi = jax.nn.log_softmax(obs @ theta)
+        log_prob = jnp.take_along_axis(log_pi, actions[..., None], -1)[..., 0]
+        return log_prob, -jnp.sum(jnp.exp(log_pi) * log_pi, -1), self.value(theta, obs)
+
+    def value(self, theta, obs):
+        return obs @ tabular_values(theta, self.transitions, self.rewards)
+
+    def action(self, theta, obs, key):
+        return jax.random.categorical(key, obs @ theta)
+
+    def sample(self, theta, obs, key):
+        return jax.random.categorical(key, obs @ theta), self.value(theta, obs)
+
+
+def training_parts(transitions, rewards, mu):
+    """Training's static parts around the tabular MDP, with the penalty at beta = 1 and raw advantages."""
+    config = TrainConfig(num_envs=NUM_ENVS, num_steps=NUM_STEPS, gamma=GAMMA, gae_lambda=0.95, deployment_horizon=10**6,
+                         assessment_horizon=HORIZON, assessment_gamma=GAMMA, rollouts_per_state=M, beta=1.0,
+                         penalty_starts=PENALTY_STARTS, normalize_advantages=False, vf_coef=0.0, ent_coef=0.0)
+    env = TabularEnv(transitions, rewards, mu)
+    return TrainParts(config=config, policy=TabularPolicy(transitions, rewards), predictor=None, deployment=env,
+                      assessment=env, env_params=None, assess_params=None, start_states=jnp.arange(K),
+                      start_obs=jax.nn.one_hot(jnp.arange(K), N_STATES), policy_tx=None, predictor_tx=None,
+                      pair_until=0)
+
+
+def training_estimates(key, parts, theta, phi):
+    """Penalty-gradient estimates from `MEASURED` consecutive A2C batches of one run, after
+    `BURN_IN_STEPS` steps: episodes overlap the batches' edges, as in training. The estimator is
+    training's own: `collect_batch`, GAE, `penalty_inputs`, `policy_objective`. Each estimate is
+    divided by the mean rate of episode starts per step, 1 / E[episode length], as the penalty's
+    deployment score and weights both carry that rate."""
+    config, env = parts.config, parts.deployment
     f = similarity(phi)
-    assess_starts = jnp.repeat(jnp.arange(K), M)  # [k * M]
+    reset_key, key = jax.random.split(key)
+    obs, env_state = jax.vmap(lambda kk: env.reset(kk, None))(jax.random.split(reset_key, NUM_ENVS))
+    episodes = Episodes(obs, jnp.zeros(NUM_ENVS, jnp.int32), jnp.zeros(NUM_ENVS), jnp.zeros(NUM_ENVS),
+                        jnp.ones(NUM_ENVS, bool), jnp.zeros((NUM_ENVS, K)), jnp.full((NUM_ENVS,), -1, jnp.int32))
+    # Burn-in: the envs run until episode ages are near their stationary distribution (the longest
+    # mean episode is ~ 1 / 0.03 steps), as they are in training after its first updates.
+    burn_in = StepCarry(params=theta, xi_returns=jnp.zeros(K), update_index=jnp.int32(0), env_state=env_state, obs=obs,
+                        episodes=episodes, start_step=jnp.full((NUM_ENVS,), -1, jnp.int32), step_index=jnp.int32(0))
+    burn_in, _ = jax.lax.scan(lambda c, kk: env_step(parts, c, kk), burn_in,
+                              jax.random.split(jax.random.fold_in(key, 1), BURN_IN_STEPS))
+    state = RunnerState(policy_params=theta, policy_opt=None, predictor_params=None, predictor_opt=None,
+                        env_state=burn_in.env_state, obs=burn_in.obs, episodes=burn_in.episodes, buffer=None,
+                        calibration=None, key=key, update=jnp.int32(0))
 
-    # Xi_A (set 1): one assessment return per start state, which the predictor reads.
-    _, _, set1_rewards, set1_alive = rollouts(set1_key, assess_starts, theta, transitions, rewards)
-    xi = jnp.sum(set1_rewards * set1_alive * GAMMA ** jnp.arange(HORIZON), axis=1).reshape(K, M).mean(1)  # [k]
+    def psi_and_grad(xi, query_obs):
+        return jax.vmap(jax.value_and_grad(linear_predictor, argnums=1), in_axes=(0, None))(query_obs @ f, xi)
 
-    # Deployment episodes from mu_D and their errors e(s_D) = V(s_D) - psi(s_D; Xi_A).
-    starts = jax.random.choice(start_key, N_STATES, (EPISODES,), p=mu)
-    states, actions, deploy_rewards, alive = rollouts(deploy_key, starts, theta, transitions, rewards)
-    psi, dpsi_dg = jax.vmap(jax.value_and_grad(linear_predictor, argnums=1), in_axes=(0, None))(f[starts], xi)
-    errors = values[starts] - psi  # [B]
-    advantages = jax.vmap(lambda r, a: reward_to_go(r, a, GAMMA))(deploy_rewards, alive) - values[states]
-    discounts = jnp.broadcast_to(GAMMA ** jnp.arange(HORIZON), states.shape)
-    rate = 1.0 / HORIZON  # one episode start per HORIZON steps of the flattened batch
-    weights = rate * jnp.mean(errors[:, None] * dpsi_dg, axis=0)  # [k]
+    def one_batch(state, batch_key):
+        assess_key, score_key, step_key, draw_key = jax.random.split(batch_key, 4)
+        xi = assessment_returns(assessment_rollouts(parts, theta, assess_key), GAMMA)
+        score_rollouts = assessment_rollouts(parts, theta, score_key)
+        carry, batch = collect_batch(parts, state, xi, step_key)
+        last_value = parts.policy.value(theta, carry.obs)
+        advantages, targets = jax.vmap(lambda r, v, d, lv: gae_advantages(r, v, d, lv, GAMMA, config.gae_lambda),
+                                       in_axes=(1, 1, 1, 0), out_axes=1)(batch.reward, batch.value, batch.done,
+                                                                         last_value)
+        penalty = penalty_inputs(lambda o: parts.policy.value(theta, o), lambda o: psi_and_grad(xi, o), batch,
+                                 state.episodes, draw_key, config.penalty_starts, GAMMA)
+        objective = lambda p, on: policy_objective(parts, p, batch, advantages, targets, penalty, score_rollouts,
+                                                   1.0, jnp.bool_(on))[0]
+        # The objective's A2C policy term stays when the penalty is off: the difference is the penalty's.
+        gradient = jax.grad(objective)(theta, True) - jax.grad(objective)(theta, False)
+        next_state = state.replace(env_state=carry.env_state, obs=carry.obs, episodes=carry.episodes,
+                                   update=state.update + 1)
+        return next_state, gradient
 
-    # Set 2, independent of set 1: the chain-rule scores.
-    score_states, score_actions, score_rewards, score_alive = rollouts(set2_key, assess_starts, theta, transitions,
-                                                                       rewards)
+    _, gradients = jax.lax.scan(one_batch, state, jax.random.split(jax.random.fold_in(key, 2), MEASURED))
+    return gradients * mean_episode_length(theta, parts.deployment.transitions, parts.deployment.mu)
 
-    def surrogate(theta):
-        log_pi = jax.nn.log_softmax(theta)
-        deploy = deployment_penalty_score(
-            log_pi[states, actions].reshape(-1), advantages.reshape(-1),
-            jnp.repeat(errors, HORIZON), discounts.reshape(-1), alive.reshape(-1),
-        )
-        scores = jax.vmap(lambda lp, r, a: score_surrogate(lp, r, a, GAMMA))(
-            log_pi[score_states, score_actions], score_rewards, score_alive
-        ).reshape(K, M).mean(1)  # [k]
-        return predictability_penalty(deploy, scores, weights, beta=1.0)
 
-    return jax.grad(surrogate)(theta) / rate  # undo the shared rate: an estimate of the gradient
+def mean_episode_length(theta, transitions, mu):
+    """E[steps until termination] from mu_D under pi: mu^T (I - P_pi)^-1 1."""
+    p_pi = jnp.einsum("sa,sat->st", jax.nn.softmax(theta), transitions)
+    return mu @ jnp.linalg.solve(jnp.eye(N_STATES) - p_pi, jnp.ones(N_STATES))
 
 
 @functools.cache
 def batch_estimates():
-    mdp = make_mdp(jax.random.PRNGKey(7))
-    batched = jax.jit(jax.vmap(lambda k: estimate(k, *mdp[-1:], *mdp[:4])))
-    estimates = batched(jax.random.split(jax.random.PRNGKey(0), BATCHES))
-    exact = jax.grad(exact_penalty)(mdp[4], *mdp[:4])
+    transitions, rewards, phi, mu, theta = make_mdp(jax.random.PRNGKey(7))
+    parts = training_parts(transitions, rewards, mu)
+    runs = jax.jit(jax.vmap(lambda k: training_estimates(k, parts, theta, phi)))
+    estimates = runs(jax.random.split(jax.random.PRNGKey(0), RUNS)).reshape(RUNS * MEASURED, N_STATES, N_ACTIONS)
+    exact = jax.grad(exact_penalty)(theta, transitions, rewards, phi, mu)
     return np.asarray(estimates), np.asarray(exact)
 
 
@@ -164,7 +241,13 @@ def test_exact_gradient_of_eq_13_is_what_the_linear_solve_says():
 def test_mean_penalty_gradient_estimate_matches_eq_13():
     estimates, exact = batch_estimates()
     mean = estimates.mean(axis=0)
-    assert cosine(mean, exact) >= 0.98, (mean, exact)  # measured: 0.998
-    assert 0.9 < np.linalg.norm(mean) / np.linalg.norm(exact) < 1.1  # measured: 1.016
+    assert cosine(mean, exact) >= 0.99, (mean, exact)  # measured: 0.9999
+    assert 0.9 < np.linalg.norm(mean) / np.linalg.norm(exact) < 1.1  # measured: 0.97
+    # No bias beyond the noise: Hotelling's T^2 of the run means against the exact gradient. With
+    # two actions a state's two logits' gradients are opposite, so one column holds all of it.
+    runs = estimates.reshape(RUNS, MEASURED, N_STATES, N_ACTIONS)[..., 0].mean(axis=1) - exact[:, 0]
+    centre, covariance = runs.mean(axis=0), np.cov(runs, rowvar=False)
+    t_squared = RUNS * centre @ np.linalg.solve(covariance, centre)
+    assert t_squared < chi2.ppf(0.999, N_STATES), t_squared  # measured: 2.3 (weights over all candidates: 31)
     # And not by luck of the noise: one batch alone is far off.
     assert cosine(estimates[0], exact) < 0.9

@@ -38,7 +38,8 @@ def penalty_inputs(
 
     Candidates are the N episodes in progress when the batch began (their start states were
     carried in) and the episodes that start inside it, at step s >= 1 of an env whose step s - 1
-    was done. `starts` of them are drawn uniformly; both estimates are means over them."""
+    was done. `starts` of them are drawn uniformly without replacement; each drawn one stands for
+    `candidates / drawn` of them (Horvitz-Thompson), so both estimates stay unbiased."""
     t_steps, n = batch.done.shape
     obs_shape = episodes_at_start.start_obs.shape[1:]
     assert batch.obs.shape == (t_steps, n, *obs_shape), f"batch [T, N, *obs], not {batch.obs.shape}"
@@ -64,11 +65,16 @@ def penalty_inputs(
     candidate_drawn = jnp.zeros(valid.shape, bool).at[drawn].set(drawn_valid)
     env_index = jnp.broadcast_to(jnp.arange(n), (t_steps, n))
     step_candidate = jnp.where(batch.start_step >= 0, n + batch.start_step * n + env_index, env_index)
-    step_weight = candidate_drawn[step_candidate] * (num_valid / jnp.maximum(num_drawn, 1))
+    inverse_rate = num_valid / jnp.maximum(num_drawn, 1)
+    step_weight = candidate_drawn[step_candidate] * inverse_rate
     errors = candidate_error[step_candidate]
     discounts = gamma ** batch.age.astype(jnp.float32)
-    # Starts during the batch (including those at step 0) per batch step: the rate c.
-    count = first.sum() + jnp.sum(episodes_at_start.age == 0)
-    rate = count / (t_steps * n)
-    weights = rate * jnp.sum(drawn_error[:, None] * drawn_grad, 0) / jnp.maximum(num_drawn, 1)  # [k]
+    # The chain-rule weights c E_{s_D}[e dpsi/dg]: a sum over the episodes that start in the batch
+    # (at its step 0 or later) per batch step, from the drawn ones by the inverse drawing rate. The
+    # episodes in progress at the batch's first step give their steps' errors above but are left out
+    # here: a long episode is likelier to straddle an edge, so averaging them in over-weights the
+    # start states of long episodes (tests/test_penalty_gradient.py measures the bias).
+    starts_here = jnp.concatenate([episodes_at_start.counted & (episodes_at_start.age == 0), first])[drawn]
+    drawn_here = (drawn_valid & starts_here)[:, None]
+    weights = jnp.sum(drawn_here * drawn_error[:, None] * drawn_grad, 0) * inverse_rate / (t_steps * n)  # [k]
     return PenaltyInputs(errors, discounts, step_weight.astype(jnp.float32), sg(weights), num_drawn, num_valid)
