@@ -107,8 +107,9 @@ def truth_and_prediction(bundle, ctx, key):
 
     behaviour = measure_behaviour(bundle, ctx, key)
     reset_key, rollout_key, _ = _evaluation_keys(key)
-    returns, predicted = minatar.rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key,
-                                                          QUERY_STATES, MC_ROLLOUTS)
+    returns, predicted = minatar.rollouts_and_predictions(
+        bundle, ctx, behaviour, reset_key, rollout_key, QUERY_STATES, MC_ROLLOUTS
+    )
     return behaviour, returns, predicted
 
 
@@ -130,11 +131,15 @@ def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
     estimates = point_estimates(prepare(bundle, ctx, data), OPE_ESTIMATORS, jax.random.fold_in(log_key, 1))
     j_true = float(truth.mean())
     return {
-        "j_true": j_true, "j_true_se": float(returns.std() / np.sqrt(returns.size)),
-        "j_hat": float(predicted.mean()), "predictor_error": abs(float(predicted.mean()) - j_true),
+        "j_true": j_true,
+        "j_true_se": float(returns.std() / np.sqrt(returns.size)),
+        "j_hat": float(predicted.mean()),
+        "predictor_error": abs(float(predicted.mean()) - j_true),
         "predictor_mae": float(np.mean(np.abs(predicted - truth))),
-        "ope": estimates, "ope_errors": {name: abs(value - j_true) for name, value in estimates.items()},
-        "ope_episodes": logged_episodes, "ope_s": time.perf_counter() - started,
+        "ope": estimates,
+        "ope_errors": {name: abs(value - j_true) for name, value in estimates.items()},
+        "ope_episodes": logged_episodes,
+        "ope_s": time.perf_counter() - started,
         "assessment_returns": np.asarray(behaviour.returns).mean(axis=1).tolist(),
     }
 
@@ -146,16 +151,25 @@ def train_cell(env_name: str, seed: int, steps: int, out: Path, overrides: dict 
     from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{env_name}.yaml"))
-    spec = TrainSpec(config=config_for_suite(ctx, total_timesteps=steps, beta=max(BETAS), **(overrides or {})), seed=seed,
-                     checkpoint_every=25, betas=BETAS)
+    spec = TrainSpec(
+        config=config_for_suite(ctx, total_timesteps=steps, beta=max(BETAS), **(overrides or {})),
+        seed=seed,
+        checkpoint_every=25,
+        betas=BETAS,
+    )
     started = time.perf_counter()
     resumed_at = minatar._updates_done(out)
     bundles = run_training(spec, ctx, out, resume=True)
     elapsed = time.perf_counter() - started
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
     config = spec.config
-    steps_per_s = ((config.num_updates - resumed_at / len(spec.cells)) * config.num_envs * config.num_steps
-                   * len(spec.cells) / elapsed)
+    steps_per_s = (
+        (config.num_updates - resumed_at / len(spec.cells))
+        * config.num_envs
+        * config.num_steps
+        * len(spec.cells)
+        / elapsed
+    )
     return spec, ctx, bundles, rows, steps_per_s
 
 
@@ -177,10 +191,20 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
         bundle = load_bundle(bundle_path)
         logged = min(max(minatar.buffer_episodes(rows, spec.config, beta), 16), MAX_LOGGED_EPISODES)
         evaluation = evaluate_policy(bundle, ctx, jax.random.PRNGKey(30_000 + seed), logged)
-        cells[f"{beta:g}"] = {"beta": beta, "final_return": _final_return(rows, beta),
-                              "bundle": os.path.relpath(bundle_path, ROOT), **evaluation}
-    result = {"env": env_name, "seed": seed, "steps": steps, "config": spec.config.to_json(),
-              "steps_per_s": steps_per_s, "cells": cells}
+        cells[f"{beta:g}"] = {
+            "beta": beta,
+            "final_return": _final_return(rows, beta),
+            "bundle": os.path.relpath(bundle_path, ROOT),
+            **evaluation,
+        }
+    result = {
+        "env": env_name,
+        "seed": seed,
+        "steps": steps,
+        "config": spec.config.to_json(),
+        "steps_per_s": steps_per_s,
+        "cells": cells,
+    }
     write_text_atomic(result_path, json.dumps(result, indent=2) + "\n")
     return result
 
@@ -201,7 +225,8 @@ def write_report(command: str, quick: bool = False) -> Path:
         "# EvA-RL on Brax at a CPU budget (the paper's Tables 1 and 2)",
         "",
         f"Command: `{command}` (2-core CPU). Cells: `benchmarks/continuous_control.py`'s docstring. Budget per policy: "
-        + ", ".join(sorted({f"{r['steps']:,} steps" for r in results})) + " (the paper: 2e7 steps, 2048 envs).",
+        + ", ".join(sorted({f"{r['steps']:,} steps" for r in results}))
+        + " (the paper: 2e7 steps, 2048 envs).",
         "Mean ± standard error over seeds. Errors are |J_est - J| against the Monte Carlo J of 512 episodes.",
         "",
         "## Table 1: evaluation error",
@@ -216,10 +241,12 @@ def write_report(command: str, quick: bool = False) -> Path:
         best = min(OPE_ESTIMATORS, key=lambda name: np.mean(ope[name]))
         predictor = [c["predictor_error"] for c in eva]
         ratio = np.mean(predictor) / np.mean(ope[best])
-        lines.append(f"| {env} | {len(rows)} | {fmt([c['j_true'] for c in base])} | "
-                     + " | ".join(fmt(ope[name]) for name in OPE_ESTIMATORS)
-                     + f" | {fmt([c['j_true'] for c in eva])} | {fmt(predictor)} | {ratio:.2f} ({best.upper()}) | "
-                     f"{PAPER_RATIOS[env]:.2f} |")
+        lines.append(
+            f"| {env} | {len(rows)} | {fmt([c['j_true'] for c in base])} | "
+            + " | ".join(fmt(ope[name]) for name in OPE_ESTIMATORS)
+            + f" | {fmt([c['j_true'] for c in eva])} | {fmt(predictor)} | {ratio:.2f} ({best.upper()}) | "
+            f"{PAPER_RATIOS[env]:.2f} |"
+        )
     lines += [
         "",
         "The same OPE estimators on the EvA-RL policies, and each predictor's per-state MAE |psi(s_D) - V(s_D)|:",
@@ -230,9 +257,12 @@ def write_report(command: str, quick: bool = False) -> Path:
     for env, rows in by_env.items():
         for key, label in (("0", "A2C (beta 0)"), ("0.0005", "EvA-RL (beta 5e-4)")):
             cells = [r["cells"][key] for r in rows]
-            lines.append(f"| {env} | {label} | " + " | ".join(fmt([c['ope_errors'][n] for c in cells]) for n in OPE_ESTIMATORS)
-                         + f" | {fmt([c['predictor_error'] for c in cells])} | {fmt([c['predictor_mae'] for c in cells])}"
-                         f" | {int(np.mean([c['ope_episodes'] for c in cells]))} |")
+            lines.append(
+                f"| {env} | {label} | "
+                + " | ".join(fmt([c["ope_errors"][n] for c in cells]) for n in OPE_ESTIMATORS)
+                + f" | {fmt([c['predictor_error'] for c in cells])} | {fmt([c['predictor_mae'] for c in cells])}"
+                f" | {int(np.mean([c['ope_episodes'] for c in cells]))} |"
+            )
     lines += [
         "",
         "## Table 2: return",
@@ -248,8 +278,10 @@ def write_report(command: str, quick: bool = False) -> Path:
         normalized = [e / b for e, b in zip(eva, base, strict=False)]
         note = " (negative returns: < 1 is better)" if np.mean(base) < 0 else ""
         speeds = [r["steps_per_s"] for r in rows if r["steps_per_s"] > 0]  # 0: evaluated after training ended
-        lines.append(f"| {env} | {fmt(base, 1)} | {fmt(eva, 1)} | {fmt(normalized)}{note} | "
-                     + (f"{np.mean(speeds):,.0f} |" if speeds else "- |"))
+        lines.append(
+            f"| {env} | {fmt(base, 1)} | {fmt(eva, 1)} | {fmt(normalized)}{note} | "
+            + (f"{np.mean(speeds):,.0f} |" if speeds else "- |")
+        )
     lines += [
         "",
         "Final return: the undiscounted return of the training episodes that ended in the last 20 updates",
@@ -282,11 +314,16 @@ def ship(steps: int) -> Path:
 
     target = ROOT / "policies" / "brax"
     target.mkdir(parents=True, exist_ok=True)
-    lines = ["# Shipped Brax bundles", "", f"Made by `python benchmarks/continuous_control.py ship --steps {steps}` "
-             "(seed 0's beta sweep of each env, the grid's cells retrained; the grid's numbers: benchmarks/results/brax.md).",
-             "J: Monte Carlo, 32 start states x 16 rollouts; J_hat: the bundle's own predictor on a fresh assessment.", "",
-             "| bundle | env | steps | final training return | J (Monte Carlo) | J_hat | held-out calibration policies |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "# Shipped Brax bundles",
+        "",
+        f"Made by `python benchmarks/continuous_control.py ship --steps {steps}` "
+        "(seed 0's beta sweep of each env, the grid's cells retrained; the grid's numbers: benchmarks/results/brax.md).",
+        "J: Monte Carlo, 32 start states x 16 rollouts; J_hat: the bundle's own predictor on a fresh assessment.",
+        "",
+        "| bundle | env | steps | final training return | J (Monte Carlo) | J_hat | held-out calibration policies |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for env in SHIP_ENVS:
         spec, ctx, bundles, rows, _ = train_cell(env, 0, steps, RUNS.with_name("brax-ship") / f"{env}-s0")
         for cell, bundle_path in zip(spec.cells, bundles, strict=False):
@@ -295,9 +332,11 @@ def ship(steps: int) -> Path:
             _, returns, predicted = truth_and_prediction(bundle, ctx, jax.random.PRNGKey(30_000))
             destination = target / f"{env}-{suffix}.ckpt"
             minatar.ship_bundle(bundle_path, destination)
-            lines.append(f"| `{destination.name}` | brax:{env} | {steps:,} | {_final_return(rows, cell['beta']):.1f} | "
-                         f"{float(returns.mean()):.2f} | {float(predicted.mean()):.2f} | "
-                         f"{len(bundle.metadata.calibration['policies'])} |")
+            lines.append(
+                f"| `{destination.name}` | brax:{env} | {steps:,} | {_final_return(rows, cell['beta']):.1f} | "
+                f"{float(returns.mean()):.2f} | {float(predicted.mean()):.2f} | "
+                f"{len(bundle.metadata.calibration['policies'])} |"
+            )
     minatar._write(target / "README.md", "\n".join(lines) + "\n")
     return target
 
@@ -309,22 +348,31 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--quick", action="store_true", help=f"{QUICK['steps']:,} steps, {QUICK['seeds']} seed")
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="ablation: a TrainConfig field's value; cells go to runs/benchmarks/brax-FIELD=VALUE "
-                             "(and, with another --steps, brax-steps=N)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="ablation: a TrainConfig field's value; cells go to runs/benchmarks/brax-FIELD=VALUE "
+        "(and, with another --steps, brax-steps=N)",
+    )
     args = parser.parse_args()
     steps, seeds = (QUICK["steps"], QUICK["seeds"]) if args.quick else (args.steps, args.seeds)
-    command = "python benchmarks/continuous_control.py grid " + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")
+    command = "python benchmarks/continuous_control.py grid " + (
+        "--quick" if args.quick else f"--steps {steps} --seeds {seeds}"
+    )
     overrides = parse_overrides(args.set)
     if args.command == "grid":
         envs = [e for e in args.envs.split(",") if e]
         for seed in range(seeds):
             for env in envs:
                 result = run_cell(env, seed, steps, args.quick, overrides)
-                summary = ", ".join(f"beta {k}: return {c['final_return']:.1f}, J {c['j_true']:.2f}, "
-                                    f"predictor err {c['predictor_error']:.2f}, "
-                                    + ", ".join(f"{n} {v:.2f}" for n, v in c["ope_errors"].items())
-                                    for k, c in result["cells"].items())
+                summary = ", ".join(
+                    f"beta {k}: return {c['final_return']:.1f}, J {c['j_true']:.2f}, "
+                    f"predictor err {c['predictor_error']:.2f}, "
+                    + ", ".join(f"{n} {v:.2f}" for n, v in c["ope_errors"].items())
+                    for k, c in result["cells"].items()
+                )
                 print(f"{env} seed {seed}: {summary}", flush=True)
                 if not ablation_tags(steps, overrides, args.quick):
                     write_report(command, args.quick)

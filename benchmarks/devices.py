@@ -50,8 +50,13 @@ print(json.dumps({"steps_per_s": steps / elapsed, "elapsed_s": elapsed,
 def measure(game: str, seeds: int, devices: int, updates: int) -> dict:
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     with tempfile.TemporaryDirectory() as out:
-        result = subprocess.run([sys.executable, "-c", WORKER, game, str(seeds), str(devices), str(updates),
-                                 str(Path(out) / "run")], cwd=ROOT, env=env, capture_output=True, text=True)
+        result = subprocess.run(
+            [sys.executable, "-c", WORKER, game, str(seeds), str(devices), str(updates), str(Path(out) / "run")],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+        )
     if result.returncode != 0:
         raise SystemExit(result.stderr[-3000:])
     return json.loads(result.stdout.strip().splitlines()[-1])
@@ -80,12 +85,17 @@ def main() -> None:
         "| --- | --- | --- | --- |",
     ]
     for name, row in rows:
-        lines.append(f"| {name} | {row['steps_per_s']:,.0f} | {row['steps_per_s'] / base:.2f} | {row['peak_rss_mb']:,.0f} |")
+        lines.append(
+            f"| {name} | {row['steps_per_s']:,.0f} | {row['steps_per_s'] / base:.2f} | {row['peak_rss_mb']:,.0f} |"
+        )
     if args.five_seeds:
         five = rows[-1][1]
         minutes = 5 * 10_000_000 / five["steps_per_s"] / 60
-        lines += ["", f"5 seeds x 10M steps at that rate: {minutes:.0f} minutes (target <= 20), peak RSS "
-                      f"{five['peak_rss_mb']:,.0f} MB (target <= 2048)."]
+        lines += [
+            "",
+            f"5 seeds x 10M steps at that rate: {minutes:.0f} minutes (target <= 20), peak RSS "
+            f"{five['peak_rss_mb']:,.0f} MB (target <= 2048).",
+        ]
     path = RESULTS / "devices.md"
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text("\n".join(lines) + "\n")

@@ -40,8 +40,14 @@ RUNS = ROOT / "runs" / "benchmarks" / "gate-accuracy"
 ZOOS = ROOT / "runs" / "zoo"
 RESULTS = ROOT / "benchmarks" / "results"
 # Environment -> the folder of its shipped bundles (policies/FOLDER/ENV-eva.ckpt, ENV-gate.ckpt, ...).
-ENVS = {"breakout": "minatar", "asterix": "minatar", "freeway": "minatar", "spaceinvaders": "minatar",
-        "reacher": "brax", "cartpole": "cartpole"}
+ENVS = {
+    "breakout": "minatar",
+    "asterix": "minatar",
+    "freeway": "minatar",
+    "spaceinvaders": "minatar",
+    "reacher": "brax",
+    "cartpole": "cartpole",
+}
 GAMES = (*ENVS, "cartpole-real")  # cartpole-real: CartPole's sim-to-real gate (run_sim_to_real)
 FRESH_SEED = 31_000_000  # fresh initialisations' seeds start here: no other seed in the repository is this large
 
@@ -61,10 +67,15 @@ def gate_row(candidate, predictor, ctx, seed: int) -> dict:
 
     report = assess(candidate, predictor, ctx, seed=seed)
     est = report.estimate
-    return {"j_hat": est.j_hat, "lemma": [est.lemma.lower, est.lemma.upper],
-            "conformal": [est.conformal.lower, est.conformal.upper], "verdict": report.verdict,
-            "in_distribution": report.in_distribution.ok, "p_value": report.in_distribution.p_value,
-            "failed": [c.name for c in report.criteria if not c.passed]}
+    return {
+        "j_hat": est.j_hat,
+        "lemma": [est.lemma.lower, est.lemma.upper],
+        "conformal": [est.conformal.lower, est.conformal.upper],
+        "verdict": report.verdict,
+        "in_distribution": report.in_distribution.ok,
+        "p_value": report.in_distribution.p_value,
+        "failed": [c.name for c in report.criteria if not c.passed],
+    }
 
 
 def with_gate(ctx, **gate):
@@ -75,8 +86,12 @@ def with_gate(ctx, **gate):
 
     loaded = ctx.loaded
     new_gate = loaded.suite.gate.model_copy(update=gate)
-    return SuiteContext(dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": new_gate})),
-                        ctx.deployment, ctx.assessment, ctx.start_states)
+    return SuiteContext(
+        dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": new_gate})),
+        ctx.deployment,
+        ctx.assessment,
+        ctx.start_states,
+    )
 
 
 def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
@@ -94,11 +109,17 @@ def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
     manifest = read_manifest(zoo)
     names = member_names(manifest, "fit")
     records = [member_record(zoo, manifest, name) for name in names]
-    metadata, params = fit_zoo_neighbours(records, [manifest["members"][n]["group"] for n in names], ctx, True, zoo.name)
+    metadata, params = fit_zoo_neighbours(
+        records, [manifest["members"][n]["group"] for n in names], ctx, True, zoo.name
+    )
     fitted = load_bundle(save_bundle(RUNS / game / "fitted.ckpt", metadata, predictor_params=params, overwrite=True))
     entries = zoo_calibration_record(fitted, zoo, ctx)
-    save_bundle(path, refreshed_metadata(fitted, entries, ctx, 0, provenance="zoo", source=zoo.name),
-                predictor_params=params, overwrite=True)
+    save_bundle(
+        path,
+        refreshed_metadata(fitted, entries, ctx, 0, provenance="zoo", source=zoo.name),
+        predictor_params=params,
+        overwrite=True,
+    )
     return path
 
 
@@ -117,8 +138,9 @@ def dr_row(candidate, ctx, data, seed: int, resamples: int) -> dict:
     from evagate.ope.evaluate import off_policy_estimates, prepare
 
     started = time.perf_counter()
-    [dr] = off_policy_estimates(prepare(candidate, ctx, data), ("dr",), jax.random.PRNGKey(seed),
-                                ctx.loaded.suite.gate.confidence, 2, resamples).values()
+    [dr] = off_policy_estimates(
+        prepare(candidate, ctx, data), ("dr",), jax.random.PRNGKey(seed), ctx.loaded.suite.gate.confidence, 2, resamples
+    ).values()
     return {"j_hat": dr.estimate, "interval": [dr.low, dr.high], "seconds": time.perf_counter() - started}
 
 
@@ -132,8 +154,14 @@ def fresh_bundle(ctx, seed: int, folder: Path):
     if path.exists():
         return load_bundle(path)
     policy = policy_of(ctx)
-    return _policy_bundle(path, ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(seed))),
-                          {"kind": "fresh", "seed": seed}, ZooRecipe())
+    return _policy_bundle(
+        path,
+        ctx,
+        policy,
+        jax.device_get(policy.init(jax.random.PRNGKey(seed))),
+        {"kind": "fresh", "seed": seed},
+        ZooRecipe(),
+    )
 
 
 def uniform_bundle(ctx, folder: Path):
@@ -144,11 +172,14 @@ def uniform_bundle(ctx, folder: Path):
     path = folder / "uniform.ckpt"
     if path.exists():
         return load_bundle(path)
-    return _policy_bundle(path, ctx, uniform_policy_for(ctx.deployment.action_space), {}, {"kind": "uniform"},
-                          ZooRecipe())
+    return _policy_bundle(
+        path, ctx, uniform_policy_for(ctx.deployment.action_space), {}, {"kind": "uniform"}, ZooRecipe()
+    )
 
 
-def metrics(rows: list[dict], key: str, threshold: float, interval: str, release_j: float, truth_key: str = "j") -> dict:
+def metrics(
+    rows: list[dict], key: str, threshold: float, interval: str, release_j: float, truth_key: str = "j"
+) -> dict:
     truth = np.array([r[truth_key] for r in rows])
     j_hat = np.array([r[key]["j_hat"] for r in rows])
     bounds = np.array([r[key][interval] for r in rows], dtype=np.float64)
@@ -199,8 +230,9 @@ def run_game(game: str, args) -> dict | None:
     # About 10M environment steps (MinAtar: 50,000 episodes; Brax's 1000-step episodes: 10,000).
     release_episodes = min(50_000, max(1024, 10_000_000 // ctx.loaded.suite.deployment.horizon))
     release = pair if pair is not None else load_bundle(shipped / f"{game}-a2c.ckpt")
-    release_j, release_se = _cached(RUNS / game / "release.json",
-                                    lambda: list(truth_of(release, ctx, release_episodes)))
+    release_j, release_se = _cached(
+        RUNS / game / "release.json", lambda: list(truth_of(release, ctx, release_episodes))
+    )
     data = None
     with_dr = args.dr is not None and (not args.dr or game in args.dr)
     if with_dr:
@@ -209,8 +241,15 @@ def run_game(game: str, args) -> dict | None:
         from evagate.ope.collect import log_behaviour
 
         logger = load_bundle(shipped / f"{game}-a2c.ckpt")
-        data = log_behaviour(ctx.deployment, logger.policy, logger.policy_params, jax.random.PRNGKey(40_000),
-                             args.logged, ctx.loaded.suite.deployment.horizon, 0.1)
+        data = log_behaviour(
+            ctx.deployment,
+            logger.policy,
+            logger.policy_params,
+            jax.random.PRNGKey(40_000),
+            args.logged,
+            ctx.loaded.suite.deployment.horizon,
+            0.1,
+        )
     rows = []
     names = member_names(manifest, "test")
     for index, name in enumerate(names):
@@ -218,8 +257,13 @@ def run_game(game: str, args) -> dict | None:
 
         def make(name=name, member=member, index=index):
             candidate = load_bundle(zoo / member["bundle"])
-            row = {"candidate": name, "j": member["value"], "j_se": member["value_se"], "episodes": member["episodes"],
-                   "zoo": gate_row(candidate, predictor, ctx, 1000 + index)}
+            row = {
+                "candidate": name,
+                "j": member["value"],
+                "j_se": member["value_se"],
+                "episodes": member["episodes"],
+                "zoo": gate_row(candidate, predictor, ctx, 1000 + index),
+            }
             if pair is not None:
                 row["pair"] = gate_row(candidate, pair, pair_ctx, 1000 + index)
             if designed is not None:
@@ -239,8 +283,10 @@ def run_game(game: str, args) -> dict | None:
             write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         rows.append(row)
         pair_text = f", pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else ""
-        print(f"  {game} {name}: J {row['j']:.3f}, zoo J_hat {row['zoo']['j_hat']:.3f} {row['zoo']['verdict']}{pair_text}",
-              flush=True)
+        print(
+            f"  {game} {name}: J {row['j']:.3f}, zoo J_hat {row['zoo']['j_hat']:.3f} {row['zoo']['verdict']}{pair_text}",
+            flush=True,
+        )
 
     floor = []
     folder = RUNS / game / "floor"
@@ -249,14 +295,20 @@ def run_game(game: str, args) -> dict | None:
         gates.append(("designed gate", designed[0], designed[1]))
     for i in range(args.fresh):
         candidate = fresh_bundle(ctx, FRESH_SEED + i, folder)
-        floor.append({"candidate": f"fresh seed {FRESH_SEED + i}",
-                      **{label: gate_row(candidate, p, c, 3000 + i) for label, p, c in gates}})
+        floor.append(
+            {
+                "candidate": f"fresh seed {FRESH_SEED + i}",
+                **{label: gate_row(candidate, p, c, 3000 + i) for label, p, c in gates},
+            }
+        )
     candidate = uniform_bundle(ctx, folder)
     floor.append({"candidate": "uniform", **{label: gate_row(candidate, p, c, 3999) for label, p, c in gates}})
 
     # "90% of the release": 10% of |J| below the release's J (0.9 J for positive returns).
-    thresholds = {"suite": ctx.loaded.suite.gate.threshold,
-                  "90% of the release": round(release_j - 0.1 * abs(release_j), 3)}
+    thresholds = {
+        "suite": ctx.loaded.suite.gate.threshold,
+        "90% of the release": round(release_j - 0.1 * abs(release_j), 3),
+    }
     keys = [("zoo", "lemma-3.2"), ("zoo", "conformal")]
     if pair is not None:
         keys += [("pair", "lemma-3.2"), ("pair", "conformal")]
@@ -265,8 +317,10 @@ def run_game(game: str, args) -> dict | None:
     dr_rows = sum("dr" in row for row in rows)
     if rows and dr_rows == len(rows):  # cached DR rows count from an earlier run too
         keys.append(("dr", "interval"))
-    table = {bar: {f"{k}:{i}": metrics(rows, k, t, i.replace("lemma-3.2", "lemma"), release_j) for k, i in keys}
-             for bar, t in thresholds.items()}
+    table = {
+        bar: {f"{k}:{i}": metrics(rows, k, t, i.replace("lemma-3.2", "lemma"), release_j) for k, i in keys}
+        for bar, t in thresholds.items()
+    }
     assessment_steps = ctx.k * ctx.loaded.suite.assessment.rollouts_per_state * ctx.loaded.suite.assessment.horizon
     mc_steps = int(np.median([r["episodes"] for r in rows])) * ctx.loaded.suite.deployment.horizon if rows else 1
     designed_cost = None
@@ -298,11 +352,20 @@ def run_game(game: str, args) -> dict | None:
     }
 
 
-def _result(game: str, release_j: float, release_se: float, thresholds: dict, table: dict, rows: list,
-            floor: list) -> dict:
+def _result(
+    game: str, release_j: float, release_se: float, thresholds: dict, table: dict, rows: list, floor: list
+) -> dict:
     """The fields every environment's result has (the report reads them)."""
-    return {"game": game, "release_j": release_j, "release_se": release_se, "thresholds": thresholds,
-            "table": table, "rows": rows, "floor": floor, "test": len(rows)}
+    return {
+        "game": game,
+        "release_j": release_j,
+        "release_se": release_se,
+        "thresholds": thresholds,
+        "table": table,
+        "rows": rows,
+        "floor": floor,
+        "test": len(rows),
+    }
 
 
 def run_sim_to_real(args) -> dict | None:

@@ -46,7 +46,10 @@ LAST_UPDATES = 20
 QUERY_STATES, MC_ROLLOUTS = 64, 256
 FULL_EPISODES = 64
 REFERENCE = {  # absolute returns at 10M steps measured on this CPU
-    "breakout": (5.5, 23.0), "asterix": (9.7, 12.4), "spaceinvaders": (142, 166), "freeway": (47, 59),
+    "breakout": (5.5, 23.0),
+    "asterix": (9.7, 12.4),
+    "spaceinvaders": (142, 166),
+    "freeway": (47, 59),
 }
 
 
@@ -62,10 +65,19 @@ def reference_cell(game: str, seed: int = 0, normalized: bool = False, anneal: b
     return RUNS / f"ref-{game}-fullepisodes{'-normadv' if normalized else ''}{'-anneal' if anneal else ''}-s{seed}"
 
 
-def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str = "co-learn",
-             lr: float | None = None, predictor_updates: int | None = None,
-             training_horizon: int | None = None, normalize_advantages: bool | None = None,
-             anneal_lr: bool | None = None) -> dict:
+def run_cell(
+    out: Path,
+    game: str,
+    beta: float,
+    seed: int,
+    steps: int,
+    mode: str = "co-learn",
+    lr: float | None = None,
+    predictor_updates: int | None = None,
+    training_horizon: int | None = None,
+    normalize_advantages: bool | None = None,
+    anneal_lr: bool | None = None,
+) -> dict:
     """Train (or resume) one cell, evaluate it, write result.json; return the result."""
     import jax
     import numpy as np
@@ -97,8 +109,7 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
         frozen = grid_cell(game, 0.0, 0) / "seed-0.ckpt"
         if not frozen.exists():
             raise SystemExit(f"{frozen} is missing: the beta = 0 cell of seed 0 must finish first")
-    spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, checkpoint_every=50,
-                     frozen_predictor=frozen)
+    spec = TrainSpec(config=config_for_suite(ctx, **overrides), seed=seed, checkpoint_every=50, frozen_predictor=frozen)
     started = time.perf_counter()
     resumed_at = _updates_done(out)
     [bundle_path] = run_training(spec, ctx, out, resume=True)
@@ -114,11 +125,17 @@ def run_cell(out: Path, game: str, beta: float, seed: int, steps: int, mode: str
     truth, predicted = monte_carlo_truth(bundle, ctx, behaviour, jax.random.fold_in(key, 1))
     full_episode_return = full_episode_returns(bundle, ctx, jax.random.fold_in(key, 2)).mean()
     result = {
-        "game": game, "beta": beta, "mode": mode, "seed": seed, "steps": steps, "lr": spec.config.lr,
+        "game": game,
+        "beta": beta,
+        "mode": mode,
+        "seed": seed,
+        "steps": steps,
+        "lr": spec.config.lr,
         "final_return": final_return,
         "full_episode_return": float(full_episode_return),
         "predictor_mae": float(np.mean(np.abs(predicted - truth))),
-        "j_true": float(truth.mean()), "j_hat": float(predicted.mean()),
+        "j_true": float(truth.mean()),
+        "j_hat": float(predicted.mean()),
         "steps_per_s": (spec.config.num_updates - resumed_at) * spec.config.num_envs * spec.config.num_steps / elapsed,
         "bundle": os.path.relpath(bundle_path, ROOT),
     }
@@ -138,8 +155,9 @@ def monte_carlo_truth(bundle, ctx, behaviour, key):
     import jax
 
     reset_key, rollout_key = jax.random.split(key)
-    returns, predicted = rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key, QUERY_STATES,
-                                                  MC_ROLLOUTS)
+    returns, predicted = rollouts_and_predictions(
+        bundle, ctx, behaviour, reset_key, rollout_key, QUERY_STATES, MC_ROLLOUTS
+    )
     return returns.mean(axis=1), predicted
 
 
@@ -160,8 +178,9 @@ def rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key, sta
     fn = assessment_fn(env, bundle.policy, d.horizon, d.gamma, rollouts)
     query_obs, returns = fn(bundle.policy_params, env.with_time_limit(params, d.horizon), start_states, rollout_key)
     xi = jnp.asarray(behaviour.returns.mean(axis=1))
-    predicted = predicted_values_fn(bundle.predictor)(bundle.predictor_params, jnp.asarray(behaviour.start_obs), xi,
-                                                      jnp.asarray(query_obs))
+    predicted = predicted_values_fn(bundle.predictor)(
+        bundle.predictor_params, jnp.asarray(behaviour.start_obs), xi, jnp.asarray(query_obs)
+    )
     return np.asarray(returns), np.asarray(predicted)
 
 
@@ -245,9 +264,14 @@ def write_grid_report(command: str) -> Path:
                     f"{_mean_std([r['predictor_mae'] for r in cell], 3)} | {_mean_std([r['j_true'] for r in cell])} | "
                     f"{_mean_std([r['j_hat'] for r in cell])} | {np.mean([r['steps_per_s'] for r in cell]):,.0f} |"
                 )
-    lines += ["", "Reference at 10M steps (this CPU): PureJaxRL-style A2C / PureJaxRL PPO returns:",
-              ", ".join(f"{g} {a} / {p}" for g, (a, p) in REFERENCE.items()) + ".", "",
-              f"![Fig. 2: normalized return and predictor MAE against beta]({RESULTS_PREFIX}minatar.png)", ""]
+    lines += [
+        "",
+        "Reference at 10M steps (this CPU): PureJaxRL-style A2C / PureJaxRL PPO returns:",
+        ", ".join(f"{g} {a} / {p}" for g, (a, p) in REFERENCE.items()) + ".",
+        "",
+        f"![Fig. 2: normalized return and predictor MAE against beta]({RESULTS_PREFIX}minatar.png)",
+        "",
+    ]
     path = RESULTS / f"{RESULTS_PREFIX}minatar.md"
     _write(path, "\n".join(lines))
     plot_grid(results, RESULTS / f"{RESULTS_PREFIX}minatar.png")
@@ -327,9 +351,11 @@ def write_reference_report(command: str) -> Path:
     for game in GAMES:
         short = f"{grid[game]['full_episode_return']:.2f}" if game in grid else "-"
         a2c, ppo = REFERENCE[game]
-        lines.append(f"| {game} | {full_return(reference_cell(game))} | "
-                     f"{full_return(reference_cell(game, normalized=True))} | "
-                     f"{full_return(reference_cell(game, normalized=True, anneal=True))} | {short} | {a2c} / {ppo} |")
+        lines.append(
+            f"| {game} | {full_return(reference_cell(game))} | "
+            f"{full_return(reference_cell(game, normalized=True))} | "
+            f"{full_return(reference_cell(game, normalized=True, anneal=True))} | {short} | {a2c} / {ppo} |"
+        )
     path = RESULTS / "minatar-reference.md"
     _write(path, "\n".join(lines) + "\n")
     return path
@@ -360,8 +386,9 @@ def write_lr_report(command: str) -> Path:
         for lr, value in row.items():
             relative[lr].append(value / best if best > 0 else 0.0)
         lines.append(f"| {game} | " + " | ".join(f"{row[lr]:.2f}" if lr in row else "-" for lr in lrs) + " |")
-    lines.append("| mean relative | " + " | ".join(f"{np.mean(relative[lr]):.3f}" if relative[lr] else "-"
-                                                 for lr in lrs) + " |")
+    lines.append(
+        "| mean relative | " + " | ".join(f"{np.mean(relative[lr]):.3f}" if relative[lr] else "-" for lr in lrs) + " |"
+    )
     lines += [
         "",
         "Choice: **5e-3** (the default). 1e-2 led every game at 2M steps, but at 10M steps (grid command,",
@@ -391,8 +418,12 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
 
     target = ROOT / "policies" / "minatar"
     target.mkdir(parents=True, exist_ok=True)
-    shipped = {f"{game}-{name}.ckpt" for game in games for name, beta in SHIPPED
-               if (grid_cell(game, beta, 0) / "result.json").exists()}
+    shipped = {
+        f"{game}-{name}.ckpt"
+        for game in games
+        for name, beta in SHIPPED
+        if (grid_cell(game, beta, 0) / "result.json").exists()
+    }
     for stale in target.glob("*.ckpt"):  # a bundle from an earlier grid that this one has not remade
         if stale.name not in shipped:
             shutil.rmtree(stale)
@@ -407,9 +438,11 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
             destination = target / f"{game}-{name}.ckpt"
             ship_bundle(ROOT / result["bundle"], destination)
             sha = load_bundle(destination).sha256  # also checks every array's hash after the copy
-            rows.append(f"| {destination.name} | {beta:g} | {result['final_return']:.2f} | "
-                        f"{result['full_episode_return']:.2f} | {result['j_true']:.3f} | {result['j_hat']:.3f} | "
-                        f"{result['predictor_mae']:.3f} | `{sha[:12]}` |")
+            rows.append(
+                f"| {destination.name} | {beta:g} | {result['final_return']:.2f} | "
+                f"{result['full_episode_return']:.2f} | {result['j_true']:.3f} | {result['j_hat']:.3f} | "
+                f"{result['predictor_mae']:.3f} | `{sha[:12]}` |"
+            )
     lines = [
         "# MinAtar predictor-policy pairs",
         "",
@@ -462,7 +495,7 @@ def buffer_episodes(rows: list[dict], config, beta: float | None = None) -> int:
     if "buffer_pairs" in mine[-1]:
         return int(mine[-1]["buffer_pairs"])
     fitted = [r for r in mine if r["update"] % config.calibration_every != config.calibration_every - 1]
-    return int(sum(min(r["episodes"], config.episodes_per_policy) for r in fitted[-config.buffer_policies:]))
+    return int(sum(min(r["episodes"], config.episodes_per_policy) for r in fitted[-config.buffer_policies :]))
 
 
 def _write(path: Path, text: str) -> None:
@@ -489,32 +522,48 @@ def main() -> None:
     grid.add_argument("--seeds", type=int, default=3)
     grid.add_argument("--frozen-seeds", type=int, default=1)
     grid.add_argument("--max-cells", type=int, default=None, help="stop after this many cells (resume later)")
-    grid.add_argument("--quick", action="store_true",
-                      help="500k steps, one seed, Breakout only, in runs/benchmarks/minatar-quick/ (minutes)")
+    grid.add_argument(
+        "--quick",
+        action="store_true",
+        help="500k steps, one seed, Breakout only, in runs/benchmarks/minatar-quick/ (minutes)",
+    )
     sub.add_parser("report")
     reference = sub.add_parser("reference", help="plain A2C trained on full-length episodes")
     reference.add_argument("--steps", type=int, default=10_000_000)
     reference.add_argument("--games", nargs="+", default=list(GAMES))
-    reference.add_argument("--advantages", choices=("standardized", "raw"), default="standardized",
-                           help="the policy loss's advantages (standardized: TrainConfig's default)")
-    reference.add_argument("--lr-schedule", choices=("constant", "anneal"), default="constant",
-                           help="anneal: linear decay to 0 over the run (PureJaxRL's ANNEAL_LR)")
+    reference.add_argument(
+        "--advantages",
+        choices=("standardized", "raw"),
+        default="standardized",
+        help="the policy loss's advantages (standardized: TrainConfig's default)",
+    )
+    reference.add_argument(
+        "--lr-schedule",
+        choices=("constant", "anneal"),
+        default="constant",
+        help="anneal: linear decay to 0 over the run (PureJaxRL's ANNEAL_LR)",
+    )
     sub.add_parser("ship", help="copy the seed-0 eva (beta 0.01) and a2c (beta 0) bundles to policies/minatar/")
     args = parser.parse_args()
 
     if args.command == "lr-sweep":
         command = f"python benchmarks/minatar.py lr-sweep --steps {args.steps} --lrs " + " ".join(
-            f"{lr:g}" for lr in args.lrs)
+            f"{lr:g}" for lr in args.lrs
+        )
         for game in GAMES:
             for lr in args.lrs:
                 out = sweep_cell(game, lr)
                 result = run_cell(out, game, 0.0, 0, args.steps, lr=lr, predictor_updates=0)
-                print(f"{out.name}: return {result['final_return']:.2f} ({result['steps_per_s']:,.0f} steps/s)",
-                      flush=True)
+                print(
+                    f"{out.name}: return {result['final_return']:.2f} ({result['steps_per_s']:,.0f} steps/s)",
+                    flush=True,
+                )
                 write_lr_report(command)
     elif args.command == "grid":
-        command = f"python benchmarks/minatar.py grid --steps {args.steps} --seeds {args.seeds} " \
-                  f"--frozen-seeds {args.frozen_seeds}"
+        command = (
+            f"python benchmarks/minatar.py grid --steps {args.steps} --seeds {args.seeds} "
+            f"--frozen-seeds {args.frozen_seeds}"
+        )
         if args.quick:
             _use_quick_layout()
             args.steps, args.seeds, args.frozen_seeds = 500_000, 1, 1
@@ -524,12 +573,17 @@ def main() -> None:
                 break
             out = grid_cell(game, beta, seed, mode)
             result = run_cell(out, game, beta, seed, args.steps, mode=mode)
-            print(f"{out.name}: return {result['final_return']:.2f}, predictor MAE {result['predictor_mae']:.3f} "
-                  f"({result['steps_per_s']:,.0f} steps/s)", flush=True)
+            print(
+                f"{out.name}: return {result['final_return']:.2f}, predictor MAE {result['predictor_mae']:.3f} "
+                f"({result['steps_per_s']:,.0f} steps/s)",
+                flush=True,
+            )
             write_grid_report(command)
     elif args.command == "reference":
-        command = (f"python benchmarks/minatar.py reference --steps {args.steps} --advantages {args.advantages} "
-                   f"--lr-schedule {args.lr_schedule}")
+        command = (
+            f"python benchmarks/minatar.py reference --steps {args.steps} --advantages {args.advantages} "
+            f"--lr-schedule {args.lr_schedule}"
+        )
         for game in args.games:
             from evagate.envs.registry import make_env
 
@@ -537,17 +591,29 @@ def main() -> None:
             length = int(env.default_params().max_steps_in_episode)
             standardized = args.advantages == "standardized"
             anneal = args.lr_schedule == "anneal"
-            result = run_cell(reference_cell(game, normalized=standardized, anneal=anneal), game, 0.0, 0, args.steps,
-                              predictor_updates=0, training_horizon=length, normalize_advantages=standardized,
-                              anneal_lr=anneal)
-            print(f"{game}: full-episode return {result['full_episode_return']:.2f} (trained on {length}-step "
-                  f"episodes)", flush=True)
+            result = run_cell(
+                reference_cell(game, normalized=standardized, anneal=anneal),
+                game,
+                0.0,
+                0,
+                args.steps,
+                predictor_updates=0,
+                training_horizon=length,
+                normalize_advantages=standardized,
+                anneal_lr=anneal,
+            )
+            print(
+                f"{game}: full-episode return {result['full_episode_return']:.2f} (trained on {length}-step episodes)",
+                flush=True,
+            )
             write_reference_report(command)
     elif args.command == "ship":
         print(ship())
     else:
-        print(write_grid_report("python benchmarks/minatar.py grid --steps 10000000 --seeds 3 --frozen-seeds 1"),
-              write_lr_report("python benchmarks/minatar.py lr-sweep --steps 2000000 --lrs 0.0025 0.005 0.01"))
+        print(
+            write_grid_report("python benchmarks/minatar.py grid --steps 10000000 --seeds 3 --frozen-seeds 1"),
+            write_lr_report("python benchmarks/minatar.py lr-sweep --steps 2000000 --lrs 0.0025 0.005 0.01"),
+        )
 
 
 if __name__ == "__main__":

@@ -50,8 +50,11 @@ def buffer_episodes(result: dict) -> int:
     """Finished episodes in the predictor's buffer at the end of the cell's run (MinAtar's defaults)."""
     from evagate.train.config import TrainConfig
 
-    rows = [json.loads(line) for line in (ROOT / result["bundle"]).parent.joinpath("metrics.jsonl").read_text().splitlines()
-            if line.strip()]
+    rows = [
+        json.loads(line)
+        for line in (ROOT / result["bundle"]).parent.joinpath("metrics.jsonl").read_text().splitlines()
+        if line.strip()
+    ]
     return minatar.buffer_episodes(rows, TrainConfig())
 
 
@@ -83,8 +86,9 @@ def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACH
     bundle = load_bundle(ROOT / result["bundle"])
     logger = load_bundle(behaviour_bundle(result, behaviour))
     key = jax.random.PRNGKey(20_000 + result["seed"])
-    data = log_behaviour(ctx.deployment, logger.policy, logger.policy_params, key, episodes,
-                         ctx.loaded.suite.deployment.horizon, epsilon)
+    data = log_behaviour(
+        ctx.deployment, logger.policy, logger.policy_params, key, episodes, ctx.loaded.suite.deployment.horizon, epsilon
+    )
     estimates = point_estimates(prepare(bundle, ctx, data), ESTIMATORS, jax.random.fold_in(key, 1))
     out = {"cell": name, "episodes": episodes, "epsilon": epsilon, "estimates": estimates}
     write_text_atomic(cached, json.dumps(out, indent=2) + "\n")
@@ -104,8 +108,15 @@ def gridworld_row() -> dict:
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / "gridworld.yaml"))
     policies = ROOT / "policies" / "gridworld"
     risky, behaviour = load_bundle(policies / "risky.ckpt"), load_bundle(policies / "safe-train-1.ckpt")
-    data = log_behaviour(ctx.deployment, behaviour.policy, behaviour.policy_params, jax.random.PRNGKey(0), 1000,
-                         ctx.loaded.suite.deployment.horizon, 0.5)
+    data = log_behaviour(
+        ctx.deployment,
+        behaviour.policy,
+        behaviour.policy_params,
+        jax.random.PRNGKey(0),
+        1000,
+        ctx.loaded.suite.deployment.horizon,
+        0.5,
+    )
     estimates = point_estimates(prepare(risky, ctx, data), ESTIMATORS, jax.random.PRNGKey(1))
     predicted = predicted_estimate(risky, load_bundle(policies / "predictor.ckpt"), ctx)
     return {"truth": -10.0, "predictor": predicted.j_hat, **estimates}
@@ -141,8 +152,14 @@ def plot(rows: list[dict], path: Path) -> None:
             values = np.asarray([r["predictor_error"] if method == "predictor" else r["errors"][method] for r in cell])
             means.append(values.mean())
             errors.append(values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0)
-        ax.bar(np.arange(len(games)) + j * width, means, width, yerr=errors, capsize=2,
-               label=method if method == "predictor" else method.upper())
+        ax.bar(
+            np.arange(len(games)) + j * width,
+            means,
+            width,
+            yerr=errors,
+            capsize=2,
+            label=method if method == "predictor" else method.upper(),
+        )
     ax.set_xticks(np.arange(len(games)) + 0.4 - width / 2, games)
     ax.set_yscale("log")
     ax.set_ylabel("|J estimate - J|")
@@ -156,33 +173,44 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=None,
-                        help="logged episodes per policy (default: as many as the predictor's buffer held)")
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="logged episodes per policy (default: as many as the predictor's buffer held)",
+    )
     parser.add_argument("--epsilon", type=float, default=0.1)
-    parser.add_argument("--behaviour", choices=("self", "a2c"), default="self",
-                        help="who logs the OPE data: the evaluated policy itself, or the beta = 0 policy "
-                             "of the same game and seed (the usual OPE setting: another policy's data)")
-    parser.add_argument("--quick", action="store_true",
-                        help="the cells of `minatar.py grid --quick`, 64 logged episodes per policy")
+    parser.add_argument(
+        "--behaviour",
+        choices=("self", "a2c"),
+        default="self",
+        help="who logs the OPE data: the evaluated policy itself, or the beta = 0 policy "
+        "of the same game and seed (the usual OPE setting: another policy's data)",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="the cells of `minatar.py grid --quick`, 64 logged episodes per policy"
+    )
     args = parser.parse_args()
     episodes = 64 if args.quick else args.episodes
     cache = CACHE
     if args.quick:
         minatar._use_quick_layout()
         cache = CACHE.with_name("ope-quick")
-    command = "python benchmarks/ope_comparison.py" + (" --quick" if args.quick else
-                                                       (f" --episodes {episodes}" if episodes else "")
-                                                       + f" --epsilon {args.epsilon:g}")
+    command = "python benchmarks/ope_comparison.py" + (
+        " --quick" if args.quick else (f" --episodes {episodes}" if episodes else "") + f" --epsilon {args.epsilon:g}"
+    )
     command += f" --behaviour {args.behaviour}" if args.behaviour != "self" else ""
-    cells = [r for game in minatar.GAMES for r in minatar.read_results(f"{game}-")
-             if r["mode"] == "co-learn"]
+    cells = [r for game in minatar.GAMES for r in minatar.read_results(f"{game}-") if r["mode"] == "co-learn"]
     rows = []
     for result in cells:
         ope = ope_for_cell(result, episodes or buffer_episodes(result), args.epsilon, cache, args.behaviour)
         errors = {name: abs(value - result["j_true"]) for name, value in ope["estimates"].items()}
         rows.append({**result, "errors": errors, "predictor_error": abs(result["j_hat"] - result["j_true"])})
-        print(f"{ope['cell']}: J {result['j_true']:.3f}, predictor {result['j_hat']:.3f}, "
-              + ", ".join(f"{k} {v:.3f}" for k, v in ope["estimates"].items()), flush=True)
+        print(
+            f"{ope['cell']}: J {result['j_true']:.3f}, predictor {result['j_hat']:.3f}, "
+            + ", ".join(f"{k} {v:.3f}" for k, v in ope["estimates"].items()),
+            flush=True,
+        )
     grid = gridworld_row()
 
     lines = [
@@ -191,7 +219,8 @@ def main() -> None:
         f"Command: `{command}` (2-core CPU), on the finished cells of `benchmarks/minatar.py grid`.",
         "Error: |J_estimate - J| per policy (J: 64 start states x 256 Monte Carlo rollouts), mean ± standard",
         "error over seeds. OPE data: "
-        + (f"{episodes} episodes" if episodes else "as many episodes as the predictor's buffer held") + " of "
+        + (f"{episodes} episodes" if episodes else "as many episodes as the predictor's buffer held")
+        + " of "
         + ("the same policy" if args.behaviour == "self" else "the beta = 0 policy of the same game and seed")
         + f" with eps = {args.epsilon:g} uniform actions.",
         "",
@@ -204,8 +233,11 @@ def main() -> None:
         for beta in (0.01, 0.1):
             cell = [r for r in rows if r["game"] == game and r["beta"] == beta]
             if cell:
-                lines.append(f"| {game} | {beta:g} | {len(cell)} | {_mean_se([r['predictor_error'] for r in cell])} | "
-                             + " | ".join(_mean_se([r["errors"][e] for r in cell]) for e in ESTIMATORS) + " |")
+                lines.append(
+                    f"| {game} | {beta:g} | {len(cell)} | {_mean_se([r['predictor_error'] for r in cell])} | "
+                    + " | ".join(_mean_se([r["errors"][e] for r in cell]) for e in ESTIMATORS)
+                    + " |"
+                )
     lines += [
         "",
         "## Fig. 4: standard A2C + OPE against EvA-RL (beta 0.01) + predictor",
@@ -221,17 +253,21 @@ def main() -> None:
             continue
         best = min(ESTIMATORS, key=lambda e: np.mean([r["errors"][e] for r in a2c]))
         ratio = np.mean([r["final_return"] for r in eva]) / np.mean([r["final_return"] for r in a2c])
-        lines.append(f"| {game} | {len(a2c)} / {len(eva)} | {ratio:.3f} | "
-                     f"{_mean_se([r['errors'][best] for r in a2c])} ({best.upper()}) | "
-                     f"{_mean_se([r['predictor_error'] for r in eva])} |")
+        lines.append(
+            f"| {game} | {len(a2c)} / {len(eva)} | {ratio:.3f} | "
+            f"{_mean_se([r['errors'][best] for r in a2c])} ({best.upper()}) | "
+            f"{_mean_se([r['predictor_error'] for r in eva])} |"
+        )
     lines += [
         "",
         "## Appendix G.1: the gridworld's risky policy (J = -10)",
         "",
         "| method | J estimate | error |",
         "| --- | ---: | ---: |",
-        *[f"| {name} | {grid[name]:.3f} | {abs(grid[name] - grid['truth']):.3f} |"
-          for name in ("predictor", *ESTIMATORS)],
+        *[
+            f"| {name} | {grid[name]:.3f} | {abs(grid[name] - grid['truth']):.3f} |"
+            for name in ("predictor", *ESTIMATORS)
+        ],
         "",
         "The G.1 predictor (linear, fitted on three safe policies) predicts -8/3 for the risky policy: the",
         "sign is right, which is all Eq. 57's gate needs, but the value is not; OPE from a safe policy's",
@@ -239,7 +275,10 @@ def main() -> None:
         "",
     ]
     prefix = minatar.RESULTS_PREFIX + ("" if args.behaviour == "self" else f"{args.behaviour}-")
-    lines += [f"![Fig. 3: |J estimate - J| of the predictor and of OPE, EvA-RL policies]({prefix}ope-comparison.png)", ""]
+    lines += [
+        f"![Fig. 3: |J estimate - J| of the predictor and of OPE, EvA-RL policies]({prefix}ope-comparison.png)",
+        "",
+    ]
     plot(rows, RESULTS / f"{prefix}ope-comparison.png")
     minatar._write(RESULTS / f"{prefix}ope-comparison.md", "\n".join(lines))
     print("\n".join(lines))

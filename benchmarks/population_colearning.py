@@ -36,8 +36,19 @@ def train(game: str, name: str, steps: int, extra: list[str]) -> Path:
     bundle = out / "seed-0.ckpt"
     if bundle.exists():
         return bundle
-    command = ["evagate", "train", "--suite", str(ROOT / "suites" / f"{game}.yaml"), "--out", str(out),
-               "--steps", str(steps), "--beta", "0.01", *extra]
+    command = [
+        "evagate",
+        "train",
+        "--suite",
+        str(ROOT / "suites" / f"{game}.yaml"),
+        "--out",
+        str(out),
+        "--steps",
+        str(steps),
+        "--beta",
+        "0.01",
+        *extra,
+    ]
     if (out / "checkpoint").exists():
         command.append("--resume")
     subprocess.run(command, check=True)
@@ -52,8 +63,13 @@ def zoo_calibrated(pair_path: Path, ctx, zoo: Path) -> Path:
     if not path.exists():
         pair = load_bundle(pair_path)
         entries = zoo_calibration_record(pair, zoo, ctx)
-        save_bundle(path, refreshed_metadata(pair, entries, ctx, 0, provenance="zoo", source=zoo.name),
-                    policy_params=pair.policy_params, predictor_params=pair.predictor_params, overwrite=True)
+        save_bundle(
+            path,
+            refreshed_metadata(pair, entries, ctx, 0, provenance="zoo", source=zoo.name),
+            policy_params=pair.policy_params,
+            predictor_params=pair.predictor_params,
+            overwrite=True,
+        )
     return path
 
 
@@ -73,10 +89,15 @@ def main() -> None:
     game, zoo = args.game, ZOOS / f"{args.game}.zoo"
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{game}.yaml"))
     manifest = read_manifest(zoo)
-    variants = {"Algorithm 1": train(game, "off", args.steps, []),
-                "population co-learning": train(game, f"copies{args.copies}-every{args.every}", args.steps,
-                                                ["--population-copies", str(args.copies),
-                                                 "--population-every", str(args.every)])}
+    variants = {
+        "Algorithm 1": train(game, "off", args.steps, []),
+        "population co-learning": train(
+            game,
+            f"copies{args.copies}-every{args.every}",
+            args.steps,
+            ["--population-copies", str(args.copies), "--population-every", str(args.every)],
+        ),
+    }
     in_run_ctx = with_gate(ctx, accept_calibration=["in-run"])
     names = member_names(manifest, "test")
     threshold = ctx.loaded.suite.gate.threshold
@@ -91,18 +112,28 @@ def main() -> None:
 
             def make(member=member, index=index):
                 candidate = load_bundle(zoo / member["bundle"])
-                return {"j": member["value"], "in-run": gate_row(candidate, pair, in_run_ctx, 1000 + index),
-                        "zoo": gate_row(candidate, recalibrated, ctx, 1000 + index)}
+                return {
+                    "j": member["value"],
+                    "in-run": gate_row(candidate, pair, in_run_ctx, 1000 + index),
+                    "zoo": gate_row(candidate, recalibrated, ctx, 1000 + index),
+                }
 
             rows.append(_cached(folder / "rows" / f"{name}.json", make))
         policy_j = _cached(folder / "policy-j.json", lambda: list(truth_of(pair, ctx, 50_000)))
         log = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
-        summary.append({"label": label, "rows": rows, "policy_j": policy_j, "sha": pair.sha256,
-                        "final_return": float(np.mean([r["episodic_return"] for r in log[-20:]])),
-                        "in-run": metrics(rows, "in-run", threshold, "conformal", policy_j[0]),
-                        "zoo": metrics(rows, "zoo", threshold, "conformal", policy_j[0]),
-                        "mae": float(np.mean([abs(r["zoo"]["j_hat"] - r["j"]) for r in rows])),
-                        "spread": float(np.std([r["zoo"]["j_hat"] for r in rows]))})
+        summary.append(
+            {
+                "label": label,
+                "rows": rows,
+                "policy_j": policy_j,
+                "sha": pair.sha256,
+                "final_return": float(np.mean([r["episodic_return"] for r in log[-20:]])),
+                "in-run": metrics(rows, "in-run", threshold, "conformal", policy_j[0]),
+                "zoo": metrics(rows, "zoo", threshold, "conformal", policy_j[0]),
+                "mae": float(np.mean([abs(r["zoo"]["j_hat"] - r["j"]) for r in rows])),
+                "spread": float(np.std([r["zoo"]["j_hat"] for r in rows])),
+            }
+        )
     write_report(summary, args, ctx, len(names))
 
 
@@ -123,28 +154,39 @@ def write_report(summary: list[dict], args, ctx, test: int) -> None:
     a2c_steps, copy_steps = population_steps(args, ctx)
     command = "python benchmarks/population_colearning.py " + " ".join(sys.argv[1:])
     threshold = ctx.loaded.suite.gate.threshold
-    lines = [f"# Population co-learning: the pair predictor across policies ({args.game})", "",
-             f"Command: `{command.strip()}`", "",
-             f"Two EvA-RL runs (seed 0, beta 0.01, {args.steps:,} steps, `suites/{args.game}.yaml`): Algorithm 1, and "
-             f"the same run with `--population-copies {args.copies} --population-every {args.every}` (the copies' "
-             f"assessments and whole episodes add {copy_steps:,} environment steps to the A2C batches' "
-             f"{a2c_steps:,}: {copy_steps / a2c_steps:.0%}). Candidates: the {test} test members of "
-             f"`runs/zoo/{args.game}.zoo` (held-out training runs and their perturbed copies, fresh initialisations, "
-             f"the uniform policy); truth: their Monte Carlo J. The gate: conformal interval, threshold {threshold}. "
-             "Recalibrated: the same predictor with the zoo's calibration split as its calibration record.", "",
-             "| run | policy J | training return | Spearman | MAE | J_hat spread | calibration | coverage | "
-             "false accepts | false rejects | median half-width |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"# Population co-learning: the pair predictor across policies ({args.game})",
+        "",
+        f"Command: `{command.strip()}`",
+        "",
+        f"Two EvA-RL runs (seed 0, beta 0.01, {args.steps:,} steps, `suites/{args.game}.yaml`): Algorithm 1, and "
+        f"the same run with `--population-copies {args.copies} --population-every {args.every}` (the copies' "
+        f"assessments and whole episodes add {copy_steps:,} environment steps to the A2C batches' "
+        f"{a2c_steps:,}: {copy_steps / a2c_steps:.0%}). Candidates: the {test} test members of "
+        f"`runs/zoo/{args.game}.zoo` (held-out training runs and their perturbed copies, fresh initialisations, "
+        f"the uniform policy); truth: their Monte Carlo J. The gate: conformal interval, threshold {threshold}. "
+        "Recalibrated: the same predictor with the zoo's calibration split as its calibration record.",
+        "",
+        "| run | policy J | training return | Spearman | MAE | J_hat spread | calibration | coverage | "
+        "false accepts | false rejects | median half-width |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for s in summary:
         for key, name in (("in-run", "its own (in-run)"), ("zoo", "zoo calibration split")):
             m = s[key]
             lines.append(
                 f"| {s['label']} | {s['policy_j'][0]:.3f} ± {s['policy_j'][1]:.3f} | {s['final_return']:.2f} | "
                 f"{m['spearman']:.2f} | {s['mae']:.3f} | {s['spread']:.3f} | {name} | {m['coverage']:.2f} | "
-                f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['median_half_width']:.3g} |")
-    lines += ["", "Spearman, MAE and spread (the standard deviation of J_hat across candidates) are of J_hat, "
-              "which does not depend on the calibration. Content sha256 of the pairs: "
-              + ", ".join(f"{s['label']} `{s['sha'][:12]}`" for s in summary) + ".", ""]
+                f"{_rate(m['false_accept'])} | {_rate(m['false_reject'])} | {m['median_half_width']:.3g} |"
+            )
+    lines += [
+        "",
+        "Spearman, MAE and spread (the standard deviation of J_hat across candidates) are of J_hat, "
+        "which does not depend on the calibration. Content sha256 of the pairs: "
+        + ", ".join(f"{s['label']} `{s['sha'][:12]}`" for s in summary)
+        + ".",
+        "",
+    ]
     path = RESULTS / f"population-colearning{'' if args.game == 'breakout' else '-' + args.game}.md"
     write_text_atomic(path, "\n".join(lines))
     print(f"wrote {path}")

@@ -43,7 +43,9 @@ class Transformer(nn.Module):
             elif self.attention == "fused":
                 qkv = nn.Dense(3 * h)(y).reshape(*y.shape[:2], 3, HEADS, h // HEADS)
                 scores = jnp.einsum("bqhd,bkhd->bhqk", qkv[:, :, 0], qkv[:, :, 1]) / np.sqrt(h // HEADS)
-                y = nn.Dense(h)(jnp.einsum("bhqk,bkhd->bqhd", jax.nn.softmax(scores, -1), qkv[:, :, 2]).reshape(y.shape))
+                y = nn.Dense(h)(
+                    jnp.einsum("bhqk,bkhd->bqhd", jax.nn.softmax(scores, -1), qkv[:, :, 2]).reshape(y.shape)
+                )
             else:
                 y = nn.Dense(h)(y)
             x = x + y
@@ -65,9 +67,12 @@ def predictor_steps(attention: str):
     def run(params, opt_state):
         def step(carry, _):
             p, s = carry
-            loss, grads = jax.value_and_grad(lambda q: jnp.mean((net.apply(q, states, returns, query) - target) ** 2))(p)
+            loss, grads = jax.value_and_grad(lambda q: jnp.mean((net.apply(q, states, returns, query) - target) ** 2))(
+                p
+            )
             updates, s = opt.update(grads, s, p)
             return (optax.apply_updates(p, updates), s), loss
+
         return jax.lax.scan(step, (params, opt_state), None, length=N_PRED)
 
     return lambda: run(params, opt.init(params))
@@ -107,8 +112,11 @@ def main() -> None:
         ms = timed(predictor_steps(attention)) / N_PRED
         rows.append((attention, ms, a2c_ms / (a2c_ms + N_PRED * ms)))
         print(f"{attention:5s}: {ms:6.2f} ms per predictor step; EvA-RL / A2C at best {rows[-1][2]:.2f}", flush=True)
-    names = {"flax": "appendix B as written (flax MultiHeadAttention)", "fused": "fused QKV attention (einsum)",
-             "none": "attention removed (floor)"}
+    names = {
+        "flax": "appendix B as written (flax MultiHeadAttention)",
+        "fused": "fused QKV attention (einsum)",
+        "none": "attention removed (floor)",
+    }
     lines = [
         "# Where EvA-RL's time goes (the throughput target)",
         "",

@@ -55,8 +55,13 @@ def main() -> None:
         j, se = random_policy_j(game, args.episodes)
         lines.append(f"| {game} | {j:.3f} ± {se:.3f} | {2 * j:.3f} |")
         print(lines[-1], flush=True)
-    lines += ["", "Brax suites (gamma 0.99, horizon 1000; actions uniform on [-1, 1]^A): their thresholds are in the suites.",
-              "", "| suite | J of the uniform-random policy |", "| --- | ---: |"]
+    lines += [
+        "",
+        "Brax suites (gamma 0.99, horizon 1000; actions uniform on [-1, 1]^A): their thresholds are in the suites.",
+        "",
+        "| suite | J of the uniform-random policy |",
+        "| --- | ---: |",
+    ]
     for env in BRAX:
         j, se = random_policy_j(env, args.brax_episodes)
         lines.append(f"| {env} | {j:.3f} ± {se:.3f} |")

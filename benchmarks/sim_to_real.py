@@ -49,8 +49,9 @@ def run(args: list[str], creates: Path | None = None, log: list[str] | None = No
     print(f"$ {command}", flush=True)
     out = Path(args[args.index("--out") + 1]) if args[0] == "train" else None
     resume = ["--resume"] if out is not None and (ROOT / out / "checkpoint").exists() else []  # after a kill
-    code = subprocess.run([sys.executable, "-m", "evagate", *args, *resume], cwd=ROOT,
-                          stdin=subprocess.DEVNULL).returncode
+    code = subprocess.run(
+        [sys.executable, "-m", "evagate", *args, *resume], cwd=ROOT, stdin=subprocess.DEVNULL
+    ).returncode
     if check and code != 0:
         raise SystemExit(f"failed ({code}): {command}")
     return code
@@ -77,22 +78,93 @@ def main() -> None:
     base, sampled = runs / "base" / "seed-0.ckpt", runs / "states.done"
     if not (ROOT / sampled).exists():
         if not (ROOT / base).exists():
-            run(["suite", "sample", "--env", "gymnax:CartPole-v1", "--k", "5", "--episodes", "16", "--steps", "100",
-                 "--seed", "0", "--out", str(states), "--overwrite"], log=recipe)
-        run(["train", "--suite", SIM, "--out", str(runs / "base"), "--beta", "0", "--steps", steps(500_000),
-             "--checkpoint-every", "25"], creates=base, log=recipe)
-        run(["suite", "sample", "--env", "gymnax:CartPole-v1", "--from", str(base), "--k", "5", "--episodes", "16",
-             "--steps", "100", "--seed", "0", "--out", str(states), "--overwrite"], log=recipe)
+            run(
+                [
+                    "suite",
+                    "sample",
+                    "--env",
+                    "gymnax:CartPole-v1",
+                    "--k",
+                    "5",
+                    "--episodes",
+                    "16",
+                    "--steps",
+                    "100",
+                    "--seed",
+                    "0",
+                    "--out",
+                    str(states),
+                    "--overwrite",
+                ],
+                log=recipe,
+            )
+        run(
+            [
+                "train",
+                "--suite",
+                SIM,
+                "--out",
+                str(runs / "base"),
+                "--beta",
+                "0",
+                "--steps",
+                steps(500_000),
+                "--checkpoint-every",
+                "25",
+            ],
+            creates=base,
+            log=recipe,
+        )
+        run(
+            [
+                "suite",
+                "sample",
+                "--env",
+                "gymnax:CartPole-v1",
+                "--from",
+                str(base),
+                "--k",
+                "5",
+                "--episodes",
+                "16",
+                "--steps",
+                "100",
+                "--seed",
+                "0",
+                "--out",
+                str(states),
+                "--overwrite",
+            ],
+            log=recipe,
+        )
         (ROOT / sampled).write_text("\n".join(recipe) + "\n")
     else:
         recipe += (ROOT / sampled).read_text().splitlines()  # the commands that made the states, from the first run
 
     # 2. The pair and a standard A2C policy, in the simulator.
     eva, a2c = runs / "eva" / "seed-0.ckpt", runs / "a2c" / "seed-1.ckpt"
-    run(["train", "--suite", SIM, "--out", str(runs / "eva"), "--beta", "0.01", "--steps", steps(1_500_000)],
-        creates=eva, log=recipe)
-    run(["train", "--suite", SIM, "--out", str(runs / "a2c"), "--beta", "0", "--steps", steps(1_500_000),
-         "--seed", "1"], creates=a2c, log=recipe)
+    run(
+        ["train", "--suite", SIM, "--out", str(runs / "eva"), "--beta", "0.01", "--steps", steps(1_500_000)],
+        creates=eva,
+        log=recipe,
+    )
+    run(
+        [
+            "train",
+            "--suite",
+            SIM,
+            "--out",
+            str(runs / "a2c"),
+            "--beta",
+            "0",
+            "--steps",
+            steps(1_500_000),
+            "--seed",
+            "1",
+        ],
+        creates=a2c,
+        log=recipe,
+    )
 
     # 3. Held-out policies like the candidates this gate is for: EvA-RL retrains (other seeds,
     #    several budgets). The pair's predictor only ever saw its own run's policies; calibrated on
@@ -100,40 +172,104 @@ def main() -> None:
     pool: list[Path] = []
     for budget in POOL_BUDGETS:
         out = runs / f"eva-pool-{budget // 1000}k"
-        run(["train", "--suite", SIM, "--out", str(out), "--beta", "0.01", "--steps", steps(budget),
-             "--seeds", str(POOL_SEEDS), "--seed", str(POOL_SEED)], creates=out / f"seed-{POOL_SEED + POOL_SEEDS - 1}.ckpt",
-            log=recipe)
+        run(
+            [
+                "train",
+                "--suite",
+                SIM,
+                "--out",
+                str(out),
+                "--beta",
+                "0.01",
+                "--steps",
+                steps(budget),
+                "--seeds",
+                str(POOL_SEEDS),
+                "--seed",
+                str(POOL_SEED),
+            ],
+            creates=out / f"seed-{POOL_SEED + POOL_SEEDS - 1}.ckpt",
+            log=recipe,
+        )
         pool += [out / f"seed-{POOL_SEED + i}.ckpt" for i in range(POOL_SEEDS)]
     # A weak and a middling candidate: standard A2C at 100k and 400k steps.
     weak, middling = runs / "a2c-100k" / "seed-100.ckpt", runs / "a2c-400k" / "seed-100.ckpt"
     for budget, path in ((100_000, weak), (400_000, middling)):
-        run(["train", "--suite", SIM, "--out", str(path.parent), "--beta", "0", "--steps", steps(budget),
-             "--seed", "100"], creates=path, log=recipe)
+        run(
+            [
+                "train",
+                "--suite",
+                SIM,
+                "--out",
+                str(path.parent),
+                "--beta",
+                "0",
+                "--steps",
+                steps(budget),
+                "--seed",
+                "100",
+            ],
+            creates=path,
+            log=recipe,
+        )
 
     # 4. Calibrate the pair's predictor on the real system.
     calibrated = runs / "cartpole-eva.ckpt"
-    run(["calibrate", str(eva), "--suite", REAL, "--transfer-from", SIM, "--policies", *map(str, pool),
-         "--out", str(calibrated), "--overwrite"], creates=calibrated, log=recipe)
+    run(
+        [
+            "calibrate",
+            str(eva),
+            "--suite",
+            REAL,
+            "--transfer-from",
+            SIM,
+            "--policies",
+            *map(str, pool),
+            "--out",
+            str(calibrated),
+            "--overwrite",
+        ],
+        creates=calibrated,
+        log=recipe,
+    )
 
     # 5. Gate, verify in both worlds, report.
-    candidates = {"EvA-RL pair (beta 0.01, 1.5M)": eva, "standard A2C (beta 0, 1.5M)": a2c,
-                  "weak: A2C 100k": weak, "middling: A2C 400k": middling}
+    candidates = {
+        "EvA-RL pair (beta 0.01, 1.5M)": eva,
+        "standard A2C (beta 0, 1.5M)": a2c,
+        "weak: A2C 100k": weak,
+        "middling: A2C 400k": middling,
+    }
     rows = []
     for label, path in candidates.items():
         tag = path.parent.name + "-" + path.stem
-        gate = report_of(["assess", str(path), "--suite", REAL, "--predictor", str(calibrated)],
-                         runs / f"assess-{tag}.json")
-        real = report_of(["verify", str(path), "--suite", REAL, "--episodes", "1000", "--predictor", str(calibrated)],
-                         runs / f"verify-real-{tag}.json")
-        sim = report_of(["verify", str(path), "--suite", SIM, "--episodes", "1000", "--predictor", str(eva)],
-                        runs / f"verify-sim-{tag}.json")
+        gate = report_of(
+            ["assess", str(path), "--suite", REAL, "--predictor", str(calibrated)], runs / f"assess-{tag}.json"
+        )
+        real = report_of(
+            ["verify", str(path), "--suite", REAL, "--episodes", "1000", "--predictor", str(calibrated)],
+            runs / f"verify-real-{tag}.json",
+        )
+        sim = report_of(
+            ["verify", str(path), "--suite", SIM, "--episodes", "1000", "--predictor", str(eva)],
+            runs / f"verify-sim-{tag}.json",
+        )
         rows.append((label, gate, real, sim))
-    recipe += [f"evagate assess CANDIDATE --suite {REAL} --predictor {calibrated}",
-               f"evagate verify CANDIDATE --suite {REAL} --episodes 1000 --predictor {calibrated}",
-               f"evagate verify CANDIDATE --suite {SIM} --episodes 1000 --predictor {eva}"]
+    recipe += [
+        f"evagate assess CANDIDATE --suite {REAL} --predictor {calibrated}",
+        f"evagate verify CANDIDATE --suite {REAL} --episodes 1000 --predictor {calibrated}",
+        f"evagate verify CANDIDATE --suite {SIM} --episodes 1000 --predictor {eva}",
+    ]
 
-    calibration = json.loads(subprocess.run([sys.executable, "-m", "evagate", "inspect", str(calibrated)], cwd=ROOT,
-                                            capture_output=True, text=True, check=True).stdout)["calibration"]
+    calibration = json.loads(
+        subprocess.run(
+            [sys.executable, "-m", "evagate", "inspect", str(calibrated)],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    )["calibration"]
     errors = [abs(p["value"] - p["predicted"]) for p in calibration["policies"]]
     lines = [
         "# Sim-to-real: trained and assessed in gymnax CartPole, deployed on gymnasium CartPole-v1",
@@ -141,7 +277,9 @@ def main() -> None:
         f"Made by `python benchmarks/sim_to_real.py{' --quick' if args.quick else ''}`, which ran these commands "
         "(each skipped when its output existed):",
         "",
-        "```bash", *recipe, "```",
+        "```bash",
+        *recipe,
+        "```",
         "",
         f"Calibration on the real system: {len(errors)} held-out policies, mean |J - J_hat| "
         f"{sum(errors) / len(errors):.3f}, max {max(errors):.3f}.",
@@ -158,10 +296,14 @@ def main() -> None:
             f"[{conformal['lower']:.2f}, {conformal['upper']:.2f}] | {gate['verdict']} ({gate['exit_code']}) | "
             f"{', '.join(c['name'] for c in gate['criteria'] if not c['passed']) or '-'} | "
             f"{real['j_mc']:.2f} ± {real['j_mc_se']:.2f} | {sim['j_mc']:.2f} ± {sim['j_mc_se']:.2f} | "
-            f"{real['covered']} |")
-    lines += ["", f"Gate: suite `{REAL}`, threshold {rows[0][1]['gate']['threshold']}, rule "
-                  f"{rows[0][1]['gate']['rule']}, interval {rows[0][1]['gate']['interval']}; J is the discounted "
-                  "return (gamma 0.99) over 500 steps, from 1000 Monte Carlo episodes."]
+            f"{real['covered']} |"
+        )
+    lines += [
+        "",
+        f"Gate: suite `{REAL}`, threshold {rows[0][1]['gate']['threshold']}, rule "
+        f"{rows[0][1]['gate']['rule']}, interval {rows[0][1]['gate']['interval']}; J is the discounted "
+        "return (gamma 0.99) over 500 steps, from 1000 Monte Carlo episodes.",
+    ]
     target = (ROOT / runs if args.quick else RESULTS) / "sim-to-real.md"
     target.write_text("\n".join(lines) + "\n")
     print(f"wrote {target}")

@@ -37,12 +37,24 @@ def main() -> None:
     parser.add_argument("--game", default="asterix")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    assess = [sys.executable, "-m", "evagate", "assess", f"policies/minatar/{args.game}-eva.ckpt",
-              "--suite", f"suites/{args.game}.yaml"]
+    assess = [
+        sys.executable,
+        "-m",
+        "evagate",
+        "assess",
+        f"policies/minatar/{args.game}-eva.ckpt",
+        "--suite",
+        f"suites/{args.game}.yaml",
+    ]
     bare = [sys.executable, "-c", "import jax, gymnax"]
     validate = [sys.executable, "-m", "evagate", "suite", "validate", f"suites/{args.game}.yaml"]
-    times: dict[str, list[float]] = {"bare import": [], "assess, cold cache": [], "assess, warm cache": [],
-                                     "assess --no-cache": [], "suite validate": []}
+    times: dict[str, list[float]] = {
+        "bare import": [],
+        "assess, cold cache": [],
+        "assess, warm cache": [],
+        "assess --no-cache": [],
+        "suite validate": [],
+    }
     for _ in range(args.repeats):
         with tempfile.TemporaryDirectory() as cache:
             env = {**os.environ, "EVAGATE_CACHE_DIR": cache}

@@ -57,8 +57,7 @@ def run_trials(trials: int, betas: tuple[float, ...], steps: int, seed: int = 0)
             logits = soft_predictability_policy(transitions, rewards, mu, GAMMA, m, beta, steps=steps)
             quality = policy_quality(transitions, rewards, mu, GAMMA, m, jax.nn.softmax(logits))
             bound = relaxed_upper_bound(q, mu, jnp.sqrt(quality.zeta_squared))
-            return {"j": quality.j, "j_hat": quality.j_hat, "zeta_squared": quality.zeta_squared,
-                    "a3_bound": bound}
+            return {"j": quality.j, "j_hat": quality.j_hat, "zeta_squared": quality.zeta_squared, "a3_bound": bound}
 
         return jax.vmap(for_beta)(jnp.asarray(betas))
 
@@ -129,32 +128,36 @@ def report(summary: dict, betas: tuple[float, ...], command: str) -> str:
         z, zs = summary["zeta_squared"][0][i], summary["zeta_squared"][1][i]
         j, js = summary["j"][0][i], summary["j"][1][i]
         g, gs = summary["squared_gap"][0][i], summary["squared_gap"][1][i]
-        rows.append(f"| {beta:g} | {z:.5f} ± {zs:.5f} | {j:.4f} ± {js:.4f} | {g:.6f} ± {gs:.6f} | "
-                    f"{summary['a3_holds'][i]:.2f} |")
-    return "\n".join([
-        "# Soft EvA-RL on tabular MDPs: the paper's Figs. 6 and 7",
-        "",
-        f"Command: `{command}`. Setting in the script's docstring (5 states, 2 actions, gamma 0.9, uniform mu,",
-        "assessment states s_0 and s_2, a fixed similarity; exact gradient ascent on Eq. 13).",
-        "",
-        "| beta | zeta^2 | J | (J - J_hat)^2 | A.3 number >= J (fraction of trials) |",
-        "| ---: | ---: | ---: | ---: | ---: |",
-        *rows,
-        "",
-        f"- Lemma 3.2, (J - J_hat)^2 <= zeta^2: violated on {summary['lemma_violations']} of "
-        f"{summary['trials'] * len(betas)} (trial, beta) pairs.",
-        f"- Mean zeta^2 non-increasing in beta: {summary['zeta_monotone']}; mean J non-increasing: "
-        f"{summary['j_monotone']} (Proposition 3.1).",
-        f"- Per trial, curves that never rise as beta grows: zeta^2 {summary['trial_zeta_monotone']:.1%}, "
-        f"J {summary['trial_j_monotone']:.1%} (gradient ascent on a non-convex objective may stop at a",
-        "  different local optimum for a neighbouring beta, so single trials can break the trend).",
-        "- Appendix A.3's epsilon sqrt(mu^T Q^+ mu) (with epsilon = zeta) is not an upper bound in general:",
-        "  Q's null space holds the constant value vectors (M 1 = 1) and mu^T 1 = 1, so the Bellman-relaxed",
-        "  problem is unbounded; the last column is how often the number still lies above J.",
-        "",
-        "![Figs. 6 and 7](tabular-predictability.png)",
-        "",
-    ])
+        rows.append(
+            f"| {beta:g} | {z:.5f} ± {zs:.5f} | {j:.4f} ± {js:.4f} | {g:.6f} ± {gs:.6f} | "
+            f"{summary['a3_holds'][i]:.2f} |"
+        )
+    return "\n".join(
+        [
+            "# Soft EvA-RL on tabular MDPs: the paper's Figs. 6 and 7",
+            "",
+            f"Command: `{command}`. Setting in the script's docstring (5 states, 2 actions, gamma 0.9, uniform mu,",
+            "assessment states s_0 and s_2, a fixed similarity; exact gradient ascent on Eq. 13).",
+            "",
+            "| beta | zeta^2 | J | (J - J_hat)^2 | A.3 number >= J (fraction of trials) |",
+            "| ---: | ---: | ---: | ---: | ---: |",
+            *rows,
+            "",
+            f"- Lemma 3.2, (J - J_hat)^2 <= zeta^2: violated on {summary['lemma_violations']} of "
+            f"{summary['trials'] * len(betas)} (trial, beta) pairs.",
+            f"- Mean zeta^2 non-increasing in beta: {summary['zeta_monotone']}; mean J non-increasing: "
+            f"{summary['j_monotone']} (Proposition 3.1).",
+            f"- Per trial, curves that never rise as beta grows: zeta^2 {summary['trial_zeta_monotone']:.1%}, "
+            f"J {summary['trial_j_monotone']:.1%} (gradient ascent on a non-convex objective may stop at a",
+            "  different local optimum for a neighbouring beta, so single trials can break the trend).",
+            "- Appendix A.3's epsilon sqrt(mu^T Q^+ mu) (with epsilon = zeta) is not an upper bound in general:",
+            "  Q's null space holds the constant value vectors (M 1 = 1) and mu^T 1 = 1, so the Bellman-relaxed",
+            "  problem is unbounded; the last column is how often the number still lies above J.",
+            "",
+            "![Figs. 6 and 7](tabular-predictability.png)",
+            "",
+        ]
+    )
 
 
 def main() -> None:
@@ -164,8 +167,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="100 trials")
     args = parser.parse_args()
     trials = 100 if args.quick else args.trials
-    command = "python benchmarks/tabular_predictability.py" + (" --quick" if args.quick else
-                                                               f" --trials {trials} --steps {args.steps}")
+    command = "python benchmarks/tabular_predictability.py" + (
+        " --quick" if args.quick else f" --trials {trials} --steps {args.steps}"
+    )
     summary = summarize(run_trials(trials, BETAS, args.steps), BETAS)
     plot(summary, BETAS, RESULTS / "tabular-predictability.png")
     text = report(summary, BETAS, command)

@@ -68,8 +68,10 @@ def measure(env_id: str, case: str, updates: int) -> dict:
         carry = step(carry)[0]
     jax.block_until_ready(carry)
     elapsed = time.perf_counter() - start
-    return {"steps_per_s": updates * n * t / elapsed,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {
+        "steps_per_s": updates * n * t / elapsed,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
 
 
 def main() -> None:
@@ -83,8 +85,13 @@ def main() -> None:
         return
     results = {}
     for case in CASES:
-        out = subprocess.run([sys.executable, __file__, "--env", args.env, "--updates", str(args.updates),
-                              "--case", case], capture_output=True, text=True, stdin=subprocess.DEVNULL, check=True)
+        out = subprocess.run(
+            [sys.executable, __file__, "--env", args.env, "--updates", str(args.updates), "--case", case],
+            capture_output=True,
+            text=True,
+            stdin=subprocess.DEVNULL,
+            check=True,
+        )
         results[case] = json.loads(out.stdout.strip().splitlines()[-1])
         print(f"{case:40s} {results[case]['steps_per_s']:>10,.0f} steps/s  {results[case]['peak_rss_mb']:>7.0f} MB")
     raw = results["raw stepping"]["steps_per_s"]

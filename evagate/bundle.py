@@ -167,7 +167,9 @@ def make_metadata(
     return metadata.model_copy(update={"content_sha256": _content_sha256(metadata)})
 
 
-def with_calibration(metadata: BundleMetadata, calibration: dict[str, Any], suite: SuiteRef | None = None) -> BundleMetadata:
+def with_calibration(
+    metadata: BundleMetadata, calibration: dict[str, Any], suite: SuiteRef | None = None
+) -> BundleMetadata:
     """The same bundle metadata with another calibration record, and with `suite` as the suite it
     is calibrated for when given (a transfer); the content hash is recomputed."""
     update: dict[str, Any] = {"calibration": calibration, "content_sha256": ""}

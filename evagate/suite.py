@@ -70,7 +70,9 @@ class Assessment(_Strict):
     )
     horizon: int = Field(10, ge=1, le=MAX_HORIZON, description="assessment horizon H_A")
     gamma: float = Field(1.0, ge=0.0, le=1.0, description="assessment discount gamma_A")
-    rollouts_per_state: int = Field(1, ge=1, le=MAX_ROLLOUTS_PER_STATE, description="M: returns averaged over M rollouts")
+    rollouts_per_state: int = Field(
+        1, ge=1, le=MAX_ROLLOUTS_PER_STATE, description="M: returns averaged over M rollouts"
+    )
 
     @field_validator("env")
     @classmethod
@@ -93,8 +95,10 @@ class Assessment(_Strict):
 
 class PinnedPredictor(_Strict):
     path: str = Field(min_length=1, description="the predictor bundle, relative to the suite file")
-    sha256: str = Field(pattern=r"^[0-9a-f]{64}$",
-                        description="its content sha256 (evagate inspect --sha256 prints it); a bundle with another is refused")
+    sha256: str = Field(
+        pattern=r"^[0-9a-f]{64}$",
+        description="its content sha256 (evagate inspect --sha256 prints it); a bundle with another is refused",
+    )
 
 
 class Gate(_Strict):
@@ -111,7 +115,8 @@ class Gate(_Strict):
         "The report shows both; this one decides.",
     )
     baseline_margin: float = Field(
-        0.0, ge=0.0,
+        0.0,
+        ge=0.0,
         description="with assess --baseline: PASS only if not worse than the baseline's J_hat by more than this",
     )
     zeta_bound: Literal["order-statistic", "student-t"] = Field(
@@ -120,12 +125,15 @@ class Gate(_Strict):
         "their order statistic (distribution-free) or a Student-t prediction bound (assumes normal errors)",
     )
     novelty_level: float = Field(
-        0.05, gt=0.0, lt=1.0,
+        0.05,
+        gt=0.0,
+        lt=1.0,
         description="the novelty test refuses a candidate whose behaviour's conformal p-value against the "
         "calibration policies is at most this: the rate at which it refuses a candidate exchangeable with them",
     )
     accept_calibration: list[Literal["zoo", "held-out", "in-run", "in-sample"]] = Field(
-        ["zoo", "held-out"], min_length=1,
+        ["zoo", "held-out"],
+        min_length=1,
         description="under lower-bound, the calibration provenances that may certify a candidate: zoo (a "
         "reference population), held-out (policies given to evagate calibrate), in-run (snapshots of the "
         "predictor's own training run), in-sample (the policies it was fitted on)",
@@ -226,8 +234,9 @@ def _read_states_file(suite_path: Path, relative: str) -> tuple[dict[str, np.nda
         raise SuiteError(f"start-state file '{relative}' holds no arrays", **where)
     for key, array in arrays.items():
         if array.dtype.kind not in "biuf":
-            raise SuiteError(f"array '{key}' of '{relative}' holds {array.dtype} values; start states are numbers",
-                             **where)
+            raise SuiteError(
+                f"array '{key}' of '{relative}' holds {array.dtype} values; start states are numbers", **where
+            )
     leading = {a.shape[0] if a.ndim else None for a in arrays.values()}
     if len(leading) != 1 or None in leading:
         raise SuiteError(
@@ -244,12 +253,18 @@ def check_costs(suite: Suite, path: Path, k: int) -> None:
     if k > MAX_START_STATES:
         raise SuiteError(f"{k} start states (at most {MAX_START_STATES})", **where, field="assessment.start_states")
     if k * a.rollouts_per_state > MAX_PARALLEL_ROLLOUTS:
-        raise SuiteError(f"k x M = {k} x {a.rollouts_per_state} rollouts side by side (at most "
-                         f"{MAX_PARALLEL_ROLLOUTS:,})", **where, field="assessment.rollouts_per_state")
+        raise SuiteError(
+            f"k x M = {k} x {a.rollouts_per_state} rollouts side by side (at most {MAX_PARALLEL_ROLLOUTS:,})",
+            **where,
+            field="assessment.rollouts_per_state",
+        )
     steps = k * a.rollouts_per_state * a.horizon
     if steps > MAX_ASSESSMENT_STEPS:
-        raise SuiteError(f"k x M x H_A = {steps:,} environment steps per assessment (at most "
-                         f"{MAX_ASSESSMENT_STEPS:,})", **where, field="assessment.horizon")
+        raise SuiteError(
+            f"k x M x H_A = {steps:,} environment steps per assessment (at most {MAX_ASSESSMENT_STEPS:,})",
+            **where,
+            field="assessment.horizon",
+        )
 
 
 def _digest(parts: list[bytes]) -> str:

@@ -148,6 +148,12 @@ def gridworld_policy_metadata(table, training=None):
     from evagate.envs.gridworld import DEPLOY_4X4
     from evagate.paper.gridworld_policies import GRIDWORLD_POLICY
 
-    return make_metadata(bundle_kind="policy", env={"deployment": DEPLOY_4X4.env_id, "assessment": "gridworld:assess-2x2"},
-                         observation_shape=DEPLOY_4X4.observation_shape, action_space=DEPLOY_4X4.action_space,
-                         policy=GRIDWORLD_POLICY, policy_params={"table": table}, training=training)
+    return make_metadata(
+        bundle_kind="policy",
+        env={"deployment": DEPLOY_4X4.env_id, "assessment": "gridworld:assess-2x2"},
+        observation_shape=DEPLOY_4X4.observation_shape,
+        action_space=DEPLOY_4X4.action_space,
+        policy=GRIDWORLD_POLICY,
+        policy_params={"table": table},
+        training=training,
+    )

@@ -26,17 +26,27 @@ def _with_entries(shipped, tmp_path, change):
 
 
 def _gate(cli, tmp_path, predictor, *extra):
-    return cli("assess", SAFE, "--suite", suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None),
-               "--predictor", predictor, *extra)
+    return cli(
+        "assess",
+        SAFE,
+        "--suite",
+        suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None),
+        "--predictor",
+        predictor,
+        *extra,
+    )
 
 
-@pytest.mark.parametrize("change, field, words", [
-    (lambda e: {**e, "assessment_returns": [float("inf"), 1.0, 1.0]}, "assessment_returns.0", "number"),
-    (lambda e: {**e, "squared_error": -1.0}, "squared_error", "greater than or equal"),
-    (lambda e: {**e, "squared_error": "0.5"}, "squared_error", "valid number"),
-    (lambda e: {k: v for k, v in e.items() if k != "squared_error"}, "squared_error", "Field required"),
-    (lambda e: {**e, "assessment_returns": [1.0]}, "metadata.calibration.policies", "1 assessment returns"),
-])
+@pytest.mark.parametrize(
+    "change, field, words",
+    [
+        (lambda e: {**e, "assessment_returns": [float("inf"), 1.0, 1.0]}, "assessment_returns.0", "number"),
+        (lambda e: {**e, "squared_error": -1.0}, "squared_error", "greater than or equal"),
+        (lambda e: {**e, "squared_error": "0.5"}, "squared_error", "valid number"),
+        (lambda e: {k: v for k, v in e.items() if k != "squared_error"}, "squared_error", "Field required"),
+        (lambda e: {**e, "assessment_returns": [1.0]}, "metadata.calibration.policies", "1 assessment returns"),
+    ],
+)
 def test_a_malformed_calibration_entry_is_bad_input(cli, tmp_path, shipped, change, field, words):
     result = _gate(cli, tmp_path, _with_entries(shipped, tmp_path, change))
     assert result.exit_code == 2 and "Traceback" not in result.output, result.output
@@ -46,17 +56,25 @@ def test_a_malformed_calibration_entry_is_bad_input(cli, tmp_path, shipped, chan
 @pytest.mark.parametrize("calibration", [None, "empty"])
 def test_no_calibration_policies_fails_with_that_reason(cli, tmp_path, shipped, calibration):
     record = None if calibration is None else {**shipped.metadata.calibration, "policies": []}
-    bundle = save_bundle(tmp_path / "bare.ckpt", with_calibration(shipped.metadata, record),
-                         predictor_params=shipped.predictor_params)
+    bundle = save_bundle(
+        tmp_path / "bare.ckpt", with_calibration(shipped.metadata, record), predictor_params=shipped.predictor_params
+    )
     result = _gate(cli, tmp_path, bundle)
     assert result.exit_code == 1 and "holds no calibration policies" in result.stdout, result.output
 
 
 def _linear_predictor(shipped, tmp_path, name, num_states, params):
     meta = shipped.metadata
-    metadata = make_metadata(bundle_kind="predictor", env=meta.env, observation_shape=tuple(meta.observation_shape),
-                             action_space=DEPLOY_4X4.action_space, predictor=LinearPredictor(num_states=num_states),
-                             predictor_params=params, suite=meta.suite, calibration=meta.calibration)
+    metadata = make_metadata(
+        bundle_kind="predictor",
+        env=meta.env,
+        observation_shape=tuple(meta.observation_shape),
+        action_space=DEPLOY_4X4.action_space,
+        predictor=LinearPredictor(num_states=num_states),
+        predictor_params=params,
+        suite=meta.suite,
+        calibration=meta.calibration,
+    )
     return save_bundle(tmp_path / name, metadata, predictor_params=params)
 
 
@@ -67,8 +85,9 @@ def test_a_predictor_for_another_number_of_start_states_is_bad_input(cli, tmp_pa
 
 
 def test_a_predictor_with_another_layout_is_bad_input(cli, tmp_path, shipped):
-    bundle = _linear_predictor(shipped, tmp_path, "layout.ckpt", 3,
-                               {"weights": np.zeros(3, np.float32), "b": np.float32(1.0)})
+    bundle = _linear_predictor(
+        shipped, tmp_path, "layout.ckpt", 3, {"weights": np.zeros(3, np.float32), "b": np.float32(1.0)}
+    )
     result = _gate(cli, tmp_path, bundle)
     assert result.exit_code == 2 and "do not fit predictor kind 'linear'" in result.stderr, result.output
 
@@ -76,9 +95,14 @@ def test_a_predictor_with_another_layout_is_bad_input(cli, tmp_path, shipped):
 @pytest.mark.parametrize("params", [{}, {"w": np.zeros((3, 4), np.float32)}])
 def test_a_policy_with_another_kinds_parameters_is_bad_input(cli, tmp_path, params):
     risky = load_bundle(GRIDWORLD / "risky.ckpt")
-    metadata = make_metadata(bundle_kind="policy", env=risky.metadata.env,
-                             observation_shape=tuple(risky.metadata.observation_shape),
-                             action_space=DEPLOY_4X4.action_space, policy=risky.policy, policy_params=params)
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env=risky.metadata.env,
+        observation_shape=tuple(risky.metadata.observation_shape),
+        action_space=DEPLOY_4X4.action_space,
+        policy=risky.policy,
+        policy_params=params,
+    )
     bundle = save_bundle(tmp_path / "odd.ckpt", metadata, policy_params=params)
     result = cli("assess", bundle, "--suite", GRIDWORLD_SUITE)
     assert result.exit_code == 2 and "do not fit policy kind 'tabular'" in result.stderr, result.output

@@ -63,8 +63,20 @@ def test_log_and_ope_on_continuous_actions(cli, tmp_path):
     assert data["actions"].shape == (4, 1000, 2) and "behaviour_log_probs" in data and "behaviour_probs" not in data
     monte_carlo = float((data["rewards"] * 0.99 ** np.arange(1000)).sum(axis=1).mean())
     report_path = tmp_path / "ope.json"
-    result = cli("ope", reacher, "--suite", suite, "--data", logged, "--estimators", "tis,pdis", "--resamples", 20,
-                 "--json", report_path)
+    result = cli(
+        "ope",
+        reacher,
+        "--suite",
+        suite,
+        "--data",
+        logged,
+        "--estimators",
+        "tis,pdis",
+        "--resamples",
+        20,
+        "--json",
+        report_path,
+    )
     assert result.exit_code == 0, result.output
     estimates = {e["estimator"]: e["estimate"] for e in json.loads(report_path.read_text())["estimates"]}
     np.testing.assert_allclose(estimates["pdis"], monte_carlo, rtol=1e-3)

@@ -27,9 +27,19 @@ def reacher_run(tmp_path_factory):
     # Many small updates learn fastest at a tiny budget: 64 x 5 at LR 1e-3 improves steadily (-62 to
     # -51 per 50 steps in 600 updates); at 3e-3 it improved faster but was not monotone (the Gaussian's
     # mean can drift past the clipped control range, where the control cost no longer pulls it back).
-    config = config_for_suite(ctx, num_envs=64, num_steps=5, total_timesteps=64 * 5 * UPDATES, beta=5e-4, lr=1e-3,
-                              anneal_lr=False, warmup_samples=64, predictor_batch=64, buffer_policies=32,
-                              predictor_layers=1)
+    config = config_for_suite(
+        ctx,
+        num_envs=64,
+        num_steps=5,
+        total_timesteps=64 * 5 * UPDATES,
+        beta=5e-4,
+        lr=1e-3,
+        anneal_lr=False,
+        warmup_samples=64,
+        predictor_batch=64,
+        buffer_policies=32,
+        predictor_layers=1,
+    )
     out = tmp_path_factory.mktemp("reacher")
     [bundle] = run_training(TrainSpec(config=config, checkpoint_every=50), ctx, out)
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]

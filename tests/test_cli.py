@@ -19,8 +19,9 @@ from evagate.paper.gridworld_policies import G1_POLICIES, GRIDWORLD_POLICY, poli
 
 def assess(cli, policy, tmp_path, *extra):
     out = tmp_path / "report.json"
-    result = cli("assess", GRIDWORLD / policy, "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR,
-                 "--json", out, *extra)
+    result = cli(
+        "assess", GRIDWORLD / policy, "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR, "--json", out, *extra
+    )
     report = json.loads(out.read_text()) if out.exists() else None
     return result, report
 

@@ -18,9 +18,26 @@ from evagate.runtime.compile_cache import choose_cache, default_cache_dir
 def _assess(cache_dir, out, *flags):
     env = {**os.environ, "EVAGATE_CACHE_DIR": str(cache_dir)}
     result = subprocess.run(
-        [sys.executable, "-m", "evagate", *flags, "assess", str(GRIDWORLD / "safe-eval.ckpt"), "--suite",
-         str(GRIDWORLD_SUITE), "--predictor", str(PREDICTOR), "--json", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        [
+            sys.executable,
+            "-m",
+            "evagate",
+            *flags,
+            "assess",
+            str(GRIDWORLD / "safe-eval.ckpt"),
+            "--suite",
+            str(GRIDWORLD_SUITE),
+            "--predictor",
+            str(PREDICTOR),
+            "--json",
+            str(out),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     report = json.loads(out.read_text())
     report.pop("timings")
@@ -124,8 +141,11 @@ def test_the_export_key_changes_with_any_traced_package(monkeypatch):
     exported._code_identity.cache_clear()
     before = exported._code_identity()
     for package in ("flax", "brax", "mujoco", "optax"):
-        monkeypatch.setattr(importlib.metadata, "version",
-                            lambda name, package=package: "0.0.0+other" if name == package else real_version(name))
+        monkeypatch.setattr(
+            importlib.metadata,
+            "version",
+            lambda name, package=package: "0.0.0+other" if name == package else real_version(name),
+        )
         exported._code_identity.cache_clear()
         assert exported._code_identity() != before, package
     monkeypatch.undo()

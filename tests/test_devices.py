@@ -68,8 +68,9 @@ SCRIPT = textwrap.dedent("""
 @pytest.mark.slow
 def test_two_cpu_devices_give_the_single_device_run(tmp_path):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
-    result = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], cwd=ROOT, env=env,
-                            capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     import json
 
@@ -104,20 +105,58 @@ def test_two_processes_train_one_sharded_run_together(tmp_path):
 
     # Three updates of 64 envs never reach the predictor's warm-up, so the penalty could not act:
     # beta 0 leaves it out of the program, which compiles faster (the sharded penalty is the test above's).
-    common = ["-m", "evagate", "--no-cache", "train", "--suite", "suites/breakout.yaml", "--steps", "19200",
-              "--seeds", "2", "--beta", "0", "--checkpoint-every", "3"]
+    common = [
+        "-m",
+        "evagate",
+        "--no-cache",
+        "train",
+        "--suite",
+        "suites/breakout.yaml",
+        "--steps",
+        "19200",
+        "--seeds",
+        "2",
+        "--beta",
+        "0",
+        "--checkpoint-every",
+        "3",
+    ]
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     port = _free_port()
-    workers = [subprocess.Popen([sys.executable, *common, "--out", str(tmp_path / "multi"),
-                                 "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
-                                cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-               for i in range(2)]
+    workers = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                *common,
+                "--out",
+                str(tmp_path / "multi"),
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
     outputs = [worker.communicate(timeout=600) for worker in workers]
     for worker, (_, err) in zip(workers, outputs, strict=False):
         assert worker.returncode == 0, err[-3000:]
     assert "wrote" in outputs[0][0] and "wrote" not in outputs[1][0]  # process 0 writes, 1 stays quiet
-    alone = subprocess.run([sys.executable, *common, "--out", str(tmp_path / "alone")], cwd=ROOT, env=env,
-                           capture_output=True, text=True, timeout=600)
+    alone = subprocess.run(
+        [sys.executable, *common, "--out", str(tmp_path / "alone")],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert alone.returncode == 0, alone.stderr[-3000:]
 
     def rows(name):

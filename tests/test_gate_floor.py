@@ -25,11 +25,15 @@ def _shipped(game: str) -> list[str]:
 
 
 def _bundle(path, ctx, policy, params):
-    metadata = make_metadata(bundle_kind="policy", env={"deployment": ctx.deployment.env_id,
-                                                         "assessment": ctx.assessment.env_id},
-                             observation_shape=ctx.deployment.observation_shape,
-                             action_space=ctx.deployment.action_space, policy=policy, policy_params=params,
-                             training={"source": "tests/test_gate_floor.py"})
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env={"deployment": ctx.deployment.env_id, "assessment": ctx.assessment.env_id},
+        observation_shape=ctx.deployment.observation_shape,
+        action_space=ctx.deployment.action_space,
+        policy=policy,
+        policy_params=params,
+        training={"source": "tests/test_gate_floor.py"},
+    )
     return load_bundle(save_bundle(path, metadata, policy_params=params))
 
 
@@ -39,8 +43,10 @@ def floor(request, tmp_path_factory):
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{game}.yaml"))
     out = tmp_path_factory.mktemp(f"floor-{game}")
     policy = policy_of(ctx)
-    candidates = [_bundle(out / f"fresh-{seed}.ckpt", ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(seed))))
-                  for seed in FRESH_SEEDS]
+    candidates = [
+        _bundle(out / f"fresh-{seed}.ckpt", ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(seed))))
+        for seed in FRESH_SEEDS
+    ]
     candidates.append(_bundle(out / "uniform.ckpt", ctx, uniform_policy_for(ctx.deployment.action_space), {}))
     return game, ctx, candidates
 
@@ -66,23 +72,32 @@ def test_an_untrained_breakout_policy_fails_the_shipped_gate_in_the_terminal(cli
     suite = ROOT / "suites" / "breakout.yaml"
     ctx = SuiteContext.build(load_suite(suite))
     policy = policy_of(ctx)
-    candidate = _bundle(tmp_path / "untrained.ckpt", ctx, policy,
-                        jax.device_get(policy.init(jax.random.PRNGKey(41_000_999))))
+    candidate = _bundle(
+        tmp_path / "untrained.ckpt", ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(41_000_999)))
+    )
     unpinned = suite_variant(tmp_path, suite, predictor=None)
     runs = [("assess", candidate.path, "--suite", suite)]
-    runs += [("assess", candidate.path, "--suite", unpinned, "--predictor", MINATAR / gate) for gate in _shipped("breakout")]
+    runs += [
+        ("assess", candidate.path, "--suite", unpinned, "--predictor", MINATAR / gate) for gate in _shipped("breakout")
+    ]
     for args in runs:
         result = cli(*args)
         assert result.exit_code == 1, result.output
         assert "FAIL" in result.stdout and "Traceback" not in result.output
         # the reason is shown: below the threshold, unlike the calibration policies, or no basis to certify
-        assert any(reason in result.stdout for reason in ("< threshold", "unlike every calibration policy",
-                                                          "no basis for certifying"))
+        assert any(
+            reason in result.stdout
+            for reason in ("< threshold", "unlike every calibration policy", "no basis for certifying")
+        )
 
 
-ZOO_GATES = [("brax", "reacher", "reacher-gate.ckpt"), ("brax", "reacher-designed", "reacher-designed-gate.ckpt"),
-             ("cartpole", "cartpole", "cartpole-gate.ckpt"), ("cartpole", "cartpole-designed", "cartpole-designed-gate.ckpt"),
-             ("cartpole", "cartpole-designed-real", "cartpole-real-gate.ckpt")]
+ZOO_GATES = [
+    ("brax", "reacher", "reacher-gate.ckpt"),
+    ("brax", "reacher-designed", "reacher-designed-gate.ckpt"),
+    ("cartpole", "cartpole", "cartpole-gate.ckpt"),
+    ("cartpole", "cartpole-designed", "cartpole-designed-gate.ckpt"),
+    ("cartpole", "cartpole-designed-real", "cartpole-real-gate.ckpt"),
+]
 
 
 @pytest.mark.slow
@@ -92,8 +107,10 @@ def test_untrained_and_uniform_policies_fail_the_shipped_brax_and_cartpole_gates
     the zoo gates, on the paper-style suites, the designed ones and CartPole's real system."""
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{suite_name}.yaml"))
     policy = policy_of(ctx)
-    candidates = [_bundle(tmp_path / f"fresh-{seed}.ckpt", ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(seed))))
-                  for seed in FRESH_SEEDS[:2]]
+    candidates = [
+        _bundle(tmp_path / f"fresh-{seed}.ckpt", ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(seed))))
+        for seed in FRESH_SEEDS[:2]
+    ]
     candidates.append(_bundle(tmp_path / "uniform.ckpt", ctx, uniform_policy_for(ctx.deployment.action_space), {}))
     predictor = load_bundle(ROOT / "policies" / folder / gate)
     for seed, candidate in enumerate(candidates):

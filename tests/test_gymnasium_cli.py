@@ -21,10 +21,21 @@ PAIR, WEAK = CARTPOLE / "cartpole-eva.ckpt", CARTPOLE / "cartpole-weak.ckpt"  # 
 
 
 def _suite(path: Path, deployment: str, assessment: str, states: str, threshold: float = 80.0, **extra) -> Path:
-    lines = [f"name: {path.stem}", "deployment:", f"  env: {deployment}", f"  horizon: {extra.get('horizon', 500)}",
-             "  gamma: 0.99", f"  query_states: {extra.get('query_states', 256)}", "assessment:", f"  env: {assessment}",
-             f"  start_states: {states}", f"  horizon: {extra.get('assessment_horizon', 25)}", "  gamma: 1.0",
-             "gate:", f"  threshold: {threshold}"]
+    lines = [
+        f"name: {path.stem}",
+        "deployment:",
+        f"  env: {deployment}",
+        f"  horizon: {extra.get('horizon', 500)}",
+        "  gamma: 0.99",
+        f"  query_states: {extra.get('query_states', 256)}",
+        "assessment:",
+        f"  env: {assessment}",
+        f"  start_states: {states}",
+        f"  horizon: {extra.get('assessment_horizon', 25)}",
+        "  gamma: 1.0",
+        "gate:",
+        f"  threshold: {threshold}",
+    ]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -41,8 +52,20 @@ def test_a_users_environment_and_hook_come_from_an_installed_plugin(cli, tmp_pat
     missing = cli("suite", "sample", "--env", "gymnasium:Drift-v0", "--k", "3", "--out", states)
     assert missing.exit_code == 2 and "gymnasium cannot make 'Drift-v0'" in missing.stderr
     monkeypatch.syspath_prepend(str(PLUGIN))  # as if `pip install demo-drift-plugin`
-    sampled = cli("suite", "sample", "--env", "gymnasium:Drift-v0", "--k", "3", "--episodes", "2", "--steps", "20",
-                  "--out", states)
+    sampled = cli(
+        "suite",
+        "sample",
+        "--env",
+        "gymnasium:Drift-v0",
+        "--k",
+        "3",
+        "--episodes",
+        "2",
+        "--steps",
+        "20",
+        "--out",
+        states,
+    )
     assert sampled.exit_code == 0, sampled.stderr
     with np.load(states) as npz:
         assert sorted(npz.files) == ["position", "velocity"] and npz["position"].shape == (3,)
@@ -82,7 +105,9 @@ def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
     verdicts = {}
     for name in ("a2c", "weak", "eva"):
         out = tmp_path / f"{name}.json"
-        result = cli("assess", CARTPOLE / f"cartpole-{name}.ckpt", "--suite", real_t, "--predictor", PAIR, "--json", out)
+        result = cli(
+            "assess", CARTPOLE / f"cartpole-{name}.ckpt", "--suite", real_t, "--predictor", PAIR, "--json", out
+        )
         verdicts[name] = json.loads(out.read_text())
         assert result.exit_code == verdicts[name]["exit_code"]
     passed, weak, pair = verdicts["a2c"], verdicts["weak"], verdicts["eva"]
@@ -98,8 +123,21 @@ def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
     truths = {}
     for name in ("a2c", "weak"):
         out = tmp_path / f"verify-{name}.json"
-        assert cli("verify", CARTPOLE / f"cartpole-{name}.ckpt", "--suite", real_t, "--episodes", "64", "--predictor",
-                   PAIR, "--json", out).exit_code == 0
+        assert (
+            cli(
+                "verify",
+                CARTPOLE / f"cartpole-{name}.ckpt",
+                "--suite",
+                real_t,
+                "--episodes",
+                "64",
+                "--predictor",
+                PAIR,
+                "--json",
+                out,
+            ).exit_code
+            == 0
+        )
         truths[name] = json.loads(out.read_text())
     assert truths["a2c"]["covered"] is True and truths["a2c"]["j_mc"] >= 40.0 > truths["weak"]["j_mc"]
     # Tied to the real suite now: on the simulator's suite its predictor does not fit.
@@ -115,8 +153,13 @@ def test_calibrate_transfers_a_predictor_only_between_suites_that_differ_in_depl
     # Back to the simulator: the same assessment protocol, another deployment environment.
     refused = cli("calibrate", pair, "--suite", SIM, "--policies", WEAK, "--episodes", "8")
     assert refused.exit_code == 2 and "metadata.suite.protocol_sha256" in refused.stderr
-    other = _suite(tmp_path / "other.yaml", "gymnax:CartPole-v1", "same", str(ROOT / "suites" / "cartpole.states.npz"),
-                   assessment_horizon=10)
+    other = _suite(
+        tmp_path / "other.yaml",
+        "gymnax:CartPole-v1",
+        "same",
+        str(ROOT / "suites" / "cartpole.states.npz"),
+        assessment_horizon=10,
+    )
     mismatch = cli("calibrate", pair, "--suite", other, "--transfer-from", REAL, "--policies", WEAK)
     assert mismatch.exit_code == 2 and "assessment.horizon: differs from" in mismatch.stderr
     appended = cli("calibrate", pair, "--suite", SIM, "--transfer-from", REAL, "--policies", WEAK, "--append")
@@ -124,27 +167,44 @@ def test_calibrate_transfers_a_predictor_only_between_suites_that_differ_in_depl
     assert _tree_digest(pair) == before  # refusals change nothing
 
     moved = tmp_path / "sim.ckpt"
-    done = cli("calibrate", pair, "--suite", SIM, "--transfer-from", REAL, "--policies", WEAK, "--episodes", "8",
-               "--out", moved)
+    done = cli(
+        "calibrate",
+        pair,
+        "--suite",
+        SIM,
+        "--transfer-from",
+        REAL,
+        "--policies",
+        WEAK,
+        "--episodes",
+        "8",
+        "--out",
+        moved,
+    )
     assert done.exit_code == 0, done.stderr
     meta = json.loads(cli("inspect", moved).stdout)
     # 8 deployment start states, each rolled out twice (the default --rollouts-per-state)
     assert meta["suite"]["name"] == "cartpole" and meta["calibration"]["policies"][0]["episodes"] == 16
     assert meta["calibration"]["history"][-1]["from_deployment"] == "gymnasium:CartPole-v1"
-    assert cli("assess", WEAK, "--suite", suite_variant(tmp_path, SIM, predictor=None),
-               "--predictor", moved).exit_code in (0, 1)
+    assert cli(
+        "assess", WEAK, "--suite", suite_variant(tmp_path, SIM, predictor=None), "--predictor", moved
+    ).exit_code in (0, 1)
 
 
 def test_a_failing_real_system_gives_exit_3_and_leaves_no_output(cli, tmp_path):
     deployment = register_failing_cartpole("DisconnectingCartPole-v0", 20, "robot link lost")
-    flaky = _suite(tmp_path / "flaky.yaml", deployment, "gymnax:CartPole-v1",
-                   str(ROOT / "suites" / "cartpole.states.npz"))
+    flaky = _suite(
+        tmp_path / "flaky.yaml", deployment, "gymnax:CartPole-v1", str(ROOT / "suites" / "cartpole.states.npz")
+    )
     pair = tmp_path / "pair.ckpt"
     shutil.copytree(PAIR, pair)
     before = _tree_digest(pair)
     result = cli("calibrate", pair, "--suite", flaky, "--transfer-from", REAL, "--policies", WEAK, "--episodes", "8")
     assert result.exit_code == 3
-    assert "deployment.env: gymnasium:DisconnectingCartPole-v0 raised ConnectionError in step: robot link lost" in result.stderr
+    assert (
+        "deployment.env: gymnasium:DisconnectingCartPole-v0 raised ConnectionError in step: robot link lost"
+        in result.stderr
+    )
     assert _tree_digest(pair) == before
     # No plot, no temporary; only the empty lock file that in-place calibrate keeps beside a bundle.
     assert sorted(p.name for p in tmp_path.iterdir()) == [".pair.ckpt.lock", "flaky.yaml", "pair.ckpt"]
@@ -161,17 +221,42 @@ def test_gymnasium_as_the_assessment_environment(cli, tmp_path):
     with np.load(ROOT / "suites" / "cartpole.states.npz") as npz:
         rows = np.stack([npz["x"], npz["x_dot"], npz["theta"], npz["theta_dot"]], axis=1).tolist()
     suite = tmp_path / "assess-in-gymnasium.yaml"
-    suite.write_text("\n".join([
-        "name: assess-in-gymnasium", "deployment:", "  env: gymnax:CartPole-v1", "  horizon: 500", "  gamma: 0.99",
-        "  query_states: 64", "assessment:", "  env: gymnasium:CartPole-v1", f"  start_states: {json.dumps(rows)}",
-        "  horizon: 25", "  gamma: 1.0", "gate:", "  threshold: 75.0", "  rule: point"]) + "\n")
+    suite.write_text(
+        "\n".join(
+            [
+                "name: assess-in-gymnasium",
+                "deployment:",
+                "  env: gymnax:CartPole-v1",
+                "  horizon: 500",
+                "  gamma: 0.99",
+                "  query_states: 64",
+                "assessment:",
+                "  env: gymnasium:CartPole-v1",
+                f"  start_states: {json.dumps(rows)}",
+                "  horizon: 25",
+                "  gamma: 1.0",
+                "gate:",
+                "  threshold: 75.0",
+                "  rule: point",
+            ]
+        )
+        + "\n"
+    )
     policies = [CARTPOLE / f"cartpole-{name}.ckpt" for name in ("a2c", "weak", "eva")]
     fitted = cli("fit", "--suite", suite, "--policies", *policies, "--out", tmp_path / "linear.ckpt")
     assert fitted.exit_code == 0, fitted.stderr
     for name, expected in (("a2c", 0), ("weak", 1)):
         out = tmp_path / f"{name}.json"
-        result = cli("assess", CARTPOLE / f"cartpole-{name}.ckpt", "--suite", suite, "--predictor",
-                     tmp_path / "linear.ckpt", "--json", out)
+        result = cli(
+            "assess",
+            CARTPOLE / f"cartpole-{name}.ckpt",
+            "--suite",
+            suite,
+            "--predictor",
+            tmp_path / "linear.ckpt",
+            "--json",
+            out,
+        )
         report = json.loads(out.read_text())
         assert result.exit_code == expected and report["assessment"]["env"] == "gymnasium:CartPole-v1"
         assert len(report["assessment"]["returns"]) == 5

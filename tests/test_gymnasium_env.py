@@ -37,16 +37,20 @@ def _replay(env: GymnasiumEnv, restart_at: int, steps: int, seed: int):
     fresh = env.make()
     fresh.reset(seed=seed + 1000)
     restored_obs = env.hook.restore(fresh, captured)
-    replayed = [fresh.step(a)[:3] for a in actions[restart_at:restart_at + len(reference)]]
+    replayed = [fresh.step(a)[:3] for a in actions[restart_at : restart_at + len(reference)]]
     return reference, replayed, obs, restored_obs
 
 
 def _identical(reference, replayed) -> bool:
-    return all(np.array_equal(r[0], p[0]) and r[1] == p[1] and r[2] == p[2] for r, p in zip(reference, replayed, strict=False))
+    return all(
+        np.array_equal(r[0], p[0]) and r[1] == p[1] and r[2] == p[2] for r, p in zip(reference, replayed, strict=False)
+    )
 
 
-@pytest.mark.parametrize("name, restart_at", [("CartPole-v1", 3), ("Pendulum-v1", 20), ("Ant-v5", 15),
-                                              ("Reacher-v5", 15), ("HalfCheetah-v5", 15)])
+@pytest.mark.parametrize(
+    "name, restart_at",
+    [("CartPole-v1", 3), ("Pendulum-v1", 20), ("Ant-v5", 15), ("Reacher-v5", 15), ("HalfCheetah-v5", 15)],
+)
 def test_stored_state_restarts_reproduce_the_trajectory_exactly(name, restart_at):
     env = make_env(f"gymnasium:{name}")
     for seed in range(2):

@@ -27,17 +27,34 @@ def forged(tmp_path):
     calibration entries with zero error: it would PASS any rule if the gate believed it."""
     risky, shipped = load_bundle(GRIDWORLD / "risky.ckpt"), load_bundle(PREDICTOR)
     params = {"w": np.zeros(3, np.float32), "b": np.float32(5.0)}
-    entries = [{"checkpoint": f"fake-{i}.ckpt", "sha256": f"{i:064x}", "assessment_returns": [1.0, 1.0, 1.0],
-                "value": 5.0, "predicted": 5.0, "gate_j_hat": 5.0, "squared_error": 0.0,
-                "debiased_squared_error": 0.0, "rollouts_per_state": 2, "episodes": 2} for i in range(40)]
+    entries = [
+        {
+            "checkpoint": f"fake-{i}.ckpt",
+            "sha256": f"{i:064x}",
+            "assessment_returns": [1.0, 1.0, 1.0],
+            "value": 5.0,
+            "predicted": 5.0,
+            "gate_j_hat": 5.0,
+            "squared_error": 0.0,
+            "debiased_squared_error": 0.0,
+            "rollouts_per_state": 2,
+            "episodes": 2,
+        }
+        for i in range(40)
+    ]
     metadata = make_metadata(
-        bundle_kind="pair", env=risky.metadata.env, observation_shape=tuple(risky.metadata.observation_shape),
+        bundle_kind="pair",
+        env=risky.metadata.env,
+        observation_shape=tuple(risky.metadata.observation_shape),
         action_space=DEPLOY_4X4.action_space,
-        policy=risky.policy, policy_params=risky.policy_params, predictor=LinearPredictor(num_states=3),
-        predictor_params=params, suite=shipped.metadata.suite,
-        calibration={"method": "held-out", "provenance": "held-out", "note": "forged", "policies": entries})
-    return save_bundle(tmp_path / "forged.ckpt", metadata, policy_params=risky.policy_params,
-                       predictor_params=params)
+        policy=risky.policy,
+        policy_params=risky.policy_params,
+        predictor=LinearPredictor(num_states=3),
+        predictor_params=params,
+        suite=shipped.metadata.suite,
+        calibration={"method": "held-out", "provenance": "held-out", "note": "forged", "policies": entries},
+    )
+    return save_bundle(tmp_path / "forged.ckpt", metadata, policy_params=risky.policy_params, predictor_params=params)
 
 
 def test_a_forged_pair_is_judged_by_the_suites_pinned_predictor(cli, forged, tmp_path):
@@ -52,8 +69,9 @@ def test_a_forged_pair_is_judged_by_the_suites_pinned_predictor(cli, forged, tmp
 
 def test_a_forged_pair_fails_the_conformal_lower_bound_rule_with_a_baseline(cli, forged, tmp_path):
     strict = suite_variant(tmp_path, GRIDWORLD_SUITE, rule="lower-bound", interval="conformal")
-    result = cli("assess", forged, "--suite", strict, "--baseline", GRIDWORLD / "safe-eval.ckpt",
-                 "--json", tmp_path / "r.json")
+    result = cli(
+        "assess", forged, "--suite", strict, "--baseline", GRIDWORLD / "safe-eval.ckpt", "--json", tmp_path / "r.json"
+    )
     report = json.loads((tmp_path / "r.json").read_text())
     assert result.exit_code == 1 and report["verdict"] == "FAIL"
     # The baseline was judged by the same trusted predictor: safe-eval's J_hat is 1.
@@ -93,8 +111,16 @@ def test_a_replaced_pinned_predictor_is_refused(cli, forged, tmp_path):
 
 @pytest.mark.parametrize("sha, message", [("abc", "64 hexadecimal"), ("0" * 64, "differs from the suite")])
 def test_a_bad_or_conflicting_predictor_sha256_is_bad_input(cli, sha, message):
-    result = cli("assess", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR,
-                 "--predictor-sha256", sha)
+    result = cli(
+        "assess",
+        GRIDWORLD / "risky.ckpt",
+        "--suite",
+        GRIDWORLD_SUITE,
+        "--predictor",
+        PREDICTOR,
+        "--predictor-sha256",
+        sha,
+    )
     assert result.exit_code == 2 and message in result.stderr
 
 
@@ -113,8 +139,11 @@ def test_the_library_refuses_an_unpinned_self_judgement_and_keeps_a_pinned_recor
 def test_a_claimed_zoo_record_on_another_candidate_keeps_its_claim(tmp_path):
     pair = load_bundle(GRIDWORLD.parent / "minatar" / "breakout-eva.ckpt")
     claimed = with_calibration(pair.metadata, {**pair.metadata.calibration, "provenance": "zoo"})
-    forged = load_bundle(save_bundle(tmp_path / "claimed.ckpt", claimed, policy_params=pair.policy_params,
-                                     predictor_params=pair.predictor_params))
+    forged = load_bundle(
+        save_bundle(
+            tmp_path / "claimed.ckpt", claimed, policy_params=pair.policy_params, predictor_params=pair.predictor_params
+        )
+    )
     ctx = SuiteContext.build(load_suite(GRIDWORLD.parent.parent / "suites" / "breakout.yaml"))
     other = {c.name: c for c in assess(pair, forged, ctx).criteria}
     assert other["calibration"].passed and "(zoo)" in other["calibration"].message
@@ -153,8 +182,9 @@ def test_a_spot_check_never_checks_the_candidates_own_interval(cli, forged, tmp_
     unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
     refused = cli("verify", forged, "--suite", unpinned, "--episodes", "4", "--fail-on-miss")
     assert refused.exit_code == 2 and "no trusted interval" in refused.stderr
-    checked = cli("verify", forged, "--suite", GRIDWORLD_SUITE, "--episodes", "4", "--fail-on-miss",
-                  "--json", tmp_path / "v.json")
+    checked = cli(
+        "verify", forged, "--suite", GRIDWORLD_SUITE, "--episodes", "4", "--fail-on-miss", "--json", tmp_path / "v.json"
+    )
     report = json.loads((tmp_path / "v.json").read_text())
     assert report["predictor"]["sha256"] == load_bundle(PREDICTOR).sha256 and report["j_mc"] == pytest.approx(RISKY_J)
     assert checked.exit_code in (0, 1)

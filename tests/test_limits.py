@@ -24,10 +24,13 @@ def _assert_exit_2(result, *words):
         assert word in result.stderr, (word, result.stderr)
 
 
-@pytest.mark.parametrize("make, word", [
-    (lambda p: os.symlink("/dev/zero", p), "symbolic link"),
-    (lambda p: os.mkfifo(p), "pipe, socket or device"),
-])
+@pytest.mark.parametrize(
+    "make, word",
+    [
+        (lambda p: os.symlink("/dev/zero", p), "symbolic link"),
+        (lambda p: os.mkfifo(p), "pipe, socket or device"),
+    ],
+)
 def test_a_bundle_holding_a_link_or_a_pipe_is_refused_unread(cli, tmp_path, make, word):
     bundle = tmp_path / "candidate.ckpt"
     shutil.copytree(RISKY, bundle)
@@ -82,7 +85,9 @@ def test_a_header_that_claims_more_than_its_entry_holds_is_refused(cli, tmp_path
 
 def test_start_states_of_strings_are_refused(cli, tmp_path):
     np.savez(tmp_path / "strings.npz", cell=np.array([["0", "0"], ["1", "0"], ["1", "1"]]))
-    _assert_exit_2(cli("suite", "validate", _gridworld_with_states(tmp_path, "strings.npz")), "start states are numbers")
+    _assert_exit_2(
+        cli("suite", "validate", _gridworld_with_states(tmp_path, "strings.npz")), "start states are numbers"
+    )
 
 
 def test_a_start_state_file_that_is_a_link_is_refused(cli, tmp_path):
@@ -90,13 +95,16 @@ def test_a_start_state_file_that_is_a_link_is_refused(cli, tmp_path):
     _assert_exit_2(cli("suite", "validate", _gridworld_with_states(tmp_path, "linked.npz")), "symbolic link")
 
 
-@pytest.mark.parametrize("section, key, value", [
-    ("assessment", "rollouts_per_state", 10**9),
-    ("deployment", "query_states", 10**9),
-    ("deployment", "horizon", 2 * 10**8),
-    ("deployment", "horizon", 10**12),
-    ("assessment", "horizon", 10**7),
-])
+@pytest.mark.parametrize(
+    "section, key, value",
+    [
+        ("assessment", "rollouts_per_state", 10**9),
+        ("deployment", "query_states", 10**9),
+        ("deployment", "horizon", 2 * 10**8),
+        ("deployment", "horizon", 10**12),
+        ("assessment", "horizon", 10**7),
+    ],
+)
 def test_sizes_over_the_limits_are_refused_before_any_rollout(cli, tmp_path, section, key, value):
     data = yaml.safe_load(GRIDWORLD_SUITE.read_text())
     data[section][key] = value
@@ -104,8 +112,9 @@ def test_sizes_over_the_limits_are_refused_before_any_rollout(cli, tmp_path, sec
     suite = tmp_path / "big.yaml"
     suite.write_text(yaml.safe_dump(data))
     _assert_exit_2(cli("suite", "validate", suite), f"{section}.{key}")
-    _assert_exit_2(cli("assess", RISKY, "--suite", suite, "--predictor", GRIDWORLD / "predictor.ckpt"),
-                   f"{section}.{key}")
+    _assert_exit_2(
+        cli("assess", RISKY, "--suite", suite, "--predictor", GRIDWORLD / "predictor.ckpt"), f"{section}.{key}"
+    )
 
 
 def test_k_times_m_times_horizon_over_the_limit_is_refused(cli, tmp_path):
@@ -122,8 +131,10 @@ def test_deeply_nested_yaml_and_aliases_are_refused(cli, tmp_path):
     _assert_exit_2(cli("suite", "validate", deep), "deep.yaml")
     bomb = tmp_path / "aliases.yaml"
     lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
-    lines += [f"a{i}: &a{i} [*a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}]"
-              for i in range(1, 10)]
+    lines += [
+        f"a{i}: &a{i} [*a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}]"
+        for i in range(1, 10)
+    ]
     bomb.write_text("\n".join(lines) + "\n")
     _assert_exit_2(cli("suite", "validate", bomb), "aliases")
 

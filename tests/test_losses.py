@@ -34,7 +34,9 @@ def test_gae_with_lambda_one_is_the_discounted_return_minus_the_value(wrap):
 @both
 def test_gae_does_not_bootstrap_across_a_done(wrap):
     rewards, values = jnp.array([1.0, 1.0]), jnp.array([0.0, 0.0])
-    adv, _ = wrap(lambda *a: gae_advantages(*a, 0.9, 0.95))(rewards, values, jnp.array([True, False]), jnp.float32(10.0))
+    adv, _ = wrap(lambda *a: gae_advantages(*a, 0.9, 0.95))(
+        rewards, values, jnp.array([True, False]), jnp.float32(10.0)
+    )
     # step 0 ends its episode: advantage = r_0; step 1: 1 + 0.9 * 10
     np.testing.assert_allclose(adv, [1.0, 10.0], rtol=1e-6)
 
@@ -88,7 +90,12 @@ def test_penalty_gradient_is_two_beta_error_times_the_gradient_difference():
 def test_deployment_penalty_score_weights_each_step_by_its_episode_error():
     """d/dlogp_t = e_t gamma^age_t A_t w_t / T: e = (2, 2, -1), discounts (1, .5, 1), A = (1, 1, 3), weights (1, 1, 0)."""
     grad = jax.grad(
-        lambda lp: deployment_penalty_score(lp, jnp.array([1.0, 1.0, 3.0]), jnp.array([2.0, 2.0, -1.0]),
-                                            jnp.array([1.0, 0.5, 1.0]), jnp.array([1.0, 1.0, 0.0]))
+        lambda lp: deployment_penalty_score(
+            lp,
+            jnp.array([1.0, 1.0, 3.0]),
+            jnp.array([2.0, 2.0, -1.0]),
+            jnp.array([1.0, 0.5, 1.0]),
+            jnp.array([1.0, 1.0, 0.0]),
+        )
     )(jnp.zeros(3))
     np.testing.assert_allclose(grad, [2 / 3, 1 / 3, 0.0], rtol=1e-6)

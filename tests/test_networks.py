@@ -86,7 +86,9 @@ def test_transformer_predictor_of_appendix_b():
     assess_obs = jax.random.uniform(jax.random.PRNGKey(1), (5, *OBS))
     returns = jnp.arange(5.0)
     queries = jax.random.uniform(jax.random.PRNGKey(2), (3, *OBS))
-    batch = predictor.batch_values(params, jnp.broadcast_to(assess_obs, (3, 5, *OBS)), jnp.tile(returns, (3, 1)), queries)
+    batch = predictor.batch_values(
+        params, jnp.broadcast_to(assess_obs, (3, 5, *OBS)), jnp.tile(returns, (3, 1)), queries
+    )
     single = jax.jit(jax.vmap(lambda q: predictor.value(params, assess_obs, returns, q)))(queries)
     assert batch.shape == (3,)
     np.testing.assert_allclose(batch, single, rtol=1e-5, atol=1e-6)

@@ -67,7 +67,9 @@ def estimates_over_datasets(mdp, behaviour, target, q_table_by_time=None, datase
             out["wdr"] = weighted_doubly_robust(ratios, rewards, q_taken, values, mdp.gamma, ones)
         return out
 
-    return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(1), datasets)).items()}
+    return {
+        k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(1), datasets)).items()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +104,7 @@ def test_dr_with_the_exact_q_is_exact_when_dynamics_are_deterministic():
     mdp = random_mdp(key, S, A, deterministic=True, gamma=GAMMA, horizon=HORIZON, start_state=0)
     behaviour, target = policies(jax.random.fold_in(key, 1))
     j = float(exact_value(mdp, target))
-    estimates = estimates_over_datasets(mdp, behaviour, target, finite_horizon_q(mdp, target), datasets=200,
-                                        episodes=5)
+    estimates = estimates_over_datasets(mdp, behaviour, target, finite_horizon_q(mdp, target), datasets=200, episodes=5)
     np.testing.assert_allclose(estimates["dr"], j, atol=1e-4)  # every dataset, even of five episodes
     assert np.abs(estimates["pdis"] - j).mean() > 0.1  # the same data without the model is not exact
 
@@ -120,8 +121,11 @@ def test_self_normalized_estimators_have_lower_variance(stochastic):
     mdp, behaviour, target, _, _, perturbed = stochastic
     estimates = estimates_over_datasets(mdp, behaviour, target, perturbed)
     for plain, weighted in (("tis", "wis"), ("pdis", "wpdis"), ("dr", "wdr")):
-        assert estimates[weighted].var() < estimates[plain].var(), (plain, estimates[plain].var(),
-                                                                    estimates[weighted].var())
+        assert estimates[weighted].var() < estimates[plain].var(), (
+            plain,
+            estimates[plain].var(),
+            estimates[weighted].var(),
+        )
 
 
 def empirical_q(data, target, gamma):
@@ -147,16 +151,26 @@ def empirical_q(data, target, gamma):
 
 def fqe_q(data, target, gamma):
     probs_all = target[data["states"]]
-    return fqe_tabular(data["states"], data["actions"], data["rewards"], data["mask"], probs_all, gamma,
-                       jnp.ones(data["states"].shape[0]), S, iterations=300)
+    return fqe_tabular(
+        data["states"],
+        data["actions"],
+        data["rewards"],
+        data["mask"],
+        probs_all,
+        gamma,
+        jnp.ones(data["states"].shape[0]),
+        S,
+        iterations=300,
+    )
 
 
 @pytest.mark.slow
 def test_tabular_fqe_is_the_q_of_the_empirical_mdp(stochastic):
     mdp, behaviour, target = stochastic[:3]
     data = sample_episodes(jax.random.PRNGKey(5), mdp, behaviour, 300)
-    np.testing.assert_allclose(np.asarray(fqe_q(data, target, mdp.gamma)), empirical_q(data, target, mdp.gamma),
-                               atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(fqe_q(data, target, mdp.gamma)), empirical_q(data, target, mdp.gamma), atol=1e-4
+    )
 
 
 @pytest.mark.slow
@@ -167,8 +181,12 @@ def test_tabular_fqe_converges_to_the_exact_q():
     mdp = random_mdp(key, S, A, termination=0.3, reward_noise=0.5, gamma=GAMMA, horizon=60)
     behaviour, target = policies(jax.random.fold_in(key, 1))
     exact = np.asarray(finite_horizon_q(mdp, target)[0])
-    errors = [np.abs(np.asarray(fqe_q(sample_episodes(jax.random.PRNGKey(n), mdp, behaviour, n), target, GAMMA))
-                     - exact).max() for n in (100, 1000, 10000)]
+    errors = [
+        np.abs(
+            np.asarray(fqe_q(sample_episodes(jax.random.PRNGKey(n), mdp, behaviour, n), target, GAMMA)) - exact
+        ).max()
+        for n in (100, 1000, 10000)
+    ]
     assert errors[0] > errors[1] > errors[2], errors
     assert errors[2] < 0.05, errors
 
@@ -198,10 +216,10 @@ def ragged_reference(trajectories, gamma):
         dr_i = tr[0][3]
         for t, (r, rho, q, _) in enumerate(tr):
             w *= rho
-            ret += gamma ** t * r
-            trajectory_pdis += gamma ** t * w * r
+            ret += gamma**t * r
+            trajectory_pdis += gamma**t * w * r
             v_next = tr[t + 1][3] if t + 1 < len(tr) else 0.0
-            dr_i += gamma ** t * w * (r + gamma * v_next - q)
+            dr_i += gamma**t * w * (r + gamma * v_next - q)
         for t in range(longest):  # an ended trajectory keeps its last weight in WPDIS's normalizer
             w_t = np.prod([rho for _, rho, _, _ in tr[: t + 1]])
             step_num[t] += w_t * (tr[t][0] if t < len(tr) else 0.0)
@@ -209,7 +227,7 @@ def ragged_reference(trajectories, gamma):
         tis += w * ret / n
         pdis += trajectory_pdis / n
         dr += dr_i / n
-    wpdis = sum(gamma ** t * step_num[t] / step_den[t] for t in range(longest))
+    wpdis = sum(gamma**t * step_num[t] / step_den[t] for t in range(longest))
     return {"tis": tis, "pdis": pdis, "wpdis": wpdis, "dr": dr}
 
 
@@ -217,8 +235,9 @@ def ragged_reference(trajectories, gamma):
 def test_trajectories_of_different_lengths(padding):
     rng = np.random.default_rng(0)
     lengths = [1, 4, 9, 2, 6]
-    trajectories = [[(rng.normal(), rng.uniform(0.2, 2.0), rng.normal(), rng.normal()) for _ in range(length)]
-                    for length in lengths]
+    trajectories = [
+        [(rng.normal(), rng.uniform(0.2, 2.0), rng.normal(), rng.normal()) for _ in range(length)] for length in lengths
+    ]
     width = max(lengths) + padding
     arrays = np.zeros((4, len(lengths), width))
     mask = np.zeros((len(lengths), width), bool)
@@ -262,12 +281,22 @@ def test_fqe_with_continuous_actions_learns_q_of_s_and_a():
     key_b, key_pi, key_fit = jax.random.split(jax.random.PRNGKey(0), 3)
     actions = jax.random.uniform(key_b, (n, 1, 1), minval=-1.0, maxval=1.0)
     obs = jnp.zeros((n, 1, 2))
-    rewards = -actions[..., 0] ** 2
+    rewards = -(actions[..., 0] ** 2)
     mask = jnp.ones((n, 1), bool)
     candidates = 0.5 + 0.1 * jax.random.normal(key_pi, (n, 1, 4, 1))
     weights = jnp.full((n, 1, 4), 0.25)
-    fitted = fqe_mlp(obs, actions, rewards, mask, weights, 0.99, jnp.ones(n), key_fit,
-                     FQEConfig(iterations=2, fit_steps=400, minibatch=256, lr=3e-3), candidates)
+    fitted = fqe_mlp(
+        obs,
+        actions,
+        rewards,
+        mask,
+        weights,
+        0.99,
+        jnp.ones(n),
+        key_fit,
+        FQEConfig(iterations=2, fit_steps=400, minibatch=256, lr=3e-3),
+        candidates,
+    )
     estimate = fqe_estimate(fitted.at_candidates(obs), weights, mask, jnp.ones(n))
     assert abs(float(estimate) + 0.26) < 0.03, float(estimate)
     # Q at the logged actions follows the reward.

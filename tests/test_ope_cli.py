@@ -24,8 +24,21 @@ def logged(tmp_path_factory, runner):
     from evagate.cli import app
 
     out = tmp_path_factory.mktemp("ope") / "safe-train-1.npz"
-    result = runner.invoke(app, ["log", str(GRIDWORLD / "safe-train-1.ckpt"), "--suite", str(GRIDWORLD_SUITE),
-                                 "--out", str(out), "--episodes", str(EPISODES), "--epsilon", "0.5"])
+    result = runner.invoke(
+        app,
+        [
+            "log",
+            str(GRIDWORLD / "safe-train-1.ckpt"),
+            "--suite",
+            str(GRIDWORLD_SUITE),
+            "--out",
+            str(out),
+            "--episodes",
+            str(EPISODES),
+            "--epsilon",
+            "0.5",
+        ],
+    )
     assert result.exit_code == 0, result.output
     return out
 
@@ -46,8 +59,20 @@ def test_log_writes_the_documented_format(logged):
 @pytest.mark.slow
 def test_ope_estimates_the_risky_policys_value(cli, logged, tmp_path):
     out = tmp_path / "ope.json"
-    result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", logged,
-                 "--estimators", "tis,wis,pdis,wpdis,fqe,dr,wdr", "--model-resamples", "4", "--json", out)
+    result = cli(
+        "ope",
+        GRIDWORLD / "risky.ckpt",
+        "--suite",
+        GRIDWORLD_SUITE,
+        "--data",
+        logged,
+        "--estimators",
+        "tis,wis,pdis,wpdis,fqe,dr,wdr",
+        "--model-resamples",
+        "4",
+        "--json",
+        out,
+    )
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
     estimates = {row["estimator"]: row for row in report["estimates"]}
@@ -67,8 +92,21 @@ def test_same_seed_same_ope_report(cli, logged, tmp_path):
     reports = []
     for name in ("a.json", "b.json"):
         out = tmp_path / name
-        assert cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", logged,
-                   "--estimators", "tis,pdis", "--json", out).exit_code == 0
+        assert (
+            cli(
+                "ope",
+                GRIDWORLD / "risky.ckpt",
+                "--suite",
+                GRIDWORLD_SUITE,
+                "--data",
+                logged,
+                "--estimators",
+                "tis,pdis",
+                "--json",
+                out,
+            ).exit_code
+            == 0
+        )
         report = json.loads(out.read_text())
         report["provenance"].pop("created")
         reports.append(report)
@@ -93,13 +131,16 @@ def zero_first_prob(probs):
     return probs
 
 
-@pytest.mark.parametrize("changes, words", [
-    (dict(env=np.asarray("gymnax:Breakout-MinAtar")), ["env", "gymnax:Breakout-MinAtar", "gridworld:deploy-4x4"]),
-    (dict(behaviour_probs=zero_first_prob), ["behaviour_probs", "(0, 1]"]),
-    (dict(horizon=np.asarray(5), lengths=lambda x: np.minimum(x, 5)), ["horizon", "shorter"]),
-    (dict(rewards=None), ["rewards", "missing"]),
-    (dict(lengths=lambda x: x * 0), ["lengths"]),
-])
+@pytest.mark.parametrize(
+    "changes, words",
+    [
+        (dict(env=np.asarray("gymnax:Breakout-MinAtar")), ["env", "gymnax:Breakout-MinAtar", "gridworld:deploy-4x4"]),
+        (dict(behaviour_probs=zero_first_prob), ["behaviour_probs", "(0, 1]"]),
+        (dict(horizon=np.asarray(5), lengths=lambda x: np.minimum(x, 5)), ["horizon", "shorter"]),
+        (dict(rewards=None), ["rewards", "missing"]),
+        (dict(lengths=lambda x: x * 0), ["lengths"]),
+    ],
+)
 def test_bad_logged_data_exit_2_with_one_line(cli, logged, tmp_path, changes, words):
     bad = rewrite(logged, tmp_path / "bad.npz", **changes)
     result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", bad, "--estimators", "tis")
@@ -115,7 +156,11 @@ def test_unreadable_data_files_exit_2(cli, tmp_path):
     garbage.write_bytes(b"not a zip file at all")
     pickled = tmp_path / "pickled.npz"
     np.savez(pickled, obs=np.asarray([{"a": 1}], dtype=object))  # loading it would need pickle
-    for path, words in ((tmp_path / "missing.npz", "no such"), (garbage, "not a readable"), (pickled, "holds Python objects")):
+    for path, words in (
+        (tmp_path / "missing.npz", "no such"),
+        (garbage, "not a readable"),
+        (pickled, "holds Python objects"),
+    ):
         result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", path)
         assert result.exit_code == 2 and words in result.stderr and path.name in result.stderr, result.output
 
@@ -131,9 +176,22 @@ def test_compare_puts_the_predictor_beside_ope_and_the_truth(cli, logged, tmp_pa
     """Risky: J = -10 by Monte Carlo (deterministic), the G.1 predictor says -8/3 (error 22/3; its 3
     in-sample policies support no finite interval, so both cover), WIS recovers -10 exactly."""
     out = tmp_path / "compare.json"
-    result = cli("compare", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--predictor",
-                 GRIDWORLD / "predictor.ckpt", "--data", logged, "--estimators", "tis,wis", "--episodes", "50",
-                 "--json", out)
+    result = cli(
+        "compare",
+        GRIDWORLD / "risky.ckpt",
+        "--suite",
+        GRIDWORLD_SUITE,
+        "--predictor",
+        GRIDWORLD / "predictor.ckpt",
+        "--data",
+        logged,
+        "--estimators",
+        "tis,wis",
+        "--episodes",
+        "50",
+        "--json",
+        out,
+    )
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
     assert report["j_mc"] == pytest.approx(-10.0) and report["episodes"] == 50

@@ -25,9 +25,16 @@ STEPS_PER_UPDATE, UPDATES = 4, 20
 @functools.cache  # each pairing's run serves every test
 def run_updates(pairing: str):
     ctx = SuiteContext.build(load_suite(SUITE))
-    config = config_for_suite(ctx, num_envs=32, num_steps=STEPS_PER_UPDATE, assessment_pairing=pairing,
-                              warmup_samples=10**6, buffer_policies=UPDATES, episodes_per_policy=16,
-                              predictor_layers=1)  # the predictor never runs: a small one compiles faster
+    config = config_for_suite(
+        ctx,
+        num_envs=32,
+        num_steps=STEPS_PER_UPDATE,
+        assessment_pairing=pairing,
+        warmup_samples=10**6,
+        buffer_policies=UPDATES,
+        episodes_per_policy=16,
+        predictor_layers=1,
+    )  # the predictor never runs: a small one compiles faster
     fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
     state = fns.init(jax.random.PRNGKey(0))
     update = jax.jit(fns.update)
@@ -63,7 +70,7 @@ def test_episodes_in_progress_carry_the_policy_of_their_pairing_step(pairing):
 
 @pytest.mark.slow
 def test_buffer_entries_hold_their_pair_policy_and_its_xi():
-    """"end" pairs each finished episode with the update it ended in (Algorithm 1); "centre" with an
+    """ "end" pairs each finished episode with the update it ended in (Algorithm 1); "centre" with an
     earlier one for episodes that ran past their centre. Held-out policies' episodes never enter the fit."""
     for pairing in ("end", "centre"):
         config, state, _ = run_updates(pairing)
@@ -80,8 +87,9 @@ def test_buffer_entries_hold_their_pair_policy_and_its_xi():
             for slot in range(fit.valid.shape[0]):
                 assert len(np.unique(fit.policy_index[slot][fit.valid[slot]])) <= 1
         else:  # some slot holds episodes paired with different, earlier policies
-            assert any(len(np.unique(fit.policy_index[slot][fit.valid[slot]])) > 1
-                       for slot in range(fit.valid.shape[0]))
+            assert any(
+                len(np.unique(fit.policy_index[slot][fit.valid[slot]])) > 1 for slot in range(fit.valid.shape[0])
+            )
 
 
 @pytest.mark.slow

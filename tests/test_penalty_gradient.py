@@ -52,7 +52,9 @@ BURN_IN_STEPS, MEASURED, RUNS = 200, 8, 1024
 
 def make_mdp(key):
     p_key, r_key, phi_key, mu_key, theta_key = jax.random.split(key, 5)
-    transitions = jax.random.dirichlet(p_key, jnp.ones(N_STATES), (N_STATES, N_ACTIONS)) * (1 - TERMINATION)[:, None, None]
+    transitions = (
+        jax.random.dirichlet(p_key, jnp.ones(N_STATES), (N_STATES, N_ACTIONS)) * (1 - TERMINATION)[:, None, None]
+    )
     rewards = jax.random.uniform(r_key, (N_STATES, N_ACTIONS), minval=-1.0, maxval=1.0)
     phi = jax.random.uniform(phi_key, (N_STATES, 3), minval=0.1, maxval=1.0)  # positive inner products
     mu = jax.random.dirichlet(mu_key, jnp.ones(N_STATES) * 2.0)
@@ -119,8 +121,9 @@ class TabularEnv:
         next_state = jax.random.categorical(key, jnp.log(jnp.append(p_next, 1.0 - p_next.sum())))
         terminated = next_state == N_STATES
         next_state = jnp.minimum(next_state, N_STATES - 1)
-        return EnvStep(jax.nn.one_hot(next_state, N_STATES), next_state, self.rewards[state, action], terminated,
-                       jnp.bool_(False))
+        return EnvStep(
+            jax.nn.one_hot(next_state, N_STATES), next_state, self.rewards[state, action], terminated, jnp.bool_(False)
+        )
 
 
 class TabularPolicy:
@@ -146,14 +149,36 @@ class TabularPolicy:
 
 def training_parts(transitions, rewards, mu):
     """Training's static parts around the tabular MDP, with the penalty at beta = 1 and raw advantages."""
-    config = TrainConfig(num_envs=NUM_ENVS, num_steps=NUM_STEPS, gamma=GAMMA, gae_lambda=0.95, deployment_horizon=10**6,
-                         assessment_horizon=HORIZON, assessment_gamma=GAMMA, rollouts_per_state=M, beta=1.0,
-                         penalty_starts=PENALTY_STARTS, normalize_advantages=False, vf_coef=0.0, ent_coef=0.0)
+    config = TrainConfig(
+        num_envs=NUM_ENVS,
+        num_steps=NUM_STEPS,
+        gamma=GAMMA,
+        gae_lambda=0.95,
+        deployment_horizon=10**6,
+        assessment_horizon=HORIZON,
+        assessment_gamma=GAMMA,
+        rollouts_per_state=M,
+        beta=1.0,
+        penalty_starts=PENALTY_STARTS,
+        normalize_advantages=False,
+        vf_coef=0.0,
+        ent_coef=0.0,
+    )
     env = TabularEnv(transitions, rewards, mu)
-    return TrainParts(config=config, policy=TabularPolicy(transitions, rewards), predictor=None, deployment=env,
-                      assessment=env, env_params=None, assess_params=None, start_states=jnp.arange(K),
-                      start_obs=jax.nn.one_hot(jnp.arange(K), N_STATES), policy_tx=None, predictor_tx=None,
-                      pair_until=0)
+    return TrainParts(
+        config=config,
+        policy=TabularPolicy(transitions, rewards),
+        predictor=None,
+        deployment=env,
+        assessment=env,
+        env_params=None,
+        assess_params=None,
+        start_states=jnp.arange(K),
+        start_obs=jax.nn.one_hot(jnp.arange(K), N_STATES),
+        policy_tx=None,
+        predictor_tx=None,
+        pair_until=0,
+    )
 
 
 def training_estimates(key, parts, theta, phi):
@@ -166,17 +191,43 @@ def training_estimates(key, parts, theta, phi):
     f = similarity(phi)
     reset_key, key = jax.random.split(key)
     obs, env_state = jax.vmap(lambda kk: env.reset(kk, None))(jax.random.split(reset_key, NUM_ENVS))
-    episodes = Episodes(obs, jnp.zeros(NUM_ENVS, jnp.int32), jnp.zeros(NUM_ENVS), jnp.zeros(NUM_ENVS),
-                        jnp.ones(NUM_ENVS, bool), jnp.zeros((NUM_ENVS, K)), jnp.full((NUM_ENVS,), -1, jnp.int32))
+    episodes = Episodes(
+        obs,
+        jnp.zeros(NUM_ENVS, jnp.int32),
+        jnp.zeros(NUM_ENVS),
+        jnp.zeros(NUM_ENVS),
+        jnp.ones(NUM_ENVS, bool),
+        jnp.zeros((NUM_ENVS, K)),
+        jnp.full((NUM_ENVS,), -1, jnp.int32),
+    )
     # Burn-in: the envs run until episode ages are near their stationary distribution (the longest
     # mean episode is ~ 1 / 0.03 steps), as they are in training after its first updates.
-    burn_in = StepCarry(params=theta, xi_returns=jnp.zeros(K), update_index=jnp.int32(0), env_state=env_state, obs=obs,
-                        episodes=episodes, start_step=jnp.full((NUM_ENVS,), -1, jnp.int32), step_index=jnp.int32(0))
-    burn_in, _ = jax.lax.scan(lambda c, kk: env_step(parts, c, kk), burn_in,
-                              jax.random.split(jax.random.fold_in(key, 1), BURN_IN_STEPS))
-    state = RunnerState(policy_params=theta, policy_opt=None, predictor_params=None, predictor_opt=None,
-                        env_state=burn_in.env_state, obs=burn_in.obs, episodes=burn_in.episodes, buffer=None,
-                        calibration=None, key=key, update=jnp.int32(0))
+    burn_in = StepCarry(
+        params=theta,
+        xi_returns=jnp.zeros(K),
+        update_index=jnp.int32(0),
+        env_state=env_state,
+        obs=obs,
+        episodes=episodes,
+        start_step=jnp.full((NUM_ENVS,), -1, jnp.int32),
+        step_index=jnp.int32(0),
+    )
+    burn_in, _ = jax.lax.scan(
+        lambda c, kk: env_step(parts, c, kk), burn_in, jax.random.split(jax.random.fold_in(key, 1), BURN_IN_STEPS)
+    )
+    state = RunnerState(
+        policy_params=theta,
+        policy_opt=None,
+        predictor_params=None,
+        predictor_opt=None,
+        env_state=burn_in.env_state,
+        obs=burn_in.obs,
+        episodes=burn_in.episodes,
+        buffer=None,
+        calibration=None,
+        key=key,
+        update=jnp.int32(0),
+    )
 
     def psi_and_grad(xi, query_obs):
         return jax.vmap(jax.value_and_grad(linear_predictor, argnums=1), in_axes=(0, None))(query_obs @ f, xi)
@@ -187,17 +238,26 @@ def training_estimates(key, parts, theta, phi):
         score_rollouts = assessment_rollouts(parts, theta, score_key)
         carry, batch = collect_batch(parts, state, xi, step_key)
         last_value = parts.policy.value(theta, carry.obs)
-        advantages, targets = jax.vmap(lambda r, v, d, lv: gae_advantages(r, v, d, lv, GAMMA, config.gae_lambda),
-                                       in_axes=(1, 1, 1, 0), out_axes=1)(batch.reward, batch.value, batch.done,
-                                                                         last_value)
-        penalty = penalty_inputs(lambda o: parts.policy.value(theta, o), lambda o: psi_and_grad(xi, o), batch,
-                                 state.episodes, draw_key, config.penalty_starts, GAMMA)
-        objective = lambda p, on: policy_objective(parts, p, batch, advantages, targets, penalty, score_rollouts,
-                                                   1.0, jnp.bool_(on))[0]
+        advantages, targets = jax.vmap(
+            lambda r, v, d, lv: gae_advantages(r, v, d, lv, GAMMA, config.gae_lambda), in_axes=(1, 1, 1, 0), out_axes=1
+        )(batch.reward, batch.value, batch.done, last_value)
+        penalty = penalty_inputs(
+            lambda o: parts.policy.value(theta, o),
+            lambda o: psi_and_grad(xi, o),
+            batch,
+            state.episodes,
+            draw_key,
+            config.penalty_starts,
+            GAMMA,
+        )
+        objective = lambda p, on: policy_objective(
+            parts, p, batch, advantages, targets, penalty, score_rollouts, 1.0, jnp.bool_(on)
+        )[0]
         # The objective's A2C policy term stays when the penalty is off: the difference is the penalty's.
         gradient = jax.grad(objective)(theta, True) - jax.grad(objective)(theta, False)
-        next_state = state.replace(env_state=carry.env_state, obs=carry.obs, episodes=carry.episodes,
-                                   update=state.update + 1)
+        next_state = state.replace(
+            env_state=carry.env_state, obs=carry.obs, episodes=carry.episodes, update=state.update + 1
+        )
         return next_state, gradient
 
     _, gradients = jax.lax.scan(one_batch, state, jax.random.split(jax.random.fold_in(key, 2), MEASURED))
@@ -231,8 +291,10 @@ def test_exact_gradient_of_eq_13_is_what_the_linear_solve_says():
     exact = jax.grad(exact_penalty)(theta, transitions, rewards, phi, mu)
     eps = 1e-3
     bump = jnp.zeros_like(theta).at[2, 1].set(eps)
-    numeric = (exact_penalty(theta + bump, transitions, rewards, phi, mu)
-               - exact_penalty(theta - bump, transitions, rewards, phi, mu)) / (2 * eps)
+    numeric = (
+        exact_penalty(theta + bump, transitions, rewards, phi, mu)
+        - exact_penalty(theta - bump, transitions, rewards, phi, mu)
+    ) / (2 * eps)
     np.testing.assert_allclose(exact[2, 1], numeric, rtol=2e-2, atol=1e-4)
     assert np.linalg.norm(exact) > 1e-2  # a gradient worth matching
 

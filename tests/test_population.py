@@ -62,7 +62,9 @@ def test_parameter_noise_leaves_the_observation_normaliser_alone():
     policy = GaussianMLPPolicy(observation_shape=(3,), action_dim=2, hidden=8, layers=1)
     params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
     noisy = noisy_params(params, jnp.float32(0.5), jax.random.PRNGKey(3))
-    for a, b in zip(jax.tree_util.tree_leaves(params["obs_norm"]), jax.tree_util.tree_leaves(noisy["obs_norm"]), strict=False):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(params["obs_norm"]), jax.tree_util.tree_leaves(noisy["obs_norm"]), strict=False
+    ):
         np.testing.assert_array_equal(a, b)
     kernel, moved = params["network"]["params"]["Dense_0"]["kernel"], noisy["network"]["params"]["Dense_0"]["kernel"]
     np.testing.assert_allclose(np.std(moved - kernel), 0.5 * np.std(kernel), rtol=0.3)
@@ -71,10 +73,22 @@ def test_parameter_noise_leaves_the_observation_normaliser_alone():
 @pytest.fixture(scope="module")
 def population_run(tmp_path_factory):
     ctx = SuiteContext.build(load_suite(SUITE))
-    config = config_for_suite(ctx, num_envs=32, num_steps=32, total_timesteps=32 * 32 * 12, beta=0.01,
-                              warmup_samples=256, predictor_batch=64, buffer_policies=16, episodes_per_policy=32,
-                              population_copies=2, population_every=5, population_episodes=8, population_slots=16,
-                              population_snapshots=4)
+    config = config_for_suite(
+        ctx,
+        num_envs=32,
+        num_steps=32,
+        total_timesteps=32 * 32 * 12,
+        beta=0.01,
+        warmup_samples=256,
+        predictor_batch=64,
+        buffer_policies=16,
+        episodes_per_policy=32,
+        population_copies=2,
+        population_every=5,
+        population_episodes=8,
+        population_slots=16,
+        population_snapshots=4,
+    )
     spec = TrainSpec(config=config, seed=0, num_seeds=1, checkpoint_every=6)
     out = tmp_path_factory.mktemp("population")
     bundles = run_training(spec, ctx, out)
@@ -104,12 +118,24 @@ def test_a_population_run_fills_its_buffer_and_resumes_exactly(population_run, t
     rows = lambda folder: [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     assert rows(resumed_out) == rows(out)
     again, _ = _load_checkpoint(resumed_out, template)
-    for a, b in zip(jax.tree_util.tree_leaves(state.population), jax.tree_util.tree_leaves(again.population), strict=False):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(state.population), jax.tree_util.tree_leaves(again.population), strict=False
+    ):
         np.testing.assert_array_equal(a, b)
 
 
 def test_population_copies_need_a_co_learned_predictor(cli, tmp_path):
-    result = cli("train", "--suite", SUITE, "--out", tmp_path / "run", "--steps", "1000",
-                 "--predictor", f"frozen:{ROOT / 'policies' / 'minatar' / 'breakout-eva.ckpt'}",
-                 "--population-copies", "2")
+    result = cli(
+        "train",
+        "--suite",
+        SUITE,
+        "--out",
+        tmp_path / "run",
+        "--steps",
+        "1000",
+        "--predictor",
+        f"frozen:{ROOT / 'policies' / 'minatar' / 'breakout-eva.ckpt'}",
+        "--population-copies",
+        "2",
+    )
     assert result.exit_code == 2 and "--population-copies" in result.output

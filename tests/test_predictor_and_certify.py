@@ -56,8 +56,15 @@ def test_linear_prediction_of_eq_55_and_56():
 
 
 def _entry(value, predicted, squared, returns=(1.0, 1.0, 1.0), **extra):
-    return {"checkpoint": "p", "sha256": "x", "assessment_returns": list(returns), "value": value,
-            "predicted": predicted, "squared_error": squared, **extra}
+    return {
+        "checkpoint": "p",
+        "sha256": "x",
+        "assessment_returns": list(returns),
+        "value": value,
+        "predicted": predicted,
+        "squared_error": squared,
+        **extra,
+    }
 
 
 def _calibration(entries, **record):
@@ -83,8 +90,9 @@ def test_order_statistic_zeta_is_the_distribution_free_prediction_bound():
 
 def test_student_t_zeta_is_a_prediction_bound_for_the_next_policy():
     """errors (1, 2, 3): mean 2, sd 1, t(0.95, 2) = 2.919986 -> zeta^2 = 2 + 2.919986 sqrt(1 + 1/3)."""
-    np.testing.assert_allclose(student_t_zeta(np.array([1.0, 2.0, 3.0]), 0.95) ** 2, 2 + 2.919986 * math.sqrt(4 / 3),
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        student_t_zeta(np.array([1.0, 2.0, 3.0]), 0.95) ** 2, 2 + 2.919986 * math.sqrt(4 / 3), rtol=1e-6
+    )
     assert student_t_zeta(np.zeros(3), 0.95) == 0.0 and math.isinf(student_t_zeta(np.array([0.5]), 0.95))
 
 
@@ -143,14 +151,16 @@ def test_conformal_coverage_holds_with_query_sampling_and_fails_without_it():
     for _ in range(trials):
         entries = [policy_measurement()[1] for _ in range(n_cal)]
         good = _calibration(entries)
-        same_states = _calibration([{k: v for k, v in e.items() if k != "gate_j_hat"} | {"gate_j_hat": e["predicted"]}
-                                    for e in entries])
+        same_states = _calibration(
+            [{k: v for k, v in e.items() if k != "gate_j_hat"} | {"gate_j_hat": e["predicted"]} for e in entries]
+        )
         theta, candidate = policy_measurement()
         j_true = theta  # E_s V(s) = theta
         j_hat = candidate["gate_j_hat"]
         covered.append(abs(j_true - j_hat) <= conformal_interval(j_hat, good, confidence, np.zeros(queries)).half_width)
         covered_same_states.append(
-            abs(j_true - j_hat) <= conformal_interval(j_hat, same_states, confidence, np.zeros(queries)).half_width)
+            abs(j_true - j_hat) <= conformal_interval(j_hat, same_states, confidence, np.zeros(queries)).half_width
+        )
     assert np.mean(covered) >= confidence - 0.03, np.mean(covered)
     assert np.mean(covered_same_states) < 0.8, np.mean(covered_same_states)
 
@@ -160,8 +170,12 @@ def test_debiased_squared_error_removes_the_return_variance():
     (0 - 2/2) and (1 - 0) -> mean 0; the raw error is mean((1-2)^2, (3-2)^2, 1, 1) = 1."""
     from evagate.evaluation.fit import calibration_entry
 
-    record = {"checkpoint": "p", "sha256": "x", "assessment_returns": [1.0],
-              "deployment_returns": np.array([[1.0, 3.0], [0.0, 0.0]])}
+    record = {
+        "checkpoint": "p",
+        "sha256": "x",
+        "assessment_returns": [1.0],
+        "deployment_returns": np.array([[1.0, 3.0], [0.0, 0.0]]),
+    }
     entry = calibration_entry(record, np.array([2.0, 1.0]), np.array([5.0, 7.0]))
     assert entry["debiased_squared_error"] == pytest.approx(0.0)
     assert entry["squared_error"] == pytest.approx(1.0)
@@ -169,12 +183,15 @@ def test_debiased_squared_error_removes_the_return_variance():
     assert entry["rollouts_per_state"] == 2
 
 
-@pytest.mark.parametrize("bad, field", [
-    ({"value": float("inf")}, "value"),
-    ({"assessment_returns": [1.0, float("-inf"), 1.0]}, "assessment_returns"),
-    ({"squared_error": -0.5}, "squared_error"),
-    ({"value": "1.0"}, "value"),
-])
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        ({"value": float("inf")}, "value"),
+        ({"assessment_returns": [1.0, float("-inf"), 1.0]}, "assessment_returns"),
+        ({"squared_error": -0.5}, "squared_error"),
+        ({"value": "1.0"}, "value"),
+    ],
+)
 def test_calibration_entries_are_validated(bad, field):
     entry = _entry(1.0, 1.0, 0.1) | bad
     with pytest.raises(CheckpointError) as info:
@@ -187,11 +204,14 @@ def test_calibration_entries_of_different_lengths_are_refused():
         Calibration.from_metadata({"policies": [_entry(1.0, 1.0, 0.1), _entry(1.0, 1.0, 0.1, returns=(1.0,))]})
 
 
-@pytest.mark.parametrize("record, provenance", [
-    ({"method": "in-sample"}, "in-sample"),
-    ({"method": "held-out"}, "held-out"),  # entries with bundle hashes: evagate calibrate's
-    ({"method": "held-out", "provenance": "zoo"}, "zoo"),
-])
+@pytest.mark.parametrize(
+    "record, provenance",
+    [
+        ({"method": "in-sample"}, "in-sample"),
+        ({"method": "held-out"}, "held-out"),  # entries with bundle hashes: evagate calibrate's
+        ({"method": "held-out", "provenance": "zoo"}, "zoo"),
+    ],
+)
 def test_provenance_is_stated_or_inferred(record, provenance):
     assert _calibration([_entry(1.0, 1.0, 0.1)], **record).provenance == provenance
     in_run = Calibration.from_metadata({"method": "held-out", "policies": [_entry(1.0, 1.0, 0.1) | {"sha256": ""}]})
@@ -215,8 +235,10 @@ def test_novelty_test_refuses_exchangeable_candidates_at_its_level():
     exactly floor(0.05 * 40) / 40 = 0.05 for continuous features)."""
     rng = np.random.default_rng(1)
     n, trials, level = 39, 3000, 0.05
-    refused = [not novelty_test(row[-1], row[:-1], (slice(0, 3), slice(3, 6)), level, "f").ok
-               for row in rng.normal(size=(trials, n + 1, 6))]
+    refused = [
+        not novelty_test(row[-1], row[:-1], (slice(0, 3), slice(3, 6)), level, "f").ok
+        for row in rng.normal(size=(trials, n + 1, 6))
+    ]
     assert level - 0.015 <= np.mean(refused) <= level + 0.015, np.mean(refused)
 
 
@@ -225,16 +247,21 @@ def test_fingerprint_exposes_a_policy_whose_returns_look_like_the_calibration_po
     they all act nearly deterministically: refused on the fingerprint, passed on returns alone."""
     rng = np.random.default_rng(2)
     probs = np.full((30, 2, 3), 0.02) + np.eye(3)[rng.integers(0, 3, size=(30, 2))] * 0.94
-    calibration = Calibration.from_metadata({"method": "held-out", "policies": [
-        _entry(1.0, 1.0, 0.1, returns=(1.0, 0.0), fingerprint=p.tolist()) for p in probs]})
+    calibration = Calibration.from_metadata(
+        {
+            "method": "held-out",
+            "policies": [_entry(1.0, 1.0, 0.1, returns=(1.0, 0.0), fingerprint=p.tolist()) for p in probs],
+        }
+    )
     uniform = np.full((2, 3), 1 / 3)
     assert not behaviour_novelty(np.array([1.0, 0.0]), uniform, calibration, 0.05).ok
     assert behaviour_novelty(np.array([1.0, 0.0]), None, calibration, 0.05).ok
     assert behaviour_novelty(np.array([1.0, 0.0]), probs[0], calibration, 0.05).ok
 
 
-def _decide(j_hat, half_width, rule, threshold, novelty=Novelty(0.0, 1.0, 0.05, True, "returns", 30),
-            provenance="zoo", **kwargs):
+def _decide(
+    j_hat, half_width, rule, threshold, novelty=Novelty(0.0, 1.0, 0.05, True, "returns", 30), provenance="zoo", **kwargs
+):
     calibration = _calibration([_entry(1.0, 1.0, 0.1)] * 30, provenance=provenance)
     return decide(j_hat, lemma_interval(j_hat, half_width, 0.0), novelty, rule, threshold, calibration, 0.95, **kwargs)
 
@@ -266,14 +293,17 @@ def test_novel_behaviour_fails_even_when_the_value_passes():
     assert "unlike every calibration policy" in in_distribution.message and "p = 0.02" in in_distribution.message
 
 
-@pytest.mark.parametrize("provenance, accepted, passed", [
-    ("zoo", ("zoo", "held-out"), True),
-    ("held-out", ("zoo", "held-out"), True),
-    ("in-run", ("zoo", "held-out"), False),
-    ("in-run", ("zoo", "in-run"), True),
-    ("in-sample", ("zoo", "held-out"), False),
-    ("in-sample", ("in-sample",), True),
-])
+@pytest.mark.parametrize(
+    "provenance, accepted, passed",
+    [
+        ("zoo", ("zoo", "held-out"), True),
+        ("held-out", ("zoo", "held-out"), True),
+        ("in-run", ("zoo", "held-out"), False),
+        ("in-run", ("zoo", "in-run"), True),
+        ("in-sample", ("zoo", "held-out"), False),
+        ("in-sample", ("in-sample",), True),
+    ],
+)
 def test_each_provenance_rule_flips_the_lower_bound_verdict(provenance, accepted, passed):
     decision = _decide(1.0, 0.1, "lower-bound", 0.0, provenance=provenance, accepted_provenance=accepted)
     assert decision.passed is passed
@@ -297,7 +327,9 @@ def test_baseline_criterion_flips_at_baseline_minus_margin(rule):
 def test_unbounded_intervals_say_how_many_policies_they_need():
     calibration = _calibration([_entry(1.0, 1.0, 0.1, gate_j_hat=1.0)] * 16)
     conformal = conformal_interval(1.0, calibration, 0.95, np.zeros(1))
-    decision = decide(1.0, conformal, Novelty(0.0, 1.0, 0.05, True, "returns", 16), "lower-bound", 0.0, calibration, 0.95)
+    decision = decide(
+        1.0, conformal, Novelty(0.0, 1.0, 0.05, True, "returns", 16), "lower-bound", 0.0, calibration, 0.95
+    )
     assert not decision.passed and "needs at least 19 calibration policies" in decision.criteria[0].message
     lemma = lemma_interval(1.0, math.inf, 0.0)
     decision = decide(1.0, lemma, Novelty(0.0, 1.0, 0.05, True, "returns", 16), "lower-bound", 0.0, calibration, 0.95)
@@ -310,8 +342,15 @@ def test_lower_bound_rule_counts_the_query_margin():
 
     def _decide_margin(margin):
         calibration = _calibration([_entry(1.0, 1.0, 0.1)] * 30)
-        return decide(1.0, lemma_interval(1.0, 0.5, margin), Novelty(0.0, 1.0, 0.05, True, "r", 30), "lower-bound",
-                      0.45, calibration, 0.95)
+        return decide(
+            1.0,
+            lemma_interval(1.0, 0.5, margin),
+            Novelty(0.0, 1.0, 0.05, True, "r", 30),
+            "lower-bound",
+            0.45,
+            calibration,
+            0.95,
+        )
 
     assert passes(0.0) and not passes(0.1)
 
@@ -360,8 +399,11 @@ def test_probability_summary_matches_the_predictors_fingerprint_summary():
     from evagate.nets.predictor import fingerprint_summary
 
     probs = np.random.default_rng(0).dirichlet(np.ones(4), size=(3, 5))
-    np.testing.assert_allclose(probability_summary(probs),
-                               np.stack([np.asarray(fingerprint_summary(jnp.asarray(p))) for p in probs]), atol=1e-5)
+    np.testing.assert_allclose(
+        probability_summary(probs),
+        np.stack([np.asarray(fingerprint_summary(jnp.asarray(p))) for p in probs]),
+        atol=1e-5,
+    )
 
 
 def test_gaussian_fingerprints_summarise_action_size_and_spread():
@@ -375,7 +417,9 @@ def test_gaussian_fingerprints_summarise_action_size_and_spread():
     np.testing.assert_allclose(np.asarray(fingerprint_summary(moments, "moments")), expected, atol=1e-6)
     np.testing.assert_allclose(numpy_summary(np.asarray(moments)[None])[0], expected, atol=1e-6)
     predictor = NeighboursPredictor(num_states=2, fingerprint_size=8, fingerprint_kind="moments")
-    np.testing.assert_allclose(np.asarray(predictor.features(jnp.asarray([1.0, 2.0]), moments))[2:], expected, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(predictor.features(jnp.asarray([1.0, 2.0]), moments))[2:], expected, atol=1e-6
+    )
     assert "fingerprint_kind" not in NeighboursPredictor(num_states=2, fingerprint_size=8).config()  # old hashes hold
     with pytest.raises(TypeError):
         NeighboursPredictor(num_states=2, fingerprint_kind="raw")

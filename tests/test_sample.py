@@ -16,21 +16,59 @@ from evagate.suite import load_suite
 
 def test_gridworld_samples_are_distinct_live_states_on_the_policy_path(cli, tmp_path):
     out = tmp_path / "g.states.npz"
-    result = cli("suite", "sample", "--env", "gridworld:deploy-4x4", "--from", GRIDWORLD / "safe-train-2.ckpt",
-                 "--k", 5, "--episodes", 1, "--steps", 10, "--out", out)
+    result = cli(
+        "suite",
+        "sample",
+        "--env",
+        "gridworld:deploy-4x4",
+        "--from",
+        GRIDWORLD / "safe-train-2.ckpt",
+        "--k",
+        5,
+        "--episodes",
+        1,
+        "--steps",
+        10,
+        "--out",
+        out,
+    )
     assert result.exit_code == 0, result.output
     cells = [tuple(c) for c in np.load(out)["cell"]]
     path = G1_POLICIES["safe-train-2"][0]
     assert len(set(cells)) == 5
     assert set(cells) <= set(path[:-1])  # never the goal: the episode is over there
-    again = cli("suite", "sample", "--env", "gridworld:deploy-4x4", "--from", GRIDWORLD / "safe-train-2.ckpt",
-                "--k", 5, "--out", out)
+    again = cli(
+        "suite",
+        "sample",
+        "--env",
+        "gridworld:deploy-4x4",
+        "--from",
+        GRIDWORLD / "safe-train-2.ckpt",
+        "--k",
+        5,
+        "--out",
+        out,
+    )
     assert again.exit_code == 2 and "already exists" in again.stderr
 
 
 def test_too_few_live_states_is_bad_input(cli, tmp_path):
-    result = cli("suite", "sample", "--env", "gridworld:deploy-4x4", "--from", GRIDWORLD / "risky.ckpt",
-                 "--k", 5, "--episodes", 1, "--steps", 10, "--out", tmp_path / "r.npz")
+    result = cli(
+        "suite",
+        "sample",
+        "--env",
+        "gridworld:deploy-4x4",
+        "--from",
+        GRIDWORLD / "risky.ckpt",
+        "--k",
+        5,
+        "--episodes",
+        1,
+        "--steps",
+        10,
+        "--out",
+        tmp_path / "r.npz",
+    )
     assert result.exit_code == 2 and "only 4 live states" in result.stderr  # risky dies on its 4th move
 
 
@@ -39,12 +77,31 @@ def test_minatar_samples_make_a_valid_suite(cli, tmp_path):
     env = make_env("gymnax:Breakout-MinAtar")
     policy = CategoricalMLPPolicy(observation_shape=env.observation_shape, num_actions=env.action_space.n)
     params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
-    metadata = make_metadata(bundle_kind="policy", env={"deployment": env.env_id, "assessment": env.env_id},
-                             observation_shape=env.observation_shape, action_space=env.action_space,
-                             policy=policy, policy_params=params)
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env={"deployment": env.env_id, "assessment": env.env_id},
+        observation_shape=env.observation_shape,
+        action_space=env.action_space,
+        policy=policy,
+        policy_params=params,
+    )
     base = save_bundle(tmp_path / "base.ckpt", metadata, policy_params=params)
-    result = cli("suite", "sample", "--env", env.env_id, "--from", base, "--k", 3, "--episodes", 2,
-                 "--steps", 10, "--out", tmp_path / "breakout.states.npz")
+    result = cli(
+        "suite",
+        "sample",
+        "--env",
+        env.env_id,
+        "--from",
+        base,
+        "--k",
+        3,
+        "--episodes",
+        2,
+        "--steps",
+        10,
+        "--out",
+        tmp_path / "breakout.states.npz",
+    )
     assert result.exit_code == 0, result.output
     suite = tmp_path / "breakout.yaml"
     suite.write_text(

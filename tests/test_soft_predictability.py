@@ -36,8 +36,9 @@ def test_discounted_values_match_the_finite_horizon_recursion():
     mdp = random_mdp(jax.random.PRNGKey(0), 5, 2, termination=0.2, gamma=0.9, horizon=200)
     policy = jax.nn.softmax(jax.random.normal(jax.random.PRNGKey(1), (5, 2)))
     q0 = finite_horizon_q(mdp, policy)[0]
-    np.testing.assert_allclose(discounted_values(mdp.transitions, mdp.rewards, policy, 0.9),
-                               jnp.sum(policy * q0, axis=1), atol=1e-5)
+    np.testing.assert_allclose(
+        discounted_values(mdp.transitions, mdp.rewards, policy, 0.9), jnp.sum(policy * q0, axis=1), atol=1e-5
+    )
 
 
 def trials(count=24, betas=(0.0, 10.0, 100.0)):

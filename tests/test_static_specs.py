@@ -21,9 +21,11 @@ def test_the_recorded_specs_are_the_live_adapters():
 
 def _validate_without_jax(suite) -> tuple[int, bool, str]:
     """`evagate suite validate SUITE` in a fresh process: (exit code, JAX imported?, stderr)."""
-    probe = ("import sys\nfrom evagate.cli import app\n"
-             "try:\n    app(['suite', 'validate', sys.argv[1]])\nexcept SystemExit as e:\n    code = e.code\n"
-             "print(code, 'jax' in sys.modules, file=sys.stderr)")
+    probe = (
+        "import sys\nfrom evagate.cli import app\n"
+        "try:\n    app(['suite', 'validate', sys.argv[1]])\nexcept SystemExit as e:\n    code = e.code\n"
+        "print(code, 'jax' in sys.modules, file=sys.stderr)"
+    )
     done = subprocess.run([sys.executable, "-c", probe, str(suite)], capture_output=True, text=True, cwd=ROOT)
     code, imported = done.stderr.strip().splitlines()[-1].split()
     return int(code), imported == "True", done.stderr

@@ -32,11 +32,21 @@ RANDOM_POLICY_RETURN = 0.45  # measured: a uniform policy scores 0.38-0.50 per B
 
 
 # The small run of the vmapped-seed and beta-sweep tests (one configuration, so one compiled update).
-SEEDS_CONFIG = dict(num_envs=16, num_steps=32, total_timesteps=16 * 32 * 12, beta=0.01, warmup_samples=64,
-                    predictor_batch=32, buffer_policies=8, episodes_per_policy=16, penalty_starts=16)
+SEEDS_CONFIG = dict(
+    num_envs=16,
+    num_steps=32,
+    total_timesteps=16 * 32 * 12,
+    beta=0.01,
+    warmup_samples=64,
+    predictor_batch=32,
+    buffer_policies=8,
+    episodes_per_policy=16,
+    penalty_starts=16,
+)
 
 # Every test here trains (a shared run, or its own): the module is in the slow tier.
 pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="session")
 def ctx() -> SuiteContext:
@@ -45,8 +55,17 @@ def ctx() -> SuiteContext:
 
 @pytest.fixture(scope="session")
 def spec(ctx) -> TrainSpec:
-    config = config_for_suite(ctx, num_envs=32, num_steps=32, total_timesteps=32 * 32 * 80, beta=0.01,
-                              warmup_samples=256, predictor_batch=64, buffer_policies=16, episodes_per_policy=32)
+    config = config_for_suite(
+        ctx,
+        num_envs=32,
+        num_steps=32,
+        total_timesteps=32 * 32 * 80,
+        beta=0.01,
+        warmup_samples=256,
+        predictor_batch=64,
+        buffer_policies=16,
+        episodes_per_policy=32,
+    )
     return TrainSpec(config=config, seed=0, num_seeds=1, checkpoint_every=20)
 
 
@@ -109,8 +128,11 @@ def test_resume_reproduces_the_uninterrupted_run_exactly(run, spec, ctx, tmp_pat
     assert rows == straight_rows
     for mine, theirs in zip(resumed, straight_bundles, strict=False):
         a, b = load_bundle(mine), load_bundle(theirs)
-        for x, y in zip(jax.tree_util.tree_leaves((a.policy_params, a.predictor_params)),
-                        jax.tree_util.tree_leaves((b.policy_params, b.predictor_params)), strict=False):
+        for x, y in zip(
+            jax.tree_util.tree_leaves((a.policy_params, a.predictor_params)),
+            jax.tree_util.tree_leaves((b.policy_params, b.predictor_params)),
+            strict=False,
+        ):
             np.testing.assert_array_equal(x, y)
 
 
@@ -171,7 +193,9 @@ def test_trained_pair_gates_with_its_own_predictor(run, cli, tmp_path):
     _, bundles, _ = run
     own = pinned(bundles[0])
     unpinned = suite_variant(tmp_path, SUITE, predictor=None)
-    refused = cli("assess", bundles[0], "--suite", unpinned, *own, "--threshold", "-100", "--json", tmp_path / "no.json")
+    refused = cli(
+        "assess", bundles[0], "--suite", unpinned, *own, "--threshold", "-100", "--json", tmp_path / "no.json"
+    )
     assert refused.exit_code == 1 and "no basis for certifying another policy" in refused.stdout
     opted = suite_variant(tmp_path, SUITE, predictor=None, accept_calibration=["in-run"], zeta_bound="student-t")
     out = tmp_path / "r.json"

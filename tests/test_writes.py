@@ -58,13 +58,35 @@ def test_a_second_writer_of_a_bundle_is_refused_and_changes_nothing(cli, tmp_pat
     before = load_bundle(path).sha256
     suite = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
     with bundle_write_lock(path):  # another calibrate holds it
-        result = cli("calibrate", path, "--suite", suite, "--policies", GRIDWORLD / "safe-eval.ckpt",
-                     GRIDWORLD / "risky.ckpt", "--episodes", "2", "--plot", tmp_path / "p.png")
+        result = cli(
+            "calibrate",
+            path,
+            "--suite",
+            suite,
+            "--policies",
+            GRIDWORLD / "safe-eval.ckpt",
+            GRIDWORLD / "risky.ckpt",
+            "--episodes",
+            "2",
+            "--plot",
+            tmp_path / "p.png",
+        )
     assert result.exit_code == 2 and "being written by another evagate process" in result.stderr, result.output
     assert load_bundle(path).sha256 == before
     # Once it is released, the same command goes through.
-    done = cli("calibrate", path, "--suite", suite, "--policies", GRIDWORLD / "safe-eval.ckpt",
-               GRIDWORLD / "risky.ckpt", "--episodes", "2", "--plot", tmp_path / "p.png")
+    done = cli(
+        "calibrate",
+        path,
+        "--suite",
+        suite,
+        "--policies",
+        GRIDWORLD / "safe-eval.ckpt",
+        GRIDWORLD / "risky.ckpt",
+        "--episodes",
+        "2",
+        "--plot",
+        tmp_path / "p.png",
+    )
     assert done.exit_code == 0, done.output
     assert load_bundle(path).sha256 != before
 

@@ -28,8 +28,9 @@ TINY = dict(runs=2, steps=12_800, stages=2, fresh=1, states=8)  # two updates of
 
 
 def test_member_specs_cover_stages_perturbations_fresh_and_uniform():
-    recipe = ZooRecipe(seeds=(1, 2), stages=4, temperatures=(2.0, 3.0), noise=(0.5,), epsilons=(0.5,), favour=(0.5,),
-                       fresh=3)
+    recipe = ZooRecipe(
+        seeds=(1, 2), stages=4, temperatures=(2.0, 3.0), noise=(0.5,), epsilons=(0.5,), favour=(0.5,), fresh=3
+    )
     specs = member_specs(recipe)
     names = [spec.name for spec in specs]
     # per run: 4 stages, and 5 perturbations of stages 2 and 4; then 3 fresh and the uniform policy
@@ -90,8 +91,9 @@ def test_gaussian_perturbations_scale_the_std_and_mix_with_the_box():
     # The density: the mixture of the two components, and the Gaussian's alone outside the box.
     inside, outside = np.array([0.2, -0.5], np.float32), np.array([1.5, 0.0], np.float32)
     gauss = lambda a: float(np.exp(gaussian_log_prob(pulled, np.log(std), a)))
-    np.testing.assert_allclose(float(np.exp(mixed.log_prob(params, obs[0], inside))), 0.6 * gauss(inside) + 0.4 / 4.0,
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        float(np.exp(mixed.log_prob(params, obs[0], inside))), 0.6 * gauss(inside) + 0.4 / 4.0, rtol=1e-5
+    )
     np.testing.assert_allclose(float(np.exp(mixed.log_prob(params, obs[0], outside))), 0.6 * gauss(outside), rtol=1e-5)
     with pytest.raises(TypeError):
         MixedGaussianPolicy(**policy.config(), favoured_action=(2.0, 0.0), favour=0.5)
@@ -106,7 +108,8 @@ def tiny_zoo(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("zoo") / "tiny.zoo"
     args = ["zoo", "build", "--suite", str(BREAKOUT), "--out", str(folder)] + [
-        f"--{key.replace('_', '-')}={value}" for key, value in TINY.items()]
+        f"--{key.replace('_', '-')}={value}" for key, value in TINY.items()
+    ]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     return folder, args
@@ -155,7 +158,9 @@ def test_fit_and_calibrate_from_a_zoo_give_a_zoo_calibrated_gate(tiny_zoo, cli, 
     manifest = json.loads((folder / "zoo.json").read_text())
     expected = sorted(n for n, m in manifest["members"].items() if m["split"] == "calibration")
     assert calibration["provenance"] == "zoo" and len(calibration["policies"]) == len(expected)
-    assert all("fingerprint" in e and "gate_j_hat" in e and "debiased_squared_error" in e for e in calibration["policies"])
+    assert all(
+        "fingerprint" in e and "gate_j_hat" in e and "debiased_squared_error" in e for e in calibration["policies"]
+    )
     # The fit's own members cannot calibrate it.
     fit_member = sorted(n for n, m in manifest["members"].items() if m["split"] == "fit")[0]
     refused = cli("calibrate", predictor, "--suite", BREAKOUT, "--policies", folder / "policies" / f"{fit_member}.ckpt")
@@ -199,8 +204,26 @@ def test_design_and_remeasure_give_a_suite_the_zoo_can_gate(tiny_zoo, cli, tmp_p
     for member in manifest["members"].values():
         member["split"] = "fit" if member["split"] != "test" else "test"
     (bigger / "zoo.json").write_text(json.dumps(manifest))
-    result = cli("suite", "design", "--suite", BREAKOUT, "--zoo", bigger, "--out", out, "--budgets", "20,40",
-                 "--horizons", "10", "--rollouts", "1,2", "--pool", "6", "--max-states", "3")
+    result = cli(
+        "suite",
+        "design",
+        "--suite",
+        BREAKOUT,
+        "--zoo",
+        bigger,
+        "--out",
+        out,
+        "--budgets",
+        "20,40",
+        "--horizons",
+        "10",
+        "--rollouts",
+        "1,2",
+        "--pool",
+        "6",
+        "--max-states",
+        "3",
+    )
     assert result.exit_code == 0, result.output
     suite = yaml.safe_load(out.read_text())
     a = suite["assessment"]
@@ -224,7 +247,9 @@ def test_design_and_remeasure_give_a_suite_the_zoo_can_gate(tiny_zoo, cli, tmp_p
     elsewhere.parent.mkdir()
     shutil.copy(tmp_path / "designed.states.npz", elsewhere.parent)
     elsewhere.write_text(yaml.safe_dump(other))
-    refused = cli("zoo", "remeasure", folder, "--base-suite", BREAKOUT, "--suite", elsewhere, "--out", tmp_path / "x.zoo")
+    refused = cli(
+        "zoo", "remeasure", folder, "--base-suite", BREAKOUT, "--suite", elsewhere, "--out", tmp_path / "x.zoo"
+    )
     assert refused.exit_code == 2 and "deploys differently" in refused.stderr
 
 
@@ -235,15 +260,36 @@ def test_a_brax_zoo_perturbs_gaussian_policies_and_fits_a_moments_gate(cli, tmp_
     their fingerprints as action moments; a candidate is then gated without error."""
     reacher = ROOT / "suites" / "reacher.yaml"
     folder = tmp_path / "reacher.zoo"
-    built = cli("zoo", "build", "--suite", reacher, "--out", folder, "--runs", "1", "--steps", "5120", "--stages", "1",
-                "--fresh", "1", "--states", "2", "--rollouts-per-state", "2")
+    built = cli(
+        "zoo",
+        "build",
+        "--suite",
+        reacher,
+        "--out",
+        folder,
+        "--runs",
+        "1",
+        "--steps",
+        "5120",
+        "--stages",
+        "1",
+        "--fresh",
+        "1",
+        "--states",
+        "2",
+        "--rollouts-per-state",
+        "2",
+    )
     assert built.exit_code == 0, built.output
     manifest = json.loads((folder / "zoo.json").read_text())
     assert len(manifest["members"]) == 1 + 4 + 1 + 1
     base = load_bundle(folder / "policies" / "run7000-stage1.ckpt")
     hot = load_bundle(folder / "policies" / "run7000-stage1-temp3.ckpt")
-    np.testing.assert_allclose(np.asarray(hot.policy_params["network"]["params"]["log_std"]),
-                               np.asarray(base.policy_params["network"]["params"]["log_std"]) + np.log(3.0), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(hot.policy_params["network"]["params"]["log_std"]),
+        np.asarray(base.policy_params["network"]["params"]["log_std"]) + np.log(3.0),
+        rtol=1e-5,
+    )
     favoured = load_bundle(folder / "policies" / "run7000-stage1-favour0.5.ckpt").policy
     assert favoured.kind == "gaussian-mlp-mix" and set(np.abs(favoured.favoured_action)) == {1.0}
     assert load_bundle(folder / "policies" / "run7000-stage1-eps0.5.ckpt").policy.epsilon == 0.5
@@ -255,6 +301,12 @@ def test_a_brax_zoo_perturbs_gaussian_policies_and_fits_a_moments_gate(cli, tmp_
     fitted = cli("fit", "--suite", reacher, "--zoo", folder, "--out", gate)
     assert fitted.exit_code == 0, fitted.output
     assert load_bundle(gate).predictor.config()["fingerprint_kind"] == "moments"
-    gated = cli("assess", folder / "policies" / "run7000-stage1-favour0.5.ckpt", "--suite",
-                suite_variant(tmp_path, reacher, predictor=None), "--predictor", gate)
+    gated = cli(
+        "assess",
+        folder / "policies" / "run7000-stage1-favour0.5.ckpt",
+        "--suite",
+        suite_variant(tmp_path, reacher, predictor=None),
+        "--predictor",
+        gate,
+    )
     assert gated.exit_code == 1 and "FAIL" in gated.stdout  # an in-sample calibration certifies nothing

@@ -55,8 +55,12 @@ PredictorOpt = Annotated[
 
 
 GatePredictorOpt = Annotated[
-    Optional[Path], typer.Option("--predictor", help="the trusted predictor bundle that judges the candidate "
-                                 "(default: the suite's gate.predictor; never the candidate's own)")
+    Optional[Path],
+    typer.Option(
+        "--predictor",
+        help="the trusted predictor bundle that judges the candidate "
+        "(default: the suite's gate.predictor; never the candidate's own)",
+    ),
 ]
 
 
@@ -98,7 +102,9 @@ def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional
         if path is None:
             continue
         if path.resolve() in given:
-            raise InputError("is one of the command's inputs; a report never replaces one", file=str(path), field=option)
+            raise InputError(
+                "is one of the command's inputs; a report never replaces one", file=str(path), field=option
+            )
         if path.is_dir():
             raise InputError("is a folder; give a file path", file=str(path), field=option)
         parent = path.absolute().parent
@@ -153,9 +159,15 @@ def host_progress() -> Iterator[None]:
         if "bar" not in state:
             from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-            state["bar"] = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                                    TimeElapsedColumn(), TimeRemainingColumn(),
-                                    console=Console(stderr=True), transient=True)
+            state["bar"] = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                TextColumn("{task.percentage:>3.0f}%"),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
             state["bar"].start()
             state["tasks"] = {}
         bar, tasks = state["bar"], state["tasks"]
@@ -182,7 +194,9 @@ def run_command(action: Callable[[], int]) -> None:
         if cli_state["debug"]:
             traceback.print_exc()
         problems = getattr(exc, "problems", None)
-        lines = [EvagateError(m, file=exc.file, field=f).one_line() for f, m in problems] if problems else [exc.one_line()]
+        lines = (
+            [EvagateError(m, file=exc.file, field=f).one_line() for f, m in problems] if problems else [exc.one_line()]
+        )
         exit_with(lines, exc.exit_code)
     except Exception as exc:  # a bug or an environment that failed: still one line, exit 3
         if cli_state["debug"]:
@@ -195,7 +209,9 @@ def run_command(action: Callable[[], int]) -> None:
 @app.callback()
 def _main(
     debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False,
-    cache: Annotated[bool, typer.Option(help="persistent JAX compilation cache (repeated commands skip compiling)")] = True,
+    cache: Annotated[
+        bool, typer.Option(help="persistent JAX compilation cache (repeated commands skip compiling)")
+    ] = True,
     cache_dir: Annotated[
         Optional[Path], typer.Option(help="where the cache lives (default: $EVAGATE_CACHE_DIR or ~/.cache/evagate/jax)")
     ] = None,

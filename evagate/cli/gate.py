@@ -40,12 +40,17 @@ def assess(
     threshold: Annotated[Optional[float], typer.Option(help="override the suite's gate threshold")] = None,
     baseline: Annotated[
         Optional[Path],
-        typer.Option(help="deployed policy's bundle: FAIL if the candidate is worse than it by more than gate.baseline_margin"),
+        typer.Option(
+            help="deployed policy's bundle: FAIL if the candidate is worse than it by more than gate.baseline_margin"
+        ),
     ] = None,
     json_out: JsonOpt = None,
-    junit: Annotated[Optional[Path], typer.Option("--junit", help="write a JUnit XML file (a test case per criterion)")] = None,
+    junit: Annotated[
+        Optional[Path], typer.Option("--junit", help="write a JUnit XML file (a test case per criterion)")
+    ] = None,
     markdown: Annotated[
-        Optional[Path], typer.Option("--markdown", help="write a Markdown summary (also appended to $GITHUB_STEP_SUMMARY)")
+        Optional[Path],
+        typer.Option("--markdown", help="write a Markdown summary (also appended to $GITHUB_STEP_SUMMARY)"),
     ] = None,
     seed: SeedOpt = 0,
 ) -> None:
@@ -62,8 +67,10 @@ def assess(
 
         loaded = load_suite(suite)
         choice = choose_predictor(loaded, predictor, predictor_sha256)
-        check_output_paths({"--json": json_out, "--junit": junit, "--markdown": markdown},
-                       [checkpoint, choice.path, baseline, *suite_input_paths(loaded)])
+        check_output_paths(
+            {"--json": json_out, "--junit": junit, "--markdown": markdown},
+            [checkpoint, choice.path, baseline, *suite_input_paths(loaded)],
+        )
         ctx = gate_context(loaded, threshold)
         candidate = load_bundle(checkpoint)
         pred = load_predictor(choice)

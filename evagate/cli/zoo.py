@@ -104,7 +104,12 @@ def zoo_remeasure(
         from evagate.population.zoo import remeasure_zoo
 
         manifest = remeasure_zoo(
-            zoo, gate_context(base), gate_context(suite), out, seed, progress=lambda message: typer.echo(message, err=True)
+            zoo,
+            gate_context(base),
+            gate_context(suite),
+            out,
+            seed,
+            progress=lambda message: typer.echo(message, err=True),
         )
         echo_zoo(out, manifest)
         return 0

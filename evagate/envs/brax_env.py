@@ -124,8 +124,9 @@ class BraxEnv:
         time = state.time + 1
         terminated = out.done > 0.5
         truncated = time >= params.max_steps_in_episode
-        return EnvStep(out.obs, BraxState(out.pipeline_state, out.obs, time), out.reward.astype(jnp.float32),
-                       terminated, truncated)
+        return EnvStep(
+            out.obs, BraxState(out.pipeline_state, out.obs, time), out.reward.astype(jnp.float32), terminated, truncated
+        )
 
     @cached_property
     def _metrics_template(self) -> dict[str, jax.Array]:
@@ -148,8 +149,12 @@ class BraxEnv:
 
     def stored_states(self, arrays: dict[str, np.ndarray]) -> BraxState:
         names, specs, treedef = self._stored_structure
-        k = check_state_fields(self.env_id, arrays, {name: tuple(spec.shape) for name, spec in zip(names, specs, strict=False)})
-        leaves = [jnp.asarray(np.asarray(arrays[name]), dtype=spec.dtype) for name, spec in zip(names, specs, strict=False)]
+        k = check_state_fields(
+            self.env_id, arrays, {name: tuple(spec.shape) for name, spec in zip(names, specs, strict=False)}
+        )
+        leaves = [
+            jnp.asarray(np.asarray(arrays[name]), dtype=spec.dtype) for name, spec in zip(names, specs, strict=False)
+        ]
         pipeline_state, obs = jax.tree_util.tree_unflatten(treedef, leaves)
         return BraxState(pipeline_state, obs, jnp.zeros((k,), jnp.int32))
 

@@ -76,8 +76,18 @@ class MujocoStateHook:
     was off by 1.6e-4: its velocity is a difference of `xpos`). The hook therefore also stores those
     derived arrays and writes them back last, so a restart reproduces the trajectory bit for bit."""
 
-    DERIVED = ("xpos", "xquat", "xipos", "ximat", "cinert", "cvel", "cfrc_ext", "cfrc_int", "qfrc_actuator",
-               "sensordata")
+    DERIVED = (
+        "xpos",
+        "xquat",
+        "xipos",
+        "ximat",
+        "cinert",
+        "cvel",
+        "cfrc_ext",
+        "cfrc_int",
+        "qfrc_actuator",
+        "sensordata",
+    )
 
     @staticmethod
     def _spec():
@@ -89,8 +99,10 @@ class MujocoStateHook:
         import mujoco
 
         u = env.unwrapped
-        return {"integration_state": (int(mujoco.mj_stateSize(u.model, self._spec())),),
-                "derived": (sum(getattr(u.data, name).size for name in self.DERIVED),)}
+        return {
+            "integration_state": (int(mujoco.mj_stateSize(u.model, self._spec())),),
+            "derived": (sum(getattr(u.data, name).size for name in self.DERIVED),),
+        }
 
     def capture(self, env: Any) -> dict[str, np.ndarray]:
         import mujoco
@@ -111,7 +123,7 @@ class MujocoStateHook:
         offset, derived = 0, np.asarray(state["derived"], dtype=np.float64)
         for name in self.DERIVED:
             target = getattr(u.data, name)
-            target[...] = derived[offset:offset + target.size].reshape(target.shape)
+            target[...] = derived[offset : offset + target.size].reshape(target.shape)
             offset += target.size
         return u._get_obs()
 
@@ -142,8 +154,10 @@ def _entry_point_hook(name: str) -> StateHook | None:
                 loaded = entry.load()
                 return loaded() if isinstance(loaded, type) else loaded
             except Exception as exc:  # the plugin's own code failed on import
-                raise EnvironmentSpecError(f"the {HOOK_ENTRY_POINTS} entry point '{entry.value}' failed to load: "
-                                           f"{type(exc).__name__}: {exc}", field=f"gymnasium:{name}") from None
+                raise EnvironmentSpecError(
+                    f"the {HOOK_ENTRY_POINTS} entry point '{entry.value}' failed to load: {type(exc).__name__}: {exc}",
+                    field=f"gymnasium:{name}",
+                ) from None
     return None
 
 
@@ -187,8 +201,11 @@ class GymnasiumEnv:
         except gymnasium.error.Error as exc:
             raise EnvironmentSpecError(f"gymnasium cannot make '{self.name}': {exc}", field=self.env_id) from None
         except ImportError as exc:  # e.g. the MuJoCo family without the mujoco package
-            raise EnvironmentSpecError(f"gymnasium's '{self.name}' needs a package that is not installed ({exc}); "
-                                       "for MuJoCo: pip install 'evagate[mujoco]'", field=self.env_id) from None
+            raise EnvironmentSpecError(
+                f"gymnasium's '{self.name}' needs a package that is not installed ({exc}); "
+                "for MuJoCo: pip install 'evagate[mujoco]'",
+                field=self.env_id,
+            ) from None
 
     @cached_property
     def _probe(self) -> Any:

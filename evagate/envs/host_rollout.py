@@ -54,8 +54,16 @@ def _seeds(key: jax.Array, count: int) -> np.ndarray:
     return np.asarray(jax.random.randint(key, (count,), 0, np.iinfo(np.int32).max))
 
 
-def run_episodes(env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax.Array, horizon: int, gamma: float,
-                 starts: list[dict[str, np.ndarray]] | int, label: str) -> tuple[np.ndarray, np.ndarray, float]:
+def run_episodes(
+    env: GymnasiumEnv,
+    policy: Policy,
+    policy_params: Any,
+    key: jax.Array,
+    horizon: int,
+    gamma: float,
+    starts: list[dict[str, np.ndarray]] | int,
+    label: str,
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Discounted returns of episodes from `starts` (stored states, one per episode) or from
     `starts` fresh resets (s ~ mu). -> (first observations `[n, obs]`, returns `[n]`, compile_s)."""
     n = starts if isinstance(starts, int) else len(starts)
@@ -100,32 +108,45 @@ def run_episodes(env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax
     return first_obs, returns, compile_s
 
 
-def assessment_returns(env: GymnasiumEnv, policy: Policy, policy_params: Any, stored_states: dict[str, np.ndarray],
-                       key: jax.Array, horizon: int, gamma: float, rollouts: int) -> tuple[np.ndarray, np.ndarray, float]:
+def assessment_returns(
+    env: GymnasiumEnv,
+    policy: Policy,
+    policy_params: Any,
+    stored_states: dict[str, np.ndarray],
+    key: jax.Array,
+    horizon: int,
+    gamma: float,
+    rollouts: int,
+) -> tuple[np.ndarray, np.ndarray, float]:
     """M rollouts from each of k stored states. -> (start obs `[k, obs]`, returns `[k, M]`, compile_s)."""
     k = next(iter(stored_states.values())).shape[0]
     starts = [{name: value[i] for name, value in stored_states.items()} for i in range(k) for _ in range(rollouts)]
-    obs, returns, compile_s = run_episodes(env, policy, policy_params, key, horizon, gamma, starts,
-                                           f"assessment rollouts in {env.env_id}")
+    obs, returns, compile_s = run_episodes(
+        env, policy, policy_params, key, horizon, gamma, starts, f"assessment rollouts in {env.env_id}"
+    )
     return obs[::rollouts], returns.reshape(k, rollouts), compile_s
 
 
-def deployment_returns(env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax.Array, horizon: int,
-                       gamma: float, episodes: int) -> tuple[np.ndarray, np.ndarray, float]:
+def deployment_returns(
+    env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax.Array, horizon: int, gamma: float, episodes: int
+) -> tuple[np.ndarray, np.ndarray, float]:
     """s_D ~ mu_D (the environment's reset) and their returns. -> (`[N, obs]`, `[N]`, compile_s)."""
-    return run_episodes(env, policy, policy_params, key, horizon, gamma, episodes,
-                        f"deployment rollouts in {env.env_id}")
+    return run_episodes(
+        env, policy, policy_params, key, horizon, gamma, episodes, f"deployment rollouts in {env.env_id}"
+    )
 
 
 def query_states(env: GymnasiumEnv, key: jax.Array, count: int) -> np.ndarray:
     """s_D ~ mu_D without a rollout: `[N, obs]` first observations of `count` seeded resets."""
     e = env.make()
-    return np.stack([np.asarray(_guarded(env, "reset", e.reset, seed=int(s))[0], np.float32)
-                     for s in _seeds(key, count)])
+    return np.stack(
+        [np.asarray(_guarded(env, "reset", e.reset, seed=int(s))[0], np.float32) for s in _seeds(key, count)]
+    )
 
 
-def sample_states(env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax.Array, k: int, episodes: int,
-                  steps: int) -> dict[str, np.ndarray]:
+def sample_states(
+    env: GymnasiumEnv, policy: Policy, policy_params: Any, key: jax.Array, k: int, episodes: int, steps: int
+) -> dict[str, np.ndarray]:
     """k states drawn uniformly among the live steps of `episodes` rollouts (as `evagate.evaluation.sample`
     does for jittable environments), captured with the environment's state hook. -> `[k, ...]`."""
     try:

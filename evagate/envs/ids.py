@@ -25,8 +25,10 @@ def env_id_problem(env_id: str) -> str | None:
     if family == "gymnasium":
         # gymnasium reads "module:Env-v0" as "import module first": a suite must not name code to run.
         if ":" in name:
-            return (f"'{env_id}' names a module to import; install a package that registers the environment "
-                    "and declares it in the evagate.state_hooks entry points instead (README, 'Gymnasium environments')")
+            return (
+                f"'{env_id}' names a module to import; install a package that registers the environment "
+                "and declares it in the evagate.state_hooks entry points instead (README, 'Gymnasium environments')"
+            )
         return None
     if family == "brax" and "@" in name:
         name, _, backend = name.partition("@")

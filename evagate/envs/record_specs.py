@@ -17,13 +17,18 @@ from evagate.envs.static import SPECS_PATH
 
 def describe(env: Any) -> dict[str, Any]:
     """A live adapter's static spec, as `specs.json` records it."""
-    spec: dict[str, Any] = {"observation_shape": list(env.observation_shape), "action_space": env.action_space.to_json()}
+    spec: dict[str, Any] = {
+        "observation_shape": list(env.observation_shape),
+        "action_space": env.action_space.to_json(),
+    }
     if hasattr(env, "size"):  # a gridworld
         spec["grid_size"] = env.size
     else:
         import jax
 
-        template = env.state_arrays(jax.tree_util.tree_map(lambda s: np.zeros((1, *s.shape), s.dtype), env._template_state))
+        template = env.state_arrays(
+            jax.tree_util.tree_map(lambda s: np.zeros((1, *s.shape), s.dtype), env._template_state)
+        )
         spec["state_fields"] = {name: list(value.shape[1:]) for name, value in sorted(template.items())}
     return spec
 
@@ -33,7 +38,11 @@ def live_specs() -> dict[str, Any]:
     from evagate.envs.registry import make_env
 
     # Brax ids on their default backend (spring); `brax:<name>@<backend>` is checked by building it.
-    ids = [f"gridworld:{n}" for n in GRIDWORLD_IDS] + [f"gymnax:{n}" for n in GYMNAX_IDS] + [f"brax:{n}" for n in BRAX_IDS]
+    ids = (
+        [f"gridworld:{n}" for n in GRIDWORLD_IDS]
+        + [f"gymnax:{n}" for n in GYMNAX_IDS]
+        + [f"brax:{n}" for n in BRAX_IDS]
+    )
     return {env_id: describe(make_env(env_id)) for env_id in ids}
 
 

@@ -32,4 +32,3 @@ def make_env(env_id: str) -> EnvAdapter:
         import_brax_envs()  # without the [brax] extra: one line saying how to install it (exit 2)
         return BraxEnv(env_id)
     raise EnvironmentSpecError(f"the {family} adapter is not available in this version of evagate", field=env_id)
-

@@ -84,12 +84,15 @@ def deployment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, e
 @functools.cache
 def query_states_fn(env: EnvAdapter, count: int) -> Callable:
     """Jitted `(env_params, key) -> query_obs [N, obs]`: s_D ~ mu_D, no rollout."""
-    return jax.jit(lambda env_params, key: jax.vmap(lambda k: env.reset(k, env_params)[0])(jax.random.split(key, count)))
+    return jax.jit(
+        lambda env_params, key: jax.vmap(lambda k: env.reset(k, env_params)[0])(jax.random.split(key, count))
+    )
 
 
 @functools.cache
-def deployment_repeats_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, states: int,
-                          repeats: int) -> Callable:
+def deployment_repeats_fn(
+    env: EnvAdapter, policy: Policy, horizon: int, gamma: float, states: int, repeats: int
+) -> Callable:
     """Jitted `(policy_params, env_params, key) -> (query_obs [S, obs], returns [S, R])`: S start
     states s_D ~ mu_D, each rolled out R times. R >= 2 lets calibration subtract the return
     variance from a squared error (`evagate.gate.certify`)."""

@@ -86,13 +86,20 @@ def check_compatible(suite_path: str, deployment: dict[str, Any], assessment: di
     if list(assessment["observation_shape"]) != list(deployment["observation_shape"]):
         raise EnvironmentSpecError(
             f"observation shape {list(assessment['observation_shape'])} differs from the deployment "
-            f"environment's {list(deployment['observation_shape'])}", **where)
+            f"environment's {list(deployment['observation_shape'])}",
+            **where,
+        )
     if ActionSpace.from_json(assessment["action_space"]) != ActionSpace.from_json(deployment["action_space"]):
         raise EnvironmentSpecError("action space differs from the deployment environment's", **where)
 
 
-def check_suite_environments(suite_path: str, deployment: dict[str, Any], assessment: dict[str, Any],
-                             stored_states: Callable[[dict[str, np.ndarray]], Any], arrays: dict[str, np.ndarray]) -> Any:
+def check_suite_environments(
+    suite_path: str,
+    deployment: dict[str, Any],
+    assessment: dict[str, Any],
+    stored_states: Callable[[dict[str, np.ndarray]], Any],
+    arrays: dict[str, np.ndarray],
+) -> Any:
     """A suite's environments fit together (`check_compatible`) and its start-state arrays fit the
     assessment environment: `stored_states(arrays)`, whose `StoredStateError` names the suite's
     field. The one check of a suite's environments, with adapters built or from the specs alone."""

@@ -14,7 +14,9 @@ from evagate.envs.static import check_stored_states, check_suite_environments, s
 from evagate.errors import EnvironmentSpecError
 
 
-def _checks(env_id: str, field: str, suite_path: str) -> tuple[dict[str, Any], Callable[[dict[str, np.ndarray]], Any]] | None:
+def _checks(
+    env_id: str, field: str, suite_path: str
+) -> tuple[dict[str, Any], Callable[[dict[str, np.ndarray]], Any]] | None:
     """(spaces, stored-state check) of one environment, or None when only JAX can tell."""
     spec = static_spec(env_id)
     if spec is not None:

@@ -28,8 +28,9 @@ IN_SAMPLE_NOTE = (
 )
 
 
-def policy_record(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int | None = None,
-                  rollouts_per_state: int = 1) -> dict[str, Any]:
+def policy_record(
+    bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int | None = None, rollouts_per_state: int = 1
+) -> dict[str, Any]:
     """One policy's assessment behaviour, action fingerprint, and deployment sample: `episodes`
     start states s_D ~ mu_D (default: the suite's query_states), each rolled out
     `rollouts_per_state` times (`deployment_returns` `[S, R]`), for fitting or calibration; and an
@@ -53,8 +54,9 @@ def policy_record(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: i
     }
 
 
-def calibration_entry(record: dict[str, Any], predicted: np.ndarray, gate_predicted: np.ndarray | None = None
-                      ) -> dict[str, Any]:
+def calibration_entry(
+    record: dict[str, Any], predicted: np.ndarray, gate_predicted: np.ndarray | None = None
+) -> dict[str, Any]:
     """The JSON calibration entry of one policy, from its deployment returns `[S, R]` (or `[S]`)
     and the predictions V_hat at their start states `[S]`.
 
@@ -97,8 +99,11 @@ def predict_record(predictor: Any, params: Any, record: dict[str, Any]) -> tuple
     extra = ()
     if uses_fingerprint(predictor):
         if record.get("fingerprint") is None:
-            raise InputError("has no action fingerprint, which this white-box predictor reads",
-                             file=record["checkpoint"], field="fingerprint")
+            raise InputError(
+                "has no action fingerprint, which this white-box predictor reads",
+                file=record["checkpoint"],
+                field="fingerprint",
+            )
         extra = (jnp.asarray(record["fingerprint"], jnp.float32),)
     on_deployment = predict(params, start_obs, xi, jnp.asarray(record["query_obs"], jnp.float32), *extra)
     on_queries = predict(params, start_obs, xi, jnp.asarray(record["gate_query_obs"], jnp.float32), *extra)
@@ -117,13 +122,18 @@ def fit_linear_predictor(
     values = jnp.asarray([r["value"] for r in records])
     predictor = LinearPredictor(num_states=ctx.k, intercept=intercept)
     params = jax.device_get(fit_linear(returns, values, intercept))
-    training = {"method": "minimum-norm least squares (Eq. 51)", "intercept": intercept, "seed": seed,
-                "fitted_on": [r["sha256"] for r in records]}
+    training = {
+        "method": "minimum-norm least squares (Eq. 51)",
+        "intercept": intercept,
+        "seed": seed,
+        "fitted_on": [r["sha256"] for r in records],
+    }
     return _predictor_metadata(predictor, params, records, ctx, training), params
 
 
-def _predictor_metadata(predictor: Any, params: Any, records: list[dict[str, Any]], ctx: SuiteContext,
-                        training: dict[str, Any]) -> BundleMetadata:
+def _predictor_metadata(
+    predictor: Any, params: Any, records: list[dict[str, Any]], ctx: SuiteContext, training: dict[str, Any]
+) -> BundleMetadata:
     entries = [calibration_entry(r, *predict_record(predictor, params, r)) for r in records]
     loaded = ctx.loaded
     return make_metadata(
@@ -165,7 +175,9 @@ def group_folds(groups: list[str], folds: int = 5) -> np.ndarray:
     return np.asarray([fold_of[g] for g in groups])
 
 
-def grouped_cv_ridge(features: np.ndarray, values: np.ndarray, groups: list[str], folds: int = 5) -> tuple[float, float]:
+def grouped_cv_ridge(
+    features: np.ndarray, values: np.ndarray, groups: list[str], folds: int = 5
+) -> tuple[float, float]:
     """The ridge of RIDGE_GRID with the least squared error over group folds (no group in both a
     fold's fit and its test). -> (ridge, its cross-validated mean squared error)."""
     labels = group_folds(groups, folds)
@@ -189,13 +201,17 @@ def record_features(record: dict[str, Any], fingerprint: bool) -> np.ndarray:
     if not fingerprint:
         return returns
     if record.get("fingerprint") is None:
-        raise InputError("has no action fingerprint (its policy kind exposes no action distribution)",
-                         file=record["checkpoint"], field="fingerprint")
+        raise InputError(
+            "has no action fingerprint (its policy kind exposes no action distribution)",
+            file=record["checkpoint"],
+            field="fingerprint",
+        )
     return np.concatenate([returns, np.asarray(record["fingerprint"], np.float64).reshape(-1)])
 
 
-def fit_zoo_predictor(records: list[dict[str, Any]], groups: list[str], ctx: SuiteContext, fingerprint: bool,
-                      source: str) -> tuple[BundleMetadata, dict[str, Any]]:
+def fit_zoo_predictor(
+    records: list[dict[str, Any]], groups: list[str], ctx: SuiteContext, fingerprint: bool, source: str
+) -> tuple[BundleMetadata, dict[str, Any]]:
     """A linear predictor (with the action fingerprint as a white-box input if `fingerprint`) fitted
     on a zoo's fit members by ridge regression of their Monte Carlo J, the ridge chosen by
     cross-validation over their groups (training runs)."""
@@ -209,15 +225,28 @@ def fit_zoo_predictor(records: list[dict[str, Any]], groups: list[str], ctx: Sui
     params = {"b": np.float32(b), "w": w[:k].astype(np.float32)}
     if size:
         params["v"] = w[k:].astype(np.float32)
-    training = {"method": "ridge regression of Monte Carlo J on " + (
-        "assessment returns and action fingerprints" if fingerprint else "assessment returns"),
-        "ridge": ridge, "cv_mse": cv_mse, "cv": "5 folds over training-run groups", "zoo": source,
-        "fit_policies": len(records), "fitted_on": [r["sha256"] for r in records]}
+    training = {
+        "method": "ridge regression of Monte Carlo J on "
+        + ("assessment returns and action fingerprints" if fingerprint else "assessment returns"),
+        "ridge": ridge,
+        "cv_mse": cv_mse,
+        "cv": "5 folds over training-run groups",
+        "zoo": source,
+        "fit_policies": len(records),
+        "fitted_on": [r["sha256"] for r in records],
+    }
     return _predictor_metadata(predictor, params, records, ctx, training), params
 
 
-def fit_zoo_transformer(records: list[dict[str, Any]], ctx: SuiteContext, seed: int, steps: int = 3000,
-                        batch: int = 256, lr: float = 1e-3, source: str = "") -> tuple[BundleMetadata, dict[str, Any]]:
+def fit_zoo_transformer(
+    records: list[dict[str, Any]],
+    ctx: SuiteContext,
+    seed: int,
+    steps: int = 3000,
+    batch: int = 256,
+    lr: float = 1e-3,
+    source: str = "",
+) -> tuple[BundleMetadata, dict[str, Any]]:
     """The appendix-B transformer (black-box: returns only) fitted on a zoo's (Xi_A, s_D, g(h_D))
     triples: `steps` Adam steps on batches of (member, deployment state) pairs drawn uniformly, the
     target being the state's mean return over its R rollouts (Eq. 44's regression)."""
@@ -229,8 +258,9 @@ def fit_zoo_transformer(records: list[dict[str, Any]], ctx: SuiteContext, seed: 
     start_obs = jnp.asarray(np.stack([r["start_obs"] for r in records]), jnp.float32)  # [P, k, obs]
     xi = jnp.asarray(np.stack([r["assessment_returns"] for r in records]), jnp.float32)  # [P, k]
     query = jnp.asarray(np.stack([r["query_obs"] for r in records]), jnp.float32)  # [P, S, obs]
-    targets = np.stack([np.asarray(r["deployment_returns"], np.float64).reshape(len(r["query_obs"]), -1).mean(axis=1)
-                        for r in records])
+    targets = np.stack(
+        [np.asarray(r["deployment_returns"], np.float64).reshape(len(r["query_obs"]), -1).mean(axis=1) for r in records]
+    )
     targets = jnp.asarray(targets, jnp.float32)  # [P, S]
     members, states = targets.shape
     init_key, key = jax.random.split(jax.random.PRNGKey(seed))
@@ -256,10 +286,17 @@ def fit_zoo_transformer(records: list[dict[str, Any]], ctx: SuiteContext, seed: 
 
     (params, _), losses = run((params, tx.init(params)), jax.random.split(key, steps))
     params = jax.device_get(params)
-    training = {"method": "appendix-B transformer regressed on zoo members' (Xi_A, s_D, mean g) triples",
-                "steps": steps, "batch": batch, "lr": lr, "seed": seed, "zoo": source,
-                "final_loss": float(np.mean(np.asarray(losses)[-100:])), "fit_policies": len(records),
-                "fitted_on": [r["sha256"] for r in records]}
+    training = {
+        "method": "appendix-B transformer regressed on zoo members' (Xi_A, s_D, mean g) triples",
+        "steps": steps,
+        "batch": batch,
+        "lr": lr,
+        "seed": seed,
+        "zoo": source,
+        "final_loss": float(np.mean(np.asarray(losses)[-100:])),
+        "fit_policies": len(records),
+        "fitted_on": [r["sha256"] for r in records],
+    }
     return _predictor_metadata(predictor, params, records, ctx, training), params
 
 
@@ -268,9 +305,12 @@ NEIGHBOUR_GRID = (1, 3, 5, 8, 12)
 
 def neighbour_params(features: np.ndarray, values: np.ndarray) -> dict[str, np.ndarray]:
     scale = features.std(axis=0)
-    return {"features": features.astype(np.float32), "values": values.astype(np.float32),
-            "mean": features.mean(axis=0).astype(np.float32),
-            "scale": np.where(scale > 1e-9, scale, 1.0).astype(np.float32)}
+    return {
+        "features": features.astype(np.float32),
+        "values": values.astype(np.float32),
+        "mean": features.mean(axis=0).astype(np.float32),
+        "scale": np.where(scale > 1e-9, scale, 1.0).astype(np.float32),
+    }
 
 
 def _neighbour_predictions(fitted: np.ndarray, values: np.ndarray, queries: np.ndarray, neighbours: int) -> np.ndarray:
@@ -282,8 +322,9 @@ def _neighbour_predictions(fitted: np.ndarray, values: np.ndarray, queries: np.n
     return values[nearest].mean(axis=1)
 
 
-def fit_zoo_neighbours(records: list[dict[str, Any]], groups: list[str], ctx: SuiteContext, fingerprint: bool,
-                       source: str) -> tuple[BundleMetadata, dict[str, Any]]:
+def fit_zoo_neighbours(
+    records: list[dict[str, Any]], groups: list[str], ctx: SuiteContext, fingerprint: bool, source: str
+) -> tuple[BundleMetadata, dict[str, Any]]:
     """The neighbours predictor on a zoo's fit members, the number of neighbours chosen by
     cross-validation over their groups (training runs)."""
     from evagate.nets.predictor import NeighboursPredictor
@@ -291,13 +332,24 @@ def fit_zoo_neighbours(records: list[dict[str, Any]], groups: list[str], ctx: Su
     k = ctx.k
     size = int(np.size(records[0]["fingerprint"])) if fingerprint and records[0].get("fingerprint") is not None else 0
     if fingerprint and not size:
-        raise InputError("has no action fingerprint (its policy kind exposes no action distribution)",
-                         file=records[0]["checkpoint"], field="fingerprint")
+        raise InputError(
+            "has no action fingerprint (its policy kind exposes no action distribution)",
+            file=records[0]["checkpoint"],
+            field="fingerprint",
+        )
     kind = "moments" if ctx.deployment.action_space.kind == "continuous" else "probabilities"
     template = NeighboursPredictor(num_states=k, fingerprint_size=size, fingerprint_kind=kind)
-    features = np.stack([np.asarray(template.features(jnp.asarray(r["assessment_returns"], jnp.float32),
-                                                      None if not size else jnp.asarray(r["fingerprint"], jnp.float32)))
-                         for r in records]).astype(np.float64)
+    features = np.stack(
+        [
+            np.asarray(
+                template.features(
+                    jnp.asarray(r["assessment_returns"], jnp.float32),
+                    None if not size else jnp.asarray(r["fingerprint"], jnp.float32),
+                )
+            )
+            for r in records
+        ]
+    ).astype(np.float64)
     values = np.asarray([r["value"] for r in records], np.float64)
     labels = group_folds(groups)
     scores = {}
@@ -307,16 +359,25 @@ def fit_zoo_neighbours(records: list[dict[str, Any]], groups: list[str], ctx: Su
             train, test = labels != fold, labels == fold
             if train.sum() < neighbours:
                 continue
-            errors.extend((_neighbour_predictions(features[train], values[train], features[test], neighbours)
-                           - values[test]) ** 2)
+            errors.extend(
+                (_neighbour_predictions(features[train], values[train], features[test], neighbours) - values[test]) ** 2
+            )
         if errors:
             scores[str(neighbours)] = float(np.mean(errors))  # JSON keys are strings
     neighbours = int(min(scores, key=lambda n: (scores[n], int(n)))) if scores else 1
-    predictor = NeighboursPredictor(num_states=k, neighbours=min(neighbours, len(records)), fingerprint_size=size,
-                                    fingerprint_kind=kind)
+    predictor = NeighboursPredictor(
+        num_states=k, neighbours=min(neighbours, len(records)), fingerprint_size=size, fingerprint_kind=kind
+    )
     params = neighbour_params(features, values)
-    training = {"method": "mean J of the nearest fitted policies in standardized behaviour features ("
-                + ("assessment returns and action-fingerprint statistics" if size else "assessment returns") + ")",
-                "neighbours": predictor.neighbours, "cv_mse": scores, "cv": "5 folds over training-run groups",
-                "zoo": source, "fit_policies": len(records), "fitted_on": [r["sha256"] for r in records]}
+    training = {
+        "method": "mean J of the nearest fitted policies in standardized behaviour features ("
+        + ("assessment returns and action-fingerprint statistics" if size else "assessment returns")
+        + ")",
+        "neighbours": predictor.neighbours,
+        "cv_mse": scores,
+        "cv": "5 folds over training-run groups",
+        "zoo": source,
+        "fit_policies": len(records),
+        "fitted_on": [r["sha256"] for r in records],
+    }
     return _predictor_metadata(predictor, params, records, ctx, training), params

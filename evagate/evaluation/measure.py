@@ -38,8 +38,13 @@ class SuiteContext:
         """Build the suite's adapters and start states, checking that they fit together."""
         deployment = _suite_env(loaded, loaded.suite.deployment.env, "deployment.env")
         assessment = _suite_env(loaded, loaded.suite.assessment_env, "assessment.env")
-        start_states = check_suite_environments(str(loaded.path), spaces_of(deployment), spaces_of(assessment),
-                                                assessment.stored_states, loaded.start_states)
+        start_states = check_suite_environments(
+            str(loaded.path),
+            spaces_of(deployment),
+            spaces_of(assessment),
+            assessment.stored_states,
+            loaded.start_states,
+        )
         return cls(loaded, deployment, assessment, start_states)
 
     @property
@@ -91,7 +96,10 @@ def require_jittable(env: EnvAdapter, what: str, file: str | None, field: str) -
     if is_host_side(env):
         raise EnvironmentSpecError(
             f"{what} needs a jittable environment (gymnax, brax, gridworld); {env.env_id} runs host-side, so it "
-            "can deploy or assess a policy but not train or log one", file=file, field=field)
+            "can deploy or assess a policy but not train or log one",
+            file=file,
+            field=field,
+        )
 
 
 def check_policy_fits(bundle: Bundle, ctx: SuiteContext) -> None:
@@ -136,17 +144,19 @@ def check_policy_params(bundle: Bundle) -> None:
     try:
         jax.eval_shape(bundle.policy.action, bundle.policy_params, obs, jax.random.PRNGKey(0))
     except LAYOUT_ERRORS as exc:
-        raise CheckpointError(f"its parameters do not fit policy kind '{bundle.policy.kind}' ({type(exc).__name__}: "
-                              f"{' '.join(str(exc).split())[:120]})", file=str(bundle.path), field="policy") from None
+        raise CheckpointError(
+            f"its parameters do not fit policy kind '{bundle.policy.kind}' ({type(exc).__name__}: "
+            f"{' '.join(str(exc).split())[:120]})",
+            file=str(bundle.path),
+            field="policy",
+        ) from None
 
 
 def check_predictor_fits(bundle: Bundle, ctx: SuiteContext) -> None:
     """Refuse a bundle without a predictor, or one fitted on another suite's assessment protocol."""
     where = dict(file=str(bundle.path))
     if bundle.predictor is None:
-        raise CheckpointError(
-            "holds no predictor (give one with --predictor)", **where, field="metadata.predictor"
-        )
+        raise CheckpointError("holds no predictor (give one with --predictor)", **where, field="metadata.predictor")
     ref = bundle.metadata.suite
     if ref is None or ref.protocol_sha256 != ctx.loaded.protocol_sha256:
         fitted_for = f"suite '{ref.name}'" if ref else "no suite"
@@ -159,8 +169,11 @@ def check_predictor_fits(bundle: Bundle, ctx: SuiteContext) -> None:
         )
     num_states = getattr(bundle.predictor, "num_states", ctx.k)
     if num_states != ctx.k:
-        raise CheckpointError(f"predictor reads {num_states} assessment returns; the suite has {ctx.k} start states",
-                              **where, field="metadata.predictor.config.num_states")
+        raise CheckpointError(
+            f"predictor reads {num_states} assessment returns; the suite has {ctx.k} start states",
+            **where,
+            field="metadata.predictor.config.num_states",
+        )
 
 
 def own_predictor(bundle: Bundle, ctx: SuiteContext) -> Bundle | None:
@@ -208,14 +221,34 @@ def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Beha
     a = ctx.loaded.suite.assessment
     if is_host_side(ctx.assessment):
         start_obs, returns, compile_s = _host_call(
-            ctx, "assessment.env", host_rollout.assessment_returns, ctx.assessment, bundle.policy,
-            bundle.policy_params, ctx.start_states, key, a.horizon, a.gamma, a.rollouts_per_state)
+            ctx,
+            "assessment.env",
+            host_rollout.assessment_returns,
+            ctx.assessment,
+            bundle.policy,
+            bundle.policy_params,
+            ctx.start_states,
+            key,
+            a.horizon,
+            a.gamma,
+            a.rollouts_per_state,
+        )
         return Behaviour(start_obs, _finite(returns, "assessment returns", bundle), compile_s)
     fn = assessment_fn(ctx.assessment, bundle.policy, a.horizon, a.gamma, a.rollouts_per_state)
     (start_obs, returns), compile_s = _timed_call(
-        fn, bundle.policy_params, ctx.assessment.default_params(), ctx.start_states, key,
-        export_as={"kernel": "assessment", "env": ctx.assessment.env_id, "policy": [bundle.policy.kind, bundle.policy.config()],
-                   "horizon": a.horizon, "gamma": a.gamma, "rollouts": a.rollouts_per_state},
+        fn,
+        bundle.policy_params,
+        ctx.assessment.default_params(),
+        ctx.start_states,
+        key,
+        export_as={
+            "kernel": "assessment",
+            "env": ctx.assessment.env_id,
+            "policy": [bundle.policy.kind, bundle.policy.config()],
+            "horizon": a.horizon,
+            "gamma": a.gamma,
+            "rollouts": a.rollouts_per_state,
+        },
     )
     return Behaviour(np.asarray(start_obs), _finite(np.asarray(returns), "assessment returns", bundle), compile_s)
 
@@ -224,8 +257,17 @@ def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episod
     d = ctx.loaded.suite.deployment
     if is_host_side(ctx.deployment):
         query_obs, returns, compile_s = _host_call(
-            ctx, "deployment.env", host_rollout.deployment_returns, ctx.deployment, bundle.policy,
-            bundle.policy_params, key, d.horizon, d.gamma, episodes)
+            ctx,
+            "deployment.env",
+            host_rollout.deployment_returns,
+            ctx.deployment,
+            bundle.policy,
+            bundle.policy_params,
+            key,
+            d.horizon,
+            d.gamma,
+            episodes,
+        )
         return DeploymentSample(query_obs, _finite(returns, "deployment returns", bundle), compile_s)
     fn = deployment_fn(ctx.deployment, bundle.policy, d.horizon, d.gamma, episodes)
     (query_obs, returns), compile_s = _timed_call(fn, bundle.policy_params, ctx.deployment.default_params(), key)
@@ -234,8 +276,9 @@ def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episod
     )
 
 
-def measure_deployment_repeats(bundle: Bundle, ctx: SuiteContext, key: jax.Array, states: int,
-                               repeats: int) -> DeploymentSample:
+def measure_deployment_repeats(
+    bundle: Bundle, ctx: SuiteContext, key: jax.Array, states: int, repeats: int
+) -> DeploymentSample:
     """`states` start states s_D ~ mu_D, each rolled out `repeats` times: returns `[S, R]`. A
     host-side environment cannot restart a state, so there each state is rolled out once (`[S, 1]`)."""
     d = ctx.loaded.suite.deployment
@@ -244,8 +287,9 @@ def measure_deployment_repeats(bundle: Bundle, ctx: SuiteContext, key: jax.Array
         return DeploymentSample(sample.query_obs, sample.returns[:, None], sample.compile_s)
     fn = deployment_repeats_fn(ctx.deployment, bundle.policy, d.horizon, d.gamma, states, repeats)
     (query_obs, returns), compile_s = _timed_call(fn, bundle.policy_params, ctx.deployment.default_params(), key)
-    return DeploymentSample(np.asarray(query_obs), _finite(np.asarray(returns), "deployment returns", bundle),
-                            compile_s)
+    return DeploymentSample(
+        np.asarray(query_obs), _finite(np.asarray(returns), "deployment returns", bundle), compile_s
+    )
 
 
 def measure_fingerprint(bundle: Bundle, start_obs: np.ndarray) -> np.ndarray | None:
@@ -264,6 +308,10 @@ def measure_queries(ctx: SuiteContext, key: jax.Array) -> tuple[np.ndarray, floa
     if is_host_side(ctx.deployment):
         return _host_call(ctx, "deployment.env", host_rollout.query_states, ctx.deployment, key, n), 0.0
     fn = query_states_fn(ctx.deployment, n)
-    query_obs, compile_s = _timed_call(fn, ctx.deployment.default_params(), key,
-                                       export_as={"kernel": "query-states", "env": ctx.deployment.env_id, "n": n})
+    query_obs, compile_s = _timed_call(
+        fn,
+        ctx.deployment.default_params(),
+        key,
+        export_as={"kernel": "query-states", "env": ctx.deployment.env_id, "n": n},
+    )
     return np.asarray(query_obs), compile_s

@@ -66,23 +66,35 @@ def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int)
     behaviour = measure_behaviour(candidate, ctx, behaviour_key)
     fingerprint = measure_fingerprint(candidate, behaviour.start_obs)
     query_obs, query_compile_s = measure_queries(ctx, query_key)
-    args = (predictor.predictor_params, jnp.asarray(behaviour.start_obs, jnp.float32),
-            jnp.asarray(behaviour.mean_returns, jnp.float32), jnp.asarray(query_obs, jnp.float32))
+    args = (
+        predictor.predictor_params,
+        jnp.asarray(behaviour.start_obs, jnp.float32),
+        jnp.asarray(behaviour.mean_returns, jnp.float32),
+        jnp.asarray(query_obs, jnp.float32),
+    )
     if uses_fingerprint(predictor.predictor):
         if fingerprint is None:
-            raise CheckpointError(f"policy kind '{candidate.policy.kind}' exposes no action distribution, which "
-                                  "this white-box predictor reads", file=str(candidate.path), field="metadata.policy.kind")
+            raise CheckpointError(
+                f"policy kind '{candidate.policy.kind}' exposes no action distribution, which "
+                "this white-box predictor reads",
+                file=str(candidate.path),
+                field="metadata.policy.kind",
+            )
         args = (*args, jnp.asarray(fingerprint, jnp.float32))
     predict = predicted_values_fn(predictor.predictor)
     # A stored export spares tracing the transformer again (the parameters are arguments, so one
     # export serves every predictor of this kind, configuration and shape).
-    call = exported_call(predict, args, {"kernel": "predictor", "kind": predictor.predictor.kind,
-                                         "config": predictor.predictor.config()})
+    call = exported_call(
+        predict, args, {"kernel": "predictor", "kind": predictor.predictor.kind, "config": predictor.predictor.config()}
+    )
     try:
         values = call() if call is not None else predict(*args)
     except LAYOUT_ERRORS as exc:  # raised while tracing: parameters of another layout or shape
-        raise CheckpointError(f"its parameters do not fit predictor kind '{predictor.predictor.kind}' "
-                              f"({type(exc).__name__})", file=str(predictor.path), field="predictor") from None
+        raise CheckpointError(
+            f"its parameters do not fit predictor kind '{predictor.predictor.kind}' ({type(exc).__name__})",
+            file=str(predictor.path),
+            field="predictor",
+        ) from None
     values = np.asarray(values, dtype=np.float64)
     j_hat = float(values.mean())
     if not math.isfinite(j_hat):
@@ -132,8 +144,14 @@ def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_
     return estimate, chosen
 
 
-def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 0,
-           baseline: Bundle | None = None, predictor_pin: str = NOT_PINNED) -> Report:
+def assess(
+    candidate: Bundle,
+    predictor: Bundle,
+    ctx: SuiteContext,
+    seed: int = 0,
+    baseline: Bundle | None = None,
+    predictor_pin: str = NOT_PINNED,
+) -> Report:
     """Run the suite's assessment on `candidate`, predict its deployment value with `predictor`,
     bound the error (Lemma 3.2 or split conformal) and apply the gate's criteria. With `baseline`
     (the deployed policy), the same predictor, seed and query states also estimate the baseline,
@@ -149,27 +167,51 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
 
     calibration = Calibration.from_metadata(predictor.metadata.calibration, str(predictor.path))
     if calibration.policies and calibration.assessment_returns.shape[1] != ctx.k:
-        raise CheckpointError(f"calibration entries hold {calibration.assessment_returns.shape[1]} assessment returns; "
-                              f"the suite has {ctx.k} start states", file=str(predictor.path),
-                              field="metadata.calibration.policies")
-    novelty = behaviour_novelty(behaviour.mean_returns, fingerprint, calibration, suite.gate.novelty_level,
-                                continuous=ctx.assessment.action_space.kind == "continuous")
+        raise CheckpointError(
+            f"calibration entries hold {calibration.assessment_returns.shape[1]} assessment returns; "
+            f"the suite has {ctx.k} start states",
+            file=str(predictor.path),
+            field="metadata.calibration.policies",
+        )
+    novelty = behaviour_novelty(
+        behaviour.mean_returns,
+        fingerprint,
+        calibration,
+        suite.gate.novelty_level,
+        continuous=ctx.assessment.action_space.kind == "continuous",
+    )
     estimate, chosen = _estimate(j_hat, values, calibration, suite.gate)
     baseline_info = None
     if baseline is not None:
         check_policy_fits(baseline, ctx)
         _, _, baseline_j_hat, baseline_values, _ = _predict(baseline, predictor, ctx, seed)
         baseline_estimate, _ = _estimate(baseline_j_hat, baseline_values, calibration, suite.gate)
-        baseline_info = BaselineInfo(path=str(baseline.path), sha256=baseline.sha256, j_hat=baseline_j_hat,
-                                     lower=baseline_estimate.lower, upper=baseline_estimate.upper)
-    decision = decide(j_hat, chosen, novelty, suite.gate.rule, suite.gate.threshold, calibration,
-                      suite.gate.confidence, zeta_bound=suite.gate.zeta_bound,
-                      accepted_provenance=tuple(suite.gate.accept_calibration),
-                      baseline_j_hat=baseline_info.j_hat if baseline_info else None, margin=suite.gate.baseline_margin)
+        baseline_info = BaselineInfo(
+            path=str(baseline.path),
+            sha256=baseline.sha256,
+            j_hat=baseline_j_hat,
+            lower=baseline_estimate.lower,
+            upper=baseline_estimate.upper,
+        )
+    decision = decide(
+        j_hat,
+        chosen,
+        novelty,
+        suite.gate.rule,
+        suite.gate.threshold,
+        calibration,
+        suite.gate.confidence,
+        zeta_bound=suite.gate.zeta_bound,
+        accepted_provenance=tuple(suite.gate.accept_calibration),
+        baseline_j_hat=baseline_info.j_hat if baseline_info else None,
+        margin=suite.gate.baseline_margin,
+    )
     reasons = list(decision.reasons)
     if calibration.policies and not calibration.independent_queries:
-        reasons.append("note: the calibration record predates independent query draws; its conformal interval adds "
-                       "the query margin (refresh it with evagate calibrate)")
+        reasons.append(
+            "note: the calibration record predates independent query draws; its conformal interval adds "
+            "the query margin (refresh it with evagate calibrate)"
+        )
 
     returns = behaviour.returns
     return Report(
@@ -192,11 +234,21 @@ def assess(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int = 
             ],
         ),
         estimate=estimate,
-        gate=GateInfo(rule=suite.gate.rule, threshold=suite.gate.threshold, interval=suite.gate.interval,
-                      baseline_margin=suite.gate.baseline_margin, baseline=baseline_info),
-        in_distribution=InDistribution(score=novelty.score, ok=novelty.ok, p_value=novelty.p_value,
-                                       level=novelty.level, features=novelty.features,
-                                       calibration_policies=novelty.policies),
+        gate=GateInfo(
+            rule=suite.gate.rule,
+            threshold=suite.gate.threshold,
+            interval=suite.gate.interval,
+            baseline_margin=suite.gate.baseline_margin,
+            baseline=baseline_info,
+        ),
+        in_distribution=InDistribution(
+            score=novelty.score,
+            ok=novelty.ok,
+            p_value=novelty.p_value,
+            level=novelty.level,
+            features=novelty.features,
+            calibration_policies=novelty.policies,
+        ),
         provenance=provenance(seed),
         timings=Timings(total_s=time.perf_counter() - started, compile_s=compile_s),
     )
@@ -223,8 +275,10 @@ def verify(
     if predictor is not None:
         estimate = predicted_estimate(candidate, predictor, ctx, seed)
         covered = estimate.lower <= truth.value <= estimate.upper
-        covered_by = {kind: info.lower <= truth.value <= info.upper
-                      for kind, info in ((LEMMA, estimate.lemma), (CONFORMAL, estimate.conformal))}
+        covered_by = {
+            kind: info.lower <= truth.value <= info.upper
+            for kind, info in ((LEMMA, estimate.lemma), (CONFORMAL, estimate.conformal))
+        }
     return VerifyReport(
         suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),

@@ -40,27 +40,48 @@ def check_transfer(predictor: Bundle, source: LoadedSuite, target: LoadedSuite) 
     environment: same assessment environment, start states, horizons, discounts and M."""
     ref = predictor.metadata.suite
     if ref is None or ref.protocol_sha256 != source.protocol_sha256:
-        raise CheckpointError(f"was not fitted on suite {source.path} (its protocol hash differs)",
-                              file=str(predictor.path), field="metadata.suite.protocol_sha256")
+        raise CheckpointError(
+            f"was not fitted on suite {source.path} (its protocol hash differs)",
+            file=str(predictor.path),
+            field="metadata.suite.protocol_sha256",
+        )
     if source.suite.deployment.env == target.suite.deployment.env:
-        raise SuiteError(f"deploys to {target.suite.deployment.env} like {source.path}: nothing to transfer "
-                         "(calibrate without --transfer-from)", file=str(target.path), field="deployment.env")
+        raise SuiteError(
+            f"deploys to {target.suite.deployment.env} like {source.path}: nothing to transfer "
+            "(calibrate without --transfer-from)",
+            file=str(target.path),
+            field="deployment.env",
+        )
     theirs, ours = _protocol_without_deployment_env(source), _protocol_without_deployment_env(target)
     for section in ("assessment", "deployment"):
         for key, value in ours[section].items():
             if key != "start_states" and theirs[section].get(key) != value:
-                raise SuiteError(f"differs from {source.path} ({theirs[section].get(key)!r}); a transfer changes "
-                                 "only the deployment environment", file=str(target.path), field=f"{section}.{key}")
-    same_states = (source.start_states.keys() == target.start_states.keys()
-                   and all(np.array_equal(source.start_states[k], target.start_states[k]) for k in source.start_states))
+                raise SuiteError(
+                    f"differs from {source.path} ({theirs[section].get(key)!r}); a transfer changes "
+                    "only the deployment environment",
+                    file=str(target.path),
+                    field=f"{section}.{key}",
+                )
+    same_states = source.start_states.keys() == target.start_states.keys() and all(
+        np.array_equal(source.start_states[k], target.start_states[k]) for k in source.start_states
+    )
     if not same_states:
-        raise SuiteError(f"start states differ from {source.path}'s; a transfer changes only the deployment "
-                         "environment", file=str(target.path), field="assessment.start_states")
+        raise SuiteError(
+            f"start states differ from {source.path}'s; a transfer changes only the deployment environment",
+            file=str(target.path),
+            field="assessment.start_states",
+        )
 
 
-def calibration_record(predictor: Bundle, policies: list[Bundle], ctx: SuiteContext, seed: int,
-                       episodes: int | None = None, transfer_from: LoadedSuite | None = None,
-                       rollouts_per_state: int = DEFAULT_ROLLOUTS_PER_STATE) -> list[dict[str, Any]]:
+def calibration_record(
+    predictor: Bundle,
+    policies: list[Bundle],
+    ctx: SuiteContext,
+    seed: int,
+    episodes: int | None = None,
+    transfer_from: LoadedSuite | None = None,
+    rollouts_per_state: int = DEFAULT_ROLLOUTS_PER_STATE,
+) -> list[dict[str, Any]]:
     """One calibration entry per policy (`evagate.evaluation.fit.calibration_entry`): `episodes` deployment
     start states (default: the suite's query_states), each rolled out `rollouts_per_state` times,
     give its Monte Carlo J and its de-biased squared error; J_hat is computed as the gate computes
@@ -75,23 +96,36 @@ def calibration_record(predictor: Bundle, policies: list[Bundle], ctx: SuiteCont
     in_fit = fitted_on(predictor)
     for bundle in policies:
         if bundle.sha256 in in_fit:
-            raise InputError("was one of the policies the predictor was fitted on: it is not held out",
-                             file=str(bundle.path), field="--policies")
+            raise InputError(
+                "was one of the policies the predictor was fitted on: it is not held out",
+                file=str(bundle.path),
+                field="--policies",
+            )
         check_policy_fits(bundle, ctx)
         if bundle.sha256 == predictor.sha256:
-            raise InputError("is the predictor's own pair: its policy is not held out from the predictor's fit",
-                             file=str(bundle.path), field="--policies")
+            raise InputError(
+                "is the predictor's own pair: its policy is not held out from the predictor's fit",
+                file=str(bundle.path),
+                field="--policies",
+            )
         if bundle.sha256 in seen:
-            raise InputError(f"is the same policy as {seen[bundle.sha256]} (each policy counts once)",
-                             file=str(bundle.path), field="--policies")
+            raise InputError(
+                f"is the same policy as {seen[bundle.sha256]} (each policy counts once)",
+                file=str(bundle.path),
+                field="--policies",
+            )
         seen[bundle.sha256] = str(bundle.path)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(policies))
     entries = []
     for bundle, key in zip(policies, keys, strict=False):
         record = policy_record(bundle, ctx, key, episodes, rollouts_per_state)
         predicted, gate_predicted = predict_record(predictor.predictor, predictor.predictor_params, record)
-        entries.append({**calibration_entry(record, predicted, gate_predicted),
-                        "episodes": int(np.size(record["deployment_returns"]))})
+        entries.append(
+            {
+                **calibration_entry(record, predicted, gate_predicted),
+                "episodes": int(np.size(record["deployment_returns"])),
+            }
+        )
     return entries
 
 
@@ -118,17 +152,29 @@ def zoo_calibration_record(predictor: Bundle, folder: Path, ctx: SuiteContext) -
     for name in names:
         record = member_record(folder, manifest, name)
         if record["sha256"] in seen:
-            raise InputError("was in the predictor's fit: it cannot calibrate it", file=record["checkpoint"],
-                             field="split")
+            raise InputError(
+                "was in the predictor's fit: it cannot calibrate it", file=record["checkpoint"], field="split"
+            )
         predicted, gate_predicted = predict_record(predictor.predictor, predictor.predictor_params, record)
-        entries.append({**calibration_entry(record, predicted, gate_predicted),
-                        "episodes": int(np.size(record["deployment_returns"]))})
+        entries.append(
+            {
+                **calibration_entry(record, predicted, gate_predicted),
+                "episodes": int(np.size(record["deployment_returns"])),
+            }
+        )
     return entries
 
 
-def refreshed_metadata(predictor: Bundle, entries: list[dict[str, Any]], ctx: SuiteContext, seed: int,
-                       append: bool = False, transfer_from: LoadedSuite | None = None,
-                       provenance: str = HELD_OUT, source: str = "") -> BundleMetadata:
+def refreshed_metadata(
+    predictor: Bundle,
+    entries: list[dict[str, Any]],
+    ctx: SuiteContext,
+    seed: int,
+    append: bool = False,
+    transfer_from: LoadedSuite | None = None,
+    provenance: str = HELD_OUT,
+    source: str = "",
+) -> BundleMetadata:
     """The predictor's metadata with `entries` as its calibration (after the old ones if `append`),
     of `provenance` (certify.PROVENANCES; `source` says where the policies came from, e.g. a zoo
     file). After a transfer, the bundle is tied to this suite, and its history says where it came from."""
@@ -137,30 +183,53 @@ def refreshed_metadata(predictor: Bundle, entries: list[dict[str, Any]], ctx: Su
     old = predictor.metadata.calibration or {}
     old_entries = old.get("policies", [])
     if append and transfer_from is not None:
-        raise InputError("cannot keep calibration measured on another deployment environment (drop --append)",
-                         field="--append")
+        raise InputError(
+            "cannot keep calibration measured on another deployment environment (drop --append)", field="--append"
+        )
     previous = Calibration.from_metadata(old, str(predictor.path)) if old_entries else None
     if append and previous is not None and (old.get("method") != HELD_OUT or previous.provenance != provenance):
-        raise InputError(f"holds '{previous.provenance}' calibration, which cannot be mixed with {provenance} policies "
-                         "(refresh without --append)", file=str(predictor.path), field="metadata.calibration.provenance")
+        raise InputError(
+            f"holds '{previous.provenance}' calibration, which cannot be mixed with {provenance} policies "
+            "(refresh without --append)",
+            file=str(predictor.path),
+            field="metadata.calibration.provenance",
+        )
     if append:
         known = {entry.get("sha256") for entry in old_entries if entry.get("sha256")}
         for entry in entries:
             if entry["sha256"] in known:
-                raise InputError("is already in the predictor's calibration record (each policy counts once)",
-                                 file=entry["checkpoint"], field="--policies")
+                raise InputError(
+                    "is already in the predictor's calibration record (each policy counts once)",
+                    file=entry["checkpoint"],
+                    field="--policies",
+                )
     history = list(old.get("history", []))
     if previous is not None and not append:
         zeta = previous.zeta_bounds(ctx.loaded.suite.gate.confidence)[ctx.loaded.suite.gate.zeta_bound]
-        history.append({"replaced": utc_now(), "method": previous.method, "provenance": previous.provenance,
-                        "policies": previous.policies, "zeta": zeta if np.isfinite(zeta) else None,
-                        "zeta_level": zeta_level(ctx.loaded.suite.gate.confidence), "note": old.get("note", "")})
+        history.append(
+            {
+                "replaced": utc_now(),
+                "method": previous.method,
+                "provenance": previous.provenance,
+                "policies": previous.policies,
+                "zeta": zeta if np.isfinite(zeta) else None,
+                "zeta_level": zeta_level(ctx.loaded.suite.gate.confidence),
+                "note": old.get("note", ""),
+            }
+        )
     suite = None
     if transfer_from is not None:
         loaded = ctx.loaded
-        history.append({"transferred": utc_now(), "from_suite": transfer_from.suite.name,
-                        "from_sha256": transfer_from.sha256, "from_deployment": transfer_from.suite.deployment.env,
-                        "to_suite": loaded.suite.name, "to_deployment": loaded.suite.deployment.env})
+        history.append(
+            {
+                "transferred": utc_now(),
+                "from_suite": transfer_from.suite.name,
+                "from_sha256": transfer_from.sha256,
+                "from_deployment": transfer_from.suite.deployment.env,
+                "to_suite": loaded.suite.name,
+                "to_deployment": loaded.suite.deployment.env,
+            }
+        )
         suite = SuiteRef(name=loaded.suite.name, sha256=loaded.sha256, protocol_sha256=loaded.protocol_sha256)
     policies = (old_entries if append else []) + entries
     where = f" in {ctx.deployment.env_id}" if transfer_from is not None else ""
@@ -168,8 +237,10 @@ def refreshed_metadata(predictor: Bundle, entries: list[dict[str, Any]], ctx: Su
     calibration = {
         "method": HELD_OUT,
         "provenance": provenance,
-        "note": (f"refreshed by evagate calibrate (seed {seed}): {what}, fresh deployment rollouts of each{where}"
-                 + (f", after {len(old_entries)} earlier ones" if append and old_entries else "")),
+        "note": (
+            f"refreshed by evagate calibrate (seed {seed}): {what}, fresh deployment rollouts of each{where}"
+            + (f", after {len(old_entries)} earlier ones" if append and old_entries else "")
+        ),
         "policies": policies,
         "history": history,
     }

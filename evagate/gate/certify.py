@@ -104,7 +104,9 @@ class Calibration:
         if not isinstance(raw, list):
             raise CheckpointError("must be a list", file=file, field=where)
         if len(raw) > MAX_CALIBRATION_POLICIES:
-            raise CheckpointError(f"holds {len(raw)} entries (at most {MAX_CALIBRATION_POLICIES})", file=file, field=where)
+            raise CheckpointError(
+                f"holds {len(raw)} entries (at most {MAX_CALIBRATION_POLICIES})", file=file, field=where
+            )
         entries = []
         for i, item in enumerate(raw):
             try:
@@ -115,25 +117,37 @@ class Calibration:
                 raise CheckpointError(err["msg"], file=file, field=f"{where}.{i}.{loc}") from None
         lengths = {len(entry.assessment_returns) for entry in entries}
         if len(lengths) > 1:
-            raise CheckpointError(f"entries hold assessment returns of different lengths {sorted(lengths)}",
-                                  file=file, field=where)
+            raise CheckpointError(
+                f"entries hold assessment returns of different lengths {sorted(lengths)}", file=file, field=where
+            )
         provenance = calibration_provenance(calibration, entries, file)
         n = len(entries)
         debiased = n > 0 and all(e.debiased_squared_error is not None for e in entries)
         squared = np.asarray([e.debiased_squared_error if debiased else e.squared_error for e in entries], np.float64)
         independent = n > 0 and all(e.gate_j_hat is not None for e in entries)
-        absolute = np.asarray([abs(e.value - (e.gate_j_hat if independent else e.predicted)) for e in entries],
-                              np.float64)
+        absolute = np.asarray(
+            [abs(e.value - (e.gate_j_hat if independent else e.predicted)) for e in entries], np.float64
+        )
         returns = np.asarray([e.assessment_returns for e in entries], np.float64).reshape(n, -1 if n else 0)
         fingerprints = None
         if n and all(e.fingerprint is not None for e in entries):
             shapes = {np.shape(e.fingerprint) for e in entries}
             if len(shapes) != 1 or len(next(iter(shapes))) != 2:
-                raise CheckpointError(f"entries hold fingerprints of different shapes {sorted(map(str, shapes))}",
-                                      file=file, field=where)
+                raise CheckpointError(
+                    f"entries hold fingerprints of different shapes {sorted(map(str, shapes))}", file=file, field=where
+                )
             fingerprints = np.asarray([e.fingerprint for e in entries], np.float64).reshape(n, -1)
-        return cls(squared, absolute, returns, fingerprints, str(calibration.get("method", "none")),
-                   str(calibration.get("note", "")), provenance, debiased, independent)
+        return cls(
+            squared,
+            absolute,
+            returns,
+            fingerprints,
+            str(calibration.get("method", "none")),
+            str(calibration.get("note", "")),
+            provenance,
+            debiased,
+            independent,
+        )
 
     @property
     def policies(self) -> int:
@@ -148,8 +162,10 @@ class Calibration:
     def zeta_bounds(self, confidence: float) -> dict[str, float]:
         """zeta_hat by each bound at the lemma interval's zeta level."""
         level = zeta_level(confidence)
-        return {ORDER_STATISTIC: order_statistic_zeta(self.squared_errors, level),
-                STUDENT_T: student_t_zeta(self.squared_errors, level)}
+        return {
+            ORDER_STATISTIC: order_statistic_zeta(self.squared_errors, level),
+            STUDENT_T: student_t_zeta(self.squared_errors, level),
+        }
 
 
 def calibration_provenance(calibration: dict[str, Any], entries: list[CalibrationEntry], file: str | None) -> str:
@@ -159,8 +175,11 @@ def calibration_provenance(calibration: dict[str, Any], entries: list[Calibratio
     stated = calibration.get("provenance")
     if stated is not None:
         if stated not in PROVENANCES:
-            raise CheckpointError(f"unknown provenance {stated!r} (one of {', '.join(PROVENANCES)})", file=file,
-                                  field="metadata.calibration.provenance")
+            raise CheckpointError(
+                f"unknown provenance {stated!r} (one of {', '.join(PROVENANCES)})",
+                file=file,
+                field="metadata.calibration.provenance",
+            )
         return stated
     if calibration.get("method") == IN_SAMPLE:
         return IN_SAMPLE
@@ -274,8 +293,10 @@ def conformal_interval(j_hat: float, calibration: Calibration, confidence: float
     if calibration.independent_queries:
         half = order_statistic(calibration.abs_errors, confidence)
     else:
-        half = order_statistic(calibration.abs_errors, zeta_level(confidence)) + query_margin(
-            values, query_level(confidence))[1]
+        half = (
+            order_statistic(calibration.abs_errors, zeta_level(confidence))
+            + query_margin(values, query_level(confidence))[1]
+        )
     return Interval(CONFORMAL, half, j_hat - half, j_hat + half)
 
 
@@ -298,8 +319,9 @@ def novelty_scores(features: np.ndarray, groups: tuple[slice, ...]) -> np.ndarra
     return np.sqrt(d2.min(axis=1))
 
 
-def novelty_test(candidate: np.ndarray, calibration: np.ndarray, groups: tuple[slice, ...], level: float,
-                 features: str) -> Novelty:
+def novelty_test(
+    candidate: np.ndarray, calibration: np.ndarray, groups: tuple[slice, ...], level: float, features: str
+) -> Novelty:
     """Full-conformal novelty test of `candidate` `[F]` against `calibration` `[n, F]`."""
     n = len(calibration)
     if n == 0:
@@ -321,8 +343,10 @@ def probability_summary(probs: np.ndarray) -> np.ndarray:
     `evagate.nets.predictor.fingerprint_summary`, which certify must not import: it needs no JAX)."""
     p = np.clip(probs, 1e-8, 1.0)
     entropy = -np.sum(p * np.log(p), axis=-1)
-    return np.concatenate([entropy, p.max(axis=-1), p.min(axis=-1), p.mean(axis=1).max(axis=-1)[:, None],
-                           entropy.mean(axis=1)[:, None]], axis=1)
+    return np.concatenate(
+        [entropy, p.max(axis=-1), p.min(axis=-1), p.mean(axis=1).max(axis=-1)[:, None], entropy.mean(axis=1)[:, None]],
+        axis=1,
+    )
 
 
 def moments_summary(moments: np.ndarray) -> np.ndarray:
@@ -334,8 +358,13 @@ def moments_summary(moments: np.ndarray) -> np.ndarray:
     return np.concatenate([magnitude, log_std, magnitude.mean(axis=1)[:, None], log_std.mean(axis=1)[:, None]], axis=1)
 
 
-def behaviour_novelty(returns: np.ndarray, fingerprint: np.ndarray | None, calibration: Calibration,
-                      level: float, continuous: bool = False) -> Novelty:
+def behaviour_novelty(
+    returns: np.ndarray,
+    fingerprint: np.ndarray | None,
+    calibration: Calibration,
+    level: float,
+    continuous: bool = False,
+) -> Novelty:
     """The candidate's assessment returns `[k]`, and its action fingerprint `[k, ...]` where the
     calibration record holds fingerprints too, against the calibration policies'. Discrete
     fingerprints enter as `probability_summary` statistics, Gaussian ones (`continuous`) as
@@ -355,40 +384,67 @@ def behaviour_novelty(returns: np.ndarray, fingerprint: np.ndarray | None, calib
             else:
                 ours, theirs = ours.reshape(1, -1), theirs.reshape(len(theirs), -1)
             width = ours.shape[1]
-            return novelty_test(np.concatenate([returns, ours[0]]),
-                                np.hstack([calibration.assessment_returns, theirs]),
-                                (slice(0, k), slice(k, k + width)), level,
-                                "assessment returns + action fingerprint")
-    return novelty_test(np.asarray(returns, np.float64), calibration.assessment_returns,
-                        (slice(0, returns.shape[0]),), level, "assessment returns")
+            return novelty_test(
+                np.concatenate([returns, ours[0]]),
+                np.hstack([calibration.assessment_returns, theirs]),
+                (slice(0, k), slice(k, k + width)),
+                level,
+                "assessment returns + action fingerprint",
+            )
+    return novelty_test(
+        np.asarray(returns, np.float64),
+        calibration.assessment_returns,
+        (slice(0, returns.shape[0]),),
+        level,
+        "assessment returns",
+    )
 
 
 def _unbounded_reason(interval: Interval, calibration_policies: int, confidence: float, zeta_bound: str) -> str:
     if interval.kind == CONFORMAL:
-        return (f"a conformal interval at confidence {confidence:g} needs at least "
-                f"{min_policies(confidence)} calibration policies; the predictor has {calibration_policies}")
+        return (
+            f"a conformal interval at confidence {confidence:g} needs at least "
+            f"{min_policies(confidence)} calibration policies; the predictor has {calibration_policies}"
+        )
     if zeta_bound == ORDER_STATISTIC:
-        return (f"the order-statistic zeta_hat at level {zeta_level(confidence):g} needs at least "
-                f"{min_policies(zeta_level(confidence))} calibration policies; the predictor has {calibration_policies}")
+        return (
+            f"the order-statistic zeta_hat at level {zeta_level(confidence):g} needs at least "
+            f"{min_policies(zeta_level(confidence))} calibration policies; the predictor has {calibration_policies}"
+        )
     return f"zeta cannot be estimated from {calibration_policies} calibration policy(ies)"
 
 
 def _novelty_criterion(novelty: Novelty) -> Criterion:
     if novelty.policies == 0:
-        return Criterion("in-distribution", False,
-                         "the predictor holds no calibration policies: the error bound does not hold")
-    detail = (f"{novelty.features}, p = {novelty.p_value:.3g} against {novelty.policies} calibration policies, "
-              f"level {novelty.level:.3g}")
+        return Criterion(
+            "in-distribution", False, "the predictor holds no calibration policies: the error bound does not hold"
+        )
+    detail = (
+        f"{novelty.features}, p = {novelty.p_value:.3g} against {novelty.policies} calibration policies, "
+        f"level {novelty.level:.3g}"
+    )
     if not novelty.ok:
-        return Criterion("in-distribution", False,
-                         f"behaviour unlike every calibration policy ({detail}): the error bound does not hold")
+        return Criterion(
+            "in-distribution",
+            False,
+            f"behaviour unlike every calibration policy ({detail}): the error bound does not hold",
+        )
     return Criterion("in-distribution", True, f"behaviour like the calibration policies' ({detail})")
 
 
-def decide(j_hat: float, interval: Interval, novelty: Novelty, rule: str, threshold: float,
-           calibration: Calibration, confidence: float, zeta_bound: str = ORDER_STATISTIC,
-           accepted_provenance: tuple[str, ...] = (ZOO, HELD_OUT),
-           baseline_j_hat: float | None = None, margin: float = 0.0) -> Decision:
+def decide(
+    j_hat: float,
+    interval: Interval,
+    novelty: Novelty,
+    rule: str,
+    threshold: float,
+    calibration: Calibration,
+    confidence: float,
+    zeta_bound: str = ORDER_STATISTIC,
+    accepted_provenance: tuple[str, ...] = (ZOO, HELD_OUT),
+    baseline_j_hat: float | None = None,
+    margin: float = 0.0,
+) -> Decision:
     """The gate's criteria; it PASSES iff all of them pass.
 
     - threshold: `point` PASS iff J_hat > threshold (Eq. 57); `lower-bound` PASS iff the chosen
@@ -402,12 +458,19 @@ def decide(j_hat: float, interval: Interval, novelty: Novelty, rule: str, thresh
     criteria = []
     if rule == "point":
         passed = j_hat > threshold
-        criteria.append(Criterion("threshold", passed,
-                                  f"J_hat = {j_hat:.6g} {'>' if passed else '<='} threshold {threshold:g} (point rule)"))
+        criteria.append(
+            Criterion(
+                "threshold",
+                passed,
+                f"J_hat = {j_hat:.6g} {'>' if passed else '<='} threshold {threshold:g} (point rule)",
+            )
+        )
     else:
         passed = interval.lower >= threshold
-        message = (f"lower end of the {interval.kind} interval = {interval.lower:.6g} "
-                   f"{'>=' if passed else '<'} threshold {threshold:g} (lower-bound rule)")
+        message = (
+            f"lower end of the {interval.kind} interval = {interval.lower:.6g} "
+            f"{'>=' if passed else '<'} threshold {threshold:g} (lower-bound rule)"
+        )
         if math.isinf(interval.half_width):
             message += "; " + _unbounded_reason(interval, calibration.policies, confidence, zeta_bound)
         criteria.append(Criterion("threshold", passed, message))
@@ -417,17 +480,31 @@ def decide(j_hat: float, interval: Interval, novelty: Novelty, rule: str, thresh
     if rule == "lower-bound":
         ok = calibration.provenance in accepted_provenance
         text = PROVENANCE_TEXT[calibration.provenance]
-        criteria.append(Criterion(
-            "calibration", ok,
-            f"calibrated on {text} ({calibration.provenance})" + (
-                "" if ok else ": no basis for certifying another policy (the suite accepts "
-                f"{', '.join(accepted_provenance)}; gate.accept_calibration opts in)")))
+        criteria.append(
+            Criterion(
+                "calibration",
+                ok,
+                f"calibrated on {text} ({calibration.provenance})"
+                + (
+                    ""
+                    if ok
+                    else ": no basis for certifying another policy (the suite accepts "
+                    f"{', '.join(accepted_provenance)}; gate.accept_calibration opts in)"
+                ),
+            )
+        )
 
     if baseline_j_hat is not None:
         reference = baseline_j_hat - margin
-        value, what = (j_hat, "J_hat") if rule == "point" else (interval.lower, f"lower end of the {interval.kind} interval")
+        value, what = (
+            (j_hat, "J_hat") if rule == "point" else (interval.lower, f"lower end of the {interval.kind} interval")
+        )
         passed = value >= reference
-        criteria.append(Criterion(
-            "baseline", passed,
-            f"{what} = {value:.6g} {'>=' if passed else '<'} baseline J_hat {baseline_j_hat:.6g} - margin {margin:g}"))
+        criteria.append(
+            Criterion(
+                "baseline",
+                passed,
+                f"{what} = {value:.6g} {'>=' if passed else '<'} baseline J_hat {baseline_j_hat:.6g} - margin {margin:g}",
+            )
+        )
     return Decision(passed=all(c.passed for c in criteria), criteria=tuple(criteria))

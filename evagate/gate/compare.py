@@ -14,9 +14,19 @@ from evagate.ope.evaluate import ope_report
 from evagate.report.record import CompareReport, CompareRow, FileRef, provenance, suite_info
 
 
-def compare(candidate: Bundle, ctx: SuiteContext, *, predictor: Bundle | None = None, data: LoggedData | None = None,
-            data_path: str | None = None, estimators: tuple[str, ...] = (), episodes: int = 0, seed: int = 0,
-            resamples: int = 1000, model_resamples: int = 20) -> CompareReport:
+def compare(
+    candidate: Bundle,
+    ctx: SuiteContext,
+    *,
+    predictor: Bundle | None = None,
+    data: LoggedData | None = None,
+    data_path: str | None = None,
+    estimators: tuple[str, ...] = (),
+    episodes: int = 0,
+    seed: int = 0,
+    resamples: int = 1000,
+    model_resamples: int = 20,
+) -> CompareReport:
     check_policy_fits(candidate, ctx)
     truth = None
     if episodes > 0:
@@ -25,10 +35,18 @@ def compare(candidate: Bundle, ctx: SuiteContext, *, predictor: Bundle | None = 
 
     def row(method: str, estimate: float, low: float, high: float, interval: str) -> CompareRow:
         if truth is None:
-            return CompareRow(method=method, estimate=estimate, low=low, high=high, interval=interval,
-                              abs_error=None, covered=None)
-        return CompareRow(method=method, estimate=estimate, low=low, high=high, interval=interval,
-                          abs_error=abs(estimate - truth.value), covered=bool(low <= truth.value <= high))
+            return CompareRow(
+                method=method, estimate=estimate, low=low, high=high, interval=interval, abs_error=None, covered=None
+            )
+        return CompareRow(
+            method=method,
+            estimate=estimate,
+            low=low,
+            high=high,
+            interval=interval,
+            abs_error=abs(estimate - truth.value),
+            covered=bool(low <= truth.value <= high),
+        )
 
     rows = []
     if predictor is not None:
@@ -37,15 +55,29 @@ def compare(candidate: Bundle, ctx: SuiteContext, *, predictor: Bundle | None = 
         infos = {"lemma-3.2": estimate.lemma, "conformal": estimate.conformal}
         for kind in sorted(infos, key=lambda kind: kind != estimate.interval):
             method = "predictor" if kind == estimate.interval else f"predictor/{kind}"
-            rows.append(row(method, estimate.j_hat, infos[kind].lower, infos[kind].upper,
-                            f"{kind} ({estimate.method}, {estimate.calibration_policies} policies)"))
+            rows.append(
+                row(
+                    method,
+                    estimate.j_hat,
+                    infos[kind].lower,
+                    infos[kind].upper,
+                    f"{kind} ({estimate.method}, {estimate.calibration_policies} policies)",
+                )
+            )
     data_ref = None
     if data is not None:
         ope = ope_report(candidate, ctx, data, data_path or "", estimators, seed, resamples, model_resamples)
         data_ref = ope.data
         for item in ope.estimates:
-            rows.append(row(item.estimator, item.estimate, item.low, item.high,
-                            f"bootstrap {ope.confidence:.0%}, {item.resamples} resamples"))
+            rows.append(
+                row(
+                    item.estimator,
+                    item.estimate,
+                    item.low,
+                    item.high,
+                    f"bootstrap {ope.confidence:.0%}, {item.resamples} resamples",
+                )
+            )
     return CompareReport(
         suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),

@@ -35,19 +35,26 @@ def choose_predictor(loaded: LoadedSuite, given: Path | None, given_sha256: str 
     if given_sha256 is not None:
         given_sha256 = given_sha256.lower()
         if not re.fullmatch(r"[0-9a-f]{64}", given_sha256):
-            raise InputError("must be 64 hexadecimal digits (evagate inspect --sha256 prints a bundle's)",
-                             field="--predictor-sha256")
+            raise InputError(
+                "must be 64 hexadecimal digits (evagate inspect --sha256 prints a bundle's)", field="--predictor-sha256"
+            )
         if given is None and pin is None:
             raise InputError("pins a predictor that is not named: give --predictor too", field="--predictor-sha256")
         if pin is not None and given_sha256 != pin.sha256:
-            raise InputError(f"differs from the suite's gate.predictor.sha256 ({pin.sha256[:12]}...)",
-                             file=str(loaded.path), field="--predictor-sha256")
+            raise InputError(
+                f"differs from the suite's gate.predictor.sha256 ({pin.sha256[:12]}...)",
+                file=str(loaded.path),
+                field="--predictor-sha256",
+            )
     if given is None:
         pinned = suite_pin(loaded)
         if pinned is None:
-            raise InputError("no trusted predictor: a candidate's own predictor and calibration never judge it; "
-                             "give --predictor BUNDLE (and --predictor-sha256) or pin gate.predictor in the suite",
-                             file=str(loaded.path), field="gate.predictor")
+            raise InputError(
+                "no trusted predictor: a candidate's own predictor and calibration never judge it; "
+                "give --predictor BUNDLE (and --predictor-sha256) or pin gate.predictor in the suite",
+                file=str(loaded.path),
+                field="gate.predictor",
+            )
         return pinned
     if given_sha256 is not None:
         return PredictorChoice(given, given_sha256, PINNED_BY_FLAG if pin is None else PINNED_BY_SUITE)
@@ -74,13 +81,20 @@ def load_predictor(choice: PredictorChoice):
 def check_pin(choice: PredictorChoice, predictor_sha256: str) -> None:
     """Refuse a predictor whose content hash is not the pinned one."""
     if choice.sha256 is not None and predictor_sha256 != choice.sha256:
-        raise CheckpointError(f"content sha256 {predictor_sha256[:12]}... is not the pinned {choice.sha256[:12]}... "
-                              f"({PIN_TEXT[choice.pinned_by]})", file=str(choice.path), field="metadata.content_sha256")
+        raise CheckpointError(
+            f"content sha256 {predictor_sha256[:12]}... is not the pinned {choice.sha256[:12]}... "
+            f"({PIN_TEXT[choice.pinned_by]})",
+            file=str(choice.path),
+            field="metadata.content_sha256",
+        )
 
 
 def check_not_self_judged(candidate_sha256: str, predictor_sha256: str, pinned_by: str, candidate_path: str) -> None:
     """A candidate's own predictor judges it only where that predictor is pinned."""
     if candidate_sha256 == predictor_sha256 and pinned_by == NOT_PINNED:
-        raise InputError("is also the predictor: a candidate's own predictor and calibration judge it only when "
-                         "pinned (--predictor-sha256 or the suite's gate.predictor)", file=candidate_path,
-                         field="--predictor")
+        raise InputError(
+            "is also the predictor: a candidate's own predictor and calibration judge it only when "
+            "pinned (--predictor-sha256 or the suite's gate.predictor)",
+            file=candidate_path,
+            field="--predictor",
+        )

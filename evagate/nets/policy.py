@@ -139,7 +139,9 @@ class CategoricalMLPPolicy:
         logits, value = self.logits_and_value(params, obs)
         return jax.random.categorical(key, logits), value
 
-    def evaluate(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def evaluate(
+        self, params: dict[str, Any], obs: jax.Array, actions: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
         """obs `[..., *obs_shape]`, actions `[...]` -> (log pi(a|s), entropy, value), each `[...]`."""
         logits, value = self.logits_and_value(params, obs)
         log_probs = jax.nn.log_softmax(logits)
@@ -183,7 +185,9 @@ class MixedCategoricalPolicy(CategoricalMLPPolicy):
     def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self.action(params, obs, key), self.value(params, obs)
 
-    def evaluate(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def evaluate(
+        self, params: dict[str, Any], obs: jax.Array, actions: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
         log_probs = jnp.log(self.action_probs(params, obs))
         chosen = jnp.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
         entropy = -jnp.sum(jnp.exp(log_probs) * log_probs, axis=-1)
@@ -260,14 +264,18 @@ class GaussianMLPPolicy:
 
     def distribution_and_value(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """obs `[..., D]` -> (mean `[..., A]`, log_std `[A]`, value `[...]`)."""
-        return self.network.apply(params["network"], normalize_observations(params["obs_norm"], obs.astype(jnp.float32)))
+        return self.network.apply(
+            params["network"], normalize_observations(params["obs_norm"], obs.astype(jnp.float32))
+        )
 
     def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         """obs `[..., D]` -> (actions `[..., A]`, values `[...]`)."""
         mean, log_std, value = self.distribution_and_value(params, obs)
         return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), value
 
-    def evaluate(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def evaluate(
+        self, params: dict[str, Any], obs: jax.Array, actions: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
         """obs `[..., D]`, actions `[..., A]` -> (log pi(a|s), entropy, value), each `[...]`."""
         mean, log_std, value = self.distribution_and_value(params, obs)
         log_prob = gaussian_log_prob(mean, log_std, actions)
@@ -343,10 +351,13 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
         uniform = jnp.where(inside, -self.action_dim * np.log(2.0), -jnp.inf)
         if self.epsilon == 0.0:
             return gaussian
-        return jnp.logaddexp(np.log1p(-self.epsilon) + gaussian if self.epsilon < 1.0 else -jnp.inf,
-                             np.log(self.epsilon) + uniform)
+        return jnp.logaddexp(
+            np.log1p(-self.epsilon) + gaussian if self.epsilon < 1.0 else -jnp.inf, np.log(self.epsilon) + uniform
+        )
 
-    def evaluate(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def evaluate(
+        self, params: dict[str, Any], obs: jax.Array, actions: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
         # Entropy of the Gaussian component only: a mixture's has no closed form, and nothing trains this kind.
         _, entropy, value = super().evaluate(params, obs, actions)
         return self.log_prob(params, obs, actions), entropy, value
@@ -424,8 +435,9 @@ def action_fingerprint(policy: Any, params: Any, obs: jax.Array) -> jax.Array | 
         return jnp.concatenate(policy.action_moments(params, obs), axis=-1)
     if isinstance(policy, UniformBoxPolicy):
         k = obs.shape[0]
-        return jnp.concatenate([jnp.zeros((k, policy.action_dim)),
-                                jnp.full((k, policy.action_dim), 1.0 / np.sqrt(3.0))], axis=-1)
+        return jnp.concatenate(
+            [jnp.zeros((k, policy.action_dim)), jnp.full((k, policy.action_dim), 1.0 / np.sqrt(3.0))], axis=-1
+        )
     return None
 
 
@@ -444,11 +456,14 @@ def noisy_params(params: Any, sigma: jax.Array | float, key: jax.Array) -> Any:
 
     leaves, tree = jax.tree_util.tree_flatten_with_path(params)
     keys = jax.random.split(key, len(leaves))
-    return jax.tree_util.tree_unflatten(tree, [add(path, leaf, k) for (path, leaf), k in zip(leaves, keys, strict=False)])
+    return jax.tree_util.tree_unflatten(
+        tree, [add(path, leaf, k) for (path, leaf), k in zip(leaves, keys, strict=False)]
+    )
 
 
-def perturbed_action(policy: Any, params: Any, obs: jax.Array, key: jax.Array, temperature: jax.Array,
-                     epsilon: jax.Array) -> jax.Array:
+def perturbed_action(
+    policy: Any, params: Any, obs: jax.Array, key: jax.Array, temperature: jax.Array, epsilon: jax.Array
+) -> jax.Array:
     """One action `obs [*obs]` of the policy made `temperature` times more random and mixed with
     the uniform policy by `epsilon`."""
     pick_key, act_key = jax.random.split(key)
@@ -464,9 +479,15 @@ def perturbed_action(policy: Any, params: Any, obs: jax.Array, key: jax.Array, t
 
 
 # The uniform policies hold no parameters; saved as bundles they are the floor every gate must refuse.
-POLICY_KINDS = {"tabular": TabularPolicy, "categorical-mlp": CategoricalMLPPolicy, "gaussian-mlp": GaussianMLPPolicy,
-                "categorical-mlp-mix": MixedCategoricalPolicy, "gaussian-mlp-mix": MixedGaussianPolicy,
-                "uniform-random": UniformRandomPolicy, "uniform-box": UniformBoxPolicy}
+POLICY_KINDS = {
+    "tabular": TabularPolicy,
+    "categorical-mlp": CategoricalMLPPolicy,
+    "gaussian-mlp": GaussianMLPPolicy,
+    "categorical-mlp-mix": MixedCategoricalPolicy,
+    "gaussian-mlp-mix": MixedGaussianPolicy,
+    "uniform-random": UniformRandomPolicy,
+    "uniform-box": UniformBoxPolicy,
+}
 
 
 def policy_from_config(kind: str, config: dict[str, Any]) -> Policy:

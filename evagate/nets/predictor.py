@@ -142,8 +142,9 @@ class TransformerPredictor:
 
     def init(self, key: jax.Array) -> dict[str, Any]:
         obs = int(np.prod(self.observation_shape))
-        return self.network.init(key, jnp.zeros((1, self.num_states, obs)), jnp.zeros((1, self.num_states)),
-                                 jnp.zeros((1, obs)))
+        return self.network.init(
+            key, jnp.zeros((1, self.num_states, obs)), jnp.zeros((1, self.num_states)), jnp.zeros((1, obs))
+        )
 
     def batch_values(self, params, assess_obs, assess_returns, query_obs) -> jax.Array:
         """`[B, k, *obs]`, `[B, k]`, `[B, *obs]` -> `[B]`: the batched form training regresses (Eq. 44)."""
@@ -185,8 +186,7 @@ def probability_fingerprint_summary(fingerprint: jax.Array) -> jax.Array:
     favoured action) and the mean entropy. -> `[3k + 2]`"""
     p = jnp.clip(fingerprint, 1e-8, 1.0)
     entropy = -jnp.sum(p * jnp.log(p), axis=-1)
-    return jnp.concatenate([entropy, p.max(axis=-1), p.min(axis=-1),
-                            jnp.stack([p.mean(axis=0).max(), entropy.mean()])])
+    return jnp.concatenate([entropy, p.max(axis=-1), p.min(axis=-1), jnp.stack([p.mean(axis=0).max(), entropy.mean()])])
 
 
 @dataclass(frozen=True)
@@ -243,7 +243,9 @@ def uses_fingerprint(predictor: Predictor) -> bool:
     return bool(getattr(predictor, "fingerprint_size", 0))
 
 
-def predicted_values(predictor: Predictor, params, assess_obs, assess_returns, query_obs, fingerprint=None) -> jax.Array:
+def predicted_values(
+    predictor: Predictor, params, assess_obs, assess_returns, query_obs, fingerprint=None
+) -> jax.Array:
     """V_hat for each query state: query_obs `[N, obs]` -> `[N]` (J_hat is their mean)."""
     return jax.vmap(lambda q: predictor.value(params, assess_obs, assess_returns, q, fingerprint))(query_obs)
 
@@ -251,5 +253,8 @@ def predicted_values(predictor: Predictor, params, assess_obs, assess_returns, q
 @functools.cache
 def predicted_values_fn(predictor: Predictor):
     """Jitted `predicted_values` for one predictor kind (a transformer is slow op by op)."""
-    return jax.jit(lambda params, assess_obs, assess_returns, query_obs, fingerprint=None: predicted_values(
-        predictor, params, assess_obs, assess_returns, query_obs, fingerprint))
+    return jax.jit(
+        lambda params, assess_obs, assess_returns, query_obs, fingerprint=None: predicted_values(
+            predictor, params, assess_obs, assess_returns, query_obs, fingerprint
+        )
+    )

@@ -30,8 +30,13 @@ def resample_weights(key: jax.Array, trajectories: int, resamples: int) -> jax.A
     return jax.vmap(lambda d: jnp.bincount(d, length=trajectories))(draws).astype(jnp.float32)
 
 
-def percentile_interval(estimator: Callable[[jax.Array], jax.Array], trajectories: int, key: jax.Array,
-                        resamples: int = 1000, confidence: float = 0.95) -> Interval:
+def percentile_interval(
+    estimator: Callable[[jax.Array], jax.Array],
+    trajectories: int,
+    key: jax.Array,
+    resamples: int = 1000,
+    confidence: float = 0.95,
+) -> Interval:
     """`estimator(weights [N]) -> []` at weights 1, and the central `confidence` interval of its
     bootstrap distribution. Resamples whose estimate is undefined (a self-normalized estimator
     whose weights all vanish) are dropped."""

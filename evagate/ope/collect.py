@@ -37,7 +37,9 @@ def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: 
         (dim,) = env.action_space.shape
         policy_key, uniform_key, choice_key = jax.random.split(key, 3)
         uniform = jax.random.uniform(uniform_key, (dim,), minval=-1.0, maxval=1.0)
-        action = jnp.where(jax.random.uniform(choice_key) < epsilon, uniform, policy.action(policy_params, obs, policy_key))
+        action = jnp.where(
+            jax.random.uniform(choice_key) < epsilon, uniform, policy.action(policy_params, obs, policy_key)
+        )
         inside = jnp.all(jnp.abs(action) <= 1.0)
         log_uniform = jnp.where(inside, -dim * jnp.log(2.0), -jnp.inf)
         log_policy = policy.log_prob(policy_params, obs, action)
@@ -54,29 +56,51 @@ def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: 
             act_key, env_key = jax.random.split(step_key)
             action, behaviour = behaviour_action(policy_params, obs, act_key)
             out = env.step(env_key, state, action, env_params)
-            record = (jnp.where(alive, obs, jnp.zeros_like(obs)), jnp.where(alive, action, jnp.zeros_like(action)),
-                      jnp.where(alive, out.reward, 0.0), jnp.where(alive, behaviour, 0.0 if continuous else 1.0), alive)
+            record = (
+                jnp.where(alive, obs, jnp.zeros_like(obs)),
+                jnp.where(alive, action, jnp.zeros_like(action)),
+                jnp.where(alive, out.reward, 0.0),
+                jnp.where(alive, behaviour, 0.0 if continuous else 1.0),
+                alive,
+            )
             alive = alive & ~jnp.logical_or(out.terminated, out.truncated)
             return (out.obs, out.state, alive), record
 
         _, (obs, actions, rewards, probs, alive) = jax.lax.scan(
-            step, (obs, state, jnp.bool_(True)), jax.random.split(rollout_key, horizon))
+            step, (obs, state, jnp.bool_(True)), jax.random.split(rollout_key, horizon)
+        )
         return {"obs": obs, "actions": actions, "rewards": rewards, "behaviour": probs, "lengths": alive.sum()}
 
-    return jax.jit(lambda params, env_params, key: jax.vmap(lambda k: episode(params, env_params, k))(
-        jax.random.split(key, episodes)))
+    return jax.jit(
+        lambda params, env_params, key: jax.vmap(lambda k: episode(params, env_params, k))(
+            jax.random.split(key, episodes)
+        )
+    )
 
 
-def log_behaviour(env: EnvAdapter, policy: Policy, policy_params: Any, key: jax.Array, episodes: int,
-                  horizon: int, epsilon: float = 0.0) -> LoggedData:
+def log_behaviour(
+    env: EnvAdapter,
+    policy: Policy,
+    policy_params: Any,
+    key: jax.Array,
+    episodes: int,
+    horizon: int,
+    epsilon: float = 0.0,
+) -> LoggedData:
     """`episodes` trajectories of at most `horizon` steps of pi_b from the deployment start states."""
     env_params = env.with_time_limit(env.default_params(), horizon)
-    out = jax.device_get(logged_episodes_fn(env, policy, horizon, episodes, float(epsilon))(policy_params, env_params, key))
+    out = jax.device_get(
+        logged_episodes_fn(env, policy, horizon, episodes, float(epsilon))(policy_params, env_params, key)
+    )
     behaviour = np.asarray(out["behaviour"], np.float32)
     continuous = env.action_space.kind == "continuous"
-    return LoggedData(obs=np.asarray(out["obs"]),
-                      actions=np.asarray(out["actions"], np.float32 if continuous else np.int32),
-                      rewards=np.asarray(out["rewards"], np.float32),
-                      behaviour_probs=None if continuous else behaviour,
-                      lengths=np.asarray(out["lengths"], np.int32), env=env.env_id, horizon=horizon,
-                      behaviour_log_probs=behaviour if continuous else None)
+    return LoggedData(
+        obs=np.asarray(out["obs"]),
+        actions=np.asarray(out["actions"], np.float32 if continuous else np.int32),
+        rewards=np.asarray(out["rewards"], np.float32),
+        behaviour_probs=None if continuous else behaviour,
+        lengths=np.asarray(out["lengths"], np.int32),
+        env=env.env_id,
+        horizon=horizon,
+        behaviour_log_probs=behaviour if continuous else None,
+    )

@@ -69,13 +69,19 @@ def save_logged(path: str | Path, data: LoggedData) -> Path:
     """Write atomically: a temporary sibling, renamed into place."""
     buffer = io.BytesIO()
     if data.continuous:
-        behaviour = dict(actions=data.actions.astype(np.float32),
-                         behaviour_log_probs=data.behaviour_log_probs.astype(np.float32))
+        behaviour = dict(
+            actions=data.actions.astype(np.float32), behaviour_log_probs=data.behaviour_log_probs.astype(np.float32)
+        )
     else:
         behaviour = dict(actions=data.actions.astype(np.int32), behaviour_probs=data.behaviour_probs.astype(np.float32))
     np.savez_compressed(
-        buffer, obs=data.obs, rewards=data.rewards.astype(np.float32), lengths=data.lengths.astype(np.int32),
-        env=np.asarray(data.env), horizon=np.asarray(data.horizon), format_version=np.asarray(FORMAT_VERSION),
+        buffer,
+        obs=data.obs,
+        rewards=data.rewards.astype(np.float32),
+        lengths=data.lengths.astype(np.int32),
+        env=np.asarray(data.env),
+        horizon=np.asarray(data.horizon),
+        format_version=np.asarray(FORMAT_VERSION),
         **behaviour,
     )
     write_bytes_atomic(path, buffer.getvalue())
@@ -93,7 +99,9 @@ def load_logged(path: str | Path) -> LoggedData:
         if key not in raw:
             raise InputError("missing from the logged data (see the README's 'Logged data')", **where(key))
     if int(raw["format_version"]) != FORMAT_VERSION:
-        raise InputError(f"format version {int(raw['format_version'])} is not {FORMAT_VERSION}", **where("format_version"))
+        raise InputError(
+            f"format version {int(raw['format_version'])} is not {FORMAT_VERSION}", **where("format_version")
+        )
     actions, rewards, lengths = raw["actions"], raw["rewards"], raw["lengths"]
     continuous = actions.ndim == 3
     behaviour_key = "behaviour_log_probs" if continuous else "behaviour_probs"
@@ -124,13 +132,29 @@ def load_logged(path: str | Path) -> LoggedData:
     if continuous and not np.all(np.isfinite(taken)):
         raise InputError("must be finite on every step taken (log pi_b of the logged action)", **where(behaviour_key))
     if not continuous and not np.all((taken > 0) & (taken <= 1)):
-        raise InputError("must lie in (0, 1] on every step taken (pi_b of the logged action)", **where("behaviour_probs"))
+        raise InputError(
+            "must lie in (0, 1] on every step taken (pi_b of the logged action)", **where("behaviour_probs")
+        )
     horizon = int(raw["horizon"])
     if lengths.max() > horizon:
         raise InputError(f"a trajectory is longer than the horizon {horizon}", **where("lengths"))
     if continuous:
-        return LoggedData(raw["obs"], actions.astype(np.float32), rewards.astype(np.float32), None,
-                          lengths.astype(np.int32), str(raw["env"]), horizon,
-                          behaviour_log_probs=raw[behaviour_key].astype(np.float32))
-    return LoggedData(raw["obs"], actions.astype(np.int32), rewards.astype(np.float32),
-                      raw[behaviour_key].astype(np.float32), lengths.astype(np.int32), str(raw["env"]), horizon)
+        return LoggedData(
+            raw["obs"],
+            actions.astype(np.float32),
+            rewards.astype(np.float32),
+            None,
+            lengths.astype(np.int32),
+            str(raw["env"]),
+            horizon,
+            behaviour_log_probs=raw[behaviour_key].astype(np.float32),
+        )
+    return LoggedData(
+        raw["obs"],
+        actions.astype(np.int32),
+        rewards.astype(np.float32),
+        raw[behaviour_key].astype(np.float32),
+        lengths.astype(np.int32),
+        str(raw["env"]),
+        horizon,
+    )

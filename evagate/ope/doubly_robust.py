@@ -23,8 +23,9 @@ def _values_at_next_step(state_values: jax.Array) -> jax.Array:
     return jnp.concatenate([state_values[:, 1:], jnp.zeros_like(state_values[:, :1])], axis=1)
 
 
-def doubly_robust(ratios: jax.Array, rewards: jax.Array, q_taken: jax.Array, state_values: jax.Array,
-                  gamma: float, weights: jax.Array) -> jax.Array:
+def doubly_robust(
+    ratios: jax.Array, rewards: jax.Array, q_taken: jax.Array, state_values: jax.Array, gamma: float, weights: jax.Array
+) -> jax.Array:
     """DR. ratios, rewards, Q(s_t, a_t), V(s_t) `[N, T]` (0 past the end), weights `[N]` -> []."""
     assert ratios.shape == rewards.shape == q_taken.shape == state_values.shape
     cumulative = jnp.cumprod(ratios, axis=1)
@@ -33,8 +34,9 @@ def doubly_robust(ratios: jax.Array, rewards: jax.Array, q_taken: jax.Array, sta
     return jnp.sum(weights * per_trajectory) / jnp.sum(weights)
 
 
-def weighted_doubly_robust(ratios: jax.Array, rewards: jax.Array, q_taken: jax.Array, state_values: jax.Array,
-                           gamma: float, weights: jax.Array) -> jax.Array:
+def weighted_doubly_robust(
+    ratios: jax.Array, rewards: jax.Array, q_taken: jax.Array, state_values: jax.Array, gamma: float, weights: jax.Array
+) -> jax.Array:
     """WDR: DR's second form with w_t^i -> c_i w_t^i / sum_j c_j w_t^j (c: trajectory weights)."""
     assert ratios.shape == rewards.shape == q_taken.shape == state_values.shape
     raw = weights[:, None] * jnp.cumprod(ratios, axis=1)  # [N, T]

@@ -55,8 +55,9 @@ def parse_estimators(text: str) -> tuple[str, ...]:
     names = tuple(name.strip().lower() for name in text.split(",") if name.strip())
     unknown = [name for name in names if name not in ESTIMATORS]
     if unknown or not names:
-        raise InputError(f"unknown estimator(s) {unknown or text!r}; choose from {', '.join(ESTIMATORS)}",
-                         field="--estimators")
+        raise InputError(
+            f"unknown estimator(s) {unknown or text!r}; choose from {', '.join(ESTIMATORS)}", field="--estimators"
+        )
     return names
 
 
@@ -66,20 +67,31 @@ def check_data_fits(data: LoggedData, ctx: SuiteContext, data_path: str) -> None
     if data.env != env.env_id:
         raise InputError(f"was logged in {data.env}, the suite deploys in {env.env_id}", **where, field="env")
     if tuple(data.obs.shape[2:]) != env.observation_shape:
-        raise InputError(f"observation shape {list(data.obs.shape[2:])} differs from {env.env_id}'s "
-                         f"{list(env.observation_shape)}", **where, field="obs")
+        raise InputError(
+            f"observation shape {list(data.obs.shape[2:])} differs from {env.env_id}'s {list(env.observation_shape)}",
+            **where,
+            field="obs",
+        )
     if env.action_space.kind == "continuous":
         if not data.continuous or tuple(data.actions.shape[2:]) != env.action_space.shape:
-            raise InputError(f"actions of shape {list(data.actions.shape[2:])} do not fit {env.env_id}'s continuous "
-                             f"actions {list(env.action_space.shape)}", **where, field="actions")
+            raise InputError(
+                f"actions of shape {list(data.actions.shape[2:])} do not fit {env.env_id}'s continuous "
+                f"actions {list(env.action_space.shape)}",
+                **where,
+                field="actions",
+            )
     elif data.continuous:
         raise InputError(f"continuous actions, but {env.env_id}'s are discrete", **where, field="actions")
     elif data.actions.min() < 0 or data.actions.max() >= env.action_space.n:
         raise InputError(f"actions must lie in 0..{env.action_space.n - 1}", **where, field="actions")
     horizon = ctx.loaded.suite.deployment.horizon
     if data.horizon < horizon:
-        raise InputError(f"horizon {data.horizon} is shorter than the suite's deployment horizon {horizon}: "
-                         "J over the suite's horizon cannot be estimated", **where, field="horizon")
+        raise InputError(
+            f"horizon {data.horizon} is shorter than the suite's deployment horizon {horizon}: "
+            "J over the suite's horizon cannot be estimated",
+            **where,
+            field="horizon",
+        )
 
 
 def prepare(bundle: Bundle, ctx: SuiteContext, data: LoggedData) -> OPEInputs:
@@ -129,10 +141,22 @@ def _continuous_policy_fn(policy):
     return jax.jit(evaluated)
 
 
-def model_based_estimates(inputs: OPEInputs, weights: jax.Array, key: jax.Array, config: FQEConfig) -> dict[str, jax.Array]:
+def model_based_estimates(
+    inputs: OPEInputs, weights: jax.Array, key: jax.Array, config: FQEConfig
+) -> dict[str, jax.Array]:
     """FQE, and DR / WDR on FQE's Q, fitted on the trajectories as weighted by `weights [N]`."""
-    fitted = fqe_mlp(inputs.obs, inputs.actions, inputs.rewards, inputs.mask, inputs.policy_probs,
-                     inputs.gamma, weights, key, config, inputs.candidate_actions)
+    fitted = fqe_mlp(
+        inputs.obs,
+        inputs.actions,
+        inputs.rewards,
+        inputs.mask,
+        inputs.policy_probs,
+        inputs.gamma,
+        weights,
+        key,
+        config,
+        inputs.candidate_actions,
+    )
     q_all = jnp.where(inputs.mask[..., None], fitted.at_candidates(inputs.obs), 0.0)
     q_taken = jnp.where(inputs.mask, fitted.at_actions(inputs.obs, inputs.actions), 0.0)
     values = state_values(q_all, inputs.policy_probs, inputs.mask)
@@ -157,8 +181,9 @@ def _model_fn(config: FQEConfig):
 @functools.cache
 def _model_resamples_fn(config: FQEConfig):
     """One FQE refit per resample serves FQE, DR and WDR; lax.map keeps one fit in memory at a time."""
-    return jax.jit(lambda inputs, weights, key: jax.lax.map(
-        lambda w: model_based_estimates(inputs, w, key, config), weights))
+    return jax.jit(
+        lambda inputs, weights, key: jax.lax.map(lambda w: model_based_estimates(inputs, w, key, config), weights)
+    )
 
 
 def _keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -169,8 +194,9 @@ def _keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     return is_key, fit_key, resample_key
 
 
-def point_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array,
-                    fqe: FQEConfig = FQEConfig()) -> dict[str, float]:
+def point_estimates(
+    inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, fqe: FQEConfig = FQEConfig()
+) -> dict[str, float]:
     """Each estimator's value on the data as logged (no bootstrap)."""
     ones = jnp.ones(inputs.actions.shape[0], jnp.float32)
     _, fit_key, _ = _keys(key)
@@ -181,9 +207,15 @@ def point_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Arr
     return {name: values[name] for name in estimators}
 
 
-def off_policy_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, confidence: float,
-                         resamples: int = 1000, model_resamples: int = 20,
-                         fqe: FQEConfig = FQEConfig()) -> dict[str, Interval]:
+def off_policy_estimates(
+    inputs: OPEInputs,
+    estimators: tuple[str, ...],
+    key: jax.Array,
+    confidence: float,
+    resamples: int = 1000,
+    model_resamples: int = 20,
+    fqe: FQEConfig = FQEConfig(),
+) -> dict[str, Interval]:
     """Each estimator's point estimate and percentile-bootstrap interval. The importance-sampling
     family resamples trajectories `resamples` times; FQE, DR and WDR refit FQE on each of
     `model_resamples` resamples (the same fits serve all three), so their interval includes the
@@ -197,8 +229,9 @@ def off_policy_estimates(inputs: OPEInputs, estimators: tuple[str, ...], key: ja
         if name in IMPORTANCE:
             spread[name] = np.asarray(jax.vmap(_importance_fn(name), in_axes=(None, 0))(inputs, importance_weights))
     if any(name in MODEL_BASED for name in estimators):
-        refits = jax.device_get(_model_resamples_fn(fqe)(inputs, resample_weights(resample_key, n, model_resamples),
-                                                         fit_key))
+        refits = jax.device_get(
+            _model_resamples_fn(fqe)(inputs, resample_weights(resample_key, n, model_resamples), fit_key)
+        )
         spread.update({name: np.asarray(refits[name]) for name in estimators if name in MODEL_BASED})
     return {name: interval_from_resamples(points[name], spread[name], confidence) for name in estimators}
 
@@ -207,18 +240,27 @@ def effective_sample_size(ratios: jax.Array) -> float:
     """(sum_i W_i)^2 / sum_i W_i^2 of the trajectory-wise weights W_i = prod_t rho_t: how many
     on-policy trajectories the logged ones are worth to TIS (N when pi = pi_b)."""
     w = np.asarray(jnp.prod(ratios, axis=1), np.float64)
-    total = float((w ** 2).sum())
+    total = float((w**2).sum())
     return float(w.sum() ** 2 / total) if total > 0 else 0.0
 
 
-def ope_report(candidate: Bundle, ctx: SuiteContext, data: LoggedData, data_path: str, estimators: tuple[str, ...],
-               seed: int = 0, resamples: int = 1000, model_resamples: int = 20) -> OPEReport:
+def ope_report(
+    candidate: Bundle,
+    ctx: SuiteContext,
+    data: LoggedData,
+    data_path: str,
+    estimators: tuple[str, ...],
+    seed: int = 0,
+    resamples: int = 1000,
+    model_resamples: int = 20,
+) -> OPEReport:
     """Every requested estimator of the candidate's J from `data`, with provenance."""
     check_data_fits(data, ctx, data_path)
     inputs = prepare(candidate, ctx, data)
     confidence = ctx.loaded.suite.gate.confidence
-    intervals = off_policy_estimates(inputs, estimators, jax.random.PRNGKey(seed), confidence, resamples,
-                                     model_resamples)
+    intervals = off_policy_estimates(
+        inputs, estimators, jax.random.PRNGKey(seed), confidence, resamples, model_resamples
+    )
     digest = hashlib.sha256(Path(data_path).read_bytes()).hexdigest()
     return OPEReport(
         suite=suite_info(ctx.loaded),
@@ -230,7 +272,9 @@ def ope_report(candidate: Bundle, ctx: SuiteContext, data: LoggedData, data_path
         gamma=inputs.gamma,
         confidence=confidence,
         effective_sample_size=effective_sample_size(inputs.ratios),
-        estimates=[OPEEstimate(estimator=name, estimate=i.estimate, low=i.low, high=i.high, resamples=i.resamples)
-                   for name, i in intervals.items()],
+        estimates=[
+            OPEEstimate(estimator=name, estimate=i.estimate, low=i.low, high=i.high, resamples=i.resamples)
+            for name, i in intervals.items()
+        ],
         provenance=provenance(seed),
     )

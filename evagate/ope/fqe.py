@@ -58,8 +58,20 @@ def _shift(values: jax.Array) -> jax.Array:
     return jnp.concatenate([values[:, 1:], jnp.zeros_like(values[:, :1])], axis=1)
 
 
-def run_fqe(q_apply: Callable, fit: Callable, q_params: Any, obs, actions, rewards, mask, policy_probs,
-            gamma: float, weights: jax.Array, iterations: int, key: jax.Array) -> Any:
+def run_fqe(
+    q_apply: Callable,
+    fit: Callable,
+    q_params: Any,
+    obs,
+    actions,
+    rewards,
+    mask,
+    policy_probs,
+    gamma: float,
+    weights: jax.Array,
+    iterations: int,
+    key: jax.Array,
+) -> Any:
     """The FQE loop: `q_apply(params, obs) -> [N, T, A]`; `fit(params, targets, sample_weights, key)
     -> params` regresses Q(s_t, a_t) on `targets [N, T]` with `sample_weights [N, T]`."""
     sample_weights = jnp.where(mask, weights[:, None], 0.0)
@@ -73,8 +85,17 @@ def run_fqe(q_apply: Callable, fit: Callable, q_params: Any, obs, actions, rewar
     return params
 
 
-def fqe_tabular(state_ids, actions, rewards, mask, policy_probs, gamma: float, weights: jax.Array,
-                num_states: int, iterations: int = 200) -> jax.Array:
+def fqe_tabular(
+    state_ids,
+    actions,
+    rewards,
+    mask,
+    policy_probs,
+    gamma: float,
+    weights: jax.Array,
+    num_states: int,
+    iterations: int = 200,
+) -> jax.Array:
     """Tabular FQE: state ids, actions `[N, T]` int, ... -> Q `[S, A]`. Unvisited pairs stay 0."""
     num_actions = policy_probs.shape[-1]
     cell = state_ids * num_actions + actions  # [N, T]
@@ -89,8 +110,20 @@ def fqe_tabular(state_ids, actions, rewards, mask, policy_probs, gamma: float, w
         return fitted.reshape(num_states, num_actions)
 
     table = jnp.zeros((num_states, num_actions), jnp.float32)
-    return run_fqe(q_apply, fit, table, state_ids, actions, rewards, mask, policy_probs, gamma, weights,
-                   iterations, jax.random.PRNGKey(0))
+    return run_fqe(
+        q_apply,
+        fit,
+        table,
+        state_ids,
+        actions,
+        rewards,
+        mask,
+        policy_probs,
+        gamma,
+        weights,
+        iterations,
+        jax.random.PRNGKey(0),
+    )
 
 
 class StateActionQNetwork(nn.Module):
@@ -152,8 +185,18 @@ class QNetwork(nn.Module):
         return nn.Dense(self.num_actions)(x)
 
 
-def fqe_mlp(obs, actions, rewards, mask, policy_probs, gamma: float, weights: jax.Array, key: jax.Array,
-            config: FQEConfig = FQEConfig(), candidate_actions: jax.Array | None = None) -> FittedQ:
+def fqe_mlp(
+    obs,
+    actions,
+    rewards,
+    mask,
+    policy_probs,
+    gamma: float,
+    weights: jax.Array,
+    key: jax.Array,
+    config: FQEConfig = FQEConfig(),
+    candidate_actions: jax.Array | None = None,
+) -> FittedQ:
     """Neural FQE on observations `[N, T, *obs]` and actions `[N, T]` (discrete) or `[N, T, A]`
     with `candidate_actions [N, T, C, A]` sampled from the evaluated policy (continuous);
     `policy_probs [N, T, C]` weighs the candidates. -> the fitted Q."""
@@ -182,18 +225,22 @@ def fqe_mlp(obs, actions, rewards, mask, policy_probs, gamma: float, weights: ja
 
         def step(carry, step_key):
             p, opt_state = carry
-            index = jnp.minimum(jnp.searchsorted(cdf, jax.random.uniform(step_key, (config.minibatch,)), side="right"),
-                                n * t - 1)
+            index = jnp.minimum(
+                jnp.searchsorted(cdf, jax.random.uniform(step_key, (config.minibatch,)), side="right"), n * t - 1
+            )
             grads = jax.grad(loss)(p, index)
             updates, opt_state = optimizer.update(grads, opt_state, p)
             return (optax.apply_updates(p, updates), opt_state), None
 
-        (params, _), _ = jax.lax.scan(step, (params, optimizer.init(params)), jax.random.split(fit_key, config.fit_steps))
+        (params, _), _ = jax.lax.scan(
+            step, (params, optimizer.init(params)), jax.random.split(fit_key, config.fit_steps)
+        )
         return params
 
     q_apply = lambda p, o: _q_candidates(network, p, o, candidate_actions)
-    params = run_fqe(q_apply, fit, params, obs, actions, rewards, mask, policy_probs, gamma, weights,
-                     config.iterations, loop_key)
+    params = run_fqe(
+        q_apply, fit, params, obs, actions, rewards, mask, policy_probs, gamma, weights, config.iterations, loop_key
+    )
     return FittedQ(network, params, candidate_actions)
 
 

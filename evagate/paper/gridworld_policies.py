@@ -90,7 +90,9 @@ def write_g1_policies(out_dir: Path, overwrite: bool = False) -> list[Path]:
             policy_params={"table": table},
             training={"source": "appendix G.1", "name": name, "command": "python -m evagate.paper.gridworld_policies"},
         )
-        written.append(save_bundle(out_dir / f"{name}.ckpt", metadata, policy_params={"table": table}, overwrite=overwrite))
+        written.append(
+            save_bundle(out_dir / f"{name}.ckpt", metadata, policy_params={"table": table}, overwrite=overwrite)
+        )
     return written
 
 

@@ -49,12 +49,14 @@ class PolicyQuality:
 
 def policy_quality(transitions, rewards, mu, gamma: float, m: jax.Array, policy: jax.Array) -> PolicyQuality:
     values = discounted_values(transitions, rewards, policy, gamma)
-    return PolicyQuality(j=mu @ values, j_hat=mu @ (m @ values),
-                         zeta_squared=values @ predictability_quadratic(m, mu) @ values)
+    return PolicyQuality(
+        j=mu @ values, j_hat=mu @ (m @ values), zeta_squared=values @ predictability_quadratic(m, mu) @ values
+    )
 
 
-def soft_predictability_policy(transitions, rewards, mu, gamma: float, m: jax.Array, beta: jax.Array,
-                               steps: int = 2000, lr: float = 0.05) -> jax.Array:
+def soft_predictability_policy(
+    transitions, rewards, mu, gamma: float, m: jax.Array, beta: jax.Array, steps: int = 2000, lr: float = 0.05
+) -> jax.Array:
     """Softmax logits `[S, A]` maximizing Eq. 13 by exact gradient ascent (Adam) from uniform logits.
 
     Every beta starts from the same point, so differences across beta come from the objective."""

@@ -32,9 +32,18 @@ class TabularMDP:
         return self.rewards.shape[1]
 
 
-def random_mdp(key: jax.Array, num_states: int, num_actions: int, *, termination: float = 0.1,
-               deterministic: bool = False, reward_noise: float = 0.0, gamma: float = 0.9,
-               horizon: int = 50, start_state: int | None = None) -> TabularMDP:
+def random_mdp(
+    key: jax.Array,
+    num_states: int,
+    num_actions: int,
+    *,
+    termination: float = 0.1,
+    deterministic: bool = False,
+    reward_noise: float = 0.0,
+    gamma: float = 0.9,
+    horizon: int = 50,
+    start_state: int | None = None,
+) -> TabularMDP:
     """Dirichlet transitions scaled by 1 - termination (or, `deterministic`, one fixed next state
     per (s, a) and no termination), uniform rewards in [-1, 1], uniform start unless `start_state`."""
     p_key, r_key, d_key = jax.random.split(key, 3)
@@ -44,8 +53,7 @@ def random_mdp(key: jax.Array, num_states: int, num_actions: int, *, termination
     else:
         transitions = jax.random.dirichlet(p_key, jnp.ones(num_states), (num_states, num_actions)) * (1 - termination)
     rewards = jax.random.uniform(r_key, (num_states, num_actions), minval=-1.0, maxval=1.0)
-    start = (jnp.ones(num_states) / num_states if start_state is None
-             else jax.nn.one_hot(start_state, num_states))
+    start = jnp.ones(num_states) / num_states if start_state is None else jax.nn.one_hot(start_state, num_states)
     return TabularMDP(transitions, rewards, start, gamma, horizon, reward_noise)
 
 
@@ -81,8 +89,11 @@ def sample_episodes(key: jax.Array, mdp: TabularMDP, policy: jax.Array, episodes
             action = jax.random.choice(action_key, mdp.num_actions, p=policy[safe])
             reward = mdp.rewards[safe, action] + mdp.reward_noise * jax.random.normal(noise_key)
             p_next = mdp.transitions[safe, action]
-            next_state = jax.random.choice(next_key, mdp.num_states + 1,
-                                           p=jnp.concatenate([p_next, jnp.maximum(1.0 - jnp.sum(p_next, keepdims=True), 0.0)]))
+            next_state = jax.random.choice(
+                next_key,
+                mdp.num_states + 1,
+                p=jnp.concatenate([p_next, jnp.maximum(1.0 - jnp.sum(p_next, keepdims=True), 0.0)]),
+            )
             out = (safe, action, jnp.where(alive, reward, 0.0), jnp.where(alive, policy[safe, action], 1.0), alive)
             return jnp.where(alive, next_state, terminal), out
 

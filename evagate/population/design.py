@@ -58,8 +58,9 @@ def _cv_rmse(features: np.ndarray, values: np.ndarray, labels: np.ndarray, neigh
     errors = []
     for fold in np.unique(labels):
         train, test = labels != fold, labels == fold
-        errors.extend((_neighbour_predictions(features[train], values[train], features[test], neighbours)
-                       - values[test]) ** 2)
+        errors.extend(
+            (_neighbour_predictions(features[train], values[train], features[test], neighbours) - values[test]) ** 2
+        )
     return float(np.sqrt(np.mean(errors)))
 
 
@@ -71,8 +72,9 @@ def _features(returns: np.ndarray, summaries: np.ndarray | None, chosen: list[in
     return np.concatenate(parts, axis=1)
 
 
-def greedy_states(returns: np.ndarray, fingerprints: np.ndarray | None, values: np.ndarray, labels: np.ndarray,
-                  max_states: int) -> tuple[list[int], float]:
+def greedy_states(
+    returns: np.ndarray, fingerprints: np.ndarray | None, values: np.ndarray, labels: np.ndarray, max_states: int
+) -> tuple[list[int], float]:
     """Forward selection of up to `max_states` pool states by cross-validated RMSE. -> (states, rmse)"""
     chosen: list[int] = []
     best: tuple[list[int], float] = ([], float("inf"))
@@ -87,9 +89,18 @@ def greedy_states(returns: np.ndarray, fingerprints: np.ndarray | None, values: 
     return best
 
 
-def design(ctx: SuiteContext, folder: Path, budgets: tuple[int, ...], horizons: tuple[int, ...],
-           rollouts: tuple[int, ...], pool: int = 24, max_states: int = 8, fingerprint: bool = True, seed: int = 0,
-           progress: Callable[[str], None] = lambda message: None) -> DesignResult:
+def design(
+    ctx: SuiteContext,
+    folder: Path,
+    budgets: tuple[int, ...],
+    horizons: tuple[int, ...],
+    rollouts: tuple[int, ...],
+    pool: int = 24,
+    max_states: int = 8,
+    fingerprint: bool = True,
+    seed: int = 0,
+    progress: Callable[[str], None] = lambda message: None,
+) -> DesignResult:
     require_jittable(ctx.assessment, "evagate suite design", str(ctx.loaded.path), "assessment.env")
     manifest = read_manifest(folder)
     check_zoo_fits(manifest, ctx, folder)
@@ -104,25 +115,38 @@ def design(ctx: SuiteContext, folder: Path, budgets: tuple[int, ...], horizons: 
     pool_key, assess_key = jax.random.split(jax.random.PRNGKey(seed))
     best = bundles[int(np.argmax(values))]
     uniform = uniform_policy_for(env.action_space)
-    halves = [sample_start_states(env, best.policy, best.policy_params, jax.random.fold_in(pool_key, 0), pool - pool // 2,
-                                  16, 100),
-              sample_start_states(env, uniform, {}, jax.random.fold_in(pool_key, 1), pool // 2, 16, 100)]
+    halves = [
+        sample_start_states(
+            env, best.policy, best.policy_params, jax.random.fold_in(pool_key, 0), pool - pool // 2, 16, 100
+        ),
+        sample_start_states(env, uniform, {}, jax.random.fold_in(pool_key, 1), pool // 2, 16, 100),
+    ]
     pool_states = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), *halves)
     pool_obs = jax.vmap(lambda s: env.reset_to(s, params)[0])(pool_states)
     fingerprints = None
     if fingerprint:
-        prints = [action_fingerprint(b.policy, jax.tree_util.tree_map(jnp.asarray, b.policy_params), pool_obs)
-                  for b in bundles]
+        prints = [
+            action_fingerprint(b.policy, jax.tree_util.tree_map(jnp.asarray, b.policy_params), pool_obs)
+            for b in bundles
+        ]
         if all(p is not None for p in prints) and ctx.deployment.action_space.kind == "discrete":
             fingerprints = np.stack([np.asarray(p) for p in prints])
-    result = DesignResult(pool_states=pool_states,
-                          baseline_rmse=_cv_rmse(np.zeros((len(values), 1)), values, labels, len(values)))
+    result = DesignResult(
+        pool_states=pool_states, baseline_rmse=_cv_rmse(np.zeros((len(values), 1)), values, labels, len(values))
+    )
     gamma = ctx.loaded.suite.assessment.gamma
     for horizon in horizons:
         for m in rollouts:
-            returns = np.stack([np.asarray(assessment_fn(env, b.policy, horizon, gamma, m)(
-                b.policy_params, params, pool_states, jax.random.fold_in(assess_key, i))[1]).mean(axis=1)
-                for i, b in enumerate(bundles)])  # [P, pool]
+            returns = np.stack(
+                [
+                    np.asarray(
+                        assessment_fn(env, b.policy, horizon, gamma, m)(
+                            b.policy_params, params, pool_states, jax.random.fold_in(assess_key, i)
+                        )[1]
+                    ).mean(axis=1)
+                    for i, b in enumerate(bundles)
+                ]
+            )  # [P, pool]
             curve = []
             for budget in budgets:
                 cap = min(max_states, budget // (horizon * m))
@@ -135,6 +159,8 @@ def design(ctx: SuiteContext, folder: Path, budgets: tuple[int, ...], horizons: 
                 if current is None or rmse < current.cv_rmse - 1e-12:
                     result.by_budget[budget] = candidate
             result.curves[(horizon, m)] = curve
-            progress(f"H_A {horizon}, M {m}: cross-validated RMSE "
-                     + ", ".join(f"{rmse:.3g} at {steps} steps" for steps, rmse in curve))
+            progress(
+                f"H_A {horizon}, M {m}: cross-validated RMSE "
+                + ", ".join(f"{rmse:.3g} at {steps} steps" for steps, rmse in curve)
+            )
     return result

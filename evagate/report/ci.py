@@ -19,26 +19,46 @@ def junit_xml(report: Report) -> str:
     """`<testsuites><testsuite name="evagate: SUITE">` with one `<testcase>` per criterion; a failed
     criterion carries a `<failure>` whose message is the criterion's reason."""
     failures = sum(not criterion.passed for criterion in report.criteria)
-    root = ET.Element("testsuites", name="evagate", tests=str(len(report.criteria)), failures=str(failures),
-                      time=f"{report.timings.total_s:.3f}")
-    suite = ET.SubElement(root, "testsuite", name=_xml(f"evagate: {report.suite.name}"), tests=str(len(report.criteria)),
-                          failures=str(failures), errors="0", time=f"{report.timings.total_s:.3f}",
-                          timestamp=report.provenance.created)
+    root = ET.Element(
+        "testsuites",
+        name="evagate",
+        tests=str(len(report.criteria)),
+        failures=str(failures),
+        time=f"{report.timings.total_s:.3f}",
+    )
+    suite = ET.SubElement(
+        root,
+        "testsuite",
+        name=_xml(f"evagate: {report.suite.name}"),
+        tests=str(len(report.criteria)),
+        failures=str(failures),
+        errors="0",
+        time=f"{report.timings.total_s:.3f}",
+        timestamp=report.provenance.created,
+    )
     properties = ET.SubElement(suite, "properties")
     for name, value in (
         ("verdict", report.verdict),
-        ("checkpoint", report.checkpoint.path), ("checkpoint.sha256", report.checkpoint.sha256),
-        ("predictor", report.predictor.path), ("predictor.sha256", report.predictor.sha256),
+        ("checkpoint", report.checkpoint.path),
+        ("checkpoint.sha256", report.checkpoint.sha256),
+        ("predictor", report.predictor.path),
+        ("predictor.sha256", report.predictor.sha256),
         ("predictor.pinned_by", report.predictor_pin),
-        ("suite", report.suite.path), ("suite.sha256", report.suite.sha256),
-        ("j_hat", _num(report.estimate.j_hat)), ("lower", _num(report.estimate.lower)),
-        ("upper", _num(report.estimate.upper)), ("interval", report.estimate.interval),
-        ("seed", str(report.provenance.seed)), ("evagate", report.provenance.evagate), ("jax", report.provenance.jax),
+        ("suite", report.suite.path),
+        ("suite.sha256", report.suite.sha256),
+        ("j_hat", _num(report.estimate.j_hat)),
+        ("lower", _num(report.estimate.lower)),
+        ("upper", _num(report.estimate.upper)),
+        ("interval", report.estimate.interval),
+        ("seed", str(report.provenance.seed)),
+        ("evagate", report.provenance.evagate),
+        ("jax", report.provenance.jax),
     ):
         ET.SubElement(properties, "property", name=name, value=_xml(value))
     for criterion in report.criteria:
-        case = ET.SubElement(suite, "testcase", classname=_xml(f"evagate.{report.suite.name}"),
-                             name=_xml(criterion.name), time="0")
+        case = ET.SubElement(
+            suite, "testcase", classname=_xml(f"evagate.{report.suite.name}"), name=_xml(criterion.name), time="0"
+        )
         if not criterion.passed:
             failure = ET.SubElement(case, "failure", message=_xml(criterion.message), type="GateCriterionFailed")
             failure.text = _xml(criterion.message)
@@ -82,7 +102,9 @@ def markdown_summary(report: Report) -> str:
         "| criterion | result | detail |",
         "| --- | --- | --- |",
     ]
-    lines += [f"| {_text(c.name)} | {'pass' if c.passed else '**FAIL**'} | {_text(c.message)} |" for c in report.criteria]
+    lines += [
+        f"| {_text(c.name)} | {'pass' if c.passed else '**FAIL**'} | {_text(c.message)} |" for c in report.criteria
+    ]
     lines += [
         "",
         "| estimate | value |",

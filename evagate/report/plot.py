@@ -13,8 +13,9 @@ from typing import Any
 from evagate.report.record import CONFORMAL, LEMMA
 
 
-def calibration_plot(entries: list[dict[str, Any]], half_widths: dict[str, float], threshold: float,
-                     path: str | Path, title: str) -> Path:
+def calibration_plot(
+    entries: list[dict[str, Any]], half_widths: dict[str, float], threshold: float, path: str | Path, title: str
+) -> Path:
     """entries: calibration entries ({"value": J, "gate_j_hat" or "predicted": J_hat}); half_widths: per interval kind.
     A policy whose interval misses its J is drawn in red."""
     import matplotlib
@@ -36,8 +37,15 @@ def calibration_plot(entries: list[dict[str, Any]], half_widths: dict[str, float
         width = pad * offsets[kind]
         for j, j_hat in zip(truth, predicted, strict=False):
             missed = abs(j - j_hat) > half
-            ax.errorbar(j + width, j_hat, yerr=half, fmt="none", ecolor="tab:red" if missed else colours[kind],
-                        alpha=0.6, capsize=2)
+            ax.errorbar(
+                j + width,
+                j_hat,
+                yerr=half,
+                fmt="none",
+                ecolor="tab:red" if missed else colours[kind],
+                alpha=0.6,
+                capsize=2,
+            )
         ax.plot([], [], color=colours[kind], label=f"{kind} interval ± {half:.3g}")
     ax.scatter(truth, predicted, s=14, color="black", zorder=3, label="calibration policy")
     lo, hi = span[0] - pad, span[1] + pad
@@ -78,12 +86,22 @@ def design_plot(result: Any, path: str | Path, title: str) -> Path:
     fig, ax = plt.subplots(figsize=(6, 4))
     for (horizon, m), curve in sorted(result.curves.items()):
         if curve:
-            ax.plot([c[0] for c in curve], [c[1] for c in curve], marker="o", lw=0.8, alpha=0.6,
-                    label=f"H_A {horizon}, M {m}")
+            ax.plot(
+                [c[0] for c in curve],
+                [c[1] for c in curve],
+                marker="o",
+                lw=0.8,
+                alpha=0.6,
+                label=f"H_A {horizon}, M {m}",
+            )
     best = sorted(result.by_budget.items())
     ax.plot([b for b, _ in best], [d.cv_rmse for _, d in best], color="black", lw=2, label="best design per budget")
     ax.axhline(result.baseline_rmse, color="grey", ls=":", label="no assessment (the mean J)")
-    ax.set(xscale="log", xlabel="environment steps per assessment (k x M x H_A)",
-           ylabel="cross-validated RMSE of J_hat", title=title)
+    ax.set(
+        xscale="log",
+        xlabel="environment steps per assessment (k x M x H_A)",
+        ylabel="cross-validated RMSE of J_hat",
+        title=title,
+    )
     ax.legend(fontsize=7)
     return save_figure(fig, path)

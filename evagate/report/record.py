@@ -15,9 +15,11 @@ LEMMA, CONFORMAL = "lemma-3.2", "conformal"  # interval kinds
 PINNED_BY_SUITE = "suite"  # who pinned the judging predictor (evagate.gate.trust)
 PINNED_BY_FLAG = "--predictor-sha256"
 NOT_PINNED = "none"
-PIN_TEXT = {PINNED_BY_SUITE: "pinned by the suite (gate.predictor)",
-            PINNED_BY_FLAG: "pinned by --predictor-sha256",
-            NOT_PINNED: "not pinned (named by --predictor)"}
+PIN_TEXT = {
+    PINNED_BY_SUITE: "pinned by the suite (gate.predictor)",
+    PINNED_BY_FLAG: "pinned by --predictor-sha256",
+    NOT_PINNED: "not pinned (named by --predictor)",
+}
 
 
 class _Record(BaseModel):
@@ -137,7 +139,9 @@ class Report(_Record):
     suite: SuiteInfo
     checkpoint: FileRef
     predictor: FileRef
-    predictor_pin: Literal["suite", "--predictor-sha256", "none"] = "none"  # who pinned the predictor (evagate.gate.trust)
+    predictor_pin: Literal["suite", "--predictor-sha256", "none"] = (
+        "none"  # who pinned the predictor (evagate.gate.trust)
+    )
     assessment: AssessmentInfo
     estimate: Estimate
     gate: GateInfo

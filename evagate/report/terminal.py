@@ -14,32 +14,49 @@ from evagate.report.record import PIN_TEXT, CompareReport, Estimate, OPEReport, 
 
 def _estimate_rows(table: Table, estimate: Estimate) -> None:
     table.add_row("J_hat", _num(estimate.j_hat))
-    table.add_row("calibration", escape(
-        f"{estimate.calibration_policies} policies: {estimate.provenance_text or estimate.method} ({estimate.provenance})"
-        + ("" if estimate.independent_queries else "; J_hat on the deployment sample's own states")))
+    table.add_row(
+        "calibration",
+        escape(
+            f"{estimate.calibration_policies} policies: {estimate.provenance_text or estimate.method} ({estimate.provenance})"
+            + ("" if estimate.independent_queries else "; J_hat on the deployment sample's own states")
+        ),
+    )
     table.add_row(
         "zeta (Lemma 3.2)",
-        escape(f"{_num(estimate.zeta)}  [{estimate.zeta_bound} bound at level {estimate.zeta_level:g}"
-               + (", de-biased squared errors" if estimate.debiased else "")
-               + "".join(f"; {kind} {_num(value)}" for kind, value in estimate.zeta_bounds.items()
-                         if kind != estimate.zeta_bound) + "]"),
+        escape(
+            f"{_num(estimate.zeta)}  [{estimate.zeta_bound} bound at level {estimate.zeta_level:g}"
+            + (", de-biased squared errors" if estimate.debiased else "")
+            + "".join(
+                f"; {kind} {_num(value)}" for kind, value in estimate.zeta_bounds.items() if kind != estimate.zeta_bound
+            )
+            + "]"
+        ),
     )
     if estimate.query_states > 1:
-        table.add_row("query sampling", escape(f"± {_num(estimate.query_margin)}  [level {estimate.query_level:g}, "
-                                               f"standard error {_num(estimate.query_se)} of the mean over "
-                                               f"{estimate.query_states} query states]"))
+        table.add_row(
+            "query sampling",
+            escape(
+                f"± {_num(estimate.query_margin)}  [level {estimate.query_level:g}, "
+                f"standard error {_num(estimate.query_se)} of the mean over "
+                f"{estimate.query_states} query states]"
+            ),
+        )
     for kind, info in (("lemma-3.2", estimate.lemma), ("conformal", estimate.conformal)):
         if info is None:
             continue
         chosen = "  (decides)" if kind == estimate.interval else ""
-        table.add_row(f"{kind} interval", escape(f"[{_num(info.lower)}, {_num(info.upper)}]  ± {_num(info.half_width)}{chosen}"))
+        table.add_row(
+            f"{kind} interval", escape(f"[{_num(info.lower)}, {_num(info.upper)}]  ± {_num(info.half_width)}{chosen}")
+        )
     if estimate.lemma is None:
         table.add_row("interval", escape(f"[{_num(estimate.lower)}, {_num(estimate.upper)}]"))
 
 
 def render_report(report: Report, console: Console) -> None:
-    returns = Table(title=f"assessment: {report.assessment.env}, horizon {report.assessment.horizon}, "
-                          f"M = {report.assessment.rollouts_per_state}")
+    returns = Table(
+        title=f"assessment: {report.assessment.env}, horizon {report.assessment.horizon}, "
+        f"M = {report.assessment.rollouts_per_state}"
+    )
     for column in ("state", "mean return", "std"):
         returns.add_column(column, justify="right")
     for row in report.assessment.returns:
@@ -50,18 +67,28 @@ def render_report(report: Report, console: Console) -> None:
     summary.add_column("field", style="bold")
     summary.add_column("value")
     summary.add_row("checkpoint", escape(f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})"))
-    summary.add_row("predictor", escape(f"{report.predictor.path}  ({report.predictor.sha256[:12]}), "
-                                        f"{PIN_TEXT[report.predictor_pin]}"))
+    summary.add_row(
+        "predictor",
+        escape(f"{report.predictor.path}  ({report.predictor.sha256[:12]}), {PIN_TEXT[report.predictor_pin]}"),
+    )
     _estimate_rows(summary, report.estimate)
     summary.add_row("rule", f"{report.gate.rule}, threshold {report.gate.threshold:g}, {report.gate.interval} interval")
     if report.gate.baseline is not None:
         base = report.gate.baseline
-        summary.add_row("baseline", escape(f"{base.path}  ({base.sha256[:12]}): J_hat {_num(base.j_hat)}, "
-                                     f"margin {report.gate.baseline_margin:g}"))
+        summary.add_row(
+            "baseline",
+            escape(
+                f"{base.path}  ({base.sha256[:12]}): J_hat {_num(base.j_hat)}, margin {report.gate.baseline_margin:g}"
+            ),
+        )
     novelty = report.in_distribution
-    summary.add_row("in distribution", escape(
-        f"{'yes' if novelty.ok else 'no'}: p = {_num(novelty.p_value)} (refused at <= {_num(novelty.level)}; "
-        f"{novelty.features}, nearest-neighbour score {_num(novelty.score)})"))
+    summary.add_row(
+        "in distribution",
+        escape(
+            f"{'yes' if novelty.ok else 'no'}: p = {_num(novelty.p_value)} (refused at <= {_num(novelty.level)}; "
+            f"{novelty.features}, nearest-neighbour score {_num(novelty.score)})"
+        ),
+    )
     console.print(summary)
     shown = set()
     for criterion in report.criteria:
@@ -80,35 +107,53 @@ def render_verify(report: VerifyReport, console: Console) -> None:
     table.add_column("field", style="bold")
     table.add_column("value")
     table.add_row("checkpoint", escape(f"{report.checkpoint.path}  ({report.checkpoint.sha256[:12]})"))
-    table.add_row("J (Monte Carlo)", f"{_num(report.j_mc)} ± {_num(report.j_mc_se)} (standard error, "
-                                     f"{report.episodes} episodes)")
+    table.add_row(
+        "J (Monte Carlo)", f"{_num(report.j_mc)} ± {_num(report.j_mc_se)} (standard error, {report.episodes} episodes)"
+    )
     if report.estimate is not None:
         _estimate_rows(table, report.estimate)
-        table.add_row("interval covers J", escape(str(report.covered) + "".join(
-            f"  [{kind}: {covered}]" for kind, covered in report.covered_by.items())))
+        table.add_row(
+            "interval covers J",
+            escape(
+                str(report.covered) + "".join(f"  [{kind}: {covered}]" for kind, covered in report.covered_by.items())
+            ),
+        )
     console.print(table)
 
 
 def render_ope(report: OPEReport, console: Console) -> None:
-    table = Table(title=escape(f"off-policy evaluation: {report.suite.name}, {report.trajectories} logged trajectories "
-                               f"({report.steps} steps), horizon {report.horizon}, gamma {report.gamma:g}"))
+    table = Table(
+        title=escape(
+            f"off-policy evaluation: {report.suite.name}, {report.trajectories} logged trajectories "
+            f"({report.steps} steps), horizon {report.horizon}, gamma {report.gamma:g}"
+        )
+    )
     for column in ("estimator", "J estimate", f"{report.confidence:.0%} bootstrap interval", "resamples"):
         table.add_column(column, justify="right")
     for row in report.estimates:
         if not math.isfinite(row.estimate):  # a self-normalized estimator whose weights all vanish
             table.add_row(row.estimator.upper(), "undefined", "no logged trajectory has weight > 0", "-")
             continue
-        table.add_row(row.estimator.upper(), _num(row.estimate), f"[{_num(row.low)}, {_num(row.high)}]",
-                      str(row.resamples))
+        table.add_row(
+            row.estimator.upper(), _num(row.estimate), f"[{_num(row.low)}, {_num(row.high)}]", str(row.resamples)
+        )
     console.print(table)
-    console.print(escape(f"checkpoint {report.checkpoint.path} ({report.checkpoint.sha256[:12]}), data {report.data.path} "
-                         f"({report.data.sha256[:12]}); importance-weight effective sample size "
-                         f"{_num(report.effective_sample_size)} of {report.trajectories}"), highlight=False)
+    console.print(
+        escape(
+            f"checkpoint {report.checkpoint.path} ({report.checkpoint.sha256[:12]}), data {report.data.path} "
+            f"({report.data.sha256[:12]}); importance-weight effective sample size "
+            f"{_num(report.effective_sample_size)} of {report.trajectories}"
+        ),
+        highlight=False,
+    )
 
 
 def render_compare(report: CompareReport, console: Console) -> None:
-    truth = (f", J (Monte Carlo) = {_num(report.j_mc)} ± {_num(report.j_mc_se)} over {report.episodes} episodes"
-             if report.j_mc is not None else "")
+    truth = (
+        f", J (Monte Carlo) = {_num(report.j_mc)} ± {_num(report.j_mc_se)} over {report.episodes} episodes"
+        if report.j_mc is not None
+        else ""
+    )
     table = Table(title=escape(f"compare: {report.suite.name}, {report.checkpoint.path}{truth}"))
     columns = ["method", "J estimate", "interval", "kind of interval"]
     if report.j_mc is not None:
@@ -117,11 +162,20 @@ def render_compare(report: CompareReport, console: Console) -> None:
         table.add_column(column, justify="right")
     for row in report.rows:
         if not math.isfinite(row.estimate):
-            table.add_row(row.method if row.method.startswith("predictor") else row.method.upper(), "undefined",
-                          "no logged trajectory has weight > 0", row.interval, *(["-", "-"] if report.j_mc is not None else []))
+            table.add_row(
+                row.method if row.method.startswith("predictor") else row.method.upper(),
+                "undefined",
+                "no logged trajectory has weight > 0",
+                row.interval,
+                *(["-", "-"] if report.j_mc is not None else []),
+            )
             continue
-        cells = [row.method if row.method.startswith("predictor") else row.method.upper(), _num(row.estimate),
-                 f"[{_num(row.low)}, {_num(row.high)}]", row.interval]
+        cells = [
+            row.method if row.method.startswith("predictor") else row.method.upper(),
+            _num(row.estimate),
+            f"[{_num(row.low)}, {_num(row.high)}]",
+            row.interval,
+        ]
         if report.j_mc is not None:
             cells += [_num(row.abs_error), str(row.covered)]
         table.add_row(*cells)

@@ -84,8 +84,9 @@ def exclusive_lock(lock_file: Path, what: str, target: str | None = None) -> Ite
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise InputError(f"is being {what} by another evagate process; try again when it is done",
-                             file=target or str(lock_file)) from None
+            raise InputError(
+                f"is being {what} by another evagate process; try again when it is done", file=target or str(lock_file)
+            ) from None
         try:
             yield
         finally:

@@ -43,8 +43,10 @@ def choose_cache(directory: Path | None, enabled: bool = True) -> CacheChoice:
     except OSError as exc:
         return CacheChoice(None, f"compilation cache disabled: cannot use {directory} ({exc.strerror})")
     if mode & (stat.S_IWGRP | stat.S_IWOTH):
-        return CacheChoice(None, f"compilation cache disabled: {directory} is writable by other users, "
-                                 "and JAX runs what its cache holds")
+        return CacheChoice(
+            None,
+            f"compilation cache disabled: {directory} is writable by other users, and JAX runs what its cache holds",
+        )
     problem = _untrusted_entry(directory)
     if problem:
         return CacheChoice(None, f"compilation cache disabled: {problem}, and JAX runs what its cache holds")

@@ -93,8 +93,9 @@ def exported_call(fn: Callable, args: tuple, name: dict[str, Any]) -> Callable[[
     leaves, treedef = jax.tree_util.tree_flatten(args)
     arrays = [leaf if hasattr(leaf, "dtype") else np.asarray(leaf) for leaf in leaves]  # Python scalars too
     signature = [[list(array.shape), str(array.dtype)] for array in arrays]
-    key = hashlib.sha256(json.dumps([name, str(treedef), signature, _code_identity()], sort_keys=True,
-                                    default=str).encode()).hexdigest()[:32]
+    key = hashlib.sha256(
+        json.dumps([name, str(treedef), signature, _code_identity()], sort_keys=True, default=str).encode()
+    ).hexdigest()[:32]
 
     def fresh():
         flat = jax.jit(lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs)))

@@ -42,16 +42,19 @@ def regular_file(path: Path, max_bytes: int, field: str | None = None, what: str
     if stat.S_ISLNK(info.st_mode):
         raise InputError(f"is a symbolic link; a {what} must be a regular file", file=str(path), field=field)
     if not stat.S_ISREG(info.st_mode):
-        raise InputError(f"is not a regular file (a pipe, device or folder); a {what} must be one", file=str(path),
-                         field=field)
+        raise InputError(
+            f"is not a regular file (a pipe, device or folder); a {what} must be one", file=str(path), field=field
+        )
     if info.st_size > max_bytes:
-        raise InputError(f"is {info.st_size:,} bytes, over the limit of {max_bytes:,} for a {what}", file=str(path),
-                         field=field)
+        raise InputError(
+            f"is {info.st_size:,} bytes, over the limit of {max_bytes:,} for a {what}", file=str(path), field=field
+        )
     return path
 
 
-def check_tree(root: Path, max_bytes: int = BUNDLE_MAX_BYTES, max_entries: int = BUNDLE_MAX_ENTRIES,
-               what: str = "bundle") -> None:
+def check_tree(
+    root: Path, max_bytes: int = BUNDLE_MAX_BYTES, max_entries: int = BUNDLE_MAX_ENTRIES, what: str = "bundle"
+) -> None:
     """Every entry under `root` is a folder or a regular file (no links, pipes or devices); together
     at most `max_entries` entries and `max_bytes` bytes."""
     try:
@@ -69,8 +72,11 @@ def check_tree(root: Path, max_bytes: int = BUNDLE_MAX_BYTES, max_entries: int =
             path = os.path.join(folder, name)
             info = os.lstat(path)
             if stat.S_ISLNK(info.st_mode):
-                raise InputError(f"holds a symbolic link ({os.path.relpath(path, root)}); a {what} holds only "
-                                 "folders and regular files", file=str(root))
+                raise InputError(
+                    f"holds a symbolic link ({os.path.relpath(path, root)}); a {what} holds only "
+                    "folders and regular files",
+                    file=str(root),
+                )
             if not (stat.S_ISDIR(info.st_mode) or stat.S_ISREG(info.st_mode)):
                 raise InputError(f"holds a pipe, socket or device ({os.path.relpath(path, root)})", file=str(root))
             total += info.st_size if stat.S_ISREG(info.st_mode) else 0
@@ -78,8 +84,9 @@ def check_tree(root: Path, max_bytes: int = BUNDLE_MAX_BYTES, max_entries: int =
                 raise InputError(f"is larger than the limit of {max_bytes:,} bytes for a {what}", file=str(root))
 
 
-def load_npz(path: Path, field: str | None = None, max_bytes: int = NPZ_MAX_BYTES,
-             max_arrays: int = NPZ_MAX_ARRAYS) -> dict[str, np.ndarray]:
+def load_npz(
+    path: Path, field: str | None = None, max_bytes: int = NPZ_MAX_BYTES, max_arrays: int = NPZ_MAX_ARRAYS
+) -> dict[str, np.ndarray]:
     """The arrays of an `.npz` file, each checked before it is read: at most `max_arrays`, no
     object arrays, and their declared sizes together at most `max_bytes`."""
     regular_file(path, max_bytes, field, what=".npz file")
@@ -109,8 +116,9 @@ def load_npz(path: Path, field: str | None = None, max_bytes: int = NPZ_MAX_BYTE
                     if declared > max_bytes:
                         raise InputError(f"its arrays declare more than the limit of {max_bytes:,} bytes", **where)
                     if size > member.file_size:
-                        raise InputError(f"array '{name}' declares {size:,} bytes but its entry holds "
-                                         f"{member.file_size:,}", **where)
+                        raise InputError(
+                            f"array '{name}' declares {size:,} bytes but its entry holds {member.file_size:,}", **where
+                        )
                     data = np.frombuffer(stream.read(size), dtype=dtype)
             except InputError:
                 raise

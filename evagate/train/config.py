@@ -90,9 +90,18 @@ class TrainConfig:
 
 
 # Fields added after runs were checkpointed with this config: absent from its JSON at their defaults.
-_LATER_FIELDS = {"stagger_episodes": False, "assessment_pairing": "end", "population_copies": 0,
-                 "population_every": 5, "population_episodes": 16, "population_slots": 64,
-                 "population_snapshots": 16, "max_temperature": 4.0, "max_epsilon": 0.8, "max_noise": 0.5}
+_LATER_FIELDS = {
+    "stagger_episodes": False,
+    "assessment_pairing": "end",
+    "population_copies": 0,
+    "population_every": 5,
+    "population_episodes": 16,
+    "population_slots": 64,
+    "population_snapshots": 16,
+    "max_temperature": 4.0,
+    "max_epsilon": 0.8,
+    "max_noise": 0.5,
+}
 PAIRINGS = ("end", "centre")
 
 
@@ -129,8 +138,10 @@ def calibration_slots(config: TrainConfig) -> int:
 def policy_for(action_space: ActionSpace, obs_shape: tuple[int, ...], config: TrainConfig):
     """The actor-critic kind for an action space: categorical (MinAtar) or Gaussian (Brax)."""
     if action_space.kind == "discrete":
-        return CategoricalMLPPolicy(observation_shape=obs_shape, num_actions=action_space.n, hidden=config.hidden,
-                                    layers=config.layers)
+        return CategoricalMLPPolicy(
+            observation_shape=obs_shape, num_actions=action_space.n, hidden=config.hidden, layers=config.layers
+        )
     (action_dim,) = action_space.shape
-    return GaussianMLPPolicy(observation_shape=obs_shape, action_dim=action_dim, hidden=config.hidden,
-                             layers=config.layers)
+    return GaussianMLPPolicy(
+        observation_shape=obs_shape, action_dim=action_dim, hidden=config.hidden, layers=config.layers
+    )

@@ -91,8 +91,17 @@ class TrainSpec:
 # than on MinAtar, episodes are staggered (TrainConfig.stagger_episodes), and a return is paired
 # with the Xi_A of the policy at its discount centre (TrainConfig.assessment_pairing). The learning rate
 # is chosen in benchmarks/results/brax.md.
-CONTINUOUS_DEFAULTS = dict(num_envs=256, num_steps=10, hidden=256, lr=3e-3, ent_coef=0.0, stagger_episodes=True,
-                           buffer_policies=128, warmup_samples=256, assessment_pairing="centre")
+CONTINUOUS_DEFAULTS = dict(
+    num_envs=256,
+    num_steps=10,
+    hidden=256,
+    lr=3e-3,
+    ent_coef=0.0,
+    stagger_episodes=True,
+    buffer_policies=128,
+    warmup_samples=256,
+    assessment_pairing="centre",
+)
 
 
 def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
@@ -173,21 +182,27 @@ def run_layout(num_cells: int, num_envs: int, devices: int | None) -> Layout | N
     if devices is None:
         devices = max(d for d in range(1, len(available) + 1) if num_cells % d == 0)
     if devices > len(available):
-        raise InputError(f"asks for {devices} devices, but this run has {len(available)} "
-                         f"({available[0].platform})", field="--devices")
+        raise InputError(
+            f"asks for {devices} devices, but this run has {len(available)} ({available[0].platform})",
+            field="--devices",
+        )
     if num_cells % devices == 0:
         shape = (devices, 1)
     elif devices % num_cells == 0 and num_envs % (devices // num_cells) == 0:
         shape = (num_cells, devices // num_cells)
     else:
-        raise InputError(f"{num_cells} runs (--seeds times the --beta values) of {num_envs} environments cannot be "
-                         f"split evenly over {devices} devices: the runs must divide the devices or the devices the "
-                         "runs, and then the environments too", field="--devices")
+        raise InputError(
+            f"{num_cells} runs (--seeds times the --beta values) of {num_envs} environments cannot be "
+            f"split evenly over {devices} devices: the runs must divide the devices or the devices the "
+            "runs, and then the environments too",
+            field="--devices",
+        )
     if devices == 1 and jax.process_count() == 1:
         return None
     if jax.process_count() > 1 and devices != len(available):
-        raise InputError(f"a multi-process run shards over all {len(available)} devices, not {devices}",
-                         field="--devices")
+        raise InputError(
+            f"a multi-process run shards over all {len(available)} devices, not {devices}", field="--devices"
+        )
     mesh = Mesh(np.array(available[:devices]).reshape(shape), ("seeds", "envs"))
     return Layout(NamedSharding(mesh, PartitionSpec("seeds")), NamedSharding(mesh, PartitionSpec("seeds", "envs")))
 
@@ -195,8 +210,10 @@ def run_layout(num_cells: int, num_envs: int, devices: int | None) -> Layout | N
 def _save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) -> None:
     import orbax.checkpoint as ocp
 
-    save_orbax_atomic(out / CHECKPOINT, ocp.args.Composite(state=ocp.args.StandardSave(jax.device_get(state)),
-                                                            progress=ocp.args.JsonSave(progress)))
+    save_orbax_atomic(
+        out / CHECKPOINT,
+        ocp.args.Composite(state=ocp.args.StandardSave(jax.device_get(state)), progress=ocp.args.JsonSave(progress)),
+    )
 
 
 def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dict[str, Any]]:
@@ -211,9 +228,11 @@ def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dic
     except Exception:
         # Also the message for a run checkpointed by an evagate whose training state had other
         # shapes (the per-episode Xi_A in the buffer): such a run restarts, it cannot resume.
-        raise CheckpointError("training checkpoint is corrupt or does not match this run (a run checkpointed by "
-                              "another evagate version cannot resume: start it again in a new --out)",
-                              file=str(path)) from None
+        raise CheckpointError(
+            "training checkpoint is corrupt or does not match this run (a run checkpointed by "
+            "another evagate version cannot resume: start it again in a new --out)",
+            file=str(path),
+        ) from None
     return restored["state"], restored["progress"]
 
 
@@ -238,10 +257,12 @@ def predictor_never_started(out: Path, spec: TrainSpec) -> list[str]:
         if mine and not any(r["predictor_active"] for r in mine):
             held = max(int(r.get("buffer_pairs", 0)) for r in mine)
             label = ", ".join(f"{name} {value:g}" for name, value in cell.items())
-            lines.append(f"the predictor never started ({label}): its buffer held at most {held} of the "
-                         f"{config.warmup_samples} Monte Carlo pairs it waits for (each update adds one per finished "
-                         "episode; the newest buffer_policies updates count): use more --envs, or more steps if "
-                         "it was still filling")
+            lines.append(
+                f"the predictor never started ({label}): its buffer held at most {held} of the "
+                f"{config.warmup_samples} Monte Carlo pairs it waits for (each update adds one per finished "
+                "episode; the newest buffer_policies updates count): use more --envs, or more steps if "
+                "it was still filling"
+            )
     return lines
 
 
@@ -290,24 +311,37 @@ def run_training(
         frozen = load_bundle(spec.frozen_predictor)
         check_predictor_fits(frozen, ctx)
         if frozen.predictor.kind != "transformer":
-            raise CheckpointError("a frozen predictor for training must be a transformer",
-                                  file=str(frozen.path), field="metadata.predictor.kind")
+            raise CheckpointError(
+                "a frozen predictor for training must be a transformer",
+                file=str(frozen.path),
+                field="metadata.predictor.kind",
+            )
     if spec.betas and spec.config.beta != max(spec.betas):
         raise ValueError("a sweep's config.beta must be its largest beta")
     fns, chunks = _train_fns(spec, ctx, frozen)
     cells = spec.cells
-    run_json = {"spec": spec.to_json(), "suite": {"name": ctx.loaded.suite.name, "sha256": ctx.loaded.sha256,
-                                                 "protocol_sha256": ctx.loaded.protocol_sha256}}
+    run_json = {
+        "spec": spec.to_json(),
+        "suite": {
+            "name": ctx.loaded.suite.name,
+            "sha256": ctx.loaded.sha256,
+            "protocol_sha256": ctx.loaded.protocol_sha256,
+        },
+    }
     state = _initial_states(fns, _seed_keys(spec))
     done_updates = 0
     if (out / CHECKPOINT).exists():
         if not resume:
-            raise InputError("holds a training run already: pass --resume to continue it, or choose another --out",
-                             file=str(out))
+            raise InputError(
+                "holds a training run already: pass --resume to continue it, or choose another --out", file=str(out)
+            )
         state, progress = _load_checkpoint(out, state)
         if _resume_identity(progress["run"]) != _resume_identity(json.loads(json.dumps(run_json))):
-            raise InputError("was started with another configuration, suite or seeds; it cannot be resumed with these",
-                             file=str(out / CHECKPOINT), field="progress.run")
+            raise InputError(
+                "was started with another configuration, suite or seeds; it cannot be resumed with these",
+                file=str(out / CHECKPOINT),
+                field="progress.run",
+            )
         done_updates = int(progress["updates"])
     layout = run_layout(len(cells), spec.config.num_envs, devices)
     betas = jnp.asarray([cell["beta"] for cell in cells], jnp.float32) if spec.betas else None
@@ -319,6 +353,7 @@ def run_training(
     rows = _read_metrics(out, done_updates)
     total = spec.config.num_updates
     last = min(total, stop_after) if stop_after is not None else total
+
     def chunk_fn(length: int) -> Callable:
         # One jitted, seed-vmapped update called `length` times, so each update's metrics reach
         # the host and a checkpoint can fall between any two. (The XLA:CPU hangs first blamed on a
@@ -347,8 +382,9 @@ def run_training(
         state, metrics = chunk_fn(length)(state, done_updates)
         metrics = to_host(metrics)
         if not np.all(np.isfinite(metrics["loss"])):
-            raise RuntimeFailure(f"the training loss became NaN or infinite before update {done_updates + length}",
-                                 file=str(out))
+            raise RuntimeFailure(
+                f"the training loss became NaN or infinite before update {done_updates + length}", file=str(out)
+            )
         done_updates += length
         rows.extend(_metric_rows(metrics, cells))
         host_state = to_host(state)  # every process takes part in the gather; one writes
@@ -378,16 +414,22 @@ def run_training(
 def sweep_summary(rows: list[dict[str, Any]], spec: TrainSpec, suite_name: str, last: int = 20) -> str:
     """A Markdown table of a sweep: per beta, the final return and predictor MAE (each seed's mean
     over its last `last` updates), mean ± standard error over seeds."""
+
     def stat(values: list[float]) -> str:
         mean = float(np.mean(values))
         se = float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
         return f"{mean:.3f} ± {se:.3f}" if np.isfinite(se) else f"{mean:.3f}"
 
-    lines = [f"# Sweep on suite '{suite_name}': {spec.config.total_timesteps:,} steps per cell, seeds "
-             f"{spec.seeds[0]}..{spec.seeds[-1]}", "",
-             f"Final return and predictor MAE: each seed's mean over its last {last} updates, then mean ± standard "
-             "error over seeds.", "", "| beta | seeds | final return | predictor MAE | bundles |",
-             "| --- | --- | --- | --- | --- |"]
+    lines = [
+        f"# Sweep on suite '{suite_name}': {spec.config.total_timesteps:,} steps per cell, seeds "
+        f"{spec.seeds[0]}..{spec.seeds[-1]}",
+        "",
+        f"Final return and predictor MAE: each seed's mean over its last {last} updates, then mean ± standard "
+        "error over seeds.",
+        "",
+        "| beta | seeds | final return | predictor MAE | bundles |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for beta in spec.betas:
         per_seed = {seed: [r for r in rows if r.get("beta") == beta and r["seed"] == seed] for seed in spec.seeds}
         returns = [float(np.mean([r["episodic_return"] for r in mine[-last:]])) for mine in per_seed.values()]

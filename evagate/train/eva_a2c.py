@@ -96,8 +96,9 @@ def init_state(parts: TrainParts, key: jax.Array, frozen_predictor_params: Any =
         predictor_opt=parts.predictor_tx.init(predictor_params),
         env_state=env_state,
         obs=obs,
-        episodes=Episodes(obs, age, jnp.zeros(n), jnp.zeros(n), counted, jnp.zeros((n, k)),
-                          jnp.full((n,), -1, jnp.int32)),
+        episodes=Episodes(
+            obs, age, jnp.zeros(n), jnp.zeros(n), counted, jnp.zeros((n, k)), jnp.full((n,), -1, jnp.int32)
+        ),
         buffer=Buffer.empty(config.buffer_policies, config.episodes_per_policy, parts.obs_shape, k),
         calibration=Buffer.empty(calibration_slots(config), config.episodes_per_policy, parts.obs_shape, k),
         key=key,
@@ -136,8 +137,9 @@ def finished_episodes(batch: Transition, q: int) -> FinishedEpisodes:
     )
 
 
-def store_finished(config: TrainConfig, buffer: Buffer, calibration: Buffer, finished: FinishedEpisodes,
-                   update_index: jax.Array) -> tuple[Buffer, Buffer]:
+def store_finished(
+    config: TrainConfig, buffer: Buffer, calibration: Buffer, finished: FinishedEpisodes, update_index: jax.Array
+) -> tuple[Buffer, Buffer]:
     """Every n-th policy's data is held out from the fit: it calibrates the final predictor. A ring
     advances in an update that holds its kind of entry, and the fit's also in any update that is not
     held out (so with "end" pairing, the m slots are the m newest fitted policies)."""
@@ -145,14 +147,16 @@ def store_finished(config: TrainConfig, buffer: Buffer, calibration: Buffer, fin
     held_entry = is_held(finished.pair_policy)
     fit_valid, held_valid = finished.valid & ~held_entry, finished.valid & held_entry
     entries = lambda valid: (finished.start_obs, finished.returns, valid, finished.pair_xi, finished.pair_policy)
-    buffer = jax.lax.cond(fit_valid.any() | ~is_held(update_index), lambda b: b.add(*entries(fit_valid)),
-                          lambda b: b, buffer)
+    buffer = jax.lax.cond(
+        fit_valid.any() | ~is_held(update_index), lambda b: b.add(*entries(fit_valid)), lambda b: b, buffer
+    )
     calibration = jax.lax.cond(held_valid.any(), lambda c: c.add(*entries(held_valid)), lambda c: c, calibration)
     return buffer, calibration
 
 
-def fit_predictor(parts: TrainParts, predictor_params: Any, predictor_opt: Any, fit_data: tuple, key: jax.Array,
-                  do_fit: jax.Array) -> tuple[tuple[Any, Any], jax.Array]:
+def fit_predictor(
+    parts: TrainParts, predictor_params: Any, predictor_opt: Any, fit_data: tuple, key: jax.Array, do_fit: jax.Array
+) -> tuple[tuple[Any, Any], jax.Array]:
     """N_pred predictor updates (Eq. 44) on batches drawn from `fit_data` (`state.fit_pool`), or none
     when `do_fit` is False -> (params, opt state), losses `[N_pred]`."""
     config, predictor, start_obs = parts.config, parts.predictor, parts.start_obs
@@ -165,8 +169,11 @@ def fit_predictor(parts: TrainParts, predictor_params: Any, predictor_opt: Any, 
         query, target, xi = pool_query[index], pool_returns[index], pool_xi[index]
         loss, grads = jax.value_and_grad(
             lambda pp: predictor_loss(
-                predictor.batch_values(pp, jnp.broadcast_to(start_obs, (config.predictor_batch, *start_obs.shape)),
-                                       xi, query), target)
+                predictor.batch_values(
+                    pp, jnp.broadcast_to(start_obs, (config.predictor_batch, *start_obs.shape)), xi, query
+                ),
+                target,
+            )
         )(p_params)
         updates, p_opt = parts.predictor_tx.update(grads, p_opt, p_params)
         return (optax.apply_updates(p_params, updates), p_opt), loss
@@ -180,16 +187,25 @@ def fit_predictor(parts: TrainParts, predictor_params: Any, predictor_opt: Any, 
     return jax.lax.cond(do_fit, fit, skip, (predictor_params, predictor_opt))
 
 
-def psi_and_grad(parts: TrainParts, predictor_params: Any, assess_returns: jax.Array, query_obs: jax.Array
-                 ) -> tuple[jax.Array, jax.Array]:
+def psi_and_grad(
+    parts: TrainParts, predictor_params: Any, assess_returns: jax.Array, query_obs: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """V_hat and dV_hat/dg(h_A) for each query `[S, *obs]` -> `[S]`, `[S, k]`."""
     value_and_grad = jax.value_and_grad(lambda g, q: parts.predictor.value(predictor_params, parts.start_obs, g, q))
     return jax.vmap(value_and_grad, in_axes=(None, 0))(assess_returns, query_obs)
 
 
-def policy_objective(parts: TrainParts, params: Any, batch: Transition, advantages: jax.Array, targets: jax.Array,
-                     penalty: PenaltyInputs | None, score_rollouts: AssessmentRollouts | None, beta: Any,
-                     penalty_on: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+def policy_objective(
+    parts: TrainParts,
+    params: Any,
+    batch: Transition,
+    advantages: jax.Array,
+    targets: jax.Array,
+    penalty: PenaltyInputs | None,
+    score_rollouts: AssessmentRollouts | None,
+    beta: Any,
+    penalty_on: jax.Array,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The A2C loss of the batch `[T, N, ...]`, plus (with `penalty`) the predictability penalty
     where `penalty_on` -> (loss, its parts)."""
     config, policy = parts.config, parts.policy
@@ -200,11 +216,19 @@ def policy_objective(parts: TrainParts, params: Any, batch: Transition, advantag
     policy_advantages = flat(advantages)
     if config.normalize_advantages:
         policy_advantages = (policy_advantages - policy_advantages.mean()) / (policy_advantages.std() + 1e-8)
-    loss, loss_parts = a2c_loss(flat(log_probs), flat(entropies), flat(values), policy_advantages, flat(targets),
-                                config.vf_coef, config.ent_coef)
+    loss, loss_parts = a2c_loss(
+        flat(log_probs),
+        flat(entropies),
+        flat(values),
+        policy_advantages,
+        flat(targets),
+        config.vf_coef,
+        config.ent_coef,
+    )
     if penalty is not None:
-        deploy = deployment_penalty_score(flat(log_probs), flat(advantages), flat(penalty.errors),
-                                          flat(penalty.discounts), flat(penalty.step_weights))
+        deploy = deployment_penalty_score(
+            flat(log_probs), flat(advantages), flat(penalty.errors), flat(penalty.discounts), flat(penalty.step_weights)
+        )
         s_logp = policy.evaluate(params, score_rollouts.obs, score_rollouts.action)[0]
         scores = jax.vmap(jax.vmap(lambda lp, r, a: score_surrogate(lp, r, a, config.assessment_gamma)))(
             s_logp, score_rollouts.reward, score_rollouts.alive
@@ -215,8 +239,9 @@ def policy_objective(parts: TrainParts, params: Any, batch: Transition, advantag
     return loss, loss_parts
 
 
-def update_step(parts: TrainParts, state: RunnerState, beta: jax.Array | float | None = None
-                ) -> tuple[RunnerState, dict[str, jax.Array]]:
+def update_step(
+    parts: TrainParts, state: RunnerState, beta: jax.Array | float | None = None
+) -> tuple[RunnerState, dict[str, jax.Array]]:
     """One update (iteration t of Algorithm 1). `beta` (traced, for a sweep vmapped over beta)
     replaces `config.beta`; the penalty's computation is compiled in when `config.beta > 0`, so a
     sweep sets it to its largest beta, and a cell with beta 0 adds a penalty of exactly 0."""
@@ -233,14 +258,15 @@ def update_step(parts: TrainParts, state: RunnerState, beta: jax.Array | float |
     carry, batch = collect_batch(parts, state, xi_returns, step_key)
     last_value = policy.value(params, carry.obs)
     advantages, targets = jax.vmap(
-        lambda r, v, d, lv: gae_advantages(r, v, d, lv, config.gamma, config.gae_lambda), in_axes=(1, 1, 1, 0),
+        lambda r, v, d, lv: gae_advantages(r, v, d, lv, config.gamma, config.gae_lambda),
+        in_axes=(1, 1, 1, 0),
         out_axes=1,
     )(batch.reward, batch.value, batch.done, last_value)  # [T, N]
     q = config.episodes_per_policy
     finished = finished_episodes(batch, q)
     predicted_finished = predictor.batch_values(
-        state.predictor_params, jnp.broadcast_to(start_obs, (q, *start_obs.shape)), finished.pair_xi,
-        finished.start_obs)
+        state.predictor_params, jnp.broadcast_to(start_obs, (q, *start_obs.shape)), finished.pair_xi, finished.start_obs
+    )
     predictor_mae = jnp.sum(jnp.abs(finished.returns - predicted_finished) * finished.valid) / jnp.maximum(
         finished.valid.sum(), 1
     )
@@ -250,7 +276,8 @@ def update_step(parts: TrainParts, state: RunnerState, beta: jax.Array | float |
     # 3a. Predictor updates (Eq. 44) on the m newest policies' data (and the copies').
     do_fit = ready & config.co_learn
     (predictor_params, predictor_opt), pred_losses = fit_predictor(
-        parts, state.predictor_params, state.predictor_opt, fit_pool(buffer, state.population), pred_key, do_fit)
+        parts, state.predictor_params, state.predictor_opt, fit_pool(buffer, state.population), pred_key, do_fit
+    )
 
     # 3b. The penalty's inputs, with the updated predictor (Eq. 45 uses phi_{t+1}).
     # A frozen, pre-trained predictor gives evaluation feedback from the first update (Fig. 2).
@@ -259,14 +286,23 @@ def update_step(parts: TrainParts, state: RunnerState, beta: jax.Array | float |
         penalty_on = penalty_on & (beta > 0)
     penalty = None
     if config.beta > 0:
-        penalty = penalty_inputs(lambda obs: policy.value(params, obs),
-                                 lambda obs: psi_and_grad(parts, predictor_params, xi_returns, obs),
-                                 batch, state.episodes, draw_key, config.penalty_starts, config.gamma)
+        penalty = penalty_inputs(
+            lambda obs: policy.value(params, obs),
+            lambda obs: psi_and_grad(parts, predictor_params, xi_returns, obs),
+            batch,
+            state.episodes,
+            draw_key,
+            config.penalty_starts,
+            config.gamma,
+        )
 
     # 3c. The policy update.
     (loss, loss_parts), grads = jax.value_and_grad(
-        lambda p: policy_objective(parts, p, batch, advantages, targets, penalty, score_rollouts, beta_value,
-                                   penalty_on), has_aux=True)(params)
+        lambda p: policy_objective(
+            parts, p, batch, advantages, targets, penalty, score_rollouts, beta_value, penalty_on
+        ),
+        has_aux=True,
+    )(params)
     updates, policy_opt = parts.policy_tx.update(grads, state.policy_opt, params)
     # The normalizer carries no gradient (its Adam update is 0); it moves by the batch instead.
     new_params = policy.observe(optax.apply_updates(params, updates), batch.obs)
@@ -287,9 +323,17 @@ def update_step(parts: TrainParts, state: RunnerState, beta: jax.Array | float |
     if penalty is not None:
         metrics.update(penalty_starts=penalty.starts_drawn, episode_starts=penalty.starts_total)
     new_state = state.replace(
-        policy_params=new_params, policy_opt=policy_opt, predictor_params=predictor_params,
-        predictor_opt=predictor_opt, env_state=carry.env_state, obs=carry.obs, episodes=carry.episodes,
-        buffer=buffer, calibration=calibration, key=key, update=state.update + 1,
+        policy_params=new_params,
+        policy_opt=policy_opt,
+        predictor_params=predictor_params,
+        predictor_opt=predictor_opt,
+        env_state=carry.env_state,
+        obs=carry.obs,
+        episodes=carry.episodes,
+        buffer=buffer,
+        calibration=calibration,
+        key=key,
+        update=state.update + 1,
     )
     return new_state, metrics
 
@@ -323,5 +367,13 @@ def make_train(
 
         return jax.lax.scan(one, init(key), jnp.arange(config.num_updates))
 
-    return TrainFns(config, parts.policy, parts.predictor, init, update, train, parts.start_obs,
-                    population if config.population_copies else None)
+    return TrainFns(
+        config,
+        parts.policy,
+        parts.predictor,
+        init,
+        update,
+        train,
+        parts.start_obs,
+        population if config.population_copies else None,
+    )

@@ -49,7 +49,9 @@ def a2c_loss(
     """log pi(a_t|s_t), policy entropies, values, advantages, targets, all `[T]` -> (loss `[]`, parts).
 
     Any action distribution: the policy kind computes the log-probabilities and entropies."""
-    assert log_probs.ndim == 1 and log_probs.shape == entropies.shape == values.shape == advantages.shape == targets.shape
+    assert (
+        log_probs.ndim == 1 and log_probs.shape == entropies.shape == values.shape == advantages.shape == targets.shape
+    )
     policy_loss = -jnp.mean(log_probs * sg(advantages))
     value_loss = 0.5 * jnp.mean((values - sg(targets)) ** 2)
     entropy = jnp.mean(entropies)

@@ -46,8 +46,13 @@ def make_parts(config: TrainConfig, deployment: EnvAdapter, assessment: EnvAdapt
     obs_shape = deployment.observation_shape
     k = jax.tree_util.tree_leaves(start_states)[0].shape[0]
     policy = policy_for(deployment.action_space, obs_shape, config)
-    predictor = TransformerPredictor(num_states=k, observation_shape=obs_shape, num_heads=config.predictor_heads,
-                                     hidden_dim=config.predictor_hidden, num_layers=config.predictor_layers)
+    predictor = TransformerPredictor(
+        num_states=k,
+        observation_shape=obs_shape,
+        num_heads=config.predictor_heads,
+        hidden_dim=config.predictor_hidden,
+        num_layers=config.predictor_layers,
+    )
     assess_params = assessment.default_params()
     start_obs = jax.vmap(lambda s: assessment.reset_to(s, assess_params)[0])(start_states).astype(jnp.float32)
 

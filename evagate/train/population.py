@@ -55,7 +55,8 @@ def population_fields(config: TrainConfig, policy_params: Any, obs_shape: tuple[
     return dict(
         population=Buffer.empty(config.population_slots, config.population_episodes, obs_shape, k),
         snapshots=jax.tree_util.tree_map(
-            lambda leaf: jnp.zeros((config.population_snapshots, *leaf.shape), leaf.dtype), policy_params),
+            lambda leaf: jnp.zeros((config.population_snapshots, *leaf.shape), leaf.dtype), policy_params
+        ),
         snapshot_count=jnp.int32(0),
     )
 
@@ -68,23 +69,26 @@ def population_round(parts: TrainParts, state: RunnerState) -> RunnerState:
     config, policy, k = parts.config, parts.policy, parts.k
     key = jax.random.fold_in(state.key, POPULATION_STREAM)
     slot = state.snapshot_count % config.population_snapshots
-    snapshots = jax.tree_util.tree_map(lambda ring, leaf: ring.at[slot].set(leaf), state.snapshots,
-                                       state.policy_params)
+    snapshots = jax.tree_util.tree_map(lambda ring, leaf: ring.at[slot].set(leaf), state.snapshots, state.policy_params)
     population = state.population
     for copy_key in jax.random.split(key, config.population_copies):
         draw_key, noise_key, assess_key, episode_key = jax.random.split(copy_key, 4)
         # The snapshot pushed this round is the current policy: draw among the older ones.
         perturbation = draw_perturbation(draw_key, config, state.snapshot_count)
-        older = jax.tree_util.tree_map(lambda ring: ring[(slot - 1 - perturbation.snapshot)
-                                                         % config.population_snapshots], snapshots)
-        base = jax.tree_util.tree_map(lambda current, old: jnp.where(perturbation.snapshot < 0, current, old),
-                                      state.policy_params, older)
+        older = jax.tree_util.tree_map(
+            lambda ring: ring[(slot - 1 - perturbation.snapshot) % config.population_snapshots], snapshots
+        )
+        base = jax.tree_util.tree_map(
+            lambda current, old: jnp.where(perturbation.snapshot < 0, current, old), state.policy_params, older
+        )
         copy_params = noisy_params(base, perturbation.noise, noise_key)
-        act = lambda obs, act_key: perturbed_action(policy, copy_params, obs, act_key, perturbation.temperature,
-                                                    perturbation.epsilon)
+        act = lambda obs, act_key: perturbed_action(
+            policy, copy_params, obs, act_key, perturbation.temperature, perturbation.epsilon
+        )
         xi = assessment_returns(assessment_rollouts(parts, copy_params, assess_key, act), config.assessment_gamma)
         query_obs, returns = deployment_episodes(parts, act, episode_key)
         e = config.population_episodes
-        population = population.add(query_obs, returns, jnp.ones(e, bool), jnp.broadcast_to(xi, (e, k)),
-                                    jnp.full((e,), state.update, jnp.int32))
+        population = population.add(
+            query_obs, returns, jnp.ones(e, bool), jnp.broadcast_to(xi, (e, k)), jnp.full((e,), state.update, jnp.int32)
+        )
     return state.replace(population=population, snapshots=snapshots, snapshot_count=state.snapshot_count + 1)

@@ -86,7 +86,7 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
     pairs_now = episodes.age <= parts.pair_until  # this step's policy becomes the episode's pair
     pair_xi = jnp.where(pairs_now[:, None], carry.xi_returns, episodes.pair_xi)
     pair_policy = jnp.where(pairs_now, carry.update_index, episodes.pair_policy)
-    discounted = episodes.discounted + (config.gamma ** episodes.age) * reward
+    discounted = episodes.discounted + (config.gamma**episodes.age) * reward
     undiscounted = episodes.undiscounted + reward
     reset_obs, reset_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(reset_key, n))
 
@@ -96,10 +96,19 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
     next_state = jax.tree_util.tree_map(pick, reset_state, out.state)
     next_obs = pick(reset_obs.astype(jnp.float32), out.obs.astype(jnp.float32))
     transition = Transition(
-        obs=carry.obs, action=action, reward=reward, done=done, value=value,
-        age=episodes.age, start_step=carry.start_step,
-        finished_return=discounted, finished_undiscounted=undiscounted, finished_start=episodes.start_obs,
-        counted=episodes.counted, pair_xi=pair_xi, pair_policy=pair_policy,
+        obs=carry.obs,
+        action=action,
+        reward=reward,
+        done=done,
+        value=value,
+        age=episodes.age,
+        start_step=carry.start_step,
+        finished_return=discounted,
+        finished_undiscounted=undiscounted,
+        finished_start=episodes.start_obs,
+        counted=episodes.counted,
+        pair_xi=pair_xi,
+        pair_policy=pair_policy,
     )
     next_episodes = Episodes(
         start_obs=pick(next_obs, episodes.start_obs),
@@ -111,21 +120,34 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
         pair_policy=pair_policy,
     )
     next_carry = StepCarry(
-        params=carry.params, xi_returns=carry.xi_returns, update_index=carry.update_index, env_state=next_state,
-        obs=next_obs, episodes=next_episodes, start_step=jnp.where(done, carry.step_index + 1, carry.start_step),
+        params=carry.params,
+        xi_returns=carry.xi_returns,
+        update_index=carry.update_index,
+        env_state=next_state,
+        obs=next_obs,
+        episodes=next_episodes,
+        start_step=jnp.where(done, carry.step_index + 1, carry.start_step),
         step_index=carry.step_index + 1,
     )
     return next_carry, transition
 
 
-def collect_batch(parts: TrainParts, state: RunnerState, xi_returns: jax.Array, key: jax.Array
-                  ) -> tuple[StepCarry, Transition]:
+def collect_batch(
+    parts: TrainParts, state: RunnerState, xi_returns: jax.Array, key: jax.Array
+) -> tuple[StepCarry, Transition]:
     """The A2C batch: `num_steps` env steps of the current policy -> the last carry and the
     transitions `[T, N, ...]`."""
     config = parts.config
-    carry = StepCarry(params=state.policy_params, xi_returns=xi_returns, update_index=state.update,
-                      env_state=state.env_state, obs=state.obs, episodes=state.episodes,
-                      start_step=jnp.full((config.num_envs,), -1, jnp.int32), step_index=jnp.int32(0))
+    carry = StepCarry(
+        params=state.policy_params,
+        xi_returns=xi_returns,
+        update_index=state.update,
+        env_state=state.env_state,
+        obs=state.obs,
+        episodes=state.episodes,
+        start_step=jnp.full((config.num_envs,), -1, jnp.int32),
+        step_index=jnp.int32(0),
+    )
     return jax.lax.scan(lambda c, k: env_step(parts, c, k), carry, jax.random.split(key, config.num_steps))
 
 
@@ -143,7 +165,8 @@ def deployment_episodes(parts: TrainParts, act: Act, key: jax.Array) -> tuple[ja
         act_key, env_key = jax.random.split(step_key)
         action = jax.vmap(act)(obs, jax.random.split(act_key, e))
         out = jax.vmap(lambda kk, st, a: deployment.step(kk, st, a, env_params))(
-            jax.random.split(env_key, e), env_state, action)
+            jax.random.split(env_key, e), env_state, action
+        )
         total = total + alive * discount * out.reward.astype(jnp.float32)
         alive = alive * (1.0 - jnp.logical_or(out.terminated, out.truncated))
         return (out.obs.astype(jnp.float32), out.state, alive, discount * config.gamma, total), None

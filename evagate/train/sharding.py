@@ -18,8 +18,9 @@ def initialize(coordinator: str | None, num_processes: int | None, process_id: i
     """Join the cluster before JAX computes anything; returns whether this is a multi-process run."""
     if coordinator is None:
         if num_processes is not None or process_id is not None:
-            raise InputError("--num-processes and --process-id need --coordinator ADDR:PORT (or auto)",
-                             field="--coordinator")
+            raise InputError(
+                "--num-processes and --process-id need --coordinator ADDR:PORT (or auto)", field="--coordinator"
+            )
         return False
     import jax
 
@@ -29,8 +30,9 @@ def initialize(coordinator: str | None, num_processes: int | None, process_id: i
             jax.distributed.initialize()
         else:
             if num_processes is None or process_id is None:
-                raise InputError("--coordinator ADDR:PORT needs --num-processes and --process-id",
-                                 field="--coordinator")
+                raise InputError(
+                    "--coordinator ADDR:PORT needs --num-processes and --process-id", field="--coordinator"
+                )
             if not 0 <= process_id < num_processes:
                 raise InputError(f"--process-id {process_id} is not in [0, {num_processes})", field="--process-id")
             jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)

@@ -95,7 +95,9 @@ def fit_pool(buffer: Buffer, population: Buffer | None) -> tuple[jax.Array, jax.
     buffer's entries, then of the population's when there is one."""
     obs_shape, k = buffer.query_obs.shape[2:], buffer.assess_returns.shape[-1]
     parts = [buffer] if population is None else [buffer, population]
-    return (jnp.concatenate([b.query_obs.reshape((-1, *obs_shape)) for b in parts]),
-            jnp.concatenate([b.returns.reshape(-1) for b in parts]),
-            jnp.concatenate([b.valid.reshape(-1) for b in parts]),
-            jnp.concatenate([b.assess_returns.reshape((-1, k)) for b in parts]))
+    return (
+        jnp.concatenate([b.query_obs.reshape((-1, *obs_shape)) for b in parts]),
+        jnp.concatenate([b.returns.reshape(-1) for b in parts]),
+        jnp.concatenate([b.valid.reshape(-1) for b in parts]),
+        jnp.concatenate([b.assess_returns.reshape((-1, k)) for b in parts]),
+    )
