@@ -37,11 +37,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-import minatar  # noqa: E402  (shared reporting helpers)
+import minatar  # noqa: E402  (rollouts and predictions, buffer sizes)
+from _common import RESULTS, ROOT, mean_se, write_text  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "runs" / "benchmarks" / "brax"
-RESULTS = ROOT / "benchmarks" / "results"
 ENVS = ("reacher", "ant", "halfcheetah")
 BETAS = (0.0, 5e-4)
 QUERY_STATES, MC_ROLLOUTS = 32, 16
@@ -178,7 +177,6 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
     import jax
 
     from evagate.bundle import load_bundle
-    from evagate.runtime.atomic import write_text_atomic
 
     out = cell_dir(env_name, seed, quick, ablation_tags(steps, overrides, quick))
     result_path = out / "result.json"
@@ -205,7 +203,7 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
         "steps_per_s": steps_per_s,
         "cells": cells,
     }
-    write_text_atomic(result_path, json.dumps(result, indent=2) + "\n")
+    write_text(result_path, json.dumps(result, indent=2) + "\n")
     return result
 
 
@@ -220,7 +218,7 @@ def write_report(command: str, quick: bool = False) -> Path:
     results = read_results(quick)
     by_env = {env: [r for r in results if r["env"] == env] for env in ENVS}
     by_env = {env: rows for env, rows in by_env.items() if rows}
-    fmt = minatar._mean_std
+    fmt = lambda values: mean_se(values, digits=2)
     lines = [
         "# EvA-RL on Brax at a CPU budget (the paper's Tables 1 and 2)",
         "",
@@ -295,7 +293,7 @@ def write_report(command: str, quick: bool = False) -> Path:
         "metric (`buffer_pairs`) was not yet logged; this table does not use the calibration.",
     ]
     path = RESULTS / f"{'quick-' if quick else ''}brax.md"
-    minatar._write(path, "\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
     return path
 
 
@@ -337,7 +335,7 @@ def ship(steps: int) -> Path:
                 f"{float(returns.mean()):.2f} | {float(predicted.mean()):.2f} | "
                 f"{len(bundle.metadata.calibration['policies'])} |"
             )
-    minatar._write(target / "README.md", "\n".join(lines) + "\n")
+    write_text(target / "README.md", "\n".join(lines) + "\n")
     return target
 
 

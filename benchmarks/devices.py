@@ -20,8 +20,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, ROOT, write_text  # noqa: E402
 
 WORKER = """
 import json, resource, sys, time
@@ -96,10 +96,7 @@ def main() -> None:
             f"5 seeds x 10M steps at that rate: {minutes:.0f} minutes (target <= 20), peak RSS "
             f"{five['peak_rss_mb']:,.0f} MB (target <= 2048).",
         ]
-    path = RESULTS / "devices.md"
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
+    write_text(RESULTS / "devices.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

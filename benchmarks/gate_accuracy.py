@@ -35,10 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, ROOT, cached_json, write_text  # noqa: E402
+
 RUNS = ROOT / "runs" / "benchmarks" / "gate-accuracy"
 ZOOS = ROOT / "runs" / "zoo"
-RESULTS = ROOT / "benchmarks" / "results"
 # Environment -> the folder of its shipped bundles (policies/FOLDER/ENV-eva.ckpt, ENV-gate.ckpt, ...).
 ENVS = {
     "breakout": "minatar",
@@ -50,16 +51,6 @@ ENVS = {
 }
 GAMES = (*ENVS, "cartpole-real")  # cartpole-real: CartPole's sim-to-real gate (run_sim_to_real)
 FRESH_SEED = 31_000_000  # fresh initialisations' seeds start here: no other seed in the repository is this large
-
-
-def _cached(path: Path, make):
-    from evagate.runtime.atomic import write_text_atomic
-
-    if path.exists():
-        return json.loads(path.read_text())
-    value = make()
-    write_text_atomic(path, json.dumps(value, indent=1) + "\n")
-    return value
 
 
 def gate_row(candidate, predictor, ctx, seed: int) -> dict:
@@ -230,7 +221,7 @@ def run_game(game: str, args) -> dict | None:
     # About 10M environment steps (MinAtar: 50,000 episodes; Brax's 1000-step episodes: 10,000).
     release_episodes = min(50_000, max(1024, 10_000_000 // ctx.loaded.suite.deployment.horizon))
     release = pair if pair is not None else load_bundle(shipped / f"{game}-a2c.ckpt")
-    release_j, release_se = _cached(
+    release_j, release_se = cached_json(
         RUNS / game / "release.json", lambda: list(truth_of(release, ctx, release_episodes))
     )
     data = None
@@ -270,17 +261,13 @@ def run_game(game: str, args) -> dict | None:
                 row["designed"] = gate_row(candidate, designed[0], designed[1], 1000 + index)
             return row
 
-        row = _cached(RUNS / game / "rows" / f"{name}.json", make)
+        row = cached_json(RUNS / game / "rows" / f"{name}.json", make)
         if designed is not None and "designed" not in row:  # a designed gate shipped after this row was cached
-            from evagate.runtime.atomic import write_text_atomic
-
             row["designed"] = gate_row(load_bundle(zoo / member["bundle"]), designed[0], designed[1], 1000 + index)
-            write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
+            write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         if with_dr and "dr" not in row:
-            from evagate.runtime.atomic import write_text_atomic
-
             row["dr"] = dr_row(load_bundle(zoo / member["bundle"]), ctx, data, 2000 + index, args.model_resamples)
-            write_text_atomic(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
+            write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         rows.append(row)
         pair_text = f", pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else ""
         print(
@@ -387,7 +374,7 @@ def run_sim_to_real(args) -> dict | None:
     manifest = read_manifest(zoo)
     folder = RUNS / "cartpole-real"
     release = load_bundle(ROOT / "policies" / "cartpole" / "cartpole-a2c.ckpt")
-    release_j, release_se = _cached(folder / "release.json", lambda: list(truth_of(release, ctx, 40_000, 4096)))
+    release_j, release_se = cached_json(folder / "release.json", lambda: list(truth_of(release, ctx, 40_000, 4096)))
     rows = []
     for index, name in enumerate(member_names(manifest, "test")):
         member = manifest["members"][name]
@@ -404,7 +391,7 @@ def run_sim_to_real(args) -> dict | None:
                 "real": gate_row(candidate, gate, ctx, 1000 + index),
             }
 
-        rows.append(_cached(folder / "rows" / f"{name}.json", make))
+        rows.append(cached_json(folder / "rows" / f"{name}.json", make))
         print(
             f"  cartpole-real {name}: J {rows[-1]['j']:.3f}, J_hat {rows[-1]['real']['j_hat']:.3f} "
             f"{rows[-1]['real']['verdict']}",
@@ -528,7 +515,6 @@ def _rate(pair) -> str:
 
 
 def write_report(results: list[dict], command: str) -> Path:
-    from evagate.runtime.atomic import write_text_atomic
 
     lines = [
         "# Gate accuracy on held-out candidates",
@@ -637,7 +623,7 @@ def write_report(results: list[dict], command: str) -> Path:
             )
         lines += ["", f"Recipe: `{json.dumps(res['recipe'], sort_keys=True)}`", ""]
     path = RESULTS / "gate-accuracy.md"
-    write_text_atomic(path, "\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
     return path
 
 

@@ -32,12 +32,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, ROOT, mean_se, write_text  # noqa: E402
+
 RUNS = ROOT / "runs" / "benchmarks" / "minatar"
-RESULTS = ROOT / "benchmarks" / "results"
 RESULTS_PREFIX = ""  # "quick-" for a --quick grid, whose cells live apart from the paper-scale ones
 GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
 BETAS = (0.0, 0.01, 0.1)
@@ -84,7 +86,6 @@ def run_cell(
 
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext, measure_behaviour
-    from evagate.runtime.atomic import write_text_atomic
     from evagate.suite import load_suite
     from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
@@ -139,7 +140,7 @@ def run_cell(
         "steps_per_s": (spec.config.num_updates - resumed_at) * spec.config.num_envs * spec.config.num_steps / elapsed,
         "bundle": os.path.relpath(bundle_path, ROOT),
     }
-    write_text_atomic(result_path, json.dumps(result, indent=2) + "\n")
+    write_text(result_path, json.dumps(result, indent=2) + "\n")
     return result
 
 
@@ -214,17 +215,6 @@ def read_results(prefix: str = "") -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(RUNS.glob(f"{prefix}*/result.json"))]
 
 
-def _mean_std(values: list[float], digits: int = 2) -> str:
-    import numpy as np
-
-    if not values:
-        return "-"
-    if len(values) == 1:
-        return f"{values[0]:.{digits}f}"
-    # mean ± standard error over seeds (sample standard deviation / sqrt(n)), as the paper reports
-    return f"{np.mean(values):.{digits}f} ± {np.std(values, ddof=1) / np.sqrt(len(values)):.{digits}f}"
-
-
 def write_grid_report(command: str) -> Path:
     import numpy as np
 
@@ -259,10 +249,10 @@ def write_grid_report(command: str) -> Path:
                 returns = [r["final_return"] for r in cell]
                 normalized = f"{np.mean(returns) / np.mean(base):.3f}" if base and np.mean(base) != 0 else "-"
                 lines.append(
-                    f"| {game} | {mode} | {beta:g} | {len(cell)} | {_mean_std(returns)} | {normalized} | "
-                    f"{_mean_std([r['full_episode_return'] for r in cell])} | "
-                    f"{_mean_std([r['predictor_mae'] for r in cell], 3)} | {_mean_std([r['j_true'] for r in cell])} | "
-                    f"{_mean_std([r['j_hat'] for r in cell])} | {np.mean([r['steps_per_s'] for r in cell]):,.0f} |"
+                    f"| {game} | {mode} | {beta:g} | {len(cell)} | {mean_se(returns, digits=2)} | {normalized} | "
+                    f"{mean_se([r['full_episode_return'] for r in cell], digits=2)} | "
+                    f"{mean_se([r['predictor_mae'] for r in cell], 3)} | {mean_se([r['j_true'] for r in cell], digits=2)} | "
+                    f"{mean_se([r['j_hat'] for r in cell], digits=2)} | {np.mean([r['steps_per_s'] for r in cell]):,.0f} |"
                 )
     lines += [
         "",
@@ -273,7 +263,7 @@ def write_grid_report(command: str) -> Path:
         "",
     ]
     path = RESULTS / f"{RESULTS_PREFIX}minatar.md"
-    _write(path, "\n".join(lines))
+    write_text(path, "\n".join(lines))
     plot_grid(results, RESULTS / f"{RESULTS_PREFIX}minatar.png")
     return path
 
@@ -357,7 +347,7 @@ def write_reference_report(command: str) -> Path:
             f"{full_return(reference_cell(game, normalized=True, anneal=True))} | {short} | {a2c} / {ppo} |"
         )
     path = RESULTS / "minatar-reference.md"
-    _write(path, "\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
     return path
 
 
@@ -398,7 +388,7 @@ def write_lr_report(command: str) -> Path:
         "reference A2C used. A 10M-step sweep over three seeds would settle it; it costs about 3 CPU-hours here.",
     ]
     path = RESULTS / "minatar-lr.md"
-    _write(path, "\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
     return path
 
 
@@ -470,7 +460,7 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
         "",
     ]
     readme = target / "README.md"
-    _write(readme, "\n".join(lines))
+    write_text(readme, "\n".join(lines))
     return readme
 
 
@@ -496,13 +486,6 @@ def buffer_episodes(rows: list[dict], config, beta: float | None = None) -> int:
         return int(mine[-1]["buffer_pairs"])
     fitted = [r for r in mine if r["update"] % config.calibration_every != config.calibration_every - 1]
     return int(sum(min(r["episodes"], config.episodes_per_policy) for r in fitted[-config.buffer_policies :]))
-
-
-def _write(path: Path, text: str) -> None:
-    from evagate.runtime.atomic import write_text_atomic
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, text)
 
 
 def _use_quick_layout() -> None:

@@ -39,6 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 import minatar  # noqa: E402  (the grid's cells, games and paths)
+from _common import mean_se, write_text  # noqa: E402
 
 ROOT = minatar.ROOT
 CACHE = ROOT / "runs" / "benchmarks" / "ope"
@@ -79,7 +80,6 @@ def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACH
     from evagate.evaluation.measure import SuiteContext
     from evagate.ope.collect import log_behaviour
     from evagate.ope.evaluate import point_estimates, prepare
-    from evagate.runtime.atomic import write_text_atomic
     from evagate.suite import load_suite
 
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{result['game']}.yaml"))
@@ -91,7 +91,7 @@ def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACH
     )
     estimates = point_estimates(prepare(bundle, ctx, data), ESTIMATORS, jax.random.fold_in(key, 1))
     out = {"cell": name, "episodes": episodes, "epsilon": epsilon, "estimates": estimates}
-    write_text_atomic(cached, json.dumps(out, indent=2) + "\n")
+    write_text(cached, json.dumps(out, indent=2) + "\n")
     return out
 
 
@@ -120,15 +120,6 @@ def gridworld_row() -> dict:
     estimates = point_estimates(prepare(risky, ctx, data), ESTIMATORS, jax.random.PRNGKey(1))
     predicted = predicted_estimate(risky, load_bundle(policies / "predictor.ckpt"), ctx)
     return {"truth": -10.0, "predictor": predicted.j_hat, **estimates}
-
-
-def _mean_se(values) -> str:
-    values = np.asarray(values, np.float64)
-    if len(values) == 0:
-        return "-"
-    if len(values) == 1:
-        return f"{values[0]:.3f}"
-    return f"{values.mean():.3f} ± {values.std(ddof=1) / np.sqrt(len(values)):.3f}"
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -234,8 +225,8 @@ def main() -> None:
             cell = [r for r in rows if r["game"] == game and r["beta"] == beta]
             if cell:
                 lines.append(
-                    f"| {game} | {beta:g} | {len(cell)} | {_mean_se([r['predictor_error'] for r in cell])} | "
-                    + " | ".join(_mean_se([r["errors"][e] for r in cell]) for e in ESTIMATORS)
+                    f"| {game} | {beta:g} | {len(cell)} | {mean_se([r['predictor_error'] for r in cell])} | "
+                    + " | ".join(mean_se([r["errors"][e] for r in cell]) for e in ESTIMATORS)
                     + " |"
                 )
     lines += [
@@ -255,8 +246,8 @@ def main() -> None:
         ratio = np.mean([r["final_return"] for r in eva]) / np.mean([r["final_return"] for r in a2c])
         lines.append(
             f"| {game} | {len(a2c)} / {len(eva)} | {ratio:.3f} | "
-            f"{_mean_se([r['errors'][best] for r in a2c])} ({best.upper()}) | "
-            f"{_mean_se([r['predictor_error'] for r in eva])} |"
+            f"{mean_se([r['errors'][best] for r in a2c])} ({best.upper()}) | "
+            f"{mean_se([r['predictor_error'] for r in eva])} |"
         )
     lines += [
         "",
@@ -280,7 +271,7 @@ def main() -> None:
         "",
     ]
     plot(rows, RESULTS / f"{prefix}ope-comparison.png")
-    minatar._write(RESULTS / f"{prefix}ope-comparison.md", "\n".join(lines))
+    write_text(RESULTS / f"{prefix}ope-comparison.md", "\n".join(lines))
     print("\n".join(lines))
 
 

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from gate_accuracy import ROOT, ZOOS, _cached, gate_row, metrics, truth_of, with_gate  # noqa: E402
+from _common import RESULTS, ROOT, cached_json, write_text  # noqa: E402
+from gate_accuracy import ZOOS, gate_row, metrics, truth_of, with_gate  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "population"
-RESULTS = ROOT / "benchmarks" / "results"
 
 
 def train(game: str, name: str, steps: int, extra: list[str]) -> Path:
@@ -118,8 +118,8 @@ def main() -> None:
                     "zoo": gate_row(candidate, recalibrated, ctx, 1000 + index),
                 }
 
-            rows.append(_cached(folder / "rows" / f"{name}.json", make))
-        policy_j = _cached(folder / "policy-j.json", lambda: list(truth_of(pair, ctx, 50_000)))
+            rows.append(cached_json(folder / "rows" / f"{name}.json", make))
+        policy_j = cached_json(folder / "policy-j.json", lambda: list(truth_of(pair, ctx, 50_000)))
         log = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
         summary.append(
             {
@@ -149,7 +149,6 @@ def population_steps(args, ctx) -> tuple[int, int]:
 
 
 def write_report(summary: list[dict], args, ctx, test: int) -> None:
-    from evagate.runtime.atomic import write_text_atomic
 
     a2c_steps, copy_steps = population_steps(args, ctx)
     command = "python benchmarks/population_colearning.py " + " ".join(sys.argv[1:])
@@ -188,7 +187,7 @@ def write_report(summary: list[dict], args, ctx, test: int) -> None:
         "",
     ]
     path = RESULTS / f"population-colearning{'' if args.game == 'breakout' else '-' + args.game}.md"
-    write_text_atomic(path, "\n".join(lines))
+    write_text(path, "\n".join(lines))
     print(f"wrote {path}")
 
 

@@ -15,6 +15,7 @@ Writes benchmarks/results/predictor-step.md.
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -24,7 +25,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-RESULTS = Path(__file__).parent / "results" / "predictor-step.md"
 BATCH, K, OBS, HIDDEN, HEADS, LAYERS, N_PRED = 256, 5, 400, 16, 4, 4, 5
 
 
@@ -133,9 +133,11 @@ def main() -> None:
         "any attention already cost more, so no attention kernel reaches it on this CPU at the paper's N_pred and batch.",
         "",
     ]
-    from evagate.runtime.atomic import write_text_atomic
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _common import RESULTS as RESULTS_DIR
+    from _common import write_text
 
-    write_text_atomic(RESULTS, "\n".join(lines))
+    write_text(RESULTS_DIR / "predictor-step.md", "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ by Monte Carlo. Writes benchmarks/results/random-policy.md.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import jax
@@ -17,10 +18,11 @@ import numpy as np
 from evagate.envs.rollout import deployment_fn
 from evagate.evaluation.measure import SuiteContext
 from evagate.nets.policy import uniform_policy_for
-from evagate.runtime.atomic import write_text_atomic
 from evagate.suite import load_suite
 
-ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, ROOT, write_text  # noqa: E402
+
 GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
 BRAX = ("reacher", "ant", "halfcheetah")
 
@@ -66,7 +68,7 @@ def main() -> None:
         j, se = random_policy_j(env, args.brax_episodes)
         lines.append(f"| {env} | {j:.3f} ± {se:.3f} |")
         print(lines[-1], flush=True)
-    write_text_atomic(ROOT / "benchmarks" / "results" / "random-policy.md", "\n".join(lines) + "\n")
+    write_text(RESULTS / "random-policy.md", "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

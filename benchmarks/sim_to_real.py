@@ -30,9 +30,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 import minatar  # noqa: E402  (the shared bundle copy)
+from _common import RESULTS, ROOT, write_text  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
 SIM, REAL = "suites/cartpole.yaml", "suites/cartpole-real.yaml"
 POOL_SEEDS, POOL_SEED = 5, 200
 POOL_BUDGETS = (300_000, 600_000, 1_000_000, 1_500_000)
@@ -305,7 +304,7 @@ def main() -> None:
         "return (gamma 0.99) over 500 steps, from 1000 Monte Carlo episodes.",
     ]
     target = (ROOT / runs if args.quick else RESULTS) / "sim-to-real.md"
-    target.write_text("\n".join(lines) + "\n")
+    write_text(target, "\n".join(lines) + "\n")
     print(f"wrote {target}")
     if not args.quick:
         shipped = ROOT / "policies" / "cartpole"

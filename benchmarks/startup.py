@@ -19,8 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, ROOT, write_text  # noqa: E402
 
 
 def timed(command: list[str], env: dict[str, str]) -> float:
@@ -80,10 +80,7 @@ def main() -> None:
         lines.append(f"| {name} | {median:.2f} | {', '.join(f'{v:.2f}' for v in values)} | {median / bare_s:.2f} |")
     warm_ratio = statistics.median(times["assess, warm cache"]) / bare_s
     lines += ["", f"Target: warm assess <= 1.5x the bare import; measured {warm_ratio:.2f}x.", ""]
-    path = RESULTS / "startup.md"
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(path)
+    write_text(RESULTS / "startup.md", "\n".join(lines))
     print("\n".join(lines))
 
 

@@ -20,6 +20,7 @@ Writes benchmarks/results/tabular-predictability.md and .png.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import jax
@@ -33,9 +34,10 @@ from evagate.paper.soft_predictability import (
     relaxed_upper_bound,
     soft_predictability_policy,
 )
-from evagate.runtime.atomic import write_text_atomic
 
-RESULTS = Path(__file__).parent / "results"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, write_text  # noqa: E402
+
 STATES, ACTIONS, GAMMA = 5, 2, 0.9
 ASSESSMENT_STATES = (0, 2)
 PHI = jnp.asarray([[1.0, 0.1], [0.7, 0.4], [0.1, 1.0], [0.5, 0.6], [0.3, 0.9]])
@@ -173,7 +175,7 @@ def main() -> None:
     summary = summarize(run_trials(trials, BETAS, args.steps), BETAS)
     plot(summary, BETAS, RESULTS / "tabular-predictability.png")
     text = report(summary, BETAS, command)
-    write_text_atomic(RESULTS / "tabular-predictability.md", text)
+    write_text(RESULTS / "tabular-predictability.md", text)
     print(text)
 
 

@@ -19,7 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-RESULTS = Path(__file__).parent / "results" / "throughput.md"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS as RESULTS_DIR  # noqa: E402
+from _common import write_text  # noqa: E402
+
+RESULTS = RESULTS_DIR / "throughput.md"
 CASES = {
     "raw stepping": None,
     "A2C (beta 0, no predictor)": dict(beta=0.0, predictor_updates=0),
@@ -110,8 +114,7 @@ def main() -> None:
         f"EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85); A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33).",
         "",
     ]
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text("\n".join(lines))
+    write_text(RESULTS, "\n".join(lines))
 
 
 if __name__ == "__main__":

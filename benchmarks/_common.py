@@ -1,0 +1,52 @@
+"""What the benchmark scripts share: the repository's paths, mean ± standard error, cached JSON
+results and atomic writes of result files."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"  # committed: tables and figures, each with its command
+RUNS = ROOT / "runs" / "benchmarks"  # git-ignored: checkpoints and cached rows, so a run resumes
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write a result file atomically (a temporary sibling renamed into place), creating its folder."""
+    from evagate.runtime.atomic import write_text_atomic
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, text)
+
+
+def write_json(path: Path, value: Any, indent: int = 2) -> None:
+    write_text(path, json.dumps(value, indent=indent) + "\n")
+
+
+def cached_json(path: Path, make: Callable[[], Any]) -> Any:
+    """`make()`'s value, computed once and kept at `path`: a rerun of a killed benchmark resumes."""
+    if path.exists():
+        return json.loads(path.read_text())
+    value = make()
+    write_json(path, value, indent=1)
+    return value
+
+
+def standard_error(values: Sequence[float]) -> float:
+    """Sample standard deviation / sqrt(n); 0 for fewer than two values."""
+    values = np.asarray(values, np.float64)
+    return float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0
+
+
+def mean_se(values: Sequence[float], digits: int = 3) -> str:
+    """ "mean ± standard error" (over seeds, as the paper reports); one value alone; "-" for none."""
+    values = np.asarray(values, np.float64)
+    if len(values) == 0:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{values.mean():.{digits}f} ± {standard_error(values):.{digits}f}"
