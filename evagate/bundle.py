@@ -68,12 +68,15 @@ class TrainingRecord(BaseModel):
     fitted_on: list[Sha256] = Field(default_factory=list, max_length=1_000_000)
 
 
+BundleKind = Literal["policy", "predictor", "pair"]
+
+
 class BundleMetadata(BaseModel):
     """The JSON metadata item. `content_sha256` covers every other field."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     format_version: int
-    bundle_kind: Literal["policy", "predictor", "pair"]
+    bundle_kind: BundleKind
     env: dict[str, str]  # {"deployment": id, "assessment": id}
     observation_shape: list[int]
     action_space: dict[str, Any]
@@ -134,7 +137,7 @@ def _content_sha256(metadata: BundleMetadata) -> str:
 
 def make_metadata(
     *,
-    bundle_kind: str,
+    bundle_kind: BundleKind,
     env: dict[str, str],
     observation_shape: tuple[int, ...],
     action_space: ActionSpace,

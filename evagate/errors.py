@@ -37,6 +37,8 @@ class InputError(EvagateError):
 class SuiteError(InputError):
     """The suite file is missing, malformed, or inconsistent."""
 
+    problems: list[tuple[str, str]]  # (field, message) of every invalid field, where validation set it
+
 
 class CheckpointError(InputError):
     """A bundle is missing, corrupt, truncated, or does not fit the suite."""

@@ -179,6 +179,7 @@ def calibrate(
                 predictor_params=predictor.predictor_params,
                 overwrite=True,
             )
+        assert metadata.calibration is not None  # refreshed_metadata always writes one
         all_entries = metadata.calibration["policies"]
         gate = context.loaded.suite.gate
         record = Calibration.from_metadata(metadata.calibration, str(target))
@@ -326,6 +327,7 @@ def fit(
             metadata, params = fit_linear_predictor(bundles, context, seed, intercept)
             count = len(bundles)
         save_bundle(out, metadata, predictor_params=params, overwrite=overwrite)
+        assert metadata.predictor is not None and metadata.training is not None  # every fit records both
         if metadata.predictor.kind == "transformer":
             typer.echo(
                 f"fitted a transformer predictor on {count} policies: final training MSE "

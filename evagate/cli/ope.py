@@ -61,6 +61,7 @@ def log_behaviour(
         require_jittable(ctx.deployment, "evagate log", str(suite), "deployment.env")
         bundle = load_bundle(checkpoint)
         check_policy_runs_in(bundle, ctx.deployment)
+        assert bundle.policy is not None  # check_policy_runs_in refuses a bundle without one
         data = collect(
             ctx.deployment,
             bundle.policy,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 
@@ -82,21 +82,28 @@ def suite_sample(
         from evagate.envs.registry import make_env
         from evagate.evaluation.measure import check_policy_runs_in
         from evagate.evaluation.sample import sample_start_states
-        from evagate.nets.policy import uniform_policy_for
+        from evagate.nets.policy import Policy, uniform_policy_for
         from evagate.runtime.atomic import write_bytes_atomic
 
         refuse_existing_output(out, overwrite)
         adapter = make_env(env)
+        policy: Policy
+        policy_params: dict[str, Any] | None
         if base is None:
             policy, policy_params = uniform_policy_for(adapter.action_space), {}
         else:
             bundle = load_bundle(base)
             check_policy_runs_in(bundle, adapter)
+            assert bundle.policy is not None  # check_policy_runs_in refuses a bundle without one
             policy, policy_params = bundle.policy, bundle.policy_params
-        sample = sample_states if is_host_side(adapter) else sample_start_states
-        states = sample(adapter, policy, policy_params, jax.random.PRNGKey(seed), k, episodes, steps)
+        key = jax.random.PRNGKey(seed)
+        if is_host_side(adapter):
+            states = sample_states(adapter, policy, policy_params, key, k, episodes, steps)
+        else:
+            states = sample_start_states(adapter, policy, policy_params, key, k, episodes, steps)
         buffer = io.BytesIO()
-        np.savez(buffer, **adapter.state_arrays(states))
+        arrays = adapter.state_arrays(states)
+        np.savez(buffer, **arrays)  # type: ignore[arg-type]  # numpy's stub checks **arrays against allow_pickle
         write_bytes_atomic(out, buffer.getvalue())
         typer.echo(f"wrote {k} start states of {env} to {out}")
         return 0

@@ -49,9 +49,16 @@ class StoredStateError(ValueError):
 
 
 class EnvAdapter(Protocol):
-    env_id: str
-    observation_shape: tuple[int, ...]
-    action_space: ActionSpace
+    @property
+    def env_id(self) -> str: ...
+
+    @property
+    def observation_shape(self) -> tuple[int, ...]: ...
+
+    @property
+    def action_space(self) -> ActionSpace: ...
+
+    def __hash__(self) -> int: ...  # compiled rollouts are cached per environment
 
     def default_params(self) -> Any:
         """The environment's parameters pytree."""

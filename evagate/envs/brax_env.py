@@ -22,7 +22,7 @@ from __future__ import annotations
 import contextlib
 import io
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any
 
@@ -104,14 +104,14 @@ class BraxEnv:
         return BraxParams()
 
     def with_time_limit(self, params: BraxParams, horizon: int) -> BraxParams:
-        return params.replace(max_steps_in_episode=jnp.int32(horizon))
+        return replace(params, max_steps_in_episode=jnp.int32(horizon))
 
     def reset(self, key: jax.Array, params: BraxParams) -> tuple[jax.Array, BraxState]:
         state = self._env.reset(key)
         return state.obs, BraxState(state.pipeline_state, state.obs, jnp.int32(0))
 
     def reset_to(self, stored_state: BraxState, params: BraxParams) -> tuple[jax.Array, BraxState]:
-        state = stored_state.replace(time=jnp.zeros_like(stored_state.time))
+        state = replace(stored_state, time=jnp.zeros_like(stored_state.time))
         return state.obs, state
 
     def step(self, key: jax.Array, state: BraxState, action: jax.Array, params: BraxParams) -> EnvStep:

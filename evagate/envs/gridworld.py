@@ -13,7 +13,7 @@ Actions: 0 up, 1 down, 2 left, 3 right, clipped at the borders.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import jax
 import jax.numpy as jnp
@@ -68,7 +68,7 @@ class Gridworld:
 
     def with_time_limit(self, params: GridParams, horizon: int) -> GridParams:
         limit = horizon if params.max_steps == 0 else min(params.max_steps, horizon)
-        return params.replace(max_steps=limit)
+        return replace(params, max_steps=limit)
 
     def observation(self, state: GridState) -> jax.Array:
         return jnp.concatenate([jnp.array([self.grid_id]), state.cell]).astype(jnp.float32)

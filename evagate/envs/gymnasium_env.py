@@ -21,7 +21,7 @@ import importlib.metadata
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeGuard
 
 import numpy as np
 
@@ -260,5 +260,5 @@ class GymnasiumEnv:
         return {name: np.asarray(value) for name, value in states.items()}
 
 
-def is_host_side(env: Any) -> bool:
+def is_host_side(env: Any) -> TypeGuard[GymnasiumEnv]:
     return bool(getattr(env, "host_side", False))

@@ -78,13 +78,14 @@ def run_episodes(
     for begin in range(0, n, len(pool)):
         index = np.arange(begin, min(begin + len(pool), n))
         envs = pool[: len(index)]
-        obs = []
+        reset_obs = []
         for e, i in zip(envs, index, strict=False):
             o, _ = _guarded(env, "reset", e.reset, seed=int(seeds[i]))
             if hook is not None:
+                assert not isinstance(starts, int)  # a hook is taken only for stored states
                 o = _guarded(env, "its state hook's restore", hook.restore, e, starts[i])
-            obs.append(np.asarray(o, np.float32))
-        obs = np.stack(obs)
+            reset_obs.append(np.asarray(o, np.float32))
+        obs = np.stack(reset_obs)
         first_obs[index] = obs
         alive = np.ones(len(index), bool)
         discount = 1.0

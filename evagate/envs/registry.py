@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 from evagate.envs.base import EnvAdapter
 from evagate.envs.ids import env_id_problem
 from evagate.errors import EnvironmentSpecError
@@ -25,7 +27,8 @@ def make_env(env_id: str) -> EnvAdapter:
 
         env = GymnasiumEnv(env_id)
         env.observation_shape  # noqa: B018 (makes one instance now, so an unknown id fails here: exit 2)
-        return env
+        # Host-side: it has no functional reset/step, and callers dispatch on `is_host_side` first.
+        return cast(EnvAdapter, env)
     if family == "brax":
         from evagate.envs.brax_env import BraxEnv, import_brax_envs
 

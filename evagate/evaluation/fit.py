@@ -96,7 +96,7 @@ def predict_record(predictor: Any, params: Any, record: dict[str, Any]) -> tuple
     predict = predicted_values_fn(predictor)
     start_obs = jnp.asarray(record["start_obs"], jnp.float32)
     xi = jnp.asarray(record["assessment_returns"], jnp.float32)
-    extra = ()
+    extra: tuple[jax.Array, ...] = ()
     if uses_fingerprint(predictor):
         if record.get("fingerprint") is None:
             raise InputError(
@@ -258,10 +258,10 @@ def fit_zoo_transformer(
     start_obs = jnp.asarray(np.stack([r["start_obs"] for r in records]), jnp.float32)  # [P, k, obs]
     xi = jnp.asarray(np.stack([r["assessment_returns"] for r in records]), jnp.float32)  # [P, k]
     query = jnp.asarray(np.stack([r["query_obs"] for r in records]), jnp.float32)  # [P, S, obs]
-    targets = np.stack(
+    state_means = np.stack(
         [np.asarray(r["deployment_returns"], np.float64).reshape(len(r["query_obs"]), -1).mean(axis=1) for r in records]
     )
-    targets = jnp.asarray(targets, jnp.float32)  # [P, S]
+    targets = jnp.asarray(state_means, jnp.float32)  # [P, S]
     members, states = targets.shape
     init_key, key = jax.random.split(jax.random.PRNGKey(seed))
     params = predictor.init(init_key)

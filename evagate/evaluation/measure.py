@@ -140,6 +140,7 @@ LAYOUT_ERRORS = (KeyError, TypeError, ValueError, IndexError, AssertionError, At
 
 def check_policy_params(bundle: Bundle) -> None:
     """The policy's parameters fit its kind: one abstract evaluation (no computation) of an action."""
+    assert bundle.policy is not None  # check_policy_runs_in refused a bundle without one
     obs = jax.ShapeDtypeStruct(tuple(bundle.metadata.observation_shape), np.float32)
     try:
         jax.eval_shape(bundle.policy.action, bundle.policy_params, obs, jax.random.PRNGKey(0))
@@ -234,6 +235,7 @@ def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Beha
             a.rollouts_per_state,
         )
         return Behaviour(start_obs, _finite(returns, "assessment returns", bundle), compile_s)
+    assert bundle.policy is not None  # the caller checked that the policy fits
     fn = assessment_fn(ctx.assessment, bundle.policy, a.horizon, a.gamma, a.rollouts_per_state)
     (start_obs, returns), compile_s = _timed_call(
         fn,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -50,6 +51,7 @@ from evagate.report.record import (
     GateInfo,
     InDistribution,
     IntervalInfo,
+    PinnedBy,
     Report,
     StateReturns,
     Timings,
@@ -62,11 +64,13 @@ from evagate.runtime.exported import exported_call
 
 def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int):
     """Behaviour, query sample and J_hat of the candidate. Keys: one for assessment, one for mu_D."""
+    # The callers checked that both bundles fit the suite.
+    assert candidate.policy is not None and predictor.predictor is not None
     behaviour_key, query_key = jax.random.split(jax.random.PRNGKey(seed))
     behaviour = measure_behaviour(candidate, ctx, behaviour_key)
     fingerprint = measure_fingerprint(candidate, behaviour.start_obs)
     query_obs, query_compile_s = measure_queries(ctx, query_key)
-    args = (
+    args: tuple[Any, ...] = (
         predictor.predictor_params,
         jnp.asarray(behaviour.start_obs, jnp.float32),
         jnp.asarray(behaviour.mean_returns, jnp.float32),
@@ -150,7 +154,7 @@ def assess(
     ctx: SuiteContext,
     seed: int = 0,
     baseline: Bundle | None = None,
-    predictor_pin: str = NOT_PINNED,
+    predictor_pin: PinnedBy = NOT_PINNED,
 ) -> Report:
     """Run the suite's assessment on `candidate`, predict its deployment value with `predictor`,
     bound the error (Lemma 3.2 or split conformal) and apply the gate's criteria. With `baseline`
@@ -275,6 +279,7 @@ def verify(
     if predictor is not None:
         estimate = predicted_estimate(candidate, predictor, ctx, seed)
         covered = estimate.lower <= truth.value <= estimate.upper
+        assert estimate.lemma is not None and estimate.conformal is not None  # _estimate gives both
         covered_by = {
             kind: info.lower <= truth.value <= info.upper
             for kind, info in ((LEMMA, estimate.lemma), (CONFORMAL, estimate.conformal))

@@ -126,17 +126,22 @@ class Calibration:
         squared = np.asarray([e.debiased_squared_error if debiased else e.squared_error for e in entries], np.float64)
         independent = n > 0 and all(e.gate_j_hat is not None for e in entries)
         absolute = np.asarray(
-            [abs(e.value - (e.gate_j_hat if independent else e.predicted)) for e in entries], np.float64
+            [
+                abs(e.value - (e.gate_j_hat if independent and e.gate_j_hat is not None else e.predicted))
+                for e in entries
+            ],
+            np.float64,
         )
         returns = np.asarray([e.assessment_returns for e in entries], np.float64).reshape(n, -1 if n else 0)
         fingerprints = None
-        if n and all(e.fingerprint is not None for e in entries):
-            shapes = {np.shape(e.fingerprint) for e in entries}
+        present = [e.fingerprint for e in entries if e.fingerprint is not None]
+        if n and len(present) == n:
+            shapes = {np.shape(fingerprint) for fingerprint in present}
             if len(shapes) != 1 or len(next(iter(shapes))) != 2:
                 raise CheckpointError(
                     f"entries hold fingerprints of different shapes {sorted(map(str, shapes))}", file=file, field=where
                 )
-            fingerprints = np.asarray([e.fingerprint for e in entries], np.float64).reshape(n, -1)
+            fingerprints = np.asarray(present, np.float64).reshape(n, -1)
         return cls(
             squared,
             absolute,
@@ -373,8 +378,8 @@ def behaviour_novelty(
         fp = np.asarray(fingerprint, np.float64).reshape(-1)
         k = returns.shape[0]
         if fp.shape[0] == calibration.fingerprints.shape[1] and fp.shape[0] % k == 0:
-            ours = fp.reshape(1, k, -1)
-            theirs = calibration.fingerprints.reshape(len(calibration.fingerprints), k, -1)
+            ours: np.ndarray = fp.reshape(1, k, -1)
+            theirs: np.ndarray = calibration.fingerprints.reshape(len(calibration.fingerprints), k, -1)
             if _are_probabilities(ours) and _are_probabilities(theirs):
                 # Which action a policy prefers differs between equally good training runs; how
                 # decided it is, and whether one action dominates everywhere, does not.

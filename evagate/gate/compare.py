@@ -52,6 +52,7 @@ def compare(
     if predictor is not None:
         estimate = predicted_estimate(candidate, predictor, ctx, seed)
         # The suite's chosen interval is the "predictor" row; the other kind follows as "predictor/KIND".
+        assert estimate.lemma is not None and estimate.conformal is not None  # predicted_estimate gives both
         infos = {"lemma-3.2": estimate.lemma, "conformal": estimate.conformal}
         for kind in sorted(infos, key=lambda kind: kind != estimate.interval):
             method = "predictor" if kind == estimate.interval else f"predictor/{kind}"

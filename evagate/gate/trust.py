@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from evagate.errors import CheckpointError, InputError
-from evagate.report.record import NOT_PINNED, PIN_TEXT, PINNED_BY_FLAG, PINNED_BY_SUITE
+from evagate.report.record import NOT_PINNED, PIN_TEXT, PINNED_BY_FLAG, PINNED_BY_SUITE, PinnedBy
 from evagate.suite import LoadedSuite
 
 
@@ -25,7 +25,7 @@ class PredictorChoice:
 
     path: Path
     sha256: str | None
-    pinned_by: str
+    pinned_by: PinnedBy
 
 
 def choose_predictor(loaded: LoadedSuite, given: Path | None, given_sha256: str | None) -> PredictorChoice:

@@ -20,7 +20,7 @@ the normalizer with a batch of observations; the identity for kinds without one)
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import flax.linen as nn
 import jax
@@ -30,7 +30,10 @@ from flax.linen.initializers import constant, orthogonal
 
 
 class Policy(Protocol):
-    kind: str
+    @property
+    def kind(self) -> str: ...
+
+    def __hash__(self) -> int: ...  # compiled rollouts are cached per policy
 
     def config(self) -> dict[str, Any]:
         """JSON-serialisable configuration from which `policy_from_config` rebuilds it."""
@@ -40,6 +43,10 @@ class Policy(Protocol):
 
     def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
         """An action for one observation `[*obs_shape]` (sampled for stochastic kinds)."""
+
+
+class DiscretePolicy(Policy, Protocol):
+    """A policy over discrete actions that exposes its action distribution."""
 
     def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         """pi(. | s) for one observation `[*obs_shape]` -> `[A]` (what OPE reweights by)."""
@@ -90,7 +97,7 @@ class ActorCriticMLP(nn.Module):
         x = obs.reshape((*batch_shape, -1)).astype(jnp.float32)
         actor, critic = x, x
         for _ in range(self.layers):
-            dense = dict(kernel_init=orthogonal(np.sqrt(2)), bias_init=constant(0.0))
+            dense: dict[str, Any] = dict(kernel_init=orthogonal(np.sqrt(2)), bias_init=constant(0.0))
             actor = nn.relu(nn.Dense(self.hidden, **dense)(actor))
             critic = nn.relu(nn.Dense(self.hidden, **dense)(critic))
         logits = nn.Dense(self.num_actions, kernel_init=orthogonal(0.01), bias_init=constant(0.0))(actor)
@@ -121,11 +128,12 @@ class CategoricalMLPPolicy:
         return config
 
     def init(self, key: jax.Array) -> dict[str, Any]:
-        return self.network.init(key, jnp.zeros(self.observation_shape))
+        variables = self.network.init(key, jnp.zeros(self.observation_shape))
+        return cast(dict[str, Any], variables)  # flax returns a plain dict
 
     def logits_and_value(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         """obs `[..., *obs_shape]` -> logits `[..., A]`, value `[...]`."""
-        return self.network.apply(params, obs)
+        return cast(tuple[jax.Array, jax.Array], self.network.apply(params, obs))
 
     def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
         logits, _ = self.logits_and_value(params, obs)
@@ -205,7 +213,7 @@ class GaussianActorCritic(nn.Module):
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         actor, critic = obs, obs
         for _ in range(self.layers):
-            dense = dict(kernel_init=orthogonal(np.sqrt(2)), bias_init=constant(0.0))
+            dense: dict[str, Any] = dict(kernel_init=orthogonal(np.sqrt(2)), bias_init=constant(0.0))
             actor = nn.tanh(nn.Dense(self.hidden, **dense)(actor))
             critic = nn.tanh(nn.Dense(self.hidden, **dense)(critic))
         mean = nn.Dense(self.action_dim, kernel_init=orthogonal(0.01), bias_init=constant(0.0))(actor)
@@ -264,8 +272,9 @@ class GaussianMLPPolicy:
 
     def distribution_and_value(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """obs `[..., D]` -> (mean `[..., A]`, log_std `[A]`, value `[...]`)."""
-        return self.network.apply(
-            params["network"], normalize_observations(params["obs_norm"], obs.astype(jnp.float32))
+        return cast(
+            tuple[jax.Array, jax.Array, jax.Array],
+            self.network.apply(params["network"], normalize_observations(params["obs_norm"], obs.astype(jnp.float32))),
         )
 
     def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import asdict, dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import flax.linen as nn
 import jax
@@ -23,7 +23,10 @@ import numpy as np
 
 
 class Predictor(Protocol):
-    kind: str
+    @property
+    def kind(self) -> str: ...
+
+    def __hash__(self) -> int: ...  # compiled predictions are cached per predictor
 
     def config(self) -> dict[str, Any]: ...
 
@@ -33,6 +36,7 @@ class Predictor(Protocol):
         assess_obs: jax.Array,
         assess_returns: jax.Array,
         query_obs: jax.Array,
+        fingerprint: jax.Array | None = None,
     ) -> jax.Array: ...
 
 
@@ -142,17 +146,19 @@ class TransformerPredictor:
 
     def init(self, key: jax.Array) -> dict[str, Any]:
         obs = int(np.prod(self.observation_shape))
-        return self.network.init(
+        variables = self.network.init(
             key, jnp.zeros((1, self.num_states, obs)), jnp.zeros((1, self.num_states)), jnp.zeros((1, obs))
         )
+        return cast(dict[str, Any], variables)  # flax returns a plain dict
 
     def batch_values(self, params, assess_obs, assess_returns, query_obs) -> jax.Array:
         """`[B, k, *obs]`, `[B, k]`, `[B, *obs]` -> `[B]`: the batched form training regresses (Eq. 44)."""
         batch = query_obs.shape[0]
         flat = lambda x, lead: x.reshape((*lead, -1)).astype(jnp.float32)
-        return self.network.apply(
+        values = self.network.apply(
             params, flat(assess_obs, (batch, self.num_states)), assess_returns, flat(query_obs, (batch,))
         )
+        return cast(jax.Array, values)
 
     def value(self, params, assess_obs, assess_returns, query_obs, fingerprint=None) -> jax.Array:
         """`[k, *obs]`, `[k]`, `[*obs]` -> scalar (a black-box predictor: the fingerprint is unused)."""

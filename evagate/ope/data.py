@@ -69,10 +69,12 @@ def save_logged(path: str | Path, data: LoggedData) -> Path:
     """Write atomically: a temporary sibling, renamed into place."""
     buffer = io.BytesIO()
     if data.continuous:
+        assert data.behaviour_log_probs is not None, "continuous actions are logged with behaviour_log_probs"
         behaviour = dict(
             actions=data.actions.astype(np.float32), behaviour_log_probs=data.behaviour_log_probs.astype(np.float32)
         )
     else:
+        assert data.behaviour_probs is not None, "discrete actions are logged with behaviour_probs"
         behaviour = dict(actions=data.actions.astype(np.int32), behaviour_probs=data.behaviour_probs.astype(np.float32))
     np.savez_compressed(
         buffer,
@@ -82,7 +84,7 @@ def save_logged(path: str | Path, data: LoggedData) -> Path:
         env=np.asarray(data.env),
         horizon=np.asarray(data.horizon),
         format_version=np.asarray(FORMAT_VERSION),
-        **behaviour,
+        **behaviour,  # type: ignore[arg-type]  # numpy's stub checks **arrays against allow_pickle
     )
     write_bytes_atomic(path, buffer.getvalue())
     return Path(path)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import hashlib
 from pathlib import Path
+from typing import cast
 
 import flax.struct
 import jax
@@ -19,6 +20,7 @@ import numpy as np
 from evagate.bundle import Bundle
 from evagate.errors import InputError
 from evagate.evaluation.measure import SuiteContext, check_policy_runs_in
+from evagate.nets.policy import DiscretePolicy
 from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_weights
 from evagate.ope.data import LoggedData
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
@@ -82,8 +84,11 @@ def check_data_fits(data: LoggedData, ctx: SuiteContext, data_path: str) -> None
             )
     elif data.continuous:
         raise InputError(f"continuous actions, but {env.env_id}'s are discrete", **where, field="actions")
-    elif data.actions.min() < 0 or data.actions.max() >= env.action_space.n:
-        raise InputError(f"actions must lie in 0..{env.action_space.n - 1}", **where, field="actions")
+    else:
+        n = env.action_space.n
+        assert n is not None  # a discrete action space has its number of actions
+        if data.actions.min() < 0 or data.actions.max() >= n:
+            raise InputError(f"actions must lie in 0..{n - 1}", **where, field="actions")
     horizon = ctx.loaded.suite.deployment.horizon
     if data.horizon < horizon:
         raise InputError(
@@ -108,10 +113,12 @@ def prepare(bundle: Bundle, ctx: SuiteContext, data: LoggedData) -> OPEInputs:
         return _prepare_continuous(bundle, data, obs, mask, rewards, t, gamma)
     # The parameters are an argument, not a closure: restored arrays are numpy, and a traced index
     # into a numpy array (a tabular policy's lookup) fails.
-    per_step = jax.vmap(jax.vmap(bundle.policy.action_probs, in_axes=(None, 0)), in_axes=(None, 0))
+    policy = cast(DiscretePolicy, bundle.policy)  # present (checked above); every discrete kind has action_probs
+    per_step = jax.vmap(jax.vmap(policy.action_probs, in_axes=(None, 0)), in_axes=(None, 0))
     policy_probs = jax.jit(per_step)(bundle.policy_params, obs)
     actions = jnp.asarray(data.actions[:, :t])
     taken = jnp.take_along_axis(policy_probs, actions[..., None], axis=-1)[..., 0]
+    assert data.behaviour_probs is not None  # discrete data hold behaviour_probs (load_logged checks)
     ratios = step_ratios(taken, jnp.asarray(data.behaviour_probs[:, :t]), mask)
     return OPEInputs(obs, actions, rewards, mask, ratios, policy_probs, None, gamma)
 
@@ -121,6 +128,7 @@ def _prepare_continuous(bundle: Bundle, data: LoggedData, obs, mask, rewards, t:
     (a fixed key: the same data give the same estimate)."""
     actions = jnp.asarray(data.actions[:, :t])
     log_pi, candidates = _continuous_policy_fn(bundle.policy)(bundle.policy_params, obs, actions, jax.random.PRNGKey(0))
+    assert data.behaviour_log_probs is not None  # continuous data hold behaviour_log_probs (load_logged checks)
     log_behaviour = jnp.asarray(data.behaviour_log_probs[:, :t])
     ratios = jnp.where(mask, jnp.exp(log_pi - jnp.where(mask, log_behaviour, 0.0)), 1.0)
     weights = jnp.full(candidates.shape[:3], 1.0 / CANDIDATE_ACTIONS, jnp.float32)

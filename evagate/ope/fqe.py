@@ -203,6 +203,7 @@ def fqe_mlp(
     n, t = actions.shape[:2]
     continuous = candidate_actions is not None
     init_key, loop_key = jax.random.split(key)
+    network: nn.Module
     if continuous:
         network = StateActionQNetwork(config.hidden)
         params = network.init(init_key, obs[0, 0], actions[0, 0])

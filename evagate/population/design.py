@@ -114,6 +114,7 @@ def design(
     env, params = ctx.assessment, ctx.assessment.default_params()
     pool_key, assess_key = jax.random.split(jax.random.PRNGKey(seed))
     best = bundles[int(np.argmax(values))]
+    assert best.policy is not None  # a zoo's members are policy bundles
     uniform = uniform_policy_for(env.action_space)
     halves = [
         sample_start_states(

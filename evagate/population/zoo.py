@@ -82,7 +82,9 @@ class ZooRecipe:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> ZooRecipe:
-        fields = {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()}
+        fields: dict[str, Any] = {
+            key: tuple(value) if isinstance(value, list) else value for key, value in data.items()
+        }
         return cls(**fields)
 
 
@@ -251,7 +253,7 @@ def _write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
 def _save_measurement(path: Path, record: dict[str, Any]) -> None:
     import io
 
-    arrays = {
+    arrays: dict[str, np.ndarray] = {
         "start_obs": np.asarray(record["start_obs"], np.float32),
         "assessment_returns": np.asarray(record["assessment_returns"], np.float64),
         "query_obs": np.asarray(record["query_obs"], np.float32),
@@ -261,7 +263,7 @@ def _save_measurement(path: Path, record: dict[str, Any]) -> None:
     if record.get("fingerprint") is not None:
         arrays["fingerprint"] = np.asarray(record["fingerprint"], np.float64)
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
+    np.savez_compressed(buffer, **arrays)  # type: ignore[arg-type]  # numpy's stub checks **arrays against allow_pickle
     write_bytes_atomic(path, buffer.getvalue())
 
 
@@ -366,6 +368,7 @@ def _make_member(path: Path, ctx: SuiteContext, spec: MemberSpec, recipe: ZooRec
         return _policy_bundle(path, ctx, base_policy, params, origin, recipe)
     base = load_bundle(path.parent / f"{origin['base']}.ckpt")
     params = base.policy_params
+    assert params is not None  # a zoo's members are policy bundles
     seed = int(hashlib.sha256(spec.name.encode()).hexdigest()[:8], 16)
     if kind == "temperature":
         return _policy_bundle(
@@ -377,6 +380,7 @@ def _make_member(path: Path, ctx: SuiteContext, spec: MemberSpec, recipe: ZooRec
         )
         return _policy_bundle(path, ctx, base_policy, noisy, origin, recipe)
     config = base_policy.config()
+    mixed: MixedGaussianPolicy | MixedCategoricalPolicy
     if isinstance(base_policy, GaussianMLPPolicy):
         if kind == "epsilon":
             mixed = MixedGaussianPolicy(**config, epsilon=origin["value"])

@@ -3,7 +3,7 @@ render this one record."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict
 
@@ -12,9 +12,10 @@ from evagate.runtime.provenance import library_versions, utc_now
 
 # The report's vocabulary, shared by the gate that fills it and the views that show it.
 LEMMA, CONFORMAL = "lemma-3.2", "conformal"  # interval kinds
-PINNED_BY_SUITE = "suite"  # who pinned the judging predictor (evagate.gate.trust)
-PINNED_BY_FLAG = "--predictor-sha256"
-NOT_PINNED = "none"
+PINNED_BY_SUITE: Final = "suite"  # who pinned the judging predictor (evagate.gate.trust)
+PINNED_BY_FLAG: Final = "--predictor-sha256"
+NOT_PINNED: Final = "none"
+PinnedBy = Literal["suite", "--predictor-sha256", "none"]
 PIN_TEXT = {
     PINNED_BY_SUITE: "pinned by the suite (gate.predictor)",
     PINNED_BY_FLAG: "pinned by --predictor-sha256",
@@ -139,9 +140,7 @@ class Report(_Record):
     suite: SuiteInfo
     checkpoint: FileRef
     predictor: FileRef
-    predictor_pin: Literal["suite", "--predictor-sha256", "none"] = (
-        "none"  # who pinned the predictor (evagate.gate.trust)
-    )
+    predictor_pin: PinnedBy = "none"  # who pinned the predictor (evagate.gate.trust)
     assessment: AssessmentInfo
     estimate: Estimate
     gate: GateInfo

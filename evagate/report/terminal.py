@@ -149,11 +149,10 @@ def render_ope(report: OPEReport, console: Console) -> None:
 
 
 def render_compare(report: CompareReport, console: Console) -> None:
-    truth = (
-        f", J (Monte Carlo) = {_num(report.j_mc)} ± {_num(report.j_mc_se)} over {report.episodes} episodes"
-        if report.j_mc is not None
-        else ""
-    )
+    truth = ""
+    if report.j_mc is not None:
+        assert report.j_mc_se is not None  # measured together with j_mc
+        truth = f", J (Monte Carlo) = {_num(report.j_mc)} ± {_num(report.j_mc_se)} over {report.episodes} episodes"
     table = Table(title=escape(f"compare: {report.suite.name}, {report.checkpoint.path}{truth}"))
     columns = ["method", "J estimate", "interval", "kind of interval"]
     if report.j_mc is not None:
@@ -177,6 +176,7 @@ def render_compare(report: CompareReport, console: Console) -> None:
             row.interval,
         ]
         if report.j_mc is not None:
+            assert row.abs_error is not None  # every row has one when the truth was measured
             cells += [_num(row.abs_error), str(row.covered)]
         table.add_row(*cells)
     console.print(table)

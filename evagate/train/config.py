@@ -138,6 +138,7 @@ def calibration_slots(config: TrainConfig) -> int:
 def policy_for(action_space: ActionSpace, obs_shape: tuple[int, ...], config: TrainConfig):
     """The actor-critic kind for an action space: categorical (MinAtar) or Gaussian (Brax)."""
     if action_space.kind == "discrete":
+        assert action_space.n is not None  # a discrete action space has its number of actions
         return CategoricalMLPPolicy(
             observation_shape=obs_shape, num_actions=action_space.n, hidden=config.hidden, layers=config.layers
         )

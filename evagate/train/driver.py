@@ -91,7 +91,7 @@ class TrainSpec:
 # than on MinAtar, episodes are staggered (TrainConfig.stagger_episodes), and a return is paired
 # with the Xi_A of the policy at its discount centre (TrainConfig.assessment_pairing). The learning rate
 # is chosen in benchmarks/results/brax.md.
-CONTINUOUS_DEFAULTS = dict(
+CONTINUOUS_DEFAULTS: dict[str, Any] = dict(
     num_envs=256,
     num_steps=10,
     hidden=256,
@@ -124,10 +124,10 @@ def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
 
 # Compiled training functions, shared by every run of one process with the same configuration
 # and suite protocol (so a resumed run, or a test, does not compile again).
-_COMPILED: dict[tuple, tuple[TrainFns, dict[int, Callable]]] = {}
+_COMPILED: dict[tuple, tuple[TrainFns, dict[str, Callable]]] = {}
 
 
-def _train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[int, Callable]]:
+def _train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[str, Callable]]:
     require_jittable(ctx.deployment, "evagate train", str(ctx.loaded.path), "deployment.env")
     require_jittable(ctx.assessment, "evagate train", str(ctx.loaded.path), "assessment.env")
     cache_key = (spec.config, ctx.loaded.protocol_sha256, frozen.sha256 if frozen else None)
@@ -310,6 +310,7 @@ def run_training(
 
         frozen = load_bundle(spec.frozen_predictor)
         check_predictor_fits(frozen, ctx)
+        assert frozen.predictor is not None  # check_predictor_fits refuses a bundle without one
         if frozen.predictor.kind != "transformer":
             raise CheckpointError(
                 "a frozen predictor for training must be a transformer",

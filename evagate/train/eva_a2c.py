@@ -115,7 +115,7 @@ class FinishedEpisodes(NamedTuple):
     valid: jax.Array  # [Q] bool
     pair_xi: jax.Array  # [Q, k] Xi_A of the policy each is paired with
     pair_policy: jax.Array  # [Q] that policy's update
-    count: jax.Array  # [] episodes that ended (may exceed Q)
+    ended: jax.Array  # [] episodes that ended (may exceed Q)
     mean_return: jax.Array  # [] their mean undiscounted return (the reported episodic return)
 
 
@@ -132,7 +132,7 @@ def finished_episodes(batch: Transition, q: int) -> FinishedEpisodes:
         valid=jnp.arange(q) < count,
         pair_xi=batch.pair_xi.reshape((-1, k))[finished],
         pair_policy=batch.pair_policy.reshape(-1)[finished],
-        count=count,
+        ended=count,
         mean_return=mean_return,
     )
 
@@ -226,6 +226,7 @@ def policy_objective(
         config.ent_coef,
     )
     if penalty is not None:
+        assert score_rollouts is not None  # drawn whenever the penalty is (config.beta > 0)
         deploy = deployment_penalty_score(
             flat(log_probs), flat(advantages), flat(penalty.errors), flat(penalty.discounts), flat(penalty.step_weights)
         )
@@ -311,7 +312,7 @@ def update_step(
         "update": state.update,
         "env_steps": (state.update + 1) * config.num_envs * config.num_steps,
         "episodic_return": finished.mean_return,
-        "episodes": finished.count,
+        "episodes": finished.ended,
         "predictor_mae": predictor_mae,
         "predictor_loss": pred_losses.mean(),
         "predictor_active": do_fit,

@@ -67,6 +67,8 @@ def population_round(parts: TrainParts, state: RunnerState) -> RunnerState:
     (`is_population_update`); the index is the caller's, so that under a vmap over seeds the round
     stays a branch taken, not a select computed always."""
     config, policy, k = parts.config, parts.policy, parts.k
+    # Set by `population_fields` whenever population co-learning is on, the only time this runs.
+    assert state.population is not None and state.snapshot_count is not None
     key = jax.random.fold_in(state.key, POPULATION_STREAM)
     slot = state.snapshot_count % config.population_snapshots
     snapshots = jax.tree_util.tree_map(lambda ring, leaf: ring.at[slot].set(leaf), state.snapshots, state.policy_params)
