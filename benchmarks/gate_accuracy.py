@@ -73,15 +73,10 @@ def with_gate(ctx, **gate):
     """The suite with gate settings replaced (its hashes stay the file's)."""
     import dataclasses
 
-    from evagate.evaluation.measure import SuiteContext
-
     loaded = ctx.loaded
     new_gate = loaded.suite.gate.model_copy(update=gate)
-    return SuiteContext(
-        dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": new_gate})),
-        ctx.deployment,
-        ctx.assessment,
-        ctx.start_states,
+    return dataclasses.replace(
+        ctx, loaded=dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": new_gate}))
     )
 
 

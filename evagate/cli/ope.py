@@ -52,7 +52,8 @@ def log_behaviour(
         import jax
 
         from evagate.bundle import load_bundle
-        from evagate.evaluation.measure import check_policy_runs_in, require_jittable
+        from evagate.evaluation.measure import check_policy_runs_in
+        from evagate.evaluation.rollouts import require_jittable
         from evagate.ope.collect import log_behaviour as collect
         from evagate.ope.data import save_logged
 

@@ -77,11 +77,9 @@ def suite_sample(
         import numpy as np
 
         from evagate.bundle import load_bundle
-        from evagate.envs.gymnasium_env import is_host_side
-        from evagate.envs.host_rollout import sample_states
         from evagate.envs.registry import make_env
         from evagate.evaluation.measure import check_policy_runs_in
-        from evagate.evaluation.sample import sample_start_states
+        from evagate.evaluation.rollouts import rollouts_for
         from evagate.nets.policy import Policy, uniform_policy_for
         from evagate.runtime.atomic import write_bytes_atomic
 
@@ -97,10 +95,7 @@ def suite_sample(
             assert bundle.policy is not None  # check_policy_runs_in refuses a bundle without one
             policy, policy_params = bundle.policy, bundle.policy_params
         key = jax.random.PRNGKey(seed)
-        if is_host_side(adapter):
-            states = sample_states(adapter, policy, policy_params, key, k, episodes, steps)
-        else:
-            states = sample_start_states(adapter, policy, policy_params, key, k, episodes, steps)
+        states = rollouts_for(adapter).sample_states(policy, policy_params, key, k, episodes, steps)
         buffer = io.BytesIO()
         arrays = adapter.state_arrays(states)
         np.savez(buffer, **arrays)  # type: ignore[arg-type]  # numpy's stub checks **arrays against allow_pickle

@@ -27,7 +27,7 @@ def make_env(env_id: str) -> EnvAdapter:
 
         env = GymnasiumEnv(env_id)
         env.observation_shape  # noqa: B018 (makes one instance now, so an unknown id fails here: exit 2)
-        # Host-side: it has no functional reset/step, and callers dispatch on `is_host_side` first.
+        # Host-side: it has no functional reset/step, and callers roll it out through `evagate.evaluation.rollouts.rollouts_for`.
         return cast(EnvAdapter, env)
     if family == "brax":
         from evagate.envs.brax_env import BraxEnv, import_brax_envs

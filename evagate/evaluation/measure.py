@@ -6,7 +6,6 @@ bundle that was made for another environment or suite before any rollout runs.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -14,15 +13,12 @@ import jax
 import numpy as np
 
 from evagate.bundle import Bundle
-from evagate.envs import host_rollout
 from evagate.envs.base import EnvAdapter
-from evagate.envs.gymnasium_env import is_host_side
 from evagate.envs.registry import make_env
-from evagate.envs.rollout import assessment_fn, deployment_fn, deployment_repeats_fn, query_states_fn
 from evagate.envs.static import check_suite_environments, spaces_of
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
+from evagate.evaluation.rollouts import Rollouts, rollouts_for
 from evagate.nets.policy import action_fingerprint
-from evagate.runtime.exported import exported_call
 from evagate.suite import LoadedSuite
 
 
@@ -32,6 +28,8 @@ class SuiteContext:
     deployment: EnvAdapter
     assessment: EnvAdapter
     start_states: Any  # batched assessment start states [k, ...]
+    assessment_rollouts: Rollouts  # how each environment is rolled out, chosen once
+    deployment_rollouts: Rollouts
 
     @classmethod
     def build(cls, loaded: LoadedSuite) -> SuiteContext:
@@ -45,7 +43,15 @@ class SuiteContext:
             assessment.stored_states,
             loaded.start_states,
         )
-        return cls(loaded, deployment, assessment, start_states)
+        path = str(loaded.path)
+        return cls(
+            loaded,
+            deployment,
+            assessment,
+            start_states,
+            rollouts_for(assessment, path, "assessment.env"),
+            rollouts_for(deployment, path, "deployment.env"),
+        )
 
     @property
     def k(self) -> int:
@@ -89,17 +95,6 @@ def _suite_env(loaded: LoadedSuite, env_id: str, field: str) -> EnvAdapter:
         return make_env(env_id)
     except EnvironmentSpecError as exc:
         raise EnvironmentSpecError(exc.message, file=str(loaded.path), field=field) from None
-
-
-def require_jittable(env: EnvAdapter, what: str, file: str | None, field: str) -> None:
-    """Refuse a host-side (gymnasium) environment where `what` needs a jittable one."""
-    if is_host_side(env):
-        raise EnvironmentSpecError(
-            f"{what} needs a jittable environment (gymnax, brax, gridworld); {env.env_id} runs host-side, so it "
-            "can deploy or assess a policy but not train or log one",
-            file=file,
-            field=field,
-        )
 
 
 def check_policy_fits(bundle: Bundle, ctx: SuiteContext) -> None:
@@ -189,109 +184,46 @@ def own_predictor(bundle: Bundle, ctx: SuiteContext) -> Bundle | None:
     return bundle
 
 
-def _timed_call(fn, *args, export_as: dict[str, Any] | None = None) -> tuple[Any, float]:
-    """Compile ahead of time (timed apart from the run, for the report) and run once. With
-    `export_as` (and exports on, see `evagate.runtime.exported`) a stored export replaces tracing; then the
-    reported compile time is that of loading, compiling and running it."""
-    start = time.perf_counter()
-    if export_as is not None:
-        call = exported_call(fn, args, export_as)
-        if call is not None:
-            out = jax.device_get(call())
-            return out, time.perf_counter() - start
-    compiled = fn.lower(*args).compile()
-    compile_s = time.perf_counter() - start
-    return jax.device_get(compiled(*args)), compile_s
-
-
 def _finite(values: np.ndarray, what: str, bundle: Bundle) -> np.ndarray:
     if not np.all(np.isfinite(values)):
         raise RuntimeFailure(f"{what} contain NaN or infinite values", file=str(bundle.path))
     return values
 
 
-def _host_call(ctx: SuiteContext, field: str, fn, *args):
-    """Run a host-side rollout; a failure of the user's environment names the suite's field."""
-    try:
-        return fn(*args)
-    except host_rollout.EnvironmentFailure as exc:
-        raise host_rollout.EnvironmentFailure(exc.message, file=str(ctx.loaded.path), field=field) from None
-
-
 def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Behaviour:
+    """The policy's assessment behaviour Xi_A from the suite's start states."""
     a = ctx.loaded.suite.assessment
-    if is_host_side(ctx.assessment):
-        start_obs, returns, compile_s = _host_call(
-            ctx,
-            "assessment.env",
-            host_rollout.assessment_returns,
-            ctx.assessment,
-            bundle.policy,
-            bundle.policy_params,
-            ctx.start_states,
-            key,
-            a.horizon,
-            a.gamma,
-            a.rollouts_per_state,
-        )
-        return Behaviour(start_obs, _finite(returns, "assessment returns", bundle), compile_s)
     assert bundle.policy is not None  # the caller checked that the policy fits
-    fn = assessment_fn(ctx.assessment, bundle.policy, a.horizon, a.gamma, a.rollouts_per_state)
-    (start_obs, returns), compile_s = _timed_call(
-        fn,
-        bundle.policy_params,
-        ctx.assessment.default_params(),
-        ctx.start_states,
-        key,
-        export_as={
-            "kernel": "assessment",
-            "env": ctx.assessment.env_id,
-            "policy": [bundle.policy.kind, bundle.policy.config()],
-            "horizon": a.horizon,
-            "gamma": a.gamma,
-            "rollouts": a.rollouts_per_state,
-        },
+    start_obs, returns, compile_s = ctx.assessment_rollouts.assessment(
+        bundle.policy, bundle.policy_params, ctx.start_states, key, a.horizon, a.gamma, a.rollouts_per_state
     )
-    return Behaviour(np.asarray(start_obs), _finite(np.asarray(returns), "assessment returns", bundle), compile_s)
+    return Behaviour(start_obs, _finite(returns, "assessment returns", bundle), compile_s)
 
 
 def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int) -> DeploymentSample:
+    """`episodes` s_D ~ mu_D with the policy's Monte Carlo returns from each."""
     d = ctx.loaded.suite.deployment
-    if is_host_side(ctx.deployment):
-        query_obs, returns, compile_s = _host_call(
-            ctx,
-            "deployment.env",
-            host_rollout.deployment_returns,
-            ctx.deployment,
-            bundle.policy,
-            bundle.policy_params,
-            key,
-            d.horizon,
-            d.gamma,
-            episodes,
-        )
-        return DeploymentSample(query_obs, _finite(returns, "deployment returns", bundle), compile_s)
-    fn = deployment_fn(ctx.deployment, bundle.policy, d.horizon, d.gamma, episodes)
-    (query_obs, returns), compile_s = _timed_call(fn, bundle.policy_params, ctx.deployment.default_params(), key)
-    return DeploymentSample(
-        np.asarray(query_obs), _finite(np.asarray(returns), "deployment returns", bundle), compile_s
+    assert bundle.policy is not None  # the caller checked that the policy fits
+    query_obs, returns, compile_s = ctx.deployment_rollouts.deployment(
+        bundle.policy, bundle.policy_params, key, d.horizon, d.gamma, episodes
     )
+    return DeploymentSample(query_obs, _finite(returns, "deployment returns", bundle), compile_s)
 
 
 def measure_deployment_repeats(
     bundle: Bundle, ctx: SuiteContext, key: jax.Array, states: int, repeats: int
 ) -> DeploymentSample:
-    """`states` start states s_D ~ mu_D, each rolled out `repeats` times: returns `[S, R]`. A
-    host-side environment cannot restart a state, so there each state is rolled out once (`[S, 1]`)."""
+    """`states` start states s_D ~ mu_D, each rolled out `repeats` times: returns `[S, R]`. An
+    environment that cannot restart a state (host-side) rolls each out once (`[S, 1]`)."""
     d = ctx.loaded.suite.deployment
-    if repeats <= 1 or is_host_side(ctx.deployment):
+    if repeats <= 1:
         sample = measure_deployment(bundle, ctx, key, states)
         return DeploymentSample(sample.query_obs, sample.returns[:, None], sample.compile_s)
-    fn = deployment_repeats_fn(ctx.deployment, bundle.policy, d.horizon, d.gamma, states, repeats)
-    (query_obs, returns), compile_s = _timed_call(fn, bundle.policy_params, ctx.deployment.default_params(), key)
-    return DeploymentSample(
-        np.asarray(query_obs), _finite(np.asarray(returns), "deployment returns", bundle), compile_s
+    assert bundle.policy is not None  # the caller checked that the policy fits
+    query_obs, returns, compile_s = ctx.deployment_rollouts.deployment_repeats(
+        bundle.policy, bundle.policy_params, key, d.horizon, d.gamma, states, repeats
     )
+    return DeploymentSample(query_obs, _finite(returns, "deployment returns", bundle), compile_s)
 
 
 def measure_fingerprint(bundle: Bundle, start_obs: np.ndarray) -> np.ndarray | None:
@@ -306,14 +238,4 @@ def measure_fingerprint(bundle: Bundle, start_obs: np.ndarray) -> np.ndarray | N
 
 def measure_queries(ctx: SuiteContext, key: jax.Array) -> tuple[np.ndarray, float]:
     """The suite's query states s_D ~ mu_D `[N, obs]` (J_hat is the mean prediction over them)."""
-    n = ctx.loaded.suite.deployment.query_states
-    if is_host_side(ctx.deployment):
-        return _host_call(ctx, "deployment.env", host_rollout.query_states, ctx.deployment, key, n), 0.0
-    fn = query_states_fn(ctx.deployment, n)
-    query_obs, compile_s = _timed_call(
-        fn,
-        ctx.deployment.default_params(),
-        key,
-        export_as={"kernel": "query-states", "env": ctx.deployment.env_id, "n": n},
-    )
-    return np.asarray(query_obs), compile_s
+    return ctx.deployment_rollouts.query_states(key, ctx.loaded.suite.deployment.query_states)

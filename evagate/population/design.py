@@ -25,7 +25,8 @@ from evagate.bundle import load_bundle
 from evagate.envs.rollout import assessment_fn
 from evagate.errors import InputError
 from evagate.evaluation.fit import group_folds
-from evagate.evaluation.measure import SuiteContext, require_jittable
+from evagate.evaluation.measure import SuiteContext
+from evagate.evaluation.rollouts import require_jittable
 from evagate.evaluation.sample import sample_start_states
 from evagate.nets.policy import action_fingerprint, uniform_policy_for
 from evagate.nets.predictor import fingerprint_summary

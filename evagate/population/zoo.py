@@ -38,7 +38,8 @@ import numpy as np
 from evagate.bundle import Bundle, load_bundle, make_metadata, save_bundle
 from evagate.errors import CheckpointError, InputError
 from evagate.evaluation.fit import policy_record
-from evagate.evaluation.measure import SuiteContext, require_jittable
+from evagate.evaluation.measure import SuiteContext
+from evagate.evaluation.rollouts import require_jittable
 from evagate.nets.policy import (
     CategoricalMLPPolicy,
     GaussianMLPPolicy,

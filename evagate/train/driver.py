@@ -27,7 +27,8 @@ from evagate.bundle import (
 )
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.evaluation.fit import calibration_entry
-from evagate.evaluation.measure import SuiteContext, require_jittable
+from evagate.evaluation.measure import SuiteContext
+from evagate.evaluation.rollouts import require_jittable
 from evagate.nets.predictor import predicted_values_fn
 from evagate.runtime.atomic import write_text_atomic
 from evagate.train.config import TrainConfig, pairing_lag_updates
@@ -287,6 +288,101 @@ def _metric_rows(metrics: dict[str, np.ndarray], cells: list[dict[str, Any]]) ->
     return rows
 
 
+def _frozen_predictor(spec: TrainSpec, ctx: SuiteContext) -> Bundle | None:
+    """The pre-trained predictor a run with a frozen predictor is given, checked against the suite."""
+    if spec.frozen_predictor is None:
+        return None
+    from evagate.bundle import load_bundle
+    from evagate.evaluation.measure import check_predictor_fits
+
+    frozen = load_bundle(spec.frozen_predictor)
+    check_predictor_fits(frozen, ctx)
+    assert frozen.predictor is not None  # check_predictor_fits refuses a bundle without one
+    if frozen.predictor.kind != "transformer":
+        raise CheckpointError(
+            "a frozen predictor for training must be a transformer",
+            file=str(frozen.path),
+            field="metadata.predictor.kind",
+        )
+    return frozen
+
+
+def _run_identity(spec: TrainSpec, ctx: SuiteContext) -> dict[str, Any]:
+    """What a run is (its spec and suite), as its checkpoint records it."""
+    return {
+        "spec": spec.to_json(),
+        "suite": {
+            "name": ctx.loaded.suite.name,
+            "sha256": ctx.loaded.sha256,
+            "protocol_sha256": ctx.loaded.protocol_sha256,
+        },
+    }
+
+
+def _resumed(out: Path, resume: bool, state: RunnerState, run_json: dict[str, Any]) -> tuple[RunnerState, int]:
+    """The run's state and updates done: the initial state, or the checkpoint's where `out` holds one."""
+    if not (out / CHECKPOINT).exists():
+        return state, 0
+    if not resume:
+        raise InputError(
+            "holds a training run already: pass --resume to continue it, or choose another --out", file=str(out)
+        )
+    state, progress = _load_checkpoint(out, state)
+    if _resume_identity(progress["run"]) != _resume_identity(json.loads(json.dumps(run_json))):
+        raise InputError(
+            "was started with another configuration, suite or seeds; it cannot be resumed with these",
+            file=str(out / CHECKPOINT),
+            field="progress.run",
+        )
+    return state, int(progress["updates"])
+
+
+def _chunk_runner(
+    fns: TrainFns, chunks: dict[str, Callable], config: TrainConfig, betas: jax.Array | None
+) -> Callable[[RunnerState, int, int], tuple[RunnerState, dict[str, jax.Array]]]:
+    """`run(state, first_update, length)`: one jitted, seed-vmapped update called `length` times, so
+    each update's metrics reach the host and a checkpoint can fall between any two. (The XLA:CPU
+    hangs first blamed on a scan over updates were the vmapped initializer's QR; see `_initial_states`.)"""
+    if "update" not in chunks:  # one jit: a sweep's call (with betas) traces its own program
+        chunks["update"] = jax.jit(jax.vmap(fns.update))
+        if fns.population_round is not None:
+            chunks["population"] = jax.jit(jax.vmap(fns.population_round))
+    step = chunks["update"]
+
+    def run(state: RunnerState, first_update: int, length: int) -> tuple[RunnerState, dict[str, jax.Array]]:
+        history = []
+        for index in range(first_update, first_update + length):
+            if fns.population_round is not None and is_population_update(config, index):
+                state = chunks["population"](state)
+            state, metrics = step(state) if betas is None else step(state, betas)
+            jax.block_until_ready(state)  # one execution in flight at a time (see above)
+            history.append(metrics)
+        return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
+
+    return run
+
+
+def _write_results(
+    fns: TrainFns,
+    spec: TrainSpec,
+    ctx: SuiteContext,
+    out: Path,
+    host_state: RunnerState,
+    rows: list[dict[str, Any]],
+    run_json: dict[str, Any],
+) -> None:
+    """A finished run's learning curves, one bundle per cell, and a sweep's summary."""
+    write_learning_curves(rows, out / CURVES)
+    for i, cell in enumerate(spec.cells):
+        training = json.loads(json.dumps(run_json["spec"]))
+        if "beta" in cell:  # the cell's own beta, and the sweep it came from
+            training["config"]["beta"] = cell["beta"]
+        cell_state = jax.tree_util.tree_map(lambda x: x[i], host_state)
+        write_seed_bundle(fns, ctx, cell_state, cell["seed"], spec.cell_bundle(out, cell), training)
+    if spec.betas:
+        write_text_atomic(out / SUMMARY, sweep_summary(rows, spec, ctx.loaded.suite.name))
+
+
 def run_training(
     spec: TrainSpec,
     ctx: SuiteContext,
@@ -303,47 +399,13 @@ def run_training(
     over that many local devices (None: all that divide the seeds); it is not part of the run's
     identity, so a run may resume on another number of devices."""
     out = Path(out)
-    frozen = None
-    if spec.frozen_predictor is not None:
-        from evagate.bundle import load_bundle
-        from evagate.evaluation.measure import check_predictor_fits
-
-        frozen = load_bundle(spec.frozen_predictor)
-        check_predictor_fits(frozen, ctx)
-        assert frozen.predictor is not None  # check_predictor_fits refuses a bundle without one
-        if frozen.predictor.kind != "transformer":
-            raise CheckpointError(
-                "a frozen predictor for training must be a transformer",
-                file=str(frozen.path),
-                field="metadata.predictor.kind",
-            )
+    frozen = _frozen_predictor(spec, ctx)
     if spec.betas and spec.config.beta != max(spec.betas):
         raise ValueError("a sweep's config.beta must be its largest beta")
     fns, chunks = _train_fns(spec, ctx, frozen)
     cells = spec.cells
-    run_json = {
-        "spec": spec.to_json(),
-        "suite": {
-            "name": ctx.loaded.suite.name,
-            "sha256": ctx.loaded.sha256,
-            "protocol_sha256": ctx.loaded.protocol_sha256,
-        },
-    }
-    state = _initial_states(fns, _seed_keys(spec))
-    done_updates = 0
-    if (out / CHECKPOINT).exists():
-        if not resume:
-            raise InputError(
-                "holds a training run already: pass --resume to continue it, or choose another --out", file=str(out)
-            )
-        state, progress = _load_checkpoint(out, state)
-        if _resume_identity(progress["run"]) != _resume_identity(json.loads(json.dumps(run_json))):
-            raise InputError(
-                "was started with another configuration, suite or seeds; it cannot be resumed with these",
-                file=str(out / CHECKPOINT),
-                field="progress.run",
-            )
-        done_updates = int(progress["updates"])
+    run_json = _run_identity(spec, ctx)
+    state, done_updates = _resumed(out, resume, _initial_states(fns, _seed_keys(spec)), run_json)
     layout = run_layout(len(cells), spec.config.num_envs, devices)
     betas = jnp.asarray([cell["beta"] for cell in cells], jnp.float32) if spec.betas else None
     if layout is not None:
@@ -354,33 +416,11 @@ def run_training(
     rows = _read_metrics(out, done_updates)
     total = spec.config.num_updates
     last = min(total, stop_after) if stop_after is not None else total
-
-    def chunk_fn(length: int) -> Callable:
-        # One jitted, seed-vmapped update called `length` times, so each update's metrics reach
-        # the host and a checkpoint can fall between any two. (The XLA:CPU hangs first blamed on a
-        # scan over updates were the vmapped initializer's QR; see `_initial_states`.)
-        if "update" not in chunks:  # one jit: a sweep's call (with betas) traces its own program
-            chunks["update"] = jax.jit(jax.vmap(fns.update))
-            if fns.population_round is not None:
-                chunks["population"] = jax.jit(jax.vmap(fns.population_round))
-        step = chunks["update"]
-
-        def run(state, first_update):
-            history = []
-            for index in range(first_update, first_update + length):
-                if fns.population_round is not None and is_population_update(spec.config, index):
-                    state = chunks["population"](state)
-                state, metrics = step(state) if betas is None else step(state, betas)
-                jax.block_until_ready(state)  # one execution in flight at a time (see above)
-                history.append(metrics)
-            return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
-
-        return run
-
+    run_chunk = _chunk_runner(fns, chunks, spec.config, betas)
     host_state = None
     while done_updates < last:
         length = min(spec.checkpoint_every, last - done_updates)
-        state, metrics = chunk_fn(length)(state, done_updates)
+        state, metrics = run_chunk(state, done_updates, length)
         metrics = to_host(metrics)
         if not np.all(np.isfinite(metrics["loss"])):
             raise RuntimeFailure(
@@ -398,18 +438,9 @@ def run_training(
         return []
     if host_state is None:  # nothing left to train (a finished run, resumed): every process gathers
         host_state = to_host(state)
-    paths = [spec.cell_bundle(out, cell) for cell in cells]
-    if not writer:
-        return paths
-    write_learning_curves(rows, out / CURVES)
-    for i, (cell, path) in enumerate(zip(cells, paths, strict=False)):
-        training = json.loads(json.dumps(run_json["spec"]))
-        if "beta" in cell:  # the cell's own beta, and the sweep it came from
-            training["config"]["beta"] = cell["beta"]
-        write_seed_bundle(fns, ctx, jax.tree_util.tree_map(lambda x: x[i], host_state), cell["seed"], path, training)
-    if spec.betas:
-        write_text_atomic(out / SUMMARY, sweep_summary(rows, spec, ctx.loaded.suite.name))
-    return paths
+    if writer:
+        _write_results(fns, spec, ctx, out, host_state, rows, run_json)
+    return [spec.cell_bundle(out, cell) for cell in cells]
 
 
 def sweep_summary(rows: list[dict[str, Any]], spec: TrainSpec, suite_name: str, last: int = 20) -> str:

@@ -240,13 +240,38 @@ def policy_objective(
     return loss, loss_parts
 
 
+def batch_advantages(config: TrainConfig, batch: Transition, last_value: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """GAE advantages and value targets `[T, N]` of the batch, bootstrapped from V(s_T) `[N]`."""
+    return jax.vmap(
+        lambda r, v, d, lv: gae_advantages(r, v, d, lv, config.gamma, config.gae_lambda),
+        in_axes=(1, 1, 1, 0),
+        out_axes=1,
+    )(batch.reward, batch.value, batch.done, last_value)
+
+
+def predictor_error(parts: TrainParts, predictor_params: Any, finished: FinishedEpisodes) -> jax.Array:
+    """Mean |g(h_D) - psi(s_D; Xi_A)| `[]` over the finished episodes, before this update's fit."""
+    q, start_obs = finished.valid.shape[0], parts.start_obs
+    predicted = parts.predictor.batch_values(
+        predictor_params, jnp.broadcast_to(start_obs, (q, *start_obs.shape)), finished.pair_xi, finished.start_obs
+    )
+    return jnp.sum(jnp.abs(finished.returns - predicted) * finished.valid) / jnp.maximum(finished.valid.sum(), 1)
+
+
+def penalty_active(config: TrainConfig, ready: jax.Array, beta: jax.Array | float | None) -> jax.Array:
+    """Whether this update's loss includes the penalty: once the predictor has started (from the
+    first update with a frozen, pre-trained predictor: evaluation feedback, Fig. 2), where beta > 0."""
+    on = (ready | (not config.co_learn)) if config.beta > 0 else jnp.bool_(False)
+    return on & (beta > 0) if beta is not None else on
+
+
 def update_step(
     parts: TrainParts, state: RunnerState, beta: jax.Array | float | None = None
 ) -> tuple[RunnerState, dict[str, jax.Array]]:
     """One update (iteration t of Algorithm 1). `beta` (traced, for a sweep vmapped over beta)
     replaces `config.beta`; the penalty's computation is compiled in when `config.beta > 0`, so a
     sweep sets it to its largest beta, and a cell with beta 0 adds a penalty of exactly 0."""
-    config, policy, predictor, start_obs = parts.config, parts.policy, parts.predictor, parts.start_obs
+    config, policy = parts.config, parts.policy
     beta_value = config.beta if beta is None else beta
     key, assess_key, score_key, step_key, pred_key, draw_key = jax.random.split(state.key, 6)
     params = state.policy_params
@@ -257,20 +282,9 @@ def update_step(
 
     # 2. The A2C batch, its advantages and its finished episodes.
     carry, batch = collect_batch(parts, state, xi_returns, step_key)
-    last_value = policy.value(params, carry.obs)
-    advantages, targets = jax.vmap(
-        lambda r, v, d, lv: gae_advantages(r, v, d, lv, config.gamma, config.gae_lambda),
-        in_axes=(1, 1, 1, 0),
-        out_axes=1,
-    )(batch.reward, batch.value, batch.done, last_value)  # [T, N]
-    q = config.episodes_per_policy
-    finished = finished_episodes(batch, q)
-    predicted_finished = predictor.batch_values(
-        state.predictor_params, jnp.broadcast_to(start_obs, (q, *start_obs.shape)), finished.pair_xi, finished.start_obs
-    )
-    predictor_mae = jnp.sum(jnp.abs(finished.returns - predicted_finished) * finished.valid) / jnp.maximum(
-        finished.valid.sum(), 1
-    )
+    advantages, targets = batch_advantages(config, batch, policy.value(params, carry.obs))  # [T, N]
+    finished = finished_episodes(batch, config.episodes_per_policy)
+    predictor_mae = predictor_error(parts, state.predictor_params, finished)
     buffer, calibration = store_finished(config, state.buffer, state.calibration, finished, state.update)
     ready = buffer.valid.sum() >= config.warmup_samples
 
@@ -281,10 +295,7 @@ def update_step(
     )
 
     # 3b. The penalty's inputs, with the updated predictor (Eq. 45 uses phi_{t+1}).
-    # A frozen, pre-trained predictor gives evaluation feedback from the first update (Fig. 2).
-    penalty_on = (ready | (not config.co_learn)) if config.beta > 0 else jnp.bool_(False)
-    if beta is not None:
-        penalty_on = penalty_on & (beta > 0)
+    penalty_on = penalty_active(config, ready, beta)
     penalty = None
     if config.beta > 0:
         penalty = penalty_inputs(
