@@ -9,15 +9,8 @@ import numpy as np
 import pytest
 
 from evagate.errors import CheckpointError
-from evagate.gate.certify import (
-    Calibration,
-    Novelty,
-    behaviour_novelty,
-    conformal_interval,
-    decide,
-    lemma_interval,
+from evagate.gate.bounds import (
     min_policies,
-    novelty_test,
     order_statistic,
     order_statistic_zeta,
     query_level,
@@ -25,6 +18,9 @@ from evagate.gate.certify import (
     student_t_zeta,
     zeta_level,
 )
+from evagate.gate.calibration_record import Calibration
+from evagate.gate.certify import conformal_interval, decide, lemma_interval
+from evagate.gate.novelty import Novelty, behaviour_novelty, novelty_test
 from evagate.nets.predictor import LinearPredictor, fit_linear, predicted_values
 
 SAFE_RETURNS = jnp.ones((3, 3))
@@ -395,7 +391,7 @@ def test_greedy_design_picks_the_informative_state_first():
 
 
 def test_probability_summary_matches_the_predictors_fingerprint_summary():
-    from evagate.gate.certify import probability_summary
+    from evagate.gate.novelty import probability_summary
     from evagate.nets.predictor import fingerprint_summary
 
     probs = np.random.default_rng(0).dirichlet(np.ones(4), size=(3, 5))
@@ -409,7 +405,7 @@ def test_probability_summary_matches_the_predictors_fingerprint_summary():
 def test_gaussian_fingerprints_summarise_action_size_and_spread():
     """[k, 2A] means and stds: per state the RMS mean and mean log std, then their means; the numpy
     twin agrees, and a neighbours predictor on Gaussian fingerprints uses it."""
-    from evagate.gate.certify import moments_summary as numpy_summary
+    from evagate.gate.novelty import moments_summary as numpy_summary
     from evagate.nets.predictor import NeighboursPredictor, fingerprint_summary
 
     moments = jnp.asarray([[3.0, 4.0, 1.0, 1.0], [0.0, 0.0, 2.0, 0.5]])  # state 1: mean (3, 4); state 2: mean 0

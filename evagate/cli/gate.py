@@ -135,8 +135,9 @@ def calibrate(
     def body() -> int:
         from evagate.bundle import bundle_write_lock, load_bundle, save_bundle
         from evagate.gate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
-        from evagate.gate.certify import CONFORMAL, LEMMA, ZOO, Calibration
+        from evagate.gate.calibration_record import ZOO, Calibration
         from evagate.report.plot import calibration_plot
+        from evagate.report.record import CONFORMAL, LEMMA
         from evagate.suite import load_suite
 
         context = gate_context(suite)

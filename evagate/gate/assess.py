@@ -1,7 +1,7 @@
 """The gate: `assess(candidate, predictor, suite, seed) -> Report`, and `verify`. No printing.
 
 J_hat is the mean over query states s_D ~ mu_D of V_hat(s_D; Xi_A), where Xi_A is the candidate's
-assessment behaviour; the intervals, criteria and verdict come from `certify`.
+assessment behaviour; the intervals, novelty test, criteria and verdict come from `certify`, `novelty` and `bounds`.
 """
 
 from __future__ import annotations
@@ -26,23 +26,15 @@ from evagate.evaluation.measure import (
     measure_fingerprint,
     measure_queries,
 )
-from evagate.gate.certify import (
-    CONFORMAL,
-    LEMMA,
-    PROVENANCE_TEXT,
-    Calibration,
-    Interval,
-    behaviour_novelty,
-    conformal_interval,
-    decide,
-    lemma_interval,
-    query_level,
-    query_margin,
-    zeta_level,
-)
+from evagate.gate.bounds import query_level, query_margin, zeta_level
+from evagate.gate.calibration_record import PROVENANCE_TEXT, Calibration
+from evagate.gate.certify import Interval, conformal_interval, decide, lemma_interval
+from evagate.gate.novelty import behaviour_novelty
 from evagate.gate.trust import NOT_PINNED, check_not_self_judged
 from evagate.nets.predictor import predicted_values_fn, uses_fingerprint
 from evagate.report.record import (
+    CONFORMAL,
+    LEMMA,
     AssessmentInfo,
     BaselineInfo,
     CriterionInfo,

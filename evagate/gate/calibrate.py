@@ -18,7 +18,8 @@ from evagate.bundle import Bundle, BundleMetadata, SuiteRef, with_calibration
 from evagate.errors import CheckpointError, InputError, SuiteError
 from evagate.evaluation.fit import calibration_entry, policy_record, predict_record
 from evagate.evaluation.measure import SuiteContext, check_policy_fits, check_predictor_fits
-from evagate.gate.certify import HELD_OUT, PROVENANCES, Calibration, zeta_level
+from evagate.gate.bounds import zeta_level
+from evagate.gate.calibration_record import HELD_OUT, PROVENANCES, Calibration
 from evagate.runtime.provenance import utc_now
 from evagate.suite import LoadedSuite
 
@@ -176,7 +177,7 @@ def refreshed_metadata(
     source: str = "",
 ) -> BundleMetadata:
     """The predictor's metadata with `entries` as its calibration (after the old ones if `append`),
-    of `provenance` (certify.PROVENANCES; `source` says where the policies came from, e.g. a zoo
+    of `provenance` (calibration_record.PROVENANCES; `source` says where the policies came from, e.g. a zoo
     file). After a transfer, the bundle is tied to this suite, and its history says where it came from."""
     if provenance not in PROVENANCES:
         raise InputError(f"unknown provenance {provenance!r}", field="provenance")

@@ -74,7 +74,9 @@ class Estimate(_Record):
     confidence: float
     calibration_policies: int
     method: str
-    provenance: str = "held-out"  # where the calibration policies came from (certify.PROVENANCES)
+    provenance: str = (
+        "held-out"  # where the calibration policies came from (evagate.gate.calibration_record.PROVENANCES)
+    )
     provenance_text: str = ""
     debiased: bool = False  # squared errors with the return variance subtracted
     independent_queries: bool = False  # calibration J_hat on independent query draws, as the gate's
