@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
@@ -29,6 +30,10 @@ SAME_ENV = "same"
 # Limits on every size a suite can claim, checked before any JAX work (a suite is trusted, but a
 # typo of 10**9 should be a one-line error, not an hour of rollouts or a memory blow-up).
 MAX_SUITE_BYTES = 1024 * 1024
+# Flow collections ([ or {) nested deeper than this are refused before the YAML parser sees them:
+# the parser takes about a millisecond per level, so a 200 kB line of brackets would hold a gate
+# for minutes. Brackets are counted everywhere (in quotes and comments too), so no quoting hides them.
+MAX_FLOW_DEPTH = 64
 MAX_HORIZON = 100_000
 MAX_ROLLOUTS_PER_STATE = 1024
 MAX_QUERY_STATES = 65_536
@@ -177,6 +182,17 @@ def _location(loc: tuple[Any, ...]) -> str:
     return ".".join(str(part) for part in loc) or "(top level)"
 
 
+def _refuse_deep_flow(text: str) -> None:
+    depth = 0
+    for match in _FLOW_BRACKETS.finditer(text):
+        depth = depth + 1 if match.group() in "[{" else max(depth - 1, 0)
+        if depth > MAX_FLOW_DEPTH:
+            raise yaml.parser.ParserError(None, None, f"nested more than {MAX_FLOW_DEPTH} levels deep", None)
+
+
+_FLOW_BRACKETS = re.compile(r"[\[\]{}]")
+
+
 def _refuse_aliases(text: str) -> None:
     """An alias (`*name`) lets a few lines expand to a huge document: refuse any. Parsing yields
     events only; nothing is constructed."""
@@ -192,6 +208,7 @@ def _read_yaml(path: Path) -> dict[str, Any]:
         raise SuiteError(exc.message, file=str(path)) from None
     try:
         text = path.read_text()
+        _refuse_deep_flow(text)
         _refuse_aliases(text)
         data = yaml.safe_load(text)
     except RecursionError:

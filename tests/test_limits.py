@@ -128,7 +128,15 @@ def test_k_times_m_times_horizon_over_the_limit_is_refused(cli, tmp_path):
 def test_deeply_nested_yaml_and_aliases_are_refused(cli, tmp_path):
     deep = tmp_path / "deep.yaml"
     deep.write_text("name: " + "[" * 100_000 + "]" * 100_000 + "\n")
-    _assert_exit_2(cli("suite", "validate", deep), "deep.yaml")
+    # Refused before the parser, which would take minutes over 100,000 levels.
+    _assert_exit_2(cli("suite", "validate", deep), "deep.yaml", "nested more than 64 levels deep")
+    # Brackets inside quotes count too, so a quote cannot hide them; 64 levels are still read.
+    deep.write_text("name: '" + "[" * 65 + "'\n")
+    _assert_exit_2(cli("suite", "validate", deep), "nested more than 64 levels deep")
+    deep.write_text("name: " + "[" * 64 + "]" * 64 + "\n")
+    schema_only = cli("suite", "validate", deep)  # parsed; then refused by the schema (name: a list)
+    assert schema_only.exit_code == 2 and "levels deep" not in schema_only.stderr, schema_only.stderr
+    assert "name: Input should be a valid string" in schema_only.stderr
     bomb = tmp_path / "aliases.yaml"
     lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
     lines += [
