@@ -130,7 +130,7 @@ def _array_record(array: np.ndarray) -> ArrayRecord:
     return ArrayRecord(sha256=sha.hexdigest(), shape=list(array.shape), dtype=array.dtype.str)
 
 
-def _content_sha256(metadata: BundleMetadata) -> str:
+def content_sha256(metadata: BundleMetadata) -> str:
     body = metadata.model_dump(mode="json", exclude={"content_sha256"})
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
@@ -167,7 +167,7 @@ def make_metadata(
         versions=library_versions(),
         arrays={name: _array_record(array) for name, array in arrays.items()},
     )
-    return metadata.model_copy(update={"content_sha256": _content_sha256(metadata)})
+    return metadata.model_copy(update={"content_sha256": content_sha256(metadata)})
 
 
 def with_calibration(
@@ -179,7 +179,7 @@ def with_calibration(
     if suite is not None:
         update["suite"] = suite
     updated = metadata.model_copy(update=update)
-    return updated.model_copy(update={"content_sha256": _content_sha256(updated)})
+    return updated.model_copy(update={"content_sha256": content_sha256(updated)})
 
 
 def _to_numpy(tree: Any) -> Any:
@@ -315,7 +315,7 @@ def load_bundle(path: str | Path) -> Bundle:
             file=str(path),
             field="metadata.format_version",
         )
-    if _content_sha256(metadata) != metadata.content_sha256:
+    if content_sha256(metadata) != metadata.content_sha256:
         raise CheckpointError("metadata does not match its content hash", file=str(path), field="metadata")
 
     restored: dict[str, dict[str, Any] | None] = {}

@@ -41,7 +41,7 @@ def release_compiled_kernels() -> None:
                     value.cache_clear()  # functools caches of compiled functions
     training = sys.modules.get("evagate.train.driver")
     if training is not None:
-        training._COMPILED.clear()
+        training.clear_compiled_updates()
     gc.collect()
 
 
@@ -99,7 +99,7 @@ def register_failing_cartpole(name: str, steps_before_failure: int, message: str
     import gymnasium
     from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
-    from evagate.envs.gymnasium_env import _BUILTIN_HOOKS, register_state_hook
+    from evagate.envs.gymnasium_env import BUILTIN_HOOKS, register_state_hook
 
     class FailingCartPole(CartPoleEnv):
         def step(self, action):
@@ -109,7 +109,7 @@ def register_failing_cartpole(name: str, steps_before_failure: int, message: str
             return super().step(action)
 
     gymnasium.register(name, entry_point=FailingCartPole, max_episode_steps=500)
-    register_state_hook(name, _BUILTIN_HOOKS["CartPole-v1"])
+    register_state_hook(name, BUILTIN_HOOKS["CartPole-v1"])
     return f"gymnasium:{name}"
 
 

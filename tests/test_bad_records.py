@@ -124,9 +124,9 @@ def test_outputs_are_checked_before_any_work(cli, tmp_path):
 
 def test_a_malformed_fitted_on_record_is_bad_input(cli, tmp_path, shipped):
     metadata = shipped.metadata.model_copy(update={"training": {"fitted_on": ["not-a-hash", 3]}})
-    from evagate.bundle import _content_sha256
+    from evagate.bundle import content_sha256
 
-    metadata = metadata.model_copy(update={"content_sha256": _content_sha256(metadata)})
+    metadata = metadata.model_copy(update={"content_sha256": content_sha256(metadata)})
     bundle = save_bundle(tmp_path / "fitted.ckpt", metadata, predictor_params=shipped.predictor_params)
     result = _gate(cli, tmp_path, bundle)
     assert result.exit_code == 2 and "metadata.training" in result.stderr and "fitted.ckpt" in result.stderr

@@ -138,15 +138,15 @@ def test_the_export_key_changes_with_any_traced_package(monkeypatch):
     from evagate.runtime import exported
 
     real_version = importlib.metadata.version
-    exported._code_identity.cache_clear()
-    before = exported._code_identity()
+    exported.code_identity.cache_clear()
+    before = exported.code_identity()
     for package in ("flax", "brax", "mujoco", "optax"):
         monkeypatch.setattr(
             importlib.metadata,
             "version",
             lambda name, package=package: "0.0.0+other" if name == package else real_version(name),
         )
-        exported._code_identity.cache_clear()
-        assert exported._code_identity() != before, package
+        exported.code_identity.cache_clear()
+        assert exported.code_identity() != before, package
     monkeypatch.undo()
-    exported._code_identity.cache_clear()
+    exported.code_identity.cache_clear()

@@ -15,7 +15,7 @@ from evagate.evaluation.measure import SuiteContext
 from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
 from evagate.suite import load_suite
 from evagate.train.config import TrainConfig
-from evagate.train.driver import TrainSpec, _load_checkpoint, _train_fns, config_for_suite, run_training
+from evagate.train.driver import TrainSpec, config_for_suite, load_checkpoint, run_training, train_fns
 from evagate.train.population import draw_perturbation
 
 SUITE = ROOT / "suites" / "breakout.yaml"
@@ -98,9 +98,9 @@ def population_run(tmp_path_factory):
 @pytest.mark.slow
 def test_a_population_run_fills_its_buffer_and_resumes_exactly(population_run, tmp_path):
     ctx, spec, out, _ = population_run
-    fns, _ = _train_fns(spec, ctx, None)
+    fns, _ = train_fns(spec, ctx, None)
     template = jax.jit(jax.vmap(fns.init))(jax.vmap(jax.random.PRNGKey)(np.arange(1)))
-    state, _ = _load_checkpoint(out, template)
+    state, _ = load_checkpoint(out, template)
     population = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), state.population)
     # 12 updates, a round before updates 0, 5, 10: 3 rounds of 2 copies, 8 whole episodes each.
     assert int(state.snapshot_count[0]) == 3 and int(population.valid.sum()) == 3 * 2 * 8
@@ -117,7 +117,7 @@ def test_a_population_run_fills_its_buffer_and_resumes_exactly(population_run, t
     [resumed] = run_training(spec, ctx, resumed_out, resume=True)
     rows = lambda folder: [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     assert rows(resumed_out) == rows(out)
-    again, _ = _load_checkpoint(resumed_out, template)
+    again, _ = load_checkpoint(resumed_out, template)
     for a, b in zip(
         jax.tree_util.tree_leaves(state.population), jax.tree_util.tree_leaves(again.population), strict=False
     ):

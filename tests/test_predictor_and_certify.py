@@ -379,7 +379,7 @@ def test_fingerprint_summary_ignores_which_action_is_which():
 def test_greedy_design_picks_the_informative_state_first():
     """Pool of 4 states; only state 2's returns carry the policies' values: it is chosen, and the
     cross-validated error falls below that of predicting without it."""
-    from evagate.population.design import _cv_rmse, greedy_states
+    from evagate.population.design import cv_rmse, greedy_states
 
     rng = np.random.default_rng(0)
     values = rng.uniform(0, 10, size=40)
@@ -387,7 +387,7 @@ def test_greedy_design_picks_the_informative_state_first():
     returns[:, 2] = values + rng.normal(0, 0.1, size=40)
     labels = np.arange(40) % 5
     states, rmse = greedy_states(returns, None, values, labels, max_states=2)
-    assert states[0] == 2 and rmse < 0.5 * _cv_rmse(returns[:, [0]], values, labels)
+    assert states[0] == 2 and rmse < 0.5 * cv_rmse(returns[:, [0]], values, labels)
 
 
 def test_probability_summary_matches_the_predictors_fingerprint_summary():

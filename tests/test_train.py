@@ -20,11 +20,11 @@ from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
 from evagate.train.driver import (
     TrainSpec,
-    _train_fns,
     calibration_entries,
     config_for_suite,
     predictor_never_started,
     run_training,
+    train_fns,
 )
 
 SUITE = ROOT / "suites" / "breakout.yaml"
@@ -100,16 +100,16 @@ def test_penalty_and_predictor_switch_on_after_warm_up(run, spec):
 def test_co_learned_predictor_beats_its_initialisation_on_held_out_policies(run, spec, ctx):
     """The predictor's error on held-out policies' episodes falls with co-learning."""
     out, bundles, _ = run
-    fns, _ = _train_fns(spec, ctx, None)
+    fns, _ = train_fns(spec, ctx, None)
     bundle = load_bundle(bundles[0])
     entries = bundle.metadata.calibration["policies"]
     assert bundle.metadata.calibration["method"] == "held-out" and len(entries) >= 8
     trained = np.mean([e["squared_error"] for e in entries])
     # The same held-out data, scored by the predictor as it was initialised.
-    from evagate.train.driver import _load_checkpoint
+    from evagate.train.driver import load_checkpoint
 
     template = jax.jit(jax.vmap(fns.init))(jax.vmap(jax.random.PRNGKey)(np.arange(1)))
-    state, _ = _load_checkpoint(out, template)
+    state, _ = load_checkpoint(out, template)
     seed0 = jax.tree_util.tree_map(lambda x: x[0], state)
     initial = seed0.replace(predictor_params=jax.tree_util.tree_map(lambda x: x[0], template.predictor_params))
     untrained = np.mean([e["squared_error"] for e in calibration_entries(fns, initial, "init")])

@@ -132,7 +132,7 @@ def _cartpole_obs(unwrapped: Any) -> np.ndarray:
     return np.array(unwrapped.state, dtype=np.float32)  # CartPole's observation is its state
 
 
-_BUILTIN_HOOKS: dict[str, StateHook] = {
+BUILTIN_HOOKS: dict[str, StateHook] = {
     "CartPole-v1": UnwrappedStateHook(4, _cartpole_obs),
     "Pendulum-v1": UnwrappedStateHook(2, lambda u: u._get_obs()),
 }
@@ -166,8 +166,8 @@ def find_state_hook(name: str, env: Any) -> StateHook | None:
     plugin's comes first: `GymnasiumEnv.hook`)."""
     if name in _registered:
         return _registered[name]
-    if name in _BUILTIN_HOOKS:
-        return _BUILTIN_HOOKS[name]
+    if name in BUILTIN_HOOKS:
+        return BUILTIN_HOOKS[name]
     try:
         from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
     except ImportError:  # the mujoco extra is not installed

@@ -53,7 +53,7 @@ class DesignResult:
     baseline_rmse: float = float("nan")  # predicting every policy's J by the fit members' mean
 
 
-def _cv_rmse(features: np.ndarray, values: np.ndarray, labels: np.ndarray, neighbours: int = 3) -> float:
+def cv_rmse(features: np.ndarray, values: np.ndarray, labels: np.ndarray, neighbours: int = 3) -> float:
     from evagate.evaluation.fit import _neighbour_predictions
 
     errors = []
@@ -81,7 +81,7 @@ def greedy_states(
     best: tuple[list[int], float] = ([], float("inf"))
     remaining = list(range(returns.shape[1]))
     while remaining and len(chosen) < max_states:
-        scores = [(_cv_rmse(_features(returns, fingerprints, chosen + [i]), values, labels), i) for i in remaining]
+        scores = [(cv_rmse(_features(returns, fingerprints, chosen + [i]), values, labels), i) for i in remaining]
         rmse, pick = min(scores)
         chosen.append(pick)
         remaining.remove(pick)
@@ -134,7 +134,7 @@ def design(
         if all(p is not None for p in prints) and ctx.deployment.action_space.kind == "discrete":
             fingerprints = np.stack([np.asarray(p) for p in prints])
     result = DesignResult(
-        pool_states=pool_states, baseline_rmse=_cv_rmse(np.zeros((len(values), 1)), values, labels, len(values))
+        pool_states=pool_states, baseline_rmse=cv_rmse(np.zeros((len(values), 1)), values, labels, len(values))
     )
     gamma = ctx.loaded.suite.assessment.gamma
     for horizon in horizons:

@@ -31,7 +31,7 @@ TRACED_PACKAGES = ("jax", "jaxlib", "gymnax", "flax", "optax", "chex", "brax", "
 
 
 @functools.lru_cache(maxsize=1)
-def _code_identity() -> str:
+def code_identity() -> str:
     import importlib.metadata
 
     sha = hashlib.sha256()
@@ -94,7 +94,7 @@ def exported_call(fn: Callable, args: tuple, name: dict[str, Any]) -> Callable[[
     arrays = [leaf if hasattr(leaf, "dtype") else np.asarray(leaf) for leaf in leaves]  # Python scalars too
     signature = [[list(array.shape), str(array.dtype)] for array in arrays]
     key = hashlib.sha256(
-        json.dumps([name, str(treedef), signature, _code_identity()], sort_keys=True, default=str).encode()
+        json.dumps([name, str(treedef), signature, code_identity()], sort_keys=True, default=str).encode()
     ).hexdigest()[:32]
 
     def fresh():

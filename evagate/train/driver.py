@@ -128,7 +128,12 @@ def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
 _COMPILED: dict[tuple, tuple[TrainFns, dict[str, Callable]]] = {}
 
 
-def _train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[str, Callable]]:
+def clear_compiled_updates() -> None:
+    """Forget every run's compiled update (a long-lived process that trains many configurations)."""
+    _COMPILED.clear()
+
+
+def train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[str, Callable]]:
     require_jittable(ctx.deployment, "evagate train", str(ctx.loaded.path), "deployment.env")
     require_jittable(ctx.assessment, "evagate train", str(ctx.loaded.path), "assessment.env")
     cache_key = (spec.config, ctx.loaded.protocol_sha256, frozen.sha256 if frozen else None)
@@ -217,7 +222,7 @@ def _save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) ->
     )
 
 
-def _load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dict[str, Any]]:
+def load_checkpoint(out: Path, template: RunnerState) -> tuple[RunnerState, dict[str, Any]]:
     path = (out / CHECKPOINT).absolute()
     ocp, checkpointer = orbax_checkpointer()
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), template)
@@ -327,7 +332,7 @@ def _resumed(out: Path, resume: bool, state: RunnerState, run_json: dict[str, An
         raise InputError(
             "holds a training run already: pass --resume to continue it, or choose another --out", file=str(out)
         )
-    state, progress = _load_checkpoint(out, state)
+    state, progress = load_checkpoint(out, state)
     if _resume_identity(progress["run"]) != _resume_identity(json.loads(json.dumps(run_json))):
         raise InputError(
             "was started with another configuration, suite or seeds; it cannot be resumed with these",
@@ -402,7 +407,7 @@ def run_training(
     frozen = _frozen_predictor(spec, ctx)
     if spec.betas and spec.config.beta != max(spec.betas):
         raise ValueError("a sweep's config.beta must be its largest beta")
-    fns, chunks = _train_fns(spec, ctx, frozen)
+    fns, chunks = train_fns(spec, ctx, frozen)
     cells = spec.cells
     run_json = _run_identity(spec, ctx)
     state, done_updates = _resumed(out, resume, _initial_states(fns, _seed_keys(spec)), run_json)
