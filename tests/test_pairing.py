@@ -14,8 +14,9 @@ import pytest
 from conftest import ROOT
 from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
+from evagate.train.artifacts import calibration_entries
 from evagate.train.config import calibration_slots, pairing_age, pairing_lag_updates
-from evagate.train.driver import calibration_entries, config_for_suite
+from evagate.train.driver import config_for_suite
 from evagate.train.eva_a2c import make_train
 
 SUITE = ROOT / "tests" / "assets" / "gridworld_npz.yaml"

@@ -18,9 +18,9 @@ from evagate.bundle import load_bundle
 from evagate.errors import InputError
 from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
+from evagate.train.artifacts import calibration_entries
 from evagate.train.driver import (
     TrainSpec,
-    calibration_entries,
     config_for_suite,
     predictor_never_started,
     run_training,

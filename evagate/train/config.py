@@ -1,9 +1,11 @@
-"""Training hyper-parameters (`TrainConfig`) and what follows from them alone: which policy's Xi_A an
+"""Training hyper-parameters (`TrainConfig`), what a run is (`TrainSpec`), and what follows from
+them alone: which policy's Xi_A an
 episode's return is paired with, and the calibration ring's size."""
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 from evagate.envs.base import ActionSpace
@@ -146,3 +148,45 @@ def policy_for(action_space: ActionSpace, obs_shape: tuple[int, ...], config: Tr
     return GaussianMLPPolicy(
         observation_shape=obs_shape, action_dim=action_dim, hidden=config.hidden, layers=config.layers
     )
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """What a training run is: the suite-derived config, seeds, and predictor mode."""
+
+    config: TrainConfig
+    seed: int = 0
+    num_seeds: int = 1
+    checkpoint_every: int = 50  # updates between checkpoints (the chunk size)
+    frozen_predictor: Path | None = None
+    # A sweep: one cell per (beta, seed), all vmapped together. `config.beta` must then be the
+    # largest of them (the penalty's computation is compiled in once, and scaled per cell).
+    betas: tuple[float, ...] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        data = {
+            "config": self.config.to_json(),
+            "seed": self.seed,
+            "num_seeds": self.num_seeds,
+            "checkpoint_every": self.checkpoint_every,
+            "frozen_predictor": str(self.frozen_predictor) if self.frozen_predictor else None,
+        }
+        if self.betas:  # absent for one beta, so runs from before sweeps existed still resume
+            data["betas"] = list(self.betas)
+        return data
+
+    @property
+    def seeds(self) -> list[int]:
+        return [self.seed + i for i in range(self.num_seeds)]
+
+    @property
+    def cells(self) -> list[dict[str, Any]]:
+        """What each vmapped run is: `{"seed": s}`, or `{"beta": b, "seed": s}` in a sweep."""
+        if not self.betas:
+            return [{"seed": seed} for seed in self.seeds]
+        return [{"beta": beta, "seed": seed} for beta in self.betas for seed in self.seeds]
+
+    def cell_bundle(self, out: Path, cell: dict[str, Any]) -> Path:
+        if "beta" in cell:
+            return out / f"beta{cell['beta']:g}" / f"seed-{cell['seed']}.ckpt"
+        return out / f"seed-{cell['seed']}.ckpt"
