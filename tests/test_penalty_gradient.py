@@ -10,7 +10,7 @@ returns, E[psi(s; Xi_A)] = V_hat(s) = diag(F 1)^-1 F V(s), so
 
 is what the estimator must average to. The estimator is the code that trains, run on the MDP as
 a jittable environment: `train.rollouts.collect_batch` (N envs with automatic resets, so episodes
-overlap the batches' edges), GAE with the critic, `train.penalty.penalty_inputs` (a fixed number of
+overlap the batches' edges), `batch_advantages` (GAE with the critic), `train.penalty.penalty_inputs` (a fixed number of
 episode starts drawn per batch) and `train.eva_a2c.policy_objective`, with assessment rollouts for
 Xi_A and, independently, for the chain-rule scores.
 
@@ -31,8 +31,7 @@ from scipy.stats import chi2
 
 from evagate.envs.base import ActionSpace, EnvStep
 from evagate.train.config import TrainConfig
-from evagate.train.eva_a2c import policy_objective
-from evagate.train.losses import gae_advantages
+from evagate.train.eva_a2c import batch_advantages, policy_objective
 from evagate.train.parts import TrainParts
 from evagate.train.penalty import penalty_inputs
 from evagate.train.rollouts import StepCarry, assessment_returns, assessment_rollouts, collect_batch, env_step
@@ -237,10 +236,7 @@ def training_estimates(key, parts, theta, phi):
         xi = assessment_returns(assessment_rollouts(parts, theta, assess_key), GAMMA)
         score_rollouts = assessment_rollouts(parts, theta, score_key)
         carry, batch = collect_batch(parts, state, xi, step_key)
-        last_value = parts.policy.value(theta, carry.obs)
-        advantages, targets = jax.vmap(
-            lambda r, v, d, lv: gae_advantages(r, v, d, lv, GAMMA, config.gae_lambda), in_axes=(1, 1, 1, 0), out_axes=1
-        )(batch.reward, batch.value, batch.done, last_value)
+        advantages, targets = batch_advantages(config, batch, parts.policy.value(theta, carry.obs))
         penalty = penalty_inputs(
             lambda o: parts.policy.value(theta, o),
             lambda o: psi_and_grad(xi, o),
