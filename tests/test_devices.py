@@ -27,8 +27,9 @@ SCRIPT = textwrap.dedent("""
     from evagate.suite import load_suite
     from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
-    ctx = SuiteContext.build(load_suite("suites/breakout.yaml"))
-    # A one-layer predictor: the claim is about sharding, and a smaller program compiles faster.
+    # The jittable gridworld and a one-layer predictor: the claim is about sharding, and a small
+    # program compiles fast.
+    ctx = SuiteContext.build(load_suite("tests/assets/gridworld_npz.yaml"))
     config = config_for_suite(ctx, num_envs=16, num_steps=16, total_timesteps=16 * 16 * 12, beta=0.01,
                               warmup_samples=64, predictor_batch=32, buffer_policies=8, episodes_per_policy=16,
                               predictor_layers=1)
