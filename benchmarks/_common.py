@@ -12,7 +12,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"  # committed: tables and figures, each with its command
-RUNS = ROOT / "runs" / "benchmarks"  # git-ignored: checkpoints and cached rows, so a run resumes
 
 
 def write_text(path: Path, text: str) -> None:

@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, ROOT, mean_se, write_text  # noqa: E402
+from _common import RESULTS, ROOT, mean_se, standard_error, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "minatar"
 RESULTS_PREFIX = ""  # "quick-" for a --quick grid, whose cells live apart from the paper-scale ones
@@ -293,12 +293,11 @@ def plot_grid(results: list[dict], path: Path) -> None:
                     continue
                 values = np.asarray([r["final_return"] for r in cell]) / np.mean(base)
                 errors = np.asarray([r["predictor_mae"] for r in cell])
-                se = lambda v: v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0
                 xs.append(i)
                 ret.append(values.mean())
-                ret_se.append(se(values))
+                ret_se.append(standard_error(values))
                 mae.append(errors.mean())
-                mae_se.append(se(errors))
+                mae_se.append(standard_error(errors))
             if xs:
                 axes[0, column].errorbar(xs, ret, yerr=ret_se, fmt=style, capsize=3, label=mode)
                 axes[1, column].errorbar(xs, mae, yerr=mae_se, fmt=style, capsize=3, label=mode)

@@ -39,7 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 import minatar  # noqa: E402  (the grid's cells, games and paths)
-from _common import mean_se, write_text  # noqa: E402
+from _common import mean_se, standard_error, write_text  # noqa: E402
 
 ROOT = minatar.ROOT
 CACHE = ROOT / "runs" / "benchmarks" / "ope"
@@ -142,7 +142,7 @@ def plot(rows: list[dict], path: Path) -> None:
             cell = [r for r in rows if r["game"] == game and r["beta"] > 0]
             values = np.asarray([r["predictor_error"] if method == "predictor" else r["errors"][method] for r in cell])
             means.append(values.mean())
-            errors.append(values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0)
+            errors.append(standard_error(values))
         ax.bar(
             np.arange(len(games)) + j * width,
             means,

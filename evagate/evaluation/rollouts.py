@@ -35,10 +35,6 @@ class Rollouts(Protocol):
     def jittable(self) -> bool:
         """Whether training, logging and designs (which trace the environment) can use it."""
 
-    @property
-    def can_restart(self) -> bool:
-        """Whether a sampled deployment state can be rolled out again (`deployment_repeats`)."""
-
     def assessment(
         self, policy: Policy, params: Any, start_states: Any, key: jax.Array, horizon: int, gamma: float, rollouts: int
     ) -> Returns:
@@ -52,7 +48,8 @@ class Rollouts(Protocol):
     def deployment_repeats(
         self, policy: Policy, params: Any, key: jax.Array, horizon: int, gamma: float, states: int, repeats: int
     ) -> Returns:
-        """`states` s_D ~ mu_D, each rolled out `repeats` times -> (`[S, obs]`, `[S, R]`, compile_s)."""
+        """`states` s_D ~ mu_D, each rolled out `repeats` times -> (`[S, obs]`, `[S, R]`, compile_s); a
+        host-side environment cannot restart a sampled state, so there R is 1."""
 
     def query_states(self, key: jax.Array, count: int) -> tuple[np.ndarray, float]:
         """s_D ~ mu_D without a rollout -> (`[N, obs]`, compile_s)."""
@@ -98,7 +95,6 @@ def _timed_call(fn, *args, export_as: dict[str, Any] | None = None) -> tuple[Any
 class JittedRollouts:
     env: EnvAdapter
     jittable = True
-    can_restart = True
 
     def assessment(self, policy, params, start_states, key, horizon, gamma, rollouts) -> Returns:
         fn = assessment_fn(self.env, policy, horizon, gamma, rollouts)
@@ -141,7 +137,6 @@ class HostRollouts:
     file: str | None = None  # where a failure of the user's environment is reported
     field: str | None = None
     jittable = False
-    can_restart = False  # a gymnasium environment restarts only from states its hook captured
 
     def _call(self, fn, *args):
         try:
