@@ -84,7 +84,7 @@ def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
     from evagate.bundle import load_bundle, save_bundle
     from evagate.evaluation.fit import fit_zoo_neighbours
     from evagate.gate.calibrate import refreshed_metadata, zoo_calibration_record
-    from evagate.population.zoo import member_names, member_record, read_manifest
+    from evagate.population.manifest import member_names, member_record, read_manifest
 
     shipped = ROOT / "policies" / ENVS[game] / f"{game}-gate.ckpt"
     if shipped.exists():  # the shipped gate, made by the commands in policies/minatar/README.md
@@ -95,9 +95,7 @@ def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
     manifest = read_manifest(zoo)
     names = member_names(manifest, "fit")
     records = [member_record(zoo, manifest, name) for name in names]
-    metadata, params = fit_zoo_neighbours(
-        records, [manifest["members"][n]["group"] for n in names], ctx, True, zoo.name
-    )
+    metadata, params = fit_zoo_neighbours(records, [manifest.members[n].group for n in names], ctx, True, zoo.name)
     fitted = load_bundle(save_bundle(RUNS / game / "fitted.ckpt", metadata, predictor_params=params, overwrite=True))
     entries = zoo_calibration_record(fitted, zoo, ctx)
     save_bundle(
@@ -191,7 +189,7 @@ def metrics(
 def run_game(game: str, args) -> dict | None:
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext
-    from evagate.population.zoo import member_names, read_manifest
+    from evagate.population.manifest import member_names, read_manifest
     from evagate.suite import load_suite
 
     zoo = ZOOS / f"{game}.zoo"
@@ -239,15 +237,15 @@ def run_game(game: str, args) -> dict | None:
     rows = []
     names = member_names(manifest, "test")
     for index, name in enumerate(names):
-        member = manifest["members"][name]
+        member = manifest.members[name]
 
         def make(name=name, member=member, index=index):
-            candidate = load_bundle(zoo / member["bundle"])
+            candidate = load_bundle(zoo / member.bundle)
             row = {
                 "candidate": name,
-                "j": member["value"],
-                "j_se": member["value_se"],
-                "episodes": member["episodes"],
+                "j": member.value,
+                "j_se": member.value_se,
+                "episodes": member.episodes,
                 "zoo": gate_row(candidate, predictor, ctx, 1000 + index),
             }
             if pair is not None:
@@ -258,10 +256,10 @@ def run_game(game: str, args) -> dict | None:
 
         row = cached_json(RUNS / game / "rows" / f"{name}.json", make)
         if designed is not None and "designed" not in row:  # a designed gate shipped after this row was cached
-            row["designed"] = gate_row(load_bundle(zoo / member["bundle"]), designed[0], designed[1], 1000 + index)
+            row["designed"] = gate_row(load_bundle(zoo / member.bundle), designed[0], designed[1], 1000 + index)
             write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         if with_dr and "dr" not in row:
-            row["dr"] = dr_row(load_bundle(zoo / member["bundle"]), ctx, data, 2000 + index, args.model_resamples)
+            row["dr"] = dr_row(load_bundle(zoo / member.bundle), ctx, data, 2000 + index, args.model_resamples)
             write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         rows.append(row)
         pair_text = f", pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else ""
@@ -315,8 +313,8 @@ def run_game(game: str, args) -> dict | None:
         "dr_setup": {"logged": args.logged, "model_resamples": args.model_resamples},
         "calibration": len(member_names(manifest, "calibration")),
         "fit": len(member_names(manifest, "fit")),
-        "recipe": manifest["recipe"],
-        "zoo_suite": manifest["suite"],
+        "recipe": manifest.recipe,
+        "zoo_suite": manifest.suite,
         "cost": assessment_steps / mc_steps,
         "folder": ENVS[game],
         "release": f"`policies/{ENVS[game]}/{Path(release.path).name}`"
@@ -356,7 +354,7 @@ def run_sim_to_real(args) -> dict | None:
     test split; truth: each candidate's Monte Carlo J on the real system (1024 episodes, host rollouts)."""
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext
-    from evagate.population.zoo import member_names, read_manifest
+    from evagate.population.manifest import member_names, read_manifest
     from evagate.suite import load_suite
 
     zoo = ZOOS / "cartpole-designed.zoo"
@@ -372,17 +370,17 @@ def run_sim_to_real(args) -> dict | None:
     release_j, release_se = cached_json(folder / "release.json", lambda: list(truth_of(release, ctx, 40_000, 4096)))
     rows = []
     for index, name in enumerate(member_names(manifest, "test")):
-        member = manifest["members"][name]
+        member = manifest.members[name]
 
         def make(member=member, name=name, index=index):
-            candidate = load_bundle(zoo / member["bundle"])
+            candidate = load_bundle(zoo / member.bundle)
             j, se = truth_of(candidate, ctx, 5000 + index)
             return {
                 "candidate": name,
                 "j": j,
                 "j_se": se,
                 "episodes": 1024,
-                "j_sim": member["value"],
+                "j_sim": member.value,
                 "real": gate_row(candidate, gate, ctx, 1000 + index),
             }
 

@@ -83,7 +83,7 @@ def main() -> None:
 
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext
-    from evagate.population.zoo import member_names, read_manifest
+    from evagate.population.manifest import member_names, read_manifest
     from evagate.suite import load_suite
 
     game, zoo = args.game, ZOOS / f"{args.game}.zoo"
@@ -108,12 +108,12 @@ def main() -> None:
         recalibrated = load_bundle(zoo_calibrated(path, ctx, zoo))
         rows = []
         for index, name in enumerate(names):
-            member = manifest["members"][name]
+            member = manifest.members[name]
 
             def make(member=member, index=index):
-                candidate = load_bundle(zoo / member["bundle"])
+                candidate = load_bundle(zoo / member.bundle)
                 return {
-                    "j": member["value"],
+                    "j": member.value,
                     "in-run": gate_row(candidate, pair, in_run_ctx, 1000 + index),
                     "zoo": gate_row(candidate, recalibrated, ctx, 1000 + index),
                 }

@@ -103,8 +103,8 @@ def test_calibration_keeps_the_held_out_policies_whose_episodes_have_all_ended()
         assert pairing_lag_updates(config) == (0 if pairing == "end" else 3)
         assert state.calibration.valid.shape[0] == calibration_slots(config)
         entries = calibration_entries(fns, state, "test")
-        assert [int(e["checkpoint"].split("update ")[1].split()[0]) for e in entries] == expected
+        assert [int(e.checkpoint.split("update ")[1].split()[0]) for e in entries] == expected
         held = state.calibration
         for entry, index in zip(entries, expected, strict=False):
             mine = held.valid & (held.policy_index == index)
-            assert entry["episodes"] == mine.sum() and entry["value"] == pytest.approx(held.returns[mine].mean())
+            assert entry.episodes == mine.sum() and entry.value == pytest.approx(held.returns[mine].mean())

@@ -63,6 +63,23 @@ def _entry(value, predicted, squared, returns=(1.0, 1.0, 1.0), **extra):
     }
 
 
+def _record(assessment_returns, deployment_returns):
+    """A policy record with placeholder observations (calibration entries do not read them)."""
+    from evagate.evaluation.records import PolicyRecord
+
+    returns = np.asarray(deployment_returns, np.float64)
+    return PolicyRecord(
+        checkpoint="p",
+        sha256="x",
+        assessment_returns=np.asarray(assessment_returns, np.float64),
+        fingerprint=None,
+        start_obs=np.zeros((len(assessment_returns), 1)),
+        query_obs=np.zeros((len(returns), 1)),
+        gate_query_obs=np.zeros((0, 1)),
+        deployment_returns=returns,
+    )
+
+
 def _calibration(entries, **record):
     return Calibration.from_metadata({"method": "held-out", "policies": entries, **record})
 
@@ -140,8 +157,8 @@ def test_conformal_coverage_holds_with_query_sampling_and_fails_without_it():
         states = rng.normal(size=512)
         returns = theta + states[:, None] + rng.normal(0.0, 0.5, size=(512, 2))
         fresh = rng.normal(size=queries)
-        record = {"checkpoint": "p", "sha256": "x", "assessment_returns": [theta], "deployment_returns": returns}
-        return theta, calibration_entry(record, theta + offset + states, theta + offset + fresh)
+        record = _record([theta], returns)
+        return theta, calibration_entry(record, theta + offset + states, theta + offset + fresh).to_json()
 
     trials, covered, covered_same_states = 300, [], []
     for _ in range(trials):
@@ -166,17 +183,21 @@ def test_debiased_squared_error_removes_the_return_variance():
     (0 - 2/2) and (1 - 0) -> mean 0; the raw error is mean((1-2)^2, (3-2)^2, 1, 1) = 1."""
     from evagate.evaluation.fit import calibration_entry
 
-    record = {
-        "checkpoint": "p",
-        "sha256": "x",
-        "assessment_returns": [1.0],
-        "deployment_returns": np.array([[1.0, 3.0], [0.0, 0.0]]),
-    }
-    entry = calibration_entry(record, np.array([2.0, 1.0]), np.array([5.0, 7.0]))
-    assert entry["debiased_squared_error"] == pytest.approx(0.0)
-    assert entry["squared_error"] == pytest.approx(1.0)
-    assert entry["value"] == pytest.approx(1.0) and entry["gate_j_hat"] == pytest.approx(6.0)
-    assert entry["rollouts_per_state"] == 2
+    entry = calibration_entry(_record([1.0], [[1.0, 3.0], [0.0, 0.0]]), np.array([2.0, 1.0]), np.array([5.0, 7.0]))
+    assert entry.debiased_squared_error == pytest.approx(0.0)
+    assert entry.squared_error == pytest.approx(1.0)
+    assert entry.value == pytest.approx(1.0) and entry.gate_j_hat == pytest.approx(6.0)
+    assert entry.rollouts_per_state == 2 and entry.episodes == 4
+
+
+def test_a_diverged_predictor_cannot_write_a_calibration_entry():
+    """A non-finite V_hat is a runtime failure naming the policy, not a record that fails later."""
+    from evagate.errors import RuntimeFailure
+    from evagate.evaluation.fit import calibration_entry
+
+    with pytest.raises(RuntimeFailure, match="not finite") as error:
+        calibration_entry(_record([1.0], [[1.0], [0.0]]), np.array([2.0, np.nan]))
+    assert "p" in error.value.one_line()
 
 
 @pytest.mark.parametrize(

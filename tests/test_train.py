@@ -112,7 +112,7 @@ def test_co_learned_predictor_beats_its_initialisation_on_held_out_policies(run,
     state, _ = load_checkpoint(out, template)
     seed0 = jax.tree_util.tree_map(lambda x: x[0], state)
     initial = seed0.replace(predictor_params=jax.tree_util.tree_map(lambda x: x[0], template.predictor_params))
-    untrained = np.mean([e["squared_error"] for e in calibration_entries(fns, initial, "init")])
+    untrained = np.mean([e.squared_error for e in calibration_entries(fns, initial, "init")])
     # Measured 2.35 against 4.42 at this budget; the floor is the returns' own variance.
     assert trained < 0.75 * untrained, (trained, untrained)
 

@@ -50,6 +50,54 @@ def test_groups_split_deterministically_and_whole():
     assert group_splits(groups, ZooRecipe(split_seed=5)) != splits
 
 
+def _manifest(**member):
+    return {
+        "format": 1,
+        "suite": "breakout",
+        "protocol_sha256": "0" * 64,
+        "recipe": {},
+        "seed": 0,
+        "members": {
+            "m": {
+                "group": "run1",
+                "split": "fit",
+                "origin": {"kind": "stage"},
+                "bundle": "policies/m.ckpt",
+                "sha256": "1" * 64,
+                "measurement": "measurements/m.npz",
+                "measurement_sha256": "2" * 64,
+                "value": 1.5,
+                "value_se": 0.1,
+                "episodes": 16,
+                "assessment_returns": [0.0, 1.0],
+                **member,
+            }
+        },
+    }
+
+
+@pytest.mark.parametrize(
+    ("change", "field", "words"),
+    [
+        ({"split": "training"}, "members.m.split", "'fit', 'calibration' or 'test'"),
+        ({"bundle": "../../victim.ckpt"}, "members.m.bundle", "inside the zoo folder"),
+        ({"measurement": "/etc/passwd"}, "members.m.measurement", "inside the zoo folder"),
+        ({"value": "high"}, "members.m.value", "valid number"),
+    ],
+)
+def test_a_malformed_zoo_manifest_is_one_line_naming_the_field(cli, tmp_path, change, field, words):
+    from evagate.population.manifest import read_manifest
+
+    folder = tmp_path / "x.zoo"
+    folder.mkdir()
+    (folder / "zoo.json").write_text(json.dumps(_manifest()))
+    assert read_manifest(folder).members["m"].value == 1.5  # the unchanged manifest reads
+    (folder / "zoo.json").write_text(json.dumps(_manifest(**change)))
+    result = cli("zoo", "show", folder)
+    assert result.exit_code == 2 and result.stderr.count("\n") == 1, result.output
+    assert field in result.stderr and words in result.stderr, result.stderr
+
+
 def test_temperature_divides_the_logits_and_mixing_moves_probability():
     policy = CategoricalMLPPolicy(observation_shape=(4,), num_actions=3, hidden=8, layers=2)
     params = jax.device_get(policy.init(jax.random.PRNGKey(0)))

@@ -181,19 +181,18 @@ def calibrate(
                 overwrite=True,
             )
         assert metadata.calibration is not None  # refreshed_metadata always writes one
-        all_entries = metadata.calibration["policies"]
         gate = context.loaded.suite.gate
         record = Calibration.from_metadata(metadata.calibration, str(target))
         half_widths = record.half_widths(gate.confidence, gate.zeta_bound)
         png = plot or target.with_name(target.name.removesuffix(".ckpt") + ".calibration.png")
         calibration_plot(
-            all_entries,
+            [(entry.value, entry.gate_estimate) for entry in record.entries],
             half_widths,
             gate.threshold,
             png,
-            f"{context.loaded.suite.name}: {len(all_entries)} calibration policies",
+            f"{context.loaded.suite.name}: {len(record.entries)} calibration policies",
         )
-        count = f"{len(all_entries)} {record.provenance} polic{'y' if len(all_entries) == 1 else 'ies'}"
+        count = f"{record.policies} {record.provenance} polic{'y' if record.policies == 1 else 'ies'}"
         typer.echo(
             f"calibrated {target} on {count}: mean |J - J_hat| "
             f"{record.abs_errors.mean():.4g}, zeta_hat {half_widths[LEMMA]:.4g} ({gate.zeta_bound}), conformal "
@@ -303,7 +302,7 @@ def fit(
         if (zoo is None) == (not policies and not ctx.args):
             raise InputError("give either --policies or --zoo", field="--policies")
         if zoo is not None:
-            from evagate.population.zoo import check_zoo_fits, member_names, member_record, read_manifest
+            from evagate.population.manifest import check_zoo_fits, member_names, member_record, read_manifest
 
             manifest = read_manifest(zoo)
             check_zoo_fits(manifest, context, zoo)
@@ -313,7 +312,7 @@ def fit(
                     f"has {len(names)} fit members; a fit needs at least 2", file=str(zoo), field="members"
                 )
             records = [member_record(zoo, manifest, name) for name in names]
-            groups = [manifest["members"][name]["group"] for name in names]
+            groups = [manifest.members[name].group for name in names]
             if kind == "neighbours":
                 metadata, params = fit_zoo_neighbours(records, groups, context, fingerprint, zoo.name)
             elif kind == "linear":

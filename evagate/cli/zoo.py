@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    from evagate.population.manifest import ZooManifest
 
 from evagate.cli.common import (
     SeedOpt,
@@ -62,13 +65,13 @@ def zoo_build(
     run_command(body)
 
 
-def echo_zoo(folder: Path, manifest: dict) -> None:
-    from evagate.population.zoo import SPLITS, member_names
+def echo_zoo(folder: Path, manifest: ZooManifest) -> None:
+    from evagate.population.manifest import SPLITS
 
-    counts = ", ".join(f"{len(member_names(manifest, split))} {split}" for split in SPLITS)
-    values = [member["value"] for member in manifest["members"].values()]
+    counts = ", ".join(f"{len(manifest.names(split))} {split}" for split in SPLITS)
+    values = [member.value for member in manifest.members.values()]
     typer.echo(
-        f"{folder}: {len(values)} members for suite '{manifest['suite']}' ({counts}); "
+        f"{folder}: {len(values)} members for suite '{manifest.suite}' ({counts}); "
         f"J from {min(values):.4g} to {max(values):.4g}"
     )
 
@@ -78,11 +81,11 @@ def zoo_show(zoo: Annotated[Path, typer.Argument(help="zoo folder (NAME.zoo)")])
     """List a zoo's members: split, group, origin and Monte Carlo J."""
 
     def body() -> int:
-        from evagate.population.zoo import read_manifest
+        from evagate.population.manifest import read_manifest
 
         manifest = read_manifest(zoo)
-        for name, member in sorted(manifest["members"].items()):
-            typer.echo(f"{member['split']:<12} {name:<32} J = {member['value']:.4g} ± {member['value_se']:.2g}")
+        for name, member in sorted(manifest.members.items()):
+            typer.echo(f"{member.split:<12} {name:<32} J = {member.value:.4g} ± {member.value_se:.2g}")
         echo_zoo(zoo, manifest)
         return 0
 

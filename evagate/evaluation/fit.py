@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import Bundle, BundleMetadata, SuiteRef, make_metadata
-from evagate.errors import InputError
+from evagate.errors import InputError, RuntimeFailure
 from evagate.evaluation.measure import (
     SuiteContext,
     check_policy_fits,
@@ -19,6 +19,7 @@ from evagate.evaluation.measure import (
     measure_fingerprint,
     measure_queries,
 )
+from evagate.evaluation.records import CalibrationEntry, PolicyRecord
 from evagate.nets.predictor import LinearPredictor, fit_linear, predicted_values_fn, uses_fingerprint
 
 IN_SAMPLE = "in-sample"
@@ -30,84 +31,85 @@ IN_SAMPLE_NOTE = (
 
 def policy_record(
     bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int | None = None, rollouts_per_state: int = 1
-) -> dict[str, Any]:
+) -> PolicyRecord:
     """One policy's assessment behaviour, action fingerprint, and deployment sample: `episodes`
     start states s_D ~ mu_D (default: the suite's query_states), each rolled out
-    `rollouts_per_state` times (`deployment_returns` `[S, R]`), for fitting or calibration; and an
-    independent draw of the suite's query states, on which J_hat is computed as `assess` computes it."""
+    `rollouts_per_state` times, for fitting or calibration; and an independent draw of the suite's
+    query states, on which J_hat is computed as `assess` computes it."""
     behaviour_key, deploy_key, query_key = jax.random.split(key, 3)
     behaviour = measure_behaviour(bundle, ctx, behaviour_key)
     states = episodes or ctx.loaded.suite.deployment.query_states
     sample = measure_deployment_repeats(bundle, ctx, deploy_key, states, rollouts_per_state)
     gate_query_obs, _ = measure_queries(ctx, query_key)
-    fingerprint = measure_fingerprint(bundle, behaviour.start_obs)
-    return {
-        "checkpoint": str(bundle.path),
-        "sha256": bundle.sha256,
-        "assessment_returns": behaviour.mean_returns.tolist(),
-        "fingerprint": None if fingerprint is None else fingerprint.tolist(),
-        "start_obs": behaviour.start_obs,
-        "query_obs": sample.query_obs,
-        "gate_query_obs": gate_query_obs,
-        "deployment_returns": sample.returns,
-        "value": sample.value,
-    }
+    return PolicyRecord(
+        checkpoint=str(bundle.path),
+        sha256=bundle.sha256,
+        assessment_returns=np.asarray(behaviour.mean_returns, np.float64),
+        fingerprint=measure_fingerprint(bundle, behaviour.start_obs),
+        start_obs=behaviour.start_obs,
+        query_obs=sample.query_obs,
+        gate_query_obs=gate_query_obs,
+        deployment_returns=sample.returns,
+    )
 
 
 def calibration_entry(
-    record: dict[str, Any], predicted: np.ndarray, gate_predicted: np.ndarray | None = None
-) -> dict[str, Any]:
-    """The JSON calibration entry of one policy, from its deployment returns `[S, R]` (or `[S]`)
-    and the predictions V_hat at their start states `[S]`.
+    record: PolicyRecord, predicted: np.ndarray, gate_predicted: np.ndarray | None = None
+) -> CalibrationEntry:
+    """The calibration entry of one policy, from its deployment returns `[S, R]` and the
+    predictions V_hat at their start states `[S]`.
 
     - squared_error: mean over rollouts of (g(h_D) - V_hat(s_D))^2, the Monte Carlo version of
       zeta^2 (Definition 1) plus the return variance.
     - debiased_squared_error (R >= 2): mean over states of (mean g - V_hat)^2 - S_s^2 / R, which
       estimates zeta^2 itself without bias; it may be negative for a near-exact predictor.
     - gate_j_hat: the mean of `gate_predicted`, V_hat on an independent draw of query states, as
-      the gate computes J_hat."""
-    returns = np.asarray(record["deployment_returns"], dtype=np.float64)
-    returns = returns[:, None] if returns.ndim == 1 else returns
+      the gate computes J_hat.
+
+    Raises `RuntimeFailure` when a prediction is not finite (a diverged predictor)."""
+    returns = np.asarray(record.deployment_returns, dtype=np.float64)
     predicted = np.asarray(predicted, dtype=np.float64).reshape(-1)
     states, repeats = returns.shape
     per_state = returns.mean(axis=1)
-    entry = {
-        "checkpoint": record["checkpoint"],
-        "sha256": record["sha256"],
-        "assessment_returns": [float(x) for x in record["assessment_returns"]],
-        "value": float(per_state.mean()),
-        "value_se": float(per_state.std(ddof=1) / np.sqrt(states)) if states > 1 else 0.0,
-        "predicted": float(np.mean(predicted)),
-        "squared_error": float(np.mean((returns - predicted[:, None]) ** 2)),
-        "rollouts_per_state": int(repeats),
-    }
+    if not (np.all(np.isfinite(predicted)) and (gate_predicted is None or np.all(np.isfinite(gate_predicted)))):
+        raise RuntimeFailure("the predictor's values are not finite (it diverged)", file=record.checkpoint)
+    debiased = None
     if repeats >= 2:
         variance = returns.var(axis=1, ddof=1)
-        entry["debiased_squared_error"] = float(np.mean((per_state - predicted) ** 2 - variance / repeats))
-    if gate_predicted is not None:
-        entry["gate_j_hat"] = float(np.mean(gate_predicted))
-    if record.get("fingerprint") is not None:
-        entry["fingerprint"] = record["fingerprint"]
-    return entry
+        debiased = float(np.mean((per_state - predicted) ** 2 - variance / repeats))
+    return CalibrationEntry(
+        checkpoint=record.checkpoint,
+        sha256=record.sha256,
+        assessment_returns=[float(x) for x in record.assessment_returns],
+        value=float(per_state.mean()),
+        value_se=float(per_state.std(ddof=1) / np.sqrt(states)) if states > 1 else 0.0,
+        predicted=float(np.mean(predicted)),
+        squared_error=float(np.mean((returns - predicted[:, None]) ** 2)),
+        rollouts_per_state=int(repeats),
+        debiased_squared_error=debiased,
+        gate_j_hat=None if gate_predicted is None else float(np.mean(gate_predicted)),
+        fingerprint=None if record.fingerprint is None else np.asarray(record.fingerprint, np.float64).tolist(),
+        episodes=record.episodes,
+    )
 
 
-def predict_record(predictor: Any, params: Any, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+def predict_record(predictor: Any, params: Any, record: PolicyRecord) -> tuple[np.ndarray, np.ndarray]:
     """V_hat of one policy record at its deployment states `[S]` and at its gate query states `[N]`."""
     predict = predicted_values_fn(predictor)
-    start_obs = jnp.asarray(record["start_obs"], jnp.float32)
-    xi = jnp.asarray(record["assessment_returns"], jnp.float32)
+    start_obs = jnp.asarray(record.start_obs, jnp.float32)
+    xi = jnp.asarray(record.assessment_returns, jnp.float32)
     extra: tuple[jax.Array, ...] = ()
     if uses_fingerprint(predictor):
-        if record.get("fingerprint") is None:
-            raise InputError(
-                "has no action fingerprint, which this white-box predictor reads",
-                file=record["checkpoint"],
-                field="fingerprint",
-            )
-        extra = (jnp.asarray(record["fingerprint"], jnp.float32),)
-    on_deployment = predict(params, start_obs, xi, jnp.asarray(record["query_obs"], jnp.float32), *extra)
-    on_queries = predict(params, start_obs, xi, jnp.asarray(record["gate_query_obs"], jnp.float32), *extra)
+        extra = (jnp.asarray(required_fingerprint(record, "which this white-box predictor reads"), jnp.float32),)
+    on_deployment = predict(params, start_obs, xi, jnp.asarray(record.query_obs, jnp.float32), *extra)
+    on_queries = predict(params, start_obs, xi, jnp.asarray(record.gate_query_obs, jnp.float32), *extra)
     return np.asarray(on_deployment, np.float64), np.asarray(on_queries, np.float64)
+
+
+def required_fingerprint(record: PolicyRecord, why: str) -> np.ndarray:
+    if record.fingerprint is None:
+        raise InputError(f"has no action fingerprint, {why}", file=record.checkpoint, field="fingerprint")
+    return record.fingerprint
 
 
 def fit_linear_predictor(
@@ -118,21 +120,21 @@ def fit_linear_predictor(
         check_policy_fits(bundle, ctx)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(policies))
     records = [policy_record(bundle, ctx, key) for bundle, key in zip(policies, keys, strict=False)]
-    returns = jnp.asarray([r["assessment_returns"] for r in records])
-    values = jnp.asarray([r["value"] for r in records])
+    returns = jnp.asarray([r.assessment_returns for r in records])
+    values = jnp.asarray([r.value for r in records])
     predictor = LinearPredictor(num_states=ctx.k, intercept=intercept)
     params = jax.device_get(fit_linear(returns, values, intercept))
     training = {
         "method": "minimum-norm least squares (Eq. 51)",
         "intercept": intercept,
         "seed": seed,
-        "fitted_on": [r["sha256"] for r in records],
+        "fitted_on": [r.sha256 for r in records],
     }
     return _predictor_metadata(predictor, params, records, ctx, training), params
 
 
 def _predictor_metadata(
-    predictor: Any, params: Any, records: list[dict[str, Any]], ctx: SuiteContext, training: dict[str, Any]
+    predictor: Any, params: Any, records: list[PolicyRecord], ctx: SuiteContext, training: dict[str, Any]
 ) -> BundleMetadata:
     entries = [calibration_entry(r, *predict_record(predictor, params, r)) for r in records]
     loaded = ctx.loaded
@@ -196,27 +198,22 @@ def grouped_cv_ridge(
     return best
 
 
-def record_features(record: dict[str, Any], fingerprint: bool) -> np.ndarray:
-    returns = np.asarray(record["assessment_returns"], np.float64)
+def record_features(record: PolicyRecord, fingerprint: bool) -> np.ndarray:
+    returns = np.asarray(record.assessment_returns, np.float64)
     if not fingerprint:
         return returns
-    if record.get("fingerprint") is None:
-        raise InputError(
-            "has no action fingerprint (its policy kind exposes no action distribution)",
-            file=record["checkpoint"],
-            field="fingerprint",
-        )
-    return np.concatenate([returns, np.asarray(record["fingerprint"], np.float64).reshape(-1)])
+    prints = required_fingerprint(record, "as its policy kind exposes no action distribution")
+    return np.concatenate([returns, np.asarray(prints, np.float64).reshape(-1)])
 
 
 def fit_zoo_predictor(
-    records: list[dict[str, Any]], groups: list[str], ctx: SuiteContext, fingerprint: bool, source: str
+    records: list[PolicyRecord], groups: list[str], ctx: SuiteContext, fingerprint: bool, source: str
 ) -> tuple[BundleMetadata, dict[str, Any]]:
     """A linear predictor (with the action fingerprint as a white-box input if `fingerprint`) fitted
     on a zoo's fit members by ridge regression of their Monte Carlo J, the ridge chosen by
     cross-validation over their groups (training runs)."""
     features = np.stack([record_features(r, fingerprint) for r in records])
-    values = np.asarray([r["value"] for r in records], np.float64)
+    values = np.asarray([r.value for r in records], np.float64)
     ridge, cv_mse = grouped_cv_ridge(features, values, groups)
     b, w = ridge_fit(features, values, ridge)
     k = ctx.k
@@ -233,13 +230,13 @@ def fit_zoo_predictor(
         "cv": "5 folds over training-run groups",
         "zoo": source,
         "fit_policies": len(records),
-        "fitted_on": [r["sha256"] for r in records],
+        "fitted_on": [r.sha256 for r in records],
     }
     return _predictor_metadata(predictor, params, records, ctx, training), params
 
 
 def fit_zoo_transformer(
-    records: list[dict[str, Any]],
+    records: list[PolicyRecord],
     ctx: SuiteContext,
     seed: int,
     steps: int = 3000,
@@ -255,12 +252,10 @@ def fit_zoo_transformer(
     from evagate.nets.predictor import TransformerPredictor
 
     predictor = TransformerPredictor(num_states=ctx.k, observation_shape=ctx.deployment.observation_shape)
-    start_obs = jnp.asarray(np.stack([r["start_obs"] for r in records]), jnp.float32)  # [P, k, obs]
-    xi = jnp.asarray(np.stack([r["assessment_returns"] for r in records]), jnp.float32)  # [P, k]
-    query = jnp.asarray(np.stack([r["query_obs"] for r in records]), jnp.float32)  # [P, S, obs]
-    state_means = np.stack(
-        [np.asarray(r["deployment_returns"], np.float64).reshape(len(r["query_obs"]), -1).mean(axis=1) for r in records]
-    )
+    start_obs = jnp.asarray(np.stack([r.start_obs for r in records]), jnp.float32)  # [P, k, obs]
+    xi = jnp.asarray(np.stack([r.assessment_returns for r in records]), jnp.float32)  # [P, k]
+    query = jnp.asarray(np.stack([r.query_obs for r in records]), jnp.float32)  # [P, S, obs]
+    state_means = np.stack([np.asarray(r.deployment_returns, np.float64).mean(axis=1) for r in records])
     targets = jnp.asarray(state_means, jnp.float32)  # [P, S]
     members, states = targets.shape
     init_key, key = jax.random.split(jax.random.PRNGKey(seed))
@@ -295,7 +290,7 @@ def fit_zoo_transformer(
         "zoo": source,
         "final_loss": float(np.mean(np.asarray(losses)[-100:])),
         "fit_policies": len(records),
-        "fitted_on": [r["sha256"] for r in records],
+        "fitted_on": [r.sha256 for r in records],
     }
     return _predictor_metadata(predictor, params, records, ctx, training), params
 
@@ -323,34 +318,29 @@ def _neighbour_predictions(fitted: np.ndarray, values: np.ndarray, queries: np.n
 
 
 def fit_zoo_neighbours(
-    records: list[dict[str, Any]], groups: list[str], ctx: SuiteContext, fingerprint: bool, source: str
+    records: list[PolicyRecord], groups: list[str], ctx: SuiteContext, fingerprint: bool, source: str
 ) -> tuple[BundleMetadata, dict[str, Any]]:
     """The neighbours predictor on a zoo's fit members, the number of neighbours chosen by
     cross-validation over their groups (training runs)."""
     from evagate.nets.predictor import NeighboursPredictor
 
     k = ctx.k
-    size = int(np.size(records[0]["fingerprint"])) if fingerprint and records[0].get("fingerprint") is not None else 0
-    if fingerprint and not size:
-        raise InputError(
-            "has no action fingerprint (its policy kind exposes no action distribution)",
-            file=records[0]["checkpoint"],
-            field="fingerprint",
-        )
+    why = "as its policy kind exposes no action distribution"
+    size = int(np.size(required_fingerprint(records[0], why))) if fingerprint else 0
     kind = "moments" if ctx.deployment.action_space.kind == "continuous" else "probabilities"
     template = NeighboursPredictor(num_states=k, fingerprint_size=size, fingerprint_kind=kind)
     features = np.stack(
         [
             np.asarray(
                 template.features(
-                    jnp.asarray(r["assessment_returns"], jnp.float32),
-                    None if not size else jnp.asarray(r["fingerprint"], jnp.float32),
+                    jnp.asarray(r.assessment_returns, jnp.float32),
+                    None if not size else jnp.asarray(r.fingerprint, jnp.float32),
                 )
             )
             for r in records
         ]
     ).astype(np.float64)
-    values = np.asarray([r["value"] for r in records], np.float64)
+    values = np.asarray([r.value for r in records], np.float64)
     labels = group_folds(groups)
     scores = {}
     for neighbours in NEIGHBOUR_GRID:
@@ -378,6 +368,6 @@ def fit_zoo_neighbours(
         "cv": "5 folds over training-run groups",
         "zoo": source,
         "fit_policies": len(records),
-        "fitted_on": [r["sha256"] for r in records],
+        "fitted_on": [r.sha256 for r in records],
     }
     return _predictor_metadata(predictor, params, records, ctx, training), params

@@ -18,6 +18,7 @@ from evagate.bundle import Bundle, BundleMetadata, SuiteRef, with_calibration
 from evagate.errors import CheckpointError, InputError, SuiteError
 from evagate.evaluation.fit import calibration_entry, policy_record, predict_record
 from evagate.evaluation.measure import SuiteContext, check_policy_fits, check_predictor_fits
+from evagate.evaluation.records import CalibrationEntry
 from evagate.gate.bounds import zeta_level
 from evagate.gate.calibration_record import HELD_OUT, PROVENANCES, Calibration
 from evagate.runtime.provenance import utc_now
@@ -82,7 +83,7 @@ def calibration_record(
     episodes: int | None = None,
     transfer_from: LoadedSuite | None = None,
     rollouts_per_state: int = DEFAULT_ROLLOUTS_PER_STATE,
-) -> list[dict[str, Any]]:
+) -> list[CalibrationEntry]:
     """One calibration entry per policy (`evagate.evaluation.fit.calibration_entry`): `episodes` deployment
     start states (default: the suite's query_states), each rolled out `rollouts_per_state` times,
     give its Monte Carlo J and its de-biased squared error; J_hat is computed as the gate computes
@@ -121,12 +122,7 @@ def calibration_record(
     for bundle, key in zip(policies, keys, strict=False):
         record = policy_record(bundle, ctx, key, episodes, rollouts_per_state)
         predicted, gate_predicted = predict_record(predictor.predictor, predictor.predictor_params, record)
-        entries.append(
-            {
-                **calibration_entry(record, predicted, gate_predicted),
-                "episodes": int(np.size(record["deployment_returns"])),
-            }
-        )
+        entries.append(calibration_entry(record, predicted, gate_predicted))
     return entries
 
 
@@ -136,11 +132,11 @@ def fitted_on(predictor: Bundle) -> set[str]:
     return set(training.get("fitted_on", []))  # validated on load (bundle.TrainingRecord)
 
 
-def zoo_calibration_record(predictor: Bundle, folder: Path, ctx: SuiteContext) -> list[dict[str, Any]]:
+def zoo_calibration_record(predictor: Bundle, folder: Path, ctx: SuiteContext) -> list[CalibrationEntry]:
     """One calibration entry per member of the zoo's calibration split, from its stored
     measurement (no rollouts). Refuses a zoo measured with another suite protocol, and members the
     predictor was fitted on."""
-    from evagate.population.zoo import check_zoo_fits, member_names, member_record, read_manifest
+    from evagate.population.manifest import check_zoo_fits, member_names, member_record, read_manifest
 
     check_predictor_fits(predictor, ctx)
     manifest = read_manifest(folder)
@@ -152,23 +148,18 @@ def zoo_calibration_record(predictor: Bundle, folder: Path, ctx: SuiteContext) -
     entries = []
     for name in names:
         record = member_record(folder, manifest, name)
-        if record["sha256"] in seen:
+        if record.sha256 in seen:
             raise InputError(
-                "was in the predictor's fit: it cannot calibrate it", file=record["checkpoint"], field="split"
+                "was in the predictor's fit: it cannot calibrate it", file=record.checkpoint, field="split"
             )
         predicted, gate_predicted = predict_record(predictor.predictor, predictor.predictor_params, record)
-        entries.append(
-            {
-                **calibration_entry(record, predicted, gate_predicted),
-                "episodes": int(np.size(record["deployment_returns"])),
-            }
-        )
+        entries.append(calibration_entry(record, predicted, gate_predicted))
     return entries
 
 
 def refreshed_metadata(
     predictor: Bundle,
-    entries: list[dict[str, Any]],
+    entries: list[CalibrationEntry],
     ctx: SuiteContext,
     seed: int,
     append: bool = False,
@@ -198,10 +189,10 @@ def refreshed_metadata(
     if append:
         known = {entry.get("sha256") for entry in old_entries if entry.get("sha256")}
         for entry in entries:
-            if entry["sha256"] in known:
+            if entry.sha256 in known:
                 raise InputError(
                     "is already in the predictor's calibration record (each policy counts once)",
-                    file=entry["checkpoint"],
+                    file=entry.checkpoint,
                     field="--policies",
                 )
     history = list(old.get("history", []))
@@ -232,7 +223,7 @@ def refreshed_metadata(
             }
         )
         suite = SuiteRef(name=loaded.suite.name, sha256=loaded.sha256, protocol_sha256=loaded.protocol_sha256)
-    policies = (old_entries if append else []) + entries
+    policies = (old_entries if append else []) + [entry.to_json() for entry in entries]
     where = f" in {ctx.deployment.env_id}" if transfer_from is not None else ""
     what = f"{len(entries)} {provenance} policies" + (f" from {source}" if source else "")
     calibration = {

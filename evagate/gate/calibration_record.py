@@ -4,12 +4,13 @@ every size), the arrays the bounds read, and where its policies came from (prove
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
 from evagate.errors import CheckpointError
+from evagate.evaluation.records import CalibrationEntry
 from evagate.gate.bounds import (
     ORDER_STATISTIC,
     STUDENT_T,
@@ -35,33 +36,9 @@ PROVENANCE_TEXT = {
 }
 
 
-# The most calibration entries a bundle may claim, and the most numbers per entry: a record is
-# read on every gate and must not be a memory bomb.
+# The most calibration entries a bundle may claim (records.MAX_ENTRY_VALUES bounds each entry): a
+# record is read on every gate and must not be a memory bomb.
 MAX_CALIBRATION_POLICIES = 100_000
-
-
-MAX_ENTRY_VALUES = 65_536
-
-
-Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-
-
-class CalibrationEntry(BaseModel):
-    """One calibration policy as a bundle stores it (JSON). Numbers must be JSON numbers and finite."""
-
-    model_config = ConfigDict(extra="ignore", frozen=True)
-    checkpoint: str = ""
-    sha256: str = ""
-    assessment_returns: list[Finite] = Field(min_length=1, max_length=MAX_ENTRY_VALUES)
-    value: Finite  # Monte Carlo J
-    value_se: Finite | None = Field(None, ge=0.0)
-    predicted: Finite  # mean V_hat over the deployment sample's own start states
-    squared_error: Finite = Field(ge=0.0)  # mean (g - V_hat)^2 over the deployment sample (raw)
-    gate_j_hat: Finite | None = None  # J_hat as assess computes it, on an independent draw of query states
-    debiased_squared_error: Finite | None = None  # mean over states of (mean g - V_hat)^2 - S^2 / R; may be < 0
-    rollouts_per_state: int | None = Field(None, ge=1)
-    fingerprint: list[list[Finite]] | None = Field(None, max_length=MAX_ENTRY_VALUES)
-    episodes: int | None = Field(None, ge=0)
 
 
 @dataclass(frozen=True)
@@ -79,6 +56,7 @@ class Calibration:
     provenance: str
     debiased: bool
     independent_queries: bool
+    entries: tuple[CalibrationEntry, ...] = ()
 
     @classmethod
     def from_metadata(cls, calibration: dict[str, Any] | None, file: str | None = None) -> Calibration:
@@ -110,13 +88,7 @@ class Calibration:
         debiased = n > 0 and all(e.debiased_squared_error is not None for e in entries)
         squared = np.asarray([e.debiased_squared_error if debiased else e.squared_error for e in entries], np.float64)
         independent = n > 0 and all(e.gate_j_hat is not None for e in entries)
-        absolute = np.asarray(
-            [
-                abs(e.value - (e.gate_j_hat if independent and e.gate_j_hat is not None else e.predicted))
-                for e in entries
-            ],
-            np.float64,
-        )
+        absolute = np.asarray([abs(e.value - (e.gate_estimate if independent else e.predicted)) for e in entries])
         returns = np.asarray([e.assessment_returns for e in entries], np.float64).reshape(n, -1 if n else 0)
         fingerprints = None
         present = [e.fingerprint for e in entries if e.fingerprint is not None]
@@ -137,6 +109,7 @@ class Calibration:
             provenance,
             debiased,
             independent,
+            tuple(entries),
         )
 
     @property

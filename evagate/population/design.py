@@ -30,7 +30,7 @@ from evagate.evaluation.rollouts import require_jittable
 from evagate.evaluation.sample import sample_start_states
 from evagate.nets.policy import action_fingerprint, uniform_policy_for
 from evagate.nets.predictor import fingerprint_summary
-from evagate.population.zoo import check_zoo_fits, member_names, read_manifest
+from evagate.population.manifest import check_zoo_fits, member_names, read_manifest
 
 
 @dataclass(frozen=True)
@@ -108,10 +108,10 @@ def design(
     names = member_names(manifest, "fit")
     if len(names) < 6:
         raise InputError(f"has {len(names)} fit members; a design needs at least 6", file=str(folder), field="members")
-    members = [manifest["members"][name] for name in names]
-    labels = group_folds([m["group"] for m in members])
-    values = np.asarray([m["value"] for m in members])
-    bundles = [load_bundle(Path(folder) / m["bundle"]) for m in members]
+    members = [manifest.members[name] for name in names]
+    labels = group_folds([m.group for m in members])
+    values = np.asarray([m.value for m in members])
+    bundles = [load_bundle(Path(folder) / m.bundle) for m in members]
     env, params = ctx.assessment, ctx.assessment.default_params()
     pool_key, assess_key = jax.random.split(jax.random.PRNGKey(seed))
     best = bundles[int(np.argmax(values))]

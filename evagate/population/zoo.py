@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import Bundle, load_bundle, make_metadata, save_bundle
-from evagate.errors import CheckpointError, InputError
+from evagate.errors import InputError
 from evagate.evaluation.fit import policy_record
 from evagate.evaluation.measure import SuiteContext
 from evagate.evaluation.rollouts import require_jittable
@@ -48,15 +48,20 @@ from evagate.nets.policy import (
     noisy_params,
     uniform_policy_for,
 )
-from evagate.runtime.atomic import exclusive_lock, write_bytes_atomic, write_text_atomic
-from evagate.runtime.safe_files import load_npz
+from evagate.population.manifest import (
+    MANIFEST,
+    ZOO_FORMAT,
+    ZooManifest,
+    ZooMember,
+    check_zoo_fits,
+    file_sha256,
+    member_record,
+    read_manifest,
+    save_measurement,
+    write_manifest,
+)
+from evagate.runtime.atomic import exclusive_lock
 
-ZOO_FORMAT = 1
-MANIFEST = "zoo.json"
-SPLITS = ("fit", "calibration", "test")
-# A zoo file is read by every fit and calibrate: the most members and the largest measurement it may claim.
-MAX_MEMBERS = 10_000
-MAX_MEASUREMENT_BYTES = 256 * 1024 * 1024
 RUNS_PER_BATCH = 4
 
 
@@ -233,7 +238,7 @@ def train_runs(
     return snapshots
 
 
-# --- the zoo on disk ------------------------------------------------------------------------
+# --- building ------------------------------------------------------------------------------
 
 
 @contextlib.contextmanager
@@ -243,56 +248,36 @@ def _locked(folder: Path) -> Iterator[None]:
         yield
 
 
-def _file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
-    write_text_atomic(folder / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-
-
-def _save_measurement(path: Path, record: dict[str, Any]) -> None:
-    import io
-
-    arrays: dict[str, np.ndarray] = {
-        "start_obs": np.asarray(record["start_obs"], np.float32),
-        "assessment_returns": np.asarray(record["assessment_returns"], np.float64),
-        "query_obs": np.asarray(record["query_obs"], np.float32),
-        "deployment_returns": np.asarray(record["deployment_returns"], np.float64),
-        "gate_query_obs": np.asarray(record["gate_query_obs"], np.float32),
-    }
-    if record.get("fingerprint") is not None:
-        arrays["fingerprint"] = np.asarray(record["fingerprint"], np.float64)
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)  # type: ignore[arg-type]  # numpy's stub checks **arrays against allow_pickle
-    write_bytes_atomic(path, buffer.getvalue())
-
-
 def build_zoo(
     folder: Path,
     ctx: SuiteContext,
     recipe: ZooRecipe,
     seed: int = 0,
     progress: Callable[[str], None] = lambda message: None,
-) -> dict[str, Any]:
+) -> ZooManifest:
     """Build (or resume building) the zoo in `folder` for the suite of `ctx`. -> the manifest."""
     folder = Path(folder)
     with _locked(folder):
         manifest_path = folder / MANIFEST
         loaded = ctx.loaded
-        identity = {"suite": loaded.suite.name, "protocol_sha256": loaded.protocol_sha256, "recipe": recipe.to_json()}
+        identity = {
+            "suite": loaded.suite.name,
+            "protocol_sha256": loaded.protocol_sha256,
+            "recipe": recipe.to_json(),
+            "remeasured_from": None,
+        }
         if manifest_path.exists():
             manifest = read_manifest(folder)
-            if {key: manifest.get(key) for key in identity} != identity:
+            if manifest.identity() != identity:
                 raise InputError(
                     "was built with another suite protocol or recipe; choose another folder",
                     file=str(manifest_path),
                     field="recipe",
                 )
         else:
-            manifest = {"format": ZOO_FORMAT, **identity, "seed": seed, "members": {}}
-        if manifest.get("seed") != seed:
-            raise InputError(f"was built with --seed {manifest.get('seed')}", file=str(manifest_path), field="seed")
+            manifest = ZooManifest.model_validate({"format": ZOO_FORMAT, **identity, "seed": seed, "members": {}})
+        if manifest.seed != seed:
+            raise InputError(f"was built with --seed {manifest.seed}", file=str(manifest_path), field="seed")
         specs = member_specs(recipe)
         splits = group_splits([spec.group for spec in specs], recipe)
         policies, measurements = folder / "policies", folder / "measurements"
@@ -318,7 +303,7 @@ def build_zoo(
                     )
         key = jax.random.PRNGKey(seed)
         for index, spec in enumerate(specs):
-            if spec.name in manifest["members"]:
+            if spec.name in manifest.members:
                 continue
             path = policies / f"{spec.name}.ckpt"
             bundle = load_bundle(path) if path.exists() else _make_member(path, ctx, spec, recipe)
@@ -326,26 +311,25 @@ def build_zoo(
                 bundle, ctx, jax.random.fold_in(key, index), recipe.states, recipe.rollouts_per_state
             )
             measurement = measurements / f"{spec.name}.npz"
-            _save_measurement(measurement, record)
-            returns = np.asarray(record["deployment_returns"], np.float64)
-            per_state = returns.mean(axis=1)
-            manifest["members"][spec.name] = {
-                "group": spec.group,
-                "split": splits[spec.group],
-                "origin": spec.origin,
-                "bundle": f"policies/{spec.name}.ckpt",
-                "sha256": bundle.sha256,
-                "measurement": f"measurements/{spec.name}.npz",
-                "measurement_sha256": _file_sha256(measurement),
-                "value": float(per_state.mean()),
-                "value_se": float(per_state.std(ddof=1) / np.sqrt(len(per_state))),
-                "episodes": int(returns.size),
-                "assessment_returns": [float(x) for x in record["assessment_returns"]],
-            }
-            _write_manifest(folder, manifest)
+            save_measurement(measurement, record)
+            per_state = np.asarray(record.deployment_returns, np.float64).mean(axis=1)
+            manifest.members[spec.name] = ZooMember(
+                group=spec.group,
+                split=splits[spec.group],  # type: ignore[arg-type]  # group_splits gives one of SPLITS
+                origin=spec.origin,
+                bundle=f"policies/{spec.name}.ckpt",
+                sha256=bundle.sha256,
+                measurement=f"measurements/{spec.name}.npz",
+                measurement_sha256=file_sha256(measurement),
+                value=float(per_state.mean()),
+                value_se=float(per_state.std(ddof=1) / np.sqrt(len(per_state))),
+                episodes=record.episodes,
+                assessment_returns=[float(x) for x in record.assessment_returns],
+            )
+            write_manifest(folder, manifest)
             progress(
-                f"measured {len(manifest['members'])} of {len(specs)}: {spec.name} "
-                f"J = {manifest['members'][spec.name]['value']:.3f} ({splits[spec.group]})"
+                f"measured {len(manifest.members)} of {len(specs)}: {spec.name} "
+                f"J = {manifest.members[spec.name].value:.3f} ({splits[spec.group]})"
             )
         return manifest
 
@@ -398,75 +382,6 @@ def _make_member(path: Path, ctx: SuiteContext, spec: MemberSpec, recipe: ZooRec
     return _policy_bundle(path, ctx, mixed, params, origin, recipe)
 
 
-# --- reading a zoo --------------------------------------------------------------------------
-
-
-def read_manifest(folder: Path) -> dict[str, Any]:
-    path = Path(folder) / MANIFEST
-    if not path.is_file():
-        raise InputError("is not a zoo (no zoo.json)", file=str(folder))
-    if path.stat().st_size > 64 * 1024 * 1024:
-        raise InputError("is larger than 64 MiB", file=str(path))
-    try:
-        manifest = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"is not valid JSON ({exc})", file=str(path)) from None
-    if not isinstance(manifest, dict) or manifest.get("format") != ZOO_FORMAT:
-        raise InputError(f"is not a format-{ZOO_FORMAT} zoo manifest", file=str(path), field="format")
-    members = manifest.get("members")
-    if not isinstance(members, dict) or len(members) > MAX_MEMBERS:
-        raise InputError(f"must map at most {MAX_MEMBERS} member names to records", file=str(path), field="members")
-    for name, member in members.items():
-        if not isinstance(member, dict) or member.get("split") not in SPLITS:
-            raise InputError(
-                f"needs a split, one of {', '.join(SPLITS)}", file=str(path), field=f"members.{name}.split"
-            )
-    return manifest
-
-
-def check_zoo_fits(manifest: dict[str, Any], ctx: SuiteContext, folder: Path) -> None:
-    if manifest.get("protocol_sha256") != ctx.loaded.protocol_sha256:
-        raise InputError(
-            f"was measured on suite '{manifest.get('suite')}' with another deployment/assessment protocol "
-            f"than {ctx.loaded.path}",
-            file=str(Path(folder) / MANIFEST),
-            field="protocol_sha256",
-        )
-
-
-def member_names(manifest: dict[str, Any], split: str) -> list[str]:
-    return sorted(name for name, member in manifest["members"].items() if member["split"] == split)
-
-
-def member_record(folder: Path, manifest: dict[str, Any], name: str) -> dict[str, Any]:
-    """A member's measurement, checked against the manifest's hash, as `evagate.evaluation.fit.policy_record` gives it."""
-    member = manifest["members"][name]
-    path = Path(folder) / member["measurement"]
-    where = dict(file=str(path))
-    if not path.is_file():
-        raise InputError("is missing", **where)
-    if path.stat().st_size > MAX_MEASUREMENT_BYTES:
-        raise InputError("is larger than the zoo's limit", **where)
-    if _file_sha256(path) != member["measurement_sha256"]:
-        raise CheckpointError("fails its SHA-256 check (the file was modified or damaged)", **where)
-    arrays = load_npz(path, max_bytes=MAX_MEASUREMENT_BYTES)
-    missing = {"deployment_returns", "assessment_returns", "start_obs", "query_obs", "gate_query_obs"} - set(arrays)
-    if missing:
-        raise InputError(f"lacks arrays {sorted(missing)}", **where)
-    returns = arrays["deployment_returns"]
-    return {
-        "checkpoint": f"{Path(folder).name}/{member['bundle']}",
-        "sha256": member["sha256"],
-        "assessment_returns": arrays["assessment_returns"].tolist(),
-        "fingerprint": arrays["fingerprint"].tolist() if "fingerprint" in arrays else None,
-        "start_obs": arrays["start_obs"],
-        "query_obs": arrays["query_obs"],
-        "gate_query_obs": arrays["gate_query_obs"],
-        "deployment_returns": returns,
-        "value": float(returns.mean()),
-    }
-
-
 def remeasure_zoo(
     source: Path,
     base: SuiteContext,
@@ -474,7 +389,7 @@ def remeasure_zoo(
     out: Path,
     seed: int = 0,
     progress: Callable[[str], None] = lambda message: None,
-) -> dict[str, Any]:
+) -> ZooManifest:
     """A copy of the zoo in `source` (measured on suite `base`) for suite `ctx`, which differs
     only in its assessment: every member's assessment behaviour and fingerprint are measured
     anew; its deployment sample, Monte Carlo J and split are kept. Resumable like a build."""
@@ -495,39 +410,38 @@ def remeasure_zoo(
         identity = {
             "suite": ctx.loaded.suite.name,
             "protocol_sha256": ctx.loaded.protocol_sha256,
-            "recipe": manifest["recipe"],
+            "recipe": manifest.recipe,
             "remeasured_from": source.name,
         }
         if path.exists():
             new = read_manifest(out)
-            if {key: new.get(key) for key in identity} != identity:
+            if new.identity() != identity:
                 raise InputError("holds another zoo; choose another folder", file=str(path), field="protocol_sha256")
         else:
-            new = {"format": ZOO_FORMAT, **identity, "seed": seed, "members": {}}
+            new = ZooManifest.model_validate({"format": ZOO_FORMAT, **identity, "seed": seed, "members": {}})
         if not (out / "policies").exists():
             shutil.copytree(source / "policies", out / "policies")
         key = jax.random.PRNGKey(seed)
-        for index, (name, member) in enumerate(sorted(manifest["members"].items())):
-            if name in new["members"]:
+        for index, (name, member) in enumerate(sorted(manifest.members.items())):
+            if name in new.members:
                 continue
-            record = member_record(source, manifest, name)
-            bundle = load_bundle(out / member["bundle"])
+            bundle = load_bundle(out / member.bundle)
             from evagate.evaluation.measure import measure_behaviour, measure_fingerprint
 
             behaviour = measure_behaviour(bundle, ctx, jax.random.fold_in(key, index))
-            fingerprint = measure_fingerprint(bundle, behaviour.start_obs)
-            record.update(
-                start_obs=behaviour.start_obs,
-                assessment_returns=behaviour.mean_returns.tolist(),
-                fingerprint=None if fingerprint is None else fingerprint.tolist(),
+            record = member_record(source, manifest, name).with_assessment(
+                behaviour.start_obs,
+                np.asarray(behaviour.mean_returns, np.float64),
+                measure_fingerprint(bundle, behaviour.start_obs),
             )
             measurement = out / "measurements" / f"{name}.npz"
-            _save_measurement(measurement, record)
-            new["members"][name] = {
-                **member,
-                "measurement_sha256": _file_sha256(measurement),
-                "assessment_returns": record["assessment_returns"],
-            }
-            _write_manifest(out, new)
-            progress(f"remeasured {len(new['members'])} of {len(manifest['members'])}: {name}")
+            save_measurement(measurement, record)
+            new.members[name] = member.model_copy(
+                update={
+                    "measurement_sha256": file_sha256(measurement),
+                    "assessment_returns": [float(x) for x in record.assessment_returns],
+                }
+            )
+            write_manifest(out, new)
+            progress(f"remeasured {len(new.members)} of {len(manifest.members)}: {name}")
         return new

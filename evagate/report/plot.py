@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import os
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -14,17 +15,21 @@ from evagate.report.record import CONFORMAL, LEMMA
 
 
 def calibration_plot(
-    entries: list[dict[str, Any]], half_widths: dict[str, float], threshold: float, path: str | Path, title: str
+    points: Sequence[tuple[float, float]],
+    half_widths: dict[str, float],
+    threshold: float,
+    path: str | Path,
+    title: str,
 ) -> Path:
-    """entries: calibration entries ({"value": J, "gate_j_hat" or "predicted": J_hat}); half_widths: per interval kind.
-    A policy whose interval misses its J is drawn in red."""
+    """points: each calibration policy's (Monte Carlo J, J_hat as the gate computes it);
+    half_widths: per interval kind. A policy whose interval misses its J is drawn in red."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    truth = [entry["value"] for entry in entries]
-    predicted = [entry.get("gate_j_hat", entry["predicted"]) for entry in entries]  # J_hat as the gate computes it
+    truth = [j for j, _ in points]
+    predicted = [j_hat for _, j_hat in points]
     fig, ax = plt.subplots(figsize=(5.5, 5))
     offsets = {LEMMA: -0.12, CONFORMAL: 0.12}
     colours = {LEMMA: "tab:blue", CONFORMAL: "tab:orange"}
@@ -32,7 +37,7 @@ def calibration_plot(
     pad = 0.1 * max(span[1] - span[0], 1e-3)
     for kind, half in half_widths.items():
         if not math.isfinite(half):
-            ax.plot([], [], " ", label=f"{kind}: unbounded with {len(entries)} policies")
+            ax.plot([], [], " ", label=f"{kind}: unbounded with {len(points)} policies")
             continue
         width = pad * offsets[kind]
         for j, j_hat in zip(truth, predicted, strict=False):

@@ -19,6 +19,7 @@ from evagate.bundle import (
 )
 from evagate.evaluation.fit import calibration_entry
 from evagate.evaluation.measure import SuiteContext
+from evagate.evaluation.records import CalibrationEntry, PolicyRecord
 from evagate.nets.predictor import predicted_values_fn
 from evagate.train.config import TrainSpec, pairing_lag_updates
 from evagate.train.eva_a2c import TrainFns
@@ -54,7 +55,7 @@ def sweep_summary(rows: list[dict[str, Any]], spec: TrainSpec, suite_name: str, 
 
 def calibration_entries(
     fns: TrainFns, state: RunnerState, label: str, gate_queries: Callable[[int], np.ndarray] | None = None
-) -> list[dict[str, Any]]:
+) -> list[CalibrationEntry]:
     """Per held-out policy: its Xi_A, its Monte Carlo value, and the final predictor's error on it;
     with `gate_queries(policy index) -> query_obs [N, obs]`, also J_hat as the gate computes it, on
     an independent draw of query states per policy.
@@ -81,23 +82,23 @@ def calibration_entries(
             predict(state.predictor_params, fns.start_obs, jnp.asarray(xi), jnp.asarray(query_obs[mine]))
         )
         gate_predicted = None
+        gate_obs = np.zeros((0, *query_obs.shape[1:]), np.float32)
         if gate_queries is not None:
+            gate_obs = gate_queries(int(index))
             gate_predicted = np.asarray(
-                predict(
-                    state.predictor_params,
-                    fns.start_obs,
-                    jnp.asarray(xi),
-                    jnp.asarray(gate_queries(int(index)), jnp.float32),
-                )
+                predict(state.predictor_params, fns.start_obs, jnp.asarray(xi), jnp.asarray(gate_obs, jnp.float32))
             )
-        record = {
-            "checkpoint": f"{label} update {int(index)} (held out)",
-            "sha256": "",
-            "assessment_returns": xi.tolist(),
-            "deployment_returns": returns,
-            "value": float(returns.mean()),
-        }
-        entries.append({**calibration_entry(record, predicted, gate_predicted), "episodes": int(mine.sum())})
+        record = PolicyRecord(
+            checkpoint=f"{label} update {int(index)} (held out)",
+            sha256="",
+            assessment_returns=np.asarray(xi, np.float64),
+            fingerprint=None,
+            start_obs=np.asarray(fns.start_obs),
+            query_obs=query_obs[mine],
+            gate_query_obs=gate_obs,
+            deployment_returns=returns,
+        )
+        entries.append(calibration_entry(record, predicted, gate_predicted))
     return entries
 
 
@@ -131,7 +132,9 @@ def write_seed_bundle(
             "method": "held-out",
             "note": "every n-th policy of the run was held out from the predictor's fit; these are the newest",
             "provenance": "in-run",
-            "policies": calibration_entries(fns, state, f"seed {seed}", _gate_queries(ctx, seed)),
+            "policies": [
+                entry.to_json() for entry in calibration_entries(fns, state, f"seed {seed}", _gate_queries(ctx, seed))
+            ],
         },
     )
     path.parent.mkdir(parents=True, exist_ok=True)
