@@ -108,7 +108,9 @@ def test_co_learned_predictor_beats_its_initialisation_on_held_out_policies(run,
     # The same held-out data, scored by the predictor as it was initialised.
     from evagate.train.driver import load_checkpoint
 
-    template = jax.jit(jax.vmap(fns.init))(jax.vmap(jax.random.PRNGKey)(np.arange(1)))
+    # The seed-0 initial state, with the run's leading seed axis; fns.init is the driver's own
+    # (train_fns caches it), so its compiled initialiser is reused.
+    template = jax.tree_util.tree_map(lambda x: x[None], jax.jit(fns.init)(jax.random.PRNGKey(0)))
     state, _ = load_checkpoint(out, template)
     seed0 = jax.tree_util.tree_map(lambda x: x[0], state)
     initial = seed0.replace(predictor_params=jax.tree_util.tree_map(lambda x: x[0], template.predictor_params))
@@ -117,13 +119,17 @@ def test_co_learned_predictor_beats_its_initialisation_on_held_out_policies(run,
     assert trained < 0.75 * untrained, (trained, untrained)
 
 
-def test_resume_reproduces_the_uninterrupted_run_exactly(run, spec, ctx, tmp_path):
+def test_resume_reproduces_the_uninterrupted_run_exactly(run, spec, ctx, tmp_path, caplog):
+    """Killed after its second checkpoint and resumed: the same metrics and weights, and in one
+    process the resumed state (restored from disk) calls the update compiled for the fresh run."""
     straight_out, straight_bundles, straight_rows = run
     out = tmp_path / "resumed"
-    assert run_training(spec, ctx, out, stop_after=40) == []  # "killed" after its second checkpoint
-    with pytest.raises(InputError, match="--resume"):
-        run_training(spec, ctx, out)
-    resumed = run_training(spec, ctx, out, resume=True)
+    with jax.log_compiles(True), caplog.at_level("WARNING"):
+        assert run_training(spec, ctx, out, stop_after=40) == []
+        with pytest.raises(InputError, match="--resume"):
+            run_training(spec, ctx, out)
+        resumed = run_training(spec, ctx, out, resume=True)
+    assert not [r for r in caplog.records if "jit(update)" in r.getMessage()]
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert rows == straight_rows
     for mine, theirs in zip(resumed, straight_bundles, strict=False):

@@ -72,6 +72,18 @@ def _store(directory: Path, key: str, exported) -> None:
     os.replace(tmp, path)
 
 
+@functools.lru_cache(maxsize=64)
+def _loaded(directory: str, key: str) -> Callable:
+    """The export stored for `key`, jitted: loaded and compiled once per process, however many
+    gates a process runs (a batch, a benchmark). Raises LookupError when none is stored (not cached)."""
+    import jax
+
+    stored = _stored(Path(directory), key)
+    if stored is None:
+        raise LookupError(key)
+    return jax.jit(stored.call)
+
+
 def _drop(directory: Path, key: str) -> None:
     for path in directory.glob(f"{key}-*.jaxexport"):
         path.unlink(missing_ok=True)
@@ -105,19 +117,20 @@ def exported_call(fn: Callable, args: tuple, name: dict[str, Any]) -> Callable[[
 
     def run():
         try:
-            stored = _stored(folder, key)
-        except OSError:
-            stored = None
-        if stored is not None:
-            try:
-                return stored.call(*leaves)
-            except Exception:  # deserializes but does not run: traced again below
-                _drop(folder, key)
+            return _loaded(str(folder), key)(*leaves)
+        except (LookupError, OSError):  # not stored yet
+            pass
+        except Exception:  # deserializes but does not run: traced again below
+            _drop(folder, key)
+            _loaded.cache_clear()
         try:
             made = fresh()
         except Exception:  # an export JAX cannot make or store: trace as usual
             _drop(folder, key)
             return fn(*args)
-        return made.call(*leaves)
+        try:
+            return _loaded(str(folder), key)(*leaves)  # the copy just stored, compiled once for the process
+        except Exception:
+            return made.call(*leaves)
 
     return run

@@ -108,7 +108,10 @@ def _initial_states(fns: TrainFns, keys: jax.Array) -> RunnerState:
     2-core machine (gdb: jax::QrFactorization in jax::ParallelBatchMap, all workers idle)."""
     init = jax.jit(fns.init)
     states = [init(key) for key in keys]
-    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
+    # Strongly typed, as a state restored from a checkpoint is (some environments' resets give
+    # weakly typed scalars): a resumed run then calls the update compiled for the fresh one.
+    stacked = lambda *leaves: jax.lax.convert_element_type(jnp.stack(leaves), leaves[0].dtype)
+    return jax.tree_util.tree_map(stacked, *states)
 
 
 @dataclass(frozen=True)
