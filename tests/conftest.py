@@ -43,6 +43,20 @@ def release_compiled_kernels() -> None:
     if training is not None:
         training.clear_compiled_updates()
     gc.collect()
+    _return_freed_memory()
+
+
+def _return_freed_memory() -> None:
+    """Hand the heap's free pages back to the system (glibc keeps them otherwise): after a module
+    that compiled Brax programs the process holds about 2 GB of which 1.4 GB is free."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name:
+        libc = ctypes.CDLL(name)
+        if hasattr(libc, "malloc_trim"):
+            libc.malloc_trim(0)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -51,6 +65,35 @@ def _release_kernels_after_each_module():
     released when it ends, so the mappings the process holds stay bounded."""
     yield
     release_compiled_kernels()
+
+
+# Modules by their measured time alone, longest first. The whole suite runs on one worker per core
+# (pytest-xdist, `-n 2 --dist loadgroup`); a worker takes a whole module (its module and session
+# fixtures are built once), and handing out the longest first keeps the two workers' ends close.
+LONGEST_FIRST = (
+    "test_zoo.py",
+    "test_train.py",
+    "test_devices.py",
+    "test_gate_floor.py",
+    "test_brax_train.py",
+    "test_ope.py",
+    "test_population.py",
+    "test_brax_cli.py",
+    "test_penalty_gradient.py",
+    "test_networks.py",
+    "test_gymnasium_cli.py",
+    "test_pairing.py",
+)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Whole modules in `LONGEST_FIRST` order, each one xdist group (before xdist names the groups)."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: modules stay whole
+    for item in items:
+        if not item.get_closest_marker("xdist_group"):
+            item.add_marker(pytest.mark.xdist_group(item.path.name))
 
 
 @pytest.fixture(scope="session")

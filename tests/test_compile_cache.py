@@ -155,16 +155,16 @@ def test_the_export_key_changes_with_any_traced_package(monkeypatch):
 def test_an_export_is_loaded_and_compiled_once_per_process(tmp_path, monkeypatch):
     """Many gates in one process (a batch, a benchmark) read a stored export once and reuse its
     compiled kernel; the results are the traced function's."""
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
     from evagate.runtime import exported
 
     monkeypatch.setenv(exported.EXPORT_ENV, str(tmp_path / "exported"))
-    exported._loaded.cache_clear()
-    reads = []
-    real_stored = exported._stored
-    monkeypatch.setattr(exported, "_stored", lambda *a: reads.append(a) or real_stored(*a))
+    loads = []
+    deserialize = jax.export.deserialize
+    monkeypatch.setattr(jax.export, "deserialize", lambda data: loads.append(1) or deserialize(data))
 
     def kernel(x, y):
         return jnp.sin(x) * y
@@ -172,7 +172,6 @@ def test_an_export_is_loaded_and_compiled_once_per_process(tmp_path, monkeypatch
     args = (np.arange(4, dtype=np.float32), np.float32(2.0))
     results = [exported.exported_call(kernel, args, {"name": "test-kernel"})() for _ in range(3)]
     assert len(list((tmp_path / "exported").iterdir())) == 1
-    assert len(reads) == 2  # once before the export existed, once after it was stored
+    assert len(loads) == 1  # stored by the first call, read back once, then reused
     for result in results:
         np.testing.assert_allclose(result, np.sin(args[0]) * 2.0, rtol=1e-6)
-    exported._loaded.cache_clear()

@@ -104,17 +104,20 @@ def test_two_processes_train_one_sharded_run_together(tmp_path):
     the same run trained by one process."""
     import json
 
-    # Three updates of 64 envs never reach the predictor's warm-up, so the penalty could not act:
-    # beta 0 leaves it out of the program, which compiles faster (the sharded penalty is the test above's).
+    # The jittable gridworld, three updates of 16 envs x 100 steps: they never reach the predictor's
+    # warm-up, so the penalty could not act; beta 0 leaves it out of the program, which compiles
+    # faster (the sharded penalty is the test above's).
     common = [
         "-m",
         "evagate",
         "--no-cache",
         "train",
         "--suite",
-        "suites/breakout.yaml",
+        "tests/assets/gridworld_npz.yaml",
+        "--envs",
+        "16",
         "--steps",
-        "19200",
+        "4800",
         "--seeds",
         "2",
         "--beta",

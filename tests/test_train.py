@@ -31,7 +31,7 @@ SUITE = ROOT / "suites" / "breakout.yaml"
 RANDOM_POLICY_RETURN = 0.45  # measured: a uniform policy scores 0.38-0.50 per Breakout episode
 
 
-# The small run of the vmapped-seed and beta-sweep tests (one configuration, so one compiled update).
+# The small run of the vmapped seeds-and-betas test.
 SEEDS_CONFIG = dict(
     num_envs=16,
     num_steps=32,
@@ -233,48 +233,36 @@ def test_frozen_predictor_stays_fixed_and_gives_feedback_from_the_start(run, spe
         np.testing.assert_array_equal(x, y)
 
 
-def test_vmapped_seeds_each_reproduce_their_lone_run(ctx, tmp_path):
-    """Seeds 0 and 1 trained together (vmapped) against seed 1 alone: the same episodes and losses,
-    past the warm-up into the penalty; and the two vmapped seeds differ from each other."""
+def test_seeds_and_betas_vmapped_in_one_job_each_reproduce_their_lone_run(ctx, tmp_path):
+    """`--seeds 2 --beta 0,0.01`: four cells (beta x seed) trained together. The (0.01, seed 1) cell
+    gives seed 1 trained alone at 0.01: the same episodes and losses, past the warm-up into the
+    penalty; the two seeds differ; the beta = 0 cells never apply the penalty (standard A2C); each
+    cell gets its own bundle (with its own beta in the metadata) and the summary a row per beta."""
     config = config_for_suite(ctx, **SEEDS_CONFIG)
-    together = TrainSpec(config=config, seed=0, num_seeds=2, checkpoint_every=12)
-    alone = replace(together, seed=1, num_seeds=1)
-    rows = {}
-    for name, spec in (("together", together), ("alone", alone)):
-        bundles = run_training(spec, ctx, tmp_path / name)
-        assert [p.name for p in bundles] == [f"seed-{s}.ckpt" for s in range(spec.seed, spec.seed + spec.num_seeds)]
-        rows[name] = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
-    second = [r for r in rows["together"] if r["seed"] == 1]
-    first = [r for r in rows["together"] if r["seed"] == 0]
-    assert len(second) == len(rows["alone"]) == 12
-    assert any(r["penalty_active"] for r in second)
-    assert [r["episodic_return"] for r in second] == [r["episodic_return"] for r in rows["alone"]]
-    np.testing.assert_allclose([r["loss"] for r in second], [r["loss"] for r in rows["alone"]], rtol=1e-4, atol=1e-6)
-    assert [r["episodic_return"] for r in first] != [r["episodic_return"] for r in second]
-
-
-def test_a_beta_sweep_is_one_vmapped_job_whose_cells_are_their_lone_runs(ctx, tmp_path):
-    """`--beta 0,0.01` with seed 1: the beta = 0.01 cell reproduces seed 1 trained alone at 0.01,
-    the beta = 0 cell never applies the penalty (standard A2C), and each cell gets its own bundle
-    (with its own beta in the metadata) and a row of the summary table."""
-    config = config_for_suite(ctx, **SEEDS_CONFIG)  # the vmapped-seeds test's: its compiled update is shared
     alone = TrainSpec(config=config, seed=1, num_seeds=1, checkpoint_every=12)
-    sweep = replace(alone, betas=(0.0, 0.01))
+    sweep = replace(alone, seed=0, num_seeds=2, betas=(0.0, 0.01))
     run_training(alone, ctx, tmp_path / "alone")
     bundles = run_training(sweep, ctx, tmp_path / "sweep")
-    assert [str(p.relative_to(tmp_path / "sweep")) for p in bundles] == ["beta0/seed-1.ckpt", "beta0.01/seed-1.ckpt"]
+    assert [str(p.relative_to(tmp_path / "sweep")) for p in bundles] == [
+        "beta0/seed-0.ckpt",
+        "beta0/seed-1.ckpt",
+        "beta0.01/seed-0.ckpt",
+        "beta0.01/seed-1.ckpt",
+    ]
     rows = [json.loads(line) for line in (tmp_path / "sweep" / "metrics.jsonl").read_text().splitlines()]
     lone = [json.loads(line) for line in (tmp_path / "alone" / "metrics.jsonl").read_text().splitlines()]
-    cell = {beta: [r for r in rows if r["beta"] == beta] for beta in (0.0, 0.01)}
-    assert [r["episodic_return"] for r in cell[0.01]] == [r["episodic_return"] for r in lone]
-    np.testing.assert_allclose([r["loss"] for r in cell[0.01]], [r["loss"] for r in lone], rtol=1e-4, atol=1e-6)
-    assert any(r["penalty_active"] for r in cell[0.01])
-    assert not any(r["penalty_active"] for r in cell[0.0]) and all(r["penalty"] == 0.0 for r in cell[0.0])
-    assert [r["episodic_return"] for r in cell[0.0]] != [r["episodic_return"] for r in cell[0.01]]
-    from evagate.bundle import load_bundle
-
-    assert [load_bundle(p).metadata.training["config"]["beta"] for p in bundles] == [0.0, 0.01]
+    cell = {(b, s): [r for r in rows if r["beta"] == b and r["seed"] == s] for b in (0.0, 0.01) for s in (0, 1)}
+    assert len(cell[(0.01, 1)]) == len(lone) == 12
+    assert [r["episodic_return"] for r in cell[(0.01, 1)]] == [r["episodic_return"] for r in lone]
+    np.testing.assert_allclose([r["loss"] for r in cell[(0.01, 1)]], [r["loss"] for r in lone], rtol=1e-4, atol=1e-6)
+    assert any(r["penalty_active"] for r in cell[(0.01, 1)])
+    assert [r["episodic_return"] for r in cell[(0.01, 0)]] != [r["episodic_return"] for r in cell[(0.01, 1)]]
+    for seed in (0, 1):
+        assert not any(r["penalty_active"] for r in cell[(0.0, seed)])
+        assert all(r["penalty"] == 0.0 for r in cell[(0.0, seed)])
+    assert [r["episodic_return"] for r in cell[(0.0, 1)]] != [r["episodic_return"] for r in cell[(0.01, 1)]]
+    assert [load_bundle(p).metadata.training["config"]["beta"] for p in bundles] == [0.0, 0.0, 0.01, 0.01]
     summary = (tmp_path / "sweep" / "summary.md").read_text()
-    assert "| 0 | 1 |" in summary and "| 0.01 | 1 |" in summary
+    assert "| 0 | 2 |" in summary and "| 0.01 | 2 |" in summary
     with pytest.raises(ValueError, match="largest beta"):
         run_training(replace(sweep, betas=(0.0, 0.1)), ctx, tmp_path / "inconsistent")
