@@ -5,8 +5,6 @@ update, an episode spans several updates, so the two pairings name different pol
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import numpy as np
 import pytest
@@ -23,7 +21,6 @@ SUITE = ROOT / "tests" / "assets" / "gridworld_npz.yaml"
 STEPS_PER_UPDATE, UPDATES = 4, 20
 
 
-@functools.cache  # each pairing's run serves every test
 def run_updates(pairing: str):
     ctx = SuiteContext.build(load_suite(SUITE))
     config = config_for_suite(
@@ -44,6 +41,12 @@ def run_updates(pairing: str):
     return config, jax.device_get(state), fns
 
 
+@pytest.fixture(scope="module")
+def runs():
+    """Each pairing's 20 updates, shared by the tests."""
+    return {pairing: run_updates(pairing) for pairing in ("end", "centre")}
+
+
 def test_the_centre_of_the_discount_weights():
     ctx = SuiteContext.build(load_suite(SUITE))
     assert pairing_age(config_for_suite(ctx, assessment_pairing="centre")) == 10  # (0 + ... + 19) / 20 = 9.5
@@ -55,10 +58,10 @@ def test_the_centre_of_the_discount_weights():
 
 @pytest.mark.parametrize("pairing", ["end", "centre"])
 @pytest.mark.slow
-def test_episodes_in_progress_carry_the_policy_of_their_pairing_step(pairing):
+def test_episodes_in_progress_carry_the_policy_of_their_pairing_step(pairing, runs):
     """An episode of age a after U updates took its step of age min(a - 1, centre) in update
     floor((U T - a + that age) / T): the policy that acted then is its pair."""
-    config, state, _ = run_updates(pairing)
+    config, state, _ = runs[pairing]
     age, policy = state.episodes.age, state.episodes.pair_policy
     started = age >= 1  # reset episodes (age 0) have not acted yet
     pair_step_age = np.minimum(age - 1, pairing_age(config))
@@ -70,11 +73,11 @@ def test_episodes_in_progress_carry_the_policy_of_their_pairing_step(pairing):
 
 
 @pytest.mark.slow
-def test_buffer_entries_hold_their_pair_policy_and_its_xi():
+def test_buffer_entries_hold_their_pair_policy_and_its_xi(runs):
     """ "end" pairs each finished episode with the update it ended in (Algorithm 1); "centre" with an
     earlier one for episodes that ran past their centre. Held-out policies' episodes never enter the fit."""
     for pairing in ("end", "centre"):
-        config, state, _ = run_updates(pairing)
+        config, state, _ = runs[pairing]
         fit, held = state.buffer, state.calibration
         assert fit.valid.sum() >= 20 and held.valid.sum() >= 3
         fit_policy, held_policy = fit.policy_index[fit.valid], held.policy_index[held.valid]
@@ -94,12 +97,12 @@ def test_buffer_entries_hold_their_pair_policy_and_its_xi():
 
 
 @pytest.mark.slow
-def test_calibration_keeps_the_held_out_policies_whose_episodes_have_all_ended():
+def test_calibration_keeps_the_held_out_policies_whose_episodes_have_all_ended(runs):
     """Held out: updates 4, 9, 14, 19 of 20. "end": each policy's episodes end in its own update, so
     all four count. "centre": an episode paired at age 10 may run 9 more steps (3 updates of 4), so
     policy 19's are still running and it is left out; the ring is sized to hold the others whole."""
     for pairing, expected in (("end", [4, 9, 14, 19]), ("centre", [4, 9, 14])):
-        config, state, fns = run_updates(pairing)
+        config, state, fns = runs[pairing]
         assert pairing_lag_updates(config) == (0 if pairing == "end" else 3)
         assert state.calibration.valid.shape[0] == calibration_slots(config)
         entries = calibration_entries(fns, state, "test")

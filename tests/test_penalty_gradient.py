@@ -21,8 +21,6 @@ when M is small (Jensen's gap).
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -266,8 +264,9 @@ def mean_episode_length(theta, transitions, mu):
     return mu @ jnp.linalg.solve(jnp.eye(N_STATES) - p_pi, jnp.ones(N_STATES))
 
 
-@functools.cache
+@pytest.fixture(scope="module")
 def batch_estimates():
+    """Penalty-gradient estimates of RUNS training runs, MEASURED batches each, and the exact gradient."""
     transitions, rewards, phi, mu, theta = make_mdp(jax.random.PRNGKey(7))
     parts = training_parts(transitions, rewards, mu)
     runs = jax.jit(jax.vmap(lambda k: training_estimates(k, parts, theta, phi)))
@@ -296,8 +295,8 @@ def test_exact_gradient_of_eq_13_is_what_the_linear_solve_says():
 
 
 @pytest.mark.slow
-def test_mean_penalty_gradient_estimate_matches_eq_13():
-    estimates, exact = batch_estimates()
+def test_mean_penalty_gradient_estimate_matches_eq_13(batch_estimates):
+    estimates, exact = batch_estimates
     mean = estimates.mean(axis=0)
     assert cosine(mean, exact) >= 0.99, (mean, exact)  # measured: 0.9999
     assert 0.9 < np.linalg.norm(mean) / np.linalg.norm(exact) < 1.1  # measured: 0.97
