@@ -1,4 +1,4 @@
-"""Assessment and deployment rollouts: jitted, fixed horizon, alive-masked.
+"""Assessment and deployment rollouts: jitted, fixed horizon, alive-masked (`evagate.envs.unroll`).
 
 Rewards after the first `terminated | truncated` are masked out, and adapters never reset by
 themselves, so a fixed-horizon assessment can never be contaminated by a new episode.
@@ -13,9 +13,9 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from evagate.envs.base import EnvAdapter
+from evagate.envs.unroll import discounted_sum, unroll
 from evagate.nets.policy import Policy
 
 
@@ -31,19 +31,9 @@ def discounted_return(
     gamma: float,
 ) -> jax.Array:
     """g(h) = sum_{t<H} gamma^t r_t of one rollout from (obs, state), masked after the first done. -> []"""
-
-    def step(carry, step_key):
-        obs, state, alive, discount, total = carry
-        act_key, env_key = jax.random.split(step_key)
-        action = policy.action(policy_params, obs, act_key)
-        out = env.step(env_key, state, action, env_params)
-        total = total + alive * discount * out.reward
-        alive = alive * (1.0 - jnp.logical_or(out.terminated, out.truncated).astype(jnp.float32))
-        return (out.obs, out.state, alive, discount * gamma, total), None
-
-    init = (obs, state, jnp.float32(1.0), jnp.float32(1.0), jnp.float32(0.0))
-    (_, _, _, _, total), _ = jax.lax.scan(step, init, jax.random.split(key, horizon))
-    return total
+    act = lambda o, act_key: (policy.action(policy_params, o, act_key), None)
+    rewards, alive = unroll(env, env_params, act, obs, state, key, horizon, lambda step: (step.reward, step.alive))
+    return discounted_sum(rewards, alive, gamma)
 
 
 @functools.cache

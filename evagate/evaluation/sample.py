@@ -6,9 +6,9 @@ from __future__ import annotations
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from evagate.envs.base import EnvAdapter
+from evagate.envs.unroll import unroll
 from evagate.errors import InputError
 from evagate.nets.policy import Policy
 
@@ -24,15 +24,8 @@ def sample_start_states(
 
     def rollout(policy_params, reset_k, roll_k):
         obs, state = env.reset(reset_k, params)
-
-        def step(carry, step_key):
-            obs, state, alive = carry
-            act_key, env_key = jax.random.split(step_key)
-            out = env.step(env_key, state, policy.action(policy_params, obs, act_key), params)
-            done = jnp.logical_or(out.terminated, out.truncated)
-            return (out.obs, out.state, alive & ~done), (state, alive)
-
-        return jax.lax.scan(step, (obs, state, jnp.bool_(True)), jax.random.split(roll_k, steps))[1]
+        act = lambda o, act_key: (policy.action(policy_params, o, act_key), None)
+        return unroll(env, params, act, obs, state, roll_k, steps, lambda step: (step.state, step.alive))
 
     # The parameters are an argument, not a closure: restored arrays are numpy, and a traced
     # index into a numpy array fails.

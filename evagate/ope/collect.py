@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.envs.base import EnvAdapter
+from evagate.envs.unroll import Step, unroll
 from evagate.nets.policy import Policy
 from evagate.ope.data import LoggedData
 
@@ -47,28 +48,22 @@ def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: 
             return action, log_policy
         return action, jnp.logaddexp(jnp.log1p(-epsilon) + log_policy, jnp.log(epsilon) + log_uniform)
 
+    def logged(step: Step) -> tuple:
+        """A step as the log keeps it: zeros (probability 1) once the episode has ended."""
+        alive = step.alive
+        return (
+            jnp.where(alive, step.obs, jnp.zeros_like(step.obs)),
+            jnp.where(alive, step.action, jnp.zeros_like(step.action)),
+            jnp.where(alive, step.reward, 0.0),
+            jnp.where(alive, step.info, 0.0 if continuous else 1.0),
+            alive,
+        )
+
     def episode(policy_params, env_params, key):
         reset_key, rollout_key = jax.random.split(key)
         obs, state = env.reset(reset_key, env_params)
-
-        def step(carry, step_key):
-            obs, state, alive = carry
-            act_key, env_key = jax.random.split(step_key)
-            action, behaviour = behaviour_action(policy_params, obs, act_key)
-            out = env.step(env_key, state, action, env_params)
-            record = (
-                jnp.where(alive, obs, jnp.zeros_like(obs)),
-                jnp.where(alive, action, jnp.zeros_like(action)),
-                jnp.where(alive, out.reward, 0.0),
-                jnp.where(alive, behaviour, 0.0 if continuous else 1.0),
-                alive,
-            )
-            alive = alive & ~jnp.logical_or(out.terminated, out.truncated)
-            return (out.obs, out.state, alive), record
-
-        _, (obs, actions, rewards, probs, alive) = jax.lax.scan(
-            step, (obs, state, jnp.bool_(True)), jax.random.split(rollout_key, horizon)
-        )
+        act = lambda o, act_key: behaviour_action(policy_params, o, act_key)
+        obs, actions, rewards, probs, alive = unroll(env, env_params, act, obs, state, rollout_key, horizon, logged)
         return {"obs": obs, "actions": actions, "rewards": rewards, "behaviour": probs, "lengths": alive.sum()}
 
     return jax.jit(

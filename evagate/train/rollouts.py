@@ -9,6 +9,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from evagate.envs.unroll import unroll
 from evagate.train.parts import TrainParts
 from evagate.train.state import Episodes, RunnerState, Transition
 
@@ -31,18 +32,16 @@ def assessment_rollouts(parts: TrainParts, params: Any, key: jax.Array, act: Act
 
     def one(stored, rollout_key):
         obs, state = assessment.reset_to(stored, assess_params)
-
-        def step(carry, step_key):
-            obs, state, alive = carry
-            act_key, env_key = jax.random.split(step_key)
-            obs = obs.astype(jnp.float32)
-            action = act(obs, act_key)
-            out = assessment.step(env_key, state, action, assess_params)
-            done = jnp.logical_or(out.terminated, out.truncated)
-            return (out.obs, out.state, alive * (1.0 - done)), (obs, action, out.reward, alive)
-
-        init_carry = (obs, state, jnp.float32(1.0))
-        return jax.lax.scan(step, init_carry, jax.random.split(rollout_key, config.assessment_horizon))[1]
+        return unroll(
+            assessment,
+            assess_params,
+            lambda o, act_key: (act(o.astype(jnp.float32), act_key), None),
+            obs,
+            state,
+            rollout_key,
+            config.assessment_horizon,
+            lambda step: (step.obs.astype(jnp.float32), step.action, step.reward, step.alive.astype(jnp.float32)),
+        )
 
     keys = jax.random.split(key, (parts.k, config.rollouts_per_state))
     return AssessmentRollouts(*jax.vmap(lambda s, ks: jax.vmap(lambda kk: one(s, kk))(ks))(parts.start_states, keys))

@@ -1,0 +1,75 @@
+"""One policy-in-environment unroll (Brax's `generate_unroll` is the model): a fixed number of
+steps from a given state, alive-masked after the first `terminated | truncated`. Assessment and
+deployment returns, start-state sampling and OPE logging are each this unroll and a `record` of
+what they keep per step; training's batch, which resets finished episodes, has its own step
+(`evagate.train.rollouts.env_step`).
+
+Adapters never reset by themselves, so the steps after an episode ended still run, on a state
+that no longer changes the record: every consumer masks them with `alive`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from evagate.envs.base import EnvAdapter
+
+# (obs, key) -> (action, info): what the acting policy chose, and anything it reports beside it
+# (a behaviour policy's probability of its action, for OPE).
+Act = Callable[[jax.Array, jax.Array], tuple[jax.Array, Any]]
+
+
+class Step(NamedTuple):
+    """One step t of an unroll: what the policy saw and did, and what came of it."""
+
+    obs: jax.Array  # o_t
+    state: Any  # s_t, the environment state the action was taken in
+    action: jax.Array
+    info: Any  # the second result of `act`
+    reward: jax.Array  # r_t
+    alive: jax.Array  # bool: no episode end before step t
+
+
+def unroll(
+    env: EnvAdapter,
+    env_params: Any,
+    act: Act,
+    obs: jax.Array,
+    state: Any,
+    key: jax.Array,
+    horizon: int,
+    record: Callable[[Step], Any],
+) -> Any:
+    """`horizon` steps of `act` from (obs, state) -> `record(step)` of each, stacked `[horizon, ...]`.
+
+    Each step's key is split into the action's key and the environment's, in that order."""
+
+    def body(carry, step_key):
+        obs, state, alive = carry
+        act_key, env_key = jax.random.split(step_key)
+        action, info = act(obs, act_key)
+        out = env.step(env_key, state, action, env_params)
+        kept = record(Step(obs, state, action, info, out.reward, alive))
+        done = jnp.logical_or(out.terminated, out.truncated)
+        return (out.obs, out.state, alive & ~done), kept
+
+    return jax.lax.scan(body, (obs, state, jnp.bool_(True)), jax.random.split(key, horizon))[1]
+
+
+def discounted_sum(rewards: jax.Array, alive: jax.Array, gamma: float) -> jax.Array:
+    """g = sum_t gamma^t r_t over the alive steps of `rewards` `[H]`, accumulated in step order
+    with a running discount, as a return is summed while it is earned. -> []"""
+    assert rewards.ndim == 1 and alive.shape == rewards.shape, (rewards.shape, alive.shape)
+
+    def body(carry, step):
+        total, discount = carry
+        reward, live = step
+        return (total + live * discount * reward, discount * gamma), None
+
+    init = (jnp.float32(0.0), jnp.float32(1.0))
+    (total, _), _ = jax.lax.scan(body, init, (rewards, alive.astype(jnp.float32)))
+    return total
