@@ -72,17 +72,19 @@ def _release_kernels_after_each_module():
 # fixtures are built once), and handing out the longest first keeps the two workers' ends close.
 LONGEST_FIRST = (
     "test_zoo.py",
-    "test_train.py",
     "test_devices.py",
+    "test_train.py",
     "test_gate_floor.py",
     "test_brax_train.py",
-    "test_ope.py",
     "test_population.py",
+    "test_ope.py",
     "test_brax_cli.py",
     "test_penalty_gradient.py",
+    "test_minatar_bundles.py",
+    "test_pairing.py",
+    "test_compile_cache.py",
     "test_networks.py",
     "test_gymnasium_cli.py",
-    "test_pairing.py",
 )
 
 

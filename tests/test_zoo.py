@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import ROOT, suite_variant
+from conftest import ROOT, release_compiled_kernels, suite_variant
 from evagate.bundle import load_bundle
 from evagate.nets.policy import (
     CategoricalMLPPolicy,
@@ -329,6 +329,7 @@ def test_a_brax_zoo_perturbs_gaussian_policies_and_fits_a_moments_gate(cli, tmp_
         "2",
     )
     assert built.exit_code == 0, built.output
+    release_compiled_kernels()  # the build's training and rollout programs are not needed again
     manifest = json.loads((folder / "zoo.json").read_text())
     assert len(manifest["members"]) == 1 + 4 + 1 + 1
     base = load_bundle(folder / "policies" / "run7000-stage1.ckpt")
