@@ -84,7 +84,7 @@ def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
     from evagate.bundle import load_bundle, save_bundle
     from evagate.evaluation.fit import fit_zoo_neighbours
     from evagate.gate.calibrate import refreshed_metadata, zoo_calibration_record
-    from evagate.population.manifest import member_names, member_record, read_manifest
+    from evagate.population.manifest import member_record, read_manifest
 
     shipped = ROOT / "policies" / ENVS[game] / f"{game}-gate.ckpt"
     if shipped.exists():  # the shipped gate, made by the commands in policies/minatar/README.md
@@ -93,7 +93,7 @@ def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
     if path.exists():
         return path
     manifest = read_manifest(zoo)
-    names = member_names(manifest, "fit")
+    names = manifest.names("fit")
     records = [member_record(zoo, manifest, name) for name in names]
     metadata, params = fit_zoo_neighbours(records, [manifest.members[n].group for n in names], ctx, True, zoo.name)
     fitted = load_bundle(save_bundle(RUNS / game / "fitted.ckpt", metadata, predictor_params=params, overwrite=True))
@@ -189,7 +189,7 @@ def metrics(
 def run_game(game: str, args) -> dict | None:
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext
-    from evagate.population.manifest import member_names, read_manifest
+    from evagate.population.manifest import read_manifest
     from evagate.suite import load_suite
 
     zoo = ZOOS / f"{game}.zoo"
@@ -235,7 +235,7 @@ def run_game(game: str, args) -> dict | None:
             0.1,
         )
     rows = []
-    names = member_names(manifest, "test")
+    names = manifest.names("test")
     for index, name in enumerate(names):
         member = manifest.members[name]
 
@@ -311,8 +311,8 @@ def run_game(game: str, args) -> dict | None:
         **_result(game, release_j, release_se, thresholds, table, rows, floor),
         "dr_rows": dr_rows,
         "dr_setup": {"logged": args.logged, "model_resamples": args.model_resamples},
-        "calibration": len(member_names(manifest, "calibration")),
-        "fit": len(member_names(manifest, "fit")),
+        "calibration": len(manifest.names("calibration")),
+        "fit": len(manifest.names("fit")),
         "recipe": manifest.recipe,
         "zoo_suite": manifest.suite,
         "cost": assessment_steps / mc_steps,
@@ -354,7 +354,7 @@ def run_sim_to_real(args) -> dict | None:
     test split; truth: each candidate's Monte Carlo J on the real system (1024 episodes, host rollouts)."""
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext
-    from evagate.population.manifest import member_names, read_manifest
+    from evagate.population.manifest import read_manifest
     from evagate.suite import load_suite
 
     zoo = ZOOS / "cartpole-designed.zoo"
@@ -369,7 +369,7 @@ def run_sim_to_real(args) -> dict | None:
     release = load_bundle(ROOT / "policies" / "cartpole" / "cartpole-a2c.ckpt")
     release_j, release_se = cached_json(folder / "release.json", lambda: list(truth_of(release, ctx, 40_000, 4096)))
     rows = []
-    for index, name in enumerate(member_names(manifest, "test")):
+    for index, name in enumerate(manifest.names("test")):
         member = manifest.members[name]
 
         def make(member=member, name=name, index=index):
@@ -420,7 +420,7 @@ def run_sim_to_real(args) -> dict | None:
     return {
         **_result("cartpole-real", release_j, release_se, thresholds, table, rows, floor),
         "calibration": len(gate.metadata.calibration["policies"]),
-        "fit": len(member_names(manifest, "fit")),
+        "fit": len(manifest.names("fit")),
         "cost": ctx.k * a.rollouts_per_state * a.horizon / (1024 * ctx.loaded.suite.deployment.horizon),
         "predictor_sha": gate.sha256,
         "sim_real_gap": float(np.mean(real - sim)),

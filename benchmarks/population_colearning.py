@@ -83,7 +83,7 @@ def main() -> None:
 
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext
-    from evagate.population.manifest import member_names, read_manifest
+    from evagate.population.manifest import read_manifest
     from evagate.suite import load_suite
 
     game, zoo = args.game, ZOOS / f"{args.game}.zoo"
@@ -99,7 +99,7 @@ def main() -> None:
         ),
     }
     in_run_ctx = with_gate(ctx, accept_calibration=["in-run"])
-    names = member_names(manifest, "test")
+    names = manifest.names("test")
     threshold = ctx.loaded.suite.gate.threshold
     summary = []
     for label, path in variants.items():

@@ -98,6 +98,31 @@ def test_a_malformed_zoo_manifest_is_one_line_naming_the_field(cli, tmp_path, ch
     assert field in result.stderr and words in result.stderr, result.stderr
 
 
+def test_a_measurement_whose_arrays_do_not_fit_together_is_one_error(tmp_path):
+    """Three deployment returns for two deployment states: refused naming the file, not a traceback."""
+    import hashlib
+
+    from evagate.errors import InputError
+    from evagate.population.manifest import member_record, read_manifest
+
+    folder = tmp_path / "x.zoo"
+    (folder / "measurements").mkdir(parents=True)
+    path = folder / "measurements" / "m.npz"
+    np.savez(
+        path,
+        start_obs=np.zeros((2, 4), np.float32),
+        assessment_returns=np.zeros(2),
+        query_obs=np.zeros((2, 4), np.float32),
+        deployment_returns=np.zeros((3, 2)),
+        gate_query_obs=np.zeros((5, 4), np.float32),
+    )
+    manifest = _manifest(measurement_sha256=hashlib.sha256(path.read_bytes()).hexdigest())
+    (folder / "zoo.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError, match="inconsistent shapes: deployment returns") as error:
+        member_record(folder, read_manifest(folder), "m")
+    assert "m.npz" in error.value.one_line()
+
+
 def test_temperature_divides_the_logits_and_mixing_moves_probability():
     policy = CategoricalMLPPolicy(observation_shape=(4,), num_actions=3, hidden=8, layers=2)
     params = jax.device_get(policy.init(jax.random.PRNGKey(0)))

@@ -302,11 +302,11 @@ def fit(
         if (zoo is None) == (not policies and not ctx.args):
             raise InputError("give either --policies or --zoo", field="--policies")
         if zoo is not None:
-            from evagate.population.manifest import check_zoo_fits, member_names, member_record, read_manifest
+            from evagate.population.manifest import check_zoo_fits, member_record, read_manifest
 
             manifest = read_manifest(zoo)
             check_zoo_fits(manifest, context, zoo)
-            names = member_names(manifest, "fit")
+            names = manifest.names("fit")
             if len(names) < 2:
                 raise InputError(
                     f"has {len(names)} fit members; a fit needs at least 2", file=str(zoo), field="members"

@@ -69,8 +69,8 @@ def calibration_entry(
     Raises `RuntimeFailure` when a prediction is not finite (a diverged predictor)."""
     returns = np.asarray(record.deployment_returns, dtype=np.float64)
     predicted = np.asarray(predicted, dtype=np.float64).reshape(-1)
-    states, repeats = returns.shape
-    per_state = returns.mean(axis=1)
+    repeats = returns.shape[1]
+    per_state = record.state_values
     if not (np.all(np.isfinite(predicted)) and (gate_predicted is None or np.all(np.isfinite(gate_predicted)))):
         raise RuntimeFailure("the predictor's values are not finite (it diverged)", file=record.checkpoint)
     debiased = None
@@ -82,7 +82,7 @@ def calibration_entry(
         sha256=record.sha256,
         assessment_returns=[float(x) for x in record.assessment_returns],
         value=float(per_state.mean()),
-        value_se=float(per_state.std(ddof=1) / np.sqrt(states)) if states > 1 else 0.0,
+        value_se=record.value_se,
         predicted=float(np.mean(predicted)),
         squared_error=float(np.mean((returns - predicted[:, None]) ** 2)),
         rollouts_per_state=int(repeats),
@@ -255,7 +255,7 @@ def fit_zoo_transformer(
     start_obs = jnp.asarray(np.stack([r.start_obs for r in records]), jnp.float32)  # [P, k, obs]
     xi = jnp.asarray(np.stack([r.assessment_returns for r in records]), jnp.float32)  # [P, k]
     query = jnp.asarray(np.stack([r.query_obs for r in records]), jnp.float32)  # [P, S, obs]
-    state_means = np.stack([np.asarray(r.deployment_returns, np.float64).mean(axis=1) for r in records])
+    state_means = np.stack([r.state_values for r in records])
     targets = jnp.asarray(state_means, jnp.float32)  # [P, S]
     members, states = targets.shape
     init_key, key = jax.random.split(jax.random.PRNGKey(seed))

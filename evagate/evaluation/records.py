@@ -43,19 +43,32 @@ class PolicyRecord:
     deployment_returns: np.ndarray
 
     def __post_init__(self) -> None:
+        """Raises ValueError when the arrays do not describe one policy (a damaged measurement file)."""
         returns = np.asarray(self.deployment_returns)
         if returns.ndim == 1:  # one rollout per state
             object.__setattr__(self, "deployment_returns", returns[:, None])
-        assert self.deployment_returns.shape[0] == len(self.query_obs), (
-            self.deployment_returns.shape,
-            self.query_obs.shape,
-        )
-        assert np.ndim(self.assessment_returns) == 1 and len(self.assessment_returns) == len(self.start_obs)
+        if self.deployment_returns.ndim != 2 or self.deployment_returns.shape[0] != len(self.query_obs):
+            raise ValueError(f"deployment returns {returns.shape} for {len(self.query_obs)} deployment states")
+        if np.ndim(self.assessment_returns) != 1 or len(self.assessment_returns) != len(self.start_obs):
+            raise ValueError(
+                f"assessment returns {np.shape(self.assessment_returns)} for {len(self.start_obs)} start states"
+            )
 
     @property
     def value(self) -> float:
         """The Monte Carlo J of the deployment sample."""
         return float(self.deployment_returns.mean())
+
+    @property
+    def state_values(self) -> np.ndarray:
+        """Each deployment state's mean return over its R rollouts `[S]` (float64)."""
+        return np.asarray(self.deployment_returns, np.float64).mean(axis=1)
+
+    @property
+    def value_se(self) -> float:
+        """The standard error of J over the deployment states (0 for a single state)."""
+        per_state = self.state_values
+        return float(per_state.std(ddof=1) / np.sqrt(len(per_state))) if len(per_state) > 1 else 0.0
 
     @property
     def episodes(self) -> int:

@@ -136,12 +136,12 @@ def zoo_calibration_record(predictor: Bundle, folder: Path, ctx: SuiteContext) -
     """One calibration entry per member of the zoo's calibration split, from its stored
     measurement (no rollouts). Refuses a zoo measured with another suite protocol, and members the
     predictor was fitted on."""
-    from evagate.population.manifest import check_zoo_fits, member_names, member_record, read_manifest
+    from evagate.population.manifest import check_zoo_fits, member_record, read_manifest
 
     check_predictor_fits(predictor, ctx)
     manifest = read_manifest(folder)
     check_zoo_fits(manifest, ctx, folder)
-    names = member_names(manifest, "calibration")
+    names = manifest.names("calibration")
     if not names:
         raise InputError("has no calibration members", file=str(folder), field="members")
     seen = fitted_on(predictor)

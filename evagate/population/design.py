@@ -30,7 +30,7 @@ from evagate.evaluation.rollouts import require_jittable
 from evagate.evaluation.sample import sample_start_states
 from evagate.nets.policy import action_fingerprint, uniform_policy_for
 from evagate.nets.predictor import fingerprint_summary
-from evagate.population.manifest import check_zoo_fits, member_names, read_manifest
+from evagate.population.manifest import check_zoo_fits, read_manifest
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,7 @@ def design(
     require_jittable(ctx.assessment, "evagate suite design", str(ctx.loaded.path), "assessment.env")
     manifest = read_manifest(folder)
     check_zoo_fits(manifest, ctx, folder)
-    names = member_names(manifest, "fit")
+    names = manifest.names("fit")
     if len(names) < 6:
         raise InputError(f"has {len(names)} fit members; a design needs at least 6", file=str(folder), field="members")
     members = [manifest.members[name] for name in names]

@@ -7,20 +7,21 @@ import hashlib
 import io
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from evagate.errors import CheckpointError, InputError
 from evagate.evaluation.measure import SuiteContext
-from evagate.evaluation.records import PolicyRecord
+from evagate.evaluation.records import MAX_ENTRY_VALUES, PolicyRecord
 from evagate.runtime.atomic import write_bytes_atomic, write_text_atomic
 from evagate.runtime.safe_files import load_npz
 
 ZOO_FORMAT = 1
 MANIFEST = "zoo.json"
-SPLITS = ("fit", "calibration", "test")
+Split = Literal["fit", "calibration", "test"]
+SPLITS: tuple[str, ...] = get_args(Split)
 # A zoo file is read by every fit and calibrate: the most members and the largest measurement it may claim.
 MAX_MEMBERS = 10_000
 MAX_MEASUREMENT_BYTES = 256 * 1024 * 1024
@@ -31,7 +32,7 @@ class ZooMember(BaseModel):
 
     model_config = ConfigDict(extra="ignore")
     group: str
-    split: Literal["fit", "calibration", "test"]
+    split: Split
     origin: dict[str, Any]
     bundle: str  # policies/NAME.ckpt, relative to the zoo folder
     sha256: str
@@ -40,7 +41,7 @@ class ZooMember(BaseModel):
     value: float  # Monte Carlo J
     value_se: float
     episodes: int = Field(ge=0)
-    assessment_returns: list[float] = Field(max_length=65_536)
+    assessment_returns: list[float] = Field(max_length=MAX_ENTRY_VALUES)
 
     @field_validator("bundle", "measurement")
     @classmethod
@@ -61,7 +62,7 @@ class ZooManifest(BaseModel):
     protocol_sha256: str
     recipe: dict[str, Any]
     seed: int
-    members: dict[str, ZooMember] = Field(max_length=MAX_MEMBERS)
+    members: dict[str, ZooMember]  # at most MAX_MEMBERS, checked before validation (`read_manifest`)
     remeasured_from: str | None = None  # the zoo whose deployment samples this one kept
 
     def identity(self) -> dict[str, Any]:
@@ -128,10 +129,6 @@ def check_zoo_fits(manifest: ZooManifest, ctx: SuiteContext, folder: Path) -> No
         )
 
 
-def member_names(manifest: ZooManifest, split: str) -> list[str]:
-    return manifest.names(split)
-
-
 def member_record(folder: Path, manifest: ZooManifest, name: str) -> PolicyRecord:
     """A member's measurement, checked against the manifest's hash, as `evagate.evaluation.fit.policy_record` gives it."""
     member = manifest.members[name]
@@ -158,5 +155,5 @@ def member_record(folder: Path, manifest: ZooManifest, name: str) -> PolicyRecor
             gate_query_obs=arrays["gate_query_obs"],
             deployment_returns=arrays["deployment_returns"],
         )
-    except AssertionError:
-        raise InputError("holds arrays of inconsistent shapes", **where) from None
+    except ValueError as exc:
+        raise InputError(f"holds arrays of inconsistent shapes: {exc}", **where) from None

@@ -312,7 +312,6 @@ def build_zoo(
             )
             measurement = measurements / f"{spec.name}.npz"
             save_measurement(measurement, record)
-            per_state = np.asarray(record.deployment_returns, np.float64).mean(axis=1)
             manifest.members[spec.name] = ZooMember(
                 group=spec.group,
                 split=splits[spec.group],  # type: ignore[arg-type]  # group_splits gives one of SPLITS
@@ -321,8 +320,8 @@ def build_zoo(
                 sha256=bundle.sha256,
                 measurement=f"measurements/{spec.name}.npz",
                 measurement_sha256=file_sha256(measurement),
-                value=float(per_state.mean()),
-                value_se=float(per_state.std(ddof=1) / np.sqrt(len(per_state))),
+                value=float(record.state_values.mean()),
+                value_se=record.value_se,
                 episodes=record.episodes,
                 assessment_returns=[float(x) for x in record.assessment_returns],
             )

@@ -72,12 +72,12 @@ def calibration_entries(
     query_obs = calib.query_obs.reshape((policy.shape[0], *calib.query_obs.shape[2:]))
     returns_all, xi_all = calib.returns.reshape(-1), calib.assess_returns.reshape((-1, k))
     entries = []
+    predict = predicted_values_fn(fns.predictor)
     complete = np.unique(policy[valid & (policy <= last_complete)])[-config.calibration_policies :]
     for index in complete:
         mine = valid & (policy == index)
         returns = returns_all[mine]
         xi = xi_all[mine][0]  # one policy, one Xi_A
-        predict = predicted_values_fn(fns.predictor)
         predicted = np.asarray(
             predict(state.predictor_params, fns.start_obs, jnp.asarray(xi), jnp.asarray(query_obs[mine]))
         )
