@@ -1,8 +1,8 @@
 """One policy-in-environment unroll (Brax's `generate_unroll` is the model): a fixed number of
 steps from a given state, alive-masked after the first `terminated | truncated`. Assessment and
-deployment returns, start-state sampling and OPE logging are each this unroll and a `record` of
-what they keep per step; training's batch, which resets finished episodes, has its own step
-(`evagate.train.rollouts.env_step`).
+deployment returns (the gate's and training's), start-state sampling and OPE logging are each this
+unroll and a `record` of what they keep per step; training's A2C batch, which resets finished
+episodes, steps through `evagate.envs.wrappers.auto_reset_step` instead.
 
 Adapters never reset by themselves, so the steps after an episode ended still run, on a state
 that no longer changes the record: every consumer masks them with `alive`.

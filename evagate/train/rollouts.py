@@ -1,5 +1,6 @@
-"""Training's policy-in-environment scans: assessment rollouts from the stored start states, the
-A2C batch with automatic resets and per-episode bookkeeping, and whole deployment episodes."""
+"""Training's policy-in-environment scans: assessment rollouts from the stored start states and
+whole deployment episodes (both `evagate.envs.unroll`), and the A2C batch, whose envs reset
+automatically and keep each episode's bookkeeping (`evagate.envs.wrappers`)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from evagate.envs.unroll import unroll
+from evagate.envs.unroll import discounted_sum, unroll
+from evagate.envs.wrappers import EpisodeStatistics, auto_reset_step, track_episode
 from evagate.train.parts import TrainParts
 from evagate.train.state import Episodes, RunnerState, Transition
 
@@ -75,25 +77,20 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
     episodes = carry.episodes
     act_key, env_key, reset_key = jax.random.split(key, 3)
     action, value = parts.policy.sample(carry.params, carry.obs, act_key)
-    out = jax.vmap(lambda kk, s, a: deployment.step(kk, s, a, env_params))(
-        jax.random.split(env_key, n), carry.env_state, action
+    # a staggered first episode ends at the horizon of its age
+    ends = (episodes.age + 1 >= config.deployment_horizon) if config.stagger_episodes else jnp.zeros(n, bool)
+    out = jax.vmap(lambda s, a, step_key, rk, end: auto_reset_step(deployment, env_params, s, a, step_key, rk, end))(
+        carry.env_state, action, jax.random.split(env_key, n), jax.random.split(reset_key, n), ends
     )
-    done = jnp.logical_or(out.terminated, out.truncated)
-    if config.stagger_episodes:  # a staggered first episode ends at the horizon of its age
-        done = done | (episodes.age + 1 >= config.deployment_horizon)
+    done = out.done
     reward = out.reward.astype(jnp.float32)
     pairs_now = episodes.age <= parts.pair_until  # this step's policy becomes the episode's pair
     pair_xi = jnp.where(pairs_now[:, None], carry.xi_returns, episodes.pair_xi)
     pair_policy = jnp.where(pairs_now, carry.update_index, episodes.pair_policy)
-    discounted = episodes.discounted + (config.gamma**episodes.age) * reward
-    undiscounted = episodes.undiscounted + reward
-    reset_obs, reset_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(reset_key, n))
-
-    def pick(reset_leaf, step_leaf):
-        return jnp.where(done.reshape(done.shape + (1,) * (step_leaf.ndim - 1)), reset_leaf, step_leaf)
-
-    next_state = jax.tree_util.tree_map(pick, reset_state, out.state)
-    next_obs = pick(reset_obs.astype(jnp.float32), out.obs.astype(jnp.float32))
+    earned, following = track_episode(
+        EpisodeStatistics(episodes.age, episodes.discounted, episodes.undiscounted), reward, done, config.gamma
+    )
+    next_obs = out.obs.astype(jnp.float32)
     transition = Transition(
         obs=carry.obs,
         action=action,
@@ -102,18 +99,18 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
         value=value,
         age=episodes.age,
         start_step=carry.start_step,
-        finished_return=discounted,
-        finished_undiscounted=undiscounted,
+        finished_return=earned.discounted,
+        finished_undiscounted=earned.undiscounted,
         finished_start=episodes.start_obs,
         counted=episodes.counted,
         pair_xi=pair_xi,
         pair_policy=pair_policy,
     )
     next_episodes = Episodes(
-        start_obs=pick(next_obs, episodes.start_obs),
-        age=jnp.where(done, 0, episodes.age + 1),
-        discounted=jnp.where(done, 0.0, discounted),
-        undiscounted=jnp.where(done, 0.0, undiscounted),
+        start_obs=jnp.where(done.reshape(done.shape + (1,) * (next_obs.ndim - 1)), next_obs, episodes.start_obs),
+        age=following.age,
+        discounted=following.discounted,
+        undiscounted=following.undiscounted,
         counted=episodes.counted | done,
         pair_xi=pair_xi,  # a new episode takes its pair at its first step
         pair_policy=pair_policy,
@@ -122,7 +119,7 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
         params=carry.params,
         xi_returns=carry.xi_returns,
         update_index=carry.update_index,
-        env_state=next_state,
+        env_state=out.state,
         obs=next_obs,
         episodes=next_episodes,
         start_step=jnp.where(done, carry.step_index + 1, carry.start_step),
@@ -159,17 +156,17 @@ def deployment_episodes(parts: TrainParts, act: Act, key: jax.Array) -> tuple[ja
     obs, env_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(reset_key, e))
     obs = obs.astype(jnp.float32)
 
-    def step(carry, step_key):
-        obs, env_state, alive, discount, total = carry
-        act_key, env_key = jax.random.split(step_key)
-        action = jax.vmap(act)(obs, jax.random.split(act_key, e))
-        out = jax.vmap(lambda kk, st, a: deployment.step(kk, st, a, env_params))(
-            jax.random.split(env_key, e), env_state, action
+    def episode_return(start_obs, start_state, episode_key):
+        rewards, alive = unroll(
+            deployment,
+            env_params,
+            lambda o, act_key: (act(o.astype(jnp.float32), act_key), None),
+            start_obs,
+            start_state,
+            episode_key,
+            config.deployment_horizon,
+            lambda step: (step.reward.astype(jnp.float32), step.alive),
         )
-        total = total + alive * discount * out.reward.astype(jnp.float32)
-        alive = alive * (1.0 - jnp.logical_or(out.terminated, out.truncated))
-        return (out.obs.astype(jnp.float32), out.state, alive, discount * config.gamma, total), None
+        return discounted_sum(rewards, alive, config.gamma)
 
-    init_carry = (obs, env_state, jnp.ones(e), jnp.float32(1.0), jnp.zeros(e))
-    (_, _, _, _, total), _ = jax.lax.scan(step, init_carry, jax.random.split(key, config.deployment_horizon))
-    return obs, total
+    return obs, jax.vmap(episode_return)(obs, env_state, jax.random.split(key, e))
