@@ -46,17 +46,44 @@ def release_compiled_kernels() -> None:
     _return_freed_memory()
 
 
-def _return_freed_memory() -> None:
-    """Hand the heap's free pages back to the system (glibc keeps them otherwise): after a module
-    that compiled Brax programs the process holds about 2 GB of which 1.4 GB is free."""
+def _libc_malloc_trim():
     import ctypes
     import ctypes.util
 
     name = ctypes.util.find_library("c")
-    if name:
-        libc = ctypes.CDLL(name)
-        if hasattr(libc, "malloc_trim"):
-            libc.malloc_trim(0)
+    libc = ctypes.CDLL(name) if name else None
+    return getattr(libc, "malloc_trim", None)
+
+
+_MALLOC_TRIM = _libc_malloc_trim()
+
+
+def _return_freed_memory() -> None:
+    """Hand the heap's free pages back to the system (glibc keeps them otherwise): after a module
+    that compiled Brax programs the process holds about 2 GB of which 1.4 GB is free."""
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
+# XLA frees most of what it allocated to compile a program when it is done, but glibc keeps the
+# pages: one Brax training program left 700 MB of free heap in the process. Returning them after
+# each long compilation keeps a worker near what it really holds (measured on the Brax zoo test:
+# 1.1 GB instead of 1.9 GB after its training program compiled), so the two workers' peaks add up
+# to less. Short compilations are left alone: trimming costs a walk over the heap.
+LONG_COMPILE_SECONDS = 1.0
+
+
+def _trim_after_long_compiles(event: str, duration: float, **_: object) -> None:
+    if event == "/jax/core/compile/backend_compile_duration" and duration >= LONG_COMPILE_SECONDS:
+        _return_freed_memory()
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _watch_compilations():
+    """In the process that runs the tests (not in pytest-xdist's controller, which never imports JAX)."""
+    import jax.monitoring
+
+    jax.monitoring.register_event_duration_secs_listener(_trim_after_long_compiles)
 
 
 @pytest.fixture(autouse=True, scope="module")
