@@ -26,7 +26,8 @@ from pydantic import BaseModel, ConfigDict, Field, StringConstraints, Validation
 
 from evagate.envs.base import ActionSpace
 from evagate.errors import CheckpointError, InputError
-from evagate.nets.policy import Policy, policy_from_config
+from evagate.nets.kinds import policy_from_config
+from evagate.nets.policy import Policy
 from evagate.nets.predictor import Predictor, predictor_from_config
 from evagate.runtime.atomic import exchange, exclusive_lock
 from evagate.runtime.provenance import library_versions

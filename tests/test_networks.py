@@ -7,7 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy, policy_from_config
+from evagate.nets.gaussian import GaussianMLPPolicy
+from evagate.nets.kinds import policy_from_config
+from evagate.nets.policy import CategoricalMLPPolicy
 from evagate.nets.predictor import TransformerPredictor, predictor_from_config
 
 OBS = (10, 10, 4)

@@ -12,7 +12,9 @@ import pytest
 
 from conftest import ROOT
 from evagate.evaluation.measure import SuiteContext
-from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy, noisy_params, perturbed_action
+from evagate.nets.gaussian import GaussianMLPPolicy
+from evagate.nets.kinds import noisy_params, perturbed_action
+from evagate.nets.policy import CategoricalMLPPolicy
 from evagate.suite import load_suite
 from evagate.train.config import TrainConfig
 from evagate.train.driver import TrainSpec, config_for_suite, load_checkpoint, run_training, train_fns

@@ -12,14 +12,9 @@ import pytest
 
 from conftest import ROOT, release_compiled_kernels, suite_variant
 from evagate.bundle import load_bundle
-from evagate.nets.policy import (
-    CategoricalMLPPolicy,
-    GaussianMLPPolicy,
-    MixedCategoricalPolicy,
-    MixedGaussianPolicy,
-    action_fingerprint,
-    gaussian_log_prob,
-)
+from evagate.nets.gaussian import GaussianMLPPolicy, MixedGaussianPolicy, gaussian_log_prob
+from evagate.nets.kinds import action_fingerprint
+from evagate.nets.policy import CategoricalMLPPolicy, MixedCategoricalPolicy
 from evagate.population.zoo import ZooRecipe, group_splits, member_specs, with_temperature
 from evagate.suite import load_suite
 

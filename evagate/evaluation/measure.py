@@ -18,7 +18,7 @@ from evagate.envs.registry import make_env
 from evagate.envs.static import check_suite_environments, spaces_of
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
 from evagate.evaluation.rollouts import Rollouts, rollouts_for
-from evagate.nets.policy import action_fingerprint
+from evagate.nets.kinds import action_fingerprint
 from evagate.suite import LoadedSuite
 
 
@@ -228,7 +228,7 @@ def measure_deployment_repeats(
 
 def measure_fingerprint(bundle: Bundle, start_obs: np.ndarray) -> np.ndarray | None:
     """The policy's action distribution at the assessment start observations `[k, F]`, or None
-    (`evagate.nets.policy.action_fingerprint`). Zero environment steps."""
+    (`evagate.nets.kinds.action_fingerprint`). Zero environment steps."""
     params = jax.tree_util.tree_map(jax.numpy.asarray, bundle.policy_params)
     fingerprint = action_fingerprint(bundle.policy, params, jax.numpy.asarray(start_obs))
     if fingerprint is None:

@@ -170,7 +170,7 @@ FINGERPRINT_KINDS = ("probabilities", "moments")
 
 def moments_summary(fingerprint: jax.Array) -> jax.Array:
     """Statistics of a Gaussian policy's action mean and standard deviation at the k assessment
-    start states `[k, 2A]` (`evagate.nets.policy.action_fingerprint`): per state the root-mean-square
+    start states `[k, 2A]` (`evagate.nets.kinds.action_fingerprint`): per state the root-mean-square
     action mean and the mean log standard deviation, and over all states their means. -> `[2k + 2]`"""
     mean, std = jnp.split(fingerprint, 2, axis=-1)
     magnitude = jnp.sqrt(jnp.mean(mean**2, axis=-1))

@@ -28,7 +28,8 @@ from evagate.evaluation.fit import group_folds
 from evagate.evaluation.measure import SuiteContext
 from evagate.evaluation.rollouts import require_jittable
 from evagate.evaluation.sample import sample_start_states
-from evagate.nets.policy import action_fingerprint, uniform_policy_for
+from evagate.nets.kinds import action_fingerprint
+from evagate.nets.policy import uniform_policy_for
 from evagate.nets.predictor import fingerprint_summary
 from evagate.population.manifest import check_zoo_fits, read_manifest
 

@@ -40,14 +40,9 @@ from evagate.errors import InputError
 from evagate.evaluation.fit import policy_record
 from evagate.evaluation.measure import SuiteContext
 from evagate.evaluation.rollouts import require_jittable
-from evagate.nets.policy import (
-    CategoricalMLPPolicy,
-    GaussianMLPPolicy,
-    MixedCategoricalPolicy,
-    MixedGaussianPolicy,
-    noisy_params,
-    uniform_policy_for,
-)
+from evagate.nets.gaussian import GaussianMLPPolicy, MixedGaussianPolicy
+from evagate.nets.kinds import noisy_params
+from evagate.nets.policy import CategoricalMLPPolicy, MixedCategoricalPolicy, uniform_policy_for
 from evagate.population.manifest import (
     MANIFEST,
     ZOO_FORMAT,

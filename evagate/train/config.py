@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from evagate.envs.base import ActionSpace
-from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy
+from evagate.nets.gaussian import GaussianMLPPolicy
+from evagate.nets.policy import CategoricalMLPPolicy
 
 
 @dataclass(frozen=True)

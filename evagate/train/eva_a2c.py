@@ -42,7 +42,8 @@ import jax.numpy as jnp
 import optax
 
 from evagate.envs.base import EnvAdapter
-from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy
+from evagate.nets.gaussian import GaussianMLPPolicy
+from evagate.nets.policy import CategoricalMLPPolicy
 from evagate.nets.predictor import TransformerPredictor
 from evagate.train.config import TrainConfig, calibration_slots
 from evagate.train.losses import (

@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import optax
 
 from evagate.envs.base import EnvAdapter
-from evagate.nets.policy import CategoricalMLPPolicy, GaussianMLPPolicy
+from evagate.nets.gaussian import GaussianMLPPolicy
+from evagate.nets.policy import CategoricalMLPPolicy
 from evagate.nets.predictor import TransformerPredictor
 from evagate.train.config import TrainConfig, pairing_age, policy_for
 

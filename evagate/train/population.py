@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from evagate.nets.policy import noisy_params, perturbed_action
+from evagate.nets.kinds import noisy_params, perturbed_action
 from evagate.train.config import TrainConfig
 from evagate.train.parts import TrainParts
 from evagate.train.rollouts import assessment_returns, assessment_rollouts, deployment_episodes

@@ -1,0 +1,91 @@
+"""Every policy kind by the name a bundle stores (`policy_from_config`), and what is done to any
+kind: its action fingerprint, and the perturbations reference populations are made of."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evagate.nets.gaussian import GaussianMLPPolicy, MixedGaussianPolicy
+from evagate.nets.policy import (
+    CategoricalMLPPolicy,
+    MixedCategoricalPolicy,
+    Policy,
+    TabularPolicy,
+    UniformBoxPolicy,
+    UniformRandomPolicy,
+)
+
+
+def action_fingerprint(policy: Any, params: Any, obs: jax.Array) -> jax.Array | None:
+    """What a white-box policy would do at observations `[k, obs]`, without acting: its action
+    probabilities `[k, A]` (discrete), or its action mean and standard deviation `[k, 2A]`
+    (Gaussian; the uniform box policy's are those of U[-1, 1]). None where the kind exposes no
+    action distribution. Zero environment steps."""
+    if hasattr(policy, "action_probs"):
+        return jax.vmap(lambda o: policy.action_probs(params, o))(obs)
+    if hasattr(policy, "action_moments"):
+        return jnp.concatenate(policy.action_moments(params, obs), axis=-1)
+    if isinstance(policy, UniformBoxPolicy):
+        k = obs.shape[0]
+        return jnp.concatenate(
+            [jnp.zeros((k, policy.action_dim)), jnp.full((k, policy.action_dim), 1.0 / np.sqrt(3.0))], axis=-1
+        )
+    return None
+
+
+# --- perturbations of a policy (reference populations, population co-learning) ---------------
+
+
+def noisy_params(params: Any, sigma: jax.Array | float, key: jax.Array) -> Any:
+    """Each array plus Gaussian noise of `sigma` times its own standard deviation; an observation
+    normaliser's statistics (`obs_norm`) are left as they are."""
+
+    def add(path, leaf, leaf_key):
+        if any(getattr(entry, "key", None) == "obs_norm" for entry in path):
+            return leaf
+        scale = jnp.where(jnp.std(leaf) > 0, jnp.std(leaf), 1e-2)
+        return leaf + sigma * scale * jax.random.normal(leaf_key, leaf.shape, leaf.dtype)
+
+    leaves, tree = jax.tree_util.tree_flatten_with_path(params)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(
+        tree, [add(path, leaf, k) for (path, leaf), k in zip(leaves, keys, strict=False)]
+    )
+
+
+def perturbed_action(
+    policy: Any, params: Any, obs: jax.Array, key: jax.Array, temperature: jax.Array, epsilon: jax.Array
+) -> jax.Array:
+    """One action `obs [*obs]` of the policy made `temperature` times more random and mixed with
+    the uniform policy by `epsilon`."""
+    pick_key, act_key = jax.random.split(key)
+    if isinstance(policy, CategoricalMLPPolicy):
+        logits = policy.logits_and_value(params, obs)[0]
+        probs = (1.0 - epsilon) * jax.nn.softmax(logits / temperature) + epsilon / policy.num_actions
+        return jax.random.categorical(act_key, jnp.log(probs))
+    mean, log_std, _ = policy.distribution_and_value(params, obs)
+    gauss_key, uniform_key = jax.random.split(act_key)
+    gaussian = mean + temperature * jnp.exp(log_std) * jax.random.normal(gauss_key, mean.shape)
+    uniform = jax.random.uniform(uniform_key, mean.shape, minval=-1.0, maxval=1.0)
+    return jnp.where(jax.random.bernoulli(pick_key, epsilon), uniform, gaussian)
+
+
+# The uniform policies hold no parameters; saved as bundles they are the floor every gate must refuse.
+POLICY_KINDS = {
+    "tabular": TabularPolicy,
+    "categorical-mlp": CategoricalMLPPolicy,
+    "gaussian-mlp": GaussianMLPPolicy,
+    "categorical-mlp-mix": MixedCategoricalPolicy,
+    "gaussian-mlp-mix": MixedGaussianPolicy,
+    "uniform-random": UniformRandomPolicy,
+    "uniform-box": UniformBoxPolicy,
+}
+
+
+def policy_from_config(kind: str, config: dict[str, Any]) -> Policy:
+    """Rebuild a policy from its metadata. Raises KeyError / TypeError on an unknown kind or config."""
+    return POLICY_KINDS[kind](**config)
