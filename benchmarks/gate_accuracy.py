@@ -28,6 +28,7 @@ writes benchmarks/results/gate-accuracy.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -119,13 +120,19 @@ def truth_of(bundle, ctx, seed: int, episodes: int = 1024) -> tuple[float, float
 def dr_row(candidate, ctx, data, seed: int, resamples: int) -> dict:
     import jax
 
-    from evagate.ope.evaluate import off_policy_estimates, prepare
+    from evagate.ope.evaluate import off_policy_estimates_and_convergence, prepare
 
     started = time.perf_counter()
-    [dr] = off_policy_estimates(
+    intervals, convergence = off_policy_estimates_and_convergence(
         prepare(candidate, ctx, data), ("dr",), jax.random.PRNGKey(seed), ctx.loaded.suite.gate.confidence, 2, resamples
-    ).values()
-    return {"j_hat": dr.estimate, "interval": [dr.low, dr.high], "seconds": time.perf_counter() - started}
+    )
+    dr = intervals["dr"]
+    return {
+        "j_hat": dr.estimate,
+        "interval": [dr.low, dr.high],
+        "fqe": dataclasses.asdict(convergence),
+        "seconds": time.perf_counter() - started,
+    }
 
 
 def fresh_bundle(ctx, seed: int, folder: Path):
@@ -258,7 +265,7 @@ def run_game(game: str, args) -> dict | None:
         if designed is not None and "designed" not in row:  # a designed gate shipped after this row was cached
             row["designed"] = gate_row(load_bundle(zoo / member.bundle), designed[0], designed[1], 1000 + index)
             write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
-        if with_dr and "dr" not in row:
+        if with_dr and "fqe" not in row.get("dr", {}):  # rows without it were fitted by an FQE that stopped early
             row["dr"] = dr_row(load_bundle(zoo / member.bundle), ctx, data, 2000 + index, args.model_resamples)
             write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         rows.append(row)
@@ -294,7 +301,7 @@ def run_game(game: str, args) -> dict | None:
         keys += [("pair", "lemma-3.2"), ("pair", "conformal")]
     if designed is not None:
         keys = [("designed", "lemma-3.2"), ("designed", "conformal")] + keys
-    dr_rows = sum("dr" in row for row in rows)
+    dr_rows = sum("fqe" in row.get("dr", {}) for row in rows)
     if rows and dr_rows == len(rows):  # cached DR rows count from an earlier run too
         keys.append(("dr", "interval"))
     table = {
@@ -565,7 +572,10 @@ def write_report(results: list[dict], command: str) -> Path:
         elif res.get("dr_rows"):
             lines += [
                 "",
-                "DR + bootstrap: FQE (a 2 x 64 ReLU Q-network, 100 Bellman backups of 20 Adam steps) on "
+                "DR + bootstrap: FQE (a time-aware 2 x 64 ReLU Q-network, 20 Adam steps per Bellman backup, at "
+                "least max(T, 100) backups and until J moved by at most 0.1%; "
+                f"{sum(r['dr']['fqe']['converged'] for r in res['rows'])} of {len(res['rows'])} point fits "
+                "converged) on "
                 f"{res['dr_setup']['logged']} episodes logged by the A2C policy mixed with 10% uniform actions, "
                 f"refitted on {res['dr_setup']['model_resamples']} bootstrap resamples; the interval is their "
                 "percentile interval.",

@@ -129,29 +129,33 @@ def test_self_normalized_estimators_have_lower_variance(stochastic):
 
 
 def empirical_q(data, target, gamma):
-    """Q of the maximum-likelihood MDP of `data` (a visit's last step is terminal) by a linear solve."""
+    """Q_t of the data's maximum-likelihood model at each step t (the mean reward and next-state
+    frequencies of the visits of (s, a) at step t; a visit's last step is terminal), by backward
+    induction; cells never visited at their step are 0, as FQE leaves them."""
     states, actions = np.asarray(data["states"]), np.asarray(data["actions"])
     rewards, mask = np.asarray(data["rewards"]), np.asarray(data["mask"])
-    counts, reward_sums, moves = np.zeros((S, A)), np.zeros((S, A)), np.zeros((S, A, S))
+    horizon = states.shape[1]
+    counts, reward_sums, moves = np.zeros((horizon, S, A)), np.zeros((horizon, S, A)), np.zeros((horizon, S, A, S))
     for i in range(states.shape[0]):
         length = int(mask[i].sum())
         for t in range(length):
             s, a = states[i, t], actions[i, t]
-            counts[s, a] += 1
-            reward_sums[s, a] += rewards[i, t]
+            counts[t, s, a] += 1
+            reward_sums[t, s, a] += rewards[i, t]
             if t + 1 < length:
-                moves[s, a, states[i, t + 1]] += 1
+                moves[t, s, a, states[i, t + 1]] += 1
     visited = np.maximum(counts, 1)
-    r_hat, p_hat = reward_sums / visited, moves / visited[..., None]
     pi = np.asarray(target)
-    # Q = R + gamma P (pi . Q): solve over the S*A unknowns.
-    operator = np.einsum("sat,tb->satb", p_hat, pi).reshape(S * A, S * A)
-    return np.linalg.solve(np.eye(S * A) - gamma * operator, r_hat.reshape(-1)).reshape(S, A)
+    q = np.zeros((horizon + 1, S, A))
+    for t in reversed(range(horizon)):
+        next_values = (pi * q[t + 1]).sum(-1)  # V_{t+1}(s')
+        q[t] = (reward_sums[t] + gamma * moves[t] @ next_values) / visited[t]
+    return q[:horizon]
 
 
 def fqe_q(data, target, gamma):
     probs_all = target[data["states"]]
-    return fqe_tabular(
+    table, run = fqe_tabular(
         data["states"],
         data["actions"],
         data["rewards"],
@@ -160,8 +164,9 @@ def fqe_q(data, target, gamma):
         gamma,
         jnp.ones(data["states"].shape[0]),
         S,
-        iterations=300,
     )
+    assert bool(run.converged), (int(run.backups), float(run.change))
+    return table
 
 
 @pytest.mark.slow
@@ -173,17 +178,38 @@ def test_tabular_fqe_is_the_q_of_the_empirical_mdp(stochastic):
     )
 
 
+def test_fqe_reaches_the_whole_horizon_of_long_truncated_episodes():
+    """Reward 1 at every step, every episode cut by the horizon T = 1000, gamma 0.99: J is
+    (1 - 0.99^1000) / 0.01 = 99.996. A time-independent Q, which reads the cut as a termination,
+    gave 60.8 after 100 backups and settled at 90.6."""
+    horizon, gamma, episodes = 1000, 0.99, 4
+    exact = (1 - gamma**horizon) / (1 - gamma)
+    zeros = jnp.zeros((episodes, horizon), jnp.int32)
+    table, run = fqe_tabular(
+        zeros,
+        zeros,
+        jnp.ones((episodes, horizon)),
+        jnp.ones((episodes, horizon), bool),
+        jnp.ones((episodes, horizon, 1)),
+        gamma,
+        jnp.ones(episodes),
+        1,
+    )
+    assert abs(float(table[0, 0, 0]) - exact) < 0.01 * exact, float(table[0, 0, 0])
+    assert bool(run.converged) and horizon <= int(run.backups) <= 2 * horizon
+    # Q_t is the return of the T - t steps left
+    np.testing.assert_allclose(table[:, 0, 0], (1 - gamma ** (horizon - np.arange(horizon))) / (1 - gamma), rtol=1e-4)
+
+
 @pytest.mark.slow
 def test_tabular_fqe_converges_to_the_exact_q():
     key = jax.random.PRNGKey(4)
-    # Termination 0.3 over 60 steps: the horizon is reached with probability 0.7^60 ~ 5e-10, so the
-    # time-independent Q that FQE fits is Q_0 of the finite-horizon recursion.
     mdp = random_mdp(key, S, A, termination=0.3, reward_noise=0.5, gamma=GAMMA, horizon=60)
     behaviour, target = policies(jax.random.fold_in(key, 1))
-    exact = np.asarray(finite_horizon_q(mdp, target)[0])
+    exact = np.asarray(finite_horizon_q(mdp, target)[0])  # Q_0: every (s, a) is visited at step 0
     errors = [
         np.abs(
-            np.asarray(fqe_q(sample_episodes(jax.random.PRNGKey(n), mdp, behaviour, n), target, GAMMA)) - exact
+            np.asarray(fqe_q(sample_episodes(jax.random.PRNGKey(n), mdp, behaviour, n), target, GAMMA))[0] - exact
         ).max()
         for n in (100, 1000, 10000)
     ]
@@ -266,7 +292,8 @@ def test_fqe_estimate_matches_the_exact_value_with_plenty_of_data():
     data = sample_episodes(jax.random.PRNGKey(9), mdp, behaviour, 20000)
     q = fqe_q(data, target, GAMMA)
     probs_all = target[data["states"]]
-    estimate = fqe_estimate(q[data["states"]], probs_all, data["mask"], jnp.ones(20000))
+    q_all = q[jnp.arange(data["states"].shape[1])[None, :], data["states"]]  # Q_t(s_t, .)
+    estimate = fqe_estimate(q_all, probs_all, data["mask"], jnp.ones(20000))
     assert abs(float(estimate) - float(exact_value(mdp, target))) < 0.03
 
 
@@ -294,7 +321,7 @@ def test_fqe_with_continuous_actions_learns_q_of_s_and_a():
         0.99,
         jnp.ones(n),
         key_fit,
-        FQEConfig(iterations=2, fit_steps=400, minibatch=256, lr=3e-3),
+        FQEConfig(min_backups=2, max_backups=2, fit_steps=400, minibatch=256, lr=3e-3),
         candidates,
     )
     estimate = fqe_estimate(fitted.at_candidates(obs), weights, mask, jnp.ones(n))

@@ -83,7 +83,10 @@ def test_ope_estimates_the_risky_policys_value(cli, logged, tmp_path):
         row = estimates[name]
         assert row["low"] <= -10.0 <= row["high"] and row["high"] - row["low"] < 15, (name, row)
     assert estimates["dr"]["estimate"] == pytest.approx(-10.0, abs=0.3)
-    assert estimates["fqe"]["estimate"] == pytest.approx(-10.0, abs=0.5)
+    assert estimates["fqe"]["estimate"] == pytest.approx(-10.0, abs=0.5), report["fqe"]
+    # horizon 20: 100 backups at least (the network's training), and each of the 4 refits is reported
+    assert 100 <= report["fqe"]["backups"] <= 200 and report["fqe"]["refits"] == 4
+    assert f"FQE: {report['fqe']['backups']} Bellman backups" in result.stdout
     assert 1 <= report["effective_sample_size"] < EPISODES
     assert report["data"]["sha256"] and report["checkpoint"]["sha256"] and report["provenance"]["seed"] == 0
 
@@ -210,3 +213,26 @@ def test_compare_needs_something_to_compare(cli, tmp_path):
     unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
     result = cli("compare", GRIDWORLD / "risky.ckpt", "--suite", unpinned, "--episodes", "0")
     assert result.exit_code == 2 and "nothing to compare" in result.stderr
+
+
+def test_each_bootstrap_refit_of_fqe_starts_from_its_own_initialisation(logged):
+    """Two refits on the same weights: a shared initialisation (and minibatch stream) would give
+    the same fit twice; their own give two fits whose estimates differ but agree to within the
+    fit's own noise."""
+    import jax
+    import jax.numpy as jnp
+
+    from evagate.bundle import load_bundle
+    from evagate.evaluation.measure import SuiteContext
+    from evagate.ope.data import load_logged
+    from evagate.ope.evaluate import model_refits_fn, prepare
+    from evagate.ope.fqe import FQEConfig
+    from evagate.suite import load_suite
+
+    ctx = SuiteContext.build(load_suite(GRIDWORLD_SUITE))
+    inputs = prepare(load_bundle(GRIDWORLD / "risky.ckpt"), ctx, load_logged(logged))
+    weights = jnp.ones((2, inputs.actions.shape[0]))
+    refits = jax.device_get(model_refits_fn(FQEConfig())(inputs, weights, jax.random.PRNGKey(0)))
+    first, second = (float(x) for x in refits["fqe"])
+    assert first != second and abs(first - second) < 1.0, (first, second)
+    assert list(refits["backups"]) and all(100 <= b <= 200 for b in refits["backups"])

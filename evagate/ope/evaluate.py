@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import cast
 
@@ -26,7 +27,7 @@ from evagate.ope.data import LoggedData
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
 from evagate.ope.fqe import FQEConfig, fqe_estimate, fqe_mlp, state_values
 from evagate.ope.importance import per_decision_is, step_ratios, trajectory_is, weighted_is, weighted_per_decision_is
-from evagate.report.record import FileRef, OPEEstimate, OPEReport, provenance, suite_info
+from evagate.report.record import FileRef, FQERecord, OPEEstimate, OPEReport, provenance, suite_info
 
 IMPORTANCE = {"tis": trajectory_is, "wis": weighted_is, "pdis": per_decision_is, "wpdis": weighted_per_decision_is}
 MODEL_BASED = ("fqe", "dr", "wdr")
@@ -172,6 +173,8 @@ def model_based_estimates(
         "fqe": fqe_estimate(q_all, inputs.policy_probs, inputs.mask, weights),
         "dr": doubly_robust(inputs.ratios, inputs.rewards, q_taken, values, inputs.gamma, weights),
         "wdr": weighted_doubly_robust(inputs.ratios, inputs.rewards, q_taken, values, inputs.gamma, weights),
+        "backups": fitted.run.backups,
+        "converged": fitted.run.converged,
     }
 
 
@@ -187,11 +190,17 @@ def _model_fn(config: FQEConfig):
 
 
 @functools.cache
-def _model_resamples_fn(config: FQEConfig):
-    """One FQE refit per resample serves FQE, DR and WDR; lax.map keeps one fit in memory at a time."""
-    return jax.jit(
-        lambda inputs, weights, key: jax.lax.map(lambda w: model_based_estimates(inputs, w, key, config), weights)
-    )
+def model_refits_fn(config: FQEConfig):
+    """Jitted `(inputs, weights [R, N], key) -> {"fqe", "dr", "wdr", "backups", "converged": [R]}`.
+    One FQE refit per resample serves FQE, DR and WDR, each from its own initialisation (a
+    shared one would leave the initialisation's variance out of the interval); lax.map keeps one
+    fit in memory at a time."""
+
+    def refits(inputs, weights, key):
+        keys = jax.random.split(key, weights.shape[0])
+        return jax.lax.map(lambda wk: model_based_estimates(inputs, wk[0], wk[1], config), (weights, keys))
+
+    return jax.jit(refits)
 
 
 def _keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -202,17 +211,36 @@ def _keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     return is_key, fit_key, resample_key
 
 
+@dataclass(frozen=True)
+class FQEConvergence:
+    """How FQE's fits ended: the point fit's backups and whether it converged, and how many of the
+    bootstrap refits converged."""
+
+    backups: int
+    converged: bool
+    refits: int = 0
+    refits_converged: int = 0
+
+
 def point_estimates(
     inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, fqe: FQEConfig = FQEConfig()
 ) -> dict[str, float]:
     """Each estimator's value on the data as logged (no bootstrap)."""
+    return _point_estimates(inputs, estimators, key, fqe)[0]
+
+
+def _point_estimates(
+    inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, fqe: FQEConfig
+) -> tuple[dict[str, float], FQEConvergence | None]:
     ones = jnp.ones(inputs.actions.shape[0], jnp.float32)
     _, fit_key, _ = _keys(key)
     values = {name: float(_importance_fn(name)(inputs, ones)) for name in estimators if name in IMPORTANCE}
+    convergence = None
     if any(name in MODEL_BASED for name in estimators):
         model = jax.device_get(_model_fn(fqe)(inputs, ones, fit_key))
         values.update({name: float(model[name]) for name in estimators if name in MODEL_BASED})
-    return {name: values[name] for name in estimators}
+        convergence = FQEConvergence(int(model["backups"]), bool(model["converged"]))
+    return {name: values[name] for name in estimators}, convergence
 
 
 def off_policy_estimates(
@@ -228,9 +256,22 @@ def off_policy_estimates(
     family resamples trajectories `resamples` times; FQE, DR and WDR refit FQE on each of
     `model_resamples` resamples (the same fits serve all three), so their interval includes the
     model's own variance."""
+    return off_policy_estimates_and_convergence(inputs, estimators, key, confidence, resamples, model_resamples, fqe)[0]
+
+
+def off_policy_estimates_and_convergence(
+    inputs: OPEInputs,
+    estimators: tuple[str, ...],
+    key: jax.Array,
+    confidence: float,
+    resamples: int = 1000,
+    model_resamples: int = 20,
+    fqe: FQEConfig = FQEConfig(),
+) -> tuple[dict[str, Interval], FQEConvergence | None]:
+    """`off_policy_estimates`, and how FQE's fits ended (None without a model-based estimator)."""
     n = inputs.actions.shape[0]
     is_key, fit_key, resample_key = _keys(key)
-    points = point_estimates(inputs, estimators, key, fqe)
+    points, convergence = _point_estimates(inputs, estimators, key, fqe)
     spread: dict[str, np.ndarray] = {}
     importance_weights = resample_weights(is_key, n, resamples)
     for name in estimators:
@@ -238,10 +279,15 @@ def off_policy_estimates(
             spread[name] = np.asarray(jax.vmap(_importance_fn(name), in_axes=(None, 0))(inputs, importance_weights))
     if any(name in MODEL_BASED for name in estimators):
         refits = jax.device_get(
-            _model_resamples_fn(fqe)(inputs, resample_weights(resample_key, n, model_resamples), fit_key)
+            model_refits_fn(fqe)(inputs, resample_weights(resample_key, n, model_resamples), fit_key)
         )
         spread.update({name: np.asarray(refits[name]) for name in estimators if name in MODEL_BASED})
-    return {name: interval_from_resamples(points[name], spread[name], confidence) for name in estimators}
+        assert convergence is not None
+        convergence = FQEConvergence(
+            convergence.backups, convergence.converged, model_resamples, int(np.sum(refits["converged"]))
+        )
+    intervals = {name: interval_from_resamples(points[name], spread[name], confidence) for name in estimators}
+    return intervals, convergence
 
 
 def effective_sample_size(ratios: jax.Array) -> float:
@@ -266,7 +312,7 @@ def ope_report(
     check_data_fits(data, ctx, data_path)
     inputs = prepare(candidate, ctx, data)
     confidence = ctx.loaded.suite.gate.confidence
-    intervals = off_policy_estimates(
+    intervals, convergence = off_policy_estimates_and_convergence(
         inputs, estimators, jax.random.PRNGKey(seed), confidence, resamples, model_resamples
     )
     digest = hashlib.sha256(Path(data_path).read_bytes()).hexdigest()
@@ -284,5 +330,6 @@ def ope_report(
             OPEEstimate(estimator=name, estimate=i.estimate, low=i.low, high=i.high, resamples=i.resamples)
             for name, i in intervals.items()
         ],
+        fqe=None if convergence is None else FQERecord(**asdict(convergence)),
         provenance=provenance(seed),
     )

@@ -174,6 +174,16 @@ class OPEEstimate(_Record):
     resamples: int  # bootstrap resamples behind [low, high]
 
 
+class FQERecord(_Record):
+    """How FQE's fits ended: at least max(T, 100) Bellman backups, then until a backup changed J by
+    at most the tolerance, up to twice that (`evagate.ope.fqe`)."""
+
+    backups: int  # of the point estimate's fit
+    converged: bool
+    refits: int = 0  # bootstrap refits (FQE, DR, WDR intervals)
+    refits_converged: int = 0
+
+
 class OPEReport(_Record):
     """`evagate ope`: off-policy estimates of the suite's J from logged behaviour data."""
 
@@ -187,6 +197,7 @@ class OPEReport(_Record):
     confidence: float
     effective_sample_size: float  # of the trajectory-wise importance weights: (sum w)^2 / sum w^2
     estimates: list[OPEEstimate]
+    fqe: FQERecord | None = None  # None when no model-based estimator ran
     provenance: Provenance
 
 

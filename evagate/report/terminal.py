@@ -146,6 +146,11 @@ def render_ope(report: OPEReport, console: Console) -> None:
         ),
         highlight=False,
     )
+    if report.fqe is not None:
+        fqe = report.fqe
+        state = "converged" if fqe.converged else "did not converge (the estimate still moved more than the tolerance)"
+        refits = f"; {fqe.refits_converged} of {fqe.refits} bootstrap refits converged" if fqe.refits else ""
+        console.print(escape(f"FQE: {fqe.backups} Bellman backups, {state}{refits}"), highlight=False)
 
 
 def render_compare(report: CompareReport, console: Console) -> None:
