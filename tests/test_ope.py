@@ -328,3 +328,32 @@ def test_fqe_with_continuous_actions_learns_q_of_s_and_a():
     assert abs(float(estimate) + 0.26) < 0.03, float(estimate)
     # Q at the logged actions follows the reward.
     np.testing.assert_allclose(fitted.at_actions(obs, actions), rewards, atol=0.06)
+
+
+@pytest.mark.parametrize("ratio", [1.2, 0.8])
+def test_importance_weights_of_long_episodes_neither_overflow_nor_underflow(ratio):
+    """Two 1000-step trajectories of one ratio at every step (1.2^1000 = 1.5e79 is past float32's
+    largest number, 0.8^1000 = 1.2e-97 below its smallest), the second with twice the first's
+    ratio at step 0, and rewards 1 and 3 at step 0 only (gamma 1). Self-normalized, the weights
+    are 1 : 2, so WIS = WPDIS = WDR (Q = 0) = (1 + 2 * 3) / 3; PDIS = (ratio * 1 + 2 ratio * 3) / 2."""
+    t = 1000
+    ratios = jnp.stack([jnp.full(t, ratio), jnp.full(t, ratio).at[0].set(2 * ratio)]).astype(jnp.float32)
+    rewards = jnp.zeros((2, t)).at[:, 0].set(jnp.array([1.0, 3.0]))
+    ones, zeros = jnp.ones(2), jnp.zeros((2, t))
+    for value in (
+        weighted_is(ratios, rewards, 1.0, ones),
+        weighted_per_decision_is(ratios, rewards, 1.0, ones),
+        weighted_doubly_robust(ratios, rewards, zeros, zeros, 1.0, ones),
+    ):
+        assert float(value) == pytest.approx(7.0 / 3.0, rel=1e-5)
+    assert float(per_decision_is(ratios, rewards, 1.0, ones)) == pytest.approx(3.5 * ratio, rel=1e-5)
+    assert float(doubly_robust(ratios, rewards, zeros, zeros, 1.0, ones)) == pytest.approx(3.5 * ratio, rel=1e-5)
+
+
+def test_undefined_resamples_are_left_out_of_the_interval_and_counted():
+    from evagate.ope.bootstrap import interval_from_resamples
+
+    values = np.array([1.0, np.nan, 2.0, 3.0, np.inf, 4.0, 5.0])
+    interval = interval_from_resamples(3.0, values, 0.5)
+    assert (interval.resamples, interval.undefined) == (5, 2)
+    assert (interval.low, interval.high) == (2.0, 4.0)  # the quartiles of 1..5

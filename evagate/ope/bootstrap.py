@@ -21,7 +21,8 @@ class Interval:
     low: float
     high: float
     confidence: float
-    resamples: int
+    resamples: int  # defined resamples behind [low, high]
+    undefined: int = 0  # resamples whose estimate is undefined (dropped)
 
 
 def resample_weights(key: jax.Array, trajectories: int, resamples: int) -> jax.Array:
@@ -46,9 +47,11 @@ def percentile_interval(
 
 
 def interval_from_resamples(estimate: float, values: np.ndarray, confidence: float) -> Interval:
-    """The central `confidence` interval of bootstrap `values [B]`, dropping undefined ones."""
+    """The central `confidence` interval of bootstrap `values [B]`, dropping undefined ones (and
+    counting them)."""
     values = np.asarray(values, np.float64)
+    drawn = len(values)
     values = values[np.isfinite(values)]
     alpha = (1.0 - confidence) / 2.0
     low, high = np.quantile(values, [alpha, 1.0 - alpha]) if len(values) else (np.nan, np.nan)
-    return Interval(float(estimate), float(low), float(high), confidence, int(len(values)))
+    return Interval(float(estimate), float(low), float(high), confidence, int(len(values)), drawn - len(values))

@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from evagate.ope.importance import discounts
+from evagate.ope.importance import discounts, log_cumulative_weights, max_log_weight, weighted_sum_exp
 
 
 def _values_at_next_step(state_values: jax.Array) -> jax.Array:
@@ -28,10 +28,10 @@ def doubly_robust(
 ) -> jax.Array:
     """DR. ratios, rewards, Q(s_t, a_t), V(s_t) `[N, T]` (0 past the end), weights `[N]` -> []."""
     assert ratios.shape == rewards.shape == q_taken.shape == state_values.shape
-    cumulative = jnp.cumprod(ratios, axis=1)
-    corrections = cumulative * (rewards + gamma * _values_at_next_step(state_values) - q_taken)
-    per_trajectory = state_values[:, 0] + corrections @ discounts(gamma, rewards.shape[1])
-    return jnp.sum(weights * per_trajectory) / jnp.sum(weights)
+    log_w = log_cumulative_weights(ratios) + jnp.log(weights)[:, None]  # [N, T], in log space as IS's
+    errors = (rewards + gamma * _values_at_next_step(state_values) - q_taken) * discounts(gamma, rewards.shape[1])
+    corrections = weighted_sum_exp(log_w, errors)
+    return (jnp.sum(weights * state_values[:, 0]) + corrections) / jnp.sum(weights)
 
 
 def weighted_doubly_robust(
@@ -39,7 +39,8 @@ def weighted_doubly_robust(
 ) -> jax.Array:
     """WDR: DR's second form with w_t^i -> c_i w_t^i / sum_j c_j w_t^j (c: trajectory weights)."""
     assert ratios.shape == rewards.shape == q_taken.shape == state_values.shape
-    raw = weights[:, None] * jnp.cumprod(ratios, axis=1)  # [N, T]
+    log_w = log_cumulative_weights(ratios) + jnp.log(weights)[:, None]  # [N, T]
+    raw = jnp.exp(log_w - max_log_weight(log_w, axis=0))  # each step's largest weight divided out
     normalized = raw / jnp.sum(raw, axis=0)
     # w_{-1}: each trajectory's share of the weights before any action was taken.
     start = (weights / jnp.sum(weights))[:, None]

@@ -26,7 +26,14 @@ from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_we
 from evagate.ope.data import LoggedData
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
 from evagate.ope.fqe import FQEConfig, fqe_estimate, fqe_mlp, state_values
-from evagate.ope.importance import per_decision_is, step_ratios, trajectory_is, weighted_is, weighted_per_decision_is
+from evagate.ope.importance import (
+    log_cumulative_weights,
+    per_decision_is,
+    step_ratios,
+    trajectory_is,
+    weighted_is,
+    weighted_per_decision_is,
+)
 from evagate.report.record import FileRef, FQERecord, OPEEstimate, OPEReport, provenance, suite_info
 
 IMPORTANCE = {"tis": trajectory_is, "wis": weighted_is, "pdis": per_decision_is, "wpdis": weighted_per_decision_is}
@@ -292,10 +299,14 @@ def off_policy_estimates_and_convergence(
 
 def effective_sample_size(ratios: jax.Array) -> float:
     """(sum_i W_i)^2 / sum_i W_i^2 of the trajectory-wise weights W_i = prod_t rho_t: how many
-    on-policy trajectories the logged ones are worth to TIS (N when pi = pi_b)."""
-    w = np.asarray(jnp.prod(ratios, axis=1), np.float64)
-    total = float((w**2).sum())
-    return float(w.sum() ** 2 / total) if total > 0 else 0.0
+    on-policy trajectories the logged ones are worth to TIS (N when pi = pi_b). Scale-free, so it
+    is computed from the log-weights with the largest divided out."""
+    log_w = np.asarray(log_cumulative_weights(ratios)[:, -1], np.float64)
+    finite = np.isfinite(log_w)
+    if not finite.any():
+        return 0.0
+    w = np.where(finite, np.exp(log_w - log_w[finite].max()), 0.0)
+    return float(w.sum() ** 2 / (w**2).sum())
 
 
 def ope_report(
@@ -327,7 +338,14 @@ def ope_report(
         confidence=confidence,
         effective_sample_size=effective_sample_size(inputs.ratios),
         estimates=[
-            OPEEstimate(estimator=name, estimate=i.estimate, low=i.low, high=i.high, resamples=i.resamples)
+            OPEEstimate(
+                estimator=name,
+                estimate=i.estimate,
+                low=i.low,
+                high=i.high,
+                resamples=i.resamples,
+                undefined_resamples=i.undefined,
+            )
             for name, i in intervals.items()
         ],
         fqe=None if convergence is None else FQERecord(**asdict(convergence)),

@@ -172,6 +172,7 @@ class OPEEstimate(_Record):
     low: float
     high: float
     resamples: int  # bootstrap resamples behind [low, high]
+    undefined_resamples: int = 0  # resamples whose estimate was undefined, left out of [low, high]
 
 
 class FQERecord(_Record):

@@ -134,9 +134,8 @@ def render_ope(report: OPEReport, console: Console) -> None:
         if not math.isfinite(row.estimate):  # a self-normalized estimator whose weights all vanish
             table.add_row(row.estimator.upper(), "undefined", "no logged trajectory has weight > 0", "-")
             continue
-        table.add_row(
-            row.estimator.upper(), _num(row.estimate), f"[{_num(row.low)}, {_num(row.high)}]", str(row.resamples)
-        )
+        drawn = str(row.resamples) + (f" ({row.undefined_resamples} undefined)" if row.undefined_resamples else "")
+        table.add_row(row.estimator.upper(), _num(row.estimate), f"[{_num(row.low)}, {_num(row.high)}]", drawn)
     console.print(table)
     console.print(
         escape(
