@@ -357,3 +357,32 @@ def test_undefined_resamples_are_left_out_of_the_interval_and_counted():
     interval = interval_from_resamples(3.0, values, 0.5)
     assert (interval.resamples, interval.undefined) == (5, 2)
     assert (interval.low, interval.high) == (2.0, 4.0)  # the quartiles of 1..5
+
+
+@pytest.mark.parametrize("epsilon", [0.3, 1.0])
+def test_the_epsilon_uniform_behaviour_density_integrates_to_one(epsilon):
+    """`evagate log --epsilon` on continuous actions: the behaviour's log-density, exponentiated and
+    integrated on a grid (2-D, a Gaussian N((0.3, -1.4), diag(0.5, 0.8)^2) mixed with U[-1, 1]^2),
+    is 1; its mass inside the box is (1 - eps) P_N(box) + eps, with P_N from the normal CDF."""
+    from scipy.stats import norm
+
+    from evagate.ope.collect import mixed_with_uniform_log_density
+
+    mean, std = np.array([0.3, -1.4]), np.array([0.5, 0.8])
+    edges = np.linspace(-8.0, 8.0, 1601)
+    centres = (edges[:-1] + edges[1:]) / 2
+    cell = (edges[1] - edges[0]) ** 2
+    grid = np.stack(np.meshgrid(centres, centres, indexing="ij"), axis=-1).reshape(-1, 2)
+    log_policy = norm.logpdf(grid, mean, std).sum(-1)
+    density = np.exp(
+        np.asarray(
+            jax.vmap(lambda lp, a: mixed_with_uniform_log_density(lp, a, epsilon))(
+                jnp.asarray(log_policy, jnp.float32), jnp.asarray(grid, jnp.float32)
+            )
+        ),
+        dtype=np.float64,
+    )
+    assert density.sum() * cell == pytest.approx(1.0, abs=2e-3)
+    inside = np.all(np.abs(grid) <= 1.0, axis=-1)
+    box = np.prod(norm.cdf(1.0, mean, std) - norm.cdf(-1.0, mean, std))
+    assert density[inside].sum() * cell == pytest.approx((1 - epsilon) * box + epsilon, abs=3e-3)

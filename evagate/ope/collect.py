@@ -23,6 +23,15 @@ from evagate.nets.policy import Policy
 from evagate.ope.data import LoggedData
 
 
+def mixed_with_uniform_log_density(log_policy: jax.Array, action: jax.Array, epsilon: float) -> jax.Array:
+    """log[(1 - epsilon) pi(a) + epsilon U(a)], U uniform on the control box [-1, 1]^A:
+    `log_policy []` = log pi(a), `action [A]` -> []. 0 < epsilon <= 1."""
+    assert action.ndim == 1 and jnp.ndim(log_policy) == 0, (action.shape, jnp.shape(log_policy))
+    inside = jnp.all(jnp.abs(action) <= 1.0)
+    log_uniform = jnp.where(inside, -action.shape[0] * jnp.log(2.0), -jnp.inf)
+    return jnp.logaddexp(jnp.log1p(-epsilon) + log_policy, jnp.log(epsilon) + log_uniform)
+
+
 @functools.cache
 def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: int, epsilon: float) -> Callable:
     """Jitted `(policy_params, env_params, key) -> dict of [N, T] arrays` from s_0 ~ mu_D."""
@@ -41,12 +50,10 @@ def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: 
         action = jnp.where(
             jax.random.uniform(choice_key) < epsilon, uniform, policy.action(policy_params, obs, policy_key)
         )
-        inside = jnp.all(jnp.abs(action) <= 1.0)
-        log_uniform = jnp.where(inside, -dim * jnp.log(2.0), -jnp.inf)
         log_policy = policy.log_prob(policy_params, obs, action)
         if epsilon == 0.0:
             return action, log_policy
-        return action, jnp.logaddexp(jnp.log1p(-epsilon) + log_policy, jnp.log(epsilon) + log_uniform)
+        return action, mixed_with_uniform_log_density(log_policy, action, epsilon)
 
     def logged(step: Step) -> tuple:
         """A step as the log keeps it: zeros (probability 1) once the episode has ended."""
