@@ -215,8 +215,12 @@ def policy_objective(
     log_probs, entropies, values = policy.evaluate(params, batch.obs, batch.action)  # [T, N] each
     flat = lambda x: x.reshape((t_steps * n, *x.shape[2:]))
     policy_advantages = flat(advantages)
+    # Standardised advantages divide A2C's gradient by sigma_A; the penalty is divided by the same
+    # (constant) sigma_A, so beta weighs zeta^2 against J as in the paper's objective J - beta zeta^2.
+    advantage_scale = jnp.float32(1.0)
     if config.normalize_advantages:
-        policy_advantages = (policy_advantages - policy_advantages.mean()) / (policy_advantages.std() + 1e-8)
+        advantage_scale = jax.lax.stop_gradient(policy_advantages.std() + 1e-8)
+        policy_advantages = (policy_advantages - policy_advantages.mean()) / advantage_scale
     loss, loss_parts = a2c_loss(
         flat(log_probs),
         flat(entropies),
@@ -235,9 +239,10 @@ def policy_objective(
         scores = jax.vmap(jax.vmap(lambda lp, r, a: score_surrogate(lp, r, a, config.assessment_gamma)))(
             s_logp, score_rollouts.reward, score_rollouts.alive
         ).mean(axis=1)  # [k]
-        value = predictability_penalty(deploy, scores, penalty.weights, beta)
-        loss = loss + jnp.where(penalty_on, value, 0.0)
-        loss_parts = dict(loss_parts, penalty=value)
+        surrogate = predictability_penalty(deploy, scores, penalty.weights, beta) / advantage_scale
+        loss = loss + jnp.where(penalty_on, surrogate, 0.0)
+        # `penalty` is the term of the objective, beta zeta_hat^2; the surrogate only has its gradient
+        loss_parts = dict(loss_parts, penalty=beta * penalty.squared_error, penalty_surrogate=surrogate)
     return loss, loss_parts
 
 

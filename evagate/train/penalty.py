@@ -22,6 +22,7 @@ class PenaltyInputs(NamedTuple):
     weights: jax.Array  # [k] chain-rule weights, gradient stopped
     starts_drawn: jax.Array  # [] valid starts drawn
     starts_total: jax.Array  # [] valid starts in the batch
+    squared_error: jax.Array  # [] zeta_hat^2: mean e(s_D)^2 over the drawn starts
 
 
 def penalty_inputs(
@@ -77,4 +78,7 @@ def penalty_inputs(
     starts_here = jnp.concatenate([episodes_at_start.counted & (episodes_at_start.age == 0), first])[drawn]
     drawn_here = (drawn_valid & starts_here)[:, None]
     weights = jnp.sum(drawn_here * drawn_error[:, None] * drawn_grad, 0) * inverse_rate / (t_steps * n)  # [k]
-    return PenaltyInputs(errors, discounts, step_weight.astype(jnp.float32), sg(weights), num_drawn, num_valid)
+    squared_error = jnp.sum(drawn_error**2) / jnp.maximum(num_drawn, 1)
+    return PenaltyInputs(
+        errors, discounts, step_weight.astype(jnp.float32), sg(weights), num_drawn, num_valid, sg(squared_error)
+    )
