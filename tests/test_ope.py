@@ -386,3 +386,27 @@ def test_the_epsilon_uniform_behaviour_density_integrates_to_one(epsilon):
     inside = np.all(np.abs(grid) <= 1.0, axis=-1)
     box = np.prod(norm.cdf(1.0, mean, std) - norm.cdf(-1.0, mean, std))
     assert density[inside].sum() * cell == pytest.approx((1 - epsilon) * box + epsilon, abs=3e-3)
+
+
+def test_percentile_and_basic_intervals_are_scipys_on_the_same_resamples():
+    """scipy.stats.bootstrap draws the resamples (of trajectory indices); the estimator sees each
+    as multiplicities, as evagate's bootstrap does, so both intervals come from the same values."""
+    from scipy.stats import bootstrap
+
+    from evagate.ope.bootstrap import interval_from_resamples
+
+    rng = np.random.default_rng(0)
+    returns = rng.exponential(2.0, 40)  # skewed: the basic interval differs from the percentile one
+    estimator = lambda indices, axis=-1: np.mean(returns[np.asarray(indices, int)], axis=axis)
+    indices = np.arange(len(returns))
+    for method, bounds in (("percentile", ("low", "high")), ("basic", ("basic_low", "basic_high"))):
+        result = bootstrap(
+            (indices,), estimator, n_resamples=999, confidence_level=0.9, method=method, random_state=1, vectorized=True
+        )
+        ours = interval_from_resamples(float(returns.mean()), result.bootstrap_distribution, 0.9)
+        np.testing.assert_allclose(
+            [getattr(ours, b) for b in bounds],
+            [result.confidence_interval.low, result.confidence_interval.high],
+            rtol=1e-12,
+            err_msg=method,
+        )

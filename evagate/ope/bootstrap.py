@@ -1,4 +1,4 @@
-"""Percentile bootstrap intervals over resampled trajectories (Efron & Tibshirani 1993).
+"""Percentile and basic bootstrap intervals over resampled trajectories (Efron & Tibshirani 1993).
 
 A resample is a vector of multiplicities `[N]` (how often each logged trajectory is drawn), so
 every estimator's `weights` argument takes it and the B resamples run as one vmap. The interval
@@ -17,12 +17,19 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Interval:
+    """A bootstrap interval: [low, high] the percentile interval (the resamples' quantiles),
+    [basic_low, basic_high] the basic one (the quantiles reflected about the estimate,
+    2 estimate - q_high and 2 estimate - q_low), which corrects the percentile interval's
+    direction where the estimator is biased or skewed."""
+
     estimate: float
     low: float
     high: float
     confidence: float
-    resamples: int  # defined resamples behind [low, high]
+    resamples: int  # defined resamples behind the intervals
     undefined: int = 0  # resamples whose estimate is undefined (dropped)
+    basic_low: float = float("nan")
+    basic_high: float = float("nan")
 
 
 def resample_weights(key: jax.Array, trajectories: int, resamples: int) -> jax.Array:
@@ -54,4 +61,13 @@ def interval_from_resamples(estimate: float, values: np.ndarray, confidence: flo
     values = values[np.isfinite(values)]
     alpha = (1.0 - confidence) / 2.0
     low, high = np.quantile(values, [alpha, 1.0 - alpha]) if len(values) else (np.nan, np.nan)
-    return Interval(float(estimate), float(low), float(high), confidence, int(len(values)), drawn - len(values))
+    return Interval(
+        float(estimate),
+        float(low),
+        float(high),
+        confidence,
+        int(len(values)),
+        drawn - len(values),
+        float(2 * estimate - high),
+        float(2 * estimate - low),
+    )

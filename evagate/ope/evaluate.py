@@ -345,6 +345,8 @@ def ope_report(
                 high=i.high,
                 resamples=i.resamples,
                 undefined_resamples=i.undefined,
+                basic_low=i.basic_low,
+                basic_high=i.basic_high,
             )
             for name, i in intervals.items()
         ],

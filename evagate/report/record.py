@@ -173,6 +173,8 @@ class OPEEstimate(_Record):
     high: float
     resamples: int  # bootstrap resamples behind [low, high]
     undefined_resamples: int = 0  # resamples whose estimate was undefined, left out of [low, high]
+    basic_low: float | None = None  # the basic bootstrap interval (2 estimate - the percentile bounds)
+    basic_high: float | None = None
 
 
 class FQERecord(_Record):

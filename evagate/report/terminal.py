@@ -128,14 +128,19 @@ def render_ope(report: OPEReport, console: Console) -> None:
             f"({report.steps} steps), horizon {report.horizon}, gamma {report.gamma:g}"
         )
     )
-    for column in ("estimator", "J estimate", f"{report.confidence:.0%} bootstrap interval", "resamples"):
+    for column in ("estimator", "J estimate", f"{report.confidence:.0%} percentile", "basic", "resamples"):
         table.add_column(column, justify="right")
     for row in report.estimates:
         if not math.isfinite(row.estimate):  # a self-normalized estimator whose weights all vanish
-            table.add_row(row.estimator.upper(), "undefined", "no logged trajectory has weight > 0", "-")
+            table.add_row(row.estimator.upper(), "undefined", "no logged trajectory has weight > 0", "-", "-")
             continue
         drawn = str(row.resamples) + (f" ({row.undefined_resamples} undefined)" if row.undefined_resamples else "")
-        table.add_row(row.estimator.upper(), _num(row.estimate), f"[{_num(row.low)}, {_num(row.high)}]", drawn)
+        basic = (
+            "-"
+            if row.basic_low is None or row.basic_high is None
+            else f"[{_num(row.basic_low)}, {_num(row.basic_high)}]"
+        )
+        table.add_row(row.estimator.upper(), _num(row.estimate), f"[{_num(row.low)}, {_num(row.high)}]", basic, drawn)
     console.print(table)
     console.print(
         escape(
