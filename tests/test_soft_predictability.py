@@ -62,10 +62,44 @@ def trials(count=24, betas=(0.0, 10.0, 100.0)):
     return np.asarray(j), np.asarray(j_hat), np.asarray(zeta2), m, mu
 
 
+def test_policy_quality_is_its_definition_computed_by_hand():
+    """J = sum_s mu(s) V(s), J_hat = sum_s mu(s) V_hat(s) and zeta^2 = sum_s mu(s) (V - V_hat)^2,
+    with V by value iteration (not the linear solve) and V_hat(s) the similarity-weighted mean of
+    the assessment states' values, in plain loops."""
+    rng = np.random.default_rng(3)
+    transitions = rng.dirichlet(np.ones(5), (5, 2)) * 0.95  # 5% termination per step
+    rewards, policy = rng.uniform(-1, 1, (5, 2)), rng.dirichlet(np.ones(2), 5)
+    mu = rng.dirichlet(np.ones(5))
+    phi = np.asarray([[1.0, 0.1], [0.7, 0.4], [0.1, 1.0], [0.5, 0.6], [0.3, 0.9]])
+    assessment = (0, 2)
+    values = np.zeros(5)
+    for _ in range(2000):
+        values = np.array(
+            [sum(policy[s, a] * (rewards[s, a] + 0.9 * transitions[s, a] @ values) for a in range(2)) for s in range(5)]
+        )
+    predicted = np.zeros(5)
+    for s in range(5):
+        similarity = [phi[s] @ phi[i] for i in assessment]
+        predicted[s] = sum(f * values[i] for f, i in zip(similarity, assessment, strict=True)) / sum(similarity)
+    quality = policy_quality(
+        jnp.asarray(transitions, jnp.float32),
+        jnp.asarray(rewards, jnp.float32),
+        jnp.asarray(mu, jnp.float32),
+        0.9,
+        predictor_matrix(jnp.asarray(phi, jnp.float32), assessment),
+        jnp.asarray(policy, jnp.float32),
+    )
+    np.testing.assert_allclose(float(quality.j), mu @ values, rtol=1e-4)
+    np.testing.assert_allclose(float(quality.j_hat), mu @ predicted, rtol=1e-4)
+    np.testing.assert_allclose(float(quality.zeta_squared), mu @ (values - predicted) ** 2, rtol=1e-4)
+
+
 @pytest.mark.slow
 def test_lemma_3_2_on_every_trial_and_the_trade_off_of_proposition_3_1():
     j, j_hat, zeta2, _, _ = trials()
-    assert np.all((j - j_hat) ** 2 <= zeta2 + 1e-7)  # Lemma 3.2, trial by trial
+    # Lemma 3.2, trial by trial. It is Jensen's inequality, true of any V and M, so it checks the
+    # arithmetic only; the quantities themselves are checked by hand in the test above.
+    assert np.all((j - j_hat) ** 2 <= zeta2 + 1e-7)
     mean_j, mean_zeta2 = j.mean(axis=0), zeta2.mean(axis=0)
     assert mean_zeta2[0] > mean_zeta2[1] > mean_zeta2[2], mean_zeta2  # predictability rises with beta
     assert mean_j[0] > mean_j[1] > mean_j[2], mean_j  # and the return falls (fixed predictor)
