@@ -100,6 +100,28 @@ def test_transformer_predictor_of_appendix_b():
     assert predictor_from_config(predictor.kind, predictor.config()) == predictor
 
 
+def test_the_transformer_has_appendix_bs_layers_heads_width_and_tokens():
+    """Appendix D.1: 4 layers, 4 heads, hidden 16, and 2k + 1 tokens (k states, k returns, the
+    query) with k + 1 positions. Counted by hand: three input projections; per layer query, key,
+    value and output projections, two layer norms and a two-layer MLP; a scalar head."""
+    import math
+
+    k, obs, hidden, heads, layers = 5, math.prod(OBS), 16, 4, 4
+    predictor = TransformerPredictor(num_states=k, observation_shape=OBS)
+    params = predictor.init(jax.random.PRNGKey(0))["params"]
+    attention = [params[f"MultiHeadAttention_{i}"] for i in range(layers)]
+    assert f"MultiHeadAttention_{layers}" not in params
+    for block in attention:
+        for projection in ("query", "key", "value"):
+            assert block[projection]["kernel"].shape == (hidden, heads, hidden // heads)
+        assert block["out"]["kernel"].shape == (heads, hidden // heads, hidden)
+    assert params["Embed_0"]["embedding"].shape == (k + 1, hidden)  # k states' and the query's positions
+    inputs = 2 * (obs * hidden + hidden) + (hidden + hidden)
+    per_layer = 4 * (hidden * hidden + hidden) + 2 * (2 * hidden) + 2 * (hidden * hidden + hidden)
+    expected = inputs + (k + 1) * hidden + layers * per_layer + hidden + 1
+    assert sum(leaf.size for leaf in jax.tree_util.tree_leaves(params)) == expected
+
+
 @pytest.mark.slow
 def test_return_tokens_are_paired_with_their_states():
     """With paired positions, swapping two returns changes the prediction; with the appendix's
