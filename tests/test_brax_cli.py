@@ -81,3 +81,48 @@ def test_log_and_ope_on_continuous_actions(cli, tmp_path):
     estimates = {e["estimator"]: e["estimate"] for e in json.loads(report_path.read_text())["estimates"]}
     np.testing.assert_allclose(estimates["pdis"], monte_carlo, rtol=1e-3)
     np.testing.assert_allclose(estimates["tis"], monte_carlo, rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_log_off_policy_records_the_mixture_density_and_ope_stays_finite(cli, tmp_path):
+    """Logged with eps 0.5 (half the actions uniform on the control box): each step's recorded
+    log-density is log[(1 - eps) pi(a|s) + eps / 4 inside the box], recomputed here from the
+    policy's Gaussian; over 1000-step episodes the self-normalized estimators stay finite (the
+    products of 1000 ratios are formed in log space)."""
+    import jax
+    import numpy as np
+    from scipy.stats import norm
+
+    from evagate.bundle import load_bundle
+
+    reacher, suite = ROOT / "policies" / "brax" / "reacher-eva.ckpt", ROOT / "suites" / "reacher.yaml"
+    logged = tmp_path / "logged.npz"
+    result = cli("log", reacher, "--suite", suite, "--out", logged, "--episodes", 2, "--epsilon", 0.5)
+    assert result.exit_code == 0, result.output
+    with np.load(logged, allow_pickle=False) as npz:
+        obs, actions, recorded = npz["obs"][:, :50], npz["actions"][:, :50], npz["behaviour_log_probs"][:, :50]
+    bundle = load_bundle(reacher)
+    mean, log_std, _ = jax.jit(bundle.policy.distribution_and_value)(bundle.policy_params, obs)
+    gaussian = norm.pdf(actions, np.asarray(mean, np.float64), np.exp(np.asarray(log_std, np.float64))).prod(-1)
+    inside = np.all(np.abs(actions) <= 1.0, axis=-1)
+    expected = np.log(0.5 * gaussian + 0.5 * inside / 4.0)
+    np.testing.assert_allclose(recorded, expected, rtol=1e-4, atol=1e-4)
+    assert 0.2 < inside.mean() < 1.0  # both components were drawn
+    report_path = tmp_path / "ope.json"
+    result = cli(
+        "ope",
+        reacher,
+        "--suite",
+        suite,
+        "--data",
+        logged,
+        "--estimators",
+        "wis,wpdis",
+        "--resamples",
+        20,
+        "--json",
+        report_path,
+    )
+    assert result.exit_code == 0, result.output
+    estimates = json.loads(report_path.read_text())["estimates"]
+    assert all(np.isfinite(e["estimate"]) for e in estimates), estimates
