@@ -317,3 +317,14 @@ def test_train_refuses_a_malformed_beta_sweep(cli, tmp_path):
         result = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run", "--beta", bad)
         assert result.exit_code == 2 and "--beta" in result.stderr and message in result.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_version_prints_the_packages_version_without_starting_jax():
+    """`evagate --version` answers from the one version source, and imports no JAX (a subprocess
+    that would fail if it did: jax is made unimportable)."""
+    import evagate
+
+    blocker = "import sys; sys.modules['jax'] = None; from evagate.cli import main; sys.argv = ['evagate', '--version']; main()"
+    result = subprocess.run([sys.executable, "-c", blocker], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == f"evagate {evagate.__version__}"

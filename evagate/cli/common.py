@@ -206,8 +206,19 @@ def run_command(action: Callable[[], int]) -> None:
     raise typer.Exit(code)
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from evagate import __version__  # the one version source (pyproject reads it too)
+
+        typer.echo(f"evagate {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
 def _main(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_print_version, is_eager=True, help="print the version and exit")
+    ] = False,
     debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False,
     cache: Annotated[
         bool, typer.Option(help="persistent JAX compilation cache (repeated commands skip compiling)")
