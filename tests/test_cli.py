@@ -328,3 +328,19 @@ def test_version_prints_the_packages_version_without_starting_jax():
     result = subprocess.run([sys.executable, "-c", blocker], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == f"evagate {evagate.__version__}"
+
+
+def test_dash_sends_one_report_alone_to_stdout_and_the_table_to_stderr():
+    """`--json -` pipes into `python -m json.tool`; `--junit -` writes the XML there; both at once
+    is a usage error naming the options."""
+    gate = ["--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR]
+    result = _evagate("assess", GRIDWORLD / "safe-eval.ckpt", *gate, "--json", "-")
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["verdict"] == "PASS" and "PASS" in result.stderr
+    piped = subprocess.run([sys.executable, "-m", "json.tool"], input=result.stdout, capture_output=True, text=True)
+    assert piped.returncode == 0
+    junit = _evagate("assess", GRIDWORLD / "risky.ckpt", *gate, "--junit", "-")
+    assert junit.returncode == 1 and junit.stdout.lstrip().startswith("<?xml") and "<testsuite" in junit.stdout
+    both = _evagate("assess", GRIDWORLD / "safe-eval.ckpt", *gate, "--json", "-", "--junit", "-")
+    assert both.returncode == 2 and "--json / --junit" in both.stderr and both.stdout == ""
+    assert not (ROOT / "-").exists()

@@ -46,7 +46,44 @@ SuiteOpt = Annotated[Path, typer.Option("--suite", "-s", help="assessment suite 
 SeedOpt = Annotated[int, typer.Option("--seed", help="PRNG seed: same seed, same result")]
 
 
-JsonOpt = Annotated[Optional[Path], typer.Option("--json", help="write the report record as JSON")]
+JsonOpt = Annotated[
+    Optional[Path], typer.Option("--json", help="write the report record as JSON ('-': to stdout, the table to stderr)")
+]
+
+
+STDOUT_PATH = "-"  # an output path meaning standard output
+
+
+def to_stdout(path: Optional[Path]) -> bool:
+    return path is not None and str(path) == STDOUT_PATH
+
+
+def report_console(*outputs: Optional[Path]) -> Console:
+    """Where the human-readable report goes: stdout, or stderr when a machine-readable one is
+    written to stdout (`--json -`), so that a pipe receives the JSON alone."""
+    return Console(highlight=False, soft_wrap=True, stderr=any(to_stdout(path) for path in outputs))
+
+
+def write_junit_output(report, path: Path) -> None:
+    """The JUnit XML of a gate report, to `path` (atomically) or to stdout for '-'."""
+    from evagate.report.ci import junit_xml, write_junit
+
+    if to_stdout(path):
+        sys.stdout.write(junit_xml(report))
+        sys.stdout.flush()
+    else:
+        write_junit(report, path)
+
+
+def write_json_output(record, path: Path) -> None:
+    """The report record as JSON, to `path` (atomically) or to stdout for '-'."""
+    from evagate.report.json_report import report_json, write_report_json
+
+    if to_stdout(path):
+        sys.stdout.write(report_json(record))
+        sys.stdout.flush()
+    else:
+        write_report_json(record, path)
 
 
 PredictorOpt = Annotated[
@@ -98,8 +135,10 @@ def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional
     import os
 
     given = {Path(path).resolve() for path in inputs if path is not None}
+    if sum(to_stdout(path) for path in outputs.values()) > 1:
+        raise InputError("only one report can go to stdout ('-')", field=" / ".join(outputs))
     for option, path in outputs.items():
-        if path is None:
+        if path is None or to_stdout(path):
             continue
         if path.resolve() in given:
             raise InputError(

@@ -22,11 +22,13 @@ from evagate.cli.common import (
     gate_context,
     load_policy_bundles,
     load_suite_file,
-    new_console,
     refuse_existing_output,
+    report_console,
     run_command,
     suite_input_paths,
     trusted_predictor_choice,
+    write_json_output,
+    write_junit_output,
 )
 from evagate.errors import EXIT_FAIL, InputError
 
@@ -46,7 +48,8 @@ def assess(
     ] = None,
     json_out: JsonOpt = None,
     junit: Annotated[
-        Optional[Path], typer.Option("--junit", help="write a JUnit XML file (a test case per criterion)")
+        Optional[Path],
+        typer.Option("--junit", help="write a JUnit XML file (a test case per criterion; '-': to stdout)"),
     ] = None,
     markdown: Annotated[
         Optional[Path],
@@ -60,8 +63,7 @@ def assess(
         from evagate.bundle import load_bundle
         from evagate.gate.assess import assess as run_assess
         from evagate.gate.trust import choose_predictor, load_predictor
-        from evagate.report.ci import write_junit, write_markdown
-        from evagate.report.json_report import write_report_json
+        from evagate.report.ci import write_markdown
         from evagate.report.terminal import render_report
         from evagate.suite import load_suite
 
@@ -76,12 +78,12 @@ def assess(
         pred = load_predictor(choice)
         base = load_bundle(baseline) if baseline else None
         report = run_assess(candidate, pred, ctx, seed, baseline=base, predictor_pin=choice.pinned_by)
-        render_report(report, new_console())
+        render_report(report, report_console(json_out, junit))
         # Every view renders the same record; the verdict is decided before any of them is written.
         if json_out:
-            write_report_json(report, json_out)
+            write_json_output(report, json_out)
         if junit:
-            write_junit(report, junit)
+            write_junit_output(report, junit)
         write_markdown(report, markdown)
         return report.exit_code
 
@@ -228,7 +230,6 @@ def verify(
         from evagate.bundle import load_bundle
         from evagate.evaluation.measure import own_predictor
         from evagate.gate.assess import verify as run_verify
-        from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_verify
 
         loaded = load_suite_file(suite)
@@ -245,11 +246,13 @@ def verify(
             )
         pred = pred or own_predictor(candidate, ctx)
         report = run_verify(candidate, ctx, episodes, seed, pred)
-        render_verify(report, new_console())
+        render_verify(report, report_console(json_out))
         if json_out:
-            write_report_json(report, json_out)
+            write_json_output(report, json_out)
         if fail_on_miss and report.covered is False:
-            new_console().print("[bold red]MISS[/bold red]: the interval does not cover the Monte Carlo J (exit 1)")
+            report_console(json_out).print(
+                "[bold red]MISS[/bold red]: the interval does not cover the Monte Carlo J (exit 1)"
+            )
             return EXIT_FAIL
         return 0
 

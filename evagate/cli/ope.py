@@ -18,11 +18,12 @@ from evagate.cli.common import (
     check_output_paths,
     gate_context,
     load_suite_file,
-    new_console,
     refuse_existing_output,
+    report_console,
     run_command,
     suite_input_paths,
     trusted_predictor_choice,
+    write_json_output,
 )
 from evagate.errors import InputError
 
@@ -98,7 +99,6 @@ def ope(
         from evagate.bundle import load_bundle
         from evagate.ope.data import load_logged
         from evagate.ope.evaluate import ope_report, parse_estimators
-        from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_ope
 
         names = parse_estimators(estimators)
@@ -108,9 +108,9 @@ def ope(
         candidate = load_bundle(checkpoint)
         logged = load_logged(data)
         report = ope_report(candidate, ctx, logged, str(data), names, seed, resamples, model_resamples)
-        render_ope(report, new_console())
+        render_ope(report, report_console(json_out))
         if json_out:
-            write_report_json(report, json_out)
+            write_json_output(report, json_out)
         return 0
 
     run_command(body)
@@ -139,7 +139,6 @@ def compare(
         from evagate.gate.compare import compare as run_compare
         from evagate.ope.data import load_logged
         from evagate.ope.evaluate import parse_estimators
-        from evagate.report.json_report import write_report_json
         from evagate.report.terminal import render_compare
 
         names = parse_estimators(estimators) if data else ()
@@ -166,9 +165,9 @@ def compare(
             resamples=resamples,
             model_resamples=model_resamples,
         )
-        render_compare(report, new_console())
+        render_compare(report, report_console(json_out))
         if json_out:
-            write_report_json(report, json_out)
+            write_json_output(report, json_out)
         return 0
 
     run_command(body)
