@@ -319,13 +319,30 @@ def test_train_refuses_a_malformed_beta_sweep(cli, tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+NO_JAX = """
+import sys
+class NoJax:
+    def find_spec(self, name, path=None, target=None):
+        if name == "jax" or name.startswith("jax."):
+            raise ImportError("the command imported jax")
+sys.meta_path.insert(0, NoJax())
+from evagate.cli import main
+sys.argv = ["evagate", *sys.argv[1:]]
+main()
+"""
+
+
+def _without_jax(*args: str) -> subprocess.CompletedProcess:
+    """`evagate ARGS` in a subprocess where importing JAX fails."""
+    return subprocess.run([sys.executable, "-c", NO_JAX, *args], capture_output=True, text=True, timeout=60, cwd=ROOT)
+
+
 def test_version_prints_the_packages_version_without_starting_jax():
     """`evagate --version` answers from the one version source, and imports no JAX (a subprocess
     that would fail if it did: jax is made unimportable)."""
     import evagate
 
-    blocker = "import sys; sys.modules['jax'] = None; from evagate.cli import main; sys.argv = ['evagate', '--version']; main()"
-    result = subprocess.run([sys.executable, "-c", blocker], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    result = _without_jax("--version")
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == f"evagate {evagate.__version__}"
 
@@ -344,3 +361,25 @@ def test_dash_sends_one_report_alone_to_stdout_and_the_table_to_stderr():
     both = _evagate("assess", GRIDWORLD / "safe-eval.ckpt", *gate, "--json", "-", "--junit", "-")
     assert both.returncode == 2 and "--json / --junit" in both.stderr and both.stdout == ""
     assert not (ROOT / "-").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["assess", "missing.ckpt", "--suite", "suites/gridworld.yaml"], "missing.ckpt: no such checkpoint"),
+        (["assess", "policies/gridworld/risky.ckpt", "--suite", "nowhere.yaml"], "nowhere.yaml: no such suite file"),
+        (
+            ["verify", "policies/gridworld/risky.ckpt", "--suite", "suites/gridworld.yaml", "--predictor", "p.ckpt"],
+            "p.ckpt",
+        ),
+        (
+            ["ope", "policies/gridworld/risky.ckpt", "--suite", "suites/gridworld.yaml", "--data", "x.npz"],
+            "x.npz: --data",
+        ),
+    ],
+)
+def test_a_missing_input_is_reported_before_jax_starts(args, named):
+    """A subprocess in which JAX cannot be imported still reports the missing path: one line, exit 2."""
+    result = _without_jax(*args)
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.count("\n") == 1 and named in result.stderr and "Traceback" not in result.stderr

@@ -129,6 +129,19 @@ def refuse_existing_output(out: Path, overwrite: bool) -> None:
         raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
 
 
+MISSING = {"CHECKPOINT": "no such checkpoint", "--suite": "no such suite file"}
+
+
+def require_existing(paths: dict[str, Optional[Path]]) -> None:
+    """Every input path given exists: checked first, before JAX starts, so a typo is reported at
+    once. `paths` maps an option (or argument) name to its path; None is not given."""
+    for option, path in paths.items():
+        if path is not None and not Path(path).exists():
+            if option in MISSING:  # the words the loaders use, for the inputs every command has
+                raise InputError(MISSING[option], file=str(path))
+            raise InputError("no such file or folder", file=str(path), field=option)
+
+
 def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]]) -> None:
     """Every output path is checked before any work, so a run never writes one report and then fails
     on the next: not a folder, in a folder that exists and can be written, and not one of the inputs."""

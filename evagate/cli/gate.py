@@ -24,6 +24,7 @@ from evagate.cli.common import (
     load_suite_file,
     refuse_existing_output,
     report_console,
+    require_existing,
     run_command,
     suite_input_paths,
     trusted_predictor_choice,
@@ -60,6 +61,7 @@ def assess(
     """The gate: predict the deployment value from the assessment behaviour. Exit 0 PASS, 1 FAIL."""
 
     def body() -> int:
+        require_existing({"CHECKPOINT": checkpoint, "--suite": suite, "--predictor": predictor, "--baseline": baseline})
         from evagate.bundle import load_bundle
         from evagate.gate.assess import assess as run_assess
         from evagate.gate.trust import choose_predictor, load_predictor
@@ -227,6 +229,7 @@ def verify(
     """Ground truth by Monte Carlo in the deployment environment, beside the prediction."""
 
     def body() -> int:
+        require_existing({"CHECKPOINT": checkpoint, "--suite": suite, "--predictor": predictor})
         from evagate.bundle import load_bundle
         from evagate.evaluation.measure import own_predictor
         from evagate.gate.assess import verify as run_verify

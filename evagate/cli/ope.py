@@ -20,6 +20,7 @@ from evagate.cli.common import (
     load_suite_file,
     refuse_existing_output,
     report_console,
+    require_existing,
     run_command,
     suite_input_paths,
     trusted_predictor_choice,
@@ -96,6 +97,7 @@ def ope(
     """Off-policy estimates of the checkpoint's J from logged data, each with a bootstrap interval."""
 
     def body() -> int:
+        require_existing({"CHECKPOINT": checkpoint, "--suite": suite, "--data": data})
         from evagate.bundle import load_bundle
         from evagate.ope.data import load_logged
         from evagate.ope.evaluate import ope_report, parse_estimators
@@ -134,6 +136,7 @@ def compare(
     """The predictor's J beside OPE estimates and the Monte Carlo truth, for one candidate."""
 
     def body() -> int:
+        require_existing({"CHECKPOINT": checkpoint, "--suite": suite, "--data": data, "--predictor": predictor})
         from evagate.bundle import load_bundle
         from evagate.evaluation.measure import own_predictor
         from evagate.gate.compare import compare as run_compare
