@@ -64,26 +64,15 @@ def report_console(*outputs: Optional[Path]) -> Console:
     return Console(highlight=False, soft_wrap=True, stderr=any(to_stdout(path) for path in outputs))
 
 
-def write_junit_output(report, path: Path) -> None:
-    """The JUnit XML of a gate report, to `path` (atomically) or to stdout for '-'."""
-    from evagate.report.ci import junit_xml, write_junit
+def write_output(text: str, path: Path) -> None:
+    """One view of a report (JSON, JUnit XML) to `path`, atomically, or to stdout for '-'."""
+    from evagate.runtime.atomic import write_text_atomic
 
     if to_stdout(path):
-        sys.stdout.write(junit_xml(report))
+        sys.stdout.write(text)
         sys.stdout.flush()
     else:
-        write_junit(report, path)
-
-
-def write_json_output(record, path: Path) -> None:
-    """The report record as JSON, to `path` (atomically) or to stdout for '-'."""
-    from evagate.report.json_report import report_json, write_report_json
-
-    if to_stdout(path):
-        sys.stdout.write(report_json(record))
-        sys.stdout.flush()
-    else:
-        write_report_json(record, path)
+        write_text_atomic(path, text)
 
 
 PredictorOpt = Annotated[

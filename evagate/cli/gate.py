@@ -28,10 +28,11 @@ from evagate.cli.common import (
     run_command,
     suite_input_paths,
     trusted_predictor_choice,
-    write_json_output,
-    write_junit_output,
+    write_output,
 )
 from evagate.errors import EXIT_FAIL, InputError
+from evagate.report.ci import junit_xml
+from evagate.report.json_report import report_json
 
 
 @app.command()
@@ -83,9 +84,9 @@ def assess(
         render_report(report, report_console(json_out, junit))
         # Every view renders the same record; the verdict is decided before any of them is written.
         if json_out:
-            write_json_output(report, json_out)
+            write_output(report_json(report), json_out)
         if junit:
-            write_junit_output(report, junit)
+            write_output(junit_xml(report), junit)
         write_markdown(report, markdown)
         return report.exit_code
 
@@ -251,7 +252,7 @@ def verify(
         report = run_verify(candidate, ctx, episodes, seed, pred)
         render_verify(report, report_console(json_out))
         if json_out:
-            write_json_output(report, json_out)
+            write_output(report_json(report), json_out)
         if fail_on_miss and report.covered is False:
             report_console(json_out).print(
                 "[bold red]MISS[/bold red]: the interval does not cover the Monte Carlo J (exit 1)"

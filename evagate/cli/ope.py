@@ -24,9 +24,10 @@ from evagate.cli.common import (
     run_command,
     suite_input_paths,
     trusted_predictor_choice,
-    write_json_output,
+    write_output,
 )
 from evagate.errors import InputError
+from evagate.report.json_report import report_json
 
 
 @app.command("log")
@@ -112,7 +113,7 @@ def ope(
         report = ope_report(candidate, ctx, logged, str(data), names, seed, resamples, model_resamples)
         render_ope(report, report_console(json_out))
         if json_out:
-            write_json_output(report, json_out)
+            write_output(report_json(report), json_out)
         return 0
 
     run_command(body)
@@ -170,7 +171,7 @@ def compare(
         )
         render_compare(report, report_console(json_out))
         if json_out:
-            write_json_output(report, json_out)
+            write_output(report_json(report), json_out)
         return 0
 
     run_command(body)
