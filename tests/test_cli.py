@@ -383,3 +383,20 @@ def test_a_missing_input_is_reported_before_jax_starts(args, named):
     result = _without_jax(*args)
     assert result.returncode == 2, result.stderr
     assert result.stderr.count("\n") == 1 and named in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (["assess"], "Missing argument"),
+        (["assess", "x.ckpt", "--bogus"], "No such option: --bogus"),
+        (["assess", "x.ckpt", "--suite", "s.yaml", "--seed", "abc"], "'--seed'"),
+        (["no-such-command"], "No such command"),
+    ],
+)
+def test_a_usage_error_is_one_line_naming_what_is_wrong(args, words):
+    """Click's usage errors, in a real process: one line on stderr, exit 2, and where to look."""
+    result = _without_jax(*args)
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.count("\n") == 1 and result.stderr.startswith("evagate: error: "), result.stderr
+    assert words in result.stderr and "--help" in result.stderr and result.stdout == ""
