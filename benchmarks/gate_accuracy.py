@@ -72,7 +72,6 @@ def gate_row(candidate, predictor, ctx, seed: int) -> dict:
 
 def with_gate(ctx, **gate):
     """The suite with gate settings replaced (its hashes stay the file's)."""
-    import dataclasses
 
     loaded = ctx.loaded
     new_gate = loaded.suite.gate.model_copy(update=gate)
@@ -120,17 +119,17 @@ def truth_of(bundle, ctx, seed: int, episodes: int = 1024) -> tuple[float, float
 def dr_row(candidate, ctx, data, seed: int, resamples: int) -> dict:
     import jax
 
-    from evagate.ope.evaluate import off_policy_estimates_and_convergence, prepare
+    from evagate.ope.evaluate import off_policy_estimates, prepare
 
     started = time.perf_counter()
-    intervals, convergence = off_policy_estimates_and_convergence(
+    intervals, convergence = off_policy_estimates(
         prepare(candidate, ctx, data), ("dr",), jax.random.PRNGKey(seed), ctx.loaded.suite.gate.confidence, 2, resamples
     )
     dr = intervals["dr"]
     return {
         "j_hat": dr.estimate,
         "interval": [dr.low, dr.high],
-        "fqe": dataclasses.asdict(convergence),
+        "fqe": convergence.model_dump(),
         "seconds": time.perf_counter() - started,
     }
 

@@ -46,6 +46,11 @@ class OneLineUsageErrors(TyperGroup):
             hint = f" (see '{context.command_path} --help')" if isinstance(exc, UsageError) and context else ""
             typer.echo(f"evagate: error: {message}{hint}", err=True)
             sys.exit(exc.exit_code)
+        except typer.Abort:  # end of input at a prompt: a runtime failure, as an interrupt is
+            if not standalone_mode:
+                raise
+            typer.echo("evagate: aborted", err=True)
+            sys.exit(EXIT_RUNTIME)
         if standalone_mode:
             sys.exit(result if isinstance(result, int) else 0)
         return result

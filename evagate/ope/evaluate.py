@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import cast
 
@@ -218,17 +217,6 @@ def _keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     return is_key, fit_key, resample_key
 
 
-@dataclass(frozen=True)
-class FQEConvergence:
-    """How FQE's fits ended: the point fit's backups and whether it converged, and how many of the
-    bootstrap refits converged."""
-
-    backups: int
-    converged: bool
-    refits: int = 0
-    refits_converged: int = 0
-
-
 def point_estimates(
     inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, fqe: FQEConfig = FQEConfig()
 ) -> dict[str, float]:
@@ -238,7 +226,7 @@ def point_estimates(
 
 def _point_estimates(
     inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, fqe: FQEConfig
-) -> tuple[dict[str, float], FQEConvergence | None]:
+) -> tuple[dict[str, float], FQERecord | None]:
     ones = jnp.ones(inputs.actions.shape[0], jnp.float32)
     _, fit_key, _ = _keys(key)
     values = {name: float(_importance_fn(name)(inputs, ones)) for name in estimators if name in IMPORTANCE}
@@ -246,7 +234,7 @@ def _point_estimates(
     if any(name in MODEL_BASED for name in estimators):
         model = jax.device_get(_model_fn(fqe)(inputs, ones, fit_key))
         values.update({name: float(model[name]) for name in estimators if name in MODEL_BASED})
-        convergence = FQEConvergence(int(model["backups"]), bool(model["converged"]))
+        convergence = FQERecord(backups=int(model["backups"]), converged=bool(model["converged"]))
     return {name: values[name] for name in estimators}, convergence
 
 
@@ -258,24 +246,11 @@ def off_policy_estimates(
     resamples: int = 1000,
     model_resamples: int = 20,
     fqe: FQEConfig = FQEConfig(),
-) -> dict[str, Interval]:
-    """Each estimator's point estimate and percentile-bootstrap interval. The importance-sampling
-    family resamples trajectories `resamples` times; FQE, DR and WDR refit FQE on each of
-    `model_resamples` resamples (the same fits serve all three), so their interval includes the
-    model's own variance."""
-    return off_policy_estimates_and_convergence(inputs, estimators, key, confidence, resamples, model_resamples, fqe)[0]
-
-
-def off_policy_estimates_and_convergence(
-    inputs: OPEInputs,
-    estimators: tuple[str, ...],
-    key: jax.Array,
-    confidence: float,
-    resamples: int = 1000,
-    model_resamples: int = 20,
-    fqe: FQEConfig = FQEConfig(),
-) -> tuple[dict[str, Interval], FQEConvergence | None]:
-    """`off_policy_estimates`, and how FQE's fits ended (None without a model-based estimator)."""
+) -> tuple[dict[str, Interval], FQERecord | None]:
+    """Each estimator's point estimate and percentile-bootstrap interval, and how FQE's fits ended
+    (None without a model-based estimator). The importance-sampling family resamples trajectories
+    `resamples` times; FQE, DR and WDR refit FQE on each of `model_resamples` resamples (the same
+    fits serve all three), so their interval includes the model's own variance."""
     n = inputs.actions.shape[0]
     is_key, fit_key, resample_key = _keys(key)
     points, convergence = _point_estimates(inputs, estimators, key, fqe)
@@ -290,8 +265,8 @@ def off_policy_estimates_and_convergence(
         )
         spread.update({name: np.asarray(refits[name]) for name in estimators if name in MODEL_BASED})
         assert convergence is not None
-        convergence = FQEConvergence(
-            convergence.backups, convergence.converged, model_resamples, int(np.sum(refits["converged"]))
+        convergence = convergence.model_copy(
+            update={"refits": model_resamples, "refits_converged": int(np.sum(refits["converged"]))}
         )
     intervals = {name: interval_from_resamples(points[name], spread[name], confidence) for name in estimators}
     return intervals, convergence
@@ -323,7 +298,7 @@ def ope_report(
     check_data_fits(data, ctx, data_path)
     inputs = prepare(candidate, ctx, data)
     confidence = ctx.loaded.suite.gate.confidence
-    intervals, convergence = off_policy_estimates_and_convergence(
+    intervals, convergence = off_policy_estimates(
         inputs, estimators, jax.random.PRNGKey(seed), confidence, resamples, model_resamples
     )
     digest = hashlib.sha256(Path(data_path).read_bytes()).hexdigest()
@@ -350,6 +325,6 @@ def ope_report(
             )
             for name, i in intervals.items()
         ],
-        fqe=None if convergence is None else FQERecord(**asdict(convergence)),
+        fqe=convergence,
         provenance=provenance(seed),
     )
