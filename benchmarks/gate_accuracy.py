@@ -12,8 +12,9 @@ FOLDER from `ENVS`), from `runs/zoo/ENV.zoo` (`evagate zoo build`; the commands 
   `ENV-designed-gate.ckpt`) where shipped;
 - beside it, the shipped EvA-RL pair predictor (`policies/FOLDER/ENV-eva.ckpt`, its own in-run
   calibration, accepted here only to measure it) on the same suite, where the pair is tied to it;
-- optionally (`--dr`), DR with a percentile bootstrap over FQE refits on the beta-0 pair's logged
-  episodes (eps 0.1), the OPE yardstick.
+- optionally (`--dr`), the OPE yardstick: DR with a percentile bootstrap over FQE refits, on episodes
+  logged by the shipped A2C policy mixed with 10% uniform actions, for a fixed pseudo-random subset of
+  the test candidates (`--dr-candidates`), with every gate's metrics on the same subset beside it.
 Truth: each candidate's Monte Carlo J from the zoo (states x R episodes, >= 1024). Every candidate
 is gated with its own seed. Thresholds: the suite's, and 90% of the release's J (10% of |J| below
 the shipped EvA-RL pair's, or the A2C policy's where there is no pair, by Monte Carlo). Also:
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import sys
 import time
@@ -167,6 +169,13 @@ def uniform_bundle(ctx, folder: Path):
     )
 
 
+def dr_subset(names: list[str], count: int) -> list[str]:
+    """The test candidates that get a DR interval: the first `count` in the order of their names' SHA-256,
+    a fixed pseudo-random subset (0: all of them)."""
+    ordered = sorted(names, key=lambda name: hashlib.sha256(name.encode()).hexdigest())
+    return ordered[:count] if count > 0 else ordered
+
+
 def metrics(
     rows: list[dict], key: str, threshold: float, interval: str, release_j: float, truth_key: str = "j"
 ) -> dict:
@@ -242,6 +251,7 @@ def run_game(game: str, args) -> dict | None:
         )
     rows = []
     names = manifest.names("test")
+    dr_names = dr_subset(names, args.dr_candidates)
     for index, name in enumerate(names):
         member = manifest.members[name]
 
@@ -264,15 +274,20 @@ def run_game(game: str, args) -> dict | None:
         if designed is not None and "designed" not in row:  # a designed gate shipped after this row was cached
             row["designed"] = gate_row(load_bundle(zoo / member.bundle), designed[0], designed[1], 1000 + index)
             write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
-        if with_dr and "fqe" not in row.get("dr", {}):  # rows without it were fitted by an FQE that stopped early
-            row["dr"] = dr_row(load_bundle(zoo / member.bundle), ctx, data, 2000 + index, args.model_resamples)
-            write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
         rows.append(row)
         pair_text = f", pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else ""
         print(
             f"  {game} {name}: J {row['j']:.3f}, zoo J_hat {row['zoo']['j_hat']:.3f} {row['zoo']['verdict']}{pair_text}",
             flush=True,
         )
+
+    for name in dr_names if with_dr else []:  # in the subset's own order, so a partial run is a random sample
+        index, row = names.index(name), rows[names.index(name)]
+        if "fqe" not in row.get("dr", {}):  # a row without it was fitted by an FQE that stopped early
+            candidate = load_bundle(zoo / manifest.members[name].bundle)
+            row["dr"] = dr_row(candidate, ctx, data, 2000 + index, args.model_resamples)
+            write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
+            print(f"  {game} {name}: DR {row['dr']['j_hat']:.3f} in {row['dr']['seconds']:.0f} s", flush=True)
 
     floor = []
     folder = RUNS / game / "floor"
@@ -300,13 +315,24 @@ def run_game(game: str, args) -> dict | None:
         keys += [("pair", "lemma-3.2"), ("pair", "conformal")]
     if designed is not None:
         keys = [("designed", "lemma-3.2"), ("designed", "conformal")] + keys
-    dr_rows = sum("fqe" in row.get("dr", {}) for row in rows)
-    if rows and dr_rows == len(rows):  # cached DR rows count from an earlier run too
-        keys.append(("dr", "interval"))
+    with_dr_rows = [row for row in rows if "fqe" in row.get("dr", {})]  # cached ones count too
+    dr_rows = len(with_dr_rows)
     table = {
         bar: {f"{k}:{i}": metrics(rows, k, t, i.replace("lemma-3.2", "lemma"), release_j) for k, i in keys}
         for bar, t in thresholds.items()
     }
+    # DR beside every gate on the same candidates: the subset that has a DR interval.
+    dr_table = (
+        {
+            bar: {
+                f"{k}:{i}": metrics(with_dr_rows, k, t, i.replace("lemma-3.2", "lemma"), release_j)
+                for k, i in [*keys, ("dr", "interval")]
+            }
+            for bar, t in thresholds.items()
+        }
+        if dr_rows > 2
+        else None
+    )
     assessment_steps = ctx.k * ctx.loaded.suite.assessment.rollouts_per_state * ctx.loaded.suite.assessment.horizon
     mc_steps = int(np.median([r["episodes"] for r in rows])) * ctx.loaded.suite.deployment.horizon if rows else 1
     designed_cost = None
@@ -316,6 +342,8 @@ def run_game(game: str, args) -> dict | None:
     return {
         **_result(game, release_j, release_se, thresholds, table, rows, floor),
         "dr_rows": dr_rows,
+        "dr_table": dr_table,
+        "dr_candidates": args.dr_candidates,
         "dr_setup": {"logged": args.logged, "model_resamples": args.model_resamples},
         "calibration": len(manifest.names("calibration")),
         "fit": len(manifest.names("fit")),
@@ -434,12 +462,12 @@ def run_sim_to_real(args) -> dict | None:
     }
 
 
-def _metrics_table(res: dict) -> list[str]:
+def _metrics_table(res: dict, table: dict | None = None) -> list[str]:
     lines = [
         "| threshold | gate | coverage | false accepts | false rejects | Spearman | median half-width | / release J |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for bar, cells in res["table"].items():
+    for bar, cells in (table or res["table"]).items():
         for key, m in cells.items():
             lines.append(
                 f"| {bar} ({res['thresholds'][bar]:g}) | {NAMES[key]} | {m['coverage']:.2f} | "
@@ -562,22 +590,22 @@ def write_report(results: list[dict], command: str) -> Path:
             "",
             *_metrics_table(res),
         ]
-        if 0 < res.get("dr_rows", 0) < res["test"]:
+        if res.get("dr_table"):
+            dr_rows = [r for r in res["rows"] if "fqe" in r.get("dr", {})]
+            wanted = min(res["dr_candidates"], res["test"]) if res.get("dr_candidates") else res["test"]
+            progress = "" if res["dr_rows"] >= wanted else f" ({wanted} planned; the command resumes)"
             lines += [
                 "",
-                f"DR + bootstrap: {res['dr_rows']} of {res['test']} candidates measured so far (the "
-                "command resumes); its row appears once every candidate has one.",
-            ]
-        elif res.get("dr_rows"):
-            lines += [
+                f"Beside DR + bootstrap, on the {res['dr_rows']} of {res['test']} test candidates that have a DR "
+                f"interval{progress}: a fixed pseudo-random subset (the first by SHA-256 of their names). FQE is a "
+                "time-aware 2 x 64 ReLU Q-network, 20 Adam steps per Bellman backup, at least max(T, 100) backups "
+                f"and until J moved by at most 0.1%: {sum(r['dr']['fqe']['converged'] for r in dr_rows)} of "
+                f"{len(dr_rows)} point fits converged. It is fitted on {res['dr_setup']['logged']} episodes logged "
+                "by the A2C policy mixed with 10% uniform actions and refitted on "
+                f"{res['dr_setup']['model_resamples']} bootstrap resamples; the interval is their percentile "
+                "interval.",
                 "",
-                "DR + bootstrap: FQE (a time-aware 2 x 64 ReLU Q-network, 20 Adam steps per Bellman backup, at "
-                "least max(T, 100) backups and until J moved by at most 0.1%; "
-                f"{sum(r['dr']['fqe']['converged'] for r in res['rows'])} of {len(res['rows'])} point fits "
-                "converged) on "
-                f"{res['dr_setup']['logged']} episodes logged by the A2C policy mixed with 10% uniform actions, "
-                f"refitted on {res['dr_setup']['model_resamples']} bootstrap resamples; the interval is their "
-                "percentile interval.",
+                *_metrics_table(res, res["dr_table"]),
             ]
         refusals = [
             f"{name} gate {sum(not r[name]['in_distribution'] for r in res['rows'])}/{len(res['rows'])}"
@@ -639,6 +667,12 @@ def main() -> None:
         default=None,
         metavar="GAME",
         help="also DR + bootstrap (about a minute per candidate), for every game or the ones named",
+    )
+    parser.add_argument(
+        "--dr-candidates",
+        type=int,
+        default=24,
+        help="DR on this many test candidates per game, a fixed pseudo-random subset (0: every one)",
     )
     parser.add_argument("--logged", type=int, default=256)
     parser.add_argument("--model-resamples", type=int, default=10)
