@@ -4,6 +4,7 @@ become exit codes (docs/contracts.md, "Exit codes")."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -78,6 +79,12 @@ zoo_app = typer.Typer(help="Build and read reference populations of policies (zo
 app.add_typer(zoo_app, name="zoo")
 
 
+report_app = typer.Typer(help="Read gate records: their JSON Schema, a ledger's history.", no_args_is_help=True)
+
+
+app.add_typer(report_app, name="report")
+
+
 cli_state = {"debug": False}
 
 
@@ -138,6 +145,11 @@ PredictorShaOpt = Annotated[
 
 
 Checkpoint = Annotated[Path, typer.Argument(help="bundle checkpoint directory (NAME.ckpt)")]
+
+
+Candidates = Annotated[
+    list[Path], typer.Argument(help="candidate bundle(s) (NAME.ckpt); several are gated in one run", show_default=False)
+]
 
 
 OverwriteOpt = Annotated[bool, typer.Option(help="replace OUT if it exists")]
@@ -266,8 +278,39 @@ def host_progress() -> Iterator[None]:
             state["bar"].stop()
 
 
-def run_command(action: Callable[[], int]) -> None:
-    """Run a command body; map its typed errors (and anything unexpected) to an exit code."""
+@dataclasses.dataclass
+class ErrorOutputs:
+    """Where a command writes an error record (`ErrorRecord` as JSON, an errored JUnit test case)
+    if it stops with exit 2 or 3, so that CI still has a record. Armed by the command once its
+    output paths have been checked, so an error record never lands on a path that was refused."""
+
+    command: str
+    json: Optional[Path] = None
+    junit: Optional[Path] = None
+    seed: int = 0
+    armed: bool = False
+
+    def arm(self) -> None:
+        self.armed = True
+
+    def write(self, lines: list[str], code: int) -> None:
+        if not self.armed or (self.json is None and self.junit is None):
+            return
+        from evagate.report.ci import error_junit_xml
+        from evagate.report.record import ErrorRecord, provenance
+
+        record = ErrorRecord(command=self.command, exit_code=code, errors=lines, provenance=provenance(self.seed))
+        for path, text in ((self.json, record.to_json()), (self.junit, error_junit_xml(record) if self.junit else "")):
+            if path is not None:
+                try:
+                    write_output(text, path)
+                except OSError as exc:  # the error itself is what matters: say so, and go on
+                    typer.echo(f"evagate: warning: could not write the error record to {path}: {exc}", err=True)
+
+
+def run_command(action: Callable[[], int], outputs: Optional[ErrorOutputs] = None) -> None:
+    """Run a command body; map its typed errors (and anything unexpected) to an exit code, writing
+    an error record to the command's armed report paths."""
     try:
         with host_progress():
             code = action()
@@ -280,12 +323,17 @@ def run_command(action: Callable[[], int]) -> None:
         lines = (
             [EvagateError(m, file=exc.file, field=f).one_line() for f, m in problems] if problems else [exc.one_line()]
         )
+        if outputs is not None:
+            outputs.write(lines, exc.exit_code)
         exit_with(lines, exc.exit_code)
     except Exception as exc:  # a bug or an environment that failed: still one line, exit 3
         if cli_state["debug"]:
             traceback.print_exc()
         message = " ".join(f"{type(exc).__name__}: {exc}".split())
-        exit_with([f"{message} (rerun with --debug for the traceback)"], EXIT_RUNTIME)
+        lines = [f"{message} (rerun with --debug for the traceback)"]
+        if outputs is not None:
+            outputs.write(lines, EXIT_RUNTIME)
+        exit_with(lines, EXIT_RUNTIME)
     raise typer.Exit(code)
 
 
@@ -321,19 +369,10 @@ def _main(
 
 
 def gate_context(suite, threshold: float | None = None):
-    """Build a suite's environments (`suite`: its path, or the suite already loaded); `threshold`
-    overrides the gate's (the suite's hashes stay those of the file, and the report shows the
-    threshold that was applied)."""
-    import dataclasses
+    """A suite's environments (`evagate.api.suite_context`)."""
+    from evagate.api import suite_context
 
-    from evagate.evaluation.measure import SuiteContext
-    from evagate.suite import LoadedSuite, load_suite
-
-    loaded = suite if isinstance(suite, LoadedSuite) else load_suite(suite)
-    if threshold is not None:
-        gate = loaded.suite.gate.model_copy(update={"threshold": threshold})
-        loaded = dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": gate}))
-    return SuiteContext.build(loaded)
+    return suite_context(suite, threshold)
 
 
 def main() -> None:

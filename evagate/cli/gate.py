@@ -9,7 +9,9 @@ from typing import Annotated, Optional
 import typer
 
 from evagate.cli.common import (
+    Candidates,
     Checkpoint,
+    ErrorOutputs,
     GatePredictorOpt,
     JsonOpt,
     OverwriteOpt,
@@ -31,13 +33,13 @@ from evagate.cli.common import (
     write_output,
 )
 from evagate.errors import EXIT_FAIL, InputError
-from evagate.report.ci import junit_xml
+from evagate.report.ci import batch_markdown, junit_xml
 from evagate.report.json_report import report_json
 
 
 @app.command()
 def assess(
-    checkpoint: Checkpoint,
+    checkpoints: Candidates,
     suite: SuiteOpt,
     predictor: GatePredictorOpt = None,
     predictor_sha256: PredictorShaOpt = None,
@@ -48,6 +50,14 @@ def assess(
             help="deployed policy's bundle: FAIL if the candidate is worse than it by more than gate.baseline_margin"
         ),
     ] = None,
+    rank: Annotated[
+        bool,
+        typer.Option(
+            "--rank",
+            help="rank several candidates by the interval's lower end; exit 0 when the best one passes "
+            "(without it: when every one does)",
+        ),
+    ] = False,
     json_out: JsonOpt = None,
     junit: Annotated[
         Optional[Path],
@@ -57,40 +67,78 @@ def assess(
         Optional[Path],
         typer.Option("--markdown", help="write a Markdown summary (also appended to $GITHUB_STEP_SUMMARY)"),
     ] = None,
+    report_dir: Annotated[
+        Optional[Path],
+        typer.Option("--report-dir", help="write each candidate's JSON report here, NAME.json, and summary.md"),
+    ] = None,
+    history: Annotated[
+        Optional[Path],
+        typer.Option("--history", help="append this run's record to a JSON-lines ledger (evagate report history)"),
+    ] = None,
     seed: SeedOpt = 0,
 ) -> None:
     """The gate: predict the deployment value from the assessment behaviour. Exit 0 PASS, 1 FAIL."""
+    outputs = ErrorOutputs("assess", json=json_out, junit=junit, seed=seed)
 
     def body() -> int:
-        require_existing({"CHECKPOINT": checkpoint, "--suite": suite, "--predictor": predictor, "--baseline": baseline})
-        from evagate.bundle import load_bundle
-        from evagate.gate.assess import assess as run_assess
-        from evagate.gate.trust import choose_predictor, load_predictor
+        for path in checkpoints:
+            require_existing({"CHECKPOINT": path})
+        require_existing({"--suite": suite, "--predictor": predictor, "--baseline": baseline})
+        names = [path.name.removesuffix(".ckpt") for path in checkpoints]
+        if report_dir is not None and len(set(names)) < len(names):
+            raise InputError("candidates with the same name would share a report file", field="--report-dir")
+        from evagate.api import assess_many, suite_context
+        from evagate.gate.trust import choose_predictor
         from evagate.report.ci import write_markdown
-        from evagate.report.terminal import render_report
+        from evagate.report.history import append_record
+        from evagate.report.terminal import render_batch, render_report
         from evagate.suite import load_suite
 
         loaded = load_suite(suite)
         choice = choose_predictor(loaded, predictor, predictor_sha256)
-        check_output_paths(
-            {"--json": json_out, "--junit": junit, "--markdown": markdown},
-            [checkpoint, choice.path, baseline, *suite_input_paths(loaded)],
+        inputs = [*checkpoints, choice.path, baseline, *suite_input_paths(loaded)]
+        reports: dict[str, Optional[Path]] = {"--json": json_out, "--junit": junit, "--markdown": markdown}
+        reports["--history"] = history
+        if report_dir is not None:
+            if report_dir.exists() and not report_dir.is_dir():
+                raise InputError("is not a folder", file=str(report_dir), field="--report-dir")
+            report_dir.mkdir(parents=True, exist_ok=True)
+            reports |= {f"--report-dir {name}.json": report_dir / f"{name}.json" for name in names}
+            reports["--report-dir summary.md"] = report_dir / "summary.md"
+        check_output_paths(reports, inputs)
+        outputs.arm()
+        batch = assess_many(
+            checkpoints,
+            suite_context(loaded, threshold),
+            choice.path,
+            predictor_sha256=predictor_sha256,
+            baseline=baseline,
+            seed=seed,
+            rank=rank,
         )
-        ctx = gate_context(loaded, threshold)
-        candidate = load_bundle(checkpoint)
-        pred = load_predictor(choice)
-        base = load_bundle(baseline) if baseline else None
-        report = run_assess(candidate, pred, ctx, seed, baseline=base, predictor_pin=choice.pinned_by)
-        render_report(report, report_console(json_out, junit))
+        console = report_console(json_out, junit)
+        record = batch.reports[0] if len(checkpoints) == 1 else batch
+        if len(checkpoints) == 1:
+            render_report(batch.reports[0], console)
+        else:
+            render_batch(batch, console)
         # Every view renders the same record; the verdict is decided before any of them is written.
         if json_out:
-            write_output(report_json(report), json_out)
+            write_output(record.to_json(), json_out)
         if junit:
-            write_output(junit_xml(report), junit)
-        write_markdown(report, markdown)
-        return report.exit_code
+            write_output(junit_xml(record), junit)
+        write_markdown(record, markdown)
+        if report_dir is not None:
+            for report in batch.reports:
+                write_output(
+                    report.to_json(), report_dir / f"{Path(report.checkpoint.path).name.removesuffix('.ckpt')}.json"
+                )
+            write_output(batch_markdown(batch), report_dir / "summary.md")
+        if history is not None:
+            append_record(history, record)
+        return record.exit_code
 
-    run_command(body)
+    run_command(body, outputs)
 
 
 @app.command(context_settings={"allow_extra_args": True})
@@ -138,57 +186,31 @@ def calibrate(
     """Refresh a predictor's calibration from fresh deployment rollouts of held-out policies."""
 
     def body() -> int:
-        from evagate.bundle import bundle_write_lock, load_bundle, save_bundle
-        from evagate.gate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
-        from evagate.gate.calibration_record import ZOO, Calibration
+        from evagate.api import calibrate as run_calibrate
+        from evagate.api import suite_context
         from evagate.report.plot import calibration_plot
         from evagate.report.record import CONFORMAL, LEMMA
-        from evagate.suite import load_suite
 
-        context = gate_context(suite)
-        source = load_suite(transfer_from) if transfer_from else None
-        target = out or checkpoint
+        context = suite_context(suite)
         if out is not None:
             refuse_existing_output(out, overwrite)
         if (zoo is None) == (not policies and not ctx.args):
             raise InputError("give either --policies or --zoo", field="--policies")
-        # Locked from the read to the write: a second calibrate of the same bundle is refused, so
-        # neither one's record is lost.
-        with bundle_write_lock(target):
-            predictor = load_bundle(checkpoint)
-            if zoo is not None:
-                if transfer_from is not None:
-                    raise InputError(
-                        "a zoo was measured on its own suite; it cannot calibrate a transfer", field="--zoo"
-                    )
-                entries = zoo_calibration_record(predictor, zoo, context)
-                metadata = refreshed_metadata(
-                    predictor, entries, context, seed, append, provenance=ZOO, source=zoo.name
-                )
-            else:
-                bundles = load_policy_bundles(policies or [], ctx)
-                entries = calibration_record(
-                    predictor,
-                    bundles,
-                    context,
-                    seed,
-                    episodes,
-                    transfer_from=source,
-                    rollouts_per_state=rollouts_per_state,
-                )
-                metadata = refreshed_metadata(predictor, entries, context, seed, append, transfer_from=source)
-            # Atomic: the path holds the old bundle or the refreshed one at every instant.
-            save_bundle(
-                target,
-                metadata,
-                policy_params=predictor.policy_params,
-                predictor_params=predictor.predictor_params,
-                overwrite=True,
-            )
-        assert metadata.calibration is not None  # refreshed_metadata always writes one
+        done = run_calibrate(
+            checkpoint,
+            context,
+            zoo=zoo,
+            policies=load_policy_bundles(policies or [], ctx) if zoo is None else (),
+            episodes=episodes,
+            rollouts_per_state=rollouts_per_state,
+            append=append,
+            transfer_from=transfer_from,
+            out=out,
+            overwrite=True,
+            seed=seed,
+        )
+        target, record, half_widths = done.path, done.record, done.half_widths
         gate = context.loaded.suite.gate
-        record = Calibration.from_metadata(metadata.calibration, str(target))
-        half_widths = record.half_widths(gate.confidence, gate.zeta_bound)
         png = plot or target.with_name(target.name.removesuffix(".ckpt") + ".calibration.png")
         calibration_plot(
             [(entry.value, entry.gate_estimate) for entry in record.entries],
@@ -293,47 +315,27 @@ def fit(
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
 ) -> None:
-    """Fit a linear predictor on existing policies: assessment behaviour -> deployment values."""
+    """Fit a predictor on existing policies (a zoo's fit split, or --policies): assessment behaviour -> J."""
 
     def body() -> int:
-        from evagate.bundle import save_bundle
-        from evagate.evaluation.fit import (
-            fit_linear_predictor,
-            fit_zoo_neighbours,
-            fit_zoo_predictor,
-            fit_zoo_transformer,
-        )
+        from evagate.api import fit as run_fit
 
-        context = gate_context(suite)
         refuse_existing_output(out, overwrite)
         if (zoo is None) == (not policies and not ctx.args):
             raise InputError("give either --policies or --zoo", field="--policies")
-        if zoo is not None:
-            from evagate.population.manifest import check_zoo_fits, member_record, read_manifest
-
-            manifest = read_manifest(zoo)
-            check_zoo_fits(manifest, context, zoo)
-            names = manifest.names("fit")
-            if len(names) < 2:
-                raise InputError(
-                    f"has {len(names)} fit members; a fit needs at least 2", file=str(zoo), field="members"
-                )
-            records = [member_record(zoo, manifest, name) for name in names]
-            groups = [manifest.members[name].group for name in names]
-            if kind == "neighbours":
-                metadata, params = fit_zoo_neighbours(records, groups, context, fingerprint, zoo.name)
-            elif kind == "linear":
-                metadata, params = fit_zoo_predictor(records, groups, context, fingerprint, zoo.name)
-            elif kind == "transformer":
-                metadata, params = fit_zoo_transformer(records, context, seed, steps, source=zoo.name)
-            else:
-                raise InputError(f"'{kind}' is not a predictor kind (neighbours, linear, transformer)", field="--kind")
-            count = len(records)
-        else:
-            bundles = load_policy_bundles(policies or [], ctx)
-            metadata, params = fit_linear_predictor(bundles, context, seed, intercept)
-            count = len(bundles)
-        save_bundle(out, metadata, predictor_params=params, overwrite=overwrite)
+        fitted = run_fit(
+            suite,
+            zoo=zoo,
+            policies=load_policy_bundles(policies or [], ctx) if zoo is None else (),
+            kind=kind,
+            fingerprint=fingerprint,
+            steps=steps,
+            intercept=intercept,
+            seed=seed,
+            out=out,
+            overwrite=overwrite,
+        )
+        metadata, params, count = fitted.metadata, fitted.params, fitted.policies
         assert metadata.predictor is not None and metadata.training is not None  # every fit records both
         if metadata.predictor.kind == "transformer":
             typer.echo(

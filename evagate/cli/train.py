@@ -20,16 +20,12 @@ from evagate.errors import InputError
 
 
 def parse_betas(text: str) -> tuple[float, ...]:
-    """`--beta 0.01` or a sweep `--beta 0,0.01,0.1` -> the distinct values, in the order given."""
+    """`--beta 0.01` or a sweep `--beta 0,0.01,0.1` -> the values, in the order given (checked by
+    `evagate.api.training_spec`)."""
     try:
-        values = tuple(float(part) for part in text.split(",") if part.strip())
+        return tuple(float(part) for part in text.split(",") if part.strip())
     except ValueError:
         raise InputError(f"'{text}' is not a number or a comma-separated list of numbers", field="--beta") from None
-    if not values or any(not (v >= 0) for v in values):  # also refuses NaN
-        raise InputError(f"'{text}': each beta must be a number >= 0", field="--beta")
-    if len(set(values)) != len(values):
-        raise InputError(f"'{text}' repeats a value", field="--beta")
-    return values
 
 
 @app.command()
@@ -92,35 +88,31 @@ def train(
     def body() -> int:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-        from evagate.train.driver import TrainSpec, config_for_suite, predictor_never_started, run_training
+        from evagate.api import training_spec
+        from evagate.train.driver import predictor_never_started, run_training
         from evagate.train.sharding import initialize, is_writer
 
         # Before anything computes: JAX joins the cluster first or not at all.
         initialize(coordinator, num_processes, process_id)
         if predictor != "co-learn" and not predictor.startswith("frozen:"):
             raise InputError(f"--predictor must be co-learn or frozen:BUNDLE, not '{predictor}'")
-        frozen = Path(predictor.removeprefix("frozen:")) if predictor.startswith("frozen:") else None
-        betas = parse_betas(beta)
         ctx = gate_context(suite)
-        overrides = dict(total_timesteps=steps, beta=max(betas), co_learn=frozen is None)
+        config: dict = {}
         if lr is not None:
-            overrides["lr"] = lr
+            config["lr"] = lr
         if envs is not None:
-            overrides["num_envs"] = envs
+            config["num_envs"] = envs
         if population_copies:
-            if frozen is not None:
-                raise InputError(
-                    "--population-copies feeds a co-learned predictor; a frozen one learns nothing from it",
-                    field="--population-copies",
-                )
-            overrides.update(population_copies=population_copies, population_every=population_every)
-        spec = TrainSpec(
-            config=config_for_suite(ctx, **overrides),
+            config.update(population_copies=population_copies, population_every=population_every)
+        spec = training_spec(
+            ctx,
+            beta=parse_betas(beta),
+            steps=steps,
+            seeds=seeds,
             seed=seed,
-            num_seeds=seeds,
+            frozen_predictor=predictor.removeprefix("frozen:") if predictor.startswith("frozen:") else None,
             checkpoint_every=checkpoint_every,
-            frozen_predictor=frozen,
-            betas=betas if len(betas) > 1 else (),
+            **config,
         )
         runs = len(spec.cells)
         console = new_console() if is_writer() else Console(quiet=True)  # one progress bar per run, not per process
