@@ -5,6 +5,7 @@ running the CLI in-process many times compiles each kernel once for the whole se
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -229,3 +230,44 @@ def gridworld_policy_metadata(table, training=None):
         policy_params={"table": table},
         training=training,
     )
+
+
+@pytest.fixture(scope="session")
+def record_validator():
+    """A JSON Schema validator of every record kind, from `evagate report schema`'s schema."""
+    import jsonschema
+
+    from evagate.report.schema import record_schema
+
+    schema = record_schema()
+    jsonschema.Draft202012Validator.check_schema(schema)
+    return jsonschema.Draft202012Validator(schema)
+
+
+@pytest.fixture(autouse=True)
+def _written_records_match_the_schema(request):
+    """Every evagate record a test writes under its tmp_path (JSON reports, ledger lines) validates
+    against the published schema."""
+    # Asked for before the test, so tmp_path outlives this fixture's check.
+    folder = request.getfixturevalue("tmp_path") if "tmp_path" in request.fixturenames else None
+    yield
+    if folder is None:
+        return
+    files = [p for p in folder.rglob("*.json*") if p.suffix in (".json", ".jsonl") and p.is_file()]
+    records = []
+    for path in files:
+        if path.stat().st_size > 4_000_000:
+            continue
+        lines = path.read_text(errors="replace").splitlines() if path.suffix == ".jsonl" else [path.read_text()]
+        for line in lines:
+            try:
+                data = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(data, dict) and "schema_version" in data and "kind" in data:
+                records.append((path, data))
+    if records:
+        validator = request.getfixturevalue("record_validator")
+        for path, data in records:
+            errors = sorted(validator.iter_errors(data), key=lambda e: list(e.path))
+            assert not errors, f"{path}: {errors[0].message} at {list(errors[0].path)}"

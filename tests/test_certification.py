@@ -259,7 +259,7 @@ def test_calibrate_refreshes_the_record_keeps_history_and_draws_the_plot(cli, tm
     cli("assess", GRIDWORLD / "safe-eval.ckpt", "--suite", unpinned, "--predictor", target, "--json", out)
     estimate = json.loads(out.read_text())["estimate"]
     assert estimate["method"] == "held-out" and estimate["provenance"] == "held-out"
-    assert estimate["zeta"] is None  # two policies support no order-statistic bound at 0.96
+    assert estimate["zeta"] == "Infinity"  # two policies support no order-statistic bound at 0.96
     assert estimate["zeta_bounds"]["student-t"] > 5.0
     assert estimate["independent_queries"] and estimate["debiased"]
 

@@ -201,10 +201,10 @@ def test_compare_puts_the_predictor_beside_ope_and_the_truth(cli, logged, tmp_pa
     rows = {row["method"]: row for row in report["rows"]}
     assert list(rows) == ["predictor", "predictor/conformal", "tis", "wis"]
     # 3 in-sample calibration policies cannot support a 95% conformal interval: it is unbounded.
-    assert rows["predictor/conformal"]["low"] is None and rows["predictor/conformal"]["covered"] is True
+    assert rows["predictor/conformal"]["low"] == "-Infinity" and rows["predictor/conformal"]["covered"] is True
     assert rows["predictor"]["estimate"] == pytest.approx(-8 / 3, abs=1e-5)
     assert rows["predictor"]["abs_error"] == pytest.approx(22 / 3, abs=1e-5) and rows["predictor"]["covered"] is True
-    assert rows["predictor"]["low"] is None
+    assert rows["predictor"]["low"] == "-Infinity" and rows["predictor"]["high"] == "Infinity"
     assert rows["wis"]["abs_error"] == pytest.approx(0.0, abs=1e-4) and rows["wis"]["covered"] is True
     assert rows["tis"]["covered"] is True
 

@@ -9,27 +9,36 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from evagate.report.format import number as _num
-from evagate.report.record import PIN_TEXT, Report
+from evagate.report.record import PIN_TEXT, BatchReport, ErrorRecord, Report
 from evagate.runtime.atomic import write_text_atomic
 
 STEP_SUMMARY = "GITHUB_STEP_SUMMARY"
 
 
-def junit_xml(report: Report) -> str:
-    """`<testsuites><testsuite name="evagate: SUITE">` with one `<testcase>` per criterion; a failed
-    criterion carries a `<failure>` whose message is the criterion's reason."""
-    failures = sum(not criterion.passed for criterion in report.criteria)
+def junit_xml(report: Report | BatchReport) -> str:
+    """`<testsuites>` with one `<testsuite name="evagate: SUITE">` per candidate and one `<testcase>`
+    per criterion; a failed criterion carries a `<failure>` whose message is the criterion's reason."""
+    reports = report.reports if isinstance(report, BatchReport) else [report]
+    failures = sum(not c.passed for r in reports for c in r.criteria)
     root = ET.Element(
         "testsuites",
         name="evagate",
-        tests=str(len(report.criteria)),
+        tests=str(sum(len(r.criteria) for r in reports)),
         failures=str(failures),
-        time=f"{report.timings.total_s:.3f}",
+        time=f"{sum(r.timings.total_s for r in reports):.3f}",
     )
+    for one in reports:
+        _junit_suite(root, one, batch=len(reports) > 1)
+    return _xml_document(root)
+
+
+def _junit_suite(root: ET.Element, report: Report, batch: bool) -> None:
+    failures = sum(not criterion.passed for criterion in report.criteria)
+    name = f"evagate: {report.suite.name}" + (f": {report.checkpoint.path}" if batch else "")
     suite = ET.SubElement(
         root,
         "testsuite",
-        name=_xml(f"evagate: {report.suite.name}"),
+        name=_xml(name),
         tests=str(len(report.criteria)),
         failures=str(failures),
         errors="0",
@@ -37,7 +46,7 @@ def junit_xml(report: Report) -> str:
         timestamp=report.provenance.created,
     )
     properties = ET.SubElement(suite, "properties")
-    for name, value in (
+    for key, value in (
         ("verdict", report.verdict),
         ("checkpoint", report.checkpoint.path),
         ("checkpoint.sha256", report.checkpoint.sha256),
@@ -54,16 +63,38 @@ def junit_xml(report: Report) -> str:
         ("evagate", report.provenance.evagate),
         ("jax", report.provenance.jax),
     ):
-        ET.SubElement(properties, "property", name=name, value=_xml(value))
+        ET.SubElement(properties, "property", name=key, value=_xml(value))
+    classname = _xml(f"evagate.{report.suite.name}")
     for criterion in report.criteria:
-        case = ET.SubElement(
-            suite, "testcase", classname=_xml(f"evagate.{report.suite.name}"), name=_xml(criterion.name), time="0"
-        )
+        case = ET.SubElement(suite, "testcase", classname=classname, name=_xml(criterion.name), time="0")
         if not criterion.passed:
             failure = ET.SubElement(case, "failure", message=_xml(criterion.message), type="GateCriterionFailed")
             failure.text = _xml(criterion.message)
         else:
             ET.SubElement(case, "system-out").text = _xml(criterion.message)
+
+
+def error_junit_xml(record: ErrorRecord) -> str:
+    """A command that stopped (exit 2 or 3): one test case that errored, with the message."""
+    root = ET.Element("testsuites", name="evagate", tests="1", failures="0", errors="1", time="0")
+    suite = ET.SubElement(
+        root,
+        "testsuite",
+        name=_xml(f"evagate {record.command}"),
+        tests="1",
+        failures="0",
+        errors="1",
+        time="0",
+        timestamp=record.provenance.created,
+    )
+    case = ET.SubElement(suite, "testcase", classname="evagate", name=_xml(record.command), time="0")
+    message = "; ".join(record.errors)
+    error = ET.SubElement(case, "error", message=_xml(message), type=f"exit {record.exit_code}")
+    error.text = _xml(message)
+    return _xml_document(root)
+
+
+def _xml_document(root: ET.Element) -> str:
     ET.indent(root)
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 
@@ -127,14 +158,28 @@ def markdown_summary(report: Report) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_junit(report: Report, path: str | Path) -> None:
-    write_text_atomic(path, junit_xml(report))
+def batch_markdown(batch: BatchReport) -> str:
+    """The batch's summary table, then each candidate's summary."""
+    icon = "✅" if batch.passed else "❌"
+    order = "ranked by the interval's lower end" if batch.ranked else "in the order given"
+    lines = [
+        f"### {icon} {batch.verdict} (exit {batch.exit_code}): evagate gate, {len(batch.reports)} candidates, {order}",
+        "",
+        "| # | candidate | verdict | J_hat | interval | failed |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    lines += [
+        f"| {row.position} | {_text(row.checkpoint.path)} | {row.verdict} | {_num(row.j_hat)} | "
+        f"[{_num(row.lower)}, {_num(row.upper)}] | {_text(', '.join(row.failed)) or '-'} |"
+        for row in batch.candidates
+    ]
+    return "\n".join(lines) + "\n\n" + "".join(markdown_summary(report) for report in batch.reports)
 
 
-def write_markdown(report: Report, path: str | Path | None) -> Path | None:
+def write_markdown(report: Report | BatchReport, path: str | Path | None) -> Path | None:
     """Write the summary to `path` (if given) and append it to `$GITHUB_STEP_SUMMARY` when that is set.
     Returns the step-summary path it appended to, if any."""
-    text = markdown_summary(report)
+    text = batch_markdown(report) if isinstance(report, BatchReport) else markdown_summary(report)
     if path is not None:
         write_text_atomic(path, text)
     summary = os.environ.get(STEP_SUMMARY)

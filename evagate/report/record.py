@@ -23,8 +23,24 @@ PIN_TEXT = {
 }
 
 
+# The JSON records' version: a reader checks it before anything else (docs/contracts.md, 'Report').
+SCHEMA_VERSION: Final = 1
+
+
 class _Record(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # JSON has no infinity: +inf, -inf and NaN are written as the strings "Infinity", "-Infinity"
+    # and "NaN", which read back as the same floats (an unbounded interval stays unbounded).
+    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_inf_nan="strings")
+
+
+class _TopRecord(_Record):
+    """A record a command writes: versioned, and named by its `kind`."""
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+
+    def to_json(self) -> str:
+        """The JSON view, as `--json` writes it."""
+        return self.model_dump_json(indent=2) + "\n"
 
 
 class FileRef(_Record):
@@ -134,7 +150,8 @@ class Timings(_Record):
     compile_s: float
 
 
-class Report(_Record):
+class Report(_TopRecord):
+    kind: Literal["assess"] = "assess"
     verdict: Literal["PASS", "FAIL"]
     exit_code: int
     reasons: list[str]
@@ -150,10 +167,61 @@ class Report(_Record):
     provenance: Provenance
     timings: Timings
 
+    @property
+    def passed(self) -> bool:
+        return self.verdict == "PASS"
 
-class VerifyReport(_Record):
+
+class RankedCandidate(_Record):
+    """One candidate's line in a batch (`assess A B ...`)."""
+
+    position: int  # 1-based: the rank with `ranked`, else the order given
+    checkpoint: FileRef
+    verdict: Literal["PASS", "FAIL"]
+    j_hat: float
+    lower: float  # of the suite's chosen interval
+    upper: float
+    failed: list[str]  # the criteria it failed
+
+
+class BatchReport(_TopRecord):
+    """`evagate assess A B ...`: every candidate's report, and their summary. Ranked (`--rank`): by
+    the lower end of the suite's interval, PASS first, ties by J_hat; the batch passes when the
+    first one does (a candidate ships). Not ranked: in the order given; it passes when all do."""
+
+    kind: Literal["assess-batch"] = "assess-batch"
+    verdict: Literal["PASS", "FAIL"]
+    exit_code: int
+    ranked: bool
+    candidates: list[RankedCandidate]
+    reports: list[Report]  # in the order of `candidates`
+    provenance: Provenance
+
+    @property
+    def passed(self) -> bool:
+        return self.verdict == "PASS"
+
+    @property
+    def best(self) -> Report | None:
+        """The candidate that ships: the first PASS in ranking order (None when none passes)."""
+        return next((report for report in self.reports if report.passed), None) if self.ranked else None
+
+
+class ErrorRecord(_TopRecord):
+    """What a command that stopped on bad input (exit 2) or a runtime failure (exit 3) writes in
+    place of its report, so that CI still has a record."""
+
+    kind: Literal["error"] = "error"
+    command: str
+    exit_code: int
+    errors: list[str]  # one line each, as printed
+    provenance: Provenance
+
+
+class VerifyReport(_TopRecord):
     """`evagate verify`: Monte Carlo truth in the deployment environment beside the prediction."""
 
+    kind: Literal["verify"] = "verify"
     suite: SuiteInfo
     checkpoint: FileRef
     episodes: int
@@ -187,9 +255,10 @@ class FQERecord(_Record):
     refits_converged: int = 0
 
 
-class OPEReport(_Record):
+class OPEReport(_TopRecord):
     """`evagate ope`: off-policy estimates of the suite's J from logged behaviour data."""
 
+    kind: Literal["ope"] = "ope"
     suite: SuiteInfo
     checkpoint: FileRef
     data: FileRef
@@ -214,9 +283,10 @@ class CompareRow(_Record):
     covered: bool | None
 
 
-class CompareReport(_Record):
+class CompareReport(_TopRecord):
     """`evagate compare`: the predictor beside OPE on the same candidate, and the Monte Carlo truth."""
 
+    kind: Literal["compare"] = "compare"
     suite: SuiteInfo
     checkpoint: FileRef
     predictor: FileRef | None
@@ -236,3 +306,40 @@ def provenance(seed: int) -> Provenance:
 def suite_info(loaded) -> SuiteInfo:
     """From a `suite.LoadedSuite`."""
     return SuiteInfo(name=loaded.suite.name, path=str(loaded.path), sha256=loaded.sha256)
+
+
+def batch_report(reports: list[Report], ranked: bool, seed: int) -> BatchReport:
+    """The batch record of candidates gated together (`evagate.api.assess_many`)."""
+    if ranked:
+        reports = sorted(reports, key=lambda r: (not r.passed, -r.estimate.lower, -r.estimate.j_hat))
+    passed = reports[0].passed if ranked else all(report.passed for report in reports)
+    return BatchReport(
+        verdict="PASS" if passed else "FAIL",
+        exit_code=0 if passed else 1,
+        ranked=ranked,
+        candidates=[
+            RankedCandidate(
+                position=index + 1,
+                checkpoint=report.checkpoint,
+                verdict=report.verdict,
+                j_hat=report.estimate.j_hat,
+                lower=report.estimate.lower,
+                upper=report.estimate.upper,
+                failed=[c.name for c in report.criteria if not c.passed],
+            )
+            for index, report in enumerate(reports)
+        ],
+        reports=reports,
+        provenance=provenance(seed),
+    )
+
+
+# Every record a command writes, by its `kind` (`evagate report schema`).
+RECORD_KINDS: dict[str, type[_TopRecord]] = {
+    "assess": Report,
+    "assess-batch": BatchReport,
+    "verify": VerifyReport,
+    "ope": OPEReport,
+    "compare": CompareReport,
+    "error": ErrorRecord,
+}

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from evagate.report.format import number as _num
-from evagate.report.record import PIN_TEXT, CompareReport, Estimate, OPEReport, Report, VerifyReport
+from evagate.report.record import PIN_TEXT, BatchReport, CompareReport, Estimate, OPEReport, Report, VerifyReport
 
 
 def _estimate_rows(table: Table, estimate: Estimate) -> None:
@@ -189,3 +190,41 @@ def render_compare(report: CompareReport, console: Console) -> None:
             cells += [_num(row.abs_error), str(row.covered)]
         table.add_row(*cells)
     console.print(table)
+
+
+def render_batch(batch: BatchReport, console: Console) -> None:
+    """The candidates' summary: one row each, in ranking order (or the order given)."""
+    order = "ranked by the interval's lower end" if batch.ranked else "in the order given"
+    table = Table(title=escape(f"gate: {batch.reports[0].suite.name}, {len(batch.reports)} candidates, {order}"))
+    table.add_column("#", justify="right")
+    table.add_column("candidate")
+    table.add_column("verdict")
+    table.add_column("J_hat", justify="right")
+    table.add_column("interval", justify="right")
+    table.add_column("failed")
+    for row in batch.candidates:
+        colour = "green" if row.verdict == "PASS" else "red"
+        table.add_row(
+            str(row.position),
+            escape(f"{Path(row.checkpoint.path).name.removesuffix('.ckpt')} {row.checkpoint.sha256[:8]}"),
+            f"[{colour}]{row.verdict}[/{colour}]",
+            _num(row.j_hat),
+            f"[{_num(row.lower)}, {_num(row.upper)}]",
+            escape(", ".join(row.failed)) or "-",
+        )
+    console.print(table)
+    first = batch.reports[0]
+    console.print(
+        escape(
+            f"predictor {first.predictor.path} ({first.predictor.sha256[:12]}), {PIN_TEXT[first.predictor_pin]}; "
+            f"suite {first.suite.path} ({first.suite.sha256[:12]}); seed {batch.provenance.seed} for every candidate"
+        ),
+        highlight=False,
+    )
+    if batch.ranked:
+        best = batch.best
+        verdict = f"ships: {best.checkpoint.path}" if best is not None else "no candidate passes"
+    else:
+        verdict = "every candidate passes" if batch.passed else "not every candidate passes"
+    style = "bold green" if batch.passed else "bold red"
+    console.print(f"[{style}]{batch.verdict}[/{style}] (exit {batch.exit_code}): {escape(verdict)}")
