@@ -63,7 +63,7 @@ app = typer.Typer(
     help="Deployment gating for RL policies with Evaluation-Aware RL (EvA-RL).",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
-    add_completion=False,
+    add_completion=True,  # --install-completion, --show-completion
 )
 
 

@@ -1,0 +1,114 @@
+"""The wheel works outside the repository: built from a copy of the sources, installed into a
+fresh virtual environment (its dependencies are the machine's, put on the path without running
+their .pth files, so the checkout's editable install stays out), it prints its version, writes
+the shipped examples and gates one."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import sysconfig
+import zipfile
+from pathlib import Path
+
+import pytest
+
+import evagate
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCES = ("evagate", "suites", "policies", "pyproject.toml", "setup.py", "MANIFEST.in", "README.md", "LICENSE")
+
+
+def run(*args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    done = subprocess.run([str(a) for a in args], cwd=cwd, capture_output=True, text=True, timeout=300)
+    if check:
+        assert done.returncode == 0, done.stderr[-2000:]
+    return done
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    source = tmp_path_factory.mktemp("source")
+    for name in SOURCES:
+        origin = ROOT / name
+        if origin.is_dir():
+            shutil.copytree(origin, source / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        else:
+            shutil.copy2(origin, source / name)
+    dist = tmp_path_factory.mktemp("dist")
+    run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", dist, source, cwd=source)
+    (built,) = dist.glob("evagate-*.whl")
+    return built
+
+
+def test_the_wheel_declares_its_license_and_carries_the_examples(wheel):
+    with zipfile.ZipFile(wheel) as archive:
+        names = archive.namelist()
+        metadata = archive.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+    assert f"Version: {evagate.__version__}" in metadata
+    assert "License-Expression: Apache-2.0" in metadata and "Requires-Dist: six" not in metadata
+    assert any(n.endswith("licenses/LICENSE") for n in names)
+    assert "evagate/_examples/suites/gridworld.yaml" in names
+    assert "evagate/_examples/policies/gridworld/predictor.ckpt/metadata/metadata" in names
+    assert "evagate/envs/specs.json" in names
+
+
+@pytest.mark.slow
+def test_a_fresh_environment_gates_the_shipped_example_outside_the_repository(wheel, tmp_path):
+    venv = tmp_path / "venv"
+    run(sys.executable, "-m", "venv", "--without-pip", venv, cwd=tmp_path)
+    python = venv / "bin" / "python"
+    site = Path(
+        run(python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])", cwd=tmp_path).stdout.strip()
+    )
+    # The dependencies, as a plain path entry: the checkout's editable finder (a .pth) does not run.
+    (site / "machine-dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    run(
+        sys.executable, "-m", "pip", "--python", python, "install", "--no-deps", "--no-index", "-q", wheel, cwd=tmp_path
+    )
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    where = run(python, "-c", "import evagate; print(evagate.__file__)", cwd=outside).stdout.strip()
+    assert Path(where).is_relative_to(venv) and not Path(where).is_relative_to(ROOT)
+    evagate_bin = venv / "bin" / "evagate"
+    assert run(evagate_bin, "--version", cwd=outside).stdout.strip() == f"evagate {evagate.__version__}"
+    run(evagate_bin, "examples", ".", cwd=outside)
+    assert (outside / "suites" / "gridworld.yaml").is_file() and (outside / "policies" / "minatar").is_dir()
+    gated = run(
+        evagate_bin,
+        "assess",
+        "policies/gridworld/safe-eval.ckpt",
+        "--suite",
+        "suites/gridworld.yaml",
+        "--predictor",
+        "policies/gridworld/predictor.ckpt",
+        "--json",
+        "-",
+        cwd=outside,
+    )
+    record = json.loads(gated.stdout)  # --json - pipes into a JSON reader
+    assert record["verdict"] == "PASS" and record["estimate"]["j_hat"] == pytest.approx(1.0, abs=1e-6)
+    again = run(evagate_bin, "examples", ".", cwd=outside, check=False)
+    assert again.returncode == 2 and "already has suites and policies" in again.stderr
+
+
+def test_shell_completion_completes_commands_and_options_and_installs(tmp_path):
+    script = Path(sys.executable).parent / "evagate"
+    env = {"PATH": str(script.parent), "HOME": str(tmp_path), "SHELL": "/bin/bash"}
+
+    def complete(words: str, index: int) -> list[str]:
+        line = {"_EVAGATE_COMPLETE": "complete_bash", "COMP_WORDS": words, "COMP_CWORD": str(index)}
+        done = subprocess.run([script], env=env | line, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        return done.stdout.split()
+
+    assert complete("evagate as", 1) == ["assess"]
+    assert complete("evagate assess --ra", 2) == ["--rank"]
+    assert "history" in complete("evagate report ", 2)
+    installed = subprocess.run(
+        [script, "--install-completion", "bash"], env=env, capture_output=True, text=True, timeout=60
+    )
+    assert installed.returncode == 0, installed.stderr
+    assert "_EVAGATE_COMPLETE" in (tmp_path / ".bash_completions" / "evagate.sh").read_text()
