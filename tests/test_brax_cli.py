@@ -1,6 +1,6 @@
-"""The README's continuous-control example: `evagate assess policies/brax/ant-eva.ckpt --suite
-suites/ant.yaml`, a verdict and its exit code, flipping with the threshold; a Brax pair refused on
-another env's suite; `log` and `ope` on continuous actions."""
+"""The continuous-control example of docs/training.md ('Shipped Brax pairs'): `evagate assess
+policies/brax/ant-eva.ckpt --suite suites/ant.yaml`, a verdict and its exit code, flipping with the
+threshold; a Brax pair refused on another env's suite; `log` and `ope` on continuous actions."""
 
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ ANT_SUITE = ROOT / "suites" / "ant.yaml"
 def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_path):
     """The shipped pair's own calibration is in-run: the suite's lower-bound rule gives it no basis
     to certify (FAIL, exit 1). A suite that opts in to in-run calibration, with the t bound its 16
-    snapshots support: its interval's lower end lies below the threshold 0 (README, "Training
-    (Brax)"): FAIL on the threshold alone; a threshold under the lower end flips it to PASS."""
+    snapshots support: its interval's lower end lies below the threshold 0 (docs/training.md,
+    "Shipped Brax pairs"): FAIL on the threshold alone; a threshold under the lower end flips it to
+    PASS."""
     own = pinned(ANT)
     refused = cli("assess", ANT, "--suite", ANT_SUITE, *own, "--json", tmp_path / "refused.json")
     assert refused.exit_code == 1 and "no basis for certifying another policy" in refused.stdout

@@ -119,7 +119,7 @@ def test_a_policy_good_only_at_the_assessment_states_passes_the_gate_and_verify_
     """The attack: safe moves at every assessment state, the risky path in deployment. Its behaviour
     is exactly the safe G.1 policies' (1, 1, 1), so no check on assessment behaviour can tell them
     apart: the G.1 gate PASSES it (a false accept), and only deployment-side Monte Carlo (`verify`)
-    shows the interval missing J = -10. The README says so ("What the gate can and cannot promise").
+    shows the interval missing J = -10. docs/certification.md says so ("The promise").
     (Three fitting policies support no order-statistic zeta_hat, so the suite takes the t bound,
     which is 0 on their exact fit: the interval is [1, 1].)"""
     predictor = load_bundle(PREDICTOR)

@@ -67,7 +67,7 @@ def test_untrained_and_uniform_policies_fail_every_shipped_minatar_gate(floor):
 
 @pytest.mark.slow
 def test_an_untrained_breakout_policy_fails_the_shipped_gate_in_the_terminal(cli, tmp_path):
-    """A Breakout network with fresh weights FAILs, gated as the README shows
+    """A Breakout network with fresh weights FAILs, gated as docs/training.md shows
     (the suite's pinned gate, no --predictor), and by the shipped pair's predictor."""
     suite = ROOT / "suites" / "breakout.yaml"
     ctx = SuiteContext.build(load_suite(suite))

@@ -97,7 +97,7 @@ def test_the_sim_to_real_gate_decides_on_the_real_system(cli, tmp_path):
     order-statistic zeta_hat at 0.96 (24 are needed), so the shipped suite FAILs every candidate and
     says so. Under the t bound its predictor gates candidates on the real suite: a standard A2C
     policy passes; the weak policy fails, and so does the pair's own policy, both because their
-    behaviour is unlike every calibration policy's (README, 'Sim-to-real'). The suite pins the pair
+    behaviour is unlike every calibration policy's (docs/gymnasium.md, 'Sim-to-real'). The suite pins the pair
     as its predictor, so the pair's own record counts for the pair too."""
     shipped = cli("assess", CARTPOLE / "cartpole-a2c.ckpt", "--suite", REAL, "--predictor", PAIR)
     assert shipped.exit_code == 1 and "needs at least 24 calibration policies" in shipped.stdout

@@ -1,6 +1,7 @@
 """An example plugin: a user's own gymnasium environment and the state hook evagate needs to start
-it from stored states (README, 'Gymnasium environments'). Installed packages declare the hook in
-the `evagate.state_hooks` entry-point group (here: demo_drift_plugin-0.1.dist-info/entry_points.txt)."""
+it from stored states (docs/gymnasium.md, 'Your own environment and hook'). Installed packages
+declare the hook in the `evagate.state_hooks` entry-point group (here:
+demo_drift_plugin-0.1.dist-info/entry_points.txt)."""
 
 from __future__ import annotations
 
