@@ -6,6 +6,8 @@ the shipped examples and gates one."""
 from __future__ import annotations
 
 import json
+import os
+import re
 import shutil
 import subprocess
 import sys
@@ -14,6 +16,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+import yaml
 
 import evagate
 
@@ -112,3 +115,103 @@ def test_shell_completion_completes_commands_and_options_and_installs(tmp_path):
     )
     assert installed.returncode == 0, installed.stderr
     assert "_EVAGATE_COMPLETE" in (tmp_path / ".bash_completions" / "evagate.sh").read_text()
+
+
+def action_env(values: dict[str, str], temp: Path) -> dict[str, str]:
+    """A step's `env:` with the GitHub expressions the Action uses resolved."""
+
+    def resolve(text: str) -> str:
+        text = text.replace("${{ runner.temp }}", str(temp)).replace("${{ runner.os }}", "Linux")
+        return re.sub(r"\$\{\{ inputs\.([\w-]+) \}\}", lambda m: values[m.group(1)], text)
+
+    return resolve
+
+
+@pytest.mark.slow
+def test_the_github_action_runs_its_steps_and_gates(wheel, tmp_path):
+    action = yaml.safe_load((ROOT / "action.yml").read_text())
+    assert action["runs"]["using"] == "composite"
+    steps = action["runs"]["steps"]
+    uses = {step["uses"].split("@")[0]: step for step in steps if "uses" in step}
+    assert uses["actions/setup-python"]["with"]["cache"] == "pip"
+    assert uses["actions/cache"]["with"]["path"] == "~/.cache/evagate"
+    assert uses["actions/upload-artifact"]["if"] == "always()"
+    assert uses["mikepenz/action-junit-report"]["if"] == "always()"
+    for step in steps:  # inputs reach scripts as environment variables, never pasted into them
+        assert "${{" not in step.get("run", "")
+
+    venv = tmp_path / "venv"
+    run(sys.executable, "-m", "venv", venv, cwd=tmp_path)  # with pip: the install step runs it
+    site = Path(
+        run(
+            venv / "bin" / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])", cwd=tmp_path
+        ).stdout.strip()
+    )
+    (site / "machine-dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    grid = ROOT / "policies" / "gridworld"
+    defaults = {name: str(spec.get("default", "")) for name, spec in action["inputs"].items()}
+
+    def run_steps(**inputs: str) -> list[subprocess.CompletedProcess]:
+        values = defaults | {"evagate": str(wheel), "pip-args": "--no-deps --no-index -q"} | inputs
+        resolve = action_env(values, tmp_path)
+        outputs = tmp_path / "github-output"
+        outputs.write_text("")
+        done = []
+        for step in steps:
+            if "run" not in step:
+                continue
+            env = {"PATH": f"{venv / 'bin'}:{os.environ['PATH']}", "HOME": str(tmp_path), "GITHUB_OUTPUT": str(outputs)}
+            env |= {key: resolve(str(value)) for key, value in step.get("env", {}).items()}
+            assert step["shell"] == "bash"
+            done.append(
+                subprocess.run(
+                    ["bash", "--noprofile", "--norc", "-eo", "pipefail", "-c", step["run"]],
+                    env=env,
+                    cwd=tmp_path,
+                    capture_output=True,
+                    text=True,
+                    timeout=300,
+                )
+            )
+        return done
+
+    install, gate = run_steps(
+        candidate=f"{grid / 'risky.ckpt'} {grid / 'safe-eval.ckpt'}",
+        suite=str(ROOT / "suites" / "gridworld.yaml"),
+        rank="true",
+    )
+    assert install.returncode == 0 and f"evagate {evagate.__version__}" in install.stdout, install.stderr
+    assert gate.returncode == 0, gate.stderr  # ranked: the safe policy ships
+    reports = tmp_path / "evagate-report"
+    batch = json.loads((reports / "gate.json").read_text())
+    assert (
+        batch["kind"] == "assess-batch" and Path(batch["candidates"][0]["checkpoint"]["path"]).name == "safe-eval.ckpt"
+    )
+    assert "verdict=PASS" in (tmp_path / "github-output").read_text()
+    assert (reports / "gate.xml").read_text().count("<testsuite ") == 2 and (reports / "gate.md").is_file()
+
+    _, failed = run_steps(candidate=str(grid / "risky.ckpt"), suite=str(ROOT / "suites" / "gridworld.yaml"))
+    assert failed.returncode == 1  # the job fails on FAIL
+    assert "verdict=FAIL" in (tmp_path / "github-output").read_text()
+    assert json.loads((reports / "gate.json").read_text())["verdict"] == "FAIL"
+
+    _, stopped = run_steps(candidate=str(tmp_path / "missing.ckpt"), suite=str(ROOT / "suites" / "gridworld.yaml"))
+    assert stopped.returncode == 2 and "no such checkpoint" in stopped.stderr
+    assert "verdict=\n" in (tmp_path / "github-output").read_text()  # not the previous run's FAIL
+
+
+def test_the_pre_commit_hook_validates_suites():
+    (hook,) = yaml.safe_load((ROOT / ".pre-commit-hooks.yaml").read_text())
+    assert hook["entry"] == "evagate suite validate" and hook["pass_filenames"] is True
+    suites = sorted(
+        str(p.relative_to(ROOT))
+        for p in (ROOT / "suites").glob("*.yaml")
+        if re.match(hook["files"], str(p.relative_to(ROOT)))
+    )
+    assert len(suites) > 5
+    script = Path(sys.executable).parent / "evagate"
+    done = subprocess.run(
+        [script, *hook["entry"].split()[1:], *suites[:4]], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.count("valid suite") == 4

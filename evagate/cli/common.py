@@ -308,6 +308,12 @@ class ErrorOutputs:
                     typer.echo(f"evagate: warning: could not write the error record to {path}: {exc}", err=True)
 
 
+def error_lines(exc: EvagateError) -> list[str]:
+    """The one-line messages of an error: one per invalid field where validation named several."""
+    problems = getattr(exc, "problems", None)
+    return [EvagateError(m, file=exc.file, field=f).one_line() for f, m in problems] if problems else [exc.one_line()]
+
+
 def run_command(action: Callable[[], int], outputs: Optional[ErrorOutputs] = None) -> None:
     """Run a command body; map its typed errors (and anything unexpected) to an exit code, writing
     an error record to the command's armed report paths."""
@@ -319,10 +325,7 @@ def run_command(action: Callable[[], int], outputs: Optional[ErrorOutputs] = Non
     except EvagateError as exc:
         if cli_state["debug"]:
             traceback.print_exc()
-        problems = getattr(exc, "problems", None)
-        lines = (
-            [EvagateError(m, file=exc.file, field=f).one_line() for f, m in problems] if problems else [exc.one_line()]
-        )
+        lines = error_lines(exc)
         if outputs is not None:
             outputs.write(lines, exc.exit_code)
         exit_with(lines, exc.exit_code)

@@ -12,25 +12,26 @@ from evagate.cli.common import (
     OverwriteOpt,
     SeedOpt,
     SuiteOpt,
+    error_lines,
     gate_context,
     parse_floats,
     refuse_existing_output,
     run_command,
     suite_app,
 )
-from evagate.errors import InputError
+from evagate.errors import EXIT_BAD_INPUT, InputError
 
 
 @suite_app.command("validate")
 def suite_validate(
-    path: Annotated[Path, typer.Argument(help="suite YAML")],
+    paths: Annotated[list[Path], typer.Argument(help="suite YAML file(s)", show_default=False)],
     schema_only: Annotated[
         bool, typer.Option(help="check schema and files only, not the start states against the environments")
     ] = False,
 ) -> None:
-    """Check a suite: schema, start-state file, environments and start states. Exit 0 valid, 2 invalid."""
+    """Check suites: schema, start-state file, environments and start states. Exit 0 all valid, 2 any invalid."""
 
-    def body() -> int:
+    def check(path: Path) -> str:
         from evagate.suite import load_suite
 
         loaded = load_suite(path)
@@ -43,11 +44,21 @@ def suite_validate(
                 from evagate.evaluation.measure import SuiteContext
 
                 SuiteContext.build(loaded)
-        typer.echo(
-            f"{path}: valid suite '{loaded.suite.name}' with {loaded.num_start_states} start states; "
-            f"sha256 {loaded.sha256}"
-        )
-        return 0
+        return f"{path}: valid suite '{loaded.suite.name}' with {loaded.num_start_states} start states; sha256 {loaded.sha256}"
+
+    def body() -> int:
+        if len(paths) == 1:  # one suite: its error is the command's (exit 2, or 3 for an environment that fails)
+            typer.echo(check(paths[0]))
+            return 0
+        invalid = 0
+        for path in paths:  # several (a pre-commit hook): every invalid one is named, then exit 2
+            try:
+                typer.echo(check(path))
+            except InputError as exc:
+                invalid += 1
+                for line in error_lines(exc):
+                    typer.echo(f"evagate: error: {line}", err=True)
+        return EXIT_BAD_INPUT if invalid else 0
 
     run_command(body)
 
