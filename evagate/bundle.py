@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import logging
 import os
 import shutil
@@ -19,83 +18,30 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError, field_validator
 
+from evagate.bundle_metadata import (  # noqa: F401  (re-exported: the bundle's names)
+    FORMAT_VERSION,
+    ITEMS,
+    MAX_METADATA_BYTES,
+    ArrayRecord,
+    BundleKind,
+    BundleMetadata,
+    NetworkSpec,
+    SuiteRef,
+    TrainingRecord,
+    content_sha256,
+    read_metadata,
+)
 from evagate.envs.base import ActionSpace
-from evagate.errors import CheckpointError, InputError
+from evagate.errors import CheckpointError
 from evagate.nets.kinds import policy_from_config
 from evagate.nets.policy import Policy
 from evagate.nets.predictor import Predictor, predictor_from_config
 from evagate.runtime.atomic import exchange, exclusive_lock
 from evagate.runtime.provenance import library_versions
-from evagate.runtime.safe_files import check_tree
-
-FORMAT_VERSION = 1
-MAX_METADATA_BYTES = 64 * 1024 * 1024  # the JSON item is parsed whole
-ITEMS = ("policy", "predictor")
-
-
-class NetworkSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    kind: str
-    config: dict[str, Any]
-
-
-class SuiteRef(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    name: str
-    sha256: str
-    protocol_sha256: str
-
-
-class ArrayRecord(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    sha256: str
-    shape: list[int]
-    dtype: str
-
-
-Sha256 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
-
-
-class TrainingRecord(BaseModel):
-    """What made the bundle. Free-form, except `fitted_on`: the policies a fitted predictor may not
-    be calibrated on (each counts as in its fit), read by `evagate calibrate`."""
-
-    model_config = ConfigDict(extra="allow", frozen=True)
-    fitted_on: list[Sha256] = Field(default_factory=list, max_length=1_000_000)
-
-
-BundleKind = Literal["policy", "predictor", "pair"]
-
-
-class BundleMetadata(BaseModel):
-    """The JSON metadata item. `content_sha256` covers every other field."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    format_version: int
-    bundle_kind: BundleKind
-    env: dict[str, str]  # {"deployment": id, "assessment": id}
-    observation_shape: list[int]
-    action_space: dict[str, Any]
-    policy: NetworkSpec | None = None
-    predictor: NetworkSpec | None = None
-    suite: SuiteRef | None = None
-    training: dict[str, Any] | None = None
-    calibration: dict[str, Any] | None = None
-    versions: dict[str, str]
-    arrays: dict[str, ArrayRecord]
-    content_sha256: str = ""
-
-    @field_validator("training")
-    @classmethod
-    def _training_ok(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
-        if value is not None:
-            TrainingRecord.model_validate(value)  # checked, kept as stored (its hash covers the dict)
-        return value
 
 
 @dataclass(frozen=True)
@@ -129,11 +75,6 @@ def _array_record(array: np.ndarray) -> ArrayRecord:
     sha = hashlib.sha256(f"{array.dtype.str}|{list(array.shape)}|".encode())
     sha.update(array.tobytes())
     return ArrayRecord(sha256=sha.hexdigest(), shape=list(array.shape), dtype=array.dtype.str)
-
-
-def content_sha256(metadata: BundleMetadata) -> str:
-    body = metadata.model_dump(mode="json", exclude={"content_sha256"})
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def make_metadata(
@@ -295,29 +236,8 @@ def load_bundle(path: str | Path) -> Bundle:
     path = Path(path)
     if not os.path.lexists(path):
         raise CheckpointError("no such checkpoint", file=str(path))
-    try:
-        check_tree(path)
-        if not (path / "metadata").is_dir():
-            raise CheckpointError("not an evagate bundle (no metadata item)", file=str(path))
-        check_tree(path / "metadata", max_bytes=MAX_METADATA_BYTES, what="bundle's metadata item")
-    except InputError as exc:
-        raise CheckpointError(exc.message, file=exc.file, field=exc.field) from None
+    metadata = read_metadata(path)  # checked against its content hash; the arrays are checked below
     ocp, checkpointer = orbax_checkpointer()
-    raw = _restore(checkpointer, ocp, path, "metadata", ocp.args.JsonRestore())
-    try:
-        metadata = BundleMetadata.model_validate(raw)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = "metadata." + ".".join(str(part) for part in err["loc"])
-        raise CheckpointError(err["msg"], file=str(path), field=field) from None
-    if metadata.format_version != FORMAT_VERSION:
-        raise CheckpointError(
-            f"format version {metadata.format_version} is not supported (this evagate reads {FORMAT_VERSION})",
-            file=str(path),
-            field="metadata.format_version",
-        )
-    if content_sha256(metadata) != metadata.content_sha256:
-        raise CheckpointError("metadata does not match its content hash", file=str(path), field="metadata")
 
     restored: dict[str, dict[str, Any] | None] = {}
     for item in ITEMS:

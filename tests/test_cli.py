@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -151,9 +152,10 @@ def test_fit_gives_equal_thirds_and_matches_the_shipped_predictor(cli, tmp_path)
 
 
 def test_inspect_and_schema(cli):
-    result = cli("inspect", PREDICTOR)
+    result = cli("inspect", PREDICTOR, "--json")
     assert result.exit_code == 0
     meta = json.loads(result.stdout)
+    assert meta == json.loads((PREDICTOR / "metadata" / "metadata").read_text())  # the whole record
     assert meta["predictor"]["kind"] == "linear" and meta["suite"]["name"] == "gridworld"
     schema = cli("suite", "schema")
     assert schema.exit_code == 0 and json.loads(schema.stdout)["title"] == "Suite"
@@ -345,6 +347,19 @@ def test_version_prints_the_packages_version_without_starting_jax():
     result = _without_jax("--version")
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == f"evagate {evagate.__version__}"
+
+
+def test_inspect_summarises_a_bundle_without_starting_jax():
+    """The summary reads the metadata item alone (a subprocess where importing JAX fails); the
+    content hash is printed whole, and it is the hash the shipped suite pins."""
+    pinned = re.search(r"sha256: ([0-9a-f]{64})", GRIDWORLD_SUITE.read_text()).group(1)
+    result = _without_jax("inspect", str(PREDICTOR))
+    assert result.returncode == 0, result.stderr
+    assert f"content sha256 {pinned}" in result.stdout
+    assert "a predictor bundle" in result.stdout and "3 in-sample policies" in result.stdout
+    assert "linear" in result.stdout and "gridworld:deploy-4x4" in result.stdout
+    damaged = _without_jax("inspect", str(ROOT / "suites"))
+    assert damaged.returncode == 2 and "not an evagate bundle" in damaged.stderr
 
 
 def test_dash_sends_one_report_alone_to_stdout_and_the_table_to_stderr():

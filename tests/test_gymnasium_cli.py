@@ -182,7 +182,7 @@ def test_calibrate_transfers_a_predictor_only_between_suites_that_differ_in_depl
         moved,
     )
     assert done.exit_code == 0, done.stderr
-    meta = json.loads(cli("inspect", moved).stdout)
+    meta = json.loads(cli("inspect", moved, "--json").stdout)
     # 8 deployment start states, each rolled out twice (the default --rollouts-per-state)
     assert meta["suite"]["name"] == "cartpole" and meta["calibration"]["policies"][0]["episodes"] == 16
     assert meta["calibration"]["history"][-1]["from_deployment"] == "gymnasium:CartPole-v1"
