@@ -138,3 +138,17 @@ def test_a_command_that_stops_still_leaves_a_record(cli, tmp_path, monkeypatch):
     before = SUITE.read_bytes()
     refused = cli("assess", SAFE, "--suite", SUITE, "--json", SUITE)
     assert refused.exit_code == 2 and "inputs" in refused.stderr and SUITE.read_bytes() == before
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/python-api.md"])
+def test_the_documented_python_examples_run(page, monkeypatch, capsys):
+    """Every ```python block of the page runs as written, from the repository root."""
+    text = (ROOT / page).read_text()
+    blocks = [block.split("```", 1)[0] for block in text.split("```python\n")[1:]]
+    assert blocks
+    monkeypatch.chdir(ROOT)
+    for block in blocks:
+        exec(compile(block, page, "exec"), {"__name__": "__example__"})
+    if page == "docs/python-api.md":
+        printed = capsys.readouterr().out
+        assert "risky: J = -10.0 by Monte Carlo, J_hat = -2.667" in printed

@@ -97,7 +97,10 @@ def documented_commands(path: Path) -> list[Command]:
     for i, block in enumerate(code_blocks(text, "bash"), 1):
         found += commands_in(block, f"{path.name} bash block {i}")
     for i, block in enumerate(code_blocks(text, "yaml"), 1):  # a CI workflow's `run:` steps
-        for job in (yaml.safe_load(block) or {}).get("jobs", {}).values():
+        workflow = yaml.safe_load(block)
+        if not isinstance(workflow, dict):  # a fragment (a list of steps), not a workflow
+            continue
+        for job in workflow.get("jobs", {}).values():
             for step in job.get("steps", []):
                 run = step.get("run", "")
                 found += commands_in(" ".join(run.split()), f"{path.name} yaml block {i}") if run else []
