@@ -9,7 +9,7 @@
 A cell is one (env, seed) run of `evagate train`'s beta sweep, beta in {0, 5e-4} vmapped together
 (the paper's D.2 coefficients; common random numbers: both betas share the seed's key), on the
 CPU defaults of `evagate train` for Brax (256 envs x 10 steps, LR 3e-3, returns paired with the
-Xi_A of the policy at their discount centre; README). The first grid, with returns paired at the
+Xi_A of the policy at their discount centre; docs/training.md). The first grid, with returns paired at the
 episode's end, is kept in `benchmarks/results/brax-end-pairing.md`. It checkpoints
 while it trains and writes result.json when evaluated, so the same command resumes after a kill.
 Order: seed 0 of every env first (the shipped bundles), then the others.

@@ -4,7 +4,7 @@ deployment is gymnasium's CartPole-v1 (the "real" system).
     python benchmarks/sim_to_real.py [--quick]
 
 Every step is an `evagate` command, printed before it runs and skipped when its output exists, so
-the script resumes after a kill and its log is the recipe (README, 'Gymnasium environments'):
+the script resumes after a kill and its log is the recipe (docs/gymnasium.md):
 
 1. start states: a bootstrap set from uniform-random rollouts in the simulator, a base A2C policy
    (500k steps) trained on it, then the suite's five states from the base policy's rollouts;

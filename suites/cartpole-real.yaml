@@ -1,4 +1,4 @@
-# Sim-to-real (README, 'Gymnasium environments'): the policy is assessed in the gymnax CartPole
+# Sim-to-real (docs/gymnasium.md): the policy is assessed in the gymnax CartPole
 # simulator from the same five start states as suites/cartpole.yaml, and deployed on gymnasium's
 # CartPole-v1, the "real" system. A predictor fitted on suites/cartpole.yaml is tied to this suite
 # by `evagate calibrate --transfer-from suites/cartpole.yaml`, which measures its error on the real

@@ -1,5 +1,5 @@
-# CartPole in the gymnax simulator: the training suite of the sim-to-real example (README,
-# 'Gymnasium environments'). Deployment is gymnasium's episode (500 steps, gamma 0.99); five
+# CartPole in the gymnax simulator: the training suite of the sim-to-real example
+# (docs/gymnasium.md). Deployment is gymnasium's episode (500 steps, gamma 0.99); five
 # assessment start-states from a base policy's rollouts, assessment horizon 25 (with 10, any policy
 # that keeps the pole up for 10 steps looks perfect; 100 was tried and did worse:
 # benchmarks/results/sim-to-real-attempts.md).

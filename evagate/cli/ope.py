@@ -34,7 +34,7 @@ from evagate.report.json_report import report_json
 def log_behaviour(
     checkpoint: Checkpoint,
     suite: SuiteOpt,
-    out: Annotated[Path, typer.Option("--out", help="logged-data .npz to write (format: README, 'Logged data')")],
+    out: Annotated[Path, typer.Option("--out", help="logged-data .npz to write (format: evagate's docs/ope.md)")],
     episodes: Annotated[int, typer.Option(min=1, max=1_000_000, help="trajectories to log from mu_D")] = 100,
     epsilon: Annotated[
         float,

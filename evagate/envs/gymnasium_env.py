@@ -12,7 +12,7 @@ so the time limit counts from the restart. Shipped hooks: CartPole-v1 and Pendul
 `unwrapped.state`) and the MuJoCo family (the full integration state; `set_state(qpos, qvel)`
 alone leaves Ant's contact-force observations off by 1.0). Users add hooks for their own
 environments with `register_state_hook` or, for the CLI, an installed entry point in the group
-`evagate.state_hooks` (README, 'Gymnasium environments').
+`evagate.state_hooks` (evagate's docs/gymnasium.md).
 """
 
 from __future__ import annotations
@@ -241,7 +241,7 @@ class GymnasiumEnv:
             raise StoredStateError(
                 f"{self.env_id} has no state hook, so it cannot start from stored states: register one with "
                 f"evagate.envs.gymnasium_env.register_state_hook or an '{HOOK_ENTRY_POINTS}' entry point "
-                "(README, 'Gymnasium environments')"
+                "(evagate's docs/gymnasium.md)"
             )
         return self.hook
 

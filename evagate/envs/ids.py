@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 GYMNAX_IDS = (
-    "CartPole-v1",  # the simulator of the sim-to-real example (README)
+    "CartPole-v1",  # the simulator of the sim-to-real example (docs/gymnasium.md)
     "Asterix-MinAtar",
     "Freeway-MinAtar",
     "SpaceInvaders-MinAtar",
@@ -27,7 +27,7 @@ def env_id_problem(env_id: str) -> str | None:
         if ":" in name:
             return (
                 f"'{env_id}' names a module to import; install a package that registers the environment "
-                "and declares it in the evagate.state_hooks entry points instead (README, 'Gymnasium environments')"
+                "and declares it in the evagate.state_hooks entry points instead (evagate's docs/gymnasium.md)"
             )
         return None
     if family == "brax" and "@" in name:

@@ -1,6 +1,6 @@
 """Logged behaviour data: the `.npz` format that `evagate log` writes and `evagate ope` reads.
 
-One file holds N trajectories padded to a common T (README, 'Logged data'):
+One file holds N trajectories padded to a common T (docs/ope.md, 'Logged data'):
 
 | key | shape, dtype | meaning |
 | --- | --- | --- |
@@ -99,7 +99,7 @@ def load_logged(path: str | Path) -> LoggedData:
     where = lambda field: dict(file=str(path), field=field)
     for key in (*ARRAYS, "env", "horizon", "format_version"):
         if key not in raw:
-            raise InputError("missing from the logged data (see the README's 'Logged data')", **where(key))
+            raise InputError("missing from the logged data (evagate's docs/ope.md, 'Logged data')", **where(key))
     if int(raw["format_version"]) != FORMAT_VERSION:
         raise InputError(
             f"format version {int(raw['format_version'])} is not {FORMAT_VERSION}", **where("format_version")
@@ -109,7 +109,7 @@ def load_logged(path: str | Path) -> LoggedData:
     behaviour_key = "behaviour_log_probs" if continuous else "behaviour_probs"
     if behaviour_key not in raw:
         kind = "continuous" if continuous else "discrete"
-        raise InputError(f"missing: {kind} actions need it (see the README's 'Logged data')", **where(behaviour_key))
+        raise InputError(f"missing: {kind} actions need it (evagate's docs/ope.md, 'Logged data')", **where(behaviour_key))
     if actions.ndim not in (2, 3):
         raise InputError(f"must be [N, T] or [N, T, A], not shape {list(actions.shape)}", **where("actions"))
     n, t = actions.shape[:2]

@@ -208,7 +208,7 @@ def _resume_identity(run: dict[str, Any]) -> dict[str, Any]:
 def predictor_never_started(out: Path, spec: TrainSpec) -> list[str]:
     """One line per run whose co-learned predictor (and so its penalty) never started: its buffer
     never held `warmup_samples` Monte Carlo pairs. With long episodes and few envs the m newest
-    updates can hold fewer pairs than that, whatever the budget (see the README's Brax defaults)."""
+    updates can hold fewer pairs than that, whatever the budget (docs/training.md, 'Training on Brax')."""
     config = spec.config
     if not config.co_learn:
         return []
