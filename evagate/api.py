@@ -100,7 +100,6 @@ def assess_many(
     baseline: BundleLike | None = None,
     seed: int = 0,
     rank: bool = False,
-    on_candidate: Callable[[int, int], None] | None = None,
 ) -> BatchReport:
     """Gate several candidates in one process (`evagate assess A B ... [--rank]`): the suite's
     environments, the predictor and the compiled kernels are shared, and every candidate is
@@ -109,6 +108,7 @@ def assess_many(
     the batch passes when at least one candidate does; without it, when every one does."""
     from evagate.gate.assess import assess as run_assess
     from evagate.report.record import batch_report
+    from evagate.runtime.progress import advance
 
     if not candidates:
         raise InputError("needs at least one candidate", field="CHECKPOINT")
@@ -117,9 +117,9 @@ def assess_many(
     base = None if baseline is None else _bundle(baseline)
     reports = []
     for index, candidate in enumerate(candidates):
+        if len(candidates) > 1:
+            advance("candidates gated", index, len(candidates))
         reports.append(run_assess(_bundle(candidate), judge, ctx, seed, baseline=base, predictor_pin=pinned_by))
-        if on_candidate is not None:
-            on_candidate(index + 1, len(candidates))
     return batch_report(reports, rank, seed)
 
 

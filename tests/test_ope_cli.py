@@ -88,6 +88,11 @@ def test_ope_estimates_the_risky_policys_value(cli, logged, tmp_path):
     assert 100 <= report["fqe"]["backups"] <= 200 and report["fqe"]["refits"] == 4
     assert f"FQE: {report['fqe']['backups']} Bellman backups" in result.stdout
     assert 1 <= report["effective_sample_size"] < EPISODES
+    # 4 refits make a coarse interval, and the report says so (the ESS warning depends on the data)
+    coarse = [w for w in report["warnings"] if "percentile intervals over 4 FQE refits" in w]
+    assert coarse and coarse[0].startswith("the FQE, DR, WDR intervals") and "warning: the FQE" in result.stdout
+    low_ess = report["effective_sample_size"] < max(10, 0.1 * EPISODES)
+    assert low_ess == any("effective sample size" in w for w in report["warnings"])
     assert report["data"]["sha256"] and report["checkpoint"]["sha256"] and report["provenance"]["seed"] == 0
 
 
@@ -236,3 +241,21 @@ def test_each_bootstrap_refit_of_fqe_starts_from_its_own_initialisation(logged):
     first, second = (float(x) for x in refits["fqe"])
     assert first != second and abs(first - second) < 1.0, (first, second)
     assert list(refits["backups"]) and all(100 <= b <= 200 for b in refits["backups"])
+
+
+def test_ope_warns_of_few_effective_trajectories_coarse_intervals_and_unconverged_fits():
+    from evagate.ope.evaluate import ope_warnings
+    from evagate.report.record import FQERecord
+
+    assert ope_warnings(("tis", "wis"), 1000, 500.0, 20, None) == []
+    (few,) = ope_warnings(("tis", "pdis"), 1000, 5.0, 20, None)  # 5 of 1000: under 10% and under 10
+    assert "5.0 of 1000 trajectories" in few and "TIS and PDIS" in few
+    assert ope_warnings(("tis",), 50, 9.0, 20, None) and not ope_warnings(("tis",), 50, 11.0, 20, None)
+    assert ope_warnings(("fqe",), 1000, 1.0, 20, None)[0].startswith(
+        "the FQE intervals are percentile intervals over 20"
+    )
+    assert ope_warnings(("fqe",), 1000, 1.0, 200, None) == []  # FQE alone reads no weights; 200 refits are enough
+    stuck = FQERecord(backups=400, converged=False)
+    assert ope_warnings(("fqe",), 1000, 1.0, 200, stuck) == [
+        "FQE did not converge in 400 Bellman backups: its estimate was still moving"
+    ]

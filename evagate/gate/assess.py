@@ -52,6 +52,7 @@ from evagate.report.record import (
     suite_info,
 )
 from evagate.runtime.exported import exported_call
+from evagate.runtime.progress import advance
 
 
 def _predict(candidate: Bundle, predictor: Bundle, ctx: SuiteContext, seed: int):
@@ -266,7 +267,9 @@ def verify(
     check_policy_fits(candidate, ctx)
     # Another stream than assess's, so the truth is not measured on the prediction's query states.
     truth_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    advance(f"{episodes} Monte Carlo episodes", 0, 1)
     truth = measure_deployment(candidate, ctx, truth_key, episodes)
+    advance(f"{episodes} Monte Carlo episodes", 1, 1)
     estimate, covered, covered_by = None, None, {}
     if predictor is not None:
         estimate = predicted_estimate(candidate, predictor, ctx, seed)

@@ -21,6 +21,7 @@ from evagate.evaluation.measure import SuiteContext, check_policy_fits, check_pr
 from evagate.evaluation.records import CalibrationEntry
 from evagate.gate.bounds import zeta_level
 from evagate.gate.calibration_record import HELD_OUT, PROVENANCES, Calibration
+from evagate.runtime.progress import advance
 from evagate.runtime.provenance import utc_now
 from evagate.suite import LoadedSuite
 
@@ -119,10 +120,12 @@ def calibration_record(
         seen[bundle.sha256] = str(bundle.path)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(policies))
     entries = []
-    for bundle, key in zip(policies, keys, strict=False):
+    advance("calibration policies measured", 0, len(policies))
+    for index, (bundle, key) in enumerate(zip(policies, keys, strict=False)):
         record = policy_record(bundle, ctx, key, episodes, rollouts_per_state)
         predicted, gate_predicted = predict_record(predictor.predictor, predictor.predictor_params, record)
         entries.append(calibration_entry(record, predicted, gate_predicted))
+        advance("calibration policies measured", index + 1, len(policies))
     return entries
 
 
@@ -146,7 +149,8 @@ def zoo_calibration_record(predictor: Bundle, folder: Path, ctx: SuiteContext) -
         raise InputError("has no calibration members", file=str(folder), field="members")
     seen = fitted_on(predictor)
     entries = []
-    for name in names:
+    for index, name in enumerate(names):
+        advance("zoo calibration members predicted", index, len(names))
         record = member_record(folder, manifest, name)
         if record.sha256 in seen:
             raise InputError(

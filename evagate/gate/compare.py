@@ -65,10 +65,10 @@ def compare(
                     f"{kind} ({estimate.method}, {estimate.calibration_policies} policies)",
                 )
             )
-    data_ref = None
+    data_ref, warnings = None, []
     if data is not None:
         ope = ope_report(candidate, ctx, data, data_path or "", estimators, seed, resamples, model_resamples)
-        data_ref = ope.data
+        data_ref, warnings = ope.data, ope.warnings
         for item in ope.estimates:
             rows.append(
                 row(
@@ -88,5 +88,6 @@ def compare(
         j_mc=truth.value if truth else None,
         j_mc_se=truth.standard_error if truth else None,
         rows=rows,
+        warnings=warnings,
         provenance=provenance(seed),
     )

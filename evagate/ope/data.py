@@ -109,7 +109,9 @@ def load_logged(path: str | Path) -> LoggedData:
     behaviour_key = "behaviour_log_probs" if continuous else "behaviour_probs"
     if behaviour_key not in raw:
         kind = "continuous" if continuous else "discrete"
-        raise InputError(f"missing: {kind} actions need it (evagate's docs/ope.md, 'Logged data')", **where(behaviour_key))
+        raise InputError(
+            f"missing: {kind} actions need it (evagate's docs/ope.md, 'Logged data')", **where(behaviour_key)
+        )
     if actions.ndim not in (2, 3):
         raise InputError(f"must be [N, T] or [N, T, A], not shape {list(actions.shape)}", **where("actions"))
     n, t = actions.shape[:2]

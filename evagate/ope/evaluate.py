@@ -34,6 +34,7 @@ from evagate.ope.importance import (
     weighted_per_decision_is,
 )
 from evagate.report.record import FileRef, FQERecord, OPEEstimate, OPEReport, provenance, suite_info
+from evagate.runtime.progress import advance
 
 IMPORTANCE = {"tis": trajectory_is, "wis": weighted_is, "pdis": per_decision_is, "wpdis": weighted_per_decision_is}
 MODEL_BASED = ("fqe", "dr", "wdr")
@@ -253,13 +254,19 @@ def off_policy_estimates(
     fits serve all three), so their interval includes the model's own variance."""
     n = inputs.actions.shape[0]
     is_key, fit_key, resample_key = _keys(key)
+    model_based = any(name in MODEL_BASED for name in estimators)
+    stages = 2 + model_based  # one jitted call each: the bar moves between them
+    stage = "off-policy evaluation (point estimates, bootstrap" + (", FQE refits)" if model_based else ")")
+    advance(stage, 0, stages)
     points, convergence = _point_estimates(inputs, estimators, key, fqe)
+    advance(stage, 1, stages)
     spread: dict[str, np.ndarray] = {}
     importance_weights = resample_weights(is_key, n, resamples)
     for name in estimators:
         if name in IMPORTANCE:
             spread[name] = np.asarray(jax.vmap(_importance_fn(name), in_axes=(None, 0))(inputs, importance_weights))
-    if any(name in MODEL_BASED for name in estimators):
+    if model_based:
+        advance(stage, 2, stages)
         refits = jax.device_get(
             model_refits_fn(fqe)(inputs, resample_weights(resample_key, n, model_resamples), fit_key)
         )
@@ -269,6 +276,7 @@ def off_policy_estimates(
             update={"refits": model_resamples, "refits_converged": int(np.sum(refits["converged"]))}
         )
     intervals = {name: interval_from_resamples(points[name], spread[name], confidence) for name in estimators}
+    advance(stage, stages, stages)
     return intervals, convergence
 
 
@@ -282,6 +290,34 @@ def effective_sample_size(ratios: jax.Array) -> float:
         return 0.0
     w = np.where(finite, np.exp(log_w - log_w[finite].max()), 0.0)
     return float(w.sum() ** 2 / (w**2).sum())
+
+
+LOW_ESS_SHARE, LOW_ESS_COUNT = 0.1, 10  # fewer effective trajectories than both: a warning
+COARSE_REFITS = 100  # a percentile interval over fewer refits than this is coarse
+
+
+def ope_warnings(
+    estimators: tuple[str, ...], trajectories: int, ess: float, model_resamples: int, fqe: FQERecord | None
+) -> list[str]:
+    """What a reader of these estimates must know: importance weights carried by a few
+    trajectories, coarse model-based intervals, an FQE fit that did not converge."""
+    warnings = []
+    weighted = [name.upper() for name in estimators if name in IMPORTANCE or name in ("dr", "wdr")]
+    if weighted and ess < max(LOW_ESS_COUNT, LOW_ESS_SHARE * trajectories):
+        warnings.append(
+            f"the importance weights' effective sample size is {ess:.1f} of {trajectories} trajectories: "
+            f"{' and '.join(weighted)} rest on about {ess:.0f} of them (log more data, or data closer to the "
+            "evaluated policy)"
+        )
+    model = [name.upper() for name in estimators if name in MODEL_BASED]
+    if model and model_resamples < COARSE_REFITS:
+        warnings.append(
+            f"the {', '.join(model)} intervals are percentile intervals over {model_resamples} FQE refits: coarse, "
+            "their ends near the smallest and largest refit (--model-resamples sets the count)"
+        )
+    if fqe is not None and not fqe.converged:
+        warnings.append(f"FQE did not converge in {fqe.backups} Bellman backups: its estimate was still moving")
+    return warnings
 
 
 def ope_report(
@@ -302,6 +338,7 @@ def ope_report(
         inputs, estimators, jax.random.PRNGKey(seed), confidence, resamples, model_resamples
     )
     digest = hashlib.sha256(Path(data_path).read_bytes()).hexdigest()
+    ess = effective_sample_size(inputs.ratios)
     return OPEReport(
         suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),
@@ -311,7 +348,7 @@ def ope_report(
         horizon=ctx.loaded.suite.deployment.horizon,
         gamma=inputs.gamma,
         confidence=confidence,
-        effective_sample_size=effective_sample_size(inputs.ratios),
+        effective_sample_size=ess,
         estimates=[
             OPEEstimate(
                 estimator=name,
@@ -326,5 +363,6 @@ def ope_report(
             for name, i in intervals.items()
         ],
         fqe=convergence,
+        warnings=ope_warnings(estimators, data.trajectories, ess, model_resamples, convergence),
         provenance=provenance(seed),
     )

@@ -270,6 +270,7 @@ class OPEReport(_TopRecord):
     effective_sample_size: float  # of the trajectory-wise importance weights: (sum w)^2 / sum w^2
     estimates: list[OPEEstimate]
     fqe: FQERecord | None = None  # None when no model-based estimator ran
+    warnings: list[str] = []  # low effective sample size, coarse intervals, FQE not converged
     provenance: Provenance
 
 
@@ -295,6 +296,7 @@ class CompareReport(_TopRecord):
     j_mc: float | None
     j_mc_se: float | None
     rows: list[CompareRow]
+    warnings: list[str] = []  # the OPE rows' (evagate.ope.evaluate.ope_warnings)
     provenance: Provenance
 
 

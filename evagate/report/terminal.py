@@ -156,6 +156,8 @@ def render_ope(report: OPEReport, console: Console) -> None:
         state = "converged" if fqe.converged else "did not converge (the estimate still moved more than the tolerance)"
         refits = f"; {fqe.refits_converged} of {fqe.refits} bootstrap refits converged" if fqe.refits else ""
         console.print(escape(f"FQE: {fqe.backups} Bellman backups, {state}{refits}"), highlight=False)
+    for warning in report.warnings:
+        console.print(f"[yellow]warning[/yellow]: {escape(warning)}", highlight=False)
 
 
 def render_compare(report: CompareReport, console: Console) -> None:
@@ -190,6 +192,8 @@ def render_compare(report: CompareReport, console: Console) -> None:
             cells += [_num(row.abs_error), str(row.covered)]
         table.add_row(*cells)
     console.print(table)
+    for warning in report.warnings:
+        console.print(f"[yellow]warning[/yellow]: {escape(warning)}", highlight=False)
 
 
 def render_batch(batch: BatchReport, console: Console) -> None:
