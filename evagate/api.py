@@ -295,8 +295,8 @@ def calibrate(
 def training_spec(
     ctx: SuiteContext,
     *,
+    steps: int,
     beta: float | Sequence[float] = 0.01,
-    steps: int = 10_000_000,
     seeds: int = 1,
     seed: int = 0,
     frozen_predictor: PathLike | None = None,

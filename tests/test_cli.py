@@ -316,8 +316,11 @@ def test_real_process_exit_codes(tmp_path):
 
 def test_train_refuses_a_malformed_beta_sweep(cli, tmp_path):
     for bad, message in (("0,x", "is not a number"), ("0,0.1,0", "repeats a value"), ("-0.1", "must be a number >= 0")):
-        result = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run", "--beta", bad)
+        result = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run", "--steps", "1000", "--beta", bad)
         assert result.exit_code == 2 and "--beta" in result.stderr and message in result.stderr
+    unbudgeted = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run")  # no default budget: hours
+    assert unbudgeted.exit_code == 2 and "Missing option '--steps'" in unbudgeted.stderr
+    assert len(unbudgeted.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "run").exists()
 
 
@@ -415,3 +418,17 @@ def test_a_usage_error_is_one_line_naming_what_is_wrong(args, words):
     assert result.returncode == 2, result.stderr
     assert result.stderr.count("\n") == 1 and result.stderr.startswith("evagate: error: "), result.stderr
     assert words in result.stderr and "--help" in result.stderr and result.stdout == ""
+
+
+def test_quiet_prints_only_what_was_asked_for_and_verbose_says_more(cli):
+    gate = ["--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR]
+    quiet = cli("-q", "assess", GRIDWORLD / "risky.ckpt", *gate)
+    assert quiet.exit_code == 1 and quiet.stdout == "" and quiet.stderr == ""  # the exit code says FAIL
+    piped = cli("--quiet", "assess", GRIDWORLD / "risky.ckpt", *gate, "--json", "-")
+    assert json.loads(piped.stdout)["verdict"] == "FAIL" and piped.stderr == ""
+    assert cli("-q", "suite", "validate", "missing.yaml").stderr.startswith("evagate: error:")  # errors stay
+    loud = cli("-v", "suite", "validate", GRIDWORLD_SUITE)
+    assert loud.exit_code == 0 and "valid suite" in loud.stdout
+    assert "evagate: compilation cache" in loud.stderr and "done in" in loud.stderr
+    normal = cli("assess", GRIDWORLD / "risky.ckpt", *gate)
+    assert "FAIL (exit 1)" in normal.stdout and "done in" not in normal.stderr

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import sys
+import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -85,7 +86,14 @@ report_app = typer.Typer(help="Read gate records: their JSON Schema, a ledger's 
 app.add_typer(report_app, name="report")
 
 
-cli_state = {"debug": False}
+cli_state = {"debug": False, "quiet": False, "verbose": False}
+
+
+def say(text: str, err: bool = False) -> None:
+    """An informational line ("wrote ...", a summary, progress). `--quiet` silences it; errors,
+    warnings and what a command was asked to output (JSON, a hash, a schema) are never silenced."""
+    if not cli_state["quiet"]:
+        typer.echo(text, err=err)
 
 
 # Options shared by several commands (declared once).
@@ -110,7 +118,9 @@ def to_stdout(path: Optional[Path]) -> bool:
 def report_console(*outputs: Optional[Path]) -> Console:
     """Where the human-readable report goes: stdout, or stderr when a machine-readable one is
     written to stdout (`--json -`), so that a pipe receives the JSON alone."""
-    return Console(highlight=False, soft_wrap=True, stderr=any(to_stdout(path) for path in outputs))
+    return Console(
+        highlight=False, soft_wrap=True, stderr=any(to_stdout(path) for path in outputs), quiet=cli_state["quiet"]
+    )
 
 
 def write_output(text: str, path: Path) -> None:
@@ -233,7 +243,8 @@ def trusted_predictor_choice(ctx, given: Optional[Path]):
 
 
 def new_console() -> Console:
-    return Console(highlight=False, soft_wrap=True)
+    """Where a command's human-readable tables go (silent under --quiet)."""
+    return Console(highlight=False, soft_wrap=True, quiet=cli_state["quiet"])
 
 
 def exit_with(lines: list[str], code: int) -> None:
@@ -260,7 +271,7 @@ def host_progress() -> Iterator[None]:
                 TextColumn("{task.percentage:>3.0f}%"),
                 TimeElapsedColumn(),
                 TimeRemainingColumn(),
-                console=Console(stderr=True),
+                console=Console(stderr=True, quiet=cli_state["quiet"]),
                 transient=True,
             )
             state["bar"].start()
@@ -317,9 +328,12 @@ def error_lines(exc: EvagateError) -> list[str]:
 def run_command(action: Callable[[], int], outputs: Optional[ErrorOutputs] = None) -> None:
     """Run a command body; map its typed errors (and anything unexpected) to an exit code, writing
     an error record to the command's armed report paths."""
+    started = time.perf_counter()
     try:
         with host_progress():
             code = action()
+        if cli_state["verbose"]:
+            typer.echo(f"evagate: done in {time.perf_counter() - started:.2f} s (exit {code})", err=True)
     except typer.Exit:
         raise
     except EvagateError as exc:
@@ -354,6 +368,16 @@ def _main(
         bool, typer.Option("--version", callback=_print_version, is_eager=True, help="print the version and exit")
     ] = False,
     debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False,
+    quiet: Annotated[
+        bool,
+        typer.Option(
+            "--quiet", "-q", help="print only errors, warnings and what was asked for (--json -, --sha256, a schema)"
+        ),
+    ] = False,
+    verbose: Annotated[
+        bool,
+        typer.Option("--verbose", "-v", help="also say which compilation cache is used and how long the command took"),
+    ] = False,
     cache: Annotated[
         bool, typer.Option(help="persistent JAX compilation cache (repeated commands skip compiling)")
     ] = True,
@@ -363,12 +387,14 @@ def _main(
 ) -> None:
     from evagate.runtime.compile_cache import choose_cache, configure
 
-    cli_state["debug"] = debug
+    cli_state.update(debug=debug, quiet=quiet, verbose=verbose and not quiet)
     choice = choose_cache(cache_dir, cache)
     if choice.note:
         typer.echo(f"evagate: warning: {choice.note}", err=True)
     if choice.directory is not None:
         configure(choice)
+    if cli_state["verbose"]:
+        typer.echo(f"evagate: compilation cache {choice.directory or 'off'}", err=True)
 
 
 def gate_context(suite, threshold: float | None = None):

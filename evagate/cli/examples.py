@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from evagate.cli.common import app, run_command
+from evagate.cli.common import app, run_command, say
 
 
 @app.command()
@@ -20,8 +20,8 @@ def examples(
         from evagate.runtime.examples import write_examples
 
         for path in write_examples(destination):
-            typer.echo(f"wrote {path}/")
-        typer.echo(
+            say(f"wrote {path}/")
+        say(
             "try: evagate assess policies/gridworld/safe-eval.ckpt --suite suites/gridworld.yaml "
             f"--predictor policies/gridworld/predictor.ckpt   (in {destination})"
         )

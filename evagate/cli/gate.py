@@ -30,6 +30,7 @@ from evagate.cli.common import (
     report_console,
     require_existing,
     run_command,
+    say,
     suite_input_paths,
     trusted_predictor_choice,
     write_output,
@@ -222,12 +223,12 @@ def calibrate(
             f"{context.loaded.suite.name}: {len(record.entries)} calibration policies",
         )
         count = f"{record.policies} {record.provenance} polic{'y' if record.policies == 1 else 'ies'}"
-        typer.echo(
+        say(
             f"calibrated {target} on {count}: mean |J - J_hat| "
             f"{record.abs_errors.mean():.4g}, zeta_hat {half_widths[LEMMA]:.4g} ({gate.zeta_bound}), conformal "
             f"half-width {half_widths[CONFORMAL]:.4g} at confidence {gate.confidence:g}"
         )
-        typer.echo(f"wrote {target} and {png}")
+        say(f"wrote {target} and {png}")
         return 0
 
     run_command(body)
@@ -340,20 +341,20 @@ def fit(
         metadata, params, count = fitted.metadata, fitted.params, fitted.policies
         assert metadata.predictor is not None and metadata.training is not None  # every fit records both
         if metadata.predictor.kind == "transformer":
-            typer.echo(
+            say(
                 f"fitted a transformer predictor on {count} policies: final training MSE "
                 f"{metadata.training['final_loss']:.4g}"
             )
         elif metadata.predictor.kind == "neighbours":
-            typer.echo(
+            say(
                 f"fitted a neighbours predictor on {count} policies: {metadata.predictor.config['neighbours']} "
                 f"neighbours (cross-validated squared error {min(metadata.training['cv_mse'].values()):.4g})"
             )
         else:
             w = ", ".join(f"{x:.6g}" for x in params["w"])
             extra = f" and {len(params['v'])} fingerprint weights" if "v" in params else ""
-            typer.echo(f"fitted a linear predictor on {count} policies: w = ({w}){extra}, b = {float(params['b']):.6g}")
-        typer.echo(f"wrote {out}")
+            say(f"fitted a linear predictor on {count} policies: w = ({w}){extra}, b = {float(params['b']):.6g}")
+        say(f"wrote {out}")
         return 0
 
     run_command(body)

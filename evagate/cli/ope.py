@@ -22,6 +22,7 @@ from evagate.cli.common import (
     report_console,
     require_existing,
     run_command,
+    say,
     suite_input_paths,
     trusted_predictor_choice,
     write_output,
@@ -76,7 +77,7 @@ def log_behaviour(
             epsilon,
         )
         save_logged(out, data)
-        typer.echo(f"wrote {data.trajectories} trajectories ({data.steps} steps) of {data.env} to {out}")
+        say(f"wrote {data.trajectories} trajectories ({data.steps} steps) of {data.env} to {out}")
         return 0
 
     run_command(body)

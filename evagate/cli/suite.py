@@ -17,6 +17,7 @@ from evagate.cli.common import (
     parse_floats,
     refuse_existing_output,
     run_command,
+    say,
     suite_app,
 )
 from evagate.errors import EXIT_BAD_INPUT, InputError
@@ -48,12 +49,12 @@ def suite_validate(
 
     def body() -> int:
         if len(paths) == 1:  # one suite: its error is the command's (exit 2, or 3 for an environment that fails)
-            typer.echo(check(paths[0]))
+            say(check(paths[0]))
             return 0
         invalid = 0
         for path in paths:  # several (a pre-commit hook): every invalid one is named, then exit 2
             try:
-                typer.echo(check(path))
+                say(check(path))
             except InputError as exc:
                 invalid += 1
                 for line in error_lines(exc):
@@ -111,7 +112,7 @@ def suite_sample(
         arrays = adapter.state_arrays(states)
         np.savez(buffer, **arrays)  # type: ignore[arg-type]  # numpy's stub checks **arrays against allow_pickle
         write_bytes_atomic(out, buffer.getvalue())
-        typer.echo(f"wrote {k} start states of {env} to {out}")
+        say(f"wrote {k} start states of {env} to {out}")
         return 0
 
     run_command(body)
@@ -175,7 +176,7 @@ def suite_design(
             pool,
             max_states,
             seed=seed,
-            progress=lambda message: typer.echo(message, err=True),
+            progress=lambda message: say(message, err=True),
         )
         if not result.by_budget:
             raise InputError(
@@ -209,11 +210,11 @@ def suite_design(
         png = out.with_name(f"{name}.design.png")
         design_plot(result, png, f"{name}: design over the zoo's fit split")
         for b, d in sorted(result.by_budget.items()):
-            typer.echo(
+            say(
                 f"budget {b}: k {len(d.states)}, H_A {d.horizon}, M {d.rollouts} ({d.steps} steps), "
                 f"cross-validated RMSE {d.cv_rmse:.4g}"
             )
-        typer.echo(f"wrote {out}, {out.with_name(states_name)} and {png}")
+        say(f"wrote {out}, {out.with_name(states_name)} and {png}")
         return 0
 
     run_command(body)

@@ -15,6 +15,7 @@ from evagate.cli.common import (
     gate_context,
     new_console,
     run_command,
+    say,
 )
 from evagate.errors import InputError
 
@@ -32,6 +33,15 @@ def parse_betas(text: str) -> tuple[float, ...]:
 def train(
     suite: SuiteOpt,
     out: Annotated[Path, typer.Option("--out", help="run directory: checkpoint, metrics, curves, bundles")],
+    steps: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            help="environment steps per seed (required): the paper trains 10M on MinAtar (about 25k steps/s on 2 CPU "
+            "cores) and 20M on Brax; the README's tutorial, 1M",
+            show_default=False,
+        ),
+    ],
     beta: Annotated[
         str,
         typer.Option(
@@ -39,7 +49,6 @@ def train(
             "comma-separated sweep, e.g. 0,0.01,0.1: one vmapped job, a bundle per cell"
         ),
     ] = "0.01",
-    steps: Annotated[int, typer.Option(min=1, help="environment steps per seed")] = 10_000_000,
     seeds: Annotated[int, typer.Option(min=1, help="seeds trained together (vmapped)")] = 1,
     predictor: Annotated[
         str, typer.Option(help="co-learn, or frozen:BUNDLE (pre-trained and kept fixed)")
@@ -154,11 +163,11 @@ def train(
             bundles = run_training(spec, ctx, out, resume=resume, on_progress=progress, devices=devices)
         if is_writer():
             for path in bundles:
-                typer.echo(f"wrote {path}")
+                say(f"wrote {path}")
             for line in predictor_never_started(out, spec):
                 typer.echo(f"warning: {line}", err=True)
             if spec.betas:
-                typer.echo(f"wrote {out / 'summary.md'}")
+                say(f"wrote {out / 'summary.md'}")
         return 0
 
     run_command(body)

@@ -16,6 +16,7 @@ from evagate.cli.common import (
     gate_context,
     parse_floats,
     run_command,
+    say,
     zoo_app,
 )
 
@@ -58,7 +59,7 @@ def zoo_build(
             rollouts_per_state=rollouts_per_state,
             split_seed=split_seed,
         )
-        manifest = build_zoo(out, context, recipe, seed, progress=lambda message: typer.echo(message, err=True))
+        manifest = build_zoo(out, context, recipe, seed, progress=lambda message: say(message, err=True))
         echo_zoo(out, manifest)
         return 0
 
@@ -70,7 +71,7 @@ def echo_zoo(folder: Path, manifest: ZooManifest) -> None:
 
     counts = ", ".join(f"{len(manifest.names(split))} {split}" for split in SPLITS)
     values = [member.value for member in manifest.members.values()]
-    typer.echo(
+    say(
         f"{folder}: {len(values)} members for suite '{manifest.suite}' ({counts}); "
         f"J from {min(values):.4g} to {max(values):.4g}"
     )
@@ -85,7 +86,7 @@ def zoo_show(zoo: Annotated[Path, typer.Argument(help="zoo folder (NAME.zoo)")])
 
         manifest = read_manifest(zoo)
         for name, member in sorted(manifest.members.items()):
-            typer.echo(f"{member.split:<12} {name:<32} J = {member.value:.4g} ± {member.value_se:.2g}")
+            say(f"{member.split:<12} {name:<32} J = {member.value:.4g} ± {member.value_se:.2g}")
         echo_zoo(zoo, manifest)
         return 0
 
@@ -112,7 +113,7 @@ def zoo_remeasure(
             gate_context(suite),
             out,
             seed,
-            progress=lambda message: typer.echo(message, err=True),
+            progress=lambda message: say(message, err=True),
         )
         echo_zoo(out, manifest)
         return 0
