@@ -75,7 +75,22 @@ def test_report_records_what_produced_it(cli, tmp_path):
         "provenance",
         "timings",
         "reasons",
+        "notes",
     }
+
+
+def test_reasons_say_why_it_failed_and_notes_explain_the_point_rules_intervals(cli, tmp_path):
+    """`reasons` holds the failed criteria only (none on PASS); the point rule's unbounded intervals
+    are explained in `notes`: 3 in-sample policies support no order statistic at 0.96, which needs
+    ceil(1 / (1 - 0.96)) - 1 = 24."""
+    _, passed = assess(cli, "safe-eval.ckpt", tmp_path)
+    assert passed["verdict"] == "PASS" and passed["reasons"] == []
+    assert passed["notes"][0].startswith("the point rule decides on J_hat alone")
+    assert "the lemma-3.2 interval is unbounded" in passed["notes"][1] and "needs at least 24" in passed["notes"][1]
+    result, failed = assess(cli, "risky.ckpt", tmp_path)
+    failed_messages = [c["message"] for c in failed["criteria"] if not c["passed"]]
+    assert failed["reasons"] == failed_messages and len(failed_messages) == 2
+    assert "note: the point rule decides on J_hat alone" in result.stdout
 
 
 def test_same_seed_same_report(cli, tmp_path):

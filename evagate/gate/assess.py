@@ -28,7 +28,7 @@ from evagate.evaluation.measure import (
 )
 from evagate.gate.bounds import query_level, query_margin, zeta_level
 from evagate.gate.calibration_record import PROVENANCE_TEXT, Calibration
-from evagate.gate.certify import Interval, conformal_interval, decide, lemma_interval
+from evagate.gate.certify import Interval, conformal_interval, decide, interval_notes, lemma_interval
 from evagate.gate.novelty import behaviour_novelty
 from evagate.gate.trust import NOT_PINNED, check_not_self_judged
 from evagate.nets.predictor import predicted_values_fn, uses_fingerprint
@@ -203,10 +203,10 @@ def assess(
         baseline_j_hat=baseline_info.j_hat if baseline_info else None,
         margin=suite.gate.baseline_margin,
     )
-    reasons = list(decision.reasons)
+    notes = interval_notes(suite.gate.rule, chosen, calibration.policies, suite.gate.confidence, suite.gate.zeta_bound)
     if calibration.policies and not calibration.independent_queries:
-        reasons.append(
-            "note: the calibration record predates independent query draws; its conformal interval adds "
+        notes.append(
+            "the calibration record predates independent query draws; its conformal interval adds "
             "the query margin (refresh it with evagate calibrate)"
         )
 
@@ -214,7 +214,8 @@ def assess(
     return Report(
         verdict="PASS" if decision.passed else "FAIL",
         exit_code=EXIT_PASS if decision.passed else EXIT_FAIL,
-        reasons=reasons,
+        reasons=list(decision.reasons),
+        notes=notes,
         criteria=[CriterionInfo(name=c.name, passed=c.passed, message=c.message) for c in decision.criteria],
         suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),

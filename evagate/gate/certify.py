@@ -62,7 +62,8 @@ class Decision:
 
     @property
     def reasons(self) -> tuple[str, ...]:
-        return tuple(criterion.message for criterion in self.criteria)
+        """Why the gate failed: the failed criteria's messages (none on PASS)."""
+        return tuple(criterion.message for criterion in self.criteria if not criterion.passed)
 
 
 def lemma_interval(j_hat: float, zeta: float, margin: float) -> Interval:
@@ -95,6 +96,21 @@ def _unbounded_reason(interval: Interval, calibration_policies: int, confidence:
             f"{min_policies(zeta_level(confidence))} calibration policies; the predictor has {calibration_policies}"
         )
     return f"zeta cannot be estimated from {calibration_policies} calibration policy(ies)"
+
+
+def interval_notes(
+    rule: str, interval: Interval, calibration_policies: int, confidence: float, zeta_bound: str
+) -> list[str]:
+    """What a reader of the intervals must know under the point rule, which does not apply them."""
+    if rule != "point":
+        return []  # the lower-bound rule's threshold criterion explains its interval itself
+    notes = ["the point rule decides on J_hat alone (Eq. 57); the intervals are reported, not applied"]
+    if not np.isfinite(interval.half_width):
+        notes.append(
+            f"the {interval.kind} interval is unbounded: "
+            + _unbounded_reason(interval, calibration_policies, confidence, zeta_bound)
+        )
+    return notes
 
 
 def _novelty_criterion(novelty: Novelty) -> Criterion:

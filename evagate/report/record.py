@@ -154,7 +154,8 @@ class Report(_TopRecord):
     kind: Literal["assess"] = "assess"
     verdict: Literal["PASS", "FAIL"]
     exit_code: int
-    reasons: list[str]
+    reasons: list[str]  # why it FAILed: the failed criteria's messages (empty on PASS)
+    notes: list[str] = []  # what a reader must know that is not a failure (e.g. the point rule's intervals)
     criteria: list[CriterionInfo] = []
     suite: SuiteInfo
     checkpoint: FileRef

@@ -99,6 +99,8 @@ def render_report(report: Report, console: Console) -> None:
     for reason in report.reasons:
         if reason not in shown:
             console.print(f"  - {escape(reason)}", highlight=False)
+    for note in report.notes:
+        console.print(f"  note: {escape(note)}", highlight=False)
     style = "bold green" if report.verdict == "PASS" else "bold red"
     console.print(f"[{style}]{report.verdict}[/{style}] (exit {report.exit_code})")
 
@@ -161,37 +163,33 @@ def render_ope(report: OPEReport, console: Console) -> None:
 
 
 def render_compare(report: CompareReport, console: Console) -> None:
+    """One row per method, narrow enough for an 80-column CI log; what each interval is follows the table."""
     truth = ""
     if report.j_mc is not None:
         assert report.j_mc_se is not None  # measured together with j_mc
-        truth = f", J (Monte Carlo) = {_num(report.j_mc)} ± {_num(report.j_mc_se)} over {report.episodes} episodes"
-    table = Table(title=escape(f"compare: {report.suite.name}, {report.checkpoint.path}{truth}"))
-    columns = ["method", "J estimate", "interval", "kind of interval"]
-    if report.j_mc is not None:
-        columns += ["|error|", "covers J"]
-    for column in columns:
-        table.add_column(column, justify="right")
+        truth = f"J (Monte Carlo) = {_num(report.j_mc)} ± {_num(report.j_mc_se)} over {report.episodes} episodes"
+    table = Table(
+        title=escape(f"compare: {report.suite.name}, {Path(report.checkpoint.path).name}"), caption=truth or None
+    )
+    table.add_column("method", no_wrap=True)
+    for column in ("J estimate", "interval") + (("|error|", "covers J") if report.j_mc is not None else ()):
+        table.add_column(column, justify="right", no_wrap=True)
+    kinds = []
     for row in report.rows:
+        method = row.method if row.method.startswith("predictor") else row.method.upper()
         if not math.isfinite(row.estimate):
-            table.add_row(
-                row.method if row.method.startswith("predictor") else row.method.upper(),
-                "undefined",
-                "no logged trajectory has weight > 0",
-                row.interval,
-                *(["-", "-"] if report.j_mc is not None else []),
-            )
+            table.add_row(method, "undefined", "-", *(["-", "-"] if report.j_mc is not None else []))
+            kinds.append(f"{method}: undefined, no logged trajectory has weight > 0")
             continue
-        cells = [
-            row.method if row.method.startswith("predictor") else row.method.upper(),
-            _num(row.estimate),
-            f"[{_num(row.low)}, {_num(row.high)}]",
-            row.interval,
-        ]
+        cells = [method, _num(row.estimate), f"[{_num(row.low)}, {_num(row.high)}]"]
         if report.j_mc is not None:
             assert row.abs_error is not None  # every row has one when the truth was measured
-            cells += [_num(row.abs_error), str(row.covered)]
+            cells += [_num(row.abs_error), "yes" if row.covered else "no"]
         table.add_row(*cells)
+        kinds.append(f"{method}: {row.interval}")
     console.print(table)
+    for line in kinds:
+        console.print(f"  {escape(line)}", highlight=False)
     for warning in report.warnings:
         console.print(f"[yellow]warning[/yellow]: {escape(warning)}", highlight=False)
 
