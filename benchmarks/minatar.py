@@ -305,9 +305,21 @@ def plot_grid(results: list[dict], path: Path) -> None:
         for row in (0, 1):
             axes[row, column].set_xticks(range(len(BETAS)), [f"{b:g}" for b in BETAS])
         axes[1, column].set_xlabel("beta")
-    axes[0, 0].set_ylabel("normalized return")
+    axes[0, 0].set_ylabel("return / beta = 0 return")
     axes[1, 0].set_ylabel("predictor MAE")
     axes[0, 0].legend()
+    seeds = sorted(
+        {
+            sum(r["game"] == g and r["beta"] == b and r["mode"] == m for r in results)
+            for g, b, m in {(r["game"], r["beta"], r["mode"]) for r in results}
+        }
+    )
+    count = str(seeds[0]) if seeds[0] == seeds[-1] else f"{seeds[0]}-{seeds[-1]}"
+    fig.suptitle(
+        "MinAtar: final return (normalized by the same game's beta = 0 runs) and predictor MAE against beta; "
+        f"points: mean, error bars: ± standard error over {count} seeds per cell",
+        fontsize=9,
+    )
     fig.tight_layout()
     temporary = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(temporary, dpi=100)

@@ -122,9 +122,10 @@ def gridworld_row() -> dict:
     return {"truth": -10.0, "predictor": predicted.j_hat, **estimates}
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], path: Path, logged_by: str) -> None:
     """Fig. 3: per game, the error of the predictor and of each OPE estimator on EvA-RL policies
-    (beta 0.01 and 0.1 pooled), mean ± standard error, on a log scale."""
+    (beta 0.01 and 0.1 pooled), mean ± standard error, on a log scale; `logged_by` says whose
+    behaviour the OPE data are."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -154,6 +155,13 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.set_xticks(np.arange(len(games)) + 0.4 - width / 2, games)
     ax.set_yscale("log")
     ax.set_ylabel("|J estimate - J|")
+    runs = sorted({sum(r["game"] == g and r["beta"] > 0 for r in rows) for g in games})
+    count = str(runs[0]) if runs[0] == runs[-1] else f"{runs[0]}-{runs[-1]}"
+    ax.set_title(
+        f"Error of each estimate of J on EvA-RL policies (beta 0.01 and 0.1), OPE data logged by {logged_by};\n"
+        f"bars: mean, error bars: ± standard error over {count} policies per game",
+        fontsize=8,
+    )
     ax.legend(fontsize=8)
     fig.tight_layout()
     temporary = path.with_name(f".{path.name}.tmp.png")
@@ -270,7 +278,11 @@ def main() -> None:
         f"![Fig. 3: |J estimate - J| of the predictor and of OPE, EvA-RL policies]({prefix}ope-comparison.png)",
         "",
     ]
-    plot(rows, RESULTS / f"{prefix}ope-comparison.png")
+    plot(
+        rows,
+        RESULTS / f"{prefix}ope-comparison.png",
+        "the evaluated policy" if args.behaviour == "self" else "the same seed's beta = 0 A2C policy",
+    )
     write_text(RESULTS / f"{prefix}ope-comparison.md", "\n".join(lines))
     print("\n".join(lines))
 

@@ -220,7 +220,8 @@ def calibrate(
             half_widths,
             gate.threshold,
             png,
-            f"{context.loaded.suite.name}: {len(record.entries)} calibration policies",
+            f"{target.name} on {context.loaded.suite.name}:\n{len(record.entries)} {record.provenance} "
+            f"calibration policies, {gate.confidence:.0%}",
         )
         count = f"{record.policies} {record.provenance} polic{'y' if record.policies == 1 else 'ies'}"
         say(

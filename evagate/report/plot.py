@@ -22,43 +22,68 @@ def calibration_plot(
     title: str,
 ) -> Path:
     """points: each calibration policy's (Monte Carlo J, J_hat as the gate computes it);
-    half_widths: per interval kind. A policy whose interval misses its J is drawn in red."""
+    half_widths: per interval kind. Equal axes, so the identity line is the diagonal; each interval
+    is drawn on its own point, red where it misses the policy's J, and cut at the axes with an
+    arrow where it runs past them."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     truth = [j for j, _ in points]
     predicted = [j_hat for _, j_hat in points]
-    fig, ax = plt.subplots(figsize=(5.5, 5))
-    offsets = {LEMMA: -0.12, CONFORMAL: 0.12}
-    colours = {LEMMA: "tab:blue", CONFORMAL: "tab:orange"}
-    span = [min(truth + predicted + [threshold]), max(truth + predicted + [threshold])]
-    pad = 0.1 * max(span[1] - span[0], 1e-3)
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    values = truth + predicted + [threshold]
+    span = max(max(values) - min(values), 1e-3)
+    lo, hi = min(values) - 0.15 * span, max(values) + 0.15 * span
+    styles: dict[str, dict[str, Any]] = {
+        LEMMA: dict(color="tab:blue", lw=5, alpha=0.25),
+        CONFORMAL: dict(color="tab:orange", lw=1.5, alpha=0.9),
+    }
+    handles = [Line2D([], [], color="black", marker="o", ls="", ms=4, label="calibration policy")]
+    seen = {"missed": False, "cut": False}
     for kind, half in half_widths.items():
+        style = styles[kind]
         if not math.isfinite(half):
-            ax.plot([], [], " ", label=f"{kind}: unbounded with {len(points)} policies")
+            handles.append(Line2D([], [], ls="", label=f"{kind}: unbounded with {len(points)} policies"))
             continue
-        width = pad * offsets[kind]
         for j, j_hat in zip(truth, predicted, strict=False):
             missed = abs(j - j_hat) > half
-            ax.errorbar(
-                j + width,
-                j_hat,
-                yerr=half,
-                fmt="none",
-                ecolor="tab:red" if missed else colours[kind],
-                alpha=0.6,
-                capsize=2,
+            seen["missed"] |= missed
+            bottom, top = max(j_hat - half, lo), min(j_hat + half, hi)
+            colour = "tab:red" if missed else style["color"]
+            ax.plot([j, j], [bottom, top], color=colour, lw=style["lw"], alpha=style["alpha"], solid_capstyle="butt")
+            for end, edge, marker in ((j_hat - half, lo, "v"), (j_hat + half, hi, "^")):
+                if (end < lo) if marker == "v" else (end > hi):
+                    ax.plot(j, edge, marker=marker, color=colour, ms=5)
+                    seen["cut"] = True
+        handles.append(
+            Line2D(
+                [],
+                [],
+                color=style["color"],
+                lw=style["lw"],
+                alpha=style["alpha"],
+                label=f"{kind} interval ± {half:.3g}",
             )
-        ax.plot([], [], color=colours[kind], label=f"{kind} interval ± {half:.3g}")
-    ax.scatter(truth, predicted, s=14, color="black", zorder=3, label="calibration policy")
-    lo, hi = span[0] - pad, span[1] + pad
-    ax.plot([lo, hi], [lo, hi], color="grey", lw=0.8, ls=":", label="J_hat = J")
-    ax.axhline(threshold, color="tab:green", lw=0.8, ls="--", label=f"threshold {threshold:g}")
+        )
+    if seen["missed"]:
+        handles.append(Line2D([], [], color="tab:red", lw=3, label="interval misses the policy's J"))
+    ax.scatter(truth, predicted, s=16, color="black", zorder=3)
+    ax.plot([lo, hi], [lo, hi], color="grey", lw=0.8, ls=":")
+    handles.append(Line2D([], [], color="grey", lw=0.8, ls=":", label="J_hat = J"))
+    ax.axhline(threshold, color="tab:green", lw=0.8, ls="--")
     ax.axvline(threshold, color="tab:green", lw=0.8, ls="--")
-    ax.set(xlabel="J (Monte Carlo)", ylabel="J_hat (predicted from the assessment)", title=title)
-    ax.legend(fontsize=7, loc="best")
+    handles.append(Line2D([], [], color="tab:green", lw=0.8, ls="--", label=f"threshold {threshold:g}"))
+    if seen["cut"]:
+        handles.append(Line2D([], [], color="grey", marker="^", ls="", ms=5, label="interval cut at the axes (arrow)"))
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    ax.set_aspect("equal")
+    ax.set(xlabel="J (Monte Carlo)", ylabel="J_hat (predicted from the assessment)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(handles=handles, fontsize=7, loc="upper left")
     return save_figure(fig, path)
 
 
