@@ -255,6 +255,8 @@ def verify(
 ) -> None:
     """Ground truth by Monte Carlo in the deployment environment, beside the prediction."""
 
+    outputs = ErrorOutputs("verify", json=json_out, seed=seed)
+
     def body() -> int:
         require_existing({"CHECKPOINT": checkpoint, "--suite": suite, "--predictor": predictor})
         from evagate.bundle import load_bundle
@@ -264,6 +266,7 @@ def verify(
 
         loaded = load_suite_file(suite)
         check_output_paths({"--json": json_out}, [checkpoint, predictor, *suite_input_paths(loaded)])
+        outputs.arm()
         ctx = gate_context(loaded)
         candidate = load_bundle(checkpoint)
         pred = trusted_predictor_choice(ctx, predictor)
@@ -286,7 +289,7 @@ def verify(
             return EXIT_FAIL
         return 0
 
-    run_command(body)
+    run_command(body, outputs)
 
 
 @app.command(context_settings={"allow_extra_args": True})

@@ -9,6 +9,7 @@ import typer
 
 from evagate.cli.common import (
     Checkpoint,
+    ErrorOutputs,
     JsonOpt,
     OverwriteOpt,
     PredictorOpt,
@@ -35,7 +36,14 @@ from evagate.report.json_report import report_json
 def log_behaviour(
     checkpoint: Checkpoint,
     suite: SuiteOpt,
-    out: Annotated[Path, typer.Option("--out", help="logged-data .npz to write (format: evagate's docs/ope.md)")],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            help="logged-data .npz to write (keys: obs, actions, rewards, behaviour_probs or "
+            "behaviour_log_probs, lengths, env, horizon, format_version)",
+        ),
+    ],
     episodes: Annotated[int, typer.Option(min=1, max=1_000_000, help="trajectories to log from mu_D")] = 100,
     epsilon: Annotated[
         float,
@@ -98,6 +106,8 @@ def ope(
 ) -> None:
     """Off-policy estimates of the checkpoint's J from logged data, each with a bootstrap interval."""
 
+    outputs = ErrorOutputs("ope", json=json_out, seed=seed)
+
     def body() -> int:
         require_existing({"CHECKPOINT": checkpoint, "--suite": suite, "--data": data})
         from evagate.bundle import load_bundle
@@ -108,6 +118,7 @@ def ope(
         names = parse_estimators(estimators)
         loaded = load_suite_file(suite)
         check_output_paths({"--json": json_out}, [checkpoint, data, *suite_input_paths(loaded)])
+        outputs.arm()
         ctx = gate_context(loaded)
         candidate = load_bundle(checkpoint)
         logged = load_logged(data)
@@ -117,7 +128,7 @@ def ope(
             write_output(report_json(report), json_out)
         return 0
 
-    run_command(body)
+    run_command(body, outputs)
 
 
 @app.command()
@@ -137,6 +148,8 @@ def compare(
 ) -> None:
     """The predictor's J beside OPE estimates and the Monte Carlo truth, for one candidate."""
 
+    outputs = ErrorOutputs("compare", json=json_out, seed=seed)
+
     def body() -> int:
         require_existing({"CHECKPOINT": checkpoint, "--suite": suite, "--data": data, "--predictor": predictor})
         from evagate.bundle import load_bundle
@@ -149,6 +162,7 @@ def compare(
         names = parse_estimators(estimators) if data else ()
         loaded = load_suite_file(suite)
         check_output_paths({"--json": json_out}, [checkpoint, predictor, data, *suite_input_paths(loaded)])
+        outputs.arm()
         ctx = gate_context(loaded)
         candidate = load_bundle(checkpoint)
         pred = trusted_predictor_choice(ctx, predictor) or own_predictor(candidate, ctx)
@@ -175,4 +189,4 @@ def compare(
             write_output(report_json(report), json_out)
         return 0
 
-    run_command(body)
+    run_command(body, outputs)

@@ -55,10 +55,7 @@ def train(
     ] = "co-learn",
     lr: Annotated[
         Optional[float],
-        typer.Option(
-            help="policy learning rate (default: MinAtar 5e-3, benchmarks/results/minatar-lr.md; "
-            "Brax 3e-3, benchmarks/results/brax.md)"
-        ),
+        typer.Option(help="policy learning rate (default: MinAtar 5e-3, the best of a sweep of A2C rates; Brax 3e-3)"),
     ] = None,
     envs: Annotated[
         Optional[int],
