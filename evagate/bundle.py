@@ -36,8 +36,8 @@ from evagate.bundle_metadata import (  # noqa: F401  (re-exported: the bundle's 
     read_metadata,
 )
 from evagate.envs.base import ActionSpace
-from evagate.errors import CheckpointError
-from evagate.nets.kinds import policy_from_config
+from evagate.errors import CheckpointError, InputError
+from evagate.nets.kinds import KindFailedToLoad, KindNotInstalled, policy_from_config
 from evagate.nets.policy import Policy
 from evagate.nets.predictor import Predictor, predictor_from_config
 from evagate.runtime.atomic import exchange, exclusive_lock
@@ -263,7 +263,16 @@ def load_bundle(path: str | Path) -> Bundle:
             return None
         try:
             return factory(spec.kind, spec.config)
-        except (KeyError, TypeError):
+        except KindNotInstalled as missing:
+            raise CheckpointError(
+                f"policy kind '{missing.kind}' is not installed: it comes from the package "
+                f"'{missing.distribution}' (pip install {missing.distribution})",
+                file=str(path),
+                field=f"metadata.{field}.kind",
+            ) from None
+        except KindFailedToLoad as failed:
+            raise CheckpointError(str(failed), file=str(path), field=f"metadata.{field}.kind") from None
+        except (KeyError, TypeError, ValueError):
             raise CheckpointError(
                 f"unknown {field} kind '{spec.kind}' or configuration", file=str(path), field=f"metadata.{field}"
             ) from None
@@ -276,3 +285,65 @@ def load_bundle(path: str | Path) -> Bundle:
         predictor=rebuild(metadata.predictor, predictor_from_config, "predictor"),
         predictor_params=restored["predictor"],
     )
+
+
+def from_params(
+    kind: str,
+    config: dict[str, Any],
+    params: dict[str, Any],
+    *,
+    env: str,
+    out: str | Path,
+    assessment_env: str | None = None,
+    made_by: dict[str, Any] | None = None,
+    overwrite: bool = False,
+) -> Bundle:
+    """A policy bundle from a kind, its config and its parameters, in one call: the policy is
+    rebuilt from `kind` and `config` as a loader would, `params` must have exactly the arrays and
+    shapes the kind's `init` makes, and the environment `env` (the deployment environment it was
+    trained for) gives the observation shape and action space. Written to `out` atomically and
+    read back, so the bundle returned is the one every command will load. `made_by` is recorded as
+    the bundle's training record (e.g. where the weights came from)."""
+    import jax
+
+    from evagate.envs.registry import make_env
+
+    where = {"file": str(out)}
+    try:
+        policy = policy_from_config(kind, config)
+    except KindNotInstalled as missing:
+        raise InputError(
+            f"policy kind '{kind}' is not installed (pip install {missing.distribution})", **where
+        ) from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"policy kind '{kind}' does not take this config ({exc})", **where, field="config") from None
+    adapter = make_env(env)
+    observation_shape = tuple(int(n) for n in config.get("observation_shape", adapter.observation_shape))
+    if observation_shape != tuple(adapter.observation_shape):
+        raise InputError(
+            f"the policy reads observations {list(observation_shape)}, {env} gives {list(adapter.observation_shape)}",
+            **where,
+            field="observation_shape",
+        )
+    expected = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+    arrays = _to_numpy(params)
+    layout = jax.tree_util.tree_map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), expected)
+    want = {name: tuple(a.shape) for name, a in _flatten(layout, "policy").items()}
+    got = {name: tuple(a.shape) for name, a in _flatten(arrays, "policy").items()}
+    for name in sorted(set(want) | set(got)):
+        if want.get(name) != got.get(name):
+            problem = (
+                "missing" if name not in got else "not one of the kind's" if name not in want else f"shaped {got[name]}"
+            )
+            raise InputError(f"array {name} is {problem} (the kind wants {want.get(name)})", **where, field="params")
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env={"deployment": env, "assessment": assessment_env or env},
+        observation_shape=observation_shape,
+        action_space=adapter.action_space,
+        policy=policy,
+        policy_params=arrays,
+        training={"imported": made_by or {}},
+    )
+    save_bundle(out, metadata, policy_params=arrays, overwrite=overwrite)
+    return load_bundle(out)

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.nets.gaussian import GaussianMLPPolicy, MixedGaussianPolicy
+from evagate.nets.layered import LayeredCategoricalPolicy, LayeredGaussianPolicy
 from evagate.nets.policy import (
     CategoricalMLPPolicy,
     MixedCategoricalPolicy,
@@ -83,9 +84,49 @@ POLICY_KINDS = {
     "gaussian-mlp-mix": MixedGaussianPolicy,
     "uniform-random": UniformRandomPolicy,
     "uniform-box": UniformBoxPolicy,
+    "layered-categorical": LayeredCategoricalPolicy,
+    "layered-gaussian": LayeredGaussianPolicy,
 }
 
 
+PLUGIN_KINDS = "evagate.policy_kinds"  # the entry-point group of kinds other packages provide
+
+
+class KindNotInstalled(KeyError):
+    """A bundle names a plugin kind (`DISTRIBUTION/NAME`) that no installed package provides."""
+
+    def __init__(self, kind: str):
+        self.kind = kind
+        self.distribution = kind.partition("/")[0]
+        super().__init__(kind)
+
+
+class KindFailedToLoad(RuntimeError):
+    """An installed plugin kind's module raised while it was imported."""
+
+
+def plugin_kind(kind: str) -> Any:
+    """The class an installed package declares for `kind` in the `evagate.policy_kinds` entry-point
+    group. Plugin kinds are named `DISTRIBUTION/NAME`, so a bundle says which package it needs; the
+    bundle holds only that name, the config and the arrays, never code."""
+    import importlib.metadata
+
+    for entry in importlib.metadata.entry_points(group=PLUGIN_KINDS):
+        if entry.name == kind:
+            try:
+                return entry.load()
+            except Exception as exc:  # the plugin's own code failed on import
+                raise KindFailedToLoad(
+                    f"the {PLUGIN_KINDS} entry point '{entry.value}' failed to load: {exc}"
+                ) from None
+    raise KindNotInstalled(kind)
+
+
 def policy_from_config(kind: str, config: dict[str, Any]) -> Policy:
-    """Rebuild a policy from its metadata. Raises KeyError / TypeError on an unknown kind or config."""
-    return POLICY_KINDS[kind](**config)
+    """Rebuild a policy from its metadata. Raises KeyError / TypeError / ValueError on an unknown
+    kind or config (`KindNotInstalled` for a plugin kind whose package is missing)."""
+    if kind in POLICY_KINDS:
+        return POLICY_KINDS[kind](**config)
+    if "/" in kind:
+        return plugin_kind(kind)(**config)
+    raise KeyError(kind)
