@@ -80,6 +80,14 @@ zoo_app = typer.Typer(help="Build and read reference populations of policies (zo
 app.add_typer(zoo_app, name="zoo")
 
 
+import_app = typer.Typer(
+    help="Make a policy bundle from a network trained elsewhere (ONNX, safetensors).", no_args_is_help=True
+)
+
+
+app.add_typer(import_app, name="import")
+
+
 report_app = typer.Typer(help="Read gate records: their JSON Schema, a ledger's history.", no_args_is_help=True)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from evagate.nets.gaussian import GaussianMLPPolicy, MixedGaussianPolicy
 from evagate.nets.layered import LayeredCategoricalPolicy, LayeredGaussianPolicy
+from evagate.nets.onnx_policy import OnnxCategoricalPolicy, OnnxGaussianPolicy
 from evagate.nets.policy import (
     CategoricalMLPPolicy,
     MixedCategoricalPolicy,
@@ -86,6 +87,8 @@ POLICY_KINDS = {
     "uniform-box": UniformBoxPolicy,
     "layered-categorical": LayeredCategoricalPolicy,
     "layered-gaussian": LayeredGaussianPolicy,
+    "onnx-categorical": OnnxCategoricalPolicy,
+    "onnx-gaussian": OnnxGaussianPolicy,
 }
 
 

@@ -1,0 +1,260 @@
+"""ONNX graphs as policy bundles (`evagate import onnx`, the `[onnx]` extra).
+
+The file is data: it is parsed by `onnx` (protobuf), checked, and never run as code. Refused as bad
+input: a file over the size limit, one that is not a valid ONNX model, tensors stored outside the
+file (external data), local functions, and any operator outside the standard ONNX domain (a custom
+operator would need a library from elsewhere). A graph that is a chain of dense layers (Gemm, or
+MatMul + Add, with Relu, Tanh, Sigmoid, Elu, LeakyRelu, Softplus or an identity between them, an
+optional Flatten / Reshape in front and an optional Softmax at the end) becomes a native
+`layered-*` kind that runs inside the jitted assessment; any other graph keeps its bytes and runs
+on the host through onnxruntime (`onnx-*` kinds, `evagate.nets.onnx_policy`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evagate.errors import InputError
+
+MAX_ONNX_BYTES = 256 * 1024 * 1024
+ACTIVATION_OPS = {"Relu": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Elu": "elu", "Softplus": "softplus"}
+PASS_THROUGH_OPS = {"Identity", "Flatten", "Reshape"}  # on the input: the layers flatten it anyway
+STANDARD_DOMAINS = ("", "ai.onnx")
+
+
+@dataclass(frozen=True)
+class Layers:
+    """A dense chain read from a graph: weights `[in, out]`, biases `[out]`, activation after each."""
+
+    weights: list[np.ndarray]
+    biases: list[np.ndarray]
+    activations: list[str]
+    softmax: bool  # the graph ends in a Softmax: its output is probabilities
+
+
+def load_checked(path: Path) -> tuple[Any, bytes]:
+    """The model, parsed and checked against the rules above, and the file's bytes."""
+    try:
+        import onnx
+    except ImportError:
+        raise InputError("importing ONNX needs the onnx extra: pip install 'evagate[onnx]'") from None
+
+    size = path.stat().st_size
+    if size > MAX_ONNX_BYTES:
+        raise InputError(f"is {size} bytes, over the {MAX_ONNX_BYTES}-byte limit", file=str(path))
+    raw = path.read_bytes()
+    try:
+        model = onnx.load_model_from_string(raw)
+    except Exception:
+        raise InputError("is not an ONNX model", file=str(path)) from None
+    tensors = list(model.graph.initializer) + [
+        attribute.t for node in model.graph.node for attribute in node.attribute if attribute.HasField("t")
+    ]
+    if any(tensor.data_location == onnx.TensorProto.EXTERNAL for tensor in tensors):
+        raise InputError("stores tensors outside the file (external data); embed them", file=str(path))
+    if len(model.functions):
+        raise InputError("defines local functions; only standard operators are run", file=str(path))
+    for node in model.graph.node:
+        if node.domain not in STANDARD_DOMAINS or not onnx.defs.has(node.op_type, node.domain or ""):
+            raise InputError(
+                f"node '{node.name or node.op_type}' uses operator {node.domain + '.' if node.domain else ''}"
+                f"{node.op_type}, which is not a standard ONNX operator",
+                file=str(path),
+                field="graph.node",
+            )
+        if any(attribute.HasField("g") or len(attribute.graphs) for attribute in node.attribute):
+            raise InputError(f"node '{node.name or node.op_type}' holds a subgraph", file=str(path), field="graph.node")
+    try:
+        onnx.checker.check_model(model)
+    except Exception as exc:
+        raise InputError(f"fails the ONNX checker: {' '.join(str(exc).split())[:200]}", file=str(path)) from None
+    if (
+        len(model.graph.input) - len({i.name for i in model.graph.initializer} & {i.name for i in model.graph.input})
+        != 1
+    ):
+        raise InputError("must take one input, the observation", file=str(path), field="graph.input")
+    return model, raw
+
+
+def dense_chain(model: Any) -> Layers | None:
+    """The graph as a chain of dense layers, or None when it is anything else."""
+    from onnx import numpy_helper
+
+    constants = {tensor.name: numpy_helper.to_array(tensor) for tensor in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type == "Constant" and node.attribute and node.attribute[0].HasField("t"):
+            constants[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+    inputs = [i.name for i in model.graph.input if i.name not in constants]
+    if len(model.graph.output) != 1 or len(inputs) != 1:
+        return None
+    current, softmax = inputs[0], False
+    weights: list[np.ndarray] = []
+    biases: list[np.ndarray] = []
+    activations: list[str] = []
+    pending: np.ndarray | None = None  # a MatMul's weights, waiting for its Add
+    for node in model.graph.node:
+        if node.op_type == "Constant":
+            continue
+        if softmax:
+            return None  # nothing may follow the Softmax
+        others = [name for name in node.input if name != current]
+        if current not in node.input:
+            return None
+        attrs = {a.name: a for a in node.attribute}
+        if node.op_type in PASS_THROUGH_OPS and not weights and pending is None:
+            pass
+        elif node.op_type == "Identity":
+            pass
+        elif (
+            node.op_type == "Gemm" and pending is None and len(others) in (1, 2) and all(o in constants for o in others)
+        ):
+            alpha = attrs["alpha"].f if "alpha" in attrs else 1.0
+            beta = attrs["beta"].f if "beta" in attrs else 1.0
+            if node.input[0] != current or ("transA" in attrs and attrs["transA"].i):
+                return None
+            w = constants[node.input[1]].astype(np.float32)
+            w = w.T if "transB" in attrs and attrs["transB"].i else w
+            b = constants[node.input[2]].astype(np.float32) if len(node.input) > 2 else np.zeros(w.shape[1], np.float32)
+            weights.append(alpha * w)
+            biases.append(beta * np.broadcast_to(b, (w.shape[1],)).astype(np.float32))
+            activations.append("identity")
+        elif node.op_type == "MatMul" and pending is None and len(others) == 1 and others[0] in constants:
+            if node.input[0] != current or constants[others[0]].ndim != 2:
+                return None
+            pending = constants[others[0]].astype(np.float32)
+        elif node.op_type == "Add" and pending is not None and len(others) == 1 and others[0] in constants:
+            weights.append(pending)
+            biases.append(np.broadcast_to(constants[others[0]], (pending.shape[1],)).astype(np.float32))
+            activations.append("identity")
+            pending = None
+        elif node.op_type in ACTIVATION_OPS and weights and pending is None and activations[-1] == "identity":
+            activations[-1] = ACTIVATION_OPS[node.op_type]
+        elif node.op_type == "LeakyRelu" and weights and pending is None and activations[-1] == "identity":
+            if abs((attrs["alpha"].f if "alpha" in attrs else 0.01) - 0.01) > 1e-9:
+                return None
+            activations[-1] = "leaky_relu"
+        elif node.op_type == "Softmax" and weights and pending is None:
+            if "axis" in attrs and attrs["axis"].i not in (-1, 1):
+                return None
+            softmax = True
+        else:
+            return None
+        if len(node.output) != 1:
+            return None
+        current = node.output[0]
+    if pending is not None:  # a MatMul without a bias
+        weights.append(pending)
+        biases.append(np.zeros(pending.shape[1], np.float32))
+        activations.append("identity")
+    if not weights or current != model.graph.output[0].name:
+        return None
+    for before, after in zip(weights, weights[1:], strict=False):
+        if before.shape[1] != after.shape[0]:
+            return None
+    return Layers(weights, biases, activations, softmax)
+
+
+def import_onnx(
+    path: str | Path,
+    *,
+    env: str,
+    out: str | Path,
+    output: str = "logits",
+    log_std: tuple[float, ...] = (),
+    deterministic: bool = False,
+    assessment_env: str | None = None,
+    overwrite: bool = False,
+) -> Any:
+    """Bundle the ONNX policy at `path` for `env`. `output`: what the graph's output is: `logits` or
+    `probs` over discrete actions, or `mean`, the action mean of a Gaussian whose state-independent
+    `log_std` is given (empty with `deterministic`: act by the mean). Returns the saved bundle."""
+    from evagate.bundle import from_params
+    from evagate.envs.registry import make_env
+
+    path = Path(path)
+    if output not in ("logits", "probs", "mean"):
+        raise InputError(f"'{output}' is not logits, probs or mean", field="--output")
+    model, raw = load_checked(path)
+    adapter = make_env(env)
+    space = adapter.action_space
+    continuous = output == "mean"
+    if continuous != (space.kind == "continuous"):
+        raise InputError(f"--output {output} does not fit {env}'s {space.kind} actions", field="--output")
+    actions = int(space.n or 0) if space.kind == "discrete" else int(np.prod(space.shape))
+    if continuous and not log_std and not deterministic:
+        raise InputError(
+            "a Gaussian policy needs --log-std (one value, or one per action), or --deterministic", field="--log-std"
+        )
+    spread = tuple(log_std) * actions if len(log_std) == 1 else tuple(log_std)
+    if continuous and spread and len(spread) != actions:
+        raise InputError(f"has {len(spread)} values; {env} has {actions} action dimensions", field="--log-std")
+    observation_shape = list(adapter.observation_shape)
+    made_by = {"from": "onnx", "file": path.name, "sha256": hashlib.sha256(raw).hexdigest(), "output": output}
+    chain = dense_chain(model)
+    config: dict[str, Any]
+    if chain is not None:
+        width = int(np.prod(observation_shape))
+        if chain.weights[0].shape[0] != width or chain.weights[-1].shape[1] != actions:
+            raise InputError(
+                f"maps {chain.weights[0].shape[0]} inputs to {chain.weights[-1].shape[1]} outputs; {env} has "
+                f"{width} observation values and {actions} actions",
+                file=str(path),
+            )
+        params: dict[str, Any] = {
+            "layers": {
+                str(i): {"w": w, "b": b} for i, (w, b) in enumerate(zip(chain.weights, chain.biases, strict=True))
+            }
+        }
+        sizes = [int(w.shape[1]) for w in chain.weights]
+        if continuous:
+            if chain.softmax:
+                raise InputError("ends in a Softmax, but --output mean was given", file=str(path), field="--output")
+            params["log_std"] = np.asarray(spread or (0.0,) * actions, np.float32)
+            kind, config = "layered-gaussian", {"deterministic": deterministic or not spread}
+        else:
+            graph_output = "probs" if chain.softmax else output
+            kind, config = "layered-categorical", {"output": graph_output, "deterministic": deterministic}
+        config |= {"observation_shape": observation_shape, "sizes": sizes, "activations": chain.activations}
+        made_by["converted"] = "native"
+    else:
+        params = {"model": np.frombuffer(raw, dtype=np.uint8).copy()}
+        config = {"observation_shape": observation_shape, "actions": actions, "model_bytes": len(raw)}
+        if continuous:
+            kind = "onnx-gaussian"
+            config |= {"log_std": list(spread), "deterministic": deterministic or not spread}
+        else:
+            kind = "onnx-categorical"
+            config |= {"output": output, "deterministic": deterministic}
+        made_by["converted"] = "host (onnxruntime)"
+        check_runs(raw, adapter.observation_shape, actions, path)
+    return from_params(
+        kind, config, params, env=env, out=out, assessment_env=assessment_env, made_by=made_by, overwrite=overwrite
+    )
+
+
+def check_runs(raw: bytes, observation_shape: tuple[int, ...], actions: int, path: Path) -> None:
+    """The graph runs on a batch of two observations and gives `[2, actions]` (onnxruntime)."""
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        raise InputError(
+            "a graph that is not a dense chain runs through onnxruntime: pip install 'evagate[onnx]'"
+        ) from None
+    from evagate.nets.onnx_policy import run_graph
+
+    try:
+        out = run_graph(
+            np.frombuffer(raw, np.uint8), np.zeros((2, *observation_shape), np.float32), observation_shape, actions
+        )
+    except Exception as exc:
+        raise InputError(
+            f"does not map observations {list(observation_shape)} to {actions} outputs: {' '.join(str(exc).split())[:200]}",
+            file=str(path),
+        ) from None
+    if not np.all(np.isfinite(out)):
+        raise InputError("gives non-finite outputs on zero observations", file=str(path))

@@ -1,0 +1,138 @@
+"""`onnx-categorical` and `onnx-gaussian`: a policy whose network is an ONNX graph that is not a plain MLP, run by onnxruntime on
+the host (the `[onnx]` extra).
+
+The graph's bytes are the bundle's one array (`{"model": uint8 [size]}`), hashed like every other
+array; the importer has already refused graphs with custom operators, external data or local
+functions (`evagate.importing.onnx_graph`), so onnxruntime runs standard operators only. Inside
+the jitted assessment the network is a `jax.pure_callback`; sampling stays in JAX, from the
+outputs the callback returns, so the same seed gives the same actions. The graph maps a batch of
+observations `[N, *obs]` to logits or probabilities `[N, A]`, or to action means `[N, A]`
+(`onnx-gaussian`, with a state-independent `log_std` kept in the config).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MAX_MODEL_BYTES = 256 * 1024 * 1024
+
+
+@functools.lru_cache(maxsize=8)
+def _session(model: bytes) -> Any:
+    import onnxruntime
+
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = 1  # many tiny batches: threads cost more than they give
+    options.log_severity_level = 3
+    return onnxruntime.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+
+
+def run_graph(model: np.ndarray, obs: np.ndarray, observation_shape: tuple[int, ...], width: int) -> np.ndarray:
+    """The graph's first output on observations `[..., *obs]` -> `[..., width]` (float32). A graph
+    whose input has a fixed batch of 1 is run one observation at a time."""
+    session = _session(np.asarray(model, dtype=np.uint8).reshape(-1).tobytes())
+    lead = obs.shape[: obs.ndim - len(observation_shape)]
+    batch = np.asarray(obs, dtype=np.float32).reshape((-1, *observation_shape))
+    feed = session.get_inputs()[0]
+    if feed.shape and feed.shape[0] == 1 and batch.shape[0] != 1:
+        out = np.concatenate([session.run(None, {feed.name: row[None]})[0] for row in batch])
+    else:
+        out = session.run(None, {feed.name: batch})[0]
+    return np.asarray(out, dtype=np.float32).reshape((*lead, width))
+
+
+@dataclass(frozen=True)
+class _OnnxNetwork:
+    observation_shape: tuple[int, ...]
+    actions: int  # discrete actions, or the action dimension
+    model_bytes: int  # the graph's size: the layout of its one array
+
+    def __post_init__(self):
+        object.__setattr__(self, "observation_shape", tuple(self.observation_shape))
+        if not (0 < self.model_bytes <= MAX_MODEL_BYTES) or not (0 < self.actions <= 65_536):
+            raise ValueError("model size or action count out of range")
+
+    def init(self, key: jax.Array) -> dict[str, Any]:
+        return {"model": jnp.zeros(self.model_bytes, jnp.uint8)}
+
+    def outputs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        """The graph on one observation `[*obs]` (or a batch), through a host callback -> `[..., A]`."""
+        model = params["model"]
+        if model.shape != (self.model_bytes,):
+            raise ValueError(f"model array {model.shape}, config says {self.model_bytes} bytes")
+        lead = obs.shape[: obs.ndim - len(self.observation_shape)]
+        shape = jax.ShapeDtypeStruct((*lead, self.actions), jnp.float32)
+        host = functools.partial(run_graph, observation_shape=self.observation_shape, width=self.actions)
+        return jax.pure_callback(host, shape, model, obs.astype(jnp.float32), vmap_method="expand_dims")
+
+
+@dataclass(frozen=True)
+class OnnxCategoricalPolicy(_OnnxNetwork):
+    output: str = "logits"  # or probs
+    deterministic: bool = False
+    kind: str = "onnx-categorical"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.output not in ("logits", "probs"):
+            raise ValueError(f"output must be logits or probs, not {self.output!r}")
+
+    def config(self) -> dict[str, Any]:
+        return {
+            "observation_shape": list(self.observation_shape),
+            "actions": self.actions,
+            "model_bytes": self.model_bytes,
+            "output": self.output,
+            "deterministic": self.deterministic,
+        }
+
+    def _logits(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        out = self.outputs(params, obs)
+        return jnp.log(jnp.clip(out, 1e-30, None)) if self.output == "probs" else out
+
+    def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        logits = self._logits(params, obs)
+        return jax.nn.one_hot(jnp.argmax(logits), self.actions) if self.deterministic else jax.nn.softmax(logits)
+
+    def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
+        logits = self._logits(params, obs)
+        return jnp.argmax(logits) if self.deterministic else jax.random.categorical(key, logits)
+
+
+@dataclass(frozen=True)
+class OnnxGaussianPolicy(_OnnxNetwork):
+    log_std: tuple[float, ...] = ()  # the Gaussian's state-independent log std; empty: deterministic
+    deterministic: bool = False
+    kind: str = "onnx-gaussian"
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "log_std", tuple(float(v) for v in self.log_std))
+        if len(self.log_std) not in (0, self.actions):
+            raise ValueError(f"log_std has {len(self.log_std)} values for {self.actions} action dimensions")
+
+    def config(self) -> dict[str, Any]:
+        return {
+            "observation_shape": list(self.observation_shape),
+            "actions": self.actions,
+            "model_bytes": self.model_bytes,
+            "log_std": list(self.log_std),
+            "deterministic": self.deterministic,
+        }
+
+    def _spread(self) -> jax.Array | None:
+        return None if self.deterministic or not self.log_std else jnp.exp(jnp.asarray(self.log_std))
+
+    def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
+        mean, spread = self.outputs(params, obs), self._spread()
+        return mean if spread is None else mean + spread * jax.random.normal(key, mean.shape)
+
+    def action_moments(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        mean, spread = self.outputs(params, obs), self._spread()
+        return mean, jnp.zeros_like(mean) if spread is None else jnp.broadcast_to(spread, mean.shape)
