@@ -217,7 +217,7 @@ def import_onnx(
             params["log_std"] = np.asarray(spread or (0.0,) * actions, np.float32)
             kind, config = "layered-gaussian", {"deterministic": deterministic or not spread}
         else:
-            graph_output = "probs" if chain.softmax else output
+            graph_output = "logits" if chain.softmax else output  # the Softmax is dropped: the chain gives logits
             kind, config = "layered-categorical", {"output": graph_output, "deterministic": deterministic}
         config |= {"observation_shape": observation_shape, "sizes": sizes, "activations": chain.activations}
         made_by["converted"] = "native"

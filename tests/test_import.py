@@ -1,0 +1,315 @@
+"""Policies trained elsewhere, gated: ONNX graphs (a dense chain converted to a native kind, any other
+graph run by onnxruntime), safetensors weights, a user-defined kind from an entry point, and
+`evagate.bundle.from_params`. Expected outputs are computed independently: by onnxruntime, by a
+numpy forward pass written here, and by Stable-Baselines3 itself (`tests/assets/sb3_cartpole`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import onnx
+import onnxruntime
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+from safetensors.numpy import load_file, save_file
+
+from evagate.api import suite_context
+from evagate.bundle import from_params, load_bundle
+from evagate.errors import InputError
+from evagate.evaluation.measure import measure_deployment
+from tests.conftest import ASSETS, ROOT
+
+SB3 = ASSETS / "sb3_cartpole"
+CNN_PLUGIN = ASSETS / "cnn_policy_plugin"
+BREAKOUT_GATE = ROOT / "suites" / "breakout-designed.yaml"
+CARTPOLE_REAL = ROOT / "suites" / "cartpole-real.yaml"
+
+
+def dense_graph(path: Path, sizes: list[int], seed: int, residual: bool = False, softmax: bool = False) -> list:
+    """An ONNX policy: Gemm (transB) + Tanh, then MatMul + Add; `residual` adds x + x * x after the
+    first layer (not a dense chain). Returns the weights `[(w [in, out], b)]`."""
+    rng = np.random.default_rng(seed)
+    layers = [
+        (rng.normal(0, 0.5, (n_in, n_out)).astype(np.float32), rng.normal(0, 0.1, n_out).astype(np.float32))
+        for n_in, n_out in zip(sizes, sizes[1:], strict=False)
+    ]
+    inits, nodes, current = [], [], "obs"
+    for i, (w, b) in enumerate(layers):
+        last = i == len(layers) - 1
+        if i == 0:
+            inits += [numpy_helper.from_array(w.T.copy(), f"w{i}"), numpy_helper.from_array(b, f"b{i}")]
+            nodes.append(helper.make_node("Gemm", [current, f"w{i}", f"b{i}"], [f"h{i}"], transB=1))
+        else:
+            inits += [numpy_helper.from_array(w, f"w{i}"), numpy_helper.from_array(b, f"b{i}")]
+            nodes += [
+                helper.make_node("MatMul", [current, f"w{i}"], [f"m{i}"]),
+                helper.make_node("Add", [f"m{i}", f"b{i}"], [f"h{i}"]),
+            ]
+        current = f"h{i}"
+        if not last:
+            nodes.append(helper.make_node("Tanh", [current], [f"a{i}"]))
+            current = f"a{i}"
+            if residual and i == 0:
+                nodes += [
+                    helper.make_node("Mul", [current, current], ["square"]),
+                    helper.make_node("Add", [current, "square"], ["residual"]),
+                ]
+                current = "residual"
+    if softmax:
+        nodes.append(helper.make_node("Softmax", [current], ["probs"], axis=-1))
+        current = "probs"
+    nodes[-1].output[0] = "out"
+    graph = helper.make_graph(
+        nodes,
+        "policy",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", sizes[0]])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", sizes[-1]])],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, path)
+    return layers
+
+
+def ort(path: Path, obs: np.ndarray) -> np.ndarray:
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return session.run(None, {"obs": obs.astype(np.float32)})[0]
+
+
+def test_a_dense_onnx_chain_becomes_a_native_kind_with_the_graphs_outputs(cli, tmp_path):
+    graph = tmp_path / "mlp.onnx"
+    dense_graph(graph, [4, 16, 16, 2], seed=0)
+    out = tmp_path / "mlp.ckpt"
+    made = cli("import", "onnx", graph, "--env", "gymnax:CartPole-v1", "--out", out, "--deterministic")
+    assert made.exit_code == 0, made.stderr
+    assert "layered-categorical policy (native)" in made.stdout
+    bundle = load_bundle(out)
+    obs = np.random.default_rng(1).normal(0, 1, (32, 4)).astype(np.float32)
+    logits = np.asarray(jax.vmap(lambda o: bundle.policy.logits(bundle.policy_params, o))(obs))
+    np.testing.assert_allclose(logits, ort(graph, obs), rtol=1e-5, atol=1e-5)
+    actions = jax.vmap(lambda o: bundle.policy.action(bundle.policy_params, o, jax.random.PRNGKey(0)))(obs)
+    assert np.array_equal(np.asarray(actions), ort(graph, obs).argmax(axis=1))
+    probs = tmp_path / "probs.onnx"
+    dense_graph(probs, [4, 8, 2], seed=2, softmax=True)  # a Softmax at the end: the output is probabilities
+    assert cli("import", "onnx", probs, "--env", "gymnax:CartPole-v1", "--out", tmp_path / "p.ckpt").exit_code == 0
+    p = load_bundle(tmp_path / "p.ckpt")
+    assert p.policy.config()["output"] == "logits"  # the Softmax is the kind's own
+    np.testing.assert_allclose(
+        np.asarray(jax.vmap(lambda o: p.policy.action_probs(p.policy_params, o))(obs)), ort(probs, obs), rtol=1e-5
+    )
+
+
+@pytest.mark.slow
+def test_an_imported_random_mlp_gates_on_breakout_and_fails(cli, tmp_path):
+    graph = tmp_path / "breakout.onnx"
+    dense_graph(graph, [400, 32, 3], seed=3)
+    out = tmp_path / "breakout.ckpt"
+    assert cli("import", "onnx", graph, "--env", "gymnax:Breakout-MinAtar", "--out", out).exit_code == 0
+    gated = cli("assess", out, "--suite", BREAKOUT_GATE, "--json", tmp_path / "gate.json")
+    assert gated.exit_code == 1, gated.stderr  # an untrained network: FAIL
+    report = json.loads((tmp_path / "gate.json").read_text())
+    assert "threshold" in [c["name"] for c in report["criteria"] if not c["passed"]]
+
+
+class ResidualPolicy:
+    """The residual graph of `dense_graph(..., residual=True)`, written natively in JAX."""
+
+    kind = "test-native-residual"
+
+    def __init__(self, layers):
+        self.layers = [(jnp.asarray(w), jnp.asarray(b)) for w, b in layers]
+
+    def action(self, params, obs, key):
+        (w0, b0), (w1, b1) = self.layers
+        h = jnp.tanh(obs.astype(jnp.float32) @ w0 + b0)
+        return jnp.argmax((h + h * h) @ w1 + b1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("suite", "env"),
+    [(ROOT / "suites" / "cartpole.yaml", "gymnax:CartPole-v1"), (CARTPOLE_REAL, "gymnasium:CartPole-v1")],
+    ids=["gymnax (pure_callback)", "gymnasium (host loop)"],
+)
+def test_any_other_graph_runs_on_the_host_with_the_native_networks_returns(cli, tmp_path, suite, env):
+    graph = tmp_path / "residual.onnx"
+    layers = dense_graph(graph, [4, 16, 2], seed=4, residual=True)
+    out = tmp_path / "residual.ckpt"
+    made = cli("import", "onnx", graph, "--env", env, "--out", out, "--deterministic")
+    assert made.exit_code == 0 and "onnx-categorical policy (host (onnxruntime))" in made.stdout, made.output
+    bundle = load_bundle(out)
+    native = dataclasses.replace(bundle, policy=ResidualPolicy(layers), policy_params={})
+    ctx = suite_context(suite)
+    key = jax.random.PRNGKey(7)
+    imported, reference = measure_deployment(bundle, ctx, key, 16), measure_deployment(native, ctx, key, 16)
+    np.testing.assert_allclose(imported.returns, reference.returns, rtol=1e-6)
+    assert imported.value > 0
+    gated = cli("assess", out, "--suite", suite)  # the gate runs it too (its verdict is the predictor's business)
+    assert gated.exit_code in (0, 1), gated.stderr
+
+
+def numpy_sb3_logits(weights: dict[str, np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """Stable-Baselines3's MlpPolicy actor: two tanh layers of 64, then action_net; torch's
+    Linear computes x W^T + b."""
+    h = obs
+    for name in ("mlp_extractor.policy_net.0", "mlp_extractor.policy_net.2"):
+        h = np.tanh(h @ weights[f"{name}.weight"].T + weights[f"{name}.bias"])
+    return h @ weights["action_net.weight"].T + weights["action_net.bias"]
+
+
+@pytest.mark.slow
+def test_a_stable_baselines3_policy_gates_from_its_onnx_export_and_its_safetensors(cli, tmp_path):
+    reference = np.load(SB3 / "reference.npz")
+    weights = load_file(SB3 / "sb3-cartpole.safetensors")
+    np.testing.assert_allclose(numpy_sb3_logits(weights, reference["obs"]), reference["logits"], rtol=1e-4, atol=1e-4)
+    env = ["--env", "gymnasium:CartPole-v1", "--assessment-env", "gymnax:CartPole-v1", "--deterministic"]
+    onnx_out, st_out = tmp_path / "sb3-onnx.ckpt", tmp_path / "sb3-st.ckpt"
+    assert cli("import", "onnx", SB3 / "sb3-cartpole.onnx", *env, "--out", onnx_out).exit_code == 0
+    made = cli(
+        "import", "safetensors", SB3 / "sb3-cartpole.safetensors", "--kind", "categorical-mlp", "--layout", "torch",
+        *env, "--out", st_out,
+    )  # fmt: skip
+    assert made.exit_code == 0, made.stderr
+    for path in (onnx_out, st_out):
+        bundle = load_bundle(path)
+        logits = np.asarray(jax.vmap(lambda o, b=bundle: b.policy.logits(b.policy_params, o))(reference["obs"]))
+        np.testing.assert_allclose(logits, reference["logits"], rtol=1e-4, atol=1e-4)  # Stable-Baselines3's own
+    reports = []
+    for path in (onnx_out, st_out):
+        gated = cli("assess", path, "--suite", CARTPOLE_REAL, "--json", tmp_path / f"{path.stem}.json")
+        assert gated.exit_code in (0, 1), gated.stderr
+        reports.append(json.loads((tmp_path / f"{path.stem}.json").read_text()))
+    assert reports[0]["estimate"]["j_hat"] == pytest.approx(reports[1]["estimate"]["j_hat"], abs=1e-4)
+    truth = cli("verify", st_out, "--suite", CARTPOLE_REAL, "--episodes", "32", "--json", tmp_path / "truth.json")
+    assert truth.exit_code == 0, truth.stderr
+    # It balances: 500 steps from every start, as it did for Stable-Baselines3 (a discounted 500-step J is 99.3).
+    assert float(reference["mean_return"]) == 500.0
+    assert json.loads((tmp_path / "truth.json").read_text())["j_mc"] > 95.0
+
+
+def test_safetensors_in_flax_layout_and_a_gaussian_policy(cli, tmp_path):
+    rng = np.random.default_rng(5)
+    kernels = {"actor/Dense_0/kernel": rng.normal(size=(4, 8)), "actor/Dense_1/kernel": rng.normal(size=(8, 2))}
+    arrays = {**kernels, "actor/Dense_0/bias": rng.normal(size=8), "actor/Dense_1/bias": rng.normal(size=2)}
+    arrays["critic/Dense_0/kernel"] = rng.normal(size=(4, 1))  # left out by --prefix
+    path = tmp_path / "flax.safetensors"
+    save_file({k: np.asarray(v, np.float32) for k, v in arrays.items()}, path)
+    out = tmp_path / "flax.ckpt"
+    made = cli(
+        "import", "safetensors", path, "--kind", "categorical-mlp", "--layout", "flax", "--prefix", "actor/",
+        "--activation", "relu", "--env", "gymnax:CartPole-v1", "--out", out,
+    )  # fmt: skip
+    assert made.exit_code == 0, made.stderr
+    bundle = load_bundle(out)
+    obs = rng.normal(size=(6, 4)).astype(np.float32)
+    h = np.maximum(obs @ arrays["actor/Dense_0/kernel"] + arrays["actor/Dense_0/bias"], 0)
+    expected = h @ arrays["actor/Dense_1/kernel"] + arrays["actor/Dense_1/bias"]
+    got = np.asarray(jax.vmap(lambda o: bundle.policy.logits(bundle.policy_params, o))(obs))
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_a_user_defined_kind_from_an_entry_point_gates_and_names_its_package_when_missing(cli, tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(CNN_PLUGIN))  # as if `pip install demo-cnn-policy`
+    from demo_cnn_policy import MinAtarCNN
+
+    policy = MinAtarCNN(observation_shape=(10, 10, 4), num_actions=3)
+    params = jax.tree_util.tree_map(np.asarray, policy.init(jax.random.PRNGKey(11)))
+    out = tmp_path / "cnn.ckpt"
+    bundle = from_params(policy.kind, policy.config(), params, env="gymnax:Breakout-MinAtar", out=out)
+    assert bundle.policy.kind == "demo-cnn-policy/minatar-cnn"
+    gated = cli("assess", out, "--suite", BREAKOUT_GATE)
+    assert gated.exit_code == 1 and "FAIL threshold" in gated.stdout, gated.output  # an untrained CNN
+    monkeypatch.syspath_prepend(str(tmp_path))  # the plugin's path is still first: take it away
+    import sys
+
+    sys.path.remove(str(CNN_PLUGIN))
+    missing = cli("assess", out, "--suite", BREAKOUT_GATE)
+    assert missing.exit_code == 2
+    assert "policy kind 'demo-cnn-policy/minatar-cnn' is not installed" in missing.stderr
+    assert "pip install demo-cnn-policy" in missing.stderr
+
+
+def custom_op_graph(path: Path) -> None:
+    node = helper.make_node("Evil", ["obs"], ["out"], domain="com.example")
+    graph = helper.make_graph(
+        [node],
+        "g",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", 2])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("com.example", 1)])
+    onnx.save(model, path)
+
+
+def external_data_graph(path: Path) -> None:
+    dense_graph(path, [4, 2], seed=6)
+    model = onnx.load(path)
+    tensor = model.graph.initializer[0]
+    tensor.data_location = TensorProto.EXTERNAL
+    entry = tensor.external_data.add()
+    entry.key, entry.value = "location", "../../etc/passwd"
+    tensor.ClearField("raw_data")
+    tensor.ClearField("float_data")
+    path.write_bytes(model.SerializeToString())
+
+
+def test_every_malformed_import_is_bad_input(cli, tmp_path):
+    cases = []
+    custom_op_graph(tmp_path / "custom.onnx")
+    cases.append((["onnx", tmp_path / "custom.onnx"], "not a standard ONNX operator"))
+    external_data_graph(tmp_path / "external.onnx")
+    cases.append((["onnx", tmp_path / "external.onnx"], "external data"))
+    (tmp_path / "text.onnx").write_text("not a model")
+    cases.append((["onnx", tmp_path / "text.onnx"], "is not an ONNX model"))
+    dense_graph(tmp_path / "wide.onnx", [5, 2], seed=7)  # 5 inputs for CartPole's 4
+    cases.append((["onnx", tmp_path / "wide.onnx"], "maps 5 inputs to 2 outputs"))
+    cases.append((["onnx", tmp_path / "wide.onnx", "--output", "mean"], "does not fit"))
+    st = ["safetensors", SB3 / "sb3-cartpole.safetensors", "--layout", "torch"]
+    cases.append(([*st, "--kind", "gaussian-mlp"], "does not fit gymnax:CartPole-v1's discrete actions"))
+    cases.append(([*st, "--kind", "categorical-mlp", "--activation", "swish"], "is not one of"))
+    cases.append(([*st[:2], "--kind", "categorical-mlp", "--layout", "keras"], "is not a layout"))
+    truncated = tmp_path / "cut.safetensors"
+    truncated.write_bytes((SB3 / "sb3-cartpole.safetensors").read_bytes()[:100])
+    cases.append(
+        (["safetensors", truncated, "--kind", "categorical-mlp", "--layout", "torch"], "not a safetensors file")
+    )
+    cases.append((["onnx", tmp_path / "missing.onnx"], "no such file"))
+    for args, message in cases:
+        result = cli("import", *args, "--env", "gymnax:CartPole-v1", "--out", tmp_path / "out.ckpt")
+        assert result.exit_code == 2, (args, result.output)
+        assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, (args, result.stderr)
+    assert not (tmp_path / "out.ckpt").exists()
+
+
+def test_from_params_builds_a_bundle_in_one_call_and_refuses_a_wrong_layout(tmp_path):
+    config = {"observation_shape": [4], "sizes": [8, 2], "activations": ["relu", "identity"]}
+    rng = np.random.default_rng(8)
+    params = {
+        "layers": {
+            "0": {"w": rng.normal(size=(4, 8)), "b": np.zeros(8)},
+            "1": {"w": rng.normal(size=(8, 2)), "b": np.zeros(2)},
+        }
+    }
+    bundle = from_params("layered-categorical", config, params, env="gymnax:CartPole-v1", out=tmp_path / "a.ckpt")
+    assert load_bundle(tmp_path / "a.ckpt").sha256 == bundle.sha256 and bundle.metadata.bundle_kind == "policy"
+    wrong = {"layers": {"0": {"w": rng.normal(size=(4, 7)), "b": np.zeros(8)}, "1": params["layers"]["1"]}}
+    with pytest.raises(InputError, match=r"array policy/layers/0/w is shaped \(4, 7\)"):
+        from_params("layered-categorical", config, wrong, env="gymnax:CartPole-v1", out=tmp_path / "b.ckpt")
+    with pytest.raises(InputError, match="reads observations"):
+        from_params(
+            "layered-categorical",
+            {**config, "observation_shape": [5]},
+            params,
+            env="gymnax:CartPole-v1",
+            out=tmp_path / "c.ckpt",
+        )
+    with pytest.raises(InputError, match="is not installed"):
+        from_params("nobody/kind", {}, {}, env="gymnax:CartPole-v1", out=tmp_path / "d.ckpt")
+    assert not any((tmp_path / name).exists() for name in ("b.ckpt", "c.ckpt", "d.ckpt"))
