@@ -44,7 +44,11 @@ class MinAtarCNN:
         return ConvNet(self.num_actions, self.channels)
 
     def config(self) -> dict[str, Any]:
-        return {"observation_shape": list(self.observation_shape), "num_actions": self.num_actions, "channels": self.channels}
+        return {
+            "observation_shape": list(self.observation_shape),
+            "num_actions": self.num_actions,
+            "channels": self.channels,
+        }
 
     def init(self, key: jax.Array) -> dict[str, Any]:
         return self.network.init(key, jnp.zeros(self.observation_shape))

@@ -46,7 +46,9 @@ def main() -> None:
         opset_version=17,
         dynamo=False,
     )
-    save_file({name: tensor.contiguous() for name, tensor in policy.state_dict().items()}, HERE / "sb3-cartpole.safetensors")
+    save_file(
+        {name: tensor.contiguous() for name, tensor in policy.state_dict().items()}, HERE / "sb3-cartpole.safetensors"
+    )
     env = gymnasium.make("CartPole-v1")
     returns, observations = [], []
     for episode in range(20):
