@@ -49,6 +49,9 @@ def import_onnx(
     ] = None,
     deterministic: DeterministicOpt = False,
     assessment_env: AssessmentEnvOpt = None,
+    keep_graph: Annotated[
+        bool, typer.Option("--keep-graph", help="run the graph with onnxruntime even where it could become native")
+    ] = False,
     overwrite: OverwriteOpt = False,
 ) -> None:
     """A bundle from an ONNX policy: a dense chain becomes a native kind; any other graph runs on
@@ -68,6 +71,7 @@ def import_onnx(
             log_std=spread,
             deterministic=deterministic,
             assessment_env=assessment_env,
+            keep_graph=keep_graph,
             overwrite=overwrite,
         )
         _report(bundle)

@@ -168,9 +168,11 @@ def import_onnx(
     log_std: tuple[float, ...] = (),
     deterministic: bool = False,
     assessment_env: str | None = None,
+    keep_graph: bool = False,
     overwrite: bool = False,
 ) -> Any:
-    """Bundle the ONNX policy at `path` for `env`. `output`: what the graph's output is: `logits` or
+    """Bundle the ONNX policy at `path` for `env` (`keep_graph`: run it with onnxruntime even where
+    it is a dense chain that could be converted). `output`: what the graph's output is: `logits` or
     `probs` over discrete actions, or `mean`, the action mean of a Gaussian whose state-independent
     `log_std` is given (empty with `deterministic`: act by the mean). Returns the saved bundle."""
     from evagate.bundle import from_params
@@ -195,7 +197,7 @@ def import_onnx(
         raise InputError(f"has {len(spread)} values; {env} has {actions} action dimensions", field="--log-std")
     observation_shape = list(adapter.observation_shape)
     made_by = {"from": "onnx", "file": path.name, "sha256": hashlib.sha256(raw).hexdigest(), "output": output}
-    chain = dense_chain(model)
+    chain = None if keep_graph else dense_chain(model)
     config: dict[str, Any]
     if chain is not None:
         width = int(np.prod(observation_shape))
