@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__version__ = "0.1.0"
+from evagate.version import __version__
 
 API = ("assess", "assess_many", "verify", "fit", "calibrate", "train", "training_spec", "suite_context")
 __all__ = ["__version__", *API]

@@ -364,7 +364,7 @@ def run_command(action: Callable[[], int], outputs: Optional[ErrorOutputs] = Non
 
 def _print_version(value: bool) -> None:
     if value:
-        from evagate import __version__  # the one version source (pyproject reads it too)
+        from evagate.version import __version__  # the one version source (pyproject reads it too)
 
         typer.echo(f"evagate {__version__}")
         raise typer.Exit()

@@ -7,8 +7,8 @@ from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict
 
-from evagate import __version__
 from evagate.runtime.provenance import library_versions, utc_now
+from evagate.version import __version__
 
 # The report's vocabulary, shared by the gate that fills it and the views that show it.
 LEMMA, CONFORMAL = "lemma-3.2", "conformal"  # interval kinds
