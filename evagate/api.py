@@ -82,12 +82,16 @@ def assess(
     """Gate one candidate: `evagate assess`. `predictor`: the judging bundle (default: the suite's
     pinned `gate.predictor`); `predictor_sha256` pins it. Returns the report (`.passed`,
     `.verdict`, `.estimate`, `.to_json()`)."""
-    from evagate.gate.assess import assess as run_assess
-
-    ctx = suite_context(suite, threshold)
-    judge, pinned_by = _judge(ctx, predictor, predictor_sha256)
-    base = None if baseline is None else _bundle(baseline)
-    return run_assess(_bundle(candidate), judge, ctx, seed, baseline=base, predictor_pin=pinned_by)
+    batch = assess_many(
+        [candidate],
+        suite,
+        predictor,
+        predictor_sha256=predictor_sha256,
+        threshold=threshold,
+        baseline=baseline,
+        seed=seed,
+    )
+    return batch.reports[0]
 
 
 def assess_many(
