@@ -1,0 +1,225 @@
+"""Where one EvA-RL update's time goes: each part of `update_step` jitted and timed on its own, on
+the same warmed-up state, beside the whole update.
+
+    python benchmarks/eva_profile.py [--env gymnax:Breakout-MinAtar] [--repeats 30]
+
+Paper settings (`TrainConfig()`: 64 envs x 100 steps, beta 0.01, the co-learned appendix-B
+predictor with 5 updates of batch 256 per policy update, 64 penalty starts, k start states from
+`suites/ENV.yaml`). The state is warmed by 40 updates, so the buffer is past its warm-up and the
+penalty and the predictor fit run. Each part is one jitted function of the state, called
+`--repeats` times after a compiling call; the median is reported. Parts run alone lose the fusion
+and scheduling XLA finds in the whole update, so they need not sum to it; their shares say where
+the work is. Writes benchmarks/results/eva-profile.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, ROOT, write_text  # noqa: E402
+
+SUITES = {"gymnax:Breakout-MinAtar": "breakout.yaml", "gymnax:Asterix-MinAtar": "asterix.yaml"}
+
+
+def timed(fn, args, repeats: int) -> float:
+    import jax
+
+    jax.block_until_ready(fn(*args))  # compiles
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - started)
+    return 1000 * statistics.median(times)
+
+
+def predictor_step_parts(parts, config, repeats: int) -> dict[str, float]:
+    """The predictor's forward pass and its gradient at the fit's batch, and one of its attention
+    layers alone (flax's MultiHeadAttention at the same shapes)."""
+    import flax.linen as nn
+    import jax
+    import jax.numpy as jnp
+
+    predictor, batch, k = parts.predictor, config.predictor_batch, parts.start_obs.shape[0]
+    key = jax.random.PRNGKey(3)
+    params = predictor.init(key)
+    assess_obs = jnp.broadcast_to(parts.start_obs, (batch, *parts.start_obs.shape))
+    returns = jax.random.normal(key, (batch, k))
+    query = jax.random.normal(key, (batch, *parts.start_obs.shape[1:]))
+    target = jax.random.normal(key, (batch,))
+
+    def loss(p):
+        return jnp.mean((predictor.batch_values(p, assess_obs, returns, query) - target) ** 2)
+
+    tokens = jax.random.normal(key, (batch, 2 * k + 1, predictor.hidden_dim))
+    attention = nn.MultiHeadAttention(num_heads=predictor.num_heads, qkv_features=predictor.hidden_dim)
+    attention_params = attention.init(key, tokens)
+    return {
+        "forward": timed(jax.jit(loss), (params,), repeats),
+        "forward and backward (value_and_grad)": timed(jax.jit(jax.value_and_grad(loss)), (params,), repeats),
+        "one attention layer, forward": timed(jax.jit(attention.apply), (attention_params, tokens), repeats),
+        "one attention layer, gradient": timed(
+            jax.jit(jax.grad(lambda p, x: attention.apply(p, x).sum())), (attention_params, tokens), repeats
+        ),
+    }
+
+
+def main() -> None:
+    import jax
+    import optax
+
+    from evagate.api import suite_context
+    from evagate.train.config import TrainConfig
+    from evagate.train.eva_a2c import (
+        batch_advantages,
+        finished_episodes,
+        fit_predictor,
+        init_state,
+        policy_objective,
+        psi_and_grad,
+        store_finished,
+        update_step,
+    )
+    from evagate.train.parts import make_parts
+    from evagate.train.penalty import penalty_inputs
+    from evagate.train.rollouts import assessment_returns, assessment_rollouts, collect_batch
+    from evagate.train.state import fit_pool
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="gymnax:Breakout-MinAtar", choices=sorted(SUITES))
+    parser.add_argument("--repeats", type=int, default=30)
+    args = parser.parse_args()
+    ctx = suite_context(ROOT / "suites" / SUITES[args.env])
+    config = TrainConfig(beta=0.01, warmup_samples=0)
+    parts = make_parts(config, ctx.deployment, ctx.assessment, ctx.start_states)
+    update = jax.jit(lambda s: update_step(parts, s))
+    state = init_state(parts, jax.random.PRNGKey(0))
+    for _ in range(40):
+        state = update(state)[0]
+    state = jax.block_until_ready(state)
+    key = jax.random.PRNGKey(1)
+    a, s, p, d = jax.random.split(key, 4)
+    params = state.policy_params
+
+    xi = jax.jit(
+        lambda st, k: assessment_returns(assessment_rollouts(parts, st.policy_params, k), config.assessment_gamma)
+    )
+    xi_returns = xi(state, a)
+    rollouts = jax.jit(lambda st, k: assessment_rollouts(parts, st.policy_params, k))
+    score_rollouts = rollouts(state, s)
+    collect = jax.jit(lambda st, x, k: collect_batch(parts, st, x, k))
+    carry, batch = collect(state, xi_returns, key)
+    advantages_fn = jax.jit(lambda b, c: batch_advantages(config, b, parts.policy.value(params, c.obs)))
+    advantages, targets = advantages_fn(batch, carry)
+
+    def bookkeeping(st, b):
+        finished = finished_episodes(b, config.episodes_per_policy)
+        return store_finished(config, st.buffer, st.calibration, finished, st.update)
+
+    book = jax.jit(bookkeeping)
+    buffer, _ = book(state, batch)
+    fit = jax.jit(
+        lambda st, buf, k: fit_predictor(
+            parts, st.predictor_params, st.predictor_opt, fit_pool(buf, st.population), k, True
+        )
+    )
+
+    def penalty(st, b, x, k):
+        return penalty_inputs(
+            lambda obs: parts.policy.value(params, obs),
+            lambda obs: psi_and_grad(parts, st.predictor_params, x, obs),
+            b,
+            st.episodes,
+            k,
+            config.penalty_starts,
+            config.gamma,
+        )
+
+    penalty_fn = jax.jit(penalty)
+    inputs = penalty_fn(state, batch, xi_returns, d)
+
+    def grads(st, b, adv, tgt, pen, score):
+        return jax.value_and_grad(
+            lambda q: policy_objective(parts, q, b, adv, tgt, pen, score, config.beta, True), has_aux=True
+        )(st.policy_params)
+
+    grads_fn = jax.jit(grads)
+    a2c_grads_fn = jax.jit(lambda st, b, adv, tgt: grads(st, b, adv, tgt, None, None))
+    (_, _), gradient = grads_fn(state, batch, advantages, targets, inputs, score_rollouts)
+
+    def apply(st, g):
+        updates, opt = parts.policy_tx.update(g, st.policy_opt, st.policy_params)
+        return optax.apply_updates(st.policy_params, updates), opt
+
+    apply_fn = jax.jit(apply)
+
+    parts_ms = {
+        "assessment rollouts, set 1 (Xi_A: k states x M rollouts x H_A steps)": timed(xi, (state, a), args.repeats),
+        "assessment rollouts, set 2 (the penalty's scores)": timed(rollouts, (state, s), args.repeats),
+        "A2C batch: 64 envs x 100 steps (policy forward, env step, episode bookkeeping)": timed(
+            collect, (state, xi_returns, key), args.repeats
+        ),
+        "advantages (GAE) and the critic's bootstrap value": timed(advantages_fn, (batch, carry), args.repeats),
+        "finished episodes and buffer writes": timed(book, (state, batch), args.repeats),
+        f"predictor fit: {config.predictor_updates} steps (gathers, forward, backward, Adam)": timed(
+            fit, (state, buffer, p), args.repeats
+        ),
+        "penalty inputs: psi and dpsi/dg at 64 starts, the critic's V": timed(
+            penalty_fn, (state, batch, xi_returns, d), args.repeats
+        ),
+        "policy gradient with the penalty (A2C loss + Eq. 7 terms, chain term)": timed(
+            grads_fn, (state, batch, advantages, targets, inputs, score_rollouts), args.repeats
+        ),
+        "policy gradient, A2C loss alone": timed(a2c_grads_fn, (state, batch, advantages, targets), args.repeats),
+        "optimizer (clip, Adam) and the parameter update": timed(apply_fn, (state, gradient), args.repeats),
+    }
+    whole = timed(update, (state,), args.repeats)
+    predictor_ms = predictor_step_parts(parts, config, args.repeats)
+    for name, ms in parts_ms.items():
+        print(f"{ms:8.2f} ms  {name}", flush=True)
+    print(f"{whole:8.2f} ms  the whole update (jitted as training runs it)")
+    summed = sum(ms for name, ms in parts_ms.items() if name != "policy gradient, A2C loss alone")
+    steps = config.num_envs * config.num_steps
+    lines = [
+        f"# Where an EvA-RL update's time goes: {args.env}",
+        "",
+        f"Command: `python benchmarks/eva_profile.py --env {args.env} --repeats {args.repeats}` (2-core CPU, "
+        "nothing else running).",
+        "",
+        "Paper settings (64 envs x 100 steps, beta 0.01, the co-learned appendix-B predictor, "
+        f"{config.predictor_updates} predictor updates of batch {config.predictor_batch} per policy update, "
+        f"{config.penalty_starts} penalty starts, k = {parts.start_obs.shape[0]} start states); the state warmed "
+        "by 40 updates. Each part jitted alone and timed on the same state (median of the repeats); alone, a "
+        "part loses the fusion XLA finds in the whole update, so the parts need not sum to it.",
+        "",
+        "| part | ms | share of the parts |",
+        "| --- | ---: | ---: |",
+        *[
+            f"| {name} | {ms:.2f} | {'-' if name == 'policy gradient, A2C loss alone' else f'{ms / summed:.0%}'} |"
+            for name, ms in parts_ms.items()
+        ],
+        f"| **sum of the parts (the A2C-alone gradient left out)** | {summed:.2f} | 100% |",
+        f"| **the whole update, jitted as training runs it** | {whole:.2f} | |",
+        "",
+        f"The whole update is {steps} environment steps: {steps / whole * 1000:,.0f} env-steps/s.",
+        "",
+        f"## Inside one predictor step (batch {config.predictor_batch}, {2 * parts.start_obs.shape[0] + 1} tokens, "
+        "hidden 16, 4 heads, 4 layers)",
+        "",
+        "| part | ms |",
+        "| --- | ---: |",
+        *[f"| {name} | {ms:.2f} |" for name, ms in predictor_ms.items()],
+        "",
+    ]
+    path = RESULTS / "eva-profile.md"
+    write_text(path, "\n".join(lines))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
