@@ -277,10 +277,17 @@ def load_bundle(path: str | Path) -> Bundle:
                 f"unknown {field} kind '{spec.kind}' or configuration", file=str(path), field=f"metadata.{field}"
             ) from None
 
+    policy = rebuild(metadata.policy, policy_from_config, "policy")
+    check = getattr(policy, "check_params", None)  # a kind whose arrays hold more than numbers (an ONNX graph)
+    if check is not None:
+        try:
+            check(restored["policy"])
+        except ValueError as refused:
+            raise CheckpointError(str(refused), file=str(path), field="policy/model") from None
     return Bundle(
         path=path,
         metadata=metadata,
-        policy=rebuild(metadata.policy, policy_from_config, "policy"),
+        policy=policy,
         policy_params=restored["policy"],
         predictor=rebuild(metadata.predictor, predictor_from_config, "predictor"),
         predictor_params=restored["predictor"],

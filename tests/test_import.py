@@ -313,3 +313,29 @@ def test_from_params_builds_a_bundle_in_one_call_and_refuses_a_wrong_layout(tmp_
     with pytest.raises(InputError, match="is not installed"):
         from_params("nobody/kind", {}, {}, env="gymnax:CartPole-v1", out=tmp_path / "d.ckpt")
     assert not any((tmp_path / name).exists() for name in ("b.ckpt", "c.ckpt", "d.ckpt"))
+
+
+def test_a_hand_made_onnx_bundle_is_checked_on_load_as_on_import(cli, tmp_path):
+    """A candidate bundle is untrusted whoever wrote it: an `onnx-categorical` bundle written without
+    `evagate import` (as a hostile pull request could) gets the importer's checks when it is loaded,
+    before onnxruntime parses it."""
+    from evagate.bundle import make_metadata, save_bundle
+    from evagate.envs.registry import make_env
+    from evagate.nets.onnx_policy import OnnxCategoricalPolicy
+
+    custom_op_graph(tmp_path / "custom.onnx")
+    raw = (tmp_path / "custom.onnx").read_bytes()
+    policy = OnnxCategoricalPolicy(observation_shape=(4,), actions=2, model_bytes=len(raw))
+    params = {"model": np.frombuffer(raw, np.uint8).copy()}
+    env = make_env("gymnax:CartPole-v1")
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env={"deployment": "gymnax:CartPole-v1", "assessment": "gymnax:CartPole-v1"},
+        observation_shape=(4,),
+        action_space=env.action_space,
+        policy=policy,
+        policy_params=params,
+    )
+    save_bundle(tmp_path / "hostile.ckpt", metadata, policy_params=params)
+    gated = cli("assess", tmp_path / "hostile.ckpt", "--suite", ROOT / "suites" / "cartpole-designed.yaml")
+    assert gated.exit_code == 2 and "com.example.Evil, which is not a standard ONNX operator" in gated.stderr

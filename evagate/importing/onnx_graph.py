@@ -24,7 +24,6 @@ from evagate.errors import InputError
 MAX_ONNX_BYTES = 256 * 1024 * 1024
 ACTIVATION_OPS = {"Relu": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Elu": "elu", "Softplus": "softplus"}
 PASS_THROUGH_OPS = {"Identity", "Flatten", "Reshape"}  # on the input: the layers flatten it anyway
-STANDARD_DOMAINS = ("", "ai.onnx")
 
 
 @dataclass(frozen=True)
@@ -38,47 +37,18 @@ class Layers:
 
 
 def load_checked(path: Path) -> tuple[Any, bytes]:
-    """The model, parsed and checked against the rules above, and the file's bytes."""
-    try:
-        import onnx
-    except ImportError:
-        raise InputError("importing ONNX needs the onnx extra: pip install 'evagate[onnx]'") from None
+    """The model, parsed and checked against the rules above (`evagate.nets.onnx_policy.check_graph`),
+    and the file's bytes."""
+    from evagate.nets.onnx_policy import GraphRefused, check_graph
 
     size = path.stat().st_size
     if size > MAX_ONNX_BYTES:
         raise InputError(f"is {size} bytes, over the {MAX_ONNX_BYTES}-byte limit", file=str(path))
     raw = path.read_bytes()
     try:
-        model = onnx.load_model_from_string(raw)
-    except Exception:
-        raise InputError("is not an ONNX model", file=str(path)) from None
-    tensors = list(model.graph.initializer) + [
-        attribute.t for node in model.graph.node for attribute in node.attribute if attribute.HasField("t")
-    ]
-    if any(tensor.data_location == onnx.TensorProto.EXTERNAL for tensor in tensors):
-        raise InputError("stores tensors outside the file (external data); embed them", file=str(path))
-    if len(model.functions):
-        raise InputError("defines local functions; only standard operators are run", file=str(path))
-    for node in model.graph.node:
-        if node.domain not in STANDARD_DOMAINS or not onnx.defs.has(node.op_type, node.domain or ""):
-            raise InputError(
-                f"node '{node.name or node.op_type}' uses operator {node.domain + '.' if node.domain else ''}"
-                f"{node.op_type}, which is not a standard ONNX operator",
-                file=str(path),
-                field="graph.node",
-            )
-        if any(attribute.HasField("g") or len(attribute.graphs) for attribute in node.attribute):
-            raise InputError(f"node '{node.name or node.op_type}' holds a subgraph", file=str(path), field="graph.node")
-    try:
-        onnx.checker.check_model(model)
-    except Exception as exc:
-        raise InputError(f"fails the ONNX checker: {' '.join(str(exc).split())[:200]}", file=str(path)) from None
-    if (
-        len(model.graph.input) - len({i.name for i in model.graph.initializer} & {i.name for i in model.graph.input})
-        != 1
-    ):
-        raise InputError("must take one input, the observation", file=str(path), field="graph.input")
-    return model, raw
+        return check_graph(raw), raw
+    except GraphRefused as refused:
+        raise InputError(str(refused), file=str(path), field=refused.field) from None
 
 
 def dense_chain(model: Any) -> Layers | None:

@@ -23,6 +23,55 @@ import numpy as np
 MAX_MODEL_BYTES = 256 * 1024 * 1024
 
 
+STANDARD_DOMAINS = ("", "ai.onnx")
+
+
+class GraphRefused(ValueError):
+    """An ONNX graph the gate does not run (the message says why; `field` where in the graph)."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
+
+
+def check_graph(raw: bytes) -> Any:
+    """Parse and check ONNX bytes: a valid model of standard operators only, every tensor inside
+    the file (no external data), no local functions or subgraphs, one input. Run on import and again
+    whenever a bundle is loaded, since a candidate bundle is untrusted whoever made it."""
+    try:
+        import onnx
+    except ImportError:
+        raise GraphRefused("ONNX graphs need the onnx extra: pip install 'evagate[onnx]'") from None
+    try:
+        model = onnx.load_model_from_string(raw)
+    except Exception:
+        raise GraphRefused("is not an ONNX model") from None
+    tensors = list(model.graph.initializer) + [
+        attribute.t for node in model.graph.node for attribute in node.attribute if attribute.HasField("t")
+    ]
+    if any(tensor.data_location == onnx.TensorProto.EXTERNAL for tensor in tensors):
+        raise GraphRefused("stores tensors outside the file (external data); embed them")
+    if len(model.functions):
+        raise GraphRefused("defines local functions; only standard operators are run")
+    for node in model.graph.node:
+        if node.domain not in STANDARD_DOMAINS or not onnx.defs.has(node.op_type, node.domain or ""):
+            raise GraphRefused(
+                f"node '{node.name or node.op_type}' uses operator {node.domain + '.' if node.domain else ''}"
+                f"{node.op_type}, which is not a standard ONNX operator",
+                field="graph.node",
+            )
+        if any(attribute.HasField("g") or len(attribute.graphs) for attribute in node.attribute):
+            raise GraphRefused(f"node '{node.name or node.op_type}' holds a subgraph", field="graph.node")
+    try:
+        onnx.checker.check_model(model)
+    except Exception as exc:
+        raise GraphRefused(f"fails the ONNX checker: {' '.join(str(exc).split())[:200]}") from None
+    initializers = {tensor.name for tensor in model.graph.initializer}
+    if len([i for i in model.graph.input if i.name not in initializers]) != 1:
+        raise GraphRefused("must take one input, the observation", field="graph.input")
+    return model
+
+
 @functools.lru_cache(maxsize=8)
 def _session(model: bytes) -> Any:
     import onnxruntime
@@ -60,6 +109,11 @@ class _OnnxNetwork:
 
     def init(self, key: jax.Array) -> dict[str, Any]:
         return {"model": jnp.zeros(self.model_bytes, jnp.uint8)}
+
+    def check_params(self, params: dict[str, Any]) -> None:
+        """The graph in `params` passes `check_graph` (raises `GraphRefused`): a bundle's arrays are
+        checked when it is loaded, before onnxruntime ever sees them."""
+        check_graph(np.asarray(params["model"], dtype=np.uint8).tobytes())
 
     def outputs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         """The graph on one observation `[*obs]` (or a batch), through a host callback -> `[..., A]`."""
