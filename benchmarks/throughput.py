@@ -3,9 +3,11 @@
     python benchmarks/throughput.py [--env gymnax:Asterix-MinAtar] [--updates 20]
 
 Each case runs in its own process (so peak RSS is its own): raw environment stepping with random
-actions (the same batch: 64 envs x 100 steps, automatic resets), A2C (beta = 0, no predictor
-updates), A2C with the co-learned predictor (beta = 0), and EvA-RL (beta = 0.01, co-learned).
-Prints env-steps/s (after compilation), peak RSS, and the ratios the issue sets targets for
+actions (the same batch: 64 envs x 100 steps, automatic resets), a PureJaxRL-style reference A2C
+written in this file (`reference_a2c`: the same network, loss and optimizer in one small jitted
+update, a floor), A2C (beta = 0, no predictor updates), A2C with the co-learned predictor
+(beta = 0), and EvA-RL (beta = 0.01, co-learned).
+Prints env-steps/s (after compilation), peak RSS, and the ratios beside their targets
 (EvA-RL >= 0.85x A2C; A2C >= 0.33x raw), and writes benchmarks/results/throughput.md.
 """
 
@@ -26,10 +28,77 @@ from _common import write_text  # noqa: E402
 RESULTS = RESULTS_DIR / "throughput.md"
 CASES = {
     "raw stepping": None,
+    "reference A2C (PureJaxRL-style, in this file)": "reference",
     "A2C (beta 0, no predictor)": dict(beta=0.0, predictor_updates=0),
     "A2C (beta 0, co-learned predictor)": dict(beta=0.0),
     "EvA-RL (beta 0.01, co-learned)": dict(beta=0.01),
 }
+
+
+def reference_a2c(env, env_params, config):
+    """A2C as PureJaxRL writes it, as a floor: the same network (evagate's MinAtar actor-critic),
+    loss (advantages standardized, value 0.5, entropy 0.01, GAE 0.95, gamma 0.99) and optimizer
+    (clip 0.5, Adam 5e-3), 64 envs x 100 steps with automatic resets, in one small jitted update,
+    and nothing else: no episode bookkeeping, pairing, assessment or metrics."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from evagate.nets.policy import CategoricalMLPPolicy
+
+    n, t = config.num_envs, config.num_steps
+    limited = env.with_time_limit(env_params, config.deployment_horizon)
+    policy = CategoricalMLPPolicy(env.observation_shape, env.action_space.n)
+    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr, eps=1e-5))
+    params = policy.init(jax.random.PRNGKey(0))
+    obs, state = jax.vmap(lambda k: env.reset(k, limited))(jax.random.split(jax.random.PRNGKey(1), n))
+
+    def env_step(carry, key):
+        params, obs, state = carry
+        act_key, step_key, reset_key = jax.random.split(key, 3)
+        logits, value = policy.logits_and_value(params, obs)
+        action = jax.random.categorical(act_key, logits)
+        out = jax.vmap(lambda k, s, a: env.step(k, s, a, limited))(jax.random.split(step_key, n), state, action)
+        reset_obs, reset_state = jax.vmap(lambda k: env.reset(k, limited))(jax.random.split(reset_key, n))
+        done = out.terminated | out.truncated
+        pick = lambda r, s: jnp.where(done.reshape(done.shape + (1,) * (s.ndim - 1)), r, s)
+        next_obs = pick(reset_obs, out.obs)
+        next_state = jax.tree_util.tree_map(pick, reset_state, out.state)
+        return (params, next_obs, next_state), (obs, action, out.reward, out.terminated, done, value)
+
+    def update(carry):
+        params, opt, obs, state, key = carry
+        key, rollout_key = jax.random.split(key)
+        (_, obs, state), (b_obs, b_act, b_rew, b_term, b_done, b_val) = jax.lax.scan(
+            env_step, (params, obs, state), jax.random.split(rollout_key, t)
+        )
+        last_value = policy.value(params, obs)
+
+        def gae(next_, x):
+            advantage, next_value = next_
+            reward, terminated, done, value = x
+            delta = reward + config.gamma * next_value * (1 - terminated) - value
+            advantage = delta + config.gamma * config.gae_lambda * (1 - done) * advantage
+            return (advantage, value), advantage
+
+        _, advantages = jax.lax.scan(gae, (jnp.zeros(n), last_value), (b_rew, b_term, b_done, b_val), reverse=True)
+        targets = advantages + b_val
+
+        def loss(p):
+            log_prob, entropy, value = policy.evaluate(p, b_obs, b_act)
+            adv = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+            return (
+                -(log_prob * adv).mean()
+                + config.vf_coef * ((value - targets) ** 2).mean()
+                - config.ent_coef * entropy.mean()
+            )
+
+        grads = jax.grad(loss)(params)
+        updates, opt = tx.update(grads, opt, params)
+        return (optax.apply_updates(params, updates), opt, obs, state, key), None
+
+    step = jax.jit(update)
+    return step, (params, tx.init(params), obs, state, jax.random.PRNGKey(2))
 
 
 def measure(env_id: str, case: str, updates: int) -> dict:
@@ -45,7 +114,9 @@ def measure(env_id: str, case: str, updates: int) -> dict:
     _, states = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(jax.random.PRNGKey(0), 5))
     config = TrainConfig()
     n, t = config.num_envs, config.num_steps
-    if CASES[case] is None:
+    if CASES[case] == "reference":
+        step, carry = reference_a2c(env, params, config)
+    elif CASES[case] is None:
         limited = env.with_time_limit(params, config.deployment_horizon)
 
         def batch(carry, _):
@@ -99,9 +170,14 @@ def main() -> None:
         results[case] = json.loads(out.stdout.strip().splitlines()[-1])
         print(f"{case:40s} {results[case]['steps_per_s']:>10,.0f} steps/s  {results[case]['peak_rss_mb']:>7.0f} MB")
     raw = results["raw stepping"]["steps_per_s"]
+    reference = results["reference A2C (PureJaxRL-style, in this file)"]["steps_per_s"]
     a2c = results["A2C (beta 0, no predictor)"]["steps_per_s"]
     eva = results["EvA-RL (beta 0.01, co-learned)"]["steps_per_s"]
-    print(f"EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85); A2C / raw = {a2c / raw:.2f} (target >= 0.33)")
+    ratios = (
+        f"EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85); A2C / reference A2C = {a2c / reference:.2f} (target >= 1.0); "
+        f"A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33)."
+    )
+    print(ratios)
     lines = [
         f"# Training throughput: {args.env}, 64 envs x 100 steps, {args.updates} timed updates per case",
         "",
@@ -111,7 +187,7 @@ def main() -> None:
         "| --- | ---: | ---: |",
         *[f"| {case} | {r['steps_per_s']:,.0f} | {r['peak_rss_mb']:.0f} |" for case, r in results.items()],
         "",
-        f"EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85); A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33).",
+        ratios,
         "",
     ]
     write_text(RESULTS, "\n".join(lines))
