@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Union
 
 from evagate.errors import InputError
+from evagate.runtime.atomic import refuse_existing
 
 if TYPE_CHECKING:
     from evagate.bundle import Bundle
@@ -191,9 +192,9 @@ def fit(
     from evagate.evaluation.fit import fit_linear_predictor, fit_zoo_neighbours, fit_zoo_predictor, fit_zoo_transformer
 
     if (zoo is None) == (not policies):
-        raise InputError("give either policies or a zoo", field="--policies")
-    if out is not None and Path(out).exists() and not overwrite:
-        raise InputError("exists; pass --overwrite to replace it", file=str(out))
+        raise InputError("give either --policies or --zoo", field="--policies")
+    if out is not None:
+        refuse_existing(Path(out), overwrite)
     ctx = suite_context(suite)
     if zoo is not None:
         from evagate.population.manifest import check_zoo_fits, member_record, read_manifest
@@ -260,8 +261,8 @@ def calibrate(
     ctx = suite_context(suite)
     source = load_suite(Path(transfer_from)) if transfer_from is not None else None
     target = Path(out) if out is not None else Path(predictor)
-    if out is not None and target.exists() and not overwrite:
-        raise InputError("exists; pass --overwrite to replace it", file=str(target))
+    if out is not None:
+        refuse_existing(target, overwrite)
     # Locked from the read to the write: a second calibrate of the same bundle is refused, so
     # neither one's record is lost.
     with bundle_write_lock(target):

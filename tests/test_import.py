@@ -6,6 +6,7 @@ numpy forward pass written here, and by Stable-Baselines3 itself (`tests/assets/
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 
@@ -325,7 +326,9 @@ def test_a_hand_made_onnx_bundle_is_checked_on_load_as_on_import(cli, tmp_path):
 
     custom_op_graph(tmp_path / "custom.onnx")
     raw = (tmp_path / "custom.onnx").read_bytes()
-    policy = OnnxCategoricalPolicy(observation_shape=(4,), actions=2, model_bytes=len(raw))
+    policy = OnnxCategoricalPolicy(
+        observation_shape=(4,), actions=2, model_bytes=len(raw), model_sha256=hashlib.sha256(raw).hexdigest()
+    )
     params = {"model": np.frombuffer(raw, np.uint8).copy()}
     env = make_env("gymnax:CartPole-v1")
     metadata = make_metadata(

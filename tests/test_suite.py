@@ -86,7 +86,7 @@ def test_schema_forbids_unknown_keys():
 
 def test_suite_and_report_modules_import_no_jax():
     code = (
-        "import sys; import evagate.suite, evagate.report.record, evagate.report.json_report, "
+        "import sys; import evagate.suite, evagate.report.record, evagate.report.schema, evagate.report.history, "
         "evagate.report.terminal, evagate.errors; "
         "bad = [m for m in ('jax', 'flax', 'orbax') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)"
     )

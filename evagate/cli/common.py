@@ -184,12 +184,6 @@ def load_policy_bundles(policies: list[Path], ctx: typer.Context) -> list:
     return [load_bundle(path) for path in [*policies, *map(Path, ctx.args)]]
 
 
-def refuse_existing_output(out: Path, overwrite: bool) -> None:
-    """Nothing the user had is overwritten unless they ask."""
-    if out.exists() and not overwrite:
-        raise InputError("already exists (pass --overwrite to replace it)", file=str(out))
-
-
 MISSING = {"CHECKPOINT": "no such checkpoint", "--suite": "no such suite file"}
 
 

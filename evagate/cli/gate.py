@@ -26,7 +26,6 @@ from evagate.cli.common import (
     load_policy_bundles,
     load_suite_file,
     new_console,
-    refuse_existing_output,
     report_console,
     require_existing,
     run_command,
@@ -37,7 +36,7 @@ from evagate.cli.common import (
 )
 from evagate.errors import EXIT_FAIL, InputError
 from evagate.report.ci import batch_markdown, junit_xml
-from evagate.report.json_report import report_json
+from evagate.runtime.atomic import refuse_existing
 
 
 @app.command()
@@ -195,21 +194,17 @@ def calibrate(
         from evagate.report.record import CONFORMAL, LEMMA
 
         context = suite_context(suite)
-        if out is not None:
-            refuse_existing_output(out, overwrite)
-        if (zoo is None) == (not policies and not ctx.args):
-            raise InputError("give either --policies or --zoo", field="--policies")
         done = run_calibrate(
             checkpoint,
             context,
             zoo=zoo,
-            policies=load_policy_bundles(policies or [], ctx) if zoo is None else (),
+            policies=load_policy_bundles(policies or [], ctx),
             episodes=episodes,
             rollouts_per_state=rollouts_per_state,
             append=append,
             transfer_from=transfer_from,
             out=out,
-            overwrite=True,
+            overwrite=overwrite,
             seed=seed,
         )
         target, record, half_widths = done.path, done.record, done.half_widths
@@ -281,7 +276,7 @@ def verify(
         report = run_verify(candidate, ctx, episodes, seed, pred)
         render_verify(report, report_console(json_out))
         if json_out:
-            write_output(report_json(report), json_out)
+            write_output(report.to_json(), json_out)
         if fail_on_miss and report.covered is False:
             report_console(json_out).print(
                 "[bold red]MISS[/bold red]: the interval does not cover the Monte Carlo J (exit 1)"
@@ -327,13 +322,11 @@ def fit(
     def body() -> int:
         from evagate.api import fit as run_fit
 
-        refuse_existing_output(out, overwrite)
-        if (zoo is None) == (not policies and not ctx.args):
-            raise InputError("give either --policies or --zoo", field="--policies")
+        refuse_existing(out, overwrite)  # before the policies load
         fitted = run_fit(
             suite,
             zoo=zoo,
-            policies=load_policy_bundles(policies or [], ctx) if zoo is None else (),
+            policies=load_policy_bundles(policies or [], ctx),
             kind=kind,
             fingerprint=fingerprint,
             steps=steps,

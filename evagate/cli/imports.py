@@ -11,11 +11,11 @@ from evagate.cli.common import (
     OverwriteOpt,
     import_app,
     parse_floats,
-    refuse_existing_output,
     require_existing,
     run_command,
     say,
 )
+from evagate.runtime.atomic import refuse_existing
 
 EnvOpt = Annotated[
     str, typer.Option("--env", help="the environment id the policy acts in (its deployment environment)")
@@ -59,7 +59,7 @@ def import_onnx(
 
     def body() -> int:
         require_existing({"MODEL": model})
-        refuse_existing_output(out, overwrite)
+        refuse_existing(out, overwrite)
         from evagate.importing.onnx_graph import import_onnx as run_import
 
         spread = parse_floats(log_std, "--log-std") if log_std else ()
@@ -97,7 +97,7 @@ def import_safetensors(
 
     def body() -> int:
         require_existing({"WEIGHTS": weights})
-        refuse_existing_output(out, overwrite)
+        refuse_existing(out, overwrite)
         from evagate.importing.safetensors_weights import import_safetensors as run_import
 
         bundle = run_import(

@@ -19,7 +19,6 @@ from evagate.cli.common import (
     check_output_paths,
     gate_context,
     load_suite_file,
-    refuse_existing_output,
     report_console,
     require_existing,
     run_command,
@@ -29,7 +28,7 @@ from evagate.cli.common import (
     write_output,
 )
 from evagate.errors import InputError
-from evagate.report.json_report import report_json
+from evagate.runtime.atomic import refuse_existing
 
 
 @app.command("log")
@@ -69,7 +68,7 @@ def log_behaviour(
         from evagate.ope.collect import log_behaviour as collect
         from evagate.ope.data import save_logged
 
-        refuse_existing_output(out, overwrite)
+        refuse_existing(out, overwrite)
         ctx = gate_context(suite)
         require_jittable(ctx.deployment, "evagate log", str(suite), "deployment.env")
         bundle = load_bundle(checkpoint)
@@ -125,7 +124,7 @@ def ope(
         report = ope_report(candidate, ctx, logged, str(data), names, seed, resamples, model_resamples)
         render_ope(report, report_console(json_out))
         if json_out:
-            write_output(report_json(report), json_out)
+            write_output(report.to_json(), json_out)
         return 0
 
     run_command(body, outputs)
@@ -186,7 +185,7 @@ def compare(
         )
         render_compare(report, report_console(json_out))
         if json_out:
-            write_output(report_json(report), json_out)
+            write_output(report.to_json(), json_out)
         return 0
 
     run_command(body, outputs)

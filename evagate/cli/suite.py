@@ -15,12 +15,12 @@ from evagate.cli.common import (
     error_lines,
     gate_context,
     parse_floats,
-    refuse_existing_output,
     run_command,
     say,
     suite_app,
 )
 from evagate.errors import EXIT_BAD_INPUT, InputError
+from evagate.runtime.atomic import refuse_existing
 
 
 @suite_app.command("validate")
@@ -95,7 +95,7 @@ def suite_sample(
         from evagate.nets.policy import Policy, uniform_policy_for
         from evagate.runtime.atomic import write_bytes_atomic
 
-        refuse_existing_output(out, overwrite)
+        refuse_existing(out, overwrite)
         adapter = make_env(env)
         policy: Policy
         policy_params: dict[str, Any] | None
@@ -165,7 +165,7 @@ def suite_design(
         from evagate.runtime.atomic import write_bytes_atomic, write_text_atomic
 
         context = gate_context(suite)
-        refuse_existing_output(out, overwrite)
+        refuse_existing(out, overwrite)
         budget_list = tuple(int(b) for b in parse_floats(budgets, "--budgets"))
         result = design(
             context,

@@ -23,7 +23,7 @@ from evagate.errors import InputError
 
 MAX_ONNX_BYTES = 256 * 1024 * 1024
 ACTIVATION_OPS = {"Relu": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Elu": "elu", "Softplus": "softplus"}
-PASS_THROUGH_OPS = {"Identity", "Flatten", "Reshape"}  # on the input: the layers flatten it anyway
+FLATTEN_OPS = {"Flatten", "Reshape"}  # allowed on the input only
 
 
 @dataclass(frozen=True)
@@ -76,10 +76,8 @@ def dense_chain(model: Any) -> Layers | None:
         if current not in node.input:
             return None
         attrs = {a.name: a for a in node.attribute}
-        if node.op_type in PASS_THROUGH_OPS and not weights and pending is None:
-            pass
-        elif node.op_type == "Identity":
-            pass
+        if node.op_type == "Identity" or (node.op_type in FLATTEN_OPS and not weights and pending is None):
+            pass  # the layers flatten the observation themselves
         elif (
             node.op_type == "Gemm" and pending is None and len(others) in (1, 2) and all(o in constants for o in others)
         ):
@@ -195,7 +193,12 @@ def import_onnx(
         made_by["converted"] = "native"
     else:
         params = {"model": np.frombuffer(raw, dtype=np.uint8).copy()}
-        config = {"observation_shape": observation_shape, "actions": actions, "model_bytes": len(raw)}
+        config = {
+            "observation_shape": observation_shape,
+            "actions": actions,
+            "model_bytes": len(raw),
+            "model_sha256": made_by["sha256"],
+        }
         if continuous:
             kind = "onnx-gaussian"
             config |= {"log_std": list(spread), "deterministic": deterministic or not spread}
@@ -203,13 +206,13 @@ def import_onnx(
             kind = "onnx-categorical"
             config |= {"output": output, "deterministic": deterministic}
         made_by["converted"] = "host (onnxruntime)"
-        check_runs(raw, adapter.observation_shape, actions, path)
+        check_runs(raw, adapter.observation_shape, actions, path, made_by["sha256"])
     return from_params(
         kind, config, params, env=env, out=out, assessment_env=assessment_env, made_by=made_by, overwrite=overwrite
     )
 
 
-def check_runs(raw: bytes, observation_shape: tuple[int, ...], actions: int, path: Path) -> None:
+def check_runs(raw: bytes, observation_shape: tuple[int, ...], actions: int, path: Path, digest: str) -> None:
     """The graph runs on a batch of two observations and gives `[2, actions]` (onnxruntime)."""
     try:
         import onnxruntime  # noqa: F401
@@ -220,9 +223,8 @@ def check_runs(raw: bytes, observation_shape: tuple[int, ...], actions: int, pat
     from evagate.nets.onnx_policy import run_graph
 
     try:
-        out = run_graph(
-            np.frombuffer(raw, np.uint8), np.zeros((2, *observation_shape), np.float32), observation_shape, actions
-        )
+        zeros = np.zeros((2, *observation_shape), np.float32)
+        out = run_graph(np.frombuffer(raw, np.uint8), zeros, observation_shape, actions, digest)
     except Exception as exc:
         raise InputError(
             f"does not map observations {list(observation_shape)} to {actions} outputs: {' '.join(str(exc).split())[:200]}",

@@ -17,7 +17,7 @@ export) runs as a native, jittable kind inside the jitted assessment:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import jax
@@ -74,33 +74,36 @@ def forward(params: dict[str, Any], activations: tuple[str, ...], obs: jax.Array
 
 
 @dataclass(frozen=True)
-class LayeredCategoricalPolicy:
+class _Layered:
     observation_shape: tuple[int, ...]
-    sizes: tuple[int, ...]  # each layer's output width; the last is the number of actions
+    sizes: tuple[int, ...]  # each layer's output width; the last is the actions (or their dimension)
     activations: tuple[str, ...]  # after each layer; the last one is usually identity
+
+    def __post_init__(self):
+        for name in ("observation_shape", "sizes", "activations"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))  # JSON gives lists
+        _check_layers(self.observation_shape, self.sizes, self.activations)
+
+    def config(self) -> dict[str, Any]:
+        config = {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(self).items()}
+        config.pop("kind")
+        return config
+
+
+@dataclass(frozen=True)
+class LayeredCategoricalPolicy(_Layered):
     output: str = "logits"  # or probs: the last layer already gives probabilities
     deterministic: bool = False
     kind: str = "layered-categorical"
 
     def __post_init__(self):
-        for name in ("observation_shape", "sizes", "activations"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
-        _check_layers(self.observation_shape, self.sizes, self.activations)
+        super().__post_init__()
         if self.output not in OUTPUTS:
             raise ValueError(f"output must be one of {OUTPUTS}, not {self.output!r}")
 
     @property
     def num_actions(self) -> int:
         return int(self.sizes[-1])
-
-    def config(self) -> dict[str, Any]:
-        return {
-            "observation_shape": list(self.observation_shape),
-            "sizes": list(self.sizes),
-            "activations": list(self.activations),
-            "output": self.output,
-            "deterministic": self.deterministic,
-        }
 
     def init(self, key: jax.Array) -> dict[str, Any]:
         return {"layers": _init_layers(self.observation_shape, self.sizes, key)}
@@ -121,29 +124,13 @@ class LayeredCategoricalPolicy:
 
 
 @dataclass(frozen=True)
-class LayeredGaussianPolicy:
-    observation_shape: tuple[int, ...]
-    sizes: tuple[int, ...]  # the last is the action dimension
-    activations: tuple[str, ...]
+class LayeredGaussianPolicy(_Layered):
     deterministic: bool = False
     kind: str = "layered-gaussian"
-
-    def __post_init__(self):
-        for name in ("observation_shape", "sizes", "activations"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
-        _check_layers(self.observation_shape, self.sizes, self.activations)
 
     @property
     def action_dim(self) -> int:
         return int(self.sizes[-1])
-
-    def config(self) -> dict[str, Any]:
-        return {
-            "observation_shape": list(self.observation_shape),
-            "sizes": list(self.sizes),
-            "activations": list(self.activations),
-            "deterministic": self.deterministic,
-        }
 
     def init(self, key: jax.Array) -> dict[str, Any]:
         return {"layers": _init_layers(self.observation_shape, self.sizes, key), "log_std": jnp.zeros(self.action_dim)}

@@ -13,6 +13,7 @@ observations `[N, *obs]` to logits or probabilities `[N, A]`, or to action means
 from __future__ import annotations
 
 import functools
+import hashlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -72,20 +73,32 @@ def check_graph(raw: bytes) -> Any:
     return model
 
 
-@functools.lru_cache(maxsize=8)
-def _session(model: bytes) -> Any:
-    import onnxruntime
-
-    options = onnxruntime.SessionOptions()
-    options.intra_op_num_threads = 1  # many tiny batches: threads cost more than they give
-    options.log_severity_level = 3
-    return onnxruntime.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+_SESSIONS: dict[str, Any] = {}  # onnxruntime sessions by their graph's SHA-256
 
 
-def run_graph(model: np.ndarray, obs: np.ndarray, observation_shape: tuple[int, ...], width: int) -> np.ndarray:
+def _session(model: np.ndarray, digest: str) -> Any:
+    """The graph's session, made once per graph: later calls find it by `digest` without reading
+    the bytes again (the callback runs at every environment step)."""
+    session = _SESSIONS.get(digest)
+    if session is None:
+        import onnxruntime
+
+        raw = np.asarray(model, dtype=np.uint8).reshape(-1).tobytes()
+        if hashlib.sha256(raw).hexdigest() != digest:
+            raise ValueError("the graph's bytes do not have the SHA-256 its policy's config names")
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = 1  # many tiny batches: threads cost more than they give
+        options.log_severity_level = 3
+        session = _SESSIONS[digest] = onnxruntime.InferenceSession(raw, options, providers=["CPUExecutionProvider"])
+    return session
+
+
+def run_graph(
+    model: np.ndarray, obs: np.ndarray, observation_shape: tuple[int, ...], width: int, digest: str
+) -> np.ndarray:
     """The graph's first output on observations `[..., *obs]` -> `[..., width]` (float32). A graph
     whose input has a fixed batch of 1 is run one observation at a time."""
-    session = _session(np.asarray(model, dtype=np.uint8).reshape(-1).tobytes())
+    session = _session(model, digest)
     lead = obs.shape[: obs.ndim - len(observation_shape)]
     batch = np.asarray(obs, dtype=np.float32).reshape((-1, *observation_shape))
     feed = session.get_inputs()[0]
@@ -101,6 +114,7 @@ class _OnnxNetwork:
     observation_shape: tuple[int, ...]
     actions: int  # discrete actions, or the action dimension
     model_bytes: int  # the graph's size: the layout of its one array
+    model_sha256: str  # the graph's SHA-256, checked on load: it names the graph's session
 
     def __post_init__(self):
         object.__setattr__(self, "observation_shape", tuple(self.observation_shape))
@@ -113,7 +127,10 @@ class _OnnxNetwork:
     def check_params(self, params: dict[str, Any]) -> None:
         """The graph in `params` passes `check_graph` (raises `GraphRefused`): a bundle's arrays are
         checked when it is loaded, before onnxruntime ever sees them."""
-        check_graph(np.asarray(params["model"], dtype=np.uint8).tobytes())
+        raw = np.asarray(params["model"], dtype=np.uint8).tobytes()
+        if hashlib.sha256(raw).hexdigest() != self.model_sha256:
+            raise GraphRefused("the graph's bytes do not have the SHA-256 the config names (model_sha256)")
+        check_graph(raw)
 
     def outputs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         """The graph on one observation `[*obs]` (or a batch), through a host callback -> `[..., A]`."""
@@ -122,7 +139,9 @@ class _OnnxNetwork:
             raise ValueError(f"model array {model.shape}, config says {self.model_bytes} bytes")
         lead = obs.shape[: obs.ndim - len(self.observation_shape)]
         shape = jax.ShapeDtypeStruct((*lead, self.actions), jnp.float32)
-        host = functools.partial(run_graph, observation_shape=self.observation_shape, width=self.actions)
+        host = functools.partial(
+            run_graph, observation_shape=self.observation_shape, width=self.actions, digest=self.model_sha256
+        )
         return jax.pure_callback(host, shape, model, obs.astype(jnp.float32), vmap_method="expand_dims")
 
 
@@ -142,6 +161,7 @@ class OnnxCategoricalPolicy(_OnnxNetwork):
             "observation_shape": list(self.observation_shape),
             "actions": self.actions,
             "model_bytes": self.model_bytes,
+            "model_sha256": self.model_sha256,
             "output": self.output,
             "deterministic": self.deterministic,
         }
@@ -176,6 +196,7 @@ class OnnxGaussianPolicy(_OnnxNetwork):
             "observation_shape": list(self.observation_shape),
             "actions": self.actions,
             "model_bytes": self.model_bytes,
+            "model_sha256": self.model_sha256,
             "log_std": list(self.log_std),
             "deterministic": self.deterministic,
         }

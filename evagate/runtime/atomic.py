@@ -91,3 +91,9 @@ def exclusive_lock(lock_file: Path, what: str, target: str | None = None) -> Ite
             yield
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def refuse_existing(path: str | Path, overwrite: bool) -> None:
+    """Nothing the user had is overwritten unless they ask: an existing `path` is bad input."""
+    if Path(path).exists() and not overwrite:
+        raise InputError("already exists (pass --overwrite to replace it)", file=str(path))

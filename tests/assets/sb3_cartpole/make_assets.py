@@ -35,7 +35,8 @@ def main() -> None:
     torch.manual_seed(0)
     model = PPO("MlpPolicy", "CartPole-v1", seed=0, verbose=0, device="cpu")
     model.learn(total_timesteps=60_000)
-    policy = model.policy.eval()
+    policy = model.policy
+    policy.set_training_mode(False)  # Stable-Baselines3's switch to inference mode
     torch.onnx.export(
         Logits(policy),
         torch.zeros(1, 4),
