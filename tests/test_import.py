@@ -342,3 +342,19 @@ def test_a_hand_made_onnx_bundle_is_checked_on_load_as_on_import(cli, tmp_path):
     save_bundle(tmp_path / "hostile.ckpt", metadata, policy_params=params)
     gated = cli("assess", tmp_path / "hostile.ckpt", "--suite", ROOT / "suites" / "cartpole-designed.yaml")
     assert gated.exit_code == 2 and "com.example.Evil, which is not a standard ONNX operator" in gated.stderr
+    # A valid graph under another graph's hash (the hash names the graph's session) is refused too.
+    dense_graph(tmp_path / "valid.onnx", [4, 2], seed=9)
+    valid = (tmp_path / "valid.onnx").read_bytes()
+    claimed = OnnxCategoricalPolicy(observation_shape=(4,), actions=2, model_bytes=len(valid), model_sha256="0" * 64)
+    params = {"model": np.frombuffer(valid, np.uint8).copy()}
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env={"deployment": "gymnax:CartPole-v1", "assessment": "gymnax:CartPole-v1"},
+        observation_shape=(4,),
+        action_space=env.action_space,
+        policy=claimed,
+        policy_params=params,
+    )
+    save_bundle(tmp_path / "claimed.ckpt", metadata, policy_params=params)
+    gated = cli("assess", tmp_path / "claimed.ckpt", "--suite", ROOT / "suites" / "cartpole-designed.yaml")
+    assert gated.exit_code == 2 and "do not have the SHA-256 the config names" in gated.stderr
