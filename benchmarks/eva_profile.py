@@ -118,7 +118,7 @@ def main() -> None:
     advantages, targets = advantages_fn(batch, carry)
 
     def bookkeeping(st, b):
-        finished = finished_episodes(b, config.episodes_per_policy)
+        finished = finished_episodes(b, st.episodes, config.episodes_per_policy)
         return store_finished(config, st.buffer, st.calibration, finished, st.update)
 
     book = jax.jit(bookkeeping)

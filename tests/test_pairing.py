@@ -111,3 +111,34 @@ def test_calibration_keeps_the_held_out_policies_whose_episodes_have_all_ended(r
         for entry, index in zip(entries, expected, strict=False):
             mine = held.valid & (held.policy_index == index)
             assert entry.episodes == mine.sum() and entry.value == pytest.approx(held.returns[mine].mean())
+
+
+@pytest.mark.slow
+def test_finished_episodes_carry_the_start_state_each_episode_began_from():
+    """s_D of every kept episode, against a replay of the batch on the host: an env's episode
+    starts from the state the batch began with, then from the observation after each `done`."""
+    from evagate.train.eva_a2c import finished_episodes
+    from evagate.train.parts import make_parts
+    from evagate.train.rollouts import collect_batch
+
+    ctx = SuiteContext.build(load_suite(ROOT / "suites" / "cartpole.yaml"))  # random starts: every s_D differs
+    config = config_for_suite(ctx, num_envs=8, num_steps=80, episodes_per_policy=12, predictor_layers=1)
+    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
+    parts = make_parts(config, ctx.deployment, ctx.assessment, ctx.start_states)
+    state = jax.jit(fns.update)(fns.init(jax.random.PRNGKey(3)))[0]  # some episodes already running
+    _, batch = jax.jit(lambda s: collect_batch(parts, s, jax.numpy.zeros(ctx.k), jax.random.PRNGKey(4)))(state)
+    finished = jax.device_get(jax.jit(lambda b, e: finished_episodes(b, e, 12))(batch, state.episodes))
+    obs, done, counted = (np.asarray(x) for x in (batch.obs, batch.done, batch.counted))
+    current = np.asarray(state.episodes.start_obs).copy()
+    started_inside = np.zeros(config.num_envs, bool)
+    expected, inside = [], []
+    for t in range(config.num_steps):
+        for env in range(config.num_envs):
+            if done[t, env] and counted[t, env]:
+                expected.append(current[env].copy())
+                inside.append(started_inside[env])
+            if done[t, env] and t + 1 < config.num_steps:
+                current[env], started_inside[env] = obs[t + 1, env], True
+    assert len(expected) >= 12 and int(finished.valid.sum()) == 12  # an untrained policy's episodes are short
+    np.testing.assert_array_equal(finished.start_obs, np.stack(expected[:12]))
+    assert 0 < sum(inside[:12]) < 12  # both kinds of start are among the kept episodes

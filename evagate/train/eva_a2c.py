@@ -120,15 +120,27 @@ class FinishedEpisodes(NamedTuple):
     mean_return: jax.Array  # [] their mean undiscounted return (the reported episodic return)
 
 
-def finished_episodes(batch: Transition, q: int) -> FinishedEpisodes:
-    """Monte Carlo pairs (s_D, g(h_D)) for the predictor, and the reported return, from `batch` `[T, N, ...]`."""
-    obs_shape, k = batch.finished_start.shape[2:], batch.pair_xi.shape[-1]
+def finished_episodes(batch: Transition, episodes_at_start: Episodes, q: int) -> FinishedEpisodes:
+    """Monte Carlo pairs (s_D, g(h_D)) for the predictor, and the reported return, from `batch`
+    `[T, N, ...]` and the episodes in progress when it began (`[N, ...]`)."""
+    n = batch.done.shape[1]
+    obs_shape, k = batch.obs.shape[2:], batch.pair_xi.shape[-1]
+    assert episodes_at_start.start_obs.shape == (n, *obs_shape), episodes_at_start.start_obs.shape
     done_flat = (batch.done & batch.counted).reshape(-1)
     finished = jnp.nonzero(done_flat, size=q, fill_value=0)[0]
     count = done_flat.sum()
     mean_return = jnp.sum(batch.finished_undiscounted * done_flat.reshape(batch.done.shape)) / jnp.maximum(count, 1)
+    # s_D of an episode that started inside the batch is the observation at its first step; of one
+    # already running, the start the batch began with. Gathered for the Q kept episodes only, so the
+    # batch need not carry every step's s_D.
+    env_index = finished % n
+    started = batch.start_step.reshape(-1)[finished]
+    in_batch_start = batch.obs[jnp.maximum(started, 0), env_index]
+    start_obs = jnp.where(
+        (started >= 0).reshape((-1,) + (1,) * len(obs_shape)), in_batch_start, episodes_at_start.start_obs[env_index]
+    )
     return FinishedEpisodes(
-        start_obs=batch.finished_start.reshape((-1, *obs_shape))[finished],
+        start_obs=start_obs,
         returns=batch.finished_return.reshape(-1)[finished],
         valid=jnp.arange(q) < count,
         pair_xi=batch.pair_xi.reshape((-1, k))[finished],
@@ -289,7 +301,7 @@ def update_step(
     # 2. The A2C batch, its advantages and its finished episodes.
     carry, batch = collect_batch(parts, state, xi_returns, step_key)
     advantages, targets = batch_advantages(config, batch, policy.value(params, carry.obs))  # [T, N]
-    finished = finished_episodes(batch, config.episodes_per_policy)
+    finished = finished_episodes(batch, state.episodes, config.episodes_per_policy)
     predictor_mae = predictor_error(parts, state.predictor_params, finished)
     buffer, calibration = store_finished(config, state.buffer, state.calibration, finished, state.update)
     ready = buffer.valid.sum() >= config.warmup_samples

@@ -101,7 +101,6 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
         start_step=carry.start_step,
         finished_return=earned.discounted,
         finished_undiscounted=earned.undiscounted,
-        finished_start=episodes.start_obs,
         counted=episodes.counted,
         pair_xi=pair_xi,
         pair_policy=pair_policy,

@@ -84,7 +84,6 @@ class Transition(NamedTuple):
     start_step: jax.Array  # batch step at which this episode started, -1 if before the batch
     finished_return: jax.Array  # g(h_D) so far: the episode's return where `done`
     finished_undiscounted: jax.Array
-    finished_start: jax.Array  # s_D of this step's episode
     counted: jax.Array  # this step's episode runs from s_D for the whole horizon (see stagger_episodes)
     pair_xi: jax.Array  # [k] Xi_A paired with this step's episode (see assessment_pairing)
     pair_policy: jax.Array
