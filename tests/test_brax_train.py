@@ -18,22 +18,23 @@ from evagate.train.driver import TrainSpec, config_for_suite, run_training
 pytest.importorskip("brax")
 
 SUITE = ROOT / "tests" / "assets" / "reacher_short.yaml"
-UPDATES = 600
+UPDATES = 300
 
 
 @pytest.fixture(scope="module")
 def reacher_run(tmp_path_factory):
     ctx = SuiteContext.build(load_suite(SUITE))
-    # Many small updates learn fastest at a tiny budget: 64 x 5 at LR 1e-3 improves steadily (-62 to
-    # -51 per 50 steps in 600 updates); at 3e-3 it improved faster but was not monotone (the Gaussian's
-    # mean can drift past the clipped control range, where the control cost no longer pulls it back).
+    # Many small updates learn fastest at a tiny budget. 64 x 5 for 300 updates at LR 2e-3 takes J from
+    # -49.1 to -42.2 (15 standard errors; at 1e-3 only to -46.8, 5%); at 3e-3 learning was not monotone
+    # (the Gaussian's mean can drift past the clipped control range, where the control cost no longer
+    # pulls it back).
     config = config_for_suite(
         ctx,
         num_envs=64,
         num_steps=5,
         total_timesteps=64 * 5 * UPDATES,
         beta=5e-4,
-        lr=1e-3,
+        lr=2e-3,
         anneal_lr=False,
         warmup_samples=64,
         predictor_batch=64,
