@@ -21,8 +21,12 @@ GRIDWORLD_SUITE = ROOT / "suites" / "gridworld.yaml"
 PREDICTOR = GRIDWORLD / "predictor.ckpt"
 
 # The CLI keeps a persistent compilation cache; the tests' goes to a folder of their own, never the
-# user's ~/.cache (and JAX's cache folder is process-wide, so one folder serves the whole session).
-os.environ["EVAGATE_CACHE_DIR"] = tempfile.mkdtemp(prefix="evagate-test-cache-")
+# user's ~/.cache. One folder serves the whole run: the xdist workers inherit the controller's
+# environment, so a kernel one worker compiled (a shipped suite's assessment, say) is read by the
+# other instead of compiled again (JAX writes its cache entries atomically).
+_RUN_CACHE = "EVAGATE_TEST_RUN_CACHE_DIR"
+os.environ.setdefault(_RUN_CACHE, tempfile.mkdtemp(prefix="evagate-test-cache-"))
+os.environ["EVAGATE_CACHE_DIR"] = os.environ[_RUN_CACHE]
 
 
 def release_compiled_kernels() -> None:
@@ -114,6 +118,12 @@ LONGEST_FIRST = (
     "test_networks.py",
     "test_gymnasium_cli.py",
 )
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The run's cache folder goes when the run ends (the controller's end: its workers are done)."""
+    if not hasattr(session.config, "workerinput"):
+        shutil.rmtree(os.environ[_RUN_CACHE], ignore_errors=True)
 
 
 @pytest.hookimpl(tryfirst=True)
