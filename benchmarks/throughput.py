@@ -1,14 +1,17 @@
 """Training throughput on one config, measured side by side in one run (the benchmark).
 
-    python benchmarks/throughput.py [--env gymnax:Asterix-MinAtar] [--updates 20]
+    python benchmarks/throughput.py [--env gymnax:Asterix-MinAtar ...] [--updates 20] [--repeats 3]
 
 Each case runs in its own process (so peak RSS is its own): raw environment stepping with random
 actions (the same batch: 64 envs x 100 steps, automatic resets), a PureJaxRL-style reference A2C
 written in this file (`reference_a2c`: the same network, loss and optimizer in one small jitted
 update, a floor), A2C (beta = 0, no predictor updates), A2C with the co-learned predictor
 (beta = 0), and EvA-RL (beta = 0.01, co-learned).
+The cases are interleaved `--repeats` times (case 1, 2, ..., 5, then again), so a slow minute of
+the machine falls on every case alike; each case's median is reported, beside its range.
 Prints env-steps/s (after compilation), peak RSS, and the ratios beside their targets
-(EvA-RL >= 0.85x A2C; A2C >= 0.33x raw), and writes benchmarks/results/throughput.md.
+(EvA-RL >= 0.85x A2C; A2C >= 1.0x the reference and >= 0.33x raw), and writes
+benchmarks/results/throughput.md (Asterix and Breakout unless --env is given).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -149,26 +153,29 @@ def measure(env_id: str, case: str, updates: int) -> dict:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--env", default="gymnax:Asterix-MinAtar")
-    parser.add_argument("--updates", type=int, default=20)
-    parser.add_argument("--case", help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.case:
-        print(json.dumps(measure(args.env, args.case, args.updates)))
-        return
-    results = {}
-    for case in CASES:
-        out = subprocess.run(
-            [sys.executable, __file__, "--env", args.env, "--updates", str(args.updates), "--case", case],
-            capture_output=True,
-            text=True,
-            stdin=subprocess.DEVNULL,
-            check=True,
-        )
-        results[case] = json.loads(out.stdout.strip().splitlines()[-1])
-        print(f"{case:40s} {results[case]['steps_per_s']:>10,.0f} steps/s  {results[case]['peak_rss_mb']:>7.0f} MB")
+def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
+    """Every case on one env, interleaved `repeats` times -> the env's section of the report."""
+    runs: dict[str, list[dict]] = {case: [] for case in CASES}
+    for repeat in range(repeats):
+        for case in CASES:
+            out = subprocess.run(
+                [sys.executable, __file__, "--env", env_id, "--updates", str(updates), "--case", case],
+                capture_output=True,
+                text=True,
+                stdin=subprocess.DEVNULL,
+                check=True,
+            )
+            runs[case].append(json.loads(out.stdout.strip().splitlines()[-1]))
+            print(f"{env_id} [{repeat + 1}/{repeats}] {case:46s} {runs[case][-1]['steps_per_s']:>10,.0f} steps/s")
+    results = {
+        case: {
+            "steps_per_s": statistics.median(r["steps_per_s"] for r in rs),
+            "low": min(r["steps_per_s"] for r in rs),
+            "high": max(r["steps_per_s"] for r in rs),
+            "peak_rss_mb": max(r["peak_rss_mb"] for r in rs),
+        }
+        for case, rs in runs.items()
+    }
     raw = results["raw stepping"]["steps_per_s"]
     reference = results["reference A2C (PureJaxRL-style, in this file)"]["steps_per_s"]
     a2c = results["A2C (beta 0, no predictor)"]["steps_per_s"]
@@ -178,18 +185,45 @@ def main() -> None:
         f"A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33)."
     )
     print(ratios)
-    lines = [
-        f"# Training throughput: {args.env}, 64 envs x 100 steps, {args.updates} timed updates per case",
+    return [
+        f"## {env_id}",
         "",
-        f"Command: `python benchmarks/throughput.py --env {args.env} --updates {args.updates}` (2-core CPU).",
-        "",
-        "| case | env-steps/s | peak RSS (MB) |",
-        "| --- | ---: | ---: |",
-        *[f"| {case} | {r['steps_per_s']:,.0f} | {r['peak_rss_mb']:.0f} |" for case, r in results.items()],
+        "| case | env-steps/s (median) | range | peak RSS (MB) |",
+        "| --- | ---: | ---: | ---: |",
+        *[
+            f"| {case} | {r['steps_per_s']:,.0f} | {r['low']:,.0f} - {r['high']:,.0f} | {r['peak_rss_mb']:.0f} |"
+            for case, r in results.items()
+        ],
         "",
         ratios,
         "",
     ]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--env", action="append", help="repeatable; default: Asterix and Breakout")
+    parser.add_argument("--updates", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--case", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    envs = args.env or ["gymnax:Asterix-MinAtar", "gymnax:Breakout-MinAtar"]
+    if args.case:
+        print(json.dumps(measure(envs[0], args.case, args.updates)))
+        return
+    command = " ".join(
+        ["python benchmarks/throughput.py", *(f"--env {e}" for e in envs), f"--updates {args.updates}"]
+        + [f"--repeats {args.repeats}"]
+    )
+    lines = [
+        f"# Training throughput: 64 envs x 100 steps, {args.updates} timed updates per case",
+        "",
+        f"Command: `{command}` (2-core CPU, nothing else running). The cases ran interleaved, each in its"
+        " own process; the median of the repeats, and their range.",
+        "",
+    ]
+    for env_id in envs:
+        lines += env_section(env_id, args.updates, args.repeats)
     write_text(RESULTS, "\n".join(lines))
 
 
