@@ -9,7 +9,9 @@ predictor with 5 updates of batch 256 per policy update, 64 penalty starts, k st
 penalty and the predictor fit run. Each part is one jitted function of the state, called
 `--repeats` times after a compiling call; the median is reported. Parts run alone lose the fusion
 and scheduling XLA finds in the whole update, so they need not sum to it; their shares say where
-the work is. Writes benchmarks/results/eva-profile.md.
+the work is. Then inside one predictor step: its forward and backward passes, XLA:CPU's own time
+per kind of operation (a `jax.profiler` trace), and one attention layer's gradient in four
+formulations. Writes benchmarks/results/eva-profile.md.
 """
 
 from __future__ import annotations
@@ -38,10 +40,8 @@ def timed(fn, args, repeats: int) -> float:
     return 1000 * statistics.median(times)
 
 
-def predictor_step_parts(parts, config, repeats: int) -> dict[str, float]:
-    """The predictor's forward pass and its gradient at the fit's batch, and one of its attention
-    layers alone (flax's MultiHeadAttention at the same shapes)."""
-    import flax.linen as nn
+def predictor_loss_at_fit_batch(parts, config):
+    """The fit's loss at its batch size, on random data -> (loss(params), params)."""
     import jax
     import jax.numpy as jnp
 
@@ -56,6 +56,26 @@ def predictor_step_parts(parts, config, repeats: int) -> dict[str, float]:
     def loss(p):
         return jnp.mean((predictor.batch_values(p, assess_obs, returns, query) - target) ** 2)
 
+    return loss, params
+
+
+def predictor_step_fn(parts, config):
+    """One predictor step's forward and backward, jitted -> (fn, its arguments)."""
+    import jax
+
+    loss, params = predictor_loss_at_fit_batch(parts, config)
+    return jax.jit(jax.value_and_grad(loss)), (params,)
+
+
+def predictor_step_parts(parts, config, repeats: int) -> dict[str, float]:
+    """The predictor's forward pass and its gradient at the fit's batch, and one of its attention
+    layers alone (flax's MultiHeadAttention at the same shapes)."""
+    import flax.linen as nn
+    import jax
+
+    predictor, batch, k = parts.predictor, config.predictor_batch, parts.start_obs.shape[0]
+    key = jax.random.PRNGKey(3)
+    loss, params = predictor_loss_at_fit_batch(parts, config)
     tokens = jax.random.normal(key, (batch, 2 * k + 1, predictor.hidden_dim))
     attention = nn.MultiHeadAttention(num_heads=predictor.num_heads, qkv_features=predictor.hidden_dim)
     attention_params = attention.init(key, tokens)
@@ -67,6 +87,91 @@ def predictor_step_parts(parts, config, repeats: int) -> dict[str, float]:
             jax.jit(jax.grad(lambda p, x: attention.apply(p, x).sum())), (attention_params, tokens), repeats
         ),
     }
+
+
+def attention_variants(num_heads: int, hidden: int, batch: int, tokens: int, repeats: int) -> dict[str, float]:
+    """One attention layer's gradient written four ways on the same parameters (flax's
+    MultiHeadAttention's), each checked against flax's output: does another formulation of the
+    tiny per-head products run faster on XLA:CPU?"""
+    import flax.linen as nn
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    head = hidden // num_heads
+    key = jax.random.PRNGKey(5)
+    x = jax.random.normal(key, (batch, tokens, hidden))
+    layer = nn.MultiHeadAttention(num_heads=num_heads, qkv_features=hidden)
+    params = layer.init(key, x)
+
+    def project(p, x, name):  # [B, T, H, d]
+        return jnp.einsum("btc,chd->bthd", x, p["params"][name]["kernel"]) + p["params"][name]["bias"]
+
+    def output(p, o):  # [B, T, H, d] -> [B, T, hidden]
+        return jnp.einsum("bthd,hdc->btc", o, p["params"]["out"]["kernel"]) + p["params"]["out"]["bias"]
+
+    def einsum_heads(p, x):  # heads as a batch dimension of two batched products
+        q, k, v = project(p, x, "query") / np.sqrt(head), project(p, x, "key"), project(p, x, "value")
+        w = jax.nn.softmax(jnp.einsum("bqhd,bkhd->bhqk", q, k), axis=-1)
+        return output(p, jnp.einsum("bhqk,bkhd->bqhd", w, v))
+
+    def block_diagonal(p, x):  # every head in one product against block-diagonal keys and values
+        q, k, v = project(p, x, "query") / np.sqrt(head), project(p, x, "key"), project(p, x, "value")
+        eye = jnp.eye(num_heads)[None, :, None, :, None]
+        blocks = lambda a: (a[:, None] * eye).reshape(batch, num_heads * tokens, hidden)
+        logits = jnp.einsum("bqc,bmc->bqm", q.reshape(batch, tokens, hidden), blocks(k))
+        w = jax.nn.softmax(logits.reshape(batch, tokens, num_heads, tokens), axis=-1)
+        o = jnp.einsum("bqm,bmc->bqc", w.reshape(batch, tokens, num_heads * tokens), blocks(v))
+        return output(p, o.reshape(batch, tokens, num_heads, head))
+
+    def broadcast_sum(p, x):  # no products at all: multiply-and-reduce over the head width
+        q, k, v = project(p, x, "query") / np.sqrt(head), project(p, x, "key"), project(p, x, "value")
+        w = jax.nn.softmax(jnp.sum(q[:, :, None] * k[:, None], axis=-1), axis=2)  # [B, q, k, H]
+        return output(p, jnp.sum(w[..., None] * v[:, None], axis=2))
+
+    reference = layer.apply(params, x)
+    variants = {
+        "flax MultiHeadAttention": layer.apply,
+        "einsum, heads as a batch dimension": einsum_heads,
+        "block-diagonal keys: one product for all heads": block_diagonal,
+        "broadcast multiply and sum (no matrix products)": broadcast_sum,
+    }
+    times = {}
+    for name, fn in variants.items():
+        np.testing.assert_allclose(np.asarray(fn(params, x)), np.asarray(reference), rtol=1e-4, atol=1e-5)
+        grad = jax.jit(jax.grad(lambda p, x, fn=fn: jnp.sum(jnp.sin(fn(p, x))), argnums=(0, 1)))
+        times[name] = timed(grad, (params, x), repeats)
+    return times
+
+
+def by_operation(fn, args, repeats: int) -> dict[str, tuple[int, float]]:
+    """XLA:CPU's own timings of `fn`'s operations (a jax.profiler trace of `repeats` calls),
+    summed by kind (the name up to its number: `ynn_fusion`, `dot`, ...) -> {kind: (count, ms)}
+    per call."""
+    import collections
+    import gzip
+    import json
+    import re
+    import tempfile
+
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    with tempfile.TemporaryDirectory() as folder:
+        jax.profiler.start_trace(folder, create_perfetto_trace=True)
+        for _ in range(repeats):
+            jax.block_until_ready(fn(*args))
+        jax.profiler.stop_trace()
+        [trace] = Path(folder).rglob("*.trace.json.gz")
+        events = json.loads(gzip.decompress(trace.read_bytes()))["traceEvents"]
+    names = set(re.findall(r"%([\w.\-]+) = ", fn.lower(*args).compile().as_text()))  # the program's operations
+    kinds: dict[str, list] = collections.defaultdict(lambda: [0, 0.0])
+    for event in events:
+        if event.get("ph") == "X" and event["name"] in names and not event["name"].startswith(("while", "call")):
+            kind = kinds[re.sub(r"\.\d+$", "", event["name"])]
+            kind[0] += 1
+            kind[1] += event.get("dur", 0) / 1000
+    return {name: (count // repeats, ms / repeats) for name, (count, ms) in kinds.items()}
 
 
 def main() -> None:
@@ -180,6 +285,12 @@ def main() -> None:
     }
     whole = timed(update, (state,), args.repeats)
     predictor_ms = predictor_step_parts(parts, config, args.repeats)
+    tokens = 2 * parts.start_obs.shape[0] + 1
+    variants_ms = attention_variants(
+        config.predictor_heads, config.predictor_hidden, config.predictor_batch, tokens, args.repeats
+    )
+    operations = by_operation(*predictor_step_fn(parts, config), args.repeats)
+    op_total = sum(ms for _, ms in operations.values())
     for name, ms in parts_ms.items():
         print(f"{ms:8.2f} ms  {name}", flush=True)
     print(f"{whole:8.2f} ms  the whole update (jitted as training runs it)")
@@ -214,6 +325,28 @@ def main() -> None:
         "| part | ms |",
         "| --- | ---: |",
         *[f"| {name} | {ms:.2f} |" for name, ms in predictor_ms.items()],
+        "",
+        "### The same step's forward and backward, by XLA operation",
+        "",
+        f"From a `jax.profiler` trace of {args.repeats} calls: XLA:CPU's own time for each kind of operation"
+        f" (per call; {op_total:.1f} ms in all). `ynn_fusion` is a fused group of small operations run by the"
+        " YNNPACK library, `dot` a matrix product left on its own (the per-head products), `*_fusion` XLA's own"
+        " loops (copies, transposes, elementwise work).",
+        "",
+        "| operation | count | ms | share |",
+        "| --- | ---: | ---: | ---: |",
+        *[
+            f"| {name} | {count} | {ms:.2f} | {ms / op_total:.0%} |"
+            for name, (count, ms) in sorted(operations.items(), key=lambda kv: -kv[1][1])[:10]
+        ],
+        "",
+        f"### One attention layer's gradient, four ways (batch {config.predictor_batch}, {tokens} tokens)",
+        "",
+        "Each on flax's parameters and checked against flax's output.",
+        "",
+        "| formulation | ms |",
+        "| --- | ---: |",
+        *[f"| {name} | {ms:.2f} |" for name, ms in variants_ms.items()],
         "",
     ]
     path = RESULTS / "eva-profile.md"
