@@ -308,9 +308,13 @@ def update_step(
 
     # 3a. Predictor updates (Eq. 44) on the m newest policies' data (and the copies').
     do_fit = ready & config.co_learn
-    (predictor_params, predictor_opt), pred_losses = fit_predictor(
-        parts, state.predictor_params, state.predictor_opt, fit_pool(buffer, state.population), pred_key, do_fit
-    )
+    if config.co_learn and config.predictor_updates > 0:
+        (predictor_params, predictor_opt), pred_losses = fit_predictor(
+            parts, state.predictor_params, state.predictor_opt, fit_pool(buffer, state.population), pred_key, do_fit
+        )
+    else:  # a frozen predictor (or none fitted): its fit is left out of the program, which compiles faster
+        predictor_params, predictor_opt = state.predictor_params, state.predictor_opt
+        pred_losses = jnp.zeros(config.predictor_updates)
 
     # 3b. The penalty's inputs, with the updated predictor (Eq. 45 uses phi_{t+1}).
     penalty_on = penalty_active(config, ready, beta)
