@@ -77,6 +77,7 @@ def population_run(tmp_path_factory):
     ctx = SuiteContext.build(load_suite(SUITE))
     config = config_for_suite(
         ctx,
+        predictor_layers=1,  # the claims are the population's; a smaller predictor compiles faster
         num_envs=32,
         num_steps=32,
         total_timesteps=32 * 32 * 12,

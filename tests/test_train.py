@@ -31,8 +31,10 @@ SUITE = ROOT / "suites" / "breakout.yaml"
 RANDOM_POLICY_RETURN = 0.45  # measured: a uniform policy scores 0.38-0.50 per Breakout episode
 
 
-# The small run of the vmapped seeds-and-betas test.
+# The small run of the vmapped seeds-and-betas test (a one-layer predictor: the claim is about the
+# vmapped cells, and the smaller program compiles faster).
 SEEDS_CONFIG = dict(
+    predictor_layers=1,
     num_envs=16,
     num_steps=32,
     total_timesteps=16 * 32 * 12,
