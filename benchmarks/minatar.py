@@ -9,8 +9,10 @@
 Every (game, beta, predictor mode, seed) is a cell with its own run directory under
 runs/benchmarks/minatar/ (git-ignored). A cell checkpoints while it trains and writes result.json
 when it is evaluated, so the same command, run again after a kill, resumes
-the unfinished cell and skips the finished ones. After each cell the results file is rewritten
-from every result.json: benchmarks/results/minatar.md (grid) or minatar-lr.md (sweep).
+the unfinished cell and skips the finished ones. A finished cell's result.json is also copied to
+benchmarks/results/minatar-cells/ (committed, a few hundred bytes each), so a fresh checkout skips
+the cells already done. After each cell the results file is rewritten from every finished cell:
+benchmarks/results/minatar.md (grid) or minatar-lr.md (sweep).
 
 A cell's numbers:
 - final return: the mean undiscounted episodic return of the training episodes that ended in the
@@ -40,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, ROOT, mean_se, standard_error, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "minatar"
+CELL_RESULTS = RESULTS / "minatar-cells"  # committed copies of the finished cells' result.json
 RESULTS_PREFIX = ""  # "quick-" for a --quick grid, whose cells live apart from the paper-scale ones
 GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
 BETAS = (0.0, 0.01, 0.1)
@@ -90,8 +93,9 @@ def run_cell(
     from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
     result_path = out / "result.json"
-    if result_path.exists():
-        return json.loads(result_path.read_text())
+    for done in (result_path, stored_result(out)):
+        if done is not None and done.exists():
+            return json.loads(done.read_text())
     suite = ROOT / "suites" / f"{game}.yaml"
     ctx = SuiteContext.build(load_suite(suite))
     overrides = dict(total_timesteps=steps, beta=beta, co_learn=mode == "co-learn")
@@ -141,7 +145,15 @@ def run_cell(
         "bundle": os.path.relpath(bundle_path, ROOT),
     }
     write_text(result_path, json.dumps(result, indent=2) + "\n")
+    stored = stored_result(out)
+    if stored is not None:
+        write_text(stored, json.dumps(result, indent=2) + "\n")
     return result
+
+
+def stored_result(out: Path) -> Path | None:
+    """The committed copy of a paper-scale cell's result (none for a --quick cell)."""
+    return CELL_RESULTS / f"{out.name}.json" if out.parent == RUNS and RUNS.name == "minatar" else None
 
 
 def _updates_done(out: Path) -> int:
@@ -212,13 +224,19 @@ def grid_cells(seeds: int, frozen_seeds: int):
 
 
 def read_results(prefix: str = "") -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(RUNS.glob(f"{prefix}*/result.json"))]
+    """Every finished cell whose name starts with `prefix`: the run folder's and the committed copies."""
+    found = {p.parent.name: p for p in RUNS.glob(f"{prefix}*/result.json")}
+    if RUNS.name == "minatar":
+        for p in CELL_RESULTS.glob(f"{prefix}*.json"):
+            found.setdefault(p.stem, p)
+    return [json.loads(found[name].read_text()) for name in sorted(found)]
 
 
-def write_grid_report(command: str) -> Path:
+def write_grid_report(command: str, total: int | None = None) -> Path:
     import numpy as np
 
     results = [r for game in GAMES for r in read_results(f"{game}-")]  # not the sweep's "lr-" cells
+    progress = f"Cells finished: {len(results)} of {total}." if total else f"Cells finished: {len(results)}."
     lines = [
         "# EvA-RL on MinAtar: return and predictor error",
         "",
@@ -230,10 +248,10 @@ def write_grid_report(command: str) -> Path:
         "Over several seeds a cell shows mean ± standard error.",
         "",
         "Full-episode return: the final policy over 64 episodes of the environment's own length (1000, Freeway 2500).",
-        "steps/s: the cell's training steps over its wall time. It is not a clean speed for cells that shared the CPU",
-        "with other work or were paused (the freeway and spaceinvaders frozen cells, breakout seed 1, "
-        "and every cell after asterix seed 1); the",
-        "clean speed comparison is `benchmarks/throughput.py`.",
+        "steps/s: the cell's training steps over its wall time; a cell that shared the CPU with other work or was",
+        "paused shows less than its clean speed. The clean speed comparison is `benchmarks/throughput.py`.",
+        "The objective is docs/objective.md's (beta on the policy-gradient term's scale).",
+        progress,
         "",
         "| game | predictor | beta | seeds | final return (200-step episodes) | normalized | full-episode return "
         "| predictor MAE | J (MC) | J_hat | steps/s |",
@@ -566,13 +584,20 @@ def main() -> None:
             if args.max_cells is not None and index >= args.max_cells:
                 break
             out = grid_cell(game, beta, seed, mode)
+            frozen_source = grid_cell(game, 0.0, 0) / "seed-0.ckpt"
+            stored = stored_result(out)
+            finished = (out / "result.json").exists() or (stored is not None and stored.exists())
+            if mode == "frozen" and not finished and not frozen_source.exists():
+                # a fresh checkout has the beta = 0 cell's result but not its bundle
+                print(f"{out.name}: skipped, its frozen predictor {frozen_source} is not here", flush=True)
+                continue
             result = run_cell(out, game, beta, seed, args.steps, mode=mode)
             print(
                 f"{out.name}: return {result['final_return']:.2f}, predictor MAE {result['predictor_mae']:.3f} "
                 f"({result['steps_per_s']:,.0f} steps/s)",
                 flush=True,
             )
-            write_grid_report(command)
+            write_grid_report(command, total=len(list(grid_cells(args.seeds, args.frozen_seeds))))
     elif args.command == "reference":
         command = (
             f"python benchmarks/minatar.py reference --steps {args.steps} --advantages {args.advantages} "
@@ -605,7 +630,10 @@ def main() -> None:
         print(ship())
     else:
         print(
-            write_grid_report("python benchmarks/minatar.py grid --steps 10000000 --seeds 3 --frozen-seeds 1"),
+            write_grid_report(
+                "python benchmarks/minatar.py grid --steps 10000000 --seeds 3 --frozen-seeds 1",
+                total=len(list(grid_cells(3, 1))),
+            ),
             write_lr_report("python benchmarks/minatar.py lr-sweep --steps 2000000 --lrs 0.0025 0.005 0.01"),
         )
 
