@@ -49,9 +49,10 @@ class PolicyQuality:
 
 def policy_quality(transitions, rewards, mu, gamma: float, m: jax.Array, policy: jax.Array) -> PolicyQuality:
     values = discounted_values(transitions, rewards, policy, gamma)
-    return PolicyQuality(
-        j=mu @ values, j_hat=mu @ (m @ values), zeta_squared=values @ predictability_quadratic(m, mu) @ values
-    )
+    # zeta^2 = V^T Q V written as mu^T ((I - M) V)^2: the same number, but a sum of squares cannot
+    # round below zero where V is (near) constant, as the quadratic form can.
+    residual = values - m @ values
+    return PolicyQuality(j=mu @ values, j_hat=mu @ (m @ values), zeta_squared=mu @ (residual * residual))
 
 
 def soft_predictability_policy(
@@ -85,4 +86,10 @@ def relaxed_upper_bound(q: jax.Array, mu: jax.Array, zeta: jax.Array) -> jax.Arr
     averages values predicts a constant exactly) and mu^T 1 = 1, so the relaxed problem is
     unbounded (as section 3.1 says of the soft problem) and this number bounds nothing in general;
     the benchmark reports how often it fails."""
-    return zeta * jnp.sqrt(mu @ jnp.linalg.pinv(q) @ mu)
+    # mu^T Q^+ mu from Q's eigendecomposition (Q is symmetric PSD): a sum of non-negative terms over
+    # the eigenvalues above pinv's cut-off, where pinv's product rounded below zero on some CPUs.
+    eigenvalues, vectors = jnp.linalg.eigh(q)
+    cutoff = 10 * q.shape[0] * jnp.finfo(q.dtype).eps * jnp.max(jnp.abs(eigenvalues))
+    kept = eigenvalues > cutoff
+    projections = vectors.T @ mu
+    return zeta * jnp.sqrt(jnp.sum(jnp.where(kept, projections**2 / jnp.where(kept, eigenvalues, 1.0), 0.0)))
