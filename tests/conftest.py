@@ -28,6 +28,14 @@ _RUN_CACHE = "EVAGATE_TEST_RUN_CACHE_DIR"
 os.environ.setdefault(_RUN_CACHE, tempfile.mkdtemp(prefix="evagate-test-cache-"))
 os.environ["EVAGATE_CACHE_DIR"] = os.environ[_RUN_CACHE]
 
+# The suite compiles a few hundred programs and runs most of them for a handful of steps, so XLA's
+# LLVM optimisation costs more than it saves: without it a Brax zoo build compiles in half the time
+# (110 s -> 56 s here). The product keeps XLA's defaults; EVAGATE_TEST_FULL_OPTIMIZATION=1 keeps
+# them in the tests too. Subprocesses inherit the flags with the environment.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if not os.environ.get("EVAGATE_TEST_FULL_OPTIMIZATION") and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
 
 def release_compiled_kernels() -> None:
     """Drop every compiled kernel JAX and evagate hold. Each XLA:CPU executable keeps memory
