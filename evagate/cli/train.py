@@ -74,6 +74,14 @@ def train(
         ),
     ] = 0,
     population_every: Annotated[int, typer.Option(min=1, help="updates between rounds of copies")] = 5,
+    predictor_every: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            help="fit the co-learned predictor on every n-th update only (1: every update, Algorithm 1; "
+            "faster for one seed, and changes the algorithm: benchmarks/results/predictor-every.md)",
+        ),
+    ] = 1,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="updates between checkpoints")] = 50,
     resume: Annotated[bool, typer.Option(help="continue the run in OUT from its checkpoint")] = False,
     devices: Annotated[
@@ -110,6 +118,8 @@ def train(
             config["num_envs"] = envs
         if population_copies:
             config.update(population_copies=population_copies, population_every=population_every)
+        if predictor_every != 1:
+            config["predictor_every"] = predictor_every
         spec = training_spec(
             ctx,
             beta=parse_betas(beta),

@@ -42,6 +42,9 @@ class TrainConfig:
     predictor_lr: float = 1e-3
     predictor_batch: int = 256
     predictor_updates: int = 5  # N_pred
+    # The predictor is fitted on every n-th update only (1: Algorithm 1's every update). A lever for
+    # speed that changes the algorithm: benchmarks/results/predictor-every.md measures its return and MAE.
+    predictor_every: int = 1
     buffer_policies: int = 32  # m: the predictor fits the data of the m newest policies
     episodes_per_policy: int = 64  # at most this many finished episodes are kept per update
     warmup_samples: int = 1024  # buffer entries before the predictor (and the penalty) start
@@ -80,6 +83,10 @@ class TrainConfig:
     max_epsilon: float = 0.8  # its uniform-mixing weight uniform on [0, max_epsilon]
     max_noise: float = 0.5  # its parameter noise uniform on [0, max_noise] leaf standard deviations
 
+    def __post_init__(self) -> None:
+        if self.predictor_every < 1:
+            raise ValueError(f"predictor_every must be at least 1, not {self.predictor_every}")
+
     @property
     def num_updates(self) -> int:
         return max(1, self.total_timesteps // (self.num_envs * self.num_steps))
@@ -104,6 +111,7 @@ _LATER_FIELDS = {
     "max_temperature": 4.0,
     "max_epsilon": 0.8,
     "max_noise": 0.5,
+    "predictor_every": 1,
 }
 PAIRINGS = ("end", "centre")
 

@@ -307,7 +307,8 @@ def update_step(
     ready = buffer.valid.sum() >= config.warmup_samples
 
     # 3a. Predictor updates (Eq. 44) on the m newest policies' data (and the copies').
-    do_fit = ready & config.co_learn
+    # Under vmapped seeds lax.cond computes both branches, so skipped fits save time for one seed only.
+    do_fit = ready & config.co_learn & (state.update % config.predictor_every == 0)
     if config.co_learn and config.predictor_updates > 0:
         (predictor_params, predictor_opt), pred_losses = fit_predictor(
             parts, state.predictor_params, state.predictor_opt, fit_pool(buffer, state.population), pred_key, do_fit

@@ -1,0 +1,103 @@
+"""The predictor fitted on every n-th update only (`TrainConfig.predictor_every`): its effect on
+return and predictor MAE, beside the paper's every-update fit.
+
+    python benchmarks/predictor_every.py [--steps 2000000] [--seeds 3] [--every 1 10]
+
+Per game (Breakout, Asterix) and n: EvA-RL (beta 0.01, co-learned), the seeds vmapped in one job
+(under vmap both branches of the fit's lax.cond run, so this job's wall time is not the speed of
+a lone seed; `benchmarks/throughput.py` measures that). Final return: the training episodes of
+the last 20 updates; predictor MAE: |psi(s_D; Xi_A) - V(s_D)| over 64 start states, V by 256 Monte
+Carlo rollouts each (as in benchmarks/minatar.py). Each (game, n) is cached under
+runs/benchmarks/predictor-every/ (the same command resumes); writes
+benchmarks/results/predictor-every.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, ROOT, cached_json, mean_se, write_text  # noqa: E402
+from minatar import LAST_UPDATES, monte_carlo_truth  # noqa: E402
+
+RUNS = ROOT / "runs" / "benchmarks" / "predictor-every"
+GAMES = ("breakout", "asterix")
+
+
+def run_cell(game: str, every: int, steps: int, seeds: int) -> list[dict]:
+    """Train (or resume) the seeds of one (game, n) and evaluate each seed's final pair."""
+    import jax
+    import numpy as np
+
+    from evagate.bundle import load_bundle
+    from evagate.evaluation.measure import SuiteContext, measure_behaviour
+    from evagate.suite import load_suite
+    from evagate.train.driver import TrainSpec, config_for_suite, run_training
+
+    ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{game}.yaml"))
+    config = config_for_suite(ctx, total_timesteps=steps, beta=0.01, predictor_every=every)
+    out = RUNS / f"{game}-every{every}-s{seeds}-{steps}"
+    bundles = run_training(
+        TrainSpec(config=config, seed=0, num_seeds=seeds, checkpoint_every=50), ctx, out, resume=True
+    )
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    results = []
+    for seed, bundle_path in enumerate(bundles):
+        tail = [r for r in rows if r["seed"] == seed][-LAST_UPDATES:]
+        finished = sum(r["episodes"] for r in tail)
+        bundle = load_bundle(bundle_path)
+        key = jax.random.PRNGKey(10_000 + seed)
+        behaviour = measure_behaviour(bundle, ctx, key)
+        truth, predicted = monte_carlo_truth(bundle, ctx, behaviour, jax.random.fold_in(key, 1))
+        results.append(
+            {
+                "seed": seed,
+                "final_return": sum(r["episodic_return"] * r["episodes"] for r in tail) / max(finished, 1),
+                "predictor_mae": float(np.mean(np.abs(predicted - truth))),
+                "j_true": float(truth.mean()),
+                "j_hat": float(predicted.mean()),
+            }
+        )
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=2_000_000)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--every", type=int, nargs="+", default=[1, 10])
+    args = parser.parse_args()
+    command = f"python benchmarks/predictor_every.py --steps {args.steps} --seeds {args.seeds} --every " + " ".join(
+        str(n) for n in args.every
+    )
+    lines = [
+        "# The predictor fitted on every n-th update: return and predictor MAE",
+        "",
+        f"Command: `{command}` (2-core CPU). EvA-RL, beta 0.01, co-learned predictor (appendix D sizes),",
+        f"{args.steps:,} steps, seeds 0-{args.seeds - 1}; n = 1 is Algorithm 1 (a fit of 5 predictor steps every update).",
+        "Final return: training episodes of the last 20 updates. Predictor MAE: |psi(s_D; Xi_A) - V(s_D)| over",
+        "64 start states, V by 256 Monte Carlo rollouts each. Mean ± standard error over the seeds.",
+        "",
+        "| game | n | final return | predictor MAE | J (MC) | J_hat |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for game in GAMES:
+        for every in args.every:
+            cell = cached_json(
+                RUNS / f"{game}-every{every}-s{args.seeds}-{args.steps}.json",
+                lambda game=game, every=every: run_cell(game, every, args.steps, args.seeds),
+            )
+            print(f"{game} every {every}: {cell}", flush=True)
+            lines.append(
+                f"| {game} | {every} | {mean_se([r['final_return'] for r in cell], digits=2)} | "
+                f"{mean_se([r['predictor_mae'] for r in cell])} | {mean_se([r['j_true'] for r in cell], digits=2)} | "
+                f"{mean_se([r['j_hat'] for r in cell], digits=2)} |"
+            )
+    write_text(RESULTS / "predictor-every.md", "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
