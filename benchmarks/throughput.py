@@ -6,8 +6,9 @@ Each case runs in its own process (so peak RSS is its own): raw environment step
 actions (the same batch: 64 envs x 100 steps, automatic resets), a PureJaxRL-style reference A2C
 written in this file (`reference_a2c`: the same network, loss and optimizer in one small jitted
 update, a floor), A2C (beta = 0, no predictor updates), A2C with the co-learned predictor
-(beta = 0), and EvA-RL (beta = 0.01, co-learned).
-The cases are interleaved `--repeats` times (case 1, 2, ..., 5, then again), so a slow minute of
+(beta = 0), EvA-RL (beta = 0.01, co-learned), and EvA-RL with the predictor fitted on every 10th
+update only (`train --predictor-every 10`, not the paper's setting).
+The cases are interleaved `--repeats` times (case 1, 2, ..., 6, then again), so a slow minute of
 the machine falls on every case alike; each case's median is reported, beside its range.
 Prints env-steps/s (after compilation), peak RSS, and the ratios beside their targets
 (EvA-RL >= 0.85x A2C; A2C >= 1.0x the reference and >= 0.33x raw), and writes
@@ -36,7 +37,10 @@ CASES = {
     "A2C (beta 0, no predictor)": dict(beta=0.0, predictor_updates=0),
     "A2C (beta 0, co-learned predictor)": dict(beta=0.0),
     "EvA-RL (beta 0.01, co-learned)": dict(beta=0.01),
+    # Not the paper's setting: the predictor fitted on every 10th update (train --predictor-every 10)
+    "EvA-RL, predictor fitted every 10th update": dict(beta=0.01, predictor_every=10),
 }
+EVERY_10 = "EvA-RL, predictor fitted every 10th update"
 
 
 def reference_a2c(env, env_params, config):
@@ -180,8 +184,10 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
     reference = results["reference A2C (PureJaxRL-style, in this file)"]["steps_per_s"]
     a2c = results["A2C (beta 0, no predictor)"]["steps_per_s"]
     eva = results["EvA-RL (beta 0.01, co-learned)"]["steps_per_s"]
+    every = results[EVERY_10]["steps_per_s"]
     ratios = (
-        f"EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85); A2C / reference A2C = {a2c / reference:.2f} (target >= 1.0); "
+        f"EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85; fitted every 10th update: {every / a2c:.2f}); "
+        f"A2C / reference A2C = {a2c / reference:.2f} (target >= 1.0); "
         f"A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33)."
     )
     print(ratios)
