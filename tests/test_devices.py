@@ -105,8 +105,8 @@ def test_two_processes_train_one_sharded_run_together(tmp_path):
     import json
 
     # The jittable gridworld, three updates of 16 envs x 100 steps: they never reach the predictor's
-    # warm-up, so the penalty could not act; beta 0 leaves it out of the program, which compiles
-    # faster (the sharded penalty is the test above's).
+    # warm-up, so the penalty could not act; beta 0 leaves it out of the program and a one-layer
+    # predictor shortens it, which compiles faster (the sharded penalty is the test above's).
     common = [
         "-m",
         "evagate",
@@ -122,6 +122,8 @@ def test_two_processes_train_one_sharded_run_together(tmp_path):
         "2",
         "--beta",
         "0",
+        "--predictor-layers",
+        "1",
         "--checkpoint-every",
         "3",
     ]
@@ -171,3 +173,6 @@ def test_two_processes_train_one_sharded_run_together(tmp_path):
     assert [r["episodic_return"] for r in multi] == [r["episodic_return"] for r in single]
     np.testing.assert_allclose([r["loss"] for r in multi], [r["loss"] for r in single], rtol=1e-4, atol=1e-6)
     assert (tmp_path / "multi" / "seed-0.ckpt").is_dir() and (tmp_path / "multi" / "seed-1.ckpt").is_dir()
+    from evagate.bundle import load_bundle
+
+    assert load_bundle(tmp_path / "multi" / "seed-0.ckpt").predictor.config()["num_layers"] == 1  # --predictor-layers

@@ -74,6 +74,10 @@ def train(
         ),
     ] = 0,
     population_every: Annotated[int, typer.Option(min=1, help="updates between rounds of copies")] = 5,
+    predictor_layers: Annotated[
+        Optional[int],
+        typer.Option(min=1, help="transformer layers of the co-learned predictor (default 4, appendix D)"),
+    ] = None,
     predictor_every: Annotated[
         int,
         typer.Option(
@@ -118,6 +122,8 @@ def train(
             config["num_envs"] = envs
         if population_copies:
             config.update(population_copies=population_copies, population_every=population_every)
+        if predictor_layers is not None:
+            config["predictor_layers"] = predictor_layers
         if predictor_every != 1:
             config["predictor_every"] = predictor_every
         spec = training_spec(
