@@ -93,9 +93,9 @@ def run_cell(
     from evagate.train.driver import TrainSpec, config_for_suite, run_training
 
     result_path = out / "result.json"
-    for done in (result_path, stored_result(out)):
-        if done is not None and done.exists():
-            return json.loads(done.read_text())
+    done = finished_result(out)
+    if done is not None:
+        return json.loads(done.read_text())
     suite = ROOT / "suites" / f"{game}.yaml"
     ctx = SuiteContext.build(load_suite(suite))
     overrides = dict(total_timesteps=steps, beta=beta, co_learn=mode == "co-learn")
@@ -154,6 +154,14 @@ def run_cell(
 def stored_result(out: Path) -> Path | None:
     """The committed copy of a paper-scale cell's result (none for a --quick cell)."""
     return CELL_RESULTS / f"{out.name}.json" if out.parent == RUNS and RUNS.name == "minatar" else None
+
+
+def finished_result(out: Path) -> Path | None:
+    """The cell's result file, in its run folder or committed, if the cell has finished."""
+    for path in (out / "result.json", stored_result(out)):
+        if path is not None and path.exists():
+            return path
+    return None
 
 
 def _updates_done(out: Path) -> int:
@@ -580,14 +588,13 @@ def main() -> None:
             _use_quick_layout()
             args.steps, args.seeds, args.frozen_seeds = 500_000, 1, 1
             command = "python benchmarks/minatar.py grid --quick"
-        for index, (game, beta, seed, mode) in enumerate(grid_cells(args.seeds, args.frozen_seeds)):
+        cells = list(grid_cells(args.seeds, args.frozen_seeds))
+        for index, (game, beta, seed, mode) in enumerate(cells):
             if args.max_cells is not None and index >= args.max_cells:
                 break
             out = grid_cell(game, beta, seed, mode)
             frozen_source = grid_cell(game, 0.0, 0) / "seed-0.ckpt"
-            stored = stored_result(out)
-            finished = (out / "result.json").exists() or (stored is not None and stored.exists())
-            if mode == "frozen" and not finished and not frozen_source.exists():
+            if mode == "frozen" and finished_result(out) is None and not frozen_source.exists():
                 # a fresh checkout has the beta = 0 cell's result but not its bundle
                 print(f"{out.name}: skipped, its frozen predictor {frozen_source} is not here", flush=True)
                 continue
@@ -597,7 +604,7 @@ def main() -> None:
                 f"({result['steps_per_s']:,.0f} steps/s)",
                 flush=True,
             )
-            write_grid_report(command, total=len(list(grid_cells(args.seeds, args.frozen_seeds))))
+            write_grid_report(command, total=len(cells))
     elif args.command == "reference":
         command = (
             f"python benchmarks/minatar.py reference --steps {args.steps} --advantages {args.advantages} "

@@ -37,10 +37,9 @@ CASES = {
     "A2C (beta 0, no predictor)": dict(beta=0.0, predictor_updates=0),
     "A2C (beta 0, co-learned predictor)": dict(beta=0.0),
     "EvA-RL (beta 0.01, co-learned)": dict(beta=0.01),
-    # Not the paper's setting: the predictor fitted on every 10th update (train --predictor-every 10)
-    "EvA-RL, predictor fitted every 10th update": dict(beta=0.01, predictor_every=10),
 }
 EVERY_10 = "EvA-RL, predictor fitted every 10th update"
+CASES[EVERY_10] = dict(beta=0.01, predictor_every=10)  # not the paper's setting: train --predictor-every 10
 
 
 def reference_a2c(env, env_params, config):
