@@ -1,8 +1,8 @@
 """`evagate train --devices N`: seeds (or, for one seed, its environments) sharded over two CPU
-devices give the single-device run's episodes exactly, its losses to 1e-4 and its weights to less
-than one Adam step (XLA compiles a one-seed per-device program, which rounds differently from the
-two-seed one, as a lone seed does against vmapped seeds in test_train.py). JAX fixes its device
-count when it starts, so the two-device process is a subprocess."""
+devices give the single-device run's episodes exactly, its losses to 1e-4 and its weights to 1e-5
+(XLA compiles a one-seed per-device program, which rounds differently from the two-seed one, as a
+lone seed does against vmapped seeds in test_train.py). JAX fixes its device count when it starts,
+so the two-device process is a subprocess; it inherits the tests' XLA flags."""
 
 from __future__ import annotations
 
@@ -41,10 +41,14 @@ SCRIPT = textwrap.dedent("""
         result[devices] = [load_bundle(b) for b in bundles]
         rows = (out / f"d{devices}" / "metrics.jsonl").read_text()
         result[f"rows{devices}"] = rows
-    param_gap = max(float(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)).max())
-                    for a, b in zip(result[1], result[2])
-                    for x, y in zip(jax.tree_util.tree_leaves((a.policy_params, a.predictor_params)),
-                                    jax.tree_util.tree_leaves((b.policy_params, b.predictor_params))))
+    def weights(bundle):
+        # An attention key bias adds q.b to every key's logit alike, so the softmax ignores it: its
+        # gradient is rounding noise, which Adam scales up to full steps. It is left out of the gap.
+        leaves = jax.tree_util.tree_flatten_with_path((bundle.policy_params, bundle.predictor_params))[0]
+        return [np.asarray(x, np.float64) for path, x in leaves
+                if not jax.tree_util.keystr(path).endswith("['key']['bias']")]
+    param_gap = max(float(np.abs(x - y).max())
+                    for a, b in zip(result[1], result[2]) for x, y in zip(weights(a), weights(b)))
     rows1, rows2 = ([json.loads(line) for line in result[f"rows{d}"].splitlines()] for d in (1, 2))
     # One seed on two devices: its 16 environments are split, 8 per device.
     one = TrainSpec(config=config, seed=0, num_seeds=1, checkpoint_every=6)
@@ -68,7 +72,8 @@ SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_two_cpu_devices_give_the_single_device_run(tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
     result = subprocess.run(
         [sys.executable, "-c", SCRIPT, str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600
     )
@@ -79,9 +84,9 @@ def test_two_cpu_devices_give_the_single_device_run(tmp_path):
     single, sharded = outcome["returns"]
     assert single == sharded and len(single) == 2 * 12 and outcome["penalty_active"]
     np.testing.assert_allclose(outcome["losses"][1], outcome["losses"][0], rtol=1e-4, atol=1e-6)
-    # Adam divides by the gradient's running scale, so rounding noise in a near-zero gradient can move
-    # a weight by up to one step (lr 5e-3); no weight differs by more than that (measured: 1.2e-3).
-    assert outcome["param_gap"] < 5e-3
+    # Every weight but the attention key biases (left out: see the script) agrees to rounding
+    # (measured: 1.5e-7 with the tests' XLA flags, 2.2e-7 with XLA's defaults).
+    assert outcome["param_gap"] < 1e-5, outcome["param_gap"]
     assert "cannot be split evenly over 2 devices" in outcome["refused"]
     # Environments split over the devices: XLA partitions the update, and the losses agree to 1e-4.
     env_single, env_sharded = outcome["env_returns"]
