@@ -13,8 +13,8 @@ import pytest
 from conftest import ROOT, release_compiled_kernels, suite_variant
 from evagate.bundle import load_bundle
 from evagate.nets.gaussian import GaussianMLPPolicy, MixedGaussianPolicy, gaussian_log_prob
-from evagate.nets.kinds import action_fingerprint
-from evagate.nets.policy import CategoricalMLPPolicy, MixedCategoricalPolicy
+from evagate.nets.kinds import action_fingerprint, policy_from_config
+from evagate.nets.policy import CategoricalMLPPolicy, MixedCategoricalPolicy, shared_kernel_form
 from evagate.population.zoo import ZooRecipe, group_splits, member_specs, with_temperature
 from evagate.suite import load_suite
 
@@ -165,6 +165,74 @@ def test_gaussian_perturbations_scale_the_std_and_mix_with_the_box():
     np.testing.assert_allclose(float(np.exp(mixed.log_prob(params, obs[0], outside))), 0.6 * gauss(outside), rtol=1e-5)
     with pytest.raises(TypeError):
         MixedGaussianPolicy(**policy.config(), favoured_action=(2.0, 0.0), favour=0.5)
+
+
+def test_a_mixture_in_its_kernel_form_acts_as_its_stored_form():
+    """`shared_kernel_form` moves the mixing weights into the parameters: the mixtures of one base
+    become one policy, each acting by its own weights (expected values from the base's outputs)."""
+    policy = CategoricalMLPPolicy(observation_shape=(4,), num_actions=3, hidden=8, layers=2)
+    params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
+    params["params"]["Dense_4"]["bias"] = np.array([1.0, 0.0, -1.0], np.float32)
+    obs = np.array([0.5, -0.2, 0.1, 1.0], np.float32)
+    base = np.asarray(jax.nn.softmax(policy.logits_and_value(params, obs)[0]))
+    value = float(policy.value(params, obs))
+    shared_forms = set()
+    for epsilon, favour, favoured in [(0.3, 0.2, 2), (0.0, 0.5, 1), (1.0, 0.0, 0), (0.0, 0.0, 0)]:
+        mixed = MixedCategoricalPolicy(**policy.config(), epsilon=epsilon, favoured_action=favoured, favour=favour)
+        shared, shared_params = shared_kernel_form(mixed, params)
+        shared_forms.add(shared)
+        expected = (1 - epsilon - favour) * base + epsilon / 3 + favour * np.eye(3)[favoured]
+        np.testing.assert_allclose(np.asarray(shared.action_probs(shared_params, obs)), expected, rtol=1e-6)
+        log_pi, _, shared_value = shared.evaluate(shared_params, obs, np.int32(1))
+        np.testing.assert_allclose(float(log_pi), np.log(expected[1]), rtol=1e-5)
+        assert float(shared_value) == pytest.approx(value, rel=1e-6)
+    assert len(shared_forms) == 1
+
+    gaussian = GaussianMLPPolicy(observation_shape=(3,), action_dim=2, hidden=8, layers=1)
+    g_params = jax.device_get(gaussian.init(jax.random.PRNGKey(0)))
+    g_obs = np.array([0.3, -1.0, 2.0], np.float32)
+    mean, std = (np.asarray(x) for x in gaussian.action_moments(g_params, g_obs))
+    inside = np.array([0.2, -0.5], np.float32)
+    shared_forms = set()
+    for epsilon, favour in [(0.4, 0.5), (0.0, 0.5), (1.0, 0.0), (0.0, 0.0)]:
+        corner = np.array([1.0, -1.0])
+        mixed = MixedGaussianPolicy(**gaussian.config(), epsilon=epsilon, favoured_action=tuple(corner), favour=favour)
+        shared, shared_params = shared_kernel_form(mixed, g_params)
+        shared_forms.add(shared)
+        pulled = (1 - favour) * mean + favour * corner
+        density = (1 - epsilon) * float(np.exp(gaussian_log_prob(pulled, np.log(std), inside))) + epsilon / 4
+        np.testing.assert_allclose(float(np.exp(shared.log_prob(shared_params, g_obs, inside))), density, rtol=1e-5)
+        moments = np.concatenate([np.asarray(x) for x in shared.action_moments(shared_params, g_obs)])
+        stored = np.concatenate([np.asarray(x) for x in mixed.action_moments(g_params, g_obs)])
+        np.testing.assert_allclose(moments, stored, rtol=1e-6)
+        key = jax.random.PRNGKey(3)
+        np.testing.assert_allclose(
+            np.asarray(shared.action(shared_params, g_obs, key)),
+            np.asarray(mixed.action(g_params, g_obs, key)),
+            rtol=1e-6,
+        )
+    assert len(shared_forms) == 1
+    with pytest.raises(TypeError, match="weights_in_params"):  # the kernel form is never read from a bundle
+        policy_from_config("gaussian-mlp-mix", {**shared.config()})
+
+
+@pytest.mark.slow
+def test_the_mixtures_of_one_base_run_one_compiled_rollout():
+    from evagate.envs.registry import make_env
+    from evagate.envs.rollout import deployment_fn
+    from evagate.evaluation.rollouts import rollouts_for
+
+    env = make_env("gymnax:CartPole-v1")
+    policy = CategoricalMLPPolicy(observation_shape=env.observation_shape, num_actions=2, hidden=8, layers=1)
+    params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
+    rollouts, key = rollouts_for(env), jax.random.PRNGKey(5)
+    compiled_before = deployment_fn.cache_info().currsize
+    for epsilon, favour in [(0.5, 0.0), (0.0, 0.5), (0.2, 0.3)]:
+        mixed = MixedCategoricalPolicy(**policy.config(), epsilon=epsilon, favoured_action=1, favour=favour)
+        _, returns, _ = rollouts.deployment(mixed, params, key, 30, 0.99, 8)
+        own = deployment_fn(env, mixed, 30, 0.99, 8)(params, env.default_params(), key)[1]  # its own program
+        np.testing.assert_allclose(returns, np.asarray(own), rtol=1e-6)
+    assert deployment_fn.cache_info().currsize == compiled_before + 1 + 3  # one shared, three of their own
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ import numpy as np
 from evagate.envs.base import StoredStateError
 from evagate.envs.gymnasium_env import GymnasiumEnv
 from evagate.errors import EnvironmentSpecError, InputError, RuntimeFailure
-from evagate.nets.policy import Policy
+from evagate.nets.policy import Policy, shared_kernel_form
 from evagate.runtime.progress import advance
 
 POOL_SIZE = 32  # environments stepped together: one batched forward pass per step
@@ -69,6 +69,7 @@ def run_episodes(
     n = starts if isinstance(starts, int) else len(starts)
     seed_key, action_key = jax.random.split(key)
     seeds, episode_keys = _seeds(seed_key, n), jax.random.split(action_key, n)
+    policy, policy_params = shared_kernel_form(policy, policy_params)
     act = _batched_action_fn(policy)
     pool = [env.make() for _ in range(min(n, POOL_SIZE))]
     hook = None if isinstance(starts, int) else env.require_hook()
@@ -156,6 +157,7 @@ def sample_states(
         raise EnvironmentSpecError(str(exc), field="--env") from None
     seed_key, action_key, choice_key = jax.random.split(key, 3)
     seeds, episode_keys = _seeds(seed_key, episodes), jax.random.split(action_key, episodes)
+    policy, policy_params = shared_kernel_form(policy, policy_params)
     act = _batched_action_fn(policy)
     visited: list[dict[str, np.ndarray]] = []
     e = env.make()

@@ -1,6 +1,7 @@
 """How a suite's environments are rolled out: one seam, two implementations, chosen once per
 environment (`rollouts_for`). `JittedRollouts` runs the jitted kernels of `evagate.envs.rollout`,
-compiled ahead of time (the compile time is reported) and exported where exports are on;
+compiled ahead of time (the compile time is reported) and exported where exports are on, one per
+base kind for a zoo's mixtures (`shared_kernel_form`);
 `HostRollouts` runs the host-side loop of `evagate.envs.host_rollout` for gymnasium environments.
 Callers never ask which one they hold."""
 
@@ -19,7 +20,7 @@ from evagate.envs.gymnasium_env import GymnasiumEnv, is_host_side
 from evagate.envs.rollout import assessment_fn, deployment_fn, deployment_repeats_fn, query_states_fn
 from evagate.errors import EnvironmentSpecError
 from evagate.evaluation.sample import sample_start_states
-from evagate.nets.policy import Policy
+from evagate.nets.policy import Policy, shared_kernel_form
 from evagate.runtime.exported import exported_call
 
 Returns = tuple[np.ndarray, np.ndarray, float]  # (start or query observations, returns, compile seconds)
@@ -97,6 +98,7 @@ class JittedRollouts:
     jittable = True
 
     def assessment(self, policy, params, start_states, key, horizon, gamma, rollouts) -> Returns:
+        policy, params = shared_kernel_form(policy, params)
         fn = assessment_fn(self.env, policy, horizon, gamma, rollouts)
         export = {
             "kernel": "assessment",
@@ -112,11 +114,13 @@ class JittedRollouts:
         return np.asarray(start_obs), np.asarray(returns), compile_s
 
     def deployment(self, policy, params, key, horizon, gamma, episodes) -> Returns:
+        policy, params = shared_kernel_form(policy, params)
         fn = deployment_fn(self.env, policy, horizon, gamma, episodes)
         (query_obs, returns), compile_s = _timed_call(fn, params, self.env.default_params(), key)
         return np.asarray(query_obs), np.asarray(returns), compile_s
 
     def deployment_repeats(self, policy, params, key, horizon, gamma, states, repeats) -> Returns:
+        policy, params = shared_kernel_form(policy, params)
         fn = deployment_repeats_fn(self.env, policy, horizon, gamma, states, repeats)
         (query_obs, returns), compile_s = _timed_call(fn, params, self.env.default_params(), key)
         return np.asarray(query_obs), np.asarray(returns), compile_s
@@ -128,6 +132,7 @@ class JittedRollouts:
         return np.asarray(query_obs), compile_s
 
     def sample_states(self, policy, params, key, k, episodes, steps) -> Any:
+        policy, params = shared_kernel_form(policy, params)
         return sample_start_states(self.env, policy, params, key, k, episodes, steps)
 
 

@@ -5,7 +5,7 @@ perturbation for reference zoos."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import flax.linen as nn
@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax.linen.initializers import constant, orthogonal
 
-from evagate.nets.policy import config_of
+from evagate.nets.policy import MIXTURE, config_of
 
 
 class GaussianActorCritic(nn.Module):
@@ -132,12 +132,16 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
     """A Gaussian MLP policy pulled towards one favoured action and mixed with the uniform box
     policy: with probability epsilon the action is uniform on [-1, 1]^A, otherwise Gaussian with
     mean (1 - favour) mu(s) + favour a*. The continuous counterpart of `MixedCategoricalPolicy`
-    (degraded candidates in `evagate.population.zoo`); same parameters as its base."""
+    (degraded candidates in `evagate.population.zoo`); same parameters as its base.
+
+    `weights_in_params` marks the form a compiled kernel holds (`shared_kernel_form`): the weights
+    are read from the parameters, so the mixtures of one base share one program."""
 
     epsilon: float = 0.0
     favoured_action: tuple[float, ...] = ()
     favour: float = 0.0
     kind: str = "gaussian-mlp-mix"
+    weights_in_params: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -152,32 +156,62 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
     def config(self) -> dict[str, Any]:
         config = super().config()
         config["favoured_action"] = list(self.favoured_action)
+        if not self.weights_in_params:
+            config.pop("weights_in_params")  # the stored form: bundles keep their metadata
         return config
 
-    def _pulled_mean(self, mean: jax.Array) -> jax.Array:
-        if self.favour == 0.0:
+    def with_weights_in_params(self, params: dict[str, Any]) -> tuple[MixedGaussianPolicy, dict[str, Any]]:
+        favoured = self.favoured_action or (0.0,) * self.action_dim
+        weights = {
+            "epsilon": jnp.float32(self.epsilon),
+            "favour": jnp.float32(self.favour),
+            "favoured_action": jnp.asarray(favoured, jnp.float32),
+        }
+        shared = replace(self, epsilon=0.0, favour=0.0, favoured_action=(), weights_in_params=True)
+        return shared, {"policy": params, MIXTURE: weights}
+
+    def _mixing(self, params: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, Any]:
+        """(the base's parameters, epsilon, favour, favoured action `[A]`)."""
+        if not self.weights_in_params:
+            return params, self.epsilon, self.favour, self.favoured_action
+        weights = params[MIXTURE]
+        return params["policy"], weights["epsilon"], weights["favour"], weights["favoured_action"]
+
+    def _pulled_mean(self, mean: jax.Array, favour: Any, favoured_action: Any) -> jax.Array:
+        if not self.weights_in_params and favour == 0.0:
             return mean
-        return (1.0 - self.favour) * mean + self.favour * jnp.asarray(self.favoured_action, jnp.float32)
+        return (1.0 - favour) * mean + favour * jnp.asarray(favoured_action, jnp.float32)
+
+    def distribution_and_value(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """The Gaussian component's (mean before the pull `[..., A]`, log_std `[A]`, value `[...]`)."""
+        return super().distribution_and_value(self._mixing(params)[0], obs)
 
     def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        _, epsilon, favour, favoured_action = self._mixing(params)
         mean, log_std, value = self.distribution_and_value(params, obs)
         gauss_key, uniform_key, pick_key = jax.random.split(key, 3)
-        gaussian = self._pulled_mean(mean) + jnp.exp(log_std) * jax.random.normal(gauss_key, mean.shape)
+        gaussian = self._pulled_mean(mean, favour, favoured_action) + jnp.exp(log_std) * jax.random.normal(
+            gauss_key, mean.shape
+        )
         uniform = jax.random.uniform(uniform_key, mean.shape, minval=-1.0, maxval=1.0)
-        pick_uniform = jax.random.bernoulli(pick_key, self.epsilon, mean.shape[:-1])[..., None]
+        pick_uniform = jax.random.bernoulli(pick_key, epsilon, mean.shape[:-1])[..., None]
         return jnp.where(pick_uniform, uniform, gaussian), value
 
     def log_prob(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> jax.Array:
         """The mixture's density: (1 - epsilon) N(a; mean', std) + epsilon 2^-A on the box."""
+        _, epsilon, favour, favoured_action = self._mixing(params)
         mean, log_std, _ = self.distribution_and_value(params, obs)
-        gaussian = gaussian_log_prob(self._pulled_mean(mean), log_std, actions)
+        gaussian = gaussian_log_prob(self._pulled_mean(mean, favour, favoured_action), log_std, actions)
         inside = jnp.all(jnp.abs(actions) <= 1.0, axis=-1)
         uniform = jnp.where(inside, -self.action_dim * np.log(2.0), -jnp.inf)
-        if self.epsilon == 0.0:
-            return gaussian
-        return jnp.logaddexp(
-            np.log1p(-self.epsilon) + gaussian if self.epsilon < 1.0 else -jnp.inf, np.log(self.epsilon) + uniform
-        )
+        if not self.weights_in_params:
+            if epsilon == 0.0:
+                return gaussian
+            return jnp.logaddexp(
+                np.log1p(-epsilon) + gaussian if epsilon < 1.0 else -jnp.inf, np.log(epsilon) + uniform
+            )
+        # Traced weights: log(0) = -inf drops a component, as the branches above do.
+        return jnp.logaddexp(jnp.log1p(-epsilon) + gaussian, jnp.log(epsilon) + uniform)
 
     def evaluate(
         self, params: dict[str, Any], obs: jax.Array, actions: jax.Array
@@ -188,11 +222,11 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
 
     def action_moments(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         """The mixture's per-dimension action mean and standard deviation `[..., A]` each."""
+        _, epsilon, favour, favoured_action = self._mixing(params)
         mean, log_std, _ = self.distribution_and_value(params, obs)
-        pulled, var = self._pulled_mean(mean), jnp.exp(2.0 * log_std)
-        w = self.epsilon
-        mix_mean = (1.0 - w) * pulled
-        second = (1.0 - w) * (var + pulled**2) + w / 3.0
+        pulled, var = self._pulled_mean(mean, favour, favoured_action), jnp.exp(2.0 * log_std)
+        mix_mean = (1.0 - epsilon) * pulled
+        second = (1.0 - epsilon) * (var + pulled**2) + epsilon / 3.0
         return mix_mean, jnp.sqrt(jnp.maximum(second - mix_mean**2, 0.0))
 
 

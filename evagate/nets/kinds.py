@@ -128,6 +128,8 @@ def plugin_kind(kind: str) -> Any:
 def policy_from_config(kind: str, config: dict[str, Any]) -> Policy:
     """Rebuild a policy from its metadata. Raises KeyError / TypeError / ValueError on an unknown
     kind or config (`KindNotInstalled` for a plugin kind whose package is missing)."""
+    if "weights_in_params" in config:  # a compiled kernel's form (`shared_kernel_form`), never stored
+        raise TypeError("weights_in_params is not a field a bundle may set")
     if kind in POLICY_KINDS:
         return POLICY_KINDS[kind](**config)
     if "/" in kind:

@@ -21,7 +21,7 @@ the normalizer with a batch of observations; the identity for kinds without one)
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Protocol, cast
 
 import flax.linen as nn
@@ -58,6 +58,18 @@ def config_of(policy: Any) -> dict[str, Any]:
     config = asdict(policy)
     config.pop("kind")
     return config
+
+
+MIXTURE = "mixture"  # a compiled kernel's parameters: the mixing weights of a `*-mix` kind
+
+
+def shared_kernel_form(policy: Any, params: Any) -> tuple[Any, Any]:
+    """(policy, params) as a compiled rollout takes them. A mixture's weights move from the policy,
+    which keys the compiled program, into its parameters, which are traced, so every mixture of a
+    base (a zoo's epsilon and favour copies, whatever their values) runs one program. Other kinds
+    come back as they are."""
+    move = getattr(policy, "with_weights_in_params", None)
+    return move(params) if move is not None else (policy, params)
 
 
 @dataclass(frozen=True)
@@ -170,12 +182,16 @@ class CategoricalMLPPolicy:
 class MixedCategoricalPolicy(CategoricalMLPPolicy):
     """A categorical MLP policy mixed with the uniform policy (epsilon) and with one favoured
     action (favour): pi = (1 - epsilon - favour) softmax(logits) + epsilon / A + favour onehot(a*).
-    The degraded candidates a reference population holds (`evagate.population.zoo`); same parameters as its base."""
+    The degraded candidates a reference population holds (`evagate.population.zoo`); same parameters as its base.
+
+    `weights_in_params` marks the form a compiled kernel holds (`shared_kernel_form`): the weights
+    are read from the parameters, so the mixtures of one base share one program."""
 
     epsilon: float = 0.0
     favoured_action: int = 0
     favour: float = 0.0
     kind: str = "categorical-mlp-mix"
+    weights_in_params: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -184,13 +200,39 @@ class MixedCategoricalPolicy(CategoricalMLPPolicy):
         if not 0 <= self.favoured_action < self.num_actions:
             raise TypeError("favoured_action must be an action")
 
+    def config(self) -> dict[str, Any]:
+        config = super().config()
+        if not self.weights_in_params:
+            config.pop("weights_in_params")  # the stored form: bundles keep their metadata
+        return config
+
+    def with_weights_in_params(self, params: dict[str, Any]) -> tuple[MixedCategoricalPolicy, dict[str, Any]]:
+        weights = {
+            "epsilon": jnp.float32(self.epsilon),
+            "favour": jnp.float32(self.favour),
+            "favoured_action": jnp.int32(self.favoured_action),
+        }
+        shared = replace(self, epsilon=0.0, favour=0.0, favoured_action=0, weights_in_params=True)
+        return shared, {"policy": params, MIXTURE: weights}
+
+    def _mixing(self, params: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, Any]:
+        """(the base's parameters, epsilon, favour, favoured action)."""
+        if not self.weights_in_params:
+            return params, self.epsilon, self.favour, self.favoured_action
+        weights = params[MIXTURE]
+        return params["policy"], weights["epsilon"], weights["favour"], weights["favoured_action"]
+
     def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
-        learnt = jax.nn.softmax(self.logits_and_value(params, obs)[0])
-        favoured = jax.nn.one_hot(self.favoured_action, self.num_actions)
-        return (1.0 - self.epsilon - self.favour) * learnt + self.epsilon / self.num_actions + self.favour * favoured
+        base, epsilon, favour, favoured_action = self._mixing(params)
+        learnt = jax.nn.softmax(self.logits_and_value(base, obs)[0])
+        favoured = jax.nn.one_hot(favoured_action, self.num_actions)
+        return (1.0 - epsilon - favour) * learnt + epsilon / self.num_actions + favour * favoured
 
     def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
         return jax.random.categorical(key, jnp.log(self.action_probs(params, obs)))
+
+    def value(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        return super().value(self._mixing(params)[0], obs)
 
     def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self.action(params, obs, key), self.value(params, obs)

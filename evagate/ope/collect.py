@@ -19,7 +19,7 @@ import numpy as np
 
 from evagate.envs.base import EnvAdapter
 from evagate.envs.unroll import Step, unroll
-from evagate.nets.policy import Policy
+from evagate.nets.policy import Policy, shared_kernel_form
 from evagate.ope.data import LoggedData
 
 
@@ -91,8 +91,9 @@ def log_behaviour(
 ) -> LoggedData:
     """`episodes` trajectories of at most `horizon` steps of pi_b from the deployment start states."""
     env_params = env.with_time_limit(env.default_params(), horizon)
+    kernel_policy, kernel_params = shared_kernel_form(policy, policy_params)
     out = jax.device_get(
-        logged_episodes_fn(env, policy, horizon, episodes, float(epsilon))(policy_params, env_params, key)
+        logged_episodes_fn(env, kernel_policy, horizon, episodes, float(epsilon))(kernel_params, env_params, key)
     )
     behaviour = np.asarray(out["behaviour"], np.float32)
     continuous = env.action_space.kind == "continuous"

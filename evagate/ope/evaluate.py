@@ -20,7 +20,7 @@ import numpy as np
 from evagate.bundle import Bundle
 from evagate.errors import InputError
 from evagate.evaluation.measure import SuiteContext, check_policy_runs_in
-from evagate.nets.policy import DiscretePolicy
+from evagate.nets.policy import DiscretePolicy, shared_kernel_form
 from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_weights
 from evagate.ope.data import LoggedData
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
@@ -135,7 +135,8 @@ def _prepare_continuous(bundle: Bundle, data: LoggedData, obs, mask, rewards, t:
     """Ratios exp(log pi - log pi_b) and, for FQE's V, C actions sampled from pi at every state
     (a fixed key: the same data give the same estimate)."""
     actions = jnp.asarray(data.actions[:, :t])
-    log_pi, candidates = _continuous_policy_fn(bundle.policy)(bundle.policy_params, obs, actions, jax.random.PRNGKey(0))
+    policy, params = shared_kernel_form(bundle.policy, bundle.policy_params)
+    log_pi, candidates = _continuous_policy_fn(policy)(params, obs, actions, jax.random.PRNGKey(0))
     assert data.behaviour_log_probs is not None  # continuous data hold behaviour_log_probs (load_logged checks)
     log_behaviour = jnp.asarray(data.behaviour_log_probs[:, :t])
     ratios = jnp.where(mask, jnp.exp(log_pi - jnp.where(mask, log_behaviour, 0.0)), 1.0)

@@ -29,7 +29,7 @@ from evagate.evaluation.measure import SuiteContext
 from evagate.evaluation.rollouts import require_jittable
 from evagate.evaluation.sample import sample_start_states
 from evagate.nets.kinds import action_fingerprint
-from evagate.nets.policy import uniform_policy_for
+from evagate.nets.policy import shared_kernel_form, uniform_policy_for
 from evagate.nets.predictor import fingerprint_summary
 from evagate.population.manifest import check_zoo_fits, read_manifest
 
@@ -138,16 +138,17 @@ def design(
         pool_states=pool_states, baseline_rmse=cv_rmse(np.zeros((len(values), 1)), values, labels, len(values))
     )
     gamma = ctx.loaded.suite.assessment.gamma
+    kernel_forms = [shared_kernel_form(b.policy, b.policy_params) for b in bundles]
     for horizon in horizons:
         for m in rollouts:
             returns = np.stack(
                 [
                     np.asarray(
-                        assessment_fn(env, b.policy, horizon, gamma, m)(
-                            b.policy_params, params, pool_states, jax.random.fold_in(assess_key, i)
+                        assessment_fn(env, policy, horizon, gamma, m)(
+                            policy_params, params, pool_states, jax.random.fold_in(assess_key, i)
                         )[1]
                     ).mean(axis=1)
-                    for i, b in enumerate(bundles)
+                    for i, (policy, policy_params) in enumerate(kernel_forms)
                 ]
             )  # [P, pool]
             curve = []
