@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import ROOT, release_compiled_kernels, suite_variant
+from conftest import ROOT, release_compiled_kernels
 from evagate.bundle import load_bundle
 from evagate.nets.gaussian import GaussianMLPPolicy, MixedGaussianPolicy, gaussian_log_prob
 from evagate.nets.kinds import action_fingerprint, policy_from_config
@@ -394,7 +394,7 @@ def test_a_brax_zoo_perturbs_gaussian_policies_and_fits_a_moments_gate(cli, tmp_
     """Reacher, one 2-update run: its copies are Gaussian kinds (the temperature scales the std,
     the mixtures are gaussian-mlp-mix), every member is measured, and the neighbours fit reads
     their fingerprints as action moments; a candidate is then gated without error."""
-    reacher = ROOT / "suites" / "reacher.yaml"
+    reacher = ROOT / "tests" / "assets" / "reacher_short.yaml"  # 50-step episodes: the build runs in seconds
     folder = tmp_path / "reacher.zoo"
     built = cli(
         "zoo",
@@ -442,7 +442,7 @@ def test_a_brax_zoo_perturbs_gaussian_policies_and_fits_a_moments_gate(cli, tmp_
         "assess",
         folder / "policies" / "run7000-stage1-favour0.5.ckpt",
         "--suite",
-        suite_variant(tmp_path, reacher, predictor=None),
+        reacher,  # pins no predictor
         "--predictor",
         gate,
     )
