@@ -36,6 +36,17 @@ TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensiv
 if not os.environ.get("EVAGATE_TEST_FULL_OPTIMIZATION") and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
+# XLA's defaults for one program, whatever the flags: a test that runs one program for many steps
+# (a statistical check over a thousand runs) gains more from optimisation than it costs to compile.
+FULL_OPTIMIZATION = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expensive_passes": False}
+
+
+def compiled_with_full_optimization(fn, *args):
+    """`jax.jit(fn)` compiled for `args` with XLA's default optimisation."""
+    import jax
+
+    return jax.jit(fn).lower(*args).compile(FULL_OPTIMIZATION)
+
 
 def release_compiled_kernels() -> None:
     """Drop every compiled kernel JAX and evagate hold. Each XLA:CPU executable keeps memory

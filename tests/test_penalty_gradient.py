@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from conftest import compiled_with_full_optimization
 from evagate.envs.base import ActionSpace, EnvStep
 from evagate.train.config import TrainConfig
 from evagate.train.eva_a2c import batch_advantages, policy_objective
@@ -269,9 +270,10 @@ def batch_estimates():
     """Penalty-gradient estimates of RUNS training runs, MEASURED batches each, and the exact gradient."""
     transitions, rewards, phi, mu, theta = make_mdp(jax.random.PRNGKey(7))
     parts = training_parts(transitions, rewards, mu)
-    runs = jax.jit(jax.vmap(lambda k: training_estimates(k, parts, theta, phi)))
-    estimates = runs(jax.random.split(jax.random.PRNGKey(0), RUNS)).reshape(RUNS * MEASURED, N_STATES, N_ACTIONS)
-    exact = jax.grad(exact_penalty)(theta, transitions, rewards, phi, mu)
+    keys = jax.random.split(jax.random.PRNGKey(0), RUNS)
+    runs = compiled_with_full_optimization(jax.vmap(lambda k: training_estimates(k, parts, theta, phi)), keys)
+    estimates = runs(keys).reshape(RUNS * MEASURED, N_STATES, N_ACTIONS)
+    exact = jax.jit(jax.grad(exact_penalty))(theta, transitions, rewards, phi, mu)
     return np.asarray(estimates), np.asarray(exact)
 
 
@@ -283,12 +285,12 @@ def cosine(a, b):
 def test_exact_gradient_of_eq_13_is_what_the_linear_solve_says():
     """The exact side, checked by central differences on the closed form."""
     transitions, rewards, phi, mu, theta = make_mdp(jax.random.PRNGKey(7))
-    exact = jax.grad(exact_penalty)(theta, transitions, rewards, phi, mu)
+    exact = jax.jit(jax.grad(exact_penalty))(theta, transitions, rewards, phi, mu)
     eps = 1e-3
     bump = jnp.zeros_like(theta).at[2, 1].set(eps)
+    penalty = jax.jit(exact_penalty)
     numeric = (
-        exact_penalty(theta + bump, transitions, rewards, phi, mu)
-        - exact_penalty(theta - bump, transitions, rewards, phi, mu)
+        penalty(theta + bump, transitions, rewards, phi, mu) - penalty(theta - bump, transitions, rewards, phi, mu)
     ) / (2 * eps)
     np.testing.assert_allclose(exact[2, 1], numeric, rtol=2e-2, atol=1e-4)
     assert np.linalg.norm(exact) > 1e-2  # a gradient worth matching
