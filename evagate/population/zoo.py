@@ -201,7 +201,7 @@ def train_runs(
     require_jittable(ctx.deployment, "evagate zoo", str(ctx.loaded.path), "deployment.env")
     from evagate.nets.predictor import TransformerPredictor
 
-    config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False)
+    config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False, track_predictor=False)
     predictor = TransformerPredictor(
         num_states=ctx.k,
         observation_shape=ctx.deployment.observation_shape,
@@ -209,7 +209,7 @@ def train_runs(
         hidden_dim=config.predictor_hidden,
         num_layers=config.predictor_layers,
     )
-    frozen = predictor.init(jax.random.PRNGKey(0))  # never trained, and unused at beta 0
+    frozen = predictor.init(jax.random.PRNGKey(0))  # never trained, and left out of the program
     fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states, frozen)
     init = jax.jit(fns.init)
     # One seed at a time, stacked: a vmapped orthogonal initializer deadlocked XLA:CPU on 2 cores

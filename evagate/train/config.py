@@ -39,6 +39,9 @@ class TrainConfig:
     rollouts_per_state: int = 1  # M
     beta: float = 0.0
     co_learn: bool = True  # False: the predictor is frozen (given pre-trained parameters)
+    # False: plain A2C with the predictor left out of the program (no assessment rollouts, no
+    # pairing, no predictor MAE), as a reference zoo trains its runs. Needs beta 0 and co_learn False.
+    track_predictor: bool = True
     predictor_lr: float = 1e-3
     predictor_batch: int = 256
     predictor_updates: int = 5  # N_pred
@@ -86,6 +89,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.predictor_every < 1:
             raise ValueError(f"predictor_every must be at least 1, not {self.predictor_every}")
+        if not self.track_predictor and (self.beta > 0 or self.co_learn):
+            raise ValueError("a run without a predictor (track_predictor False) needs beta 0 and co_learn False")
 
     @property
     def num_updates(self) -> int:
@@ -112,6 +117,7 @@ _LATER_FIELDS = {
     "max_epsilon": 0.8,
     "max_noise": 0.5,
     "predictor_every": 1,
+    "track_predictor": True,
 }
 PAIRINGS = ("end", "centre")
 

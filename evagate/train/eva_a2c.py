@@ -295,15 +295,21 @@ def update_step(
     params = state.policy_params
 
     # 1. Assessment behaviour Xi_A (set 1) and, independently, trajectories for the scores (set 2).
-    xi_returns = assessment_returns(assessment_rollouts(parts, params, assess_key), config.assessment_gamma)  # [k]
+    if config.track_predictor:
+        xi_returns = assessment_returns(assessment_rollouts(parts, params, assess_key), config.assessment_gamma)  # [k]
+    else:  # plain A2C: nothing reads Xi_A
+        xi_returns = jnp.zeros(parts.k)
     score_rollouts = assessment_rollouts(parts, params, score_key) if config.beta > 0 else None
 
     # 2. The A2C batch, its advantages and its finished episodes.
     carry, batch = collect_batch(parts, state, xi_returns, step_key)
     advantages, targets = batch_advantages(config, batch, policy.value(params, carry.obs))  # [T, N]
     finished = finished_episodes(batch, state.episodes, config.episodes_per_policy)
-    predictor_mae = predictor_error(parts, state.predictor_params, finished)
-    buffer, calibration = store_finished(config, state.buffer, state.calibration, finished, state.update)
+    if config.track_predictor:
+        predictor_mae = predictor_error(parts, state.predictor_params, finished)
+        buffer, calibration = store_finished(config, state.buffer, state.calibration, finished, state.update)
+    else:
+        predictor_mae, buffer, calibration = jnp.float32(jnp.nan), state.buffer, state.calibration
     ready = buffer.valid.sum() >= config.warmup_samples
 
     # 3a. Predictor updates (Eq. 44) on the m newest policies' data (and the copies').

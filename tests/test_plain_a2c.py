@@ -1,0 +1,65 @@
+"""TrainConfig.track_predictor = False (how a reference zoo trains its runs): the predictor, its
+assessment rollouts and its pairing are left out of the program, and the policy trains as the same
+run with a frozen predictor at beta 0, whose predictor never acts on it."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from evagate.evaluation.measure import SuiteContext
+from evagate.nets.predictor import TransformerPredictor
+from evagate.suite import load_suite
+from evagate.train.config import TrainConfig
+from evagate.train.driver import config_for_suite
+from evagate.train.eva_a2c import make_train
+
+SUITE = ROOT / "tests" / "assets" / "gridworld_npz.yaml"
+UPDATES = 4
+
+
+def trained(track_predictor: bool):
+    ctx = SuiteContext.build(load_suite(SUITE))
+    config = config_for_suite(
+        ctx, num_envs=16, num_steps=20, beta=0.0, co_learn=False, predictor_layers=1, track_predictor=track_predictor
+    )
+    predictor = TransformerPredictor(
+        num_states=ctx.k,
+        observation_shape=ctx.deployment.observation_shape,
+        num_heads=config.predictor_heads,
+        hidden_dim=config.predictor_hidden,
+        num_layers=config.predictor_layers,
+    )
+    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states, predictor.init(jax.random.PRNGKey(1)))
+    state = fns.init(jax.random.PRNGKey(0))
+    update = jax.jit(fns.update)
+    rows = []
+    for _ in range(UPDATES):
+        state, metrics = update(state)
+        rows.append(jax.device_get(metrics))
+    return jax.device_get(state), rows
+
+
+@pytest.mark.slow
+def test_a_run_without_a_predictor_trains_the_policy_a_frozen_predictor_leaves_alone():
+    plain, plain_rows = trained(False)
+    frozen, frozen_rows = trained(True)
+    leaves = zip(
+        jax.tree_util.tree_leaves(plain.policy_params), jax.tree_util.tree_leaves(frozen.policy_params), strict=True
+    )
+    for a, b in leaves:
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    assert [r["episodic_return"] for r in plain_rows] == [r["episodic_return"] for r in frozen_rows]
+    # Nothing was paired or measured without the predictor; the frozen one was measured throughout.
+    assert int(np.asarray(plain.buffer.valid).sum()) == 0 < int(np.asarray(frozen.buffer.valid).sum())
+    assert all(np.isnan(r["predictor_mae"]) for r in plain_rows)
+    assert all(np.isfinite(r["predictor_mae"]) for r in frozen_rows)
+
+
+def test_a_run_without_a_predictor_refuses_a_penalty_or_a_fit():
+    with pytest.raises(ValueError, match="track_predictor"):
+        TrainConfig(beta=0.01, co_learn=False, track_predictor=False)
+    with pytest.raises(ValueError, match="track_predictor"):
+        TrainConfig(track_predictor=False)  # co-learning by default
