@@ -28,11 +28,12 @@ from evagate.train.driver import (
 )
 
 SUITE = ROOT / "suites" / "breakout.yaml"
+GRIDWORLD_SUITE = ROOT / "tests" / "assets" / "gridworld_npz.yaml"  # jittable, and quick to compile
 RANDOM_POLICY_RETURN = 0.45  # measured: a uniform policy scores 0.38-0.50 per Breakout episode
 
 
-# The small run of the vmapped seeds-and-betas test (a one-layer predictor: the claim is about the
-# vmapped cells, and the smaller program compiles faster).
+# The small run of the vmapped seeds-and-betas test, on the gridworld with a one-layer predictor:
+# the claim is about the vmapped cells, and the smaller program compiles faster.
 SEEDS_CONFIG = dict(
     predictor_layers=1,
     num_envs=16,
@@ -235,11 +236,12 @@ def test_frozen_predictor_stays_fixed_and_gives_feedback_from_the_start(run, spe
         np.testing.assert_array_equal(x, y)
 
 
-def test_seeds_and_betas_vmapped_in_one_job_each_reproduce_their_lone_run(ctx, tmp_path):
+def test_seeds_and_betas_vmapped_in_one_job_each_reproduce_their_lone_run(tmp_path):
     """`--seeds 2 --beta 0,0.01`: four cells (beta x seed) trained together. The (0.01, seed 1) cell
     gives seed 1 trained alone at 0.01: the same episodes and losses, past the warm-up into the
     penalty; the two seeds differ; the beta = 0 cells never apply the penalty (standard A2C); each
     cell gets its own bundle (with its own beta in the metadata) and the summary a row per beta."""
+    ctx = SuiteContext.build(load_suite(GRIDWORLD_SUITE))
     config = config_for_suite(ctx, **SEEDS_CONFIG)
     alone = TrainSpec(config=config, seed=1, num_seeds=1, checkpoint_every=12)
     sweep = replace(alone, seed=0, num_seeds=2, betas=(0.0, 0.01))
@@ -262,7 +264,16 @@ def test_seeds_and_betas_vmapped_in_one_job_each_reproduce_their_lone_run(ctx, t
     for seed in (0, 1):
         assert not any(r["penalty_active"] for r in cell[(0.0, seed)])
         assert all(r["penalty"] == 0.0 for r in cell[(0.0, seed)])
-    assert [r["episodic_return"] for r in cell[(0.0, 1)]] != [r["episodic_return"] for r in cell[(0.01, 1)]]
+    # The penalty moved the policy: the same seed's weights differ between the two betas (its
+    # gridworld episodes may not, in 12 updates).
+    unpenalized, penalized = (
+        load_bundle(tmp_path / "sweep" / b / "seed-1.ckpt").policy_params for b in ("beta0", "beta0.01")
+    )
+    gap = max(
+        float(np.abs(np.asarray(a) - np.asarray(b)).max())
+        for a, b in zip(jax.tree_util.tree_leaves(unpenalized), jax.tree_util.tree_leaves(penalized), strict=True)
+    )
+    assert gap > 1e-4, gap  # measured: 4.6e-3
     assert [load_bundle(p).metadata.training["config"]["beta"] for p in bundles] == [0.0, 0.0, 0.01, 0.01]
     summary = (tmp_path / "sweep" / "summary.md").read_text()
     assert "| 0 | 2 |" in summary and "| 0.01 | 2 |" in summary
