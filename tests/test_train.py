@@ -68,6 +68,7 @@ def spec(ctx) -> TrainSpec:
         predictor_batch=64,
         buffer_policies=16,
         episodes_per_policy=32,
+        predictor_layers=2,  # the claims are the trainer's; a shallower predictor compiles faster
     )
     return TrainSpec(config=config, seed=0, num_seeds=1, checkpoint_every=20)
 
@@ -118,7 +119,7 @@ def test_co_learned_predictor_beats_its_initialisation_on_held_out_policies(run,
     seed0 = jax.tree_util.tree_map(lambda x: x[0], state)
     initial = seed0.replace(predictor_params=jax.tree_util.tree_map(lambda x: x[0], template.predictor_params))
     untrained = np.mean([e.squared_error for e in calibration_entries(fns, initial, "init")])
-    # Measured 2.35 against 4.42 at this budget; the floor is the returns' own variance.
+    # Measured 1.82 against 5.57 at this budget; the floor is the returns' own variance.
     assert trained < 0.75 * untrained, (trained, untrained)
 
 
