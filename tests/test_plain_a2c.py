@@ -25,14 +25,17 @@ def trained(track_predictor: bool):
     config = config_for_suite(
         ctx, num_envs=16, num_steps=20, beta=0.0, co_learn=False, predictor_layers=1, track_predictor=track_predictor
     )
-    predictor = TransformerPredictor(
-        num_states=ctx.k,
-        observation_shape=ctx.deployment.observation_shape,
-        num_heads=config.predictor_heads,
-        hidden_dim=config.predictor_hidden,
-        num_layers=config.predictor_layers,
-    )
-    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states, predictor.init(jax.random.PRNGKey(1)))
+    frozen = None  # a run without a predictor needs none
+    if track_predictor:
+        predictor = TransformerPredictor(
+            num_states=ctx.k,
+            observation_shape=ctx.deployment.observation_shape,
+            num_heads=config.predictor_heads,
+            hidden_dim=config.predictor_hidden,
+            num_layers=config.predictor_layers,
+        )
+        frozen = predictor.init(jax.random.PRNGKey(1))
+    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states, frozen)
     state = fns.init(jax.random.PRNGKey(0))
     update = jax.jit(fns.update)
     rows = []

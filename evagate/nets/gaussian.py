@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax.linen.initializers import constant, orthogonal
 
-from evagate.nets.policy import MIXTURE, config_of
+from evagate.nets.policy import MIXTURE, config_of, mixture_parts
 
 
 class GaussianActorCritic(nn.Module):
@@ -171,11 +171,7 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
         return shared, {"policy": params, MIXTURE: weights}
 
     def _mixing(self, params: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, Any]:
-        """(the base's parameters, epsilon, favour, favoured action `[A]`)."""
-        if not self.weights_in_params:
-            return params, self.epsilon, self.favour, self.favoured_action
-        weights = params[MIXTURE]
-        return params["policy"], weights["epsilon"], weights["favour"], weights["favoured_action"]
+        return mixture_parts(self, params)  # the favoured action `[A]`
 
     def _pulled_mean(self, mean: jax.Array, favour: Any, favoured_action: Any) -> jax.Array:
         if not self.weights_in_params and favour == 0.0:

@@ -63,6 +63,15 @@ def config_of(policy: Any) -> dict[str, Any]:
 MIXTURE = "mixture"  # a compiled kernel's parameters: the mixing weights of a `*-mix` kind
 
 
+def mixture_parts(policy: Any, params: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, Any]:
+    """A `*-mix` policy's (base parameters, epsilon, favour, favoured action): its own fields, or
+    in its kernel form the traced weights in `params`."""
+    if not policy.weights_in_params:
+        return params, policy.epsilon, policy.favour, policy.favoured_action
+    weights = params[MIXTURE]
+    return params["policy"], weights["epsilon"], weights["favour"], weights["favoured_action"]
+
+
 def shared_kernel_form(policy: Any, params: Any) -> tuple[Any, Any]:
     """(policy, params) as a compiled rollout takes them. A mixture's weights move from the policy,
     which keys the compiled program, into its parameters, which are traced, so every mixture of a
@@ -216,11 +225,7 @@ class MixedCategoricalPolicy(CategoricalMLPPolicy):
         return shared, {"policy": params, MIXTURE: weights}
 
     def _mixing(self, params: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, Any]:
-        """(the base's parameters, epsilon, favour, favoured action)."""
-        if not self.weights_in_params:
-            return params, self.epsilon, self.favour, self.favoured_action
-        weights = params[MIXTURE]
-        return params["policy"], weights["epsilon"], weights["favour"], weights["favoured_action"]
+        return mixture_parts(self, params)
 
     def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         base, epsilon, favour, favoured_action = self._mixing(params)

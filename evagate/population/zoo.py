@@ -193,24 +193,15 @@ def _stage_updates(recipe: ZooRecipe, num_updates: int) -> list[int]:
 def train_runs(
     ctx: SuiteContext, recipe: ZooRecipe, seeds: list[int], progress: Callable[[str], None]
 ) -> dict[int, list[dict[str, Any]]]:
-    """A2C (beta 0, no predictor training) for `seeds`, vmapped together: per seed, the policy
+    """Plain A2C (beta 0, no predictor) for `seeds`, vmapped together: per seed, the policy
     parameters at each stage."""
     from evagate.train.driver import config_for_suite
     from evagate.train.eva_a2c import make_train
 
     require_jittable(ctx.deployment, "evagate zoo", str(ctx.loaded.path), "deployment.env")
-    from evagate.nets.predictor import TransformerPredictor
-
+    # Plain A2C: the predictor is left out of the program, so none is given.
     config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False, track_predictor=False)
-    predictor = TransformerPredictor(
-        num_states=ctx.k,
-        observation_shape=ctx.deployment.observation_shape,
-        num_heads=config.predictor_heads,
-        hidden_dim=config.predictor_hidden,
-        num_layers=config.predictor_layers,
-    )
-    frozen = predictor.init(jax.random.PRNGKey(0))  # never trained, and left out of the program
-    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states, frozen)
+    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
     init = jax.jit(fns.init)
     # One seed at a time, stacked: a vmapped orthogonal initializer deadlocked XLA:CPU on 2 cores
     # (see evagate.train.driver._initial_states).

@@ -387,7 +387,7 @@ def make_train(
     frozen_predictor_params: Any = None,
 ) -> TrainFns:
     """Build `init(key)`, `update(state)` and `train(key)` for one seed (vmap them for several)."""
-    if not config.co_learn and frozen_predictor_params is None:
+    if not config.co_learn and config.track_predictor and frozen_predictor_params is None:
         raise ValueError("a frozen predictor needs its pre-trained parameters")
     parts = make_parts(config, deployment, assessment, start_states)
 
