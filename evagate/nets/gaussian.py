@@ -156,8 +156,6 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
     def config(self) -> dict[str, Any]:
         config = super().config()
         config["favoured_action"] = list(self.favoured_action)
-        if not self.weights_in_params:
-            config.pop("weights_in_params")  # the stored form: bundles keep their metadata
         return config
 
     def with_weights_in_params(self, params: dict[str, Any]) -> tuple[MixedGaussianPolicy, dict[str, Any]]:
@@ -170,9 +168,6 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
         shared = replace(self, epsilon=0.0, favour=0.0, favoured_action=(), weights_in_params=True)
         return shared, {"policy": params, MIXTURE: weights}
 
-    def _mixing(self, params: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, Any]:
-        return mixture_parts(self, params)  # the favoured action `[A]`
-
     def _pulled_mean(self, mean: jax.Array, favour: Any, favoured_action: Any) -> jax.Array:
         if not self.weights_in_params and favour == 0.0:
             return mean
@@ -180,10 +175,10 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
 
     def distribution_and_value(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """The Gaussian component's (mean before the pull `[..., A]`, log_std `[A]`, value `[...]`)."""
-        return super().distribution_and_value(self._mixing(params)[0], obs)
+        return super().distribution_and_value(mixture_parts(self, params)[0], obs)
 
     def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        _, epsilon, favour, favoured_action = self._mixing(params)
+        _, epsilon, favour, favoured_action = mixture_parts(self, params)
         mean, log_std, value = self.distribution_and_value(params, obs)
         gauss_key, uniform_key, pick_key = jax.random.split(key, 3)
         gaussian = self._pulled_mean(mean, favour, favoured_action) + jnp.exp(log_std) * jax.random.normal(
@@ -195,19 +190,13 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
 
     def log_prob(self, params: dict[str, Any], obs: jax.Array, actions: jax.Array) -> jax.Array:
         """The mixture's density: (1 - epsilon) N(a; mean', std) + epsilon 2^-A on the box."""
-        _, epsilon, favour, favoured_action = self._mixing(params)
+        _, epsilon, favour, favoured_action = mixture_parts(self, params)
         mean, log_std, _ = self.distribution_and_value(params, obs)
         gaussian = gaussian_log_prob(self._pulled_mean(mean, favour, favoured_action), log_std, actions)
         inside = jnp.all(jnp.abs(actions) <= 1.0, axis=-1)
         uniform = jnp.where(inside, -self.action_dim * np.log(2.0), -jnp.inf)
-        if not self.weights_in_params:
-            if epsilon == 0.0:
-                return gaussian
-            return jnp.logaddexp(
-                np.log1p(-epsilon) + gaussian if epsilon < 1.0 else -jnp.inf, np.log(epsilon) + uniform
-            )
-        # Traced weights: log(0) = -inf drops a component, as the branches above do.
-        return jnp.logaddexp(jnp.log1p(-epsilon) + gaussian, jnp.log(epsilon) + uniform)
+        # log(0) = -inf drops a component: epsilon 0 gives the Gaussian's density exactly, 1 the box's.
+        return jnp.logaddexp(jnp.log1p(-jnp.float32(epsilon)) + gaussian, jnp.log(jnp.float32(epsilon)) + uniform)
 
     def evaluate(
         self, params: dict[str, Any], obs: jax.Array, actions: jax.Array
@@ -218,7 +207,7 @@ class MixedGaussianPolicy(GaussianMLPPolicy):
 
     def action_moments(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         """The mixture's per-dimension action mean and standard deviation `[..., A]` each."""
-        _, epsilon, favour, favoured_action = self._mixing(params)
+        _, epsilon, favour, favoured_action = mixture_parts(self, params)
         mean, log_std, _ = self.distribution_and_value(params, obs)
         pulled, var = self._pulled_mean(mean, favour, favoured_action), jnp.exp(2.0 * log_std)
         mix_mean = (1.0 - epsilon) * pulled

@@ -57,6 +57,8 @@ class DiscretePolicy(Policy, Protocol):
 def config_of(policy: Any) -> dict[str, Any]:
     config = asdict(policy)
     config.pop("kind")
+    if config.get("weights_in_params") is False:  # only a kernel form names it; bundles never do
+        config.pop("weights_in_params")
     return config
 
 
@@ -209,12 +211,6 @@ class MixedCategoricalPolicy(CategoricalMLPPolicy):
         if not 0 <= self.favoured_action < self.num_actions:
             raise TypeError("favoured_action must be an action")
 
-    def config(self) -> dict[str, Any]:
-        config = super().config()
-        if not self.weights_in_params:
-            config.pop("weights_in_params")  # the stored form: bundles keep their metadata
-        return config
-
     def with_weights_in_params(self, params: dict[str, Any]) -> tuple[MixedCategoricalPolicy, dict[str, Any]]:
         weights = {
             "epsilon": jnp.float32(self.epsilon),
@@ -224,11 +220,8 @@ class MixedCategoricalPolicy(CategoricalMLPPolicy):
         shared = replace(self, epsilon=0.0, favour=0.0, favoured_action=0, weights_in_params=True)
         return shared, {"policy": params, MIXTURE: weights}
 
-    def _mixing(self, params: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, Any]:
-        return mixture_parts(self, params)
-
     def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
-        base, epsilon, favour, favoured_action = self._mixing(params)
+        base, epsilon, favour, favoured_action = mixture_parts(self, params)
         learnt = jax.nn.softmax(self.logits_and_value(base, obs)[0])
         favoured = jax.nn.one_hot(favoured_action, self.num_actions)
         return (1.0 - epsilon - favour) * learnt + epsilon / self.num_actions + favour * favoured
@@ -237,7 +230,7 @@ class MixedCategoricalPolicy(CategoricalMLPPolicy):
         return jax.random.categorical(key, jnp.log(self.action_probs(params, obs)))
 
     def value(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
-        return super().value(self._mixing(params)[0], obs)
+        return super().value(mixture_parts(self, params)[0], obs)
 
     def sample(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self.action(params, obs, key), self.value(params, obs)
