@@ -29,16 +29,25 @@ os.environ.setdefault(_RUN_CACHE, tempfile.mkdtemp(prefix="evagate-test-cache-")
 os.environ["EVAGATE_CACHE_DIR"] = os.environ[_RUN_CACHE]
 
 # The suite compiles a few hundred programs and runs most of them for a handful of steps, so XLA's
-# LLVM optimisation costs more than it saves: without it a Brax zoo build compiles in half the time
-# (110 s -> 56 s here). The product keeps XLA's defaults; EVAGATE_TEST_FULL_OPTIMIZATION=1 keeps
-# them in the tests too. Subprocesses inherit the flags with the environment.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# optimisation costs more than it saves. Without LLVM's optimisation a Brax zoo build compiled in
+# half the time (110 s -> 56 s here); XLA:CPU's older loop emitters (`use_fusion_emitters=false`)
+# then compile a Brax training update in 7-11 s instead of 11-18 s, and the whole suite's test time
+# fell from about 1240 s to 790 s. (At XLA's defaults they make plain A2C slower, so the product
+# keeps the defaults.) EVAGATE_TEST_FULL_OPTIMIZATION=1 keeps XLA's defaults in the tests too.
+# Subprocesses inherit the flags with the environment.
+TEST_XLA_FLAGS = (
+    "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
+)
 if not os.environ.get("EVAGATE_TEST_FULL_OPTIMIZATION") and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 # XLA's defaults for one program, whatever the flags: a test that runs one program for many steps
 # (a statistical check over a thousand runs) gains more from optimisation than it costs to compile.
-FULL_OPTIMIZATION = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expensive_passes": False}
+FULL_OPTIMIZATION = {
+    "xla_backend_optimization_level": 3,
+    "xla_llvm_disable_expensive_passes": False,
+    "xla_cpu_use_fusion_emitters": True,
+}
 
 
 def compiled_with_full_optimization(fn, *args):
@@ -123,28 +132,28 @@ def _release_kernels_after_each_module():
 # fixtures are built once), and handing out the longest first keeps the two workers' ends close.
 LONGEST_FIRST = (
     "test_zoo.py",
+    "test_train.py",
+    "test_gate_floor.py",
     "test_devices.py",
     "test_brax_train.py",
-    "test_gate_floor.py",
-    "test_train.py",
     "test_ope.py",
     "test_brax_cli.py",
-    "test_population.py",
-    "test_cli.py",
-    "test_pairing.py",
     "test_packaging.py",
+    "test_population.py",
     "test_ope_cli.py",
+    "test_cli.py",
     "test_penalty_gradient.py",
     "test_compile_cache.py",
+    "test_minatar_bundles.py",
+    "test_pairing.py",
     "test_certification.py",
     "test_brax_env.py",
+    "test_static_specs.py",
     "test_gymnasium_cli.py",
     "test_networks.py",
     "test_readme.py",
-    "test_import.py",
-    "test_minatar_bundles.py",
     "test_gymnax_env.py",
-    "test_static_specs.py",
+    "test_import.py",
 )
 
 
