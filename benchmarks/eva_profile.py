@@ -179,17 +179,9 @@ def main() -> None:
     import optax
 
     from evagate.api import suite_context
+    from evagate.train.co_learning import finished_episodes, fit_predictor, psi_and_grad, store_finished
     from evagate.train.config import TrainConfig
-    from evagate.train.eva_a2c import (
-        batch_advantages,
-        finished_episodes,
-        fit_predictor,
-        init_state,
-        policy_objective,
-        psi_and_grad,
-        store_finished,
-        update_step,
-    )
+    from evagate.train.eva_a2c import batch_advantages, init_state, policy_objective, update_step
     from evagate.train.parts import make_parts
     from evagate.train.penalty import penalty_inputs
     from evagate.train.rollouts import assessment_returns, assessment_rollouts, collect_batch

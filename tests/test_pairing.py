@@ -117,7 +117,7 @@ def test_calibration_keeps_the_held_out_policies_whose_episodes_have_all_ended(r
 def test_finished_episodes_carry_the_start_state_each_episode_began_from():
     """s_D of every kept episode, against a replay of the batch on the host: an env's episode
     starts from the state the batch began with, then from the observation after each `done`."""
-    from evagate.train.eva_a2c import finished_episodes
+    from evagate.train.co_learning import finished_episodes
     from evagate.train.parts import make_parts
     from evagate.train.rollouts import collect_batch
 

@@ -7,7 +7,7 @@ and `suite schema` answer without starting JAX. Importing a command module regis
 on `app`; the order below is the order of `evagate --help`.
 """
 
-from evagate.cli import examples, gate, imports, ope, report, suite, train, zoo  # noqa: F401  (registers the commands)
+from evagate.cli import examples, gate, imports, inspect_bundle, ope, report, suite, train, zoo  # noqa: F401  (registers the commands)
 from evagate.cli.common import app, main
 
 __all__ = ["app", "main"]

@@ -8,55 +8,15 @@ import dataclasses
 import sys
 import time
 import traceback
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
-from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
-from typer.core import TyperGroup
 
+from evagate.cli.usage import OneLineUsageErrors
 from evagate.errors import EXIT_RUNTIME, EvagateError, InputError
-
-
-class OneLineUsageErrors(TyperGroup):
-    """A usage error (a missing argument, an unknown option, a value click rejects) is one line on
-    stderr, `evagate: error: ...`, exit 2, like every other bad input; typer would draw a box."""
-
-    def main(
-        self,
-        args: Optional[Sequence[str]] = None,
-        prog_name: Optional[str] = None,
-        complete_var: Optional[str] = None,
-        standalone_mode: bool = True,
-        windows_expand_args: bool = True,
-        **extra: Any,
-    ) -> Any:
-        try:
-            result = super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
-        except NoArgsIsHelpError as exc:  # `evagate` or `evagate suite` alone: the help, as asked
-            if not standalone_mode:
-                raise
-            typer.echo(exc.ctx.get_help() if exc.ctx else exc.format_message(), err=True)
-            sys.exit(exc.exit_code)
-        except ClickException as exc:
-            if not standalone_mode:
-                raise
-            message = " ".join(exc.format_message().split())
-            context = getattr(exc, "ctx", None)
-            hint = f" (see '{context.command_path} --help')" if isinstance(exc, UsageError) and context else ""
-            typer.echo(f"evagate: error: {message}{hint}", err=True)
-            sys.exit(exc.exit_code)
-        except typer.Abort:  # end of input at a prompt: a runtime failure, as an interrupt is
-            if not standalone_mode:
-                raise
-            typer.echo("evagate: aborted", err=True)
-            sys.exit(EXIT_RUNTIME)
-        if standalone_mode:
-            sys.exit(result if isinstance(result, int) else 0)
-        return result
-
 
 app = typer.Typer(
     name="evagate",

@@ -5,8 +5,8 @@ batches the orthogonal initializer's QR, which deadlocked on 2 cores: `driver` i
 one at a time and vmaps `update`); `init` + `update` are the same computation in pieces, so a
 driver can checkpoint between updates and resume. The closure only composes module-level pure
 functions, each unbatched (the caller vmaps over seeds): `rollouts` (assessment rollouts, the A2C
-batch, deployment episodes), `finished_episodes`, `penalty.penalty_inputs`, `fit_predictor`,
-`policy_objective` and `population.population_round`.
+batch, deployment episodes), `co_learning` (finished episodes, their buffers, the predictor's fit),
+`penalty.penalty_inputs`, `policy_objective` and `population.population_round`.
 
 One update (iteration t of Algorithm 1):
 1. Assessment rollouts of the current policy from the k stored start-states (set 1: Xi_A for the
@@ -35,7 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -45,20 +45,20 @@ from evagate.envs.base import EnvAdapter
 from evagate.nets.gaussian import GaussianMLPPolicy
 from evagate.nets.policy import CategoricalMLPPolicy
 from evagate.nets.predictor import TransformerPredictor
+from evagate.train.co_learning import finished_episodes, predictor_update, psi_and_grad, track_finished
 from evagate.train.config import TrainConfig, calibration_slots
 from evagate.train.losses import (
     a2c_loss,
     deployment_penalty_score,
     gae_advantages,
     predictability_penalty,
-    predictor_loss,
     score_surrogate,
 )
 from evagate.train.parts import TrainParts, make_parts
 from evagate.train.penalty import PenaltyInputs, penalty_inputs
 from evagate.train.population import is_population_update, population_fields, population_round
 from evagate.train.rollouts import AssessmentRollouts, assessment_returns, assessment_rollouts, collect_batch
-from evagate.train.state import Buffer, Episodes, RunnerState, Transition, fit_pool
+from evagate.train.state import Buffer, Episodes, RunnerState, Transition
 
 
 @dataclass(frozen=True)
@@ -106,106 +106,6 @@ def init_state(parts: TrainParts, key: jax.Array, frozen_predictor_params: Any =
         update=jnp.int32(0),
         **population_fields(config, policy_params, parts.obs_shape, k),
     )
-
-
-class FinishedEpisodes(NamedTuple):
-    """The batch's whole episodes that ended, at most Q of them (`episodes_per_policy`)."""
-
-    start_obs: jax.Array  # [Q, *obs] s_D
-    returns: jax.Array  # [Q] g(h_D)
-    valid: jax.Array  # [Q] bool
-    pair_xi: jax.Array  # [Q, k] Xi_A of the policy each is paired with
-    pair_policy: jax.Array  # [Q] that policy's update
-    ended: jax.Array  # [] episodes that ended (may exceed Q)
-    mean_return: jax.Array  # [] their mean undiscounted return (the reported episodic return)
-
-
-def finished_episodes(batch: Transition, episodes_at_start: Episodes, q: int) -> FinishedEpisodes:
-    """Monte Carlo pairs (s_D, g(h_D)) for the predictor, and the reported return, from `batch`
-    `[T, N, ...]` and the episodes in progress when it began (`[N, ...]`)."""
-    n = batch.done.shape[1]
-    obs_shape, k = batch.obs.shape[2:], batch.pair_xi.shape[-1]
-    assert episodes_at_start.start_obs.shape == (n, *obs_shape), episodes_at_start.start_obs.shape
-    done_flat = (batch.done & batch.counted).reshape(-1)
-    finished = jnp.nonzero(done_flat, size=q, fill_value=0)[0]
-    count = done_flat.sum()
-    mean_return = jnp.sum(batch.finished_undiscounted * done_flat.reshape(batch.done.shape)) / jnp.maximum(count, 1)
-    # s_D of an episode that started inside the batch is the observation at its first step; of one
-    # already running, the start the batch began with. Gathered for the Q kept episodes only, so the
-    # batch need not carry every step's s_D.
-    env_index = finished % n
-    started = batch.start_step.reshape(-1)[finished]
-    in_batch_start = batch.obs[jnp.maximum(started, 0), env_index]
-    start_obs = jnp.where(
-        (started >= 0).reshape((-1,) + (1,) * len(obs_shape)), in_batch_start, episodes_at_start.start_obs[env_index]
-    )
-    return FinishedEpisodes(
-        start_obs=start_obs,
-        returns=batch.finished_return.reshape(-1)[finished],
-        valid=jnp.arange(q) < count,
-        pair_xi=batch.pair_xi.reshape((-1, k))[finished],
-        pair_policy=batch.pair_policy.reshape(-1)[finished],
-        ended=count,
-        mean_return=mean_return,
-    )
-
-
-def store_finished(
-    config: TrainConfig, buffer: Buffer, calibration: Buffer, finished: FinishedEpisodes, update_index: jax.Array
-) -> tuple[Buffer, Buffer]:
-    """Every n-th policy's data is held out from the fit: it calibrates the final predictor. A ring
-    advances in an update that holds its kind of entry, and the fit's also in any update that is not
-    held out (so with "end" pairing, the m slots are the m newest fitted policies)."""
-    is_held = lambda policy: (policy % config.calibration_every) == config.calibration_every - 1
-    held_entry = is_held(finished.pair_policy)
-    fit_valid, held_valid = finished.valid & ~held_entry, finished.valid & held_entry
-    entries = lambda valid: (finished.start_obs, finished.returns, valid, finished.pair_xi, finished.pair_policy)
-    buffer = jax.lax.cond(
-        fit_valid.any() | ~is_held(update_index), lambda b: b.add(*entries(fit_valid)), lambda b: b, buffer
-    )
-    calibration = jax.lax.cond(held_valid.any(), lambda c: c.add(*entries(held_valid)), lambda c: c, calibration)
-    return buffer, calibration
-
-
-def fit_predictor(
-    parts: TrainParts, predictor_params: Any, predictor_opt: Any, fit_data: tuple, key: jax.Array, do_fit: jax.Array
-) -> tuple[tuple[Any, Any], jax.Array]:
-    """N_pred predictor updates (Eq. 44) on batches drawn from `fit_data` (`state.fit_pool`), or none
-    when `do_fit` is False -> (params, opt state), losses `[N_pred]`."""
-    config, predictor, start_obs = parts.config, parts.predictor, parts.start_obs
-
-    def predictor_step(carry, step_key):
-        p_params, p_opt = carry
-        pool_query, pool_returns, pool_valid, pool_xi = fit_data
-        weights = pool_valid / jnp.maximum(pool_valid.sum(), 1)
-        index = jax.random.choice(step_key, weights.shape[0], (config.predictor_batch,), p=weights)
-        query, target, xi = pool_query[index], pool_returns[index], pool_xi[index]
-        loss, grads = jax.value_and_grad(
-            lambda pp: predictor_loss(
-                predictor.batch_values(
-                    pp, jnp.broadcast_to(start_obs, (config.predictor_batch, *start_obs.shape)), xi, query
-                ),
-                target,
-            )
-        )(p_params)
-        updates, p_opt = parts.predictor_tx.update(grads, p_opt, p_params)
-        return (optax.apply_updates(p_params, updates), p_opt), loss
-
-    def fit(carry):
-        return jax.lax.scan(predictor_step, carry, jax.random.split(key, config.predictor_updates))
-
-    def skip(carry):
-        return carry, jnp.zeros(config.predictor_updates)
-
-    return jax.lax.cond(do_fit, fit, skip, (predictor_params, predictor_opt))
-
-
-def psi_and_grad(
-    parts: TrainParts, predictor_params: Any, assess_returns: jax.Array, query_obs: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """V_hat and dV_hat/dg(h_A) for each query `[S, *obs]` -> `[S]`, `[S, k]`."""
-    value_and_grad = jax.value_and_grad(lambda g, q: parts.predictor.value(predictor_params, parts.start_obs, g, q))
-    return jax.vmap(value_and_grad, in_axes=(None, 0))(assess_returns, query_obs)
 
 
 def policy_objective(
@@ -267,15 +167,6 @@ def batch_advantages(config: TrainConfig, batch: Transition, last_value: jax.Arr
     )(batch.reward, batch.value, batch.done, last_value)
 
 
-def predictor_error(parts: TrainParts, predictor_params: Any, finished: FinishedEpisodes) -> jax.Array:
-    """Mean |g(h_D) - psi(s_D; Xi_A)| `[]` over the finished episodes, before this update's fit."""
-    q, start_obs = finished.valid.shape[0], parts.start_obs
-    predicted = parts.predictor.batch_values(
-        predictor_params, jnp.broadcast_to(start_obs, (q, *start_obs.shape)), finished.pair_xi, finished.start_obs
-    )
-    return jnp.sum(jnp.abs(finished.returns - predicted) * finished.valid) / jnp.maximum(finished.valid.sum(), 1)
-
-
 def penalty_active(config: TrainConfig, ready: jax.Array, beta: jax.Array | float | None) -> jax.Array:
     """Whether this update's loss includes the penalty: once the predictor has started (from the
     first update with a frozen, pre-trained predictor: evaluation feedback, Fig. 2), where beta > 0."""
@@ -305,25 +196,12 @@ def update_step(
     carry, batch = collect_batch(parts, state, xi_returns, step_key)
     advantages, targets = batch_advantages(config, batch, policy.value(params, carry.obs))  # [T, N]
     finished = finished_episodes(batch, state.episodes, config.episodes_per_policy)
-    if config.track_predictor:
-        predictor_mae = predictor_error(parts, state.predictor_params, finished)
-        buffer, calibration = store_finished(config, state.buffer, state.calibration, finished, state.update)
-    else:
-        predictor_mae, buffer, calibration = jnp.float32(jnp.nan), state.buffer, state.calibration
+    predictor_mae, buffer, calibration = track_finished(parts, state, finished)
     ready = buffer.valid.sum() >= config.warmup_samples
 
-    # 3a. Predictor updates (Eq. 44) on the m newest policies' data (and the copies').
-    # Under vmapped seeds lax.cond computes both branches, so skipped fits save time for one seed only.
-    do_fit = ready & config.co_learn & (state.update % config.predictor_every == 0)
-    if config.co_learn and config.predictor_updates > 0:
-        (predictor_params, predictor_opt), pred_losses = fit_predictor(
-            parts, state.predictor_params, state.predictor_opt, fit_pool(buffer, state.population), pred_key, do_fit
-        )
-    else:  # a frozen predictor (or none fitted): its fit is left out of the program, which compiles faster
-        predictor_params, predictor_opt = state.predictor_params, state.predictor_opt
-        pred_losses = jnp.zeros(config.predictor_updates)
-
-    # 3b. The penalty's inputs, with the updated predictor (Eq. 45 uses phi_{t+1}).
+    # 3a. Predictor updates (Eq. 44), then 3b. the penalty's inputs with the updated predictor
+    # (Eq. 45 uses phi_{t+1}).
+    predictor_params, predictor_opt, pred_losses, did_fit = predictor_update(parts, state, buffer, ready, pred_key)
     penalty_on = penalty_active(config, ready, beta)
     penalty = None
     if config.beta > 0:
@@ -355,7 +233,7 @@ def update_step(
         "episodes": finished.ended,
         "predictor_mae": predictor_mae,
         "predictor_loss": pred_losses.mean(),
-        "predictor_active": do_fit,
+        "predictor_active": did_fit,
         "buffer_pairs": buffer.valid.sum(),  # against warmup_samples: why a predictor has not started
         "penalty_active": penalty_on,
         "loss": loss,
