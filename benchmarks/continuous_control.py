@@ -11,7 +11,9 @@ A cell is one (env, seed) run of `evagate train`'s beta sweep, beta in {0, 5e-4}
 CPU defaults of `evagate train` for Brax (256 envs x 10 steps, LR 3e-3, returns paired with the
 Xi_A of the policy at their discount centre; docs/training.md). The first grid, with returns paired at the
 episode's end, is kept in `benchmarks/results/brax-end-pairing.md`. It checkpoints
-while it trains and writes result.json when evaluated, so the same command resumes after a kill.
+while it trains and writes result.json when evaluated, so the same command resumes after a kill;
+a finished grid cell is also copied to benchmarks/results/brax-cells/ (committed), so a fresh
+checkout skips it. The grid is 5M steps per policy (the 1M grid is `brax-1m.md`).
 Order: seed 0 of every env first (the shipped bundles), then the others.
 
 Each policy of a cell is evaluated against the Monte Carlo truth:
@@ -41,6 +43,7 @@ import minatar  # noqa: E402  (rollouts and predictions, buffer sizes)
 from _common import RESULTS, ROOT, mean_se, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "brax"
+CELL_RESULTS = RESULTS / "brax-cells"  # committed copies of the grid's finished cells' result.json
 ENVS = ("reacher", "ant", "halfcheetah")
 BETAS = (0.0, 5e-4)
 QUERY_STATES, MC_ROLLOUTS = 32, 16
@@ -55,7 +58,7 @@ QUICK = {"steps": 60_000, "seeds": 1}
 MAX_LOGGED_EPISODES = 512
 
 
-GRID_STEPS = 1_000_000  # the grid of brax.md; another --steps is an ablation with its own cells
+GRID_STEPS = 5_000_000  # the grid of brax.md; another --steps is an ablation with its own cells
 
 
 def ablation_tags(steps: int, overrides: dict | None, quick: bool = False) -> dict:
@@ -178,10 +181,13 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
 
     from evagate.bundle import load_bundle
 
-    out = cell_dir(env_name, seed, quick, ablation_tags(steps, overrides, quick))
+    tags = ablation_tags(steps, overrides, quick)
+    out = cell_dir(env_name, seed, quick, tags)
     result_path = out / "result.json"
-    if result_path.exists():
-        return json.loads(result_path.read_text())
+    stored = None if quick or tags else CELL_RESULTS / f"{out.name}.json"
+    for done in (result_path, stored):
+        if done is not None and done.exists():
+            return json.loads(done.read_text())
     spec, ctx, bundles, rows, steps_per_s = train_cell(env_name, seed, steps, out, overrides)
     cells = {}
     for cell, bundle_path in zip(spec.cells, bundles, strict=False):
@@ -199,26 +205,50 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
         "env": env_name,
         "seed": seed,
         "steps": steps,
+        "commit": git_commit(),
         "config": spec.config.to_json(),
         "steps_per_s": steps_per_s,
         "cells": cells,
     }
     write_text(result_path, json.dumps(result, indent=2) + "\n")
+    if stored is not None:  # a fresh checkout skips the cell
+        write_text(stored, json.dumps(result, indent=2) + "\n")
     return result
 
 
+def git_commit() -> str:
+    """The checkout's commit (short), recorded with each cell; "unknown" outside a git checkout."""
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return out.stdout.strip()
+
+
 def read_results(quick: bool = False) -> list[dict]:
+    """Every finished cell of the grid (or the quick grid): the run folder's and the committed copies."""
     prefix = "quick-" if quick else ""
-    return [json.loads(p.read_text()) for env in ENVS for p in sorted(RUNS.glob(f"{prefix}{env}-s*/result.json"))]
+    results = []
+    for env in ENVS:
+        found = {p.parent.name: p for p in RUNS.glob(f"{prefix}{env}-s*/result.json")}
+        if not quick:
+            for p in CELL_RESULTS.glob(f"{env}-s*.json"):
+                found.setdefault(p.stem, p)
+        results += [json.loads(found[name].read_text()) for name in sorted(found)]
+    return results
 
 
-def write_report(command: str, quick: bool = False) -> Path:
+def write_report(command: str, quick: bool = False, total: int | None = None) -> Path:
     import numpy as np
 
     results = read_results(quick)
     by_env = {env: [r for r in results if r["env"] == env] for env in ENVS}
     by_env = {env: rows for env, rows in by_env.items() if rows}
-    fmt = lambda values: mean_se(values, digits=2)
+    fmt = lambda values, digits=2: mean_se(values, digits=digits)
     lines = [
         "# EvA-RL on Brax at a CPU budget (the paper's Tables 1 and 2)",
         "",
@@ -273,7 +303,7 @@ def write_report(command: str, quick: bool = False) -> Path:
         eva = [r["cells"]["0.0005"]["final_return"] for r in rows]
         # Normalized per seed (common random numbers), then averaged. Brax returns can be negative
         # (Reacher's are): the ratio is then > 1 when EvA-RL does worse, so the sign is spelled out.
-        normalized = [e / b for e, b in zip(eva, base, strict=False)]
+        normalized = [e / b if b else float("nan") for e, b in zip(eva, base, strict=False)]  # no episode ended: 0
         note = " (negative returns: < 1 is better)" if np.mean(base) < 0 else ""
         speeds = [r["steps_per_s"] for r in rows if r["steps_per_s"] > 0]  # 0: evaluated after training ended
         lines.append(
@@ -284,13 +314,12 @@ def write_report(command: str, quick: bool = False) -> Path:
         "",
         "Final return: the undiscounted return of the training episodes that ended in the last 20 updates",
         "(1000-step episodes). A ratio to an A2C return near 0 (Ant's) says little; read the returns beside it.",
-        "steps/s: both cells' steps over the wall time of the process that trained them; it is not a clean",
-        "speed when the CPU was shared: the 2-core machine also ran the ablations of `brax-ablations.md`",
-        "and `ship` while most of these cells trained.",
+        "steps/s: both cells' steps over the wall time of the process that trained them; not a clean speed:",
+        "the grid ran in the background beside other work on the 2-core machine.",
         "",
-        "The cells were trained by the grid process of commit 1a8e833. Its training is the current code's,",
-        "except that the calibration ring (held-out data, which never enters the fit) had 16 slots, and one",
-        "metric (`buffer_pairs`) was not yet logged; this table does not use the calibration.",
+        f"Cells finished: {len(results)}{f' of {total}' if total else ''}; trained by commit "
+        + ", ".join(sorted({r.get("commit", "unknown") for r in results}))
+        + ".",
     ]
     path = RESULTS / f"{'quick-' if quick else ''}brax.md"
     write_text(path, "\n".join(lines) + "\n")
@@ -316,7 +345,9 @@ def ship(steps: int) -> Path:
         "# Shipped Brax bundles",
         "",
         f"Made by `python benchmarks/continuous_control.py ship --steps {steps}` "
-        "(seed 0's beta sweep of each env, the grid's cells retrained; the grid's numbers: benchmarks/results/brax.md).",
+        "(seed 0's beta sweep of each env, the grid's cells retrained; the grid's numbers: benchmarks/results/"
+        + ("brax.md" if steps == GRID_STEPS else "brax-1m.md")
+        + ").",
         "J: Monte Carlo, 32 start states x 16 rollouts; J_hat: the bundle's own predictor on a fresh assessment.",
         "",
         "| bundle | env | steps | final training return | J (Monte Carlo) | J_hat | held-out calibration policies |",
@@ -373,9 +404,9 @@ def main() -> None:
                 )
                 print(f"{env} seed {seed}: {summary}", flush=True)
                 if not ablation_tags(steps, overrides, args.quick):
-                    write_report(command, args.quick)
+                    write_report(command, args.quick, seeds * len(envs))
     elif args.command == "report":
-        print(write_report(command, args.quick))
+        print(write_report(command, args.quick, seeds * len(args.envs.split(","))))
     else:
         print(ship(steps))
 
