@@ -5,10 +5,12 @@
 Each case runs in its own process (so peak RSS is its own): raw environment stepping with random
 actions (the same batch: 64 envs x 100 steps, automatic resets), a PureJaxRL-style reference A2C
 written in this file (`reference_a2c`: the same network, loss and optimizer in one small jitted
-update, a floor), A2C (beta = 0, no predictor updates), A2C with the co-learned predictor
+update, a floor), A2C (beta = 0, no predictor updates: the predictor's bookkeeping still runs),
+plain A2C (`TrainConfig.track_predictor` False: no assessment rollouts, pairs, buffer or predictor
+error, as a zoo trains), A2C with the co-learned predictor
 (beta = 0), EvA-RL (beta = 0.01, co-learned), and EvA-RL with the predictor fitted on every 10th
 update only (`train --predictor-every 10`, not the paper's setting).
-The cases are interleaved `--repeats` times (case 1, 2, ..., 6, then again), so a slow minute of
+The cases are interleaved `--repeats` times (every case in turn, then again), so a slow minute of
 the machine falls on every case alike; each case's median is reported, beside its range.
 Prints env-steps/s (after compilation), peak RSS, and the ratios beside their targets
 (EvA-RL >= 0.85x A2C; A2C >= 1.0x the reference and >= 0.33x raw), and writes
@@ -31,10 +33,12 @@ from _common import RESULTS as RESULTS_DIR  # noqa: E402
 from _common import write_text  # noqa: E402
 
 RESULTS = RESULTS_DIR / "throughput.md"
+PLAIN = "plain A2C (no predictor: no assessment, pairs or buffer)"
 CASES = {
     "raw stepping": None,
     "reference A2C (PureJaxRL-style, in this file)": "reference",
     "A2C (beta 0, no predictor)": dict(beta=0.0, predictor_updates=0),
+    PLAIN: dict(beta=0.0, co_learn=False, track_predictor=False),
     "A2C (beta 0, co-learned predictor)": dict(beta=0.0),
     "EvA-RL (beta 0.01, co-learned)": dict(beta=0.01),
 }
@@ -182,12 +186,15 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
     raw = results["raw stepping"]["steps_per_s"]
     reference = results["reference A2C (PureJaxRL-style, in this file)"]["steps_per_s"]
     a2c = results["A2C (beta 0, no predictor)"]["steps_per_s"]
+    plain = results[PLAIN]["steps_per_s"]
     eva = results["EvA-RL (beta 0.01, co-learned)"]["steps_per_s"]
     every = results[EVERY_10]["steps_per_s"]
     ratios = (
         f"EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85; fitted every 10th update: {every / a2c:.2f}); "
         f"A2C / reference A2C = {a2c / reference:.2f} (target >= 1.0); "
-        f"A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33)."
+        f"A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33). "
+        f"Plain A2C (nothing of the predictor's kept): {plain / reference:.2f}x the reference, "
+        f"{plain / raw:.2f}x raw stepping; EvA-RL / plain A2C = {eva / plain:.2f}."
     )
     print(ratios)
     return [

@@ -84,13 +84,17 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
     )
     done = out.done
     reward = out.reward.astype(jnp.float32)
-    pairs_now = episodes.age <= parts.pair_until  # this step's policy becomes the episode's pair
-    pair_xi = jnp.where(pairs_now[:, None], carry.xi_returns, episodes.pair_xi)
-    pair_policy = jnp.where(pairs_now, carry.update_index, episodes.pair_policy)
+    next_obs = out.obs.astype(jnp.float32)
+    if config.track_predictor:
+        pairs_now = episodes.age <= parts.pair_until  # this step's policy becomes the episode's pair
+        pair_xi = jnp.where(pairs_now[:, None], carry.xi_returns, episodes.pair_xi)
+        pair_policy = jnp.where(pairs_now, carry.update_index, episodes.pair_policy)
+        start_obs = jnp.where(done.reshape(done.shape + (1,) * (next_obs.ndim - 1)), next_obs, episodes.start_obs)
+    else:  # plain A2C: nothing reads an episode's pair or s_D, so they are not kept
+        pair_xi, pair_policy, start_obs = episodes.pair_xi, episodes.pair_policy, episodes.start_obs
     earned, following = track_episode(
         EpisodeStatistics(episodes.age, episodes.discounted, episodes.undiscounted), reward, done, config.gamma
     )
-    next_obs = out.obs.astype(jnp.float32)
     transition = Transition(
         obs=carry.obs,
         action=action,
@@ -106,7 +110,7 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
         pair_policy=pair_policy,
     )
     next_episodes = Episodes(
-        start_obs=jnp.where(done.reshape(done.shape + (1,) * (next_obs.ndim - 1)), next_obs, episodes.start_obs),
+        start_obs=start_obs,
         age=following.age,
         discounted=following.discounted,
         undiscounted=following.undiscounted,
