@@ -216,12 +216,10 @@ def update_step(
         )
 
     # 3c. The policy update.
-    (loss, loss_parts), grads = jax.value_and_grad(
-        lambda p: policy_objective(
-            parts, p, batch, advantages, targets, penalty, score_rollouts, beta_value, penalty_on
-        ),
-        has_aux=True,
-    )(params)
+    def objective(p):
+        return policy_objective(parts, p, batch, advantages, targets, penalty, score_rollouts, beta_value, penalty_on)
+
+    (loss, loss_parts), grads = jax.value_and_grad(objective, has_aux=True)(params)
     updates, policy_opt = parts.policy_tx.update(grads, state.policy_opt, params)
     # The normalizer carries no gradient (its Adam update is 0); it moves by the batch instead.
     new_params = policy.observe(optax.apply_updates(params, updates), batch.obs)
