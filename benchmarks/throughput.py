@@ -12,6 +12,9 @@ error, as a zoo trains), A2C with the co-learned predictor
 update only (`train --predictor-every 10`, not the paper's setting).
 The cases are interleaved `--repeats` times (every case in turn, then again), so a slow minute of
 the machine falls on every case alike; each case's median is reported, beside its range.
+Across processes the same case's speed drifts (up to 1.4x within minutes on the 2-core CPU), so the
+ratios the targets name are also measured paired: both updates compiled in one process and timed
+in alternating chunks (`paired_ratio`), the median of the rounds' ratios.
 Prints env-steps/s (after compilation), peak RSS, and the ratios beside their targets
 (EvA-RL >= 0.85x A2C; A2C >= 1.0x the reference and >= 0.33x raw), and writes
 benchmarks/results/throughput.md (Asterix and Breakout unless --env is given).
@@ -112,7 +115,8 @@ def reference_a2c(env, env_params, config):
     return step, (params, tx.init(params), obs, state, jax.random.PRNGKey(2))
 
 
-def measure(env_id: str, case: str, updates: int) -> dict:
+def build_step(env_id: str, case: str):
+    """`case`'s jitted update on `env_id` -> (step(carry) -> (carry, ...), carry), compiled and warmed."""
     import jax
     import jax.numpy as jnp
 
@@ -149,15 +153,58 @@ def measure(env_id: str, case: str, updates: int) -> dict:
         carry = jax.jit(fns.init)(jax.random.PRNGKey(0))
         step = lambda c: update(c)
     carry = jax.block_until_ready(step(carry))[0]  # compile and warm up
+    return step, carry
+
+
+def timed(step, carry, updates: int):
+    """`updates` calls of `step` from `carry` -> (the last carry, seconds)."""
+    import jax
+
     start = time.perf_counter()
     for _ in range(updates):
         carry = step(carry)[0]
     jax.block_until_ready(carry)
-    elapsed = time.perf_counter() - start
+    return carry, time.perf_counter() - start
+
+
+def measure(env_id: str, case: str, updates: int) -> dict:
+    from evagate.train.config import TrainConfig
+
+    config = TrainConfig()
+    step, carry = build_step(env_id, case)
+    _, elapsed = timed(step, carry, updates)
     return {
-        "steps_per_s": updates * n * t / elapsed,
+        "steps_per_s": updates * config.num_envs * config.num_steps / elapsed,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
+
+
+# The ratios the targets name, each measured in one process by alternating short chunks of the two
+# updates, so that a slow minute of the machine falls on both alike (across processes the same case's
+# speed varied by up to 1.4x within minutes here).
+PAIRS = (
+    (PLAIN, "reference A2C (PureJaxRL-style, in this file)"),
+    ("A2C (beta 0, no predictor)", "reference A2C (PureJaxRL-style, in this file)"),
+    ("EvA-RL (beta 0.01, co-learned)", "A2C (beta 0, no predictor)"),
+    ("EvA-RL (beta 0.01, co-learned)", PLAIN),
+)
+PAIR_ROUNDS, PAIR_CHUNK = 10, 4
+PAIR_TARGETS = {PAIRS[0]: ">= 1.0", PAIRS[1]: ">= 1.0", PAIRS[2]: ">= 0.85"}
+
+
+def paired_ratio(env_id: str, case: str, other: str) -> dict:
+    """speed(case) / speed(other), both compiled in this process and timed in alternating chunks of
+    PAIR_CHUNK updates (the order swapped every round) -> the median and range of the rounds' ratios."""
+    steps = {name: build_step(env_id, name) for name in (case, other)}
+    ratios = []
+    for round_index in range(PAIR_ROUNDS):
+        seconds = {}
+        for name in (case, other) if round_index % 2 == 0 else (other, case):
+            step, carry = steps[name]
+            carry, seconds[name] = timed(step, carry, PAIR_CHUNK)
+            steps[name] = (step, carry)
+        ratios.append(seconds[other] / seconds[case])  # equal work: a time ratio is a speed ratio
+    return {"median": statistics.median(ratios), "low": min(ratios), "high": max(ratios)}
 
 
 def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
@@ -197,6 +244,19 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
         f"{plain / raw:.2f}x raw stepping; EvA-RL / plain A2C = {eva / plain:.2f}."
     )
     print(ratios)
+    paired = []
+    for index, (case, other) in enumerate(PAIRS):
+        out = subprocess.run(
+            [sys.executable, __file__, "--env", env_id, "--pair", str(index)],
+            capture_output=True,
+            text=True,
+            stdin=subprocess.DEVNULL,
+            check=True,
+        )
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        target = PAIR_TARGETS.get((case, other), "-")
+        paired.append(f"| {case} / {other} | {r['median']:.2f} | {r['low']:.2f} - {r['high']:.2f} | {target} |")
+        print(f"{env_id} paired: {case} / {other} = {r['median']:.2f} ({r['low']:.2f} - {r['high']:.2f})")
     return [
         f"## {env_id}",
         "",
@@ -209,6 +269,12 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
         "",
         ratios,
         "",
+        f"The same ratios paired in one process ({PAIR_ROUNDS} rounds of {PAIR_CHUNK} updates of each, alternating):",
+        "",
+        "| ratio | median | range of the rounds | target |",
+        "| --- | ---: | ---: | ---: |",
+        *paired,
+        "",
     ]
 
 
@@ -218,10 +284,14 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--case", help=argparse.SUPPRESS)
+    parser.add_argument("--pair", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     envs = args.env or ["gymnax:Asterix-MinAtar", "gymnax:Breakout-MinAtar"]
     if args.case:
         print(json.dumps(measure(envs[0], args.case, args.updates)))
+        return
+    if args.pair is not None:
+        print(json.dumps(paired_ratio(envs[0], *PAIRS[args.pair])))
         return
     command = " ".join(
         ["python benchmarks/throughput.py", *(f"--env {e}" for e in envs), f"--updates {args.updates}"]
