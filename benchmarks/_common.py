@@ -35,6 +35,16 @@ def cached_json(path: Path, make: Callable[[], Any]) -> Any:
     return value
 
 
+def finished_cells(runs: Path, pattern: str, committed: Path | None) -> list[dict]:
+    """The results of every finished cell whose folder name matches `pattern`: `runs/NAME/result.json`,
+    else the committed copy `committed/NAME.json` (a fresh checkout has only those), by name."""
+    found = {p.parent.name: p for p in runs.glob(f"{pattern}/result.json")}
+    if committed is not None:
+        for p in committed.glob(f"{pattern}.json"):
+            found.setdefault(p.stem, p)
+    return [json.loads(found[name].read_text()) for name in sorted(found)]
+
+
 def standard_error(values: Sequence[float]) -> float:
     """Sample standard deviation / sqrt(n); 0 for fewer than two values."""
     values = np.asarray(values, np.float64)

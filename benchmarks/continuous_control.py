@@ -40,7 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 import minatar  # noqa: E402  (rollouts and predictions, buffer sizes)
-from _common import RESULTS, ROOT, mean_se, write_text  # noqa: E402
+from _common import RESULTS, ROOT, finished_cells, mean_se, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "brax"
 CELL_RESULTS = RESULTS / "brax-cells"  # committed copies of the grid's finished cells' result.json
@@ -232,14 +232,7 @@ def git_commit() -> str:
 def read_results(quick: bool = False) -> list[dict]:
     """Every finished cell of the grid (or the quick grid): the run folder's and the committed copies."""
     prefix = "quick-" if quick else ""
-    results = []
-    for env in ENVS:
-        found = {p.parent.name: p for p in RUNS.glob(f"{prefix}{env}-s*/result.json")}
-        if not quick:
-            for p in CELL_RESULTS.glob(f"{env}-s*.json"):
-                found.setdefault(p.stem, p)
-        results += [json.loads(found[name].read_text()) for name in sorted(found)]
-    return results
+    return [r for env in ENVS for r in finished_cells(RUNS, f"{prefix}{env}-s*", None if quick else CELL_RESULTS)]
 
 
 def write_report(command: str, quick: bool = False, total: int | None = None) -> Path:

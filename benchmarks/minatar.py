@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, ROOT, mean_se, standard_error, write_text  # noqa: E402
+from _common import RESULTS, ROOT, finished_cells, mean_se, standard_error, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "minatar"
 CELL_RESULTS = RESULTS / "minatar-cells"  # committed copies of the finished cells' result.json
@@ -233,11 +233,7 @@ def grid_cells(seeds: int, frozen_seeds: int):
 
 def read_results(prefix: str = "") -> list[dict]:
     """Every finished cell whose name starts with `prefix`: the run folder's and the committed copies."""
-    found = {p.parent.name: p for p in RUNS.glob(f"{prefix}*/result.json")}
-    if RUNS.name == "minatar":
-        for p in CELL_RESULTS.glob(f"{prefix}*.json"):
-            found.setdefault(p.stem, p)
-    return [json.loads(found[name].read_text()) for name in sorted(found)]
+    return finished_cells(RUNS, f"{prefix}*", CELL_RESULTS if RUNS.name == "minatar" else None)
 
 
 def write_grid_report(command: str, total: int | None = None) -> Path:

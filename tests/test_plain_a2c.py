@@ -10,11 +10,11 @@ import pytest
 
 from conftest import ROOT
 from evagate.evaluation.measure import SuiteContext
-from evagate.nets.predictor import TransformerPredictor
 from evagate.suite import load_suite
 from evagate.train.config import TrainConfig
 from evagate.train.driver import config_for_suite
 from evagate.train.eva_a2c import make_train
+from evagate.train.parts import make_parts
 
 SUITE = ROOT / "tests" / "assets" / "gridworld_npz.yaml"
 UPDATES = 4
@@ -26,15 +26,10 @@ def trained(track_predictor: bool):
         ctx, num_envs=16, num_steps=20, beta=0.0, co_learn=False, predictor_layers=1, track_predictor=track_predictor
     )
     frozen = None  # a run without a predictor needs none
-    if track_predictor:
-        predictor = TransformerPredictor(
-            num_states=ctx.k,
-            observation_shape=ctx.deployment.observation_shape,
-            num_heads=config.predictor_heads,
-            hidden_dim=config.predictor_hidden,
-            num_layers=config.predictor_layers,
+    if track_predictor:  # the predictor the run would build, never trained
+        frozen = make_parts(config, ctx.deployment, ctx.assessment, ctx.start_states).predictor.init(
+            jax.random.PRNGKey(1)
         )
-        frozen = predictor.init(jax.random.PRNGKey(1))
     fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states, frozen)
     state = fns.init(jax.random.PRNGKey(0))
     update = jax.jit(fns.update)
