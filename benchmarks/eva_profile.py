@@ -26,6 +26,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, ROOT, write_text  # noqa: E402
 
 SUITES = {"gymnax:Breakout-MinAtar": "breakout.yaml", "gymnax:Asterix-MinAtar": "asterix.yaml"}
+# XLA options every part is compiled with: the training update's (`update_compiler_options`), or
+# XLA's defaults with --xla-defaults.
+COMPILER_OPTIONS: dict = {}
+
+
+def jit(fn):
+    import jax
+
+    return jax.jit(fn, compiler_options=COMPILER_OPTIONS)
 
 
 def timed(fn, args, repeats: int) -> float:
@@ -64,7 +73,7 @@ def predictor_step_fn(parts, config):
     import jax
 
     loss, params = predictor_loss_at_fit_batch(parts, config)
-    return jax.jit(jax.value_and_grad(loss)), (params,)
+    return jit(jax.value_and_grad(loss)), (params,)
 
 
 def predictor_step_parts(parts, config, repeats: int) -> dict[str, float]:
@@ -80,11 +89,11 @@ def predictor_step_parts(parts, config, repeats: int) -> dict[str, float]:
     attention = nn.MultiHeadAttention(num_heads=predictor.num_heads, qkv_features=predictor.hidden_dim)
     attention_params = attention.init(key, tokens)
     return {
-        "forward": timed(jax.jit(loss), (params,), repeats),
-        "forward and backward (value_and_grad)": timed(jax.jit(jax.value_and_grad(loss)), (params,), repeats),
-        "one attention layer, forward": timed(jax.jit(attention.apply), (attention_params, tokens), repeats),
+        "forward": timed(jit(loss), (params,), repeats),
+        "forward and backward (value_and_grad)": timed(jit(jax.value_and_grad(loss)), (params,), repeats),
+        "one attention layer, forward": timed(jit(attention.apply), (attention_params, tokens), repeats),
         "one attention layer, gradient": timed(
-            jax.jit(jax.grad(lambda p, x: attention.apply(p, x).sum())), (attention_params, tokens), repeats
+            jit(jax.grad(lambda p, x: attention.apply(p, x).sum())), (attention_params, tokens), repeats
         ),
     }
 
@@ -139,7 +148,7 @@ def attention_variants(num_heads: int, hidden: int, batch: int, tokens: int, rep
     times = {}
     for name, fn in variants.items():
         np.testing.assert_allclose(np.asarray(fn(params, x)), np.asarray(reference), rtol=1e-4, atol=1e-5)
-        grad = jax.jit(jax.grad(lambda p, x, fn=fn: jnp.sum(jnp.sin(fn(p, x))), argnums=(0, 1)))
+        grad = jit(jax.grad(lambda p, x, fn=fn: jnp.sum(jnp.sin(fn(p, x))), argnums=(0, 1)))
         times[name] = timed(grad, (params, x), repeats)
     return times
 
@@ -181,7 +190,13 @@ def main() -> None:
     from evagate.api import suite_context
     from evagate.train.co_learning import finished_episodes, fit_predictor, psi_and_grad, store_finished
     from evagate.train.config import TrainConfig
-    from evagate.train.eva_a2c import batch_advantages, init_state, policy_objective, update_step
+    from evagate.train.eva_a2c import (
+        batch_advantages,
+        init_state,
+        policy_objective,
+        update_compiler_options,
+        update_step,
+    )
     from evagate.train.parts import make_parts
     from evagate.train.penalty import penalty_inputs
     from evagate.train.rollouts import assessment_returns, assessment_rollouts, collect_batch
@@ -190,11 +205,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="gymnax:Breakout-MinAtar", choices=sorted(SUITES))
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--xla-defaults", action="store_true", help="compile at XLA's defaults, not training's options")
     args = parser.parse_args()
     ctx = suite_context(ROOT / "suites" / SUITES[args.env])
     config = TrainConfig(beta=0.01, warmup_samples=0)
+    if not args.xla_defaults:
+        COMPILER_OPTIONS.update(update_compiler_options(config, jax.default_backend()))
     parts = make_parts(config, ctx.deployment, ctx.assessment, ctx.start_states)
-    update = jax.jit(lambda s: update_step(parts, s))
+    update = jit(lambda s: update_step(parts, s))
     state = init_state(parts, jax.random.PRNGKey(0))
     for _ in range(40):
         state = update(state)[0]
@@ -203,24 +221,22 @@ def main() -> None:
     a, s, p, d = jax.random.split(key, 4)
     params = state.policy_params
 
-    xi = jax.jit(
-        lambda st, k: assessment_returns(assessment_rollouts(parts, st.policy_params, k), config.assessment_gamma)
-    )
+    xi = jit(lambda st, k: assessment_returns(assessment_rollouts(parts, st.policy_params, k), config.assessment_gamma))
     xi_returns = xi(state, a)
-    rollouts = jax.jit(lambda st, k: assessment_rollouts(parts, st.policy_params, k))
+    rollouts = jit(lambda st, k: assessment_rollouts(parts, st.policy_params, k))
     score_rollouts = rollouts(state, s)
-    collect = jax.jit(lambda st, x, k: collect_batch(parts, st, x, k))
+    collect = jit(lambda st, x, k: collect_batch(parts, st, x, k))
     carry, batch = collect(state, xi_returns, key)
-    advantages_fn = jax.jit(lambda b, c: batch_advantages(config, b, parts.policy.value(params, c.obs)))
+    advantages_fn = jit(lambda b, c: batch_advantages(config, b, parts.policy.value(params, c.obs)))
     advantages, targets = advantages_fn(batch, carry)
 
     def bookkeeping(st, b):
         finished = finished_episodes(b, st.episodes, config.episodes_per_policy)
         return store_finished(config, st.buffer, st.calibration, finished, st.update)
 
-    book = jax.jit(bookkeeping)
+    book = jit(bookkeeping)
     buffer, _ = book(state, batch)
-    fit = jax.jit(
+    fit = jit(
         lambda st, buf, k: fit_predictor(
             parts, st.predictor_params, st.predictor_opt, fit_pool(buf, st.population), k, True
         )
@@ -237,7 +253,7 @@ def main() -> None:
             config.gamma,
         )
 
-    penalty_fn = jax.jit(penalty)
+    penalty_fn = jit(penalty)
     inputs = penalty_fn(state, batch, xi_returns, d)
 
     def grads(st, b, adv, tgt, pen, score):
@@ -245,15 +261,15 @@ def main() -> None:
             lambda q: policy_objective(parts, q, b, adv, tgt, pen, score, config.beta, True), has_aux=True
         )(st.policy_params)
 
-    grads_fn = jax.jit(grads)
-    a2c_grads_fn = jax.jit(lambda st, b, adv, tgt: grads(st, b, adv, tgt, None, None))
+    grads_fn = jit(grads)
+    a2c_grads_fn = jit(lambda st, b, adv, tgt: grads(st, b, adv, tgt, None, None))
     (_, _), gradient = grads_fn(state, batch, advantages, targets, inputs, score_rollouts)
 
     def apply(st, g):
         updates, opt = parts.policy_tx.update(g, st.policy_opt, st.policy_params)
         return optax.apply_updates(st.policy_params, updates), opt
 
-    apply_fn = jax.jit(apply)
+    apply_fn = jit(apply)
 
     parts_ms = {
         "assessment rollouts, set 1 (Xi_A: k states x M rollouts x H_A steps)": timed(xi, (state, a), args.repeats),
@@ -291,8 +307,12 @@ def main() -> None:
     lines = [
         f"# Where an EvA-RL update's time goes: {args.env}",
         "",
-        f"Command: `python benchmarks/eva_profile.py --env {args.env} --repeats {args.repeats}` (2-core CPU, "
-        "nothing else running).",
+        f"Command: `python benchmarks/eva_profile.py --env {args.env} --repeats {args.repeats}"
+        f"{' --xla-defaults' if args.xla_defaults else ''}` (2-core CPU, nothing else running).",
+        "",
+        "Compiled with XLA's default options."
+        if not COMPILER_OPTIONS
+        else f"Every part compiled with the XLA options `evagate train` gives the update: `{COMPILER_OPTIONS}`.",
         "",
         "Paper settings (64 envs x 100 steps, beta 0.01, the co-learned appendix-B predictor, "
         f"{config.predictor_updates} predictor updates of batch {config.predictor_batch} per policy update, "

@@ -149,7 +149,7 @@ def build_step(env_id: str, case: str):
         carry = (state0, jax.random.PRNGKey(2))
     else:
         fns = make_train(TrainConfig(**CASES[case], warmup_samples=0), env, env, states)
-        update = jax.jit(fns.update)
+        update = jax.jit(fns.update, compiler_options=fns.compiler_options)  # as `evagate train` compiles it
         carry = jax.jit(fns.init)(jax.random.PRNGKey(0))
         step = lambda c: update(c)
     carry = jax.block_until_ready(step(carry))[0]  # compile and warm up

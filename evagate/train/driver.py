@@ -305,9 +305,10 @@ def _chunk_runner(
     each update's metrics reach the host and a checkpoint can fall between any two. (The XLA:CPU
     hangs first blamed on a scan over updates were the vmapped initializer's QR; see `_initial_states`.)"""
     if "update" not in chunks:  # one jit: a sweep's call (with betas) traces its own program
-        chunks["update"] = jax.jit(jax.vmap(fns.update))
+        options = fns.compiler_options
+        chunks["update"] = jax.jit(jax.vmap(fns.update), compiler_options=options)
         if fns.population_round is not None:
-            chunks["population"] = jax.jit(jax.vmap(fns.population_round))
+            chunks["population"] = jax.jit(jax.vmap(fns.population_round), compiler_options=options)
     step = chunks["update"]
 
     def run(state: RunnerState, first_update: int, length: int) -> tuple[RunnerState, dict[str, jax.Array]]:

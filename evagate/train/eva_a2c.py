@@ -72,6 +72,27 @@ class TrainFns:
     start_obs: jax.Array = field(repr=False)  # [k, *obs] assessment start observations
     # Population co-learning: state -> state, before each update where `is_population_update`.
     population_round: Callable[[RunnerState], RunnerState] | None = None
+    # XLA options to compile `update` and `population_round` with (`update_compiler_options`).
+    compiler_options: dict[str, Any] = field(default_factory=dict)
+
+
+# XLA:CPU hands small matrix products to YNNPACK and spreads Eigen's over threads by default. The
+# predictor's products are many and tiny (batch 256 x 11 tokens x 16 features), and single-threaded
+# Eigen runs them faster: the EvA-RL update gains 1.3-1.5x on 2 cores, with the same results to
+# float32 rounding. Plain A2C's larger products gain nothing, so its update keeps the defaults.
+# Measured in `benchmarks/throughput.py` (docs/benchmarks.md).
+PREDICTOR_CPU_OPTIONS: dict[str, Any] = {
+    "xla_cpu_multi_thread_eigen": False,
+    "xla_cpu_experimental_ynn_fusion_type": "",
+}
+
+
+def update_compiler_options(config: TrainConfig, backend: str) -> dict[str, Any]:
+    """The XLA options for a training update on `backend` ("cpu", "gpu", ...): the predictor's on
+    CPU where the update fits the predictor or differentiates it (the penalty), else XLA's defaults."""
+    fits = config.co_learn and config.predictor_updates > 0
+    runs_predictor = config.track_predictor and (fits or config.beta > 0)
+    return dict(PREDICTOR_CPU_OPTIONS) if backend == "cpu" and runs_predictor else {}
 
 
 def init_state(parts: TrainParts, key: jax.Array, frozen_predictor_params: Any = None) -> RunnerState:
@@ -293,4 +314,5 @@ def make_train(
         train,
         parts.start_obs,
         population if config.population_copies else None,
+        update_compiler_options(config, jax.default_backend()),
     )
