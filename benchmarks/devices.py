@@ -7,7 +7,7 @@ CPU is split into two XLA host devices with `--xla_force_host_platform_device_co
 (beta 0.01, co-learned, the paper's 64 envs x 100 steps) for `--updates` updates after one warm-up
 chunk that absorbs compilation. It reports env-steps/s over all seeds and the process's peak RSS.
 `--five-seeds` adds the target run, 5 vmapped seeds on one device, and extrapolates it to
-5 x 10M steps (target: <= 20 minutes within 2 GB). Writes benchmarks/results/devices.md.
+5 x 10M steps (target: <= 12 minutes within 2 GB). Writes benchmarks/results/devices.md.
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ def main() -> None:
         minutes = 5 * 10_000_000 / five["steps_per_s"] / 60
         lines += [
             "",
-            f"5 seeds x 10M steps at that rate: {minutes:.0f} minutes (target <= 20), peak RSS "
+            f"5 seeds x 10M steps at that rate: {minutes:.0f} minutes (target <= 12), peak RSS "
             f"{five['peak_rss_mb']:,.0f} MB (target <= 2048).",
         ]
     write_text(RESULTS / "devices.md", "\n".join(lines) + "\n")

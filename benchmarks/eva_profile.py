@@ -341,9 +341,9 @@ def main() -> None:
         "### The same step's forward and backward, by XLA operation",
         "",
         f"From a `jax.profiler` trace of {args.repeats} calls: XLA:CPU's own time for each kind of operation"
-        f" (per call; {op_total:.1f} ms in all). `ynn_fusion` is a fused group of small operations run by the"
-        " YNNPACK library, `dot` a matrix product left on its own (the per-head products), `*_fusion` XLA's own"
-        " loops (copies, transposes, elementwise work).",
+        f" (per call; {op_total:.1f} ms in all). `dot` is a matrix product (the per-head products among them),"
+        " `ynn_fusion` (at XLA's defaults) a fused group of small operations run by the YNNPACK library,"
+        " `*_fusion` XLA's own loops (copies, transposes, elementwise work), `wrapped_*` a lone reduction.",
         "",
         "| operation | count | ms | share |",
         "| --- | ---: | ---: | ---: |",

@@ -1,7 +1,7 @@
 """The predictor fitted on every n-th update only (`TrainConfig.predictor_every`): its effect on
 return and predictor MAE, beside the paper's every-update fit.
 
-    python benchmarks/predictor_every.py [--steps 2000000] [--seeds 3] [--every 1 10]
+    python benchmarks/predictor_every.py [--steps 2000000] [--seeds 3] [--every 1 10] [--xla-defaults]
 
 Per game (Breakout, Asterix) and n: EvA-RL (beta 0.01, co-learned), the seeds vmapped in one job
 (under vmap both branches of the fit's lax.cond run, so this job's wall time is not the speed of
@@ -27,8 +27,13 @@ RUNS = ROOT / "runs" / "benchmarks" / "predictor-every"
 GAMES = ("breakout", "asterix")
 
 
-def run_cell(game: str, every: int, steps: int, seeds: int) -> list[dict]:
-    """Train (or resume) the seeds of one (game, n) and evaluate each seed's final pair."""
+def cell_name(game: str, every: int, steps: int, seeds: int, xla_defaults: bool) -> str:
+    return f"{game}-every{every}-s{seeds}-{steps}" + ("-xla-defaults" if xla_defaults else "")
+
+
+def run_cell(game: str, every: int, steps: int, seeds: int, xla_defaults: bool = False) -> list[dict]:
+    """Train (or resume) the seeds of one (game, n) and evaluate each seed's final pair; with
+    `xla_defaults` the update is compiled at XLA's default options, not training's."""
     import jax
     import numpy as np
 
@@ -39,9 +44,13 @@ def run_cell(game: str, every: int, steps: int, seeds: int) -> list[dict]:
 
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{game}.yaml"))
     config = config_for_suite(ctx, total_timesteps=steps, beta=0.01, predictor_every=every)
-    out = RUNS / f"{game}-every{every}-s{seeds}-{steps}"
+    out = RUNS / cell_name(game, every, steps, seeds, xla_defaults)
     bundles = run_training(
-        TrainSpec(config=config, seed=0, num_seeds=seeds, checkpoint_every=50), ctx, out, resume=True
+        TrainSpec(config=config, seed=0, num_seeds=seeds, checkpoint_every=50),
+        ctx,
+        out,
+        resume=True,
+        compiler_options={} if xla_defaults else None,
     )
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     results = []
@@ -69,9 +78,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2_000_000)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--every", type=int, nargs="+", default=[1, 10])
+    parser.add_argument(
+        "--xla-defaults", action="store_true", help="also train n = 1 at XLA's default options (before and after)"
+    )
     args = parser.parse_args()
-    command = f"python benchmarks/predictor_every.py --steps {args.steps} --seeds {args.seeds} --every " + " ".join(
-        str(n) for n in args.every
+    command = (
+        f"python benchmarks/predictor_every.py --steps {args.steps} --seeds {args.seeds} --every "
+        + " ".join(str(n) for n in args.every)
+        + (" --xla-defaults" if args.xla_defaults else "")
     )
     lines = [
         "# The predictor fitted on every n-th update: return and predictor MAE",
@@ -81,18 +95,26 @@ def main() -> None:
         "Final return: training episodes of the last 20 updates. Predictor MAE: |psi(s_D; Xi_A) - V(s_D)| over",
         "64 start states, V by 256 Monte Carlo rollouts each. Mean ± standard error over the seeds.",
         "",
-        "| game | n | final return | predictor MAE | J (MC) | J_hat |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |",
+        "The update is compiled with the XLA options `evagate train` gives it (single-threaded Eigen in place",
+        "of YNNPACK on CPU); rows marked *XLA defaults* train the same seeds compiled at XLA's defaults, which",
+        "round differently and run slower but compute the same update.",
+        "",
+        "| game | n | compiled | final return | predictor MAE | J (MC) | J_hat |",
+        "| --- | ---: | --- | ---: | ---: | ---: | ---: |",
     ]
+    cells = [(every, False) for every in args.every] + ([(1, True)] if args.xla_defaults else [])
     for game in GAMES:
-        for every in args.every:
+        for every, xla_defaults in cells:
             cell = cached_json(
-                RUNS / f"{game}-every{every}-s{args.seeds}-{args.steps}.json",
-                lambda game=game, every=every: run_cell(game, every, args.steps, args.seeds),
+                RUNS / f"{cell_name(game, every, args.steps, args.seeds, xla_defaults)}.json",
+                lambda game=game, every=every, xla_defaults=xla_defaults: run_cell(
+                    game, every, args.steps, args.seeds, xla_defaults
+                ),
             )
-            print(f"{game} every {every}: {cell}", flush=True)
+            print(f"{game} every {every}{' (XLA defaults)' if xla_defaults else ''}: {cell}", flush=True)
+            compiled = "XLA defaults" if xla_defaults else "training's options"
             lines.append(
-                f"| {game} | {every} | {mean_se([r['final_return'] for r in cell], digits=2)} | "
+                f"| {game} | {every} | {compiled} | {mean_se([r['final_return'] for r in cell], digits=2)} | "
                 f"{mean_se([r['predictor_mae'] for r in cell])} | {mean_se([r['j_true'] for r in cell], digits=2)} | "
                 f"{mean_se([r['j_hat'] for r in cell], digits=2)} |"
             )

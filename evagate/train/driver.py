@@ -78,7 +78,7 @@ def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
 
 # Compiled training functions, shared by every run of one process with the same configuration
 # and suite protocol (so a resumed run, or a test, does not compile again).
-_COMPILED: dict[tuple, tuple[TrainFns, dict[str, Callable]]] = {}
+_COMPILED: dict[tuple, tuple[TrainFns, dict[Any, Callable]]] = {}
 
 
 def clear_compiled_updates() -> None:
@@ -86,7 +86,7 @@ def clear_compiled_updates() -> None:
     _COMPILED.clear()
 
 
-def train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[str, Callable]]:
+def train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[Any, Callable]]:
     require_jittable(ctx.deployment, "evagate train", str(ctx.loaded.path), "deployment.env")
     require_jittable(ctx.assessment, "evagate train", str(ctx.loaded.path), "assessment.env")
     cache_key = (spec.config, ctx.loaded.protocol_sha256, frozen.sha256 if frozen else None)
@@ -299,23 +299,23 @@ def _resumed(out: Path, resume: bool, state: RunnerState, run_json: dict[str, An
 
 
 def _chunk_runner(
-    fns: TrainFns, chunks: dict[str, Callable], config: TrainConfig, betas: jax.Array | None
+    fns: TrainFns, chunks: dict[Any, Callable], config: TrainConfig, betas: jax.Array | None, options: dict[str, Any]
 ) -> Callable[[RunnerState, int, int], tuple[RunnerState, dict[str, jax.Array]]]:
     """`run(state, first_update, length)`: one jitted, seed-vmapped update called `length` times, so
     each update's metrics reach the host and a checkpoint can fall between any two. (The XLA:CPU
     hangs first blamed on a scan over updates were the vmapped initializer's QR; see `_initial_states`.)"""
-    if "update" not in chunks:  # one jit: a sweep's call (with betas) traces its own program
-        options = fns.compiler_options
-        chunks["update"] = jax.jit(jax.vmap(fns.update), compiler_options=options)
+    compiled_with = tuple(sorted(options.items()))
+    if ("update", compiled_with) not in chunks:  # one jit: a sweep's call (with betas) traces its own program
+        chunks["update", compiled_with] = jax.jit(jax.vmap(fns.update), compiler_options=options)
         if fns.population_round is not None:
-            chunks["population"] = jax.jit(jax.vmap(fns.population_round), compiler_options=options)
-    step = chunks["update"]
+            chunks["population", compiled_with] = jax.jit(jax.vmap(fns.population_round), compiler_options=options)
+    step = chunks["update", compiled_with]
 
     def run(state: RunnerState, first_update: int, length: int) -> tuple[RunnerState, dict[str, jax.Array]]:
         history = []
         for index in range(first_update, first_update + length):
             if fns.population_round is not None and is_population_update(config, index):
-                state = chunks["population"](state)
+                state = chunks["population", compiled_with](state)
             state, metrics = step(state) if betas is None else step(state, betas)
             jax.block_until_ready(state)  # one execution in flight at a time (see above)
             history.append(metrics)
@@ -332,11 +332,13 @@ def _write_results(
     host_state: RunnerState,
     rows: list[dict[str, Any]],
     run_json: dict[str, Any],
+    options: dict[str, Any],
 ) -> None:
-    """A finished run's learning curves, one bundle per cell, and a sweep's summary."""
+    """A finished run's learning curves, one bundle per cell, and a sweep's summary. Each bundle
+    records the XLA options its update was compiled with (they set its rounding)."""
     write_learning_curves(rows, out / CURVES)
     for i, cell in enumerate(spec.cells):
-        training = json.loads(json.dumps(run_json["spec"]))
+        training = {**json.loads(json.dumps(run_json["spec"])), "compiler_options": options}
         if "beta" in cell:  # the cell's own beta, and the sweep it came from
             training["config"]["beta"] = cell["beta"]
         cell_state = jax.tree_util.tree_map(lambda x: x[i], host_state)
@@ -353,13 +355,17 @@ def run_training(
     on_progress: Callable[[int, int, list[dict[str, Any]]], None] | None = None,
     stop_after: int | None = None,
     devices: int | None = 1,
+    compiler_options: dict[str, Any] | None = None,
 ) -> list[Path]:
     """Train `spec.num_seeds` seeds together; return the bundle paths (one per seed).
 
     `stop_after` ends the run after that many updates in total (as a kill would, but cleanly,
     after a checkpoint): a later call with `resume=True` continues it. `devices` shards the seeds
     over that many local devices (None: all that divide the seeds); it is not part of the run's
-    identity, so a run may resume on another number of devices."""
+    identity, so a run may resume on another number of devices. `compiler_options` replaces the
+    XLA options the update is compiled with (None: `TrainFns.compiler_options`; {}: XLA's defaults);
+    they change its speed and its rounding, not what it computes, so they are not part of the
+    identity either."""
     out = Path(out)
     frozen = _frozen_predictor(spec, ctx)
     if spec.betas and spec.config.beta != max(spec.betas):
@@ -378,7 +384,8 @@ def run_training(
     rows = _read_metrics(out, done_updates)
     total = spec.config.num_updates
     last = min(total, stop_after) if stop_after is not None else total
-    run_chunk = _chunk_runner(fns, chunks, spec.config, betas)
+    options = fns.compiler_options if compiler_options is None else compiler_options
+    run_chunk = _chunk_runner(fns, chunks, spec.config, betas, options)
     host_state = None
     while done_updates < last:
         length = min(spec.checkpoint_every, last - done_updates)
@@ -401,5 +408,5 @@ def run_training(
     if host_state is None:  # nothing left to train (a finished run, resumed): every process gathers
         host_state = to_host(state)
     if writer:
-        _write_results(fns, spec, ctx, out, host_state, rows, run_json)
+        _write_results(fns, spec, ctx, out, host_state, rows, run_json, options)
     return [spec.cell_bundle(out, cell) for cell in cells]
