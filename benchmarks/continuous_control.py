@@ -32,6 +32,7 @@ return normalized by standard A2C's (the last 20 updates' training episodes, as 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -216,8 +217,11 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
     return result
 
 
+@functools.cache
 def git_commit() -> str:
-    """The checkout's commit (short), recorded with each cell; "unknown" outside a git checkout."""
+    """The checkout's commit (short) when this process first asked, which `main` does as it starts:
+    the code the process imported trains its cells, whatever is committed meanwhile. Recorded with
+    each cell; "unknown" outside a git checkout."""
     import subprocess
 
     try:
@@ -364,6 +368,7 @@ def ship(steps: int) -> Path:
 
 
 def main() -> None:
+    git_commit()  # the commit of the code this process runs
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("command", choices=("grid", "report", "ship"))
     parser.add_argument("--steps", type=int, default=GRID_STEPS, help=f"other than {GRID_STEPS:,}: an ablation")
