@@ -1,7 +1,8 @@
 """The predictor fitted on every n-th update only (`TrainConfig.predictor_every`): its effect on
 return and predictor MAE, beside the paper's every-update fit.
 
-    python benchmarks/predictor_every.py [--steps 2000000] [--seeds 3] [--every 1 10] [--xla-defaults]
+    python benchmarks/predictor_every.py [--steps 2000000] [--seeds 3] [--every 1 10] [--games breakout asterix]
+        [--xla-defaults]
 
 Per game (Breakout, Asterix) and n: EvA-RL (beta 0.01, co-learned), the seeds vmapped in one job
 (under vmap both branches of the fit's lax.cond run, so this job's wall time is not the speed of
@@ -9,7 +10,7 @@ a lone seed; `benchmarks/throughput.py` measures that). Final return: the traini
 the last 20 updates; predictor MAE: |psi(s_D; Xi_A) - V(s_D)| over 64 start states, V by 256 Monte
 Carlo rollouts each (as in benchmarks/minatar.py). Each (game, n) is cached under
 runs/benchmarks/predictor-every/ (the same command resumes); writes
-benchmarks/results/predictor-every.md.
+benchmarks/results/predictor-every.md (another choice of games or seeds: predictor-every-GAMES-sS.md).
 """
 
 from __future__ import annotations
@@ -78,13 +79,16 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2_000_000)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--every", type=int, nargs="+", default=[1, 10])
+    parser.add_argument("--games", nargs="+", choices=GAMES, default=list(GAMES))
     parser.add_argument(
         "--xla-defaults", action="store_true", help="also train n = 1 at XLA's default options (before and after)"
     )
     args = parser.parse_args()
+    games = tuple(args.games)
     command = (
         f"python benchmarks/predictor_every.py --steps {args.steps} --seeds {args.seeds} --every "
         + " ".join(str(n) for n in args.every)
+        + ("" if games == GAMES else " --games " + " ".join(games))
         + (" --xla-defaults" if args.xla_defaults else "")
     )
     lines = [
@@ -103,7 +107,7 @@ def main() -> None:
         "| --- | ---: | --- | ---: | ---: | ---: | ---: |",
     ]
     cells = [(every, False) for every in args.every] + ([(1, True)] if args.xla_defaults else [])
-    for game in GAMES:
+    for game in games:
         for every, xla_defaults in cells:
             cell = cached_json(
                 RUNS / f"{cell_name(game, every, args.steps, args.seeds, xla_defaults)}.json",
@@ -118,7 +122,9 @@ def main() -> None:
                 f"{mean_se([r['predictor_mae'] for r in cell])} | {mean_se([r['j_true'] for r in cell], digits=2)} | "
                 f"{mean_se([r['j_hat'] for r in cell], digits=2)} |"
             )
-    write_text(RESULTS / "predictor-every.md", "\n".join(lines) + "\n")
+    # Another selection of games or seeds is a report of its own beside the default one.
+    selection = "" if (games, args.seeds) == (GAMES, 3) else f"-{'-'.join(games)}-s{args.seeds}"
+    write_text(RESULTS / f"predictor-every{selection}.md", "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
