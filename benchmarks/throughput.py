@@ -9,7 +9,9 @@ update, a floor), A2C (beta = 0, no predictor updates: the predictor's bookkeepi
 plain A2C (`TrainConfig.track_predictor` False: no assessment rollouts, pairs, buffer or predictor
 error, as a zoo trains), A2C with the co-learned predictor
 (beta = 0), EvA-RL (beta = 0.01, co-learned), and EvA-RL with the predictor fitted on every 10th
-update only (`train --predictor-every 10`, not the paper's setting).
+update only (`train --predictor-every 10`, not the paper's setting). Each evagate case is compiled
+as `evagate train` compiles it (`TrainFns.compiler_options`: on CPU, single-threaded Eigen for an
+update that runs the predictor).
 The cases are interleaved `--repeats` times (every case in turn, then again), so a slow minute of
 the machine falls on every case alike; each case's median is reported, beside its range.
 Across processes the same case's speed drifts (up to 1.4x within minutes on the 2-core CPU), so the
