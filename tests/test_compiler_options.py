@@ -10,6 +10,7 @@ import json
 
 import jax
 import numpy as np
+import pytest
 
 from conftest import ROOT
 from evagate.bundle import load_bundle
@@ -32,6 +33,7 @@ def test_the_predictor_options_apply_where_the_update_runs_the_predictor():
     assert update_compiler_options(TrainConfig(beta=0.01), "gpu") == {}
 
 
+@pytest.mark.slow
 def test_training_compiled_with_the_options_computes_what_the_default_compile_does(tmp_path):
     ctx = SuiteContext.build(load_suite(ROOT / "tests" / "assets" / "gridworld_npz.yaml"))
     config = config_for_suite(
