@@ -146,6 +146,7 @@ LONGEST_FIRST = (
     "test_compile_cache.py",
     "test_minatar_bundles.py",
     "test_pairing.py",
+    "test_compiler_options.py",
     "test_certification.py",
     "test_brax_env.py",
     "test_static_specs.py",
