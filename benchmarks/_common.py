@@ -1,8 +1,9 @@
 """What the benchmark scripts share: the repository's paths, mean ± standard error, cached JSON
-results and atomic writes of result files."""
+results, atomic writes of result files and the commit a process runs."""
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -59,3 +60,19 @@ def mean_se(values: Sequence[float], digits: int = 3) -> str:
     if len(values) == 1:
         return f"{values[0]:.{digits}f}"
     return f"{values.mean():.{digits}f} ± {standard_error(values):.{digits}f}"
+
+
+@functools.cache
+def git_commit() -> str:
+    """The checkout's commit (short) when this process first asked, which `main` does as it starts:
+    the code the process imported trains its cells, whatever is committed meanwhile. Recorded with
+    each grid cell; "unknown" outside a git checkout."""
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return out.stdout.strip()

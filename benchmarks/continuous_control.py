@@ -32,7 +32,6 @@ return normalized by standard A2C's (the last 20 updates' training episodes, as 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import sys
@@ -41,7 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 import minatar  # noqa: E402  (rollouts and predictions, buffer sizes)
-from _common import RESULTS, ROOT, finished_cells, mean_se, write_text  # noqa: E402
+from _common import RESULTS, ROOT, finished_cells, git_commit, mean_se, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "brax"
 CELL_RESULTS = RESULTS / "brax-cells"  # committed copies of the grid's finished cells' result.json
@@ -215,22 +214,6 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
     if stored is not None:  # a fresh checkout skips the cell
         write_text(stored, json.dumps(result, indent=2) + "\n")
     return result
-
-
-@functools.cache
-def git_commit() -> str:
-    """The checkout's commit (short) when this process first asked, which `main` does as it starts:
-    the code the process imported trains its cells, whatever is committed meanwhile. Recorded with
-    each cell; "unknown" outside a git checkout."""
-    import subprocess
-
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return out.stdout.strip()
 
 
 def read_results(quick: bool = False) -> list[dict]:

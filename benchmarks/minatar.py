@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, ROOT, finished_cells, mean_se, standard_error, write_text  # noqa: E402
+from _common import RESULTS, ROOT, finished_cells, git_commit, mean_se, standard_error, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "minatar"
 CELL_RESULTS = RESULTS / "minatar-cells"  # committed copies of the finished cells' result.json
@@ -143,6 +143,7 @@ def run_cell(
         "j_hat": float(predicted.mean()),
         "steps_per_s": (spec.config.num_updates - resumed_at) * spec.config.num_envs * spec.config.num_steps / elapsed,
         "bundle": os.path.relpath(bundle_path, ROOT),
+        "commit": git_commit(),
     }
     write_text(result_path, json.dumps(result, indent=2) + "\n")
     stored = stored_result(out)
@@ -528,6 +529,7 @@ def _use_quick_layout() -> None:
 
 
 def main() -> None:
+    git_commit()  # the commit of the code this process runs
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     sweep = sub.add_parser("lr-sweep")
