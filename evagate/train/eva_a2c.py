@@ -79,8 +79,8 @@ class TrainFns:
 # XLA:CPU hands small matrix products to YNNPACK and spreads Eigen's over threads by default. The
 # predictor's products are many and tiny (batch 256 x 11 tokens x 16 features), and single-threaded
 # Eigen runs them faster: the EvA-RL update gains 1.3-1.5x on 2 cores, with the same results to
-# float32 rounding. Plain A2C's larger products gain nothing, so its update keeps the defaults.
-# Measured in `benchmarks/throughput.py` (docs/benchmarks.md).
+# float32 rounding. An update without the predictor's fit or gradient gains nothing, so it keeps
+# the defaults. Measured by `benchmarks/compiler_options.py` (docs/benchmarks.md).
 PREDICTOR_CPU_OPTIONS: dict[str, Any] = {
     "xla_cpu_multi_thread_eigen": False,
     "xla_cpu_experimental_ynn_fusion_type": "",
