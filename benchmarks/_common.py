@@ -1,10 +1,12 @@
 """What the benchmark scripts share: the repository's paths, mean ± standard error, cached JSON
-results, atomic writes of result files and the commit a process runs."""
+results, atomic writes of result files, the commit a process runs, and timing updates in
+alternating chunks."""
 
 from __future__ import annotations
 
 import functools
 import json
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -60,6 +62,31 @@ def mean_se(values: Sequence[float], digits: int = 3) -> str:
     if len(values) == 1:
         return f"{values[0]:.{digits}f}"
     return f"{values.mean():.{digits}f} ± {standard_error(values):.{digits}f}"
+
+
+def timed(step: Callable, carry: Any, updates: int) -> tuple[Any, float]:
+    """`updates` calls of `step` (carry -> (carry, ...)) from `carry` -> (the last carry, seconds)."""
+    import jax
+
+    start = time.perf_counter()
+    for _ in range(updates):
+        carry = step(carry)[0]
+    jax.block_until_ready(carry)
+    return carry, time.perf_counter() - start
+
+
+def alternating_seconds(steps: dict[str, tuple[Callable, Any]], rounds: int, chunk: int) -> dict[str, list[float]]:
+    """Each compiled step (name -> (step, carry)) timed for `chunk` updates per round, in turn, the order
+    reversed every other round, so that a slow minute of the machine falls on all of them alike ->
+    {name: seconds per round}. `steps` keeps each one's last carry."""
+    seconds: dict[str, list[float]] = {name: [] for name in steps}
+    for round_index in range(rounds):
+        for name in list(steps) if round_index % 2 == 0 else list(reversed(steps)):
+            step, carry = steps[name]
+            carry, elapsed = timed(step, carry, chunk)
+            steps[name] = (step, carry)
+            seconds[name].append(elapsed)
+    return seconds
 
 
 @functools.cache

@@ -17,11 +17,10 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, ROOT, write_text  # noqa: E402
+from _common import RESULTS, ROOT, alternating_seconds, write_text  # noqa: E402
 
 BRAX = ("reacher", "halfcheetah")
 CASES = {
@@ -53,23 +52,14 @@ def paired(suite: str, case: str, rounds: int) -> dict:
     for name, opts in (("options", options), ("defaults", {})):
         update = jax.jit(jax.vmap(fns.update), compiler_options=opts)
         state, first_metrics[name] = jax.block_until_ready(update(state0))
-        steps[name] = [update, state]
+        steps[name] = (update, state)
     gaps = [
         np.abs(np.asarray(first_metrics["options"][k]) - np.asarray(first_metrics["defaults"][k]))
         for k in first_metrics["options"]
         if np.issubdtype(np.asarray(first_metrics["options"][k]).dtype, np.floating)
     ]
     metric_difference = max(float(np.max(gap[np.isfinite(gap)], initial=0.0)) for gap in gaps)  # NaN: no MAE yet
-    seconds: dict[str, list[float]] = {name: [] for name in steps}
-    for round_index in range(rounds):
-        for name in list(steps) if round_index % 2 == 0 else list(reversed(steps)):
-            update, state = steps[name]
-            started = time.perf_counter()
-            for _ in range(CHUNK):
-                state = update(state)[0]
-            jax.block_until_ready(state)
-            seconds[name].append(time.perf_counter() - started)
-            steps[name][1] = state
+    seconds = alternating_seconds(steps, rounds, CHUNK)
     ratios = [d / o for d, o in zip(seconds["defaults"], seconds["options"], strict=True)]
     per_chunk = config.num_envs * config.num_steps * CHUNK
     return {

@@ -30,12 +30,11 @@ import resource
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS as RESULTS_DIR  # noqa: E402
-from _common import write_text  # noqa: E402
+from _common import alternating_seconds, timed, write_text  # noqa: E402
 
 RESULTS = RESULTS_DIR / "throughput.md"
 PLAIN = "plain A2C (no predictor: no assessment, pairs or buffer)"
@@ -158,17 +157,6 @@ def build_step(env_id: str, case: str):
     return step, carry
 
 
-def timed(step, carry, updates: int):
-    """`updates` calls of `step` from `carry` -> (the last carry, seconds)."""
-    import jax
-
-    start = time.perf_counter()
-    for _ in range(updates):
-        carry = step(carry)[0]
-    jax.block_until_ready(carry)
-    return carry, time.perf_counter() - start
-
-
 def measure(env_id: str, case: str, updates: int) -> dict:
     from evagate.train.config import TrainConfig
 
@@ -197,15 +185,8 @@ PAIR_TARGETS = {PAIRS[0]: ">= 1.0", PAIRS[1]: ">= 1.0", PAIRS[2]: ">= 0.85"}
 def paired_ratio(env_id: str, case: str, other: str) -> dict:
     """speed(case) / speed(other), both compiled in this process and timed in alternating chunks of
     PAIR_CHUNK updates (the order swapped every round) -> the median and range of the rounds' ratios."""
-    steps = {name: build_step(env_id, name) for name in (case, other)}
-    ratios = []
-    for round_index in range(PAIR_ROUNDS):
-        seconds = {}
-        for name in (case, other) if round_index % 2 == 0 else (other, case):
-            step, carry = steps[name]
-            carry, seconds[name] = timed(step, carry, PAIR_CHUNK)
-            steps[name] = (step, carry)
-        ratios.append(seconds[other] / seconds[case])  # equal work: a time ratio is a speed ratio
+    seconds = alternating_seconds({name: build_step(env_id, name) for name in (case, other)}, PAIR_ROUNDS, PAIR_CHUNK)
+    ratios = [o / c for o, c in zip(seconds[other], seconds[case], strict=True)]  # equal work: time ratio = speed ratio
     return {"median": statistics.median(ratios), "low": min(ratios), "high": max(ratios)}
 
 

@@ -48,7 +48,8 @@ def test_training_compiled_with_the_options_computes_what_the_default_compile_do
         episodes_per_policy=16,
         predictor_layers=1,
     )
-    assert make_train(config, ctx.deployment, ctx.assessment, ctx.start_states).compiler_options == PREDICTOR_OPTIONS
+    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
+    assert fns.compiler_options == PREDICTOR_OPTIONS
     spec = TrainSpec(config=config, seed=0, num_seeds=1, checkpoint_every=3)
     runs = {}
     for name, options in (("training", None), ("default", {})):
@@ -69,7 +70,7 @@ def test_training_compiled_with_the_options_computes_what_the_default_compile_do
     # The predictor compared by its values: the attention's key bias has an exactly zero gradient
     # (softmax ignores a shift shared by all keys), so Adam turns its rounding noise into steps that
     # differ between compiles and change no value. That they differ shows the options took effect.
-    start_obs = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states).start_obs
+    start_obs = fns.start_obs
     k = start_obs.shape[0]
     returns = jax.random.uniform(jax.random.PRNGKey(1), (k, k))
     values = [
