@@ -23,7 +23,13 @@ import pytest
 from evagate.ope.bootstrap import percentile_interval
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
 from evagate.ope.fqe import fqe_estimate, fqe_tabular, q_at_taken_actions, state_values
-from evagate.ope.importance import per_decision_is, step_ratios, trajectory_is, weighted_is, weighted_per_decision_is
+from evagate.ope.importance import (
+    per_decision_is,
+    step_log_ratios,
+    trajectory_is,
+    weighted_is,
+    weighted_per_decision_is,
+)
 from evagate.paper.tabular_mdp import exact_value, finite_horizon_q, random_mdp, sample_episodes
 
 S, A, GAMMA, HORIZON = 5, 3, 0.9, 30
@@ -38,11 +44,11 @@ def policies(key, shift: float = 0.6):
 
 
 def prepared(episodes, target):
-    """Logged episodes -> (ratios, rewards, mask, target probs at each logged state [N, T, A])."""
+    """Logged episodes -> (log-ratios, rewards, mask, target probs at each logged state [N, T, A])."""
     probs_all = target[episodes["states"]]
     taken = jnp.take_along_axis(probs_all, episodes["actions"][..., None], axis=-1)[..., 0]
-    ratios = step_ratios(taken, episodes["behaviour_probs"], episodes["mask"])
-    return ratios, episodes["rewards"], episodes["mask"], probs_all
+    log_ratios = step_log_ratios(jnp.log(taken), jnp.log(episodes["behaviour_probs"]), episodes["mask"])
+    return log_ratios, episodes["rewards"], episodes["mask"], probs_all
 
 
 def estimates_over_datasets(mdp, behaviour, target, q_table_by_time=None, datasets=DATASETS, episodes=EPISODES):
@@ -50,21 +56,21 @@ def estimates_over_datasets(mdp, behaviour, target, q_table_by_time=None, datase
 
     def one(key):
         data = sample_episodes(key, mdp, behaviour, episodes)
-        ratios, rewards, mask, probs_all = prepared(data, target)
+        log_ratios, rewards, mask, probs_all = prepared(data, target)
         ones = jnp.ones(episodes)
         out = {
-            "tis": trajectory_is(ratios, rewards, mdp.gamma, ones),
-            "wis": weighted_is(ratios, rewards, mdp.gamma, ones),
-            "pdis": per_decision_is(ratios, rewards, mdp.gamma, ones),
-            "wpdis": weighted_per_decision_is(ratios, rewards, mdp.gamma, ones),
+            "tis": trajectory_is(log_ratios, rewards, mdp.gamma, ones),
+            "wis": weighted_is(log_ratios, rewards, mdp.gamma, ones),
+            "pdis": per_decision_is(log_ratios, rewards, mdp.gamma, ones),
+            "wpdis": weighted_per_decision_is(log_ratios, rewards, mdp.gamma, ones),
         }
         if q_table_by_time is not None:
             t_index = jnp.arange(mdp.horizon)[None, :]
             q_all = q_table_by_time[t_index, data["states"]]  # Q_t(s_t, .) [N, T, A]
             q_taken = q_at_taken_actions(q_all, data["actions"], mask)
             values = state_values(q_all, probs_all, mask)
-            out["dr"] = doubly_robust(ratios, rewards, q_taken, values, mdp.gamma, ones)
-            out["wdr"] = weighted_doubly_robust(ratios, rewards, q_taken, values, mdp.gamma, ones)
+            out["dr"] = doubly_robust(log_ratios, rewards, q_taken, values, mdp.gamma, ones)
+            out["wdr"] = weighted_doubly_robust(log_ratios, rewards, q_taken, values, mdp.gamma, ones)
         return out
 
     return {
@@ -202,6 +208,57 @@ def test_fqe_reaches_the_whole_horizon_of_long_truncated_episodes():
 
 
 @pytest.mark.slow
+def test_fqe_at_horizon_1000_is_within_1_percent_of_j_on_epsilon_uniform_data():
+    """4 states on a ring (action 0 moves on, action 1 stays), deterministic rewards, no
+    termination, gamma 0.99, episodes cut at T = 1000, logged by pi_b = 0.7 pi + 0.3 / A (the
+    logger's mixture). pi keeps every state occupied at every step, so each (t, s, a) is visited
+    and FQE's J is the exact J (a backward recursion in numpy here) to float rounding, far inside
+    1%. (A time-indexed table cannot extrapolate to a (t, s, a) the data never visit: where pi_b
+    leaves a state pi stays in, late steps are unvisited and their Q stays 0.) FQE stopped at 100
+    backups holds 63% of the discounted mass."""
+    from evagate.ope.collect import mixed_with_uniform_probs
+    from evagate.paper.tabular_mdp import TabularMDP
+
+    rng = np.random.default_rng(11)
+    states, actions, horizon, gamma = 4, 2, 1000, 0.99
+    moves = np.zeros((states, actions, states))
+    moves[np.arange(states), 0, (np.arange(states) + 1) % states] = 1.0
+    moves[np.arange(states), 1, np.arange(states)] = 1.0
+    rewards_sa = rng.uniform(-1.0, 1.0, (states, actions))
+    stay = rng.uniform(0.2, 0.8, states)
+    pi = np.stack([1.0 - stay, stay], axis=1)
+    mdp = TabularMDP(
+        jnp.asarray(moves, jnp.float32),
+        jnp.asarray(rewards_sa, jnp.float32),
+        jnp.asarray(np.eye(states)[0], jnp.float32),
+        gamma,
+        horizon,
+    )
+    target = jnp.asarray(pi, jnp.float32)
+    value = np.zeros(states)
+    for _ in range(horizon):  # V_t = sum_a pi (r + gamma P V_{t+1}), from V_T = 0
+        value = (pi * (rewards_sa + gamma * moves @ value)).sum(-1)
+    exact = value[0]
+    data = sample_episodes(jax.random.PRNGKey(12), mdp, mixed_with_uniform_probs(target, 0.3), 400)
+    probs_all = target[data["states"]]
+    table, run = fqe_tabular(
+        data["states"],
+        data["actions"],
+        data["rewards"],
+        data["mask"],
+        probs_all,
+        gamma,
+        jnp.ones(400),
+        states,
+    )
+    estimate = float(
+        fqe_estimate(table[0][data["states"][:, :1]], probs_all[:, :1], data["mask"][:, :1], jnp.ones(400))
+    )
+    assert abs(estimate - exact) < 0.01 * abs(exact), (estimate, exact)
+    assert bool(run.converged) and horizon <= int(run.backups) <= 2 * horizon, (int(run.backups), float(run.change))
+
+
+@pytest.mark.slow
 def test_tabular_fqe_converges_to_the_exact_q():
     key = jax.random.PRNGKey(4)
     mdp = random_mdp(key, S, A, termination=0.3, reward_noise=0.5, gamma=GAMMA, horizon=60)
@@ -222,8 +279,8 @@ def test_bootstrap_interval_narrows_as_data_grows(stochastic):
     mdp, behaviour, target, j = stochastic[:4]
     widths = []
     for n in (50, 200, 800):
-        ratios, rewards, mask, _ = prepared(sample_episodes(jax.random.PRNGKey(n), mdp, behaviour, n), target)
-        estimator = jax.jit(functools.partial(per_decision_is, ratios, rewards, mdp.gamma))
+        log_ratios, rewards, mask, _ = prepared(sample_episodes(jax.random.PRNGKey(n), mdp, behaviour, n), target)
+        estimator = jax.jit(functools.partial(per_decision_is, log_ratios, rewards, mdp.gamma))
         interval = percentile_interval(estimator, n, jax.random.PRNGKey(0), resamples=1000)
         assert interval.low <= interval.estimate <= interval.high
         widths.append(interval.high - interval.low)
@@ -232,11 +289,13 @@ def test_bootstrap_interval_narrows_as_data_grows(stochastic):
 
 
 def ragged_reference(trajectories, gamma):
-    """TIS, PDIS, WPDIS and DR by plain loops over lists of (reward, rho, q, v) of their own lengths."""
+    """TIS, WIS, PDIS, WPDIS, DR and WDR by plain loops over lists of (reward, rho, q, v) of their
+    own lengths. An ended trajectory keeps its last weight in the per-step normalizers and adds 0."""
     n = len(trajectories)
     tis = pdis = dr = 0.0
     longest = max(len(tr) for tr in trajectories)
     step_num, step_den = np.zeros(longest), np.zeros(longest)
+    wis_num = wis_den = 0.0
     for tr in trajectories:
         w, ret, trajectory_pdis = 1.0, 0.0, 0.0
         dr_i = tr[0][3]
@@ -251,10 +310,22 @@ def ragged_reference(trajectories, gamma):
             step_num[t] += w_t * (tr[t][0] if t < len(tr) else 0.0)
             step_den[t] += w_t
         tis += w * ret / n
+        wis_num, wis_den = wis_num + w * ret, wis_den + w
         pdis += trajectory_pdis / n
         dr += dr_i / n
     wpdis = sum(gamma**t * step_num[t] / step_den[t] for t in range(longest))
-    return {"tis": tis, "pdis": pdis, "wpdis": wpdis, "dr": dr}
+    # WDR: sum_t gamma^t sum_i [u_t^i (r_t^i - q_t^i) + u_{t-1}^i v_t^i], u the normalized w, u_{-1} = 1/n
+    weight = lambda tr, t: np.prod([rho for _, rho, _, _ in tr[: t + 1]])
+    at = lambda tr, t, k: tr[t][k] if t < len(tr) else 0.0
+    wdr, previous = 0.0, np.full(n, 1.0 / n)
+    for t in range(longest):
+        w_t = np.array([weight(tr, t) for tr in trajectories])
+        u_t = w_t / w_t.sum()
+        wdr += gamma**t * sum(
+            u_t[i] * (at(tr, t, 0) - at(tr, t, 2)) + previous[i] * at(tr, t, 3) for i, tr in enumerate(trajectories)
+        )
+        previous = u_t
+    return {"tis": tis, "wis": wis_num / wis_den, "pdis": pdis, "wpdis": wpdis, "dr": dr, "wdr": wdr}
 
 
 @pytest.mark.parametrize("padding", [0, 7])
@@ -271,13 +342,15 @@ def test_trajectories_of_different_lengths(padding):
         mask[i, : len(tr)] = True
         arrays[:, i, : len(tr)] = np.asarray(tr).T
     rewards, rho, q, v = (jnp.asarray(a, jnp.float32) for a in arrays)
-    ratios = step_ratios(rho, jnp.ones_like(rho), jnp.asarray(mask))  # rho given directly as pi / 1
+    log_ratios = step_log_ratios(jnp.log(rho), jnp.zeros_like(rho), jnp.asarray(mask))  # rho given as pi / 1
     ones = jnp.ones(len(lengths))
     got = {
-        "tis": trajectory_is(ratios, rewards, 0.95, ones),
-        "pdis": per_decision_is(ratios, rewards, 0.95, ones),
-        "wpdis": weighted_per_decision_is(ratios, rewards, 0.95, ones),
-        "dr": doubly_robust(ratios, rewards, q, v, 0.95, ones),
+        "tis": trajectory_is(log_ratios, rewards, 0.95, ones),
+        "wis": weighted_is(log_ratios, rewards, 0.95, ones),
+        "pdis": per_decision_is(log_ratios, rewards, 0.95, ones),
+        "wpdis": weighted_per_decision_is(log_ratios, rewards, 0.95, ones),
+        "dr": doubly_robust(log_ratios, rewards, q, v, 0.95, ones),
+        "wdr": weighted_doubly_robust(log_ratios, rewards, q, v, 0.95, ones),
     }
     expected = ragged_reference(trajectories, 0.95)
     for name, value in got.items():
@@ -337,17 +410,42 @@ def test_importance_weights_of_long_episodes_neither_overflow_nor_underflow(rati
     ratio at step 0, and rewards 1 and 3 at step 0 only (gamma 1). Self-normalized, the weights
     are 1 : 2, so WIS = WPDIS = WDR (Q = 0) = (1 + 2 * 3) / 3; PDIS = (ratio * 1 + 2 ratio * 3) / 2."""
     t = 1000
-    ratios = jnp.stack([jnp.full(t, ratio), jnp.full(t, ratio).at[0].set(2 * ratio)]).astype(jnp.float32)
+    ratios = np.stack([np.full(t, ratio), np.full(t, ratio)])
+    ratios[1, 0] = 2 * ratio
+    log_ratios = jnp.asarray(np.log(ratios), jnp.float32)
     rewards = jnp.zeros((2, t)).at[:, 0].set(jnp.array([1.0, 3.0]))
     ones, zeros = jnp.ones(2), jnp.zeros((2, t))
     for value in (
-        weighted_is(ratios, rewards, 1.0, ones),
-        weighted_per_decision_is(ratios, rewards, 1.0, ones),
-        weighted_doubly_robust(ratios, rewards, zeros, zeros, 1.0, ones),
+        weighted_is(log_ratios, rewards, 1.0, ones),
+        weighted_per_decision_is(log_ratios, rewards, 1.0, ones),
+        weighted_doubly_robust(log_ratios, rewards, zeros, zeros, 1.0, ones),
     ):
         assert float(value) == pytest.approx(7.0 / 3.0, rel=1e-5)
-    assert float(per_decision_is(ratios, rewards, 1.0, ones)) == pytest.approx(3.5 * ratio, rel=1e-5)
-    assert float(doubly_robust(ratios, rewards, zeros, zeros, 1.0, ones)) == pytest.approx(3.5 * ratio, rel=1e-5)
+    assert float(per_decision_is(log_ratios, rewards, 1.0, ones)) == pytest.approx(3.5 * ratio, rel=1e-5)
+    assert float(doubly_robust(log_ratios, rewards, zeros, zeros, 1.0, ones)) == pytest.approx(3.5 * ratio, rel=1e-5)
+
+
+@pytest.mark.parametrize("log_ratio", [100.0, -110.0])
+def test_one_steps_density_ratio_past_float32s_range_keeps_the_estimates_finite(log_ratio):
+    """Continuous actions: log pi - log pi_b of one step can be past exp's float32 range (e^88.7)
+    on its own, e.g. a narrow Gaussian target on a wide behaviour's action. Trajectory 1 has that
+    log-ratio at step 0 and trajectory 2 has 0 there; the next step's log-ratio is 0 for both;
+    returns 1 and 3 (gamma 1). WIS = WPDIS = WDR (Q = 0) put all the weight on trajectory 1
+    (log_ratio > 0) or 2 (< 0): 1 or 3; PDIS = e^log_ratio / 2 + 3 / 2, finite only where that is."""
+    log_target = jnp.array([[log_ratio - 5.0, -2.0], [-5.0, -2.0]], jnp.float32)  # log densities
+    log_behaviour = jnp.array([[-5.0, -2.0], [-5.0, -2.0]], jnp.float32)
+    log_ratios = step_log_ratios(log_target, log_behaviour, jnp.ones((2, 2), bool))
+    rewards = jnp.array([[1.0, 0.0], [3.0, 0.0]])
+    ones, zeros = jnp.ones(2), jnp.zeros((2, 2))
+    expected = 1.0 if log_ratio > 0 else 3.0
+    for value in (
+        weighted_is(log_ratios, rewards, 1.0, ones),
+        weighted_per_decision_is(log_ratios, rewards, 1.0, ones),
+        weighted_doubly_robust(log_ratios, rewards, zeros, zeros, 1.0, ones),
+    ):
+        assert float(value) == pytest.approx(expected, rel=1e-6)
+    if log_ratio < 0:
+        assert float(per_decision_is(log_ratios, rewards, 1.0, ones)) == pytest.approx(1.5, rel=1e-6)
 
 
 def test_undefined_resamples_are_left_out_of_the_interval_and_counted():
@@ -410,3 +508,63 @@ def test_percentile_and_basic_intervals_are_scipys_on_the_same_resamples():
             rtol=1e-12,
             err_msg=method,
         )
+
+
+def test_every_estimator_is_exact_in_expectation_on_epsilon_uniform_data():
+    """`evagate log --epsilon 0.3` on a tabular MDP: every trajectory the behaviour
+    pi_b = 0.7 pi + 0.3 / A can log (3 steps, 2 actions, stochastic moves, an absorbing state that
+    ends some early), each weighted by its probability under pi_b. In expectation TIS, PDIS and DR
+    (any Q) equal J and the self-normalized forms' weights sum to 1, so all six are J exactly. J is
+    from enumerating the same trajectories under pi; pi_b's probabilities by hand, while the
+    ratios use the density the logger records. A wrong pi_b, ratio, discount or mask moves them."""
+    import itertools
+
+    from evagate.ope.collect import mixed_with_uniform_probs
+
+    rng = np.random.default_rng(7)
+    states, actions, horizon, gamma, epsilon = 3, 2, 3, 0.9, 0.3  # state 2 is absorbing: the episode ends
+    moves = rng.dirichlet(np.ones(states), size=(states, actions))  # [s, a, s']
+    rewards_sa = rng.normal(size=(states, actions))
+    target = rng.dirichlet(np.ones(actions), size=states)  # pi(a | s)
+    q_any = rng.normal(size=(horizon, states, actions))  # DR is unbiased whatever its model
+    recorded = np.asarray(mixed_with_uniform_probs(jnp.asarray(target, jnp.float32), epsilon), np.float64)
+
+    rows, j = [], 0.0  # one row per trajectory: (prob under pi_b, states, actions, rewards)
+    for steps in itertools.product(itertools.product(range(actions), range(states)), repeat=horizon):
+        s, p_b, p_pi, taken = 0, 1.0, 1.0, []
+        for a, s_next in steps:
+            taken.append((s, a))
+            p_b *= ((1 - epsilon) * target[s, a] + epsilon / actions) * moves[s, a, s_next]
+            p_pi *= target[s, a] * moves[s, a, s_next]
+            s = s_next
+            if s == states - 1:
+                break
+        if len(taken) < horizon and steps[len(taken) :] != tuple((0, 0) for _ in steps[len(taken) :]):
+            continue  # an ended trajectory is counted once (its unused steps fixed at (0, 0))
+        g = sum(gamma**t * rewards_sa[s_t, a_t] for t, (s_t, a_t) in enumerate(taken))
+        j += p_pi * g
+        rows.append((p_b, taken))
+    assert sum(p for p, _ in rows) == pytest.approx(1.0, abs=1e-9)  # the enumeration is complete
+
+    n = len(rows)
+    mask = np.zeros((n, horizon), bool)
+    log_pi, log_b, rewards, q_taken, values = (np.zeros((n, horizon)) for _ in range(5))
+    for i, (_, taken) in enumerate(rows):
+        for t, (s_t, a_t) in enumerate(taken):
+            mask[i, t] = True
+            log_pi[i, t], log_b[i, t] = np.log(target[s_t, a_t]), np.log(recorded[s_t, a_t])
+            rewards[i, t], q_taken[i, t] = rewards_sa[s_t, a_t], q_any[t, s_t, a_t]
+            values[i, t] = target[s_t] @ q_any[t, s_t]
+    as32 = lambda x: jnp.asarray(x, jnp.float32)
+    log_ratios = step_log_ratios(as32(log_pi), as32(log_b), jnp.asarray(mask))
+    probs = as32([p for p, _ in rows])
+    got = {
+        "tis": trajectory_is(log_ratios, as32(rewards), gamma, probs),
+        "wis": weighted_is(log_ratios, as32(rewards), gamma, probs),
+        "pdis": per_decision_is(log_ratios, as32(rewards), gamma, probs),
+        "wpdis": weighted_per_decision_is(log_ratios, as32(rewards), gamma, probs),
+        "dr": doubly_robust(log_ratios, as32(rewards), as32(q_taken), as32(values), gamma, probs),
+        "wdr": weighted_doubly_robust(log_ratios, as32(rewards), as32(q_taken), as32(values), gamma, probs),
+    }
+    for name, value in got.items():
+        assert float(value) == pytest.approx(j, abs=2e-5), (name, float(value), j)

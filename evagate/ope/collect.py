@@ -23,6 +23,11 @@ from evagate.nets.policy import Policy, shared_kernel_form
 from evagate.ope.data import LoggedData
 
 
+def mixed_with_uniform_probs(probs: jax.Array, epsilon: float) -> jax.Array:
+    """(1 - epsilon) pi(.|s) + epsilon / A: `probs [..., A]` -> `[..., A]`. 0 <= epsilon <= 1."""
+    return (1.0 - epsilon) * probs + epsilon / probs.shape[-1]
+
+
 def mixed_with_uniform_log_density(log_policy: jax.Array, action: jax.Array, epsilon: float) -> jax.Array:
     """log[(1 - epsilon) pi(a) + epsilon U(a)], U uniform on the control box [-1, 1]^A:
     `log_policy []` = log pi(a), `action [A]` -> []. 0 < epsilon <= 1."""
@@ -36,12 +41,11 @@ def mixed_with_uniform_log_density(log_policy: jax.Array, action: jax.Array, eps
 def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: int, epsilon: float) -> Callable:
     """Jitted `(policy_params, env_params, key) -> dict of [N, T] arrays` from s_0 ~ mu_D."""
     continuous = env.action_space.kind == "continuous"
-    num_actions = None if continuous else env.action_space.n
 
     def behaviour_action(policy_params, obs, key):
         """(a ~ pi_b, pi_b(a) for discrete or log pi_b(a) for continuous actions)."""
         if not continuous:
-            probs = (1.0 - epsilon) * policy.action_probs(policy_params, obs) + epsilon / num_actions
+            probs = mixed_with_uniform_probs(policy.action_probs(policy_params, obs), epsilon)
             action = jax.random.categorical(key, jnp.log(probs))
             return action, probs[action]
         (dim,) = env.action_space.shape

@@ -24,22 +24,32 @@ def _values_at_next_step(state_values: jax.Array) -> jax.Array:
 
 
 def doubly_robust(
-    ratios: jax.Array, rewards: jax.Array, q_taken: jax.Array, state_values: jax.Array, gamma: float, weights: jax.Array
+    log_ratios: jax.Array,
+    rewards: jax.Array,
+    q_taken: jax.Array,
+    state_values: jax.Array,
+    gamma: float,
+    weights: jax.Array,
 ) -> jax.Array:
-    """DR. ratios, rewards, Q(s_t, a_t), V(s_t) `[N, T]` (0 past the end), weights `[N]` -> []."""
-    assert ratios.shape == rewards.shape == q_taken.shape == state_values.shape
-    log_w = log_cumulative_weights(ratios) + jnp.log(weights)[:, None]  # [N, T], in log space as IS's
+    """DR. log-ratios log rho_t, rewards, Q(s_t, a_t), V(s_t) `[N, T]` (0 past the end), weights `[N]` -> []."""
+    assert log_ratios.shape == rewards.shape == q_taken.shape == state_values.shape
+    log_w = log_cumulative_weights(log_ratios) + jnp.log(weights)[:, None]  # [N, T], in log space as IS's
     errors = (rewards + gamma * _values_at_next_step(state_values) - q_taken) * discounts(gamma, rewards.shape[1])
     corrections = weighted_sum_exp(log_w, errors)
     return (jnp.sum(weights * state_values[:, 0]) + corrections) / jnp.sum(weights)
 
 
 def weighted_doubly_robust(
-    ratios: jax.Array, rewards: jax.Array, q_taken: jax.Array, state_values: jax.Array, gamma: float, weights: jax.Array
+    log_ratios: jax.Array,
+    rewards: jax.Array,
+    q_taken: jax.Array,
+    state_values: jax.Array,
+    gamma: float,
+    weights: jax.Array,
 ) -> jax.Array:
     """WDR: DR's second form with w_t^i -> c_i w_t^i / sum_j c_j w_t^j (c: trajectory weights)."""
-    assert ratios.shape == rewards.shape == q_taken.shape == state_values.shape
-    log_w = log_cumulative_weights(ratios) + jnp.log(weights)[:, None]  # [N, T]
+    assert log_ratios.shape == rewards.shape == q_taken.shape == state_values.shape
+    log_w = log_cumulative_weights(log_ratios) + jnp.log(weights)[:, None]  # [N, T]
     raw = jnp.exp(log_w - max_log_weight(log_w, axis=0))  # each step's largest weight divided out
     normalized = raw / jnp.sum(raw, axis=0)
     # w_{-1}: each trajectory's share of the weights before any action was taken.

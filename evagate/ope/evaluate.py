@@ -28,7 +28,7 @@ from evagate.ope.fqe import FQEConfig, fqe_estimate, fqe_mlp, state_values
 from evagate.ope.importance import (
     log_cumulative_weights,
     per_decision_is,
-    step_ratios,
+    step_log_ratios,
     trajectory_is,
     weighted_is,
     weighted_per_decision_is,
@@ -51,7 +51,7 @@ class OPEInputs:
     actions: jax.Array
     rewards: jax.Array
     mask: jax.Array
-    ratios: jax.Array
+    log_ratios: jax.Array  # log pi(a_t|s_t) - log pi_b(a_t|s_t), 0 past the end
     policy_probs: jax.Array  # [N, T, C] weights of the candidate actions: pi(. | s_t), or 1 / C
     candidate_actions: jax.Array | None  # [N, T, C, A] samples of pi(. | s_t) (continuous actions)
     gamma: float = flax.struct.field(pytree_node=False)
@@ -127,21 +127,22 @@ def prepare(bundle: Bundle, ctx: SuiteContext, data: LoggedData) -> OPEInputs:
     actions = jnp.asarray(data.actions[:, :t])
     taken = jnp.take_along_axis(policy_probs, actions[..., None], axis=-1)[..., 0]
     assert data.behaviour_probs is not None  # discrete data hold behaviour_probs (load_logged checks)
-    ratios = step_ratios(taken, jnp.asarray(data.behaviour_probs[:, :t]), mask)
-    return OPEInputs(obs, actions, rewards, mask, ratios, policy_probs, None, gamma)
+    log_ratios = step_log_ratios(jnp.log(taken), jnp.log(jnp.asarray(data.behaviour_probs[:, :t])), mask)
+    return OPEInputs(obs, actions, rewards, mask, log_ratios, policy_probs, None, gamma)
 
 
 def _prepare_continuous(bundle: Bundle, data: LoggedData, obs, mask, rewards, t: int, gamma: float) -> OPEInputs:
-    """Ratios exp(log pi - log pi_b) and, for FQE's V, C actions sampled from pi at every state
+    """Log-ratios log pi - log pi_b (never exponentiated one step at a time: two narrow Gaussians'
+    densities differ by more than float32's range) and, for FQE's V, C actions sampled from pi at every state
     (a fixed key: the same data give the same estimate)."""
     actions = jnp.asarray(data.actions[:, :t])
     policy, params = shared_kernel_form(bundle.policy, bundle.policy_params)
     log_pi, candidates = _continuous_policy_fn(policy)(params, obs, actions, jax.random.PRNGKey(0))
     assert data.behaviour_log_probs is not None  # continuous data hold behaviour_log_probs (load_logged checks)
     log_behaviour = jnp.asarray(data.behaviour_log_probs[:, :t])
-    ratios = jnp.where(mask, jnp.exp(log_pi - jnp.where(mask, log_behaviour, 0.0)), 1.0)
+    log_ratios = step_log_ratios(log_pi, log_behaviour, mask)
     weights = jnp.full(candidates.shape[:3], 1.0 / CANDIDATE_ACTIONS, jnp.float32)
-    return OPEInputs(obs, actions, rewards, mask, ratios, weights, candidates, gamma)
+    return OPEInputs(obs, actions, rewards, mask, log_ratios, weights, candidates, gamma)
 
 
 @functools.cache
@@ -179,8 +180,8 @@ def model_based_estimates(
     values = state_values(q_all, inputs.policy_probs, inputs.mask)
     return {
         "fqe": fqe_estimate(q_all, inputs.policy_probs, inputs.mask, weights),
-        "dr": doubly_robust(inputs.ratios, inputs.rewards, q_taken, values, inputs.gamma, weights),
-        "wdr": weighted_doubly_robust(inputs.ratios, inputs.rewards, q_taken, values, inputs.gamma, weights),
+        "dr": doubly_robust(inputs.log_ratios, inputs.rewards, q_taken, values, inputs.gamma, weights),
+        "wdr": weighted_doubly_robust(inputs.log_ratios, inputs.rewards, q_taken, values, inputs.gamma, weights),
         "backups": fitted.run.backups,
         "converged": fitted.run.converged,
     }
@@ -189,7 +190,7 @@ def model_based_estimates(
 @functools.cache
 def _importance_fn(name: str):
     """`(inputs, weights [N]) -> []`, jitted once per estimator (vmapped over resamples by the caller)."""
-    return jax.jit(lambda inputs, weights: IMPORTANCE[name](inputs.ratios, inputs.rewards, inputs.gamma, weights))
+    return jax.jit(lambda inputs, weights: IMPORTANCE[name](inputs.log_ratios, inputs.rewards, inputs.gamma, weights))
 
 
 @functools.cache
@@ -281,11 +282,11 @@ def off_policy_estimates(
     return intervals, convergence
 
 
-def effective_sample_size(ratios: jax.Array) -> float:
+def effective_sample_size(log_ratios: jax.Array) -> float:
     """(sum_i W_i)^2 / sum_i W_i^2 of the trajectory-wise weights W_i = prod_t rho_t: how many
     on-policy trajectories the logged ones are worth to TIS (N when pi = pi_b). Scale-free, so it
     is computed from the log-weights with the largest divided out."""
-    log_w = np.asarray(log_cumulative_weights(ratios)[:, -1], np.float64)
+    log_w = np.asarray(log_cumulative_weights(log_ratios)[:, -1], np.float64)
     finite = np.isfinite(log_w)
     if not finite.any():
         return 0.0
@@ -339,7 +340,7 @@ def ope_report(
         inputs, estimators, jax.random.PRNGKey(seed), confidence, resamples, model_resamples
     )
     digest = hashlib.sha256(Path(data_path).read_bytes()).hexdigest()
-    ess = effective_sample_size(inputs.ratios)
+    ess = effective_sample_size(inputs.log_ratios)
     return OPEReport(
         suite=suite_info(ctx.loaded),
         checkpoint=FileRef(path=str(candidate.path), sha256=candidate.sha256),
