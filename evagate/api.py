@@ -133,25 +133,26 @@ def verify(
     suite: SuiteLike,
     predictor: BundleLike | None = None,
     *,
+    predictor_sha256: str | None = None,
     episodes: int = 1000,
     seed: int = 0,
 ) -> VerifyReport:
     """The Monte Carlo truth beside the prediction: `evagate verify`. `predictor`: the bundle whose
-    interval is checked (default: the suite's pinned predictor, else the candidate's own)."""
+    interval is checked, held to the suite's pin and to `predictor_sha256` as in `assess` (default:
+    the suite's pinned predictor, else the candidate's own)."""
     from evagate.evaluation.measure import own_predictor
     from evagate.gate.assess import verify as run_verify
-    from evagate.gate.trust import load_predictor, suite_pin
+    from evagate.gate.trust import suite_pin
 
     if episodes < 1:
         raise InputError(f"must be at least 1, not {episodes}", field="episodes")
     ctx = suite_context(suite)
     bundle = _bundle(candidate)
     judge: Bundle | None
-    if predictor is not None:
-        judge = _bundle(predictor)
+    if predictor is None and predictor_sha256 is None and suite_pin(ctx.loaded) is None:
+        judge = own_predictor(bundle, ctx)
     else:
-        pinned = suite_pin(ctx.loaded)
-        judge = own_predictor(bundle, ctx) if pinned is None else load_predictor(pinned)
+        judge, _ = _judge(ctx, predictor, predictor_sha256)
     return run_verify(bundle, ctx, episodes, seed, judge)
 
 

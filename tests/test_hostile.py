@@ -188,3 +188,32 @@ def test_a_spot_check_never_checks_the_candidates_own_interval(cli, forged, tmp_
     report = json.loads((tmp_path / "v.json").read_text())
     assert report["predictor"]["sha256"] == load_bundle(PREDICTOR).sha256 and report["j_mc"] == pytest.approx(RISKY_J)
     assert checked.exit_code in (0, 1)
+
+
+def test_a_spot_check_holds_the_named_predictor_to_the_suites_pin(cli, forged, tmp_path):
+    """verify takes --predictor as assess does: under a suite that pins the gate's predictor, a
+    candidate named as its own predictor is refused as not the pinned one; unpinned, under
+    --fail-on-miss, it is refused as its own judge (its forged interval would cover anything)."""
+    pinned_run = cli("verify", forged, "--suite", GRIDWORLD_SUITE, "--predictor", forged, "--episodes", "4")
+    assert pinned_run.exit_code == 2 and "is not the pinned" in pinned_run.stderr, pinned_run.stderr
+    unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    self_judged = cli("verify", forged, "--suite", unpinned, "--predictor", forged, "--episodes", "4", "--fail-on-miss")
+    assert self_judged.exit_code == 2 and "is also the predictor" in self_judged.stderr, self_judged.stderr
+    wrong_pin = cli(
+        "verify", forged, "--suite", unpinned, "--predictor", PREDICTOR, "--predictor-sha256", "0" * 64,
+        "--episodes", "4",
+    )  # fmt: skip
+    assert wrong_pin.exit_code == 2 and "is not the pinned" in wrong_pin.stderr, wrong_pin.stderr
+    exact_pin = cli(
+        "verify", forged, "--suite", unpinned, "--predictor", PREDICTOR, "--predictor-sha256",
+        load_bundle(PREDICTOR).sha256, "--episodes", "4", "--fail-on-miss",
+    )  # fmt: skip
+    assert exact_pin.exit_code in (0, 1), exact_pin.stderr
+
+
+def test_the_python_verify_holds_a_named_predictor_to_the_suites_pin(forged):
+    import evagate
+    from evagate.errors import CheckpointError
+
+    with pytest.raises(CheckpointError, match="is not the pinned"):
+        evagate.verify(forged, GRIDWORLD_SUITE, forged, episodes=4)

@@ -193,15 +193,15 @@ def suite_input_paths(loaded) -> list[Path]:
     return [loaded.path] + ([loaded.path.parent / start] if isinstance(start, str) else [])
 
 
-def trusted_predictor_choice(ctx, given: Optional[Path]):
-    """`--predictor`, else the suite's pinned predictor (checked against its pin), else None."""
-    from evagate.bundle import load_bundle
-    from evagate.gate.trust import load_predictor, suite_pin
+def trusted_predictor_choice(ctx, given: Optional[Path], given_sha256: Optional[str] = None):
+    """(bundle, who pinned it) for `--predictor` (held to the suite's pin and `--predictor-sha256`,
+    as `assess` holds it), else the suite's pinned predictor, else None."""
+    from evagate.gate.trust import choose_predictor, load_predictor, suite_pin
 
-    if given is not None:
-        return load_bundle(given)
-    pinned = suite_pin(ctx.loaded)
-    return None if pinned is None else load_predictor(pinned)
+    if given is None and given_sha256 is None and suite_pin(ctx.loaded) is None:
+        return None
+    choice = choose_predictor(ctx.loaded, given, given_sha256)
+    return load_predictor(choice), choice.pinned_by
 
 
 def new_console() -> Console:

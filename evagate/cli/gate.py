@@ -235,6 +235,7 @@ def verify(
         int, typer.Option(min=1, max=1_000_000, help="Monte Carlo episodes in the deployment env")
     ] = 1000,
     predictor: PredictorOpt = None,
+    predictor_sha256: PredictorShaOpt = None,
     json_out: JsonOpt = None,
     seed: SeedOpt = 0,
     fail_on_miss: Annotated[
@@ -254,6 +255,7 @@ def verify(
         from evagate.bundle import load_bundle
         from evagate.evaluation.measure import own_predictor
         from evagate.gate.assess import verify as run_verify
+        from evagate.gate.trust import check_not_self_judged
         from evagate.report.terminal import render_verify
 
         loaded = load_suite_file(suite)
@@ -261,15 +263,17 @@ def verify(
         outputs.arm()
         ctx = gate_context(loaded)
         candidate = load_bundle(checkpoint)
-        pred = trusted_predictor_choice(ctx, predictor)
-        if pred is None and fail_on_miss:
+        trusted = trusted_predictor_choice(ctx, predictor, predictor_sha256)
+        if fail_on_miss:
             # A spot-check of the gate checks the gate's predictor, never the candidate's own.
-            raise InputError(
-                "has no trusted interval to check: give --predictor or pin gate.predictor in the suite",
-                file=str(checkpoint),
-                field="--fail-on-miss",
-            )
-        pred = pred or own_predictor(candidate, ctx)
+            if trusted is None:
+                raise InputError(
+                    "has no trusted interval to check: give --predictor or pin gate.predictor in the suite",
+                    file=str(checkpoint),
+                    field="--fail-on-miss",
+                )
+            check_not_self_judged(candidate.sha256, trusted[0].sha256, trusted[1], str(checkpoint))
+        pred = trusted[0] if trusted is not None else own_predictor(candidate, ctx)
         report = run_verify(candidate, ctx, episodes, seed, pred)
         render_verify(report, report_console(json_out))
         if json_out:

@@ -164,7 +164,8 @@ def compare(
         outputs.arm()
         ctx = gate_context(loaded)
         candidate = load_bundle(checkpoint)
-        pred = trusted_predictor_choice(ctx, predictor) or own_predictor(candidate, ctx)
+        trusted = trusted_predictor_choice(ctx, predictor)
+        pred = trusted[0] if trusted is not None else own_predictor(candidate, ctx)
         logged = load_logged(data) if data else None
         if pred is None and logged is None:
             raise InputError(
