@@ -14,6 +14,7 @@ judged by the suite's pinned predictor or by the one named here, never by its ow
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -46,6 +47,8 @@ def suite_context(suite: SuiteLike, threshold: float | None = None) -> SuiteCont
     else:
         loaded = suite if isinstance(suite, LoadedSuite) else load_suite(Path(suite))
     if threshold is not None:
+        if not math.isfinite(threshold):
+            raise InputError(f"must be a finite number, not {threshold}", field="threshold")
         gate = loaded.suite.gate.model_copy(update={"threshold": threshold})
         loaded = dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": gate}))
     return SuiteContext.build(loaded)

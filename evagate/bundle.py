@@ -70,6 +70,11 @@ def _flatten(tree: dict[str, Any], prefix: str) -> dict[str, np.ndarray]:
     return flat
 
 
+def _array_name(item: str, key_path: tuple) -> str:
+    """`_flatten`'s name for a leaf of a nested dict: ITEM/KEY/.../KEY."""
+    return "/".join([item, *(str(getattr(entry, "key", entry)) for entry in key_path)])
+
+
 def _array_record(array: np.ndarray) -> ArrayRecord:
     array = np.ascontiguousarray(array)
     sha = hashlib.sha256(f"{array.dtype.str}|{list(array.shape)}|".encode())
@@ -231,6 +236,37 @@ def _restore(checkpointer, ocp, path: Path, item: str, restore_args) -> Any:
         ) from None
 
 
+def _check_stored_layout(path: Path, item: str, records: dict[str, ArrayRecord]) -> None:
+    """The item's arrays as stored (orbax's metadata, read without the data) are the ones the
+    validated metadata lists, by name, dtype and number of elements, so restoring allocates no more
+    than the metadata's sizes, which `read_metadata` bounds. (Orbax reports a stored scalar as shape
+    (); the exact shapes are checked with the contents, by each array's SHA-256.)"""
+    import jax
+    import orbax.checkpoint as ocp
+
+    try:
+        with quiet_orbax():
+            tree = ocp.StandardCheckpointHandler().metadata(path.absolute() / item)
+        stored = {
+            _array_name(item, key_path): (tuple(int(n) for n in leaf.shape), np.dtype(leaf.dtype).str)
+            for key_path, leaf in jax.tree_util.tree_leaves_with_path(getattr(tree, "tree", tree))
+        }
+    except Exception:
+        raise CheckpointError(
+            f"corrupt or truncated checkpoint: item '{item}' has no readable array metadata", file=str(path)
+        ) from None
+    listed = {name: (tuple(record.shape), np.dtype(record.dtype).str) for name, record in records.items()}
+    size = lambda layout: None if layout is None else (int(np.prod(layout[0], dtype=np.int64)), layout[1])
+    for name in sorted(set(stored) | set(listed)):
+        if size(stored.get(name)) != size(listed.get(name)):
+            raise CheckpointError(
+                f"stores {stored.get(name, 'no such array')} where its metadata lists {listed.get(name, 'none')} "
+                "(shape, dtype)",
+                file=str(path),
+                field=name,
+            )
+
+
 def load_bundle(path: str | Path) -> Bundle:
     """Load and verify a bundle. Raises `CheckpointError` naming the file and the field."""
     path = Path(path)
@@ -245,6 +281,7 @@ def load_bundle(path: str | Path) -> Bundle:
         if not expected:
             restored[item] = {} if getattr(metadata, item) is not None else None  # parameter-free network
             continue
+        _check_stored_layout(path, item, {name: metadata.arrays[name] for name in expected})
         params = _restore(checkpointer, ocp, path, item, ocp.args.StandardRestore())
         flat = _flatten(params, item)
         if set(flat) != expected:
@@ -262,11 +299,14 @@ def load_bundle(path: str | Path) -> Bundle:
         if spec is None:
             return None
         try:
-            return factory(spec.kind, spec.config)
+            network = factory(spec.kind, spec.config)
+            hash(network)  # compiled functions are cached by network: a config of lists or dicts cannot be
+            return network
         except KindNotInstalled as missing:
+            # The name comes from the bundle, which may be hostile: no advice to install what it names.
             raise CheckpointError(
-                f"policy kind '{missing.kind}' is not installed: it comes from the package "
-                f"'{missing.distribution}' (pip install {missing.distribution})",
+                f"names the plugin policy kind '{missing.kind}', which no installed package provides "
+                f"(entry-point group evagate.policy_kinds)",
                 file=str(path),
                 field=f"metadata.{field}.kind",
             ) from None
@@ -282,7 +322,9 @@ def load_bundle(path: str | Path) -> Bundle:
     if check is not None:
         try:
             check(restored["policy"])
-        except ValueError as refused:
+        except KeyError as missing:
+            raise CheckpointError(f"has no array {missing}", file=str(path), field="policy/model") from None
+        except (TypeError, ValueError) as refused:
             raise CheckpointError(str(refused), file=str(path), field="policy/model") from None
     return Bundle(
         path=path,

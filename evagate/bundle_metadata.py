@@ -16,13 +16,25 @@ from evagate.runtime.safe_files import check_tree
 
 FORMAT_VERSION = 1
 MAX_METADATA_BYTES = 64 * 1024 * 1024  # the JSON item is parsed whole
+MAX_METADATA_DEPTH = 64  # nested objects and lists: deeper JSON is refused before it is walked
+MAX_ARRAY_BYTES = 256 * 1024 * 1024  # all arrays of one bundle, as its metadata lists them, decompressed
+MAX_ARRAY_DIMENSIONS = 8
 ITEMS = ("policy", "predictor")
+NUMERIC_KINDS = "biuf"  # bool, signed and unsigned integers, floats: what a network's arrays may hold
 
 
 class NetworkSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-    kind: str
+    # a registered name, or DISTRIBUTION/NAME for a plugin kind; error messages quote it
+    kind: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}(/[A-Za-z0-9_.\-]{1,64})?$")]
     config: dict[str, Any]
+
+    @field_validator("config")
+    @classmethod
+    def _config_ok(cls, value: dict[str, Any]) -> dict[str, Any]:
+        if "kind" in value:
+            raise ValueError("a network's config may not set 'kind' (it is the spec's own field)")
+        return value
 
 
 class SuiteRef(BaseModel):
@@ -35,8 +47,27 @@ class SuiteRef(BaseModel):
 class ArrayRecord(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     sha256: str
-    shape: list[int]
+    shape: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=MAX_ARRAY_DIMENSIONS)]
     dtype: str
+
+    @field_validator("dtype")
+    @classmethod
+    def _dtype_ok(cls, value: str) -> str:
+        import numpy as np
+
+        try:
+            dtype = np.dtype(value)
+        except TypeError:
+            raise ValueError(f"'{value[:32]}' is not a dtype") from None
+        if dtype.kind not in NUMERIC_KINDS or dtype.itemsize > 8:
+            raise ValueError(f"dtype {dtype} is not a network's (booleans, integers or floats of at most 64 bits)")
+        return value
+
+    @property
+    def nbytes(self) -> int:
+        import numpy as np
+
+        return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
 
 
 Sha256 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
@@ -98,8 +129,15 @@ def read_metadata(path: str | Path) -> BundleMetadata:
         raise CheckpointError(exc.message, file=exc.file, field=exc.field) from None
     try:
         raw = json.loads(item.read_bytes())
+        too_deep = json_depth(raw) > MAX_METADATA_DEPTH
     except ValueError:
         raise CheckpointError("metadata item is not JSON", file=str(path), field="metadata") from None
+    except RecursionError:  # past the parser's own depth
+        too_deep = True
+    if too_deep:
+        raise CheckpointError(
+            f"metadata nests objects and lists deeper than {MAX_METADATA_DEPTH}", file=str(path), field="metadata"
+        )
     try:
         metadata = BundleMetadata.model_validate(raw)
     except ValidationError as exc:
@@ -115,4 +153,25 @@ def read_metadata(path: str | Path) -> BundleMetadata:
         )
     if content_sha256(metadata) != metadata.content_sha256:
         raise CheckpointError("metadata does not match its content hash", file=str(path), field="metadata")
+    declared = sum(record.nbytes for record in metadata.arrays.values())
+    if declared > MAX_ARRAY_BYTES:
+        raise CheckpointError(
+            f"its arrays hold {declared / 2**20:,.0f} MiB; a bundle may hold at most {MAX_ARRAY_BYTES / 2**20:,.0f} MiB",
+            file=str(path),
+            field="metadata.arrays",
+        )
     return metadata
+
+
+def json_depth(value: Any) -> int:
+    """How deeply parsed JSON nests objects and lists (a scalar: 0), walked without recursion."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, dict | list):
+            depth += 1
+            deepest = max(deepest, depth)
+            if depth > MAX_METADATA_DEPTH:
+                return depth
+            stack.extend((child, depth) for child in (node.values() if isinstance(node, dict) else node))
+    return deepest

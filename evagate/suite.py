@@ -46,7 +46,8 @@ InlineStates = list[Annotated[list[float], Field(max_length=MAX_STATE_VALUES)]]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN and infinities are refused everywhere: a threshold of -inf would pass anything
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def _check_env_id(value: str) -> str:
@@ -260,6 +261,8 @@ def _read_states_file(suite_path: Path, relative: str) -> tuple[dict[str, np.nda
             f"arrays in '{relative}' must share one leading axis of k states (found {sorted(map(str, leading))})",
             **where,
         )
+    if leading == {0}:
+        raise SuiteError(f"start-state file '{relative}' holds no start states (k = 0)", **where)
     return arrays, raw
 
 

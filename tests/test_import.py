@@ -358,3 +358,16 @@ def test_a_hand_made_onnx_bundle_is_checked_on_load_as_on_import(cli, tmp_path):
     save_bundle(tmp_path / "claimed.ckpt", metadata, policy_params=params)
     gated = cli("assess", tmp_path / "claimed.ckpt", "--suite", ROOT / "suites" / "cartpole-designed.yaml")
     assert gated.exit_code == 2 and "do not have the SHA-256 the config names" in gated.stderr
+    # Its graph under another array name: the kind's one array is missing.
+    params = {"graph": np.frombuffer(valid, np.uint8).copy()}
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env={"deployment": "gymnax:CartPole-v1", "assessment": "gymnax:CartPole-v1"},
+        observation_shape=(4,),
+        action_space=env.action_space,
+        policy=claimed,
+        policy_params=params,
+    )
+    save_bundle(tmp_path / "renamed.ckpt", metadata, policy_params=params)
+    gated = cli("assess", tmp_path / "renamed.ckpt", "--suite", ROOT / "suites" / "cartpole-designed.yaml")
+    assert gated.exit_code == 2 and "has no array 'model'" in gated.stderr, gated.output

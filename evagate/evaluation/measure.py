@@ -11,6 +11,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from flax.errors import FlaxError
 
 from evagate.bundle import Bundle
 from evagate.envs.base import EnvAdapter
@@ -130,7 +131,7 @@ def check_policy_runs_in(bundle: Bundle, env: EnvAdapter) -> None:
 
 
 # What a network's code raises, while it is traced, on parameters of another layout or shape.
-LAYOUT_ERRORS = (KeyError, TypeError, ValueError, IndexError, AssertionError, AttributeError)
+LAYOUT_ERRORS = (KeyError, TypeError, ValueError, IndexError, AssertionError, AttributeError, FlaxError)
 
 
 def check_policy_params(bundle: Bundle) -> None:
