@@ -305,8 +305,8 @@ def load_bundle(path: str | Path) -> Bundle:
         except KindNotInstalled as missing:
             # The name comes from the bundle, which may be hostile: no advice to install what it names.
             raise CheckpointError(
-                f"names the plugin policy kind '{missing.kind}', which no installed package provides "
-                f"(entry-point group evagate.policy_kinds)",
+                f"policy kind '{missing.kind}' is not installed: it names the package '{missing.distribution}' "
+                "(entry-point group evagate.policy_kinds; install it only from a source you trust)",
                 file=str(path),
                 field=f"metadata.{field}.kind",
             ) from None

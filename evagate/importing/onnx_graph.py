@@ -220,8 +220,12 @@ def check_runs(raw: bytes, observation_shape: tuple[int, ...], actions: int, pat
         raise InputError(
             "a graph that is not a dense chain runs through onnxruntime: pip install 'evagate[onnx]'"
         ) from None
-    from evagate.nets.onnx_policy import run_graph
+    from evagate.nets.onnx_policy import GraphRefused, check_graph, check_tensor_sizes, run_graph
 
+    try:
+        check_tensor_sizes(check_graph(raw), observation_shape)
+    except GraphRefused as refused:
+        raise InputError(str(refused), file=str(path), field=refused.field) from None
     try:
         zeros = np.zeros((2, *observation_shape), np.float32)
         out = run_graph(np.frombuffer(raw, np.uint8), zeros, observation_shape, actions, digest)

@@ -22,6 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 MAX_MODEL_BYTES = 256 * 1024 * 1024
+# Every tensor the graph computes, per observation: a graph that allocates gigabytes at each step
+# (ConstantOfShape of a huge constant shape) is refused before it runs.
+MAX_TENSOR_ELEMENTS = 1 << 22
 
 
 STANDARD_DOMAINS = ("", "ai.onnx")
@@ -71,6 +74,56 @@ def check_graph(raw: bytes) -> Any:
     if len([i for i in model.graph.input if i.name not in initializers]) != 1:
         raise GraphRefused("must take one input, the observation", field="graph.input")
     return model
+
+
+def check_tensor_sizes(model: Any, observation_shape: tuple[int, ...]) -> None:
+    """Shape inference on one observation (`[1, *obs]`, or `[*obs]` for a graph without a batch
+    axis): every tensor a node computes must have a shape known before the graph runs, of at most
+    `MAX_TENSOR_ELEMENTS` elements. A shape that depends on run-time values cannot be bounded, so
+    such a graph is refused (raises `GraphRefused`)."""
+    import onnx
+
+    probe = onnx.ModelProto()
+    probe.CopyFrom(model)
+    initializers = {tensor.name for tensor in probe.graph.initializer}
+    (feed,) = [i for i in probe.graph.input if i.name not in initializers]
+    dims = feed.type.tensor_type.shape.dim
+    want = [1, *observation_shape] if len(dims) == len(observation_shape) + 1 else list(observation_shape)
+    if len(dims) != len(want):
+        raise GraphRefused(
+            f"takes a rank-{len(dims)} input; observations {list(observation_shape)} need rank "
+            f"{len(observation_shape)} or {len(observation_shape) + 1}",
+            field="graph.input",
+        )
+    for dim, size in zip(dims, want, strict=True):
+        if dim.HasField("dim_value") and dim.dim_value not in (size, 0):
+            raise GraphRefused(f"takes input shape {[d.dim_value or d.dim_param for d in dims]}", field="graph.input")
+        dim.dim_value = size
+    try:
+        inferred = onnx.shape_inference.infer_shapes(probe, strict_mode=True, data_prop=True)
+    except Exception as exc:
+        raise GraphRefused(f"fails shape inference: {' '.join(str(exc).split())[:200]}") from None
+    shapes = {
+        value.name: [d.dim_value if d.HasField("dim_value") else None for d in value.type.tensor_type.shape.dim]
+        for value in [*inferred.graph.value_info, *inferred.graph.output]
+        if value.type.HasField("tensor_type") and value.type.tensor_type.HasField("shape")
+    }
+    for node in probe.graph.node:
+        for name in node.output:
+            sizes = shapes.get(name)
+            if sizes is None or any(size is None for size in sizes):
+                raise GraphRefused(
+                    f"node '{node.name or node.op_type}' computes '{name[:64]}' of a shape known only at run time, "
+                    "which the gate cannot bound",
+                    field="graph.node",
+                )
+            elements = int(np.prod([int(size or 0) for size in sizes], dtype=np.int64))
+            if elements > MAX_TENSOR_ELEMENTS:
+                raise GraphRefused(
+                    f"node '{node.name or node.op_type}' computes '{name[:64]}' of {elements:,} elements per "
+                    f"observation (at most {MAX_TENSOR_ELEMENTS:,})",
+                    field="graph.node",
+                )
 
 
 _SESSIONS: dict[str, Any] = {}  # onnxruntime sessions by their graph's SHA-256
@@ -130,7 +183,7 @@ class _OnnxNetwork:
         raw = np.asarray(params["model"], dtype=np.uint8).tobytes()
         if hashlib.sha256(raw).hexdigest() != self.model_sha256:
             raise GraphRefused("the graph's bytes do not have the SHA-256 the config names (model_sha256)")
-        check_graph(raw)
+        check_tensor_sizes(check_graph(raw), self.observation_shape)
 
     def outputs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         """The graph on one observation `[*obs]` (or a batch), through a host callback -> `[..., A]`."""
