@@ -303,7 +303,7 @@ def load_bundle(path: str | Path) -> Bundle:
             hash(network)  # compiled functions are cached by network: a config of lists or dicts cannot be
             return network
         except KindNotInstalled as missing:
-            # The name comes from the bundle, which may be hostile: no advice to install what it names.
+            # The name comes from the bundle, which may be hostile: named, but no command to run.
             raise CheckpointError(
                 f"policy kind '{missing.kind}' is not installed: it names the package '{missing.distribution}' "
                 "(entry-point group evagate.policy_kinds; install it only from a source you trust)",
