@@ -431,27 +431,28 @@ SHIPPED = (("eva", 0.01), ("a2c", 0.0))  # EvA-RL (beta 0.01, co-learned) and th
 
 
 def ship(games: tuple[str, ...] = GAMES) -> Path:
-    """Copy the seed-0 grid bundles into policies/minatar/ and write its README from result.json.
+    """Copy the seed-0 grid bundles into policies/minatar/ and update the pairs' rows of its README
+    from result.json (the rest of the README, and the gate bundles beside the pairs, are kept).
 
     A shipped bundle is the grid cell's bundle byte for byte (a directory copied into a temporary
     sibling, then renamed), so its content hash in the README and in every report is the cell's.
     """
+    import re
     import shutil
 
     from evagate.bundle import load_bundle
 
     target = ROOT / "policies" / "minatar"
     target.mkdir(parents=True, exist_ok=True)
+    pair_names = {f"{game}-{name}.ckpt" for game in GAMES for name, _ in SHIPPED}
+    remade = {f"{game}-{name}.ckpt" for game in games for name, _ in SHIPPED}  # the pairs this call may replace
     shipped = {
         f"{game}-{name}.ckpt"
         for game in games
         for name, beta in SHIPPED
         if (grid_cell(game, beta, 0) / "result.json").exists()
     }
-    for stale in target.glob("*.ckpt"):  # a bundle from an earlier grid that this one has not remade
-        if stale.name not in shipped:
-            shutil.rmtree(stale)
-    rows = []
+    rows = {}
     for game in games:
         for name, beta in SHIPPED:
             cell = grid_cell(game, beta, 0)
@@ -462,39 +463,24 @@ def ship(games: tuple[str, ...] = GAMES) -> Path:
             destination = target / f"{game}-{name}.ckpt"
             ship_bundle(ROOT / result["bundle"], destination)
             sha = load_bundle(destination).sha256  # also checks every array's hash after the copy
-            rows.append(
+            rows[destination.name] = (
                 f"| {destination.name} | {beta:g} | {result['final_return']:.2f} | "
                 f"{result['full_episode_return']:.2f} | {result['j_true']:.3f} | {result['j_hat']:.3f} | "
                 f"{result['predictor_mae']:.3f} | `{sha[:12]}` |"
             )
-    lines = [
-        "# MinAtar predictor-policy pairs",
-        "",
-        "Each bundle is the seed-0 cell of the MinAtar grid (10M steps, A2C with PureJaxRL's defaults: learning",
-        "rate 5e-3 annealed to 0, standardized advantages; co-learned transformer predictor), made from the",
-        "repository root with:",
-        "",
-        "```bash",
-        "python benchmarks/minatar.py grid --steps 10000000 --seeds 3 --frozen-seeds 1   # trains the cells",
-        "python benchmarks/minatar.py ship                                             # copies seed 0 here",
-        "```",
-        "",
-        "A cell trains as `evagate train --suite suites/GAME.yaml --out DIR --steps 10000000 --beta BETA` (seed 0)",
-        "(`-eva`: beta 0.01; `-a2c`: beta 0, standard A2C whose predictor is still co-learned, so it gates too).",
-        "Gate one with the suite's pinned zoo gate: "
-        "`evagate assess policies/minatar/breakout-eva.ckpt --suite suites/breakout.yaml`.",
-        "",
-        "Columns: training return of the last 20 updates (200-step episodes); the final policy's return over",
-        "64 full-length episodes; J (discounted, horizon 200) by 64 start states x 256 Monte Carlo rollouts;",
-        "J_hat and the predictor's MAE over the same states (`benchmarks/results/minatar.md`).",
-        "",
-        "| bundle | beta | training return | full-episode return | J (MC) | J_hat | predictor MAE | content sha256 |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
-        *rows,
-        "",
-    ]
+    for stale in target.glob("*.ckpt"):  # a pair of an earlier grid that this one has not remade
+        if stale.name in remade and stale.name not in shipped:
+            shutil.rmtree(stale)
     readme = target / "README.md"
-    write_text(readme, "\n".join(lines))
+    lines = readme.read_text().splitlines()
+    row = re.compile(r"^\| (\S+\.ckpt) \|")
+    earlier = {m[1]: line for line in lines if (m := row.match(line)) and m[1] in pair_names}
+    rows = {**{name: line for name, line in earlier.items() if (target / name).exists()}, **rows}
+    kept = [line for line in lines if not ((m := row.match(line)) and m[1] in pair_names)]
+    header = next(i for i, line in enumerate(kept) if line.startswith("| bundle | beta |"))
+    order = [f"{game}-{name}.ckpt" for game in GAMES for name, _ in SHIPPED]
+    kept[header + 2 : header + 2] = [rows[name] for name in order if name in rows]
+    write_text(readme, "\n".join(kept) + "\n")
     return readme
 
 
