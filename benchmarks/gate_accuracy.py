@@ -546,7 +546,7 @@ def write_report(results: list[dict], command: str) -> Path:
     lines = [
         "# Gate accuracy on held-out candidates",
         "",
-        f"Command: `{command}`",
+        "Command: under each environment's heading (a run for some environments keeps the others' sections).",
         "",
         "Each environment's zoo was built with `evagate zoo build --suite suites/ENV.yaml --out runs/zoo/ENV.zoo "
         "--runs R --steps N --stages S` (the command and recipe are under each environment). Candidates: the zoo's "
@@ -579,6 +579,8 @@ def write_report(results: list[dict], command: str) -> Path:
         )
         lines += [
             f"## {g}",
+            "",
+            f"Command: `{command}`",
             "",
             f"Zoo: `{build}`. Shipped bundles: `policies/{res['folder']}/`.",
             "",
@@ -653,8 +655,33 @@ def write_report(results: list[dict], command: str) -> Path:
             )
         lines += ["", f"Recipe: `{json.dumps(res['recipe'], sort_keys=True)}`", ""]
     path = RESULTS / "gate-accuracy.md"
-    write_text(path, "\n".join(lines) + "\n")
+    kept = kept_sections(path, {res["game"] for res in results})
+    write_text(path, "\n".join(lines + kept).rstrip("\n") + "\n")
     return path
+
+
+def kept_sections(path: Path, rerun: set[str]) -> list[str]:
+    """The sections (`## ENV` to the next) of an earlier report for the environments not rerun now,
+    each with the command that made it (an older report names one command, in its header)."""
+    if not path.exists():
+        return []
+    old = path.read_text().splitlines()
+    header_command = next((line for line in old if line.startswith("Command: `")), None)
+    sections: list[list[str]] = []
+    for line in old:
+        if line.startswith("## "):
+            sections.append([line])
+        elif sections:
+            sections[-1].append(line)
+    kept: list[str] = []
+    for section in sections:
+        name = section[0][3:].strip()
+        if {"cartpole, sim-to-real": "cartpole-real"}.get(name, name) in rerun:
+            continue
+        if header_command and not any(line.startswith("Command: `") for line in section):
+            section = [section[0], "", header_command, *section[1:]]
+        kept += section
+    return kept
 
 
 def main() -> None:

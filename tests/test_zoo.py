@@ -390,6 +390,39 @@ def test_design_and_remeasure_give_a_suite_the_zoo_can_gate(tiny_zoo, cli, tmp_p
 
 
 @pytest.mark.slow
+def test_a_linear_design_from_deployment_starts_assesses_from_mu_d(tiny_zoo, cli, tmp_path):
+    """`--deployment-share 1 --predictor linear`: every pool state is one of mu_D's (Breakout's
+    resets: time 0, every brick standing), the suite spends at most the budget, and its header
+    records both options; an unknown predictor is bad input."""
+    import shutil
+
+    import yaml
+
+    folder, _ = tiny_zoo
+    manifest = json.loads((folder / "zoo.json").read_text())
+    bigger = tmp_path / "bigger.zoo"
+    shutil.copytree(folder, bigger)
+    for member in manifest["members"].values():
+        member["split"] = "fit" if member["split"] != "test" else "test"
+    (bigger / "zoo.json").write_text(json.dumps(manifest))
+    out = tmp_path / "linear.yaml"
+    args = ["suite", "design", "--suite", BREAKOUT, "--zoo", bigger, "--out", out, "--budgets", "40"]
+    args += ["--horizons", "10,20", "--rollouts", "1", "--pool", "6", "--max-states", "2"]
+    result = cli(*args, "--deployment-share", "1", "--predictor", "linear")
+    assert result.exit_code == 0, result.output
+    header = out.read_text().splitlines()[0]
+    assert "--deployment-share 1 --predictor linear" in header, header
+    a = yaml.safe_load(out.read_text())["assessment"]
+    with np.load(tmp_path / "linear.states.npz") as npz:
+        states = {key: npz[key] for key in npz.files}
+    k = len(states["time"])
+    assert 1 <= k <= 2 and k * a["horizon"] * a["rollouts_per_state"] <= 40
+    assert (states["time"] == 0).all() and states["brick_map"][:, 1:4].all(), states["time"]
+    unknown = cli(*args[:-2], "--max-states", "2", "--predictor", "forest", "--overwrite")
+    assert unknown.exit_code == 2 and "--predictor" in unknown.stderr, unknown.output
+
+
+@pytest.mark.slow
 def test_a_brax_zoo_perturbs_gaussian_policies_and_fits_a_moments_gate(cli, tmp_path):
     """Reacher, one 2-update run: its copies are Gaussian kinds (the temperature scales the std,
     the mixtures are gaussian-mlp-mix), every member is measured, and the neighbours fit reads

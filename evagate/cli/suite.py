@@ -142,9 +142,27 @@ def suite_design(
     horizons: Annotated[str, typer.Option(help="assessment horizons H_A to try")] = "10,30,100",
     rollouts: Annotated[str, typer.Option(help="rollouts per state M to try")] = "1,4",
     pool: Annotated[
-        int, typer.Option(min=2, help="candidate start states (half from the zoo's best fit policy, half uniform)")
+        int,
+        typer.Option(
+            min=2,
+            help="candidate start states (--deployment-share of them from mu_D; of the rest, half from the "
+            "zoo's best fit policy's rollouts, half from the uniform policy's)",
+        ),
     ] = 24,
     max_states: Annotated[int, typer.Option(min=1, help="at most this many start states k")] = 8,
+    deployment_share: Annotated[
+        float,
+        typer.Option(
+            min=0.0, max=1.0, help="share of the pool drawn from the deployment start distribution mu_D (its resets)"
+        ),
+    ] = 0.0,
+    predictor: Annotated[
+        str,
+        typer.Option(
+            help="the gate the design is for: neighbours (returns and fingerprints) or linear "
+            "(ridge on the returns: fit it with --kind linear --no-fingerprint)"
+        ),
+    ] = "neighbours",
     choose: Annotated[
         Optional[int], typer.Option(help="the budget whose design is written (default: the largest)")
     ] = None,
@@ -177,6 +195,8 @@ def suite_design(
             max_states,
             seed=seed,
             progress=lambda message: say(message, err=True),
+            deployment_share=deployment_share,
+            predictor=predictor,
         )
         if not result.by_budget:
             raise InputError(
@@ -201,7 +221,10 @@ def suite_design(
         data["gate"].pop("predictor", None)  # the base suite's predictor does not fit the designed protocol
         header = (
             f"# Designed by `evagate suite design --suite {suite} --zoo {zoo} --budgets {budgets} --horizons "
-            f"{horizons} --rollouts {rollouts} --pool {pool} --max-states {max_states} --seed {seed}`: "
+            f"{horizons} --rollouts {rollouts} --pool {pool} --max-states {max_states}"
+            + (f" --deployment-share {deployment_share:g}" if deployment_share else "")
+            + (f" --predictor {predictor}" if predictor != "neighbours" else "")
+            + f" --seed {seed}`: "
             f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts} "
             f"({chosen.steps} steps per assessment); cross-validated RMSE of J_hat {chosen.cv_rmse:.4g} "
             f"over the zoo's fit split (no assessment: {result.baseline_rmse:.4g}).\n"

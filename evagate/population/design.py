@@ -3,10 +3,16 @@ rollouts per state M make a suite's assessment tell a population of policies apa
 of environment steps per assessment (k x M x H_A).
 
 The paper draws its start states at random from a base policy's rollouts and names that as a
-limitation. Here a pool of candidate states is drawn from the rollouts of the zoo's best fit
-policy and of the uniform policy; for each (H_A, M) every fit member of the zoo is assessed from
-every pool state once; then, per budget, states are added greedily while they lower the
-cross-validated error of the neighbours predictor (`evagate.evaluation.fit`) over the fit members' groups.
+limitation. Here a pool of candidate states is drawn from the deployment start distribution mu_D
+(a share `deployment_share` of it, 0 by default), and, for the rest, from the rollouts of the zoo's
+best fit policy and of the uniform policy; for each (H_A, M) every fit member of the zoo is assessed
+from every pool state once; then, per budget, states are added greedily while they lower the
+cross-validated error over the fit members' groups of the predictor the gate will be fitted as
+(`predictor`: the neighbours predictor on returns and fingerprint statistics, or ridge regression
+on the returns, `evagate fit --kind linear --no-fingerprint`; `evagate.evaluation.fit`).
+Assessments from mu_D's own states over the deployment horizon are a small Monte Carlo evaluation,
+which a linear predictor turns into J_hat; states from later in an episode say less about J when
+good policies act alike there.
 Only the zoo's fit split is used, so its calibration and test splits stay untouched by the design.
 """
 
@@ -54,6 +60,16 @@ class DesignResult:
     baseline_rmse: float = float("nan")  # predicting every policy's J by the fit members' mean
 
 
+DESIGN_PREDICTORS = ("neighbours", "linear")
+
+
+def linear_cv_rmse(features: np.ndarray, values: np.ndarray, groups: list[str]) -> float:
+    """The cross-validated RMSE of `evagate fit --kind linear`'s ridge regression over the groups."""
+    from evagate.evaluation.fit import grouped_cv_ridge
+
+    return float(np.sqrt(grouped_cv_ridge(features, values, groups)[1]))
+
+
 def cv_rmse(features: np.ndarray, values: np.ndarray, labels: np.ndarray, neighbours: int = 3) -> float:
     from evagate.evaluation.fit import _neighbour_predictions
 
@@ -75,20 +91,32 @@ def _features(returns: np.ndarray, summaries: np.ndarray | None, chosen: list[in
 
 
 def greedy_states(
-    returns: np.ndarray, fingerprints: np.ndarray | None, values: np.ndarray, labels: np.ndarray, max_states: int
+    returns: np.ndarray,
+    fingerprints: np.ndarray | None,
+    values: np.ndarray,
+    labels: np.ndarray,
+    max_states: int,
+    score: Callable[[np.ndarray], float] | None = None,
 ) -> tuple[list[int], float]:
-    """Forward selection of up to `max_states` pool states by cross-validated RMSE. -> (states, rmse)"""
+    """Forward selection of up to `max_states` pool states by cross-validated RMSE (`score` of the
+    chosen states' features; default: the neighbours predictor's). -> (states, rmse)"""
+    score = score or (lambda features: cv_rmse(features, values, labels))
     chosen: list[int] = []
     best: tuple[list[int], float] = ([], float("inf"))
     remaining = list(range(returns.shape[1]))
     while remaining and len(chosen) < max_states:
-        scores = [(cv_rmse(_features(returns, fingerprints, chosen + [i]), values, labels), i) for i in remaining]
+        scores = [(score(_features(returns, fingerprints, chosen + [i])), i) for i in remaining]
         rmse, pick = min(scores)
         chosen.append(pick)
         remaining.remove(pick)
         if rmse < best[1] - 1e-12:
             best = (list(chosen), rmse)
     return best
+
+
+def deployment_start_states(env: Any, params: Any, key: jax.Array, k: int) -> Any:
+    """k states drawn from the environment's start distribution (its resets). -> `[k, ...]`"""
+    return jax.vmap(lambda reset_key: env.reset(reset_key, params)[1])(jax.random.split(key, k))
 
 
 def design(
@@ -102,8 +130,14 @@ def design(
     fingerprint: bool = True,
     seed: int = 0,
     progress: Callable[[str], None] = lambda message: None,
+    deployment_share: float = 0.0,
+    predictor: str = "neighbours",
 ) -> DesignResult:
     require_jittable(ctx.assessment, "evagate suite design", str(ctx.loaded.path), "assessment.env")
+    if predictor not in DESIGN_PREDICTORS:
+        raise InputError(f"must be one of {', '.join(DESIGN_PREDICTORS)}, not '{predictor}'", field="--predictor")
+    if not 0.0 <= deployment_share <= 1.0:
+        raise InputError(f"must be in [0, 1], not {deployment_share}", field="--deployment-share")
     manifest = read_manifest(folder)
     check_zoo_fits(manifest, ctx, folder)
     names = manifest.names("fit")
@@ -118,16 +152,23 @@ def design(
     best = bundles[int(np.argmax(values))]
     assert best.policy is not None  # a zoo's members are policy bundles
     uniform = uniform_policy_for(env.action_space)
-    halves = [
+    from_start = int(round(pool * deployment_share))
+    visited = pool - from_start
+    parts = [
         sample_start_states(
-            env, best.policy, best.policy_params, jax.random.fold_in(pool_key, 0), pool - pool // 2, 16, 100
-        ),
-        sample_start_states(env, uniform, {}, jax.random.fold_in(pool_key, 1), pool // 2, 16, 100),
+            env, best.policy, best.policy_params, jax.random.fold_in(pool_key, 0), visited - visited // 2, 16, 100
+        )
+        if visited - visited // 2
+        else None,
+        sample_start_states(env, uniform, {}, jax.random.fold_in(pool_key, 1), visited // 2, 16, 100)
+        if visited // 2
+        else None,
+        deployment_start_states(env, params, jax.random.fold_in(pool_key, 2), from_start) if from_start else None,
     ]
-    pool_states = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), *halves)
+    pool_states = jax.tree_util.tree_map(lambda *leaves: jnp.concatenate(leaves), *[s for s in parts if s is not None])
     pool_obs = jax.vmap(lambda s: env.reset_to(s, params)[0])(pool_states)
     fingerprints = None
-    if fingerprint:
+    if fingerprint and predictor == "neighbours":  # the linear design is of the returns-only linear gate
         prints = [
             action_fingerprint(b.policy, jax.tree_util.tree_map(jnp.asarray, b.policy_params), pool_obs)
             for b in bundles
@@ -137,6 +178,8 @@ def design(
     result = DesignResult(
         pool_states=pool_states, baseline_rmse=cv_rmse(np.zeros((len(values), 1)), values, labels, len(values))
     )
+    groups = [m.group for m in members]
+    score = (lambda features: linear_cv_rmse(features, values, groups)) if predictor == "linear" else None
     gamma = ctx.loaded.suite.assessment.gamma
     kernel_forms = [shared_kernel_form(b.policy, b.policy_params) for b in bundles]
     for horizon in horizons:
@@ -156,7 +199,7 @@ def design(
                 cap = min(max_states, budget // (horizon * m))
                 if cap < 1:
                     continue
-                states, rmse = greedy_states(returns, fingerprints, values, labels, cap)
+                states, rmse = greedy_states(returns, fingerprints, values, labels, cap, score)
                 candidate = Design(horizon, m, tuple(states), rmse)
                 curve.append((candidate.steps, rmse))
                 current = result.by_budget.get(budget)
