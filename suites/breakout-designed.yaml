@@ -1,4 +1,4 @@
-# Designed by `evagate suite design --suite suites/breakout.yaml --zoo runs/zoo/breakout.zoo --budgets 50,200,800,3200 --horizons 10,30,100 --rollouts 1,4 --pool 24 --max-states 8 --seed 0`: 5 states, H_A 30, M 4 (600 steps per assessment); cross-validated RMSE of J_hat 0.2009 over the zoo's fit split (no assessment: 1.585).
+# Designed by `evagate suite design --suite suites/breakout.yaml --zoo runs/zoo/breakout.zoo --budgets 600,1600,3200,4096 --horizons 30,100,200 --rollouts 1,2 --pool 48 --max-states 20 --deployment-share 0.5 --predictor linear --seed 0`: 16 states, H_A 100, M 2 (3200 steps per assessment); cross-validated RMSE of J_hat 0.06558 over the zoo's fit split (no assessment: 1.674).
 name: breakout-designed
 deployment:
   env: gymnax:Breakout-MinAtar
@@ -8,13 +8,16 @@ deployment:
 assessment:
   env: same
   start_states: breakout-designed.states.npz
-  horizon: 30
+  horizon: 100
   gamma: 1.0
-  rollouts_per_state: 4
+  rollouts_per_state: 2
 gate:
   threshold: 0.71
   rule: lower-bound
   confidence: 0.95
+  # the split-conformal interval decides: its coverage is measured on held-out candidates
+  # (benchmarks/results/gate-accuracy.md); the Lemma 3.2 interval is reported beside it
+  interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/breakout-designed-gate.ckpt
-    sha256: a448b6fe85d255eb7e33a8676d3aa16355723596ba44c723e11e6a42bacf80f8
+    sha256: 63bd2ee5b8fcc664cd0e98c7784873bbffb5eb487a1afe5a57b79458913303eb
