@@ -253,7 +253,7 @@ def _check_stored_layout(path: Path, item: str, records: dict[str, ArrayRecord])
         }
     except Exception:
         raise CheckpointError(
-            f"corrupt or truncated checkpoint: item '{item}' has no readable array metadata", file=str(path)
+            f"corrupt or truncated checkpoint: item '{item}' could not be restored", file=str(path)
         ) from None
     listed = {name: (tuple(record.shape), np.dtype(record.dtype).str) for name, record in records.items()}
     size = lambda layout: None if layout is None else (int(np.prod(layout[0], dtype=np.int64)), layout[1])
