@@ -322,6 +322,20 @@ def test_a_tampered_measurement_is_refused(tiny_zoo, cli, tmp_path):
     assert result.exit_code == 2 and "fails its SHA-256 check" in result.stderr and not (tmp_path / "p.ckpt").exists()
 
 
+def with_more_fit_members(folder, tmp_path):
+    """A copy of the zoo in which everything but the test split counts as fit: more members for a
+    design's search."""
+    import shutil
+
+    manifest = json.loads((folder / "zoo.json").read_text())
+    bigger = tmp_path / "bigger.zoo"
+    shutil.copytree(folder, bigger)
+    for member in manifest["members"].values():
+        member["split"] = "fit" if member["split"] != "test" else "test"
+    (bigger / "zoo.json").write_text(json.dumps(manifest))
+    return bigger
+
+
 @pytest.mark.slow
 def test_design_and_remeasure_give_a_suite_the_zoo_can_gate(tiny_zoo, cli, tmp_path):
     """A design within a 40-step budget on the tiny zoo: the suite it writes validates and spends at
@@ -331,15 +345,7 @@ def test_design_and_remeasure_give_a_suite_the_zoo_can_gate(tiny_zoo, cli, tmp_p
 
     folder, _ = tiny_zoo
     out = tmp_path / "designed.yaml"
-    # More fit members for the search: everything but the test split counts as fit in this copy.
-    manifest = json.loads((folder / "zoo.json").read_text())
-    bigger = tmp_path / "bigger.zoo"
-    import shutil
-
-    shutil.copytree(folder, bigger)
-    for member in manifest["members"].values():
-        member["split"] = "fit" if member["split"] != "test" else "test"
-    (bigger / "zoo.json").write_text(json.dumps(manifest))
+    bigger = with_more_fit_members(folder, tmp_path)
     result = cli(
         "suite",
         "design",
@@ -381,6 +387,8 @@ def test_design_and_remeasure_give_a_suite_the_zoo_can_gate(tiny_zoo, cli, tmp_p
     other["deployment"]["horizon"] = 100
     elsewhere = tmp_path / "elsewhere" / "designed.yaml"
     elsewhere.parent.mkdir()
+    import shutil
+
     shutil.copy(tmp_path / "designed.states.npz", elsewhere.parent)
     elsewhere.write_text(yaml.safe_dump(other))
     refused = cli(
@@ -394,17 +402,10 @@ def test_a_linear_design_from_deployment_starts_assesses_from_mu_d(tiny_zoo, cli
     """`--deployment-share 1 --predictor linear`: every pool state is one of mu_D's (Breakout's
     resets: time 0, every brick standing), the suite spends at most the budget, and its header
     records both options; an unknown predictor is bad input."""
-    import shutil
-
     import yaml
 
     folder, _ = tiny_zoo
-    manifest = json.loads((folder / "zoo.json").read_text())
-    bigger = tmp_path / "bigger.zoo"
-    shutil.copytree(folder, bigger)
-    for member in manifest["members"].values():
-        member["split"] = "fit" if member["split"] != "test" else "test"
-    (bigger / "zoo.json").write_text(json.dumps(manifest))
+    bigger = with_more_fit_members(folder, tmp_path)
     out = tmp_path / "linear.yaml"
     args = ["suite", "design", "--suite", BREAKOUT, "--zoo", bigger, "--out", out, "--budgets", "40"]
     args += ["--horizons", "10,20", "--rollouts", "1", "--pool", "6", "--max-states", "2"]
