@@ -145,14 +145,14 @@ def verify(
     the suite's pinned predictor, else the candidate's own)."""
     from evagate.evaluation.measure import own_predictor
     from evagate.gate.assess import verify as run_verify
-    from evagate.gate.trust import suite_pin
+    from evagate.gate.trust import optional_predictor
 
     if episodes < 1:
         raise InputError(f"must be at least 1, not {episodes}", field="episodes")
     ctx = suite_context(suite)
     bundle = _bundle(candidate)
     judge: Bundle | None
-    if predictor is None and predictor_sha256 is None and suite_pin(ctx.loaded) is None:
+    if predictor is None and optional_predictor(ctx.loaded, None, predictor_sha256) is None:
         judge = own_predictor(bundle, ctx)
     else:
         judge, _ = _judge(ctx, predictor, predictor_sha256)

@@ -329,48 +329,32 @@ def test_a_hand_made_onnx_bundle_is_checked_on_load_as_on_import(cli, tmp_path):
     policy = OnnxCategoricalPolicy(
         observation_shape=(4,), actions=2, model_bytes=len(raw), model_sha256=hashlib.sha256(raw).hexdigest()
     )
-    params = {"model": np.frombuffer(raw, np.uint8).copy()}
     env = make_env("gymnax:CartPole-v1")
-    metadata = make_metadata(
-        bundle_kind="policy",
-        env={"deployment": "gymnax:CartPole-v1", "assessment": "gymnax:CartPole-v1"},
-        observation_shape=(4,),
-        action_space=env.action_space,
-        policy=policy,
-        policy_params=params,
-    )
-    save_bundle(tmp_path / "hostile.ckpt", metadata, policy_params=params)
-    gated = cli("assess", tmp_path / "hostile.ckpt", "--suite", ROOT / "suites" / "cartpole-designed.yaml")
-    assert gated.exit_code == 2 and "com.example.Evil, which is not a standard ONNX operator" in gated.stderr
+
+    def gated(name, policy, params):
+        """The hand-made bundle `name` of `policy` and its arrays, gated on CartPole's designed suite."""
+        metadata = make_metadata(
+            bundle_kind="policy",
+            env={"deployment": "gymnax:CartPole-v1", "assessment": "gymnax:CartPole-v1"},
+            observation_shape=(4,),
+            action_space=env.action_space,
+            policy=policy,
+            policy_params=params,
+        )
+        save_bundle(tmp_path / name, metadata, policy_params=params)
+        return cli("assess", tmp_path / name, "--suite", ROOT / "suites" / "cartpole-designed.yaml")
+
+    result = gated("hostile.ckpt", policy, {"model": np.frombuffer(raw, np.uint8).copy()})
+    assert result.exit_code == 2 and "com.example.Evil, which is not a standard ONNX operator" in result.stderr
     # A valid graph under another graph's hash (the hash names the graph's session) is refused too.
     dense_graph(tmp_path / "valid.onnx", [4, 2], seed=9)
     valid = (tmp_path / "valid.onnx").read_bytes()
     claimed = OnnxCategoricalPolicy(observation_shape=(4,), actions=2, model_bytes=len(valid), model_sha256="0" * 64)
-    params = {"model": np.frombuffer(valid, np.uint8).copy()}
-    metadata = make_metadata(
-        bundle_kind="policy",
-        env={"deployment": "gymnax:CartPole-v1", "assessment": "gymnax:CartPole-v1"},
-        observation_shape=(4,),
-        action_space=env.action_space,
-        policy=claimed,
-        policy_params=params,
-    )
-    save_bundle(tmp_path / "claimed.ckpt", metadata, policy_params=params)
-    gated = cli("assess", tmp_path / "claimed.ckpt", "--suite", ROOT / "suites" / "cartpole-designed.yaml")
-    assert gated.exit_code == 2 and "do not have the SHA-256 the config names" in gated.stderr
+    result = gated("claimed.ckpt", claimed, {"model": np.frombuffer(valid, np.uint8).copy()})
+    assert result.exit_code == 2 and "do not have the SHA-256 the config names" in result.stderr
     # Its graph under another array name: the kind's one array is missing.
-    params = {"graph": np.frombuffer(valid, np.uint8).copy()}
-    metadata = make_metadata(
-        bundle_kind="policy",
-        env={"deployment": "gymnax:CartPole-v1", "assessment": "gymnax:CartPole-v1"},
-        observation_shape=(4,),
-        action_space=env.action_space,
-        policy=claimed,
-        policy_params=params,
-    )
-    save_bundle(tmp_path / "renamed.ckpt", metadata, policy_params=params)
-    gated = cli("assess", tmp_path / "renamed.ckpt", "--suite", ROOT / "suites" / "cartpole-designed.yaml")
-    assert gated.exit_code == 2 and "has no array 'model'" in gated.stderr, gated.output
+    result = gated("renamed.ckpt", claimed, {"graph": np.frombuffer(valid, np.uint8).copy()})
+    assert result.exit_code == 2 and "has no array 'model'" in result.stderr, result.output
 
 
 @pytest.mark.parametrize("elements", [1 << 28, None])

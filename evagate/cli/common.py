@@ -196,12 +196,10 @@ def suite_input_paths(loaded) -> list[Path]:
 def trusted_predictor_choice(ctx, given: Optional[Path], given_sha256: Optional[str] = None):
     """(bundle, who pinned it) for `--predictor` (held to the suite's pin and `--predictor-sha256`,
     as `assess` holds it), else the suite's pinned predictor, else None."""
-    from evagate.gate.trust import choose_predictor, load_predictor, suite_pin
+    from evagate.gate.trust import load_predictor, optional_predictor
 
-    if given is None and given_sha256 is None and suite_pin(ctx.loaded) is None:
-        return None
-    choice = choose_predictor(ctx.loaded, given, given_sha256)
-    return load_predictor(choice), choice.pinned_by
+    choice = optional_predictor(ctx.loaded, given, given_sha256)
+    return None if choice is None else (load_predictor(choice), choice.pinned_by)
 
 
 def new_console() -> Console:

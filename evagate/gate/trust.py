@@ -63,6 +63,14 @@ def choose_predictor(loaded: LoadedSuite, given: Path | None, given_sha256: str 
     return PredictorChoice(given, None, NOT_PINNED)
 
 
+def optional_predictor(loaded: LoadedSuite, given: Path | None, given_sha256: str | None) -> PredictorChoice | None:
+    """`choose_predictor` for a command that may fall back to the candidate's own predictor
+    (`verify`, `compare`): None where nothing names or pins one."""
+    if given is None and given_sha256 is None and loaded.suite.gate.predictor is None:
+        return None
+    return choose_predictor(loaded, given, given_sha256)
+
+
 def suite_pin(loaded: LoadedSuite) -> PredictorChoice | None:
     """The suite's pinned predictor (its path relative to the suite file), or None."""
     pin = loaded.suite.gate.predictor
