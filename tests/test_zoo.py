@@ -365,14 +365,17 @@ def test_design_and_remeasure_give_a_suite_the_zoo_can_gate(tiny_zoo, cli, tmp_p
         "6",
         "--max-states",
         "3",
+        "--choose",
+        "20",
     )
     assert result.exit_code == 0, result.output
+    assert "--choose 20`" in out.read_text().splitlines()[0]
     suite = yaml.safe_load(out.read_text())
     a = suite["assessment"]
     assert a["start_states"] == "designed.states.npz" and (tmp_path / "designed.design.png").exists()
     with np.load(tmp_path / "designed.states.npz") as npz:
         k = len(next(iter(npz.values())))
-    assert 1 <= k <= 3 and k * a["horizon"] * a["rollouts_per_state"] <= 40
+    assert 1 <= k <= 2 and k * a["horizon"] * a["rollouts_per_state"] <= 20
     assert cli("suite", "validate", out).exit_code == 0
     again = tmp_path / "designed.zoo"
     result = cli("zoo", "remeasure", folder, "--base-suite", BREAKOUT, "--suite", out, "--out", again)
@@ -421,6 +424,8 @@ def test_a_linear_design_from_deployment_starts_assesses_from_mu_d(tiny_zoo, cli
     assert (states["time"] == 0).all() and states["brick_map"][:, 1:4].all(), states["time"]
     unknown = cli(*args[:-2], "--max-states", "2", "--predictor", "forest", "--overwrite")
     assert unknown.exit_code == 2 and "--predictor" in unknown.stderr, unknown.output
+    unlisted = cli(*args, "--choose", "30", "--overwrite")
+    assert unlisted.exit_code == 2 and "--choose" in unlisted.stderr, unlisted.output
 
 
 @pytest.mark.slow

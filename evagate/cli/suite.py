@@ -185,6 +185,8 @@ def suite_design(
         context = gate_context(suite)
         refuse_existing(out, overwrite)
         budget_list = tuple(int(b) for b in parse_floats(budgets, "--budgets"))
+        if choose is not None and choose not in budget_list:
+            raise InputError(f"is not one of --budgets {list(budget_list)}", field="--choose")
         result = design(
             context,
             zoo,
@@ -204,8 +206,8 @@ def suite_design(
                 field="--budgets",
             )
         budget = choose if choose is not None else max(result.by_budget)
-        if budget not in result.by_budget:
-            raise InputError(f"is not one of the designed budgets {sorted(result.by_budget)}", field="--choose")
+        if budget not in result.by_budget:  # a listed budget too small for any design
+            raise InputError(f"no design fits budget {budget}", field="--choose")
         chosen = result.by_budget[budget]
         name = out.name.removesuffix(".yaml")
         states_name = f"{name}.states.npz"
@@ -224,7 +226,9 @@ def suite_design(
             f"{horizons} --rollouts {rollouts} --pool {pool} --max-states {max_states}"
             + (f" --deployment-share {deployment_share:g}" if deployment_share else "")
             + (f" --predictor {predictor}" if predictor != "neighbours" else "")
-            + f" --seed {seed}`: "
+            + f" --seed {seed}"
+            + (f" --choose {choose}" if choose is not None else "")
+            + "`: "
             f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts} "
             f"({chosen.steps} steps per assessment); cross-validated RMSE of J_hat {chosen.cv_rmse:.4g} "
             f"over the zoo's fit split (no assessment: {result.baseline_rmse:.4g}).\n"
