@@ -252,28 +252,27 @@ def run_game(game: str, args) -> dict | None:
     rows = []
     names = manifest.names("test")
     dr_names = dr_subset(names, args.dr_candidates)
+    row_gates = {"zoo": (predictor, ctx)}
+    if pair is not None:
+        row_gates["pair"] = (pair, pair_ctx)
+    if designed is not None:
+        row_gates["designed"] = designed
     for index, name in enumerate(names):
         member = manifest.members[name]
-
-        def make(name=name, member=member, index=index):
+        path = RUNS / game / "rows" / f"{name}.json"
+        row = json.loads(path.read_text()) if path.exists() else {}
+        if row.get("candidate_sha256") != member.sha256:  # a rebuilt zoo: nothing cached holds for it
+            row = {"candidate_sha256": member.sha256}
+        row |= {"candidate": name, "j": member.value, "j_se": member.value_se, "episodes": member.episodes}
+        judged_by = row.setdefault("gate_sha256", {})
+        stale = [key for key, (gate, _) in row_gates.items() if judged_by.get(key) != gate.sha256 or key not in row]
+        if stale:  # a row is recomputed for each gate that changed since it was cached
             candidate = load_bundle(zoo / member.bundle)
-            row = {
-                "candidate": name,
-                "j": member.value,
-                "j_se": member.value_se,
-                "episodes": member.episodes,
-                "zoo": gate_row(candidate, predictor, ctx, 1000 + index),
-            }
-            if pair is not None:
-                row["pair"] = gate_row(candidate, pair, pair_ctx, 1000 + index)
-            if designed is not None:
-                row["designed"] = gate_row(candidate, designed[0], designed[1], 1000 + index)
-            return row
-
-        row = cached_json(RUNS / game / "rows" / f"{name}.json", make)
-        if designed is not None and "designed" not in row:  # a designed gate shipped after this row was cached
-            row["designed"] = gate_row(load_bundle(zoo / member.bundle), designed[0], designed[1], 1000 + index)
-            write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
+            for key in stale:
+                gate, gate_ctx = row_gates[key]
+                row[key] = gate_row(candidate, gate, gate_ctx, 1000 + index)
+                judged_by[key] = gate.sha256
+            write_text(path, json.dumps(row, indent=1) + "\n")
         rows.append(row)
         pair_text = f", pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else ""
         print(
