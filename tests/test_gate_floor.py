@@ -92,6 +92,7 @@ def test_an_untrained_breakout_policy_fails_the_shipped_gate_in_the_terminal(cli
 
 
 ZOO_GATES = [
+    *(("minatar", f"{game}-designed", f"{game}-designed-gate.ckpt") for game in GAMES),
     ("brax", "reacher", "reacher-gate.ckpt"),
     ("brax", "reacher-designed", "reacher-designed-gate.ckpt"),
     ("cartpole", "cartpole", "cartpole-gate.ckpt"),
@@ -102,9 +103,10 @@ ZOO_GATES = [
 
 @pytest.mark.slow
 @pytest.mark.parametrize("folder, suite_name, gate", ZOO_GATES)
-def test_untrained_and_uniform_policies_fail_the_shipped_brax_and_cartpole_gates(folder, suite_name, gate, tmp_path):
-    """Fresh networks (Gaussian on Reacher, categorical on CartPole) and the uniform policy against
-    the zoo gates, on the paper-style suites, the designed ones and CartPole's real system."""
+def test_untrained_and_uniform_policies_fail_the_shipped_designed_and_zoo_gates(folder, suite_name, gate, tmp_path):
+    """Fresh networks (categorical on MinAtar and CartPole, Gaussian on Reacher) and the uniform
+    policy against the zoo gates: MinAtar's designed suites, Reacher's and CartPole's paper-style
+    and designed suites, and CartPole's real system."""
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{suite_name}.yaml"))
     policy = policy_of(ctx)
     candidates = [
