@@ -231,7 +231,8 @@ def suite_design(
             + "`: "
             f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts} "
             f"({chosen.steps} steps per assessment); cross-validated RMSE of J_hat {chosen.cv_rmse:.4g} "
-            f"over the zoo's fit split (no assessment: {result.baseline_rmse:.4g}).\n"
+            f"over the zoo's fit split on a draw of the assessments the search did not see (on the search's "
+            f"own draw: {chosen.search_rmse:.4g}; no assessment: {result.baseline_rmse:.4g}).\n"
         )
         write_text_atomic(out, header + yaml.safe_dump(data, sort_keys=False))
         png = out.with_name(f"{name}.design.png")
@@ -239,7 +240,7 @@ def suite_design(
         for b, d in sorted(result.by_budget.items()):
             say(
                 f"budget {b}: k {len(d.states)}, H_A {d.horizon}, M {d.rollouts} ({d.steps} steps), "
-                f"cross-validated RMSE {d.cv_rmse:.4g}"
+                f"cross-validated RMSE {d.cv_rmse:.4g} (search's draw {d.search_rmse:.4g})"
             )
         say(f"wrote {out}, {out.with_name(states_name)} and {png}")
         return 0

@@ -6,10 +6,13 @@ The paper draws its start states at random from a base policy's rollouts and nam
 limitation. Here a pool of candidate states is drawn from the deployment start distribution mu_D
 (a share `deployment_share` of it, 0 by default), and, for the rest, from the rollouts of the zoo's
 best fit policy and of the uniform policy; for each (H_A, M) every fit member of the zoo is assessed
-from every pool state once; then, per budget, states are added greedily while they lower the
-cross-validated error over the fit members' groups of the predictor the gate will be fitted as
-(`predictor`: the neighbours predictor on returns and fingerprint statistics, or ridge regression
-on the returns, `evagate fit --kind linear --no-fingerprint`; `evagate.evaluation.fit`).
+from every pool state twice, on two independent draws; then, per budget, states are added greedily
+while they lower the cross-validated error over the fit members' groups of the predictor the gate
+will be fitted as (`predictor`: the neighbours predictor on returns and fingerprint statistics, or
+ridge regression on the returns, `evagate fit --kind linear --no-fingerprint`;
+`evagate.evaluation.fit`) on the first draw. A search over many states finds some whose noise
+happens to track J on the draw it searched, so each design is scored, and the designs compared,
+on the second draw: the error a fresh assessment will have, not the search's optimism.
 Assessments from mu_D's own states over the deployment horizon are a small Monte Carlo evaluation,
 which a linear predictor turns into J_hat; states from later in an episode say less about J when
 good policies act alike there.
@@ -45,7 +48,8 @@ class Design:
     horizon: int
     rollouts: int
     states: tuple[int, ...]  # indices into the pool
-    cv_rmse: float
+    cv_rmse: float  # on the second draw of returns, which the search did not see
+    search_rmse: float = float("nan")  # on the draw the states were chosen on (optimistic)
 
     @property
     def steps(self) -> int:
@@ -112,6 +116,22 @@ def greedy_states(
         if rmse < best[1] - 1e-12:
             best = (list(chosen), rmse)
     return best
+
+
+def select_and_check(
+    returns: np.ndarray,
+    check_returns: np.ndarray,
+    fingerprints: np.ndarray | None,
+    values: np.ndarray,
+    labels: np.ndarray,
+    max_states: int,
+    score: Callable[[np.ndarray], float] | None = None,
+) -> tuple[list[int], float, float]:
+    """States chosen greedily on `returns` `[P, pool]`, then scored on `check_returns`, an
+    independent draw of the same assessments. -> (states, search rmse, checked rmse)"""
+    score = score or (lambda features: cv_rmse(features, values, labels))
+    states, search_rmse = greedy_states(returns, fingerprints, values, labels, max_states, score)
+    return states, search_rmse, score(_features(check_returns, fingerprints, states))
 
 
 def deployment_start_states(env: Any, params: Any, key: jax.Array, k: int) -> Any:
@@ -182,32 +202,39 @@ def design(
     score = (lambda features: linear_cv_rmse(features, values, groups)) if predictor == "linear" else None
     gamma = ctx.loaded.suite.assessment.gamma
     kernel_forms = [shared_kernel_form(b.policy, b.policy_params) for b in bundles]
+    check_key = jax.random.fold_in(assess_key, len(kernel_forms))  # apart from every member's first-draw key
+
+    def measure(horizon: int, m: int, key: jax.Array) -> np.ndarray:
+        return np.stack(
+            [
+                np.asarray(
+                    assessment_fn(env, policy, horizon, gamma, m)(
+                        policy_params, params, pool_states, jax.random.fold_in(key, i)
+                    )[1]
+                ).mean(axis=1)
+                for i, (policy, policy_params) in enumerate(kernel_forms)
+            ]
+        )  # [P, pool]
+
     for horizon in horizons:
         for m in rollouts:
-            returns = np.stack(
-                [
-                    np.asarray(
-                        assessment_fn(env, policy, horizon, gamma, m)(
-                            policy_params, params, pool_states, jax.random.fold_in(assess_key, i)
-                        )[1]
-                    ).mean(axis=1)
-                    for i, (policy, policy_params) in enumerate(kernel_forms)
-                ]
-            )  # [P, pool]
+            returns, check_returns = measure(horizon, m, assess_key), measure(horizon, m, check_key)
             curve = []
             for budget in budgets:
                 cap = min(max_states, budget // (horizon * m))
                 if cap < 1:
                     continue
-                states, rmse = greedy_states(returns, fingerprints, values, labels, cap, score)
-                candidate = Design(horizon, m, tuple(states), rmse)
+                states, search_rmse, rmse = select_and_check(
+                    returns, check_returns, fingerprints, values, labels, cap, score
+                )
+                candidate = Design(horizon, m, tuple(states), rmse, search_rmse)
                 curve.append((candidate.steps, rmse))
                 current = result.by_budget.get(budget)
                 if current is None or rmse < current.cv_rmse - 1e-12:
                     result.by_budget[budget] = candidate
             result.curves[(horizon, m)] = curve
             progress(
-                f"H_A {horizon}, M {m}: cross-validated RMSE "
+                f"H_A {horizon}, M {m}: cross-validated RMSE on the second draw "
                 + ", ".join(f"{rmse:.3g} at {steps} steps" for steps, rmse in curve)
             )
     return result

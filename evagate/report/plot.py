@@ -130,7 +130,7 @@ def design_plot(result: Any, path: str | Path, title: str) -> Path:
     ax.set(
         xscale="log",
         xlabel="environment steps per assessment (k x M x H_A)",
-        ylabel="cross-validated RMSE of J_hat",
+        ylabel="cross-validated RMSE of J_hat (a fresh draw)",
         title=title,
     )
     ax.legend(fontsize=7)
