@@ -12,7 +12,8 @@ will be fitted as (`predictor`: the neighbours predictor on returns and fingerpr
 ridge regression on the returns, `evagate fit --kind linear --no-fingerprint`;
 `evagate.evaluation.fit`) on the first draw. A search over many states finds some whose noise
 happens to track J on the draw it searched, so each design is scored, and the designs compared,
-on the second draw: the error a fresh assessment will have, not the search's optimism.
+on the second draw: the error a fresh assessment will have, not the search's optimism. A budget's
+design is the best of those that cost at most the budget.
 Assessments from mu_D's own states over the deployment horizon are a small Monte Carlo evaluation,
 which a linear predictor turns into J_hat; states from later in an episode say less about J when
 good policies act alike there.
@@ -237,4 +238,9 @@ def design(
                 f"H_A {horizon}, M {m}: cross-validated RMSE on the second draw "
                 + ", ".join(f"{rmse:.3g} at {steps} steps" for steps, rmse in curve)
             )
+    cheapest_best: Design | None = None
+    for budget in sorted(result.by_budget):  # a budget allows every cheaper design too
+        if cheapest_best is not None and cheapest_best.cv_rmse <= result.by_budget[budget].cv_rmse:
+            result.by_budget[budget] = cheapest_best
+        cheapest_best = result.by_budget[budget]
     return result
