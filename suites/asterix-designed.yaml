@@ -1,4 +1,4 @@
-# Designed by `evagate suite design --suite suites/asterix.yaml --zoo runs/zoo/asterix.zoo --budgets 50,200,800,3200 --horizons 10,30,100 --rollouts 1,4 --pool 24 --max-states 8 --seed 0`: 8 states, H_A 100, M 4 (3200 steps per assessment); cross-validated RMSE of J_hat 0.1403 over the zoo's fit split (no assessment: 0.4337).
+# Designed by `evagate suite design --suite suites/asterix.yaml --zoo runs/zoo/asterix.zoo --budgets 600,1600,3200,4096 --horizons 30,100,200 --rollouts 1,2 --pool 48 --max-states 20 --deployment-share 0.5 --predictor linear --seed 0`: 20 states, H_A 100, M 2 (4000 steps per assessment); cross-validated RMSE of J_hat 0.1528 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 0.07206; no assessment: 0.4268).
 name: asterix-designed
 deployment:
   env: gymnax:Asterix-MinAtar
@@ -10,11 +10,14 @@ assessment:
   start_states: asterix-designed.states.npz
   horizon: 100
   gamma: 1.0
-  rollouts_per_state: 4
+  rollouts_per_state: 2
 gate:
   threshold: 0.54
   rule: lower-bound
   confidence: 0.95
+  # the split-conformal interval decides: its coverage is measured on held-out candidates
+  # (benchmarks/results/gate-accuracy.md); the Lemma 3.2 interval is reported beside it
+  interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/asterix-designed-gate.ckpt
-    sha256: 192c47b5be5e1fa6bebcb15c6a1dd45b559849f7190cc4de098f46e7d03643ae
+    sha256: 4c0407876d05ac9f9913f4fbd123d8290c80d0b73446ae103413ebcc1f9ffdb3

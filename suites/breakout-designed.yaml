@@ -1,4 +1,4 @@
-# Designed by `evagate suite design --suite suites/breakout.yaml --zoo runs/zoo/breakout.zoo --budgets 600,1600,3200,4096 --horizons 30,100,200 --rollouts 1,2 --pool 48 --max-states 20 --deployment-share 0.5 --predictor linear --seed 0`: 16 states, H_A 100, M 2 (3200 steps per assessment); cross-validated RMSE of J_hat 0.06558 over the zoo's fit split (no assessment: 1.674).
+# Designed by `evagate suite design --suite suites/breakout.yaml --zoo runs/zoo/breakout.zoo --budgets 600,1600,3200,4096 --horizons 30,100,200 --rollouts 1,2 --pool 48 --max-states 20 --deployment-share 0.5 --predictor linear --seed 0`: 16 states, H_A 100, M 2 (3200 steps per assessment); cross-validated RMSE of J_hat 0.1942 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 0.06558; no assessment: 1.674).
 name: breakout-designed
 deployment:
   env: gymnax:Breakout-MinAtar

@@ -1,4 +1,4 @@
-# Designed by `evagate suite design --suite suites/spaceinvaders.yaml --zoo runs/zoo/spaceinvaders.zoo --budgets 50,200,800,3200 --horizons 10,30,100 --rollouts 1,4 --pool 24 --max-states 8 --seed 0`: 3 states, H_A 100, M 4 (1200 steps per assessment); cross-validated RMSE of J_hat 0.8249 over the zoo's fit split (no assessment: 4.301).
+# Designed by `evagate suite design --suite suites/spaceinvaders.yaml --zoo runs/zoo/spaceinvaders.zoo --budgets 600,1600,3200,4096 --horizons 30,100,200 --rollouts 1,2 --pool 48 --max-states 20 --deployment-share 0.5 --predictor linear --seed 0`: 14 states, H_A 100, M 1 (1400 steps per assessment); cross-validated RMSE of J_hat 0.7905 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 0.6017; no assessment: 4.502).
 name: spaceinvaders-designed
 deployment:
   env: gymnax:SpaceInvaders-MinAtar
@@ -10,11 +10,14 @@ assessment:
   start_states: spaceinvaders-designed.states.npz
   horizon: 100
   gamma: 1.0
-  rollouts_per_state: 4
+  rollouts_per_state: 1
 gate:
   threshold: 6.0
   rule: lower-bound
   confidence: 0.95
+  # the split-conformal interval decides: its coverage is measured on held-out candidates
+  # (benchmarks/results/gate-accuracy.md); the Lemma 3.2 interval is reported beside it
+  interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/spaceinvaders-designed-gate.ckpt
-    sha256: 08d04f021a4ce09e2e2920e11dabba077e832ffb50a6490f554525260861f1d3
+    sha256: bb73cc601b836008504d697c8fd39465ceb0cade0951734d179376faaa02a5f7
