@@ -1,4 +1,4 @@
-# Designed by `evagate suite design --suite suites/freeway.yaml --zoo runs/zoo/freeway.zoo --budgets 50,200,800,3200 --horizons 10,30,100 --rollouts 1,4 --pool 24 --max-states 8 --seed 0`: 2 states, H_A 100, M 4 (800 steps per assessment); cross-validated RMSE of J_hat 0.03867 over the zoo's fit split (no assessment: 0.3684).
+# Designed by `evagate suite design --suite suites/freeway.yaml --zoo runs/zoo/freeway.zoo --budgets 600,1600,3200,4096 --horizons 30,100,200 --rollouts 1,2 --pool 48 --max-states 20 --deployment-share 0.5 --predictor linear --seed 0`: 16 states, H_A 100, M 2 (3200 steps per assessment); cross-validated RMSE of J_hat 0.05384 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 0.03626; no assessment: 0.3673).
 name: freeway-designed
 deployment:
   env: gymnax:Freeway-MinAtar
@@ -10,11 +10,14 @@ assessment:
   start_states: freeway-designed.states.npz
   horizon: 100
   gamma: 1.0
-  rollouts_per_state: 4
+  rollouts_per_state: 2
 gate:
   threshold: 0.019
   rule: lower-bound
   confidence: 0.95
+  # the split-conformal interval decides: its coverage is measured on held-out candidates
+  # (benchmarks/results/gate-accuracy.md); the Lemma 3.2 interval is reported beside it
+  interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/freeway-designed-gate.ckpt
-    sha256: a63e51a819ffaf2df5a27406f7751247bc4ab5e6dab6e6a276f252184c950f58
+    sha256: 26d266e2bd5c65c5f93fa0e02567e3639ba7f0cb2498a042c0f18215d0a98c3c
