@@ -15,6 +15,9 @@ gate:
   threshold: 40.0
   rule: lower-bound
   confidence: 0.95
+  # the split-conformal interval decides: its coverage is measured on held-out candidates
+  # (benchmarks/results/gate-accuracy.md); the Lemma 3.2 interval is reported beside it
+  interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/cartpole/cartpole-designed-gate.ckpt
     sha256: c6540cdb28f7dc7c80aa06907279a2bcef9547562292ce56f9f0d2f1bd864d4d

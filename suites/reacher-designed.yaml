@@ -15,6 +15,9 @@ gate:
   threshold: -75.0
   rule: lower-bound
   confidence: 0.95
+  # the split-conformal interval decides: its coverage is measured on held-out candidates
+  # (benchmarks/results/gate-accuracy.md); the Lemma 3.2 interval is reported beside it
+  interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/brax/reacher-designed-gate.ckpt
     sha256: bd5315228b49d1283396e732b2287ec0b0132fdfc332f281c09fe9df3696c8fe
