@@ -50,7 +50,8 @@ QUERY_STATES, MC_ROLLOUTS = 32, 16
 OPE_ESTIMATORS = ("fqe", "pdis", "dr")
 EPSILON = 0.1
 LAST_UPDATES = 20
-PAPER_RATIOS = {"halfcheetah": 0.56, "reacher": 0.40, "ant": 0.27}  # predictor MAE / best OPE MAE (Table 1)
+# predictor MAE / best OPE MAE (Table 1; HalfCheetah's best is PDIS, 3.46 / 3.31)
+PAPER_RATIOS = {"halfcheetah": 1.05, "reacher": 0.40, "ant": 0.27}
 QUICK = {"steps": 60_000, "seeds": 1}
 # Ant falls often, so its buffer holds up to 128 policies x 64 episodes; 8192 logged episodes padded
 # to 1000 steps (and FQE's 4 candidate actions per step) held 21% of memory for minutes. OPE gets at most
