@@ -329,6 +329,25 @@ def test_real_process_exit_codes(tmp_path):
     ]
 
 
+@pytest.mark.slow
+def test_a_gate_whose_output_pipe_closes_still_exits_with_its_verdict():
+    """`evagate assess ... | head -1`: once the reader has gone, the command's output is dropped and
+    its exit code is still the verdict's (0 PASS, 1 FAIL), not an error's."""
+    gate = ["--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR]
+    for candidate, verdict in (("safe-eval.ckpt", 0), ("risky.ckpt", 1)):
+        process = subprocess.Popen(
+            [sys.executable, "-m", "evagate", "assess", str(GRIDWORLD / candidate), *map(str, gate)],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            env={"PATH": "/usr/bin:/bin", "COLUMNS": "200"},
+        )
+        process.stdout.close()  # the reader is gone before the first line
+        stderr = process.stderr.read().decode()
+        assert process.wait() == verdict, (candidate, stderr)
+        assert "Error" not in stderr and "Traceback" not in stderr, stderr
+
+
 def test_train_refuses_a_malformed_beta_sweep(cli, tmp_path):
     for bad, message in (("0,x", "is not a number"), ("0,0.1,0", "repeats a value"), ("-0.1", "must be a number >= 0")):
         result = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run", "--steps", "1000", "--beta", bad)

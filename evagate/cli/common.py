@@ -364,7 +364,38 @@ def gate_context(suite, threshold: float | None = None):
     return suite_context(suite, threshold)
 
 
+class _OutputToClosedPipe:
+    """stdout that goes quiet once its reader is gone (`evagate assess ... | head -1`): the command
+    finishes and exits with its own code, where a write to the closed pipe would stop it with exit 3."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+
+    def _discard(self) -> None:
+        import os
+
+        with contextlib.suppress(OSError, ValueError):  # later writes, and the final flush, go nowhere
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._discard()
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._discard()
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
 def main() -> None:
+    sys.stdout = _OutputToClosedPipe(sys.stdout)
     try:
         app()
     except KeyboardInterrupt:
