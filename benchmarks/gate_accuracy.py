@@ -265,7 +265,7 @@ def run_game(game: str, args) -> dict | None:
             row = {"candidate_sha256": member.sha256}
         row |= {"candidate": name, "j": member.value, "j_se": member.value_se, "episodes": member.episodes}
         judged_by = row.setdefault("gate_sha256", {})
-        stale = [key for key, (gate, _) in row_gates.items() if judged_by.get(key) != gate.sha256 or key not in row]
+        stale = [key for key, (gate, _) in row_gates.items() if judged_by.get(key) != gate.sha256]
         if stale:  # a row is recomputed for each gate that changed since it was cached
             candidate = load_bundle(zoo / member.bundle)
             for key in stale:

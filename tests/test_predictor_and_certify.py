@@ -407,7 +407,7 @@ def test_greedy_design_picks_the_informative_state_first():
     returns = rng.normal(size=(40, 4))
     returns[:, 2] = values + rng.normal(0, 0.1, size=40)
     labels = np.arange(40) % 5
-    states, rmse = greedy_states(returns, None, values, labels, max_states=2)
+    states, rmse = greedy_states(returns, None, 2, lambda features: cv_rmse(features, values, labels))
     assert states[0] == 2 and rmse < 0.5 * cv_rmse(returns[:, [0]], values, labels)
 
 

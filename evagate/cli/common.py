@@ -366,7 +366,8 @@ def gate_context(suite, threshold: float | None = None):
 
 class _OutputToClosedPipe:
     """stdout that goes quiet once its reader is gone (`evagate assess ... | head -1`): the command
-    finishes and exits with its own code, where a write to the closed pipe would stop it with exit 3."""
+    finishes and exits with its own code, where a write to the closed pipe would end it with another
+    (a PASS exited 1)."""
 
     def __init__(self, stream) -> None:
         self._stream = stream
@@ -375,7 +376,9 @@ class _OutputToClosedPipe:
         import os
 
         with contextlib.suppress(OSError, ValueError):  # later writes, and the final flush, go nowhere
-            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self._stream.fileno())
+            os.close(devnull)
 
     def write(self, text: str) -> int:
         try:

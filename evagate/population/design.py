@@ -96,16 +96,10 @@ def _features(returns: np.ndarray, summaries: np.ndarray | None, chosen: list[in
 
 
 def greedy_states(
-    returns: np.ndarray,
-    fingerprints: np.ndarray | None,
-    values: np.ndarray,
-    labels: np.ndarray,
-    max_states: int,
-    score: Callable[[np.ndarray], float] | None = None,
+    returns: np.ndarray, fingerprints: np.ndarray | None, max_states: int, score: Callable[[np.ndarray], float]
 ) -> tuple[list[int], float]:
-    """Forward selection of up to `max_states` pool states by cross-validated RMSE (`score` of the
-    chosen states' features; default: the neighbours predictor's). -> (states, rmse)"""
-    score = score or (lambda features: cv_rmse(features, values, labels))
+    """Forward selection of up to `max_states` pool states by `score` (a cross-validated RMSE) of
+    the chosen states' features. -> (states, rmse)"""
     chosen: list[int] = []
     best: tuple[list[int], float] = ([], float("inf"))
     remaining = list(range(returns.shape[1]))
@@ -123,15 +117,12 @@ def select_and_check(
     returns: np.ndarray,
     check_returns: np.ndarray,
     fingerprints: np.ndarray | None,
-    values: np.ndarray,
-    labels: np.ndarray,
     max_states: int,
-    score: Callable[[np.ndarray], float] | None = None,
+    score: Callable[[np.ndarray], float],
 ) -> tuple[list[int], float, float]:
-    """States chosen greedily on `returns` `[P, pool]`, then scored on `check_returns`, an
-    independent draw of the same assessments. -> (states, search rmse, checked rmse)"""
-    score = score or (lambda features: cv_rmse(features, values, labels))
-    states, search_rmse = greedy_states(returns, fingerprints, values, labels, max_states, score)
+    """States chosen greedily by `score` on `returns` `[P, pool]`, then scored on `check_returns`,
+    an independent draw of the same assessments. -> (states, search rmse, checked rmse)"""
+    states, search_rmse = greedy_states(returns, fingerprints, max_states, score)
     return states, search_rmse, score(_features(check_returns, fingerprints, states))
 
 
@@ -200,7 +191,11 @@ def design(
         pool_states=pool_states, baseline_rmse=cv_rmse(np.zeros((len(values), 1)), values, labels, len(values))
     )
     groups = [m.group for m in members]
-    score = (lambda features: linear_cv_rmse(features, values, groups)) if predictor == "linear" else None
+    score: Callable[[np.ndarray], float] = (
+        (lambda features: linear_cv_rmse(features, values, groups))
+        if predictor == "linear"
+        else (lambda features: cv_rmse(features, values, labels))
+    )
     gamma = ctx.loaded.suite.assessment.gamma
     kernel_forms = [shared_kernel_form(b.policy, b.policy_params) for b in bundles]
     check_key = jax.random.fold_in(assess_key, len(kernel_forms))  # apart from every member's first-draw key
@@ -225,9 +220,7 @@ def design(
                 cap = min(max_states, budget // (horizon * m))
                 if cap < 1:
                     continue
-                states, search_rmse, rmse = select_and_check(
-                    returns, check_returns, fingerprints, values, labels, cap, score
-                )
+                states, search_rmse, rmse = select_and_check(returns, check_returns, fingerprints, cap, score)
                 candidate = Design(horizon, m, tuple(states), rmse, search_rmse)
                 curve.append((candidate.steps, rmse))
                 current = result.by_budget.get(budget)
