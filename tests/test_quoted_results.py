@@ -107,3 +107,64 @@ def test_docs_quote_the_measured_gate_table(doc):
         quoted = (coverage, false_accepts, false_rejects, spearman, width, cost)
         expected = (m["coverage"], m["false accepts"], m["false rejects"], m["spearman"], m["width"], m["cost"])
         assert quoted == expected, f"{doc}'s {env} row: {quoted}, gate-accuracy.md: {expected}"
+
+
+BRAX = ROOT / "benchmarks" / "results" / "brax.md"
+BRAX_ENVS = ("reacher", "ant", "halfcheetah")
+
+
+def mean(cell: str) -> str:
+    """`0.21 ± 0.08` -> `0.21`."""
+    return cell.split("±")[0].strip()
+
+
+def brax_measured() -> dict[str, dict[str, str]]:
+    """Per environment, from brax.md: seeds, the predictor's and the best OPE estimator's mean
+    errors, their ratio and estimator, EvA-RL's return over A2C's and both mean returns."""
+    lines = BRAX.read_text().splitlines()
+    table_1 = lines.index("## Table 1: evaluation error")
+    table_2 = lines.index("## Table 2: return")
+    header = cells(lines[table_1 + 2])
+    found: dict[str, dict[str, str]] = {}
+    for line in lines[table_1 + 4 :]:
+        if not line.startswith("| "):
+            break
+        row = dict(zip(header, cells(line), strict=True))
+        ratio, estimator = re.fullmatch(r"([\d.]+) \((\w+)\)", row["ratio to best OPE"]).groups()  # type: ignore[union-attr]
+        found[row["env"]] = {
+            "seeds": row["seeds"],
+            "predictor": mean(row["EvA-RL predictor"]),
+            "best": mean(row[estimator]),
+            "estimator": estimator,
+            "ratio": ratio,
+        }
+    for line in lines[table_2 + 4 :]:
+        if not line.startswith("| "):
+            break
+        env, a2c, eva, normalized, _ = cells(line)
+        found[env].update(a2c=mean(a2c), eva=mean(eva), normalized=normalized.split(" (")[0])
+    return found
+
+
+def test_reproduction_quotes_the_brax_tables():
+    results = brax_measured()
+    lines = (ROOT / "docs" / "reproduction.md").read_text().splitlines()
+    rows = {row[0].lower(): row for row in map(cells, lines) if row and row[0].lower() in BRAX_ENVS}
+    assert set(rows) == set(results), (set(rows), set(results))
+    for env, m in results.items():
+        _, seeds, error_ratio, _, return_ratio, *_ = rows[env]
+        expected_error = f"{m['predictor']} / {m['best']} = {m['ratio']} ({m['estimator']})"
+        expected_return = f"{m['normalized']} (EvA-RL {m['eva']}, A2C {m['a2c']})"
+        assert (seeds, error_ratio, return_ratio) == (m["seeds"], expected_error, expected_return), env
+
+
+def test_readme_quotes_the_brax_ratios():
+    results = brax_measured()
+    text = " ".join((ROOT / "README.md").read_text().split())
+    bullet = re.search(r"\*\*Brax at 5M steps\*\*(.*?)(?: - |$)", text)
+    assert bullet is not None
+    errors = re.search(r"error is ([\d.]+)x, ([\d.]+)x and ([\d.]+)x the best OPE", bullet.group(1))
+    returns = re.search(r"return is ([\d.]+), ([\d.]+) and ([\d.]+) of A2C's", bullet.group(1))
+    assert errors is not None and returns is not None, bullet.group(1)
+    assert errors.groups() == tuple(results[env]["ratio"] for env in BRAX_ENVS)
+    assert returns.groups() == tuple(mean(results[env]["normalized"]) for env in BRAX_ENVS)
