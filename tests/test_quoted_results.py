@@ -24,11 +24,16 @@ SECTIONS = {
 COUNT = re.compile(r"\((\d+/\d+)\)")
 
 
+def groups(pattern: re.Pattern[str], text: str) -> tuple[str, ...]:
+    """The groups of `pattern`'s first match in `text` (the test fails where there is none)."""
+    match = pattern.search(text)
+    assert match is not None, (pattern.pattern, text)
+    return match.groups()
+
+
 def count(cell: str) -> str:
     """`0.05 (1/20)` -> `1/20`."""
-    match = COUNT.search(cell)
-    assert match is not None, cell
-    return match.group(1)
+    return groups(COUNT, cell)[0]
 
 
 def cells(line: str) -> list[str]:
@@ -63,54 +68,48 @@ def measured() -> dict[str, dict[str, str]]:
     return found
 
 
-def quoted_rows(path, marker: str) -> list[list[str]]:
-    """The table rows of `path` that quote a designed gate (README: the first table after its
-    "What a gate promises" heading; docs: rows naming `designed suite +`)."""
-    lines = path.read_text().splitlines()
-    if marker == "readme":
-        start = next(i for i, line in enumerate(lines) if line.startswith("## What a gate promises"))
-        table = []
-        for line in lines[start:]:
-            if line.startswith("| "):
-                table.append(line)
-            elif table:
-                break
-        return [cells(line) for line in table[2:]]
-    return [cells(line) for line in lines if line.startswith("| ") and "| designed suite + `" in line]
+def readme_rows() -> list[list[str]]:
+    """The README's measured table: the first table after its "What a gate promises" heading."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("## What a gate promises"))
+    table: list[str] = []
+    for line in lines[start:]:
+        if line.startswith("| "):
+            table.append(line)
+        elif table:
+            break
+    return [cells(line) for line in table[2:]]
+
+
+def expected(m: dict[str, str], width: str) -> tuple[str, ...]:
+    """A designed gate's measured numbers in a document's column order (its width in its own form)."""
+    return (m["coverage"], m["false accepts"], m["false rejects"], m["spearman"], width, m["cost"])
 
 
 def test_readme_quotes_the_measured_gate_table():
     results = measured()
-    rows = quoted_rows(ROOT / "README.md", "readme")
+    rows = readme_rows()
     assert len(rows) == 6, rows
-    for env, coverage, false_accepts, false_rejects, spearman, width, cost in rows:
+    for env, *numbers in rows:
         m = results[SECTIONS[env]]
-        quoted = (coverage, false_accepts, false_rejects, spearman, width, cost)
-        expected = (
-            m["coverage"],
-            m["false accepts"],
-            m["false rejects"],
-            m["spearman"],
-            f"{round(100 * float(m['width']))}%",
-            m["cost"],
-        )
-        assert quoted == expected, f"README's {env} row: {quoted}, gate-accuracy.md: {expected}"
+        percent = f"{round(100 * float(m['width']))}%"
+        assert tuple(numbers) == expected(m, percent), f"README's {env} row against gate-accuracy.md"
 
 
 @pytest.mark.parametrize("doc", ["docs/certification.md"])
 def test_docs_quote_the_measured_gate_table(doc):
     results = measured()
-    rows = quoted_rows(ROOT / doc, "docs")
+    lines = (ROOT / doc).read_text().splitlines()
+    rows = [cells(line) for line in lines if line.startswith("| ") and "| designed suite + `" in line]
     assert {SECTIONS[row[0]] for row in rows} == set(results), rows
-    for env, _, coverage, false_accepts, false_rejects, spearman, width, cost in rows:
+    for env, _, *numbers in rows:
         m = results[SECTIONS[env]]
-        quoted = (coverage, false_accepts, false_rejects, spearman, width, cost)
-        expected = (m["coverage"], m["false accepts"], m["false rejects"], m["spearman"], m["width"], m["cost"])
-        assert quoted == expected, f"{doc}'s {env} row: {quoted}, gate-accuracy.md: {expected}"
+        assert tuple(numbers) == expected(m, m["width"]), f"{doc}'s {env} row against gate-accuracy.md"
 
 
 BRAX = ROOT / "benchmarks" / "results" / "brax.md"
 BRAX_ENVS = ("reacher", "ant", "halfcheetah")
+RATIO = re.compile(r"^([\d.]+) \((\w+)\)$")
 
 
 def mean(cell: str) -> str:
@@ -130,7 +129,7 @@ def brax_measured() -> dict[str, dict[str, str]]:
         if not line.startswith("| "):
             break
         row = dict(zip(header, cells(line), strict=True))
-        ratio, estimator = re.fullmatch(r"([\d.]+) \((\w+)\)", row["ratio to best OPE"]).groups()  # type: ignore[union-attr]
+        ratio, estimator = groups(RATIO, row["ratio to best OPE"])
         found[row["env"]] = {
             "seeds": row["seeds"],
             "predictor": mean(row["EvA-RL predictor"]),
