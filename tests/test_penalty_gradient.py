@@ -21,6 +21,8 @@ when M is small (Jensen's gap).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -310,3 +312,81 @@ def test_mean_penalty_gradient_estimate_matches_eq_13(batch_estimates):
     assert t_squared < chi2.ppf(0.999, N_STATES), t_squared  # measured: 2.3 (weights over all candidates: 31)
     # And not by luck of the noise: one batch alone is far off.
     assert cosine(estimates[0], exact) < 0.9
+
+
+def one_batch_objective(normalize_advantages: bool, beta: float):
+    """One batch of the tabular MDP from fresh resets, and training's objective on it ->
+    (gradient of the penalty part, the objective's logged parts, the batch's advantages, zeta_hat^2)."""
+    transitions, rewards, phi, mu, theta = make_mdp(jax.random.PRNGKey(7))
+    parts = training_parts(transitions, rewards, mu)
+    parts = dataclasses.replace(
+        parts, config=dataclasses.replace(parts.config, normalize_advantages=normalize_advantages)
+    )
+    env, f = parts.deployment, similarity(phi)
+    reset_key, assess_key, score_key, step_key, draw_key = jax.random.split(jax.random.PRNGKey(3), 5)
+    obs, env_state = jax.vmap(lambda kk: env.reset(kk, None))(jax.random.split(reset_key, NUM_ENVS))
+    episodes = Episodes(
+        obs,
+        jnp.zeros(NUM_ENVS, jnp.int32),
+        jnp.zeros(NUM_ENVS),
+        jnp.zeros(NUM_ENVS),
+        jnp.ones(NUM_ENVS, bool),
+        jnp.zeros((NUM_ENVS, K)),
+        jnp.full((NUM_ENVS,), -1, jnp.int32),
+    )
+    state = RunnerState(
+        policy_params=theta,
+        policy_opt=None,
+        predictor_params=None,
+        predictor_opt=None,
+        env_state=env_state,
+        obs=obs,
+        episodes=episodes,
+        buffer=None,
+        calibration=None,
+        key=draw_key,
+        update=jnp.int32(0),
+    )
+    xi = assessment_returns(assessment_rollouts(parts, theta, assess_key), GAMMA)
+    score_rollouts = assessment_rollouts(parts, theta, score_key)
+    carry, batch = collect_batch(parts, state, xi, step_key)
+    advantages, targets = batch_advantages(parts.config, batch, parts.policy.value(theta, carry.obs))
+    penalty = penalty_inputs(
+        lambda o: parts.policy.value(theta, o),
+        lambda o: jax.vmap(jax.value_and_grad(linear_predictor, argnums=1), in_axes=(0, None))(o @ f, xi),
+        batch,
+        state.episodes,
+        draw_key,
+        parts.config.penalty_starts,
+        GAMMA,
+    )
+    objective = lambda p, on: policy_objective(
+        parts, p, batch, advantages, targets, penalty, score_rollouts, beta, jnp.bool_(on)
+    )
+    gradient = jax.grad(lambda p: objective(p, True)[0])(theta) - jax.grad(lambda p: objective(p, False)[0])(theta)
+    return gradient, objective(theta, True)[1], advantages, penalty.squared_error
+
+
+@pytest.fixture(scope="module")
+def standardised_and_raw():
+    run = jax.jit(one_batch_objective, static_argnums=(0, 1))
+    return run(True, 2.5), run(False, 2.5)
+
+
+def test_standardised_advantages_scale_the_penalty_by_the_same_sigma(standardised_and_raw):
+    """Standardising the advantages divides A2C's gradient by sigma_A; the penalty's gradient must
+    be divided by the same sigma_A, or beta's trade-off against J would change batch by batch."""
+    (standardised, _, advantages, _), (raw, _, _, _) = standardised_and_raw
+    sigma = float(np.std(np.asarray(advantages)))
+    assert abs(sigma - 1.0) > 0.2, sigma  # a scale that a missing division would show
+    assert np.linalg.norm(raw) > 1e-3
+    np.testing.assert_allclose(np.asarray(standardised) * sigma, np.asarray(raw), rtol=1e-4, atol=1e-7)
+
+
+def test_logged_penalty_is_beta_zeta_squared_and_the_surrogate_has_its_own_name(standardised_and_raw):
+    """`penalty` is the objective's term beta zeta_hat^2; `penalty_surrogate` is the value whose
+    gradient is the penalty's (it is not the penalty)."""
+    (_, logged, _, squared_error), _ = standardised_and_raw
+    assert float(squared_error) > 0
+    np.testing.assert_allclose(float(logged["penalty"]), 2.5 * float(squared_error), rtol=1e-6)
+    assert abs(float(logged["penalty_surrogate"]) - float(logged["penalty"])) > 1e-3 * float(logged["penalty"])
