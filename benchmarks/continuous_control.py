@@ -13,7 +13,9 @@ Xi_A of the policy at their discount centre; docs/training.md). The first grid, 
 episode's end, is kept in `benchmarks/results/brax-end-pairing.md`. It checkpoints
 while it trains and writes result.json when evaluated, so the same command resumes after a kill;
 a finished grid cell is also copied to benchmarks/results/brax-cells/ (committed), so a fresh
-checkout skips it. The grid is 5M steps per policy (the 1M grid is `brax-1m.md`).
+checkout skips it. An ablation (another --steps, or --set) has its own cells, copied to
+brax-cells/TAGS/, and its own report, brax-TAGS.md (TAGS: e.g. steps=20000000).
+The grid is 5M steps per policy (the 1M grid is `brax-1m.md`).
 Order: seed 0 of every env first (the shipped bundles), then the others.
 
 Each policy of a cell is evaluated against the Monte Carlo truth:
@@ -67,9 +69,20 @@ def ablation_tags(steps: int, overrides: dict | None, quick: bool = False) -> di
     return {**(overrides or {}), **({"steps": steps} if steps != GRID_STEPS and not quick else {})}
 
 
+def tag_label(tags: dict) -> str:
+    """`{"steps": 20000000}` -> "steps=20000000": the name of an ablation's cells and its report."""
+    return ",".join(f"{k}={v}" for k, v in sorted(tags.items()))
+
+
 def cell_dir(env: str, seed: int, quick: bool = False, tags: dict | None = None) -> Path:
-    runs = RUNS.with_name("brax-" + ",".join(f"{k}={v}" for k, v in sorted(tags.items()))) if tags else RUNS
+    runs = RUNS.with_name(f"brax-{tag_label(tags)}") if tags else RUNS
     return runs / f"{'quick-' if quick else ''}{env}-s{seed}"
+
+
+def committed_cells(tags: dict | None = None) -> Path:
+    """Where finished cells are copied (committed): the grid's in brax-cells/, an ablation's in a
+    subfolder named by its tags."""
+    return CELL_RESULTS / tag_label(tags) if tags else CELL_RESULTS
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -185,7 +198,7 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
     tags = ablation_tags(steps, overrides, quick)
     out = cell_dir(env_name, seed, quick, tags)
     result_path = out / "result.json"
-    stored = None if quick or tags else CELL_RESULTS / f"{out.name}.json"
+    stored = None if quick else committed_cells(tags) / f"{out.name}.json"
     for done in (result_path, stored):
         if done is not None and done.exists():
             return json.loads(done.read_text())
@@ -217,21 +230,30 @@ def run_cell(env_name: str, seed: int, steps: int, quick: bool = False, override
     return result
 
 
-def read_results(quick: bool = False) -> list[dict]:
-    """Every finished cell of the grid (or the quick grid): the run folder's and the committed copies."""
+def read_results(quick: bool = False, tags: dict | None = None) -> list[dict]:
+    """Every finished cell of the grid (the quick grid, or an ablation): the run folder's and the
+    committed copies. A finished cell not yet committed is copied (a cell trained by an earlier
+    version of this script has no copy)."""
     prefix = "quick-" if quick else ""
-    return [r for env in ENVS for r in finished_cells(RUNS, f"{prefix}{env}-s*", None if quick else CELL_RESULTS)]
+    runs = cell_dir(ENVS[0], 0, quick, tags).parent
+    committed = None if quick else committed_cells(tags)
+    results = [r for env in ENVS for r in finished_cells(runs, f"{prefix}{env}-s*", committed)]
+    for result in results if committed is not None else []:
+        copy = committed / f"{result['env']}-s{result['seed']}.json"
+        if not copy.exists():
+            write_text(copy, json.dumps(result, indent=2) + "\n")
+    return results
 
 
-def write_report(command: str, quick: bool = False, total: int | None = None) -> Path:
+def write_report(command: str, quick: bool = False, total: int | None = None, tags: dict | None = None) -> Path:
     import numpy as np
 
-    results = read_results(quick)
+    results = read_results(quick, tags)
     by_env = {env: [r for r in results if r["env"] == env] for env in ENVS}
     by_env = {env: rows for env, rows in by_env.items() if rows}
     fmt = lambda values, digits=2: mean_se(values, digits=digits)
     lines = [
-        "# EvA-RL on Brax at a CPU budget (the paper's Tables 1 and 2)",
+        "# EvA-RL on Brax at a CPU budget (the paper's Tables 1 and 2)" + (f": {tag_label(tags)}" if tags else ""),
         "",
         f"Command: `{command}` (2-core CPU). Cells: `benchmarks/continuous_control.py`'s docstring. Budget per policy: "
         + ", ".join(sorted({f"{r['steps']:,} steps" for r in results}))
@@ -302,7 +324,7 @@ def write_report(command: str, quick: bool = False, total: int | None = None) ->
         + ", ".join(sorted({r.get("commit", "unknown") for r in results}))
         + ".",
     ]
-    path = RESULTS / f"{'quick-' if quick else ''}brax.md"
+    path = RESULTS / ("quick-brax.md" if quick else f"brax-{tag_label(tags)}.md" if tags else "brax.md")
     write_text(path, "\n".join(lines) + "\n")
     return path
 
@@ -369,10 +391,13 @@ def main() -> None:
     )
     args = parser.parse_args()
     steps, seeds = (QUICK["steps"], QUICK["seeds"]) if args.quick else (args.steps, args.seeds)
-    command = "python benchmarks/continuous_control.py grid " + (
-        "--quick" if args.quick else f"--steps {steps} --seeds {seeds}"
-    )
     overrides = parse_overrides(args.set)
+    command = (
+        "python benchmarks/continuous_control.py grid "
+        + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")
+        + (f" --envs {args.envs}" if args.envs != ",".join(ENVS) else "")
+        + "".join(f" --set {pair}" for pair in args.set)
+    )
     if args.command == "grid":
         envs = [e for e in args.envs.split(",") if e]
         for seed in range(seeds):
@@ -385,10 +410,11 @@ def main() -> None:
                     for k, c in result["cells"].items()
                 )
                 print(f"{env} seed {seed}: {summary}", flush=True)
-                if not ablation_tags(steps, overrides, args.quick):
-                    write_report(command, args.quick, seeds * len(envs))
+                tags = ablation_tags(steps, overrides, args.quick)
+                write_report(command, args.quick, seeds * len(envs), tags)
     elif args.command == "report":
-        print(write_report(command, args.quick, seeds * len(args.envs.split(","))))
+        tags = ablation_tags(steps, overrides, args.quick)
+        print(write_report(command, args.quick, seeds * len(args.envs.split(",")), tags))
     else:
         print(ship(steps))
 
