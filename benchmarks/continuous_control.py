@@ -135,7 +135,7 @@ def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
     import numpy as np
 
     from evagate.ope.collect import log_behaviour
-    from evagate.ope.evaluate import point_estimates, prepare
+    from evagate.ope.evaluate import point_estimates_and_convergence, prepare
 
     d = ctx.loaded.suite.deployment
     behaviour, returns, predicted = truth_and_prediction(bundle, ctx, key)
@@ -144,7 +144,10 @@ def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
     env = ctx.deployment
     started = time.perf_counter()
     data = log_behaviour(env, bundle.policy, bundle.policy_params, log_key, logged_episodes, d.horizon, EPSILON)
-    estimates = point_estimates(prepare(bundle, ctx, data), OPE_ESTIMATORS, jax.random.fold_in(log_key, 1))
+    estimates, fqe = point_estimates_and_convergence(
+        prepare(bundle, ctx, data), OPE_ESTIMATORS, jax.random.fold_in(log_key, 1)
+    )
+    assert fqe is not None  # FQE and DR are among the estimators
     j_true = float(truth.mean())
     return {
         "j_true": j_true,
@@ -155,6 +158,8 @@ def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
         "ope": estimates,
         "ope_errors": {name: abs(value - j_true) for name, value in estimates.items()},
         "ope_episodes": logged_episodes,
+        "fqe_backups": fqe.backups,
+        "fqe_converged": fqe.converged,
         "ope_s": time.perf_counter() - started,
         "assessment_returns": np.asarray(behaviour.returns).mean(axis=1).tolist(),
     }
@@ -245,6 +250,20 @@ def read_results(quick: bool = False, tags: dict | None = None) -> list[dict]:
     return results
 
 
+def fqe_convergence_line(cells: list[dict]) -> str:
+    """How many of the cells' FQE fits converged (cells evaluated before it was recorded say nothing)."""
+    recorded = [c for c in cells if "fqe_converged" in c]
+    if not recorded:
+        return "FQE's convergence was not recorded for these cells."
+    converged = sum(bool(c["fqe_converged"]) for c in recorded)
+    backups = sorted(int(c["fqe_backups"]) for c in recorded)
+    return (
+        f"FQE converged (a backup moved J by at most 0.1%) in {converged} of the {len(recorded)} fits that record it"
+        f" ({backups[0]}-{backups[-1]} backups)"
+        + (f"; {len(cells) - len(recorded)} fits did not record it." if len(recorded) < len(cells) else ".")
+    )
+
+
 def write_report(command: str, quick: bool = False, total: int | None = None, tags: dict | None = None) -> Path:
     import numpy as np
 
@@ -317,6 +336,7 @@ def write_report(command: str, quick: bool = False, total: int | None = None, ta
         "",
         "Final return: the undiscounted return of the training episodes that ended in the last 20 updates",
         "(1000-step episodes). A ratio to an A2C return near 0 (Ant's) says little; read the returns beside it.",
+        fqe_convergence_line([c for r in results for c in r["cells"].values()]),
         "steps/s: both cells' steps over the wall time of the process that trained them; not a clean speed:",
         "the grid ran in the background beside other work on the 2-core machine.",
         "",

@@ -79,7 +79,7 @@ def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACH
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext
     from evagate.ope.collect import log_behaviour
-    from evagate.ope.evaluate import point_estimates, prepare
+    from evagate.ope.evaluate import point_estimates_and_convergence, prepare
     from evagate.suite import load_suite
 
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{result['game']}.yaml"))
@@ -89,8 +89,16 @@ def ope_for_cell(result: dict, episodes: int, epsilon: float, cache: Path = CACH
     data = log_behaviour(
         ctx.deployment, logger.policy, logger.policy_params, key, episodes, ctx.loaded.suite.deployment.horizon, epsilon
     )
-    estimates = point_estimates(prepare(bundle, ctx, data), ESTIMATORS, jax.random.fold_in(key, 1))
-    out = {"cell": name, "episodes": episodes, "epsilon": epsilon, "estimates": estimates}
+    estimates, fqe = point_estimates_and_convergence(prepare(bundle, ctx, data), ESTIMATORS, jax.random.fold_in(key, 1))
+    assert fqe is not None  # FQE and DR are among the estimators
+    out = {
+        "cell": name,
+        "episodes": episodes,
+        "epsilon": epsilon,
+        "estimates": estimates,
+        "fqe_backups": fqe.backups,
+        "fqe_converged": fqe.converged,
+    }
     write_text(cached, json.dumps(out, indent=2) + "\n")
     return out
 
@@ -120,6 +128,19 @@ def gridworld_row() -> dict:
     estimates = point_estimates(prepare(risky, ctx, data), ESTIMATORS, jax.random.PRNGKey(1))
     predicted = predicted_estimate(risky, load_bundle(policies / "predictor.ckpt"), ctx)
     return {"truth": -10.0, "predictor": predicted.j_hat, **estimates}
+
+
+def fqe_convergence_line(rows: list[dict]) -> str:
+    """How many cells' FQE fits converged (a cell cached before it was recorded says nothing)."""
+    recorded = [r for r in rows if r.get("fqe_converged") is not None]
+    if not recorded:
+        return "FQE's convergence was not recorded for these cells."
+    backups = sorted(int(r["fqe_backups"]) for r in recorded)
+    return (
+        f"FQE converged (a backup moved J by at most 0.1%) in {sum(bool(r['fqe_converged']) for r in recorded)} of the "
+        f"{len(recorded)} cells that record it ({backups[0]}-{backups[-1]} backups)"
+        + (f"; {len(rows) - len(recorded)} cells did not record it." if len(recorded) < len(rows) else ".")
+    )
 
 
 def plot(rows: list[dict], path: Path, logged_by: str) -> None:
@@ -204,7 +225,15 @@ def main() -> None:
     for result in cells:
         ope = ope_for_cell(result, episodes or buffer_episodes(result), args.epsilon, cache, args.behaviour)
         errors = {name: abs(value - result["j_true"]) for name, value in ope["estimates"].items()}
-        rows.append({**result, "errors": errors, "predictor_error": abs(result["j_hat"] - result["j_true"])})
+        rows.append(
+            {
+                **result,
+                "errors": errors,
+                "predictor_error": abs(result["j_hat"] - result["j_true"]),
+                "fqe_converged": ope.get("fqe_converged"),
+                "fqe_backups": ope.get("fqe_backups"),
+            }
+        )
         print(
             f"{ope['cell']}: J {result['j_true']:.3f}, predictor {result['j_hat']:.3f}, "
             + ", ".join(f"{k} {v:.3f}" for k, v in ope["estimates"].items()),
@@ -222,6 +251,7 @@ def main() -> None:
         + " of "
         + ("the same policy" if args.behaviour == "self" else "the beta = 0 policy of the same game and seed")
         + f" with eps = {args.epsilon:g} uniform actions.",
+        fqe_convergence_line(rows),
         "",
         "## Fig. 3: EvA-RL policies, the co-learned predictor against OPE",
         "",

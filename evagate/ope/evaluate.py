@@ -224,12 +224,13 @@ def point_estimates(
     inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, fqe: FQEConfig = FQEConfig()
 ) -> dict[str, float]:
     """Each estimator's value on the data as logged (no bootstrap)."""
-    return _point_estimates(inputs, estimators, key, fqe)[0]
+    return point_estimates_and_convergence(inputs, estimators, key, fqe)[0]
 
 
-def _point_estimates(
-    inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, fqe: FQEConfig
+def point_estimates_and_convergence(
+    inputs: OPEInputs, estimators: tuple[str, ...], key: jax.Array, fqe: FQEConfig = FQEConfig()
 ) -> tuple[dict[str, float], FQERecord | None]:
+    """`point_estimates` and how FQE's fit ended (None without a model-based estimator)."""
     ones = jnp.ones(inputs.actions.shape[0], jnp.float32)
     _, fit_key, _ = _keys(key)
     values = {name: float(_importance_fn(name)(inputs, ones)) for name in estimators if name in IMPORTANCE}
@@ -260,7 +261,7 @@ def off_policy_estimates(
     stages = 2 + model_based  # one jitted call each: the bar moves between them
     stage = "off-policy evaluation (point estimates, bootstrap" + (", FQE refits)" if model_based else ")")
     advance(stage, 0, stages)
-    points, convergence = _point_estimates(inputs, estimators, key, fqe)
+    points, convergence = point_estimates_and_convergence(inputs, estimators, key, fqe)
     advance(stage, 1, stages)
     spread: dict[str, np.ndarray] = {}
     importance_weights = resample_weights(is_key, n, resamples)
