@@ -3,6 +3,7 @@
     python benchmarks/continuous_control.py grid [--steps 1000000] [--seeds 3] [--envs reacher,ant,halfcheetah]
     python benchmarks/continuous_control.py report
     python benchmarks/continuous_control.py ship          # seed 0 of reacher and ant, retrained -> policies/brax/
+    python benchmarks/continuous_control.py fqe-convergence  # FQE refitted on the cells still on disk
     python benchmarks/continuous_control.py grid --quick  # 60k steps, 1 seed: the whole pipeline in minutes
     python benchmarks/continuous_control.py grid --envs reacher --seeds 1 --set buffer_policies=32  # an ablation
 
@@ -349,6 +350,92 @@ def write_report(command: str, quick: bool = False, total: int | None = None, ta
     return path
 
 
+def fqe_convergence(command: str) -> Path:
+    """Refit FQE on every finished cell whose bundles are still in runs/ (the grid's and its
+    ablations'), on the same logged data and key as the cell's evaluation, and record how each fit
+    ended: its backups, whether it converged, and its estimate beside the cell's stored one (equal
+    when the refit reproduces the evaluation). Each fit is cached in runs/benchmarks/brax-fqe/;
+    writes benchmarks/results/brax-fqe-convergence.md."""
+    import jax
+
+    from evagate.bundle import load_bundle
+    from evagate.evaluation.measure import SuiteContext
+    from evagate.ope.collect import log_behaviour
+    from evagate.ope.evaluate import point_estimates_and_convergence, prepare
+    from evagate.suite import load_suite
+
+    cache = RUNS.with_name("brax-fqe")
+    rows = []
+    for result_path in sorted(RUNS.parent.glob("brax*/*-s*/result.json")):
+        result = json.loads(result_path.read_text())
+        folder = result_path.parent
+        if folder.name.startswith("quick-") or folder.parent.name in ("brax-ship", cache.name):
+            continue
+        ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{result['env']}.yaml"))
+        d = ctx.loaded.suite.deployment
+        for key_name, cell in result["cells"].items():
+            cached = cache / f"{folder.parent.name}-{folder.name}-beta{key_name}.json"
+            if not cached.exists():
+                if not (ROOT / cell["bundle"]).exists():
+                    continue
+                bundle = load_bundle(ROOT / cell["bundle"])
+                log_key = _evaluation_keys(jax.random.PRNGKey(30_000 + result["seed"]))[2]
+                started = time.perf_counter()
+                data = log_behaviour(
+                    ctx.deployment,
+                    bundle.policy,
+                    bundle.policy_params,
+                    log_key,
+                    cell["ope_episodes"],
+                    d.horizon,
+                    EPSILON,
+                )
+                estimates, fqe = point_estimates_and_convergence(
+                    prepare(bundle, ctx, data), ("fqe",), jax.random.fold_in(log_key, 1)
+                )
+                assert fqe is not None
+                record = {
+                    "env": result["env"],
+                    "seed": result["seed"],
+                    "steps": result["steps"],
+                    "beta": cell["beta"],
+                    "episodes": cell["ope_episodes"],
+                    "stored_fqe": cell["ope"]["fqe"],
+                    "refit_fqe": estimates["fqe"],
+                    "j_true": cell["j_true"],
+                    "backups": fqe.backups,
+                    "converged": fqe.converged,
+                    "seconds": time.perf_counter() - started,
+                }
+                write_text(cached, json.dumps(record, indent=2) + "\n")
+            rows.append(json.loads(cached.read_text()))
+            print(rows[-1], flush=True)
+    lines = [
+        "# FQE's convergence on the Brax cells",
+        "",
+        f"Command: `{command}` (2-core CPU), after `benchmarks/continuous_control.py grid`.",
+        "",
+        "FQE refitted on the same logged episodes (the same key) as each cell's evaluation, for the cells whose",
+        "bundles were still on disk. A fit runs at least max(T, 100) = 1000 Bellman backups, then until a backup",
+        "moves J by at most 0.1%, and stops at 2000 (`evagate/ope/fqe.py`). 'stored': the estimate in the cell's",
+        "result; 'refit': this run's, equal when the refit reproduces it.",
+        "",
+        "| env | seed | steps | beta | logged episodes | J | FQE stored | FQE refit | backups | converged |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        *[
+            f"| {r['env']} | {r['seed']} | {r['steps']:,} | {r['beta']:g} | {r['episodes']} | {r['j_true']:.2f} | "
+            f"{r['stored_fqe']:.3f} | {r['refit_fqe']:.3f} | {r['backups']} | {'yes' if r['converged'] else 'no'} |"
+            for r in rows
+        ],
+        "",
+        f"Converged: {sum(r['converged'] for r in rows)} of {len(rows)} fits.",
+        "",
+    ]
+    path = RESULTS / "brax-fqe-convergence.md"
+    write_text(path, "\n".join(lines))
+    return path
+
+
 SHIP_ENVS = ("reacher", "ant")  # the shipped bundles; HalfCheetah's are in its grid cells
 
 
@@ -396,7 +483,7 @@ def ship(steps: int) -> Path:
 def main() -> None:
     git_commit()  # the commit of the code this process runs
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("command", choices=("grid", "report", "ship"))
+    parser.add_argument("command", choices=("grid", "report", "ship", "fqe-convergence"))
     parser.add_argument("--steps", type=int, default=GRID_STEPS, help=f"other than {GRID_STEPS:,}: an ablation")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--envs", default=",".join(ENVS))
@@ -435,6 +522,8 @@ def main() -> None:
     elif args.command == "report":
         tags = ablation_tags(steps, overrides, args.quick)
         print(write_report(command, args.quick, seeds * len(args.envs.split(",")), tags))
+    elif args.command == "fqe-convergence":
+        print(fqe_convergence("python benchmarks/continuous_control.py fqe-convergence"))
     else:
         print(ship(steps))
 
