@@ -350,12 +350,12 @@ def write_report(command: str, quick: bool = False, total: int | None = None, ta
     return path
 
 
-def fqe_convergence(command: str) -> Path:
+def fqe_convergence(command: str, fit: bool = True) -> Path:
     """Refit FQE on every finished cell whose bundles are still in runs/ (the grid's and its
     ablations'), on the same logged data and key as the cell's evaluation, and record how each fit
     ended: its backups, whether it converged, and its estimate beside the cell's stored one (equal
     when the refit reproduces the evaluation). Each fit is cached in runs/benchmarks/brax-fqe/;
-    writes benchmarks/results/brax-fqe-convergence.md."""
+    writes benchmarks/results/brax-fqe-convergence.md (`fit=False`: from the cached fits alone)."""
     import jax
 
     from evagate.bundle import load_bundle
@@ -376,7 +376,7 @@ def fqe_convergence(command: str) -> Path:
         for key_name, cell in result["cells"].items():
             cached = cache / f"{folder.parent.name}-{folder.name}-beta{key_name}.json"
             if not cached.exists():
-                if not (ROOT / cell["bundle"]).exists():
+                if not fit or not (ROOT / cell["bundle"]).exists():
                     continue
                 bundle = load_bundle(ROOT / cell["bundle"])
                 log_key = _evaluation_keys(jax.random.PRNGKey(30_000 + result["seed"]))[2]
@@ -488,6 +488,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--quick", action="store_true", help=f"{QUICK['steps']:,} steps, {QUICK['seeds']} seed")
+    parser.add_argument("--cached", action="store_true", help="fqe-convergence: report the fits already made, fit none")
     parser.add_argument(
         "--set",
         action="append",
@@ -523,7 +524,7 @@ def main() -> None:
         tags = ablation_tags(steps, overrides, args.quick)
         print(write_report(command, args.quick, seeds * len(args.envs.split(",")), tags))
     elif args.command == "fqe-convergence":
-        print(fqe_convergence("python benchmarks/continuous_control.py fqe-convergence"))
+        print(fqe_convergence("python benchmarks/continuous_control.py fqe-convergence", fit=not args.cached))
     else:
         print(ship(steps))
 
