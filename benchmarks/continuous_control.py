@@ -255,7 +255,10 @@ def fqe_convergence_line(cells: list[dict]) -> str:
     """How many of the cells' FQE fits converged (cells evaluated before it was recorded say nothing)."""
     recorded = [c for c in cells if "fqe_converged" in c]
     if not recorded:
-        return "FQE's convergence was not recorded for these cells."
+        return (
+            "FQE's convergence was not recorded in these cells; `continuous_control.py fqe-convergence` refits"
+            " those still on disk and records it (brax-fqe-convergence.md)."
+        )
     converged = sum(bool(c["fqe_converged"]) for c in recorded)
     backups = sorted(int(c["fqe_backups"]) for c in recorded)
     return (
