@@ -181,16 +181,9 @@ def training_parts(transitions, rewards, mu):
     )
 
 
-def training_estimates(key, parts, theta, phi):
-    """Penalty-gradient estimates from `MEASURED` consecutive A2C batches of one run, after
-    `BURN_IN_STEPS` steps: episodes overlap the batches' edges, as in training. The estimator is
-    training's own: `collect_batch`, GAE, `penalty_inputs`, `policy_objective`. Each estimate is
-    divided by the mean rate of episode starts per step, 1 / E[episode length], as the penalty's
-    deployment score and weights both carry that rate."""
-    config, env = parts.config, parts.deployment
-    f = similarity(phi)
-    reset_key, key = jax.random.split(key)
-    obs, env_state = jax.vmap(lambda kk: env.reset(kk, None))(jax.random.split(reset_key, NUM_ENVS))
+def fresh_episodes(env, key):
+    """NUM_ENVS environments reset from mu_D, each at the start of a counted episode."""
+    obs, env_state = jax.vmap(lambda kk: env.reset(kk, None))(jax.random.split(key, NUM_ENVS))
     episodes = Episodes(
         obs,
         jnp.zeros(NUM_ENVS, jnp.int32),
@@ -200,6 +193,19 @@ def training_estimates(key, parts, theta, phi):
         jnp.zeros((NUM_ENVS, K)),
         jnp.full((NUM_ENVS,), -1, jnp.int32),
     )
+    return obs, env_state, episodes
+
+
+def training_estimates(key, parts, theta, phi):
+    """Penalty-gradient estimates from `MEASURED` consecutive A2C batches of one run, after
+    `BURN_IN_STEPS` steps: episodes overlap the batches' edges, as in training. The estimator is
+    training's own: `collect_batch`, GAE, `penalty_inputs`, `policy_objective`. Each estimate is
+    divided by the mean rate of episode starts per step, 1 / E[episode length], as the penalty's
+    deployment score and weights both carry that rate."""
+    config, env = parts.config, parts.deployment
+    f = similarity(phi)
+    reset_key, key = jax.random.split(key)
+    obs, env_state, episodes = fresh_episodes(env, reset_key)
     # Burn-in: the envs run until episode ages are near their stationary distribution (the longest
     # mean episode is ~ 1 / 0.03 steps), as they are in training after its first updates.
     burn_in = StepCarry(
@@ -324,16 +330,7 @@ def one_batch_objective(normalize_advantages: bool, beta: float):
     )
     env, f = parts.deployment, similarity(phi)
     reset_key, assess_key, score_key, step_key, draw_key = jax.random.split(jax.random.PRNGKey(3), 5)
-    obs, env_state = jax.vmap(lambda kk: env.reset(kk, None))(jax.random.split(reset_key, NUM_ENVS))
-    episodes = Episodes(
-        obs,
-        jnp.zeros(NUM_ENVS, jnp.int32),
-        jnp.zeros(NUM_ENVS),
-        jnp.zeros(NUM_ENVS),
-        jnp.ones(NUM_ENVS, bool),
-        jnp.zeros((NUM_ENVS, K)),
-        jnp.full((NUM_ENVS,), -1, jnp.int32),
-    )
+    obs, env_state, episodes = fresh_episodes(env, reset_key)
     state = RunnerState(
         policy_params=theta,
         policy_opt=None,
