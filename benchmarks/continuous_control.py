@@ -368,7 +368,7 @@ def fqe_convergence(command: str, fit: bool = True) -> Path:
     from evagate.suite import load_suite
 
     cache = RUNS.with_name("brax-fqe")
-    rows = []
+    rows, not_made, gone = [], 0, 0
     for result_path in sorted(RUNS.parent.glob("brax*/*-s*/result.json")):
         result = json.loads(result_path.read_text())
         folder = result_path.parent
@@ -379,7 +379,10 @@ def fqe_convergence(command: str, fit: bool = True) -> Path:
         for key_name, cell in result["cells"].items():
             cached = cache / f"{folder.parent.name}-{folder.name}-beta{key_name}.json"
             if not cached.exists():
-                if not fit or not (ROOT / cell["bundle"]).exists():
+                on_disk = (ROOT / cell["bundle"]).exists()
+                if not fit or not on_disk:
+                    not_made += on_disk
+                    gone += not on_disk
                     continue
                 bundle = load_bundle(ROOT / cell["bundle"])
                 log_key = _evaluation_keys(jax.random.PRNGKey(30_000 + result["seed"]))[2]
@@ -419,7 +422,7 @@ def fqe_convergence(command: str, fit: bool = True) -> Path:
         f"Command: `{command}` (2-core CPU), after `benchmarks/continuous_control.py grid`.",
         "",
         "FQE refitted on the same logged episodes (the same key) as each cell's evaluation, for the cells whose",
-        "bundles were still on disk. A fit runs at least max(T, 100) = 1000 Bellman backups, then until a backup",
+        "bundles were still on disk (a cell with only its committed copy in brax-cells/ has no bundle). A fit runs at least max(T, 100) = 1000 Bellman backups, then until a backup",
         "moves J by at most 0.1%, and stops at 2000 (`evagate/ope/fqe.py`). 'stored': the estimate in the cell's",
         "result; 'refit': this run's, equal when the refit reproduces it.",
         "",
@@ -431,7 +434,13 @@ def fqe_convergence(command: str, fit: bool = True) -> Path:
             for r in rows
         ],
         "",
-        f"Converged: {sum(r['converged'] for r in rows)} of {len(rows)} fits.",
+        f"Converged: {sum(r['converged'] for r in rows)} of {len(rows)} fits."
+        + (
+            f" {not_made} more fits of cells on disk are not made yet (the command without --cached makes them)."
+            if not_made
+            else ""
+        )
+        + (f" {gone} fits' bundles are no longer on disk." if gone else ""),
         "",
     ]
     path = RESULTS / "brax-fqe-convergence.md"
