@@ -64,6 +64,20 @@ def mean_se(values: Sequence[float], digits: int = 3) -> str:
     return f"{values.mean():.{digits}f} ± {standard_error(values):.{digits}f}"
 
 
+def fqe_convergence_line(records: Sequence[dict], unit: str, unrecorded: str) -> str:
+    """How many of `records` (dicts with "fqe_converged" and "fqe_backups") had FQE converge;
+    `unit` names them ("fits", "cells"); `unrecorded` is the line when none records it."""
+    recorded = [r for r in records if r.get("fqe_converged") is not None]
+    if not recorded:
+        return unrecorded
+    backups = sorted(int(r["fqe_backups"]) for r in recorded)
+    return (
+        f"FQE converged (a backup moved J by at most 0.1%) in {sum(bool(r['fqe_converged']) for r in recorded)} of"
+        f" the {len(recorded)} {unit} that record it ({backups[0]}-{backups[-1]} backups)"
+        + (f"; {len(records) - len(recorded)} {unit} did not record it." if len(recorded) < len(records) else ".")
+    )
+
+
 def timed(step: Callable, carry: Any, updates: int) -> tuple[Any, float]:
     """`updates` calls of `step` (carry -> (carry, ...)) from `carry` -> (the last carry, seconds)."""
     import jax

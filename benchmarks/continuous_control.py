@@ -43,7 +43,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 import minatar  # noqa: E402  (rollouts and predictions, buffer sizes)
-from _common import RESULTS, ROOT, finished_cells, git_commit, mean_se, write_text  # noqa: E402
+from _common import RESULTS, ROOT, finished_cells, fqe_convergence_line, git_commit, mean_se, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "brax"
 CELL_RESULTS = RESULTS / "brax-cells"  # committed copies of the grid's finished cells' result.json
@@ -130,25 +130,34 @@ def truth_and_prediction(bundle, ctx, key):
     return behaviour, returns, predicted
 
 
-def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
-    """Monte Carlo truth, the bundle's own predictor and OPE for one final policy."""
+def logged_ope(bundle, ctx, key, logged_episodes: int, estimators: tuple[str, ...]):
+    """OPE of the bundle's policy on `logged_episodes` episodes it logs with eps = EPSILON uniform
+    actions, from the evaluation key `key` -> (estimates, how FQE's fit ended)."""
     import jax
-    import numpy as np
 
     from evagate.ope.collect import log_behaviour
     from evagate.ope.evaluate import point_estimates_and_convergence, prepare
 
-    d = ctx.loaded.suite.deployment
+    log_key = _evaluation_keys(key)[2]
+    horizon = ctx.loaded.suite.deployment.horizon
+    data = log_behaviour(
+        ctx.deployment, bundle.policy, bundle.policy_params, log_key, logged_episodes, horizon, EPSILON
+    )
+    estimates, fqe = point_estimates_and_convergence(
+        prepare(bundle, ctx, data), estimators, jax.random.fold_in(log_key, 1)
+    )
+    assert fqe is not None  # FQE is among the estimators
+    return estimates, fqe
+
+
+def evaluate_policy(bundle, ctx, key, logged_episodes: int) -> dict:
+    """Monte Carlo truth, the bundle's own predictor and OPE for one final policy."""
+    import numpy as np
+
     behaviour, returns, predicted = truth_and_prediction(bundle, ctx, key)
     truth = returns.mean(axis=1)
-    log_key = _evaluation_keys(key)[2]
-    env = ctx.deployment
     started = time.perf_counter()
-    data = log_behaviour(env, bundle.policy, bundle.policy_params, log_key, logged_episodes, d.horizon, EPSILON)
-    estimates, fqe = point_estimates_and_convergence(
-        prepare(bundle, ctx, data), OPE_ESTIMATORS, jax.random.fold_in(log_key, 1)
-    )
-    assert fqe is not None  # FQE and DR are among the estimators
+    estimates, fqe = logged_ope(bundle, ctx, key, logged_episodes, OPE_ESTIMATORS)
     j_true = float(truth.mean())
     return {
         "j_true": j_true,
@@ -251,23 +260,6 @@ def read_results(quick: bool = False, tags: dict | None = None) -> list[dict]:
     return results
 
 
-def fqe_convergence_line(cells: list[dict]) -> str:
-    """How many of the cells' FQE fits converged (cells evaluated before it was recorded say nothing)."""
-    recorded = [c for c in cells if "fqe_converged" in c]
-    if not recorded:
-        return (
-            "FQE's convergence was not recorded in these cells; `continuous_control.py fqe-convergence` refits"
-            " those still on disk and records it (brax-fqe-convergence.md)."
-        )
-    converged = sum(bool(c["fqe_converged"]) for c in recorded)
-    backups = sorted(int(c["fqe_backups"]) for c in recorded)
-    return (
-        f"FQE converged (a backup moved J by at most 0.1%) in {converged} of the {len(recorded)} fits that record it"
-        f" ({backups[0]}-{backups[-1]} backups)"
-        + (f"; {len(cells) - len(recorded)} fits did not record it." if len(recorded) < len(cells) else ".")
-    )
-
-
 def write_report(command: str, quick: bool = False, total: int | None = None, tags: dict | None = None) -> Path:
     import numpy as np
 
@@ -340,7 +332,12 @@ def write_report(command: str, quick: bool = False, total: int | None = None, ta
         "",
         "Final return: the undiscounted return of the training episodes that ended in the last 20 updates",
         "(1000-step episodes). A ratio to an A2C return near 0 (Ant's) says little; read the returns beside it.",
-        fqe_convergence_line([c for r in results for c in r["cells"].values()]),
+        fqe_convergence_line(
+            [c for r in results for c in r["cells"].values()],
+            "fits",
+            "FQE's convergence was not recorded in these cells; `continuous_control.py fqe-convergence` refits"
+            " those still on disk and records it (brax-fqe-convergence.md).",
+        ),
         "steps/s: both cells' steps over the wall time of the process that trained them; not a clean speed:",
         "the grid ran in the background beside other work on the 2-core machine.",
         "",
@@ -363,8 +360,6 @@ def fqe_convergence(command: str, fit: bool = True) -> Path:
 
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext
-    from evagate.ope.collect import log_behaviour
-    from evagate.ope.evaluate import point_estimates_and_convergence, prepare
     from evagate.suite import load_suite
 
     cache = RUNS.with_name("brax-fqe")
@@ -375,7 +370,6 @@ def fqe_convergence(command: str, fit: bool = True) -> Path:
         if folder.name.startswith("quick-") or folder.parent.name in ("brax-ship", cache.name):
             continue
         ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{result['env']}.yaml"))
-        d = ctx.loaded.suite.deployment
         for key_name, cell in result["cells"].items():
             cached = cache / f"{folder.parent.name}-{folder.name}-beta{key_name}.json"
             if not cached.exists():
@@ -385,21 +379,9 @@ def fqe_convergence(command: str, fit: bool = True) -> Path:
                     gone += not on_disk
                     continue
                 bundle = load_bundle(ROOT / cell["bundle"])
-                log_key = _evaluation_keys(jax.random.PRNGKey(30_000 + result["seed"]))[2]
                 started = time.perf_counter()
-                data = log_behaviour(
-                    ctx.deployment,
-                    bundle.policy,
-                    bundle.policy_params,
-                    log_key,
-                    cell["ope_episodes"],
-                    d.horizon,
-                    EPSILON,
-                )
-                estimates, fqe = point_estimates_and_convergence(
-                    prepare(bundle, ctx, data), ("fqe",), jax.random.fold_in(log_key, 1)
-                )
-                assert fqe is not None
+                evaluation_key = jax.random.PRNGKey(30_000 + result["seed"])  # run_cell's
+                estimates, fqe = logged_ope(bundle, ctx, evaluation_key, cell["ope_episodes"], ("fqe",))
                 record = {
                     "env": result["env"],
                     "seed": result["seed"],

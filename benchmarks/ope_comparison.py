@@ -39,7 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 import minatar  # noqa: E402  (the grid's cells, games and paths)
-from _common import mean_se, standard_error, write_text  # noqa: E402
+from _common import fqe_convergence_line, mean_se, standard_error, write_text  # noqa: E402
 
 ROOT = minatar.ROOT
 CACHE = ROOT / "runs" / "benchmarks" / "ope"
@@ -128,19 +128,6 @@ def gridworld_row() -> dict:
     estimates = point_estimates(prepare(risky, ctx, data), ESTIMATORS, jax.random.PRNGKey(1))
     predicted = predicted_estimate(risky, load_bundle(policies / "predictor.ckpt"), ctx)
     return {"truth": -10.0, "predictor": predicted.j_hat, **estimates}
-
-
-def fqe_convergence_line(rows: list[dict]) -> str:
-    """How many cells' FQE fits converged (a cell cached before it was recorded says nothing)."""
-    recorded = [r for r in rows if r.get("fqe_converged") is not None]
-    if not recorded:
-        return "FQE's convergence was not recorded for these cells."
-    backups = sorted(int(r["fqe_backups"]) for r in recorded)
-    return (
-        f"FQE converged (a backup moved J by at most 0.1%) in {sum(bool(r['fqe_converged']) for r in recorded)} of the "
-        f"{len(recorded)} cells that record it ({backups[0]}-{backups[-1]} backups)"
-        + (f"; {len(rows) - len(recorded)} cells did not record it." if len(recorded) < len(rows) else ".")
-    )
 
 
 def plot(rows: list[dict], path: Path, logged_by: str) -> None:
@@ -251,7 +238,7 @@ def main() -> None:
         + " of "
         + ("the same policy" if args.behaviour == "self" else "the beta = 0 policy of the same game and seed")
         + f" with eps = {args.epsilon:g} uniform actions.",
-        fqe_convergence_line(rows),
+        fqe_convergence_line(rows, "cells", "FQE's convergence was not recorded for these cells."),
         "",
         "## Fig. 3: EvA-RL policies, the co-learned predictor against OPE",
         "",
