@@ -1,9 +1,9 @@
 """What the shipped gates do with held-out candidates: coverage, false accepts, false rejects,
 rank correlation and interval width, per environment, on the test split of each environment's zoo.
 
-    python benchmarks/gate_accuracy.py [--games breakout asterix ... reacher cartpole cartpole-real] [--dr] [--fresh 20]
+    python benchmarks/gate_accuracy.py [--games breakout asterix ... reacher ant cartpole cartpole-real] [--dr] [--fresh 20]
 
-Per environment ENV (MinAtar games, Brax reacher, gymnax CartPole; bundles in `policies/FOLDER/`,
+Per environment ENV (MinAtar games, Brax reacher and ant, gymnax CartPole; bundles in `policies/FOLDER/`,
 FOLDER from `ENVS`), from `runs/zoo/ENV.zoo` (`evagate zoo build`; the commands are in the report):
 - the zoo gate (`policies/FOLDER/ENV-gate.ckpt` where shipped, else made the same way): the
   neighbours predictor on assessment returns and action-fingerprint statistics fitted on the zoo's
@@ -50,6 +50,7 @@ ENVS = {
     "freeway": "minatar",
     "spaceinvaders": "minatar",
     "reacher": "brax",
+    "ant": "brax",
     "cartpole": "cartpole",
 }
 GAMES = (*ENVS, "cartpole-real")  # cartpole-real: CartPole's sim-to-real gate (run_sim_to_real)
@@ -333,7 +334,10 @@ def run_game(game: str, args) -> dict | None:
         else None
     )
     assessment_steps = ctx.k * ctx.loaded.suite.assessment.rollouts_per_state * ctx.loaded.suite.assessment.horizon
-    mc_steps = int(np.median([r["episodes"] for r in rows])) * ctx.loaded.suite.deployment.horizon if rows else 1
+    # The evaluation an assessment replaces is a 1024-episode one, also where a zoo's own truth is
+    # smaller (a cheaper zoo must not make the assessment look dearer than it is).
+    truth_episodes = int(np.median([r["episodes"] for r in rows])) if rows else 1024
+    mc_steps = max(1024, truth_episodes) * ctx.loaded.suite.deployment.horizon
     designed_cost = None
     if designed is not None:
         a = designed[1].loaded.suite.assessment
@@ -349,6 +353,7 @@ def run_game(game: str, args) -> dict | None:
         "recipe": manifest.recipe,
         "zoo_suite": manifest.suite,
         "cost": assessment_steps / mc_steps,
+        "truth_episodes": truth_episodes,
         "folder": ENVS[game],
         "release": f"`policies/{ENVS[game]}/{Path(release.path).name}`"
         + (
@@ -575,13 +580,23 @@ def write_report(results: list[dict], command: str) -> Path:
         build = (
             f"evagate zoo build --suite suites/{g}.yaml --out runs/zoo/{g}.zoo --runs {len(recipe['seeds'])} "
             f"--steps {recipe['steps']} --stages {recipe['stages']}"
+            + (f" --states {recipe['states']}" if recipe["states"] != 512 else "")
+            + (f" --rollouts-per-state {recipe['rollouts_per_state']}" if recipe["rollouts_per_state"] != 2 else "")
+        )
+        episodes = res.get("truth_episodes", 1024)
+        truth = (
+            ""
+            if episodes >= 1024
+            else f" Truth here: {recipe['states']} states x {recipe['rollouts_per_state']} rollouts = {episodes} "
+            "Monte Carlo episodes per candidate, fewer than the other sections' 1024; the assessment cost is "
+            "still stated against a 1024-episode evaluation."
         )
         lines += [
             f"## {g}",
             "",
             f"Command: `{command}`",
             "",
-            f"Zoo: `{build}`. Shipped bundles: `policies/{res['folder']}/`.",
+            f"Zoo: `{build}`. Shipped bundles: `policies/{res['folder']}/`.{truth}",
             "",
             f"Zoo gate predictor on the paper's suite: content sha256 `{res['predictor_sha'][:12]}`.{design}",
             "",
