@@ -17,3 +17,6 @@ gate:
   # falls and pays for its control; a policy that stays up and moves earns more than 0
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/brax/ant-gate.ckpt
+    sha256: b6623e4d25889ef270d2751e273ce213c139db73913e22eae66810d3c4fc35f2

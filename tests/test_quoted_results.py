@@ -18,6 +18,7 @@ SECTIONS = {
     "Freeway": "freeway",
     "SpaceInvaders": "spaceinvaders",
     "Reacher (Brax)": "reacher",
+    "Ant (Brax)": "ant",
     "CartPole": "cartpole",
     "CartPole (gymnax)": "cartpole",
 }
@@ -89,7 +90,7 @@ def expected(m: dict[str, str], width: str) -> tuple[str, ...]:
 def test_readme_quotes_the_measured_gate_table():
     results = measured()
     rows = readme_rows()
-    assert len(rows) == 6, rows
+    assert len(rows) == 7, rows
     for env, *numbers in rows:
         m = results[SECTIONS[env]]
         percent = f"{round(100 * float(m['width']))}%"
