@@ -1,4 +1,4 @@
-# Designed by `evagate suite design --suite suites/ant.yaml --zoo runs/zoo/ant.zoo --budgets 2000,5000,10000,20000 --horizons 25,50,100,200 --rollouts 1,2 --pool 48 --max-states 20 --deployment-share 0.5 --predictor linear --seed 0`: 20 states, H_A 100, M 2 (4000 steps per assessment); cross-validated RMSE of J_hat 9.063 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 5.585; no assessment: 37.86).
+# Designed by `evagate suite design --suite suites/ant.yaml --zoo runs/zoo/ant.zoo --budgets 8000,16000 --horizons 100 --rollouts 2,4 --pool 64 --max-states 40 --deployment-share 0.5 --predictor linear --seed 0`: 24 states, H_A 100, M 4 (9600 steps per assessment); cross-validated RMSE of J_hat 7.213 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 3.145; no assessment: 37.86).
 name: ant-designed
 deployment:
   env: brax:ant
@@ -10,7 +10,7 @@ assessment:
   start_states: ant-designed.states.npz
   horizon: 100
   gamma: 1.0
-  rollouts_per_state: 2
+  rollouts_per_state: 4
 gate:
   threshold: 0.0
   rule: lower-bound
@@ -20,4 +20,4 @@ gate:
   interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/brax/ant-designed-gate.ckpt
-    sha256: 9ebf034eea2dcf48bf636c474dfa77a8bac282158b8f9ef6ca2a70a1ca0ffb79
+    sha256: 8ff7e035efc3d465501496773c8df650d336a219f6a83c5beeb81cbe2779d53d
