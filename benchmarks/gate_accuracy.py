@@ -15,7 +15,7 @@ FOLDER from `ENVS`), from `runs/zoo/ENV.zoo` (`evagate zoo build`; the commands 
 - optionally (`--dr`), the OPE yardstick: DR with a percentile bootstrap over FQE refits, on episodes
   logged by the shipped A2C policy mixed with 10% uniform actions, for a fixed pseudo-random subset of
   the test candidates (`--dr-candidates`), with every gate's metrics on the same subset beside it.
-Truth: each candidate's Monte Carlo J from the zoo (states x R episodes, >= 1024). Every candidate
+Truth: each candidate's Monte Carlo J from the zoo (states x R episodes: 1024, 128 on Ant). Every candidate
 is gated with its own seed. Thresholds: the suite's, and 90% of the release's J (10% of |J| below
 the shipped EvA-RL pair's, or the A2C policy's where there is no pair, by Monte Carlo). Also:
 `--fresh` freshly initialised policies (seeds used nowhere else) and the uniform policy against
@@ -556,8 +556,9 @@ def write_report(results: list[dict], command: str) -> Path:
         "--runs R --steps N --stages S` (the command and recipe are under each environment). Candidates: the zoo's "
         "test split, whose "
         "training runs neither fitted nor calibrated the zoo gate. Truth: the zoo's Monte Carlo J "
-        "(512 states x 2 rollouts). A gate PASSES a candidate when the interval's lower end reaches the "
-        "threshold and the novelty test does not refuse it. False-accept rate: PASS among J < threshold; "
+        "(512 states x 2 rollouts, unless a section says otherwise). A gate PASSES a candidate when the "
+        "interval's lower end reaches the threshold and the novelty test does not refuse it. False-accept rate: "
+        "PASS among J < threshold; "
         "false-reject rate: FAIL among J >= threshold + 10% of |threshold|. Targets: coverage >= 0.95, false accepts "
         "<= 5%, Spearman >= 0.9, median half-width <= 10% of the release J, false rejects <= 20%, "
         "assessment cost <= 2% of the Monte Carlo steps.",
@@ -583,7 +584,7 @@ def write_report(results: list[dict], command: str) -> Path:
             + (f" --states {recipe['states']}" if recipe["states"] != 512 else "")
             + (f" --rollouts-per-state {recipe['rollouts_per_state']}" if recipe["rollouts_per_state"] != 2 else "")
         )
-        episodes = res.get("truth_episodes", 1024)
+        episodes = res["truth_episodes"]
         truth = (
             ""
             if episodes >= 1024

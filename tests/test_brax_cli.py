@@ -18,17 +18,17 @@ ANT_SUITE = ROOT / "suites" / "ant.yaml"
 
 @pytest.mark.slow
 def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_path):
-    """Judged by the suite's pinned zoo gate, the pair (J -20.0) FAILs (exit 1). As its own
-    predictor, on the suite without its pin, its calibration is in-run: the suite's lower-bound rule
-    gives it no basis to certify (FAIL, exit 1). A suite that opts in to in-run calibration, with the t bound its 16
-    snapshots support: its interval's lower end lies below the threshold 0 (docs/training.md,
+    """Judged by the suite's pinned zoo gate, the pair (Monte Carlo J about -19) FAILs (exit 1).
+    As its own predictor, on the suite without its pin, its calibration is in-run: the suite's
+    lower-bound rule gives it no basis to certify (FAIL, exit 1). A suite that opts in to in-run
+    calibration, with the t bound its 16 snapshots support: its interval's lower end lies below the threshold 0 (docs/training.md,
     "Shipped Brax pairs"): FAIL on the threshold alone; a threshold under the lower end flips it to
     PASS."""
     own = pinned(ANT)
     judged = cli("assess", ANT, "--suite", ANT_SUITE, "--json", tmp_path / "judged.json")
     by_gate = json.loads((tmp_path / "judged.json").read_text())
     assert by_gate["predictor_pin"] == "suite" and by_gate["estimate"]["provenance"] == "zoo"
-    assert judged.exit_code == 1 and by_gate["verdict"] == "FAIL", judged.output  # J -20.0 < threshold 0
+    assert judged.exit_code == 1 and by_gate["verdict"] == "FAIL", judged.output  # J about -19 < threshold 0
     unpinned = suite_variant(tmp_path, ANT_SUITE, predictor=None)
     refused = cli("assess", ANT, "--suite", unpinned, *own, "--json", tmp_path / "refused.json")
     assert refused.exit_code == 1 and "no basis for certifying another policy" in refused.stdout
