@@ -1,10 +1,11 @@
 """What the shipped gates do with held-out candidates: coverage, false accepts, false rejects,
 rank correlation and interval width, per environment, on the test split of each environment's zoo.
 
-    python benchmarks/gate_accuracy.py [--games breakout asterix ... reacher ant cartpole cartpole-real] [--dr] [--fresh 20]
+    python benchmarks/gate_accuracy.py [--games breakout asterix ... ant halfcheetah cartpole cartpole-real] [--dr] [--fresh 20]
 
-Per environment ENV (MinAtar games, Brax reacher and ant, gymnax CartPole; bundles in `policies/FOLDER/`,
-FOLDER from `ENVS`), from `runs/zoo/ENV.zoo` (`evagate zoo build`; the commands are in the report):
+Per environment ENV (MinAtar games, Brax reacher, ant and halfcheetah, gymnax CartPole; bundles in
+`policies/FOLDER/`, FOLDER from `ENVS`), from `runs/zoo/ENV.zoo` (`evagate zoo build`; the commands are in
+the report):
 - the zoo gate (`policies/FOLDER/ENV-gate.ckpt` where shipped, else made the same way): the
   neighbours predictor on assessment returns and action-fingerprint statistics fitted on the zoo's
   fit split (`evagate fit --zoo`), calibrated on its calibration split (`evagate calibrate --zoo`),
@@ -15,9 +16,10 @@ FOLDER from `ENVS`), from `runs/zoo/ENV.zoo` (`evagate zoo build`; the commands 
 - optionally (`--dr`), the OPE yardstick: DR with a percentile bootstrap over FQE refits, on episodes
   logged by the shipped A2C policy mixed with 10% uniform actions, for a fixed pseudo-random subset of
   the test candidates (`--dr-candidates`), with every gate's metrics on the same subset beside it.
-Truth: each candidate's Monte Carlo J from the zoo (states x R episodes: 1024, 128 on Ant). Every candidate
-is gated with its own seed. Thresholds: the suite's, and 90% of the release's J (10% of |J| below
-the shipped EvA-RL pair's, or the A2C policy's where there is no pair, by Monte Carlo). Also:
+Truth: each candidate's Monte Carlo J from the zoo (states x R episodes: 1024, 128 on Ant and
+HalfCheetah). Every candidate is gated with its own seed. Thresholds: the suite's, and 90% of the
+release's J (10% of |J| below the shipped EvA-RL pair's, or the A2C policy's where there is no pair,
+by 1024 Monte Carlo episodes). Also:
 `--fresh` freshly initialised policies (seeds used nowhere else) and the uniform policy against
 every shipped gate of the environment. `cartpole-real`: CartPole's sim-to-real gate, judged against
 each candidate's J on the real system (`run_sim_to_real`).
@@ -51,6 +53,7 @@ ENVS = {
     "spaceinvaders": "minatar",
     "reacher": "brax",
     "ant": "brax",
+    "halfcheetah": "brax",
     "cartpole": "cartpole",
 }
 GAMES = (*ENVS, "cartpole-real")  # cartpole-real: CartPole's sim-to-real gate (run_sim_to_real)
@@ -227,11 +230,12 @@ def run_game(game: str, args) -> dict | None:
     if designed_suite.exists() and designed_gate.exists():
         designed = (load_bundle(designed_gate), SuiteContext.build(load_suite(designed_suite)))
     pair_ctx = with_gate(ctx, accept_calibration=["in-run"])  # measured, not shipped: in-run certifies nothing
-    # About 10M environment steps (MinAtar: 50,000 episodes; Brax's 1000-step episodes: 10,000).
-    release_episodes = min(50_000, max(1024, 10_000_000 // ctx.loaded.suite.deployment.horizon))
+    # The release's J: 1024 Monte Carlo episodes on a seed of its own, which depends on the horizon
+    # (50,000 on MinAtar, 10,000 on Brax's 1000-step episodes); the report states its standard error.
+    release_seed = min(50_000, max(1024, 10_000_000 // ctx.loaded.suite.deployment.horizon))
     release = pair if pair is not None else load_bundle(shipped / f"{game}-a2c.ckpt")
     release_j, release_se = cached_json(
-        RUNS / game / "release.json", lambda: list(truth_of(release, ctx, release_episodes))
+        RUNS / game / "release.json", lambda: list(truth_of(release, ctx, release_seed))
     )
     data = None
     with_dr = args.dr is not None and (not args.dr or game in args.dr)
