@@ -13,7 +13,10 @@ assessment:
   gamma: 1.0
   rollouts_per_state: 1
 gate:
-  threshold: 0.0  # above the uniform-random policy's J (-4.2, benchmarks/results/random-policy.md):
-  # a policy that runs forward earns more than 0
+  threshold: 20.0  # a policy that runs forward earns more than 20; the uniform-random policy's J is
+  # -4.2 (benchmarks/results/random-policy.md), fresh networks' -15 to -9 (the HalfCheetah zoo)
   rule: lower-bound
   confidence: 0.95
+  predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
+    path: ../policies/brax/halfcheetah-gate.ckpt
+    sha256: 98e4c41b58b10a9807499c0396df8510f24d1110527c06eaf73b3da5cdcb39bf

@@ -19,6 +19,7 @@ SECTIONS = {
     "SpaceInvaders": "spaceinvaders",
     "Reacher (Brax)": "reacher",
     "Ant (Brax)": "ant",
+    "HalfCheetah (Brax)": "halfcheetah",
     "CartPole": "cartpole",
     "CartPole (gymnax)": "cartpole",
 }
@@ -90,7 +91,7 @@ def expected(m: dict[str, str], width: str) -> tuple[str, ...]:
 def test_readme_quotes_the_measured_gate_table():
     results = measured()
     rows = readme_rows()
-    assert len(rows) == 7, rows
+    assert len(rows) == 8, rows
     for env, *numbers in rows:
         m = results[SECTIONS[env]]
         percent = f"{round(100 * float(m['width']))}%"
