@@ -21,9 +21,9 @@ def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_
     """Judged by the suite's pinned zoo gate, the pair (Monte Carlo J about -19) FAILs (exit 1).
     As its own predictor, on the suite without its pin, its calibration is in-run: the suite's
     lower-bound rule gives it no basis to certify (FAIL, exit 1). A suite that opts in to in-run
-    calibration, with the t bound its 16 snapshots support: its interval's lower end lies below the threshold 0 (docs/training.md,
-    "Shipped Brax pairs"): FAIL on the threshold alone; a threshold under the lower end flips it to
-    PASS."""
+    calibration, with the t bound its 16 snapshots support: its interval's lower end lies below the
+    threshold 0 (docs/training.md, "Shipped Brax pairs"): FAIL on the threshold alone; a threshold
+    under the lower end flips it to PASS."""
     own = pinned(ANT)
     judged = cli("assess", ANT, "--suite", ANT_SUITE, "--json", tmp_path / "judged.json")
     by_gate = json.loads((tmp_path / "judged.json").read_text())
