@@ -426,6 +426,38 @@ def test_a_linear_design_from_deployment_starts_assesses_from_mu_d(tiny_zoo, cli
     assert unknown.exit_code == 2 and "--predictor" in unknown.stderr, unknown.output
     unlisted = cli(*args, "--choose", "30", "--overwrite")
     assert unlisted.exit_code == 2 and "--choose" in unlisted.stderr, unlisted.output
+    bad_gamma = cli(*args, "--gammas", "1,0", "--overwrite")
+    assert bad_gamma.exit_code == 2 and "--gammas" in bad_gamma.stderr, bad_gamma.output
+
+
+@pytest.mark.slow
+def test_a_design_searches_the_assessment_discount_and_writes_the_one_it_chose(tiny_zoo, cli, tmp_path):
+    """`--gammas 1,0.5`: each discount is measured (their error curves differ, so the returns were
+    discounted), and the suite assesses with the chosen design's discount, recorded in its header."""
+    import re
+
+    import yaml
+
+    folder, _ = tiny_zoo
+    bigger = with_more_fit_members(folder, tmp_path)
+    out = tmp_path / "discounted.yaml"
+    args = ["suite", "design", "--suite", BREAKOUT, "--zoo", bigger, "--out", out, "--budgets", "200"]
+    args += ["--horizons", "100", "--rollouts", "1", "--pool", "6", "--max-states", "2", "--predictor", "linear"]
+    result = cli(*args, "--gammas", "1,0.5")
+    assert result.exit_code == 0, result.output
+    curves = dict(
+        re.findall(r"H_A 100, M 1, gamma ([\d.]+): cross-validated RMSE on the second draw (.*)", result.stderr)
+    )
+    assert set(curves) == {"1", "0.5"} and curves["1"] != curves["0.5"], result.stderr
+    chosen = re.search(r"budget 200: .*, gamma ([\d.]+) ", result.stdout)
+    assert chosen is not None, result.stdout
+    header = out.read_text().splitlines()[0]
+    assert "--gammas 1,0.5" in header and f", gamma {chosen.group(1)} (" in header, header
+    assert yaml.safe_load(out.read_text())["assessment"]["gamma"] == float(chosen.group(1))
+    only_half = cli(*args, "--gammas", "0.5", "--overwrite")
+    assert only_half.exit_code == 0, only_half.output
+    assert yaml.safe_load(out.read_text())["assessment"]["gamma"] == 0.5
+    assert load_suite(out).protocol_sha256 != load_suite(BREAKOUT).protocol_sha256
 
 
 @pytest.mark.slow

@@ -163,6 +163,10 @@ def suite_design(
             "(ridge on the returns: fit it with --kind linear --no-fingerprint)"
         ),
     ] = "neighbours",
+    gammas: Annotated[
+        Optional[str],
+        typer.Option(help="assessment discounts to try, comma-separated (default: SUITE's assessment gamma)"),
+    ] = None,
     choose: Annotated[
         Optional[int], typer.Option(help="the budget whose design is written (default: the largest)")
     ] = None,
@@ -199,6 +203,7 @@ def suite_design(
             progress=lambda message: say(message, err=True),
             deployment_share=deployment_share,
             predictor=predictor,
+            gammas=tuple(parse_floats(gammas, "--gammas")) if gammas is not None else (),
         )
         if not result.by_budget:
             raise InputError(
@@ -219,18 +224,22 @@ def suite_design(
         write_bytes_atomic(out.with_name(states_name), buffer.getvalue())
         data = yaml.safe_load(suite.read_text())
         data["name"] = name
-        data["assessment"].update(start_states=states_name, horizon=chosen.horizon, rollouts_per_state=chosen.rollouts)
+        data["assessment"].update(
+            start_states=states_name, horizon=chosen.horizon, gamma=chosen.gamma, rollouts_per_state=chosen.rollouts
+        )
         data["gate"].pop("predictor", None)  # the base suite's predictor does not fit the designed protocol
         header = (
             f"# Designed by `evagate suite design --suite {suite} --zoo {zoo} --budgets {budgets} --horizons "
             f"{horizons} --rollouts {rollouts} --pool {pool} --max-states {max_states}"
             + (f" --deployment-share {deployment_share:g}" if deployment_share else "")
             + (f" --predictor {predictor}" if predictor != "neighbours" else "")
+            + (f" --gammas {gammas}" if gammas is not None else "")
             + f" --seed {seed}"
             + (f" --choose {choose}" if choose is not None else "")
             + "`: "
-            f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts} "
-            f"({chosen.steps} steps per assessment); cross-validated RMSE of J_hat {chosen.cv_rmse:.4g} "
+            f"{len(chosen.states)} states, H_A {chosen.horizon}, M {chosen.rollouts}"
+            + (f", gamma {chosen.gamma:g}" if gammas is not None else "")
+            + f" ({chosen.steps} steps per assessment); cross-validated RMSE of J_hat {chosen.cv_rmse:.4g} "
             f"over the zoo's fit split on a draw of the assessments the search did not see (on the search's "
             f"own draw: {chosen.search_rmse:.4g}; no assessment: {result.baseline_rmse:.4g}).\n"
         )
@@ -239,7 +248,7 @@ def suite_design(
         design_plot(result, png, f"{name}: design over the zoo's fit split")
         for b, d in sorted(result.by_budget.items()):
             say(
-                f"budget {b}: k {len(d.states)}, H_A {d.horizon}, M {d.rollouts} ({d.steps} steps), "
+                f"budget {b}: k {len(d.states)}, H_A {d.horizon}, M {d.rollouts}, gamma {d.gamma:g} ({d.steps} steps), "
                 f"cross-validated RMSE {d.cv_rmse:.4g} (search's draw {d.search_rmse:.4g})"
             )
         say(f"wrote {out}, {out.with_name(states_name)} and {png}")

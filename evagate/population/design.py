@@ -48,6 +48,7 @@ from evagate.population.manifest import check_zoo_fits, read_manifest
 class Design:
     horizon: int
     rollouts: int
+    gamma: float  # the assessment's discount
     states: tuple[int, ...]  # indices into the pool
     cv_rmse: float  # on the second draw of returns, which the search did not see
     search_rmse: float = float("nan")  # on the draw the states were chosen on (optimistic)
@@ -61,7 +62,8 @@ class Design:
 class DesignResult:
     pool_states: Any  # batched env states [pool, ...]
     by_budget: dict[int, Design] = field(default_factory=dict)
-    curves: dict[tuple[int, int], list[tuple[int, float]]] = field(default_factory=dict)  # (H, M) -> [(steps, rmse)]
+    # (H_A, M, gamma) -> [(steps, rmse)]
+    curves: dict[tuple[int, int, float], list[tuple[int, float]]] = field(default_factory=dict)
     baseline_rmse: float = float("nan")  # predicting every policy's J by the fit members' mean
 
 
@@ -144,12 +146,17 @@ def design(
     progress: Callable[[str], None] = lambda message: None,
     deployment_share: float = 0.0,
     predictor: str = "neighbours",
+    gammas: tuple[float, ...] = (),
 ) -> DesignResult:
+    """`gammas`: the assessment discounts to try (default: the suite's own)."""
     require_jittable(ctx.assessment, "evagate suite design", str(ctx.loaded.path), "assessment.env")
     if predictor not in DESIGN_PREDICTORS:
         raise InputError(f"must be one of {', '.join(DESIGN_PREDICTORS)}, not '{predictor}'", field="--predictor")
     if not 0.0 <= deployment_share <= 1.0:
         raise InputError(f"must be in [0, 1], not {deployment_share}", field="--deployment-share")
+    gammas = gammas or (ctx.loaded.suite.assessment.gamma,)
+    if not all(0.0 < g <= 1.0 for g in gammas):
+        raise InputError(f"must each be in (0, 1], not {list(gammas)}", field="--gammas")
     manifest = read_manifest(folder)
     check_zoo_fits(manifest, ctx, folder)
     names = manifest.names("fit")
@@ -196,11 +203,10 @@ def design(
         if predictor == "linear"
         else (lambda features: cv_rmse(features, values, labels))
     )
-    gamma = ctx.loaded.suite.assessment.gamma
     kernel_forms = [shared_kernel_form(b.policy, b.policy_params) for b in bundles]
     check_key = jax.random.fold_in(assess_key, len(kernel_forms))  # apart from every member's first-draw key
 
-    def measure(horizon: int, m: int, key: jax.Array) -> np.ndarray:
+    def measure(horizon: int, m: int, gamma: float, key: jax.Array) -> np.ndarray:
         return np.stack(
             [
                 np.asarray(
@@ -212,25 +218,27 @@ def design(
             ]
         )  # [P, pool]
 
-    for horizon in horizons:
-        for m in rollouts:
-            returns, check_returns = measure(horizon, m, assess_key), measure(horizon, m, check_key)
-            curve = []
-            for budget in budgets:
-                cap = min(max_states, budget // (horizon * m))
-                if cap < 1:
-                    continue
-                states, search_rmse, rmse = select_and_check(returns, check_returns, fingerprints, cap, score)
-                candidate = Design(horizon, m, tuple(states), rmse, search_rmse)
-                curve.append((candidate.steps, rmse))
-                current = result.by_budget.get(budget)
-                if current is None or rmse < current.cv_rmse - 1e-12:
-                    result.by_budget[budget] = candidate
-            result.curves[(horizon, m)] = curve
-            progress(
-                f"H_A {horizon}, M {m}: cross-validated RMSE on the second draw "
-                + ", ".join(f"{rmse:.3g} at {steps} steps" for steps, rmse in curve)
-            )
+    for gamma in gammas:
+        for horizon in horizons:
+            for m in rollouts:
+                returns = measure(horizon, m, gamma, assess_key)
+                check_returns = measure(horizon, m, gamma, check_key)
+                curve = []
+                for budget in budgets:
+                    cap = min(max_states, budget // (horizon * m))
+                    if cap < 1:
+                        continue
+                    states, search_rmse, rmse = select_and_check(returns, check_returns, fingerprints, cap, score)
+                    candidate = Design(horizon, m, gamma, tuple(states), rmse, search_rmse)
+                    curve.append((candidate.steps, rmse))
+                    current = result.by_budget.get(budget)
+                    if current is None or rmse < current.cv_rmse - 1e-12:
+                        result.by_budget[budget] = candidate
+                result.curves[(horizon, m, gamma)] = curve
+                progress(
+                    f"H_A {horizon}, M {m}, gamma {gamma:g}: cross-validated RMSE on the second draw "
+                    + ", ".join(f"{rmse:.3g} at {steps} steps" for steps, rmse in curve)
+                )
     cheapest_best: Design | None = None
     for budget in sorted(result.by_budget):  # a budget allows every cheaper design too
         if cheapest_best is not None and cheapest_best.cv_rmse <= result.by_budget[budget].cv_rmse:

@@ -106,7 +106,7 @@ def save_figure(fig: Any, path: str | Path) -> Path:
 
 def design_plot(result: Any, path: str | Path, title: str) -> Path:
     """PNG of an assessment design (`evagate.population.design.DesignResult`): cross-validated error of J_hat
-    against the environment steps per assessment, one line per (H_A, M), the best design per
+    against the environment steps per assessment, one line per (H_A, M, gamma), the best design per
     budget, and the error with no assessment at all."""
     import matplotlib
 
@@ -114,7 +114,8 @@ def design_plot(result: Any, path: str | Path, title: str) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for (horizon, m), curve in sorted(result.curves.items()):
+    several_gammas = len({gamma for _, _, gamma in result.curves}) > 1
+    for (horizon, m, gamma), curve in sorted(result.curves.items()):
         if curve:
             ax.plot(
                 [c[0] for c in curve],
@@ -122,7 +123,7 @@ def design_plot(result: Any, path: str | Path, title: str) -> Path:
                 marker="o",
                 lw=0.8,
                 alpha=0.6,
-                label=f"H_A {horizon}, M {m}",
+                label=f"H_A {horizon}, M {m}" + (f", gamma {gamma:g}" if several_gammas else ""),
             )
     best = sorted(result.by_budget.items())
     ax.plot([b for b, _ in best], [d.cv_rmse for _, d in best], color="black", lw=2, label="best design per budget")
