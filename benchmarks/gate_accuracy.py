@@ -16,8 +16,9 @@ the report):
 - optionally (`--dr`), the OPE yardstick: DR with a percentile bootstrap over FQE refits, on episodes
   logged by the shipped A2C policy mixed with 10% uniform actions, for a fixed pseudo-random subset of
   the test candidates (`--dr-candidates`), with every gate's metrics on the same subset beside it.
-Truth: each candidate's Monte Carlo J from the zoo (states x R episodes: 1024, 128 on Ant and
-HalfCheetah). Every candidate is gated with its own seed. Thresholds: the suite's, and 90% of the
+Truth: each candidate's Monte Carlo J from the zoo (states x R episodes: 1024), or where the zoo's has
+fewer (128 on Ant and HalfCheetah), `--truth-episodes` (1024) measured again on a seed of the candidate's
+own. Every candidate is gated with its own seed. Thresholds: the suite's, and 90% of the
 release's J (10% of |J| below the shipped EvA-RL pair's, or the A2C policy's where there is no pair,
 by 1024 Monte Carlo episodes). Also:
 `--fresh` freshly initialised policies (seeds used nowhere else) and the uniform policy against
@@ -57,6 +58,9 @@ ENVS = {
     "cartpole": "cartpole",
 }
 GAMES = (*ENVS, "cartpole-real")  # cartpole-real: CartPole's sim-to-real gate (run_sim_to_real)
+# Test candidates' re-measured truth (`--truth-episodes`) uses TRUTH_SEED + index: above every other seed here
+# (gates 1000+, DR 2000+, fresh 3000+, sim-to-real 5000+, the release's at most 50,000).
+TRUTH_SEED = 60_000
 FRESH_SEED = 31_000_000  # fresh initialisations' seeds start here: no other seed in the repository is this large
 
 
@@ -269,6 +273,18 @@ def run_game(game: str, args) -> dict | None:
         if row.get("candidate_sha256") != member.sha256:  # a rebuilt zoo: nothing cached holds for it
             row = {"candidate_sha256": member.sha256}
         row |= {"candidate": name, "j": member.value, "j_se": member.value_se, "episodes": member.episodes}
+        if member.episodes < args.truth_episodes:  # a cheaper zoo's truth: measured again, once, on a seed of its own
+            if row.get("truth", {}).get("episodes") != args.truth_episodes:
+                j, se = truth_of(load_bundle(zoo / member.bundle), ctx, TRUTH_SEED + index, args.truth_episodes)
+                row["truth"] = {
+                    "j": float(j),
+                    "j_se": float(se),
+                    "episodes": args.truth_episodes,
+                    "seed": TRUTH_SEED + index,
+                }
+                write_text(path, json.dumps(row, indent=1) + "\n")
+            truth = row["truth"]
+            row |= {"zoo_j": member.value, "j": truth["j"], "j_se": truth["j_se"], "episodes": truth["episodes"]}
         judged_by = row.setdefault("gate_sha256", {})
         stale = [key for key, (gate, _) in row_gates.items() if judged_by.get(key) != gate.sha256]
         if stale:  # a row is recomputed for each gate that changed since it was cached
@@ -358,6 +374,7 @@ def run_game(game: str, args) -> dict | None:
         "zoo_suite": manifest.suite,
         "cost": assessment_steps / mc_steps,
         "truth_episodes": truth_episodes,
+        "zoo_truth_episodes": int(np.median([manifest.members[r["candidate"]].episodes for r in rows])) if rows else 0,
         "folder": ENVS[game],
         "release": f"`policies/{ENVS[game]}/{Path(release.path).name}`"
         + (
@@ -589,8 +606,13 @@ def write_report(results: list[dict], command: str) -> Path:
             + (f" --rollouts-per-state {recipe['rollouts_per_state']}" if recipe["rollouts_per_state"] != 2 else "")
         )
         episodes = res["truth_episodes"]
+        zoo_episodes = res.get("zoo_truth_episodes", episodes)
         truth = (
             ""
+            if episodes >= 1024 and zoo_episodes >= 1024
+            else f" Truth: {episodes} Monte Carlo episodes per test candidate, measured again by this benchmark on "
+            f"seeds of its own; the zoo's own ({recipe['states']} states x {recipe['rollouts_per_state']} rollouts = "
+            f"{zoo_episodes} episodes) fitted and calibrated the gates."
             if episodes >= 1024
             else f" Truth here: {recipe['states']} states x {recipe['rollouts_per_state']} rollouts = {episodes} "
             "Monte Carlo episodes per candidate, fewer than the other sections' 1024; the assessment cost is "
@@ -719,6 +741,13 @@ def main() -> None:
         type=int,
         default=24,
         help="DR on this many test candidates per game, a fixed pseudo-random subset (0: every one)",
+    )
+    parser.add_argument(
+        "--truth-episodes",
+        type=int,
+        default=1024,
+        help="test candidates whose zoo truth has fewer Monte Carlo episodes are measured again with this many "
+        "(Brax: about 2.5 min each on 2 CPU cores); 0 keeps the zoo's",
     )
     parser.add_argument("--logged", type=int, default=256)
     parser.add_argument("--model-resamples", type=int, default=10)
