@@ -113,18 +113,21 @@ def design_plot(result: Any, path: str | Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    several_gammas = len({gamma for _, _, gamma in result.curves}) > 1
-    for (horizon, m, gamma), curve in sorted(result.curves.items()):
-        if curve:
-            ax.plot(
-                [c[0] for c in curve],
-                [c[1] for c in curve],
-                marker="o",
-                lw=0.8,
-                alpha=0.6,
-                label=f"H_A {horizon}, M {m}" + (f", gamma {gamma:g}" if several_gammas else ""),
-            )
+    gammas = sorted({gamma for _, _, gamma in result.curves}, reverse=True)
+    drawn = [(key, curve) for key, curve in sorted(result.curves.items()) if curve]
+    # past a dozen lines the legend goes beside the axes, in as many columns as it needs
+    columns = -(-len(drawn) // 16) if len(drawn) > 12 else 0
+    fig, ax = plt.subplots(figsize=(6 + 2.4 * columns, 4))
+    for (horizon, m, gamma), curve in drawn:
+        ax.plot(
+            [c[0] for c in curve],
+            [c[1] for c in curve],
+            marker="o",
+            lw=0.8,
+            alpha=0.6,
+            ls=("-", "--", "-.", ":")[gammas.index(gamma) % 4],  # one line style per discount
+            label=f"H_A {horizon}, M {m}" + (f", gamma {gamma:g}" if len(gammas) > 1 else ""),
+        )
     best = sorted(result.by_budget.items())
     ax.plot([b for b, _ in best], [d.cv_rmse for _, d in best], color="black", lw=2, label="best design per budget")
     ax.axhline(result.baseline_rmse, color="grey", ls=":", label="no assessment (the mean J)")
@@ -134,5 +137,8 @@ def design_plot(result: Any, path: str | Path, title: str) -> Path:
         ylabel="cross-validated RMSE of J_hat (a fresh draw)",
         title=title,
     )
-    ax.legend(fontsize=7)
+    if columns:
+        ax.legend(fontsize=7, ncol=columns, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    else:
+        ax.legend(fontsize=7)
     return save_figure(fig, path)
