@@ -502,9 +502,11 @@ def _metrics_table(res: dict, table: dict | None = None) -> list[str]:
     return lines
 
 
-def write_sim_to_real(res: dict) -> list[str]:
+def write_sim_to_real(res: dict, command: str) -> list[str]:
     lines = [
         "## cartpole, sim-to-real",
+        "",
+        f"Command: `{command}`",
         "",
         "Suite `suites/cartpole-designed-real.yaml`: assessed in the gymnax simulator from the designed suite's "
         "start states, deployed on gymnasium's CartPole-v1. Gate `policies/cartpole/cartpole-real-gate.ckpt` "
@@ -588,14 +590,16 @@ def write_report(results: list[dict], command: str) -> Path:
     for res in results:
         g = res["game"]
         if g == "cartpole-real":
-            lines += write_sim_to_real(res)
+            lines += write_sim_to_real(res, command)
             continue
         design = ""
         if res.get("designed_suite"):
             d = res["designed_suite"]
             design = (
                 f" Designed suite `suites/{g}-designed.yaml`: k {d['k']}, H_A {d['horizon']}, M "
-                f"{d['rollouts_per_state']} (assessment cost {res['designed_cost']:.2%}); its gate "
+                f"{d['rollouts_per_state']}"
+                + (f", gamma {d['gamma']:g}" if d.get("gamma", 1.0) != 1.0 else "")
+                + f" (assessment cost {res['designed_cost']:.2%}); its gate "
                 f"`{res['designed_sha'][:12]}`."
             )
         recipe = res["recipe"]

@@ -1,5 +1,5 @@
 # Sim-to-real with the designed CartPole suite: assessed in the gymnax CartPole simulator from
-# suites/cartpole-designed.yaml's twelve start states (H_A 200, M 2), deployed on gymnasium's
+# suites/cartpole-designed.yaml's eight start states (H_A 300, M 4, gamma 0.99), deployed on gymnasium's
 # CartPole-v1, the "real" system. policies/cartpole/cartpole-real-gate.ckpt is the predictor fitted
 # on suites/cartpole-designed.yaml, calibrated for this suite by
 # `evagate calibrate --transfer-from suites/cartpole-designed.yaml` on held-out zoo policies rolled
@@ -13,13 +13,16 @@ deployment:
 assessment:
   env: gymnax:CartPole-v1
   start_states: cartpole-designed.states.npz
-  horizon: 200
-  gamma: 1.0
-  rollouts_per_state: 2
+  horizon: 300
+  gamma: 0.99
+  rollouts_per_state: 4
 gate:
   threshold: 40.0
   rule: lower-bound
   confidence: 0.95
+  # the split-conformal interval decides: its coverage is measured on held-out candidates
+  # (benchmarks/results/gate-accuracy.md); the Lemma 3.2 interval is reported beside it
+  interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/cartpole/cartpole-real-gate.ckpt
-    sha256: 947a706e17068737bc2c740a9ae8fbcb750f8059d5efa8d6fe575c34194c23a0
+    sha256: 7b639bc8fb6305440129c9334eb05e608b583acc8be287076ffd8c56e85b53f4

@@ -24,4 +24,4 @@ gate:
   confidence: 0.95
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/cartpole/cartpole-gate.ckpt
-    sha256: a17d75968ef971691dfedb83d25d25722f0e5e30fdab8497512ce136ae98015e
+    sha256: 30d17a4acd56a1ab89d80c6de32192535998ef77ae25231e6b497988b42b7338
