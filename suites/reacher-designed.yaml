@@ -1,4 +1,4 @@
-# Designed by `evagate suite design --suite suites/reacher.yaml --zoo runs/zoo/reacher.zoo --budgets 125,500,2000,8000 --horizons 25,50,100 --rollouts 1,4 --pool 24 --max-states 8 --seed 0`: 8 states, H_A 100, M 4 (3200 steps per assessment); cross-validated RMSE of J_hat 0.8407 over the zoo's fit split (no assessment: 29.28).
+# Designed by `evagate suite design --suite suites/reacher.yaml --zoo runs/zoo/reacher.zoo --budgets 125,500,2000,8000 --horizons 25,50,100 --rollouts 1,4 --pool 24 --max-states 8 --seed 0`: 8 states, H_A 100, M 4 (3200 steps per assessment); cross-validated RMSE of J_hat 0.8407 over the zoo's fit split on the draw of the assessments the states were chosen on (optimistic: no unseen draw was measured for this design; the gate's error on held-out candidates is in benchmarks/results/gate-accuracy.md) (no assessment: 29.28).
 name: reacher-designed
 deployment:
   env: brax:reacher
