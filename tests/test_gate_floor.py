@@ -1,5 +1,5 @@
 """The floor every shipped gate must hold: freshly initialised (untrained) policies and the uniform
-policy FAIL each shipped MinAtar gate, with the reason in the report; the release policy passes
+policy FAIL each shipped zoo gate and MinAtar pair, with the reason in the report; the release policy passes
 the zoo gate at the suite's threshold. Seeds here are used nowhere else in the repository."""
 
 from __future__ import annotations
@@ -95,6 +95,10 @@ ZOO_GATES = [
     *(("minatar", f"{game}-designed", f"{game}-designed-gate.ckpt") for game in GAMES),
     ("brax", "reacher", "reacher-gate.ckpt"),
     ("brax", "reacher-designed", "reacher-designed-gate.ckpt"),
+    ("brax", "ant", "ant-gate.ckpt"),
+    ("brax", "ant-designed", "ant-designed-gate.ckpt"),
+    ("brax", "halfcheetah", "halfcheetah-gate.ckpt"),
+    ("brax", "halfcheetah-designed", "halfcheetah-designed-gate.ckpt"),
     ("cartpole", "cartpole", "cartpole-gate.ckpt"),
     ("cartpole", "cartpole-designed", "cartpole-designed-gate.ckpt"),
     ("cartpole", "cartpole-designed-real", "cartpole-real-gate.ckpt"),
@@ -104,9 +108,9 @@ ZOO_GATES = [
 @pytest.mark.slow
 @pytest.mark.parametrize("folder, suite_name, gate", ZOO_GATES)
 def test_untrained_and_uniform_policies_fail_the_shipped_designed_and_zoo_gates(folder, suite_name, gate, tmp_path):
-    """Fresh networks (categorical on MinAtar and CartPole, Gaussian on Reacher) and the uniform
-    policy against the zoo gates: MinAtar's designed suites, Reacher's and CartPole's paper-style
-    and designed suites, and CartPole's real system."""
+    """Fresh networks (categorical on MinAtar and CartPole, Gaussian on Brax) and the uniform
+    policy against the zoo gates: MinAtar's designed suites, Reacher's, Ant's, HalfCheetah's and
+    CartPole's paper-style and designed suites, and CartPole's real system."""
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{suite_name}.yaml"))
     policy = policy_of(ctx)
     candidates = [
