@@ -701,8 +701,35 @@ def write_report(results: list[dict], command: str) -> Path:
         lines += ["", f"Recipe: `{json.dumps(res['recipe'], sort_keys=True)}`", ""]
     path = RESULTS / "gate-accuracy.md"
     kept = kept_sections(path, {res["game"] for res in results})
-    write_text(path, "\n".join(lines + kept).rstrip("\n") + "\n")
+    write_text(path, "\n".join(in_game_order(lines + kept)).rstrip("\n") + "\n")
     return path
+
+
+def section_game(heading: str) -> str:
+    """`## cartpole, sim-to-real` -> `cartpole-real`; `## breakout` -> `breakout`."""
+    name = heading[3:].strip()
+    return {"cartpole, sim-to-real": "cartpole-real"}.get(name, name)
+
+
+def in_game_order(lines: list[str]) -> list[str]:
+    """The report's lines with its `## ENV` sections in GAMES' order (any other section after them),
+    so a run that rewrites some sections does not move them."""
+    head: list[str] = []
+    sections: list[list[str]] = []
+    for line in lines:
+        if line.startswith("## "):
+            sections.append([line])
+        elif sections:
+            sections[-1].append(line)
+        else:
+            head.append(line)
+    rank = {game: i for i, game in enumerate(GAMES)}
+    sections.sort(key=lambda section: rank.get(section_game(section[0]), len(rank)))
+    for section in sections:  # a blank line before every heading, whichever section ended the file
+        while section[-1] == "":
+            section.pop()
+        section.append("")
+    return head + [line for section in sections for line in section]
 
 
 def kept_sections(path: Path, rerun: set[str]) -> list[str]:
@@ -720,8 +747,7 @@ def kept_sections(path: Path, rerun: set[str]) -> list[str]:
             sections[-1].append(line)
     kept: list[str] = []
     for section in sections:
-        name = section[0][3:].strip()
-        if {"cartpole, sim-to-real": "cartpole-real"}.get(name, name) in rerun:
+        if section_game(section[0]) in rerun:
             continue
         if header_command and not any(line.startswith("Command: `") for line in section):
             section = [section[0], "", header_command, *section[1:]]
