@@ -154,7 +154,7 @@ def design(
         raise InputError(f"must be one of {', '.join(DESIGN_PREDICTORS)}, not '{predictor}'", field="--predictor")
     if not 0.0 <= deployment_share <= 1.0:
         raise InputError(f"must be in [0, 1], not {deployment_share}", field="--deployment-share")
-    gammas = gammas or (ctx.loaded.suite.assessment.gamma,)
+    gammas = tuple(dict.fromkeys(gammas)) or (ctx.loaded.suite.assessment.gamma,)  # each discount once, in order
     if not all(0.0 < g <= 1.0 for g in gammas):
         raise InputError(f"must each be in (0, 1], not {list(gammas)}", field="--gammas")
     manifest = read_manifest(folder)
