@@ -192,6 +192,11 @@ def test_a_stable_baselines3_policy_gates_from_its_onnx_export_and_its_safetenso
     # It balances: 500 steps from every start, as it did for Stable-Baselines3 (a discounted 500-step J is 99.3).
     assert float(reference["mean_return"]) == 500.0
     assert json.loads((tmp_path / "truth.json").read_text())["j_mc"] > 95.0
+    # The shipped real-system zoo gate does not vouch for it: no calibration policy acts like it
+    # (docs/importing.md), so it FAILs on the novelty test alone, its interval well above the threshold.
+    zoo_gated = cli("assess", onnx_out, "--suite", ROOT / "suites" / "cartpole-designed-real.yaml")
+    assert zoo_gated.exit_code == 1, zoo_gated.output
+    assert "FAIL in-distribution" in zoo_gated.stdout and "pass threshold" in zoo_gated.stdout, zoo_gated.stdout
 
 
 def test_safetensors_in_flax_layout_and_a_gaussian_policy(cli, tmp_path):
