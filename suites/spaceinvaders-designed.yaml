@@ -1,4 +1,4 @@
-# Designed by `evagate suite design --suite suites/spaceinvaders.yaml --zoo runs/zoo/spaceinvaders.zoo --budgets 600,1600,3200,4096 --horizons 30,100,200 --rollouts 1,2 --pool 48 --max-states 20 --deployment-share 0.5 --predictor linear --seed 0`: 14 states, H_A 100, M 1 (1400 steps per assessment); cross-validated RMSE of J_hat 0.7905 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 0.6017; no assessment: 4.502).
+# Designed by `evagate suite design --suite suites/spaceinvaders.yaml --zoo runs/zoo/spaceinvaders.zoo --budgets 600,1600,3200,4096 --horizons 30,100,200 --rollouts 1,2 --pool 48 --max-states 20 --deployment-share 0.5 --predictor linear --gammas 1,0.99 --seed 0`: 10 states, H_A 200, M 2, gamma 0.99 (4000 steps per assessment); cross-validated RMSE of J_hat 0.3876 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 0.225; no assessment: 4.502).
 name: spaceinvaders-designed
 deployment:
   env: gymnax:SpaceInvaders-MinAtar
@@ -8,9 +8,9 @@ deployment:
 assessment:
   env: same
   start_states: spaceinvaders-designed.states.npz
-  horizon: 100
-  gamma: 1.0
-  rollouts_per_state: 1
+  horizon: 200
+  gamma: 0.99
+  rollouts_per_state: 2
 gate:
   threshold: 6.0
   rule: lower-bound
@@ -20,4 +20,4 @@ gate:
   interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/spaceinvaders-designed-gate.ckpt
-    sha256: bb73cc601b836008504d697c8fd39465ceb0cade0951734d179376faaa02a5f7
+    sha256: fa41641a8ae3ec3f0025254c2070b22eff70b52c32bb4032fbff735a05da78c5
