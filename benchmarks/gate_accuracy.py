@@ -711,9 +711,8 @@ def section_game(heading: str) -> str:
     return {"cartpole, sim-to-real": "cartpole-real"}.get(name, name)
 
 
-def in_game_order(lines: list[str]) -> list[str]:
-    """The report's lines with its `## ENV` sections in GAMES' order (any other section after them),
-    so a run that rewrites some sections does not move them."""
+def split_sections(lines: list[str]) -> tuple[list[str], list[list[str]]]:
+    """The lines before the first `## ` heading, and each section from its heading to the next."""
     head: list[str] = []
     sections: list[list[str]] = []
     for line in lines:
@@ -723,6 +722,13 @@ def in_game_order(lines: list[str]) -> list[str]:
             sections[-1].append(line)
         else:
             head.append(line)
+    return head, sections
+
+
+def in_game_order(lines: list[str]) -> list[str]:
+    """The report's lines with its `## ENV` sections in GAMES' order (any other section after them),
+    so a run that rewrites some sections does not move them."""
+    head, sections = split_sections(lines)
     rank = {game: i for i, game in enumerate(GAMES)}
     sections.sort(key=lambda section: rank.get(section_game(section[0]), len(rank)))
     for section in sections:  # a blank line before every heading, whichever section ended the file
@@ -739,12 +745,7 @@ def kept_sections(path: Path, rerun: set[str]) -> list[str]:
         return []
     old = path.read_text().splitlines()
     header_command = next((line for line in old if line.startswith("Command: `")), None)
-    sections: list[list[str]] = []
-    for line in old:
-        if line.startswith("## "):
-            sections.append([line])
-        elif sections:
-            sections[-1].append(line)
+    _, sections = split_sections(old)
     kept: list[str] = []
     for section in sections:
         if section_game(section[0]) in rerun:
