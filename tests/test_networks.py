@@ -81,6 +81,74 @@ def test_observation_normalizer_tracks_the_data_and_carries_no_gradient():
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree_util.tree_leaves(grads["obs_norm"]))
 
 
+def appendix_b_forward(params, assess_states, returns, query, num_layers, num_heads):
+    """The appendix-B transformer written out in numpy (float64) from its parameters, every token
+    through every block: `[k, obs]`, `[k]`, `[obs]` -> the query token's value."""
+    p = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params)
+    dense = lambda name, x: x @ p[name]["kernel"] + p[name]["bias"]
+
+    def layer_norm(name, x):
+        centred = x - x.mean(-1, keepdims=True)
+        return centred / np.sqrt((centred**2).mean(-1, keepdims=True) + 1e-6) * p[name]["scale"] + p[name]["bias"]
+
+    positions = p["Embed_0"]["embedding"]
+    x = np.concatenate(
+        [
+            dense("Dense_0", assess_states) + positions[:-1],
+            dense("Dense_1", returns[:, None]) + positions[:-1],
+            dense("Dense_2", query[None]) + positions[-1],
+        ]
+    )  # [2k + 1, h]
+    for layer in range(num_layers):
+        attention = p[f"MultiHeadAttention_{layer}"]
+        y = layer_norm(f"LayerNorm_{2 * layer}", x)
+        q, k, v = (
+            np.einsum("th,hnd->tnd", y, attention[n]["kernel"]) + attention[n]["bias"]
+            for n in ("query", "key", "value")
+        )
+        scores = np.einsum("qnd,knd->nqk", q, k) / np.sqrt(q.shape[-1])
+        weights = np.exp(scores - scores.max(-1, keepdims=True))
+        weights /= weights.sum(-1, keepdims=True)
+        mixed = np.einsum("nqk,knd->qnd", weights, v)
+        x = x + np.einsum("qnd,ndh->qh", mixed, attention["out"]["kernel"]) + attention["out"]["bias"]
+        # flax names the block's outer Dense first: Dense_{3 + 2l} is the second linear map
+        hidden = np.maximum(dense(f"Dense_{4 + 2 * layer}", layer_norm(f"LayerNorm_{2 * layer + 1}", x)), 0.0)
+        x = x + dense(f"Dense_{3 + 2 * layer}", hidden)
+    assert num_heads == q.shape[1]
+    return float(dense(f"Dense_{3 + 2 * num_layers}", x[-1])[0])
+
+
+def test_transformer_predictor_matches_appendix_b_written_out():
+    """Shared assessment states embedded once and the last block computed for the query token
+    only: the same values as every token through every block, whether the states are given once
+    or per element."""
+    obs_shape, k, layers = (3, 2), 3, 3
+    predictor = TransformerPredictor(num_states=k, observation_shape=obs_shape, num_layers=layers)
+    params = predictor.init(jax.random.PRNGKey(0))
+    # scale the parameters up so that every block moves the query token's value
+    params = jax.tree_util.tree_map(lambda x: x * 3.0, params)
+    rng = np.random.default_rng(0)
+    assess_obs = rng.normal(size=(k, *obs_shape))
+    returns = rng.normal(size=(4, k))
+    queries = rng.normal(size=(4, *obs_shape))
+    expected = [
+        appendix_b_forward(params["params"], assess_obs.reshape(k, -1), r, q.reshape(-1), layers, 4)
+        for r, q in zip(returns, queries, strict=True)
+    ]
+    shared = predictor.batch_values(params, jnp.asarray(assess_obs), jnp.asarray(returns), jnp.asarray(queries))
+    per_element = predictor.batch_values(
+        params, jnp.broadcast_to(assess_obs, (4, k, *obs_shape)), jnp.asarray(returns), jnp.asarray(queries)
+    )
+    single = [
+        predictor.value(params, jnp.asarray(assess_obs), jnp.asarray(r), jnp.asarray(q))
+        for r, q in zip(returns, queries, strict=True)
+    ]
+    assert np.std(expected) > 0.1  # the returns and the query move the value
+    np.testing.assert_allclose(shared, expected, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(per_element, expected, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(single, expected, rtol=1e-4, atol=1e-4)
+
+
 @pytest.mark.slow
 def test_transformer_predictor_of_appendix_b():
     predictor = TransformerPredictor(num_states=5, observation_shape=OBS)

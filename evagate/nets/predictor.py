@@ -85,12 +85,17 @@ def fit_linear(assess_returns: jax.Array, values: jax.Array, intercept: bool = F
 
 
 class PredictabilityTransformer(nn.Module):
-    """Appendix B: `([B, k, obs], [B, k], [B, obs]) -> [B]`.
+    """Appendix B: `([B, k, obs] or [k, obs], [B, k], [B, obs]) -> [B]`.
 
     `pair_return_positions`: the appendix's code adds the *last* positional embedding to every
     return token (the query's), so the network cannot tell which return belongs to which start
     state. By default each return gets its state's embedding instead; False reproduces the
-    appendix literally."""
+    appendix literally.
+
+    Two exact savings, same parameters and the same values to float rounding: assessment states
+    given once as `[k, obs]` (training's case: every element shares the stored start states) are
+    embedded once, not per element; and the last block computes only the query token, the one
+    the output reads (its attention still reads every token's keys and values)."""
 
     num_heads: int
     hidden_dim: int
@@ -99,20 +104,28 @@ class PredictabilityTransformer(nn.Module):
 
     @nn.compact
     def __call__(self, assess_states: jax.Array, assess_returns: jax.Array, query_state: jax.Array) -> jax.Array:
-        batch, k, _ = assess_states.shape
-        assert assess_returns.shape == (batch, k), assess_returns.shape
-        assert query_state.shape == (batch, assess_states.shape[2]), query_state.shape
+        batch, k = assess_returns.shape
+        obs = query_state.shape[-1]
+        assert assess_states.shape in ((batch, k, obs), (k, obs)), assess_states.shape
+        assert query_state.shape == (batch, obs), query_state.shape
         h = self.hidden_dim
-        state_tokens = nn.Dense(h)(assess_states)  # [B, k, h]
+        positions = nn.Embed(num_embeddings=k + 1, features=h)
+        state_tokens = nn.Dense(h)(assess_states)  # [B, k, h] or, shared, [k, h]
         return_tokens = nn.Dense(h)(assess_returns[..., None])  # [B, k, h]
         query_token = nn.Dense(h)(query_state[:, None, :])  # [B, 1, h]
-        positions = nn.Embed(num_embeddings=k + 1, features=h)(jnp.arange(k + 1))  # [k + 1, h]
-        state_tokens = state_tokens + positions[:-1]
-        return_tokens = return_tokens + (positions[:-1] if self.pair_return_positions else positions[-1])
-        query_token = query_token + positions[-1]
+        position = positions(jnp.arange(k + 1))  # [k + 1, h]
+        state_tokens = jnp.broadcast_to(state_tokens + position[:-1], (batch, k, h))
+        return_tokens = return_tokens + (position[:-1] if self.pair_return_positions else position[-1])
+        query_token = query_token + position[-1]
         x = jnp.concatenate([state_tokens, return_tokens, query_token], axis=1)  # [B, 2k + 1, h]
-        for _ in range(self.num_layers):
-            y = nn.MultiHeadAttention(num_heads=self.num_heads, qkv_features=h)(nn.LayerNorm()(x))
+        for layer in range(self.num_layers):
+            normed = nn.LayerNorm()(x)
+            attention = nn.MultiHeadAttention(num_heads=self.num_heads, qkv_features=h)
+            if layer == self.num_layers - 1:  # only the query token's output is read
+                x = x[:, -1:, :]
+                y = attention(normed[:, -1:, :], normed)
+            else:
+                y = attention(normed)
             x = x + y
             y = nn.Dense(h)(nn.relu(nn.Dense(h)(nn.LayerNorm()(x))))
             x = x + y
@@ -152,17 +165,18 @@ class TransformerPredictor:
         return cast(dict[str, Any], variables)  # flax returns a plain dict
 
     def batch_values(self, params, assess_obs, assess_returns, query_obs) -> jax.Array:
-        """`[B, k, *obs]`, `[B, k]`, `[B, *obs]` -> `[B]`: the batched form training regresses (Eq. 44)."""
+        """`[B, k, *obs]` (or `[k, *obs]`, the same states for every element), `[B, k]`, `[B, *obs]`
+        -> `[B]`: the batched form training regresses (Eq. 44)."""
         batch = query_obs.shape[0]
         flat = lambda x, lead: x.reshape((*lead, -1)).astype(jnp.float32)
-        values = self.network.apply(
-            params, flat(assess_obs, (batch, self.num_states)), assess_returns, flat(query_obs, (batch,))
-        )
+        shared = assess_obs.ndim == 1 + len(self.observation_shape)
+        states = flat(assess_obs, (self.num_states,) if shared else (batch, self.num_states))
+        values = self.network.apply(params, states, assess_returns, flat(query_obs, (batch,)))
         return cast(jax.Array, values)
 
     def value(self, params, assess_obs, assess_returns, query_obs, fingerprint=None) -> jax.Array:
         """`[k, *obs]`, `[k]`, `[*obs]` -> scalar (a black-box predictor: the fingerprint is unused)."""
-        return self.batch_values(params, assess_obs[None], assess_returns[None], query_obs[None])[0]
+        return self.batch_values(params, assess_obs, assess_returns[None], query_obs[None])[0]
 
 
 FINGERPRINT_KINDS = ("probabilities", "moments")

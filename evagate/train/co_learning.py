@@ -91,9 +91,7 @@ def fit_predictor(
         query, target, xi = pool_query[index], pool_returns[index], pool_xi[index]
         loss, grads = jax.value_and_grad(
             lambda pp: predictor_loss(
-                predictor.batch_values(
-                    pp, jnp.broadcast_to(start_obs, (config.predictor_batch, *start_obs.shape)), xi, query
-                ),
+                predictor.batch_values(pp, start_obs, xi, query),  # the stored states, embedded once
                 target,
             )
         )(p_params)
@@ -119,10 +117,7 @@ def psi_and_grad(
 
 def predictor_error(parts: TrainParts, predictor_params: Any, finished: FinishedEpisodes) -> jax.Array:
     """Mean |g(h_D) - psi(s_D; Xi_A)| `[]` over the finished episodes, before this update's fit."""
-    q, start_obs = finished.valid.shape[0], parts.start_obs
-    predicted = parts.predictor.batch_values(
-        predictor_params, jnp.broadcast_to(start_obs, (q, *start_obs.shape)), finished.pair_xi, finished.start_obs
-    )
+    predicted = parts.predictor.batch_values(predictor_params, parts.start_obs, finished.pair_xi, finished.start_obs)
     return jnp.sum(jnp.abs(finished.returns - predicted) * finished.valid) / jnp.maximum(finished.valid.sum(), 1)
 
 
