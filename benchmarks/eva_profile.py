@@ -9,7 +9,9 @@ predictor with 5 updates of batch 256 per policy update, 64 penalty starts, k st
 penalty and the predictor fit run. Each part is one jitted function of the state, called
 `--repeats` times after a compiling call; the median is reported. Parts run alone lose the fusion
 and scheduling XLA finds in the whole update, so they need not sum to it; their shares say where
-the work is. Then inside one predictor step: its forward and backward passes, XLA:CPU's own time
+the work is. Beside them a plain A2C update, and the arithmetic: XLA's FLOP count of A2C's gradient
+and of one predictor step, the rate each runs at, and the EvA-RL / A2C ratio the fit's FLOPs allow.
+Then inside one predictor step: its forward and backward passes, XLA:CPU's own time
 per kind of operation (a `jax.profiler` trace), and one attention layer's gradient in four
 formulations. Writes benchmarks/results/eva-profile.md.
 """
@@ -57,7 +59,7 @@ def predictor_loss_at_fit_batch(parts, config):
     predictor, batch, k = parts.predictor, config.predictor_batch, parts.start_obs.shape[0]
     key = jax.random.PRNGKey(3)
     params = predictor.init(key)
-    assess_obs = jnp.broadcast_to(parts.start_obs, (batch, *parts.start_obs.shape))
+    assess_obs = parts.start_obs  # shared by the batch, as training passes them
     returns = jax.random.normal(key, (batch, k))
     query = jax.random.normal(key, (batch, *parts.start_obs.shape[1:]))
     target = jax.random.normal(key, (batch,))
@@ -74,6 +76,32 @@ def predictor_step_fn(parts, config):
 
     loss, params = predictor_loss_at_fit_batch(parts, config)
     return jit(jax.value_and_grad(loss)), (params,)
+
+
+def flops(fn, args) -> float:
+    """XLA's count of `fn`'s floating-point operations (its cost analysis; a loop's body counts once,
+    so only loop-free functions are counted here)."""
+    analysis = fn.lower(*args).compile().cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, list) else analysis
+    return float(analysis["flops"])
+
+
+def plain_a2c_update_ms(ctx, repeats: int) -> float:
+    """One plain A2C update (`track_predictor` False: no assessment, pairs, buffer or predictor),
+    compiled as `evagate train` compiles it."""
+    import jax
+
+    from evagate.train.config import TrainConfig
+    from evagate.train.eva_a2c import make_train
+
+    fns = make_train(
+        TrainConfig(beta=0.0, co_learn=False, track_predictor=False), ctx.deployment, ctx.assessment, ctx.start_states
+    )
+    update = jax.jit(fns.update, compiler_options=fns.compiler_options)
+    state = jax.jit(fns.init)(jax.random.PRNGKey(0))
+    for _ in range(3):
+        state = update(state)[0]
+    return timed(lambda st: update(st)[0], (jax.block_until_ready(state),), repeats)
 
 
 def predictor_step_parts(parts, config, repeats: int) -> dict[str, float]:
@@ -181,6 +209,22 @@ def by_operation(fn, args, repeats: int) -> dict[str, tuple[int, float]]:
             kind[0] += 1
             kind[1] += event.get("dur", 0) / 1000
     return {name: (count // repeats, ms / repeats) for name, (count, ms) in kinds.items()}
+
+
+def arithmetic_bound(arithmetic: dict[str, tuple[float, float]], predictor_updates: int, plain_ms: float) -> list[str]:
+    """What the fit's arithmetic alone allows: its FLOPs run at the A2C gradient's rate (large
+    products, the best this CPU does here), added to a plain A2C update, penalty not counted."""
+    (a2c_flops, a2c_ms), (step_flops, step_ms) = arithmetic.values()
+    fit_flops = predictor_updates * step_flops
+    fit_ms_at_a2c_rate = fit_flops / (a2c_flops / a2c_ms)
+    return [
+        f"The fit's {predictor_updates} steps are {fit_flops / 1e6:,.0f} MFLOP, "
+        f"{fit_flops / a2c_flops:.2f}x the A2C gradient's. Were they run at the A2C gradient's rate, they "
+        f"would take {fit_ms_at_a2c_rate:.1f} ms, and EvA-RL / plain A2C could reach at most "
+        f"{plain_ms / (plain_ms + fit_ms_at_a2c_rate):.2f} before the penalty is counted; at the predictor's own "
+        f"rate ({step_flops / step_ms / 1e6:.1f} GFLOP/s: products of 16 features, 4 per head) the fit takes "
+        f"{predictor_updates * step_ms:.1f} ms and the bound is {plain_ms / (plain_ms + predictor_updates * step_ms):.2f}.",
+    ]
 
 
 def main() -> None:
@@ -292,12 +336,24 @@ def main() -> None:
         "optimizer (clip, Adam) and the parameter update": timed(apply_fn, (state, gradient), args.repeats),
     }
     whole = timed(update, (state,), args.repeats)
+    plain_ms = plain_a2c_update_ms(ctx, args.repeats)
+    step_fn, step_args = predictor_step_fn(parts, config)
+    arithmetic = {
+        "policy gradient, A2C loss alone (64 x 100 samples)": (
+            flops(a2c_grads_fn, (state, batch, advantages, targets)),
+            parts_ms["policy gradient, A2C loss alone"],
+        ),
+        f"one predictor step's forward and backward (batch {config.predictor_batch})": (
+            flops(step_fn, step_args),
+            timed(step_fn, step_args, args.repeats),
+        ),
+    }
     predictor_ms = predictor_step_parts(parts, config, args.repeats)
     tokens = 2 * parts.start_obs.shape[0] + 1
     variants_ms = attention_variants(
         config.predictor_heads, config.predictor_hidden, config.predictor_batch, tokens, args.repeats
     )
-    operations = by_operation(*predictor_step_fn(parts, config), args.repeats)
+    operations = by_operation(step_fn, step_args, args.repeats)
     op_total = sum(ms for _, ms in operations.values())
     for name, ms in parts_ms.items():
         print(f"{ms:8.2f} ms  {name}", flush=True)
@@ -329,7 +385,20 @@ def main() -> None:
         f"| **sum of the parts (the A2C-alone gradient left out)** | {summed:.2f} | 100% |",
         f"| **the whole update, jitted as training runs it** | {whole:.2f} | |",
         "",
-        f"The whole update is {steps} environment steps: {steps / whole * 1000:,.0f} env-steps/s.",
+        f"The whole update is {steps} environment steps: {steps / whole * 1000:,.0f} env-steps/s. A plain A2C"
+        f" update (no assessment, pairs, buffer or predictor), timed in the same process: {plain_ms:.2f} ms"
+        f" ({steps / plain_ms * 1000:,.0f} env-steps/s); EvA-RL / plain A2C = {plain_ms / whole:.2f}.",
+        "",
+        "## Arithmetic: what the paper's predictor fit costs against A2C's gradient",
+        "",
+        "Floating-point operations from XLA's cost analysis of each jitted function (loop-free), and the rate"
+        " each runs at here.",
+        "",
+        "| computation | MFLOP | ms | GFLOP/s |",
+        "| --- | ---: | ---: | ---: |",
+        *[f"| {name} | {f / 1e6:,.0f} | {ms:.2f} | {f / ms / 1e6:.1f} |" for name, (f, ms) in arithmetic.items()],
+        "",
+        *arithmetic_bound(arithmetic, config.predictor_updates, plain_ms),
         "",
         f"## Inside one predictor step (batch {config.predictor_batch}, {2 * parts.start_obs.shape[0] + 1} tokens, "
         "hidden 16, 4 heads, 4 layers)",
