@@ -109,14 +109,13 @@ class PredictabilityTransformer(nn.Module):
         assert assess_states.shape in ((batch, k, obs), (k, obs)), assess_states.shape
         assert query_state.shape == (batch, obs), query_state.shape
         h = self.hidden_dim
-        positions = nn.Embed(num_embeddings=k + 1, features=h)
         state_tokens = nn.Dense(h)(assess_states)  # [B, k, h] or, shared, [k, h]
         return_tokens = nn.Dense(h)(assess_returns[..., None])  # [B, k, h]
         query_token = nn.Dense(h)(query_state[:, None, :])  # [B, 1, h]
-        position = positions(jnp.arange(k + 1))  # [k + 1, h]
-        state_tokens = jnp.broadcast_to(state_tokens + position[:-1], (batch, k, h))
-        return_tokens = return_tokens + (position[:-1] if self.pair_return_positions else position[-1])
-        query_token = query_token + position[-1]
+        positions = nn.Embed(num_embeddings=k + 1, features=h)(jnp.arange(k + 1))  # [k + 1, h]
+        state_tokens = jnp.broadcast_to(state_tokens + positions[:-1], (batch, k, h))
+        return_tokens = return_tokens + (positions[:-1] if self.pair_return_positions else positions[-1])
+        query_token = query_token + positions[-1]
         x = jnp.concatenate([state_tokens, return_tokens, query_token], axis=1)  # [B, 2k + 1, h]
         for layer in range(self.num_layers):
             normed = nn.LayerNorm()(x)
