@@ -6,8 +6,10 @@ The target is EvA-RL >= 0.85x A2C's env-steps/s. An A2C update (64 envs x 100 st
 fixed cost; EvA-RL adds N_pred = 5 predictor steps of batch 256 (appendix D.1) and the penalty.
 This script times, in one process: one A2C update (no predictor), and one predictor step of the
 appendix-B transformer (4 layers, 4 heads, hidden 16, 2k + 1 = 11 tokens, MinAtar observations
-of 400) as written (flax MultiHeadAttention), with fused QKV attention (one Dense, einsum), and
-with the attention removed (a floor no attention kernel can beat). From these it prints the
+of 400) as written (flax MultiHeadAttention), with fused QKV attention (one Dense, einsum), as
+evagate computes it (`TransformerPredictor`: the stored states every element shares embedded once,
+the last block on the query token only), and with the attention removed (a floor no attention
+kernel can beat). From these it prints the
 best EvA-RL / A2C ratio each variant allows, before the penalty is even counted:
 A2C / (A2C + 5 x predictor step).
 Writes benchmarks/results/predictor-step.md.
@@ -15,6 +17,7 @@ Writes benchmarks/results/predictor-step.md.
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from pathlib import Path
@@ -59,17 +62,25 @@ def predictor_steps(attention: str):
     returns = jnp.asarray(rng.normal(size=(BATCH, K)), jnp.float32)
     query = jnp.asarray(rng.random((BATCH, OBS)) < 0.05, jnp.float32)
     target = jnp.asarray(rng.normal(size=BATCH), jnp.float32)
-    net = Transformer(attention)
-    params = net.init(jax.random.PRNGKey(0), states, returns, query)
+    if attention == "evagate":  # the shipped network, given the shared stored states as training gives them
+        from evagate.nets.predictor import TransformerPredictor
+
+        predictor = TransformerPredictor(num_states=K, observation_shape=(OBS,), num_heads=HEADS, hidden_dim=HIDDEN)
+        params = predictor.init(jax.random.PRNGKey(0))
+        values = lambda q: predictor.batch_values(q, states[0], returns, query)
+    else:
+        net = Transformer(attention)
+        params = net.init(jax.random.PRNGKey(0), states, returns, query)
+        values = lambda q: net.apply(q, states, returns, query)
     opt = optax.chain(optax.clip_by_global_norm(0.5), optax.adam(1e-3))
 
-    @jax.jit
+    from evagate.train.eva_a2c import PREDICTOR_CPU_OPTIONS
+
+    @functools.partial(jax.jit, compiler_options=PREDICTOR_CPU_OPTIONS)  # as training compiles the fit on CPU
     def run(params, opt_state):
         def step(carry, _):
             p, s = carry
-            loss, grads = jax.value_and_grad(lambda q: jnp.mean((net.apply(q, states, returns, query) - target) ** 2))(
-                p
-            )
+            loss, grads = jax.value_and_grad(lambda q: jnp.mean((values(q) - target) ** 2))(p)
             updates, s = opt.update(grads, s, p)
             return (optax.apply_updates(p, updates), s), loss
 
@@ -108,19 +119,22 @@ def timed(fn, repeats: int = 20) -> float:
 def main() -> None:
     a2c_ms = timed(a2c_update())
     rows = []
-    for attention in ("flax", "fused", "none"):
+    for attention in ("flax", "fused", "evagate", "none"):
         ms = timed(predictor_steps(attention)) / N_PRED
         rows.append((attention, ms, a2c_ms / (a2c_ms + N_PRED * ms)))
         print(f"{attention:5s}: {ms:6.2f} ms per predictor step; EvA-RL / A2C at best {rows[-1][2]:.2f}", flush=True)
     names = {
         "flax": "appendix B as written (flax MultiHeadAttention)",
         "fused": "fused QKV attention (einsum)",
+        "evagate": "evagate's predictor: the shared stored states embedded once, the last block on the query only",
         "none": "attention removed (floor)",
     }
     lines = [
         "# Where EvA-RL's time goes (the throughput target)",
         "",
-        "Command: `python benchmarks/predictor_step.py` (2-core CPU, one process).",
+        "Command: `python benchmarks/predictor_step.py` (2-core CPU, one process). The predictor steps are compiled",
+        "with the XLA options training gives an update that fits the predictor on CPU; the A2C update with XLA's defaults, as",
+        "training compiles an update without the predictor.",
         f"One A2C update (Asterix, 64 envs x 100 steps, no predictor): **{a2c_ms:.1f} ms**.",
         f"EvA-RL adds {N_PRED} predictor steps of batch {BATCH} per update (appendix D.1) and the penalty.",
         "",
