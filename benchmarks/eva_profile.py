@@ -211,10 +211,13 @@ def by_operation(fn, args, repeats: int) -> dict[str, tuple[int, float]]:
     return {name: (count // repeats, ms / repeats) for name, (count, ms) in kinds.items()}
 
 
-def arithmetic_bound(arithmetic: dict[str, tuple[float, float]], predictor_updates: int, plain_ms: float) -> list[str]:
-    """What the fit's arithmetic alone allows: its FLOPs run at the A2C gradient's rate (large
-    products, the best this CPU does here), added to a plain A2C update, penalty not counted."""
-    (a2c_flops, a2c_ms), (step_flops, step_ms) = arithmetic.values()
+def arithmetic_bound(
+    a2c_cost: tuple[float, float], step_cost: tuple[float, float], predictor_updates: int, plain_ms: float
+) -> list[str]:
+    """What the fit's arithmetic alone allows, from (FLOPs, ms) of A2C's gradient and of one predictor
+    step: the fit's FLOPs run at the A2C gradient's rate (large products, the best this CPU does
+    here), added to a plain A2C update, penalty not counted."""
+    (a2c_flops, a2c_ms), (step_flops, step_ms) = a2c_cost, step_cost
     fit_flops = predictor_updates * step_flops
     fit_ms_at_a2c_rate = fit_flops / (a2c_flops / a2c_ms)
     return [
@@ -338,17 +341,13 @@ def main() -> None:
     whole = timed(update, (state,), args.repeats)
     plain_ms = plain_a2c_update_ms(ctx, args.repeats)
     step_fn, step_args = predictor_step_fn(parts, config)
-    arithmetic = {
-        "policy gradient, A2C loss alone (64 x 100 samples)": (
-            flops(a2c_grads_fn, (state, batch, advantages, targets)),
-            parts_ms["policy gradient, A2C loss alone"],
-        ),
-        f"one predictor step's forward and backward (batch {config.predictor_batch})": (
-            flops(step_fn, step_args),
-            timed(step_fn, step_args, args.repeats),
-        ),
-    }
     predictor_ms = predictor_step_parts(parts, config, args.repeats)
+    a2c_cost = (flops(a2c_grads_fn, (state, batch, advantages, targets)), parts_ms["policy gradient, A2C loss alone"])
+    step_cost = (flops(step_fn, step_args), predictor_ms["forward and backward (value_and_grad)"])
+    arithmetic = {
+        "policy gradient, A2C loss alone (64 x 100 samples)": a2c_cost,
+        f"one predictor step's forward and backward (batch {config.predictor_batch})": step_cost,
+    }
     tokens = 2 * parts.start_obs.shape[0] + 1
     variants_ms = attention_variants(
         config.predictor_heads, config.predictor_hidden, config.predictor_batch, tokens, args.repeats
@@ -398,7 +397,7 @@ def main() -> None:
         "| --- | ---: | ---: | ---: |",
         *[f"| {name} | {f / 1e6:,.0f} | {ms:.2f} | {f / ms / 1e6:.1f} |" for name, (f, ms) in arithmetic.items()],
         "",
-        *arithmetic_bound(arithmetic, config.predictor_updates, plain_ms),
+        *arithmetic_bound(a2c_cost, step_cost, config.predictor_updates, plain_ms),
         "",
         f"## Inside one predictor step (batch {config.predictor_batch}, {2 * parts.start_obs.shape[0] + 1} tokens, "
         "hidden 16, 4 heads, 4 layers)",

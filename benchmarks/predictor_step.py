@@ -9,9 +9,8 @@ appendix-B transformer (4 layers, 4 heads, hidden 16, 2k + 1 = 11 tokens, MinAta
 of 400) as written (flax MultiHeadAttention), with fused QKV attention (one Dense, einsum), as
 evagate computes it (`TransformerPredictor`: the stored states every element shares embedded once,
 the last block on the query token only), and with the attention removed (a floor no attention
-kernel can beat). From these it prints the
-best EvA-RL / A2C ratio each variant allows, before the penalty is even counted:
-A2C / (A2C + 5 x predictor step).
+kernel can beat). From these it prints the best EvA-RL / A2C ratio each variant allows, before
+the penalty is even counted: A2C / (A2C + 5 x predictor step).
 Writes benchmarks/results/predictor-step.md.
 """
 
@@ -122,7 +121,7 @@ def main() -> None:
     for attention in ("flax", "fused", "evagate", "none"):
         ms = timed(predictor_steps(attention)) / N_PRED
         rows.append((attention, ms, a2c_ms / (a2c_ms + N_PRED * ms)))
-        print(f"{attention:5s}: {ms:6.2f} ms per predictor step; EvA-RL / A2C at best {rows[-1][2]:.2f}", flush=True)
+        print(f"{attention:7s}: {ms:6.2f} ms per predictor step; EvA-RL / A2C at best {rows[-1][2]:.2f}", flush=True)
     names = {
         "flax": "appendix B as written (flax MultiHeadAttention)",
         "fused": "fused QKV attention (einsum)",
