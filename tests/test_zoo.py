@@ -281,6 +281,41 @@ def test_zoo_build_measures_every_member_and_resumes(tiny_zoo, cli):
 
 
 @pytest.mark.slow
+def test_a_killed_training_run_continues_from_its_last_stage(tiny_zoo, tmp_path):
+    """A build killed after a run's first stage resumes from that stage's checkpoint, and its last
+    stage is the uninterrupted build's to the bit."""
+    from evagate.evaluation.measure import SuiteContext
+    from evagate.population.zoo import build_zoo
+    from evagate.suite import load_suite
+
+    folder, _ = tiny_zoo
+    ctx = SuiteContext.build(load_suite(BREAKOUT))
+    recipe = ZooRecipe(seeds=(7000, 7001), **{k: v for k, v in TINY.items() if k != "runs"})
+
+    class Killed(Exception):
+        pass
+
+    def killed_after_stage_one(message):
+        if "stage 1 of 2" in message:
+            raise Killed
+
+    resumed = tmp_path / "resumed.zoo"
+    with pytest.raises(Killed):
+        build_zoo(resumed, ctx, recipe, progress=killed_after_stage_one)
+    assert (resumed / "training" / "runs7000-7001").is_dir()  # the checkpoint the rerun continues from
+    assert not (resumed / "policies" / "run7000-stage2.ckpt").exists()
+    messages = []
+    build_zoo(resumed, ctx, recipe, progress=messages.append)
+    assert not any("stage 1 of 2" in m for m in messages)  # the first update was not trained again
+    assert any("stage 2 of 2" in m for m in messages)
+    assert not (resumed / "training").exists()
+    for name in ("run7000-stage2", "run7001-stage2"):
+        assert load_bundle(resumed / "policies" / f"{name}.ckpt").sha256 == (
+            load_bundle(folder / "policies" / f"{name}.ckpt").sha256
+        )
+
+
+@pytest.mark.slow
 def test_fit_and_calibrate_from_a_zoo_give_a_zoo_calibrated_gate(tiny_zoo, cli, tmp_path):
     folder, _ = tiny_zoo
     predictor = tmp_path / "gate.ckpt"

@@ -17,7 +17,9 @@ fit / calibration / test: a test candidate comes from a training run that neithe
 calibrated the predictor.
 
 Building is resumable: a member's bundle and measurement are written atomically as soon as they
-exist, and the manifest after each member; a rerun skips what is there. One builder at a time
+exist, and the manifest after each member; a rerun skips what is there. Training runs checkpoint
+their whole state after each stage (`training/`, removed once a batch of runs is done), so a rerun
+continues a killed run where its last stage left it. One builder at a time
 (a lock file).
 """
 
@@ -26,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import shutil
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -191,37 +194,47 @@ def _stage_updates(recipe: ZooRecipe, num_updates: int) -> list[int]:
 
 
 def train_runs(
-    ctx: SuiteContext, recipe: ZooRecipe, seeds: list[int], progress: Callable[[str], None]
-) -> dict[int, list[dict[str, Any]]]:
-    """Plain A2C (beta 0, no predictor) for `seeds`, vmapped together: per seed, the policy
-    parameters at each stage."""
-    from evagate.train.driver import config_for_suite
+    ctx: SuiteContext,
+    recipe: ZooRecipe,
+    seeds: list[int],
+    progress: Callable[[str], None],
+    on_stage: Callable[[int, int, dict[str, Any]], None],
+    checkpoint: Path | None = None,
+) -> None:
+    """Plain A2C (beta 0, no predictor) for `seeds`, vmapped together, handing each seed's policy
+    parameters at each stage to `on_stage(seed, stage, params)`. With `checkpoint`, the whole
+    training state is saved there after each stage and a rerun continues from it, bit-identically:
+    a killed build loses at most one stage of training."""
+    from evagate.train.driver import CHECKPOINT, _initial_states, _save_checkpoint, config_for_suite, load_checkpoint
     from evagate.train.eva_a2c import make_train
 
     require_jittable(ctx.deployment, "evagate zoo", str(ctx.loaded.path), "deployment.env")
     # Plain A2C: the predictor is left out of the program, so none is given.
     config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False, track_predictor=False)
     fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
-    init = jax.jit(fns.init)
-    # One seed at a time, stacked: a vmapped orthogonal initializer deadlocked XLA:CPU on 2 cores
-    # (see evagate.train.driver._initial_states).
-    states = [init(jax.random.PRNGKey(seed)) for seed in seeds]
-    state = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
+    state = _initial_states(fns, jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)))
+    identity = {"seeds": list(seeds), "recipe": recipe.to_json(), "protocol_sha256": ctx.loaded.protocol_sha256}
+    done = 0
+    if checkpoint is not None and (checkpoint / CHECKPOINT).exists():
+        restored, saved = load_checkpoint(checkpoint, state)
+        if saved.get("identity") == json.loads(json.dumps(identity)):
+            state, done = restored, int(saved["updates"])
     update = jax.jit(jax.vmap(lambda s: fns.update(s)[0]))
     stages = _stage_updates(recipe, config.num_updates)
-    snapshots: dict[int, list[dict[str, Any]]] = {seed: [] for seed in seeds}
-    for done in range(1, config.num_updates + 1):
+    while done < config.num_updates:
         state = update(state)
-        jax.block_until_ready(state)
+        done += 1
         if done in stages:
             params = jax.device_get(state.policy_params)
             for i, seed in enumerate(seeds):
-                snapshots[seed].append(jax.tree_util.tree_map(lambda x: np.asarray(x[i]), params))
+                on_stage(seed, stages.index(done) + 1, jax.tree_util.tree_map(lambda x: np.asarray(x[i]), params))
+            if checkpoint is not None and done < config.num_updates:
+                _save_checkpoint(checkpoint, state, {"identity": identity, "updates": done})
             progress(
                 f"trained runs {seeds[0]}..{seeds[-1]}: stage {stages.index(done) + 1} of {len(stages)} "
                 f"({done * config.num_envs * config.num_steps:,} steps)"
             )
-    return snapshots
+    jax.block_until_ready(state)
 
 
 # --- building ------------------------------------------------------------------------------
@@ -273,20 +286,19 @@ def build_zoo(
             if not all((policies / f"run{s}-stage{j}.ckpt").exists() for j in range(1, recipe.stages + 1))
         ]
         base_policy = policy_of(ctx)
+
+        def write_stage(run_seed: int, stage: int, params: dict[str, Any]) -> None:
+            origin = {"kind": "stage", "seed": run_seed, "stage": stage}
+            _policy_bundle(policies / f"run{run_seed}-stage{stage}.ckpt", ctx, base_policy, params, origin, recipe)
+
         # A few runs vmapped at a time: wider batches ran several times slower per step on 2 cores.
         for start in range(0, len(pending_runs), RUNS_PER_BATCH):
             batch = pending_runs[start : start + RUNS_PER_BATCH]
-            for run_seed, params_list in train_runs(ctx, recipe, batch, progress).items():
-                for stage, params in enumerate(params_list, start=1):
-                    name = f"run{run_seed}-stage{stage}"
-                    _policy_bundle(
-                        policies / f"{name}.ckpt",
-                        ctx,
-                        base_policy,
-                        params,
-                        {"kind": "stage", "seed": run_seed, "stage": stage},
-                        recipe,
-                    )
+            training = folder / "training" / f"runs{batch[0]}-{batch[-1]}"
+            train_runs(ctx, recipe, batch, progress, write_stage, training)
+            shutil.rmtree(training, ignore_errors=True)  # every stage of the batch is a bundle now
+        with contextlib.suppress(OSError):  # left where another batch's checkpoint is in it
+            (folder / "training").rmdir()
         key = jax.random.PRNGKey(seed)
         for index, spec in enumerate(specs):
             if spec.name in manifest.members:
