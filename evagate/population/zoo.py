@@ -205,14 +205,14 @@ def train_runs(
     parameters at each stage to `on_stage(seed, stage, params)`. With `checkpoint`, the whole
     training state is saved there after each stage and a rerun continues from it, bit-identically:
     a killed build loses at most one stage of training."""
-    from evagate.train.driver import CHECKPOINT, _initial_states, _save_checkpoint, config_for_suite, load_checkpoint
+    from evagate.train.driver import CHECKPOINT, config_for_suite, initial_states, load_checkpoint, save_checkpoint
     from evagate.train.eva_a2c import make_train
 
     require_jittable(ctx.deployment, "evagate zoo", str(ctx.loaded.path), "deployment.env")
     # Plain A2C: the predictor is left out of the program, so none is given.
     config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False, track_predictor=False)
     fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
-    state = _initial_states(fns, jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)))
+    state = initial_states(fns, jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)))
     identity = {"seeds": list(seeds), "recipe": recipe.to_json(), "protocol_sha256": ctx.loaded.protocol_sha256}
     done = 0
     if checkpoint is not None and (checkpoint / CHECKPOINT).exists():
@@ -229,7 +229,7 @@ def train_runs(
             for i, seed in enumerate(seeds):
                 on_stage(seed, stages.index(done) + 1, jax.tree_util.tree_map(lambda x: np.asarray(x[i]), params))
             if checkpoint is not None and done < config.num_updates:
-                _save_checkpoint(checkpoint, state, {"identity": identity, "updates": done})
+                save_checkpoint(checkpoint, state, {"identity": identity, "updates": done})
             progress(
                 f"trained runs {seeds[0]}..{seeds[-1]}: stage {stages.index(done) + 1} of {len(stages)} "
                 f"({done * config.num_envs * config.num_steps:,} steps)"

@@ -102,7 +102,7 @@ def _seed_keys(spec: TrainSpec) -> jax.Array:
     return jax.vmap(jax.random.PRNGKey)(jnp.asarray([cell["seed"] for cell in spec.cells]))
 
 
-def _initial_states(fns: TrainFns, keys: jax.Array) -> RunnerState:
+def initial_states(fns: TrainFns, keys: jax.Array) -> RunnerState:
     """One seed at a time, stacked. Under vmap, the orthogonal initializer's QR becomes a batched
     LAPACK custom call that XLA:CPU spreads over a parallel batch map, and that deadlocked on this
     2-core machine (gdb: jax::QrFactorization in jax::ParallelBatchMap, all workers idle)."""
@@ -169,7 +169,7 @@ def run_layout(num_cells: int, num_envs: int, devices: int | None) -> Layout | N
     return Layout(NamedSharding(mesh, PartitionSpec("seeds")), NamedSharding(mesh, PartitionSpec("seeds", "envs")))
 
 
-def _save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) -> None:
+def save_checkpoint(out: Path, state: RunnerState, progress: dict[str, Any]) -> None:
     import orbax.checkpoint as ocp
 
     save_orbax_atomic(
@@ -303,7 +303,7 @@ def _chunk_runner(
 ) -> Callable[[RunnerState, int, int], tuple[RunnerState, dict[str, jax.Array]]]:
     """`run(state, first_update, length)`: one jitted, seed-vmapped update called `length` times, so
     each update's metrics reach the host and a checkpoint can fall between any two. (The XLA:CPU
-    hangs first blamed on a scan over updates were the vmapped initializer's QR; see `_initial_states`.)"""
+    hangs first blamed on a scan over updates were the vmapped initializer's QR; see `initial_states`.)"""
     compiled_with = tuple(sorted(options.items()))
     if ("update", compiled_with) not in chunks:  # one jit: a sweep's call (with betas) traces its own program
         chunks["update", compiled_with] = jax.jit(jax.vmap(fns.update), compiler_options=options)
@@ -373,7 +373,7 @@ def run_training(
     fns, chunks = train_fns(spec, ctx, frozen)
     cells = spec.cells
     run_json = _run_identity(spec, ctx)
-    state, done_updates = _resumed(out, resume, _initial_states(fns, _seed_keys(spec)), run_json)
+    state, done_updates = _resumed(out, resume, initial_states(fns, _seed_keys(spec)), run_json)
     layout = run_layout(len(cells), spec.config.num_envs, devices)
     betas = jnp.asarray([cell["beta"] for cell in cells], jnp.float32) if spec.betas else None
     if layout is not None:
@@ -399,7 +399,7 @@ def run_training(
         rows.extend(_metric_rows(metrics, cells))
         host_state = to_host(state)  # every process takes part in the gather; one writes
         if writer:
-            _save_checkpoint(out, host_state, {"run": run_json, "updates": done_updates})
+            save_checkpoint(out, host_state, {"run": run_json, "updates": done_updates})
             write_text_atomic(out / METRICS, "".join(json.dumps(row) + "\n" for row in rows))
         if on_progress:
             on_progress(done_updates, total, rows)
