@@ -78,16 +78,9 @@ def _linear(fit_x, fit_y, fit_groups):
 
 
 def _neighbours(fit_x, fit_y, fit_groups):
-    from evagate.evaluation.fit import NEIGHBOUR_GRID, _neighbour_predictions, group_folds
+    from evagate.evaluation.fit import _neighbour_predictions, grouped_cv_neighbours
 
-    labels = group_folds(fit_groups)
-    scores = {}
-    for count in NEIGHBOUR_GRID:
-        errors = []
-        for fold in np.unique(labels):
-            train, test = labels != fold, labels == fold
-            errors.extend((_neighbour_predictions(fit_x[train], fit_y[train], fit_x[test], count) - fit_y[test]) ** 2)
-        scores[count] = float(np.mean(errors))
+    scores = grouped_cv_neighbours(fit_x, fit_y, fit_groups)
     best = min(scores, key=lambda n: (scores[n], n))
     return (lambda x: _neighbour_predictions(fit_x, fit_y, x, best)), math.sqrt(scores[best])
 

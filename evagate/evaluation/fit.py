@@ -317,6 +317,25 @@ def _neighbour_predictions(fitted: np.ndarray, values: np.ndarray, queries: np.n
     return values[nearest].mean(axis=1)
 
 
+def grouped_cv_neighbours(features: np.ndarray, values: np.ndarray, groups: list[str]) -> dict[int, float]:
+    """The cross-validated squared error over group folds of each number of neighbours in
+    NEIGHBOUR_GRID that every fold's fit can supply. -> {neighbours: mean squared error}"""
+    labels = group_folds(groups)
+    scores = {}
+    for neighbours in NEIGHBOUR_GRID:
+        errors = []
+        for fold in np.unique(labels):
+            train, test = labels != fold, labels == fold
+            if train.sum() < neighbours:
+                continue
+            errors.extend(
+                (_neighbour_predictions(features[train], values[train], features[test], neighbours) - values[test]) ** 2
+            )
+        if errors:
+            scores[neighbours] = float(np.mean(errors))
+    return scores
+
+
 def fit_zoo_neighbours(
     records: list[PolicyRecord], groups: list[str], ctx: SuiteContext, fingerprint: bool, source: str
 ) -> tuple[BundleMetadata, dict[str, Any]]:
@@ -341,19 +360,7 @@ def fit_zoo_neighbours(
         ]
     ).astype(np.float64)
     values = np.asarray([r.value for r in records], np.float64)
-    labels = group_folds(groups)
-    scores = {}
-    for neighbours in NEIGHBOUR_GRID:
-        errors = []
-        for fold in np.unique(labels):
-            train, test = labels != fold, labels == fold
-            if train.sum() < neighbours:
-                continue
-            errors.extend(
-                (_neighbour_predictions(features[train], values[train], features[test], neighbours) - values[test]) ** 2
-            )
-        if errors:
-            scores[str(neighbours)] = float(np.mean(errors))  # JSON keys are strings
+    scores = {str(n): mse for n, mse in grouped_cv_neighbours(features, values, groups).items()}  # JSON keys
     neighbours = int(min(scores, key=lambda n: (scores[n], int(n)))) if scores else 1
     predictor = NeighboursPredictor(
         num_states=k, neighbours=min(neighbours, len(records)), fingerprint_size=size, fingerprint_kind=kind
