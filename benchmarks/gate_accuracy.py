@@ -117,6 +117,11 @@ def zoo_predictor(game: str, ctx, zoo: Path) -> Path:
     return path
 
 
+def release_seed_for(horizon: int) -> int:
+    """The seed of the release's 1024-episode truth: 50,000 on MinAtar, 10,000 on Brax's 1000-step episodes."""
+    return min(50_000, max(1024, 10_000_000 // horizon))
+
+
 def truth_of(bundle, ctx, seed: int, episodes: int = 1024) -> tuple[float, float]:
     import jax
 
@@ -234,9 +239,8 @@ def run_game(game: str, args) -> dict | None:
     if designed_suite.exists() and designed_gate.exists():
         designed = (load_bundle(designed_gate), SuiteContext.build(load_suite(designed_suite)))
     pair_ctx = with_gate(ctx, accept_calibration=["in-run"])  # measured, not shipped: in-run certifies nothing
-    # The release's J: 1024 Monte Carlo episodes on a seed of its own, which depends on the horizon
-    # (50,000 on MinAtar, 10,000 on Brax's 1000-step episodes); the report states its standard error.
-    release_seed = min(50_000, max(1024, 10_000_000 // ctx.loaded.suite.deployment.horizon))
+    # The release's J: 1024 Monte Carlo episodes on a seed of its own; the report states its standard error.
+    release_seed = release_seed_for(ctx.loaded.suite.deployment.horizon)
     release = pair if pair is not None else load_bundle(shipped / f"{game}-a2c.ckpt")
     release_j, release_se = cached_json(
         RUNS / game / "release.json", lambda: list(truth_of(release, ctx, release_seed))

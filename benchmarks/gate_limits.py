@@ -92,17 +92,14 @@ PREDICTORS = {
 }
 
 
-def conformal_half_width(errors: np.ndarray, confidence: float = CONFIDENCE) -> float:
-    rank = math.ceil((len(errors) + 1) * confidence)
-    return float(np.sort(np.abs(errors))[rank - 1]) if rank <= len(errors) else math.inf
-
-
 def run_game(game: str) -> dict:
     import jax
+    from gate_accuracy import release_seed_for
     from scipy.stats import spearmanr
 
     from evagate.bundle import load_bundle
     from evagate.evaluation.measure import SuiteContext, measure_deployment
+    from evagate.gate.bounds import order_statistic
     from evagate.population.manifest import check_zoo_fits, read_manifest
     from evagate.suite import load_suite
 
@@ -117,8 +114,7 @@ def run_game(game: str) -> dict:
     designed_ctx = SuiteContext.build(designed_loaded)
     check_zoo_fits(manifest, designed_ctx, zoo)  # measured on this very design
     release = load_bundle(ROOT / "policies" / "minatar" / f"{game}-eva.ckpt")
-    release_seed = min(50_000, max(1024, 10_000_000 // horizon))  # gate_accuracy.py's seed for the release
-    sample = measure_deployment(release, base, jax.random.PRNGKey(release_seed), 1024)
+    sample = measure_deployment(release, base, jax.random.PRNGKey(release_seed_for(horizon)), 1024)
     release_j = sample.value
     sd = float(np.std(np.asarray(sample.returns, np.float64), ddof=1))
     a = designed.assessment
@@ -135,7 +131,7 @@ def run_game(game: str) -> dict:
     rows = []
     for name, (kind, make) in PREDICTORS.items():
         predict, cv_rmse = make(_features(fit_r, kind), fit_y, fit_g)
-        half = conformal_half_width(predict(_features(cal_r, kind)) - cal_y)
+        half = order_statistic(np.abs(predict(_features(cal_r, kind)) - cal_y), CONFIDENCE)  # as calibrate's
         test_error = predict(_features(test_r, kind)) - test_y
         rows.append(
             {
