@@ -189,6 +189,12 @@ def dr_subset(names: list[str], count: int) -> list[str]:
     return ordered[:count] if count > 0 else ordered
 
 
+def good_margin(threshold: float, release_j: float) -> float:
+    """How far above the threshold a candidate's J must lie to count in the false-reject rate: 10% of
+    |threshold|, or, for a threshold of 0 (which has no scale of its own), 10% of |release J|."""
+    return 0.1 * abs(threshold) if threshold != 0 else 0.1 * abs(release_j)
+
+
 def metrics(
     rows: list[dict], key: str, threshold: float, interval: str, release_j: float, truth_key: str = "j"
 ) -> dict:
@@ -200,7 +206,7 @@ def metrics(
     in_distribution = np.array([r[key].get("in_distribution", True) for r in rows])
     passed = (lower >= threshold) & in_distribution
     bad = truth < threshold
-    good = truth >= 1.1 * threshold if threshold > 0 else truth >= threshold + 0.1 * abs(threshold)
+    good = truth >= threshold + good_margin(threshold, release_j)
     from scipy.stats import spearmanr
 
     half = (bounds[:, 1] - bounds[:, 0]) / 2
@@ -586,7 +592,8 @@ def write_report(results: list[dict], command: str) -> Path:
         "(512 states x 2 rollouts, unless a section says otherwise). A gate PASSES a candidate when the "
         "interval's lower end reaches the threshold and the novelty test does not refuse it. False-accept rate: "
         "PASS among J < threshold; "
-        "false-reject rate: FAIL among J >= threshold + 10% of |threshold|. Targets: coverage >= 0.95, false accepts "
+        "false-reject rate: FAIL among J >= threshold + 10% of |threshold| (of |release J| for a threshold of 0). "
+        "Targets: coverage >= 0.95, false accepts "
         "<= 5%, Spearman >= 0.9, median half-width <= 10% of the release J, false rejects <= 20%, "
         "assessment cost <= 2% of the Monte Carlo steps.",
         "",
