@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import ROOT, release_compiled_kernels
+from conftest import ROOT, pinned, release_compiled_kernels, suite_variant
 from evagate.bundle import load_bundle
 from evagate.nets.gaussian import GaussianMLPPolicy, MixedGaussianPolicy, gaussian_log_prob
 from evagate.nets.kinds import action_fingerprint, policy_from_config
@@ -43,6 +43,27 @@ def test_groups_split_deterministically_and_whole():
     counts = {name: sum(s == name for s in splits.values()) for name in ("fit", "calibration", "test")}
     assert counts == {"fit": 8, "calibration": 5, "test": 7}
     assert group_splits(groups, ZooRecipe(split_seed=5)) != splits
+
+
+def test_a_split_of_zero_gives_that_split_no_group():
+    groups = [f"g{i}" for i in range(20)]
+
+    def counts(split):
+        splits = group_splits(groups, ZooRecipe(split=split))
+        return tuple(sum(s == name for s in splits.values()) for name in ("fit", "calibration", "test"))
+
+    assert counts((0.0, 1.0, 0.0)) == (0, 20, 0)
+    assert counts((0.5, 0.5, 0.0)) == (10, 10, 0)
+    assert counts((0.0, 0.25, 0.75)) == (0, 5, 15)
+    assert counts((1.0, 0.0, 0.0)) == (20, 0, 0)
+    assert counts((0.4, 0.25, 0.35)) == (8, 5, 7)  # every fraction above 0: as before
+
+
+@pytest.mark.parametrize("split", ["0,1", "0.5,0.5,0.5", "-0.5,1,0.5", "a,b,c"])
+def test_a_bad_split_is_one_line_naming_the_option(cli, tmp_path, split):
+    result = cli("zoo", "build", "--suite", BREAKOUT, "--out", tmp_path / "z.zoo", "--split", split)
+    assert result.exit_code == 2 and "--split" in result.stderr and "Traceback" not in result.output
+    assert not (tmp_path / "z.zoo").exists()
 
 
 def _manifest(**member):
@@ -340,6 +361,39 @@ def test_fit_and_calibrate_from_a_zoo_give_a_zoo_calibrated_gate(tiny_zoo, cli, 
     h30 = ROOT / "suites" / "breakout-h30.yaml"
     wrong = cli("fit", "--suite", h30, "--zoo", folder, "--out", tmp_path / "x.ckpt")
     assert wrong.exit_code == 2 and "another deployment/assessment protocol" in wrong.stderr
+
+
+@pytest.mark.slow
+def test_a_zoo_of_calibration_runs_extends_another_zoos_calibration(tiny_zoo, cli, tmp_path):
+    """`--split 0,1,0 --fresh 0 --no-uniform`: a zoo of other training runs, all calibration, whose
+    members `calibrate --append` adds to the gate's calibration and novelty reference, each once."""
+    folder, _ = tiny_zoo
+    extra = tmp_path / "extra.zoo"
+    args = ["zoo", "build", "--suite", BREAKOUT, "--out", extra, "--runs=1", "--first-run-seed=7100"]
+    args += ["--steps=12800", "--stages=2", "--fresh=0", "--no-uniform", "--split=0,1,0", "--states=8"]
+    built = cli(*args)
+    assert built.exit_code == 0, built.output
+    added = json.loads((extra / "zoo.json").read_text())["members"]
+    assert len(added) == 2 + 2 * 4 and {m["split"] for m in added.values()} == {"calibration"}  # stages 1, 2 perturbed
+    assert all(name.startswith("run7100-") for name in added)
+    predictor = tmp_path / "gate.ckpt"
+    assert cli("fit", "--suite", BREAKOUT, "--zoo", folder, "--out", predictor).exit_code == 0
+    assert cli("calibrate", predictor, "--suite", BREAKOUT, "--zoo", folder).exit_code == 0
+    first = {e["sha256"] for e in load_bundle(predictor).metadata.calibration["policies"]}
+    result = cli("calibrate", predictor, "--suite", BREAKOUT, "--zoo", extra, "--append")
+    assert result.exit_code == 0, result.output
+    calibration = load_bundle(predictor).metadata.calibration
+    assert calibration["provenance"] == "zoo"
+    assert {e["sha256"] for e in calibration["policies"]} == first | {m["sha256"] for m in added.values()}
+    assert len(calibration["policies"]) == len(first) + len(added)
+    report = tmp_path / "report.json"
+    candidate = folder / "policies" / "fresh-0.ckpt"
+    unpinned = suite_variant(tmp_path, BREAKOUT, predictor=None)
+    assessed = cli("assess", candidate, "--suite", unpinned, *pinned(predictor), "--json", report)
+    assert assessed.exit_code in (0, 1), assessed.output
+    assert json.loads(report.read_text())["in_distribution"]["calibration_policies"] == len(first) + len(added)
+    again = cli("calibrate", predictor, "--suite", BREAKOUT, "--zoo", extra, "--append")
+    assert again.exit_code == 2 and "already in the predictor's calibration record" in again.stderr
 
 
 @pytest.mark.slow

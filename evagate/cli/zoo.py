@@ -36,6 +36,15 @@ def zoo_build(
     fresh: Annotated[int, typer.Option(min=0, help="fresh random initialisations")] = 12,
     states: Annotated[int, typer.Option(min=2, help="deployment start states per member")] = 512,
     rollouts_per_state: Annotated[int, typer.Option(min=1, help="rollouts from each deployment start state")] = 2,
+    uniform: Annotated[bool, typer.Option(help="include the uniform policy")] = True,
+    split: Annotated[
+        str,
+        typer.Option(
+            help="fractions of the groups (training runs, fresh networks, the uniform policy) in the fit, "
+            "calibration and test splits; 0,1,0 makes a zoo of calibration policies only, which "
+            "`evagate calibrate --append` adds to another zoo's"
+        ),
+    ] = "0.4,0.25,0.35",
     split_seed: Annotated[int, typer.Option(help="seed of the fit / calibration / test split of groups")] = 0,
     seed: SeedOpt = 0,
 ) -> None:
@@ -43,7 +52,7 @@ def zoo_build(
     the uniform policy, each with its assessment behaviour and Monte Carlo J."""
 
     def body() -> int:
-        from evagate.population.zoo import ZooRecipe, build_zoo
+        from evagate.population.zoo import ZooRecipe, build_zoo, check_split
 
         context = gate_context(suite)
         recipe = ZooRecipe(
@@ -55,8 +64,10 @@ def zoo_build(
             epsilons=parse_floats(epsilons, "--epsilons"),
             favour=parse_floats(favour, "--favour"),
             fresh=fresh,
+            uniform=uniform,
             states=states,
             rollouts_per_state=rollouts_per_state,
+            split=check_split(parse_floats(split, "--split")),
             split_seed=split_seed,
         )
         manifest = build_zoo(out, context, recipe, seed, progress=lambda message: say(message, err=True))

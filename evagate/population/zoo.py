@@ -139,15 +139,32 @@ def member_specs(recipe: ZooRecipe) -> list[MemberSpec]:
     return specs
 
 
+def check_split(split: tuple[float, ...]) -> tuple[float, float, float]:
+    """The fit / calibration / test fractions of a zoo's groups: three non-negative numbers that sum to 1."""
+    if len(split) != 3 or any(not np.isfinite(f) or f < 0 for f in split) or abs(sum(split) - 1.0) > 1e-6:
+        raise InputError(
+            f"must be three non-negative fractions (fit, calibration, test) that sum to 1, not {list(split)}",
+            field="--split",
+        )
+    return (float(split[0]), float(split[1]), float(split[2]))
+
+
 def group_splits(groups: list[str], recipe: ZooRecipe) -> dict[str, str]:
     """fit / calibration / test per group: a seeded shuffle of the sorted groups, cut at the
-    recipe's fractions (every split gets at least one group when there are three or more)."""
+    recipe's fractions. With every fraction above 0, every split gets at least one group when there
+    are three or more; a fraction of 0 gives its split none (a zoo of calibration runs only, say,
+    to extend another zoo's calibration split with `evagate calibrate --append`)."""
+    fractions = check_split(recipe.split)
     ordered = sorted(set(groups))
     rng = np.random.default_rng(recipe.split_seed)
     order = [ordered[i] for i in rng.permutation(len(ordered))]
     n = len(order)
-    cut_fit = max(1, round(recipe.split[0] * n)) if n >= 3 else n
-    cut_cal = min(n - 1, cut_fit + max(1, round(recipe.split[1] * n))) if n >= 3 else n
+    if all(f > 0 for f in fractions):
+        cut_fit = max(1, round(fractions[0] * n)) if n >= 3 else n
+        cut_cal = min(n - 1, cut_fit + max(1, round(fractions[1] * n))) if n >= 3 else n
+    else:
+        cut_fit = 0 if fractions[0] == 0 else n if fractions[1] == fractions[2] == 0 else round(fractions[0] * n)
+        cut_cal = cut_fit if fractions[1] == 0 else n if fractions[2] == 0 else cut_fit + round(fractions[1] * n)
     return {g: ("fit" if i < cut_fit else "calibration" if i < cut_cal else "test") for i, g in enumerate(order)}
 
 
