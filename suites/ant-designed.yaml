@@ -1,4 +1,4 @@
-# Designed by `evagate suite design --suite suites/ant.yaml --zoo runs/zoo/ant.zoo --budgets 8000,16000 --horizons 100 --rollouts 2,4 --pool 64 --max-states 40 --deployment-share 0.5 --predictor linear --seed 0`: 24 states, H_A 100, M 4 (9600 steps per assessment); cross-validated RMSE of J_hat 7.213 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 3.145; no assessment: 37.86).
+# Designed by `evagate suite design --suite suites/ant.yaml --zoo runs/zoo/ant.zoo --budgets 8000,16000 --horizons 100 --rollouts 2,4 --pool 64 --max-states 40 --deployment-share 0.5 --predictor linear --seed 0`: 34 states, H_A 100, M 4 (13600 steps per assessment); cross-validated RMSE of J_hat 9.312 over the zoo's fit split on a draw of the assessments the search did not see (on the search's own draw: 5.127; no assessment: 65.11).
 name: ant-designed
 deployment:
   env: brax:ant
@@ -20,4 +20,4 @@ gate:
   interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/brax/ant-designed-gate.ckpt
-    sha256: 8ff7e035efc3d465501496773c8df650d336a219f6a83c5beeb81cbe2779d53d
+    sha256: 011e1039ddbdebe6a4bed6e170e4f4b53a1db65743d8d36742f7939dca47b35e

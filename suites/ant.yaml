@@ -19,4 +19,4 @@ gate:
   confidence: 0.95
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/brax/ant-gate.ckpt
-    sha256: b6623e4d25889ef270d2751e273ce213c139db73913e22eae66810d3c4fc35f2
+    sha256: 603e0469273cb960cb84fdcb813db27f10a481d740a98d3c168f492ec3088e62

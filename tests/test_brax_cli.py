@@ -1,6 +1,6 @@
 """The continuous-control example of docs/training.md ('Shipped Brax pairs'): `evagate assess
-policies/brax/ant-eva.ckpt --suite suites/ant.yaml`, a verdict and its exit code, flipping with the
-threshold; a Brax pair refused on another env's suite; `log` and `ope` on continuous actions."""
+policies/brax/ant-eva.ckpt --suite suites/ant.yaml` (and `suites/ant-designed.yaml`), a verdict and
+its exit code, flipping with the threshold; a Brax pair refused on another env's suite; `log` and `ope` on continuous actions."""
 
 from __future__ import annotations
 
@@ -14,21 +14,29 @@ pytest.importorskip("brax")
 
 ANT = ROOT / "policies" / "brax" / "ant-eva.ckpt"
 ANT_SUITE = ROOT / "suites" / "ant.yaml"
+ANT_DESIGNED = ROOT / "suites" / "ant-designed.yaml"
 
 
 @pytest.mark.slow
 def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_path):
-    """Judged by the suite's pinned zoo gate, the pair (Monte Carlo J about -19) FAILs (exit 1).
-    As its own predictor, on the suite without its pin, its calibration is in-run: the suite's
-    lower-bound rule gives it no basis to certify (FAIL, exit 1). A suite that opts in to in-run
-    calibration, with the t bound its 16 snapshots support: its interval's lower end lies below the
-    threshold 0 (docs/training.md, "Shipped Brax pairs"): FAIL on the threshold alone; a threshold
-    under the lower end flips it to PASS."""
+    """The pair's Monte Carlo J is about 107, above the threshold 0. Judged on the paper's suite by
+    its pinned zoo gate it FAILs (exit 1): five 25-step assessments leave that gate's interval some
+    ±240 wide. The designed suite's gate PASSes it (exit 0). As its own predictor, on the suite
+    without its pin, its calibration is in-run: the suite's lower-bound rule gives it no basis to
+    certify (FAIL, exit 1). A suite that opts in to in-run calibration, with the t bound its 16
+    snapshots support: its interval's lower end lies below the threshold 0 (docs/training.md,
+    "Shipped Brax pairs"): FAIL on the threshold alone; a threshold under the lower end flips it to
+    PASS."""
     own = pinned(ANT)
     judged = cli("assess", ANT, "--suite", ANT_SUITE, "--json", tmp_path / "judged.json")
     by_gate = json.loads((tmp_path / "judged.json").read_text())
     assert by_gate["predictor_pin"] == "suite" and by_gate["estimate"]["provenance"] == "zoo"
-    assert judged.exit_code == 1 and by_gate["verdict"] == "FAIL", judged.output  # J about -19 < threshold 0
+    assert judged.exit_code == 1 and by_gate["verdict"] == "FAIL", judged.output
+    assert by_gate["estimate"]["lower"] < 0.0 < by_gate["estimate"]["j_hat"]  # too wide, not too low
+    designed = cli("assess", ANT, "--suite", ANT_DESIGNED, "--json", tmp_path / "designed.json")
+    by_design = json.loads((tmp_path / "designed.json").read_text())
+    assert designed.exit_code == 0 and by_design["verdict"] == "PASS", designed.output
+    assert by_design["estimate"]["provenance"] == "zoo" and by_design["in_distribution"]["ok"]
     unpinned = suite_variant(tmp_path, ANT_SUITE, predictor=None)
     refused = cli("assess", ANT, "--suite", unpinned, *own, "--json", tmp_path / "refused.json")
     assert refused.exit_code == 1 and "no basis for certifying another policy" in refused.stdout
