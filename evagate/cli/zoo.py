@@ -52,7 +52,7 @@ def zoo_build(
     the uniform policy, each with its assessment behaviour and Monte Carlo J."""
 
     def body() -> int:
-        from evagate.population.zoo import ZooRecipe, build_zoo, check_split
+        from evagate.population.zoo import ZooRecipe, build_zoo
 
         context = gate_context(suite)
         recipe = ZooRecipe(
@@ -67,7 +67,7 @@ def zoo_build(
             uniform=uniform,
             states=states,
             rollouts_per_state=rollouts_per_state,
-            split=check_split(parse_floats(split, "--split")),
+            split=parse_floats(split, "--split"),
             split_seed=split_seed,
         )
         manifest = build_zoo(out, context, recipe, seed, progress=lambda message: say(message, err=True))

@@ -63,6 +63,15 @@ from evagate.runtime.atomic import exclusive_lock
 RUNS_PER_BATCH = 4
 
 
+def check_split(split: tuple[float, ...]) -> None:
+    """The fit / calibration / test fractions of a zoo's groups must be three non-negative numbers that sum to 1."""
+    if len(split) != 3 or any(not np.isfinite(f) or f < 0 for f in split) or abs(sum(split) - 1.0) > 1e-6:
+        raise InputError(
+            f"must be three non-negative fractions (fit, calibration, test) that sum to 1, not {list(split)}",
+            field="--split",
+        )
+
+
 @dataclass(frozen=True)
 class ZooRecipe:
     """What a zoo holds. Seeds of training runs are the zoo's own (not those of shipped policies)."""
@@ -78,8 +87,11 @@ class ZooRecipe:
     uniform: bool = True
     states: int = 512  # deployment start states per member
     rollouts_per_state: int = 2  # R: truth from states x R episodes, and de-biased squared errors
-    split: tuple[float, float, float] = (0.4, 0.25, 0.35)  # of groups: fit, calibration, test
+    split: tuple[float, ...] = (0.4, 0.25, 0.35)  # of groups: fit, calibration, test
     split_seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_split(self.split)
 
     def to_json(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self)))
@@ -139,22 +151,12 @@ def member_specs(recipe: ZooRecipe) -> list[MemberSpec]:
     return specs
 
 
-def check_split(split: tuple[float, ...]) -> tuple[float, float, float]:
-    """The fit / calibration / test fractions of a zoo's groups: three non-negative numbers that sum to 1."""
-    if len(split) != 3 or any(not np.isfinite(f) or f < 0 for f in split) or abs(sum(split) - 1.0) > 1e-6:
-        raise InputError(
-            f"must be three non-negative fractions (fit, calibration, test) that sum to 1, not {list(split)}",
-            field="--split",
-        )
-    return (float(split[0]), float(split[1]), float(split[2]))
-
-
 def group_splits(groups: list[str], recipe: ZooRecipe) -> dict[str, str]:
     """fit / calibration / test per group: a seeded shuffle of the sorted groups, cut at the
     recipe's fractions. With every fraction above 0, every split gets at least one group when there
     are three or more; a fraction of 0 gives its split none (a zoo of calibration runs only, say,
     to extend another zoo's calibration split with `evagate calibrate --append`)."""
-    fractions = check_split(recipe.split)
+    fractions = recipe.split
     ordered = sorted(set(groups))
     rng = np.random.default_rng(recipe.split_seed)
     order = [ordered[i] for i in rng.permutation(len(ordered))]
