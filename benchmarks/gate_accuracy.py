@@ -395,6 +395,8 @@ def run_game(game: str, args) -> dict | None:
         "designed_cost": designed_cost,
         "predictor_sha": predictor.sha256,
         "designed_sha": designed[0].sha256 if designed is not None else None,
+        "zoo_gate_calibration": calibration_size(predictor),
+        "designed_calibration": calibration_size(designed[0]) if designed is not None else None,
         "designed_suite": (designed[1].loaded.suite.assessment.model_dump(mode="json") | {"k": designed[1].k})
         if designed is not None
         else None,
@@ -578,6 +580,24 @@ def _rate(pair) -> str:
     return f"{bad / total:.2f} ({bad}/{total})" if total else "- (0/0)"
 
 
+def calibration_size(bundle) -> int:
+    """How many policies the bundle's calibration record holds."""
+    return len((bundle.metadata.calibration or {}).get("policies", []))
+
+
+def calibration_sentence(res: dict) -> str:
+    """Where a gate's calibration record holds more than the zoo's calibration split, say so."""
+    sizes = [("zoo gate", res.get("zoo_gate_calibration")), ("designed gate", res.get("designed_calibration"))]
+    larger = [f"{what} {n}" for what, n in sizes if n is not None and n > res["calibration"]]
+    if not larger:
+        return ""
+    return (
+        f" Calibration records: {', '.join(larger)} policies, the zoo's {res['calibration']} calibration members and "
+        f"a calibration zoo of other training runs (`evagate calibrate --append`; commands in "
+        f"`policies/{res['folder']}/README.md`)."
+    )
+
+
 def write_report(results: list[dict], command: str) -> Path:
 
     lines = [
@@ -644,7 +664,7 @@ def write_report(results: list[dict], command: str) -> Path:
             "",
             f"Release {res['release']}: J = {res['release_j']:.3f} ± {res['release_se']:.3f}; zoo: "
             f"{res['fit']} fit, {res['calibration']} calibration, {res['test']} test members; assessment cost "
-            f"{res['cost']:.2%} of a Monte Carlo evaluation's steps.",
+            f"{res['cost']:.2%} of a Monte Carlo evaluation's steps.{calibration_sentence(res)}",
             "",
             *_metrics_table(res),
         ]

@@ -21,4 +21,4 @@ gate:
   interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/brax/halfcheetah-designed-gate.ckpt
-    sha256: 2661d06414b78d4befa12fa0e322b04fe29dd3b9944fdac4d7eb966cc55329d4
+    sha256: 43a0af79721a11ef1d083ccf682fc7f008431e4ddfb8178468090f06f264abc3

@@ -19,4 +19,4 @@ gate:
   confidence: 0.95
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/brax/halfcheetah-gate.ckpt
-    sha256: 98e4c41b58b10a9807499c0396df8510f24d1110527c06eaf73b3da5cdcb39bf
+    sha256: 9a3da9aeca6b5d086a9cc250b4e239545c403b16c12750e593ef8891d8b19f7a
