@@ -20,4 +20,4 @@ gate:
   interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/brax/ant-designed-gate.ckpt
-    sha256: 011e1039ddbdebe6a4bed6e170e4f4b53a1db65743d8d36742f7939dca47b35e
+    sha256: 56ab2e1cabdd3bd7a4a8da1ce4dd76142993af1292271bd4e642a4ff99facb7a

@@ -19,4 +19,4 @@ gate:
   confidence: 0.95
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/brax/ant-gate.ckpt
-    sha256: 603e0469273cb960cb84fdcb813db27f10a481d740a98d3c168f492ec3088e62
+    sha256: 97534015a0af2efebb00d286aefbdf415ea5b34f97de85d571f3df75078447fc

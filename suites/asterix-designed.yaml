@@ -20,4 +20,4 @@ gate:
   interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/asterix-designed-gate.ckpt
-    sha256: 4c0407876d05ac9f9913f4fbd123d8290c80d0b73446ae103413ebcc1f9ffdb3
+    sha256: 9ed21834348ccbc1bca073084a8b19620101fb0c2735494d3d845b1c8b9c7c09

@@ -18,4 +18,4 @@ gate:
   confidence: 0.95
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/asterix-gate.ckpt
-    sha256: 769d5a9e1759e4ac2b09c8bf6fe1b5a617b3106d388efe79dd550f9121c82d92
+    sha256: 569cd8f85cc9cfd737089bec9e8f0040f34ea9fcfc4fd9ac44bdca60dde537f8

@@ -20,4 +20,4 @@ gate:
   interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/breakout-designed-gate.ckpt
-    sha256: 63bd2ee5b8fcc664cd0e98c7784873bbffb5eb487a1afe5a57b79458913303eb
+    sha256: 6730c2c91f733e1784143b26bf829f8b31593a7392d903a31393c1b9966fe16b

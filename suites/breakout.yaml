@@ -18,4 +18,4 @@ gate:
   confidence: 0.95
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/breakout-gate.ckpt
-    sha256: 7ad8b886ec1ceecbc5d201a732bc5bca2d1d06d0be2773683e7a68c30767d296
+    sha256: 9e08a01644ff989d5a934ff34b87cc528fc110f9c2a6b6e60897c0a667c92451

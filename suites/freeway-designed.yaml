@@ -20,4 +20,4 @@ gate:
   interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/freeway-designed-gate.ckpt
-    sha256: 26d266e2bd5c65c5f93fa0e02567e3639ba7f0cb2498a042c0f18215d0a98c3c
+    sha256: 626cb840c8c4b49502c33a4d53f64cd13f37a186abd3012d95afcef03dd1d7a8

@@ -18,4 +18,4 @@ gate:
   confidence: 0.95
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/freeway-gate.ckpt
-    sha256: b672ff46bbe7927af8cc180f19332a0fce2f2a9cc8f22759650d015d993bd9c1
+    sha256: f847d9fab1b77a3d660e7768d212dd440fb423ef6e7545e311cd3aad23a7fd0e

@@ -20,4 +20,4 @@ gate:
   interval: conformal
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/spaceinvaders-designed-gate.ckpt
-    sha256: fa41641a8ae3ec3f0025254c2070b22eff70b52c32bb4032fbff735a05da78c5
+    sha256: 2863e336b402087fc816d74c7d5bfb3589ee5e19718eefe00259ff094a9f026c

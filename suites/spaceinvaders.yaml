@@ -18,4 +18,4 @@ gate:
   confidence: 0.95
   predictor:  # the trusted predictor that judges candidates here (evagate inspect --sha256 prints its hash)
     path: ../policies/minatar/spaceinvaders-gate.ckpt
-    sha256: 54966932399402267ec533284e5e73c1272ed1787d7a1dbc3629d1995d15d393
+    sha256: 3326388c2da5e1e53cd63c32a779de459701b305e2d5776d12cb6ccc8dfbd151
