@@ -490,7 +490,7 @@ def run_sim_to_real(args) -> dict | None:
     a = ctx.loaded.suite.assessment
     return {
         **_result("cartpole-real", release_j, release_se, thresholds, table, rows, floor),
-        "calibration": len(gate.metadata.calibration["policies"]),
+        "calibration": calibration_size(gate),
         "fit": len(manifest.names("fit")),
         "cost": ctx.k * a.rollouts_per_state * a.horizon / (1024 * ctx.loaded.suite.deployment.horizon),
         "predictor_sha": gate.sha256,
@@ -587,7 +587,7 @@ def calibration_size(bundle) -> int:
 
 def calibration_sentence(res: dict) -> str:
     """Where a gate's calibration record holds more than the zoo's calibration split, say so."""
-    sizes = [("zoo gate", res.get("zoo_gate_calibration")), ("designed gate", res.get("designed_calibration"))]
+    sizes = [("zoo gate", res["zoo_gate_calibration"]), ("designed gate", res["designed_calibration"])]
     larger = [f"{what} {n}" for what, n in sizes if n is not None and n > res["calibration"]]
     if not larger:
         return ""

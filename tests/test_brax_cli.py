@@ -21,7 +21,7 @@ ANT_DESIGNED = ROOT / "suites" / "ant-designed.yaml"
 def test_assess_the_shipped_ant_pair_gives_a_verdict_and_its_exit_code(cli, tmp_path):
     """The pair's Monte Carlo J is about 107, above the threshold 0. Judged on the paper's suite by
     its pinned zoo gate it FAILs (exit 1): five 25-step assessments leave that gate's interval some
-    ±240 wide. The designed suite's gate PASSes it (exit 0). As its own predictor, on the suite
+    ±117 wide. The designed suite's gate PASSes it (exit 0). As its own predictor, on the suite
     without its pin, its calibration is in-run: the suite's lower-bound rule gives it no basis to
     certify (FAIL, exit 1). A suite that opts in to in-run calibration, with the t bound its 16
     snapshots support: its interval's lower end lies below the threshold 0 (docs/training.md,
