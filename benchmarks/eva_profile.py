@@ -51,6 +51,20 @@ def timed(fn, args, repeats: int) -> float:
     return 1000 * statistics.median(times)
 
 
+def timed_updates(update, state, repeats: int) -> float:
+    """Median ms of `repeats` calls of a whole update that donates its state: each call gets the
+    state the last one returned, as training runs it."""
+    import jax
+
+    state = jax.block_until_ready(update(state)[0])  # compiles
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        state = jax.block_until_ready(update(state)[0])
+        times.append(time.perf_counter() - started)
+    return 1000 * statistics.median(times)
+
+
 def predictor_loss_at_fit_batch(parts, config):
     """The fit's loss at its batch size, on random data -> (loss(params), params)."""
     import jax
@@ -97,11 +111,11 @@ def plain_a2c_update_ms(ctx, repeats: int) -> float:
     fns = make_train(
         TrainConfig(beta=0.0, co_learn=False, track_predictor=False), ctx.deployment, ctx.assessment, ctx.start_states
     )
-    update = jax.jit(fns.update, compiler_options=fns.compiler_options)
+    update = jax.jit(fns.update, compiler_options=fns.compiler_options, donate_argnums=0)
     state = jax.jit(fns.init)(jax.random.PRNGKey(0))
     for _ in range(3):
         state = update(state)[0]
-    return timed(lambda st: update(st)[0], (jax.block_until_ready(state),), repeats)
+    return timed_updates(update, state, repeats)
 
 
 def predictor_step_parts(parts, config, repeats: int) -> dict[str, float]:
@@ -338,7 +352,9 @@ def main() -> None:
         "policy gradient, A2C loss alone": timed(a2c_grads_fn, (state, batch, advantages, targets), args.repeats),
         "optimizer (clip, Adam) and the parameter update": timed(apply_fn, (state, gradient), args.repeats),
     }
-    whole = timed(update, (state,), args.repeats)
+    # as training runs it: the state donated (a copy: the parts above keep `state`)
+    donated = jax.jit(lambda st: update_step(parts, st), compiler_options=COMPILER_OPTIONS, donate_argnums=0)
+    whole = timed_updates(donated, jax.tree_util.tree_map(lambda x: x.copy(), state), args.repeats)
     plain_ms = plain_a2c_update_ms(ctx, args.repeats)
     step_fn, step_args = predictor_step_fn(parts, config)
     predictor_ms = predictor_step_parts(parts, config, args.repeats)

@@ -11,7 +11,8 @@ error, as a zoo trains), A2C with the co-learned predictor
 (beta = 0), EvA-RL (beta = 0.01, co-learned), and EvA-RL with the predictor fitted on every 10th
 update only (`train --predictor-every 10`, not the paper's setting). Each evagate case is compiled
 as `evagate train` compiles it (`TrainFns.compiler_options`: on CPU, single-threaded Eigen for an
-update that runs the predictor).
+update that runs the predictor; the state donated, so XLA updates it in place). The reference's carry
+is donated too, as PureJaxRL's scan over updates keeps it in place.
 The cases are interleaved `--repeats` times (every case in turn, then again), so a slow minute of
 the machine falls on every case alike; each case's median is reported, beside its range.
 Across processes the same case's speed drifts (up to 1.4x within minutes on the 2-core CPU), so the
@@ -112,7 +113,7 @@ def reference_a2c(env, env_params, config):
         updates, opt = tx.update(grads, opt, params)
         return (optax.apply_updates(params, updates), opt, obs, state, key), None
 
-    step = jax.jit(update)
+    step = jax.jit(update, donate_argnums=0)  # in place, as PureJaxRL's scan over updates runs it
     return step, (params, tx.init(params), obs, state, jax.random.PRNGKey(2))
 
 
@@ -150,7 +151,8 @@ def build_step(env_id: str, case: str):
         carry = (state0, jax.random.PRNGKey(2))
     else:
         fns = make_train(TrainConfig(**CASES[case], warmup_samples=0), env, env, states)
-        update = jax.jit(fns.update, compiler_options=fns.compiler_options)  # as `evagate train` compiles it
+        # as `evagate train` compiles it: its XLA options, the state donated
+        update = jax.jit(fns.update, compiler_options=fns.compiler_options, donate_argnums=0)
         carry = jax.jit(fns.init)(jax.random.PRNGKey(0))
         step = lambda c: update(c)
     carry = jax.block_until_ready(step(carry))[0]  # compile and warm up
@@ -178,7 +180,7 @@ PAIRS = (
     ("EvA-RL (beta 0.01, co-learned)", "A2C (beta 0, no predictor)"),
     ("EvA-RL (beta 0.01, co-learned)", PLAIN),
 )
-PAIR_ROUNDS, PAIR_CHUNK = 10, 4
+PAIR_ROUNDS, PAIR_CHUNK = 20, 8
 PAIR_TARGETS = {PAIRS[0]: ">= 1.0", PAIRS[1]: ">= 1.0", PAIRS[2]: ">= 0.85"}
 
 

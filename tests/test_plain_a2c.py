@@ -5,6 +5,7 @@ run with a frozen predictor at beta 0, whose predictor never acts on it."""
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -12,7 +13,7 @@ from conftest import ROOT
 from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
 from evagate.train.config import TrainConfig
-from evagate.train.driver import config_for_suite
+from evagate.train.driver import _chunk_runner, config_for_suite, initial_states
 from evagate.train.eva_a2c import make_train
 from evagate.train.parts import make_parts
 
@@ -61,3 +62,20 @@ def test_a_run_without_a_predictor_refuses_a_penalty_or_a_fit():
         TrainConfig(beta=0.01, co_learn=False, track_predictor=False)
     with pytest.raises(ValueError, match="track_predictor"):
         TrainConfig(track_predictor=False)  # co-learning by default
+
+
+def test_the_training_loop_updates_its_state_in_place_with_the_same_result():
+    """`run_training`'s update donates the state (no copy of its buffers each update): the state it
+    was given is gone, and what it returns is what the same update gives without donation."""
+    ctx = SuiteContext.build(load_suite(SUITE))
+    config = config_for_suite(ctx, num_envs=16, num_steps=20, beta=0.0, co_learn=False, track_predictor=False)
+    fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
+    state = initial_states(fns, jax.vmap(jax.random.PRNGKey)(jnp.arange(2)))
+    undonated = jax.tree_util.tree_map(jnp.copy, state)
+    run = _chunk_runner(fns, {}, config, None, fns.compiler_options)
+    in_place, _ = run(state, 0, 2)
+    assert all(leaf.is_deleted() for leaf in jax.tree_util.tree_leaves(state))
+    update = jax.jit(jax.vmap(fns.update))
+    for _ in range(2):
+        undonated = update(undonated)[0]
+    jax.tree_util.tree_map(np.testing.assert_array_equal, jax.device_get(in_place), jax.device_get(undonated))

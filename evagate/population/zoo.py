@@ -238,7 +238,7 @@ def train_runs(
         restored, saved = load_checkpoint(checkpoint, state)
         if saved.get("identity") == json.loads(json.dumps(identity)):
             state, done = restored, int(saved["updates"])
-    update = jax.jit(jax.vmap(lambda s: fns.update(s)[0]))
+    update = jax.jit(jax.vmap(lambda s: fns.update(s)[0]), donate_argnums=0)  # in place, as `train` runs it
     stages = _stage_updates(recipe, config.num_updates)
     while done < config.num_updates:
         state = update(state)

@@ -306,9 +306,14 @@ def _chunk_runner(
     hangs first blamed on a scan over updates were the vmapped initializer's QR; see `initial_states`.)"""
     compiled_with = tuple(sorted(options.items()))
     if ("update", compiled_with) not in chunks:  # one jit: a sweep's call (with betas) traces its own program
-        chunks["update", compiled_with] = jax.jit(jax.vmap(fns.update), compiler_options=options)
+        # The state is donated: XLA updates it in place instead of copying every buffer (the
+        # predictor's data among them) into a fresh one each update. Where a host copy still views a
+        # buffer, JAX copies that one instead, so a checkpoint being written is never overwritten.
+        chunks["update", compiled_with] = jax.jit(jax.vmap(fns.update), compiler_options=options, donate_argnums=0)
         if fns.population_round is not None:
-            chunks["population", compiled_with] = jax.jit(jax.vmap(fns.population_round), compiler_options=options)
+            chunks["population", compiled_with] = jax.jit(
+                jax.vmap(fns.population_round), compiler_options=options, donate_argnums=0
+            )
     step = chunks["update", compiled_with]
 
     def run(state: RunnerState, first_update: int, length: int) -> tuple[RunnerState, dict[str, jax.Array]]:
