@@ -179,9 +179,12 @@ PAIRS = (
     ("A2C (beta 0, no predictor)", "reference A2C (PureJaxRL-style, in this file)"),
     ("EvA-RL (beta 0.01, co-learned)", "A2C (beta 0, no predictor)"),
     ("EvA-RL (beta 0.01, co-learned)", PLAIN),
+    (EVERY_10, "A2C (beta 0, no predictor)"),
+    ("A2C (beta 0, no predictor)", "raw stepping"),
+    (PLAIN, "raw stepping"),
 )
 PAIR_ROUNDS, PAIR_CHUNK = 20, 8
-PAIR_TARGETS = {PAIRS[0]: ">= 1.0", PAIRS[1]: ">= 1.0", PAIRS[2]: ">= 0.85"}
+PAIR_TARGETS = {PAIRS[0]: ">= 1.0", PAIRS[1]: ">= 1.0", PAIRS[2]: ">= 0.85", PAIRS[5]: ">= 0.33"}
 
 
 def paired_ratio(env_id: str, case: str, other: str) -> dict:
@@ -222,7 +225,8 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
     eva = results["EvA-RL (beta 0.01, co-learned)"]["steps_per_s"]
     every = results[EVERY_10]["steps_per_s"]
     ratios = (
-        f"EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85; fitted every 10th update: {every / a2c:.2f}); "
+        "From these separate processes (the machine's drift falls on them unevenly; the paired ratios"
+        f" below are the measure): EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85; fitted every 10th update: {every / a2c:.2f}); "
         f"A2C / reference A2C = {a2c / reference:.2f} (target >= 1.0); "
         f"A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33). "
         f"Plain A2C (nothing of the predictor's kept): {plain / reference:.2f}x the reference, "
