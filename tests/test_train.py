@@ -178,6 +178,17 @@ def test_a_damaged_training_checkpoint_is_one_error_not_a_traceback(run, spec, c
     assert {path: path.read_bytes() for path in (out / "checkpoint").rglob("*") if path.is_file()} == before
 
 
+def test_the_compilers_freed_memory_is_released_once_before_the_first_update(run, spec, ctx, tmp_path, monkeypatch):
+    """The update is compiled ahead of the first update and the heap trimmed then, once a run: the
+    compiler's freed memory is not held beside the update's buffers for the whole run."""
+    import evagate.train.driver as driver
+
+    events = []
+    monkeypatch.setattr(driver, "release_freed_heap", lambda: events.append("released") or True)
+    run_training(spec, ctx, tmp_path / "released", stop_after=3, on_progress=lambda *_: events.append("chunk"))
+    assert events[0] == "released" and events.count("released") == 1 and "chunk" in events
+
+
 def test_resume_after_the_gate_was_retuned(run, spec, ctx, tmp_path):
     """The same suite with another threshold (another suite hash, the same protocol) resumes."""
     import shutil

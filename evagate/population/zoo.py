@@ -59,6 +59,7 @@ from evagate.population.manifest import (
     write_manifest,
 )
 from evagate.runtime.atomic import exclusive_lock
+from evagate.runtime.memory import release_freed_heap
 
 RUNS_PER_BATCH = 4
 
@@ -239,6 +240,8 @@ def train_runs(
         if saved.get("identity") == json.loads(json.dumps(identity)):
             state, done = restored, int(saved["updates"])
     update = jax.jit(jax.vmap(lambda s: fns.update(s)[0]), donate_argnums=0)  # in place, as `train` runs it
+    update.lower(state).compile()  # as `train` does: compiled first, the compiler's freed memory returned
+    release_freed_heap()
     stages = _stage_updates(recipe, config.num_updates)
     while done < config.num_updates:
         state = update(state)

@@ -25,6 +25,7 @@ from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.evaluation.measure import SuiteContext
 from evagate.evaluation.rollouts import require_jittable
 from evagate.runtime.atomic import write_text_atomic
+from evagate.runtime.memory import release_freed_heap
 from evagate.train.artifacts import sweep_summary, write_learning_curves, write_seed_bundle
 from evagate.train.config import TrainConfig, TrainSpec
 from evagate.train.eva_a2c import TrainFns, make_train
@@ -78,7 +79,7 @@ def config_for_suite(ctx: SuiteContext, **overrides: Any) -> TrainConfig:
 
 # Compiled training functions, shared by every run of one process with the same configuration
 # and suite protocol (so a resumed run, or a test, does not compile again).
-_COMPILED: dict[tuple, tuple[TrainFns, dict[Any, Callable]]] = {}
+_COMPILED: dict[tuple, tuple[TrainFns, dict[Any, jax.stages.Wrapped]]] = {}
 
 
 def clear_compiled_updates() -> None:
@@ -86,7 +87,9 @@ def clear_compiled_updates() -> None:
     _COMPILED.clear()
 
 
-def train_fns(spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None) -> tuple[TrainFns, dict[Any, Callable]]:
+def train_fns(
+    spec: TrainSpec, ctx: SuiteContext, frozen: Bundle | None
+) -> tuple[TrainFns, dict[Any, jax.stages.Wrapped]]:
     require_jittable(ctx.deployment, "evagate train", str(ctx.loaded.path), "deployment.env")
     require_jittable(ctx.assessment, "evagate train", str(ctx.loaded.path), "assessment.env")
     cache_key = (spec.config, ctx.loaded.protocol_sha256, frozen.sha256 if frozen else None)
@@ -299,7 +302,11 @@ def _resumed(out: Path, resume: bool, state: RunnerState, run_json: dict[str, An
 
 
 def _chunk_runner(
-    fns: TrainFns, chunks: dict[Any, Callable], config: TrainConfig, betas: jax.Array | None, options: dict[str, Any]
+    fns: TrainFns,
+    chunks: dict[Any, jax.stages.Wrapped],
+    config: TrainConfig,
+    betas: jax.Array | None,
+    options: dict[str, Any],
 ) -> Callable[[RunnerState, int, int], tuple[RunnerState, dict[str, jax.Array]]]:
     """`run(state, first_update, length)`: one jitted, seed-vmapped update called `length` times, so
     each update's metrics reach the host and a checkpoint can fall between any two. (The XLA:CPU
@@ -315,8 +322,21 @@ def _chunk_runner(
                 jax.vmap(fns.population_round), compiler_options=options, donate_argnums=0
             )
     step = chunks["update", compiled_with]
+    compiled = False
+
+    def compile_first(state: RunnerState) -> None:
+        # Compiled ahead of the first update (the jitted functions keep the executables), then the
+        # compiler's freed memory is returned, so the update's buffers do not sit beside it.
+        nonlocal compiled
+        (step.lower(state) if betas is None else step.lower(state, betas)).compile()
+        if fns.population_round is not None:
+            chunks["population", compiled_with].lower(state).compile()
+        release_freed_heap()
+        compiled = True
 
     def run(state: RunnerState, first_update: int, length: int) -> tuple[RunnerState, dict[str, jax.Array]]:
+        if not compiled:
+            compile_first(state)
         history = []
         for index in range(first_update, first_update + length):
             if fns.population_round is not None and is_population_update(config, index):
