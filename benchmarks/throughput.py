@@ -5,7 +5,9 @@
 Each case runs in its own process (so peak RSS is its own): raw environment stepping with random
 actions (the same batch: 64 envs x 100 steps, automatic resets), a PureJaxRL-style reference A2C
 written in this file (`reference_a2c`: the same network, loss and optimizer in one small jitted
-update, a floor), A2C (beta = 0, no predictor updates: the predictor's bookkeeping still runs),
+update, a floor), the reference with PureJaxRL's episode statistics (what its `LogWrapper` keeps
+each step and its `ppo.py` returns as the metric), A2C (beta = 0, no predictor updates: the
+predictor's bookkeeping still runs),
 plain A2C (`TrainConfig.track_predictor` False: no assessment rollouts, pairs, buffer or predictor
 error, as a zoo trains), A2C with the co-learned predictor
 (beta = 0), EvA-RL (beta = 0.01, co-learned), and EvA-RL with the predictor fitted on every 10th
@@ -39,9 +41,11 @@ from _common import alternating_seconds, timed, write_text  # noqa: E402
 
 RESULTS = RESULTS_DIR / "throughput.md"
 PLAIN = "plain A2C (no predictor: no assessment, pairs or buffer)"
+LOGGED = "reference A2C + PureJaxRL's episode statistics (its LogWrapper)"
 CASES = {
     "raw stepping": None,
     "reference A2C (PureJaxRL-style, in this file)": "reference",
+    LOGGED: "reference with episode statistics",
     "A2C (beta 0, no predictor)": dict(beta=0.0, predictor_updates=0),
     PLAIN: dict(beta=0.0, co_learn=False, track_predictor=False),
     "A2C (beta 0, co-learned predictor)": dict(beta=0.0),
@@ -51,11 +55,14 @@ EVERY_10 = "EvA-RL, predictor fitted every 10th update"
 CASES[EVERY_10] = dict(beta=0.01, predictor_every=10)  # not the paper's setting: train --predictor-every 10
 
 
-def reference_a2c(env, env_params, config):
+def reference_a2c(env, env_params, config, episode_statistics: bool = False):
     """A2C as PureJaxRL writes it, as a floor: the same network (evagate's MinAtar actor-critic),
     loss (advantages standardized, value 0.5, entropy 0.01, GAE 0.95, gamma 0.99) and optimizer
     (clip 0.5, Adam 5e-3), 64 envs x 100 steps with automatic resets, in one small jitted update,
-    and nothing else: no episode bookkeeping, pairing, assessment or metrics."""
+    and nothing else: no episode bookkeeping, pairing, assessment or metrics. With
+    `episode_statistics`, each step also keeps what PureJaxRL's `LogWrapper` keeps (each env's
+    running return and length, those of its last finished episode) and the update returns them
+    for every step, as PureJaxRL's `ppo.py` returns its trajectory's info as the update's metric."""
     import jax
     import jax.numpy as jnp
     import optax
@@ -68,9 +75,26 @@ def reference_a2c(env, env_params, config):
     tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr, eps=1e-5))
     params = policy.init(jax.random.PRNGKey(0))
     obs, state = jax.vmap(lambda k: env.reset(k, limited))(jax.random.split(jax.random.PRNGKey(1), n))
+    # running return and length, last finished return and length (four buffers: the carry is donated)
+    statistics0 = tuple(jnp.zeros(n, jnp.float32) for _ in range(4))
+
+    def log_step(statistics, reward, done):
+        returns, lengths, finished_returns, finished_lengths = statistics
+        returns, lengths, done = returns + reward, lengths + 1, done.astype(jnp.float32)
+        kept = (
+            returns * (1 - done),
+            lengths * (1 - done),
+            finished_returns * (1 - done) + returns * done,
+            finished_lengths * (1 - done) + lengths * done,
+        )
+        return kept, {
+            "returned_episode_returns": kept[2],
+            "returned_episode_lengths": kept[3],
+            "returned_episode": done,
+        }
 
     def env_step(carry, key):
-        params, obs, state = carry
+        params, obs, state, statistics = carry
         act_key, step_key, reset_key = jax.random.split(key, 3)
         logits, value = policy.logits_and_value(params, obs)
         action = jax.random.categorical(act_key, logits)
@@ -80,13 +104,16 @@ def reference_a2c(env, env_params, config):
         pick = lambda r, s: jnp.where(done.reshape(done.shape + (1,) * (s.ndim - 1)), r, s)
         next_obs = pick(reset_obs, out.obs)
         next_state = jax.tree_util.tree_map(pick, reset_state, out.state)
-        return (params, next_obs, next_state), (obs, action, out.reward, out.terminated, done, value)
+        info = {}
+        if episode_statistics:
+            statistics, info = log_step(statistics, out.reward, done)
+        return (params, next_obs, next_state, statistics), (obs, action, out.reward, out.terminated, done, value, info)
 
     def update(carry):
-        params, opt, obs, state, key = carry
+        params, opt, obs, state, statistics, key = carry
         key, rollout_key = jax.random.split(key)
-        (_, obs, state), (b_obs, b_act, b_rew, b_term, b_done, b_val) = jax.lax.scan(
-            env_step, (params, obs, state), jax.random.split(rollout_key, t)
+        (_, obs, state, statistics), (b_obs, b_act, b_rew, b_term, b_done, b_val, info) = jax.lax.scan(
+            env_step, (params, obs, state, statistics), jax.random.split(rollout_key, t)
         )
         last_value = policy.value(params, obs)
 
@@ -111,10 +138,10 @@ def reference_a2c(env, env_params, config):
 
         grads = jax.grad(loss)(params)
         updates, opt = tx.update(grads, opt, params)
-        return (optax.apply_updates(params, updates), opt, obs, state, key), None
+        return (optax.apply_updates(params, updates), opt, obs, state, statistics, key), info
 
     step = jax.jit(update, donate_argnums=0)  # in place, as PureJaxRL's scan over updates runs it
-    return step, (params, tx.init(params), obs, state, jax.random.PRNGKey(2))
+    return step, (params, tx.init(params), obs, state, statistics0, jax.random.PRNGKey(2))
 
 
 def build_step(env_id: str, case: str):
@@ -131,8 +158,8 @@ def build_step(env_id: str, case: str):
     _, states = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(jax.random.PRNGKey(0), 5))
     config = TrainConfig()
     n, t = config.num_envs, config.num_steps
-    if CASES[case] == "reference":
-        step, carry = reference_a2c(env, params, config)
+    if CASES[case] in ("reference", "reference with episode statistics"):
+        step, carry = reference_a2c(env, params, config, episode_statistics=CASES[case] != "reference")
     elif CASES[case] is None:
         limited = env.with_time_limit(params, config.deployment_horizon)
 
@@ -176,6 +203,7 @@ def measure(env_id: str, case: str, updates: int) -> dict:
 # speed varied by up to 1.4x within minutes here).
 PAIRS = (
     (PLAIN, "reference A2C (PureJaxRL-style, in this file)"),
+    (PLAIN, LOGGED),
     ("A2C (beta 0, no predictor)", "reference A2C (PureJaxRL-style, in this file)"),
     ("EvA-RL (beta 0.01, co-learned)", "A2C (beta 0, no predictor)"),
     ("EvA-RL (beta 0.01, co-learned)", PLAIN),
@@ -184,7 +212,7 @@ PAIRS = (
     (PLAIN, "raw stepping"),
 )
 PAIR_ROUNDS, PAIR_CHUNK = 20, 8
-PAIR_TARGETS = {PAIRS[0]: ">= 1.0", PAIRS[1]: ">= 1.0", PAIRS[2]: ">= 0.85", PAIRS[5]: ">= 0.33"}
+PAIR_TARGETS = {PAIRS[0]: ">= 1.0", PAIRS[2]: ">= 1.0", PAIRS[3]: ">= 0.85", PAIRS[6]: ">= 0.33"}
 
 
 def paired_ratio(env_id: str, case: str, other: str) -> dict:
@@ -220,6 +248,7 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
     }
     raw = results["raw stepping"]["steps_per_s"]
     reference = results["reference A2C (PureJaxRL-style, in this file)"]["steps_per_s"]
+    logged = results[LOGGED]["steps_per_s"]
     a2c = results["A2C (beta 0, no predictor)"]["steps_per_s"]
     plain = results[PLAIN]["steps_per_s"]
     eva = results["EvA-RL (beta 0.01, co-learned)"]["steps_per_s"]
@@ -230,7 +259,8 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
         f"A2C / reference A2C = {a2c / reference:.2f} (target >= 1.0); "
         f"A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33). "
         f"Plain A2C (nothing of the predictor's kept): {plain / reference:.2f}x the reference, "
-        f"{plain / raw:.2f}x raw stepping; EvA-RL / plain A2C = {eva / plain:.2f}."
+        f"{plain / raw:.2f}x raw stepping, {plain / logged:.2f}x the reference with episode statistics; "
+        f"EvA-RL / plain A2C = {eva / plain:.2f}."
     )
     print(ratios)
     paired = []
