@@ -62,7 +62,8 @@ def reference_a2c(env, env_params, config, episode_statistics: bool = False):
     and nothing else: no episode bookkeeping, pairing, assessment or metrics. With
     `episode_statistics`, each step also keeps what PureJaxRL's `LogWrapper` keeps (each env's
     running return and length, those of its last finished episode) and the update returns them
-    for every step, as PureJaxRL's `ppo.py` returns its trajectory's info as the update's metric."""
+    for every step, as PureJaxRL's `ppo.py` returns its trajectory's info as the update's metric
+    (its counters float32, and no global step counter: nothing that changes its speed)."""
     import jax
     import jax.numpy as jnp
     import optax

@@ -56,6 +56,11 @@ SCRIPT = textwrap.dedent("""
     for devices in (1, 2):
         run_training(one, ctx, out / f"one-d{devices}", devices=devices)
         env_rows[devices] = [json.loads(line) for line in (out / f"one-d{devices}" / "metrics.jsonl").read_text().splitlines()]
+    # Programs compiled per jitted update: on devices, its outputs keep the inputs' layout, so the
+    # update compiles once and runs in place.
+    from evagate.train import driver
+    compiles = [[key[1][1] is not None, jitted._cache_size()]
+                for _, chunks in driver._COMPILED.values() for key, jitted in chunks.items()]
     try:
         run_training(TrainSpec(config=config, seed=0, num_seeds=3), ctx, out / "odd", devices=2)
         refused = ""
@@ -66,7 +71,7 @@ SCRIPT = textwrap.dedent("""
                       "losses": [[r["loss"] for r in rows] for rows in (rows1, rows2)],
                       "penalty_active": any(r["penalty_active"] for r in rows2), "refused": refused,
                       "env_returns": [[r["episodic_return"] for r in env_rows[d]] for d in (1, 2)],
-                      "env_losses": [[r["loss"] for r in env_rows[d]] for d in (1, 2)]}))
+                      "env_losses": [[r["loss"] for r in env_rows[d]] for d in (1, 2)], "compiles": compiles}))
 """)
 
 
@@ -88,6 +93,8 @@ def test_two_cpu_devices_give_the_single_device_run(tmp_path):
     # (measured: 1.5e-7 with the tests' XLA flags, 2.2e-7 with XLA's defaults).
     assert outcome["param_gap"] < 1e-5, outcome["param_gap"]
     assert "cannot be split evenly over 2 devices" in outcome["refused"]
+    # Seeds split, and one seed's environments split: each sharded update compiled exactly once.
+    assert sorted(count for sharded, count in outcome["compiles"] if sharded) == [1, 1], outcome["compiles"]
     # Environments split over the devices: XLA partitions the update, and the losses agree to 1e-4.
     env_single, env_sharded = outcome["env_returns"]
     assert env_single == env_sharded and len(env_single) == 12

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from evagate.runtime.memory import release_freed_heap
+from evagate.runtime.memory import _malloc_trim, release_freed_heap
 
 BLOCK = 32 * 1024  # below glibc's mmap threshold: taken from the heap, not mapped on its own
 BLOCKS = 4096  # 128 MB in all
@@ -18,7 +18,9 @@ def resident_mb() -> float:
         return next(int(line.split()[1]) for line in status if line.startswith("VmRSS")) / 1024
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's heap and /proc are Linux's")
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or _malloc_trim() is None, reason="glibc's heap and Linux's /proc"
+)
 def test_the_free_pages_inside_a_fragmented_heap_are_returned():
     libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
     libc.malloc.restype = ctypes.c_void_p

@@ -178,15 +178,31 @@ def test_a_damaged_training_checkpoint_is_one_error_not_a_traceback(run, spec, c
     assert {path: path.read_bytes() for path in (out / "checkpoint").rglob("*") if path.is_file()} == before
 
 
-def test_the_compilers_freed_memory_is_released_once_before_the_first_update(run, spec, ctx, tmp_path, monkeypatch):
-    """The update is compiled ahead of the first update and the heap trimmed then, once a run: the
-    compiler's freed memory is not held beside the update's buffers for the whole run."""
+def test_the_update_compiles_before_the_freed_memory_is_released_and_never_after(spec, ctx, tmp_path, monkeypatch):
+    """The update is compiled ahead of the first update and the heap trimmed then, once a run, so
+    the compiler's freed memory is not held beside the update's buffers; nothing compiles the
+    update again after the trim."""
+    import logging
+
     import evagate.train.driver as driver
 
     events = []
+
+    class Compiles(logging.Handler):
+        def emit(self, record):
+            if record.getMessage().startswith("Finished XLA compilation of jit(update)"):
+                events.append("compiled")
+
     monkeypatch.setattr(driver, "release_freed_heap", lambda: events.append("released") or True)
-    run_training(spec, ctx, tmp_path / "released", stop_after=3, on_progress=lambda *_: events.append("chunk"))
-    assert events[0] == "released" and events.count("released") == 1 and "chunk" in events
+    handler, jax_logger = Compiles(), logging.getLogger("jax")
+    jax_logger.addHandler(handler)
+    own = replace(spec, config=replace(spec.config, predictor_layers=1))  # a program of its own, compiled here
+    try:
+        with jax.log_compiles(True):
+            run_training(own, ctx, tmp_path / "released", stop_after=3, on_progress=lambda *_: events.append("chunk"))
+    finally:
+        jax_logger.removeHandler(handler)
+    assert events[:2] == ["compiled", "released"] and events[2:] == ["chunk"] * (len(events) - 2), events
 
 
 def test_resume_after_the_gate_was_retuned(run, spec, ctx, tmp_path):

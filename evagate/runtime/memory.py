@@ -1,6 +1,6 @@
 """Returning freed heap memory to the operating system.
 
-Compiling a large XLA program allocates and frees about a gigabyte of small blocks on the host;
+Compiling a large XLA program allocates and frees most of a gigabyte of small blocks on the host;
 glibc keeps freed blocks in its heap for reuse, so a training process would otherwise hold that
 memory for its whole run and the first update's buffers would be allocated beside it.
 """

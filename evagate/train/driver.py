@@ -307,40 +307,47 @@ def _chunk_runner(
     config: TrainConfig,
     betas: jax.Array | None,
     options: dict[str, Any],
+    layout: Layout | None = None,
 ) -> Callable[[RunnerState, int, int], tuple[RunnerState, dict[str, jax.Array]]]:
     """`run(state, first_update, length)`: one jitted, seed-vmapped update called `length` times, so
     each update's metrics reach the host and a checkpoint can fall between any two. (The XLA:CPU
-    hangs first blamed on a scan over updates were the vmapped initializer's QR; see `initial_states`.)"""
-    compiled_with = tuple(sorted(options.items()))
-    if ("update", compiled_with) not in chunks:  # one jit: a sweep's call (with betas) traces its own program
+    hangs first blamed on a scan over updates were the vmapped initializer's QR; see `initial_states`.)
+    `layout`: the devices the state lies on (None: one device)."""
+    key = (tuple(sorted(options.items())), layout)  # one jit each: a sweep's call (with betas) traces its own
+    jitted: dict[str, jax.stages.Wrapped] = {}
+
+    def compile_first(state: RunnerState) -> None:
         # The state is donated: XLA updates it in place instead of copying every buffer (the
         # predictor's data among them) into a fresh one each update. Where a host copy still views a
         # buffer, JAX copies that one instead, so a checkpoint being written is never overwritten.
-        chunks["update", compiled_with] = jax.jit(jax.vmap(fns.update), compiler_options=options, donate_argnums=0)
-        if fns.population_round is not None:
-            chunks["population", compiled_with] = jax.jit(
-                jax.vmap(fns.population_round), compiler_options=options, donate_argnums=0
-            )
-    step = chunks["update", compiled_with]
-    compiled = False
-
-    def compile_first(state: RunnerState) -> None:
+        # Laid out over devices, the outputs keep the inputs' layout (XLA may pick an equivalent
+        # one that is not equal, and the update would compile again).
+        parts: dict[str, Callable | None] = {"update": fns.update, "population": fns.population_round}
+        for name, function in parts.items():
+            if function is None:
+                continue
+            if (name, key) not in chunks:
+                out: Any = None  # one device: XLA's choice
+                if layout is not None:
+                    out = (layout.of_state(state), layout.cells) if name == "update" else layout.of_state(state)
+                sharded = {} if out is None else {"out_shardings": out}
+                chunks[name, key] = jax.jit(jax.vmap(function), compiler_options=options, donate_argnums=0, **sharded)
+            jitted[name] = chunks[name, key]
         # Compiled ahead of the first update (the jitted functions keep the executables), then the
         # compiler's freed memory is returned, so the update's buffers do not sit beside it.
-        nonlocal compiled
-        (step.lower(state) if betas is None else step.lower(state, betas)).compile()
-        if fns.population_round is not None:
-            chunks["population", compiled_with].lower(state).compile()
+        (jitted["update"].lower(state) if betas is None else jitted["update"].lower(state, betas)).compile()
+        if "population" in jitted:
+            jitted["population"].lower(state).compile()
         release_freed_heap()
-        compiled = True
 
     def run(state: RunnerState, first_update: int, length: int) -> tuple[RunnerState, dict[str, jax.Array]]:
-        if not compiled:
+        if not jitted:
             compile_first(state)
+        step = jitted["update"]
         history = []
         for index in range(first_update, first_update + length):
-            if fns.population_round is not None and is_population_update(config, index):
-                state = chunks["population", compiled_with](state)
+            if "population" in jitted and is_population_update(config, index):
+                state = jitted["population"](state)
             state, metrics = step(state) if betas is None else step(state, betas)
             jax.block_until_ready(state)  # one execution in flight at a time (see above)
             history.append(metrics)
@@ -410,7 +417,7 @@ def run_training(
     total = spec.config.num_updates
     last = min(total, stop_after) if stop_after is not None else total
     options = fns.compiler_options if compiler_options is None else compiler_options
-    run_chunk = _chunk_runner(fns, chunks, spec.config, betas, options)
+    run_chunk = _chunk_runner(fns, chunks, spec.config, betas, options, layout)
     host_state = None
     while done_updates < last:
         length = min(spec.checkpoint_every, last - done_updates)
