@@ -5,7 +5,7 @@
 Each configuration trains in its own process (JAX fixes its device count at start-up; this 2-core
 CPU is split into two XLA host devices with `--xla_force_host_platform_device_count=2`): EvA-RL
 (beta 0.01, co-learned, the paper's 64 envs x 100 steps) for `--updates` updates after one warm-up
-chunk that absorbs compilation. It reports env-steps/s over all seeds, the process's peak RSS and its RSS at the end.
+chunk that absorbs compilation. It reports env-steps/s over all seeds, the process's peak RSS and its RSS at the last checkpoint.
 `--five-seeds` adds the target run, 5 vmapped seeds on one device, and extrapolates it to
 5 x 10M steps (target: <= 12 minutes within 2 GB). Writes benchmarks/results/devices.md.
 """
@@ -36,14 +36,16 @@ ctx = SuiteContext.build(load_suite(f"suites/{game}.yaml"))
 warmup = 5
 config = config_for_suite(ctx, beta=0.01, total_timesteps=64 * 100 * (warmup + updates))
 spec = TrainSpec(config=config, seed=0, num_seeds=seeds, checkpoint_every=warmup)
-marks = []  # (updates done, time) at every checkpoint; the first chunk holds the compilation
-run_training(spec, ctx, out, devices=devices, on_progress=lambda done, total, rows: marks.append((done, time.perf_counter())))
-(first_done, first_t), (last_done, last_t) = marks[0], marks[-1]
+def resident_mb():
+    return next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmRSS")) / 1024
+marks = []  # (updates done, time, RSS) at every checkpoint; the first chunk holds the compilation
+run_training(spec, ctx, out, devices=devices,
+             on_progress=lambda done, total, rows: marks.append((done, time.perf_counter(), resident_mb())))
+(first_done, first_t, _), (last_done, last_t, resident) = marks[0], marks[-1]
 elapsed = last_t - first_t
-resident = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmRSS")) / 1024
 steps = (last_done - first_done) * config.num_envs * config.num_steps * seeds
 print(json.dumps({"steps_per_s": steps / elapsed, "elapsed_s": elapsed,
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "end_rss_mb": resident,
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "last_checkpoint_rss_mb": resident,
                   "devices": len(jax.devices())}))
 """
 
@@ -82,16 +84,16 @@ def main() -> None:
         "EvA-RL, beta 0.01, co-learned predictor, 64 envs x 100 steps; timed from the end of the first 5-update",
         "chunk (which holds the compilation) to the last checkpoint, checkpoints included.",
         "",
-        "Peak RSS is set by the update's compilation; the RSS at the end of the run is what training holds",
+        "Peak RSS is set by the update's compilation; the RSS at the last checkpoint is what training holds",
         "once the compiler's freed memory is returned.",
         "",
-        "| run | env-steps/s (all seeds) | / first row | peak RSS (MB) | RSS at the end (MB) |",
+        "| run | env-steps/s (all seeds) | / first row | peak RSS (MB) | RSS at the last checkpoint (MB) |",
         "| --- | --- | --- | --- | --- |",
     ]
     for name, row in rows:
         lines.append(
             f"| {name} | {row['steps_per_s']:,.0f} | {row['steps_per_s'] / base:.2f} | {row['peak_rss_mb']:,.0f} "
-            f"| {row['end_rss_mb']:,.0f} |"
+            f"| {row['last_checkpoint_rss_mb']:,.0f} |"
         )
     if args.five_seeds:
         five = rows[-1][1]
