@@ -20,7 +20,8 @@ the machine falls on every case alike; each case's median is reported, beside it
 Across processes the same case's speed drifts (up to 1.4x within minutes on the 2-core CPU), so the
 ratios the targets name are also measured paired: both updates compiled in one process and timed
 in alternating chunks (`paired_ratio`), the median of the rounds' ratios.
-Prints env-steps/s (after compilation), peak RSS, and the ratios beside their targets
+Beside the times, XLA's cost analysis of each A2C case's compiled update (MFLOP, bytes accessed)
+says how much work each does. Prints env-steps/s (after compilation), peak RSS, and the ratios beside their targets
 (EvA-RL >= 0.85x A2C; A2C >= 1.0x the reference and >= 0.33x raw), and writes
 benchmarks/results/throughput.md (Asterix and Breakout unless --env is given).
 """
@@ -182,9 +183,24 @@ def build_step(env_id: str, case: str):
         # as `evagate train` compiles it: its XLA options, the state donated
         update = jax.jit(fns.update, compiler_options=fns.compiler_options, donate_argnums=0)
         carry = jax.jit(fns.init)(jax.random.PRNGKey(0))
-        step = lambda c: update(c)
+        step = update
     carry = jax.block_until_ready(step(carry))[0]  # compile and warm up
     return step, carry
+
+
+# The A2C updates whose work XLA's cost analysis compares (the same network, loss and batch).
+COSTED = ("reference A2C (PureJaxRL-style, in this file)", LOGGED, PLAIN, "A2C (beta 0, no predictor)")
+
+
+def update_costs(env_id: str) -> dict:
+    """XLA's cost analysis of one compiled update of each COSTED case -> {case: (MFLOP, MB accessed)}."""
+    costs = {}
+    for case in COSTED:
+        step, carry = build_step(env_id, case)
+        analysis = step.lower(carry).compile().cost_analysis()
+        analysis = analysis[0] if isinstance(analysis, list) else analysis
+        costs[case] = (analysis.get("flops", 0.0) / 1e6, analysis.get("bytes accessed", 0.0) / 1e6)
+    return costs
 
 
 def measure(env_id: str, case: str, updates: int) -> dict:
@@ -277,6 +293,14 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
         target = PAIR_TARGETS.get((case, other), "-")
         paired.append(f"| {case} / {other} | {r['median']:.2f} | {r['low']:.2f} - {r['high']:.2f} | {target} |")
         print(f"{env_id} paired: {case} / {other} = {r['median']:.2f} ({r['low']:.2f} - {r['high']:.2f})")
+    out = subprocess.run(
+        [sys.executable, __file__, "--env", env_id, "--costs"],
+        capture_output=True,
+        text=True,
+        stdin=subprocess.DEVNULL,
+        check=True,
+    )
+    costs = json.loads(out.stdout.strip().splitlines()[-1])
     return [
         f"## {env_id}",
         "",
@@ -295,6 +319,12 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
         "| --- | ---: | ---: | ---: |",
         *paired,
         "",
+        "The work of one A2C update, from XLA's cost analysis of the compiled program:",
+        "",
+        "| case | MFLOP | MB accessed |",
+        "| --- | ---: | ---: |",
+        *[f"| {case} | {flops:,.0f} | {mb:,.1f} |" for case, (flops, mb) in costs.items()],
+        "",
     ]
 
 
@@ -305,10 +335,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--case", help=argparse.SUPPRESS)
     parser.add_argument("--pair", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--costs", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     envs = args.env or ["gymnax:Asterix-MinAtar", "gymnax:Breakout-MinAtar"]
     if args.case:
         print(json.dumps(measure(envs[0], args.case, args.updates)))
+        return
+    if args.costs:
+        print(json.dumps(update_costs(envs[0])))
         return
     if args.pair is not None:
         print(json.dumps(paired_ratio(envs[0], *PAIRS[args.pair])))
