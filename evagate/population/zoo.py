@@ -59,7 +59,6 @@ from evagate.population.manifest import (
     write_manifest,
 )
 from evagate.runtime.atomic import exclusive_lock
-from evagate.runtime.memory import release_freed_heap
 
 RUNS_PER_BATCH = 4
 
@@ -225,7 +224,14 @@ def train_runs(
     parameters at each stage to `on_stage(seed, stage, params)`. With `checkpoint`, the whole
     training state is saved there after each stage and a rerun continues from it, bit-identically:
     a killed build loses at most one stage of training."""
-    from evagate.train.driver import CHECKPOINT, config_for_suite, initial_states, load_checkpoint, save_checkpoint
+    from evagate.train.driver import (
+        CHECKPOINT,
+        compile_then_release,
+        config_for_suite,
+        initial_states,
+        load_checkpoint,
+        save_checkpoint,
+    )
     from evagate.train.eva_a2c import make_train
 
     require_jittable(ctx.deployment, "evagate zoo", str(ctx.loaded.path), "deployment.env")
@@ -240,8 +246,7 @@ def train_runs(
         if saved.get("identity") == json.loads(json.dumps(identity)):
             state, done = restored, int(saved["updates"])
     update = jax.jit(jax.vmap(lambda s: fns.update(s)[0]), donate_argnums=0)  # in place, as `train` runs it
-    update.lower(state).compile()  # as `train` does: compiled first, the compiler's freed memory returned
-    release_freed_heap()
+    compile_then_release(update.lower(state))  # as `train` does
     stages = _stage_updates(recipe, config.num_updates)
     while done < config.num_updates:
         state = update(state)

@@ -301,6 +301,14 @@ def _resumed(out: Path, resume: bool, state: RunnerState, run_json: dict[str, An
     return state, int(progress["updates"])
 
 
+def compile_then_release(*programs: jax.stages.Lowered) -> None:
+    """Compile each program ahead of its first call (its jitted function keeps the executable),
+    then return the compiler's freed memory, so the buffers of the run do not sit beside it."""
+    for program in programs:
+        program.compile()
+    release_freed_heap()
+
+
 def _chunk_runner(
     fns: TrainFns,
     chunks: dict[Any, jax.stages.Wrapped],
@@ -333,12 +341,9 @@ def _chunk_runner(
                 sharded = {} if out is None else {"out_shardings": out}
                 chunks[name, key] = jax.jit(jax.vmap(function), compiler_options=options, donate_argnums=0, **sharded)
             jitted[name] = chunks[name, key]
-        # Compiled ahead of the first update (the jitted functions keep the executables), then the
-        # compiler's freed memory is returned, so the update's buffers do not sit beside it.
-        (jitted["update"].lower(state) if betas is None else jitted["update"].lower(state, betas)).compile()
-        if "population" in jitted:
-            jitted["population"].lower(state).compile()
-        release_freed_heap()
+        update_args = (state,) if betas is None else (state, betas)
+        population = [jitted["population"].lower(state)] if "population" in jitted else []
+        compile_then_release(jitted["update"].lower(*update_args), *population)
 
     def run(state: RunnerState, first_update: int, length: int) -> tuple[RunnerState, dict[str, jax.Array]]:
         if not jitted:
