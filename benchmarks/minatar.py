@@ -138,9 +138,9 @@ def run_cell(
         "lr": spec.config.lr,
         "final_return": final_return,
         "full_episode_return": float(full_episode_return),
-        "predictor_mae": float(np.mean(np.abs(predicted - truth))),
+        "predictor_mae": None if bundle.predictor is None else float(np.mean(np.abs(predicted - truth))),
         "j_true": float(truth.mean()),
-        "j_hat": float(predicted.mean()),
+        "j_hat": None if bundle.predictor is None else float(predicted.mean()),
         "steps_per_s": (spec.config.num_updates - resumed_at) * spec.config.num_envs * spec.config.num_steps / elapsed,
         "bundle": os.path.relpath(bundle_path, ROOT),
         "commit": git_commit(),
@@ -185,7 +185,7 @@ def monte_carlo_truth(bundle, ctx, behaviour, key):
 
 def rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key, states: int, rollouts: int):
     """Discounted deployment returns `[states, rollouts]` from `states` start states s_D ~ mu_D, and
-    psi(s_D; Xi_A) `[states]` for them (Xi_A: `behaviour`'s assessment returns)."""
+    psi(s_D; Xi_A) `[states]` for them (Xi_A: `behaviour`'s assessment returns; NaN without a predictor)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -199,6 +199,8 @@ def rollouts_and_predictions(bundle, ctx, behaviour, reset_key, rollout_key, sta
     # Rollouts from a given state are what an assessment is; the deployment horizon makes it V(s_D).
     fn = assessment_fn(env, bundle.policy, d.horizon, d.gamma, rollouts)
     query_obs, returns = fn(bundle.policy_params, env.with_time_limit(params, d.horizon), start_states, rollout_key)
+    if bundle.predictor is None:  # a run without predictor data (beta 0, no predictor updates)
+        return np.asarray(returns), np.full(states, np.nan)
     xi = jnp.asarray(behaviour.returns.mean(axis=1))
     predicted = predicted_values_fn(bundle.predictor)(
         bundle.predictor_params, jnp.asarray(behaviour.start_obs), xi, jnp.asarray(query_obs)

@@ -4,16 +4,19 @@ run with a frozen predictor at beta 0, whose predictor never acts on it."""
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from conftest import ROOT
+from evagate.bundle import load_bundle
 from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
 from evagate.train.config import TrainConfig
-from evagate.train.driver import _chunk_runner, config_for_suite, initial_states
+from evagate.train.driver import TrainSpec, _chunk_runner, config_for_suite, initial_states, run_training
 from evagate.train.eva_a2c import make_train
 from evagate.train.parts import make_parts
 
@@ -79,3 +82,32 @@ def test_the_training_loop_updates_its_state_in_place_with_the_same_result():
     for _ in range(2):
         undonated = update(undonated)[0]
     jax.tree_util.tree_map(np.testing.assert_array_equal, jax.device_get(in_place), jax.device_get(undonated))
+
+
+def test_a2c_without_predictor_updates_keeps_no_predictor_data_and_ships_the_policy_alone(tmp_path):
+    """At beta 0 with no predictor updates nothing reads Xi_A, the pairs or the buffers: the run is
+    plain A2C (the same policy, bit for bit, as `track_predictor` False) and its bundle is the
+    policy alone, not an unfitted predictor with a calibration."""
+    ctx = SuiteContext.build(load_suite(SUITE))
+    common = dict(num_envs=16, num_steps=20, beta=0.0, predictor_layers=1, total_timesteps=16 * 20 * 3)
+    unused = config_for_suite(ctx, predictor_updates=0, warmup_samples=16, **common)
+    plain = config_for_suite(ctx, co_learn=False, track_predictor=False, **common)
+    assert not unused.keeps_predictor_data and not plain.keeps_predictor_data
+    [unused_path] = run_training(TrainSpec(config=unused, seed=3), ctx, tmp_path / "unused")
+    [plain_path] = run_training(TrainSpec(config=plain, seed=3), ctx, tmp_path / "plain")
+    bundle, reference = load_bundle(unused_path), load_bundle(plain_path)
+    assert bundle.metadata.bundle_kind == "policy" and bundle.predictor is None
+    assert bundle.metadata.calibration is None
+    jax.tree_util.tree_map(np.testing.assert_array_equal, bundle.policy_params, reference.policy_params)
+    rows = [json.loads(line) for line in (tmp_path / "unused" / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 3
+    assert all(r["buffer_pairs"] == 0 and not r["predictor_active"] and np.isnan(r["predictor_mae"]) for r in rows)
+
+
+def test_only_a_run_that_reads_its_predictor_keeps_its_data():
+    assert TrainConfig().keeps_predictor_data  # EvA-RL
+    assert TrainConfig(beta=0.0).keeps_predictor_data  # A2C beside a co-learned predictor
+    assert TrainConfig(beta=0.01, predictor_updates=0).keeps_predictor_data  # the penalty reads it
+    assert TrainConfig(beta=0.0, co_learn=False).keeps_predictor_data  # a frozen predictor's error
+    assert not TrainConfig(beta=0.0, predictor_updates=0).keeps_predictor_data
+    assert not TrainConfig(beta=0.0, co_learn=False, track_predictor=False).keeps_predictor_data

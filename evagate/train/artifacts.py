@@ -114,20 +114,29 @@ def _gate_queries(ctx: SuiteContext, seed: int) -> Callable[[int], np.ndarray]:
 def write_seed_bundle(
     fns: TrainFns, ctx: SuiteContext, state: RunnerState, seed: int, path: Path, training: dict[str, Any]
 ) -> Path:
+    """One seed's bundle: the predictor-policy pair with its held-out calibration, or the policy
+    alone where the run kept no predictor data (`TrainConfig.keeps_predictor_data`): a predictor
+    that was never fitted, and no calibration to judge it by, is not shipped."""
     loaded = ctx.loaded
     policy_params = jax.device_get(state.policy_params)
-    predictor_params = jax.device_get(state.predictor_params)
-    metadata = make_metadata(
-        bundle_kind="pair",
+    common = dict(
         env={"deployment": ctx.deployment.env_id, "assessment": ctx.assessment.env_id},
         observation_shape=ctx.deployment.observation_shape,
         action_space=ctx.deployment.action_space,
         policy=fns.policy,
         policy_params=policy_params,
-        predictor=fns.predictor,
-        predictor_params=predictor_params,
         suite=SuiteRef(name=loaded.suite.name, sha256=loaded.sha256, protocol_sha256=loaded.protocol_sha256),
         training={**training, "seed": seed, "updates": int(state.update)},
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not fns.config.keeps_predictor_data:
+        metadata = make_metadata(bundle_kind="policy", **common)
+        return save_bundle(path, metadata, policy_params=policy_params, overwrite=True)
+    predictor_params = jax.device_get(state.predictor_params)
+    metadata = make_metadata(
+        bundle_kind="pair",
+        predictor=fns.predictor,
+        predictor_params=predictor_params,
         calibration={
             "method": "held-out",
             "note": "every n-th policy of the run was held out from the predictor's fit; these are the newest",
@@ -136,8 +145,8 @@ def write_seed_bundle(
                 entry.to_json() for entry in calibration_entries(fns, state, f"seed {seed}", _gate_queries(ctx, seed))
             ],
         },
+        **common,
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
     return save_bundle(path, metadata, policy_params=policy_params, predictor_params=predictor_params, overwrite=True)
 
 

@@ -125,9 +125,9 @@ def track_finished(
     parts: TrainParts, state: RunnerState, finished: FinishedEpisodes
 ) -> tuple[jax.Array, Buffer, Buffer]:
     """The predictor's error on the finished episodes (before this update's fit) and the buffers
-    with them stored -> (MAE `[]`, buffer, calibration ring). Without `track_predictor` (plain A2C)
+    with them stored -> (MAE `[]`, buffer, calibration ring). Without `keeps_predictor_data` (plain A2C)
     nothing is stored and the MAE is NaN."""
-    if not parts.config.track_predictor:
+    if not parts.config.keeps_predictor_data:
         return jnp.float32(jnp.nan), state.buffer, state.calibration
     mae = predictor_error(parts, state.predictor_params, finished)
     buffer, calibration = store_finished(parts.config, state.buffer, state.calibration, finished, state.update)
@@ -143,8 +143,8 @@ def predictor_update(
     is left out of the program, which compiles faster."""
     config = parts.config
     do_fit = ready & config.co_learn & (state.update % config.predictor_every == 0)
-    if not (config.co_learn and config.predictor_updates > 0):
-        return state.predictor_params, state.predictor_opt, jnp.zeros(config.predictor_updates), do_fit
+    if not (config.co_learn and config.predictor_updates > 0):  # nothing fits
+        return state.predictor_params, state.predictor_opt, jnp.zeros(config.predictor_updates), jnp.bool_(False)
     (params, opt), losses = fit_predictor(
         parts, state.predictor_params, state.predictor_opt, fit_pool(buffer, state.population), key, do_fit
     )

@@ -93,6 +93,15 @@ class TrainConfig:
             raise ValueError("a run without a predictor (track_predictor False) needs beta 0 and co_learn False")
 
     @property
+    def keeps_predictor_data(self) -> bool:
+        """Whether an update computes Xi_A, pairs its episodes and stores them: only where something
+        reads them, the penalty (beta > 0), a fit (co-learning with predictor updates) or a frozen
+        predictor's error. A2C at beta 0 with no predictor updates keeps none of it, as a run with
+        `track_predictor` False does, and its bundle holds the policy alone."""
+        fits = self.co_learn and self.predictor_updates > 0
+        return self.track_predictor and (self.beta > 0 or fits or not self.co_learn)
+
+    @property
     def num_updates(self) -> int:
         return max(1, self.total_timesteps // (self.num_envs * self.num_steps))
 

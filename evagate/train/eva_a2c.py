@@ -91,7 +91,7 @@ def update_compiler_options(config: TrainConfig, backend: str) -> dict[str, Any]
     """The XLA options for a training update on `backend` ("cpu", "gpu", ...): the predictor's on
     CPU where the update fits the predictor or differentiates it (the penalty), else XLA's defaults."""
     fits = config.co_learn and config.predictor_updates > 0
-    runs_predictor = config.track_predictor and (fits or config.beta > 0)
+    runs_predictor = config.keeps_predictor_data and (fits or config.beta > 0)
     return dict(PREDICTOR_CPU_OPTIONS) if backend == "cpu" and runs_predictor else {}
 
 
@@ -207,7 +207,7 @@ def update_step(
     params = state.policy_params
 
     # 1. Assessment behaviour Xi_A (set 1) and, independently, trajectories for the scores (set 2).
-    if config.track_predictor:
+    if config.keeps_predictor_data:
         xi_returns = assessment_returns(assessment_rollouts(parts, params, assess_key), config.assessment_gamma)  # [k]
     else:  # plain A2C: nothing reads Xi_A
         xi_returns = jnp.zeros(parts.k)

@@ -85,7 +85,7 @@ def env_step(parts: TrainParts, carry: StepCarry, key: jax.Array) -> tuple[StepC
     done = out.done
     reward = out.reward.astype(jnp.float32)
     next_obs = out.obs.astype(jnp.float32)
-    if config.track_predictor:
+    if config.keeps_predictor_data:
         pairs_now = episodes.age <= parts.pair_until  # this step's policy becomes the episode's pair
         pair_xi = jnp.where(pairs_now[:, None], carry.xi_returns, episodes.pair_xi)
         pair_policy = jnp.where(pairs_now, carry.update_index, episodes.pair_policy)
