@@ -6,15 +6,15 @@ Each case runs in its own process (so peak RSS is its own): raw environment step
 actions (the same batch: 64 envs x 100 steps, automatic resets), a PureJaxRL-style reference A2C
 written in this file (`reference_a2c`: the same network, loss and optimizer in one small jitted
 update, a floor), the reference with PureJaxRL's episode statistics (what its `LogWrapper` keeps
-each step and its `ppo.py` returns as the metric), A2C (beta = 0, no predictor updates: the
-predictor's bookkeeping still runs),
-plain A2C (`TrainConfig.track_predictor` False: no assessment rollouts, pairs, buffer or predictor
-error, as a zoo trains), A2C with the co-learned predictor
-(beta = 0), EvA-RL (beta = 0.01, co-learned), and EvA-RL with the predictor fitted on every 10th
-update only (`train --predictor-every 10`, not the paper's setting). Each evagate case is compiled
-as `evagate train` compiles it (`TrainFns.compiler_options`: on CPU, single-threaded Eigen for an
-update that runs the predictor; the state donated, so XLA updates it in place). The reference's carry
-is donated too, as PureJaxRL's scan over updates keeps it in place.
+each step and its `ppo.py` returns as the metric), A2C (beta = 0, no predictor updates: nothing
+reads the predictor's data, so `TrainConfig.keeps_predictor_data` leaves out the assessment
+rollouts, pairs, buffer and predictor error, the same program as `track_predictor` False, as a zoo
+trains), A2C with the co-learned predictor (beta = 0), EvA-RL (beta = 0.01, co-learned), and
+EvA-RL with the predictor fitted on every 10th update only (`train --predictor-every 10`, not the
+paper's setting). Each evagate case is compiled as `evagate train` compiles it
+(`TrainFns.compiler_options`: on CPU, single-threaded Eigen for an update that runs the predictor;
+the state donated, so XLA updates it in place). The reference's carry is donated too, as
+PureJaxRL's scan over updates keeps it in place.
 The cases are interleaved `--repeats` times (every case in turn, then again), so a slow minute of
 the machine falls on every case alike; each case's median is reported, beside its range.
 Across processes the same case's speed drifts (up to 1.4x within minutes on the 2-core CPU), so the
@@ -41,16 +41,17 @@ from _common import RESULTS as RESULTS_DIR  # noqa: E402
 from _common import alternating_seconds, timed, write_text  # noqa: E402
 
 RESULTS = RESULTS_DIR / "throughput.md"
-PLAIN = "plain A2C (no predictor: no assessment, pairs or buffer)"
+A2C = "A2C (beta 0, no predictor: no assessment, pairs or buffer)"
+REFERENCE = "reference A2C (PureJaxRL-style, in this file)"
+EVA = "EvA-RL (beta 0.01, co-learned)"
 LOGGED = "reference A2C + PureJaxRL's episode statistics (its LogWrapper)"
 CASES = {
     "raw stepping": None,
-    "reference A2C (PureJaxRL-style, in this file)": "reference",
+    REFERENCE: "reference",
     LOGGED: "reference with episode statistics",
-    "A2C (beta 0, no predictor)": dict(beta=0.0, predictor_updates=0),
-    PLAIN: dict(beta=0.0, co_learn=False, track_predictor=False),
+    A2C: dict(beta=0.0, predictor_updates=0),
     "A2C (beta 0, co-learned predictor)": dict(beta=0.0),
-    "EvA-RL (beta 0.01, co-learned)": dict(beta=0.01),
+    EVA: dict(beta=0.01),
 }
 EVERY_10 = "EvA-RL, predictor fitted every 10th update"
 CASES[EVERY_10] = dict(beta=0.01, predictor_every=10)  # not the paper's setting: train --predictor-every 10
@@ -189,7 +190,7 @@ def build_step(env_id: str, case: str):
 
 
 # The A2C updates whose work XLA's cost analysis compares (the same network, loss and batch).
-COSTED = ("reference A2C (PureJaxRL-style, in this file)", LOGGED, PLAIN, "A2C (beta 0, no predictor)")
+COSTED = (REFERENCE, LOGGED, A2C)
 
 
 def update_costs(env_id: str) -> dict:
@@ -219,17 +220,14 @@ def measure(env_id: str, case: str, updates: int) -> dict:
 # updates, so that a slow minute of the machine falls on both alike (across processes the same case's
 # speed varied by up to 1.4x within minutes here).
 PAIRS = (
-    (PLAIN, "reference A2C (PureJaxRL-style, in this file)"),
-    (PLAIN, LOGGED),
-    ("A2C (beta 0, no predictor)", "reference A2C (PureJaxRL-style, in this file)"),
-    ("EvA-RL (beta 0.01, co-learned)", "A2C (beta 0, no predictor)"),
-    ("EvA-RL (beta 0.01, co-learned)", PLAIN),
-    (EVERY_10, "A2C (beta 0, no predictor)"),
-    ("A2C (beta 0, no predictor)", "raw stepping"),
-    (PLAIN, "raw stepping"),
+    (A2C, REFERENCE),
+    (A2C, LOGGED),
+    (EVA, A2C),
+    (EVERY_10, A2C),
+    (A2C, "raw stepping"),
 )
 PAIR_ROUNDS, PAIR_CHUNK = 20, 8
-PAIR_TARGETS = {PAIRS[0]: ">= 1.0", PAIRS[2]: ">= 1.0", PAIRS[3]: ">= 0.85", PAIRS[6]: ">= 0.33"}
+PAIR_TARGETS = {PAIRS[0]: ">= 1.0", PAIRS[2]: ">= 0.85", PAIRS[4]: ">= 0.33"}
 
 
 def paired_ratio(env_id: str, case: str, other: str) -> dict:
@@ -264,20 +262,17 @@ def env_section(env_id: str, updates: int, repeats: int) -> list[str]:
         for case, rs in runs.items()
     }
     raw = results["raw stepping"]["steps_per_s"]
-    reference = results["reference A2C (PureJaxRL-style, in this file)"]["steps_per_s"]
+    reference = results[REFERENCE]["steps_per_s"]
     logged = results[LOGGED]["steps_per_s"]
-    a2c = results["A2C (beta 0, no predictor)"]["steps_per_s"]
-    plain = results[PLAIN]["steps_per_s"]
-    eva = results["EvA-RL (beta 0.01, co-learned)"]["steps_per_s"]
+    a2c = results[A2C]["steps_per_s"]
+    eva = results[EVA]["steps_per_s"]
     every = results[EVERY_10]["steps_per_s"]
     ratios = (
         "From these separate processes (the machine's drift falls on them unevenly; the paired ratios"
         f" below are the measure): EvA-RL / A2C = {eva / a2c:.2f} (target >= 0.85; fitted every 10th update: {every / a2c:.2f}); "
         f"A2C / reference A2C = {a2c / reference:.2f} (target >= 1.0); "
-        f"A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33). "
-        f"Plain A2C (nothing of the predictor's kept): {plain / reference:.2f}x the reference, "
-        f"{plain / raw:.2f}x raw stepping, {plain / logged:.2f}x the reference with episode statistics; "
-        f"EvA-RL / plain A2C = {eva / plain:.2f}."
+        f"A2C / raw stepping = {a2c / raw:.2f} (target >= 0.33); "
+        f"A2C / the reference with episode statistics = {a2c / logged:.2f}."
     )
     print(ratios)
     paired = []
