@@ -350,9 +350,10 @@ def train(
 ) -> list[Path]:
     """Train predictor-policy pairs with EvA-RL (`evagate train`); returns the bundles written
     (the policy alone where the run keeps no predictor data, as A2C at beta 0 with
-    `predictor_updates=0`: `TrainConfig.keeps_predictor_data`). `spec`: `training_spec`'s arguments (beta, possibly a sweep: one vmapped job with a bundle per
-    cell; steps, seeds, seed, frozen_predictor, checkpoint_every and TrainConfig fields). A killed
-    run continues with `resume=True`. `on_progress(updates_done, updates, metric_rows)`."""
+    `predictor_updates=0`: `TrainConfig.keeps_predictor_data`). `spec`: `training_spec`'s arguments
+    (beta, possibly a sweep: one vmapped job with a bundle per cell; steps, seeds, seed,
+    frozen_predictor, checkpoint_every and TrainConfig fields). A killed run continues with
+    `resume=True`. `on_progress(updates_done, updates, metric_rows)`."""
     from evagate.train.driver import run_training
 
     ctx = suite_context(suite)

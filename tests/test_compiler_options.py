@@ -28,7 +28,8 @@ def test_the_predictor_options_apply_where_the_update_runs_the_predictor():
     assert cpu(beta=0.01) == PREDICTOR_OPTIONS  # EvA-RL: the fit and the penalty
     assert cpu(beta=0.0) == PREDICTOR_OPTIONS  # A2C beside a co-learned predictor: the fit
     assert cpu(beta=0.01, co_learn=False) == PREDICTOR_OPTIONS  # a frozen predictor: the penalty
-    assert cpu(beta=0.0, predictor_updates=0) == {}  # the predictor is only evaluated
+    assert cpu(beta=0.0, predictor_updates=0) == {}  # A2C: no predictor data kept
+    assert cpu(beta=0.0, co_learn=False) == {}  # a frozen predictor, only evaluated
     assert cpu(beta=0.0, co_learn=False, track_predictor=False) == {}  # plain A2C
     assert update_compiler_options(TrainConfig(beta=0.01), "gpu") == {}
 

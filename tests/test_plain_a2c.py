@@ -16,7 +16,14 @@ from evagate.bundle import load_bundle
 from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
 from evagate.train.config import TrainConfig
-from evagate.train.driver import TrainSpec, _chunk_runner, config_for_suite, initial_states, run_training
+from evagate.train.driver import (
+    TrainSpec,
+    _chunk_runner,
+    config_for_suite,
+    initial_states,
+    predictor_never_started,
+    run_training,
+)
 from evagate.train.eva_a2c import make_train
 from evagate.train.parts import make_parts
 
@@ -84,24 +91,40 @@ def test_the_training_loop_updates_its_state_in_place_with_the_same_result():
     jax.tree_util.tree_map(np.testing.assert_array_equal, jax.device_get(in_place), jax.device_get(undonated))
 
 
+@pytest.mark.slow
 def test_a2c_without_predictor_updates_keeps_no_predictor_data_and_ships_the_policy_alone(tmp_path):
-    """At beta 0 with no predictor updates nothing reads Xi_A, the pairs or the buffers: the run is
-    plain A2C (the same policy, bit for bit, as `track_predictor` False) and its bundle is the
-    policy alone, not an unfitted predictor with a calibration."""
+    """At beta 0 with no predictor updates nothing reads Xi_A, the pairs or the buffers: the update
+    is the program of a run without a predictor (the same work, the same state bit for bit) and its
+    bundle is the policy alone, not an unfitted predictor with a calibration."""
     ctx = SuiteContext.build(load_suite(SUITE))
     common = dict(num_envs=16, num_steps=20, beta=0.0, predictor_layers=1, total_timesteps=16 * 20 * 3)
     unused = config_for_suite(ctx, predictor_updates=0, warmup_samples=16, **common)
     plain = config_for_suite(ctx, co_learn=False, track_predictor=False, **common)
     assert not unused.keeps_predictor_data and not plain.keeps_predictor_data
-    [unused_path] = run_training(TrainSpec(config=unused, seed=3), ctx, tmp_path / "unused")
-    [plain_path] = run_training(TrainSpec(config=plain, seed=3), ctx, tmp_path / "plain")
-    bundle, reference = load_bundle(unused_path), load_bundle(plain_path)
+
+    def run(config):
+        fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
+        state = fns.init(jax.random.PRNGKey(3))
+        update = jax.jit(fns.update)
+        cost = update.lower(state).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, list) else cost
+        for _ in range(UPDATES):
+            state, _ = update(state)
+        return jax.device_get(state), (cost["flops"], cost["bytes accessed"])
+
+    (unused_state, unused_cost), (plain_state, plain_cost) = run(unused), run(plain)
+    assert unused_cost == plain_cost
+    jax.tree_util.tree_map(np.testing.assert_array_equal, unused_state, plain_state)
+
+    spec = TrainSpec(config=unused, seed=3)
+    [path] = run_training(spec, ctx, tmp_path)
+    bundle = load_bundle(path)
     assert bundle.metadata.bundle_kind == "policy" and bundle.predictor is None
     assert bundle.metadata.calibration is None
-    jax.tree_util.tree_map(np.testing.assert_array_equal, bundle.policy_params, reference.policy_params)
-    rows = [json.loads(line) for line in (tmp_path / "unused" / "metrics.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 3
     assert all(r["buffer_pairs"] == 0 and not r["predictor_active"] and np.isnan(r["predictor_mae"]) for r in rows)
+    assert predictor_never_started(tmp_path, spec) == []  # no predictor was to start
 
 
 def test_only_a_run_that_reads_its_predictor_keeps_its_data():
@@ -111,3 +134,5 @@ def test_only_a_run_that_reads_its_predictor_keeps_its_data():
     assert TrainConfig(beta=0.0, co_learn=False).keeps_predictor_data  # a frozen predictor's error
     assert not TrainConfig(beta=0.0, predictor_updates=0).keeps_predictor_data
     assert not TrainConfig(beta=0.0, co_learn=False, track_predictor=False).keeps_predictor_data
+    with pytest.raises(ValueError, match="population_copies"):
+        TrainConfig(beta=0.0, predictor_updates=0, population_copies=2)  # nothing would fit on the copies

@@ -91,6 +91,8 @@ class TrainConfig:
             raise ValueError(f"predictor_every must be at least 1, not {self.predictor_every}")
         if not self.track_predictor and (self.beta > 0 or self.co_learn):
             raise ValueError("a run without a predictor (track_predictor False) needs beta 0 and co_learn False")
+        if self.population_copies and not (self.track_predictor and self.co_learn and self.predictor_updates > 0):
+            raise ValueError("population_copies feed the co-learned predictor's fit: they need predictor_updates > 0")
 
     @property
     def keeps_predictor_data(self) -> bool:

@@ -1,6 +1,7 @@
 """`evagate train`'s driver: runs `make_train` in chunks of updates over vmapped seeds, checkpoints
 the complete training state atomically after each chunk, resumes from it bit-identically, logs
-metrics, and writes one predictor-policy bundle per seed. No printing: progress goes to a callback.
+metrics, and writes one bundle per seed: the predictor-policy pair, or the policy alone where the run
+kept no predictor data. No printing: progress goes to a callback.
 """
 
 from __future__ import annotations
