@@ -78,7 +78,7 @@ class TrainFns:
 
 # XLA:CPU hands small matrix products to YNNPACK and spreads Eigen's over threads by default. The
 # predictor's products are many and tiny (batch 256 x 11 tokens x 16 features), and single-threaded
-# Eigen runs them faster: the EvA-RL update gains 1.3-1.5x on 2 cores, with the same results to
+# Eigen runs them faster: the EvA-RL update gains 1.25-1.56x on 2 cores, with the same results to
 # float32 rounding. An update without the predictor's fit or gradient gains nothing, so it keeps
 # the defaults. Measured by `benchmarks/compiler_options.py` (docs/benchmarks.md).
 PREDICTOR_CPU_OPTIONS: dict[str, Any] = {
