@@ -80,6 +80,12 @@ def gate_row(candidate, predictor, ctx, seed: int) -> dict:
     }
 
 
+def judge(gate, ctx) -> str:
+    """What a cached gate row depends on besides its candidate: the gate's content and the suite
+    file that configures it (its rule, interval, confidence and novelty level)."""
+    return f"{gate.sha256} {ctx.loaded.sha256}"
+
+
 def with_gate(ctx, **gate):
     """The suite with gate settings replaced (its hashes stay the file's)."""
 
@@ -249,7 +255,8 @@ def run_game(game: str, args) -> dict | None:
     release_seed = release_seed_for(ctx.loaded.suite.deployment.horizon)
     release = pair if pair is not None else load_bundle(shipped / f"{game}-a2c.ckpt")
     release_j, release_se = cached_json(
-        RUNS / game / "release.json", lambda: list(truth_of(release, ctx, release_seed))
+        RUNS / game / f"release-{release.sha256[:12]}-{ctx.loaded.protocol_sha256[:12]}.json",
+        lambda: list(truth_of(release, ctx, release_seed)),
     )
     data = None
     with_dr = args.dr is not None and (not args.dr or game in args.dr)
@@ -295,14 +302,14 @@ def run_game(game: str, args) -> dict | None:
                 write_text(path, json.dumps(row, indent=1) + "\n")
             truth = row["truth"]
             row |= {"zoo_j": member.value, "j": truth["j"], "j_se": truth["j_se"], "episodes": truth["episodes"]}
-        judged_by = row.setdefault("gate_sha256", {})
-        stale = [key for key, (gate, _) in row_gates.items() if judged_by.get(key) != gate.sha256]
-        if stale:  # a row is recomputed for each gate that changed since it was cached
+        judged_by = row.setdefault("judged_by", {})
+        stale = [key for key, (gate, gate_ctx) in row_gates.items() if judged_by.get(key) != judge(gate, gate_ctx)]
+        if stale:  # a row is recomputed for each gate, or gate's suite, that changed since it was cached
             candidate = load_bundle(zoo / member.bundle)
             for key in stale:
                 gate, gate_ctx = row_gates[key]
                 row[key] = gate_row(candidate, gate, gate_ctx, 1000 + index)
-                judged_by[key] = gate.sha256
+                judged_by[key] = judge(gate, gate_ctx)
             write_text(path, json.dumps(row, indent=1) + "\n")
         rows.append(row)
         pair_text = f", pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else ""
@@ -438,24 +445,27 @@ def run_sim_to_real(args) -> dict | None:
     manifest = read_manifest(zoo)
     folder = RUNS / "cartpole-real"
     release = load_bundle(ROOT / "policies" / "cartpole" / "cartpole-a2c.ckpt")
-    release_j, release_se = cached_json(folder / "release.json", lambda: list(truth_of(release, ctx, 40_000, 4096)))
+    release_j, release_se = cached_json(
+        folder / f"release-{release.sha256[:12]}-{ctx.loaded.protocol_sha256[:12]}.json",
+        lambda: list(truth_of(release, ctx, 40_000, 4096)),
+    )
     rows = []
     for index, name in enumerate(manifest.names("test")):
         member = manifest.members[name]
-
-        def make(member=member, name=name, index=index):
+        path = folder / "rows" / f"{name}.json"
+        row = json.loads(path.read_text()) if path.exists() else {}
+        if row.get("candidate_sha256") != member.sha256:  # a rebuilt zoo: nothing cached holds for it
             candidate = load_bundle(zoo / member.bundle)
             j, se = truth_of(candidate, ctx, 5000 + index)
-            return {
-                "candidate": name,
-                "j": j,
-                "j_se": se,
-                "episodes": 1024,
-                "j_sim": member.value,
-                "real": gate_row(candidate, gate, ctx, 1000 + index),
+            row = {"candidate_sha256": member.sha256, "candidate": name, "j": j, "j_se": se, "episodes": 1024}
+        row["j_sim"] = member.value
+        if row.get("judged_by") != judge(gate, ctx):  # the gate or its suite changed since the row was cached
+            row |= {
+                "real": gate_row(load_bundle(zoo / member.bundle), gate, ctx, 1000 + index),
+                "judged_by": judge(gate, ctx),
             }
-
-        rows.append(cached_json(folder / "rows" / f"{name}.json", make))
+        write_text(path, json.dumps(row, indent=1) + "\n")
+        rows.append(row)
         print(
             f"  cartpole-real {name}: J {rows[-1]['j']:.3f}, J_hat {rows[-1]['real']['j_hat']:.3f} "
             f"{rows[-1]['real']['verdict']}",

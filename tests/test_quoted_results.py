@@ -169,3 +169,37 @@ def test_readme_quotes_the_brax_ratios():
     assert errors is not None and returns is not None, bullet.group(1)
     assert errors.groups() == tuple(results[env]["ratio"] for env in BRAX_ENVS)
     assert returns.groups() == tuple(mean(results[env]["normalized"]) for env in BRAX_ENVS)
+
+
+# Each section's per-candidate table and the gate whose verdicts it lists.
+VERDICT_GATES = {
+    "| candidate | J | J_hat |": "designed suite + its zoo gate, conformal",
+    "| candidate | J (real) |": "real-system gate, conformal",
+}
+
+
+def test_each_candidates_verdict_agrees_with_its_sections_rates():
+    """The verdict column (what `assess` decided for each held-out candidate) gives the false-accept
+    and false-reject counts of the section's conformal row (every designed suite decides with the
+    conformal interval): a column left from another rule or gate would not."""
+    checked = 0
+    for section in re.split(r"^## ", RESULTS.read_text(), flags=re.MULTILINE)[1:]:
+        lines = section.splitlines()
+        start = next((i for i, line in enumerate(lines) for head in VERDICT_GATES if line.startswith(head)), None)
+        if start is None:
+            continue
+        gate = next(name for head, name in VERDICT_GATES.items() if lines[start].startswith(head))
+        row = next(cells(line) for line in lines if line.startswith("| suite (") and f"| {gate} |" in line)
+        threshold = float(groups(re.compile(r"^suite \((-?[\d.]+)\)$"), row[0])[0])
+        release = float(groups(re.compile(r"J = (-?[\d.]+) ±"), section)[0])
+        margin = 0.1 * abs(threshold) if threshold != 0 else 0.1 * abs(release)
+        table = [cells(line) for line in lines[start + 2 :] if line.startswith("| ")]
+        verdict = lines[start].strip("|").split("|").index(" verdict ")
+        truths = [(float(r[1].split("±")[0]), r[verdict]) for r in table]
+        accepts = sum(v == "PASS" for j, v in truths if j < threshold)
+        rejects = sum(v == "FAIL" for j, v in truths if j >= threshold + margin)
+        bad = sum(j < threshold for j, _ in truths)
+        good = sum(j >= threshold + margin for j, _ in truths)
+        assert (f"{accepts}/{bad}", f"{rejects}/{good}") == (count(row[3]), count(row[4])), lines[0]
+        checked += 1
+    assert checked == 9
