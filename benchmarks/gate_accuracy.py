@@ -454,6 +454,7 @@ def run_sim_to_real(args) -> dict | None:
         member = manifest.members[name]
         path = folder / "rows" / f"{name}.json"
         row = json.loads(path.read_text()) if path.exists() else {}
+        cached = dict(row)
         if row.get("candidate_sha256") != member.sha256:  # a rebuilt zoo: nothing cached holds for it
             candidate = load_bundle(zoo / member.bundle)
             j, se = truth_of(candidate, ctx, 5000 + index)
@@ -464,7 +465,8 @@ def run_sim_to_real(args) -> dict | None:
                 "real": gate_row(load_bundle(zoo / member.bundle), gate, ctx, 1000 + index),
                 "judged_by": judge(gate, ctx),
             }
-        write_text(path, json.dumps(row, indent=1) + "\n")
+        if row != cached:
+            write_text(path, json.dumps(row, indent=1) + "\n")
         rows.append(row)
         print(
             f"  cartpole-real {name}: J {rows[-1]['j']:.3f}, J_hat {rows[-1]['real']['j_hat']:.3f} "

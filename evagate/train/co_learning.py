@@ -143,7 +143,7 @@ def predictor_update(
     is left out of the program, which compiles faster."""
     config = parts.config
     do_fit = ready & config.co_learn & (state.update % config.predictor_every == 0)
-    if not (config.co_learn and config.predictor_updates > 0):  # nothing fits
+    if not config.fits_predictor:
         return state.predictor_params, state.predictor_opt, jnp.zeros(config.predictor_updates), jnp.bool_(False)
     (params, opt), losses = fit_predictor(
         parts, state.predictor_params, state.predictor_opt, fit_pool(buffer, state.population), key, do_fit

@@ -91,8 +91,13 @@ class TrainConfig:
             raise ValueError(f"predictor_every must be at least 1, not {self.predictor_every}")
         if not self.track_predictor and (self.beta > 0 or self.co_learn):
             raise ValueError("a run without a predictor (track_predictor False) needs beta 0 and co_learn False")
-        if self.population_copies and not (self.track_predictor and self.co_learn and self.predictor_updates > 0):
+        if self.population_copies and not self.fits_predictor:
             raise ValueError("population_copies feed the co-learned predictor's fit: they need predictor_updates > 0")
+
+    @property
+    def fits_predictor(self) -> bool:
+        """Whether the run fits its predictor: co-learning, with predictor updates."""
+        return self.track_predictor and self.co_learn and self.predictor_updates > 0
 
     @property
     def keeps_predictor_data(self) -> bool:
@@ -100,8 +105,7 @@ class TrainConfig:
         reads them, the penalty (beta > 0), a fit (co-learning with predictor updates) or a frozen
         predictor's error. A2C at beta 0 with no predictor updates keeps none of it, as a run with
         `track_predictor` False does, and its bundle holds the policy alone."""
-        fits = self.co_learn and self.predictor_updates > 0
-        return self.track_predictor and (self.beta > 0 or fits or not self.co_learn)
+        return self.track_predictor and (self.beta > 0 or self.fits_predictor or not self.co_learn)
 
     @property
     def num_updates(self) -> int:

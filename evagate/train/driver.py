@@ -214,7 +214,7 @@ def predictor_never_started(out: Path, spec: TrainSpec) -> list[str]:
     never held `warmup_samples` Monte Carlo pairs. With long episodes and few envs the m newest
     updates can hold fewer pairs than that, whatever the budget (docs/training.md, 'Training on Brax')."""
     config = spec.config
-    if not (config.co_learn and config.predictor_updates > 0):  # no predictor was to start
+    if not config.fits_predictor:  # no predictor was to start
         return []
     rows = _read_metrics(Path(out), config.num_updates)
     lines = []

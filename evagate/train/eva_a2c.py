@@ -90,8 +90,7 @@ PREDICTOR_CPU_OPTIONS: dict[str, Any] = {
 def update_compiler_options(config: TrainConfig, backend: str) -> dict[str, Any]:
     """The XLA options for a training update on `backend` ("cpu", "gpu", ...): the predictor's on
     CPU where the update fits the predictor or differentiates it (the penalty), else XLA's defaults."""
-    fits = config.co_learn and config.predictor_updates > 0
-    runs_predictor = config.keeps_predictor_data and (fits or config.beta > 0)
+    runs_predictor = config.track_predictor and (config.fits_predictor or config.beta > 0)
     return dict(PREDICTOR_CPU_OPTIONS) if backend == "cpu" and runs_predictor else {}
 
 
