@@ -194,6 +194,22 @@ def penalty_active(config: TrainConfig, ready: jax.Array, beta: jax.Array | floa
     return on & (beta > 0) if beta is not None else on
 
 
+def assessment_sets(
+    parts: TrainParts, params: Any, assess_key: jax.Array, score_key: jax.Array
+) -> tuple[AssessmentRollouts | None, AssessmentRollouts | None]:
+    """The update's assessment rollouts: set 1 (Xi_A) where anything reads the predictor's data,
+    set 2 (the penalty's scores) where beta > 0. Both sets come from one rollout vmapped over
+    their two keys: the environment and policy are traced and compiled once, not twice, and each
+    set is the rollout its own key gives alone."""
+    config = parts.config
+    if config.beta > 0:  # the penalty reads both (and keeps_predictor_data holds)
+        both = jax.vmap(lambda key: assessment_rollouts(parts, params, key))(jnp.stack([assess_key, score_key]))
+        return jax.tree_util.tree_map(lambda x: x[0], both), jax.tree_util.tree_map(lambda x: x[1], both)
+    if config.keeps_predictor_data:
+        return assessment_rollouts(parts, params, assess_key), None
+    return None, None
+
+
 def update_step(
     parts: TrainParts, state: RunnerState, beta: jax.Array | float | None = None
 ) -> tuple[RunnerState, dict[str, jax.Array]]:
@@ -206,11 +222,11 @@ def update_step(
     params = state.policy_params
 
     # 1. Assessment behaviour Xi_A (set 1) and, independently, trajectories for the scores (set 2).
-    if config.keeps_predictor_data:
-        xi_returns = assessment_returns(assessment_rollouts(parts, params, assess_key), config.assessment_gamma)  # [k]
+    xi_rollouts, score_rollouts = assessment_sets(parts, params, assess_key, score_key)
+    if xi_rollouts is not None:
+        xi_returns = assessment_returns(xi_rollouts, config.assessment_gamma)  # [k]
     else:  # plain A2C: nothing reads Xi_A
         xi_returns = jnp.zeros(parts.k)
-    score_rollouts = assessment_rollouts(parts, params, score_key) if config.beta > 0 else None
 
     # 2. The A2C batch, its advantages and its finished episodes.
     carry, batch = collect_batch(parts, state, xi_returns, step_key)
