@@ -24,11 +24,14 @@ UPDATES = 300
 @pytest.fixture(scope="module")
 def reacher_run(tmp_path_factory):
     ctx = SuiteContext.build(load_suite(SUITE))
-    # Many small updates learn fastest at a tiny budget. 64 x 5 for 300 updates at LR 2e-3 takes J from
-    # -49.1 to -44.4 (seed 0) and -41.1 (seed 1), 9% and 16%; float rounding alone moves a run within
-    # that spread, so the test asks for 5% and 5 standard errors. At 1e-3 only to -46.8; at 3e-3
-    # learning was not monotone (the Gaussian's mean can drift past the clipped control range, where
-    # the control cost no longer pulls it back).
+    # Many small updates learn fastest at a tiny budget, and at this one learning is weak: 64 x 5 for
+    # 300 updates at LR 2e-3 takes J from -49.1 to -44.4, -46.1 and -48.9 (seeds 0, 1, 2) under the
+    # tests' XLA flags, and to -55.7, -41.1 and -69.1 at XLA's defaults (the runs agree to 1e-3 for
+    # 60 updates, then rounding, amplified, sends them apart). At 1e-3: -48.8, -47.5, -47.0. So this
+    # test asks for 5% and 5 standard errors of seed 0 at the tests' flags: it holds the continuous
+    # path to one known run, and a change that moves the run's rounding can fail it without a defect.
+    # At 3e-3 learning was not monotone (the Gaussian's mean can drift past the clipped control
+    # range, where the control cost no longer pulls it back).
     config = config_for_suite(
         ctx,
         num_envs=64,
