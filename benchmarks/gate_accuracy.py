@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, ROOT, cached_json, write_text  # noqa: E402
+from _common import RESULTS, ROOT, cached_json, write_json, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "gate-accuracy"
 ZOOS = ROOT / "runs" / "zoo"
@@ -84,6 +84,30 @@ def judge(gate, ctx) -> str:
     """What a cached gate row depends on besides its candidate: the gate's content and the suite
     file that configures it (its rule, interval, confidence and novelty level)."""
     return f"{gate.sha256} {ctx.loaded.sha256}"
+
+
+def cached_row(path: Path, member) -> dict:
+    """The row cached at `path` for the zoo member, or a new one where the zoo was rebuilt (nothing
+    cached holds for another candidate)."""
+    row = json.loads(path.read_text()) if path.exists() else {}
+    return row if row.get("candidate_sha256") == member.sha256 else {"candidate_sha256": member.sha256}
+
+
+def judge_again(row: dict, gates: dict, candidate, seed: int) -> bool:
+    """Judge the candidate again by each gate (key -> (gate, its suite context)) that changed, or
+    whose suite changed, since the row was judged: `row[key]` is its `gate_row`. `candidate()`
+    loads the bundle, only where a gate is stale. -> whether any was."""
+    judged_by = row.get("judged_by")
+    if not isinstance(judged_by, dict):  # none, or not one judge per gate: judged again by every gate
+        judged_by = row["judged_by"] = {}
+    stale = [key for key, (gate, ctx) in gates.items() if judged_by.get(key) != judge(gate, ctx)]
+    if stale:
+        bundle = candidate()
+        for key in stale:
+            gate, ctx = gates[key]
+            row[key] = gate_row(bundle, gate, ctx, seed)
+            judged_by[key] = judge(gate, ctx)
+    return bool(stale)
 
 
 def with_gate(ctx, **gate):
@@ -286,9 +310,7 @@ def run_game(game: str, args) -> dict | None:
     for index, name in enumerate(names):
         member = manifest.members[name]
         path = RUNS / game / "rows" / f"{name}.json"
-        row = json.loads(path.read_text()) if path.exists() else {}
-        if row.get("candidate_sha256") != member.sha256:  # a rebuilt zoo: nothing cached holds for it
-            row = {"candidate_sha256": member.sha256}
+        row = cached_row(path, member)
         row |= {"candidate": name, "j": member.value, "j_se": member.value_se, "episodes": member.episodes}
         if member.episodes < args.truth_episodes:  # a cheaper zoo's truth: measured again, once, on a seed of its own
             if row.get("truth", {}).get("episodes") != args.truth_episodes:
@@ -299,18 +321,11 @@ def run_game(game: str, args) -> dict | None:
                     "episodes": args.truth_episodes,
                     "seed": TRUTH_SEED + index,
                 }
-                write_text(path, json.dumps(row, indent=1) + "\n")
+                write_json(path, row, indent=1)
             truth = row["truth"]
             row |= {"zoo_j": member.value, "j": truth["j"], "j_se": truth["j_se"], "episodes": truth["episodes"]}
-        judged_by = row.setdefault("judged_by", {})
-        stale = [key for key, (gate, gate_ctx) in row_gates.items() if judged_by.get(key) != judge(gate, gate_ctx)]
-        if stale:  # a row is recomputed for each gate, or gate's suite, that changed since it was cached
-            candidate = load_bundle(zoo / member.bundle)
-            for key in stale:
-                gate, gate_ctx = row_gates[key]
-                row[key] = gate_row(candidate, gate, gate_ctx, 1000 + index)
-                judged_by[key] = judge(gate, gate_ctx)
-            write_text(path, json.dumps(row, indent=1) + "\n")
+        if judge_again(row, row_gates, lambda bundle=member.bundle: load_bundle(zoo / bundle), 1000 + index):
+            write_json(path, row, indent=1)
         rows.append(row)
         pair_text = f", pair J_hat {row['pair']['j_hat']:.3f}" if pair is not None else ""
         print(
@@ -323,7 +338,7 @@ def run_game(game: str, args) -> dict | None:
         if "fqe" not in row.get("dr", {}):  # a row without it was fitted by an FQE that stopped early
             candidate = load_bundle(zoo / manifest.members[name].bundle)
             row["dr"] = dr_row(candidate, ctx, data, 2000 + index, args.model_resamples)
-            write_text(RUNS / game / "rows" / f"{name}.json", json.dumps(row, indent=1) + "\n")
+            write_json(RUNS / game / "rows" / f"{name}.json", row, indent=1)
             print(f"  {game} {name}: DR {row['dr']['j_hat']:.3f} in {row['dr']['seconds']:.0f} s", flush=True)
 
     floor = []
@@ -453,20 +468,15 @@ def run_sim_to_real(args) -> dict | None:
     for index, name in enumerate(manifest.names("test")):
         member = manifest.members[name]
         path = folder / "rows" / f"{name}.json"
-        row = json.loads(path.read_text()) if path.exists() else {}
-        cached = dict(row)
-        if row.get("candidate_sha256") != member.sha256:  # a rebuilt zoo: nothing cached holds for it
-            candidate = load_bundle(zoo / member.bundle)
-            j, se = truth_of(candidate, ctx, 5000 + index)
-            row = {"candidate_sha256": member.sha256, "candidate": name, "j": j, "j_se": se, "episodes": 1024}
+        row = cached_row(path, member)
+        cached = json.loads(json.dumps(row))  # a deep copy, to write the row only when it changed
+        if "j" not in row:  # the real system's truth, measured once per candidate
+            j, se = truth_of(load_bundle(zoo / member.bundle), ctx, 5000 + index)
+            row |= {"candidate": name, "j": j, "j_se": se, "episodes": 1024}
         row["j_sim"] = member.value
-        if row.get("judged_by") != judge(gate, ctx):  # the gate or its suite changed since the row was cached
-            row |= {
-                "real": gate_row(load_bundle(zoo / member.bundle), gate, ctx, 1000 + index),
-                "judged_by": judge(gate, ctx),
-            }
+        judge_again(row, {"real": (gate, ctx)}, lambda bundle=member.bundle: load_bundle(zoo / bundle), 1000 + index)
         if row != cached:
-            write_text(path, json.dumps(row, indent=1) + "\n")
+            write_json(path, row, indent=1)
         rows.append(row)
         print(
             f"  cartpole-real {name}: J {rows[-1]['j']:.3f}, J_hat {rows[-1]['real']['j_hat']:.3f} "

@@ -142,9 +142,9 @@ def predictor_update(
     computes both branches, so a skipped fit saves time for one seed only. A frozen predictor's fit
     is left out of the program, which compiles faster."""
     config = parts.config
-    do_fit = ready & config.co_learn & (state.update % config.predictor_every == 0)
     if not config.fits_predictor:
         return state.predictor_params, state.predictor_opt, jnp.zeros(config.predictor_updates), jnp.bool_(False)
+    do_fit = ready & (state.update % config.predictor_every == 0)
     (params, opt), losses = fit_predictor(
         parts, state.predictor_params, state.predictor_opt, fit_pool(buffer, state.population), key, do_fit
     )

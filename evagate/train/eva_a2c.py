@@ -90,7 +90,7 @@ PREDICTOR_CPU_OPTIONS: dict[str, Any] = {
 def update_compiler_options(config: TrainConfig, backend: str) -> dict[str, Any]:
     """The XLA options for a training update on `backend` ("cpu", "gpu", ...): the predictor's on
     CPU where the update fits the predictor or differentiates it (the penalty), else XLA's defaults."""
-    runs_predictor = config.track_predictor and (config.fits_predictor or config.beta > 0)
+    runs_predictor = config.fits_predictor or config.beta > 0  # beta > 0 needs a tracked predictor
     return dict(PREDICTOR_CPU_OPTIONS) if backend == "cpu" and runs_predictor else {}
 
 
