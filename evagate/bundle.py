@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
+import math
 import os
 import shutil
 import uuid
@@ -42,6 +43,11 @@ from evagate.nets.policy import Policy
 from evagate.nets.predictor import Predictor, predictor_from_config
 from evagate.runtime.atomic import exchange, exclusive_lock
 from evagate.runtime.provenance import library_versions
+from evagate.runtime.safe_files import check_tree
+
+# An item's files beyond its arrays' bytes: orbax's own metadata, manifests and commit markers
+# (kilobytes on the shipped bundles).
+ITEM_OVERHEAD_BYTES = 16 * 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -256,7 +262,7 @@ def _check_stored_layout(path: Path, item: str, records: dict[str, ArrayRecord])
             f"corrupt or truncated checkpoint: item '{item}' could not be restored", file=str(path)
         ) from None
     listed = {name: (tuple(record.shape), np.dtype(record.dtype).str) for name, record in records.items()}
-    size = lambda layout: None if layout is None else (int(np.prod(layout[0], dtype=np.int64)), layout[1])
+    size = lambda layout: None if layout is None else (math.prod(layout[0]), layout[1])
     for name in sorted(set(stored) | set(listed)):
         if size(stored.get(name)) != size(listed.get(name)):
             raise CheckpointError(
@@ -264,6 +270,22 @@ def _check_stored_layout(path: Path, item: str, records: dict[str, ArrayRecord])
                 "(shape, dtype)",
                 file=str(path),
                 field=name,
+            )
+
+
+def _check_named_arrays(tree: Any, path: Path, item: str) -> None:
+    """A restored item is what `save_bundle` writes: dicts keyed by names, numeric arrays at the
+    leaves (orbax would also restore lists, scalars of Python objects, or nothing)."""
+    stack = [(tree, item)]
+    while stack:
+        node, name = stack.pop()
+        if isinstance(node, dict):
+            stack.extend((child, f"{name}/{key}") for key, child in node.items() if isinstance(key, str))
+            if not all(isinstance(key, str) for key in node):
+                raise CheckpointError("holds keys that are not names", file=str(path), field=name)
+        elif not (isinstance(node, np.ndarray) and node.dtype.kind in "biuf"):
+            raise CheckpointError(
+                f"holds a {type(node).__name__} where a numeric array belongs", file=str(path), field=name
             )
 
 
@@ -281,8 +303,18 @@ def load_bundle(path: str | Path) -> Bundle:
         if not expected:
             restored[item] = {} if getattr(metadata, item) is not None else None  # parameter-free network
             continue
-        _check_stored_layout(path, item, {name: metadata.arrays[name] for name in expected})
+        records = {name: metadata.arrays[name] for name in expected}
+        try:  # what orbax parses whole (its own _METADATA among them) stays within the arrays' listed size
+            check_tree(
+                path / item,
+                max_bytes=sum(record.nbytes for record in records.values()) + ITEM_OVERHEAD_BYTES,
+                what=f"bundle's {item} item",
+            )
+        except InputError as exc:
+            raise CheckpointError(exc.message, file=str(path), field=item) from None
+        _check_stored_layout(path, item, records)
         params = _restore(checkpointer, ocp, path, item, ocp.args.StandardRestore())
+        _check_named_arrays(params, path, item)
         flat = _flatten(params, item)
         if set(flat) != expected:
             raise CheckpointError(

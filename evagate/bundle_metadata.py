@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -19,6 +20,7 @@ MAX_METADATA_BYTES = 64 * 1024 * 1024  # the JSON item is parsed whole
 MAX_METADATA_DEPTH = 64  # nested objects and lists: deeper JSON is refused before it is walked
 MAX_ARRAY_BYTES = 256 * 1024 * 1024  # all arrays of one bundle, as its metadata lists them, decompressed
 MAX_ARRAY_DIMENSIONS = 8
+MAX_ARRAY_AXIS = 2**31 - 1  # one axis's length: larger claims are refused before any size is computed
 ITEMS = ("policy", "predictor")
 NUMERIC_KINDS = "biuf"  # bool, signed and unsigned integers, floats: what a network's arrays may hold
 
@@ -47,7 +49,7 @@ class SuiteRef(BaseModel):
 class ArrayRecord(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     sha256: str
-    shape: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=MAX_ARRAY_DIMENSIONS)]
+    shape: Annotated[list[Annotated[int, Field(ge=0, le=MAX_ARRAY_AXIS)]], Field(max_length=MAX_ARRAY_DIMENSIONS)]
     dtype: str
 
     @field_validator("dtype")
@@ -67,7 +69,8 @@ class ArrayRecord(BaseModel):
     def nbytes(self) -> int:
         import numpy as np
 
-        return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
+        # Python integers: a product of claimed axes in int64 could wrap round to a small or negative size.
+        return math.prod(self.shape) * np.dtype(self.dtype).itemsize
 
 
 Sha256 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
@@ -101,6 +104,16 @@ class BundleMetadata(BaseModel):
     versions: dict[str, str]
     arrays: dict[str, ArrayRecord]
     content_sha256: str = ""
+
+    @field_validator("arrays")
+    @classmethod
+    def _arrays_ok(cls, value: dict[str, ArrayRecord]) -> dict[str, ArrayRecord]:
+        # Every listed array belongs to an item that is restored and checked; a record of no item
+        # would count towards nothing and be compared with nothing.
+        for name in value:
+            if name.partition("/")[0] not in ITEMS or not name.partition("/")[2]:
+                raise ValueError(f"array '{name[:64]}' is in none of the items {list(ITEMS)}")
+        return value
 
     @field_validator("training")
     @classmethod

@@ -105,7 +105,7 @@ def test_a_policy_with_another_kinds_parameters_is_bad_input(cli, tmp_path, para
     )
     bundle = save_bundle(tmp_path / "odd.ckpt", metadata, policy_params=params)
     result = cli("assess", bundle, "--suite", GRIDWORLD_SUITE)
-    assert result.exit_code == 2 and "do not fit policy kind 'tabular'" in result.stderr, result.output
+    assert result.exit_code == 2 and "or config do not fit policy kind 'tabular'" in result.stderr, result.output
 
 
 def test_outputs_are_checked_before_any_work(cli, tmp_path):

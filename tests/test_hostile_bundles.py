@@ -70,9 +70,18 @@ def refused(result, field, words=""):
         (lambda d: d["policy"].update(kind="k" * 100_000), "metadata.policy.kind", "pattern"),
         (lambda d: d.setdefault("training", {}).update(x=nested(900)), "metadata", "deeper than 64"),
         (lambda d: '{"a":' * 100_000 + "1" + "}" * 100_000, "metadata", "deeper than 64"),
-        (lambda d: d["arrays"]["policy/table"].update(shape=[10**18]), "metadata.arrays", "at most 256 MiB"),
+        (lambda d: d["arrays"]["policy/table"].update(shape=[10**18]), "metadata.arrays.policy/table.shape.0", "less"),
+        # axes whose product wraps round in int64 (to 2**63 here, negative in int64) still count in full
+        (lambda d: d["arrays"]["policy/table"].update(shape=[2**21] * 3), "metadata.arrays", "at most 256 MiB"),
+        # a record of no item would be restored and compared with nothing, and count towards no limit
+        (lambda d: d["arrays"].update({"junk/x": d["arrays"]["policy/table"]}), "metadata.arrays", "none of the items"),
         (lambda d: d["arrays"]["policy/table"].update(dtype="<c8"), "metadata.arrays.policy/table.dtype", "complex"),
         (lambda d: d["arrays"]["policy/table"].update(shape=[2, 4, 5]), "policy/table", "where its metadata lists"),
+        # the action count the config claims: the environment's is 4, and a one-hot fingerprint of
+        # 2^31 - 1 actions would allocate gigabytes per state
+        (set_config("num_actions", 5), "policy", "action distribution of shape [5] per state"),
+        (set_config("num_actions", 2**31 - 1), "policy", "action distribution of shape [2147483647] per state"),
+        (set_config("num_actions", 4.5), "policy", "or config do not fit policy kind"),
     ],
 )
 def test_a_hostile_gridworld_candidate_is_bad_input(cli, tmp_path, change, field, words):
@@ -92,7 +101,7 @@ def test_a_network_config_its_arrays_do_not_fit_is_bad_input(cli, tmp_path, laye
     """Breakout's categorical MLP told it has more layers than its arrays hold: flax raises while
     the policy is traced (ScopeParamShapeError), which is a layout the kind does not take."""
     candidate = edited(tmp_path, BREAKOUT_A2C, set_config("layers", layers))
-    refused(cli("assess", candidate, "--suite", BREAKOUT_SUITE), "policy", "do not fit policy kind")
+    refused(cli("assess", candidate, "--suite", BREAKOUT_SUITE), "policy", "or config do not fit policy kind")
 
 
 def _suite_with(tmp_path, edit):
@@ -132,3 +141,91 @@ def test_a_suite_that_would_pass_anything_is_bad_input(cli, tmp_path, edit, fiel
 def test_an_infinite_threshold_on_the_command_line_is_bad_input(cli):
     result = cli("assess", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--threshold", "-inf")
     assert result.exit_code == 2 and "finite" in result.stderr, result.output
+
+
+def _saved(tmp_path, policy, params, name="candidate.ckpt", env_source=GRIDWORLD / "risky.ckpt"):
+    """A bundle of `policy` and `params` for the environment `env_source` was made for."""
+    from evagate.bundle import load_bundle, make_metadata, save_bundle
+    from evagate.envs.base import ActionSpace
+
+    source = load_bundle(env_source).metadata
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env=source.env,
+        observation_shape=tuple(source.observation_shape),
+        action_space=ActionSpace.from_json(source.action_space),
+        policy=policy,
+        policy_params=params,
+    )
+    return save_bundle(tmp_path / name, metadata, policy_params=params)
+
+
+def test_a_policy_whose_actions_the_environment_cannot_take_is_bad_input(cli, tmp_path):
+    """A gridworld table of floats: its actions are not the environment's integers."""
+    import numpy as np
+
+    from evagate.bundle import load_bundle
+
+    risky = load_bundle(GRIDWORLD / "risky.ckpt")
+    table = np.asarray(risky.policy_params["table"], np.float32)
+    candidate = _saved(tmp_path, risky.policy, {"table": table})
+    refused(cli("assess", candidate, "--suite", GRIDWORLD_SUITE), "policy", "acts with float32 of shape []")
+
+
+def test_a_network_for_other_observations_is_bad_input(cli, tmp_path):
+    """Breakout's MLP configured for 4-feature observations reads a [10, 10, 4] frame as a batch
+    of 100 and acts with a [10, 10] array of actions."""
+    import jax
+
+    from evagate.nets.policy import CategoricalMLPPolicy
+
+    policy = CategoricalMLPPolicy(observation_shape=(4,), num_actions=3)
+    params = jax.device_get(policy.init(jax.random.PRNGKey(0)))
+    candidate = _saved(tmp_path, policy, params, env_source=BREAKOUT_A2C)
+    refused(cli("assess", candidate, "--suite", BREAKOUT_SUITE), "policy", "acts with int32 of shape [10, 10]")
+
+
+def test_a_policy_with_nan_weights_is_bad_input(cli, tmp_path):
+    import jax
+    import numpy as np
+
+    from evagate.bundle import load_bundle
+
+    a2c = load_bundle(BREAKOUT_A2C)
+    params = jax.tree_util.tree_map(np.array, a2c.policy_params)
+    params["params"]["Dense_0"]["kernel"][0, 0] = np.nan
+    candidate = _saved(tmp_path, a2c.policy, params, env_source=BREAKOUT_A2C)
+    refused(cli("assess", candidate, "--suite", BREAKOUT_SUITE), "policy['params']['Dense_0']['kernel']", "NaN")
+
+
+def test_an_item_holding_a_list_is_bad_input(cli, tmp_path):
+    """orbax restores a list as readily as a dict: the table as two ragged rows, each listed."""
+    import numpy as np
+    import orbax.checkpoint as ocp
+
+    from evagate.bundle import _array_record, load_bundle, save_orbax_atomic
+
+    risky = load_bundle(GRIDWORLD / "risky.ckpt")
+    rows = [np.zeros(2, np.int32), np.zeros(3, np.int32)]
+    arrays = {f"policy/table/[{i}]": _array_record(row) for i, row in enumerate(rows)}
+    metadata = risky.metadata.model_copy(update={"arrays": arrays, "content_sha256": ""})
+    from evagate.bundle import content_sha256
+
+    metadata = metadata.model_copy(update={"content_sha256": content_sha256(metadata)})
+    save_orbax_atomic(
+        tmp_path / "candidate.ckpt",
+        ocp.args.Composite(
+            metadata=ocp.args.JsonSave(metadata.model_dump(mode="json")),
+            policy=ocp.args.StandardSave({"table": rows}),
+        ),
+    )
+    refused(cli("assess", tmp_path / "candidate.ckpt", "--suite", GRIDWORLD_SUITE), "policy/table", "holds a list")
+
+
+def test_an_item_larger_than_its_arrays_is_refused_before_orbax_reads_it(cli, tmp_path):
+    """orbax parses an item's own metadata whole: a file beyond the arrays' listed bytes (a
+    sparse 17 MiB one here, no disk used) is refused before it is read."""
+    candidate = edited(tmp_path, GRIDWORLD / "risky.ckpt", lambda d: None)
+    with open(candidate / "policy" / "_METADATA", "r+b") as padded:
+        padded.truncate(17 * 1024 * 1024)
+    refused(cli("assess", candidate, "--suite", GRIDWORLD_SUITE), "policy", "bundle's policy item")

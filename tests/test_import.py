@@ -407,3 +407,104 @@ def test_a_graph_that_allocates_without_bound_is_refused_before_it_runs(cli, tmp
     assert result.exit_code == 2 and "Traceback" not in result.output, result.output
     words = "268,435,456 elements" if elements else "known only at run time"
     assert words in result.stderr and not (tmp_path / "bomb.ckpt").exists(), result.stderr
+
+
+def _cartpole_graph(extra_nodes, extra_initializers=()):
+    """A CartPole logits graph `[N, 4] -> [N, 2]` whose logits also add the sum of `big`, which
+    `extra_nodes` compute (so the graph needs them)."""
+    w = numpy_helper.from_array(np.zeros((4, 2), np.float32), "W")
+    nodes = [
+        helper.make_node("MatMul", ["obs", "W"], ["mm"]),
+        *extra_nodes,
+        helper.make_node("ReduceSum", ["big"], ["s"], keepdims=0),
+        helper.make_node("Add", ["mm", "s"], ["logits"]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "costly",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
+        [helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["N", 2])],
+        [w, *extra_initializers],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    return model
+
+
+def _batch_power_graph():
+    """A tensor of N^3 elements for a batch of N: one element at shape inference's one observation."""
+    zero = helper.make_tensor("v", TensorProto.FLOAT, [1], [0.0])
+    return _cartpole_graph(
+        [
+            helper.make_node("Shape", ["obs"], ["n"], start=0, end=1),
+            helper.make_node("Concat", ["n", "n", "n"], ["cube"], axis=0),
+            helper.make_node("ConstantOfShape", ["cube"], ["big"], value=zero),
+        ]
+    )
+
+
+def _many_large_nodes_graph():
+    """Twenty element-wise nodes on a 2^22-element constant: each tensor is within the per-tensor
+    bound, their work together (2^26.3 per observation) is not."""
+    size = numpy_helper.from_array(np.array([1 << 22], np.int64), "size")
+    nodes = [
+        helper.make_node(
+            "ConstantOfShape", ["size"], ["t0"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [0.0])
+        )
+    ]
+    nodes += [helper.make_node("Sin", [f"t{i}"], [f"t{i + 1}"]) for i in range(19)]
+    nodes.append(helper.make_node("Identity", ["t19"], ["big"]))
+    return _cartpole_graph(nodes, [size])
+
+
+def _many_nodes_graph():
+    """10,001 tiny Identity nodes (10,004 in all): more than a policy network has."""
+    nodes = [helper.make_node("Identity", ["mm"], ["i0"])]
+    nodes += [helper.make_node("Identity", [f"i{i}"], [f"i{i + 1}"]) for i in range(9_999)]
+    nodes.append(helper.make_node("Identity", ["i9999"], ["big"]))
+    return _cartpole_graph(nodes)
+
+
+@pytest.mark.parametrize(
+    "build, words",
+    [
+        (_batch_power_graph, "grows faster than the batch"),
+        (_many_large_nodes_graph, "multiply-adds per observation"),
+        (_many_nodes_graph, "10,004 nodes (at most 10,000)"),
+    ],
+)
+def test_a_graph_whose_work_is_unbounded_at_the_gates_batch_is_refused(cli, tmp_path, build, words):
+    """Bounds a one-observation shape inference alone would miss: a tensor that grows faster than
+    the batch (the gate runs many observations at once), and a graph whose nodes together would
+    take minutes a step."""
+    onnx.save(build(), tmp_path / "costly.onnx")
+    result = cli(
+        "import", "onnx", tmp_path / "costly.onnx", "--env", "gymnax:CartPole-v1", "--out", tmp_path / "costly.ckpt"
+    )
+    assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+    assert words in result.stderr and not (tmp_path / "costly.ckpt").exists(), result.stderr
+
+
+def test_a_products_multiply_adds_count_towards_a_graphs_work():
+    """A [1, 4096] x [4096, 4096] product computes 4,096 elements but 2^24 multiply-adds; four of
+    them exceed the work bound that their outputs alone would not."""
+    from evagate.nets.onnx_policy import GraphRefused, check_tensor_sizes
+
+    w = numpy_helper.from_array(np.zeros((4096, 4096), np.float32), "W")
+    up = numpy_helper.from_array(np.zeros((4, 4096), np.float32), "U")
+    nodes = [helper.make_node("MatMul", ["obs", "U"], ["h0"])]
+    nodes += [helper.make_node("MatMul", [f"h{i}", "W"], [f"h{i + 1}"]) for i in range(4)]
+    nodes.append(helper.make_node("ReduceSum", ["h4"], ["big"], axes=None, keepdims=1))
+    graph = helper.make_graph(
+        nodes,
+        "wide",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
+        [helper.make_tensor_value_info("big", TensorProto.FLOAT, ["N", 1])],
+        [up, w],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    with pytest.raises(GraphRefused, match="multiply-adds"):
+        check_tensor_sizes(model, (4,))
+    model.graph.node.pop(4)  # three products: within the bound
+    model.graph.node[-1].input[0] = "h3"
+    check_tensor_sizes(model, (4,))

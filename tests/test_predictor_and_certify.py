@@ -276,6 +276,24 @@ def test_fingerprint_exposes_a_policy_whose_returns_look_like_the_calibration_po
     assert behaviour_novelty(np.array([1.0, 0.0]), probs[0], calibration, 0.05).ok
 
 
+def test_a_fingerprint_of_another_shape_is_refused_not_left_out():
+    """A candidate whose action distribution has another width than the calibration policies' (a
+    phantom fourth action where they have three) cannot be compared on it: refused, where comparing
+    its returns alone would pass it and switch the fingerprint half of the test off."""
+    rng = np.random.default_rng(3)
+    probs = np.full((30, 2, 3), 0.02) + np.eye(3)[rng.integers(0, 3, size=(30, 2))] * 0.94
+    calibration = Calibration.from_metadata(
+        {
+            "method": "held-out",
+            "policies": [_entry(1.0, 1.0, 0.1, returns=(1.0, 0.0), fingerprint=p.tolist()) for p in probs],
+        }
+    )
+    phantom = np.concatenate([probs[0], np.zeros((2, 1))], axis=1)  # the same choices, and a fourth action
+    novelty = behaviour_novelty(np.array([1.0, 0.0]), phantom, calibration, 0.05)
+    assert not novelty.ok and novelty.p_value == 0.0 and "another shape" in novelty.features, novelty
+    assert novelty.policies == 30
+
+
 def _decide(
     j_hat, half_width, rule, threshold, novelty=Novelty(0.0, 1.0, 0.05, True, "returns", 30), provenance="zoo", **kwargs
 ):

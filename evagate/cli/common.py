@@ -279,6 +279,9 @@ class ErrorOutputs:
                     typer.echo(f"evagate: warning: could not write the error record to {path}: {exc}", err=True)
 
 
+MAX_UNEXPECTED_CHARS = 300  # an unexpected error's one line, before the pointer to --debug
+
+
 def error_lines(exc: EvagateError) -> list[str]:
     """The one-line messages of an error: one per invalid field where validation named several."""
     problems = getattr(exc, "problems", None)
@@ -307,6 +310,8 @@ def run_command(action: Callable[[], int], outputs: Optional[ErrorOutputs] = Non
         if cli_state["debug"]:
             traceback.print_exc()
         message = " ".join(f"{type(exc).__name__}: {exc}".split())
+        if len(message) > MAX_UNEXPECTED_CHARS:  # its text may come from a candidate's graph or a library's traceback
+            message = message[: MAX_UNEXPECTED_CHARS - 3] + "..."
         lines = [f"{message} (rerun with --debug for the traceback)"]
         if outputs is not None:
             outputs.write(lines, EXIT_RUNTIME)

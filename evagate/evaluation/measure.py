@@ -6,6 +6,7 @@ bundle that was made for another environment or suite before any rollout runs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -14,7 +15,7 @@ import numpy as np
 from flax.errors import FlaxError
 
 from evagate.bundle import Bundle
-from evagate.envs.base import EnvAdapter
+from evagate.envs.base import ActionSpace, EnvAdapter
 from evagate.envs.registry import make_env
 from evagate.envs.static import check_suite_environments, spaces_of
 from evagate.errors import CheckpointError, EnvironmentSpecError, RuntimeFailure
@@ -127,26 +128,62 @@ def check_policy_runs_in(bundle: Bundle, env: EnvAdapter) -> None:
         )
     if meta.action_space != env.action_space.to_json():
         raise CheckpointError(f"action space differs from {env.env_id}'s", **where, field="metadata.action_space")
-    check_policy_params(bundle)
+    check_policy_params(bundle, env.action_space)
 
 
 # What a network's code raises, while it is traced, on parameters of another layout or shape.
 LAYOUT_ERRORS = (KeyError, TypeError, ValueError, IndexError, AssertionError, AttributeError, FlaxError)
 
 
-def check_policy_params(bundle: Bundle) -> None:
-    """The policy's parameters fit its kind: one abstract evaluation (no computation) of an action."""
-    assert bundle.policy is not None  # check_policy_runs_in refused a bundle without one
-    obs = jax.ShapeDtypeStruct(tuple(bundle.metadata.observation_shape), np.float32)
+def check_policy_params(bundle: Bundle, action_space: ActionSpace | None = None) -> None:
+    """The policy's parameters and config fit its kind, and its actions and action distribution
+    fit `action_space`: abstract evaluations of an action and of the action fingerprint (no
+    computation, whatever sizes the config claims)."""
+    policy = bundle.policy
+    assert policy is not None  # check_policy_runs_in refused a bundle without one
+    where = dict(file=str(bundle.path), field="policy")
+    obs_shape = tuple(bundle.metadata.observation_shape)
+    obs = jax.ShapeDtypeStruct(obs_shape, np.float32)
+    states = jax.ShapeDtypeStruct((2, *obs_shape), np.float32)  # a fingerprint over two start states
     try:
-        jax.eval_shape(bundle.policy.action, bundle.policy_params, obs, jax.random.PRNGKey(0))
+        action = jax.eval_shape(policy.action, bundle.policy_params, obs, jax.random.PRNGKey(0))
+        fingerprint = jax.eval_shape(lambda p, o: action_fingerprint(policy, p, o), bundle.policy_params, states)
     except LAYOUT_ERRORS as exc:
         raise CheckpointError(
-            f"its parameters do not fit policy kind '{bundle.policy.kind}' ({type(exc).__name__}: "
+            f"its parameters or config do not fit policy kind '{policy.kind}' ({type(exc).__name__}: "
             f"{' '.join(str(exc).split())[:120]})",
-            file=str(bundle.path),
-            field="policy",
+            **where,
         ) from None
+    for name, array in jax.tree_util.tree_leaves_with_path(bundle.policy_params):
+        array = np.asarray(array)
+        if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
+            raise CheckpointError(
+                "holds NaN or infinite values", file=str(bundle.path), field="policy" + jax.tree_util.keystr(name)
+            )
+    if action_space is None:
+        return
+    discrete = action_space.kind == "discrete"
+    want_action = () if discrete else tuple(action_space.shape)
+    got = (tuple(getattr(action, "shape", ())), np.dtype(getattr(action, "dtype", np.float32)))
+    if got[0] != want_action or got[1].kind not in ("iu" if discrete else "f"):
+        wanted = (
+            f"an integer action (one of {action_space.n})"
+            if discrete
+            else f"a float action of shape {list(want_action)}"
+        )
+        raise CheckpointError(
+            f"policy kind '{policy.kind}' acts with {got[1]} of shape {list(got[0])}, where the environment takes {wanted}",
+            **where,
+        )
+    if fingerprint is not None:
+        width = action_space.n if discrete else 2 * math.prod(action_space.shape)
+        if tuple(fingerprint.shape) != (2, width):
+            per_state = list(fingerprint.shape[1:])
+            raise CheckpointError(
+                f"policy kind '{policy.kind}' gives an action distribution of shape {per_state} per state, where "
+                f"the environment's actions need {width} ({'probabilities' if discrete else 'means and deviations'})",
+                **where,
+            )
 
 
 def check_predictor_fits(bundle: Bundle, ctx: SuiteContext) -> None:

@@ -99,25 +99,29 @@ def behaviour_novelty(
     if calibration.fingerprints is not None and fingerprint is not None:
         fp = np.asarray(fingerprint, np.float64).reshape(-1)
         k = returns.shape[0]
-        if fp.shape[0] == calibration.fingerprints.shape[1] and fp.shape[0] % k == 0:
-            ours: np.ndarray = fp.reshape(1, k, -1)
-            theirs: np.ndarray = calibration.fingerprints.reshape(len(calibration.fingerprints), k, -1)
-            if _are_probabilities(ours) and _are_probabilities(theirs):
-                # Which action a policy prefers differs between equally good training runs; how
-                # decided it is, and whether one action dominates everywhere, does not.
-                ours, theirs = probability_summary(ours), probability_summary(theirs)
-            elif continuous:  # Gaussian (mean, std) pairs: how large and how decided the actions are
-                ours, theirs = moments_summary(ours), moments_summary(theirs)
-            else:
-                ours, theirs = ours.reshape(1, -1), theirs.reshape(len(theirs), -1)
-            width = ours.shape[1]
-            return novelty_test(
-                np.concatenate([returns, ours[0]]),
-                np.hstack([calibration.assessment_returns, theirs]),
-                (slice(0, k), slice(k, k + width)),
-                level,
-                "assessment returns + action fingerprint",
-            )
+        if fp.shape[0] != calibration.fingerprints.shape[1] or fp.shape[0] % k != 0:
+            # Not comparable with the calibration policies' is not like them: comparing the returns
+            # alone would let a candidate switch the fingerprint half of the test off.
+            features = "action fingerprint of another shape than the calibration policies'"
+            return Novelty(math.inf, 0.0, level, False, features, len(calibration.fingerprints))
+        ours: np.ndarray = fp.reshape(1, k, -1)
+        theirs: np.ndarray = calibration.fingerprints.reshape(len(calibration.fingerprints), k, -1)
+        if _are_probabilities(ours) and _are_probabilities(theirs):
+            # Which action a policy prefers differs between equally good training runs; how
+            # decided it is, and whether one action dominates everywhere, does not.
+            ours, theirs = probability_summary(ours), probability_summary(theirs)
+        elif continuous:  # Gaussian (mean, std) pairs: how large and how decided the actions are
+            ours, theirs = moments_summary(ours), moments_summary(theirs)
+        else:
+            ours, theirs = ours.reshape(1, -1), theirs.reshape(len(theirs), -1)
+        width = ours.shape[1]
+        return novelty_test(
+            np.concatenate([returns, ours[0]]),
+            np.hstack([calibration.assessment_returns, theirs]),
+            (slice(0, k), slice(k, k + width)),
+            level,
+            "assessment returns + action fingerprint",
+        )
     return novelty_test(
         np.asarray(returns, np.float64),
         calibration.assessment_returns,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +26,10 @@ MAX_MODEL_BYTES = 256 * 1024 * 1024
 # Every tensor the graph computes, per observation: a graph that allocates gigabytes at each step
 # (ConstantOfShape of a huge constant shape) is refused before it runs.
 MAX_TENSOR_ELEMENTS = 1 << 22
+# One observation's pass, every node's output elements and every product's multiply-adds together:
+# a Nature-DQN Atari network is about 10 million; a graph of many large nodes would take minutes a step.
+MAX_GRAPH_WORK = 1 << 26
+MAX_GRAPH_NODES = 10_000
 
 
 STANDARD_DOMAINS = ("", "ai.onnx")
@@ -78,9 +83,63 @@ def check_graph(raw: bytes) -> Any:
 
 def check_tensor_sizes(model: Any, observation_shape: tuple[int, ...]) -> None:
     """Shape inference on one observation (`[1, *obs]`, or `[*obs]` for a graph without a batch
-    axis): every tensor a node computes must have a shape known before the graph runs, of at most
-    `MAX_TENSOR_ELEMENTS` elements. A shape that depends on run-time values cannot be bounded, so
-    such a graph is refused (raises `GraphRefused`)."""
+    axis) and, for a graph with a batch axis, on two: every tensor a node computes must have a shape
+    known before the graph runs, of at most `MAX_TENSOR_ELEMENTS` elements, growing no faster than
+    the batch (the gate runs batches of many observations); together with the multiply-adds of its
+    products and convolutions, at most `MAX_GRAPH_WORK` per observation, in at most
+    `MAX_GRAPH_NODES` nodes. A shape that depends on run-time values cannot be bounded, so such a
+    graph is refused (raises `GraphRefused`)."""
+    if len(model.graph.node) > MAX_GRAPH_NODES:
+        raise GraphRefused(f"has {len(model.graph.node):,} nodes (at most {MAX_GRAPH_NODES:,})", field="graph.node")
+    initializers = {tensor.name for tensor in model.graph.initializer}
+    (feed,) = [i for i in model.graph.input if i.name not in initializers]
+    dims = feed.type.tensor_type.shape.dim
+    batched = len(dims) == len(observation_shape) + 1
+    if len(dims) != len(observation_shape) + int(batched):
+        raise GraphRefused(
+            f"takes a rank-{len(dims)} input; observations {list(observation_shape)} need rank "
+            f"{len(observation_shape)} or {len(observation_shape) + 1}",
+            field="graph.input",
+        )
+    one = _inferred_shapes(model, [1, *observation_shape] if batched else list(observation_shape))
+    two = one
+    if batched and not (dims[0].HasField("dim_value") and dims[0].dim_value == 1):  # a fixed batch of 1 runs row by row
+        two = _inferred_shapes(model, [2, *observation_shape])
+    work = 0
+    for node in model.graph.node:
+        label = node.name or node.op_type
+        for name in node.output:
+            sizes, doubled = one.get(name), two.get(name)
+            if sizes is None or doubled is None:
+                raise GraphRefused(
+                    f"node '{label}' computes '{name[:64]}' of a shape known only at run time, which the gate cannot bound",
+                    field="graph.node",
+                )
+            elements, elements_for_two = math.prod(sizes), math.prod(doubled)
+            if elements > MAX_TENSOR_ELEMENTS:
+                raise GraphRefused(
+                    f"node '{label}' computes '{name[:64]}' of {elements:,} elements per "
+                    f"observation (at most {MAX_TENSOR_ELEMENTS:,})",
+                    field="graph.node",
+                )
+            if elements_for_two > 2 * elements:
+                raise GraphRefused(
+                    f"node '{label}' computes '{name[:64]}' of {elements:,} elements for one observation and "
+                    f"{elements_for_two:,} for two: it grows faster than the batch",
+                    field="graph.node",
+                )
+            work += elements
+        work += _multiply_adds(node, one)
+        if work > MAX_GRAPH_WORK:
+            raise GraphRefused(
+                f"computes more than {MAX_GRAPH_WORK:,} elements and multiply-adds per observation (at node '{label}')",
+                field="graph.node",
+            )
+
+
+def _inferred_shapes(model: Any, input_shape: list[int]) -> dict[str, list[int]]:
+    """Every tensor's shape with the graph's input fixed to `input_shape` (fully known shapes
+    only; a tensor with an unknown dimension is left out)."""
     import onnx
 
     probe = onnx.ModelProto()
@@ -88,14 +147,7 @@ def check_tensor_sizes(model: Any, observation_shape: tuple[int, ...]) -> None:
     initializers = {tensor.name for tensor in probe.graph.initializer}
     (feed,) = [i for i in probe.graph.input if i.name not in initializers]
     dims = feed.type.tensor_type.shape.dim
-    want = [1, *observation_shape] if len(dims) == len(observation_shape) + 1 else list(observation_shape)
-    if len(dims) != len(want):
-        raise GraphRefused(
-            f"takes a rank-{len(dims)} input; observations {list(observation_shape)} need rank "
-            f"{len(observation_shape)} or {len(observation_shape) + 1}",
-            field="graph.input",
-        )
-    for dim, size in zip(dims, want, strict=True):
+    for dim, size in zip(dims, input_shape, strict=True):
         if dim.HasField("dim_value") and dim.dim_value not in (size, 0):
             raise GraphRefused(f"takes input shape {[d.dim_value or d.dim_param for d in dims]}", field="graph.input")
         dim.dim_value = size
@@ -103,27 +155,27 @@ def check_tensor_sizes(model: Any, observation_shape: tuple[int, ...]) -> None:
         inferred = onnx.shape_inference.infer_shapes(probe, strict_mode=True, data_prop=True)
     except Exception as exc:
         raise GraphRefused(f"fails shape inference: {' '.join(str(exc).split())[:200]}") from None
-    shapes = {
-        value.name: [d.dim_value if d.HasField("dim_value") else None for d in value.type.tensor_type.shape.dim]
-        for value in [*inferred.graph.value_info, *inferred.graph.output]
-        if value.type.HasField("tensor_type") and value.type.tensor_type.HasField("shape")
-    }
-    for node in probe.graph.node:
-        for name in node.output:
-            sizes = shapes.get(name)
-            if sizes is None or any(size is None for size in sizes):
-                raise GraphRefused(
-                    f"node '{node.name or node.op_type}' computes '{name[:64]}' of a shape known only at run time, "
-                    "which the gate cannot bound",
-                    field="graph.node",
-                )
-            elements = int(np.prod([int(size or 0) for size in sizes], dtype=np.int64))
-            if elements > MAX_TENSOR_ELEMENTS:
-                raise GraphRefused(
-                    f"node '{node.name or node.op_type}' computes '{name[:64]}' of {elements:,} elements per "
-                    f"observation (at most {MAX_TENSOR_ELEMENTS:,})",
-                    field="graph.node",
-                )
+    shapes = {tensor.name: [int(n) for n in tensor.dims] for tensor in inferred.graph.initializer}
+    for value in [*inferred.graph.input, *inferred.graph.value_info, *inferred.graph.output]:
+        if value.type.HasField("tensor_type") and value.type.tensor_type.HasField("shape"):
+            dims = value.type.tensor_type.shape.dim
+            if all(d.HasField("dim_value") for d in dims):
+                shapes[value.name] = [int(d.dim_value) for d in dims]
+    return shapes
+
+
+def _multiply_adds(node: Any, shapes: dict[str, list[int]]) -> int:
+    """The multiply-adds of a matrix product or convolution node (0 for other nodes): their work
+    is not bounded by the sizes of the tensors they compute."""
+    output = shapes.get(node.output[0], []) if node.output else []
+    inputs = [shapes.get(name, []) for name in node.input]
+    if node.op_type in ("MatMul", "MatMulInteger", "Gemm") and inputs and inputs[0]:
+        transposed = node.op_type == "Gemm" and any(a.name == "transA" and a.i for a in node.attribute)
+        inner = inputs[0][-2] if transposed and len(inputs[0]) >= 2 else inputs[0][-1]
+        return math.prod(output) * inner
+    if node.op_type in ("Conv", "ConvInteger", "ConvTranspose") and len(inputs) > 1 and inputs[1]:
+        return math.prod(output) * math.prod(inputs[1][1:])
+    return 0
 
 
 _SESSIONS: dict[str, Any] = {}  # onnxruntime sessions by their graph's SHA-256
