@@ -23,7 +23,7 @@ import contextlib
 import io
 import warnings
 from dataclasses import dataclass, replace
-from functools import cached_property
+from functools import cache, cached_property
 from typing import Any
 
 import jax
@@ -68,6 +68,20 @@ def import_brax_envs():
     return envs
 
 
+@cache
+def _brax_environment(env_id: str) -> tuple[Any, int]:
+    """One Brax environment per id in a process, and its observation size. Brax's
+    `observation_size` runs a reset op by op, compiling each op (3-10 s on CPU), so it is done
+    once per id, not for every adapter. It runs before any of the environment's programs is
+    traced: without that run first, a second ahead-of-time compiled program over the same reset
+    expected more arguments than it was given (jax 0.10.2)."""
+    name, backend = split_brax_id(env_id)
+    envs = import_brax_envs()
+    with _quiet():
+        env = envs.get_environment(BRAX_NAMES[name], backend=backend)
+        return env, int(env.observation_size)
+
+
 @struct.dataclass
 class BraxParams:
     # A pytree leaf, as in gymnax's params: one compiled step serves every horizon.
@@ -85,16 +99,13 @@ class BraxState:
 class BraxEnv:
     env_id: str
 
-    @cached_property
+    @property
     def _env(self):
-        name, backend = split_brax_id(self.env_id)
-        envs = import_brax_envs()
-        with _quiet():
-            return envs.get_environment(BRAX_NAMES[name], backend=backend)
+        return _brax_environment(self.env_id)[0]
 
-    @cached_property
+    @property
     def observation_shape(self) -> tuple[int, ...]:
-        return (int(self._env.observation_size),)
+        return (_brax_environment(self.env_id)[1],)
 
     @cached_property
     def action_space(self) -> ActionSpace:
