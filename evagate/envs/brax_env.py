@@ -72,9 +72,10 @@ def import_brax_envs():
 def _brax_environment(env_id: str) -> tuple[Any, int]:
     """One Brax environment per id in a process, and its observation size. Brax's
     `observation_size` runs a reset op by op, compiling each op (3-10 s on CPU), so it is done
-    once per id, not for every adapter. It runs before any of the environment's programs is
-    traced: without that run first, a second ahead-of-time compiled program over the same reset
-    expected more arguments than it was given (jax 0.10.2)."""
+    once per id, not for every adapter. It runs before anything traces the environment, as it did
+    when each adapter built its own: with the reset traced abstractly first instead, the suite's
+    ahead-of-time compiled rollouts expected more arguments than they were given (jax 0.10.2), and
+    the Brax gate tests fail that way."""
     name, backend = split_brax_id(env_id)
     envs = import_brax_envs()
     with _quiet():
