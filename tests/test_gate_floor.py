@@ -113,9 +113,11 @@ def test_untrained_and_uniform_policies_fail_the_shipped_designed_and_zoo_gates(
     CartPole's paper-style and designed suites, and CartPole's real system."""
     ctx = SuiteContext.build(load_suite(ROOT / "suites" / f"{suite_name}.yaml"))
     policy = policy_of(ctx)
+    # One fresh network and the uniform policy per gate keep the suite's time; the benchmark's floor
+    # tables (benchmarks/results/gate-accuracy.md) gate 20 fresh networks and the uniform policy against each.
     candidates = [
         _bundle(tmp_path / f"fresh-{seed}.ckpt", ctx, policy, jax.device_get(policy.init(jax.random.PRNGKey(seed))))
-        for seed in FRESH_SEEDS[:2]
+        for seed in FRESH_SEEDS[:1]
     ]
     candidates.append(_bundle(tmp_path / "uniform.ckpt", ctx, uniform_policy_for(ctx.deployment.action_space), {}))
     predictor = load_bundle(ROOT / "policies" / folder / gate)
