@@ -71,8 +71,9 @@ def import_brax_envs():
 @cache
 def _brax_environment(env_id: str) -> tuple[Any, int]:
     """One Brax environment per id in a process, and its observation size. Brax's
-    `observation_size` runs a reset op by op, compiling each op (3-10 s on CPU), so it is done
-    once per id, not for every adapter. It runs before anything traces the environment, as it did
+    `observation_size` runs a reset op by op: 6-9 s in a fresh process on CPU, where each op
+    compiles, and 0.2-0.8 s more for each further environment object, so it is done once per id,
+    not for every adapter. It runs before anything traces the environment, as it did
     when each adapter built its own: with the reset traced abstractly first instead, the suite's
     ahead-of-time compiled rollouts expected more arguments than they were given (jax 0.10.2), and
     the Brax gate tests fail that way."""
