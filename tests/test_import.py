@@ -362,53 +362,6 @@ def test_a_hand_made_onnx_bundle_is_checked_on_load_as_on_import(cli, tmp_path):
     assert result.exit_code == 2 and "has no array 'model'" in result.stderr, result.output
 
 
-@pytest.mark.parametrize("elements", [1 << 28, None])
-def test_a_graph_that_allocates_without_bound_is_refused_before_it_runs(cli, tmp_path, elements):
-    """A small graph that makes a 2^28-element tensor (1 GiB) at every step from a constant shape,
-    or one whose shape comes from the observation's values at run time: shape inference on one
-    observation bounds every tensor (at most 2^22 elements), and a shape it cannot know is refused."""
-    w = numpy_helper.from_array(np.zeros((4, 2), np.float32), "W")
-    nodes = [helper.make_node("MatMul", ["obs", "W"], ["mm"])]
-    if elements is not None:
-        shape = numpy_helper.from_array(np.array([elements], np.int64), "big_shape")
-        nodes.append(
-            helper.make_node(
-                "ConstantOfShape", ["big_shape"], ["big"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [0.0])
-            )
-        )
-        initializers = [w, shape]
-    else:
-        nodes += [
-            helper.make_node("Cast", ["obs"], ["as_int"], to=TensorProto.INT64),
-            helper.make_node("ReduceMax", ["as_int"], ["count"], keepdims=1),
-            helper.make_node("Reshape", ["count", "one"], ["flat_count"]),
-            helper.make_node(
-                "ConstantOfShape", ["flat_count"], ["big"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [0.0])
-            ),
-        ]
-        initializers = [w, numpy_helper.from_array(np.array([1], np.int64), "one")]
-    nodes += [
-        helper.make_node("ReduceSum", ["big"], ["s"], keepdims=0),
-        helper.make_node("Add", ["mm", "s"], ["logits"]),
-    ]
-    graph = helper.make_graph(
-        nodes,
-        "bomb",
-        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
-        [helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["N", 2])],
-        initializers,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    onnx.save(model, tmp_path / "bomb.onnx")
-    result = cli(
-        "import", "onnx", tmp_path / "bomb.onnx", "--env", "gymnax:CartPole-v1", "--out", tmp_path / "bomb.ckpt"
-    )
-    assert result.exit_code == 2 and "Traceback" not in result.output, result.output
-    words = "268,435,456 elements" if elements else "known only at run time"
-    assert words in result.stderr and not (tmp_path / "bomb.ckpt").exists(), result.stderr
-
-
 def _cartpole_graph(extra_nodes, extra_initializers=()):
     """A CartPole logits graph `[N, 4] -> [N, 2]` whose logits also add the sum of `big`, which
     `extra_nodes` compute (so the graph needs them)."""
@@ -421,7 +374,7 @@ def _cartpole_graph(extra_nodes, extra_initializers=()):
     ]
     graph = helper.make_graph(
         nodes,
-        "costly",
+        "cartpole",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
         [helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["N", 2])],
         [w, *extra_initializers],
@@ -429,6 +382,32 @@ def _cartpole_graph(extra_nodes, extra_initializers=()):
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     return model
+
+
+@pytest.mark.parametrize("elements", [1 << 28, None])
+def test_a_graph_that_allocates_without_bound_is_refused_before_it_runs(cli, tmp_path, elements):
+    """A small graph that makes a 2^28-element tensor (1 GiB) at every step from a constant shape,
+    or one whose shape comes from the observation's values at run time: shape inference on one
+    observation bounds every tensor (at most 2^22 elements), and a shape it cannot know is refused."""
+    zero = helper.make_tensor("v", TensorProto.FLOAT, [1], [0.0])
+    if elements is not None:
+        shape = numpy_helper.from_array(np.array([elements], np.int64), "big_shape")
+        model = _cartpole_graph([helper.make_node("ConstantOfShape", ["big_shape"], ["big"], value=zero)], [shape])
+    else:
+        nodes = [
+            helper.make_node("Cast", ["obs"], ["as_int"], to=TensorProto.INT64),
+            helper.make_node("ReduceMax", ["as_int"], ["count"], keepdims=1),
+            helper.make_node("Reshape", ["count", "one"], ["flat_count"]),
+            helper.make_node("ConstantOfShape", ["flat_count"], ["big"], value=zero),
+        ]
+        model = _cartpole_graph(nodes, [numpy_helper.from_array(np.array([1], np.int64), "one")])
+    onnx.save(model, tmp_path / "bomb.onnx")
+    result = cli(
+        "import", "onnx", tmp_path / "bomb.onnx", "--env", "gymnax:CartPole-v1", "--out", tmp_path / "bomb.ckpt"
+    )
+    assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+    words = "268,435,456 elements" if elements else "known only at run time"
+    assert words in result.stderr and not (tmp_path / "bomb.ckpt").exists(), result.stderr
 
 
 def _batch_power_graph():
