@@ -57,6 +57,15 @@ def compiled_with_full_optimization(fn, *args):
     return jax.jit(fn).lower(*args).compile(FULL_OPTIMIZATION)
 
 
+def _kept_caches() -> dict[str, tuple[object, ...]]:
+    """Caches that hold no compiled code, kept across modules. A Brax environment is built once
+    per id in a process (its first reset runs op by op, about 5 s), and holds only arrays."""
+    import sys
+
+    brax_env = sys.modules.get("evagate.envs.brax_env")
+    return {"evagate.envs.brax_env": (brax_env._brax_environment,)} if brax_env is not None else {}
+
+
 def release_compiled_kernels() -> None:
     """Drop every compiled kernel JAX and evagate hold. Each XLA:CPU executable keeps memory
     mappings of its own, and one process compiling the whole suite's kernels ran into the kernel's
@@ -67,9 +76,12 @@ def release_compiled_kernels() -> None:
     import jax
 
     jax.clear_caches()
+    kept = _kept_caches()
     for name, module in list(sys.modules.items()):
         if name == "evagate" or name.startswith("evagate."):
             for value in list(vars(module).values()):
+                if any(value is cache for cache in kept.get(name, ())):
+                    continue
                 if callable(getattr(value, "cache_clear", None)) and hasattr(value, "cache_info"):
                     value.cache_clear()  # functools caches of compiled functions
     training = sys.modules.get("evagate.train.driver")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -301,13 +302,16 @@ def test_nan_prediction_is_a_runtime_error(cli, tmp_path):
     assert "Traceback" not in result.output
 
 
+def _bare_env() -> dict[str, str]:
+    """A CI job's environment: a plain PATH and a wide terminal, with only the tests' XLA flags and
+    their compilation cache (conftest.py) carried over."""
+    carried = {name: os.environ[name] for name in ("XLA_FLAGS", "EVAGATE_CACHE_DIR") if name in os.environ}
+    return {"PATH": "/usr/bin:/bin", "COLUMNS": "200", **carried}
+
+
 def _evagate(*args):
     return subprocess.run(
-        [sys.executable, "-m", "evagate", *map(str, args)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        env={"PATH": "/usr/bin:/bin", "COLUMNS": "200"},
+        [sys.executable, "-m", "evagate", *map(str, args)], cwd=ROOT, capture_output=True, text=True, env=_bare_env()
     )
 
 
@@ -340,7 +344,7 @@ def test_a_gate_whose_output_pipe_closes_still_exits_with_its_verdict():
             cwd=ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
-            env={"PATH": "/usr/bin:/bin", "COLUMNS": "200"},
+            env=_bare_env(),
         )
         process.stdout.close()  # the reader is gone before the first line
         stderr = process.stderr.read().decode()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -45,10 +46,25 @@ def _assess(cache_dir, out, *flags):
     return report
 
 
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    """A first run into an empty cache -> (the cache it filled, a copy of it, its report)."""
+    folder = tmp_path_factory.mktemp("first-run")
+    report = _assess(folder / "cache", folder / "a.json")
+    return folder / "cache", shutil.copytree(folder / "cache", folder / "as-written", symlinks=True), report
+
+
+def _as_first_written(first_run):
+    """The first run's cache, in the folder it was written to, as that run left it. (A copy in
+    another folder is not the same cache: a run there compiled all 26 of its kernels again.)"""
+    cache, written, report = first_run
+    shutil.rmtree(cache)
+    return shutil.copytree(written, cache, symlinks=True), report
+
+
 @pytest.mark.slow
-def test_second_run_hits_the_cache_and_gives_the_same_report(tmp_path):
-    cache = tmp_path / "cache"
-    first = _assess(cache, tmp_path / "a.json")
+def test_second_run_hits_the_cache_and_gives_the_same_report(first_run, tmp_path):
+    cache, first = _as_first_written(first_run)
     entries = sorted(os.listdir(cache))
     assert entries, "the first run wrote no compiled kernels"
     exports = sorted((cache / "exported").iterdir())
@@ -73,12 +89,11 @@ def _named_by_content(path):
 
 
 @pytest.mark.slow
-def test_a_replaced_or_foreign_export_is_traced_again_and_cannot_change_the_verdict(tmp_path):
+def test_a_replaced_or_foreign_export_is_traced_again_and_cannot_change_the_verdict(first_run, tmp_path):
     """Another kernel's bytes under a kernel's name fail the name's hash; under a name whose hash
     they match, they deserialize but do not run with this kernel's arguments. Both are traced
     again, stored anew, and the report is unchanged."""
-    cache = tmp_path / "cache"
-    first = _assess(cache, tmp_path / "a.json")
+    cache, first = _as_first_written(first_run)
     exports = sorted((cache / "exported").iterdir())
     assert len(exports) >= 2 and all(_named_by_content(path) for path in exports)
     target, other = exports[0], exports[1]

@@ -50,12 +50,12 @@ SCRIPT = textwrap.dedent("""
     param_gap = max(float(np.abs(x - y).max())
                     for a, b in zip(result[1], result[2]) for x, y in zip(weights(a), weights(b)))
     rows1, rows2 = ([json.loads(line) for line in result[f"rows{d}"].splitlines()] for d in (1, 2))
-    # One seed on two devices: its 16 environments are split, 8 per device.
+    # One seed on two devices: its 16 environments are split, 8 per device. Its single-device
+    # reference is seed 0 of the two-seed run (a vmapped seed gives its lone run: test_train.py).
     one = TrainSpec(config=config, seed=0, num_seeds=1, checkpoint_every=6)
-    env_rows = {}
-    for devices in (1, 2):
-        run_training(one, ctx, out / f"one-d{devices}", devices=devices)
-        env_rows[devices] = [json.loads(line) for line in (out / f"one-d{devices}" / "metrics.jsonl").read_text().splitlines()]
+    run_training(one, ctx, out / "one-d2", devices=2)
+    env_rows = {1: [row for row in rows1 if row["seed"] == 0],
+                2: [json.loads(line) for line in (out / "one-d2" / "metrics.jsonl").read_text().splitlines()]}
     # Programs compiled per jitted update: on devices, its outputs keep the inputs' layout, so the
     # update compiles once and runs in place.
     from evagate.train import driver

@@ -151,14 +151,16 @@ def test_the_github_action_runs_its_steps_and_gates(wheel, tmp_path):
     grid = ROOT / "policies" / "gridworld"
     defaults = {name: str(spec.get("default", "")) for name, spec in action["inputs"].items()}
 
-    def run_steps(**inputs: str) -> list[subprocess.CompletedProcess]:
+    def run_steps(installed: bool = False, **inputs: str) -> list[subprocess.CompletedProcess]:
+        """The Action's script steps, in order; `installed`: the venv already holds the wheel, so
+        the install step is left out."""
         values = defaults | {"evagate": str(wheel), "pip-args": "--no-deps --no-index -q"} | inputs
         resolve = action_env(values, tmp_path)
         outputs = tmp_path / "github-output"
         outputs.write_text("")
         done = []
         for step in steps:
-            if "run" not in step:
+            if "run" not in step or (installed and step["name"] == "install evagate"):
                 continue
             env = {"PATH": f"{venv / 'bin'}:{os.environ['PATH']}", "HOME": str(tmp_path), "GITHUB_OUTPUT": str(outputs)}
             env |= {key: resolve(str(value)) for key, value in step.get("env", {}).items()}
@@ -190,12 +192,16 @@ def test_the_github_action_runs_its_steps_and_gates(wheel, tmp_path):
     assert "verdict=PASS" in (tmp_path / "github-output").read_text()
     assert (reports / "gate.xml").read_text().count("<testsuite ") == 2 and (reports / "gate.md").is_file()
 
-    _, failed = run_steps(candidate=str(grid / "risky.ckpt"), suite=str(ROOT / "suites" / "gridworld.yaml"))
+    [failed] = run_steps(
+        installed=True, candidate=str(grid / "risky.ckpt"), suite=str(ROOT / "suites" / "gridworld.yaml")
+    )
     assert failed.returncode == 1  # the job fails on FAIL
     assert "verdict=FAIL" in (tmp_path / "github-output").read_text()
     assert json.loads((reports / "gate.json").read_text())["verdict"] == "FAIL"
 
-    _, stopped = run_steps(candidate=str(tmp_path / "missing.ckpt"), suite=str(ROOT / "suites" / "gridworld.yaml"))
+    [stopped] = run_steps(
+        installed=True, candidate=str(tmp_path / "missing.ckpt"), suite=str(ROOT / "suites" / "gridworld.yaml")
+    )
     assert stopped.returncode == 2 and "no such checkpoint" in stopped.stderr
     assert "verdict=\n" in (tmp_path / "github-output").read_text()  # not the previous run's FAIL
 
