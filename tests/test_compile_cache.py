@@ -9,6 +9,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -165,6 +166,23 @@ def test_the_export_key_changes_with_any_traced_package(monkeypatch):
         assert exported.code_identity() != before, package
     monkeypatch.undo()
     exported.code_identity.cache_clear()
+
+
+def test_the_export_key_changes_with_any_edit_to_evagate(tmp_path):
+    """The key covers the source of the whole package (the environments and policies traced into a
+    kernel live outside evagate.runtime): an edited rollout is never served a kernel of the old one."""
+    import evagate
+    from evagate.runtime import exported
+
+    package = Path(evagate.__file__).resolve().parent
+    assert exported.PACKAGE_ROOT == package
+    copy = shutil.copytree(package, tmp_path / "evagate", ignore=shutil.ignore_patterns("__pycache__"))
+    assert exported.source_identity(copy) == exported.source_identity(package)
+    rollout = copy / "envs" / "rollout.py"
+    rollout.write_text(
+        rollout.read_text().replace("discounted_sum(rewards, alive, gamma)", "discounted_sum(rewards, alive, 1.0)")
+    )
+    assert exported.source_identity(copy) != exported.source_identity(package)
 
 
 def test_an_export_is_loaded_and_compiled_once_per_process(tmp_path, monkeypatch):

@@ -30,15 +30,25 @@ EXPORT_ENV = "EVAGATE_EXPORT_DIR"
 TRACED_PACKAGES = ("jax", "jaxlib", "gymnax", "flax", "optax", "chex", "brax", "mujoco", "mujoco-mjx", "numpy")
 
 
+# The whole evagate package, not this module's folder: environments, policies and rollouts are
+# traced into the kernels from modules all over it.
+PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+
+
+def source_identity(package: Path) -> str:
+    """SHA-256 over every Python file under `package`, by relative path and content."""
+    sha = hashlib.sha256()
+    for path in sorted(package.rglob("*.py")):
+        sha.update(str(path.relative_to(package)).encode())
+        sha.update(path.read_bytes())
+    return sha.hexdigest()
+
+
 @functools.lru_cache(maxsize=1)
 def code_identity() -> str:
     import importlib.metadata
 
-    sha = hashlib.sha256()
-    package = Path(__file__).resolve().parent
-    for path in sorted(package.rglob("*.py")):
-        sha.update(str(path.relative_to(package)).encode())
-        sha.update(path.read_bytes())
+    sha = hashlib.sha256(source_identity(PACKAGE_ROOT).encode())
     for name in TRACED_PACKAGES:
         try:
             sha.update(f"{name}={importlib.metadata.version(name)}".encode())
