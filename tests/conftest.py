@@ -58,8 +58,8 @@ def compiled_with_full_optimization(fn, *args):
 
 
 def _kept_caches() -> dict[str, tuple[object, ...]]:
-    """Caches that hold no compiled code, kept across modules. A Brax environment is built once
-    per id in a process (its first reset runs op by op, about 5 s), and holds only arrays."""
+    """Caches that hold no compiled code, kept across modules: a Brax environment is built once per
+    id in a process (a Brax suite's first build took about 5 s here) and holds arrays only."""
     import sys
 
     brax_env = sys.modules.get("evagate.envs.brax_env")
