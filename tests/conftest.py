@@ -57,13 +57,13 @@ def compiled_with_full_optimization(fn, *args):
     return jax.jit(fn).lower(*args).compile(FULL_OPTIMIZATION)
 
 
-def _kept_caches() -> dict[str, tuple[object, ...]]:
+def _kept_caches() -> tuple[object, ...]:
     """Caches that hold no compiled code, kept across modules: a Brax environment is built once per
     id in a process (a Brax suite's first build took about 5 s here) and holds arrays only."""
     import sys
 
     brax_env = sys.modules.get("evagate.envs.brax_env")
-    return {"evagate.envs.brax_env": (brax_env._brax_environment,)} if brax_env is not None else {}
+    return (brax_env._brax_environment,) if brax_env is not None else ()
 
 
 def release_compiled_kernels() -> None:
@@ -80,7 +80,7 @@ def release_compiled_kernels() -> None:
     for name, module in list(sys.modules.items()):
         if name == "evagate" or name.startswith("evagate."):
             for value in list(vars(module).values()):
-                if any(value is cache for cache in kept.get(name, ())):
+                if any(value is cache for cache in kept):
                     continue
                 if callable(getattr(value, "cache_clear", None)) and hasattr(value, "cache_info"):
                     value.cache_clear()  # functools caches of compiled functions

@@ -71,12 +71,12 @@ def import_brax_envs():
 @cache
 def _brax_environment(env_id: str) -> tuple[Any, int]:
     """One Brax environment per id in a process, and its observation size. Brax's
-    `observation_size` runs a reset op by op: 6-9 s in a fresh process on CPU, where each op
+    `observation_size` runs a reset op by op: 7-8 s in a fresh process on CPU, where each op
     compiles, and 0.2-0.8 s more for each further environment object, so it is done once per id,
-    not for every adapter. It runs before anything traces the environment, as it did
-    when each adapter built its own: with the reset traced abstractly first instead, the suite's
-    ahead-of-time compiled rollouts expected more arguments than they were given (jax 0.10.2), and
-    the Brax gate tests fail that way."""
+    not for every adapter. Tracing the reset abstractly for the size takes 0.3-0.4 s, but a Brax
+    suite's whole build took as long that way (10.2-11.0 s either way, paired), and under jax
+    0.10.2 it once made the suite's ahead-of-time compiled rollouts expect more arguments than they
+    were given, so the eager reset stays, before anything traces the environment."""
     name, backend = split_brax_id(env_id)
     envs = import_brax_envs()
     with _quiet():
