@@ -25,7 +25,8 @@ PREDICTOR = GRIDWORLD / "predictor.ckpt"
 # environment, so a kernel one worker compiled (a shipped suite's assessment, say) is read by the
 # other instead of compiled again (JAX writes its cache entries atomically).
 _RUN_CACHE = "EVAGATE_TEST_RUN_CACHE_DIR"
-os.environ.setdefault(_RUN_CACHE, tempfile.mkdtemp(prefix="evagate-test-cache-"))
+if _RUN_CACHE not in os.environ:  # made once, by the controller: its workers inherit the variable
+    os.environ[_RUN_CACHE] = tempfile.mkdtemp(prefix="evagate-test-cache-")
 os.environ["EVAGATE_CACHE_DIR"] = os.environ[_RUN_CACHE]
 
 # The suite compiles a few hundred programs and runs most of them for a handful of steps, so XLA's

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import ASSETS, ROOT, register_failing_cartpole, suite_variant
+from conftest import ASSETS, ROOT, register_failing_cartpole, suite_variant
 
 PLUGIN = ASSETS / "drift_plugin"
 SIM, REAL = ROOT / "suites" / "cartpole.yaml", ROOT / "suites" / "cartpole-real.yaml"

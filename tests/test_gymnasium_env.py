@@ -7,6 +7,7 @@ import jax
 import numpy as np
 import pytest
 
+from conftest import register_failing_cartpole
 from evagate.envs.base import StoredStateError
 from evagate.envs.gymnasium_env import GymnasiumEnv, MujocoStateHook, register_state_hook
 from evagate.envs.host_rollout import EnvironmentFailure, assessment_returns, deployment_returns, sample_states
@@ -14,7 +15,6 @@ from evagate.envs.registry import make_env
 from evagate.errors import EnvironmentSpecError
 from evagate.nets.policy import UniformRandomPolicy
 from evagate.runtime.progress import reporting
-from tests.conftest import register_failing_cartpole
 
 
 def _replay(env: GymnasiumEnv, restart_at: int, steps: int, seed: int):
@@ -90,8 +90,8 @@ def test_gymnax_and_gymnasium_cartpole_agree_from_the_same_states_and_actions():
     """The sim-to-real example's two worlds: from each stored state of suites/cartpole.states.npz,
     the same open-loop actions give the same rewards and the same termination step in gymnax's
     CartPole (float32, jitted) and gymnasium's (float64, host-side); states agree to 1e-4."""
+    from conftest import ROOT
     from evagate.suite import load_suite
-    from tests.conftest import ROOT
 
     loaded = load_suite(ROOT / "suites" / "cartpole.yaml")
     sim, real = make_env("gymnax:CartPole-v1"), make_env("gymnasium:CartPole-v1")

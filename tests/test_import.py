@@ -19,11 +19,11 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 from safetensors.numpy import load_file, save_file
 
+from conftest import ASSETS, ROOT
 from evagate.api import suite_context
 from evagate.bundle import from_params, load_bundle
 from evagate.errors import InputError
 from evagate.evaluation.measure import measure_deployment
-from tests.conftest import ASSETS, ROOT
 
 SB3 = ASSETS / "sb3_cartpole"
 CNN_PLUGIN = ASSETS / "cnn_policy_plugin"

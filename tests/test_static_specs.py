@@ -9,9 +9,9 @@ import sys
 
 import pytest
 
+from conftest import ASSETS, ROOT
 from evagate.envs.record_specs import live_specs
 from evagate.envs.static import SPECS_PATH
-from tests.conftest import ASSETS, ROOT
 
 
 @pytest.mark.slow
