@@ -33,6 +33,7 @@ from flax import struct
 
 from evagate.envs.base import ActionSpace, EnvStep
 from evagate.envs.ids import BRAX_BACKENDS
+from evagate.envs.mujoco_log import route_mujoco_warnings
 from evagate.envs.static import check_state_fields
 from evagate.errors import EnvironmentSpecError
 
@@ -79,6 +80,7 @@ def _brax_environment(env_id: str) -> tuple[Any, int]:
     were given, so the eager reset stays, before anything traces the environment."""
     name, backend = split_brax_id(env_id)
     envs = import_brax_envs()
+    route_mujoco_warnings()  # Brax compiles its model with MuJoCo, whose warnings would go to a file
     with _quiet():
         env = envs.get_environment(BRAX_NAMES[name], backend=backend)
         return env, int(env.observation_size)

@@ -26,6 +26,7 @@ from typing import Any, Protocol, TypeGuard
 import numpy as np
 
 from evagate.envs.base import ActionSpace, StoredStateError
+from evagate.envs.mujoco_log import route_mujoco_warnings
 from evagate.envs.static import check_state_fields
 from evagate.errors import EnvironmentSpecError
 
@@ -196,6 +197,9 @@ class GymnasiumEnv:
         import gymnasium
 
         self._entry_hook  # noqa: B018 (an installed plugin may register the environment when imported)
+        spec = gymnasium.envs.registry.get(self.name)
+        if spec is not None and str(spec.entry_point).startswith("gymnasium.envs.mujoco"):
+            route_mujoco_warnings()  # the model compiles in make: its warnings would go to a file
         try:
             return gymnasium.make(self.name, disable_env_checker=True)
         except gymnasium.error.Error as exc:
