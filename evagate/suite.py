@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal, Union
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, ValidationError, field_validator
 
 from evagate.envs.ids import env_id_problem
 from evagate.errors import InputError, SuiteError
@@ -42,7 +42,23 @@ MAX_STATE_VALUES = 4096  # per inline start state
 MAX_PARALLEL_ROLLOUTS = 65_536  # k x M assessment rollouts run side by side
 MAX_ASSESSMENT_STEPS = 10_000_000  # k x M x H_A environment steps per assessment
 
-InlineStates = list[Annotated[list[float], Field(max_length=MAX_STATE_VALUES)]]
+
+def _not_a_boolean(value: Any) -> Any:
+    # pydantic reads true as 1 for a number: a suite with `horizon: true` would run at horizon 1
+    if isinstance(value, bool):
+        raise ValueError(f"expected a number, not the boolean {str(value).lower()}")
+    return value
+
+
+Count = Annotated[int, BeforeValidator(_not_a_boolean)]
+Number = Annotated[float, BeforeValidator(_not_a_boolean)]
+InlineStates = list[Annotated[list[Number], Field(max_length=MAX_STATE_VALUES)]]
+# A file name or inline lists, told apart by the input's type, so that an error in an inline state
+# is reported at that state (not as "should be a valid string" from the other branch).
+StartStates = Annotated[
+    Union[Annotated[str, Tag("file")], Annotated[InlineStates, Tag("inline")]],
+    Discriminator(lambda value: "file" if isinstance(value, str) else "inline"),
+]
 
 
 class _Strict(BaseModel):
@@ -59,9 +75,9 @@ def _check_env_id(value: str) -> str:
 
 class Deployment(_Strict):
     env: str = Field(description="deployment environment id, e.g. gymnax:Asterix-MinAtar")
-    horizon: int = Field(200, ge=1, le=MAX_HORIZON, description="general trajectory length H_D")
-    gamma: float = Field(0.99, ge=0.0, le=1.0, description="deployment discount")
-    query_states: int = Field(256, ge=1, le=MAX_QUERY_STATES, description="s_D ~ mu_D used to form J_hat")
+    horizon: Count = Field(200, ge=1, le=MAX_HORIZON, description="general trajectory length H_D")
+    gamma: Number = Field(0.99, ge=0.0, le=1.0, description="deployment discount")
+    query_states: Count = Field(256, ge=1, le=MAX_QUERY_STATES, description="s_D ~ mu_D used to form J_hat")
 
     @field_validator("env")
     @classmethod
@@ -71,12 +87,12 @@ class Deployment(_Strict):
 
 class Assessment(_Strict):
     env: str = Field(SAME_ENV, description="'same' or a separate assessment environment id")
-    start_states: Union[str, InlineStates] = Field(
+    start_states: StartStates = Field(
         description="an .npz file of k stored states (relative to the suite) or inline lists"
     )
-    horizon: int = Field(10, ge=1, le=MAX_HORIZON, description="assessment horizon H_A")
-    gamma: float = Field(1.0, ge=0.0, le=1.0, description="assessment discount gamma_A")
-    rollouts_per_state: int = Field(
+    horizon: Count = Field(10, ge=1, le=MAX_HORIZON, description="assessment horizon H_A")
+    gamma: Number = Field(1.0, ge=0.0, le=1.0, description="assessment discount gamma_A")
+    rollouts_per_state: Count = Field(
         1, ge=1, le=MAX_ROLLOUTS_PER_STATE, description="M: returns averaged over M rollouts"
     )
 
@@ -108,29 +124,30 @@ class PinnedPredictor(_Strict):
 
 
 class Gate(_Strict):
-    threshold: float = Field(description="value a candidate must reach")
+    threshold: Number = Field(description="value a candidate must reach")
     rule: Literal["lower-bound", "point"] = Field(
         "lower-bound",
         description="lower-bound: PASS iff J_hat - bound >= threshold; point: PASS iff J_hat > threshold (Eq. 57)",
     )
-    confidence: float = Field(0.95, gt=0.0, lt=1.0, description="confidence of the error bound")
+    confidence: Number = Field(0.95, gt=0.0, lt=1.0, description="confidence of the error bound")
     interval: Literal["lemma-3.2", "conformal"] = Field(
         "lemma-3.2",
         description="lemma-3.2: J_hat ± (zeta_hat + query margin); conformal: J_hat ± the split-conformal quantile "
         "of the calibration policies' |J - J_hat| (needs >= confidence / (1 - confidence) of them). "
         "The report shows both; this one decides.",
     )
-    baseline_margin: float = Field(
+    baseline_margin: Number = Field(
         0.0,
         ge=0.0,
-        description="with assess --baseline: PASS only if not worse than the baseline's J_hat by more than this",
+        description="with assess --baseline: PASS only if the candidate's lower end (rule point: its J_hat) "
+        ">= the baseline's J_hat minus this",
     )
     zeta_bound: Literal["order-statistic", "student-t"] = Field(
         "order-statistic",
         description="how zeta_hat bounds the candidate's zeta^2 from the calibration policies' squared errors: "
         "their order statistic (distribution-free) or a Student-t prediction bound (assumes normal errors)",
     )
-    novelty_level: float = Field(
+    novelty_level: Number = Field(
         0.05,
         gt=0.0,
         lt=1.0,

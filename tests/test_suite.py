@@ -72,6 +72,26 @@ def test_bad_suites_raise_one_line_naming_file_and_field(asset, field, words):
         assert field in line
 
 
+@pytest.mark.parametrize(
+    "old, new, field",
+    [
+        ("horizon: 20 ", "horizon: true ", "deployment.horizon"),
+        ("threshold: 0.0", "threshold: false", "gate.threshold"),
+        ("[1, 0]", "[true, 0]", "assessment.start_states"),
+    ],
+)
+def test_a_boolean_is_not_read_as_a_number(tmp_path, old, new, field):
+    """YAML's true would otherwise be read as 1 (a horizon of 1 step, a threshold of 1)."""
+    text = GRIDWORLD_SUITE.read_text()
+    assert text.count(old) == 1
+    path = tmp_path / "bool.yaml"
+    path.write_text(text.replace(old, new))
+    with pytest.raises(SuiteError) as info:
+        load_suite(path)
+    line = info.value.one_line()
+    assert "bool.yaml" in line and field in line and "expected a number, not the boolean" in line, line
+
+
 def test_missing_suite_file():
     with pytest.raises(SuiteError, match="no such suite file"):
         load_suite(ASSETS / "nope.yaml")
