@@ -19,7 +19,7 @@ inputs:
     description: Content sha256 the predictor must have (evagate inspect --sha256).
     default: ""
   baseline:
-    description: The deployed policy's bundle; FAIL when the candidate is worse than it by more than gate.baseline_margin.
+    description: The deployed policy's bundle; FAIL unless the candidate's interval's lower end reaches its J_hat minus gate.baseline_margin.
     default: ""
   rank:
     description: '"true": rank several candidates by the interval''s lower end; PASS when the best passes.'

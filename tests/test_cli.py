@@ -419,6 +419,22 @@ def test_dash_sends_one_report_alone_to_stdout_and_the_table_to_stderr():
     assert not (ROOT / "-").exists()
 
 
+def test_markdown_dash_goes_to_stdout_and_a_history_dash_is_refused(cli, tmp_path, monkeypatch):
+    """`--markdown -` prints the summary (the table goes to stderr) and writes no file named '-';
+    a ledger is appended to, so `--history -` is bad input; two views on stdout name both options."""
+    monkeypatch.chdir(tmp_path)
+    gate = ["--suite", GRIDWORLD_SUITE, "--predictor", PREDICTOR]
+    shown = cli("assess", GRIDWORLD / "risky.ckpt", *gate, "--markdown", "-")
+    assert shown.exit_code == 1, shown.output
+    assert shown.stdout.startswith("### ") and "FAIL (exit 1)" in shown.stdout.splitlines()[0]
+    assert "┏" not in shown.stdout and "FAIL (exit 1)" in shown.stderr
+    ledger = cli("assess", GRIDWORLD / "risky.ckpt", *gate, "--history", "-")
+    assert ledger.exit_code == 2 and "--history: a ledger is a file" in ledger.stderr
+    both = cli("assess", GRIDWORLD / "risky.ckpt", *gate, "--markdown", "-", "--json", "-")
+    assert both.exit_code == 2 and "--json / --markdown: only one report can go to stdout" in both.stderr
+    assert not (tmp_path / "-").exists()
+
+
 @pytest.mark.parametrize(
     ("args", "named"),
     [

@@ -163,8 +163,9 @@ def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional
     import os
 
     given = {Path(path).resolve() for path in inputs if path is not None}
-    if sum(to_stdout(path) for path in outputs.values()) > 1:
-        raise InputError("only one report can go to stdout ('-')", field=" / ".join(outputs))
+    dashes = [option for option, path in outputs.items() if to_stdout(path)]
+    if len(dashes) > 1:
+        raise InputError("only one report can go to stdout ('-')", field=" / ".join(dashes))
     for option, path in outputs.items():
         if path is None or to_stdout(path):
             continue

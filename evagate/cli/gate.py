@@ -28,6 +28,7 @@ from evagate.cli.common import (
     run_command,
     say,
     suite_input_paths,
+    to_stdout,
     trusted_predictor_choice,
     write_output,
 )
@@ -46,7 +47,8 @@ def assess(
     baseline: Annotated[
         Optional[Path],
         typer.Option(
-            help="deployed policy's bundle: FAIL if the candidate is worse than it by more than gate.baseline_margin"
+            help="deployed policy's bundle: FAIL unless the candidate's lower end reaches its J_hat "
+            "minus gate.baseline_margin"
         ),
     ] = None,
     rank: Annotated[
@@ -64,7 +66,9 @@ def assess(
     ] = None,
     markdown: Annotated[
         Optional[Path],
-        typer.Option("--markdown", help="write a Markdown summary (also appended to $GITHUB_STEP_SUMMARY)"),
+        typer.Option(
+            "--markdown", help="write a Markdown summary (also appended to $GITHUB_STEP_SUMMARY; '-': to stdout)"
+        ),
     ] = None,
     report_dir: Annotated[
         Optional[Path],
@@ -83,12 +87,14 @@ def assess(
         for path in checkpoints:
             require_existing({"CHECKPOINT": path})
         require_existing({"--suite": suite, "--predictor": predictor, "--baseline": baseline})
+        if to_stdout(history):
+            raise InputError("a ledger is a file that each run appends to, not stdout ('-')", field="--history")
         names = [path.name.removesuffix(".ckpt") for path in checkpoints]
         if report_dir is not None and len(set(names)) < len(names):
             raise InputError("candidates with the same name would share a report file", field="--report-dir")
         from evagate.api import assess_many, suite_context
         from evagate.gate.trust import choose_predictor
-        from evagate.report.ci import write_markdown
+        from evagate.report.ci import markdown_text, write_markdown
         from evagate.report.history import append_record
         from evagate.report.terminal import render_batch, render_report
         from evagate.suite import load_suite
@@ -115,7 +121,7 @@ def assess(
             seed=seed,
             rank=rank,
         )
-        console = report_console(json_out, junit)
+        console = report_console(json_out, junit, markdown)
         record = batch.reports[0] if len(checkpoints) == 1 else batch
         if len(checkpoints) == 1:
             render_report(batch.reports[0], console)
@@ -126,7 +132,11 @@ def assess(
             write_output(record.to_json(), json_out)
         if junit:
             write_output(junit_xml(record), junit)
-        write_markdown(record, markdown)
+        if markdown is not None and to_stdout(markdown):
+            write_output(markdown_text(record), markdown)
+            write_markdown(record, None)  # the step summary still gets its copy
+        else:
+            write_markdown(record, markdown)
         if report_dir is not None:
             for report in batch.reports:
                 write_output(

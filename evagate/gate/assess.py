@@ -152,7 +152,7 @@ def assess(
     """Run the suite's assessment on `candidate`, predict its deployment value with `predictor`,
     bound the error (Lemma 3.2 or split conformal) and apply the gate's criteria. With `baseline`
     (the deployed policy), the same predictor, seed and query states also estimate the baseline,
-    and the candidate must not be worse than it by more than the suite's `gate.baseline_margin`.
+    and the candidate's lower end must reach its J_hat minus the suite's `gate.baseline_margin`.
     `predictor_pin` says who pinned the predictor (`evagate.gate.trust`); a candidate is refused as its
     own predictor unless it is pinned."""
     started = time.perf_counter()

@@ -151,7 +151,7 @@ def decide(
     - in-distribution: the novelty test does not refuse the candidate's behaviour.
     - calibration (lower-bound only): the calibration's provenance is one the suite accepts; by
       default a record made of the predictor's own run or fit is no basis for certifying another policy.
-    - baseline (when a baseline's J_hat is given): not worse than it by more than `margin`. Under
+    - baseline (when a baseline's J_hat is given): at least it minus `margin`. Under
       `lower-bound` the candidate's lower end is held against the baseline's J_hat (the candidate
       carries the burden of proof); under `point`, J_hat against J_hat."""
     criteria = []

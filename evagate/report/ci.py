@@ -176,10 +176,15 @@ def batch_markdown(batch: BatchReport) -> str:
     return "\n".join(lines) + "\n\n" + "".join(markdown_summary(report) for report in batch.reports)
 
 
+def markdown_text(report: Report | BatchReport) -> str:
+    """The Markdown summary of one report or of a batch."""
+    return batch_markdown(report) if isinstance(report, BatchReport) else markdown_summary(report)
+
+
 def write_markdown(report: Report | BatchReport, path: str | Path | None) -> Path | None:
     """Write the summary to `path` (if given) and append it to `$GITHUB_STEP_SUMMARY` when that is set.
     Returns the step-summary path it appended to, if any."""
-    text = batch_markdown(report) if isinstance(report, BatchReport) else markdown_summary(report)
+    text = markdown_text(report)
     if path is not None:
         write_text_atomic(path, text)
     summary = os.environ.get(STEP_SUMMARY)
