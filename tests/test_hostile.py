@@ -85,6 +85,18 @@ def test_without_a_pin_or_a_predictor_the_gate_refuses_to_run(cli, forged, tmp_p
     assert "PASS" not in result.stdout
 
 
+def test_a_pin_to_a_missing_predictor_is_bad_input_naming_the_field(cli, forged, tmp_path):
+    """A suite copied away from its pinned predictor (the path is relative to the suite file):
+    `suite validate` and `assess` both name gate.predictor.path; no verdict is given."""
+    moved = tmp_path / "gridworld.yaml"
+    moved.write_text(GRIDWORLD_SUITE.read_text())  # ../policies/gridworld/predictor.ckpt is not beside it
+    for args in (("suite", "validate", moved), ("assess", forged, "--suite", moved)):
+        result = cli(*args)
+        assert result.exit_code == 2, result.output
+        assert "gridworld.yaml: gate.predictor.path: the pinned predictor" in result.stderr
+        assert "PASS" not in result.stdout and "valid suite" not in result.stdout
+
+
 def test_a_candidate_named_as_its_own_predictor_is_refused_unless_pinned(cli, forged, tmp_path):
     unpinned = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
     refused = cli("assess", forged, "--suite", unpinned, "--predictor", forged)

@@ -33,9 +33,11 @@ def suite_validate(
     """Check suites: schema, start-state file, environments and start states. Exit 0 all valid, 2 any invalid."""
 
     def check(path: Path) -> str:
+        from evagate.gate.trust import suite_pin
         from evagate.suite import load_suite
 
         loaded = load_suite(path)
+        suite_pin(loaded)  # a pinned predictor must be where the suite says
         if not schema_only:
             from evagate.envs.validate import validate_without_jax
 

@@ -10,6 +10,7 @@ judges itself only where that bundle is pinned. See docs/threat-model.md.
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,9 +73,19 @@ def optional_predictor(loaded: LoadedSuite, given: Path | None, given_sha256: st
 
 
 def suite_pin(loaded: LoadedSuite) -> PredictorChoice | None:
-    """The suite's pinned predictor (its path relative to the suite file), or None."""
+    """The suite's pinned predictor (its path relative to the suite file), or None. Raises
+    `InputError` naming `gate.predictor.path` where nothing is at that path."""
     pin = loaded.suite.gate.predictor
-    return None if pin is None else PredictorChoice(loaded.path.parent / pin.path, pin.sha256, PINNED_BY_SUITE)
+    if pin is None:
+        return None
+    path = loaded.path.parent / pin.path
+    if not os.path.lexists(path):
+        raise InputError(
+            f"the pinned predictor '{pin.path}' is not there ({path}; the path is relative to the suite file)",
+            file=str(loaded.path),
+            field="gate.predictor.path",
+        )
+    return PredictorChoice(path, pin.sha256, PINNED_BY_SUITE)
 
 
 def load_predictor(choice: PredictorChoice):
