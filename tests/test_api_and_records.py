@@ -32,6 +32,19 @@ def test_the_python_api_gates_and_verifies_like_the_commands():
     assert truth.j_mc == pytest.approx(-10.0) and truth.kind == "verify"  # the risky path's -10, deterministic
 
 
+def test_evagate_train_stays_the_api_function_after_its_package_is_imported(monkeypatch):
+    """Importing `evagate.train.driver` makes Python bind the package to `evagate.train`; every
+    later `evagate.train(...)` still reaches `evagate.api.train` with its arguments."""
+    import evagate.api
+    import evagate.train.driver  # noqa: F401
+
+    calls = []
+    monkeypatch.setattr(evagate.api, "train", lambda *args, **kwargs: calls.append((args, kwargs)) or ["bundle"])
+    assert evagate.train("suite.yaml", "out", steps=1) == ["bundle"]
+    assert evagate.train("suite.yaml", "out", steps=2, beta=0.0) == ["bundle"]
+    assert calls == [(("suite.yaml", "out"), {"steps": 1}), (("suite.yaml", "out"), {"steps": 2, "beta": 0.0})]
+
+
 def test_the_python_api_keeps_the_trust_model(tmp_path):
     unpinned = tmp_path / "unpinned.yaml"
     text = SUITE.read_text()

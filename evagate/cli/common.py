@@ -103,7 +103,10 @@ def write_output(text: str, path: Path) -> None:
 
 
 PredictorOpt = Annotated[
-    Optional[Path], typer.Option("--predictor", help="predictor bundle (default: the checkpoint's own)")
+    Optional[Path],
+    typer.Option(
+        "--predictor", help="predictor bundle (default: the suite's pinned predictor, else the checkpoint's own)"
+    ),
 ]
 
 
