@@ -8,7 +8,7 @@ import dataclasses
 import sys
 import time
 import traceback
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -160,22 +160,42 @@ def require_existing(paths: dict[str, Optional[Path]]) -> None:
             raise InputError("no such file or folder", file=str(path), field=option)
 
 
-def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]]) -> None:
-    """Every output path is checked before any work, so a run never writes one report and then fails
-    on the next: not a folder, in a folder that exists and can be written, and not one of the inputs."""
-    import os
-
-    given = {Path(path).resolve() for path in inputs if path is not None}
-    dashes = [option for option, path in outputs.items() if to_stdout(path)]
-    if len(dashes) > 1:
-        raise InputError("only one report can go to stdout ('-')", field=" / ".join(dashes))
+def refuse_replacing_inputs(outputs: Mapping[str, Optional[Path]], inputs: list[Optional[Path]]) -> None:
+    """No output is one of the command's inputs, a folder holding one, or a path inside one (a zoo,
+    a bundle), `--overwrite` or not: what the command reads is never what it replaces."""
+    given = [Path(path).resolve() for path in inputs if path is not None]
     for option, path in outputs.items():
         if path is None or to_stdout(path):
             continue
-        if path.resolve() in given:
+        target = Path(path).resolve()
+        for source in given:
+            if target == source or source.is_relative_to(target) or target.is_relative_to(source):
+                raise InputError(
+                    f"would replace the command's input {source}; an output never replaces an input",
+                    file=str(path),
+                    field=option,
+                )
+
+
+def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]]) -> None:
+    """Every output path is checked before any work, so a run never writes one report and then fails
+    on the next: not a folder, in a folder that exists and can be written, not one of the inputs,
+    and not another output's path."""
+    import os
+
+    dashes = [option for option, path in outputs.items() if to_stdout(path)]
+    if len(dashes) > 1:
+        raise InputError("only one report can go to stdout ('-')", field=" / ".join(dashes))
+    refuse_replacing_inputs(outputs, inputs)
+    named: dict[Path, str] = {}
+    for option, path in outputs.items():
+        if path is None or to_stdout(path):
+            continue
+        if path.resolve() in named:
             raise InputError(
-                "is one of the command's inputs; a report never replaces one", file=str(path), field=option
+                f"is also {named[path.resolve()]}'s path; each view needs its own", file=str(path), field=option
             )
+        named[path.resolve()] = option
         if path.is_dir():
             raise InputError("is a folder; give a file path", file=str(path), field=option)
         parent = path.absolute().parent
@@ -189,6 +209,12 @@ def load_suite_file(path: Path):
     from evagate.suite import load_suite
 
     return load_suite(path)
+
+
+def suite_file_inputs(path: Path) -> list[Path]:
+    """The suite at `path` and the start-state file it names (loaded without JAX; a bad suite is
+    bad input here as anywhere)."""
+    return suite_input_paths(load_suite_file(path))
 
 
 def suite_input_paths(loaded) -> list[Path]:

@@ -23,10 +23,12 @@ from evagate.cli.common import (
     gate_context,
     load_policy_bundles,
     load_suite_file,
+    refuse_replacing_inputs,
     report_console,
     require_existing,
     run_command,
     say,
+    suite_file_inputs,
     suite_input_paths,
     to_stdout,
     trusted_predictor_choice,
@@ -200,6 +202,10 @@ def calibrate(
         from evagate.report.plot import calibration_plot
         from evagate.report.record import CONFORMAL, LEMMA
 
+        read = [*suite_file_inputs(suite), *(policies or []), zoo, transfer_from]
+        refuse_replacing_inputs({"--out": out}, read)
+        if plot is not None:
+            check_output_paths({"--plot": plot}, [checkpoint, out, *read])
         context = suite_context(suite)
         done = run_calibrate(
             checkpoint,
@@ -333,6 +339,7 @@ def fit(
     def body() -> int:
         from evagate.api import fit as run_fit
 
+        refuse_replacing_inputs({"--out": out}, [*suite_file_inputs(suite), *(policies or []), zoo])
         refuse_existing(out, overwrite)  # before the policies load
         fitted = run_fit(
             suite,

@@ -11,6 +11,7 @@ from evagate.cli.common import (
     OverwriteOpt,
     import_app,
     parse_floats,
+    refuse_replacing_inputs,
     require_existing,
     run_command,
     say,
@@ -59,6 +60,7 @@ def import_onnx(
 
     def body() -> int:
         require_existing({"MODEL": model})
+        refuse_replacing_inputs({"--out": out}, [model])
         refuse_existing(out, overwrite)
         from evagate.importing.onnx_graph import import_onnx as run_import
 
@@ -97,6 +99,7 @@ def import_safetensors(
 
     def body() -> int:
         require_existing({"WEIGHTS": weights})
+        refuse_replacing_inputs({"--out": out}, [weights])
         refuse_existing(out, overwrite)
         from evagate.importing.safetensors_weights import import_safetensors as run_import
 

@@ -15,9 +15,11 @@ from evagate.cli.common import (
     error_lines,
     gate_context,
     parse_floats,
+    refuse_replacing_inputs,
     run_command,
     say,
     suite_app,
+    suite_input_paths,
 )
 from evagate.errors import EXIT_BAD_INPUT, InputError
 from evagate.runtime.atomic import refuse_existing
@@ -97,6 +99,7 @@ def suite_sample(
         from evagate.nets.policy import Policy, uniform_policy_for
         from evagate.runtime.atomic import write_bytes_atomic
 
+        refuse_replacing_inputs({"--out": out}, [base])
         refuse_existing(out, overwrite)
         adapter = make_env(env)
         policy: Policy
@@ -189,7 +192,12 @@ def suite_design(
         from evagate.runtime.atomic import write_bytes_atomic, write_text_atomic
 
         context = gate_context(suite)
-        refuse_existing(out, overwrite)
+        name = out.name.removesuffix(".yaml")
+        written = {"--out": out, "--out (its start states)": out.with_name(f"{name}.states.npz")}
+        written["--out (its plot)"] = out.with_name(f"{name}.design.png")
+        refuse_replacing_inputs(written, [*suite_input_paths(context.loaded), zoo])
+        for path in written.values():
+            refuse_existing(path, overwrite)
         budget_list = tuple(int(b) for b in parse_floats(budgets, "--budgets"))
         if choose is not None and choose not in budget_list:
             raise InputError(f"is not one of --budgets {list(budget_list)}", field="--choose")
@@ -216,7 +224,6 @@ def suite_design(
         if budget not in result.by_budget:  # a listed budget too small for any design
             raise InputError(f"no design fits budget {budget}", field="--choose")
         chosen = result.by_budget[budget]
-        name = out.name.removesuffix(".yaml")
         states_name = f"{name}.states.npz"
         import jax
 

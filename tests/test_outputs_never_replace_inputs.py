@@ -1,0 +1,105 @@
+"""An output never replaces what the command reads, even with --overwrite: a policy, the suite,
+its start states, a zoo, a source model. Checked before any work, exit 2 naming the option; the
+inputs are byte for byte as they were. Two views of one report never share a path."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import pytest
+
+from conftest import ASSETS, GRIDWORLD, GRIDWORLD_SUITE, ROOT
+
+
+def _digest(path: Path) -> str:
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    return hashlib.sha256(b"".join(p.read_bytes() for p in files)).hexdigest()
+
+
+@pytest.fixture
+def workspace(tmp_path):
+    """The gridworld suite and bundles copied, so that a regression damages only copies."""
+    shutil.copytree(GRIDWORLD, tmp_path / "policies" / "gridworld")
+    (tmp_path / "suites").mkdir()
+    shutil.copy(GRIDWORLD_SUITE, tmp_path / "suites" / "gridworld.yaml")
+    return tmp_path
+
+
+def _commands(ws: Path) -> dict[str, tuple[list[object], Path]]:
+    suite, policies = ws / "suites" / "gridworld.yaml", ws / "policies" / "gridworld"
+    train = [policies / "safe-train-1.ckpt", policies / "safe-train-2.ckpt"]
+    fit = ["fit", "--suite", suite, "--policies", *train]
+    calibrate = ["calibrate", policies / "predictor.ckpt", "--suite", suite, "--policies", policies / "safe-eval.ckpt"]
+    return {
+        "fit over a policy it reads": ([*fit, "--out", train[0], "--overwrite"], train[0]),
+        "fit over the suite": ([*fit, "--out", suite, "--overwrite"], suite),
+        "fit over the folder holding its policies": ([*fit, "--out", policies, "--overwrite"], policies),
+        "calibrate over a policy it reads": (
+            [*calibrate, "--episodes", "4", "--out", policies / "safe-eval.ckpt", "--overwrite"],
+            policies / "safe-eval.ckpt",
+        ),
+        "calibrate's plot over the suite": (
+            [*calibrate, "--episodes", "4", "--out", ws / "new.ckpt", "--plot", suite],
+            suite,
+        ),
+        "import over its model": (
+            [
+                "import",
+                "onnx",
+                ws / "model.onnx",
+                "--env",
+                "gymnax:CartPole-v1",
+                "--out",
+                ws / "model.onnx",
+                "--overwrite",
+            ],
+            ws / "model.onnx",
+        ),
+    }
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "fit over a policy it reads",
+        "fit over the suite",
+        "fit over the folder holding its policies",
+        "calibrate over a policy it reads",
+        "calibrate's plot over the suite",
+        "import over its model",
+    ],
+)
+def test_no_output_replaces_an_input(cli, workspace, case):
+    shutil.copy(ASSETS / "sb3_cartpole" / "sb3-cartpole.onnx", workspace / "model.onnx")
+    args, victim = _commands(workspace)[case]
+    before = _digest(victim)
+    result = cli(*args)
+    assert result.exit_code == 2, result.output
+    assert "an output never replaces an input" in result.stderr and "\n" not in result.stderr.strip()
+    assert _digest(victim) == before
+
+
+def test_two_views_of_one_report_never_share_a_path(cli, tmp_path):
+    same = tmp_path / "report.out"
+    result = cli("assess", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--json", same, "--junit", same)
+    assert result.exit_code == 2 and "--junit: is also --json's path" in result.stderr, result.output
+    assert not same.exists()
+
+
+def test_calibrating_in_place_is_still_allowed(cli, workspace):
+    """The default --out is the predictor itself: a refreshed calibration, not a replaced input."""
+    predictor = workspace / "policies" / "gridworld" / "predictor.ckpt"
+    suite = workspace / "suites" / "gridworld.yaml"
+    args = [
+        "calibrate",
+        predictor,
+        "--suite",
+        suite,
+        "--policies",
+        workspace / "policies" / "gridworld" / "safe-eval.ckpt",
+    ]
+    result = cli(*args, "--episodes", "4", "--plot", workspace / "cal.png")
+    assert result.exit_code == 0, result.output
+    assert (workspace / "cal.png").exists() and ROOT.exists()
