@@ -103,3 +103,16 @@ def test_calibrating_in_place_is_still_allowed(cli, workspace):
     result = cli(*args, "--episodes", "4", "--plot", workspace / "cal.png")
     assert result.exit_code == 0, result.output
     assert (workspace / "cal.png").exists() and ROOT.exists()
+
+
+def test_a_history_ledger_is_only_appended_to_when_it_is_one(cli, tmp_path):
+    """--history appends to a ledger or starts one; any other existing file is left as it was."""
+    notes = tmp_path / "notes.md"
+    notes.write_text("# release notes\n")
+    gate = ["assess", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE]
+    refused = cli(*gate, "--history", notes)
+    assert refused.exit_code == 2 and "--history: is not a ledger" in refused.stderr, refused.output
+    assert notes.read_text() == "# release notes\n"
+    ledger = tmp_path / "gate.jsonl"
+    assert [cli(*gate, "--history", ledger).exit_code for _ in range(2)] == [1, 1]
+    assert len(ledger.read_text().splitlines()) == 2

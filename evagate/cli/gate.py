@@ -97,7 +97,7 @@ def assess(
         from evagate.api import assess_many, suite_context
         from evagate.gate.trust import choose_predictor
         from evagate.report.ci import markdown_text, write_markdown
-        from evagate.report.history import append_record
+        from evagate.report.history import append_record, check_ledger
         from evagate.report.terminal import render_batch, render_report
         from evagate.suite import load_suite
 
@@ -113,6 +113,8 @@ def assess(
             reports |= {f"--report-dir {name}.json": report_dir / f"{name}.json" for name in names}
             reports["--report-dir summary.md"] = report_dir / "summary.md"
         check_output_paths(reports, inputs)
+        if history is not None:
+            check_ledger(history)
         outputs.arm()
         batch = assess_many(
             checkpoints,

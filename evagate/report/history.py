@@ -20,6 +20,30 @@ MAX_LEDGER_BYTES = 256 * 1024 * 1024  # a ledger larger than this is refused, no
 MAX_LINE_BYTES = 16 * 1024 * 1024
 
 
+def check_ledger(path: str | Path) -> None:
+    """Before a run appends to `path`: it is absent, empty, or a regular file whose first line is
+    an evagate record (a README or a data file given by mistake is not appended to)."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        return
+    if not path.is_file() or path.is_symlink():
+        raise InputError("is not a regular file; a ledger is one", file=str(path), field="--history")
+    with open(path, "rb") as handle:
+        first = handle.readline(MAX_LINE_BYTES + 1)
+    if not first.strip():
+        return
+    try:
+        data = json.loads(first)
+    except ValueError:
+        data = None
+    if not isinstance(data, dict) or "schema_version" not in data or str(data.get("kind")) not in RECORD_KINDS:
+        raise InputError(
+            "is not a ledger (its first line is not an evagate record); name a new file or a ledger",
+            file=str(path),
+            field="--history",
+        )
+
+
 def append_record(path: str | Path, record: Report | BatchReport) -> None:
     """Append one line: the record's JSON on one line. Readers never see half a line: the line is
     one write under an exclusive lock, flushed to disk before the lock is let go."""
