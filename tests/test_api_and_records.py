@@ -150,7 +150,11 @@ def test_a_command_that_stops_still_leaves_a_record(cli, tmp_path, monkeypatch):
     # A refused output path never receives an error record: it is not armed yet.
     before = SUITE.read_bytes()
     refused = cli("assess", SAFE, "--suite", SUITE, "--json", SUITE)
-    assert refused.exit_code == 2 and "an output never replaces an input" in refused.stderr and SUITE.read_bytes() == before
+    assert (
+        refused.exit_code == 2
+        and "an output never replaces an input" in refused.stderr
+        and SUITE.read_bytes() == before
+    )
 
 
 @pytest.mark.parametrize("page", ["README.md", "docs/python-api.md"])
