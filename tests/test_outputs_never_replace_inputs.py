@@ -116,3 +116,30 @@ def test_a_history_ledger_is_only_appended_to_when_it_is_one(cli, tmp_path):
     ledger = tmp_path / "gate.jsonl"
     assert [cli(*gate, "--history", ledger).exit_code for _ in range(2)] == [1, 1]
     assert len(ledger.read_text().splitlines()) == 2
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["zoo", "build", "--out", "{file}"], "--out: is a file; give a folder"),
+        (["zoo", "build", "--out", "{full}"], "--out: holds files that are not a zoo's (notes.md)"),
+        (["train", "--steps", "100", "--out", "{file}"], "--out: is a file; give a folder"),
+        (["train", "--steps", "100", "--out", "{full}"], "--out: holds files that are not a training run's (notes.md)"),
+        (["zoo", "build", "--out", "{new}", "--epsilons", "0.5,2"], "--epsilons: 2 is above 1"),
+        (["zoo", "build", "--out", "{new}", "--temperatures", "0"], "--temperatures: 0 must be above 0"),
+        (["zoo", "build", "--out", "{new}", "--noise", "nan"], "--noise: nan is not a finite number"),
+        (["train", "--steps", "100", "--out", "{new}", "--lr", "-1"], "--lr: -1 must be above 0"),
+    ],
+)
+def test_bad_folders_and_values_are_refused_before_any_work(cli, tmp_path, args, message):
+    """Bad input, exit 2, one line, nothing written: not a failure (exit 3) after training."""
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "notes.md").write_text("mine")
+    places = {"file": tmp_path / "file", "full": tmp_path / "full", "new": tmp_path / "new"}
+    filled = [str(a).format(**places) for a in args]
+    result = cli(*filled[: 1 + (filled[0] == "zoo")], "--suite", GRIDWORLD_SUITE, *filled[1 + (filled[0] == "zoo") :])
+    assert result.exit_code == 2, result.output
+    assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "full"]
+    assert [p.name for p in (tmp_path / "full").iterdir()] == ["notes.md"]

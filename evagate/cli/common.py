@@ -177,6 +177,24 @@ def refuse_replacing_inputs(outputs: Mapping[str, Optional[Path]], inputs: list[
                 )
 
 
+def refuse_foreign_folder(out: Path, marker: str, own: frozenset[str], what: str) -> None:
+    """`out`, a folder the command writes several files into, is new, empty, or one it wrote (it
+    holds `marker`, or only the command's own entries, as a run killed early leaves it). A file,
+    or a folder of other things, is bad input before any work."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise InputError("is a file; give a folder", file=str(out), field="--out")
+    if (out / marker).exists():
+        return
+    foreign = sorted(entry.name for entry in out.iterdir() if entry.name not in own)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise InputError(
+            f"holds files that are not {what} ({shown}); choose a new or empty folder", file=str(out), field="--out"
+        )
+
+
 def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]]) -> None:
     """Every output path is checked before any work, so a run never writes one report and then fails
     on the next: not a folder, in a folder that exists and can be written, not one of the inputs,
@@ -441,8 +459,24 @@ def main() -> None:
         sys.exit(EXIT_RUNTIME)
 
 
-def parse_floats(text: str, field: str) -> tuple[float, ...]:
+def parse_floats(
+    text: str, field: str, at_least: float | None = None, above: float | None = None, at_most: float | None = None
+) -> tuple[float, ...]:
+    """A comma-separated list of finite numbers, each within the given bounds: checked here, before
+    any work, so a value out of range is bad input rather than a failure after training."""
+    import math
+
     try:
-        return tuple(float(part) for part in text.split(",") if part.strip())
+        values = tuple(float(part) for part in text.split(",") if part.strip())
     except ValueError:
         raise InputError(f"'{text}' is not a comma-separated list of numbers", field=field) from None
+    for value in values:
+        if not math.isfinite(value):
+            raise InputError(f"{value} is not a finite number", field=field)
+        if at_least is not None and value < at_least:
+            raise InputError(f"{value:g} is below {at_least:g}", field=field)
+        if above is not None and value <= above:
+            raise InputError(f"{value:g} must be above {above:g}", field=field)
+        if at_most is not None and value > at_most:
+            raise InputError(f"{value:g} is above {at_most:g}", field=field)
+    return values

@@ -198,22 +198,22 @@ def suite_design(
         refuse_replacing_inputs(written, [*suite_input_paths(context.loaded), zoo])
         for path in written.values():
             refuse_existing(path, overwrite)
-        budget_list = tuple(int(b) for b in parse_floats(budgets, "--budgets"))
+        budget_list = tuple(int(b) for b in parse_floats(budgets, "--budgets", at_least=1.0))
         if choose is not None and choose not in budget_list:
             raise InputError(f"is not one of --budgets {list(budget_list)}", field="--choose")
         result = design(
             context,
             zoo,
             budget_list,
-            tuple(int(h) for h in parse_floats(horizons, "--horizons")),
-            tuple(int(m) for m in parse_floats(rollouts, "--rollouts")),
+            tuple(int(h) for h in parse_floats(horizons, "--horizons", at_least=1.0)),
+            tuple(int(m) for m in parse_floats(rollouts, "--rollouts", at_least=1.0)),
             pool,
             max_states,
             seed=seed,
             progress=lambda message: say(message, err=True),
             deployment_share=deployment_share,
             predictor=predictor,
-            gammas=tuple(parse_floats(gammas, "--gammas")) if gammas is not None else (),
+            gammas=tuple(parse_floats(gammas, "--gammas", at_least=0.0, at_most=1.0)) if gammas is not None else (),
         )
         if not result.by_budget:
             raise InputError(

@@ -14,6 +14,7 @@ from evagate.cli.common import (
     app,
     gate_context,
     new_console,
+    refuse_foreign_folder,
     run_command,
     say,
 )
@@ -107,7 +108,11 @@ def train(
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from evagate.api import training_spec
-        from evagate.train.driver import predictor_never_started, run_training
+        from evagate.train.driver import CHECKPOINT, predictor_never_started, run_training
+
+        refuse_foreign_folder(out, CHECKPOINT, frozenset(), "a training run's")
+        if lr is not None and not lr > 0:
+            raise InputError(f"{lr:g} must be above 0", field="--lr")
         from evagate.train.sharding import initialize, is_writer
 
         # Before anything computes: JAX joins the cluster first or not at all.

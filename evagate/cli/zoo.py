@@ -15,10 +15,15 @@ from evagate.cli.common import (
     SuiteOpt,
     gate_context,
     parse_floats,
+    refuse_foreign_folder,
     run_command,
     say,
     zoo_app,
 )
+
+# What a zoo folder holds, the manifest aside, while a build is under way (killed before the first
+# member was measured, it has no manifest yet).
+ZOO_ENTRIES = frozenset({".lock", "policies", "measurements", "training"})
 
 
 @zoo_app.command("build")
@@ -54,15 +59,16 @@ def zoo_build(
     def body() -> int:
         from evagate.population.zoo import ZooRecipe, build_zoo
 
+        refuse_foreign_folder(out, "zoo.json", ZOO_ENTRIES, "a zoo's")
         context = gate_context(suite)
         recipe = ZooRecipe(
             seeds=tuple(range(first_run_seed, first_run_seed + runs)),
             steps=steps,
             stages=stages,
-            temperatures=parse_floats(temperatures, "--temperatures"),
-            noise=parse_floats(noise, "--noise"),
-            epsilons=parse_floats(epsilons, "--epsilons"),
-            favour=parse_floats(favour, "--favour"),
+            temperatures=parse_floats(temperatures, "--temperatures", above=0.0),
+            noise=parse_floats(noise, "--noise", at_least=0.0),
+            epsilons=parse_floats(epsilons, "--epsilons", at_least=0.0, at_most=1.0),
+            favour=parse_floats(favour, "--favour", at_least=0.0, at_most=1.0),
             fresh=fresh,
             uniform=uniform,
             states=states,
@@ -118,6 +124,7 @@ def zoo_remeasure(
     def body() -> int:
         from evagate.population.zoo import remeasure_zoo
 
+        refuse_foreign_folder(out, "zoo.json", ZOO_ENTRIES, "a zoo's")
         manifest = remeasure_zoo(
             zoo,
             gate_context(base),
