@@ -183,20 +183,27 @@ def fit(
     *,
     zoo: PathLike | None = None,
     policies: Sequence[BundleLike] = (),
-    kind: str = "neighbours",
+    kind: str | None = None,
     fingerprint: bool = True,
     steps: int = 3000,
-    intercept: bool = False,
+    intercept: bool | None = None,
     seed: int = 0,
     out: PathLike | None = None,
     overwrite: bool = False,
 ) -> Fitted:
-    """Fit a predictor (`evagate fit`): on a zoo's fit split (`kind`: neighbours, linear or
-    transformer), or the linear predictor of Eq. 51 on `policies`. Saved to `out` when given."""
+    """Fit a predictor (`evagate fit`): on a zoo's fit split (`kind`: neighbours, the default,
+    linear or transformer), or the linear predictor of Eq. 51 on `policies` (with or without an
+    `intercept`, default without). A setting that does not apply to the source given is refused,
+    not ignored. Saved to `out` when given."""
     from evagate.evaluation.fit import fit_linear_predictor, fit_zoo_neighbours, fit_zoo_predictor, fit_zoo_transformer
 
     if (zoo is None) == (not policies):
         raise InputError("give either --policies or --zoo", field="--policies")
+    if zoo is None and kind not in (None, "linear"):
+        raise InputError(f"'{kind}' needs --zoo; from --policies the fit is linear (Eq. 51)", field="--kind")
+    if zoo is not None and intercept is not None:
+        raise InputError("applies to a fit from --policies; a zoo's linear fit always has one", field="--intercept")
+    kind = kind or "neighbours"
     if out is not None:
         refuse_existing(Path(out), overwrite)
     ctx = suite_context(suite)
@@ -222,7 +229,7 @@ def fit(
         fitted = Fitted(metadata, params, len(records))
     else:
         bundles = [_bundle(policy) for policy in policies]
-        metadata, params = fit_linear_predictor(bundles, ctx, seed, intercept)
+        metadata, params = fit_linear_predictor(bundles, ctx, seed, bool(intercept))
         fitted = Fitted(metadata, params, len(bundles))
     return fitted if out is None else fitted.save(out, overwrite)
 

@@ -45,6 +45,28 @@ def test_evagate_train_stays_the_api_function_after_its_package_is_imported(monk
     assert calls == [(("suite.yaml", "out"), {"steps": 1}), (("suite.yaml", "out"), {"steps": 2, "beta": 0.0})]
 
 
+@pytest.mark.parametrize(
+    "settings, field",
+    [
+        ({"policies": [TRAIN1, SAFE], "kind": "transformer"}, "--kind"),
+        ({"policies": [TRAIN1, SAFE], "kind": "neighbours"}, "--kind"),
+        ({"zoo": "any.zoo", "intercept": False}, "--intercept"),
+    ],
+)
+def test_a_fit_setting_that_does_not_apply_is_refused_not_ignored(settings, field):
+    """From policies the fit is Eq. 51's linear one; a zoo's linear fit always has an intercept."""
+    with pytest.raises(InputError) as info:
+        evagate.fit(SUITE, **settings)
+    assert info.value.field == field
+
+
+def test_a_fit_from_policies_is_linear_with_the_intercept_asked_for():
+    without = evagate.fit(SUITE, policies=[TRAIN1, SAFE])
+    with_b = evagate.fit(SUITE, policies=[TRAIN1, SAFE], kind="linear", intercept=True)
+    assert without.metadata.predictor.kind == with_b.metadata.predictor.kind == "linear"
+    assert float(without.params["b"]) == 0.0 and float(with_b.params["b"]) != 0.0
+
+
 def test_the_python_api_keeps_the_trust_model(tmp_path):
     unpinned = tmp_path / "unpinned.yaml"
     text = SUITE.read_text()

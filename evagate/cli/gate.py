@@ -318,12 +318,13 @@ def fit(
         Optional[Path], typer.Option("--zoo", help="fit on this zoo's fit members (instead of --policies)")
     ] = None,
     kind: Annotated[
-        str,
+        Optional[str],
         typer.Option(
-            help="with --zoo: neighbours (the nearest fitted policies' mean J), linear (Eq. 51, ridge) or transformer "
-            "(appendix B)"
+            help="with --zoo: neighbours (the nearest fitted policies' mean J; the default), linear (Eq. 51, ridge) "
+            "or transformer (appendix B); from --policies the fit is linear",
+            show_default=False,
         ),
-    ] = "neighbours",
+    ] = None,
     fingerprint: Annotated[
         bool,
         typer.Option(
@@ -332,7 +333,13 @@ def fit(
         ),
     ] = True,
     steps: Annotated[int, typer.Option(min=1, help="with --kind transformer: Adam steps")] = 3000,
-    intercept: Annotated[bool, typer.Option(help="fit an intercept b (Eq. 51); off: minimum-norm w only")] = False,
+    intercept: Annotated[
+        Optional[bool],
+        typer.Option(
+            help="with --policies: fit an intercept b (Eq. 51); off (the default): minimum-norm w only",
+            show_default=False,
+        ),
+    ] = None,
     overwrite: OverwriteOpt = False,
     seed: SeedOpt = 0,
 ) -> None:
