@@ -143,3 +143,14 @@ def test_bad_folders_and_values_are_refused_before_any_work(cli, tmp_path, args,
     assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "full"]
     assert [p.name for p in (tmp_path / "full").iterdir()] == ["notes.md"]
+
+
+def test_a_file_output_that_is_a_folder_is_bad_input_even_with_overwrite(cli, workspace):
+    """`suite sample` and `log` write one file: a bundle folder at --out is refused, not replaced."""
+    bundle, other = (workspace / "policies" / "gridworld" / name for name in ("risky.ckpt", "safe-eval.ckpt"))
+    before = _digest(bundle)
+    sample = cli("suite", "sample", "--env", "gridworld:deploy-4x4", "--k", "2", "--out", bundle, "--overwrite")
+    logged = cli("log", other, "--suite", GRIDWORLD_SUITE, "--out", bundle, "--overwrite")
+    for result in (sample, logged):
+        assert result.exit_code == 2 and "--out: is a folder; give a file path" in result.stderr, result.output
+    assert _digest(bundle) == before

@@ -19,7 +19,6 @@ from evagate.cli.common import (
     check_output_paths,
     gate_context,
     load_suite_file,
-    refuse_replacing_inputs,
     report_console,
     require_existing,
     run_command,
@@ -70,7 +69,7 @@ def log_behaviour(
         from evagate.ope.collect import log_behaviour as collect
         from evagate.ope.data import save_logged
 
-        refuse_replacing_inputs({"--out": out}, [checkpoint, *suite_file_inputs(suite)])
+        check_output_paths({"--out": out}, [checkpoint, *suite_file_inputs(suite)])  # a file: not a folder
         refuse_existing(out, overwrite)
         ctx = gate_context(suite)
         require_jittable(ctx.deployment, "evagate log", str(suite), "deployment.env")

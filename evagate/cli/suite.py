@@ -12,6 +12,7 @@ from evagate.cli.common import (
     OverwriteOpt,
     SeedOpt,
     SuiteOpt,
+    check_output_paths,
     error_lines,
     gate_context,
     parse_floats,
@@ -99,7 +100,7 @@ def suite_sample(
         from evagate.nets.policy import Policy, uniform_policy_for
         from evagate.runtime.atomic import write_bytes_atomic
 
-        refuse_replacing_inputs({"--out": out}, [base])
+        check_output_paths({"--out": out}, [base])  # a file: not a folder
         refuse_existing(out, overwrite)
         adapter = make_env(env)
         policy: Policy
