@@ -16,6 +16,7 @@ from evagate.cli.common import (
     run_command,
     say,
 )
+from evagate.errors import InputError
 from evagate.runtime.atomic import refuse_existing
 
 EnvOpt = Annotated[
@@ -64,6 +65,8 @@ def import_onnx(
         refuse_existing(out, overwrite)
         from evagate.importing.onnx_graph import import_onnx as run_import
 
+        if log_std and output != "mean":
+            raise InputError(f"sets a Gaussian's spread: it needs --output mean, not {output}", field="--log-std")
         spread = parse_floats(log_std, "--log-std") if log_std else ()
         bundle = run_import(
             model,

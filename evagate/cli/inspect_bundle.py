@@ -10,6 +10,7 @@ import numpy as np
 import typer
 
 from evagate.cli.common import Checkpoint, app, new_console, require_existing, run_command
+from evagate.errors import InputError
 
 
 @app.command()
@@ -24,6 +25,8 @@ def inspect(
 
     def body() -> int:
         require_existing({"CHECKPOINT": checkpoint})
+        if sha256 and json_all:
+            raise InputError("prints only the hash; give --sha256 or --json, not both", field="--sha256")
         if sha256:  # a pin names what was verified: every array is read and checked
             from evagate.bundle import load_bundle
 

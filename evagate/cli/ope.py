@@ -137,7 +137,9 @@ def compare(
     checkpoint: Checkpoint,
     suite: SuiteOpt,
     data: Annotated[Optional[Path], typer.Option("--data", help="logged behaviour data for OPE (.npz)")] = None,
-    estimators: Annotated[str, typer.Option(help="OPE estimators, comma-separated")] = "fqe,tis,pdis,dr",
+    estimators: Annotated[
+        Optional[str], typer.Option(help="with --data: OPE estimators, comma-separated [default: fqe,tis,pdis,dr]")
+    ] = None,
     episodes: Annotated[
         int, typer.Option(min=0, max=1_000_000, help="Monte Carlo episodes for the truth (0: skip)")
     ] = 1000,
@@ -160,7 +162,9 @@ def compare(
         from evagate.ope.evaluate import parse_estimators
         from evagate.report.terminal import render_compare
 
-        names = parse_estimators(estimators) if data else ()
+        if estimators is not None and data is None:
+            raise InputError("the estimators read logged behaviour data: give --data too", field="--estimators")
+        names = parse_estimators(estimators or "fqe,tis,pdis,dr") if data else ()
         loaded = load_suite_file(suite)
         check_output_paths({"--json": json_out}, [checkpoint, predictor, data, *suite_input_paths(loaded)])
         outputs.arm()

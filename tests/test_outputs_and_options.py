@@ -1,6 +1,8 @@
-"""An output never replaces what the command reads, even with --overwrite: a policy, the suite,
-its start states, a zoo, a source model. Checked before any work, exit 2 naming the option; the
-inputs are byte for byte as they were. Two views of one report never share a path."""
+"""Bad outputs and options are refused before any work, exit 2 naming the option, and nothing the
+user had changes: an output never replaces what the command reads, even with --overwrite (a
+policy, the suite, its start states, a zoo, a source model); two views of one report never share
+a path; a folder of other files is not a zoo or a run; out-of-range values and options that
+cannot apply are refused, not run into a failure or ignored."""
 
 from __future__ import annotations
 
@@ -154,3 +156,24 @@ def test_a_file_output_that_is_a_folder_is_bad_input_even_with_overwrite(cli, wo
     for result in (sample, logged):
         assert result.exit_code == 2 and "--out: is a folder; give a file path" in result.stderr, result.output
     assert _digest(bundle) == before
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["inspect", GRIDWORLD / "risky.ckpt", "--json", "--sha256"], "--sha256: prints only the hash"),
+        (
+            ["import", "onnx", ASSETS / "sb3_cartpole" / "sb3-cartpole.onnx", "--env", "gymnax:CartPole-v1"]
+            + ["--out", "{out}", "--output", "probs", "--log-std", "0.5"],
+            "--log-std: sets a Gaussian's spread: it needs --output mean",
+        ),
+        (
+            ["compare", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--estimators", "tis", "--episodes", "0"],
+            "--estimators: the estimators read logged behaviour data: give --data too",
+        ),
+    ],
+)
+def test_an_option_that_cannot_apply_is_refused_not_ignored(cli, tmp_path, args, message):
+    result = cli(*[str(a).format(out=tmp_path / "x.ckpt") for a in args])
+    assert result.exit_code == 2 and message in result.stderr, result.output
+    assert not (tmp_path / "x.ckpt").exists()
