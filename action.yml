@@ -7,7 +7,7 @@ branding:
   color: green
 inputs:
   candidate:
-    description: Candidate bundle(s) to gate (NAME.ckpt), space-separated; several are ranked with `rank`.
+    description: Candidate bundle(s) to gate (NAME.ckpt), separated by spaces or newlines; several are ranked with `rank`.
     required: true
   suite:
     description: The assessment suite (YAML), from the trusted checkout; it should pin its predictor (gate.predictor).
@@ -28,7 +28,7 @@ inputs:
     description: PRNG seed of the assessment.
     default: "0"
   evagate:
-    description: What pip installs (a version specifier, a path or a wheel).
+    description: What pip installs (a requirement such as evagate==0.1.0, a path or a wheel).
     default: evagate
   pip-args:
     description: Extra arguments for pip install.
@@ -78,9 +78,12 @@ runs:
         SEED: ${{ inputs.seed }}
         REPORTS: ${{ runner.temp }}/evagate-report
       run: |
-        # Inputs arrive as environment variables, never pasted into the script.
-        read -r -a candidates <<< "$CANDIDATES"
-        args=(assess "${candidates[@]}" --suite "$SUITE" --seed "$SEED")
+        # Inputs arrive as environment variables, never pasted into the script. Candidates are
+        # separated by spaces or newlines, and follow `--`: an entry that starts with '-' is a path,
+        # never an option of the gate.
+        read -r -d '' -a candidates <<< "$CANDIDATES" || true
+        args=(assess --suite "$SUITE")
+        [ -n "$SEED" ] && args+=(--seed "$SEED")
         [ -n "$PREDICTOR" ] && args+=(--predictor "$PREDICTOR")
         [ -n "$PREDICTOR_SHA256" ] && args+=(--predictor-sha256 "$PREDICTOR_SHA256")
         [ -n "$BASELINE" ] && args+=(--baseline "$BASELINE")
@@ -88,7 +91,8 @@ runs:
         mkdir -p "$REPORTS"
         rm -f "$REPORTS/gate.json" "$REPORTS/gate.xml" "$REPORTS/gate.md"  # no earlier run's verdict survives
         status=0
-        evagate "${args[@]}" --json "$REPORTS/gate.json" --junit "$REPORTS/gate.xml" --markdown "$REPORTS/gate.md" || status=$?
+        evagate "${args[@]}" --json "$REPORTS/gate.json" --junit "$REPORTS/gate.xml" --markdown "$REPORTS/gate.md" \
+          -- "${candidates[@]}" || status=$?
         verdict=$(python -c "import json, sys; print(json.load(open(sys.argv[1])).get('verdict', ''))" "$REPORTS/gate.json" 2>/dev/null || true)
         echo "verdict=$verdict" >> "${GITHUB_OUTPUT:-/dev/null}"
         exit "$status"

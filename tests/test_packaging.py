@@ -204,6 +204,24 @@ def test_the_github_action_runs_its_steps_and_gates(wheel, tmp_path):
     )
     assert stopped.returncode == 2 and "no such checkpoint" in stopped.stderr
     assert "verdict=\n" in (tmp_path / "github-output").read_text()  # not the previous run's FAIL
+    error = json.loads((reports / "gate.json").read_text())  # the job's record says why
+    assert error["kind"] == "error" and "missing.ckpt: no such checkpoint" in error["errors"][0]
+
+    # Candidates on separate lines are all gated (risky FAILs, though safe-eval comes first), an
+    # empty seed is left out, and an entry that looks like an option is a path, never an option.
+    [both] = run_steps(
+        installed=True,
+        candidate=f"{grid / 'safe-eval.ckpt'}\n{grid / 'risky.ckpt'}\n",
+        suite=str(ROOT / "suites" / "gridworld.yaml"),
+        seed="",
+    )
+    assert both.returncode == 1 and json.loads((reports / "gate.json").read_text())["kind"] == "assess-batch"
+    [forged] = run_steps(
+        installed=True,
+        candidate=f"{grid / 'risky.ckpt'} --threshold=-100",
+        suite=str(ROOT / "suites" / "gridworld.yaml"),
+    )
+    assert forged.returncode == 2 and "--threshold=-100: no such checkpoint" in forged.stderr, forged.stderr
 
 
 def test_the_pre_commit_hook_validates_suites():

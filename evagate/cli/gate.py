@@ -86,14 +86,12 @@ def assess(
     outputs = ErrorOutputs("assess", json=json_out, junit=junit, seed=seed)
 
     def body() -> int:
-        for path in checkpoints:
-            require_existing({"CHECKPOINT": path})
-        require_existing({"--suite": suite, "--predictor": predictor, "--baseline": baseline})
         if to_stdout(history):
             raise InputError("a ledger is a file that each run appends to, not stdout ('-')", field="--history")
         names = [path.name.removesuffix(".ckpt") for path in checkpoints]
         if report_dir is not None and len(set(names)) < len(names):
             raise InputError("candidates with the same name would share a report file", field="--report-dir")
+        require_existing({"--suite": suite})
         from evagate.api import assess_many, suite_context
         from evagate.gate.trust import choose_predictor
         from evagate.report.ci import markdown_text, write_markdown
@@ -102,8 +100,11 @@ def assess(
         from evagate.suite import load_suite
 
         loaded = load_suite(suite)
-        choice = choose_predictor(loaded, predictor, predictor_sha256)
-        inputs = [*checkpoints, choice.path, baseline, *suite_input_paths(loaded)]
+        pin = loaded.suite.gate.predictor
+        pinned = None if pin is None else loaded.path.parent / pin.path
+        # The report paths are checked, and armed for an error record, before the inputs are looked
+        # for: a CI job whose candidate is missing still gets a record saying so.
+        inputs = [*checkpoints, predictor, pinned, baseline, *suite_input_paths(loaded)]
         reports: dict[str, Optional[Path]] = {"--json": json_out, "--junit": junit, "--markdown": markdown}
         reports["--history"] = history
         if report_dir is not None:
@@ -116,6 +117,10 @@ def assess(
         if history is not None:
             check_ledger(history)
         outputs.arm()
+        for path in checkpoints:
+            require_existing({"CHECKPOINT": path})
+        require_existing({"--predictor": predictor, "--baseline": baseline})
+        choice = choose_predictor(loaded, predictor, predictor_sha256)
         batch = assess_many(
             checkpoints,
             suite_context(loaded, threshold),
