@@ -486,3 +486,14 @@ def test_quiet_prints_only_what_was_asked_for_and_verbose_says_more(cli):
     assert "evagate: compilation cache" in loud.stderr and "done in" in loud.stderr
     normal = cli("assess", GRIDWORLD / "risky.ckpt", *gate)
     assert "FAIL (exit 1)" in normal.stdout and "done in" not in normal.stderr
+
+
+def test_help_shows_bracketed_words(cli):
+    """Rich reads `[name]` as markup: the help text escapes it, so the words are shown."""
+
+    def words(result):  # the panels' borders and line breaks out of the way
+        return " ".join(re.sub("[│╭╮╰╯─]", " ", result.stdout).split())
+
+    onnx, weights = cli("import", "onnx", "--help"), cli("import", "safetensors", "--help")
+    assert "pip install 'evagate[onnx]'" in words(onnx)
+    assert "torch (NAME.weight [out, in]) or flax (NAME/kernel [in, out])" in words(weights)

@@ -57,7 +57,7 @@ def import_onnx(
     overwrite: OverwriteOpt = False,
 ) -> None:
     """A bundle from an ONNX policy: a dense chain becomes a native kind; any other graph runs on
-    the host through onnxruntime (pip install 'evagate[onnx]')."""
+    the host through onnxruntime (pip install 'evagate\\[onnx]')."""  # \\[: rich reads [onnx] as markup
 
     def body() -> int:
         require_existing({"MODEL": model})
@@ -89,7 +89,7 @@ def import_onnx(
 def import_safetensors(
     weights: Annotated[Path, typer.Argument(help="the weights (.safetensors)")],
     kind: Annotated[str, typer.Option(help="categorical-mlp (discrete actions) or gaussian-mlp (continuous)")],
-    layout: Annotated[str, typer.Option(help="torch (NAME.weight [out, in]) or flax (NAME/kernel [in, out])")],
+    layout: Annotated[str, typer.Option(help="torch (NAME.weight \\[out, in]) or flax (NAME/kernel \\[in, out])")],
     env: EnvOpt,
     out: OutOpt,
     activation: Annotated[str, typer.Option(help="the hidden layers' activation (Stable-Baselines3: tanh)")] = "tanh",

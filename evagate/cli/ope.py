@@ -138,7 +138,7 @@ def compare(
     suite: SuiteOpt,
     data: Annotated[Optional[Path], typer.Option("--data", help="logged behaviour data for OPE (.npz)")] = None,
     estimators: Annotated[
-        Optional[str], typer.Option(help="with --data: OPE estimators, comma-separated [default: fqe,tis,pdis,dr]")
+        Optional[str], typer.Option(help="with --data: OPE estimators, comma-separated \\[default: fqe,tis,pdis,dr]")
     ] = None,
     episodes: Annotated[
         int, typer.Option(min=0, max=1_000_000, help="Monte Carlo episodes for the truth (0: skip)")
