@@ -43,15 +43,18 @@ MAX_PARALLEL_ROLLOUTS = 65_536  # k x M assessment rollouts run side by side
 MAX_ASSESSMENT_STEPS = 10_000_000  # k x M x H_A environment steps per assessment
 
 
-def _not_a_boolean(value: Any) -> Any:
-    # pydantic reads true as 1 for a number: a suite with `horizon: true` would run at horizon 1
+def _a_number(value: Any) -> Any:
+    # pydantic reads true as 1 and '0.9' as 0.9 for a number: a suite with `horizon: true` would
+    # run at horizon 1, and a quoted value is a typo to show, not to guess at
     if isinstance(value, bool):
         raise ValueError(f"expected a number, not the boolean {str(value).lower()}")
+    if isinstance(value, str):
+        raise ValueError(f"expected a number, not the string {value!r}")
     return value
 
 
-Count = Annotated[int, BeforeValidator(_not_a_boolean)]
-Number = Annotated[float, BeforeValidator(_not_a_boolean)]
+Count = Annotated[int, BeforeValidator(_a_number)]
+Number = Annotated[float, BeforeValidator(_a_number)]
 InlineStates = list[Annotated[list[Number], Field(max_length=MAX_STATE_VALUES)]]
 # A file name or inline lists, told apart by the input's type, so that an error in an inline state
 # is reported at that state (not as "should be a valid string" from the other branch).

@@ -78,10 +78,12 @@ def test_bad_suites_raise_one_line_naming_file_and_field(asset, field, words):
         ("horizon: 20 ", "horizon: true ", "deployment.horizon"),
         ("threshold: 0.0", "threshold: false", "gate.threshold"),
         ("[1, 0]", "[true, 0]", "assessment.start_states"),
+        ("threshold: 0.0", "threshold: '0.5'", "gate.threshold"),
     ],
 )
-def test_a_boolean_is_not_read_as_a_number(tmp_path, old, new, field):
-    """YAML's true would otherwise be read as 1 (a horizon of 1 step, a threshold of 1)."""
+def test_a_boolean_or_a_string_is_not_read_as_a_number(tmp_path, old, new, field):
+    """YAML's true would otherwise be read as 1 (a horizon of 1 step, a threshold of 1), and a
+    quoted '0.5' as 0.5."""
     text = GRIDWORLD_SUITE.read_text()
     assert text.count(old) == 1
     path = tmp_path / "bool.yaml"
@@ -89,7 +91,7 @@ def test_a_boolean_is_not_read_as_a_number(tmp_path, old, new, field):
     with pytest.raises(SuiteError) as info:
         load_suite(path)
     line = info.value.one_line()
-    assert "bool.yaml" in line and field in line and "expected a number, not the boolean" in line, line
+    assert "bool.yaml" in line and field in line and "expected a number, not the" in line, line
 
 
 def test_missing_suite_file():
