@@ -177,6 +177,16 @@ def refuse_replacing_inputs(outputs: Mapping[str, Optional[Path]], inputs: list[
                 )
 
 
+def check_new_outputs(outputs: Mapping[str, Path], inputs: list[Optional[Path]], overwrite: bool) -> None:
+    """What a command writes (a bundle, a suite and its files): never one of its inputs, and an
+    existing one only with `--overwrite`."""
+    from evagate.runtime.atomic import refuse_existing
+
+    refuse_replacing_inputs(outputs, inputs)
+    for path in outputs.values():
+        refuse_existing(path, overwrite)
+
+
 def refuse_foreign_folder(out: Path, marker: str, own: frozenset[str], what: str) -> None:
     """`out`, a folder the command writes several files into, is new, empty, or one it wrote (it
     holds `marker`, or only the command's own entries, as a run killed early leaves it). A file,

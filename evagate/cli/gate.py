@@ -19,6 +19,7 @@ from evagate.cli.common import (
     SeedOpt,
     SuiteOpt,
     app,
+    check_new_outputs,
     check_output_paths,
     gate_context,
     load_policy_bundles,
@@ -36,7 +37,6 @@ from evagate.cli.common import (
 )
 from evagate.errors import EXIT_FAIL, InputError
 from evagate.report.ci import batch_markdown, junit_xml
-from evagate.runtime.atomic import refuse_existing
 
 
 @app.command()
@@ -93,18 +93,16 @@ def assess(
             raise InputError("candidates with the same name would share a report file", field="--report-dir")
         require_existing({"--suite": suite})
         from evagate.api import assess_many, suite_context
-        from evagate.gate.trust import choose_predictor
+        from evagate.gate.trust import choose_predictor, pinned_path
         from evagate.report.ci import markdown_text, write_markdown
         from evagate.report.history import append_record, check_ledger
         from evagate.report.terminal import render_batch, render_report
         from evagate.suite import load_suite
 
         loaded = load_suite(suite)
-        pin = loaded.suite.gate.predictor
-        pinned = None if pin is None else loaded.path.parent / pin.path
         # The report paths are checked, and armed for an error record, before the inputs are looked
         # for: a CI job whose candidate is missing still gets a record saying so.
-        inputs = [*checkpoints, predictor, pinned, baseline, *suite_input_paths(loaded)]
+        inputs = [*checkpoints, predictor, pinned_path(loaded), baseline, *suite_input_paths(loaded)]
         reports: dict[str, Optional[Path]] = {"--json": json_out, "--junit": junit, "--markdown": markdown}
         reports["--history"] = history
         if report_dir is not None:
@@ -353,8 +351,7 @@ def fit(
     def body() -> int:
         from evagate.api import fit as run_fit
 
-        refuse_replacing_inputs({"--out": out}, [*suite_file_inputs(suite), *(policies or []), zoo])
-        refuse_existing(out, overwrite)  # before the policies load
+        check_new_outputs({"--out": out}, [*suite_file_inputs(suite), *(policies or []), zoo], overwrite)
         fitted = run_fit(
             suite,
             zoo=zoo,

@@ -9,15 +9,14 @@ import typer
 
 from evagate.cli.common import (
     OverwriteOpt,
+    check_new_outputs,
     import_app,
     parse_floats,
-    refuse_replacing_inputs,
     require_existing,
     run_command,
     say,
 )
 from evagate.errors import InputError
-from evagate.runtime.atomic import refuse_existing
 
 EnvOpt = Annotated[
     str, typer.Option("--env", help="the environment id the policy acts in (its deployment environment)")
@@ -61,8 +60,7 @@ def import_onnx(
 
     def body() -> int:
         require_existing({"MODEL": model})
-        refuse_replacing_inputs({"--out": out}, [model])
-        refuse_existing(out, overwrite)
+        check_new_outputs({"--out": out}, [model], overwrite)
         from evagate.importing.onnx_graph import import_onnx as run_import
 
         if log_std and output != "mean":
@@ -102,8 +100,7 @@ def import_safetensors(
 
     def body() -> int:
         require_existing({"WEIGHTS": weights})
-        refuse_replacing_inputs({"--out": out}, [weights])
-        refuse_existing(out, overwrite)
+        check_new_outputs({"--out": out}, [weights], overwrite)
         from evagate.importing.safetensors_weights import import_safetensors as run_import
 
         bundle = run_import(

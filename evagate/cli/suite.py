@@ -12,11 +12,11 @@ from evagate.cli.common import (
     OverwriteOpt,
     SeedOpt,
     SuiteOpt,
+    check_new_outputs,
     check_output_paths,
     error_lines,
     gate_context,
     parse_floats,
-    refuse_replacing_inputs,
     run_command,
     say,
     suite_app,
@@ -196,9 +196,7 @@ def suite_design(
         name = out.name.removesuffix(".yaml")
         written = {"--out": out, "--out (its start states)": out.with_name(f"{name}.states.npz")}
         written["--out (its plot)"] = out.with_name(f"{name}.design.png")
-        refuse_replacing_inputs(written, [*suite_input_paths(context.loaded), zoo])
-        for path in written.values():
-            refuse_existing(path, overwrite)
+        check_new_outputs(written, [*suite_input_paths(context.loaded), zoo], overwrite)
         budget_list = tuple(int(b) for b in parse_floats(budgets, "--budgets", at_least=1.0))
         if choose is not None and choose not in budget_list:
             raise InputError(f"is not one of --budgets {list(budget_list)}", field="--choose")

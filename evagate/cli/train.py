@@ -105,14 +105,14 @@ def train(
     """Train predictor-policy pairs with EvA-RL (A2C + predictability penalty + co-learned predictor)."""
 
     def body() -> int:
+        if lr is not None and not lr > 0:  # before JAX starts
+            raise InputError(f"{lr:g} must be above 0", field="--lr")
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from evagate.api import training_spec
         from evagate.train.driver import CHECKPOINT, predictor_never_started, run_training
 
         refuse_foreign_folder(out, CHECKPOINT, frozenset(), "a training run's")
-        if lr is not None and not lr > 0:
-            raise InputError(f"{lr:g} must be above 0", field="--lr")
         from evagate.train.sharding import initialize, is_writer
 
         # Before anything computes: JAX joins the cluster first or not at all.

@@ -72,13 +72,18 @@ def optional_predictor(loaded: LoadedSuite, given: Path | None, given_sha256: st
     return choose_predictor(loaded, given, given_sha256)
 
 
-def suite_pin(loaded: LoadedSuite) -> PredictorChoice | None:
-    """The suite's pinned predictor (its path relative to the suite file), or None. Raises
-    `InputError` naming `gate.predictor.path` where nothing is at that path."""
+def pinned_path(loaded: LoadedSuite) -> Path | None:
+    """Where the suite's pinned predictor is (its path is relative to the suite file), or None."""
     pin = loaded.suite.gate.predictor
-    if pin is None:
+    return None if pin is None else loaded.path.parent / pin.path
+
+
+def suite_pin(loaded: LoadedSuite) -> PredictorChoice | None:
+    """The suite's pinned predictor, or None. Raises `InputError` naming `gate.predictor.path`
+    where nothing is at its path."""
+    pin, path = loaded.suite.gate.predictor, pinned_path(loaded)
+    if pin is None or path is None:
         return None
-    path = loaded.path.parent / pin.path
     if not os.path.lexists(path):
         raise InputError(
             f"the pinned predictor '{pin.path}' is not there ({path}; the path is relative to the suite file)",
