@@ -92,6 +92,7 @@ def test_reasons_say_why_it_failed_and_notes_explain_the_point_rules_intervals(c
     failed_messages = [c["message"] for c in failed["criteria"] if not c["passed"]]
     assert failed["reasons"] == failed_messages and len(failed_messages) == 2
     assert "note: the point rule decides on J_hat alone" in result.stdout
+    assert "(the suite's; the point rule does not apply it)" in result.stdout and "(decides)" not in result.stdout
 
 
 def test_same_seed_same_report(cli, tmp_path):
@@ -129,6 +130,9 @@ def test_verify_gives_the_monte_carlo_truth(cli, tmp_path, policy, truth):
     assert report["j_mc"] == truth and report["j_mc_se"] == 0.0
     # Three in-sample policies support no order-statistic zeta_hat: the interval is unbounded and covers.
     assert report["covered"] is True
+    # The suite's interval is marked for what verify does with it, not as deciding a gate (the suite's
+    # point rule applies none).
+    assert "(the suite's: 'covers J' checks it)" in result.stdout and "(decides)" not in result.stdout
 
 
 @pytest.mark.parametrize("policy, code", [("safe-eval.ckpt", 0), ("risky.ckpt", 1)])

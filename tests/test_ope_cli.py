@@ -147,6 +147,13 @@ def zero_first_prob(probs):
         (dict(horizon=np.asarray(5), lengths=lambda x: np.minimum(x, 5)), ["horizon", "shorter"]),
         (dict(rewards=None), ["rewards", "missing"]),
         (dict(lengths=lambda x: x * 0), ["lengths"]),
+        (dict(format_version=np.asarray([1, 1])), ["format_version", "one integer"]),
+        (dict(horizon=np.asarray("twenty")), ["horizon", "one integer"]),
+        (dict(horizon=np.asarray(20.7)), ["horizon", "one integer"]),
+        (dict(env=np.asarray([1, 2])), ["env", "one string"]),
+        (dict(rewards=lambda x: x.astype(str)), ["rewards", "real numbers"]),
+        (dict(behaviour_probs=lambda x: x.astype(str)), ["behaviour_probs", "real numbers"]),
+        (dict(obs=lambda x: np.full(x.shape, np.nan, np.float32)), ["obs", "NaN or infinite observations"]),
     ],
 )
 def test_bad_logged_data_exit_2_with_one_line(cli, logged, tmp_path, changes, words):
@@ -171,6 +178,34 @@ def test_unreadable_data_files_exit_2(cli, tmp_path):
     ):
         result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", path)
         assert result.exit_code == 2 and words in result.stderr and path.name in result.stderr, result.output
+
+
+def test_log_makes_the_folders_of_its_output(cli, tmp_path):
+    out = tmp_path / "runs" / "logged" / "data.npz"
+    args = ("log", GRIDWORLD / "safe-train-1.ckpt", "--suite", GRIDWORLD_SUITE, "--episodes", "4")
+    result = cli(*args, "--out", out)
+    assert result.exit_code == 0 and out.is_file(), result.output
+    (tmp_path / "a-file").write_text("x")
+    under_a_file = cli(*args, "--out", tmp_path / "a-file" / "data.npz")
+    assert under_a_file.exit_code == 2 and "is not a folder" in under_a_file.stderr
+
+
+def test_the_bootstrap_draws_in_chunks_when_all_resamples_would_not_fit(monkeypatch):
+    """Below the limit every resample is drawn at once (a seed's draws as before); above it the same
+    number of resamples comes in chunks, each row still N draws with replacement."""
+    import jax
+
+    from evagate.ope import bootstrap
+
+    key = jax.random.PRNGKey(0)
+    (whole,) = list(bootstrap.resample_chunks(key, 10, 7))
+    np.testing.assert_array_equal(whole, bootstrap.resample_weights(key, 10, 7))
+    monkeypatch.setattr(bootstrap, "MAX_RESAMPLED_DRAWS", 30)
+    chunks = list(bootstrap.resample_chunks(key, 10, 7))
+    assert [chunk.shape for chunk in chunks] == [(3, 10), (3, 10), (1, 10)]
+    rows = np.concatenate(chunks)
+    np.testing.assert_array_equal(rows.sum(axis=1), 10)
+    assert len({tuple(row) for row in rows}) > 1  # the chunks are not copies of one draw
 
 
 def test_unknown_estimator_and_existing_output(cli, logged):
@@ -212,6 +247,12 @@ def test_compare_puts_the_predictor_beside_ope_and_the_truth(cli, logged, tmp_pa
     assert rows["predictor"]["low"] == "-Infinity" and rows["predictor"]["high"] == "Infinity"
     assert rows["wis"]["abs_error"] == pytest.approx(0.0, abs=1e-4) and rows["wis"]["covered"] is True
     assert rows["tis"]["covered"] is True
+    # The predictor's row says where its calibration came from, as verify's and assess's do.
+    provenance = json.loads(
+        cli("verify", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--episodes", "2", "--json", "-").stdout
+    )["estimate"]["provenance"]
+    assert rows["predictor"]["interval"].startswith("lemma-3.2, calibrated on 3 policies")
+    assert rows["predictor"]["interval"].endswith(f"({provenance})")
 
 
 def test_compare_needs_something_to_compare(cli, tmp_path):

@@ -131,6 +131,12 @@ def test_a_history_ledger_is_only_appended_to_when_it_is_one(cli, tmp_path):
         (["zoo", "build", "--out", "{new}", "--temperatures", "0"], "--temperatures: 0 must be above 0"),
         (["zoo", "build", "--out", "{new}", "--noise", "nan"], "--noise: nan is not a finite number"),
         (["train", "--steps", "100", "--out", "{new}", "--lr", "-1"], "--lr: -1 must be above 0"),
+        (["train", "--steps", "100", "--out", "{new}", "--seed", "-1"], "'--seed': Input should be greater"),
+        # JAX keys take 32 bits: 2^32 would give seed 0's run
+        (["train", "--steps", "100", "--out", "{new}", "--seed", str(2**32)], "'--seed': Input should be less"),
+        (["train", "--steps", str(10**13), "--out", "{new}"], "'--steps': Input should be less"),
+        (["train", "--steps", "100", "--out", "{new}", "--beta", "0,,0.1"], "--beta: '0,,0.1' has an empty entry"),
+        (["zoo", "build", "--out", "{new}", "--first-run-seed", str(2**32 - 5)], "the last run's seed would pass"),
     ],
 )
 def test_bad_folders_and_values_are_refused_before_any_work(cli, tmp_path, args, message):

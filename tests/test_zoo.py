@@ -99,6 +99,9 @@ def _manifest(**member):
         ({"bundle": "../../victim.ckpt"}, "members.m.bundle", "inside the zoo folder"),
         ({"measurement": "/etc/passwd"}, "members.m.measurement", "inside the zoo folder"),
         ({"value": "high"}, "members.m.value", "valid number"),
+        ({"value": float("nan")}, "members.m.value", "finite number"),
+        ({"value_se": -0.1}, "members.m.value_se", "greater than or equal to 0"),
+        ({"assessment_returns": [0.0, float("inf")]}, "members.m.assessment_returns.1", "finite number"),
     ],
 )
 def test_a_malformed_zoo_manifest_is_one_line_naming_the_field(cli, tmp_path, change, field, words):
@@ -112,6 +115,33 @@ def test_a_malformed_zoo_manifest_is_one_line_naming_the_field(cli, tmp_path, ch
     result = cli("zoo", "show", folder)
     assert result.exit_code == 2 and result.stderr.count("\n") == 1, result.output
     assert field in result.stderr and words in result.stderr, result.stderr
+
+
+def test_a_zoo_with_no_member_measured_yet_shows_as_such(cli, tmp_path):
+    folder = tmp_path / "x.zoo"
+    folder.mkdir()
+    (folder / "zoo.json").write_text(json.dumps({**_manifest(), "members": {}}))
+    result = cli("zoo", "show", folder)
+    assert result.exit_code == 0 and "no members measured yet" in result.stdout, result.output
+
+
+def test_more_stages_than_training_updates_is_refused_before_any_work(cli, tmp_path):
+    """6,400 steps are one update of Breakout's 64 x 100: two stages would fall on it twice."""
+    out = tmp_path / "z.zoo"
+    result = cli("zoo", "build", "--suite", BREAKOUT, "--out", out, "--steps", "6400", "--stages", "2")
+    assert result.exit_code == 2 and "--stages" in result.stderr and "12,800" in result.stderr, result.output
+    assert not out.exists()
+
+
+def test_a_design_that_no_budget_allows_is_refused_before_the_search(cli, tmp_path):
+    args = ("suite", "design", "--suite", BREAKOUT, "--zoo", tmp_path / "none.zoo", "--out", tmp_path / "d.yaml")
+    result = cli(*args, "--budgets", "5,9", "--horizons", "10,20", "--rollouts", "1")
+    assert result.exit_code == 2 and "--budgets" in result.stderr and "costs 10 steps" in result.stderr
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "folder" / "keep.txt").write_text("mine")
+    into_folder = cli(*args[:-2], "--out", tmp_path / "folder", "--overwrite", "--budgets", "20")
+    assert into_folder.exit_code == 2 and "is a folder" in into_folder.stderr, into_folder.output
+    assert (tmp_path / "folder" / "keep.txt").read_text() == "mine"
 
 
 def test_a_measurement_whose_arrays_do_not_fit_together_is_one_error(tmp_path):
@@ -409,6 +439,13 @@ def test_a_tampered_measurement_is_refused(tiny_zoo, cli, tmp_path):
     victim.write_bytes(victim.read_bytes()[:-5] + b"xxxxx")
     result = cli("fit", "--suite", BREAKOUT, "--zoo", copy, "--out", tmp_path / "p.ckpt")
     assert result.exit_code == 2 and "fails its SHA-256 check" in result.stderr and not (tmp_path / "p.ckpt").exists()
+    # A member's bundle swapped for another (valid) bundle: its recorded J is not this policy's.
+    swapped = tmp_path / "swapped.zoo"
+    shutil.copytree(folder, swapped)
+    shutil.rmtree(swapped / manifest["members"][name]["bundle"])
+    shutil.copytree(swapped / manifest["members"]["uniform"]["bundle"], swapped / manifest["members"][name]["bundle"])
+    again = cli("zoo", "remeasure", swapped, "--base-suite", BREAKOUT, "--suite", BREAKOUT, "--out", tmp_path / "r.zoo")
+    assert again.exit_code == 2 and "is not the bundle the zoo measured" in again.stderr, again.output
 
 
 def with_more_fit_members(folder, tmp_path):

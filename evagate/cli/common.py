@@ -68,7 +68,9 @@ def say(text: str, err: bool = False) -> None:
 SuiteOpt = Annotated[Path, typer.Option("--suite", "-s", help="assessment suite (YAML)")]
 
 
-SeedOpt = Annotated[int, typer.Option("--seed", help="PRNG seed: same seed, same result")]
+MAX_STEPS = 10**12  # environment steps of one run: far past any budget, and still exact in float64
+MAX_SEED = 2**32 - 1  # JAX's PRNG keys take 32 bits: a larger seed would alias a smaller one
+SeedOpt = Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="PRNG seed: same seed, same result")]
 
 
 JsonOpt = Annotated[
@@ -177,13 +179,18 @@ def refuse_replacing_inputs(outputs: Mapping[str, Optional[Path]], inputs: list[
                 )
 
 
-def check_new_outputs(outputs: Mapping[str, Path], inputs: list[Optional[Path]], overwrite: bool) -> None:
+def check_new_outputs(
+    outputs: Mapping[str, Path], inputs: list[Optional[Path]], overwrite: bool, files: bool = False
+) -> None:
     """What a command writes (a bundle, a suite and its files): never one of its inputs, and an
-    existing one only with `--overwrite`."""
+    existing one only with `--overwrite`. With `files`, each output is one file, so a folder at its
+    path is refused, `--overwrite` or not."""
     from evagate.runtime.atomic import refuse_existing
 
     refuse_replacing_inputs(outputs, inputs)
-    for path in outputs.values():
+    for option, path in outputs.items():
+        if files and path.is_dir():
+            raise InputError("is a folder; give a file path", file=str(path), field=option)
         refuse_existing(path, overwrite)
 
 
@@ -205,9 +212,12 @@ def refuse_foreign_folder(out: Path, marker: str, own: frozenset[str], what: str
         )
 
 
-def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]]) -> None:
+def check_output_paths(
+    outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]], make_folders: bool = False
+) -> None:
     """Every output path is checked before any work, so a run never writes one report and then fails
-    on the next: not a folder, in a folder that exists and can be written, not one of the inputs,
+    on the next: not a folder, in a folder that exists and can be written (with `make_folders`, one
+    the command will make: the nearest folder that exists can be written), not one of the inputs,
     and not another output's path."""
     import os
 
@@ -227,8 +237,12 @@ def check_output_paths(outputs: dict[str, Optional[Path]], inputs: list[Optional
         if path.is_dir():
             raise InputError("is a folder; give a file path", file=str(path), field=option)
         parent = path.absolute().parent
+        if make_folders:
+            while not parent.exists() and parent != parent.parent:
+                parent = parent.parent
         if not parent.is_dir():
-            raise InputError(f"folder {parent} does not exist", file=str(path), field=option)
+            problem = "is not a folder" if parent.exists() else "does not exist"
+            raise InputError(f"folder {parent} {problem}", file=str(path), field=option)
         if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
             raise InputError("cannot be written here (permissions)", file=str(path), field=option)
 

@@ -69,7 +69,7 @@ def log_behaviour(
         from evagate.ope.collect import log_behaviour as collect
         from evagate.ope.data import save_logged
 
-        check_output_paths({"--out": out}, [checkpoint, *suite_file_inputs(suite)])  # a file: not a folder
+        check_output_paths({"--out": out}, [checkpoint, *suite_file_inputs(suite)], make_folders=True)
         refuse_existing(out, overwrite)
         ctx = gate_context(suite)
         require_jittable(ctx.deployment, "evagate log", str(suite), "deployment.env")
@@ -85,6 +85,7 @@ def log_behaviour(
             ctx.loaded.suite.deployment.horizon,
             epsilon,
         )
+        out.parent.mkdir(parents=True, exist_ok=True)
         save_logged(out, data)
         say(f"wrote {data.trajectories} trajectories ({data.steps} steps) of {data.env} to {out}")
         return 0
@@ -100,8 +101,12 @@ def ope(
     estimators: Annotated[
         str, typer.Option(help="comma-separated: fqe, tis, wis, pdis, wpdis, dr, wdr")
     ] = "fqe,tis,pdis,dr",
-    resamples: Annotated[int, typer.Option(min=2, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")] = 1000,
-    model_resamples: Annotated[int, typer.Option(min=2, help="bootstrap refits of FQE (serving FQE, DR, WDR)")] = 20,
+    resamples: Annotated[
+        int, typer.Option(min=2, max=100_000, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")
+    ] = 1000,
+    model_resamples: Annotated[
+        int, typer.Option(min=2, max=1_000, help="bootstrap refits of FQE (serving FQE, DR, WDR)")
+    ] = 20,
     json_out: JsonOpt = None,
     seed: SeedOpt = 0,
 ) -> None:
@@ -144,8 +149,12 @@ def compare(
         int, typer.Option(min=0, max=1_000_000, help="Monte Carlo episodes for the truth (0: skip)")
     ] = 1000,
     predictor: PredictorOpt = None,
-    resamples: Annotated[int, typer.Option(min=2, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")] = 1000,
-    model_resamples: Annotated[int, typer.Option(min=2, help="bootstrap refits of FQE (serving FQE, DR, WDR)")] = 20,
+    resamples: Annotated[
+        int, typer.Option(min=2, max=100_000, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")
+    ] = 1000,
+    model_resamples: Annotated[
+        int, typer.Option(min=2, max=1_000, help="bootstrap refits of FQE (serving FQE, DR, WDR)")
+    ] = 20,
     json_out: JsonOpt = None,
     seed: SeedOpt = 0,
 ) -> None:

@@ -100,7 +100,7 @@ def suite_sample(
         from evagate.nets.policy import Policy, uniform_policy_for
         from evagate.runtime.atomic import write_bytes_atomic
 
-        check_output_paths({"--out": out}, [base])  # a file: not a folder
+        check_output_paths({"--out": out}, [base], make_folders=True)  # a file: not a folder
         refuse_existing(out, overwrite)
         adapter = make_env(env)
         policy: Policy
@@ -117,6 +117,7 @@ def suite_sample(
         buffer = io.BytesIO()
         arrays = adapter.state_arrays(states)
         np.savez(buffer, **arrays)  # type: ignore[arg-type]  # numpy's stub checks **arrays against allow_pickle
+        out.parent.mkdir(parents=True, exist_ok=True)
         write_bytes_atomic(out, buffer.getvalue())
         say(f"wrote {k} start states of {env} to {out}")
         return 0
@@ -196,7 +197,7 @@ def suite_design(
         name = out.name.removesuffix(".yaml")
         written = {"--out": out, "--out (its start states)": out.with_name(f"{name}.states.npz")}
         written["--out (its plot)"] = out.with_name(f"{name}.design.png")
-        check_new_outputs(written, [*suite_input_paths(context.loaded), zoo], overwrite)
+        check_new_outputs(written, [*suite_input_paths(context.loaded), zoo], overwrite, files=True)
         budget_list = tuple(int(b) for b in parse_floats(budgets, "--budgets", at_least=1.0))
         if choose is not None and choose not in budget_list:
             raise InputError(f"is not one of --budgets {list(budget_list)}", field="--choose")

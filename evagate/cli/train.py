@@ -9,6 +9,7 @@ import typer
 from rich.console import Console
 
 from evagate.cli.common import (
+    MAX_STEPS,
     SeedOpt,
     SuiteOpt,
     app,
@@ -24,8 +25,10 @@ from evagate.errors import InputError
 def parse_betas(text: str) -> tuple[float, ...]:
     """`--beta 0.01` or a sweep `--beta 0,0.01,0.1` -> the values, in the order given (checked by
     `evagate.api.training_spec`)."""
+    if any(not part.strip() for part in text.split(",")):
+        raise InputError(f"'{text}' has an empty entry", field="--beta")
     try:
-        return tuple(float(part) for part in text.split(",") if part.strip())
+        return tuple(float(part) for part in text.split(","))
     except ValueError:
         raise InputError(f"'{text}' is not a number or a comma-separated list of numbers", field="--beta") from None
 
@@ -38,6 +41,7 @@ def train(
         int,
         typer.Option(
             min=1,
+            max=MAX_STEPS,
             help="environment steps per seed (required): the paper trains 10M on MinAtar (about 25k steps/s on 2 CPU "
             "cores) and 20M on Brax; the README's tutorial, 1M",
             show_default=False,

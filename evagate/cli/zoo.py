@@ -11,6 +11,8 @@ if TYPE_CHECKING:
     from evagate.population.manifest import ZooManifest
 
 from evagate.cli.common import (
+    MAX_SEED,
+    MAX_STEPS,
     SeedOpt,
     SuiteOpt,
     gate_context,
@@ -20,6 +22,7 @@ from evagate.cli.common import (
     say,
     zoo_app,
 )
+from evagate.errors import InputError
 
 # What a zoo folder holds, the manifest aside, while a build is under way (killed before the first
 # member was measured, it has no manifest yet).
@@ -31,8 +34,10 @@ def zoo_build(
     suite: SuiteOpt,
     out: Annotated[Path, typer.Option("--out", help="zoo folder to build or resume (NAME.zoo)")],
     runs: Annotated[int, typer.Option(min=1, help="independent A2C training runs")] = 12,
-    first_run_seed: Annotated[int, typer.Option(help="seed of the first training run (the others follow)")] = 7000,
-    steps: Annotated[int, typer.Option(min=1, help="environment steps per training run")] = 2_000_000,
+    first_run_seed: Annotated[
+        int, typer.Option(min=0, max=MAX_SEED, help="seed of the first training run (the others follow)")
+    ] = 7000,
+    steps: Annotated[int, typer.Option(min=1, max=MAX_STEPS, help="environment steps per training run")] = 2_000_000,
     stages: Annotated[int, typer.Option(min=1, help="snapshots per run, equally spaced")] = 4,
     temperatures: Annotated[str, typer.Option(help="logit temperatures of perturbed copies (comma-separated)")] = "3",
     noise: Annotated[str, typer.Option(help="parameter-noise scales of perturbed copies")] = "0.5",
@@ -50,7 +55,9 @@ def zoo_build(
             "`evagate calibrate --append` adds to another zoo's"
         ),
     ] = "0.4,0.25,0.35",
-    split_seed: Annotated[int, typer.Option(help="seed of the fit / calibration / test split of groups")] = 0,
+    split_seed: Annotated[
+        int, typer.Option(min=0, max=MAX_SEED, help="seed of the fit / calibration / test split of groups")
+    ] = 0,
     seed: SeedOpt = 0,
 ) -> None:
     """Build (or resume) a zoo: training-run snapshots, perturbed copies, fresh initialisations and
@@ -60,6 +67,8 @@ def zoo_build(
         from evagate.population.zoo import ZooRecipe, build_zoo
 
         refuse_foreign_folder(out, "zoo.json", ZOO_ENTRIES, "a zoo's")
+        if first_run_seed + runs - 1 > MAX_SEED:
+            raise InputError(f"the last run's seed would pass {MAX_SEED}", field="--first-run-seed")
         context = gate_context(suite)
         recipe = ZooRecipe(
             seeds=tuple(range(first_run_seed, first_run_seed + runs)),
@@ -88,6 +97,9 @@ def echo_zoo(folder: Path, manifest: ZooManifest) -> None:
 
     counts = ", ".join(f"{len(manifest.names(split))} {split}" for split in SPLITS)
     values = [member.value for member in manifest.members.values()]
+    if not values:  # a build killed before its first member was measured
+        say(f"{folder}: no members measured yet for suite '{manifest.suite}'")
+        return
     say(
         f"{folder}: {len(values)} members for suite '{manifest.suite}' ({counts}); "
         f"J from {min(values):.4g} to {max(values):.4g}"
@@ -96,14 +108,14 @@ def echo_zoo(folder: Path, manifest: ZooManifest) -> None:
 
 @zoo_app.command("show")
 def zoo_show(zoo: Annotated[Path, typer.Argument(help="zoo folder (NAME.zoo)")]) -> None:
-    """List a zoo's members: split, group, origin and Monte Carlo J."""
+    """List a zoo's members: split, name, group and Monte Carlo J (± its standard error)."""
 
     def body() -> int:
         from evagate.population.manifest import read_manifest
 
         manifest = read_manifest(zoo)
         for name, member in sorted(manifest.members.items()):
-            say(f"{member.split:<12} {name:<32} J = {member.value:.4g} ± {member.value_se:.2g}")
+            say(f"{member.split:<12} {name:<32} {member.group:<12} J = {member.value:.4g} ± {member.value_se:.2g}")
         echo_zoo(zoo, manifest)
         return 0
 

@@ -62,7 +62,8 @@ def compare(
                     estimate.j_hat,
                     infos[kind].lower,
                     infos[kind].upper,
-                    f"{kind} ({estimate.method}, {estimate.calibration_policies} policies)",
+                    f"{kind}, calibrated on {estimate.calibration_policies} policies: "
+                    f"{estimate.provenance_text or estimate.method} ({estimate.provenance})",
                 )
             )
     data_ref, warnings = None, []

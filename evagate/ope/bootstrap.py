@@ -7,7 +7,7 @@ narrows as 1/sqrt(N): trajectories are resampled with replacement, N of them eac
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import jax
@@ -36,6 +36,21 @@ def resample_weights(key: jax.Array, trajectories: int, resamples: int) -> jax.A
     """Multiplicities of N draws with replacement, B times: -> `[B, N]` float32 (each row sums to N)."""
     draws = jax.random.randint(key, (resamples, trajectories), 0, trajectories)
     return jax.vmap(lambda d: jnp.bincount(d, length=trajectories))(draws).astype(jnp.float32)
+
+
+MAX_RESAMPLED_DRAWS = 2**26  # bootstrap multiplicities held at once, B x N (256 MiB of float32)
+
+
+def resample_chunks(key: jax.Array, trajectories: int, resamples: int) -> Iterator[jax.Array]:
+    """The bootstrap's `[B, N]` multiplicities (`resample_weights`), all B at once where they fit in
+    MAX_RESAMPLED_DRAWS, else in chunks of as many rows as fit, each drawn from its own key, so a large
+    logged file's bootstrap stays within memory."""
+    if resamples * trajectories <= MAX_RESAMPLED_DRAWS:
+        yield resample_weights(key, trajectories, resamples)
+        return
+    rows = max(1, MAX_RESAMPLED_DRAWS // trajectories)
+    for index, start in enumerate(range(0, resamples, rows)):
+        yield resample_weights(jax.random.fold_in(key, index), trajectories, min(rows, resamples - start))
 
 
 def percentile_interval(

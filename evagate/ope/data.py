@@ -90,6 +90,20 @@ def save_logged(path: str | Path, data: LoggedData) -> Path:
     return Path(path)
 
 
+def _scalar_int(raw: dict[str, np.ndarray], key: str, where) -> int:
+    value = raw[key]
+    if value.shape != () or not np.issubdtype(value.dtype, np.integer):
+        raise InputError(f"must be one integer, not shape {list(value.shape)} {value.dtype}", **where(key))
+    return int(value)
+
+
+def _real(raw: dict[str, np.ndarray], key: str, where) -> np.ndarray:
+    value = raw[key]
+    if value.dtype.kind not in "biuf":  # booleans too: MinAtar's observations are
+        raise InputError(f"must hold real numbers, not {value.dtype}", **where(key))
+    return value
+
+
 def load_logged(path: str | Path) -> LoggedData:
     """Read and check a logged-data file. Raises `InputError` naming the file and the field."""
     path = Path(path)
@@ -100,11 +114,16 @@ def load_logged(path: str | Path) -> LoggedData:
     for key in (*ARRAYS, "env", "horizon", "format_version"):
         if key not in raw:
             raise InputError("missing from the logged data (evagate's docs/ope.md, 'Logged data')", **where(key))
-    if int(raw["format_version"]) != FORMAT_VERSION:
-        raise InputError(
-            f"format version {int(raw['format_version'])} is not {FORMAT_VERSION}", **where("format_version")
-        )
-    actions, rewards, lengths = raw["actions"], raw["rewards"], raw["lengths"]
+    version = _scalar_int(raw, "format_version", where)
+    if version != FORMAT_VERSION:
+        raise InputError(f"format version {version} is not {FORMAT_VERSION}", **where("format_version"))
+    if raw["env"].shape != () or raw["env"].dtype.kind != "U":
+        raise InputError(f"must be one string, not shape {list(raw['env'].shape)} {raw['env'].dtype}", **where("env"))
+    horizon = _scalar_int(raw, "horizon", where)
+    if horizon < 1:
+        raise InputError(f"must be at least 1, not {horizon}", **where("horizon"))
+    actions, rewards, lengths = raw["actions"], _real(raw, "rewards", where), raw["lengths"]
+    obs = _real(raw, "obs", where)
     continuous = actions.ndim == 3
     behaviour_key = "behaviour_log_probs" if continuous else "behaviour_probs"
     if behaviour_key not in raw:
@@ -115,6 +134,7 @@ def load_logged(path: str | Path) -> LoggedData:
     if actions.ndim not in (2, 3):
         raise InputError(f"must be [N, T] or [N, T, A], not shape {list(actions.shape)}", **where("actions"))
     n, t = actions.shape[:2]
+    _real(raw, behaviour_key, where)
     for key in ("rewards", behaviour_key):
         if raw[key].shape != (n, t):
             raise InputError(f"shape {list(raw[key].shape)} differs from actions' {[n, t]}", **where(key))
@@ -132,6 +152,8 @@ def load_logged(path: str | Path) -> LoggedData:
         raise InputError(f"must be integers, not {actions.dtype}", **where("actions"))
     if not np.all(np.isfinite(rewards[mask])):
         raise InputError("holds NaN or infinite rewards on steps taken", **where("rewards"))
+    if not np.all(np.isfinite(obs[mask])):
+        raise InputError("holds NaN or infinite observations on steps taken", **where("obs"))
     taken = raw[behaviour_key][mask]
     if continuous and not np.all(np.isfinite(taken)):
         raise InputError("must be finite on every step taken (log pi_b of the logged action)", **where(behaviour_key))
@@ -139,12 +161,11 @@ def load_logged(path: str | Path) -> LoggedData:
         raise InputError(
             "must lie in (0, 1] on every step taken (pi_b of the logged action)", **where("behaviour_probs")
         )
-    horizon = int(raw["horizon"])
     if lengths.max() > horizon:
         raise InputError(f"a trajectory is longer than the horizon {horizon}", **where("lengths"))
     if continuous:
         return LoggedData(
-            raw["obs"],
+            obs,
             actions.astype(np.float32),
             rewards.astype(np.float32),
             None,
@@ -154,7 +175,7 @@ def load_logged(path: str | Path) -> LoggedData:
             behaviour_log_probs=raw[behaviour_key].astype(np.float32),
         )
     return LoggedData(
-        raw["obs"],
+        obs,
         actions.astype(np.int32),
         rewards.astype(np.float32),
         raw[behaviour_key].astype(np.float32),

@@ -21,7 +21,7 @@ from evagate.bundle import Bundle
 from evagate.errors import InputError
 from evagate.evaluation.measure import SuiteContext, check_policy_runs_in
 from evagate.nets.policy import DiscretePolicy, shared_kernel_form
-from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_weights
+from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_chunks, resample_weights
 from evagate.ope.data import LoggedData
 from evagate.ope.doubly_robust import doubly_robust, weighted_doubly_robust
 from evagate.ope.fqe import FQEConfig, fqe_estimate, fqe_mlp, state_values
@@ -62,7 +62,8 @@ CANDIDATE_ACTIONS = 4
 
 
 def parse_estimators(text: str) -> tuple[str, ...]:
-    names = tuple(name.strip().lower() for name in text.split(",") if name.strip())
+    # each once, in the order first named
+    names = tuple(dict.fromkeys(name.strip().lower() for name in text.split(",") if name.strip()))
     unknown = [name for name in names if name not in ESTIMATORS]
     if unknown or not names:
         raise InputError(
@@ -264,10 +265,13 @@ def off_policy_estimates(
     points, convergence = point_estimates_and_convergence(inputs, estimators, key, fqe)
     advance(stage, 1, stages)
     spread: dict[str, np.ndarray] = {}
-    importance_weights = resample_weights(is_key, n, resamples)
-    for name in estimators:
-        if name in IMPORTANCE:
-            spread[name] = np.asarray(jax.vmap(_importance_fn(name), in_axes=(None, 0))(inputs, importance_weights))
+    importance = [name for name in estimators if name in IMPORTANCE]
+    chunks: dict[str, list[np.ndarray]] = {name: [] for name in importance}
+    for importance_weights in resample_chunks(is_key, n, resamples) if importance else ():
+        for name in importance:
+            values = jax.vmap(_importance_fn(name), in_axes=(None, 0))(inputs, importance_weights)
+            chunks[name].append(np.asarray(values))
+    spread.update({name: np.concatenate(chunks[name]) for name in importance})
     if model_based:
         advance(stage, 2, stages)
         refits = jax.device_get(

@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.bundle import load_bundle
 from evagate.envs.rollout import assessment_fn
 from evagate.errors import InputError
 from evagate.evaluation.fit import group_folds
@@ -41,7 +40,7 @@ from evagate.evaluation.sample import sample_start_states
 from evagate.nets.kinds import action_fingerprint
 from evagate.nets.policy import shared_kernel_form, uniform_policy_for
 from evagate.nets.predictor import fingerprint_summary
-from evagate.population.manifest import check_zoo_fits, read_manifest
+from evagate.population.manifest import check_zoo_fits, member_bundle, read_manifest
 
 
 @dataclass(frozen=True)
@@ -157,6 +156,12 @@ def design(
     gammas = tuple(dict.fromkeys(gammas)) or (ctx.loaded.suite.assessment.gamma,)  # each discount once, in order
     if not all(0.0 < g <= 1.0 for g in gammas):
         raise InputError(f"must each be in (0, 1], not {list(gammas)}", field="--gammas")
+    if not any(budget >= horizon * m for budget in budgets for horizon in horizons for m in rollouts):
+        raise InputError(
+            f"no design fits budgets {list(budgets)}: one state of H_A {min(horizons)} with M "
+            f"{min(rollouts)} costs {min(horizons) * min(rollouts)} steps",
+            field="--budgets",
+        )
     manifest = read_manifest(folder)
     check_zoo_fits(manifest, ctx, folder)
     names = manifest.names("fit")
@@ -165,7 +170,7 @@ def design(
     members = [manifest.members[name] for name in names]
     labels = group_folds([m.group for m in members])
     values = np.asarray([m.value for m in members])
-    bundles = [load_bundle(Path(folder) / m.bundle) for m in members]
+    bundles = [member_bundle(Path(folder), manifest, name) for name in names]
     env, params = ctx.assessment, ctx.assessment.default_params()
     pool_key, assess_key = jax.random.split(jax.random.PRNGKey(seed))
     best = bundles[int(np.argmax(values))]
@@ -221,6 +226,8 @@ def design(
     for gamma in gammas:
         for horizon in horizons:
             for m in rollouts:
+                if horizon * m > max(budgets):  # not one state of it fits any budget
+                    continue
                 returns = measure(horizon, m, gamma, assess_key)
                 check_returns = measure(horizon, m, gamma, check_key)
                 curve = []

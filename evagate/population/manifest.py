@@ -7,7 +7,7 @@ import hashlib
 import io
 import json
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -25,6 +25,7 @@ SPLITS: tuple[str, ...] = get_args(Split)
 # A zoo file is read by every fit and calibrate: the most members and the largest measurement it may claim.
 MAX_MEMBERS = 10_000
 MAX_MEASUREMENT_BYTES = 256 * 1024 * 1024
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class ZooMember(BaseModel):
@@ -38,10 +39,10 @@ class ZooMember(BaseModel):
     sha256: str
     measurement: str  # measurements/NAME.npz
     measurement_sha256: str
-    value: float  # Monte Carlo J
-    value_se: float
+    value: FiniteFloat  # Monte Carlo J
+    value_se: FiniteFloat = Field(ge=0)
     episodes: int = Field(ge=0)
-    assessment_returns: list[float] = Field(max_length=MAX_ENTRY_VALUES)
+    assessment_returns: list[FiniteFloat] = Field(max_length=MAX_ENTRY_VALUES)
 
     @field_validator("bundle", "measurement")
     @classmethod
@@ -127,6 +128,22 @@ def check_zoo_fits(manifest: ZooManifest, ctx: SuiteContext, folder: Path) -> No
             file=str(Path(folder) / MANIFEST),
             field="protocol_sha256",
         )
+
+
+def member_bundle(folder: Path, manifest: ZooManifest, name: str) -> Any:
+    """A member's policy bundle, checked against the content hash the manifest recorded when the
+    member was measured: a bundle replaced since would be measured under another policy's J."""
+    from evagate.bundle import load_bundle  # orbax loads only when a bundle does
+
+    member = manifest.members[name]
+    path = Path(folder) / member.bundle
+    bundle = load_bundle(path)
+    if bundle.sha256 != member.sha256:
+        raise CheckpointError(
+            f"is not the bundle the zoo measured (sha256 {bundle.sha256[:12]}..., recorded {member.sha256[:12]}...)",
+            file=str(path),
+        )
+    return bundle
 
 
 def member_record(folder: Path, manifest: ZooManifest, name: str) -> PolicyRecord:

@@ -53,6 +53,7 @@ from evagate.population.manifest import (
     ZooMember,
     check_zoo_fits,
     file_sha256,
+    member_bundle,
     member_record,
     read_manifest,
     save_measurement,
@@ -212,6 +213,23 @@ def _stage_updates(recipe: ZooRecipe, num_updates: int) -> list[int]:
     return [max(1, round(num_updates * stage / recipe.stages)) for stage in range(1, recipe.stages + 1)]
 
 
+def training_config(ctx: SuiteContext, recipe: ZooRecipe) -> Any:
+    """The plain A2C (beta 0, no predictor) a zoo's training runs use: the suite's horizons and the
+    recipe's steps. Refuses a recipe whose stages would not fall on distinct updates."""
+    from evagate.train.driver import config_for_suite
+
+    config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False, track_predictor=False)
+    if config.num_updates < recipe.stages:
+        per_update = config.num_envs * config.num_steps
+        raise InputError(
+            f"{recipe.stages} stages need at least {recipe.stages} updates of {per_update:,} steps "
+            f"(--steps {recipe.stages * per_update:,} or more); {recipe.steps:,} steps are "
+            f"{config.num_updates} update{'s' if config.num_updates != 1 else ''}",
+            field="--stages",
+        )
+    return config
+
+
 def train_runs(
     ctx: SuiteContext,
     recipe: ZooRecipe,
@@ -227,7 +245,6 @@ def train_runs(
     from evagate.train.driver import (
         CHECKPOINT,
         compile_then_release,
-        config_for_suite,
         initial_states,
         load_checkpoint,
         save_checkpoint,
@@ -236,7 +253,7 @@ def train_runs(
 
     require_jittable(ctx.deployment, "evagate zoo", str(ctx.loaded.path), "deployment.env")
     # Plain A2C: the predictor is left out of the program, so none is given.
-    config = config_for_suite(ctx, total_timesteps=recipe.steps, beta=0.0, co_learn=False, track_predictor=False)
+    config = training_config(ctx, recipe)
     fns = make_train(config, ctx.deployment, ctx.assessment, ctx.start_states)
     state = initial_states(fns, jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)))
     identity = {"seeds": list(seeds), "recipe": recipe.to_json(), "protocol_sha256": ctx.loaded.protocol_sha256}
@@ -283,6 +300,7 @@ def build_zoo(
 ) -> ZooManifest:
     """Build (or resume building) the zoo in `folder` for the suite of `ctx`. -> the manifest."""
     folder = Path(folder)
+    training_config(ctx, recipe)  # before the folder is made
     with _locked(folder):
         manifest_path = folder / MANIFEST
         loaded = ctx.loaded
@@ -449,7 +467,7 @@ def remeasure_zoo(
         for index, (name, member) in enumerate(sorted(manifest.members.items())):
             if name in new.members:
                 continue
-            bundle = load_bundle(out / member.bundle)
+            bundle = member_bundle(out, manifest, name)
             from evagate.evaluation.measure import measure_behaviour, measure_fingerprint
 
             behaviour = measure_behaviour(bundle, ctx, jax.random.fold_in(key, index))

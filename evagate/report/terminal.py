@@ -13,7 +13,8 @@ from evagate.report.format import number as _num
 from evagate.report.record import PIN_TEXT, BatchReport, CompareReport, Estimate, OPEReport, Report, VerifyReport
 
 
-def _estimate_rows(table: Table, estimate: Estimate) -> None:
+def _estimate_rows(table: Table, estimate: Estimate, chosen_label: str) -> None:
+    """`chosen_label` marks the suite's interval (`gate.interval`): what it does in this view."""
     table.add_row("J_hat", _num(estimate.j_hat))
     table.add_row(
         "calibration",
@@ -45,7 +46,7 @@ def _estimate_rows(table: Table, estimate: Estimate) -> None:
     for kind, info in (("lemma-3.2", estimate.lemma), ("conformal", estimate.conformal)):
         if info is None:
             continue
-        chosen = "  (decides)" if kind == estimate.interval else ""
+        chosen = f"  ({chosen_label})" if kind == estimate.interval else ""
         table.add_row(
             f"{kind} interval", escape(f"[{_num(info.lower)}, {_num(info.upper)}]  ± {_num(info.half_width)}{chosen}")
         )
@@ -72,7 +73,10 @@ def render_report(report: Report, console: Console) -> None:
         "predictor",
         escape(f"{report.predictor.path}  ({report.predictor.sha256[:12]}), {PIN_TEXT[report.predictor_pin]}"),
     )
-    _estimate_rows(summary, report.estimate)
+    point_rule = report.gate.rule == "point"
+    _estimate_rows(
+        summary, report.estimate, "the suite's; the point rule does not apply it" if point_rule else "decides"
+    )
     summary.add_row("rule", f"{report.gate.rule}, threshold {report.gate.threshold:g}, {report.gate.interval} interval")
     if report.gate.baseline is not None:
         base = report.gate.baseline
@@ -114,7 +118,7 @@ def render_verify(report: VerifyReport, console: Console) -> None:
         "J (Monte Carlo)", f"{_num(report.j_mc)} ± {_num(report.j_mc_se)} (standard error, {report.episodes} episodes)"
     )
     if report.estimate is not None:
-        _estimate_rows(table, report.estimate)
+        _estimate_rows(table, report.estimate, "the suite's: 'covers J' checks it")
         table.add_row(
             "interval covers J",
             escape(
