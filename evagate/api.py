@@ -47,7 +47,9 @@ def suite_context(suite: SuiteLike, threshold: float | None = None) -> SuiteCont
     else:
         loaded = suite if isinstance(suite, LoadedSuite) else load_suite(Path(suite))
     if threshold is not None:
-        if not math.isfinite(threshold):
+        from evagate.runtime.limits import check_number
+
+        if not math.isfinite(check_number(threshold, "threshold")):
             raise InputError(f"must be a finite number, not {threshold}", field="threshold")
         gate = loaded.suite.gate.model_copy(update={"threshold": threshold})
         loaded = dataclasses.replace(loaded, suite=loaded.suite.model_copy(update={"gate": gate}))
@@ -58,6 +60,19 @@ def _bundle(value: BundleLike) -> Bundle:
     from evagate.bundle import Bundle, load_bundle
 
     return value if isinstance(value, Bundle) else load_bundle(Path(value))
+
+
+def _bundles(values: Sequence[BundleLike], field: str) -> list[Bundle]:
+    """Several bundles: a list, not one path (whose characters would be read as paths)."""
+    if isinstance(values, str | Path) or not isinstance(values, Sequence):
+        raise InputError(f"must be a list of bundles, not {values!r}", field=field)
+    return [_bundle(value) for value in values]
+
+
+def _seed(seed: int) -> int:
+    from evagate.runtime.limits import check_seed
+
+    return check_seed(seed)
 
 
 def _judge(ctx: SuiteContext, predictor: BundleLike | None, predictor_sha256: str | None):
@@ -118,8 +133,11 @@ def assess_many(
     from evagate.report.record import batch_report
     from evagate.runtime.progress import advance
 
+    if isinstance(candidates, str | Path) or not isinstance(candidates, Sequence):
+        raise InputError(f"must be a list of bundles, not {candidates!r}", field="candidates")
     if not candidates:
         raise InputError("needs at least one candidate", field="CHECKPOINT")
+    _seed(seed)
     ctx = suite_context(suite, threshold)
     judge, pinned_by = _judge(ctx, predictor, predictor_sha256)
     base = None if baseline is None else _bundle(baseline)
@@ -146,9 +164,10 @@ def verify(
     from evagate.evaluation.measure import own_predictor
     from evagate.gate.assess import verify as run_verify
     from evagate.gate.trust import optional_predictor
+    from evagate.runtime.limits import MAX_EPISODES, check_count
 
-    if episodes < 1:
-        raise InputError(f"must be at least 1, not {episodes}", field="episodes")
+    check_count(episodes, "episodes", 1, MAX_EPISODES)
+    _seed(seed)
     ctx = suite_context(suite)
     bundle = _bundle(candidate)
     judge: Bundle | None
@@ -199,6 +218,7 @@ def fit(
 
     if (zoo is None) == (not policies):
         raise InputError("give either --policies or --zoo", field="--policies")
+    _seed(seed)
     if zoo is None and kind not in (None, "linear"):
         raise InputError(f"'{kind}' needs --zoo; from --policies the fit is linear (Eq. 51)", field="--kind")
     if zoo is not None and intercept is not None:
@@ -228,7 +248,7 @@ def fit(
             raise InputError(f"'{kind}' is not a predictor kind ({', '.join(PREDICTOR_KINDS)})", field="--kind")
         fitted = Fitted(metadata, params, len(records))
     else:
-        bundles = [_bundle(policy) for policy in policies]
+        bundles = _bundles(policies, "policies")
         metadata, params = fit_linear_predictor(bundles, ctx, seed, bool(intercept))
         fitted = Fitted(metadata, params, len(bundles))
     return fitted if out is None else fitted.save(out, overwrite)
@@ -244,7 +264,7 @@ class Calibrated:
 
 
 def calibrate(
-    predictor: PathLike,
+    predictor: BundleLike,
     suite: SuiteLike,
     *,
     zoo: PathLike | None = None,
@@ -259,16 +279,22 @@ def calibrate(
 ) -> Calibrated:
     """Refresh a predictor's calibration (`evagate calibrate`), from a zoo's calibration split or
     from held-out `policies`; written to `out`, or in place (atomically, locked against a second
-    writer)."""
-    from evagate.bundle import bundle_write_lock, load_bundle, save_bundle
+    writer). `predictor`: its path, or the bundle loaded from it (read again under the lock)."""
+    from evagate.bundle import Bundle, bundle_write_lock, load_bundle, save_bundle
     from evagate.gate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
     from evagate.gate.calibration_record import ZOO, Calibration
+    from evagate.runtime.limits import MAX_EPISODES, check_count
     from evagate.suite import load_suite
 
     if (zoo is None) == (not policies):
         raise InputError("give either --policies or --zoo", field="--policies")
-    if rollouts_per_state < 1:
-        raise InputError(f"must be at least 1, not {rollouts_per_state}", field="--rollouts-per-state")
+    check_count(rollouts_per_state, "--rollouts-per-state", 1)
+    if episodes is not None:
+        check_count(episodes, "episodes", 2, MAX_EPISODES)
+    _seed(seed)
+    if isinstance(predictor, Bundle):
+        predictor = predictor.path
+    policy_bundles = _bundles(policies, "policies") if zoo is None else []
     ctx = suite_context(suite)
     source = load_suite(Path(transfer_from)) if transfer_from is not None else None
     target = Path(out) if out is not None else Path(predictor)
@@ -286,7 +312,7 @@ def calibrate(
         else:
             entries = calibration_record(
                 bundle,
-                [_bundle(policy) for policy in policies],
+                policy_bundles,
                 ctx,
                 seed,
                 episodes,
@@ -322,13 +348,41 @@ def training_spec(
     """What `train` runs (`evagate.train.driver.TrainSpec`): the suite's training configuration
     with `config`'s fields replaced (`evagate.train.config.TrainConfig`: lr, num_envs,
     population_copies, ...), and the seeds and betas trained together."""
+    import dataclasses
+    import math
+
+    from evagate.runtime.limits import MAX_STEPS, check_count, check_number, check_seed
+    from evagate.train.config import TrainConfig
     from evagate.train.driver import TrainSpec, config_for_suite
 
-    betas = (float(beta),) if isinstance(beta, int | float) else tuple(float(b) for b in beta)
-    if not betas or any(not (b >= 0) for b in betas):  # also refuses NaN
-        raise InputError(f"{list(betas)}: each beta must be a number >= 0", field="--beta")
+    check_count(steps, "steps", 1, MAX_STEPS)
+    check_count(seeds, "seeds", 1)
+    check_seed(seed, "seed", seeds)
+    check_count(checkpoint_every, "checkpoint_every", 1)
+    if isinstance(beta, str) or not isinstance(beta, int | float | Sequence):
+        raise InputError(f"must be a number or a list of numbers, not {beta!r}", field="--beta")
+    betas = (
+        (check_number(beta, "--beta"),)
+        if isinstance(beta, int | float)
+        else tuple(check_number(b, "--beta") for b in beta)
+    )
+    if not betas or any(not (b >= 0 and math.isfinite(b)) for b in betas):  # also refuses NaN
+        raise InputError(f"{list(betas)}: each beta must be a finite number >= 0", field="--beta")
     if len(set(betas)) != len(betas):
         raise InputError(f"{list(betas)} repeats a value", field="--beta")
+    folders: dict[str, float] = {}
+    for b in betas:  # each cell's bundle is named beta{b:g}
+        if f"beta{b:g}" in folders:
+            raise InputError(
+                f"{folders[f'beta{b:g}']!r} and {b!r} would share one cell's folder beta{b:g}/", field="--beta"
+            )
+        folders[f"beta{b:g}"] = b
+    settings = {f.name for f in dataclasses.fields(TrainConfig)} - {"total_timesteps", "beta"}  # given as steps, beta
+    unknown = sorted(set(config) - settings)
+    if unknown:
+        raise InputError(
+            f"is not a training setting (TrainConfig's fields: {', '.join(sorted(settings))})", field=unknown[0]
+        )
     frozen = None if frozen_predictor is None else Path(frozen_predictor)
     if frozen is not None and config.get("population_copies"):
         raise InputError(

@@ -191,3 +191,75 @@ def test_the_documented_python_examples_run(page, monkeypatch, capsys):
     if page == "docs/python-api.md":
         printed = capsys.readouterr().out
         assert "risky: J = -10.0 by Monte Carlo, J_hat = -2.667" in printed
+
+
+@pytest.mark.parametrize(
+    "call, field",
+    [
+        (lambda out: evagate.train(SUITE, out, steps="1000"), "steps"),
+        (lambda out: evagate.train(SUITE, out, steps=0), "steps"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, seeds=0), "seeds"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, seed=2**32), "seed"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, checkpoint_every=0), "checkpoint_every"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, beta="0,0.1"), "--beta"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, beta=math.inf), "--beta"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, num_envs=0), "num_envs"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, lr=math.inf), "lr"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, lr=1e300), "lr"),  # inf in float32
+        (lambda out: evagate.train(SUITE, out, steps=1000, lr=-1.0), "lr"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, assessment_pairing="x"), "assessment_pairing"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, learning_rate=0.1), "learning_rate"),
+        (lambda out: evagate.train(SUITE, out, steps=1000, devices=0), "--devices"),
+        (lambda out: evagate.verify(RISKY, SUITE, episodes=10**12), "episodes"),
+        (lambda out: evagate.verify(RISKY, SUITE, episodes=-1), "episodes"),
+        (lambda out: evagate.verify(RISKY, SUITE, seed=1.5), "seed"),
+        (lambda out: evagate.assess(RISKY, SUITE, threshold="1"), "threshold"),
+        (lambda out: evagate.assess_many(str(RISKY), SUITE), "candidates"),
+        (lambda out: evagate.fit(SUITE, policies=str(TRAIN1)), "policies"),
+        (
+            lambda out: evagate.calibrate(GRID / "predictor.ckpt", SUITE, policies=[SAFE], episodes=0, out=out),
+            "episodes",
+        ),
+    ],
+)
+def test_the_python_api_refuses_bad_arguments_with_a_typed_error(tmp_path, call, field):
+    """As the commands refuse them: an InputError naming the argument, before any work, and no
+    folder left behind."""
+    with pytest.raises(InputError) as refused:
+        call(tmp_path / "out")
+    assert refused.value.field == field, refused.value.one_line()
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_python_api_never_trains_into_a_folder_of_other_files(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match="holds files that are not a training run's"):
+        evagate.train(SUITE, tmp_path / "mine", steps=1000)
+    (tmp_path / "file").write_text("mine")
+    with pytest.raises(InputError, match="is a file"):
+        evagate.train(SUITE, tmp_path / "file", steps=1000)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == (tmp_path / "file").read_text() == "mine"
+
+
+def test_calibrate_takes_the_predictor_as_a_loaded_bundle(tmp_path):
+    from evagate.bundle import load_bundle
+
+    predictor = load_bundle(GRID / "predictor.ckpt")
+    done = evagate.calibrate(predictor, SUITE, policies=[SAFE, RISKY], episodes=4, out=tmp_path / "p.ckpt")
+    assert done.path == tmp_path / "p.ckpt" and done.record.policies == 2
+
+
+def test_a_policy_that_became_nan_in_training_is_a_failed_run_not_a_bundle(tmp_path):
+    """Its loss can stay finite on the update that broke it (the loss is the parameters' before it)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from evagate.train.driver import check_finite_policies
+
+    finite = SimpleNamespace(policy_params={"w": np.ones((2, 3)), "b": np.zeros(3)})
+    check_finite_policies(finite, 4, tmp_path)
+    broken = SimpleNamespace(policy_params={"w": np.ones((2, 3)), "b": np.array([0.0, np.nan, 0.0])})
+    with pytest.raises(RuntimeFailure, match="NaN or infinite by update 4"):
+        check_finite_policies(broken, 4, tmp_path)

@@ -357,7 +357,14 @@ def test_a_gate_whose_output_pipe_closes_still_exits_with_its_verdict():
 
 
 def test_train_refuses_a_malformed_beta_sweep(cli, tmp_path):
-    for bad, message in (("0,x", "is not a number"), ("0,0.1,0", "repeats a value"), ("-0.1", "must be a number >= 0")):
+    for bad, message in (
+        ("0,x", "is not a number"),
+        ("0,0.1,0", "repeats a value"),
+        ("-0.1", "must be a finite number >= 0"),
+        ("inf", "must be a finite number >= 0"),
+        # both would be written to beta0.123457/: one cell's bundle would replace the other's
+        ("0.1234567,0.1234568", "would share one cell's folder beta0.123457/"),
+    ):
         result = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run", "--steps", "1000", "--beta", bad)
         assert result.exit_code == 2 and "--beta" in result.stderr and message in result.stderr
     unbudgeted = cli("train", "--suite", GRIDWORLD_SUITE, "--out", tmp_path / "run")  # no default budget: hours

@@ -131,6 +131,9 @@ def test_a_history_ledger_is_only_appended_to_when_it_is_one(cli, tmp_path):
         (["zoo", "build", "--out", "{new}", "--temperatures", "0"], "--temperatures: 0 must be above 0"),
         (["zoo", "build", "--out", "{new}", "--noise", "nan"], "--noise: nan is not a finite number"),
         (["train", "--steps", "100", "--out", "{new}", "--lr", "-1"], "--lr: -1 must be above 0"),
+        (["train", "--steps", "100", "--out", "{new}", "--lr", "inf"], "--lr: inf must be above 0 and finite"),
+        (["train", "--steps", "100", "--out", "{new}", "--population-every", "3"], "it needs --population-copies"),
+        (["train", "--steps", "100", "--out", "{new}", "--predictor", "frozen:"], "--predictor: frozen: needs"),
         (["train", "--steps", "100", "--out", "{new}", "--seed", "-1"], "'--seed': Input should be greater"),
         # JAX keys take 32 bits: 2^32 would give seed 0's run
         (["train", "--steps", "100", "--out", "{new}", "--seed", str(2**32)], "'--seed': Input should be less"),

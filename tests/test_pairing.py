@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
+from evagate.errors import InputError
 from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
 from evagate.train.artifacts import calibration_entries
@@ -52,8 +53,9 @@ def test_the_centre_of_the_discount_weights():
     assert pairing_age(config_for_suite(ctx, assessment_pairing="centre")) == 10  # (0 + ... + 19) / 20 = 9.5
     assert pairing_age(config_for_suite(ctx, assessment_pairing="centre", gamma=0.99, deployment_horizon=1000)) == 99
     assert pairing_age(config_for_suite(ctx)) == 20  # "end": every step re-pairs
-    with pytest.raises(ValueError, match="assessment_pairing"):
+    with pytest.raises(InputError) as refused:  # refused when the config is made
         pairing_age(config_for_suite(ctx, assessment_pairing="start"))
+    assert refused.value.field == "assessment_pairing"
 
 
 @pytest.mark.parametrize("pairing", ["end", "centre"])

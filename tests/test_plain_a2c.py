@@ -13,6 +13,7 @@ import pytest
 
 from conftest import ROOT
 from evagate.bundle import load_bundle
+from evagate.errors import InputError
 from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
 from evagate.train.config import TrainConfig
@@ -68,10 +69,12 @@ def test_a_run_without_a_predictor_trains_the_policy_a_frozen_predictor_leaves_a
 
 
 def test_a_run_without_a_predictor_refuses_a_penalty_or_a_fit():
-    with pytest.raises(ValueError, match="track_predictor"):
+    with pytest.raises(InputError) as refused:
         TrainConfig(beta=0.01, co_learn=False, track_predictor=False)
-    with pytest.raises(ValueError, match="track_predictor"):
+    assert refused.value.field == "track_predictor"
+    with pytest.raises(InputError) as refused:
         TrainConfig(track_predictor=False)  # co-learning by default
+    assert refused.value.field == "track_predictor"
 
 
 def test_the_training_loop_updates_its_state_in_place_with_the_same_result():
@@ -134,5 +137,6 @@ def test_only_a_run_that_reads_its_predictor_keeps_its_data():
     assert TrainConfig(beta=0.0, co_learn=False).keeps_predictor_data  # a frozen predictor's error
     assert not TrainConfig(beta=0.0, predictor_updates=0).keeps_predictor_data
     assert not TrainConfig(beta=0.0, co_learn=False, track_predictor=False).keeps_predictor_data
-    with pytest.raises(ValueError, match="population_copies"):
+    with pytest.raises(InputError) as refused:
         TrainConfig(beta=0.0, predictor_updates=0, population_copies=2)  # nothing would fit on the copies
+    assert refused.value.field == "population_copies"

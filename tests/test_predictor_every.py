@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
+from evagate.errors import InputError
 from evagate.evaluation.measure import SuiteContext
 from evagate.suite import load_suite
 from evagate.train.config import TrainConfig
@@ -58,5 +59,6 @@ def test_the_predictor_is_fitted_on_every_nth_update_only():
 
 
 def test_predictor_every_must_be_positive():
-    with pytest.raises(ValueError, match="predictor_every"):
+    with pytest.raises(InputError) as refused:
         TrainConfig(predictor_every=0)
+    assert refused.value.field == "predictor_every"

@@ -156,9 +156,13 @@ def test_resume_with_another_configuration_is_refused(run, spec, ctx, tmp_path):
     assert f"held at most {max(int(r['buffer_pairs']) for r in rows)} of the 256 Monte Carlo pairs" in warning
     assert 0 < rows[-1]["buffer_pairs"] < 256 and "(seed 0)" in warning
     assert predictor_never_started(run[0], spec) == []
-    other = TrainSpec(config=spec.config, seed=5, num_seeds=1, checkpoint_every=20)
-    with pytest.raises(InputError, match="another configuration"):
+    other = TrainSpec(config=spec.config, seed=5, num_seeds=1, checkpoint_every=spec.checkpoint_every)
+    with pytest.raises(InputError, match=r"was started with another seed \(0, not 5\);"):  # names what differs
         run_training(other, ctx, out, resume=True)
+    (out / "metrics.jsonl").write_text('{"update": 0, "loss')  # cut mid-line
+    with pytest.raises(InputError, match="is not a training run's metrics") as damaged:
+        run_training(spec, ctx, out, resume=True)
+    assert str(out / "metrics.jsonl") in damaged.value.one_line()
 
 
 def test_a_damaged_training_checkpoint_is_one_error_not_a_traceback(run, spec, ctx, tmp_path):

@@ -17,6 +17,7 @@ from rich.console import Console
 
 from evagate.cli.usage import OneLineUsageErrors
 from evagate.errors import EXIT_RUNTIME, EvagateError, InputError
+from evagate.runtime.limits import MAX_SEED
 
 app = typer.Typer(
     name="evagate",
@@ -68,8 +69,6 @@ def say(text: str, err: bool = False) -> None:
 SuiteOpt = Annotated[Path, typer.Option("--suite", "-s", help="assessment suite (YAML)")]
 
 
-MAX_STEPS = 10**12  # environment steps of one run: far past any budget, and still exact in float64
-MAX_SEED = 2**32 - 1  # JAX's PRNG keys take 32 bits: a larger seed would alias a smaller one
 SeedOpt = Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="PRNG seed: same seed, same result")]
 
 
@@ -192,24 +191,6 @@ def check_new_outputs(
         if files and path.is_dir():
             raise InputError("is a folder; give a file path", file=str(path), field=option)
         refuse_existing(path, overwrite)
-
-
-def refuse_foreign_folder(out: Path, marker: str, own: frozenset[str], what: str) -> None:
-    """`out`, a folder the command writes several files into, is new, empty, or one it wrote (it
-    holds `marker`, or only the command's own entries, as a run killed early leaves it). A file,
-    or a folder of other things, is bad input before any work."""
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise InputError("is a file; give a folder", file=str(out), field="--out")
-    if (out / marker).exists():
-        return
-    foreign = sorted(entry.name for entry in out.iterdir() if entry.name not in own)
-    if foreign:
-        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
-        raise InputError(
-            f"holds files that are not {what} ({shown}); choose a new or empty folder", file=str(out), field="--out"
-        )
 
 
 def check_output_paths(

@@ -75,11 +75,17 @@ def render_inspect(path: Path, metadata, console) -> None:
     training = metadata.training or {}
     if training:
         config = training.get("config", {})
+        steps = config.get("total_timesteps")
+        batch = [config.get("num_envs"), config.get("num_steps")]
+        if all(isinstance(n, int) and n > 0 for n in [steps, *batch]):
+            # training runs whole updates (at least one): what it trained, beside what was asked
+            trained = max(1, steps // (batch[0] * batch[1])) * batch[0] * batch[1]
+            steps = f"{trained:,}" + (f" (asked {config['total_timesteps']:,})" if trained != steps else "")
         made = [
             f"{key} {value}"
             for key, value in (
                 ("beta", config.get("beta")),
-                ("steps", config.get("total_timesteps")),
+                ("steps", steps),
                 ("seed", training.get("seed")),
                 ("method", training.get("method")),
                 ("zoo", training.get("zoo")),

@@ -9,17 +9,17 @@ import typer
 from rich.console import Console
 
 from evagate.cli.common import (
-    MAX_STEPS,
     SeedOpt,
     SuiteOpt,
     app,
     gate_context,
     new_console,
-    refuse_foreign_folder,
     run_command,
     say,
 )
 from evagate.errors import InputError
+from evagate.runtime.atomic import refuse_foreign_folder
+from evagate.runtime.limits import MAX_STEPS
 
 
 def parse_betas(text: str) -> tuple[float, ...]:
@@ -78,7 +78,9 @@ def train(
             "Algorithm 1)",
         ),
     ] = 0,
-    population_every: Annotated[int, typer.Option(min=1, help="updates between rounds of copies")] = 5,
+    population_every: Annotated[
+        Optional[int], typer.Option(min=1, help="updates between rounds of copies (default 5)")
+    ] = None,
     predictor_layers: Annotated[
         Optional[int],
         typer.Option(min=1, help="transformer layers of the co-learned predictor (default 4, appendix D)"),
@@ -109,8 +111,14 @@ def train(
     """Train predictor-policy pairs with EvA-RL (A2C + predictability penalty + co-learned predictor)."""
 
     def body() -> int:
-        if lr is not None and not lr > 0:  # before JAX starts
-            raise InputError(f"{lr:g} must be above 0", field="--lr")
+        if lr is not None and not 0 < lr < 1e30:  # before JAX starts; NaN and inf too
+            raise InputError(f"{lr:g} must be above 0 and finite", field="--lr")
+        if population_every is not None and not population_copies:
+            raise InputError(
+                "sets the rounds of population copies: it needs --population-copies", field="--population-every"
+            )
+        if predictor == "frozen:":
+            raise InputError("frozen: needs the pre-trained predictor's bundle, frozen:BUNDLE", field="--predictor")
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from evagate.api import training_spec
@@ -130,7 +138,9 @@ def train(
         if envs is not None:
             config["num_envs"] = envs
         if population_copies:
-            config.update(population_copies=population_copies, population_every=population_every)
+            config["population_copies"] = population_copies
+            if population_every is not None:
+                config["population_every"] = population_every
         if predictor_layers is not None:
             config["predictor_layers"] = predictor_layers
         if predictor_every != 1:
@@ -146,6 +156,14 @@ def train(
             **config,
         )
         runs = len(spec.cells)
+        per_update = spec.config.num_envs * spec.config.num_steps
+        if spec.config.num_updates * per_update != steps:  # training runs whole updates
+            say(
+                f"note: training {spec.config.num_updates:,} updates of {spec.config.num_envs} x "
+                f"{spec.config.num_steps} = {spec.config.num_updates * per_update:,} steps per seed "
+                f"(--steps {steps:,} in whole updates)",
+                err=True,
+            )
         console = new_console() if is_writer() else Console(quiet=True)  # one progress bar per run, not per process
         columns = [
             TextColumn("{task.description}"),

@@ -11,18 +11,17 @@ if TYPE_CHECKING:
     from evagate.population.manifest import ZooManifest
 
 from evagate.cli.common import (
-    MAX_SEED,
-    MAX_STEPS,
     SeedOpt,
     SuiteOpt,
     gate_context,
     parse_floats,
-    refuse_foreign_folder,
     run_command,
     say,
     zoo_app,
 )
 from evagate.errors import InputError
+from evagate.runtime.atomic import refuse_foreign_folder
+from evagate.runtime.limits import MAX_SEED, MAX_STEPS
 
 # What a zoo folder holds, the manifest aside, while a build is under way (killed before the first
 # member was measured, it has no manifest yet).

@@ -97,3 +97,21 @@ def refuse_existing(path: str | Path, overwrite: bool) -> None:
     """Nothing the user had is overwritten unless they ask: an existing `path` is bad input."""
     if Path(path).exists() and not overwrite:
         raise InputError("already exists (pass --overwrite to replace it)", file=str(path))
+
+
+def refuse_foreign_folder(out: Path, marker: str, own: frozenset[str], what: str) -> None:
+    """`out`, a folder the command writes several files into, is new, empty, or one it wrote (it
+    holds `marker`, or only the command's own entries, as a run killed early leaves it). A file,
+    or a folder of other things, is bad input before any work."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise InputError("is a file; give a folder", file=str(out), field="--out")
+    if (out / marker).exists():
+        return
+    foreign = sorted(entry.name for entry in out.iterdir() if entry.name not in own)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise InputError(
+            f"holds files that are not {what} ({shown}); choose a new or empty folder", file=str(out), field="--out"
+        )

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from evagate.envs.base import ActionSpace
+from evagate.errors import InputError
 from evagate.nets.gaussian import GaussianMLPPolicy
 from evagate.nets.policy import CategoricalMLPPolicy
 
@@ -87,12 +88,15 @@ class TrainConfig:
     max_noise: float = 0.5  # its parameter noise uniform on [0, max_noise] leaf standard deviations
 
     def __post_init__(self) -> None:
-        if self.predictor_every < 1:
-            raise ValueError(f"predictor_every must be at least 1, not {self.predictor_every}")
+        check_fields(self)
         if not self.track_predictor and (self.beta > 0 or self.co_learn):
-            raise ValueError("a run without a predictor (track_predictor False) needs beta 0 and co_learn False")
+            raise InputError(
+                "False (a run without a predictor) needs beta 0 and co_learn False", field="track_predictor"
+            )
         if self.population_copies and not self.fits_predictor:
-            raise ValueError("population_copies feed the co-learned predictor's fit: they need predictor_updates > 0")
+            raise InputError(
+                "feed the co-learned predictor's fit: they need predictor_updates > 0", field="population_copies"
+            )
 
     @property
     def fits_predictor(self) -> bool:
@@ -117,6 +121,58 @@ class TrainConfig:
             if data[name] == default:
                 data.pop(name)
         return data
+
+
+# What each field may hold, checked when a config is made (`check_fields`): counts, rates and
+# fractions, so a run never starts on a value that would divide by zero or train to NaN.
+_AT_LEAST_ONE = (
+    "total_timesteps num_envs num_steps hidden layers deployment_horizon assessment_horizon rollouts_per_state "
+    "predictor_batch predictor_heads predictor_hidden predictor_layers predictor_every buffer_policies "
+    "episodes_per_policy calibration_every calibration_policies penalty_starts population_every "
+    "population_episodes population_slots population_snapshots"
+).split()
+_AT_LEAST_ZERO = ("predictor_updates", "warmup_samples", "population_copies")
+_RATES = ("lr", "predictor_lr", "max_grad_norm")  # finite, above 0, and finite in float32
+_WEIGHTS = ("ent_coef", "vf_coef", "beta", "max_noise")  # finite, at least 0
+_DISCOUNTS = ("gamma", "assessment_gamma")  # in (0, 1]
+_FRACTIONS = ("gae_lambda", "max_epsilon")  # in [0, 1]
+_FLAGS = ("anneal_lr", "normalize_advantages", "co_learn", "track_predictor", "stagger_episodes")
+
+
+def check_fields(config: TrainConfig) -> None:
+    """Each field's type and range -> `InputError` naming the field."""
+    import math
+
+    import numpy as np
+
+    def refuse(name: str, what: str) -> None:
+        raise InputError(f"must be {what}, not {getattr(config, name)!r}", field=name)
+
+    for name in _AT_LEAST_ONE + list(_AT_LEAST_ZERO):
+        value = getattr(config, name)
+        if not isinstance(value, int) or isinstance(value, bool):
+            refuse(name, "an integer")
+        if value < (0 if name in _AT_LEAST_ZERO else 1):
+            refuse(name, "at least 0" if name in _AT_LEAST_ZERO else "at least 1")
+    for name in _RATES + _WEIGHTS + _DISCOUNTS + _FRACTIONS + ("max_temperature",):
+        value = getattr(config, name)
+        if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+            refuse(name, "a finite number")
+        if name in _RATES and not 0 < value <= float(np.finfo(np.float32).max):  # training computes in float32
+            refuse(name, "above 0 and finite in float32")
+        if name in _WEIGHTS and value < 0:
+            refuse(name, "at least 0")
+        if name in _DISCOUNTS and not 0 < value <= 1:
+            refuse(name, "in (0, 1]")
+        if name in _FRACTIONS and not 0 <= value <= 1:
+            refuse(name, "in [0, 1]")
+    if config.max_temperature < 1:
+        refuse("max_temperature", "at least 1")
+    for name in _FLAGS:
+        if not isinstance(getattr(config, name), bool):
+            refuse(name, "true or false")
+    if config.assessment_pairing not in PAIRINGS:
+        refuse("assessment_pairing", f"one of {', '.join(PAIRINGS)}")
 
 
 # Fields added after runs were checkpointed with this config: absent from its JSON at their defaults.

@@ -25,7 +25,7 @@ from evagate.bundle import (
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.evaluation.measure import SuiteContext
 from evagate.evaluation.rollouts import require_jittable
-from evagate.runtime.atomic import write_text_atomic
+from evagate.runtime.atomic import refuse_foreign_folder, write_text_atomic
 from evagate.runtime.memory import release_freed_heap
 from evagate.train.artifacts import sweep_summary, write_learning_curves, write_seed_bundle
 from evagate.train.config import TrainConfig, TrainSpec
@@ -232,12 +232,26 @@ def predictor_never_started(out: Path, spec: TrainSpec) -> list[str]:
     return lines
 
 
+def check_finite_policies(state: RunnerState, updates: int, out: Path) -> None:
+    """A policy whose parameters became NaN or infinite (a learning rate too large for its
+    gradients) is a failed run, not a bundle: its loss can stay finite for the update that broke it."""
+    leaves = jax.tree_util.tree_leaves(state.policy_params)
+    if not all(np.all(np.isfinite(leaf)) for leaf in leaves):
+        raise RuntimeFailure(
+            f"the policy's parameters became NaN or infinite by update {updates} (a smaller --lr may help)",
+            file=str(out),
+        )
+
+
 def _read_metrics(out: Path, upto: int) -> list[dict[str, Any]]:
     path = out / METRICS
     if not path.exists():
         return []
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return [row for row in rows if row["update"] < upto]  # rows after the checkpoint are redone
+    try:
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        return [row for row in rows if row["update"] < upto]  # rows after the checkpoint are redone
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError) as exc:
+        raise InputError(f"is not a training run's metrics ({exc})", file=str(path)) from None
 
 
 def _metric_rows(metrics: dict[str, np.ndarray], cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -293,13 +307,35 @@ def _resumed(out: Path, resume: bool, state: RunnerState, run_json: dict[str, An
             "holds a training run already: pass --resume to continue it, or choose another --out", file=str(out)
         )
     state, progress = load_checkpoint(out, state)
-    if _resume_identity(progress["run"]) != _resume_identity(json.loads(json.dumps(run_json))):
+    differs = _identity_differences(
+        _resume_identity(progress["run"]), _resume_identity(json.loads(json.dumps(run_json)))
+    )
+    if differs:
+        shown = ", ".join(differs[:4]) + (", ..." if len(differs) > 4 else "")
         raise InputError(
-            "was started with another configuration, suite or seeds; it cannot be resumed with these",
+            f"was started with another {shown}; it cannot be resumed with these",
             file=str(out / CHECKPOINT),
             field="progress.run",
         )
     return state, int(progress["updates"])
+
+
+def _identity_differences(saved: dict[str, Any], asked: dict[str, Any], prefix: str = "") -> list[str]:
+    """Where two run identities differ, as readable names: `protocol_sha256` is the suite's
+    protocol, `spec.config.lr` the setting `lr`, `spec.seed` the seed."""
+    names = {"protocol_sha256": "suite protocol (deployment, assessment or start states)"}
+    out = []
+    for key in sorted(set(saved) | set(asked)):
+        path = f"{prefix}{key}"
+        a, b = saved.get(key), asked.get(key)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.extend(_identity_differences(a, b, f"{path}."))
+            continue
+        label = names.get(path, path.removeprefix("spec.config.").removeprefix("spec."))
+        out.append(f"{label} ({a!r}, not {b!r})" if not isinstance(a, dict | list) else label)
+    return out
 
 
 def compile_then_release(*programs: jax.stages.Lowered) -> None:
@@ -405,6 +441,9 @@ def run_training(
     they change its speed and its rounding, not what it computes, so they are not part of the
     identity either."""
     out = Path(out)
+    refuse_foreign_folder(out, CHECKPOINT, frozenset(), "a training run's")
+    if devices is not None and (not isinstance(devices, int) or devices < 1):
+        raise InputError(f"must be a count of at least 1, not {devices!r}", field="--devices")
     frozen = _frozen_predictor(spec, ctx)
     if spec.betas and spec.config.beta != max(spec.betas):
         raise ValueError("a sweep's config.beta must be its largest beta")
@@ -436,6 +475,7 @@ def run_training(
         done_updates += length
         rows.extend(_metric_rows(metrics, cells))
         host_state = to_host(state)  # every process takes part in the gather; one writes
+        check_finite_policies(host_state, done_updates, out)
         if writer:
             save_checkpoint(out, host_state, {"run": run_json, "updates": done_updates})
             write_text_atomic(out / METRICS, "".join(json.dumps(row) + "\n" for row in rows))
