@@ -15,6 +15,7 @@ import logging
 import math
 import os
 import shutil
+import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -141,6 +142,9 @@ def _to_numpy(tree: Any) -> Any:
     return np.asarray(tree)
 
 
+ORBAX_FAILURE_GRACE_S = 0.5
+
+
 @contextlib.contextmanager
 def quiet_orbax() -> Iterator[None]:
     """Silence orbax/absl/tensorstore while they work: a failed restore can print thousands of
@@ -154,6 +158,12 @@ def quiet_orbax() -> Iterator[None]:
     os.dup2(devnull, 2)
     try:
         yield
+    except Exception:
+        # A failed read leaves tensorstore's reads in flight; each then posts its result to the
+        # event loop orbax has closed and prints a traceback. They end within milliseconds: wait
+        # for them while stderr is still silenced.
+        time.sleep(ORBAX_FAILURE_GRACE_S)
+        raise
     finally:
         os.dup2(saved_fd, 2)
         os.close(saved_fd)

@@ -101,3 +101,27 @@ def test_failed_save_leaves_the_old_bundle_and_no_staging(tmp_path):
         save_bundle(path, _policy_metadata(safe), policy_params={"table": object()}, overwrite=True)
     np.testing.assert_array_equal(load_bundle(path).policy_params["table"], safe)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.ckpt"]
+
+
+def test_what_a_failed_orbax_read_prints_late_stays_silenced(capfd):
+    """A failed restore leaves tensorstore's reads in flight, and each prints a traceback to
+    stderr a few milliseconds later; `quiet_orbax` keeps stderr silenced through them. A thread
+    writing to fd 2 shortly after the failure stands in for those reads."""
+    import os
+    import threading
+    import time
+
+    from evagate.bundle import quiet_orbax
+
+    def late_writer():
+        time.sleep(0.05)
+        os.write(2, b"Traceback (most recent call last): RuntimeError: Event loop is closed\n")
+
+    capfd.readouterr()
+    writer = threading.Thread(target=late_writer)
+    with pytest.raises(OSError), quiet_orbax():
+        writer.start()
+        raise OSError("the restore failed")
+    writer.join()
+    os.write(2, b"after\n")  # stderr is back once the block has ended
+    assert capfd.readouterr().err == "after\n"

@@ -165,21 +165,25 @@ def test_resume_with_another_configuration_is_refused(run, spec, ctx, tmp_path):
     assert str(out / "metrics.jsonl") in damaged.value.one_line()
 
 
-def test_a_damaged_training_checkpoint_is_one_error_not_a_traceback(run, spec, ctx, tmp_path):
+def test_a_damaged_training_checkpoint_is_one_error_not_a_traceback(run, spec, ctx, tmp_path, capfd):
     """A training state that cannot be restored into this trainer's shapes (cut files, or a run of
     an older evagate) is a CheckpointError naming the checkpoint, and nothing is overwritten."""
     from evagate.errors import CheckpointError
 
     out = tmp_path / "damaged"
     run_training(spec, ctx, out, stop_after=2)
-    files = [path for path in (out / "checkpoint" / "state").rglob("*") if path.is_file() and path.stat().st_size > 64]
-    for path in files:
-        path.write_bytes(path.read_bytes()[:16])
-    before = {path: path.read_bytes() for path in (out / "checkpoint").rglob("*") if path.is_file()}
-    with pytest.raises(CheckpointError, match="cannot resume") as error:
-        run_training(spec, ctx, out, resume=True)
-    assert str(out / "checkpoint") in error.value.one_line()
-    assert {path: path.read_bytes() for path in (out / "checkpoint").rglob("*") if path.is_file()} == before
+    data = out / "checkpoint" / "state" / "ocdbt.process_0" / "d"
+    for cut_data_only in (True, False):  # the arrays' data files alone, or every file of the state
+        files = data.iterdir() if cut_data_only else (out / "checkpoint" / "state").rglob("*")
+        for path in [path for path in files if path.is_file() and path.stat().st_size > 128]:
+            path.write_bytes(path.read_bytes()[: 100 if cut_data_only else 16])
+        before = {path: path.read_bytes() for path in (out / "checkpoint").rglob("*") if path.is_file()}
+        capfd.readouterr()
+        with pytest.raises(CheckpointError, match="cannot resume") as error:
+            run_training(spec, ctx, out, resume=True)
+        assert str(out / "checkpoint") in error.value.one_line()
+        assert "Traceback" not in capfd.readouterr().err
+        assert {path: path.read_bytes() for path in (out / "checkpoint").rglob("*") if path.is_file()} == before
 
 
 def test_the_update_compiles_before_the_freed_memory_is_released_and_never_after(spec, ctx, tmp_path, monkeypatch):
