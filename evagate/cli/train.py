@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -111,7 +112,7 @@ def train(
     """Train predictor-policy pairs with EvA-RL (A2C + predictability penalty + co-learned predictor)."""
 
     def body() -> int:
-        if lr is not None and not 0 < lr < 1e30:  # before JAX starts; NaN and inf too
+        if lr is not None and not 0 < lr < math.inf:  # before JAX starts; NaN too (TrainConfig checks float32)
             raise InputError(f"{lr:g} must be above 0 and finite", field="--lr")
         if population_every is not None and not population_copies:
             raise InputError(
