@@ -427,6 +427,22 @@ def from_params(
                 "missing" if name not in got else "not one of the kind's" if name not in want else f"shaped {got[name]}"
             )
             raise InputError(f"array {name} is {problem} (the kind wants {want.get(name)})", **where, field="params")
+    for name, array in _flatten(arrays, "policy").items():
+        if np.issubdtype(array.dtype, np.floating) and not np.all(np.isfinite(array)):
+            raise InputError(f"array {name} holds NaN or infinite values", **where, field="params")
+    if assessment_env is not None and assessment_env != env:
+        assessed = make_env(assessment_env)
+        if (tuple(assessed.observation_shape), assessed.action_space) != (
+            tuple(adapter.observation_shape),
+            adapter.action_space,
+        ):
+            acts = lambda space: f"{space.n} actions" if space.kind == "discrete" else f"actions {list(space.shape)}"
+            raise InputError(
+                f"{assessment_env} gives observations {list(assessed.observation_shape)} and "
+                f"{acts(assessed.action_space)}; the policy is for {env}'s {list(adapter.observation_shape)} "
+                f"and {acts(adapter.action_space)}",
+                field="--assessment-env",
+            )
     metadata = make_metadata(
         bundle_kind="policy",
         env={"deployment": env, "assessment": assessment_env or env},

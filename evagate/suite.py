@@ -23,6 +23,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Fiel
 
 from evagate.envs.ids import env_id_problem
 from evagate.errors import InputError, SuiteError
+from evagate.runtime.limits import MAX_START_STATES
 from evagate.runtime.safe_files import load_npz, regular_file
 
 SAME_ENV = "same"
@@ -37,7 +38,6 @@ MAX_FLOW_DEPTH = 64
 MAX_HORIZON = 100_000
 MAX_ROLLOUTS_PER_STATE = 1024
 MAX_QUERY_STATES = 65_536
-MAX_START_STATES = 1024
 MAX_STATE_VALUES = 4096  # per inline start state
 MAX_PARALLEL_ROLLOUTS = 65_536  # k x M assessment rollouts run side by side
 MAX_ASSESSMENT_STEPS = 10_000_000  # k x M x H_A environment steps per assessment
@@ -222,6 +222,24 @@ def _refuse_aliases(text: str) -> None:
             raise yaml.parser.ParserError(None, None, "aliases (*name) are not allowed in a suite", event.start_mark)
 
 
+def _refuse_duplicate_keys(text: str) -> None:
+    """A key given twice in one mapping: YAML keeps the last silently, so a reviewer reading the
+    first would approve a suite that does something else."""
+    stack = [yaml.compose(text, Loader=yaml.SafeLoader)]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, yaml.MappingNode):
+            seen: set[str] = set()
+            for key, value in node.value:
+                if isinstance(key, yaml.ScalarNode):
+                    if key.value in seen:
+                        raise yaml.parser.ParserError(None, None, f"key '{key.value}' is given twice", key.start_mark)
+                    seen.add(key.value)
+                stack.append(value)
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend(node.value)
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         regular_file(path, MAX_SUITE_BYTES, what="suite file")
@@ -231,6 +249,7 @@ def _read_yaml(path: Path) -> dict[str, Any]:
         text = path.read_text()
         _refuse_deep_flow(text)
         _refuse_aliases(text)
+        _refuse_duplicate_keys(text)
         data = yaml.safe_load(text)
     except RecursionError:
         raise SuiteError("nested too deeply", file=str(path)) from None
@@ -275,6 +294,8 @@ def _read_states_file(suite_path: Path, relative: str) -> tuple[dict[str, np.nda
             raise SuiteError(
                 f"array '{key}' of '{relative}' holds {array.dtype} values; start states are numbers", **where
             )
+        if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
+            raise SuiteError(f"array '{key}' of '{relative}' holds NaN or infinite values", **where)
     leading = {a.shape[0] if a.ndim else None for a in arrays.values()}
     if len(leading) != 1 or None in leading:
         raise SuiteError(

@@ -287,11 +287,61 @@ def test_every_malformed_import_is_bad_input(cli, tmp_path):
         (["safetensors", truncated, "--kind", "categorical-mlp", "--layout", "torch"], "not a safetensors file")
     )
     cases.append((["onnx", tmp_path / "missing.onnx"], "no such file"))
+    (tmp_path / "folder.onnx").mkdir()
+    cases.append((["onnx", tmp_path / "folder.onnx"], "is a folder, not an ONNX file"))
+    dense_graph(tmp_path / "ok.onnx", [4, 2], seed=7)
+    cases.append((["onnx", tmp_path / "ok.onnx", "--assessment-env", "gymnax:Breakout-MinAtar"], "--assessment-env"))
+    cases.append(
+        (
+            ["onnx", tmp_path / "ok.onnx", "--output", "mean", "--log-std", "1e308"],
+            "in [-20, 20]",
+        )
+    )
+    nan_weights = tmp_path / "nan.safetensors"
+    arrays = load_file(SB3 / "sb3-cartpole.safetensors")
+    first = sorted(name for name in arrays if name.endswith("bias"))[0]
+    save_file({**arrays, first: np.full_like(arrays[first], np.nan)}, nan_weights)
+    cases.append(
+        (["safetensors", nan_weights, "--kind", "categorical-mlp", "--layout", "torch"], "holds NaN or infinite values")
+    )
     for args, message in cases:
         result = cli("import", *args, "--env", "gymnax:CartPole-v1", "--out", tmp_path / "out.ckpt")
         assert result.exit_code == 2, (args, result.output)
         assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, (args, result.stderr)
     assert not (tmp_path / "out.ckpt").exists()
+
+
+def test_an_elu_of_another_alpha_runs_on_the_host_as_written(cli, tmp_path):
+    """The native `elu` is alpha 1: a graph with Elu(alpha=2) keeps its own activation (onnxruntime's
+    output), never the native one's."""
+    rng = np.random.default_rng(3)
+    w0, b0 = rng.normal(0, 1, (4, 8)).astype(np.float32), rng.normal(0, 1, 8).astype(np.float32)
+    w1, b1 = rng.normal(0, 1, (8, 2)).astype(np.float32), np.zeros(2, np.float32)
+    for alpha, native in ((1.0, True), (2.0, False)):
+        graph = helper.make_graph(
+            [
+                helper.make_node("Gemm", ["obs", "w0", "b0"], ["h0"]),
+                helper.make_node("Elu", ["h0"], ["a0"], alpha=alpha),
+                helper.make_node("Gemm", ["a0", "w1", "b1"], ["out"]),
+            ],
+            "policy",
+            [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
+            [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", 2])],
+            [numpy_helper.from_array(a, n) for a, n in ((w0, "w0"), (b0, "b0"), (w1, "w1"), (b1, "b1"))],
+        )
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+        model.ir_version = 8
+        path = tmp_path / f"elu{alpha:g}.onnx"
+        onnx.save(model, path)
+        out = tmp_path / f"elu{alpha:g}.ckpt"
+        made = cli("import", "onnx", path, "--env", "gymnax:CartPole-v1", "--out", out)
+        assert made.exit_code == 0 and ("(native)" in made.stdout) == native, made.output
+        bundle = load_bundle(out)
+        obs = rng.normal(0, 2, (64, 4)).astype(np.float32)  # negative pre-activations, where alpha acts
+        probs = np.asarray(jax.vmap(lambda o: bundle.policy.action_probs(bundle.policy_params, o))(obs))
+        logits = ort(path, obs)
+        expected = np.exp(logits - logits.max(axis=1, keepdims=True))
+        np.testing.assert_allclose(probs, expected / expected.sum(axis=1, keepdims=True), rtol=1e-4, atol=1e-5)
 
 
 def test_from_params_builds_a_bundle_in_one_call_and_refuses_a_wrong_layout(tmp_path):

@@ -186,3 +186,32 @@ def test_an_option_that_cannot_apply_is_refused_not_ignored(cli, tmp_path, args,
     result = cli(*[str(a).format(out=tmp_path / "x.ckpt") for a in args])
     assert result.exit_code == 2 and message in result.stderr, result.output
     assert not (tmp_path / "x.ckpt").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["examples", "{file}/sub"], "lies under"),
+        (["suite", "sample", "--env", "gymnax:CartPole-v1", "--k", "1025", "--out", "{new}"], "'--k'"),
+        (
+            ["import", "onnx", ASSETS / "sb3_cartpole" / "sb3-cartpole.onnx", "--env", "gymnasium:Blackjack-v1"]
+            + ["--out", "{new}"],
+            "observation space Tuple(Discrete(32), Discrete(11), Discrete(2)) is not a Box",
+        ),
+    ],
+)
+def test_paths_and_spaces_no_command_can_use_are_one_line_exit_2(cli, tmp_path, args, message):
+    (tmp_path / "file").write_text("x")
+    result = cli(*[str(a).format(file=tmp_path / "file", new=tmp_path / "new") for a in args])
+    assert result.exit_code == 2 and message in result.stderr, result.output
+    assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "new").exists()
+
+
+def test_inspect_says_where_an_imported_policy_came_from(cli, tmp_path):
+    out = tmp_path / "sb3.ckpt"
+    made = cli(
+        "import", "onnx", ASSETS / "sb3_cartpole" / "sb3-cartpole.onnx", "--env", "gymnax:CartPole-v1", "--out", out
+    )
+    assert made.exit_code == 0, made.output
+    shown = cli("inspect", out)
+    assert "imported from onnx file sb3-cartpole.onnx" in " ".join(shown.stdout.split()), shown.stdout

@@ -94,6 +94,27 @@ def test_a_boolean_or_a_string_is_not_read_as_a_number(tmp_path, old, new, field
     assert "bool.yaml" in line and field in line and "expected a number, not the" in line, line
 
 
+def test_a_key_given_twice_is_refused_not_overridden(tmp_path):
+    """YAML keeps the last of two equal keys: a reviewer reading the first would approve another suite."""
+    text = GRIDWORLD_SUITE.read_text()
+    path = tmp_path / "twice.yaml"
+    path.write_text(text.replace("horizon: 20 ", "horizon: 20\n  horizon: 5 ", 1))
+    with pytest.raises(SuiteError) as info:
+        load_suite(path)
+    assert "twice.yaml" in info.value.one_line() and "key 'horizon' is given twice" in info.value.one_line()
+
+
+def test_nan_in_a_start_state_file_is_refused(tmp_path):
+    shutil.copy(ASSETS / "gridworld_npz.yaml", tmp_path / "s.yaml")
+    np.savez(tmp_path / "gridworld.states.npz", cell=np.array([[0, 0], [1, 0], [1, 1]], dtype=np.int32))
+    load_suite(tmp_path / "s.yaml")  # integers: finite
+    np.savez(tmp_path / "gridworld.states.npz", cell=np.array([[0, 0], [1, np.nan], [1, 1]]))
+    with pytest.raises(SuiteError) as info:
+        load_suite(tmp_path / "s.yaml")
+    line = info.value.one_line()
+    assert "assessment.start_states" in line and "holds NaN or infinite values" in line, line
+
+
 def test_missing_suite_file():
     with pytest.raises(SuiteError, match="no such suite file"):
         load_suite(ASSETS / "nope.yaml")

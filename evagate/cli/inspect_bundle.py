@@ -93,6 +93,16 @@ def render_inspect(path: Path, metadata, console) -> None:
             )
             if value is not None
         ]
+        imported = training.get("imported")
+        if isinstance(imported, dict) and imported:  # `evagate import` / `from_params`: where the weights came from
+            made.append(
+                "imported "
+                + " ".join(
+                    f"{key} {str(imported[key])[:12] if key == 'sha256' else imported[key]}"
+                    for key in ("from", "file", "sha256", "output", "converted")
+                    if key in imported
+                )
+            )
         table.add_row("made by", escape(", ".join(made) or "(no details recorded)"))
     if metadata.calibration is not None:
         record = Calibration.from_metadata(metadata.calibration, str(path))

@@ -24,6 +24,7 @@ from evagate.cli.common import (
 )
 from evagate.errors import EXIT_BAD_INPUT, InputError
 from evagate.runtime.atomic import refuse_existing
+from evagate.runtime.limits import MAX_START_STATES
 
 
 @suite_app.command("validate")
@@ -76,7 +77,10 @@ def suite_sample(
         Optional[Path],
         typer.Option("--from", help="bundle of the base policy that is rolled out (default: uniform random actions)"),
     ] = None,
-    k: Annotated[int, typer.Option("--k", min=1, help="number of start states")] = 5,
+    k: Annotated[
+        int,
+        typer.Option("--k", min=1, max=MAX_START_STATES, help="number of start states (a suite takes at most 1024)"),
+    ] = 5,
     out: Annotated[Path, typer.Option("--out", help=".npz file to write (name it NAME.states.npz)")] = Path(
         "states.npz"
     ),

@@ -217,7 +217,12 @@ class GymnasiumEnv:
 
     @cached_property
     def observation_shape(self) -> tuple[int, ...]:
-        return tuple(int(n) for n in self._probe.observation_space.shape)
+        from gymnasium import spaces
+
+        space = self._probe.observation_space
+        if not isinstance(space, spaces.Box):  # a Tuple or Dict space has no shape a network reads
+            raise EnvironmentSpecError(f"observation space {space} is not a Box (an array)", field=self.env_id)
+        return tuple(int(n) for n in space.shape)
 
     @cached_property
     def action_space(self) -> ActionSpace:

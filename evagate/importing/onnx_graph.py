@@ -41,6 +41,8 @@ def load_checked(path: Path) -> tuple[Any, bytes]:
     and the file's bytes."""
     from evagate.nets.onnx_policy import GraphRefused, check_graph
 
+    if not path.is_file():
+        raise InputError("is a folder, not an ONNX file" if path.is_dir() else "no such file", file=str(path))
     size = path.stat().st_size
     if size > MAX_ONNX_BYTES:
         raise InputError(f"is {size} bytes, over the {MAX_ONNX_BYTES}-byte limit", file=str(path))
@@ -101,6 +103,8 @@ def dense_chain(model: Any) -> Layers | None:
             activations.append("identity")
             pending = None
         elif node.op_type in ACTIVATION_OPS and weights and pending is None and activations[-1] == "identity":
+            if node.op_type == "Elu" and abs((attrs["alpha"].f if "alpha" in attrs else 1.0) - 1.0) > 1e-9:
+                return None  # the native elu is alpha 1: another alpha runs on the host, as written
             activations[-1] = ACTIVATION_OPS[node.op_type]
         elif node.op_type == "LeakyRelu" and weights and pending is None and activations[-1] == "identity":
             if abs((attrs["alpha"].f if "alpha" in attrs else 0.01) - 0.01) > 1e-9:
@@ -149,6 +153,8 @@ def import_onnx(
     path = Path(path)
     if output not in ("logits", "probs", "mean"):
         raise InputError(f"'{output}' is not logits, probs or mean", field="--output")
+    if not all(-20.0 <= value <= 20.0 for value in log_std):  # NaN too
+        raise InputError(f"must be log standard deviations in [-20, 20], not {list(log_std)}", field="--log-std")
     model, raw = load_checked(path)
     adapter = make_env(env)
     space = adapter.action_space

@@ -28,6 +28,11 @@ def write_examples(destination: Path) -> list[Path]:
     root = examples_root()
     if destination.exists() and not destination.is_dir():
         raise InputError("is not a folder", file=str(destination))
+    above = destination.absolute().parent
+    while not above.exists():
+        above = above.parent
+    if not above.is_dir():  # a path under a file: no folder can be made there
+        raise InputError(f"lies under {above}, a file, not a folder", file=str(destination))
     taken = [part for part in PARTS if (destination / part).exists()]
     if taken:
         raise InputError(f"already has {' and '.join(taken)}; give an empty or new folder", file=str(destination))

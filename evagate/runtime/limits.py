@@ -10,6 +10,7 @@ from evagate.errors import InputError
 MAX_SEED = 2**32 - 1  # JAX's PRNG keys take 32 bits: a larger seed would alias a smaller one
 MAX_STEPS = 10**12  # environment steps of one run: far past any budget, and still exact in float64
 MAX_EPISODES = 1_000_000  # Monte Carlo episodes of one measurement
+MAX_START_STATES = 1024  # k, the assessment start states of one suite
 
 
 def check_count(value: Any, field: str, low: int = 1, high: int | None = None) -> int:
