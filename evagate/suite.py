@@ -43,12 +43,24 @@ MAX_PARALLEL_ROLLOUTS = 65_536  # k x M assessment rollouts run side by side
 MAX_ASSESSMENT_STEPS = 10_000_000  # k x M x H_A environment steps per assessment
 
 
+def _yaml_float(text: str) -> str:
+    """`text`, a number in exponent form, as YAML 1.1 reads a float: a dot and a signed exponent."""
+    mantissa, exponent = f"{float(text):e}".split("e")
+    mantissa = mantissa.rstrip("0")
+    return f"{mantissa}0e{exponent}" if mantissa.endswith(".") else f"{mantissa}e{exponent}"
+
+
 def _a_number(value: Any) -> Any:
     # pydantic reads true as 1 and '0.9' as 0.9 for a number: a suite with `horizon: true` would
     # run at horizon 1, and a quoted value is a typo to show, not to guess at
     if isinstance(value, bool):
         raise ValueError(f"expected a number, not the boolean {str(value).lower()}")
     if isinstance(value, str):
+        if re.fullmatch(r"[-+]?([0-9]+\.?[0-9]*|\.[0-9]+)[eE][-+]?[0-9]+", value.strip()):
+            # YAML 1.1 reads 1e3 and 1.0e3 as text: its floats need a dot and a signed exponent
+            raise ValueError(
+                f"expected a number, not the string {value!r} (YAML reads it as text: write {_yaml_float(value)})"
+            )
         raise ValueError(f"expected a number, not the string {value!r}")
     return value
 

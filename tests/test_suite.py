@@ -115,6 +115,17 @@ def test_nan_in_a_start_state_file_is_refused(tmp_path):
     assert "assessment.start_states" in line and "holds NaN or infinite values" in line, line
 
 
+def test_a_number_yaml_reads_as_text_is_refused_with_the_spelling_it_reads(tmp_path):
+    """YAML 1.1 reads -1e3 as a string: the error says how to write the number so that it is one."""
+    path = tmp_path / "exp.yaml"
+    path.write_text(GRIDWORLD_SUITE.read_text().replace("threshold: 0.0", "threshold: -1e3", 1))
+    with pytest.raises(SuiteError) as info:
+        load_suite(path)
+    assert "gate.threshold" in info.value.one_line() and "write -1.0e+03" in info.value.one_line()
+    path.write_text(GRIDWORLD_SUITE.read_text().replace("threshold: 0.0", "threshold: -1.0e+03", 1))
+    assert load_suite(path).suite.gate.threshold == -1000.0
+
+
 def test_missing_suite_file():
     with pytest.raises(SuiteError, match="no such suite file"):
         load_suite(ASSETS / "nope.yaml")
