@@ -93,6 +93,13 @@ def log_behaviour(
     run_command(body)
 
 
+# The bootstrap's options, shared by `ope` and `compare`.
+ResamplesOpt = Annotated[int, typer.Option(min=2, max=100_000, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")]
+ModelResamplesOpt = Annotated[
+    int, typer.Option(min=2, max=1_000, help="bootstrap refits of FQE (serving FQE, DR, WDR)")
+]
+
+
 @app.command()
 def ope(
     checkpoint: Checkpoint,
@@ -101,12 +108,8 @@ def ope(
     estimators: Annotated[
         str, typer.Option(help="comma-separated: fqe, tis, wis, pdis, wpdis, dr, wdr")
     ] = "fqe,tis,pdis,dr",
-    resamples: Annotated[
-        int, typer.Option(min=2, max=100_000, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")
-    ] = 1000,
-    model_resamples: Annotated[
-        int, typer.Option(min=2, max=1_000, help="bootstrap refits of FQE (serving FQE, DR, WDR)")
-    ] = 20,
+    resamples: ResamplesOpt = 1000,
+    model_resamples: ModelResamplesOpt = 20,
     json_out: JsonOpt = None,
     seed: SeedOpt = 0,
 ) -> None:
@@ -149,12 +152,8 @@ def compare(
         int, typer.Option(min=0, max=1_000_000, help="Monte Carlo episodes for the truth (0: skip)")
     ] = 1000,
     predictor: PredictorOpt = None,
-    resamples: Annotated[
-        int, typer.Option(min=2, max=100_000, help="bootstrap resamples for TIS/WIS/PDIS/WPDIS")
-    ] = 1000,
-    model_resamples: Annotated[
-        int, typer.Option(min=2, max=1_000, help="bootstrap refits of FQE (serving FQE, DR, WDR)")
-    ] = 20,
+    resamples: ResamplesOpt = 1000,
+    model_resamples: ModelResamplesOpt = 20,
     json_out: JsonOpt = None,
     seed: SeedOpt = 0,
 ) -> None:
