@@ -166,3 +166,47 @@ def test_an_exception_inside_the_environment_is_a_runtime_failure_with_its_messa
     with pytest.raises(EnvironmentFailure, match="raised ConnectionError in step: lost the robot's encoder") as err:
         deployment_returns(env, UniformRandomPolicy(2), {}, jax.random.PRNGKey(0), 50, 0.99, 4)
     assert err.value.exit_code == 3
+
+
+def test_an_observation_unlike_the_declared_space_is_the_environments_failure():
+    """A NaN or wrongly shaped observation, from a step or from a state hook's restore, names the
+    environment and where it came from, not the policy that read it later."""
+    import gymnasium
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    from evagate.envs.gymnasium_env import BUILTIN_HOOKS, register_state_hook
+
+    class NanAfterTwo(CartPoleEnv):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = super().step(action)
+            self.calls = getattr(self, "calls", 0) + 1
+            return (obs * np.nan if self.calls > 2 else obs), reward, terminated, truncated, info
+
+    gymnasium.register("NanObsCartPole-v0", entry_point=NanAfterTwo, max_episode_steps=500)
+    register_state_hook("NanObsCartPole-v0", BUILTIN_HOOKS["CartPole-v1"])
+    env = make_env("gymnasium:NanObsCartPole-v0")
+    with pytest.raises(EnvironmentFailure, match="gave NaN or infinite observations in step") as err:
+        deployment_returns(env, UniformRandomPolicy(2), {}, jax.random.PRNGKey(0), 50, 0.99, 2)
+    assert err.value.exit_code == 3
+
+    builtin = BUILTIN_HOOKS["CartPole-v1"]
+
+    class WrongShapeRestore:  # a user's hook that returns three of CartPole's four values
+        def fields(self, env):
+            return builtin.fields(env)
+
+        def capture(self, env):
+            return builtin.capture(env)
+
+        def restore(self, env, state):
+            builtin.restore(env, state)
+            return np.zeros(3)
+
+    gymnasium.register("ShortObsCartPole-v0", entry_point=CartPoleEnv, max_episode_steps=500)
+    register_state_hook("ShortObsCartPole-v0", WrongShapeRestore())
+    short = make_env("gymnasium:ShortObsCartPole-v0")
+    stored = short.stored_states({"inline": np.zeros((1, 4))})
+    with pytest.raises(EnvironmentFailure, match=r"shape \[3\] in its state hook's restore; .* is \[4\]"):
+        from evagate.envs.host_rollout import assessment_returns
+
+        assessment_returns(short, UniformRandomPolicy(2), {}, stored, jax.random.PRNGKey(0), 5, 1.0, 1)

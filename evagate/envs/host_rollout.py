@@ -50,6 +50,20 @@ def _guarded(env: GymnasiumEnv, what: str, fn: Callable, *args, **kwargs):
         raise EnvironmentFailure(f"{env.env_id} raised {type(exc).__name__} in {what}: {message}") from exc
 
 
+def _observation(env: GymnasiumEnv, what: str, observation: Any) -> np.ndarray:
+    """An observation the environment gave, as the policy reads it: of the shape its observation
+    space declares, and finite (a wrong one would surface later as the policy's fault)."""
+    array = np.asarray(observation, np.float32)
+    if array.shape != tuple(env.observation_shape):
+        raise EnvironmentFailure(
+            f"{env.env_id} gave an observation of shape {list(array.shape)} in {what}; its observation space "
+            f"is {list(env.observation_shape)}"
+        )
+    if not np.all(np.isfinite(array)):
+        raise EnvironmentFailure(f"{env.env_id} gave NaN or infinite observations in {what}")
+    return array
+
+
 def _seeds(key: jax.Array, count: int) -> np.ndarray:
     return np.asarray(jax.random.randint(key, (count,), 0, np.iinfo(np.int32).max))
 
@@ -82,10 +96,14 @@ def run_episodes(
         reset_obs = []
         for e, i in zip(envs, index, strict=False):
             o, _ = _guarded(env, "reset", e.reset, seed=int(seeds[i]))
+            what = "reset"
             if hook is not None:
                 assert not isinstance(starts, int)  # a hook is taken only for stored states
-                o = _guarded(env, "its state hook's restore", hook.restore, e, starts[i])
-            reset_obs.append(np.asarray(o, np.float32))
+                o, what = (
+                    _guarded(env, "its state hook's restore", hook.restore, e, starts[i]),
+                    "its state hook's restore",
+                )
+            reset_obs.append(_observation(env, what, o))
         obs = np.stack(reset_obs)
         first_obs[index] = obs
         alive = np.ones(len(index), bool)
@@ -100,7 +118,7 @@ def run_episodes(
             for j in np.flatnonzero(alive):
                 o, reward, terminated, truncated, _ = _guarded(env, "step", envs[j].step, env.action_to_env(actions[j]))
                 returns[index[j]] += discount * float(reward)
-                obs[j] = np.asarray(o, np.float32)
+                obs[j] = _observation(env, "step", o)
                 alive[j] = not (terminated or truncated)
             discount *= gamma
             advance(label, begin * horizon + (t + 1) * len(index), n * horizon)
