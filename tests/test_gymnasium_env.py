@@ -159,6 +159,10 @@ def test_states_that_do_not_fit_and_environments_without_a_hook_are_refused():
         make_env("gymnasium:Acrobot-v1").stored_states({"state": np.zeros((1, 4))})
     with pytest.raises(EnvironmentSpecError, match="gymnasium cannot make 'NoSuchEnv-v0'"):
         make_env("gymnasium:NoSuchEnv-v0")
+    # An id without its version is made as the newest, and takes that version's hook.
+    with pytest.warns(UserWarning, match="latest versioned environment `CartPole-v1`"):
+        unversioned = make_env("gymnasium:CartPole").stored_states({"inline": np.zeros((2, 4))})
+    assert unversioned["state"].shape == (2, 4)
 
 
 def test_an_exception_inside_the_environment_is_a_runtime_failure_with_its_message():

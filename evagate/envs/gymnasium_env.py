@@ -165,10 +165,12 @@ def _entry_point_hook(name: str) -> StateHook | None:
 def find_state_hook(name: str, env: Any) -> StateHook | None:
     """The hook for `gymnasium:<name>` registered in-process, shipped, or MuJoCo's (an installed
     plugin's comes first: `GymnasiumEnv.hook`)."""
-    if name in _registered:
-        return _registered[name]
-    if name in BUILTIN_HOOKS:
-        return BUILTIN_HOOKS[name]
+    made = getattr(getattr(env, "spec", None), "id", None)  # `CartPole` is made as its newest, CartPole-v1
+    for candidate in dict.fromkeys(n for n in (name, made) if n):
+        if candidate in _registered:
+            return _registered[candidate]
+        if candidate in BUILTIN_HOOKS:
+            return BUILTIN_HOOKS[candidate]
     try:
         from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
     except ImportError:  # the mujoco extra is not installed
