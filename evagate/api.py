@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, Union
 
 from evagate.errors import InputError
 from evagate.runtime.atomic import refuse_existing
+from evagate.runtime.limits import MAX_EPISODES, MAX_STEPS, check_count, check_number, check_seed
 
 if TYPE_CHECKING:
     from evagate.bundle import Bundle
@@ -47,8 +48,6 @@ def suite_context(suite: SuiteLike, threshold: float | None = None) -> SuiteCont
     else:
         loaded = suite if isinstance(suite, LoadedSuite) else load_suite(Path(suite))
     if threshold is not None:
-        from evagate.runtime.limits import check_number
-
         if not math.isfinite(check_number(threshold, "threshold")):
             raise InputError(f"must be a finite number, not {threshold}", field="threshold")
         gate = loaded.suite.gate.model_copy(update={"threshold": threshold})
@@ -62,17 +61,15 @@ def _bundle(value: BundleLike) -> Bundle:
     return value if isinstance(value, Bundle) else load_bundle(Path(value))
 
 
-def _bundles(values: Sequence[BundleLike], field: str) -> list[Bundle]:
+def _a_list(values: Sequence[BundleLike], field: str) -> Sequence[BundleLike]:
     """Several bundles: a list, not one path (whose characters would be read as paths)."""
     if isinstance(values, str | Path) or not isinstance(values, Sequence):
         raise InputError(f"must be a list of bundles, not {values!r}", field=field)
-    return [_bundle(value) for value in values]
+    return values
 
 
-def _seed(seed: int) -> int:
-    from evagate.runtime.limits import check_seed
-
-    return check_seed(seed)
+def _bundles(values: Sequence[BundleLike], field: str) -> list[Bundle]:
+    return [_bundle(value) for value in _a_list(values, field)]
 
 
 def _judge(ctx: SuiteContext, predictor: BundleLike | None, predictor_sha256: str | None):
@@ -133,11 +130,9 @@ def assess_many(
     from evagate.report.record import batch_report
     from evagate.runtime.progress import advance
 
-    if isinstance(candidates, str | Path) or not isinstance(candidates, Sequence):
-        raise InputError(f"must be a list of bundles, not {candidates!r}", field="candidates")
-    if not candidates:
+    if not _a_list(candidates, "candidates"):
         raise InputError("needs at least one candidate", field="CHECKPOINT")
-    _seed(seed)
+    check_seed(seed)
     ctx = suite_context(suite, threshold)
     judge, pinned_by = _judge(ctx, predictor, predictor_sha256)
     base = None if baseline is None else _bundle(baseline)
@@ -164,10 +159,9 @@ def verify(
     from evagate.evaluation.measure import own_predictor
     from evagate.gate.assess import verify as run_verify
     from evagate.gate.trust import optional_predictor
-    from evagate.runtime.limits import MAX_EPISODES, check_count
 
     check_count(episodes, "episodes", 1, MAX_EPISODES)
-    _seed(seed)
+    check_seed(seed)
     ctx = suite_context(suite)
     bundle = _bundle(candidate)
     judge: Bundle | None
@@ -218,7 +212,7 @@ def fit(
 
     if (zoo is None) == (not policies):
         raise InputError("give either --policies or --zoo", field="--policies")
-    _seed(seed)
+    check_seed(seed)
     if zoo is None and kind not in (None, "linear"):
         raise InputError(f"'{kind}' needs --zoo; from --policies the fit is linear (Eq. 51)", field="--kind")
     if zoo is not None and intercept is not None:
@@ -283,7 +277,6 @@ def calibrate(
     from evagate.bundle import Bundle, bundle_write_lock, load_bundle, save_bundle
     from evagate.gate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
     from evagate.gate.calibration_record import ZOO, Calibration
-    from evagate.runtime.limits import MAX_EPISODES, check_count
     from evagate.suite import load_suite
 
     if (zoo is None) == (not policies):
@@ -291,7 +284,7 @@ def calibrate(
     check_count(rollouts_per_state, "--rollouts-per-state", 1)
     if episodes is not None:
         check_count(episodes, "episodes", 2, MAX_EPISODES)
-    _seed(seed)
+    check_seed(seed)
     if isinstance(predictor, Bundle):
         predictor = predictor.path
     policy_bundles = _bundles(policies, "policies") if zoo is None else []
@@ -351,7 +344,6 @@ def training_spec(
     import dataclasses
     import math
 
-    from evagate.runtime.limits import MAX_STEPS, check_count, check_number, check_seed
     from evagate.train.config import TrainConfig
     from evagate.train.driver import TrainSpec, config_for_suite
 

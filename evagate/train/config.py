@@ -4,9 +4,12 @@ episode's return is paired with, and the calibration ring's size."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from evagate.envs.base import ActionSpace
 from evagate.errors import InputError
@@ -141,9 +144,6 @@ _FLAGS = ("anneal_lr", "normalize_advantages", "co_learn", "track_predictor", "s
 
 def check_fields(config: TrainConfig) -> None:
     """Each field's type and range -> `InputError` naming the field."""
-    import math
-
-    import numpy as np
 
     def refuse(name: str, what: str) -> None:
         raise InputError(f"must be {what}, not {getattr(config, name)!r}", field=name)
