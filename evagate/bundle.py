@@ -42,7 +42,7 @@ from evagate.errors import CheckpointError, InputError
 from evagate.nets.kinds import KindFailedToLoad, KindNotInstalled, policy_from_config
 from evagate.nets.policy import Policy
 from evagate.nets.predictor import Predictor, predictor_from_config
-from evagate.runtime.atomic import exchange, exclusive_lock
+from evagate.runtime.atomic import exclusive_lock, hidden_sibling, swap_into_place
 from evagate.runtime.provenance import library_versions
 from evagate.runtime.safe_files import check_tree
 
@@ -190,21 +190,11 @@ def save_orbax_atomic(path: Path, composite: Any) -> None:
     (replacing what was there only once the new one is complete)."""
     _, checkpointer = orbax_checkpointer()
     path = Path(path).absolute()
-    staging = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    staging = hidden_sibling(path, f"tmp-{uuid.uuid4().hex[:8]}")
     try:
         with quiet_orbax():
             checkpointer.save(staging, composite)
-        if not path.exists():
-            os.replace(staging, path)
-        elif exchange(staging, path):
-            # One step: at every instant `path` is the old bundle or the new one; the old one now
-            # sits at `staging` and goes with it below.
-            shutil.rmtree(staging, ignore_errors=True)
-        else:  # no renameat2 here: two renames, with a moment between them without a bundle at `path`
-            retired = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
-            os.replace(path, retired)
-            os.replace(staging, path)
-            shutil.rmtree(retired, ignore_errors=True)
+        swap_into_place(staging, path)
     finally:
         # orbax stages into its own `<staging>.orbax-checkpoint-tmp*` first: remove those too.
         for leftover in path.parent.glob(f"{staging.name}*"):
@@ -216,7 +206,7 @@ def bundle_write_lock(path: str | Path) -> Iterator[None]:
     """Keep other evagate processes from writing the bundle at `path` for the block (a read, a
     change and a write back, as in-place `calibrate` does, then loses no one's record)."""
     path = Path(path).absolute()
-    with exclusive_lock(path.with_name(f".{path.name}.lock"), "written", str(path)):
+    with exclusive_lock(hidden_sibling(path, "lock"), "written", str(path)):
         yield
 
 

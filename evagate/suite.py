@@ -14,7 +14,7 @@ import json
 import os
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
@@ -357,20 +357,26 @@ def load_suite(path: str | Path) -> LoadedSuite:
     path = Path(path)
     suite = parse_suite(path)
     start = suite.assessment.start_states
+    protocol_files: list[bytes] = []
     if isinstance(start, str):
         arrays, file_bytes = _read_states_file(path, start)
         files = [start.encode(), file_bytes]
+        protocol_files = [PurePosixPath(start).name.encode(), file_bytes]
     else:
         arrays, files = {"inline": np.asarray(start, dtype=np.float64)}, []
     check_costs(suite, path, int(next(iter(arrays.values())).shape[0]))
     dumped = suite.model_dump(mode="json")
     protocol = {key: dumped[key] for key in ("deployment", "assessment")}
+    if isinstance(start, str):
+        # The protocol names the start-state file without the folder it is reached through: the same
+        # bytes reached by an absolute path, or from a suite moved elsewhere, are the same protocol.
+        protocol["assessment"] = {**protocol["assessment"], "start_states": PurePosixPath(start).name}
     return LoadedSuite(
         suite=suite,
         path=path,
         start_states=arrays,
         sha256=_digest([_canonical(dumped), *files]),
-        protocol_sha256=_digest([_canonical(protocol), *files]),
+        protocol_sha256=_digest([_canonical(protocol), *protocol_files]),
     )
 
 

@@ -148,7 +148,7 @@ def test_the_ledger_keeps_every_run_and_draws_its_history(cli, tmp_path):
     assert [json.loads(line)["kind"] for line in lines] == ["assess", "assess-batch"]
     shown = cli("report", "history", ledger, "--plot", tmp_path / "history.png")
     assert shown.exit_code == 0, shown.output
-    assert "3 gate runs" in shown.stdout and shown.stdout.count("FAIL") == 1
+    assert "2 gate runs, 3 candidates gated" in shown.stdout and shown.stdout.count("FAIL") == 1
     assert (tmp_path / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     damaged = tmp_path / "damaged-ledger.txt"  # not .jsonl: the schema check of written records would flag it
     damaged.write_text(ledger.read_text() + '{"schema_version": 1, "kind": "assess", "verdict": "PASS"}\n')

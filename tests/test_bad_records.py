@@ -118,7 +118,7 @@ def test_outputs_are_checked_before_any_work(cli, tmp_path):
     folder = cli("assess", SAFE, "--suite", suite, "--json", tmp_path / "reports")
     assert folder.exit_code == 2 and "is a folder" in folder.stderr and "PASS" not in folder.stdout
     holding = cli("assess", SAFE, "--suite", suite, "--json", tmp_path)  # the folder holding the suite
-    assert holding.exit_code == 2 and "an output never replaces an input" in holding.stderr
+    assert holding.exit_code == 2 and "is a folder" in holding.stderr
     report = tmp_path / "gate.json"
     unwritable = cli("assess", SAFE, "--suite", suite, "--json", report, "--junit", tmp_path / "missing" / "gate.xml")
     assert unwritable.exit_code == 2 and "does not exist" in unwritable.stderr

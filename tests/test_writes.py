@@ -7,7 +7,7 @@ import shutil
 
 import pytest
 
-import evagate.bundle as bundle_module
+import evagate.runtime.atomic as atomic_module
 from conftest import GRIDWORLD, GRIDWORLD_SUITE, PREDICTOR, suite_variant
 from evagate.bundle import bundle_write_lock, load_bundle, save_bundle, with_calibration
 
@@ -26,7 +26,7 @@ def test_a_save_killed_at_any_step_leaves_a_whole_bundle_at_the_path(tmp_path, m
     path = tmp_path / "predictor.ckpt"
     shutil.copytree(PREDICTOR, path)
     old = load_bundle(path)
-    real_exchange, real_rmtree = bundle_module.exchange, shutil.rmtree
+    real_exchange, real_rmtree = atomic_module.exchange, shutil.rmtree
 
     def exchange(a, b):
         if step == "before the swap":
@@ -42,8 +42,8 @@ def test_a_save_killed_at_any_step_leaves_a_whole_bundle_at_the_path(tmp_path, m
             raise Killed
         return real_rmtree(target, *args, **kwargs)
 
-    monkeypatch.setattr(bundle_module, "exchange", exchange)
-    monkeypatch.setattr(bundle_module.shutil, "rmtree", rmtree)
+    monkeypatch.setattr(atomic_module, "exchange", exchange)
+    monkeypatch.setattr(shutil, "rmtree", rmtree)
     with pytest.raises(Killed):
         save_bundle(path, _refreshed(old), predictor_params=old.predictor_params, overwrite=True)
     monkeypatch.undo()

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import sys
 import time
 import traceback
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -78,6 +79,9 @@ JsonOpt = Annotated[
 
 
 STDOUT_PATH = "-"  # an output path meaning standard output
+REPORT_FOLDER_SUMMARY = "summary.md"  # the batch summary in a --report-dir folder
+PNG_OUTPUTS = frozenset({"--plot"})  # outputs written as PNG images
+STDOUT_VIEWS = frozenset({"--json", "--junit", "--markdown"})  # the outputs '-' may send to stdout
 
 
 def to_stdout(path: Optional[Path]) -> bool:
@@ -151,11 +155,45 @@ def load_policy_bundles(policies: list[Path], ctx: typer.Context) -> list:
 MISSING = {"CHECKPOINT": "no such checkpoint", "--suite": "no such suite file"}
 
 
+def shown_path(path: Path | str) -> str:
+    """A path as text that can be printed and written to a report: bytes that are not UTF-8 (which
+    Python carries as surrogates) are shown as escapes."""
+    return str(path).encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def check_path_text(path: Path, option: str) -> None:
+    """A path the command reads or writes is UTF-8 text (reports record it, as JSON) and each of its
+    names fits the file system (255 bytes): refused as bad input before any work."""
+    from evagate.runtime.atomic import MAX_NAME_BYTES
+
+    text = str(path)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise InputError("is not valid UTF-8; rename it", file=shown_path(path), field=option) from None
+    long = [part for part in Path(text).parts if len(part.encode()) > MAX_NAME_BYTES]
+    if long:
+        raise InputError(
+            f"holds a name of {len(long[0].encode())} bytes; a file name has at most {MAX_NAME_BYTES}",
+            file=text,
+            field=option,
+        )
+
+
+def path_exists(path: Path, option: str) -> bool:
+    """`path.exists()`, with a path the system cannot even look up (too long) as bad input."""
+    check_path_text(path, option)
+    try:
+        return os.path.lexists(path) and path.exists()
+    except OSError as exc:
+        raise InputError(f"cannot be read ({exc.strerror})", file=str(path), field=option) from None
+
+
 def require_existing(paths: dict[str, Optional[Path]]) -> None:
     """Every input path given exists: checked first, before JAX starts, so a typo is reported at
     once. `paths` maps an option (or argument) name to its path; None is not given."""
     for option, path in paths.items():
-        if path is not None and not Path(path).exists():
+        if path is not None and not path_exists(Path(path), option):
             if option in MISSING:  # the words the loaders use, for the inputs every command has
                 raise InputError(MISSING[option], file=str(path))
             raise InputError("no such file or folder", file=str(path), field=option)
@@ -186,25 +224,31 @@ def check_new_outputs(
     path is refused, `--overwrite` or not."""
     from evagate.runtime.atomic import refuse_existing
 
+    for option, path in outputs.items():
+        check_path_text(path, option)
     refuse_replacing_inputs(outputs, inputs)
     for option, path in outputs.items():
-        if files and path.is_dir():
+        if files and path_exists(path, option) and path.is_dir():
             raise InputError("is a folder; give a file path", file=str(path), field=option)
         refuse_existing(path, overwrite)
 
 
 def check_output_paths(
-    outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]], make_folders: bool = False
+    outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]], make_folders: bool | Collection[str] = False
 ) -> None:
     """Every output path is checked before any work, so a run never writes one report and then fails
     on the next: not a folder, in a folder that exists and can be written (with `make_folders`, one
     the command will make: the nearest folder that exists can be written), not one of the inputs,
     and not another output's path."""
-    import os
-
     dashes = [option for option, path in outputs.items() if to_stdout(path)]
+    for option in dashes:
+        if option not in STDOUT_VIEWS:
+            raise InputError("cannot go to stdout ('-'); give a file path", field=option)
     if len(dashes) > 1:
         raise InputError("only one report can go to stdout ('-')", field=" / ".join(dashes))
+    for option, path in outputs.items():
+        if path is not None and not to_stdout(path) and path_exists(path, option) and path.is_dir():
+            raise InputError("is a folder; give a file path", file=str(path), field=option)
     refuse_replacing_inputs(outputs, inputs)
     named: dict[Path, str] = {}
     for option, path in outputs.items():
@@ -215,10 +259,10 @@ def check_output_paths(
                 f"is also {named[path.resolve()]}'s path; each view needs its own", file=str(path), field=option
             )
         named[path.resolve()] = option
-        if path.is_dir():
-            raise InputError("is a folder; give a file path", file=str(path), field=option)
+        if option in PNG_OUTPUTS and path.suffix.lower() != ".png":
+            raise InputError("is not a .png file name; the plot is written as PNG", file=str(path), field=option)
         parent = path.absolute().parent
-        if make_folders:
+        if make_folders is True or (not isinstance(make_folders, bool) and option in make_folders):
             while not parent.exists() and parent != parent.parent:
                 parent = parent.parent
         if not parent.is_dir():
@@ -226,6 +270,21 @@ def check_output_paths(
             raise InputError(f"folder {parent} {problem}", file=str(path), field=option)
         if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
             raise InputError("cannot be written here (permissions)", file=str(path), field=option)
+        _probe_writable(parent, path, option)
+
+
+def _probe_writable(folder: Path, path: Path, option: str) -> None:
+    """Create and remove a temporary file in `folder`, as the atomic write will: a folder whose
+    permissions say yes but which refuses files (a read-only mount, /proc) is found before any
+    work, not after the gate has run."""
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".evagate-probe-")
+    except OSError as exc:
+        raise InputError(f"cannot be written here ({exc.strerror})", file=str(path), field=option) from None
+    os.close(fd)
+    Path(probe).unlink(missing_ok=True)
 
 
 def load_suite_file(path: Path):
@@ -304,32 +363,56 @@ def host_progress() -> Iterator[None]:
 
 @dataclasses.dataclass
 class ErrorOutputs:
-    """Where a command writes an error record (`ErrorRecord` as JSON, an errored JUnit test case)
-    if it stops with exit 2 or 3, so that CI still has a record. Armed by the command once its
-    output paths have been checked, so an error record never lands on a path that was refused."""
+    """Where a command writes an error record if it stops with exit 2 or 3, so that CI still has a
+    record and no view is left holding the last run's verdict: the `ErrorRecord` as JSON, an
+    errored JUnit test case, an error summary as Markdown (also appended to the step summary), and
+    a report folder holding only that summary. Armed by the command once its output paths have
+    been checked, so an error record never lands on a path that was refused."""
 
     command: str
     json: Optional[Path] = None
     junit: Optional[Path] = None
+    markdown: Optional[Path] = None
+    report_dir: Optional[Path] = None
+    step_summary: Optional[Path] = None
     seed: int = 0
     armed: bool = False
 
-    def arm(self) -> None:
+    def arm(self, step_summary: Optional[Path] = None) -> None:
         self.armed = True
+        self.step_summary = step_summary
 
     def write(self, lines: list[str], code: int) -> None:
-        if not self.armed or (self.json is None and self.junit is None):
+        if not self.armed:
             return
-        from evagate.report.ci import error_junit_xml
+        from evagate.report.ci import error_junit_xml, error_markdown, write_markdown
         from evagate.report.record import ErrorRecord, provenance
+        from evagate.runtime.atomic import replace_folder_atomic
 
         record = ErrorRecord(command=self.command, exit_code=code, errors=lines, provenance=provenance(self.seed))
-        for path, text in ((self.json, record.to_json()), (self.junit, error_junit_xml(record) if self.junit else "")):
+        views: list[tuple[Optional[Path], Callable[[], str]]] = [
+            (self.json, record.to_json),
+            (self.junit, lambda: error_junit_xml(record)),
+        ]
+        for path, render in views:
             if path is not None:
-                try:
-                    write_output(text, path)
-                except OSError as exc:  # the error itself is what matters: say so, and go on
-                    typer.echo(f"evagate: warning: could not write the error record to {path}: {exc}", err=True)
+                self._attempt(path, lambda: write_output(render(), path))
+        summary, markdown = error_markdown(record), self.markdown
+        if markdown is not None and to_stdout(markdown):
+            self._attempt(markdown, lambda: write_output(summary, markdown))
+            self._attempt(self.step_summary, lambda: write_markdown(summary, None, self.step_summary))
+        elif markdown is not None or self.step_summary is not None:
+            self._attempt(markdown, lambda: write_markdown(summary, markdown, self.step_summary))
+        if self.report_dir is not None:
+            folder = self.report_dir
+            self._attempt(folder, lambda: replace_folder_atomic(folder, {REPORT_FOLDER_SUMMARY: summary.encode()}))
+
+    @staticmethod
+    def _attempt(path: Optional[Path], write: Callable[[], None]) -> None:
+        try:
+            write()
+        except OSError as exc:  # the error itself is what matters: say so, and go on
+            typer.echo(f"evagate: warning: could not write the error record to {path}: {exc}", err=True)
 
 
 MAX_UNEXPECTED_CHARS = 300  # an unexpected error's one line, before the pointer to --debug

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
 from evagate.cli.common import (
+    REPORT_FOLDER_SUMMARY,
     Candidates,
     Checkpoint,
     ErrorOutputs,
@@ -37,6 +39,45 @@ from evagate.cli.common import (
 )
 from evagate.errors import EXIT_FAIL, InputError
 from evagate.report.ci import batch_markdown, junit_xml
+
+MAX_REPORT_FILE_BYTES = 16 * 1024 * 1024
+
+
+def report_file_stem(candidate: Path) -> str:
+    """The name of a candidate's report in `--report-dir` (NAME.json for NAME.ckpt): the name of the
+    folder it is, so `.` or `dir/` name their folder."""
+    name = candidate.absolute().resolve().name if candidate.name in ("", ".", "..") else candidate.name
+    return name.removesuffix(".ckpt") or name
+
+
+def check_report_folder(folder: Path) -> None:
+    """`--report-dir` is new, or a folder of gate reports (a report folder an earlier run wrote):
+    each run replaces it whole, so a folder holding anything else is refused before any work."""
+    from evagate.report.record import RECORD_KINDS
+
+    if not folder.exists():
+        return
+    if not folder.is_dir():
+        raise InputError("is not a folder", file=str(folder), field="--report-dir")
+    foreign = []
+    for entry in sorted(folder.iterdir()):
+        if entry.name == REPORT_FOLDER_SUMMARY and entry.is_file():
+            continue
+        record = None
+        if entry.suffix == ".json" and entry.is_file() and entry.stat().st_size <= MAX_REPORT_FILE_BYTES:
+            try:
+                record = json.loads(entry.read_bytes())
+            except ValueError:
+                pass
+        if not (isinstance(record, dict) and "schema_version" in record and str(record.get("kind")) in RECORD_KINDS):
+            foreign.append(entry.name)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise InputError(
+            f"holds files that are not gate reports ({shown}); each run replaces the folder, so give a new one",
+            file=str(folder),
+            field="--report-dir",
+        )
 
 
 @app.command()
@@ -83,20 +124,30 @@ def assess(
     seed: SeedOpt = 0,
 ) -> None:
     """The gate: predict the deployment value from the assessment behaviour. Exit 0 PASS, 1 FAIL."""
-    outputs = ErrorOutputs("assess", json=json_out, junit=junit, seed=seed)
+    outputs = ErrorOutputs("assess", json=json_out, junit=junit, markdown=markdown, seed=seed)
 
     def body() -> int:
         if to_stdout(history):
             raise InputError("a ledger is a file that each run appends to, not stdout ('-')", field="--history")
-        names = [path.name.removesuffix(".ckpt") for path in checkpoints]
-        if report_dir is not None and len(set(names)) < len(names):
-            raise InputError("candidates with the same name would share a report file", field="--report-dir")
+        if report_dir is not None and to_stdout(report_dir):
+            raise InputError("is a folder the reports are written to, not stdout ('-')", field="--report-dir")
+        names = [report_file_stem(path) for path in checkpoints]
+        if report_dir is not None:
+            shared = sorted({name for name in names if names.count(name) > 1})
+            if shared:
+                sharing = [str(path) for path, name in zip(checkpoints, names, strict=True) if name == shared[0]]
+                raise InputError(
+                    f"candidates {', '.join(sharing)} would share the report file {shared[0]}.json; "
+                    "give each candidate its own name",
+                    field="--report-dir",
+                )
         require_existing({"--suite": suite})
         from evagate.api import assess_many, suite_context
         from evagate.gate.trust import choose_predictor, pinned_path
-        from evagate.report.ci import markdown_text, write_markdown
+        from evagate.report.ci import markdown_text, step_summary_path, write_markdown
         from evagate.report.history import append_record, check_ledger
         from evagate.report.terminal import render_batch, render_report
+        from evagate.runtime.atomic import replace_folder_atomic
         from evagate.suite import load_suite
 
         loaded = load_suite(suite)
@@ -105,16 +156,21 @@ def assess(
         inputs = [*checkpoints, predictor, pinned_path(loaded), baseline, *suite_input_paths(loaded)]
         reports: dict[str, Optional[Path]] = {"--json": json_out, "--junit": junit, "--markdown": markdown}
         reports["--history"] = history
+        step_summary = step_summary_path()
+        if step_summary is not None and markdown is not None and not to_stdout(markdown):
+            if step_summary.resolve() == markdown.resolve():
+                step_summary = None  # --markdown writes that file: one copy, not two
+        reports["$GITHUB_STEP_SUMMARY"] = step_summary
+        in_folder: dict[str, Optional[Path]] = {}
         if report_dir is not None:
-            if report_dir.exists() and not report_dir.is_dir():
-                raise InputError("is not a folder", file=str(report_dir), field="--report-dir")
-            report_dir.mkdir(parents=True, exist_ok=True)
-            reports |= {f"--report-dir {name}.json": report_dir / f"{name}.json" for name in names}
-            reports["--report-dir summary.md"] = report_dir / "summary.md"
-        check_output_paths(reports, inputs)
+            check_report_folder(report_dir)
+            in_folder = {f"--report-dir {name}.json": report_dir / f"{name}.json" for name in names}
+            in_folder[f"--report-dir {REPORT_FOLDER_SUMMARY}"] = report_dir / REPORT_FOLDER_SUMMARY
+        check_output_paths(reports | in_folder, inputs, make_folders=set(in_folder))
         if history is not None:
             check_ledger(history)
-        outputs.arm()
+        outputs.report_dir = report_dir
+        outputs.arm(step_summary)
         for path in checkpoints:
             require_existing({"CHECKPOINT": path})
         require_existing({"--predictor": predictor, "--baseline": baseline})
@@ -139,17 +195,15 @@ def assess(
             write_output(record.to_json(), json_out)
         if junit:
             write_output(junit_xml(record), junit)
+        summary = markdown_text(record)
         if markdown is not None and to_stdout(markdown):
-            write_output(markdown_text(record), markdown)
-            write_markdown(record, None)  # the step summary still gets its copy
+            write_output(summary, markdown)
+            write_markdown(summary, None, step_summary)  # the step summary still gets its copy
         else:
-            write_markdown(record, markdown)
+            write_markdown(summary, markdown, step_summary)
         if report_dir is not None:
-            for report in batch.reports:
-                write_output(
-                    report.to_json(), report_dir / f"{Path(report.checkpoint.path).name.removesuffix('.ckpt')}.json"
-                )
-            write_output(batch_markdown(batch), report_dir / "summary.md")
+            files = {f"{report_file_stem(Path(r.checkpoint.path))}.json": r.to_json().encode() for r in batch.reports}
+            replace_folder_atomic(report_dir, files | {REPORT_FOLDER_SUMMARY: batch_markdown(batch).encode()})
         if history is not None:
             append_record(history, record)
         return record.exit_code

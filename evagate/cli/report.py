@@ -49,14 +49,16 @@ def history(
         from rich.table import Table
 
         from evagate.cli.common import check_output_paths, new_console
-        from evagate.report.format import number
+        from evagate.report.format import number, plural
         from evagate.report.history import history_plot, read_ledger
 
         check_output_paths({"--plot": plot}, [ledger])
         entries = read_ledger(ledger)
         if not entries:
             raise InputError("holds no gate run", file=str(ledger))
-        table = Table(title=escape(f"{ledger}: {len(entries)} gate runs"))
+        runs = len({entry.line for entry in entries})
+        counted = f"{plural(runs, 'gate run')}, {plural(len(entries), 'candidate')} gated"
+        table = Table(title=escape(f"{ledger}: {counted}"))
         for column in ("line", "written (UTC)", "candidate", "verdict", "J_hat", "interval"):
             table.add_column(column, justify="right" if column in ("line", "J_hat", "interval") else "left")
         for entry in entries:
@@ -73,7 +75,7 @@ def history(
         console.print(table)
         if plot is not None:
             suites = sorted({entry.report.suite.name for entry in entries})
-            history_plot(entries, plot, f"gate history: {', '.join(suites)} ({len(entries)} runs)")
+            history_plot(entries, plot, f"gate history: {', '.join(suites)} ({counted})")
             console.print(f"wrote {escape(str(plot))}")
         return 0
 

@@ -35,6 +35,7 @@ import numpy as np
 from evagate.gate.bounds import ORDER_STATISTIC, min_policies, order_statistic, query_level, query_margin, zeta_level
 from evagate.gate.calibration_record import HELD_OUT, PROVENANCE_TEXT, ZOO, Calibration
 from evagate.gate.novelty import Novelty
+from evagate.report.format import compared
 from evagate.report.record import CONFORMAL, LEMMA
 
 
@@ -157,18 +158,16 @@ def decide(
     criteria = []
     if rule == "point":
         passed = j_hat > threshold
+        shown, bar = compared(j_hat, threshold)
         criteria.append(
-            Criterion(
-                "threshold",
-                passed,
-                f"J_hat = {j_hat:.6g} {'>' if passed else '<='} threshold {threshold:g} (point rule)",
-            )
+            Criterion("threshold", passed, f"J_hat = {shown} {'>' if passed else '<='} threshold {bar} (point rule)")
         )
     else:
         passed = interval.lower >= threshold
+        shown, bar = compared(interval.lower, threshold)
         message = (
-            f"lower end of the {interval.kind} interval = {interval.lower:.6g} "
-            f"{'>=' if passed else '<'} threshold {threshold:g} (lower-bound rule)"
+            f"lower end of the {interval.kind} interval = {shown} "
+            f"{'>=' if passed else '<'} threshold {bar} (lower-bound rule)"
         )
         if math.isinf(interval.half_width):
             message += "; " + _unbounded_reason(interval, calibration.policies, confidence, zeta_bound)

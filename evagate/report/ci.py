@@ -9,6 +9,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from evagate.report.format import number as _num
+from evagate.report.format import plural
 from evagate.report.record import PIN_TEXT, BatchReport, ErrorRecord, Report
 from evagate.runtime.atomic import write_text_atomic
 
@@ -149,7 +150,7 @@ def markdown_summary(report: Report) -> str:
     lines += [
         f"| zeta_hat | {_num(est.zeta)} ({est.zeta_bound} bound at level {est.zeta_level:g}, "
         f"{est.calibration_policies} calibration policies, confidence {est.confidence:g}) |",
-        f"| rule | {report.gate.rule}, threshold {report.gate.threshold:g} |",
+        f"| rule | {report.gate.rule}, threshold {report.gate.threshold:.10g} |",
         f"| in distribution | {'yes' if report.in_distribution.ok else 'no'} (p = {_num(report.in_distribution.p_value)}, "
         f"refused at <= {_num(report.in_distribution.level)}) |",
         f"| calibration | {report.estimate.calibration_policies} policies, {report.estimate.provenance} |",
@@ -163,7 +164,7 @@ def batch_markdown(batch: BatchReport) -> str:
     icon = "✅" if batch.passed else "❌"
     order = "ranked by the interval's lower end" if batch.ranked else "in the order given"
     lines = [
-        f"### {icon} {batch.verdict} (exit {batch.exit_code}): evagate gate, {len(batch.reports)} candidates, {order}",
+        f"### {icon} {batch.verdict} (exit {batch.exit_code}): evagate gate, {plural(len(batch.reports), 'candidate')}, {order}",
         "",
         "| # | candidate | verdict | J_hat | interval | failed |",
         "| --- | --- | --- | --- | --- | --- |",
@@ -181,16 +182,24 @@ def markdown_text(report: Report | BatchReport) -> str:
     return batch_markdown(report) if isinstance(report, BatchReport) else markdown_summary(report)
 
 
-def write_markdown(report: Report | BatchReport, path: str | Path | None) -> Path | None:
-    """Write the summary to `path` (if given) and append it to `$GITHUB_STEP_SUMMARY` when that is set.
-    Returns the step-summary path it appended to, if any."""
-    text = markdown_text(report)
+def error_markdown(record: ErrorRecord) -> str:
+    """A command that stopped (exit 2 or 3): the summary says so, with the messages."""
+    lines = [f"### ⚠️ ERROR (exit {record.exit_code}): evagate {_text(record.command)}", ""]
+    lines += [f"- {_text(line)}" for line in record.errors]
+    return "\n".join(lines) + "\n"
+
+
+def step_summary_path() -> Path | None:
+    """GitHub's `$GITHUB_STEP_SUMMARY`, the file a step's Markdown is appended to, when it is set."""
+    summary = os.environ.get(STEP_SUMMARY)
+    return Path(summary) if summary else None
+
+
+def write_markdown(text: str, path: str | Path | None, step_summary: Path | None) -> None:
+    """Write a summary to `path` (if given) and append it to `step_summary` (if given)."""
     if path is not None:
         write_text_atomic(path, text)
-    summary = os.environ.get(STEP_SUMMARY)
-    if summary:
+    if step_summary is not None:
         # GitHub gives each step its own file and reads it after the step: appending is the protocol.
-        with open(summary, "a", encoding="utf-8") as handle:
+        with open(step_summary, "a", encoding="utf-8") as handle:
             handle.write(text)
-        return Path(summary)
-    return None

@@ -49,9 +49,12 @@ def append_record(path: str | Path, record: Report | BatchReport) -> None:
     one write under an exclusive lock, flushed to disk before the lock is let go."""
     path = Path(path)
     line = (record.model_dump_json() + "\n").encode()
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+    fd = os.open(path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o666)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
+        size = os.fstat(fd).st_size
+        if size and os.pread(fd, 1, size - 1) != b"\n":
+            line = b"\n" + line  # a ledger edited by hand may end without one: the record starts its own line
         os.write(fd, line)
         os.fsync(fd)
     finally:
@@ -71,6 +74,8 @@ def read_ledger(path: str | Path) -> list[Entry]:
     """Every gated candidate in the ledger, in the order written (a batch line gives one entry per
     candidate). A line that is not a record of this schema is bad input, named by its number."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder; give a ledger file", file=str(path))
     if not path.is_file():
         raise InputError("no such ledger file", file=str(path))
     if path.stat().st_size > MAX_LEDGER_BYTES:

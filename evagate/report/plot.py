@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from evagate.report.record import CONFORMAL, LEMMA
+from evagate.runtime.atomic import hidden_sibling
 
 
 def calibration_plot(
@@ -94,7 +95,7 @@ def save_figure(fig: Any, path: str | Path) -> Path:
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}.png")
+    tmp = hidden_sibling(path, f"tmp-{uuid.uuid4().hex[:8]}.png")
     try:
         fig.savefig(tmp, dpi=110)
         os.replace(tmp, path)

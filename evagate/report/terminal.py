@@ -10,6 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from evagate.report.format import number as _num
+from evagate.report.format import plural
 from evagate.report.record import PIN_TEXT, BatchReport, CompareReport, Estimate, OPEReport, Report, VerifyReport
 
 
@@ -73,11 +74,16 @@ def render_report(report: Report, console: Console) -> None:
         "predictor",
         escape(f"{report.predictor.path}  ({report.predictor.sha256[:12]}), {PIN_TEXT[report.predictor_pin]}"),
     )
+    summary.add_row(
+        "suite", escape(f"{report.suite.path}  ({report.suite.sha256[:12]}), seed {report.provenance.seed}")
+    )
     point_rule = report.gate.rule == "point"
     _estimate_rows(
         summary, report.estimate, "the suite's; the point rule does not apply it" if point_rule else "decides"
     )
-    summary.add_row("rule", f"{report.gate.rule}, threshold {report.gate.threshold:g}, {report.gate.interval} interval")
+    summary.add_row(
+        "rule", f"{report.gate.rule}, threshold {report.gate.threshold:.10g}, {report.gate.interval} interval"
+    )
     if report.gate.baseline is not None:
         base = report.gate.baseline
         summary.add_row(
@@ -201,7 +207,9 @@ def render_compare(report: CompareReport, console: Console) -> None:
 def render_batch(batch: BatchReport, console: Console) -> None:
     """The candidates' summary: one row each, in ranking order (or the order given)."""
     order = "ranked by the interval's lower end" if batch.ranked else "in the order given"
-    table = Table(title=escape(f"gate: {batch.reports[0].suite.name}, {len(batch.reports)} candidates, {order}"))
+    table = Table(
+        title=escape(f"gate: {batch.reports[0].suite.name}, {plural(len(batch.reports), 'candidate')}, {order}")
+    )
     table.add_column("#", justify="right")
     table.add_column("candidate")
     table.add_column("verdict")

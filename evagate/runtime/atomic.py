@@ -11,8 +11,11 @@ import ctypes.util
 import errno
 import fcntl
 import functools
+import hashlib
 import os
+import shutil
 import tempfile
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,10 +30,29 @@ def _default_mode() -> int:
     return 0o666 & ~umask
 
 
+MAX_NAME_BYTES = 255  # a file name's length on Linux file systems (NAME_MAX)
+_SIBLING_STEM_BYTES = 160  # room left in a hidden sibling's name for its tag and random part
+
+
+def sibling_stem(name: str) -> str:
+    """`name`, or for a long one its start and a hash of the whole, so that a hidden sibling
+    (`.STEM.tmp-XXXXXXXX`, `.STEM.lock`) fits in a file name where `name` itself fits; the same
+    `name` always gives the same stem (a lock file must be found again)."""
+    if len(os.fsencode(name)) <= _SIBLING_STEM_BYTES:
+        return name
+    head = os.fsencode(name)[: _SIBLING_STEM_BYTES - 17].decode(errors="ignore")
+    return f"{head}~{hashlib.sha256(os.fsencode(name)).hexdigest()[:16]}"
+
+
+def hidden_sibling(path: Path, tag: str) -> Path:
+    """A hidden file or folder beside `path` named for it: `.NAME.TAG`."""
+    return path.with_name(f".{sibling_stem(path.name)}.{tag}")
+
+
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{sibling_stem(path.name)}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
@@ -73,6 +95,39 @@ def exchange(a: Path, b: Path) -> bool:
     if code in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EPERM):
         return False
     raise OSError(code, os.strerror(code), str(b))
+
+
+def swap_into_place(staging: Path, path: Path) -> None:
+    """Put the complete folder (or file) `staging` at `path`, replacing what is there only once the
+    new one is whole; the old one is removed."""
+    if not os.path.lexists(path):
+        os.replace(staging, path)
+    elif exchange(staging, path):
+        # One step: at every instant `path` is the old entry or the new one; the old one now sits at
+        # `staging` and goes with it.
+        shutil.rmtree(staging, ignore_errors=True)
+    else:  # no renameat2 here: two renames, with a moment between them without an entry at `path`
+        retired = hidden_sibling(path, f"old-{uuid.uuid4().hex[:8]}")
+        os.replace(path, retired)
+        os.replace(staging, path)
+        shutil.rmtree(retired, ignore_errors=True)
+
+
+def replace_folder_atomic(path: str | Path, files: dict[str, bytes]) -> None:
+    """Make `path` a folder holding exactly `files` (name -> bytes), replacing the folder there in
+    one step: a reader sees the last run's folder or this one's, never a mix of the two."""
+    path = Path(path).absolute()
+    if path.is_symlink():  # the folder the link names is replaced; the link stays
+        path = path.resolve()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    staging = hidden_sibling(path, f"tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        staging.mkdir()
+        for name, data in files.items():
+            (staging / name).write_bytes(data)
+        swap_into_place(staging, path)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 @contextlib.contextmanager

@@ -23,6 +23,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from evagate.runtime.atomic import hidden_sibling
+
 EXPORT_ENV = "EVAGATE_EXPORT_DIR"
 
 
@@ -77,7 +79,7 @@ def _store(directory: Path, key: str, exported) -> None:
     data = exported.serialize()
     directory.mkdir(mode=0o700, parents=True, exist_ok=True)
     path = directory / f"{key}-{hashlib.sha256(data).hexdigest()[:32]}.jaxexport"
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp = hidden_sibling(path, f"{uuid.uuid4().hex[:8]}.tmp")
     tmp.write_bytes(data)
     os.replace(tmp, path)
 

@@ -21,6 +21,7 @@ from evagate.evaluation.fit import calibration_entry
 from evagate.evaluation.measure import SuiteContext
 from evagate.evaluation.records import CalibrationEntry, PolicyRecord
 from evagate.nets.predictor import predicted_values_fn
+from evagate.runtime.atomic import hidden_sibling
 from evagate.train.config import TrainSpec, pairing_lag_updates
 from evagate.train.eva_a2c import TrainFns
 from evagate.train.state import RunnerState
@@ -168,7 +169,7 @@ def write_learning_curves(rows: list[dict[str, Any]], path: Path) -> None:
     axes[1].set(xlabel="environment steps", ylabel="predictor MAE (before its update)")
     axes[0].legend()
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
+    tmp = hidden_sibling(path, "tmp.png")
     fig.savefig(tmp, dpi=100)
     plt.close(fig)
     os.replace(tmp, path)
