@@ -41,7 +41,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # this checkout's code
 import minatar  # noqa: E402  (rollouts and predictions, buffer sizes)
 from _common import RESULTS, ROOT, finished_cells, fqe_convergence_line, git_commit, mean_se, write_text  # noqa: E402
 
@@ -98,9 +98,12 @@ def parse_overrides(pairs: list[str]) -> dict:
     for pair in pairs:
         name, _, text = pair.partition("=")
         if name not in defaults or not text:
-            raise SystemExit(f"--set {pair}: expected FIELD=VALUE with a TrainConfig field")
+            raise ValueError(f"--set {pair}: expected FIELD=VALUE with a TrainConfig field")
         kind = type(defaults[name])
-        overrides[name] = (text.lower() in ("1", "true")) if kind is bool else kind(text)
+        try:
+            overrides[name] = (text.lower() in ("1", "true")) if kind is bool else kind(text)
+        except ValueError:
+            raise ValueError(f"--set {pair}: {text!r} is not a {kind.__name__}") from None
     return overrides
 
 
@@ -493,8 +496,16 @@ def main() -> None:
         "(and, with another --steps, brax-steps=N)",
     )
     args = parser.parse_args()
+    unknown = sorted(set(e for e in args.envs.split(",") if e) - set(ENVS))
+    if unknown or not args.envs.strip(","):
+        parser.error(f"--envs: {', '.join(unknown) or 'none given'}; choose from {', '.join(ENVS)}")
+    if args.seeds < 1 or args.steps < 1:
+        parser.error("--seeds and --steps must be at least 1")
     steps, seeds = (QUICK["steps"], QUICK["seeds"]) if args.quick else (args.steps, args.seeds)
-    overrides = parse_overrides(args.set)
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as exc:
+        parser.error(str(exc))
     command = (
         "python benchmarks/continuous_control.py grid "
         + ("--quick" if args.quick else f"--steps {steps} --seeds {seeds}")

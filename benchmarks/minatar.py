@@ -38,7 +38,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # this checkout's code
 from _common import RESULTS, ROOT, finished_cells, git_commit, mean_se, standard_error, write_text  # noqa: E402
 
 RUNS = ROOT / "runs" / "benchmarks" / "minatar"

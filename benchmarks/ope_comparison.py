@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # this checkout's code
 import minatar  # noqa: E402  (the grid's cells, games and paths)
 from _common import fqe_convergence_line, mean_se, standard_error, write_text  # noqa: E402
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # this checkout's code
 from _common import RESULTS, ROOT, cached_json, write_text  # noqa: E402
 from gate_accuracy import ZOOS, gate_row, metrics, truth_of, with_gate  # noqa: E402
 

@@ -20,7 +20,7 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # this checkout's code
 from _common import RESULTS, ROOT, cached_json, mean_se, write_text  # noqa: E402
 from minatar import LAST_UPDATES, monte_carlo_truth  # noqa: E402
 

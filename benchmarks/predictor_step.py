@@ -146,7 +146,10 @@ def main() -> None:
         "any attention already cost more, so no attention kernel reaches it on this CPU at the paper's N_pred and batch.",
         "",
     ]
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    sys.path[:0] = [
+        str(Path(__file__).resolve().parent),
+        str(Path(__file__).resolve().parents[1]),
+    ]  # this checkout's code
     from _common import RESULTS as RESULTS_DIR
     from _common import write_text
 

@@ -15,13 +15,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from evagate.envs.rollout import deployment_fn
-from evagate.evaluation.measure import SuiteContext
-from evagate.nets.policy import uniform_policy_for
-from evagate.suite import load_suite
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # this checkout's code
 from _common import RESULTS, ROOT, write_text  # noqa: E402
+
+from evagate.envs.rollout import deployment_fn  # noqa: E402
+from evagate.evaluation.measure import SuiteContext  # noqa: E402
+from evagate.nets.policy import uniform_policy_for  # noqa: E402
+from evagate.suite import load_suite  # noqa: E402
 
 GAMES = ("breakout", "asterix", "freeway", "spaceinvaders")
 BRAX = ("reacher", "ant", "halfcheetah")

@@ -28,7 +28,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
+import yaml
+
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # this checkout's code
 import minatar  # noqa: E402  (the shared bundle copy)
 from _common import RESULTS, ROOT, write_text  # noqa: E402
 
@@ -61,6 +63,22 @@ def report_of(args: list[str], json_path: Path) -> dict:
     return json.loads((ROOT / json_path).read_text())
 
 
+def quick_suites(runs: Path) -> tuple[str, str]:
+    """Copies of the two CartPole suites in `runs/suites/`, naming the start-state file beside them
+    and pinning no predictor (the quick run's own is given with --predictor)."""
+    folder = runs / "suites"
+    (ROOT / folder).mkdir(parents=True, exist_ok=True)
+    copies = []
+    for shipped in (SIM, REAL):
+        suite = yaml.safe_load((ROOT / shipped).read_text())
+        suite["assessment"]["start_states"] = "cartpole.states.npz"
+        suite["gate"].pop("predictor", None)
+        copy = folder / Path(shipped).name
+        write_text(ROOT / copy, yaml.safe_dump(suite, sort_keys=False))
+        copies.append(str(copy))
+    return copies[0], copies[1]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny budgets (minutes), results under runs/ only")
@@ -71,9 +89,12 @@ def main() -> None:
     (ROOT / runs).mkdir(parents=True, exist_ok=True)
     recipe: list[str] = []
     steps = lambda n: str(max(int(n * scale), 6400))  # noqa: E731 - one A2C batch at least
+    # The full run remakes the shipped suites' start states; a quick one works on copies of the
+    # suites under runs/, so the shipped suites and the gates pinned to them stay as they are.
+    sim, real = quick_suites(runs) if args.quick else (SIM, REAL)
 
     # 1. Start states (the MinAtar suites' recipe, suites/README.md).
-    states = Path("suites") / "cartpole.states.npz"
+    states = Path(sim).parent / "cartpole.states.npz"
     base, sampled = runs / "base" / "seed-0.ckpt", runs / "states.done"
     if not (ROOT / sampled).exists():
         if not (ROOT / base).exists():
@@ -101,7 +122,7 @@ def main() -> None:
             [
                 "train",
                 "--suite",
-                SIM,
+                sim,
                 "--out",
                 str(runs / "base"),
                 "--beta",
@@ -143,7 +164,7 @@ def main() -> None:
     # 2. The pair and a standard A2C policy, in the simulator.
     eva, a2c = runs / "eva" / "seed-0.ckpt", runs / "a2c" / "seed-1.ckpt"
     run(
-        ["train", "--suite", SIM, "--out", str(runs / "eva"), "--beta", "0.01", "--steps", steps(1_500_000)],
+        ["train", "--suite", sim, "--out", str(runs / "eva"), "--beta", "0.01", "--steps", steps(1_500_000)],
         creates=eva,
         log=recipe,
     )
@@ -151,7 +172,7 @@ def main() -> None:
         [
             "train",
             "--suite",
-            SIM,
+            sim,
             "--out",
             str(runs / "a2c"),
             "--beta",
@@ -175,7 +196,7 @@ def main() -> None:
             [
                 "train",
                 "--suite",
-                SIM,
+                sim,
                 "--out",
                 str(out),
                 "--beta",
@@ -198,7 +219,7 @@ def main() -> None:
             [
                 "train",
                 "--suite",
-                SIM,
+                sim,
                 "--out",
                 str(path.parent),
                 "--beta",
@@ -219,9 +240,9 @@ def main() -> None:
             "calibrate",
             str(eva),
             "--suite",
-            REAL,
+            real,
             "--transfer-from",
-            SIM,
+            sim,
             "--policies",
             *map(str, pool),
             "--out",
@@ -243,21 +264,21 @@ def main() -> None:
     for label, path in candidates.items():
         tag = path.parent.name + "-" + path.stem
         gate = report_of(
-            ["assess", str(path), "--suite", REAL, "--predictor", str(calibrated)], runs / f"assess-{tag}.json"
+            ["assess", str(path), "--suite", real, "--predictor", str(calibrated)], runs / f"assess-{tag}.json"
         )
         real = report_of(
-            ["verify", str(path), "--suite", REAL, "--episodes", "1000", "--predictor", str(calibrated)],
+            ["verify", str(path), "--suite", real, "--episodes", "1000", "--predictor", str(calibrated)],
             runs / f"verify-real-{tag}.json",
         )
         sim = report_of(
-            ["verify", str(path), "--suite", SIM, "--episodes", "1000", "--predictor", str(eva)],
+            ["verify", str(path), "--suite", sim, "--episodes", "1000", "--predictor", str(eva)],
             runs / f"verify-sim-{tag}.json",
         )
         rows.append((label, gate, real, sim))
     recipe += [
-        f"evagate assess CANDIDATE --suite {REAL} --predictor {calibrated}",
-        f"evagate verify CANDIDATE --suite {REAL} --episodes 1000 --predictor {calibrated}",
-        f"evagate verify CANDIDATE --suite {SIM} --episodes 1000 --predictor {eva}",
+        f"evagate assess CANDIDATE --suite {real} --predictor {calibrated}",
+        f"evagate verify CANDIDATE --suite {real} --episodes 1000 --predictor {calibrated}",
+        f"evagate verify CANDIDATE --suite {sim} --episodes 1000 --predictor {eva}",
     ]
 
     calibration = json.loads(
@@ -299,7 +320,7 @@ def main() -> None:
         )
     lines += [
         "",
-        f"Gate: suite `{REAL}`, threshold {rows[0][1]['gate']['threshold']}, rule "
+        f"Gate: suite `{real}`, threshold {rows[0][1]['gate']['threshold']}, rule "
         f"{rows[0][1]['gate']['rule']}, interval {rows[0][1]['gate']['interval']}; J is the discounted "
         "return (gamma 0.99) over 500 steps, from 1000 Monte Carlo episodes.",
     ]

@@ -1,7 +1,7 @@
 """Figs. 6 and 7 of the paper, exactly: soft EvA-RL on random 5-state, 2-action MDPs.
 
     python benchmarks/tabular_predictability.py            # the paper's 1000 trials
-    python benchmarks/tabular_predictability.py --quick    # 100 trials, seconds
+    python benchmarks/tabular_predictability.py --quick    # 100 trials, seconds (runs/ only)
 
 Setting (appendix A, Fig. 6): 5 states, 2 actions, gamma 0.9, uniform start distribution, the
 assessment start-states s_0 and s_2, the linear predictor of Eq. 9 with a fixed similarity
@@ -27,7 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.paper.soft_predictability import (
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # this checkout's code
+from _common import RESULTS, ROOT, write_text  # noqa: E402
+
+from evagate.paper.soft_predictability import (  # noqa: E402
     policy_quality,
     predictability_quadratic,
     predictor_matrix,
@@ -35,13 +38,11 @@ from evagate.paper.soft_predictability import (
     soft_predictability_policy,
 )
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, write_text  # noqa: E402
-
 STATES, ACTIONS, GAMMA = 5, 2, 0.9
 ASSESSMENT_STATES = (0, 2)
 PHI = jnp.asarray([[1.0, 0.1], [0.7, 0.4], [0.1, 1.0], [0.5, 0.6], [0.3, 0.9]])
 BETAS = (0.0, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)
+TRIALS, STEPS = 1000, 2000  # the paper's settings, whose results are committed
 
 
 def run_trials(trials: int, betas: tuple[float, ...], steps: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -162,21 +163,38 @@ def report(summary: dict, betas: tuple[float, ...], command: str) -> str:
     )
 
 
+def at_least(lowest: int):
+    """An argparse type: an integer of at least `lowest`."""
+
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < lowest:
+            raise argparse.ArgumentTypeError(f"{value} is below {lowest}")
+        return value
+
+    return parse
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trials", type=int, default=1000)
-    parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--quick", action="store_true", help="100 trials")
+    parser.add_argument("--trials", type=at_least(2), default=TRIALS, help="random MDPs (a standard error needs 2)")
+    parser.add_argument("--steps", type=at_least(1), default=STEPS, help="Adam steps per trial and beta")
+    parser.add_argument("--quick", action="store_true", help="100 trials, written under runs/ only")
     args = parser.parse_args()
     trials = 100 if args.quick else args.trials
     command = "python benchmarks/tabular_predictability.py" + (
         " --quick" if args.quick else f" --trials {trials} --steps {args.steps}"
     )
+    # Only the paper's settings replace the committed results; any other run is written apart.
+    paper = not args.quick and (trials, args.steps) == (TRIALS, STEPS)
+    folder = RESULTS if paper else ROOT / "runs" / "benchmarks" / "tabular-predictability"
+    name = "tabular-predictability" if paper else f"tabular-predictability-trials{trials}-steps{args.steps}"
     summary = summarize(run_trials(trials, BETAS, args.steps), BETAS)
-    plot(summary, BETAS, RESULTS / "tabular-predictability.png")
+    plot(summary, BETAS, folder / f"{name}.png")
     text = report(summary, BETAS, command)
-    write_text(RESULTS / "tabular-predictability.md", text)
+    write_text(folder / f"{name}.md", text)
     print(text)
+    print(f"wrote {folder / name}.md and .png")
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # this checkout's code
 from _common import RESULTS as RESULTS_DIR  # noqa: E402
 from _common import alternating_seconds, timed, write_text  # noqa: E402
 
