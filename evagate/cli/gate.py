@@ -21,21 +21,23 @@ from evagate.cli.common import (
     SeedOpt,
     SuiteOpt,
     app,
-    check_new_outputs,
-    check_output_paths,
     gate_context,
     load_policy_bundles,
     load_suite_file,
-    refuse_replacing_inputs,
     report_console,
-    require_existing,
     run_command,
     say,
     suite_file_inputs,
     suite_input_paths,
-    to_stdout,
     trusted_predictor_choice,
     write_output,
+)
+from evagate.cli.paths import (
+    check_new_outputs,
+    check_output_paths,
+    refuse_replacing_inputs,
+    require_existing,
+    to_stdout,
 )
 from evagate.errors import EXIT_FAIL, InputError
 from evagate.report.ci import batch_markdown, junit_xml

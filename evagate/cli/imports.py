@@ -7,15 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from evagate.cli.common import (
-    OverwriteOpt,
-    check_new_outputs,
-    import_app,
-    parse_floats,
-    require_existing,
-    run_command,
-    say,
-)
+from evagate.cli.common import OverwriteOpt, import_app, parse_floats, run_command, say
+from evagate.cli.paths import check_new_outputs, require_existing
 from evagate.errors import InputError
 
 EnvOpt = Annotated[

@@ -9,7 +9,8 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from evagate.cli.common import Checkpoint, app, new_console, require_existing, run_command
+from evagate.cli.common import Checkpoint, app, new_console, run_command
+from evagate.cli.paths import require_existing
 from evagate.errors import InputError
 
 

@@ -16,11 +16,9 @@ from evagate.cli.common import (
     SeedOpt,
     SuiteOpt,
     app,
-    check_output_paths,
     gate_context,
     load_suite_file,
     report_console,
-    require_existing,
     run_command,
     say,
     suite_file_inputs,
@@ -28,6 +26,7 @@ from evagate.cli.common import (
     trusted_predictor_choice,
     write_output,
 )
+from evagate.cli.paths import check_output_paths, require_existing
 from evagate.errors import InputError
 from evagate.runtime.atomic import refuse_existing
 

@@ -8,7 +8,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from evagate.cli.common import report_app, require_existing, run_command
+from evagate.cli.common import report_app, run_command
+from evagate.cli.paths import require_existing
 from evagate.errors import InputError
 
 
@@ -48,7 +49,8 @@ def history(
         from rich.markup import escape
         from rich.table import Table
 
-        from evagate.cli.common import check_output_paths, new_console
+        from evagate.cli.common import new_console
+        from evagate.cli.paths import check_output_paths
         from evagate.report.format import number, plural
         from evagate.report.history import history_plot, read_ledger
 

@@ -12,8 +12,6 @@ from evagate.cli.common import (
     OverwriteOpt,
     SeedOpt,
     SuiteOpt,
-    check_new_outputs,
-    check_output_paths,
     error_lines,
     gate_context,
     parse_floats,
@@ -22,6 +20,7 @@ from evagate.cli.common import (
     suite_app,
     suite_input_paths,
 )
+from evagate.cli.paths import check_new_outputs, check_output_paths
 from evagate.errors import EXIT_BAD_INPUT, InputError
 from evagate.runtime.atomic import refuse_existing
 from evagate.runtime.limits import MAX_START_STATES
