@@ -281,6 +281,10 @@ def calibrate(
 
     if (zoo is None) == (not policies):
         raise InputError("give either --policies or --zoo", field="--policies")
+    if append and transfer_from is not None:  # before any rollout: the record could not be kept
+        raise InputError(
+            "cannot keep calibration measured on another deployment environment (drop --append)", field="--append"
+        )
     check_count(rollouts_per_state, "--rollouts-per-state", 1)
     if episodes is not None:
         check_count(episodes, "episodes", 2, MAX_EPISODES)

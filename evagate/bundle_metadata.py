@@ -128,6 +128,23 @@ def content_sha256(metadata: BundleMetadata) -> str:
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
+class DuplicateKey(ValueError):
+    def __init__(self, key: str) -> None:
+        super().__init__(key)
+        self.key = key
+
+
+def _refuse_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object's members, refusing a key given twice: Python's parser keeps the last one
+    silently, another reader may keep the first."""
+    seen: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in seen:
+            raise DuplicateKey(key[:80])
+        seen[key] = value
+    return seen
+
+
 def read_metadata(path: str | Path) -> BundleMetadata:
     """A bundle's metadata item, validated and checked against its content hash, without JAX or
     orbax (the item is plain JSON). The arrays are not read: `load_bundle` checks each one."""
@@ -141,8 +158,14 @@ def read_metadata(path: str | Path) -> BundleMetadata:
     except InputError as exc:
         raise CheckpointError(exc.message, file=exc.file, field=exc.field) from None
     try:
-        raw = json.loads(item.read_bytes())
+        raw = json.loads(item.read_bytes(), object_pairs_hook=_refuse_duplicate_keys)
         too_deep = json_depth(raw) > MAX_METADATA_DEPTH
+    except DuplicateKey as exc:
+        raise CheckpointError(
+            f"metadata gives the key '{exc.key}' twice (a reader keeping the first would see another bundle)",
+            file=str(path),
+            field="metadata",
+        ) from None
     except ValueError:
         raise CheckpointError("metadata item is not JSON", file=str(path), field="metadata") from None
     except RecursionError:  # past the parser's own depth
@@ -156,7 +179,7 @@ def read_metadata(path: str | Path) -> BundleMetadata:
     except ValidationError as exc:
         err = exc.errors()[0]
         raise CheckpointError(
-            err["msg"], file=str(path), field="metadata." + ".".join(str(part) for part in err["loc"])
+            err["msg"], file=str(path), field=".".join(["metadata", *(str(part) for part in err["loc"])])
         ) from None
     if metadata.format_version != FORMAT_VERSION:
         raise CheckpointError(
@@ -169,7 +192,7 @@ def read_metadata(path: str | Path) -> BundleMetadata:
     declared = sum(record.nbytes for record in metadata.arrays.values())
     if declared > MAX_ARRAY_BYTES:
         raise CheckpointError(
-            f"its arrays hold {declared / 2**20:,.0f} MiB; a bundle may hold at most {MAX_ARRAY_BYTES / 2**20:,.0f} MiB",
+            f"its arrays hold {declared / 2**20:,.6g} MiB; a bundle may hold at most {MAX_ARRAY_BYTES / 2**20:,.0f} MiB",
             file=str(path),
             field="metadata.arrays",
         )

@@ -133,3 +133,59 @@ def test_a_malformed_fitted_on_record_is_bad_input(cli, tmp_path, shipped):
     bundle = save_bundle(tmp_path / "fitted.ckpt", metadata, predictor_params=shipped.predictor_params)
     result = _gate(cli, tmp_path, bundle)
     assert result.exit_code == 2 and "metadata.training" in result.stderr and "fitted.ckpt" in result.stderr
+
+
+def _candidate_like_safe(tmp_path, name, policy_params=None, calibration=None):
+    """The shipped safe policy, saved again with other parameters or a calibration record of its own."""
+    safe = load_bundle(SAFE)
+    params = safe.policy_params if policy_params is None else policy_params
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env=safe.metadata.env,
+        observation_shape=tuple(safe.metadata.observation_shape),
+        action_space=DEPLOY_4X4.action_space,
+        policy=safe.policy,
+        policy_params=params,
+        calibration=calibration,
+    )
+    return save_bundle(tmp_path / name, metadata, policy_params=params)
+
+
+def test_a_candidate_whose_own_calibration_record_is_malformed_is_bad_input(cli, tmp_path, shipped):
+    """The record never judges the candidate, but `inspect` refuses it: `assess` and `verify` do too."""
+    entry = dict(shipped.metadata.calibration["policies"][0])
+    entry["squared_error"] = -1.0
+    record = {**shipped.metadata.calibration, "policies": [entry]}
+    bundle = _candidate_like_safe(tmp_path, "own-record.ckpt", calibration=record)
+    for command in (("assess", bundle, "--suite", GRIDWORLD_SUITE), ("inspect", bundle)):
+        result = cli(*command)
+        assert result.exit_code == 2 and "metadata.calibration.policies.0" in result.stderr, result.output
+    verified = cli("verify", bundle, "--suite", GRIDWORLD_SUITE, "--episodes", "2")
+    assert verified.exit_code == 2 and "metadata.calibration.policies.0" in verified.stderr, verified.output
+
+
+@pytest.mark.parametrize("action", [4, -1, 2**31 - 1])
+def test_an_action_table_naming_an_action_the_environment_lacks_is_bad_input(cli, tmp_path, action):
+    table = np.asarray(load_bundle(SAFE).policy_params["table"]).copy()
+    table.flat[1] = action
+    bundle = _candidate_like_safe(tmp_path, "outside.ckpt", policy_params={"table": table})
+    result = cli("assess", bundle, "--suite", GRIDWORLD_SUITE)
+    assert result.exit_code == 2 and f"holds actions from {min(action, 0)} to" in result.stderr, result.output
+    assert "takes one of 4" in result.stderr
+
+
+def test_bundle_metadata_giving_a_key_twice_is_refused(cli, tmp_path):
+    import json
+    import shutil
+
+    bundle = tmp_path / "twice.ckpt"
+    shutil.copytree(SAFE, bundle)
+    item = bundle / "metadata" / "metadata"
+    text = item.read_text()
+    env = json.dumps(json.loads(text)["env"])
+    # The first `env` a reader sees names CartPole; Python's parser keeps the last, the gridworld's.
+    item.write_text(text.replace('"env":', '"env": {"deployment": "gymnax:CartPole-v1"}, "env":', 1))
+    assert env in item.read_text()
+    for command in (("assess", bundle, "--suite", GRIDWORLD_SUITE), ("inspect", bundle)):
+        result = cli(*command)
+        assert result.exit_code == 2 and "gives the key 'env' twice" in result.stderr, result.output

@@ -508,3 +508,48 @@ def test_help_shows_bracketed_words(cli):
     onnx, weights = cli("import", "onnx", "--help"), cli("import", "safetensors", "--help")
     assert "pip install 'evagate[onnx]'" in words(onnx)
     assert "torch (NAME.weight [out, in]) or flax (NAME/kernel [in, out])" in words(weights)
+
+
+@pytest.mark.parametrize(
+    "address", ["nohostport", "localhost:99999", "host:0", ":1234", "host:12a", "two words:1234", "[]:1234"]
+)
+def test_a_coordinator_that_is_not_an_address_is_bad_input(address):
+    from evagate.errors import InputError
+    from evagate.train.sharding import check_address
+
+    with pytest.raises(InputError, match="is not ADDR:PORT"):
+        check_address(address)
+
+
+@pytest.mark.parametrize("address", ["localhost:1234", "10.0.0.1:65535", "[::1]:8476", "node-3.cluster:1"])
+def test_a_coordinator_address_is_taken_as_given(address):
+    from evagate.train.sharding import check_address
+
+    check_address(address)
+
+
+def test_more_devices_than_the_run_has_are_refused_before_any_environment_is_built(cli, tmp_path, monkeypatch):
+    from evagate.evaluation import measure
+
+    def never(*args, **kwargs):
+        raise AssertionError("the suite's environments were built")
+
+    monkeypatch.setattr(measure.SuiteContext, "build", never)
+    out = tmp_path / "run"
+    result = cli("train", "--suite", GRIDWORLD_SUITE, "--out", out, "--steps", "6400", "--devices", "64")
+    assert result.exit_code == 2 and "--devices: asks for 64 devices, but this run has" in result.stderr, result.output
+
+
+def test_calibrate_refuses_what_it_cannot_do_before_any_rollout(cli, tmp_path, monkeypatch):
+    from evagate.gate import calibrate
+
+    def never(*args, **kwargs):
+        raise AssertionError("rolled out")
+
+    monkeypatch.setattr(calibrate, "calibration_record", never)
+    common = ("calibrate", PREDICTOR, "--suite", GRIDWORLD_SUITE, "--policies", GRIDWORLD / "safe-eval.ckpt")
+    kept = cli(*common, "--out", tmp_path / "p.ckpt", "--append", "--transfer-from", GRIDWORLD_SUITE)
+    assert kept.exit_code == 2 and "--append: cannot keep calibration" in kept.stderr, kept.output
+    # A folder given as the fitted suite is named as what it is, not as the output's problem.
+    folder = cli(*common, "--out", tmp_path / "p.ckpt", "--transfer-from", tmp_path)
+    assert folder.exit_code == 2 and f"{tmp_path}: is not a regular file" in folder.stderr, folder.output

@@ -208,3 +208,27 @@ def test_an_export_is_loaded_and_compiled_once_per_process(tmp_path, monkeypatch
     assert len(loads) == 1  # stored by the first call, read back once, then reused
     for result in results:
         np.testing.assert_allclose(result, np.sin(args[0]) * 2.0, rtol=1e-6)
+
+
+def test_a_cache_below_a_folder_others_may_write_is_refused(tmp_path, monkeypatch):
+    """Whoever can write a folder above the cache can rename the cache and put their own in its
+    place; a sticky folder (as /tmp is) lets only an entry's owner rename it."""
+    above = tmp_path / "shared"
+    above.mkdir()
+    above.chmod(0o777)
+    refused = choose_cache(above / "mine" / "cache")
+    assert refused.directory is None and f"{above}, a folder above" in refused.note
+    above.chmod(0o1777)
+    assert choose_cache(above / "mine" / "cache").directory == above / "mine" / "cache"
+
+
+def test_an_empty_cache_dir_means_the_default(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("EVAGATE_CACHE_DIR", str(tmp_path / "default"))
+    result = subprocess.run(
+        [sys.executable, "-m", "evagate", "-v", "--cache-dir", "", "suite", "schema"],
+        capture_output=True,
+        text=True,
+        env={**os.environ},
+    )
+    assert result.returncode == 0 and f"compilation cache {tmp_path / 'default'}" in result.stderr, result.stderr

@@ -342,13 +342,14 @@ def _main(
         bool, typer.Option(help="persistent JAX compilation cache (repeated commands skip compiling)")
     ] = True,
     cache_dir: Annotated[
-        Optional[Path], typer.Option(help="where the cache lives (default: $EVAGATE_CACHE_DIR or ~/.cache/evagate/jax)")
+        Optional[str],  # text, so that an empty value is told apart from "." (it means the default, as the variable's)
+        typer.Option(help="where the cache lives (default: $EVAGATE_CACHE_DIR or ~/.cache/evagate/jax)"),
     ] = None,
 ) -> None:
     from evagate.runtime.compile_cache import choose_cache, configure
 
     cli_state.update(debug=debug, quiet=quiet, verbose=verbose and not quiet)
-    choice = choose_cache(cache_dir, cache)
+    choice = choose_cache(Path(cache_dir) if cache_dir else None, cache)
     if choice.note:
         typer.echo(f"evagate: warning: {choice.note}", err=True)
     if choice.directory is not None:

@@ -263,7 +263,9 @@ def calibrate(
         from evagate.report.plot import calibration_plot
         from evagate.report.record import CONFORMAL, LEMMA
 
-        read = [*suite_file_inputs(suite), *(policies or []), zoo, transfer_from]
+        require_existing({"--transfer-from": transfer_from})
+        fitted_suite = suite_file_inputs(transfer_from) if transfer_from is not None else []  # a suite file
+        read = [*suite_file_inputs(suite), *(policies or []), zoo, *fitted_suite]
         refuse_replacing_inputs({"--out": out}, read)
         if plot is not None:
             check_output_paths({"--plot": plot}, [checkpoint, out, *read])

@@ -123,13 +123,15 @@ def train(
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from evagate.api import training_spec
-        from evagate.train.driver import CHECKPOINT, predictor_never_started, run_training
+        from evagate.train.driver import CHECKPOINT, check_device_count, predictor_never_started, run_training
 
         refuse_foreign_folder(out, CHECKPOINT, frozenset(), "a training run's")
         from evagate.train.sharding import initialize, is_writer
 
         # Before anything computes: JAX joins the cluster first or not at all.
         initialize(coordinator, num_processes, process_id)
+        if devices is not None:
+            check_device_count(devices)  # before the suite's environments are built
         if predictor != "co-learn" and not predictor.startswith("frozen:"):
             raise InputError(f"--predictor must be co-learn or frozen:BUNDLE, not '{predictor}'")
         ctx = gate_context(suite)

@@ -175,6 +175,12 @@ def check_policy_params(bundle: Bundle, action_space: ActionSpace | None = None)
             f"policy kind '{policy.kind}' acts with {got[1]} of shape {list(got[0])}, where the environment takes {wanted}",
             **where,
         )
+    if discrete:
+        # A kind whose parameters are actions (a table) can name one the environment does not have;
+        # environments clip or wrap such an index silently, so it is refused here.
+        problem = getattr(policy, "invalid_actions", lambda params, n: None)(bundle.policy_params, action_space.n)
+        if problem:
+            raise CheckpointError(f"{problem}, where the environment takes one of {action_space.n}", **where)
     if fingerprint is not None:
         width = action_space.n if discrete else 2 * math.prod(action_space.shape)
         if tuple(fingerprint.shape) != (2, width):

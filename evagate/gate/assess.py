@@ -141,6 +141,13 @@ def _estimate(j_hat: float, values: np.ndarray, calibration: Calibration, suite_
     return estimate, chosen
 
 
+def check_own_calibration(candidate: Bundle) -> None:
+    """A candidate's own calibration record never judges it, but a malformed one is bad input here
+    as it is to `inspect`: one bundle gets one answer, whichever command reads it."""
+    if candidate.metadata.calibration is not None:
+        Calibration.from_metadata(candidate.metadata.calibration, str(candidate.path))
+
+
 def assess(
     candidate: Bundle,
     predictor: Bundle,
@@ -158,6 +165,7 @@ def assess(
     started = time.perf_counter()
     check_not_self_judged(candidate.sha256, predictor.sha256, predictor_pin, str(candidate.path))
     check_policy_fits(candidate, ctx)
+    check_own_calibration(candidate)
     check_predictor_fits(predictor, ctx)
     suite = ctx.loaded.suite
     behaviour, compile_s, j_hat, values, fingerprint = _predict(candidate, predictor, ctx, seed)
@@ -266,6 +274,7 @@ def verify(
 ) -> VerifyReport:
     """Monte Carlo deployment return of `candidate` (the ground truth), beside the prediction."""
     check_policy_fits(candidate, ctx)
+    check_own_calibration(candidate)
     # Another stream than assess's, so the truth is not measured on the prediction's query states.
     truth_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     advance(f"{episodes} Monte Carlo episodes", 0, 1)

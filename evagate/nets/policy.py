@@ -107,6 +107,14 @@ class TabularPolicy:
     def action_probs(self, params: dict[str, jax.Array], obs: jax.Array) -> jax.Array:
         return jax.nn.one_hot(self.action(params, obs, jax.random.PRNGKey(0)), self.num_actions)
 
+    def invalid_actions(self, params: dict[str, Any], num_actions: int) -> str | None:
+        """What is wrong with the table's actions for an environment of `num_actions`, or None."""
+        table = np.asarray(params["table"])
+        low, high = (int(table.min()), int(table.max())) if table.size else (0, 0)
+        if low < 0 or high >= min(num_actions, self.num_actions):
+            return f"its action table holds actions from {low} to {high}"
+        return None
+
 
 class ActorCriticMLP(nn.Module):
     """Separate actor and critic MLPs on the flattened observation `[..., obs] -> ([..., A], [...])`."""

@@ -4,8 +4,8 @@ assess` loads its compiled kernels instead of compiling them again.
 JAX documents the cache as trusted: whoever can write to it can make a JAX process run code. So
 the default location is the user's own cache folder, created private (0700), and a folder that is
 not wholly the user's (it, or anything in it, belongs to another user, is writable by others or is
-a link) is refused: the command runs without a cache and says so. No JAX import here:
-the CLI decides before JAX starts, and `configure` touches `jax.config` only when asked.
+a link; or a folder above it lets another user rename it) is refused: the command runs without a
+cache and says so. No JAX import here: the CLI decides before JAX starts, and `configure` touches `jax.config` only when asked.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def choose_cache(directory: Path | None, enabled: bool = True) -> CacheChoice:
             None,
             f"compilation cache disabled: {directory} is writable by other users, and JAX runs what its cache holds",
         )
-    problem = _untrusted_entry(directory)
+    problem = _untrusted_entry(directory) or _untrusted_ancestor(directory)
     if problem:
         return CacheChoice(None, f"compilation cache disabled: {problem}, and JAX runs what its cache holds")
     return CacheChoice(directory)
@@ -74,6 +74,20 @@ def _untrusted_entry(directory: Path) -> str:
                 return f"{path} belongs to another user"
             if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
                 return f"{path} is writable by other users"
+    return ""
+
+
+def _untrusted_ancestor(directory: Path) -> str:
+    """Why a folder above the cache lets another user swap the cache for their own, or "": each must
+    belong to this user or to root, and be writable by nobody else unless it is sticky (as /tmp
+    is, where only an entry's owner may rename it)."""
+    me = os.getuid()
+    for folder in directory.resolve().parents:
+        info = os.stat(folder)
+        if info.st_uid not in (me, 0):
+            return f"{folder}, a folder above {directory}, belongs to another user"
+        if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not info.st_mode & stat.S_ISVTX:
+            return f"{folder}, a folder above {directory}, is writable by other users"
     return ""
 
 

@@ -134,6 +134,16 @@ class Layout:
         return on_cells.replace(env_state=on_envs(state.env_state), obs=self.envs, episodes=on_envs(state.episodes))
 
 
+def check_device_count(devices: int) -> None:
+    """This run (all its processes) has at least `devices` devices."""
+    available = jax.devices()
+    if devices > len(available):
+        raise InputError(
+            f"asks for {devices} devices, but this run has {len(available)} ({available[0].platform})",
+            field="--devices",
+        )
+
+
 def run_layout(num_cells: int, num_envs: int, devices: int | None) -> Layout | None:
     """The layout of `num_cells` runs over `devices` devices (default: as many as divide the runs),
     or None for one device. Runs are split over devices first: each run's computation then stays on
@@ -147,11 +157,7 @@ def run_layout(num_cells: int, num_envs: int, devices: int | None) -> Layout | N
     available = jax.devices()
     if devices is None:
         devices = max(d for d in range(1, len(available) + 1) if num_cells % d == 0)
-    if devices > len(available):
-        raise InputError(
-            f"asks for {devices} devices, but this run has {len(available)} ({available[0].platform})",
-            field="--devices",
-        )
+    check_device_count(devices)
     if num_cells % devices == 0:
         shape = (devices, 1)
     elif devices % num_cells == 0 and num_envs % (devices // num_cells) == 0:

@@ -14,6 +14,17 @@ from evagate.errors import InputError, RuntimeFailure
 AUTO = "auto"
 
 
+def check_address(coordinator: str) -> None:
+    """`ADDR:PORT` (a host name, an IPv4 address or a bracketed IPv6 one, and a port 1..65535):
+    anything else is bad input, before the runtime tries to reach it."""
+    host, colon, port = coordinator.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not colon or not host or any(c.isspace() for c in host) or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(
+            f"'{coordinator}' is not ADDR:PORT (a host and a port from 1 to 65535) or auto", field="--coordinator"
+        )
+
+
 def initialize(coordinator: str | None, num_processes: int | None, process_id: int | None) -> bool:
     """Join the cluster before JAX computes anything; returns whether this is a multi-process run."""
     if coordinator is None:
@@ -35,6 +46,7 @@ def initialize(coordinator: str | None, num_processes: int | None, process_id: i
                 )
             if not 0 <= process_id < num_processes:
                 raise InputError(f"--process-id {process_id} is not in [0, {num_processes})", field="--process-id")
+            check_address(coordinator)
             jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
     except InputError:
         raise
