@@ -39,7 +39,7 @@ from evagate.bundle_metadata import (  # noqa: F401  (re-exported: the bundle's 
 )
 from evagate.envs.base import ActionSpace
 from evagate.errors import CheckpointError, InputError
-from evagate.nets.kinds import KindFailedToLoad, KindNotInstalled, policy_from_config
+from evagate.nets.kinds import ConfigFieldError, KindFailedToLoad, KindNotInstalled, policy_from_config
 from evagate.nets.policy import Policy
 from evagate.nets.predictor import Predictor, predictor_from_config
 from evagate.runtime.atomic import exclusive_lock, hidden_sibling, swap_into_place
@@ -344,6 +344,8 @@ def load_bundle(path: str | Path) -> Bundle:
             ) from None
         except KindFailedToLoad as failed:
             raise CheckpointError(str(failed), file=str(path), field=f"metadata.{field}.kind") from None
+        except ConfigFieldError as wrong:
+            raise CheckpointError(str(wrong), file=str(path), field=f"metadata.{field}.config.{wrong.name}") from None
         except (KeyError, TypeError, ValueError):
             raise CheckpointError(
                 f"unknown {field} kind '{spec.kind}' or configuration", file=str(path), field=f"metadata.{field}"

@@ -189,3 +189,24 @@ def test_bundle_metadata_giving_a_key_twice_is_refused(cli, tmp_path):
     for command in (("assess", bundle, "--suite", GRIDWORLD_SUITE), ("inspect", bundle)):
         result = cli(*command)
         assert result.exit_code == 2 and "gives the key 'env' twice" in result.stderr, result.output
+
+
+@pytest.mark.parametrize("value", [float("nan"), 4.0, "4", True, None])
+def test_a_policy_config_field_of_another_type_is_named(cli, tmp_path, value):
+    import json
+    import shutil
+
+    from evagate.bundle_metadata import BundleMetadata, content_sha256
+
+    bundle = tmp_path / "config.ckpt"
+    shutil.copytree(SAFE, bundle)
+    item = bundle / "metadata" / "metadata"
+    data = json.loads(item.read_text())
+    data["policy"]["config"]["num_actions"] = value
+    metadata = BundleMetadata.model_validate(data)
+    data["content_sha256"] = content_sha256(metadata)  # as a hostile author would recompute it
+    item.write_text(json.dumps(data, allow_nan=True))
+    result = cli("assess", bundle, "--suite", GRIDWORLD_SUITE)
+    assert result.exit_code == 2 and "metadata.policy.config.num_actions: must be an integer" in result.stderr, (
+        result.output
+    )

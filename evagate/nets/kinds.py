@@ -125,13 +125,54 @@ def plugin_kind(kind: str) -> Any:
     raise KindNotInstalled(kind)
 
 
+class ConfigFieldError(ValueError):
+    """A built-in kind's config field holds a value of another type than the kind declares."""
+
+    def __init__(self, name: str, message: str) -> None:
+        super().__init__(message)
+        self.name = name
+
+
+def check_config_fields(network: Any) -> None:
+    """Each field of a built-in kind holds the type it declares (an int, not a float, a bool or
+    NaN; a finite float; a tuple of ints): the dataclass itself checks nothing, and a wrong type
+    fails later inside a computation with a message that names no field."""
+    import dataclasses
+    import math
+    import typing
+
+    if not dataclasses.is_dataclass(network):
+        return
+    hints = typing.get_type_hints(type(network))
+    is_int = lambda value: isinstance(value, int) and not isinstance(value, bool)  # noqa: E731
+    for field in dataclasses.fields(network):
+        value, hint = getattr(network, field.name), hints.get(field.name)
+        if hint is int:
+            ok, wanted = is_int(value), "an integer"
+        elif hint is float:
+            ok = (is_int(value) or isinstance(value, float)) and math.isfinite(value)
+            wanted = "a finite number"
+        elif hint is bool:
+            ok, wanted = isinstance(value, bool), "true or false"
+        elif hint is str:
+            ok, wanted = isinstance(value, str), "a string"
+        elif typing.get_origin(hint) is tuple and typing.get_args(hint)[:1] == (int,):
+            ok, wanted = isinstance(value, tuple) and all(map(is_int, value)), "a list of integers"
+        else:
+            continue
+        if not ok:
+            raise ConfigFieldError(field.name, f"must be {wanted}, not {value!r:.40}")
+
+
 def policy_from_config(kind: str, config: dict[str, Any]) -> Policy:
     """Rebuild a policy from its metadata. Raises KeyError / TypeError / ValueError on an unknown
     kind or config (`KindNotInstalled` for a plugin kind whose package is missing)."""
     if "weights_in_params" in config:  # a compiled kernel's form (`shared_kernel_form`), never stored
         raise TypeError("weights_in_params is not a field a bundle may set")
     if kind in POLICY_KINDS:
-        return POLICY_KINDS[kind](**config)
+        policy = POLICY_KINDS[kind](**config)
+        check_config_fields(policy)
+        return policy
     if "/" in kind:
         return plugin_kind(kind)(**config)
     raise KeyError(kind)
