@@ -65,7 +65,7 @@ def refused(result, field, words=""):
 @pytest.mark.parametrize(
     "change, field, words",
     [
-        (set_config("cols", [[4], [4]]), "metadata.policy", "configuration"),  # unhashable: compiled-function caches
+        (set_config("cols", [[4], [4]]), "metadata.policy.config.cols", "must be an integer"),  # unhashable too
         (set_config("kind", "categorical-mlp"), "metadata.policy.config", "may not set 'kind'"),
         (lambda d: d["policy"].update(kind="k" * 100_000), "metadata.policy.kind", "pattern"),
         (lambda d: d.setdefault("training", {}).update(x=nested(900)), "metadata", "deeper than 64"),
@@ -81,7 +81,7 @@ def refused(result, field, words=""):
         # 2^31 - 1 actions would allocate gigabytes per state
         (set_config("num_actions", 5), "policy", "action distribution of shape [5] per state"),
         (set_config("num_actions", 2**31 - 1), "policy", "action distribution of shape [2147483647] per state"),
-        (set_config("num_actions", 4.5), "policy", "or config do not fit policy kind"),
+        (set_config("num_actions", 4.5), "metadata.policy.config.num_actions", "must be an integer, not 4.5"),
     ],
 )
 def test_a_hostile_gridworld_candidate_is_bad_input(cli, tmp_path, change, field, words):
