@@ -91,10 +91,10 @@ def main() -> None:
     steps = lambda n: str(max(int(n * scale), 6400))  # noqa: E731 - one A2C batch at least
     # The full run remakes the shipped suites' start states; a quick one works on copies of the
     # suites under runs/, so the shipped suites and the gates pinned to them stay as they are.
-    sim, real = quick_suites(runs) if args.quick else (SIM, REAL)
+    sim_suite, real_suite = quick_suites(runs) if args.quick else (SIM, REAL)
 
     # 1. Start states (the MinAtar suites' recipe, suites/README.md).
-    states = Path(sim).parent / "cartpole.states.npz"
+    states = Path(sim_suite).parent / "cartpole.states.npz"
     base, sampled = runs / "base" / "seed-0.ckpt", runs / "states.done"
     if not (ROOT / sampled).exists():
         if not (ROOT / base).exists():
@@ -122,7 +122,7 @@ def main() -> None:
             [
                 "train",
                 "--suite",
-                sim,
+                sim_suite,
                 "--out",
                 str(runs / "base"),
                 "--beta",
@@ -164,7 +164,7 @@ def main() -> None:
     # 2. The pair and a standard A2C policy, in the simulator.
     eva, a2c = runs / "eva" / "seed-0.ckpt", runs / "a2c" / "seed-1.ckpt"
     run(
-        ["train", "--suite", sim, "--out", str(runs / "eva"), "--beta", "0.01", "--steps", steps(1_500_000)],
+        ["train", "--suite", sim_suite, "--out", str(runs / "eva"), "--beta", "0.01", "--steps", steps(1_500_000)],
         creates=eva,
         log=recipe,
     )
@@ -172,7 +172,7 @@ def main() -> None:
         [
             "train",
             "--suite",
-            sim,
+            sim_suite,
             "--out",
             str(runs / "a2c"),
             "--beta",
@@ -196,7 +196,7 @@ def main() -> None:
             [
                 "train",
                 "--suite",
-                sim,
+                sim_suite,
                 "--out",
                 str(out),
                 "--beta",
@@ -219,7 +219,7 @@ def main() -> None:
             [
                 "train",
                 "--suite",
-                sim,
+                sim_suite,
                 "--out",
                 str(path.parent),
                 "--beta",
@@ -240,9 +240,9 @@ def main() -> None:
             "calibrate",
             str(eva),
             "--suite",
-            real,
+            real_suite,
             "--transfer-from",
-            sim,
+            sim_suite,
             "--policies",
             *map(str, pool),
             "--out",
@@ -264,21 +264,21 @@ def main() -> None:
     for label, path in candidates.items():
         tag = path.parent.name + "-" + path.stem
         gate = report_of(
-            ["assess", str(path), "--suite", real, "--predictor", str(calibrated)], runs / f"assess-{tag}.json"
+            ["assess", str(path), "--suite", real_suite, "--predictor", str(calibrated)], runs / f"assess-{tag}.json"
         )
         real = report_of(
-            ["verify", str(path), "--suite", real, "--episodes", "1000", "--predictor", str(calibrated)],
+            ["verify", str(path), "--suite", real_suite, "--episodes", "1000", "--predictor", str(calibrated)],
             runs / f"verify-real-{tag}.json",
         )
         sim = report_of(
-            ["verify", str(path), "--suite", sim, "--episodes", "1000", "--predictor", str(eva)],
+            ["verify", str(path), "--suite", sim_suite, "--episodes", "1000", "--predictor", str(eva)],
             runs / f"verify-sim-{tag}.json",
         )
         rows.append((label, gate, real, sim))
     recipe += [
-        f"evagate assess CANDIDATE --suite {real} --predictor {calibrated}",
-        f"evagate verify CANDIDATE --suite {real} --episodes 1000 --predictor {calibrated}",
-        f"evagate verify CANDIDATE --suite {sim} --episodes 1000 --predictor {eva}",
+        f"evagate assess CANDIDATE --suite {real_suite} --predictor {calibrated}",
+        f"evagate verify CANDIDATE --suite {real_suite} --episodes 1000 --predictor {calibrated}",
+        f"evagate verify CANDIDATE --suite {sim_suite} --episodes 1000 --predictor {eva}",
     ]
 
     calibration = json.loads(
@@ -320,7 +320,7 @@ def main() -> None:
         )
     lines += [
         "",
-        f"Gate: suite `{real}`, threshold {rows[0][1]['gate']['threshold']}, rule "
+        f"Gate: suite `{real_suite}`, threshold {rows[0][1]['gate']['threshold']}, rule "
         f"{rows[0][1]['gate']['rule']}, interval {rows[0][1]['gate']['interval']}; J is the discounted "
         "return (gamma 0.99) over 500 steps, from 1000 Monte Carlo episodes.",
     ]

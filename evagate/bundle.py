@@ -370,6 +370,15 @@ def load_bundle(path: str | Path) -> Bundle:
     )
 
 
+def _plain(value: Any) -> Any:
+    """A numpy scalar (or a tuple or list of them) as the Python number JSON gives back."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (tuple, list)):
+        return type(value)(_plain(item) for item in value)
+    return value
+
+
 def from_params(
     kind: str,
     config: dict[str, Any],
@@ -392,8 +401,11 @@ def from_params(
     from evagate.envs.registry import make_env
 
     where = {"file": str(out)}
+    config = {name: _plain(value) for name, value in config.items()}  # numpy scalars, as JSON will hold them
     try:
         policy = policy_from_config(kind, config)
+    except ConfigFieldError as wrong:
+        raise InputError(str(wrong), **where, field=f"config.{wrong.name}") from None
     except KindNotInstalled as missing:
         raise InputError(
             f"policy kind '{kind}' is not installed (pip install {missing.distribution})", **where

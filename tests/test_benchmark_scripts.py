@@ -70,3 +70,40 @@ def test_bad_continuous_control_flags_are_usage_errors(monkeypatch, capsys, flag
     with pytest.raises(SystemExit) as refused:
         continuous_control.main()
     assert refused.value.code == 2 and "error:" in capsys.readouterr().err
+
+
+def test_a_quick_sim_to_real_run_passes_every_command_text_and_writes_its_table_under_runs(tmp_path, monkeypatch):
+    """The whole recipe with each evagate command recorded, not run: every argument is text, every
+    suite named is a copy under runs/, and the table goes to runs/."""
+    import json
+    import types
+
+    for name in ("cartpole.yaml", "cartpole-real.yaml"):
+        (tmp_path / "suites").mkdir(exist_ok=True)
+        shutil.copy(ROOT / "suites" / name, tmp_path / "suites" / name)
+    monkeypatch.setattr(sim_to_real, "ROOT", tmp_path)
+    commands = []
+    monkeypatch.setattr(sim_to_real, "run", lambda args, creates=None, log=None, check=True: commands.append(args))
+    interval = {"lower": 1.0, "upper": 2.0}
+    record = {
+        "estimate": {"j_hat": 1.5, "lemma": interval, "conformal": interval},
+        "verdict": "FAIL",
+        "exit_code": 1,
+        "criteria": [],
+        "j_mc": 1.0,
+        "j_mc_se": 0.1,
+        "covered": True,
+        "gate": {"threshold": 40.0, "rule": "lower-bound", "interval": "lemma-3.2"},
+    }
+    monkeypatch.setattr(sim_to_real, "report_of", lambda args, json_path: commands.append(args) or record)
+    entry = {"value": 1.0, "predicted": 1.2}
+    inspected = json.dumps({"calibration": {"policies": [entry]}})
+    monkeypatch.setattr(
+        sim_to_real, "subprocess", types.SimpleNamespace(run=lambda *a, **k: types.SimpleNamespace(stdout=inspected))
+    )
+    monkeypatch.setattr(sys, "argv", ["sim_to_real.py", "--quick"])
+    sim_to_real.main()
+    assert all(isinstance(arg, str) for args in commands for arg in args)
+    suites = {args[args.index("--suite") + 1] for args in commands if "--suite" in args}
+    assert suites == {f"runs/sim-to-real-quick/suites/{name}" for name in ("cartpole.yaml", "cartpole-real.yaml")}
+    assert (tmp_path / "runs" / "sim-to-real-quick" / "sim-to-real.md").is_file()

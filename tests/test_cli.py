@@ -511,7 +511,9 @@ def test_help_shows_bracketed_words(cli):
 
 
 @pytest.mark.parametrize(
-    "address", ["nohostport", "localhost:99999", "host:0", ":1234", "host:12a", "two words:1234", "[]:1234"]
+    "address",
+    ["nohostport", "localhost:99999", "host:0", ":1234", "host:12a", "two words:1234", "[]:1234", "h:²", "h:١٢٣٤"]
+    + ["fe80::1", "[::1", "host:x:1"],
 )
 def test_a_coordinator_that_is_not_an_address_is_bad_input(address):
     from evagate.errors import InputError
@@ -521,7 +523,9 @@ def test_a_coordinator_that_is_not_an_address_is_bad_input(address):
         check_address(address)
 
 
-@pytest.mark.parametrize("address", ["localhost:1234", "10.0.0.1:65535", "[::1]:8476", "node-3.cluster:1"])
+@pytest.mark.parametrize(
+    "address", ["localhost:1234", "10.0.0.1:65535", "[::1]:8476", "node-3.cluster:1", "[fe80::1%eth0]:99"]
+)
 def test_a_coordinator_address_is_taken_as_given(address):
     from evagate.train.sharding import check_address
 

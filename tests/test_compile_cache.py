@@ -220,6 +220,19 @@ def test_a_cache_below_a_folder_others_may_write_is_refused(tmp_path, monkeypatc
     assert refused.directory is None and f"{above}, a folder above" in refused.note
     above.chmod(0o1777)
     assert choose_cache(above / "mine" / "cache").directory == above / "mine" / "cache"
+    above.chmod(0o775)  # its group may write it: a user's own folders are so under umask 002
+    assert choose_cache(above / "mine" / "cache").directory == above / "mine" / "cache"
+
+
+def test_the_folders_a_cache_needs_are_made_private_whatever_the_umask(tmp_path):
+    old = os.umask(0o002)
+    try:
+        made = choose_cache(tmp_path / "xdg" / "evagate" / "jax")
+    finally:
+        os.umask(old)
+    assert made.directory == tmp_path / "xdg" / "evagate" / "jax", made.note
+    for level in (tmp_path / "xdg", tmp_path / "xdg" / "evagate", made.directory):
+        assert level.stat().st_mode & 0o777 == 0o700
 
 
 def test_an_empty_cache_dir_means_the_default(tmp_path, monkeypatch):

@@ -368,7 +368,21 @@ def test_from_params_builds_a_bundle_in_one_call_and_refuses_a_wrong_layout(tmp_
         )
     with pytest.raises(InputError, match="is not installed"):
         from_params("nobody/kind", {}, {}, env="gymnax:CartPole-v1", out=tmp_path / "d.ckpt")
-    assert not any((tmp_path / name).exists() for name in ("b.ckpt", "c.ckpt", "d.ckpt"))
+    with pytest.raises(InputError, match="must be a list of integers") as refused:
+        from_params(
+            "layered-categorical",
+            {**config, "observation_shape": [4.5]},
+            params,
+            env="gymnax:CartPole-v1",
+            out=tmp_path / "e.ckpt",
+        )
+    assert refused.value.field == "config.observation_shape"
+    assert not any((tmp_path / name).exists() for name in ("b.ckpt", "c.ckpt", "d.ckpt", "e.ckpt"))
+    # numpy's integers are the numbers JSON gives back
+    numpy_config = {**config, "observation_shape": np.asarray([4]), "sizes": [np.int64(8), np.int32(2)]}
+    numpy_config["observation_shape"] = tuple(numpy_config["observation_shape"])
+    same = from_params("layered-categorical", numpy_config, params, env="gymnax:CartPole-v1", out=tmp_path / "f.ckpt")
+    assert same.policy == bundle.policy
 
 
 def test_a_hand_made_onnx_bundle_is_checked_on_load_as_on_import(cli, tmp_path):

@@ -57,6 +57,11 @@ def test_long_names_fit_until_the_file_system_refuses_them(cli, tmp_path):
     assert missing.exit_code == 2 and "CHECKPOINT: holds a name of 305 bytes" in _one_error_line(missing)
     baseline = _assess(cli, RISKY, options=("--baseline", tmp_path / ("B" * 300 + ".ckpt")))
     assert baseline.exit_code == 2 and "--baseline" in _one_error_line(baseline)
+    deep = tmp_path.joinpath(*["D" * 250] * 17)  # each name fits, the whole path does not
+    for option, path in (("--json", deep / "x.json"), ("--report-dir", deep), ("--history", deep / "h.jsonl")):
+        result = _assess(cli, RISKY, options=(option, path))
+        assert result.exit_code == 2 and f"{option}: is " in _one_error_line(result), result.output
+        assert "bytes long; a path has fewer than 4096" in result.stderr
 
 
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
@@ -115,12 +120,32 @@ def test_a_report_folder_holds_this_run_alone(cli, tmp_path):
     assert not [name for name in os.listdir(tmp_path) if name.startswith(".")]  # no staging left
 
 
+def test_a_report_folder_is_rewritten_in_place_and_keeps_what_is_not_its_own(cli, tmp_path):
+    """The folder itself stays (it may be a mount point, as a container's artifact folder is);
+    another view of the run, or a record of another command, inside it is refused, not deleted."""
+    folder = tmp_path / "reports"
+    assert _assess(cli, SAFE, RISKY, options=("--report-dir", folder)).exit_code == 1
+    inode = folder.stat().st_ino
+    assert _assess(cli, SAFE, options=("--report-dir", folder)).exit_code == 0
+    assert folder.stat().st_ino == inode and sorted(os.listdir(folder)) == ["safe-eval.json", "summary.md"]
+    inside = _assess(cli, SAFE, options=("--report-dir", folder, "--json", folder / "all.json"))
+    assert inside.exit_code == 2 and "--json: is inside --report-dir" in _one_error_line(inside)
+    assert sorted(os.listdir(folder)) == ["safe-eval.json", "summary.md"]
+    verified = cli("verify", SAFE, "--suite", GRIDWORLD_SUITE, "--episodes", "2", "--json", folder / "truth.json")
+    assert verified.exit_code == 0, verified.output
+    refused = _assess(cli, SAFE, options=("--report-dir", folder))
+    assert refused.exit_code == 2 and "(truth.json)" in _one_error_line(refused)
+    assert (folder / "truth.json").is_file()
+
+
 def test_a_report_folder_that_is_not_one_is_refused_and_a_refused_run_makes_none(cli, tmp_path):
     notes = tmp_path / "notes"
     notes.mkdir()
     (notes / "todo.txt").write_text("mine\n")
     result = _assess(cli, SAFE, options=("--report-dir", notes))
-    assert result.exit_code == 2 and "holds files that are not gate reports (todo.txt)" in _one_error_line(result)
+    assert result.exit_code == 2 and "holds files that are not candidates' gate reports (todo.txt)" in _one_error_line(
+        result
+    )
     assert (notes / "todo.txt").read_text() == "mine\n"
     fresh = tmp_path / "fresh" / "reports"
     refused = _assess(cli, SAFE, options=("--report-dir", fresh, "--json", tmp_path / "absent" / "x.json"))

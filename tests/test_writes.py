@@ -98,3 +98,18 @@ def test_save_bundle_still_refuses_to_replace_without_overwrite(tmp_path):
 
     with pytest.raises(CheckpointError, match="already exists"):
         save_bundle(path, old.metadata, predictor_params=old.predictor_params)
+
+
+@pytest.mark.parametrize("what", ["a file", "a link to nothing"])
+def test_a_bundle_saved_over_a_file_or_a_link_leaves_nothing_hidden_beside_it(tmp_path, what):
+    import os
+
+    path = tmp_path / "predictor.ckpt"
+    if what == "a file":
+        path.write_text("not a bundle\n")
+    else:
+        os.symlink(tmp_path / "nowhere", path)
+    old = load_bundle(PREDICTOR)
+    save_bundle(path, old.metadata, predictor_params=old.predictor_params, overwrite=True)
+    assert load_bundle(path).sha256 == old.sha256
+    assert sorted(os.listdir(tmp_path)) == ["predictor.ckpt"]

@@ -246,7 +246,7 @@ class ErrorOutputs:
             return
         from evagate.report.ci import error_junit_xml, error_markdown, write_markdown
         from evagate.report.record import ErrorRecord, provenance
-        from evagate.runtime.atomic import replace_folder_atomic
+        from evagate.runtime.atomic import rewrite_folder
 
         record = ErrorRecord(command=self.command, exit_code=code, errors=lines, provenance=provenance(self.seed))
         views: list[tuple[Optional[Path], Callable[[], str]]] = [
@@ -264,7 +264,7 @@ class ErrorOutputs:
             self._attempt(markdown, lambda: write_markdown(summary, markdown, self.step_summary))
         if self.report_dir is not None:
             folder = self.report_dir
-            self._attempt(folder, lambda: replace_folder_atomic(folder, {REPORT_FOLDER_SUMMARY: summary.encode()}))
+            self._attempt(folder, lambda: rewrite_folder(folder, {REPORT_FOLDER_SUMMARY: summary.encode()}))
 
     @staticmethod
     def _attempt(path: Optional[Path], write: Callable[[], None]) -> None:

@@ -35,6 +35,7 @@ from evagate.cli.common import (
 from evagate.cli.paths import (
     check_new_outputs,
     check_output_paths,
+    path_exists,
     refuse_replacing_inputs,
     require_existing,
     to_stdout,
@@ -52,17 +53,28 @@ def report_file_stem(candidate: Path) -> str:
     return name.removesuffix(".ckpt") or name
 
 
-def check_report_folder(folder: Path) -> None:
-    """`--report-dir` is new, or a folder of gate reports (a report folder an earlier run wrote):
-    each run replaces it whole, so a folder holding anything else is refused before any work."""
-    from evagate.report.record import RECORD_KINDS
-
-    if not folder.exists():
+def check_report_folder(folder: Path, outputs: dict[str, Optional[Path]]) -> None:
+    """`--report-dir` is new, or a folder of candidates' gate reports and `summary.md` (one an
+    earlier run wrote): each run rewrites it and removes the reports it no longer holds, so a
+    folder holding anything else, or another output of the run, is refused before any work."""
+    exists = path_exists(folder, "--report-dir")
+    if folder.is_symlink() and not exists:
+        raise InputError("is a link to nothing; give a folder", file=str(folder), field="--report-dir")
+    for option, path in outputs.items():
+        if path is not None and not to_stdout(path) and path.resolve().is_relative_to(folder.resolve()):
+            raise InputError(
+                f"is inside --report-dir {folder}, which each run rewrites; write it elsewhere",
+                file=str(path),
+                field=option,
+            )
+    if not exists:
         return
     if not folder.is_dir():
         raise InputError("is not a folder", file=str(folder), field="--report-dir")
     foreign = []
     for entry in sorted(folder.iterdir()):
+        if entry.name.startswith("."):  # hidden: left alone, as the rewrite leaves it
+            continue
         if entry.name == REPORT_FOLDER_SUMMARY and entry.is_file():
             continue
         record = None
@@ -71,12 +83,13 @@ def check_report_folder(folder: Path) -> None:
                 record = json.loads(entry.read_bytes())
             except ValueError:
                 pass
-        if not (isinstance(record, dict) and "schema_version" in record and str(record.get("kind")) in RECORD_KINDS):
+        if not (isinstance(record, dict) and "schema_version" in record and record.get("kind") == "assess"):
             foreign.append(entry.name)
     if foreign:
         shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         raise InputError(
-            f"holds files that are not gate reports ({shown}); each run replaces the folder, so give a new one",
+            f"holds files that are not candidates' gate reports ({shown}); each run rewrites the folder, "
+            "so give a new one",
             file=str(folder),
             field="--report-dir",
         )
@@ -149,7 +162,7 @@ def assess(
         from evagate.report.ci import markdown_text, step_summary_path, write_markdown
         from evagate.report.history import append_record, check_ledger
         from evagate.report.terminal import render_batch, render_report
-        from evagate.runtime.atomic import replace_folder_atomic
+        from evagate.runtime.atomic import rewrite_folder
         from evagate.suite import load_suite
 
         loaded = load_suite(suite)
@@ -165,7 +178,7 @@ def assess(
         reports["$GITHUB_STEP_SUMMARY"] = step_summary
         in_folder: dict[str, Optional[Path]] = {}
         if report_dir is not None:
-            check_report_folder(report_dir)
+            check_report_folder(report_dir, reports)
             in_folder = {f"--report-dir {name}.json": report_dir / f"{name}.json" for name in names}
             in_folder[f"--report-dir {REPORT_FOLDER_SUMMARY}"] = report_dir / REPORT_FOLDER_SUMMARY
         check_output_paths(reports | in_folder, inputs, make_folders=set(in_folder))
@@ -205,7 +218,7 @@ def assess(
             write_markdown(summary, markdown, step_summary)
         if report_dir is not None:
             files = {f"{report_file_stem(Path(r.checkpoint.path))}.json": r.to_json().encode() for r in batch.reports}
-            replace_folder_atomic(report_dir, files | {REPORT_FOLDER_SUMMARY: batch_markdown(batch).encode()})
+            rewrite_folder(report_dir, files | {REPORT_FOLDER_SUMMARY: batch_markdown(batch).encode()})
         if history is not None:
             append_record(history, record)
         return record.exit_code

@@ -11,6 +11,8 @@ from typing import Optional
 
 from evagate.errors import InputError
 
+MAX_PATH_BYTES = 4096  # a whole path's length on Linux (PATH_MAX), its final NUL included
+
 STDOUT_PATH = "-"  # an output path meaning standard output
 PNG_OUTPUTS = frozenset({"--plot"})  # outputs written as PNG images
 STDOUT_VIEWS = frozenset({"--json", "--junit", "--markdown"})  # the outputs '-' may send to stdout
@@ -37,6 +39,9 @@ def check_path_text(path: Path, option: str) -> None:
         text.encode("utf-8")
     except UnicodeEncodeError:
         raise InputError("is not valid UTF-8; rename it", file=shown_path(path), field=option) from None
+    total = len(os.fsencode(os.path.abspath(text)))
+    if total >= MAX_PATH_BYTES:
+        raise InputError(f"is {total} bytes long; a path has fewer than {MAX_PATH_BYTES}", file=text, field=option)
     long = [part for part in Path(text).parts if len(part.encode()) > MAX_NAME_BYTES]
     if long:
         raise InputError(
@@ -50,9 +55,12 @@ def path_exists(path: Path, option: str) -> bool:
     """`path.exists()`, with a path the system cannot even look up (too long) as bad input."""
     check_path_text(path, option)
     try:
-        return os.path.lexists(path) and path.exists()
-    except OSError as exc:
+        os.stat(path)
+    except (FileNotFoundError, NotADirectoryError):
+        return False
+    except OSError as exc:  # too long, a loop of links, no permission to look
         raise InputError(f"cannot be read ({exc.strerror})", file=str(path), field=option) from None
+    return True
 
 
 def require_existing(paths: dict[str, Optional[Path]]) -> None:

@@ -97,6 +97,14 @@ def exchange(a: Path, b: Path) -> bool:
     raise OSError(code, os.strerror(code), str(b))
 
 
+def _remove(path: Path) -> None:
+    """Remove a folder, a file or a link, whichever `path` is."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
+
+
 def swap_into_place(staging: Path, path: Path) -> None:
     """Put the complete folder (or file) `staging` at `path`, replacing what is there only once the
     new one is whole; the old one is removed."""
@@ -105,29 +113,29 @@ def swap_into_place(staging: Path, path: Path) -> None:
     elif exchange(staging, path):
         # One step: at every instant `path` is the old entry or the new one; the old one now sits at
         # `staging` and goes with it.
-        shutil.rmtree(staging, ignore_errors=True)
+        _remove(staging)
     else:  # no renameat2 here: two renames, with a moment between them without an entry at `path`
         retired = hidden_sibling(path, f"old-{uuid.uuid4().hex[:8]}")
         os.replace(path, retired)
-        os.replace(staging, path)
-        shutil.rmtree(retired, ignore_errors=True)
+        try:
+            os.replace(staging, path)
+        except BaseException:
+            os.replace(retired, path)  # the old entry goes back: the user keeps what they had
+            raise
+        _remove(retired)
 
 
-def replace_folder_atomic(path: str | Path, files: dict[str, bytes]) -> None:
-    """Make `path` a folder holding exactly `files` (name -> bytes), replacing the folder there in
-    one step: a reader sees the last run's folder or this one's, never a mix of the two."""
-    path = Path(path).absolute()
-    if path.is_symlink():  # the folder the link names is replaced; the link stays
-        path = path.resolve()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    staging = hidden_sibling(path, f"tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        staging.mkdir()
-        for name, data in files.items():
-            (staging / name).write_bytes(data)
-        swap_into_place(staging, path)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+def rewrite_folder(path: str | Path, files: dict[str, bytes]) -> None:
+    """Make the folder `path` hold `files` (name -> bytes) and nothing else: each file is written
+    atomically inside it, then the files it held before and does not hold now are removed. The
+    folder itself stays (it may be a mount point or a link), and its hidden entries are left alone."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    for name, data in files.items():
+        write_bytes_atomic(path / name, data)
+    for entry in path.iterdir():
+        if entry.name not in files and not entry.name.startswith(".") and entry.is_file():
+            entry.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager

@@ -38,7 +38,11 @@ def choose_cache(directory: Path | None, enabled: bool = True) -> CacheChoice:
         return CacheChoice(None)
     directory = (directory or default_cache_dir()).expanduser()
     try:
-        directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+        # Each missing level is made private: `mkdir(parents=True)` would give the folders above the
+        # umask's permissions, which the check of the folders above may then refuse.
+        for level in [*reversed(directory.absolute().parents), directory.absolute()]:
+            if not level.exists():
+                level.mkdir(mode=0o700)
         mode = directory.stat().st_mode
     except OSError as exc:
         return CacheChoice(None, f"compilation cache disabled: cannot use {directory} ({exc.strerror})")
@@ -79,15 +83,16 @@ def _untrusted_entry(directory: Path) -> str:
 
 def _untrusted_ancestor(directory: Path) -> str:
     """Why a folder above the cache lets another user swap the cache for their own, or "": each must
-    belong to this user or to root, and be writable by nobody else unless it is sticky (as /tmp
-    is, where only an entry's owner may rename it)."""
+    belong to this user or to root, and be writable by no one outside its group unless it is
+    sticky (as /tmp is, where only an entry's owner may rename it). Its group may write: under
+    the usual private user groups (umask 002) a user's own folders are group-writable."""
     me = os.getuid()
     for folder in directory.resolve().parents:
         info = os.stat(folder)
         if info.st_uid not in (me, 0):
             return f"{folder}, a folder above {directory}, belongs to another user"
-        if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not info.st_mode & stat.S_ISVTX:
-            return f"{folder}, a folder above {directory}, is writable by other users"
+        if info.st_mode & stat.S_IWOTH and not info.st_mode & stat.S_ISVTX:
+            return f"{folder}, a folder above {directory}, is writable by every user"
     return ""
 
 

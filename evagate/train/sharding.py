@@ -7,19 +7,23 @@ On CPU the processes exchange data through gloo. `--coordinator auto` lets
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 from evagate.errors import InputError, RuntimeFailure
 
 AUTO = "auto"
+# A host name or IPv4 address, or an IPv6 address in brackets; then a port, in ASCII digits.
+_ADDRESS = re.compile(
+    r"(?:(?P<name>[A-Za-z0-9_.-]+)|\[(?P<ipv6>[0-9A-Fa-f:.]+(?:%[A-Za-z0-9_.-]+)?)\]):(?P<port>[0-9]{1,5})"
+)
 
 
 def check_address(coordinator: str) -> None:
     """`ADDR:PORT` (a host name, an IPv4 address or a bracketed IPv6 one, and a port 1..65535):
     anything else is bad input, before the runtime tries to reach it."""
-    host, colon, port = coordinator.rpartition(":")
-    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
-    if not colon or not host or any(c.isspace() for c in host) or not port.isdigit() or not 0 < int(port) < 65536:
+    match = _ADDRESS.fullmatch(coordinator)
+    if match is None or not 0 < int(match["port"]) < 65536:
         raise InputError(
             f"'{coordinator}' is not ADDR:PORT (a host and a port from 1 to 65535) or auto", field="--coordinator"
         )
