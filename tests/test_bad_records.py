@@ -92,18 +92,25 @@ def test_a_predictor_with_another_layout_is_bad_input(cli, tmp_path, shipped):
     assert result.exit_code == 2 and "do not fit predictor kind 'linear'" in result.stderr, result.output
 
 
-@pytest.mark.parametrize("params", [{}, {"w": np.zeros((3, 4), np.float32)}])
-def test_a_policy_with_another_kinds_parameters_is_bad_input(cli, tmp_path, params):
-    risky = load_bundle(GRIDWORLD / "risky.ckpt")
+def _candidate_like_safe(tmp_path, name, policy_params=None, calibration=None):
+    """The shipped safe policy, saved again with other parameters or a calibration record of its own."""
+    safe = load_bundle(SAFE)
+    params = safe.policy_params if policy_params is None else policy_params
     metadata = make_metadata(
         bundle_kind="policy",
-        env=risky.metadata.env,
-        observation_shape=tuple(risky.metadata.observation_shape),
+        env=safe.metadata.env,
+        observation_shape=tuple(safe.metadata.observation_shape),
         action_space=DEPLOY_4X4.action_space,
-        policy=risky.policy,
+        policy=safe.policy,
         policy_params=params,
+        calibration=calibration,
     )
-    bundle = save_bundle(tmp_path / "odd.ckpt", metadata, policy_params=params)
+    return save_bundle(tmp_path / name, metadata, policy_params=params)
+
+
+@pytest.mark.parametrize("params", [{}, {"w": np.zeros((3, 4), np.float32)}])
+def test_a_policy_with_another_kinds_parameters_is_bad_input(cli, tmp_path, params):
+    bundle = _candidate_like_safe(tmp_path, "odd.ckpt", policy_params=params)
     result = cli("assess", bundle, "--suite", GRIDWORLD_SUITE)
     assert result.exit_code == 2 and "or config do not fit policy kind 'tabular'" in result.stderr, result.output
 
@@ -133,22 +140,6 @@ def test_a_malformed_fitted_on_record_is_bad_input(cli, tmp_path, shipped):
     bundle = save_bundle(tmp_path / "fitted.ckpt", metadata, predictor_params=shipped.predictor_params)
     result = _gate(cli, tmp_path, bundle)
     assert result.exit_code == 2 and "metadata.training" in result.stderr and "fitted.ckpt" in result.stderr
-
-
-def _candidate_like_safe(tmp_path, name, policy_params=None, calibration=None):
-    """The shipped safe policy, saved again with other parameters or a calibration record of its own."""
-    safe = load_bundle(SAFE)
-    params = safe.policy_params if policy_params is None else policy_params
-    metadata = make_metadata(
-        bundle_kind="policy",
-        env=safe.metadata.env,
-        observation_shape=tuple(safe.metadata.observation_shape),
-        action_space=DEPLOY_4X4.action_space,
-        policy=safe.policy,
-        policy_params=params,
-        calibration=calibration,
-    )
-    return save_bundle(tmp_path / name, metadata, policy_params=params)
 
 
 def test_a_candidate_whose_own_calibration_record_is_malformed_is_bad_input(cli, tmp_path, shipped):
