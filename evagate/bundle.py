@@ -42,7 +42,7 @@ from evagate.errors import CheckpointError, InputError
 from evagate.nets.kinds import ConfigFieldError, KindFailedToLoad, KindNotInstalled, policy_from_config
 from evagate.nets.policy import Policy
 from evagate.nets.predictor import Predictor, predictor_from_config
-from evagate.runtime.atomic import exclusive_lock, hidden_sibling, swap_into_place
+from evagate.runtime.atomic import exclusive_lock, hidden_sibling, rename_new, swap_into_place
 from evagate.runtime.provenance import library_versions
 from evagate.runtime.safe_files import check_tree
 
@@ -185,16 +185,20 @@ def orbax_checkpointer():
     return ocp, ocp.Checkpointer(handler, multiprocessing_options=alone)
 
 
-def save_orbax_atomic(path: Path, composite: Any) -> None:
+def save_orbax_atomic(path: Path, composite: Any, replace: bool = True) -> None:
     """Save orbax Composite items to a temporary sibling of `path`, then rename it into place
-    (replacing what was there only once the new one is complete)."""
+    (replacing what was there only once the new one is complete; with `replace` False, only if
+    nothing is there by then: FileExistsError otherwise)."""
     _, checkpointer = orbax_checkpointer()
     path = Path(path).absolute()
     staging = hidden_sibling(path, f"tmp-{uuid.uuid4().hex[:8]}")
     try:
         with quiet_orbax():
             checkpointer.save(staging, composite)
-        swap_into_place(staging, path)
+        if replace:
+            swap_into_place(staging, path)
+        else:
+            rename_new(staging, path)
     finally:
         # orbax stages into its own `<staging>.orbax-checkpoint-tmp*` first: remove those too.
         for leftover in path.parent.glob(f"{staging.name}*"):
@@ -228,7 +232,10 @@ def save_bundle(
     for item, params in (("policy", policy_params), ("predictor", predictor_params)):
         if params:  # a parameter-free network (the uniform policy) has no item: orbax cannot save an empty one
             items[item] = ocp.args.StandardSave(_to_numpy(params))
-    save_orbax_atomic(path, ocp.args.Composite(**items))
+    try:
+        save_orbax_atomic(path, ocp.args.Composite(**items), replace=overwrite)
+    except FileExistsError:  # another writer made it while this one was writing
+        raise CheckpointError("already exists (pass --overwrite to replace it)", file=str(path)) from None
     return path
 
 

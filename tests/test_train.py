@@ -146,6 +146,56 @@ def test_resume_reproduces_the_uninterrupted_run_exactly(run, spec, ctx, tmp_pat
             np.testing.assert_array_equal(x, y)
 
 
+class Killed(BaseException):
+    """Stands for the process dying at that point (not an Exception: nothing may catch it)."""
+
+
+def test_a_kill_between_the_metrics_and_the_checkpoint_loses_no_rows(run, spec, ctx, tmp_path, monkeypatch):
+    """Each checkpoint writes two files; killed between the two of the second checkpoint and
+    resumed, the run's metrics are the uninterrupted run's, row for row."""
+    from evagate.train import driver
+
+    _, _, straight_rows = run
+    out = tmp_path / "killed"
+    writes = []
+
+    def counted(write):
+        def wrapper(*args, **kwargs):
+            another_file = write is real_text and not str(args[0]).endswith("metrics.jsonl")
+            result = write(*args, **kwargs)
+            if not another_file:
+                writes.append(write.__name__)
+                if len(writes) == 3:  # the first write of the second checkpoint is done
+                    raise Killed
+            return result
+
+        return wrapper
+
+    real_text, real_checkpoint = driver.write_text_atomic, driver.save_checkpoint
+    monkeypatch.setattr(driver, "write_text_atomic", counted(real_text))
+    monkeypatch.setattr(driver, "save_checkpoint", counted(real_checkpoint))
+    with pytest.raises(Killed):
+        run_training(spec, ctx, out, stop_after=40)
+    monkeypatch.undo()
+    run_training(spec, ctx, out, resume=True)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows == straight_rows
+
+
+def test_a_second_writer_of_a_run_is_refused_and_a_killed_write_is_no_obstacle(spec, ctx, tmp_path):
+    from evagate.runtime.atomic import exclusive_lock, hidden_sibling
+
+    out = tmp_path / "run"
+    with exclusive_lock(hidden_sibling(out.absolute(), "lock"), "trained", str(out)):
+        with pytest.raises(InputError, match="is being trained by another evagate process"):
+            run_training(spec, ctx, out, stop_after=20)
+    # What a kill during the first checkpoint's write leaves: orbax's staging folder alone.
+    leftover = out / ".checkpoint.tmp-0bc64b8f.orbax-checkpoint-tmp-1766650000"
+    leftover.mkdir(parents=True)
+    assert run_training(spec, ctx, out, stop_after=20) == []
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint", "metrics.jsonl"]
+
+
 def test_resume_with_another_configuration_is_refused(run, spec, ctx, tmp_path):
     out = tmp_path / "other"
     run_training(spec, ctx, out, stop_after=4)

@@ -113,3 +113,44 @@ def test_a_bundle_saved_over_a_file_or_a_link_leaves_nothing_hidden_beside_it(tm
     save_bundle(path, old.metadata, predictor_params=old.predictor_params, overwrite=True)
     assert load_bundle(path).sha256 == old.sha256
     assert sorted(os.listdir(tmp_path)) == ["predictor.ckpt"]
+
+
+def test_of_two_writers_of_a_new_bundle_the_second_is_refused(tmp_path, monkeypatch):
+    """Two runs writing the same new `--out` at once (two `fit`s): the one that finishes second is
+    refused, not allowed to replace the first's bundle without --overwrite."""
+    import evagate.bundle as bundle_module
+    from evagate.errors import CheckpointError
+
+    path = tmp_path / "predictor.ckpt"
+    old = load_bundle(PREDICTOR)
+    real_rename_new = bundle_module.rename_new
+
+    def first_writer_finishes_meanwhile(staging, target):
+        shutil.copytree(PREDICTOR, target)  # the other writer's bundle lands while this one writes
+        return real_rename_new(staging, target)
+
+    monkeypatch.setattr(bundle_module, "rename_new", first_writer_finishes_meanwhile)
+    with pytest.raises(CheckpointError, match="already exists"):
+        save_bundle(path, _refreshed(old), predictor_params=old.predictor_params)
+    assert load_bundle(path).metadata.calibration["note"] == old.metadata.calibration["note"]  # the first's
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["predictor.ckpt"]
+
+
+def test_an_interrupted_command_exits_3_with_a_record(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    record = tmp_path / "gate.json"
+    script = (
+        "import sys; from evagate.cli import common; import evagate.cli\n"
+        "def interrupted(*a, **k): raise KeyboardInterrupt  # as Ctrl-C raises it mid-gate\n"
+        "import evagate.api; evagate.api.assess_many = interrupted\n"
+        "sys.argv = ['evagate', '--no-cache', *sys.argv[1:]]; common.main()\n"
+    )
+    args = ["assess", str(GRIDWORLD / "risky.ckpt"), "--suite", str(GRIDWORLD_SUITE), "--json", str(record)]
+    done = subprocess.run([sys.executable, "-c", script, *args], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 3 and done.stderr.strip() == "evagate: error: interrupted", done.stderr
+    assert json.loads(record.read_text())["errors"] == ["interrupted"]

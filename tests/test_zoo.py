@@ -448,6 +448,28 @@ def test_a_tampered_measurement_is_refused(tiny_zoo, cli, tmp_path):
     assert again.exit_code == 2 and "is not the bundle the zoo measured" in again.stderr, again.output
 
 
+@pytest.mark.slow
+def test_a_fit_split_of_one_training_run_fits_without_cross_validation(tiny_zoo, cli, tmp_path):
+    """As a zoo build stopped early leaves it: every fit member from one run, so no group is left
+    to validate on; the fit still writes its bundle and says so, rather than failing after it."""
+    import shutil
+
+    folder, _ = tiny_zoo
+    copy = tmp_path / "one-run.zoo"
+    shutil.copytree(folder, copy)
+    manifest = json.loads((copy / "zoo.json").read_text())
+    for member in manifest["members"].values():
+        if member["split"] == "fit":
+            member["group"] = "run7000"
+    (copy / "zoo.json").write_text(json.dumps(manifest))
+    out = tmp_path / "p.ckpt"
+    fitted = cli("fit", "--suite", BREAKOUT, "--zoo", copy, "--kind", "neighbours", "--out", out)
+    assert fitted.exit_code == 0 and "not cross-validated: the fit split holds one training-run group" in (
+        fitted.stdout
+    ), fitted.output
+    assert out.is_dir()
+
+
 def with_more_fit_members(folder, tmp_path):
     """A copy of the zoo in which everything but the test split counts as fit: more members for a
     design's search."""

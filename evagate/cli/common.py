@@ -294,6 +294,10 @@ def run_command(action: Callable[[], int], outputs: Optional[ErrorOutputs] = Non
             typer.echo(f"evagate: done in {time.perf_counter() - started:.2f} s (exit {code})", err=True)
     except typer.Exit:
         raise
+    except KeyboardInterrupt:  # Ctrl-C: a runtime failure, and CI gets a record saying so
+        if outputs is not None:
+            outputs.write(["interrupted"], EXIT_RUNTIME)
+        exit_with(["interrupted"], EXIT_RUNTIME)
     except EvagateError as exc:
         if cli_state["debug"]:
             traceback.print_exc()

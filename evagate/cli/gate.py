@@ -443,9 +443,15 @@ def fit(
                 f"{metadata.training['final_loss']:.4g}"
             )
         elif metadata.predictor.kind == "neighbours":
+            scores = metadata.training["cv_mse"].values()
+            checked = (
+                f"cross-validated squared error {min(scores):.4g}"
+                if scores
+                else "not cross-validated: the fit split holds one training-run group"
+            )
             say(
                 f"fitted a neighbours predictor on {count} policies: {metadata.predictor.config['neighbours']} "
-                f"neighbours (cross-validated squared error {min(metadata.training['cv_mse'].values()):.4g})"
+                f"neighbours ({checked})"
             )
         else:
             w = ", ".join(f"{x:.6g}" for x in params["w"])

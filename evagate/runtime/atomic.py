@@ -13,6 +13,7 @@ import fcntl
 import functools
 import hashlib
 import os
+import re
 import shutil
 import tempfile
 import uuid
@@ -67,7 +68,8 @@ def write_text_atomic(path: str | Path, text: str) -> None:
     write_bytes_atomic(path, text.encode())
 
 
-_RENAME_EXCHANGE = 2  # linux/fs.h
+_RENAME_NOREPLACE = 1  # linux/fs.h
+_RENAME_EXCHANGE = 2
 _AT_FDCWD = -100
 
 
@@ -80,6 +82,25 @@ def _renameat2():
         return None
     function.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
     return function
+
+
+def rename_new(source: Path, target: Path) -> None:
+    """Rename `source` to `target` only if nothing is at `target`, in one step
+    (renameat2(RENAME_NOREPLACE)): of two writers of a new path, the second gets FileExistsError
+    instead of replacing the first's. Where the kernel cannot, the check and the rename are two
+    steps."""
+    renameat2 = _renameat2()
+    if renameat2 is not None:
+        if renameat2(_AT_FDCWD, os.fsencode(source), _AT_FDCWD, os.fsencode(target), _RENAME_NOREPLACE) == 0:
+            return
+        code = ctypes.get_errno()
+        if code == errno.EEXIST:
+            raise FileExistsError(code, os.strerror(code), str(target))
+        if code not in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EPERM):
+            raise OSError(code, os.strerror(code), str(target))
+    if os.path.lexists(target):
+        raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), str(target))
+    os.rename(source, target)
 
 
 def exchange(a: Path, b: Path) -> bool:
@@ -162,6 +183,24 @@ def refuse_existing(path: str | Path, overwrite: bool) -> None:
         raise InputError("already exists (pass --overwrite to replace it)", file=str(path))
 
 
+# The hidden entries evagate's own writes stage beside what they write (`hidden_sibling`), with
+# orbax's own staging suffix: what a killed write leaves.
+_STAGING = re.compile(r"\..+\.(?:tmp|old)-[0-9a-f]{8}(?:\.orbax-checkpoint-tmp.*)?")
+
+
+def is_staging_leftover(name: str) -> bool:
+    return _STAGING.fullmatch(name) is not None
+
+
+def remove_staging_leftovers(folder: Path) -> None:
+    """Remove what killed writes staged in `folder` (call it only where no other writer works: under
+    the folder's lock)."""
+    if folder.is_dir():
+        for entry in folder.iterdir():
+            if is_staging_leftover(entry.name):
+                _remove(entry)
+
+
 def refuse_foreign_folder(out: Path, marker: str, own: frozenset[str], what: str) -> None:
     """`out`, a folder the command writes several files into, is new, empty, or one it wrote (it
     holds `marker`, or only the command's own entries, as a run killed early leaves it). A file,
@@ -172,7 +211,9 @@ def refuse_foreign_folder(out: Path, marker: str, own: frozenset[str], what: str
         raise InputError("is a file; give a folder", file=str(out), field="--out")
     if (out / marker).exists():
         return
-    foreign = sorted(entry.name for entry in out.iterdir() if entry.name not in own)
+    foreign = sorted(
+        entry.name for entry in out.iterdir() if entry.name not in own and not is_staging_leftover(entry.name)
+    )
     if foreign:
         shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         raise InputError(

@@ -6,6 +6,7 @@ kept no predictor data. No printing: progress goes to a callback.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -25,7 +26,13 @@ from evagate.bundle import (
 from evagate.errors import CheckpointError, InputError, RuntimeFailure
 from evagate.evaluation.measure import SuiteContext
 from evagate.evaluation.rollouts import require_jittable
-from evagate.runtime.atomic import refuse_foreign_folder, write_text_atomic
+from evagate.runtime.atomic import (
+    exclusive_lock,
+    hidden_sibling,
+    refuse_foreign_folder,
+    remove_staging_leftovers,
+    write_text_atomic,
+)
 from evagate.runtime.memory import release_freed_heap
 from evagate.train.artifacts import sweep_summary, write_learning_curves, write_seed_bundle
 from evagate.train.config import TrainConfig, TrainSpec
@@ -448,6 +455,24 @@ def run_training(
     identity either."""
     out = Path(out)
     refuse_foreign_folder(out, CHECKPOINT, frozenset(), "a training run's")
+    # One writer per run folder: a second `train` into it is refused, not interleaved.
+    lock = exclusive_lock(hidden_sibling(out.absolute(), "lock"), "trained", str(out)) if is_writer() else None
+    with lock or contextlib.nullcontext():
+        for folder in {out, *(spec.cell_bundle(out, cell).parent for cell in spec.cells)}:
+            remove_staging_leftovers(folder)
+        return _run_training(spec, ctx, out, resume, on_progress, stop_after, devices, compiler_options)
+
+
+def _run_training(
+    spec: TrainSpec,
+    ctx: SuiteContext,
+    out: Path,
+    resume: bool,
+    on_progress: Callable[[int, int, list[dict[str, Any]]], None] | None,
+    stop_after: int | None,
+    devices: int | None,
+    compiler_options: dict[str, Any] | None,
+) -> list[Path]:
     if devices is not None and (not isinstance(devices, int) or devices < 1):
         raise InputError(f"must be a count of at least 1, not {devices!r}", field="--devices")
     frozen = _frozen_predictor(spec, ctx)
@@ -483,8 +508,10 @@ def run_training(
         host_state = to_host(state)  # every process takes part in the gather; one writes
         check_finite_policies(host_state, done_updates, out)
         if writer:
-            save_checkpoint(out, host_state, {"run": run_json, "updates": done_updates})
+            # The metrics first: rows past the checkpoint are dropped on resume and redone, so a kill
+            # between the two writes loses none (the other order would lose this chunk's rows).
             write_text_atomic(out / METRICS, "".join(json.dumps(row) + "\n" for row in rows))
+            save_checkpoint(out, host_state, {"run": run_json, "updates": done_updates})
         if on_progress:
             on_progress(done_updates, total, rows)
     if done_updates < total:
