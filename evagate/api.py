@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Union
 
 from evagate.errors import InputError
-from evagate.runtime.atomic import refuse_existing
+from evagate.runtime.atomic import refuse_existing, remove_staging_leftovers
 from evagate.runtime.limits import MAX_EPISODES, MAX_STEPS, check_count, check_number, check_seed
 
 if TYPE_CHECKING:
@@ -300,6 +300,7 @@ def calibrate(
     # Locked from the read to the write: a second calibrate of the same bundle is refused, so
     # neither one's record is lost.
     with bundle_write_lock(target):
+        remove_staging_leftovers(target.absolute().parent, of=target.name)  # a killed calibrate's
         bundle = load_bundle(Path(predictor))
         if zoo is not None:
             if source is not None:

@@ -73,7 +73,11 @@ def test_a_second_writer_of_a_bundle_is_refused_and_changes_nothing(cli, tmp_pat
         )
     assert result.exit_code == 2 and "being written by another evagate process" in result.stderr, result.output
     assert load_bundle(path).sha256 == before
-    # Once it is released, the same command goes through.
+    # Once it is released, the same command goes through, and clears what a killed calibrate of
+    # this bundle left beside it (not what another bundle's writer is staging).
+    mine, theirs = tmp_path / ".predictor.ckpt.tmp-0123abcd", tmp_path / ".other.ckpt.tmp-0123abcd"
+    mine.mkdir()
+    theirs.mkdir()
     done = cli(
         "calibrate",
         path,
@@ -89,6 +93,7 @@ def test_a_second_writer_of_a_bundle_is_refused_and_changes_nothing(cli, tmp_pat
     )
     assert done.exit_code == 0, done.output
     assert load_bundle(path).sha256 != before
+    assert not mine.exists() and theirs.exists()
 
 
 def test_save_bundle_still_refuses_to_replace_without_overwrite(tmp_path):

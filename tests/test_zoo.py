@@ -319,8 +319,11 @@ def test_zoo_build_measures_every_member_and_resumes(tiny_zoo, cli):
     name = "run7000-stage2-temp3"
     lost = members.pop(name)
     (folder / "zoo.json").write_text(json.dumps(manifest))
+    leftover = folder / "policies" / f".{name}.ckpt.tmp-0123abcd"  # as a kill mid-write leaves it
+    leftover.mkdir()
     result = cli(*args)
     assert result.exit_code == 0, result.output
+    assert not leftover.exists()
     again = json.loads((folder / "zoo.json").read_text())["members"][name]
     assert again["value"] == lost["value"] and again["measurement_sha256"] == lost["measurement_sha256"]
     shown = cli("zoo", "show", folder)

@@ -59,7 +59,7 @@ from evagate.population.manifest import (
     save_measurement,
     write_manifest,
 )
-from evagate.runtime.atomic import exclusive_lock
+from evagate.runtime.atomic import exclusive_lock, remove_staging_leftovers
 
 RUNS_PER_BATCH = 4
 
@@ -288,6 +288,8 @@ def train_runs(
 def _locked(folder: Path) -> Iterator[None]:
     folder.mkdir(parents=True, exist_ok=True)
     with exclusive_lock(folder / ".lock", "built", str(folder)):
+        for place in (folder, *(entry for entry in folder.iterdir() if entry.is_dir())):
+            remove_staging_leftovers(place)  # what a killed build left half-written
         yield
 
 

@@ -192,12 +192,13 @@ def is_staging_leftover(name: str) -> bool:
     return _STAGING.fullmatch(name) is not None
 
 
-def remove_staging_leftovers(folder: Path) -> None:
-    """Remove what killed writes staged in `folder` (call it only where no other writer works: under
-    the folder's lock)."""
+def remove_staging_leftovers(folder: Path, of: str | None = None) -> None:
+    """Remove what killed writes staged in `folder`, or only those of the entry named `of` (call it
+    only where no other writer of them works: under the folder's, or the entry's, lock)."""
+    mine = None if of is None else f".{sibling_stem(of)}."
     if folder.is_dir():
         for entry in folder.iterdir():
-            if is_staging_leftover(entry.name):
+            if is_staging_leftover(entry.name) and (mine is None or entry.name.startswith(mine)):
                 _remove(entry)
 
 
