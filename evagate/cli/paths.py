@@ -30,8 +30,8 @@ def shown_path(path: Path | str) -> str:
 
 
 def check_path_text(path: Path, option: str) -> None:
-    """A path the command reads or writes is UTF-8 text (reports record it, as JSON) and each of its
-    names fits the file system (255 bytes): refused as bad input before any work."""
+    """A path the command reads or writes is UTF-8 text (reports record it, as JSON), and it and
+    each of its names fit the file system (4095 and 255 bytes): refused as bad input before any work."""
     from evagate.runtime.atomic import MAX_NAME_BYTES
 
     text = str(path)
