@@ -160,7 +160,7 @@ def verify(
     from evagate.gate.assess import verify as run_verify
     from evagate.gate.trust import optional_predictor
 
-    check_count(episodes, "episodes", 1, MAX_EPISODES)
+    check_count(episodes, "episodes", 2, MAX_EPISODES)
     check_seed(seed)
     ctx = suite_context(suite)
     bundle = _bundle(candidate)

@@ -324,7 +324,10 @@ def verify(
     checkpoint: Checkpoint,
     suite: SuiteOpt,
     episodes: Annotated[
-        int, typer.Option(min=1, max=1_000_000, help="Monte Carlo episodes in the deployment env")
+        int,
+        typer.Option(
+            min=2, max=1_000_000, help="Monte Carlo episodes in the deployment env (2 or more: J has a standard error)"
+        ),
     ] = 1000,
     predictor: PredictorOpt = None,
     predictor_sha256: PredictorShaOpt = None,

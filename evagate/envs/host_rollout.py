@@ -189,6 +189,10 @@ def sample_states(
                 break
         advance(f"sampling states in {env.env_id}", i + 1, episodes)
     if len(visited) < k:
-        raise InputError(f"only {len(visited)} live states were visited; ask for fewer than k = {k} or more --steps")
+        raise InputError(
+            f"only {len(visited)} live state{'s were' if len(visited) != 1 else ' was'} visited; ask for fewer than {k} "
+            "or more --steps",
+            field="--k",
+        )
     chosen = np.asarray(jax.random.choice(choice_key, len(visited), (k,), replace=False))
     return {name: np.stack([visited[i][name] for i in chosen]) for name in visited[0]}

@@ -3,6 +3,7 @@ deployment values, e.g. a zoo of past releases. Here: the linear predictor of Eq
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -78,7 +79,9 @@ def calibration_entry(
         variance = returns.var(axis=1, ddof=1)
         debiased = float(np.mean((per_state - predicted) ** 2 - variance / repeats))
     return CalibrationEntry(
-        checkpoint=record.checkpoint,
+        # By name: the record goes into the bundle's hashed metadata, which must not depend on the
+        # folder the command was run from (the sha256 says which policy it is).
+        checkpoint=Path(record.checkpoint).name,
         sha256=record.sha256,
         assessment_returns=[float(x) for x in record.assessment_returns],
         value=float(per_state.mean()),

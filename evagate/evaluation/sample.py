@@ -35,6 +35,9 @@ def sample_start_states(
     alive = alive.reshape(-1)
     live = int(alive.sum())
     if live < k:
-        raise InputError(f"only {live} live states were visited; ask for fewer than k = {k} or more --steps")
+        raise InputError(
+            f"only {live} live state{'s were' if live != 1 else ' was'} visited; ask for fewer than {k} or more --steps",
+            field="--k",
+        )
     index = jax.random.choice(choice_key, alive.shape[0], (k,), replace=False, p=alive / alive.sum())
     return jax.tree_util.tree_map(lambda leaf: leaf.reshape((-1, *leaf.shape[2:]))[index], visited)

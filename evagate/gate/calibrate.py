@@ -202,9 +202,10 @@ def refreshed_metadata(
     history = list(old.get("history", []))
     if previous is not None and not append:
         zeta = previous.zeta_bounds(ctx.loaded.suite.gate.confidence)[ctx.loaded.suite.gate.zeta_bound]
+        # No timestamp: the history is in the hashed metadata, and the same calibration must give
+        # the same bundle (its pin) whenever it is run.
         history.append(
             {
-                "replaced": utc_now(),
                 "method": previous.method,
                 "provenance": previous.provenance,
                 "policies": previous.policies,

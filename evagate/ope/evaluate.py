@@ -324,6 +324,12 @@ def ope_warnings(
         )
     if fqe is not None and not fqe.converged:
         warnings.append(f"FQE did not converge in {fqe.backups} Bellman backups: its estimate was still moving")
+    if fqe is not None and fqe.refits_converged < fqe.refits:
+        model = [name.upper() for name in estimators if name in MODEL_BASED]
+        warnings.append(
+            f"{fqe.refits - fqe.refits_converged} of {fqe.refits} FQE refits did not converge: the "
+            f"{', '.join(model)} intervals, drawn from the refits, are not reliable"
+        )
     return warnings
 
 

@@ -6,15 +6,19 @@ import datetime
 import importlib.metadata
 
 TRACKED = ("evagate", "jax", "jaxlib", "flax", "optax", "gymnax", "orbax-checkpoint", "numpy")
+# Integrations whose code can produce a number a record holds (Brax and MuJoCo environments,
+# gymnasium's host-side ones, ONNX and safetensors imports): recorded where installed.
+OPTIONAL = ("chex", "brax", "mujoco", "mujoco-mjx", "gymnasium", "onnx", "onnxruntime", "safetensors")
 
 
 def library_versions() -> dict[str, str]:
     versions = {}
-    for name in TRACKED:
+    for name in TRACKED + OPTIONAL:
         try:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
-            versions[name] = "not installed"
+            if name in TRACKED:
+                versions[name] = "not installed"
     return versions
 
 
