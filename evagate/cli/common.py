@@ -101,6 +101,17 @@ def write_output(text: str, path: Path) -> None:
         write_text_atomic(path, text)
 
 
+def write_summary(text: str, markdown: Optional[Path], step_summary: Optional[Path]) -> None:
+    """A Markdown summary to `--markdown` (a file, or stdout for '-') and appended to the step
+    summary, when either is given."""
+    from evagate.report.ci import write_markdown
+
+    if markdown is not None and to_stdout(markdown):
+        write_output(text, markdown)
+        markdown = None
+    write_markdown(text, markdown, step_summary)
+
+
 PredictorOpt = Annotated[
     Optional[Path],
     typer.Option(
@@ -244,7 +255,7 @@ class ErrorOutputs:
     def write(self, lines: list[str], code: int) -> None:
         if not self.armed:
             return
-        from evagate.report.ci import error_junit_xml, error_markdown, write_markdown
+        from evagate.report.ci import error_junit_xml, error_markdown
         from evagate.report.record import ErrorRecord, provenance
         from evagate.runtime.atomic import rewrite_folder
 
@@ -256,12 +267,10 @@ class ErrorOutputs:
         for path, render in views:
             if path is not None:
                 self._attempt(path, lambda: write_output(render(), path))
-        summary, markdown = error_markdown(record), self.markdown
-        if markdown is not None and to_stdout(markdown):
-            self._attempt(markdown, lambda: write_output(summary, markdown))
-            self._attempt(self.step_summary, lambda: write_markdown(summary, None, self.step_summary))
-        elif markdown is not None or self.step_summary is not None:
-            self._attempt(markdown, lambda: write_markdown(summary, markdown, self.step_summary))
+        summary = error_markdown(record)
+        self._attempt(
+            self.markdown or self.step_summary, lambda: write_summary(summary, self.markdown, self.step_summary)
+        )
         if self.report_dir is not None:
             folder = self.report_dir
             self._attempt(folder, lambda: rewrite_folder(folder, {REPORT_FOLDER_SUMMARY: summary.encode()}))

@@ -31,6 +31,7 @@ from evagate.cli.common import (
     suite_input_paths,
     trusted_predictor_choice,
     write_output,
+    write_summary,
 )
 from evagate.cli.paths import (
     check_new_outputs,
@@ -139,7 +140,7 @@ def assess(
     seed: SeedOpt = 0,
 ) -> None:
     """The gate: predict the deployment value from the assessment behaviour. Exit 0 PASS, 1 FAIL."""
-    outputs = ErrorOutputs("assess", json=json_out, junit=junit, markdown=markdown, seed=seed)
+    outputs = ErrorOutputs("assess", json=json_out, junit=junit, markdown=markdown, report_dir=report_dir, seed=seed)
 
     def body() -> int:
         if to_stdout(history):
@@ -159,7 +160,7 @@ def assess(
         require_existing({"--suite": suite})
         from evagate.api import assess_many, suite_context
         from evagate.gate.trust import choose_predictor, pinned_path
-        from evagate.report.ci import markdown_text, step_summary_path, write_markdown
+        from evagate.report.ci import markdown_text, step_summary_path
         from evagate.report.history import append_record, check_ledger
         from evagate.report.terminal import render_batch, render_report
         from evagate.runtime.atomic import rewrite_folder
@@ -181,10 +182,9 @@ def assess(
             check_report_folder(report_dir, reports)
             in_folder = {f"--report-dir {name}.json": report_dir / f"{name}.json" for name in names}
             in_folder[f"--report-dir {REPORT_FOLDER_SUMMARY}"] = report_dir / REPORT_FOLDER_SUMMARY
-        check_output_paths(reports | in_folder, inputs, make_folders=set(in_folder))
+        check_output_paths(reports | in_folder, inputs, make_folders=in_folder.keys())
         if history is not None:
             check_ledger(history)
-        outputs.report_dir = report_dir
         outputs.arm(step_summary)
         for path in checkpoints:
             require_existing({"CHECKPOINT": path})
@@ -210,12 +210,7 @@ def assess(
             write_output(record.to_json(), json_out)
         if junit:
             write_output(junit_xml(record), junit)
-        summary = markdown_text(record)
-        if markdown is not None and to_stdout(markdown):
-            write_output(summary, markdown)
-            write_markdown(summary, None, step_summary)  # the step summary still gets its copy
-        else:
-            write_markdown(summary, markdown, step_summary)
+        write_summary(markdown_text(record), markdown, step_summary)
         if report_dir is not None:
             files = {f"{report_file_stem(Path(r.checkpoint.path))}.json": r.to_json().encode() for r in batch.reports}
             rewrite_folder(report_dir, files | {REPORT_FOLDER_SUMMARY: batch_markdown(batch).encode()})

@@ -68,7 +68,7 @@ def log_behaviour(
         from evagate.ope.collect import log_behaviour as collect
         from evagate.ope.data import save_logged
 
-        check_output_paths({"--out": out}, [checkpoint, *suite_file_inputs(suite)], make_folders=True)
+        check_output_paths({"--out": out}, [checkpoint, *suite_file_inputs(suite)], make_folders={"--out"})
         refuse_existing(out, overwrite)
         ctx = gate_context(suite)
         require_jittable(ctx.deployment, "evagate log", str(suite), "deployment.env")

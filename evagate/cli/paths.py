@@ -108,11 +108,11 @@ def check_new_outputs(
 
 
 def check_output_paths(
-    outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]], make_folders: bool | Collection[str] = False
+    outputs: dict[str, Optional[Path]], inputs: list[Optional[Path]], make_folders: Collection[str] = ()
 ) -> None:
     """Every output path is checked before any work, so a run never writes one report and then fails
-    on the next: not a folder, in a folder that exists and can be written (with `make_folders`, one
-    the command will make: the nearest folder that exists can be written), not one of the inputs,
+    on the next: not a folder, in a folder that exists and can be written (for the options in
+    `make_folders`, one the command will make: the nearest folder that exists can be written), not one of the inputs,
     and not another output's path."""
     dashes = [option for option, path in outputs.items() if to_stdout(path)]
     for option in dashes:
@@ -136,7 +136,7 @@ def check_output_paths(
         if option in PNG_OUTPUTS and path.suffix.lower() != ".png":
             raise InputError("is not a .png file name; the plot is written as PNG", file=str(path), field=option)
         parent = path.absolute().parent
-        if make_folders is True or (not isinstance(make_folders, bool) and option in make_folders):
+        if option in make_folders:
             while not parent.exists() and parent != parent.parent:
                 parent = parent.parent
         if not parent.is_dir():

@@ -103,7 +103,7 @@ def suite_sample(
         from evagate.nets.policy import Policy, uniform_policy_for
         from evagate.runtime.atomic import write_bytes_atomic
 
-        check_output_paths({"--out": out}, [base], make_folders=True)  # a file: not a folder
+        check_output_paths({"--out": out}, [base], make_folders={"--out"})  # a file: not a folder
         refuse_existing(out, overwrite)
         adapter = make_env(env)
         policy: Policy

@@ -183,8 +183,9 @@ def refuse_existing(path: str | Path, overwrite: bool) -> None:
         raise InputError("already exists (pass --overwrite to replace it)", file=str(path))
 
 
-# The hidden entries evagate's own writes stage beside what they write (`hidden_sibling`), with
-# orbax's own staging suffix: what a killed write leaves.
+# The hidden folders a bundle or training-checkpoint write stages beside its target
+# (`save_orbax_atomic`: `.NAME.tmp-XXXXXXXX`, `.NAME.old-XXXXXXXX`, and orbax's own staging suffix):
+# what a killed write leaves.
 _STAGING = re.compile(r"\..+\.(?:tmp|old)-[0-9a-f]{8}(?:\.orbax-checkpoint-tmp.*)?")
 
 
