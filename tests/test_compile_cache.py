@@ -179,9 +179,9 @@ def test_the_export_key_changes_with_any_edit_to_evagate(tmp_path):
     copy = shutil.copytree(package, tmp_path / "evagate", ignore=shutil.ignore_patterns("__pycache__"))
     assert exported.source_identity(copy) == exported.source_identity(package)
     rollout = copy / "envs" / "rollout.py"
-    rollout.write_text(
-        rollout.read_text().replace("discounted_sum(rewards, alive, gamma)", "discounted_sum(rewards, alive, 1.0)")
-    )
+    source = rollout.read_text()
+    assert "discounted_sum(r, a, gamma)" in source
+    rollout.write_text(source.replace("discounted_sum(r, a, gamma)", "discounted_sum(r, a, 1.0)"))
     assert exported.source_identity(copy) != exported.source_identity(package)
 
 

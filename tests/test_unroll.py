@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.envs.base import EnvStep
-from evagate.envs.unroll import discounted_sum, unroll
+from evagate.envs.unroll import discounted_sum, unroll, unroll_batch
 
 
 class Counter:
@@ -50,3 +50,29 @@ def test_each_step_records_what_the_policy_saw_and_acts_on_the_first_half_of_its
     np.testing.assert_array_equal(actions, [0.0, 10.0, 20.0])
     expected = [jax.random.split(step_key)[0] for step_key in jax.random.split(key, 3)]
     np.testing.assert_array_equal(keys, np.stack(expected))
+
+
+def test_a_batch_unrolls_each_episode_from_its_own_state_and_key():
+    """Two episodes side by side, from t = 0 and t = 2 (which terminates on its first step), horizon
+    3, action = obs: rewards t + obs = 2t, so [0, 2, 4] and [4, 6, 8]; alive [T, T, T] and [T, F, F].
+    Episode b's action keys are those `unroll` gives `keys[b]`."""
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    act = lambda obs, act_key: (obs, act_key)
+    rewards, alive, act_keys = unroll_batch(
+        Counter(),
+        None,
+        act,
+        jnp.float32([0, 2]),
+        jnp.int32([0, 2]),
+        keys,
+        3,
+        lambda s: (s.reward, s.alive, s.info),
+    )
+    np.testing.assert_array_equal(rewards, [[0.0, 2.0, 4.0], [4.0, 6.0, 8.0]])
+    np.testing.assert_array_equal(alive, [[True, True, True], [True, False, False]])
+    for b in range(2):
+        expected = [jax.random.split(step_key)[0] for step_key in jax.random.split(keys[b], 3)]
+        np.testing.assert_array_equal(act_keys[b], np.stack(expected))
+    lone = unroll(Counter(), None, act, jnp.float32(2), jnp.int32(2), keys[1], 3, lambda s: (s.reward, s.alive))
+    np.testing.assert_array_equal(lone[0], rewards[1])
+    np.testing.assert_array_equal(lone[1], alive[1])

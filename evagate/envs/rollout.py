@@ -13,45 +13,55 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 
 from evagate.envs.base import EnvAdapter
-from evagate.envs.unroll import discounted_sum, unroll
+from evagate.envs.unroll import discounted_sum, unroll_batch
 from evagate.nets.policy import Policy
 
 
-def discounted_return(
+def discounted_returns(
     env: EnvAdapter,
     policy: Policy,
     policy_params: Any,
     env_params: Any,
     obs: jax.Array,
     state: Any,
-    key: jax.Array,
+    keys: jax.Array,
     horizon: int,
     gamma: float,
 ) -> jax.Array:
-    """g(h) = sum_{t<H} gamma^t r_t of one rollout from (obs, state), masked after the first done. -> []"""
+    """g(h) = sum_{t<H} gamma^t r_t of B rollouts side by side, from `obs [B, ...]` and `state [B, ...]`
+    with `keys [B]`, each masked after its first done. -> [B]"""
     act = lambda o, act_key: (policy.action(policy_params, o, act_key), None)
-    rewards, alive = unroll(env, env_params, act, obs, state, key, horizon, lambda step: (step.reward, step.alive))
-    return discounted_sum(rewards, alive, gamma)
+    rewards, alive = unroll_batch(env, env_params, act, obs, state, keys, horizon, lambda s: (s.reward, s.alive))
+    return jax.vmap(lambda r, a: discounted_sum(r, a, gamma))(rewards, alive)
+
+
+def _repeated(tree: Any, repeats: int) -> Any:
+    """Each leaf's rows repeated `repeats` times in place: `[n, ...]` -> `[n * repeats, ...]`."""
+    return jax.tree_util.tree_map(lambda leaf: jnp.repeat(leaf, repeats, axis=0), tree)
+
+
+def _flat(keys: jax.Array) -> jax.Array:
+    """Keys `[n, m]` (of raw or typed keys) -> `[n * m]`, row by row."""
+    return keys.reshape((keys.shape[0] * keys.shape[1], *keys.shape[2:]))
 
 
 @functools.cache
 def assessment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, rollouts: int) -> Callable:
-    """Jitted `(policy_params, env_params, stored_states [k, ...], key) -> (start_obs [k, obs], returns [k, M])`."""
+    """Jitted `(policy_params, env_params, stored_states [k, ...], key) -> (start_obs [k, obs], returns [k, M])`.
+
+    Rollout j from stored state i uses key `jax.random.split(key, (k, M))[i, j]`."""
 
     def run(policy_params, env_params, stored_states, key):
         num_states = jax.tree_util.tree_leaves(stored_states)[0].shape[0]
         keys = jax.random.split(key, (num_states, rollouts))
-
-        def from_state(stored, state_keys):
-            obs, state = env.reset_to(stored, env_params)
-            returns = jax.vmap(
-                lambda k: discounted_return(env, policy, policy_params, env_params, obs, state, k, horizon, gamma)
-            )(state_keys)
-            return obs, returns
-
-        return jax.vmap(from_state)(stored_states, keys)
+        obs, state = jax.vmap(lambda stored: env.reset_to(stored, env_params))(stored_states)
+        returns = discounted_returns(
+            env, policy, policy_params, env_params, *_repeated((obs, state), rollouts), _flat(keys), horizon, gamma
+        )
+        return obs, returns.reshape(num_states, rollouts)
 
     return jax.jit(run)
 
@@ -63,9 +73,9 @@ def deployment_fn(env: EnvAdapter, policy: Policy, horizon: int, gamma: float, e
     def run(policy_params, env_params, key):
         reset_key, rollout_key = jax.random.split(key)
         obs, states = jax.vmap(lambda k: env.reset(k, env_params))(jax.random.split(reset_key, episodes))
-        returns = jax.vmap(
-            lambda o, s, k: discounted_return(env, policy, policy_params, env_params, o, s, k, horizon, gamma)
-        )(obs, states, jax.random.split(rollout_key, episodes))
+        returns = discounted_returns(
+            env, policy, policy_params, env_params, obs, states, jax.random.split(rollout_key, episodes), horizon, gamma
+        )
         return obs, returns
 
     return jax.jit(run)
@@ -90,13 +100,11 @@ def deployment_repeats_fn(
     def run(policy_params, env_params, key):
         reset_key, rollout_key = jax.random.split(key)
         obs, env_states = jax.vmap(lambda k: env.reset(k, env_params))(jax.random.split(reset_key, states))
-
-        def from_state(o, s, state_key):
-            return jax.vmap(
-                lambda k: discounted_return(env, policy, policy_params, env_params, o, s, k, horizon, gamma)
-            )(jax.random.split(state_key, repeats))
-
-        returns = jax.vmap(from_state)(obs, env_states, jax.random.split(rollout_key, states))
-        return obs, returns
+        # Repeat r of state i uses split(split(rollout_key, S)[i], R)[r].
+        keys = jax.vmap(lambda state_key: jax.random.split(state_key, repeats))(jax.random.split(rollout_key, states))
+        returns = discounted_returns(
+            env, policy, policy_params, env_params, *_repeated((obs, env_states), repeats), _flat(keys), horizon, gamma
+        )
+        return obs, returns.reshape(states, repeats)
 
     return jax.jit(run)

@@ -46,10 +46,35 @@ def unroll(
 ) -> Any:
     """`horizon` steps of `act` from (obs, state) -> `record(step)` of each, stacked `[horizon, ...]`.
 
-    Each step's key is split into the action's key and the environment's, in that order."""
+    Each step's key is split into the action's key and the environment's, in that order, and the
+    step keys are `jax.random.split(key, horizon)`. One episode of `unroll_batch`."""
+    obs, state, key = jax.tree_util.tree_map(lambda leaf: jnp.expand_dims(leaf, 0), (obs, state, key))
+    recorded = unroll_batch(env, env_params, act, obs, state, key, horizon, record)
+    return jax.tree_util.tree_map(lambda leaf: leaf[0], recorded)
 
-    def body(carry, step_key):
-        obs, state, alive = carry
+
+def unroll_batch(
+    env: EnvAdapter,
+    env_params: Any,
+    act: Act,
+    obs: jax.Array,
+    state: Any,
+    keys: jax.Array,
+    horizon: int,
+    record: Callable[[Step], Any],
+) -> Any:
+    """`unroll` of B episodes side by side: `obs`, `state` and `keys` lead with `[B]`; -> `record`
+    of each step of each episode, stacked `[B, horizon, ...]`. Episode b is `unroll` from `keys[b]`.
+
+    The step (`act`, `env.step`, `record`) is vmapped inside one scan, as Brax's `generate_unroll`
+    steps a batched environment, rather than the scan being vmapped: JAX batches a vmapped scan's
+    body again until its carry's batching settles, once per vmap level, and for a Brax environment
+    that retracing was most of the time to build a rollout kernel."""
+    num_episodes = jax.tree_util.tree_leaves(obs)[0].shape[0]
+    step_keys = jax.vmap(lambda key: jax.random.split(key, horizon))(keys)  # [B, H]
+    assert step_keys.shape[:2] == (num_episodes, horizon), step_keys.shape
+
+    def one_step(obs, state, alive, step_key):
         act_key, env_key = jax.random.split(step_key)
         action, info = act(obs, act_key)
         out = env.step(env_key, state, action, env_params)
@@ -57,7 +82,12 @@ def unroll(
         done = jnp.logical_or(out.terminated, out.truncated)
         return (out.obs, out.state, alive & ~done), kept
 
-    return jax.lax.scan(body, (obs, state, jnp.bool_(True)), jax.random.split(key, horizon))[1]
+    def body(carry, keys_t):
+        return jax.vmap(one_step)(*carry, keys_t)
+
+    alive = jnp.ones(num_episodes, dtype=bool)
+    _, kept = jax.lax.scan(body, (obs, state, alive), jnp.swapaxes(step_keys, 0, 1))
+    return jax.tree_util.tree_map(lambda leaf: jnp.swapaxes(leaf, 0, 1), kept)
 
 
 def discounted_sum(rewards: jax.Array, alive: jax.Array, gamma: float) -> jax.Array:

@@ -8,7 +8,7 @@ from typing import Any
 import jax
 
 from evagate.envs.base import EnvAdapter
-from evagate.envs.unroll import unroll
+from evagate.envs.unroll import unroll_batch
 from evagate.errors import InputError
 from evagate.nets.policy import Policy
 
@@ -22,14 +22,14 @@ def sample_start_states(
     params = env.default_params()
     reset_key, rollout_key, choice_key = jax.random.split(key, 3)
 
-    def rollout(policy_params, reset_k, roll_k):
-        obs, state = env.reset(reset_k, params)
+    def rollouts(policy_params, reset_keys, roll_keys):
+        obs, state = jax.vmap(lambda k: env.reset(k, params))(reset_keys)
         act = lambda o, act_key: (policy.action(policy_params, o, act_key), None)
-        return unroll(env, params, act, obs, state, roll_k, steps, lambda step: (step.state, step.alive))
+        return unroll_batch(env, params, act, obs, state, roll_keys, steps, lambda step: (step.state, step.alive))
 
     # The parameters are an argument, not a closure: restored arrays are numpy, and a traced
     # index into a numpy array fails.
-    visited, alive = jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0)))(
+    visited, alive = jax.jit(rollouts)(
         policy_params, jax.random.split(reset_key, episodes), jax.random.split(rollout_key, episodes)
     )  # [episodes, steps, ...], [episodes, steps]
     alive = alive.reshape(-1)

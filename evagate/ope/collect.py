@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.envs.base import EnvAdapter
-from evagate.envs.unroll import Step, unroll
+from evagate.envs.unroll import Step, unroll_batch
 from evagate.nets.policy import Policy, shared_kernel_form
 from evagate.ope.data import LoggedData
 
@@ -70,18 +70,17 @@ def logged_episodes_fn(env: EnvAdapter, policy: Policy, horizon: int, episodes: 
             alive,
         )
 
-    def episode(policy_params, env_params, key):
-        reset_key, rollout_key = jax.random.split(key)
-        obs, state = env.reset(reset_key, env_params)
+    def episodes_of(policy_params, env_params, key):
+        # Episode i resets with split(key_i)[0] and rolls out with split(key_i)[1], key_i = split(key, N)[i].
+        reset_keys, rollout_keys = jax.vmap(jax.random.split, out_axes=1)(jax.random.split(key, episodes))
+        obs, state = jax.vmap(lambda k: env.reset(k, env_params))(reset_keys)
         act = lambda o, act_key: behaviour_action(policy_params, o, act_key)
-        obs, actions, rewards, probs, alive = unroll(env, env_params, act, obs, state, rollout_key, horizon, logged)
-        return {"obs": obs, "actions": actions, "rewards": rewards, "behaviour": probs, "lengths": alive.sum()}
-
-    return jax.jit(
-        lambda params, env_params, key: jax.vmap(lambda k: episode(params, env_params, k))(
-            jax.random.split(key, episodes)
+        obs, actions, rewards, probs, alive = unroll_batch(
+            env, env_params, act, obs, state, rollout_keys, horizon, logged
         )
-    )
+        return {"obs": obs, "actions": actions, "rewards": rewards, "behaviour": probs, "lengths": alive.sum(axis=1)}
+
+    return jax.jit(episodes_of)
 
 
 def log_behaviour(

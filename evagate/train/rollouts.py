@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from evagate.envs.unroll import discounted_sum, unroll
+from evagate.envs.unroll import discounted_sum, unroll_batch
 from evagate.envs.wrappers import EpisodeStatistics, auto_reset_step, track_episode
 from evagate.train.parts import TrainParts
 from evagate.train.state import Episodes, RunnerState, Transition
@@ -32,21 +32,22 @@ def assessment_rollouts(parts: TrainParts, params: Any, key: jax.Array, act: Act
     config, assessment, assess_params = parts.config, parts.assessment, parts.assess_params
     act = act or (lambda obs, act_key: parts.policy.action(params, obs, act_key))
 
-    def one(stored, rollout_key):
-        obs, state = assessment.reset_to(stored, assess_params)
-        return unroll(
-            assessment,
-            assess_params,
-            lambda o, act_key: (act(o.astype(jnp.float32), act_key), None),
-            obs,
-            state,
-            rollout_key,
-            config.assessment_horizon,
-            lambda step: (step.obs.astype(jnp.float32), step.action, step.reward, step.alive.astype(jnp.float32)),
-        )
-
-    keys = jax.random.split(key, (parts.k, config.rollouts_per_state))
-    return AssessmentRollouts(*jax.vmap(lambda s, ks: jax.vmap(lambda kk: one(s, kk))(ks))(parts.start_states, keys))
+    k, m = parts.k, config.rollouts_per_state
+    obs, state = jax.vmap(lambda stored: assessment.reset_to(stored, assess_params))(parts.start_states)
+    # Rollout j from stored state i uses key split(key, (k, M))[i, j]; the k * M rollouts run side by side.
+    keys = jax.random.split(key, (k, m))
+    obs, state = jax.tree_util.tree_map(lambda leaf: jnp.repeat(leaf, m, axis=0), (obs, state))
+    recorded = unroll_batch(
+        assessment,
+        assess_params,
+        lambda o, act_key: (act(o.astype(jnp.float32), act_key), None),
+        obs,
+        state,
+        keys.reshape((k * m, *keys.shape[2:])),
+        config.assessment_horizon,
+        lambda step: (step.obs.astype(jnp.float32), step.action, step.reward, step.alive.astype(jnp.float32)),
+    )
+    return AssessmentRollouts(*(leaf.reshape((k, m, *leaf.shape[1:])) for leaf in recorded))
 
 
 def assessment_returns(rollouts: AssessmentRollouts, gamma: float) -> jax.Array:
@@ -159,17 +160,14 @@ def deployment_episodes(parts: TrainParts, act: Act, key: jax.Array) -> tuple[ja
     obs, env_state = jax.vmap(lambda kk: deployment.reset(kk, env_params))(jax.random.split(reset_key, e))
     obs = obs.astype(jnp.float32)
 
-    def episode_return(start_obs, start_state, episode_key):
-        rewards, alive = unroll(
-            deployment,
-            env_params,
-            lambda o, act_key: (act(o.astype(jnp.float32), act_key), None),
-            start_obs,
-            start_state,
-            episode_key,
-            config.deployment_horizon,
-            lambda step: (step.reward.astype(jnp.float32), step.alive),
-        )
-        return discounted_sum(rewards, alive, config.gamma)
-
-    return obs, jax.vmap(episode_return)(obs, env_state, jax.random.split(key, e))
+    rewards, alive = unroll_batch(
+        deployment,
+        env_params,
+        lambda o, act_key: (act(o.astype(jnp.float32), act_key), None),
+        obs,
+        env_state,
+        jax.random.split(key, e),
+        config.deployment_horizon,
+        lambda step: (step.reward.astype(jnp.float32), step.alive),
+    )
+    return obs, jax.vmap(lambda r, a: discounted_sum(r, a, config.gamma))(rewards, alive)
