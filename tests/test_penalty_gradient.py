@@ -40,7 +40,9 @@ from evagate.train.state import Episodes, RunnerState
 
 N_STATES, N_ACTIONS, K = 6, 2, 2
 GAMMA = 0.9
-HORIZON = 300  # assessment steps; survival 0.97^300 ~ 1e-4: episodes end well inside it
+# Assessment steps: the return's tail past them is below gamma^100 / (1 - gamma) ~ 3e-4, a bias far
+# under the noise of the 1024 runs' mean gradient (about 1% of its norm).
+HORIZON = 100
 # Termination probability per state: episodes from different starts differ in length, so an
 # estimator that over-weights long episodes (those in progress at a batch edge) would show it.
 TERMINATION = jnp.linspace(0.03, 0.6, 6)
