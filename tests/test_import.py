@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import jax
@@ -304,11 +305,39 @@ def test_every_malformed_import_is_bad_input(cli, tmp_path):
     cases.append(
         (["safetensors", nan_weights, "--kind", "categorical-mlp", "--layout", "torch"], "holds NaN or infinite values")
     )
+    rng = np.random.default_rng(9)
+    chain = {"input": (4, 4), "hidden": (4, 4), "output": (2, 4)}
+    torch_st = ["--kind", "categorical-mlp", "--layout", "torch"]
+    # Names without numbers: alphabetical order (hidden, input, output) is not the network's, and its
+    # shapes chain all the same.
+    named = {f"{name}.weight": rng.normal(size=shape).astype(np.float32) for name, shape in chain.items()}
+    save_file(named, tmp_path / "named.safetensors")
+    cases.append((["safetensors", tmp_path / "named.safetensors", *torch_st], "carry no number"))
+    twice = {
+        f"{name}.weight": named[f"{old}.weight"] for name, old in (("a1", "input"), ("b1", "hidden"), ("c2", "output"))
+    }
+    save_file(twice, tmp_path / "twice.safetensors")
+    cases.append((["safetensors", tmp_path / "twice.safetensors", *torch_st], "carry the same numbers"))
+    numbered = {f"{i}.weight": named[f"{name}.weight"] for i, name in enumerate(chain)}
+    save_file({**numbered, "0.bias": np.arange(4, dtype=np.int8)}, tmp_path / "int8.safetensors")
+    cases.append((["safetensors", tmp_path / "int8.safetensors", *torch_st], "holds int8 values"))
+    save_file({**numbered, "1.bias": np.full(4, 1e39)}, tmp_path / "huge.safetensors")  # float64: inf as float32
+    cases.append((["safetensors", tmp_path / "huge.safetensors", *torch_st], "holds NaN or infinite values"))
+    os.mkfifo(tmp_path / "pipe.safetensors")  # read_bytes() would wait for a writer forever
+    cases.append((["safetensors", tmp_path / "pipe.safetensors", *torch_st], "is not a regular file"))
     for args, message in cases:
         result = cli("import", *args, "--env", "gymnax:CartPole-v1", "--out", tmp_path / "out.ckpt")
         assert result.exit_code == 2, (args, result.output)
         assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, (args, result.stderr)
     assert not (tmp_path / "out.ckpt").exists()
+    gaussian = {"0.weight": rng.normal(size=(1, 3)).astype(np.float32), "0.bias": np.zeros(1, np.float32)}
+    for log_std in (1e6, -1e6):  # a standard deviation of exp(1e6) = inf, or 0
+        save_file({**gaussian, "log_std": np.full(1, log_std, np.float32)}, tmp_path / "std.safetensors")
+        result = cli(
+            "import", "safetensors", tmp_path / "std.safetensors", "--kind", "gaussian-mlp", "--layout", "torch",
+            "--env", "gymnasium:Pendulum-v1", "--out", tmp_path / "out.ckpt",
+        )  # fmt: skip
+        assert result.exit_code == 2 and "log standard deviations in [-20, 20]" in result.stderr, result.output
 
 
 def test_an_elu_of_another_alpha_runs_on_the_host_as_written(cli, tmp_path):

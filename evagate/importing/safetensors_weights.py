@@ -11,11 +11,15 @@ from elsewhere is data. The policy is the chain of dense layers its names descri
   order of their names' numbers (`Dense_0`, `Dense_1`, ...), and `log_std` for Gaussian policies.
 `--prefix` keeps only the arrays under one name (a flax actor-critic's `actor`, say). The hidden
 layers' activation is not stored in the file: `--activation` (Stable-Baselines3's default: tanh).
+The file holds no order of its own, so layers whose names carry no number (or the same numbers) are
+refused rather than put in alphabetical order. Every array the policy uses must be floating point and
+finite once narrowed to float32.
 """
 
 from __future__ import annotations
 
 import re
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +28,7 @@ import numpy as np
 from evagate.errors import InputError
 
 MAX_SAFETENSORS_BYTES = 1024 * 1024 * 1024
+LOG_STD_RANGE = (-20.0, 20.0)  # as `evagate import onnx --log-std`: exp(20) is already 4.9e8
 SB3_POLICY, SB3_ACTION = "mlp_extractor.policy_net.", "action_net."
 SB3_VALUE = ("mlp_extractor.value_net.", "value_net.")
 
@@ -34,19 +39,60 @@ def _numbered(name: str) -> tuple:
 
 
 def read_arrays(path: Path) -> dict[str, np.ndarray]:
+    """The file's named arrays, as stored (`policy_array` checks and narrows the ones a policy uses)."""
     try:
         from safetensors.numpy import load
     except ImportError:
         raise InputError("importing safetensors needs its extra: pip install 'evagate[safetensors]'") from None
 
-    size = path.stat().st_size
-    if size > MAX_SAFETENSORS_BYTES:
-        raise InputError(f"is {size} bytes, over the {MAX_SAFETENSORS_BYTES}-byte limit", file=str(path))
+    info = path.stat()
+    if not stat.S_ISREG(info.st_mode):  # a pipe or a device would be read forever
+        raise InputError("is not a regular file", file=str(path))
+    if info.st_size > MAX_SAFETENSORS_BYTES:
+        raise InputError(f"is {info.st_size} bytes, over the {MAX_SAFETENSORS_BYTES}-byte limit", file=str(path))
     try:
         arrays = load(path.read_bytes())
     except Exception as exc:
         raise InputError(f"is not a safetensors file ({' '.join(str(exc).split())[:120]})", file=str(path)) from None
-    return {name: np.asarray(array, dtype=np.float32) for name, array in arrays.items()}
+    return dict(arrays)
+
+
+def policy_array(arrays: dict[str, np.ndarray], name: str, path: Path) -> np.ndarray:
+    """`arrays[name]` as float32, refused unless it is floating point and finite as float32 (a
+    float64 1e39 is infinite there)."""
+    array = np.asarray(arrays[name])
+    if array.dtype.kind != "f":
+        raise InputError(f"holds {array.dtype} values, not floating point", file=str(path), field=name)
+    with np.errstate(over="ignore"):
+        narrowed = array.astype(np.float32)
+    if not np.all(np.isfinite(narrowed)):
+        raise InputError("holds NaN or infinite values (as float32)", file=str(path), field=name)
+    return narrowed
+
+
+def _in_numbered_order(bases: list[str], path: Path) -> list[str]:
+    """`bases` in the order of the numbers in their names; refused where the names do not give one."""
+    numbers = {base: tuple(int(n) for n in re.findall(r"\d+", base)) for base in bases}
+    if len(bases) > 1:
+        unnumbered = [base for base in bases if not numbers[base]]
+        if unnumbered:
+            raise InputError(
+                f"layer names {unnumbered} carry no number, so the file gives no order for its layers "
+                "(name them by position, as nn.Sequential does: 0.weight, 1.weight, ...)",
+                file=str(path),
+                field=unnumbered[0],
+            )
+        seen: dict[tuple[int, ...], str] = {}
+        for base in bases:
+            if numbers[base] in seen:
+                raise InputError(
+                    f"layers {seen[numbers[base]]} and {base} carry the same numbers, so the file gives no order "
+                    "for its layers",
+                    file=str(path),
+                    field=base,
+                )
+            seen[numbers[base]] = base
+    return sorted(bases, key=_numbered)
 
 
 def dense_layers(
@@ -57,29 +103,29 @@ def dense_layers(
     names = [name for name in arrays if name.startswith(prefix)]
     if layout == "torch":
         if not prefix and any(name.startswith(SB3_ACTION) for name in names):  # Stable-Baselines3's MlpPolicy
-            bases = sorted(
-                {n.rsplit(".", 1)[0] for n in names if n.startswith(SB3_POLICY) and n.endswith(".weight")},
-                key=_numbered,
-            ) + ["action_net"]
+            hidden = {n.rsplit(".", 1)[0] for n in names if n.startswith(SB3_POLICY) and n.endswith(".weight")}
+            bases = _in_numbered_order(list(hidden), path) + ["action_net"]
         else:
-            bases = sorted(
-                {n.rsplit(".", 1)[0] for n in names if n.endswith(".weight") and not n.startswith(SB3_VALUE)},
-                key=_numbered,
-            )
+            found = {n.rsplit(".", 1)[0] for n in names if n.endswith(".weight") and not n.startswith(SB3_VALUE)}
+            bases = _in_numbered_order(list(found), path)
         pairs = []
         for base in bases:
-            weight, bias = arrays.get(f"{base}.weight"), arrays.get(f"{base}.bias")
-            if weight is None or weight.ndim != 2:
+            if f"{base}.weight" not in arrays or np.ndim(arrays[f"{base}.weight"]) != 2:
                 raise InputError(f"has no 2-D {base}.weight", **where, field=base)
+            weight = policy_array(arrays, f"{base}.weight", path)
+            bias = policy_array(arrays, f"{base}.bias", path) if f"{base}.bias" in arrays else None
             pairs.append((weight.T, bias if bias is not None else np.zeros(weight.shape[0], np.float32)))
     elif layout == "flax":
-        kernels = sorted({re.split(r"[./]kernel$", n)[0] for n in names if re.search(r"[./]kernel$", n)}, key=_numbered)
+        found = {re.split(r"[./]kernel$", n)[0] for n in names if re.search(r"[./]kernel$", n)}
         pairs = []
-        for base in kernels:
+        for base in _in_numbered_order(list(found), path):
+            if f"{base}/kernel" in arrays and f"{base}.kernel" in arrays:
+                raise InputError(f"holds both {base}/kernel and {base}.kernel", **where, field=base)
             sep = "/" if f"{base}/kernel" in arrays else "."
-            kernel, bias = arrays[f"{base}{sep}kernel"], arrays.get(f"{base}{sep}bias")
-            if kernel.ndim != 2:
+            if np.ndim(arrays[f"{base}{sep}kernel"]) != 2:
                 raise InputError(f"{base}{sep}kernel is not 2-D", **where, field=base)
+            kernel = policy_array(arrays, f"{base}{sep}kernel", path)
+            bias = policy_array(arrays, f"{base}{sep}bias", path) if f"{base}{sep}bias" in arrays else None
             pairs.append((kernel, bias if bias is not None else np.zeros(kernel.shape[1], np.float32)))
     else:
         raise InputError(f"'{layout}' is not a layout (torch, flax)", field="--layout")
@@ -142,9 +188,17 @@ def import_safetensors(
         "deterministic": deterministic,
     }
     if kind == "gaussian-mlp":
-        log_std = arrays.get(f"{prefix}log_std", arrays.get("log_std"))
-        if log_std is None or log_std.shape != (actions,):
+        name = f"{prefix}log_std" if f"{prefix}log_std" in arrays else "log_std"
+        if name not in arrays or np.shape(arrays[name]) != (actions,):
             raise InputError(f"a Gaussian policy needs log_std [{actions}]", file=str(path), field="log_std")
+        log_std = policy_array(arrays, name, path)
+        low, high = LOG_STD_RANGE
+        if not np.all((log_std >= low) & (log_std <= high)):
+            raise InputError(
+                f"must be log standard deviations in [{low:g}, {high:g}], not {log_std.tolist()}",
+                file=str(path),
+                field=name,
+            )
         params["log_std"] = log_std
         policy_kind = "layered-gaussian"
     else:
