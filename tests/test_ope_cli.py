@@ -9,6 +9,7 @@ exactly and the unbiased ones cover it.
 
 from __future__ import annotations
 
+import io
 import json
 
 import numpy as np
@@ -154,6 +155,13 @@ def zero_first_prob(probs):
         (dict(rewards=lambda x: x.astype(str)), ["rewards", "real numbers"]),
         (dict(behaviour_probs=lambda x: x.astype(str)), ["behaviour_probs", "real numbers"]),
         (dict(obs=lambda x: np.full(x.shape, np.nan, np.float32)), ["obs", "NaN or infinite observations"]),
+        # Values checked as the estimators read them (float32, int32), not as stored:
+        (dict(actions=lambda x: x.astype(np.int64) + 2**32), ["actions", "within int32"]),  # would wrap to x
+        (dict(rewards=lambda x: np.where(x != 0, 1e39, 0.0)), ["rewards", "NaN or infinite rewards"]),
+        (dict(behaviour_probs=lambda x: np.full(x.shape, 1e-46)), ["behaviour_probs", "(0, 1]"]),  # 0 as float32
+        (dict(obs=lambda x: np.full(x.shape, 1e300)), ["obs", "NaN or infinite observations"]),
+        (dict(behaviour_log_probs=np.zeros((1, 1), np.float32)), ["behaviour_log_probs", "holds one of the two"]),
+        (dict(weights=np.ones(3)), ["weights", "not a logged-data key"]),
     ],
 )
 def test_bad_logged_data_exit_2_with_one_line(cli, logged, tmp_path, changes, words):
@@ -164,6 +172,24 @@ def test_bad_logged_data_exit_2_with_one_line(cli, logged, tmp_path, changes, wo
     assert len(lines) == 1 and "bad.npz" in lines[0] and "Traceback" not in result.output
     for word in words:
         assert word in lines[0], (word, lines[0])
+
+
+def test_a_file_giving_an_array_twice_is_refused(cli, logged, tmp_path):
+    """numpy keeps an .npz's last entry of a name and another reader may keep its first: a file
+    holding `rewards` twice (the second all 1000) is bad input, not an estimate from either copy."""
+    import zipfile
+
+    twice = tmp_path / "twice.npz"
+    with zipfile.ZipFile(logged) as source, zipfile.ZipFile(twice, "w") as target:
+        for member in source.infolist():
+            target.writestr(member.filename, source.read(member))
+        buffer = io.BytesIO()
+        with np.load(logged) as npz:
+            np.save(buffer, np.full_like(npz["rewards"], 1000.0))
+        with pytest.warns(UserWarning, match="Duplicate name"):
+            target.writestr("rewards.npy", buffer.getvalue())
+    result = cli("ope", GRIDWORLD / "risky.ckpt", "--suite", GRIDWORLD_SUITE, "--data", twice, "--estimators", "tis")
+    assert result.exit_code == 2 and "holds array 'rewards' twice" in result.stderr, result.output
 
 
 def test_unreadable_data_files_exit_2(cli, tmp_path):

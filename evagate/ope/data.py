@@ -33,6 +33,7 @@ from evagate.runtime.safe_files import load_npz
 
 FORMAT_VERSION = 1
 ARRAYS = ("obs", "actions", "rewards", "lengths")
+BEHAVIOUR_KEYS = ("behaviour_probs", "behaviour_log_probs")
 MAX_LOGGED_BYTES = 4096 * 1024 * 1024  # all arrays of a logged-data file, decompressed
 
 
@@ -97,6 +98,12 @@ def _scalar_int(raw: dict[str, np.ndarray], key: str, where) -> int:
     return int(value)
 
 
+def _narrowed(values: np.ndarray) -> np.ndarray:
+    """`values` as float32, where a float64 beyond its range becomes infinite (and is then refused)."""
+    with np.errstate(over="ignore", under="ignore"):
+        return values.astype(np.float32)
+
+
 def _real(raw: dict[str, np.ndarray], key: str, where) -> np.ndarray:
     value = raw[key]
     if value.dtype.kind not in "biuf":  # booleans too: MinAtar's observations are
@@ -114,6 +121,9 @@ def load_logged(path: str | Path) -> LoggedData:
     for key in (*ARRAYS, "env", "horizon", "format_version"):
         if key not in raw:
             raise InputError("missing from the logged data (evagate's docs/ope.md, 'Logged data')", **where(key))
+    for key in raw:
+        if key not in (*ARRAYS, *BEHAVIOUR_KEYS, "env", "horizon", "format_version"):
+            raise InputError("is not a logged-data key (evagate's docs/ope.md, 'Logged data')", **where(key))
     version = _scalar_int(raw, "format_version", where)
     if version != FORMAT_VERSION:
         raise InputError(f"format version {version} is not {FORMAT_VERSION}", **where("format_version"))
@@ -122,8 +132,8 @@ def load_logged(path: str | Path) -> LoggedData:
     horizon = _scalar_int(raw, "horizon", where)
     if horizon < 1:
         raise InputError(f"must be at least 1, not {horizon}", **where("horizon"))
-    actions, rewards, lengths = raw["actions"], _real(raw, "rewards", where), raw["lengths"]
-    obs = _real(raw, "obs", where)
+    actions, lengths = raw["actions"], raw["lengths"]
+    rewards, obs = _real(raw, "rewards", where), _real(raw, "obs", where)
     continuous = actions.ndim == 3
     behaviour_key = "behaviour_log_probs" if continuous else "behaviour_probs"
     if behaviour_key not in raw:
@@ -131,6 +141,9 @@ def load_logged(path: str | Path) -> LoggedData:
         raise InputError(
             f"missing: {kind} actions need it (evagate's docs/ope.md, 'Logged data')", **where(behaviour_key)
         )
+    other = next(key for key in BEHAVIOUR_KEYS if key != behaviour_key)
+    if other in raw:
+        raise InputError(f"given beside {behaviour_key}: a file holds one of the two", **where(other))
     if actions.ndim not in (2, 3):
         raise InputError(f"must be [N, T] or [N, T, A], not shape {list(actions.shape)}", **where("actions"))
     n, t = actions.shape[:2]
@@ -145,41 +158,47 @@ def load_logged(path: str | Path) -> LoggedData:
     if n == 0 or lengths.min() < 1 or lengths.max() > t:
         raise InputError(f"every length must lie in 1..{t} (and N >= 1)", **where("lengths"))
     mask = np.arange(t)[None, :] < lengths[:, None]
+    # Every check reads the values as the estimators will, narrowed to float32 and int32: a float64
+    # 1e39 is infinite there, 1e-46 is 0, and an int64 action 2**32 + 1 would wrap to 1.
     if continuous:
-        if not np.issubdtype(actions.dtype, np.floating) or not np.all(np.isfinite(actions[mask])):
-            raise InputError(f"continuous actions must be finite floats ({actions.dtype})", **where("actions"))
-    elif not np.issubdtype(actions.dtype, np.integer):
-        raise InputError(f"must be integers, not {actions.dtype}", **where("actions"))
+        if not np.issubdtype(actions.dtype, np.floating):
+            raise InputError(f"continuous actions must be floats, not {actions.dtype}", **where("actions"))
+        actions = _narrowed(actions)
+        if not np.all(np.isfinite(actions[mask])):
+            raise InputError("continuous actions must be finite (as float32)", **where("actions"))
+    else:
+        if not np.issubdtype(actions.dtype, np.integer):
+            raise InputError(f"must be integers, not {actions.dtype}", **where("actions"))
+        if actions.min() < 0 or actions.max() > np.iinfo(np.int32).max:
+            raise InputError("must be action indices, 0 or more and within int32", **where("actions"))
+        actions = actions.astype(np.int32)
+    rewards = _narrowed(rewards)
     if not np.all(np.isfinite(rewards[mask])):
-        raise InputError("holds NaN or infinite rewards on steps taken", **where("rewards"))
-    if not np.all(np.isfinite(obs[mask])):
-        raise InputError("holds NaN or infinite observations on steps taken", **where("obs"))
-    taken = raw[behaviour_key][mask]
+        raise InputError("holds NaN or infinite rewards on steps taken (as float32)", **where("rewards"))
+    if obs.dtype.kind == "f" and not np.all(np.isfinite(_narrowed(obs)[mask])):
+        raise InputError("holds NaN or infinite observations on steps taken (as float32)", **where("obs"))
+    behaviour = _narrowed(raw[behaviour_key])
+    taken = behaviour[mask]
     if continuous and not np.all(np.isfinite(taken)):
-        raise InputError("must be finite on every step taken (log pi_b of the logged action)", **where(behaviour_key))
+        raise InputError(
+            "must be finite (as float32) on every step taken (log pi_b of the logged action)", **where(behaviour_key)
+        )
     if not continuous and not np.all((taken > 0) & (taken <= 1)):
         raise InputError(
-            "must lie in (0, 1] on every step taken (pi_b of the logged action)", **where("behaviour_probs")
+            "must lie in (0, 1] (as float32) on every step taken (pi_b of the logged action)",
+            **where("behaviour_probs"),
         )
     if lengths.max() > horizon:
         raise InputError(f"a trajectory is longer than the horizon {horizon}", **where("lengths"))
     if continuous:
         return LoggedData(
             obs,
-            actions.astype(np.float32),
-            rewards.astype(np.float32),
+            actions,
+            rewards,
             None,
             lengths.astype(np.int32),
             str(raw["env"]),
             horizon,
-            behaviour_log_probs=raw[behaviour_key].astype(np.float32),
+            behaviour_log_probs=behaviour,
         )
-    return LoggedData(
-        obs,
-        actions.astype(np.int32),
-        rewards.astype(np.float32),
-        raw[behaviour_key].astype(np.float32),
-        lengths.astype(np.int32),
-        str(raw["env"]),
-        horizon,
-    )
+    return LoggedData(obs, actions, rewards, behaviour, lengths.astype(np.int32), str(raw["env"]), horizon)

@@ -103,6 +103,8 @@ def load_npz(
         declared = 0
         for member in members:
             name = member.filename.removesuffix(".npy")
+            if name in arrays:  # numpy keeps the last copy, another reader the first
+                raise InputError(f"holds array '{name}' twice", **where)
             try:
                 with archive.open(member) as stream:
                     version = npy_format.read_magic(stream)
