@@ -323,6 +323,17 @@ def test_every_malformed_import_is_bad_input(cli, tmp_path):
     cases.append((["safetensors", tmp_path / "int8.safetensors", *torch_st], "holds int8 values"))
     save_file({**numbered, "1.bias": np.full(4, 1e39)}, tmp_path / "huge.safetensors")  # float64: inf as float32
     cases.append((["safetensors", tmp_path / "huge.safetensors", *torch_st], "holds NaN or infinite values"))
+    two_outputs = helper.make_graph(
+        [helper.make_node("MatMul", ["obs", "w"], ["out"]), helper.make_node("Neg", ["out"], ["neg"])],
+        "policy",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
+        [helper.make_tensor_value_info(name, TensorProto.FLOAT, ["N", 2]) for name in ("neg", "out")],
+        [numpy_helper.from_array(rng.normal(size=(4, 2)).astype(np.float32), "w")],
+    )
+    model = helper.make_model(two_outputs, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, tmp_path / "two.onnx")  # which of -y and y acts would be a guess
+    cases.append((["onnx", tmp_path / "two.onnx"], "must give one output, not 2"))
     os.mkfifo(tmp_path / "pipe.safetensors")  # read_bytes() would wait for a writer forever
     cases.append((["safetensors", tmp_path / "pipe.safetensors", *torch_st], "is not a regular file"))
     for args, message in cases:
@@ -580,3 +591,33 @@ def test_a_products_multiply_adds_count_towards_a_graphs_work():
     model.graph.node.pop(4)  # three products: within the bound
     model.graph.node[-1].input[0] = "h3"
     check_tensor_sizes(model, (4,))
+
+
+def test_a_dense_layer_whose_bias_is_a_row_imports_natively_as_its_graph_computes(cli, tmp_path):
+    """Gemm's C and an Add's bias may be `[1, out]` (they broadcast over the batch as `[out]`):
+    the chain is native and its logits are the graph's, by numpy."""
+    rng = np.random.default_rng(4)
+    w0, b0 = rng.normal(size=(4, 8)).astype(np.float32), rng.normal(size=(1, 8)).astype(np.float32)
+    w1, b1 = rng.normal(size=(8, 2)).astype(np.float32), rng.normal(size=(1, 2)).astype(np.float32)
+    graph = helper.make_graph(
+        [
+            helper.make_node("Gemm", ["obs", "w0", "b0"], ["h0"]),
+            helper.make_node("Relu", ["h0"], ["a0"]),
+            helper.make_node("MatMul", ["a0", "w1"], ["h1"]),
+            helper.make_node("Add", ["h1", "b1"], ["out"]),
+        ],
+        "policy",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", 2])],
+        [numpy_helper.from_array(a, n) for a, n in ((w0, "w0"), (b0, "b0"), (w1, "w1"), (b1, "b1"))],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, tmp_path / "rows.onnx")
+    made = cli("import", "onnx", tmp_path / "rows.onnx", "--env", "gymnax:CartPole-v1", "--out", tmp_path / "rows.ckpt")
+    assert made.exit_code == 0 and "(native)" in made.stdout, made.output
+    bundle = load_bundle(tmp_path / "rows.ckpt")
+    obs = rng.normal(size=(16, 4)).astype(np.float32)
+    expected = np.maximum(obs @ w0 + b0, 0) @ w1 + b1
+    got = np.asarray(jax.vmap(lambda o: bundle.policy.logits(bundle.policy_params, o))(obs))
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)

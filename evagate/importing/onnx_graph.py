@@ -53,6 +53,15 @@ def load_checked(path: Path) -> tuple[Any, bytes]:
         raise InputError(str(refused), file=str(path), field=refused.field) from None
 
 
+def _row_bias(bias: np.ndarray, width: int) -> np.ndarray | None:
+    """A bias added to `[N, width]` rows as `[width]`: one value, `[width]` or `[1, width]`. Any other
+    shape (one that adds an axis, or does not broadcast) is not a dense layer's: None."""
+    bias = np.asarray(bias, dtype=np.float32)
+    if bias.ndim > 2 or (bias.ndim == 2 and bias.shape[0] != 1) or bias.shape[-1:] not in ((), (1,), (width,)):
+        return None
+    return np.broadcast_to(bias.reshape(-1), (width,)).copy()
+
+
 def dense_chain(model: Any) -> Layers | None:
     """The graph as a chain of dense layers, or None when it is anything else."""
     from onnx import numpy_helper
@@ -81,25 +90,35 @@ def dense_chain(model: Any) -> Layers | None:
         if node.op_type == "Identity" or (node.op_type in FLATTEN_OPS and not weights and pending is None):
             pass  # the layers flatten the observation themselves
         elif (
-            node.op_type == "Gemm" and pending is None and len(others) in (1, 2) and all(o in constants for o in others)
+            node.op_type == "Gemm"
+            and pending is None
+            and len(node.input) in (2, 3)
+            and all(name in constants for name in node.input[1:])
         ):
             alpha = attrs["alpha"].f if "alpha" in attrs else 1.0
             beta = attrs["beta"].f if "beta" in attrs else 1.0
             if node.input[0] != current or ("transA" in attrs and attrs["transA"].i):
                 return None
             w = constants[node.input[1]].astype(np.float32)
+            if w.ndim != 2:
+                return None
             w = w.T if "transB" in attrs and attrs["transB"].i else w
-            b = constants[node.input[2]].astype(np.float32) if len(node.input) > 2 else np.zeros(w.shape[1], np.float32)
+            b = _row_bias(constants[node.input[2]], w.shape[1]) if len(node.input) > 2 else np.zeros(w.shape[1])
+            if b is None:
+                return None
             weights.append(alpha * w)
-            biases.append(beta * np.broadcast_to(b, (w.shape[1],)).astype(np.float32))
+            biases.append((beta * b).astype(np.float32))
             activations.append("identity")
         elif node.op_type == "MatMul" and pending is None and len(others) == 1 and others[0] in constants:
             if node.input[0] != current or constants[others[0]].ndim != 2:
                 return None
             pending = constants[others[0]].astype(np.float32)
         elif node.op_type == "Add" and pending is not None and len(others) == 1 and others[0] in constants:
+            bias = _row_bias(constants[others[0]], pending.shape[1])
+            if bias is None:
+                return None
             weights.append(pending)
-            biases.append(np.broadcast_to(constants[others[0]], (pending.shape[1],)).astype(np.float32))
+            biases.append(bias.astype(np.float32))
             activations.append("identity")
             pending = None
         elif node.op_type in ACTIVATION_OPS and weights and pending is None and activations[-1] == "identity":

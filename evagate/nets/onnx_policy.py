@@ -45,7 +45,7 @@ class GraphRefused(ValueError):
 
 def check_graph(raw: bytes) -> Any:
     """Parse and check ONNX bytes: a valid model of standard operators only, every tensor inside
-    the file (no external data), no local functions or subgraphs, one input. Run on import and again
+    the file (no external data), no local functions or subgraphs, one input and one output. Run on import and again
     whenever a bundle is loaded, since a candidate bundle is untrusted whoever made it."""
     try:
         import onnx
@@ -78,6 +78,8 @@ def check_graph(raw: bytes) -> Any:
     initializers = {tensor.name for tensor in model.graph.initializer}
     if len([i for i in model.graph.input if i.name not in initializers]) != 1:
         raise GraphRefused("must take one input, the observation", field="graph.input")
+    if len(model.graph.output) != 1:  # which output acts would be a guess
+        raise GraphRefused(f"must give one output, not {len(model.graph.output)}", field="graph.output")
     return model
 
 
