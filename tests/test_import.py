@@ -105,6 +105,10 @@ def test_a_dense_onnx_chain_becomes_a_native_kind_with_the_graphs_outputs(cli, t
     np.testing.assert_allclose(
         np.asarray(jax.vmap(lambda o: p.policy.action_probs(p.policy_params, o))(obs)), ort(probs, obs), rtol=1e-5
     )
+    # Its outputs are probabilities, so `--output probs` on the host keeps them as such.
+    host = cli("import", "onnx", probs, "--env", "gymnax:CartPole-v1", "--output", "probs", "--keep-graph",
+               "--out", tmp_path / "host.ckpt")  # fmt: skip
+    assert host.exit_code == 0, host.output
 
 
 @pytest.mark.slow
@@ -334,6 +338,8 @@ def test_every_malformed_import_is_bad_input(cli, tmp_path):
     model.ir_version = 8
     onnx.save(model, tmp_path / "two.onnx")  # which of -y and y acts would be a guess
     cases.append((["onnx", tmp_path / "two.onnx"], "must give one output, not 2"))
+    for keep in ([], ["--keep-graph"]):  # logits (negative) called probabilities, native and on the host
+        cases.append((["onnx", tmp_path / "ok.onnx", "--output", "probs", *keep], "outputs are not probabilities"))
     os.mkfifo(tmp_path / "pipe.safetensors")  # read_bytes() would wait for a writer forever
     cases.append((["safetensors", tmp_path / "pipe.safetensors", *torch_st], "is not a regular file"))
     for args, message in cases:

@@ -213,6 +213,8 @@ def import_onnx(
             kind, config = "layered-gaussian", {"deterministic": deterministic or not spread}
         else:
             graph_output = "logits" if chain.softmax else output  # the Softmax is dropped: the chain gives logits
+            if graph_output == "probs":
+                check_probabilities(_chain_outputs(chain, probe_observations(observation_shape)), path)
             kind, config = "layered-categorical", {"output": graph_output, "deterministic": deterministic}
         config |= {"observation_shape": observation_shape, "sizes": sizes, "activations": chain.activations}
         made_by["converted"] = "native"
@@ -231,14 +233,46 @@ def import_onnx(
             kind = "onnx-categorical"
             config |= {"output": output, "deterministic": deterministic}
         made_by["converted"] = "host (onnxruntime)"
-        check_runs(raw, adapter.observation_shape, actions, path, made_by["sha256"])
+        probe = check_runs(raw, adapter.observation_shape, actions, path, made_by["sha256"])
+        if output == "probs":
+            check_probabilities(probe, path)
     return from_params(
         kind, config, params, env=env, out=out, assessment_env=assessment_env, made_by=made_by, overwrite=overwrite
     )
 
 
-def check_runs(raw: bytes, observation_shape: tuple[int, ...], actions: int, path: Path, digest: str) -> None:
-    """The graph runs on a batch of two observations and gives `[2, actions]` (onnxruntime)."""
+def probe_observations(observation_shape) -> np.ndarray:
+    """Zero observations and seeded uniform ones in [0, 1) `[10, *obs]` (inside any scaled
+    observation's range, as MinAtar's 0/1 planes are): what an import checks outputs on."""
+    rng = np.random.default_rng(0)
+    uniform = rng.uniform(0.0, 1.0, (8, *observation_shape)).astype(np.float32)
+    return np.concatenate([np.zeros((2, *observation_shape), np.float32), uniform])
+
+
+def _chain_outputs(chain: Layers, obs: np.ndarray) -> np.ndarray:
+    """The dense chain's outputs on `obs [B, *obs]` -> `[B, A]`."""
+    from evagate.nets.layered import ACTIVATIONS
+
+    values = obs.reshape(obs.shape[0], -1)
+    for w, b, activation in zip(chain.weights, chain.biases, chain.activations, strict=True):
+        values = np.asarray(ACTIVATIONS[activation](values @ w + b))
+    return values
+
+
+def check_probabilities(outputs: np.ndarray, path: Path) -> None:
+    """`--output probs`: every row of the probe's outputs is a distribution (non-negative, sum 1)."""
+    if not (np.all(outputs >= 0) and np.allclose(outputs.sum(axis=-1), 1.0, atol=1e-3)):
+        raise InputError(
+            "its outputs are not probabilities (non-negative, summing to 1) on probe observations; "
+            "--output logits if they are logits",
+            file=str(path),
+            field="--output",
+        )
+
+
+def check_runs(raw: bytes, observation_shape: tuple[int, ...], actions: int, path: Path, digest: str) -> np.ndarray:
+    """The graph runs on a batch of probe observations and gives `[B, actions]` (onnxruntime),
+    finite: -> those outputs."""
     try:
         import onnxruntime  # noqa: F401
     except ImportError:
@@ -252,12 +286,13 @@ def check_runs(raw: bytes, observation_shape: tuple[int, ...], actions: int, pat
     except GraphRefused as refused:
         raise InputError(str(refused), file=str(path), field=refused.field) from None
     try:
-        zeros = np.zeros((2, *observation_shape), np.float32)
-        out = run_graph(np.frombuffer(raw, np.uint8), zeros, observation_shape, actions, digest)
+        probe = probe_observations(observation_shape)
+        out = run_graph(np.frombuffer(raw, np.uint8), probe, observation_shape, actions, digest)
     except Exception as exc:
         raise InputError(
             f"does not map observations {list(observation_shape)} to {actions} outputs: {' '.join(str(exc).split())[:200]}",
             file=str(path),
         ) from None
     if not np.all(np.isfinite(out)):
-        raise InputError("gives non-finite outputs on zero observations", file=str(path))
+        raise InputError("gives non-finite outputs on probe observations (zeros and uniform in [0, 1))", file=str(path))
+    return out
