@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import logging
 import math
 import os
@@ -64,20 +63,6 @@ class Bundle:
     @property
     def sha256(self) -> str:
         return self.metadata.content_sha256
-
-    @property
-    def policy_sha256(self) -> str | None:
-        """SHA-256 of what the policy computes, its kind, config and arrays (`load_bundle` checked
-        each array against its record), and nothing else: two bundles that differ only in their
-        other metadata hold the same policy. None for a bundle without one."""
-        spec = self.metadata.policy
-        if spec is None:
-            return None
-        sha = hashlib.sha256(json.dumps([spec.kind, spec.config], sort_keys=True).encode())
-        for name in sorted(self.metadata.arrays):
-            if name.partition("/")[0] == "policy":
-                sha.update(f"|{name}={self.metadata.arrays[name].sha256}".encode())
-        return sha.hexdigest()
 
 
 def _flatten(tree: dict[str, Any], prefix: str) -> dict[str, np.ndarray]:

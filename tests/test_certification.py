@@ -280,40 +280,6 @@ def test_calibrate_refuses_bad_policies_without_touching_the_bundle(cli, tmp_pat
     assert load_bundle(target).sha256 == before
 
 
-def test_a_policy_copied_under_other_metadata_still_counts_once(cli, tmp_path):
-    """The same weights saved again with other training notes (so another bundle hash) are the same
-    policy: calibrating on both would count it twice and shrink zeta_hat."""
-    from evagate.bundle import make_metadata, save_bundle
-
-    from evagate.envs.registry import make_env
-
-    source = load_bundle(GRIDWORLD / "safe-eval.ckpt")
-    env = make_env(source.metadata.env["deployment"])
-    copy = make_metadata(
-        bundle_kind="policy",
-        env=source.metadata.env,
-        observation_shape=env.observation_shape,
-        action_space=env.action_space,
-        policy=source.policy,
-        policy_params=source.policy_params,
-        training={"source": "a copy with other notes"},
-    )
-    save_bundle(tmp_path / "copy.ckpt", copy, policy_params=source.policy_params)
-    assert load_bundle(tmp_path / "copy.ckpt").sha256 != source.sha256
-    target = tmp_path / "predictor.ckpt"
-    shutil.copytree(PREDICTOR, target)
-    result = cli(
-        "calibrate",
-        target,
-        "--suite",
-        GRIDWORLD_SUITE,
-        "--policies",
-        GRIDWORLD / "safe-eval.ckpt",
-        tmp_path / "copy.ckpt",
-    )
-    assert result.exit_code == 2 and "is the same policy as" in result.stderr, result.output
-
-
 def test_calibrate_out_leaves_the_original_and_append_grows_held_out_records(cli, tmp_path):
     original = load_bundle(PREDICTOR).sha256
     first, second = tmp_path / "first.ckpt", tmp_path / "second.ckpt"

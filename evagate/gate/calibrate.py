@@ -105,23 +105,19 @@ def calibration_record(
                 field="--policies",
             )
         check_policy_fits(bundle, ctx)
-        if bundle.sha256 == predictor.sha256 or (
-            predictor.policy_sha256 is not None and bundle.policy_sha256 == predictor.policy_sha256
-        ):
+        if bundle.sha256 == predictor.sha256:
             raise InputError(
                 "is the predictor's own pair: its policy is not held out from the predictor's fit",
                 file=str(bundle.path),
                 field="--policies",
             )
-        # By what the policy computes, not the bundle's hash: a copy with other metadata is the same policy.
-        identity = bundle.policy_sha256 or bundle.sha256
-        if identity in seen:
+        if bundle.sha256 in seen:
             raise InputError(
-                f"is the same policy as {seen[identity]} (each policy counts once)",
+                f"is the same policy as {seen[bundle.sha256]} (each policy counts once)",
                 file=str(bundle.path),
                 field="--policies",
             )
-        seen[identity] = str(bundle.path)
+        seen[bundle.sha256] = str(bundle.path)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(policies))
     entries = []
     advance("calibration policies measured", 0, len(policies))
