@@ -132,12 +132,50 @@ def _watch_compilations():
     jax.monitoring.register_event_duration_secs_listener(_trim_after_long_compiles)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _release_kernels_after_each_module():
-    """A module's compiled kernels are shared by its tests (module and session fixtures) and
-    released when it ends, so the mappings the process holds stay bounded."""
+def _footprint() -> tuple[int, int] | None:
+    """(memory mappings, resident bytes) of this process, or None without /proc."""
+    try:
+        with open("/proc/self/maps", "rb") as maps:
+            mappings = sum(1 for _ in maps)
+        with open("/proc/self/statm") as statm:
+            resident = int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError):
+        return None
+    return mappings, resident
+
+
+# A worker releases its compiled kernels once it holds more than this, checked after every test
+# and at every module's end. Each XLA:CPU executable keeps memory mappings of its own: the shipped
+# gates' floor module alone grew a worker to 14,000 mappings and 2.6 GB when kernels were released
+# only at a module's end, while a worker that has just released holds about 1,750 and 0.8 GB.
+# Releasing costs a walk over the heap (0.1-3 s), so a module that compiled little keeps its kernels
+# for the next one. Without /proc the kernels go at each module's end. Over the whole suite the two
+# workers' peak summed PSS fell from 3.7 GB (released at each module's end) to 2.8 GB.
+KEPT_MAPPINGS = 6_000
+KEPT_RESIDENT_BYTES = 1_300_000_000
+
+
+def _release_if_large(module_end: bool) -> None:
+    footprint = _footprint()
+    if footprint is None:
+        if module_end:
+            release_compiled_kernels()
+        return
+    mappings, resident = footprint
+    if mappings > KEPT_MAPPINGS or resident > KEPT_RESIDENT_BYTES:
+        release_compiled_kernels()
+
+
+@pytest.fixture(autouse=True)
+def _release_kernels_when_large():
     yield
-    release_compiled_kernels()
+    _release_if_large(module_end=False)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_kernels_after_large_modules():
+    yield
+    _release_if_large(module_end=True)
 
 
 # Modules by their measured time alone, longest first. The whole suite runs on one worker per core
