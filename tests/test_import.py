@@ -247,6 +247,20 @@ def test_a_user_defined_kind_from_an_entry_point_gates_and_names_its_package_whe
     assert "it names the package 'demo-cnn-policy'" in missing.stderr  # no command to run: the bundle chose the name
 
 
+def cartpole_graph(nodes: list, initializers: list, outputs: tuple[str, ...] = ("out",), width: int = 2):
+    """An opset-17 model of `nodes` from `obs [N, 4]` to each of `outputs` `[N, width]`."""
+    graph = helper.make_graph(
+        nodes,
+        "policy",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
+        [helper.make_tensor_value_info(name, TensorProto.FLOAT, ["N", width]) for name in outputs],
+        initializers,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    return model
+
+
 def custom_op_graph(path: Path) -> None:
     node = helper.make_node("Evil", ["obs"], ["out"], domain="com.example")
     graph = helper.make_graph(
@@ -327,15 +341,11 @@ def test_every_malformed_import_is_bad_input(cli, tmp_path):
     cases.append((["safetensors", tmp_path / "int8.safetensors", *torch_st], "holds int8 values"))
     save_file({**numbered, "1.bias": np.full(4, 1e39)}, tmp_path / "huge.safetensors")  # float64: inf as float32
     cases.append((["safetensors", tmp_path / "huge.safetensors", *torch_st], "holds NaN or infinite values"))
-    two_outputs = helper.make_graph(
+    model = cartpole_graph(
         [helper.make_node("MatMul", ["obs", "w"], ["out"]), helper.make_node("Neg", ["out"], ["neg"])],
-        "policy",
-        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
-        [helper.make_tensor_value_info(name, TensorProto.FLOAT, ["N", 2]) for name in ("neg", "out")],
         [numpy_helper.from_array(rng.normal(size=(4, 2)).astype(np.float32), "w")],
+        outputs=("neg", "out"),
     )
-    model = helper.make_model(two_outputs, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
     onnx.save(model, tmp_path / "two.onnx")  # which of -y and y acts would be a guess
     cases.append((["onnx", tmp_path / "two.onnx"], "must give one output, not 2"))
     for keep in ([], ["--keep-graph"]):  # logits (negative) called probabilities, native and on the host
@@ -364,19 +374,14 @@ def test_an_elu_of_another_alpha_runs_on_the_host_as_written(cli, tmp_path):
     w0, b0 = rng.normal(0, 1, (4, 8)).astype(np.float32), rng.normal(0, 1, 8).astype(np.float32)
     w1, b1 = rng.normal(0, 1, (8, 2)).astype(np.float32), np.zeros(2, np.float32)
     for alpha, native in ((1.0, True), (2.0, False)):
-        graph = helper.make_graph(
+        model = cartpole_graph(
             [
                 helper.make_node("Gemm", ["obs", "w0", "b0"], ["h0"]),
                 helper.make_node("Elu", ["h0"], ["a0"], alpha=alpha),
                 helper.make_node("Gemm", ["a0", "w1", "b1"], ["out"]),
             ],
-            "policy",
-            [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
-            [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", 2])],
             [numpy_helper.from_array(a, n) for a, n in ((w0, "w0"), (b0, "b0"), (w1, "w1"), (b1, "b1"))],
         )
-        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-        model.ir_version = 8
         path = tmp_path / f"elu{alpha:g}.onnx"
         onnx.save(model, path)
         out = tmp_path / f"elu{alpha:g}.ckpt"
@@ -605,20 +610,15 @@ def test_a_dense_layer_whose_bias_is_a_row_imports_natively_as_its_graph_compute
     rng = np.random.default_rng(4)
     w0, b0 = rng.normal(size=(4, 8)).astype(np.float32), rng.normal(size=(1, 8)).astype(np.float32)
     w1, b1 = rng.normal(size=(8, 2)).astype(np.float32), rng.normal(size=(1, 2)).astype(np.float32)
-    graph = helper.make_graph(
+    model = cartpole_graph(
         [
             helper.make_node("Gemm", ["obs", "w0", "b0"], ["h0"]),
             helper.make_node("Relu", ["h0"], ["a0"]),
             helper.make_node("MatMul", ["a0", "w1"], ["h1"]),
             helper.make_node("Add", ["h1", "b1"], ["out"]),
         ],
-        "policy",
-        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 4])],
-        [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", 2])],
         [numpy_helper.from_array(a, n) for a, n in ((w0, "w0"), (b0, "b0"), (w1, "w1"), (b1, "b1"))],
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
     onnx.save(model, tmp_path / "rows.onnx")
     made = cli("import", "onnx", tmp_path / "rows.onnx", "--env", "gymnax:CartPole-v1", "--out", tmp_path / "rows.ckpt")
     assert made.exit_code == 0 and "(native)" in made.stdout, made.output
