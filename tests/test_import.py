@@ -348,6 +348,12 @@ def test_every_malformed_import_is_bad_input(cli, tmp_path):
     )
     onnx.save(model, tmp_path / "two.onnx")  # which of -y and y acts would be a guess
     cases.append((["onnx", tmp_path / "two.onnx"], "must give one output, not 2"))
+    nan_graph = cartpole_graph(
+        [helper.make_node("MatMul", ["obs", "w"], ["out"])],
+        [numpy_helper.from_array(np.full((4, 2), np.nan, np.float32), "w")],
+    )
+    onnx.save(nan_graph, tmp_path / "nan.onnx")  # named as the source, not as the bundle to be written
+    cases.append((["onnx", tmp_path / "nan.onnx"], "nan.onnx: graph.initializer: layer 0's weights"))
     for keep in ([], ["--keep-graph"]):  # logits (negative) called probabilities, native and on the host
         cases.append((["onnx", tmp_path / "ok.onnx", "--output", "probs", *keep], "outputs are not probabilities"))
     os.mkfifo(tmp_path / "pipe.safetensors")  # read_bytes() would wait for a writer forever

@@ -190,7 +190,8 @@ def import_onnx(
         raise InputError(f"has {len(spread)} values; {env} has {actions} action dimensions", field="--log-std")
     observation_shape = list(adapter.observation_shape)
     made_by = {"from": "onnx", "file": path.name, "sha256": hashlib.sha256(raw).hexdigest(), "output": output}
-    chain = None if keep_graph else dense_chain(model)
+    with np.errstate(over="ignore"):  # a float64 weight beyond float32 becomes inf, refused below
+        chain = None if keep_graph else dense_chain(model)
     config: dict[str, Any]
     if chain is not None:
         width = int(np.prod(observation_shape))
@@ -200,6 +201,13 @@ def import_onnx(
                 f"{width} observation values and {actions} actions",
                 file=str(path),
             )
+        for index, (w, b) in enumerate(zip(chain.weights, chain.biases, strict=True)):
+            if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
+                raise InputError(
+                    f"layer {index}'s weights or bias hold NaN or infinite values (as float32)",
+                    file=str(path),
+                    field="graph.initializer",
+                )
         params: dict[str, Any] = {
             "layers": {
                 str(i): {"w": w, "b": b} for i, (w, b) in enumerate(zip(chain.weights, chain.biases, strict=True))
