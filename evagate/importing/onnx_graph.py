@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from evagate.errors import InputError
+from evagate.importing import LOG_STD_RANGE
 
 MAX_ONNX_BYTES = 256 * 1024 * 1024
 ACTIVATION_OPS = {"Relu": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Elu": "elu", "Softplus": "softplus"}
@@ -172,8 +173,11 @@ def import_onnx(
     path = Path(path)
     if output not in ("logits", "probs", "mean"):
         raise InputError(f"'{output}' is not logits, probs or mean", field="--output")
-    if not all(-20.0 <= value <= 20.0 for value in log_std):  # NaN too
-        raise InputError(f"must be log standard deviations in [-20, 20], not {list(log_std)}", field="--log-std")
+    low, high = LOG_STD_RANGE
+    if not all(low <= value <= high for value in log_std):  # NaN too
+        raise InputError(
+            f"must be log standard deviations in [{low:g}, {high:g}], not {list(log_std)}", field="--log-std"
+        )
     model, raw = load_checked(path)
     adapter = make_env(env)
     space = adapter.action_space

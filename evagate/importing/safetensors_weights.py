@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 
 from evagate.errors import InputError
+from evagate.importing import LOG_STD_RANGE
+from evagate.runtime.safe_files import as_float32
 
 MAX_SAFETENSORS_BYTES = 1024 * 1024 * 1024
-LOG_STD_RANGE = (-20.0, 20.0)  # as `evagate import onnx --log-std`: exp(20) is already 4.9e8
 SB3_POLICY, SB3_ACTION = "mlp_extractor.policy_net.", "action_net."
 SB3_VALUE = ("mlp_extractor.value_net.", "value_net.")
 
@@ -63,8 +64,7 @@ def policy_array(arrays: dict[str, np.ndarray], name: str, path: Path) -> np.nda
     array = np.asarray(arrays[name])
     if array.dtype.kind != "f":
         raise InputError(f"holds {array.dtype} values, not floating point", file=str(path), field=name)
-    with np.errstate(over="ignore"):
-        narrowed = array.astype(np.float32)
+    narrowed = as_float32(array)
     if not np.all(np.isfinite(narrowed)):
         raise InputError("holds NaN or infinite values (as float32)", file=str(path), field=name)
     return narrowed

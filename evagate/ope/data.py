@@ -29,7 +29,7 @@ import numpy as np
 
 from evagate.errors import InputError
 from evagate.runtime.atomic import write_bytes_atomic
-from evagate.runtime.safe_files import load_npz
+from evagate.runtime.safe_files import as_float32, load_npz
 
 FORMAT_VERSION = 1
 ARRAYS = ("obs", "actions", "rewards", "lengths")
@@ -98,12 +98,6 @@ def _scalar_int(raw: dict[str, np.ndarray], key: str, where) -> int:
     return int(value)
 
 
-def _narrowed(values: np.ndarray) -> np.ndarray:
-    """`values` as float32, where a float64 beyond its range becomes infinite (and is then refused)."""
-    with np.errstate(over="ignore", under="ignore"):
-        return values.astype(np.float32)
-
-
 def _real(raw: dict[str, np.ndarray], key: str, where) -> np.ndarray:
     value = raw[key]
     if value.dtype.kind not in "biuf":  # booleans too: MinAtar's observations are
@@ -163,7 +157,7 @@ def load_logged(path: str | Path) -> LoggedData:
     if continuous:
         if not np.issubdtype(actions.dtype, np.floating):
             raise InputError(f"continuous actions must be floats, not {actions.dtype}", **where("actions"))
-        actions = _narrowed(actions)
+        actions = as_float32(actions)
         if not np.all(np.isfinite(actions[mask])):
             raise InputError("continuous actions must be finite (as float32)", **where("actions"))
     else:
@@ -172,12 +166,12 @@ def load_logged(path: str | Path) -> LoggedData:
         if actions.min() < 0 or actions.max() > np.iinfo(np.int32).max:
             raise InputError("must be action indices, 0 or more and within int32", **where("actions"))
         actions = actions.astype(np.int32)
-    rewards = _narrowed(rewards)
+    rewards = as_float32(rewards)
     if not np.all(np.isfinite(rewards[mask])):
         raise InputError("holds NaN or infinite rewards on steps taken (as float32)", **where("rewards"))
-    if obs.dtype.kind == "f" and not np.all(np.isfinite(_narrowed(obs)[mask])):
+    if obs.dtype.kind == "f" and not np.all(np.isfinite(as_float32(obs)[mask])):
         raise InputError("holds NaN or infinite observations on steps taken (as float32)", **where("obs"))
-    behaviour = _narrowed(raw[behaviour_key])
+    behaviour = as_float32(raw[behaviour_key])
     taken = behaviour[mask]
     if continuous and not np.all(np.isfinite(taken)):
         raise InputError(

@@ -31,6 +31,13 @@ BUNDLE_MAX_ENTRIES = 10_000
 NPY_HEADERS = {(1, 0): npy_format.read_array_header_1_0, (2, 0): npy_format.read_array_header_2_0}
 
 
+def as_float32(values: np.ndarray) -> np.ndarray:
+    """`values` narrowed to float32 as a kernel will read them: a float64 beyond float32's range
+    becomes infinite and a tiny one 0, silently, so that the caller's finiteness check sees them."""
+    with np.errstate(over="ignore", under="ignore"):
+        return np.asarray(values).astype(np.float32)
+
+
 def regular_file(path: Path, max_bytes: int, field: str | None = None, what: str = "file") -> Path:
     """`path` itself (not a link's target) is a regular file of at most `max_bytes`."""
     try:
