@@ -229,3 +229,85 @@ def test_an_item_larger_than_its_arrays_is_refused_before_orbax_reads_it(cli, tm
     with open(candidate / "policy" / "_METADATA", "r+b") as padded:
         padded.truncate(17 * 1024 * 1024)
     refused(cli("assess", candidate, "--suite", GRIDWORLD_SUITE), "policy", "bundle's policy item")
+
+
+# --- finite weights whose outputs overflow: the policy's action is undefined in some states ------
+
+
+def _breakout_overflowing_in_some_states(tmp_path):
+    """Breakout's A2C policy, edited so that its logits are [inf, -inf, x] (a NaN softmax) wherever
+    hidden unit 16 of its second actor layer is active: silent at every start state of the suite,
+    active at about 5% of the steps of its episodes. Every weight stays finite."""
+    import jax
+    import numpy as np
+
+    from evagate.bundle import load_bundle
+
+    a2c = load_bundle(BREAKOUT_A2C)
+    params = jax.tree_util.tree_map(np.array, a2c.policy_params)
+    layers = params["params"]
+    layers["Dense_2"]["kernel"][:, 16] *= 1e30
+    layers["Dense_4"]["kernel"][16, :] = [1e10, -1e10, 0.0]
+    return _saved(tmp_path, a2c.policy, params, env_source=BREAKOUT_A2C)
+
+
+def test_a_policy_whose_distribution_overflows_in_some_states_is_not_assessed_on_made_up_actions(cli, tmp_path):
+    """Sampling picks an action from NaN logits too (here always action 0), so the gate used to
+    assess, and PASS, a policy on actions it never chose."""
+    candidate = _breakout_overflowing_in_some_states(tmp_path)
+    result = cli("assess", candidate, "--suite", BREAKOUT_SUITE)
+    assert result.exit_code == 3, (result.exit_code, result.output)
+    line = result.stderr.strip().splitlines()[-1]
+    assert "candidate.ckpt" in line and "assessment returns are NaN or infinite in" in line, line
+    assert "action distribution" in line and "Traceback" not in result.output, line
+
+
+def _cartpole_overflowing_off_centre(tmp_path):
+    """A deterministic two-layer CartPole policy that pushes towards where the pole leans (logit 1
+    = theta + theta_dot / 2, logit 0 = 0) while the cart is within 0.2 of the centre. Beyond it
+    logit 0 is 1.7e9 * 1e30 * x - 1.7e9 * 1e30 * x = inf - inf = NaN, and argmax still acts."""
+    import numpy as np
+
+    from evagate.bundle import from_params
+
+    first = np.zeros((4, 3), np.float32)
+    first[0, 0], first[0, 1] = 1e30, -1e30  # +-1e30 x
+    first[2, 2], first[3, 2] = 1.0, 0.5  # theta + theta_dot / 2
+    second = np.zeros((3, 2), np.float32)
+    second[0, 0] = second[1, 0] = 1.7e9  # overflows once |x| > 0.2
+    second[2, 1] = 1.0
+    params = {
+        "layers": {
+            "0": {"w": first, "b": np.zeros(3, np.float32)},
+            "1": {"w": second, "b": np.zeros(2, np.float32)},
+        }
+    }
+    config = {
+        "observation_shape": [4],
+        "sizes": [3, 2],
+        "activations": ["identity", "identity"],
+        "output": "logits",
+        "deterministic": True,
+    }
+    out = tmp_path / "candidate.ckpt"
+    from_params("layered-categorical", config, params, env="gymnax:CartPole-v1", out=out)
+    return out
+
+
+def test_an_undefined_action_on_the_real_system_is_no_monte_carlo_truth(cli, tmp_path):
+    """The host-side (gymnasium) rollouts check each action as the jitted ones do: a deterministic
+    policy's argmax of NaN logits is an action it never chose, and its one-hot distribution is NaN."""
+    import jax.numpy as jnp
+
+    from evagate.bundle import load_bundle
+    from evagate.nets.kinds import action_fingerprint
+
+    candidate = _cartpole_overflowing_off_centre(tmp_path)
+    loaded = load_bundle(candidate)
+    probs = action_fingerprint(loaded.policy, loaded.policy_params, jnp.asarray([[0.1, 0, 0.05, 0], [0.3, 0, 0.05, 0]]))
+    assert probs.tolist()[0] == [0.0, 1.0] and all(p != p for p in probs.tolist()[1]), probs  # NaN off centre
+    real = GRIDWORLD_SUITE.parent / "cartpole-real.yaml"
+    result = cli("verify", candidate, "--suite", real, "--episodes", "16")
+    assert result.exit_code == 3, (result.exit_code, result.output)
+    line = result.stderr.strip().splitlines()[-1]
+    assert "candidate.ckpt" in line and "deployment returns are NaN or infinite in" in line, line

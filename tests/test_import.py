@@ -633,3 +633,34 @@ def test_a_dense_layer_whose_bias_is_a_row_imports_natively_as_its_graph_compute
     expected = np.maximum(obs @ w0 + b0, 0) @ w1 + b1
     got = np.asarray(jax.vmap(lambda o: bundle.policy.logits(bundle.policy_params, o))(obs))
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("deterministic", [True, False], ids=["argmax", "sampled"])
+def test_an_onnx_policys_action_is_undefined_where_its_graph_gives_nan(deterministic, monkeypatch):
+    """Logits log(x) (a host-run graph): NaN where the cart is left of centre. One call of the
+    graph gives both the action and whether its distribution was defined."""
+    from evagate.nets.kinds import defined_action
+    from evagate.nets.onnx_policy import OnnxCategoricalPolicy
+
+    w = numpy_helper.from_array(np.array([[1.0, 1.0], [0, 0], [0, 0], [0, 0]], np.float32), "W")
+    nodes = [helper.make_node("MatMul", ["obs", "W"], ["x"]), helper.make_node("Log", ["x"], ["out"])]
+    raw = cartpole_graph(nodes, [w]).SerializeToString()
+    policy = OnnxCategoricalPolicy(
+        observation_shape=(4,),
+        actions=2,
+        model_bytes=len(raw),
+        model_sha256=hashlib.sha256(raw).hexdigest(),
+        deterministic=deterministic,
+    )
+    params = {"model": jnp.asarray(np.frombuffer(raw, np.uint8))}
+    from evagate.nets import onnx_policy
+
+    calls = []
+    run_graph = onnx_policy.run_graph
+    monkeypatch.setattr(onnx_policy, "run_graph", lambda *a, **k: calls.append(1) or run_graph(*a, **k))
+    act = jax.jit(lambda obs: defined_action(policy, params, obs, jax.random.PRNGKey(0)))
+    assert bool(act(jnp.array([0.5, 0.0, 0.0, 0.0]))[1]) and len(calls) == 1, calls
+    action, defined = act(jnp.array([-0.5, 0.0, 0.0, 0.0]))
+    assert int(action) in (0, 1) and not bool(defined)
+    probs = np.asarray(policy.action_probs(params, jnp.array([-0.5, 0.0, 0.0, 0.0])))
+    assert np.all(np.isnan(probs)), probs  # the fingerprint shows it too, one-hot or not

@@ -201,3 +201,39 @@ def test_return_tokens_are_paired_with_their_states():
         a = predictor.value(params, assess_obs, jnp.array([1.0, 5.0]), jnp.zeros(OBS))
         b = predictor.value(params, assess_obs, jnp.array([5.0, 1.0]), jnp.zeros(OBS))
         assert (abs(float(a - b)) > 1e-5) is differs
+
+
+def test_an_action_is_defined_only_where_its_distribution_is_finite():
+    """Sampling and argmax act on NaN outputs too; `defined_action` says when they did."""
+    from evagate.nets.kinds import defined_action
+    from evagate.nets.policy import greedy_probs
+
+    # A deterministic kind's one-hot: a -inf logit masks an action; NaN, +inf or all -inf define none.
+    assert greedy_probs(jnp.array([0.0, -jnp.inf])).tolist() == [1.0, 0.0]
+    for logits in ([jnp.nan, 0.0], [jnp.inf, 0.0], [-jnp.inf, -jnp.inf]):
+        assert np.all(np.isnan(greedy_probs(jnp.array(logits)))), logits
+
+    # A Gaussian whose mean is 3e38 + 3e38 * sign(obs[0]) (through two tanh layers): inf where obs[0] > 0.
+    policy = GaussianMLPPolicy(observation_shape=(3,), action_dim=1, hidden=4, layers=2)
+    params = jax.tree_util.tree_map(np.array, policy.init(jax.random.PRNGKey(0)))
+    layers = params["network"]["params"]
+    for name in ("Dense_0", "Dense_2"):  # the actor's hidden layers (the critic's are Dense_1, Dense_3)
+        layers[name]["kernel"][:] = 0.0
+        layers[name]["kernel"][0, 0] = 100.0
+    layers["Dense_4"]["kernel"][:] = 0.0
+    layers["Dense_4"]["kernel"][0, 0] = 3e38
+    layers["Dense_4"]["bias"][:] = 3e38
+    key = jax.random.PRNGKey(1)
+    action, defined = defined_action(policy, params, jnp.array([-1.0, 0.0, 0.0]), key)
+    assert bool(defined) and np.isfinite(action).all()
+    action, defined = defined_action(policy, params, jnp.array([1.0, 0.0, 0.0]), key)
+    assert not bool(defined) and np.isinf(action).all()
+
+    # A categorical MLP whose logits are NaN: its sampled action is still a valid index.
+    categorical = CategoricalMLPPolicy(observation_shape=(3,), num_actions=2, hidden=4, layers=1)
+    params = jax.tree_util.tree_map(np.array, categorical.init(jax.random.PRNGKey(0)))
+    params["params"]["Dense_2"]["bias"][:] = [np.inf, np.inf]  # the logits head: inf - inf in the softmax
+    action, defined = defined_action(categorical, params, jnp.zeros(3), key)
+    assert int(action) in (0, 1) and not bool(defined)
+    params["params"]["Dense_2"]["bias"][:] = [0.0, -np.inf]  # a masked action is a defined choice
+    assert bool(defined_action(categorical, params, jnp.zeros(3), key)[1])

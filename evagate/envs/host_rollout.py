@@ -21,6 +21,7 @@ import numpy as np
 from evagate.envs.base import StoredStateError
 from evagate.envs.gymnasium_env import GymnasiumEnv
 from evagate.errors import EnvironmentSpecError, InputError, RuntimeFailure
+from evagate.nets.kinds import defined_action
 from evagate.nets.policy import Policy, shared_kernel_form
 from evagate.runtime.progress import advance
 
@@ -33,11 +34,11 @@ class EnvironmentFailure(RuntimeFailure):
 
 @functools.cache
 def _batched_action_fn(policy: Policy) -> Callable:
-    """Jitted `(params, obs [B, obs], keys [B], t) -> actions [B, ...]`: each episode's action at
-    step t is drawn with `fold_in(its key, t)`."""
+    """Jitted `(params, obs [B, obs], keys [B], t) -> (actions [B, ...], defined [B])`: each
+    episode's action at step t is drawn with `fold_in(its key, t)`; `defined` as `defined_action`."""
 
     def act(params, obs, keys, t):
-        return jax.vmap(lambda o, k: policy.action(params, o, jax.random.fold_in(k, t)))(obs, keys)
+        return jax.vmap(lambda o, k: defined_action(policy, params, o, jax.random.fold_in(k, t)))(obs, keys)
 
     return jax.jit(act)
 
@@ -79,7 +80,9 @@ def run_episodes(
     label: str,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Discounted returns of episodes from `starts` (stored states, one per episode) or from
-    `starts` fresh resets (s ~ mu). -> (first observations `[n, obs]`, returns `[n]`, compile_s)."""
+    `starts` fresh resets (s ~ mu). -> (first observations `[n, obs]`, returns `[n]`, compile_s).
+    An episode in which the policy acted on an undefined distribution has a NaN return, as in
+    `evagate.envs.rollout.discounted_returns`."""
     n = starts if isinstance(starts, int) else len(starts)
     seed_key, action_key = jax.random.split(key)
     seeds, episode_keys = _seeds(seed_key, n), jax.random.split(action_key, n)
@@ -89,6 +92,7 @@ def run_episodes(
     hook = None if isinstance(starts, int) else env.require_hook()
     first_obs = np.zeros((n, *env.observation_shape), np.float32)
     returns = np.zeros(n, np.float64)
+    undefined = np.zeros(n, bool)
     compile_s = 0.0
     for begin in range(0, n, len(pool)):
         index = np.arange(begin, min(begin + len(pool), n))
@@ -112,9 +116,10 @@ def run_episodes(
             if not alive.any():
                 break
             started = time.perf_counter()
-            actions = np.asarray(act(policy_params, obs, episode_keys[index], t))
+            actions, defined = jax.device_get(act(policy_params, obs, episode_keys[index], t))
             if begin == 0 and t == 0:
                 compile_s = time.perf_counter() - started  # the first call compiles the forward pass
+            undefined[index] |= alive & ~defined
             for j in np.flatnonzero(alive):
                 o, reward, terminated, truncated, _ = _guarded(env, "step", envs[j].step, env.action_to_env(actions[j]))
                 returns[index[j]] += discount * float(reward)
@@ -125,6 +130,7 @@ def run_episodes(
         advance(label, (begin + len(index)) * horizon, n * horizon)
     if not np.all(np.isfinite(returns)):
         raise RuntimeFailure(f"{env.env_id} gave NaN or infinite rewards")
+    returns[undefined] = np.nan
     return first_obs, returns, compile_s
 
 
@@ -183,7 +189,7 @@ def sample_states(
         obs, _ = _guarded(env, "reset", e.reset, seed=int(seeds[i]))
         for t in range(steps):
             visited.append(_guarded(env, "its state hook's capture", hook.capture, e))
-            action = np.asarray(act(policy_params, np.asarray(obs, np.float32)[None], episode_keys[i][None], t))[0]
+            action = np.asarray(act(policy_params, np.asarray(obs, np.float32)[None], episode_keys[i][None], t)[0])[0]
             obs, _, terminated, truncated, _ = _guarded(env, "step", e.step, env.action_to_env(action))
             if terminated or truncated:
                 break

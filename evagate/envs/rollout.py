@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from evagate.envs.base import EnvAdapter
 from evagate.envs.unroll import discounted_sum, unroll_batch
+from evagate.nets.kinds import defined_action
 from evagate.nets.policy import Policy
 
 
@@ -32,10 +33,18 @@ def discounted_returns(
     gamma: float,
 ) -> jax.Array:
     """g(h) = sum_{t<H} gamma^t r_t of B rollouts side by side, from `obs [B, ...]` and `state [B, ...]`
-    with `keys [B]`, each masked after its first done. -> [B]"""
-    act = lambda o, act_key: (policy.action(policy_params, o, act_key), None)
-    rewards, alive = unroll_batch(env, env_params, act, obs, state, keys, horizon, lambda s: (s.reward, s.alive))
-    return jax.vmap(lambda r, a: discounted_sum(r, a, gamma))(rewards, alive)
+    with `keys [B]`, each masked after its first done. -> [B]
+
+    A rollout in which the policy acted on an undefined distribution (`defined_action`) has no
+    return: it is NaN, which every caller refuses, rather than the return of actions the policy
+    never chose."""
+    act = lambda o, act_key: defined_action(policy, policy_params, o, act_key)
+    rewards, alive, defined = unroll_batch(
+        env, env_params, act, obs, state, keys, horizon, lambda s: (s.reward, s.alive, s.info)
+    )
+    returns = jax.vmap(lambda r, a: discounted_sum(r, a, gamma))(rewards, alive)
+    undefined = jnp.any(alive & ~defined, axis=1)
+    return jnp.where(undefined, jnp.nan, returns)
 
 
 def _repeated(tree: Any, repeats: int) -> Any:

@@ -234,6 +234,19 @@ def _finite(values: np.ndarray, what: str, bundle: Bundle) -> np.ndarray:
     return values
 
 
+def _finite_returns(returns: np.ndarray, what: str, bundle: Bundle) -> np.ndarray:
+    """`returns` if all are finite. A rollout's return is NaN where the policy acted on a NaN or
+    infinite action distribution (`evagate.nets.kinds.defined_action`) or the rewards were not finite."""
+    bad = int(np.sum(~np.isfinite(returns)))
+    if bad:
+        raise RuntimeFailure(
+            f"{what} are NaN or infinite in {bad} of {returns.size} rollouts: the policy's action distribution "
+            "(or action) was NaN or infinite at a step it acted in, or the environment's rewards were",
+            file=str(bundle.path),
+        )
+    return returns
+
+
 def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Behaviour:
     """The policy's assessment behaviour Xi_A from the suite's start states."""
     a = ctx.loaded.suite.assessment
@@ -241,7 +254,7 @@ def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Beha
     start_obs, returns, compile_s = ctx.assessment_rollouts.assessment(
         bundle.policy, bundle.policy_params, ctx.start_states, key, a.horizon, a.gamma, a.rollouts_per_state
     )
-    return Behaviour(start_obs, _finite(returns, "assessment returns", bundle), compile_s)
+    return Behaviour(start_obs, _finite_returns(returns, "assessment returns", bundle), compile_s)
 
 
 def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int) -> DeploymentSample:
@@ -251,7 +264,7 @@ def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episod
     query_obs, returns, compile_s = ctx.deployment_rollouts.deployment(
         bundle.policy, bundle.policy_params, key, d.horizon, d.gamma, episodes
     )
-    return DeploymentSample(query_obs, _finite(returns, "deployment returns", bundle), compile_s)
+    return DeploymentSample(query_obs, _finite_returns(returns, "deployment returns", bundle), compile_s)
 
 
 def measure_deployment_repeats(
@@ -267,7 +280,7 @@ def measure_deployment_repeats(
     query_obs, returns, compile_s = ctx.deployment_rollouts.deployment_repeats(
         bundle.policy, bundle.policy_params, key, d.horizon, d.gamma, states, repeats
     )
-    return DeploymentSample(query_obs, _finite(returns, "deployment returns", bundle), compile_s)
+    return DeploymentSample(query_obs, _finite_returns(returns, "deployment returns", bundle), compile_s)
 
 
 def measure_fingerprint(bundle: Bundle, start_obs: np.ndarray) -> np.ndarray | None:
@@ -277,7 +290,9 @@ def measure_fingerprint(bundle: Bundle, start_obs: np.ndarray) -> np.ndarray | N
     fingerprint = action_fingerprint(bundle.policy, params, jax.numpy.asarray(start_obs))
     if fingerprint is None:
         return None
-    return _finite(np.asarray(fingerprint, dtype=np.float64), "action fingerprints", bundle)
+    return _finite(
+        np.asarray(fingerprint, dtype=np.float64), "the action distributions at the assessment start states", bundle
+    )
 
 
 def measure_queries(ctx: SuiteContext, key: jax.Array) -> tuple[np.ndarray, float]:

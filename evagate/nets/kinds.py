@@ -3,7 +3,7 @@ kind: its action fingerprint, and the perturbations reference populations are ma
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +37,26 @@ def action_fingerprint(policy: Any, params: Any, obs: jax.Array) -> jax.Array | 
             [jnp.zeros((k, policy.action_dim)), jnp.full((k, policy.action_dim), 1.0 / np.sqrt(3.0))], axis=-1
         )
     return None
+
+
+def defined_action(policy: Any, params: Any, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The policy's action at one observation `[*obs]`, and whether it was defined (a bool `[]`):
+    the action distribution it was drawn from is finite where the kind exposes one
+    (`action_fingerprint`), and so is a continuous action. Sampling and argmax pick an action from
+    NaN logits too, so a policy whose outputs overflow in some states would otherwise be judged on
+    actions it never chose. A kind that draws its action and its distribution from one costly call
+    (the ONNX kinds' host callback) provides `defined_action` itself, and so may a plugin kind."""
+    own = getattr(policy, "defined_action", None)
+    if own is not None:
+        return cast(tuple[jax.Array, jax.Array], own(params, obs, key))
+    action = policy.action(params, obs, key)
+    checks = []
+    if jnp.issubdtype(action.dtype, jnp.floating):
+        checks.append(jnp.all(jnp.isfinite(action)))
+    distribution = action_fingerprint(policy, params, obs[None])
+    if distribution is not None:
+        checks.append(jnp.all(jnp.isfinite(distribution)))
+    return action, jnp.all(jnp.stack(checks)) if checks else jnp.asarray(True)
 
 
 # --- perturbations of a policy (reference populations, population co-learning) ---------------

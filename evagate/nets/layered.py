@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evagate.nets.policy import greedy_probs
+
 ACTIVATIONS = {
     "identity": lambda x: x,
     "relu": jax.nn.relu,
@@ -114,9 +116,7 @@ class LayeredCategoricalPolicy(_Layered):
 
     def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         logits = self.logits(params, obs)
-        if self.deterministic:
-            return jax.nn.one_hot(jnp.argmax(logits), self.num_actions)
-        return jax.nn.softmax(logits)
+        return greedy_probs(logits) if self.deterministic else jax.nn.softmax(logits)
 
     def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
         logits = self.logits(params, obs)

@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evagate.nets.policy import greedy_probs
+
 MAX_MODEL_BYTES = 256 * 1024 * 1024
 # Every tensor the graph computes, per observation: a graph that allocates gigabytes at each step
 # (ConstantOfShape of a huge constant shape) is refused before it runs.
@@ -279,11 +281,17 @@ class OnnxCategoricalPolicy(_OnnxNetwork):
 
     def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         logits = self._logits(params, obs)
-        return jax.nn.one_hot(jnp.argmax(logits), self.actions) if self.deterministic else jax.nn.softmax(logits)
+        return greedy_probs(logits) if self.deterministic else jax.nn.softmax(logits)
 
     def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
+        return self.defined_action(params, obs, key)[0]
+
+    def defined_action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The action and whether its distribution was defined, from one call of the graph
+        (`evagate.nets.kinds.defined_action`)."""
         logits = self._logits(params, obs)
-        return jnp.argmax(logits) if self.deterministic else jax.random.categorical(key, logits)
+        action = jnp.argmax(logits) if self.deterministic else jax.random.categorical(key, logits)
+        return action, jnp.all(jnp.isfinite(jax.nn.softmax(logits)))
 
 
 @dataclass(frozen=True)
@@ -312,8 +320,13 @@ class OnnxGaussianPolicy(_OnnxNetwork):
         return None if self.deterministic or not self.log_std else jnp.exp(jnp.asarray(self.log_std))
 
     def action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> jax.Array:
+        return self.defined_action(params, obs, key)[0]
+
+    def defined_action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The action and whether its mean was finite, from one call of the graph."""
         mean, spread = self.outputs(params, obs), self._spread()
-        return mean if spread is None else mean + spread * jax.random.normal(key, mean.shape)
+        action = mean if spread is None else mean + spread * jax.random.normal(key, mean.shape)
+        return action, jnp.all(jnp.isfinite(mean))
 
     def action_moments(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         mean, spread = self.outputs(params, obs), self._spread()

@@ -62,6 +62,14 @@ def config_of(policy: Any) -> dict[str, Any]:
     return config
 
 
+def greedy_probs(logits: jax.Array) -> jax.Array:
+    """A deterministic policy's distribution `[A]`: one-hot at the argmax of `logits [A]`, and NaN
+    wherever the logits define no distribution (NaN, +inf, or all -inf), as a softmax of them would
+    be: argmax picks an action from NaN logits too, and the gate must see that it was not chosen."""
+    defined = jnp.all(jnp.isfinite(jax.nn.softmax(logits)))
+    return jnp.where(defined, jax.nn.one_hot(jnp.argmax(logits), logits.shape[-1]), jnp.nan)
+
+
 MIXTURE = "mixture"  # a compiled kernel's parameters: the mixing weights of a `*-mix` kind
 
 
