@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from conftest import GRIDWORLD, GRIDWORLD_SUITE
@@ -311,3 +312,96 @@ def test_an_undefined_action_on_the_real_system_is_no_monte_carlo_truth(cli, tmp
     assert result.exit_code == 3, (result.exit_code, result.output)
     line = result.stderr.strip().splitlines()[-1]
     assert "candidate.ckpt" in line and "deployment returns are NaN or infinite in" in line, line
+
+
+def test_an_onnx_gaussians_spread_is_checked_on_load_as_on_import(cli, tmp_path):
+    """`import onnx --log-std` refuses values outside [-20, 20]; a hand-edited bundle's config is
+    held to the same range, and a string is not a number."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = numpy_helper.from_array(np.full((3, 1), 0.1, np.float32), "W")
+    nodes = [helper.make_node("MatMul", ["obs", "W"], ["m"]), helper.make_node("Tanh", ["m"], ["out"])]
+    graph = helper.make_graph(
+        nodes,
+        "pendulum",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 3])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", 1])],
+        [w],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    (tmp_path / "pendulum.onnx").write_bytes(model.SerializeToString())
+    source = tmp_path / "source.ckpt"
+    made = cli(
+        "import", "onnx", tmp_path / "pendulum.onnx", "--env", "gymnasium:Pendulum-v1", "--output", "mean",
+        "--log-std", "0", "--keep-graph", "--out", source,
+    )  # fmt: skip
+    assert made.exit_code == 0 and "onnx-gaussian" in made.stdout, made.output
+    for value in (["nan"], [100.0], ["0.5"]):
+        candidate = edited(
+            tmp_path, source, set_config("log_std", value), name=f"c{len(list(tmp_path.iterdir()))}.ckpt"
+        )
+        result = cli("inspect", "--sha256", candidate)  # loads the bundle, as every gate command does
+        assert result.exit_code == 2, (value, result.output)
+        line = result.stderr.strip().splitlines()[-1]
+        assert "metadata.policy.config.log_std" in line and "[-20, 20]" in line, line
+
+
+def test_a_plugin_kind_that_raises_while_traced_is_one_line_naming_the_candidate(cli, tmp_path, monkeypatch):
+    """A plugin's own bug (here a RuntimeError as its action is traced) is a runtime failure of
+    that kind: exit 3 naming the bundle and its kind, not an unattributed exception."""
+    import importlib.metadata
+    from dataclasses import dataclass
+
+    import jax.numpy as jnp
+
+    from evagate.bundle import make_metadata, save_bundle
+    from evagate.envs.base import ActionSpace
+
+    @dataclass(frozen=True)
+    class Broken:
+        kind: str = "broken-plugin/raises"
+
+        def config(self):
+            return {}
+
+        def init(self, key):
+            return {"w": jnp.zeros(2)}
+
+        def action(self, params, obs, key):
+            raise RuntimeError("the plugin's own bug")
+
+    class Entry:
+        name, value = "broken-plugin/raises", "broken_plugin:Broken"
+
+        def load(self):
+            return Broken
+
+    real = importlib.metadata.entry_points
+    monkeypatch.setattr(
+        importlib.metadata,
+        "entry_points",
+        lambda **kw: [Entry()] if kw.get("group") == "evagate.policy_kinds" else real(**kw),
+    )
+    source = load_bundle_metadata(GRIDWORLD / "risky.ckpt")
+    params = {"w": np.zeros(2, np.float32)}
+    metadata = make_metadata(
+        bundle_kind="policy",
+        env=source.env,
+        observation_shape=tuple(source.observation_shape),
+        action_space=ActionSpace.from_json(source.action_space),
+        policy=Broken(),
+        policy_params=params,
+    )
+    save_bundle(tmp_path / "candidate.ckpt", metadata, policy_params=params)
+    result = cli("assess", tmp_path / "candidate.ckpt", "--suite", GRIDWORLD_SUITE)
+    assert result.exit_code == 3, result.output
+    line = result.stderr.strip().splitlines()[-1]
+    assert "candidate.ckpt: metadata.policy.kind: plugin policy kind 'broken-plugin/raises' raised RuntimeError" in line
+    assert "the plugin's own bug" in line and "rerun with --debug" not in line, line
+
+
+def load_bundle_metadata(path):
+    from evagate.bundle import load_bundle
+
+    return load_bundle(path).metadata

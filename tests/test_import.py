@@ -664,3 +664,55 @@ def test_an_onnx_policys_action_is_undefined_where_its_graph_gives_nan(determini
     assert int(action) in (0, 1) and not bool(defined)
     probs = np.asarray(policy.action_probs(params, jnp.array([-0.5, 0.0, 0.0, 0.0])))
     assert np.all(np.isnan(probs)), probs  # the fingerprint shows it too, one-hot or not
+
+
+def _breakout_chain(path: Path, input_shape: list, flatten: bool) -> None:
+    """One dense layer 400 -> 3 for Breakout, taking `[N, *input_shape]` (through a Flatten)."""
+    w = numpy_helper.from_array(np.random.default_rng(0).normal(size=(400, 3)).astype(np.float32), "W")
+    b = numpy_helper.from_array(np.zeros(3, np.float32), "b")
+    nodes = [helper.make_node("Flatten", ["obs"], ["flat"])] if flatten else []
+    nodes.append(helper.make_node("Gemm", ["flat" if flatten else "obs", "W", "b"], ["out"]))
+    graph = helper.make_graph(
+        nodes,
+        "breakout",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", *input_shape])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", 3])],
+        [w, b],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, path)
+
+
+def test_a_graph_that_declares_channels_first_input_is_refused_not_fed_channels_last(cli, tmp_path):
+    """A PyTorch export takes [N, 4, 10, 10]; MinAtar's observations are [10, 10, 4]. Flattened as
+    they come, the native chain would read every pixel from another place (the same 400 inputs)."""
+    _breakout_chain(tmp_path / "cf.onnx", [4, 10, 10], flatten=True)
+    for extra in ([], ["--keep-graph"]):
+        result = cli(
+            "import",
+            "onnx",
+            tmp_path / "cf.onnx",
+            "--env",
+            "gymnax:Breakout-MinAtar",
+            "--out",
+            tmp_path / "cf.ckpt",
+            *extra,
+        )
+        assert result.exit_code == 2, (extra, result.output)
+        assert "cf.onnx: graph.input: takes input [N, 4, 10, 10]" in result.stderr, result.stderr
+        assert "fed as [N, 10, 10, 4]" in result.stderr and "Transpose" in result.stderr, result.stderr
+    # Channels last, or already flat in that order for a dense chain: imported.
+    _breakout_chain(tmp_path / "cl.onnx", [10, 10, 4], flatten=True)
+    _breakout_chain(tmp_path / "flat.onnx", [400], flatten=False)
+    for name in ("cl", "flat"):
+        made = cli(
+            "import",
+            "onnx",
+            tmp_path / f"{name}.onnx",
+            "--env",
+            "gymnax:Breakout-MinAtar",
+            "--out",
+            tmp_path / f"{name}.ckpt",
+        )
+        assert made.exit_code == 0 and "(native)" in made.stdout, made.output

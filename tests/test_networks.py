@@ -237,3 +237,25 @@ def test_an_action_is_defined_only_where_its_distribution_is_finite():
     assert int(action) in (0, 1) and not bool(defined)
     params["params"]["Dense_2"]["bias"][:] = [0.0, -np.inf]  # a masked action is a defined choice
     assert bool(defined_action(categorical, params, jnp.zeros(3), key)[1])
+
+
+def test_a_probabilities_output_that_is_no_distribution_defines_no_action():
+    """A network whose output is probabilities (`output: probs`) and gives zeros, a negative value
+    or a sum off 1 in some state: its action there is undefined, not uniform over clipped zeros."""
+    from evagate.nets.kinds import defined_action
+    from evagate.nets.layered import LayeredCategoricalPolicy
+    from evagate.nets.policy import logits_of_probs
+
+    np.testing.assert_allclose(np.exp(logits_of_probs(jnp.array([0.25, 0.75]))), [0.25, 0.75], rtol=1e-6)
+    assert np.isfinite(logits_of_probs(jnp.array([1.0, 0.0]))).all()  # a sure action is a distribution
+    for probs in ([0.0, 0.0], [1.5, -0.5], [0.5, 0.4], [jnp.nan, 1.0]):
+        assert np.isnan(logits_of_probs(jnp.array(probs))).all(), probs
+    # Identity layer: the observation is the output, so obs (0.3, 0.7) is a distribution, (0, 0) none.
+    for deterministic in (False, True):
+        policy = LayeredCategoricalPolicy(
+            observation_shape=(2,), sizes=(2,), activations=("identity",), output="probs", deterministic=deterministic
+        )
+        params = {"layers": {"0": {"w": jnp.eye(2), "b": jnp.zeros(2)}}}
+        key = jax.random.PRNGKey(0)
+        assert bool(defined_action(policy, params, jnp.array([0.3, 0.7]), key)[1])
+        assert not bool(defined_action(policy, params, jnp.array([0.0, 0.0]), key)[1])

@@ -261,7 +261,8 @@ def test_novelty_test_refuses_exchangeable_candidates_at_its_level():
 
 def test_fingerprint_exposes_a_policy_whose_returns_look_like_the_calibration_policies():
     """Returns identical to every calibration policy's, but a uniform action distribution where
-    they all act nearly deterministically: refused on the fingerprint, passed on returns alone."""
+    they all act nearly deterministically: refused on the fingerprint. A kind that exposes no
+    action distribution cannot drop that half of the test: refused too."""
     rng = np.random.default_rng(2)
     probs = np.full((30, 2, 3), 0.02) + np.eye(3)[rng.integers(0, 3, size=(30, 2))] * 0.94
     calibration = Calibration.from_metadata(
@@ -272,8 +273,13 @@ def test_fingerprint_exposes_a_policy_whose_returns_look_like_the_calibration_po
     )
     uniform = np.full((2, 3), 1 / 3)
     assert not behaviour_novelty(np.array([1.0, 0.0]), uniform, calibration, 0.05).ok
-    assert behaviour_novelty(np.array([1.0, 0.0]), None, calibration, 0.05).ok
+    blind = behaviour_novelty(np.array([1.0, 0.0]), None, calibration, 0.05)
+    assert not blind.ok and blind.p_value == 0.0 and "no action fingerprint" in blind.features, blind
     assert behaviour_novelty(np.array([1.0, 0.0]), probs[0], calibration, 0.05).ok
+    returns_only = Calibration.from_metadata(
+        {"method": "held-out", "policies": [_entry(1.0, 1.0, 0.1, returns=(1.0, 0.0)) for _ in probs]}
+    )
+    assert behaviour_novelty(np.array([1.0, 0.0]), None, returns_only, 0.05).ok  # returns against returns
 
 
 def test_a_fingerprint_of_another_shape_is_refused_not_left_out():

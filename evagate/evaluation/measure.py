@@ -154,6 +154,15 @@ def check_policy_params(bundle: Bundle, action_space: ActionSpace | None = None)
             f"{' '.join(str(exc).split())[:120]})",
             **where,
         ) from None
+    except Exception as exc:
+        if "/" not in policy.kind:  # a built-in kind that raises anything else is evagate's bug
+            raise
+        raise RuntimeFailure(
+            f"plugin policy kind '{policy.kind}' raised {type(exc).__name__} while it was traced: "
+            f"{' '.join(str(exc).split())[:120]}",
+            file=str(bundle.path),
+            field="metadata.policy.kind",
+        ) from None
     for name, array in jax.tree_util.tree_leaves_with_path(bundle.policy_params):
         array = np.asarray(array)
         if array.dtype.kind == "f" and not np.all(np.isfinite(array)):

@@ -96,6 +96,11 @@ def behaviour_novelty(
     calibration record holds fingerprints too, against the calibration policies'. Discrete
     fingerprints enter as `probability_summary` statistics, Gaussian ones (`continuous`) as
     `moments_summary` statistics."""
+    if calibration.fingerprints is not None and fingerprint is None:
+        # A kind that exposes no action distribution is not thereby exempt from the fingerprint
+        # half of the test: the calibration policies were compared on theirs.
+        features = "no action fingerprint (the kind exposes no action distribution; the calibration policies have one)"
+        return Novelty(math.inf, 0.0, level, False, features, len(calibration.fingerprints))
     if calibration.fingerprints is not None and fingerprint is not None:
         fp = np.asarray(fingerprint, np.float64).reshape(-1)
         k = returns.shape[0]

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from evagate.errors import InputError
-from evagate.importing import LOG_STD_RANGE
+from evagate.importing import LOG_STD_RANGE, PROBS_TOLERANCE
 
 MAX_ONNX_BYTES = 256 * 1024 * 1024
 ACTIVATION_OPS = {"Relu": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Elu": "elu", "Softplus": "softplus"}
@@ -169,6 +169,7 @@ def import_onnx(
     `log_std` is given (empty with `deterministic`: act by the mean). Returns the saved bundle."""
     from evagate.bundle import from_params
     from evagate.envs.registry import make_env
+    from evagate.nets.onnx_policy import GraphRefused, check_declared_input
 
     path = Path(path)
     if output not in ("logits", "probs", "mean"):
@@ -205,6 +206,10 @@ def import_onnx(
                 f"{width} observation values and {actions} actions",
                 file=str(path),
             )
+        try:  # the chain flattens the observation itself, so a flat input fits as well
+            check_declared_input(model, [[None, *observation_shape], [None, width]])
+        except GraphRefused as refused:
+            raise InputError(str(refused), file=str(path), field=refused.field) from None
         for index, (w, b) in enumerate(zip(chain.weights, chain.biases, strict=True)):
             if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
                 raise InputError(
@@ -273,7 +278,7 @@ def _chain_outputs(chain: Layers, obs: np.ndarray) -> np.ndarray:
 
 def check_probabilities(outputs: np.ndarray, path: Path) -> None:
     """`--output probs`: every row of the probe's outputs is a distribution (non-negative, sum 1)."""
-    if not (np.all(outputs >= 0) and np.allclose(outputs.sum(axis=-1), 1.0, atol=1e-3)):
+    if not (np.all(outputs >= 0) and np.all(np.abs(outputs.sum(axis=-1) - 1.0) <= PROBS_TOLERANCE)):
         raise InputError(
             "its outputs are not probabilities (non-negative, summing to 1) on probe observations; "
             "--output logits if they are logits",

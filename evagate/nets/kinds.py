@@ -14,6 +14,7 @@ from evagate.nets.layered import LayeredCategoricalPolicy, LayeredGaussianPolicy
 from evagate.nets.onnx_policy import OnnxCategoricalPolicy, OnnxGaussianPolicy
 from evagate.nets.policy import (
     CategoricalMLPPolicy,
+    ConfigFieldError,
     MixedCategoricalPolicy,
     Policy,
     TabularPolicy,
@@ -143,14 +144,6 @@ def plugin_kind(kind: str) -> Any:
                     f"the {PLUGIN_KINDS} entry point '{entry.value}' failed to load: {exc}"
                 ) from None
     raise KindNotInstalled(kind)
-
-
-class ConfigFieldError(ValueError):
-    """A built-in kind's config field holds a value of another type than the kind declares."""
-
-    def __init__(self, name: str, message: str) -> None:
-        super().__init__(message)
-        self.name = name
 
 
 def check_config_fields(network: Any) -> None:

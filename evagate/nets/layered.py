@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.nets.policy import greedy_probs
+from evagate.nets.policy import greedy_probs, logits_of_probs
 
 ACTIVATIONS = {
     "identity": lambda x: x,
@@ -112,7 +112,7 @@ class LayeredCategoricalPolicy(_Layered):
 
     def logits(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         out = forward(params, self.activations, obs)
-        return jnp.log(jnp.clip(out, 1e-30, None)) if self.output == "probs" else out
+        return logits_of_probs(out) if self.output == "probs" else out
 
     def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         logits = self.logits(params, obs)

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.nets.policy import greedy_probs
+from evagate.nets.policy import LOG_STD_RANGE, ConfigFieldError, greedy_probs, logits_of_probs
 
 MAX_MODEL_BYTES = 256 * 1024 * 1024
 # Every tensor the graph computes, per observation: a graph that allocates gigabytes at each step
@@ -95,11 +95,10 @@ def check_tensor_sizes(model: Any, observation_shape: tuple[int, ...]) -> None:
     graph is refused (raises `GraphRefused`)."""
     if len(model.graph.node) > MAX_GRAPH_NODES:
         raise GraphRefused(f"has {len(model.graph.node):,} nodes (at most {MAX_GRAPH_NODES:,})", field="graph.node")
-    initializers = {tensor.name for tensor in model.graph.initializer}
-    (feed,) = [i for i in model.graph.input if i.name not in initializers]
-    dims = feed.type.tensor_type.shape.dim
+    check_declared_input(model, [[None, *observation_shape], list(observation_shape)])
+    dims = _feed(model).type.tensor_type.shape.dim
     batched = len(dims) == len(observation_shape) + 1
-    if len(dims) != len(observation_shape) + int(batched):
+    if len(dims) != len(observation_shape) + int(batched):  # no declared shape: shape inference needs one
         raise GraphRefused(
             f"takes a rank-{len(dims)} input; observations {list(observation_shape)} need rank "
             f"{len(observation_shape)} or {len(observation_shape) + 1}",
@@ -141,6 +140,37 @@ def check_tensor_sizes(model: Any, observation_shape: tuple[int, ...]) -> None:
             )
 
 
+def _feed(model: Any) -> Any:
+    """The graph's one input that is not an initializer (`check_graph` made sure there is one)."""
+    initializers = {tensor.name for tensor in model.graph.initializer}
+    (feed,) = [i for i in model.graph.input if i.name not in initializers]
+    return feed
+
+
+def check_declared_input(model: Any, layouts: list[list[int | None]]) -> None:
+    """The input shape the graph declares is one of `layouts` (None: a free dimension, the batch;
+    a dimension the graph leaves unnamed is free too). Raises `GraphRefused` otherwise: a
+    channels-first network fed channels-last observations would compute another policy without
+    any error."""
+    tensor_type = _feed(model).type.tensor_type
+    if not tensor_type.HasField("shape"):
+        return  # no declared shape: the observation is fed as the documented layout
+    dims = [d.dim_value if d.HasField("dim_value") else None for d in tensor_type.shape.dim]
+    for shape in layouts:
+        if len(dims) == len(shape) and all(
+            d in (None, 0) or s is None or d == s for d, s in zip(dims, shape, strict=True)
+        ):
+            return
+    shown = ", ".join(str(d.dim_value or d.dim_param or "?") for d in tensor_type.shape.dim)
+    written = ["[" + ", ".join("N" if s is None else str(s) for s in shape) + "]" for shape in layouts]
+    message = f"takes input [{shown}]; the environment's observations are fed as {' or '.join(dict.fromkeys(written))}"
+    if any(sorted(dims[1:], key=str) == sorted(shape[1:], key=str) for shape in layouts if len(shape) == len(dims)):
+        message += (
+            " (the same axes in another order: a channels-first network needs a Transpose in front of its first layer)"
+        )
+    raise GraphRefused(message, field="graph.input")
+
+
 def _inferred_shapes(model: Any, input_shape: list[int]) -> dict[str, list[int]]:
     """Every tensor's shape with the graph's input fixed to `input_shape` (fully known shapes
     only; a tensor with an unknown dimension is left out)."""
@@ -148,12 +178,10 @@ def _inferred_shapes(model: Any, input_shape: list[int]) -> dict[str, list[int]]
 
     probe = onnx.ModelProto()
     probe.CopyFrom(model)
-    initializers = {tensor.name for tensor in probe.graph.initializer}
-    (feed,) = [i for i in probe.graph.input if i.name not in initializers]
-    dims = feed.type.tensor_type.shape.dim
+    dims = _feed(probe).type.tensor_type.shape.dim
     for dim, size in zip(dims, input_shape, strict=True):
-        if dim.HasField("dim_value") and dim.dim_value not in (size, 0):
-            raise GraphRefused(f"takes input shape {[d.dim_value or d.dim_param for d in dims]}", field="graph.input")
+        if dim.HasField("dim_value") and dim.dim_value not in (size, 0):  # a batch fixed at another size
+            raise GraphRefused(f"takes a batch of {dim.dim_value} observations, not {size}", field="graph.input")
         dim.dim_value = size
     try:
         inferred = onnx.shape_inference.infer_shapes(probe, strict_mode=True, data_prop=True)
@@ -277,7 +305,7 @@ class OnnxCategoricalPolicy(_OnnxNetwork):
 
     def _logits(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         out = self.outputs(params, obs)
-        return jnp.log(jnp.clip(out, 1e-30, None)) if self.output == "probs" else out
+        return logits_of_probs(out) if self.output == "probs" else out
 
     def action_probs(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         logits = self._logits(params, obs)
@@ -302,9 +330,16 @@ class OnnxGaussianPolicy(_OnnxNetwork):
 
     def __post_init__(self):
         super().__post_init__()
-        object.__setattr__(self, "log_std", tuple(float(v) for v in self.log_std))
+        object.__setattr__(self, "log_std", tuple(self.log_std))
         if len(self.log_std) not in (0, self.actions):
             raise ValueError(f"log_std has {len(self.log_std)} values for {self.actions} action dimensions")
+        low, high = LOG_STD_RANGE
+        numbers = all(isinstance(v, int | float) and not isinstance(v, bool) for v in self.log_std)
+        if not (numbers and all(low <= v <= high for v in self.log_std)):  # also refuses NaN and "nan"
+            raise ConfigFieldError(
+                "log_std", f"must be numbers in [{low:g}, {high:g}], as evagate import onnx --log-std gives"
+            )
+        object.__setattr__(self, "log_std", tuple(float(v) for v in self.log_std))
 
     def config(self) -> dict[str, Any]:
         return {
@@ -323,10 +358,10 @@ class OnnxGaussianPolicy(_OnnxNetwork):
         return self.defined_action(params, obs, key)[0]
 
     def defined_action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """The action and whether its mean was finite, from one call of the graph."""
+        """The action and whether its mean (and so the action) was finite, from one call of the graph."""
         mean, spread = self.outputs(params, obs), self._spread()
         action = mean if spread is None else mean + spread * jax.random.normal(key, mean.shape)
-        return action, jnp.all(jnp.isfinite(mean))
+        return action, jnp.all(jnp.isfinite(mean)) & jnp.all(jnp.isfinite(action))
 
     def action_moments(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         mean, spread = self.outputs(params, obs), self._spread()

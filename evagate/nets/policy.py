@@ -62,6 +62,33 @@ def config_of(policy: Any) -> dict[str, Any]:
     return config
 
 
+class ConfigFieldError(ValueError):
+    """A built-in kind's config field holds a value of another type or range than the kind allows."""
+
+    def __init__(self, name: str, message: str) -> None:
+        super().__init__(message)
+        self.name = name
+
+
+# The log standard deviations a Gaussian kind whose spread is config (not a trained parameter) may
+# have: exp(20) is already 4.9e8; beyond it the actions are noise, or the standard deviation is 0 or inf.
+LOG_STD_RANGE = (-20.0, 20.0)
+# How far from 1 a network's probabilities output may sum (float32 softmax rounding is ~1e-6).
+PROBS_TOLERANCE = 1e-3
+
+
+def logits_of_probs(probs: jax.Array) -> jax.Array:
+    """Logits `[..., A]` of a network's probabilities output `[..., A]`: log p, and NaN wherever the
+    output is no distribution (an entry negative or not finite, or a sum off 1 by more than
+    `PROBS_TOLERANCE`), so an action drawn from it counts as undefined rather than uniform."""
+    valid = (
+        jnp.all(jnp.isfinite(probs), axis=-1, keepdims=True)
+        & jnp.all(probs >= 0, axis=-1, keepdims=True)
+        & (jnp.abs(jnp.sum(probs, axis=-1, keepdims=True) - 1.0) <= PROBS_TOLERANCE)
+    )
+    return jnp.where(valid, jnp.log(jnp.clip(probs, 1e-30, None)), jnp.nan)
+
+
 def greedy_probs(logits: jax.Array) -> jax.Array:
     """A deterministic policy's distribution `[A]`: one-hot at the argmax of `logits [A]`, and NaN
     wherever the logits define no distribution (NaN, +inf, or all -inf), as a softmax of them would
