@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Union
@@ -255,6 +256,7 @@ class Calibrated:
     path: Path
     record: Any  # Calibration
     half_widths: dict[str, float]  # by interval kind, at the suite's confidence and zeta bound
+    plot: Path | None = None  # the PNG of J_hat against J, where one was asked for
 
 
 def calibrate(
@@ -268,15 +270,21 @@ def calibrate(
     append: bool = False,
     transfer_from: PathLike | None = None,
     out: PathLike | None = None,
+    plot: PathLike | None = None,
     overwrite: bool = False,
     seed: int = 0,
 ) -> Calibrated:
     """Refresh a predictor's calibration (`evagate calibrate`), from a zoo's calibration split or
     from held-out `policies`; written to `out`, or in place (atomically, locked against a second
-    writer). `predictor`: its path, or the bundle loaded from it (read again under the lock)."""
+    writer). `predictor`: its path, or the bundle loaded from it (read again under the lock).
+    `plot`: a PNG of J_hat against J (`evagate.report.plot.calibration_plot`), drawn before the
+    bundle is written and put in place after it, so a plot that cannot be written leaves the bundle
+    as it was."""
     from evagate.bundle import Bundle, bundle_write_lock, load_bundle, save_bundle
     from evagate.gate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
     from evagate.gate.calibration_record import ZOO, Calibration
+    from evagate.report.plot import calibration_plot
+    from evagate.runtime.atomic import hidden_sibling
     from evagate.suite import load_suite
 
     if (zoo is None) == (not policies):
@@ -318,18 +326,37 @@ def calibrate(
                 rollouts_per_state=rollouts_per_state,
             )
             metadata = refreshed_metadata(bundle, entries, ctx, seed, append, transfer_from=source)
-        # Atomic: the path holds the old bundle or the refreshed one at every instant.
-        save_bundle(
-            target,
-            metadata,
-            policy_params=bundle.policy_params,
-            predictor_params=bundle.predictor_params,
-            overwrite=True,
-        )
-    assert metadata.calibration is not None  # refreshed_metadata always writes one
-    gate = ctx.loaded.suite.gate
-    record = Calibration.from_metadata(metadata.calibration, str(target))
-    return Calibrated(target, record, record.half_widths(gate.confidence, gate.zeta_bound))
+        assert metadata.calibration is not None  # refreshed_metadata always writes one
+        gate = ctx.loaded.suite.gate
+        record = Calibration.from_metadata(metadata.calibration, str(target))
+        half_widths = record.half_widths(gate.confidence, gate.zeta_bound)
+        png = Path(plot) if plot is not None else None
+        staged_plot = None
+        if png is not None:
+            staged_plot = hidden_sibling(png, f"tmp-{uuid.uuid4().hex[:8]}.png")
+            calibration_plot(
+                [(entry.value, entry.gate_estimate) for entry in record.entries],
+                half_widths,
+                gate.threshold,
+                staged_plot,
+                f"{target.name} on {ctx.loaded.suite.name}:\n{len(record.entries)} {record.provenance} "
+                f"calibration policies, {gate.confidence:.0%}",
+            )
+        try:
+            # Atomic: the path holds the old bundle or the refreshed one at every instant.
+            save_bundle(
+                target,
+                metadata,
+                policy_params=bundle.policy_params,
+                predictor_params=bundle.predictor_params,
+                overwrite=True,
+            )
+            if staged_plot is not None and png is not None:
+                os.replace(staged_plot, png)
+        finally:
+            if staged_plot is not None:
+                staged_plot.unlink(missing_ok=True)
+    return Calibrated(target, record, half_widths, png)
 
 
 def training_spec(

@@ -96,6 +96,37 @@ def test_a_second_writer_of_a_bundle_is_refused_and_changes_nothing(cli, tmp_pat
     assert not mine.exists() and theirs.exists()
 
 
+def test_a_calibrate_whose_plot_cannot_be_written_leaves_the_bundle_as_it_was(cli, tmp_path, monkeypatch):
+    """The plot used to be drawn after the bundle was replaced: a run that then failed (exit 3)
+    had already swapped the trusted predictor's calibration."""
+    import evagate
+    import evagate.report.plot as plot_module
+
+    path = tmp_path / "predictor.ckpt"
+    shutil.copytree(PREDICTOR, path)
+    before = load_bundle(path).sha256
+    suite = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None)
+    policies = [GRIDWORLD / "safe-eval.ckpt", GRIDWORLD / "risky.ckpt"]
+    # Its default path (beside the bundle) is a folder: refused before any rollout.
+    (tmp_path / "predictor.calibration.png").mkdir()
+    result = cli("calibrate", path, "--suite", suite, "--policies", *policies, "--episodes", "2")
+    assert result.exit_code == 2 and "predictor.calibration.png: --plot: is a folder" in result.stderr, result.output
+    assert load_bundle(path).sha256 == before
+
+    # A plot that fails while it is drawn (a full disk): the bundle is not written either.
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(plot_module, "save_figure", full_disk)
+    with pytest.raises(OSError):
+        evagate.calibrate(path, suite, policies=policies, episodes=2, plot=tmp_path / "p.png")
+    assert load_bundle(path).sha256 == before and not list(tmp_path.glob(".p.png*"))
+    monkeypatch.undo()
+    done = evagate.calibrate(path, suite, policies=policies, episodes=2, plot=tmp_path / "p.png")
+    assert load_bundle(path).sha256 != before and done.plot == tmp_path / "p.png" and done.plot.stat().st_size > 0
+    assert not list(tmp_path.glob(".p.png*"))  # no staged plot left beside it
+
+
 def test_save_bundle_still_refuses_to_replace_without_overwrite(tmp_path):
     old = load_bundle(PREDICTOR)
     path = save_bundle(tmp_path / "p.ckpt", old.metadata, predictor_params=old.predictor_params)

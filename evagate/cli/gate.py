@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -268,15 +269,18 @@ def calibrate(
     def body() -> int:
         from evagate.api import calibrate as run_calibrate
         from evagate.api import suite_context
-        from evagate.report.plot import calibration_plot
         from evagate.report.record import CONFORMAL, LEMMA
 
         require_existing({"--transfer-from": transfer_from})
         fitted_suite = suite_file_inputs(transfer_from) if transfer_from is not None else []  # a suite file
         read = [*suite_file_inputs(suite), *(policies or []), zoo, *fitted_suite]
         refuse_replacing_inputs({"--out": out}, read)
-        if plot is not None:
-            check_output_paths({"--plot": plot}, [checkpoint, out, *read])
+        target = out if out is not None else checkpoint
+        png = plot or target.with_name(target.name.removesuffix(".ckpt") + ".calibration.png")
+        # Both checked before any work (the plot's default path too), so a run that cannot write
+        # them stops here, not after its rollouts with the bundle already replaced.
+        new_out = {"--out": out} if out is not None and not os.path.lexists(out) else {}
+        check_output_paths({"--plot": png, **new_out}, [checkpoint, *read])
         context = suite_context(suite)
         done = run_calibrate(
             checkpoint,
@@ -288,20 +292,12 @@ def calibrate(
             append=append,
             transfer_from=transfer_from,
             out=out,
+            plot=png,
             overwrite=overwrite,
             seed=seed,
         )
         target, record, half_widths = done.path, done.record, done.half_widths
         gate = context.loaded.suite.gate
-        png = plot or target.with_name(target.name.removesuffix(".ckpt") + ".calibration.png")
-        calibration_plot(
-            [(entry.value, entry.gate_estimate) for entry in record.entries],
-            half_widths,
-            gate.threshold,
-            png,
-            f"{target.name} on {context.loaded.suite.name}:\n{len(record.entries)} {record.provenance} "
-            f"calibration policies, {gate.confidence:.0%}",
-        )
         count = f"{record.policies} {record.provenance} polic{'y' if record.policies == 1 else 'ies'}"
         say(
             f"calibrated {target} on {count}: mean |J - J_hat| "
