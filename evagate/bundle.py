@@ -42,7 +42,7 @@ from evagate.errors import CheckpointError, InputError
 from evagate.nets.kinds import ConfigFieldError, KindFailedToLoad, KindNotInstalled, policy_from_config
 from evagate.nets.policy import Policy
 from evagate.nets.predictor import Predictor, predictor_from_config
-from evagate.runtime.atomic import exclusive_lock, hidden_sibling, rename_new, swap_into_place
+from evagate.runtime.atomic import exclusive_lock, hidden_sibling, named_write_failure, rename_new, swap_into_place
 from evagate.runtime.provenance import library_versions
 from evagate.runtime.safe_files import check_tree
 
@@ -233,7 +233,8 @@ def save_bundle(
         if params:  # a parameter-free network (the uniform policy) has no item: orbax cannot save an empty one
             items[item] = ocp.args.StandardSave(_to_numpy(params))
     try:
-        save_orbax_atomic(path, ocp.args.Composite(**items), replace=overwrite)
+        with named_write_failure(path):
+            save_orbax_atomic(path, ocp.args.Composite(**items), replace=overwrite)
     except FileExistsError:  # another writer made it while this one was writing
         raise CheckpointError("already exists (pass --overwrite to replace it)", file=str(path)) from None
     return path

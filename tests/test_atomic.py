@@ -7,6 +7,7 @@ import os
 
 import pytest
 
+from evagate.errors import RuntimeFailure
 from evagate.runtime.atomic import write_text_atomic
 
 
@@ -27,7 +28,8 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypat
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", fail)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(RuntimeFailure, match="could not be written: disk full") as failed:
         write_text_atomic(target, "new")
+    assert failed.value.file == str(target)  # the one line names the file (exit 3)
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["report.json"]

@@ -211,6 +211,28 @@ def test_a_failing_real_system_gives_exit_3_and_leaves_no_output(cli, tmp_path):
     assert (tmp_path / ".pair.ckpt.lock").stat().st_size == 0
 
 
+def test_a_real_system_whose_rewards_are_nan_names_the_suite_and_its_environment(cli, tmp_path):
+    import gymnasium
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    class NaNCartPole(CartPoleEnv):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = super().step(action)
+            return obs, float("nan"), terminated, truncated, info
+
+    gymnasium.register("NaNRewardCartPole-v0", entry_point=NaNCartPole, max_episode_steps=500)
+    suite = _suite(
+        tmp_path / "nan.yaml",
+        "gymnasium:NaNRewardCartPole-v0",
+        "gymnax:CartPole-v1",
+        str(ROOT / "suites" / "cartpole.states.npz"),
+    )
+    result = cli("verify", CARTPOLE / "cartpole-a2c.ckpt", "--suite", suite, "--episodes", "4")
+    assert result.exit_code == 3, result.output
+    line = result.stderr.strip().splitlines()[-1]
+    assert "nan.yaml: deployment.env: gymnasium:NaNRewardCartPole-v0 gave NaN or infinite rewards" in line, line
+
+
 @pytest.mark.slow
 def test_gymnasium_as_the_assessment_environment(cli, tmp_path):
     """The other direction: assess in gymnasium (from inline start states, filled by CartPole's

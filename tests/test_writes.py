@@ -127,6 +127,44 @@ def test_a_calibrate_whose_plot_cannot_be_written_leaves_the_bundle_as_it_was(cl
     assert not list(tmp_path.glob(".p.png*"))  # no staged plot left beside it
 
 
+def test_a_calibration_too_small_for_the_suites_rule_is_written_with_a_warning(cli, tmp_path):
+    """Two policies cannot bound zeta at level 0.96: the order statistic needs n with
+    ceil((n + 1) * 0.96) <= n, first n = 24. Under the lower-bound rule every candidate would FAIL."""
+    path = tmp_path / "predictor.ckpt"
+    shutil.copytree(PREDICTOR, path)
+    policies = [GRIDWORLD / "safe-eval.ckpt", GRIDWORLD / "risky.ckpt"]
+    for rule, warned in (("lower-bound", True), ("point", False)):
+        suite = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None, rule=rule)
+        done = cli("--quiet", "calibrate", path, "--suite", suite, "--policies", *policies, "--episodes", "2")
+        assert done.exit_code == 0, done.output
+        warning = "needs at least 24 calibration policies; the predictor has 2): every candidate will FAIL"
+        assert (warning in done.stderr) == warned, (rule, done.stderr)
+
+
+def test_a_report_that_cannot_be_written_names_its_file_and_shows_no_verdict_first(cli, tmp_path, monkeypatch):
+    """A full disk while `--json` is written: exit 3 naming the file, and the terminal never said
+    `PASS (exit 0)` before it."""
+    import errno
+
+    real_mkstemp = atomic_module.tempfile.mkstemp
+
+    def full_disk(*args, **kwargs):  # the checks before the run still find room for a probe file
+        if kwargs.get("prefix", "").startswith(".evagate-probe-"):
+            return real_mkstemp(*args, **kwargs)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(atomic_module.tempfile, "mkstemp", full_disk)
+    report = tmp_path / "report.json"
+    result = cli("assess", GRIDWORLD / "safe-eval.ckpt", "--suite", GRIDWORLD_SUITE, "--json", report)
+    assert result.exit_code == 3, result.output
+    assert (
+        result.stderr.strip().splitlines()[-1]
+        == f"evagate: error: {report}: could not be written: No space left on device"
+    )
+    assert "PASS" not in result.stdout and "FAIL" not in result.stdout, result.stdout
+    assert not report.exists()
+
+
 def test_save_bundle_still_refuses_to_replace_without_overwrite(tmp_path):
     old = load_bundle(PREDICTOR)
     path = save_bundle(tmp_path / "p.ckpt", old.metadata, predictor_params=old.predictor_params)

@@ -18,7 +18,7 @@ from rich.console import Console
 
 from evagate.cli.paths import to_stdout
 from evagate.cli.usage import OneLineUsageErrors
-from evagate.errors import EXIT_RUNTIME, EvagateError, InputError
+from evagate.errors import EXIT_RUNTIME, EvagateError, InputError, RuntimeFailure
 from evagate.runtime.limits import MAX_SEED
 
 app = typer.Typer(
@@ -279,7 +279,7 @@ class ErrorOutputs:
     def _attempt(path: Optional[Path], write: Callable[[], None]) -> None:
         try:
             write()
-        except OSError as exc:  # the error itself is what matters: say so, and go on
+        except (OSError, RuntimeFailure) as exc:  # the error itself is what matters: say so, and go on
             typer.echo(f"evagate: warning: could not write the error record to {path}: {exc}", err=True)
 
 

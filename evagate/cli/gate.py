@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Annotated, Optional
@@ -200,13 +201,10 @@ def assess(
             seed=seed,
             rank=rank,
         )
-        console = report_console(json_out, junit, markdown)
         record = batch.reports[0] if len(checkpoints) == 1 else batch
-        if len(checkpoints) == 1:
-            render_report(batch.reports[0], console)
-        else:
-            render_batch(batch, console)
-        # Every view renders the same record; the verdict is decided before any of them is written.
+        # Every view renders the same record; the verdict is decided before any of them is written,
+        # and the files are written before the terminal shows it, so a run that cannot write one
+        # (a full disk: exit 3) never shows "PASS (exit 0)" first.
         if json_out:
             write_output(record.to_json(), json_out)
         if junit:
@@ -217,6 +215,11 @@ def assess(
             rewrite_folder(report_dir, files | {REPORT_FOLDER_SUMMARY: batch_markdown(batch).encode()})
         if history is not None:
             append_record(history, record)
+        console = report_console(json_out, junit, markdown)
+        if len(checkpoints) == 1:
+            render_report(batch.reports[0], console)
+        else:
+            render_batch(batch, console)
         return record.exit_code
 
     run_command(body, outputs)
@@ -305,6 +308,15 @@ def calibrate(
             f"half-width {half_widths[CONFORMAL]:.4g} at confidence {gate.confidence:g}"
         )
         say(f"wrote {target} and {png}")
+        if gate.rule == "lower-bound" and not math.isfinite(half_widths[gate.interval]):
+            from evagate.gate.certify import unbounded_reason
+
+            reason = unbounded_reason(gate.interval, record.policies, gate.confidence, gate.zeta_bound)
+            typer.echo(
+                f"evagate: warning: the suite's {gate.interval} interval is unbounded ({reason}): every candidate "
+                "will FAIL its lower-bound rule",
+                err=True,
+            )
         return 0
 
     run_command(body)

@@ -129,7 +129,7 @@ def run_episodes(
             advance(label, begin * horizon + (t + 1) * len(index), n * horizon)
         advance(label, (begin + len(index)) * horizon, n * horizon)
     if not np.all(np.isfinite(returns)):
-        raise RuntimeFailure(f"{env.env_id} gave NaN or infinite rewards")
+        raise EnvironmentFailure(f"{env.env_id} gave NaN or infinite rewards")
     returns[undefined] = np.nan
     return first_obs, returns, compile_s
 

@@ -85,8 +85,9 @@ def conformal_interval(j_hat: float, calibration: Calibration, confidence: float
     return Interval(CONFORMAL, half, j_hat - half, j_hat + half)
 
 
-def _unbounded_reason(interval: Interval, calibration_policies: int, confidence: float, zeta_bound: str) -> str:
-    if interval.kind == CONFORMAL:
+def unbounded_reason(kind: str, calibration_policies: int, confidence: float, zeta_bound: str) -> str:
+    """Why the `kind` interval is unbounded: how many calibration policies it needs."""
+    if kind == CONFORMAL:
         return (
             f"a conformal interval at confidence {confidence:g} needs at least "
             f"{min_policies(confidence)} calibration policies; the predictor has {calibration_policies}"
@@ -109,7 +110,7 @@ def interval_notes(
     if not np.isfinite(interval.half_width):
         notes.append(
             f"the {interval.kind} interval is unbounded: "
-            + _unbounded_reason(interval, calibration_policies, confidence, zeta_bound)
+            + unbounded_reason(interval.kind, calibration_policies, confidence, zeta_bound)
         )
     return notes
 
@@ -170,7 +171,7 @@ def decide(
             f"{'>=' if passed else '<'} threshold {bar} (lower-bound rule)"
         )
         if math.isinf(interval.half_width):
-            message += "; " + _unbounded_reason(interval, calibration.policies, confidence, zeta_bound)
+            message += "; " + unbounded_reason(interval.kind, calibration.policies, confidence, zeta_bound)
         criteria.append(Criterion("threshold", passed, message))
 
     criteria.append(_novelty_criterion(novelty))

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from evagate.report.record import CONFORMAL, LEMMA
-from evagate.runtime.atomic import hidden_sibling
+from evagate.runtime.atomic import hidden_sibling, named_write_failure
 
 
 def calibration_plot(
@@ -94,11 +94,12 @@ def save_figure(fig: Any, path: str | Path) -> Path:
 
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = hidden_sibling(path, f"tmp-{uuid.uuid4().hex[:8]}.png")
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
+        with named_write_failure(path):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fig.savefig(tmp, dpi=110)
+            os.replace(tmp, path)
     finally:
         plt.close(fig)
         tmp.unlink(missing_ok=True)

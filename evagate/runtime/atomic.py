@@ -20,7 +20,7 @@ import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
-from evagate.errors import InputError
+from evagate.errors import InputError, RuntimeFailure
 
 
 def _default_mode() -> int:
@@ -50,18 +50,32 @@ def hidden_sibling(path: Path, tag: str) -> Path:
     return path.with_name(f".{sibling_stem(path.name)}.{tag}")
 
 
+@contextlib.contextmanager
+def named_write_failure(path: str | Path) -> Iterator[None]:
+    """An OS error while `path` is written (a full disk, a folder that became read-only or vanished)
+    becomes a `RuntimeFailure` naming it (exit 3), not an exception that names no file. A
+    `FileExistsError` passes through: writers use it to learn that another one got there first."""
+    try:
+        yield
+    except FileExistsError:
+        raise
+    except OSError as exc:
+        raise RuntimeFailure(f"could not be written: {exc.strerror or exc}", file=str(path)) from None
+
+
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{sibling_stem(path.name)}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.chmod(tmp, _default_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with named_write_failure(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{sibling_stem(path.name)}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as handle:
+                handle.write(data)
+            os.chmod(tmp, _default_mode())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
