@@ -101,6 +101,7 @@ def test_batch_gating_ranks_by_the_lower_end_and_exits_by_its_rule(cli, tmp_path
     assert "ships" in ranked.stderr  # the human view went to stderr, the JSON to stdout
     every = cli("assess", SAFE, RISKY, "--suite", SUITE)
     assert every.exit_code == 1 and "not every candidate passes" in every.stdout  # unranked: all must pass
+    assert "risky: fail threshold: J_hat = " in every.stdout and "safe-eval: fail" not in every.stdout, every.stdout
     none = cli("assess", RISKY, RISKY, "--suite", SUITE, "--rank")
     assert none.exit_code == 1 and "no candidate passes" in none.stdout
 

@@ -211,6 +211,16 @@ def test_a_failing_real_system_gives_exit_3_and_leaves_no_output(cli, tmp_path):
     assert (tmp_path / ".pair.ckpt.lock").stat().st_size == 0
 
 
+def test_verify_says_why_a_pair_tied_to_another_suite_gives_no_prediction(cli, tmp_path):
+    """The shipped pair is calibrated for the real system's suite; on the simulator's (unpinned)
+    there is no prediction to check, and the command says so instead of leaving it out silently."""
+    sim = suite_variant(tmp_path, SIM, predictor=None)
+    result = cli("verify", PAIR, "--suite", sim, "--episodes", "4")
+    assert result.exit_code == 0, result.output
+    assert "own predictor was fitted for another suite's protocol" in result.stderr, result.stderr
+    assert "interval covers J" not in result.stdout, result.stdout
+
+
 def test_a_real_system_whose_rewards_are_nan_names_the_suite_and_its_environment(cli, tmp_path):
     import gymnasium
     from gymnasium.envs.classic_control.cartpole import CartPoleEnv

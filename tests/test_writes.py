@@ -210,7 +210,15 @@ def test_of_two_writers_of_a_new_bundle_the_second_is_refused(tmp_path, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["predictor.ckpt"]
 
 
-def test_an_interrupted_command_exits_3_with_a_record(tmp_path):
+@pytest.mark.parametrize(
+    "interruption",
+    [
+        "raise KeyboardInterrupt  # as Ctrl-C raises it mid-gate",
+        "os.kill(os.getpid(), signal.SIGTERM); time.sleep(30)  # a CI runner cancelling the job",
+    ],
+    ids=["ctrl-c", "sigterm"],
+)
+def test_an_interrupted_command_exits_3_with_a_record(tmp_path, interruption):
     import json
     import subprocess
     import sys
@@ -219,8 +227,8 @@ def test_an_interrupted_command_exits_3_with_a_record(tmp_path):
 
     record = tmp_path / "gate.json"
     script = (
-        "import sys; from evagate.cli import common; import evagate.cli\n"
-        "def interrupted(*a, **k): raise KeyboardInterrupt  # as Ctrl-C raises it mid-gate\n"
+        "import os, signal, sys, time; from evagate.cli import common; import evagate.cli\n"
+        f"def interrupted(*a, **k): {interruption}\n"
         "import evagate.api; evagate.api.assess_many = interrupted\n"
         "sys.argv = ['evagate', '--no-cache', *sys.argv[1:]]; common.main()\n"
     )

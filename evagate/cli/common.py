@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import signal
 import sys
 import time
 import traceback
@@ -410,8 +411,15 @@ class _OutputToClosedPipe:
         return getattr(self._stream, name)
 
 
+def _terminated(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # as Ctrl-C: the same exit 3, error record and clean-up
+
+
 def main() -> None:
     sys.stdout = _OutputToClosedPipe(sys.stdout)
+    # A CI runner cancels or times a job out with SIGTERM: stop as on Ctrl-C (exit 3, with the
+    # error record), not with the signal's own status, which no exit-code contract lists.
+    signal.signal(signal.SIGTERM, _terminated)
     try:
         app()
     except KeyboardInterrupt:

@@ -372,6 +372,12 @@ def verify(
                 )
             check_not_self_judged(candidate.sha256, trusted[0].sha256, trusted[1], str(checkpoint))
         pred = trusted[0] if trusted is not None else own_predictor(candidate, ctx)
+        if pred is None and candidate.predictor is not None:
+            typer.echo(
+                f"evagate: note: {checkpoint}'s own predictor was fitted for another suite's protocol, so there "
+                "is no prediction to check (give --predictor)",
+                err=True,
+            )
         report = run_verify(candidate, ctx, episodes, seed, pred)
         render_verify(report, report_console(json_out))
         if json_out:

@@ -227,6 +227,11 @@ def render_batch(batch: BatchReport, console: Console) -> None:
             escape(", ".join(row.failed)) or "-",
         )
     console.print(table)
+    for row, report in zip(batch.candidates, batch.reports, strict=True):  # why each one failed
+        for criterion in report.criteria:
+            if not criterion.passed:
+                name = Path(row.checkpoint.path).name.removesuffix(".ckpt")
+                console.print(escape(f"  {name}: fail {criterion.name}: {criterion.message}"), highlight=False)
     first = batch.reports[0]
     console.print(
         escape(
