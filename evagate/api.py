@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Union
 
-from evagate.errors import InputError
+from evagate.errors import InputError, RuntimeFailure
 from evagate.runtime.atomic import refuse_existing, remove_staging_leftovers
 from evagate.runtime.limits import MAX_EPISODES, MAX_STEPS, check_count, check_number, check_seed
 
@@ -284,7 +284,7 @@ def calibrate(
     from evagate.gate.calibrate import calibration_record, refreshed_metadata, zoo_calibration_record
     from evagate.gate.calibration_record import ZOO, Calibration
     from evagate.report.plot import calibration_plot
-    from evagate.runtime.atomic import hidden_sibling
+    from evagate.runtime.atomic import hidden_sibling, named_write_failure
     from evagate.suite import load_suite
 
     if (zoo is None) == (not policies):
@@ -333,15 +333,19 @@ def calibrate(
         png = Path(plot) if plot is not None else None
         staged_plot = None
         if png is not None:
-            staged_plot = hidden_sibling(png, f"tmp-{uuid.uuid4().hex[:8]}.png")
-            calibration_plot(
-                [(entry.value, entry.gate_estimate) for entry in record.entries],
-                half_widths,
-                gate.threshold,
-                staged_plot,
-                f"{target.name} on {ctx.loaded.suite.name}:\n{len(record.entries)} {record.provenance} "
-                f"calibration policies, {gate.confidence:.0%}",
-            )
+            remove_staging_leftovers(png.absolute().parent, of=png.name)  # a killed calibrate's plot
+            staged_plot = hidden_sibling(png, f"tmp-{uuid.uuid4().hex[:8]}")
+            try:
+                calibration_plot(
+                    [(entry.value, entry.gate_estimate) for entry in record.entries],
+                    half_widths,
+                    gate.threshold,
+                    staged_plot,
+                    f"{target.name} on {ctx.loaded.suite.name}:\n{len(record.entries)} {record.provenance} "
+                    f"calibration policies, {gate.confidence:.0%}",
+                )
+            except RuntimeFailure as failed:  # named for the plot the user asked for, not its staging file
+                raise RuntimeFailure(failed.message, file=str(png)) from None
         try:
             # Atomic: the path holds the old bundle or the refreshed one at every instant.
             save_bundle(
@@ -352,7 +356,8 @@ def calibrate(
                 overwrite=True,
             )
             if staged_plot is not None and png is not None:
-                os.replace(staged_plot, png)
+                with named_write_failure(png):
+                    os.replace(staged_plot, png)
         finally:
             if staged_plot is not None:
                 staged_plot.unlink(missing_ok=True)

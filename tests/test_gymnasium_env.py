@@ -3,6 +3,8 @@ stored-state restarts, and gymnax's CartPole against gymnasium's."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -214,3 +216,29 @@ def test_an_observation_unlike_the_declared_space_is_the_environments_failure():
         from evagate.envs.host_rollout import assessment_returns
 
         assessment_returns(short, UniformRandomPolicy(2), {}, stored, jax.random.PRNGKey(0), 5, 1.0, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class _TorqueOrNaN:
+    """No torque while the pendulum is in its upper half (cos theta > 0), NaN in its lower half."""
+
+    kind: str = "test/torque-or-nan"
+
+    def action(self, params, obs, key):
+        import jax.numpy as jnp
+
+        return jnp.where(obs[:1] > 0, 0.0, jnp.nan)
+
+
+def test_an_undefined_continuous_action_is_never_sent_to_the_environment():
+    """Episodes that reach the lower half have no return, and the environment, never given the NaN
+    torque, is not blamed for what it would have made of it."""
+    from evagate.envs.host_rollout import run_episodes
+    from evagate.envs.registry import make_env
+
+    env = make_env("gymnasium:Pendulum-v1")
+    first, returns, _ = run_episodes(env, _TorqueOrNaN(), {}, jax.random.PRNGKey(0), 3, 0.99, 16, "test")
+    undefined = np.isnan(returns)
+    assert np.all(undefined[first[:, 0] <= 0]), returns  # their first action is NaN
+    high = first[:, 0] > 0.5  # three steps of 0.05 s from here stay in the upper half
+    assert high.any() and not undefined[high].any() and np.all(np.isfinite(returns[~undefined])), returns

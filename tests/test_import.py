@@ -666,8 +666,9 @@ def test_an_onnx_policys_action_is_undefined_where_its_graph_gives_nan(determini
     assert np.all(np.isnan(probs)), probs  # the fingerprint shows it too, one-hot or not
 
 
-def _breakout_chain(path: Path, input_shape: list, flatten: bool) -> None:
-    """One dense layer 400 -> 3 for Breakout, taking `[N, *input_shape]` (through a Flatten)."""
+def _breakout_chain(path: Path, input_shape: list, flatten: bool, batched: bool = True) -> None:
+    """One dense layer 400 -> 3 for Breakout, taking `[N, *input_shape]` (through a Flatten), or
+    one observation `input_shape` without a batch axis."""
     w = numpy_helper.from_array(np.random.default_rng(0).normal(size=(400, 3)).astype(np.float32), "W")
     b = numpy_helper.from_array(np.zeros(3, np.float32), "b")
     nodes = [helper.make_node("Flatten", ["obs"], ["flat"])] if flatten else []
@@ -675,8 +676,8 @@ def _breakout_chain(path: Path, input_shape: list, flatten: bool) -> None:
     graph = helper.make_graph(
         nodes,
         "breakout",
-        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", *input_shape])],
-        [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", 3])],
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", *input_shape] if batched else input_shape)],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["N", 3] if batched else [3])],
         [w, b],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
@@ -702,10 +703,11 @@ def test_a_graph_that_declares_channels_first_input_is_refused_not_fed_channels_
         assert result.exit_code == 2, (extra, result.output)
         assert "cf.onnx: graph.input: takes input [N, 4, 10, 10]" in result.stderr, result.stderr
         assert "fed as [N, 10, 10, 4]" in result.stderr and "Transpose" in result.stderr, result.stderr
-    # Channels last, or already flat in that order for a dense chain: imported.
+    # Channels last, or already flat in that order for a dense chain, batched or not: imported.
     _breakout_chain(tmp_path / "cl.onnx", [10, 10, 4], flatten=True)
     _breakout_chain(tmp_path / "flat.onnx", [400], flatten=False)
-    for name in ("cl", "flat"):
+    _breakout_chain(tmp_path / "one.onnx", [400], flatten=False, batched=False)
+    for name in ("cl", "flat", "one"):
         made = cli(
             "import",
             "onnx",

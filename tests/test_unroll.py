@@ -35,6 +35,9 @@ def test_steps_after_the_end_are_marked_dead_and_left_out_of_the_return():
     np.testing.assert_array_equal(alive, [True, True, True, False, False])
     assert float(discounted_sum(rewards, alive, 0.5)) == 1.0
     assert float(discounted_sum(rewards, jnp.ones(5, bool), 1.0)) == 10.0
+    # Whatever the steps after the end give, even NaN (a NaN action sent after it), adds nothing.
+    after_end = jnp.array([0.0, 1.0, 2.0, jnp.nan, jnp.inf])
+    assert float(discounted_sum(after_end, alive, 0.5)) == 1.0
 
 
 def test_each_step_records_what_the_policy_saw_and_acts_on_the_first_half_of_its_key():

@@ -135,8 +135,11 @@ def test_a_calibration_too_small_for_the_suites_rule_is_written_with_a_warning(c
     policies = [GRIDWORLD / "safe-eval.ckpt", GRIDWORLD / "risky.ckpt"]
     for rule, warned in (("lower-bound", True), ("point", False)):
         suite = suite_variant(tmp_path, GRIDWORLD_SUITE, predictor=None, rule=rule)
-        done = cli("--quiet", "calibrate", path, "--suite", suite, "--policies", *policies, "--episodes", "2")
-        assert done.exit_code == 0, done.output
+        out = tmp_path / rule / "p.ckpt"  # a folder that does not exist yet: made for the bundle and its plot
+        done = cli(
+            "--quiet", "calibrate", path, "--suite", suite, "--policies", *policies, "--episodes", "2", "--out", out
+        )
+        assert done.exit_code == 0 and (tmp_path / rule / "p.calibration.png").exists(), done.output
         warning = "needs at least 24 calibration policies; the predictor has 2): every candidate will FAIL"
         assert (warning in done.stderr) == warned, (rule, done.stderr)
 

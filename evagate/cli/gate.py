@@ -283,7 +283,8 @@ def calibrate(
         # Both checked before any work (the plot's default path too), so a run that cannot write
         # them stops here, not after its rollouts with the bundle already replaced.
         new_out = {"--out": out} if out is not None and not os.path.lexists(out) else {}
-        check_output_paths({"--plot": png, **new_out}, [checkpoint, *read])
+        made = {"--out"} | ({"--plot"} if plot is None else set())  # the bundle's folder is made for both
+        check_output_paths({"--plot": png, **new_out}, [checkpoint, *read], make_folders=made)
         context = suite_context(suite)
         done = run_calibrate(
             checkpoint,

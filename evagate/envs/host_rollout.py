@@ -119,7 +119,10 @@ def run_episodes(
             actions, defined = jax.device_get(act(policy_params, obs, episode_keys[index], t))
             if begin == 0 and t == 0:
                 compile_s = time.perf_counter() - started  # the first call compiles the forward pass
+            # An undefined action is never sent: the episode has no return, and the environment is
+            # not blamed for what a NaN action would make of it.
             undefined[index] |= alive & ~defined
+            alive &= defined
             for j in np.flatnonzero(alive):
                 o, reward, terminated, truncated, _ = _guarded(env, "step", envs[j].step, env.action_to_env(actions[j]))
                 returns[index[j]] += discount * float(reward)

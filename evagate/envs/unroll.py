@@ -98,7 +98,9 @@ def discounted_sum(rewards: jax.Array, alive: jax.Array, gamma: float) -> jax.Ar
     def body(carry, step):
         total, discount = carry
         reward, live = step
-        return (total + live * discount * reward, discount * gamma), None
+        # A step after the episode's end adds nothing, even a NaN reward (0 * NaN is NaN); the
+        # product keeps its form so that live steps round as they always have.
+        return (total + live * discount * jnp.where(live > 0, reward, 0.0), discount * gamma), None
 
     init = (jnp.float32(0.0), jnp.float32(1.0))
     (total, _), _ = jax.lax.scan(body, init, (rewards, alive.astype(jnp.float32)))

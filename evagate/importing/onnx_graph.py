@@ -206,8 +206,8 @@ def import_onnx(
                 f"{width} observation values and {actions} actions",
                 file=str(path),
             )
-        try:  # the chain flattens the observation itself, so a flat input fits as well
-            check_declared_input(model, [[None, *observation_shape], [None, width]])
+        try:  # the chain flattens the observation itself, so a flat input fits as well, batched or not
+            check_declared_input(model, [[None, *observation_shape], [None, width], [*observation_shape], [width]])
         except GraphRefused as refused:
             raise InputError(str(refused), file=str(path), field=refused.field) from None
         for index, (w, b) in enumerate(zip(chain.weights, chain.biases, strict=True)):

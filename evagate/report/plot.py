@@ -94,11 +94,11 @@ def save_figure(fig: Any, path: str | Path) -> Path:
 
     fig.tight_layout()
     path = Path(path)
-    tmp = hidden_sibling(path, f"tmp-{uuid.uuid4().hex[:8]}.png")
+    tmp = hidden_sibling(path, f"tmp-{uuid.uuid4().hex[:8]}")  # a staging name a later run clears
     try:
         with named_write_failure(path):
             path.parent.mkdir(parents=True, exist_ok=True)
-            fig.savefig(tmp, dpi=110)
+            fig.savefig(tmp, dpi=110, format="png")
             os.replace(tmp, path)
     finally:
         plt.close(fig)
