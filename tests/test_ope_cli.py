@@ -326,3 +326,37 @@ def test_ope_warns_of_few_effective_trajectories_coarse_intervals_and_unconverge
     assert ope_warnings(("fqe",), 1000, 1.0, 200, stuck) == [
         "FQE did not converge in 400 Bellman backups: its estimate was still moving"
     ]
+
+
+def test_a_policy_whose_distribution_is_nan_at_logged_states_has_no_estimate(logged):
+    """NaN probabilities at some logged states make NaN importance weights, which the estimators
+    took for weights of zero ("no logged trajectory has weight > 0", exit 0): refused, exit 3."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from evagate.api import suite_context
+    from evagate.bundle import load_bundle
+    from evagate.errors import RuntimeFailure
+    from evagate.ope.data import load_logged
+    from evagate.ope.evaluate import prepare
+
+    risky = load_bundle(GRIDWORLD / "risky.ckpt")
+    data = load_logged(logged)
+    start = jnp.asarray(data.obs[0, 0])  # every episode starts in the same cell
+
+    @dataclasses.dataclass(frozen=True)
+    class NaNAtStart(type(risky.policy)):
+        def action_probs(self, params, obs):  # the start cell has no distribution
+            return jnp.where(jnp.all(obs == start), jnp.nan, super().action_probs(params, obs))
+
+    broken = dataclasses.replace(risky, policy=NaNAtStart(**risky.policy.config()))
+    ctx = suite_context(GRIDWORLD_SUITE)
+    steps = min(data.obs.shape[1], ctx.loaded.suite.deployment.horizon)
+    logged_steps = np.arange(steps)[None, :] < np.minimum(data.lengths, steps)[:, None]
+    at_start = np.all(data.obs[:, :steps] == data.obs[0, 0], axis=-1) & logged_steps  # visits of the start cell
+    expected = f"NaN or infinite at {at_start.sum()} of {logged_steps.sum()} logged steps"
+    with pytest.raises(RuntimeFailure, match=expected) as refused:
+        prepare(broken, ctx, data)
+    assert refused.value.file == str(risky.path)
+    prepare(risky, ctx, data)  # the policy itself is defined everywhere

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evagate.bundle import Bundle
-from evagate.errors import InputError
+from evagate.errors import InputError, RuntimeFailure
 from evagate.evaluation.measure import SuiteContext, check_policy_runs_in
 from evagate.nets.policy import DiscretePolicy, shared_kernel_form
 from evagate.ope.bootstrap import Interval, interval_from_resamples, resample_chunks, resample_weights
@@ -125,6 +125,7 @@ def prepare(bundle: Bundle, ctx: SuiteContext, data: LoggedData) -> OPEInputs:
     policy = cast(DiscretePolicy, bundle.policy)  # present (checked above); every discrete kind has action_probs
     per_step = jax.vmap(jax.vmap(policy.action_probs, in_axes=(None, 0)), in_axes=(None, 0))
     policy_probs = jax.jit(per_step)(bundle.policy_params, obs)
+    _check_defined(np.all(np.isfinite(np.asarray(policy_probs)), axis=-1), mask, bundle)
     actions = jnp.asarray(data.actions[:, :t])
     taken = jnp.take_along_axis(policy_probs, actions[..., None], axis=-1)[..., 0]
     assert data.behaviour_probs is not None  # discrete data hold behaviour_probs (load_logged checks)
@@ -139,11 +140,27 @@ def _prepare_continuous(bundle: Bundle, data: LoggedData, obs, mask, rewards, t:
     actions = jnp.asarray(data.actions[:, :t])
     policy, params = shared_kernel_form(bundle.policy, bundle.policy_params)
     log_pi, candidates = _continuous_policy_fn(policy)(params, obs, actions, jax.random.PRNGKey(0))
+    defined = ~np.isnan(np.asarray(log_pi)) & np.all(np.isfinite(np.asarray(candidates)), axis=(-2, -1))
+    _check_defined(defined, mask, bundle)
     assert data.behaviour_log_probs is not None  # continuous data hold behaviour_log_probs (load_logged checks)
     log_behaviour = jnp.asarray(data.behaviour_log_probs[:, :t])
     log_ratios = step_log_ratios(log_pi, log_behaviour, mask)
     weights = jnp.full(candidates.shape[:3], 1.0 / CANDIDATE_ACTIONS, jnp.float32)
     return OPEInputs(obs, actions, rewards, mask, log_ratios, weights, candidates, gamma)
+
+
+def _check_defined(defined: np.ndarray, mask: jax.Array, bundle: Bundle) -> None:
+    """The evaluated policy's distribution is defined (finite) at every logged step `[N, T]`: where
+    it is NaN its importance weights and FQE's values are too, which the estimators would take for
+    weights of zero (`evagate.nets.kinds.defined_action` is the rollouts' twin of this check)."""
+    logged = np.asarray(mask)
+    bad = int(np.sum(logged & ~defined))
+    if bad:
+        raise RuntimeFailure(
+            f"the policy's action distribution is NaN or infinite at {bad} of {int(logged.sum())} logged steps: "
+            "its value cannot be estimated from them",
+            file=str(bundle.path),
+        )
 
 
 @functools.cache
