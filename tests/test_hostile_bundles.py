@@ -253,8 +253,8 @@ def _breakout_overflowing_in_some_states(tmp_path):
 
 
 def test_a_policy_whose_distribution_overflows_in_some_states_is_not_assessed_on_made_up_actions(cli, tmp_path):
-    """Sampling picks an action from NaN logits too (here always action 0), so the gate used to
-    assess, and PASS, a policy on actions it never chose."""
+    """Sampling picks an action from NaN logits too (here always action 0): judged on those
+    actions, which it never chose, this policy would PASS."""
     candidate = _breakout_overflowing_in_some_states(tmp_path)
     result = cli("assess", candidate, "--suite", BREAKOUT_SUITE)
     assert result.exit_code == 3, (result.exit_code, result.output)

@@ -330,7 +330,7 @@ def test_ope_warns_of_few_effective_trajectories_coarse_intervals_and_unconverge
 
 def test_a_policy_whose_distribution_is_nan_at_logged_states_has_no_estimate(logged):
     """NaN probabilities at some logged states make NaN importance weights, which the estimators
-    took for weights of zero ("no logged trajectory has weight > 0", exit 0): refused, exit 3."""
+    would take for weights of zero ("no logged trajectory has weight > 0"): refused, exit 3."""
     import dataclasses
 
     import jax.numpy as jnp

@@ -97,8 +97,8 @@ def test_a_second_writer_of_a_bundle_is_refused_and_changes_nothing(cli, tmp_pat
 
 
 def test_a_calibrate_whose_plot_cannot_be_written_leaves_the_bundle_as_it_was(cli, tmp_path, monkeypatch):
-    """The plot used to be drawn after the bundle was replaced: a run that then failed (exit 3)
-    had already swapped the trusted predictor's calibration."""
+    """The plot is checked before any rollout and drawn before the bundle is written: a run that
+    fails on it (exit 2 or 3) has not swapped the trusted predictor's calibration."""
     import evagate
     import evagate.report.plot as plot_module
 
