@@ -87,9 +87,13 @@ runs:
         [ -n "$PREDICTOR" ] && args+=(--predictor "$PREDICTOR")
         [ -n "$PREDICTOR_SHA256" ] && args+=(--predictor-sha256 "$PREDICTOR_SHA256")
         [ -n "$BASELINE" ] && args+=(--baseline "$BASELINE")
-        [ "$RANK" = "true" ] && args+=(--rank)
         mkdir -p "$REPORTS"
         rm -f "$REPORTS/gate.json" "$REPORTS/gate.xml" "$REPORTS/gate.md"  # no earlier run's verdict survives
+        case "$RANK" in  # "yes" or "True" must not quietly gate unranked (every candidate must pass)
+          true) args+=(--rank) ;;
+          false | "") ;;
+          *) echo "evagate: error: the action's rank input: must be true or false, not '$RANK'" >&2; exit 2 ;;
+        esac
         status=0
         evagate "${args[@]}" --json "$REPORTS/gate.json" --junit "$REPORTS/gate.xml" --markdown "$REPORTS/gate.md" \
           -- "${candidates[@]}" || status=$?

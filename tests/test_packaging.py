@@ -222,6 +222,13 @@ def test_the_github_action_runs_its_steps_and_gates(wheel, tmp_path):
         suite=str(ROOT / "suites" / "gridworld.yaml"),
     )
     assert forged.returncode == 2 and "--threshold=-100: no such checkpoint" in forged.stderr, forged.stderr
+    [unclear] = run_steps(
+        installed=True,
+        candidate=str(grid / "safe-eval.ckpt"),
+        suite=str(ROOT / "suites" / "gridworld.yaml"),
+        rank="yes",
+    )
+    assert unclear.returncode == 2 and "rank input: must be true or false, not 'yes'" in unclear.stderr, unclear.stderr
 
 
 def test_the_pre_commit_hook_validates_suites():
