@@ -237,23 +237,23 @@ def own_predictor(bundle: Bundle, ctx: SuiteContext) -> Bundle | None:
     return bundle
 
 
-def _finite(values: np.ndarray, what: str, bundle: Bundle) -> np.ndarray:
-    if not np.all(np.isfinite(values)):
-        raise RuntimeFailure(f"{what} contain NaN or infinite values", file=str(bundle.path))
-    return values
+# Why a rollout's return is NaN (`evagate.nets.kinds.defined_action` makes it so for the policy).
+UNDEFINED_RETURN = (
+    "the policy's action distribution (or action) was NaN or infinite at a step it acted in, or the "
+    "environment's rewards were"
+)
 
 
-def _finite_returns(returns: np.ndarray, what: str, bundle: Bundle) -> np.ndarray:
-    """`returns` if all are finite. A rollout's return is NaN where the policy acted on a NaN or
-    infinite action distribution (`evagate.nets.kinds.defined_action`) or the rewards were not finite."""
-    bad = int(np.sum(~np.isfinite(returns)))
+def _finite(
+    values: np.ndarray, what: str, bundle: Bundle, cause: str | None = None, each: str = "values"
+) -> np.ndarray:
+    """`values` if all are finite; else a runtime failure naming the bundle, how many of its `each`
+    are not, and `cause`."""
+    bad = int(np.sum(~np.isfinite(values)))
     if bad:
-        raise RuntimeFailure(
-            f"{what} are NaN or infinite in {bad} of {returns.size} rollouts: the policy's action distribution "
-            "(or action) was NaN or infinite at a step it acted in, or the environment's rewards were",
-            file=str(bundle.path),
-        )
-    return returns
+        counted = f"{what} are NaN or infinite in {bad} of {values.size} {each}"
+        raise RuntimeFailure(f"{counted}: {cause}" if cause else counted, file=str(bundle.path))
+    return values
 
 
 def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Behaviour:
@@ -263,7 +263,7 @@ def measure_behaviour(bundle: Bundle, ctx: SuiteContext, key: jax.Array) -> Beha
     start_obs, returns, compile_s = ctx.assessment_rollouts.assessment(
         bundle.policy, bundle.policy_params, ctx.start_states, key, a.horizon, a.gamma, a.rollouts_per_state
     )
-    return Behaviour(start_obs, _finite_returns(returns, "assessment returns", bundle), compile_s)
+    return Behaviour(start_obs, _finite(returns, "assessment returns", bundle, UNDEFINED_RETURN, "rollouts"), compile_s)
 
 
 def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episodes: int) -> DeploymentSample:
@@ -273,7 +273,9 @@ def measure_deployment(bundle: Bundle, ctx: SuiteContext, key: jax.Array, episod
     query_obs, returns, compile_s = ctx.deployment_rollouts.deployment(
         bundle.policy, bundle.policy_params, key, d.horizon, d.gamma, episodes
     )
-    return DeploymentSample(query_obs, _finite_returns(returns, "deployment returns", bundle), compile_s)
+    return DeploymentSample(
+        query_obs, _finite(returns, "deployment returns", bundle, UNDEFINED_RETURN, "rollouts"), compile_s
+    )
 
 
 def measure_deployment_repeats(
@@ -289,7 +291,9 @@ def measure_deployment_repeats(
     query_obs, returns, compile_s = ctx.deployment_rollouts.deployment_repeats(
         bundle.policy, bundle.policy_params, key, d.horizon, d.gamma, states, repeats
     )
-    return DeploymentSample(query_obs, _finite_returns(returns, "deployment returns", bundle), compile_s)
+    return DeploymentSample(
+        query_obs, _finite(returns, "deployment returns", bundle, UNDEFINED_RETURN, "rollouts"), compile_s
+    )
 
 
 def measure_fingerprint(bundle: Bundle, start_obs: np.ndarray) -> np.ndarray | None:

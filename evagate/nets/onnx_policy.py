@@ -22,7 +22,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evagate.nets.policy import LOG_STD_RANGE, ConfigFieldError, greedy_probs, logits_of_probs
+from evagate.nets.policy import (
+    LOG_STD_RANGE,
+    ConfigFieldError,
+    greedy_probs,
+    logits_define_distribution,
+    logits_of_probs,
+)
 
 MAX_MODEL_BYTES = 256 * 1024 * 1024
 # Every tensor the graph computes, per observation: a graph that allocates gigabytes at each step
@@ -319,7 +325,7 @@ class OnnxCategoricalPolicy(_OnnxNetwork):
         (`evagate.nets.kinds.defined_action`)."""
         logits = self._logits(params, obs)
         action = jnp.argmax(logits) if self.deterministic else jax.random.categorical(key, logits)
-        return action, jnp.all(jnp.isfinite(jax.nn.softmax(logits)))
+        return action, logits_define_distribution(logits)
 
 
 @dataclass(frozen=True)
@@ -358,10 +364,11 @@ class OnnxGaussianPolicy(_OnnxNetwork):
         return self.defined_action(params, obs, key)[0]
 
     def defined_action(self, params: dict[str, Any], obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """The action and whether its mean (and so the action) was finite, from one call of the graph."""
+        """The action and whether it was finite (so was its mean: the spread is bounded, `LOG_STD_RANGE`),
+        from one call of the graph."""
         mean, spread = self.outputs(params, obs), self._spread()
         action = mean if spread is None else mean + spread * jax.random.normal(key, mean.shape)
-        return action, jnp.all(jnp.isfinite(mean)) & jnp.all(jnp.isfinite(action))
+        return action, jnp.all(jnp.isfinite(action))
 
     def action_moments(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         mean, spread = self.outputs(params, obs), self._spread()

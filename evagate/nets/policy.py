@@ -89,11 +89,17 @@ def logits_of_probs(probs: jax.Array) -> jax.Array:
     return jnp.where(valid, jnp.log(jnp.clip(probs, 1e-30, None)), jnp.nan)
 
 
+def logits_define_distribution(logits: jax.Array) -> jax.Array:
+    """Whether `logits [A]` define a distribution (a bool `[]`): none is NaN or +inf, and not all
+    are -inf. A -inf logit alone masks an action."""
+    return jnp.all(jnp.isfinite(jax.nn.softmax(logits)))
+
+
 def greedy_probs(logits: jax.Array) -> jax.Array:
     """A deterministic policy's distribution `[A]`: one-hot at the argmax of `logits [A]`, and NaN
-    wherever the logits define no distribution (NaN, +inf, or all -inf), as a softmax of them would
-    be: argmax picks an action from NaN logits too, and the gate must see that it was not chosen."""
-    defined = jnp.all(jnp.isfinite(jax.nn.softmax(logits)))
+    wherever the logits define no distribution, as a softmax of them would be: argmax picks an
+    action from NaN logits too, and the gate must see that it was not chosen."""
+    defined = logits_define_distribution(logits)
     return jnp.where(defined, jax.nn.one_hot(jnp.argmax(logits), logits.shape[-1]), jnp.nan)
 
 
